@@ -1,0 +1,47 @@
+"""The one console script ``atugv``: a dispatcher over the subcommands of each package.
+
+Each package exposes ``register(subparsers)`` in its ``cli`` module; handlers return an exit
+code. Typed errors are turned into exit codes here and only here (see ``planner.errors``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Modules that contribute subcommands; a module that does not exist yet is skipped.
+_COMMAND_MODULES = ("planner.cli", "planner.verify_cli", "runtime.cli", "firmware_iface.cli")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="atugv", description="ATUGV planning and runtime")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from planner.errors import AtugvError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except AtugvError as exc:
+        print(f"atugv {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"atugv {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""ATUGV planner: vehicle model, affine kinematics, constraints, optimal-control planner."""

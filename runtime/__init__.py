@@ -1,0 +1,1 @@
+"""ATUGV runtime over Eclipse Zenoh: planner service, streamer, agents, simulator, demo."""
