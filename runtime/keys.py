@@ -1,0 +1,61 @@
+"""The Zenoh key space of the product, in one place. Documented in ``docs/runtime.md``.
+
+Payloads are JSON (UTF-8) unless a key says otherwise; times are UNIX seconds (float) carried
+in the payload, never taken from Zenoh timestamps.
+"""
+
+from __future__ import annotations
+
+PREFIX = "atugv"
+
+# Planner service (queryables).
+PLANNER_PLAN = f"{PREFIX}/planner/plan"  # query payload: request JSON; reply: plan JSON or {"error": ...}
+PLANNER_ARCHIVE = f"{PREFIX}/planner/archive"  # get f"{PLANNER_ARCHIVE}/<plan_id>" -> archived plan
+
+
+def archive_key(plan_id: str) -> str:
+    return f"{PLANNER_ARCHIVE}/{plan_id}"
+
+
+# Streaming (published by the streamer).
+CONTROL_ARM = f"{PREFIX}/control/arm"  # {"plan_id", "t_start"}
+CONTROL_ABORT = f"{PREFIX}/control/abort"  # {"reason"}
+ELBOW_SETPOINTS = f"{PREFIX}/setpoint/elbows"  # {"plan_id", "seq", "t_exec", "angles": {"i-j": rad}}
+
+
+def cell_setpoint_key(cell: int) -> str:
+    """Setpoint of one powered cell: {"plan_id", "seq", "t_exec", "p", "v", "a"} (m, m/s, m/s^2)."""
+    return f"{PREFIX}/setpoint/cell/{cell}"
+
+
+# Measurements and states.
+ELBOW_STATE = f"{PREFIX}/state/elbows"  # gateway: {"t", "angles": {"i-j": rad}, "ok": bool}
+GATEWAY_STATUS = f"{PREFIX}/state/gateway"  # gateway: {"t", "state", "message"}
+
+
+def agent_state_key(cell: int) -> str:
+    return f"{PREFIX}/state/agent/{cell}"
+
+
+def mocap_pose_key(cell: int) -> str:
+    """Motion-capture pose of one cell (simulator profile): {"t", "p": [x, y], "yaw"}."""
+    return f"{PREFIX}/mocap/cell/{cell}"
+
+
+def sim_command_key(cell: int) -> str:
+    """Velocity command to the simulated robot of one cell: {"t", "v": [vx, vy]} (world frame)."""
+    return f"{PREFIX}/sim/cmd/{cell}"
+
+
+# Liveliness tokens.
+ALIVE_PREFIX = f"{PREFIX}/alive"
+ALIVE_GATEWAY = f"{ALIVE_PREFIX}/gateway"
+
+
+def alive_agent_key(cell: int) -> str:
+    return f"{ALIVE_PREFIX}/agent/{cell}"
+
+
+def link_name(i: int, j: int) -> str:
+    """Name of the link from interior cell ``i`` to its neighbour ``j``, as in plan files."""
+    return f"{i}-{j}"
