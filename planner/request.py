@@ -1,0 +1,191 @@
+"""Planning requests: parsing and validation of the request format (docs/formats.md)."""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from planner.corridor import Region, region_from_table
+from planner.errors import BadInput
+from planner.kinematics import COORD_NAMES, q_matrix
+from planner.schema import as_float, as_list, check_keys, get_float, load_table_file, require_table
+from planner.vehicle import LIMIT_KEYS, Limits, Vehicle, load_vehicle
+
+REQUEST_KEYS = ("vehicle", "start", "goal", "limits", "corridor", "objective")
+POSE_KEYS = ("lambda1", "lambda2", "sigma_r", "sigma_d", "d")
+OBJECTIVE_KEYS = ("minimize", "duration")
+
+
+class Objective(str, Enum):
+    TIME = "time"
+    EFFORT = "effort"
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Generalized coordinates; ``None`` marks a coordinate left free (goal only)."""
+
+    lambda1: float | None = 1.0
+    lambda2: float | None = 1.0
+    sigma_r: float | None = 0.0
+    sigma_d: float | None = 0.0
+    d: tuple[float, float] | None = (0.0, 0.0)
+
+    @property
+    def is_complete(self) -> bool:
+        return None not in (self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, self.d)
+
+    def vector(self) -> np.ndarray:
+        """(6,) coordinates in COORD_NAMES order (requires a complete pose)."""
+        assert self.is_complete
+        return np.array([self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, *self.d], dtype=float)
+
+    def channels(self) -> np.ndarray:
+        """(6,) (Q11, Q12, Q21, Q22, d1, d2) of a complete pose."""
+        m = q_matrix(self.lambda1, self.lambda2, self.sigma_r, self.sigma_d)
+        return np.array([*m, *self.d], dtype=float)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key in POSE_KEYS:
+            val = getattr(self, key)
+            if val is not None:
+                out[key] = list(val) if key == "d" else val
+        return out
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """A validated request: the vehicle with its effective limits, start, goal, corridor, objective."""
+
+    vehicle: Vehicle
+    start: Pose
+    goal: Pose
+    corridor: tuple[Region, ...]
+    objective: Objective = Objective.TIME
+    duration: float | None = None  # s, required for Objective.EFFORT
+    source: Mapping[str, Any] | None = None  # the request as given (vehicle resolved by name/path)
+
+    @property
+    def limits(self) -> Limits:
+        return self.vehicle.limits
+
+    def to_dict(self) -> dict[str, Any]:
+        """The normalized request, self-contained (inline vehicle table)."""
+        vehicle = self.vehicle
+        table = {
+            "name": vehicle.name,
+            "cell_radius": vehicle.cell_radius,
+            "boundary": [list(vehicle.cell(i).reference) for i in vehicle.boundary_ids],
+            "cells": [
+                {
+                    "id": c.id,
+                    "powered": c.powered,
+                    **({"neighbors": list(c.neighbors), "arm_lengths": list(c.arm_lengths)} if c.neighbors else {}),
+                    **({"motorized": list(c.motorized)} if c.motorized else {}),
+                }
+                for c in vehicle.cells
+            ],
+            "limits": vehicle.limits.to_dict(),
+        }
+        out: dict[str, Any] = {
+            "vehicle": table,
+            "start": self.start.to_dict(),
+            "goal": self.goal.to_dict(),
+            "limits": self.limits.to_dict(),
+            "corridor": [r.to_dict() for r in self.corridor],
+            "objective": {"minimize": self.objective.value},
+        }
+        if self.duration is not None:
+            out["objective"]["duration"] = self.duration
+        return out
+
+
+def _pose(table: Any, where: str, *, is_goal: bool) -> Pose:
+    if table is None:
+        return Pose() if not is_goal else Pose(None, None, None, None, None)
+    require_table(table, where)
+    check_keys(table, POSE_KEYS, where)
+    vals: dict[str, Any] = {}
+    for key in ("lambda1", "lambda2"):
+        if key in table:
+            vals[key] = as_float(table[key], f"{where}.{key}", positive=True)
+    for key in ("sigma_r", "sigma_d"):
+        if key in table:
+            vals[key] = as_float(table[key], f"{where}.{key}")
+    if "d" in table:
+        d = as_list(table["d"], f"{where}.d")
+        if len(d) != 2:
+            raise BadInput(f"{where}.d: expected [d1, d2]")
+        vals["d"] = (as_float(d[0], f"{where}.d[0]"), as_float(d[1], f"{where}.d[1]"))
+    if is_goal:
+        if ("lambda1" in vals) != ("lambda2" in vals):
+            raise BadInput(f"{where}: give lambda1 and lambda2 together (or neither)")
+        if "sigma_d" in vals and "lambda1" not in vals:
+            raise BadInput(f"{where}.sigma_d: needs lambda1 and lambda2")
+        return Pose(**{k: vals.get(k) for k in POSE_KEYS})
+    defaults = Pose()
+    return Pose(**{k: vals.get(k, getattr(defaults, k)) for k in POSE_KEYS})
+
+
+def _check_strains(pose: Pose, vehicle: Vehicle, where: str) -> None:
+    lo, hi = vehicle.lambda_min, vehicle.limits.lambda_max
+    for key in ("lambda1", "lambda2"):
+        val = getattr(pose, key)
+        if val is not None and not lo - 1e-12 <= val <= hi + 1e-12:
+            raise BadInput(f"{where}.{key}: {val} outside the strain bounds [lambda_min = {lo:.4f}, lambda_max = {hi}]")
+
+
+def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None, where: str = "request") -> PlanRequest:
+    """Parse and validate a request table (from TOML or JSON)."""
+    require_table(table, where)
+    check_keys(table, REQUEST_KEYS, where)
+    if "vehicle" not in table:
+        raise BadInput(f"{where}.vehicle: required")
+    vehicle = load_vehicle(table["vehicle"], base_dir=base_dir)
+    if "limits" in table:
+        vehicle = vehicle.with_limits(vehicle.limits.updated(table["limits"], "limits"))
+    start = _pose(table.get("start"), "start", is_goal=False)
+    goal = _pose(table.get("goal"), "goal", is_goal=True)
+    _check_strains(start, vehicle, "start")
+    _check_strains(goal, vehicle, "goal")
+    regions = as_list(table.get("corridor", []), "corridor")
+    if not regions:
+        raise BadInput("corridor: need at least one region")
+    corridor = tuple(region_from_table(r, k) for k, r in enumerate(regions))
+    obj_table = require_table(table.get("objective", {}), "objective")
+    check_keys(obj_table, OBJECTIVE_KEYS, "objective")
+    minimize = obj_table.get("minimize", "time")
+    try:
+        objective = Objective(minimize)
+    except ValueError:
+        raise BadInput(f"objective.minimize: '{minimize}' is not one of: time, effort") from None
+    duration = None
+    if objective is Objective.EFFORT:
+        duration = get_float(obj_table, "duration", "objective", positive=True)
+    elif "duration" in obj_table:
+        raise BadInput("objective.duration: only with minimize = \"effort\"")
+    return PlanRequest(
+        vehicle=vehicle,
+        start=start,
+        goal=goal,
+        corridor=corridor,
+        objective=objective,
+        duration=duration,
+        source=copy.deepcopy(dict(table)),
+    )
+
+
+def load_request(path: str | Path) -> PlanRequest:
+    """Read a request file (TOML or JSON); vehicle paths are relative to the file."""
+    path = Path(path)
+    return request_from_table(load_table_file(path), base_dir=path.parent)
+
+
+__all__ = ["Objective", "Pose", "PlanRequest", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS"]
