@@ -1,0 +1,506 @@
+"""The robot agent of one powered cell: closes the tracking loop of the paper on the robot.
+
+It follows only the most recently armed plan (``keys.CONTROL_ARM``; an arm with a new plan id
+atomically drops everything queued for the old one), queues that plan's setpoints
+(``keys.cell_setpoint_key(cell)``) and applies each at its execution time ``t_exec`` (UNIX s).
+A setpoint that arrives more than one setpoint period after its ``t_exec`` is dropped (counted),
+never applied late. Between setpoints the last one is extrapolated with its velocity and
+acceleration. The command (world frame, m/s) is
+
+    v = v_ff + alpha (p - r)
+
+with ``p`` the setpoint position, ``r`` the measured position and ``v_ff`` the setpoint
+velocity, saturated at the vehicle's speed ``v_max`` (norm) and acceleration ``a_max`` (rate of
+change of the command). Deadman: the command is exactly zero while no setpoint or no pose has
+arrived for ``deadman_s`` (0.3 s), before the first setpoint of an armed plan, when idle and
+after an abort (``keys.CONTROL_ABORT``; cleared by the next arm). The agent keeps publishing
+its (zero) command at the control rate in every mode: a ROSMASTER X3 driver has no command
+timeout, so a silent agent would leave the robot running.
+
+Every ``state_every`` ticks (and on every mode change) it publishes its state on
+``keys.agent_state_key(cell)``, and holds the liveliness token ``keys.alive_agent_key(cell)``.
+The control loop runs on its own thread, paced by the monotonic clock.
+
+I/O profiles: ``native`` (the simulator's JSON, ``keys.mocap_pose_key`` in,
+``keys.sim_command_key`` out, world frame) and ``ros2`` (``runtime.ros2_profile``).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any, Mapping, Protocol
+
+from planner.errors import BadInput
+from planner.vehicle import Vehicle, load_vehicle
+from runtime import keys
+from runtime.ros2_profile import PoseMeasurement, Ros2Profile
+from runtime.wire import Abort, Arm, CellSetpoint, WireError, _num, _table, dumps, loads
+
+DEFAULT_VEHICLE = "four_cell"  # the hardware vehicle, when --vehicle is not given
+
+
+class Mode(str, Enum):
+    IDLE = "idle"  # no plan armed
+    ARMED = "armed"  # plan armed, no setpoint applied yet
+    TRACKING = "tracking"
+    DEADMAN = "deadman"  # setpoints or poses stopped for deadman_s
+    ABORTED = "aborted"
+
+
+# I/O profiles -------------------------------------------------------------------------------
+class Profile(Protocol):
+    name: str
+
+    @property
+    def pose_key(self) -> str: ...
+
+    @property
+    def command_key(self) -> str: ...
+
+    def decode_pose(self, payload: bytes) -> PoseMeasurement: ...
+
+    def encode_command(self, t: float, vx: float, vy: float, yaw: float) -> bytes: ...
+
+
+def encode_mocap_pose(t: float, x: float, y: float, yaw: float) -> bytes:
+    """The simulator's pose payload {"t", "p": [x, y], "yaw"} (UNIX s, m, rad)."""
+    return dumps({"t": t, "p": [x, y], "yaw": yaw})
+
+
+def decode_mocap_pose(payload: bytes) -> PoseMeasurement:
+    table = _table(loads(payload, "MocapPose"), "MocapPose", ("t", "p", "yaw"))
+    p = table["p"]
+    if not isinstance(p, list) or len(p) != 2:
+        raise WireError("MocapPose.p", "expected [x, y] (2 numbers)")
+    return PoseMeasurement(
+        _num(table["t"], "MocapPose.t"), _num(p[0], "MocapPose.p[0]"), _num(p[1], "MocapPose.p[1]"), _num(table["yaw"], "MocapPose.yaw")
+    )
+
+
+def encode_sim_command(t: float, vx: float, vy: float) -> bytes:
+    """The simulator's command payload {"t", "v": [vx, vy]} (UNIX s, m/s world frame)."""
+    return dumps({"t": t, "v": [vx, vy]})
+
+
+def decode_sim_command(payload: bytes) -> tuple[float, float, float]:
+    """(t, vx, vy) of a simulator command."""
+    table = _table(loads(payload, "SimCommand"), "SimCommand", ("t", "v"))
+    v = table["v"]
+    if not isinstance(v, list) or len(v) != 2:
+        raise WireError("SimCommand.v", "expected [vx, vy] (2 numbers)")
+    return _num(table["t"], "SimCommand.t"), _num(v[0], "SimCommand.v[0]"), _num(v[1], "SimCommand.v[1]")
+
+
+@dataclass(frozen=True)
+class NativeProfile:
+    """Agent I/O for the simulator: JSON pose in, world-frame JSON velocity out."""
+
+    cell: int
+
+    name = "native"
+
+    @property
+    def pose_key(self) -> str:
+        return keys.mocap_pose_key(self.cell)
+
+    @property
+    def command_key(self) -> str:
+        return keys.sim_command_key(self.cell)
+
+    def decode_pose(self, payload: bytes) -> PoseMeasurement:
+        return decode_mocap_pose(payload)
+
+    def encode_command(self, t: float, vx: float, vy: float, yaw: float) -> bytes:
+        return encode_sim_command(t, vx, vy)
+
+
+PROFILES = ("native", "ros2")
+
+
+def make_profile(name: str, cell: int, namespace: str | None = None) -> Profile:
+    """The I/O profile ``name``; the ros2 namespace defaults to ``robot<cell>``."""
+    if name == "native":
+        return NativeProfile(cell)
+    if name == "ros2":
+        return Ros2Profile(namespace if namespace is not None else f"robot{cell}")
+    raise BadInput(f"--profile: '{name}' is not one of: {', '.join(PROFILES)}")
+
+
+# Settings, state ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AgentSettings:
+    """Tracking gain ``alpha`` (1/s), control rate (Hz), deadman timeout (s), the setpoint
+    period (s) that bounds a setpoint's lateness, the limits (m/s, m/s^2) and how often the state
+    is published (every ``state_every`` control ticks)."""
+
+    cell: int
+    v_max: float
+    a_max: float
+    alpha: float = 2.0
+    rate_hz: float = 50.0
+    deadman_s: float = 0.3
+    setpoint_period_s: float = 0.02
+    state_every: int = 5
+
+    def __post_init__(self) -> None:
+        for name in ("v_max", "a_max", "rate_hz", "deadman_s", "setpoint_period_s"):
+            val = getattr(self, name)
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+                raise BadInput(f"agent {self.cell}: {name} must be a finite number > 0, got {val!r}")
+        if not (math.isfinite(self.alpha) and self.alpha >= 0):
+            raise BadInput(f"agent {self.cell}: alpha must be a finite number >= 0 (1/s), got {self.alpha!r}")
+        if not (isinstance(self.state_every, int) and self.state_every >= 1):
+            raise BadInput(f"agent {self.cell}: state_every must be an integer >= 1, got {self.state_every!r}")
+
+    @classmethod
+    def for_vehicle(cls, vehicle: Vehicle, cell: int, **kwargs: Any) -> "AgentSettings":
+        """Settings with the vehicle's limits; ``cell`` must be one of its powered cells."""
+        if cell not in vehicle.ids:
+            raise BadInput(f"--cell: {cell} is not a cell of vehicle '{vehicle.name}' (cells {list(vehicle.ids)})")
+        if cell not in vehicle.powered_ids:
+            raise BadInput(f"--cell: cell {cell} of vehicle '{vehicle.name}' is unpowered (powered: {list(vehicle.powered_ids)})")
+        return cls(cell=cell, v_max=vehicle.limits.v_max, a_max=vehicle.limits.a_max, **kwargs)
+
+
+@dataclass(frozen=True)
+class AgentState:
+    """What an agent publishes on ``keys.agent_state_key``: UNIX time (s), mode, armed plan id,
+    seq of the applied setpoint (-1 none), commanded world velocity (m/s), tracking error (m,
+    NaN -> null when unknown), setpoints dropped as late, setpoints ignored (other plan / idle)."""
+
+    t: float
+    cell: int
+    mode: Mode
+    plan_id: str | None
+    seq: int
+    v: tuple[float, float]
+    error: float | None
+    dropped: int
+    ignored: int
+
+    KEYS = ("t", "cell", "mode", "plan_id", "seq", "v", "error", "dropped", "ignored")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "t": self.t, "cell": self.cell, "mode": self.mode.value, "plan_id": self.plan_id, "seq": self.seq,
+            "v": list(self.v), "error": self.error, "dropped": self.dropped, "ignored": self.ignored,
+        }
+
+    def to_bytes(self) -> bytes:
+        return dumps(self.to_dict())
+
+    @classmethod
+    def from_bytes(cls, payload: bytes) -> "AgentState":
+        t = _table(loads(payload, "AgentState"), "AgentState", cls.KEYS)
+        try:
+            mode = Mode(t["mode"])
+        except ValueError:
+            raise WireError("AgentState.mode", f"'{t['mode']}' is not one of: {', '.join(m.value for m in Mode)}") from None
+        v = t["v"]
+        if not isinstance(v, list) or len(v) != 2:
+            raise WireError("AgentState.v", "expected [vx, vy]")
+        return cls(
+            _num(t["t"], "AgentState.t"), int(t["cell"]), mode, t["plan_id"], int(t["seq"]),
+            (_num(v[0], "AgentState.v[0]"), _num(v[1], "AgentState.v[1]")),
+            None if t["error"] is None else _num(t["error"], "AgentState.error"), int(t["dropped"]), int(t["ignored"]),
+        )
+
+
+@dataclass(frozen=True)
+class Command:
+    """One control tick's output: world velocity (m/s), the mode, tracking error (m)."""
+
+    vx: float
+    vy: float
+    mode: Mode
+    error: float | None
+    yaw: float
+
+
+# The tracking logic (no I/O) ----------------------------------------------------------------
+class Tracker:
+    """Plan following, setpoint timing, deadman and the saturated control law; thread-safe.
+
+    ``now`` is UNIX time (s, compared with payload times), ``mono`` the monotonic clock (s,
+    for timeouts)."""
+
+    def __init__(self, settings: AgentSettings) -> None:
+        self.settings = settings
+        self._lock = threading.Lock()
+        self._plan_id: str | None = None
+        self._aborted = False
+        self._pending: list[tuple[float, int, CellSetpoint]] = []  # sorted by (t_exec, seq)
+        self._current: CellSetpoint | None = None
+        self._last_setpoint_rx: float | None = None  # mono
+        self._pose: PoseMeasurement | None = None
+        self._last_pose_rx: float | None = None  # mono
+        self._last_v = (0.0, 0.0)
+        self._last_step: float | None = None  # mono
+        self.dropped = 0
+        self.ignored = 0
+        self.bad = 0  # undecodable payloads
+
+    # inputs
+    def on_arm(self, arm: Arm) -> None:
+        with self._lock:
+            if arm.plan_id != self._plan_id:
+                self._plan_id = arm.plan_id
+                self._pending.clear()
+                self._current = None
+                self._last_setpoint_rx = None
+            self._aborted = False
+
+    def on_abort(self, abort: Abort) -> None:
+        with self._lock:
+            self._aborted = True
+            self._pending.clear()
+            self._current = None
+
+    def on_setpoint(self, sp: CellSetpoint, now: float, mono: float) -> str:
+        """Queue ``sp``; returns "queued", "dropped" (late) or "ignored" (not the armed plan)."""
+        with self._lock:
+            if self._aborted or sp.plan_id != self._plan_id:
+                self.ignored += 1
+                return "ignored"
+            if now - sp.t_exec > self.settings.setpoint_period_s:
+                self.dropped += 1
+                return "dropped"
+            bisect.insort(self._pending, (sp.t_exec, sp.seq, sp), key=lambda e: (e[0], e[1]))
+            self._last_setpoint_rx = mono
+            return "queued"
+
+    def on_pose(self, pose: PoseMeasurement, mono: float) -> None:
+        with self._lock:
+            self._pose = pose
+            self._last_pose_rx = mono
+
+    # output
+    def step(self, now: float, mono: float) -> Command:
+        with self._lock:
+            dt = 0.0 if self._last_step is None else max(0.0, mono - self._last_step)
+            self._last_step = mono
+            while self._pending and self._pending[0][0] <= now:
+                self._current = self._pending.pop(0)[2]
+            mode, vx, vy, err = self._law(now, mono, dt)
+            if mode is not Mode.TRACKING:
+                vx = vy = 0.0  # exactly zero, no ramp: the deadman is the safety net
+            self._last_v = (vx, vy)
+            yaw = self._pose.yaw if self._pose is not None else 0.0
+            return Command(vx, vy, mode, err, yaw)
+
+    def _law(self, now: float, mono: float, dt: float) -> tuple[Mode, float, float, float | None]:
+        s = self.settings
+        if self._aborted:
+            return Mode.ABORTED, 0.0, 0.0, None
+        if self._plan_id is None:
+            return Mode.IDLE, 0.0, 0.0, None
+        pose_fresh = self._last_pose_rx is not None and mono - self._last_pose_rx <= s.deadman_s
+        sp = self._current
+        if sp is None:
+            return (Mode.ARMED if pose_fresh else Mode.DEADMAN), 0.0, 0.0, None
+        # the setpoint stream: nothing received for deadman_s, or the applied one too old
+        tau = now - sp.t_exec
+        sp_fresh = (
+            self._last_setpoint_rx is not None and mono - self._last_setpoint_rx <= s.deadman_s and tau <= s.deadman_s
+        )
+        if not (pose_fresh and sp_fresh):
+            return Mode.DEADMAN, 0.0, 0.0, None
+        tau = max(0.0, tau)
+        px = sp.p[0] + sp.v[0] * tau + 0.5 * sp.a[0] * tau * tau
+        py = sp.p[1] + sp.v[1] * tau + 0.5 * sp.a[1] * tau * tau
+        ex, ey = px - self._pose.x, py - self._pose.y
+        vx = sp.v[0] + sp.a[0] * tau + s.alpha * ex
+        vy = sp.v[1] + sp.a[1] * tau + s.alpha * ey
+        vx, vy = saturate(vx, vy, self._last_v, s.v_max, s.a_max, dt)
+        return Mode.TRACKING, vx, vy, math.hypot(ex, ey)
+
+    def snapshot(self) -> tuple[str | None, int]:
+        with self._lock:
+            return self._plan_id, (self._current.seq if self._current is not None else -1)
+
+
+def saturate(vx: float, vy: float, last: tuple[float, float], v_max: float, a_max: float, dt: float) -> tuple[float, float]:
+    """Limit the change from ``last`` to ``a_max dt`` (m/s) and the speed to ``v_max`` (m/s)."""
+    dvx, dvy = vx - last[0], vy - last[1]
+    dv = math.hypot(dvx, dvy)
+    step = a_max * dt
+    if dv > step:
+        k = step / dv
+        vx, vy = last[0] + dvx * k, last[1] + dvy * k
+    speed = math.hypot(vx, vy)
+    if speed > v_max:
+        vx, vy = vx * v_max / speed, vy * v_max / speed
+    return vx, vy
+
+
+# The agent (Zenoh I/O and the control thread) -----------------------------------------------
+class RobotAgent:
+    """The agent of powered cell ``cell`` on an open Zenoh ``session``; ``start()``/``stop()``
+    or use as a context manager."""
+
+    def __init__(
+        self,
+        session: Any,
+        cell: int,
+        vehicle: Vehicle,
+        *,
+        profile: Profile | None = None,
+        **settings: Any,
+    ) -> None:
+        self.settings = AgentSettings.for_vehicle(vehicle, cell, **settings)
+        self.cell = cell
+        self.session = session
+        self.profile = profile if profile is not None else NativeProfile(cell)
+        self.tracker = Tracker(self.settings)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._decls: list[Any] = []
+        self._token: Any = None
+        self._cmd_pub: Any = None
+        self._state_pub: Any = None
+        self.ticks = 0
+        self.last_command: Command | None = None
+
+    # callbacks (Zenoh threads): never raise
+    def _on_setpoint(self, sample: Any) -> None:
+        try:
+            sp = CellSetpoint.from_bytes(sample.payload.to_bytes())
+        except BadInput:
+            self.tracker.bad += 1
+            return
+        self.tracker.on_setpoint(sp, time.time(), time.monotonic())
+
+    def _on_pose(self, sample: Any) -> None:
+        try:
+            pose = self.profile.decode_pose(sample.payload.to_bytes())
+        except BadInput:
+            self.tracker.bad += 1
+            return
+        self.tracker.on_pose(pose, time.monotonic())
+
+    def _on_arm(self, sample: Any) -> None:
+        try:
+            self.tracker.on_arm(Arm.from_bytes(sample.payload.to_bytes()))
+        except BadInput:
+            self.tracker.bad += 1
+
+    def _on_abort(self, sample: Any) -> None:
+        try:
+            abort = Abort.from_bytes(sample.payload.to_bytes())
+        except BadInput:
+            abort = Abort("undecodable abort")  # any abort stops the robot
+            self.tracker.bad += 1
+        self.tracker.on_abort(abort)
+
+    def start(self) -> "RobotAgent":
+        s = self.session
+        self._cmd_pub = s.declare_publisher(self.profile.command_key)
+        self._state_pub = s.declare_publisher(keys.agent_state_key(self.cell))
+        self._decls = [
+            s.declare_subscriber(keys.CONTROL_ABORT, self._on_abort),
+            s.declare_subscriber(keys.CONTROL_ARM, self._on_arm),
+            s.declare_subscriber(keys.cell_setpoint_key(self.cell), self._on_setpoint),
+            s.declare_subscriber(self.profile.pose_key, self._on_pose),
+        ]
+        self._thread = threading.Thread(target=self._loop, name=f"agent-{self.cell}", daemon=True)
+        self._thread.start()
+        self._token = s.liveliness().declare_token(keys.alive_agent_key(self.cell))
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop, publish a final zero command, undeclare everything."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for d in self._decls:
+            d.undeclare()
+        self._decls = []
+        if self._cmd_pub is not None:
+            yaw = self.last_command.yaw if self.last_command is not None else 0.0
+            self._cmd_pub.put(self.profile.encode_command(time.time(), 0.0, 0.0, yaw))
+            self._cmd_pub.undeclare()
+            self._state_pub.undeclare()
+            self._cmd_pub = self._state_pub = None
+
+    def __enter__(self) -> "RobotAgent":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    def _loop(self) -> None:
+        period = 1.0 / self.settings.rate_hz
+        next_t = time.monotonic()
+        last_mode: Mode | None = None
+        while not self._stop.is_set():
+            mono = time.monotonic()
+            now = time.time()
+            cmd = self.tracker.step(now, mono)
+            self._cmd_pub.put(self.profile.encode_command(now, cmd.vx, cmd.vy, cmd.yaw))
+            self.last_command = cmd
+            if cmd.mode is not last_mode or self.ticks % self.settings.state_every == 0:
+                self._state_pub.put(self.state(now, cmd).to_bytes())
+                last_mode = cmd.mode
+            self.ticks += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # fell behind by more than a tick: do not burst to catch up
+                next_t = time.monotonic()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
+
+    def state(self, now: float, cmd: Command) -> AgentState:
+        plan_id, seq = self.tracker.snapshot()
+        return AgentState(now, self.cell, cmd.mode, plan_id, seq, (cmd.vx, cmd.vy), cmd.error, self.tracker.dropped, self.tracker.ignored)
+
+
+# CLI ----------------------------------------------------------------------------------------
+def wait_for_termination(stop: threading.Event) -> None:
+    """Block the main thread until SIGTERM, SIGINT (Ctrl-C) or ``stop`` is set."""
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def run_agent(args: Any) -> int:
+    """``atugv agent --cell ID [--vehicle NAME] [--profile native|ros2] [--namespace NS]
+    [--alpha 1/s]``: run one agent until SIGTERM/Ctrl-C."""
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    vehicle = load_vehicle(getattr(args, "vehicle", None) or DEFAULT_VEHICLE)
+    cell = int(args.cell)
+    profile = make_profile(getattr(args, "profile", None) or "native", cell, getattr(args, "namespace", None))
+    extra: dict[str, Any] = {}
+    if getattr(args, "alpha", None) is not None:
+        extra["alpha"] = float(args.alpha)
+    AgentSettings.for_vehicle(vehicle, cell, **extra)  # validate before opening a session
+    stop = threading.Event()
+    with open_session(settings_from_args(args)) as session:
+        with RobotAgent(session, cell, vehicle, profile=profile, **extra):
+            wait_for_termination(stop)
+    return 0
+
+
+__all__ = [
+    "AgentSettings", "AgentState", "Command", "Mode", "NativeProfile", "PROFILES", "RobotAgent", "Tracker",
+    "decode_mocap_pose", "decode_sim_command", "encode_mocap_pose", "encode_sim_command", "make_profile",
+    "run_agent", "saturate", "wait_for_termination",
+]

@@ -1,0 +1,310 @@
+"""The robot agent: tracking law and timing (no I/O), then the real agent over Zenoh."""
+
+from __future__ import annotations
+
+import math
+import queue
+import socket
+import threading
+import time
+
+import pytest
+from hypothesis import given, settings as hsettings
+from hypothesis import strategies as st
+
+from planner.errors import BadInput
+from planner.vehicle import load_vehicle
+from runtime import keys
+from runtime.agent import (
+    AgentSettings,
+    AgentState,
+    Mode,
+    RobotAgent,
+    Tracker,
+    decode_sim_command,
+    encode_mocap_pose,
+    saturate,
+)
+from runtime.ros2_profile import PoseMeasurement
+from runtime.wire import Abort, Arm, CellSetpoint
+from runtime.zenoh_bridge import open_session, peer_settings
+
+PERIOD = 0.02
+
+
+def tracker(**kw) -> Tracker:
+    base = dict(cell=1, v_max=0.5, a_max=0.5, alpha=2.0, setpoint_period_s=PERIOD)
+    base.update(kw)
+    return Tracker(AgentSettings(**base))
+
+
+def sp(plan="A", seq=0, t=100.0, p=(0.0, 0.0), v=(0.0, 0.0), a=(0.0, 0.0)) -> CellSetpoint:
+    return CellSetpoint(plan, seq, t, p, v, a)
+
+
+# Tracker (pure logic) ------------------------------------------------------------------------
+def test_law_is_feedforward_plus_gain_times_error():
+    tr = tracker(a_max=100.0)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(100.0, 0.0, 0.0, 0.0), mono=10.0)
+    assert tr.on_setpoint(sp(t=100.0, p=(0.05, -0.02), v=(0.1, 0.0)), now=100.0, mono=10.0) == "queued"
+    tr.step(100.0, 10.0)
+    cmd = tr.step(100.0, 10.02)
+    assert cmd.mode is Mode.TRACKING
+    assert cmd.vx == pytest.approx(0.1 + 2.0 * 0.05)
+    assert cmd.vy == pytest.approx(2.0 * -0.02)
+    assert cmd.error == pytest.approx(math.hypot(0.05, 0.02))
+
+
+def test_setpoint_applied_at_its_execution_time_not_before():
+    tr = tracker(a_max=100.0)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp(seq=0, t=100.0, p=(0.0, 0.0)), now=99.9, mono=0.0)
+    tr.on_setpoint(sp(seq=1, t=100.5, p=(1.0, 0.0)), now=99.9, mono=0.0)
+    assert tr.step(99.95, 0.05).mode is Mode.ARMED
+    assert tr.snapshot() == ("A", -1)
+    tr.step(100.1, 0.1)
+    assert tr.snapshot() == ("A", 0)
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.2)
+    tr.on_setpoint(sp(seq=2, t=100.8, p=(2.0, 0.0)), now=100.2, mono=0.2)
+    tr.step(100.49, 0.29)
+    assert tr.snapshot() == ("A", 0)
+    tr.step(100.51, 0.31)
+    assert tr.snapshot() == ("A", 1)
+
+
+def test_late_setpoint_is_dropped_and_counted():
+    tr = tracker()
+    tr.on_arm(Arm("A", 100.0))
+    assert tr.on_setpoint(sp(t=100.0), now=100.0 + PERIOD * 1.01, mono=0.0) == "dropped"
+    assert tr.on_setpoint(sp(seq=1, t=100.0), now=100.0 + PERIOD * 0.99, mono=0.0) == "queued"
+    assert tr.dropped == 1
+
+
+def test_newer_arm_preempts_and_old_plan_setpoints_are_ignored():
+    tr = tracker()
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_setpoint(sp("A", 0, 100.0), now=100.0, mono=0.0)
+    tr.on_setpoint(sp("A", 1, 100.2), now=100.0, mono=0.0)
+    tr.on_arm(Arm("B", 100.1))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.1)
+    assert tr.step(100.25, 0.1).mode is Mode.ARMED  # A's queued setpoints are gone
+    assert tr.on_setpoint(sp("A", 2, 100.3), now=100.3, mono=0.1) == "ignored"
+    assert tr.on_setpoint(sp("B", 0, 100.3), now=100.3, mono=0.1) == "queued"
+    assert tr.step(100.3, 0.12).mode is Mode.TRACKING
+    assert tr.snapshot() == ("B", 0)
+
+
+def test_abort_zeroes_and_holds_until_next_arm():
+    tr = tracker(a_max=100.0)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp(t=100.0, v=(0.3, 0.0)), now=100.0, mono=0.0)
+    assert tr.step(100.0, 0.0).mode is Mode.TRACKING
+    tr.on_abort(Abort("test"))
+    cmd = tr.step(100.01, 0.01)
+    assert (cmd.mode, cmd.vx, cmd.vy) == (Mode.ABORTED, 0.0, 0.0)
+    assert tr.on_setpoint(sp(seq=1, t=100.02), now=100.02, mono=0.02) == "ignored"
+    tr.on_arm(Arm("A", 100.0))
+    assert tr.step(100.03, 0.03).mode is Mode.ARMED
+
+
+@pytest.mark.parametrize("stale", ["setpoint", "pose"])
+def test_deadman_after_timeout_of_either_input(stale):
+    tr = tracker(a_max=100.0, deadman_s=0.3)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp(t=100.0, v=(0.2, 0.0)), now=100.0, mono=0.0)
+    assert tr.step(100.0, 0.0).mode is Mode.TRACKING
+    # keep the other input fresh
+    if stale == "setpoint":
+        tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.3)
+    else:
+        tr.on_setpoint(sp(seq=1, t=100.3, v=(0.2, 0.0)), now=100.3, mono=0.3)
+    assert tr.step(100.29, 0.29).mode is Mode.TRACKING
+    cmd = tr.step(100.31, 0.31)
+    assert (cmd.mode, cmd.vx, cmd.vy) == (Mode.DEADMAN, 0.0, 0.0)
+
+
+def test_command_saturates_speed_and_acceleration():
+    tr = tracker(v_max=0.5, a_max=0.5, alpha=10.0)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp(t=100.0, p=(5.0, 0.0)), now=100.0, mono=0.0)
+    tr.step(100.0, 0.0)
+    c1 = tr.step(100.0, 0.1)
+    assert c1.vx == pytest.approx(0.05)  # a_max * dt
+    speeds = []
+    for k in range(2, 40):
+        tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.1 * k)
+        tr.on_setpoint(sp(seq=k, t=100.0 + 0.1 * k, p=(5.0, 0.0)), now=100.0 + 0.1 * k, mono=0.1 * k)
+        speeds.append(math.hypot(*[getattr(tr.step(100.0 + 0.1 * k, 0.1 * k), a) for a in ("vx", "vy")]))
+    assert max(speeds) == pytest.approx(0.5)
+
+
+@hsettings(max_examples=200, deadline=None)
+@given(
+    st.tuples(st.floats(-5, 5), st.floats(-5, 5)),
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: math.hypot(*v) <= 0.5),
+    st.floats(0.0, 0.2),
+)
+def test_saturate_respects_both_limits(v, last, dt):
+    vx, vy = saturate(v[0], v[1], last, 0.5, 0.8, dt)
+    assert math.hypot(vx, vy) <= 0.5 + 1e-12
+    assert math.hypot(vx - last[0], vy - last[1]) <= 0.8 * dt + 1e-12
+
+
+@pytest.mark.parametrize(
+    "cell, match",
+    [(4, "cell 4 of vehicle 'four_cell' is unpowered"), (9, "9 is not a cell of vehicle 'four_cell'")],
+)
+def test_agent_refuses_cells_it_cannot_drive(cell, match):
+    with pytest.raises(BadInput, match=match):
+        AgentSettings.for_vehicle(load_vehicle("four_cell"), cell)
+
+
+@pytest.mark.parametrize("field, value", [("alpha", -1.0), ("rate_hz", 0.0), ("deadman_s", float("nan")), ("state_every", 0)])
+def test_bad_settings_name_the_field(field, value):
+    with pytest.raises(BadInput, match=field):
+        AgentSettings(cell=1, v_max=0.5, a_max=0.5, **{field: value})
+
+
+# The agent over Zenoh ------------------------------------------------------------------------
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def sessions():
+    """Two peer sessions on a random loopback port: (agent side, test side)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(peer_settings(listen=[ep])) as a, open_session(peer_settings(connect=[ep])) as b:
+        yield a, b
+
+
+class Recorder:
+    """Collects decoded samples of one key in a queue."""
+
+    def __init__(self, session, key, decode):
+        self.q: queue.Queue = queue.Queue()
+        self.sub = session.declare_subscriber(key, lambda s: self.q.put(decode(s.payload.to_bytes())))
+
+    def wait_for(self, pred, timeout=3.0):
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError("condition not met before timeout")
+            try:
+                item = self.q.get(timeout=left)
+            except queue.Empty:
+                continue
+            if pred(item):
+                return item
+
+
+class PoseFeeder:
+    """Publishes a fixed pose of one cell at 100 Hz on its own thread until stopped."""
+
+    def __init__(self, session, cell, x=0.0, y=0.0):
+        self.pub = session.declare_publisher(keys.mocap_pose_key(cell))
+        self.pos = (x, y)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop.wait(0.01):
+            self.pub.put(encode_mocap_pose(time.time(), *self.pos, 0.0))
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+        self.pub.undeclare()
+
+
+def wait_alive(session, cell, timeout=5.0):
+    got = threading.Event()
+    sub = session.liveliness().declare_subscriber(keys.alive_agent_key(cell), lambda s: got.set(), history=True)
+    try:
+        assert got.wait(timeout), "agent liveliness token not seen"
+    finally:
+        sub.undeclare()
+
+
+@pytest.mark.timeout(30)
+def test_agent_tracks_drops_stale_preempts_and_aborts(sessions):
+    a, b = sessions
+    vehicle = load_vehicle("four_cell")
+    cmds = Recorder(b, keys.sim_command_key(1), decode_sim_command)
+    states = Recorder(b, keys.agent_state_key(1), AgentState.from_bytes)
+    feeder = PoseFeeder(b, 1)
+    try:
+        with RobotAgent(a, 1, vehicle, alpha=2.0):
+            wait_alive(b, 1)
+            states.wait_for(lambda s: s.mode is Mode.IDLE)
+            b.put(keys.CONTROL_ARM, Arm("A", time.time()).to_bytes())
+            states.wait_for(lambda s: s.mode is Mode.ARMED and s.plan_id == "A")
+            # a setpoint whose execution time is long past: dropped and counted, not applied
+            b.put(keys.cell_setpoint_key(1), sp("A", 0, time.time() - 10.0, p=(1.0, 0.0)).to_bytes())
+            st_ = states.wait_for(lambda s: s.dropped == 1)
+            assert st_.mode is Mode.ARMED and st_.seq == -1
+            # fresh setpoints at 50 Hz: tracking towards p with feed-forward
+            pub = b.declare_publisher(keys.cell_setpoint_key(1))
+            for k in range(1, 15):
+                pub.put(sp("A", k, time.time(), p=(0.1, 0.0), v=(0.05, 0.0)).to_bytes())
+                time.sleep(PERIOD)  # the stream's own pacing, not synchronisation
+            tracked = states.wait_for(lambda s: s.mode is Mode.TRACKING and s.plan_id == "A")
+            assert tracked.v[0] > 0.0 and tracked.error == pytest.approx(0.1, abs=1e-3)
+            # preemption: arm B; A's setpoints are ignored from then on
+            b.put(keys.CONTROL_ARM, Arm("B", time.time()).to_bytes())
+            states.wait_for(lambda s: s.plan_id == "B" and s.mode is Mode.ARMED)
+            pub.put(sp("A", 99, time.time()).to_bytes())
+            states.wait_for(lambda s: s.ignored >= 1 and s.plan_id == "B")
+            for k in range(5):
+                pub.put(sp("B", k, time.time(), p=(0.0, -0.1)).to_bytes())
+                time.sleep(PERIOD)
+            b_state = states.wait_for(lambda s: s.mode is Mode.TRACKING and s.plan_id == "B")
+            assert b_state.v[1] < 0.0
+            # abort: zero command, aborted state
+            b.put(keys.CONTROL_ABORT, Abort("test").to_bytes())
+            states.wait_for(lambda s: s.mode is Mode.ABORTED)
+            t_abort = time.time()
+            cmds.wait_for(lambda c: c[0] > t_abort and c[1:] == (0.0, 0.0))
+            pub.undeclare()
+    finally:
+        feeder.close()
+        cmds.sub.undeclare()
+        states.sub.undeclare()
+
+
+@pytest.mark.timeout(30)
+def test_agent_commands_zero_within_deadman_when_setpoints_stop(sessions):
+    a, b = sessions
+    cmds = Recorder(b, keys.sim_command_key(2), decode_sim_command)
+    feeder = PoseFeeder(b, 2)
+    try:
+        with RobotAgent(a, 2, load_vehicle("four_cell")):
+            wait_alive(b, 2)
+            b.put(keys.CONTROL_ARM, Arm("A", time.time()).to_bytes())
+            pub = b.declare_publisher(keys.cell_setpoint_key(2))
+            last = 0.0
+            for k in range(25):
+                last = time.time()
+                pub.put(sp("A", k, last, p=(0.2, 0.0), v=(0.1, 0.0)).to_bytes())
+                time.sleep(PERIOD)
+            moving = cmds.wait_for(lambda c: c[1] > 0.0)
+            assert moving[0] <= last + 0.3
+            zero = cmds.wait_for(lambda c: c[0] > last and c[1:] == (0.0, 0.0))
+            assert zero[0] - last <= 0.3 + 0.1  # deadman 0.3 s, one or two control ticks
+            # and it keeps publishing zeros (the X3 driver has no timeout)
+            for _ in range(5):
+                c = cmds.wait_for(lambda c: c[0] > zero[0])
+                assert c[1:] == (0.0, 0.0)
+            pub.undeclare()
+    finally:
+        feeder.close()
+        cmds.sub.undeclare()
