@@ -43,3 +43,7 @@ class NodeRejected(FirmwareError):
         except ValueError:
             name = str(code)
         super().__init__(f"node {node}{where}: {what} refused with {name}")
+
+
+class NodeMismatch(FirmwareError):
+    """The node on a port is not the one the map expects (id, channel count, version)."""
