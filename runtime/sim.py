@@ -1,0 +1,290 @@
+"""The simulator: the vehicle's robots, servos and motion capture on Zenoh.
+
+Powered cells are robots (``runtime.simulator.models.Robot``) following the world-frame
+velocity commands on ``keys.sim_command_key(cell)`` (no command timeout, like the X3 driver).
+Unpowered cells are placed by forward kinematics (``runtime.simulator.fk``) from their two
+motorized elbows. Elbow angles come from one of two sources, chosen automatically:
+
+* no servo gateway alive (no ``keys.ALIVE_GATEWAY`` token): simulated servos (first-order
+  lags with a rate limit) track the setpoints of ``keys.ELBOW_SETPOINTS``, each from its
+  ``t_exec``;
+* a gateway alive: the angles it measures and publishes on ``keys.ELBOW_STATE`` (its own
+  emulated or real servos are the dynamics), held between messages.
+
+Motion capture of every cell (powered and unpowered) is published at ``mocap_hz`` on
+``keys.mocap_pose_key(cell)`` with Gaussian noise. The physics runs on its own thread, paced
+by the monotonic clock; payload times are UNIX seconds.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from planner.errors import BadInput
+from planner.kinematics import cell_positions, elbow_angles
+from planner.request import PlanRequest, Pose, load_request
+from planner.vehicle import CONFIG_DIR, Vehicle, load_vehicle
+from runtime import keys
+from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
+from runtime.simulator.fk import ForwardKinematics
+from runtime.simulator.models import Robot, Servo, SimSettings
+from runtime.wire import ElbowSetpoints, _num, loads
+
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+
+
+def resolve_scenario(spec: str | Path) -> Path:
+    """A scenario file: an existing path, or a name in ``configs/scenarios/``."""
+    path = Path(spec)
+    if path.is_file():
+        return path
+    named = SCENARIO_DIR / f"{spec}.toml"
+    if "/" not in str(spec) and named.is_file():
+        return named
+    known = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+    raise BadInput(f"scenario: '{spec}' is neither a file nor a known scenario ({', '.join(known)})")
+
+
+def pose_positions(vehicle: Vehicle, pose: Pose) -> dict[int, tuple[float, float]]:
+    """Cell positions (m) of ``vehicle`` at the generalized coordinates ``pose``."""
+    ch = pose.channels()
+    pts = cell_positions(tuple(np.array([x]) for x in ch[:4]), np.array([ch[4]]), np.array([ch[5]]), vehicle.reference)[0]
+    return {c.id: (float(pts[k, 0]), float(pts[k, 1])) for k, c in enumerate(vehicle.cells)}
+
+
+def decode_elbow_state(payload: bytes) -> tuple[float, dict[str, float], bool]:
+    """(t, angles, ok) of a gateway ``keys.ELBOW_STATE`` message; extra keys are tolerated
+    (the gateway owns that format)."""
+    t = loads(payload, "ElbowState")
+    if not isinstance(t, Mapping) or not isinstance(t.get("angles"), Mapping):
+        raise BadInput("ElbowState: expected an object with 'angles'")
+    angles = {str(k): _num(v, f"ElbowState.angles.{k}") for k, v in t["angles"].items()}
+    return _num(t.get("t", 0.0), "ElbowState.t"), angles, bool(t.get("ok", True))
+
+
+class Simulator:
+    """The simulated vehicle on an open Zenoh ``session``, starting at ``start`` (cell id ->
+    position, m; default the reference configuration). ``start()``/``stop()`` or ``with``."""
+
+    def __init__(
+        self,
+        session: Any,
+        vehicle: Vehicle,
+        start: Mapping[int, tuple[float, float]] | None = None,
+        *,
+        seed: int = 0,
+        settings: SimSettings = SimSettings(),
+    ) -> None:
+        self.session, self.vehicle, self.settings = session, vehicle, settings
+        start = dict(start) if start is not None else pose_positions(vehicle, Pose())
+        missing = [c for c in vehicle.ids if c not in start]
+        if missing:
+            raise BadInput(f"sim: start position missing for cells {missing}")
+        self.rng = np.random.default_rng(seed)
+        lim = vehicle.limits
+        self.robots = {
+            c: Robot(start[c], settings.accel_factor * lim.a_max, settings.robot_tau, settings.process_noise, self.rng)
+            for c in vehicle.powered_ids
+        }
+        self.fk = ForwardKinematics(vehicle)
+        r = vehicle.cell_radius
+        links = {l.name: l for l in vehicle.links}
+        self.servos: dict[str, Servo] = {}
+        for name in self.fk.motorized_links:
+            i, j = (int(x) for x in name.split("-"))
+            d = float(np.hypot(start[i][0] - start[j][0], start[i][1] - start[j][1]))
+            theta = float(elbow_angles(d, links[name].reach(r)))
+            self.servos[name] = Servo(theta, settings.servo_tau, settings.servo_rate_factor * lim.elbow_rate_max)
+        self._lock = threading.Lock()
+        self._cmd = {c: np.zeros(2) for c in self.robots}
+        self._elbow_pending: list[tuple[float, int, dict[str, float]]] = []
+        self._gateway_alive = False
+        self._measured: dict[str, float] = {}
+        self.unreachable_steps = 0  # physics steps with an unplaceable cell
+        self.bad = 0
+        self.steps = 0
+        self._positions = dict(start)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._decls: list[Any] = []
+        self._pubs: dict[int, Any] = {}
+
+    # callbacks
+    def _on_command(self, cell: int):
+        def cb(sample: Any) -> None:
+            try:
+                _, vx, vy = decode_sim_command(sample.payload.to_bytes())
+            except BadInput:
+                self.bad += 1
+                return
+            with self._lock:
+                self._cmd[cell] = np.array([vx, vy])
+
+        return cb
+
+    def _on_elbow_setpoints(self, sample: Any) -> None:
+        try:
+            msg = ElbowSetpoints.from_bytes(sample.payload.to_bytes())
+        except BadInput:
+            self.bad += 1
+            return
+        angles = {k: v for k, v in msg.angles.items() if k in self.servos}
+        with self._lock:
+            bisect.insort(self._elbow_pending, (msg.t_exec, msg.seq, angles), key=lambda e: (e[0], e[1]))
+
+    def _on_elbow_state(self, sample: Any) -> None:
+        try:
+            _, angles, ok = decode_elbow_state(sample.payload.to_bytes())
+        except BadInput:
+            self.bad += 1
+            return
+        if ok:
+            with self._lock:
+                self._measured.update({k: v for k, v in angles.items() if k in self.servos})
+
+    def _on_gateway_alive(self, sample: Any) -> None:
+        import zenoh
+
+        with self._lock:
+            self._gateway_alive = sample.kind == zenoh.SampleKind.PUT
+
+    @property
+    def gateway_alive(self) -> bool:
+        with self._lock:
+            return self._gateway_alive
+
+    def positions(self) -> dict[int, tuple[float, float]]:
+        """The true positions (m) after the last physics step."""
+        with self._lock:
+            return dict(self._positions)
+
+    def elbow_angles(self) -> dict[str, float]:
+        with self._lock:
+            return {k: s.angle for k, s in self.servos.items()}
+
+    # lifecycle
+    def start(self) -> "Simulator":
+        s = self.session
+        self._pubs = {c: s.declare_publisher(keys.mocap_pose_key(c)) for c in self.vehicle.ids}
+        self._decls = [s.declare_subscriber(keys.sim_command_key(c), self._on_command(c)) for c in self.robots]
+        self._decls += [
+            s.declare_subscriber(keys.ELBOW_SETPOINTS, self._on_elbow_setpoints),
+            s.declare_subscriber(keys.ELBOW_STATE, self._on_elbow_state),
+            s.liveliness().declare_subscriber(keys.ALIVE_GATEWAY, self._on_gateway_alive, history=True),
+        ]
+        self._thread = threading.Thread(target=self._loop, name="sim-physics", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for d in self._decls:
+            d.undeclare()
+        for p in self._pubs.values():
+            p.undeclare()
+        self._decls, self._pubs = [], {}
+
+    def __enter__(self) -> "Simulator":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    # physics
+    def step(self, dt: float, now: float) -> dict[int, tuple[float, float]]:
+        """Advance by ``dt`` (s) at UNIX time ``now``; the true positions."""
+        with self._lock:
+            cmds = {c: v.copy() for c, v in self._cmd.items()}
+            while self._elbow_pending and self._elbow_pending[0][0] <= now:
+                for k, v in self._elbow_pending.pop(0)[2].items():
+                    self.servos[k].target = v
+            gateway = self._gateway_alive
+            measured = dict(self._measured)
+        for c, robot in self.robots.items():
+            robot.step(cmds[c], dt)
+        if gateway:
+            for k, v in measured.items():
+                self.servos[k].angle = self.servos[k].target = v
+        else:
+            for servo in self.servos.values():
+                servo.step(dt)
+        placed, unreachable = self.fk.place(
+            {c: (float(r.p[0]), float(r.p[1])) for c, r in self.robots.items()}, {k: s.angle for k, s in self.servos.items()}
+        )
+        if unreachable:
+            self.unreachable_steps += 1
+        with self._lock:
+            self._positions = placed
+        self.steps += 1
+        return placed
+
+    def _publish_mocap(self, now: float, placed: Mapping[int, tuple[float, float]]) -> None:
+        s = self.settings
+        noise = self.rng.standard_normal((len(placed), 3))
+        for k, (c, p) in enumerate(placed.items()):
+            yaw = self.robots[c].yaw if c in self.robots else 0.0
+            self._pubs[c].put(
+                encode_mocap_pose(now, p[0] + s.mocap_noise * noise[k, 0], p[1] + s.mocap_noise * noise[k, 1], yaw + s.yaw_noise * noise[k, 2])
+            )
+
+    def _loop(self) -> None:
+        dt = 1.0 / self.settings.physics_hz
+        every = max(1, round(self.settings.physics_hz / self.settings.mocap_hz))
+        next_t = time.monotonic()
+        last = next_t
+        k = 0
+        while not self._stop.is_set():
+            mono = time.monotonic()
+            now = time.time()
+            placed = self.step(min(mono - last, 5 * dt) if k else 0.0, now)
+            last = mono
+            if k % every == 0:
+                self._publish_mocap(now, placed)
+            k += 1
+            next_t += dt
+            delay = next_t - time.monotonic()
+            if delay < -dt:
+                next_t = time.monotonic()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
+
+
+def start_from_scenario(vehicle: Vehicle, request: PlanRequest) -> dict[int, tuple[float, float]]:
+    """Initial cell positions: the scenario's start pose applied to ``vehicle``."""
+    if request.vehicle.ids != vehicle.ids:
+        raise BadInput(
+            f"sim: scenario vehicle '{request.vehicle.name}' has cells {list(request.vehicle.ids)}, "
+            f"--vehicle '{vehicle.name}' has {list(vehicle.ids)}"
+        )
+    return pose_positions(vehicle, request.start)
+
+
+def run_sim(args: Any) -> int:
+    """``atugv sim --vehicle NAME [--scenario SPEC] [--seed N]``: run until SIGTERM/Ctrl-C."""
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    scenario = getattr(args, "scenario", None)
+    request = load_request(resolve_scenario(scenario)) if scenario else None
+    vehicle_spec = getattr(args, "vehicle", None)
+    if vehicle_spec is None and request is None:
+        raise BadInput("sim: --vehicle or --scenario is required")
+    vehicle = load_vehicle(vehicle_spec) if vehicle_spec is not None else request.vehicle
+    start = start_from_scenario(vehicle, request) if request is not None else None
+    seed = getattr(args, "seed", None)
+    stop = threading.Event()
+    with open_session(settings_from_args(args)) as session:
+        with Simulator(session, vehicle, start, seed=0 if seed is None else int(seed)):
+            wait_for_termination(stop)
+    return 0
+
+
+__all__ = ["Simulator", "SimSettings", "decode_elbow_state", "pose_positions", "resolve_scenario", "run_sim", "start_from_scenario"]

@@ -1,0 +1,78 @@
+"""Models of the simulated hardware, stepped with an explicit time step ``dt`` (s).
+
+Robot: a planar double integrator whose velocity follows the commanded one through a first
+order lag ``tau`` (s) with the acceleration saturated at ``a_max`` (m/s^2), plus a random walk
+on the position (``noise`` m/sqrt(s)). Servo: a first-order lag ``tau`` towards the target
+angle with the rate saturated at ``rate_max`` (rad/s).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.errors import BadInput
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """Simulation rates (Hz), robot lag (s) and acceleration limit as a multiple of the
+    vehicle's ``a_max``, servo lag (s) and rate limit as a multiple of ``elbow_rate_max``,
+    noise: position random walk (m/sqrt(s)), motion-capture position (m) and yaw (rad) sigmas."""
+
+    physics_hz: float = 200.0
+    mocap_hz: float = 100.0
+    robot_tau: float = 0.05
+    accel_factor: float = 2.0
+    servo_tau: float = 0.05
+    servo_rate_factor: float = 2.0
+    process_noise: float = 0.002
+    mocap_noise: float = 0.001
+    yaw_noise: float = 0.002
+
+    def __post_init__(self) -> None:
+        for name in ("physics_hz", "mocap_hz", "robot_tau", "accel_factor", "servo_tau", "servo_rate_factor"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise BadInput(f"sim: {name} must be a finite number > 0, got {v!r}")
+        for name in ("process_noise", "mocap_noise", "yaw_noise"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise BadInput(f"sim: {name} must be a finite number >= 0, got {v!r}")
+        if self.mocap_hz > self.physics_hz:
+            raise BadInput(f"sim: mocap_hz ({self.mocap_hz}) must not exceed physics_hz ({self.physics_hz})")
+
+
+class Robot:
+    """One omnidirectional robot (world-frame velocity command, no command timeout)."""
+
+    def __init__(self, p: tuple[float, float], a_max: float, tau: float, noise: float, rng: np.random.Generator) -> None:
+        self.p = np.array(p, dtype=float)
+        self.v = np.zeros(2)
+        self.yaw = 0.0
+        self.a_max, self.tau, self.noise, self.rng = a_max, tau, noise, rng
+
+    def step(self, v_cmd: np.ndarray, dt: float) -> None:
+        acc = (np.asarray(v_cmd, float) - self.v) / max(self.tau, dt)
+        n = float(np.hypot(*acc))
+        if n > self.a_max:
+            acc *= self.a_max / n
+        v_new = self.v + acc * dt
+        self.p += 0.5 * (self.v + v_new) * dt + self.noise * math.sqrt(dt) * self.rng.standard_normal(2)
+        self.v = v_new
+
+
+class Servo:
+    """One elbow servo: angle (rad) following its target."""
+
+    def __init__(self, angle: float, tau: float, rate_max: float) -> None:
+        self.angle = float(angle)
+        self.target = float(angle)
+        self.tau, self.rate_max = tau, rate_max
+
+    def step(self, dt: float) -> None:
+        rate = (self.target - self.angle) / max(self.tau, dt)
+        rate = max(-self.rate_max, min(self.rate_max, rate))
+        self.angle += rate * dt
