@@ -50,6 +50,8 @@ def sim_command_key(cell: int) -> str:
 # Liveliness tokens.
 ALIVE_PREFIX = f"{PREFIX}/alive"
 ALIVE_GATEWAY = f"{ALIVE_PREFIX}/gateway"
+ALIVE_PLANNER = f"{ALIVE_PREFIX}/planner"  # the planner service, declared once it is ready to serve
+ALIVE_STREAMER = f"{ALIVE_PREFIX}/streamer"  # a streamer while it runs a plan
 
 
 def alive_agent_key(cell: int) -> str:

@@ -7,7 +7,7 @@ Payload shapes are those of ``runtime.keys``; ``docs/runtime.md`` documents them
 
 API (stable, shared with the agent/simulator/demo):
 ``msg.to_bytes()``, ``Cls.from_bytes(payload)``, ``Cls.from_dict(table)``, ``msg.to_dict()``;
-``ErrorReply.from_exception(exc)``; ``decode_plan_reply(payload) -> dict | ErrorReply``;
+``ErrorReply.from_exception(exc)``, ``ErrorReply.to_exception()``; ``decode_plan_reply(payload) -> dict | ErrorReply``;
 ``PlanQuery`` for the planner service's query payload.
 """
 
@@ -32,6 +32,10 @@ class WireError(BadInput):
     def __init__(self, field_name: str, message: str) -> None:
         super().__init__(f"{field_name}: {message}")
         self.field = field_name
+        self._message = message
+
+    def __reduce__(self):  # picklable across the worker pool
+        return (type(self), (self.field, self._message))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -276,6 +280,13 @@ class ErrorReply(_Message):
         if isinstance(exc, AtugvError):
             return cls(exc.kind if exc.kind in ERROR_KINDS else "failed", str(exc))
         return cls("failed", f"{type(exc).__name__}: {exc}")
+
+    def to_exception(self) -> AtugvError:
+        """The typed exception of this reply (client side): BadInput, Infeasible or SolverFailure."""
+        from planner.errors import Infeasible, SolverFailure
+
+        cls = {"bad_request": BadInput, "infeasible": Infeasible}.get(self.kind, SolverFailure)
+        return cls(self.message)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,97 @@
+"""The runtime's subcommands: serve, stream, abort (runtime.service/streamer) and agent, sim,
+demo (runtime.agent/sim/demo). Handlers import their module lazily, so ``atugv --help`` stays
+fast and a missing module only breaks its own command. Exit codes: docs/runtime.md."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from runtime.zenoh_bridge import add_zenoh_arguments
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from runtime.service import run_serve
+
+    return run_serve(args)
+
+
+def _stream(args: argparse.Namespace) -> int:
+    from runtime.streamer import run_stream
+
+    return run_stream(args)
+
+
+def _abort(args: argparse.Namespace) -> int:
+    from runtime.streamer import run_abort
+
+    return run_abort(args)
+
+
+def _agent(args: argparse.Namespace) -> int:
+    from runtime.agent import run_agent
+
+    return run_agent(args)
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from runtime.sim import run_sim
+
+    return run_sim(args)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from runtime.demo import run_demo
+
+    return run_demo(args)
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)")
+    p.add_argument("--archive", type=Path, default=None, metavar="PATH.sqlite",
+                   help="SQLite plan archive (default runs/planner_archive.sqlite)")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="solver processes (default 2)")
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_serve)
+
+    p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents")
+    p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
+    p.add_argument("--start-in", type=float, default=1.0, metavar="SECONDS",
+                   help="common start time t_start = now + SECONDS (default 1.0)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="publish rate (default: the plan's rate; other rates interpolate the samples)")
+    p.add_argument("--lead", type=float, default=None, metavar="SECONDS",
+                   help="publish each sample this long before its t_exec (default one period)")
+    p.add_argument("--alive-timeout", type=float, default=2.0, metavar="SECONDS",
+                   help="how long to wait for the agents' liveliness (default 2.0)")
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_stream)
+
+    p = subparsers.add_parser("abort", help="stop every agent now")
+    p.add_argument("--reason", default="operator abort", metavar="TEXT")
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_abort)
+
+    p = subparsers.add_parser("agent", help="robot agent of one powered cell")
+    p.add_argument("--cell", type=int, required=True, metavar="ID")
+    p.add_argument("--vehicle", default=None, metavar="NAME")
+    p.add_argument("--profile", choices=("native", "ros2"), default=None)
+    p.add_argument("--namespace", default=None, metavar="NS", help="ROS 2 namespace (ros2 profile)")
+    p.add_argument("--alpha", type=float, default=None, metavar="1/s", help="tracking gain")
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_agent)
+
+    p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)")
+    p.add_argument("--vehicle", required=True, metavar="NAME")
+    p.add_argument("--scenario", default=None, metavar="SPEC")
+    p.add_argument("--seed", type=int, default=None, metavar="N")
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_sim)
+
+    p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer")
+    p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR")
+    p.add_argument("--method", choices=("ocp", "linear"), default=None)
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_demo)

@@ -1,0 +1,448 @@
+"""The planner service: plans requests received over Zenoh, verifies and archives them.
+
+Queryables:
+- ``keys.PLANNER_PLAN``: query payload = ``wire.PlanQuery`` JSON (a request table plus optional
+  ``method``/``rate_hz``); reply = the verified plan JSON (``query.reply``), or an
+  ``ErrorReply`` JSON ``{"error": {"kind", "message"}}`` sent with ``query.reply_err``.
+- ``keys.PLANNER_ARCHIVE + "/*"``: get ``keys.archive_key(id)`` -> the archived plan bytes,
+  identical to the bytes served, or an ``ErrorReply`` (bad_request for an unknown id).
+
+Solving never runs in Zenoh callback threads: a ``ProcessPoolExecutor`` of "spawn" workers,
+each with its own ``planner.api.Planner`` (its solver cache) created once by the initializer,
+does it. The callback only parses the payload, submits the job and keeps the query alive; the
+reply is sent from the future's completion. Exceptions become error replies in exactly one
+place (``_send_reply``). A worker that dies (``BrokenProcessPool``) fails only the queries it
+had; the pool is recreated. Every served plan is archived (``runtime.archive``) before it is
+replied. The liveliness token ``keys.ALIVE_PLANNER`` is declared once the workers are warm.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from planner.errors import AtugvError, BadInput, Infeasible, SolverFailure
+from runtime import keys
+from runtime.archive import ArchiveThread
+from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply, dumps
+
+log = logging.getLogger("atugv.service")
+
+DEFAULT_ARCHIVE = Path("runs/planner_archive.sqlite")
+DEFAULT_TIMEOUT_S = 120.0
+
+# ---------------------------------------------------------------------------------------------
+# Worker side (runs in the pool's spawned processes). The per-process Planner lives in this
+# dict, set by the initializer in each worker process only (never used in the service process).
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(barrier: Any) -> None:
+    from planner.api import Planner
+
+    _WORKER["planner"] = Planner()
+    _WORKER["verify"] = _load_verifier()
+    _WORKER["barrier"] = barrier
+
+
+def _load_verifier():
+    """``planner.verify.verify_document`` if that module exists, else ``None``."""
+    try:
+        from planner.verify import verify_document
+    except ModuleNotFoundError as exc:
+        if exc.name in ("planner.verify",):
+            return None
+        raise
+    return verify_document
+
+
+def _worker_pid() -> int:
+    """Warm-up ping: waits until every worker of the pool runs one, so each reports its pid."""
+    _WORKER["barrier"].wait(timeout=120.0)
+    return os.getpid()
+
+
+def failed_checks(report: Mapping[str, Any]) -> list[str]:
+    """Names of the failed checks of a verification report dict (``checks`` as a list of
+    ``{"name", "passed"}`` or a mapping name -> ``{"passed"}``/bool)."""
+    checks = report.get("checks", [])
+    names: list[str] = []
+    if isinstance(checks, Mapping):
+        for name, val in checks.items():
+            ok = val.get("passed") if isinstance(val, Mapping) else val
+            if ok is False:
+                names.append(str(name))
+    elif isinstance(checks, list):
+        for k, val in enumerate(checks):
+            if isinstance(val, Mapping) and val.get("passed") is False:
+                names.append(str(val.get("name", k)))
+    return names
+
+
+def solve_job(request: Mapping[str, Any], method: str, rate_hz: float) -> tuple[str, bytes]:
+    """Plan, verify and encode one request (in a worker). Returns (plan id, plan JSON bytes).
+    Raises the planner's typed errors; a plan that is not optimal or fails verification is a
+    ``SolverFailure`` (or ``Infeasible``) naming why."""
+    from planner.plan_file import PlanStatus
+
+    planner = _WORKER["planner"]
+    result = planner.plan(request, method=method, rate_hz=rate_hz)
+    if result.status is PlanStatus.INFEASIBLE:
+        raise Infeasible(result.message or "infeasible")
+    if result.status is not PlanStatus.OPTIMAL or result.plan is None:
+        raise SolverFailure(f"plan status {result.status.value}: {result.message}")
+    doc = result.plan
+    verify = _WORKER.get("verify")
+    if verify is not None:
+        report = verify(doc)
+        doc["verification"] = report.to_dict()
+        if not report.passed:
+            names = failed_checks(doc["verification"]) or ["(unnamed)"]
+            raise SolverFailure(f"plan {doc['id']} failed verification: {', '.join(names)}")
+    return doc["id"], dumps(doc)
+
+
+# ---------------------------------------------------------------------------------------------
+# Service side.
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """``archive``: SQLite file (":memory:" for none on disk); ``workers``: solver processes."""
+
+    archive: Path | str = DEFAULT_ARCHIVE
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise BadInput(f"--workers: must be an integer >= 1, got {self.workers!r}")
+
+
+class _Pool:
+    """The worker pool with its generation; replaced as a whole when a worker dies."""
+
+    def __init__(self, workers: int, generation: int) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self.generation = generation
+        self.executor = ProcessPoolExecutor(
+            max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(ctx.Barrier(workers),)
+        )
+        self.pids: set[int] = set()
+
+
+class PlannerService:
+    """The service on an open Zenoh session. Use as a context manager (``start``/``close``)."""
+
+    def __init__(self, session: Any, settings: ServiceSettings = ServiceSettings()) -> None:
+        self.session = session
+        self.settings = settings
+        self._lock = threading.Lock()
+        self._pool: _Pool | None = None
+        self._pending: dict[int, Any] = {}  # id(query) -> query, alive until replied
+        self._next_job = 0
+        self._archive: ArchiveThread | None = None
+        self._entities: list[Any] = []
+        self._closed = threading.Event()
+        self.restarts = 0
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    def start(self) -> "PlannerService":
+        self._archive = ArchiveThread(self.settings.archive)
+        with self._lock:
+            self._pool = _Pool(self.settings.workers, 0)
+        self._warm(self._pool, wait=True)
+        self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
+        self._entities.append(self.session.declare_queryable(keys.PLANNER_ARCHIVE + "/*", self._on_archive_query))
+        self._entities.append(self.session.liveliness().declare_token(keys.ALIVE_PLANNER))
+        log.info("planner service ready: %d workers, archive %s", self.settings.workers, self.settings.archive)
+        return self
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        for ent in reversed(self._entities):
+            try:
+                ent.undeclare()
+            except Exception:  # already undeclared with the session
+                pass
+        self._entities.clear()
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.executor.shutdown(wait=True, cancel_futures=True)
+        if self._archive is not None:
+            self._archive.close()
+
+    def __enter__(self) -> "PlannerService":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- introspection (tests, logs) --------------------------------------------------------
+
+    @property
+    def worker_pids(self) -> set[int]:
+        """Pids of the current pool's warm workers."""
+        with self._lock:
+            return set(self._pool.pids) if self._pool is not None else set()
+
+    @property
+    def in_flight(self) -> int:
+        """Queries received and not yet replied."""
+        with self._lock:
+            return len(self._pending)
+
+    # -- pool -------------------------------------------------------------------------------
+
+    def _warm(self, pool: _Pool, *, wait: bool) -> None:
+        """Spawn every worker (one ping each) so the first request does not pay the start-up."""
+        futs = [pool.executor.submit(_worker_pid) for _ in range(self.settings.workers)]
+
+        def record(f: Future) -> None:
+            if not f.cancelled() and f.exception() is None:
+                with self._lock:
+                    pool.pids.add(f.result())
+
+        for f in futs:
+            f.add_done_callback(record)
+        if wait:
+            for f in futs:
+                f.result()
+
+    def _replace_pool(self, broken_generation: int) -> None:
+        """Recreate the pool if the one of ``broken_generation`` is still current."""
+        with self._lock:
+            old = self._pool
+            if old is None or old.generation != broken_generation or self._closed.is_set():
+                return
+            self._pool = _Pool(self.settings.workers, old.generation + 1)
+            new = self._pool
+            self.restarts += 1
+        log.warning("planner worker died; pool recreated (restart %d)", self.restarts)
+        old.executor.shutdown(wait=False, cancel_futures=True)
+        self._warm(new, wait=False)
+
+    def _submit(self, query: PlanQuery) -> Future:
+        """Submit to the current pool; one retry on a fresh pool if it is already broken."""
+        for attempt in (0, 1):
+            with self._lock:
+                pool = self._pool
+            if pool is None:
+                raise SolverFailure("planner service is shutting down")
+            try:
+                fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz)
+            except BrokenProcessPool:
+                self._replace_pool(pool.generation)
+                if attempt:
+                    raise
+                continue
+            fut.add_done_callback(lambda f, g=pool.generation: self._on_job_done(f, g))
+            return fut
+        raise AssertionError("unreachable")
+
+    def _on_job_done(self, fut: Future, generation: int) -> None:
+        if not fut.cancelled() and isinstance(fut.exception(), BrokenProcessPool):
+            self._replace_pool(generation)
+
+    # -- queries ----------------------------------------------------------------------------
+
+    def _keep(self, query: Any) -> int:
+        with self._lock:
+            self._next_job += 1
+            job = self._next_job
+            self._pending[job] = query
+        return job
+
+    def _on_plan_query(self, query: Any) -> None:
+        """Zenoh callback: parse, hand to the pool, return. Replies come from ``_finish``."""
+        job = self._keep(query)
+        outcome: Future = Future()
+        try:
+            payload = _payload_bytes(query)
+            parsed = PlanQuery.from_bytes(payload)
+            solved = self._submit(parsed)
+        except BaseException as exc:
+            outcome.set_exception(exc)
+            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+            return
+        solved.add_done_callback(lambda f: self._archive_then_reply(job, payload, f, outcome))
+
+    def _archive_then_reply(self, job: int, request: bytes, solved: Future, outcome: Future) -> None:
+        try:
+            plan_id, plan = solved.result()
+        except BaseException as exc:
+            outcome.set_exception(exc)
+            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+            return
+        assert self._archive is not None
+        stored = self._archive.insert(plan_id, request.decode("utf-8", "replace"), plan, time.time())
+
+        def done(f: Future) -> None:
+            if f.cancelled() or f.exception() is None:
+                outcome.set_result(plan)
+            else:
+                outcome.set_exception(f.exception())
+            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+
+        stored.add_done_callback(done)
+
+    def _on_archive_query(self, query: Any) -> None:
+        job = self._keep(query)
+        key = str(query.key_expr)
+        plan_id = key[len(keys.PLANNER_ARCHIVE) + 1 :] if key.startswith(keys.PLANNER_ARCHIVE + "/") else ""
+        outcome: Future = Future()
+        if not plan_id or "*" in plan_id or "$" in plan_id:
+            outcome.set_exception(BadInput(f"archive: give one plan id ({keys.archive_key('<plan_id>')}), got '{key}'"))
+            self._send_reply(job, key, outcome)
+            return
+        assert self._archive is not None
+        fetched = self._archive.get(plan_id)
+
+        def done(f: Future) -> None:
+            try:
+                row = f.result()
+                if row is None:
+                    raise BadInput(f"archive: unknown plan id '{plan_id}'")
+                outcome.set_result(row.plan)
+            except BaseException as exc:
+                outcome.set_exception(exc)
+            self._send_reply(job, keys.archive_key(plan_id), outcome)
+
+        fetched.add_done_callback(done)
+
+    def _send_reply(self, job: int, key: str, outcome: Future) -> None:
+        """THE place where outcomes become replies: bytes -> reply, exception -> error reply."""
+        with self._lock:
+            query = self._pending.pop(job, None)
+        if query is None:
+            return
+        try:
+            try:
+                payload = outcome.result()
+            except BrokenProcessPool:
+                err = ErrorReply("failed", "planner worker process died during the solve; the pool was restarted")
+            except CancelledError:
+                err = ErrorReply("failed", "planner service is shutting down")
+            except BaseException as exc:  # typed errors keep their kind, crashes are 'failed'
+                if not isinstance(exc, AtugvError):
+                    log.exception("planner job crashed", exc_info=exc)
+                err = ErrorReply.from_exception(exc)
+            else:
+                query.reply(key, payload, encoding=_json_encoding())
+                return
+            query.reply_err(err.to_bytes(), encoding=_json_encoding())
+        except Exception:  # the querier is gone or the session closed: nothing left to tell
+            log.warning("could not reply to a query on %s", key, exc_info=True)
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
+
+def _payload_bytes(query: Any) -> bytes:
+    if query.payload is None:
+        raise BadInput("request: the query payload must be a request (JSON); it is empty")
+    return query.payload.to_bytes()
+
+
+def _json_encoding():
+    import zenoh
+
+    return zenoh.Encoding.APPLICATION_JSON
+
+
+# ---------------------------------------------------------------------------------------------
+# Client helpers (streamer, demo, tests, bench).
+
+
+def _one_reply(replies: Any, what: str) -> bytes:
+    for reply in replies:
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        err = decode_plan_reply(reply.err.payload.to_bytes())
+        if isinstance(err, ErrorReply):
+            raise err.to_exception()
+        raise SolverFailure(f"{what}: unexpected error reply")
+    raise SolverFailure(f"{what}: no reply (is `atugv serve` running and reachable?)")
+
+
+def request_plan_bytes(session: Any, query: PlanQuery, *, timeout: float = DEFAULT_TIMEOUT_S) -> bytes:
+    """Ask the service for a plan; the plan JSON bytes, or the reply's typed error raised."""
+    replies = session.get(keys.PLANNER_PLAN, payload=query.to_bytes(), timeout=timeout)
+    return _one_reply(replies, "planner service")
+
+
+def request_plan(session: Any, query: PlanQuery, *, timeout: float = DEFAULT_TIMEOUT_S) -> dict[str, Any]:
+    """Ask the service for a plan; the plan document, or the reply's typed error raised."""
+    out = decode_plan_reply(request_plan_bytes(session, query, timeout=timeout))
+    assert isinstance(out, dict)
+    return out
+
+
+def fetch_plan_bytes(session: Any, plan_id: str, *, timeout: float = 10.0) -> bytes:
+    """The archived plan JSON bytes of ``plan_id`` (BadInput if the archive does not know it)."""
+    return _one_reply(session.get(keys.archive_key(plan_id), timeout=timeout), f"archive {plan_id}")
+
+
+def fetch_plan(session: Any, plan_id: str, *, timeout: float = 10.0) -> dict[str, Any]:
+    out = decode_plan_reply(fetch_plan_bytes(session, plan_id, timeout=timeout))
+    assert isinstance(out, dict)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI.
+
+
+def wait_for_termination(stop: threading.Event) -> None:
+    """Block until SIGTERM or Ctrl-C (SIGINT) sets ``stop`` (main thread only)."""
+    import signal
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def run_serve(args: Any) -> int:
+    """``atugv serve [--archive PATH.sqlite] [--workers N]``: serve until SIGTERM/Ctrl-C."""
+    import sys
+
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    settings = ServiceSettings(archive=args.archive or DEFAULT_ARCHIVE, workers=args.workers)
+    zsettings = settings_from_args(args)
+    stop = threading.Event()
+    with open_session(zsettings) as session:
+        with PlannerService(session, settings) as service:
+            print(f"atugv serve: ready ({settings.workers} workers, archive {settings.archive}, "
+                  f"pids {sorted(service.worker_pids)})", file=sys.stderr, flush=True)
+            wait_for_termination(stop)
+    print("atugv serve: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+__all__ = [
+    "run_serve", "wait_for_termination", "PlannerService", "ServiceSettings", "solve_job", "failed_checks", "request_plan", "request_plan_bytes",
+    "fetch_plan", "fetch_plan_bytes", "DEFAULT_ARCHIVE",
+]

@@ -1,0 +1,347 @@
+"""Planner service over real Zenoh sessions on loopback (random ports, multicast off)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from planner.api import Planner
+from planner.errors import BadInput, Infeasible, SolverFailure
+from planner.schema import load_table_file
+from runtime import keys
+from runtime.archive import ArchiveThread, PlanArchive
+from runtime.service import (
+    PlannerService,
+    ServiceSettings,
+    _load_verifier,
+    _WORKER,
+    failed_checks,
+    fetch_plan_bytes,
+    request_plan,
+    request_plan_bytes,
+    solve_job,
+)
+from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
+from runtime.zenoh_bridge import open_session, peer_settings
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "configs" / "scenarios"
+TIMEOUT = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def table(name: str) -> dict:
+    return load_table_file(SCENARIOS / f"{name}.toml")
+
+
+def wait_until(predicate, timeout: float, what: str) -> None:
+    """Poll a condition with a deadline (the condition is the synchronisation, not the sleep)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.005)
+
+
+def error_of(replies) -> ErrorReply:
+    out = []
+    for r in replies:
+        assert r.ok is None, "expected an error reply"
+        out.append(decode_plan_reply(r.err.payload.to_bytes()))
+    assert len(out) == 1 and isinstance(out[0], ErrorReply)
+    return out[0]
+
+
+class Pair:
+    """A listening session (the service's) and a client session connected to it."""
+
+    def __init__(self) -> None:
+        port = free_port()
+        self._a = open_session(peer_settings(listen=[f"tcp/127.0.0.1:{port}"]))
+        self.server = self._a.__enter__()
+        self._b = open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"]))
+        self.client = self._b.__enter__()
+        self.port = port
+
+    def close(self) -> None:
+        self._b.__exit__(None, None, None)
+        self._a.__exit__(None, None, None)
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    pair = Pair()
+    archive = tmp_path_factory.mktemp("archive") / "plans.sqlite"
+    service = PlannerService(pair.server, ServiceSettings(archive=archive, workers=2)).start()
+    # the client sees the service once its liveliness token arrives
+    alive = threading.Event()
+    sub = pair.client.liveliness().declare_subscriber(keys.ALIVE_PLANNER, lambda s: alive.set(), history=True)
+    assert alive.wait(10), "service token not seen"
+    sub.undeclare()
+    try:
+        yield pair, service, archive
+    finally:
+        service.close()
+        pair.close()
+
+
+# --- bad requests ---------------------------------------------------------------------------
+
+
+def _door_with(**changes):
+    t = copy.deepcopy(table("door"))
+    t.update(changes)
+    return t
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    "payload, match",
+    [
+        (None, r"request: the query payload must be a request \(JSON\); it is empty"),
+        (b"{not json", r"request: not valid JSON"),
+        (b"[1, 2]", r"request: expected an object, got list"),
+        (json.dumps({**table("door"), "method": "fast"}).encode(), r"method: 'fast' is not one of: ocp, linear"),
+        (json.dumps({**table("door"), "rate_hz": -5}).encode(), r"rate_hz: must be > 0"),
+        (json.dumps({**table("door"), "method": "linear", "colour": 1}).encode(), r"request: unknown key 'colour'"),
+        (json.dumps({**_door_with(vehicle="no_such_vehicle"), "method": "linear"}).encode(),
+         r"vehicle: 'no_such_vehicle' is neither a file nor a known vehicle"),
+        (json.dumps({**_door_with(goal={"lambda1": 0.1, "lambda2": 0.1}), "method": "linear"}).encode(),
+         r"goal\.lambda1: 0\.1 outside the strain bounds"),
+    ],
+)
+def test_bad_request_replies(svc, payload, match):
+    pair, _, _ = svc
+    kwargs = {} if payload is None else {"payload": payload}
+    err = error_of(pair.client.get(keys.PLANNER_PLAN, timeout=TIMEOUT, **kwargs))
+    assert err.kind == "bad_request"
+    import re
+
+    assert re.search(match, err.message), err.message
+    with pytest.raises(BadInput):
+        raise err.to_exception()
+
+
+def _ocp_available() -> bool:
+    try:
+        import planner.ocp  # noqa: F401
+    except ModuleNotFoundError as exc:
+        if exc.name == "planner.ocp":
+            return False
+        raise
+    return True
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.skipif(not _ocp_available(), reason="planner/ocp.py not there yet")
+def test_infeasible_narrow_door(svc):
+    pair, _, _ = svc
+    t = table("door")
+    t["corridor"][1]["vertices"] = [[-0.5, -4.0], [0.5, -4.0], [0.5, 4.0], [-0.5, 4.0]]
+    with pytest.raises(Infeasible, match=r"corridor\[1\] is 1\.000 m wide"):
+        request_plan(pair.client, PlanQuery(t, "ocp", 50.0), timeout=TIMEOUT)
+
+
+# --- valid requests -------------------------------------------------------------------------
+
+
+def _goal_variants() -> list[dict]:
+    base = table("paper_simulation")
+    out = []
+    for k in range(4):
+        t = copy.deepcopy(base)
+        t["goal"]["d"] = [1.0 + 0.25 * k, 1.0 - 0.2 * k]
+        t["goal"]["sigma_r"] = 0.1 * k
+        out.append(t)
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_four_concurrent_requests_all_answered(svc):
+    pair, service, _ = svc
+    tables = _goal_variants()
+    # the expected plans, computed locally: plan ids hash the request and the samples
+    local = Planner()
+    expected = [local.plan(t, method="linear", rate_hz=50.0).plan["id"] for t in tables]
+    assert len(set(expected)) == 4
+    handlers = [pair.client.get(keys.PLANNER_PLAN, payload=PlanQuery(t, "linear", 50.0).to_bytes(), timeout=TIMEOUT)
+                for t in tables]  # all in flight at once; get() does not block
+    got = []
+    for h in handlers:
+        replies = list(h)
+        assert len(replies) == 1 and replies[0].ok is not None, replies[0].err.payload.to_bytes() if replies else "no reply"
+        got.append(json.loads(replies[0].ok.payload.to_bytes()))
+    assert [d["id"] for d in got] == expected
+    for doc, t in zip(got, tables):
+        assert doc["status"] == "optimal" and doc["method"] == "linear"
+        assert doc["goal"]["d"] == t["goal"]["d"]
+        if _load_verifier() is not None:
+            assert doc["verification"]["passed"] is True
+        else:
+            assert "verification" not in doc
+    assert service.in_flight == 0
+
+
+@pytest.mark.timeout(60)
+def test_plan_fetched_by_id_equals_served(svc):
+    pair, _, archive = svc
+    t = table("door")
+    served = request_plan_bytes(pair.client, PlanQuery(t, "linear", 20.0), timeout=TIMEOUT)
+    doc = json.loads(served)
+    assert doc["samples"]["rate_hz"] == 20.0
+    assert fetch_plan_bytes(pair.client, doc["id"]) == served
+    # the archive on disk is WAL and holds the row with the request as received
+    with sqlite3.connect(archive) as db:
+        assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        row = db.execute("SELECT request, plan FROM plans WHERE plan_id = ?", (doc["id"],)).fetchone()
+    assert json.loads(row[0]) == {**t, "method": "linear", "rate_hz": 20.0}
+    assert bytes(row[1]) == served
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("key, match", [
+    (keys.archive_key("0123456789abcdef"), r"archive: unknown plan id '0123456789abcdef'"),
+    (keys.PLANNER_ARCHIVE + "/*", r"archive: give one plan id"),
+])
+def test_archive_errors(svc, key, match):
+    pair, _, _ = svc
+    err = error_of(pair.client.get(key, timeout=TIMEOUT))
+    assert err.kind == "bad_request"
+    import re
+
+    assert re.search(match, err.message), err.message
+
+
+# --- robustness -----------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(120)
+def test_service_survives_a_worker_killed_mid_solve(tmp_path):
+    pair = Pair()
+    try:
+        with PlannerService(pair.server, ServiceSettings(archive=tmp_path / "a.sqlite", workers=1)) as service:
+            (pid,) = service.worker_pids
+            # a long solve (door at 2 kHz: ~75000 samples, seconds of work) to kill mid-way
+            slow = pair.client.get(keys.PLANNER_PLAN, payload=PlanQuery(table("door"), "linear", 2000.0).to_bytes(),
+                                   timeout=TIMEOUT)
+            wait_until(lambda: service.in_flight == 1, 10, "the service to receive the query")
+            os.kill(pid, signal.SIGKILL)
+            err = error_of(slow)
+            assert err.kind == "failed" and "worker process died" in err.message
+            # the service is still there with a fresh pool and serves the next request
+            doc = request_plan(pair.client, PlanQuery(table("paper_simulation"), "linear", 50.0), timeout=TIMEOUT)
+            assert doc["status"] == "optimal"
+            assert service.restarts == 1
+            wait_until(lambda: len(service.worker_pids) == 1, 30, "the new worker's pid")
+            assert service.worker_pids != {pid}
+    finally:
+        pair.close()
+
+
+@pytest.mark.timeout(120)
+def test_serve_command_in_a_subprocess(tmp_path):
+    port = free_port()
+    archive = tmp_path / "cli.sqlite"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "atugv_cli", "serve", "--workers", "1", "--archive", str(archive),
+         "--listen", f"tcp/127.0.0.1:{port}"],
+        cwd=ROOT, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        with open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as client:
+            alive = threading.Event()
+            gone = threading.Event()
+
+            def on_token(sample):
+                (alive if str(sample.kind).endswith("PUT") else gone).set()
+
+            sub = client.liveliness().declare_subscriber(keys.ALIVE_PLANNER, on_token, history=True)
+            assert alive.wait(60), "atugv serve never declared its liveliness token"
+            doc = request_plan(client, PlanQuery(table("paper_simulation"), "linear", 50.0), timeout=TIMEOUT)
+            assert doc["status"] == "optimal"
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(30) == 0
+            assert gone.wait(10), "token not withdrawn at exit"
+            sub.undeclare()
+        assert doc["id"] in PlanArchive(archive).ids()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        stderr = proc.stderr.read() if proc.stderr else ""
+    assert "atugv serve: ready" in stderr and "atugv serve: stopped" in stderr, stderr
+
+
+# --- the worker job and the archive in-process ----------------------------------------------
+
+
+class _Report:
+    def __init__(self, passed: bool, checks: list[dict]) -> None:
+        self.passed = passed
+        self._checks = checks
+
+    def to_dict(self) -> dict:
+        return {"passed": self.passed, "checks": self._checks}
+
+
+def test_solve_job_serves_only_verified_plans(monkeypatch):
+    monkeypatch.setitem(_WORKER, "planner", Planner())
+    checks = [{"name": "corridor", "passed": False}, {"name": "speed", "passed": True}, {"name": "overlap", "passed": False}]
+    monkeypatch.setitem(_WORKER, "verify", lambda doc: _Report(False, checks))
+    with pytest.raises(SolverFailure, match=r"failed verification: corridor, overlap"):
+        solve_job(table("paper_simulation"), "linear", 50.0)
+    monkeypatch.setitem(_WORKER, "verify", lambda doc: _Report(True, checks[1:2]))
+    plan_id, payload = solve_job(table("paper_simulation"), "linear", 50.0)
+    doc = json.loads(payload)
+    assert doc["id"] == plan_id and doc["verification"] == {"passed": True, "checks": checks[1:2]}
+
+
+def test_failed_checks_shapes():
+    assert failed_checks({"checks": {"a": {"passed": False}, "b": {"passed": True}, "c": False}}) == ["a", "c"]
+    assert failed_checks({"checks": [{"name": "x", "passed": False}, {"passed": False}]}) == ["x", "1"]
+    assert failed_checks({}) == []
+
+
+def test_archive_store_and_thread(tmp_path):
+    path = tmp_path / "x.sqlite"
+    with PlanArchive(path) as a:
+        assert a.journal_mode == "wal"
+        a.insert("p1", "{}", b"plan-one", 10.0)
+        a.insert("p2", "{}", b"plan-two", 11.0)
+        a.insert("p1", '{"again": 1}', b"plan-one-b", 12.0)  # same id: replaced
+        assert a.get("p1").plan == b"plan-one-b" and a.get("p1").request == '{"again": 1}'
+        assert a.get("nope") is None
+        assert a.ids() == ["p2", "p1"]
+    with ArchiveThread(path) as t:
+        futs = [t.insert(f"q{k}", "{}", bytes([k]), 20.0 + k) for k in range(20)]
+        for f in futs:
+            f.result(5)
+        assert t.get("q7").result(5).plan == bytes([7])
+        assert len(t.ids().result(5)) == 22
+
+
+def test_archive_unopenable_is_bad_input(tmp_path):
+    (tmp_path / "dir.sqlite").mkdir()
+    with pytest.raises(BadInput, match=r"--archive .*dir\.sqlite: cannot open SQLite archive"):
+        ArchiveThread(tmp_path / "dir.sqlite")
+
+
+def test_settings_reject_bad_workers():
+    with pytest.raises(BadInput, match=r"--workers: must be an integer >= 1, got 0"):
+        ServiceSettings(workers=0)
