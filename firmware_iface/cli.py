@@ -1,0 +1,111 @@
+"""``atugv gateway``: the servo gateway between Zenoh elbow setpoints and the ESP32-C3 nodes."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from planner.errors import BadInput
+
+DEFAULT_MAP = "configs/servo_map.toml"
+
+
+def register(subparsers) -> None:
+    from runtime.zenoh_bridge import add_zenoh_arguments
+
+    p = subparsers.add_parser(
+        "gateway", help="forward elbow setpoints to the servo controllers (serial)",
+        description="Subscribe to the elbow setpoints over Zenoh, send SET_ANGLES to the "
+                    "ESP32-C3 elbow controllers, publish measured elbow angles and status.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--port", action="append", metavar="[NODE=]DEVICE",
+                     help="serial device of a node; NODE= may be omitted for a one-node vehicle; "
+                          "repeat for several nodes")
+    src.add_argument("--emulate", action="store_true",
+                     help="run the firmware emulator on pseudo-terminals instead of real ports")
+    p.add_argument("--map", default=DEFAULT_MAP, help=f"servo map file (default {DEFAULT_MAP})")
+    p.add_argument("--vehicle", default=None, help="vehicle table of the map (default: its default_vehicle)")
+    p.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
+    p.add_argument("--emulate-corrupt", type=float, default=0.0, metavar="FRACTION",
+                   help="with --emulate: fraction of line bytes corrupted (testing)")
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=run_gateway_command)
+
+
+def parse_ports(specs: list[str], nodes: tuple[int, ...]) -> dict[int, str]:
+    """``[NODE=]DEVICE`` specs to {node: device}; ``BadInput`` naming the spec."""
+    out: dict[int, str] = {}
+    for spec in specs:
+        node_s, sep, device = spec.rpartition("=")
+        if not sep:
+            if len(nodes) != 1 or len(specs) != 1:
+                raise BadInput(f"--port {spec}: give NODE=DEVICE, the map has nodes "
+                               f"{', '.join(map(str, nodes))}")
+            out[nodes[0]] = spec
+            continue
+        if not node_s.isdigit() or int(node_s) not in nodes:
+            raise BadInput(f"--port {spec}: node {node_s!r} not in the map (nodes "
+                           f"{', '.join(map(str, nodes))})")
+        if int(node_s) in out:
+            raise BadInput(f"--port {spec}: node {node_s} given twice")
+        if not device:
+            raise BadInput(f"--port {spec}: empty device")
+        out[int(node_s)] = device
+    missing = [n for n in nodes if n not in out]
+    if missing:
+        raise BadInput(f"--port: no device for node {missing[0]}")
+    return out
+
+
+def run_gateway_command(args: argparse.Namespace) -> int:
+    import contextlib
+    import signal
+    import tempfile
+    import threading
+    from pathlib import Path
+
+    from firmware_iface.driver import NodeDriver
+    from firmware_iface.emulator import PtyEmulator
+    from firmware_iface.firmware_model import FirmwareNode
+    from firmware_iface.gateway_zenoh import serve_gateway
+    from firmware_iface.serial_port import serial_factory
+    from firmware_iface.servo_map import load_servo_map
+    from runtime.zenoh_bridge import open_session, session_config_from_args
+
+    if not 0.0 <= args.emulate_corrupt < 1.0:
+        raise BadInput(f"--emulate-corrupt {args.emulate_corrupt}: must be in [0, 1)")
+    if args.baud <= 0:
+        raise BadInput(f"--baud {args.baud}: must be positive")
+    servo_map = load_servo_map(args.map, args.vehicle)
+    config = session_config_from_args(args)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    last = {}
+
+    def log_status(status: dict) -> None:
+        key = (status["state"], status["message"])
+        if last.get("key") != key:
+            last["key"] = key
+            print(f"atugv gateway: {status['state']}: {status['message']}", file=sys.stderr, flush=True)
+
+    with contextlib.ExitStack() as stack:
+        if args.emulate:
+            tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="atugv-emu-")))
+            ports = {}
+            for node in servo_map.nodes:
+                emu = PtyEmulator(str(tmp / f"ttyELBOW{node}"),
+                                  FirmwareNode(node, len(servo_map.channels(node)), seed=node),
+                                  corrupt=args.emulate_corrupt, seed=node)
+                stack.enter_context(emu)
+                ports[node] = emu.path
+                print(f"atugv gateway: emulating node {node} on {emu.path}", file=sys.stderr)
+        else:
+            ports = parse_ports(args.port, servo_map.nodes)
+        drivers = {}
+        for node, device in ports.items():
+            drivers[node] = stack.enter_context(
+                NodeDriver(serial_factory(device, args.baud), node, servo_map.calibrations(node)))
+        session = stack.enter_context(open_session(config))
+        serve_gateway(session, servo_map, drivers, stop, on_status=log_status)
+    return 0

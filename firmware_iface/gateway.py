@@ -1,0 +1,386 @@
+"""Servo gateway core: elbow setpoints in, SET_ANGLES out, measured angles and status back.
+
+Transport-free: Zenoh (or a test) calls ``on_setpoint`` / ``on_arm`` / ``on_abort`` from any
+thread with the raw payloads, and gets ``ELBOW_STATE`` / ``GATEWAY_STATUS`` dicts through the
+injected ``publish_state`` / ``publish_status``. One loop thread (``run``) owns all node I/O.
+
+Safe states (``docs/firmware_protocol.md``, "Gateway"):
+- stale setpoints (none for ``stale_s``) or a setpoint refused: HOLD - nothing new is sent,
+  heartbeats go on, every node keeps its last target. Fresh setpoints of the armed plan resume.
+- abort: ESTOP on every node (hold position, targets refused); only a new arm releases it.
+- a node not answering (port gone, no STATE for ``node_timeout_s``, or a command failing):
+  FAULT - ESTOP on every node still reachable; when all answer again: ESTOP, re-arm to resume.
+"""
+
+from __future__ import annotations
+
+import enum
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Protocol
+
+from firmware_iface.driver import NodeReading
+from firmware_iface.errors import AngleOutOfRange, FirmwareError
+from firmware_iface.protocol import StatusFlag
+from firmware_iface.servo_map import ServoMap
+from planner.errors import BadInput
+from runtime.wire import Abort, Arm, ElbowSetpoints as Setpoint
+
+
+class GatewayState(enum.Enum):
+    """``state`` of ``GATEWAY_STATUS``."""
+
+    STARTING = "starting"  # opening ports, handshaking
+    IDLE = "idle"  # nodes answer, no plan armed
+    ARMED = "armed"  # plan armed, waiting for its first setpoint
+    RUNNING = "running"  # forwarding setpoints
+    HOLD = "hold"  # setpoints stale or refused: holding the last target
+    ESTOP = "estop"  # abort (or recovered fault): ESTOP latched on every node
+    FAULT = "fault"  # a node does not answer: ESTOP on the others
+    STOPPED = "stopped"  # gateway shut down
+
+
+class NodeHandle(Protocol):
+    """What the gateway needs of a node (``NodeDriver`` provides it)."""
+
+    node_id: int
+
+    @property
+    def connected(self) -> bool: ...
+
+    @property
+    def generation(self) -> int: ...
+
+    def handshake(self) -> object: ...
+
+    def set_angles(self, angles_rad: list[float]) -> int: ...
+
+    def heartbeat(self) -> None: ...
+
+    def estop(self, engage: bool = True) -> int: ...
+
+    def latest(self) -> NodeReading | None: ...
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    """Timing of the gateway (s)."""
+
+    stale_s: float = 0.3  # setpoints older than this: HOLD
+    node_timeout_s: float = 0.3  # no STATE for this long: FAULT
+    startup_timeout_s: float = 3.0  # nodes not ready by then: FAULT
+    heartbeat_s: float = 0.1
+    publish_s: float = 0.02  # ELBOW_STATE period
+    status_every_s: float = 1.0  # GATEWAY_STATUS repeated this often (and on every change)
+    default_period_s: float = 0.02  # setpoint period until two consecutive seqs are seen
+    max_pending: int = 10_000
+
+
+@dataclass(frozen=True)
+class GatewayCounters:
+    applied: int
+    dropped_late: int
+    ignored: int
+    refused: int
+
+
+class Gateway:
+    """The servo gateway of one vehicle (see the module docstring)."""
+
+    def __init__(self, servo_map: ServoMap, nodes: Mapping[int, NodeHandle],
+                 publish_state: Callable[[dict], None], publish_status: Callable[[dict], None],
+                 *, config: GatewayConfig = GatewayConfig(),
+                 wall_clock: Callable[[], float] = time.time,
+                 mono_clock: Callable[[], float] = time.monotonic) -> None:
+        missing = sorted(set(servo_map.nodes) - set(nodes))
+        if missing:
+            raise BadInput(f"gateway: no port for node {missing[0]} of vehicle {servo_map.vehicle}")
+        self.map = servo_map
+        self.nodes = {n: nodes[n] for n in servo_map.nodes}
+        self.config = config
+        self._publish_state = publish_state
+        self._publish_status = publish_status
+        self._wall = wall_clock
+        self._mono = mono_clock
+        self._inbox: queue.Queue = queue.Queue()
+        self.state = GatewayState.STARTING
+        self.message = "opening ports"
+        self._started_mono = mono_clock()
+        self._handshaken: dict[int, int] = {}
+        self._armed: str | None = None
+        self._pending: list[Setpoint] = []
+        self._last_activity = 0.0
+        self._period = config.default_period_s
+        self._last_seen: tuple[int, float] | None = None
+        self._next_heartbeat = 0.0
+        self._next_publish = 0.0
+        self._next_status = 0.0
+        self._status_dirty = True
+        self._n = {"applied": 0, "dropped_late": 0, "ignored": 0, "refused": 0}
+        self._state_lock = threading.Lock()
+
+    # --- inputs (any thread) -----------------------------------------------------------------
+    def on_setpoint(self, payload: bytes) -> None:
+        """An ``ELBOW_SETPOINTS`` payload (JSON bytes)."""
+        try:
+            self._inbox.put((self._wall(), Setpoint.from_bytes(payload)))
+        except BadInput as exc:
+            self._inbox.put((self._wall(), exc))
+
+    def on_arm(self, payload: bytes) -> None:
+        """A ``CONTROL_ARM`` payload."""
+        try:
+            self._inbox.put((self._wall(), Arm.from_bytes(payload)))
+        except BadInput as exc:
+            self._inbox.put((self._wall(), exc))
+
+    def on_abort(self, payload: bytes) -> None:
+        """A ``CONTROL_ABORT`` payload; one that does not decode aborts all the same."""
+        try:
+            abort = Abort.from_bytes(payload)
+        except BadInput as exc:
+            abort = Abort(f"malformed abort ({exc})")
+        self._inbox.put((self._wall(), abort))
+
+    # --- loop --------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        """Serve until ``stop`` is set, then ESTOP every node and publish STOPPED."""
+        try:
+            while not stop.is_set():
+                self.process_inbox(timeout=self._wait_s())
+                self.tick()
+        finally:
+            self.shutdown()
+
+    def counters(self) -> GatewayCounters:
+        return GatewayCounters(**self._n)
+
+    def process_inbox(self, timeout: float = 0.0) -> None:
+        """Handle queued inputs, waiting up to ``timeout`` s for the first one."""
+        try:
+            item = self._inbox.get(timeout=timeout) if timeout > 0 else self._inbox.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            self._handle(*item)
+            try:
+                item = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    def tick(self) -> None:
+        """One turn of the control loop at the current clocks."""
+        wall, mono = self._wall(), self._mono()
+        self._check_nodes(mono)
+        if self.state in (GatewayState.ARMED, GatewayState.RUNNING, GatewayState.HOLD):
+            self._apply_due(wall)
+        if (self.state is GatewayState.RUNNING and not self._pending
+                and wall - self._last_activity > self.config.stale_s):
+            self._set(GatewayState.HOLD, f"setpoints stale for {wall - self._last_activity:.2f} s: "
+                                         "holding the last target")
+        if mono >= self._next_heartbeat:
+            self._next_heartbeat = mono + self.config.heartbeat_s
+            for node in self.nodes.values():
+                if node.connected:
+                    try:
+                        node.heartbeat()
+                    except FirmwareError:
+                        pass  # the health check reports it
+        if mono >= self._next_publish:
+            self._next_publish = mono + self.config.publish_s
+            self._publish_state(self._elbow_state(wall, mono))
+        if self._status_dirty or mono >= self._next_status:
+            self._next_status = mono + self.config.status_every_s
+            self._status_dirty = False
+            self._publish_status({"t": wall, "state": self.state.value, "message": self.message})
+
+    def shutdown(self) -> None:
+        """ESTOP every reachable node (hold) and publish STOPPED."""
+        if self.state is GatewayState.STOPPED:
+            return
+        self._estop_all()
+        self._set(GatewayState.STOPPED, "gateway stopped: nodes ESTOPped (holding)")
+        self._publish_status({"t": self._wall(), "state": self.state.value, "message": self.message})
+
+    # --- internals ---------------------------------------------------------------------------
+    def _wait_s(self) -> float:
+        mono, wall = self._mono(), self._wall()
+        waits = [self._next_heartbeat - mono, self._next_publish - mono, 0.02]
+        if self._pending:
+            waits.append(self._pending[0].t_exec - wall)
+        return max(0.0, min(waits))
+
+    def _set(self, state: GatewayState, message: str) -> None:
+        if (state, message) != (self.state, self.message):
+            self.state, self.message = state, message
+            self._status_dirty = True
+
+    def _note(self, message: str) -> None:
+        """Change the status message, keeping the state."""
+        self._set(self.state, message)
+
+    def _handle(self, received: float, item: object) -> None:
+        if isinstance(item, BadInput):
+            self._n["refused"] += 1
+            self._note(f"refused input: {item}")
+        elif isinstance(item, Abort):
+            self._pending.clear()
+            self._armed = None
+            self._estop_all()
+            if self.state is not GatewayState.FAULT:
+                self._set(GatewayState.ESTOP, f"abort: {item.reason or 'no reason given'}")
+        elif isinstance(item, Arm):
+            self._arm(item)
+        elif isinstance(item, Setpoint):
+            self._receive(received, item)
+
+    def _arm(self, arm: Arm) -> None:
+        if self.state in (GatewayState.FAULT, GatewayState.STARTING):
+            self._note(f"cannot arm plan {arm.plan_id}: {self.state.value} ({self.message})")
+            return
+        try:
+            for node in self.nodes.values():
+                node.estop(False)
+        except FirmwareError as exc:
+            self._fault(f"arming plan {arm.plan_id} failed: {exc}")
+            return
+        self._pending.clear()
+        self._armed = arm.plan_id
+        self._last_seen = None
+        self._period = self.config.default_period_s
+        self._set(GatewayState.ARMED, f"armed plan {arm.plan_id} (t_start {arm.t_start:.3f})")
+
+    def _receive(self, received: float, sp: Setpoint) -> None:
+        if self.state not in (GatewayState.ARMED, GatewayState.RUNNING, GatewayState.HOLD):
+            self._n["ignored"] += 1
+            return
+        if sp.plan_id != self._armed:
+            self._n["ignored"] += 1
+            self._note(f"ignoring setpoints of plan {sp.plan_id} (armed: {self._armed})")
+            return
+        try:
+            self._validate(sp)
+        except (BadInput, AngleOutOfRange) as exc:
+            self._n["refused"] += 1
+            self._set(GatewayState.HOLD, f"setpoint seq {sp.seq} refused: {exc}; holding")
+            return
+        if self._last_seen is not None and sp.seq == self._last_seen[0] + 1:
+            gap = sp.t_exec - self._last_seen[1]
+            if 0.0 < gap <= 1.0:
+                self._period = gap
+        self._last_seen = (sp.seq, sp.t_exec)
+        if len(self._pending) >= self.config.max_pending:
+            self._n["refused"] += 1
+            self._note(f"setpoint seq {sp.seq} refused: {len(self._pending)} already pending")
+            return
+        self._last_activity = max(self._last_activity, received)
+        self._pending.append(sp)
+        self._pending.sort(key=lambda s: s.t_exec)
+
+    def _validate(self, sp: Setpoint) -> None:
+        for a in self.map.links:
+            if a.link not in sp.angles:
+                raise BadInput(f"link {a.link} missing")
+            a.calibration.check(sp.angles[a.link])
+
+    def _apply_due(self, wall: float) -> None:
+        due = [sp for sp in self._pending if sp.t_exec <= wall]
+        if not due:
+            return
+        del self._pending[:len(due)]
+        fresh = [sp for sp in due if wall - sp.t_exec <= self._period]
+        self._n["dropped_late"] += len(due) - (1 if fresh else 0)
+        if not fresh:
+            return
+        sp = fresh[-1]
+        try:
+            for node_id, node in self.nodes.items():
+                node.set_angles([sp.angles[a.link] for a in self.map.channels(node_id)])
+        except AngleOutOfRange as exc:  # validated on receipt; kept for safety
+            self._set(GatewayState.HOLD, f"setpoint seq {sp.seq} refused: {exc}; holding")
+            return
+        except FirmwareError as exc:
+            self._fault(f"setpoint seq {sp.seq} not applied: {exc}")
+            return
+        self._n["applied"] += 1
+        self._last_activity = max(self._last_activity, sp.t_exec)
+        if self.state is not GatewayState.RUNNING:
+            self._set(GatewayState.RUNNING, f"running plan {sp.plan_id}")
+
+    def _check_nodes(self, mono: float) -> None:
+        problems = []
+        for node_id, node in self.nodes.items():
+            problem = self._node_problem(node_id, node, mono)
+            if problem:
+                problems.append(problem)
+        if self.state is GatewayState.STARTING:
+            if not problems:
+                self._estop_all()
+                self._set(GatewayState.IDLE, f"{len(self.nodes)} node(s) ready, ESTOP held until arm")
+            elif mono - self._started_mono > self.config.startup_timeout_s:
+                self._fault("; ".join(problems))
+            else:
+                self._note("waiting for " + "; ".join(problems))
+        elif problems and self.state not in (GatewayState.FAULT, GatewayState.STOPPED):
+            self._fault("; ".join(problems))
+        elif not problems and self.state is GatewayState.FAULT:
+            self._estop_all()
+            self._set(GatewayState.ESTOP, "every node answers again: ESTOP held, re-arm to resume")
+        elif problems and self.state is GatewayState.FAULT:
+            self._note("; ".join(problems))
+
+    def _node_problem(self, node_id: int, node: NodeHandle, mono: float) -> str:
+        if not node.connected:
+            return f"node {node_id}: port not connected ({getattr(node, 'last_error', '') or 'not opened yet'})"
+        if self._handshaken.get(node_id) != node.generation:
+            try:
+                node.handshake()
+            except FirmwareError as exc:
+                return f"node {node_id}: handshake failed: {exc}"
+            self._handshaken[node_id] = node.generation
+            if self.state in (GatewayState.FAULT, GatewayState.ESTOP):
+                try:
+                    node.estop(True)
+                except FirmwareError as exc:
+                    return f"node {node_id}: ESTOP failed: {exc}"
+        reading = node.latest()
+        if reading is None:
+            return f"node {node_id}: no STATE received"
+        age = mono - reading.t
+        if age > self.config.node_timeout_s:
+            return f"node {node_id}: no STATE for {age:.2f} s"
+        if not reading.flags & StatusFlag.CONFIGURED:
+            return f"node {node_id}: not configured"
+        return ""
+
+    def _fault(self, message: str) -> None:
+        self._pending.clear()
+        self._armed = None
+        self._estop_all()
+        self._set(GatewayState.FAULT, message)
+
+    def _estop_all(self) -> None:
+        for node in self.nodes.values():
+            if node.connected:
+                try:
+                    node.estop(True)
+                except FirmwareError:
+                    pass  # reported by the health check
+
+    def _elbow_state(self, wall: float, mono: float) -> dict:
+        angles: dict[str, float] = {}
+        ok = True
+        for node_id, node in self.nodes.items():
+            reading = node.latest()
+            fresh = (node.connected and reading is not None
+                     and mono - reading.t <= self.config.node_timeout_s
+                     and reading.flags & StatusFlag.CONFIGURED)
+            if not fresh or reading.flags & StatusFlag.POT_FAULT:
+                ok = False
+            if fresh:
+                for a, value in zip(self.map.channels(node_id), reading.angles_rad):
+                    angles[a.link] = value
+        return {"t": wall, "angles": angles, "ok": bool(ok)}
