@@ -25,6 +25,8 @@ def register(subparsers) -> None:
                      help="run the firmware emulator on pseudo-terminals instead of real ports")
     p.add_argument("--map", default=DEFAULT_MAP, help=f"servo map file (default {DEFAULT_MAP})")
     p.add_argument("--vehicle", default=None, help="vehicle table of the map (default: its default_vehicle)")
+    p.add_argument("--period", type=float, default=0.02, metavar="S",
+                   help="setpoint stream period (s, default 0.02): later setpoints are dropped")
     p.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
     p.add_argument("--emulate-corrupt", type=float, default=0.0, metavar="FRACTION",
                    help="with --emulate: fraction of line bytes corrupted (testing)")
@@ -67,6 +69,7 @@ def run_gateway_command(args: argparse.Namespace) -> int:
     from firmware_iface.driver import NodeDriver
     from firmware_iface.emulator import PtyEmulator
     from firmware_iface.firmware_model import FirmwareNode
+    from firmware_iface.gateway import GatewayConfig
     from firmware_iface.gateway_zenoh import serve_gateway
     from firmware_iface.serial_port import serial_factory
     from firmware_iface.servo_map import load_servo_map
@@ -74,6 +77,8 @@ def run_gateway_command(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.emulate_corrupt < 1.0:
         raise BadInput(f"--emulate-corrupt {args.emulate_corrupt}: must be in [0, 1)")
+    if not 0.0 < args.period <= 1.0:
+        raise BadInput(f"--period {args.period}: must be in (0, 1] s")
     if args.baud <= 0:
         raise BadInput(f"--baud {args.baud}: must be positive")
     servo_map = load_servo_map(args.map, args.vehicle)
@@ -107,5 +112,6 @@ def run_gateway_command(args: argparse.Namespace) -> int:
             drivers[node] = stack.enter_context(
                 NodeDriver(serial_factory(device, args.baud), node, servo_map.calibrations(node)))
         session = stack.enter_context(open_session(config))
-        serve_gateway(session, servo_map, drivers, stop, on_status=log_status)
+        serve_gateway(session, servo_map, drivers, stop, on_status=log_status,
+                      config=GatewayConfig(period_s=args.period))
     return 0

@@ -75,7 +75,7 @@ class GatewayConfig:
     heartbeat_s: float = 0.1
     publish_s: float = 0.02  # ELBOW_STATE period
     status_every_s: float = 1.0  # GATEWAY_STATUS repeated this often (and on every change)
-    default_period_s: float = 0.02  # setpoint period until two consecutive seqs are seen
+    period_s: float = 0.02  # setpoint stream period: a setpoint later than this is dropped
     max_pending: int = 10_000
 
 
@@ -113,8 +113,6 @@ class Gateway:
         self._armed: str | None = None
         self._pending: list[Setpoint] = []
         self._last_activity = 0.0
-        self._period = config.default_period_s
-        self._last_seen: tuple[int, float] | None = None
         self._next_heartbeat = 0.0
         self._next_publish = 0.0
         self._next_status = 0.0
@@ -249,8 +247,6 @@ class Gateway:
             return
         self._pending.clear()
         self._armed = arm.plan_id
-        self._last_seen = None
-        self._period = self.config.default_period_s
         self._set(GatewayState.ARMED, f"armed plan {arm.plan_id} (t_start {arm.t_start:.3f})")
 
     def _receive(self, received: float, sp: Setpoint) -> None:
@@ -267,11 +263,6 @@ class Gateway:
             self._n["refused"] += 1
             self._set(GatewayState.HOLD, f"setpoint seq {sp.seq} refused: {exc}; holding")
             return
-        if self._last_seen is not None and sp.seq == self._last_seen[0] + 1:
-            gap = sp.t_exec - self._last_seen[1]
-            if 0.0 < gap <= 1.0:
-                self._period = gap
-        self._last_seen = (sp.seq, sp.t_exec)
         if len(self._pending) >= self.config.max_pending:
             self._n["refused"] += 1
             self._note(f"setpoint seq {sp.seq} refused: {len(self._pending)} already pending")
@@ -291,7 +282,7 @@ class Gateway:
         if not due:
             return
         del self._pending[:len(due)]
-        fresh = [sp for sp in due if wall - sp.t_exec <= self._period]
+        fresh = [sp for sp in due if wall - sp.t_exec <= self.config.period_s]
         self._n["dropped_late"] += len(due) - (1 if fresh else 0)
         if not fresh:
             return
@@ -329,8 +320,6 @@ class Gateway:
         elif not problems and self.state is GatewayState.FAULT:
             self._estop_all()
             self._set(GatewayState.ESTOP, "every node answers again: ESTOP held, re-arm to resume")
-        elif problems and self.state is GatewayState.FAULT:
-            self._note("; ".join(problems))
 
     def _node_problem(self, node_id: int, node: NodeHandle, mono: float) -> str:
         if not node.connected:
@@ -351,7 +340,7 @@ class Gateway:
             return f"node {node_id}: no STATE received"
         age = mono - reading.t
         if age > self.config.node_timeout_s:
-            return f"node {node_id}: no STATE for {age:.2f} s"
+            return f"node {node_id}: no STATE for more than {self.config.node_timeout_s:.2f} s"
         if not reading.flags & StatusFlag.CONFIGURED:
             return f"node {node_id}: not configured"
         return ""
