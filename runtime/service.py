@@ -71,20 +71,29 @@ def _worker_pid() -> int:
 
 
 def failed_checks(report: Mapping[str, Any]) -> list[str]:
-    """Names of the failed checks of a verification report dict (``checks`` as a list of
-    ``{"name", "passed"}`` or a mapping name -> ``{"passed"}``/bool)."""
+    """The failed checks of a verification report dict, each with its worst value and place
+    when given (``"corridor (worst 0.31 m, limit 0 m, cell 2, t=4.2 s)"``). Uses the report's
+    ``failed`` list when present, else ``checks`` (skipped checks are not failures)."""
     checks = report.get("checks", [])
-    names: list[str] = []
     if isinstance(checks, Mapping):
-        for name, val in checks.items():
-            ok = val.get("passed") if isinstance(val, Mapping) else val
-            if ok is False:
-                names.append(str(name))
-    elif isinstance(checks, list):
-        for k, val in enumerate(checks):
-            if isinstance(val, Mapping) and val.get("passed") is False:
-                names.append(str(val.get("name", k)))
-    return names
+        checks = [{"name": k, **(v if isinstance(v, Mapping) else {"passed": v})} for k, v in checks.items()]
+    by_name = {str(c.get("name", k)): c for k, c in enumerate(checks) if isinstance(c, Mapping)}
+    if isinstance(report.get("failed"), list):
+        names = [str(n) for n in report["failed"]]
+    else:
+        names = [n for n, c in by_name.items() if c.get("passed") is False and not c.get("skipped")]
+    out = []
+    for name in names:
+        c = by_name.get(name, {})
+        unit = f" {c['unit']}" if c.get("unit") else ""
+        details = [f"{label} {c[key]:.4g}{unit}" for key, label in (("worst", "worst"), ("limit", "limit"))
+                   if isinstance(c.get(key), (int, float))]
+        if c.get("where"):
+            details.append(str(c["where"]))
+        if isinstance(c.get("time"), (int, float)):
+            details.append(f"t={c['time']:.3g} s")
+        out.append(f"{name} ({', '.join(details)})" if details else name)
+    return out
 
 
 def solve_job(request: Mapping[str, Any], method: str, rate_hz: float) -> tuple[str, bytes]:
@@ -102,11 +111,12 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float) -> tuple[
     doc = result.plan
     verify = _WORKER.get("verify")
     if verify is not None:
-        report = verify(doc)
+        report = verify(doc, request)
         doc["verification"] = report.to_dict()
         if not report.passed:
-            names = failed_checks(doc["verification"]) or ["(unnamed)"]
-            raise SolverFailure(f"plan {doc['id']} failed verification: {', '.join(names)}")
+            ver = doc["verification"]
+            names = failed_checks(ver) or [str(ver.get("reason") or ver.get("status") or "not passed")]
+            raise SolverFailure(f"plan {doc['id']} failed verification: {'; '.join(names)}")
     return doc["id"], dumps(doc)
 
 

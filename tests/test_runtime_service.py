@@ -201,7 +201,7 @@ def test_four_concurrent_requests_all_answered(svc):
 @pytest.mark.timeout(60)
 def test_plan_fetched_by_id_equals_served(svc):
     pair, _, archive = svc
-    t = table("door")
+    t = table("paper_simulation")
     served = request_plan_bytes(pair.client, PlanQuery(t, "linear", 20.0), timeout=TIMEOUT)
     doc = json.loads(served)
     assert doc["samples"]["rate_hz"] == 20.0
@@ -303,10 +303,10 @@ class _Report:
 def test_solve_job_serves_only_verified_plans(monkeypatch):
     monkeypatch.setitem(_WORKER, "planner", Planner())
     checks = [{"name": "corridor", "passed": False}, {"name": "speed", "passed": True}, {"name": "overlap", "passed": False}]
-    monkeypatch.setitem(_WORKER, "verify", lambda doc: _Report(False, checks))
-    with pytest.raises(SolverFailure, match=r"failed verification: corridor, overlap"):
+    monkeypatch.setitem(_WORKER, "verify", lambda doc, request: _Report(False, checks))
+    with pytest.raises(SolverFailure, match=r"failed verification: corridor; overlap$"):
         solve_job(table("paper_simulation"), "linear", 50.0)
-    monkeypatch.setitem(_WORKER, "verify", lambda doc: _Report(True, checks[1:2]))
+    monkeypatch.setitem(_WORKER, "verify", lambda doc, request: _Report(True, checks[1:2]))
     plan_id, payload = solve_job(table("paper_simulation"), "linear", 50.0)
     doc = json.loads(payload)
     assert doc["id"] == plan_id and doc["verification"] == {"passed": True, "checks": checks[1:2]}
@@ -314,8 +314,21 @@ def test_solve_job_serves_only_verified_plans(monkeypatch):
 
 def test_failed_checks_shapes():
     assert failed_checks({"checks": {"a": {"passed": False}, "b": {"passed": True}, "c": False}}) == ["a", "c"]
-    assert failed_checks({"checks": [{"name": "x", "passed": False}, {"passed": False}]}) == ["x", "1"]
+    assert failed_checks({"checks": [{"name": "x", "passed": False}, {"passed": False},
+                                     {"name": "s", "passed": False, "skipped": True}]}) == ["x", "1"]
+    assert failed_checks({"failed": ["corridor"], "checks": [
+        {"name": "corridor", "passed": False, "worst": 0.3125, "limit": 0.0, "unit": "m", "where": "cell 2", "time": 4.2}]}) \
+        == ["corridor (worst 0.3125 m, limit 0 m, cell 2, t=4.2 s)"]
     assert failed_checks({}) == []
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.skipif(_load_verifier() is None, reason="planner/verify.py not there yet")
+def test_unverified_plan_is_refused_naming_the_check(svc):
+    """The paper's linear baseline ignores the corridor: through the door it hits the wall."""
+    pair, _, _ = svc
+    with pytest.raises(SolverFailure, match=r"failed verification: .*corridor \(worst"):
+        request_plan(pair.client, PlanQuery(table("door"), "linear", 50.0), timeout=TIMEOUT)
 
 
 def test_archive_store_and_thread(tmp_path):

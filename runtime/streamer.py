@@ -1,0 +1,464 @@
+"""The streamer: arms the agents with a verified plan and publishes its setpoints on time.
+
+``Streamer(session, plan_doc, settings).run()`` (in-process: tests, demo) and ``atugv stream``.
+
+1. Refuses a plan whose status is not ``optimal``, or (when ``planner.verify`` exists) without
+   a passing ``verification`` (BadInput, exit 2).
+2. Checks by Zenoh liveliness that every required agent is alive: each powered cell's
+   ``keys.alive_agent_key(cell)`` and, when the vehicle has unpowered cells, the servo gateway
+   ``keys.ALIVE_GATEWAY``; refuses naming who is missing (``AgentsMissing``, exit 5).
+3. Publishes ``Arm(plan_id, t_start)`` on ``keys.CONTROL_ARM`` with ``t_start = now + start_in``
+   (UNIX s, default 1 s ahead): the common start of every agent.
+4. For each sample k (the plan's rate, or ``rate_hz`` by linear interpolation) publishes every
+   powered cell's ``CellSetpoint`` (``keys.cell_setpoint_key``) and the motorized elbows'
+   ``ElbowSetpoints`` (``keys.ELBOW_SETPOINTS``) with ``t_exec = t_start + t_k``, each ``lead``
+   seconds (default one period) before ``t_exec``, paced on the monotonic clock. Samples whose
+   ``t_exec`` has already passed when their turn comes are skipped (counted, never sent late).
+5. ``stop(reason)`` (Ctrl-C/SIGTERM in the CLI) publishes ``Abort(reason)`` on
+   ``keys.CONTROL_ABORT`` and returns ``ABORTED``. Another ``Arm`` seen on ``CONTROL_ARM`` (a
+   newer plan, or the same plan re-armed at another start) preempts: the streamer stops
+   publishing at once, without aborting, and returns ``PREEMPTED``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from planner.errors import AtugvError, BadInput
+from runtime import keys
+from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, WireError
+
+PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
+
+
+class AgentsMissing(AtugvError):
+    """A required agent (robot agent or servo gateway) is not alive. Exit code 5."""
+
+    kind = "failed"
+    exit_code = 5
+
+
+class StreamOutcome(str, Enum):
+    COMPLETED = "completed"  # every sample published
+    ABORTED = "aborted"  # stopped by stop(); Abort published
+    PREEMPTED = "preempted"  # another plan armed; stopped publishing, no abort
+
+
+@dataclass(frozen=True)
+class StreamResult:
+    outcome: StreamOutcome
+    plan_id: str
+    t_start: float  # UNIX s
+    published: int  # ticks published
+    skipped: int  # ticks skipped because their t_exec had passed
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class StreamSettings:
+    """``start_in`` (s) until the common start; ``rate_hz`` publish rate (None: the plan's);
+    ``lead`` (s) publish ahead of t_exec (None: one period); ``alive_timeout`` (s) for the
+    liveliness query; ``require_verification`` None = when ``planner.verify`` exists."""
+
+    start_in: float = 1.0
+    rate_hz: float | None = None
+    lead: float | None = None
+    alive_timeout: float = 2.0
+    require_verification: bool | None = None
+
+    def __post_init__(self) -> None:
+        _positive_or_zero(self.start_in, "--start-in")
+        if self.rate_hz is not None and not (_finite(self.rate_hz) and self.rate_hz > 0):
+            raise BadInput(f"--rate: must be > 0 Hz, got {self.rate_hz}")
+        if self.lead is not None:
+            _positive_or_zero(self.lead, "--lead")
+        if not (_finite(self.alive_timeout) and self.alive_timeout > 0):
+            raise BadInput(f"--alive-timeout: must be > 0 s, got {self.alive_timeout}")
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _positive_or_zero(x: Any, name: str) -> None:
+    if not (_finite(x) and x >= 0):
+        raise BadInput(f"{name}: must be a finite number >= 0 s, got {x}")
+
+
+def verifier_available() -> bool:
+    try:
+        import planner.verify  # noqa: F401
+    except ModuleNotFoundError as exc:
+        if exc.name == "planner.verify":
+            return False
+        raise
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# The schedule: what to publish at each tick, from the plan samples.
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Tick times ``t`` (s from t_start) and per-tick arrays: ``p``/``v``/``a`` (T, C, 2) for the
+    powered cells ``cells``, ``elbows`` (T, L) for the motorized ``links``."""
+
+    plan_id: str
+    rate_hz: float
+    t: np.ndarray
+    cells: tuple[int, ...]
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    links: tuple[str, ...]
+    elbows: np.ndarray
+    needs_gateway: bool
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+def check_plan(doc: Mapping[str, Any], *, require_verification: bool | None = None) -> None:
+    """Refuse a plan that is not optimal or (when required) not verified (BadInput)."""
+    if not isinstance(doc, Mapping):
+        raise BadInput("plan: expected a JSON object")
+    pid = doc.get("id", "?")
+    if doc.get("status") != "optimal":
+        raise BadInput(f"plan {pid}: status is '{doc.get('status')}', only 'optimal' plans are streamed")
+    if require_verification is None:
+        require_verification = verifier_available()
+    if require_verification:
+        ver = doc.get("verification")
+        if not isinstance(ver, Mapping):
+            raise BadInput(f"plan {pid}: no 'verification' (run the verifier, or fetch it from `atugv serve`)")
+        if ver.get("passed") is not True:
+            raise BadInput(f"plan {pid}: verification did not pass")
+
+
+def _array(value: Any, where: str, shape_tail: tuple[int, ...], n: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise BadInput(f"{where}: expected numbers") from None
+    if arr.shape != (n, *shape_tail):
+        raise BadInput(f"{where}: expected shape {(n, *shape_tail)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise BadInput(f"{where}: must be finite")
+    return arr
+
+
+def build_schedule(doc: Mapping[str, Any], rate_hz: float | None = None) -> Schedule:
+    """The tick table of a plan document; every missing or malformed field is a BadInput."""
+    try:
+        plan_id = doc["id"]
+        samples = doc["samples"]
+        cells_doc = doc["vehicle"]["cells"]
+    except (KeyError, TypeError) as exc:
+        raise BadInput(f"plan: missing {exc}") from None
+    if not isinstance(plan_id, str) or not plan_id:
+        raise BadInput("plan.id: expected a non-empty string")
+    t = np.asarray(samples.get("t", []), dtype=float)
+    n = len(t)
+    if n < 1 or t.ndim != 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise BadInput(f"plan {plan_id}: samples.t must be finite and strictly increasing")
+    plan_rate = samples.get("rate_hz")
+    if not (_finite(plan_rate) and plan_rate > 0):
+        raise BadInput(f"plan {plan_id}: samples.rate_hz must be > 0")
+    powered = [int(c["id"]) for c in cells_doc if c.get("powered")]
+    unpowered = [int(c["id"]) for c in cells_doc if not c.get("powered")]
+    links = [keys.link_name(int(c["id"]), int(j)) for c in cells_doc for j in c.get("motorized", []) or []]
+
+    def cell_arr(name: str, cell: int) -> np.ndarray:
+        table = samples.get(name)
+        if not isinstance(table, Mapping) or str(cell) not in table:
+            raise BadInput(f"plan {plan_id}: samples.{name} has no cell {cell}")
+        return _array(table[str(cell)], f"plan {plan_id}: samples.{name}.{cell}", (2,), n)
+
+    p = np.stack([cell_arr("cells", c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
+    v = np.stack([cell_arr("cell_velocity", c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
+    a = np.stack([cell_arr("cell_acceleration", c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
+    elbow_table = samples.get("elbows", {})
+    for name in links:
+        if not isinstance(elbow_table, Mapping) or name not in elbow_table:
+            raise BadInput(f"plan {plan_id}: samples.elbows has no motorized link {name}")
+    e = (np.stack([_array(elbow_table[name], f"plan {plan_id}: samples.elbows.{name}", (), n) for name in links], axis=1)
+         if links else np.zeros((n, 0)))
+    rate = float(plan_rate)
+    if rate_hz is not None and abs(rate_hz - rate) > 1e-9 * rate:
+        rate = float(rate_hz)
+        t_new = np.arange(0.0, t[-1], 1.0 / rate)
+        if t_new.size == 0 or t[-1] - t_new[-1] > 1e-9:
+            t_new = np.append(t_new, t[-1])
+        p, v, a = (_interp(t, x, t_new) for x in (p, v, a))
+        e = _interp(t, e, t_new)
+        t = t_new
+    return Schedule(plan_id, rate, t - t[0], tuple(powered), p, v, a, tuple(links), e, bool(unpowered))
+
+
+def _interp(t: np.ndarray, x: np.ndarray, t_new: np.ndarray) -> np.ndarray:
+    flat = x.reshape(len(t), -1)
+    out = np.empty((len(t_new), flat.shape[1]))
+    for k in range(flat.shape[1]):
+        out[:, k] = np.interp(t_new, t, flat[:, k])
+    return out.reshape((len(t_new), *x.shape[1:]))
+
+
+def required_tokens(schedule: Schedule) -> dict[str, str]:
+    """Liveliness key -> who it is, for every agent the plan needs."""
+    out = {keys.alive_agent_key(c): f"agent of cell {c}" for c in schedule.cells}
+    if schedule.needs_gateway:
+        out[keys.ALIVE_GATEWAY] = "servo gateway"
+    return out
+
+
+def alive_tokens(session: Any, timeout: float) -> set[str]:
+    """Key expressions of every liveliness token under ``keys.ALIVE_PREFIX``."""
+    out: set[str] = set()
+    for reply in session.liveliness().get(keys.ALIVE_PREFIX + "/**", timeout=timeout):
+        if reply.ok is not None:
+            out.add(str(reply.ok.key_expr))
+    return out
+
+
+def check_agents_alive(session: Any, schedule: Schedule, timeout: float) -> None:
+    """Raise ``AgentsMissing`` naming every required agent without a liveliness token."""
+    needed = required_tokens(schedule)
+    alive = alive_tokens(session, timeout)
+    missing = [f"{who} ({key})" for key, who in needed.items() if key not in alive]
+    if missing:
+        raise AgentsMissing(f"plan {schedule.plan_id}: not alive: {', '.join(missing)}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The streamer.
+
+
+class Streamer:
+    """Streams one plan on an open session. ``run()`` blocks until the plan is done, ``stop()``
+    is called (from any thread) or another plan is armed."""
+
+    def __init__(self, session: Any, plan_doc: Mapping[str, Any], settings: StreamSettings = StreamSettings()) -> None:
+        check_plan(plan_doc, require_verification=settings.require_verification)
+        self.session = session
+        self.settings = settings
+        self.schedule = build_schedule(plan_doc, settings.rate_hz)
+        self.lead = settings.lead if settings.lead is not None else self.schedule.period
+        self._wake = threading.Event()
+        self._lock = threading.Lock()
+        self._stop_reason: str | None = None
+        self._preempted_by: Arm | None = None
+        self._armed: Arm | None = None
+
+    @property
+    def plan_id(self) -> str:
+        return self.schedule.plan_id
+
+    def stop(self, reason: str = "streamer stopped") -> None:
+        """Ask ``run`` to publish ``Abort(reason)`` and return (thread-safe, idempotent)."""
+        with self._lock:
+            if self._stop_reason is None:
+                self._stop_reason = reason
+        self._wake.set()
+
+    def _on_arm(self, sample: Any) -> None:
+        try:
+            arm = Arm.from_bytes(sample.payload.to_bytes())
+        except WireError:
+            return
+        with self._lock:
+            if self._armed is None or arm == self._armed or self._preempted_by is not None:
+                return
+            self._preempted_by = arm
+        self._wake.set()
+
+    def run(self, stop_event: threading.Event | None = None) -> StreamResult:
+        """Check the agents, arm, stream. ``stop_event`` (optional) set = ``stop()``."""
+        check_agents_alive(self.session, self.schedule, self.settings.alive_timeout)
+        watcher = None
+        if stop_event is not None:
+            watcher = threading.Thread(target=self._watch, args=(stop_event,), daemon=True, name="atugv-stream-stop")
+            watcher.start()
+        try:
+            return self._stream()
+        finally:
+            self._wake.set()
+            if watcher is not None:
+                watcher.join()
+
+    def _watch(self, stop_event: threading.Event) -> None:
+        while not self._wake.is_set():
+            if stop_event.wait(0.05):
+                self.stop("stop requested")
+                return
+
+    def _stream(self) -> StreamResult:
+        import zenoh
+
+        s = self.session
+        sched = self.schedule
+        cc_block = zenoh.CongestionControl.BLOCK
+        entities: list[Any] = []
+        try:
+            arm_pub = s.declare_publisher(keys.CONTROL_ARM, congestion_control=cc_block, priority=zenoh.Priority.REAL_TIME,
+                                          express=True)
+            abort_pub = s.declare_publisher(keys.CONTROL_ABORT, congestion_control=cc_block,
+                                            priority=zenoh.Priority.REAL_TIME, express=True)
+            cell_pubs = [s.declare_publisher(keys.cell_setpoint_key(c), priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+                         for c in sched.cells]
+            elbow_pub = (s.declare_publisher(keys.ELBOW_SETPOINTS, priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+                         if sched.links else None)
+            entities += [arm_pub, abort_pub, *cell_pubs] + ([elbow_pub] if elbow_pub else [])
+            entities.append(s.declare_subscriber(keys.CONTROL_ARM, self._on_arm))
+            entities.append(s.liveliness().declare_token(keys.ALIVE_STREAMER))
+
+            mono0 = time.monotonic()
+            t_start = time.time() + self.settings.start_in
+            mono_start = mono0 + self.settings.start_in
+            arm = Arm(sched.plan_id, t_start)
+            with self._lock:
+                self._armed = arm
+            arm_pub.put(arm.to_bytes())
+
+            published = skipped = 0
+            pid = sched.plan_id
+            for k in range(len(sched.t)):
+                tk = float(sched.t[k])
+                deadline = mono_start + tk - self.lead
+                remaining = deadline - time.monotonic()
+                if remaining > 0:
+                    self._wake.wait(remaining)
+                outcome = self._interrupted(abort_pub, t_start, published, skipped)
+                if outcome is not None:
+                    return outcome
+                if time.monotonic() > mono_start + tk:  # its t_exec has passed: never send late
+                    skipped += 1
+                    continue
+                t_exec = t_start + tk
+                p, v, a = sched.p[k], sched.v[k], sched.a[k]
+                for c, pub in enumerate(cell_pubs):
+                    pub.put(CellSetpoint(pid, k, t_exec, (p[c, 0], p[c, 1]), (v[c, 0], v[c, 1]),
+                                         (a[c, 0], a[c, 1])).to_bytes())
+                if elbow_pub is not None:
+                    angles = dict(zip(sched.links, sched.elbows[k].tolist()))
+                    elbow_pub.put(ElbowSetpoints(pid, k, t_exec, angles).to_bytes())
+                published += 1
+            return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped)
+        finally:
+            for ent in reversed(entities):
+                try:
+                    ent.undeclare()
+                except Exception:
+                    pass
+
+    def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
+        with self._lock:
+            reason, preempted = self._stop_reason, self._preempted_by
+        pid = self.schedule.plan_id
+        if preempted is not None:
+            return StreamResult(StreamOutcome.PREEMPTED, pid, t_start, published, skipped,
+                                f"preempted by plan {preempted.plan_id} (t_start {preempted.t_start:.3f})")
+        if reason is not None:
+            abort_pub.put(Abort(reason).to_bytes())
+            return StreamResult(StreamOutcome.ABORTED, pid, t_start, published, skipped, reason)
+        return None
+
+
+def publish_abort(session: Any, reason: str, *, wait_s: float = 2.0) -> bool:
+    """Publish ``Abort(reason)`` on ``keys.CONTROL_ABORT`` (blocking congestion control).
+
+    A freshly opened session may not know the remote subscribers yet, so this first waits up
+    to ``wait_s`` for a matching subscriber; returns whether there was one when it published."""
+    import zenoh
+
+    pub = session.declare_publisher(keys.CONTROL_ABORT, congestion_control=zenoh.CongestionControl.BLOCK,
+                                    priority=zenoh.Priority.REAL_TIME, express=True)
+    matched = threading.Event()
+    listener = pub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
+    try:
+        if pub.matching_status:
+            matched.set()
+        matched.wait(wait_s)
+        pub.put(Abort(reason).to_bytes())
+        return matched.is_set()
+    finally:
+        listener.undeclare()
+        pub.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI.
+
+
+def load_plan_arg(session: Any, arg: str) -> dict[str, Any]:
+    """A plan from a file path, or by id (16 hex digits) from the service's archive."""
+    from planner.plan_file import read_plan
+    from runtime.service import fetch_plan
+
+    path = Path(arg)
+    if path.suffix == ".json" or path.exists():
+        return read_plan(path)
+    if PLAN_ID_RE.match(arg):
+        return fetch_plan(session, arg)
+    raise BadInput(f"plan: '{arg}' is neither a plan file nor a plan id (16 hex digits)")
+
+
+def run_stream(args: Any) -> int:
+    """``atugv stream PLAN.json|PLAN_ID [--start-in S] [--rate HZ] [--lead S]``.
+    Exit 0 completed, 2 bad plan, 5 an agent missing, 6 preempted, 130 aborted (Ctrl-C/SIGTERM)."""
+    import signal
+
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    settings = StreamSettings(start_in=args.start_in, rate_hz=args.rate, lead=args.lead,
+                              alive_timeout=args.alive_timeout)
+    zsettings = settings_from_args(args)
+    with open_session(zsettings) as session:
+        doc = load_plan_arg(session, args.plan)
+        streamer = Streamer(session, doc, settings)
+        previous = {}
+
+        def handler(signum: int, frame: Any) -> None:
+            streamer.stop(f"streamer interrupted ({signal.Signals(signum).name})")
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+        try:
+            print(f"atugv stream: plan {streamer.plan_id}, {len(streamer.schedule.t)} ticks at "
+                  f"{streamer.schedule.rate_hz:g} Hz, {len(streamer.schedule.cells)} cells, "
+                  f"{len(streamer.schedule.links)} elbows", file=sys.stderr, flush=True)
+            result = streamer.run()
+        finally:
+            for sig, h in previous.items():
+                signal.signal(sig, h)
+    print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
+          f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
+    return {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130}[result.outcome]
+
+
+def run_abort(args: Any) -> int:
+    """``atugv abort [--reason TEXT]``: publish one Abort."""
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    with open_session(settings_from_args(args)) as session:
+        matched = publish_abort(session, args.reason)
+    note = "" if matched else " (warning: no subscriber of the abort key was seen: is any agent running?)"
+    print(f"atugv abort: published ({args.reason}){note}", file=sys.stderr, flush=True)
+    return 0
+
+
+__all__ = [
+    "AgentsMissing", "Schedule", "StreamOutcome", "StreamResult", "StreamSettings", "Streamer", "build_schedule",
+    "check_agents_alive", "check_plan", "load_plan_arg", "publish_abort", "required_tokens", "run_abort", "run_stream",
+]

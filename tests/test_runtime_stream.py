@@ -1,0 +1,402 @@
+"""Streamer and abort over real Zenoh sessions on loopback; fake agents = liveliness tokens."""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.api import Planner
+from planner.errors import BadInput
+from planner.plan_file import write_plan
+from runtime import keys
+from runtime.streamer import (
+    AgentsMissing,
+    StreamOutcome,
+    StreamSettings,
+    Streamer,
+    build_schedule,
+    check_plan,
+    load_plan_arg,
+    publish_abort,
+    verifier_available,
+)
+from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints
+from runtime.zenoh_bridge import open_session, peer_settings
+
+ROOT = Path(__file__).resolve().parents[1]
+ROOM = [{"vertices": [[-4.0, -4.0], [5.0, -4.0], [5.0, 5.0], [-4.0, 5.0]]}]
+SEVEN_AGENTS = [keys.alive_agent_key(c) for c in (1, 2, 3, 4)] + [keys.ALIVE_GATEWAY]
+MOTORIZED_SEVEN = ("5-1", "5-2", "6-2", "6-3", "7-1", "7-3")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def plan(dx: float, rate_hz: float = 50.0) -> dict:
+    """A real (linear) seven-cell plan moving dx metres; verified when the verifier exists."""
+    doc = Planner().plan({"vehicle": "seven_cell", "corridor": ROOM, "goal": {"d": [dx, 0.0]}},
+                         method="linear", rate_hz=rate_hz).plan
+    if verifier_available():
+        from planner.verify import verify_document
+
+        doc["verification"] = verify_document(doc).to_dict()
+    return doc
+
+
+@pytest.fixture(scope="module")
+def short_plan():
+    return plan(0.05)  # 0.78 s, 40 samples at 50 Hz
+
+
+@pytest.fixture(scope="module")
+def long_plan():
+    return plan(0.5)  # 2.42 s
+
+
+@pytest.fixture(scope="module")
+def other_plan():
+    return plan(0.4)
+
+
+@pytest.fixture
+def net():
+    """(streamer session, agents session, port): the first listens, the second connects."""
+    port = free_port()
+    with open_session(peer_settings(listen=[f"tcp/127.0.0.1:{port}"])) as a:
+        with open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as b:
+            yield a, b, port
+
+
+class FakeAgents:
+    """Liveliness tokens plus recording subscribers, on the agents' session."""
+
+    def __init__(self, session, tokens, cells=(1, 2, 3, 4)) -> None:
+        self.tokens = [session.liveliness().declare_token(k) for k in tokens]
+        self.setpoints: dict[int, list[tuple[float, CellSetpoint]]] = {c: [] for c in cells}
+        self.elbows: list[tuple[float, ElbowSetpoints]] = []
+        self.arms: "queue.Queue[Arm]" = queue.Queue()
+        self.aborts: "queue.Queue[Abort]" = queue.Queue()
+        self.first_setpoint = threading.Event()
+        self.last_seen: dict[str, threading.Event] = {}
+        self._lock = threading.Lock()
+        self.subs = [session.declare_subscriber(keys.cell_setpoint_key(c), self._cell(c)) for c in cells]
+        self.subs.append(session.declare_subscriber(keys.ELBOW_SETPOINTS, self._elbow))
+        self.subs.append(session.declare_subscriber(keys.CONTROL_ARM, lambda s: self.arms.put(Arm.from_bytes(s.payload.to_bytes()))))
+        self.subs.append(session.declare_subscriber(keys.CONTROL_ABORT, lambda s: self.aborts.put(Abort.from_bytes(s.payload.to_bytes()))))
+        self.done_seq: int | None = None
+        self.done = threading.Event()
+        self._done_keys: set[str] = set()
+        self._n_keys = len(cells) + 1
+
+    def expect_last(self, seq: int) -> None:
+        self.done_seq = seq
+
+    def _mark(self, key: str, seq: int) -> None:
+        if self.done_seq is not None and seq == self.done_seq:
+            with self._lock:
+                self._done_keys.add(key)
+                if len(self._done_keys) == self._n_keys:
+                    self.done.set()
+
+    def _cell(self, cell):
+        def cb(sample):
+            msg = CellSetpoint.from_bytes(sample.payload.to_bytes())
+            with self._lock:
+                self.setpoints[cell].append((time.time(), msg))
+            self.first_setpoint.set()
+            self._mark(f"cell{cell}", msg.seq)
+
+        return cb
+
+    def _elbow(self, sample):
+        msg = ElbowSetpoints.from_bytes(sample.payload.to_bytes())
+        with self._lock:
+            self.elbows.append((time.time(), msg))
+        self._mark("elbows", msg.seq)
+
+    def close(self) -> None:
+        for e in self.subs + self.tokens:
+            e.undeclare()
+
+
+@pytest.fixture
+def agents(net):
+    made = []
+
+    def make(tokens=SEVEN_AGENTS, **kw):
+        fa = FakeAgents(net[1], tokens, **kw)
+        made.append(fa)
+        return fa
+
+    yield make
+    for fa in made:
+        fa.close()
+
+
+def run_in_thread(streamer: Streamer):
+    out: "queue.Queue" = queue.Queue()
+
+    def target():
+        try:
+            out.put(streamer.run())
+        except BaseException as exc:  # surfaced by the test
+            out.put(exc)
+
+    th = threading.Thread(target=target, daemon=True)
+    th.start()
+    return th, out
+
+
+# --- refusal --------------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(30)
+def test_refuses_when_an_agent_is_missing_and_names_it(net, agents, short_plan):
+    a, _, _ = net
+    agents(tokens=[keys.alive_agent_key(c) for c in (1, 2, 3)])  # no cell 4, no gateway
+    streamer = Streamer(a, short_plan, StreamSettings(alive_timeout=1.0))
+    with pytest.raises(AgentsMissing, match=r"not alive: agent of cell 4 \(atugv/alive/agent/4\), servo gateway "
+                                            r"\(atugv/alive/gateway\)$") as info:
+        streamer.run()
+    assert info.value.exit_code == 5
+
+
+@pytest.mark.timeout(30)
+def test_refuses_when_only_the_gateway_is_missing(net, agents, short_plan):
+    a, _, _ = net
+    agents(tokens=SEVEN_AGENTS[:-1])
+    with pytest.raises(AgentsMissing, match=r"not alive: servo gateway \(atugv/alive/gateway\)$"):
+        Streamer(a, short_plan, StreamSettings(alive_timeout=1.0)).run()
+
+
+def test_check_plan_refusals(short_plan):
+    with pytest.raises(BadInput, match=r"status is 'failed', only 'optimal' plans are streamed"):
+        check_plan({**short_plan, "status": "failed"}, require_verification=False)
+    without = {k: v for k, v in short_plan.items() if k != "verification"}
+    with pytest.raises(BadInput, match=r"no 'verification'"):
+        check_plan(without, require_verification=True)
+    with pytest.raises(BadInput, match=r"verification did not pass"):
+        check_plan({**short_plan, "verification": {"passed": False}}, require_verification=True)
+    check_plan({**short_plan, "verification": {"passed": True}}, require_verification=True)
+    check_plan(without, require_verification=False)
+    if verifier_available():  # the default follows the verifier's presence
+        with pytest.raises(BadInput, match=r"no 'verification'"):
+            check_plan(without)
+    else:
+        check_plan(without)
+
+
+@pytest.mark.parametrize("settings, match", [
+    (dict(start_in=-1.0), r"--start-in: must be a finite number >= 0 s"),
+    (dict(rate_hz=0.0), r"--rate: must be > 0 Hz"),
+    (dict(lead=float("nan")), r"--lead: must be a finite number >= 0 s"),
+    (dict(alive_timeout=0), r"--alive-timeout: must be > 0 s"),
+])
+def test_settings_errors(settings, match):
+    with pytest.raises(BadInput, match=match):
+        StreamSettings(**settings)
+
+
+def test_schedule_errors(short_plan):
+    broken = json.loads(json.dumps(short_plan))
+    del broken["samples"]["cell_velocity"]["3"]
+    with pytest.raises(BadInput, match=r"samples\.cell_velocity has no cell 3"):
+        build_schedule(broken)
+    broken = json.loads(json.dumps(short_plan))
+    broken["samples"]["elbows"]["6-3"] = broken["samples"]["elbows"]["6-3"][:-1]
+    with pytest.raises(BadInput, match=r"samples\.elbows\.6-3: expected shape \(40,\)"):
+        build_schedule(broken)
+    with pytest.raises(BadInput, match=r"neither a plan file nor a plan id"):
+        load_plan_arg(None, "not-a-plan")
+
+
+# --- the schedule ---------------------------------------------------------------------------
+
+
+def test_schedule_takes_plan_samples_and_motorized_links_only(short_plan):
+    s = build_schedule(short_plan)
+    samples = short_plan["samples"]
+    assert s.rate_hz == 50.0 and s.cells == (1, 2, 3, 4) and s.needs_gateway
+    assert s.links == MOTORIZED_SEVEN
+    assert np.array_equal(s.t, samples["t"])
+    assert np.array_equal(s.p[:, 3], samples["cells"]["4"]) and np.array_equal(s.a[:, 0], samples["cell_acceleration"]["1"])
+    assert np.array_equal(s.elbows[:, s.links.index("6-3")], samples["elbows"]["6-3"])
+
+
+def test_schedule_rate_override_interpolates(short_plan):
+    s = build_schedule(short_plan, rate_hz=25.0)
+    t = np.asarray(short_plan["samples"]["t"])
+    assert s.rate_hz == 25.0
+    assert np.allclose(np.diff(s.t)[:-1], 0.04) and s.t[-1] == t[-1]
+    # every other sample of the 50 Hz plan lies on the 25 Hz grid
+    assert np.allclose(s.v[:, 1], np.asarray(short_plan["samples"]["cell_velocity"]["2"])[::2][: len(s.t) - 1].tolist()
+                       + [short_plan["samples"]["cell_velocity"]["2"][-1]])
+
+
+# --- streaming ------------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(30)
+def test_stream_setpoints_in_order_at_the_plan_rate(net, agents, short_plan):
+    a, _, _ = net
+    fa = agents()
+    n = len(short_plan["samples"]["t"])
+    fa.expect_last(n - 1)
+    lead = 0.2
+    streamer = Streamer(a, short_plan, StreamSettings(start_in=0.3, lead=lead))
+    result = streamer.run()
+    assert result.outcome is StreamOutcome.COMPLETED
+    assert (result.published, result.skipped) == (n, 0)
+    assert fa.done.wait(10), "last setpoints not received"
+    arm = fa.arms.get(timeout=5)
+    assert arm == Arm(short_plan["id"], result.t_start)
+    t_plan = np.asarray(short_plan["samples"]["t"])
+    for cell, got in fa.setpoints.items():
+        msgs = [m for _, m in got]
+        assert [m.seq for m in msgs] == list(range(n))
+        assert all(m.plan_id == short_plan["id"] for m in msgs)
+        assert np.allclose([m.t_exec for m in msgs], result.t_start + t_plan, atol=1e-9, rtol=0)
+        assert np.allclose([m.p for m in msgs], short_plan["samples"]["cells"][str(cell)])
+        assert np.allclose([m.v for m in msgs], short_plan["samples"]["cell_velocity"][str(cell)])
+        # paced: none published before (t_exec - lead); the whole stream spans the plan
+        arrivals = np.array([t for t, _ in got])
+        assert np.all(arrivals >= np.array([m.t_exec for m in msgs]) - lead - 0.005)
+        assert arrivals[-1] - arrivals[0] >= t_plan[-1] - 0.05
+    msgs = [m for _, m in fa.elbows]
+    assert [m.seq for m in msgs] == list(range(n))
+    assert all(tuple(m.angles) == MOTORIZED_SEVEN for m in msgs)
+    assert np.allclose([m.angles["5-2"] for m in msgs], short_plan["samples"]["elbows"]["5-2"])
+
+
+@pytest.mark.timeout(30)
+def test_stop_publishes_abort(net, agents, long_plan):
+    a, _, _ = net
+    fa = agents()
+    streamer = Streamer(a, long_plan, StreamSettings(start_in=0.05))
+    th, out = run_in_thread(streamer)
+    assert fa.first_setpoint.wait(10)
+    streamer.stop("test says stop")
+    result = out.get(timeout=10)
+    th.join(5)
+    assert result.outcome is StreamOutcome.ABORTED and result.message == "test says stop"
+    assert fa.aborts.get(timeout=5) == Abort("test says stop")
+    assert 0 < result.published < len(long_plan["samples"]["t"])
+
+
+@pytest.mark.timeout(30)
+def test_stop_event_aborts(net, agents, long_plan):
+    a, _, _ = net
+    fa = agents()
+    stop = threading.Event()
+    out: "queue.Queue" = queue.Queue()
+    th = threading.Thread(target=lambda: out.put(Streamer(a, long_plan, StreamSettings(start_in=0.05)).run(stop)))
+    th.start()
+    assert fa.first_setpoint.wait(10)
+    stop.set()
+    assert out.get(timeout=10).outcome is StreamOutcome.ABORTED
+    th.join(5)
+    assert fa.aborts.get(timeout=5) == Abort("stop requested")
+
+
+@pytest.mark.timeout(30)
+def test_a_newer_plan_preempts_the_running_one(net, agents, long_plan, other_plan):
+    a, b, _ = net
+    fa = agents()
+    first = Streamer(a, long_plan, StreamSettings(start_in=0.05))
+    th1, out1 = run_in_thread(first)
+    assert fa.first_setpoint.wait(10)
+    second = Streamer(b, other_plan, StreamSettings(start_in=0.05))  # another operator, another session
+    th2, out2 = run_in_thread(second)
+    r1 = out1.get(timeout=10)
+    assert r1.outcome is StreamOutcome.PREEMPTED and other_plan["id"] in r1.message
+    th1.join(5)
+    # the second keeps streaming; its setpoints arrive after the first one stopped
+    seen_second = threading.Event()
+    wait_sub = a.declare_subscriber(keys.cell_setpoint_key(1), lambda s: seen_second.set()
+                                    if CellSetpoint.from_bytes(s.payload.to_bytes()).plan_id == other_plan["id"] else None)
+    try:
+        assert seen_second.wait(10)
+    finally:
+        wait_sub.undeclare()
+    second.stop("done")
+    assert out2.get(timeout=10).outcome is StreamOutcome.ABORTED
+    th2.join(5)
+    # the only abort is the second's (preemption does not abort)
+    assert fa.aborts.get(timeout=5) == Abort("done")
+    assert fa.aborts.empty()
+    arms = [fa.arms.get(timeout=5), fa.arms.get(timeout=5)]
+    assert [x.plan_id for x in arms] == [long_plan["id"], other_plan["id"]]
+
+
+# --- the CLI --------------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(60)
+def test_abort_command(net):
+    a, _, port = net
+    got: "queue.Queue[Abort]" = queue.Queue()
+    sub = a.declare_subscriber(keys.CONTROL_ABORT, lambda s: got.put(Abort.from_bytes(s.payload.to_bytes())))
+    try:
+        proc = subprocess.run([sys.executable, "-m", "atugv_cli", "abort", "--reason", "cli test",
+                               "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        assert got.get(timeout=10) == Abort("cli test")
+        assert "warning" not in proc.stderr
+    finally:
+        sub.undeclare()
+
+
+@pytest.mark.timeout(60)
+def test_publish_abort_in_process(net):
+    a, b, _ = net
+    got: "queue.Queue[Abort]" = queue.Queue()
+    sub = b.declare_subscriber(keys.CONTROL_ABORT, lambda s: got.put(Abort.from_bytes(s.payload.to_bytes())))
+    try:
+        assert publish_abort(a, "in process") is True
+        assert got.get(timeout=5) == Abort("in process")
+    finally:
+        sub.undeclare()
+
+
+@pytest.mark.timeout(90)
+def test_stream_command_sigterm_publishes_abort(net, agents, long_plan, tmp_path):
+    _, _, port = net
+    fa = agents()
+    path = write_plan(tmp_path / "plan.json", long_plan)
+    proc = subprocess.Popen([sys.executable, "-m", "atugv_cli", "stream", str(path), "--start-in", "0.2",
+                             "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        assert fa.first_setpoint.wait(60), "no setpoint from `atugv stream`"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 130
+        assert fa.aborts.get(timeout=10) == Abort("streamer interrupted (SIGTERM)")
+        assert fa.arms.get(timeout=5).plan_id == long_plan["id"]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        err = proc.stderr.read()
+    assert "atugv stream: aborted" in err, err
+
+
+@pytest.mark.timeout(60)
+def test_stream_command_missing_agents_exit_5(net, tmp_path, short_plan):
+    _, _, port = net
+    path = write_plan(tmp_path / "plan.json", short_plan)
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "stream", str(path), "--alive-timeout", "1",
+                           "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 5
+    assert "not alive: agent of cell 1 (atugv/alive/agent/1)" in proc.stderr
