@@ -1,0 +1,265 @@
+"""Mutation tests: from a valid plan of each scenario break one thing, consistently, and the
+verifier flags exactly that check, at the right cell or link and time.
+
+Cases ``linear-*`` use the paper baseline (always run). Cases ``ocp-*`` plan every shipped
+scenario with the OCP planner and NEED planner/ocp.py: they are skipped while it does not exist.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import shapely
+
+from planner.verify import verify_document
+from test_verify_support import (
+    HAVE_OCP,
+    LINEAR_SCENARIOS,
+    OCP_SKIP_REASON,
+    SCENARIOS,
+    plan_scenario,
+    positions,
+    set_everywhere,
+    slowed,
+    sped_up_segment,
+    speeds,
+    squeeze_target,
+    squeezed,
+    vehicle_of,
+)
+
+needs_ocp = pytest.mark.skipif(not HAVE_OCP, reason=OCP_SKIP_REASON)
+CASES = [pytest.param(("linear", s), id=f"linear-{s}") for s in LINEAR_SCENARIOS] + [
+    pytest.param(("ocp", s), id=f"ocp-{s}", marks=needs_ocp) for s in SCENARIOS
+]
+
+
+class PlanCache:
+    """Plans built once per test session: the time-optimal plan and a copy slowed down by 2
+    (kinematic slack for mutations that change the motion)."""
+
+    def __init__(self) -> None:
+        self._plans: dict[tuple[str, str, str], dict] = {}
+
+    def get(self, method: str, scenario: str, kind: str = "base") -> dict:
+        key = (method, scenario, kind)
+        if key not in self._plans:
+            if kind == "base":
+                self._plans[key] = plan_scenario(scenario, method)
+            else:
+                self._plans[key] = slowed(self.get(method, scenario), 2.0)
+        return copy.deepcopy(self._plans[key])
+
+
+@pytest.fixture(scope="session")
+def plans() -> PlanCache:
+    return PlanCache()
+
+
+@pytest.fixture(params=CASES)
+def case(request, plans):
+    method, scenario = request.param
+    return plans, method, scenario
+
+
+def _times(doc) -> np.ndarray:
+    return np.asarray(doc["samples"]["t"], dtype=float)
+
+
+def _only(report, name: str):
+    assert report.failed_checks == (name,), [c.to_dict() for c in report.checks if c.failed]
+    return report.check(name)
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("kind", ["base", "slow"])
+def test_base_plans_are_valid(case, kind):
+    plans, method, scenario = case
+    report = verify_document(plans.get(method, scenario, kind))
+    assert report.passed, [c.to_dict() for c in report.checks if not c.passed]
+    assert {c.name for c in report.checks if c.passed} >= {"speed", "corridor", "strain", "goal"}
+
+
+@pytest.mark.timeout(600)
+def test_cell_pushed_into_a_wall(case):
+    """Move the corridor wall nearest to any cell inward, into that cell's disk."""
+    plans, method, scenario = case
+    doc = plans.get(method, scenario)
+    ids = list(doc["samples"]["cells"])
+    r = doc["vehicle"]["cell_radius"]
+    pos = positions(doc, ids)  # (T, N, 2)
+    regions = [shapely.Polygon(reg["vertices"]) for reg in doc["corridor"]]
+    free = shapely.union_all(regions)
+    flat = pos.reshape(-1, 2)
+    clear = shapely.distance(free.boundary, shapely.points(flat))  # oracle on the samples
+    k = int(np.argmin(clear))
+    k_t, k_c = divmod(k, len(ids))
+    near = shapely.get_coordinates(shapely.shortest_line(shapely.Point(flat[k]), free.boundary))[1]
+    # the region edge holding the nearest boundary point; move it inward along its normal
+    best = None
+    for ri, reg in enumerate(doc["corridor"]):
+        v = np.asarray(reg["vertices"], dtype=float)
+        for e in range(len(v)):
+            a, b = v[e], v[(e + 1) % len(v)]
+            dd = shapely.distance(shapely.LineString([a, b]), shapely.Point(near))
+            if best is None or dd < best[0]:
+                best = (dd, ri, e)
+    _, ri, e = best
+    v = np.asarray(doc["corridor"][ri]["vertices"], dtype=float)
+    inward = flat[k] - near
+    inward /= np.linalg.norm(inward)
+    push = clear[k] - r + 0.05  # leaves a clearance of r - 0.05
+    v[e] += push * inward
+    v[(e + 1) % len(v)] += push * inward
+    corridor = copy.deepcopy(doc["corridor"])
+    corridor[ri]["vertices"] = v.tolist()
+    set_everywhere(doc, "corridor", corridor)
+
+    check = _only(verify_document(doc), "corridor")
+    assert check.worst == pytest.approx(r - 0.05, abs=2e-3)
+    # the reported cell and time are where the (moved) wall is closest (ties allowed)
+    cid = check.where.split()[1]
+    t = _times(doc)
+    mutated = shapely.union_all([shapely.Polygon(reg["vertices"]) for reg in corridor])
+    j = int(np.argmin(np.abs(t - check.time)))
+    at_report = shapely.distance(mutated.boundary, shapely.Point(pos[j, ids.index(cid)]))
+    assert at_report == pytest.approx(check.worst, abs=3e-3)
+    per_cell = np.sort(clear.reshape(len(t), len(ids)).min(axis=0))
+    if per_cell[1] - per_cell[0] > 1e-3:  # one cell is clearly the closest one
+        assert cid == ids[k_c]
+    else:  # a tie between cells: the reported one is one of the tied
+        tied = [ids[c] for c in np.flatnonzero(clear.reshape(len(t), len(ids)).min(axis=0) <= per_cell[0] + 1e-3)]
+        assert cid in tied
+
+
+@pytest.mark.timeout(600)
+def test_segment_sped_up_past_v_max(case):
+    plans, method, scenario = case
+    doc = plans.get(method, scenario)
+    t = _times(doc)
+    sp = speeds(doc)
+    k = int(np.argmax(sp.max(axis=1)))
+    width = min(3.0, 0.6 * min(t[k], t[-1] - t[k]))
+    mutated = sped_up_segment(doc, t[k], width, 0.05)
+    check = _only(verify_document(mutated), "speed")
+    v_max = doc["limits"]["v_max"]
+    assert check.worst > v_max and check.limit == v_max
+    assert abs(check.time - t[k]) <= width / 2
+    fast_cell = list(doc["samples"]["cells"])[int(np.argmax(sp[k]))]
+    assert check.where == f"cell {fast_cell}" or check.worst == pytest.approx(sp.max() * 1.05, rel=0.02)
+
+
+@pytest.mark.timeout(600)
+def test_strain_squeezed_below_lambda_min(case):
+    plans, method, scenario = case
+    doc = plans.get(method, scenario, "slow")
+    vehicle = vehicle_of(doc)
+    t = _times(doc)
+    q = np.asarray(doc["samples"]["q"], dtype=float)
+    # squeeze where the plan is most squeezed already (but away from the ends)
+    mid = (t > 0.3 * t[-1]) & (t < 0.7 * t[-1])
+    k = int(np.flatnonzero(mid)[np.argmin(np.minimum(q[mid, 0], q[mid, 1]))])
+    lam_low = vehicle.lambda_min - 0.004
+    target = squeeze_target(vehicle, q[k], lam_low)
+    mutated = squeezed(doc, t[k], 0.25 * t[-1], target)
+    check = _only(verify_document(mutated), "strain")
+    assert check.worst == pytest.approx(lam_low, abs=1e-6)
+    assert check.limit == pytest.approx(vehicle.lambda_min)
+    assert check.where == "smaller strain"
+    assert abs(check.time - t[k]) <= 0.03
+
+
+@pytest.mark.timeout(600)
+def test_elbow_bent_past_its_limit(case):
+    """Lengthen the arms of the link that shortens most, so its elbow closes below the minimum
+    while its reference configuration stays valid."""
+    plans, method, scenario = case
+    doc = plans.get(method, scenario)
+    ids = list(doc["samples"]["cells"])
+    pos = positions(doc, ids)
+    r = doc["vehicle"]["cell_radius"]
+    lim = doc["limits"]
+    s_min = math.sin(math.radians(lim["elbow_min_deg"]) / 2)
+    cells = {c["id"]: c for c in doc["vehicle"]["cells"]}
+    best = None
+    for c in doc["vehicle"]["cells"]:
+        for n in c["neighbors"]:
+            d = np.linalg.norm(pos[:, ids.index(str(c["id"]))] - pos[:, ids.index(str(n))], axis=-1)
+            ref = np.linalg.norm(np.subtract(c["reference"], cells[n]["reference"]))
+            if best is None or d.min() / ref < best[0]:
+                best = (d.min() / ref, c["id"], n, d, ref)
+    ratio, cid, nid, d, ref = best
+    assert ratio < 0.99, "no link shortens during this plan"
+    reach = (d.min() / (2 * s_min) + ref / (2 * s_min)) / 2  # between the plan's and the reference's
+    for table in (doc["vehicle"], doc["request"]["vehicle"]):
+        cell = next(c for c in table["cells"] if c["id"] == cid)
+        j = cell["neighbors"].index(nid)
+        cell["arm_lengths"][j] = reach - r
+    check = _only(verify_document(doc), "elbow_angle")
+    assert check.where == f"link {cid}-{nid}"
+    assert check.worst < lim["elbow_min_deg"] and check.limit == lim["elbow_min_deg"]
+    expected = math.degrees(2 * math.asin(d.min() / (2 * reach)))
+    assert check.worst <= expected + 1e-6  # midpoints may close it a hair more
+    j = int(np.argmin(np.abs(_times(doc) - check.time)))
+    assert math.degrees(2 * math.asin(d[j] / (2 * reach))) == pytest.approx(check.worst, abs=0.05)
+
+
+@pytest.mark.timeout(600)
+def test_goal_shifted(case):
+    plans, method, scenario = case
+    doc = plans.get(method, scenario)
+    goal = copy.deepcopy(doc["goal"])
+    goal["d"] = [goal["d"][0] + 0.01, goal["d"][1]]
+    set_everywhere(doc, "goal", goal)
+    check = _only(verify_document(doc), "goal")
+    assert check.worst == pytest.approx(0.01, abs=1e-4)
+    assert check.time == pytest.approx(doc["duration"])
+
+
+@pytest.mark.timeout(600)
+def test_one_cell_disagrees_with_q(case):
+    plans, method, scenario = case
+    doc = plans.get(method, scenario, "slow")
+    ids = list(doc["samples"]["cells"])
+    cid = ids[-1]
+    k = len(doc["samples"]["t"]) // 2
+    x, y = doc["samples"]["cells"][cid][k]
+    doc["samples"]["cells"][cid][k] = [x + 2e-5, y]
+    check = _only(verify_document(doc), "positions_match_q")
+    assert check.where == f"cell {cid}"
+    assert check.time == pytest.approx(doc["samples"]["t"][k])
+    assert check.worst == pytest.approx(2e-5, rel=1e-3)
+
+
+@pytest.mark.timeout(600)
+def test_sample_dropped(case):
+    plans, method, scenario = case
+    doc = plans.get(method, scenario)
+    s = doc["samples"]
+    k = len(s["t"]) // 3
+    t_next = s["t"][k + 1]
+    for key in ("t", "q"):
+        del s[key][k]
+    for key in ("cells", "cell_velocity", "cell_acceleration", "elbows", "elbow_rates"):
+        for series in s[key].values():
+            del series[k]
+    check = _only(verify_document(doc), "time_axis")
+    assert check.where == f"sample {k}"
+    assert check.time == pytest.approx(t_next)
+    assert check.worst == pytest.approx(1 / s["rate_hz"], rel=1e-6)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("scenario", LINEAR_SCENARIOS)
+def test_baseline_with_too_short_duration_fails_on_speed(scenario, plans):
+    fastest = plans.get("linear", scenario)["solver"]["t_f_fastest"]
+    doc = plan_scenario(scenario, "linear", duration=0.8 * fastest)
+    report = verify_document(doc)
+    assert not report.passed
+    assert "speed" in report.failed_checks
+    assert report.check("speed").worst > doc["limits"]["v_max"]
+    geometric = ("cell_distance", "strain", "corridor", "elbow_angle", "start", "goal", "positions_match_q", "time_axis")
+    assert not set(report.failed_checks) & set(geometric)
