@@ -1,0 +1,73 @@
+"""The shipped Zenoh configurations load, and a router + client deployment carries the keys."""
+
+from __future__ import annotations
+
+import json
+import queue
+import socket
+import threading
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from runtime import keys
+from runtime.wire import Abort
+from runtime.zenoh_bridge import ZenohSettings, open_session
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("name, mode, listen, connect", [
+    ("peer_loopback", "peer", ["tcp/127.0.0.1:7447"], []),
+    ("router", "router", ["tcp/0.0.0.0:7447"], []),
+    ("client", "client", None, ["tcp/192.168.1.10:7447"]),
+])
+def test_config_files_load(name, mode, listen, connect):
+    conf = zenoh.Config.from_file(str(CONFIGS / f"{name}.json5"))
+
+    def get(key):
+        return json.loads(conf.get_json(key))
+
+    assert get("mode") == mode
+    assert get("scouting/multicast/enabled") is False
+    if listen is not None:
+        assert get("listen/endpoints") == listen
+    assert get("connect/endpoints") == connect
+
+
+def test_every_config_file_is_tested():
+    assert sorted(p.stem for p in CONFIGS.glob("*.json5")) == ["client", "peer_loopback", "router"]
+
+
+@pytest.mark.timeout(60)
+def test_router_and_client_files_deploy_on_loopback():
+    """The deployment files with only the endpoints overridden (random port instead of 7447)."""
+    port = free_port()
+    router = ZenohSettings(config_file=CONFIGS / "router.json5", listen=(f"tcp/127.0.0.1:{port}",))
+    robot = ZenohSettings(config_file=CONFIGS / "client.json5", connect=(f"tcp/127.0.0.1:{port}",))
+    with open_session(router) as ground, open_session(robot) as r1, open_session(robot) as r2:
+        got: "queue.Queue[Abort]" = queue.Queue()
+        alive = threading.Event()
+        sub = r2.declare_subscriber(keys.CONTROL_ABORT, lambda s: got.put(Abort.from_bytes(s.payload.to_bytes())))
+        tok = r2.liveliness().declare_token(keys.alive_agent_key(1))
+        lsub = r1.liveliness().declare_subscriber(keys.alive_agent_key(1), lambda s: alive.set(), history=True)
+        try:
+            assert alive.wait(10), "robot 2's token not seen by robot 1 through the router"
+            # client to client through the router, and router to client
+            from runtime.streamer import publish_abort
+
+            assert publish_abort(r1, "from robot 1")
+            assert got.get(timeout=5) == Abort("from robot 1")
+            assert publish_abort(ground, "from the ground")
+            assert got.get(timeout=5) == Abort("from the ground")
+        finally:
+            lsub.undeclare()
+            tok.undeclare()
+            sub.undeclare()
