@@ -1,0 +1,202 @@
+"""Tracks of a run: desired versus actual cell paths, their errors and safety margins, and the
+figure ("actual and desired path", as in the paper).
+
+Desired position of cell ``i`` at UNIX time ``t``: the plan's samples interpolated at
+``t - t_start``. Actual: the motion-capture poses (payload time). Errors are evaluated at every
+mocap sample inside ``[t_start, t_start + duration]``; the pairwise distance and the wall
+clearance (cell disk to the boundary of the corridor union; negative = contact) over every
+mocap time stamp of the window ``[t_start, t_end]``. Units: m, s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from planner.atomic import write_bytes_atomic
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Mocap tracks (cell id -> (T_i,) times and (T_i, 2) positions) and the plan's desired ones."""
+
+    t_start: float
+    duration: float
+    actual_t: Mapping[int, np.ndarray]
+    actual_p: Mapping[int, np.ndarray]
+    plan_t: np.ndarray  # (S,) plan time from 0
+    plan_p: Mapping[int, np.ndarray]  # (S, 2)
+    powered: tuple[int, ...]
+    cell_radius: float
+    corridor: tuple[tuple[tuple[float, float], ...], ...]
+
+    def desired(self, cell: int, t: np.ndarray) -> np.ndarray:
+        """(T, 2) desired positions at UNIX times ``t`` (held at the ends of the plan)."""
+        tau = np.asarray(t, float) - self.t_start
+        p = self.plan_p[cell]
+        return np.stack([np.interp(tau, self.plan_t, p[:, 0]), np.interp(tau, self.plan_t, p[:, 1])], axis=1)
+
+
+def tracks_from_log(messages: Mapping[str, list[tuple[int, dict[str, Any]]]], plan: Mapping[str, Any], t_start: float) -> Tracks:
+    """Tracks from a run log (``runtime.runlog.read_runlog``) and the plan that was streamed."""
+    from runtime import keys
+
+    vehicle = plan["vehicle"]
+    ids = [int(c["id"]) for c in vehicle["cells"]]
+    at, ap = {}, {}
+    for c in ids:
+        rows = messages.get(keys.mocap_pose_key(c), [])
+        at[c] = np.array([m["t"] for _, m in rows], dtype=float)
+        ap[c] = np.array([m["p"] for _, m in rows], dtype=float).reshape(-1, 2)
+    samples = plan["samples"]
+    return Tracks(
+        t_start=float(t_start),
+        duration=float(plan["duration"]),
+        actual_t=at,
+        actual_p=ap,
+        plan_t=np.asarray(samples["t"], float),
+        plan_p={c: np.asarray(samples["cells"][str(c)], float) for c in ids},
+        powered=tuple(int(c["id"]) for c in vehicle["cells"] if c["powered"]),
+        cell_radius=float(vehicle["cell_radius"]),
+        corridor=tuple(tuple(tuple(v) for v in r["vertices"]) for r in plan["corridor"]),
+    )
+
+
+@dataclass(frozen=True)
+class CellError:
+    cell: int
+    powered: bool
+    samples: int
+    max: float  # m
+    rms: float  # m
+
+
+@dataclass(frozen=True)
+class TrackReport:
+    errors: tuple[CellError, ...]
+    min_pair_distance: float  # m, between cell centres
+    min_pair: tuple[int, int]
+    min_wall_clearance: float  # m, cell disk to corridor boundary; < 0 is contact
+    min_wall_cell: int
+    mocap_frames: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "tracking_errors": {
+                str(e.cell): {"powered": e.powered, "samples": e.samples, "max_m": e.max, "rms_m": e.rms} for e in self.errors
+            },
+            "min_pair_distance_m": self.min_pair_distance,
+            "min_pair": list(self.min_pair),
+            "min_wall_clearance_m": self.min_wall_clearance,
+            "min_wall_cell": self.min_wall_cell,
+            "mocap_frames": self.mocap_frames,
+        }
+
+    def table(self) -> str:
+        lines = ["cell  powered  samples  max error (m)  RMS error (m)"]
+        for e in self.errors:
+            lines.append(f"{e.cell:>4}  {'yes' if e.powered else 'no':>7}  {e.samples:>7}  {e.max:>13.4f}  {e.rms:>13.4f}")
+        lines.append(f"min pairwise distance {self.min_pair_distance:.4f} m (cells {self.min_pair[0]}-{self.min_pair[1]})")
+        lines.append(f"min wall clearance    {self.min_wall_clearance:.4f} m (cell {self.min_wall_cell})")
+        return "\n".join(lines)
+
+
+def corridor_union(corridor: Any):
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    return unary_union([Polygon(r) for r in corridor])
+
+
+def track_report(tracks: Tracks, t_end: float) -> TrackReport:
+    """Errors over the plan, separation and clearance over ``[t_start, t_end]``."""
+    import shapely
+
+    t0, t1 = tracks.t_start, tracks.t_start + tracks.duration
+    errors = []
+    for c in sorted(tracks.actual_t):
+        t = tracks.actual_t[c]
+        m = (t >= t0) & (t <= t1)
+        if not m.any():
+            errors.append(CellError(c, c in tracks.powered, 0, float("nan"), float("nan")))
+            continue
+        e = np.linalg.norm(tracks.actual_p[c][m] - tracks.desired(c, t[m]), axis=1)
+        errors.append(CellError(c, c in tracks.powered, int(m.sum()), float(e.max()), float(np.sqrt(np.mean(e**2)))))
+    # frames: mocap stamps shared by every cell (the simulator stamps one frame with one time)
+    ids = sorted(tracks.actual_t)
+    frames: dict[float, dict[int, np.ndarray]] = {}
+    for c in ids:
+        for t, p in zip(tracks.actual_t[c], tracks.actual_p[c]):
+            if t0 <= t <= t_end:
+                frames.setdefault(float(t), {})[c] = p
+    full = [f for f in frames.values() if len(f) == len(ids)]
+    best, pair = float("inf"), (0, 0)
+    if full:
+        pts = np.array([[f[c] for c in ids] for f in full])  # (F, N, 2)
+        d = np.linalg.norm(pts[:, :, None, :] - pts[:, None, :, :], axis=-1)
+        d[:, np.arange(len(ids)), np.arange(len(ids))] = np.inf
+        k = int(np.argmin(d))
+        _, i, j = np.unravel_index(k, d.shape)
+        best, pair = float(d.reshape(-1)[k]), (ids[i], ids[j])
+    union = corridor_union(tracks.corridor)
+    boundary = union.boundary
+    clear, clear_cell = float("inf"), 0
+    for c in ids:
+        t = tracks.actual_t[c]
+        m = (t >= t0) & (t <= t_end)
+        if not m.any():
+            continue
+        xy = tracks.actual_p[c][m]
+        pts = shapely.points(xy)
+        dist = shapely.distance(boundary, pts)
+        inside = shapely.contains_xy(union, xy[:, 0], xy[:, 1])
+        signed = np.where(inside, dist, -dist) - tracks.cell_radius
+        if signed.min() < clear:
+            clear, clear_cell = float(signed.min()), c
+    return TrackReport(tuple(errors), best, pair, clear, clear_cell, len(full))
+
+
+def plot_tracks(tracks: Tracks, path: str | Path, title: str = "") -> Path:
+    """PNG of the corridor, desired (dashed) and actual (solid) paths of every cell, with the
+    cell disks at the start and the end of the plan; written atomically."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+    from matplotlib.patches import Polygon as MplPolygon
+
+    fig = Figure(figsize=(7, 7), dpi=120)
+    ax = fig.add_subplot(1, 1, 1)
+    union = corridor_union(tracks.corridor)
+    geoms = getattr(union, "geoms", [union])
+    for g in geoms:
+        ax.add_patch(MplPolygon(np.asarray(g.exterior.coords), closed=True, facecolor="0.92", edgecolor="0.3", lw=1.0))
+    colors = matplotlib.colormaps["tab10"]
+    for k, c in enumerate(sorted(tracks.plan_p)):
+        col = colors(k % 10)
+        p = tracks.plan_p[c]
+        ax.plot(p[:, 0], p[:, 1], "--", color=col, lw=1.2, label="desired (dashed)" if k == 0 else None)
+        t, a = tracks.actual_t[c], tracks.actual_p[c]
+        m = (t >= tracks.t_start) & (t <= tracks.t_start + tracks.duration)
+        if m.any():
+            ax.plot(a[m, 0], a[m, 1], "-", color=col, lw=1.0, label=f"cell {c}" + (" (powered)" if c in tracks.powered else ""))
+        for q, alpha in ((p[0], 0.25), (p[-1], 0.5)):
+            ax.add_patch(Circle(q, tracks.cell_radius, facecolor=col, alpha=alpha, edgecolor=col))
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title or "actual (solid) and desired (dashed) paths")
+    ax.legend(fontsize=7, loc="best")
+    ax.autoscale_view()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return write_bytes_atomic(path, buf.getvalue())
+
+
+__all__ = ["CellError", "TrackReport", "Tracks", "corridor_union", "plot_tracks", "track_report", "tracks_from_log"]
