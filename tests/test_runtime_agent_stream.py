@@ -1,0 +1,222 @@
+"""Agents against the real streamer process: deadman on a killed streamer, abort, preemption.
+
+In this process: a listening session, the simulator and one agent per cell of a three-cell
+vehicle (all powered, so no servo gateway is needed). ``atugv stream`` / ``atugv abort`` run as
+subprocesses connected to it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from planner.api import Planner
+from planner.plan_file import write_plan
+from planner.vehicle import load_vehicle
+from runtime import keys
+from runtime.agent import AgentState, Mode, RobotAgent, decode_sim_command
+from runtime.sim import Simulator
+from runtime.zenoh_bridge import open_session, peer_settings
+
+THREE_CELL = {
+    "name": "three_cell",
+    "cell_radius": 0.2,
+    "boundary": [[-0.5, -0.288675], [0.5, -0.288675], [0.0, 0.57735]],
+    "cells": [{"id": 1, "powered": True}, {"id": 2, "powered": True}, {"id": 3, "powered": True}],
+    "limits": {"v_max": 0.3, "a_max": 0.3},
+}
+CELLS = (1, 2, 3)
+
+
+def _plan(goal_d):
+    req = {
+        "vehicle": THREE_CELL,
+        "goal": {"lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0, "d": list(goal_d)},
+        "corridor": [{"vertices": [[-3, -3], [3, -3], [3, 3], [-3, 3]]}],
+    }
+    doc = Planner().plan(req, method="linear").plan
+    try:
+        from planner.verify import verify_document
+    except ModuleNotFoundError:
+        return doc
+    doc["verification"] = verify_document(doc).to_dict()
+    assert doc["verification"]["passed"]
+    return doc
+
+
+@pytest.fixture(scope="module")
+def plans(tmp_path_factory):
+    d = tmp_path_factory.mktemp("plans")
+    a, b = _plan((1.5, 0.0)), _plan((0.0, 1.2))
+    assert a["id"] != b["id"] and a["duration"] > 4.0
+    return (write_plan(d / "a.json", a), a), (write_plan(d / "b.json", b), b)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Watch:
+    """Latest agent states and every command, per cell, with a condition to wait on."""
+
+    def __init__(self, session):
+        self.cond = threading.Condition()
+        self.states: dict[int, AgentState] = {}
+        self.cmds: dict[int, list[tuple[float, float, float]]] = {c: [] for c in CELLS}
+        self.subs = []
+        for c in CELLS:
+            self.subs.append(session.declare_subscriber(keys.agent_state_key(c), self._state_cb(c)))
+            self.subs.append(session.declare_subscriber(keys.sim_command_key(c), self._cmd_cb(c)))
+
+    def _state_cb(self, c):
+        def cb(s):
+            st = AgentState.from_bytes(s.payload.to_bytes())
+            with self.cond:
+                self.states[c] = st
+                self.cond.notify_all()
+
+        return cb
+
+    def _cmd_cb(self, c):
+        def cb(s):
+            cmd = decode_sim_command(s.payload.to_bytes())
+            with self.cond:
+                self.cmds[c].append(cmd)
+                self.cond.notify_all()
+
+        return cb
+
+    def wait(self, pred, timeout=10.0, what=""):
+        with self.cond:
+            assert self.cond.wait_for(lambda: pred(self), timeout), f"timed out: {what}: {self.states}"
+
+    def all_states(self, pred):
+        return len(self.states) == len(CELLS) and all(pred(s) for s in self.states.values())
+
+    def close(self):
+        for s in self.subs:
+            s.undeclare()
+
+
+@pytest.fixture
+def rig():
+    """Listening session with the simulator, three agents and a watcher; the endpoint."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    vehicle = load_vehicle(THREE_CELL)
+    with open_session(peer_settings(listen=[ep])) as a, open_session(peer_settings(connect=[ep])) as b:
+        watch = Watch(b)
+        with Simulator(a, vehicle, seed=3):
+            agents = [RobotAgent(a, c, vehicle).start() for c in CELLS]
+            try:
+                watch.wait(lambda w: w.all_states(lambda s: s.mode is Mode.IDLE), what="agents idle")
+                yield ep, watch
+            finally:
+                for ag in agents:
+                    ag.stop()
+                watch.close()
+
+
+class Procs:
+    """Subprocesses of one test, all killed and reaped at the end."""
+
+    def __init__(self):
+        self.procs = []
+
+    def start(self, *argv):
+        p = subprocess.Popen([sys.executable, "-m", "atugv_cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        self.procs.append(p)
+        return p
+
+    def close(self):
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+            p.communicate(timeout=10)
+
+
+@pytest.fixture
+def procs():
+    ps = Procs()
+    yield ps
+    ps.close()
+
+
+@pytest.mark.timeout(60)
+def test_killed_streamer_every_agent_commands_zero_within_half_a_second(rig, plans, procs):
+    ep, watch = rig
+    (path_a, plan_a), _ = plans
+    stream = procs.start("stream", str(path_a), "--start-in", "0.5", "--connect", ep)
+    watch.wait(lambda w: w.all_states(lambda s: s.mode is Mode.TRACKING and s.plan_id == plan_a["id"] and s.seq > 50),
+               what="tracking plan A")
+    with watch.cond:
+        assert all(any(abs(c[1]) > 0.01 for c in watch.cmds[cell][-10:]) for cell in CELLS)  # moving
+    os.kill(stream.pid, signal.SIGKILL)
+    t_kill = time.time()
+    stream.wait(timeout=5)
+
+    def zero_after_kill(w, cell):
+        return any(t > t_kill and (vx, vy) == (0.0, 0.0) for t, vx, vy in w.cmds[cell])
+
+    watch.wait(lambda w: all(zero_after_kill(w, c) for c in CELLS), timeout=3.0, what="zero commands")
+    with watch.cond:
+        for c in CELLS:
+            first_zero = next(t for t, vx, vy in watch.cmds[c] if t > t_kill and (vx, vy) == (0.0, 0.0))
+            assert first_zero - t_kill <= 0.5, (c, first_zero - t_kill)
+        n = {c: len(watch.cmds[c]) for c in CELLS}
+    # and they keep commanding zero (the robot driver has no timeout)
+    watch.wait(lambda w: all(len(w.cmds[c]) >= n[c] + 10 for c in CELLS), what="more commands")
+    with watch.cond:
+        for c in CELLS:
+            assert all((vx, vy) == (0.0, 0.0) for _, vx, vy in watch.cmds[c][n[c]:])
+    assert watch.all_states(lambda s: s.mode is Mode.DEADMAN)
+
+
+@pytest.mark.timeout(60)
+def test_abort_stops_every_agent(rig, plans, procs):
+    ep, watch = rig
+    (path_a, plan_a), _ = plans
+    stream = procs.start("stream", str(path_a), "--start-in", "0.5", "--connect", ep)
+    watch.wait(lambda w: w.all_states(lambda s: s.mode is Mode.TRACKING and s.seq > 20), what="tracking")
+    abort = procs.start("abort", "--reason", "test abort", "--connect", ep)
+    assert abort.wait(timeout=20) == 0
+    watch.wait(lambda w: w.all_states(lambda s: s.mode is Mode.ABORTED), timeout=5.0, what="aborted")
+    t = time.time()
+    watch.wait(lambda w: all(any(tc > t for tc, _, _ in w.cmds[c]) for c in CELLS), what="commands after abort")
+    with watch.cond:
+        for c in CELLS:
+            assert all((vx, vy) == (0.0, 0.0) for tc, vx, vy in watch.cmds[c] if tc > t)
+    # the streamer keeps going; the aborted agents ignore its setpoints
+    watch.wait(lambda w: w.all_states(lambda s: s.mode is Mode.ABORTED and s.ignored > 10), what="ignoring")
+    stream.send_signal(signal.SIGTERM)
+    assert stream.wait(timeout=10) == 130
+
+
+@pytest.mark.timeout(60)
+def test_newer_plan_preempts(rig, plans, procs):
+    ep, watch = rig
+    (path_a, plan_a), (path_b, plan_b) = plans
+    stream_a = procs.start("stream", str(path_a), "--start-in", "0.5", "--connect", ep)
+    # far enough along A (+x) that B's start is well behind the vehicle
+    watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_a["id"] and s.mode is Mode.TRACKING and s.seq > 120),
+               what="A")
+    stream_b = procs.start("stream", str(path_b), "--start-in", "0.3", "--connect", ep)
+    watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_b["id"] and s.mode is Mode.TRACKING and s.seq > 40),
+               what="B")
+    assert stream_a.wait(timeout=10) == 6  # the streamer of A saw the newer arm and stopped
+    # the agents follow B: back towards B's start (-x; the command turned at a_max), where A
+    # would still command +x
+    with watch.cond:
+        for c in CELLS:
+            recent = watch.cmds[c][-5:]
+            assert all(vx < -0.05 for _, vx, _ in recent), recent
+    stream_b.send_signal(signal.SIGTERM)
+    assert stream_b.wait(timeout=10) == 130
