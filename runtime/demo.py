@@ -108,6 +108,7 @@ class Children:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs: dict[str, Any] = {}
+        self.finished: dict[str, dict[str, int]] = {}  # name -> {"pid", "exit_code"} once reaped
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -149,7 +150,7 @@ class Children:
                 codes[n] = p.wait()
         for n in chosen:
             self._logs.pop(n).close()
-            del self.procs[n]
+            self.finished[n] = {"pid": self.procs.pop(n).pid, "exit_code": codes[n]}
         return codes
 
 
@@ -339,6 +340,7 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
 
     if plan is not None and result is not None and (out / "run.mcap").is_file():
         summary.update(analyze(out, plan, result.t_start, settings.settle_s))
+    summary["children"] = children.finished
     summary["wall_time_s"] = time.monotonic() - t_wall0
     summary["exit_code"] = code
     write_json_atomic(out / "summary.json", summary)

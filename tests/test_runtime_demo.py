@@ -1,0 +1,153 @@
+"""End to end: ``atugv demo`` in the simulator (service, simulator, agents, emulated gateway as
+processes), then the run's files checked independently; and Ctrl-C during a run.
+
+Scenario: paper_simulation planned with method linear (fast; the linear plan of the door
+scenario is not corridor-feasible and the door OCP takes about a minute to solve)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from shapely.geometry import Point, Polygon
+from shapely.ops import unary_union
+
+from runtime import keys
+from runtime.runlog import read_runlog
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def demo_cmd(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "atugv_cli", "demo", "paper_simulation", "--method", "linear", "--out", str(out),
+            "--listen", f"tcp/127.0.0.1:{free_port()}", *extra]
+
+
+def assert_reaped(summary):
+    assert summary["children"], "no children recorded"
+    for name, info in summary["children"].items():
+        with pytest.raises(ProcessLookupError):
+            os.kill(info["pid"], 0)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run"
+    proc = subprocess.run(demo_cmd(out), capture_output=True, text=True, timeout=150)
+    return proc, out
+
+
+@pytest.mark.timeout(160)
+def test_demo_completes_and_tracks_within_5_cm(run):
+    proc, out = run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "completed" and summary["skipped"] == 0
+    plan = json.loads((out / "plan.json").read_text())
+    assert summary["plan_id"] == plan["id"] and summary["duration_s"] == plan["duration"]
+    powered = [c["id"] for c in plan["vehicle"]["cells"] if c["powered"]]
+    errs = summary["tracking_errors"]
+    assert set(errs) == {str(c["id"]) for c in plan["vehicle"]["cells"]}
+    for c in powered:
+        e = errs[str(c)]
+        assert e["samples"] > 0.9 * plan["duration"] * 100  # mocap at 100 Hz over the plan
+        assert e["max_m"] <= 0.05, (c, e)
+    assert summary["max_powered_error_m"] <= 0.05
+    for c, a in summary["agents"].items():
+        assert a["dropped"] == 0, (c, a)
+    # the printed table has one row per cell
+    assert sum(1 for line in proc.stdout.splitlines() if line.strip()[:1].isdigit()) == len(errs)
+    # every child was stopped cleanly and reaped
+    assert all(info["exit_code"] == 0 for info in summary["children"].values()), summary["children"]
+    assert_reaped(summary)
+
+
+@pytest.mark.timeout(160)
+def test_actual_trajectory_has_no_overlap_and_no_wall_contact(run):
+    """Independent of the demo's own numbers: mocap frames from the MCAP log, shapely disks."""
+    proc, out = run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    plan = json.loads((out / "plan.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    r = plan["vehicle"]["cell_radius"]
+    ids = [c["id"] for c in plan["vehicle"]["cells"]]
+    msgs = read_runlog(out / "run.mcap")
+    frames: dict[float, dict[int, tuple]] = {}
+    for c in ids:
+        for _, m in msgs[keys.mocap_pose_key(c)]:
+            if m["t"] >= summary["t_start"]:
+                frames.setdefault(m["t"], {})[c] = tuple(m["p"])
+    full = [f for f in frames.values() if len(f) == len(ids)]
+    assert len(full) > plan["duration"] * 90
+    pts = np.array([[f[c] for c in ids] for f in full])
+    d = np.linalg.norm(pts[:, :, None] - pts[:, None, :], axis=-1) + np.eye(len(ids)) * 1e9
+    assert d.min() > 2 * r, f"cells overlap: min centre distance {d.min():.4f} m <= {2 * r} m"
+    assert d.min() == pytest.approx(summary["min_pair_distance_m"], abs=1e-9)
+    union = unary_union([Polygon(reg["vertices"]) for reg in plan["corridor"]])
+    for f in full[::10]:
+        for c, p in f.items():
+            assert union.contains(Point(p).buffer(r)), f"cell {c} at {p} touches a wall"
+
+
+@pytest.mark.timeout(160)
+def test_run_log_and_plot_files(run):
+    proc, out = run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(out / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        summ = reader.get_summary()
+        topics = {ch.topic: ch for ch in summ.channels.values()}
+        for key in (keys.cell_setpoint_key(1), keys.mocap_pose_key(5), keys.sim_command_key(4), keys.ELBOW_SETPOINTS,
+                    keys.ELBOW_STATE, keys.agent_state_key(2), keys.CONTROL_ARM):
+            assert key in topics, sorted(topics)
+            ch = topics[key]
+            assert ch.message_encoding == "json"
+            assert summ.schemas[ch.schema_id].encoding == "jsonschema"
+            assert summ.statistics.channel_message_counts[ch.id] > 0
+    png = (out / "tracks.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+@pytest.mark.timeout(160)
+def test_ctrl_c_mid_run_aborts_and_leaves_no_process(tmp_path):
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen(demo_cmd(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    streaming = threading.Event()
+    lines: list[str] = []
+
+    def read_stderr():
+        for line in proc.stderr:
+            lines.append(line)
+            if "streaming plan" in line:
+                streaming.set()
+
+    th = threading.Thread(target=read_stderr, daemon=True)
+    th.start()
+    try:
+        assert streaming.wait(120), "".join(lines)[-3000:]
+        proc.send_signal(signal.SIGINT)  # to the demo only, not its process group
+        assert proc.wait(timeout=60) == 130, "".join(lines)[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        th.join(timeout=10)
+        proc.stdout.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "aborted" and summary["exit_code"] == 130
+    assert_reaped(summary)
+    # the streamer's abort reached the log
+    assert read_runlog(out / "run.mcap").get(keys.CONTROL_ABORT), "no abort logged"
