@@ -34,12 +34,20 @@ class Region:
     @property
     def min_width(self) -> float:
         """Smallest width over all directions (m): attained across one of the edges."""
-        normals, offsets = self.halfplanes
-        proj = self.array @ normals.T  # (V, E)
-        return float((offsets - proj.min(axis=0)).min())
+        return polygon_min_width(self.array)
 
     def to_dict(self) -> dict[str, Any]:
         return {"vertices": [list(p) for p in self.vertices]}
+
+
+def polygon_min_width(vertices: np.ndarray) -> float:
+    """Smallest width (m) of the convex polygon with these vertices (either order)."""
+    v = np.asarray(vertices, dtype=float)
+    edges = np.roll(v, -1, axis=0) - v
+    lengths = np.linalg.norm(edges, axis=1)
+    keep = lengths > 0
+    normals = np.stack([edges[keep, 1], -edges[keep, 0]], axis=1) / lengths[keep, None]
+    return float(np.ptp(v @ normals.T, axis=0).min())
 
 
 def region_from_table(table: Any, index: int) -> Region:
