@@ -1,0 +1,186 @@
+"""``atugv verify PATH... [--request SPEC] [--jobs N] [--report REPORT.json] [--format table|json]``
+
+Batch offline verification of plan files (see docs/verification.md). Exit codes: 0 every plan
+passed, 1 some plan failed or was unreadable, 2 bad arguments (no file matched a path, bad
+--request, --jobs < 1). Heavy modules are imported only when the command runs (no casadi).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+BATCH_SCHEMA = "atugv.verify-batch/1"
+_GLOB_CHARS = set("*?[")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "verify",
+        help="verify plan files offline (independent checker)",
+        description="Check plan files against their vehicle, limits, corridor, start and goal "
+        "(or those of --request). Exit 0 all passed, 1 any failed or unreadable, 2 bad arguments.",
+    )
+    p.add_argument("paths", nargs="+", metavar="PATH", help="plan files, directories (searched recursively for *.json) or globs")
+    p.add_argument("--request", metavar="SPEC", help="request file (TOML/JSON) or shipped scenario name; overrides the plans' embedded copies")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (spawned), default 1")
+    p.add_argument("--report", metavar="REPORT.json", help="write the full JSON report here (atomically)")
+    p.add_argument("--format", choices=("table", "json"), default="table", help="stdout format (default table)")
+    p.set_defaults(handler=run)
+
+
+def expand_paths(args: Iterable[str]) -> list[Path]:
+    """Files, directories (recursive ``*.json``) and globs, in order, without duplicates.
+    Raises BadInput naming an argument that matches no file."""
+    from planner.errors import BadInput
+
+    out: list[Path] = []
+    seen: set[Path] = set()
+    for arg in args:
+        path = Path(arg)
+        if path.is_dir():
+            found = sorted(p for p in path.rglob("*.json") if p.is_file())
+        elif path.is_file():
+            found = [path]
+        elif _GLOB_CHARS & set(arg):
+            found = []
+            for match in sorted(glob.glob(arg, recursive=True)):
+                m = Path(match)
+                found += sorted(p for p in m.rglob("*.json") if p.is_file()) if m.is_dir() else [m]
+        else:
+            raise BadInput(f"path '{arg}': no such file or directory")
+        if not found:
+            raise BadInput(f"path '{arg}': no plan files (*.json) matched")
+        for p in found:
+            key = p.resolve()
+            if key not in seen:
+                seen.add(key)
+                out.append(p)
+    return out
+
+
+def load_request_spec(spec: str):
+    """A request file, or the name of a shipped scenario; BadInput if invalid."""
+    from planner.errors import BadInput
+    from planner.request import load_request
+    from planner.vehicle import CONFIG_DIR
+
+    path = Path(spec)
+    if not path.is_file() and "/" not in spec and not spec.endswith((".toml", ".json")):
+        path = CONFIG_DIR / "scenarios" / f"{spec}.toml"
+    if not path.is_file():
+        raise BadInput(f"--request: '{spec}' is neither a file nor a shipped scenario")
+    return load_request(path)
+
+
+def _verify_one(task: tuple[str, Any]):
+    """Worker: verify one file; never raises (an internal error is reported as unreadable)."""
+    from planner.verification.report import unreadable
+    from planner.verify import verify_file
+
+    path, spec = task
+    try:
+        return verify_file(path, spec=spec)
+    except Exception as exc:  # a verifier bug must not stop the batch; say so plainly
+        return unreadable(f"internal verifier error: {type(exc).__name__}: {exc}", path)
+
+
+def _reports(paths: list[Path], spec: Any, jobs: int) -> Iterator[Any]:
+    tasks = [(str(p), spec) for p in paths]
+    if jobs == 1 or len(tasks) == 1:
+        yield from map(_verify_one, tasks)
+        return
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # never fork (Zenoh sessions, CasADi)
+    chunk = max(1, min(32, len(tasks) // (4 * jobs)))
+    with ctx.Pool(processes=min(jobs, len(tasks))) as pool:
+        yield from pool.imap(_verify_one, tasks, chunksize=chunk)
+
+
+def _progress(reports: Iterator[Any], total: int, stream) -> Iterator[Any]:
+    if stream.isatty():
+        from tqdm import tqdm
+
+        with tqdm(total=total, unit="plan", file=stream, desc="verify") as bar:
+            for rep in reports:
+                bar.update(1)
+                yield rep
+        return
+    for k, rep in enumerate(reports, 1):
+        print(f"[{k}/{total}] {rep.path}: {_verdict(rep)}", file=stream, flush=True)
+        yield rep
+
+
+def _verdict(rep: Any) -> str:
+    if rep.status.value == "unreadable":
+        return f"UNREADABLE ({rep.reason})"
+    if rep.passed:
+        return "passed"
+    return f"FAILED ({', '.join(rep.failed_checks)})"
+
+
+def summarize(reports: list[Any]) -> dict[str, Any]:
+    by_check: Counter[str] = Counter()
+    for rep in reports:
+        by_check.update(rep.failed_checks)
+    status = Counter(rep.status.value for rep in reports)
+    return {
+        "plans": len(reports),
+        "passed": status.get("passed", 0),
+        "failed": status.get("failed", 0),
+        "unreadable": status.get("unreadable", 0),
+        "failed_by_check": dict(sorted(by_check.items())),
+    }
+
+
+def _table(reports: list[Any], summary: dict[str, Any]) -> str:
+    lines = []
+    bad = [r for r in reports if not r.passed]
+    if bad:
+        lines.append("Plans that did not pass:")
+        for rep in bad:
+            lines.append(f"  {rep.path}: {_verdict(rep)}")
+            for c in rep.checks:
+                if c.failed:
+                    lines.append(f"      {c.name}: {c.message}")
+        lines.append("")
+    rows = [("plans checked", summary["plans"]), ("passed", summary["passed"]), ("failed", summary["failed"])]
+    rows += [(f"  failed {name}", n) for name, n in summary["failed_by_check"].items()]
+    rows.append(("unreadable", summary["unreadable"]))
+    width = max(len(r[0]) for r in rows)
+    lines.append(f"{'summary':<{width}}  count")
+    lines.append(f"{'-' * width}  -----")
+    lines += [f"{name:<{width}}  {n:>5}" for name, n in rows]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from planner.errors import BadInput
+
+    if args.jobs < 1:
+        raise BadInput(f"--jobs: must be >= 1, got {args.jobs}")
+    paths = expand_paths(args.paths)
+    spec = None
+    if args.request:
+        from planner.verification.spec import spec_from_request
+
+        spec = spec_from_request(load_request_spec(args.request))
+    reports = list(_progress(_reports(paths, spec, args.jobs), len(paths), sys.stderr))
+    summary = summarize(reports)
+    doc = {"schema": BATCH_SCHEMA, "summary": summary, "plans": [r.to_dict() for r in reports]}
+    if args.report:
+        from planner.atomic import write_json_atomic
+
+        write_json_atomic(args.report, doc)
+    if args.format == "json":
+        print(json.dumps(doc, indent=1))
+    else:
+        print(_table(reports, summary))
+    return 0 if summary["passed"] == summary["plans"] else 1
