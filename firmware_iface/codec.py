@@ -165,31 +165,29 @@ class StreamDecoder:
         self.stats.bytes += len(data)
         out: list[Packet | FrameError] = []
         limit = MAX_WIRE_FRAME - 1
-        start = 0
-        while True:
-            end = data.find(0, start)
-            if end < 0:
-                self._append(data[start:], limit, out)
-                return out
-            if self._skipping:
-                self._skipping = False
-            else:
-                self._append(data[start:end], limit, out)
-                if not self._skipping and self._buf:
-                    self._emit(decode_frame(bytes(self._buf)), out)
+        pieces = data.split(DELIMITER)
+        tail = pieces.pop()  # bytes after the last delimiter (all of data if there is none)
+        for k, piece in enumerate(pieces):
+            if k == 0 and (self._buf or self._skipping):  # completes the buffered frame
+                skipping, self._skipping = self._skipping, False
+                if skipping:
+                    self._buf.clear()
+                    continue
+                self._buf += piece
+                piece = bytes(self._buf)
                 self._buf.clear()
-                self._skipping = False
-            start = end + 1
-
-    def _append(self, chunk: bytes, limit: int, out: list) -> None:
-        if self._skipping or not chunk:
-            return
-        if len(self._buf) + len(chunk) > limit:
-            self._buf.clear()
-            self._skipping = True
-            self._emit(FrameError(FrameErrorKind.OVERSIZE), out)
-        else:
-            self._buf += chunk
+            if len(piece) > limit:
+                self._emit(FrameError(FrameErrorKind.OVERSIZE), out)
+            elif piece:
+                self._emit(decode_frame(piece), out)
+        if tail and not self._skipping:
+            if len(self._buf) + len(tail) > limit:
+                self._buf.clear()
+                self._skipping = True
+                self._emit(FrameError(FrameErrorKind.OVERSIZE), out)
+            else:
+                self._buf += tail
+        return out
 
     def _emit(self, item: Packet | FrameError, out: list) -> None:
         if isinstance(item, FrameError):

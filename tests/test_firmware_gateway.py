@@ -192,6 +192,8 @@ def test_setpoints_are_reached_within_one_degree_and_reported(rig) -> None:
     for node in rig.map.nodes:
         node_links = [a.link for a in rig.map.channels(node)]
         assert rig.applied(node)[-1].targets == units(target, node_links)
+        # Measured within 1 deg may still be slewing: the true position settles on the target.
+        assert rig.emus[node].wait_for(lambda n: not n.flags & StatusFlag.MOVING, 5)
         positions = rig.emus[node].call(lambda n: n.positions_rad())
         assert positions == pytest.approx([target[l] for l in node_links], abs=2e-4)
 
