@@ -42,11 +42,13 @@ class Dense:
 
     positions: np.ndarray
     times: np.ndarray
+    stencil: tuple[np.ndarray, np.ndarray]  # midpoint interpolation (indices, weights)
 
 
 def dense(s: SampledPlan) -> Dense:
-    p, t = geo.with_midpoints(s.positions, s.t)
-    return Dense(p, t)
+    stencil = geo.midpoint_weights(s.t)
+    p, t = geo.with_midpoints(s.positions, s.t, stencil)
+    return Dense(p, t, stencil)
 
 
 def _upper(name: str, values: np.ndarray, limit: float, tol: Tolerances, times: np.ndarray, labels, unit: str, what: str) -> CheckResult:
@@ -110,11 +112,11 @@ def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int =
                        f"closest pair {where}: {worst:.6g} m at t = {d.times[m]:.3f} s ({'>=' if ok else '<'} 2r = {limit:.6g} m)", "m")
 
 
-def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
+def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances, stencil=None) -> CheckResult:
     """Both singular values of Q (from q, on samples and midpoints) in [lambda_min, lambda_max];
     a reflection (det Q <= 0) counts as a strain below lambda_min."""
     q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3]).reshape(-1, 4)
-    qd, times = geo.with_midpoints(q, s.t)
+    qd, times = geo.with_midpoints(q, s.t, stencil)
     s1, s2, det = geo.singular_values(qd.reshape(-1, 2, 2))
     s2 = np.where(det > 0, s2, -s2)
     lo, hi = spec.lambda_min, spec.lambda_max

@@ -90,15 +90,20 @@ def midpoint_weights(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     idx[inner] = inner[:, None] + np.arange(-1, 3)
     idx[0] = (0, 1, 2, 0)
     idx[k - 1] = (n - 3, n - 2, n - 1, n - 1)
-    w[inner] = _lagrange(x[inner], t[idx[inner]])
+    steps = np.diff(t)
+    if np.ptp(steps) <= 1e-12 * steps.mean():  # uniform: the classic (-1, 9, 9, -1) / 16
+        w[inner] = np.array([-1.0, 9.0, 9.0, -1.0]) / 16
+    else:
+        w[inner] = _lagrange(x[inner], t[idx[inner]])
     w[0, :3] = _lagrange(x[:1], t[idx[:1, :3]])[0]
     w[k - 1, :3] = _lagrange(x[-1:], t[idx[-1:, :3]])[0]
     return idx, w
 
 
-def with_midpoints(values: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Samples (T, ...) interleaved with interpolated midpoints: (2T - 1, ...) and times."""
-    idx, w = midpoint_weights(t)
+def with_midpoints(values: np.ndarray, t: np.ndarray, stencil=None) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (T, ...) interleaved with interpolated midpoints: (2T - 1, ...) and times.
+    ``stencil`` is ``midpoint_weights(t)`` when already computed."""
+    idx, w = stencil if stencil is not None else midpoint_weights(t)
     extra = (1,) * (values.ndim - 1)
     mids = sum(w[:, s].reshape(-1, *extra) * values[idx[:, s]] for s in range(4))
     out = np.empty((2 * len(t) - 1,) + values.shape[1:])

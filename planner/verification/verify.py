@@ -47,7 +47,7 @@ def run_checks(doc: Mapping[str, Any], spec: CheckSpec, tol: ck.Tolerances) -> l
         return out + [skipped(n, "time does not increase") for n in CHECK_NAMES[4:]]
     dense = ck.dense(samples)
     out.append(ck.check_cell_distance(spec, dense, tol))
-    out.append(ck.check_strain(spec, samples, tol))
+    out.append(ck.check_strain(spec, samples, tol, dense.stencil))
     out.append(ck.check_corridor(spec, dense, tol))
     out.append(ck.check_speed(spec, samples, tol))
     out.append(ck.check_acceleration(spec, samples, tol))
