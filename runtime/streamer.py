@@ -315,10 +315,11 @@ class Streamer:
                                           express=True)
             abort_pub = s.declare_publisher(keys.CONTROL_ABORT, congestion_control=cc_block,
                                             priority=zenoh.Priority.REAL_TIME, express=True)
-            cell_pubs = [s.declare_publisher(keys.cell_setpoint_key(c), priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-                         for c in sched.cells]
-            elbow_pub = (s.declare_publisher(keys.ELBOW_SETPOINTS, priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-                         if sched.links else None)
+            # setpoints block rather than drop under congestion: a tick is then late as a whole
+            # and skipped below (never sent late), instead of losing random cells of a tick
+            qos = dict(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True, congestion_control=cc_block)
+            cell_pubs = [s.declare_publisher(keys.cell_setpoint_key(c), **qos) for c in sched.cells]
+            elbow_pub = s.declare_publisher(keys.ELBOW_SETPOINTS, **qos) if sched.links else None
             entities += [arm_pub, abort_pub, *cell_pubs] + ([elbow_pub] if elbow_pub else [])
             entities.append(s.declare_subscriber(keys.CONTROL_ARM, self._on_arm))
             entities.append(s.liveliness().declare_token(keys.ALIVE_STREAMER))
