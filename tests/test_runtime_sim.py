@@ -194,11 +194,13 @@ def test_simulator_publishes_mocap_moves_robots_and_tracks_elbows(sessions):
             first = poses.wait(lambda p: len(p) == 7)
             for c in vehicle.ids:
                 assert (first[c].x, first[c].y) == pytest.approx(start[c], abs=0.01)
-            # mocap rate: about 100 Hz per cell
-            n0, t0 = poses.count, time.monotonic()
-            poses.wait(lambda p: poses.count >= n0 + 7 * 50)
-            rate = (poses.count - n0) / 7 / (time.monotonic() - t0)
-            assert 60 < rate < 140
+            # mocap rate: 100 Hz per cell, by the payload stamps of one cell
+            stamps = []
+            sub = b.declare_subscriber(keys.mocap_pose_key(1), lambda s: stamps.append(decode_mocap_pose(s.payload.to_bytes()).t))
+            n0 = poses.count
+            poses.wait(lambda p: poses.count >= n0 + 7 * 60)
+            sub.undeclare()
+            assert 0.008 < float(np.median(np.diff(stamps))) < 0.012
             # drive every powered cell +x at 0.2 m/s: powered and unpowered cells move with them
             stop = threading.Event()
 
