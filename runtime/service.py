@@ -390,6 +390,17 @@ def _one_reply(replies: Any, what: str) -> bytes:
     raise SolverFailure(f"{what}: no reply (is `atugv serve` running and reachable?)")
 
 
+def wait_for_service(session: Any, timeout: float = 10.0) -> bool:
+    """Wait until the service's liveliness token is seen (its queryables are then known to this
+    session: they are declared before the token). Returns whether it was seen in time."""
+    seen = threading.Event()
+    sub = session.liveliness().declare_subscriber(keys.ALIVE_PLANNER, lambda sample: seen.set(), history=True)
+    try:
+        return seen.wait(timeout)
+    finally:
+        sub.undeclare()
+
+
 def request_plan_bytes(session: Any, query: PlanQuery, *, timeout: float = DEFAULT_TIMEOUT_S) -> bytes:
     """Ask the service for a plan; the plan JSON bytes, or the reply's typed error raised."""
     replies = session.get(keys.PLANNER_PLAN, payload=query.to_bytes(), timeout=timeout)
@@ -453,6 +464,6 @@ def run_serve(args: Any) -> int:
 
 
 __all__ = [
-    "run_serve", "wait_for_termination", "PlannerService", "ServiceSettings", "solve_job", "failed_checks", "request_plan", "request_plan_bytes",
+    "run_serve", "wait_for_termination", "wait_for_service", "PlannerService", "ServiceSettings", "solve_job", "failed_checks", "request_plan", "request_plan_bytes",
     "fetch_plan", "fetch_plan_bytes", "DEFAULT_ARCHIVE",
 ]

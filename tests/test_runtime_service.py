@@ -31,6 +31,7 @@ from runtime.service import (
     request_plan,
     request_plan_bytes,
     solve_job,
+    wait_for_service,
 )
 from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import open_session, peer_settings
@@ -90,10 +91,7 @@ def svc(tmp_path_factory):
     archive = tmp_path_factory.mktemp("archive") / "plans.sqlite"
     service = PlannerService(pair.server, ServiceSettings(archive=archive, workers=2)).start()
     # the client sees the service once its liveliness token arrives
-    alive = threading.Event()
-    sub = pair.client.liveliness().declare_subscriber(keys.ALIVE_PLANNER, lambda s: alive.set(), history=True)
-    assert alive.wait(10), "service token not seen"
-    sub.undeclare()
+    assert wait_for_service(pair.client, 10), "service token not seen"
     try:
         yield pair, service, archive
     finally:
@@ -236,6 +234,7 @@ def test_service_survives_a_worker_killed_mid_solve(tmp_path):
     pair = Pair()
     try:
         with PlannerService(pair.server, ServiceSettings(archive=tmp_path / "a.sqlite", workers=1)) as service:
+            assert wait_for_service(pair.client, 10)
             (pid,) = service.worker_pids
             # a long solve (door at 2 kHz: ~75000 samples, seconds of work) to kill mid-way
             slow = pair.client.get(keys.PLANNER_PLAN, payload=PlanQuery(table("door"), "linear", 2000.0).to_bytes(),

@@ -400,3 +400,26 @@ def test_stream_command_missing_agents_exit_5(net, tmp_path, short_plan):
                            "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 5
     assert "not alive: agent of cell 1 (atugv/alive/agent/1)" in proc.stderr
+
+
+@pytest.mark.timeout(90)
+def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
+    """serve -> archive -> `stream PLAN_ID`: the plan fetched by id is the verified one served."""
+    from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
+    from runtime.wire import PlanQuery
+
+    a, b, _ = net
+    fa = agents()
+    with PlannerService(a, ServiceSettings(archive=tmp_path / "a.sqlite", workers=1)):
+        assert wait_for_service(b, 10)
+        served = request_plan(b, PlanQuery({"vehicle": "seven_cell", "corridor": ROOM, "goal": {"d": [0.05, 0.0]}},
+                                           "linear", 50.0), timeout=60)
+        fetched = load_plan_arg(b, served["id"])
+    assert fetched == served
+    assert ("verification" in fetched) == verifier_available()
+    n = len(fetched["samples"]["t"])
+    fa.expect_last(n - 1)
+    result = Streamer(b, fetched, StreamSettings(start_in=0.2, lead=0.2)).run()
+    assert result.outcome is StreamOutcome.COMPLETED and result.published == n
+    assert fa.done.wait(10)
+    assert [m.seq for _, m in fa.setpoints[2]] == list(range(n))
