@@ -159,12 +159,23 @@ def test_strain_squeezed_below_lambda_min(case):
     vehicle = vehicle_of(doc)
     t = _times(doc)
     q = np.asarray(doc["samples"]["q"], dtype=float)
-    # squeeze where the plan is most squeezed already (but away from the ends)
-    mid = (t > 0.3 * t[-1]) & (t < 0.7 * t[-1])
-    k = int(np.flatnonzero(mid)[np.argmin(np.minimum(q[mid, 0], q[mid, 1]))])
+    # squeeze away from the ends and from the walls (a changed shape must not touch them),
+    # where the plan is most squeezed already
+    pos = positions(doc)
+    free = shapely.union_all([shapely.Polygon(reg["vertices"]) for reg in doc["corridor"]])
+    clear = shapely.distance(free.boundary, shapely.points(pos.reshape(-1, 2))).reshape(pos.shape[:2]).min(axis=1)
+    roomy = clear > vehicle.cell_radius + 0.25
+    ok = roomy & (t > 0.15 * t[-1]) & (t < 0.85 * t[-1])
+    assert ok.any(), "no roomy stretch in this plan"
+    tight = t[~roomy]
+    room = np.abs(t[:, None] - tight[None, :]).min(axis=1) if len(tight) else np.full(len(t), np.inf)
+    wide = ok & (room >= 0.08 * t[-1])  # a window of at least 0.13 T fits between walls
+    cand = wide if wide.any() else ok & (room == room[ok].max())
+    k = int(np.flatnonzero(cand)[np.argmin(np.minimum(q[cand, 0], q[cand, 1]))])
+    width = min(0.25 * t[-1], 1.6 * room[k], 2 * t[k], 2 * (t[-1] - t[k]))
     lam_low = vehicle.lambda_min - 0.004
     target = squeeze_target(vehicle, q[k], lam_low)
-    mutated = squeezed(doc, t[k], 0.25 * t[-1], target)
+    mutated = squeezed(doc, t[k], width, target)
     check = _only(verify_document(mutated), "strain")
     assert check.worst == pytest.approx(lam_low, abs=1e-6)
     assert check.limit == pytest.approx(vehicle.lambda_min)

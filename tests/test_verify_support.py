@@ -120,17 +120,20 @@ def sped_up_segment(doc: dict, center: float, width: float, eps: float) -> dict:
 
 
 def squeezed(doc: dict, center: float, width: float, target: np.ndarray) -> dict:
-    """Blend the coordinates (lambda1, lambda2, sigma_d) toward ``target`` with a cos^2 bump of
-    total ``width`` (s) around ``center``; sigma_r and d unchanged."""
+    """Blend the stretch U of Q = R U toward U(target) (target = lambda1, lambda2, sigma_d)
+    with a cos^2 bump of total ``width`` (s) around ``center``; R and d unchanged. Blending U,
+    not the coordinates, stays continuous where the plan swaps lambda1/lambda2."""
     t = np.asarray(doc["samples"]["t"], dtype=float)
-    q = np.asarray(doc["samples"]["q"], dtype=float)
-    u = np.clip((t - center) / width, -0.5, 0.5)
-    b = np.cos(np.pi * u) ** 2
-    qn = q.copy()
-    for col, val in zip((0, 1, 3), target):
-        qn[:, col] = (1 - b) * q[:, col] + b * val
-    m = q_matrix(qn[:, 0], qn[:, 1], qn[:, 2], qn[:, 3])
-    return with_channels(doc, t, np.stack([*m, qn[:, 4], qn[:, 5]], axis=1))
+    x = channels_of(doc)
+    q = x[:, :4].reshape(-1, 2, 2)
+    ang = np.arctan2(q[:, 1, 0] - q[:, 0, 1], q[:, 0, 0] + q[:, 1, 1])
+    c, s_ = np.cos(ang), np.sin(ang)
+    rot = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)
+    u = np.swapaxes(rot, -1, -2) @ q
+    ut = np.array(q_matrix(target[0], target[1], 0.0, target[2])).reshape(2, 2)
+    b = np.cos(np.pi * np.clip((t - center) / width, -0.5, 0.5)) ** 2
+    qn = rot @ ((1 - b)[:, None, None] * u + b[:, None, None] * ut)
+    return with_channels(doc, t, np.concatenate([qn.reshape(-1, 4), x[:, 4:6]], axis=1))
 
 
 def set_everywhere(doc: dict, key: str, value) -> None:
