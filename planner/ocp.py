@@ -42,17 +42,20 @@ class OcpSettings:
     """Transcription and solver settings."""
 
     segments_per_phase: int = 10
-    jerk_weight: float = 1e-3  # regularization of the minimum-time objective (s per (unit/s^3)^2 s)
+    jerk_weight: float = 1e-3
+    phase_weight: float = 1e-3  # s^-1, on sum T_p^2  # regularization of the minimum-time objective (s per (unit/s^3)^2 s)
     strain_smoothing: float = 1e-3  # of |z2| in the strain bounds; only tightens them
     rate_safety: float = 0.98  # fraction of elbow_rate_max imposed at checkpoints
-    limit_safety: float = 0.999  # fraction of v_max, a_max, stretch bounds imposed
+    limit_safety: float = 0.999  # fraction of v_max and a_max imposed
+    strain_margin: float = 2e-3  # relative margin on lambda_min and the elbow stretch bounds
     exact_rate_directions: int = 9
     solver: str = "ipopt"  # or "fatrop"
-    max_iter: int = 500
+    max_iter: int = 1500
     tol: float = 1e-6
     min_segment_s: float = 0.02
     mu_strategy: str = "adaptive"
     print_level: int = 0
+    ipopt_options: tuple[tuple[str, Any], ...] = ()
     disabled: tuple[str, ...] = ()  # constraint families left out (diagnostics and tests only)
 
 
@@ -141,22 +144,34 @@ class Transcription:
         # Per phase p: N segments in normalized time sigma in [0, 1] (step 1/N); states are the
         # channels and their first two sigma-derivatives, so the dynamics are linear and the
         # phase duration T_p enters only the limits (physical rate = x' / T_p, x'' / T_p^2).
-        self.w_layout = VectorLayout.of(("X", N_STATE, P * (N + 1)), ("J", 6, K), ("T", P))
+        # Decision variables are scaled by nominal phase durations Tn (parameters, from the
+        # initial guess) so that all are of the order of physical values: x' = Tn xh',
+        # x'' = Tn^2 xh'', j = Tn^3 jh, T = Tn tau.
+        self.w_layout = VectorLayout.of(("Xh", N_STATE, P * (N + 1)), ("Jh", 6, K), ("tau", P))
         self.p_layout = VectorLayout.of(
-            ("start", 6), ("goal", 7), ("duration", 1), *[(f"region{p}", 3 * e) for p, e in enumerate(problem.region_edges)]
+            ("start", 6), ("goal", 7), ("duration", 1), ("tnom", P),
+            *[(f"region{p}", 3 * e) for p, e in enumerate(problem.region_edges)],
         )
         w = ca.SX.sym("w", self.w_layout.size)
         par = ca.SX.sym("p", self.p_layout.size)
         dv = self.w_layout.unpack(w)
         pv = {b.name: par[self.p_layout.slice(b.name)] for b in self.p_layout.blocks}
-        X, J, T = dv["X"], dv["J"], dv["T"]
+        tnom = pv["tnom"]
+        T = dv["tau"] * tnom
+        X = ca.horzcat(*[
+            ca.vertcat(dv["Xh"][0:6, c], dv["Xh"][6:12, c] * tnom[c // (N + 1)], dv["Xh"][12:18, c] * tnom[c // (N + 1)] ** 2)
+            for c in range(P * (N + 1))
+        ])
+        J = ca.horzcat(*[dv["Jh"][:, k] * tnom[k // N] ** 3 for k in range(K)])
 
         refs = v.boundary_reference
         safety = s.limit_safety
-        strain = C.strain_bounds(v.lambda_min, lim.lambda_max, s.strain_smoothing)
+        strain = C.strain_bounds(v.lambda_min * (1 + s.strain_margin), lim.lambda_max, s.strain_smoothing)
         speed = C.cell_speed(lim.v_max * safety, refs)
         accel = C.cell_acceleration(lim.a_max * safety, refs)
-        elbow = C.elbow_angle_limits(v, lim.elbow_min, lim.elbow_max, v.lambda_min, lim.lambda_max)
+        elbow = C.elbow_angle_limits(
+            v, lim.elbow_min * (1 + s.strain_margin), lim.elbow_max * (1 - s.strain_margin), v.lambda_min, lim.lambda_max
+        )
         rate = C.elbow_rate_limits(v, lim.elbow_rate_max * s.rate_safety, lim.elbow_max, lim.lambda_max, s.exact_rate_directions)
         regions = [C.corridor_region(p, e, v.cell_radius, refs) for p, e in enumerate(problem.region_edges)]
         goal = C.goal_conditions(problem.goal.lambdas, problem.goal.sigma_r, problem.goal.sigma_d, problem.goal.translation)
@@ -222,9 +237,11 @@ class Transcription:
             add_c(goal_sign, X[0:6, last], params=pv["goal"])
         add("goal_rest", [X[6:18, last]], 0.0, 0.0)
 
-        jerk_sq = sum(ca.sumsqr(J[:, k]) for k in range(K)) * ds
+        jerk_sq = sum(ca.sumsqr(dv["Jh"][:, k]) for k in range(K)) * ds  # ~ physical jerk^2
         if problem.objective is Objective.TIME:
-            f = ca.sum1(T) + s.jerk_weight * jerk_sq
+            # the split between phases is not unique where consecutive regions overlap widely: a
+            # small quadratic term on the phase durations makes the optimum isolated
+            f = ca.sum1(T) + s.jerk_weight * jerk_sq + s.phase_weight * ca.sumsqr(T)
         else:
             add("duration", [ca.sum1(T) - pv["duration"]], 0.0, 0.0)
             # integral of the summed squared accelerations of all cells, exact for the linear
@@ -263,18 +280,14 @@ class Transcription:
                 "ipopt.tol": s.tol,
                 "ipopt.mu_strategy": s.mu_strategy,
                 "ipopt.linear_solver": "mumps",
+                **{f"ipopt.{k}": v for k, v in s.ipopt_options},
                 "expand": True,
             }
         else:
             opts = {"print_time": False, "expand": True, "fatrop.print_level": 0, "structure_detection": "auto"}
         self.solver = ca.nlpsol("atugv_ocp", s.solver, nlp, opts)
         self.g_fn = ca.Function("g", [w, par], [gg])
-        lbx = np.full(self.w_layout.size, -np.inf)
-        ubx = np.full(self.w_layout.size, np.inf)
-        sl = self.w_layout.slice("T")
-        lbx[sl] = N * s.min_segment_s
-        ubx[sl] = 1e4
-        self.lbx, self.ubx = lbx, ubx
+        self.tnom_slice = self.p_layout.slice("tnom")
         self.build_time_s = time.perf_counter() - t0
 
     # -------------------------------------------------------------------------------------
@@ -288,13 +301,13 @@ class Transcription:
             *(g.d or (0.0, 0.0)),
             0.0,
         ]
-        values = {"start": request.start.channels(), "goal": goal, "duration": [request.duration or 0.0]}
+        values = {"start": request.start.channels(), "goal": goal, "duration": [request.duration or 0.0], "tnom": np.ones(self.problem.phases)}
         for p, region in enumerate(request.corridor):
             normals, offsets = region.halfplanes
             values[f"region{p}"] = np.column_stack([normals, offsets]).reshape(-1)
         return self.p_layout.pack(values)
 
-    def initial_guess(self, request: PlanRequest) -> np.ndarray:
+    def initial_guess(self, request: PlanRequest) -> dict[str, np.ndarray]:
         """Straight segments through the overlaps of consecutive regions, rest-to-rest timing at
         half the speed limit; in each region a shape that fits its narrowest width (a rotation
         and a squeeze across it, found by a small search), blended between phases."""
@@ -327,35 +340,55 @@ class Transcription:
             durations = [float(request.duration) * L / sum(lengths) for L in lengths]
         else:
             durations = [2.0 * L / v.limits.v_max + 1.0 for L in lengths]
-        # shapes: at the start, in each region, at the goal; boundaries take the narrower one
-        region_shapes = [fitting_shape(v, r.array, q_start[2]) for r in request.corridor]
-        any_squeeze = any(min(shp[0], shp[1]) < 1.0 for shp in region_shapes)
-        shapes = [q_start[:4]] + [
-            min(region_shapes[p], region_shapes[p + 1], key=lambda q: min(q[0], q[1])) for p in range(P - 1)
-        ] + [qf[:4] if g.lambda1 is not None else region_shapes[-1]]
+        # shapes at the phase boundaries: fitting the overlap of the two regions
+        bounds_q = [q_start]
+        for p in range(P - 1):
+            inter = shapely.Polygon(request.corridor[p].vertices).intersection(shapely.Polygon(request.corridor[p + 1].vertices))
+            shape = fitting_shape(v, np.array(inter.exterior.coords[:-1]), bounds_q[-1][2])
+            bounds_q.append(np.array([*shape, *(way[p + 1] - box_center(shape, v.boundary_reference))]))
+        final = qf.copy()
+        if g.d is not None:
+            final[4:6] = g.d
+        else:
+            final[4:6] = way[-1] - np.array(q_matrix(*qf[:4]).apply(*centroid))
+        bounds_q.append(final)
+        # each phase: rest-to-rest, shape coordinates blended by a smoothstep while the centroid
+        # of the boundary cells moves straight; timed by the paper's fastest duration
+        from planner.baseline import fastest_duration, smoothstep
+
+        refs = v.boundary_reference
         K = P * N
         X = np.zeros((N_STATE, P * (N + 1)))
         J = np.zeros((6, K))
+        durations = []
+        fine = 8 * N + 1
         for p in range(P):
-            mid = region_shapes[p]
-            for n in range(N + 1):
-                k = p * (N + 1) + n
-                s = n / N
-                beta = s * s * (3 - 2 * s)
-                c = way[p] + beta * (way[p + 1] - way[p])
-                if not any_squeeze:
-                    q = shapes[p] + s * (shapes[p + 1] - shapes[p])
-                elif s <= 0.5:
-                    q = shapes[p] + min(1.0, 4 * s) * (mid - shapes[p])
-                else:
-                    q = mid + min(1.0, 4 * (s - 0.5)) * (shapes[p + 1] - mid) if s >= 0.75 else mid
-                m = q_matrix(*q)
-                d = c - np.array(m.apply(*centroid))
-                X[0:6, k] = [*m, *d]
-                X[10:12, k] = 6 * s * (1 - s) * (way[p + 1] - way[p])  # d(d)/dsigma
-        return self.w_layout.pack({"X": X, "J": J, "T": durations})
+            qa, qb = bounds_q[p], bounds_q[p + 1]
+            ca_ = np.array(q_matrix(*qa[:4]).apply(*centroid)) + qa[4:6]
+            cb_ = np.array(q_matrix(*qb[:4]).apply(*centroid)) + qb[4:6]
+            if request.objective is Objective.EFFORT:
+                Tp = float(request.duration) * lengths[p] / sum(lengths)
+            else:
+                Tp = max(1.2 * fastest_duration(qa, qb, v, samples=201), 1.0)
+            durations.append(Tp)
+            sig = np.linspace(0.0, 1.0, fine)
+            beta = smoothstep(sig)[0]
+            ch = np.zeros((fine, 6))
+            for i, bt in enumerate(beta):
+                shape = qa[:4] + bt * (qb[:4] - qa[:4])
+                m = q_matrix(*shape)
+                ch[i] = [*m, *(ca_ + bt * (cb_ - ca_) - np.array(m.apply(*centroid)))]
+            d1 = np.gradient(ch, sig, axis=0)
+            d2 = np.gradient(d1, sig, axis=0)
+            pick = np.arange(0, fine, 8)
+            block = np.vstack([ch[pick].T, d1[pick].T, d2[pick].T])
+            block[6:, 0] = 0.0
+            block[6:, -1] = 0.0
+            X[:, p * (N + 1) : (p + 1) * (N + 1)] = block
+            J[:, p * N : (p + 1) * N] = np.diff(block[12:18], axis=1) * N
+        return {"X": X, "J": J, "T": np.array(durations)}
 
-    def warm_guess(self, plan: Mapping[str, Any]) -> np.ndarray:
+    def warm_guess(self, plan: Mapping[str, Any]) -> dict[str, np.ndarray]:
         """An initial guess from a previous plan document of the same structure."""
         samples = plan["samples"]
         t = np.asarray(samples["t"], float)
@@ -376,16 +409,48 @@ class Transcription:
             blockx = np.vstack([np.array([np.interp(knots, t, arr[:, i]) for i in range(6)]) * Tp**e for e, arr in enumerate((ch, vel, acc))])
             cols.append(blockx)
             jerks.append(np.diff(blockx[12:18], axis=1) * N)
-        return self.w_layout.pack({"X": np.hstack(cols), "J": np.hstack(jerks), "T": np.diff(bounds)})
+        return {"X": np.hstack(cols), "J": np.hstack(jerks), "T": np.diff(bounds)}
 
-    def solve(self, params: np.ndarray, guess: np.ndarray) -> "RawSolution":
+    def decision_vector(self, guess: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled decision vector and nominal durations from a guess in normalized-time units
+        (``X`` with sigma-derivatives, ``J`` sigma-jerks, ``T`` phase durations in s)."""
+        P, N = self.problem.phases, self.problem.settings.segments_per_phase
+        tn = np.maximum(np.asarray(guess["T"], float).ravel(), 1e-3)
+        col_t = np.repeat(tn, N + 1)
+        X = np.array(guess["X"], float)
+        X[6:12] /= col_t
+        X[12:18] /= col_t**2
+        J = np.array(guess["J"], float) / np.repeat(tn, N) ** 3
+        return self.w_layout.pack({"Xh": X, "Jh": J, "tau": np.ones(P)}), tn
+
+    def unscaled(self, w: np.ndarray, tnom: np.ndarray) -> dict[str, np.ndarray]:
+        """The solution in normalized-time units (inverse of ``decision_vector``)."""
+        N = self.problem.settings.segments_per_phase
+        d = self.w_layout.unpack(w)
+        col_t = np.repeat(tnom, N + 1)
+        X = d["Xh"].copy()
+        X[6:12] *= col_t
+        X[12:18] *= col_t**2
+        return {"X": X, "J": d["Jh"] * np.repeat(tnom, N) ** 3, "T": d["tau"].ravel() * tnom}
+
+    def solve(self, params: np.ndarray, guess: Mapping[str, np.ndarray]) -> "RawSolution":
         t0 = time.perf_counter()
-        sol = self.solver(x0=guess, p=params, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        w0, tnom = self.decision_vector(guess)
+        params = params.copy()
+        params[self.tnom_slice] = tnom
+        N = self.problem.settings.segments_per_phase
+        lbx = np.full(self.w_layout.size, -np.inf)
+        ubx = np.full(self.w_layout.size, np.inf)
+        sl = self.w_layout.slice("tau")
+        lbx[sl] = N * self.problem.settings.min_segment_s / tnom
+        ubx[sl] = 1e4 / tnom
+        sol = self.solver(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
         elapsed = time.perf_counter() - t0
         stats = self.solver.stats()
         w = np.asarray(sol["x"], float).ravel()
         g = np.asarray(sol["g"], float).ravel()
         return RawSolution(
+            solution=self.unscaled(w, tnom),
             w=w,
             g=g,
             success=bool(stats.get("success", False)),
@@ -415,9 +480,8 @@ class Transcription:
                 names.append(fam)
         return names
 
-    def trajectory(self, w: np.ndarray) -> PiecewiseJerk:
-        """The solved motion in physical time (s)."""
-        d = self.w_layout.unpack(w)
+    def trajectory(self, d: Mapping[str, np.ndarray]) -> PiecewiseJerk:
+        """The solved motion in physical time (s), from a solution in normalized-time units."""
         P, N = self.problem.phases, self.problem.settings.segments_per_phase
         T = d["T"].ravel()
         times, states, jerks = [], [], []
@@ -434,53 +498,57 @@ class Transcription:
                 states.append(block[:, N:])
         return PiecewiseJerk(np.array(times + [t0]), np.hstack(states), np.hstack(jerks))
 
-    def phase_times(self, w: np.ndarray) -> list[dict[str, Any]]:
-        T = self.w_layout.unpack(w)["T"].ravel()
+    def phase_times(self, d: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
+        T = np.asarray(d["T"]).ravel()
         ends = np.cumsum(T)
         return [{"region": p, "t0": float(ends[p] - T[p]), "t1": float(ends[p])} for p in range(len(T))]
 
 
-def fitting_shape(vehicle: Any, region: np.ndarray, sigma_r0: float) -> np.ndarray:
-    """(lambda1, lambda2, sigma_r, sigma_d) of a shape that fits ``region``'s narrowest width:
-    the least squeeze (largest smallest strain) over a grid of rotations, nearest to ``sigma_r0``."""
-    from planner.corridor import polygon_min_width
+def box_center(shape: np.ndarray, refs: np.ndarray) -> np.ndarray:
+    """Centre (m) of the bounding box of the points Q(shape) refs."""
+    m = q_matrix(*shape)
+    pts = np.array([m.apply(*a) for a in refs])
+    return (pts.min(axis=0) + pts.max(axis=0)) / 2
 
+
+def fitting_shape(vehicle: Any, region: np.ndarray, sigma_r0: float) -> np.ndarray:
+    """(lambda1, lambda2, sigma_r, sigma_d) of a shape whose disks fit the convex ``region``
+    in every edge direction: the least squeeze (one strain below 1, across one of the edge
+    normals) over a grid of rotations, nearest to ``sigma_r0`` among equals. Elbow-angle limits
+    are respected; falls back to the reference shape."""
     lim = vehicle.limits
     lo = vehicle.lambda_min
-    width = polygon_min_width(region)
     edges = np.roll(region, -1, axis=0) - region
     normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1) / np.linalg.norm(edges, axis=1, keepdims=True)
-    n = normals[int(np.argmin(np.ptp(region @ normals.T, axis=0)))]
-    across = math.atan2(n[1], n[0])
-    refs = vehicle.reference
-    links = [(vehicle.cell(l.cell).reference, vehicle.cell(l.neighbor).reference, l.reach(vehicle.cell_radius)) for l in vehicle.links]
+    widths = np.ptp(region @ normals.T, axis=0)
+    r = vehicle.cell_radius
+    refs = vehicle.boundary_reference
+    link_vecs = np.array([np.subtract(vehicle.cell(l.cell).reference, vehicle.cell(l.neighbor).reference) for l in vehicle.links])
+    reach = np.array([l.reach(r) for l in vehicle.links])
+    dmin = 2 * reach * math.sin(lim.elbow_min / 2) * 1.02
+    dmax = 2 * reach * math.sin(lim.elbow_max / 2)
     best = None
-    for rot in np.linspace(-math.pi / 2, math.pi / 2, 37) + sigma_r0:
-        for lam in np.linspace(1.0, lo * 1.01, 25):
-            # squeeze by lam across the narrow direction, after rotating by rot
-            q = np.array([lam, 1.0, rot, across - rot])  # squeezed by lam across the region
-            m = q_matrix(*q)
-            pts = np.array([m.apply(*a) for a in refs])
-            fits = np.ptp(pts @ n) + 2 * vehicle.cell_radius <= 0.97 * width
-            ok = fits
-            for a, b, reach in links:
-                dx, dy = m.apply(a[0] - b[0], a[1] - b[1])
-                dist = math.hypot(dx, dy)
-                ok = ok and 2 * reach * math.sin(lim.elbow_min / 2) * 1.02 <= dist <= 2 * reach * math.sin(lim.elbow_max / 2)
-            if ok:
-                score = (lam, -abs(rot - sigma_r0))
-                if best is None or score > best[0]:
-                    best = (score, q)
+    for lam in np.linspace(1.0, lo * 1.01, 17):
+        for rot in sigma_r0 + np.concatenate([[0.0], np.linspace(-math.pi / 2, math.pi / 2, 19)]):
+            for n in normals if lam < 1.0 else normals[:1]:
+                q = np.array([lam, 1.0, rot, math.atan2(n[1], n[0]) - rot])  # squeezed across n
+                m = q_matrix(*q)
+                pts = np.array([m.apply(*a) for a in refs])
+                if np.any(np.ptp(pts @ normals.T, axis=0) + 2 * r > 0.97 * widths):
+                    continue
+                dist = np.hypot(*m.apply(link_vecs[:, 0], link_vecs[:, 1]))
+                if np.any(dist < dmin) or np.any(dist > dmax):
+                    continue
+                best = q
                 break
-    if best is None:
-        return np.array([1.0, 1.0, sigma_r0, 0.0])
-    if best[0][0] >= 1.0:
-        return np.array([1.0, 1.0, sigma_r0, 0.0])
-    return best[1]
+            if best is not None:
+                return best
+    return np.array([1.0, 1.0, sigma_r0, 0.0])
 
 
 @dataclass(frozen=True)
 class RawSolution:
+    solution: Mapping[str, np.ndarray]  # X, J, T in normalized-time units
     w: np.ndarray
     g: np.ndarray
     success: bool
@@ -526,7 +594,7 @@ def solve_request(
             pass  # a plan of another structure: fall back to the default guess
     raw = tr.solve(params, guess)
     violations = tr.violations(raw.g)
-    traj = tr.trajectory(raw.w)
+    traj = tr.trajectory(raw.solution)
     duration = grid_duration(traj.duration, rate_hz)
     grid = Rescaled(traj, duration)
     samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
@@ -560,7 +628,7 @@ def solve_request(
         method="ocp",
         rate_hz=rate_hz,
         solver=solver_info,
-        phases=[{**ph, "t0": ph["t0"] * duration / traj.duration, "t1": ph["t1"] * duration / traj.duration} for ph in tr.phase_times(raw.w)],
+        phases=[{**ph, "t0": ph["t0"] * duration / traj.duration, "t1": ph["t1"] * duration / traj.duration} for ph in tr.phase_times(raw.solution)],
         active_constraints=tr.active(raw.g),
         message=message,
     )
