@@ -167,6 +167,11 @@ class Transcription:
         refs = v.boundary_reference
         safety = s.limit_safety
         strain = C.strain_bounds(v.lambda_min * (1 + s.strain_margin), lim.lambda_max, s.strain_smoothing)
+        # inside the trajectory the upper bound gets the margin too; the first and last segment
+        # keep the plain bound, since start and goal may sit on it (lambda = lambda_max = 1)
+        strain_inner = C.strain_bounds(
+            v.lambda_min * (1 + s.strain_margin), lim.lambda_max * (1 - s.strain_margin), s.strain_smoothing
+        )
         speed = C.cell_speed(lim.v_max * safety, refs)
         accel = C.cell_acceleration(lim.a_max * safety, refs)
         elbow = C.elbow_angle_limits(
@@ -227,7 +232,10 @@ class Transcription:
                 xm = x + xd * ds / 2 + xdd * ds**2 / 8 + j * ds**3 / 48
                 vm = xd + xdd * ds / 2 + j * ds**2 / 8
                 final = k + 1 == K
+                edge = k == 0 or k >= K - 2
                 for con in checkpoint:
+                    if con is strain and not edge:
+                        con = strain_inner
                     add_c(con, xm, vm / Tp, tag=f" segment {k}")
                     if not (final and con is strain and problem.goal.lambdas):
                         add_c(con, X[0:6, c1], X[6:12, c1] / Tp, tag=f" knot {k + 1}")
@@ -474,7 +482,10 @@ class Transcription:
         for b in self.blocks:
             lo, hi, val = self.lbg[b.start : b.stop], self.ubg[b.start : b.stop], g[b.start : b.stop]
             ineq = lo != hi
-            near = ineq & ((np.abs(val - lo) <= tol * np.maximum(1, np.abs(lo))) | (np.abs(val - hi) <= tol * np.maximum(1, np.abs(hi))))
+            with np.errstate(invalid="ignore"):
+                at_lo = np.isfinite(lo) & (np.abs(val - lo) <= tol * np.maximum(1, np.abs(lo)))
+                at_hi = np.isfinite(hi) & (np.abs(val - hi) <= tol * np.maximum(1, np.abs(hi)))
+            near = ineq & (at_lo | at_hi)
             fam = b.name.split(" ")[0]
             if near.any() and fam not in names:
                 names.append(fam)

@@ -1,0 +1,89 @@
+"""Plots of a plan (matplotlib, Agg): cell x/y versus time, the six coordinates with their
+bounds, and a top view of the corridor with the vehicle at several instants."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from planner.atomic import write_bytes_atomic
+from planner.kinematics import COORD_NAMES
+
+
+def _figure_png(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    return buf.getvalue()
+
+
+def plot_plan(plan: Mapping[str, Any], prefix: str | Path) -> list[Path]:
+    """Write ``PREFIX_xy.png``, ``PREFIX_coordinates.png`` and ``PREFIX_top.png``; returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Polygon
+
+    prefix = Path(prefix)
+    smp = plan["samples"]
+    t = np.asarray(smp["t"], float)
+    q = np.asarray(smp["q"], float)
+    cells = {int(k): np.asarray(v, float) for k, v in smp["cells"].items()}
+    vehicle = plan["vehicle"]
+    r = float(vehicle["cell_radius"])
+    powered = {c["id"]: c["powered"] for c in vehicle["cells"]}
+    lim = plan["limits"]
+    title = f"{vehicle['name']} — {plan['method']} — {plan['status']} — {plan['duration']:.2f} s"
+    out = []
+
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for cid, pts in sorted(cells.items()):
+        style = "-" if powered.get(cid, True) else "--"
+        axes[0].plot(t, pts[:, 0], style, label=f"cell {cid}")
+        axes[1].plot(t, pts[:, 1], style)
+    axes[0].set_ylabel("x (m)")
+    axes[1].set_ylabel("y (m)")
+    axes[1].set_xlabel("t (s)")
+    axes[0].legend(ncol=4, fontsize=7)
+    axes[0].set_title(title)
+    out.append(write_bytes_atomic(prefix.with_name(prefix.name + "_xy.png"), _figure_png(fig)))
+    plt.close(fig)
+
+    fig, axes = plt.subplots(3, 2, figsize=(9, 7), sharex=True)
+    for k, ax in enumerate(axes.T.ravel()):
+        ax.plot(t, q[:, k])
+        ax.set_ylabel(COORD_NAMES[k] + (" (rad)" if k in (2, 3) else " (m)" if k >= 4 else ""))
+        if k < 2:
+            ax.axhline(lim["lambda_min"], color="r", lw=0.8, ls=":")
+            ax.axhline(lim["lambda_max"], color="r", lw=0.8, ls=":")
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    fig.suptitle(title)
+    out.append(write_bytes_atomic(prefix.with_name(prefix.name + "_coordinates.png"), _figure_png(fig)))
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for reg in plan["corridor"]:
+        ax.add_patch(Polygon(reg["vertices"], closed=True, fc=(0.85, 0.92, 1.0), ec="steelblue", alpha=0.6))
+    links = [(c["id"], n) for c in vehicle["cells"] for n in c["neighbors"]]
+    for cid, pts in sorted(cells.items()):
+        ax.plot(pts[:, 0], pts[:, 1], lw=0.8)
+    for k in np.linspace(0, len(t) - 1, 6).round().astype(int):
+        shade = 0.25 + 0.6 * k / max(len(t) - 1, 1)
+        for i, j in links:
+            a, b = cells[i][k], cells[j][k]
+            ax.plot([a[0], b[0]], [a[1], b[1]], color=(0.3, 0.3, 0.3), lw=0.6, alpha=shade)
+        for cid, pts in cells.items():
+            color = "tab:orange" if powered.get(cid, True) else "tab:green"
+            ax.add_patch(Circle(pts[k], r, fc="none", ec=color, lw=1.0, alpha=shade))
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title)
+    out.append(write_bytes_atomic(prefix.with_name(prefix.name + "_top.png"), _figure_png(fig)))
+    plt.close(fig)
+    return out
