@@ -40,7 +40,7 @@ from planner.errors import BadInput
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.ros2_profile import PoseMeasurement, Ros2Profile
-from runtime.wire import Abort, Arm, CellSetpoint, WireError, _num, _table, dumps, loads
+from runtime.wire import Abort, Arm, CellSetpoint, WireError, wire_number, wire_table, dumps, loads
 
 DEFAULT_VEHICLE = "four_cell"  # the hardware vehicle, when --vehicle is not given
 
@@ -74,12 +74,12 @@ def encode_mocap_pose(t: float, x: float, y: float, yaw: float) -> bytes:
 
 
 def decode_mocap_pose(payload: bytes) -> PoseMeasurement:
-    table = _table(loads(payload, "MocapPose"), "MocapPose", ("t", "p", "yaw"))
+    table = wire_table(loads(payload, "MocapPose"), "MocapPose", ("t", "p", "yaw"))
     p = table["p"]
     if not isinstance(p, list) or len(p) != 2:
         raise WireError("MocapPose.p", "expected [x, y] (2 numbers)")
     return PoseMeasurement(
-        _num(table["t"], "MocapPose.t"), _num(p[0], "MocapPose.p[0]"), _num(p[1], "MocapPose.p[1]"), _num(table["yaw"], "MocapPose.yaw")
+        wire_number(table["t"], "MocapPose.t"), wire_number(p[0], "MocapPose.p[0]"), wire_number(p[1], "MocapPose.p[1]"), wire_number(table["yaw"], "MocapPose.yaw")
     )
 
 
@@ -90,11 +90,11 @@ def encode_sim_command(t: float, vx: float, vy: float) -> bytes:
 
 def decode_sim_command(payload: bytes) -> tuple[float, float, float]:
     """(t, vx, vy) of a simulator command."""
-    table = _table(loads(payload, "SimCommand"), "SimCommand", ("t", "v"))
+    table = wire_table(loads(payload, "SimCommand"), "SimCommand", ("t", "v"))
     v = table["v"]
     if not isinstance(v, list) or len(v) != 2:
         raise WireError("SimCommand.v", "expected [vx, vy] (2 numbers)")
-    return _num(table["t"], "SimCommand.t"), _num(v[0], "SimCommand.v[0]"), _num(v[1], "SimCommand.v[1]")
+    return wire_number(table["t"], "SimCommand.t"), wire_number(v[0], "SimCommand.v[0]"), wire_number(v[1], "SimCommand.v[1]")
 
 
 @dataclass(frozen=True)
@@ -197,7 +197,7 @@ class AgentState:
 
     @classmethod
     def from_bytes(cls, payload: bytes) -> "AgentState":
-        t = _table(loads(payload, "AgentState"), "AgentState", cls.KEYS)
+        t = wire_table(loads(payload, "AgentState"), "AgentState", cls.KEYS)
         try:
             mode = Mode(t["mode"])
         except ValueError:
@@ -206,9 +206,9 @@ class AgentState:
         if not isinstance(v, list) or len(v) != 2:
             raise WireError("AgentState.v", "expected [vx, vy]")
         return cls(
-            _num(t["t"], "AgentState.t"), int(t["cell"]), mode, t["plan_id"], int(t["seq"]),
-            (_num(v[0], "AgentState.v[0]"), _num(v[1], "AgentState.v[1]")),
-            None if t["error"] is None else _num(t["error"], "AgentState.error"), int(t["dropped"]), int(t["ignored"]),
+            wire_number(t["t"], "AgentState.t"), int(t["cell"]), mode, t["plan_id"], int(t["seq"]),
+            (wire_number(v[0], "AgentState.v[0]"), wire_number(v[1], "AgentState.v[1]")),
+            None if t["error"] is None else wire_number(t["error"], "AgentState.error"), int(t["dropped"]), int(t["ignored"]),
         )
 
 

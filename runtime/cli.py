@@ -93,5 +93,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO")
     p.add_argument("--out", type=Path, default=None, metavar="DIR")
     p.add_argument("--method", choices=("ocp", "linear"), default=None)
+    p.add_argument("--seed", type=int, default=None, metavar="N", help="simulator noise seed")
+    p.add_argument("--start-in", type=float, default=None, metavar="SECONDS", help="delay before the plan starts")
+    p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS", help="logging after the plan ends")
     add_zenoh_arguments(p)
     p.set_defaults(handler=_demo)

@@ -34,7 +34,7 @@ from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
-from runtime.wire import ElbowSetpoints, _num, loads
+from runtime.wire import ElbowSetpoints, wire_number, loads
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 
@@ -64,8 +64,8 @@ def decode_elbow_state(payload: bytes) -> tuple[float, dict[str, float], bool]:
     t = loads(payload, "ElbowState")
     if not isinstance(t, Mapping) or not isinstance(t.get("angles"), Mapping):
         raise BadInput("ElbowState: expected an object with 'angles'")
-    angles = {str(k): _num(v, f"ElbowState.angles.{k}") for k, v in t["angles"].items()}
-    return _num(t.get("t", 0.0), "ElbowState.t"), angles, bool(t.get("ok", True))
+    angles = {str(k): wire_number(v, f"ElbowState.angles.{k}") for k, v in t["angles"].items()}
+    return wire_number(t.get("t", 0.0), "ElbowState.t"), angles, bool(t.get("ok", True))
 
 
 class Simulator:

@@ -58,7 +58,7 @@ def dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
-def _table(value: Any, where: str, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> Mapping[str, Any]:
+def wire_table(value: Any, where: str, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> Mapping[str, Any]:
     if not isinstance(value, Mapping):
         raise WireError(where, f"expected an object, got {type(value).__name__}")
     allowed = keys + optional
@@ -71,7 +71,7 @@ def _table(value: Any, where: str, keys: tuple[str, ...], optional: tuple[str, .
     return value
 
 
-def _num(value: Any, where: str) -> float:
+def wire_number(value: Any, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise WireError(where, f"expected a number, got {type(value).__name__}")
     x = float(value)
@@ -99,7 +99,7 @@ def _str(value: Any, where: str, *, nonempty: bool = True) -> str:
 def _vec2(value: Any, where: str) -> tuple[float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise WireError(where, "expected [x, y] (2 numbers)")
-    return (_num(value[0], f"{where}[0]"), _num(value[1], f"{where}[1]"))
+    return (wire_number(value[0], f"{where}[0]"), wire_number(value[1], f"{where}[1]"))
 
 
 def _choice(value: Any, where: str, allowed: tuple[str, ...]) -> str:
@@ -127,7 +127,7 @@ class _Message:
 
     @classmethod
     def from_dict(cls, table: Any):
-        return cls._parse(_table(table, cls._NAME, cls._KEYS))
+        return cls._parse(wire_table(table, cls._NAME, cls._KEYS))
 
     @classmethod
     def from_bytes(cls, payload: bytes | bytearray | memoryview | str):
@@ -157,7 +157,7 @@ class CellSetpoint(_Message):
         n = self._NAME
         object.__setattr__(self, "plan_id", _str(self.plan_id, f"{n}.plan_id"))
         object.__setattr__(self, "seq", _int(self.seq, f"{n}.seq"))
-        object.__setattr__(self, "t_exec", _num(self.t_exec, f"{n}.t_exec"))
+        object.__setattr__(self, "t_exec", wire_number(self.t_exec, f"{n}.t_exec"))
         for key in ("p", "v", "a"):
             object.__setattr__(self, key, _vec2(getattr(self, key), f"{n}.{key}"))
 
@@ -186,14 +186,14 @@ class ElbowSetpoints(_Message):
         n = self._NAME
         object.__setattr__(self, "plan_id", _str(self.plan_id, f"{n}.plan_id"))
         object.__setattr__(self, "seq", _int(self.seq, f"{n}.seq"))
-        object.__setattr__(self, "t_exec", _num(self.t_exec, f"{n}.t_exec"))
+        object.__setattr__(self, "t_exec", wire_number(self.t_exec, f"{n}.t_exec"))
         if not isinstance(self.angles, Mapping):
             raise WireError(f"{n}.angles", f"expected an object, got {type(self.angles).__name__}")
         angles: dict[str, float] = {}
         for name, val in self.angles.items():
             if not isinstance(name, str) or not _LINK_RE.match(name):
                 raise WireError(f"{n}.angles", f"link name '{name}' is not of the form 'i-j'")
-            angles[name] = _num(val, f"{n}.angles.{name}")
+            angles[name] = wire_number(val, f"{n}.angles.{name}")
         object.__setattr__(self, "angles", angles)
 
     def __hash__(self) -> int:
@@ -220,7 +220,7 @@ class Arm(_Message):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "plan_id", _str(self.plan_id, "Arm.plan_id"))
-        object.__setattr__(self, "t_start", _num(self.t_start, "Arm.t_start"))
+        object.__setattr__(self, "t_start", wire_number(self.t_start, "Arm.t_start"))
 
     def to_dict(self) -> dict[str, Any]:
         return {"plan_id": self.plan_id, "t_start": self.t_start}
@@ -270,7 +270,7 @@ class ErrorReply(_Message):
 
     @classmethod
     def _parse(cls, t: Mapping[str, Any]) -> "ErrorReply":
-        inner = _table(t["error"], "ErrorReply.error", ("kind", "message"))
+        inner = wire_table(t["error"], "ErrorReply.error", ("kind", "message"))
         return cls(inner["kind"], inner["message"])
 
     @classmethod
@@ -305,7 +305,7 @@ class PlanQuery:
         if not isinstance(self.request, Mapping):
             raise WireError("request", f"expected an object, got {type(self.request).__name__}")
         object.__setattr__(self, "method", _choice(self.method, "method", PLAN_METHODS))
-        rate = _num(self.rate_hz, "rate_hz")
+        rate = wire_number(self.rate_hz, "rate_hz")
         if rate <= 0:
             raise WireError("rate_hz", f"must be > 0, got {rate}")
         object.__setattr__(self, "rate_hz", rate)

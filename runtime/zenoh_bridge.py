@@ -45,6 +45,9 @@ class ZenohSettings:
             conf.insert_json5("scouting/multicast/enabled", "false")
             if not self.listen and not self.connect:
                 conf.insert_json5("listen/endpoints", json.dumps(list(DEFAULT_LISTEN)))
+            elif not self.listen:
+                # a peer that only connects would otherwise listen on every interface
+                conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if self.mode is not None and self.config_file is not None:
             conf.insert_json5("mode", json.dumps(self.mode))
         if self.listen:
