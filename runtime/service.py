@@ -14,12 +14,19 @@ reply is sent from the future's completion. Exceptions become error replies in e
 place (``_send_reply``). A worker that dies (``BrokenProcessPool``) fails only the queries it
 had; the pool is recreated. Every served plan is archived (``runtime.archive``) before it is
 replied. The liveliness token ``keys.ALIVE_PLANNER`` is declared once the workers are warm.
+
+Limits (one client cannot exhaust the service): a query payload longer than
+``max_request_bytes`` is answered ``bad_request`` before it is parsed; a solve running longer
+than ``max_solve_s`` (wall clock, counted from the moment a worker starts it) is stopped by
+killing its worker (SIGKILL) and answered ``failed`` "solve time limit N s exceeded"; the pool
+is rebuilt and the other solves the kill interrupted are resubmitted once to the new pool.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import signal
 import threading
 import time
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
@@ -37,6 +44,8 @@ log = logging.getLogger("atugv.service")
 
 DEFAULT_ARCHIVE = Path("runs/planner_archive.sqlite")
 DEFAULT_TIMEOUT_S = 120.0
+DEFAULT_MAX_REQUEST_BYTES = 1 << 20  # 1 MiB: a 124-cell inline vehicle request is ~60 kB
+DEFAULT_MAX_SOLVE_S = 60.0  # below the clients' 120 s query timeout, so they get a reply
 
 # ---------------------------------------------------------------------------------------------
 # Worker side (runs in the pool's spawned processes). The per-process Planner lives in this
@@ -45,12 +54,13 @@ DEFAULT_TIMEOUT_S = 120.0
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(barrier: Any) -> None:
+def _worker_init(barrier: Any, started: Any = None) -> None:
     from planner.api import Planner
 
     _WORKER["planner"] = Planner()
     _WORKER["verify"] = _load_verifier()
     _WORKER["barrier"] = barrier
+    _WORKER["started"] = started  # queue of (token, pid): a solve has started in this worker
 
 
 def _load_verifier():
@@ -96,11 +106,16 @@ def failed_checks(report: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def solve_job(request: Mapping[str, Any], method: str, rate_hz: float) -> tuple[str, bytes]:
+def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: int | None = None) -> tuple[str, bytes]:
     """Plan, verify and encode one request (in a worker). Returns (plan id, plan JSON bytes).
     Raises the planner's typed errors; a plan that is not optimal or fails verification is a
-    ``SolverFailure`` (or ``Infeasible``) naming why."""
+    ``SolverFailure`` (or ``Infeasible``) naming why. With a ``token``, first reports
+    ``(token, pid)`` to the service (the start of its solve-time limit)."""
     from planner.plan_file import PlanStatus
+
+    started = _WORKER.get("started")
+    if token is not None and started is not None:
+        started.put((token, os.getpid()))
 
     planner = _WORKER["planner"]
     result = planner.plan(request, method=method, rate_hz=rate_hz)
@@ -126,14 +141,39 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float) -> tuple[
 
 @dataclass(frozen=True)
 class ServiceSettings:
-    """``archive``: SQLite file (":memory:" for none on disk); ``workers``: solver processes."""
+    """``archive``: SQLite file (":memory:" for none on disk); ``workers``: solver processes;
+    ``max_request_bytes``: longest accepted query payload (bytes); ``max_solve_s``: wall-clock
+    limit of one solve (s)."""
 
     archive: Path | str = DEFAULT_ARCHIVE
     workers: int = 2
+    max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
+    max_solve_s: float = DEFAULT_MAX_SOLVE_S
 
     def __post_init__(self) -> None:
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
             raise BadInput(f"--workers: must be an integer >= 1, got {self.workers!r}")
+        m = self.max_request_bytes
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise BadInput(f"--max-request-bytes: must be an integer >= 1, got {m!r}")
+        t = self.max_solve_s
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < float("inf")):
+            raise BadInput(f"--max-solve-s: must be a finite number > 0 (s), got {t!r}")
+
+
+@dataclass
+class _Solve:
+    """One plan query's solve across attempts (a resubmission after a pool kill)."""
+
+    token: int
+    query: PlanQuery
+    outer: Future
+    attempts: int = 0
+    generation: int = -1
+    current: Future | None = None
+    pid: int | None = None
+    timer: threading.Timer | None = None
+    timed_out: bool = False
 
 
 class _Pool:
@@ -144,10 +184,19 @@ class _Pool:
 
         ctx = multiprocessing.get_context("spawn")
         self.generation = generation
+        self.started = ctx.SimpleQueue()  # (token, pid) from the workers; None ends the reader
         self.executor = ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(ctx.Barrier(workers),)
+            max_workers=workers, mp_context=ctx, initializer=_worker_init,
+            initargs=(ctx.Barrier(workers), self.started),
         )
         self.pids: set[int] = set()
+
+    def retire(self) -> None:
+        """Stop the start-report reader of this pool."""
+        try:
+            self.started.put(None)
+        except Exception:
+            pass
 
 
 class PlannerService:
@@ -163,7 +212,11 @@ class PlannerService:
         self._archive: ArchiveThread | None = None
         self._entities: list[Any] = []
         self._closed = threading.Event()
+        self._solves: dict[int, _Solve] = {}
+        self._killed_generations: set[int] = set()  # pools with a worker killed for the time limit
+        self._next_token = 0
         self.restarts = 0
+        self.time_limit_kills = 0
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -171,6 +224,7 @@ class PlannerService:
         self._archive = ArchiveThread(self.settings.archive)
         with self._lock:
             self._pool = _Pool(self.settings.workers, 0)
+        self._watch_starts(self._pool)
         self._warm(self._pool, wait=True)
         self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
         self._entities.append(self.session.declare_queryable(keys.PLANNER_ARCHIVE + "/*", self._on_archive_query))
@@ -190,8 +244,12 @@ class PlannerService:
         self._entities.clear()
         with self._lock:
             pool, self._pool = self._pool, None
+            timers = [s.timer for s in self._solves.values() if s.timer is not None]
+        for t in timers:
+            t.cancel()
         if pool is not None:
             pool.executor.shutdown(wait=True, cancel_futures=True)
+            pool.retire()
         if self._archive is not None:
             self._archive.close()
 
@@ -243,9 +301,103 @@ class PlannerService:
             self.restarts += 1
         log.warning("planner worker died; pool recreated (restart %d)", self.restarts)
         old.executor.shutdown(wait=False, cancel_futures=True)
+        old.retire()
+        self._watch_starts(new)
         self._warm(new, wait=False)
 
-    def _submit(self, query: PlanQuery) -> Future:
+    # -- solves with the time limit ---------------------------------------------------------
+
+    def _watch_starts(self, pool: _Pool) -> None:
+        """A reader thread of ``pool``'s start reports: each starts that solve's deadline."""
+
+        def run() -> None:
+            while True:
+                try:
+                    item = pool.started.get()
+                except Exception:  # the queue broke with a killed worker
+                    return
+                if item is None:
+                    return
+                self._on_started(pool.generation, *item)
+
+        threading.Thread(target=run, name=f"atugv-starts-{pool.generation}", daemon=True).start()
+
+    def _solve(self, query: PlanQuery) -> Future:
+        """Future of (plan id, plan bytes) for ``query``, under the solve-time limit."""
+        solve = _Solve(0, query, Future())
+        self._attempt(solve)
+        return solve.outer
+
+    def _attempt(self, solve: _Solve) -> None:
+        """Submit ``solve`` under a fresh token (one per attempt: a start report names it)."""
+        with self._lock:
+            self._next_token += 1
+            solve.token, solve.current, solve.pid = self._next_token, None, None
+            self._solves[solve.token] = solve
+        try:
+            fut, generation = self._submit(solve.query, solve.token)
+        except BaseException:
+            with self._lock:
+                self._solves.pop(solve.token, None)
+            raise
+        with self._lock:
+            solve.current, solve.generation = fut, generation
+        attempt = solve.attempts
+        fut.add_done_callback(lambda f: self._solved(solve, f, attempt))
+
+    def _on_started(self, generation: int, token: int, pid: int) -> None:
+        with self._lock:
+            solve = self._solves.get(token)
+            if solve is None or (solve.current is not None and solve.current.done()):
+                return
+            solve.pid = pid
+            timer = threading.Timer(self.settings.max_solve_s, self._on_deadline, (solve, solve.attempts))
+            timer.daemon = True
+            solve.timer = timer
+        timer.start()
+
+    def _on_deadline(self, solve: _Solve, attempt: int) -> None:
+        with self._lock:
+            if solve.attempts != attempt or solve.pid is None or (solve.current is not None and solve.current.done()):
+                return
+            solve.timed_out = True
+            pid = solve.pid
+            self._killed_generations.add(solve.generation)
+            self.time_limit_kills += 1
+        log.warning("solve exceeded %.3g s: killing worker %d", self.settings.max_solve_s, pid)
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+    def _solved(self, solve: _Solve, fut: Future, attempt: int) -> None:
+        with self._lock:
+            self._solves.pop(solve.token, None)
+            if solve.timer is not None:
+                solve.timer.cancel()
+                solve.timer = None
+            killed = solve.generation in self._killed_generations
+        exc = None if fut.cancelled() else fut.exception()
+        if isinstance(exc, BrokenProcessPool):
+            self._replace_pool(solve.generation)
+        if solve.timed_out:
+            exc = SolverFailure(f"solve time limit {self.settings.max_solve_s:g} s exceeded "
+                                "(atugv serve --max-solve-s); the solve was stopped")
+        elif isinstance(exc, BrokenProcessPool) and killed and solve.attempts == 0 and not self._closed.is_set():
+            solve.attempts += 1  # collateral of a time-limit kill: once more on the new pool
+            try:
+                self._attempt(solve)
+                return
+            except BaseException as again:
+                exc = again
+        if fut.cancelled() and exc is None:
+            solve.outer.set_exception(CancelledError())
+        elif exc is not None:
+            solve.outer.set_exception(exc)
+        else:
+            solve.outer.set_result(fut.result())
+
+    def _submit(self, query: PlanQuery, token: int | None = None) -> tuple[Future, int]:
         """Submit to the current pool; one retry on a fresh pool if it is already broken."""
         for attempt in (0, 1):
             with self._lock:
@@ -253,19 +405,14 @@ class PlannerService:
             if pool is None:
                 raise SolverFailure("planner service is shutting down")
             try:
-                fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz)
+                fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz, token)
             except BrokenProcessPool:
                 self._replace_pool(pool.generation)
                 if attempt:
                     raise
                 continue
-            fut.add_done_callback(lambda f, g=pool.generation: self._on_job_done(f, g))
-            return fut
+            return fut, pool.generation
         raise AssertionError("unreachable")
-
-    def _on_job_done(self, fut: Future, generation: int) -> None:
-        if not fut.cancelled() and isinstance(fut.exception(), BrokenProcessPool):
-            self._replace_pool(generation)
 
     # -- queries ----------------------------------------------------------------------------
 
@@ -281,9 +428,9 @@ class PlannerService:
         job = self._keep(query)
         outcome: Future = Future()
         try:
-            payload = _payload_bytes(query)
+            payload = _payload_bytes(query, self.settings.max_request_bytes)
             parsed = PlanQuery.from_bytes(payload)
-            solved = self._submit(parsed)
+            solved = self._solve(parsed)
         except BaseException as exc:
             outcome.set_exception(exc)
             self._send_reply(job, keys.PLANNER_PLAN, outcome)
@@ -363,9 +510,13 @@ class PlannerService:
                 pass
 
 
-def _payload_bytes(query: Any) -> bytes:
+def _payload_bytes(query: Any, limit: int | None = None) -> bytes:
+    """The query payload; BadInput when empty or (before copying it) longer than ``limit``."""
     if query.payload is None:
         raise BadInput("request: the query payload must be a request (JSON); it is empty")
+    size = len(query.payload)
+    if limit is not None and size > limit:
+        raise BadInput(f"request: {size} bytes is more than the limit of {limit} bytes (atugv serve --max-request-bytes)")
     return query.payload.to_bytes()
 
 

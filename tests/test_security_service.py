@@ -1,0 +1,122 @@
+"""The planner service's limits, over real Zenoh sessions on loopback: a request longer than
+``max_request_bytes`` is refused before it is parsed, a solve longer than ``max_solve_s`` is
+stopped (its worker killed, the pool rebuilt) and answered ``failed``; the service keeps serving."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from planner.errors import BadInput, SolverFailure
+from planner.schema import load_table_file
+from runtime import keys
+from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
+from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
+from runtime.zenoh_bridge import open_session, peer_settings
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "configs" / "scenarios"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def table(name: str) -> dict:
+    return load_table_file(SCENARIOS / f"{name}.toml")
+
+
+def only_error(replies) -> ErrorReply:
+    got = [decode_plan_reply(r.err.payload.to_bytes()) for r in replies if r.err is not None]
+    assert len(got) == 1 and isinstance(got[0], ErrorReply), got
+    return got[0]
+
+
+@pytest.fixture()
+def service_pair(tmp_path, request):
+    """(client session, service) with the settings given by ``request.param`` (a dict)."""
+    port = free_port()
+    extra = getattr(request, "param", {})
+    with open_session(peer_settings(listen=[f"tcp/127.0.0.1:{port}"])) as server:
+        with open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as client:
+            settings = ServiceSettings(archive=tmp_path / "plans.sqlite", workers=1, **extra)
+            with PlannerService(server, settings) as service:
+                assert wait_for_service(client, 10.0), "service token not seen"
+                yield client, service
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("service_pair", [{"max_request_bytes": 4096}], indirect=True)
+def test_oversized_request_refused_before_parsing(service_pair):
+    client, service = service_pair
+    small = PlanQuery(table("paper_experiment"), "linear").to_bytes()
+    assert len(small) < 4096
+    # padding inside a valid request, and a payload that is not even JSON: both are refused by
+    # size alone (the message names the limit, not a field)
+    padded = json.dumps({**table("paper_experiment"), "method": "linear", "pad": "x" * 5000}).encode()
+    for payload in (padded, b"\xff" * 100_000):
+        err = only_error(client.get(keys.PLANNER_PLAN, payload=payload, timeout=30))
+        assert err.kind == "bad_request"
+        assert err.message == (f"request: {len(payload)} bytes is more than the limit of 4096 bytes "
+                               "(atugv serve --max-request-bytes)")
+        with pytest.raises(BadInput):
+            raise err.to_exception()
+    # a request under the limit is still served
+    doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear"), timeout=30)
+    assert doc["status"] == "optimal"
+    assert service.in_flight == 0
+
+
+@pytest.mark.timeout(60)
+def test_default_request_limit_is_far_above_a_124_cell_vehicle(service_pair):
+    """The default limit (1 MiB) leaves room: the largest vehicle's resolved table (124 cells,
+    every cell's neighbours, arms and reference) is a small fraction of it."""
+    from planner.vehicle import subdivided_vehicle
+    from runtime.service import DEFAULT_MAX_REQUEST_BYTES
+    from runtime.wire import dumps
+
+    _, service = service_pair
+    assert service.settings.max_request_bytes == DEFAULT_MAX_REQUEST_BYTES == 1 << 20
+    vehicle = subdivided_vehicle(5)
+    assert len(vehicle.ids) == 124
+    size = len(PlanQuery({**table("paper_experiment"), "vehicle": vehicle.to_dict()}, "linear").to_bytes())
+    assert size < DEFAULT_MAX_REQUEST_BYTES / 10, size
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("service_pair", [{"max_solve_s": 1.0}], indirect=True)
+def test_solve_time_limit_kills_the_solve_and_the_service_recovers(service_pair):
+    client, service = service_pair
+    pids_before = service.worker_pids
+    t0 = time.monotonic()
+    # the door OCP takes several seconds (8 s here): well over the 1 s limit
+    with pytest.raises(SolverFailure, match=r"^solve time limit 1 s exceeded \(atugv serve --max-solve-s\)"):
+        request_plan(client, PlanQuery(table("door"), "ocp"), timeout=60)
+    elapsed = time.monotonic() - t0
+    assert elapsed < 5.0, f"the limit did not stop the solve in time ({elapsed:.1f} s)"
+    assert service.time_limit_kills == 1
+    # the pool was rebuilt with new workers and serves the next request
+    doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear"), timeout=60)
+    assert doc["status"] == "optimal"
+    assert service.restarts == 1
+    assert service.worker_pids and not (service.worker_pids & pids_before)
+    assert service.in_flight == 0
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("kwargs, match", [
+    ({"max_request_bytes": 0}, r"--max-request-bytes: must be an integer >= 1, got 0"),
+    ({"max_request_bytes": 1.5}, r"--max-request-bytes: must be an integer >= 1, got 1\.5"),
+    ({"max_solve_s": 0}, r"--max-solve-s: must be a finite number > 0 \(s\), got 0"),
+    ({"max_solve_s": float("inf")}, r"--max-solve-s: must be a finite number > 0 \(s\), got inf"),
+    ({"max_solve_s": float("nan")}, r"--max-solve-s: must be a finite number > 0 \(s\), got nan"),
+])
+def test_limit_settings_validated(kwargs, match):
+    with pytest.raises(BadInput, match=match):
+        ServiceSettings(archive=":memory:", **kwargs)
