@@ -254,14 +254,14 @@ def elbow_rate_limits(
     return Constraint("elbow_rate", At.CHECKPOINT, size, (0.0,) * size, (INF,) * size, fn)
 
 
-def goal_conditions(lambda_sum: bool, sigma_r: bool, sigma_d: bool, translation: bool) -> Constraint:
+def goal_conditions(lambda_sum: bool, sigma_r: bool, sigma_d: bool, translation: bool, isotropic: bool = False) -> Constraint:
     """Equalities on the final channels for the goal coordinates that are given.
 
     Parameters (7): lambda1, lambda2, sigma_r, sigma_d, d1, d2, unused. A free coordinate is
     left out. lambda1/lambda2 fix |z1| = l1 + l2 and |z2| = |l1 - l2|; sigma_r fixes the
     direction of z1; sigma_d (with the lambdas) fixes z2 relative to z1.
     """
-    if sigma_d and not lambda_sum:
+    if (sigma_d or isotropic) and not lambda_sum:
         raise BadInput("goal.sigma_d: needs lambda1 and lambda2")
 
     def fn(x: Any, xd: Any, p: Any) -> list[Any]:
@@ -279,6 +279,9 @@ def goal_conditions(lambda_sum: bool, sigma_r: bool, sigma_d: bool, translation:
                 k = (l1 - l2) / (l1 + l2)
                 cs, sn = ca.cos(2 * sd), ca.sin(2 * sd)
                 out += [c - k * (cs * a - sn * b), d - k * (sn * a + cs * b)]
+            elif isotropic:
+                # lambda1 = lambda2: z2 = 0, as two linear equations (|z2|^2 = 0 has no gradient)
+                out += [c, d]
             else:
                 out.append(c * c + d * d - (l1 - l2) ** 2)
         elif sigma_r:
@@ -287,7 +290,7 @@ def goal_conditions(lambda_sum: bool, sigma_r: bool, sigma_d: bool, translation:
             out += [x[4] - p[4], x[5] - p[5]]
         return out
 
-    size = (2 if lambda_sum and sigma_r else 1 if lambda_sum else 0) + (2 if sigma_d else 1 if lambda_sum else 0)
+    size = (2 if lambda_sum and sigma_r else 1 if lambda_sum else 0) + (2 if sigma_d or isotropic else 1 if lambda_sum else 0)
     size += 1 if (sigma_r and not lambda_sum) else 0
     size += 2 if translation else 0
     return Constraint("goal", At.CHECKPOINT, size, (0.0,) * size, (0.0,) * size, fn, 7)

@@ -65,6 +65,7 @@ class GoalMask:
     sigma_r: bool
     sigma_d: bool
     translation: bool
+    isotropic: bool = False  # lambda1 = lambda2 given
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,13 @@ class OcpProblem:
         v = request.vehicle
         key = repr((v.cell_radius, [(c.id, c.neighbors, c.arm_lengths, c.reference, c.powered) for c in v.cells]))
         g = request.goal
-        mask = GoalMask(g.lambda1 is not None, g.sigma_r is not None, g.sigma_d is not None, g.d is not None)
+        mask = GoalMask(
+            g.lambda1 is not None,
+            g.sigma_r is not None,
+            g.sigma_d is not None,
+            g.d is not None,
+            g.lambda1 is not None and g.lambda1 == g.lambda2 and g.sigma_d is None,
+        )
         limits = tuple(v.limits.to_dict().values())
         return OcpProblem(key, v, limits, tuple(len(r.vertices) for r in request.corridor), mask, request.objective, settings)
 
@@ -179,7 +186,8 @@ class Transcription:
         )
         rate = C.elbow_rate_limits(v, lim.elbow_rate_max * s.rate_safety, lim.elbow_max, lim.lambda_max, s.exact_rate_directions)
         regions = [C.corridor_region(p, e, v.cell_radius, refs) for p, e in enumerate(problem.region_edges)]
-        goal = C.goal_conditions(problem.goal.lambdas, problem.goal.sigma_r, problem.goal.sigma_d, problem.goal.translation)
+        gm = problem.goal
+        goal = C.goal_conditions(gm.lambdas, gm.sigma_r, gm.sigma_d, gm.translation, gm.isotropic)
         goal_sign = C.goal_orientation_sign(problem.goal.sigma_r, problem.goal.lambdas)
         checkpoint = [c for c in (strain, elbow, rate) if c is not None]
 
@@ -226,9 +234,15 @@ class Transcription:
                 # Bernstein control points of the cubic position and the quadratic velocity.
                 for pt in (x + xd * ds / 3, x + 2 * xd * ds / 3 + xdd * ds**2 / 6, X[0:6, c1]):
                     add_c(region, pt, params=rp, tag=f" segment {k}")
-                for vel in (xd + xdd * ds / 2, X[6:12, c1]):
+                # Points that the start and goal equalities fix at rest are left out: a
+                # constraint whose gradient vanishes there only hurts the solver.
+                vel_points = [xd + xdd * ds / 2] if k > 0 else []
+                if k + 1 < K:
+                    vel_points.append(X[6:12, c1])
+                for vel in vel_points:
                     add_c(speed, vel / Tp, tag=f" segment {k}")
-                add_c(accel, X[12:18, c1] / Tp**2, tag=f" knot {k + 1}")
+                if k + 1 < K:
+                    add_c(accel, X[12:18, c1] / Tp**2, tag=f" knot {k + 1}")
                 xm = x + xd * ds / 2 + xdd * ds**2 / 8 + j * ds**3 / 48
                 vm = xd + xdd * ds / 2 + j * ds**2 / 8
                 final = k + 1 == K

@@ -41,22 +41,25 @@ class PlanCache:
     """Plans built once per test session: the time-optimal plan and a copy slowed down by 2
     (kinematic slack for mutations that change the motion)."""
 
-    def __init__(self) -> None:
+    def __init__(self, solve) -> None:
+        self._solve = solve  # the session's shared scenario_plan fixture
         self._plans: dict[tuple[str, str, str], dict] = {}
 
     def get(self, method: str, scenario: str, kind: str = "base") -> dict:
         key = (method, scenario, kind)
         if key not in self._plans:
             if kind == "base":
-                self._plans[key] = plan_scenario(scenario, method)
+                result = self._solve(scenario, method)
+                assert result.plan is not None, f"{scenario}/{method}: {result.status} {result.message}"
+                self._plans[key] = result.plan
             else:
                 self._plans[key] = slowed(self.get(method, scenario), 2.0)
         return copy.deepcopy(self._plans[key])
 
 
 @pytest.fixture(scope="session")
-def plans() -> PlanCache:
-    return PlanCache()
+def plans(scenario_plan) -> PlanCache:
+    return PlanCache(scenario_plan)
 
 
 @pytest.fixture(params=CASES)

@@ -1,0 +1,92 @@
+"""``atugv plan`` / ``atugv plot`` through the real entry point: exit codes, one-line errors
+naming the field, nothing written on failure, plans and plots written atomically."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+import atugv_cli
+
+ROOT = Path(__file__).resolve().parent.parent
+DOOR = (ROOT / "configs/scenarios/door.toml").read_text()
+
+ROOM = """
+vehicle = "four_cell"
+[goal]
+d = [1.0, 0.5]
+[[corridor]]
+vertices = [[-2.0, -2.0], [3.0, -2.0], [3.0, 2.0], [-2.0, 2.0]]
+"""
+
+BAD = [
+    ("malformed toml", "vehicle = [", r"malformed toml"),
+    ("unknown key", "speed = 3\n" + ROOM, r"request: unknown key 'speed' \(allowed: vehicle, start, goal, limits, corridor, objective\)"),
+    ("wrong type", ROOM.replace('d = [1.0, 0.5]', 'd = ["x", 0.5]'), r"goal\.d\[0\]: expected a number, got str"),
+    ("non-convex region", ROOM.replace("[3.0, 2.0], [-2.0, 2.0]", "[0.0, 0.0], [3.0, 2.0], [-2.0, 2.0]"), r"corridor\[0\]: not convex"),
+    ("start outside", ROOM + "\n[start]\nd = [-1.9, 0.0]\n", r"start: cell 1 is outside corridor\[0\] by"),
+    ("negative limit", ROOM + "\n[limits]\na_max = -0.5\n", r"limits\.a_max: must be > 0, got -0\.5"),
+    ("bad vehicle", ROOM.replace('vehicle = "four_cell"', 'vehicle = { name = "x", cell_radius = 0.2, arm_length = 0.1, boundary = [[0,0],[1,0],[2,0]], cells = [{id = 1, powered = true}, {id = 2, powered = true}, {id = 3, powered = true}] }'), r"degenerate triangle"),
+    ("missing corridor", 'vehicle = "four_cell"\n', r"corridor: need at least one region"),
+    ("effort without duration", ROOM + '\n[objective]\nminimize = "effort"\n', r"objective\.duration: required"),
+    ("strain out of bounds", ROOM.replace("d = [1.0, 0.5]", "lambda1 = 0.5\nlambda2 = 0.9\nd = [1.0, 0.5]"), r"goal\.lambda1: 0\.5 outside the strain bounds"),
+]
+
+
+@pytest.mark.parametrize("name,text,message", BAD, ids=[b[0] for b in BAD])
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, name, text, message):
+    spec = tmp_path / "req.toml"
+    spec.write_text(text)
+    out = tmp_path / "out" / "plan.json"
+    code = atugv_cli.main(["plan", str(spec), "-o", str(out), "--plot", str(tmp_path / "out" / "p")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1, err
+    assert __import__("re").search(message, err), err
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_file_exits_2(tmp_path, capsys):
+    assert atugv_cli.main(["plan", str(tmp_path / "nope.toml")]) == 2
+    assert "file not found" in capsys.readouterr().err
+
+
+def test_narrow_door_is_infeasible_before_any_solve(tmp_path, capsys):
+    spec = tmp_path / "narrow.toml"
+    spec.write_text(DOOR.replace("1.25", "1.0"))
+    code = atugv_cli.main(["plan", str(spec), "-o", str(tmp_path / "plan.json")])
+    out = capsys.readouterr().out
+    assert code == 3
+    assert "corridor[1] is 2.000 m wide; the vehicle needs at least 2.200 m" in out
+    assert not (tmp_path / "plan.json").exists()
+
+
+def test_plan_and_plot_write_verified_plan(tmp_path, capsys):
+    spec = tmp_path / "room.toml"
+    spec.write_text(ROOM)
+    out = tmp_path / "plan.json"
+    code = atugv_cli.main(["plan", str(spec), "-o", str(out), "--plot", str(tmp_path / "room")])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "optimal" and doc["verification"]["passed"] is True
+    assert {p.name for p in tmp_path.glob("room_*.png")} == {"room_xy.png", "room_coordinates.png", "room_top.png"}
+    assert not list(tmp_path.glob(".*.tmp"))  # no temporary file left behind
+    assert "status      optimal" in text and "iterations" in text
+    assert atugv_cli.main(["plot", str(out), "--out", str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again_top.png").stat().st_size > 1000
+
+
+def test_failed_verification_is_not_written_without_force(tmp_path, capsys):
+    spec = tmp_path / "room.toml"
+    spec.write_text(ROOM)
+    out = tmp_path / "plan.json"
+    # the baseline with a too-short t_f breaks the speed limit: verification fails
+    code = atugv_cli.main(["plan", str(spec), "--method", "linear", "--duration", "1.0", "-o", str(out)])
+    text = capsys.readouterr().out
+    assert code == 4
+    assert "failed speed" in text and not out.exists()
+    assert atugv_cli.main(["plan", str(spec), "--method", "linear", "--duration", "1.0", "-o", str(out), "--force"]) == 4
+    assert json.loads(out.read_text())["status"] == "failed"

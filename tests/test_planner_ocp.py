@@ -1,0 +1,162 @@
+"""The optimal-control planner: every shipped scenario plans to optimal and passes the
+independent checker, is never slower than the paper's baseline, minimum effort against the
+baseline at the same duration, warm start, solver reuse, and a constraint count that does not
+grow with the number of cells."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SCENARIOS
+from planner import constraints as C
+from planner.errors import BadInput
+from planner.layout import VectorLayout
+from planner.ocp import OcpProblem, OcpSettings, Transcription
+from planner.plan_file import PlanStatus
+from planner.request import load_request, request_from_table
+from planner.verify import verify_document
+from planner.vehicle import load_vehicle, subdivided_vehicle
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_every_shipped_scenario_plans_to_optimal_and_verifies(scenario_plan, name):
+    result = scenario_plan(name, "ocp")
+    assert result.status is PlanStatus.OPTIMAL, result.message
+    report = verify_document(result.plan, load_request(ROOT / "configs/scenarios" / f"{name}.toml").source)
+    assert report.passed, report.failed_checks
+    samples = result.plan["samples"]
+    assert samples["t"][0] == 0.0 and samples["t"][-1] == result.plan["duration"]
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_never_slower_than_the_baseline(scenario_plan, name):
+    ocp = scenario_plan(name, "ocp").plan
+    linear = scenario_plan(name, "linear").plan
+    baseline_ok = verify_document(linear).passed
+    if name in ("door", "corridor_turn"):
+        # the paper's straight interpolation cannot pass these corridors at any t_f
+        assert not baseline_ok
+        assert "corridor" in verify_document(linear).failed_checks
+    else:
+        assert baseline_ok
+        assert ocp["duration"] <= linear["duration"]
+
+
+def _effort(plan: dict) -> float:
+    """Integral of the summed squared cell accelerations, from sampled positions."""
+    t = np.asarray(plan["samples"]["t"])
+    pos = np.stack([np.asarray(v) for v in plan["samples"]["cells"].values()], axis=1)
+    dt = t[1] - t[0]
+    acc = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / dt**2
+    return float((acc**2).sum() * dt)
+
+
+def test_minimum_effort_beats_the_baseline_at_the_same_duration(planner_instance):
+    table = {
+        "vehicle": "seven_cell",
+        "goal": {"lambda1": 0.9, "lambda2": 0.8, "sigma_r": 0.707, "sigma_d": 0.3, "d": [1.0, 1.0]},
+        "corridor": [{"vertices": [[-4, -4], [5, -4], [5, 5], [-4, 5]]}],
+        "objective": {"minimize": "effort", "duration": 12.0},
+    }
+    effort = planner_instance.plan(request_from_table(table))
+    assert effort.status is PlanStatus.OPTIMAL, effort.message
+    assert effort.plan["duration"] == pytest.approx(12.0)
+    assert verify_document(effort.plan).passed
+    table.pop("objective")
+    linear = planner_instance.plan(request_from_table(table), method="linear", duration=12.0)
+    assert linear.plan["duration"] == pytest.approx(12.0)
+    assert _effort(effort.plan) < _effort(linear.plan)
+
+
+def test_warm_start_from_the_previous_plan_takes_fewer_iterations(scenario_plan, planner_instance):
+    first = scenario_plan("paper_simulation", "ocp").plan
+    request = load_request(ROOT / "configs/scenarios/paper_simulation.toml")
+    again = planner_instance.plan(request, warm_start=first)
+    assert again.status is PlanStatus.OPTIMAL
+    assert again.plan["solver"]["iterations"] < first["solver"]["iterations"]
+    assert again.plan["duration"] == pytest.approx(first["duration"], abs=0.05)
+
+
+def test_solver_is_built_once_per_structure(planner_instance):
+    table = {"vehicle": "four_cell", "goal": {"d": [0.5, 0.0]}, "corridor": [{"vertices": [[-2, -2], [3, -2], [3, 2], [-2, 2]]}]}
+    first = planner_instance.plan(request_from_table(table))
+    table["goal"]["d"] = [1.0, 0.3]  # same structure, other numbers: cached solver
+    table["corridor"][0]["vertices"][1] = [4, -2]
+    second = planner_instance.plan(request_from_table(table))
+    assert first.info["built"] is True or first.plan["solver"]["build_time_s"] >= 0
+    assert second.info["built"] is False and second.plan["solver"]["build_time_s"] == 0.0
+    assert second.status is PlanStatus.OPTIMAL
+
+
+def _door_for(vehicle):
+    """The door scenario scaled to a vehicle's size."""
+    scale = vehicle.min_altitude / load_vehicle("seven_cell").min_altitude
+    base = load_request(ROOT / "configs/scenarios/door.toml").source
+    corridor = [{"vertices": [[x * scale, y * scale] for x, y in r["vertices"]]} for r in base["corridor"]]
+    return {
+        "vehicle": vehicle.to_dict() | {},
+        "start": {"d": [0.0, -5.0 * scale]},
+        "goal": {"lambda1": 1.0, "lambda2": 1.0, "d": [0.0, 5.0 * scale]},
+        "corridor": corridor,
+    }
+
+
+def test_constraint_count_does_not_grow_with_cells():
+    counts = {}
+    for levels in (2, 5):
+        v = subdivided_vehicle(levels)
+        table = _door_for(v)
+        table["vehicle"] = {
+            "name": v.name,
+            "cell_radius": v.cell_radius,
+            "boundary": [list(v.cell(i).reference) for i in v.boundary_ids],
+            "cells": [
+                {"id": c.id, "powered": c.powered, **({"neighbors": list(c.neighbors), "arm_lengths": list(c.arm_lengths)} if c.neighbors else {}), **({"motorized": list(c.motorized)} if c.motorized else {})}
+                for c in v.cells
+            ],
+        }
+        tr = Transcription(OcpProblem.from_request(request_from_table(table), OcpSettings()))
+        counts[len(v.cells)] = (len(tr.lbg), tr.w_layout.size)
+    (n7, w7), (n124, w124) = counts[7], counts[124]
+    assert w7 == w124
+    assert n124 <= n7 * 1.05, counts  # one more (conservative) elbow-rate row per checkpoint at most
+
+
+def test_layout_packs_and_unpacks_named_blocks():
+    layout = VectorLayout.of(("X", 3, 4), ("J", 2, 3), ("T", 2))
+    values = {"X": np.arange(12.0).reshape(3, 4), "J": -np.arange(6.0).reshape(2, 3), "T": [7.0, 8.0]}
+    flat = layout.pack(values)
+    back = layout.unpack(flat)
+    assert flat.shape == (layout.size,)
+    assert np.array_equal(back["X"], values["X"]) and np.array_equal(back["J"], values["J"])
+    assert back["T"].ravel().tolist() == [7.0, 8.0]
+    with pytest.raises(ValueError, match="block J: expected 2x3 values"):
+        layout.pack({**values, "J": np.zeros(5)})
+
+
+FACTORY_ERRORS = [
+    (lambda: C.strain_bounds(0.0, 1.0), r"lambda_min: must be a positive finite number"),
+    (lambda: C.strain_bounds(0.9, 0.8), r"need lambda_min < lambda_max"),
+    (lambda: C.cell_speed(-1.0, np.zeros((3, 2))), r"v_max: must be a positive"),
+    (lambda: C.cell_acceleration(1.0, np.zeros((3, 3))), r"boundary_reference: expected \(K, 2\)"),
+    (lambda: C.corridor_region(2, 2, 0.2, np.zeros((3, 2))), r"corridor\[2\]: need at least 3 edges"),
+    (lambda: C.elbow_angle_limits(load_vehicle("four_cell"), 1.0, 0.5, 0.7, 1.0), r"need 0 < elbow_min < elbow_max"),
+    (lambda: C.elbow_rate_limits(load_vehicle("four_cell"), 1.0, 2.0, 1.0, exact_directions=0), r"exact_directions: must be >= 1"),
+    (lambda: C.goal_conditions(False, False, True, True), r"goal\.sigma_d: needs lambda1 and lambda2"),
+]
+
+
+@pytest.mark.parametrize("make,message", FACTORY_ERRORS)
+def test_constraint_factories_check_their_inputs(make, message):
+    with pytest.raises(BadInput, match=message):
+        make()
+
+
+def test_dominated_links_are_pruned():
+    v = subdivided_vehicle(5)
+    lim = v.limits
+    assert C.elbow_angle_limits(v, lim.elbow_min, lim.elbow_max, v.lambda_min, lim.lambda_max) is None
+    seven = load_vehicle("seven_cell")
+    con = C.elbow_angle_limits(seven, seven.limits.elbow_min, seven.limits.elbow_max, seven.lambda_min, 1.0)
+    assert con is not None and con.size == 3  # the three short-link directions, merged with their parallels
