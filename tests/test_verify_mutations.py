@@ -101,24 +101,26 @@ def test_cell_pushed_into_a_wall(case):
     k = int(np.argmin(clear))
     k_t, k_c = divmod(k, len(ids))
     near = shapely.get_coordinates(shapely.shortest_line(shapely.Point(flat[k]), free.boundary))[1]
-    # the region edge holding the nearest boundary point; move it inward along its normal
-    best = None
+    # the region edges holding the nearest boundary point (several when edges of consecutive
+    # regions are collinear there); move each inward along its normal
+    edges = []
     for ri, reg in enumerate(doc["corridor"]):
         v = np.asarray(reg["vertices"], dtype=float)
         for e in range(len(v)):
             a, b = v[e], v[(e + 1) % len(v)]
-            dd = shapely.distance(shapely.LineString([a, b]), shapely.Point(near))
-            if best is None or dd < best[0]:
-                best = (dd, ri, e)
-    _, ri, e = best
-    v = np.asarray(doc["corridor"][ri]["vertices"], dtype=float)
+            edges.append((shapely.distance(shapely.LineString([a, b]), shapely.Point(near)), ri, e))
+    closest = min(dd for dd, _, _ in edges)
     inward = flat[k] - near
     inward /= np.linalg.norm(inward)
     push = clear[k] - r + 0.05  # leaves a clearance of r - 0.05
-    v[e] += push * inward
-    v[(e + 1) % len(v)] += push * inward
     corridor = copy.deepcopy(doc["corridor"])
-    corridor[ri]["vertices"] = v.tolist()
+    for dd, ri, e in edges:
+        if dd > closest + 1e-9:
+            continue
+        v = np.asarray(corridor[ri]["vertices"], dtype=float)
+        v[e] += push * inward
+        v[(e + 1) % len(v)] += push * inward
+        corridor[ri]["vertices"] = v.tolist()
     set_everywhere(doc, "corridor", corridor)
 
     check = _only(verify_document(doc), "corridor")
@@ -169,6 +171,15 @@ def test_strain_squeezed_below_lambda_min(case):
     clear = shapely.distance(free.boundary, shapely.points(pos.reshape(-1, 2))).reshape(pos.shape[:2]).min(axis=1)
     roomy = clear > vehicle.cell_radius + 0.25
     ok = roomy & (t > 0.15 * t[-1]) & (t < 0.85 * t[-1])
+    if not ok.any():
+        # a plan that is tight all along (corridor_turn): give it a roomy corridor, consistently
+        # everywhere, so that the squeeze can only fail the strain check
+        lo, hi = pos.reshape(-1, 2).min(axis=0) - 3.0, pos.reshape(-1, 2).max(axis=0) + 3.0
+        set_everywhere(doc, "corridor", [{"vertices": [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]}])
+        free = shapely.box(lo[0], lo[1], hi[0], hi[1])
+        clear = shapely.distance(free.boundary, shapely.points(pos.reshape(-1, 2))).reshape(pos.shape[:2]).min(axis=1)
+        roomy = clear > vehicle.cell_radius + 0.25
+        ok = roomy & (t > 0.15 * t[-1]) & (t < 0.85 * t[-1])
     assert ok.any(), "no roomy stretch in this plan"
     tight = t[~roomy]
     room = np.abs(t[:, None] - tight[None, :]).min(axis=1) if len(tight) else np.full(len(t), np.inf)
