@@ -1,0 +1,290 @@
+"""The shipped secure Zenoh configuration, with real sessions on 127.0.0.1 (random ports):
+the certificates and configs come from ``scripts/make_test_certs.py`` (run here, into a temporary
+directory), the router is configs/zenoh/secure_router.json5 filled in, every client one of the
+generated client_<identity>.json5. Checked: wrong credentials or certificates cannot connect;
+only the streamer's setpoints, arms and aborts reach an agent; agents publish only their own
+cell; only the gateway publishes elbow states; liveliness tokens and the planner queryable
+cannot be spoofed; the planner service answers through the router."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+
+import pytest
+
+from planner.errors import BadInput, SolverFailure
+from planner.schema import load_table_file
+from runtime import keys
+from runtime.agent import RobotAgent, encode_sim_command
+from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
+from runtime.streamer import alive_tokens
+from runtime.wire import Abort, Arm, CellSetpoint, PlanQuery
+from runtime.zenoh_bridge import ZenohSettings, open_session
+from planner.vehicle import load_vehicle
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test certificates")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("zenoh-certs") / "certs"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_test_certs.py"), str(out),
+                           "--hosts", "localhost,127.0.0.1"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def router(certs):
+    """(router session, its endpoint) from the generated secure router config."""
+    port = free_port()
+    settings = ZenohSettings(config_file=certs / "router.json5", listen=(f"tls/127.0.0.1:{port}",))
+    with open_session(settings) as session:
+        yield session, f"tls/localhost:{port}"
+
+
+def client_config(certs: Path, endpoint: str, identity: str, **overrides):
+    """The generated client config of ``identity``, connecting to ``endpoint``; failing fast
+    (2 s) instead of retrying forever, so a refused connection is an error here."""
+    conf = ZenohSettings(config_file=certs / f"client_{identity}.json5", connect=(endpoint,)).to_config()
+    conf.insert_json5("connect/timeout_ms", "2000")
+    conf.insert_json5("connect/exit_on_failure", "true")
+    for key, value in overrides.items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+@contextmanager
+def client(certs, router, identity, **overrides):
+    with open_session(client_config(certs, router[1], identity, **overrides)) as s:
+        yield s
+
+
+def password_of(certs: Path, identity: str) -> str:
+    for line in (certs / "credentials.txt").read_text().splitlines():
+        name, _, pw = line.partition(":")
+        if name == identity:
+            return pw
+    raise KeyError(identity)
+
+
+class Inbox:
+    """Every sample received under a key expression, with an event per arrival."""
+
+    def __init__(self, session, key_expr: str) -> None:
+        self.items: list[tuple[str, bytes]] = []
+        self.cond = threading.Condition()
+        self.sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample) -> None:
+        with self.cond:
+            self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
+            self.cond.notify_all()
+
+    def wait_for(self, payload: bytes, timeout: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while payload not in [p for _, p in self.items]:
+                left = deadline - time.monotonic()
+                assert left > 0, f"timed out waiting for {payload!r}; got {self.items}"
+                self.cond.wait(left)
+
+    def payloads(self) -> list[bytes]:
+        with self.cond:
+            return [p for _, p in self.items]
+
+
+def wait_matching(pub, timeout: float = 5.0) -> None:
+    """Wait until the router has told this publisher about a matching subscriber."""
+    seen = threading.Event()
+    listener = pub.declare_matching_listener(lambda st: seen.set() if st.matching else None)
+    try:
+        if pub.matching_status.matching:
+            return
+        assert seen.wait(timeout), "no matching subscriber seen"
+    finally:
+        listener.undeclare()
+
+
+# --- connecting ------------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(60)
+def test_right_credentials_connect(certs, router):
+    with client(certs, router, "monitor") as s:
+        assert list(s.info.routers_zid()), "connected to no router"
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("case", ["wrong password", "unknown user", "no client certificate", "plain tcp",
+                                  "certificate of another CA"])
+def test_wrong_credentials_cannot_connect(certs, router, tmp_path, case):
+    over: dict = {}
+    endpoint = router[1]
+    if case == "wrong password":
+        over["transport/auth/usrpwd/password"] = password_of(certs, "agent1") + "x"
+    elif case == "unknown user":
+        over["transport/auth/usrpwd/user"] = "intruder"
+    elif case == "no client certificate":
+        over["transport/link/tls/connect_certificate"] = None
+        over["transport/link/tls/connect_private_key"] = None
+        over["transport/link/tls/enable_mtls"] = False
+    elif case == "plain tcp":
+        endpoint = endpoint.replace("tls/", "tcp/")
+        over["transport/link/protocols"] = ["tcp"]
+    else:  # a complete, valid set of files from a second CA: the router does not trust it
+        other = tmp_path / "other"
+        proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_test_certs.py"), str(other)],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        over["transport/link/tls/connect_certificate"] = str(other / "agent1.pem")
+        over["transport/link/tls/connect_private_key"] = str(other / "agent1.key")
+    conf = client_config(certs, endpoint, "agent1", **over)
+    with pytest.raises(BadInput, match=r"zenoh: cannot open session"):
+        with open_session(conf):
+            pass
+
+
+# --- who may publish what --------------------------------------------------------------------
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("rogue_identity", ["agent2", "monitor", "gateway", "planner"])
+def test_only_the_streamer_commands_an_agent(certs, router, rogue_identity):
+    """A real agent of cell 1 (agent1 identity) gets arms, setpoints and aborts from the
+    streamer identity only: a connected session of any other identity is not heard."""
+    vehicle = load_vehicle("four_cell")
+    with ExitStack() as stack:
+        agent_s = stack.enter_context(client(certs, router, "agent1"))
+        streamer = stack.enter_context(client(certs, router, "streamer"))
+        rogue = stack.enter_context(client(certs, router, rogue_identity))
+        inbox = Inbox(agent_s, "atugv/**")
+        agent = stack.enter_context(RobotAgent(agent_s, 1, vehicle))
+        rogue_pubs = {k: rogue.declare_publisher(k) for k in (keys.CONTROL_ARM, keys.CONTROL_ABORT, keys.cell_setpoint_key(1))}
+        legit = streamer.declare_publisher(keys.CONTROL_ARM)
+        wait_matching(legit)
+        now = time.time()
+        for round_ in range(2):  # rogue traffic before and after a legitimate arm
+            rogue_pubs[keys.CONTROL_ARM].put(Arm(f"rogue{round_}", now + 1.0).to_bytes())
+            rogue_pubs[keys.cell_setpoint_key(1)].put(
+                CellSetpoint(f"rogue{round_}", 0, now + 1.0, (9.0, 9.0), (1.0, 0.0), (0.0, 0.0)).to_bytes())
+            rogue_pubs[keys.CONTROL_ABORT].put(Abort(f"rogue abort {round_}").to_bytes())
+            arm = Arm(f"plan{round_}", now + 60.0).to_bytes()
+            legit.put(arm)
+            inbox.wait_for(arm)  # the barrier: the streamer's arm arrived, the rogue's did not
+        got = [p for k, p in inbox.items if k.startswith(("atugv/control", "atugv/setpoint"))]
+        assert all(b"rogue" not in p for p in inbox.payloads()), got
+        assert agent.tracker.snapshot() == ("plan1", -1)
+        assert agent.tracker.ignored == 0 and agent.tracker.bad == 0
+        assert agent.tracker.step(time.time(), time.monotonic()).mode.value == "deadman"  # armed, no pose
+
+
+@pytest.mark.timeout(60)
+def test_agents_publish_only_their_own_cell(certs, router):
+    with client(certs, router, "sim") as sim, client(certs, router, "agent1") as a1, client(certs, router, "agent2") as a2:
+        inbox = Inbox(sim, "atugv/**")
+        cmd1 = a1.declare_publisher(keys.sim_command_key(1))
+        wait_matching(cmd1)
+        a2.put(keys.sim_command_key(1), encode_sim_command(1.0, 0.5, 0.0))  # another cell's command
+        a2.put(keys.agent_state_key(1), b'{"rogue": true}')
+        a2.put(keys.mocap_pose_key(1), b'{"rogue": true}')
+        own = encode_sim_command(2.0, 0.0, 0.0)
+        a2.put(keys.sim_command_key(2), own)  # its own command passes
+        cmd1.put(encode_sim_command(3.0, 0.0, 0.0))
+        inbox.wait_for(own)
+        inbox.wait_for(encode_sim_command(3.0, 0.0, 0.0))
+        keys_seen = [k for k, _ in inbox.items]
+        assert keys_seen.count(keys.sim_command_key(1)) == 1
+        assert keys.agent_state_key(1) not in keys_seen and keys.mocap_pose_key(1) not in keys_seen
+
+
+@pytest.mark.timeout(60)
+def test_only_the_gateway_publishes_elbow_states(certs, router):
+    with client(certs, router, "sim") as sim, client(certs, router, "gateway") as gw, \
+            client(certs, router, "streamer") as st:
+        inbox = Inbox(sim, keys.ELBOW_STATE)
+        pub = gw.declare_publisher(keys.ELBOW_STATE)
+        wait_matching(pub)
+        st.put(keys.ELBOW_STATE, b'{"t": 1, "angles": {"4-1": 3.0}, "ok": true}')
+        real = b'{"t": 2, "angles": {"4-1": 2.0}, "ok": true}'
+        pub.put(real)
+        inbox.wait_for(real)
+        assert inbox.payloads() == [real]
+
+
+@pytest.mark.timeout(60)
+def test_liveliness_tokens_cannot_be_spoofed(certs, router):
+    """The streamer checks liveliness before it arms: a token of agent 1 declared by another
+    identity must not make agent 1 look alive."""
+    with client(certs, router, "agent2") as a2, client(certs, router, "agent1") as a1, \
+            client(certs, router, "streamer") as st:
+        tokens = [a2.liveliness().declare_token(k)
+                  for k in (keys.alive_agent_key(1), keys.ALIVE_GATEWAY, keys.alive_agent_key(2))]
+        seen = threading.Event()
+        sub = st.liveliness().declare_subscriber(keys.alive_agent_key(2), lambda s: seen.set(), history=True)
+        assert seen.wait(5.0), "agent 2's own token not seen"
+        sub.undeclare()
+        alive = alive_tokens(st, 2.0)
+        assert keys.alive_agent_key(2) in alive
+        assert keys.alive_agent_key(1) not in alive and keys.ALIVE_GATEWAY not in alive
+        tokens.append(a1.liveliness().declare_token(keys.alive_agent_key(1)))  # the real one is seen
+        deadline = time.monotonic() + 5.0
+        while keys.alive_agent_key(1) not in alive_tokens(st, 1.0):
+            assert time.monotonic() < deadline, "agent 1's own token not seen"
+        for t in tokens:
+            t.undeclare()
+
+
+@pytest.mark.timeout(90)
+def test_planner_service_through_the_secure_router(certs, router, tmp_path):
+    """`atugv serve` inside the router process answers the streamer and monitor identities;
+    an agent identity may not query it, and nobody else can pose as the planner."""
+    session, _ = router
+    table = load_table_file(ROOT / "configs" / "scenarios" / "paper_experiment.toml")
+    query = PlanQuery(table, "linear")
+    with PlannerService(session, ServiceSettings(archive=tmp_path / "a.sqlite", workers=1)):
+        with client(certs, router, "streamer") as st, client(certs, router, "monitor") as mon, \
+                client(certs, router, "agent1") as a1, client(certs, router, "gateway") as gw:
+            fake_hits = []
+            fake = gw.declare_queryable(keys.PLANNER_PLAN, lambda q: fake_hits.append(q))
+            assert wait_for_service(st, 10.0)
+            doc = request_plan(st, query, timeout=30)
+            assert doc["status"] == "optimal"
+            assert request_plan(mon, query, timeout=30)["id"] == doc["id"]
+            with pytest.raises(SolverFailure, match=r"no reply"):
+                request_plan(a1, query, timeout=3)
+            assert fake_hits == []
+            fake.undeclare()
+
+
+@pytest.mark.timeout(60)
+def test_a_stolen_password_without_its_certificate_publishes_nothing(certs, router):
+    """Subjects bind the user name AND the certificate's common name: agent 1's password used
+    with agent 2's certificate connects (both are valid) but matches no subject: denied."""
+    over = {"transport/link/tls/connect_certificate": str(certs / "agent2.pem"),
+            "transport/link/tls/connect_private_key": str(certs / "agent2.key")}
+    with client(certs, router, "sim") as sim, client(certs, router, "agent1", **over) as thief, \
+            client(certs, router, "agent1") as a1:
+        inbox = Inbox(sim, keys.sim_command_key(1))
+        pub = a1.declare_publisher(keys.sim_command_key(1))
+        wait_matching(pub)
+        thief.put(keys.sim_command_key(1), encode_sim_command(1.0, 0.5, 0.0))
+        real = encode_sim_command(2.0, 0.0, 0.0)
+        pub.put(real)
+        inbox.wait_for(real)
+        assert inbox.payloads() == [real]
