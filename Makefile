@@ -12,13 +12,16 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/atugv plan configs/scenarios/door.toml -o runs/door/plan.json --plot runs/door/door
+	$(VENV)/bin/atugv demo configs/scenarios/door.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) bench/plan_bench.py
+	$(PY) bench/verify_bench.py
+	$(PY) bench/runtime_bench.py
+	$(PY) bench/codec_bench.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import numpy as np
@@ -51,6 +51,7 @@ class OcpSettings:
     exact_rate_directions: int = 9
     solver: str = "ipopt"  # or "fatrop"
     max_iter: int = 1500
+    max_refinements: int = 2  # re-solves with larger margins when sampled limits are exceeded
     tol: float = 1e-6
     min_segment_s: float = 0.02
     mu_strategy: str = "adaptive"
@@ -582,6 +583,29 @@ class RawSolution:
     solve_time_s: float
 
 
+def sampled_excess(traj: Any, request: PlanRequest, rate_hz: float) -> dict[str, float]:
+    """Relative excess of the nonlinear limits (strains, elbow angles and rates) on a dense
+    sample of ``traj``; empty when every one holds."""
+    from planner.kinematics import singular_values
+
+    v = request.vehicle
+    lim = v.limits
+    smp = evaluate(traj, v, sample_times(traj.duration, rate_hz))
+    s1, s2 = singular_values(Mat2(*smp.channels[:, :4].T))
+    out = {}
+    checks = {
+        "strain_min": (v.lambda_min - s2.min()) / v.lambda_min,
+        "strain_max": (s1.max() - lim.lambda_max) / lim.lambda_max,
+        "elbow_min": (lim.elbow_min - smp.elbows.min()) / lim.elbow_min if smp.elbows.size else -1.0,
+        "elbow_max": (smp.elbows.max() - lim.elbow_max) / lim.elbow_max if smp.elbows.size else -1.0,
+        "elbow_rate": (np.abs(smp.elbow_rates).max() - lim.elbow_rate_max) / lim.elbow_rate_max if smp.elbows.size else -1.0,
+    }
+    for name, value in checks.items():
+        if value > 1e-7:
+            out[name] = float(value)
+    return out
+
+
 def transcription_for(problem: OcpProblem, cache: dict[Any, Any] | None) -> tuple[Transcription, bool]:
     """The cached transcription of ``problem`` (built on first use); True when just built."""
     if cache is not None and problem in cache:
@@ -618,24 +642,47 @@ def solve_request(
         except (KeyError, ValueError, TypeError):
             pass  # a plan of another structure: fall back to the default guess
     raw = tr.solve(params, guess)
-    violations = tr.violations(raw.g)
-    traj = tr.trajectory(raw.solution)
-    duration = grid_duration(traj.duration, rate_hz)
-    grid = Rescaled(traj, duration)
+    total_iterations, total_time, refinements = raw.iterations, raw.solve_time_s, 0
+    while True:
+        violations = tr.violations(raw.g)
+        traj = tr.trajectory(raw.solution)
+        duration = grid_duration(traj.duration, rate_hz)
+        grid = Rescaled(traj, duration)
+        excess = sampled_excess(grid, request, 2 * rate_hz)
+        if not (raw.success and not violations and excess) or refinements >= settings.max_refinements:
+            break
+        # the nonlinear limits hold at the checkpoints but not everywhere between them: solve
+        # again with larger margins, from this solution
+        refinements += 1
+        settings = replace(
+            settings,
+            strain_margin=settings.strain_margin * 3,
+            rate_safety=1 - (1 - settings.rate_safety) * 2,
+        )
+        problem = OcpProblem.from_request(request, settings)
+        tr, built_again = transcription_for(problem, cache)
+        built = built or built_again
+        raw = tr.solve(tr.parameters(request), raw.solution)
+        total_iterations += raw.iterations
+        total_time += raw.solve_time_s
     samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
     solver_info = {
         "name": settings.solver,
         "return_status": raw.return_status,
-        "iterations": raw.iterations,
-        "solve_time_s": raw.solve_time_s,
+        "iterations": total_iterations,
+        "solve_time_s": total_time,
         "build_time_s": tr.build_time_s if built else 0.0,
+        "refinements": refinements,
         "optimized_duration": traj.duration,
         "segments_per_phase": settings.segments_per_phase,
         "constraints": int(len(tr.lbg)),
         "variables": int(tr.w_layout.size),
     }
-    if raw.success and not violations:
+    if raw.success and not violations and not excess:
         status, message = PlanStatus.OPTIMAL, "optimal"
+    elif raw.success and not violations:
+        status = PlanStatus.FAILED
+        message = "limits exceeded between checkpoints after refinement: " + ", ".join(f"{k} ({v:.3g})" for k, v in excess.items())
     elif "Infeasible" in raw.return_status:
         status = PlanStatus.INFEASIBLE
         message = "solver found the problem locally infeasible; most violated: " + ", ".join(
