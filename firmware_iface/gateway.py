@@ -193,7 +193,7 @@ class Gateway:
         if self._status_dirty or mono >= self._next_status:
             self._next_status = mono + self.config.status_every_s
             self._status_dirty = False
-            self._publish_status({"t": wall, "state": self.state.value, "message": self.message})
+            self._publish_status(self._status(wall))
 
     def shutdown(self) -> None:
         """ESTOP every reachable node (hold) and publish STOPPED."""
@@ -201,9 +201,14 @@ class Gateway:
             return
         self._estop_all()
         self._set(GatewayState.STOPPED, "gateway stopped: nodes ESTOPped (holding)")
-        self._publish_status({"t": self._wall(), "state": self.state.value, "message": self.message})
+        self._publish_status(self._status(self._wall()))
 
     # --- internals ---------------------------------------------------------------------------
+    def _status(self, wall: float) -> dict:
+        """The ``GATEWAY_STATUS`` payload: state, message and the setpoint counters (applied,
+        dropped_late, ignored, refused: undecodable or invalid inputs are counted there)."""
+        return {"t": wall, "state": self.state.value, "message": self.message, "counters": dict(self._n)}
+
     def _wait_s(self) -> float:
         mono, wall = self._mono(), self._wall()
         waits = [self._next_heartbeat - mono, self._next_publish - mono, 0.02]

@@ -13,7 +13,11 @@ with ``p`` the setpoint position, ``r`` the measured position and ``v_ff`` the s
 velocity, saturated at the vehicle's speed ``v_max`` (norm) and acceleration ``a_max`` (rate of
 change of the command). Deadman: the command is exactly zero while no setpoint or no pose has
 arrived for ``deadman_s`` (0.3 s), before the first setpoint of an armed plan, when idle and
-after an abort (``keys.CONTROL_ABORT``; cleared by the next arm). The agent keeps publishing
+after an abort (``keys.CONTROL_ABORT``; cleared by the next arm), and while the tracking error
+exceeds ``max_error_m`` (0.5 m), so an absurd setpoint position can never drive the robot at
+full speed towards it. A setpoint whose speed or acceleration is above ``limit_margin`` (1.25)
+times the vehicle's limits is refused on receipt (counted in ``refused``, never queued).
+Undecodable payloads are counted in ``bad``. The agent keeps publishing
 its (zero) command at the control rate in every mode: a ROSMASTER X3 driver has no command
 timeout, so a silent agent would leave the robot running.
 
@@ -147,9 +151,11 @@ class AgentSettings:
     deadman_s: float = 0.3
     setpoint_period_s: float = 0.02
     state_every: int = 5
+    max_error_m: float = 0.5
+    limit_margin: float = 1.25
 
     def __post_init__(self) -> None:
-        for name in ("v_max", "a_max", "rate_hz", "deadman_s", "setpoint_period_s"):
+        for name in ("v_max", "a_max", "rate_hz", "deadman_s", "setpoint_period_s", "max_error_m", "limit_margin"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise BadInput(f"agent {self.cell}: {name} must be a finite number > 0, got {val!r}")
@@ -172,7 +178,8 @@ class AgentSettings:
 class AgentState:
     """What an agent publishes on ``keys.agent_state_key``: UNIX time (s), mode, armed plan id,
     seq of the applied setpoint (-1 none), commanded world velocity (m/s), tracking error (m,
-    NaN -> null when unknown), setpoints dropped as late, setpoints ignored (other plan / idle)."""
+    NaN -> null when unknown), setpoints dropped as late, setpoints ignored (other plan / idle),
+    setpoints refused as implausible, payloads that did not decode."""
 
     t: float
     cell: int
@@ -183,13 +190,16 @@ class AgentState:
     error: float | None
     dropped: int
     ignored: int
+    refused: int = 0
+    bad: int = 0
 
-    KEYS = ("t", "cell", "mode", "plan_id", "seq", "v", "error", "dropped", "ignored")
+    KEYS = ("t", "cell", "mode", "plan_id", "seq", "v", "error", "dropped", "ignored", "refused", "bad")
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "t": self.t, "cell": self.cell, "mode": self.mode.value, "plan_id": self.plan_id, "seq": self.seq,
             "v": list(self.v), "error": self.error, "dropped": self.dropped, "ignored": self.ignored,
+            "refused": self.refused, "bad": self.bad,
         }
 
     def to_bytes(self) -> bytes:
@@ -209,6 +219,7 @@ class AgentState:
             wire_number(t["t"], "AgentState.t"), int(t["cell"]), mode, t["plan_id"], int(t["seq"]),
             (wire_number(v[0], "AgentState.v[0]"), wire_number(v[1], "AgentState.v[1]")),
             None if t["error"] is None else wire_number(t["error"], "AgentState.error"), int(t["dropped"]), int(t["ignored"]),
+            int(t["refused"]), int(t["bad"]),
         )
 
 
@@ -244,6 +255,7 @@ class Tracker:
         self._last_step: float | None = None  # mono
         self.dropped = 0
         self.ignored = 0
+        self.refused = 0  # implausible setpoints (speed, acceleration, distance from the pose)
         self.bad = 0  # undecodable payloads
 
     # inputs
@@ -263,7 +275,8 @@ class Tracker:
             self._current = None
 
     def on_setpoint(self, sp: CellSetpoint, now: float, mono: float) -> str:
-        """Queue ``sp``; returns "queued", "dropped" (late) or "ignored" (not the armed plan)."""
+        """Queue ``sp``; returns "queued", "dropped" (late), "ignored" (not the armed plan) or
+        "refused" (speed or acceleration implausible)."""
         with self._lock:
             if self._aborted or sp.plan_id != self._plan_id:
                 self.ignored += 1
@@ -271,9 +284,16 @@ class Tracker:
             if now - sp.t_exec > self.settings.setpoint_period_s:
                 self.dropped += 1
                 return "dropped"
+            if not self._plausible(sp):
+                self.refused += 1
+                return "refused"
             bisect.insort(self._pending, (sp.t_exec, sp.seq, sp), key=lambda e: (e[0], e[1]))
             self._last_setpoint_rx = mono
             return "queued"
+
+    def _plausible(self, sp: CellSetpoint) -> bool:
+        s = self.settings
+        return math.hypot(*sp.v) <= s.limit_margin * s.v_max and math.hypot(*sp.a) <= s.limit_margin * s.a_max
 
     def on_pose(self, pose: PoseMeasurement, mono: float) -> None:
         with self._lock:
@@ -315,6 +335,8 @@ class Tracker:
         px = sp.p[0] + sp.v[0] * tau + 0.5 * sp.a[0] * tau * tau
         py = sp.p[1] + sp.v[1] * tau + 0.5 * sp.a[1] * tau * tau
         ex, ey = px - self._pose.x, py - self._pose.y
+        if math.hypot(ex, ey) > s.max_error_m:  # lost the track (stuck, pushed, bad pose): stop
+            return Mode.DEADMAN, 0.0, 0.0, math.hypot(ex, ey)
         vx = sp.v[0] + sp.a[0] * tau + s.alpha * ex
         vy = sp.v[1] + sp.a[1] * tau + s.alpha * ey
         vx, vy = saturate(vx, vy, self._last_v, s.v_max, s.a_max, dt)
@@ -461,7 +483,9 @@ class RobotAgent:
 
     def state(self, now: float, cmd: Command) -> AgentState:
         plan_id, seq = self.tracker.snapshot()
-        return AgentState(now, self.cell, cmd.mode, plan_id, seq, (cmd.vx, cmd.vy), cmd.error, self.tracker.dropped, self.tracker.ignored)
+        t = self.tracker
+        return AgentState(now, self.cell, cmd.mode, plan_id, seq, (cmd.vx, cmd.vy), cmd.error, t.dropped, t.ignored,
+                          t.refused, t.bad)
 
 
 # CLI ----------------------------------------------------------------------------------------

@@ -40,7 +40,8 @@ SCHEMAS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("atugv/state/agent/", "atugv.AgentState", _obj("AgentState", {
         "t": _NUM, "cell": {"type": "integer"}, "mode": {"type": "string"}, "plan_id": {"type": ["string", "null"]},
         "seq": {"type": "integer"}, "v": _VEC, "error": {"type": ["number", "null"]},
-        "dropped": {"type": "integer"}, "ignored": {"type": "integer"}})),
+        "dropped": {"type": "integer"}, "ignored": {"type": "integer"}, "refused": {"type": "integer"},
+        "bad": {"type": "integer"}})),
     ("atugv/state/elbows", "atugv.ElbowState", _obj("ElbowState", {"t": _NUM, "angles": _ANGLES, "ok": {"type": "boolean"}})),
     ("atugv/control/arm", "atugv.Arm", _obj("Arm", {"plan_id": {"type": "string"}, "t_start": _NUM})),
     ("atugv/control/abort", "atugv.Abort", _obj("Abort", {"reason": {"type": "string"}})),

@@ -18,6 +18,10 @@
    ``keys.CONTROL_ABORT`` and returns ``ABORTED``. Another ``Arm`` seen on ``CONTROL_ARM`` (a
    newer plan, or the same plan re-armed at another start) preempts: the streamer stops
    publishing at once, without aborting, and returns ``PREEMPTED``.
+6. While streaming it watches the liveliness of every required agent: when one disappears (its
+   process died or its link was cut) it publishes ``Abort("<who> lost (<key>)")`` at once,
+   so the rest of the vehicle stops too (the cells are bolted together), and returns
+   ``AGENT_LOST`` (exit 5).
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ class StreamOutcome(str, Enum):
     COMPLETED = "completed"  # every sample published
     ABORTED = "aborted"  # stopped by stop(); Abort published
     PREEMPTED = "preempted"  # another plan armed; stopped publishing, no abort
+    AGENT_LOST = "agent_lost"  # a required agent's liveliness token disappeared; Abort published
 
 
 @dataclass(frozen=True)
@@ -159,6 +164,28 @@ def _array(value: Any, where: str, shape_tail: tuple[int, ...], n: int) -> np.nd
     return arr
 
 
+def _cell_id(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise BadInput(f"{where}: expected a cell id (integer >= 1), got {value!r}")
+    return value
+
+
+def _cells_and_links(plan_id: str, cells_doc: Any) -> tuple[list[int], list[int], list[str]]:
+    """Powered and unpowered cell ids and motorized link names of ``vehicle.cells``."""
+    where = f"plan {plan_id}: vehicle.cells"
+    if not isinstance(cells_doc, list) or not all(isinstance(c, Mapping) for c in cells_doc):
+        raise BadInput(f"{where}: expected a list of cell objects")
+    powered, unpowered, links = [], [], []
+    for k, c in enumerate(cells_doc):
+        cid = _cell_id(c.get("id"), f"{where}[{k}].id")
+        (powered if c.get("powered") is True else unpowered).append(cid)
+        motorized = c.get("motorized") or []
+        if not isinstance(motorized, list):
+            raise BadInput(f"{where}[{k}].motorized: expected a list of cell ids")
+        links += [keys.link_name(cid, _cell_id(j, f"{where}[{k}].motorized")) for j in motorized]
+    return powered, unpowered, links
+
+
 def build_schedule(doc: Mapping[str, Any], rate_hz: float | None = None) -> Schedule:
     """The tick table of a plan document; every missing or malformed field is a BadInput."""
     try:
@@ -169,16 +196,19 @@ def build_schedule(doc: Mapping[str, Any], rate_hz: float | None = None) -> Sche
         raise BadInput(f"plan: missing {exc}") from None
     if not isinstance(plan_id, str) or not plan_id:
         raise BadInput("plan.id: expected a non-empty string")
-    t = np.asarray(samples.get("t", []), dtype=float)
-    n = len(t)
-    if n < 1 or t.ndim != 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+    if not isinstance(samples, Mapping):
+        raise BadInput(f"plan {plan_id}: samples: expected an object")
+    try:
+        t = np.asarray(samples.get("t", []), dtype=float)
+    except (TypeError, ValueError):
+        raise BadInput(f"plan {plan_id}: samples.t: expected a list of numbers") from None
+    n = len(t) if t.ndim == 1 else 0
+    if n < 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
         raise BadInput(f"plan {plan_id}: samples.t must be finite and strictly increasing")
     plan_rate = samples.get("rate_hz")
     if not (_finite(plan_rate) and plan_rate > 0):
         raise BadInput(f"plan {plan_id}: samples.rate_hz must be > 0")
-    powered = [int(c["id"]) for c in cells_doc if c.get("powered")]
-    unpowered = [int(c["id"]) for c in cells_doc if not c.get("powered")]
-    links = [keys.link_name(int(c["id"]), int(j)) for c in cells_doc for j in c.get("motorized", []) or []]
+    powered, unpowered, links = _cells_and_links(plan_id, cells_doc)
 
     def cell_arr(name: str, cell: int) -> np.ndarray:
         table = samples.get(name)
@@ -260,6 +290,7 @@ class Streamer:
         self._stop_reason: str | None = None
         self._preempted_by: Arm | None = None
         self._armed: Arm | None = None
+        self._lost: str | None = None  # who of the required agents disappeared
 
     @property
     def plan_id(self) -> str:
@@ -281,6 +312,20 @@ class Streamer:
             if self._armed is None or arm == self._armed or self._preempted_by is not None:
                 return
             self._preempted_by = arm
+        self._wake.set()
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        key = str(sample.key_expr)
+        who = required_tokens(self.schedule).get(key)
+        if who is None:
+            return
+        with self._lock:
+            if self._lost is None:
+                self._lost = f"{who} lost ({key})"
         self._wake.set()
 
     def run(self, stop_event: threading.Event | None = None) -> StreamResult:
@@ -322,6 +367,7 @@ class Streamer:
             elbow_pub = s.declare_publisher(keys.ELBOW_SETPOINTS, **qos) if sched.links else None
             entities += [arm_pub, abort_pub, *cell_pubs] + ([elbow_pub] if elbow_pub else [])
             entities.append(s.declare_subscriber(keys.CONTROL_ARM, self._on_arm))
+            entities.append(s.liveliness().declare_subscriber(keys.ALIVE_PREFIX + "/**", self._on_alive))
             entities.append(s.liveliness().declare_token(keys.ALIVE_STREAMER))
 
             mono0 = time.monotonic()
@@ -365,8 +411,11 @@ class Streamer:
 
     def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
         with self._lock:
-            reason, preempted = self._stop_reason, self._preempted_by
+            reason, preempted, lost = self._stop_reason, self._preempted_by, self._lost
         pid = self.schedule.plan_id
+        if lost is not None:
+            abort_pub.put(Abort(lost).to_bytes())
+            return StreamResult(StreamOutcome.AGENT_LOST, pid, t_start, published, skipped, lost)
         if preempted is not None:
             return StreamResult(StreamOutcome.PREEMPTED, pid, t_start, published, skipped,
                                 f"preempted by plan {preempted.plan_id} (t_start {preempted.t_start:.3f})")
@@ -417,7 +466,8 @@ def load_plan_arg(session: Any, arg: str) -> dict[str, Any]:
 
 def run_stream(args: Any) -> int:
     """``atugv stream PLAN.json|PLAN_ID [--start-in S] [--rate HZ] [--lead S]``.
-    Exit 0 completed, 2 bad plan, 5 an agent missing, 6 preempted, 130 aborted (Ctrl-C/SIGTERM)."""
+    Exit 0 completed, 2 bad plan, 5 an agent missing or lost while streaming, 6 preempted,
+    130 aborted (Ctrl-C/SIGTERM)."""
     import signal
 
     from runtime.zenoh_bridge import open_session, settings_from_args
@@ -445,7 +495,8 @@ def run_stream(args: Any) -> int:
                 signal.signal(sig, h)
     print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
           f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
-    return {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130}[result.outcome]
+    return {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
+            StreamOutcome.AGENT_LOST: 5}[result.outcome]
 
 
 def run_abort(args: Any) -> int:

@@ -128,7 +128,7 @@ def test_deadman_after_timeout_of_either_input(stale):
 
 
 def test_command_saturates_speed_and_acceleration():
-    tr = tracker(v_max=0.5, a_max=0.5, alpha=10.0)
+    tr = tracker(v_max=0.5, a_max=0.5, alpha=10.0, max_error_m=10.0)  # a 5 m error: above the default cut-off
     tr.on_arm(Arm("A", 100.0))
     tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
     tr.on_setpoint(sp(t=100.0, p=(5.0, 0.0)), now=100.0, mono=0.0)

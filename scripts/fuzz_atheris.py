@@ -1,0 +1,179 @@
+#!/usr/bin/env python3
+"""Coverage-guided fuzzing (atheris, libFuzzer) of the byte-level input surfaces, bounded.
+
+    python scripts/fuzz_atheris.py TARGET [--runs N] [--seed S]
+    python scripts/fuzz_atheris.py all --runs 20000
+
+Targets: ``serial`` (firmware_iface.codec.StreamDecoder, fed in two chunks), ``wire`` (every
+runtime.wire message and the planner query's PlanQuery, from bytes), ``agent`` (the agent's
+setpoint/pose/arm/abort callbacks, then one control step: the command must be finite, within
+v_max, and zero unless tracking), ``plan`` (a JSON plan document to the streamer's checks and
+schedule). The contract of each: a typed ``BadInput`` (or a counted drop) or a valid result,
+never another exception. An input that breaks it is written to
+``tests/regressions/atheris/<target>/<sha1>.bin`` (replayed by tests/test_fuzz_regressions.py)
+and the run stops with exit 1. atheris is optional (``pip install atheris``); the test suite
+fuzzes the same surfaces with hypothesis and replays the corpus without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+CORPUS = ROOT / "tests" / "regressions" / "atheris"
+
+
+def target_serial(data: bytes) -> None:
+    from firmware_iface.codec import StreamDecoder
+
+    dec = StreamDecoder()
+    cut = data[0] % (len(data) + 1) if data else 0
+    out = dec.feed(data[:cut]) + dec.feed(data[cut:])
+    assert dec.stats.frames + dec.stats.error_count == len(out)
+
+
+def target_wire(data: bytes) -> None:
+    from planner.errors import BadInput
+    from runtime import wire
+
+    for cls in (wire.CellSetpoint, wire.ElbowSetpoints, wire.Arm, wire.Abort, wire.ErrorReply, wire.PlanQuery):
+        try:
+            msg = cls.from_bytes(data)
+        except BadInput:
+            continue
+        assert cls.from_bytes(msg.to_bytes()) == msg or cls is wire.PlanQuery
+    try:
+        wire.decode_plan_reply(data)
+    except BadInput:
+        pass
+
+
+def target_agent(data: bytes) -> None:
+    from runtime.agent import Mode
+
+    agent = _agent()
+    handlers = (agent._on_setpoint, agent._on_pose, agent._on_arm, agent._on_abort)
+    now, mono = time.time(), time.monotonic()
+    for k, chunk in enumerate(data.split(b"\n")[:8]):
+        if not chunk:
+            continue
+        handlers[chunk[0] % 4](_Sample(chunk[1:]))
+        cmd = agent.tracker.step(now + 0.001 * k, mono + 0.001 * k)
+        assert math.isfinite(cmd.vx) and math.isfinite(cmd.vy)
+        assert math.hypot(cmd.vx, cmd.vy) <= agent.settings.v_max * (1 + 1e-9)
+        assert cmd.mode is Mode.TRACKING or (cmd.vx, cmd.vy) == (0.0, 0.0)
+
+
+def target_plan(data: bytes) -> None:
+    import json
+
+    from planner.errors import BadInput
+    from runtime.streamer import StreamSettings, Streamer
+
+    try:
+        doc = json.loads(data)
+    except (ValueError, RecursionError):
+        return
+    try:
+        Streamer(None, doc, StreamSettings(require_verification=False))
+    except BadInput:
+        pass
+
+
+class _Sample:
+    def __init__(self, payload: bytes) -> None:
+        self.payload = self
+        self._data = payload
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+_AGENT: dict = {}
+
+
+def _agent():
+    """A fresh agent of cell 1 of the four-cell vehicle (callbacks and tracker only)."""
+    from planner.vehicle import load_vehicle
+    from runtime.agent import RobotAgent
+
+    if "vehicle" not in _AGENT:
+        _AGENT["vehicle"] = load_vehicle("four_cell")
+    return RobotAgent(None, 1, _AGENT["vehicle"])
+
+
+TARGETS = {"serial": target_serial, "wire": target_wire, "agent": target_agent, "plan": target_plan}
+
+SEEDS = {
+    "serial": [b"\x00\x05\x01\x02\x05\x00", b"\x02\x01\x00"],
+    "wire": [b'{"plan_id":"P","seq":0,"t_exec":1.0,"p":[0,0],"v":[0,0],"a":[0,0]}', b'{"reason":""}',
+             b'{"plan_id":"P","t_start":1.5}', b'{"error":{"kind":"failed","message":"x"}}'],
+    "agent": [b'\x02{"plan_id":"P","t_start":1.5}\n\x00{"plan_id":"P","seq":0,"t_exec":1.0,"p":[0,0],"v":[0,0],"a":[0,0]}',
+              b'\x01{"t":1.0,"p":[0,0],"yaw":0}'],
+    "plan": [b'{"id":"0123456789abcdef","status":"optimal","samples":{"t":[0,1],"rate_hz":1},"vehicle":{"cells":[]}}'],
+}
+
+
+def save(target: str, data: bytes) -> Path:
+    d = CORPUS / target
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / f"{hashlib.sha1(data).hexdigest()}.bin"
+    path.write_bytes(data)
+    return path
+
+
+def run(target: str, runs: int, seed: int) -> int:
+    import atheris
+
+    fn = TARGETS[target]
+
+    def one(data: bytes) -> None:
+        try:
+            fn(data)
+        except Exception:
+            path = save(target, data)
+            print(f"fuzz_atheris: {target}: input saved as {path.relative_to(ROOT)}", file=sys.stderr)
+            raise
+
+    with atheris.instrument_imports():
+        import firmware_iface.codec  # noqa: F401
+        import runtime.agent  # noqa: F401
+        import runtime.streamer  # noqa: F401
+        import runtime.wire  # noqa: F401
+    import tempfile
+
+    seeds_dir = Path(tempfile.mkdtemp(prefix=f"atugv-atheris-{target}-"))  # libFuzzer grows it
+    for k, s in enumerate(SEEDS[target]):
+        (seeds_dir / f"seed{k}").write_bytes(s)
+    argv = [sys.argv[0], f"-runs={runs}", f"-seed={seed}", "-max_len=512", str(seeds_dir)]
+    atheris.Setup(argv, one)
+    atheris.Fuzz()  # exits the process: 0 after -runs, 1 (via the exception) on a finding
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("target", choices=[*TARGETS, "all"])
+    p.add_argument("--runs", type=int, default=20000)
+    p.add_argument("--seed", type=int, default=1)
+    args = p.parse_args(argv)
+    if args.target == "all":  # one process per target: atheris.Fuzz() never returns
+        import subprocess
+
+        worst = 0
+        for t in TARGETS:
+            rc = subprocess.call([sys.executable, __file__, t, "--runs", str(args.runs), "--seed", str(args.seed)])
+            print(f"fuzz_atheris: {t}: exit {rc}", file=sys.stderr)
+            worst = max(worst, rc)
+        return worst
+    return run(args.target, args.runs, args.seed)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
