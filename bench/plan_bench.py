@@ -50,8 +50,10 @@ def vehicle_table(v) -> dict:
 
 
 def scaled_door(v) -> dict:
-    """The door scenario scaled to the size of vehicle ``v`` (corridor, start, goal)."""
-    s = v.min_altitude / load_vehicle("seven_cell").min_altitude
+    """The door scenario scaled so that the door keeps the same ratio to the narrowest width
+    the vehicle can take (lambda_min h + 2 r)."""
+    seven = load_vehicle("seven_cell")
+    s = (v.lambda_min * v.min_altitude + 2 * v.cell_radius) / (seven.lambda_min * seven.min_altitude + 2 * seven.cell_radius)
     base = load_request(ROOT / "configs/scenarios/door.toml").source
     return {
         "vehicle": vehicle_table(v),
@@ -138,7 +140,7 @@ def main() -> int:
             f"| {name} | {m['first_wall_s']:.2f} s wall | {m['build_s']:.2f} s | {m['median_s'] * 1e3:.0f} ms | {m['median_warm_s'] * 1e3:.0f} ms | "
             f"{m['iterations']} | {m['duration']:.2f} s | {base} | {ratio} | {m['verified']} |"
         )
-    lines += ["", "Door scenario scaled to subdivided vehicles (corridor scaled with the vehicle's altitude):", ""]
+    lines += ["", "Door scenario scaled to subdivided vehicles (corridor scaled with the narrowest width each vehicle can take, lambda_min h + 2 r):", ""]
     lines.append("| cells | constraints | variables | median cached | iterations | duration | vs 7 cells |")
     lines.append("|---|---|---|---|---|---|---|")
     scaling = {}

@@ -11,10 +11,10 @@ from planner.kinematics import cell_positions, q_matrix
 from planner.request import PlanRequest, Pose
 
 
-def required_width(request: PlanRequest) -> float:
-    """lambda_min h + 2 r (m): no admissible shape is narrower in any direction."""
+def required_width(request: PlanRequest, clearance: float = 0.0) -> float:
+    """lambda_min h + 2 (r + clearance) (m): no admissible shape is narrower in any direction."""
     v = request.vehicle
-    return v.lambda_min * v.min_altitude + 2 * v.cell_radius
+    return v.lambda_min * v.min_altitude + 2 * (v.cell_radius + clearance)
 
 
 def _disks_outside(pose: Pose, request: PlanRequest, region: Region) -> tuple[int, float] | None:
@@ -29,10 +29,10 @@ def _disks_outside(pose: Pose, request: PlanRequest, region: Region) -> tuple[in
     return (v.cells[k].id, float(worst[k])) if worst[k] > 1e-9 else None
 
 
-def check_request(request: PlanRequest) -> None:
+def check_request(request: PlanRequest, clearance: float = 0.0) -> None:
     """Raise ``BadInput`` for a start/goal outside its region, ``Infeasible`` for a region or an
-    overlap of consecutive regions too narrow for the vehicle."""
-    need = required_width(request)
+    overlap of consecutive regions too narrow for the vehicle with ``clearance`` (m) to the walls."""
+    need = required_width(request, clearance)
     regions = request.corridor
     out = _disks_outside(request.start, request, regions[0])
     if out:
@@ -46,8 +46,8 @@ def check_request(request: PlanRequest) -> None:
         if w < need:
             raise Infeasible(
                 f"corridor[{reg.index}] is {w:.3f} m wide; the vehicle needs at least {need:.3f} m "
-                f"(lambda_min h + 2 r = {request.vehicle.lambda_min:.3f} x {request.vehicle.min_altitude:.3f} + "
-                f"2 x {request.vehicle.cell_radius:.3f})"
+                f"(lambda_min h + 2 (r + clearance) = {request.vehicle.lambda_min:.3f} x {request.vehicle.min_altitude:.3f} + "
+                f"2 x ({request.vehicle.cell_radius:.3f} + {clearance:.3f}))"
             )
     for a, b in zip(regions, regions[1:]):
         inter = shapely.Polygon(a.vertices).intersection(shapely.Polygon(b.vertices))

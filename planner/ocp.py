@@ -54,6 +54,7 @@ class OcpSettings:
     max_refinements: int = 2  # re-solves with larger margins when sampled limits are exceeded
     tol: float = 1e-6
     min_segment_s: float = 0.02
+    corridor_clearance: float = 0.05  # m kept between every cell's disk and the walls (tracking error)
     mu_strategy: str = "adaptive"
     print_level: int = 0
     ipopt_options: tuple[tuple[str, Any], ...] = ()
@@ -186,7 +187,7 @@ class Transcription:
             v, lim.elbow_min * (1 + s.strain_margin), lim.elbow_max * (1 - s.strain_margin), v.lambda_min, lim.lambda_max
         )
         rate = C.elbow_rate_limits(v, lim.elbow_rate_max * s.rate_safety, lim.elbow_max, lim.lambda_max, s.exact_rate_directions)
-        regions = [C.corridor_region(p, e, v.cell_radius, refs) for p, e in enumerate(problem.region_edges)]
+        regions = [C.corridor_region(p, e, v.cell_radius + s.corridor_clearance, refs) for p, e in enumerate(problem.region_edges)]
         gm = problem.goal
         goal = C.goal_conditions(gm.lambdas, gm.sigma_r, gm.sigma_d, gm.translation, gm.isotropic)
         goal_sign = C.goal_orientation_sign(problem.goal.sigma_r, problem.goal.lambdas)
@@ -233,7 +234,10 @@ class Transcription:
                 a1 = xdd + j * ds
                 add("dynamics", [X[0:6, c1] - x1, X[6:12, c1] - v1, X[12:18, c1] - a1], 0.0, 0.0)
                 # Bernstein control points of the cubic position and the quadratic velocity.
-                for pt in (x + xd * ds / 3, x + 2 * xd * ds / 3 + xdd * ds**2 / 6, X[0:6, c1]):
+                # (the first two control points of the first segment are the start itself, at rest:
+                # checked before solving, without the clearance)
+                hull = [x + xd * ds / 3, x + 2 * xd * ds / 3 + xdd * ds**2 / 6] if k > 0 else []
+                for pt in hull + [X[0:6, c1]]:
                     add_c(region, pt, params=rp, tag=f" segment {k}")
                 # Points that the start and goal equalities fix at rest are left out: a
                 # constraint whose gradient vanishes there only hurts the solver.
@@ -629,7 +633,7 @@ def solve_request(
 
     settings = settings or OcpSettings()
     try:
-        check_request(request)
+        check_request(request, clearance=settings.corridor_clearance)
     except Infeasible as exc:
         return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
     problem = OcpProblem.from_request(request, settings)

@@ -55,11 +55,11 @@ def test_missing_file_exits_2(tmp_path, capsys):
 
 def test_narrow_door_is_infeasible_before_any_solve(tmp_path, capsys):
     spec = tmp_path / "narrow.toml"
-    spec.write_text(DOOR.replace("1.25", "1.0"))
+    spec.write_text(DOOR.replace("1.3", "1.0"))
     code = atugv_cli.main(["plan", str(spec), "-o", str(tmp_path / "plan.json")])
     out = capsys.readouterr().out
     assert code == 3
-    assert "corridor[1] is 2.000 m wide; the vehicle needs at least 2.200 m" in out
+    assert "corridor[1] is 2.000 m wide; the vehicle needs at least 2.300 m" in out
     assert not (tmp_path / "plan.json").exists()
 
 
