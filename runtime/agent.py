@@ -17,7 +17,9 @@ after an abort (``keys.CONTROL_ABORT``; cleared by the next arm), and while the 
 exceeds ``max_error_m`` (0.5 m), so an absurd setpoint position can never drive the robot at
 full speed towards it. A setpoint whose speed or acceleration is above ``limit_margin`` (1.25)
 times the vehicle's limits is refused on receipt (counted in ``refused``, never queued).
-Undecodable payloads are counted in ``bad``. The agent keeps publishing
+Undecodable payloads are counted in ``bad``. With ``max_pose_age_s`` set (``atugv agent``: 0.3 s)
+a pose whose own time stamp is older than that on arrival counts as no pose (a delayed motion
+capture is as blind as a silent one; this needs the clocks synchronised, e.g. chrony). The agent keeps publishing
 its (zero) command at the control rate in every mode: a ROSMASTER X3 driver has no command
 timeout, so a silent agent would leave the robot running.
 
@@ -47,6 +49,7 @@ from runtime.ros2_profile import PoseMeasurement, Ros2Profile
 from runtime.wire import Abort, Arm, CellSetpoint, WireError, wire_number, wire_table, dumps, loads
 
 DEFAULT_VEHICLE = "four_cell"  # the hardware vehicle, when --vehicle is not given
+DEFAULT_MAX_POSE_AGE_S = 0.3  # ``atugv agent --max-pose-age`` (s); 0 disables the check
 
 
 class Mode(str, Enum):
@@ -153,12 +156,15 @@ class AgentSettings:
     state_every: int = 5
     max_error_m: float = 0.5
     limit_margin: float = 1.25
+    max_pose_age_s: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("v_max", "a_max", "rate_hz", "deadman_s", "setpoint_period_s", "max_error_m", "limit_margin"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise BadInput(f"agent {self.cell}: {name} must be a finite number > 0, got {val!r}")
+        if self.max_pose_age_s is not None and not (math.isfinite(self.max_pose_age_s) and self.max_pose_age_s > 0):
+            raise BadInput(f"agent {self.cell}: max_pose_age_s must be a finite number > 0 (s) or None, got {self.max_pose_age_s!r}")
         if not (math.isfinite(self.alpha) and self.alpha >= 0):
             raise BadInput(f"agent {self.cell}: alpha must be a finite number >= 0 (1/s), got {self.alpha!r}")
         if not (isinstance(self.state_every, int) and self.state_every >= 1):
@@ -257,6 +263,7 @@ class Tracker:
         self.ignored = 0
         self.refused = 0  # implausible setpoints (speed, acceleration, distance from the pose)
         self.bad = 0  # undecodable payloads
+        self.stale_poses = 0  # poses older than max_pose_age_s on arrival
 
     # inputs
     def on_arm(self, arm: Arm) -> None:
@@ -295,8 +302,14 @@ class Tracker:
         s = self.settings
         return math.hypot(*sp.v) <= s.limit_margin * s.v_max and math.hypot(*sp.a) <= s.limit_margin * s.a_max
 
-    def on_pose(self, pose: PoseMeasurement, mono: float) -> None:
+    def on_pose(self, pose: PoseMeasurement, mono: float, now: float | None = None) -> None:
+        """A pose received at ``mono``; with ``max_pose_age_s`` and ``now`` (UNIX s), a pose
+        stamped longer ago than that is dropped (counted in ``stale_poses``)."""
+        age_limit = self.settings.max_pose_age_s
         with self._lock:
+            if age_limit is not None and now is not None and now - pose.t > age_limit:
+                self.stale_poses += 1
+                return
             self._pose = pose
             self._last_pose_rx = mono
 
@@ -404,7 +417,7 @@ class RobotAgent:
         except BadInput:
             self.tracker.bad += 1
             return
-        self.tracker.on_pose(pose, time.monotonic())
+        self.tracker.on_pose(pose, time.monotonic(), time.time())
 
     def _on_arm(self, sample: Any) -> None:
         try:
@@ -515,6 +528,9 @@ def run_agent(args: Any) -> int:
     extra: dict[str, Any] = {}
     if getattr(args, "alpha", None) is not None:
         extra["alpha"] = float(args.alpha)
+    max_age = getattr(args, "max_pose_age", DEFAULT_MAX_POSE_AGE_S)
+    if max_age is not None and max_age != 0:
+        extra["max_pose_age_s"] = float(max_age)
     AgentSettings.for_vehicle(vehicle, cell, **extra)  # validate before opening a session
     stop = threading.Event()
     with open_session(settings_from_args(args)) as session:

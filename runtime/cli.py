@@ -52,6 +52,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--archive", type=Path, default=None, metavar="PATH.sqlite",
                    help="SQLite plan archive (default runs/planner_archive.sqlite)")
     p.add_argument("--workers", type=int, default=2, metavar="N", help="solver processes (default 2)")
+    p.add_argument("--max-request-bytes", type=int, default=1 << 20, metavar="N",
+                   help="refuse (bad_request) query payloads longer than this (default 1048576 = 1 MiB)")
+    p.add_argument("--max-solve-s", type=float, default=60.0, metavar="SECONDS",
+                   help="stop a solve running longer than this, answering 'failed' (default 60)")
     add_zenoh_arguments(p)
     p.set_defaults(handler=_serve)
 
@@ -79,6 +83,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--profile", choices=("native", "ros2"), default=None)
     p.add_argument("--namespace", default=None, metavar="NS", help="ROS 2 namespace (ros2 profile)")
     p.add_argument("--alpha", type=float, default=None, metavar="1/s", help="tracking gain")
+    p.add_argument("--max-pose-age", type=float, default=0.3, metavar="SECONDS",
+                   help="drop poses stamped longer ago than this on arrival (default 0.3; 0 = off; needs synchronised clocks)")
     add_zenoh_arguments(p)
     p.set_defaults(handler=_agent)
 

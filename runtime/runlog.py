@@ -6,6 +6,12 @@ is the receive time (UNIX ns), ``publish_time`` the payload's own time (``t`` or
 UNIX s) when it has one. Callbacks only enqueue; one writer thread owns the MCAP writer. The
 file is written under a temporary name and renamed on ``close`` (atomic). Payloads that are
 not JSON objects (e.g. ROS 2 CDR) are counted in ``skipped`` and not logged.
+
+Kill-safety: records are written unchunked and the file is flushed to the OS at least every
+``flush_s`` (0.2 s), so a logger killed at any moment (SIGKILL, crash) leaves a partial file
+``.<name>.<pid>.tmp`` whose complete records are all valid; ``recover_runlog(path)`` turns it
+into a finished ``path`` (atomic) and reports how many messages it kept. Only the last
+``flush_s`` of messages can be lost, never the file.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import struct
 import threading
 import time
 from pathlib import Path
@@ -62,8 +69,9 @@ _STOP = object()
 class RunLogger:
     """Logs every sample of ``key_expr`` on ``session`` into the MCAP file ``path``."""
 
-    def __init__(self, session: Any, path: str | Path, key_expr: str = "atugv/**") -> None:
+    def __init__(self, session: Any, path: str | Path, key_expr: str = "atugv/**", flush_s: float = 0.2) -> None:
         self.path = Path(path)
+        self.flush_s = flush_s
         self.key_expr = key_expr
         self.session = session
         self.count = 0
@@ -80,7 +88,7 @@ class RunLogger:
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self._tmp, "wb")
-        self._writer = Writer(self._file)
+        self._writer = Writer(self._file, use_chunking=False)  # every record on disk as it comes
         self._writer.start(profile="", library="atugv runlog")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -106,9 +114,18 @@ class RunLogger:
 
     def _run(self) -> None:
         seq = 0
+        last_flush = time.monotonic()
         try:
             while True:
-                item = self._queue.get()
+                try:
+                    item = self._queue.get(timeout=self.flush_s)
+                except queue.Empty:
+                    item = None
+                if time.monotonic() - last_flush >= self.flush_s:
+                    self._file.flush()  # to the OS: survives a kill of this process
+                    last_flush = time.monotonic()
+                if item is None:
+                    continue
                 if item is _STOP:
                     return
                 topic, data, recv_ns = item
@@ -154,6 +171,56 @@ class RunLogger:
         self.close()
 
 
+def partial_runlogs(path: str | Path) -> list[Path]:
+    """Partial files a killed ``RunLogger`` of ``path`` left behind, newest first."""
+    path = Path(path)
+    found = list(path.parent.glob(f".{path.name}.*.tmp"))
+    return sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
+
+
+def recover_runlog(path: str | Path) -> int | None:
+    """Finish the newest partial file of ``path`` (a logger was killed): every complete record
+    is kept, a torn last record dropped, the result written atomically to ``path`` and the
+    partial removed. Returns the number of messages kept, or None when there is nothing to
+    recover (``path`` exists, or no partial file)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    path = Path(path)
+    partials = partial_runlogs(path)
+    if path.exists() or not partials:
+        return None
+    src = partials[0]
+    tmp = path.with_name(f".{path.name}.recover.tmp")
+    kept = 0
+    with open(src, "rb") as f, open(tmp, "wb") as out:
+        writer = Writer(out)
+        writer.start(profile="", library="atugv runlog (recovered)")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = writer.register_schema(name=rec.name, encoding=rec.encoding, data=rec.data)
+                elif isinstance(rec, Channel) and rec.schema_id in schemas:
+                    channels[rec.id] = writer.register_channel(topic=rec.topic, message_encoding=rec.message_encoding,
+                                                               schema_id=schemas[rec.schema_id])
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    writer.add_message(channels[rec.channel_id], log_time=rec.log_time, data=rec.data,
+                                       publish_time=rec.publish_time, sequence=rec.sequence)
+                    kept += 1
+        except (McapError, EOFError, ValueError, struct.error):
+            pass  # the torn tail of a killed writer
+        writer.finish()
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, path)
+    src.unlink()
+    return kept
+
+
 def iter_runlog(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """(topic, log_time ns, message) of every message of an MCAP run log, in log-time order."""
     from mcap.reader import make_reader
@@ -177,4 +244,4 @@ def read_runlog(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]
     return out
 
 
-__all__ = ["RunLogger", "SCHEMAS", "iter_runlog", "read_runlog", "schema_for"]
+__all__ = ["RunLogger", "SCHEMAS", "iter_runlog", "partial_runlogs", "read_runlog", "recover_runlog", "schema_for"]

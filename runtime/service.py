@@ -61,6 +61,21 @@ def _worker_init(barrier: Any, started: Any = None) -> None:
     _WORKER["verify"] = _load_verifier()
     _WORKER["barrier"] = barrier
     _WORKER["started"] = started  # queue of (token, pid): a solve has started in this worker
+    _exit_with_parent()
+
+
+def _exit_with_parent(period_s: float = 0.5) -> None:
+    """A worker whose service died (SIGKILL, crash) exits within ``period_s`` instead of
+    finishing a solve nobody will read (its parent is then no longer its parent)."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(period_s)  # a poll of the parent pid, not a synchronisation
+            if os.getppid() != parent:
+                os._exit(70)
+
+    threading.Thread(target=watch, name="atugv-parent-watch", daemon=True).start()
 
 
 def _load_verifier():
@@ -597,17 +612,23 @@ def wait_for_termination(stop: threading.Event) -> None:
 
 
 def run_serve(args: Any) -> int:
-    """``atugv serve [--archive PATH.sqlite] [--workers N]``: serve until SIGTERM/Ctrl-C."""
+    """``atugv serve [--archive PATH.sqlite] [--workers N] [--max-request-bytes N]
+    [--max-solve-s S]``: serve until SIGTERM/Ctrl-C."""
     import sys
 
     from runtime.zenoh_bridge import open_session, settings_from_args
 
-    settings = ServiceSettings(archive=args.archive or DEFAULT_ARCHIVE, workers=args.workers)
+    settings = ServiceSettings(
+        archive=args.archive or DEFAULT_ARCHIVE, workers=args.workers,
+        max_request_bytes=getattr(args, "max_request_bytes", DEFAULT_MAX_REQUEST_BYTES),
+        max_solve_s=getattr(args, "max_solve_s", DEFAULT_MAX_SOLVE_S),
+    )
     zsettings = settings_from_args(args)
     stop = threading.Event()
     with open_session(zsettings) as session:
         with PlannerService(session, settings) as service:
             print(f"atugv serve: ready ({settings.workers} workers, archive {settings.archive}, "
+                  f"max request {settings.max_request_bytes} bytes, max solve {settings.max_solve_s:g} s, "
                   f"pids {sorted(service.worker_pids)})", file=sys.stderr, flush=True)
             wait_for_termination(stop)
     print("atugv serve: stopped", file=sys.stderr, flush=True)

@@ -103,6 +103,7 @@ class Simulator:
             self.servos[name] = Servo(theta, settings.servo_tau, settings.servo_rate_factor * lim.elbow_rate_max)
         self._lock = threading.Lock()
         self._cmd = {c: np.zeros(2) for c in self.robots}
+        self._cmd_mono: dict[int, float] = {}  # receive time of each robot's last command
         self._elbow_pending: list[tuple[float, int, dict[str, float]]] = []
         self._gateway_alive = False
         self._measured: dict[str, float] = {}
@@ -125,6 +126,7 @@ class Simulator:
                 return
             with self._lock:
                 self._cmd[cell] = np.array([vx, vy])
+                self._cmd_mono[cell] = time.monotonic()
 
         return cb
 
@@ -202,8 +204,14 @@ class Simulator:
     # physics
     def step(self, dt: float, now: float) -> dict[int, tuple[float, float]]:
         """Advance by ``dt`` (s) at UNIX time ``now``; the true positions."""
+        timeout = self.settings.command_timeout_s
+        mono = time.monotonic()
         with self._lock:
             cmds = {c: v.copy() for c, v in self._cmd.items()}
+            if timeout is not None:  # the robot-side watchdog, when the robot has one
+                for c in cmds:
+                    if mono - self._cmd_mono.get(c, -np.inf) > timeout:
+                        cmds[c][:] = 0.0
             while self._elbow_pending and self._elbow_pending[0][0] <= now:
                 for k, v in self._elbow_pending.pop(0)[2].items():
                     self.servos[k].target = v

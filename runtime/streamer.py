@@ -18,10 +18,12 @@
    ``keys.CONTROL_ABORT`` and returns ``ABORTED``. Another ``Arm`` seen on ``CONTROL_ARM`` (a
    newer plan, or the same plan re-armed at another start) preempts: the streamer stops
    publishing at once, without aborting, and returns ``PREEMPTED``.
-6. While streaming it watches the liveliness of every required agent: when one disappears (its
-   process died or its link was cut) it publishes ``Abort("<who> lost (<key>)")`` at once,
-   so the rest of the vehicle stops too (the cells are bolted together), and returns
-   ``AGENT_LOST`` (exit 5).
+6. While streaming it watches every required agent: when one's liveliness token disappears
+   (its process died or its link was cut), or a robot agent reports ``deadman`` for this plan
+   (its motion capture or setpoints went stale, or its tracking error passed its limit), it
+   publishes ``Abort("<who> lost (<key>)")`` / ``Abort("agent of cell i stopped (deadman)")``
+   at once, so the rest of the vehicle stops too (the cells are bolted together), and
+   returns ``AGENT_LOST`` (exit 5).
 """
 
 from __future__ import annotations
@@ -328,6 +330,21 @@ class Streamer:
                 self._lost = f"{who} lost ({key})"
         self._wake.set()
 
+    def _on_agent_state(self, sample: Any) -> None:
+        from runtime.agent import AgentState, Mode
+
+        try:
+            st = AgentState.from_bytes(sample.payload.to_bytes())
+        except (BadInput, KeyError, TypeError, ValueError):
+            return
+        with self._lock:
+            armed = self._armed
+            if (armed is None or st.plan_id != armed.plan_id or st.mode is not Mode.DEADMAN
+                    or st.cell not in self.schedule.cells or self._lost is not None):
+                return
+            self._lost = f"agent of cell {st.cell} stopped (deadman: its poses or setpoints went stale, or it lost the track)"
+        self._wake.set()
+
     def run(self, stop_event: threading.Event | None = None) -> StreamResult:
         """Check the agents, arm, stream. ``stop_event`` (optional) set = ``stop()``."""
         check_agents_alive(self.session, self.schedule, self.settings.alive_timeout)
@@ -368,6 +385,7 @@ class Streamer:
             entities += [arm_pub, abort_pub, *cell_pubs] + ([elbow_pub] if elbow_pub else [])
             entities.append(s.declare_subscriber(keys.CONTROL_ARM, self._on_arm))
             entities.append(s.liveliness().declare_subscriber(keys.ALIVE_PREFIX + "/**", self._on_alive))
+            entities.append(s.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", self._on_agent_state))
             entities.append(s.liveliness().declare_token(keys.ALIVE_STREAMER))
 
             mono0 = time.monotonic()

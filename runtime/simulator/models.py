@@ -20,7 +20,10 @@ from planner.errors import BadInput
 class SimSettings:
     """Simulation rates (Hz), robot lag (s) and acceleration limit as a multiple of the
     vehicle's ``a_max``, servo lag (s) and rate limit as a multiple of ``elbow_rate_max``,
-    noise: position random walk (m/sqrt(s)), motion-capture position (m) and yaw (rad) sigmas."""
+    noise: position random walk (m/sqrt(s)), motion-capture position (m) and yaw (rad) sigmas.
+    ``command_timeout_s``: a robot-side command watchdog (s): a robot whose last command is
+    older stops (commanded zero). None (default) = like the ROSMASTER X3 driver, which has no
+    timeout and keeps the last command forever."""
 
     physics_hz: float = 200.0
     mocap_hz: float = 100.0
@@ -31,8 +34,11 @@ class SimSettings:
     process_noise: float = 0.002
     mocap_noise: float = 0.001
     yaw_noise: float = 0.002
+    command_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.command_timeout_s is not None and not (math.isfinite(self.command_timeout_s) and self.command_timeout_s > 0):
+            raise BadInput(f"sim: command_timeout_s must be a finite number > 0 or None, got {self.command_timeout_s!r}")
         for name in ("physics_hz", "mocap_hz", "robot_tau", "accel_factor", "servo_tau", "servo_rate_factor"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
