@@ -52,6 +52,7 @@ class OcpSettings:
     solver: str = "ipopt"  # or "fatrop"
     max_iter: int = 1500
     max_refinements: int = 2  # re-solves with larger margins when sampled limits are exceeded
+    retry_segments: tuple[int, ...] = (8,)  # segments per phase tried when the first solve fails
     tol: float = 1e-6
     min_segment_s: float = 0.02
     corridor_clearance: float = 0.05  # m kept between every cell's disk and the walls (tracking error)
@@ -628,10 +629,33 @@ def solve_request(
     warm_start: Mapping[str, Any] | None = None,
     settings: OcpSettings | None = None,
 ) -> "PlanResult":
-    """Plan ``request`` by optimal control. Returns a ``PlanResult`` (see planner.api)."""
+    """Plan ``request`` by optimal control. Returns a ``PlanResult`` (see planner.api).
+
+    When IPOPT fails (or reports local infeasibility) on the first transcription, the request
+    is tried once more on a transcription with other segment counts (``retry_segments``): the
+    problem is nonconvex and another grid often converges where the first did not.
+    """
+    settings = settings or OcpSettings()
+    result = _solve_once(request, rate_hz, cache, warm_start, settings)
+    if result.status is PlanStatus.OPTIMAL or result.info.get("stage") == "precheck":
+        return result
+    for segments in settings.retry_segments:
+        retry = _solve_once(request, rate_hz, cache, None, replace(settings, segments_per_phase=segments))
+        if retry.status is PlanStatus.OPTIMAL:
+            retry.plan["solver"]["retried_after"] = result.message
+            return retry
+    return result
+
+
+def _solve_once(
+    request: PlanRequest,
+    rate_hz: float,
+    cache: dict[Any, Any] | None,
+    warm_start: Mapping[str, Any] | None,
+    settings: OcpSettings,
+) -> "PlanResult":
     from planner.api import PlanResult
 
-    settings = settings or OcpSettings()
     try:
         check_request(request, clearance=settings.corridor_clearance)
     except Infeasible as exc:
