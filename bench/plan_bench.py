@@ -31,24 +31,6 @@ from planner.vehicle import load_vehicle, subdivided_vehicle  # noqa: E402
 SCENARIOS = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
 
 
-def vehicle_table(v) -> dict:
-    return {
-        "name": v.name,
-        "cell_radius": v.cell_radius,
-        "boundary": [list(v.cell(i).reference) for i in v.boundary_ids],
-        "cells": [
-            {
-                "id": c.id,
-                "powered": c.powered,
-                **({"neighbors": list(c.neighbors), "arm_lengths": list(c.arm_lengths)} if c.neighbors else {}),
-                **({"motorized": list(c.motorized)} if c.motorized else {}),
-            }
-            for c in v.cells
-        ],
-        "limits": v.limits.to_dict(),
-    }
-
-
 def scaled_door(v) -> dict:
     """The door scenario scaled so that the door keeps the same ratio to the narrowest width
     the vehicle can take (lambda_min h + 2 r)."""
@@ -56,7 +38,7 @@ def scaled_door(v) -> dict:
     s = (v.lambda_min * v.min_altitude + 2 * v.cell_radius) / (seven.lambda_min * seven.min_altitude + 2 * seven.cell_radius)
     base = load_request(ROOT / "configs/scenarios/door.toml").source
     return {
-        "vehicle": vehicle_table(v),
+        "vehicle": v.to_table(),
         "start": {"d": [0.0, -5.0 * s]},
         "goal": {"lambda1": 1.0, "lambda2": 1.0, "d": [0.0, 5.0 * s]},
         "corridor": [{"vertices": [[x * s, y * s] for x, y in r["vertices"]]} for r in base["corridor"]],

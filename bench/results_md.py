@@ -45,19 +45,9 @@ def replace_section(text: str, name: str, markdown: str) -> str:
 
 
 def _write_atomic(path: Path, data: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    from planner.atomic import write_bytes_atomic
+
+    write_bytes_atomic(path, data.encode("utf-8"))
 
 
 def update_section(name: str, markdown: str, path: str | Path = _DEFAULT) -> Path:

@@ -344,15 +344,11 @@ class Transcription:
         v = request.vehicle
         P, N = self.problem.phases, self.problem.settings.segments_per_phase
         x0 = request.start.channels()
+        from planner.baseline import completed_goal
+
         q_start = request.start.vector()
-        qf = q_start.copy()
         g = request.goal
-        if g.lambda1 is not None:
-            qf[0], qf[1] = g.lambda1, g.lambda2
-        if g.sigma_r is not None:
-            qf[2] = g.sigma_r
-        if g.sigma_d is not None:
-            qf[3] = g.sigma_d
+        qf = completed_goal(request.start, g)
         centroid = v.boundary_reference.mean(axis=0)
         c_start = np.array(Mat2(*x0[:4]).apply(*centroid)) + x0[4:6]
         way = [c_start]

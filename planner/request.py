@@ -78,22 +78,7 @@ class PlanRequest:
 
     def to_dict(self) -> dict[str, Any]:
         """The normalized request, self-contained (inline vehicle table)."""
-        vehicle = self.vehicle
-        table = {
-            "name": vehicle.name,
-            "cell_radius": vehicle.cell_radius,
-            "boundary": [list(vehicle.cell(i).reference) for i in vehicle.boundary_ids],
-            "cells": [
-                {
-                    "id": c.id,
-                    "powered": c.powered,
-                    **({"neighbors": list(c.neighbors), "arm_lengths": list(c.arm_lengths)} if c.neighbors else {}),
-                    **({"motorized": list(c.motorized)} if c.motorized else {}),
-                }
-                for c in vehicle.cells
-            ],
-            "limits": vehicle.limits.to_dict(),
-        }
+        table = self.vehicle.to_table()
         out: dict[str, Any] = {
             "vehicle": table,
             "start": self.start.to_dict(),

@@ -171,6 +171,24 @@ class Vehicle:
     def with_limits(self, limits: Limits) -> "Vehicle":
         return replace(self, limits=limits)
 
+    def to_table(self) -> dict[str, Any]:
+        """A vehicle table (the file format) that loads back to this vehicle."""
+        return {
+            "name": self.name,
+            "cell_radius": self.cell_radius,
+            "boundary": [list(self.cell(i).reference) for i in self.boundary_ids],
+            "cells": [
+                {
+                    "id": c.id,
+                    "powered": c.powered,
+                    **({"neighbors": list(c.neighbors), "arm_lengths": list(c.arm_lengths)} if c.neighbors else {}),
+                    **({"motorized": list(c.motorized)} if c.motorized else {}),
+                }
+                for c in self.cells
+            ],
+            "limits": self.limits.to_dict(),
+        }
+
     def to_dict(self) -> dict[str, Any]:
         """The resolved vehicle as written into plan files."""
         return {

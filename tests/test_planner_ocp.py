@@ -95,7 +95,7 @@ def _door_for(vehicle):
     base = load_request(ROOT / "configs/scenarios/door.toml").source
     corridor = [{"vertices": [[x * scale, y * scale] for x, y in r["vertices"]]} for r in base["corridor"]]
     return {
-        "vehicle": vehicle.to_dict() | {},
+        "vehicle": vehicle.to_table(),
         "start": {"d": [0.0, -5.0 * scale]},
         "goal": {"lambda1": 1.0, "lambda2": 1.0, "d": [0.0, 5.0 * scale]},
         "corridor": corridor,
@@ -107,15 +107,6 @@ def test_constraint_count_does_not_grow_with_cells():
     for levels in (2, 5):
         v = subdivided_vehicle(levels)
         table = _door_for(v)
-        table["vehicle"] = {
-            "name": v.name,
-            "cell_radius": v.cell_radius,
-            "boundary": [list(v.cell(i).reference) for i in v.boundary_ids],
-            "cells": [
-                {"id": c.id, "powered": c.powered, **({"neighbors": list(c.neighbors), "arm_lengths": list(c.arm_lengths)} if c.neighbors else {}), **({"motorized": list(c.motorized)} if c.motorized else {})}
-                for c in v.cells
-            ],
-        }
         tr = Transcription(OcpProblem.from_request(request_from_table(table), OcpSettings()))
         counts[len(v.cells)] = (len(tr.lbg), tr.w_layout.size)
     (n7, w7), (n124, w124) = counts[7], counts[124]
