@@ -43,7 +43,15 @@ def test_config_files_load(name, mode, listen, connect):
 
 
 def test_every_config_file_is_tested():
-    assert sorted(p.stem for p in CONFIGS.glob("*.json5")) == ["client", "peer_loopback", "router"]
+    # the plain three here; the secure templates are filled by scripts/make_test_certs.py and
+    # run in tests/test_security_zenoh.py
+    assert sorted(p.stem for p in CONFIGS.glob("*.json5")) == [
+        "client", "peer_loopback", "router", "secure_client", "secure_router"
+    ]
+    root = Path(__file__).resolve().parent.parent
+    filler = (root / "scripts" / "make_test_certs.py").read_text()
+    assert "secure_router.json5" in filler and "secure_client.json5" in filler
+    assert "make_test_certs" in (root / "tests" / "test_security_zenoh.py").read_text()
 
 
 @pytest.mark.timeout(60)
