@@ -39,8 +39,7 @@ def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linea
 
 SCENARIOS = [
     pytest.param(("paper_simulation", "linear", 150), id="paper_simulation-linear"),
-    pytest.param(("door", "ocp", 600), id="door-ocp", marks=pytest.mark.skipif(
-        not os.environ.get("ATUGV_DOOR_E2E"), reason="slow (OCP solve + 20 s run): set ATUGV_DOOR_E2E=1")),
+    pytest.param(("door", "ocp", 600), id="door-ocp"),  # the README's main job, end to end
 ]
 
 
