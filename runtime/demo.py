@@ -317,7 +317,7 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
                 if result.outcome is StreamOutcome.COMPLETED:
                     stop.wait(settings.settle_s)
                 code = {StreamOutcome.COMPLETED: 0, StreamOutcome.ABORTED: 130, StreamOutcome.PREEMPTED: 6,
-                        StreamOutcome.AGENT_LOST: 5}[result.outcome]
+                        StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4}[result.outcome]
                 if stop.is_set() and code == 0:
                     code = 130
             finally:

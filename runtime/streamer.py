@@ -24,6 +24,9 @@
    publishes ``Abort("<who> lost (<key>)")`` / ``Abort("agent of cell i stopped (deadman)")``
    at once, so the rest of the vehicle stops too (the cells are bolted together), and
    returns ``AGENT_LOST`` (exit 5).
+7. If its own Zenoh session fails under it (closed, link gone: ``zenoh.ZError`` on a put) it
+   returns ``LINK_LOST`` (exit 4): nothing more can be sent, and every agent stops on its
+   deadman (no setpoints for 0.3 s).
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ class StreamOutcome(str, Enum):
     ABORTED = "aborted"  # stopped by stop(); Abort published
     PREEMPTED = "preempted"  # another plan armed; stopped publishing, no abort
     AGENT_LOST = "agent_lost"  # a required agent's liveliness token disappeared; Abort published
+    LINK_LOST = "link_lost"  # the streamer's own session failed; the agents stop on their deadman
 
 
 @dataclass(frozen=True)
@@ -293,6 +297,7 @@ class Streamer:
         self._preempted_by: Arm | None = None
         self._armed: Arm | None = None
         self._lost: str | None = None  # who of the required agents disappeared
+        self._progress = (0, 0)  # (published, skipped) ticks so far
 
     @property
     def plan_id(self) -> str:
@@ -339,8 +344,10 @@ class Streamer:
             return
         with self._lock:
             armed = self._armed
+            # states stamped before the plan's start may still be those of an earlier run of
+            # the same plan id; from t_start + 0.1 s on, deadman is a fault of this run
             if (armed is None or st.plan_id != armed.plan_id or st.mode is not Mode.DEADMAN
-                    or st.cell not in self.schedule.cells or self._lost is not None):
+                    or st.t < armed.t_start + 0.1 or st.cell not in self.schedule.cells or self._lost is not None):
                 return
             self._lost = f"agent of cell {st.cell} stopped (deadman: its poses or setpoints went stale, or it lost the track)"
         self._wake.set()
@@ -396,36 +403,51 @@ class Streamer:
                 self._armed = arm
             arm_pub.put(arm.to_bytes())
 
-            published = skipped = 0
             pid = sched.plan_id
-            for k in range(len(sched.t)):
-                tk = float(sched.t[k])
-                deadline = mono_start + tk - self.lead
-                remaining = deadline - time.monotonic()
-                if remaining > 0:
-                    self._wake.wait(remaining)
-                outcome = self._interrupted(abort_pub, t_start, published, skipped)
-                if outcome is not None:
-                    return outcome
-                if time.monotonic() > mono_start + tk:  # its t_exec has passed: never send late
-                    skipped += 1
-                    continue
-                t_exec = t_start + tk
-                p, v, a = sched.p[k], sched.v[k], sched.a[k]
-                for c, pub in enumerate(cell_pubs):
-                    pub.put(CellSetpoint(pid, k, t_exec, (p[c, 0], p[c, 1]), (v[c, 0], v[c, 1]),
-                                         (a[c, 0], a[c, 1])).to_bytes())
-                if elbow_pub is not None:
-                    angles = dict(zip(sched.links, sched.elbows[k].tolist()))
-                    elbow_pub.put(ElbowSetpoints(pid, k, t_exec, angles).to_bytes())
-                published += 1
-            return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped)
+            try:
+                return self._ticks(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start)
+            except zenoh.ZError as exc:
+                with self._lock:
+                    published, skipped = self._progress
+                return StreamResult(StreamOutcome.LINK_LOST, pid, t_start, published, skipped,
+                                    f"link lost ({exc}): the agents stop on their deadman")
         finally:
             for ent in reversed(entities):
                 try:
                     ent.undeclare()
                 except Exception:
                     pass
+
+    def _ticks(self, sched: Schedule, cell_pubs: list, elbow_pub: Any, abort_pub: Any, t_start: float,
+               mono_start: float) -> StreamResult:
+        """Publish every tick on time (or stop when interrupted)."""
+        published = skipped = 0
+        pid = sched.plan_id
+        for k in range(len(sched.t)):
+            tk = float(sched.t[k])
+            deadline = mono_start + tk - self.lead
+            remaining = deadline - time.monotonic()
+            if remaining > 0:
+                self._wake.wait(remaining)
+            outcome = self._interrupted(abort_pub, t_start, published, skipped)
+            if outcome is not None:
+                return outcome
+            if time.monotonic() > mono_start + tk:  # its t_exec has passed: never send late
+                skipped += 1
+                self._progress = (published, skipped)
+                continue
+            t_exec = t_start + tk
+            p, v, a = sched.p[k], sched.v[k], sched.a[k]
+            for c, pub in enumerate(cell_pubs):
+                pub.put(CellSetpoint(pid, k, t_exec, (p[c, 0], p[c, 1]), (v[c, 0], v[c, 1]),
+                                     (a[c, 0], a[c, 1])).to_bytes())
+            if elbow_pub is not None:
+                angles = dict(zip(sched.links, sched.elbows[k].tolist()))
+                elbow_pub.put(ElbowSetpoints(pid, k, t_exec, angles).to_bytes())
+            published += 1
+            with self._lock:
+                self._progress = (published, skipped)
+        return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped)
 
     def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
         with self._lock:
@@ -484,7 +506,7 @@ def load_plan_arg(session: Any, arg: str) -> dict[str, Any]:
 
 def run_stream(args: Any) -> int:
     """``atugv stream PLAN.json|PLAN_ID [--start-in S] [--rate HZ] [--lead S]``.
-    Exit 0 completed, 2 bad plan, 5 an agent missing or lost while streaming, 6 preempted,
+    Exit 0 completed, 2 bad plan, 4 own link lost, 5 an agent missing or lost while streaming, 6 preempted,
     130 aborted (Ctrl-C/SIGTERM)."""
     import signal
 
@@ -514,7 +536,7 @@ def run_stream(args: Any) -> int:
     print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
           f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
     return {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
-            StreamOutcome.AGENT_LOST: 5}[result.outcome]
+            StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4}[result.outcome]
 
 
 def run_abort(args: Any) -> int:
