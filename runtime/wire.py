@@ -58,13 +58,21 @@ def dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
+def one_line(text: str) -> str:
+    """``text`` with control characters (newlines, escapes) written as escapes: an error
+    message quoting a sender's key or value stays one line and cannot forge log lines."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
 def wire_table(value: Any, where: str, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> Mapping[str, Any]:
     if not isinstance(value, Mapping):
         raise WireError(where, f"expected an object, got {type(value).__name__}")
     allowed = keys + optional
     for key in value:
         if key not in allowed:
-            raise WireError(f"{where}.{key}", f"unknown key (allowed: {', '.join(allowed)})")
+            raise WireError(f"{where}.{one_line(str(key))}", f"unknown key (allowed: {', '.join(allowed)})")
     for key in keys:
         if key not in value:
             raise WireError(f"{where}.{key}", "required")
@@ -278,8 +286,8 @@ class ErrorReply(_Message):
         """The one mapping of exceptions to error kinds: a typed ``AtugvError`` carries its kind;
         anything else (a crash) is ``failed`` with the exception's type in the message."""
         if isinstance(exc, AtugvError):
-            return cls(exc.kind if exc.kind in ERROR_KINDS else "failed", str(exc))
-        return cls("failed", f"{type(exc).__name__}: {exc}")
+            return cls(exc.kind if exc.kind in ERROR_KINDS else "failed", one_line(str(exc)))
+        return cls("failed", one_line(f"{type(exc).__name__}: {exc}"))
 
     def to_exception(self) -> AtugvError:
         """The typed exception of this reply (client side): BadInput, Infeasible or SolverFailure."""

@@ -90,3 +90,25 @@ def test_atheris_targets_accept_their_seeds():
     for name, seeds in mod.SEEDS.items():
         for seed in seeds:
             mod.TARGETS[name](seed)
+
+
+QUERY_CASES = sorted((CORPUS / "queries").glob("*.json"))
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("case", QUERY_CASES, ids=lambda p: p.stem)
+def test_query_regression(case):
+    """Through the service's path: PlanQuery, the planner, the one error-reply mapping."""
+    from planner.api import Planner
+    from planner.errors import AtugvError
+    from planner.schema import load_table_file
+    from runtime.wire import ErrorReply, PlanQuery
+
+    spec = json.loads(case.read_text())
+    table = {**load_table_file(ROOT / "configs" / "scenarios" / f"{spec['base']}.toml"), **spec["set"]}
+    with pytest.raises(AtugvError) as err:
+        query = PlanQuery.from_bytes(json.dumps(table).encode())
+        Planner().plan(query.request, method="linear")
+    reply = ErrorReply.from_exception(err.value)
+    assert reply.kind == spec["expect_kind"]
+    assert "\n" not in reply.message and spec["expect"] in reply.message
