@@ -207,11 +207,16 @@ class _Pool:
         self.pids: set[int] = set()
 
     def retire(self) -> None:
-        """Stop the start-report reader of this pool."""
-        try:
-            self.started.put(None)
-        except Exception:
-            pass
+        """Stop the start-report reader of this pool (from a helper thread: a worker killed
+        inside its own put could hold the queue's lock)."""
+
+        def put() -> None:
+            try:
+                self.started.put(None)
+            except Exception:
+                pass
+
+        threading.Thread(target=put, name="atugv-retire", daemon=True).start()
 
 
 class PlannerService:
