@@ -187,6 +187,10 @@ def test_only_the_streamer_commands_an_agent(certs, router, rogue_identity):
             arm = Arm(f"plan{round_}", now + 60.0).to_bytes()
             legit.put(arm)
             inbox.wait_for(arm)  # the barrier: the streamer's arm arrived, the rogue's did not
+            deadline = time.monotonic() + 5.0  # the agent's own subscriber runs its callback too
+            while agent.tracker.snapshot()[0] != f"plan{round_}":
+                assert time.monotonic() < deadline, f"agent did not arm plan{round_}"
+                time.sleep(0.005)  # polling the tracker: it has no event to wait on
         got = [p for k, p in inbox.items if k.startswith(("atugv/control", "atugv/setpoint"))]
         assert all(b"rogue" not in p for p in inbox.payloads()), got
         assert agent.tracker.snapshot() == ("plan1", -1)
