@@ -80,9 +80,11 @@ class Rig:
         self.cond = threading.Condition()
         self.cmds: list[tuple[float, int, float, float]] = []  # (mono, cell, vx, vy)
         self.states: list[tuple[float, AgentState]] = []
+        self.gateway_state: str | None = None
         self._decls = [
             self.hub.declare_subscriber("atugv/sim/cmd/*", self._on_cmd),
             self.hub.declare_subscriber("atugv/state/agent/*", self._on_state),
+            self.hub.declare_subscriber(keys.GATEWAY_STATUS, self._on_gateway_status),
         ]
         for name in ("gateway", *(f"agent{c}" for c in POWERED)):
             self.spawn(name)
@@ -94,6 +96,9 @@ class Rig:
         return ["agent", "--cell", name[len("agent"):], "--vehicle", "four_cell", *conn]
 
     def spawn(self, name: str):
+        if name == "gateway":
+            with self.cond:
+                self.gateway_state = None  # only the new gateway's status counts
         return self.children.spawn(name, self.args(name))
 
     def ensure_all(self) -> None:
@@ -131,6 +136,15 @@ class Rig:
             return
         with self.cond:
             self.states.append((time.monotonic(), st))
+            self.cond.notify_all()
+
+    def _on_gateway_status(self, sample) -> None:
+        try:
+            state = json.loads(sample.payload.to_bytes())["state"]
+        except Exception:
+            return
+        with self.cond:
+            self.gateway_state = state
             self.cond.notify_all()
 
     def wait(self, pred, timeout: float, what: str):
@@ -251,6 +265,8 @@ def loop(rig, plan):
             need = {keys.ALIVE_GATEWAY, *(keys.alive_agent_key(c) for c in POWERED)}
             rig.ready.wait(lambda r: need <= r.alive and {keys.mocap_pose_key(c) for c in VEHICLE.ids} <= r.poses,
                            30.0, rig.children, "gateway, agents and motion capture")
+            # a (re)started gateway takes an arm once its nodes answered (not while "starting")
+            rig.wait(lambda: rig.gateway_state not in (None, "starting", "fault"), 15.0, "the gateway to be ready")
             stop = threading.Event()
             stack.callback(stop.set)
             _home_elbows(rig.hub, plan, rig.ready, rig.children, stop, timeout=10.0)
