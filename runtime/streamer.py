@@ -20,7 +20,9 @@
    publishing at once, without aborting, and returns ``PREEMPTED``.
 6. While streaming it watches every required agent: when one's liveliness token disappears
    (its process died or its link was cut), or a robot agent reports ``deadman`` for this plan
-   (its motion capture or setpoints went stale, or its tracking error passed its limit), it
+   (its motion capture or setpoints went stale, or its tracking error passed its limit), or
+   the servo gateway reports ``fault``, ``estop`` or ``hold`` (its elbows no longer follow the
+   plan while the robots would), it
    publishes ``Abort("<who> lost (<key>)")`` / ``Abort("agent of cell i stopped (deadman)")``
    at once, so the rest of the vehicle stops too (the cells are bolted together), and
    returns ``AGENT_LOST`` (exit 5).
@@ -45,9 +47,10 @@ import numpy as np
 
 from planner.errors import AtugvError, BadInput
 from runtime import keys
-from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, WireError
+from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, WireError, loads, one_line
 
 PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
+GATEWAY_STOP_STATES = ("fault", "estop", "hold")  # the elbows no longer follow the plan
 
 
 class AgentsMissing(AtugvError):
@@ -298,6 +301,7 @@ class Streamer:
         self._armed: Arm | None = None
         self._lost: str | None = None  # who of the required agents disappeared
         self._progress = (0, 0)  # (published, skipped) ticks so far
+        self._gateway_acked = False  # the gateway reported our plan armed or running
 
     @property
     def plan_id(self) -> str:
@@ -352,6 +356,27 @@ class Streamer:
             self._lost = f"agent of cell {st.cell} stopped (deadman: its poses or setpoints went stale, or it lost the track)"
         self._wake.set()
 
+    def _on_gateway_status(self, sample: Any) -> None:
+        try:
+            st = loads(sample.payload.to_bytes(), "GatewayStatus")
+            state, t, message = st["state"], float(st["t"]), str(st.get("message", ""))
+        except (BadInput, KeyError, TypeError, ValueError):
+            return
+        with self._lock:
+            armed = self._armed
+            if armed is None or not self.schedule.needs_gateway or self._lost is not None:
+                return
+            ours = armed.plan_id in message  # "armed plan <id>", "running plan <id>", "cannot arm plan <id>"
+            if state in ("armed", "running") and ours:
+                self._gateway_acked = True  # later stop states are about this run
+                return
+            # a status naming our plan in any other state (e.g. "cannot arm plan <id>: fault")
+            # means the gateway will not follow it; after it acknowledged, the stop states do
+            if not (ours or (self._gateway_acked and state in GATEWAY_STOP_STATES)):
+                return
+            self._lost = f"servo gateway in {state} ({one_line(message)})"
+        self._wake.set()
+
     def run(self, stop_event: threading.Event | None = None) -> StreamResult:
         """Check the agents, arm, stream. ``stop_event`` (optional) set = ``stop()``."""
         check_agents_alive(self.session, self.schedule, self.settings.alive_timeout)
@@ -393,6 +418,7 @@ class Streamer:
             entities.append(s.declare_subscriber(keys.CONTROL_ARM, self._on_arm))
             entities.append(s.liveliness().declare_subscriber(keys.ALIVE_PREFIX + "/**", self._on_alive))
             entities.append(s.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", self._on_agent_state))
+            entities.append(s.declare_subscriber(keys.GATEWAY_STATUS, self._on_gateway_status))
             entities.append(s.liveliness().declare_token(keys.ALIVE_STREAMER))
 
             mono0 = time.monotonic()

@@ -383,6 +383,25 @@ def test_servo_gateway_killed(rig, loop, plan):
     assert geometry.min_pair > 2 * VEHICLE.cell_radius and geometry.min_wall > 0
 
 
+def test_gateway_reports_fault_mid_run(rig, loop, plan):
+    """The gateway stays alive but its elbows stop following (a node stops answering: FAULT,
+    ESTOP on every node): the robots must not go on alone. The status is injected on the
+    gateway's key (the hub is trusted here); the real gateway had acknowledged the plan."""
+    make, stream = loop
+    sim, geometry = make()
+    streamer, th, box, _ = stream()
+    rig.wait_tracking(plan["id"])
+    rig.wait(lambda: rig.gateway_state == "running", 5.0, "the gateway running the plan")
+    t_fault = time.monotonic()
+    rig.hub.put(keys.GATEWAY_STATUS, json.dumps({"t": time.time(), "state": "fault",
+                                                 "message": "node 7: no STATE for more than 0.30 s"}).encode())
+    result = finished(th, box)
+    assert result.outcome is StreamOutcome.AGENT_LOST
+    assert result.message == "servo gateway in fault (node 7: no STATE for more than 0.30 s)"
+    rig.assert_stopped_after(t_fault, cells=POWERED)
+    assert geometry.min_pair > 2 * VEHICLE.cell_radius and geometry.min_wall > 0
+
+
 def test_streamer_link_cut_and_restored(rig, loop, plan):
     make, stream = loop
     sim, geometry = make()
