@@ -19,7 +19,7 @@ def check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> 
     allowed = tuple(allowed)
     for key in table:
         if key not in allowed:
-            raise BadInput(f"{where}: unknown key '{key}' (allowed: {', '.join(allowed)})")
+            raise BadInput(f"{where}: unknown key {str(key)!r} (allowed: {', '.join(allowed)})")
 
 
 def require_table(value: Any, where: str) -> Mapping[str, Any]:
