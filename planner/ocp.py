@@ -26,7 +26,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner import constraints as C
-from planner.errors import AtugvError, Infeasible
+from planner.errors import Infeasible
 from planner.feasibility import check_request
 from planner.kinematics import Mat2, q_matrix
 from planner.layout import VectorLayout
@@ -49,7 +49,6 @@ class OcpSettings:
     limit_safety: float = 0.999  # fraction of v_max and a_max imposed
     strain_margin: float = 2e-3  # relative margin on lambda_min and the elbow stretch bounds
     exact_rate_directions: int = 9
-    solver: str = "ipopt"  # or "fatrop"
     max_iter: int = 1500
     max_refinements: int = 2  # re-solves with larger margins when sampled limits are exceeded
     retry_segments: tuple[int, ...] = (8,)  # segments per phase tried when the first solve fails
@@ -150,7 +149,6 @@ class Transcription:
         lim = v.limits
         P, N = problem.phases, s.segments_per_phase
         K = P * N
-        self.K = K
         # Per phase p: N segments in normalized time sigma in [0, 1] (step 1/N); states are the
         # channels and their first two sigma-derivatives, so the dynamics are linear and the
         # phase duration T_p enters only the limits (physical rate = x' / T_p, x'' / T_p^2).
@@ -299,22 +297,18 @@ class Transcription:
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
         self.blocks = blocks
         nlp = {"x": w, "p": par, "f": f, "g": gg}
-        if s.solver == "ipopt":
-            opts = {
-                "ipopt.print_level": s.print_level,
-                "ipopt.sb": "yes",
-                "print_time": False,
-                "ipopt.max_iter": s.max_iter,
-                "ipopt.tol": s.tol,
-                "ipopt.mu_strategy": s.mu_strategy,
-                "ipopt.linear_solver": "mumps",
-                **{f"ipopt.{k}": v for k, v in s.ipopt_options},
-                "expand": True,
-            }
-        else:
-            opts = {"print_time": False, "expand": True, "fatrop.print_level": 0, "structure_detection": "auto"}
-        self.solver = ca.nlpsol("atugv_ocp", s.solver, nlp, opts)
-        self.g_fn = ca.Function("g", [w, par], [gg])
+        opts = {
+            "ipopt.print_level": s.print_level,
+            "ipopt.sb": "yes",
+            "print_time": False,
+            "ipopt.max_iter": s.max_iter,
+            "ipopt.tol": s.tol,
+            "ipopt.mu_strategy": s.mu_strategy,
+            "ipopt.linear_solver": "mumps",
+            **{f"ipopt.{k}": v for k, v in s.ipopt_options},
+            "expand": True,
+        }
+        self.solver = ca.nlpsol("atugv_ocp", "ipopt", nlp, opts)
         self.tnom_slice = self.p_layout.slice("tnom")
         self.build_time_s = time.perf_counter() - t0
 
@@ -475,7 +469,6 @@ class Transcription:
         g = np.asarray(sol["g"], float).ravel()
         return RawSolution(
             solution=self.unscaled(w, tnom),
-            w=w,
             g=g,
             success=bool(stats.get("success", False)),
             return_status=str(stats.get("return_status", "")),
@@ -576,7 +569,6 @@ def fitting_shape(vehicle: Any, region: np.ndarray, sigma_r0: float) -> np.ndarr
 @dataclass(frozen=True)
 class RawSolution:
     solution: Mapping[str, np.ndarray]  # X, J, T in normalized-time units
-    w: np.ndarray
     g: np.ndarray
     success: bool
     return_status: str
@@ -691,7 +683,7 @@ def _solve_once(
         total_time += raw.solve_time_s
     samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
     solver_info = {
-        "name": settings.solver,
+        "name": "ipopt",
         "return_status": raw.return_status,
         "iterations": total_iterations,
         "solve_time_s": total_time,

@@ -4,6 +4,7 @@ that needs them (a door solve takes seconds)."""
 from __future__ import annotations
 
 import copy
+import socket
 from pathlib import Path
 from typing import Callable
 
@@ -35,3 +36,10 @@ def scenario_plan(planner_instance) -> Callable[[str, str], dict]:
         return copy.deepcopy(results[key])
 
     return get
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1 (tests never use the demo's 7447)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -16,7 +16,6 @@ import json
 import math
 import os
 import signal
-import socket
 import threading
 import time
 from contextlib import ExitStack
@@ -37,6 +36,7 @@ from runtime.simulator.models import SimSettings
 from runtime.streamer import StreamOutcome, StreamSettings, Streamer
 from runtime.wire import CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -49,12 +49,6 @@ REQUEST = {
     "objective": {"minimize": "effort", "duration": 6.0},
     "corridor": [{"vertices": [[-2.5, -2.5], [2.5, -2.5], [2.5, 2.5], [-2.5, 2.5]]}],
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

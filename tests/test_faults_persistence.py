@@ -8,7 +8,6 @@ import json
 import os
 import random
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -22,15 +21,10 @@ from planner.schema import load_table_file
 from runtime.service import fetch_plan_bytes, request_plan_bytes, wait_for_service
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def children_of(pid: int) -> list[int]:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import queue
-import socket
 import threading
 import time
 
@@ -30,6 +29,7 @@ from runtime.ros2_profile import (
 )
 from runtime.wire import Arm, CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
 
@@ -112,12 +112,6 @@ def test_garbage_is_a_bad_input():
         decode_twist(b"\x00\x01\x00\x00\x01")
     with pytest.raises(BadInput, match="--profile"):
         make_profile("ros1", 1)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.timeout(30)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import queue
-import socket
 import threading
 import time
 
@@ -28,6 +27,7 @@ from runtime.agent import (
 from runtime.ros2_profile import PoseMeasurement
 from runtime.wire import Abort, Arm, CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 PERIOD = 0.02
 
@@ -171,12 +171,6 @@ def test_bad_settings_name_the_field(field, value):
 
 
 # The agent over Zenoh ------------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def sessions():
     """Two peer sessions on a random loopback port: (agent side, test side)."""

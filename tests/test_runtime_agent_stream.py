@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,6 +23,7 @@ from runtime import keys
 from runtime.agent import AgentState, Mode, RobotAgent, decode_sim_command
 from runtime.sim import Simulator
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 THREE_CELL = {
     "name": "three_cell",
@@ -57,12 +57,6 @@ def plans(tmp_path_factory):
     a, b = _plan((1.5, 0.0)), _plan((0.0, 1.2))
     assert a["id"] != b["id"] and a["duration"] > 4.0
     return (write_plan(d / "a.json", a), a), (write_plan(d / "b.json", b), b)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Watch:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,12 +23,7 @@ from shapely.ops import unary_union
 
 from runtime import keys
 from runtime.runlog import read_runlog
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from conftest import free_port
 
 
 def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linear") -> list[str]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 
@@ -17,12 +16,7 @@ from runtime.demo import DemoSettings, settings_from_args
 from runtime.runlog import RunLogger, read_runlog, schema_for
 from runtime.track_plot import Tracks, plot_tracks, track_report
 from runtime.zenoh_bridge import open_session, peer_settings
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from conftest import free_port
 
 
 @pytest.mark.timeout(30)

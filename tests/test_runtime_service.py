@@ -6,7 +6,6 @@ import copy
 import json
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -35,16 +34,11 @@ from runtime.service import (
 )
 from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
 TIMEOUT = 60.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def table(name: str) -> dict:

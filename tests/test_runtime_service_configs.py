@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import queue
-import socket
 import threading
 from pathlib import Path
 
@@ -14,14 +13,9 @@ import zenoh
 from runtime import keys
 from runtime.wire import Abort
 from runtime.zenoh_bridge import ZenohSettings, open_session
+from conftest import free_port
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.parametrize("name, mode, listen, connect", [

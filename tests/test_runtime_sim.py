@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import queue
-import socket
 import threading
 import time
 
@@ -26,6 +25,7 @@ from runtime.simulator.fk import ForwardKinematics, circle_intersection, link_di
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 
 @pytest.fixture(scope="module")
@@ -140,12 +140,6 @@ def test_start_from_scenario_and_bad_scenarios():
 
 
 # The simulator on Zenoh ----------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def sessions():
     ep = f"tcp/127.0.0.1:{free_port()}"

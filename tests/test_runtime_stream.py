@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -32,17 +31,12 @@ from runtime.streamer import (
 )
 from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = [{"vertices": [[-4.0, -4.0], [5.0, -4.0], [5.0, 5.0], [-4.0, 5.0]]}]
 SEVEN_AGENTS = [keys.alive_agent_key(c) for c in (1, 2, 3, 4)] + [keys.ALIVE_GATEWAY]
 MOTORIZED_SEVEN = ("5-1", "5-2", "6-2", "6-3", "7-1", "7-3")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def plan(dx: float, rate_hz: float = 50.0) -> dict:

@@ -5,7 +5,6 @@ stopped (its worker killed, the pool rebuilt) and answered ``failed``; the servi
 from __future__ import annotations
 
 import json
-import socket
 import time
 from pathlib import Path
 
@@ -17,15 +16,10 @@ from runtime import keys
 from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
 from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def table(name: str) -> dict:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -29,15 +28,10 @@ from runtime.streamer import alive_tokens
 from runtime.wire import Abort, Arm, CellSetpoint, PlanQuery
 from runtime.zenoh_bridge import ZenohSettings, open_session
 from planner.vehicle import load_vehicle
+from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test certificates")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
