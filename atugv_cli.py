@@ -30,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from planner.errors import AtugvError
+    from planner.threads import pin_environment
+
+    pin_environment()  # before any numeric library loads: one BLAS/OpenMP thread
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,43 +1,33 @@
 """The planner's public entry point: a request in, a ``PlanResult`` out.
 
-``Planner`` owns the solver cache of one process (CasADi solvers are built once per vehicle
-and phase structure and reused; never share a ``Planner`` between threads).
+``Planner`` owns the per-process cache of built IPOPT solvers (the convex planner needs no
+build: its programs are assembled per solve in milliseconds); never share a ``Planner``
+between threads.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import replace
 from typing import Any, Mapping
 
 from planner.errors import AtugvError, BadInput
 from planner.plan_file import PlanStatus, build_plan
 from planner.request import PlanRequest, request_from_table
+from planner.result import PlanResult
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
-METHODS = ("ocp", "linear")
-
-
-@dataclass(frozen=True)
-class PlanResult:
-    """Outcome of one planning call. ``plan`` is the plan document (also for ``failed``
-    results when a trajectory exists, so it can be inspected); ``None`` for ``infeasible``."""
-
-    status: PlanStatus
-    message: str
-    plan: dict[str, Any] | None = None
-    info: Mapping[str, Any] = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        return self.status is PlanStatus.OPTIMAL
+METHODS = ("ocp", "ipopt", "linear")
 
 
 class Planner:
-    """Plans requests; keeps the per-process solver cache."""
+    """Plans requests; keeps the per-process IPOPT solver cache."""
 
-    def __init__(self) -> None:
-        self._ocp_cache: dict[Any, Any] = {}
+    def __init__(self, settings: Any = None) -> None:
+        from planner.settings import PlannerSettings
+
+        self._nlp_cache: dict[Any, Any] = {}
+        self.settings = settings or PlannerSettings()
 
     def plan(
         self,
@@ -47,12 +37,17 @@ class Planner:
         rate_hz: float = 50.0,
         duration: float | None = None,
         warm_start: Mapping[str, Any] | None = None,
+        time_limit_s: float | None = None,
+        polish: bool | None = None,
+        quality: str | None = None,
+        progress: Any = None,
     ) -> PlanResult:
-        """Plan ``request`` (a ``PlanRequest`` or a request table) with ``method``.
-
-        ``duration`` (s) fixes the baseline's t_f; without it the fastest feasible one is used.
-        ``warm_start`` is a previous plan document of the same request structure.
-        """
+        """Plan ``request`` (a ``PlanRequest`` or a request table) with ``method``:
+        "ocp" (the convex planner, IPOPT as its fallback), "ipopt" (IPOPT alone) or "linear"
+        (the paper's interpolation). ``duration`` (s) fixes the baseline's t_f; without it the
+        fastest feasible one is used. ``warm_start`` is a previous plan document of the same
+        corridor structure; ``time_limit_s``, ``polish`` and ``quality`` override the
+        planner's settings for this call."""
         if method not in METHODS:
             raise BadInput(f"method: '{method}' is not one of: {', '.join(METHODS)}")
         if not rate_hz > 0:
@@ -61,9 +56,23 @@ class Planner:
             request = request_from_table(request)
         if method == "linear":
             return self._plan_linear(request, rate_hz, duration)
-        from planner.ocp import solve_request
+        from planner.settings import Quality
+        from planner.solve import plan_optimal
 
-        return solve_request(request, rate_hz=rate_hz, cache=self._ocp_cache, warm_start=warm_start)
+        settings = self.settings
+        if time_limit_s is not None:
+            if not 0 < time_limit_s < float("inf"):
+                raise BadInput(f"time limit: must be > 0 s, got {time_limit_s}")
+            settings = replace(settings, time_limit_s=float(time_limit_s))
+        if polish is not None:
+            settings = replace(settings, polish=bool(polish))
+        if quality is not None:
+            try:
+                settings = replace(settings, quality=Quality(quality))
+            except ValueError:
+                raise BadInput(f"quality: '{quality}' is not one of: {', '.join(q.value for q in Quality)}") from None
+        return plan_optimal(request, rate_hz=rate_hz, settings=settings, warm_start=warm_start, nlp_cache=self._nlp_cache,
+                            progress=progress, method=method)
 
     def _plan_linear(self, request: PlanRequest, rate_hz: float, duration: float | None) -> PlanResult:
         from planner.baseline import linear_trajectory

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.kinematics import Mat2, cell_positions, q_matrix
+from planner.kinematics import q_matrix
 from planner.request import PlanRequest, Pose
 from planner.vehicle import Vehicle
 

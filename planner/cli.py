@@ -8,8 +8,8 @@ atomically.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -19,34 +19,54 @@ EXIT_BY_STATUS = {"optimal": 0, "infeasible": Infeasible.exit_code, "failed": So
 
 
 def verify_into(plan: dict[str, Any]) -> bool:
-    """Verify ``plan`` with the independent checker; record the verdict in ``plan``; a plan
-    that fails keeps (or gets) status ``failed``."""
+    """Verify ``plan`` with the independent checker unless the planner already attached its
+    report; record the verdict in ``plan``; a plan that fails keeps (or gets) status ``failed``."""
     from planner.verify import verify_document
 
-    report = verify_document(plan)
-    plan["verification"] = report.to_dict()
-    if not report.passed:
+    if "verification" not in plan:
+        plan["verification"] = verify_document(plan).to_dict()
+    ver = plan["verification"]
+    passed = ver.get("status") == "passed"
+    if not passed and plan.get("status") != "failed":
         plan["status"] = "failed"
-        failed = ", ".join(report.failed_checks)
+        failed = ", ".join(ver.get("failed", []))
         plan["message"] = (plan.get("message", "") + f"; verification failed: {failed}").lstrip("; ")
-    return report.passed
+    return passed
 
 
 def summary_lines(plan: dict[str, Any]) -> list[str]:
     solver = plan.get("solver", {})
     ver = plan.get("verification", {})
+    lb = solver.get("lower_bound_s")
     lines = [
         f"status      {plan['status']}  ({plan.get('message', '')})",
         f"method      {plan['method']}  objective {plan['objective']}",
-        f"duration    {plan['duration']:.3f} s  ({len(plan['samples']['t'])} samples at {plan['samples']['rate_hz']:g} Hz)",
+        f"duration    {plan['duration']:.3f} s  ({len(plan['samples']['t'])} samples at {plan['samples']['rate_hz']:g} Hz)"
+        + (f"  lower bound {lb:.3f} s" if isinstance(lb, (int, float)) else ""),
         f"solver      {solver.get('name')}  {solver.get('return_status', '')}  iterations {solver.get('iterations')}  "
-        f"solve {solver.get('solve_time_s', 0.0) * 1e3:.1f} ms  build {solver.get('build_time_s', 0.0) * 1e3:.0f} ms",
+        f"solve {solver.get('solve_time_s', 0.0) * 1e3:.1f} ms  build {solver.get('build_time_s', 0.0) * 1e3:.0f} ms"
+        + (f"  wall {solver['wall_time_s'] * 1e3:.0f} ms" if isinstance(solver.get("wall_time_s"), (int, float)) else ""),
         f"active      {', '.join(plan.get('active_constraints') or []) or '-'}",
         f"verified    {ver.get('status', 'not checked')}",
     ]
     if plan.get("phases"):
         lines.append("phases      " + "  ".join(f"[{p['region']}] {p['t0']:.2f}-{p['t1']:.2f} s" for p in plan["phases"]))
     return lines
+
+
+class TerminalProgress:
+    """Prints solver progress to stderr on a terminal, once a solve has run for ``after_s``."""
+
+    def __init__(self, stream: Any = None, after_s: float = 1.0) -> None:
+        self.stream = stream or sys.stderr
+        self.t0 = time.perf_counter()
+        self.after_s = after_s
+        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def __call__(self, stage: str, iteration: int, duration: float, violation: float) -> None:
+        if self.enabled and time.perf_counter() - self.t0 >= self.after_s:
+            print(f"  {stage} iteration {iteration}: duration {duration:.3f} s, violation {violation:.2e} "
+                  f"({time.perf_counter() - self.t0:.1f} s)", file=self.stream, flush=True)
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -58,7 +78,10 @@ def _plan(args: argparse.Namespace) -> int:
     warm = read_plan(args.warm_start) if args.warm_start else None
     if args.duration is not None and args.method != "linear":
         raise BadInput("--duration: only with --method linear (use objective.duration for minimum effort)")
-    result = Planner().plan(request, method=args.method, rate_hz=args.rate, duration=args.duration, warm_start=warm)
+    result = Planner().plan(request, method=args.method, rate_hz=args.rate, duration=args.duration, warm_start=warm,
+                            time_limit_s=args.time_limit, polish=args.polish, quality=args.quality, progress=TerminalProgress())
+    if result.info.get("warm_start", "used") != "used":
+        print(f"warm start  {result.info['warm_start']}")
     if result.plan is None:
         print(f"status      {result.status.value}\n{result.message}")
         return EXIT_BY_STATUS[result.status.value]
@@ -95,15 +118,34 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text}")
+    return value
+
+
 def register(subparsers: Any) -> None:
+    from planner.settings import PlannerSettings, Quality
+
+    defaults = PlannerSettings()
     p = subparsers.add_parser("plan", help="plan a corridor/goal request (writes a verified plan)")
     p.add_argument("spec", type=Path, help="request file (TOML or JSON)")
     p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json")
     p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png")
-    p.add_argument("--method", choices=("ocp", "linear"), default="ocp")
+    p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp",
+                   help="ocp: convex planner with IPOPT as fallback (default); ipopt: IPOPT alone; linear: the paper's interpolation")
     p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="sample rate of the plan (default 50)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="t_f of the linear baseline (default: fastest feasible)")
     p.add_argument("--warm-start", type=Path, default=None, metavar="PLAN.json", help="initial guess from a previous plan")
+    p.add_argument("--time-limit", type=_positive_seconds, default=defaults.time_limit_s, metavar="S",
+                   help=f"answer within S seconds (default {defaults.time_limit_s:g})")
+    p.add_argument("--polish", action="store_true", help="also run IPOPT from the convex plan; keep it when verified and shorter")
+    p.add_argument("--quality", choices=[q.value for q in Quality], default=defaults.quality.value,
+                   help=f"segments per phase: fast (12) or best (32) (default {defaults.quality.value})")
     p.add_argument("--force", action="store_true", help="write the plan even if it failed")
     p.set_defaults(handler=_plan)
 

@@ -1,4 +1,11 @@
-"""Checks of the obvious infeasibilities before any solver runs, reported by region with numbers."""
+"""Checks of the obvious infeasibilities before any solver runs, reported by region with numbers.
+
+A start or goal outside its region is bad input (exit 2); a region or an overlap too narrow
+for the vehicle, or a start/goal closer to the walls than the clearance, is infeasible
+(exit 3): no plan can exist. A width that exceeds the need by less than ``MIN_SLACK_M`` counts
+as too narrow: with zero slack the only admissible shape sits exactly on the strain bound at
+one exact orientation, which no solver tolerance can certify.
+"""
 
 from __future__ import annotations
 
@@ -10,52 +17,94 @@ from planner.errors import BadInput, Infeasible
 from planner.kinematics import cell_positions, q_matrix
 from planner.request import PlanRequest, Pose
 
+MIN_SLACK_M = 1e-3  # m a region or overlap must exceed the vehicle's minimum width by
 
-def required_width(request: PlanRequest, clearance: float = 0.0) -> float:
+
+def required_width(request: PlanRequest, clearance: float | None = None) -> float:
     """lambda_min h + 2 (r + clearance) (m): no admissible shape is narrower in any direction."""
     v = request.vehicle
-    return v.lambda_min * v.min_altitude + 2 * (v.cell_radius + clearance)
+    c = request.limits.clearance if clearance is None else clearance
+    return v.lambda_min * v.min_altitude + 2 * (v.cell_radius + c)
 
 
-def _disks_outside(pose: Pose, request: PlanRequest, region: Region) -> tuple[int, float] | None:
-    """(cell id, overshoot m) of the cell whose disk leaves ``region`` most, or None."""
+def _disks_outside(pose: Pose, request: PlanRequest, region: Region, inset: float) -> tuple[int, float] | None:
+    """(cell id, overshoot m) of the cell whose disk, grown by ``inset``, leaves ``region``
+    most, or None."""
     v = request.vehicle
     m = q_matrix(pose.lambda1, pose.lambda2, pose.sigma_r, pose.sigma_d)
     pts = cell_positions(m, np.array(pose.d[0]), np.array(pose.d[1]), v.reference)
     normals, offsets = region.halfplanes
-    over = (pts @ normals.T) - offsets + v.cell_radius  # (N, E)
+    over = (pts @ normals.T) - offsets + v.cell_radius + inset  # (N, E)
     worst = over.max(axis=1)
     k = int(np.argmax(worst))
     return (v.cells[k].id, float(worst[k])) if worst[k] > 1e-9 else None
 
 
-def check_request(request: PlanRequest, clearance: float = 0.0) -> None:
-    """Raise ``BadInput`` for a start/goal outside its region, ``Infeasible`` for a region or an
-    overlap of consecutive regions too narrow for the vehicle with ``clearance`` (m) to the walls."""
-    need = required_width(request, clearance)
-    regions = request.corridor
-    out = _disks_outside(request.start, request, regions[0])
+def _check_pose(pose: Pose, name: str, request: PlanRequest, region: Region) -> None:
+    out = _disks_outside(pose, request, region, 0.0)
     if out:
-        raise BadInput(f"start: cell {out[0]} is outside corridor[0] by {out[1]:.3f} m")
+        raise BadInput(f"{name}: cell {out[0]} is outside corridor[{region.index}] by {out[1]:.3f} m")
+    c = request.limits.clearance
+    out = _disks_outside(pose, request, region, c)
+    if out:
+        raise Infeasible(
+            f"{name}: cell {out[0]} is {c - out[1]:.3f} m from the walls of corridor[{region.index}]; the clearance "
+            f"is {c:.3f} m (limits.clearance; lower it or move the {name})"
+        )
+
+
+def _check_goal_translation(request: PlanRequest) -> None:
+    """With free goal strains or rotation, d is still a convex combination of the cells when
+    the reference origin lies inside the reference triangle: it must lie in the last region."""
+    g = request.goal
+    if g.d is None or g.is_complete:
+        return
+    refs = request.vehicle.boundary_reference
+    if not shapely.Polygon(refs).buffer(1e-12).contains(shapely.Point(0.0, 0.0)):
+        return
+    last = request.corridor[-1]
+    normals, offsets = last.halfplanes
+    over = float((normals @ np.asarray(g.d) - offsets).max())
+    if over > 1e-9:
+        inside = [r.index for r in request.corridor if float((r.halfplanes[0] @ np.asarray(g.d) - r.halfplanes[1]).max()) <= 0]
+        where = f" (it lies in corridor[{inside[0]}])" if inside else " (and in no region)"
+        raise BadInput(f"goal.d = ({g.d[0]:.3f}, {g.d[1]:.3f}) is outside the last region corridor[{last.index}] by {over:.3f} m{where}")
+
+
+def check_request(request: PlanRequest) -> None:
+    """Raise ``BadInput`` for a start/goal outside its region, ``Infeasible`` for a region or an
+    overlap of consecutive regions too narrow for the vehicle with its clearance (m) to the
+    walls, or a start/goal within the clearance of the walls."""
+    clearance = request.limits.clearance
+    need = required_width(request)
+    regions = request.corridor
+    _check_pose(request.start, "start", request, regions[0])
     if request.goal.is_complete:
-        out = _disks_outside(request.goal, request, regions[-1])
-        if out:
-            raise BadInput(f"goal: cell {out[0]} is outside corridor[{len(regions) - 1}] by {out[1]:.3f} m")
+        _check_pose(request.goal, "goal", request, regions[-1])
+    _check_goal_translation(request)
+    v = request.vehicle
+    formula = (f"lambda_min h + 2 (r + clearance) = {v.lambda_min:.3f} x {v.min_altitude:.3f} + "
+               f"2 x ({v.cell_radius:.3f} + {clearance:.3f})")
     for reg in regions:
         w = reg.min_width
-        if w < need:
+        if w < need + MIN_SLACK_M:
             raise Infeasible(
-                f"corridor[{reg.index}] is {w:.3f} m wide; the vehicle needs at least {need:.3f} m "
-                f"(lambda_min h + 2 (r + clearance) = {request.vehicle.lambda_min:.3f} x {request.vehicle.min_altitude:.3f} + "
-                f"2 x ({request.vehicle.cell_radius:.3f} + {clearance:.3f}))"
+                f"corridor[{reg.index}] is {w:.4f} m wide; the vehicle needs at least {need:.4f} m ({formula}); "
+                + _slack_words(w - need)
             )
     for a, b in zip(regions, regions[1:]):
         inter = shapely.Polygon(a.vertices).intersection(shapely.Polygon(b.vertices))
         if inter.is_empty or inter.area <= 0:
             raise Infeasible(f"corridor[{a.index}] and corridor[{b.index}] do not overlap")
         w = polygon_min_width(np.array(inter.exterior.coords[:-1])) if inter.geom_type == "Polygon" else 0.0
-        if w < need:
+        if w < need + MIN_SLACK_M:
             raise Infeasible(
-                f"the overlap of corridor[{a.index}] and corridor[{b.index}] is {w:.3f} m wide; the vehicle "
-                f"needs at least {need:.3f} m to pass from one to the other"
+                f"the overlap of corridor[{a.index}] and corridor[{b.index}] is {w:.4f} m wide; the vehicle "
+                f"needs at least {need:.4f} m to pass from one to the other ({formula}); " + _slack_words(w - need)
             )
+
+
+def _slack_words(slack: float) -> str:
+    if slack < 0:
+        return f"short by {-slack:.4f} m"
+    return f"slack {slack:.4f} m, below the {MIN_SLACK_M * 1e3:.0f} mm the planner needs (zero slack admits only one exact shape)"

@@ -28,7 +28,7 @@ from planner.schema import (
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 VEHICLE_DIR = CONFIG_DIR / "vehicles"
 
-LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max")
+LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance")
 VEHICLE_KEYS = ("name", "cell_radius", "arm_length", "boundary", "cells", "limits")
 CELL_KEYS = ("id", "neighbors", "powered", "motorized", "arm_lengths")
 
@@ -36,7 +36,8 @@ CELL_KEYS = ("id", "neighbors", "powered", "motorized", "arm_lengths")
 @dataclass(frozen=True)
 class Limits:
     """Motion limits: every cell's speed (m/s) and acceleration (m/s^2), elbow angle range (deg),
-    elbow rate (rad/s) and the largest principal strain."""
+    elbow rate (rad/s), the largest principal strain, and the clearance (m) every cell's disk
+    keeps from the walls (room for tracking error; 0 allowed)."""
 
     v_max: float = 0.5
     a_max: float = 0.5
@@ -44,6 +45,7 @@ class Limits:
     elbow_max_deg: float = 170.0
     elbow_rate_max: float = 1.5
     lambda_max: float = 1.0
+    clearance: float = 0.05
 
     @property
     def elbow_min(self) -> float:
@@ -62,7 +64,10 @@ class Limits:
         check_keys(table, LIMIT_KEYS, where)
         values = self.to_dict()
         for key in table:
-            values[key] = as_float(table[key], f"{where}.{key}", positive=True)
+            if key == "clearance":
+                values[key] = as_float(table[key], f"{where}.{key}", minimum=0.0)
+            else:
+                values[key] = as_float(table[key], f"{where}.{key}", positive=True)
         out = Limits(**values)
         if not out.elbow_min_deg < out.elbow_max_deg <= 180.0:
             raise BadInput(

@@ -90,9 +90,6 @@ def settings_from_args(args: Any) -> DemoSettings:
     notes: list[str] = []
     scenario = resolve_scenario(getattr(args, "scenario", None) or DEFAULT_SCENARIO)
     method = getattr(args, "method", None) or "ocp"
-    if method == "ocp" and importlib.util.find_spec("planner.ocp") is None:
-        method = "linear"
-        notes.append("planner.ocp is not available: planned with method 'linear' (paper baseline)")
     out = getattr(args, "out", None)
     if out is None:
         out = Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")

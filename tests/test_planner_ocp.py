@@ -12,7 +12,7 @@ from conftest import ROOT, SCENARIOS
 from planner import constraints as C
 from planner.errors import BadInput
 from planner.layout import VectorLayout
-from planner.ocp import OcpProblem, OcpSettings, Transcription
+from planner.nlp import NlpProblem, NlpSettings, NlpTranscription
 from planner.plan_file import PlanStatus
 from planner.request import load_request, request_from_table
 from planner.verify import verify_document
@@ -80,12 +80,12 @@ def test_warm_start_from_the_previous_plan_takes_fewer_iterations(scenario_plan,
 
 def test_solver_is_built_once_per_structure(planner_instance):
     table = {"vehicle": "four_cell", "goal": {"d": [0.5, 0.0]}, "corridor": [{"vertices": [[-2, -2], [3, -2], [3, 2], [-2, 2]]}]}
-    first = planner_instance.plan(request_from_table(table))
+    first = planner_instance.plan(request_from_table(table), method="ipopt")
     table["goal"]["d"] = [1.0, 0.3]  # same structure, other numbers: cached solver
     table["corridor"][0]["vertices"][1] = [4, -2]
-    second = planner_instance.plan(request_from_table(table))
-    assert first.info["built"] is True or first.plan["solver"]["build_time_s"] >= 0
-    assert second.info["built"] is False and second.plan["solver"]["build_time_s"] == 0.0
+    second = planner_instance.plan(request_from_table(table), method="ipopt")
+    assert first.plan["solver"]["build_time_s"] >= 0
+    assert second.plan["solver"]["build_time_s"] == 0.0
     assert second.status is PlanStatus.OPTIMAL
 
 
@@ -107,7 +107,7 @@ def test_constraint_count_does_not_grow_with_cells():
     for levels in (2, 5):
         v = subdivided_vehicle(levels)
         table = _door_for(v)
-        tr = Transcription(OcpProblem.from_request(request_from_table(table), OcpSettings()))
+        tr = NlpTranscription(NlpProblem.from_request(request_from_table(table), NlpSettings()))
         counts[len(v.cells)] = (len(tr.lbg), tr.w_layout.size)
     (n7, w7), (n124, w124) = counts[7], counts[124]
     assert w7 == w124

@@ -130,23 +130,12 @@ def test_bad_request_replies(svc, payload, match):
         raise err.to_exception()
 
 
-def _ocp_available() -> bool:
-    try:
-        import planner.ocp  # noqa: F401
-    except ModuleNotFoundError as exc:
-        if exc.name == "planner.ocp":
-            return False
-        raise
-    return True
-
-
 @pytest.mark.timeout(60)
-@pytest.mark.skipif(not _ocp_available(), reason="planner/ocp.py not there yet")
 def test_infeasible_narrow_door(svc):
     pair, _, _ = svc
     t = table("door")
     t["corridor"][1]["vertices"] = [[-0.5, -4.0], [0.5, -4.0], [0.5, 4.0], [-0.5, 4.0]]
-    with pytest.raises(Infeasible, match=r"corridor\[1\] is 1\.000 m wide"):
+    with pytest.raises(Infeasible, match=r"corridor\[1\] is 1\.0000 m wide"):
         request_plan(pair.client, PlanQuery(t, "ocp", 50.0), timeout=TIMEOUT)
 
 

@@ -2,7 +2,7 @@
 verifier flags exactly that check, at the right cell or link and time.
 
 Cases ``linear-*`` use the paper baseline (always run). Cases ``ocp-*`` plan every shipped
-scenario with the OCP planner and NEED planner/ocp.py: they are skipped while it does not exist.
+scenario with the default optimal-control planner.
 """
 
 from __future__ import annotations
@@ -16,9 +16,7 @@ import shapely
 
 from planner.verify import verify_document
 from test_verify_support import (
-    HAVE_OCP,
     LINEAR_SCENARIOS,
-    OCP_SKIP_REASON,
     SCENARIOS,
     plan_scenario,
     positions,
@@ -31,14 +29,13 @@ from test_verify_support import (
     vehicle_of,
 )
 
-needs_ocp = pytest.mark.skipif(not HAVE_OCP, reason=OCP_SKIP_REASON)
 CASES = [pytest.param(("linear", s), id=f"linear-{s}") for s in LINEAR_SCENARIOS] + [
-    pytest.param(("ocp", s), id=f"ocp-{s}", marks=needs_ocp) for s in SCENARIOS
+    pytest.param(("ocp", s), id=f"ocp-{s}") for s in SCENARIOS
 ]
 
 
 class PlanCache:
-    """Plans built once per test session: the time-optimal plan and a copy slowed down by 2
+    """Plans built once per test session: the time-optimal plan and a copy slowed down by 3
     (kinematic slack for mutations that change the motion)."""
 
     def __init__(self, solve) -> None:
@@ -53,7 +50,7 @@ class PlanCache:
                 assert result.plan is not None, f"{scenario}/{method}: {result.status} {result.message}"
                 self._plans[key] = result.plan
             else:
-                self._plans[key] = slowed(self.get(method, scenario), 2.0)
+                self._plans[key] = slowed(self.get(method, scenario), 3.0)
         return copy.deepcopy(self._plans[key])
 
 
@@ -146,8 +143,19 @@ def test_segment_sped_up_past_v_max(case):
     doc = plans.get(method, scenario)
     t = _times(doc)
     sp = speeds(doc)
-    k = int(np.argmax(sp.max(axis=1)))
-    width = min(3.0, 0.6 * min(t[k], t[-1] - t[k]))
+    # a time-optimal plan is at a_max right up to where it reaches v_max: centre the speed-up
+    # where the plan coasts near its top speed, so that only the speed limit is crossed
+    acc = np.linalg.norm(np.stack([np.asarray(x, float) for x in doc["samples"]["cell_acceleration"].values()], axis=1), axis=-1).max(axis=1)
+    a_max = doc["limits"]["a_max"]
+    k, width = int(np.argmax(sp.max(axis=1))), 0.0
+    for cand in np.argsort(-sp.max(axis=1), kind="stable")[: len(t) // 4]:
+        w = min(3.0, 0.6 * min(t[cand], t[-1] - t[cand]))
+        window = np.abs(t - t[cand]) <= w / 2
+        if w > 0.5 and acc[window].max() <= 0.6 * a_max:
+            k, width = int(cand), w
+            break
+    else:
+        width = min(3.0, 0.6 * min(t[k], t[-1] - t[k]))
     mutated = sped_up_segment(doc, t[k], width, 0.05)
     check = _only(verify_document(mutated), "speed")
     v_max = doc["limits"]["v_max"]

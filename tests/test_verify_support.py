@@ -8,7 +8,6 @@ implementation from the verifier's) to rebuild cells from coordinates.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import math
 from pathlib import Path
 
@@ -22,8 +21,6 @@ from planner.vehicle import load_vehicle
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
 LINEAR_SCENARIOS = ("paper_experiment", "paper_simulation")
-HAVE_OCP = importlib.util.find_spec("planner.ocp") is not None
-OCP_SKIP_REASON = "needs the OCP planner (planner/ocp.py does not exist yet)"
 
 
 def scenario_path(name: str) -> Path:

@@ -138,7 +138,8 @@ def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances, stencil=None)
 def check_corridor(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult:
     """Every cell's disk inside the union of the corridor regions: the distance from each cell
     centre's path (polyline through samples and midpoints) to the free-space boundary, exact
-    (GEOS), at least r. Centres outside the union get a negative clearance (minus the depth)."""
+    (GEOS), at least r + clearance (the clearance the plan was made with). Centres outside the
+    union get a negative clearance (minus the depth)."""
     polys = np.array([shapely.Polygon(v) for v in spec.corridor], dtype=object)
     invalid = np.flatnonzero(~shapely.is_valid(polys))
     if len(invalid):
@@ -147,7 +148,7 @@ def check_corridor(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult:
     free = shapely.union_all(polys)
     boundary = free.boundary
     shapely.prepare(free)
-    r = spec.cell_radius
+    r = spec.cell_radius + spec.clearance
     paths = np.ascontiguousarray(np.swapaxes(d.positions, 0, 1))  # (N, M, 2)
     lines = shapely.linestrings(paths)
     clear = shapely.distance(boundary, lines)  # (N,) min over each centre's path
@@ -170,7 +171,7 @@ def check_corridor(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult:
     where = f"cell {spec.cell_ids[cell]}"
     state = "inside the corridor" if worst >= 0 else "outside the corridor"
     return CheckResult("corridor", bool(ok), worst, r, float(d.times[m]), where,
-                       f"smallest clearance of a cell centre: {worst:.6g} m ({where}, {state}) at t = {d.times[m]:.3f} s; need >= r = {r:.6g} m", "m")
+                       f"smallest clearance of a cell centre: {worst:.6g} m ({where}, {state}) at t = {d.times[m]:.3f} s; need >= r + clearance = {r:.6g} m", "m")
 
 
 def _cell_labels(spec: CheckSpec) -> list[str]:

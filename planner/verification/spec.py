@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import numpy as np
 
 POSE_KEYS = ("lambda1", "lambda2", "sigma_r", "sigma_d", "d")
-LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max")
+LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance")
 
 
 class Unreadable(Exception):
@@ -40,6 +40,7 @@ class CheckSpec:
     elbow_max: float  # rad
     elbow_rate_max: float  # rad/s
     lambda_max: float
+    clearance: float  # m every cell's disk keeps from the walls (the plan's own; 0 in plans made before it existed)
     corridor: tuple[np.ndarray, ...]  # polygons, (V, 2) vertices each (m)
     start: Mapping[str, Any]  # complete pose
     goal: Mapping[str, Any]  # pose, missing keys free
@@ -153,6 +154,7 @@ def _from_vehicle(vehicle: Any, **rest: Any) -> CheckSpec:
         elbow_max=math.radians(lim.elbow_max_deg),
         elbow_rate_max=float(lim.elbow_rate_max),
         lambda_max=float(lim.lambda_max),
+        clearance=float(lim.clearance),
         **rest,
     )
 
@@ -167,6 +169,7 @@ def spec_from_plan(doc: Mapping[str, Any]) -> CheckSpec:
             raise Unreadable(f"{key}: required")
     limits = _table(doc["limits"], "limits")
     limits = {k: v for k, v in limits.items() if k != "lambda_min"}  # derived, recomputed here
+    limits.setdefault("clearance", 0.0)  # plans written before the clearance was recorded
     try:
         vehicle = vehicle_from_table(_vehicle_table(_table(doc["vehicle"], "vehicle"), limits), "vehicle")
     except BadInput as exc:

@@ -1,9 +1,11 @@
-"""Optimal-control planner: problem description, its transcription, and the solve.
+"""The nonlinear transcription, solved by IPOPT through CasADi (the fallback and the polish).
 
-``OcpProblem`` describes the problem (vehicle, limits, phase structure, goal structure,
-objective) independently of the numbers of one request; ``Transcription`` turns it into one
-CasADi NLP with parameters (start, goal, corridor half-planes, duration) and builds the solver
-once; ``solve_request`` plans a request with a cached transcription.
+``NlpProblem`` is the structure a built solver depends on (vehicle, limits, phase structure,
+goal mask, objective); ``NlpTranscription`` turns it into one CasADi NLP with parameters
+(start, goal, corridor half-planes, duration) and builds the solver once; ``solve_nlp`` runs it
+on a request with the refinement and retry policy and returns an ``NlpOutcome``. IPOPT runs
+with pinned BLAS threads and fixed MUMPS orderings (``NlpSettings.tuned``) so its path does
+not depend on the machine's load.
 
 Transcription: the six channels (Q11, Q12, Q21, Q22, d1, d2) are triple integrators driven by
 piecewise-constant jerk, one phase per corridor region with free duration and ``N`` segments.
@@ -18,60 +20,69 @@ Per segment the motion is an exact cubic, so
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
+from enum import Enum
 from typing import Any, Mapping
 
 import numpy as np
 
+from planner.settings import NlpSettings
 from planner import constraints as C
-from planner.errors import Infeasible
-from planner.feasibility import check_request
+from planner.guess import waypoints
 from planner.kinematics import Mat2, q_matrix
 from planner.layout import VectorLayout
-from planner.plan_file import PlanStatus, build_plan
+from planner.problem import GoalMask
 from planner.request import Objective, PlanRequest
+from planner.threads import single_threaded
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
 N_STATE = 18  # channels, their rates and accelerations
 
 
+def DeadlineCallback(nx: int, ng: int, npar: int) -> Any:
+    """An IPOPT iteration callback that stops the solve once ``deadline`` (perf_counter s)
+    has passed; ``deadline = None`` never stops it. One per built solver."""
+    import casadi as ca
+
+    class _Deadline(ca.Callback):
+        def __init__(self) -> None:
+            ca.Callback.__init__(self)
+            self.deadline: float | None = None
+            self.construct("atugv_deadline", {})
+
+        def get_n_in(self) -> int:
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self) -> int:
+            return 1
+
+        def get_name_in(self, i: int) -> str:
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i: int) -> str:
+            return "ret"
+
+        def get_sparsity_in(self, i: int) -> Any:
+            name = ca.nlpsol_out(i)
+            if name == "f":
+                return ca.Sparsity.scalar()
+            if name in ("x", "lam_x"):
+                return ca.Sparsity.dense(nx)
+            if name in ("g", "lam_g"):
+                return ca.Sparsity.dense(ng)
+            if name == "lam_p":
+                return ca.Sparsity.dense(npar)
+            return ca.Sparsity(0, 0)
+
+        def eval(self, arg: Any) -> list[int]:
+            return [1 if self.deadline is not None and time.perf_counter() > self.deadline else 0]
+
+    return _Deadline()
+
+
 @dataclass(frozen=True)
-class OcpSettings:
-    """Transcription and solver settings."""
-
-    segments_per_phase: int = 10
-    jerk_weight: float = 1e-3
-    phase_weight: float = 1e-3  # s^-1, on sum T_p^2  # regularization of the minimum-time objective (s per (unit/s^3)^2 s)
-    strain_smoothing: float = 1e-3  # of |z2| in the strain bounds; only tightens them
-    rate_safety: float = 0.98  # fraction of elbow_rate_max imposed at checkpoints
-    limit_safety: float = 0.999  # fraction of v_max and a_max imposed
-    strain_margin: float = 2e-3  # relative margin on lambda_min and the elbow stretch bounds
-    exact_rate_directions: int = 9
-    max_iter: int = 1500
-    max_refinements: int = 2  # re-solves with larger margins when sampled limits are exceeded
-    retry_segments: tuple[int, ...] = (8,)  # segments per phase tried when the first solve fails
-    tol: float = 1e-6
-    min_segment_s: float = 0.02
-    corridor_clearance: float = 0.05  # m kept between every cell's disk and the walls (tracking error)
-    mu_strategy: str = "adaptive"
-    print_level: int = 0
-    ipopt_options: tuple[tuple[str, Any], ...] = ()
-    disabled: tuple[str, ...] = ()  # constraint families left out (diagnostics and tests only)
-
-
-@dataclass(frozen=True)
-class GoalMask:
-    lambdas: bool
-    sigma_r: bool
-    sigma_d: bool
-    translation: bool
-    isotropic: bool = False  # lambda1 = lambda2 given
-
-
-@dataclass(frozen=True)
-class OcpProblem:
+class NlpProblem:
     """The structure of one planning problem: what a cached solver depends on."""
 
     vehicle_key: str
@@ -80,26 +91,19 @@ class OcpProblem:
     region_edges: tuple[int, ...]
     goal: GoalMask
     objective: Objective
-    settings: OcpSettings
+    settings: NlpSettings
 
     @property
     def phases(self) -> int:
         return len(self.region_edges)
 
     @staticmethod
-    def from_request(request: PlanRequest, settings: OcpSettings) -> "OcpProblem":
+    def from_request(request: PlanRequest, settings: NlpSettings) -> "NlpProblem":
         v = request.vehicle
         key = repr((v.cell_radius, [(c.id, c.neighbors, c.arm_lengths, c.reference, c.powered) for c in v.cells]))
-        g = request.goal
-        mask = GoalMask(
-            g.lambda1 is not None,
-            g.sigma_r is not None,
-            g.sigma_d is not None,
-            g.d is not None,
-            g.lambda1 is not None and g.lambda1 == g.lambda2 and g.sigma_d is None,
-        )
+        mask = GoalMask.of(request)
         limits = tuple(v.limits.to_dict().values())
-        return OcpProblem(key, v, limits, tuple(len(r.vertices) for r in request.corridor), mask, request.objective, settings)
+        return NlpProblem(key, v, limits, tuple(len(r.vertices) for r in request.corridor), mask, request.objective, settings)
 
 
 @dataclass(frozen=True)
@@ -136,10 +140,10 @@ class PiecewiseJerk:
         )
 
 
-class Transcription:
-    """The NLP of one ``OcpProblem`` with its solver, built once and reused."""
+class NlpTranscription:
+    """The NLP of one ``NlpProblem`` with its solver, built once and reused."""
 
-    def __init__(self, problem: OcpProblem) -> None:
+    def __init__(self, problem: NlpProblem) -> None:
         import casadi as ca
 
         t0 = time.perf_counter()
@@ -186,7 +190,7 @@ class Transcription:
             v, lim.elbow_min * (1 + s.strain_margin), lim.elbow_max * (1 - s.strain_margin), v.lambda_min, lim.lambda_max
         )
         rate = C.elbow_rate_limits(v, lim.elbow_rate_max * s.rate_safety, lim.elbow_max, lim.lambda_max, s.exact_rate_directions)
-        regions = [C.corridor_region(p, e, v.cell_radius + s.corridor_clearance, refs) for p, e in enumerate(problem.region_edges)]
+        regions = [C.corridor_region(p, e, v.cell_radius + lim.clearance, refs) for p, e in enumerate(problem.region_edges)]
         gm = problem.goal
         goal = C.goal_conditions(gm.lambdas, gm.sigma_r, gm.sigma_d, gm.translation, gm.isotropic)
         goal_sign = C.goal_orientation_sign(problem.goal.sigma_r, problem.goal.lambdas)
@@ -305,9 +309,12 @@ class Transcription:
             "ipopt.tol": s.tol,
             "ipopt.mu_strategy": s.mu_strategy,
             "ipopt.linear_solver": "mumps",
+            **({"ipopt.mumps_pivot_order": 0, "ipopt.mumps_permuting_scaling": 0} if s.tuned else {}),
             **{f"ipopt.{k}": v for k, v in s.ipopt_options},
             "expand": True,
         }
+        self._deadline = DeadlineCallback(self.w_layout.size, int(gg.numel()), self.p_layout.size)
+        opts["iteration_callback"] = self._deadline
         self.solver = ca.nlpsol("atugv_ocp", "ipopt", nlp, opts)
         self.tnom_slice = self.p_layout.slice("tnom")
         self.build_time_s = time.perf_counter() - t0
@@ -330,51 +337,18 @@ class Transcription:
         return self.p_layout.pack(values)
 
     def initial_guess(self, request: PlanRequest) -> dict[str, np.ndarray]:
-        """Straight segments through the overlaps of consecutive regions, rest-to-rest timing at
-        half the speed limit; in each region a shape that fits its narrowest width (a rotation
-        and a squeeze across it, found by a small search), blended between phases."""
-        import shapely
+        """Waypoints of ``planner.guess`` (a fitting shape centred in each overlap); within each
+        phase the paper's rest-to-rest interpolation (shape coordinates blended by a
+        smoothstep, the centroid of the boundary cells straight), timed by its fastest
+        feasible duration (by the requested duration split by length for minimum effort)."""
+        from planner.baseline import fastest_duration, smoothstep
 
         v = request.vehicle
         P, N = self.problem.phases, self.problem.settings.segments_per_phase
-        x0 = request.start.channels()
-        from planner.baseline import completed_goal
-
-        q_start = request.start.vector()
-        g = request.goal
-        qf = completed_goal(request.start, g)
+        bounds_q = waypoints(request)
         centroid = v.boundary_reference.mean(axis=0)
-        c_start = np.array(Mat2(*x0[:4]).apply(*centroid)) + x0[4:6]
-        way = [c_start]
-        for a, b in zip(request.corridor, request.corridor[1:]):
-            inter = shapely.Polygon(a.vertices).intersection(shapely.Polygon(b.vertices))
-            way.append(np.array(inter.centroid.coords[0]))
-        if g.d is not None:
-            way.append(np.array(q_matrix(*qf[:4]).apply(*centroid)) + np.array(g.d))
-        else:
-            way.append(np.array(shapely.Polygon(request.corridor[-1].vertices).centroid.coords[0]))
-        lengths = [max(float(np.linalg.norm(b - a)), 0.05) for a, b in zip(way, way[1:])]
-        if request.objective is Objective.EFFORT:
-            durations = [float(request.duration) * L / sum(lengths) for L in lengths]
-        else:
-            durations = [2.0 * L / v.limits.v_max + 1.0 for L in lengths]
-        # shapes at the phase boundaries: fitting the overlap of the two regions
-        bounds_q = [q_start]
-        for p in range(P - 1):
-            inter = shapely.Polygon(request.corridor[p].vertices).intersection(shapely.Polygon(request.corridor[p + 1].vertices))
-            shape = fitting_shape(v, np.array(inter.exterior.coords[:-1]), bounds_q[-1][2])
-            bounds_q.append(np.array([*shape, *(way[p + 1] - box_center(shape, v.boundary_reference))]))
-        final = qf.copy()
-        if g.d is not None:
-            final[4:6] = g.d
-        else:
-            final[4:6] = way[-1] - np.array(q_matrix(*qf[:4]).apply(*centroid))
-        bounds_q.append(final)
-        # each phase: rest-to-rest, shape coordinates blended by a smoothstep while the centroid
-        # of the boundary cells moves straight; timed by the paper's fastest duration
-        from planner.baseline import fastest_duration, smoothstep
-
-        refs = v.boundary_reference
+        centres = [np.array(q_matrix(*q[:4]).apply(*centroid)) + q[4:6] for q in bounds_q]
+        lengths = [max(float(np.linalg.norm(b - a)), 0.05) for a, b in zip(centres, centres[1:])]
         K = P * N
         X = np.zeros((N_STATE, P * (N + 1)))
         J = np.zeros((6, K))
@@ -382,8 +356,7 @@ class Transcription:
         fine = 8 * N + 1
         for p in range(P):
             qa, qb = bounds_q[p], bounds_q[p + 1]
-            ca_ = np.array(q_matrix(*qa[:4]).apply(*centroid)) + qa[4:6]
-            cb_ = np.array(q_matrix(*qb[:4]).apply(*centroid)) + qb[4:6]
+            ca_, cb_ = centres[p], centres[p + 1]
             if request.objective is Objective.EFFORT:
                 Tp = float(request.duration) * lengths[p] / sum(lengths)
             else:
@@ -406,28 +379,25 @@ class Transcription:
             J[:, p * N : (p + 1) * N] = np.diff(block[12:18], axis=1) * N
         return {"X": X, "J": J, "T": np.array(durations)}
 
-    def warm_guess(self, plan: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        """An initial guess from a previous plan document of the same structure."""
-        samples = plan["samples"]
-        t = np.asarray(samples["t"], float)
-        q = np.asarray(samples["q"], float)
-        m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
-        ch = np.column_stack([*m, q[:, 4], q[:, 5]])
-        phases = plan.get("phases") or []
+    def guess_from(self, traj: Any) -> dict[str, np.ndarray]:
+        """An initial guess from a trajectory with the same phases (``channels(t)`` and
+        ``phase_bounds()``), e.g. the convex planner's solution or a previous plan."""
+        bounds = np.asarray(traj.phase_bounds(), float)
         P, N = self.problem.phases, self.problem.settings.segments_per_phase
-        if len(phases) != P:
-            raise ValueError("warm start: phase count differs")
-        bounds = [0.0] + [float(ph["t1"]) for ph in phases]
-        vel = np.gradient(ch, t, axis=0)
-        acc = np.gradient(vel, t, axis=0)
+        if len(bounds) != P + 1:
+            raise ValueError(f"guess: {len(bounds) - 1} phases, the transcription has {P}")
         cols, jerks = [], []
         for p in range(P):
             Tp = bounds[p + 1] - bounds[p]
             knots = np.linspace(bounds[p], bounds[p + 1], N + 1)
-            blockx = np.vstack([np.array([np.interp(knots, t, arr[:, i]) for i in range(6)]) * Tp**e for e, arr in enumerate((ch, vel, acc))])
+            x, xd, xdd = traj.channels(knots)
+            blockx = np.vstack([x.T, xd.T * Tp, xdd.T * Tp**2])
             cols.append(blockx)
             jerks.append(np.diff(blockx[12:18], axis=1) * N)
-        return {"X": np.hstack(cols), "J": np.hstack(jerks), "T": np.diff(bounds)}
+        X = np.hstack(cols)
+        X[6:, 0] = 0.0
+        X[6:, -1] = 0.0
+        return {"X": X, "J": np.hstack(jerks), "T": np.diff(bounds)}
 
     def decision_vector(self, guess: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Scaled decision vector and nominal durations from a guess in normalized-time units
@@ -451,7 +421,7 @@ class Transcription:
         X[12:18] *= col_t**2
         return {"X": X, "J": d["Jh"] * np.repeat(tnom, N) ** 3, "T": d["tau"].ravel() * tnom}
 
-    def solve(self, params: np.ndarray, guess: Mapping[str, np.ndarray]) -> "RawSolution":
+    def solve(self, params: np.ndarray, guess: Mapping[str, np.ndarray], deadline: float | None = None) -> "RawSolution":
         t0 = time.perf_counter()
         w0, tnom = self.decision_vector(guess)
         params = params.copy()
@@ -462,9 +432,12 @@ class Transcription:
         sl = self.w_layout.slice("tau")
         lbx[sl] = N * self.problem.settings.min_segment_s / tnom
         ubx[sl] = 1e4 / tnom
-        sol = self.solver(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+        solver = self.solver
+        self._deadline.deadline = deadline
+        with single_threaded():
+            sol = solver(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
         elapsed = time.perf_counter() - t0
-        stats = self.solver.stats()
+        stats = solver.stats()
         w = np.asarray(sol["x"], float).ravel()
         g = np.asarray(sol["g"], float).ravel()
         return RawSolution(
@@ -524,48 +497,6 @@ class Transcription:
         return [{"region": p, "t0": float(ends[p] - T[p]), "t1": float(ends[p])} for p in range(len(T))]
 
 
-def box_center(shape: np.ndarray, refs: np.ndarray) -> np.ndarray:
-    """Centre (m) of the bounding box of the points Q(shape) refs."""
-    m = q_matrix(*shape)
-    pts = np.array([m.apply(*a) for a in refs])
-    return (pts.min(axis=0) + pts.max(axis=0)) / 2
-
-
-def fitting_shape(vehicle: Any, region: np.ndarray, sigma_r0: float) -> np.ndarray:
-    """(lambda1, lambda2, sigma_r, sigma_d) of a shape whose disks fit the convex ``region``
-    in every edge direction: the least squeeze (one strain below 1, across one of the edge
-    normals) over a grid of rotations, nearest to ``sigma_r0`` among equals. Elbow-angle limits
-    are respected; falls back to the reference shape."""
-    lim = vehicle.limits
-    lo = vehicle.lambda_min
-    edges = np.roll(region, -1, axis=0) - region
-    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1) / np.linalg.norm(edges, axis=1, keepdims=True)
-    widths = np.ptp(region @ normals.T, axis=0)
-    r = vehicle.cell_radius
-    refs = vehicle.boundary_reference
-    link_vecs = np.array([np.subtract(vehicle.cell(l.cell).reference, vehicle.cell(l.neighbor).reference) for l in vehicle.links])
-    reach = np.array([l.reach(r) for l in vehicle.links])
-    dmin = 2 * reach * math.sin(lim.elbow_min / 2) * 1.02
-    dmax = 2 * reach * math.sin(lim.elbow_max / 2)
-    best = None
-    for lam in np.linspace(1.0, lo * 1.01, 17):
-        for rot in sigma_r0 + np.concatenate([[0.0], np.linspace(-math.pi / 2, math.pi / 2, 19)]):
-            for n in normals if lam < 1.0 else normals[:1]:
-                q = np.array([lam, 1.0, rot, math.atan2(n[1], n[0]) - rot])  # squeezed across n
-                m = q_matrix(*q)
-                pts = np.array([m.apply(*a) for a in refs])
-                if np.any(np.ptp(pts @ normals.T, axis=0) + 2 * r > 0.97 * widths):
-                    continue
-                dist = np.hypot(*m.apply(link_vecs[:, 0], link_vecs[:, 1]))
-                if np.any(dist < dmin) or np.any(dist > dmax):
-                    continue
-                best = q
-                break
-            if best is not None:
-                return best
-    return np.array([1.0, 1.0, sigma_r0, 0.0])
-
-
 @dataclass(frozen=True)
 class RawSolution:
     solution: Mapping[str, np.ndarray]  # X, J, T in normalized-time units
@@ -599,65 +530,79 @@ def sampled_excess(traj: Any, request: PlanRequest, rate_hz: float) -> dict[str,
     return out
 
 
-def transcription_for(problem: OcpProblem, cache: dict[Any, Any] | None) -> tuple[Transcription, bool]:
+def transcription_for(problem: NlpProblem, cache: dict[Any, Any] | None) -> tuple[NlpTranscription, bool]:
     """The cached transcription of ``problem`` (built on first use); True when just built."""
     if cache is not None and problem in cache:
         return cache[problem], False
-    tr = Transcription(problem)
+    tr = NlpTranscription(problem)
     if cache is not None:
         cache[problem] = tr
     return tr, True
 
 
-def solve_request(
+class NlpStatus(str, Enum):
+    OPTIMAL = "optimal"
+    INFEASIBLE = "infeasible"  # IPOPT's local infeasibility: not a proof
+    FAILED = "failed"
+
+
+@dataclass(frozen=True, eq=False)
+class NlpOutcome:
+    """What one IPOPT solve (with its refinements and retries) gave."""
+
+    status: NlpStatus
+    message: str
+    trajectory: PiecewiseJerk | None
+    phases: list[dict[str, Any]]
+    active: list[str]
+    info: dict[str, Any]
+
+
+def solve_nlp(
     request: PlanRequest,
     *,
     rate_hz: float = 50.0,
     cache: dict[Any, Any] | None = None,
-    warm_start: Mapping[str, Any] | None = None,
-    settings: OcpSettings | None = None,
-) -> "PlanResult":
-    """Plan ``request`` by optimal control. Returns a ``PlanResult`` (see planner.api).
+    guess: Mapping[str, Any] | None = None,
+    settings: NlpSettings | None = None,
+    deadline: float | None = None,
+) -> NlpOutcome:
+    """Plan ``request`` with IPOPT. ``guess`` is a trajectory (``channels(t)``) with phase
+    bounds (``phase_bounds()``), e.g. the convex planner's, or None for the default guess.
 
     When IPOPT fails (or reports local infeasibility) on the first transcription, the request
     is tried once more on a transcription with other segment counts (``retry_segments``): the
     problem is nonconvex and another grid often converges where the first did not.
     """
-    settings = settings or OcpSettings()
-    result = _solve_once(request, rate_hz, cache, warm_start, settings)
-    if result.status is PlanStatus.OPTIMAL or result.info.get("stage") == "precheck":
-        return result
+    settings = settings or NlpSettings()
+    first = _solve_once(request, rate_hz, cache, guess, settings, deadline)
+    if first.status is NlpStatus.OPTIMAL:
+        return first
     for segments in settings.retry_segments:
-        retry = _solve_once(request, rate_hz, cache, None, replace(settings, segments_per_phase=segments))
-        if retry.status is PlanStatus.OPTIMAL:
-            retry.plan["solver"]["retried_after"] = result.message
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
+        retry = _solve_once(request, rate_hz, cache, None, replace(settings, segments_per_phase=segments), deadline)
+        retry.info["retried_after"] = first.message
+        retry.info["iterations"] += first.info["iterations"]
+        retry.info["solve_time_s"] += first.info["solve_time_s"]
+        if retry.status is NlpStatus.OPTIMAL:
             return retry
-    return result
+    return first
 
 
 def _solve_once(
     request: PlanRequest,
     rate_hz: float,
     cache: dict[Any, Any] | None,
-    warm_start: Mapping[str, Any] | None,
-    settings: OcpSettings,
-) -> "PlanResult":
-    from planner.api import PlanResult
-
-    try:
-        check_request(request, clearance=settings.corridor_clearance)
-    except Infeasible as exc:
-        return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
-    problem = OcpProblem.from_request(request, settings)
+    guess_traj: Any,
+    settings: NlpSettings,
+    deadline: float | None,
+) -> NlpOutcome:
+    problem = NlpProblem.from_request(request, settings)
     tr, built = transcription_for(problem, cache)
     params = tr.parameters(request)
-    guess = tr.initial_guess(request)
-    if warm_start is not None:
-        try:
-            guess = tr.warm_guess(warm_start)
-        except (KeyError, ValueError, TypeError):
-            pass  # a plan of another structure: fall back to the default guess
-    raw = tr.solve(params, guess)
+    guess = tr.initial_guess(request) if guess_traj is None else tr.guess_from(guess_traj)
+    raw = tr.solve(params, guess, deadline)
     total_iterations, total_time, refinements = raw.iterations, raw.solve_time_s, 0
     while True:
         violations = tr.violations(raw.g)
@@ -667,6 +612,8 @@ def _solve_once(
         excess = sampled_excess(grid, request, 2 * rate_hz)
         if not (raw.success and not violations and excess) or refinements >= settings.max_refinements:
             break
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
         # the nonlinear limits hold at the checkpoints but not everywhere between them: solve
         # again with larger margins, from this solution
         refinements += 1
@@ -675,14 +622,13 @@ def _solve_once(
             strain_margin=settings.strain_margin * 3,
             rate_safety=1 - (1 - settings.rate_safety) * 2,
         )
-        problem = OcpProblem.from_request(request, settings)
+        problem = NlpProblem.from_request(request, settings)
         tr, built_again = transcription_for(problem, cache)
         built = built or built_again
-        raw = tr.solve(tr.parameters(request), raw.solution)
+        raw = tr.solve(tr.parameters(request), raw.solution, deadline)
         total_iterations += raw.iterations
         total_time += raw.solve_time_s
-    samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
-    solver_info = {
+    info = {
         "name": "ipopt",
         "return_status": raw.return_status,
         "iterations": total_iterations,
@@ -695,29 +641,17 @@ def _solve_once(
         "variables": int(tr.w_layout.size),
     }
     if raw.success and not violations and not excess:
-        status, message = PlanStatus.OPTIMAL, "optimal"
+        status, message = NlpStatus.OPTIMAL, "optimal"
     elif raw.success and not violations:
-        status = PlanStatus.FAILED
+        status = NlpStatus.FAILED
         message = "limits exceeded between checkpoints after refinement: " + ", ".join(f"{k} ({v:.3g})" for k, v in excess.items())
     elif "Infeasible" in raw.return_status:
-        status = PlanStatus.INFEASIBLE
-        message = "solver found the problem locally infeasible; most violated: " + ", ".join(
-            f"{n} ({v:.3g})" for n, v in violations[:3]
-        )
+        status = NlpStatus.INFEASIBLE
+        message = "IPOPT found the problem locally infeasible; most violated: " + (
+            ", ".join(f"{n} ({v:.3g})" for n, v in violations[:3]) or "none (converged to a point of minimal infeasibility)")
     else:
-        status = PlanStatus.FAILED
-        message = f"solver stopped ({raw.return_status}); most violated: " + (
+        status = NlpStatus.FAILED
+        message = f"IPOPT stopped ({raw.return_status}); most violated: " + (
             ", ".join(f"{n} ({v:.3g})" for n, v in violations[:3]) or "none"
         )
-    doc = build_plan(
-        request,
-        samples,
-        status=status,
-        method="ocp",
-        rate_hz=rate_hz,
-        solver=solver_info,
-        phases=[{**ph, "t0": ph["t0"] * duration / traj.duration, "t1": ph["t1"] * duration / traj.duration} for ph in tr.phase_times(raw.solution)],
-        active_constraints=tr.active(raw.g),
-        message=message,
-    )
-    return PlanResult(status, message, doc, {"solve_time_s": raw.solve_time_s, "built": built})
+    return NlpOutcome(status, message, traj, tr.phase_times(raw.solution), tr.active(raw.g), info)

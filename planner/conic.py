@@ -1,0 +1,168 @@
+"""A small conic program: affine maps into cones, assembled for and solved by Clarabel.
+
+Every constraint is ``F z + g in K`` for a cone ``K`` (zero, nonnegative orthant, second-order
+cones of one dimension); ``ConicProgram`` orders the blocks as Clarabel wants them
+(``A z + s = b, s in K`` with ``A = -F``, ``b = g``) and ``solve`` returns a ``ConicResult``
+with a status enum. The solver runs single-threaded, so two runs of one program take the
+same path.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+import scipy.sparse as sp
+
+
+class Cone(str, Enum):
+    ZERO = "zero"
+    NONNEG = "nonneg"
+    SOC = "soc"
+
+
+@dataclass(frozen=True, eq=False)
+class ConeBlock:
+    """Rows ``F z + g`` in ``kind``; for SOC, consecutive runs of ``dim`` rows are one cone
+    (the first row of each run is the cone's axis)."""
+
+    name: str
+    kind: Cone
+    F: sp.csr_matrix
+    g: np.ndarray
+    dim: int = 1
+
+    def __post_init__(self) -> None:
+        rows = self.F.shape[0]
+        if rows != len(self.g):
+            raise ValueError(f"{self.name}: F has {rows} rows, g has {len(self.g)}")
+        if self.kind is Cone.SOC and (self.dim < 2 or rows % self.dim):
+            raise ValueError(f"{self.name}: {rows} rows are not cones of dimension {self.dim}")
+
+    @property
+    def rows(self) -> int:
+        return self.F.shape[0]
+
+
+class ConicStatus(str, Enum):
+    SOLVED = "solved"
+    INFEASIBLE = "infeasible"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True, eq=False)
+class ConicResult:
+    status: ConicStatus
+    x: np.ndarray
+    objective: float
+    iterations: int
+    solve_time_s: float
+    solver_status: str
+
+
+@dataclass
+class ConicProgram:
+    """``min 1/2 z'Pz + q'z`` over the blocks; ``n`` variables."""
+
+    n: int
+    q: np.ndarray = field(default=None)  # type: ignore[assignment]
+    P: sp.csc_matrix | None = None
+    blocks: list[ConeBlock] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.q is None:
+            self.q = np.zeros(self.n)
+
+    def add(self, block: ConeBlock) -> None:
+        if block.F.shape[1] != self.n:
+            raise ValueError(f"{block.name}: F has {block.F.shape[1]} columns, the program {self.n} variables")
+        if block.rows:
+            self.blocks.append(block)
+
+    def ordered(self) -> list[ConeBlock]:
+        rank = {Cone.ZERO: 0, Cone.NONNEG: 1, Cone.SOC: 2}
+        return sorted(self.blocks, key=lambda b: (rank[b.kind], b.dim))
+
+    def residuals(self, z: np.ndarray) -> dict[str, float]:
+        """Largest violation per block name at ``z`` (0 where satisfied)."""
+        out: dict[str, float] = {}
+        for b in self.blocks:
+            s = b.F @ z + b.g
+            if b.kind is Cone.ZERO:
+                v = float(np.abs(s).max(initial=0.0))
+            elif b.kind is Cone.NONNEG:
+                v = float(np.maximum(-s, 0).max(initial=0.0))
+            else:
+                c = s.reshape(-1, b.dim)
+                v = float(np.maximum(np.linalg.norm(c[:, 1:], axis=1) - c[:, 0], 0).max(initial=0.0))
+            name = b.name.split(" ")[0]
+            out[name] = max(out.get(name, 0.0), v)
+        return out
+
+    def active(self, z: np.ndarray, tol: float = 1e-5, skip: tuple[str, ...] = ()) -> list[str]:
+        """Names (up to the first space) of inequality blocks with a row or cone at its bound."""
+        out: list[str] = []
+        for b in self.blocks:
+            name = b.name.split(" ")[0]
+            if b.kind is Cone.ZERO or name in out or name in skip:
+                continue
+            s = b.F @ z + b.g
+            if b.kind is Cone.NONNEG:
+                near = s <= tol * np.maximum(1.0, np.abs(b.g))
+            else:
+                c = s.reshape(-1, b.dim)
+                near = c[:, 0] - np.linalg.norm(c[:, 1:], axis=1) <= tol * np.maximum(1.0, np.abs(c[:, 0]))
+            if near.any():
+                out.append(name)
+        return out
+
+    def solve(self, *, time_limit_s: float = 10.0, max_iter: int = 200, tol: float = 1e-8) -> ConicResult:
+        import clarabel
+
+        blocks = self.ordered()
+        A = sp.vstack([-b.F for b in blocks], format="csc")
+        bvec = np.concatenate([b.g for b in blocks])
+        cones = []
+        for kind, dim, rows in _runs(blocks):
+            if kind is Cone.ZERO:
+                cones.append(clarabel.ZeroConeT(rows))
+            elif kind is Cone.NONNEG:
+                cones.append(clarabel.NonnegativeConeT(rows))
+            else:
+                cones += [clarabel.SecondOrderConeT(dim)] * (rows // dim)
+        P = self.P if self.P is not None else sp.csc_matrix((self.n, self.n))
+        P = sp.triu(P, format="csc")
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.max_threads = 1
+        settings.time_limit = max(float(time_limit_s), 1e-3)
+        settings.max_iter = max_iter
+        settings.tol_feas = tol
+        settings.tol_gap_abs = tol
+        settings.tol_gap_rel = tol
+        t0 = time.perf_counter()
+        solver = clarabel.DefaultSolver(P, self.q, A, bvec, cones, settings)
+        sol = solver.solve()
+        elapsed = time.perf_counter() - t0
+        name = str(sol.status).split(".")[-1]
+        if name in ("Solved", "AlmostSolved"):
+            status = ConicStatus.SOLVED
+        elif name in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+            status = ConicStatus.INFEASIBLE
+        else:
+            status = ConicStatus.FAILED
+        x = np.asarray(sol.x, float)
+        return ConicResult(status, x, float(sol.obj_val), int(sol.iterations), elapsed, name)
+
+
+def _runs(blocks: list[ConeBlock]):
+    """(kind, dim, rows) of consecutive blocks of the same cone kind and dimension."""
+    out: list[list] = []
+    for b in blocks:
+        if out and out[-1][0] is b.kind and out[-1][1] == b.dim:
+            out[-1][2] += b.rows
+        else:
+            out.append([b.kind, b.dim, b.rows])
+    return [tuple(r) for r in out]

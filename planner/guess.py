@@ -1,0 +1,184 @@
+"""Initial guess: a geometric path through the corridor, timed close to the limits.
+
+Waypoints: the start, one pose per phase boundary (a shape that fits the overlap of the two
+regions — the least squeeze, then the rotation nearest the previous waypoint's — centred in
+the overlap) and the goal (free coordinates taken from the last waypoint). Between waypoints
+the four shape coordinates are interpolated linearly and the centroid of the boundary cells
+moves straight. The path is then timed by a 1-D time-optimal profile (forward and backward
+passes on the squared path speed) under the cell speed and acceleration limits and the
+elbow-rate bound the convex transcription uses, so the guess's phase durations and its
+velocities at phase boundaries are close to what the optimizer will find.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from planner.baseline import completed_goal
+from planner.kinematics import q_matrix
+from planner.request import PlanRequest
+from planner.spline import PhaseSplines, resample_phases
+from planner.vehicle import Vehicle
+
+
+def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearance: float) -> np.ndarray:
+    """(lambda1, lambda2, sigma_r, sigma_d) of a shape whose disks (with ``clearance``, m) fit
+    the convex polygon ``region`` in every edge direction: the least squeeze (one strain below
+    1, across one of the edge normals), and among shapes with that squeeze the rotation nearest
+    ``sigma_r0`` (rad). Elbow-angle limits are respected; the reference shape when none fits."""
+    lim = vehicle.limits
+    lo = vehicle.lambda_min
+    edges = np.roll(region, -1, axis=0) - region
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1) / np.linalg.norm(edges, axis=1, keepdims=True)
+    widths = np.ptp(region @ normals.T, axis=0)
+    pad = 2 * (vehicle.cell_radius + clearance)
+    refs = vehicle.boundary_reference
+    link_vecs = np.array([np.subtract(vehicle.cell(l.cell).reference, vehicle.cell(l.neighbor).reference) for l in vehicle.links])
+    reach = np.array([l.reach(vehicle.cell_radius) for l in vehicle.links])
+    dmin = 2 * reach * math.sin(lim.elbow_min / 2) * 1.02
+    dmax = 2 * reach * math.sin(lim.elbow_max / 2)
+    offsets = np.linspace(-math.pi / 2, math.pi / 2, 37)
+    rotations = sigma_r0 + offsets[np.argsort(np.abs(offsets), kind="stable")]  # nearest first
+    for lam in np.linspace(1.0, lo * 1.02, 17):
+        for rot in rotations:
+            for n in normals if lam < 1.0 else normals[:1]:
+                q = np.array([lam, 1.0, rot, math.atan2(n[1], n[0]) - rot])  # squeezed across n
+                m = q_matrix(*q)
+                pts = np.array([m.apply(*a) for a in refs])
+                if np.any(np.ptp(pts @ normals.T, axis=0) + pad > 0.98 * widths):
+                    continue
+                dist = np.hypot(*m.apply(link_vecs[:, 0], link_vecs[:, 1]))
+                if np.any(dist < dmin) or np.any(dist > dmax):
+                    continue
+                return q
+    return np.array([1.0, 1.0, sigma_r0, 0.0])
+
+
+def _box_center(shape: np.ndarray, refs: np.ndarray) -> np.ndarray:
+    m = q_matrix(*shape)
+    pts = np.array([m.apply(*a) for a in refs])
+    return (pts.min(axis=0) + pts.max(axis=0)) / 2
+
+
+def waypoints(request: PlanRequest) -> np.ndarray:
+    """(P + 1, 6) coordinates at the start, the phase boundaries and the goal."""
+    v = request.vehicle
+    refs = v.boundary_reference
+    clearance = request.limits.clearance
+    q0 = request.start.vector()
+    out = [q0]
+    polys = [shapely.Polygon(r.vertices) for r in request.corridor]
+    for a, b in zip(polys, polys[1:]):
+        inter = a.intersection(b)
+        shape = fitting_shape(v, np.array(inter.exterior.coords[:-1]), out[-1][2], clearance)
+        centre = np.array(inter.centroid.coords[0])
+        out.append(np.array([*shape, *(centre - _box_center(shape, refs))]))
+    g = request.goal
+    last = out[-1]
+    qf = completed_goal(request.start, g)
+    for k, given in ((2, g.sigma_r is not None), (3, g.sigma_d is not None)):
+        if not given:
+            qf[k] = last[k]
+    if g.lambda1 is None:
+        qf[0:2] = last[0:2]
+        qf[3] = last[3]
+    if g.d is None:
+        centre = np.array(polys[-1].centroid.coords[0])
+        qf[4:6] = centre - _box_center(qf[:4], refs)
+    out.append(qf)
+    return np.array(out)
+
+
+@dataclass(frozen=True, eq=False)
+class TimedPath:
+    """Channels sampled along the path with their time law; ``channels(t)`` interpolates."""
+
+    t: np.ndarray  # (M,) s
+    x: np.ndarray  # (M, 6)
+    xd: np.ndarray  # (M, 6) per s
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def channels(self, t: np.ndarray):
+        t = np.clip(np.asarray(t, float), 0.0, self.duration)
+        x = np.column_stack([np.interp(t, self.t, self.x[:, j]) for j in range(6)])
+        xd = np.column_stack([np.interp(t, self.t, self.xd[:, j]) for j in range(6)])
+        return x, xd, np.zeros_like(x)
+
+
+def path_channels(way: np.ndarray, vehicle: Vehicle, per_phase: int) -> tuple[np.ndarray, np.ndarray]:
+    """Path parameter U in [0, P] (phase p on [p, p + 1]) and (M, 6) channels along it."""
+    centroid = vehicle.boundary_reference.mean(axis=0)
+    U, X = [], []
+    for p in range(len(way) - 1):
+        qa, qb = way[p], way[p + 1]
+        ca = np.array(q_matrix(*qa[:4]).apply(*centroid)) + qa[4:6]
+        cb = np.array(q_matrix(*qb[:4]).apply(*centroid)) + qb[4:6]
+        u = np.linspace(0.0, 1.0, per_phase + 1)[: None if p == len(way) - 2 else -1]
+        shape = qa[:4][None, :] + u[:, None] * (qb[:4] - qa[:4])[None, :]
+        m = q_matrix(shape[:, 0], shape[:, 1], shape[:, 2], shape[:, 3])
+        c = ca[None, :] + u[:, None] * (cb - ca)[None, :]
+        mc = np.column_stack(m.apply(*centroid))
+        X.append(np.column_stack([*m, c - mc]))
+        U.append(p + u)
+    return np.concatenate(U), np.vstack(X)
+
+
+def time_optimal_profile(U: np.ndarray, X: np.ndarray, vehicle: Vehicle, rate_limit: float) -> np.ndarray:
+    """Times (s) along the path for the fastest rest-to-rest traversal under the boundary
+    cells' speed and acceleration limits (a conservative split of the acceleration into its
+    tangential and normal parts) and ``|alpha'| + |beta'| <= rate_limit``."""
+    lim = vehicle.limits
+    refs = vehicle.boundary_reference
+    dX = np.gradient(X, U, axis=0)
+    ddX = np.gradient(dX, U, axis=0)
+
+    def cells(Y: np.ndarray) -> np.ndarray:  # (M, 3) norms of the boundary cells' images
+        px = Y[:, None, 0] * refs[:, 0] + Y[:, None, 1] * refs[:, 1] + Y[:, None, 4]
+        py = Y[:, None, 2] * refs[:, 0] + Y[:, None, 3] * refs[:, 1] + Y[:, None, 5]
+        return np.hypot(px, py)
+
+    sp1, sp2 = cells(dX), cells(ddX)
+    spectral = 0.5 * (np.hypot(dX[:, 0] + dX[:, 3], dX[:, 2] - dX[:, 1]) + np.hypot(dX[:, 0] - dX[:, 3], dX[:, 1] + dX[:, 2]))
+    eps = 1e-9
+    xmax = np.minimum((lim.v_max / np.maximum(sp1.max(axis=1), eps)) ** 2, lim.a_max / np.maximum(sp2.max(axis=1), eps))
+    xmax = np.minimum(xmax, (rate_limit / np.maximum(spectral, eps)) ** 2)
+
+    def accel(j: int, x: float) -> float:
+        room = np.maximum(lim.a_max - sp2[j] * x, 0.0)
+        return float(np.min(room / np.maximum(sp1[j], eps)))
+
+    n = len(U)
+    fwd = np.zeros(n)
+    for j in range(n - 1):
+        du = U[j + 1] - U[j]
+        fwd[j + 1] = min(xmax[j + 1], fwd[j] + 2 * du * accel(j, fwd[j]))
+    x = fwd.copy()
+    x[-1] = 0.0
+    for j in range(n - 2, -1, -1):
+        du = U[j + 1] - U[j]
+        x[j] = min(x[j], x[j + 1] + 2 * du * accel(j + 1, x[j + 1]))
+    speed = np.sqrt(np.maximum(x, 0.0))
+    dt = 2 * np.diff(U) / np.maximum(speed[:-1] + speed[1:], eps)
+    return np.concatenate([[0.0], np.cumsum(dt)]), speed, dX
+
+
+def initial_guess(request: PlanRequest, segments: int, rate_limit: float, per_phase: int = 80, slowdown: float = 1.05) -> PhaseSplines:
+    """The guess on the phase grid: waypoints, straight path, time-optimal timing (slowed by
+    ``slowdown``), resampled at the knots of ``segments`` segments per phase."""
+    way = waypoints(request)
+    U, X = path_channels(way, request.vehicle, per_phase)
+    t, speed, dX = time_optimal_profile(U, X, request.vehicle, rate_limit)
+    t = t * slowdown
+    xd = dX * (speed / slowdown)[:, None]
+    P = len(way) - 1
+    bounds = np.interp(np.arange(P + 1), U, t)
+    T = np.maximum(np.diff(bounds), 0.05 * segments)
+    path = TimedPath(t, X, xd)
+    return resample_phases(path, T, segments, phase_starts=bounds[:-1])

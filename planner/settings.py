@@ -1,0 +1,99 @@
+"""Settings of the planner, defined once: the only source of the CLI's defaults.
+
+Plain frozen dataclasses (no numeric imports), so a command line can show the defaults
+without loading a solver. Units: s, m, rad; relative margins are fractions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+from planner.errors import BadInput
+
+
+@dataclass(frozen=True)
+class SocpSettings:
+    """Discretization, safety margins and weights of the convex transcription."""
+
+    segments_per_phase: int = 16
+    strain_margin: float = 1e-4  # relative, on lambda_min (and 1e-5 on lambda_max)
+    stretch_margin: float = 1e-4  # relative, on the elbow-angle stretch bounds
+    corridor_margin: float = 1e-4  # m beyond r + clearance
+    limit_margin: float = 1e-5  # relative, on v_max, a_max and the elbow rate
+    slack_weight: float = 1e3  # s per unit of slack (exact penalty)
+    accel_weight: float = 1e-3  # on the integral of the squared channel accelerations
+    min_segment_s: float = 0.02
+    tau_range: tuple[float, float] = (0.9, 2.0)  # common factor of the fixed-ratio solve
+
+    def __post_init__(self) -> None:
+        if self.segments_per_phase < 2:
+            raise BadInput(f"segments_per_phase: must be >= 2, got {self.segments_per_phase}")
+
+
+@dataclass(frozen=True)
+class ScpSettings:
+    max_iterations: int = 30
+    tol: float = 1e-3  # relative change of the total duration
+    trust: float = 0.3  # initial relative trust region on the phase durations
+    max_trust: float = 0.6
+    min_trust: float = 1e-3
+    angle_trust: float = 0.3  # rad, free goal angles
+    slack_tol: float = 1e-6
+    continuity_tol: float = 1e-3  # physical velocity jump (m/s) that keeps the trust region growing
+    polish_rounds: int = 3
+
+
+@dataclass(frozen=True)
+class NlpSettings:
+    """Transcription and solver settings."""
+
+    segments_per_phase: int = 10
+    jerk_weight: float = 1e-3
+    phase_weight: float = 1e-3  # s^-1, on sum T_p^2  # regularization of the minimum-time objective (s per (unit/s^3)^2 s)
+    strain_smoothing: float = 1e-3  # of |z2| in the strain bounds; only tightens them
+    rate_safety: float = 0.98  # fraction of elbow_rate_max imposed at checkpoints
+    limit_safety: float = 0.999  # fraction of v_max and a_max imposed
+    strain_margin: float = 2e-3  # relative margin on lambda_min and the elbow stretch bounds
+    exact_rate_directions: int = 9
+    max_iter: int = 1500
+    max_refinements: int = 2  # re-solves with larger margins when sampled limits are exceeded
+    retry_segments: tuple[int, ...] = (8,)  # segments per phase tried when the first solve fails
+    tol: float = 1e-6
+    min_segment_s: float = 0.02
+    mu_strategy: str = "monotone"
+    tuned: bool = True  # fixed MUMPS orderings (deterministic); False: IPOPT's defaults as before
+    print_level: int = 0
+    ipopt_options: tuple[tuple[str, Any], ...] = ()
+    disabled: tuple[str, ...] = ()  # constraint families left out (diagnostics and tests only)
+
+
+class Quality(str, Enum):
+    """``fast``: 12 segments per phase (within 1-2 % of the best known on the benchmark);
+    ``best``: 32 (slower, within a few tenths of a percent)."""
+
+    FAST = "fast"
+    BEST = "best"
+
+
+SEGMENTS = {Quality.FAST: 12, Quality.BEST: 32}
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """How ``plan_optimal`` solves. ``time_limit_s`` bounds the whole answer (s)."""
+
+    quality: Quality = Quality.FAST
+    time_limit_s: float = 10.0
+    polish: bool = False  # IPOPT from the convex solution, kept when verified and shorter
+    fallback: bool = True  # IPOPT when the convex planner gives no verified plan
+    scp: ScpSettings = field(default_factory=ScpSettings)
+    socp: SocpSettings | None = None  # None: SocpSettings with the quality's segment count
+    nlp: NlpSettings = field(default_factory=NlpSettings)
+    disable_scp: bool = False  # tests and benchmarks: the IPOPT path alone
+
+    def socp_settings(self) -> SocpSettings:
+        return self.socp or SocpSettings(segments_per_phase=SEGMENTS[self.quality])
+
+

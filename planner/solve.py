@@ -1,0 +1,261 @@
+"""The solve policy: which solver runs when, within a time limit, and what the answer is.
+
+``plan_optimal`` answers within ``time_limit_s`` with one of
+- a verified plan (status ``optimal``),
+- ``infeasible``, only with a reason in numbers: the pre-checks (``planner.feasibility``) or,
+  for minimum effort, a requested duration below the lower bound,
+- ``failed``, naming the most violated constraint family (or the failed verification check).
+
+Order: pre-checks; the convex planner (SCP, ``planner.scp``) from the initial guess (or a
+warm start); the plan document, checked by the independent verifier; IPOPT
+(``planner.nlp``) as the fallback when the convex planner gives no verified plan, and as the
+optional polish from the convex solution, kept only when it is verified and shorter.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from planner.settings import PlannerSettings
+from planner.errors import Infeasible
+from planner.feasibility import check_request
+from planner.guess import initial_guess
+from planner.kinematics import q_matrix
+from planner.nlp import NlpStatus, solve_nlp
+from planner.plan_file import PlanStatus, build_plan
+from planner.problem import ProblemData
+from planner.request import Objective, PlanRequest
+from planner.result import PlanResult
+from planner.scp import ScpStatus, minimum_effort, minimum_time
+from planner.socp import NOT_LIMITS, Mode, SocpTranscription
+from planner.spline import resample_phases
+from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
+
+
+Progress = Callable[[str, int, float, float], None]  # (stage, iteration, duration s, violation)
+
+
+def lower_bound(request: PlanRequest) -> float | None:
+    """Rest-to-rest time (s) of the farthest-travelling cell on a straight line under v_max
+    and a_max: no plan is faster. None when the goal leaves a coordinate free."""
+    if not request.goal.is_complete:
+        return None
+    v = request.vehicle
+    ref = v.reference
+    a = np.array([q_matrix(*request.start.vector()[:4]).apply(*p) for p in ref]) + request.start.vector()[4:6]
+    b = np.array([q_matrix(*request.goal.vector()[:4]).apply(*p) for p in ref]) + request.goal.vector()[4:6]
+    D = float(np.linalg.norm(b - a, axis=1).max())
+    vm, am = v.limits.v_max, v.limits.a_max
+    return D / vm + vm / am if D >= vm * vm / am else 2 * math.sqrt(D / am)
+
+
+@dataclass(frozen=True, eq=False)
+class SampledTrajectory:
+    """A plan's samples as a trajectory (linear interpolation of channels and their rates),
+    with its phase bounds: the warm start."""
+
+    t: np.ndarray
+    x: np.ndarray
+    xd: np.ndarray
+    bounds: np.ndarray
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def phase_bounds(self) -> np.ndarray:
+        return self.bounds
+
+    def channels(self, t: np.ndarray):
+        t = np.clip(np.asarray(t, float), 0.0, self.duration)
+        x = np.column_stack([np.interp(t, self.t, self.x[:, j]) for j in range(6)])
+        xd = np.column_stack([np.interp(t, self.t, self.xd[:, j]) for j in range(6)])
+        return x, xd, np.zeros_like(x)
+
+
+def warm_trajectory(plan: Mapping[str, Any], phases: int) -> SampledTrajectory:
+    """The trajectory of a previous plan document with ``phases`` phases; ``ValueError`` naming
+    what does not fit."""
+    try:
+        samples = plan["samples"]
+        t = np.asarray(samples["t"], float)
+        q = np.asarray(samples["q"], float)
+        ph = plan["phases"]
+        bounds = np.array([0.0] + [float(p["t1"]) for p in ph])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"warm start: not a plan with samples and phases ({exc!s})") from None
+    if q.ndim != 2 or q.shape[1] != 6 or len(t) != len(q) or len(t) < 3:
+        raise ValueError("warm start: samples.q must be (T, 6) with T = len(samples.t) >= 3")
+    if len(ph) != phases:
+        raise ValueError(f"warm start: the plan has {len(ph)} phases, the request {phases}")
+    if not np.all(np.isfinite(q)) or not np.all(np.diff(bounds) > 0):
+        raise ValueError("warm start: non-finite samples or empty phases")
+    m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
+    x = np.column_stack([*m, q[:, 4], q[:, 5]])
+    return SampledTrajectory(t, x, np.gradient(x, t, axis=0), bounds)
+
+
+def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz: float, solver: dict[str, Any],
+              status: PlanStatus, message: str, active: list[str]) -> dict[str, Any]:
+    from planner.verify import verify_document
+
+    duration = grid_duration(traj.duration, rate_hz)
+    grid = Rescaled(traj, duration)
+    samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
+    k = duration / traj.duration
+    phases = [{"region": p, "t0": float(phase_bounds[p] * k), "t1": float(phase_bounds[p + 1] * k)} for p in range(len(phase_bounds) - 1)]
+    doc = build_plan(request, samples, status=status, method="ocp", rate_hz=rate_hz, solver=solver, phases=phases,
+                     active_constraints=active, message=message)
+    report = verify_document(doc)
+    doc["verification"] = report.to_dict()
+    if not report.passed:
+        doc["status"] = PlanStatus.FAILED.value
+        doc["message"] = (message + "; " if message else "") + "verification failed: " + ", ".join(report.failed_checks)
+    return doc
+
+
+def _status(doc: dict[str, Any]) -> PlanStatus:
+    return PlanStatus(doc["status"])
+
+
+@dataclass
+class _Attempts:
+    """What each solver tried, for the message of a failure."""
+
+    notes: list[str] = field(default_factory=list)
+
+
+def plan_optimal(
+    request: PlanRequest,
+    *,
+    rate_hz: float = 50.0,
+    settings: PlannerSettings | None = None,
+    warm_start: Mapping[str, Any] | None = None,
+    nlp_cache: dict[Any, Any] | None = None,
+    progress: Progress | None = None,
+    method: str = "ocp",
+) -> PlanResult:
+    """Plan ``request`` by optimal control (``method`` "ocp": convex planner with the IPOPT
+    fallback; "ipopt": IPOPT alone). See the module docstring for the answer's forms."""
+    settings = settings or PlannerSettings()
+    t_start = time.perf_counter()
+    deadline = t_start + settings.time_limit_s
+    try:
+        check_request(request)
+    except Infeasible as exc:
+        return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
+    data = ProblemData.of(request)
+    lb = lower_bound(request)
+    attempts = _Attempts()
+    info: dict[str, Any] = {"lower_bound_s": lb}
+    warm_traj = None
+    if warm_start is not None:
+        try:
+            warm_traj = warm_trajectory(warm_start, data.phases)
+        except ValueError as exc:
+            info["warm_start"] = f"unusable, ignored: {exc}"
+    best: dict[str, Any] | None = None
+    if method == "ipopt" or settings.disable_scp:
+        return _nlp_result(request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
+
+    socp = settings.socp_settings()
+    tr = SocpTranscription(request.vehicle, data.phases, tuple(len(r.vertices) for r in request.corridor), data.mask, socp)
+    if warm_traj is not None:
+        guess = resample_phases(warm_traj, np.diff(warm_traj.bounds), socp.segments_per_phase, warm_traj.bounds[:-1])
+        info["warm_start"] = "used"
+    else:
+        guess = initial_guess(request, socp.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
+    ref = tr.reference(guess)
+    report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
+    outcome = minimum_time(tr, data, ref, settings.scp, deadline, report)
+    fastest = outcome.solution.splines if outcome.solution is not None else None
+    effort_note = ""
+    if fastest is not None and data.objective is Objective.EFFORT:
+        target = float(data.duration)
+        if lb is not None and target < lb * (1 - 1e-9):
+            return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {target:.3f} s is below the lower bound {lb:.3f} s "
+                              "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
+        if target < fastest.duration:
+            effort_note = (f"no plan found as short as objective.duration = {target:.3f} s; the fastest found takes "
+                           f"{fastest.duration:.3f} s" + (f" (lower bound {lb:.3f} s)" if lb is not None else ""))
+            outcome = replace(outcome, status=ScpStatus.FAILED, solution=None, message=effort_note)
+        else:
+            scaled = fastest.scaled(target / fastest.duration)
+            ref = tr.reference(scaled, previous=replace(outcome.reference, splines=scaled), goal_angles=outcome.reference.goal_angles)
+            outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
+    trace = outcome.trace
+    solver_info = {
+        "name": "scp-socp",
+        "conic_solver": "clarabel",
+        "return_status": outcome.status.value,
+        "message": outcome.message,
+        "iterations": trace.conic_iterations,
+        "socps": trace.socps,
+        "scp_iterations": trace.iterations,
+        "solve_time_s": trace.solve_time_s,
+        "build_time_s": 0.0,
+        "segments_per_phase": socp.segments_per_phase,
+        "variables": tr.n,
+        "lower_bound_s": lb,
+    }
+    if outcome.solution is not None:
+        sol = outcome.solution.splines
+        prog = tr.program(data, outcome.program_reference, Mode.FIXED_RATIO, objective=data.objective)
+        active = prog.active(outcome.solution.z, skip=NOT_LIMITS)
+        solver_info["constraints"] = sum(b.rows for b in prog.blocks)
+        solver_info["optimized_duration"] = sol.duration
+        solver_info["wall_time_s"] = time.perf_counter() - t_start
+        best = _document(request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, "optimal", active)
+        if _status(best) is not PlanStatus.OPTIMAL:
+            attempts.notes.append("convex planner: " + best["message"])
+    else:
+        attempts.notes.append(f"convex planner: {outcome.status.value}: {outcome.message}"
+                              + (" (slack left: " + ", ".join(f"{k} {v:.3g}" for k, v in outcome.worst.items() if v > 0) + ")"
+                                 if any(v > 0 for v in outcome.worst.values()) else ""))
+
+    ok = best is not None and _status(best) is PlanStatus.OPTIMAL
+    want_nlp = (not ok and settings.fallback) or (ok and settings.polish)
+    if want_nlp and time.perf_counter() < deadline:
+        guess_traj = outcome.solution.splines if outcome.solution is not None else (
+            outcome.reference.splines if outcome.reference is not None else None)
+        nlp = _nlp_result(request, rate_hz, settings, nlp_cache, guess_traj, deadline, t_start, lb, info, attempts,
+                          role="polish" if ok else "fallback")
+        if nlp.status is PlanStatus.OPTIMAL and (not ok or nlp.plan["duration"] < best["duration"]):
+            nlp.plan["solver"]["after"] = "polish of the convex plan" if ok else "; ".join(attempts.notes)
+            return nlp
+        if ok:
+            best["solver"]["polish"] = f"IPOPT polish not kept ({nlp.status.value}: {nlp.message[:200]})" if nlp.status is not PlanStatus.OPTIMAL else (
+                f"IPOPT polish not kept: {nlp.plan['duration']:.3f} s is not shorter")
+        elif nlp.plan is not None and best is None:
+            best = nlp.plan
+    if ok:
+        return PlanResult(PlanStatus.OPTIMAL, "optimal", best, {**info, "solve_time_s": trace.solve_time_s})
+    message = "no verified plan: " + "; ".join(attempts.notes or ["no solver ran"])
+    if time.perf_counter() >= deadline:
+        message += f" (time limit {settings.time_limit_s:g} s reached)"
+    if best is not None:
+        best["status"] = PlanStatus.FAILED.value
+        best["message"] = message
+    return PlanResult(PlanStatus.FAILED, message, best, info)
+
+
+def _nlp_result(request: PlanRequest, rate_hz: float, settings: PlannerSettings, cache: dict[Any, Any] | None, guess: Any,
+                deadline: float, t_start: float, lb: float | None, info: dict[str, Any], attempts: _Attempts,
+                role: str = "primary") -> PlanResult:
+    out = solve_nlp(request, rate_hz=rate_hz, cache=cache, guess=guess, settings=settings.nlp, deadline=deadline)
+    solver = {**out.info, "role": role, "lower_bound_s": lb, "wall_time_s": time.perf_counter() - t_start}
+    if out.trajectory is None:
+        attempts.notes.append(f"IPOPT: {out.message}")
+        return PlanResult(PlanStatus.FAILED, out.message, None, info)
+    status = PlanStatus.OPTIMAL if out.status is NlpStatus.OPTIMAL else PlanStatus.FAILED
+    bounds = np.concatenate([[0.0], [p["t1"] for p in out.phases]])
+    doc = _document(request, out.trajectory, bounds, rate_hz, solver, status, out.message, out.active)
+    if _status(doc) is not PlanStatus.OPTIMAL:
+        attempts.notes.append("IPOPT: " + doc["message"])
+        return PlanResult(PlanStatus.FAILED, doc["message"], doc, info)
+    return PlanResult(PlanStatus.OPTIMAL, "optimal", doc, {**info, "solve_time_s": out.info["solve_time_s"]})
