@@ -43,18 +43,23 @@ def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearan
     dmax = 2 * reach * math.sin(lim.elbow_max / 2)
     offsets = np.linspace(-math.pi / 2, math.pi / 2, 37)
     rotations = sigma_r0 + offsets[np.argsort(np.abs(offsets), kind="stable")]  # nearest first
-    for lam in np.linspace(1.0, lo * 1.02, 17):
-        for rot in rotations:
-            for n in normals if lam < 1.0 else normals[:1]:
-                q = np.array([lam, 1.0, rot, math.atan2(n[1], n[0]) - rot])  # squeezed across n
-                m = q_matrix(*q)
-                pts = np.array([m.apply(*a) for a in refs])
-                if np.any(np.ptp(pts @ normals.T, axis=0) + pad > 0.98 * widths):
-                    continue
-                dist = np.hypot(*m.apply(link_vecs[:, 0], link_vecs[:, 1]))
-                if np.any(dist < dmin) or np.any(dist > dmax):
-                    continue
-                return q
+    angles = np.arctan2(normals[:, 1], normals[:, 0])
+    # every candidate in preference order: least squeeze, then nearest rotation, then edge
+    lam = np.repeat(np.linspace(1.0, lo * 1.02, 17), len(rotations) * len(normals))
+    rot = np.tile(np.repeat(rotations, len(normals)), 17)
+    axis = np.tile(angles, 17 * len(rotations))
+    m = q_matrix(lam, np.ones_like(lam), rot, axis - rot)  # squeezed across the edge normal
+    px = m.m11[:, None] * refs[:, 0] + m.m12[:, None] * refs[:, 1]
+    py = m.m21[:, None] * refs[:, 0] + m.m22[:, None] * refs[:, 1]
+    proj = px[:, :, None] * normals[:, 0] + py[:, :, None] * normals[:, 1]  # (C, 3, E)
+    fits = np.all(np.ptp(proj, axis=1) + pad <= 0.98 * widths, axis=1)
+    dist = np.hypot(m.m11[:, None] * link_vecs[:, 0] + m.m12[:, None] * link_vecs[:, 1],
+                    m.m21[:, None] * link_vecs[:, 0] + m.m22[:, None] * link_vecs[:, 1])
+    fits &= np.all((dist >= dmin) & (dist <= dmax), axis=1)
+    ok = np.flatnonzero(fits)
+    if len(ok):
+        k = ok[0]
+        return np.array([lam[k], 1.0, rot[k], axis[k] - rot[k]])
     return np.array([1.0, 1.0, sigma_r0, 0.0])
 
 

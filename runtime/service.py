@@ -121,11 +121,13 @@ def failed_checks(report: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: int | None = None) -> tuple[str, bytes]:
+def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: int | None = None,
+              time_limit_s: float | None = None) -> tuple[str, bytes]:
     """Plan, verify and encode one request (in a worker). Returns (plan id, plan JSON bytes).
     Raises the planner's typed errors; a plan that is not optimal or fails verification is a
     ``SolverFailure`` (or ``Infeasible``) naming why. With a ``token``, first reports
-    ``(token, pid)`` to the service (the start of its solve-time limit)."""
+    ``(token, pid)`` to the service (the start of its solve-time limit). ``time_limit_s`` is the
+    planner's own limit (the service's kill is only the backstop)."""
     from planner.plan_file import PlanStatus
 
     started = _WORKER.get("started")
@@ -133,7 +135,7 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
         started.put((token, os.getpid()))
 
     planner = _WORKER["planner"]
-    result = planner.plan(request, method=method, rate_hz=rate_hz)
+    result = planner.plan(request, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
     if result.status is PlanStatus.INFEASIBLE:
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:
@@ -152,6 +154,9 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
 
 # ---------------------------------------------------------------------------------------------
 # Service side.
+
+
+PLANNER_SHARE = 0.8  # of max_solve_s given to the planner's own time limit
 
 
 @dataclass(frozen=True)
@@ -425,7 +430,9 @@ class PlannerService:
             if pool is None:
                 raise SolverFailure("planner service is shutting down")
             try:
-                fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz, token)
+                # the planner answers by itself within 80 % of the limit; the kill is the backstop
+                fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz, token,
+                                           PLANNER_SHARE * self.settings.max_solve_s)
             except BrokenProcessPool:
                 self._replace_pool(pool.generation)
                 if attempt:

@@ -22,7 +22,7 @@ from typing import Any, ClassVar, Mapping
 from planner.errors import AtugvError, BadInput
 
 ERROR_KINDS = ("bad_request", "infeasible", "failed")
-PLAN_METHODS = ("ocp", "linear")
+PLAN_METHODS = ("ocp", "ipopt", "linear")
 _LINK_RE = re.compile(r"^[1-9][0-9]*-[1-9][0-9]*$")
 
 
@@ -300,7 +300,7 @@ class ErrorReply(_Message):
 @dataclass(frozen=True)
 class PlanQuery:
     """Query payload of ``keys.PLANNER_PLAN``: a request table (the request-file schema) plus
-    the optional service keys ``method`` ("ocp" default, or "linear") and ``rate_hz`` (> 0,
+    the optional service keys ``method`` ("ocp" default, "ipopt" or "linear") and ``rate_hz`` (> 0,
     default 50 Hz). The request table itself is validated by the planner."""
 
     request: Mapping[str, Any]

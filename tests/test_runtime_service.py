@@ -109,7 +109,7 @@ def _door_with(**changes):
         (None, r"request: the query payload must be a request \(JSON\); it is empty"),
         (b"{not json", r"request: not valid JSON"),
         (b"[1, 2]", r"request: expected an object, got list"),
-        (json.dumps({**table("door"), "method": "fast"}).encode(), r"method: 'fast' is not one of: ocp, linear"),
+        (json.dumps({**table("door"), "method": "fast"}).encode(), r"method: 'fast' is not one of: ocp, ipopt, linear"),
         (json.dumps({**table("door"), "rate_hz": -5}).encode(), r"rate_hz: must be > 0"),
         (json.dumps({**table("door"), "method": "linear", "colour": 1}).encode(), r"request: unknown key 'colour'"),
         (json.dumps({**_door_with(vehicle="no_such_vehicle"), "method": "linear"}).encode(),

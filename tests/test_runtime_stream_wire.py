@@ -139,7 +139,7 @@ def test_plan_query_splits_service_keys():
     q = PlanQuery.from_bytes(b'{"vehicle": "seven_cell", "method": "linear", "rate_hz": 100}')
     assert (dict(q.request), q.method, q.rate_hz) == ({"vehicle": "seven_cell"}, "linear", 100.0)
     assert PlanQuery.from_dict({"vehicle": "v"}).method == "ocp"
-    with pytest.raises(WireError, match=r"method: 'fast' is not one of: ocp, linear"):
+    with pytest.raises(WireError, match=r"method: 'fast' is not one of: ocp, ipopt, linear"):
         PlanQuery.from_dict({"method": "fast"})
     with pytest.raises(WireError, match=r"rate_hz: must be > 0"):
         PlanQuery.from_dict({"rate_hz": 0})

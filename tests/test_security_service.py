@@ -84,14 +84,16 @@ def test_default_request_limit_is_far_above_a_124_cell_vehicle(service_pair):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("service_pair", [{"max_solve_s": 1.0}], indirect=True)
+@pytest.mark.parametrize("service_pair", [{"max_solve_s": 0.3}], indirect=True)
 def test_solve_time_limit_kills_the_solve_and_the_service_recovers(service_pair):
     client, service = service_pair
     pids_before = service.worker_pids
     t0 = time.monotonic()
-    # the door OCP takes several seconds (8 s here): well over the 1 s limit
-    with pytest.raises(SolverFailure, match=r"^solve time limit 1 s exceeded \(atugv serve --max-solve-s\)"):
-        request_plan(client, PlanQuery(table("door"), "ocp"), timeout=60)
+    # IPOPT alone on the door: its solver build in a fresh worker (about 1 s, never under
+    # 0.3 s) is the part that the planner's own time limit cannot interrupt; the service's
+    # kill must stop it
+    with pytest.raises(SolverFailure, match=r"^solve time limit 0.3 s exceeded \(atugv serve --max-solve-s\)"):
+        request_plan(client, PlanQuery(table("door"), "ipopt"), timeout=60)
     elapsed = time.monotonic() - t0
     assert elapsed < 5.0, f"the limit did not stop the solve in time ({elapsed:.1f} s)"
     assert service.time_limit_kills == 1
