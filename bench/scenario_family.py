@@ -4,7 +4,8 @@ Per vehicle (four_cell, seven_cell, the 16-cell subdivided vehicle), with every 
 units of the vehicle (its side ``L``, circumradius ``rho``, narrowest admissible width
 ``w_min = lambda_min h + 2 (r + clearance)``):
 
-- ``door``: a wall with a door 0 to 1 m wider than ``w_min`` (one exactly ``w_min``), the
+- ``door``: a wall with a door 0 to 1 m wider than ``w_min`` (one exactly ``w_min``: the
+  pre-check must call it infeasible), the
   whole scene turned by 0-90 degrees against the vehicle's start orientation;
 - ``slot``: a long diagonal passage (a thick wall at 30-60 degrees), narrower than the
   unsqueezed vehicle: squeeze and rotation;
@@ -27,6 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from planner.feasibility import narrowest_width  # noqa: E402
 from planner.vehicle import Vehicle, load_vehicle, subdivided_vehicle  # noqa: E402
 
 DEFAULT_SEED = 20261215
@@ -55,7 +57,7 @@ def _sizes(v: Vehicle) -> tuple[float, float, float, float]:
     refs = v.boundary_reference
     side = float(np.linalg.norm(refs[1] - refs[0]))
     rho = float(np.linalg.norm(refs, axis=1).max()) + v.cell_radius
-    w_min = v.lambda_min * v.min_altitude + 2 * (v.cell_radius + CLEARANCE)
+    w_min = narrowest_width(v, CLEARANCE)  # the planner's own bound: with elbow limits when they bind
     w_ref = v.min_altitude + 2 * (v.cell_radius + CLEARANCE)
     return side, rho, w_min, w_ref
 
@@ -112,10 +114,16 @@ def legs(v: Vehicle, width_fraction: float, turns: int, goal_rotation: float | N
         corners = [a - pad_a * along - w / 2 * across, b + pad_b * along + w / 2 * across]
         lo, hi = np.minimum(*corners), np.maximum(*corners)
         regions.append(_box(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
-    goal = {"lambda1": 1.0, "lambda2": 1.0, "d": pts[-1].tolist()}
+    refs = v.boundary_reference
+    centre = (refs.min(axis=0) + refs.max(axis=0)) / 2  # the start's bounding box centred in the first leg
+    # the goal's bounding box centred in the last leg, for the rotation that lines the vehicle
+    # up with it (a quarter turn per leg), also when the goal leaves the rotation free
+    turn = goal_rotation if goal_rotation is not None else math.pi / 2  # the last leg runs along +y
+    turned = refs @ _rot(turn).T
+    goal = {"lambda1": 1.0, "lambda2": 1.0, "d": (pts[-1] - (turned.min(axis=0) + turned.max(axis=0)) / 2).tolist()}
     if goal_rotation is not None:
         goal["sigma_r"] = goal_rotation
-    return {**_base(v), "start": {"d": [0.0, 0.0]}, "goal": goal, "corridor": [{"vertices": r} for r in regions]}
+    return {**_base(v), "start": {"d": (-centre).tolist()}, "goal": goal, "corridor": [{"vertices": r} for r in regions]}
 
 
 def open_field(v: Vehicle, rng: np.random.Generator) -> dict:
@@ -143,7 +151,7 @@ def family(seed: int = DEFAULT_SEED) -> list[tuple[str, dict]]:
             out.append((f"slot-{tag}-{k}", slot(v, float(rng.uniform(0.15, 0.7)), float(rng.uniform(math.pi / 6, math.pi / 3)))))
         for k in range(2):
             out.append((f"lturn-{tag}-{k}", legs(v, float(rng.uniform(0.0, 1.0)), 1, math.pi / 2 if k else None)))
-            out.append((f"sbend-{tag}-{k}", legs(v, float(rng.uniform(0.0, 1.0)), 3, 0.0 if k else None)))
+            out.append((f"sbend-{tag}-{k}", legs(v, float(rng.uniform(0.0, 1.0)), 3, math.pi / 2 if k else None)))
         for k in range(5):
             out.append((f"open-{tag}-{k}", open_field(v, rng)))
     return out

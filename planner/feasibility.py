@@ -12,19 +12,54 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
+from planner.constraints import link_directions
 from planner.corridor import Region, polygon_min_width
 from planner.errors import BadInput, Infeasible
 from planner.kinematics import cell_positions, q_matrix
 from planner.request import PlanRequest, Pose
+from planner.vehicle import Vehicle
 
 MIN_SLACK_M = 1e-3  # m a region or overlap must exceed the vehicle's minimum width by
 
 
+def narrowest_width(vehicle: Vehicle, clearance: float, samples: int = 36000) -> float:
+    """A lower bound (m) on the width, in any direction, of the vehicle's disks grown by
+    ``clearance`` over every admissible shape: no region narrower than this can hold it.
+
+    The width along a direction n of the boundary triangle under Q is the reference width
+    along Q^T n; it is smallest for a squeeze ``lam`` across n with the other strain as large
+    as allowed (lambda_max), which also relaxes the elbow minimum most: for a link direction
+    u at angle phi to n, ``|Q u|^2 = lam^2 cos^2 + lambda_max^2 sin^2 >= s_min^2``. So at
+    rotation phi the least squeeze is ``max(lambda_min, max_u sqrt(s_min^2 - lambda_max^2
+    sin^2) / |cos|)`` and the width ``lam w_T(phi) + 2 (r + clearance)``, minimized over a grid
+    of ``samples`` rotations; the grid's possible miss (its largest step times the largest
+    slope) is subtracted, so the result stays a lower bound. Without binding elbow limits it is
+    ``lambda_min h + 2 (r + clearance)``."""
+    lim = vehicle.limits
+    refs = vehicle.boundary_reference - vehicle.boundary_reference.mean(axis=0)
+    phi = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
+    n = np.stack([np.cos(phi), np.sin(phi)], axis=1)  # the squeeze axis in the reference frame
+    proj = refs @ n.T  # (3, S)
+    w_t = np.ptp(proj, axis=0)
+    lam = np.full(samples, vehicle.lambda_min)
+    for d in link_directions(vehicle, lim.elbow_min, lim.elbow_max, lim.lambda_max):
+        if d.stretch_min <= vehicle.lambda_min:
+            continue
+        c = np.abs(n @ np.asarray(d.u))
+        need = np.maximum(d.stretch_min**2 - lim.lambda_max**2 * (1 - c**2), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = np.maximum(lam, np.where(need > 0, np.sqrt(need) / np.maximum(c, 1e-300), 0.0))
+    width = np.minimum(lam, lim.lambda_max) * w_t
+    width = np.where(lam <= lim.lambda_max, width, np.inf)  # no admissible squeeze at this rotation
+    slope = np.abs(np.diff(np.concatenate([width, width[:1]]))).max(initial=0.0) if np.isfinite(width).all() else 0.0
+    k = int(np.argmin(width))
+    return float(max(width[k] - slope, vehicle.lambda_min * vehicle.min_altitude)) + 2 * (vehicle.cell_radius + clearance)
+
+
 def required_width(request: PlanRequest, clearance: float | None = None) -> float:
-    """lambda_min h + 2 (r + clearance) (m): no admissible shape is narrower in any direction."""
-    v = request.vehicle
+    """The narrowest width (m) of the vehicle with its clearance: ``narrowest_width``."""
     c = request.limits.clearance if clearance is None else clearance
-    return v.lambda_min * v.min_altitude + 2 * (v.cell_radius + c)
+    return narrowest_width(request.vehicle, c)
 
 
 def _disks_outside(pose: Pose, request: PlanRequest, region: Region, inset: float) -> tuple[int, float] | None:
@@ -83,8 +118,12 @@ def check_request(request: PlanRequest) -> None:
         _check_pose(request.goal, "goal", request, regions[-1])
     _check_goal_translation(request)
     v = request.vehicle
-    formula = (f"lambda_min h + 2 (r + clearance) = {v.lambda_min:.3f} x {v.min_altitude:.3f} + "
-               f"2 x ({v.cell_radius:.3f} + {clearance:.3f})")
+    plain = v.lambda_min * v.min_altitude + 2 * (v.cell_radius + clearance)
+    if need > plain + 1e-6:
+        formula = f"the elbow-angle limits keep it from squeezing to lambda_min = {v.lambda_min:.3f}; with the clearance {clearance:.3f} m"
+    else:
+        formula = (f"lambda_min h + 2 (r + clearance) = {v.lambda_min:.3f} x {v.min_altitude:.3f} + "
+                   f"2 x ({v.cell_radius:.3f} + {clearance:.3f})")
     for reg in regions:
         w = reg.min_width
         if w < need + MIN_SLACK_M:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -141,27 +142,31 @@ class Vehicle:
                 return c
         raise KeyError(cell_id)
 
-    @property
+    @cached_property
     def reference(self) -> np.ndarray:
-        """(N, 2) reference positions a_i (m), in the order of ``cells``."""
-        return np.array([c.reference for c in self.cells], dtype=float)
+        """(N, 2) reference positions a_i (m), in the order of ``cells`` (read-only)."""
+        out = np.array([c.reference for c in self.cells], dtype=float)
+        out.flags.writeable = False
+        return out
 
-    @property
+    @cached_property
     def boundary_reference(self) -> np.ndarray:
-        """(3, 2) reference positions of the boundary cells (m)."""
-        return np.array([self.cell(i).reference for i in self.boundary_ids], dtype=float)
+        """(3, 2) reference positions of the boundary cells (m) (read-only)."""
+        out = np.array([self.cell(i).reference for i in self.boundary_ids], dtype=float)
+        out.flags.writeable = False
+        return out
 
-    @property
+    @cached_property
     def d_min(self) -> float:
         """Smallest distance between two cells in the reference configuration (m)."""
         return min_pairwise_distance(self.reference)
 
-    @property
+    @cached_property
     def lambda_min(self) -> float:
         """Smallest admissible principal strain 2 r / d_min (Theorem 1)."""
         return 2.0 * self.cell_radius / self.d_min
 
-    @property
+    @cached_property
     def min_altitude(self) -> float:
         """Smallest altitude of the reference triangle of the boundary cells (m)."""
         a, b, c = self.boundary_reference
