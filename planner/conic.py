@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from enum import Enum
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -45,6 +46,11 @@ class ConeBlock:
     def rows(self) -> int:
         return self.F.shape[0]
 
+    @cached_property
+    def triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, values) of F, computed once (a block is reused across programs)."""
+        coo = self.F.tocoo()
+        return coo.row.astype(np.int64), coo.col.astype(np.int64), coo.data
 
 class ConicStatus(str, Enum):
     SOLVED = "solved"
@@ -122,7 +128,11 @@ class ConicProgram:
         import clarabel
 
         blocks = self.ordered()
-        A = sp.vstack([-b.F for b in blocks], format="csc")
+        offsets = np.cumsum([0] + [b.rows for b in blocks])
+        parts = [b.triplets for b in blocks]
+        A = sp.csc_matrix((-np.concatenate([p[2] for p in parts]),
+                           (np.concatenate([p[0] + o for p, o in zip(parts, offsets)]), np.concatenate([p[1] for p in parts]))),
+                          shape=(int(offsets[-1]), self.n))
         bvec = np.concatenate([b.g for b in blocks])
         cones = []
         for kind, dim, rows in _runs(blocks):

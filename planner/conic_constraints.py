@@ -13,6 +13,7 @@ the singular values are ``|alpha| +- |beta|``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -49,16 +50,45 @@ def direction_rows(u: np.ndarray) -> np.ndarray:
     return c
 
 
-def per_point(coeffs: np.ndarray, point_map: sp.spmatrix) -> sp.csr_matrix:
-    """Rows ``coeffs[q] @ channels(q)`` for every point: (n, r, 6) coefficients (or (r, 6) for
-    all points alike) and a (6 n, nvar) point map -> (n r, nvar)."""
-    n = point_map.shape[0] // 6
-    coeffs = np.broadcast_to(np.asarray(coeffs, float), (n,) + np.shape(coeffs)[-2:])
-    r = coeffs.shape[1]
-    rows = (np.arange(n)[:, None, None] * r + np.arange(r)[None, :, None]) + np.zeros((1, 1, 6), int)
-    cols = np.arange(n)[:, None, None] * 6 + np.arange(6)[None, None, :] + np.zeros((1, r, 1), int)
-    block = sp.csr_matrix((coeffs.ravel(), (rows.ravel(), cols.ravel())), shape=(n * r, 6 * n))
-    return (block @ point_map).tocsr()
+@dataclass(frozen=True, eq=False)
+class PointMap:
+    """The six channels at ``n`` points of the trajectory as linear maps of the decision
+    vector: channel j of point q is ``sum_k vals[q, j, k] z[cols[q, j, k]]``."""
+
+    cols: np.ndarray  # (n, 6, K) variable indices
+    vals: np.ndarray  # (n, 6, K) weights
+    nvar: int
+
+    @property
+    def n(self) -> int:
+        return self.cols.shape[0]
+
+    def take(self, index: np.ndarray) -> "PointMap":
+        return PointMap(self.cols[index], self.vals[index], self.nvar)
+
+    def rows(self, coeffs: np.ndarray) -> sp.csr_matrix:
+        """Rows ``coeffs[q] @ channels(q)`` for every point: (n, r, 6) coefficients (or (r, 6)
+        for all points alike) -> a sparse (n r, nvar) matrix, rows ordered (point, row)."""
+        n = self.n
+        coeffs = np.asarray(coeffs, float)
+        if coeffs.ndim == 2:
+            coeffs = np.broadcast_to(coeffs, (n,) + coeffs.shape)
+        r = coeffs.shape[1]
+        K = self.cols.shape[2]
+        vals = coeffs[:, :, :, None] * self.vals[:, None, :, :]  # (n, r, 6, K)
+        rows = np.broadcast_to((np.arange(n)[:, None] * r + np.arange(r)[None, :])[:, :, None, None], vals.shape)
+        cols = np.broadcast_to(self.cols[:, None, :, :], vals.shape)
+        keep = vals != 0
+        return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n * r, self.nvar))
+
+    def matrix(self) -> sp.csr_matrix:
+        """The (6 n, nvar) map itself."""
+        return self.rows(np.eye(6))
+
+
+def per_point(coeffs: np.ndarray, point_map: PointMap) -> sp.csr_matrix:
+    """``point_map.rows(coeffs)``."""
+    return point_map.rows(coeffs)
 
 
 def column(nvar: int, rows: int, entries: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> sp.csr_matrix:
@@ -71,7 +101,7 @@ def column(nvar: int, rows: int, entries: list[tuple[np.ndarray, np.ndarray, np.
     return sp.csr_matrix((v, (r, c)), shape=(rows, nvar))
 
 
-def halfplanes_inside(name: str, point_map: sp.spmatrix, refs: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
+def halfplanes_inside(name: str, point_map: PointMap, refs: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
                       inset: float, slack: int | None = None) -> ConeBlock:
     """``n_e . (Q a_i + d) <= b_e - inset (+ slack)`` for every point, reference point a_i and
     edge e. Applied to Bernstein control points and the boundary cells, it holds on the whole
@@ -84,27 +114,30 @@ def halfplanes_inside(name: str, point_map: sp.spmatrix, refs: np.ndarray, norma
     cells = cell_rows(refs)  # (K, 2, 6)
     coeff = -np.einsum("ed,kdj->kej", normals, cells).reshape(-1, 6)  # rows (cell, edge)
     F = per_point(coeff, point_map)
-    n = point_map.shape[0] // 6
+    n = point_map.n
     g = np.tile(np.tile(offsets - inset, len(cells)), n)
     if slack is not None:
         F = F + column(F.shape[1], F.shape[0], [(np.arange(F.shape[0]), np.array(slack), 1.0)])
     return ConeBlock(name, Cone.NONNEG, F.tocsr(), g)
 
 
-def norm_bounded_by_duration(name: str, rate_map: sp.spmatrix, rows6: np.ndarray, duration_cols: np.ndarray,
-                             limit: float, tangent_at: np.ndarray | None = None) -> ConeBlock:
+def norm_bounded_by_duration(name: str, rate_map: PointMap | None, rows6: np.ndarray, duration_cols: np.ndarray,
+                             limit: float, tangent_at: np.ndarray | None = None, base: sp.csr_matrix | None = None) -> ConeBlock:
     """``|C_i x'(point)| <= limit T`` (first order: a speed) or, with ``tangent_at`` = T_r,
     ``|C_i x''(point)| <= limit (2 T_r T - T_r^2)`` (a conservative restriction of
     ``limit T^2``: the tangent of T^2 at T_r lies below it; exact at T = T_r).
 
     ``rows6`` is (K, 2, 6): one cone per point and K-row group (e.g. the boundary cells; their
-    bound bounds every cell by convexity); ``duration_cols`` gives each point's T variable."""
+    bound bounds every cell by convexity); ``duration_cols`` gives each point's T variable.
+    ``base`` (optional) is the block without its duration column, precomputed."""
     limit = _positive(limit, name)
-    n = rate_map.shape[0] // 6
     K = rows6.shape[0]
-    coeff = np.zeros((K, 3, 6))
-    coeff[:, 1:, :] = rows6
-    F = per_point(coeff.reshape(-1, 6), rate_map)
+    if base is None:  # ``base`` is this function's F without the duration column, when known
+        coeff = np.zeros((K, 3, 6))
+        coeff[:, 1:, :] = rows6
+        base = per_point(coeff.reshape(-1, 6), rate_map)
+    F = base
+    n = F.shape[0] // (3 * K)
     cone_rows = (np.arange(n)[:, None] * K + np.arange(K)[None, :]) * 3  # axis row of each cone
     Tcol = np.repeat(np.asarray(duration_cols, int), K)
     g = np.zeros(F.shape[0])
@@ -118,11 +151,11 @@ def norm_bounded_by_duration(name: str, rate_map: sp.spmatrix, rows6: np.ndarray
     return ConeBlock(name, Cone.SOC, F.tocsr(), g, 3)
 
 
-def strain_max(name: str, point_map: sp.spmatrix, aux_cols: np.ndarray, lambda_max: float) -> list[ConeBlock]:
+def strain_max(name: str, point_map: PointMap, aux_cols: np.ndarray, lambda_max: float) -> list[ConeBlock]:
     """``|alpha| + |beta| <= lambda_max`` (largest strain), exact: ``|alpha| <= t``,
     ``|beta| <= lambda_max - t``. Convex, so control points suffice."""
     lam = _positive(lambda_max, name)
-    n = point_map.shape[0] // 6
+    n = point_map.n
     aux_cols = np.asarray(aux_cols, int)
     if len(aux_cols) != n:
         raise BadInput(f"{name}: need one auxiliary variable per point ({n}), got {len(aux_cols)}")
@@ -139,14 +172,14 @@ def strain_max(name: str, point_map: sp.spmatrix, aux_cols: np.ndarray, lambda_m
     return [ConeBlock(name, Cone.SOC, Fa.tocsr(), np.zeros(3 * n), 3), ConeBlock(name, Cone.SOC, Fb.tocsr(), gb, 3)]
 
 
-def strain_min_restricted(name: str, point_map: sp.spmatrix, theta: np.ndarray, lambda_min: float,
+def strain_min_restricted(name: str, point_map: PointMap, theta: np.ndarray, lambda_min: float,
                           slack: int | None = None) -> ConeBlock:
     """``Re(alpha e^{-i theta}) - |beta| >= lambda_min`` (a convex restriction of the smaller
     strain ``|alpha| - |beta| >= lambda_min``: ``Re(alpha e^{-i theta}) <= |alpha|``, equal when
     ``theta = arg alpha``). ``theta`` (rad) per point; convex, so the control points of a
     segment, all with the segment's theta, bound the whole segment."""
     lam = _positive(lambda_min, name)
-    n = point_map.shape[0] // 6
+    n = point_map.n
     theta = np.broadcast_to(np.asarray(theta, float), (n,))
     coeff = np.zeros((n, 3, 6))
     coeff[:, 0, :] = np.cos(theta)[:, None] * ALPHA[0] + np.sin(theta)[:, None] * ALPHA[1]
@@ -160,12 +193,12 @@ def strain_min_restricted(name: str, point_map: sp.spmatrix, theta: np.ndarray, 
     return ConeBlock(name, Cone.SOC, F.tocsr(), g, 3)
 
 
-def stretch_min_restricted(name: str, point_map: sp.spmatrix, u: np.ndarray, eta: np.ndarray, stretch_min: np.ndarray,
+def stretch_min_restricted(name: str, point_map: PointMap, u: np.ndarray, eta: np.ndarray, stretch_min: np.ndarray,
                            slack: int | None = None) -> ConeBlock:
     """``e(eta) . (Q u) >= s_min`` for link directions ``u`` (D, 2): a convex (linear)
     restriction of ``|Q u| >= s_min`` (elbow minimum), exact when e is the direction of Q u.
     ``eta`` is (n, D) rad; rows (point, direction)."""
-    n = point_map.shape[0] // 6
+    n = point_map.n
     rows = direction_rows(u)  # (D, 2, 6)
     eta = np.broadcast_to(np.asarray(eta, float), (n, len(rows)))
     coeff = np.cos(eta)[:, :, None] * rows[None, :, 0, :] + np.sin(eta)[:, :, None] * rows[None, :, 1, :]
@@ -176,9 +209,9 @@ def stretch_min_restricted(name: str, point_map: sp.spmatrix, u: np.ndarray, eta
     return ConeBlock(name, Cone.NONNEG, F.tocsr(), g)
 
 
-def stretch_max(name: str, point_map: sp.spmatrix, u: np.ndarray, limit: np.ndarray) -> ConeBlock:
+def stretch_max(name: str, point_map: PointMap, u: np.ndarray, limit: np.ndarray) -> ConeBlock:
     """``|Q u| <= s_max`` per link direction (elbow maximum); convex: control points suffice."""
-    n = point_map.shape[0] // 6
+    n = point_map.n
     rows = direction_rows(u)
     coeff = np.zeros((len(rows), 3, 6))
     coeff[:, 1:, :] = rows
@@ -188,13 +221,13 @@ def stretch_max(name: str, point_map: sp.spmatrix, u: np.ndarray, limit: np.ndar
     return ConeBlock(name, Cone.SOC, F.tocsr(), g, 3)
 
 
-def spectral_rate(name: str, rate_map: sp.spmatrix, aux_cols: np.ndarray, duration_cols: np.ndarray, limit: float) -> list[ConeBlock]:
+def spectral_rate(name: str, rate_map: PointMap, aux_cols: np.ndarray, duration_cols: np.ndarray, limit: float) -> list[ConeBlock]:
     """``|alpha'| + |beta'| <= limit T`` at knots: the spectral norm of ``dQ/ds`` bounds
     ``|Q' u|`` for every unit direction u; with limit = w min(rho cos(theta_hi / 2)) it bounds
     every elbow rate (``|theta'| <= |Q' u| |a_i - a_j| / ((L + r) cos(theta / 2))``).
     Linear per segment in s, so knots suffice."""
     limit = _positive(limit, name)
-    n = rate_map.shape[0] // 6
+    n = rate_map.n
     aux_cols = np.asarray(aux_cols, int)
     coeff = np.zeros((3, 6))
     coeff[1:] = ALPHA

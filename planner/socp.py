@@ -86,6 +86,8 @@ class SocpTranscription:
         self.refs = vehicle.boundary_reference
         self._variables()
         self._points()
+        self._maps()
+        self._static: dict[tuple[Mode, bool], tuple[ProblemData, list[ConeBlock]]] = {}
 
     # ---- variables ------------------------------------------------------------------------
     def _variables(self) -> None:
@@ -106,29 +108,26 @@ class SocpTranscription:
     def slack_col(self, family: str, phase: int) -> int:
         return self.col("slack", SLACK_FAMILIES.index(family) * self.P + phase)
 
-    def _map(self, cols: np.ndarray, vweights: np.ndarray, xweight: float = 1.0) -> sp.csr_matrix:
+    def _map(self, cols: np.ndarray, vweights: np.ndarray, xweight: float = 1.0) -> K.PointMap:
         """Point map: channels X[:, c] * xweight + V[:, c] * w for each (c, w)."""
+        cols = np.asarray(cols, int)
         n = len(cols)
-        rows, vars_, vals = [], [], []
-        r = (np.arange(n)[:, None] * 6 + np.arange(6)[None, :]).ravel()
-        if xweight:
-            rows.append(r)
-            vars_.append((self._x0 + np.arange(6)[None, :] + 6 * np.asarray(cols)[:, None]).ravel())
-            vals.append(np.full(6 * n, xweight))
-        nz = np.asarray(vweights, float) != 0
-        if nz.any():
-            rr = (np.flatnonzero(nz)[:, None] * 6 + np.arange(6)[None, :]).ravel()
-            rows.append(rr)
-            vars_.append((self._v0 + np.arange(6)[None, :] + 6 * np.asarray(cols)[nz][:, None]).ravel())
-            vals.append(np.repeat(np.asarray(vweights, float)[nz], 6))
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(vars_))), shape=(6 * n, self.n))
+        j = np.arange(6)[None, :]
+        xi = self._x0 + j + 6 * cols[:, None]
+        vi = self._v0 + j + 6 * cols[:, None]
+        w = np.broadcast_to(np.asarray(vweights, float)[:, None], (n, 6))
+        return K.PointMap(np.stack([xi, vi], axis=2), np.stack([np.full((n, 6), float(xweight)), w], axis=2), self.n)
 
-    def _vel_map(self, cols: np.ndarray) -> sp.csr_matrix:
+    def _vel_map(self, cols: np.ndarray) -> K.PointMap:
         return self._map(cols, np.ones(len(cols)), xweight=0.0)
 
-    def _acc_map(self, cols: np.ndarray) -> sp.csr_matrix:
+    def _acc_map(self, cols: np.ndarray) -> K.PointMap:
         """s-accelerations N (V[:, c + 1] - V[:, c]) of the segments starting at columns ``cols``."""
-        return self.N * (self._vel_map(np.asarray(cols) + 1) - self._vel_map(cols))
+        cols = np.asarray(cols, int)
+        n = len(cols)
+        j = np.arange(6)[None, :]
+        v0 = self._v0 + j + 6 * cols[:, None]
+        return K.PointMap(np.stack([v0 + 6, v0], axis=2), np.stack([np.full((n, 6), float(self.N)), np.full((n, 6), -float(self.N))], axis=2), self.n)
 
     # ---- points where constraints apply ----------------------------------------------------
     def _points(self) -> None:
@@ -184,62 +183,70 @@ class SocpTranscription:
 
     def constraints(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float, angle_trust: float,
                     fixed_tau: bool = False) -> None:
+        """Every constraint: the blocks that do not depend on the reference (built once per
+        request and mode, then reused) and those that do."""
+        key = (mode, fixed_tau)
+        cached = self._static.get(key)
+        if cached is None or cached[0] is not data:
+            static = ConicProgram(self.n)
+            self._reference_free(static, data, mode, fixed_tau)
+            cached = (data, static.blocks)
+            self._static[key] = cached
+        for block in cached[1]:
+            prog.add(block)
+        self._reference_dependent(prog, data, ref, mode, trust, angle_trust)
+
+    def _maps(self) -> None:
+        """Point maps of every constraint family, built once."""
+        N = self.N
+        cols = np.array([c for _, c in self.segments])
+        self.dynamics_F = (self._map(cols + 1, np.full(len(cols), -0.5 / N)).matrix() - self._map(cols, np.full(len(cols), 0.5 / N)).matrix()).tocsr()
+        self.hull_maps: dict[str, list[tuple[K.PointMap, np.ndarray]]] = {}
+        for family in ("strain", "elbow"):
+            hull = self._select(self.hull, family)
+            per_phase = []
+            for p in range(self.P):
+                mine = [h for h in hull if h[1] == p]
+                if mine:
+                    per_phase.append((self._map(np.array([h[2] for h in mine]), np.array([h[3] for h in mine])), np.array([h[0] for h in mine]), p))
+            self.hull_maps[family] = per_phase
+        self.seg_cols = np.array([c for _, c in self.segments])
+        self.seg_phase = np.array([p for p, _ in self.segments])
+        self.acc_rows = K.cell_rows(self.refs)
+        coeff = np.zeros((3, 3, 6))
+        coeff[:, 1:, :] = self.acc_rows
+        self.acc_F = self._acc_map(self.seg_cols).rows(coeff.reshape(-1, 6))
+
+    def _reference_free(self, prog: ConicProgram, data: ProblemData, mode: Mode, fixed_tau: bool) -> None:
         s, v = self.settings, self.vehicle
         lim = v.limits
         P, N = self.P, self.N
         free = mode is Mode.FREE
-        Tr = ref.splines.T
-        Tcol = lambda p: self.col("T", p)  # noqa: E731
         # dynamics: X[k+1] - X[k] - (V[k] + V[k+1]) / (2N) = 0 on every segment
-        cols = np.array([c for _, c in self.segments])
-        F = self._map(cols + 1, np.full(len(cols), -0.5 / N)) - self._map(cols, np.full(len(cols), 0.5 / N))
-        prog.add(ConeBlock("dynamics", Cone.ZERO, F, np.zeros(F.shape[0])))
+        prog.add(ConeBlock("dynamics", Cone.ZERO, self.dynamics_F, np.zeros(self.dynamics_F.shape[0])))
         # start at rest
-        F = self._map(np.array([0]), np.zeros(1))
+        F = self._map(np.array([0]), np.zeros(1)).matrix()
         prog.add(ConeBlock("start", Cone.ZERO, F, -np.asarray(data.start, float)))
-        F = self._vel_map(np.array([0]))
+        F = self._vel_map(np.array([0])).matrix()
         prog.add(ConeBlock("start_rest", Cone.ZERO, F, np.zeros(6)))
-        # phase continuity: positions equal, physical velocities equal
+        # phase continuity of positions
         for p in range(1, P):
             a, b = p * (N + 1) - 1, p * (N + 1)
-            F = self._map(np.array([b]), np.zeros(1)) - self._map(np.array([a]), np.zeros(1))
+            F = (self._map(np.array([b]), np.zeros(1)).matrix() - self._map(np.array([a]), np.zeros(1)).matrix()).tocsr()
             prog.add(ConeBlock(f"continuity {p}", Cone.ZERO, F, np.zeros(6)))
-            Va, Vb = self._vel_map(np.array([a])), self._vel_map(np.array([b]))
-            if free:
-                # V_b T_a - V_a T_b linearized at the reference
-                var_a, var_b = ref.splines.V[:, a], ref.splines.V[:, b]
-                F = Tr[p - 1] * Vb - Tr[p] * Va
-                F = F + K.column(self.n, 6, [(np.arange(6), np.array(Tcol(p - 1)), var_b), (np.arange(6), np.array(Tcol(p)), -var_a)])
-                g = -var_b * Tr[p - 1] + var_a * Tr[p]
-            else:
-                F = Tr[p - 1] * Vb - Tr[p] * Va
-                g = np.zeros(6)
-            prog.add(ConeBlock(f"continuity_rate {p}", Cone.ZERO, F.tocsr(), g))
-        self._goal(prog, data, ref, mode, angle_trust)
-        # durations
+        nslack = len(SLACK_FAMILIES) * P
+        slack_rows = K.column(self.n, nslack, [(np.arange(nslack), self.col("slack") + np.arange(nslack), 1.0)])
+        tau_row = K.column(self.n, 1, [(np.array([0]), np.array(self.col("tau")), 1.0)])
         if free:
-            lo = np.maximum((1 - trust) * Tr, N * s.min_segment_s)
-            hi = np.maximum((1 + trust) * Tr, lo * 1.01)
-            rows = np.arange(P)
-            F = K.column(self.n, 2 * P, [(rows, self.col("T") + rows, 1.0), (P + rows, self.col("T") + rows, -1.0)])
-            prog.add(ConeBlock("duration_trust", Cone.NONNEG, F, np.concatenate([-lo, hi])))
-            F = K.column(self.n, 1, [(np.array([0]), np.array(self.col("tau")), 1.0)])
-            prog.add(ConeBlock("tau", Cone.ZERO, F, np.array([-1.0])))
-            F = K.column(self.n, len(SLACK_FAMILIES) * P, [(np.arange(len(SLACK_FAMILIES) * P), self.col("slack") + np.arange(len(SLACK_FAMILIES) * P), 1.0)])
-            prog.add(ConeBlock("slack", Cone.NONNEG, F, np.zeros(F.shape[0])))
+            prog.add(ConeBlock("tau", Cone.ZERO, tau_row, np.array([-1.0])))
+            prog.add(ConeBlock("slack", Cone.NONNEG, slack_rows, np.zeros(nslack)))
         else:
-            rows = np.arange(P)
-            F = K.column(self.n, P, [(rows, self.col("T") + rows, 1.0), (rows, np.array(self.col("tau")), -Tr)])
-            prog.add(ConeBlock("duration_ratio", Cone.ZERO, F, np.zeros(P)))
             if fixed_tau:
-                F = K.column(self.n, 1, [(np.array([0]), np.array(self.col("tau")), 1.0)])
-                prog.add(ConeBlock("tau", Cone.ZERO, F, np.array([-1.0])))
+                prog.add(ConeBlock("tau", Cone.ZERO, tau_row, np.array([-1.0])))
             else:
                 lo, hi = s.tau_range
-                F = K.column(self.n, 2, [(np.array([0, 1]), np.array(self.col("tau")), np.array([1.0, -1.0]))])
-                prog.add(ConeBlock("tau_range", Cone.NONNEG, F, np.array([-lo, hi])))
-            F = K.column(self.n, len(SLACK_FAMILIES) * P, [(np.arange(len(SLACK_FAMILIES) * P), self.col("slack") + np.arange(len(SLACK_FAMILIES) * P), 1.0)])
-            prog.add(ConeBlock("slack", Cone.ZERO, F, np.zeros(F.shape[0])))
+                prog.add(ConeBlock("tau_range", Cone.NONNEG, sp.vstack([tau_row, -tau_row]).tocsr(), np.array([-lo, hi])))
+            prog.add(ConeBlock("slack", Cone.ZERO, slack_rows, np.zeros(nslack)))
         slack = (lambda fam, p: self.slack_col(fam, p)) if free else (lambda fam, p: None)  # noqa: E731
 
         # corridor: control points of the boundary cells inside the phase's region
@@ -256,8 +263,7 @@ class SocpTranscription:
             normals, offsets = data.halfplanes[p]
             prog.add(K.halfplanes_inside(f"corridor[{p}]", M, self.refs, normals, offsets, inset, slack("corridor", p)))
 
-        # strains: largest (exact, convex) at unique control points, smallest restricted by
-        # the segment's reference rotation at its three control points
+        # the largest strain (exact, convex) at unique control points
         pts = self._select(self.points, "strain")
         if pts:
             M = self._map(np.array([c for _, c, _, _ in pts]), np.array([w for _, _, w, _ in pts]))
@@ -268,28 +274,7 @@ class SocpTranscription:
             self._unused(prog, "smax", np.setdiff1d(np.arange(self.layout.block("smax").size), idx))
         else:
             self._unused(prog, "smax", np.arange(self.layout.block("smax").size))
-        lam_min = v.lambda_min * (1 + s.strain_margin)
-        hull = self._select(self.hull, "strain")
-        for p in range(P):
-            mine = [h for h in hull if h[1] == p]
-            if not mine:
-                continue
-            M = self._map(np.array([h[2] for h in mine]), np.array([h[3] for h in mine]))
-            theta = ref.theta[np.array([h[0] for h in mine])]
-            prog.add(K.strain_min_restricted(f"strain_min[{p}]", M, theta, lam_min, slack("strain_min", p)))
-
-        # elbow angles as stretch bounds of the link directions
-        if self.min_dirs:
-            u = np.array([d.u for d in self.min_dirs])
-            smin = np.array([d.stretch_min for d in self.min_dirs]) * (1 + s.stretch_margin)
-            hull = self._select(self.hull, "elbow")
-            for p in range(P):
-                mine = [h for h in hull if h[1] == p]
-                if not mine:
-                    continue
-                M = self._map(np.array([h[2] for h in mine]), np.array([h[3] for h in mine]))
-                eta = ref.eta[np.array([h[0] for h in mine])]
-                prog.add(K.stretch_min_restricted(f"elbow_min[{p}]", M, u, eta, smin, slack("elbow_min", p)))
+        # elbow maximum as a stretch bound of the link directions
         if self.max_dirs:
             pts = self._select(self.points, "elbow")
             if pts:
@@ -297,23 +282,62 @@ class SocpTranscription:
                 u = np.array([d.u for d in self.max_dirs])
                 smax = np.array([d.stretch_max for d in self.max_dirs]) * (1 - s.stretch_margin)
                 prog.add(K.stretch_max("elbow_max", M, u, smax))
-
         # rates: speed of the boundary cells at knots (linear per segment), elbow rates by the
-        # spectral norm of dQ/ds at knots, acceleration per segment (constant)
+        # spectral norm of dQ/ds at knots
         safety = 1 - s.limit_margin
         knots = np.array([c for _, c in self.vel_knots])
         kphase = np.array([p for p, _ in self.vel_knots])
         Vm = self._vel_map(knots)
-        cells = K.cell_rows(self.refs)
-        prog.add(K.norm_bounded_by_duration("speed", Vm, cells, self.col("T") + kphase, lim.v_max * safety))
+        prog.add(K.norm_bounded_by_duration("speed", Vm, self.acc_rows, self.col("T") + kphase, lim.v_max * safety))
         for b in K.spectral_rate("elbow_rate", Vm, self.col("rate") + knots, self.col("T") + kphase,
                                  lim.elbow_rate_max * self.rate_margin * safety):
             prog.add(b)
         self._unused(prog, "rate", np.setdiff1d(np.arange(self.K), knots))
-        segs = np.array([c for _, c in self.segments])
-        sphase = np.array([p for p, _ in self.segments])
-        Am = self._acc_map(segs)
-        prog.add(K.norm_bounded_by_duration("acceleration", Am, cells, self.col("T") + sphase, lim.a_max * safety, tangent_at=Tr[sphase]))
+
+    def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,
+                             angle_trust: float) -> None:
+        s, v = self.settings, self.vehicle
+        lim = v.limits
+        P, N = self.P, self.N
+        free = mode is Mode.FREE
+        Tr = ref.splines.T
+        Tcol = lambda p: self.col("T", p)  # noqa: E731
+        # velocity continuity between phases: V_b T_a = V_a T_b (physical velocities equal)
+        for p in range(1, P):
+            a, b = p * (N + 1) - 1, p * (N + 1)
+            Va, Vb = self._vel_map(np.array([a])).matrix(), self._vel_map(np.array([b])).matrix()
+            F = Tr[p - 1] * Vb - Tr[p] * Va
+            if free:  # linearized at the reference; exact in the fixed-ratio mode (T = tau T_r)
+                var_a, var_b = ref.splines.V[:, a], ref.splines.V[:, b]
+                F = F + K.column(self.n, 6, [(np.arange(6), np.array(Tcol(p - 1)), var_b), (np.arange(6), np.array(Tcol(p)), -var_a)])
+                g = -var_b * Tr[p - 1] + var_a * Tr[p]
+            else:
+                g = np.zeros(6)
+            prog.add(ConeBlock(f"continuity_rate {p}", Cone.ZERO, F.tocsr(), g))
+        self._goal(prog, data, ref, mode, angle_trust)
+        rows = np.arange(P)
+        if free:
+            lo = np.maximum((1 - trust) * Tr, N * s.min_segment_s)
+            hi = np.maximum((1 + trust) * Tr, lo * 1.01)
+            F = K.column(self.n, 2 * P, [(rows, self.col("T") + rows, 1.0), (P + rows, self.col("T") + rows, -1.0)])
+            prog.add(ConeBlock("duration_trust", Cone.NONNEG, F, np.concatenate([-lo, hi])))
+        else:
+            F = K.column(self.n, P, [(rows, self.col("T") + rows, 1.0), (rows, np.array(self.col("tau")), -Tr)])
+            prog.add(ConeBlock("duration_ratio", Cone.ZERO, F, np.zeros(P)))
+        slack = (lambda fam, p: self.slack_col(fam, p)) if free else (lambda fam, p: None)  # noqa: E731
+        # the smaller strain, restricted by each segment's reference rotation at its control points
+        lam_min = v.lambda_min * (1 + s.strain_margin)
+        for M, seg, p in self.hull_maps["strain"]:
+            prog.add(K.strain_min_restricted(f"strain_min[{p}]", M, ref.theta[seg], lam_min, slack("strain_min", p)))
+        # the elbow minimum, restricted by each segment's reference link directions
+        if self.min_dirs:
+            u = np.array([d.u for d in self.min_dirs])
+            smin = np.array([d.stretch_min for d in self.min_dirs]) * (1 + s.stretch_margin)
+            for M, seg, p in self.hull_maps["elbow"]:
+                prog.add(K.stretch_min_restricted(f"elbow_min[{p}]", M, u, ref.eta[seg], smin, slack("elbow_min", p)))
+        # acceleration per segment (constant), with the tangent of T^2 at the reference
+        prog.add(K.norm_bounded_by_duration("acceleration", None, self.acc_rows, self.col("T") + self.seg_phase,
+                                            lim.a_max * (1 - s.limit_margin), tangent_at=Tr[self.seg_phase], base=self.acc_F))
 
     def _unused(self, prog: ConicProgram, block: str, index: np.ndarray) -> None:
         """Auxiliary variables that no constraint uses are fixed at 0 (keeps the KKT system regular)."""
@@ -327,8 +351,8 @@ class SocpTranscription:
         the fixed-ratio mode, where the linearization is exact)."""
         m = self.mask
         L = self.K - 1
-        prog.add(ConeBlock("goal_rest", Cone.ZERO, self._vel_map(np.array([L])), np.zeros(6)))
-        X = self._map(np.array([L]), np.zeros(1))  # (6, n)
+        prog.add(ConeBlock("goal_rest", Cone.ZERO, self._vel_map(np.array([L])).matrix(), np.zeros(6)))
+        X = self._map(np.array([L]), np.zeros(1)).matrix()  # (6, n)
         if m.translation:
             prog.add(ConeBlock("goal", Cone.ZERO, X[4:6], -np.array(data.goal[4:6])))
         l1, l2, sr, sd = data.goal[:4]
@@ -386,7 +410,7 @@ class SocpTranscription:
         Tr = ref.splines.T
         segs = np.array([c for _, c in self.segments])
         sphase = np.array([p for p, _ in self.segments])
-        Am = self._acc_map(segs)  # (6 S, n)
+        Am = self._acc_map(segs).matrix()  # (6 S, n)
         w = 1.0 / (N * Tr[sphase] ** 3)  # physical a = A / T^2, dt = T / N
         if objective is Objective.TIME:
             prog.q[self.layout.slice("T")] = 1.0

@@ -40,18 +40,34 @@ from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 Progress = Callable[[str, int, float, float], None]  # (stage, iteration, duration s, violation)
 
 
-def lower_bound(request: PlanRequest) -> float | None:
-    """Rest-to-rest time (s) of the farthest-travelling cell on a straight line under v_max
-    and a_max: no plan is faster. None when the goal leaves a coordinate free."""
-    if not request.goal.is_complete:
+def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
+    """A lower bound (s) on the duration of any plan: the rest-to-rest time, on a straight
+    line under v_max and a_max, of the cell that travels farthest. A free goal rotation or
+    strain axis is minimized over a grid of ``samples`` angles, less the grid's possible miss
+    (its step times the largest cell radius, over v_max), so the value stays a bound. None when
+    the goal strains or translation are free."""
+    g = request.goal
+    if g.lambda1 is None or g.d is None:
         return None
     v = request.vehicle
     ref = v.reference
-    a = np.array([q_matrix(*request.start.vector()[:4]).apply(*p) for p in ref]) + request.start.vector()[4:6]
-    b = np.array([q_matrix(*request.goal.vector()[:4]).apply(*p) for p in ref]) + request.goal.vector()[4:6]
-    D = float(np.linalg.norm(b - a, axis=1).max())
+    q0 = request.start.vector()
+    start = np.array([q_matrix(*q0[:4]).apply(*p) for p in ref]) + q0[4:6]
+    sr = np.array([g.sigma_r]) if g.sigma_r is not None else np.linspace(-math.pi, math.pi, samples, endpoint=False)
+    isotropic = g.lambda1 == g.lambda2
+    sd = np.array([g.sigma_d if g.sigma_d is not None else 0.0]) if (g.sigma_d is not None or isotropic) else np.linspace(0, math.pi, samples // 2, endpoint=False)
+    R, D = np.meshgrid(sr, sd, indexing="ij")
+    m = q_matrix(g.lambda1, g.lambda2, R.ravel(), D.ravel())
+    gx = m.m11[:, None] * ref[:, 0] + m.m12[:, None] * ref[:, 1] + g.d[0]
+    gy = m.m21[:, None] * ref[:, 0] + m.m22[:, None] * ref[:, 1] + g.d[1]
+    dist = np.hypot(gx - start[:, 0], gy - start[:, 1]).max(axis=1)  # farthest cell per candidate
+    miss = 0.0
+    if len(sr) > 1 or len(sd) > 1:
+        step = 2 * math.pi / samples
+        miss = step * float(np.linalg.norm(ref, axis=1).max()) * max(g.lambda1, g.lambda2)
+    D_min = max(float(dist.min()) - miss, 0.0)
     vm, am = v.limits.v_max, v.limits.a_max
-    return D / vm + vm / am if D >= vm * vm / am else 2 * math.sqrt(D / am)
+    return D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
 
 
 @dataclass(frozen=True, eq=False)
