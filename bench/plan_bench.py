@@ -1,12 +1,22 @@
 """Planner benchmark: writes the ``plan_bench`` section of bench/RESULTS.md.
 
-Per shipped scenario: the first OCP solve (with the solver build) and the median of the
-following runs with the cached solver (cold default guess, and warm-started from the previous
-plan), IPOPT iterations, the optimized duration, and the paper baseline measured in the same
-run (its fastest feasible t_f and its planning time). Then the door scenario, scaled to
-subdivided vehicles of 4, 7, 16, 43 and 124 cells, and the first plan in a fresh process.
+Side by side, in one run, on the shipped scenarios and on the generated family
+(``bench/scenario_family.py``, seeded):
 
-Usage: python bench/plan_bench.py [--runs N] [--no-write]
+- ``default``: the convex planner (SCP, Clarabel SOCPs), ``--quality fast``; cold (from the
+  initial guess, median of ``--runs``) and warm (from its own previous plan);
+- ``best``: the convex planner with ``--quality best`` (32 segments per phase);
+- ``hires``: the convex planner with 48 segments per phase (the slow high-resolution solve);
+- ``ipopt-tuned``: IPOPT alone (``--method ipopt``) with pinned threads and fixed MUMPS
+  orderings; ``ipopt-before``: IPOPT with the settings before this change (adaptive mu,
+  MUMPS defaults).
+
+Every plan is checked by the independent verifier. "Best known" is the shortest verified plan
+of all methods; the lower bound is ``planner.solve.lower_bound`` (rest-to-rest time of the
+farthest-travelling cell), printed beside it. Then the door scaled to 4-124 cells and
+``atugv plan configs/scenarios/door.toml`` in a fresh process.
+
+Usage: python bench/plan_bench.py [--runs N] [--no-write] [--quick] [--only SUBSTRING]
 """
 
 from __future__ import annotations
@@ -17,25 +27,130 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from planner.threads import pin_environment  # noqa: E402
+
+pin_environment()
+
 from planner.api import Planner  # noqa: E402
 from planner.request import load_request, request_from_table  # noqa: E402
-from planner.verify import verify_document  # noqa: E402
+from planner.settings import NlpSettings, PlannerSettings, Quality, SocpSettings  # noqa: E402
+from planner.solve import lower_bound  # noqa: E402
 from planner.vehicle import load_vehicle, subdivided_vehicle  # noqa: E402
+from scenario_family import DEFAULT_SEED, family  # noqa: E402
 
-SCENARIOS = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
+SHIPPED = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
+METHODS = ("default", "best", "hires", "ipopt-tuned", "ipopt-before")
+TIME_LIMIT = 60.0
+
+
+def planners() -> dict[str, tuple[Planner, str]]:
+    base = PlannerSettings(time_limit_s=TIME_LIMIT)
+    return {
+        "default": (Planner(base), "ocp"),
+        "best": (Planner(replace(base, quality=Quality.BEST)), "ocp"),
+        "hires": (Planner(replace(base, socp=SocpSettings(segments_per_phase=48))), "ocp"),
+        "ipopt-tuned": (Planner(base), "ipopt"),
+        "ipopt-before": (Planner(replace(base, nlp=NlpSettings(tuned=False, mu_strategy="adaptive"))), "ipopt"),
+    }
+
+
+def run_one(planner: Planner, method: str, request, warm=None) -> dict:
+    t0 = time.perf_counter()
+    r = planner.plan(request, method=method, warm_start=warm)
+    wall = time.perf_counter() - t0
+    doc = r.plan
+    ok = r.ok and doc is not None and doc.get("verification", {}).get("passed", False)
+    return {"status": r.status.value, "ok": ok, "wall": wall, "duration": doc["duration"] if ok else None,
+            "doc": doc if ok else None, "message": r.message}
+
+
+def measure(name: str, request, runs: int, methods: dict) -> dict:
+    out = {"name": name, "lb": lower_bound(request)}
+    p, m = methods["default"]
+    first = run_one(p, m, request)
+    cold = [first["wall"]] + [run_one(p, m, request)["wall"] for _ in range(runs - 1)]
+    out["default"] = {**first, "cold": statistics.median(cold)}
+    if first["ok"]:
+        warm = [run_one(p, m, request, warm=first["doc"])["wall"] for _ in range(runs)]
+        out["default"]["warm"] = statistics.median(warm)
+    for key in METHODS[1:]:
+        p, m = methods[key]
+        out[key] = run_one(p, m, request)
+    durations = [out[k]["duration"] for k in METHODS if out[k]["duration"] is not None]
+    out["best_known"] = min(durations) if durations else None
+    for k in METHODS:
+        out[k].pop("doc", None)
+    return out
+
+
+def fmt_t(x: float | None) -> str:
+    return "–" if x is None else (f"{x * 1e3:.0f} ms" if x < 1 else f"{x:.2f} s")
+
+
+def fmt_d(r: dict) -> str:
+    return f"{r['duration']:.2f}" if r["duration"] is not None else r["status"]
+
+
+def pct(x: float) -> float:
+    return 100.0 * x
+
+
+def table_rows(results: list[dict]) -> list[str]:
+    lines = ["| scenario | lower bound | best known | default s | vs best | cold | warm | best (32) s | hires (48) s | IPOPT tuned s (time) | IPOPT before s (time) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        d = r["default"]
+        bk = r["best_known"]
+        rel = f"+{pct(d['duration'] / bk - 1):.2f} %" if d["duration"] is not None and bk else "–"
+        lb = f"{r['lb']:.2f}" if r["lb"] is not None else "–"
+        lines.append(
+            f"| {r['name']} | {lb} | {bk:.2f} | {fmt_d(d)} | {rel} | {fmt_t(d.get('cold'))} | {fmt_t(d.get('warm'))} | "
+            f"{fmt_d(r['best'])} | {fmt_d(r['hires'])} | {fmt_d(r['ipopt-tuned'])} ({fmt_t(r['ipopt-tuned']['wall'])}) | "
+            f"{fmt_d(r['ipopt-before'])} ({fmt_t(r['ipopt-before']['wall'])}) |" if bk else
+            f"| {r['name']} | {lb} | – | {d['status']}: {d['message'][:120]} | | {fmt_t(d.get('cold'))} | | {fmt_d(r['best'])} | {fmt_d(r['hires'])} | "
+            f"{fmt_d(r['ipopt-tuned'])} | {fmt_d(r['ipopt-before'])} |"
+        )
+    return lines
+
+
+def quantile(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
+
+def summary(results: list[dict], infeasible_expected: set[str]) -> list[str]:
+    n = len(results)
+    lines = ["| method | solved (verified) | infeasible | failed | median time | p95 time | median vs best known | worst vs best known | within 2 % of best known |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for key in METHODS:
+        rs = [r[key] for r in results]
+        solved = [r for r in results if r[key]["ok"]]
+        infe = sum(1 for x in rs if x["status"] == "infeasible")
+        failed = sum(1 for x in rs if not x["ok"] and x["status"] != "infeasible")
+        times = [r[key]["cold"] if key == "default" else r[key]["wall"] for r in solved]
+        rel = [r[key]["duration"] / r["best_known"] - 1 for r in solved]
+        within = sum(1 for x in rel if x <= 0.02)
+        lines.append(
+            f"| {key} | {len(solved)}/{n} | {infe} | {failed} | {fmt_t(statistics.median(times)) if times else '–'} | "
+            f"{fmt_t(quantile(times, 0.95)) if times else '–'} | {f'+{pct(statistics.median(rel)):.2f} %' if rel else '–'} | "
+            f"{f'+{pct(max(rel)):.2f} %' if rel else '–'} | {within}/{len(solved)} |"
+        )
+    return lines
 
 
 def scaled_door(v) -> dict:
-    """The door scenario scaled so that the door keeps the same ratio to the narrowest width
-    the vehicle can take (lambda_min h + 2 r)."""
+    """The door scenario scaled with the narrowest width each vehicle can take."""
+    from planner.feasibility import narrowest_width
+
     seven = load_vehicle("seven_cell")
-    s = (v.lambda_min * v.min_altitude + 2 * v.cell_radius) / (seven.lambda_min * seven.min_altitude + 2 * seven.cell_radius)
+    s = narrowest_width(v, 0.05) / narrowest_width(seven, 0.05)
     base = load_request(ROOT / "configs/scenarios/door.toml").source
     return {
         "vehicle": v.to_table(),
@@ -45,110 +160,89 @@ def scaled_door(v) -> dict:
     }
 
 
-def measure(request, runs: int) -> dict:
-    planner = Planner()
-    t0 = time.perf_counter()
-    first = planner.plan(request)
-    first_wall = time.perf_counter() - t0
-    if first.plan is None:
-        return {"status": first.status.value, "message": first.message}
-    cold, warm, iters, statuses = [], [], [], []
-    prev = first.plan
+def fresh_process(runs: int) -> tuple[float, str]:
+    walls, last = [], ""
     for _ in range(runs):
-        r = planner.plan(request)
-        cold.append(r.plan["solver"]["solve_time_s"])
-        iters.append(r.plan["solver"]["iterations"])
-        statuses.append(r.status.value)
-        w = planner.plan(request, warm_start=prev)
-        warm.append(w.plan["solver"]["solve_time_s"])
-    t0 = time.perf_counter()
-    lin = planner.plan(request, method="linear")
-    lin_time = time.perf_counter() - t0
-    return {
-        "status": first.status.value,
-        "verified": verify_document(first.plan).passed,
-        "first_wall_s": first_wall,
-        "first_solve_s": first.plan["solver"]["solve_time_s"],
-        "build_s": first.plan["solver"]["build_time_s"],
-        "median_s": statistics.median(cold),
-        "median_warm_s": statistics.median(warm),
-        "iterations": int(statistics.median(iters)),
-        "all_optimal": all(s == "optimal" for s in statuses),
-        "duration": first.plan["duration"],
-        "baseline_duration": lin.plan["duration"],
-        "baseline_feasible": verify_document(lin.plan).passed,
-        "baseline_time_s": lin_time,
-        "constraints": first.plan["solver"]["constraints"],
-        "variables": first.plan["solver"]["variables"],
-    }
-
-
-def fresh_process_first_plan() -> float:
-    code = (
-        "import time; t0 = time.perf_counter();"
-        "from planner.api import Planner; from planner.request import load_request;"
-        f"r = Planner().plan(load_request({str(ROOT / 'configs/scenarios/door.toml')!r}));"
-        "print(r.status.value, time.perf_counter() - t0)"
-    )
-    t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout.split()
-    wall = time.perf_counter() - t0
-    return wall, out[0], float(out[1])
+        t0 = time.perf_counter()
+        out = subprocess.run([str(Path(sys.executable).parent / "atugv"), "plan", str(ROOT / "configs/scenarios/door.toml")],
+                             capture_output=True, text=True, cwd=ROOT)
+        walls.append(time.perf_counter() - t0)
+        last = out.stdout.splitlines()[0] if out.stdout else out.stderr[:200]
+    return statistics.median(walls), last
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--runs", type=int, default=5, help="runs after the first (default 5)")
+    ap.add_argument("--runs", type=int, default=3, help="runs per timing (median; default 3)")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="shipped scenarios only")
+    ap.add_argument("--only", default="", help="family members whose name contains this")
     args = ap.parse_args()
-
-    lines = ["## Planner (`bench/plan_bench.py`)", ""]
-    lines.append(f"Machine: {platform.machine()}, {platform.python_version()}, {args.runs} runs after the first; times are IPOPT wall time inside `nlpsol` unless marked wall.")
-    lines.append("")
-    lines.append("| scenario | first (with build) | build | median cached | median warm-started | iterations | duration | baseline t_f | OCP / baseline | verified |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|")
-    results = {}
-    for name in SCENARIOS:
-        req = load_request(ROOT / "configs/scenarios" / f"{name}.toml")
-        m = measure(req, args.runs)
-        results[name] = m
-        print(name, m, flush=True)
-        if "median_s" not in m:
-            lines.append(f"| {name} | {m['status']}: {m['message']} | | | | | | | | |")
-            continue
-        base = f"{m['baseline_duration']:.2f} s" + ("" if m["baseline_feasible"] else " (infeasible: hits the corridor)")
-        ratio = f"{m['duration'] / m['baseline_duration']:.2f}" if m["baseline_feasible"] else "—"
-        lines.append(
-            f"| {name} | {m['first_wall_s']:.2f} s wall | {m['build_s']:.2f} s | {m['median_s'] * 1e3:.0f} ms | {m['median_warm_s'] * 1e3:.0f} ms | "
-            f"{m['iterations']} | {m['duration']:.2f} s | {base} | {ratio} | {m['verified']} |"
-        )
-    lines += ["", "Door scenario scaled to subdivided vehicles (corridor scaled with the narrowest width each vehicle can take, lambda_min h + 2 r):", ""]
-    lines.append("| cells | constraints | variables | median cached | iterations | duration | vs 7 cells |")
-    lines.append("|---|---|---|---|---|---|---|")
+    t_start = time.time()
+    methods = planners()
+    shipped = []
+    for name in SHIPPED:
+        r = measure(name, load_request(ROOT / "configs/scenarios" / f"{name}.toml"), args.runs, methods)
+        shipped.append(r)
+        print(name, {k: (r[k]["status"], r[k]["duration"], round(r[k]["wall"], 3)) for k in METHODS}, flush=True)
+    fam = []
+    if not args.quick:
+        for name, table in family(DEFAULT_SEED):
+            if args.only and args.only not in name:
+                continue
+            r = measure(name, request_from_table(table), args.runs, methods)
+            fam.append(r)
+            print(name, {k: (r[k]["status"], r[k]["duration"], round(r[k]["wall"], 3)) for k in METHODS}, flush=True)
     scaling = {}
+    p, m = methods["default"]
     for levels in (1, 2, 3, 4, 5):
         v = subdivided_vehicle(levels)
-        m = measure(request_from_table(scaled_door(v)), max(3, args.runs // 2))
-        scaling[len(v.cells)] = m
-        print(len(v.cells), m, flush=True)
-        if "median_s" not in m:
-            lines.append(f"| {len(v.cells)} | {m['status']}: {m['message']} | | | | | |")
-            continue
-        ref = scaling.get(7, {}).get("median_s")
-        rel = f"{m['median_s'] / ref:.2f}x" if ref else "—"
-        lines.append(f"| {len(v.cells)} | {m['constraints']} | {m['variables']} | {m['median_s'] * 1e3:.0f} ms | {m['iterations']} | {m['duration']:.2f} s | {rel} |")
-    wall, status, inner = fresh_process_first_plan()
-    door = results["door"]
-    lines += [
-        "",
-        f"First door plan in a fresh process: {wall:.2f} s wall including interpreter start and imports ({inner:.2f} s from the first import), status {status}.",
-        "",
-        "Targets (issue 2): seven-cell door median <= 100 ms with the solver cached — "
-        + (f"measured {door['median_s'] * 1e3:.0f} ms ({door['median_s'] / 0.1:.0f}x the target); " if "median_s" in door else "not measured; ")
-        + "124-cell <= 1.5x seven-cell — "
-        + (f"measured {scaling[124]['median_s'] / scaling[7]['median_s']:.2f}x; " if "median_s" in scaling.get(124, {}) and "median_s" in scaling.get(7, {}) else "not measured; ")
-        + f"first plan in a fresh process <= 2 s — measured {wall:.2f} s.",
-    ]
+        req = request_from_table(scaled_door(v))
+        first = run_one(p, m, req)
+        walls = [run_one(p, m, req)["wall"] for _ in range(args.runs)]
+        scaling[len(v.cells)] = (first, statistics.median(walls))
+        print("cells", len(v.cells), first["status"], first["duration"], statistics.median(walls), flush=True)
+    fresh, fresh_line = fresh_process(args.runs)
+
+    lines = ["## Planner (`bench/plan_bench.py`)", ""]
+    lines.append(f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores, BLAS/OpenMP pinned to one thread; "
+                 f"{time.strftime('%Y-%m-%d')}; {args.runs} runs per timing (median); wall-clock times of `Planner.plan` "
+                 "(pre-check, solve, plan document, independent verification). Every plan counted as solved passed the independent verifier.")
+    lines += ["", "Methods: `default` = convex planner, `--quality fast` (12 segments per phase); `best` = `--quality best` (32); "
+              "`hires` = 48 segments per phase; `ipopt-tuned` = `--method ipopt` (pinned threads, fixed MUMPS orderings, monotone mu); "
+              "`ipopt-before` = IPOPT with the settings before this change (adaptive mu, MUMPS defaults). `cold` = from the initial guess, "
+              "`warm` = from the previous plan of the same request. Best known = the shortest verified plan of all five; durations are on "
+              "the 50 Hz sample grid.", ""]
+    lines.append("### Shipped scenarios")
+    lines.append("")
+    lines += table_rows(shipped)
+    if fam:
+        expected = {r["name"] for r in fam if r["name"].startswith("door-") and r["name"].endswith("-0")}
+        lines += ["", f"### Generated family ({len(fam)} scenarios, seed {DEFAULT_SEED}, `bench/scenario_family.py`)", ""]
+        lines += summary(fam, expected)
+        lines += ["", "<details><summary>every member</summary>", ""] + table_rows(fam) + ["", "</details>"]
+    lines += ["", "### Scaling (door scaled with each vehicle's narrowest width; default method)", "",
+              "| cells | status | duration s | median time | vs 7 cells |", "|---|---|---|---|---|"]
+    t7 = scaling.get(7, (None, None))[1]
+    for n, (first, t) in scaling.items():
+        lines.append(f"| {n} | {first['status']} | {first['duration'] if first['duration'] is not None else '–'} | {fmt_t(t)} | "
+                     f"{(f'{t / t7:.2f}x') if t7 else '–'} |")
+    lines += ["", f"`atugv plan configs/scenarios/door.toml` in a fresh process (interpreter start, imports, plan, verification, summary): "
+              f"median {fresh:.2f} s wall (`{fresh_line.strip()}`).", ""]
+    door = next(r for r in shipped if r["name"] == "door")
+    lines.append("Targets (issue 9): "
+                 f"door warm {fmt_t(door['default'].get('warm'))} (target <= 100 ms), cold {fmt_t(door['default'].get('cold'))} (<= 300 ms); "
+                 f"fresh process {fresh:.2f} s (<= 1.5 s); 124 cells {scaling[124][1] / t7:.2f}x 7 cells (<= 1.5x)"
+                 + (f"; family: see the summary (>= 98 % solved, p95 <= 1 s cold, within 2 % of best known, "
+                    "no longer than IPOPT + 0.5 %)." if fam else "."))
+    if fam:
+        worse = [r["name"] for r in fam if r["default"]["duration"] is not None and r["ipopt-tuned"]["duration"] is not None
+                 and r["default"]["duration"] > r["ipopt-tuned"]["duration"] * 1.005]
+        lines.append("")
+        lines.append(f"Family members where the default plan is longer than IPOPT's (tuned) by more than 0.5 %: {len(worse)}"
+                     + (f" ({', '.join(worse)})" if worse else "") + ".")
+    lines.append("")
+    lines.append(f"Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.")
     md = "\n".join(lines) + "\n"
     print(md)
     if not args.no_write:

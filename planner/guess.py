@@ -19,6 +19,7 @@ import numpy as np
 import shapely
 
 from planner.baseline import completed_goal
+from planner.constraints import link_directions
 from planner.kinematics import q_matrix
 from planner.request import PlanRequest
 from planner.spline import PhaseSplines, resample_phases
@@ -28,8 +29,8 @@ from planner.vehicle import Vehicle
 def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearance: float) -> np.ndarray:
     """(lambda1, lambda2, sigma_r, sigma_d) of a shape whose disks (with ``clearance``, m) fit
     the convex polygon ``region`` in every edge direction: the least squeeze (one strain below
-    1, across one of the edge normals), and among shapes with that squeeze the rotation nearest
-    ``sigma_r0`` (rad). Elbow-angle limits are respected; the reference shape when none fits."""
+    1, across an edge normal or up to 30 degrees from it), and among shapes with that squeeze
+    the rotation nearest ``sigma_r0`` (rad). Elbow-angle limits are respected; the reference shape when none fits."""
     lim = vehicle.limits
     lo = vehicle.lambda_min
     edges = np.roll(region, -1, axis=0) - region
@@ -37,29 +38,60 @@ def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearan
     widths = np.ptp(region @ normals.T, axis=0)
     pad = 2 * (vehicle.cell_radius + clearance)
     refs = vehicle.boundary_reference
-    link_vecs = np.array([np.subtract(vehicle.cell(l.cell).reference, vehicle.cell(l.neighbor).reference) for l in vehicle.links])
-    reach = np.array([l.reach(vehicle.cell_radius) for l in vehicle.links])
-    dmin = 2 * reach * math.sin(lim.elbow_min / 2) * 1.02
-    dmax = 2 * reach * math.sin(lim.elbow_max / 2)
+    # elbow limits as stretch bounds of the link directions that a squeeze in
+    # [lambda_min, 1] can violate (the others are pruned, as in the transcriptions)
+    dirs = [d for d in link_directions(vehicle, lim.elbow_min, lim.elbow_max, lim.lambda_max)
+            if d.stretch_min * 1.02 > lo or d.stretch_max < 1.0]
+    link_vecs = np.array([d.u for d in dirs]).reshape(-1, 2)
+    dmin = np.array([d.stretch_min * 1.02 for d in dirs])
+    dmax = np.array([d.stretch_max for d in dirs])
     offsets = np.linspace(-math.pi / 2, math.pi / 2, 37)
     rotations = sigma_r0 + offsets[np.argsort(np.abs(offsets), kind="stable")]  # nearest first
-    angles = np.arctan2(normals[:, 1], normals[:, 0])
-    # every candidate in preference order: least squeeze, then nearest rotation, then edge
-    lam = np.repeat(np.linspace(1.0, lo * 1.02, 17), len(rotations) * len(normals))
-    rot = np.tile(np.repeat(rotations, len(normals)), 17)
-    axis = np.tile(angles, 17 * len(rotations))
-    m = q_matrix(lam, np.ones_like(lam), rot, axis - rot)  # squeezed across the edge normal
-    px = m.m11[:, None] * refs[:, 0] + m.m12[:, None] * refs[:, 1]
-    py = m.m21[:, None] * refs[:, 0] + m.m22[:, None] * refs[:, 1]
-    proj = px[:, :, None] * normals[:, 0] + py[:, :, None] * normals[:, 1]  # (C, 3, E)
-    fits = np.all(np.ptp(proj, axis=1) + pad <= 0.98 * widths, axis=1)
-    dist = np.hypot(m.m11[:, None] * link_vecs[:, 0] + m.m12[:, None] * link_vecs[:, 1],
-                    m.m21[:, None] * link_vecs[:, 0] + m.m22[:, None] * link_vecs[:, 1])
-    fits &= np.all((dist >= dmin) & (dist <= dmax), axis=1)
-    ok = np.flatnonzero(fits)
-    if len(ok):
-        k = ok[0]
-        return np.array([lam[k], 1.0, rot[k], axis[k] - rot[k]])
+    # squeeze axes: across each edge and turned from it by up to 30 degrees
+    angles = (np.arctan2(normals[:, 1], normals[:, 0])[:, None] + np.radians(np.arange(-30, 31, 5))[None, :]).ravel()
+    levels = np.linspace(1.0, lo * 1.02, 25)
+    # candidates level by level (least squeeze first); within a level nearest rotation, then axis
+    rot = np.repeat(rotations, len(angles))
+    axis = np.tile(angles, len(rotations))
+
+    def excess(lam: np.ndarray, rot: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        """Largest violation (m) of the fit and of the elbow limits, per candidate; <= 0 fits."""
+        m = q_matrix(lam, np.ones_like(lam), rot, axis - rot)  # squeezed across the axis
+        px = m.m11[:, None] * refs[:, 0] + m.m12[:, None] * refs[:, 1]
+        py = m.m21[:, None] * refs[:, 0] + m.m22[:, None] * refs[:, 1]
+        proj = px[:, :, None] * normals[:, 0] + py[:, :, None] * normals[:, 1]  # (C, 3, E)
+        over = (np.ptp(proj, axis=1) + pad - (widths - 0.005)).max(axis=1)
+        dist = np.hypot(m.m11[:, None] * link_vecs[:, 0] + m.m12[:, None] * link_vecs[:, 1],
+                        m.m21[:, None] * link_vecs[:, 0] + m.m22[:, None] * link_vecs[:, 1])
+        elbow = np.maximum(dmin - dist, dist - dmax).max(axis=1, initial=-np.inf)
+        return np.maximum(over, elbow)
+
+    last = None
+    for level in levels:
+        e = excess(np.full(len(rot), level), rot, axis)
+        ok = np.flatnonzero(e <= 0)
+        if len(ok):
+            k = ok[0]
+            return np.array([level, 1.0, rot[k], axis[k] - rot[k]])
+        last = (level, e)
+    # nothing on the grid: local searches (tight fits need the squeeze, rotation and axis finer
+    # than the grid) from the least violating candidates of the last level, nearest rotation first
+    from scipy.optimize import minimize
+
+    floor = lo * 1.001
+
+    def cost(x: np.ndarray) -> float:
+        lam = min(max(x[0], floor), 1.0)
+        return float(excess(np.array([lam]), np.array([x[1]]), np.array([x[2]]))[0]) + 10 * abs(x[0] - lam)
+
+    level, e = last
+    near = np.flatnonzero(e <= e.min() + 0.05 * max(float(np.max(widths)), 1.0))[:5]  # candidate order: nearest rotation first
+    for k in near:
+        res = minimize(cost, np.array([level, rot[k], axis[k]]), method="Nelder-Mead",
+                       options={"xatol": 1e-6, "fatol": 1e-8, "maxfev": 600})
+        if cost(res.x) <= 0:
+            lam = min(max(res.x[0], floor), 1.0)
+            return np.array([lam, 1.0, res.x[1], res.x[2] - res.x[1]])
     return np.array([1.0, 1.0, sigma_r0, 0.0])
 
 
