@@ -52,6 +52,9 @@ class ConeBlock:
         coo = self.F.tocoo()
         return coo.row.astype(np.int64), coo.col.astype(np.int64), coo.data
 
+RETRIED = ("NumericalError", "InsufficientProgress")  # Clarabel statuses worth one retry with other settings
+
+
 class ConicStatus(str, Enum):
     SOLVED = "solved"
     INFEASIBLE = "infeasible"
@@ -144,19 +147,27 @@ class ConicProgram:
                 cones += [clarabel.SecondOrderConeT(dim)] * (rows // dim)
         P = self.P if self.P is not None else sp.csc_matrix((self.n, self.n))
         P = sp.triu(P, format="csc")
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.max_threads = 1
-        settings.time_limit = max(float(time_limit_s), 1e-3)
-        settings.max_iter = max_iter
-        settings.tol_feas = tol
-        settings.tol_gap_abs = tol
-        settings.tol_gap_rel = tol
         t0 = time.perf_counter()
-        solver = clarabel.DefaultSolver(P, self.q, A, bvec, cones, settings)
-        sol = solver.solve()
+        iterations = 0
+        for retry in (False, True):
+            settings = clarabel.DefaultSettings()
+            settings.verbose = False
+            settings.max_threads = 1
+            settings.time_limit = max(float(time_limit_s) - (time.perf_counter() - t0), 1e-3)
+            settings.max_iter = max_iter
+            settings.tol_feas = tol
+            settings.tol_gap_abs = tol
+            settings.tol_gap_rel = tol
+            if retry:  # more regularization and shorter steps: what rescues the few ill-conditioned programs
+                settings.static_regularization_constant = 1e-7
+                settings.max_step_fraction = 0.95
+            solver = clarabel.DefaultSolver(P, self.q, A, bvec, cones, settings)
+            sol = solver.solve()
+            iterations += int(sol.iterations)
+            name = str(sol.status).split(".")[-1]
+            if name not in RETRIED or time.perf_counter() - t0 >= time_limit_s:
+                break
         elapsed = time.perf_counter() - t0
-        name = str(sol.status).split(".")[-1]
         if name in ("Solved", "AlmostSolved"):
             status = ConicStatus.SOLVED
         elif name in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
@@ -164,7 +175,7 @@ class ConicProgram:
         else:
             status = ConicStatus.FAILED
         x = np.asarray(sol.x, float)
-        return ConicResult(status, x, float(sol.obj_val), int(sol.iterations), elapsed, name)
+        return ConicResult(status, x, float(sol.obj_val), iterations, elapsed, name)
 
 
 def _runs(blocks: list[ConeBlock]):

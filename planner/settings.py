@@ -92,6 +92,11 @@ class PlannerSettings:
     socp: SocpSettings | None = None  # None: SocpSettings with the quality's segment count
     nlp: NlpSettings = field(default_factory=NlpSettings)
     disable_scp: bool = False  # tests and benchmarks: the IPOPT path alone
+    # coarse-to-fine: when the segments are much longer than the time the vehicle needs to
+    # reach v_max (v_max / a_max), the converged plan is solved again on a finer grid
+    refine_ramp_fraction: float = 0.5  # target segment duration, as a fraction of v_max / a_max
+    max_segments_per_phase: int = 48
+    max_segments: int = 192  # all phases together
 
     def socp_settings(self) -> SocpSettings:
         return self.socp or SocpSettings(segments_per_phase=SEGMENTS[self.quality])

@@ -33,7 +33,7 @@ from planner.request import Objective, PlanRequest
 from planner.result import PlanResult
 from planner.scp import ScpStatus, minimum_effort, minimum_time
 from planner.socp import NOT_LIMITS, Mode, SocpTranscription
-from planner.spline import resample_phases
+from planner.spline import PhaseSplines, resample_phases
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
 
@@ -189,6 +189,9 @@ def plan_optimal(
     ref = tr.reference(guess)
     report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
     outcome = minimum_time(tr, data, ref, settings.scp, deadline, report)
+    if outcome.solution is not None:
+        tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
+        socp = tr.settings
     fastest = outcome.solution.splines if outcome.solution is not None else None
     effort_note = ""
     if fastest is not None and data.objective is Objective.EFFORT:
@@ -235,8 +238,14 @@ def plan_optimal(
                                  if any(v > 0 for v in outcome.worst.values()) else ""))
 
     ok = best is not None and _status(best) is PlanStatus.OPTIMAL
-    want_nlp = (not ok and settings.fallback) or (ok and settings.polish)
-    if want_nlp and time.perf_counter() < deadline:
+    # the polish shortens a minimum-time plan; a minimum-effort plan has its duration fixed
+    want_nlp = (not ok and settings.fallback) or (ok and settings.polish and data.objective is Objective.TIME)
+    left = deadline - time.perf_counter()
+    if want_nlp and not _nlp_fits(request, settings, nlp_cache, left):
+        attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: {max(left, 0):.2f} s left, its solver build alone "
+                              f"takes about {NLP_BUILD_S:g} s")
+        want_nlp = False
+    if want_nlp:
         guess_traj = outcome.solution.splines if outcome.solution is not None else (
             outcome.reference.splines if outcome.reference is not None else None)
         nlp = _nlp_result(request, rate_hz, settings, nlp_cache, guess_traj, deadline, t_start, lb, info, attempts,
@@ -258,6 +267,52 @@ def plan_optimal(
         best["status"] = PlanStatus.FAILED.value
         best["message"] = message
     return PlanResult(PlanStatus.FAILED, message, best, info)
+
+
+def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings) -> int | None:
+    """A finer segment count when the current segments are more than 1.5 times the target
+    (``refine_ramp_fraction`` of the time to reach v_max), None otherwise."""
+    lim = request.limits
+    target = settings.refine_ramp_fraction * lim.v_max / lim.a_max
+    longest = float(np.max(splines.T)) / splines.segments
+    if longest <= 1.5 * target:
+        return None
+    n = int(np.ceil(float(np.max(splines.T)) / target))
+    n = min(n, settings.max_segments_per_phase, settings.max_segments // splines.phases)
+    return n if n > splines.segments * 1.25 else None
+
+
+def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, outcome: Any, settings: PlannerSettings,
+             deadline: float, report: Any) -> tuple[SocpTranscription, Any]:
+    """The converged coarse plan solved again on the finer grid, from itself; kept when it
+    converges to a shorter plan (else the coarse one stays)."""
+    sol = outcome.solution.splines
+    n = refined_segments(sol, request, settings)
+    if n is None or time.perf_counter() >= deadline:
+        return tr, outcome
+    fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n))
+    start = resample_phases(sol, sol.T, n)
+    ref = fine.reference(start, goal_angles=outcome.reference.goal_angles)
+    again = minimum_time(fine, data, ref, settings.scp, deadline, report)
+    if again.solution is None or again.solution.splines.duration >= sol.duration:
+        return tr, replace(outcome, message=outcome.message + f"; refinement to {n} segments not kept ({again.message})")
+    merged = replace(again.trace, socps=again.trace.socps + outcome.trace.socps, iterations=again.trace.iterations + outcome.trace.iterations,
+                     conic_iterations=again.trace.conic_iterations + outcome.trace.conic_iterations,
+                     solve_time_s=again.trace.solve_time_s + outcome.trace.solve_time_s)
+    return fine, replace(again, trace=merged, message=f"{outcome.message}; refined to {n} segments per phase: {again.message}")
+
+
+NLP_BUILD_S = 1.5  # s, typical CasADi/IPOPT build of the NLP on this kind of machine (uninterruptible)
+
+
+def _nlp_fits(request: PlanRequest, settings: PlannerSettings, cache: dict[Any, Any] | None, left: float) -> bool:
+    """Whether IPOPT can still run within the time left: its build cannot be interrupted."""
+    from planner.nlp import NlpProblem
+
+    if left <= 0:
+        return False
+    built = cache is not None and NlpProblem.from_request(request, settings.nlp) in cache
+    return built or left > 2 * NLP_BUILD_S
 
 
 def _nlp_result(request: PlanRequest, rate_hz: float, settings: PlannerSettings, cache: dict[Any, Any] | None, guess: Any,

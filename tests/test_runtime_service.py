@@ -139,6 +139,43 @@ def test_infeasible_narrow_door(svc):
         request_plan(pair.client, PlanQuery(t, "ocp", 50.0), timeout=TIMEOUT)
 
 
+def _zero_slack_door() -> dict:
+    from planner.feasibility import narrowest_width
+    from planner.vehicle import load_vehicle
+
+    t = table("door")
+    h = narrowest_width(load_vehicle("seven_cell"), 0.05) / 2
+    t["corridor"][1]["vertices"] = [[-h, -4.0], [h, -4.0], [h, 4.0], [-h, 4.0]]
+    return t
+
+
+AGREEMENT = [
+    pytest.param(lambda: _zero_slack_door(), r"slack 0\.0000 m", id="zero-slack door (pre-check)"),
+    pytest.param(lambda: {**table("paper_simulation"), "objective": {"minimize": "effort", "duration": 3.0}},
+                 r"objective\.duration 3\.000 s is below the lower bound 5\.807 s", id="effort below the lower bound"),
+]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("make, match", AGREEMENT)
+def test_cli_and_service_agree_on_infeasible(svc, tmp_path, capsys, make, match):
+    """The same request is ``infeasible`` from the service and exit 3 from ``atugv plan``,
+    with the same reason."""
+    import re
+
+    import atugv_cli
+
+    pair, _, _ = svc
+    t = make()
+    with pytest.raises(Infeasible, match=match):
+        request_plan(pair.client, PlanQuery(t, "ocp", 50.0), timeout=TIMEOUT)
+    spec = tmp_path / "req.json"
+    spec.write_text(json.dumps(t))
+    assert atugv_cli.main(["plan", str(spec)]) == Infeasible.exit_code
+    out = capsys.readouterr().out
+    assert out.startswith("status      infeasible") and re.search(match, out), out
+
+
 # --- valid requests -------------------------------------------------------------------------
 
 
