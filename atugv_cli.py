@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.errors import AtugvError
+    from planner.errors import AtugvError, one_line
     from planner.threads import pin_environment
 
     pin_environment()  # before any numeric library loads: one BLAS/OpenMP thread
@@ -39,11 +39,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.handler(args) or 0)
     except AtugvError as exc:
-        print(f"atugv {args.command}: error: {exc}", file=sys.stderr)
+        print(f"atugv {args.command}: error: {one_line(str(exc))}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"atugv {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader of our output went away (`atugv verify ... | head`): stop quietly
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

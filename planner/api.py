@@ -11,6 +11,7 @@ import time
 from dataclasses import replace
 from typing import Any, Mapping
 
+from planner.bounds import check_duration, check_rate, check_samples
 from planner.errors import AtugvError, BadInput
 from planner.plan_file import PlanStatus, build_plan
 from planner.request import PlanRequest, request_from_table
@@ -26,7 +27,9 @@ class Planner:
     def __init__(self, settings: Any = None) -> None:
         from planner.settings import PlannerSettings
 
-        self._nlp_cache: dict[Any, Any] = {}
+        from planner.nlp import SolverCache
+
+        self._nlp_cache = SolverCache()
         self.settings = settings or PlannerSettings()
 
     def plan(
@@ -50,8 +53,9 @@ class Planner:
         planner's settings for this call."""
         if method not in METHODS:
             raise BadInput(f"method: '{method}' is not one of: {', '.join(METHODS)}")
-        if not rate_hz > 0:
-            raise BadInput(f"rate: must be > 0 Hz, got {rate_hz}")
+        rate_hz = check_rate(rate_hz)
+        if duration is not None:
+            check_duration(duration, "duration")
         if not isinstance(request, PlanRequest):
             request = request_from_table(request)
         if method == "linear":
@@ -80,6 +84,7 @@ class Planner:
         t0 = time.perf_counter()
         traj = linear_trajectory(request, duration)
         fastest = traj.duration
+        check_samples(traj.duration, rate_hz, "plan")
         grid = Rescaled(traj, grid_duration(traj.duration, rate_hz))
         samples = evaluate(grid, request.vehicle, sample_times(grid.duration, rate_hz), request.start.vector())
         elapsed = time.perf_counter() - t0

@@ -8,11 +8,43 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from planner.errors import BadInput
+
+
+def check_writable(path: str | Path) -> Path:
+    """``path`` can be written as a regular file: it is one or does not exist (never a
+    directory, a device or a pipe), and its folder exists or can be made and is writable.
+    ``BadInput`` naming the path otherwise; nothing is created."""
+    path = Path(path)
+    if path.exists() and not path.is_file():
+        raise BadInput(f"{path}: exists and is not a regular file (a directory or a device); give a file path")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise BadInput(f"{path}: cannot write into {folder} (not a folder)")
+    try:  # a real probe: permission bits say nothing for root, nor about read-only mounts
+        fd, probe = tempfile.mkstemp(prefix=".atugv-probe.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise BadInput(f"{path}: cannot write into {folder}: {exc.strerror or exc}") from None
+    return path
+
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
+    ``BadInput`` naming the path when it cannot be written (a folder or device in the way, a
+    read-only or full disk); the temporary file is removed then."""
+    path = check_writable(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return _write(path, data)
+    except OSError as exc:
+        raise BadInput(f"{path}: cannot write: {exc.strerror or exc}") from None
+
+
+def _write(path: Path, data: bytes) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o644)  # mkstemp makes 0600; a plan or a plot is meant to be shared

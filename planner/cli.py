@@ -13,7 +13,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from planner.atomic import check_writable
 from planner.errors import BadInput, Infeasible, SolverFailure
+
+PLOT_SUFFIXES = ("_xy.png", "_coordinates.png", "_top.png")
 
 EXIT_BY_STATUS = {"optimal": 0, "infeasible": Infeasible.exit_code, "failed": SolverFailure.exit_code}
 
@@ -76,6 +79,12 @@ def _plan(args: argparse.Namespace) -> int:
 
     request = load_request(args.spec)
     warm = read_plan(args.warm_start) if args.warm_start else None
+    # outputs checked before the solve, so that a plan is never written without its plots
+    if args.output:
+        check_writable(args.output)
+    if args.plot:
+        for suffix in PLOT_SUFFIXES:
+            check_writable(f"{args.plot}{suffix}")
     if args.duration is not None and args.method != "linear":
         raise BadInput("--duration: only with --method linear (use objective.duration for minimum effort)")
     result = Planner().plan(request, method=args.method, rate_hz=args.rate, duration=args.duration, warm_start=warm,

@@ -7,7 +7,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from planner.bounds import check_count
 from planner.errors import BadInput
+from planner.settings import BOUNDS
 from planner.schema import as_list, as_point, check_keys, require_table
 
 
@@ -56,7 +58,9 @@ def region_from_table(table: Any, index: int) -> Region:
     check_keys(table, ("vertices",), where)
     if "vertices" not in table:
         raise BadInput(f"{where}.vertices: required")
-    pts = [as_point(p, f"{where}.vertices[{k}]") for k, p in enumerate(as_list(table["vertices"], f"{where}.vertices"))]
+    raw = as_list(table["vertices"], f"{where}.vertices")
+    check_count(len(raw), BOUNDS.max_vertices, f"{where}.vertices", "vertices")
+    pts = [as_point(p, f"{where}.vertices[{k}]") for k, p in enumerate(raw)]
     return make_region(pts, index)
 
 

@@ -7,6 +7,15 @@ replies (``runtime``) in exactly one place each.
 from __future__ import annotations
 
 
+def one_line(text: str) -> str:
+    """``text`` with control characters (newlines, escapes) written as escapes: a message
+    quoting an input (a vehicle name, a key, a wire value) stays one line and cannot forge
+    log or terminal lines."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
 class AtugvError(Exception):
     """Base of every expected failure. ``kind`` is the wire name, ``exit_code`` the CLI code."""
 
@@ -33,3 +42,16 @@ class SolverFailure(AtugvError):
 
     kind = "failed"
     exit_code = 4
+
+
+class Busy(AtugvError):
+    """The planner service has no room for the query now (its queue, or this client's share,
+    is full); try again later. Exit code 75 (EX_TEMPFAIL)."""
+
+    kind = "busy"
+    exit_code = 75
+
+
+class Abandoned(SolverFailure):
+    """A queued query whose querier stopped waiting before its solve could start: dropped
+    unsolved."""

@@ -530,7 +530,35 @@ def sampled_excess(traj: Any, request: PlanRequest, rate_hz: float) -> dict[str,
     return out
 
 
-def transcription_for(problem: NlpProblem, cache: dict[Any, Any] | None) -> tuple[NlpTranscription, bool]:
+class SolverCache:
+    """Built IPOPT solvers, least recently used first out: a process holds at most
+    ``maxsize`` of them (each keeps its CasADi function, a few MB), however many different
+    structures or limits its requests bring."""
+
+    def __init__(self, maxsize: int = 4) -> None:
+        from collections import OrderedDict
+
+        self.maxsize = maxsize
+        self._items: "OrderedDict[Any, Any]" = OrderedDict()
+
+    def __contains__(self, key: Any) -> bool:
+        return key in self._items
+
+    def __getitem__(self, key: Any) -> Any:
+        self._items.move_to_end(key)
+        return self._items[key]
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        self._items[key] = value
+        self._items.move_to_end(key)
+        while len(self._items) > self.maxsize:
+            self._items.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+def transcription_for(problem: NlpProblem, cache: Any) -> tuple[NlpTranscription, bool]:
     """The cached transcription of ``problem`` (built on first use); True when just built."""
     if cache is not None and problem in cache:
         return cache[problem], False

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
+from planner.bounds import check_count, check_depth, check_duration, check_extent, check_limits, check_tightened, wrap
 from planner.corridor import Region, region_from_table
 from planner.errors import BadInput
 from planner.kinematics import COORD_NAMES, q_matrix
+from planner.settings import BOUNDS
 from planner.schema import as_float, as_list, check_keys, get_float, load_table_file, require_table
 from planner.vehicle import LIMIT_KEYS, Limits, Vehicle, load_vehicle
 
@@ -118,6 +121,20 @@ def _pose(table: Any, where: str, *, is_goal: bool) -> Pose:
     return Pose(**{k: vals.get(k, getattr(defaults, k)) for k in POSE_KEYS})
 
 
+def _wrapped(start: Pose, goal: Pose) -> tuple[Pose, Pose]:
+    """Angles moved by whole turns: the start's sigma_r into (-pi, pi] and sigma_d into
+    (-pi/2, pi/2]; the goal's within half a turn of the start's (the same shape; a request
+    never means "turn ten times")."""
+    sr = wrap(start.sigma_r, 2 * math.pi)
+    sd = wrap(start.sigma_d, math.pi)
+    start = replace(start, sigma_r=sr, sigma_d=sd)
+    if goal.sigma_r is not None:
+        goal = replace(goal, sigma_r=wrap(goal.sigma_r, 2 * math.pi, sr))
+    if goal.sigma_d is not None:
+        goal = replace(goal, sigma_d=wrap(goal.sigma_d, math.pi, sd))
+    return start, goal
+
+
 def _check_strains(pose: Pose, vehicle: Vehicle, where: str) -> None:
     lo, hi = vehicle.lambda_min, vehicle.limits.lambda_max
     for key in ("lambda1", "lambda2"):
@@ -126,23 +143,34 @@ def _check_strains(pose: Pose, vehicle: Vehicle, where: str) -> None:
             raise BadInput(f"{where}.{key}: {val} outside the strain bounds [lambda_min = {lo:.4f}, lambda_max = {hi}]")
 
 
-def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None, where: str = "request") -> PlanRequest:
-    """Parse and validate a request table (from TOML or JSON)."""
+def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None, where: str = "request",
+                       allow_paths: bool = True) -> PlanRequest:
+    """Parse and validate a request table (from TOML or JSON). ``allow_paths=False`` (the
+    service) takes the vehicle only as a shipped name or an inline table."""
     require_table(table, where)
+    check_depth(table, where)
     check_keys(table, REQUEST_KEYS, where)
     if "vehicle" not in table:
         raise BadInput(f"{where}.vehicle: required")
-    vehicle = load_vehicle(table["vehicle"], base_dir=base_dir)
+    vehicle = load_vehicle(table["vehicle"], base_dir=base_dir, allow_paths=allow_paths)
     if "limits" in table:
-        vehicle = vehicle.with_limits(vehicle.limits.updated(table["limits"], "limits"))
-    start = _pose(table.get("start"), "start", is_goal=False)
-    goal = _pose(table.get("goal"), "goal", is_goal=True)
-    _check_strains(start, vehicle, "start")
-    _check_strains(goal, vehicle, "goal")
+        requested = require_table(table["limits"], "limits")
+        limits = vehicle.limits.updated(requested, "limits")
+        check_tightened(dict(requested), vehicle.limits, "limits")
+        check_limits(limits, "limits")
+        vehicle = vehicle.with_limits(limits)
     regions = as_list(table.get("corridor", []), "corridor")
     if not regions:
         raise BadInput("corridor: need at least one region")
+    check_count(len(regions), BOUNDS.max_regions, "corridor", "regions")
+    start = _pose(table.get("start"), "start", is_goal=False)
+    goal = _pose(table.get("goal"), "goal", is_goal=True)
+    start, goal = _wrapped(start, goal)
+    _check_strains(start, vehicle, "start")
+    _check_strains(goal, vehicle, "goal")
     corridor = tuple(region_from_table(r, k) for k, r in enumerate(regions))
+    check_extent([("start.d", start.d)] + ([("goal.d", goal.d)] if goal.d is not None else [])
+                 + [(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
     obj_table = require_table(table.get("objective", {}), "objective")
     check_keys(obj_table, OBJECTIVE_KEYS, "objective")
     minimize = obj_table.get("minimize", "time")
@@ -153,6 +181,7 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     duration = None
     if objective is Objective.EFFORT:
         duration = get_float(obj_table, "duration", "objective", positive=True)
+        check_duration(duration, "objective.duration")
     elif "duration" in obj_table:
         raise BadInput("objective.duration: only with minimize = \"effort\"")
     return PlanRequest(

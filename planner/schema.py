@@ -107,6 +107,8 @@ def load_table_file(path: Path) -> dict[str, Any]:
             data = tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
         raise BadInput(f"{path}: malformed {path.suffix.lstrip('.') or 'toml'}: {exc}") from None
+    except RecursionError:
+        raise BadInput(f"{path}: nested too deeply to parse") from None
     if not isinstance(data, dict):
         raise BadInput(f"{path}: expected a table at top level")
     return data

@@ -102,3 +102,29 @@ class PlannerSettings:
         return self.socp or SocpSettings(segments_per_phase=SEGMENTS[self.quality])
 
 
+
+
+@dataclass(frozen=True)
+class WorkBounds:
+    """Bounds on the work one request may cause, checked before anything is allocated (CLI
+    and service alike; ``planner/bounds.py``). Every violation is a one-line bad input naming
+    the field and the bound."""
+
+    max_cells: int = 400
+    max_regions: int = 64
+    max_vertices: int = 64  # per corridor region
+    max_samples: int = 200_000  # samples of one plan (duration x rate + 1)
+    min_rate_hz: float = 1.0
+    max_rate_hz: float = 1000.0
+    max_duration_s: float = 3600.0  # a requested duration (minimum effort, --duration)
+    max_extent: float = 1000.0  # coordinates within this many vehicle sizes (circumradius + r) of the origin
+    max_json_depth: int = 64  # nesting of a request document
+    # physical ranges of the limits (a vehicle's own; a request may only tighten them)
+    v_max: tuple[float, float] = (1e-3, 20.0)  # m/s
+    a_max: tuple[float, float] = (1e-3, 50.0)  # m/s^2
+    elbow_rate_max: tuple[float, float] = (1e-3, 50.0)  # rad/s
+    lambda_max: tuple[float, float] = (1.0, 2.0)
+    clearance: tuple[float, float] = (0.0, 5.0)  # m
+
+
+BOUNDS = WorkBounds()

@@ -22,6 +22,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from planner.settings import PlannerSettings
+from planner.bounds import check_samples
 from planner.errors import Infeasible
 from planner.feasibility import check_request
 from planner.guess import initial_guess
@@ -121,6 +122,7 @@ def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz
     from planner.verify import verify_document
 
     duration = grid_duration(traj.duration, rate_hz)
+    check_samples(duration, rate_hz, "plan")
     grid = Rescaled(traj, duration)
     samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
     k = duration / traj.duration
@@ -167,6 +169,8 @@ def plan_optimal(
         return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
     data = ProblemData.of(request)
     lb = lower_bound(request)
+    if lb is not None:
+        check_samples(lb, rate_hz, "plan (from the lower bound on its duration)")
     attempts = _Attempts()
     info: dict[str, Any] = {"lower_bound_s": lb}
     warm_traj = None

@@ -13,7 +13,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from planner.bounds import check_count, check_limits
 from planner.errors import BadInput
+from planner.settings import BOUNDS
 from planner.schema import (
     as_bool,
     as_float,
@@ -234,13 +236,28 @@ def min_pairwise_distance(points: np.ndarray) -> float:
 
 
 # Loading --------------------------------------------------------------------------------
-def load_vehicle(spec: str | Path | Mapping[str, Any], *, base_dir: Path | None = None) -> Vehicle:
-    """A vehicle from a name in ``configs/vehicles/``, a file path, or an inline table."""
+def known_vehicles() -> list[str]:
+    """Names of the shipped vehicles (``configs/vehicles/*.toml``)."""
+    return sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
+
+
+def load_vehicle(spec: str | Path | Mapping[str, Any], *, base_dir: Path | None = None, allow_paths: bool = True) -> Vehicle:
+    """A vehicle from a name in ``configs/vehicles/``, a file path, or an inline table.
+
+    With ``allow_paths=False`` (requests from the network) only a shipped name or an inline
+    table: anything else is refused without touching the file system, so the answer says
+    nothing about which files exist."""
     if isinstance(spec, Mapping):
         return vehicle_from_table(spec, "vehicle")
     if not isinstance(spec, (str, Path)):
         raise BadInput(f"vehicle: expected a name, a path or a table, got {type(spec).__name__}")
     text = str(spec)
+    if not allow_paths:
+        known = known_vehicles()
+        if text not in known:
+            raise BadInput(f"vehicle: not a shipped vehicle name (known: {', '.join(known)}); over the service a vehicle is "
+                           "a name or an inline table, never a path")
+        return vehicle_from_table(load_table_file(VEHICLE_DIR / f"{text}.toml"), text)
     candidates = []
     if "/" not in text and not text.endswith((".toml", ".json")):
         candidates.append(VEHICLE_DIR / f"{text}.toml")
@@ -251,7 +268,7 @@ def load_vehicle(spec: str | Path | Mapping[str, Any], *, base_dir: Path | None 
     for candidate in candidates:
         if candidate.is_file():
             return vehicle_from_table(load_table_file(candidate), str(candidate))
-    known = sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
+    known = known_vehicles()
     raise BadInput(f"vehicle: '{text}' is neither a file nor a known vehicle ({', '.join(known)})")
 
 
@@ -266,7 +283,9 @@ def vehicle_from_table(table: Mapping[str, Any], where: str = "vehicle") -> Vehi
         raise BadInput(f"{where}.arm_length: must be > 0, got {default_arm}")
     limits = Limits().updated(table.get("limits", {}), f"{where}.limits")
 
+    check_limits(limits, f"{where}.limits")
     raw_cells = as_list(table.get("cells", []), f"{where}.cells")
+    check_count(len(raw_cells), BOUNDS.max_cells, f"{where}.cells", "cells")
     parsed: dict[int, dict[str, Any]] = {}
     order: list[int] = []
     for k, raw in enumerate(raw_cells):
@@ -337,23 +356,34 @@ def vehicle_from_table(table: Mapping[str, Any], where: str = "vehicle") -> Vehi
         if not info["powered"] and len(mot) != 2:
             raise BadInput(f"{where}: cell {cid}.motorized: an unpowered cell needs exactly two motorized neighbours, got {len(mot)}")
 
+    # layers by an explicit depth-first walk (no recursion: a long chain of cells is fine)
     layer: dict[int, int] = {cid: 0 for cid in boundary}
-    state: dict[int, int] = {}  # 1 visiting, 2 done
-
-    def visit(cid: int, path: list[int]) -> int:
-        if cid in layer:
-            return layer[cid]
-        if state.get(cid) == 1:
-            cycle = path[path.index(cid):] + [cid]
-            raise BadInput(f"{where}: cell {cid}.neighbors: cycle {' -> '.join(map(str, cycle))}")
-        state[cid] = 1
-        lv = 1 + max(visit(n, path + [cid]) for n in parsed[cid]["neighbors"])
-        state[cid] = 2
-        layer[cid] = lv
-        return lv
-
-    for cid in order:
-        visit(cid, [])
+    for root in order:
+        if root in layer:
+            continue
+        path: list[int] = []
+        on_path: set[int] = set()
+        stack: list[tuple[int, int]] = [(root, 0)]  # (cell, index of the next neighbour to visit)
+        while stack:
+            cid, k = stack[-1]
+            if k == 0:
+                path.append(cid)
+                on_path.add(cid)
+            nb = parsed[cid]["neighbors"]
+            if k < len(nb):
+                stack[-1] = (cid, k + 1)
+                n = nb[k]
+                if n in layer:
+                    continue
+                if n in on_path:
+                    cycle = path[path.index(n):] + [n]
+                    raise BadInput(f"{where}: cell {n}.neighbors: cycle {' -> '.join(map(str, cycle))}")
+                stack.append((n, 0))
+                continue
+            layer[cid] = 1 + max(layer[n] for n in nb)
+            stack.pop()
+            path.pop()
+            on_path.discard(cid)
 
     for cid in sorted(order, key=lambda c: layer[c]):
         if cid not in ref:
@@ -405,7 +435,7 @@ def check_vehicle_geometry(vehicle: Vehicle, where: str = "vehicle") -> None:
     if dist[i, j] <= 2 * r:
         raise BadInput(
             f"{where}: cells {vehicle.cells[i].id} and {vehicle.cells[j].id} overlap in the reference "
-            f"configuration (distance {dist[i, j]:.4f} m <= 2r = {2 * r:.4f} m; lambda_min = {2 * r / dist[i, j]:.3f} >= 1)"
+            f"configuration (distance {dist[i, j]:.4f} m <= 2r = {2 * r:.4f} m; lambda_min = {(2 * r / dist[i, j]) if dist[i, j] > 0 else float('inf'):.3f} >= 1)"
         )
     lim = vehicle.limits
     for link in vehicle.links:

@@ -16,7 +16,8 @@ arrived for ``deadman_s`` (0.3 s), before the first setpoint of an armed plan, w
 after an abort (``keys.CONTROL_ABORT``; cleared by the next arm), and while the tracking error
 exceeds ``max_error_m`` (0.5 m), so an absurd setpoint position can never drive the robot at
 full speed towards it. A setpoint whose speed or acceleration is above ``limit_margin`` (1.25)
-times the vehicle's limits is refused on receipt (counted in ``refused``, never queued).
+times the vehicle's limits, due more than ``max_lead_s`` ahead, or beyond ``max_pending``
+queued ones is refused on receipt (counted in ``refused``, never queued).
 Undecodable payloads are counted in ``bad``. With ``max_pose_age_s`` set (``atugv agent``: 0.3 s)
 a pose whose own time stamp is older than that on arrival counts as no pose (a delayed motion
 capture is as blind as a silent one; this needs the clocks synchronised, e.g. chrony). The agent keeps publishing
@@ -157,9 +158,13 @@ class AgentSettings:
     max_error_m: float = 0.5
     limit_margin: float = 1.25
     max_pose_age_s: float | None = None
+    max_pending: int = 256  # setpoints queued ahead of their t_exec; more are refused
+    max_lead_s: float = 5.0  # a setpoint due further ahead than this is refused
 
     def __post_init__(self) -> None:
-        for name in ("v_max", "a_max", "rate_hz", "deadman_s", "setpoint_period_s", "max_error_m", "limit_margin"):
+        if not (isinstance(self.max_pending, int) and not isinstance(self.max_pending, bool) and self.max_pending >= 1):
+            raise BadInput(f"agent {self.cell}: max_pending must be an integer >= 1, got {self.max_pending!r}")
+        for name in ("v_max", "a_max", "rate_hz", "deadman_s", "setpoint_period_s", "max_error_m", "limit_margin", "max_lead_s"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise BadInput(f"agent {self.cell}: {name} must be a finite number > 0, got {val!r}")
@@ -291,8 +296,8 @@ class Tracker:
             if now - sp.t_exec > self.settings.setpoint_period_s:
                 self.dropped += 1
                 return "dropped"
-            if not self._plausible(sp):
-                self.refused += 1
+            if not self._plausible(sp) or sp.t_exec - now > self.settings.max_lead_s or len(self._pending) >= self.settings.max_pending:
+                self.refused += 1  # implausible, due too far ahead, or the queue is full: bounded memory
                 return "refused"
             bisect.insort(self._pending, (sp.t_exec, sp.seq, sp), key=lambda e: (e[0], e[1]))
             self._last_setpoint_rx = mono

@@ -9,7 +9,8 @@ Table ``plans(plan_id TEXT PRIMARY KEY, created REAL, request TEXT, plan BLOB)``
 is UNIX s, ``request`` the query payload as received (JSON), ``plan`` the served plan bytes
 (JSON, exactly as replied). Serving the same plan id again replaces the row (the id is a hash
 of the request and the samples, so the plan is the same; the newer copy may carry a newer
-``verification``).
+``verification``). A quota (rows, bytes) deletes the oldest plans in the same transaction as
+the insert that exceeds it.
 """
 
 from __future__ import annotations
@@ -47,8 +48,9 @@ class ArchivedPlan:
 class PlanArchive:
     """SQLite plan store; not thread-safe by design (use ``ArchiveThread`` from callbacks)."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, max_rows: int | None = None, max_bytes: int | None = None) -> None:
         self.path = str(path)
+        self.max_rows, self.max_bytes = max_rows, max_bytes
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -67,6 +69,29 @@ class PlanArchive:
                 "INSERT OR REPLACE INTO plans (plan_id, created, request, plan) VALUES (?, ?, ?, ?)",
                 (plan_id, float(created), request, sqlite3.Binary(plan)),
             )
+            self._enforce_quota(plan_id)
+
+    def _enforce_quota(self, keep: str) -> None:
+        """Delete the oldest plans (never ``keep``, the one just stored) until the archive is
+        within ``max_rows`` rows and ``max_bytes`` bytes of plans and requests."""
+        if self.max_rows is not None:
+            (rows,) = self._db.execute("SELECT COUNT(*) FROM plans").fetchone()
+            if rows > self.max_rows:
+                self._db.execute(
+                    "DELETE FROM plans WHERE plan_id IN (SELECT plan_id FROM plans WHERE plan_id != ? ORDER BY created, plan_id LIMIT ?)",
+                    (keep, rows - self.max_rows))
+        if self.max_bytes is not None:
+            (size,) = self._db.execute("SELECT COALESCE(SUM(LENGTH(plan) + LENGTH(request)), 0) FROM plans").fetchone()
+            if size > self.max_bytes:
+                over = size - self.max_bytes
+                ids, freed = [], 0
+                for pid, n in self._db.execute(
+                        "SELECT plan_id, LENGTH(plan) + LENGTH(request) FROM plans WHERE plan_id != ? ORDER BY created, plan_id", (keep,)):
+                    ids.append(pid)
+                    freed += n
+                    if freed >= over:
+                        break
+                self._db.executemany("DELETE FROM plans WHERE plan_id = ?", [(i,) for i in ids])
 
     def get(self, plan_id: str) -> ArchivedPlan | None:
         row = self._db.execute(
@@ -109,16 +134,17 @@ _STOP = object()
 class ArchiveThread:
     """A ``PlanArchive`` owned by one thread; every call returns a ``Future``."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, max_rows: int | None = None, max_bytes: int | None = None) -> None:
         self._jobs: "queue.Queue[Any]" = queue.Queue()
         opened: Future = Future()
+        self._quota = (max_rows, max_bytes)
         self._thread = threading.Thread(target=self._run, args=(str(path), opened), name="atugv-archive", daemon=True)
         self._thread.start()
         self.journal_mode: str = opened.result()  # re-raises BadInput if the file cannot be opened
 
     def _run(self, path: str, opened: Future) -> None:
         try:
-            archive = PlanArchive(path)
+            archive = PlanArchive(path, *self._quota)
         except BaseException as exc:  # reported to the constructor
             opened.set_exception(exc)
             return

@@ -49,13 +49,28 @@ def _demo(args: argparse.Namespace) -> int:
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)")
+    from runtime.service import ServiceSettings
+
+    d = ServiceSettings()  # the only source of the defaults
     p.add_argument("--archive", type=Path, default=None, metavar="PATH.sqlite",
-                   help="SQLite plan archive (default runs/planner_archive.sqlite)")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="solver processes (default 2)")
-    p.add_argument("--max-request-bytes", type=int, default=1 << 20, metavar="N",
-                   help="refuse (bad_request) query payloads longer than this (default 1048576 = 1 MiB)")
-    p.add_argument("--max-solve-s", type=float, default=60.0, metavar="SECONDS",
-                   help="stop a solve running longer than this, answering 'failed' (default 60)")
+                   help=f"SQLite plan archive (default {d.archive})")
+    p.add_argument("--workers", type=int, default=d.workers, metavar="N", help=f"solver processes (default {d.workers})")
+    p.add_argument("--max-request-bytes", type=int, default=d.max_request_bytes, metavar="N",
+                   help=f"refuse (bad_request) query payloads longer than this (default {d.max_request_bytes})")
+    p.add_argument("--max-solve-s", type=float, default=d.max_solve_s, metavar="SECONDS",
+                   help=f"stop a solve running longer than this, answering 'failed' (default {d.max_solve_s:g})")
+    p.add_argument("--max-queue", type=int, default=d.max_queue, metavar="N",
+                   help=f"plan queries queued or solving at once; more are answered 'busy' (default {d.max_queue})")
+    p.add_argument("--max-per-client", type=int, default=d.max_per_client, metavar="N",
+                   help=f"of those, per client id (default {d.max_per_client})")
+    p.add_argument("--max-reply-bytes", type=int, default=d.max_reply_bytes, metavar="N",
+                   help=f"largest plan served (default {d.max_reply_bytes})")
+    p.add_argument("--worker-memory-mb", type=int, default=d.worker_memory_mb, metavar="MB",
+                   help=f"address-space limit of each solver process, 0 for none (default {d.worker_memory_mb})")
+    p.add_argument("--archive-max-rows", type=int, default=d.archive_max_rows, metavar="N",
+                   help=f"archive quota in plans; the oldest go first (default {d.archive_max_rows})")
+    p.add_argument("--archive-max-bytes", type=int, default=d.archive_max_bytes, metavar="N",
+                   help=f"archive quota in bytes (default {d.archive_max_bytes})")
     add_zenoh_arguments(p)
     p.set_defaults(handler=_serve)
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from planner.errors import AtugvError, BadInput, Infeasible, SolverFailure
+from planner.errors import Abandoned, AtugvError, BadInput, Busy, Infeasible, SolverFailure
 from runtime import keys
 from runtime.archive import ArchiveThread
 from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply, dumps
@@ -54,9 +54,17 @@ DEFAULT_MAX_SOLVE_S = 60.0  # below the clients' 120 s query timeout, so they ge
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(barrier: Any, started: Any = None) -> None:
+def _worker_init(barrier: Any, started: Any = None, memory_mb: int = 0) -> None:
     from planner.api import Planner
+    from planner.threads import pin_environment
 
+    pin_environment()
+    if memory_mb > 0:  # a runaway solve fails with MemoryError (a 'failed' reply), not a host OOM
+        import resource
+
+        limit = int(memory_mb) << 20
+        _, hard = resource.getrlimit(resource.RLIMIT_AS)
+        resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
     _WORKER["planner"] = Planner()
     _WORKER["verify"] = _load_verifier()
     _WORKER["barrier"] = barrier
@@ -122,20 +130,31 @@ def failed_checks(report: Mapping[str, Any]) -> list[str]:
 
 
 def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: int | None = None,
-              time_limit_s: float | None = None) -> tuple[str, bytes]:
+              time_limit_s: float | None = None, client_deadline: float | None = None,
+              max_reply_bytes: int | None = None) -> tuple[str, bytes]:
     """Plan, verify and encode one request (in a worker). Returns (plan id, plan JSON bytes).
     Raises the planner's typed errors; a plan that is not optimal or fails verification is a
     ``SolverFailure`` (or ``Infeasible``) naming why. With a ``token``, first reports
     ``(token, pid)`` to the service (the start of its solve-time limit). ``time_limit_s`` is the
-    planner's own limit (the service's kill is only the backstop)."""
+    planner's own limit (the service's kill is only the backstop); ``client_deadline`` (UNIX s)
+    the moment the querier stops waiting: a job that starts later is dropped unsolved, and the
+    planner gets no more than what is left. A vehicle is a shipped name or an inline table here,
+    never a path on this machine."""
     from planner.plan_file import PlanStatus
+    from planner.request import request_from_table
 
     started = _WORKER.get("started")
     if token is not None and started is not None:
         started.put((token, os.getpid()))
+    if client_deadline is not None:
+        left = client_deadline - time.time()
+        if left <= 0:
+            raise Abandoned(f"abandoned: the querier stopped waiting {-left:.1f} s before the solve could start")
+        time_limit_s = left if time_limit_s is None else min(time_limit_s, left)
 
     planner = _WORKER["planner"]
-    result = planner.plan(request, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
+    parsed = request_from_table(request, allow_paths=False)
+    result = planner.plan(parsed, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
     if result.status is PlanStatus.INFEASIBLE:
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:
@@ -149,7 +168,11 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
             ver = doc["verification"]
             names = failed_checks(ver) or [str(ver.get("reason") or ver.get("status") or "not passed")]
             raise SolverFailure(f"plan {doc['id']} failed verification: {'; '.join(names)}")
-    return doc["id"], dumps(doc)
+    body = dumps(doc)
+    if max_reply_bytes is not None and len(body) > max_reply_bytes:
+        raise SolverFailure(f"plan {doc['id']} is {len(body)} bytes, more than the reply limit of {max_reply_bytes} bytes "
+                            "(atugv serve --max-reply-bytes; lower rate_hz)")
+    return doc["id"], body
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,19 +186,31 @@ PLANNER_SHARE = 0.8  # of max_solve_s given to the planner's own time limit
 class ServiceSettings:
     """``archive``: SQLite file (":memory:" for none on disk); ``workers``: solver processes;
     ``max_request_bytes``: longest accepted query payload (bytes); ``max_solve_s``: wall-clock
-    limit of one solve (s)."""
+    limit of one solve (s); ``max_queue``: plan queries queued or solving at once (more are
+    answered ``busy``); ``max_per_client``: of those, per ``client`` id; ``max_reply_bytes``:
+    largest plan served; ``worker_memory_mb``: address-space limit of each worker (0: none);
+    ``archive_max_rows`` / ``archive_max_bytes``: archive quota (the oldest plans go first)."""
 
     archive: Path | str = DEFAULT_ARCHIVE
     workers: int = 2
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
     max_solve_s: float = DEFAULT_MAX_SOLVE_S
+    max_queue: int = 8
+    max_per_client: int = 4
+    max_reply_bytes: int = 256 << 20
+    worker_memory_mb: int = 6144
+    archive_max_rows: int = 10_000
+    archive_max_bytes: int = 4 << 30
 
     def __post_init__(self) -> None:
-        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
-            raise BadInput(f"--workers: must be an integer >= 1, got {self.workers!r}")
-        m = self.max_request_bytes
-        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-            raise BadInput(f"--max-request-bytes: must be an integer >= 1, got {m!r}")
+        for name in ("workers", "max_request_bytes", "max_queue", "max_per_client", "max_reply_bytes",
+                     "archive_max_rows", "archive_max_bytes"):
+            m = getattr(self, name)
+            if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+                raise BadInput(f"--{name.replace('_', '-')}: must be an integer >= 1, got {m!r}")
+        m = self.worker_memory_mb
+        if isinstance(m, bool) or not isinstance(m, int) or m < 0:
+            raise BadInput(f"--worker-memory-mb: must be an integer >= 0 (0: no limit), got {m!r}")
         t = self.max_solve_s
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < float("inf")):
             raise BadInput(f"--max-solve-s: must be a finite number > 0 (s), got {t!r}")
@@ -188,18 +223,20 @@ class _Solve:
     token: int
     query: PlanQuery
     outer: Future
+    client_deadline: float | None = None  # UNIX s
     attempts: int = 0
     generation: int = -1
     current: Future | None = None
     pid: int | None = None
     timer: threading.Timer | None = None
     timed_out: bool = False
+    pool: Any = None  # the _Pool of the current attempt
 
 
 class _Pool:
     """The worker pool with its generation; replaced as a whole when a worker dies."""
 
-    def __init__(self, workers: int, generation: int) -> None:
+    def __init__(self, workers: int, generation: int, memory_mb: int = 0) -> None:
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
@@ -207,9 +244,34 @@ class _Pool:
         self.started = ctx.SimpleQueue()  # (token, pid) from the workers; None ends the reader
         self.executor = ProcessPoolExecutor(
             max_workers=workers, mp_context=ctx, initializer=_worker_init,
-            initargs=(ctx.Barrier(workers), self.started),
+            initargs=(ctx.Barrier(workers), self.started, memory_mb),
         )
         self.pids: set[int] = set()
+        self.procs: dict[int, Any] = {}
+
+    def remember_processes(self) -> None:
+        """Keep the worker processes (the executor drops its own references when it breaks)."""
+        self.procs = dict(getattr(self.executor, "_processes", None) or {})
+
+    def culprits(self, wait_s: float = 1.0) -> dict[int, int]:
+        """Workers that died by themselves (pid -> exit code): not alive, and not ended by the
+        executor's own SIGTERM of the survivors once the pool broke. Called from the
+        executor's thread as it fails the futures, before it ends the survivors: a worker
+        killed a moment ago may not be reapable yet, so its exit code is awaited up to
+        ``wait_s``."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            out = {}
+            for pid, proc in list(self.procs.items()):
+                try:
+                    code = proc.exitcode
+                except (OSError, ValueError):  # already reaped elsewhere: unknown
+                    continue
+                if code is not None and code != -signal.SIGTERM:
+                    out[pid] = code
+            if out or time.monotonic() >= deadline or not self.procs:
+                return out
+            time.sleep(0.01)  # a poll of the exit status, bounded by wait_s
 
     def retire(self) -> None:
         """Stop the start-report reader of this pool (from a helper thread: a worker killed
@@ -233,22 +295,23 @@ class PlannerService:
         self._lock = threading.Lock()
         self._pool: _Pool | None = None
         self._pending: dict[int, Any] = {}  # id(query) -> query, alive until replied
+        self._admitted: dict[int, str] = {}  # plan jobs queued or solving -> client id
         self._next_job = 0
         self._archive: ArchiveThread | None = None
         self._entities: list[Any] = []
         self._closed = threading.Event()
         self._solves: dict[int, _Solve] = {}
-        self._killed_generations: set[int] = set()  # pools with a worker killed for the time limit
         self._next_token = 0
         self.restarts = 0
         self.time_limit_kills = 0
+        self.abandoned = 0  # queries dropped unsolved: their querier had stopped waiting
 
     # -- lifecycle --------------------------------------------------------------------------
 
     def start(self) -> "PlannerService":
-        self._archive = ArchiveThread(self.settings.archive)
+        self._archive = ArchiveThread(self.settings.archive, self.settings.archive_max_rows, self.settings.archive_max_bytes)
         with self._lock:
-            self._pool = _Pool(self.settings.workers, 0)
+            self._pool = _Pool(self.settings.workers, 0, self.settings.worker_memory_mb)
         self._watch_starts(self._pool)
         self._warm(self._pool, wait=True)
         self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
@@ -293,6 +356,16 @@ class PlannerService:
             return set(self._pool.pids) if self._pool is not None else set()
 
     @property
+    def solving(self) -> dict[int, int]:
+        """Worker pid -> how many solves it has started and not finished (tests, logs)."""
+        with self._lock:
+            out: dict[int, int] = {}
+            for solve in self._solves.values():
+                if solve.pid is not None:
+                    out[solve.pid] = out.get(solve.pid, 0) + 1
+            return out
+
+    @property
     def in_flight(self) -> int:
         """Queries received and not yet replied."""
         with self._lock:
@@ -308,6 +381,7 @@ class PlannerService:
             if not f.cancelled() and f.exception() is None:
                 with self._lock:
                     pool.pids.add(f.result())
+                    pool.remember_processes()
 
         for f in futs:
             f.add_done_callback(record)
@@ -321,7 +395,7 @@ class PlannerService:
             old = self._pool
             if old is None or old.generation != broken_generation or self._closed.is_set():
                 return
-            self._pool = _Pool(self.settings.workers, old.generation + 1)
+            self._pool = _Pool(self.settings.workers, old.generation + 1, self.settings.worker_memory_mb)
             new = self._pool
             self.restarts += 1
         log.warning("planner worker died; pool recreated (restart %d)", self.restarts)
@@ -347,9 +421,9 @@ class PlannerService:
 
         threading.Thread(target=run, name=f"atugv-starts-{pool.generation}", daemon=True).start()
 
-    def _solve(self, query: PlanQuery) -> Future:
+    def _solve(self, query: PlanQuery, client_deadline: float | None = None) -> Future:
         """Future of (plan id, plan bytes) for ``query``, under the solve-time limit."""
-        solve = _Solve(0, query, Future())
+        solve = _Solve(0, query, Future(), client_deadline)
         self._attempt(solve)
         return solve.outer
 
@@ -360,18 +434,20 @@ class PlannerService:
             solve.token, solve.current, solve.pid = self._next_token, None, None
             self._solves[solve.token] = solve
         try:
-            fut, generation = self._submit(solve.query, solve.token)
+            fut, pool = self._submit(solve.query, solve.token, solve.client_deadline)
         except BaseException:
             with self._lock:
                 self._solves.pop(solve.token, None)
             raise
         with self._lock:
-            solve.current, solve.generation = fut, generation
+            solve.current, solve.generation, solve.pool = fut, pool.generation, pool
         attempt = solve.attempts
         fut.add_done_callback(lambda f: self._solved(solve, f, attempt))
 
     def _on_started(self, generation: int, token: int, pid: int) -> None:
         with self._lock:
+            if self._pool is not None and self._pool.generation == generation:
+                self._pool.remember_processes()
             solve = self._solves.get(token)
             if solve is None or (solve.current is not None and solve.current.done()):
                 return
@@ -387,7 +463,6 @@ class PlannerService:
                 return
             solve.timed_out = True
             pid = solve.pid
-            self._killed_generations.add(solve.generation)
             self.time_limit_kills += 1
         log.warning("solve exceeded %.3g s: killing worker %d", self.settings.max_solve_s, pid)
         try:
@@ -396,25 +471,48 @@ class PlannerService:
             pass
 
     def _solved(self, solve: _Solve, fut: Future, attempt: int) -> None:
+        try:
+            self._settle(solve, fut)
+        except BaseException as exc:  # never leave a query without an answer
+            log.exception("settling a solve failed", exc_info=exc)
+            if not solve.outer.done():
+                solve.outer.set_exception(SolverFailure(f"planner service error while finishing the solve: {exc}"))
+
+    def _settle(self, solve: _Solve, fut: Future) -> None:
         with self._lock:
             self._solves.pop(solve.token, None)
             if solve.timer is not None:
                 solve.timer.cancel()
                 solve.timer = None
-            killed = solve.generation in self._killed_generations
         exc = None if fut.cancelled() else fut.exception()
+        culprits: dict[int, int] = {}
         if isinstance(exc, BrokenProcessPool):
+            # read the exit codes now: this runs as the pool breaks, before the executor ends the
+            # surviving workers (so a worker that died by itself is told from the collateral)
+            culprits = solve.pool.culprits() if solve.pool is not None else {}
             self._replace_pool(solve.generation)
         if solve.timed_out:
             exc = SolverFailure(f"solve time limit {self.settings.max_solve_s:g} s exceeded "
                                 "(atugv serve --max-solve-s); the solve was stopped")
-        elif isinstance(exc, BrokenProcessPool) and killed and solve.attempts == 0 and not self._closed.is_set():
-            solve.attempts += 1  # collateral of a time-limit kill: once more on the new pool
-            try:
-                self._attempt(solve)
-                return
-            except BaseException as again:
-                exc = again
+        elif isinstance(exc, BrokenProcessPool) and not self._closed.is_set():
+            # a dead worker fails only the query it was solving; the others (queued, or
+            # running on a worker the broken pool ended) are solved once more on the new pool
+            mine = solve.pid is not None and (solve.pid in culprits or not culprits)
+            if mine:
+                code = culprits.get(solve.pid)
+                exc = SolverFailure("planner worker process died during the solve"
+                                    + (f" (exit code {code}{_signal_name(code)})" if code is not None else "")
+                                    + "; the pool was restarted")
+            elif solve.attempts == 0:
+                solve.attempts += 1
+                try:
+                    self._attempt(solve)
+                    return
+                except BaseException as again:
+                    exc = again
+        if isinstance(exc, Abandoned):
+            with self._lock:
+                self.abandoned += 1
         if fut.cancelled() and exc is None:
             solve.outer.set_exception(CancelledError())
         elif exc is not None:
@@ -422,7 +520,7 @@ class PlannerService:
         else:
             solve.outer.set_result(fut.result())
 
-    def _submit(self, query: PlanQuery, token: int | None = None) -> tuple[Future, int]:
+    def _submit(self, query: PlanQuery, token: int | None = None, client_deadline: float | None = None) -> tuple[Future, "_Pool"]:
         """Submit to the current pool; one retry on a fresh pool if it is already broken."""
         for attempt in (0, 1):
             with self._lock:
@@ -432,13 +530,14 @@ class PlannerService:
             try:
                 # the planner answers by itself within 80 % of the limit; the kill is the backstop
                 fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz, token,
-                                           PLANNER_SHARE * self.settings.max_solve_s)
+                                           PLANNER_SHARE * self.settings.max_solve_s, client_deadline,
+                                           self.settings.max_reply_bytes)
             except BrokenProcessPool:
                 self._replace_pool(pool.generation)
                 if attempt:
                     raise
                 continue
-            return fut, pool.generation
+            return fut, pool
         raise AssertionError("unreachable")
 
     # -- queries ----------------------------------------------------------------------------
@@ -451,18 +550,40 @@ class PlannerService:
         return job
 
     def _on_plan_query(self, query: Any) -> None:
-        """Zenoh callback: parse, hand to the pool, return. Replies come from ``_finish``."""
+        """Zenoh callback: parse and validate (a bad request is answered at once, never
+        queued), admit (``busy`` when the queue or this client's share is full), hand to the
+        pool, return. Replies come from ``_send_reply``."""
+        from planner.bounds import check_rate
+        from planner.request import request_from_table
+
         job = self._keep(query)
         outcome: Future = Future()
         try:
             payload = _payload_bytes(query, self.settings.max_request_bytes)
             parsed = PlanQuery.from_bytes(payload)
-            solved = self._solve(parsed)
+            check_rate(parsed.rate_hz, "rate_hz")
+            request_from_table(parsed.request, allow_paths=False)
+            self._admit(job, parsed.client)
+            deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
+            solved = self._solve(parsed, deadline)
         except BaseException as exc:
             outcome.set_exception(exc)
             self._send_reply(job, keys.PLANNER_PLAN, outcome)
             return
-        solved.add_done_callback(lambda f: self._archive_then_reply(job, payload, f, outcome))
+        archived = dumps(parsed.archived())
+        solved.add_done_callback(lambda f: self._archive_then_reply(job, archived, f, outcome))
+
+    def _admit(self, job: int, client: str) -> None:
+        """Count ``job`` against the queue and its client's share, or raise ``Busy``."""
+        with self._lock:
+            if len(self._admitted) >= self.settings.max_queue:
+                raise Busy(f"planner service busy: {len(self._admitted)} queries queued or solving "
+                           f"(atugv serve --max-queue {self.settings.max_queue}); try again later")
+            mine = sum(1 for c in self._admitted.values() if c == client)
+            if mine >= self.settings.max_per_client:
+                raise Busy(f"planner service busy for client '{client or 'anonymous'}': {mine} of its queries are queued or "
+                           f"solving (atugv serve --max-per-client {self.settings.max_per_client})")
+            self._admitted[job] = client
 
     def _archive_then_reply(self, job: int, request: bytes, solved: Future, outcome: Future) -> None:
         try:
@@ -511,6 +632,7 @@ class PlannerService:
         """THE place where outcomes become replies: bytes -> reply, exception -> error reply."""
         with self._lock:
             query = self._pending.pop(job, None)
+            self._admitted.pop(job, None)
         if query is None:
             return
         try:
@@ -535,6 +657,15 @@ class PlannerService:
                 query.drop()
             except Exception:
                 pass
+
+
+def _signal_name(code: int) -> str:
+    if code < 0:
+        try:
+            return f": {signal.Signals(-code).name}" + (", e.g. out of memory" if -code == signal.SIGKILL else "")
+        except ValueError:
+            return ""
+    return ""
 
 
 def _payload_bytes(query: Any, limit: int | None = None) -> bytes:
@@ -580,7 +711,13 @@ def wait_for_service(session: Any, timeout: float = 10.0) -> bool:
 
 
 def request_plan_bytes(session: Any, query: PlanQuery, *, timeout: float = DEFAULT_TIMEOUT_S) -> bytes:
-    """Ask the service for a plan; the plan JSON bytes, or the reply's typed error raised."""
+    """Ask the service for a plan; the plan JSON bytes, or the reply's typed error raised.
+    The query carries this session's zid as its client id (unless it has one) and the
+    timeout, so the service drops it unsolved once nobody waits for it."""
+    import dataclasses
+
+    query = dataclasses.replace(query, client=query.client or str(session.info.zid()),
+                                timeout_s=query.timeout_s if query.timeout_s is not None else float(timeout))
     replies = session.get(keys.PLANNER_PLAN, payload=query.to_bytes(), timeout=timeout)
     return _one_reply(replies, "planner service")
 
@@ -630,10 +767,12 @@ def run_serve(args: Any) -> int:
 
     from runtime.zenoh_bridge import open_session, settings_from_args
 
+    d = ServiceSettings()
     settings = ServiceSettings(
-        archive=args.archive or DEFAULT_ARCHIVE, workers=args.workers,
-        max_request_bytes=getattr(args, "max_request_bytes", DEFAULT_MAX_REQUEST_BYTES),
-        max_solve_s=getattr(args, "max_solve_s", DEFAULT_MAX_SOLVE_S),
+        archive=args.archive or d.archive, workers=args.workers,
+        **{name: getattr(args, name, getattr(d, name)) for name in (
+            "max_request_bytes", "max_solve_s", "max_queue", "max_per_client", "max_reply_bytes", "worker_memory_mb",
+            "archive_max_rows", "archive_max_bytes")},
     )
     zsettings = settings_from_args(args)
     stop = threading.Event()

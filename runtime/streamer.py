@@ -2,8 +2,10 @@
 
 ``Streamer(session, plan_doc, settings).run()`` (in-process: tests, demo) and ``atugv stream``.
 
-1. Refuses a plan whose status is not ``optimal``, or (when ``planner.verify`` exists) without
-   a passing ``verification`` (BadInput, exit 2).
+1. Refuses (BadInput, exit 2) a plan whose status is not ``optimal``, whose id is not the hash
+   of its request and samples, or that the independent verifier, run here on the document
+   itself, does not pass (the failed checks named); then bounds the tick table before it is
+   built.
 2. Checks by Zenoh liveliness that every required agent is alive: each powered cell's
    ``keys.alive_agent_key(cell)`` and, when the vehicle has unpowered cells, the servo gateway
    ``keys.ALIVE_GATEWAY``; refuses naming who is missing (``AgentsMissing``, exit 5).
@@ -45,7 +47,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from planner.bounds import check_count, check_samples
 from planner.errors import AtugvError, BadInput
+from planner.settings import BOUNDS
 from runtime import keys
 from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, WireError, loads, one_line
 
@@ -82,13 +86,14 @@ class StreamResult:
 class StreamSettings:
     """``start_in`` (s) until the common start; ``rate_hz`` publish rate (None: the plan's);
     ``lead`` (s) publish ahead of t_exec (None: one period); ``alive_timeout`` (s) for the
-    liveliness query; ``require_verification`` None = when ``planner.verify`` exists."""
+    liveliness query; ``verify`` runs the independent verifier on the plan before anything
+    is armed (False only in transport benchmarks)."""
 
     start_in: float = 1.0
     rate_hz: float | None = None
     lead: float | None = None
     alive_timeout: float = 2.0
-    require_verification: bool | None = None
+    verify: bool = True
 
     def __post_init__(self) -> None:
         _positive_or_zero(self.start_in, "--start-in")
@@ -107,16 +112,6 @@ def _finite(x: Any) -> bool:
 def _positive_or_zero(x: Any, name: str) -> None:
     if not (_finite(x) and x >= 0):
         raise BadInput(f"{name}: must be a finite number >= 0 s, got {x}")
-
-
-def verifier_available() -> bool:
-    try:
-        import planner.verify  # noqa: F401
-    except ModuleNotFoundError as exc:
-        if exc.name == "planner.verify":
-            return False
-        raise
-    return True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -144,21 +139,35 @@ class Schedule:
         return 1.0 / self.rate_hz
 
 
-def check_plan(doc: Mapping[str, Any], *, require_verification: bool | None = None) -> None:
-    """Refuse a plan that is not optimal or (when required) not verified (BadInput)."""
+def check_plan(doc: Mapping[str, Any], *, verify: bool = True) -> None:
+    """Refuse (BadInput) a plan that is not optimal, whose id is not the hash of its request
+    and samples, or that the independent verifier — run here, on this very document — does
+    not pass. The plan's own ``verification`` field is not trusted: a plan edited after it
+    was verified is refused, naming the failed checks. ``verify=False`` is for benchmarks of
+    the transport only."""
     if not isinstance(doc, Mapping):
         raise BadInput("plan: expected a JSON object")
     pid = doc.get("id", "?")
     if doc.get("status") != "optimal":
-        raise BadInput(f"plan {pid}: status is '{doc.get('status')}', only 'optimal' plans are streamed")
-    if require_verification is None:
-        require_verification = verifier_available()
-    if require_verification:
-        ver = doc.get("verification")
-        if not isinstance(ver, Mapping):
-            raise BadInput(f"plan {pid}: no 'verification' (run the verifier, or fetch it from `atugv serve`)")
-        if ver.get("passed") is not True:
-            raise BadInput(f"plan {pid}: verification did not pass")
+        raise BadInput(f"plan {one_line(str(pid))}: status is '{one_line(str(doc.get('status')))}', only 'optimal' plans are streamed")
+    if not verify:
+        return
+    from planner.plan_file import plan_id
+    from planner.verify import verify_document
+
+    try:
+        expected = plan_id(doc)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BadInput(f"plan {one_line(str(pid))}: its request or samples are missing or malformed ({one_line(str(exc))}); its id cannot be checked") from None
+    if expected != pid:
+        raise BadInput(f"plan {one_line(str(pid))}: the id does not match its request and samples (they hash to {expected}): "
+                       "the plan was changed after it was made")
+    report = verify_document(doc)
+    if not report.passed:
+        from runtime.service import failed_checks
+
+        why = failed_checks(report.to_dict()) or [report.reason or report.status.value]
+        raise BadInput(f"plan {pid}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
 
 
 def _array(value: Any, where: str, shape_tail: tuple[int, ...], n: int) -> np.ndarray:
@@ -217,6 +226,9 @@ def build_schedule(doc: Mapping[str, Any], rate_hz: float | None = None) -> Sche
     plan_rate = samples.get("rate_hz")
     if not (_finite(plan_rate) and plan_rate > 0):
         raise BadInput(f"plan {plan_id}: samples.rate_hz must be > 0")
+    # bounded before any per-tick array is built
+    check_samples(float(t[-1] - t[0]), float(rate_hz if rate_hz is not None else plan_rate), f"plan {plan_id}: schedule")
+    check_count(n, BOUNDS.max_samples, f"plan {plan_id}: samples.t", "samples")
     powered, unpowered, links = _cells_and_links(plan_id, cells_doc)
 
     def cell_arr(name: str, cell: int) -> np.ndarray:
@@ -289,7 +301,7 @@ class Streamer:
     is called (from any thread) or another plan is armed."""
 
     def __init__(self, session: Any, plan_doc: Mapping[str, Any], settings: StreamSettings = StreamSettings()) -> None:
-        check_plan(plan_doc, require_verification=settings.require_verification)
+        check_plan(plan_doc, verify=settings.verify)
         self.session = session
         self.settings = settings
         self.schedule = build_schedule(plan_doc, settings.rate_hz)

@@ -19,9 +19,9 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping
 
-from planner.errors import AtugvError, BadInput
+from planner.errors import AtugvError, BadInput, one_line
 
-ERROR_KINDS = ("bad_request", "infeasible", "failed")
+ERROR_KINDS = ("bad_request", "infeasible", "failed", "busy")
 PLAN_METHODS = ("ocp", "ipopt", "linear")
 _LINK_RE = re.compile(r"^[1-9][0-9]*-[1-9][0-9]*$")
 
@@ -51,19 +51,13 @@ def loads(payload: bytes | bytearray | memoryview | str, where: str) -> Any:
         return json.loads(payload)
     except (UnicodeDecodeError, ValueError) as exc:
         raise WireError(where, f"not valid JSON: {exc}") from None
+    except RecursionError:
+        raise WireError(where, "not valid JSON: nested too deeply") from None
 
 
 def dumps(obj: Any) -> bytes:
     """Compact UTF-8 JSON; refuses non-finite numbers."""
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
-
-
-def one_line(text: str) -> str:
-    """``text`` with control characters (newlines, escapes) written as escapes: an error
-    message quoting a sender's key or value stays one line and cannot forge log lines."""
-    if text.isprintable():
-        return text
-    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
 
 
 def wire_table(value: Any, where: str, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> Mapping[str, Any]:
@@ -291,23 +285,28 @@ class ErrorReply(_Message):
 
     def to_exception(self) -> AtugvError:
         """The typed exception of this reply (client side): BadInput, Infeasible or SolverFailure."""
-        from planner.errors import Infeasible, SolverFailure
+        from planner.errors import Busy, Infeasible, SolverFailure
 
-        cls = {"bad_request": BadInput, "infeasible": Infeasible}.get(self.kind, SolverFailure)
+        cls = {"bad_request": BadInput, "infeasible": Infeasible, "busy": Busy}.get(self.kind, SolverFailure)
         return cls(self.message)
 
 
 @dataclass(frozen=True)
 class PlanQuery:
     """Query payload of ``keys.PLANNER_PLAN``: a request table (the request-file schema) plus
-    the optional service keys ``method`` ("ocp" default, "ipopt" or "linear") and ``rate_hz`` (> 0,
-    default 50 Hz). The request table itself is validated by the planner."""
+    the optional service keys ``method`` ("ocp" default, "ipopt" or "linear"), ``rate_hz`` (> 0,
+    default 50 Hz), ``client`` (an id for the per-client share of the queue; the client
+    helpers send their session's zid) and ``timeout_s`` (the querier's timeout: a query still
+    queued when it has passed is dropped unsolved). The request table itself is validated by
+    the planner."""
 
     request: Mapping[str, Any]
     method: str = "ocp"
     rate_hz: float = 50.0
+    client: str = ""
+    timeout_s: float | None = None
 
-    SERVICE_KEYS: ClassVar[tuple[str, ...]] = ("method", "rate_hz")
+    SERVICE_KEYS: ClassVar[tuple[str, ...]] = ("method", "rate_hz", "client", "timeout_s")
 
     def __post_init__(self) -> None:
         if not isinstance(self.request, Mapping):
@@ -317,19 +316,36 @@ class PlanQuery:
         if rate <= 0:
             raise WireError("rate_hz", f"must be > 0, got {rate}")
         object.__setattr__(self, "rate_hz", rate)
+        client = _str(self.client, "client", nonempty=False)
+        if len(client) > 64:
+            raise WireError("client", f"at most 64 characters, got {len(client)}")
+        if self.timeout_s is not None:
+            t = wire_number(self.timeout_s, "timeout_s")
+            if t <= 0:
+                raise WireError("timeout_s", f"must be > 0 s, got {t}")
+            object.__setattr__(self, "timeout_s", t)
 
     def to_dict(self) -> dict[str, Any]:
-        return {**dict(self.request), "method": self.method, "rate_hz": self.rate_hz}
+        out = {**dict(self.request), "method": self.method, "rate_hz": self.rate_hz}
+        if self.client:
+            out["client"] = self.client
+        if self.timeout_s is not None:
+            out["timeout_s"] = self.timeout_s
+        return out
 
     def to_bytes(self) -> bytes:
         return dumps(self.to_dict())
+
+    def archived(self) -> dict[str, Any]:
+        """What the archive keeps of the query: the request, ``method`` and ``rate_hz``."""
+        return {**dict(self.request), "method": self.method, "rate_hz": self.rate_hz}
 
     @classmethod
     def from_dict(cls, table: Any) -> "PlanQuery":
         if not isinstance(table, Mapping):
             raise WireError("request", f"expected an object, got {type(table).__name__}")
         request = {k: v for k, v in table.items() if k not in cls.SERVICE_KEYS}
-        return cls(request, table.get("method", "ocp"), table.get("rate_hz", 50.0))
+        return cls(request, table.get("method", "ocp"), table.get("rate_hz", 50.0), table.get("client", ""), table.get("timeout_s"))
 
     @classmethod
     def from_bytes(cls, payload: bytes | bytearray | memoryview | str) -> "PlanQuery":

@@ -13,7 +13,7 @@ import json
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 from planner.errors import BadInput
 
@@ -29,10 +29,14 @@ class ZenohSettings:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     mode: str | None = None
+    insecure: bool = False  # accept listening beyond loopback without TLS and authentication
 
     def to_config(self):
         """A ``zenoh.Config`` for these settings."""
         import zenoh
+
+        for e in (*self.listen, *self.connect):
+            _host(e)  # each endpoint well formed, named in the error otherwise
 
         if self.config_file is not None:
             try:
@@ -75,6 +79,8 @@ class ZenohSettings:
             out += ["--connect", e]
         if self.mode is not None:
             out += ["--mode", self.mode]
+        if self.insecure:
+            out.append("--insecure")
         return out
 
 
@@ -90,6 +96,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/192.0.2.1:7447")
     g.add_argument("--mode", choices=("peer", "client", "router"), default=None)
+    g.add_argument("--insecure", action="store_true",
+                   help="allow listening beyond loopback without TLS and authentication (anyone on the network could command the robots)")
 
 
 def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
@@ -100,6 +108,7 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
         listen=tuple(args.listen),
         connect=tuple(args.connect),
         mode=args.mode,
+        insecure=bool(getattr(args, "insecure", False)),
     )
 
 
@@ -108,13 +117,77 @@ def session_config_from_args(args: argparse.Namespace):
     return settings_from_args(args).to_config()
 
 
+def _host(endpoint: str) -> str | None:
+    """The host of ``proto/host:port[?...][#...]``; None for endpoints without one."""
+    if "/" not in endpoint:
+        raise BadInput(f"zenoh endpoint '{endpoint}': expected PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+    proto, rest = endpoint.split("/", 1)
+    if proto.startswith("unixsock") or proto == "unixpipe":
+        return None
+    rest = rest.split("?", 1)[0].split("#", 1)[0]
+    if ":" not in rest:
+        raise BadInput(f"zenoh endpoint '{endpoint}': expected PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+    host = rest.rsplit(":", 1)[0].strip("[]")
+    return host
+
+
+def _loopback(host: str | None) -> bool:
+    import ipaddress
+
+    if host is None or host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to any interface
+
+
+def exposed_listen(config: Any) -> list[str]:
+    """The listen endpoints of ``config`` reachable from other machines (Zenoh's default,
+    when none are set, is every interface)."""
+    raw = json.loads(config.get_json("listen/endpoints"))
+    mode = json.loads(config.get_json("mode")) or "peer"
+    endpoints = raw.get(mode, []) if isinstance(raw, dict) else (raw or [])
+    return [e for e in endpoints if not _loopback(_host(e))]
+
+
+def secured(config: Any, endpoints: Sequence[str]) -> bool:
+    """TLS (or QUIC) on every one of ``endpoints`` and the peers authenticated (mutual TLS or
+    user/password)."""
+    if not all(e.split("/", 1)[0] in ("tls", "quic") for e in endpoints):
+        return False
+    mtls = json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+    usrpwd = json.loads(config.get_json("transport/auth/usrpwd")) or {}
+    return mtls or bool(usrpwd.get("dictionary_file") or usrpwd.get("user"))
+
+
+def check_exposure(config: Any, insecure: bool) -> None:
+    """Refuse to listen beyond loopback without TLS and authentication unless ``insecure``
+    (then warn once on stderr)."""
+    import sys
+
+    exposed = exposed_listen(config)
+    if not exposed or secured(config, exposed):
+        return
+    if not insecure:
+        raise BadInput(f"zenoh: listening on {', '.join(exposed)} without TLS and authentication would let anyone on the "
+                       "network command the robots; use the secure configuration (configs/zenoh/secure_router.json5, "
+                       "docs/runtime.md), listen on 127.0.0.1, or pass --insecure")
+    print(f"atugv: warning: --insecure: listening on {', '.join(exposed)} without TLS and authentication", file=sys.stderr, flush=True)
+
+
 @contextmanager
 def open_session(config) -> Iterator["zenoh.Session"]:  # noqa: F821
-    """Open a session from a ``zenoh.Config`` or ``ZenohSettings``; closed on exit."""
+    """Open a session from a ``zenoh.Config`` or ``ZenohSettings``; closed on exit. A
+    configuration that listens beyond loopback without TLS and authentication is refused
+    unless the settings say ``insecure``."""
     import zenoh
 
+    insecure = False
     if isinstance(config, ZenohSettings):
+        insecure = config.insecure
         config = config.to_config()
+    check_exposure(config, insecure)
     try:
         session = zenoh.open(config)
     except Exception as exc:

@@ -81,7 +81,7 @@ def target_plan(data: bytes) -> None:
     except (ValueError, RecursionError):
         return
     try:
-        Streamer(None, doc, StreamSettings(require_verification=False))
+        Streamer(None, doc, StreamSettings(verify=False))
     except BadInput:
         pass
 

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from planner.api import Planner
+from planner.errors import BadInput
 from planner.request import request_from_table
 from planner.vehicle import load_vehicle
 from planner.verify import verify_document
@@ -33,7 +34,7 @@ from runtime.agent import AgentState, Mode, decode_sim_command, encode_mocap_pos
 from runtime.demo import SERVO_MAP, Children, Readiness, _home_elbows
 from runtime.sim import Simulator
 from runtime.simulator.models import SimSettings
-from runtime.streamer import StreamOutcome, StreamSettings, Streamer
+from runtime.streamer import StreamOutcome, StreamSettings, Streamer, check_plan
 from runtime.wire import CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
@@ -271,7 +272,7 @@ def loop(rig, plan):
                 rig.states.clear()
             return sim, geometry
 
-        def stream(session_settings=None, doc=None):
+        def stream(session_settings=None, doc=None, verify=True):
             session = stack.enter_context(open_session(session_settings or peer_settings(connect=[rig.endpoint])))
             # a fresh peer meshes with the others by gossip: wait until it sees every token
             need = {keys.ALIVE_GATEWAY, *(keys.alive_agent_key(c) for c in POWERED)}
@@ -287,7 +288,7 @@ def loop(rig, plan):
             with cond:
                 assert cond.wait_for(lambda: need <= seen, 10.0), f"streamer session sees only {seen}"
             sub.undeclare()
-            streamer = Streamer(session, doc or plan, StreamSettings(start_in=0.5, alive_timeout=3.0))
+            streamer = Streamer(session, doc or plan, StreamSettings(start_in=0.5, alive_timeout=3.0, verify=verify))
             box: dict = {}
 
             def run():
@@ -455,13 +456,17 @@ def test_nan_and_absurd_setpoints(rig, loop, plan):
     streamer.stop("next case")
     assert finished(th, box).outcome is StreamOutcome.ABORTED
     # an absurd position from the stream itself (a corrupted plan that claims to be verified):
-    # from 1 s on, cell 2's setpoints are 1 km away. The agent does not drive towards them (its
-    # tracking-error cut-off): it reports deadman and the streamer stops the whole vehicle
+    # from 1 s on, cell 2's setpoints are 1 km away. The streamer refuses such a plan (its own
+    # verification); past that check (verify=False, the agent's defence in depth is what is
+    # tested here) the agent does not drive towards them (its tracking-error cut-off): it
+    # reports deadman and the streamer stops the whole vehicle
     bad = copy.deepcopy(plan)
     track = bad["samples"]["cells"]["2"]
     for k in range(50, len(track)):
         track[k] = [track[k][0] + 1000.0, track[k][1] + 1000.0]
-    streamer, th, box, _ = stream(doc=bad)
+    with pytest.raises(BadInput, match=r"independent verifier finds it failed: positions_match_q"):
+        check_plan(bad)
+    streamer, th, box, _ = stream(doc=bad, verify=False)
     rig.wait_tracking(plan["id"])
     result = finished(th, box)
     t_bad = time.monotonic() - (time.time() - (result.t_start + float(bad["samples"]["t"][50])))  # as monotonic

@@ -94,8 +94,9 @@ def test_planner_service_killed_while_solving(tmp_path):
             plan_id = json.loads(served)["id"]
             workers = wait_until(lambda: [p for p in children_of(proc.pid) if cpu_s(p) > 0], 10, "the worker")
             base = {p: cpu_s(p) for p in workers}
-            # the door OCP takes seconds; kill the service once its worker is busy solving it
-            replies = client.get("atugv/planner/plan", payload=PlanQuery(load_table_file(SCENARIOS / "door.toml"), "ocp").to_bytes(),
+            # IPOPT on the door takes seconds (its build alone about one); kill the service once
+            # its worker is busy with it
+            replies = client.get("atugv/planner/plan", payload=PlanQuery(load_table_file(SCENARIOS / "door.toml"), "ipopt").to_bytes(),
                                  timeout=60)
             wait_until(lambda: any(cpu_s(p) - base[p] > 0.5 for p in workers), 30, "the solve to start")
             t_kill = time.monotonic()

@@ -207,7 +207,7 @@ def test_fuzz_plan_files_for_verify_and_stream(small_plan, tmp_path_factory, dat
     assert report.to_dict()["passed"] in (True, False)
     try:
         doc = read_plan(path)
-        Streamer(None, doc, StreamSettings(require_verification=True))  # the checks before any I/O
+        Streamer(None, doc, StreamSettings(verify=True))  # the checks before any I/O
     except BadInput as exc:
         assert str(exc)
 

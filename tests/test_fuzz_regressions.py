@@ -62,8 +62,10 @@ def test_plan_regression(verified_plan, case, tmp_path):
     path = tmp_path / "plan.json"
     path.write_text(json.dumps(doc))
     assert verify_file(path).to_dict()["passed"] is False
-    with pytest.raises(BadInput) as err:
-        Streamer(None, read_plan(path), StreamSettings(require_verification=True))
+    with pytest.raises(BadInput):  # the streamer's own verification refuses it first
+        Streamer(None, read_plan(path), StreamSettings(verify=True))
+    with pytest.raises(BadInput) as err:  # and past it, the schedule builder still never crashes
+        Streamer(None, read_plan(path), StreamSettings(verify=False))
     assert spec["expect"] in str(err.value)
 
 

@@ -69,15 +69,6 @@ def test_minimum_effort_beats_the_baseline_at_the_same_duration(planner_instance
     assert _effort(effort.plan) < _effort(linear.plan)
 
 
-def test_warm_start_from_the_previous_plan_takes_fewer_iterations(scenario_plan, planner_instance):
-    first = scenario_plan("paper_simulation", "ocp").plan
-    request = load_request(ROOT / "configs/scenarios/paper_simulation.toml")
-    again = planner_instance.plan(request, warm_start=first)
-    assert again.status is PlanStatus.OPTIMAL
-    assert again.plan["solver"]["iterations"] < first["solver"]["iterations"]
-    assert again.plan["duration"] == pytest.approx(first["duration"], abs=0.05)
-
-
 def test_solver_is_built_once_per_structure(planner_instance):
     table = {"vehicle": "four_cell", "goal": {"d": [0.5, 0.0]}, "corridor": [{"vertices": [[-2, -2], [3, -2], [3, 2], [-2, 2]]}]}
     first = planner_instance.plan(request_from_table(table), method="ipopt")

@@ -113,7 +113,7 @@ def _door_with(**changes):
         (json.dumps({**table("door"), "rate_hz": -5}).encode(), r"rate_hz: must be > 0"),
         (json.dumps({**table("door"), "method": "linear", "colour": 1}).encode(), r"request: unknown key 'colour'"),
         (json.dumps({**_door_with(vehicle="no_such_vehicle"), "method": "linear"}).encode(),
-         r"vehicle: 'no_such_vehicle' is neither a file nor a known vehicle"),
+         r"vehicle: not a shipped vehicle name \(known: four_cell, seven_cell\); over the service a vehicle is a name or an inline table, never a path"),
         (json.dumps({**_door_with(goal={"lambda1": 0.1, "lambda2": 0.1}), "method": "linear"}).encode(),
          r"goal\.lambda1: 0\.1 outside the strain bounds"),
     ],
@@ -256,8 +256,8 @@ def test_service_survives_a_worker_killed_mid_solve(tmp_path):
         with PlannerService(pair.server, ServiceSettings(archive=tmp_path / "a.sqlite", workers=1)) as service:
             assert wait_for_service(pair.client, 10)
             (pid,) = service.worker_pids
-            # a long solve (door at 2 kHz: ~75000 samples, seconds of work) to kill mid-way
-            slow = pair.client.get(keys.PLANNER_PLAN, payload=PlanQuery(table("door"), "linear", 2000.0).to_bytes(),
+            # a long solve (IPOPT on the door: its build alone takes about a second) to kill mid-way
+            slow = pair.client.get(keys.PLANNER_PLAN, payload=PlanQuery(table("door"), "ipopt", 50.0).to_bytes(),
                                    timeout=TIMEOUT)
             wait_until(lambda: service.in_flight == 1, 10, "the service to receive the query")
             os.kill(pid, signal.SIGKILL)

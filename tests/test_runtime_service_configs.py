@@ -20,8 +20,8 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
 
 @pytest.mark.parametrize("name, mode, listen, connect", [
     ("peer_loopback", "peer", ["tcp/127.0.0.1:7447"], []),
-    ("router", "router", ["tcp/0.0.0.0:7447"], []),
-    ("client", "client", None, ["tcp/192.168.1.10:7447"]),
+    ("router", "router", ["tcp/127.0.0.1:7447"], []),
+    ("client", "client", None, ["tcp/127.0.0.1:7447"]),
 ])
 def test_config_files_load(name, mode, listen, connect):
     conf = zenoh.Config.from_file(str(CONFIGS / f"{name}.json5"))

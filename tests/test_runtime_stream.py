@@ -27,7 +27,6 @@ from runtime.streamer import (
     check_plan,
     load_plan_arg,
     publish_abort,
-    verifier_available,
 )
 from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings
@@ -41,12 +40,11 @@ MOTORIZED_SEVEN = ("5-1", "5-2", "6-2", "6-3", "7-1", "7-3")
 
 def plan(dx: float, rate_hz: float = 50.0) -> dict:
     """A real (linear) seven-cell plan moving dx metres; verified when the verifier exists."""
+    from planner.verify import verify_document
+
     doc = Planner().plan({"vehicle": "seven_cell", "corridor": ROOM, "goal": {"d": [dx, 0.0]}},
                          method="linear", rate_hz=rate_hz).plan
-    if verifier_available():
-        from planner.verify import verify_document
-
-        doc["verification"] = verify_document(doc).to_dict()
+    doc["verification"] = verify_document(doc).to_dict()
     return doc
 
 
@@ -177,20 +175,24 @@ def test_refuses_when_only_the_gateway_is_missing(net, agents, short_plan):
 
 
 def test_check_plan_refusals(short_plan):
+    """The streamer verifies the document itself: its own ``verification`` field is not
+    trusted either way."""
+    import copy
+
     with pytest.raises(BadInput, match=r"status is 'failed', only 'optimal' plans are streamed"):
-        check_plan({**short_plan, "status": "failed"}, require_verification=False)
+        check_plan({**short_plan, "status": "failed"})
     without = {k: v for k, v in short_plan.items() if k != "verification"}
-    with pytest.raises(BadInput, match=r"no 'verification'"):
-        check_plan(without, require_verification=True)
-    with pytest.raises(BadInput, match=r"verification did not pass"):
-        check_plan({**short_plan, "verification": {"passed": False}}, require_verification=True)
-    check_plan({**short_plan, "verification": {"passed": True}}, require_verification=True)
-    check_plan(without, require_verification=False)
-    if verifier_available():  # the default follows the verifier's presence
-        with pytest.raises(BadInput, match=r"no 'verification'"):
-            check_plan(without)
-    else:
-        check_plan(without)
+    check_plan(without)  # verified here, no embedded report needed
+    check_plan({**short_plan, "verification": {"passed": False}})  # a stale flag neither
+    moved = copy.deepcopy(short_plan)  # cell 1 moved 0.45 m after verification (the issue's case)
+    moved["samples"]["cells"]["1"] = [[x + 0.45, y] for x, y in moved["samples"]["cells"]["1"]]
+    with pytest.raises(BadInput, match=r"independent verifier finds it failed: .*positions_match_q"):
+        check_plan(moved)
+    edited = copy.deepcopy(short_plan)  # the coordinates edited: the id no longer matches
+    edited["samples"]["q"][5][4] += 0.01
+    with pytest.raises(BadInput, match=r"the id does not match its request and samples .*changed after it was made"):
+        check_plan(edited)
+    check_plan(moved, verify=False)  # transport benchmarks only
 
 
 @pytest.mark.parametrize("settings, match", [
@@ -410,7 +412,7 @@ def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
                                            "linear", 50.0), timeout=60)
         fetched = load_plan_arg(b, served["id"])
     assert fetched == served
-    assert ("verification" in fetched) == verifier_available()
+    assert fetched["verification"]["passed"] is True
     n = len(fetched["samples"]["t"])
     fa.expect_last(n - 1)
     result = Streamer(b, fetched, StreamSettings(start_in=0.2, lead=0.2)).run()
