@@ -5,14 +5,15 @@ Side by side, in one run, on the shipped scenarios and on the generated family
 
 - ``default``: the convex planner (SCP, Clarabel SOCPs), ``--quality fast``; cold (from the
   initial guess, median of ``--runs``) and warm (from its own previous plan);
-- ``best``: the convex planner with ``--quality best`` (32 segments per phase);
+- ``best``: the convex planner with ``--quality best``;
 - ``hires``: the convex planner with 48 segments per phase (the slow high-resolution solve);
 - ``ipopt-tuned``: IPOPT alone (``--method ipopt``) with pinned threads and fixed MUMPS
   orderings; ``ipopt-before``: IPOPT with the settings before this change (adaptive mu,
   MUMPS defaults).
 
-Every plan is checked by the independent verifier. "Best known" is the shortest verified plan
-of all methods; the lower bound is ``planner.solve.lower_bound`` (rest-to-rest time of the
+Every plan is checked by the independent verifier. Plans are made to the limits less the
+default headroom (5 %); the shipped scenarios are also planned with none. "Best known" is the
+shortest verified plan of all methods; the lower bound is ``planner.solve.lower_bound`` (rest-to-rest time of the
 farthest-travelling cell), printed beside it. Then the door scaled to 4-124 cells and
 ``atugv plan configs/scenarios/door.toml`` in a fresh process.
 
@@ -182,10 +183,16 @@ def main() -> int:
     t_start = time.time()
     methods = planners()
     shipped = []
+    no_headroom = []
     for name in SHIPPED:
-        r = measure(name, load_request(ROOT / "configs/scenarios" / f"{name}.toml"), args.runs, methods)
+        req = load_request(ROOT / "configs/scenarios" / f"{name}.toml")
+        r = measure(name, req, args.runs, methods)
         shipped.append(r)
         print(name, {k: (r[k]["status"], r[k]["duration"], round(r[k]["wall"], 3)) for k in METHODS}, flush=True)
+        # the same request planned to the full limits (headroom 0), as the issue's best-known durations were
+        full = request_from_table({**req.source, "limits": {**req.source.get("limits", {}), "headroom": 0.0}}, base_dir=ROOT / "configs/scenarios")
+        no_headroom.append((name, run_one(methods["default"][0], "ocp", full), run_one(methods["hires"][0], "ocp", full),
+                            run_one(methods["ipopt-tuned"][0], "ipopt", full)))
     fam = []
     if not args.quick:
         for name, table in family(DEFAULT_SEED):
@@ -196,13 +203,16 @@ def main() -> int:
             print(name, {k: (r[k]["status"], r[k]["duration"], round(r[k]["wall"], 3)) for k in METHODS}, flush=True)
     scaling = {}
     p, m = methods["default"]
+    fixed = Planner(replace(PlannerSettings(time_limit_s=TIME_LIMIT), refine=False))
     for levels in (1, 2, 3, 4, 5):
         v = subdivided_vehicle(levels)
         req = request_from_table(scaled_door(v))
         first = run_one(p, m, req)
         again = [run_one(p, m, req) for _ in range(args.runs)]
+        same = [run_one(fixed, "ocp", req) for _ in range(args.runs)]
         scaling[len(v.cells)] = (first, statistics.median(r["solve_wall"] or r["wall"] for r in again), statistics.median(r["wall"] for r in again),
-                                 len(first["doc"]["samples"]["t"]) if first["doc"] else 0)
+                                 len(first["doc"]["samples"]["t"]) if first["doc"] else 0,
+                                 statistics.median(r["solve_wall"] or r["wall"] for r in same), same[0]["duration"])
         print("cells", len(v.cells), first["status"], first["duration"], scaling[len(v.cells)][1:], flush=True)
     fresh, fresh_line = fresh_process(args.runs)
 
@@ -210,7 +220,8 @@ def main() -> int:
     lines.append(f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores, BLAS/OpenMP pinned to one thread; "
                  f"{time.strftime('%Y-%m-%d')}; {args.runs} runs per timing (median); wall-clock times of `Planner.plan` "
                  "(pre-check, solve, plan document, independent verification). Every plan counted as solved passed the independent verifier.")
-    lines += ["", "Methods: `default` = convex planner, `--quality fast` (12 segments per phase); `best` = `--quality best` (32); "
+    lines += ["", "Methods: `default` = convex planner, `--quality fast` (12 segments per phase, refined up to 24 where segments are "
+              "longer than the time to reach v_max); `best` = `--quality best` (24, refined up to 48 to half that time); "
               "`hires` = 48 segments per phase; `ipopt-tuned` = `--method ipopt` (pinned threads, fixed MUMPS orderings, monotone mu); "
               "`ipopt-before` = IPOPT with the settings before this change (adaptive mu, MUMPS defaults). `cold` = from the initial guess, "
               "`warm` = from the previous plan of the same request. Best known = the shortest verified plan of all five; durations are on "
@@ -218,6 +229,12 @@ def main() -> int:
     lines.append("### Shipped scenarios")
     lines.append("")
     lines += table_rows(shipped)
+    lines += ["", "The same scenarios planned to the full limits (`headroom = 0`), the setting of the best-known durations quoted in "
+              "issue 9 (paper_experiment 6.056 s and paper_simulation 5.808 s, certified optimal; door 21.13 s; corridor_turn 27.19 s; "
+              "from independent high-resolution solves, not reproduced here):", "",
+              "| scenario | lower bound | default s | hires (48) s | IPOPT tuned s |", "|---|---|---|---|---|"]
+    for (name, d, h, i), r in zip(no_headroom, shipped):
+        lines.append(f"| {name} | {r['lb']:.3f} | {fmt_d(d)} ({fmt_t(d['wall'])}) | {fmt_d(h)} | {fmt_d(i)} |")
     if fam:
         expected = {r["name"] for r in fam if r["name"].startswith("door-") and r["name"].endswith("-0")}
         lines += ["", f"### Generated family ({len(fam)} scenarios, seed {DEFAULT_SEED}, `bench/scenario_family.py`)", ""]
@@ -226,18 +243,22 @@ def main() -> int:
     lines += ["", "### Scaling (door scaled with each vehicle's narrowest width; default method)", "",
               "Planning = pre-check, guess and SOCPs up to the trajectory; total adds the plan document (every cell and link at "
               "50 Hz) and its independent verification, which grow with cells x samples.", "",
-              "| cells | status | duration s | samples | planning (median) | vs 7 cells | total with document and verification |",
-              "|---|---|---|---|---|---|---|"]
+              "| cells | status | duration s | samples | planning (median) | vs 7 cells | total with document and verification | "
+              "planning at 12 segments per phase (no refinement) | vs 7 cells | its duration s |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     t7 = scaling.get(7, (None, None))[1]
-    for n, (first, t, total, samples) in scaling.items():
+    f7 = scaling.get(7, (None,) * 6)[4]
+    for n, (first, t, total, samples, tf, df) in scaling.items():
         lines.append(f"| {n} | {first['status']} | {first['duration'] if first['duration'] is not None else '–'} | {samples} | {fmt_t(t)} | "
-                     f"{(f'{t / t7:.2f}x') if t7 else '–'} | {fmt_t(total)} |")
+                     f"{(f'{t / t7:.2f}x') if t7 else '–'} | {fmt_t(total)} | {fmt_t(tf)} | {(f'{tf / f7:.2f}x') if f7 else '–'} | "
+                     f"{df if df is not None else '–'} |")
     lines += ["", f"`atugv plan configs/scenarios/door.toml` in a fresh process (interpreter start, imports, plan, verification, summary): "
               f"median {fresh:.2f} s wall (`{fresh_line.strip()}`).", ""]
     door = next(r for r in shipped if r["name"] == "door")
     lines.append("Targets (issue 9): "
                  f"door warm {fmt_t(door['default'].get('warm'))} (target <= 100 ms), cold {fmt_t(door['default'].get('cold'))} (<= 300 ms); "
-                 f"fresh process {fresh:.2f} s (<= 1.5 s); 124 cells {scaling[124][1] / t7:.2f}x 7 cells in planning time (<= 1.5x)"
+                 f"fresh process {fresh:.2f} s (<= 1.5 s); 124 cells {scaling[124][4] / f7:.2f}x 7 cells in planning time at the same "
+                 f"discretization ({scaling[124][1] / t7:.2f}x with the default refinement, which gives the 21x longer plan more segments) (<= 1.5x)"
                  + (f"; family: see the summary (>= 98 % solved, p95 <= 1 s cold, within 2 % of best known, "
                     "no longer than IPOPT + 0.5 %)." if fam else "."))
     if fam:

@@ -154,7 +154,7 @@ def register(subparsers: Any) -> None:
                    help=f"answer within S seconds (default {defaults.time_limit_s:g})")
     p.add_argument("--polish", action="store_true", help="also run IPOPT from the convex plan; keep it when verified and shorter")
     p.add_argument("--quality", choices=[q.value for q in Quality], default=defaults.quality.value,
-                   help=f"segments per phase: fast (12) or best (32) (default {defaults.quality.value})")
+                   help=f"discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48) (default {defaults.quality.value})")
     p.add_argument("--force", action="store_true", help="write the plan even if it failed")
     p.set_defaults(handler=_plan)
 

@@ -70,14 +70,31 @@ class NlpSettings:
 
 
 class Quality(str, Enum):
-    """``fast``: 12 segments per phase (within 1-2 % of the best known on the benchmark);
-    ``best``: 32 (slower, within a few tenths of a percent)."""
+    """What a plan's discretization aims at (bench/RESULTS.md says what each reaches):
+    ``fast`` — 12 segments per phase, refined where segments are longer than the time to reach
+    v_max, up to 24 per phase; ``best`` — 24, refined to half that time, up to 48."""
 
     FAST = "fast"
     BEST = "best"
 
 
-SEGMENTS = {Quality.FAST: 12, Quality.BEST: 32}
+@dataclass(frozen=True)
+class Discretization:
+    """Segments per phase, and the coarse-to-fine refinement: when the segments are longer
+    than 1.5 x ``refine_ramp_fraction`` x v_max / a_max, the converged plan is solved again with
+    segments of that length, at most ``max_segments_per_phase`` per phase and ``max_segments``
+    in all."""
+
+    segments_per_phase: int
+    refine_ramp_fraction: float
+    max_segments_per_phase: int
+    max_segments: int
+
+
+DISCRETIZATION = {
+    Quality.FAST: Discretization(12, 1.0, 24, 96),
+    Quality.BEST: Discretization(24, 0.5, 48, 192),
+}
 
 
 @dataclass(frozen=True)
@@ -92,16 +109,14 @@ class PlannerSettings:
     socp: SocpSettings | None = None  # None: SocpSettings with the quality's segment count
     nlp: NlpSettings = field(default_factory=NlpSettings)
     disable_scp: bool = False  # tests and benchmarks: the IPOPT path alone
-    # coarse-to-fine: when the segments are much longer than the time the vehicle needs to
-    # reach v_max (v_max / a_max), the converged plan is solved again on a finer grid
-    refine_ramp_fraction: float = 0.5  # target segment duration, as a fraction of v_max / a_max
-    max_segments_per_phase: int = 48
-    max_segments: int = 192  # all phases together
+    refine: bool = True  # coarse-to-fine, as the quality's Discretization says
+
+    @property
+    def discretization(self) -> Discretization:
+        return DISCRETIZATION[self.quality]
 
     def socp_settings(self) -> SocpSettings:
-        return self.socp or SocpSettings(segments_per_phase=SEGMENTS[self.quality])
-
-
+        return self.socp or SocpSettings(segments_per_phase=self.discretization.segments_per_phase)
 
 
 @dataclass(frozen=True)

@@ -167,8 +167,10 @@ def plan_optimal(
         check_request(request)
     except Infeasible as exc:
         return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
+    lb = lower_bound(request)  # under the request's own limits: a bound on any plan
+    document_request = request  # the plan records (and the verifier checks) the request's limits
+    request = replace(request, vehicle=request.vehicle.with_limits(request.limits.planning()))
     data = ProblemData.of(request)
-    lb = lower_bound(request)
     if lb is not None:
         check_samples(lb, rate_hz, "plan (from the lower bound on its duration)")
     attempts = _Attempts()
@@ -181,7 +183,7 @@ def plan_optimal(
             info["warm_start"] = f"unusable, ignored: {exc}"
     best: dict[str, Any] | None = None
     if method == "ipopt" or settings.disable_scp:
-        return _nlp_result(request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
+        return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
 
     socp = settings.socp_settings()
     tr = SocpTranscription(request.vehicle, data.phases, tuple(len(r.vertices) for r in request.corridor), data.mask, socp)
@@ -233,7 +235,7 @@ def plan_optimal(
         solver_info["constraints"] = sum(b.rows for b in prog.blocks)
         solver_info["optimized_duration"] = sol.duration
         solver_info["wall_time_s"] = time.perf_counter() - t_start
-        best = _document(request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, "optimal", active)
+        best = _document(document_request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, "optimal", active)
         if _status(best) is not PlanStatus.OPTIMAL:
             attempts.notes.append("convex planner: " + best["message"])
     else:
@@ -252,7 +254,7 @@ def plan_optimal(
     if want_nlp:
         guess_traj = outcome.solution.splines if outcome.solution is not None else (
             outcome.reference.splines if outcome.reference is not None else None)
-        nlp = _nlp_result(request, rate_hz, settings, nlp_cache, guess_traj, deadline, t_start, lb, info, attempts,
+        nlp = _nlp_result(request, document_request, rate_hz, settings, nlp_cache, guess_traj, deadline, t_start, lb, info, attempts,
                           role="polish" if ok else "fallback")
         if nlp.status is PlanStatus.OPTIMAL and (not ok or nlp.plan["duration"] < best["duration"]):
             nlp.plan["solver"]["after"] = "polish of the convex plan" if ok else "; ".join(attempts.notes)
@@ -275,14 +277,17 @@ def plan_optimal(
 
 def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings) -> int | None:
     """A finer segment count when the current segments are more than 1.5 times the target
-    (``refine_ramp_fraction`` of the time to reach v_max), None otherwise."""
+    (the quality's ``refine_ramp_fraction`` of the time to reach v_max), None otherwise."""
+    if not settings.refine:
+        return None
+    d = settings.discretization
     lim = request.limits
-    target = settings.refine_ramp_fraction * lim.v_max / lim.a_max
+    target = d.refine_ramp_fraction * lim.v_max / lim.a_max
     longest = float(np.max(splines.T)) / splines.segments
     if longest <= 1.5 * target:
         return None
     n = int(np.ceil(float(np.max(splines.T)) / target))
-    n = min(n, settings.max_segments_per_phase, settings.max_segments // splines.phases)
+    n = min(n, d.max_segments_per_phase, d.max_segments // splines.phases)
     return n if n > splines.segments * 1.25 else None
 
 
@@ -319,7 +324,8 @@ def _nlp_fits(request: PlanRequest, settings: PlannerSettings, cache: dict[Any, 
     return built or left > 2 * NLP_BUILD_S
 
 
-def _nlp_result(request: PlanRequest, rate_hz: float, settings: PlannerSettings, cache: dict[Any, Any] | None, guess: Any,
+def _nlp_result(request: PlanRequest, document_request: PlanRequest, rate_hz: float, settings: PlannerSettings,
+                cache: dict[Any, Any] | None, guess: Any,
                 deadline: float, t_start: float, lb: float | None, info: dict[str, Any], attempts: _Attempts,
                 role: str = "primary") -> PlanResult:
     out = solve_nlp(request, rate_hz=rate_hz, cache=cache, guess=guess, settings=settings.nlp, deadline=deadline)
@@ -329,7 +335,7 @@ def _nlp_result(request: PlanRequest, rate_hz: float, settings: PlannerSettings,
         return PlanResult(PlanStatus.FAILED, out.message, None, info)
     status = PlanStatus.OPTIMAL if out.status is NlpStatus.OPTIMAL else PlanStatus.FAILED
     bounds = np.concatenate([[0.0], [p["t1"] for p in out.phases]])
-    doc = _document(request, out.trajectory, bounds, rate_hz, solver, status, out.message, out.active)
+    doc = _document(document_request, out.trajectory, bounds, rate_hz, solver, status, out.message, out.active)
     if _status(doc) is not PlanStatus.OPTIMAL:
         attempts.notes.append("IPOPT: " + doc["message"])
         return PlanResult(PlanStatus.FAILED, doc["message"], doc, info)

@@ -31,7 +31,7 @@ from planner.schema import (
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 VEHICLE_DIR = CONFIG_DIR / "vehicles"
 
-LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance")
+LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance", "headroom")
 VEHICLE_KEYS = ("name", "cell_radius", "arm_length", "boundary", "cells", "limits")
 CELL_KEYS = ("id", "neighbors", "powered", "motorized", "arm_lengths")
 
@@ -39,8 +39,10 @@ CELL_KEYS = ("id", "neighbors", "powered", "motorized", "arm_lengths")
 @dataclass(frozen=True)
 class Limits:
     """Motion limits: every cell's speed (m/s) and acceleration (m/s^2), elbow angle range (deg),
-    elbow rate (rad/s), the largest principal strain, and the clearance (m) every cell's disk
-    keeps from the walls (room for tracking error; 0 allowed)."""
+    elbow rate (rad/s), the largest principal strain, the clearance (m) every cell's disk
+    keeps from the walls (room for tracking error; 0 allowed), and the headroom: the share of
+    the rate limits the planner leaves unused, so that the robots' and servos' feedback can
+    still correct a lag when the plan runs at its limits (0 allowed)."""
 
     v_max: float = 0.5
     a_max: float = 0.5
@@ -49,6 +51,7 @@ class Limits:
     elbow_rate_max: float = 1.5
     lambda_max: float = 1.0
     clearance: float = 0.05
+    headroom: float = 0.05  # share of v_max, a_max and elbow_rate_max left to the feedback
 
     @property
     def elbow_min(self) -> float:
@@ -61,6 +64,11 @@ class Limits:
     def to_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in LIMIT_KEYS}
 
+    def planning(self) -> "Limits":
+        """The limits a planner plans to: the rate limits less the headroom, no headroom left."""
+        k = 1.0 - self.headroom
+        return replace(self, v_max=self.v_max * k, a_max=self.a_max * k, elbow_rate_max=self.elbow_rate_max * k, headroom=0.0)
+
     def updated(self, table: Mapping[str, Any], where: str) -> "Limits":
         """These limits with the keys of ``table`` overriding; validated."""
         require_table(table, where)
@@ -69,6 +77,8 @@ class Limits:
         for key in table:
             if key == "clearance":
                 values[key] = as_float(table[key], f"{where}.{key}", minimum=0.0)
+            elif key == "headroom":
+                values[key] = as_float(table[key], f"{where}.{key}", minimum=0.0, maximum=0.5)
             else:
                 values[key] = as_float(table[key], f"{where}.{key}", positive=True)
         out = Limits(**values)

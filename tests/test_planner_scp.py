@@ -364,8 +364,14 @@ def test_narrowest_width_is_attained_without_binding_elbows():
 
 @pytest.mark.parametrize("name", ["paper_experiment", "paper_simulation", "door", "corridor_turn"])
 def test_lower_bound_holds_and_is_close_for_open_rooms(scenario_plan, name):
+    from dataclasses import replace
+
     plan = scenario_plan(name).plan
-    lb = lower_bound(load_request(ROOT / "configs/scenarios" / f"{name}.toml"))
+    req = load_request(ROOT / "configs/scenarios" / f"{name}.toml")
+    lb = lower_bound(req)
     assert lb <= plan["duration"]
+    # the planner plans to the limits less the headroom: the bound under those limits
+    planned = lower_bound(replace(req, vehicle=req.vehicle.with_limits(req.limits.planning())))
+    assert lb < planned <= plan["duration"]
     if name.startswith("paper"):
-        assert plan["duration"] <= lb * 1.02  # the open-room plans are within 2 % of the bound
+        assert plan["duration"] <= planned * 1.02  # the open-room plans are within 2 % of that bound

@@ -144,25 +144,30 @@ def test_segment_sped_up_past_v_max(case):
     t = _times(doc)
     sp = speeds(doc)
     # a time-optimal plan is at a_max right up to where it reaches v_max: centre the speed-up
-    # where the plan coasts near its top speed, so that only the speed limit is crossed
+    # where the plan coasts near its top speed, so that only the speed limit is crossed. The
+    # speed-up is 5 % past v_max at the plan's top speed (the planner keeps a headroom below
+    # v_max); it scales the plan's acceleration by (1 + eps)^2 and adds about eps v 2 pi / w.
     acc = np.linalg.norm(np.stack([np.asarray(x, float) for x in doc["samples"]["cell_acceleration"].values()], axis=1), axis=-1).max(axis=1)
     a_max = doc["limits"]["a_max"]
+    v_max = doc["limits"]["v_max"]
+    eps = 1.05 * v_max / float(sp.max()) - 1.0
     k, width = int(np.argmax(sp.max(axis=1))), 0.0
-    for cand in np.argsort(-sp.max(axis=1), kind="stable")[: len(t) // 4]:
+    top = np.flatnonzero(sp.max(axis=1) >= 0.99 * sp.max())  # at (about) the top speed, widest window first
+    for cand in sorted(top, key=lambda c: -min(t[c], t[-1] - t[c])):
         w = min(3.0, 0.6 * min(t[cand], t[-1] - t[cand]))
         window = np.abs(t - t[cand]) <= w / 2
-        if w > 0.5 and acc[window].max() <= 0.6 * a_max:
+        added = eps * float(sp.max()) * 2 * np.pi / max(w, 1e-9)
+        if w > 0.5 and acc[window].max() * (1 + eps) ** 2 + added <= 0.95 * a_max:
             k, width = int(cand), w
             break
     else:
         width = min(3.0, 0.6 * min(t[k], t[-1] - t[k]))
-    mutated = sped_up_segment(doc, t[k], width, 0.05)
+    mutated = sped_up_segment(doc, t[k], width, eps)
     check = _only(verify_document(mutated), "speed")
-    v_max = doc["limits"]["v_max"]
     assert check.worst > v_max and check.limit == v_max
     assert abs(check.time - t[k]) <= width / 2
     fast_cell = list(doc["samples"]["cells"])[int(np.argmax(sp[k]))]
-    assert check.where == f"cell {fast_cell}" or check.worst == pytest.approx(sp.max() * 1.05, rel=0.02)
+    assert check.where == f"cell {fast_cell}" or check.worst == pytest.approx(sp.max() * (1 + eps), rel=0.02)
 
 
 @pytest.mark.timeout(600)

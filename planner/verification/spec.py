@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import numpy as np
 
 POSE_KEYS = ("lambda1", "lambda2", "sigma_r", "sigma_d", "d")
-LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance")
+LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance", "headroom")
 
 
 class Unreadable(Exception):
