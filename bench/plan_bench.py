@@ -105,7 +105,7 @@ def pct(x: float) -> float:
 
 
 def table_rows(results: list[dict]) -> list[str]:
-    lines = ["| scenario | lower bound | best known | default s | vs best | cold | warm | best (32) s | hires (48) s | IPOPT tuned s (time) | IPOPT before s (time) |",
+    lines = ["| scenario | lower bound | best known | default s | vs best | cold | warm | best s | hires (48) s | IPOPT tuned s (time) | IPOPT before s (time) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         d = r["default"]

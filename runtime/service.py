@@ -59,6 +59,9 @@ def _worker_init(barrier: Any, started: Any = None, memory_mb: int = 0) -> None:
     from planner.threads import pin_environment
 
     pin_environment()
+    # Ctrl-C in the terminal reaches the whole process group: the service shuts the workers
+    # down itself, a worker must not die of it mid-solve with a traceback
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if memory_mb > 0:  # a runaway solve fails with MemoryError (a 'failed' reply), not a host OOM
         import resource
 
@@ -553,16 +556,10 @@ class PlannerService:
         """Zenoh callback: parse and validate (a bad request is answered at once, never
         queued), admit (``busy`` when the queue or this client's share is full), hand to the
         pool, return. Replies come from ``_send_reply``."""
-        from planner.bounds import check_rate
-        from planner.request import request_from_table
-
         job = self._keep(query)
         outcome: Future = Future()
         try:
-            payload = _payload_bytes(query, self.settings.max_request_bytes)
-            parsed = PlanQuery.from_bytes(payload)
-            check_rate(parsed.rate_hz, "rate_hz")
-            request_from_table(parsed.request, allow_paths=False)
+            parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes))
             self._admit(job, parsed.client)
             deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
             solved = self._solve(parsed, deadline)
@@ -657,6 +654,19 @@ class PlannerService:
                 query.drop()
             except Exception:
                 pass
+
+
+def validate_query(payload: bytes) -> PlanQuery:
+    """A plan query as the service takes it, or the ``BadInput`` its reply names: the wire
+    format, the sample rate, and the request with its work bounds — a vehicle by name or inline
+    table only, never a path on this machine. Nothing is solved."""
+    from planner.bounds import check_rate
+    from planner.request import request_from_table
+
+    parsed = PlanQuery.from_bytes(payload)
+    check_rate(parsed.rate_hz, "rate_hz")
+    request_from_table(parsed.request, allow_paths=False)
+    return parsed
 
 
 def _signal_name(code: int) -> str:
@@ -788,5 +798,6 @@ def run_serve(args: Any) -> int:
 
 __all__ = [
     "run_serve", "wait_for_termination", "wait_for_service", "PlannerService", "ServiceSettings", "solve_job", "failed_checks", "request_plan", "request_plan_bytes",
+    "validate_query",
     "fetch_plan", "fetch_plan_bytes", "DEFAULT_ARCHIVE",
 ]

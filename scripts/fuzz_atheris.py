@@ -108,7 +108,19 @@ def _agent():
     return RobotAgent(None, 1, _AGENT["vehicle"])
 
 
-TARGETS = {"serial": target_serial, "wire": target_wire, "agent": target_agent, "plan": target_plan}
+def target_request(data: bytes) -> None:
+    """Plan queries through the service's own validation (wire format, rate, request with its
+    work bounds, vehicle names only): a ``BadInput`` or a valid query, never another error."""
+    from planner.errors import BadInput
+    from runtime.service import validate_query
+
+    try:
+        validate_query(data)
+    except BadInput:
+        pass
+
+
+TARGETS = {"serial": target_serial, "wire": target_wire, "agent": target_agent, "plan": target_plan, "request": target_request}
 
 SEEDS = {
     "serial": [b"\x00\x05\x01\x02\x05\x00", b"\x02\x01\x00"],

@@ -104,12 +104,14 @@ def test_query_regression(case):
     from planner.api import Planner
     from planner.errors import AtugvError
     from planner.schema import load_table_file
-    from runtime.wire import ErrorReply, PlanQuery
+    from runtime.wire import ErrorReply
+
+    from runtime.service import validate_query
 
     spec = json.loads(case.read_text())
     table = {**load_table_file(ROOT / "configs" / "scenarios" / f"{spec['base']}.toml"), **spec["set"]}
     with pytest.raises(AtugvError) as err:
-        query = PlanQuery.from_bytes(json.dumps(table).encode())
+        query = validate_query(json.dumps(table).encode())  # what the service checks before queueing
         Planner().plan(query.request, method="linear")
     reply = ErrorReply.from_exception(err.value)
     assert reply.kind == spec["expect_kind"]

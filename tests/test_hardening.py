@@ -381,3 +381,24 @@ def test_control_characters_from_a_vehicle_name_are_escaped(tmp_path, capsys):
     code = atugv_cli.main(["agent", "--vehicle", str(path), "--cell", "9"])
     err = capsys.readouterr().err
     assert code == 2 and "\x1b" not in err and "\\x1b[2J" in err
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_on_serve_stops_it_without_worker_tracebacks(tmp_path):
+    """Ctrl-C in a terminal signals the whole process group: the service and its workers."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "atugv_cli", "serve", "--workers", "1", "--archive", str(tmp_path / "a.sqlite"),
+                             "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as client:
+            assert wait_for_service(client, 60), "atugv serve never came up"
+            assert request_plan(client, PlanQuery(table("paper_experiment"), "linear"), timeout=TIMEOUT)["status"] == "optimal"
+            os.killpg(proc.pid, signal.SIGINT)
+            assert proc.wait(60) == 0
+        err = proc.stderr.read()
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-2000:]
+        assert "atugv serve: stopped" in err
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
