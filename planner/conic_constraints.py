@@ -151,25 +151,33 @@ def norm_bounded_by_duration(name: str, rate_map: PointMap | None, rows6: np.nda
     return ConeBlock(name, Cone.SOC, F.tocsr(), g, 3)
 
 
-def strain_max(name: str, point_map: PointMap, aux_cols: np.ndarray, lambda_max: float) -> list[ConeBlock]:
-    """``|alpha| + |beta| <= lambda_max`` (largest strain), exact: ``|alpha| <= t``,
-    ``|beta| <= lambda_max - t``. Convex, so control points suffice."""
-    lam = _positive(lambda_max, name)
+def _alpha_plus_beta(name: str, point_map: PointMap, aux_cols: np.ndarray, bound: float,
+                     duration_cols: np.ndarray | None = None) -> list[ConeBlock]:
+    """``|alpha| + |beta| <= bound`` (times T when ``duration_cols`` are given) per point, with
+    one auxiliary t per point: ``|alpha| <= t`` and ``|beta| <= bound (T) - t``."""
     n = point_map.n
     aux_cols = np.asarray(aux_cols, int)
     if len(aux_cols) != n:
         raise BadInput(f"{name}: need one auxiliary variable per point ({n}), got {len(aux_cols)}")
+    axis = np.arange(n) * 3
     coeff = np.zeros((3, 6))
     coeff[1:] = ALPHA
-    Fa = per_point(coeff, point_map)
-    axis = np.arange(n) * 3
-    Fa = Fa + column(Fa.shape[1], Fa.shape[0], [(axis, aux_cols, 1.0)])
+    Fa = per_point(coeff, point_map) + column(point_map.nvar, 3 * n, [(axis, aux_cols, 1.0)])
     coeff[1:] = BETA
-    Fb = per_point(coeff, point_map)
-    Fb = Fb + column(Fb.shape[1], Fb.shape[0], [(axis, aux_cols, -1.0)])
+    rhs = [(axis, aux_cols, -1.0)]
     gb = np.zeros(3 * n)
-    gb[axis] = lam
+    if duration_cols is None:
+        gb[axis] = bound
+    else:
+        rhs.append((axis, np.asarray(duration_cols, int), bound))
+    Fb = per_point(coeff, point_map) + column(point_map.nvar, 3 * n, rhs)
     return [ConeBlock(name, Cone.SOC, Fa.tocsr(), np.zeros(3 * n), 3), ConeBlock(name, Cone.SOC, Fb.tocsr(), gb, 3)]
+
+
+def strain_max(name: str, point_map: PointMap, aux_cols: np.ndarray, lambda_max: float) -> list[ConeBlock]:
+    """``|alpha| + |beta| <= lambda_max`` (largest strain), exact. Convex, so control points
+    suffice."""
+    return _alpha_plus_beta(name, point_map, aux_cols, _positive(lambda_max, name))
 
 
 def strain_min_restricted(name: str, point_map: PointMap, theta: np.ndarray, lambda_min: float,
@@ -226,15 +234,4 @@ def spectral_rate(name: str, rate_map: PointMap, aux_cols: np.ndarray, duration_
     ``|Q' u|`` for every unit direction u; with limit = w min(rho cos(theta_hi / 2)) it bounds
     every elbow rate (``|theta'| <= |Q' u| |a_i - a_j| / ((L + r) cos(theta / 2))``).
     Linear per segment in s, so knots suffice."""
-    limit = _positive(limit, name)
-    n = rate_map.n
-    aux_cols = np.asarray(aux_cols, int)
-    coeff = np.zeros((3, 6))
-    coeff[1:] = ALPHA
-    Fa = per_point(coeff, rate_map)
-    axis = np.arange(n) * 3
-    Fa = Fa + column(Fa.shape[1], Fa.shape[0], [(axis, aux_cols, 1.0)])
-    coeff[1:] = BETA
-    Fb = per_point(coeff, rate_map)
-    Fb = Fb + column(Fb.shape[1], Fb.shape[0], [(axis, aux_cols, -1.0), (axis, np.asarray(duration_cols, int), limit)])
-    return [ConeBlock(name, Cone.SOC, Fa.tocsr(), np.zeros(3 * n), 3), ConeBlock(name, Cone.SOC, Fb.tocsr(), np.zeros(3 * n), 3)]
+    return _alpha_plus_beta(name, rate_map, aux_cols, _positive(limit, name), duration_cols)

@@ -43,3 +43,47 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def scenario_table(name: str) -> dict:
+    """A shipped scenario's request table (configs/scenarios/NAME.toml)."""
+    from planner.schema import load_table_file
+
+    return load_table_file(ROOT / "configs" / "scenarios" / f"{name}.toml")
+
+
+def wait_until(predicate, timeout: float, what: str):
+    """Poll a condition with a deadline (the condition is the synchronisation, not the sleep);
+    returns its last (true) value."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not (value := predicate()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.005)
+    return value
+
+
+def only_error(replies):
+    """The one error reply (an ``ErrorReply``) of a Zenoh get; fails on an ok reply or none."""
+    from runtime.wire import ErrorReply, decode_plan_reply
+
+    out = []
+    for r in replies:
+        assert r.ok is None, "expected an error reply"
+        out.append(decode_plan_reply(r.err.payload.to_bytes()))
+    assert len(out) == 1 and isinstance(out[0], ErrorReply), out
+    return out[0]
+
+
+def cell_effort(plan: dict) -> float:
+    """Integral of the summed squared cell accelerations, from a plan's sampled positions."""
+    import numpy as np
+
+    t = np.asarray(plan["samples"]["t"])
+    pos = np.stack([np.asarray(v) for v in plan["samples"]["cells"].values()], axis=1)
+    dt = t[1] - t[0]
+    acc = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / dt**2
+    return float((acc**2).sum() * dt)
+

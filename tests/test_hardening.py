@@ -15,35 +15,23 @@ from pathlib import Path
 import pytest
 
 import atugv_cli
-from conftest import ROOT, free_port
+from conftest import ROOT, free_port, only_error, wait_until
+from conftest import scenario_table as table
 from planner.errors import BadInput
 from planner.nlp import SolverCache
-from planner.schema import load_table_file
 from runtime import keys
 from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
-from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
+from runtime.wire import PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import ZenohSettings, check_exposure, open_session, peer_settings
 
 SCENARIOS = ROOT / "configs" / "scenarios"
 TIMEOUT = 60.0
 
 
-def table(name: str) -> dict:
-    return load_table_file(SCENARIOS / f"{name}.toml")
 
 
-def wait_until(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
-def only_error(replies) -> ErrorReply:
-    out = [decode_plan_reply(r.err.payload.to_bytes()) for r in replies if r.ok is None]
-    assert len(out) == 1 and isinstance(out[0], ErrorReply), out
-    return out[0]
 
 
 @pytest.fixture

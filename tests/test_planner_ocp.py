@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import ROOT, SCENARIOS
+from conftest import ROOT, cell_effort, SCENARIOS
 from planner import constraints as C
 from planner.errors import BadInput
 from planner.layout import VectorLayout
@@ -43,13 +43,6 @@ def test_never_slower_than_the_baseline(scenario_plan, name):
         assert ocp["duration"] <= linear["duration"]
 
 
-def _effort(plan: dict) -> float:
-    """Integral of the summed squared cell accelerations, from sampled positions."""
-    t = np.asarray(plan["samples"]["t"])
-    pos = np.stack([np.asarray(v) for v in plan["samples"]["cells"].values()], axis=1)
-    dt = t[1] - t[0]
-    acc = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / dt**2
-    return float((acc**2).sum() * dt)
 
 
 def test_minimum_effort_beats_the_baseline_at_the_same_duration(planner_instance):
@@ -66,7 +59,7 @@ def test_minimum_effort_beats_the_baseline_at_the_same_duration(planner_instance
     table.pop("objective")
     linear = planner_instance.plan(request_from_table(table), method="linear", duration=12.0)
     assert linear.plan["duration"] == pytest.approx(12.0)
-    assert _effort(effort.plan) < _effort(linear.plan)
+    assert cell_effort(effort.plan) < cell_effort(linear.plan)
 
 
 def test_solver_is_built_once_per_structure(planner_instance):

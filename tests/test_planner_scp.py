@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import ROOT
+from conftest import ROOT, cell_effort
 from planner import conic_constraints as K
 from planner.api import Planner
 from planner.errors import BadInput
@@ -92,12 +92,6 @@ def test_rotation_through_the_corner(scenario_plan):
     assert math.atan2(m.m21 - m.m12, m.m11 + m.m22) == pytest.approx(math.pi / 2, abs=1e-5)
 
 
-def _effort(plan: dict) -> float:
-    t = np.asarray(plan["samples"]["t"])
-    pos = np.stack([np.asarray(v) for v in plan["samples"]["cells"].values()], axis=1)
-    dt = t[1] - t[0]
-    acc = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / dt**2
-    return float((acc**2).sum() * dt)
 
 
 def test_minimum_effort_beats_the_time_optimal_plan_slowed_to_the_same_duration(planner_instance):
@@ -114,7 +108,7 @@ def test_minimum_effort_beats_the_time_optimal_plan_slowed_to_the_same_duration(
     assert verify_document(effort.plan).passed
     slow = slowed(fastest, D / fastest["duration"])
     assert verify_document(slow).passed
-    assert _effort(effort.plan) < _effort(slow)
+    assert cell_effort(effort.plan) < cell_effort(slow)
 
 
 def test_minimum_effort_shorter_than_possible(planner_instance):

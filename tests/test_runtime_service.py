@@ -10,14 +10,12 @@ import sqlite3
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
 
 from planner.api import Planner
 from planner.errors import BadInput, Infeasible, SolverFailure
-from planner.schema import load_table_file
 from runtime import keys
 from runtime.archive import ArchiveThread, PlanArchive
 from runtime.service import (
@@ -32,35 +30,21 @@ from runtime.service import (
     solve_job,
     wait_for_service,
 )
-from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
+from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
+from conftest import free_port, wait_until
+from conftest import only_error as error_of
+from conftest import scenario_table as table
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
 TIMEOUT = 60.0
 
 
-def table(name: str) -> dict:
-    return load_table_file(SCENARIOS / f"{name}.toml")
 
 
-def wait_until(predicate, timeout: float, what: str) -> None:
-    """Poll a condition with a deadline (the condition is the synchronisation, not the sleep)."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.005)
 
 
-def error_of(replies) -> ErrorReply:
-    out = []
-    for r in replies:
-        assert r.ok is None, "expected an error reply"
-        out.append(decode_plan_reply(r.err.payload.to_bytes()))
-    assert len(out) == 1 and isinstance(out[0], ErrorReply)
-    return out[0]
 
 
 class Pair:

@@ -11,25 +11,20 @@ from pathlib import Path
 import pytest
 
 from planner.errors import BadInput, SolverFailure
-from planner.schema import load_table_file
 from runtime import keys
 from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
-from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
+from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
+from conftest import only_error
+from conftest import scenario_table as table
 from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
 
 
-def table(name: str) -> dict:
-    return load_table_file(SCENARIOS / f"{name}.toml")
 
 
-def only_error(replies) -> ErrorReply:
-    got = [decode_plan_reply(r.err.payload.to_bytes()) for r in replies if r.err is not None]
-    assert len(got) == 1 and isinstance(got[0], ErrorReply), got
-    return got[0]
 
 
 @pytest.fixture()
@@ -73,7 +68,6 @@ def test_default_request_limit_is_far_above_a_124_cell_vehicle(service_pair):
     every cell's neighbours, arms and reference) is a small fraction of it."""
     from planner.vehicle import subdivided_vehicle
     from runtime.service import DEFAULT_MAX_REQUEST_BYTES
-    from runtime.wire import dumps
 
     _, service = service_pair
     assert service.settings.max_request_bytes == DEFAULT_MAX_REQUEST_BYTES == 1 << 20
