@@ -111,6 +111,7 @@ class Gateway:
         self._started_mono = mono_clock()
         self._handshaken: dict[int, int] = {}
         self._armed: str | None = None
+        self._concerns: str | None = None  # the plan the published state is about
         self._pending: list[Setpoint] = []
         self._last_activity = 0.0
         self._next_heartbeat = 0.0
@@ -205,9 +206,12 @@ class Gateway:
 
     # --- internals ---------------------------------------------------------------------------
     def _status(self, wall: float) -> dict:
-        """The ``GATEWAY_STATUS`` payload: state, message and the setpoint counters (applied,
-        dropped_late, ignored, refused: undecodable or invalid inputs are counted there)."""
-        return {"t": wall, "state": self.state.value, "message": self.message, "counters": dict(self._n)}
+        """The ``GATEWAY_STATUS`` payload: state, message, ``plan_id`` (the plan the state
+        concerns, or null: what a streamer compares, never the message) and the setpoint
+        counters (applied, dropped_late, ignored, refused: undecodable or invalid inputs are
+        counted there)."""
+        return {"t": wall, "state": self.state.value, "message": self.message, "plan_id": self._concerns,
+                "counters": dict(self._n)}
 
     def _wait_s(self) -> float:
         mono, wall = self._mono(), self._wall()
@@ -216,25 +220,28 @@ class Gateway:
             waits.append(self._pending[0].t_exec - wall)
         return max(0.0, min(waits))
 
-    def _set(self, state: GatewayState, message: str) -> None:
-        if (state, message) != (self.state, self.message):
-            self.state, self.message = state, message
+    def _set(self, state: GatewayState, message: str, plan_id: str | None | object = ...) -> None:
+        """Change the state; ``plan_id`` is the plan it concerns (default: the armed one)."""
+        concerns = self._armed if plan_id is ... else plan_id
+        if (state, message, concerns) != (self.state, self.message, self._concerns):
+            self.state, self.message, self._concerns = state, message, concerns
             self._status_dirty = True
 
-    def _note(self, message: str) -> None:
+    def _note(self, message: str, plan_id: str | None | object = ...) -> None:
         """Change the status message, keeping the state."""
-        self._set(self.state, message)
+        self._set(self.state, message, self._concerns if plan_id is ... else plan_id)
 
     def _handle(self, received: float, item: object) -> None:
         if isinstance(item, BadInput):
             self._n["refused"] += 1
             self._note(f"refused input: {item}")
         elif isinstance(item, Abort):
+            aborted = self._armed
             self._pending.clear()
             self._armed = None
             self._estop_all()
             if self.state is not GatewayState.FAULT:
-                self._set(GatewayState.ESTOP, f"abort: {item.reason or 'no reason given'}")
+                self._set(GatewayState.ESTOP, f"abort: {item.reason or 'no reason given'}", aborted)
         elif isinstance(item, Arm):
             self._arm(item)
         elif isinstance(item, Setpoint):
@@ -242,13 +249,13 @@ class Gateway:
 
     def _arm(self, arm: Arm) -> None:
         if self.state in (GatewayState.FAULT, GatewayState.STARTING):
-            self._note(f"cannot arm plan {arm.plan_id}: {self.state.value} ({self.message})")
+            self._note(f"cannot arm plan {arm.plan_id}: {self.state.value} ({self.message})", plan_id=arm.plan_id)
             return
         try:
             for node in self.nodes.values():
                 node.estop(False)
         except FirmwareError as exc:
-            self._fault(f"arming plan {arm.plan_id} failed: {exc}")
+            self._fault(f"arming plan {arm.plan_id} failed: {exc}", plan_id=arm.plan_id)
             return
         self._pending.clear()
         self._armed = arm.plan_id
@@ -350,11 +357,13 @@ class Gateway:
             return f"node {node_id}: not configured"
         return ""
 
-    def _fault(self, message: str) -> None:
+    def _fault(self, message: str, plan_id: str | None | object = ...) -> None:
+        """FAULT, about ``plan_id`` (default: the plan that was armed)."""
+        concerns = self._armed if plan_id is ... else plan_id
         self._pending.clear()
         self._armed = None
         self._estop_all()
-        self._set(GatewayState.FAULT, message)
+        self._set(GatewayState.FAULT, message, concerns)
 
     def _estop_all(self) -> None:
         for node in self.nodes.values():

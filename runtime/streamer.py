@@ -372,13 +372,14 @@ class Streamer:
         try:
             st = loads(sample.payload.to_bytes(), "GatewayStatus")
             state, t, message = st["state"], float(st["t"]), str(st.get("message", ""))
-        except (BadInput, KeyError, TypeError, ValueError):
+            concerns = st.get("plan_id")
+        except (BadInput, KeyError, TypeError, ValueError, AttributeError):
             return
         with self._lock:
             armed = self._armed
             if armed is None or not self.schedule.needs_gateway or self._lost is not None:
                 return
-            ours = armed.plan_id in message  # "armed plan <id>", "running plan <id>", "cannot arm plan <id>"
+            ours = isinstance(concerns, str) and concerns == armed.plan_id  # by id, never by the message's words
             if state in ("armed", "running") and ours:
                 self._gateway_acked = True  # later stop states are about this run
                 return

@@ -266,3 +266,24 @@ def test_seven_cell_links_go_to_their_node_and_channel_and_state_is_by_link() ->
     rig.nodes[7].alive = False
     rig.step(0.4)
     assert rig.states[-1]["ok"] is False and "7-1" not in rig.states[-1]["angles"]
+
+
+def test_every_status_names_the_plan_it_concerns() -> None:
+    """The streamer compares ``plan_id``, never the message: each state carries its plan."""
+    rig = Rig("seven_cell")
+    assert rig.statuses[-1]["plan_id"] is None  # idle
+    rig.arm("p1")
+    rig.step()
+    assert (rig.statuses[-1]["state"], rig.statuses[-1]["plan_id"]) == ("armed", "p1")
+    rig.nodes[6].alive = False
+    rig.step(0.31)
+    assert (rig.statuses[-1]["state"], rig.statuses[-1]["plan_id"]) == ("fault", "p1")  # the fault of the armed plan
+    rig.arm("p2")
+    rig.step()
+    assert (rig.statuses[-1]["state"], rig.statuses[-1]["plan_id"]) == ("fault", "p2")  # "cannot arm plan p2"
+    rig.nodes[6].alive = True
+    rig.step()
+    rig.arm("p3")
+    rig.gw.on_abort(b'{"reason": "operator"}')
+    rig.step()
+    assert (rig.statuses[-1]["state"], rig.statuses[-1]["plan_id"]) == ("estop", "p3")  # the aborted plan

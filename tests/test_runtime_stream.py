@@ -419,3 +419,34 @@ def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
     assert result.outcome is StreamOutcome.COMPLETED and result.published == n
     assert fa.done.wait(10)
     assert [m.seq for _, m in fa.setpoints[2]] == list(range(n))
+
+
+def test_gateway_status_is_matched_by_plan_id_never_by_its_words(short_plan):
+    """A status about another plan never aborts, even when its message names ours; a fault
+    about ours always does; after the gateway acknowledged ours, its stop states do too."""
+    from types import SimpleNamespace
+
+    pid = short_plan["id"]
+
+    def status(**fields):
+        body = json.dumps({"t": time.time(), "message": "", **fields}).encode()
+        return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: body))
+
+    def armed_streamer():
+        st = Streamer(None, short_plan)
+        assert st.schedule.needs_gateway
+        st._armed = Arm(pid, time.time())
+        return st
+
+    st = armed_streamer()
+    st._on_gateway_status(status(state="fault", message=f"cannot arm plan {pid}: fault", plan_id="0123456789abcdef"))
+    st._on_gateway_status(status(state="running", message=f"running plan {pid}", plan_id="0123456789abcdef"))
+    st._on_gateway_status(status(state="hold", message="setpoints stale", plan_id=None))  # not acknowledged: not ours
+    assert st._lost is None
+    st._on_gateway_status(status(state="fault", message="node 5: no STATE", plan_id=pid))
+    assert st._lost == "servo gateway in fault (node 5: no STATE)"
+
+    st = armed_streamer()
+    st._on_gateway_status(status(state="running", message="whatever the words", plan_id=pid))  # the acknowledgement
+    st._on_gateway_status(status(state="estop", message="abort: operator", plan_id=None))
+    assert st._lost == "servo gateway in estop (abort: operator)"
