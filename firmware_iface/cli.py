@@ -7,7 +7,10 @@ import sys
 
 from planner.errors import BadInput
 
-DEFAULT_MAP = "configs/servo_map.toml"
+def _default_map() -> str:
+    from planner.configs import config_dir
+
+    return str(config_dir() / "servo_map.toml")
 
 
 def register(subparsers) -> None:
@@ -23,7 +26,8 @@ def register(subparsers) -> None:
                           "repeat for several nodes")
     src.add_argument("--emulate", action="store_true",
                      help="run the firmware emulator on pseudo-terminals instead of real ports")
-    p.add_argument("--map", default=DEFAULT_MAP, help=f"servo map file (default {DEFAULT_MAP})")
+    default_map = _default_map()
+    p.add_argument("--map", default=default_map, help=f"servo map file (default: the shipped {default_map})")
     p.add_argument("--vehicle", default=None, help="vehicle table of the map (default: its default_vehicle)")
     p.add_argument("--period", type=float, default=0.02, metavar="S",
                    help="setpoint stream period (s, default 0.02): later setpoints are dropped")

@@ -77,7 +77,9 @@ def _plan(args: argparse.Namespace) -> int:
     from planner.plan_file import read_plan, write_plan
     from planner.request import load_request
 
-    request = load_request(args.spec)
+    from planner.configs import scenario_path
+
+    request = load_request(scenario_path(args.spec, "request"))
     warm = read_plan(args.warm_start) if args.warm_start else None
     # outputs checked before the solve, so that a plan is never written without its plots
     if args.output:
@@ -142,7 +144,7 @@ def register(subparsers: Any) -> None:
 
     defaults = PlannerSettings()
     p = subparsers.add_parser("plan", help="plan a corridor/goal request (writes a verified plan)")
-    p.add_argument("spec", type=Path, help="request file (TOML or JSON)")
+    p.add_argument("spec", type=Path, help="request file (TOML or JSON), or the name of a shipped scenario (e.g. door)")
     p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json")
     p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png")
     p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp",

@@ -14,6 +14,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.bounds import check_count, check_limits
+from planner.configs import config_dir, shipped_names
 from planner.errors import BadInput
 from planner.settings import BOUNDS
 from planner.schema import (
@@ -28,7 +29,7 @@ from planner.schema import (
     require_table,
 )
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = config_dir()  # the shipped configurations (planner.configs)
 VEHICLE_DIR = CONFIG_DIR / "vehicles"
 
 LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance", "headroom")
@@ -248,7 +249,7 @@ def min_pairwise_distance(points: np.ndarray) -> float:
 # Loading --------------------------------------------------------------------------------
 def known_vehicles() -> list[str]:
     """Names of the shipped vehicles (``configs/vehicles/*.toml``)."""
-    return sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
+    return shipped_names("vehicles")
 
 
 def load_vehicle(spec: str | Path | Mapping[str, Any], *, base_dir: Path | None = None, allow_paths: bool = True) -> Vehicle:

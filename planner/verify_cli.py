@@ -65,16 +65,10 @@ def expand_paths(args: Iterable[str]) -> list[Path]:
 
 def load_request_spec(spec: str):
     """A request file, or the name of a shipped scenario; BadInput if invalid."""
-    from planner.errors import BadInput
+    from planner.configs import scenario_path
     from planner.request import load_request
-    from planner.vehicle import CONFIG_DIR
 
-    path = Path(spec)
-    if not path.is_file() and "/" not in spec and not spec.endswith((".toml", ".json")):
-        path = CONFIG_DIR / "scenarios" / f"{spec}.toml"
-    if not path.is_file():
-        raise BadInput(f"--request: '{spec}' is neither a file nor a shipped scenario")
-    return load_request(path)
+    return load_request(scenario_path(spec, "--request"))
 
 
 def _verify_one(task: tuple[str, Any]):

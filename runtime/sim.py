@@ -36,19 +36,13 @@ from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints, wire_number, loads
 
-SCENARIO_DIR = CONFIG_DIR / "scenarios"
 
 
 def resolve_scenario(spec: str | Path) -> Path:
     """A scenario file: an existing path, or a name in ``configs/scenarios/``."""
-    path = Path(spec)
-    if path.is_file():
-        return path
-    named = SCENARIO_DIR / f"{spec}.toml"
-    if "/" not in str(spec) and named.is_file():
-        return named
-    known = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
-    raise BadInput(f"scenario: '{spec}' is neither a file nor a known scenario ({', '.join(known)})")
+    from planner.configs import scenario_path
+
+    return scenario_path(spec)
 
 
 def pose_positions(vehicle: Vehicle, pose: Pose) -> dict[int, tuple[float, float]]:

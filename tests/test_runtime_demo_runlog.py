@@ -130,5 +130,5 @@ def test_demo_settings_defaults_and_errors():
         DemoSettings(scenario=s.scenario, out=s.out, start_in=-1.0)
     bad = _Args()
     bad.scenario = "nowhere"
-    with pytest.raises(BadInput, match="neither a file nor a known scenario"):
+    with pytest.raises(BadInput, match="neither a file nor a shipped scenario"):
         settings_from_args(bad)

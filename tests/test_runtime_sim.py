@@ -135,7 +135,7 @@ def test_start_from_scenario_and_bad_scenarios():
     assert start[1] == pytest.approx((-1.5, -0.866025 - 5.0))
     with pytest.raises(BadInput, match="four_cell"):
         start_from_scenario(load_vehicle("four_cell"), req)
-    with pytest.raises(BadInput, match="neither a file nor a known scenario"):
+    with pytest.raises(BadInput, match="neither a file nor a shipped scenario"):
         resolve_scenario("no_such_scenario")
 
 
