@@ -259,7 +259,7 @@ def main() -> int:
                  f"door warm {fmt_t(door['default'].get('warm'))} (target <= 100 ms), cold {fmt_t(door['default'].get('cold'))} (<= 300 ms); "
                  f"fresh process {fresh:.2f} s (<= 1.5 s); 124 cells {scaling[124][4] / f7:.2f}x 7 cells in planning time at the same "
                  f"discretization ({scaling[124][1] / t7:.2f}x with the default refinement, which gives the 21x longer plan more segments) (<= 1.5x)"
-                 + (f"; family: see the summary (>= 98 % solved, p95 <= 1 s cold, within 2 % of best known, "
+                 + ("; family: see the summary (>= 98 % solved, p95 <= 1 s cold, within 2 % of best known, "
                     "no longer than IPOPT + 0.5 %)." if fam else "."))
     if fam:
         worse = [r["name"] for r in fam if r["default"]["duration"] is not None and r["ipopt-tuned"]["duration"] is not None

@@ -154,7 +154,6 @@ class LatencyRun:
 
 
 def latency_run(vehicle: str, rate_hz: float, mode: str, ticks: int) -> LatencyRun:
-    import zenoh
 
     from runtime import keys
     from runtime.zenoh_bridge import open_session, peer_settings

@@ -21,7 +21,7 @@ from firmware_iface.errors import LinkDown, NodeMismatch, NodeRejected
 from firmware_iface.messages import (
     Ack, Estop, Heartbeat, Message, Nak, Packet, Ping, Pong, SetAngles, State,
 )
-from firmware_iface.protocol import PROTOCOL_VERSION, UINT16_MAX, ErrorCode, MsgType, StatusFlag
+from firmware_iface.protocol import PROTOCOL_VERSION, UINT16_MAX, ErrorCode, StatusFlag
 from firmware_iface.serial_port import PortFactory, SerialLike
 
 

@@ -74,8 +74,7 @@ class PointMap:
         if coeffs.ndim == 2:
             coeffs = np.broadcast_to(coeffs, (n,) + coeffs.shape)
         r = coeffs.shape[1]
-        K = self.cols.shape[2]
-        vals = coeffs[:, :, :, None] * self.vals[:, None, :, :]  # (n, r, 6, K)
+        vals = coeffs[:, :, :, None] * self.vals[:, None, :, :]  # (n, r, 6, terms per channel)
         rows = np.broadcast_to((np.arange(n)[:, None] * r + np.arange(r)[None, :])[:, :, None, None], vals.shape)
         cols = np.broadcast_to(self.cols[:, None, :, :], vals.shape)
         keep = vals != 0

@@ -41,7 +41,7 @@ import threading
 import time
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, Mapping, Protocol
+from typing import Any, Protocol
 
 from planner.errors import BadInput
 from planner.vehicle import Vehicle, load_vehicle

@@ -27,7 +27,6 @@ from __future__ import annotations
 import datetime as _dt
 import importlib.util
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -29,7 +29,7 @@ import numpy as np
 from planner.errors import BadInput
 from planner.kinematics import cell_positions, elbow_angles
 from planner.request import PlanRequest, Pose, load_request
-from planner.vehicle import CONFIG_DIR, Vehicle, load_vehicle
+from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
 from runtime.simulator.fk import ForwardKinematics

@@ -371,7 +371,8 @@ class Streamer:
     def _on_gateway_status(self, sample: Any) -> None:
         try:
             st = loads(sample.payload.to_bytes(), "GatewayStatus")
-            state, t, message = st["state"], float(st["t"]), str(st.get("message", ""))
+            state, message = st["state"], str(st.get("message", ""))
+            float(st["t"])  # a status without a valid time stamp is malformed: ignored
             concerns = st.get("plan_id")
         except (BadInput, KeyError, TypeError, ValueError, AttributeError):
             return

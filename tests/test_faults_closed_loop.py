@@ -39,7 +39,7 @@ from runtime.wire import CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow, pytest.mark.realtime]
 
 VEHICLE = load_vehicle("four_cell")
 POWERED = tuple(VEHICLE.powered_ids)

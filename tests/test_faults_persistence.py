@@ -23,6 +23,8 @@ from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
 
+pytestmark = [pytest.mark.slow]
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
 

@@ -26,7 +26,7 @@ from firmware_iface.testing import free_tcp_port
 from runtime import keys
 from runtime.zenoh_bridge import open_session, peer_settings
 
-pytestmark = pytest.mark.timeout(40)
+pytestmark = [pytest.mark.timeout(40), pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[1]
 MAP = ROOT / "configs" / "servo_map.toml"
 ONE_DEG = math.radians(1.0)

@@ -24,6 +24,8 @@ from runtime.service import PlannerService, ServiceSettings, request_plan, wait_
 from runtime.wire import PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import ZenohSettings, check_exposure, open_session, peer_settings
 
+pytestmark = [pytest.mark.slow]
+
 SCENARIOS = ROOT / "configs" / "scenarios"
 TIMEOUT = 60.0
 

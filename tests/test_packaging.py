@@ -12,6 +12,8 @@ import pytest
 
 from conftest import ROOT
 
+pytestmark = [pytest.mark.slow]
+
 
 @pytest.mark.timeout(600)
 def test_installed_wheel_plans_a_shipped_scenario_by_name(tmp_path):

@@ -25,6 +25,8 @@ from runtime.sim import Simulator
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
 
+pytestmark = [pytest.mark.slow]
+
 THREE_CELL = {
     "name": "three_cell",
     "cell_radius": 0.2,

@@ -25,6 +25,8 @@ from runtime import keys
 from runtime.runlog import read_runlog
 from conftest import free_port
 
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+
 
 def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linear") -> list[str]:
     return [sys.executable, "-m", "atugv_cli", "demo", scenario, "--method", method, "--out", str(out),

@@ -18,6 +18,8 @@ from runtime.track_plot import Tracks, plot_tracks, track_report
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
 
+pytestmark = [pytest.mark.slow]
+
 
 @pytest.mark.timeout(30)
 def test_run_log_records_every_sample_with_schema_and_receive_time(tmp_path):

@@ -36,6 +36,8 @@ from conftest import free_port, wait_until
 from conftest import only_error as error_of
 from conftest import scenario_table as table
 
+pytestmark = [pytest.mark.slow]
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
 TIMEOUT = 60.0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import queue
 import threading
 import time
 
@@ -26,6 +25,8 @@ from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
+
+pytestmark = [pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")

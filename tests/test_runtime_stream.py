@@ -32,6 +32,8 @@ from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
 
+pytestmark = [pytest.mark.slow]
+
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = [{"vertices": [[-4.0, -4.0], [5.0, -4.0], [5.0, 5.0], [-4.0, 5.0]]}]
 SEVEN_AGENTS = [keys.alive_agent_key(c) for c in (1, 2, 3, 4)] + [keys.ALIVE_GATEWAY]

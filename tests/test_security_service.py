@@ -19,6 +19,8 @@ from conftest import only_error
 from conftest import scenario_table as table
 from conftest import free_port
 
+pytestmark = [pytest.mark.slow]
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
 

@@ -31,7 +31,7 @@ from planner.vehicle import load_vehicle
 from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test certificates")
+pytestmark = [pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test certificates"), pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,8 @@ import pytest
 
 from test_verify_support import ROOT, plan_scenario, set_everywhere
 
+pytestmark = [pytest.mark.slow]
+
 N_VALID, N_WALL, N_GOAL = 190, 12, 8  # 210 generated plans
 
 

@@ -123,10 +123,10 @@ def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances, stencil=None)
     k_lo, k_hi = int(np.argmin(s2)), int(np.argmax(s1))
     v_lo, v_hi = (lo - s2[k_lo]) / lo, (s1[k_hi] - hi) / hi
     if v_lo >= v_hi:
-        worst, limit, k, where, rel = float(s2[k_lo]), lo, k_lo, "smaller strain", ">="
+        worst, limit, k, where = float(s2[k_lo]), lo, k_lo, "smaller strain"
         ok = worst >= lo * (1 - tol.limit_rel)
     else:
-        worst, limit, k, where, rel = float(s1[k_hi]), hi, k_hi, "larger strain", "<="
+        worst, limit, k, where = float(s1[k_hi]), hi, k_hi, "larger strain"
         ok = worst <= hi * (1 + tol.limit_rel)
     msg = (f"strains in [{float(s2[k_lo]):.6g}, {float(s1[k_hi]):.6g}], bounds [lambda_min = {lo:.6g}, lambda_max = {hi:.6g}]; "
            f"{where} {worst:.6g} at t = {times[k]:.3f} s")
