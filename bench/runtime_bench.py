@@ -242,7 +242,8 @@ def service_round_trips(repeats: int, ocp_repeats: int) -> list[dict[str, Any]]:
     from planner.api import Planner
     from planner.schema import load_table_file
     from runtime import keys
-    from runtime.service import PlannerService, ServiceSettings, request_plan_bytes, wait_for_service
+    from runtime.service import PlannerService, ServiceSettings
+    from runtime.client import request_plan_bytes, wait_for_service
     from runtime.wire import PlanQuery
     from runtime.zenoh_bridge import open_session, peer_settings
 

@@ -244,7 +244,7 @@ def _gateway_available() -> bool:
 
 def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any]]:
     """Run the demo; (exit code, summary). Installs SIGINT/SIGTERM handlers while running."""
-    from runtime.service import request_plan
+    from runtime.client import request_plan
     from runtime.streamer import StreamOutcome, Streamer, StreamSettings
     from runtime.zenoh_bridge import open_session
 

@@ -33,150 +33,19 @@ from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
-from planner.errors import Abandoned, AtugvError, BadInput, Busy, Infeasible, SolverFailure
+from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure
 from runtime import keys
 from runtime.archive import ArchiveThread
-from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply, dumps
+from runtime.planner_worker import solve_job, worker_init, worker_pid
+from runtime.wire import ErrorReply, PlanQuery, dumps
 
 log = logging.getLogger("atugv.service")
 
 DEFAULT_ARCHIVE = Path("runs/planner_archive.sqlite")
-DEFAULT_TIMEOUT_S = 120.0
 DEFAULT_MAX_REQUEST_BYTES = 1 << 20  # 1 MiB: a 124-cell inline vehicle request is ~60 kB
 DEFAULT_MAX_SOLVE_S = 60.0  # below the clients' 120 s query timeout, so they get a reply
-
-# ---------------------------------------------------------------------------------------------
-# Worker side (runs in the pool's spawned processes). The per-process Planner lives in this
-# dict, set by the initializer in each worker process only (never used in the service process).
-
-_WORKER: dict[str, Any] = {}
-
-
-def _worker_init(barrier: Any, started: Any = None, memory_mb: int = 0) -> None:
-    from planner.api import Planner
-    from planner.threads import pin_environment
-
-    pin_environment()
-    # Ctrl-C in the terminal reaches the whole process group: the service shuts the workers
-    # down itself, a worker must not die of it mid-solve with a traceback
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if memory_mb > 0:  # a runaway solve fails with MemoryError (a 'failed' reply), not a host OOM
-        import resource
-
-        limit = int(memory_mb) << 20
-        _, hard = resource.getrlimit(resource.RLIMIT_AS)
-        resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
-    _WORKER["planner"] = Planner()
-    _WORKER["verify"] = _load_verifier()
-    _WORKER["barrier"] = barrier
-    _WORKER["started"] = started  # queue of (token, pid): a solve has started in this worker
-    _exit_with_parent()
-
-
-def _exit_with_parent(period_s: float = 0.5) -> None:
-    """A worker whose service died (SIGKILL, crash) exits within ``period_s`` instead of
-    finishing a solve nobody will read (its parent is then no longer its parent)."""
-    parent = os.getppid()
-
-    def watch() -> None:
-        while True:
-            time.sleep(period_s)  # a poll of the parent pid, not a synchronisation
-            if os.getppid() != parent:
-                os._exit(70)
-
-    threading.Thread(target=watch, name="atugv-parent-watch", daemon=True).start()
-
-
-def _load_verifier():
-    """``planner.verify.verify_document`` if that module exists, else ``None``."""
-    try:
-        from planner.verify import verify_document
-    except ModuleNotFoundError as exc:
-        if exc.name in ("planner.verify",):
-            return None
-        raise
-    return verify_document
-
-
-def _worker_pid() -> int:
-    """Warm-up ping: waits until every worker of the pool runs one, so each reports its pid."""
-    _WORKER["barrier"].wait(timeout=120.0)
-    return os.getpid()
-
-
-def failed_checks(report: Mapping[str, Any]) -> list[str]:
-    """The failed checks of a verification report dict, each with its worst value and place
-    when given (``"corridor (worst 0.31 m, limit 0 m, cell 2, t=4.2 s)"``). Uses the report's
-    ``failed`` list when present, else ``checks`` (skipped checks are not failures)."""
-    checks = report.get("checks", [])
-    if isinstance(checks, Mapping):
-        checks = [{"name": k, **(v if isinstance(v, Mapping) else {"passed": v})} for k, v in checks.items()]
-    by_name = {str(c.get("name", k)): c for k, c in enumerate(checks) if isinstance(c, Mapping)}
-    if isinstance(report.get("failed"), list):
-        names = [str(n) for n in report["failed"]]
-    else:
-        names = [n for n, c in by_name.items() if c.get("passed") is False and not c.get("skipped")]
-    out = []
-    for name in names:
-        c = by_name.get(name, {})
-        unit = f" {c['unit']}" if c.get("unit") else ""
-        details = [f"{label} {c[key]:.4g}{unit}" for key, label in (("worst", "worst"), ("limit", "limit"))
-                   if isinstance(c.get(key), (int, float))]
-        if c.get("where"):
-            details.append(str(c["where"]))
-        if isinstance(c.get("time"), (int, float)):
-            details.append(f"t={c['time']:.3g} s")
-        out.append(f"{name} ({', '.join(details)})" if details else name)
-    return out
-
-
-def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: int | None = None,
-              time_limit_s: float | None = None, client_deadline: float | None = None,
-              max_reply_bytes: int | None = None) -> tuple[str, bytes]:
-    """Plan, verify and encode one request (in a worker). Returns (plan id, plan JSON bytes).
-    Raises the planner's typed errors; a plan that is not optimal or fails verification is a
-    ``SolverFailure`` (or ``Infeasible``) naming why. With a ``token``, first reports
-    ``(token, pid)`` to the service (the start of its solve-time limit). ``time_limit_s`` is the
-    planner's own limit (the service's kill is only the backstop); ``client_deadline`` (UNIX s)
-    the moment the querier stops waiting: a job that starts later is dropped unsolved, and the
-    planner gets no more than what is left. A vehicle is a shipped name or an inline table here,
-    never a path on this machine."""
-    from planner.plan_file import PlanStatus
-    from planner.request import request_from_table
-
-    started = _WORKER.get("started")
-    if token is not None and started is not None:
-        started.put((token, os.getpid()))
-    if client_deadline is not None:
-        left = client_deadline - time.time()
-        if left <= 0:
-            raise Abandoned(f"abandoned: the querier stopped waiting {-left:.1f} s before the solve could start")
-        time_limit_s = left if time_limit_s is None else min(time_limit_s, left)
-
-    planner = _WORKER["planner"]
-    parsed = request_from_table(request, allow_paths=False)
-    result = planner.plan(parsed, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
-    if result.status is PlanStatus.INFEASIBLE:
-        raise Infeasible(result.message or "infeasible")
-    if result.status is not PlanStatus.OPTIMAL or result.plan is None:
-        raise SolverFailure(f"plan status {result.status.value}: {result.message}")
-    doc = result.plan
-    verify = _WORKER.get("verify")
-    if verify is not None:
-        report = verify(doc, request)
-        doc["verification"] = report.to_dict()
-        if not report.passed:
-            ver = doc["verification"]
-            names = failed_checks(ver) or [str(ver.get("reason") or ver.get("status") or "not passed")]
-            raise SolverFailure(f"plan {doc['id']} failed verification: {'; '.join(names)}")
-    body = dumps(doc)
-    if max_reply_bytes is not None and len(body) > max_reply_bytes:
-        raise SolverFailure(f"plan {doc['id']} is {len(body)} bytes, more than the reply limit of {max_reply_bytes} bytes "
-                            "(atugv serve --max-reply-bytes; lower rate_hz)")
-    return doc["id"], body
-
 
 # ---------------------------------------------------------------------------------------------
 # Service side.
@@ -246,7 +115,7 @@ class _Pool:
         self.generation = generation
         self.started = ctx.SimpleQueue()  # (token, pid) from the workers; None ends the reader
         self.executor = ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=_worker_init,
+            max_workers=workers, mp_context=ctx, initializer=worker_init,
             initargs=(ctx.Barrier(workers), self.started, memory_mb),
         )
         self.pids: set[int] = set()
@@ -378,7 +247,7 @@ class PlannerService:
 
     def _warm(self, pool: _Pool, *, wait: bool) -> None:
         """Spawn every worker (one ping each) so the first request does not pay the start-up."""
-        futs = [pool.executor.submit(_worker_pid) for _ in range(self.settings.workers)]
+        futs = [pool.executor.submit(worker_pid) for _ in range(self.settings.workers)]
 
         def record(f: Future) -> None:
             if not f.cancelled() and f.exception() is None:
@@ -695,62 +564,6 @@ def _json_encoding():
 
 
 # ---------------------------------------------------------------------------------------------
-# Client helpers (streamer, demo, tests, bench).
-
-
-def _one_reply(replies: Any, what: str) -> bytes:
-    for reply in replies:
-        if reply.ok is not None:
-            return reply.ok.payload.to_bytes()
-        err = decode_plan_reply(reply.err.payload.to_bytes())
-        if isinstance(err, ErrorReply):
-            raise err.to_exception()
-        raise SolverFailure(f"{what}: unexpected error reply")
-    raise SolverFailure(f"{what}: no reply (is `atugv serve` running and reachable?)")
-
-
-def wait_for_service(session: Any, timeout: float = 10.0) -> bool:
-    """Wait until the service's liveliness token is seen (its queryables are then known to this
-    session: they are declared before the token). Returns whether it was seen in time."""
-    seen = threading.Event()
-    sub = session.liveliness().declare_subscriber(keys.ALIVE_PLANNER, lambda sample: seen.set(), history=True)
-    try:
-        return seen.wait(timeout)
-    finally:
-        sub.undeclare()
-
-
-def request_plan_bytes(session: Any, query: PlanQuery, *, timeout: float = DEFAULT_TIMEOUT_S) -> bytes:
-    """Ask the service for a plan; the plan JSON bytes, or the reply's typed error raised.
-    The query carries this session's zid as its client id (unless it has one) and the
-    timeout, so the service drops it unsolved once nobody waits for it."""
-    import dataclasses
-
-    query = dataclasses.replace(query, client=query.client or str(session.info.zid()),
-                                timeout_s=query.timeout_s if query.timeout_s is not None else float(timeout))
-    replies = session.get(keys.PLANNER_PLAN, payload=query.to_bytes(), timeout=timeout)
-    return _one_reply(replies, "planner service")
-
-
-def request_plan(session: Any, query: PlanQuery, *, timeout: float = DEFAULT_TIMEOUT_S) -> dict[str, Any]:
-    """Ask the service for a plan; the plan document, or the reply's typed error raised."""
-    out = decode_plan_reply(request_plan_bytes(session, query, timeout=timeout))
-    assert isinstance(out, dict)
-    return out
-
-
-def fetch_plan_bytes(session: Any, plan_id: str, *, timeout: float = 10.0) -> bytes:
-    """The archived plan JSON bytes of ``plan_id`` (BadInput if the archive does not know it)."""
-    return _one_reply(session.get(keys.archive_key(plan_id), timeout=timeout), f"archive {plan_id}")
-
-
-def fetch_plan(session: Any, plan_id: str, *, timeout: float = 10.0) -> dict[str, Any]:
-    out = decode_plan_reply(fetch_plan_bytes(session, plan_id, timeout=timeout))
-    assert isinstance(out, dict)
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
 # CLI.
 
 
@@ -796,8 +609,4 @@ def run_serve(args: Any) -> int:
     return 0
 
 
-__all__ = [
-    "run_serve", "wait_for_termination", "wait_for_service", "PlannerService", "ServiceSettings", "solve_job", "failed_checks", "request_plan", "request_plan_bytes",
-    "validate_query",
-    "fetch_plan", "fetch_plan_bytes", "DEFAULT_ARCHIVE",
-]
+__all__ = ["run_serve", "wait_for_termination", "PlannerService", "ServiceSettings", "validate_query", "DEFAULT_ARCHIVE"]

@@ -164,7 +164,7 @@ def check_plan(doc: Mapping[str, Any], *, verify: bool = True) -> None:
                        "the plan was changed after it was made")
     report = verify_document(doc)
     if not report.passed:
-        from runtime.service import failed_checks
+        from planner.verification.report import failed_checks
 
         why = failed_checks(report.to_dict()) or [report.reason or report.status.value]
         raise BadInput(f"plan {pid}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
@@ -534,7 +534,7 @@ def publish_abort(session: Any, reason: str, *, wait_s: float = 2.0) -> bool:
 def load_plan_arg(session: Any, arg: str) -> dict[str, Any]:
     """A plan from a file path, or by id (16 hex digits) from the service's archive."""
     from planner.plan_file import read_plan
-    from runtime.service import fetch_plan
+    from runtime.client import fetch_plan
 
     path = Path(arg)
     if path.suffix == ".json" or path.exists():

@@ -18,7 +18,7 @@ import pytest
 
 from planner.errors import SolverFailure
 from planner.schema import load_table_file
-from runtime.service import fetch_plan_bytes, request_plan_bytes, wait_for_service
+from runtime.client import fetch_plan_bytes, request_plan_bytes, wait_for_service
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port
@@ -105,7 +105,7 @@ def test_planner_service_killed_while_solving(tmp_path):
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
             # reported: the client's query ends without a reply, long before its 60 s timeout
-            from runtime.service import _one_reply
+            from runtime.client import one_reply as _one_reply
 
             with pytest.raises(SolverFailure, match=r"no reply \(is `atugv serve` running and reachable\?\)"):
                 _one_reply(replies, "planner service")

@@ -20,7 +20,8 @@ from conftest import scenario_table as table
 from planner.errors import BadInput
 from planner.nlp import SolverCache
 from runtime import keys
-from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
+from runtime.service import PlannerService, ServiceSettings
+from runtime.client import request_plan, wait_for_service
 from runtime.wire import PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import ZenohSettings, check_exposure, open_session, peer_settings
 

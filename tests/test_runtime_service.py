@@ -18,18 +18,10 @@ from planner.api import Planner
 from planner.errors import BadInput, Infeasible, SolverFailure
 from runtime import keys
 from runtime.archive import ArchiveThread, PlanArchive
-from runtime.service import (
-    PlannerService,
-    ServiceSettings,
-    _load_verifier,
-    _WORKER,
-    failed_checks,
-    fetch_plan_bytes,
-    request_plan,
-    request_plan_bytes,
-    solve_job,
-    wait_for_service,
-)
+from runtime.service import PlannerService, ServiceSettings
+from runtime.client import fetch_plan_bytes, request_plan, request_plan_bytes, wait_for_service
+from runtime.planner_worker import _WORKER, solve_job
+from planner.verification.report import failed_checks
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port, wait_until
@@ -195,10 +187,7 @@ def test_four_concurrent_requests_all_answered(svc):
     for doc, t in zip(got, tables):
         assert doc["status"] == "optimal" and doc["method"] == "linear"
         assert doc["goal"]["d"] == t["goal"]["d"]
-        if _load_verifier() is not None:
-            assert doc["verification"]["passed"] is True
-        else:
-            assert "verification" not in doc
+        assert doc["verification"]["passed"] is True
     assert service.in_flight == 0
 
 
@@ -328,7 +317,6 @@ def test_failed_checks_shapes():
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.skipif(_load_verifier() is None, reason="planner/verify.py not there yet")
 def test_unverified_plan_is_refused_naming_the_check(svc):
     """The paper's linear baseline ignores the corridor: through the door it hits the wall."""
     pair, _, _ = svc

@@ -403,7 +403,8 @@ def test_stream_command_missing_agents_exit_5(net, tmp_path, short_plan):
 @pytest.mark.timeout(90)
 def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
     """serve -> archive -> `stream PLAN_ID`: the plan fetched by id is the verified one served."""
-    from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
+    from runtime.service import PlannerService, ServiceSettings
+    from runtime.client import request_plan, wait_for_service
     from runtime.wire import PlanQuery
 
     a, b, _ = net

@@ -12,7 +12,8 @@ import pytest
 
 from planner.errors import BadInput, SolverFailure
 from runtime import keys
-from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
+from runtime.service import PlannerService, ServiceSettings
+from runtime.client import request_plan, wait_for_service
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import only_error

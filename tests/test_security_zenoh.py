@@ -23,7 +23,8 @@ from planner.errors import BadInput, SolverFailure
 from planner.schema import load_table_file
 from runtime import keys
 from runtime.agent import RobotAgent, encode_sim_command
-from runtime.service import PlannerService, ServiceSettings, request_plan, wait_for_service
+from runtime.service import PlannerService, ServiceSettings
+from runtime.client import request_plan, wait_for_service
 from runtime.streamer import alive_tokens
 from runtime.wire import Abort, Arm, CellSetpoint, PlanQuery
 from runtime.zenoh_bridge import ZenohSettings, open_session

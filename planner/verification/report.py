@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
+from typing import Any, Mapping
 
 REPORT_SCHEMA = "atugv.verification/1"
 
@@ -116,3 +116,29 @@ class VerificationReport:
 
 def unreadable(reason: str, path: str | None = None, plan_id: str | None = None) -> VerificationReport:
     return VerificationReport(status=VerificationStatus.UNREADABLE, path=path, plan_id=plan_id, reason=reason)
+
+
+def failed_checks(report: Mapping[str, Any]) -> list[str]:
+    """The failed checks of a verification report dict, each with its worst value and place
+    when given (``"corridor (worst 0.31 m, limit 0 m, cell 2, t=4.2 s)"``). Uses the report's
+    ``failed`` list when present, else ``checks`` (skipped checks are not failures)."""
+    checks = report.get("checks", [])
+    if isinstance(checks, Mapping):
+        checks = [{"name": k, **(v if isinstance(v, Mapping) else {"passed": v})} for k, v in checks.items()]
+    by_name = {str(c.get("name", k)): c for k, c in enumerate(checks) if isinstance(c, Mapping)}
+    if isinstance(report.get("failed"), list):
+        names = [str(n) for n in report["failed"]]
+    else:
+        names = [n for n, c in by_name.items() if c.get("passed") is False and not c.get("skipped")]
+    out = []
+    for name in names:
+        c = by_name.get(name, {})
+        unit = f" {c['unit']}" if c.get("unit") else ""
+        details = [f"{label} {c[key]:.4g}{unit}" for key, label in (("worst", "worst"), ("limit", "limit"))
+                   if isinstance(c.get(key), (int, float))]
+        if c.get("where"):
+            details.append(str(c["where"]))
+        if isinstance(c.get("time"), (int, float)):
+            details.append(f"t={c['time']:.3g} s")
+        out.append(f"{name} ({', '.join(details)})" if details else name)
+    return out
