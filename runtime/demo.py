@@ -3,7 +3,7 @@
 The demo opens the listening session (embedded default: a peer on tcp/127.0.0.1:7447) and
 starts, as child processes connected to it: the planner service (``atugv serve``), the
 simulator (``atugv sim``), one agent per powered cell (``atugv agent``) and, when the vehicle
-has unpowered cells and ``firmware_iface.cli`` exists, the servo gateway on emulated hardware
+has unpowered cells, the servo gateway on emulated hardware
 (``atugv gateway --emulate``; the simulator then takes the elbow angles the gateway measures).
 It waits (events, with a timeout) for the service, agents and gateway liveliness and for the
 motion capture of every cell, asks the service for the scenario's plan, moves the elbows to the
@@ -25,7 +25,6 @@ child or readiness fails (4).
 from __future__ import annotations
 
 import datetime as _dt
-import importlib.util
 import json
 import signal
 import subprocess
@@ -238,10 +237,6 @@ def _vehicle_table(request: PlanRequest) -> dict[str, Any]:
     return request.to_dict()["vehicle"]
 
 
-def _gateway_available() -> bool:
-    return importlib.util.find_spec("firmware_iface.cli") is not None
-
-
 def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any]]:
     """Run the demo; (exit code, summary). Installs SIGINT/SIGTERM handlers while running."""
     from runtime.client import request_plan
@@ -256,7 +251,7 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
     request = load_request(settings.scenario)
     vehicle = request.vehicle
     vehicle_file = write_json_atomic(out / "vehicle.json", _vehicle_table(request))
-    use_gateway = settings.gateway if settings.gateway is not None else (bool(vehicle.unpowered_ids) and _gateway_available())
+    use_gateway = settings.gateway if settings.gateway is not None else bool(vehicle.unpowered_ids)
     notes = list(settings.notes)
     if vehicle.unpowered_ids and not use_gateway:
         notes.append("no servo gateway: the simulator's ideal servos track the elbow setpoints")

@@ -17,8 +17,8 @@ import pytest
 from firmware_iface.driver import NodeDriver
 from firmware_iface.emulator import PtyEmulator
 from firmware_iface.firmware_model import FirmwareNode
-from firmware_iface.gateway import GatewayConfig
-from firmware_iface.gateway_zenoh import serve_gateway
+from runtime.gateway import GatewayConfig
+from runtime.gateway_zenoh import serve_gateway
 from firmware_iface.protocol import StatusFlag, rad_to_units
 from firmware_iface.serial_port import serial_factory
 from firmware_iface.servo_map import load_servo_map

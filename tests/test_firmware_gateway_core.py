@@ -9,7 +9,7 @@ import pytest
 
 from firmware_iface.driver import NodeReading
 from firmware_iface.errors import LinkDown
-from firmware_iface.gateway import Gateway, GatewayConfig, GatewayState
+from runtime.gateway import Gateway, GatewayConfig, GatewayState
 from firmware_iface.protocol import StatusFlag
 from firmware_iface.servo_map import load_servo_map
 

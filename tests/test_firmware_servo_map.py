@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import atugv_cli
-from firmware_iface.cli import parse_ports
+from runtime.gateway_cli import parse_ports
 from firmware_iface.servo_map import load_servo_map, parse_servo_map
 from planner.errors import BadInput
 

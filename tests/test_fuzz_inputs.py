@@ -349,7 +349,7 @@ class _Node:
 @FUZZ
 @given(data=st.data())
 def test_fuzz_gateway_inputs(data):
-    from firmware_iface.gateway import Gateway, GatewayConfig
+    from runtime.gateway import Gateway, GatewayConfig
     from firmware_iface.servo_map import load_servo_map
 
     smap = load_servo_map(ROOT / "configs" / "servo_map.toml", "seven_cell")

@@ -6,7 +6,7 @@ import contextlib
 import threading
 from collections.abc import Callable, Mapping
 
-from firmware_iface.gateway import Gateway, GatewayConfig, NodeHandle
+from runtime.gateway import Gateway, GatewayConfig, NodeHandle
 from firmware_iface.servo_map import ServoMap
 from runtime import keys
 from runtime.wire import dumps
