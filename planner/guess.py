@@ -13,7 +13,6 @@ velocities at phase boundaries are close to what the optimizer will find.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import shapely
@@ -22,7 +21,7 @@ from planner.baseline import completed_goal
 from planner.constraints import link_directions
 from planner.kinematics import q_matrix
 from planner.request import PlanRequest
-from planner.spline import PhaseSplines, resample_phases
+from planner.spline import PhaseSplines, SampledChannels, resample_phases
 from planner.vehicle import Vehicle
 
 
@@ -130,25 +129,6 @@ def waypoints(request: PlanRequest) -> np.ndarray:
     return np.array(out)
 
 
-@dataclass(frozen=True, eq=False)
-class TimedPath:
-    """Channels sampled along the path with their time law; ``channels(t)`` interpolates."""
-
-    t: np.ndarray  # (M,) s
-    x: np.ndarray  # (M, 6)
-    xd: np.ndarray  # (M, 6) per s
-
-    @property
-    def duration(self) -> float:
-        return float(self.t[-1])
-
-    def channels(self, t: np.ndarray):
-        t = np.clip(np.asarray(t, float), 0.0, self.duration)
-        x = np.column_stack([np.interp(t, self.t, self.x[:, j]) for j in range(6)])
-        xd = np.column_stack([np.interp(t, self.t, self.xd[:, j]) for j in range(6)])
-        return x, xd, np.zeros_like(x)
-
-
 def path_channels(way: np.ndarray, vehicle: Vehicle, per_phase: int) -> tuple[np.ndarray, np.ndarray]:
     """Path parameter U in [0, P] (phase p on [p, p + 1]) and (M, 6) channels along it."""
     centroid = vehicle.boundary_reference.mean(axis=0)
@@ -217,5 +197,5 @@ def initial_guess(request: PlanRequest, segments: int, rate_limit: float, per_ph
     P = len(way) - 1
     bounds = np.interp(np.arange(P + 1), U, t)
     T = np.maximum(np.diff(bounds), 0.05 * segments)
-    path = TimedPath(t, X, xd)
+    path = SampledChannels(t, X, xd)
     return resample_phases(path, T, segments, phase_starts=bounds[:-1])

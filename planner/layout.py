@@ -9,7 +9,7 @@ CasADi and by numpy (order="F") agree.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -73,12 +73,3 @@ class VectorLayout:
                 raise ValueError(f"block {b.name}: expected {b.rows}x{b.cols} values, got shape {arr.shape}")
             parts.append(arr.reshape((b.rows, b.cols)).reshape(-1, order="F") if arr.ndim == 2 else arr.reshape(-1))
         return np.concatenate(parts) if parts else np.zeros(0)
-
-
-def index_ranges(sizes: Sequence[tuple[str, int]]) -> list[tuple[str, int, int]]:
-    """(name, start, stop) for consecutive named runs of the given sizes."""
-    out, start = [], 0
-    for name, n in sizes:
-        out.append((name, start, start + n))
-        start += n
-    return out

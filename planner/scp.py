@@ -43,6 +43,11 @@ class ScpTrace:
     solve_time_s: float = 0.0
     history: list[tuple[float, float, float]] = field(default_factory=list)  # (total s, slack, continuity m/s)
 
+    def merged(self, later: "ScpTrace") -> "ScpTrace":
+        """This trace followed by ``later`` (counts and times added up)."""
+        return ScpTrace(self.iterations + later.iterations, self.socps + later.socps, self.conic_iterations + later.conic_iterations,
+                        self.solve_time_s + later.solve_time_s, self.history + later.history)
+
 
 @dataclass(frozen=True, eq=False)
 class ScpOutcome:

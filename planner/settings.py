@@ -17,7 +17,7 @@ from planner.errors import BadInput
 class SocpSettings:
     """Discretization, safety margins and weights of the convex transcription."""
 
-    segments_per_phase: int = 16
+    segments_per_phase: int = 12  # (the quality's Discretization sets it; this is --quality fast's)
     strain_margin: float = 1e-4  # relative, on lambda_min (and 1e-5 on lambda_max)
     stretch_margin: float = 1e-4  # relative, on the elbow-angle stretch bounds
     corridor_margin: float = 1e-4  # m beyond r + clearance

@@ -34,7 +34,7 @@ from planner.request import Objective, PlanRequest
 from planner.result import PlanResult
 from planner.scp import ScpStatus, minimum_effort, minimum_time
 from planner.socp import NOT_LIMITS, Mode, SocpTranscription
-from planner.spline import PhaseSplines, resample_phases
+from planner.spline import PhaseSplines, SampledChannels, resample_phases
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
 
@@ -71,31 +71,7 @@ def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
     return D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
 
 
-@dataclass(frozen=True, eq=False)
-class SampledTrajectory:
-    """A plan's samples as a trajectory (linear interpolation of channels and their rates),
-    with its phase bounds: the warm start."""
-
-    t: np.ndarray
-    x: np.ndarray
-    xd: np.ndarray
-    bounds: np.ndarray
-
-    @property
-    def duration(self) -> float:
-        return float(self.t[-1])
-
-    def phase_bounds(self) -> np.ndarray:
-        return self.bounds
-
-    def channels(self, t: np.ndarray):
-        t = np.clip(np.asarray(t, float), 0.0, self.duration)
-        x = np.column_stack([np.interp(t, self.t, self.x[:, j]) for j in range(6)])
-        xd = np.column_stack([np.interp(t, self.t, self.xd[:, j]) for j in range(6)])
-        return x, xd, np.zeros_like(x)
-
-
-def warm_trajectory(plan: Mapping[str, Any], phases: int) -> SampledTrajectory:
+def warm_trajectory(plan: Mapping[str, Any], phases: int) -> SampledChannels:
     """The trajectory of a previous plan document with ``phases`` phases; ``ValueError`` naming
     what does not fit."""
     try:
@@ -114,7 +90,7 @@ def warm_trajectory(plan: Mapping[str, Any], phases: int) -> SampledTrajectory:
         raise ValueError("warm start: non-finite samples or empty phases")
     m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
     x = np.column_stack([*m, q[:, 4], q[:, 5]])
-    return SampledTrajectory(t, x, np.gradient(x, t, axis=0), bounds)
+    return SampledChannels(t, x, np.gradient(x, t, axis=0), bounds)
 
 
 def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz: float, solver: dict[str, Any],
@@ -182,6 +158,9 @@ def plan_optimal(
         except ValueError as exc:
             info["warm_start"] = f"unusable, ignored: {exc}"
     best: dict[str, Any] | None = None
+    if data.objective is Objective.EFFORT and lb is not None and float(data.duration) < lb * (1 - 1e-9):
+        return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {float(data.duration):.3f} s is below the lower bound {lb:.3f} s "
+                          "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
     if method == "ipopt" or settings.disable_scp:
         return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
 
@@ -199,20 +178,18 @@ def plan_optimal(
         tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
         socp = tr.settings
     fastest = outcome.solution.splines if outcome.solution is not None else None
-    effort_note = ""
     if fastest is not None and data.objective is Objective.EFFORT:
         target = float(data.duration)
-        if lb is not None and target < lb * (1 - 1e-9):
-            return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {target:.3f} s is below the lower bound {lb:.3f} s "
-                              "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
         if target < fastest.duration:
-            effort_note = (f"no plan found as short as objective.duration = {target:.3f} s; the fastest found takes "
-                           f"{fastest.duration:.3f} s" + (f" (lower bound {lb:.3f} s)" if lb is not None else ""))
-            outcome = replace(outcome, status=ScpStatus.FAILED, solution=None, message=effort_note)
+            outcome = replace(outcome, status=ScpStatus.FAILED, solution=None, message=(
+                f"no plan found as short as objective.duration = {target:.3f} s; the fastest found takes {fastest.duration:.3f} s"
+                + (f" (lower bound {lb:.3f} s)" if lb is not None else "")))
         else:
             scaled = fastest.scaled(target / fastest.duration)
             ref = tr.reference(scaled, previous=replace(outcome.reference, splines=scaled), goal_angles=outcome.reference.goal_angles)
+            timing = outcome.trace
             outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
+            outcome = replace(outcome, trace=timing.merged(outcome.trace))
     trace = outcome.trace
     solver_info = {
         "name": "scp-socp",
@@ -305,10 +282,7 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     again = minimum_time(fine, data, ref, settings.scp, deadline, report)
     if again.solution is None or again.solution.splines.duration >= sol.duration:
         return tr, replace(outcome, message=outcome.message + f"; refinement to {n} segments not kept ({again.message})")
-    merged = replace(again.trace, socps=again.trace.socps + outcome.trace.socps, iterations=again.trace.iterations + outcome.trace.iterations,
-                     conic_iterations=again.trace.conic_iterations + outcome.trace.conic_iterations,
-                     solve_time_s=again.trace.solve_time_s + outcome.trace.solve_time_s)
-    return fine, replace(again, trace=merged, message=f"{outcome.message}; refined to {n} segments per phase: {again.message}")
+    return fine, replace(again, trace=outcome.trace.merged(again.trace), message=f"{outcome.message}; refined to {n} segments per phase: {again.message}")
 
 
 NLP_BUILD_S = 1.5  # s, typical CasADi/IPOPT build of the NLP on this kind of machine (uninterruptible)

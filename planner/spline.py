@@ -111,3 +111,31 @@ def resample_phases(traj, T: np.ndarray, segments: int, phase_starts: np.ndarray
     x, xd, _ = traj.channels(times)
     scale = np.repeat(T, segments + 1)
     return PhaseSplines(x.T.copy(), (xd * scale[:, None]).T.copy(), T.copy(), segments)
+
+
+@dataclass(frozen=True, eq=False)
+class SampledChannels:
+    """Channels and their time derivatives at sample times, as a trajectory (linear
+    interpolation; no second derivative), with phase bounds (s) when they are known: the
+    guess's timed path and a previous plan given as a warm start."""
+
+    t: np.ndarray  # (M,) s
+    x: np.ndarray  # (M, 6)
+    xd: np.ndarray  # (M, 6) per s
+    bounds: np.ndarray | None = None  # (P + 1,) s
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def phase_bounds(self) -> np.ndarray:
+        if self.bounds is None:
+            raise ValueError("these samples carry no phase bounds")
+        return self.bounds
+
+    def channels(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.clip(np.asarray(t, float), 0.0, self.duration)
+        x = np.column_stack([np.interp(t, self.t, self.x[:, j]) for j in range(6)])
+        xd = np.column_stack([np.interp(t, self.t, self.xd[:, j]) for j in range(6)])
+        return x, xd, np.zeros_like(x)
+
