@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -57,7 +57,7 @@ class ScpOutcome:
     reference: Reference | None
     trace: ScpTrace
     worst: dict[str, float] = field(default_factory=dict)  # slack per family at the end
-    program_reference: Reference | None = None  # the reference of the SOCP that gave ``solution``
+    program: Any = None  # the SOCP (a ConicProgram) that gave ``solution``: which constraints are active
 
 
 Progress = Callable[[int, float, float], None]  # (iteration, total duration s, violation)
@@ -134,16 +134,16 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         return ScpOutcome(status, message, None, ref, trace, dict(worst))
     # polish: durations a common multiple of the reference's; exact continuity and goal
     free_total, sol, ref = best
-    polished, used = None, None
+    polished, used_prog = None, None
     for _ in range(settings.polish_rounds):
         if _remaining(deadline) <= 0:
             break
-        res, cand, _ = _solve(tr, data, ref, Mode.FIXED_RATIO, trace, deadline)
+        res, cand, prog = _solve(tr, data, ref, Mode.FIXED_RATIO, trace, deadline)
         if cand is None:
             break
         if polished is not None and cand.splines.duration >= polished.splines.duration:
             break
-        polished, used = cand, ref
+        polished, used_prog = cand, prog
         ref = tr.reference(cand.splines, previous=ref, goal_angles=ref.goal_angles)
         # another round only while the polish moved the plan away from the free solution
         if abs(cand.splines.duration - free_total) <= settings.tol * free_total:
@@ -151,14 +151,14 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         free_total = cand.splines.duration
     if polished is None:
         return ScpOutcome(ScpStatus.FAILED, message + "; the fixed-ratio polish failed", None, ref, trace)
-    return ScpOutcome(ScpStatus.CONVERGED, message, polished, ref, trace, program_reference=used)
+    return ScpOutcome(ScpStatus.CONVERGED, message, polished, ref, trace, program=used_prog)
 
 
 def minimum_effort(tr: SocpTranscription, data: ProblemData, ref: Reference, settings: ScpSettings, deadline: float) -> ScpOutcome:
     """Durations fixed at ``ref.splines.T`` (tau = 1): repeat the effort SOCP with updated
     reference angles until the effort changes by less than ``tol``."""
     trace = ScpTrace()
-    prev, sol, used = np.inf, None, None
+    prev, sol, used_prog = np.inf, None, None
     tr_fixed = tr
     for it in range(max(settings.polish_rounds, 4)):
         if _remaining(deadline) <= 0:
@@ -170,11 +170,11 @@ def minimum_effort(tr: SocpTranscription, data: ProblemData, ref: Reference, set
                 status = ScpStatus.INFEASIBLE if res.status is ConicStatus.INFEASIBLE else ScpStatus.FAILED
                 return ScpOutcome(status, f"effort subproblem: {res.solver_status}", None, ref, trace)
             break
-        sol, used = cand, ref
+        sol, used_prog = cand, prog
         ref = tr.reference(cand.splines, previous=ref, goal_angles=ref.goal_angles)
         if abs(prev - res.objective) <= settings.tol * max(abs(res.objective), 1e-9):
             break
         prev = res.objective
     if sol is None:
         return ScpOutcome(ScpStatus.FAILED, "time limit reached", None, ref, trace)
-    return ScpOutcome(ScpStatus.CONVERGED, f"effort settled after {trace.iterations} SOCPs", sol, ref, trace, program_reference=used)
+    return ScpOutcome(ScpStatus.CONVERGED, f"effort settled after {trace.iterations} SOCPs", sol, ref, trace, program=used_prog)

@@ -87,7 +87,7 @@ class SocpTranscription:
         self._variables()
         self._points()
         self._maps()
-        self._static: dict[tuple[Mode, bool], tuple[ProblemData, list[ConeBlock]]] = {}
+        self._static: tuple[ProblemData, list[ConeBlock]] | None = None  # the reference-free blocks of one request
 
     # ---- variables ------------------------------------------------------------------------
     def _variables(self) -> None:
@@ -185,15 +185,13 @@ class SocpTranscription:
                     fixed_tau: bool = False) -> None:
         """Every constraint: the blocks that do not depend on the reference (built once per
         request and mode, then reused) and those that do."""
-        key = (mode, fixed_tau)
-        cached = self._static.get(key)
-        if cached is None or cached[0] is not data:
+        if self._static is None or self._static[0] is not data:
             static = ConicProgram(self.n)
-            self._reference_free(static, data, mode, fixed_tau)
-            cached = (data, static.blocks)
-            self._static[key] = cached
-        for block in cached[1]:
+            self._reference_free(static, data)
+            self._static = (data, static.blocks)
+        for block in self._static[1]:
             prog.add(block)
+        self._mode_rows(prog, mode, fixed_tau)
         self._reference_dependent(prog, data, ref, mode, trust, angle_trust)
 
     def _maps(self) -> None:
@@ -217,11 +215,25 @@ class SocpTranscription:
         coeff[:, 1:, :] = self.acc_rows
         self.acc_F = self._acc_map(self.seg_cols).rows(coeff.reshape(-1, 6))
 
-    def _reference_free(self, prog: ConicProgram, data: ProblemData, mode: Mode, fixed_tau: bool) -> None:
+    def _mode_rows(self, prog: ConicProgram, mode: Mode, fixed_tau: bool) -> None:
+        """The common factor ``tau`` and the slack: free (slack >= 0, tau = 1) or fixed ratio
+        (slack = 0; tau in its range, or 1)."""
+        nslack = len(SLACK_FAMILIES) * self.P
+        slack_rows = K.column(self.n, nslack, [(np.arange(nslack), self.col("slack") + np.arange(nslack), 1.0)])
+        tau_row = K.column(self.n, 1, [(np.array([0]), np.array(self.col("tau")), 1.0)])
+        if mode is Mode.FREE or fixed_tau:
+            prog.add(ConeBlock("tau", Cone.ZERO, tau_row, np.array([-1.0])))
+        else:
+            lo, hi = self.settings.tau_range
+            prog.add(ConeBlock("tau_range", Cone.NONNEG, sp.vstack([tau_row, -tau_row]).tocsr(), np.array([-lo, hi])))
+        prog.add(ConeBlock("slack", Cone.NONNEG if mode is Mode.FREE else Cone.ZERO, slack_rows, np.zeros(nslack)))
+
+    def _reference_free(self, prog: ConicProgram, data: ProblemData) -> None:
+        """The blocks that depend neither on the reference nor on the mode (the slack columns
+        are in every mode; the fixed-ratio mode pins them at 0)."""
         s, v = self.settings, self.vehicle
         lim = v.limits
         P, N = self.P, self.N
-        free = mode is Mode.FREE
         # dynamics: X[k+1] - X[k] - (V[k] + V[k+1]) / (2N) = 0 on every segment
         prog.add(ConeBlock("dynamics", Cone.ZERO, self.dynamics_F, np.zeros(self.dynamics_F.shape[0])))
         # start at rest
@@ -234,20 +246,7 @@ class SocpTranscription:
             a, b = p * (N + 1) - 1, p * (N + 1)
             F = (self._map(np.array([b]), np.zeros(1)).matrix() - self._map(np.array([a]), np.zeros(1)).matrix()).tocsr()
             prog.add(ConeBlock(f"continuity {p}", Cone.ZERO, F, np.zeros(6)))
-        nslack = len(SLACK_FAMILIES) * P
-        slack_rows = K.column(self.n, nslack, [(np.arange(nslack), self.col("slack") + np.arange(nslack), 1.0)])
-        tau_row = K.column(self.n, 1, [(np.array([0]), np.array(self.col("tau")), 1.0)])
-        if free:
-            prog.add(ConeBlock("tau", Cone.ZERO, tau_row, np.array([-1.0])))
-            prog.add(ConeBlock("slack", Cone.NONNEG, slack_rows, np.zeros(nslack)))
-        else:
-            if fixed_tau:
-                prog.add(ConeBlock("tau", Cone.ZERO, tau_row, np.array([-1.0])))
-            else:
-                lo, hi = s.tau_range
-                prog.add(ConeBlock("tau_range", Cone.NONNEG, sp.vstack([tau_row, -tau_row]).tocsr(), np.array([-lo, hi])))
-            prog.add(ConeBlock("slack", Cone.ZERO, slack_rows, np.zeros(nslack)))
-        slack = (lambda fam, p: self.slack_col(fam, p)) if free else (lambda fam, p: None)  # noqa: E731
+        slack = self.slack_col
 
         # corridor: control points of the boundary cells inside the phase's region
         inset = v.cell_radius + data.clearance + s.corridor_margin
@@ -324,7 +323,7 @@ class SocpTranscription:
         else:
             F = K.column(self.n, P, [(rows, self.col("T") + rows, 1.0), (rows, np.array(self.col("tau")), -Tr)])
             prog.add(ConeBlock("duration_ratio", Cone.ZERO, F, np.zeros(P)))
-        slack = (lambda fam, p: self.slack_col(fam, p)) if free else (lambda fam, p: None)  # noqa: E731
+        slack = self.slack_col  # pinned at 0 in the fixed-ratio mode
         # the smaller strain, restricted by each segment's reference rotation at its control points
         lam_min = v.lambda_min * (1 + s.strain_margin)
         for M, seg, p in self.hull_maps["strain"]:

@@ -33,7 +33,7 @@ from planner.problem import ProblemData
 from planner.request import Objective, PlanRequest
 from planner.result import PlanResult
 from planner.scp import ScpStatus, minimum_effort, minimum_time
-from planner.socp import NOT_LIMITS, Mode, SocpTranscription
+from planner.socp import NOT_LIMITS, SocpTranscription
 from planner.spline import PhaseSplines, SampledChannels, resample_phases
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
@@ -207,7 +207,7 @@ def plan_optimal(
     }
     if outcome.solution is not None:
         sol = outcome.solution.splines
-        prog = tr.program(data, outcome.program_reference, Mode.FIXED_RATIO, objective=data.objective)
+        prog = outcome.program
         active = prog.active(outcome.solution.z, skip=NOT_LIMITS)
         solver_info["constraints"] = sum(b.rows for b in prog.blocks)
         solver_info["optimized_duration"] = sol.duration
