@@ -234,7 +234,9 @@ def test_service_survives_a_worker_killed_mid_solve(tmp_path):
             # a long solve (IPOPT on the door: its build alone takes about a second) to kill mid-way
             slow = pair.client.get(keys.PLANNER_PLAN, payload=PlanQuery(table("door"), "ipopt", 50.0).to_bytes(),
                                    timeout=TIMEOUT)
-            wait_until(lambda: service.in_flight == 1, 10, "the service to receive the query")
+            # killed once it solves this query (a query still queued when its worker dies is
+            # solved again on the new pool instead)
+            wait_until(lambda: service.solving.get(pid), 30, "the worker to start the solve")
             os.kill(pid, signal.SIGKILL)
             err = error_of(slow)
             assert err.kind == "failed" and "worker process died" in err.message
