@@ -23,6 +23,7 @@ from firmware_iface.protocol import (
     MAX_WIRE_FRAME,
     PROTOCOL_VERSION,
     ErrorCode,
+    MsgType,
 )
 
 DELIMITER = b"\x00"
@@ -137,8 +138,9 @@ def decode_payload(payload: bytes) -> Packet | FrameError:
     seq = body[0] | (body[1] << 8) if len(body) >= 2 else None
     if version != PROTOCOL_VERSION:
         return FrameError(FrameErrorKind.BAD_VERSION, msg_type, node, seq)
-    cls = MESSAGE_TYPES.get(msg_type)
-    if cls is None:
+    try:
+        cls = MESSAGE_TYPES[MsgType(msg_type)]
+    except (ValueError, KeyError):
         return FrameError(FrameErrorKind.UNKNOWN_TYPE, msg_type, node, seq)
     try:
         return Packet(node, cls.decode_body(body))

@@ -10,6 +10,7 @@ the next request first redoes the handshake (PING, then CONFIG of every channel)
 from __future__ import annotations
 
 import enum
+import functools
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -190,6 +191,7 @@ class NodeDriver:
             raise LinkDown(f"node {self.node_id}: port not connected ({self.last_error or 'not opened yet'})")
         generation = self._generation
         pong = self._exchange(Ping(), lambda m: isinstance(m, Pong), "PING")
+        assert isinstance(pong, Pong)  # the only reply the matcher accepts
         if (pong.node_id, pong.channel_count, pong.protocol_version) != (
                 self.node_id, len(self.calibrations), PROTOCOL_VERSION):
             raise NodeMismatch(
@@ -197,7 +199,7 @@ class NodeDriver:
                 f"{pong.channel_count} channels, protocol {pong.protocol_version} (expected "
                 f"{len(self.calibrations)} channels, protocol {PROTOCOL_VERSION})")
         for channel, cal in enumerate(self.calibrations):
-            self._request(lambda seq, c=channel, k=cal: k.to_config(c, seq), f"CONFIG channel {channel}")
+            self._request(functools.partial(cal.to_config, channel), f"CONFIG channel {channel}")
         self._ready_generation = generation
         return pong
 

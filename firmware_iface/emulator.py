@@ -173,6 +173,8 @@ class PtyEmulator:
         except OSError:
             pass
         for fd in (self._master, self._slave):
+            if fd is None:
+                continue
             try:
                 os.close(fd)
             except OSError:

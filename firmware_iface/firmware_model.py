@@ -183,7 +183,7 @@ class FirmwareNode:
             if ch.cal is None:
                 return self._nak(ref, msg.seq, ErrorCode.NOT_CONFIGURED, k)
         for k, (ch, units) in enumerate(zip(self._ch, msg.targets)):
-            if not ch.cal.accepts_units(units):
+            if ch.cal is None or not ch.cal.accepts_units(units):
                 return self._nak(ref, msg.seq, ErrorCode.OUT_OF_RANGE, k)
         for ch, rad in zip(self._ch, msg.targets_rad):
             ch.target = rad

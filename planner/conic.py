@@ -76,12 +76,12 @@ class ConicProgram:
     """``min 1/2 z'Pz + q'z`` over the blocks; ``n`` variables."""
 
     n: int
-    q: np.ndarray = field(default=None)  # type: ignore[assignment]
+    q: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,); zeros when left out
     P: sp.csc_matrix | None = None
     blocks: list[ConeBlock] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if self.q is None:
+        if self.q.size == 0:
             self.q = np.zeros(self.n)
 
     def add(self, block: ConeBlock) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -90,7 +91,7 @@ def per_point(coeffs: np.ndarray, point_map: PointMap) -> sp.csr_matrix:
     return point_map.rows(coeffs)
 
 
-def column(nvar: int, rows: int, entries: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> sp.csr_matrix:
+def column(nvar: int, rows: int, entries: Sequence[tuple[Any, Any, Any]]) -> sp.csr_matrix:
     """A sparse (rows, nvar) matrix from (row indices, variable indices, values) triplets."""
     if not entries:
         return sp.csr_matrix((rows, nvar))
@@ -132,6 +133,8 @@ def norm_bounded_by_duration(name: str, rate_map: PointMap | None, rows6: np.nda
     limit = _positive(limit, name)
     K = rows6.shape[0]
     if base is None:  # ``base`` is this function's F without the duration column, when known
+        if rate_map is None:
+            raise BadInput(f"{name}: give a rate map or the precomputed block")
         coeff = np.zeros((K, 3, 6))
         coeff[:, 1:, :] = rows6
         base = per_point(coeff.reshape(-1, 6), rate_map)

@@ -67,7 +67,8 @@ def _disks_outside(pose: Pose, request: PlanRequest, region: Region, inset: floa
     most, or None."""
     v = request.vehicle
     m = q_matrix(pose.lambda1, pose.lambda2, pose.sigma_r, pose.sigma_d)
-    pts = cell_positions(m, np.array(pose.d[0]), np.array(pose.d[1]), v.reference)
+    dx, dy = pose.translation()
+    pts = cell_positions(m, np.array(dx), np.array(dy), v.reference)
     normals, offsets = region.halfplanes
     over = (pts @ normals.T) - offsets + v.cell_radius + inset  # (N, E)
     worst = over.max(axis=1)

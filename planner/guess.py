@@ -65,7 +65,7 @@ def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearan
         elbow = np.maximum(dmin - dist, dist - dmax).max(axis=1, initial=-np.inf)
         return np.maximum(over, elbow)
 
-    last = None
+    last: tuple[float, np.ndarray] | None = None
     for level in levels:
         e = excess(np.full(len(rot), level), rot, axis)
         ok = np.flatnonzero(e <= 0)
@@ -83,6 +83,7 @@ def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearan
         lam = min(max(x[0], floor), 1.0)
         return float(excess(np.array([lam]), np.array([x[1]]), np.array([x[2]]))[0]) + 10 * abs(x[0] - lam)
 
+    assert last is not None, "levels is never empty"
     level, e = last
     near = np.flatnonzero(e <= e.min() + 0.05 * max(float(np.max(widths)), 1.0))[:5]  # candidate order: nearest rotation first
     for k in near:
@@ -147,8 +148,9 @@ def path_channels(way: np.ndarray, vehicle: Vehicle, per_phase: int) -> tuple[np
     return np.concatenate(U), np.vstack(X)
 
 
-def time_optimal_profile(U: np.ndarray, X: np.ndarray, vehicle: Vehicle, rate_limit: float) -> np.ndarray:
-    """Times (s) along the path for the fastest rest-to-rest traversal under the boundary
+def time_optimal_profile(U: np.ndarray, X: np.ndarray, vehicle: Vehicle, rate_limit: float
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(times s, path speed, dX/dU) along the path for the fastest rest-to-rest traversal under the boundary
     cells' speed and acceleration limits (a conservative split of the acceleration into its
     tangential and normal parts) and ``|alpha'| + |beta'| <= rate_limit``."""
     lim = vehicle.limits

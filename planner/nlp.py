@@ -196,7 +196,10 @@ class NlpTranscription:
         goal_sign = C.goal_orientation_sign(problem.goal.sigma_r, problem.goal.lambdas)
         checkpoint = [c for c in (strain, elbow, rate) if c is not None]
 
-        g, lbg, ubg, blocks = [], [], [], []
+        g: list[Any] = []
+        lbg: list[Any] = []
+        ubg: list[Any] = []
+        blocks: list[Any] = []
 
         def add(name: str, exprs: list[Any], lo: Any, hi: Any) -> None:
             n0 = sum(int(e.numel()) for e in g)
@@ -358,7 +361,8 @@ class NlpTranscription:
             qa, qb = bounds_q[p], bounds_q[p + 1]
             ca_, cb_ = centres[p], centres[p + 1]
             if request.objective is Objective.EFFORT:
-                Tp = float(request.duration) * lengths[p] / sum(lengths)
+                assert request.duration is not None  # a minimum-effort request has a duration
+                Tp = request.duration * lengths[p] / sum(lengths)
             else:
                 Tp = max(1.2 * fastest_duration(qa, qb, v, samples=201), 1.0)
             durations.append(Tp)
@@ -590,7 +594,7 @@ def solve_nlp(
     request: PlanRequest,
     *,
     rate_hz: float = 50.0,
-    cache: dict[Any, Any] | None = None,
+    cache: "SolverCache | dict[Any, Any] | None" = None,
     guess: Mapping[str, Any] | None = None,
     settings: NlpSettings | None = None,
     deadline: float | None = None,
@@ -621,7 +625,7 @@ def solve_nlp(
 def _solve_once(
     request: PlanRequest,
     rate_hz: float,
-    cache: dict[Any, Any] | None,
+    cache: "SolverCache | dict[Any, Any] | None",
     guess_traj: Any,
     settings: NlpSettings,
     deadline: float | None,

@@ -72,7 +72,7 @@ class ProblemData:
         return ProblemData(
             start=request.start.channels(),
             start_q=request.start.vector(),
-            goal=goal,  # type: ignore[arg-type]
+            goal=goal,
             mask=GoalMask.of(request),
             halfplanes=tuple(r.halfplanes for r in request.corridor),
             clearance=request.limits.clearance,

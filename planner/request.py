@@ -46,12 +46,18 @@ class Pose:
     def vector(self) -> np.ndarray:
         """(6,) coordinates in COORD_NAMES order (requires a complete pose)."""
         assert self.is_complete
-        return np.array([self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, *self.d], dtype=float)
+        return np.array([self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, *self.translation()], dtype=float)
+
+    def translation(self) -> tuple[float, float]:
+        """d (m) of a pose whose translation is fixed."""
+        if self.d is None:
+            raise ValueError("this pose leaves its translation d free")
+        return self.d
 
     def channels(self) -> np.ndarray:
         """(6,) (Q11, Q12, Q21, Q22, d1, d2) of a complete pose."""
         m = q_matrix(self.lambda1, self.lambda2, self.sigma_r, self.sigma_d)
-        return np.array([*m, *self.d], dtype=float)
+        return np.array([*m, *self.translation()], dtype=float)
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -125,6 +131,7 @@ def _wrapped(start: Pose, goal: Pose) -> tuple[Pose, Pose]:
     """Angles moved by whole turns: the start's sigma_r into (-pi, pi] and sigma_d into
     (-pi/2, pi/2]; the goal's within half a turn of the start's (the same shape; a request
     never means "turn ten times")."""
+    assert start.sigma_r is not None and start.sigma_d is not None  # a start pose is complete
     sr = wrap(start.sigma_r, 2 * math.pi)
     sd = wrap(start.sigma_d, math.pi)
     start = replace(start, sigma_r=sr, sigma_d=sd)
@@ -169,7 +176,7 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     _check_strains(start, vehicle, "start")
     _check_strains(goal, vehicle, "goal")
     corridor = tuple(region_from_table(r, k) for k, r in enumerate(regions))
-    check_extent([("start.d", start.d)] + ([("goal.d", goal.d)] if goal.d is not None else [])
+    check_extent([("start.d", start.translation())] + ([("goal.d", goal.d)] if goal.d is not None else [])
                  + [(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
     obj_table = require_table(table.get("objective", {}), "objective")
     check_keys(obj_table, OBJECTIVE_KEYS, "objective")

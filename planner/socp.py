@@ -199,7 +199,7 @@ class SocpTranscription:
         N = self.N
         cols = np.array([c for _, c in self.segments])
         self.dynamics_F = (self._map(cols + 1, np.full(len(cols), -0.5 / N)).matrix() - self._map(cols, np.full(len(cols), 0.5 / N)).matrix()).tocsr()
-        self.hull_maps: dict[str, list[tuple[K.PointMap, np.ndarray]]] = {}
+        self.hull_maps: dict[str, list[tuple[K.PointMap, np.ndarray, int]]] = {}
         for family in ("strain", "elbow"):
             hull = self._select(self.hull, family)
             per_phase = []
@@ -268,8 +268,8 @@ class SocpTranscription:
             M = self._map(np.array([c for _, c, _, _ in pts]), np.array([w for _, _, w, _ in pts]))
             idx = [self.points.index(pt) for pt in pts]
             aux = self.col("smax") + np.array(idx)
-            for b in K.strain_max("strain_max", M, aux, lim.lambda_max * (1 - s.strain_margin / 10)):
-                prog.add(b)
+            for block in K.strain_max("strain_max", M, aux, lim.lambda_max * (1 - s.strain_margin / 10)):
+                prog.add(block)
             self._unused(prog, "smax", np.setdiff1d(np.arange(self.layout.block("smax").size), idx))
         else:
             self._unused(prog, "smax", np.arange(self.layout.block("smax").size))
@@ -288,9 +288,9 @@ class SocpTranscription:
         kphase = np.array([p for p, _ in self.vel_knots])
         Vm = self._vel_map(knots)
         prog.add(K.norm_bounded_by_duration("speed", Vm, self.acc_rows, self.col("T") + kphase, lim.v_max * safety))
-        for b in K.spectral_rate("elbow_rate", Vm, self.col("rate") + knots, self.col("T") + kphase,
-                                 lim.elbow_rate_max * self.rate_margin * safety):
-            prog.add(b)
+        for block in K.spectral_rate("elbow_rate", Vm, self.col("rate") + knots, self.col("T") + kphase,
+                                     lim.elbow_rate_max * self.rate_margin * safety):
+            prog.add(block)
         self._unused(prog, "rate", np.setdiff1d(np.arange(self.K), knots))
 
     def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,

@@ -27,7 +27,7 @@ from planner.errors import Infeasible
 from planner.feasibility import check_request
 from planner.guess import initial_guess
 from planner.kinematics import q_matrix
-from planner.nlp import NlpStatus, solve_nlp
+from planner.nlp import NlpStatus, SolverCache, solve_nlp
 from planner.plan_file import PlanStatus, build_plan
 from planner.problem import ProblemData
 from planner.request import Objective, PlanRequest
@@ -48,24 +48,25 @@ def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
     (its step times the largest cell radius, over v_max), so the value stays a bound. None when
     the goal strains or translation are free."""
     g = request.goal
-    if g.lambda1 is None or g.d is None:
+    if g.lambda1 is None or g.lambda2 is None or g.d is None:
         return None
+    l1, l2, goal_d = g.lambda1, g.lambda2, g.d
     v = request.vehicle
     ref = v.reference
     q0 = request.start.vector()
     start = np.array([q_matrix(*q0[:4]).apply(*p) for p in ref]) + q0[4:6]
     sr = np.array([g.sigma_r]) if g.sigma_r is not None else np.linspace(-math.pi, math.pi, samples, endpoint=False)
-    isotropic = g.lambda1 == g.lambda2
+    isotropic = l1 == l2
     sd = np.array([g.sigma_d if g.sigma_d is not None else 0.0]) if (g.sigma_d is not None or isotropic) else np.linspace(0, math.pi, samples // 2, endpoint=False)
     R, D = np.meshgrid(sr, sd, indexing="ij")
-    m = q_matrix(g.lambda1, g.lambda2, R.ravel(), D.ravel())
-    gx = m.m11[:, None] * ref[:, 0] + m.m12[:, None] * ref[:, 1] + g.d[0]
-    gy = m.m21[:, None] * ref[:, 0] + m.m22[:, None] * ref[:, 1] + g.d[1]
+    m = q_matrix(l1, l2, R.ravel(), D.ravel())
+    gx = m.m11[:, None] * ref[:, 0] + m.m12[:, None] * ref[:, 1] + goal_d[0]
+    gy = m.m21[:, None] * ref[:, 0] + m.m22[:, None] * ref[:, 1] + goal_d[1]
     dist = np.hypot(gx - start[:, 0], gy - start[:, 1]).max(axis=1)  # farthest cell per candidate
     miss = 0.0
     if len(sr) > 1 or len(sd) > 1:
         step = 2 * math.pi / samples
-        miss = step * float(np.linalg.norm(ref, axis=1).max()) * max(g.lambda1, g.lambda2)
+        miss = step * float(np.linalg.norm(ref, axis=1).max()) * max(l1, l2)
     D_min = max(float(dist.min()) - miss, 0.0)
     vm, am = v.limits.v_max, v.limits.a_max
     return D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
@@ -130,7 +131,7 @@ def plan_optimal(
     rate_hz: float = 50.0,
     settings: PlannerSettings | None = None,
     warm_start: Mapping[str, Any] | None = None,
-    nlp_cache: dict[Any, Any] | None = None,
+    nlp_cache: SolverCache | dict[Any, Any] | None = None,
     progress: Progress | None = None,
     method: str = "ocp",
 ) -> PlanResult:
@@ -158,8 +159,8 @@ def plan_optimal(
         except ValueError as exc:
             info["warm_start"] = f"unusable, ignored: {exc}"
     best: dict[str, Any] | None = None
-    if data.objective is Objective.EFFORT and lb is not None and float(data.duration) < lb * (1 - 1e-9):
-        return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {float(data.duration):.3f} s is below the lower bound {lb:.3f} s "
+    if data.objective is Objective.EFFORT and lb is not None and data.duration is not None and data.duration < lb * (1 - 1e-9):
+        return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {data.duration:.3f} s is below the lower bound {lb:.3f} s "
                           "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
     if method == "ipopt" or settings.disable_scp:
         return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
@@ -167,7 +168,8 @@ def plan_optimal(
     socp = settings.socp_settings()
     tr = SocpTranscription(request.vehicle, data.phases, tuple(len(r.vertices) for r in request.corridor), data.mask, socp)
     if warm_traj is not None:
-        guess = resample_phases(warm_traj, np.diff(warm_traj.bounds), socp.segments_per_phase, warm_traj.bounds[:-1])
+        warm_bounds = warm_traj.phase_bounds()
+        guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
         info["warm_start"] = "used"
     else:
         guess = initial_guess(request, socp.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
@@ -178,15 +180,17 @@ def plan_optimal(
         tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
         socp = tr.settings
     fastest = outcome.solution.splines if outcome.solution is not None else None
-    if fastest is not None and data.objective is Objective.EFFORT:
-        target = float(data.duration)
+    if fastest is not None and data.objective is Objective.EFFORT and data.duration is not None:
+        target = data.duration
         if target < fastest.duration:
             outcome = replace(outcome, status=ScpStatus.FAILED, solution=None, message=(
                 f"no plan found as short as objective.duration = {target:.3f} s; the fastest found takes {fastest.duration:.3f} s"
                 + (f" (lower bound {lb:.3f} s)" if lb is not None else "")))
         else:
             scaled = fastest.scaled(target / fastest.duration)
-            ref = tr.reference(scaled, previous=replace(outcome.reference, splines=scaled), goal_angles=outcome.reference.goal_angles)
+            fast_ref = outcome.reference
+            assert fast_ref is not None  # a solution always comes with the reference it was solved around
+            ref = tr.reference(scaled, previous=replace(fast_ref, splines=scaled), goal_angles=fast_ref.goal_angles)
             timing = outcome.trace
             outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
             outcome = replace(outcome, trace=timing.merged(outcome.trace))
@@ -221,6 +225,7 @@ def plan_optimal(
                                  if any(v > 0 for v in outcome.worst.values()) else ""))
 
     ok = best is not None and _status(best) is PlanStatus.OPTIMAL
+    best_plan: dict[str, Any] = best if best is not None else {}
     # the polish shortens a minimum-time plan; a minimum-effort plan has its duration fixed
     want_nlp = (not ok and settings.fallback) or (ok and settings.polish and data.objective is Objective.TIME)
     left = deadline - time.perf_counter()
@@ -233,12 +238,13 @@ def plan_optimal(
             outcome.reference.splines if outcome.reference is not None else None)
         nlp = _nlp_result(request, document_request, rate_hz, settings, nlp_cache, guess_traj, deadline, t_start, lb, info, attempts,
                           role="polish" if ok else "fallback")
-        if nlp.status is PlanStatus.OPTIMAL and (not ok or nlp.plan["duration"] < best["duration"]):
-            nlp.plan["solver"]["after"] = "polish of the convex plan" if ok else "; ".join(attempts.notes)
+        nlp_plan = nlp.plan if nlp.status is PlanStatus.OPTIMAL else None
+        if nlp_plan is not None and (not ok or nlp_plan["duration"] < best_plan["duration"]):
+            nlp_plan["solver"]["after"] = "polish of the convex plan" if ok else "; ".join(attempts.notes)
             return nlp
         if ok:
-            best["solver"]["polish"] = f"IPOPT polish not kept ({nlp.status.value}: {nlp.message[:200]})" if nlp.status is not PlanStatus.OPTIMAL else (
-                f"IPOPT polish not kept: {nlp.plan['duration']:.3f} s is not shorter")
+            best_plan["solver"]["polish"] = (f"IPOPT polish not kept: {nlp_plan['duration']:.3f} s is not shorter" if nlp_plan is not None
+                                             else f"IPOPT polish not kept ({nlp.status.value}: {nlp.message[:200]})")
         elif nlp.plan is not None and best is None:
             best = nlp.plan
     if ok:
@@ -288,7 +294,7 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
 NLP_BUILD_S = 1.5  # s, typical CasADi/IPOPT build of the NLP on this kind of machine (uninterruptible)
 
 
-def _nlp_fits(request: PlanRequest, settings: PlannerSettings, cache: dict[Any, Any] | None, left: float) -> bool:
+def _nlp_fits(request: PlanRequest, settings: PlannerSettings, cache: SolverCache | dict[Any, Any] | None, left: float) -> bool:
     """Whether IPOPT can still run within the time left: its build cannot be interrupted."""
     from planner.nlp import NlpProblem
 
@@ -299,7 +305,7 @@ def _nlp_fits(request: PlanRequest, settings: PlannerSettings, cache: dict[Any, 
 
 
 def _nlp_result(request: PlanRequest, document_request: PlanRequest, rate_hz: float, settings: PlannerSettings,
-                cache: dict[Any, Any] | None, guess: Any,
+                cache: SolverCache | dict[Any, Any] | None, guess: Any,
                 deadline: float, t_start: float, lb: float | None, info: dict[str, Any], attempts: _Attempts,
                 role: str = "primary") -> PlanResult:
     out = solve_nlp(request, rate_hz=rate_hz, cache=cache, guess=guess, settings=settings.nlp, deadline=deadline)

@@ -16,7 +16,10 @@ from planner.vehicle import Vehicle
 
 
 class Trajectory(Protocol):
-    duration: float
+    @property
+    def duration(self) -> float:
+        """Length (s)."""
+        ...
 
     def channels(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(T, 6) values, first and second derivatives of the channels at times ``t`` (s)."""

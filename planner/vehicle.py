@@ -492,7 +492,7 @@ def subdivided_vehicle(
         for tri in triangles:
             cid = next_id
             next_id += 1
-            pos[cid] = sum(pos[k] for k in tri) / 3.0
+            pos[cid] = np.mean([pos[k] for k in tri], axis=0)
             neighbors[cid] = tri
             layer_of[cid] = lv
             a, b, c = tri
@@ -501,7 +501,7 @@ def subdivided_vehicle(
     pts = np.array([pos[k] for k in sorted(pos)])
     scale = 2 * cell_radius / (lambda_min_target * min_pairwise_distance(pts))
     sin_ref = math.sin(math.radians(reference_elbow_deg) / 2)
-    cells = []
+    cells: list[dict[str, Any]] = []
     for cid in sorted(pos):
         if cid <= 3:
             cells.append({"id": cid, "powered": True})
@@ -518,11 +518,12 @@ def subdivided_vehicle(
                 "arm_lengths": arms,
             }
         )
+    name = f"subdivided_{len(pos)}"
     table = {
-        "name": f"subdivided_{len(pos)}",
+        "name": name,
         "cell_radius": cell_radius,
         "boundary": [list(pos[k] * scale) for k in (1, 2, 3)],
         "cells": cells,
         "limits": (limits or Limits()).to_dict(),
     }
-    return vehicle_from_table(table, table["name"])
+    return vehicle_from_table(table, name)

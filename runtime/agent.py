@@ -347,7 +347,7 @@ class Tracker:
         sp_fresh = (
             self._last_setpoint_rx is not None and mono - self._last_setpoint_rx <= s.deadman_s and tau <= s.deadman_s
         )
-        if not (pose_fresh and sp_fresh):
+        if not (pose_fresh and sp_fresh) or self._pose is None:
             return Mode.DEADMAN, 0.0, 0.0, None
         tau = max(0.0, tau)
         px = sp.p[0] + sp.v[0] * tau + 0.5 * sp.a[0] * tau * tau

@@ -20,6 +20,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from types import EllipsisType
 from typing import Protocol
 
 from firmware_iface.driver import NodeReading
@@ -220,16 +221,16 @@ class Gateway:
             waits.append(self._pending[0].t_exec - wall)
         return max(0.0, min(waits))
 
-    def _set(self, state: GatewayState, message: str, plan_id: str | None | object = ...) -> None:
+    def _set(self, state: GatewayState, message: str, plan_id: str | None | EllipsisType = ...) -> None:
         """Change the state; ``plan_id`` is the plan it concerns (default: the armed one)."""
-        concerns = self._armed if plan_id is ... else plan_id
+        concerns = self._armed if isinstance(plan_id, EllipsisType) else plan_id
         if (state, message, concerns) != (self.state, self.message, self._concerns):
             self.state, self.message, self._concerns = state, message, concerns
             self._status_dirty = True
 
-    def _note(self, message: str, plan_id: str | None | object = ...) -> None:
+    def _note(self, message: str, plan_id: str | None | EllipsisType = ...) -> None:
         """Change the status message, keeping the state."""
-        self._set(self.state, message, self._concerns if plan_id is ... else plan_id)
+        self._set(self.state, message, self._concerns if isinstance(plan_id, EllipsisType) else plan_id)
 
     def _handle(self, received: float, item: object) -> None:
         if isinstance(item, BadInput):
@@ -357,9 +358,9 @@ class Gateway:
             return f"node {node_id}: not configured"
         return ""
 
-    def _fault(self, message: str, plan_id: str | None | object = ...) -> None:
+    def _fault(self, message: str, plan_id: str | None | EllipsisType = ...) -> None:
         """FAULT, about ``plan_id`` (default: the plan that was armed)."""
-        concerns = self._armed if plan_id is ... else plan_id
+        concerns = self._armed if isinstance(plan_id, EllipsisType) else plan_id
         self._pending.clear()
         self._armed = None
         self._estop_all()
@@ -381,9 +382,9 @@ class Gateway:
             fresh = (node.connected and reading is not None
                      and mono - reading.t <= self.config.node_timeout_s
                      and reading.flags & StatusFlag.CONFIGURED)
-            if not fresh or reading.flags & StatusFlag.POT_FAULT:
+            if not fresh or reading is None or reading.flags & StatusFlag.POT_FAULT:
                 ok = False
-            if fresh:
+            if fresh and reading is not None:
                 for a, value in zip(self.map.channels(node_id), reading.angles_rad):
                     angles[a.link] = value
         return {"t": wall, "angles": angles, "ok": bool(ok)}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 from planner.errors import BadInput
 
@@ -90,7 +91,7 @@ def run_gateway_command(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    last = {}
+    last: dict[str, Any] = {}
 
     def log_status(status: dict) -> None:
         key = (status["state"], status["message"])

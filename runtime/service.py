@@ -371,7 +371,7 @@ class PlannerService:
             # running on a worker the broken pool ended) are solved once more on the new pool
             mine = solve.pid is not None and (solve.pid in culprits or not culprits)
             if mine:
-                code = culprits.get(solve.pid)
+                code = culprits.get(solve.pid) if solve.pid is not None else None
                 exc = SolverFailure("planner worker process died during the solve"
                                     + (f" (exit code {code}{_signal_name(code)})" if code is not None else "")
                                     + "; the pool was restarted")

@@ -27,7 +27,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.errors import BadInput
-from planner.kinematics import cell_positions, elbow_angles
+from planner.kinematics import Mat2, cell_positions, elbow_angles
 from planner.request import PlanRequest, Pose, load_request
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
@@ -48,7 +48,7 @@ def resolve_scenario(spec: str | Path) -> Path:
 def pose_positions(vehicle: Vehicle, pose: Pose) -> dict[int, tuple[float, float]]:
     """Cell positions (m) of ``vehicle`` at the generalized coordinates ``pose``."""
     ch = pose.channels()
-    pts = cell_positions(tuple(np.array([x]) for x in ch[:4]), np.array([ch[4]]), np.array([ch[5]]), vehicle.reference)[0]
+    pts = cell_positions(Mat2(*(np.array([x]) for x in ch[:4])), np.array([ch[4]]), np.array([ch[5]]), vehicle.reference)[0]
     return {c.id: (float(pts[k, 0]), float(pts[k, 1])) for k, c in enumerate(vehicle.cells)}
 
 
@@ -277,9 +277,12 @@ def run_sim(args: Any) -> int:
     scenario = getattr(args, "scenario", None)
     request = load_request(resolve_scenario(scenario)) if scenario else None
     vehicle_spec = getattr(args, "vehicle", None)
-    if vehicle_spec is None and request is None:
+    if vehicle_spec is not None:
+        vehicle = load_vehicle(vehicle_spec)
+    elif request is not None:
+        vehicle = request.vehicle
+    else:
         raise BadInput("sim: --vehicle or --scenario is required")
-    vehicle = load_vehicle(vehicle_spec) if vehicle_spec is not None else request.vehicle
     start = start_from_scenario(vehicle, request) if request is not None else None
     seed = getattr(args, "seed", None)
     stop = threading.Event()

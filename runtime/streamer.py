@@ -43,7 +43,7 @@ import time
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, TypeGuard
 
 import numpy as np
 
@@ -105,7 +105,7 @@ class StreamSettings:
             raise BadInput(f"--alive-timeout: must be > 0 s, got {self.alive_timeout}")
 
 
-def _finite(x: Any) -> bool:
+def _finite(x: Any) -> TypeGuard[float]:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
@@ -193,7 +193,9 @@ def _cells_and_links(plan_id: str, cells_doc: Any) -> tuple[list[int], list[int]
     where = f"plan {plan_id}: vehicle.cells"
     if not isinstance(cells_doc, list) or not all(isinstance(c, Mapping) for c in cells_doc):
         raise BadInput(f"{where}: expected a list of cell objects")
-    powered, unpowered, links = [], [], []
+    powered: list[int] = []
+    unpowered: list[int] = []
+    links: list[str] = []
     for k, c in enumerate(cells_doc):
         cid = _cell_id(c.get("id"), f"{where}[{k}].id")
         (powered if c.get("powered") is True else unpowered).append(cid)

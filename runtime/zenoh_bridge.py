@@ -13,7 +13,10 @@ import json
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
+
+if TYPE_CHECKING:
+    import zenoh
 
 from planner.errors import BadInput
 
@@ -177,7 +180,7 @@ def check_exposure(config: Any, insecure: bool) -> None:
 
 
 @contextmanager
-def open_session(config) -> Iterator["zenoh.Session"]:  # noqa: F821
+def open_session(config: Any) -> Iterator["zenoh.Session"]:
     """Open a session from a ``zenoh.Config`` or ``ZenohSettings``; closed on exit. A
     configuration that listens beyond loopback without TLS and authentication is refused
     unless the settings say ``insecure``."""

@@ -97,14 +97,14 @@ def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int =
     if len(ii) == 0:
         return CheckResult("cell_distance", True, limit=limit, unit="m", message="a single cell")
     step = max(1, chunk // len(ii))  # bounded memory for large vehicles: chunks of samples
-    best = (np.inf, 0, 0)
+    best: tuple[float, int, int] = (math.inf, 0, 0)
     for start in range(0, len(d.times), step):
         x, y = d.positions[start:start + step, :, 0], d.positions[start:start + step, :, 1]
         dx, dy = x[:, ii] - x[:, jj], y[:, ii] - y[:, jj]
         d2 = dx * dx + dy * dy
-        m, k = np.unravel_index(int(np.argmin(d2)), d2.shape)
-        if math.sqrt(d2[m, k]) < best[0]:
-            best = (math.sqrt(d2[m, k]), start + m, k)
+        im, ik = np.unravel_index(int(np.argmin(d2)), d2.shape)
+        if math.sqrt(d2[im, ik]) < best[0]:
+            best = (math.sqrt(d2[im, ik]), start + int(im), int(ik))
     worst, m, k = best
     ok = worst >= limit * (1 - tol.limit_rel)
     where = f"cells {spec.cell_ids[ii[k]]}-{spec.cell_ids[jj[k]]}"

@@ -55,6 +55,7 @@ def read_samples(doc: Mapping[str, Any], spec: CheckSpec) -> tuple[SampledPlan |
     for name, val in (("duration", duration), ("samples.rate_hz", rate)):
         if isinstance(val, bool) or not isinstance(val, (int, float)):
             raise Unreadable(f"{name}: expected a number, got {type(val).__name__}")
+    assert isinstance(duration, (int, float))  # checked just above
     cells = samples["cells"]
     if not isinstance(cells, Mapping):
         raise Unreadable("samples.cells: expected a table of cell id -> [[x, y], ...]")
