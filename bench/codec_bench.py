@@ -103,12 +103,12 @@ def latency(samples: int) -> dict:
     from firmware_iface.driver import NodeDriver
     from firmware_iface.emulator import PtyEmulator
     from firmware_iface.firmware_model import FirmwareNode
-    from runtime.gateway import GatewayConfig
-    from runtime.gateway_zenoh import serve_gateway
     from firmware_iface.serial_port import serial_factory
     from firmware_iface.servo_map import load_servo_map
     from firmware_iface.testing import free_tcp_port
     from runtime import keys
+    from runtime.gateway import GatewayConfig
+    from runtime.gateway_zenoh import serve_gateway
     from runtime.zenoh_bridge import open_session, peer_settings
 
     smap = load_servo_map(ROOT / "configs" / "servo_map.toml", "four_cell")
@@ -127,7 +127,7 @@ def latency(samples: int) -> dict:
                 t0 = time.monotonic()
                 drv.set_angles(target)
                 units = tuple(rad_to_units(a) for a in target)
-                assert emu.wait_for(lambda n: n.applied and n.applied[-1].targets == units, 2)
+                assert emu.wait_for(lambda n, units=units: n.applied and n.applied[-1].targets == units, 2)
                 direct.append((emu.call(lambda n: n.applied[-1].t) - t0) * 1e3)
                 pace.wait(0.005)
             with open_session(peer_settings(listen=[endpoint])) as gw_s, \

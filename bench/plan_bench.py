@@ -39,12 +39,13 @@ from planner.threads import pin_environment  # noqa: E402
 
 pin_environment()
 
+from scenario_family import DEFAULT_SEED, family  # noqa: E402
+
 from planner.api import Planner  # noqa: E402
 from planner.request import load_request, request_from_table  # noqa: E402
 from planner.settings import NlpSettings, PlannerSettings, Quality, SocpSettings  # noqa: E402
 from planner.solve import lower_bound  # noqa: E402
 from planner.vehicle import load_vehicle, subdivided_vehicle  # noqa: E402
-from scenario_family import DEFAULT_SEED, family  # noqa: E402
 
 SHIPPED = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
 METHODS = ("default", "best", "hires", "ipopt-tuned", "ipopt-before")
@@ -233,7 +234,7 @@ def main() -> int:
               "issue 9 (paper_experiment 6.056 s and paper_simulation 5.808 s, certified optimal; door 21.13 s; corridor_turn 27.19 s; "
               "from independent high-resolution solves, not reproduced here):", "",
               "| scenario | lower bound | default s | hires (48) s | IPOPT tuned s |", "|---|---|---|---|---|"]
-    for (name, d, h, i), r in zip(no_headroom, shipped):
+    for (name, d, h, i), r in zip(no_headroom, shipped, strict=True):
         lines.append(f"| {name} | {r['lb']:.3f} | {fmt_d(d)} ({fmt_t(d['wall'])}) | {fmt_d(h)} | {fmt_d(i)} |")
     if fam:
         expected = {r["name"] for r in fam if r["name"].startswith("door-") and r["name"].endswith("-0")}

@@ -87,7 +87,7 @@ def publisher_main(args: argparse.Namespace) -> int:
     import zenoh
 
     from runtime import keys
-    from runtime.streamer import StreamSettings, Streamer, build_schedule
+    from runtime.streamer import Streamer, StreamSettings, build_schedule
     from runtime.wire import CellSetpoint, ElbowSetpoints
     from runtime.zenoh_bridge import peer_settings
 
@@ -107,7 +107,7 @@ def publisher_main(args: argparse.Namespace) -> int:
         t0 = time.time() + 0.3
         cell_payloads = [CellSetpoint(sched.plan_id, 0, t0, tuple(sched.p[0, c]), tuple(sched.v[0, c]),
                                       tuple(sched.a[0, c])).to_bytes() for c in range(len(sched.cells))]
-        elbow_payload = ElbowSetpoints(sched.plan_id, 0, t0, dict(zip(sched.links, sched.elbows[0].tolist()))).to_bytes()
+        elbow_payload = ElbowSetpoints(sched.plan_id, 0, t0, dict(zip(sched.links, sched.elbows[0].tolist(), strict=True))).to_bytes()
         qos = dict(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         pubs = [session.declare_publisher(keys.cell_setpoint_key(c), **qos) for c in sched.cells]
         epub = session.declare_publisher(keys.ELBOW_SETPOINTS, **qos)
@@ -120,7 +120,7 @@ def publisher_main(args: argparse.Namespace) -> int:
             delay = mono_start + k * period - period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            for pub, payload in zip(pubs, cell_payloads):
+            for pub, payload in zip(pubs, cell_payloads, strict=True):
                 pub.put(payload)
             epub.put(elbow_payload)
         print(json.dumps({"published": len(sched.t), "skipped": 0, "t_start": t0}), flush=True)
@@ -155,10 +155,9 @@ class LatencyRun:
 
 def latency_run(vehicle: str, rate_hz: float, mode: str, ticks: int) -> LatencyRun:
 
+    from planner.vehicle import load_vehicle, subdivided_vehicle
     from runtime import keys
     from runtime.zenoh_bridge import open_session, peer_settings
-
-    from planner.vehicle import load_vehicle, subdivided_vehicle
 
     powered_ids = (load_vehicle("seven_cell") if vehicle == "seven" else subdivided_vehicle(5)).powered_ids
     powered = len(powered_ids)
@@ -211,7 +210,7 @@ def latency_run(vehicle: str, rate_hz: float, mode: str, ticks: int) -> LatencyR
     if mode == "streamer":
         period = 1.0 / rate_hz
         last: dict[int, tuple[float, float]] = {}
-        for r, _, key, payload in recs:
+        for r, _, _key, payload in recs:
             msg = json.loads(payload)
             seq, t_exec = msg["seq"], msg["t_exec"]
             prev = last.get(seq)
@@ -242,8 +241,8 @@ def service_round_trips(repeats: int, ocp_repeats: int) -> list[dict[str, Any]]:
     from planner.api import Planner
     from planner.schema import load_table_file
     from runtime import keys
-    from runtime.service import PlannerService, ServiceSettings
     from runtime.client import request_plan_bytes, wait_for_service
+    from runtime.service import PlannerService, ServiceSettings
     from runtime.wire import PlanQuery
     from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -263,7 +262,7 @@ def service_round_trips(repeats: int, ocp_repeats: int) -> list[dict[str, Any]]:
                 table = load_table_file(ROOT / "configs" / "scenarios" / f"{scenario}.toml")
                 query = PlanQuery(table, method, 50.0)
                 times, outcome, size = [], "", 0
-                for k in range((ocp_repeats if method == "ocp" else repeats) + 1):
+                for _ in range((ocp_repeats if method == "ocp" else repeats) + 1):
                     t = time.perf_counter()
                     try:
                         payload = request_plan_bytes(client, query, timeout=300)
@@ -283,7 +282,7 @@ def service_round_trips(repeats: int, ocp_repeats: int) -> list[dict[str, Any]]:
                 # raw get of the same size against a trivial queryable
                 raw_key = keys.PREFIX + "/bench/raw_reply"
                 blob = b"x" * max(size, 100)
-                q = server.declare_queryable(raw_key, lambda query: (query.reply(raw_key, blob), query.drop()))
+                q = server.declare_queryable(raw_key, lambda query, raw_key=raw_key, blob=blob: (query.reply(raw_key, blob), query.drop()))
                 raw = []
                 for _ in range(repeats + 1):
                     t = time.perf_counter()

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -106,7 +107,7 @@ def legs(v: Vehicle, width_fraction: float, turns: int, goal_rotation: float | N
         pts.append(pts[-1] + (np.array([leg, 0.0]) if k % 2 == 0 else np.array([0.0, leg])))
     end = rho + CLEARANCE + 0.1
     regions = []
-    for k, (a, b) in enumerate(zip(pts, pts[1:])):
+    for k, (a, b) in enumerate(pairwise(pts)):
         along = (b - a) / leg
         across = np.array([-along[1], along[0]])
         pad_a = end if k == 0 else w / 2

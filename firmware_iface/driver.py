@@ -20,7 +20,16 @@ from firmware_iface.calibration import ChannelCalibration
 from firmware_iface.codec import StreamDecoder, encode_packet
 from firmware_iface.errors import LinkDown, NodeMismatch, NodeRejected
 from firmware_iface.messages import (
-    Ack, Estop, Heartbeat, Message, Nak, Packet, Ping, Pong, SetAngles, State,
+    Ack,
+    Estop,
+    Heartbeat,
+    Message,
+    Nak,
+    Packet,
+    Ping,
+    Pong,
+    SetAngles,
+    State,
 )
 from firmware_iface.protocol import PROTOCOL_VERSION, UINT16_MAX, ErrorCode, StatusFlag
 from firmware_iface.serial_port import PortFactory, SerialLike
@@ -161,7 +170,7 @@ class NodeDriver:
         if len(angles_rad) != len(self.calibrations):
             raise ValueError(f"node {self.node_id}: {len(angles_rad)} angles for "
                              f"{len(self.calibrations)} channels")
-        units = tuple(cal.check(a) for cal, a in zip(self.calibrations, angles_rad))
+        units = tuple(cal.check(a) for cal, a in zip(self.calibrations, angles_rad, strict=True))
         with self._request_lock:
             self._ensure_ready()
             try:

@@ -16,11 +16,28 @@ from dataclasses import dataclass
 from firmware_iface.calibration import ChannelCalibration
 from firmware_iface.codec import FrameError
 from firmware_iface.messages import (
-    Ack, Config, Estop, Heartbeat, Nak, Packet, Ping, Pong, SetAngles, State,
+    Ack,
+    Config,
+    Estop,
+    Heartbeat,
+    Nak,
+    Packet,
+    Ping,
+    Pong,
+    SetAngles,
+    State,
 )
 from firmware_iface.protocol import (
-    BROADCAST_NODE, INT16_MAX, INT16_MIN, NO_CHANNEL, PROTOCOL_VERSION, WATCHDOG_S, ErrorCode,
-    MsgType, StatusFlag, rad_to_units,
+    BROADCAST_NODE,
+    INT16_MAX,
+    INT16_MIN,
+    NO_CHANNEL,
+    PROTOCOL_VERSION,
+    WATCHDOG_S,
+    ErrorCode,
+    MsgType,
+    StatusFlag,
+    rad_to_units,
 )
 from planner.errors import BadInput
 
@@ -182,10 +199,10 @@ class FirmwareNode:
         for k, ch in enumerate(self._ch):
             if ch.cal is None:
                 return self._nak(ref, msg.seq, ErrorCode.NOT_CONFIGURED, k)
-        for k, (ch, units) in enumerate(zip(self._ch, msg.targets)):
+        for k, (ch, units) in enumerate(zip(self._ch, msg.targets, strict=True)):
             if ch.cal is None or not ch.cal.accepts_units(units):
                 return self._nak(ref, msg.seq, ErrorCode.OUT_OF_RANGE, k)
-        for ch, rad in zip(self._ch, msg.targets_rad):
+        for ch, rad in zip(self._ch, msg.targets_rad, strict=True):
             ch.target = rad
         self._seq = msg.seq
         self._target_valid = True

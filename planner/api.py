@@ -25,9 +25,8 @@ class Planner:
     """Plans requests; keeps the per-process IPOPT solver cache."""
 
     def __init__(self, settings: Any = None) -> None:
-        from planner.settings import PlannerSettings
-
         from planner.nlp import SolverCache
+        from planner.settings import PlannerSettings
 
         self._nlp_cache = SolverCache()
         self.settings = settings or PlannerSettings()

@@ -74,10 +74,9 @@ class TerminalProgress:
 
 def _plan(args: argparse.Namespace) -> int:
     from planner.api import Planner
+    from planner.configs import scenario_path
     from planner.plan_file import read_plan, write_plan
     from planner.request import load_request
-
-    from planner.configs import scenario_path
 
     request = load_request(scenario_path(args.spec, "request"))
     warm = read_plan(args.warm_start) if args.warm_start else None

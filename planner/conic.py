@@ -134,7 +134,7 @@ class ConicProgram:
         offsets = np.cumsum([0] + [b.rows for b in blocks])
         parts = [b.triplets for b in blocks]
         A = sp.csc_matrix((-np.concatenate([p[2] for p in parts]),
-                           (np.concatenate([p[0] + o for p, o in zip(parts, offsets)]), np.concatenate([p[1] for p in parts]))),
+                           (np.concatenate([p[0] + o for p, o in zip(parts, offsets[:-1], strict=True)]), np.concatenate([p[1] for p in parts]))),
                           shape=(int(offsets[-1]), self.n))
         bvec = np.concatenate([b.g for b in blocks])
         cones = []

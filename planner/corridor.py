@@ -9,8 +9,8 @@ import numpy as np
 
 from planner.bounds import check_count
 from planner.errors import BadInput
-from planner.settings import BOUNDS
 from planner.schema import as_list, as_point, check_keys, require_table
+from planner.settings import BOUNDS
 
 
 @dataclass(frozen=True)

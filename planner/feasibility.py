@@ -9,6 +9,8 @@ one exact orientation, which no solver tolerance can certify.
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import shapely
 
@@ -132,7 +134,7 @@ def check_request(request: PlanRequest) -> None:
                 f"corridor[{reg.index}] is {w:.4f} m wide; the vehicle needs at least {need:.4f} m ({formula}); "
                 + _slack_words(w - need)
             )
-    for a, b in zip(regions, regions[1:]):
+    for a, b in pairwise(regions):
         inter = shapely.Polygon(a.vertices).intersection(shapely.Polygon(b.vertices))
         if inter.is_empty or inter.area <= 0:
             raise Infeasible(f"corridor[{a.index}] and corridor[{b.index}] do not overlap")

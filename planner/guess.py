@@ -13,6 +13,7 @@ velocities at phase boundaries are close to what the optimizer will find.
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import numpy as np
 import shapely
@@ -109,7 +110,7 @@ def waypoints(request: PlanRequest) -> np.ndarray:
     q0 = request.start.vector()
     out = [q0]
     polys = [shapely.Polygon(r.vertices) for r in request.corridor]
-    for a, b in zip(polys, polys[1:]):
+    for a, b in pairwise(polys):
         inter = a.intersection(b)
         shape = fitting_shape(v, np.array(inter.exterior.coords[:-1]), out[-1][2], clearance)
         centre = np.array(inter.centroid.coords[0])

@@ -23,17 +23,18 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 from enum import Enum
+from itertools import pairwise
 from typing import Any, Mapping
 
 import numpy as np
 
-from planner.settings import NlpSettings
 from planner import constraints as C
 from planner.guess import waypoints
 from planner.kinematics import Mat2, q_matrix
 from planner.layout import VectorLayout
 from planner.problem import GoalMask
 from planner.request import Objective, PlanRequest
+from planner.settings import NlpSettings
 from planner.threads import single_threaded
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
@@ -351,7 +352,7 @@ class NlpTranscription:
         bounds_q = waypoints(request)
         centroid = v.boundary_reference.mean(axis=0)
         centres = [np.array(q_matrix(*q[:4]).apply(*centroid)) + q[4:6] for q in bounds_q]
-        lengths = [max(float(np.linalg.norm(b - a)), 0.05) for a, b in zip(centres, centres[1:])]
+        lengths = [max(float(np.linalg.norm(b - a)), 0.05) for a, b in pairwise(centres)]
         K = P * N
         X = np.zeros((N_STATE, P * (N + 1)))
         J = np.zeros((6, K))

@@ -69,7 +69,7 @@ def plot_plan(plan: Mapping[str, Any], prefix: str | Path) -> list[Path]:
     for reg in plan["corridor"]:
         ax.add_patch(Polygon(reg["vertices"], closed=True, fc=(0.85, 0.92, 1.0), ec="steelblue", alpha=0.6))
     links = [(c["id"], n) for c in vehicle["cells"] for n in c["neighbors"]]
-    for cid, pts in sorted(cells.items()):
+    for pts in (cells[c] for c in sorted(cells)):
         ax.plot(pts[:, 0], pts[:, 1], lw=0.8)
     for k in np.linspace(0, len(t) - 1, 6).round().astype(int):
         shade = 0.25 + 0.6 * k / max(len(t) - 1, 1)

@@ -15,8 +15,8 @@ from planner.bounds import check_count, check_depth, check_duration, check_exten
 from planner.corridor import Region, region_from_table
 from planner.errors import BadInput
 from planner.kinematics import COORD_NAMES, q_matrix
-from planner.settings import BOUNDS
 from planner.schema import as_float, as_list, check_keys, get_float, load_table_file, require_table
+from planner.settings import BOUNDS
 from planner.vehicle import LIMIT_KEYS, Limits, Vehicle, load_vehicle
 
 REQUEST_KEYS = ("vehicle", "start", "goal", "limits", "corridor", "objective")

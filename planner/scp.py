@@ -22,10 +22,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from planner.settings import ScpSettings
 from planner.conic import ConicStatus
 from planner.problem import ProblemData
 from planner.request import Objective
+from planner.settings import ScpSettings
 from planner.socp import Mode, Reference, SocpSolution, SocpTranscription
 
 
@@ -160,7 +160,7 @@ def minimum_effort(tr: SocpTranscription, data: ProblemData, ref: Reference, set
     trace = ScpTrace()
     prev, sol, used_prog = np.inf, None, None
     tr_fixed = tr
-    for it in range(max(settings.polish_rounds, 4)):
+    for _ in range(max(settings.polish_rounds, 4)):
         if _remaining(deadline) <= 0:
             break
         res, cand, prog = _solve(tr_fixed, data, ref, Mode.FIXED_RATIO, trace, deadline, objective=Objective.EFFORT)

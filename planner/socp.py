@@ -27,13 +27,13 @@ from enum import Enum
 import numpy as np
 import scipy.sparse as sp
 
-from planner.settings import SocpSettings
 from planner import conic_constraints as K
 from planner.conic import Cone, ConeBlock, ConicProgram
 from planner.constraints import link_directions
 from planner.layout import VectorLayout
 from planner.problem import GoalMask, ProblemData
 from planner.request import Objective
+from planner.settings import SocpSettings
 from planner.spline import PhaseSplines
 from planner.vehicle import Vehicle
 

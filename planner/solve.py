@@ -21,7 +21,6 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from planner.settings import PlannerSettings
 from planner.bounds import check_samples
 from planner.errors import Infeasible
 from planner.feasibility import check_request
@@ -33,10 +32,10 @@ from planner.problem import ProblemData
 from planner.request import Objective, PlanRequest
 from planner.result import PlanResult
 from planner.scp import ScpStatus, minimum_effort, minimum_time
+from planner.settings import PlannerSettings
 from planner.socp import NOT_LIMITS, SocpTranscription
 from planner.spline import PhaseSplines, SampledChannels, resample_phases
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
-
 
 Progress = Callable[[str, int, float, float], None]  # (stage, iteration, duration s, violation)
 

@@ -62,7 +62,7 @@ class PhaseSplines:
         """(P (N + 1),) physical time (s) of every knot column."""
         starts = np.concatenate([[0.0], np.cumsum(self.T)[:-1]])
         s = np.linspace(0.0, 1.0, self.segments + 1)
-        return np.concatenate([t0 + s * T for t0, T in zip(starts, self.T)])
+        return np.concatenate([t0 + s * T for t0, T in zip(starts, self.T, strict=True)])
 
     def phase_bounds(self) -> np.ndarray:
         """(P + 1,) phase start times and the end time (s)."""
@@ -107,7 +107,7 @@ def resample_phases(traj, T: np.ndarray, segments: int, phase_starts: np.ndarray
     T = np.asarray(T, float)
     starts = np.concatenate([[0.0], np.cumsum(T)[:-1]]) if phase_starts is None else np.asarray(phase_starts, float)
     s = np.linspace(0.0, 1.0, segments + 1)
-    times = np.concatenate([t0 + s * Tp for t0, Tp in zip(starts, T)])
+    times = np.concatenate([t0 + s * Tp for t0, Tp in zip(starts, T, strict=True)])
     x, xd, _ = traj.channels(times)
     scale = np.repeat(T, segments + 1)
     return PhaseSplines(x.T.copy(), (xd * scale[:, None]).T.copy(), T.copy(), segments)

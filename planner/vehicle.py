@@ -16,7 +16,6 @@ import numpy as np
 from planner.bounds import check_count, check_limits
 from planner.configs import config_dir, shipped_names
 from planner.errors import BadInput
-from planner.settings import BOUNDS
 from planner.schema import (
     as_bool,
     as_float,
@@ -28,6 +27,7 @@ from planner.schema import (
     load_table_file,
     require_table,
 )
+from planner.settings import BOUNDS
 
 CONFIG_DIR = config_dir()  # the shipped configurations (planner.configs)
 VEHICLE_DIR = CONFIG_DIR / "vehicles"

@@ -47,7 +47,7 @@ from planner.errors import BadInput
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.ros2_profile import PoseMeasurement, Ros2Profile
-from runtime.wire import Abort, Arm, CellSetpoint, WireError, wire_number, wire_table, dumps, loads
+from runtime.wire import Abort, Arm, CellSetpoint, WireError, dumps, loads, wire_number, wire_table
 
 DEFAULT_VEHICLE = "four_cell"  # the hardware vehicle, when --vehicle is not given
 DEFAULT_MAX_POSE_AGE_S = 0.3  # ``atugv agent --max-pose-age`` (s); 0 disables the check

@@ -28,7 +28,8 @@ from firmware_iface.errors import AngleOutOfRange, FirmwareError
 from firmware_iface.protocol import StatusFlag
 from firmware_iface.servo_map import ServoMap
 from planner.errors import BadInput
-from runtime.wire import Abort, Arm, ElbowSetpoints as Setpoint
+from runtime.wire import Abort, Arm
+from runtime.wire import ElbowSetpoints as Setpoint
 
 
 class GatewayState(enum.Enum):
@@ -385,6 +386,7 @@ class Gateway:
             if not fresh or reading is None or reading.flags & StatusFlag.POT_FAULT:
                 ok = False
             if fresh and reading is not None:
-                for a, value in zip(self.map.channels(node_id), reading.angles_rad):
+                # a node reporting more or fewer channels than mapped must not stop the gateway's loop
+                for a, value in zip(self.map.channels(node_id), reading.angles_rad, strict=False):
                     angles[a.link] = value
         return {"t": wall, "angles": angles, "ok": bool(ok)}

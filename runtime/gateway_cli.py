@@ -8,6 +8,7 @@ from typing import Any
 
 from planner.errors import BadInput
 
+
 def _default_map() -> str:
     from planner.configs import config_dir
 
@@ -74,10 +75,10 @@ def run_gateway_command(args: argparse.Namespace) -> int:
     from firmware_iface.driver import NodeDriver
     from firmware_iface.emulator import PtyEmulator
     from firmware_iface.firmware_model import FirmwareNode
-    from runtime.gateway import GatewayConfig
-    from runtime.gateway_zenoh import serve_gateway
     from firmware_iface.serial_port import serial_factory
     from firmware_iface.servo_map import load_servo_map
+    from runtime.gateway import GatewayConfig
+    from runtime.gateway_zenoh import serve_gateway
     from runtime.zenoh_bridge import open_session, session_config_from_args
 
     if not 0.0 <= args.emulate_corrupt < 1.0:

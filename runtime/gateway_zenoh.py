@@ -6,9 +6,9 @@ import contextlib
 import threading
 from collections.abc import Callable, Mapping
 
-from runtime.gateway import Gateway, GatewayConfig, NodeHandle
 from firmware_iface.servo_map import ServoMap
 from runtime import keys
+from runtime.gateway import Gateway, GatewayConfig, NodeHandle
 from runtime.wire import dumps
 
 

@@ -34,8 +34,7 @@ from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
-from runtime.wire import ElbowSetpoints, wire_number, loads
-
+from runtime.wire import ElbowSetpoints, loads, wire_number
 
 
 def resolve_scenario(spec: str | Path) -> Path:

@@ -484,7 +484,7 @@ class Streamer:
                 pub.put(CellSetpoint(pid, k, t_exec, (p[c, 0], p[c, 1]), (v[c, 0], v[c, 1]),
                                      (a[c, 0], a[c, 1])).to_bytes())
             if elbow_pub is not None:
-                angles = dict(zip(sched.links, sched.elbows[k].tolist()))
+                angles = dict(zip(sched.links, sched.elbows[k].tolist(), strict=True))
                 elbow_pub.put(ElbowSetpoints(pid, k, t_exec, angles).to_bytes())
             published += 1
             with self._lock:
@@ -519,7 +519,7 @@ def publish_abort(session: Any, reason: str, *, wait_s: float = 2.0) -> bool:
     matched = threading.Event()
     listener = pub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
     try:
-        if pub.matching_status:
+        if pub.matching_status.matching:  # the status object itself is always truthy
             matched.set()
         matched.wait(wait_s)
         pub.put(Abort(reason).to_bytes())
@@ -582,13 +582,17 @@ def run_stream(args: Any) -> int:
 
 
 def run_abort(args: Any) -> int:
-    """``atugv abort [--reason TEXT]``: publish one Abort."""
+    """``atugv abort [--reason TEXT]``: publish one Abort; exit 5 if no subscriber of the abort
+    key (agent, gateway) was seen within 2 s, so a script knows nobody may have heard it."""
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     with open_session(settings_from_args(args)) as session:
         matched = publish_abort(session, args.reason)
-    note = "" if matched else " (warning: no subscriber of the abort key was seen: is any agent running?)"
-    print(f"atugv abort: published ({args.reason}){note}", file=sys.stderr, flush=True)
+    if not matched:
+        print(f"atugv abort: published ({args.reason}), but no subscriber of {keys.CONTROL_ABORT} was seen within 2 s: "
+              "is any agent or gateway running on this Zenoh network?", file=sys.stderr, flush=True)
+        return 5
+    print(f"atugv abort: published ({args.reason})", file=sys.stderr, flush=True)
     return 0
 
 

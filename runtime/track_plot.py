@@ -129,7 +129,7 @@ def track_report(tracks: Tracks, t_end: float) -> TrackReport:
     ids = sorted(tracks.actual_t)
     frames: dict[float, dict[int, np.ndarray]] = {}
     for c in ids:
-        for t, p in zip(tracks.actual_t[c], tracks.actual_p[c]):
+        for t, p in zip(tracks.actual_t[c], tracks.actual_p[c], strict=True):
             if t0 <= t <= t_end:
                 frames.setdefault(float(t), {})[c] = p
     full = [f for f in frames.values() if len(f) == len(ids)]

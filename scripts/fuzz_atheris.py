@@ -74,7 +74,7 @@ def target_plan(data: bytes) -> None:
     import json
 
     from planner.errors import BadInput
-    from runtime.streamer import StreamSettings, Streamer
+    from runtime.streamer import Streamer, StreamSettings
 
     try:
         doc = json.loads(data)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import free_port
 
 from planner.api import Planner
 from planner.errors import BadInput
@@ -34,10 +35,9 @@ from runtime.agent import AgentState, Mode, decode_sim_command, encode_mocap_pos
 from runtime.demo import SERVO_MAP, Children, Readiness, _home_elbows
 from runtime.sim import Simulator
 from runtime.simulator.models import SimSettings
-from runtime.streamer import StreamOutcome, StreamSettings, Streamer, check_plan
+from runtime.streamer import Streamer, StreamOutcome, StreamSettings, check_plan
 from runtime.wire import CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow, pytest.mark.realtime]
 

@@ -15,13 +15,13 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 from planner.errors import SolverFailure
 from planner.schema import load_table_file
 from runtime.client import fetch_plan_bytes, request_plan_bytes, wait_for_service
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 pytestmark = [pytest.mark.slow]
 

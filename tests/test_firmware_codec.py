@@ -134,7 +134,7 @@ def test_frames_split_at_arbitrary_boundaries_decode_the_same(batch: list[Packet
     cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=12)))
     dec = StreamDecoder()
     out = []
-    for a, b in zip([0, *cuts], [*cuts, len(stream)]):
+    for a, b in zip([0, *cuts], [*cuts, len(stream)], strict=True):
         out.extend(dec.feed(stream[a:b]))
     assert out == batch
 

@@ -17,13 +17,13 @@ import pytest
 from firmware_iface.driver import NodeDriver
 from firmware_iface.emulator import PtyEmulator
 from firmware_iface.firmware_model import FirmwareNode
-from runtime.gateway import GatewayConfig
-from runtime.gateway_zenoh import serve_gateway
 from firmware_iface.protocol import StatusFlag, rad_to_units
 from firmware_iface.serial_port import serial_factory
 from firmware_iface.servo_map import load_servo_map
 from firmware_iface.testing import free_tcp_port
 from runtime import keys
+from runtime.gateway import GatewayConfig
+from runtime.gateway_zenoh import serve_gateway
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.timeout(40), pytest.mark.slow]

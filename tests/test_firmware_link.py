@@ -44,14 +44,14 @@ def driver(link, emulator):
 
 
 def reached(target):
-    return lambda r: all(abs(a - t) < ONE_DEG for a, t in zip(r.angles_rad, target))
+    return lambda r: all(abs(a - t) < ONE_DEG for a, t in zip(r.angles_rad, target, strict=True))
 
 
 def test_commanded_angles_are_reached_within_one_degree(driver, emulator) -> None:
     for target in ([0.8, 2.5], [2.9, 0.4], [1.2, 1.3]):
         seq = driver.set_angles(target)
         reading = driver.wait_reading(
-            lambda r: r.seq == seq and not r.flags & StatusFlag.MOVING and reached(target)(r), 5)
+            lambda r, seq=seq, target=target: r.seq == seq and not r.flags & StatusFlag.MOVING and reached(target)(r), 5)
         assert reading is not None, driver.latest()
         assert reading.flags & StatusFlag.CONFIGURED
         assert emulator.call(lambda n: n.positions_rad()) == pytest.approx(target, abs=2e-4)

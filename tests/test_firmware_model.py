@@ -10,7 +10,15 @@ from firmware_iface.calibration import ChannelCalibration
 from firmware_iface.codec import FrameError, FrameErrorKind, StreamDecoder, encode_frame
 from firmware_iface.firmware_model import FirmwareNode
 from firmware_iface.messages import (
-    Ack, Estop, Heartbeat, Nak, Packet, Ping, Pong, SetAngles, State,
+    Ack,
+    Estop,
+    Heartbeat,
+    Nak,
+    Packet,
+    Ping,
+    Pong,
+    SetAngles,
+    State,
 )
 from firmware_iface.protocol import BROADCAST_NODE, NO_CHANNEL, ErrorCode, MsgType, StatusFlag
 
@@ -89,7 +97,7 @@ def test_targets_are_reached_at_the_rate_limit() -> None:
         t += 0.01
         node.handle(Packet(5, Heartbeat()), t)
         node.tick(t)
-    moved = [abs(p - s) for p, s in zip(node.positions_rad(), start)]
+    moved = [abs(p - s) for p, s in zip(node.positions_rad(), start, strict=True)]
     assert moved == pytest.approx([0.25, 0.25], abs=1e-9)
     assert node.flags & StatusFlag.MOVING
     for _ in range(100):
@@ -100,7 +108,7 @@ def test_targets_are_reached_at_the_rate_limit() -> None:
     state = node.state().message
     assert isinstance(state, State) and state.seq == 7
     assert state.flags == StatusFlag.CONFIGURED | StatusFlag.TARGET_VALID
-    assert all(abs(a - b) < math.radians(0.1) for a, b in zip(state.angles_rad, (1.0, 2.0)))
+    assert all(abs(a - b) < math.radians(0.1) for a, b in zip(state.angles_rad, (1.0, 2.0), strict=True))
 
 
 def test_watchdog_holds_position_and_flags_after_half_a_second_of_silence() -> None:

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from planner.errors import AtugvError, BadInput
 from planner.schema import load_table_file
@@ -198,7 +199,7 @@ def small_plan(planner_obj) -> dict:
 def test_fuzz_plan_files_for_verify_and_stream(small_plan, tmp_path_factory, data, raw):
     from planner.plan_file import read_plan
     from planner.verify import verify_file
-    from runtime.streamer import StreamSettings, Streamer
+    from runtime.streamer import Streamer, StreamSettings
 
     path = tmp_path_factory.mktemp("plan") / "plan.json"
     text = json.dumps(small_plan).encode()
@@ -349,8 +350,8 @@ class _Node:
 @FUZZ
 @given(data=st.data())
 def test_fuzz_gateway_inputs(data):
-    from runtime.gateway import Gateway, GatewayConfig
     from firmware_iface.servo_map import load_servo_map
+    from runtime.gateway import Gateway, GatewayConfig
 
     smap = load_servo_map(ROOT / "configs" / "servo_map.toml", "seven_cell")
     clock = {"t": 1_800_000_000.0, "mono": 100.0}
@@ -384,7 +385,7 @@ def test_fuzz_gateway_inputs(data):
     for node_id, node in nodes.items():
         cals = smap.calibrations(node_id)
         for angles in node.sent:
-            for cal, a in zip(cals, angles):
+            for cal, a in zip(cals, angles, strict=True):
                 cal.check(a)
     c = gw.counters()
     assert c.applied * len(nodes) == sent

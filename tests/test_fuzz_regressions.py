@@ -55,7 +55,7 @@ def test_corpus_is_there():
 def test_plan_regression(verified_plan, case, tmp_path):
     from planner.plan_file import read_plan
     from planner.verify import verify_file
-    from runtime.streamer import StreamSettings, Streamer
+    from runtime.streamer import Streamer, StreamSettings
 
     spec = json.loads(case.read_text())
     doc = apply_edits(verified_plan, spec["edits"])
@@ -104,9 +104,8 @@ def test_query_regression(case):
     from planner.api import Planner
     from planner.errors import AtugvError
     from planner.schema import load_table_file
-    from runtime.wire import ErrorReply
-
     from runtime.service import validate_query
+    from runtime.wire import ErrorReply
 
     spec = json.loads(case.read_text())
     table = {**load_table_file(ROOT / "configs" / "scenarios" / f"{spec['base']}.toml"), **spec["set"]}

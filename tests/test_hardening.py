@@ -13,15 +13,15 @@ import time
 from pathlib import Path
 
 import pytest
-
-import atugv_cli
 from conftest import ROOT, free_port, only_error, wait_until
 from conftest import scenario_table as table
+
+import atugv_cli
 from planner.errors import BadInput
 from planner.nlp import SolverCache
 from runtime import keys
-from runtime.service import PlannerService, ServiceSettings
 from runtime.client import request_plan, wait_for_service
+from runtime.service import PlannerService, ServiceSettings
 from runtime.wire import PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import ZenohSettings, check_exposure, open_session, peer_settings
 

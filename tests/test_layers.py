@@ -7,7 +7,6 @@ import ast
 from pathlib import Path
 
 import pytest
-
 from conftest import ROOT
 
 FORBIDDEN = {"planner": ("runtime", "firmware_iface"), "firmware_iface": ("runtime",)}

@@ -7,16 +7,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import ROOT, SCENARIOS, cell_effort
 
-from conftest import ROOT, cell_effort, SCENARIOS
 from planner import constraints as C
 from planner.errors import BadInput
 from planner.layout import VectorLayout
 from planner.nlp import NlpProblem, NlpSettings, NlpTranscription
 from planner.plan_file import PlanStatus
 from planner.request import load_request, request_from_table
-from planner.verify import verify_document
 from planner.vehicle import load_vehicle, subdivided_vehicle
+from planner.verify import verify_document
 
 
 @pytest.mark.parametrize("name", SCENARIOS)

@@ -10,10 +10,10 @@ import time
 
 import numpy as np
 import pytest
+from conftest import ROOT, cell_effort
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import ROOT, cell_effort
 from planner import conic_constraints as K
 from planner.api import Planner
 from planner.errors import BadInput

@@ -8,7 +8,9 @@ import threading
 import time
 
 import pytest
-from hypothesis import given, settings as hsettings
+from conftest import free_port
+from hypothesis import given
+from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_typestore
 
@@ -29,7 +31,6 @@ from runtime.ros2_profile import (
 )
 from runtime.wire import Arm, CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
 

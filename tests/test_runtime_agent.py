@@ -8,7 +8,9 @@ import threading
 import time
 
 import pytest
-from hypothesis import given, settings as hsettings
+from conftest import free_port
+from hypothesis import given
+from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from planner.errors import BadInput
@@ -27,7 +29,6 @@ from runtime.agent import (
 from runtime.ros2_profile import PoseMeasurement
 from runtime.wire import Abort, Arm, CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 PERIOD = 0.02
 

@@ -15,6 +15,7 @@ import threading
 import time
 
 import pytest
+from conftest import free_port
 
 from planner.api import Planner
 from planner.plan_file import write_plan
@@ -23,7 +24,6 @@ from runtime import keys
 from runtime.agent import AgentState, Mode, RobotAgent, decode_sim_command
 from runtime.sim import Simulator
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 pytestmark = [pytest.mark.slow]
 

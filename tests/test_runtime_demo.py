@@ -17,13 +17,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import free_port
 from mcap.reader import make_reader
 from shapely.geometry import Point, Polygon
 from shapely.ops import unary_union
 
 from runtime import keys
 from runtime.runlog import read_runlog
-from conftest import free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
@@ -41,7 +41,7 @@ SCENARIOS = [
 
 def assert_reaped(summary):
     assert summary["children"], "no children recorded"
-    for name, info in summary["children"].items():
+    for info in summary["children"].values():
         with pytest.raises(ProcessLookupError):
             os.kill(info["pid"], 0)
 

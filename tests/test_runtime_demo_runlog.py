@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import free_port
 from mcap.reader import make_reader
 
 from planner.errors import BadInput
@@ -16,7 +17,6 @@ from runtime.demo import DemoSettings, settings_from_args
 from runtime.runlog import RunLogger, read_runlog, schema_for
 from runtime.track_plot import Tracks, plot_tracks, track_report
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 pytestmark = [pytest.mark.slow]
 

@@ -13,20 +13,20 @@ import threading
 from pathlib import Path
 
 import pytest
-
-from planner.api import Planner
-from planner.errors import BadInput, Infeasible, SolverFailure
-from runtime import keys
-from runtime.archive import ArchiveThread, PlanArchive
-from runtime.service import PlannerService, ServiceSettings
-from runtime.client import fetch_plan_bytes, request_plan, request_plan_bytes, wait_for_service
-from runtime.planner_worker import _WORKER, solve_job
-from planner.verification.report import failed_checks
-from runtime.wire import PlanQuery
-from runtime.zenoh_bridge import open_session, peer_settings
 from conftest import free_port, wait_until
 from conftest import only_error as error_of
 from conftest import scenario_table as table
+
+from planner.api import Planner
+from planner.errors import BadInput, Infeasible, SolverFailure
+from planner.verification.report import failed_checks
+from runtime import keys
+from runtime.archive import ArchiveThread, PlanArchive
+from runtime.client import fetch_plan_bytes, request_plan, request_plan_bytes, wait_for_service
+from runtime.planner_worker import _WORKER, solve_job
+from runtime.service import PlannerService, ServiceSettings
+from runtime.wire import PlanQuery
+from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]
 
@@ -184,7 +184,7 @@ def test_four_concurrent_requests_all_answered(svc):
         assert len(replies) == 1 and replies[0].ok is not None, replies[0].err.payload.to_bytes() if replies else "no reply"
         got.append(json.loads(replies[0].ok.payload.to_bytes()))
     assert [d["id"] for d in got] == expected
-    for doc, t in zip(got, tables):
+    for doc, t in zip(got, tables, strict=True):
         assert doc["status"] == "optimal" and doc["method"] == "linear"
         assert doc["goal"]["d"] == t["goal"]["d"]
         assert doc["verification"]["passed"] is True

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import free_port
 
 from runtime import keys
 from runtime.wire import Abort
 from runtime.zenoh_bridge import ZenohSettings, open_session
-from conftest import free_port
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
 

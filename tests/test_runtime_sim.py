@@ -9,7 +9,9 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings as hsettings
+from conftest import free_port
+from hypothesis import given
+from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from planner.api import Planner
@@ -24,7 +26,6 @@ from runtime.simulator.fk import ForwardKinematics, circle_intersection, link_di
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 pytestmark = [pytest.mark.slow]
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import free_port
 
 from planner.api import Planner
 from planner.errors import BadInput
@@ -20,9 +21,9 @@ from planner.plan_file import write_plan
 from runtime import keys
 from runtime.streamer import (
     AgentsMissing,
+    Streamer,
     StreamOutcome,
     StreamSettings,
-    Streamer,
     build_schedule,
     check_plan,
     load_plan_arg,
@@ -30,7 +31,6 @@ from runtime.streamer import (
 )
 from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import free_port
 
 pytestmark = [pytest.mark.slow]
 
@@ -352,9 +352,18 @@ def test_abort_command(net):
                                "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert proc.returncode == 0, proc.stderr
         assert got.get(timeout=10) == Abort("cli test")
-        assert "warning" not in proc.stderr
+        assert "no subscriber" not in proc.stderr
     finally:
         sub.undeclare()
+
+
+@pytest.mark.timeout(60)
+def test_abort_command_with_nobody_listening_exits_5(net):
+    _, _, port = net
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "abort", "--reason", "unheard",
+                           "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 5, proc.stderr
+    assert "no subscriber of atugv/control/abort was seen" in proc.stderr
 
 
 @pytest.mark.timeout(60)
@@ -367,6 +376,11 @@ def test_publish_abort_in_process(net):
         assert got.get(timeout=5) == Abort("in process")
     finally:
         sub.undeclare()
+
+
+def test_publish_abort_without_subscribers_says_so(net):
+    a, _, _ = net
+    assert publish_abort(a, "nobody there", wait_s=0.3) is False
 
 
 @pytest.mark.timeout(90)
@@ -403,8 +417,8 @@ def test_stream_command_missing_agents_exit_5(net, tmp_path, short_plan):
 @pytest.mark.timeout(90)
 def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
     """serve -> archive -> `stream PLAN_ID`: the plan fetched by id is the verified one served."""
-    from runtime.service import PlannerService, ServiceSettings
     from runtime.client import request_plan, wait_for_service
+    from runtime.service import PlannerService, ServiceSettings
     from runtime.wire import PlanQuery
 
     a, b, _ = net

@@ -9,16 +9,15 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import free_port, only_error
+from conftest import scenario_table as table
 
 from planner.errors import BadInput, SolverFailure
 from runtime import keys
-from runtime.service import PlannerService, ServiceSettings
 from runtime.client import request_plan, wait_for_service
+from runtime.service import PlannerService, ServiceSettings
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
-from conftest import only_error
-from conftest import scenario_table as table
-from conftest import free_port
 
 pytestmark = [pytest.mark.slow]
 

@@ -18,18 +18,18 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 from planner.errors import BadInput, SolverFailure
 from planner.schema import load_table_file
+from planner.vehicle import load_vehicle
 from runtime import keys
 from runtime.agent import RobotAgent, encode_sim_command
-from runtime.service import PlannerService, ServiceSettings
 from runtime.client import request_plan, wait_for_service
+from runtime.service import PlannerService, ServiceSettings
 from runtime.streamer import alive_tokens
 from runtime.wire import Abort, Arm, CellSetpoint, PlanQuery
 from runtime.zenoh_bridge import ZenohSettings, open_session
-from planner.vehicle import load_vehicle
-from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test certificates"), pytest.mark.slow]

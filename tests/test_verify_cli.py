@@ -9,7 +9,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from test_verify_support import ROOT, plan_scenario, set_everywhere
 
 pytestmark = [pytest.mark.slow]

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_verify_support import plan_scenario, scenario_path, set_everywhere
 
 from planner.errors import BadInput
 from planner.kinematics import polar_coordinates, q_matrix
 from planner.request import load_request
 from planner.verification import geometry as geo
 from planner.verify import CHECK_NAMES, VerificationStatus, verify_document, verify_file
-from test_verify_support import plan_scenario, scenario_path, set_everywhere
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +172,7 @@ def test_moving_start_fails_rest_at_ends(plan):
         arr = np.asarray(series)
         arr[:, 0] += shift
         doc["samples"]["cells"][cid] = arr.tolist()
-    for row, dx in zip(doc["samples"]["q"], shift):
+    for row, dx in zip(doc["samples"]["q"], shift, strict=True):
         row[4] += dx
     goal = doc["goal"]
     set_everywhere(doc, "goal", {**goal, "d": [goal["d"][0] + shift[-1], goal["d"][1]]})

@@ -13,8 +13,6 @@ import math
 import numpy as np
 import pytest
 import shapely
-
-from planner.verify import verify_document
 from test_verify_support import (
     LINEAR_SCENARIOS,
     SCENARIOS,
@@ -28,6 +26,8 @@ from test_verify_support import (
     squeezed,
     vehicle_of,
 )
+
+from planner.verify import verify_document
 
 CASES = [pytest.param(("linear", s), id=f"linear-{s}") for s in LINEAR_SCENARIOS] + [
     pytest.param(("ocp", s), id=f"ocp-{s}") for s in SCENARIOS
