@@ -13,6 +13,7 @@ from typing import Any, Mapping
 
 from planner.bounds import check_duration, check_rate, check_samples
 from planner.errors import AtugvError, BadInput
+from planner.plan_document import PlanDocument
 from planner.plan_file import PlanStatus, build_plan
 from planner.request import PlanRequest, request_from_table
 from planner.result import PlanResult
@@ -38,7 +39,7 @@ class Planner:
         method: str = "ocp",
         rate_hz: float = 50.0,
         duration: float | None = None,
-        warm_start: Mapping[str, Any] | None = None,
+        warm_start: PlanDocument | Mapping[str, Any] | None = None,
         time_limit_s: float | None = None,
         polish: bool | None = None,
         quality: str | None = None,

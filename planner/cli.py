@@ -75,7 +75,8 @@ class TerminalProgress:
 def _plan(args: argparse.Namespace) -> int:
     from planner.api import Planner
     from planner.configs import scenario_path
-    from planner.plan_file import read_plan, write_plan
+    from planner.plan_document import read_plan
+    from planner.plan_file import write_plan
     from planner.request import load_request
 
     request = load_request(scenario_path(args.spec, "request"))
@@ -118,7 +119,7 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from planner.plan_file import read_plan
+    from planner.plan_document import read_plan
     from planner.plots import plot_plan
 
     plan = read_plan(args.plan)

@@ -1,27 +1,19 @@
-"""The plan file format ``atugv.plan/1`` (docs/formats.md): building, writing, reading."""
+"""The plan file format ``atugv.plan/1`` (docs/formats.md): building and writing (reading:
+``planner.plan_document``)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-from enum import Enum
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
 from planner.atomic import write_json_atomic
-from planner.errors import BadInput
+from planner.plan_document import SCHEMA, PlanDocument, PlanStatus
 from planner.request import PlanRequest
 from planner.trajectory import Samples
-
-SCHEMA = "atugv.plan/1"
-
-
-class PlanStatus(str, Enum):
-    OPTIMAL = "optimal"
-    INFEASIBLE = "infeasible"
-    FAILED = "failed"
 
 
 def samples_to_dict(samples: Samples, request: PlanRequest, rate_hz: float) -> dict[str, Any]:
@@ -75,8 +67,10 @@ def build_plan(
     return doc
 
 
-def plan_id(doc: Mapping[str, Any]) -> str:
+def plan_id(doc: PlanDocument | Mapping[str, Any]) -> str:
     """16 hex digits of SHA-256 over the request and the sampled coordinates."""
+    if isinstance(doc, PlanDocument):
+        doc = doc.to_dict()
     h = hashlib.sha256()
     h.update(json.dumps(doc["request"], sort_keys=True).encode())
     h.update(np.asarray(doc["samples"]["q"], dtype=float).tobytes())
@@ -84,20 +78,9 @@ def plan_id(doc: Mapping[str, Any]) -> str:
     return h.hexdigest()[:16]
 
 
-def write_plan(path: str | Path, doc: Mapping[str, Any]) -> Path:
+def write_plan(path: str | Path, doc: PlanDocument | Mapping[str, Any]) -> Path:
     """Write a plan atomically (temporary file, then rename)."""
-    return write_json_atomic(path, doc)
+    return write_json_atomic(path, doc.to_dict() if isinstance(doc, PlanDocument) else doc)
 
 
-def read_plan(path: str | Path) -> dict[str, Any]:
-    """Read a plan file; anything that is not a readable plan is a ``BadInput`` naming why."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_bytes())
-    except FileNotFoundError:
-        raise BadInput(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BadInput(f"{path}: not a JSON plan: {exc}") from None
-    if not isinstance(data, dict) or data.get("schema") != SCHEMA:
-        raise BadInput(f"{path}: schema: expected '{SCHEMA}'")
-    return data
+__all__ = ["SCHEMA", "PlanStatus", "build_plan", "plan_id", "samples_to_dict", "write_plan"]

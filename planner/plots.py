@@ -11,6 +11,7 @@ import numpy as np
 
 from planner.atomic import write_bytes_atomic
 from planner.kinematics import COORD_NAMES
+from planner.plan_document import PlanDocument
 
 
 def _figure_png(fig: Any) -> bytes:
@@ -19,7 +20,7 @@ def _figure_png(fig: Any) -> bytes:
     return buf.getvalue()
 
 
-def plot_plan(plan: Mapping[str, Any], prefix: str | Path) -> list[Path]:
+def plot_plan(plan: PlanDocument | Mapping[str, Any], prefix: str | Path) -> list[Path]:
     """Write ``PREFIX_xy.png``, ``PREFIX_coordinates.png`` and ``PREFIX_top.png``; returns the paths."""
     import matplotlib
 
@@ -27,16 +28,15 @@ def plot_plan(plan: Mapping[str, Any], prefix: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle, Polygon
 
+    doc = PlanDocument.of(plan)
     prefix = Path(prefix)
-    smp = plan["samples"]
-    t = np.asarray(smp["t"], float)
-    q = np.asarray(smp["q"], float)
-    cells = {int(k): np.asarray(v, float) for k, v in smp["cells"].items()}
-    vehicle = plan["vehicle"]
-    r = float(vehicle["cell_radius"])
-    powered = {c["id"]: c["powered"] for c in vehicle["cells"]}
-    lim = plan["limits"]
-    title = f"{vehicle['name']} — {plan['method']} — {plan['status']} — {plan['duration']:.2f} s"
+    t = doc.samples.times()
+    q = doc.samples.coordinates()
+    cells = {c: doc.samples.position(c) for c in doc.vehicle.ids}
+    r = doc.vehicle.cell_radius
+    powered = {c.id: c.powered for c in doc.vehicle.cells}
+    lim = doc.limits
+    title = f"{doc.vehicle.name} — {doc.method} — {doc.status.value} — {doc.duration:.2f} s"
     out = []
 
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
@@ -57,8 +57,8 @@ def plot_plan(plan: Mapping[str, Any], prefix: str | Path) -> list[Path]:
         ax.plot(t, q[:, k])
         ax.set_ylabel(COORD_NAMES[k] + (" (rad)" if k in (2, 3) else " (m)" if k >= 4 else ""))
         if k < 2:
-            ax.axhline(lim["lambda_min"], color="r", lw=0.8, ls=":")
-            ax.axhline(lim["lambda_max"], color="r", lw=0.8, ls=":")
+            ax.axhline(lim.lambda_min, color="r", lw=0.8, ls=":")
+            ax.axhline(lim.lambda_max, color="r", lw=0.8, ls=":")
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
     fig.suptitle(title)
@@ -66,9 +66,9 @@ def plot_plan(plan: Mapping[str, Any], prefix: str | Path) -> list[Path]:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 7))
-    for reg in plan["corridor"]:
-        ax.add_patch(Polygon(reg["vertices"], closed=True, fc=(0.85, 0.92, 1.0), ec="steelblue", alpha=0.6))
-    links = [(c["id"], n) for c in vehicle["cells"] for n in c["neighbors"]]
+    for reg in doc.corridor:
+        ax.add_patch(Polygon(np.asarray(reg.vertices), closed=True, fc=(0.85, 0.92, 1.0), ec="steelblue", alpha=0.6))
+    links = doc.vehicle.links
     for pts in (cells[c] for c in sorted(cells)):
         ax.plot(pts[:, 0], pts[:, 1], lw=0.8)
     for k in np.linspace(0, len(t) - 1, 6).round().astype(int):

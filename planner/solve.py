@@ -22,11 +22,12 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from planner.bounds import check_samples
-from planner.errors import Infeasible
+from planner.errors import BadInput, Infeasible
 from planner.feasibility import check_request
 from planner.guess import initial_guess
 from planner.kinematics import q_matrix
 from planner.nlp import NlpStatus, SolverCache, solve_nlp
+from planner.plan_document import PlanDocument
 from planner.plan_file import PlanStatus, build_plan
 from planner.problem import ProblemData
 from planner.request import Objective, PlanRequest
@@ -71,23 +72,20 @@ def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
     return D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
 
 
-def warm_trajectory(plan: Mapping[str, Any], phases: int) -> SampledChannels:
-    """The trajectory of a previous plan document with ``phases`` phases; ``ValueError`` naming
-    what does not fit."""
-    try:
-        samples = plan["samples"]
-        t = np.asarray(samples["t"], float)
-        q = np.asarray(samples["q"], float)
-        ph = plan["phases"]
-        bounds = np.array([0.0] + [float(p["t1"]) for p in ph])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"warm start: not a plan with samples and phases ({exc!s})") from None
-    if q.ndim != 2 or q.shape[1] != 6 or len(t) != len(q) or len(t) < 3:
-        raise ValueError("warm start: samples.q must be (T, 6) with T = len(samples.t) >= 3")
-    if len(ph) != phases:
-        raise ValueError(f"warm start: the plan has {len(ph)} phases, the request {phases}")
-    if not np.all(np.isfinite(q)) or not np.all(np.diff(bounds) > 0):
-        raise ValueError("warm start: non-finite samples or empty phases")
+def warm_trajectory(plan: PlanDocument | Mapping[str, Any], phases: int) -> SampledChannels:
+    """The trajectory of a previous plan with ``phases`` phases; ``BadInput`` naming the field
+    of a plan that does not fit the plan format, ``ValueError`` naming what does not fit the
+    request."""
+    doc = PlanDocument.of(plan, "warm start")
+    t = doc.samples.times()
+    q = doc.samples.coordinates()
+    bounds = np.array([0.0] + [p.t1 for p in doc.phases])
+    if len(t) < 3:
+        raise ValueError(f"warm start: {len(t)} samples, at least 3 needed")
+    if len(doc.phases) != phases:
+        raise ValueError(f"warm start: the plan has {len(doc.phases)} phases, the request {phases}")
+    if not np.all(np.isfinite(bounds)) or not np.all(np.diff(bounds) > 0):
+        raise ValueError("warm start: empty or unordered phases")
     m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
     x = np.column_stack([*m, q[:, 4], q[:, 5]])
     return SampledChannels(t, x, np.gradient(x, t, axis=0), bounds)
@@ -129,7 +127,7 @@ def plan_optimal(
     *,
     rate_hz: float = 50.0,
     settings: PlannerSettings | None = None,
-    warm_start: Mapping[str, Any] | None = None,
+    warm_start: PlanDocument | Mapping[str, Any] | None = None,
     nlp_cache: SolverCache | dict[Any, Any] | None = None,
     progress: Progress | None = None,
     method: str = "ocp",
@@ -155,7 +153,7 @@ def plan_optimal(
     if warm_start is not None:
         try:
             warm_traj = warm_trajectory(warm_start, data.phases)
-        except ValueError as exc:
+        except (ValueError, BadInput) as exc:
             info["warm_start"] = f"unusable, ignored: {exc}"
     best: dict[str, Any] | None = None
     if data.objective is Objective.EFFORT and lb is not None and data.duration is not None and data.duration < lb * (1 - 1e-9):

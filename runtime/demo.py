@@ -37,6 +37,7 @@ from typing import Any, Mapping
 
 from planner.atomic import write_json_atomic
 from planner.errors import AtugvError, BadInput, SolverFailure
+from planner.plan_document import PlanDocument
 from planner.plan_file import write_plan
 from planner.request import PlanRequest, load_request
 from planner.vehicle import CONFIG_DIR
@@ -206,12 +207,13 @@ class Readiness:
             d.undeclare()
 
 
-def _home_elbows(session: Any, plan: Mapping[str, Any], ready: Readiness, children: Children, stop: threading.Event, timeout: float) -> None:
+def _home_elbows(session: Any, plan: PlanDocument | Mapping[str, Any], ready: Readiness, children: Children, stop: threading.Event,
+                 timeout: float) -> None:
     """Arm a "home" plan and stream the plan's first elbow angles until the gateway measures
     them (within 0.02 rad), so the vehicle starts in the plan's start configuration."""
-    motorized = [f"{c['id']}-{n}" for c in plan["vehicle"]["cells"] for n in c.get("motorized", [])]
-    target = {name: float(plan["samples"]["elbows"][name][0]) for name in motorized}
-    home_id = f"home-{plan['id']}"
+    doc = PlanDocument.of(plan)
+    target = {name: float(doc.samples.elbows[name][0]) for name in doc.vehicle.motorized_links}
+    home_id = f"home-{doc.id}"
     session.put(keys.CONTROL_ARM, Arm(home_id, time.time()).to_bytes())
     pub = session.declare_publisher(keys.ELBOW_SETPOINTS)
     deadline = time.monotonic() + timeout

@@ -1,6 +1,6 @@
 """The streamer: arms the agents with a verified plan and publishes its setpoints on time.
 
-``Streamer(session, plan_doc, settings).run()`` (in-process: tests, demo) and ``atugv stream``.
+``Streamer(session, plan, settings).run()`` (plan: a ``PlanDocument`` or its dict) (in-process: tests, demo) and ``atugv stream``.
 
 1. Refuses (BadInput, exit 2) a plan whose status is not ``optimal``, whose id is not the hash
    of its request and samples, or that the independent verifier, run here on the document
@@ -47,9 +47,9 @@ from typing import Any, Mapping, TypeGuard
 
 import numpy as np
 
-from planner.bounds import check_count, check_samples
+from planner.bounds import check_samples
 from planner.errors import AtugvError, BadInput
-from planner.settings import BOUNDS
+from planner.plan_document import PlanDocument
 from runtime import keys
 from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, WireError, loads, one_line
 
@@ -139,116 +139,49 @@ class Schedule:
         return 1.0 / self.rate_hz
 
 
-def check_plan(doc: Mapping[str, Any], *, verify: bool = True) -> None:
-    """Refuse (BadInput) a plan that is not optimal, whose id is not the hash of its request
-    and samples, or that the independent verifier — run here, on this very document — does
-    not pass. The plan's own ``verification`` field is not trusted: a plan edited after it
-    was verified is refused, naming the failed checks. ``verify=False`` is for benchmarks of
-    the transport only."""
-    if not isinstance(doc, Mapping):
-        raise BadInput("plan: expected a JSON object")
-    pid = doc.get("id", "?")
-    if doc.get("status") != "optimal":
-        raise BadInput(f"plan {one_line(str(pid))}: status is '{one_line(str(doc.get('status')))}', only 'optimal' plans are streamed")
+def check_plan(plan: PlanDocument | Mapping[str, Any], *, verify: bool = True) -> PlanDocument:
+    """The typed plan, or BadInput for a plan that does not fit the plan format, is not
+    optimal, whose id is not the hash of its request and samples, or that the independent
+    verifier — run here, on this very document — does not pass. The plan's own
+    ``verification`` field is not trusted: a plan edited after it was verified is refused,
+    naming the failed checks. ``verify=False`` is for benchmarks of the transport only."""
+    doc = PlanDocument.of(plan)
+    if not doc.optimal:
+        raise BadInput(f"plan {doc.id}: status is '{doc.status.value}', only 'optimal' plans are streamed")
     if not verify:
-        return
+        return doc
     from planner.plan_file import plan_id
     from planner.verify import verify_document
 
-    try:
-        expected = plan_id(doc)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise BadInput(f"plan {one_line(str(pid))}: its request or samples are missing or malformed ({one_line(str(exc))}); its id cannot be checked") from None
-    if expected != pid:
-        raise BadInput(f"plan {one_line(str(pid))}: the id does not match its request and samples (they hash to {expected}): "
+    table = doc.to_dict()
+    expected = plan_id(table)
+    if expected != doc.id:
+        raise BadInput(f"plan {one_line(doc.id)}: the id does not match its request and samples (they hash to {expected}): "
                        "the plan was changed after it was made")
-    report = verify_document(doc)
+    report = verify_document(table)
     if not report.passed:
         from planner.verification.report import failed_checks
 
         why = failed_checks(report.to_dict()) or [report.reason or report.status.value]
-        raise BadInput(f"plan {pid}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
+        raise BadInput(f"plan {doc.id}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
+    return doc
 
 
-def _array(value: Any, where: str, shape_tail: tuple[int, ...], n: int) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise BadInput(f"{where}: expected numbers") from None
-    if arr.shape != (n, *shape_tail):
-        raise BadInput(f"{where}: expected shape {(n, *shape_tail)}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise BadInput(f"{where}: must be finite")
-    return arr
-
-
-def _cell_id(value: Any, where: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise BadInput(f"{where}: expected a cell id (integer >= 1), got {value!r}")
-    return value
-
-
-def _cells_and_links(plan_id: str, cells_doc: Any) -> tuple[list[int], list[int], list[str]]:
-    """Powered and unpowered cell ids and motorized link names of ``vehicle.cells``."""
-    where = f"plan {plan_id}: vehicle.cells"
-    if not isinstance(cells_doc, list) or not all(isinstance(c, Mapping) for c in cells_doc):
-        raise BadInput(f"{where}: expected a list of cell objects")
-    powered: list[int] = []
-    unpowered: list[int] = []
-    links: list[str] = []
-    for k, c in enumerate(cells_doc):
-        cid = _cell_id(c.get("id"), f"{where}[{k}].id")
-        (powered if c.get("powered") is True else unpowered).append(cid)
-        motorized = c.get("motorized") or []
-        if not isinstance(motorized, list):
-            raise BadInput(f"{where}[{k}].motorized: expected a list of cell ids")
-        links += [keys.link_name(cid, _cell_id(j, f"{where}[{k}].motorized")) for j in motorized]
-    return powered, unpowered, links
-
-
-def build_schedule(doc: Mapping[str, Any], rate_hz: float | None = None) -> Schedule:
-    """The tick table of a plan document; every missing or malformed field is a BadInput."""
-    try:
-        plan_id = doc["id"]
-        samples = doc["samples"]
-        cells_doc = doc["vehicle"]["cells"]
-    except (KeyError, TypeError) as exc:
-        raise BadInput(f"plan: missing {exc}") from None
-    if not isinstance(plan_id, str) or not plan_id:
-        raise BadInput("plan.id: expected a non-empty string")
-    if not isinstance(samples, Mapping):
-        raise BadInput(f"plan {plan_id}: samples: expected an object")
-    try:
-        t = np.asarray(samples.get("t", []), dtype=float)
-    except (TypeError, ValueError):
-        raise BadInput(f"plan {plan_id}: samples.t: expected a list of numbers") from None
-    n = len(t) if t.ndim == 1 else 0
-    if n < 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-        raise BadInput(f"plan {plan_id}: samples.t must be finite and strictly increasing")
-    plan_rate = samples.get("rate_hz")
-    if not (_finite(plan_rate) and plan_rate > 0):
-        raise BadInput(f"plan {plan_id}: samples.rate_hz must be > 0")
+def build_schedule(plan: PlanDocument | Mapping[str, Any], rate_hz: float | None = None) -> Schedule:
+    """The tick table of a plan (powered cells and motorized links only); a plan that does not
+    fit the plan format is a BadInput naming the field."""
+    doc = PlanDocument.of(plan)
+    samples = doc.samples
+    t = samples.times()
+    powered, links = doc.vehicle.powered, doc.vehicle.motorized_links
+    rate = float(samples.rate_hz)
     # bounded before any per-tick array is built
-    check_samples(float(t[-1] - t[0]), float(rate_hz if rate_hz is not None else plan_rate), f"plan {plan_id}: schedule")
-    check_count(n, BOUNDS.max_samples, f"plan {plan_id}: samples.t", "samples")
-    powered, unpowered, links = _cells_and_links(plan_id, cells_doc)
-
-    def cell_arr(name: str, cell: int) -> np.ndarray:
-        table = samples.get(name)
-        if not isinstance(table, Mapping) or str(cell) not in table:
-            raise BadInput(f"plan {plan_id}: samples.{name} has no cell {cell}")
-        return _array(table[str(cell)], f"plan {plan_id}: samples.{name}.{cell}", (2,), n)
-
-    p = np.stack([cell_arr("cells", c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
-    v = np.stack([cell_arr("cell_velocity", c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
-    a = np.stack([cell_arr("cell_acceleration", c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
-    elbow_table = samples.get("elbows", {})
-    for name in links:
-        if not isinstance(elbow_table, Mapping) or name not in elbow_table:
-            raise BadInput(f"plan {plan_id}: samples.elbows has no motorized link {name}")
-    e = (np.stack([_array(elbow_table[name], f"plan {plan_id}: samples.elbows.{name}", (), n) for name in links], axis=1)
-         if links else np.zeros((n, 0)))
-    rate = float(plan_rate)
+    check_samples(float(t[-1] - t[0]), float(rate_hz if rate_hz is not None else rate), f"plan {doc.id}: schedule")
+    n = len(t)
+    p = np.stack([samples.position(c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
+    v = np.stack([samples.velocity(c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
+    a = np.stack([samples.acceleration(c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
+    e = np.stack([samples.elbow(name) for name in links], axis=1) if links else np.zeros((n, 0))
     if rate_hz is not None and abs(rate_hz - rate) > 1e-9 * rate:
         rate = float(rate_hz)
         t_new = np.arange(0.0, t[-1], 1.0 / rate)
@@ -257,7 +190,7 @@ def build_schedule(doc: Mapping[str, Any], rate_hz: float | None = None) -> Sche
         p, v, a = (_interp(t, x, t_new) for x in (p, v, a))
         e = _interp(t, e, t_new)
         t = t_new
-    return Schedule(plan_id, rate, t - t[0], tuple(powered), p, v, a, tuple(links), e, bool(unpowered))
+    return Schedule(doc.id, rate, t - t[0], powered, p, v, a, links, e, bool(doc.vehicle.unpowered))
 
 
 def _interp(t: np.ndarray, x: np.ndarray, t_new: np.ndarray) -> np.ndarray:
@@ -302,11 +235,11 @@ class Streamer:
     """Streams one plan on an open session. ``run()`` blocks until the plan is done, ``stop()``
     is called (from any thread) or another plan is armed."""
 
-    def __init__(self, session: Any, plan_doc: Mapping[str, Any], settings: StreamSettings = StreamSettings()) -> None:
-        check_plan(plan_doc, verify=settings.verify)
+    def __init__(self, session: Any, plan: PlanDocument | Mapping[str, Any], settings: StreamSettings = StreamSettings()) -> None:
+        doc = check_plan(plan, verify=settings.verify)
         self.session = session
         self.settings = settings
-        self.schedule = build_schedule(plan_doc, settings.rate_hz)
+        self.schedule = build_schedule(doc, settings.rate_hz)
         self.lead = settings.lead if settings.lead is not None else self.schedule.period
         self._wake = threading.Event()
         self._lock = threading.Lock()
@@ -533,16 +466,16 @@ def publish_abort(session: Any, reason: str, *, wait_s: float = 2.0) -> bool:
 # CLI.
 
 
-def load_plan_arg(session: Any, arg: str) -> dict[str, Any]:
+def load_plan_arg(session: Any, arg: str) -> PlanDocument:
     """A plan from a file path, or by id (16 hex digits) from the service's archive."""
-    from planner.plan_file import read_plan
+    from planner.plan_document import read_plan
     from runtime.client import fetch_plan
 
     path = Path(arg)
     if path.suffix == ".json" or path.exists():
         return read_plan(path)
     if PLAN_ID_RE.match(arg):
-        return fetch_plan(session, arg)
+        return PlanDocument.of(fetch_plan(session, arg), f"plan {arg}")
     raise BadInput(f"plan: '{arg}' is neither a plan file nor a plan id (16 hex digits)")
 
 

@@ -17,6 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.atomic import write_bytes_atomic
+from planner.plan_document import PlanDocument
 
 
 @dataclass(frozen=True)
@@ -40,28 +41,28 @@ class Tracks:
         return np.stack([np.interp(tau, self.plan_t, p[:, 0]), np.interp(tau, self.plan_t, p[:, 1])], axis=1)
 
 
-def tracks_from_log(messages: Mapping[str, list[tuple[int, dict[str, Any]]]], plan: Mapping[str, Any], t_start: float) -> Tracks:
+def tracks_from_log(messages: Mapping[str, list[tuple[int, dict[str, Any]]]], plan: PlanDocument | Mapping[str, Any],
+                    t_start: float) -> Tracks:
     """Tracks from a run log (``runtime.runlog.read_runlog``) and the plan that was streamed."""
     from runtime import keys
 
-    vehicle = plan["vehicle"]
-    ids = [int(c["id"]) for c in vehicle["cells"]]
+    doc = PlanDocument.of(plan)
+    ids = doc.vehicle.ids
     at, ap = {}, {}
     for c in ids:
         rows = messages.get(keys.mocap_pose_key(c), [])
         at[c] = np.array([m["t"] for _, m in rows], dtype=float)
         ap[c] = np.array([m["p"] for _, m in rows], dtype=float).reshape(-1, 2)
-    samples = plan["samples"]
     return Tracks(
         t_start=float(t_start),
-        duration=float(plan["duration"]),
+        duration=doc.duration,
         actual_t=at,
         actual_p=ap,
-        plan_t=np.asarray(samples["t"], float),
-        plan_p={c: np.asarray(samples["cells"][str(c)], float) for c in ids},
-        powered=tuple(int(c["id"]) for c in vehicle["cells"] if c["powered"]),
-        cell_radius=float(vehicle["cell_radius"]),
-        corridor=tuple(tuple(tuple(v) for v in r["vertices"]) for r in plan["corridor"]),
+        plan_t=doc.samples.times(),
+        plan_p={c: doc.samples.position(c) for c in ids},
+        powered=doc.vehicle.powered,
+        cell_radius=doc.vehicle.cell_radius,
+        corridor=tuple(r.vertices for r in doc.corridor),
     )
 
 

@@ -197,7 +197,7 @@ def small_plan(planner_obj) -> dict:
 @FUZZ_SLOW
 @given(data=st.data(), raw=st.booleans())
 def test_fuzz_plan_files_for_verify_and_stream(small_plan, tmp_path_factory, data, raw):
-    from planner.plan_file import read_plan
+    from planner.plan_document import read_plan
     from planner.verify import verify_file
     from runtime.streamer import Streamer, StreamSettings
 

@@ -53,7 +53,7 @@ def test_corpus_is_there():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("case", PLAN_CASES, ids=lambda p: p.stem)
 def test_plan_regression(verified_plan, case, tmp_path):
-    from planner.plan_file import read_plan
+    from planner.plan_document import read_plan
     from planner.verify import verify_file
     from runtime.streamer import Streamer, StreamSettings
 

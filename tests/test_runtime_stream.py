@@ -211,11 +211,11 @@ def test_settings_errors(settings, match):
 def test_schedule_errors(short_plan):
     broken = json.loads(json.dumps(short_plan))
     del broken["samples"]["cell_velocity"]["3"]
-    with pytest.raises(BadInput, match=r"samples\.cell_velocity has no cell 3"):
+    with pytest.raises(BadInput, match=r"plan\.samples\.cell_velocity: no cell 3"):
         build_schedule(broken)
     broken = json.loads(json.dumps(short_plan))
     broken["samples"]["elbows"]["6-3"] = broken["samples"]["elbows"]["6-3"][:-1]
-    with pytest.raises(BadInput, match=r"samples\.elbows\.6-3: expected shape \(40,\)"):
+    with pytest.raises(BadInput, match=r"plan\.samples\.elbows\.6-3: expected 40 samples \(one per t\), got 39"):
         build_schedule(broken)
     with pytest.raises(BadInput, match=r"neither a plan file nor a plan id"):
         load_plan_arg(None, "not-a-plan")
@@ -428,9 +428,9 @@ def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
         served = request_plan(b, PlanQuery({"vehicle": "seven_cell", "corridor": ROOM, "goal": {"d": [0.05, 0.0]}},
                                            "linear", 50.0), timeout=60)
         fetched = load_plan_arg(b, served["id"])
-    assert fetched == served
-    assert fetched["verification"]["passed"] is True
-    n = len(fetched["samples"]["t"])
+    assert fetched.to_dict() == served
+    assert fetched.verification is not None and fetched.verification["passed"] is True
+    n = len(fetched.samples.t)
     fa.expect_last(n - 1)
     result = Streamer(b, fetched, StreamSettings(start_in=0.2, lead=0.2)).run()
     assert result.outcome is StreamOutcome.COMPLETED and result.published == n
