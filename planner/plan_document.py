@@ -19,7 +19,7 @@ from msgspec import Meta
 
 from planner.errors import BadInput, one_line
 from planner.settings import BOUNDS
-from planner.typed import convert, decode_json
+from planner.typed import convert, decode_json, encode_json
 
 CellId = Annotated[int, Meta(ge=1)]
 Positive = Annotated[float, Meta(gt=0)]
@@ -27,7 +27,6 @@ NonNegative = Annotated[float, Meta(ge=0)]
 Vec2 = tuple[float, float]
 Coordinates = tuple[float, float, float, float, float, float]
 
-_STRUCT = dict(frozen=True, forbid_unknown_fields=True)
 
 SCHEMA = "atugv.plan/1"
 
@@ -38,7 +37,7 @@ class PlanStatus(str, Enum):
     FAILED = "failed"
 
 
-class PlanCell(msgspec.Struct, **_STRUCT):
+class PlanCell(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """One cell as the plan's vehicle resolves it: ``reference`` a_i (m), ``arm_lengths`` (m)."""
 
     id: CellId
@@ -50,7 +49,7 @@ class PlanCell(msgspec.Struct, **_STRUCT):
     reference: Vec2
 
 
-class PlanVehicle(msgspec.Struct, **_STRUCT):
+class PlanVehicle(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The resolved vehicle of a plan: cell radius and minimum distance (m), lambda_min."""
 
     name: str
@@ -91,7 +90,7 @@ class PlanVehicle(msgspec.Struct, **_STRUCT):
         return tuple(f"{c.id}-{j}" for c in self.cells for j in c.motorized)
 
 
-class PlanLimits(msgspec.Struct, **_STRUCT):
+class PlanLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The limits the plan was made to: m/s, m/s^2, degrees, rad/s; strains."""
 
     v_max: Positive
@@ -105,13 +104,13 @@ class PlanLimits(msgspec.Struct, **_STRUCT):
     headroom: NonNegative = 0.0
 
 
-class PlanRegion(msgspec.Struct, **_STRUCT):
+class PlanRegion(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """A convex corridor region: its vertices (m)."""
 
     vertices: Annotated[tuple[Vec2, ...], Meta(min_length=3)]
 
 
-class PlanPose(msgspec.Struct, omit_defaults=True, **_STRUCT):
+class PlanPose(msgspec.Struct, omit_defaults=True, frozen=True, forbid_unknown_fields=True):
     """A pose of the six coordinates; a coordinate left out is free (a goal's)."""
 
     lambda1: float | None = None
@@ -121,7 +120,7 @@ class PlanPose(msgspec.Struct, omit_defaults=True, **_STRUCT):
     d: Vec2 | None = None
 
 
-class PlanPhase(msgspec.Struct, **_STRUCT):
+class PlanPhase(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The time (s) the plan spends in corridor region ``region`` (None: the linear method's
     single phase, not tied to a region)."""
 
@@ -130,7 +129,7 @@ class PlanPhase(msgspec.Struct, **_STRUCT):
     t1: float
 
 
-class PlanSamples(msgspec.Struct, **_STRUCT):
+class PlanSamples(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The plan sampled at ``rate_hz`` (Hz) on times ``t`` (s): coordinates ``q`` (lambda1,
     lambda2, sigma_r, sigma_d, dx, dy), every cell's position (m), velocity (m/s) and
     acceleration (m/s^2) by cell id, every link's elbow angle (rad) and rate (rad/s) by name."""
@@ -186,7 +185,7 @@ class PlanSamples(msgspec.Struct, **_STRUCT):
         return np.asarray(self.elbows[link], dtype=float)
 
 
-class PlanDocument(msgspec.Struct, omit_defaults=True, **_STRUCT):
+class PlanDocument(msgspec.Struct, omit_defaults=True, frozen=True, forbid_unknown_fields=True):
     """A plan (docs/formats.md): what was asked, what was found, and its samples. ``id`` is a
     hash of ``request`` and the samples (``planner.plan_file.plan_id``); ``verification`` is
     the report attached by the planner (not trusted by the streamer, which verifies again)."""
@@ -229,7 +228,7 @@ class PlanDocument(msgspec.Struct, omit_defaults=True, **_STRUCT):
     def to_dict(self) -> dict[str, Any]:
         """The document as JSON builtins, lists and dicts (what ``write_plan`` writes and the
         verifier reads)."""
-        return msgspec.json.decode(msgspec.json.encode(self))
+        return msgspec.json.decode(encode_json(self))
 
     @classmethod
     def of(cls, plan: "PlanDocument | Mapping[str, Any]", where: str = "plan") -> "PlanDocument":

@@ -59,9 +59,20 @@ def decode_json(payload: bytes | bytearray | memoryview | str, type_: type[T], w
         raise error(where, "not valid JSON: nested too deeply") from None
 
 
+def _builtin(obj: Any) -> Any:
+    """numpy scalars and arrays (what the numerical code hands over) as builtins."""
+    tolist = getattr(obj, "tolist", None)
+    if tolist is not None and type(obj).__module__ == "numpy":
+        return tolist()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_ENCODER = msgspec.json.Encoder(enc_hook=_builtin)  # stateless: its only setting is the hook
+
+
 def encode_json(obj: Any) -> bytes:
-    """Compact UTF-8 JSON of a struct (or builtins)."""
-    return msgspec.json.encode(obj)
+    """Compact UTF-8 JSON of a struct (or builtins); numpy scalars and arrays as numbers and lists."""
+    return _ENCODER.encode(obj)
 
 
 def json_schema(type_: Any) -> dict[str, Any]:
@@ -78,8 +89,6 @@ def _error(text: str, root: Any, where: str, error: type[TypedInputError]) -> Ty
     assert m is not None  # the pattern matches any text
     msg, path, suffix = m["msg"], m["path"] or "$", ""
     tokens = [t[1] if t[1] is not None else t[2] for t in _TOKEN.finditer(path[1:])]
-    if m["key"]:
-        msg = f"key: {msg}"
     if (u := re.fullmatch(r"Object contains unknown field `(.*)`", msg, re.S)):
         allowed = _struct_fields(_walk(root, tokens))
         tokens.append(one_line(u[1]))
@@ -96,6 +105,8 @@ def _error(text: str, root: Any, where: str, error: type[TypedInputError]) -> Ty
     else:
         msg = re.sub(r"`([^`]*)`", r"\1", msg)
         msg = msg[:1].lower() + msg[1:]
+    if m["key"]:
+        msg = f"a key: {msg}"
     field = where
     for t in tokens:
         field += f"[{t}]" if t.isdigit() or t == "..." else (f".{t}" if field else t)

@@ -40,25 +40,16 @@ import signal
 import threading
 import time
 from dataclasses import dataclass
-from enum import Enum
 from typing import Any, Protocol
 
 from planner.errors import BadInput
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.ros2_profile import PoseMeasurement, Ros2Profile
-from runtime.wire import Abort, Arm, CellSetpoint, WireError, dumps, loads, wire_number, wire_table
+from runtime.wire import Abort, AgentState, Arm, CellSetpoint, MocapPose, Mode, SimCommand
 
 DEFAULT_VEHICLE = "four_cell"  # the hardware vehicle, when --vehicle is not given
 DEFAULT_MAX_POSE_AGE_S = 0.3  # ``atugv agent --max-pose-age`` (s); 0 disables the check
-
-
-class Mode(str, Enum):
-    IDLE = "idle"  # no plan armed
-    ARMED = "armed"  # plan armed, no setpoint applied yet
-    TRACKING = "tracking"
-    DEADMAN = "deadman"  # setpoints or poses stopped for deadman_s
-    ABORTED = "aborted"
 
 
 # I/O profiles -------------------------------------------------------------------------------
@@ -77,32 +68,24 @@ class Profile(Protocol):
 
 
 def encode_mocap_pose(t: float, x: float, y: float, yaw: float) -> bytes:
-    """The simulator's pose payload {"t", "p": [x, y], "yaw"} (UNIX s, m, rad)."""
-    return dumps({"t": t, "p": [x, y], "yaw": yaw})
+    """The simulator's pose payload ``MocapPose`` {"t", "p": [x, y], "yaw"} (UNIX s, m, rad)."""
+    return MocapPose(t, (x, y), yaw).to_bytes()
 
 
 def decode_mocap_pose(payload: bytes) -> PoseMeasurement:
-    table = wire_table(loads(payload, "MocapPose"), "MocapPose", ("t", "p", "yaw"))
-    p = table["p"]
-    if not isinstance(p, list) or len(p) != 2:
-        raise WireError("MocapPose.p", "expected [x, y] (2 numbers)")
-    return PoseMeasurement(
-        wire_number(table["t"], "MocapPose.t"), wire_number(p[0], "MocapPose.p[0]"), wire_number(p[1], "MocapPose.p[1]"), wire_number(table["yaw"], "MocapPose.yaw")
-    )
+    m = MocapPose.from_bytes(payload)
+    return PoseMeasurement(m.t, m.p[0], m.p[1], m.yaw)
 
 
 def encode_sim_command(t: float, vx: float, vy: float) -> bytes:
-    """The simulator's command payload {"t", "v": [vx, vy]} (UNIX s, m/s world frame)."""
-    return dumps({"t": t, "v": [vx, vy]})
+    """The simulator's command payload ``SimCommand`` {"t", "v": [vx, vy]} (UNIX s, m/s world frame)."""
+    return SimCommand(t, (vx, vy)).to_bytes()
 
 
 def decode_sim_command(payload: bytes) -> tuple[float, float, float]:
     """(t, vx, vy) of a simulator command."""
-    table = wire_table(loads(payload, "SimCommand"), "SimCommand", ("t", "v"))
-    v = table["v"]
-    if not isinstance(v, list) or len(v) != 2:
-        raise WireError("SimCommand.v", "expected [vx, vy] (2 numbers)")
-    return wire_number(table["t"], "SimCommand.t"), wire_number(v[0], "SimCommand.v[0]"), wire_number(v[1], "SimCommand.v[1]")
+    c = SimCommand.from_bytes(payload)
+    return c.t, c.v[0], c.v[1]
 
 
 @dataclass(frozen=True)
@@ -183,55 +166,6 @@ class AgentSettings:
         if cell not in vehicle.powered_ids:
             raise BadInput(f"--cell: cell {cell} of vehicle '{vehicle.name}' is unpowered (powered: {list(vehicle.powered_ids)})")
         return cls(cell=cell, v_max=vehicle.limits.v_max, a_max=vehicle.limits.a_max, **kwargs)
-
-
-@dataclass(frozen=True)
-class AgentState:
-    """What an agent publishes on ``keys.agent_state_key``: UNIX time (s), mode, armed plan id,
-    seq of the applied setpoint (-1 none), commanded world velocity (m/s), tracking error (m,
-    NaN -> null when unknown), setpoints dropped as late, setpoints ignored (other plan / idle),
-    setpoints refused as implausible, payloads that did not decode."""
-
-    t: float
-    cell: int
-    mode: Mode
-    plan_id: str | None
-    seq: int
-    v: tuple[float, float]
-    error: float | None
-    dropped: int
-    ignored: int
-    refused: int = 0
-    bad: int = 0
-
-    KEYS = ("t", "cell", "mode", "plan_id", "seq", "v", "error", "dropped", "ignored", "refused", "bad")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "t": self.t, "cell": self.cell, "mode": self.mode.value, "plan_id": self.plan_id, "seq": self.seq,
-            "v": list(self.v), "error": self.error, "dropped": self.dropped, "ignored": self.ignored,
-            "refused": self.refused, "bad": self.bad,
-        }
-
-    def to_bytes(self) -> bytes:
-        return dumps(self.to_dict())
-
-    @classmethod
-    def from_bytes(cls, payload: bytes) -> "AgentState":
-        t = wire_table(loads(payload, "AgentState"), "AgentState", cls.KEYS)
-        try:
-            mode = Mode(t["mode"])
-        except ValueError:
-            raise WireError("AgentState.mode", f"'{t['mode']}' is not one of: {', '.join(m.value for m in Mode)}") from None
-        v = t["v"]
-        if not isinstance(v, list) or len(v) != 2:
-            raise WireError("AgentState.v", "expected [vx, vy]")
-        return cls(
-            wire_number(t["t"], "AgentState.t"), int(t["cell"]), mode, t["plan_id"], int(t["seq"]),
-            (wire_number(v[0], "AgentState.v[0]"), wire_number(v[1], "AgentState.v[1]")),
-            None if t["error"] is None else wire_number(t["error"], "AgentState.error"), int(t["dropped"]), int(t["ignored"]),
-            int(t["refused"]), int(t["bad"]),
-        )
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,6 @@ Safe states (``docs/firmware_protocol.md``, "Gateway"):
 
 from __future__ import annotations
 
-import enum
 import queue
 import threading
 import time
@@ -28,21 +27,8 @@ from firmware_iface.errors import AngleOutOfRange, FirmwareError
 from firmware_iface.protocol import StatusFlag
 from firmware_iface.servo_map import ServoMap
 from planner.errors import BadInput
-from runtime.wire import Abort, Arm
+from runtime.wire import Abort, Arm, ElbowState, GatewayCounters, GatewayState, GatewayStatus
 from runtime.wire import ElbowSetpoints as Setpoint
-
-
-class GatewayState(enum.Enum):
-    """``state`` of ``GATEWAY_STATUS``."""
-
-    STARTING = "starting"  # opening ports, handshaking
-    IDLE = "idle"  # nodes answer, no plan armed
-    ARMED = "armed"  # plan armed, waiting for its first setpoint
-    RUNNING = "running"  # forwarding setpoints
-    HOLD = "hold"  # setpoints stale or refused: holding the last target
-    ESTOP = "estop"  # abort (or recovered fault): ESTOP latched on every node
-    FAULT = "fault"  # a node does not answer: ESTOP on the others
-    STOPPED = "stopped"  # gateway shut down
 
 
 class NodeHandle(Protocol):
@@ -79,14 +65,6 @@ class GatewayConfig:
     status_every_s: float = 1.0  # GATEWAY_STATUS repeated this often (and on every change)
     period_s: float = 0.02  # setpoint stream period: a setpoint later than this is dropped
     max_pending: int = 10_000
-
-
-@dataclass(frozen=True)
-class GatewayCounters:
-    applied: int
-    dropped_late: int
-    ignored: int
-    refused: int
 
 
 class Gateway:
@@ -212,8 +190,7 @@ class Gateway:
         concerns, or null: what a streamer compares, never the message) and the setpoint
         counters (applied, dropped_late, ignored, refused: undecodable or invalid inputs are
         counted there)."""
-        return {"t": wall, "state": self.state.value, "message": self.message, "plan_id": self._concerns,
-                "counters": dict(self._n)}
+        return GatewayStatus(wall, self.state, self.message, self._concerns, GatewayCounters(**self._n)).to_dict()
 
     def _wait_s(self) -> float:
         mono, wall = self._mono(), self._wall()
@@ -389,4 +366,4 @@ class Gateway:
                 # a node reporting more or fewer channels than mapped must not stop the gateway's loop
                 for a, value in zip(self.map.channels(node_id), reading.angles_rad, strict=False):
                     angles[a.link] = value
-        return {"t": wall, "angles": angles, "ok": bool(ok)}
+        return ElbowState(wall, angles, bool(ok)).to_dict()

@@ -34,7 +34,7 @@ from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
-from runtime.wire import ElbowSetpoints, loads, wire_number
+from runtime.wire import ElbowSetpoints, ElbowState
 
 
 def resolve_scenario(spec: str | Path) -> Path:
@@ -52,13 +52,9 @@ def pose_positions(vehicle: Vehicle, pose: Pose) -> dict[int, tuple[float, float
 
 
 def decode_elbow_state(payload: bytes) -> tuple[float, dict[str, float], bool]:
-    """(t, angles, ok) of a gateway ``keys.ELBOW_STATE`` message; extra keys are tolerated
-    (the gateway owns that format)."""
-    t = loads(payload, "ElbowState")
-    if not isinstance(t, Mapping) or not isinstance(t.get("angles"), Mapping):
-        raise BadInput("ElbowState: expected an object with 'angles'")
-    angles = {str(k): wire_number(v, f"ElbowState.angles.{k}") for k, v in t["angles"].items()}
-    return wire_number(t.get("t", 0.0), "ElbowState.t"), angles, bool(t.get("ok", True))
+    """(t, angles, ok) of a gateway ``keys.ELBOW_STATE`` message (``ElbowState``)."""
+    m = ElbowState.from_bytes(payload)
+    return m.t, dict(m.angles), m.ok
 
 
 class Simulator:

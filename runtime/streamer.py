@@ -51,10 +51,10 @@ from planner.bounds import check_samples
 from planner.errors import AtugvError, BadInput
 from planner.plan_document import PlanDocument
 from runtime import keys
-from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, WireError, loads, one_line
+from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, GatewayState, GatewayStatus, WireError, one_line
 
 PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
-GATEWAY_STOP_STATES = ("fault", "estop", "hold")  # the elbows no longer follow the plan
+GATEWAY_STOP_STATES = (GatewayState.FAULT, GatewayState.ESTOP, GatewayState.HOLD)  # the elbows no longer follow the plan
 
 
 class AgentsMissing(AtugvError):
@@ -305,25 +305,23 @@ class Streamer:
 
     def _on_gateway_status(self, sample: Any) -> None:
         try:
-            st = loads(sample.payload.to_bytes(), "GatewayStatus")
-            state, message = st["state"], str(st.get("message", ""))
-            float(st["t"])  # a status without a valid time stamp is malformed: ignored
-            concerns = st.get("plan_id")
-        except (BadInput, KeyError, TypeError, ValueError, AttributeError):
+            st = GatewayStatus.from_bytes(sample.payload.to_bytes())
+        except BadInput:  # a malformed status is ignored (the gateway's liveliness is watched)
             return
+        state, message, concerns = st.state, st.message, st.plan_id
         with self._lock:
             armed = self._armed
             if armed is None or not self.schedule.needs_gateway or self._lost is not None:
                 return
             ours = isinstance(concerns, str) and concerns == armed.plan_id  # by id, never by the message's words
-            if state in ("armed", "running") and ours:
+            if state in (GatewayState.ARMED, GatewayState.RUNNING) and ours:
                 self._gateway_acked = True  # later stop states are about this run
                 return
             # a status naming our plan in any other state (e.g. "cannot arm plan <id>: fault")
             # means the gateway will not follow it; after it acknowledged, the stop states do
             if not (ours or (self._gateway_acked and state in GATEWAY_STOP_STATES)):
                 return
-            self._lost = f"servo gateway in {state} ({one_line(message)})"
+            self._lost = f"servo gateway in {state.value} ({one_line(message)})"
         self._wake.set()
 
     def run(self, stop_event: threading.Event | None = None) -> StreamResult:

@@ -1,8 +1,9 @@
-"""Runtime wire messages: frozen dataclasses with strict JSON encoding and decoding.
+"""Runtime wire messages: typed models (msgspec ``Struct``) with strict JSON encoding and decoding.
 
-Every message is validated when it is built (so an invalid message can neither be sent nor
-received); ``decode`` rejects unknown or missing keys, wrong types and non-finite numbers with a
-``WireError`` naming the field (``CellSetpoint.p[1]``). Units: m, m/s, m/s^2, rad, UNIX s.
+``from_bytes``/``from_dict`` reject unknown or missing keys, wrong types and out-of-range or
+non-finite numbers with a ``WireError`` naming the field (``CellSetpoint.p[1]``); building a
+message checks that its numbers are finite (types are the code's own business, checked by mypy).
+Their JSON Schemas are generated into docs/schemas/ (scripts/gen_schemas.py). Units: m, m/s, m/s^2, rad, UNIX s.
 Payload shapes are those of ``runtime.keys``; ``docs/runtime.md`` documents them.
 
 API (stable, shared with the agent/simulator/demo):
@@ -15,27 +16,23 @@ from __future__ import annotations
 
 import json
 import math
-import re
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
+from dataclasses import dataclass
+from enum import Enum
+from typing import Annotated, Any, ClassVar, Literal, Mapping, get_args
+
+import msgspec
+from msgspec import Meta
 
 from planner.errors import AtugvError, BadInput, one_line
+from planner.typed import TypedInputError, convert, decode_json, encode_json
 
-ERROR_KINDS = ("bad_request", "infeasible", "failed", "busy")
+ErrorKind = Literal["bad_request", "infeasible", "failed", "busy"]
+ERROR_KINDS: tuple[str, ...] = get_args(ErrorKind)
 PLAN_METHODS = ("ocp", "ipopt", "linear")
-_LINK_RE = re.compile(r"^[1-9][0-9]*-[1-9][0-9]*$")
 
 
-class WireError(BadInput):
+class WireError(TypedInputError):
     """A payload that is not a valid message; ``field`` names the offending field."""
-
-    def __init__(self, field_name: str, message: str) -> None:
-        super().__init__(f"{field_name}: {message}")
-        self.field = field_name
-        self._message = message
-
-    def __reduce__(self):  # picklable across the worker pool
-        return (type(self), (self.field, self._message))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -115,153 +112,244 @@ def _choice(value: Any, where: str, allowed: tuple[str, ...]) -> str:
 # Messages.
 
 
-class _Message:
-    """Common encode/decode; subclasses define ``_NAME``, ``_KEYS``, ``to_dict``, ``_parse``."""
+PlanId = Annotated[str, Meta(min_length=1, max_length=128)]
+Seq = Annotated[int, Meta(ge=0)]
+LinkName = Annotated[str, Meta(pattern=r"^[1-9][0-9]*-[1-9][0-9]*$")]
+
+
+def _finite(value: float, field_name: str) -> None:
+    # JSON cannot carry NaN/Infinity, but a dict or a constructor can
+    if not math.isfinite(value):
+        raise WireError(field_name, f"must be finite, got {value}")
+
+
+class _Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Common encode/decode of the typed messages (msgspec): ``from_bytes``/``from_dict`` raise
+    a ``WireError`` naming the field; ``to_bytes`` is compact JSON.
+
+    Commands (setpoints, arm, abort) refuse unknown keys: a receiver never acts on what it does
+    not understand. States that are watched for a reason to stop (``AgentState``,
+    ``GatewayStatus``, ``ElbowState``) ignore unknown keys, so that a newer producer adding a
+    field cannot silence a fault."""
 
     _NAME: ClassVar[str]
-    _KEYS: ClassVar[tuple[str, ...]]
 
-    def to_dict(self) -> dict[str, Any]:  # pragma: no cover - overridden
-        raise NotImplementedError
+    def to_dict(self) -> dict[str, Any]:
+        return msgspec.json.decode(self.to_bytes())
 
     def to_bytes(self) -> bytes:
-        return dumps(self.to_dict())
+        return encode_json(self)
 
     @classmethod
     def from_dict(cls, table: Any):
-        return cls._parse(wire_table(table, cls._NAME, cls._KEYS))
+        return convert(table, cls, cls._NAME, error=WireError)
 
     @classmethod
     def from_bytes(cls, payload: bytes | bytearray | memoryview | str):
-        return cls.from_dict(loads(payload, cls._NAME))
-
-    @classmethod
-    def _parse(cls, table: Mapping[str, Any]):  # pragma: no cover - overridden
-        raise NotImplementedError
+        return decode_json(payload, cls, cls._NAME, error=WireError)
 
 
-@dataclass(frozen=True)
-class CellSetpoint(_Message):
+class CellSetpoint(_Message, frozen=True, forbid_unknown_fields=True):
     """Setpoint of one powered cell at ``t_exec`` (UNIX s): position ``p`` (m), velocity ``v``
     (m/s), acceleration ``a`` (m/s^2), world frame. ``seq`` counts samples of one plan from 0."""
 
-    plan_id: str
-    seq: int
+    plan_id: PlanId
+    seq: Seq
     t_exec: float
     p: tuple[float, float]
     v: tuple[float, float]
     a: tuple[float, float]
 
     _NAME: ClassVar[str] = "CellSetpoint"
-    _KEYS: ClassVar[tuple[str, ...]] = ("plan_id", "seq", "t_exec", "p", "v", "a")
 
     def __post_init__(self) -> None:
-        n = self._NAME
-        object.__setattr__(self, "plan_id", _str(self.plan_id, f"{n}.plan_id"))
-        object.__setattr__(self, "seq", _int(self.seq, f"{n}.seq"))
-        object.__setattr__(self, "t_exec", wire_number(self.t_exec, f"{n}.t_exec"))
+        _finite(self.t_exec, "CellSetpoint.t_exec")
         for key in ("p", "v", "a"):
-            object.__setattr__(self, key, _vec2(getattr(self, key), f"{n}.{key}"))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"plan_id": self.plan_id, "seq": self.seq, "t_exec": self.t_exec,
-                "p": list(self.p), "v": list(self.v), "a": list(self.a)}
-
-    @classmethod
-    def _parse(cls, t: Mapping[str, Any]) -> "CellSetpoint":
-        return cls(t["plan_id"], t["seq"], t["t_exec"], t["p"], t["v"], t["a"])
+            for k, x in enumerate(getattr(self, key)):
+                _finite(x, f"CellSetpoint.{key}[{k}]")
 
 
-@dataclass(frozen=True)
-class ElbowSetpoints(_Message):
+class ElbowSetpoints(_Message, frozen=True, forbid_unknown_fields=True):
     """Elbow angles (rad) of the motorized links ("i-j") at ``t_exec`` (UNIX s)."""
 
-    plan_id: str
-    seq: int
+    plan_id: PlanId
+    seq: Seq
     t_exec: float
-    angles: Mapping[str, float] = field(default_factory=dict)
+    angles: dict[LinkName, float] = msgspec.field(default_factory=dict)
 
     _NAME: ClassVar[str] = "ElbowSetpoints"
-    _KEYS: ClassVar[tuple[str, ...]] = ("plan_id", "seq", "t_exec", "angles")
 
     def __post_init__(self) -> None:
-        n = self._NAME
-        object.__setattr__(self, "plan_id", _str(self.plan_id, f"{n}.plan_id"))
-        object.__setattr__(self, "seq", _int(self.seq, f"{n}.seq"))
-        object.__setattr__(self, "t_exec", wire_number(self.t_exec, f"{n}.t_exec"))
-        if not isinstance(self.angles, Mapping):
-            raise WireError(f"{n}.angles", f"expected an object, got {type(self.angles).__name__}")
-        angles: dict[str, float] = {}
-        for name, val in self.angles.items():
-            if not isinstance(name, str) or not _LINK_RE.match(name):
-                raise WireError(f"{n}.angles", f"link name '{name}' is not of the form 'i-j'")
-            angles[name] = wire_number(val, f"{n}.angles.{name}")
-        object.__setattr__(self, "angles", angles)
+        _finite(self.t_exec, "ElbowSetpoints.t_exec")
+        for name, x in self.angles.items():
+            _finite(x, f"ElbowSetpoints.angles.{one_line(str(name))}")
 
     def __hash__(self) -> int:
         return hash((self.plan_id, self.seq, self.t_exec, tuple(sorted(self.angles.items()))))
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"plan_id": self.plan_id, "seq": self.seq, "t_exec": self.t_exec, "angles": dict(self.angles)}
 
-    @classmethod
-    def _parse(cls, t: Mapping[str, Any]) -> "ElbowSetpoints":
-        return cls(t["plan_id"], t["seq"], t["t_exec"], t["angles"])
-
-
-@dataclass(frozen=True)
-class Arm(_Message):
+class Arm(_Message, frozen=True, forbid_unknown_fields=True):
     """Arm every agent for ``plan_id``, whose sample 0 executes at ``t_start`` (UNIX s).
     Agents follow only the most recently armed plan id (a newer arm preempts)."""
 
-    plan_id: str
+    plan_id: PlanId
     t_start: float
 
     _NAME: ClassVar[str] = "Arm"
-    _KEYS: ClassVar[tuple[str, ...]] = ("plan_id", "t_start")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "plan_id", _str(self.plan_id, "Arm.plan_id"))
-        object.__setattr__(self, "t_start", wire_number(self.t_start, "Arm.t_start"))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"plan_id": self.plan_id, "t_start": self.t_start}
-
-    @classmethod
-    def _parse(cls, t: Mapping[str, Any]) -> "Arm":
-        return cls(t["plan_id"], t["t_start"])
+        _finite(self.t_start, "Arm.t_start")
 
 
-@dataclass(frozen=True)
-class Abort(_Message):
-    """Stop every agent now (whatever plan is armed); ``reason`` is free text (may be empty)."""
+class Abort(_Message, frozen=True, forbid_unknown_fields=True):
+    """Stop every agent now (whatever plan is armed); ``reason`` is free text (may be empty or
+    missing: an abort is obeyed however sloppy)."""
 
-    reason: str = ""
+    reason: Annotated[str, Meta(max_length=1000)] = ""
 
     _NAME: ClassVar[str] = "Abort"
-    _KEYS: ClassVar[tuple[str, ...]] = ("reason",)
+
+
+class Mode(str, Enum):
+    """``mode`` of ``AgentState``."""
+
+    IDLE = "idle"  # no plan armed
+    ARMED = "armed"  # plan armed, no setpoint applied yet
+    TRACKING = "tracking"
+    DEADMAN = "deadman"  # setpoints or poses stopped for deadman_s
+    ABORTED = "aborted"
+
+
+class AgentState(_Message, frozen=True, forbid_unknown_fields=False):
+    """What an agent publishes on ``keys.agent_state_key``: UNIX time (s), mode, armed plan id,
+    seq of the applied setpoint (-1 none), commanded world velocity (m/s), tracking error (m,
+    null when unknown), setpoints dropped as late, setpoints ignored (other plan / idle),
+    setpoints refused as implausible, payloads that did not decode."""
+
+    t: float
+    cell: Annotated[int, Meta(ge=1)]
+    mode: Mode
+    plan_id: str | None
+    seq: Annotated[int, Meta(ge=-1)]
+    v: tuple[float, float]
+    error: float | None
+    dropped: Annotated[int, Meta(ge=0)]
+    ignored: Annotated[int, Meta(ge=0)]
+    refused: Annotated[int, Meta(ge=0)] = 0
+    bad: Annotated[int, Meta(ge=0)] = 0
+
+    _NAME: ClassVar[str] = "AgentState"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "reason", _str(self.reason, "Abort.reason", nonempty=False))
+        _finite(self.t, "AgentState.t")
+        _finite(self.v[0], "AgentState.v[0]")
+        _finite(self.v[1], "AgentState.v[1]")
+        if self.error is not None and not math.isfinite(self.error):
+            msgspec.structs.force_setattr(self, "error", None)  # unknown is null on the wire
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"reason": self.reason}
 
-    @classmethod
-    def _parse(cls, t: Mapping[str, Any]) -> "Abort":
-        return cls(t["reason"])
+class MocapPose(_Message, frozen=True, forbid_unknown_fields=True):
+    """A motion-capture pose of one cell (the simulator's ``keys.mocap_pose_key``): UNIX time
+    ``t`` (s), position ``p`` (m, world), heading ``yaw`` (rad)."""
+
+    t: float
+    p: tuple[float, float]
+    yaw: float
+
+    _NAME: ClassVar[str] = "MocapPose"
+
+    def __post_init__(self) -> None:
+        for name, x in (("t", self.t), ("p[0]", self.p[0]), ("p[1]", self.p[1]), ("yaw", self.yaw)):
+            _finite(x, f"MocapPose.{name}")
+
+
+class SimCommand(_Message, frozen=True, forbid_unknown_fields=True):
+    """A velocity command to a simulated robot: UNIX time ``t`` (s), world velocity ``v`` (m/s)."""
+
+    t: float
+    v: tuple[float, float]
+
+    _NAME: ClassVar[str] = "SimCommand"
+
+    def __post_init__(self) -> None:
+        for name, x in (("t", self.t), ("v[0]", self.v[0]), ("v[1]", self.v[1])):
+            _finite(x, f"SimCommand.{name}")
+
+
+class GatewayState(str, Enum):
+    """``state`` of ``GatewayStatus``."""
+
+    STARTING = "starting"  # opening ports, handshaking
+    IDLE = "idle"  # nodes answer, no plan armed
+    ARMED = "armed"  # plan armed, waiting for its first setpoint
+    RUNNING = "running"  # forwarding setpoints
+    HOLD = "hold"  # setpoints stale or refused: holding the last target
+    ESTOP = "estop"  # abort (or recovered fault): ESTOP latched on every node
+    FAULT = "fault"  # a node does not answer: ESTOP on the others
+    STOPPED = "stopped"  # gateway shut down
+
+
+class GatewayCounters(msgspec.Struct, frozen=True, forbid_unknown_fields=False):
+    """Setpoints the gateway applied, dropped as late, ignored (other plan), refused."""
+
+    applied: Annotated[int, Meta(ge=0)] = 0
+    dropped_late: Annotated[int, Meta(ge=0)] = 0
+    ignored: Annotated[int, Meta(ge=0)] = 0
+    refused: Annotated[int, Meta(ge=0)] = 0
+
+
+class GatewayStatus(_Message, frozen=True, forbid_unknown_fields=False):
+    """The servo gateway's ``keys.GATEWAY_STATUS``: UNIX time (s), state, free-text message,
+    the plan the state concerns (or null: what a streamer compares, never the message)."""
+
+    t: float
+    state: GatewayState
+    message: str = ""
+    plan_id: str | None = None
+    counters: GatewayCounters = msgspec.field(default_factory=GatewayCounters)
+
+    _NAME: ClassVar[str] = "GatewayStatus"
+
+    def __post_init__(self) -> None:
+        _finite(self.t, "GatewayStatus.t")
+
+
+class ElbowState(_Message, frozen=True, forbid_unknown_fields=False):
+    """The servo gateway's ``keys.ELBOW_STATE``: UNIX time (s), measured elbow angles (rad) by
+    link "i-j" (fresh readings only), ``ok`` (every node fresh, configured, without fault)."""
+
+    t: float
+    angles: dict[LinkName, float]
+    ok: bool
+
+    _NAME: ClassVar[str] = "ElbowState"
+
+    def __post_init__(self) -> None:
+        _finite(self.t, "ElbowState.t")
+        for name, x in self.angles.items():
+            _finite(x, f"ElbowState.angles.{one_line(str(name))}")
+
+
+class _ErrorBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    kind: ErrorKind
+    message: str
+
+
+class _ErrorEnvelope(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What the planner service replies on an error (``ErrorReply``'s wire form)."""
+
+    error: _ErrorBody
 
 
 @dataclass(frozen=True)
-class ErrorReply(_Message):
+class ErrorReply:
     """Error reply of the planner service; encoded as ``{"error": {"kind", "message"}}``.
-    ``kind``: bad_request (BadInput), infeasible (Infeasible), failed (anything else)."""
+    ``kind``: bad_request (BadInput), infeasible (Infeasible), failed (anything else), busy."""
 
     kind: str
     message: str
 
     _NAME: ClassVar[str] = "ErrorReply"
-    _KEYS: ClassVar[tuple[str, ...]] = ("error",)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kind", _choice(self.kind, "ErrorReply.error.kind", ERROR_KINDS))
@@ -270,10 +358,20 @@ class ErrorReply(_Message):
     def to_dict(self) -> dict[str, Any]:
         return {"error": {"kind": self.kind, "message": self.message}}
 
+    def to_bytes(self) -> bytes:
+        return dumps(self.to_dict())
+
     @classmethod
-    def _parse(cls, t: Mapping[str, Any]) -> "ErrorReply":
-        inner = wire_table(t["error"], "ErrorReply.error", ("kind", "message"))
-        return cls(inner["kind"], inner["message"])
+    def _of(cls, env: _ErrorEnvelope) -> "ErrorReply":
+        return cls(env.error.kind, env.error.message)
+
+    @classmethod
+    def from_dict(cls, table: Any) -> "ErrorReply":
+        return cls._of(convert(table, _ErrorEnvelope, cls._NAME, error=WireError))
+
+    @classmethod
+    def from_bytes(cls, payload: bytes | bytearray | memoryview | str) -> "ErrorReply":
+        return cls._of(decode_json(payload, _ErrorEnvelope, cls._NAME, error=WireError))
 
     @classmethod
     def from_exception(cls, exc: BaseException) -> "ErrorReply":
@@ -363,6 +461,7 @@ def decode_plan_reply(payload: bytes | bytearray | memoryview | str) -> "dict[st
 
 
 __all__ = [
-    "WireError", "CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "ErrorReply", "PlanQuery",
+    "WireError", "CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "ErrorReply", "PlanQuery", "Mode", "AgentState",
+    "MocapPose", "SimCommand", "GatewayState", "GatewayCounters", "GatewayStatus", "ElbowState",
     "decode_plan_reply", "ERROR_KINDS", "PLAN_METHODS", "loads", "dumps",
 ]

@@ -66,16 +66,16 @@ def _with(**kw):
     [
         (_with(extra=1), r"CellSetpoint\.extra: unknown key \(allowed: plan_id, seq, t_exec, p, v, a\)"),
         (_with(a=KeyError), r"CellSetpoint\.a: required"),
-        (_with(seq=1.0), r"CellSetpoint\.seq: expected an integer, got float"),
-        (_with(seq=True), r"CellSetpoint\.seq: expected an integer, got bool"),
-        (_with(seq=-1), r"CellSetpoint\.seq: must be >= 0"),
-        (_with(plan_id=""), r"CellSetpoint\.plan_id: must not be empty"),
-        (_with(plan_id=7), r"CellSetpoint\.plan_id: expected a string, got int"),
-        (_with(t_exec="1"), r"CellSetpoint\.t_exec: expected a number, got str"),
-        (_with(p=[1, 2, 3]), r"CellSetpoint\.p: expected \[x, y\]"),
-        (_with(v=[1, None]), r"CellSetpoint\.v\[1\]: expected a number, got NoneType"),
+        (_with(seq=1.0), r"CellSetpoint\.seq: expected int, got float"),
+        (_with(seq=True), r"CellSetpoint\.seq: expected int, got bool"),
+        (_with(seq=-1), r"CellSetpoint\.seq: expected int >= 0"),
+        (_with(plan_id=""), r"CellSetpoint\.plan_id: expected str of length >= 1"),
+        (_with(plan_id=7), r"CellSetpoint\.plan_id: expected str, got int"),
+        (_with(t_exec="1"), r"CellSetpoint\.t_exec: expected float, got str"),
+        (_with(p=[1, 2, 3]), r"CellSetpoint\.p: expected array of length 2, got 3"),
+        (_with(v=[1, None]), r"CellSetpoint\.v\[1\]: expected float, got null"),
         (_with(a=[math.inf, 0]), r"CellSetpoint\.a\[0\]: must be finite"),
-        ([1, 2], r"CellSetpoint: expected an object, got list"),
+        ([1, 2], r"CellSetpoint: expected object, got array"),
     ],
 )
 def test_cell_setpoint_rejects(table, match):
@@ -86,8 +86,9 @@ def test_cell_setpoint_rejects(table, match):
 @pytest.mark.parametrize(
     "payload, match",
     [
-        (b'{"plan_id":"p","seq":0,"t_exec":NaN,"p":[0,0],"v":[0,0],"a":[0,0]}', r"CellSetpoint\.t_exec: must be finite"),
-        (b'{"plan_id":"p","seq":0,"t_exec":1,"p":[Infinity,0],"v":[0,0],"a":[0,0]}', r"CellSetpoint\.p\[0\]: must be finite"),
+        (b'{"plan_id":"p","seq":0,"t_exec":NaN,"p":[0,0],"v":[0,0],"a":[0,0]}', r"CellSetpoint: not valid JSON"),
+        (b'{"plan_id":"p","seq":0,"t_exec":1,"p":[Infinity,0],"v":[0,0],"a":[0,0]}', r"CellSetpoint: not valid JSON"),
+        (b'{"plan_id":"p","seq":0,"t_exec":1e999,"p":[0,0],"v":[0,0],"a":[0,0]}', r"CellSetpoint\.t_exec: number out of range"),
         (b"\xff\xfe", r"CellSetpoint: not valid JSON"),
         (b"{", r"CellSetpoint: not valid JSON"),
     ],
@@ -100,14 +101,14 @@ def test_cell_setpoint_rejects_bytes(payload, match):
 @pytest.mark.parametrize(
     "cls, table, match",
     [
-        (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": {"5_1": 0.1}}, r"ElbowSetpoints\.angles: link name '5_1'"),
-        (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": {"5-1": "x"}}, r"ElbowSetpoints\.angles\.5-1: expected a number"),
-        (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": [0.1]}, r"ElbowSetpoints\.angles: expected an object"),
+        (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": {"5_1": 0.1}}, r"ElbowSetpoints\.angles: a key: expected str matching regex '\^\[1-9\]"),
+        (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": {"5-1": "x"}}, r"ElbowSetpoints\.angles\[\.\.\.\]: expected float, got str"),
+        (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": [0.1]}, r"ElbowSetpoints\.angles: expected object, got array"),
         (Arm, {"plan_id": "p"}, r"Arm\.t_start: required"),
         (Arm, {"plan_id": "p", "t_start": 1, "seq": 0}, r"Arm\.seq: unknown key \(allowed: plan_id, t_start\)"),
-        (Abort, {}, r"Abort\.reason: required"),
-        (Abort, {"reason": 3}, r"Abort\.reason: expected a string"),
-        (ErrorReply, {"error": {"kind": "oops", "message": ""}}, r"ErrorReply\.error\.kind: 'oops' is not one of: bad_request, infeasible, failed"),
+        (Abort, {"reason": "x", "why": "y"}, r"Abort\.why: unknown key \(allowed: reason\)"),
+        (Abort, {"reason": 3}, r"Abort\.reason: expected str, got int"),
+        (ErrorReply, {"error": {"kind": "oops", "message": ""}}, r"ErrorReply\.error\.kind: 'oops' is not one of: bad_request, busy, failed, infeasible$"),
         (ErrorReply, {"error": {"kind": "failed"}}, r"ErrorReply\.error\.message: required"),
     ],
 )
@@ -152,3 +153,27 @@ def test_decode_plan_reply():
     assert decode_plan_reply(ErrorReply("infeasible", "m").to_bytes()) == ErrorReply("infeasible", "m")
     with pytest.raises(WireError, match=r"reply: neither a plan document"):
         decode_plan_reply(b"{}")
+
+
+def test_states_watched_for_a_stop_tolerate_new_keys_commands_do_not():
+    from runtime.wire import GatewayState, GatewayStatus
+
+    st = GatewayStatus.from_bytes(b'{"t": 1, "state": "fault", "plan_id": "p", "new": 1, "counters": {"applied": 2, "later": 0}}')
+    assert (st.state, st.plan_id, st.counters.applied) == (GatewayState.FAULT, "p", 2)
+    assert GatewayStatus.from_bytes(b'{"t": 1, "state": "hold"}').plan_id is None  # an older gateway
+    with pytest.raises(WireError, match=r"^GatewayStatus\.state: 'melted' is not one of: "):
+        GatewayStatus.from_bytes(b'{"t": 1, "state": "melted"}')
+    with pytest.raises(WireError, match=r"^Arm\.new: unknown key"):
+        Arm.from_bytes(b'{"plan_id": "p", "t_start": 1, "new": 1}')
+
+
+def test_numpy_numbers_encode_as_json_numbers():
+    import numpy as np
+
+    from runtime.wire import AgentState, Mode
+
+    sp = CellSetpoint("p", 1, np.float64(2.5), (np.float64(1), np.float32(0.5)), (0.0, 0.0), (0.0, 0.0))
+    assert CellSetpoint.from_bytes(sp.to_bytes()) == CellSetpoint("p", 1, 2.5, (1.0, 0.5), (0.0, 0.0), (0.0, 0.0))
+    state = AgentState(1.0, 3, Mode.TRACKING, "p", 7, (0.1, 0.2), float("nan"), 0, 1)
+    assert state.error is None  # unknown is null on the wire
+    assert AgentState.from_bytes(state.to_bytes()) == state
