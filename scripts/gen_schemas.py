@@ -22,8 +22,13 @@ OUT = ROOT / "docs" / "schemas"
 def models() -> dict[str, Any]:
     """File stem -> typed model."""
     from planner.plan_document import PlanDocument
+    from runtime import wire
 
-    return {"plan": PlanDocument}
+    return {"plan": PlanDocument, **{f"message.{name}": getattr(wire, name) for name in MESSAGES},
+            "message.ErrorReply": wire._ErrorEnvelope}
+
+
+MESSAGES = ("CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AgentState", "MocapPose", "SimCommand", "GatewayStatus", "ElbowState")
 
 
 def rendered() -> dict[str, str]:

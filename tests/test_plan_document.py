@@ -168,3 +168,23 @@ def test_plan_schema_validates_every_scenario_plan_and_rejects_bad_ones(linear_p
     for path, value in [(("extra",), 1), (("samples",), KeyError), (("status",), "great"), (("samples", "t", 1), "x"),
                         (("vehicle", "cells", 1, "id"), 0), (("samples", "q", 0), [1, 1, 0, 0, 0])]:
         assert not validator.is_valid(_edit(plan, path, value)), path
+
+
+def test_message_schemas_validate_encoded_messages():
+    jsonschema = pytest.importorskip("jsonschema")
+    from runtime.wire import AgentState, Arm, CellSetpoint, ElbowState, ErrorReply, GatewayState, GatewayStatus, Mode
+
+    samples = {
+        "CellSetpoint": CellSetpoint("p", 0, 1.0, (0.0, 1.0), (0.0, 0.0), (0.0, 0.0)),
+        "Arm": Arm("p", 2.0),
+        "AgentState": AgentState(1.0, 2, Mode.DEADMAN, None, -1, (0.0, 0.0), None, 0, 0),
+        "GatewayStatus": GatewayStatus(1.0, GatewayState.HOLD, "setpoints stale", "p"),
+        "ElbowState": ElbowState(1.0, {"5-1": 2.0}, True),
+        "ErrorReply": ErrorReply("busy", "queue full"),
+    }
+    for name, msg in samples.items():
+        schema = json.loads((ROOT / "docs" / "schemas" / f"message.{name}.schema.json").read_text())
+        jsonschema.validate(json.loads(msg.to_bytes()), schema)
+    bad = json.loads(samples["CellSetpoint"].to_bytes()) | {"seq": -1}
+    schema = json.loads((ROOT / "docs" / "schemas" / "message.CellSetpoint.schema.json").read_text())
+    assert not jsonschema.Draft202012Validator(schema).is_valid(bad)
