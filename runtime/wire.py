@@ -57,19 +57,6 @@ def dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
-def wire_table(value: Any, where: str, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> Mapping[str, Any]:
-    if not isinstance(value, Mapping):
-        raise WireError(where, f"expected an object, got {type(value).__name__}")
-    allowed = keys + optional
-    for key in value:
-        if key not in allowed:
-            raise WireError(f"{where}.{one_line(str(key))}", f"unknown key (allowed: {', '.join(allowed)})")
-    for key in keys:
-        if key not in value:
-            raise WireError(f"{where}.{key}", "required")
-    return value
-
-
 def wire_number(value: Any, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise WireError(where, f"expected a number, got {type(value).__name__}")
@@ -79,26 +66,12 @@ def wire_number(value: Any, where: str) -> float:
     return x
 
 
-def _int(value: Any, where: str, minimum: int = 0) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise WireError(where, f"expected an integer, got {type(value).__name__}")
-    if value < minimum:
-        raise WireError(where, f"must be >= {minimum}, got {value}")
-    return int(value)
-
-
 def _str(value: Any, where: str, *, nonempty: bool = True) -> str:
     if not isinstance(value, str):
         raise WireError(where, f"expected a string, got {type(value).__name__}")
     if nonempty and not value:
         raise WireError(where, "must not be empty")
     return value
-
-
-def _vec2(value: Any, where: str) -> tuple[float, float]:
-    if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise WireError(where, "expected [x, y] (2 numbers)")
-    return (wire_number(value[0], f"{where}[0]"), wire_number(value[1], f"{where}[1]"))
 
 
 def _choice(value: Any, where: str, allowed: tuple[str, ...]) -> str:
