@@ -9,8 +9,9 @@ import numpy as np
 
 from planner.bounds import check_count
 from planner.errors import BadInput
-from planner.schema import as_list, as_point, check_keys, require_table
+from planner.request_model import RegionTable
 from planner.settings import BOUNDS
+from planner.typed import convert
 
 
 @dataclass(frozen=True)
@@ -52,16 +53,11 @@ def polygon_min_width(vertices: np.ndarray) -> float:
     return float(np.ptp(v @ normals.T, axis=0).min())
 
 
-def region_from_table(table: Any, index: int) -> Region:
+def region_from_table(table: RegionTable | Any, index: int) -> Region:
     where = f"corridor[{index}]"
-    require_table(table, where)
-    check_keys(table, ("vertices",), where)
-    if "vertices" not in table:
-        raise BadInput(f"{where}.vertices: required")
-    raw = as_list(table["vertices"], f"{where}.vertices")
-    check_count(len(raw), BOUNDS.max_vertices, f"{where}.vertices", "vertices")
-    pts = [as_point(p, f"{where}.vertices[{k}]") for k, p in enumerate(raw)]
-    return make_region(pts, index)
+    rt = table if isinstance(table, RegionTable) else convert(table, RegionTable, where)
+    check_count(len(rt.vertices), BOUNDS.max_vertices, f"{where}.vertices", "vertices")
+    return make_region(rt.vertices, index)
 
 
 def make_region(points: Sequence[tuple[float, float]], index: int) -> Region:

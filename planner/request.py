@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, replace
-from enum import Enum
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -15,18 +14,13 @@ from planner.bounds import check_count, check_depth, check_duration, check_exten
 from planner.corridor import Region, region_from_table
 from planner.errors import BadInput
 from planner.kinematics import COORD_NAMES, q_matrix
-from planner.schema import as_float, as_list, check_keys, get_float, load_table_file, require_table
+from planner.request_model import Objective, PoseTable, RequestTable
+from planner.schema import load_table_file
 from planner.settings import BOUNDS
+from planner.typed import convert
 from planner.vehicle import LIMIT_KEYS, Limits, Vehicle, load_vehicle
 
-REQUEST_KEYS = ("vehicle", "start", "goal", "limits", "corridor", "objective")
-POSE_KEYS = ("lambda1", "lambda2", "sigma_r", "sigma_d", "d")
-OBJECTIVE_KEYS = ("minimize", "duration")
-
-
-class Objective(str, Enum):
-    TIME = "time"
-    EFFORT = "effort"
+POSE_KEYS: tuple[str, ...] = PoseTable.__struct_fields__
 
 
 @dataclass(frozen=True)
@@ -100,23 +94,10 @@ class PlanRequest:
         return out
 
 
-def _pose(table: Any, where: str, *, is_goal: bool) -> Pose:
+def _pose(table: PoseTable | None, where: str, *, is_goal: bool) -> Pose:
     if table is None:
         return Pose() if not is_goal else Pose(None, None, None, None, None)
-    require_table(table, where)
-    check_keys(table, POSE_KEYS, where)
-    vals: dict[str, Any] = {}
-    for key in ("lambda1", "lambda2"):
-        if key in table:
-            vals[key] = as_float(table[key], f"{where}.{key}", positive=True)
-    for key in ("sigma_r", "sigma_d"):
-        if key in table:
-            vals[key] = as_float(table[key], f"{where}.{key}")
-    if "d" in table:
-        d = as_list(table["d"], f"{where}.d")
-        if len(d) != 2:
-            raise BadInput(f"{where}.d: expected [d1, d2]")
-        vals["d"] = (as_float(d[0], f"{where}.d[0]"), as_float(d[1], f"{where}.d[1]"))
+    vals = {k: getattr(table, k) for k in POSE_KEYS if getattr(table, k) is not None}
     if is_goal:
         if ("lambda1" in vals) != ("lambda2" in vals):
             raise BadInput(f"{where}: give lambda1 and lambda2 together (or neither)")
@@ -154,42 +135,33 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
                        allow_paths: bool = True) -> PlanRequest:
     """Parse and validate a request table (from TOML or JSON). ``allow_paths=False`` (the
     service) takes the vehicle only as a shipped name or an inline table."""
-    require_table(table, where)
+    if not isinstance(table, Mapping):
+        raise BadInput(f"{where}: expected a table, got {type(table).__name__}")
     check_depth(table, where)
-    check_keys(table, REQUEST_KEYS, where)
-    if "vehicle" not in table:
-        raise BadInput(f"{where}.vehicle: required")
-    vehicle = load_vehicle(table["vehicle"], base_dir=base_dir, allow_paths=allow_paths)
-    if "limits" in table:
-        requested = require_table(table["limits"], "limits")
-        limits = vehicle.limits.updated(requested, "limits")
-        check_tightened(dict(requested), vehicle.limits, "limits")
+    rt = convert(table, RequestTable, where, root_only=True)
+    vehicle = load_vehicle(rt.vehicle, base_dir=base_dir, allow_paths=allow_paths)
+    if rt.limits is not None:
+        limits = vehicle.limits.updated(rt.limits, "limits")
+        check_tightened(rt.limits.given(), vehicle.limits, "limits")
         check_limits(limits, "limits")
         vehicle = vehicle.with_limits(limits)
-    regions = as_list(table.get("corridor", []), "corridor")
-    if not regions:
+    if not rt.corridor:
         raise BadInput("corridor: need at least one region")
-    check_count(len(regions), BOUNDS.max_regions, "corridor", "regions")
-    start = _pose(table.get("start"), "start", is_goal=False)
-    goal = _pose(table.get("goal"), "goal", is_goal=True)
+    check_count(len(rt.corridor), BOUNDS.max_regions, "corridor", "regions")
+    start = _pose(rt.start, "start", is_goal=False)
+    goal = _pose(rt.goal, "goal", is_goal=True)
     start, goal = _wrapped(start, goal)
     _check_strains(start, vehicle, "start")
     _check_strains(goal, vehicle, "goal")
-    corridor = tuple(region_from_table(r, k) for k, r in enumerate(regions))
+    corridor = tuple(region_from_table(r, k) for k, r in enumerate(rt.corridor))
     check_extent([("start.d", start.translation())] + ([("goal.d", goal.d)] if goal.d is not None else [])
                  + [(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
-    obj_table = require_table(table.get("objective", {}), "objective")
-    check_keys(obj_table, OBJECTIVE_KEYS, "objective")
-    minimize = obj_table.get("minimize", "time")
-    try:
-        objective = Objective(minimize)
-    except ValueError:
-        raise BadInput(f"objective.minimize: '{minimize}' is not one of: time, effort") from None
-    duration = None
+    objective, duration = rt.objective.minimize, rt.objective.duration
     if objective is Objective.EFFORT:
-        duration = get_float(obj_table, "duration", "objective", positive=True)
+        if duration is None:
+            raise BadInput("objective.duration: required")
         check_duration(duration, "objective.duration")
-    elif "duration" in obj_table:
+    elif duration is not None:
         raise BadInput("objective.duration: only with minimize = \"effort\"")
     return PlanRequest(
         vehicle=vehicle,

@@ -35,12 +35,18 @@ class TypedInputError(BadInput):
         return (type(self), (self.field, self._message))
 
 
-def convert(obj: Any, type_: type[T], where: str, *, error: type[TypedInputError] = TypedInputError) -> T:
-    """``obj`` (builtins: dicts, lists, numbers) as ``type_``; ``error`` naming the field."""
+def convert(obj: Any, type_: type[T], where: str, *, error: type[TypedInputError] = TypedInputError,
+            root_only: bool = False) -> T:
+    """``obj`` (builtins: dicts, lists, numbers; numpy scalars from in-process callers count as
+    numbers) as ``type_``; ``error`` naming the field. ``root_only``: ``where`` names only the
+    object and its own keys (``request: expected a table``, ``request.speed: unknown key``), a
+    field deeper down is named from its key (``start.lambda1``, not ``request.start.lambda1``)."""
     try:
-        return msgspec.convert(obj, type_)
+        return msgspec.convert(msgspec.to_builtins(obj, enc_hook=_builtin), type_)
     except msgspec.ValidationError as exc:
-        raise _error(str(exc), type_, where, error) from None
+        raise _error(str(exc), type_, where, error, root_only=root_only, value_of=obj) from None
+    except (TypeError, NotImplementedError) as exc:  # a value no JSON or TOML table can hold
+        raise error(where, one_line(str(exc))) from None
     except RecursionError:
         raise error(where, "nested too deeply") from None
 
@@ -84,7 +90,8 @@ def json_schema(type_: Any) -> dict[str, Any]:
 # msgspec's message -> ours.
 
 
-def _error(text: str, root: Any, where: str, error: type[TypedInputError]) -> TypedInputError:
+def _error(text: str, root: Any, where: str, error: type[TypedInputError], *, root_only: bool = False,
+           value_of: Any = None) -> TypedInputError:
     m = _AT.match(text)
     assert m is not None  # the pattern matches any text
     msg, path, suffix = m["msg"], m["path"] or "$", ""
@@ -105,14 +112,31 @@ def _error(text: str, root: Any, where: str, error: type[TypedInputError]) -> Ty
     else:
         msg = re.sub(r"`([^`]*)`", r"\1", msg)
         msg = msg[:1].lower() + msg[1:]
+        if msg.startswith("expected") and ", got" not in msg and value_of is not None:
+            found, value = _value_at(value_of, tokens)
+            if found and isinstance(value, (int, float, str)):
+                msg += f", got {one_line(repr(value))[:40]}"  # a bound missed: say by what
     if m["key"]:
         msg = f"a key: {msg}"
-    field = where
+    # root_only: a key of the object itself is still named with ``where`` (request.speed)
+    field = "" if root_only and (len(tokens) > 1 or suffix) else where
     for t in tokens:
         field += f"[{t}]" if t.isdigit() or t == "..." else (f".{t}" if field else t)
     if suffix:
         field += f".{suffix}" if field else suffix
     return error(one_line(field), one_line(msg))
+
+
+def _value_at(obj: Any, tokens: list[str]) -> tuple[bool, Any]:
+    """The value at ``tokens`` in builtins ``obj`` (dict keys, list indices), if it is there."""
+    for tok in tokens:
+        if isinstance(obj, dict) and tok in obj:
+            obj = obj[tok]
+        elif isinstance(obj, (list, tuple)) and tok.isdigit() and int(tok) < len(obj):
+            obj = obj[int(tok)]
+        else:
+            return False, None
+    return True, obj
 
 
 def _walk(root: Any, tokens: list[str]) -> Any:

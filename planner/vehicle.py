@@ -16,25 +16,15 @@ import numpy as np
 from planner.bounds import check_count, check_limits
 from planner.configs import config_dir, shipped_names
 from planner.errors import BadInput
-from planner.schema import (
-    as_bool,
-    as_float,
-    as_int,
-    as_list,
-    as_point,
-    check_keys,
-    get_float,
-    load_table_file,
-    require_table,
-)
+from planner.request_model import LimitsTable, VehicleTable
+from planner.schema import load_table_file
 from planner.settings import BOUNDS
+from planner.typed import convert
 
 CONFIG_DIR = config_dir()  # the shipped configurations (planner.configs)
 VEHICLE_DIR = CONFIG_DIR / "vehicles"
 
-LIMIT_KEYS = ("v_max", "a_max", "elbow_min_deg", "elbow_max_deg", "elbow_rate_max", "lambda_max", "clearance", "headroom")
-VEHICLE_KEYS = ("name", "cell_radius", "arm_length", "boundary", "cells", "limits")
-CELL_KEYS = ("id", "neighbors", "powered", "motorized", "arm_lengths")
+LIMIT_KEYS: tuple[str, ...] = LimitsTable.__struct_fields__
 
 
 @dataclass(frozen=True)
@@ -70,19 +60,10 @@ class Limits:
         k = 1.0 - self.headroom
         return replace(self, v_max=self.v_max * k, a_max=self.a_max * k, elbow_rate_max=self.elbow_rate_max * k, headroom=0.0)
 
-    def updated(self, table: Mapping[str, Any], where: str) -> "Limits":
+    def updated(self, table: LimitsTable | Mapping[str, Any], where: str) -> "Limits":
         """These limits with the keys of ``table`` overriding; validated."""
-        require_table(table, where)
-        check_keys(table, LIMIT_KEYS, where)
-        values = self.to_dict()
-        for key in table:
-            if key == "clearance":
-                values[key] = as_float(table[key], f"{where}.{key}", minimum=0.0)
-            elif key == "headroom":
-                values[key] = as_float(table[key], f"{where}.{key}", minimum=0.0, maximum=0.5)
-            else:
-                values[key] = as_float(table[key], f"{where}.{key}", positive=True)
-        out = Limits(**values)
+        given = (table if isinstance(table, LimitsTable) else convert(table, LimitsTable, where)).given()
+        out = replace(self, **given)
         if not out.elbow_min_deg < out.elbow_max_deg <= 180.0:
             raise BadInput(
                 f"{where}: need 0 < elbow_min_deg < elbow_max_deg <= 180, got "
@@ -252,13 +233,14 @@ def known_vehicles() -> list[str]:
     return shipped_names("vehicles")
 
 
-def load_vehicle(spec: str | Path | Mapping[str, Any], *, base_dir: Path | None = None, allow_paths: bool = True) -> Vehicle:
+def load_vehicle(spec: str | Path | VehicleTable | Mapping[str, Any], *, base_dir: Path | None = None,
+                 allow_paths: bool = True) -> Vehicle:
     """A vehicle from a name in ``configs/vehicles/``, a file path, or an inline table.
 
     With ``allow_paths=False`` (requests from the network) only a shipped name or an inline
     table: anything else is refused without touching the file system, so the answer says
     nothing about which files exist."""
-    if isinstance(spec, Mapping):
+    if isinstance(spec, (Mapping, VehicleTable)):
         return vehicle_from_table(spec, "vehicle")
     if not isinstance(spec, (str, Path)):
         raise BadInput(f"vehicle: expected a name, a path or a table, got {type(spec).__name__}")
@@ -283,39 +265,24 @@ def load_vehicle(spec: str | Path | Mapping[str, Any], *, base_dir: Path | None 
     raise BadInput(f"vehicle: '{text}' is neither a file nor a known vehicle ({', '.join(known)})")
 
 
-def vehicle_from_table(table: Mapping[str, Any], where: str = "vehicle") -> Vehicle:
+def vehicle_from_table(table: VehicleTable | Mapping[str, Any], where: str = "vehicle") -> Vehicle:
     """Parse and validate a vehicle table (see docs/formats.md)."""
-    require_table(table, where)
-    check_keys(table, VEHICLE_KEYS, where)
-    name = str(table.get("name", "vehicle"))
-    r = get_float(table, "cell_radius", where, positive=True)
-    default_arm = get_float(table, "arm_length", where, default=-1.0) if "arm_length" in table else None
-    if default_arm is not None and default_arm <= 0:
-        raise BadInput(f"{where}.arm_length: must be > 0, got {default_arm}")
-    limits = Limits().updated(table.get("limits", {}), f"{where}.limits")
+    vt = table if isinstance(table, VehicleTable) else convert(table, VehicleTable, where)
+    name, r, default_arm = vt.name, vt.cell_radius, vt.arm_length
+    limits = Limits().updated(vt.limits, f"{where}.limits")
 
     check_limits(limits, f"{where}.limits")
-    raw_cells = as_list(table.get("cells", []), f"{where}.cells")
-    check_count(len(raw_cells), BOUNDS.max_cells, f"{where}.cells", "cells")
+    check_count(len(vt.cells), BOUNDS.max_cells, f"{where}.cells", "cells")
     parsed: dict[int, dict[str, Any]] = {}
     order: list[int] = []
-    for k, raw in enumerate(raw_cells):
-        cw = f"{where}.cells[{k}]"
-        require_table(raw, cw)
-        check_keys(raw, CELL_KEYS, cw)
-        if "id" not in raw:
-            raise BadInput(f"{cw}.id: required")
-        cid = as_int(raw["id"], f"{cw}.id")
+    for raw in vt.cells:
+        cid = raw.id
         cw = f"{where}: cell {cid}"
         if cid in parsed:
             raise BadInput(f"{cw}: duplicate id")
-        neighbors = tuple(as_int(n, f"{cw}.neighbors") for n in as_list(raw.get("neighbors", []), f"{cw}.neighbors"))
-        motorized = tuple(as_int(n, f"{cw}.motorized") for n in as_list(raw.get("motorized", []), f"{cw}.motorized"))
-        if "powered" not in raw:
-            raise BadInput(f"{cw}.powered: required")
-        powered = as_bool(raw["powered"], f"{cw}.powered")
-        if "arm_lengths" in raw:
-            arms = tuple(as_float(x, f"{cw}.arm_lengths", positive=True) for x in as_list(raw["arm_lengths"], f"{cw}.arm_lengths"))
+        neighbors, motorized, powered = raw.neighbors, raw.motorized, raw.powered
+        if raw.arm_lengths is not None:
+            arms = raw.arm_lengths
             if len(arms) != len(neighbors):
                 raise BadInput(f"{cw}.arm_lengths: need one per neighbour ({len(neighbors)}), got {len(arms)}")
         elif neighbors:
@@ -330,14 +297,14 @@ def vehicle_from_table(table: Mapping[str, Any], where: str = "vehicle") -> Vehi
     boundary = [cid for cid in order if not parsed[cid]["neighbors"]]
     if len(boundary) != 3:
         raise BadInput(f"{where}.cells: need exactly three boundary cells (no neighbours), got {len(boundary)}: {boundary}")
-    raw_boundary = as_list(table.get("boundary", None) if "boundary" in table else None, f"{where}.boundary") if "boundary" in table else None
+    raw_boundary = vt.boundary
     if raw_boundary is None:
         raise BadInput(f"{where}.boundary: required (reference positions of the boundary cells)")
     if len(raw_boundary) != 3:
         raise BadInput(f"{where}.boundary: need three [x, y] points, got {len(raw_boundary)}")
     boundary_sorted = sorted(boundary)
     ref: dict[int, tuple[float, float]] = {
-        cid: as_point(raw_boundary[k], f"{where}.boundary[{k}]") for k, cid in enumerate(boundary_sorted)
+        cid: raw_boundary[k] for k, cid in enumerate(boundary_sorted)
     }
     for cid in boundary_sorted:
         if not parsed[cid]["powered"]:
@@ -522,7 +489,7 @@ def subdivided_vehicle(
     table = {
         "name": name,
         "cell_radius": cell_radius,
-        "boundary": [list(pos[k] * scale) for k in (1, 2, 3)],
+        "boundary": [(pos[k] * scale).tolist() for k in (1, 2, 3)],
         "cells": cells,
         "limits": (limits or Limits()).to_dict(),
     }

@@ -22,9 +22,10 @@ OUT = ROOT / "docs" / "schemas"
 def models() -> dict[str, Any]:
     """File stem -> typed model."""
     from planner.plan_document import PlanDocument
+    from planner.request_model import RequestTable, VehicleTable
     from runtime import wire
 
-    return {"plan": PlanDocument, **{f"message.{name}": getattr(wire, name) for name in MESSAGES},
+    return {"plan": PlanDocument, "request": RequestTable, "vehicle": VehicleTable, **{f"message.{name}": getattr(wire, name) for name in MESSAGES},
             "message.ErrorReply": wire._ErrorEnvelope}
 
 

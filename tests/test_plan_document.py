@@ -74,20 +74,20 @@ def _edit(plan: dict, path: tuple, value) -> dict:
     (("samples",), KeyError, r"^plan\.samples: required$"),
     (("schema",), "atugv.plan/0", r"^plan\.schema: 'atugv\.plan/0' is not one of: atugv\.plan/1$"),
     (("status",), "great", r"^plan\.status: 'great' is not one of: optimal, infeasible, failed$"),
-    (("id",), "", r"^plan\.id: expected str of length >= 1$"),
+    (("id",), "", r"^plan\.id: expected str of length >= 1, got ''$"),
     (("duration",), "long", r"^plan\.duration: expected float, got str$"),
-    (("vehicle", "cells", 1, "id"), 0, r"^plan\.vehicle\.cells\[1\]\.id: expected int >= 1$"),
+    (("vehicle", "cells", 1, "id"), 0, r"^plan\.vehicle\.cells\[1\]\.id: expected int >= 1, got 0$"),
     (("vehicle", "cells", 1, "id"), 1, r"^plan\.vehicle\.cells: cell ids must be unique$"),
-    (("vehicle", "cell_radius"), -0.1, r"^plan\.vehicle\.cell_radius: expected float > 0\.0$"),
+    (("vehicle", "cell_radius"), -0.1, r"^plan\.vehicle\.cell_radius: expected float > 0\.0, got -0\.1$"),
     (("corridor", 0, "vertices"), [[0, 0], [1, 0]], r"^plan\.corridor\[0\]\.vertices: expected array of length >= 3$"),
     (("samples", "t", 1), "x", r"^plan\.samples\.t\[1\]: expected float, got str$"),
     (("samples", "t", 1), 0.0, r"^plan\.samples\.t: must be finite and strictly increasing$"),
     (("samples", "q", 0), [1, 1, 0, 0, 0], r"^plan\.samples\.q\[0\]: expected array of length 6, got 5$"),
     (("samples", "cells", "1", 2, 0), math.inf, r"^plan\.samples\.cells\.1: must be finite$"),
     (("samples", "cell_acceleration", "2"), KeyError, r"^plan\.samples\.cell_acceleration: no cell 2$"),
-    (("samples", "rate_hz"), 0, r"^plan\.samples\.rate_hz: expected float > 0\.0$"),
+    (("samples", "rate_hz"), 0, r"^plan\.samples\.rate_hz: expected float > 0\.0, got 0$"),
     (("duration",), 1e3, r"^plan\.duration: 1000\.0 s, but the samples span "),
-    (("phases", 0, "region"), -1, r"^plan\.phases\[0\]\.region: expected int >= 0$"),
+    (("phases", 0, "region"), -1, r"^plan\.phases\[0\]\.region: expected int >= 0, got -1$"),
 ])
 def test_bad_plans_name_the_field(plan, path, value, match):
     with pytest.raises(BadInput, match=match):
@@ -188,3 +188,24 @@ def test_message_schemas_validate_encoded_messages():
     bad = json.loads(samples["CellSetpoint"].to_bytes()) | {"seq": -1}
     schema = json.loads((ROOT / "docs" / "schemas" / "message.CellSetpoint.schema.json").read_text())
     assert not jsonschema.Draft202012Validator(schema).is_valid(bad)
+
+
+def test_request_and_vehicle_schemas_validate_every_shipped_file_and_reject_bad_ones():
+    jsonschema = pytest.importorskip("jsonschema")
+    from conftest import scenario_table
+
+    from planner.schema import load_table_file
+
+    request = jsonschema.Draft202012Validator(json.loads((ROOT / "docs" / "schemas" / "request.schema.json").read_text()))
+    vehicle = jsonschema.Draft202012Validator(json.loads((ROOT / "docs" / "schemas" / "vehicle.schema.json").read_text()))
+    for name in SCENARIOS:
+        table = scenario_table(name)
+        assert not list(request.iter_errors(table)), name
+        for path, value in [(("speed",), 3), (("corridor", 0, "vertices", 0), [0, "x"]), (("objective",), {"minimize": "fun"}),
+                            (("start",), {"lambda1": 0}), (("limits",), {"a_max": -0.5})]:
+            assert not request.is_valid(_edit(table, path, value)), (name, path)
+    for path in sorted((ROOT / "configs" / "vehicles").glob("*.toml")):
+        table = load_table_file(path)
+        assert not list(vehicle.iter_errors(table)), path.name
+        assert not vehicle.is_valid({**table, "colour": "red"})
+        assert not vehicle.is_valid(_edit(table, ("cells", 0, "powered"), "yes"))

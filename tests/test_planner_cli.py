@@ -23,11 +23,11 @@ vertices = [[-2.0, -2.0], [3.0, -2.0], [3.0, 2.0], [-2.0, 2.0]]
 
 BAD = [
     ("malformed toml", "vehicle = [", r"malformed toml"),
-    ("unknown key", "speed = 3\n" + ROOM, r"request: unknown key 'speed' \(allowed: vehicle, start, goal, limits, corridor, objective\)"),
-    ("wrong type", ROOM.replace('d = [1.0, 0.5]', 'd = ["x", 0.5]'), r"goal\.d\[0\]: expected a number, got str"),
+    ("unknown key", "speed = 3\n" + ROOM, r"request\.speed: unknown key \(allowed: vehicle, start, goal, limits, corridor, objective\)"),
+    ("wrong type", ROOM.replace('d = [1.0, 0.5]', 'd = ["x", 0.5]'), r"goal\.d\[0\]: expected float, got str"),
     ("non-convex region", ROOM.replace("[3.0, 2.0], [-2.0, 2.0]", "[0.0, 0.0], [3.0, 2.0], [-2.0, 2.0]"), r"corridor\[0\]: not convex"),
     ("start outside", ROOM + "\n[start]\nd = [-1.9, 0.0]\n", r"start: cell 1 is outside corridor\[0\] by"),
-    ("negative limit", ROOM + "\n[limits]\na_max = -0.5\n", r"limits\.a_max: must be > 0, got -0\.5"),
+    ("negative limit", ROOM + "\n[limits]\na_max = -0.5\n", r"limits\.a_max: expected float > 0\.0, got -0\.5"),
     ("bad vehicle", ROOM.replace('vehicle = "four_cell"', 'vehicle = { name = "x", cell_radius = 0.2, arm_length = 0.1, boundary = [[0,0],[1,0],[2,0]], cells = [{id = 1, powered = true}, {id = 2, powered = true}, {id = 3, powered = true}] }'), r"degenerate triangle"),
     ("missing corridor", 'vehicle = "four_cell"\n', r"corridor: need at least one region"),
     ("effort without duration", ROOM + '\n[objective]\nminimize = "effort"\n', r"objective\.duration: required"),

@@ -60,7 +60,7 @@ def test_generator_sizes_and_lambda_min(levels, cells):
 
 
 ERRORS = [
-    ("unknown key", lambda t: t.update(colour="red"), r"unknown key 'colour' \(allowed: name, cell_radius"),
+    ("unknown key", lambda t: t.update(colour="red"), r"vehicle\.colour: unknown key \(allowed: cell_radius, name, arm_length"),
     ("two boundary cells", lambda t: cell(t, 3).update(neighbors=[1, 2, 4]), r"exactly three boundary cells"),
     ("four boundary cells", lambda t: cell(t, 4).pop("neighbors"), r"exactly three boundary cells"),
     ("two neighbours", lambda t: cell(t, 4).update(neighbors=[1, 2]), r"cell 4\.neighbors: .*exactly three distinct"),
@@ -73,9 +73,9 @@ ERRORS = [
     ("degenerate triangle", lambda t: t.update(boundary=[[0, 0], [1, 0], [2, 0]]), r"degenerate triangle"),
     ("overlap", lambda t: t.update(cell_radius=0.3), r"overlap in the reference configuration .*lambda_min = 1\.039 >= 1"),
     ("link beyond the elbow", lambda t: t.update(arm_length=0.2), r"link 4-1: reference length 1\.7321 m outside the elbow limits"),
-    ("wrong type", lambda t: t.update(cell_radius="big"), r"vehicle\.cell_radius: expected a number"),
-    ("negative limit", lambda t: t.update(limits={"v_max": -1}), r"vehicle\.limits\.v_max: must be > 0"),
-    ("unknown limit", lambda t: t.update(limits={"speed": 1}), r"unknown key 'speed' \(allowed: v_max"),
+    ("wrong type", lambda t: t.update(cell_radius="big"), r"vehicle\.cell_radius: expected float, got str"),
+    ("negative limit", lambda t: t.update(limits={"v_max": -1}), r"vehicle\.limits\.v_max: expected float > 0\.0, got -1"),
+    ("unknown limit", lambda t: t.update(limits={"speed": 1}), r"vehicle\.limits\.speed: unknown key \(allowed: v_max"),
     ("boundary unpowered", lambda t: cell(t, 1).update(powered=False), r"cell 1: boundary cells must be powered"),
     ("arm lengths count", lambda t: cell(t, 5).update(arm_lengths=[0.8]), r"cell 5\.arm_lengths: need one per neighbour"),
 ]

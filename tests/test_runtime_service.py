@@ -89,7 +89,7 @@ def _door_with(**changes):
         (b"[1, 2]", r"request: expected an object, got list"),
         (json.dumps({**table("door"), "method": "fast"}).encode(), r"method: 'fast' is not one of: ocp, ipopt, linear"),
         (json.dumps({**table("door"), "rate_hz": -5}).encode(), r"rate_hz: must be > 0"),
-        (json.dumps({**table("door"), "method": "linear", "colour": 1}).encode(), r"request: unknown key 'colour'"),
+        (json.dumps({**table("door"), "method": "linear", "colour": 1}).encode(), r"request\.colour: unknown key \(allowed: vehicle, "),
         (json.dumps({**_door_with(vehicle="no_such_vehicle"), "method": "linear"}).encode(),
          r"vehicle: not a shipped vehicle name \(known: four_cell, seven_cell\); over the service a vehicle is a name or an inline table, never a path"),
         (json.dumps({**_door_with(goal={"lambda1": 0.1, "lambda2": 0.1}), "method": "linear"}).encode(),

@@ -31,7 +31,7 @@ class Outer(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ({"name": "a", "inner": {"x": 1, "y": 0}}, r"^M\.inner\.y: unknown key \(allowed: x, pair\)$"),
     ({"name": "a", "inner": {}}, r"^M\.inner\.x: required$"),
     ({"inner": {"x": 1}}, r"^M\.name: required$"),
-    ({"name": "a", "inner": {"x": -1}}, r"^M\.inner\.x: expected int >= 0$"),
+    ({"name": "a", "inner": {"x": -1}}, r"^M\.inner\.x: expected int >= 0, got -1$"),
     ({"name": "a", "inner": {"x": True}}, r"^M\.inner\.x: expected int, got bool$"),
     ({"name": "a", "inner": {"x": 13}}, r"^M\.inner\.x: unlucky$"),
     ({"name": "a", "inner": {"x": 1, "pair": [1]}}, r"^M\.inner\.pair: expected array of length 2, got 1$"),
