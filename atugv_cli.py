@@ -36,6 +36,10 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "log_level", None):
+        from planner.logs import configure_logging
+
+        configure_logging(args.log_level)
     try:
         return int(args.handler(args) or 0)
     except AtugvError as exc:

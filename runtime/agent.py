@@ -35,6 +35,7 @@ I/O profiles: ``native`` (the simulator's JSON, ``keys.mocap_pose_key`` in,
 from __future__ import annotations
 
 import bisect
+import logging
 import math
 import signal
 import threading
@@ -47,6 +48,8 @@ from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.ros2_profile import PoseMeasurement, Ros2Profile
 from runtime.wire import Abort, AgentState, Arm, CellSetpoint, MocapPose, Mode, SimCommand
+
+log = logging.getLogger("atugv.agent")
 
 DEFAULT_VEHICLE = "four_cell"  # the hardware vehicle, when --vehicle is not given
 DEFAULT_MAX_POSE_AGE_S = 0.3  # ``atugv agent --max-pose-age`` (s); 0 disables the check
@@ -423,7 +426,11 @@ class RobotAgent:
             self._cmd_pub.put(self.profile.encode_command(now, cmd.vx, cmd.vy, cmd.yaw))
             self.last_command = cmd
             if cmd.mode is not last_mode or self.ticks % self.settings.state_every == 0:
-                self._state_pub.put(self.state(now, cmd).to_bytes())
+                state = self.state(now, cmd)
+                self._state_pub.put(state.to_bytes())
+                if cmd.mode is not last_mode:
+                    log.info("cell %d: %s (plan %s, seq %d, tracking error %s)", self.cell, cmd.mode.value, state.plan_id,
+                             state.seq, "-" if state.error is None else f"{state.error:.3f} m")
                 last_mode = cmd.mode
             self.ticks += 1
             next_t += period

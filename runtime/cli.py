@@ -8,6 +8,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from planner.logs import add_log_arguments
 from runtime.zenoh_bridge import add_zenoh_arguments
 
 
@@ -72,6 +73,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--archive-max-bytes", type=int, default=d.archive_max_bytes, metavar="N",
                    help=f"archive quota in bytes (default {d.archive_max_bytes})")
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=_serve)
 
     p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents")
@@ -85,6 +87,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--alive-timeout", type=float, default=2.0, metavar="SECONDS",
                    help="how long to wait for the agents' liveliness (default 2.0)")
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=_stream)
 
     p = subparsers.add_parser("abort", help="stop every agent now")
@@ -101,6 +104,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--max-pose-age", type=float, default=0.3, metavar="SECONDS",
                    help="drop poses stamped longer ago than this on arrival (default 0.3; 0 = off; needs synchronised clocks)")
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=_agent)
 
     p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)")
@@ -108,6 +112,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--scenario", default=None, metavar="SPEC")
     p.add_argument("--seed", type=int, default=None, metavar="N")
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=_sim)
 
     p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer")
@@ -118,4 +123,5 @@ def register(subparsers: Any) -> None:
     p.add_argument("--start-in", type=float, default=None, metavar="SECONDS", help="delay before the plan starts")
     p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS", help="logging after the plan ends")
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=_demo)

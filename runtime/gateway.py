@@ -14,6 +14,7 @@ Safe states (``docs/firmware_protocol.md``, "Gateway"):
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -29,6 +30,8 @@ from firmware_iface.servo_map import ServoMap
 from planner.errors import BadInput
 from runtime.wire import Abort, Arm, ElbowState, GatewayCounters, GatewayState, GatewayStatus
 from runtime.wire import ElbowSetpoints as Setpoint
+
+log = logging.getLogger("atugv.gateway")
 
 
 class NodeHandle(Protocol):
@@ -203,6 +206,8 @@ class Gateway:
         """Change the state; ``plan_id`` is the plan it concerns (default: the armed one)."""
         concerns = self._armed if isinstance(plan_id, EllipsisType) else plan_id
         if (state, message, concerns) != (self.state, self.message, self._concerns):
+            if state is not self.state:
+                log.info("%s -> %s (plan %s): %s", self.state.value, state.value, concerns, message)
             self.state, self.message, self._concerns = state, message, concerns
             self._status_dirty = True
 

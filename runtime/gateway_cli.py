@@ -16,6 +16,7 @@ def _default_map() -> str:
 
 
 def register(subparsers) -> None:
+    from planner.logs import add_log_arguments
     from runtime.zenoh_bridge import add_zenoh_arguments
 
     p = subparsers.add_parser(
@@ -37,6 +38,7 @@ def register(subparsers) -> None:
     p.add_argument("--emulate-corrupt", type=float, default=0.0, metavar="FRACTION",
                    help="with --emulate: fraction of line bytes corrupted (testing)")
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=run_gateway_command)
 
 

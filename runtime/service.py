@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure
+from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure, one_line
 from runtime import keys
 from runtime.archive import ArchiveThread
 from runtime.planner_worker import solve_job, worker_init, worker_pid
@@ -158,6 +158,16 @@ class _Pool:
         threading.Thread(target=put, name="atugv-retire", daemon=True).start()
 
 
+@dataclass
+class _Job:
+    """A query being answered: what it is and when it came (for its one log line)."""
+
+    query: Any
+    t0: float  # monotonic s
+    what: str
+    detail: str = ""
+
+
 class PlannerService:
     """The service on an open Zenoh session. Use as a context manager (``start``/``close``)."""
 
@@ -166,7 +176,7 @@ class PlannerService:
         self.settings = settings
         self._lock = threading.Lock()
         self._pool: _Pool | None = None
-        self._pending: dict[int, Any] = {}  # id(query) -> query, alive until replied
+        self._pending: dict[int, _Job] = {}  # job -> its query (alive until replied) and its log line
         self._admitted: dict[int, str] = {}  # plan jobs queued or solving -> client id
         self._next_job = 0
         self._archive: ArchiveThread | None = None
@@ -414,21 +424,29 @@ class PlannerService:
 
     # -- queries ----------------------------------------------------------------------------
 
-    def _keep(self, query: Any) -> int:
+    def _keep(self, query: Any, what: str) -> int:
         with self._lock:
             self._next_job += 1
             job = self._next_job
-            self._pending[job] = query
+            self._pending[job] = _Job(query, time.monotonic(), what)
         return job
+
+    def _describe(self, job: int, detail: str) -> None:
+        """Add to the job's log line (client, method, plan id)."""
+        with self._lock:
+            entry = self._pending.get(job)
+            if entry is not None:
+                entry.detail += detail
 
     def _on_plan_query(self, query: Any) -> None:
         """Zenoh callback: parse and validate (a bad request is answered at once, never
         queued), admit (``busy`` when the queue or this client's share is full), hand to the
         pool, return. Replies come from ``_send_reply``."""
-        job = self._keep(query)
+        job = self._keep(query, "plan query")
         outcome: Future = Future()
         try:
             parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes))
+            self._describe(job, f" client={one_line(parsed.client) or '-'} method={parsed.method}")
             self._admit(job, parsed.client)
             deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
             solved = self._solve(parsed, deadline)
@@ -459,6 +477,7 @@ class PlannerService:
             self._send_reply(job, keys.PLANNER_PLAN, outcome)
             return
         assert self._archive is not None
+        self._describe(job, f" plan={plan_id}")
         stored = self._archive.insert(plan_id, request.decode("utf-8", "replace"), plan, time.time())
 
         def done(f: Future) -> None:
@@ -471,8 +490,8 @@ class PlannerService:
         stored.add_done_callback(done)
 
     def _on_archive_query(self, query: Any) -> None:
-        job = self._keep(query)
         key = str(query.key_expr)
+        job = self._keep(query, f"archive query {one_line(key)[:120]}")
         plan_id = key[len(keys.PLANNER_ARCHIVE) + 1 :] if key.startswith(keys.PLANNER_ARCHIVE + "/") else ""
         outcome: Future = Future()
         if not plan_id or "*" in plan_id or "$" in plan_id:
@@ -497,10 +516,12 @@ class PlannerService:
     def _send_reply(self, job: int, key: str, outcome: Future) -> None:
         """THE place where outcomes become replies: bytes -> reply, exception -> error reply."""
         with self._lock:
-            query = self._pending.pop(job, None)
+            entry = self._pending.pop(job, None)
             self._admitted.pop(job, None)
-        if query is None:
+        if entry is None:
             return
+        query = entry.query
+        took = time.monotonic() - entry.t0
         try:
             try:
                 payload = outcome.result()
@@ -513,8 +534,10 @@ class PlannerService:
                     log.exception("planner job crashed", exc_info=exc)
                 err = ErrorReply.from_exception(exc)
             else:
+                log.info("%s%s: ok, %d bytes in %.2f s", entry.what, entry.detail, len(payload), took)
                 query.reply(key, payload, encoding=_json_encoding())
                 return
+            log.info("%s%s: %s in %.2f s: %s", entry.what, entry.detail, err.kind, took, err.message)
             query.reply_err(err.to_bytes(), encoding=_json_encoding())
         except Exception:  # the querier is gone or the session closed: nothing left to tell
             log.warning("could not reply to a query on %s", key, exc_info=True)

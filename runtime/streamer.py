@@ -35,6 +35,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 import sys
@@ -53,6 +54,7 @@ from planner.plan_document import PlanDocument
 from runtime import keys
 from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, GatewayState, GatewayStatus, WireError, one_line
 
+log = logging.getLogger("atugv.stream")
 PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
 GATEWAY_STOP_STATES = (GatewayState.FAULT, GatewayState.ESTOP, GatewayState.HOLD)  # the elbows no longer follow the plan
 
@@ -331,8 +333,13 @@ class Streamer:
         if stop_event is not None:
             watcher = threading.Thread(target=self._watch, args=(stop_event,), daemon=True, name="atugv-stream-stop")
             watcher.start()
+        log.info("plan %s: every required agent alive; arming (%d ticks at %g Hz)", self.plan_id, len(self.schedule.t),
+                 self.schedule.rate_hz)
         try:
-            return self._stream()
+            result = self._stream()
+            log.info("plan %s: %s, %d ticks published, %d skipped%s", result.plan_id, result.outcome.value, result.published,
+                     result.skipped, f": {result.message}" if result.message else "")
+            return result
         finally:
             self._wake.set()
             if watcher is not None:

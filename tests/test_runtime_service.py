@@ -353,3 +353,17 @@ def test_archive_unopenable_is_bad_input(tmp_path):
 def test_settings_reject_bad_workers():
     with pytest.raises(BadInput, match=r"--workers: must be an integer >= 1, got 0"):
         ServiceSettings(workers=0)
+
+
+@pytest.mark.timeout(120)
+def test_one_log_line_per_query(svc, caplog):
+    pair, _, _ = svc
+    with caplog.at_level("INFO", logger="atugv.service"):
+        doc = request_plan(pair.client, PlanQuery(table("paper_experiment"), "linear", 50.0, client="log-test"), timeout=TIMEOUT)
+        error_of(pair.client.get(keys.PLANNER_PLAN, timeout=TIMEOUT, payload=b'{"vehicle": "seven_cell", "colour": 1}'))
+        wait_until(lambda: len([r for r in caplog.records if r.name == "atugv.service"]) >= 2, 10, "two log lines")
+    lines = [r.getMessage() for r in caplog.records if r.name == "atugv.service"]
+    ok = [m for m in lines if f"plan={doc['id']}" in m]
+    assert len(ok) == 1 and ok[0].startswith("plan query client=log-test method=linear plan=") and ": ok, " in ok[0], lines
+    bad = [m for m in lines if "bad_request" in m]
+    assert len(bad) == 1 and "request.colour: unknown key" in bad[0] and "\n" not in bad[0], lines
