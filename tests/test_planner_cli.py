@@ -59,7 +59,7 @@ def test_narrow_door_is_infeasible_before_any_solve(tmp_path, capsys):
     code = atugv_cli.main(["plan", str(spec), "-o", str(tmp_path / "plan.json")])
     out = capsys.readouterr().out
     assert code == 3
-    assert "corridor[1] is 2.0000 m wide; the vehicle needs at least 2.4478 m" in out
+    assert "corridor[1] is 2.0000 m wide; the vehicle needs at least 2.3697 m" in out
     assert not (tmp_path / "plan.json").exists()
 
 

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 from conftest import ROOT, cell_effort
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from planner import conic_constraints as K
@@ -325,9 +325,10 @@ def test_conic_factories_check_their_inputs(make, message):
         make()
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(lam=st.floats(0.0, 1.0), lam2=st.floats(0.0, 1.0), rot=st.floats(-math.pi, math.pi), axis=st.floats(-math.pi, math.pi),
        n=st.floats(-math.pi, math.pi), name=st.sampled_from(["four_cell", "seven_cell"]))
+@example(lam=0.0, lam2=1.0, rot=0.0, axis=2.0, n=1.75, name="seven_cell")  # 2.435 m wide: below the old bound (2.448 m)
 def test_narrowest_width_is_a_lower_bound_over_admissible_shapes(lam, lam2, rot, axis, n, name):
     """Any shape within the strain and elbow limits is at least as wide as the bound, in any
     direction (the bound is what the pre-check refuses doors by)."""
@@ -353,7 +354,7 @@ def test_narrowest_width_is_attained_without_binding_elbows():
     v = load_vehicle("four_cell")
     assert narrowest_width(v, 0.05) == pytest.approx(v.lambda_min * v.min_altitude + 0.5, abs=1e-9)
     seven = load_vehicle("seven_cell")
-    assert narrowest_width(seven, 0.05) > seven.lambda_min * seven.min_altitude + 0.5 + 0.1  # its 25 deg elbows bind
+    assert narrowest_width(seven, 0.05) > seven.lambda_min * seven.min_altitude + 0.5 + 0.05  # its 25 deg elbows bind
 
 
 @pytest.mark.parametrize("name", ["paper_experiment", "paper_simulation", "door", "corridor_turn"])
