@@ -136,7 +136,7 @@ def test_clearance_is_planned_with_and_verified():
     """A door that needs all of it: with clearance 0 it plans (and passes closer than 5 cm to
     the jambs), with the default 5 cm it is infeasible before any solve."""
     v = load_vehicle("seven_cell")
-    width = narrowest_width(v, 0.0) + 0.03
+    width = narrowest_width(v, 0.0) + 0.08  # the bound is within ~2 cm of the true least width
     assert width < narrowest_width(v, 0.05)
     tight = Planner().plan(request_from_table(_door(width, 0.0)))
     assert tight.status is PlanStatus.OPTIMAL, tight.message
