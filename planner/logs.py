@@ -21,11 +21,28 @@ def add_log_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"events logged to stderr from this level up (default {DEFAULT_LEVEL})")
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is when a record comes (as ``logging.lastResort``
+    does), not to the stream of the moment it was configured: a command run in-process (a
+    test) may replace stderr and close the old one."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 def configure_logging(level: str) -> None:
     """Log ``atugv.*`` events from ``level`` up to stderr (UTC times); idempotent."""
     if level not in LEVELS:
         raise ValueError(f"--log-level: one of {', '.join(LEVELS)}, got {level!r}")
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _StderrHandler()
     formatter = logging.Formatter("%(asctime)s.%(msecs)03dZ %(levelname)s %(name)s: %(message)s", "%Y-%m-%dT%H:%M:%S")
     formatter.converter = time.gmtime
     handler.setFormatter(formatter)

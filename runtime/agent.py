@@ -281,6 +281,8 @@ class Tracker:
             return (Mode.ARMED if pose_fresh else Mode.DEADMAN), 0.0, 0.0, None
         # the setpoint stream: nothing received for deadman_s, or the applied one too old
         tau = now - sp.t_exec
+        if sp.last and tau > s.deadman_s:  # the plan's end held long enough: completed, not a fault
+            return Mode.DONE, 0.0, 0.0, None
         sp_fresh = (
             self._last_setpoint_rx is not None and mono - self._last_setpoint_rx <= s.deadman_s and tau <= s.deadman_s
         )

@@ -376,10 +376,13 @@ def analyze(out: Path, plan: Mapping[str, Any], t_start: float, settle_s: float)
             last = rows[-1][1]
             agents[str(c)] = {"dropped": last["dropped"], "ignored": last["ignored"], "last_mode": last["mode"]}
     powered_max = max((e.max for e in report.errors if e.powered), default=float("nan"))
+    t_end = t_start + float(plan["duration"]) + settle_s  # before the demo shuts everything down
+    status = [m for _, m in messages.get(keys.GATEWAY_STATUS, []) if m.get("t", 0.0) <= t_end]
     return {
         **report.to_dict(),
         "max_powered_error_m": powered_max,
         "agents": agents,
+        "gateway_last_state": status[-1].get("state") if status else None,
         "messages_logged": sum(len(v) for v in messages.values()),
         "files": {"log": "run.mcap", "plot": "tracks.png", "plan": "plan.json"},
     }

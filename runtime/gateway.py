@@ -94,6 +94,7 @@ class Gateway:
         self._started_mono = mono_clock()
         self._handshaken: dict[int, int] = {}
         self._armed: str | None = None
+        self._completed = False  # the last setpoint applied was the plan's final one
         self._concerns: str | None = None  # the plan the published state is about
         self._pending: list[Setpoint] = []
         self._last_activity = 0.0
@@ -161,8 +162,11 @@ class Gateway:
             self._apply_due(wall)
         if (self.state is GatewayState.RUNNING and not self._pending
                 and wall - self._last_activity > self.config.stale_s):
-            self._set(GatewayState.HOLD, f"setpoints stale for {wall - self._last_activity:.2f} s: "
-                                         "holding the last target")
+            if self._completed:
+                self._set(GatewayState.DONE, f"plan {self._armed} completed: holding its last angles")
+            else:
+                self._set(GatewayState.HOLD, f"setpoints stale for {wall - self._last_activity:.2f} s: "
+                                             "holding the last target")
         if mono >= self._next_heartbeat:
             self._next_heartbeat = mono + self.config.heartbeat_s
             for node in self.nodes.values():
@@ -243,6 +247,7 @@ class Gateway:
             return
         self._pending.clear()
         self._armed = arm.plan_id
+        self._completed = False
         self._set(GatewayState.ARMED, f"armed plan {arm.plan_id} (t_start {arm.t_start:.3f})")
 
     def _receive(self, received: float, sp: Setpoint) -> None:
@@ -293,6 +298,7 @@ class Gateway:
             self._fault(f"setpoint seq {sp.seq} not applied: {exc}")
             return
         self._n["applied"] += 1
+        self._completed = sp.last
         self._last_activity = max(self._last_activity, sp.t_exec)
         if self.state is not GatewayState.RUNNING:
             self._set(GatewayState.RUNNING, f"running plan {sp.plan_id}")

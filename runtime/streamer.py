@@ -418,12 +418,13 @@ class Streamer:
                 continue
             t_exec = t_start + tk
             p, v, a = sched.p[k], sched.v[k], sched.a[k]
+            last = k == len(sched.t) - 1
             for c, pub in enumerate(cell_pubs):
                 pub.put(CellSetpoint(pid, k, t_exec, (p[c, 0], p[c, 1]), (v[c, 0], v[c, 1]),
-                                     (a[c, 0], a[c, 1])).to_bytes())
+                                     (a[c, 0], a[c, 1]), last).to_bytes())
             if elbow_pub is not None:
                 angles = dict(zip(sched.links, sched.elbows[k].tolist(), strict=True))
-                elbow_pub.put(ElbowSetpoints(pid, k, t_exec, angles).to_bytes())
+                elbow_pub.put(ElbowSetpoints(pid, k, t_exec, angles, last).to_bytes())
             published += 1
             with self._lock:
                 self._progress = (published, skipped)

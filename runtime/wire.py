@@ -124,7 +124,8 @@ class _Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 class CellSetpoint(_Message, frozen=True, forbid_unknown_fields=True):
     """Setpoint of one powered cell at ``t_exec`` (UNIX s): position ``p`` (m), velocity ``v``
-    (m/s), acceleration ``a`` (m/s^2), world frame. ``seq`` counts samples of one plan from 0."""
+    (m/s), acceleration ``a`` (m/s^2), world frame. ``seq`` counts samples of one plan from 0;
+    ``last`` marks its final sample."""
 
     plan_id: PlanId
     seq: Seq
@@ -132,6 +133,7 @@ class CellSetpoint(_Message, frozen=True, forbid_unknown_fields=True):
     p: tuple[float, float]
     v: tuple[float, float]
     a: tuple[float, float]
+    last: bool = False  # the plan's final sample: hold it, then report done
 
     _NAME: ClassVar[str] = "CellSetpoint"
 
@@ -149,6 +151,7 @@ class ElbowSetpoints(_Message, frozen=True, forbid_unknown_fields=True):
     seq: Seq
     t_exec: float
     angles: dict[LinkName, float] = msgspec.field(default_factory=dict)
+    last: bool = False  # the plan's final sample
 
     _NAME: ClassVar[str] = "ElbowSetpoints"
 
@@ -158,7 +161,7 @@ class ElbowSetpoints(_Message, frozen=True, forbid_unknown_fields=True):
             _finite(x, f"ElbowSetpoints.angles.{one_line(str(name))}")
 
     def __hash__(self) -> int:
-        return hash((self.plan_id, self.seq, self.t_exec, tuple(sorted(self.angles.items()))))
+        return hash((self.plan_id, self.seq, self.t_exec, tuple(sorted(self.angles.items())), self.last))
 
 
 class Arm(_Message, frozen=True, forbid_unknown_fields=True):
@@ -189,8 +192,9 @@ class Mode(str, Enum):
     IDLE = "idle"  # no plan armed
     ARMED = "armed"  # plan armed, no setpoint applied yet
     TRACKING = "tracking"
-    DEADMAN = "deadman"  # setpoints or poses stopped for deadman_s
+    DEADMAN = "deadman"  # setpoints or poses stopped for deadman_s (a fault)
     ABORTED = "aborted"
+    DONE = "done"  # the plan's last setpoint held for deadman_s: completed, at rest
 
 
 class AgentState(_Message, frozen=True, forbid_unknown_fields=False):
@@ -256,6 +260,7 @@ class GatewayState(str, Enum):
     IDLE = "idle"  # nodes answer, no plan armed
     ARMED = "armed"  # plan armed, waiting for its first setpoint
     RUNNING = "running"  # forwarding setpoints
+    DONE = "done"  # the plan's last setpoint applied and held: completed
     HOLD = "hold"  # setpoints stale or refused: holding the last target
     ESTOP = "estop"  # abort (or recovered fault): ESTOP latched on every node
     FAULT = "fault"  # a node does not answer: ESTOP on the others

@@ -83,9 +83,9 @@ class Rig:
         self.gw.on_arm(json.dumps({"plan_id": plan, "t_start": self.clock.wall()}).encode())
         self.step()
 
-    def setpoint(self, seq: int, t_exec_offset: float, angles: dict, plan: str = "p1") -> None:
+    def setpoint(self, seq: int, t_exec_offset: float, angles: dict, plan: str = "p1", last: bool = False) -> None:
         self.gw.on_setpoint(json.dumps({"plan_id": plan, "seq": seq, "t_exec": self.clock.wall() + t_exec_offset,
-                                        "angles": angles}).encode())
+                                        "angles": angles, "last": last}).encode())
 
     @property
     def node(self) -> FakeNode:
@@ -142,6 +142,21 @@ def test_only_the_latest_due_setpoint_is_sent() -> None:
     rig.setpoint(1, 0.015, {"4-1": 1.5, "4-2": 1.5})
     rig.step(0.02)
     assert rig.node.sent == [(1.5, 1.5)]
+
+
+def test_a_completed_plan_is_done_not_hold() -> None:
+    rig = Rig()
+    rig.arm()
+    rig.setpoint(0, 0.0, A)
+    rig.setpoint(1, 0.02, A, last=True)
+    rig.step(0.02)
+    rig.step(0.29)
+    assert rig.gw.state is GatewayState.RUNNING  # the last target is being reached
+    rig.step(0.05)
+    assert rig.gw.state is GatewayState.DONE and "completed" in rig.gw.message
+    assert rig.statuses[-1]["state"] == "done" and rig.statuses[-1]["plan_id"] == "p1"
+    rig.arm("p2")  # and the next plan arms from there
+    assert rig.gw.state is GatewayState.ARMED
 
 
 def test_stale_setpoints_hold_and_fresh_ones_resume() -> None:

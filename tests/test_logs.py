@@ -48,3 +48,18 @@ def test_every_long_running_command_takes_log_level(command):
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
     assert any("--log-level" in a.option_strings for a in sub._actions), command
+
+
+def test_handler_follows_stderr_when_it_is_replaced(atugv_logger, capsys):
+    import io
+    import sys
+
+    configure_logging("info")
+    old = sys.stderr
+    replaced = io.StringIO()
+    sys.stderr = replaced
+    try:
+        logging.getLogger("atugv.agent").info("to the new stderr")
+    finally:
+        sys.stderr = old
+    assert "to the new stderr" in replaced.getvalue()

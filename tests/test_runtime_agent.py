@@ -39,8 +39,8 @@ def tracker(**kw) -> Tracker:
     return Tracker(AgentSettings(**base))
 
 
-def sp(plan="A", seq=0, t=100.0, p=(0.0, 0.0), v=(0.0, 0.0), a=(0.0, 0.0)) -> CellSetpoint:
-    return CellSetpoint(plan, seq, t, p, v, a)
+def sp(plan="A", seq=0, t=100.0, p=(0.0, 0.0), v=(0.0, 0.0), a=(0.0, 0.0), last=False) -> CellSetpoint:
+    return CellSetpoint(plan, seq, t, p, v, a, last)
 
 
 # Tracker (pure logic) ------------------------------------------------------------------------
@@ -109,6 +109,31 @@ def test_abort_zeroes_and_holds_until_next_arm():
     assert tr.on_setpoint(sp(seq=1, t=100.02), now=100.02, mono=0.02) == "ignored"
     tr.on_arm(Arm("A", 100.0))
     assert tr.step(100.03, 0.03).mode is Mode.ARMED
+
+
+def test_the_plans_last_setpoint_ends_in_done_not_deadman():
+    tr = tracker(a_max=100.0, deadman_s=0.3)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp(t=100.0, p=(0.01, 0.0), last=True), now=100.0, mono=0.0)
+    tr.step(100.0, 0.0)
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.2)
+    held = tr.step(100.2, 0.2)
+    assert held.mode is Mode.TRACKING and held.vx > 0  # still correcting toward the plan's end
+    done = tr.step(100.31, 0.31)
+    assert (done.mode, done.vx, done.vy) == (Mode.DONE, 0.0, 0.0)
+    assert tr.step(105.0, 5.0).mode is Mode.DONE  # stays done (at rest), stale inputs are no fault now
+    tr.on_arm(Arm("B", 106.0))
+    assert tr.step(105.0, 5.0).mode is Mode.DEADMAN  # a new plan with a stale pose is a fault again
+
+
+def test_a_stream_that_stops_before_the_last_setpoint_is_a_deadman():
+    tr = tracker(a_max=100.0, deadman_s=0.3)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp(t=100.0), now=100.0, mono=0.0)
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.3)
+    assert tr.step(100.31, 0.31).mode is Mode.DEADMAN
 
 
 @pytest.mark.parametrize("stale", ["setpoint", "pose"])

@@ -76,6 +76,8 @@ def test_demo_completes_and_tracks_within_5_cm(run):
     assert summary["max_powered_error_m"] <= 0.05
     for c, a in summary["agents"].items():
         assert a["dropped"] <= 0.02 * ticks, (c, a)  # late setpoints are dropped, by design
+        assert a["last_mode"] == "done", (c, a)  # a completed plan is not a deadman fault
+    assert summary["gateway_last_state"] == "done", summary["gateway_last_state"]  # not "hold: setpoints stale"
     # the printed table has one row per cell
     assert sum(1 for line in proc.stdout.splitlines() if line.strip()[:1].isdigit()) == len(errs)
     # every child was stopped cleanly and reaped

@@ -64,7 +64,7 @@ def _with(**kw):
 @pytest.mark.parametrize(
     "table, match",
     [
-        (_with(extra=1), r"CellSetpoint\.extra: unknown key \(allowed: plan_id, seq, t_exec, p, v, a\)"),
+        (_with(extra=1), r"CellSetpoint\.extra: unknown key \(allowed: plan_id, seq, t_exec, p, v, a, last\)"),
         (_with(a=KeyError), r"CellSetpoint\.a: required"),
         (_with(seq=1.0), r"CellSetpoint\.seq: expected int, got float"),
         (_with(seq=True), r"CellSetpoint\.seq: expected int, got bool"),
