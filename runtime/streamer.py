@@ -72,6 +72,7 @@ class StreamOutcome(str, Enum):
     PREEMPTED = "preempted"  # another plan armed; stopped publishing, no abort
     AGENT_LOST = "agent_lost"  # a required agent's liveliness token disappeared; Abort published
     LINK_LOST = "link_lost"  # the streamer's own session failed; the agents stop on their deadman
+    OPERATOR_ABORT = "operator_abort"  # someone else's Abort (atugv abort, another tool): stopped, none published
 
 
 @dataclass(frozen=True)
@@ -251,6 +252,8 @@ class Streamer:
         self._lost: str | None = None  # who of the required agents disappeared
         self._progress = (0, 0)  # (published, skipped) ticks so far
         self._gateway_acked = False  # the gateway reported our plan armed or running
+        self._operator_abort: Abort | None = None  # an Abort we did not publish
+        self._aborting = False  # set before our own Abort goes out: what we hear after is ours
 
     @property
     def plan_id(self) -> str:
@@ -272,6 +275,17 @@ class Streamer:
             if self._armed is None or arm == self._armed or self._preempted_by is not None:
                 return
             self._preempted_by = arm
+        self._wake.set()
+
+    def _on_abort(self, sample: Any) -> None:
+        try:
+            abort = Abort.from_bytes(sample.payload.to_bytes())
+        except WireError:
+            return
+        with self._lock:
+            if self._aborting or self._operator_abort is not None:
+                return
+            self._operator_abort = abort
         self._wake.set()
 
     def _on_alive(self, sample: Any) -> None:
@@ -370,6 +384,7 @@ class Streamer:
             elbow_pub = s.declare_publisher(keys.ELBOW_SETPOINTS, **qos) if sched.links else None
             entities += [arm_pub, abort_pub, *cell_pubs] + ([elbow_pub] if elbow_pub else [])
             entities.append(s.declare_subscriber(keys.CONTROL_ARM, self._on_arm))
+            entities.append(s.declare_subscriber(keys.CONTROL_ABORT, self._on_abort))
             entities.append(s.liveliness().declare_subscriber(keys.ALIVE_PREFIX + "/**", self._on_alive))
             entities.append(s.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", self._on_agent_state))
             entities.append(s.declare_subscriber(keys.GATEWAY_STATUS, self._on_gateway_status))
@@ -432,18 +447,32 @@ class Streamer:
 
     def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
         with self._lock:
-            reason, preempted, lost = self._stop_reason, self._preempted_by, self._lost
+            reason, preempted, lost, operator = self._stop_reason, self._preempted_by, self._lost, self._operator_abort
+        if lost is not None and operator is None:
+            # an operator's abort stops the gateway and agents too, and their reports may come
+            # before the abort itself: give it a moment, so that its reason is the one kept
+            time.sleep(0.05)
+            with self._lock:
+                operator = self._operator_abort
         pid = self.schedule.plan_id
+        if operator is not None:
+            return StreamResult(StreamOutcome.OPERATOR_ABORT, pid, t_start, published, skipped,
+                                f"aborted by an operator: {one_line(operator.reason) or 'no reason given'}")
         if lost is not None:
-            abort_pub.put(Abort(lost).to_bytes())
+            self._publish_abort(abort_pub, lost)
             return StreamResult(StreamOutcome.AGENT_LOST, pid, t_start, published, skipped, lost)
         if preempted is not None:
             return StreamResult(StreamOutcome.PREEMPTED, pid, t_start, published, skipped,
                                 f"preempted by plan {preempted.plan_id} (t_start {preempted.t_start:.3f})")
         if reason is not None:
-            abort_pub.put(Abort(reason).to_bytes())
+            self._publish_abort(abort_pub, reason)
             return StreamResult(StreamOutcome.ABORTED, pid, t_start, published, skipped, reason)
         return None
+
+    def _publish_abort(self, abort_pub: Any, reason: str) -> None:
+        with self._lock:
+            self._aborting = True
+        abort_pub.put(Abort(reason).to_bytes())
 
 
 def publish_abort(session: Any, reason: str, *, wait_s: float = 2.0) -> bool:
@@ -517,7 +546,7 @@ def run_stream(args: Any) -> int:
     print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
           f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
     return {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
-            StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4}[result.outcome]
+            StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7}[result.outcome]
 
 
 def run_abort(args: Any) -> int:

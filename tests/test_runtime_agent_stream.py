@@ -190,10 +190,11 @@ def test_abort_stops_every_agent(rig, plans, procs):
     with watch.cond:
         for c in CELLS:
             assert all((vx, vy) == (0.0, 0.0) for tc, vx, vy in watch.cmds[c] if tc > t)
-    # the streamer keeps going; the aborted agents ignore its setpoints
-    watch.wait(lambda w: w.all_states(lambda s: s.mode is Mode.ABORTED and s.ignored > 10), what="ignoring")
-    stream.send_signal(signal.SIGTERM)
-    assert stream.wait(timeout=10) == 130
+    # the streamer sees the operator's abort: it stops at once, publishes no abort of its own
+    # (the agents keep the operator's reason) and exits 7 naming it
+    assert stream.wait(timeout=10) == 7
+    out = stream.stdout.read().decode()  # stderr goes to stdout here
+    assert "operator_abort" in out and "aborted by an operator: test abort" in out, out
 
 
 @pytest.mark.timeout(60)

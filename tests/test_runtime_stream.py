@@ -295,6 +295,24 @@ def test_stop_publishes_abort(net, agents, long_plan):
 
 
 @pytest.mark.timeout(30)
+def test_an_operators_abort_stops_the_streamer_and_keeps_its_reason(net, agents, long_plan):
+    a, b, _ = net
+    fa = agents()
+    streamer = Streamer(a, long_plan, StreamSettings(start_in=0.05))
+    th, out = run_in_thread(streamer)
+    assert fa.first_setpoint.wait(10)
+    assert publish_abort(b, "operator: person in the room") is True  # another session, another tool
+    result = out.get(timeout=10)
+    th.join(5)
+    assert result.outcome is StreamOutcome.OPERATOR_ABORT
+    assert result.message == "aborted by an operator: operator: person in the room"
+    assert fa.aborts.get(timeout=5) == Abort("operator: person in the room")
+    with pytest.raises(queue.Empty):  # and no second abort that would overwrite its reason
+        fa.aborts.get(timeout=0.5)
+    assert 0 < result.published < len(long_plan["samples"]["t"])
+
+
+@pytest.mark.timeout(30)
 def test_stop_event_aborts(net, agents, long_plan):
     a, _, _ = net
     fa = agents()
