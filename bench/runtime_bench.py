@@ -98,7 +98,7 @@ def publisher_main(args: argparse.Namespace) -> int:
         print("ready", flush=True)
         sys.stdin.readline()  # the subscriber says go once its subscriptions are in place
         if args.mode == "streamer":
-            result = Streamer(session, doc, StreamSettings(start_in=0.3, verify=False)).run()
+            result = Streamer(session, doc, StreamSettings(start_in=0.3, verify=False, preflight=None)).run()
             print(json.dumps({"published": result.published, "skipped": result.skipped, "t_start": result.t_start}), flush=True)
             sys.stdin.readline()  # keep the session open until the subscriber has everything
             return 0

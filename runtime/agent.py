@@ -194,6 +194,7 @@ class Tracker:
         self._lock = threading.Lock()
         self._plan_id: str | None = None
         self._aborted = False
+        self.abort_reason: str | None = None
         self._pending: list[tuple[float, int, CellSetpoint]] = []  # sorted by (t_exec, seq)
         self._current: CellSetpoint | None = None
         self._last_setpoint_rx: float | None = None  # mono
@@ -220,6 +221,7 @@ class Tracker:
     def on_abort(self, abort: Abort) -> None:
         with self._lock:
             self._aborted = True
+            self.abort_reason = abort.reason
             self._pending.clear()
             self._current = None
 
@@ -298,6 +300,13 @@ class Tracker:
         vy = sp.v[1] + sp.a[1] * tau + s.alpha * ey
         vx, vy = saturate(vx, vy, self._last_v, s.v_max, s.a_max, dt)
         return Mode.TRACKING, vx, vy, math.hypot(ex, ey)
+
+    def pose_and_age(self, mono: float) -> tuple[tuple[float, float] | None, float | None]:
+        """The latest pose's position (m) and its age (s) at ``mono``, or (None, None)."""
+        with self._lock:
+            if self._pose is None or self._last_pose_rx is None:
+                return None, None
+            return (self._pose.x, self._pose.y), max(0.0, mono - self._last_pose_rx)
 
     def snapshot(self) -> tuple[str | None, int]:
         with self._lock:
@@ -445,8 +454,10 @@ class RobotAgent:
     def state(self, now: float, cmd: Command) -> AgentState:
         plan_id, seq = self.tracker.snapshot()
         t = self.tracker
+        pose, age = t.pose_and_age(time.monotonic())
         return AgentState(now, self.cell, cmd.mode, plan_id, seq, (cmd.vx, cmd.vy), cmd.error, t.dropped, t.ignored,
-                          t.refused, t.bad)
+                          t.refused, t.bad, pose, age, self.settings.v_max, self.settings.a_max,
+                          t.abort_reason if cmd.mode is Mode.ABORTED else None)
 
 
 # CLI ----------------------------------------------------------------------------------------

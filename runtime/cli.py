@@ -24,6 +24,19 @@ def _stream(args: argparse.Namespace) -> int:
     return run_stream(args)
 
 
+def _check(args: argparse.Namespace) -> int:
+    from runtime.streamer import run_check
+
+    return run_check(args)
+
+
+def _preflight_arguments(p: argparse.ArgumentParser, s: Any, pf: Any) -> None:
+    p.add_argument("--alive-timeout", type=float, default=s.alive_timeout, metavar="SECONDS",
+                   help=f"how long to wait for the agents' liveliness and states (default {s.alive_timeout})")
+    p.add_argument("--start-tolerance", type=float, default=pf.start_tolerance_m, metavar="M",
+                   help=f"largest distance of a cell from the plan's start (default {pf.start_tolerance_m} m)")
+
+
 def _abort(args: argparse.Namespace) -> int:
     from runtime.streamer import run_abort
 
@@ -76,19 +89,30 @@ def register(subparsers: Any) -> None:
     add_log_arguments(p)
     p.set_defaults(handler=_serve)
 
+    from runtime.preflight import PreflightSettings
+    from runtime.streamer import StreamSettings
+
+    s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults
     p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
-    p.add_argument("--start-in", type=float, default=1.0, metavar="SECONDS",
-                   help="common start time t_start = now + SECONDS (default 1.0)")
+    p.add_argument("--start-in", type=float, default=s.start_in, metavar="SECONDS",
+                   help=f"common start time t_start = now + SECONDS (default {s.start_in})")
     p.add_argument("--rate", type=float, default=None, metavar="HZ",
                    help="publish rate (default: the plan's rate; other rates interpolate the samples)")
     p.add_argument("--lead", type=float, default=None, metavar="SECONDS",
                    help="publish each sample this long before its t_exec (default one period)")
-    p.add_argument("--alive-timeout", type=float, default=2.0, metavar="SECONDS",
-                   help="how long to wait for the agents' liveliness (default 2.0)")
+    _preflight_arguments(p, s, pf)
+    p.add_argument("--no-preflight", action="store_true",
+                   help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_stream)
+
+    p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)")
+    p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
+    _preflight_arguments(p, s, pf)
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_check)
 
     p = subparsers.add_parser("abort", help="stop every agent now")
     p.add_argument("--reason", default="operator abort", metavar="TEXT")

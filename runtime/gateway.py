@@ -197,7 +197,8 @@ class Gateway:
         concerns, or null: what a streamer compares, never the message) and the setpoint
         counters (applied, dropped_late, ignored, refused: undecodable or invalid inputs are
         counted there)."""
-        return GatewayStatus(wall, self.state, self.message, self._concerns, GatewayCounters(**self._n)).to_dict()
+        return GatewayStatus(wall, self.state, self.message, self._concerns, GatewayCounters(**self._n), self.map.vehicle,
+                             tuple(a.link for a in self.map.links)).to_dict()
 
     def _wait_s(self) -> float:
         mono, wall = self._mono(), self._wall()

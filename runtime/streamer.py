@@ -52,6 +52,7 @@ from planner.bounds import check_samples
 from planner.errors import AtugvError, BadInput
 from planner.plan_document import PlanDocument
 from runtime import keys
+from runtime.preflight import PreflightSettings, preflight
 from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, GatewayState, GatewayStatus, WireError, one_line
 
 log = logging.getLogger("atugv.stream")
@@ -90,13 +91,16 @@ class StreamSettings:
     """``start_in`` (s) until the common start; ``rate_hz`` publish rate (None: the plan's);
     ``lead`` (s) publish ahead of t_exec (None: one period); ``alive_timeout`` (s) for the
     liveliness query; ``verify`` runs the independent verifier on the plan before anything
-    is armed (False only in transport benchmarks)."""
+    is armed (False only in transport benchmarks); ``preflight`` the checks of the live
+    vehicle before arming (``runtime.preflight``; None skips them: fakes in tests, or an
+    operator's ``--no-preflight``)."""
 
     start_in: float = 1.0
     rate_hz: float | None = None
     lead: float | None = None
     alive_timeout: float = 2.0
     verify: bool = True
+    preflight: PreflightSettings | None = PreflightSettings()
 
     def __post_init__(self) -> None:
         _positive_or_zero(self.start_in, "--start-in")
@@ -240,6 +244,7 @@ class Streamer:
 
     def __init__(self, session: Any, plan: PlanDocument | Mapping[str, Any], settings: StreamSettings = StreamSettings()) -> None:
         doc = check_plan(plan, verify=settings.verify)
+        self.document = doc
         self.session = session
         self.settings = settings
         self.schedule = build_schedule(doc, settings.rate_hz)
@@ -254,6 +259,7 @@ class Streamer:
         self._gateway_acked = False  # the gateway reported our plan armed or running
         self._operator_abort: Abort | None = None  # an Abort we did not publish
         self._aborting = False  # set before our own Abort goes out: what we hear after is ours
+        self._armed_wall = math.inf  # UNIX time of our Arm: agents' states before it are of another run
 
     @property
     def plan_id(self) -> str:
@@ -311,6 +317,13 @@ class Streamer:
             return
         with self._lock:
             armed = self._armed
+            if (st.mode is Mode.ABORTED and armed is not None and st.plan_id == armed.plan_id and st.t > self._armed_wall
+                    and not self._aborting and self._operator_abort is None):
+                # an agent obeyed an Abort after our arm that we did not publish (an operator's; in
+                # a peer mesh it may reach the agents and not us): stop as for that Abort
+                self._operator_abort = Abort(st.abort_reason or "")
+                self._wake.set()
+                return
             # states stamped before the plan's start may still be those of an earlier run of
             # the same plan id; from t_start + 0.1 s on, deadman is a fault of this run
             if (armed is None or st.plan_id != armed.plan_id or st.mode is not Mode.DEADMAN
@@ -343,6 +356,9 @@ class Streamer:
     def run(self, stop_event: threading.Event | None = None) -> StreamResult:
         """Check the agents, arm, stream. ``stop_event`` (optional) set = ``stop()``."""
         check_agents_alive(self.session, self.schedule, self.settings.alive_timeout)
+        if self.settings.preflight is not None:
+            report = preflight(self.session, self.document, self.settings.preflight)
+            log.info("plan %s: pre-flight passed: %s", self.plan_id, report.summary())
         watcher = None
         if stop_event is not None:
             watcher = threading.Thread(target=self._watch, args=(stop_event,), daemon=True, name="atugv-stream-stop")
@@ -396,6 +412,7 @@ class Streamer:
             arm = Arm(sched.plan_id, t_start)
             with self._lock:
                 self._armed = arm
+                self._armed_wall = time.time()
             arm_pub.put(arm.to_bytes())
 
             pid = sched.plan_id
@@ -514,16 +531,36 @@ def load_plan_arg(session: Any, arg: str) -> PlanDocument:
     raise BadInput(f"plan: '{arg}' is neither a plan file nor a plan id (16 hex digits)")
 
 
+def _preflight_settings(args: Any) -> PreflightSettings:
+    return PreflightSettings(start_tolerance_m=args.start_tolerance, wait_s=args.alive_timeout)
+
+
+def run_check(args: Any) -> int:
+    """``atugv check PLAN.json|PLAN_ID [--start-tolerance M] [--alive-timeout S]``: verify the
+    plan and run the pre-flight on the live vehicle; arms nothing. Exit 0 ready, 2 bad plan or
+    not ready (every cause named), 5 a required agent is not alive."""
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    pf = _preflight_settings(args)
+    with open_session(settings_from_args(args)) as session:
+        doc = check_plan(load_plan_arg(session, args.plan))
+        check_agents_alive(session, build_schedule(doc), args.alive_timeout)
+        report = preflight(session, doc, pf)
+    print(f"atugv check: plan {doc.id} ready: {report.summary()}", file=sys.stderr, flush=True)
+    return 0
+
+
 def run_stream(args: Any) -> int:
     """``atugv stream PLAN.json|PLAN_ID [--start-in S] [--rate HZ] [--lead S]``.
-    Exit 0 completed, 2 bad plan, 4 own link lost, 5 an agent missing or lost while streaming, 6 preempted,
-    130 aborted (Ctrl-C/SIGTERM)."""
+    Exit 0 completed, 2 bad plan or pre-flight refused, 4 own link lost, 5 an agent missing or lost while
+    streaming, 6 preempted, 7 an operator's abort, 130 aborted (Ctrl-C/SIGTERM)."""
     import signal
 
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     settings = StreamSettings(start_in=args.start_in, rate_hz=args.rate, lead=args.lead,
-                              alive_timeout=args.alive_timeout)
+                              alive_timeout=args.alive_timeout,
+                              preflight=None if args.no_preflight else _preflight_settings(args))
     zsettings = settings_from_args(args)
     with open_session(zsettings) as session:
         doc = load_plan_arg(session, args.plan)

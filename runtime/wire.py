@@ -201,7 +201,8 @@ class AgentState(_Message, frozen=True, forbid_unknown_fields=False):
     """What an agent publishes on ``keys.agent_state_key``: UNIX time (s), mode, armed plan id,
     seq of the applied setpoint (-1 none), commanded world velocity (m/s), tracking error (m,
     null when unknown), setpoints dropped as late, setpoints ignored (other plan / idle),
-    setpoints refused as implausible, payloads that did not decode."""
+    setpoints refused as implausible, payloads that did not decode; its latest pose and how old
+    it is, and its limits."""
 
     t: float
     cell: Annotated[int, Meta(ge=1)]
@@ -214,6 +215,11 @@ class AgentState(_Message, frozen=True, forbid_unknown_fields=False):
     ignored: Annotated[int, Meta(ge=0)]
     refused: Annotated[int, Meta(ge=0)] = 0
     bad: Annotated[int, Meta(ge=0)] = 0
+    pose: tuple[float, float] | None = None  # the latest measured position (m), what pre-flight compares
+    pose_age_s: float | None = None  # since it arrived (s); None: no pose yet
+    v_max: float | None = None  # the agent's own limits (m/s, m/s^2): a plan may not exceed them
+    a_max: float | None = None
+    abort_reason: str | None = None  # in mode aborted: the reason of the Abort it obeyed
 
     _NAME: ClassVar[str] = "AgentState"
 
@@ -285,6 +291,8 @@ class GatewayStatus(_Message, frozen=True, forbid_unknown_fields=False):
     message: str = ""
     plan_id: str | None = None
     counters: GatewayCounters = msgspec.field(default_factory=GatewayCounters)
+    vehicle: str | None = None  # its servo map's vehicle
+    links: tuple[str, ...] = ()  # the motorized links it drives ("i-j"), what pre-flight compares
 
     _NAME: ClassVar[str] = "GatewayStatus"
 

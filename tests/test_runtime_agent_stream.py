@@ -8,6 +8,7 @@ subprocesses connected to it.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -37,17 +38,16 @@ THREE_CELL = {
 CELLS = (1, 2, 3)
 
 
-def _plan(goal_d):
+def _plan(goal_d, start_d=(0.0, 0.0)):
     req = {
         "vehicle": THREE_CELL,
+        "start": {"d": list(start_d)},
         "goal": {"lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0, "d": list(goal_d)},
         "corridor": [{"vertices": [[-3, -3], [3, -3], [3, 3], [-3, 3]]}],
     }
     doc = Planner().plan(req, method="linear").plan
-    try:
-        from planner.verify import verify_document
-    except ModuleNotFoundError:
-        return doc
+    from planner.verify import verify_document
+
     doc["verification"] = verify_document(doc).to_dict()
     assert doc["verification"]["passed"]
     return doc
@@ -177,9 +177,11 @@ def test_killed_streamer_every_agent_commands_zero_within_half_a_second(rig, pla
 
 
 @pytest.mark.timeout(60)
-def test_abort_stops_every_agent(rig, plans, procs):
+def test_abort_stops_every_agent(rig, procs, tmp_path):
     ep, watch = rig
-    (path_a, plan_a), _ = plans
+    long = _plan((2.2, 0.0))  # long enough that a slow `atugv abort` start still lands mid-plan
+    assert long["duration"] > 6.0
+    path_a = write_plan(tmp_path / "long.json", long)
     stream = procs.start("stream", str(path_a), "--start-in", "0.5", "--connect", ep)
     watch.wait(lambda w: w.all_states(lambda s: s.mode is Mode.TRACKING and s.seq > 20), what="tracking")
     abort = procs.start("abort", "--reason", "test abort", "--connect", ep)
@@ -205,7 +207,9 @@ def test_newer_plan_preempts(rig, plans, procs):
     # far enough along A (+x) that B's start is well behind the vehicle
     watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_a["id"] and s.mode is Mode.TRACKING and s.seq > 120),
                what="A")
-    stream_b = procs.start("stream", str(path_b), "--start-in", "0.3", "--connect", ep)
+    # B starts where the vehicle no longer is: pre-flight would refuse it (that is its job); this
+    # test is about preemption, so it is skipped here
+    stream_b = procs.start("stream", str(path_b), "--start-in", "0.3", "--no-preflight", "--connect", ep)
     watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_b["id"] and s.mode is Mode.TRACKING and s.seq > 40),
                what="B")
     assert stream_a.wait(timeout=10) == 6  # the streamer of A saw the newer arm and stopped
@@ -217,3 +221,23 @@ def test_newer_plan_preempts(rig, plans, procs):
             assert all(vx < -0.05 for _, vx, _ in recent), recent
     stream_b.send_signal(signal.SIGTERM)
     assert stream_b.wait(timeout=10) == 130
+
+
+@pytest.mark.timeout(60)
+def test_check_passes_at_the_start_and_names_each_displaced_cell(rig, plans, procs, tmp_path):
+    ep, watch = rig
+    (path_a, plan_a), _ = plans
+    ok = procs.start("check", str(path_a), "--connect", ep)
+    assert ok.wait(timeout=30) == 0, ok.stdout.read().decode()
+    assert "ready: 3 agents ready" in ok.stdout.read().decode()
+    away = write_plan(tmp_path / "away.json", _plan((1.0, 0.0), start_d=(0.3, 0.0)))  # the vehicle sits at the origin
+    for command in (["check"], ["stream", "--start-in", "0.2"]):
+        proc = procs.start(*command, str(away), "--connect", ep)
+        assert proc.wait(timeout=30) == 2
+        out = proc.stdout.read().decode()
+        assert "not ready to arm" in out and "(tolerance 0.05 m)" in out, out
+        for c in CELLS:  # each cell named, about 0.3 m away (the simulated motion capture is noisy)
+            assert re.search(rf"cell {c}: at \([-0-9.]+, [-0-9.]+\), 0\.(29|30|31)\d m from the plan's start", out), out
+    assert watch.all_states(lambda s: s.mode is Mode.IDLE)  # refused before anything was armed
+    loose = procs.start("check", str(away), "--start-tolerance", "0.5", "--connect", ep)
+    assert loose.wait(timeout=30) == 0, loose.stdout.read().decode()

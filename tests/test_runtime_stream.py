@@ -161,7 +161,7 @@ def run_in_thread(streamer: Streamer):
 def test_refuses_when_an_agent_is_missing_and_names_it(net, agents, short_plan):
     a, _, _ = net
     agents(tokens=[keys.alive_agent_key(c) for c in (1, 2, 3)])  # no cell 4, no gateway
-    streamer = Streamer(a, short_plan, StreamSettings(alive_timeout=1.0))
+    streamer = Streamer(a, short_plan, StreamSettings(preflight=None, alive_timeout=1.0))
     with pytest.raises(AgentsMissing, match=r"not alive: agent of cell 4 \(atugv/alive/agent/4\), servo gateway "
                                             r"\(atugv/alive/gateway\)$") as info:
         streamer.run()
@@ -173,7 +173,7 @@ def test_refuses_when_only_the_gateway_is_missing(net, agents, short_plan):
     a, _, _ = net
     agents(tokens=SEVEN_AGENTS[:-1])
     with pytest.raises(AgentsMissing, match=r"not alive: servo gateway \(atugv/alive/gateway\)$"):
-        Streamer(a, short_plan, StreamSettings(alive_timeout=1.0)).run()
+        Streamer(a, short_plan, StreamSettings(preflight=None, alive_timeout=1.0)).run()
 
 
 def test_check_plan_refusals(short_plan):
@@ -254,7 +254,7 @@ def test_stream_setpoints_in_order_at_the_plan_rate(net, agents, short_plan):
     n = len(short_plan["samples"]["t"])
     fa.expect_last(n - 1)
     lead = 0.2
-    streamer = Streamer(a, short_plan, StreamSettings(start_in=0.3, lead=lead))
+    streamer = Streamer(a, short_plan, StreamSettings(preflight=None, start_in=0.3, lead=lead))
     result = streamer.run()
     assert result.outcome is StreamOutcome.COMPLETED
     assert (result.published, result.skipped) == (n, 0)
@@ -283,7 +283,7 @@ def test_stream_setpoints_in_order_at_the_plan_rate(net, agents, short_plan):
 def test_stop_publishes_abort(net, agents, long_plan):
     a, _, _ = net
     fa = agents()
-    streamer = Streamer(a, long_plan, StreamSettings(start_in=0.05))
+    streamer = Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05))
     th, out = run_in_thread(streamer)
     assert fa.first_setpoint.wait(10)
     streamer.stop("test says stop")
@@ -298,7 +298,7 @@ def test_stop_publishes_abort(net, agents, long_plan):
 def test_an_operators_abort_stops_the_streamer_and_keeps_its_reason(net, agents, long_plan):
     a, b, _ = net
     fa = agents()
-    streamer = Streamer(a, long_plan, StreamSettings(start_in=0.05))
+    streamer = Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05))
     th, out = run_in_thread(streamer)
     assert fa.first_setpoint.wait(10)
     assert publish_abort(b, "operator: person in the room") is True  # another session, another tool
@@ -318,7 +318,7 @@ def test_stop_event_aborts(net, agents, long_plan):
     fa = agents()
     stop = threading.Event()
     out: "queue.Queue" = queue.Queue()
-    th = threading.Thread(target=lambda: out.put(Streamer(a, long_plan, StreamSettings(start_in=0.05)).run(stop)))
+    th = threading.Thread(target=lambda: out.put(Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05)).run(stop)))
     th.start()
     assert fa.first_setpoint.wait(10)
     stop.set()
@@ -331,10 +331,10 @@ def test_stop_event_aborts(net, agents, long_plan):
 def test_a_newer_plan_preempts_the_running_one(net, agents, long_plan, other_plan):
     a, b, _ = net
     fa = agents()
-    first = Streamer(a, long_plan, StreamSettings(start_in=0.05))
+    first = Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05))
     th1, out1 = run_in_thread(first)
     assert fa.first_setpoint.wait(10)
-    second = Streamer(b, other_plan, StreamSettings(start_in=0.05))  # another operator, another session
+    second = Streamer(b, other_plan, StreamSettings(preflight=None, start_in=0.05))  # another operator, another session
     th2, out2 = run_in_thread(second)
     r1 = out1.get(timeout=10)
     assert r1.outcome is StreamOutcome.PREEMPTED and other_plan["id"] in r1.message
@@ -407,7 +407,7 @@ def test_stream_command_sigterm_publishes_abort(net, agents, long_plan, tmp_path
     fa = agents()
     path = write_plan(tmp_path / "plan.json", long_plan)
     proc = subprocess.Popen([sys.executable, "-m", "atugv_cli", "stream", str(path), "--start-in", "0.2",
-                             "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+                             "--no-preflight", "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         assert fa.first_setpoint.wait(60), "no setpoint from `atugv stream`"
         proc.send_signal(signal.SIGTERM)
@@ -450,7 +450,7 @@ def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
     assert fetched.verification is not None and fetched.verification["passed"] is True
     n = len(fetched.samples.t)
     fa.expect_last(n - 1)
-    result = Streamer(b, fetched, StreamSettings(start_in=0.2, lead=0.2)).run()
+    result = Streamer(b, fetched, StreamSettings(preflight=None, start_in=0.2, lead=0.2)).run()
     assert result.outcome is StreamOutcome.COMPLETED and result.published == n
     assert fa.done.wait(10)
     assert [m.seq for _, m in fa.setpoints[2]] == list(range(n))
