@@ -53,7 +53,18 @@ from planner.errors import AtugvError, BadInput
 from planner.plan_document import PlanDocument
 from runtime import keys
 from runtime.preflight import PreflightSettings, preflight
-from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints, GatewayState, GatewayStatus, WireError, one_line
+from runtime.wire import (
+    Abort,
+    AgentState,
+    Arm,
+    CellSetpoint,
+    ElbowSetpoints,
+    GatewayState,
+    GatewayStatus,
+    Mode,
+    WireError,
+    one_line,
+)
 
 log = logging.getLogger("atugv.stream")
 PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
@@ -309,11 +320,9 @@ class Streamer:
         self._wake.set()
 
     def _on_agent_state(self, sample: Any) -> None:
-        from runtime.agent import AgentState, Mode
-
         try:
             st = AgentState.from_bytes(sample.payload.to_bytes())
-        except (BadInput, KeyError, TypeError, ValueError):
+        except WireError:
             return
         with self._lock:
             armed = self._armed
