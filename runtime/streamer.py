@@ -372,8 +372,7 @@ class Streamer:
         if stop_event is not None:
             watcher = threading.Thread(target=self._watch, args=(stop_event,), daemon=True, name="atugv-stream-stop")
             watcher.start()
-        log.info("plan %s: every required agent alive; arming (%d ticks at %g Hz)", self.plan_id, len(self.schedule.t),
-                 self.schedule.rate_hz)
+        log.info("plan %s: arming (%d ticks at %g Hz)", self.plan_id, len(self.schedule.t), self.schedule.rate_hz)
         try:
             result = self._stream()
             log.info("plan %s: %s, %d ticks published, %d skipped%s", result.plan_id, result.outcome.value, result.published,
