@@ -348,6 +348,8 @@ def test_agent_killed_without_robot_watchdog_keeps_moving_until_restarted(rig, l
     sim, geometry = make(watchdog=None)
     streamer, th, box, _ = stream()
     rig.wait_tracking(plan["id"])
+    # killed while its robot moves (tracking starts at rest: a kill then leaves nothing to measure)
+    rig.wait(lambda: float(np.hypot(*sim.robots[2].v)) > 0.02, 10.0, "robot 2 moving")
     t_kill = rig.kill("agent2")
     assert finished(th, box).outcome is StreamOutcome.AGENT_LOST
     rig.assert_stopped_after(t_kill, cells=(1, 3))
