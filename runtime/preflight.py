@@ -37,12 +37,11 @@ class PreflightSettings:
     wait_s: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("start_tolerance_m", "max_pose_age_s", "wait_s"):
-            value = getattr(self, name)
+        # named as the flags of `atugv stream` / `atugv check` give them (the pose age is no flag)
+        for name, value in (("--start-tolerance", self.start_tolerance_m), ("max_pose_age_s", self.max_pose_age_s),
+                            ("--alive-timeout", self.wait_s)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                flag = {"start_tolerance_m": "--start-tolerance", "max_pose_age_s": "--max-pose-age",
-                        "wait_s": "--alive-timeout"}[name]
-                raise BadInput(f"{flag}: must be > 0, got {value}")
+                raise BadInput(f"{name}: must be > 0, got {value}")
 
 
 @dataclass

@@ -473,12 +473,6 @@ class Streamer:
     def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
         with self._lock:
             reason, preempted, lost, operator = self._stop_reason, self._preempted_by, self._lost, self._operator_abort
-        if lost is not None and operator is None:
-            # an operator's abort stops the gateway and agents too, and their reports may come
-            # before the abort itself: give it a moment, so that its reason is the one kept
-            time.sleep(0.05)
-            with self._lock:
-                operator = self._operator_abort
         pid = self.schedule.plan_id
         if operator is not None:
             return StreamResult(StreamOutcome.OPERATOR_ABORT, pid, t_start, published, skipped,

@@ -85,7 +85,7 @@ def test_every_cause_in_one_message(doc):
 
 @pytest.mark.parametrize("kw, match", [
     (dict(start_tolerance_m=0.0), r"--start-tolerance: must be > 0"),
-    (dict(max_pose_age_s=float("nan")), r"--max-pose-age: must be > 0"),
+    (dict(max_pose_age_s=float("nan")), r"max_pose_age_s: must be > 0"),
     (dict(wait_s=-1), r"--alive-timeout: must be > 0"),
 ])
 def test_settings_errors(kw, match):
