@@ -5,6 +5,8 @@
 is pulled), ``reopen_line()`` makes a new pty and re-points the link. Optional line corruption
 XORs a fraction of the bytes in both directions (seeded). Runs as a thread (``start``/``stop``,
 or ``with``) or as a process: ``python -m firmware_iface.emulator --link PATH --node 4``.
+``SocketEmulator`` serves the same node on a loopback TCP line (``socket://127.0.0.1:PORT``),
+which a loaded machine does not stall as it stalls ptys (see its docstring).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import os
 import random
 import select
 import signal
+import socket
 import sys
 import threading
 import time
@@ -197,7 +200,7 @@ class PtyEmulator:
             next_state = self._clock()
             while not self._stop.is_set():
                 master = self._master
-                fds = [self._wake_r] + ([master] if master is not None else [])
+                fds = [self._wake_r, *self._line_fds()]
                 try:
                     readable, _, _ = select.select(fds, [], [], self.tick_s)
                 except (OSError, ValueError):  # the line was closed under us: next turn
@@ -206,8 +209,7 @@ class PtyEmulator:
                     os.read(self._wake_r, 64)
                 with self._cond:
                     now = self._clock()
-                    if self._master is not None and self._master == master and master in readable:
-                        self._receive(master, now)
+                    self._service_line(readable, master, now)
                     self.node.tick(now)
                     if now >= next_state:
                         next_state = max(next_state + self.state_period_s, now)
@@ -219,12 +221,99 @@ class PtyEmulator:
                 self._cond.notify_all()
             raise
 
+    def _line_fds(self) -> list[int]:
+        """File descriptors of the line to wait on."""
+        return [self._master] if self._master is not None else []
+
+    def _service_line(self, readable: list[int], master: int | None, now: float) -> None:
+        """Handle what ``select`` found readable on the line (caller holds ``_cond``)."""
+        if self._master is not None and self._master == master and master in readable:
+            self._receive(master, now)
+
     def _receive(self, master: int, now: float) -> None:
         try:
             data = os.read(master, 4096)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:  # EIO: the host side is not open right now
+            return
+        self._bytes_in += len(data)
+        for item in self._decoder.feed(self._corrupt(data)):
+            for reply in self.node.handle(item, now):
+                self._write(encode_packet(reply))
+
+
+class SocketEmulator(PtyEmulator):
+    """The same emulated node on a loopback TCP line: the host opens ``path``, a pyserial URL
+    ``socket://127.0.0.1:PORT`` (``port=0``: a free port, chosen once and kept across
+    ``reopen_line``).
+
+    Why a second line: a pty hands every write to a kernel worker thread that a busy machine can
+    starve; with both cores loaded, 20-byte round trips through a pty took up to 1.9 s (p99
+    9.6 ms) against 2.4 ms over loopback TCP (bench/RESULTS.md, "Emulated serial lines"). The
+    gateway's 50 ms reply timeout then fails a healthy emulated node. ``close_line`` closes the
+    listener and the connection (the host's next open is refused, as a pulled cable);
+    ``reopen_line`` listens again on the same port. A new connection replaces the old one.
+    """
+
+    def __init__(self, node: FirmwareNode, *, port: int = 0, **kwargs: object) -> None:
+        self._port = port
+        self._listener: socket.socket | None = None
+        self._conn: socket.socket | None = None
+        super().__init__("", node, **kwargs)  # type: ignore[arg-type]
+
+    def _open_line(self) -> None:
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", self._port))
+        listener.listen(1)
+        listener.setblocking(False)
+        self._port = listener.getsockname()[1]
+        self.path = f"socket://127.0.0.1:{self._port}"
+        self._listener = listener
+        self._decoder = StreamDecoder()
+
+    @property
+    def line_open(self) -> bool:
+        return self._listener is not None
+
+    def _close_fds(self) -> None:
+        self._drop_connection()
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+
+    def _drop_connection(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+        self._conn, self._master = None, None
+
+    def _line_fds(self) -> list[int]:
+        return [s.fileno() for s in (self._listener, self._conn) if s is not None]
+
+    def _service_line(self, readable: list[int], master: int | None, now: float) -> None:
+        if self._listener is not None and self._listener.fileno() in readable:
+            try:
+                conn, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                conn = None
+            if conn is not None:
+                self._drop_connection()  # a host that reconnects replaces its old connection
+                conn.setblocking(False)
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._conn, self._master = conn, conn.fileno()
+                self._decoder = StreamDecoder()
+                return
+        if self._conn is None or self._master != master or master not in readable:
+            return
+        try:
+            data = self._conn.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:  # the host closed its port
+            self._drop_connection()
             return
         self._bytes_in += len(data)
         for item in self._decoder.feed(self._corrupt(data)):

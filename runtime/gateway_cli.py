@@ -15,6 +15,9 @@ def _default_map() -> str:
     return str(config_dir() / "servo_map.toml")
 
 
+EMULATED_LINES = ("tcp", "pty")
+
+
 def register(subparsers) -> None:
     from planner.logs import add_log_arguments
     from runtime.zenoh_bridge import add_zenoh_arguments
@@ -28,13 +31,18 @@ def register(subparsers) -> None:
                      help="serial device of a node; NODE= may be omitted for a one-node vehicle; "
                           "repeat for several nodes")
     src.add_argument("--emulate", action="store_true",
-                     help="run the firmware emulator on pseudo-terminals instead of real ports")
+                     help="run the firmware emulator instead of real ports (see --emulate-line)")
     default_map = _default_map()
     p.add_argument("--map", default=default_map, help=f"servo map file (default: the shipped {default_map})")
     p.add_argument("--vehicle", default=None, help="vehicle table of the map (default: its default_vehicle)")
     p.add_argument("--period", type=float, default=0.02, metavar="S",
                    help="setpoint stream period (s, default 0.02): later setpoints are dropped")
     p.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
+    p.add_argument("--emulate-line", choices=EMULATED_LINES, default="tcp",
+                   help="with --emulate: the line to each emulated node: 'tcp' (loopback TCP through "
+                        "pyserial's socket:// handler, default: holds on a busy machine) or 'pty' (a "
+                        "pseudo-terminal like a real port, whose kernel worker a busy machine can "
+                        "stall for seconds)")
     p.add_argument("--emulate-corrupt", type=float, default=0.0, metavar="FRACTION",
                    help="with --emulate: fraction of line bytes corrupted (testing)")
     add_zenoh_arguments(p)
@@ -75,7 +83,7 @@ def run_gateway_command(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from firmware_iface.driver import NodeDriver
-    from firmware_iface.emulator import PtyEmulator
+    from firmware_iface.emulator import PtyEmulator, SocketEmulator
     from firmware_iface.firmware_model import FirmwareNode
     from firmware_iface.serial_port import serial_factory
     from firmware_iface.servo_map import load_servo_map
@@ -107,9 +115,10 @@ def run_gateway_command(args: argparse.Namespace) -> int:
             tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="atugv-emu-")))
             ports = {}
             for node in servo_map.nodes:
-                emu = PtyEmulator(str(tmp / f"ttyELBOW{node}"),
-                                  FirmwareNode(node, len(servo_map.channels(node)), seed=node),
-                                  corrupt=args.emulate_corrupt, seed=node)
+                firmware = FirmwareNode(node, len(servo_map.channels(node)), seed=node)
+                emu = (PtyEmulator(str(tmp / f"ttyELBOW{node}"), firmware, corrupt=args.emulate_corrupt, seed=node)
+                       if args.emulate_line == "pty" else
+                       SocketEmulator(firmware, corrupt=args.emulate_corrupt, seed=node))
                 stack.enter_context(emu)
                 ports[node] = emu.path
                 print(f"atugv gateway: emulating node {node} on {emu.path}", file=sys.stderr)

@@ -1,4 +1,5 @@
-"""Driver against the firmware emulator through a real pyserial port on a pseudo-terminal."""
+"""Driver against the firmware emulator through a real pyserial port: on a pseudo-terminal, and
+(the same tests) on the loopback TCP line pyserial opens as ``socket://``."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import threading
 import pytest
 
 from firmware_iface.driver import LinkState, NodeDriver
-from firmware_iface.emulator import PtyEmulator
+from firmware_iface.emulator import PtyEmulator, SocketEmulator
 from firmware_iface.errors import AngleOutOfRange, LinkDown, NodeRejected
 from firmware_iface.firmware_model import FirmwareNode
 from firmware_iface.protocol import ErrorCode, StatusFlag
@@ -28,16 +29,25 @@ def link(tmp_path):
     return str(tmp_path / "ttyELBOW4")
 
 
+def make_emulator(line: str, link: str, node: FirmwareNode, **kwargs) -> PtyEmulator:
+    return PtyEmulator(link, node, **kwargs) if line == "pty" else SocketEmulator(node, **kwargs)
+
+
+@pytest.fixture(params=["pty", "tcp"])
+def line(request):
+    return request.param
+
+
 @pytest.fixture
-def emulator(link):
-    emu = PtyEmulator(link, FirmwareNode(4, 2, seed=1)).start()
+def emulator(line, link):
+    emu = make_emulator(line, link, FirmwareNode(4, 2, seed=1)).start()
     yield emu
     emu.stop()
 
 
 @pytest.fixture
-def driver(link, emulator):
-    drv = NodeDriver(serial_factory(link), 4, CALS).start()
+def driver(emulator):
+    drv = NodeDriver(serial_factory(emulator.path), 4, CALS).start()
     assert drv.wait_connected(5)
     yield drv
     drv.close()
@@ -76,10 +86,10 @@ def test_estop_is_acknowledged_and_refuses_targets_until_released(driver, emulat
     assert driver.wait_reading(reached([1.1, 1.1]), 5)
 
 
-def test_one_percent_corruption_never_applies_a_wrong_angle_and_the_link_keeps_working(link) -> None:
+def test_one_percent_corruption_never_applies_a_wrong_angle_and_the_link_keeps_working(line, link) -> None:
     node = FirmwareNode(4, 2, seed=3)
-    with PtyEmulator(link, node, corrupt=0.01, seed=11) as emu, \
-            NodeDriver(serial_factory(link), 4, CALS, retries=5) as drv:
+    with make_emulator(line, link, node, corrupt=0.01, seed=11) as emu, \
+            NodeDriver(serial_factory(emu.path), 4, CALS, retries=5) as drv:
         assert drv.wait_connected(5)
         sent: dict[int, tuple[int, int]] = {}
         failures = 0
@@ -112,7 +122,10 @@ def test_one_percent_corruption_never_applies_a_wrong_angle_and_the_link_keeps_w
 def test_driver_reconnects_when_the_port_disappears_and_comes_back(driver, emulator) -> None:
     driver.set_angles([1.0, 1.0])
     emulator.close_line()
-    assert not os.path.exists(emulator.path)
+    if isinstance(emulator, SocketEmulator):
+        assert not emulator.line_open  # the listener is closed: the next open is refused
+    else:
+        assert not os.path.exists(emulator.path)
     disconnected = threading.Event()
     with driver._cond:  # noqa: SLF001 - wait on the driver's own condition
         driver._cond.wait_for(lambda: driver.link_state is LinkState.DISCONNECTED, 5)

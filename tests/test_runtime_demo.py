@@ -7,6 +7,7 @@ Scenario: paper_simulation planned with method linear (fast). The door scenario 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -34,9 +35,23 @@ def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linea
 
 
 SCENARIOS = [
-    pytest.param(("paper_simulation", "linear", 150), id="paper_simulation-linear"),
-    pytest.param(("door", "ocp", 600), id="door-ocp"),  # the README's main job, end to end
+    pytest.param(("paper_simulation", "linear", 150, False), id="paper_simulation-linear"),
+    pytest.param(("door", "ocp", 600, False), id="door-ocp"),  # the README's main job, end to end
+    # the same with both cores kept busy (what a planner solving beside the streamer does)
+    pytest.param(("door", "ocp", 600, True), id="door-ocp-busy"),
 ]
+
+
+@contextlib.contextmanager
+def busy_cores(n: int = 2):
+    """``n`` processes spinning at normal priority for as long as the block runs."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
 
 
 def assert_reaped(summary):
@@ -48,9 +63,11 @@ def assert_reaped(summary):
 
 @pytest.fixture(scope="module", params=SCENARIOS)
 def run(request, tmp_path_factory):
-    scenario, method, timeout = request.param
+    scenario, method, timeout, busy = request.param
     out = tmp_path_factory.mktemp("demo") / scenario
-    proc = subprocess.run(demo_cmd(out, scenario, method), capture_output=True, text=True, timeout=timeout)
+    with busy_cores(2 if busy else 0) as spinners:
+        proc = subprocess.run(demo_cmd(out, scenario, method), capture_output=True, text=True, timeout=timeout)
+        assert all(p.poll() is None for p in spinners), "a busy loop ended before the demo did"
     return proc, out
 
 
