@@ -81,6 +81,9 @@ def register(subparsers: Any) -> None:
                    help=f"largest plan served (default {d.max_reply_bytes})")
     p.add_argument("--worker-memory-mb", type=int, default=d.worker_memory_mb, metavar="MB",
                    help=f"address-space limit of each solver process, 0 for none (default {d.worker_memory_mb})")
+    p.add_argument("--worker-nice", type=int, default=d.worker_nice, metavar="N",
+                   help=f"niceness added to each solver process (0-19), so solves yield to the real-time "
+                        f"processes on the same machine (default {d.worker_nice})")
     p.add_argument("--archive-max-rows", type=int, default=d.archive_max_rows, metavar="N",
                    help=f"archive quota in plans; the oldest go first (default {d.archive_max_rows})")
     p.add_argument("--archive-max-bytes", type=int, default=d.archive_max_bytes, metavar="N",

@@ -21,11 +21,13 @@ from runtime.wire import dumps
 _WORKER: dict[str, Any] = {}
 
 
-def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0) -> None:
+def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0, nice: int = 0) -> None:
     from planner.api import Planner
     from planner.threads import pin_environment
 
     pin_environment()
+    if nice > 0:  # solves yield the CPU to the real-time processes beside (agents, streamer, ...)
+        os.nice(nice)
     # Ctrl-C in the terminal reaches the whole process group: the service shuts the workers
     # down itself, a worker must not die of it mid-solve with a traceback
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -61,6 +61,8 @@ class ServiceSettings:
     limit of one solve (s); ``max_queue``: plan queries queued or solving at once (more are
     answered ``busy``); ``max_per_client``: of those, per ``client`` id; ``max_reply_bytes``:
     largest plan served; ``worker_memory_mb``: address-space limit of each worker (0: none);
+    ``worker_nice``: niceness added to each worker (0-19; solves yield the CPU to the real-time
+    processes of the same machine: agents, simulator, gateway, streamer);
     ``archive_max_rows`` / ``archive_max_bytes``: archive quota (the oldest plans go first)."""
 
     archive: Path | str = DEFAULT_ARCHIVE
@@ -71,6 +73,7 @@ class ServiceSettings:
     max_per_client: int = 4
     max_reply_bytes: int = 256 << 20
     worker_memory_mb: int = 6144
+    worker_nice: int = 10
     archive_max_rows: int = 10_000
     archive_max_bytes: int = 4 << 30
 
@@ -83,6 +86,9 @@ class ServiceSettings:
         m = self.worker_memory_mb
         if isinstance(m, bool) or not isinstance(m, int) or m < 0:
             raise BadInput(f"--worker-memory-mb: must be an integer >= 0 (0: no limit), got {m!r}")
+        n = self.worker_nice
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 19:
+            raise BadInput(f"--worker-nice: must be an integer in 0..19, got {n!r}")
         t = self.max_solve_s
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < float("inf")):
             raise BadInput(f"--max-solve-s: must be a finite number > 0 (s), got {t!r}")
@@ -108,7 +114,7 @@ class _Solve:
 class _Pool:
     """The worker pool with its generation; replaced as a whole when a worker dies."""
 
-    def __init__(self, workers: int, generation: int, memory_mb: int = 0) -> None:
+    def __init__(self, workers: int, generation: int, memory_mb: int = 0, nice: int = 0) -> None:
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
@@ -116,7 +122,7 @@ class _Pool:
         self.started = ctx.SimpleQueue()  # (token, pid) from the workers; None ends the reader
         self.executor = ProcessPoolExecutor(
             max_workers=workers, mp_context=ctx, initializer=worker_init,
-            initargs=(ctx.Barrier(workers), self.started, memory_mb),
+            initargs=(ctx.Barrier(workers), self.started, memory_mb, nice),
         )
         self.pids: set[int] = set()
         self.procs: dict[int, Any] = {}
@@ -193,7 +199,7 @@ class PlannerService:
     def start(self) -> "PlannerService":
         self._archive = ArchiveThread(self.settings.archive, self.settings.archive_max_rows, self.settings.archive_max_bytes)
         with self._lock:
-            self._pool = _Pool(self.settings.workers, 0, self.settings.worker_memory_mb)
+            self._pool = _Pool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
         self._watch_starts(self._pool)
         self._warm(self._pool, wait=True)
         self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
@@ -277,7 +283,8 @@ class PlannerService:
             old = self._pool
             if old is None or old.generation != broken_generation or self._closed.is_set():
                 return
-            self._pool = _Pool(self.settings.workers, old.generation + 1, self.settings.worker_memory_mb)
+            self._pool = _Pool(self.settings.workers, old.generation + 1, self.settings.worker_memory_mb,
+                               self.settings.worker_nice)
             new = self._pool
             self.restarts += 1
         log.warning("planner worker died; pool recreated (restart %d)", self.restarts)
@@ -618,7 +625,7 @@ def run_serve(args: Any) -> int:
         archive=args.archive or d.archive, workers=args.workers,
         **{name: getattr(args, name, getattr(d, name)) for name in (
             "max_request_bytes", "max_solve_s", "max_queue", "max_per_client", "max_reply_bytes", "worker_memory_mb",
-            "archive_max_rows", "archive_max_bytes")},
+            "worker_nice", "archive_max_rows", "archive_max_bytes")},
     )
     zsettings = settings_from_args(args)
     stop = threading.Event()

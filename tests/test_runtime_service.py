@@ -355,6 +355,22 @@ def test_settings_reject_bad_workers():
         ServiceSettings(workers=0)
 
 
+@pytest.mark.parametrize("nice", [-1, 20, 1.5, True])
+def test_settings_reject_bad_worker_nice(nice):
+    with pytest.raises(BadInput, match=rf"--worker-nice: must be an integer in 0..19, got {nice!r}"):
+        ServiceSettings(worker_nice=nice)
+
+
+def test_solver_workers_run_at_lower_priority(svc):
+    """The default service's workers (fixture ``svc``) are niced ``worker_nice`` above it, so a
+    solve beside the streamer and agents yields the CPU to them."""
+    _, service, _ = svc
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    want = min(19, own + ServiceSettings().worker_nice)
+    assert service.worker_pids
+    assert {os.getpriority(os.PRIO_PROCESS, pid) for pid in service.worker_pids} == {want}
+
+
 @pytest.mark.timeout(120)
 def test_one_log_line_per_query(svc, caplog):
     pair, _, _ = svc
