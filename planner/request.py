@@ -94,7 +94,28 @@ class PlanRequest:
         return out
 
 
-def _pose(table: PoseTable | None, where: str, *, is_goal: bool) -> Pose:
+START_CURRENT = "current"
+
+
+class MeasuredStartNeeded(BadInput):
+    """``start = "current"`` reached a planner that cannot measure the vehicle (exit code 2)."""
+
+
+def wants_current_start(table: Mapping[str, Any]) -> bool:
+    """Whether a request table asks to plan from the vehicle's measured pose."""
+    return isinstance(table, Mapping) and table.get("start") == START_CURRENT
+
+
+def with_start(table: Mapping[str, Any], start: Pose) -> dict[str, Any]:
+    """A copy of request ``table`` whose start is the (complete) pose ``start``."""
+    return {**copy.deepcopy(dict(table)), "start": start.to_dict()}
+
+
+def _pose(table: PoseTable | str | None, where: str, *, is_goal: bool) -> Pose:
+    if isinstance(table, str):  # start = "current" (the model allows no other string)
+        raise MeasuredStartNeeded(
+            f'{where}: "{START_CURRENT}" is the measured pose of the vehicle; only the planner service and '
+            f"`atugv goto` read the motion capture to resolve it (atugv plan needs a start pose)")
     if table is None:
         return Pose() if not is_goal else Pose(None, None, None, None, None)
     vals = {k: getattr(table, k) for k in POSE_KEYS if getattr(table, k) is not None}
@@ -106,6 +127,16 @@ def _pose(table: PoseTable | None, where: str, *, is_goal: bool) -> Pose:
         return Pose(**{k: vals.get(k) for k in POSE_KEYS})
     defaults = Pose()
     return Pose(**{k: vals.get(k, getattr(defaults, k)) for k in POSE_KEYS})
+
+
+def start_pose(table: PoseTable, where: str = "start", vehicle: Vehicle | None = None) -> Pose:
+    """A complete pose from a pose table whose missing coordinates take the start defaults
+    (the reference shape at the origin), with angles wrapped; with ``vehicle``, its strains
+    are checked against the vehicle's bounds."""
+    pose = _wrapped(_pose(table, where, is_goal=False), Pose(None, None, None, None, None))[0]
+    if vehicle is not None:
+        _check_strains(pose, vehicle, where)
+    return pose
 
 
 def _wrapped(start: Pose, goal: Pose) -> tuple[Pose, Pose]:
@@ -180,4 +211,5 @@ def load_request(path: str | Path) -> PlanRequest:
     return request_from_table(load_table_file(path), base_dir=path.parent)
 
 
-__all__ = ["Objective", "Pose", "PlanRequest", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS"]
+__all__ = ["Objective", "Pose", "PlanRequest", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS",
+           "START_CURRENT", "MeasuredStartNeeded", "start_pose", "wants_current_start", "with_start"]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from enum import Enum
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 from msgspec import Meta
@@ -123,11 +123,12 @@ class ObjectiveTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 class RequestTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """A planning request: the vehicle (a shipped name, a file path, or an inline table),
-    start (default: the reference shape at the origin) and goal poses, limits that tighten
+    start (default: the reference shape at the origin; ``"current"``: the measured pose, which
+    the planner service or ``atugv goto`` fits from the motion capture first) and goal poses, limits that tighten
     the vehicle's, the corridor (ordered, overlapping convex regions), the objective."""
 
     vehicle: str | VehicleTable
-    start: PoseTable | None = None
+    start: PoseTable | Literal["current"] | None = None
     goal: PoseTable | None = None
     limits: LimitsTable | None = None
     corridor: tuple[RegionTable, ...] = ()

@@ -183,6 +183,9 @@ def _choices(node: Any) -> list[str]:
         return [str(m.value) for m in node.cls]
     if isinstance(node, inspect.LiteralType):
         return [str(v) for v in node.values]
+    if isinstance(node, inspect.UnionType):  # e.g. a table or "current": the strings it allows
+        return [c for t in node.types for c in _choices(t)] + [f"a {t.cls.__name__.removesuffix('Table').lower()} table" for t in node.types
+                                                              if isinstance(t, inspect.StructType)]
     return []
 
 

@@ -24,6 +24,12 @@ def _stream(args: argparse.Namespace) -> int:
     return run_stream(args)
 
 
+def _goto(args: argparse.Namespace) -> int:
+    from runtime.goto import run_goto
+
+    return run_goto(args)
+
+
 def _check(args: argparse.Namespace) -> int:
     from runtime.streamer import run_check
 
@@ -92,6 +98,7 @@ def register(subparsers: Any) -> None:
     add_log_arguments(p)
     p.set_defaults(handler=_serve)
 
+    from runtime.measured_state import MeasureSettings
     from runtime.preflight import PreflightSettings
     from runtime.streamer import StreamSettings
 
@@ -117,6 +124,29 @@ def register(subparsers: Any) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(handler=_check)
 
+    p = subparsers.add_parser(
+        "goto", help="bring the live vehicle from where it is to a pose or a plan's start (plan, verify, stream)",
+        description="Fit the vehicle's pose to its motion capture, plan from there to TARGET with the planner "
+                    "service, and stream the plan (with the pre-flight). TARGET: a plan file (its start), a "
+                    "request or scenario file (its start) or a pose file (needs --corridor).")
+    p.add_argument("target", metavar="PLAN.json|REQUEST|POSE", help="where to go")
+    p.add_argument("--corridor", default=None, metavar="REQUEST",
+                   help="request file whose vehicle, limits and corridor to move in (default: TARGET's own)")
+    p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp", help="planning method (default ocp)")
+    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="plan sample rate (default 50)")
+    p.add_argument("--max-residual", type=float, default=MeasureSettings().max_residual_m, metavar="M",
+                   help=f"refuse when a cell is farther than this from the affine fit of the measured cells "
+                        f"(default {MeasureSettings().max_residual_m})")
+    p.add_argument("--plan-timeout", type=float, default=120.0, metavar="SECONDS",
+                   help="how long to wait for the planner service (default 120)")
+    p.add_argument("--start-in", type=float, default=s.start_in, metavar="SECONDS",
+                   help=f"common start time t_start = now + SECONDS (default {s.start_in})")
+    p.add_argument("--plan-out", default=None, metavar="PLAN.json", help="also write the plan there")
+    _preflight_arguments(p, s, pf)
+    add_zenoh_arguments(p)
+    add_log_arguments(p)
+    p.set_defaults(handler=_goto)
+
     p = subparsers.add_parser("abort", help="stop every agent now")
     p.add_argument("--reason", default="operator abort", metavar="TEXT")
     add_zenoh_arguments(p)
@@ -135,7 +165,10 @@ def register(subparsers: Any) -> None:
     p.set_defaults(handler=_agent)
 
     p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)")
-    p.add_argument("--vehicle", required=True, metavar="NAME")
+    p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle to simulate (or --scenario's)")
+    p.add_argument("--reset", default=None, metavar="SCENARIO|POSE",
+                   help="do not simulate: put the running simulator's vehicle at rest at this scenario's start "
+                        "(or at the pose of a pose file) and exit")
     p.add_argument("--scenario", default=None, metavar="SPEC")
     p.add_argument("--seed", type=int, default=None, metavar="N")
     add_zenoh_arguments(p)

@@ -45,7 +45,7 @@ from runtime import keys
 from runtime.runlog import RunLogger, read_runlog
 from runtime.sim import resolve_scenario
 from runtime.track_plot import plot_tracks, track_report, tracks_from_log
-from runtime.wire import Arm, ElbowSetpoints, PlanQuery
+from runtime.wire import PlanQuery
 
 DEFAULT_SCENARIO = "door"
 SERVO_MAP = CONFIG_DIR / "servo_map.toml"
@@ -209,29 +209,21 @@ class Readiness:
 
 def _home_elbows(session: Any, plan: PlanDocument | Mapping[str, Any], ready: Readiness, children: Children, stop: threading.Event,
                  timeout: float) -> None:
-    """Arm a "home" plan and stream the plan's first elbow angles until the gateway measures
-    them (within 0.02 rad), so the vehicle starts in the plan's start configuration."""
+    """Home the elbows to the plan's first angles (``runtime.homing``), so the vehicle starts
+    in the plan's start configuration."""
+    from runtime.homing import HomingFailed, home_elbows
+
     doc = PlanDocument.of(plan)
     target = {name: float(doc.samples.elbows[name][0]) for name in doc.vehicle.motorized_links}
-    home_id = f"home-{doc.id}"
-    session.put(keys.CONTROL_ARM, Arm(home_id, time.time()).to_bytes())
-    pub = session.declare_publisher(keys.ELBOW_SETPOINTS)
-    deadline = time.monotonic() + timeout
-    seq = 0
+
+    def measured() -> dict[str, float]:
+        with ready._cond:
+            return dict(ready.elbows)
+
     try:
-        while not stop.is_set():
-            pub.put(ElbowSetpoints(home_id, seq, time.time() + 0.02, target).to_bytes())
-            seq += 1
-            with ready._cond:
-                el = dict(ready.elbows)
-            if el and all(abs(el.get(k, 1e9) - v) <= 0.02 for k, v in target.items()):
-                return
-            if time.monotonic() > deadline:
-                raise DemoFailed(f"elbows did not reach the plan's start within {timeout:.0f} s (measured {el})")
-            children.check()
-            stop.wait(0.02)  # the home stream's period
-    finally:
-        pub.undeclare()
+        home_elbows(session, target, measured, label=doc.id, stop=stop, timeout_s=timeout, check=children.check)
+    except HomingFailed as exc:
+        raise DemoFailed(f"elbows did not reach the plan's start: {exc}") from None
 
 
 # The run ------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ def cell_setpoint_key(cell: int) -> str:
 
 
 # Measurements and states.
+SIM_RESET = f"{PREFIX}/sim/reset"  # query: {"pose": {...}} -> {"positions": {"cell": [x, y]}, "elbows": ...}
 ELBOW_STATE = f"{PREFIX}/state/elbows"  # gateway: {"t", "angles": {"i-j": rad}, "ok": bool}
 GATEWAY_STATUS = f"{PREFIX}/state/gateway"  # gateway: {"t", "state", "message"}
 

@@ -193,6 +193,11 @@ class PlannerService:
         self.restarts = 0
         self.time_limit_kills = 0
         self.abandoned = 0  # queries dropped unsolved: their querier had stopped waiting
+        self._mocap: Any = None  # motion capture, for start = "current"
+        # the callback waits at most this long for fresh poses (they flow at 100 Hz when the rig runs)
+        from runtime.measured_state import MeasureSettings
+
+        self._measure = MeasureSettings(wait_s=0.2)
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -202,6 +207,10 @@ class PlannerService:
             self._pool = _Pool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
         self._watch_starts(self._pool)
         self._warm(self._pool, wait=True)
+        from runtime.measured_state import MocapCache
+
+        self._mocap = MocapCache(self.session)
+        self._entities.append(self._mocap)
         self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
         self._entities.append(self.session.declare_queryable(keys.PLANNER_ARCHIVE + "/*", self._on_archive_query))
         self._entities.append(self.session.liveliness().declare_token(keys.ALIVE_PLANNER))
@@ -452,7 +461,7 @@ class PlannerService:
         job = self._keep(query, "plan query")
         outcome: Future = Future()
         try:
-            parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes))
+            parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes), self._mocap, self._measure)
             self._describe(job, f" client={one_line(parsed.client) or '-'} method={parsed.method}")
             self._admit(job, parsed.client)
             deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
@@ -555,15 +564,27 @@ class PlannerService:
                 pass
 
 
-def validate_query(payload: bytes) -> PlanQuery:
+def validate_query(payload: bytes, mocap: Any = None, measure: Any = None) -> PlanQuery:
     """A plan query as the service takes it, or the ``BadInput`` its reply names: the wire
     format, the sample rate, and the request with its work bounds — a vehicle by name or inline
-    table only, never a path on this machine. Nothing is solved."""
+    table only, never a path on this machine. ``start = "current"`` is replaced by the pose
+    fitted to the motion capture in ``mocap`` (a ``runtime.measured_state.MocapCache``; without
+    one it is refused). Nothing is solved."""
+    import dataclasses
+
     from planner.bounds import check_rate
-    from planner.request import request_from_table
+    from planner.request import request_from_table, wants_current_start
 
     parsed = PlanQuery.from_bytes(payload)
     check_rate(parsed.rate_hz, "rate_hz")
+    if mocap is not None and wants_current_start(parsed.request):
+        from runtime.measured_state import MeasureSettings, resolve_current_start
+
+        request, fit = resolve_current_start(parsed.request, mocap, measure or MeasureSettings())
+        assert fit is not None
+        cell, res = fit.worst
+        log.info("start = current: fitted %s (worst cell %d at %.3f m)", fit.pose.to_dict(), cell, res)
+        parsed = dataclasses.replace(parsed, request=request)
     request_from_table(parsed.request, allow_paths=False)
     return parsed
 

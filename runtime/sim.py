@@ -19,6 +19,7 @@ by the monotonic clock; payload times are UNIX seconds.
 from __future__ import annotations
 
 import bisect
+import sys
 import threading
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ import numpy as np
 from planner.errors import BadInput
 from planner.kinematics import Mat2, cell_positions, elbow_angles
 from planner.request import PlanRequest, Pose, load_request
+from planner.request_model import PoseTable
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
@@ -159,6 +161,46 @@ class Simulator:
         with self._lock:
             return {k: s.angle for k, s in self.servos.items()}
 
+    def reset(self, positions: Mapping[int, tuple[float, float]]) -> str:
+        """Put every robot at rest at ``positions`` (m) and forget their commands; the servos
+        follow the same positions unless a gateway's measured angles place the unpowered cells.
+        Returns ``"reset"`` or ``"gateway"`` (where the elbow angles now come from)."""
+        missing = [c for c in self.vehicle.ids if c not in positions]
+        if missing:
+            raise BadInput(f"sim reset: position missing for cell {missing[0]}")
+        links = {l.name: l for l in self.vehicle.links}
+        angles = {}
+        for name in self.servos:
+            i, j = (int(x) for x in name.split("-"))
+            d = float(np.hypot(positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]))
+            angles[name] = float(elbow_angles(d, links[name].reach(self.vehicle.cell_radius)))
+        with self._lock:
+            for c, robot in self.robots.items():
+                robot.p = np.array(positions[c], dtype=float)
+                robot.v = np.zeros(2)
+                self._cmd[c] = np.zeros(2)
+            self._elbow_pending.clear()
+            for name, theta in angles.items():
+                self.servos[name].angle = self.servos[name].target = theta
+            self._positions = {c: (float(positions[c][0]), float(positions[c][1])) for c in self.vehicle.ids}
+            gateway = self._gateway_alive
+        return "gateway" if gateway else "reset"
+
+    def _on_reset_query(self, query: Any) -> None:
+        from planner.errors import AtugvError
+        from planner.request import start_pose
+        from runtime.wire import ErrorReply, SimReset, SimResetReply
+
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+            pose = start_pose(SimReset.from_bytes(payload).pose, "pose", self.vehicle)
+            positions = pose_positions(self.vehicle, pose)
+            elbows = self.reset(positions)
+            reply = SimResetReply({str(c): p for c, p in positions.items()}, elbows)  # type: ignore[arg-type]
+            query.reply(keys.SIM_RESET, reply.to_bytes())
+        except AtugvError as exc:
+            query.reply_err(ErrorReply(exc.kind, str(exc)).to_bytes())
+
     # lifecycle
     def start(self) -> "Simulator":
         s = self.session
@@ -168,6 +210,7 @@ class Simulator:
             s.declare_subscriber(keys.ELBOW_SETPOINTS, self._on_elbow_setpoints),
             s.declare_subscriber(keys.ELBOW_STATE, self._on_elbow_state),
             s.liveliness().declare_subscriber(keys.ALIVE_GATEWAY, self._on_gateway_alive, history=True),
+            s.declare_queryable(keys.SIM_RESET, self._on_reset_query),
         ]
         self._thread = threading.Thread(target=self._loop, name="sim-physics", daemon=True)
         self._thread.start()
@@ -265,10 +308,43 @@ def start_from_scenario(vehicle: Vehicle, request: PlanRequest) -> dict[int, tup
     return pose_positions(vehicle, request.start)
 
 
+def reset_pose_of(spec: str) -> PoseTable:
+    """The pose a ``--reset`` SPEC names: a scenario's (or request file's) start, or a pose file."""
+    from planner.schema import load_table_file
+    from planner.typed import convert
+
+    path = Path(spec)
+    if not path.exists():
+        path = resolve_scenario(spec)
+    table = load_table_file(path)
+    if isinstance(table, dict) and ("corridor" in table or "vehicle" in table):
+        return convert(load_request(path).start.to_dict(), PoseTable, f"scenario {spec}: start", root_only=True)
+    return convert(table, PoseTable, f"pose {spec}", root_only=True)
+
+
+def request_reset(session: Any, pose: Any, *, timeout: float = 5.0) -> Any:
+    """Ask the running simulator (``keys.SIM_RESET``) to put its vehicle at rest at ``pose`` (a
+    ``PoseTable``); its ``SimResetReply``, or the typed error it answered."""
+    from runtime.client import one_reply
+    from runtime.wire import SimReset, SimResetReply
+
+    payload = SimReset(pose).to_bytes()
+    return SimResetReply.from_bytes(one_reply(session.get(keys.SIM_RESET, payload=payload, timeout=timeout), "simulator"))
+
+
 def run_sim(args: Any) -> int:
-    """``atugv sim --vehicle NAME [--scenario SPEC] [--seed N]``: run until SIGTERM/Ctrl-C."""
+    """``atugv sim --vehicle NAME [--scenario SPEC] [--seed N]``: run until SIGTERM/Ctrl-C.
+    ``atugv sim --reset SCENARIO|POSE``: reset the running simulator and exit (0, or the
+    typed error's code: 2 a bad pose, 4 no simulator answered)."""
     from runtime.zenoh_bridge import open_session, settings_from_args
 
+    if getattr(args, "reset", None):
+        pose = reset_pose_of(args.reset)
+        with open_session(settings_from_args(args)) as session:
+            reply = request_reset(session, pose)
+        where = ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in reply.positions.items())
+        print(f"atugv sim: reset to {args.reset} (elbows: {reply.elbows}): {where}", file=sys.stderr, flush=True)
+        return 0
     scenario = getattr(args, "scenario", None)
     request = load_request(resolve_scenario(scenario)) if scenario else None
     vehicle_spec = getattr(args, "vehicle", None)
@@ -287,4 +363,5 @@ def run_sim(args: Any) -> int:
     return 0
 
 
-__all__ = ["Simulator", "SimSettings", "decode_elbow_state", "pose_positions", "resolve_scenario", "run_sim", "start_from_scenario"]
+__all__ = ["Simulator", "SimSettings", "decode_elbow_state", "pose_positions", "request_reset", "reset_pose_of", "resolve_scenario",
+           "run_sim", "start_from_scenario"]

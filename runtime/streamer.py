@@ -584,8 +584,11 @@ def run_stream(args: Any) -> int:
                 signal.signal(sig, h)
     print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
           f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
-    return {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
-            StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7}[result.outcome]
+    return OUTCOME_EXIT_CODES[result.outcome]
+
+
+OUTCOME_EXIT_CODES = {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
+                      StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7}
 
 
 def run_abort(args: Any) -> int:
@@ -604,6 +607,6 @@ def run_abort(args: Any) -> int:
 
 
 __all__ = [
-    "AgentsMissing", "Schedule", "StreamOutcome", "StreamResult", "StreamSettings", "Streamer", "build_schedule",
+    "AgentsMissing", "OUTCOME_EXIT_CODES", "Schedule", "StreamOutcome", "StreamResult", "StreamSettings", "Streamer", "build_schedule",
     "check_agents_alive", "check_plan", "load_plan_arg", "publish_abort", "required_tokens", "run_abort", "run_stream",
 ]

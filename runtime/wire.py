@@ -24,6 +24,7 @@ import msgspec
 from msgspec import Meta
 
 from planner.errors import AtugvError, BadInput, one_line
+from planner.request_model import PoseTable
 from planner.typed import TypedInputError, convert, decode_json, encode_json
 
 ErrorKind = Literal["bad_request", "infeasible", "failed", "busy"]
@@ -246,6 +247,26 @@ class MocapPose(_Message, frozen=True, forbid_unknown_fields=True):
             _finite(x, f"MocapPose.{name}")
 
 
+class SimReset(_Message, frozen=True, forbid_unknown_fields=True):
+    """Query payload of ``keys.SIM_RESET``: put the simulated vehicle at rest at ``pose`` (the six
+    coordinates, each optional as in a request's start: the reference shape at the origin)."""
+
+    pose: PoseTable = msgspec.field(default_factory=PoseTable)
+
+    _NAME: ClassVar[str] = "SimReset"
+
+
+class SimResetReply(_Message, frozen=True, forbid_unknown_fields=True):
+    """Reply of ``keys.SIM_RESET``: every cell's new position (m) by cell id, and where the
+    elbow angles now come from (``"reset"``: the simulator's servos were set to the pose;
+    ``"gateway"``: a servo gateway is alive and its measured angles place the unpowered cells)."""
+
+    positions: dict[str, tuple[float, float]]
+    elbows: Literal["reset", "gateway"]
+
+    _NAME: ClassVar[str] = "SimResetReply"
+
+
 class SimCommand(_Message, frozen=True, forbid_unknown_fields=True):
     """A velocity command to a simulated robot: UNIX time ``t`` (s), world velocity ``v`` (m/s)."""
 
@@ -448,6 +469,6 @@ def decode_plan_reply(payload: bytes | bytearray | memoryview | str) -> "dict[st
 
 __all__ = [
     "WireError", "CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "ErrorReply", "PlanQuery", "Mode", "AgentState",
-    "MocapPose", "SimCommand", "GatewayState", "GatewayCounters", "GatewayStatus", "ElbowState",
+    "MocapPose", "SimCommand", "SimReset", "SimResetReply", "GatewayState", "GatewayCounters", "GatewayStatus", "ElbowState",
     "decode_plan_reply", "ERROR_KINDS", "PLAN_METHODS", "loads", "dumps",
 ]

@@ -29,7 +29,8 @@ def models() -> dict[str, Any]:
             "message.ErrorReply": wire._ErrorEnvelope}
 
 
-MESSAGES = ("CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AgentState", "MocapPose", "SimCommand", "GatewayStatus", "ElbowState")
+MESSAGES = ("CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AgentState", "MocapPose", "SimCommand", "SimReset", "SimResetReply",
+            "GatewayStatus", "ElbowState")
 
 
 def rendered() -> dict[str, str]:

@@ -1,0 +1,259 @@
+"""Plan from the measured state: start = "current" in the service, ``atugv sim --reset`` and
+``atugv goto``, with real processes on loopback.
+
+The rig (module scope): a listening peer session (the "hub") holding the simulator of the
+four-cell vehicle (no gateway: its own servos track the elbow setpoints) and the planner
+service (one worker); one ``atugv agent`` per powered cell as child processes. ``atugv goto``,
+``atugv sim --reset`` and ``atugv stream`` run as subprocesses connected to the hub.
+Measured-state checks without the simulator use a second session pair and hand-made poses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+from conftest import free_port, wait_until
+
+from planner.api import Planner
+from planner.errors import BadInput
+from planner.request import Pose, request_from_table
+from planner.vehicle import load_vehicle
+from planner.verify import verify_document
+from runtime import keys
+from runtime.agent import encode_mocap_pose
+from runtime.client import request_plan, wait_for_service
+from runtime.demo import SERVO_MAP, Children, Readiness
+from runtime.homing import ElbowWatch, home_elbows, pose_elbow_angles
+from runtime.measured_state import MeasureSettings, MocapCache, NoMeasuredState, measure_start
+from runtime.service import PlannerService, ServiceSettings
+from runtime.sim import Simulator, pose_positions
+from runtime.wire import PlanQuery
+from runtime.zenoh_bridge import open_session, peer_settings
+
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow, pytest.mark.realtime]
+
+VEHICLE = load_vehicle("four_cell")
+BOX = [{"vertices": [[-2.5, -2.5], [2.5, -2.5], [2.5, 2.5], [-2.5, 2.5]]}]
+REQUEST = {
+    "vehicle": "four_cell",
+    "goal": {"lambda1": 0.95, "lambda2": 0.9, "sigma_r": 0.1, "sigma_d": 0.0, "d": [0.6, 0.3]},
+    "objective": {"minimize": "effort", "duration": 5.0},
+    "corridor": BOX,
+}
+DISPLACED = Pose(0.95, 0.85, 0.6, 0.2, (-0.9, 0.7))  # where a test leaves the vehicle before a goto
+
+
+def cli(*argv: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "atugv_cli", *argv], capture_output=True, text=True, timeout=timeout)
+
+
+class Rig:
+    def __init__(self, tmp: Path) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.stack = ExitStack()
+        self.hub = self.stack.enter_context(open_session(peer_settings(listen=[self.endpoint])))
+        self.sim = self.stack.enter_context(Simulator(self.hub, VEHICLE))
+        self.service = self.stack.enter_context(PlannerService(self.hub, ServiceSettings(archive=":memory:", workers=1)))
+        self.children = Children(tmp / "logs")
+        self.stack.callback(self.children.stop, None, 5.0)
+        ready = Readiness(self.hub)
+        self.stack.callback(ready.close)
+        for c in VEHICLE.powered_ids:
+            self.children.spawn(f"agent{c}", ["agent", "--cell", str(c), "--vehicle", "four_cell", "--connect", self.endpoint])
+        self.children.spawn("gateway", ["gateway", "--emulate", "--map", str(SERVO_MAP), "--vehicle", "four_cell",
+                                        "--connect", self.endpoint])
+        need = {keys.alive_agent_key(c) for c in VEHICLE.powered_ids} | {keys.ALIVE_GATEWAY}
+        ready.wait(lambda r: need <= r.alive, 60, self.children, "agents")
+
+    def conn(self) -> list[str]:
+        return ["--connect", self.endpoint]
+
+    def distance_to(self, pose: Pose, cells=VEHICLE.ids) -> float:
+        want = pose_positions(VEHICLE, pose)
+        have = self.sim.positions()
+        return max(math.dist(want[c], have[c]) for c in cells)
+
+    def reset(self, tmp: Path, pose: Pose, *, home: bool = True) -> None:
+        """``atugv sim --reset`` to ``pose``; with ``home``, the elbows homed to its shape too
+        (the simulator places the unpowered cells from the gateway's measured elbows)."""
+        proc = cli("sim", "--reset", str(write_pose(tmp / "reset.json", pose)), *self.conn())
+        assert proc.returncode == 0, proc.stderr
+        if home:
+            with ElbowWatch(self.hub) as elbows:
+                assert home_elbows(self.hub, pose_elbow_angles(VEHICLE, pose), elbows.latest, label="test")
+            wait_until(lambda: self.distance_to(pose) < 0.02, 10, "the elbows at the pose's shape")
+            with MocapCache(self.hub) as cache:
+                wait_until(lambda: self._measurable(cache), 10, "the vehicle measurable at rest")
+
+    @staticmethod
+    def _measurable(cache) -> bool:
+        try:
+            measure_start(cache, VEHICLE, MeasureSettings(wait_s=0.5))
+        except BadInput:
+            return False
+        return True
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    r = Rig(tmp_path_factory.mktemp("goto"))
+    try:
+        yield r
+    finally:
+        r.stack.close()
+
+
+@pytest.fixture(scope="module")
+def plan_file(tmp_path_factory) -> Path:
+    doc = Planner().plan(REQUEST, method="linear").plan
+    doc["verification"] = verify_document(doc, request_from_table(REQUEST)).to_dict()
+    assert doc["verification"]["passed"]
+    path = tmp_path_factory.mktemp("plan") / "plan.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def write_pose(path: Path, pose: Pose) -> Path:
+    path.write_text(json.dumps(pose.to_dict()))
+    return path
+
+
+def test_sim_reset_command_moves_the_vehicle_and_refuses_a_bad_pose(rig, tmp_path):
+    proc = cli("sim", "--reset", str(write_pose(tmp_path / "pose.json", DISPLACED)), *rig.conn())
+    assert proc.returncode == 0, proc.stderr
+    assert "elbows: gateway" in proc.stderr  # a gateway is alive: its measured angles place cell 4
+    assert rig.distance_to(DISPLACED, VEHICLE.powered_ids) < 0.01  # the robots' process noise only
+    (tmp_path / "bad.json").write_text(json.dumps({"lambda1": -1.0}))
+    proc = cli("sim", "--reset", str(tmp_path / "bad.json"), *rig.conn())
+    assert proc.returncode == 2 and "lambda1: expected float > 0.0, got -1.0" in proc.stderr, proc.stderr
+    (tmp_path / "stretched.json").write_text(json.dumps({"lambda1": 1.2}))  # beyond the arms' reach
+    proc = cli("sim", "--reset", str(tmp_path / "stretched.json"), *rig.conn())
+    assert proc.returncode == 2 and "pose.lambda1: 1.2 outside the strain bounds" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_service_plans_from_the_current_pose(rig, tmp_path):
+    rig.reset(tmp_path, DISPLACED)
+    with open_session(peer_settings(connect=[rig.endpoint])) as client:
+        assert wait_for_service(client, 10)
+        plan = request_plan(client, PlanQuery({**REQUEST, "start": "current"}, "linear", 50.0), timeout=60)
+        start = plan["request"]["start"]
+        fitted = Pose(start["lambda1"], start["lambda2"], start["sigma_r"], start["sigma_d"], tuple(start["d"]))
+        want, got = pose_positions(VEHICLE, DISPLACED), pose_positions(VEHICLE, fitted)
+        assert max(math.dist(want[c], got[c]) for c in VEHICLE.ids) < 0.01  # mocap noise is ~1 mm
+        assert plan["verification"]["passed"]
+        # a vehicle the rig does not have: its cells 5-7 have no motion capture
+        with pytest.raises(BadInput, match=r'start = "current": cell 5: no motion capture on atugv/mocap/cell/5'):
+            request_plan(client, PlanQuery({**REQUEST, "vehicle": "seven_cell", "start": "current",
+                                            "goal": {"d": [0.5, 0.0]}}, "linear", 50.0), timeout=30)
+
+
+def test_goto_brings_the_vehicle_to_a_plans_start_then_the_plan_runs(rig, plan_file, tmp_path):
+    # the robots moved away; the elbows still where they were (goto homes them first)
+    rig.reset(tmp_path, DISPLACED, home=False)
+    # from there the plan's pre-flight refuses: the vehicle is not at its start
+    proc = cli("check", str(plan_file), *rig.conn())
+    assert proc.returncode == 2 and "from the plan's start" in proc.stderr, proc.stderr
+    proc = cli("goto", str(plan_file), "--method", "linear", "--plan-out", str(tmp_path / "goto.json"), *rig.conn())
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "completed" in proc.stderr
+    goto_plan = json.loads((tmp_path / "goto.json").read_text())
+    assert goto_plan["verification"]["passed"]
+    wait_until(lambda: rig.distance_to(Pose()) < 0.05, 10, "the vehicle at the plan's start")
+    # already there: nothing planned, nothing streamed
+    proc = cli("goto", str(plan_file), "--method", "linear", *rig.conn())
+    assert proc.returncode == 0 and "already there" in proc.stderr, proc.stderr
+    proc = cli("stream", str(plan_file), *rig.conn())
+    assert proc.returncode == 0 and "completed" in proc.stderr, proc.stderr[-3000:]
+
+
+def test_goto_to_a_pose_needs_a_corridor_and_stays_in_it(rig, tmp_path):
+    pose = write_pose(tmp_path / "pose.json", Pose(1.0, 1.0, 0.0, 0.0, (0.3, -0.2)))
+    proc = cli("goto", str(pose), *rig.conn())
+    assert proc.returncode == 2 and "--corridor: required when TARGET" in proc.stderr, proc.stderr
+    outside = write_pose(tmp_path / "far.json", Pose(1.0, 1.0, 0.0, 0.0, (30.0, 0.0)))
+    corridor = tmp_path / "corridor.json"
+    corridor.write_text(json.dumps({k: v for k, v in REQUEST.items() if k != "goal"}))
+    proc = cli("goto", str(outside), "--corridor", str(corridor), "--method", "linear", *rig.conn())
+    assert proc.returncode == 2 and "target: cell 1 at (29.500, -0.289) m is not inside any corridor region" in proc.stderr, proc.stderr
+
+
+# --- the measured state without the simulator --------------------------------------------
+
+
+class FakeMocap:
+    """Publishes the four-cell vehicle's poses at 100 Hz from ``positions()``."""
+
+    def __init__(self, session, positions) -> None:
+        self.positions = positions
+        self.pubs = {c: session.declare_publisher(keys.mocap_pose_key(c)) for c in VEHICLE.ids}
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self._th.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._th.join()
+        for p in self.pubs.values():
+            p.undeclare()
+
+    def _run(self):
+        while not self._stop.wait(0.01):
+            for c, (x, y) in self.positions().items():
+                self.pubs[c].put(encode_mocap_pose(time.time(), x, y, 0.0))
+
+
+@pytest.fixture
+def pair():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(peer_settings(listen=[endpoint])) as a, open_session(peer_settings(connect=[endpoint])) as b:
+        yield a, b
+
+
+def _cells(moved=None, drop=None, drift=None):
+    base = pose_positions(VEHICLE, Pose(1.0, 1.0, 0.2, 0.0, (0.5, 0.5)))
+    t0 = time.monotonic()
+
+    def positions():
+        out = dict(base)
+        if moved is not None:
+            out[moved] = (out[moved][0] + 0.2, out[moved][1])
+        if drift is not None:
+            out[drift] = (out[drift][0] + 0.5 * (time.monotonic() - t0), out[drift][1])
+        if drop is not None:
+            out.pop(drop)
+        return out
+    return positions
+
+
+@pytest.mark.parametrize("kind, match", [
+    ("ok", None),
+    ("moved", r"cell 4: 0\.1\d\d m from the best affine fit"),
+    ("drop", r"cell 3: no motion capture on atugv/mocap/cell/3 within 0\.5 s"),
+    ("drift", r"cell 2: moved 0\.\d+ m in the last 0\.3 s"),
+])
+def test_measure_start_refuses_naming_the_cell(pair, kind, match):
+    a, b = pair
+    positions = _cells(moved=4 if kind == "moved" else None, drop=3 if kind == "drop" else None,
+                       drift=2 if kind == "drift" else None)
+    with MocapCache(b) as cache, FakeMocap(a, positions):
+        wait_until(lambda: cache.latest(), 10, "first poses")
+        settings = MeasureSettings(wait_s=0.5)
+        if match is None:
+            fit = measure_start(cache, VEHICLE, settings)
+            assert fit.worst[1] < 1e-6 and fit.pose.d == pytest.approx((0.5, 0.5))
+        else:
+            with pytest.raises(BadInput, match=match) as err:
+                measure_start(cache, VEHICLE, settings)
+            assert isinstance(err.value, (NoMeasuredState, BadInput))
