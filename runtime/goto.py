@@ -20,7 +20,6 @@ refused, 3 infeasible, 4 failed or own link lost, 5 an agent lost, 7 an operator
 from __future__ import annotations
 
 import math
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -94,14 +93,21 @@ def run_goto(args: Any) -> int:
     from runtime.client import request_plan
     from runtime.homing import ElbowWatch
     from runtime.measured_state import MeasureSettings, MocapCache, resolve_current_start
-    from runtime.streamer import OUTCOME_EXIT_CODES, Streamer, StreamSettings, _preflight_settings, alive_tokens
+    from runtime.streamer import (
+        OUTCOME_EXIT_CODES,
+        Streamer,
+        StreamSettings,
+        alive_tokens,
+        preflight_settings_from_args,
+        run_until_signalled,
+    )
     from runtime.wire import PlanQuery
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     base, target = target_of(Path(args.target), Path(args.corridor) if args.corridor else None)
     check_target_in_corridor(base, target)
     table = goto_table(base, target)
-    pf = _preflight_settings(args)
+    pf = preflight_settings_from_args(args)
     measure = MeasureSettings(max_residual_m=args.max_residual, wait_s=args.alive_timeout)
     with open_session(settings_from_args(args)) as session:
         with MocapCache(session) as mocap, ElbowWatch(session) as elbows:
@@ -126,14 +132,7 @@ def run_goto(args: Any) -> int:
         print(f"atugv goto: plan {plan['id']} ({plan['duration']:.2f} s)", file=sys.stderr, flush=True)
         streamer = Streamer(session, plan, StreamSettings(start_in=args.start_in, alive_timeout=args.alive_timeout,
                                                           preflight=pf))
-        previous = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda s, f: streamer.stop(f"goto interrupted ({signal.Signals(s).name})"))
-        try:
-            result = streamer.run()
-        finally:
-            for sig, h in previous.items():
-                signal.signal(sig, h)
+        result = run_until_signalled(streamer, "goto")
     print(f"atugv goto: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published"
           f"{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
     return OUTCOME_EXIT_CODES[result.outcome]

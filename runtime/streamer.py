@@ -533,7 +533,7 @@ def load_plan_arg(session: Any, arg: str) -> PlanDocument:
     raise BadInput(f"plan: '{arg}' is neither a plan file nor a plan id (16 hex digits)")
 
 
-def _preflight_settings(args: Any) -> PreflightSettings:
+def preflight_settings_from_args(args: Any) -> PreflightSettings:
     return PreflightSettings(start_tolerance_m=args.start_tolerance, wait_s=args.alive_timeout)
 
 
@@ -543,7 +543,7 @@ def run_check(args: Any) -> int:
     not ready (every cause named), 5 a required agent is not alive."""
     from runtime.zenoh_bridge import open_session, settings_from_args
 
-    pf = _preflight_settings(args)
+    pf = preflight_settings_from_args(args)
     with open_session(settings_from_args(args)) as session:
         doc = check_plan(load_plan_arg(session, args.plan))
         check_agents_alive(session, build_schedule(doc), args.alive_timeout)
@@ -552,36 +552,42 @@ def run_check(args: Any) -> int:
     return 0
 
 
+def run_until_signalled(streamer: Streamer, who: str) -> StreamResult:
+    """``streamer.run()`` with SIGINT/SIGTERM turned into ``streamer.stop`` (an abort is
+    published); the previous handlers are restored afterwards. Main thread only."""
+    import signal
+
+    previous = {}
+
+    def handler(signum: int, frame: Any) -> None:
+        streamer.stop(f"{who} interrupted ({signal.Signals(signum).name})")
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        return streamer.run()
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
 def run_stream(args: Any) -> int:
     """``atugv stream PLAN.json|PLAN_ID [--start-in S] [--rate HZ] [--lead S]``.
     Exit 0 completed, 2 bad plan or pre-flight refused, 4 own link lost, 5 an agent missing or lost while
     streaming, 6 preempted, 7 an operator's abort, 130 aborted (Ctrl-C/SIGTERM)."""
-    import signal
-
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     settings = StreamSettings(start_in=args.start_in, rate_hz=args.rate, lead=args.lead,
                               alive_timeout=args.alive_timeout,
-                              preflight=None if args.no_preflight else _preflight_settings(args))
+                              preflight=None if args.no_preflight else preflight_settings_from_args(args))
     zsettings = settings_from_args(args)
     with open_session(zsettings) as session:
         doc = load_plan_arg(session, args.plan)
         streamer = Streamer(session, doc, settings)
-        previous = {}
-
-        def handler(signum: int, frame: Any) -> None:
-            streamer.stop(f"streamer interrupted ({signal.Signals(signum).name})")
-
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, handler)
-        try:
-            print(f"atugv stream: plan {streamer.plan_id}, {len(streamer.schedule.t)} ticks at "
-                  f"{streamer.schedule.rate_hz:g} Hz, {len(streamer.schedule.cells)} cells, "
-                  f"{len(streamer.schedule.links)} elbows", file=sys.stderr, flush=True)
-            result = streamer.run()
-        finally:
-            for sig, h in previous.items():
-                signal.signal(sig, h)
+        print(f"atugv stream: plan {streamer.plan_id}, {len(streamer.schedule.t)} ticks at "
+              f"{streamer.schedule.rate_hz:g} Hz, {len(streamer.schedule.cells)} cells, "
+              f"{len(streamer.schedule.links)} elbows", file=sys.stderr, flush=True)
+        result = run_until_signalled(streamer, "streamer")
     print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
           f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
     return OUTCOME_EXIT_CODES[result.outcome]
@@ -609,4 +615,5 @@ def run_abort(args: Any) -> int:
 __all__ = [
     "AgentsMissing", "OUTCOME_EXIT_CODES", "Schedule", "StreamOutcome", "StreamResult", "StreamSettings", "Streamer", "build_schedule",
     "check_agents_alive", "check_plan", "load_plan_arg", "publish_abort", "required_tokens", "run_abort", "run_stream",
+    "run_until_signalled",
 ]
