@@ -168,12 +168,9 @@ class Simulator:
         missing = [c for c in self.vehicle.ids if c not in positions]
         if missing:
             raise BadInput(f"sim reset: position missing for cell {missing[0]}")
-        links = {l.name: l for l in self.vehicle.links}
-        angles = {}
-        for name in self.servos:
-            i, j = (int(x) for x in name.split("-"))
-            d = float(np.hypot(positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]))
-            angles[name] = float(elbow_angles(d, links[name].reach(self.vehicle.cell_radius)))
+        from runtime.homing import shape_elbow_angles
+
+        angles = {k: v for k, v in shape_elbow_angles(self.vehicle, positions).items() if k in self.servos}
         with self._lock:
             for c, robot in self.robots.items():
                 robot.p = np.array(positions[c], dtype=float)
