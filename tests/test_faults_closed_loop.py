@@ -167,7 +167,8 @@ class Rig:
         try:
             self.wait(all_tracking, timeout, f"agents {cells} tracking {plan_id}")
         except AssertionError:
-            raise AssertionError(f"agents not tracking {plan_id}: {[self.latest_state(c) for c in cells]}") from None
+            raise AssertionError(f"agents not tracking {plan_id}: {[self.latest_state(c) for c in cells]}; "
+                                 f"gateway {self.gateway_state}; {len(self.cmds)} commands heard") from None
         return time.monotonic()
 
     def assert_stopped_after(self, t0: float, cells, bound: float = DEADMAN_S) -> None:
@@ -436,7 +437,8 @@ def test_motion_capture_dropped_or_delayed_for_one_robot(rig, loop, plan, fault)
     assert result.outcome is StreamOutcome.AGENT_LOST
     assert result.message.startswith("agent of cell 2 stopped (deadman")
     rig.assert_stopped_after(t_fault, cells=POWERED)
-    assert rig.latest_state(2).mode in (Mode.DEADMAN, Mode.ABORTED)
+    rig.wait(lambda: (st := rig.latest_state(2)) is not None and st.mode in (Mode.DEADMAN, Mode.ABORTED), 5.0,
+             "agent 2 in deadman or aborted")
     assert geometry.min_pair > 2 * VEHICLE.cell_radius and geometry.min_wall > 0
 
 
@@ -473,8 +475,9 @@ def test_nan_and_absurd_setpoints(rig, loop, plan):
     result = finished(th, box)
     t_bad = time.monotonic() - (time.time() - (result.t_start + float(bad["samples"]["t"][50])))  # as monotonic
     assert result.outcome is StreamOutcome.AGENT_LOST and result.message.startswith("agent of cell 2 stopped")
-    st2 = rig.latest_state(2)
-    assert st2.mode in (Mode.DEADMAN, Mode.ABORTED)
+    # the streamer heard agent 2's deadman on its own session; the hub hears it too, maybe later
+    rig.wait(lambda: (st := rig.latest_state(2)) is not None and st.mode in (Mode.DEADMAN, Mode.ABORTED), 5.0,
+             "agent 2 in deadman or aborted")
     rig.assert_stopped_after(t_bad, cells=POWERED)
     rig.assert_commands_within_limits()
     assert geometry.min_pair > 2 * VEHICLE.cell_radius and geometry.min_wall > 0
