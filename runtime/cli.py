@@ -101,6 +101,7 @@ def register(subparsers: Any) -> None:
     from runtime.measured_state import MeasureSettings
     from runtime.preflight import PreflightSettings
     from runtime.streamer import StreamSettings
+    from runtime.time_scaling import ScalingSettings
 
     s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults
     p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents")
@@ -112,6 +113,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--lead", type=float, default=None, metavar="SECONDS",
                    help="publish each sample this long before its t_exec (default one period)")
     _preflight_arguments(p, s, pf)
+    sc = ScalingSettings()
+    p.add_argument("--time-scaling", action="store_true",
+                   help=f"slow the plan's clock (same path, same shape) while a cell lags: from a worst tracking "
+                        f"error of {sc.error_start_m} m down to {sc.s_min} x speed at {sc.error_full_m} m")
     p.add_argument("--no-preflight", action="store_true",
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
     add_zenoh_arguments(p)

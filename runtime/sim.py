@@ -246,6 +246,9 @@ class Simulator:
                     self.servos[k].target = v
             gateway = self._gateway_alive
             measured = dict(self._measured)
+        for c, f in self.settings.speed_factors:
+            if c in cmds:
+                cmds[c] = cmds[c] * f
         for c, robot in self.robots.items():
             robot.step(cmds[c], dt)
         if gateway:

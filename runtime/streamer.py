@@ -53,6 +53,7 @@ from planner.errors import AtugvError, BadInput
 from planner.plan_document import PlanDocument
 from runtime import keys
 from runtime.preflight import PreflightSettings, preflight
+from runtime.time_scaling import ScalingSettings
 from runtime.wire import (
     Abort,
     AgentState,
@@ -104,7 +105,8 @@ class StreamSettings:
     liveliness query; ``verify`` runs the independent verifier on the plan before anything
     is armed (False only in transport benchmarks); ``preflight`` the checks of the live
     vehicle before arming (``runtime.preflight``; None skips them: fakes in tests, or an
-    operator's ``--no-preflight``)."""
+    operator's ``--no-preflight``); ``scaling`` slows the plan's clock while the worst reported
+    tracking error is large (``runtime.time_scaling``; None: the plan's own timing)."""
 
     start_in: float = 1.0
     rate_hz: float | None = None
@@ -112,6 +114,7 @@ class StreamSettings:
     alive_timeout: float = 2.0
     verify: bool = True
     preflight: PreflightSettings | None = PreflightSettings()
+    scaling: ScalingSettings | None = None  # slow the plan's clock when a cell falls behind (runtime.time_scaling)
 
     def __post_init__(self) -> None:
         _positive_or_zero(self.start_in, "--start-in")
@@ -271,6 +274,7 @@ class Streamer:
         self._operator_abort: Abort | None = None  # an Abort we did not publish
         self._aborting = False  # set before our own Abort goes out: what we hear after is ours
         self._armed_wall = math.inf  # UNIX time of our Arm: agents' states before it are of another run
+        self._errors: dict[int, tuple[float, float]] = {}  # cell -> (monotonic receive time, tracking error m)
 
     @property
     def plan_id(self) -> str:
@@ -333,6 +337,9 @@ class Streamer:
                 self._operator_abort = Abort(st.abort_reason or "")
                 self._wake.set()
                 return
+            if (armed is not None and st.plan_id == armed.plan_id and st.mode is Mode.TRACKING and st.error is not None
+                    and st.cell in self.schedule.cells):
+                self._errors[st.cell] = (time.monotonic(), float(st.error))
             # states stamped before the plan's start may still be those of an earlier run of
             # the same plan id; from t_start + 0.1 s on, deadman is a fault of this run
             if (armed is None or st.plan_id != armed.plan_id or st.mode is not Mode.DEADMAN
@@ -425,6 +432,8 @@ class Streamer:
 
             pid = sched.plan_id
             try:
+                if self.settings.scaling is not None:
+                    return self._ticks_scaled(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start)
                 return self._ticks(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start)
             except zenoh.ZError as exc:
                 with self._lock:
@@ -469,6 +478,65 @@ class Streamer:
             with self._lock:
                 self._progress = (published, skipped)
         return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped)
+
+    def _worst_error(self, max_age_s: float) -> float | None:
+        """The largest tracking error (m) reported by an agent within ``max_age_s``, or None."""
+        now = time.monotonic()
+        with self._lock:
+            fresh = [e for t, e in self._errors.values() if now - t <= max_age_s]
+        return max(fresh) if fresh else None
+
+    def _ticks_scaled(self, sched: Schedule, cell_pubs: list, elbow_pub: Any, abort_pub: Any, t_start: float,
+                      mono_start: float) -> StreamResult:
+        """Publish a tick every period at the plan time of a clock that slows down while a cell
+        lags (``runtime.time_scaling.PlanClock``); seq counts ticks, ``last`` marks the tick
+        that reaches the plan's end. At most duration / s_min / period + 1 ticks."""
+        from runtime.time_scaling import PlanClock, sample_at
+
+        scaling = self.settings.scaling
+        assert scaling is not None
+        clock = PlanClock(scaling, float(self.document.limits.a_max))
+        dt = sched.period
+        end = float(sched.t[-1])
+        published = skipped = 0
+        pid = sched.plan_id
+        j = 0
+        while True:
+            tj = j * dt
+            deadline = mono_start + tj - self.lead
+            remaining = deadline - time.monotonic()
+            if remaining > 0:
+                self._wake.wait(remaining)
+            outcome = self._interrupted(abort_pub, t_start, published, skipped)
+            if outcome is not None:
+                return outcome
+            last = clock.tau >= end - 1e-9
+            tau = min(clock.tau, end)
+            p, v, a, k = sample_at(sched.t, sched.p, sched.v, sched.a, tau)
+            if time.monotonic() > mono_start + tj:  # its t_exec has passed: never send late
+                skipped += 1
+            else:
+                s, ds = clock.s, clock.ds
+                vs, as_ = v * s, a * (s * s) + v * ds
+                t_exec = t_start + tj
+                for c, pub in enumerate(cell_pubs):
+                    pub.put(CellSetpoint(pid, j, t_exec, (p[c, 0], p[c, 1]), (vs[c, 0], vs[c, 1]),
+                                         (as_[c, 0], as_[c, 1]), last).to_bytes())
+                if elbow_pub is not None:
+                    k1 = min(k + 1, len(sched.t) - 1)
+                    w = 0.0 if k1 == k else (tau - float(sched.t[k])) / float(sched.t[k1] - sched.t[k])
+                    el = (1 - w) * sched.elbows[k] + w * sched.elbows[k1]
+                    elbow_pub.put(ElbowSetpoints(pid, j, t_exec, dict(zip(sched.links, el.tolist(), strict=True)), last).to_bytes())
+                published += 1
+            with self._lock:
+                self._progress = (published, skipped)
+            if last:
+                break
+            clock.step(dt, self._worst_error(scaling.error_max_age_s), v, a)
+            j += 1
+        note = (f"time scaled: slowest clock rate {clock.s_lowest:.2f}, {tj:.2f} s for the plan's {end:.2f} s"
+                if clock.s_lowest < 1.0 else "")
+        return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped, note)
 
     def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
         with self._lock:
@@ -579,7 +647,8 @@ def run_stream(args: Any) -> int:
 
     settings = StreamSettings(start_in=args.start_in, rate_hz=args.rate, lead=args.lead,
                               alive_timeout=args.alive_timeout,
-                              preflight=None if args.no_preflight else preflight_settings_from_args(args))
+                              preflight=None if args.no_preflight else preflight_settings_from_args(args),
+                              scaling=ScalingSettings() if getattr(args, "time_scaling", False) else None)
     zsettings = settings_from_args(args)
     with open_session(zsettings) as session:
         doc = load_plan_arg(session, args.plan)

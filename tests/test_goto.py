@@ -28,7 +28,7 @@ from planner.request import Pose, request_from_table
 from planner.vehicle import load_vehicle
 from planner.verify import verify_document
 from runtime import keys
-from runtime.agent import encode_mocap_pose
+from runtime.agent import AgentState, encode_mocap_pose
 from runtime.client import request_plan, wait_for_service
 from runtime.demo import SERVO_MAP, Children, Readiness
 from runtime.homing import ElbowWatch, home_elbows, pose_elbow_angles
@@ -184,6 +184,42 @@ def test_goto_to_a_pose_needs_a_corridor_and_stays_in_it(rig, tmp_path):
     corridor.write_text(json.dumps({k: v for k, v in REQUEST.items() if k != "goal"}))
     proc = cli("goto", str(outside), "--corridor", str(corridor), "--method", "linear", *rig.conn())
     assert proc.returncode == 2 and "target: cell 1 at (29.500, -0.289) m is not inside any corridor region" in proc.stderr, proc.stderr
+
+
+def test_time_scaling_slows_the_plan_for_a_slowed_robot_and_completes(rig, plan_file, tmp_path):
+    """Robot 2 at 0.4 x its command: with time scaling the plan's clock slows down and the run
+    completes; every setpoint stays within the agents' limits (none refused)."""
+    from planner.plan_document import read_plan
+    from runtime.simulator.models import SimSettings
+    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.time_scaling import ScalingSettings
+
+    doc = read_plan(plan_file)
+    rig.reset(tmp_path, Pose())  # the plan's start, elbows homed
+    refused = []
+    errors = []
+
+    def on_state(sample):
+        st = AgentState.from_bytes(sample.payload.to_bytes())
+        if st.plan_id == doc.id:
+            refused.append(st.refused)
+            if st.error is not None:
+                errors.append(st.error)
+
+    sub = rig.hub.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", on_state)
+    rig.sim.settings = SimSettings(speed_factors=((2, 0.4),))
+    try:
+        with open_session(peer_settings(connect=[rig.endpoint])) as s2:
+            streamer = Streamer(s2, doc, StreamSettings(start_in=0.5, alive_timeout=5.0, scaling=ScalingSettings()))
+            result = streamer.run()
+    finally:
+        rig.sim.settings = SimSettings()
+        sub.undeclare()
+    assert result.outcome is StreamOutcome.COMPLETED, result
+    assert result.message.startswith("time scaled: slowest clock rate 0."), result.message
+    assert result.published > len(doc.samples.t)  # more ticks than the plan's samples: the clock slowed
+    assert errors and max(errors) < 0.5  # never near the agents' cut-off
+    assert refused and max(refused) == 0
 
 
 # --- the measured state without the simulator --------------------------------------------

@@ -21,6 +21,8 @@ class SimSettings:
     """Simulation rates (Hz), robot lag (s) and acceleration limit as a multiple of the
     vehicle's ``a_max``, servo lag (s) and rate limit as a multiple of ``elbow_rate_max``,
     noise: position random walk (m/sqrt(s)), motion-capture position (m) and yaw (rad) sigmas.
+    ``speed_factors``: robots slower than commanded (a weak or worn drive), for tests of how
+    the system copes with a cell that falls behind.
     ``command_timeout_s``: a robot-side command watchdog (s): a robot whose last command is
     older stops (commanded zero). None (default) = like the ROSMASTER X3 driver, which has no
     timeout and keeps the last command forever."""
@@ -35,8 +37,12 @@ class SimSettings:
     mocap_noise: float = 0.001
     yaw_noise: float = 0.002
     command_timeout_s: float | None = None
+    speed_factors: tuple[tuple[int, float], ...] = ()  # (cell, f): that robot moves at f x its command (a weak drive)
 
     def __post_init__(self) -> None:
+        for cell, f in self.speed_factors:
+            if not (isinstance(f, (int, float)) and math.isfinite(f) and 0 < f <= 1):
+                raise BadInput(f"sim: speed factor of cell {cell} must be in (0, 1], got {f!r}")
         if self.command_timeout_s is not None and not (math.isfinite(self.command_timeout_s) and self.command_timeout_s > 0):
             raise BadInput(f"sim: command_timeout_s must be a finite number > 0 or None, got {self.command_timeout_s!r}")
         for name in ("physics_hz", "mocap_hz", "robot_tau", "accel_factor", "servo_tau", "servo_rate_factor"):
