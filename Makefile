@@ -31,6 +31,8 @@ bench: $(STAMP)
 	$(PY) bench/verify_bench.py
 	$(PY) bench/runtime_bench.py
 	$(PY) bench/codec_bench.py
+	$(PY) bench/serial_line_bench.py
+	$(PY) bench/scaling_bench.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
