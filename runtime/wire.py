@@ -29,7 +29,8 @@ from planner.typed import TypedInputError, convert, decode_json, encode_json
 
 ErrorKind = Literal["bad_request", "infeasible", "failed", "busy"]
 ERROR_KINDS: tuple[str, ...] = get_args(ErrorKind)
-PLAN_METHODS = ("ocp", "ipopt", "linear")
+PlanMethod = Literal["ocp", "ipopt", "linear"]
+PLAN_METHODS: tuple[str, ...] = get_args(PlanMethod)
 
 
 class WireError(TypedInputError):
@@ -56,15 +57,6 @@ def loads(payload: bytes | bytearray | memoryview | str, where: str) -> Any:
 def dumps(obj: Any) -> bytes:
     """Compact UTF-8 JSON; refuses non-finite numbers."""
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
-
-
-def wire_number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise WireError(where, f"expected a number, got {type(value).__name__}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise WireError(where, f"must be finite, got {x}")
-    return x
 
 
 def _str(value: Any, where: str, *, nonempty: bool = True) -> str:
@@ -396,6 +388,20 @@ class ErrorReply:
         return cls(self.message)
 
 
+class _PlanQueryKeys(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The service keys of a plan query (see ``PlanQuery``)."""
+
+    method: PlanMethod = "ocp"
+    rate_hz: Annotated[float, Meta(gt=0)] = 50.0
+    client: Annotated[str, Meta(max_length=64)] = ""
+    timeout_s: Annotated[float, Meta(gt=0)] | None = None
+
+    def __post_init__(self) -> None:
+        _finite(self.rate_hz, "rate_hz")
+        if self.timeout_s is not None:
+            _finite(self.timeout_s, "timeout_s")
+
+
 @dataclass(frozen=True)
 class PlanQuery:
     """Query payload of ``keys.PLANNER_PLAN``: a request table (the request-file schema) plus
@@ -416,19 +422,12 @@ class PlanQuery:
     def __post_init__(self) -> None:
         if not isinstance(self.request, Mapping):
             raise WireError("request", f"expected an object, got {type(self.request).__name__}")
-        object.__setattr__(self, "method", _choice(self.method, "method", PLAN_METHODS))
-        rate = wire_number(self.rate_hz, "rate_hz")
-        if rate <= 0:
-            raise WireError("rate_hz", f"must be > 0, got {rate}")
-        object.__setattr__(self, "rate_hz", rate)
-        client = _str(self.client, "client", nonempty=False)
-        if len(client) > 64:
-            raise WireError("client", f"at most 64 characters, got {len(client)}")
+        given = {"method": self.method, "rate_hz": self.rate_hz, "client": self.client}
         if self.timeout_s is not None:
-            t = wire_number(self.timeout_s, "timeout_s")
-            if t <= 0:
-                raise WireError("timeout_s", f"must be > 0 s, got {t}")
-            object.__setattr__(self, "timeout_s", t)
+            given["timeout_s"] = self.timeout_s
+        keys_ = convert(given, _PlanQueryKeys, "PlanQuery", error=WireError)
+        for name in self.SERVICE_KEYS:
+            object.__setattr__(self, name, getattr(keys_, name))
 
     def to_dict(self) -> dict[str, Any]:
         out = {**dict(self.request), "method": self.method, "rate_hz": self.rate_hz}

@@ -140,9 +140,9 @@ def test_plan_query_splits_service_keys():
     q = PlanQuery.from_bytes(b'{"vehicle": "seven_cell", "method": "linear", "rate_hz": 100}')
     assert (dict(q.request), q.method, q.rate_hz) == ({"vehicle": "seven_cell"}, "linear", 100.0)
     assert PlanQuery.from_dict({"vehicle": "v"}).method == "ocp"
-    with pytest.raises(WireError, match=r"method: 'fast' is not one of: ocp, ipopt, linear"):
+    with pytest.raises(WireError, match=r"PlanQuery.method: 'fast' is not one of: ipopt, linear, ocp$"):
         PlanQuery.from_dict({"method": "fast"})
-    with pytest.raises(WireError, match=r"rate_hz: must be > 0"):
+    with pytest.raises(WireError, match=r"PlanQuery.rate_hz: expected float > 0.0, got 0$"):
         PlanQuery.from_dict({"rate_hz": 0})
     with pytest.raises(WireError, match=r"request: expected an object, got list"):
         PlanQuery.from_bytes(b"[]")
