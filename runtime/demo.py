@@ -234,7 +234,7 @@ def _vehicle_table(request: PlanRequest) -> dict[str, Any]:
 def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any]]:
     """Run the demo; (exit code, summary). Installs SIGINT/SIGTERM handlers while running."""
     from runtime.client import request_plan
-    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streamer import OUTCOME_EXIT_CODES, Streamer, StreamOutcome, StreamSettings
     from runtime.zenoh_bridge import open_session
 
     t_wall0 = time.monotonic()
@@ -301,8 +301,7 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
                                skipped=result.skipped)
                 if result.outcome is StreamOutcome.COMPLETED:
                     stop.wait(settings.settle_s)
-                code = {StreamOutcome.COMPLETED: 0, StreamOutcome.ABORTED: 130, StreamOutcome.PREEMPTED: 6,
-                        StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4}[result.outcome]
+                code = OUTCOME_EXIT_CODES[result.outcome]
                 if stop.is_set() and code == 0:
                     code = 130
             finally:

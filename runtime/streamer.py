@@ -86,6 +86,7 @@ class StreamOutcome(str, Enum):
     AGENT_LOST = "agent_lost"  # a required agent's liveliness token disappeared; Abort published
     LINK_LOST = "link_lost"  # the streamer's own session failed; the agents stop on their deadman
     OPERATOR_ABORT = "operator_abort"  # someone else's Abort (atugv abort, another tool): stopped, none published
+    FELL_BEHIND = "fell_behind"  # its ticks were late (skipped) for longer than max_late_s; Abort published
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,9 @@ class StreamSettings:
     is armed (False only in transport benchmarks); ``preflight`` the checks of the live
     vehicle before arming (``runtime.preflight``; None skips them: fakes in tests, or an
     operator's ``--no-preflight``); ``scaling`` slows the plan's clock while the worst reported
-    tracking error is large (``runtime.time_scaling``; None: the plan's own timing)."""
+    tracking error is large (``runtime.time_scaling``; None: the plan's own timing);
+    ``max_late_s`` (s): when every tick for this long was late (skipped, never sent late), the
+    streamer aborts (``fell_behind``) instead of reporting a run it did not stream."""
 
     start_in: float = 1.0
     rate_hz: float | None = None
@@ -115,6 +118,7 @@ class StreamSettings:
     verify: bool = True
     preflight: PreflightSettings | None = PreflightSettings()
     scaling: ScalingSettings | None = None  # slow the plan's clock when a cell falls behind (runtime.time_scaling)
+    max_late_s: float = 0.25  # consecutive late (skipped) ticks for this long: abort, the stream is not keeping up
 
     def __post_init__(self) -> None:
         _positive_or_zero(self.start_in, "--start-in")
@@ -124,6 +128,8 @@ class StreamSettings:
             _positive_or_zero(self.lead, "--lead")
         if not (_finite(self.alive_timeout) and self.alive_timeout > 0):
             raise BadInput(f"--alive-timeout: must be > 0 s, got {self.alive_timeout}")
+        if not (_finite(self.max_late_s) and self.max_late_s > 0):
+            raise BadInput(f"max_late_s: must be > 0 s, got {self.max_late_s}")
 
 
 def _finite(x: Any) -> TypeGuard[float]:
@@ -451,6 +457,7 @@ class Streamer:
                mono_start: float) -> StreamResult:
         """Publish every tick on time (or stop when interrupted)."""
         published = skipped = 0
+        late_since: float | None = None  # plan time of the first of consecutive late ticks
         pid = sched.plan_id
         for k in range(len(sched.t)):
             tk = float(sched.t[k])
@@ -464,7 +471,11 @@ class Streamer:
             if time.monotonic() > mono_start + tk:  # its t_exec has passed: never send late
                 skipped += 1
                 self._progress = (published, skipped)
+                late_since = tk if late_since is None else late_since
+                if tk - late_since >= self.settings.max_late_s:
+                    return self._fell_behind(abort_pub, t_start, published, skipped, tk - late_since)
                 continue
+            late_since = None
             t_exec = t_start + tk
             p, v, a = sched.p[k], sched.v[k], sched.a[k]
             last = k == len(sched.t) - 1
@@ -499,6 +510,7 @@ class Streamer:
         dt = sched.period
         end = float(sched.t[-1])
         published = skipped = 0
+        late_since: float | None = None
         pid = sched.plan_id
         j = 0
         while True:
@@ -515,7 +527,11 @@ class Streamer:
             p, v, a, k = sample_at(sched.t, sched.p, sched.v, sched.a, tau)
             if time.monotonic() > mono_start + tj:  # its t_exec has passed: never send late
                 skipped += 1
+                late_since = tj if late_since is None else late_since
+                if tj - late_since >= self.settings.max_late_s:
+                    return self._fell_behind(abort_pub, t_start, published, skipped, tj - late_since)
             else:
+                late_since = None
                 s, ds = clock.s, clock.ds
                 vs, as_ = v * s, a * (s * s) + v * ds
                 t_exec = t_start + tj
@@ -537,6 +553,12 @@ class Streamer:
         note = (f"time scaled: slowest clock rate {clock.s_lowest:.2f}, {tj:.2f} s for the plan's {end:.2f} s"
                 if clock.s_lowest < 1.0 else "")
         return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped, note)
+
+    def _fell_behind(self, abort_pub: Any, t_start: float, published: int, skipped: int, late_s: float) -> StreamResult:
+        why = (f"streamer fell behind: every tick for {late_s:.2f} s was late (the agents would hold without setpoints); "
+               "is this machine overloaded?")
+        self._publish_abort(abort_pub, why)
+        return StreamResult(StreamOutcome.FELL_BEHIND, self.schedule.plan_id, t_start, published, skipped, why)
 
     def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
         with self._lock:
@@ -642,7 +664,8 @@ def run_until_signalled(streamer: Streamer, who: str) -> StreamResult:
 def run_stream(args: Any) -> int:
     """``atugv stream PLAN.json|PLAN_ID [--start-in S] [--rate HZ] [--lead S]``.
     Exit 0 completed, 2 bad plan or pre-flight refused, 4 own link lost, 5 an agent missing or lost while
-    streaming, 6 preempted, 7 an operator's abort, 130 aborted (Ctrl-C/SIGTERM)."""
+    streaming, 6 preempted, 7 an operator's abort, 8 fell behind (ticks late for max_late_s; aborted),
+    130 aborted (Ctrl-C/SIGTERM)."""
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     settings = StreamSettings(start_in=args.start_in, rate_hz=args.rate, lead=args.lead,
@@ -663,7 +686,8 @@ def run_stream(args: Any) -> int:
 
 
 OUTCOME_EXIT_CODES = {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
-                      StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7}
+                      StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7,
+                      StreamOutcome.FELL_BEHIND: 8}
 
 
 def run_abort(args: Any) -> int:

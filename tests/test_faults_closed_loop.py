@@ -289,7 +289,11 @@ def loop(rig, plan):
             with cond:
                 assert cond.wait_for(lambda: need <= seen, 10.0), f"streamer session sees only {seen}"
             sub.undeclare()
-            streamer = Streamer(session, doc or plan, StreamSettings(start_in=0.5, alive_timeout=3.0, verify=verify))
+            # lead 0.1 s (not one period): this streamer shares its process (and the GIL) with the
+            # simulator and the watchers; on a loaded machine its ticks woke > 20 ms late and were
+            # all skipped (never sent late), leaving the agents armed without a setpoint
+            streamer = Streamer(session, doc or plan, StreamSettings(start_in=0.5, alive_timeout=3.0, verify=verify,
+                                                                     lead=0.1))
             box: dict = {}
 
             def run():

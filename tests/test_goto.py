@@ -210,7 +210,8 @@ def test_time_scaling_slows_the_plan_for_a_slowed_robot_and_completes(rig, plan_
     rig.sim.settings = SimSettings(speed_factors=((2, 0.4),))
     try:
         with open_session(peer_settings(connect=[rig.endpoint])) as s2:
-            streamer = Streamer(s2, doc, StreamSettings(start_in=0.5, alive_timeout=5.0, scaling=ScalingSettings()))
+            streamer = Streamer(s2, doc, StreamSettings(start_in=0.5, alive_timeout=5.0, scaling=ScalingSettings(),
+                                                              lead=0.1))  # in-process beside the simulator
             result = streamer.run()
     finally:
         rig.sim.settings = SimSettings()

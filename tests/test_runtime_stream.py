@@ -280,6 +280,20 @@ def test_stream_setpoints_in_order_at_the_plan_rate(net, agents, short_plan):
 
 
 @pytest.mark.timeout(30)
+def test_a_streamer_that_falls_behind_aborts_instead_of_reporting_completion(net, agents, long_plan):
+    """With no lead every tick's t_exec has passed when its turn comes (each is skipped, never
+    sent late): after max_late_s of that the streamer aborts, it does not call the run complete."""
+    a, _, _ = net
+    fa = agents()
+    streamer = Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05, lead=0.0, max_late_s=0.2))
+    result = streamer.run()
+    assert result.outcome is StreamOutcome.FELL_BEHIND
+    assert result.message.startswith("streamer fell behind: every tick for 0.2")
+    assert result.published == 0 and 10 <= result.skipped < len(long_plan["samples"]["t"])
+    assert fa.aborts.get(timeout=5) == Abort(result.message)
+
+
+@pytest.mark.timeout(30)
 def test_stop_publishes_abort(net, agents, long_plan):
     a, _, _ = net
     fa = agents()
