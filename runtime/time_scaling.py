@@ -71,7 +71,9 @@ def admissible_rate_change(v: np.ndarray, a: np.ndarray, s: float, a_max: float)
         lo, hi = max(lo, (-ab - r) / bb), min(hi, (-ab + r) / bb)
     if lo > hi:
         return 0.0, 0.0
-    return lo, hi
+    # s' = 0 keeps the plan's own accelerations (within a_max): keep it in despite rounding when
+    # a cell is exactly at a_max (the interval then shrinks to a point within 1e-16 of 0)
+    return min(lo, 0.0), max(hi, 0.0)
 
 
 class PlanClock:

@@ -13,6 +13,16 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
 
+# Property tests: derandomized by default, so a run of `make test` (and CI) tries the same
+# examples every time and cannot fail by the luck of the draw; `pytest --hypothesis-profile
+# explore` draws new examples (more of them) to look for counter-examples, which then go into
+# an @example.
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
+_hypothesis_settings.register_profile("explore", max_examples=2000, deadline=None)
+_hypothesis_settings.load_profile("ci")
+
 
 @pytest.fixture(scope="session")
 def planner_instance():

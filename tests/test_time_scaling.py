@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from planner.errors import BadInput
@@ -36,6 +36,7 @@ vec = st.tuples(st.floats(-1, 1), st.floats(-1, 1))
 
 
 @settings(max_examples=300, deadline=None)
+@example(v=[(0.0, 0.0), (0.0, 0.0), (0.0, 1.0)], a=[(0.0, 0.0), (0.0, 1.0), (0.0, 1.0), (0.0, 0.0), (0.0, 0.0)], s=1.0)
 @given(v=st.lists(vec, min_size=1, max_size=5), a=st.lists(vec, min_size=5, max_size=5), s=st.floats(0.2, 1.0))
 def test_admissible_interval_holds_zero_and_its_ends_are_tight(v, a, s):
     a_max = 0.3
