@@ -208,6 +208,7 @@ class PlanDocument(msgspec.Struct, omit_defaults=True, frozen=True, forbid_unkno
     active_constraints: tuple[str, ...]
     samples: PlanSamples
     verification: dict[str, Any] | None = None
+    map: dict[str, Any] | None = None  # the map the corridor was found on (path, digest, bottleneck, ...)
 
     def __post_init__(self) -> None:
         s = self.samples

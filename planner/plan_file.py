@@ -63,6 +63,8 @@ def build_plan(
         "active_constraints": active_constraints or [],
         "samples": samples_to_dict(samples, request, rate_hz),
     }
+    if request.map_info is not None:
+        doc["map"] = dict(request.map_info)  # where the corridor came from (the request holds the corridor itself)
     doc["id"] = plan_id(doc)
     return doc
 

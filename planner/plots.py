@@ -20,6 +20,21 @@ def _figure_png(fig: Any) -> bytes:
     return buf.getvalue()
 
 
+def _map_of(doc: PlanDocument) -> Any:
+    """The occupancy grid the plan's corridor was found on, when its file is still there and
+    unchanged (same digest); else None (the top view then shows the corridor only)."""
+    if not doc.map or not isinstance(doc.map.get("file"), str):
+        return None
+    from planner.errors import BadInput
+    from planner.occupancy import load_map
+
+    try:
+        grid = load_map(doc.map["file"], unknown=doc.map.get("unknown", "obstacle"))
+    except BadInput:
+        return None
+    return grid if grid.digest == doc.map.get("digest") else None
+
+
 def plot_plan(plan: PlanDocument | Mapping[str, Any], prefix: str | Path) -> list[Path]:
     """Write ``PREFIX_xy.png``, ``PREFIX_coordinates.png`` and ``PREFIX_top.png``; returns the paths."""
     import matplotlib
@@ -65,7 +80,14 @@ def plot_plan(plan: PlanDocument | Mapping[str, Any], prefix: str | Path) -> lis
     out.append(write_bytes_atomic(prefix.with_name(prefix.name + "_coordinates.png"), _figure_png(fig)))
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 7))
+    grid = _map_of(doc)
+    if grid is not None:
+        x0, y0, x1, y1 = grid.extent
+        fig, ax = plt.subplots(figsize=(12, max(4.0, 12 * (y1 - y0) / (x1 - x0))))
+        ax.imshow(grid.occupied, cmap="Greys", vmin=0, vmax=1.5, extent=(x0, x1, y0, y1), interpolation="nearest",
+                  zorder=0)
+    else:
+        fig, ax = plt.subplots(figsize=(7, 7))
     for reg in doc.corridor:
         ax.add_patch(Polygon(np.asarray(reg.vertices), closed=True, fc=(0.85, 0.92, 1.0), ec="steelblue", alpha=0.6))
     links = doc.vehicle.links

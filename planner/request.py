@@ -73,6 +73,7 @@ class PlanRequest:
     objective: Objective = Objective.TIME
     duration: float | None = None  # s, required for Objective.EFFORT
     source: Mapping[str, Any] | None = None  # the request as given (vehicle resolved by name/path)
+    map_info: Mapping[str, Any] | None = None  # the map the corridor was found on (path, digest, route, regions)
 
     @property
     def limits(self) -> Limits:
@@ -176,15 +177,22 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
         check_tightened(rt.limits.given(), vehicle.limits, "limits")
         check_limits(limits, "limits")
         vehicle = vehicle.with_limits(limits)
-    if not rt.corridor:
-        raise BadInput("corridor: need at least one region")
-    check_count(len(rt.corridor), BOUNDS.max_regions, "corridor", "regions")
     start = _pose(rt.start, "start", is_goal=False)
     goal = _pose(rt.goal, "goal", is_goal=True)
     start, goal = _wrapped(start, goal)
     _check_strains(start, vehicle, "start")
     _check_strains(goal, vehicle, "goal")
-    corridor = tuple(region_from_table(r, k) for k, r in enumerate(rt.corridor))
+    map_info = None
+    if rt.map is not None:
+        if rt.corridor:
+            raise BadInput("map: give a map or a corridor, not both")
+        corridor_tables, map_info = _corridor_from_map(rt, vehicle, start, goal, base_dir, allow_paths)
+    else:
+        if not rt.corridor:
+            raise BadInput("corridor: need at least one region (or a map)")
+        corridor_tables = list(rt.corridor)
+    check_count(len(corridor_tables), BOUNDS.max_regions, "corridor", "regions")
+    corridor = tuple(region_from_table(r, k) for k, r in enumerate(corridor_tables))
     check_extent([("start.d", start.translation())] + ([("goal.d", goal.d)] if goal.d is not None else [])
                  + [(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
     objective, duration = rt.objective.minimize, rt.objective.duration
@@ -202,7 +210,34 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
         objective=objective,
         duration=duration,
         source=copy.deepcopy(dict(table)),
+        map_info=map_info,
     )
+
+
+def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Pose, base_dir: Path | None,
+                       allow_paths: bool) -> tuple[list[Any], dict[str, Any]]:
+    """The corridor tables found on the request's map, and what the plan records of the map."""
+    from planner.feasibility import narrowest_width
+    from planner.map_regions import corridor_from_map
+    from planner.occupancy import load_map
+    from planner.request_model import MapTable, RegionTable
+
+    spec = rt.map if isinstance(rt.map, MapTable) else MapTable(str(rt.map))
+    if not allow_paths:
+        raise BadInput("map: a map file on the service's machine is not accepted yet; send the corridor")
+    if goal.d is None:
+        raise BadInput("goal.d: required with a map (the route needs the goal's position)")
+    path = Path(spec.path)
+    if not path.is_absolute() and base_dir is not None:
+        path = base_dir / path
+    grid = load_map(path, unknown=spec.unknown)
+    w_min = narrowest_width(vehicle, vehicle.limits.clearance)
+    found = corridor_from_map(grid, start.translation(), goal.d, w_min)
+    tables = [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
+    info = {"path": str(spec.path), "file": str(path.resolve()), "digest": grid.digest, "unknown": spec.unknown, "min_width": w_min,
+            "bottleneck": {"width": found.bottleneck[0], "at": list(found.bottleneck[1])},
+            "overlaps": list(found.overlaps), "route_length": float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum())}
+    return tables, info
 
 
 def load_request(path: str | Path) -> PlanRequest:

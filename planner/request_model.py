@@ -121,6 +121,14 @@ class ObjectiveTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         _finite(self)
 
 
+class MapTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An occupancy-grid map (ROS ``map_server`` YAML, relative to the request file) from which
+    the corridor is found; ``unknown`` pixels are obstacles unless "free"."""
+
+    path: Annotated[str, Meta(min_length=1)]
+    unknown: Literal["obstacle", "free"] = "obstacle"
+
+
 class RequestTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """A planning request: the vehicle (a shipped name, a file path, or an inline table),
     start (default: the reference shape at the origin; ``"current"``: the measured pose, which
@@ -132,7 +140,8 @@ class RequestTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     goal: PoseTable | None = None
     limits: LimitsTable | None = None
     corridor: tuple[RegionTable, ...] = ()
+    map: Annotated[str, Meta(min_length=1)] | MapTable | None = None  # instead of corridor: found on the map
     objective: ObjectiveTable = msgspec.field(default_factory=ObjectiveTable)
 
 
-__all__ = ["CellTable", "LimitsTable", "Objective", "ObjectiveTable", "PoseTable", "RegionTable", "RequestTable", "VehicleTable"]
+__all__ = ["CellTable", "LimitsTable", "MapTable", "Objective", "ObjectiveTable", "PoseTable", "RegionTable", "RequestTable", "VehicleTable"]

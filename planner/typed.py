@@ -146,6 +146,9 @@ def _walk(root: Any, tokens: list[str]) -> Any:
     node: Any = inspect.type_info(root)
     for tok in tokens:
         node = _unwrap(node)
+        if isinstance(node, inspect.UnionType):  # e.g. a path or a table: below it, the table
+            structs = [t for t in node.types if isinstance(t, inspect.StructType)]
+            node = structs[0] if len(structs) == 1 else node
         if isinstance(node, inspect.StructType):
             node = next((f.type for f in node.fields if f.encode_name == tok), None)
         elif isinstance(node, (inspect.ListType, inspect.VarTupleType, inspect.SetType, inspect.FrozenSetType)):

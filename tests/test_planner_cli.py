@@ -23,7 +23,7 @@ vertices = [[-2.0, -2.0], [3.0, -2.0], [3.0, 2.0], [-2.0, 2.0]]
 
 BAD = [
     ("malformed toml", "vehicle = [", r"malformed toml"),
-    ("unknown key", "speed = 3\n" + ROOM, r"request\.speed: unknown key \(allowed: vehicle, start, goal, limits, corridor, objective\)"),
+    ("unknown key", "speed = 3\n" + ROOM, r"request\.speed: unknown key \(allowed: vehicle, start, goal, limits, corridor, map, objective\)"),
     ("wrong type", ROOM.replace('d = [1.0, 0.5]', 'd = ["x", 0.5]'), r"goal\.d\[0\]: expected float, got str"),
     ("non-convex region", ROOM.replace("[3.0, 2.0], [-2.0, 2.0]", "[0.0, 0.0], [3.0, 2.0], [-2.0, 2.0]"), r"corridor\[0\]: not convex"),
     ("start outside", ROOM + "\n[start]\nd = [-1.9, 0.0]\n", r"start: cell 1 is outside corridor\[0\] by"),

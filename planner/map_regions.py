@@ -1,0 +1,242 @@
+"""From an occupancy grid to a corridor: a route on the grid, then convex free regions along it.
+
+1. **Route.** Dijkstra (``scipy.sparse.csgraph``) over the 8-connected free pixels from the
+   start's pixel to the goal's, each step costing its length, times up to 3 as the pixel's
+   clearance (distance to the nearest blocked pixel, ``scipy.ndimage``) falls from ``w_min``
+   to ``w_min / 2`` and times ``squeeze_penalty`` below half the vehicle's minimum width ``w_min`` (``planner.feasibility.narrowest_width``: every
+   admissible shape with its disks and clearance). The route's narrowest point is its
+   bottleneck; when it is narrower than ``w_min`` there is no corridor (``Infeasible``, naming
+   the gap's width and coordinates).
+2. **Regions** (``grow_region``), in the spirit of IRIS with a point instead of an ellipse:
+   from a seed, every blocked pixel square near it, nearest first, that the planes so far do
+   not already exclude adds the half-plane through its point closest to the seed, facing the
+   seed. The map's border is a blocked wall too. The result is convex, contains the seed, and
+   holds no blocked pixel square, exactly (no contour approximation). Each plane is at least
+   the seed's clearance away from the seed.
+3. **Chain.** The first seed is the start. Each next seed is the farthest route point that lies
+   ``w_min / 2`` inside the current region, until a region holds the goal. A seed's clearance
+   is at least ``w_min / 2``, so consecutive regions share a disk of diameter ``w_min``: their
+   overlap is at least the vehicle's minimum width (checked, ``polygon_min_width``).
+
+Units: m. Only the pixels within ``reach_m`` of a seed are considered for its region (the
+map's border bounds it anyway).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner.corridor import polygon_min_width
+from planner.errors import BadInput, Infeasible
+from planner.occupancy import OccupancyGrid
+
+
+@dataclass(frozen=True)
+class RegionSettings:
+    """``squeeze_penalty``: cost factor of route steps with less than ``w_min / 2`` clearance;
+    ``reach_m``: pixels farther from a seed are not looked at; ``max_regions``: bound on the
+    chain; ``max_vertices``: a region with more edges is refused (the planner's bound)."""
+
+    squeeze_penalty: float = 100.0
+    reach_m: float = 12.0
+    max_regions: int = 64
+    max_vertices: int = 64
+
+
+@dataclass(frozen=True)
+class MapCorridor:
+    """The regions (each (V, 2) vertices, counter-clockwise), the route (K, 2) (m), the
+    route's bottleneck (width m, at (x, y)), ``w_min`` (m) and the widths of the overlaps."""
+
+    regions: tuple[np.ndarray, ...]
+    route: np.ndarray
+    bottleneck: tuple[float, tuple[float, float]]
+    w_min: float
+    overlaps: tuple[float, ...] = field(default=())
+
+    def to_tables(self) -> list[dict[str, list[list[float]]]]:
+        """The corridor as request tables (``[[corridor]] vertices``)."""
+        return [{"vertices": [[float(x), float(y)] for x, y in r]} for r in self.regions]
+
+
+def clearance_map(grid: OccupancyGrid) -> np.ndarray:
+    """(H, W) distance (m) from each pixel centre to the nearest blocked pixel's square (the
+    map's border counts as blocked); 0 on blocked pixels."""
+    from scipy import ndimage
+
+    free = np.pad(~grid.occupied, 1, constant_values=False)
+    dist = ndimage.distance_transform_edt(free)[1:-1, 1:-1]
+    # centre-to-centre pixels -> centre to the blocked square's nearest edge (half a pixel less)
+    return np.maximum(0.0, (dist - 0.5) * grid.resolution)
+
+
+def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float], goal: tuple[float, float], w_min: float,
+          settings: RegionSettings = RegionSettings()) -> tuple[np.ndarray, tuple[float, tuple[float, float]]]:
+    """The route's pixel centres (K, 2) (m) and its bottleneck (clearance x 2 m, at (x, y))."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    h, w = grid.shape
+    for name, (x, y) in (("start", start), ("goal", goal)):
+        if not grid.is_free_at(x, y):
+            raise BadInput(f"{name}.d ({x:.3f}, {y:.3f}): inside an obstacle or outside the map {grid.source}")
+    free = ~grid.occupied
+    idx = -np.ones((h, w), dtype=np.int64)
+    idx[free] = np.arange(int(free.sum()))
+    # full cost beyond w_min of clearance (room to turn), up to 2x down to w_min / 2, squeeze_penalty below
+    penalty = np.where(clearance < w_min / 2, settings.squeeze_penalty,
+                       1.0 + np.clip((w_min - clearance) / w_min, 0.0, 1.0) * 2.0)
+    rows, cols, costs = [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        here = (slice(max(0, -dr), h - max(0, dr)), slice(max(0, -dc), w - max(0, dc)))
+        there = (slice(max(0, dr), h + min(0, dr)), slice(max(0, dc), w + min(0, dc)))
+        ia, ib = idx[here], idx[there]
+        ok = (ia >= 0) & (ib >= 0)
+        step = math.hypot(dr, dc) * grid.resolution
+        rows.append(ia[ok])
+        cols.append(ib[ok])
+        costs.append(step * 0.5 * (penalty[here][ok] + penalty[there][ok]))
+    n = int(free.sum())
+    graph = coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    sr, sc = grid.pixel(*start)
+    gr, gc = grid.pixel(*goal)
+    s, g = int(idx[sr, sc]), int(idx[gr, gc])
+    dist, pred = dijkstra(graph, directed=False, indices=s, return_predecessors=True)
+    if not math.isfinite(dist[g]):
+        raise Infeasible(f"map {grid.source}: the goal ({goal[0]:.2f}, {goal[1]:.2f}) is not reachable from the start "
+                         f"({start[0]:.2f}, {start[1]:.2f}) through free pixels")
+    chain = [g]
+    while chain[-1] != s:
+        chain.append(int(pred[chain[-1]]))
+    chain.reverse()
+    flat_rows, flat_cols = np.nonzero(free)  # the order of idx
+    pr, pc = flat_rows[chain], flat_cols[chain]
+    pts = grid.center(pr, pc)
+    cl = clearance[pr, pc]
+    # the bottleneck away from the ends (the vehicle's own start and goal poses are checked elsewhere)
+    inner = slice(1, -1) if len(cl) > 2 else slice(None)
+    k = int(np.argmin(cl[inner])) + (1 if len(cl) > 2 else 0)
+    return pts, (2.0 * float(cl[k]), (float(pts[k, 0]), float(pts[k, 1])))
+
+
+def blocked_squares(grid: OccupancyGrid) -> np.ndarray:
+    """(K, 2) centres (m) of the blocked pixels with a free 8-neighbour (the others are behind them)."""
+    from scipy import ndimage
+
+    occ = grid.occupied
+    near_free = ndimage.binary_dilation(~occ, structure=np.ones((3, 3), bool))
+    r, c = np.nonzero(occ & near_free)
+    return grid.center(r, c)
+
+
+def grow_region(seed: tuple[float, float], squares: np.ndarray, half: float, bbox: tuple[float, float, float, float],
+                reach_m: float = 12.0) -> tuple[np.ndarray, np.ndarray]:
+    """Half-planes (A (m, 2), b (m,)), ``A x <= b``, of a convex region around ``seed`` that
+    excludes every axis-aligned square (centres ``squares``, half side ``half``) and stays in
+    ``bbox`` (x0, y0, x1, y1) and within ``reach_m`` of the seed along each axis (the squares
+    looked at)."""
+    c = np.asarray(seed, dtype=float)
+    # the map, and the box of the pixels looked at: beyond ``reach_m`` nothing is known to be free
+    x0, y0 = max(bbox[0], c[0] - reach_m), max(bbox[1], c[1] - reach_m)
+    x1, y1 = min(bbox[2], c[0] + reach_m), min(bbox[3], c[1] + reach_m)
+    planes_a = [np.array([-1.0, 0.0]), np.array([1.0, 0.0]), np.array([0.0, -1.0]), np.array([0.0, 1.0])]
+    planes_b = [-x0, x1, -y0, y1]
+    near = squares[np.abs(squares - c).max(axis=1) <= reach_m]
+    if len(near):
+        closest = np.clip(c, near - half, near + half)
+        gap = np.linalg.norm(closest - c, axis=1)
+        if gap.min() <= 1e-12:
+            raise BadInput(f"region seed ({c[0]:.3f}, {c[1]:.3f}): inside a blocked pixel")
+        order = np.argsort(gap, kind="stable")
+        alive = np.ones(len(near), dtype=bool)
+        for i in order:
+            if not alive[i]:
+                continue
+            n = (closest[i] - c) / gap[i]
+            b = float(n @ closest[i])
+            planes_a.append(n)
+            planes_b.append(b)
+            # a square lies beyond the plane when its corner nearest the seed side does
+            alive &= near @ n - half * (abs(n[0]) + abs(n[1])) < b - 1e-12
+    return np.array(planes_a), np.array(planes_b)
+
+
+def polygon_of(a: np.ndarray, b: np.ndarray, inside: tuple[float, float]) -> np.ndarray:
+    """Counter-clockwise vertices (V, 2) of ``{x: A x <= b}`` (bounded) around an inside point."""
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+    hs = HalfspaceIntersection(np.hstack([a, -b[:, None]]), np.asarray(inside, dtype=float))
+    pts = hs.intersections
+    hull = ConvexHull(pts)
+    return pts[hull.vertices]  # scipy orders 2-D hull vertices counter-clockwise
+
+
+def _inside(poly: np.ndarray, p: np.ndarray, margin: float) -> bool:
+    """``p`` at least ``margin`` (m) inside the convex counter-clockwise polygon ``poly``."""
+    e = np.roll(poly, -1, axis=0) - poly
+    outward = np.stack([e[:, 1], -e[:, 0]], axis=1) / np.linalg.norm(e, axis=1)[:, None]
+    return bool(np.all(np.einsum("ij,ij->i", outward, p - poly) <= -margin + 1e-12))
+
+
+def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float], w_min: float,
+                      settings: RegionSettings = RegionSettings()) -> MapCorridor:
+    """Regions from ``start`` to ``goal`` (translations, m) for a vehicle of minimum width
+    ``w_min`` (m); ``Infeasible`` when the route squeezes below ``w_min`` (naming where)."""
+    if not w_min > 0:
+        raise BadInput(f"minimum width: must be > 0 m, got {w_min}")
+    clearance = clearance_map(grid)
+    path, (gap, at) = route(grid, clearance, start, goal, w_min, settings)
+    if gap < w_min:
+        raise Infeasible(f"map {grid.source}: the best route's narrowest gap is {gap:.3f} m wide at ({at[0]:.2f}, {at[1]:.2f}), "
+                         f"the vehicle needs {w_min:.3f} m (its narrowest shape with its disks and clearance)")
+    squares = blocked_squares(grid)
+    half = grid.resolution / 2
+    bbox = grid.extent
+    regions: list[np.ndarray] = []
+    seed_k = 0
+    goal_p = np.asarray(goal, dtype=float)
+    while True:
+        if len(regions) >= settings.max_regions:
+            raise Infeasible(f"map {grid.source}: more than {settings.max_regions} regions along the route")
+        seed = path[seed_k]
+        a, b = grow_region((float(seed[0]), float(seed[1])), squares, half, bbox, settings.reach_m)
+        poly = polygon_of(a, b, (float(seed[0]), float(seed[1])))
+        if len(poly) > settings.max_vertices:
+            raise Infeasible(f"map {grid.source}: the region around ({seed[0]:.2f}, {seed[1]:.2f}) has {len(poly)} edges "
+                             f"(limit {settings.max_vertices})")
+        regions.append(poly)
+        if _inside(poly, goal_p, w_min / 2):
+            break
+        # the farthest route point w_min / 2 inside this region, beyond the current seed
+        ahead = [k for k in range(seed_k + 1, len(path)) if _inside(poly, path[k], w_min / 2)]
+        nxt = max(ahead) if ahead else seed_k + 1
+        if nxt >= len(path):
+            break
+        seed_k = nxt
+    # the goal's own region (as large as the goal's surroundings allow), when the last one is not it
+    a, b = grow_region((float(goal_p[0]), float(goal_p[1])), squares, half, bbox, settings.reach_m)
+    goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
+    if _overlap_width(regions[-1], goal_poly) >= w_min and not _same(regions[-1], goal_poly):
+        regions.append(goal_poly)
+    overlaps = tuple(_overlap_width(p, q) for p, q in zip(regions, regions[1:], strict=False))
+    return MapCorridor(tuple(regions), path, (gap, at), w_min, overlaps)
+
+
+def _same(p: np.ndarray, q: np.ndarray) -> bool:
+    return p.shape == q.shape and bool(np.allclose(np.sort(p, axis=0), np.sort(q, axis=0)))
+
+
+def _overlap_width(p: np.ndarray, q: np.ndarray) -> float:
+    from shapely.geometry import Polygon
+
+    inter = Polygon(p).intersection(Polygon(q))
+    if inter.is_empty or inter.geom_type != "Polygon":
+        return 0.0
+    return float(polygon_min_width(np.asarray(inter.exterior.coords)[:-1]))
+
+
+__all__ = ["MapCorridor", "RegionSettings", "blocked_squares", "clearance_map", "corridor_from_map", "grow_region",
+           "polygon_of", "route"]

@@ -1,0 +1,180 @@
+"""Occupancy grids: a ROS ``map_server`` map (YAML + PGM/PNG) as a boolean obstacle grid.
+
+The YAML keys are those of ``map_server`` (ROS 2 Navigation): ``image`` (path relative to the
+YAML file), ``resolution`` (m/pixel), ``origin`` [x, y, yaw] (m, m, rad: the lower-left
+pixel's corner; a non-zero yaw is refused), ``negate``, ``occupied_thresh``, ``free_thresh``,
+``mode`` (``trinary`` default, ``scale`` or ``raw``). As ``map_server`` does, a pixel's
+occupancy is ``p = (255 - v) / 255`` (``v`` / 255 with ``negate``; colour pixels are averaged):
+occupied when ``p > occupied_thresh``, free when ``p < free_thresh``, unknown otherwise; in
+``raw`` mode the pixel value is the occupancy in percent (0-100) and anything else is unknown.
+Unknown pixels are obstacles unless ``unknown="free"``. Row 0 of ``occupied`` is the image's
+top row; world y grows upwards. Units: m.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from planner.errors import BadInput
+
+MAX_PIXELS = 50_000_000  # a 7 km^2 map at 1 cm; beyond it the map is refused before decoding
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyGrid:
+    """``occupied`` (H, W) bool (row 0 at the top), ``resolution`` (m/pixel), ``origin`` (x, y)
+    of the lower-left corner (m), the image's SHA-256 ``digest`` and where it came from."""
+
+    occupied: np.ndarray
+    resolution: float
+    origin: tuple[float, float]
+    digest: str
+    source: str
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.occupied.shape[0], self.occupied.shape[1]
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, y_min, x_max, y_max) of the map (m)."""
+        h, w = self.shape
+        x0, y0 = self.origin
+        return x0, y0, x0 + w * self.resolution, y0 + h * self.resolution
+
+    def center(self, row: np.ndarray | int, col: np.ndarray | int) -> np.ndarray:
+        """World (x, y) (m) of pixel centres, shape (..., 2)."""
+        h = self.shape[0]
+        x = self.origin[0] + (np.asarray(col) + 0.5) * self.resolution
+        y = self.origin[1] + (h - np.asarray(row) - 0.5) * self.resolution
+        return np.stack([x, y], axis=-1)
+
+    def pixel(self, x: float, y: float) -> tuple[int, int]:
+        """(row, col) of the pixel holding world point (x, y); may be outside the grid."""
+        h = self.shape[0]
+        col = math.floor((x - self.origin[0]) / self.resolution)
+        row = h - 1 - math.floor((y - self.origin[1]) / self.resolution)
+        return row, col
+
+    def is_free_at(self, x: float, y: float) -> bool:
+        row, col = self.pixel(x, y)
+        h, w = self.shape
+        return 0 <= row < h and 0 <= col < w and not bool(self.occupied[row, col])
+
+
+def _number(table: dict, key: str, where: str, lo: float, hi: float, default: float | None = None) -> float:
+    if key not in table:
+        if default is None:
+            raise BadInput(f"{where}.{key}: required")
+        return default
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+        raise BadInput(f"{where}.{key}: expected a number in [{lo:g}, {hi:g}], got {v!r}")
+    return float(v)
+
+
+MAP_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh", "mode")
+
+
+def load_map(path: str | Path, *, unknown: Literal["obstacle", "free"] = "obstacle") -> OccupancyGrid:
+    """Read a ``map_server`` YAML file and its image; ``BadInput`` naming the file and key."""
+    import yaml
+
+    path = Path(path)
+    where = f"map {path}"
+    try:
+        table = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise BadInput(f"{where}: cannot read: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise BadInput(f"{where}: not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(table, dict):
+        raise BadInput(f"{where}: expected a table of {', '.join(MAP_KEYS)}")
+    unknown_keys = sorted(set(table) - set(MAP_KEYS))
+    if unknown_keys:
+        raise BadInput(f"{where}.{unknown_keys[0]}: unknown key (allowed: {', '.join(MAP_KEYS)})")
+    if not isinstance(table.get("image"), str) or not table["image"]:
+        raise BadInput(f"{where}.image: required, a path to a PGM or PNG image")
+    resolution = _number(table, "resolution", where, 1e-4, 100.0)
+    origin = table.get("origin", [0.0, 0.0, 0.0])
+    if (not isinstance(origin, list) or len(origin) != 3
+            or not all(isinstance(o, (int, float)) and not isinstance(o, bool) and math.isfinite(o) for o in origin)):
+        raise BadInput(f"{where}.origin: expected [x, y, yaw] numbers, got {origin!r}")
+    if abs(origin[2]) > 1e-9:
+        raise BadInput(f"{where}.origin: yaw {origin[2]} rad: rotated maps are not supported (rotate the image)")
+    negate = table.get("negate", 0)
+    if negate not in (0, 1, True, False):
+        raise BadInput(f"{where}.negate: expected 0 or 1, got {negate!r}")
+    occ = _number(table, "occupied_thresh", where, 0.0, 1.0, 0.65)
+    free = _number(table, "free_thresh", where, 0.0, 1.0, 0.25)
+    if not free < occ:
+        raise BadInput(f"{where}: free_thresh {free} must be below occupied_thresh {occ}")
+    mode = table.get("mode", "trinary")
+    if mode not in ("trinary", "scale", "raw"):
+        raise BadInput(f"{where}.mode: '{mode}' is not one of: trinary, scale, raw")
+    image = (path.parent / table["image"])
+    values, digest = _read_image(image, f"{where}.image")
+    return grid_from_values(values, resolution, (float(origin[0]), float(origin[1])), negate=bool(negate),
+                            occupied_thresh=occ, free_thresh=free, mode=mode, unknown=unknown, digest=digest,
+                            source=str(path))
+
+
+def _read_image(path: Path, where: str) -> tuple[np.ndarray, str]:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise BadInput(f"{where}: cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        import io
+
+        with Image.open(io.BytesIO(data)) as img:
+            w, h = img.size
+            if w * h > MAX_PIXELS:
+                raise BadInput(f"{where}: {w} x {h} pixels, more than {MAX_PIXELS}")
+            if img.mode in ("RGB", "RGBA", "P", "LA"):
+                arr = np.asarray(img.convert("RGB"), dtype=float).mean(axis=2)
+            else:
+                arr = np.asarray(img.convert("L"), dtype=float)
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise BadInput(f"{where}: {path} is not a readable image ({exc})") from None
+    return arr, hashlib.sha256(data).hexdigest()
+
+
+def grid_from_values(values: np.ndarray, resolution: float, origin: tuple[float, float], *, negate: bool = False,
+                     occupied_thresh: float = 0.65, free_thresh: float = 0.25, mode: str = "trinary",
+                     unknown: str = "obstacle", digest: str = "", source: str = "") -> OccupancyGrid:
+    """The grid of 8-bit pixel ``values`` (H, W) as ``map_server`` reads them (see the module)."""
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 2 or v.size == 0:
+        raise BadInput(f"map {source}: image must be a non-empty 2-D grid, got shape {v.shape}")
+    if mode == "raw":
+        occupied = v > occupied_thresh * 100.0
+        is_unknown = v > 100.0
+        is_free = ~occupied & ~is_unknown
+    else:
+        p = v / 255.0 if negate else (255.0 - v) / 255.0
+        occupied = p > occupied_thresh
+        is_free = p < free_thresh
+        is_unknown = ~occupied & ~is_free
+    blocked = occupied | (is_unknown if unknown == "obstacle" else np.zeros_like(occupied))
+    if not (~blocked).any():
+        raise BadInput(f"map {source}: no free pixel (thresholds occupied {occupied_thresh}, free {free_thresh}, "
+                       f"unknown pixels {'blocked' if unknown == 'obstacle' else 'free'})")
+    return OccupancyGrid(blocked, float(resolution), origin, digest, source)
+
+
+def grid_summary(grid: OccupancyGrid) -> dict[str, Any]:
+    h, w = grid.shape
+    return {"source": grid.source, "digest": grid.digest, "pixels": [w, h], "resolution": grid.resolution,
+            "origin": list(grid.origin), "free_fraction": float((~grid.occupied).mean())}
+
+
+__all__ = ["MAP_KEYS", "OccupancyGrid", "grid_from_values", "grid_summary", "load_map"]

@@ -1,0 +1,205 @@
+"""Planning on a map: the map_server loader, the route and regions, the request's ``map`` key."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from shapely.geometry import Polygon, box
+from shapely.ops import unary_union
+
+from planner.errors import BadInput, Infeasible
+from planner.feasibility import narrowest_width
+from planner.map_regions import corridor_from_map
+from planner.occupancy import grid_from_values, load_map
+from planner.request import load_request
+from planner.vehicle import load_vehicle
+
+ROOT = Path(__file__).resolve().parent.parent
+MAPS = ROOT / "configs" / "maps"
+FOUR = load_vehicle("four_cell")
+W_FOUR = narrowest_width(FOUR, FOUR.limits.clearance)
+
+
+def write_map(tmp: Path, pixels: np.ndarray, name: str = "m", suffix: str = "pgm", **yaml_keys) -> Path:
+    Image.fromarray(pixels.astype(np.uint8)).save(tmp / f"{name}.{suffix}")
+    keys = {"image": f"{name}.{suffix}", "resolution": 0.05, "origin": [0.0, 0.0, 0.0], "negate": 0,
+            "occupied_thresh": 0.65, "free_thresh": 0.25, **yaml_keys}
+    path = tmp / f"{name}.yaml"
+    path.write_text("\n".join(f"{k}: {json.dumps(v)}" for k, v in keys.items()) + "\n")
+    return path
+
+
+# --- the loader -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name, shape, origin, free", [("depot", (307, 604), (0.0, 0.0), (0.95, 0.99)),
+                                                       ("tb3_sandbox", (384, 384), (-10.0, -10.0), (0.03, 0.08))])
+def test_shipped_maps_load(name, shape, origin, free):
+    g = load_map(MAPS / f"{name}.yaml")
+    assert g.shape == shape and g.resolution == 0.05 and g.origin == origin
+    assert free[0] < (~g.occupied).mean() < free[1]
+    assert len(g.digest) == 64
+    # unknown pixels as free gives more free space on the mostly unknown sandbox
+    assert (~load_map(MAPS / f"{name}.yaml", unknown="free").occupied).mean() >= (~g.occupied).mean()
+
+
+def test_pixel_values_thresholds_negate_and_orientation(tmp_path):
+    px = np.array([[0, 254, 205], [254, 254, 254]])  # occupied, free, unknown / free row below
+    g = load_map(write_map(tmp_path, px, origin=[1.0, 2.0, 0.0], free_thresh=0.196))  # 205: p = 0.1961, unknown
+    assert g.occupied.tolist() == [[True, False, True], [False, False, False]]
+    # row 0 is the top of the image: the occupied pixel is at the top-left, above y = 2 + 0.05
+    assert g.center(0, 0) == pytest.approx([1.025, 2.075]) and not g.is_free_at(1.02, 2.09)
+    assert g.is_free_at(1.02, 2.01) and g.extent == pytest.approx((1.0, 2.0, 1.15, 2.1))
+    neg = load_map(write_map(tmp_path, px, name="n", negate=1, free_thresh=0.196))  # 0 free, 254 occupied, 205 occupied
+    assert neg.occupied.tolist() == [[False, True, True], [True, True, True]]
+    free_unknown = load_map(write_map(tmp_path, px, name="u", free_thresh=0.196), unknown="free")
+    assert not load_map(write_map(tmp_path, px, name="d")).occupied[0, 2]  # default free_thresh 0.25: 205 is free
+    assert free_unknown.occupied.tolist() == [[True, False, False], [False, False, False]]
+
+
+def test_png_and_raw_mode(tmp_path):
+    px = np.array([[0, 100, 255], [30, 70, 0]])
+    raw = load_map(write_map(tmp_path, px, suffix="png", mode="raw"))
+    # raw: values are percent occupancy; > 65 occupied; > 100 unknown (blocked by default)
+    assert raw.occupied.tolist() == [[False, True, True], [False, True, False]]
+    rgb = np.stack([np.full((2, 2), 254)] * 3, axis=-1).astype(np.uint8)
+    Image.fromarray(rgb).save(tmp_path / "c.png")
+    (tmp_path / "c.yaml").write_text("image: c.png\nresolution: 0.1\norigin: [0, 0, 0]\n")
+    assert not load_map(tmp_path / "c.yaml").occupied.any()
+
+
+@pytest.mark.parametrize("setup, match", [
+    (lambda t: (t / "m.yaml").write_text("image: nothere.pgm\nresolution: 0.05\n"), r"map .*m\.yaml\.image: cannot read .*nothere\.pgm"),
+    (lambda t: ((t / "m.pgm").write_bytes(b"not an image"), (t / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\n")),
+     r"m\.yaml\.image: .*m\.pgm is not a readable image"),
+    (lambda t: (t / "m.yaml").write_text("image: m.pgm\nresolution: -1\n"), r"m\.yaml\.resolution: expected a number in \[0\.0001, 100\], got -1"),
+    (lambda t: (t / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\ncolour: 3\n"), r"m\.yaml\.colour: unknown key \(allowed: image, resolution"),
+    (lambda t: (t / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0.5]\n"), r"origin: yaw 0\.5 rad: rotated maps are not supported"),
+    (lambda t: (t / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\nmode: fancy\n"), r"mode: 'fancy' is not one of: trinary, scale, raw"),
+    (lambda t: (t / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\nfree_thresh: 0.9\n"), r"free_thresh 0\.9 must be below occupied_thresh 0\.65"),
+    (lambda t: (t / "m.yaml").write_text("{unbalanced\n"), r"m\.yaml: not valid YAML"),
+    (lambda t: write_map(t, np.zeros((4, 4))), r"no free pixel"),
+])
+def test_bad_maps_are_refused_naming_the_key(tmp_path, setup, match):
+    setup(tmp_path)
+    with pytest.raises(BadInput, match=match):
+        load_map(tmp_path / "m.yaml")
+
+
+def test_map_grid_values_must_be_2d():
+    with pytest.raises(BadInput, match=r"image must be a non-empty 2-D grid"):
+        grid_from_values(np.zeros(3), 0.05, (0.0, 0.0))
+
+
+# --- route and regions ----------------------------------------------------------------------
+
+
+def blocked_union(grid):
+    r, c = np.nonzero(grid.occupied)
+    centres = grid.center(r, c)
+    h = grid.resolution / 2
+    return unary_union([box(x - h, y - h, x + h, y + h) for x, y in centres])
+
+
+@pytest.mark.parametrize("start, goal", [((2.0, 7.5), (28.0, 7.5)), ((17.0, 1.2), (19.0, 9.2)), ((2.0, 2.0), (26.0, 13.0))])
+def test_depot_regions_are_free_and_overlap_by_the_minimum_width(start, goal):
+    grid = load_map(MAPS / "depot.yaml")
+    mc = corridor_from_map(grid, start, goal, W_FOUR)
+    blocked = blocked_union(grid)
+    for k, reg in enumerate(mc.regions):
+        poly = Polygon(reg)
+        assert poly.is_valid and poly.area > 0
+        assert poly.intersection(blocked).area < 1e-9, f"region {k} holds blocked pixels"
+    assert Polygon(mc.regions[0]).contains(Polygon([start, start, start]).centroid)
+    assert Polygon(mc.regions[-1]).buffer(1e-9).contains(Polygon([goal, goal, goal]).centroid)
+    assert len(mc.overlaps) == len(mc.regions) - 1 and min(mc.overlaps) >= W_FOUR - 1e-9
+    assert mc.bottleneck[0] >= W_FOUR
+
+
+def test_a_gap_too_narrow_is_infeasible_naming_it(tmp_path):
+    px = np.full((80, 120), 254)
+    px[:, 58:62] = 0  # a wall across the room at x = 2.9-3.1 m
+    px[30:45, 58:62] = 254  # a 0.75 m gap in it, narrower than the four-cell vehicle
+    path = write_map(tmp_path, px)
+    with pytest.raises(Infeasible, match=r"narrowest gap is 0\.750 m wide at \([23]\.\d\d, [12]\.\d\d\), the vehicle needs 1\.100 m"):
+        corridor_from_map(load_map(path), (1.0, 2.0), (5.0, 2.0), W_FOUR)
+    px[20:60, 58:62] = 254  # 2 m: passes
+    mc = corridor_from_map(load_map(write_map(tmp_path, px, name="wide")), (1.0, 2.0), (5.0, 2.0), W_FOUR)
+    assert mc.bottleneck[0] >= W_FOUR
+
+
+def test_unreachable_goal_and_start_in_an_obstacle(tmp_path):
+    px = np.full((40, 100), 254)
+    px[:, 48:52] = 0  # a wall with no gap
+    grid = load_map(write_map(tmp_path, px))
+    with pytest.raises(Infeasible, match=r"the goal \(4\.00, 1\.00\) is not reachable from the start"):
+        corridor_from_map(grid, (1.0, 1.0), (4.0, 1.0), W_FOUR)
+    with pytest.raises(BadInput, match=r"start\.d \(2\.500, 1\.000\): inside an obstacle"):
+        corridor_from_map(grid, (2.5, 1.0), (4.0, 1.0), W_FOUR)
+
+
+# --- requests with a map --------------------------------------------------------------------
+
+
+def test_request_with_a_map_gets_the_corridor_and_records_the_map():
+    req = load_request(ROOT / "configs" / "scenarios" / "depot_crossing.toml")
+    assert len(req.corridor) >= 3 and req.map_info is not None
+    assert req.map_info["digest"] == load_map(MAPS / "depot.yaml").digest
+    assert req.map_info["bottleneck"]["width"] >= req.map_info["min_width"]
+    # the normalized request carries the corridor itself: it re-reads without the map
+    assert "map" not in req.to_dict() and len(req.to_dict()["corridor"]) == len(req.corridor)
+
+
+@pytest.mark.parametrize("extra, match", [
+    ({"corridor": [{"vertices": [[0, 0], [1, 0], [1, 1]]}]}, r"map: give a map or a corridor, not both"),
+    ({"goal": {"lambda1": 1.0, "lambda2": 1.0}}, r"goal\.d: required with a map"),
+    ({"map": {"path": "depot.yaml", "unknown": "maybe"}}, r"map\.unknown: 'maybe' is not one of: free, obstacle$"),
+])
+def test_map_request_errors(tmp_path, extra, match):
+    from planner.request import request_from_table
+
+    table = {"vehicle": "four_cell", "map": str(MAPS / "depot.yaml"), "start": {"d": [2.0, 7.5]}, "goal": {"d": [28.0, 7.5]},
+             **extra}
+    with pytest.raises(BadInput, match=match):
+        request_from_table(table, base_dir=tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_depot_crossing_plans_verifies_and_stays_off_the_pixels(tmp_path):
+    """End to end through the CLI: a plan, verified, whose sampled cell disks never touch a
+    blocked pixel (checked against the pixels, not the regions)."""
+    out = tmp_path / "plan.json"
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "plan", "depot_crossing", "-o", str(out)],
+                          capture_output=True, text=True, timeout=110)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "verified    passed" in proc.stdout
+    plan = json.loads(out.read_text())
+    assert plan["map"]["digest"] == load_map(MAPS / "depot.yaml").digest
+    from scipy.spatial import cKDTree
+
+    grid = load_map(MAPS / "depot.yaml")
+    rows, cols = np.nonzero(grid.occupied)
+    centres = grid.center(rows, cols)
+    tree = cKDTree(centres)
+    pts = np.concatenate([np.asarray(p, float) for p in plan["samples"]["cells"].values()])
+    _, near = tree.query(pts, k=8)
+    gap = np.maximum(np.abs(pts[:, None, :] - centres[near]) - grid.resolution / 2, 0.0)  # to each square's edge
+    worst = float(np.linalg.norm(gap, axis=2).min())
+    r, clearance = plan["vehicle"]["cell_radius"], plan["limits"]["clearance"]
+    assert worst >= r + clearance - 1e-6, f"a cell centre comes within {worst:.3f} m of a blocked pixel (r + clearance = {r + clearance} m)"
+
+
+def test_bad_map_through_the_cli_is_one_line_exit_2(tmp_path):
+    (tmp_path / "r.toml").write_text('vehicle = "four_cell"\nmap = "missing.yaml"\n[goal]\nd = [1.0, 1.0]\n')
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "plan", str(tmp_path / "r.toml")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    assert len(lines) == 1 and "missing.yaml: cannot read" in lines[0], lines
