@@ -8,10 +8,13 @@ atomically.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from planner.atomic import check_writable
 from planner.errors import BadInput, Infeasible, SolverFailure
@@ -118,6 +121,50 @@ def _plan(args: argparse.Namespace) -> int:
     return EXIT_BY_STATUS[plan["status"]]
 
 
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"expected finite X,Y, got {text!r}")
+    return x, y
+
+
+def _regions(args: argparse.Namespace) -> int:
+    import time
+
+    from planner.atomic import write_json_atomic
+    from planner.feasibility import narrowest_width
+    from planner.map_regions import corridor_from_map
+    from planner.occupancy import load_map
+    from planner.vehicle import load_vehicle
+
+    vehicle = load_vehicle(args.vehicle)
+    t0 = time.perf_counter()
+    grid = load_map(args.map, unknown=args.unknown)
+    t1 = time.perf_counter()
+    w_min = narrowest_width(vehicle, vehicle.limits.clearance)
+    found = corridor_from_map(grid, args.start, args.goal, w_min)
+    t2 = time.perf_counter()
+    h, w = grid.shape
+    print(f"map         {args.map}  {w} x {h} pixels at {grid.resolution:g} m  (read in {1e3 * (t1 - t0):.0f} ms)")
+    print(f"vehicle     {vehicle.name}  minimum width {w_min:.3f} m")
+    length = float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum())
+    gap, at = found.bottleneck
+    print(f"route       {length:.2f} m, narrowest gap {gap:.3f} m at ({at[0]:.2f}, {at[1]:.2f})")
+    print(f"regions     {len(found.regions)} in {1e3 * (t2 - t1):.0f} ms; edges {[len(r) for r in found.regions]}")
+    print(f"overlaps    {', '.join(f'{o:.2f}' for o in found.overlaps) or '-'} m (each >= {w_min:.3f})")
+    if args.output:
+        write_json_atomic(args.output, {"corridor": found.to_tables()})
+        print(f"wrote       {args.output}")
+    if args.plot:
+        from planner.plots import plot_regions
+
+        print(f"plot        {plot_regions(grid, found, args.plot)}")
+    return 0
+
+
 def _plot(args: argparse.Namespace) -> int:
     from planner.plan_document import read_plan
     from planner.plots import plot_plan
@@ -159,6 +206,19 @@ def register(subparsers: Any) -> None:
                    help=f"discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48) (default {defaults.quality.value})")
     p.add_argument("--force", action="store_true", help="write the plan even if it failed")
     p.set_defaults(handler=_plan)
+
+    p = subparsers.add_parser("regions", help="the corridor a map gives for a vehicle, start and goal (no planning)",
+                              description="Route and convex free regions on an occupancy-grid map (docs/planner.md, "
+                                          "'Planning on a map'); exit 0 found, 2 bad input, 3 no corridor (names the gap).")
+    p.add_argument("map", type=Path, help="map_server YAML file")
+    p.add_argument("--vehicle", default="four_cell", help="vehicle name or file (default four_cell)")
+    p.add_argument("--start", type=_point, required=True, metavar="X,Y", help="start translation (m)")
+    p.add_argument("--goal", type=_point, required=True, metavar="X,Y", help="goal translation (m)")
+    p.add_argument("--unknown", choices=("obstacle", "free"), default="obstacle", help="unknown pixels (default obstacle)")
+    p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_regions.png: the map, the route, the regions")
+    p.add_argument("-o", "--output", type=Path, default=None, metavar="CORRIDOR.json",
+                   help="write the corridor as request tables ({\"corridor\": [{\"vertices\": ...}]})")
+    p.set_defaults(handler=_regions)
 
     p = subparsers.add_parser("plot", help="plot a plan file")
     p.add_argument("plan", type=Path)

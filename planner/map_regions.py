@@ -14,7 +14,9 @@
    holds no blocked pixel square, exactly (no contour approximation). Each plane is at least
    the seed's clearance away from the seed.
 3. **Chain.** The first seed is the start. Each next seed is the farthest route point that lies
-   ``w_min / 2`` inside the current region, until a region holds the goal. A seed's clearance
+   ``w_min / 2`` inside the current region, until a region holds the goal (then the goal's own
+   region is added when it overlaps enough); a region whose neighbours already overlap by
+   ``w_min`` is dropped. A seed's clearance
    is at least ``w_min / 2``, so consecutive regions share a disk of diameter ``w_min``: their
    overlap is at least the vehicle's minimum width (checked, ``polygon_min_width``).
 
@@ -38,12 +40,14 @@ from planner.occupancy import OccupancyGrid
 class RegionSettings:
     """``squeeze_penalty``: cost factor of route steps with less than ``w_min / 2`` clearance;
     ``reach_m``: pixels farther from a seed are not looked at; ``max_regions``: bound on the
-    chain; ``max_vertices``: a region with more edges is refused (the planner's bound)."""
+    chain; ``max_vertices``: a region with more edges is refused (the planner's bound);
+    ``prune``: drop regions whose neighbours overlap by ``w_min`` anyway."""
 
     squeeze_penalty: float = 100.0
     reach_m: float = 12.0
     max_regions: int = 64
     max_vertices: int = 64
+    prune: bool = True
 
 
 @dataclass(frozen=True)
@@ -221,8 +225,23 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
     if _overlap_width(regions[-1], goal_poly) >= w_min and not _same(regions[-1], goal_poly):
         regions.append(goal_poly)
+    if settings.prune:
+        regions = _pruned(regions, w_min)
     overlaps = tuple(_overlap_width(p, q) for p, q in zip(regions, regions[1:], strict=False))
     return MapCorridor(tuple(regions), path, (gap, at), w_min, overlaps)
+
+
+def _pruned(regions: list[np.ndarray], w_min: float) -> list[np.ndarray]:
+    """Drop a region when its two neighbours already overlap by ``w_min`` (fewer phases for the
+    planner; the chain stays connected through overlaps at least ``w_min`` wide)."""
+    out = list(regions)
+    i = 0
+    while i + 2 < len(out):
+        if _overlap_width(out[i], out[i + 2]) >= w_min:
+            del out[i + 1]
+        else:
+            i += 1
+    return out
 
 
 def _same(p: np.ndarray, q: np.ndarray) -> bool:

@@ -109,3 +109,35 @@ def plot_plan(plan: PlanDocument | Mapping[str, Any], prefix: str | Path) -> lis
     out.append(write_bytes_atomic(prefix.with_name(prefix.name + "_top.png"), _figure_png(fig)))
     plt.close(fig)
     return out
+
+
+def plot_regions(grid: Any, found: Any, prefix: str | Path) -> Path:
+    """``PREFIX_regions.png``: the map's blocked pixels, the route and the regions (numbered)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    x0, y0, x1, y1 = grid.extent
+    fig, ax = plt.subplots(figsize=(12, max(4.0, 12 * (y1 - y0) / (x1 - x0))))
+    ax.imshow(grid.occupied, cmap="Greys", vmin=0, vmax=1.5, extent=(x0, x1, y0, y1), interpolation="nearest")
+    for k, reg in enumerate(found.regions):
+        ax.add_patch(Polygon(np.asarray(reg), closed=True, fc=(0.85, 0.92, 1.0), ec="steelblue", alpha=0.5))
+        cx, cy = np.asarray(reg).mean(axis=0)
+        ax.text(cx, cy, str(k), fontsize=8, color="steelblue", ha="center", va="center")
+    ax.plot(found.route[:, 0], found.route[:, 1], color="tab:red", lw=1.0, label="route")
+    gap, at = found.bottleneck
+    ax.plot(*at, "x", color="tab:red", ms=8, label=f"narrowest gap {gap:.2f} m")
+    ax.plot(*found.route[0], "o", color="tab:green", label="start")
+    ax.plot(*found.route[-1], "s", color="tab:green", label="goal")
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(f"{len(found.regions)} regions, minimum width {found.w_min:.2f} m")
+    path = Path(prefix)
+    path = path.with_name(path.name + "_regions.png")
+    write_bytes_atomic(path, _figure_png(fig))
+    plt.close(fig)
+    return path
