@@ -20,8 +20,9 @@
    is at least ``w_min / 2``, so consecutive regions share a disk of diameter ``w_min``: their
    overlap is at least the vehicle's minimum width (checked, ``polygon_min_width``).
 
-Units: m. Only the pixels within ``reach_m`` of a seed are considered for its region (the
-map's border bounds it anyway).
+Everywhere the width used is ``w_min`` plus the 1 mm slack the planner's own check demands
+(``planner.feasibility.MIN_SLACK_M``). Units: m. Only the pixels within ``reach_m`` of a seed
+are considered for its region, and the region stays within that box.
 """
 
 from __future__ import annotations
@@ -191,11 +192,14 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     ``w_min`` (m); ``Infeasible`` when the route squeezes below ``w_min`` (naming where)."""
     if not w_min > 0:
         raise BadInput(f"minimum width: must be > 0 m, got {w_min}")
+    from planner.feasibility import MIN_SLACK_M
+
+    need = w_min + MIN_SLACK_M  # the planner refuses regions and overlaps narrower (feasibility.check_request)
     clearance = clearance_map(grid)
-    path, (gap, at) = route(grid, clearance, start, goal, w_min, settings)
-    if gap < w_min:
+    path, (gap, at) = route(grid, clearance, start, goal, need, settings)
+    if gap < need:
         raise Infeasible(f"map {grid.source}: the best route's narrowest gap is {gap:.3f} m wide at ({at[0]:.2f}, {at[1]:.2f}), "
-                         f"the vehicle needs {w_min:.3f} m (its narrowest shape with its disks and clearance)")
+                         f"the vehicle needs {need:.3f} m (its narrowest shape with its disks and clearance)")
     squares = blocked_squares(grid)
     half = grid.resolution / 2
     bbox = grid.extent
@@ -212,10 +216,10 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
             raise Infeasible(f"map {grid.source}: the region around ({seed[0]:.2f}, {seed[1]:.2f}) has {len(poly)} edges "
                              f"(limit {settings.max_vertices})")
         regions.append(poly)
-        if _inside(poly, goal_p, w_min / 2):
+        if _inside(poly, goal_p, need / 2):
             break
         # the farthest route point w_min / 2 inside this region, beyond the current seed
-        ahead = [k for k in range(seed_k + 1, len(path)) if _inside(poly, path[k], w_min / 2)]
+        ahead = [k for k in range(seed_k + 1, len(path)) if _inside(poly, path[k], need / 2)]
         nxt = max(ahead) if ahead else seed_k + 1
         if nxt >= len(path):
             break
@@ -223,10 +227,10 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     # the goal's own region (as large as the goal's surroundings allow), when the last one is not it
     a, b = grow_region((float(goal_p[0]), float(goal_p[1])), squares, half, bbox, settings.reach_m)
     goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
-    if _overlap_width(regions[-1], goal_poly) >= w_min and not _same(regions[-1], goal_poly):
+    if _overlap_width(regions[-1], goal_poly) >= need and not _same(regions[-1], goal_poly):
         regions.append(goal_poly)
     if settings.prune:
-        regions = _pruned(regions, w_min)
+        regions = _pruned(regions, need)
     overlaps = tuple(_overlap_width(p, q) for p, q in zip(regions, regions[1:], strict=False))
     return MapCorridor(tuple(regions), path, (gap, at), w_min, overlaps)
 

@@ -127,7 +127,7 @@ def test_a_gap_too_narrow_is_infeasible_naming_it(tmp_path):
     px[:, 58:62] = 0  # a wall across the room at x = 2.9-3.1 m
     px[30:45, 58:62] = 254  # a 0.75 m gap in it, narrower than the four-cell vehicle
     path = write_map(tmp_path, px)
-    with pytest.raises(Infeasible, match=r"narrowest gap is 0\.750 m wide at \([23]\.\d\d, [12]\.\d\d\), the vehicle needs 1\.100 m"):
+    with pytest.raises(Infeasible, match=r"narrowest gap is 0\.750 m wide at \([23]\.\d\d, [12]\.\d\d\), the vehicle needs 1\.101 m"):
         corridor_from_map(load_map(path), (1.0, 2.0), (5.0, 2.0), W_FOUR)
     px[20:60, 58:62] = 254  # 2 m: passes
     mc = corridor_from_map(load_map(write_map(tmp_path, px, name="wide")), (1.0, 2.0), (5.0, 2.0), W_FOUR)
