@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) bench/codec_bench.py
 	$(PY) bench/serial_line_bench.py
 	$(PY) bench/scaling_bench.py
+	$(PY) bench/map_bench.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
