@@ -461,11 +461,7 @@ class Streamer:
         pid = sched.plan_id
         for k in range(len(sched.t)):
             tk = float(sched.t[k])
-            deadline = mono_start + tk - self.lead
-            remaining = deadline - time.monotonic()
-            if remaining > 0:
-                self._wake.wait(remaining)
-            outcome = self._interrupted(abort_pub, t_start, published, skipped)
+            outcome = self._await_tick(mono_start + tk, abort_pub, t_start, published, skipped)
             if outcome is not None:
                 return outcome
             if time.monotonic() > mono_start + tk:  # its t_exec has passed: never send late
@@ -489,6 +485,15 @@ class Streamer:
             with self._lock:
                 self._progress = (published, skipped)
         return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped)
+
+    def _await_tick(self, mono_exec: float, abort_pub: Any, t_start: float, published: int,
+                    skipped: int) -> StreamResult | None:
+        """Sleep until ``lead`` before the tick's execution time (monotonic s), unless woken; the
+        outcome when the stream was interrupted meanwhile, else None."""
+        remaining = mono_exec - self.lead - time.monotonic()
+        if remaining > 0:
+            self._wake.wait(remaining)
+        return self._interrupted(abort_pub, t_start, published, skipped)
 
     def _worst_error(self, max_age_s: float) -> float | None:
         """The largest tracking error (m) reported by an agent within ``max_age_s``, or None."""
@@ -515,11 +520,7 @@ class Streamer:
         j = 0
         while True:
             tj = j * dt
-            deadline = mono_start + tj - self.lead
-            remaining = deadline - time.monotonic()
-            if remaining > 0:
-                self._wake.wait(remaining)
-            outcome = self._interrupted(abort_pub, t_start, published, skipped)
+            outcome = self._await_tick(mono_start + tj, abort_pub, t_start, published, skipped)
             if outcome is not None:
                 return outcome
             last = clock.tau >= end - 1e-9
