@@ -21,9 +21,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from planner.errors import BadInput
+from planner.errors import BadInput, one_line
 
 MAX_PIXELS = 50_000_000  # a 7 km^2 map at 1 cm; beyond it the map is refused before decoding
+INLINE_MAX_PIXELS = 4_000_000  # an inline map (a request to the service): 2000 x 2000 pixels
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,25 +127,31 @@ def load_map(path: str | Path, *, unknown: Literal["obstacle", "free"] = "obstac
 
 
 def _read_image(path: Path, where: str) -> tuple[np.ndarray, str]:
-    from PIL import Image, UnidentifiedImageError
-
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise BadInput(f"{where}: cannot read {path}: {exc.strerror or exc}") from None
+    return decode_image(data, f"{where}: {path}")
+
+
+def decode_image(data: bytes, where: str, max_pixels: int = MAX_PIXELS) -> tuple[np.ndarray, str]:
+    """(H, W) pixel values (colour: the channels' mean) of a PNG/PGM file's bytes, and their
+    SHA-256; ``BadInput`` naming ``where`` for anything else or an image beyond MAX_PIXELS."""
+    from PIL import Image, UnidentifiedImageError
+
     try:
         import io
 
         with Image.open(io.BytesIO(data)) as img:
             w, h = img.size
-            if w * h > MAX_PIXELS:
-                raise BadInput(f"{where}: {w} x {h} pixels, more than {MAX_PIXELS}")
+            if w * h > max_pixels:
+                raise BadInput(f"{where}: {w} x {h} pixels, more than {max_pixels}")
             if img.mode in ("RGB", "RGBA", "P", "LA"):
                 arr = np.asarray(img.convert("RGB"), dtype=float).mean(axis=2)
             else:
                 arr = np.asarray(img.convert("L"), dtype=float)
     except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise BadInput(f"{where}: {path} is not a readable image ({exc})") from None
+        raise BadInput(f"{where} is not a readable image ({one_line(str(exc))[:120]})") from None
     return arr, hashlib.sha256(data).hexdigest()
 
 
@@ -177,4 +184,4 @@ def grid_summary(grid: OccupancyGrid) -> dict[str, Any]:
             "origin": list(grid.origin), "free_fraction": float((~grid.occupied).mean())}
 
 
-__all__ = ["MAP_KEYS", "OccupancyGrid", "grid_from_values", "grid_summary", "load_map"]
+__all__ = ["MAP_KEYS", "OccupancyGrid", "decode_image", "grid_from_values", "grid_summary", "load_map"]

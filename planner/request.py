@@ -214,6 +214,27 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     )
 
 
+def _inline_grid(spec: Any) -> Any:
+    """The occupancy grid of an inline map (``map.image_base64``)."""
+    import base64
+    import binascii
+
+    from planner.occupancy import INLINE_MAX_PIXELS, decode_image, grid_from_values
+
+    if abs(spec.origin[2]) > 1e-9:
+        raise BadInput(f"map.origin: yaw {spec.origin[2]} rad: rotated maps are not supported (rotate the image)")
+    if not spec.free_thresh < spec.occupied_thresh:
+        raise BadInput(f"map: free_thresh {spec.free_thresh} must be below occupied_thresh {spec.occupied_thresh}")
+    try:
+        data = base64.b64decode(spec.image_base64, validate=True)
+    except (binascii.Error, ValueError):
+        raise BadInput("map.image_base64: not valid base64") from None
+    values, digest = decode_image(data, "map.image_base64", max_pixels=INLINE_MAX_PIXELS)
+    return grid_from_values(values, spec.resolution, (spec.origin[0], spec.origin[1]), negate=spec.negate,
+                            occupied_thresh=spec.occupied_thresh, free_thresh=spec.free_thresh, mode=spec.mode,
+                            unknown=spec.unknown, digest=digest, source="(inline map)")
+
+
 def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Pose, base_dir: Path | None,
                        allow_paths: bool) -> tuple[list[Any], dict[str, Any]]:
     """The corridor tables found on the request's map, and what the plan records of the map."""
@@ -222,19 +243,25 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
     from planner.occupancy import load_map
     from planner.request_model import MapTable, RegionTable
 
-    spec = rt.map if isinstance(rt.map, MapTable) else MapTable(str(rt.map))
-    if not allow_paths:
-        raise BadInput("map: a map file on the service's machine is not accepted yet; send the corridor")
+    spec = rt.map if isinstance(rt.map, MapTable) else MapTable(path=str(rt.map))
     if goal.d is None:
         raise BadInput("goal.d: required with a map (the route needs the goal's position)")
-    path = Path(spec.path)
-    if not path.is_absolute() and base_dir is not None:
-        path = base_dir / path
-    grid = load_map(path, unknown=spec.unknown)
+    if spec.image_base64 is not None:
+        grid = _inline_grid(spec)
+        path = None
+    else:
+        if not allow_paths:
+            raise BadInput("map.path: the planner service takes no paths on its machine; send the image inline "
+                           "(map.image_base64 with its resolution and origin)")
+        assert spec.path is not None
+        path = Path(spec.path)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        grid = load_map(path, unknown=spec.unknown)
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
     found = corridor_from_map(grid, start.translation(), goal.d, w_min)
     tables = [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
-    info = {"path": str(spec.path), "file": str(path.resolve()), "digest": grid.digest, "unknown": spec.unknown, "min_width": w_min,
+    info = {"path": spec.path or "(inline)", **({"file": str(path.resolve())} if path is not None else {}), "digest": grid.digest, "unknown": spec.unknown, "min_width": w_min,
             "bottleneck": {"width": found.bottleneck[0], "at": list(found.bottleneck[1])},
             "overlaps": list(found.overlaps), "route_length": float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum())}
     return tables, info

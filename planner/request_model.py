@@ -122,11 +122,28 @@ class ObjectiveTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class MapTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """An occupancy-grid map (ROS ``map_server`` YAML, relative to the request file) from which
-    the corridor is found; ``unknown`` pixels are obstacles unless "free"."""
+    """An occupancy-grid map from which the corridor is found: a ROS ``map_server`` YAML file
+    (``path``, relative to the request file), or the image inline (``image_base64``: a PNG or
+    PGM file in base64, with the YAML's keys: ``resolution`` m/pixel, ``origin`` [x, y, 0] m,
+    ``negate``, ``occupied_thresh``, ``free_thresh``, ``mode``) as the planner service takes it.
+    ``unknown`` pixels are obstacles unless "free"."""
 
-    path: Annotated[str, Meta(min_length=1)]
+    path: Annotated[str, Meta(min_length=1)] | None = None
+    image_base64: Annotated[str, Meta(min_length=1)] | None = None
+    resolution: Annotated[float, Meta(gt=0, le=100)] | None = None
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    negate: bool = False
+    occupied_thresh: Annotated[float, Meta(ge=0, le=1)] = 0.65
+    free_thresh: Annotated[float, Meta(ge=0, le=1)] = 0.25
+    mode: Literal["trinary", "scale", "raw"] = "trinary"
     unknown: Literal["obstacle", "free"] = "obstacle"
+
+    def __post_init__(self) -> None:
+        _finite(self)
+        if (self.path is None) == (self.image_base64 is None):
+            raise ValueError("path: give the map's path or its image_base64 (one of them)")
+        if self.image_base64 is not None and self.resolution is None:
+            raise ValueError("resolution: required with image_base64 (m/pixel)")
 
 
 class RequestTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -92,6 +92,20 @@ def test_bad_maps_are_refused_naming_the_key(tmp_path, setup, match):
         load_map(tmp_path / "m.yaml")
 
 
+def test_an_inline_map_is_bounded_before_it_is_decoded():
+    import base64
+    import io
+
+    from planner.request import request_from_table
+
+    buf = io.BytesIO()
+    Image.new("L", (2500, 2000), 254).save(buf, format="PNG")  # 5 M pixels in a few kB
+    table = {"vehicle": "four_cell", "goal": {"d": [1.0, 1.0]},
+             "map": {"image_base64": base64.b64encode(buf.getvalue()).decode(), "resolution": 0.05}}
+    with pytest.raises(BadInput, match=r"map\.image_base64: 2500 x 2000 pixels, more than 4000000"):
+        request_from_table(table, allow_paths=False)
+
+
 def test_map_grid_values_must_be_2d():
     with pytest.raises(BadInput, match=r"image must be a non-empty 2-D grid"):
         grid_from_values(np.zeros(3), 0.05, (0.0, 0.0))
@@ -160,6 +174,10 @@ def test_request_with_a_map_gets_the_corridor_and_records_the_map():
     ({"corridor": [{"vertices": [[0, 0], [1, 0], [1, 1]]}]}, r"map: give a map or a corridor, not both"),
     ({"goal": {"lambda1": 1.0, "lambda2": 1.0}}, r"goal\.d: required with a map"),
     ({"map": {"path": "depot.yaml", "unknown": "maybe"}}, r"map\.unknown: 'maybe' is not one of: free, obstacle$"),
+    ({"map": {"unknown": "free"}}, r"map\.path: give the map's path or its image_base64 \(one of them\)"),
+    ({"map": {"image_base64": "aGVsbG8="}}, r"map\.resolution: required with image_base64"),
+    ({"map": {"image_base64": "not base64!", "resolution": 0.05}}, r"map\.image_base64: not valid base64"),
+    ({"map": {"image_base64": "aGVsbG8=", "resolution": 0.05}}, r"map\.image_base64 is not a readable image"),
 ])
 def test_map_request_errors(tmp_path, extra, match):
     from planner.request import request_from_table

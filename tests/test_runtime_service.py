@@ -207,6 +207,38 @@ def test_plan_fetched_by_id_equals_served(svc):
     assert bytes(row[1]) == served
 
 
+def _inline_map_request(gap_rows: tuple[int, int]) -> dict:
+    """A 6 x 4 m room at 5 cm with a wall across it at x = 2.9-3.1 m and a gap in it (rows)."""
+    import base64
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    px = np.full((80, 120), 254, dtype=np.uint8)
+    px[:, 58:62] = 0
+    px[gap_rows[0]:gap_rows[1], 58:62] = 254
+    buf = io.BytesIO()
+    Image.fromarray(px).save(buf, format="PNG")
+    return {"vehicle": "four_cell", "start": {"d": [1.0, 2.0]}, "goal": {"d": [5.0, 2.0]},
+            "map": {"image_base64": base64.b64encode(buf.getvalue()).decode(), "resolution": 0.05}}
+
+
+@pytest.mark.timeout(120)
+def test_service_plans_on_an_inline_map_and_names_a_narrow_gap(svc):
+    pair, _, _ = svc
+    plan = request_plan(pair.client, PlanQuery(_inline_map_request((20, 60)), "ocp"), timeout=TIMEOUT)
+    assert plan["status"] == "optimal" and plan["verification"]["passed"]
+    assert plan["map"]["path"] == "(inline)" and len(plan["map"]["digest"]) == 64
+    assert len(plan["corridor"]) >= 2 and "map" not in plan["request"]
+    with pytest.raises(Infeasible, match=r"narrowest gap is 0\.750 m wide at \([23]\.\d\d, [12]\.\d\d\), the vehicle needs 1\.101 m"):
+        request_plan(pair.client, PlanQuery(_inline_map_request((30, 45)), "ocp"), timeout=TIMEOUT)
+    # a map path on the service's machine is refused, the inline form named
+    with pytest.raises(BadInput, match=r"map\.path: the planner service takes no paths on its machine"):
+        request_plan(pair.client, PlanQuery({"vehicle": "four_cell", "goal": {"d": [1.0, 1.0]}, "map": "/etc/depot.yaml"}),
+                     timeout=TIMEOUT)
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("key, match", [
     (keys.archive_key("0123456789abcdef"), r"archive: unknown plan id '0123456789abcdef'"),
