@@ -40,8 +40,11 @@ from results_md import update_section  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
 from planner.errors import AtugvError, Infeasible  # noqa: E402
-from planner.feasibility import narrowest_width  # noqa: E402
-from planner.map_regions import clearance_map, corridor_from_map  # noqa: E402
+from planner.feasibility import (
+    MIN_SLACK_M,  # noqa: E402
+    narrowest_width,  # noqa: E402
+)
+from planner.map_regions import RegionSettings, clearance_map, corridor_from_map, route  # noqa: E402
 from planner.occupancy import OccupancyGrid, grid_from_values, load_map  # noqa: E402
 from planner.request import request_from_table  # noqa: E402
 from planner.solve import lower_bound  # noqa: E402
@@ -111,6 +114,13 @@ def run_pair(planner: Planner, grid: OccupancyGrid, map_path: Path | None, start
     if res.plan is None:
         out.update(outcome=res.status.value, message=res.message)
         return out
+    # the plan's centroid path (cell 4, at the reference origin) against the grid's shortest path
+    # among the pixels with w_min / 2 of clearance (8-connected: up to 8 % longer than a straight line)
+    c4 = np.asarray(res.plan["samples"]["cells"]["4"], dtype=float)
+    out["centroid_length"] = float(np.linalg.norm(np.diff(c4, axis=0), axis=1).sum())
+    shortest, _ = route(grid, clearance_map(grid), start, goal, W_MIN + MIN_SLACK_M,
+                        RegionSettings(prefer_clearance=0.0, squeeze_penalty=1e6))
+    out["grid_shortest"] = float(np.linalg.norm(np.diff(shortest, axis=0), axis=1).sum())
     report = verify_document(res.plan, req)
     failed = [f"{c['name']}: {c.get('message', '')}" for c in report.to_dict().get("checks", [])
               if not c.get("passed", True) and not c.get("skipped")]
@@ -154,8 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         "Lower bound: cell 4 (at the reference origin) rest to rest on a straight line under v_max, a_max (a bound "
         "for any plan); route time: the route's length at v_max plus v_max/a_max (an estimate).",
         "",
-        "| maps | pairs | connected | verified plans (of connected) | no corridor (of not connected) | regions: median | time to regions: median / worst (ms) | planner: median / worst (s) | duration / lower bound: median / worst | duration / route time: median / worst |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| maps | pairs | connected | verified plans (of connected) | no corridor (of not connected) | regions: median | time to regions: median / worst (ms) | planner: median / worst (s) | duration / lower bound: median / worst | duration / route time: median / worst | centroid path / grid shortest path: median / worst |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for kind in ("depot", "random"):
         rs = [r for r in rows if r["kind"] == kind]
@@ -164,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         ver = [r for r in conn if r["outcome"] == "verified"]
         ratio = [r["duration"] / r["lower_bound"] for r in ver if r.get("lower_bound")]
         rt = [r["duration"] / r["route_time"] for r in ver]
+        cp = [r["centroid_length"] / r["grid_shortest"] for r in ver if r.get("grid_shortest")]
         tr = [r["t_regions"] * 1e3 for r in rs if "regions" in r]
         tp = [r["t_plan"] for r in rs if "t_plan" in r]
         regs = [r["regions"] for r in rs if "regions" in r]
@@ -174,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{(f'{statistics.median(tr):.0f} / {max(tr):.0f}') if tr else '-'} | "
             f"{(f'{statistics.median(tp):.2f} / {max(tp):.2f}') if tp else '-'} | "
             f"{(f'{statistics.median(ratio):.3f} / {max(ratio):.3f}') if ratio else '-'} | "
-            f"{(f'{statistics.median(rt):.3f} / {max(rt):.3f}') if rt else '-'} |")
+            f"{(f'{statistics.median(rt):.3f} / {max(rt):.3f}') if rt else '-'} | "
+            f"{(f'{statistics.median(cp):.3f} / {max(cp):.3f}') if cp else '-'} |")
     failures = [r for r in rows if r["connected"] and r["outcome"] != "verified"]
     if failures:
         lines += ["", "Connected pairs without a verified plan:", ""]

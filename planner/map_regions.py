@@ -40,11 +40,14 @@ from planner.occupancy import OccupancyGrid
 @dataclass(frozen=True)
 class RegionSettings:
     """``squeeze_penalty``: cost factor of route steps with less than ``w_min / 2`` clearance;
+    ``prefer_clearance``: how much more a step costs as its clearance falls from ``w_min`` to
+    ``w_min / 2`` (0: the shortest path among the steps with ``w_min / 2`` of clearance);
     ``reach_m``: pixels farther from a seed are not looked at; ``max_regions``: bound on the
     chain; ``max_vertices``: a region with more edges is refused (the planner's bound);
     ``prune``: drop regions whose neighbours overlap by ``w_min`` anyway."""
 
     squeeze_penalty: float = 100.0
+    prefer_clearance: float = 2.0  # extra cost factor of a step with clearance w_min / 2 (0 at w_min and beyond)
     reach_m: float = 12.0
     max_regions: int = 64
     max_vertices: int = 64
@@ -93,7 +96,7 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
     idx[free] = np.arange(int(free.sum()))
     # full cost beyond w_min of clearance (room to turn), up to 2x down to w_min / 2, squeeze_penalty below
     penalty = np.where(clearance < w_min / 2, settings.squeeze_penalty,
-                       1.0 + np.clip((w_min - clearance) / w_min, 0.0, 1.0) * 2.0)
+                       1.0 + np.clip((w_min - clearance) / w_min, 0.0, 1.0) * settings.prefer_clearance)
     rows, cols, costs = [], [], []
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
         here = (slice(max(0, -dr), h - max(0, dr)), slice(max(0, -dc), w - max(0, dc)))

@@ -80,7 +80,9 @@ def test_default_request_limit_is_far_above_a_124_cell_vehicle(service_pair):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("service_pair", [{"max_solve_s": 0.3}], indirect=True)
+# worker_nice 0: this is about the kill and the recovery, and a niced worker on a loaded machine
+# takes more than the 0.3 s limit for any solve (as it should: it yields to real-time work)
+@pytest.mark.parametrize("service_pair", [{"max_solve_s": 0.3, "worker_nice": 0}], indirect=True)
 def test_solve_time_limit_kills_the_solve_and_the_service_recovers(service_pair):
     client, service = service_pair
     pids_before = service.worker_pids
@@ -94,7 +96,8 @@ def test_solve_time_limit_kills_the_solve_and_the_service_recovers(service_pair)
     assert elapsed < 5.0, f"the limit did not stop the solve in time ({elapsed:.1f} s)"
     assert service.time_limit_kills == 1
     # the pool was rebuilt with new workers and serves the next request
-    doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear"), timeout=60)
+    # a small answer (linear, 20 Hz) to stay well inside 0.3 s when loaded
+    doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear", 20.0), timeout=60)
     assert doc["status"] == "optimal"
     assert service.restarts == 1
     assert service.worker_pids and not (service.worker_pids & pids_before)
