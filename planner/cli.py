@@ -137,12 +137,12 @@ def _regions(args: argparse.Namespace) -> int:
     from planner.atomic import write_json_atomic
     from planner.feasibility import narrowest_width
     from planner.map_regions import corridor_from_map
-    from planner.occupancy import load_map
+    from planner.occupancy import load_any_map
     from planner.vehicle import load_vehicle
 
     vehicle = load_vehicle(args.vehicle)
     t0 = time.perf_counter()
-    grid = load_map(args.map, unknown=args.unknown)
+    grid = load_any_map(args.map, unknown=args.unknown)
     t1 = time.perf_counter()
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
     found = corridor_from_map(grid, args.start, args.goal, w_min)
@@ -210,7 +210,7 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("regions", help="the corridor a map gives for a vehicle, start and goal (no planning)",
                               description="Route and convex free regions on an occupancy-grid map (docs/planner.md, "
                                           "'Planning on a map'); exit 0 found, 2 bad input, 3 no corridor (names the gap).")
-    p.add_argument("map", type=Path, help="map_server YAML file")
+    p.add_argument("map", type=Path, help="map_server YAML file, or a floor plan (TOML/JSON: boundary, obstacles)")
     p.add_argument("--vehicle", default="four_cell", help="vehicle name or file (default four_cell)")
     p.add_argument("--start", type=_point, required=True, metavar="X,Y", help="start translation (m)")
     p.add_argument("--goal", type=_point, required=True, metavar="X,Y", help="goal translation (m)")

@@ -178,10 +178,83 @@ def grid_from_values(values: np.ndarray, resolution: float, origin: tuple[float,
     return OccupancyGrid(blocked, float(resolution), origin, digest, source)
 
 
+def grid_from_polygons(boundary: Any, obstacles: Any, resolution: float = 0.05, *, digest: str = "",
+                       source: str = "") -> OccupancyGrid:
+    """Rasterize a floor plan: the free space inside the polygon ``boundary`` minus the polygons
+    ``obstacles`` (vertices in m), at ``resolution`` (m/pixel), on the safe side: a pixel is
+    blocked when its square may touch an obstacle or leave the boundary (each is grown by half
+    a pixel's diagonal before the pixel centres are tested)."""
+    import shapely
+    from shapely.geometry import Polygon
+
+    where = f"map {source}" if source else "map"
+    if not (isinstance(resolution, (int, float)) and math.isfinite(resolution) and 1e-4 <= resolution <= 100):
+        raise BadInput(f"{where}.resolution: expected a number in [0.0001, 100], got {resolution!r}")
+    try:
+        outer = Polygon(boundary)
+        holes = [Polygon(o) for o in obstacles]
+    except (ValueError, TypeError) as exc:
+        raise BadInput(f"{where}: polygons need at least three [x, y] vertices ({exc})") from None
+    if not outer.is_valid or outer.area <= 0:
+        raise BadInput(f"{where}.boundary: not a simple polygon with an area")
+    for k, h in enumerate(holes):
+        if not h.is_valid or h.area <= 0:
+            raise BadInput(f"{where}.obstacles[{k}]: not a simple polygon with an area")
+    x0, y0, x1, y1 = outer.bounds
+    w, h = math.ceil((x1 - x0) / resolution), math.ceil((y1 - y0) / resolution)
+    if w * h > MAX_PIXELS:
+        raise BadInput(f"{where}: {w} x {h} pixels at {resolution:g} m, more than {MAX_PIXELS}")
+    grow = resolution * math.sqrt(0.5)
+    cols, rows = np.meshgrid(np.arange(w), np.arange(h))
+    xs = x0 + (cols + 0.5) * resolution
+    ys = y0 + (h - rows - 0.5) * resolution
+    inside = shapely.contains_xy(outer.buffer(-grow), xs, ys)
+    blocked = ~inside
+    if holes:
+        blocked |= shapely.contains_xy(shapely.union_all(holes).buffer(grow), xs, ys)
+    if not (~blocked).any():
+        raise BadInput(f"{where}: no free pixel inside the boundary at {resolution:g} m")
+    return OccupancyGrid(blocked, float(resolution), (float(x0), float(y0)), digest, source)
+
+
+def load_polygon_map(path: str | Path) -> OccupancyGrid:
+    """A floor-plan file (TOML or JSON): ``boundary`` (vertices, m), ``obstacles`` (each a
+    table with ``vertices``, or a vertex list) and ``resolution`` (m/pixel, default 0.05);
+    rasterized by ``grid_from_polygons``."""
+    from planner.schema import load_table_file
+
+    path = Path(path)
+    table = load_table_file(path)
+    allowed = ("boundary", "obstacles", "resolution")
+    extra = sorted(set(table) - set(allowed))
+    if extra:
+        raise BadInput(f"map {path}.{extra[0]}: unknown key (allowed: {', '.join(allowed)})")
+    if "boundary" not in table:
+        raise BadInput(f"map {path}.boundary: required (the outer walls' vertices)")
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    obstacles = []
+    for k, ob in enumerate(table.get("obstacles", [])):
+        if isinstance(ob, dict):  # [[obstacles]] vertices = [...] (TOML), or {"vertices": [...]}
+            if set(ob) != {"vertices"}:
+                raise BadInput(f"map {path}.obstacles[{k}]: expected a table with vertices only, got keys {sorted(ob)}")
+            ob = ob["vertices"]
+        obstacles.append(ob)
+    return grid_from_polygons(table["boundary"], obstacles, table.get("resolution", 0.05), digest=digest, source=str(path))
+
+
+def load_any_map(path: str | Path, *, unknown: Literal["obstacle", "free"] = "obstacle") -> OccupancyGrid:
+    """A map_server YAML file (``.yaml``/``.yml``) or a floor-plan file (``.toml``/``.json``)."""
+    suffix = Path(path).suffix.lower()
+    if suffix in (".toml", ".json"):
+        return load_polygon_map(path)
+    return load_map(path, unknown=unknown)
+
+
 def grid_summary(grid: OccupancyGrid) -> dict[str, Any]:
     h, w = grid.shape
     return {"source": grid.source, "digest": grid.digest, "pixels": [w, h], "resolution": grid.resolution,
             "origin": list(grid.origin), "free_fraction": float((~grid.occupied).mean())}
 
 
-__all__ = ["MAP_KEYS", "OccupancyGrid", "decode_image", "grid_from_values", "grid_summary", "load_map"]
+__all__ = ["MAP_KEYS", "OccupancyGrid", "decode_image", "grid_from_polygons", "grid_from_values", "grid_summary",
+           "load_any_map", "load_map", "load_polygon_map"]

@@ -26,10 +26,10 @@ def _map_of(doc: PlanDocument) -> Any:
     if not doc.map or not isinstance(doc.map.get("file"), str):
         return None
     from planner.errors import BadInput
-    from planner.occupancy import load_map
+    from planner.occupancy import load_any_map
 
     try:
-        grid = load_map(doc.map["file"], unknown=doc.map.get("unknown", "obstacle"))
+        grid = load_any_map(doc.map["file"], unknown=doc.map.get("unknown", "obstacle"))
     except BadInput:
         return None
     return grid if grid.digest == doc.map.get("digest") else None

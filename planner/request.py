@@ -240,7 +240,7 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
     """The corridor tables found on the request's map, and what the plan records of the map."""
     from planner.feasibility import narrowest_width
     from planner.map_regions import corridor_from_map
-    from planner.occupancy import load_map
+    from planner.occupancy import load_any_map
     from planner.request_model import MapTable, RegionTable
 
     spec = rt.map if isinstance(rt.map, MapTable) else MapTable(path=str(rt.map))
@@ -257,7 +257,7 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
         path = Path(spec.path)
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
-        grid = load_map(path, unknown=spec.unknown)
+        grid = load_any_map(path, unknown=spec.unknown)
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
     found = corridor_from_map(grid, start.translation(), goal.d, w_min)
     tables = [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]

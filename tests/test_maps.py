@@ -221,3 +221,57 @@ def test_bad_map_through_the_cli_is_one_line_exit_2(tmp_path):
     assert proc.returncode == 2
     lines = (proc.stdout + proc.stderr).strip().splitlines()
     assert len(lines) == 1 and "missing.yaml: cannot read" in lines[0], lines
+
+
+# --- floor plans (polygons) -----------------------------------------------------------------
+
+
+def test_floor_plan_is_rasterized_on_the_safe_side():
+    from planner.occupancy import load_any_map
+    from planner.schema import load_table_file
+
+    path = MAPS / "two_rooms.toml"
+    grid = load_any_map(path)
+    table = load_table_file(path)
+    obstacles = unary_union([Polygon(o["vertices"]) for o in table["obstacles"]])
+    outer = Polygon(table["boundary"])
+    r, c = np.nonzero(~grid.occupied)
+    h = grid.resolution / 2
+    free_squares = unary_union([box(x - h, y - h, x + h, y + h) for x, y in grid.center(r, c)])
+    assert free_squares.intersection(obstacles).area < 1e-12  # no free pixel touches an obstacle
+    assert outer.buffer(1e-9).contains(free_squares)  # and none leaves the walls
+    assert grid.resolution == 0.05 and grid.origin == (0.0, 0.0) and len(grid.digest) == 64
+    assert 0.8 < (~grid.occupied).mean() < 0.95
+
+
+@pytest.mark.parametrize("text, match", [
+    ('resolution = 0.05\n', r"two\.toml\.boundary: required"),
+    ('boundary = [[0, 0], [4, 0], [4, 3], [0, 3]]\ncolour = 1\n', r"two\.toml\.colour: unknown key \(allowed: boundary, obstacles, resolution\)"),
+    ('boundary = [[0, 0], [4, 0]]\n', r"polygons need at least three \[x, y\] vertices"),
+    ('boundary = [[0, 0], [4, 0], [4, 3], [0, 3]]\n[[obstacles]]\nvertices = [[0, 0], [1, 1], [0, 1], [1, 0]]\n',
+     r"obstacles\[0\]: not a simple polygon with an area"),
+    ('boundary = [[0, 0], [4, 0], [4, 3], [0, 3]]\n[[obstacles]]\nvertices = [[-1, -1], [5, -1], [5, 4], [-1, 4]]\n',
+     r"no free pixel inside the boundary"),
+    ('boundary = [[0, 0], [4, 0], [4, 3], [0, 3]]\n[[obstacles]]\nvertices = [[1, 1], [2, 1], [2, 2]]\nheight = 1\n',
+     r"obstacles\[0\]: expected a table with vertices only"),
+    ('boundary = [[0, 0], [4, 0], [4, 3], [0, 3]]\nresolution = 0\n', r"resolution: expected a number in \[0\.0001, 100\], got 0"),
+])
+def test_bad_floor_plans(tmp_path, text, match):
+    from planner.occupancy import load_any_map
+
+    (tmp_path / "two.toml").write_text(text)
+    with pytest.raises(BadInput, match=match):
+        load_any_map(tmp_path / "two.toml")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_two_rooms_floor_plan_plans_and_verifies():
+    from planner.api import Planner
+    from planner.verify import verify_document
+
+    req = load_request(ROOT / "configs" / "scenarios" / "two_rooms.toml")
+    res = Planner().plan(req)
+    assert res.plan is not None and res.status.value == "optimal", res.message
+    assert verify_document(res.plan, req).passed
+    assert res.plan["map"]["path"] == "../maps/two_rooms.toml"
