@@ -261,9 +261,12 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
     found = corridor_from_map(grid, start.translation(), goal.d, w_min)
     tables = [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
-    info = {"path": spec.path or "(inline)", **({"file": str(path.resolve())} if path is not None else {}), "digest": grid.digest, "unknown": spec.unknown, "min_width": w_min,
-            "bottleneck": {"width": found.bottleneck[0], "at": list(found.bottleneck[1])},
-            "overlaps": list(found.overlaps), "route_length": float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum())}
+    info: dict[str, Any] = {"path": spec.path or "(inline)"}
+    if path is not None:
+        info["file"] = str(path.resolve())  # where the plot finds it again
+    info.update(digest=grid.digest, unknown=spec.unknown, min_width=w_min,
+                bottleneck={"width": found.bottleneck[0], "at": list(found.bottleneck[1])}, overlaps=list(found.overlaps),
+                route_length=float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum()))
     return tables, info
 
 
