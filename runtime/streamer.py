@@ -246,12 +246,19 @@ def alive_tokens(session: Any, timeout: float) -> set[str]:
 
 
 def check_agents_alive(session: Any, schedule: Schedule, timeout: float) -> None:
-    """Raise ``AgentsMissing`` naming every required agent without a liveliness token."""
+    """Raise ``AgentsMissing`` naming every required agent without a liveliness token after
+    ``timeout`` (s). The liveliness query is asked again until then: on a loaded machine one
+    answer came back complete but empty while a liveliness subscriber saw the tokens."""
     needed = required_tokens(schedule)
-    alive = alive_tokens(session, timeout)
-    missing = [f"{who} ({key})" for key, who in needed.items() if key not in alive]
-    if missing:
-        raise AgentsMissing(f"plan {schedule.plan_id}: not alive: {', '.join(missing)}")
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = alive_tokens(session, max(0.1, deadline - time.monotonic()))
+        missing = [f"{who} ({key})" for key, who in needed.items() if key not in alive]
+        if not missing:
+            return
+        if time.monotonic() >= deadline:
+            raise AgentsMissing(f"plan {schedule.plan_id}: not alive: {', '.join(missing)}")
+        time.sleep(0.05)  # the next query: the tokens are seen within a round trip when they exist
 
 
 # ---------------------------------------------------------------------------------------------

@@ -238,12 +238,16 @@ def test_liveliness_tokens_cannot_be_spoofed(certs, router):
         sub = st.liveliness().declare_subscriber(keys.alive_agent_key(2), lambda s: seen.set(), history=True)
         assert seen.wait(5.0), "agent 2's own token not seen"
         sub.undeclare()
-        alive = alive_tokens(st, 2.0)
-        assert keys.alive_agent_key(2) in alive
+        # ask until agent 2's own token is in the answer: on a loaded machine one answer came
+        # back complete but empty (while the subscriber above saw the token)
+        deadline = time.monotonic() + 20.0
+        while keys.alive_agent_key(2) not in (alive := alive_tokens(st, 5.0)):
+            assert time.monotonic() < deadline, "agent 2's own token never in a liveliness answer"
+        # the answer that holds agent 2's token holds none of the spoofed ones
         assert keys.alive_agent_key(1) not in alive and keys.ALIVE_GATEWAY not in alive
         tokens.append(a1.liveliness().declare_token(keys.alive_agent_key(1)))  # the real one is seen
-        deadline = time.monotonic() + 5.0
-        while keys.alive_agent_key(1) not in alive_tokens(st, 1.0):
+        deadline = time.monotonic() + 20.0
+        while keys.alive_agent_key(1) not in alive_tokens(st, 5.0):
             assert time.monotonic() < deadline, "agent 1's own token not seen"
         for t in tokens:
             t.undeclare()
