@@ -363,8 +363,13 @@ def test_agent_killed_without_robot_watchdog_keeps_moving_until_restarted(rig, l
     rig.spawn("agent2")
     rig.wait(lambda: any(c == 2 and t > t_kill for t, c, _, _ in rig.cmds), 15.0, "agent 2's first command")
     t_back = min(t for t, c, _, _ in rig.cmds if c == 2 and t > t_kill)
-    rig.wait(lambda: time.monotonic() > t_back + 0.3, 5.0, "the robot's lag")
-    assert float(np.hypot(*sim.robots[2].v)) < 1e-2
+    # the restarted agent commands zero from its first command on; the robot then stops within
+    # its own deceleration (0.6 m/s^2 in the model: ~0.3 s from 0.2 m/s; the simulator runs in
+    # this process, so on a loaded machine its clock may lag: wait for the stop, bounded)
+    rig.wait(lambda: float(np.hypot(*sim.robots[2].v)) < 1e-2, 5.0, "robot 2 stopped by the restarted agent")
+    with rig.cond:
+        after = [(vx, vy) for t, c, vx, vy in rig.cmds if c == 2 and t >= t_back]
+    assert after and all(v == (0.0, 0.0) for v in after), after[:5]
     assert geometry.min_pair > 2 * VEHICLE.cell_radius and geometry.min_wall > 0
 
 
