@@ -28,12 +28,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.errors import BadInput
-from planner.kinematics import Mat2, cell_positions, elbow_angles
+from planner.kinematics import Mat2, cell_positions
 from planner.request import PlanRequest, Pose, load_request
 from planner.request_model import PoseTable
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
+from runtime.homing import shape_elbow_angles
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints, ElbowState
@@ -84,14 +85,11 @@ class Simulator:
             for c in vehicle.powered_ids
         }
         self.fk = ForwardKinematics(vehicle)
-        r = vehicle.cell_radius
-        links = {l.name: l for l in vehicle.links}
-        self.servos: dict[str, Servo] = {}
-        for name in self.fk.motorized_links:
-            i, j = (int(x) for x in name.split("-"))
-            d = float(np.hypot(start[i][0] - start[j][0], start[i][1] - start[j][1]))
-            theta = float(elbow_angles(d, links[name].reach(r)))
-            self.servos[name] = Servo(theta, settings.servo_tau, settings.servo_rate_factor * lim.elbow_rate_max)
+        angles = shape_elbow_angles(vehicle, start)
+        self.servos: dict[str, Servo] = {
+            name: Servo(angles[name], settings.servo_tau, settings.servo_rate_factor * lim.elbow_rate_max)
+            for name in self.fk.motorized_links
+        }
         self._lock = threading.Lock()
         self._cmd = {c: np.zeros(2) for c in self.robots}
         self._cmd_mono: dict[int, float] = {}  # receive time of each robot's last command
@@ -168,8 +166,6 @@ class Simulator:
         missing = [c for c in self.vehicle.ids if c not in positions]
         if missing:
             raise BadInput(f"sim reset: position missing for cell {missing[0]}")
-        from runtime.homing import shape_elbow_angles
-
         angles = {k: v for k, v in shape_elbow_angles(self.vehicle, positions).items() if k in self.servos}
         with self._lock:
             for c, robot in self.robots.items():
