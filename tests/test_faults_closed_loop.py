@@ -360,9 +360,16 @@ def test_agent_killed_without_robot_watchdog_keeps_moving_until_restarted(rig, l
     rig.assert_stopped_after(t_kill, cells=(1, 3))
     rig.wait(lambda: time.monotonic() > t_kill + DEADMAN_S, 5.0, "the deadman bound")
     assert float(np.hypot(*sim.robots[2].v)) > 1e-3  # still moving: the hazard, measured
+    # the killed agent's last command may still be in flight at t_kill (its timestamp is taken
+    # before the signal): the restarted agent's commands are those heard after the spawn, and
+    # nothing of cell 2 is heard between (a dead agent is silent)
+    t_spawn = time.monotonic()
+    with rig.cond:
+        between = [t - t_kill for t, c, _, _ in rig.cmds if c == 2 and t_kill + 0.2 < t < t_spawn]
+    assert not between, f"cell 2 commands heard while its agent was dead: {between[:5]}"
     rig.spawn("agent2")
-    rig.wait(lambda: any(c == 2 and t > t_kill for t, c, _, _ in rig.cmds), 15.0, "agent 2's first command")
-    t_back = min(t for t, c, _, _ in rig.cmds if c == 2 and t > t_kill)
+    rig.wait(lambda: any(c == 2 and t > t_spawn for t, c, _, _ in rig.cmds), 15.0, "agent 2's first command")
+    t_back = min(t for t, c, _, _ in rig.cmds if c == 2 and t > t_spawn)
     # the restarted agent commands zero from its first command on; the robot then stops within
     # its own deceleration (0.6 m/s^2 in the model: ~0.3 s from 0.2 m/s; the simulator runs in
     # this process, so on a loaded machine its clock may lag: wait for the stop, bounded)
