@@ -17,6 +17,7 @@ from planner.plan_document import PlanDocument
 from planner.plan_file import PlanStatus, build_plan
 from planner.request import PlanRequest, request_from_table
 from planner.result import PlanResult
+from planner.spline import SampledChannels
 from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
 METHODS = ("ocp", "ipopt", "linear")
@@ -39,7 +40,7 @@ class Planner:
         method: str = "ocp",
         rate_hz: float = 50.0,
         duration: float | None = None,
-        warm_start: PlanDocument | Mapping[str, Any] | None = None,
+        warm_start: PlanDocument | Mapping[str, Any] | SampledChannels | None = None,
         time_limit_s: float | None = None,
         polish: bool | None = None,
         quality: str | None = None,

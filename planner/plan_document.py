@@ -120,6 +120,13 @@ class PlanPose(msgspec.Struct, omit_defaults=True, frozen=True, forbid_unknown_f
     d: Vec2 | None = None
 
 
+class PlanStartVelocity(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """``p_i' = Q_rate a_i + d_rate`` at the start (1/s, m/s)."""
+
+    Q_rate: tuple[tuple[float, float], tuple[float, float]]
+    d_rate: tuple[float, float]
+
+
 class PlanPhase(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The time (s) the plan spends in corridor region ``region`` (None: the linear method's
     single phase, not tied to a region)."""
@@ -209,6 +216,7 @@ class PlanDocument(msgspec.Struct, omit_defaults=True, frozen=True, forbid_unkno
     samples: PlanSamples
     verification: dict[str, Any] | None = None
     map: dict[str, Any] | None = None  # the map the corridor was found on (path, digest, bottleneck, ...)
+    start_velocity: PlanStartVelocity | None = None  # the affine map's rate at a moving start; absent: at rest
 
     def __post_init__(self) -> None:
         s = self.samples

@@ -12,7 +12,7 @@ import numpy as np
 
 from planner.atomic import write_json_atomic
 from planner.plan_document import SCHEMA, PlanDocument, PlanStatus
-from planner.request import PlanRequest
+from planner.request import PlanRequest, start_velocity_table
 from planner.trajectory import Samples
 
 
@@ -63,6 +63,8 @@ def build_plan(
         "active_constraints": active_constraints or [],
         "samples": samples_to_dict(samples, request, rate_hz),
     }
+    if request.start_rate is not None:
+        doc["start_velocity"] = start_velocity_table(request.start_rate)  # a moving start (replanning)
     if request.map_info is not None:
         doc["map"] = dict(request.map_info)  # where the corridor came from (the request holds the corridor itself)
     doc["id"] = plan_id(doc)

@@ -58,6 +58,11 @@ class ProblemData:
     clearance: float
     objective: Objective
     duration: float | None
+    start_rate: np.ndarray  # (6,) channel rates at the start (zero: at rest)
+
+    @property
+    def start_moving(self) -> bool:
+        return bool(np.any(self.start_rate != 0.0))
 
     @staticmethod
     def of(request: PlanRequest) -> "ProblemData":
@@ -78,6 +83,7 @@ class ProblemData:
             clearance=request.limits.clearance,
             objective=request.objective,
             duration=request.duration,
+            start_rate=request.start_rates(),
         )
 
     @property

@@ -14,7 +14,7 @@ from planner.bounds import check_count, check_depth, check_duration, check_exten
 from planner.corridor import Region, region_from_table
 from planner.errors import BadInput
 from planner.kinematics import COORD_NAMES, q_matrix
-from planner.request_model import Objective, PoseTable, RequestTable
+from planner.request_model import Objective, PoseTable, RequestTable, StartVelocityTable
 from planner.schema import load_table_file
 from planner.settings import BOUNDS
 from planner.typed import convert
@@ -74,6 +74,15 @@ class PlanRequest:
     duration: float | None = None  # s, required for Objective.EFFORT
     source: Mapping[str, Any] | None = None  # the request as given (vehicle resolved by name/path)
     map_info: Mapping[str, Any] | None = None  # the map the corridor was found on (path, digest, route, regions)
+    start_rate: tuple[float, float, float, float, float, float] | None = None  # channel rates at a moving start (1/s, m/s)
+
+    @property
+    def start_moving(self) -> bool:
+        return self.start_rate is not None and any(x != 0.0 for x in self.start_rate)
+
+    def start_rates(self) -> np.ndarray:
+        """(6,) rates of the channels (Q11, Q12, Q21, Q22 in 1/s; d1, d2 in m/s) at the start."""
+        return np.zeros(6) if self.start_rate is None else np.array(self.start_rate, dtype=float)
 
     @property
     def limits(self) -> Limits:
@@ -92,7 +101,31 @@ class PlanRequest:
         }
         if self.duration is not None:
             out["objective"]["duration"] = self.duration
+        if self.start_rate is not None:
+            out["start_velocity"] = start_velocity_table(self.start_rate)
         return out
+
+
+def start_velocity_table(rate: Any) -> dict[str, Any]:
+    """The request's ``start_velocity`` table of (6,) channel rates."""
+    r = [float(x) for x in rate]
+    return {"Q_rate": [[r[0], r[1]], [r[2], r[3]]], "d_rate": [r[4], r[5]]}
+
+
+def _start_rate(table: StartVelocityTable | None, vehicle: Vehicle) -> tuple[float, float, float, float, float, float] | None:
+    """The channel rates of ``start_velocity``; BadInput naming the cell whose start speed
+    exceeds v_max (a plan cannot begin above the limit it keeps)."""
+    if table is None:
+        return None
+    (q11, q12), (q21, q22) = table.Q_rate
+    rate = (q11, q12, q21, q22, *table.d_rate)
+    qd = np.array([[q11, q12], [q21, q22]])
+    speeds = np.linalg.norm(vehicle.reference @ qd.T + np.array(table.d_rate), axis=1)
+    k = int(np.argmax(speeds))
+    v_max = vehicle.limits.v_max
+    if speeds[k] > v_max * (1 + 1e-9):
+        raise BadInput(f"start_velocity: cell {vehicle.cells[k].id} would start at {speeds[k]:.4g} m/s, above v_max = {v_max:g} m/s")
+    return rate
 
 
 START_CURRENT = "current"
@@ -196,6 +229,7 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     check_extent([("start.d", start.translation())] + ([("goal.d", goal.d)] if goal.d is not None else [])
                  + [(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
     objective, duration = rt.objective.minimize, rt.objective.duration
+    start_rate = _start_rate(rt.start_velocity, vehicle)
     if objective is Objective.EFFORT:
         if duration is None:
             raise BadInput("objective.duration: required")
@@ -211,6 +245,7 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
         duration=duration,
         source=copy.deepcopy(dict(table)),
         map_info=map_info,
+        start_rate=start_rate,
     )
 
 
@@ -277,4 +312,4 @@ def load_request(path: str | Path) -> PlanRequest:
 
 
 __all__ = ["Objective", "Pose", "PlanRequest", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS",
-           "START_CURRENT", "MeasuredStartNeeded", "start_pose", "wants_current_start", "with_start"]
+           "START_CURRENT", "MeasuredStartNeeded", "start_velocity_table", "start_pose", "wants_current_start", "with_start"]

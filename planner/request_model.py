@@ -146,6 +146,17 @@ class MapTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             raise ValueError("resolution: required with image_base64 (m/pixel)")
 
 
+class StartVelocityTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The affine map's rate at the start: ``p_i' = Q_rate a_i + d_rate`` for every cell
+    (``Q_rate`` row-major 2 x 2, 1/s; ``d_rate`` m/s). Absent: the start is at rest."""
+
+    Q_rate: tuple[Vec2, Vec2] = ((0.0, 0.0), (0.0, 0.0))
+    d_rate: Vec2 = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        _finite(self)
+
+
 class RequestTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """A planning request: the vehicle (a shipped name, a file path, or an inline table),
     start (default: the reference shape at the origin; ``"current"``: the measured pose, which
@@ -154,6 +165,7 @@ class RequestTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     vehicle: str | VehicleTable
     start: PoseTable | Literal["current"] | None = None
+    start_velocity: StartVelocityTable | None = None  # a moving start (replanning); absent: at rest
     goal: PoseTable | None = None
     limits: LimitsTable | None = None
     corridor: tuple[RegionTable, ...] = ()
@@ -161,4 +173,4 @@ class RequestTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     objective: ObjectiveTable = msgspec.field(default_factory=ObjectiveTable)
 
 
-__all__ = ["CellTable", "LimitsTable", "MapTable", "Objective", "ObjectiveTable", "PoseTable", "RegionTable", "RequestTable", "VehicleTable"]
+__all__ = ["CellTable", "LimitsTable", "MapTable", "Objective", "ObjectiveTable", "PoseTable", "RegionTable", "RequestTable", "StartVelocityTable", "VehicleTable"]

@@ -69,8 +69,10 @@ class SocpSolution:
 class SocpTranscription:
     """The SOCP of one problem structure (vehicle with limits, phases, goal mask, objective)."""
 
-    def __init__(self, vehicle: Vehicle, phases: int, region_edges: tuple[int, ...], mask: GoalMask, settings: SocpSettings) -> None:
+    def __init__(self, vehicle: Vehicle, phases: int, region_edges: tuple[int, ...], mask: GoalMask, settings: SocpSettings,
+                 *, moving_start: bool = False) -> None:
         self.vehicle = vehicle
+        self.moving_start = moving_start  # the start's velocity is given, not zero: its first mid point is free
         self.P = phases
         self.N = settings.segments_per_phase
         self.region_edges = region_edges
@@ -145,7 +147,7 @@ class SocpTranscription:
                 kind = "start" if (p == 0 and k == 0) else ("goal" if (p == last and k == N) else "")
                 pts.append((p, base + k, 0.0, kind))
             for k in range(N):
-                if (p == 0 and k == 0) or (p == last and k == N - 1):
+                if (p == 0 and k == 0 and not self.moving_start) or (p == last and k == N - 1):
                     continue
                 pts.append((p, base + k, 1.0 / (2 * N), ""))
         self.points = pts
@@ -156,7 +158,8 @@ class SocpTranscription:
             for k in range(N):
                 s = p * N + k
                 for c, w, kind in ((base + k, 0.0, "start" if (p == 0 and k == 0) else ""),
-                                   (base + k, 1.0 / (2 * N), "start" if (p == 0 and k == 0) else ("goal" if (p == last and k == N - 1) else "")),
+                                   (base + k, 1.0 / (2 * N), "start" if (p == 0 and k == 0 and not self.moving_start)
+                                    else ("goal" if (p == last and k == N - 1) else "")),
                                    (base + k + 1, 0.0, "goal" if (p == last and k == N - 1) else "")):
                     seg.append((s, p, c, w, kind))
         self.hull = seg
@@ -236,11 +239,13 @@ class SocpTranscription:
         P, N = self.P, self.N
         # dynamics: X[k+1] - X[k] - (V[k] + V[k+1]) / (2N) = 0 on every segment
         prog.add(ConeBlock("dynamics", Cone.ZERO, self.dynamics_F, np.zeros(self.dynamics_F.shape[0])))
-        # start at rest
+        # the start, at rest or at the given channel rates: V[:, 0] = T_0 x'(0) (exact, linear)
         F = self._map(np.array([0]), np.zeros(1)).matrix()
         prog.add(ConeBlock("start", Cone.ZERO, F, -np.asarray(data.start, float)))
         F = self._vel_map(np.array([0])).matrix()
-        prog.add(ConeBlock("start_rest", Cone.ZERO, F, np.zeros(6)))
+        if data.start_moving:
+            F = (F - K.column(self.n, 6, [(np.arange(6), np.full(6, self.col("T", 0)), data.start_rate)])).tocsr()
+        prog.add(ConeBlock("start_rest" if not data.start_moving else "start_velocity", Cone.ZERO, F, np.zeros(6)))
         # phase continuity of positions
         for p in range(1, P):
             a, b = p * (N + 1) - 1, p * (N + 1)

@@ -127,7 +127,7 @@ def plan_optimal(
     *,
     rate_hz: float = 50.0,
     settings: PlannerSettings | None = None,
-    warm_start: PlanDocument | Mapping[str, Any] | None = None,
+    warm_start: PlanDocument | Mapping[str, Any] | SampledChannels | None = None,
     nlp_cache: SolverCache | dict[Any, Any] | None = None,
     progress: Progress | None = None,
     method: str = "ocp",
@@ -141,7 +141,8 @@ def plan_optimal(
         check_request(request)
     except Infeasible as exc:
         return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
-    lb = lower_bound(request)  # under the request's own limits: a bound on any plan
+    # under the request's own limits: a bound on any plan (from rest: none for a moving start)
+    lb = lower_bound(request) if not request.start_moving else None
     document_request = request  # the plan records (and the verifier checks) the request's limits
     request = replace(request, vehicle=request.vehicle.with_limits(request.limits.planning()))
     data = ProblemData.of(request)
@@ -150,7 +151,13 @@ def plan_optimal(
     attempts = _Attempts()
     info: dict[str, Any] = {"lower_bound_s": lb}
     warm_traj = None
-    if warm_start is not None:
+    if isinstance(warm_start, SampledChannels):  # a trajectory already (e.g. the rest of a running plan)
+        bounds = warm_start.bounds
+        if bounds is None or len(bounds) != data.phases + 1:
+            info["warm_start"] = f"unusable, ignored: {0 if bounds is None else len(bounds) - 1} phases, the request {data.phases}"
+        else:
+            warm_traj = warm_start
+    elif warm_start is not None:
         try:
             warm_traj = warm_trajectory(warm_start, data.phases)
         except (ValueError, BadInput) as exc:
@@ -159,11 +166,15 @@ def plan_optimal(
     if data.objective is Objective.EFFORT and lb is not None and data.duration is not None and data.duration < lb * (1 - 1e-9):
         return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {data.duration:.3f} s is below the lower bound {lb:.3f} s "
                           "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
+    if request.start_moving and (method == "ipopt" or settings.disable_scp):
+        return PlanResult(PlanStatus.FAILED, "start_velocity: a moving start is planned by the convex planner only "
+                          "(method \"ocp\"); IPOPT plans start at rest", None, {**info, "stage": "method"})
     if method == "ipopt" or settings.disable_scp:
         return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
 
     socp = settings.socp_settings()
-    tr = SocpTranscription(request.vehicle, data.phases, tuple(len(r.vertices) for r in request.corridor), data.mask, socp)
+    tr = SocpTranscription(request.vehicle, data.phases, tuple(len(r.vertices) for r in request.corridor), data.mask, socp,
+                           moving_start=data.start_moving)
     if warm_traj is not None:
         warm_bounds = warm_traj.phase_bounds()
         guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
@@ -225,6 +236,9 @@ def plan_optimal(
     best_plan: dict[str, Any] = best if best is not None else {}
     # the polish shortens a minimum-time plan; a minimum-effort plan has its duration fixed
     want_nlp = (not ok and settings.fallback) or (ok and settings.polish and data.objective is Objective.TIME)
+    if want_nlp and data.start_moving:
+        attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: its transcription starts at rest")
+        want_nlp = False
     left = deadline - time.perf_counter()
     if want_nlp and not _nlp_fits(request, settings, nlp_cache, left):
         attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: {max(left, 0):.2f} s left, its solver build alone "
@@ -279,7 +293,8 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     n = refined_segments(sol, request, settings)
     if n is None or time.perf_counter() >= deadline:
         return tr, outcome
-    fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n))
+    fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n),
+                             moving_start=tr.moving_start)
     start = resample_phases(sol, sol.T, n)
     ref = fine.reference(start, goal_angles=outcome.reference.goal_angles)
     again = minimum_time(fine, data, ref, settings.scp, deadline, report)

@@ -193,6 +193,7 @@ class Tracker:
         self.settings = settings
         self._lock = threading.Lock()
         self._plan_id: str | None = None
+        self._replaced: tuple[str, float] | None = None  # (plan id, switch time UNIX s) of a plan replaced while moving
         self._aborted = False
         self.abort_reason: str | None = None
         self._pending: list[tuple[float, int, CellSetpoint]] = []  # sorted by (t_exec, seq)
@@ -211,8 +212,16 @@ class Tracker:
     # inputs
     def on_arm(self, arm: Arm) -> None:
         with self._lock:
-            if arm.plan_id != self._plan_id:
+            if arm.plan_id == self._plan_id:
+                pass
+            elif arm.replaces is not None and arm.replaces == self._plan_id and not self._aborted and self._current is not None:
+                # a replan while moving: the replaced plan's setpoints due before the switch stay
+                self._replaced = (arm.replaces, arm.t_start)
+                self._pending = [e for e in self._pending if e[0] < arm.t_start]
                 self._plan_id = arm.plan_id
+            else:
+                self._plan_id = arm.plan_id
+                self._replaced = None
                 self._pending.clear()
                 self._current = None
                 self._last_setpoint_rx = None
@@ -229,7 +238,8 @@ class Tracker:
         """Queue ``sp``; returns "queued", "dropped" (late), "ignored" (not the armed plan) or
         "refused" (speed or acceleration implausible)."""
         with self._lock:
-            if self._aborted or sp.plan_id != self._plan_id:
+            replaced = self._replaced is not None and sp.plan_id == self._replaced[0] and sp.t_exec < self._replaced[1]
+            if self._aborted or (sp.plan_id != self._plan_id and not replaced):
                 self.ignored += 1
                 return "ignored"
             if now - sp.t_exec > self.settings.setpoint_period_s:

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.logs import add_log_arguments
+from runtime import keys
 from runtime.zenoh_bridge import add_zenoh_arguments
 
 
@@ -117,6 +118,20 @@ def register(subparsers: Any) -> None:
     p.add_argument("--time-scaling", action="store_true",
                    help=f"slow the plan's clock (same path, same shape) while a cell lags: from a worst tracking "
                         f"error of {sc.error_start_m} m down to {sc.s_min} x speed at {sc.error_full_m} m")
+    from runtime.replanning import ReplanSettings
+
+    rp = ReplanSettings()
+    p.add_argument("--replan", action="store_true",
+                   help=f"replan while moving when a cell's tracking error exceeds --replan-error or a corridor arrives "
+                        f"on {keys.PLAN_CORRIDOR}; switches without a stop {rp.lead_s} s ahead")
+    p.add_argument("--replan-error", type=float, default=rp.error_m, metavar="M",
+                   help=f"tracking error (m) that triggers a replan (default {rp.error_m})")
+    p.add_argument("--replan-lead", type=float, default=rp.lead_s, metavar="SECONDS",
+                   help=f"switch this far ahead of the tick being published: the solve's budget (default {rp.lead_s})")
+    p.add_argument("--replan-max", type=int, default=rp.max_replans, metavar="N",
+                   help=f"at most N switches per run (default {rp.max_replans})")
+    p.add_argument("--replan-from-plan", action="store_true",
+                   help="a tracking-error replan starts on the running plan, not at the measured pose")
     p.add_argument("--no-preflight", action="store_true",
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
     add_zenoh_arguments(p)

@@ -94,6 +94,7 @@ class Gateway:
         self._started_mono = mono_clock()
         self._handshaken: dict[int, int] = {}
         self._armed: str | None = None
+        self._replaced: tuple[str, float] | None = None  # (plan id, switch time UNIX s) of a plan replaced while moving
         self._completed = False  # the last setpoint applied was the plan's final one
         self._concerns: str | None = None  # the plan the published state is about
         self._pending: list[Setpoint] = []
@@ -237,6 +238,16 @@ class Gateway:
             self._receive(received, item)
 
     def _arm(self, arm: Arm) -> None:
+        if (arm.replaces is not None and arm.replaces == self._armed and arm.plan_id != self._armed
+                and self.state in (GatewayState.ARMED, GatewayState.RUNNING)):
+            # a replan while moving: no stop; the replaced plan's setpoints due before the switch stay
+            self._pending = [sp for sp in self._pending if sp.t_exec < arm.t_start]
+            self._replaced = (arm.replaces, arm.t_start)
+            self._armed = arm.plan_id
+            self._completed = False
+            self._note(f"switching to plan {arm.plan_id} at t_start {arm.t_start:.3f} (replaces {arm.replaces})", plan_id=arm.plan_id)
+            return
+        self._replaced = None
         if self.state in (GatewayState.FAULT, GatewayState.STARTING):
             self._note(f"cannot arm plan {arm.plan_id}: {self.state.value} ({self.message})", plan_id=arm.plan_id)
             return
@@ -255,7 +266,8 @@ class Gateway:
         if self.state not in (GatewayState.ARMED, GatewayState.RUNNING, GatewayState.HOLD):
             self._n["ignored"] += 1
             return
-        if sp.plan_id != self._armed:
+        replaced = self._replaced is not None and sp.plan_id == self._replaced[0] and sp.t_exec < self._replaced[1]
+        if sp.plan_id != self._armed and not replaced:
             self._n["ignored"] += 1
             self._note(f"ignoring setpoints of plan {sp.plan_id} (armed: {self._armed})")
             return

@@ -20,6 +20,8 @@ def archive_key(plan_id: str) -> str:
 # Streaming (published by the streamer).
 CONTROL_ARM = f"{PREFIX}/control/arm"  # {"plan_id", "t_start"}
 CONTROL_ABORT = f"{PREFIX}/control/abort"  # {"reason"}
+PLAN_CORRIDOR = f"{PREFIX}/plan/corridor"  # {"corridor": [{"vertices": [[x, y], ...]}, ...]}: a streamer with --replan replans in it
+REPLAN_EVENTS = f"{PREFIX}/state/replan"  # streamer: one record per replan attempt (reason, switch sample, outcome, latency)
 ELBOW_SETPOINTS = f"{PREFIX}/setpoint/elbows"  # {"plan_id", "seq", "t_exec", "angles": {"i-j": rad}}
 
 

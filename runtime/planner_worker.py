@@ -108,3 +108,27 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
         raise SolverFailure(f"plan {doc['id']} is {len(body)} bytes, more than the reply limit of {max_reply_bytes} bytes "
                             "(atugv serve --max-reply-bytes; lower rate_hz)")
     return doc["id"], body
+
+
+def replan_job(plan_json: bytes, k: int, offset: list[float] | None, corridor: list[dict[str, Any]] | None,
+               time_limit_s: float) -> bytes:
+    """Plan on from sample ``k`` of the running plan (``planner.replan``), warm-started from its
+    rest (same corridor) and verified; the plan JSON. Raises the planner's typed errors."""
+    import numpy as np
+
+    from planner.plan_document import PlanDocument
+    from planner.plan_file import PlanStatus
+    from planner.replan import plan_state, remainder, replan_request
+    from planner.request import request_from_table
+
+    doc = PlanDocument.from_json(plan_json, "running plan")
+    state = plan_state(doc, k)
+    table = replan_request(doc, state, offset=None if offset is None else np.asarray(offset, float), corridor=corridor)
+    request = request_from_table(table, allow_paths=False)
+    warm = remainder(doc, state) if corridor is None else None
+    result = _WORKER["planner"].plan(request, rate_hz=float(doc.samples.rate_hz), time_limit_s=time_limit_s, warm_start=warm)
+    if result.status is PlanStatus.INFEASIBLE:
+        raise Infeasible(result.message or "infeasible")
+    if result.status is not PlanStatus.OPTIMAL or result.plan is None:
+        raise SolverFailure(f"plan status {result.status.value}: {result.message}")
+    return dumps(result.plan)  # verified by the planner (status optimal); the streamer verifies again

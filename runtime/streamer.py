@@ -41,11 +41,12 @@ import re
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any, Mapping, TypeGuard
 
+import msgspec
 import numpy as np
 
 from planner.bounds import check_samples
@@ -53,6 +54,7 @@ from planner.errors import AtugvError, BadInput
 from planner.plan_document import PlanDocument
 from runtime import keys
 from runtime.preflight import PreflightSettings, preflight
+from runtime.replanning import Attempt, CorridorUpdate, Replanner, ReplanSettings, ReplanState, done_future, measured_offset
 from runtime.time_scaling import ScalingSettings
 from runtime.wire import (
     Abort,
@@ -97,6 +99,7 @@ class StreamResult:
     published: int  # ticks published
     skipped: int  # ticks skipped because their t_exec had passed
     message: str = ""
+    replans: tuple[dict[str, Any], ...] = ()  # one record per replan attempt (runtime.replanning.Attempt.record)
 
 
 @dataclass(frozen=True)
@@ -119,6 +122,7 @@ class StreamSettings:
     preflight: PreflightSettings | None = PreflightSettings()
     scaling: ScalingSettings | None = None  # slow the plan's clock when a cell falls behind (runtime.time_scaling)
     max_late_s: float = 0.25  # consecutive late (skipped) ticks for this long: abort, the stream is not keeping up
+    replan: ReplanSettings | None = None  # replan while moving on a tracking error or a new corridor (runtime.replanning)
 
     def __post_init__(self) -> None:
         _positive_or_zero(self.start_in, "--start-in")
@@ -130,6 +134,10 @@ class StreamSettings:
             raise BadInput(f"--alive-timeout: must be > 0 s, got {self.alive_timeout}")
         if not (_finite(self.max_late_s) and self.max_late_s > 0):
             raise BadInput(f"max_late_s: must be > 0 s, got {self.max_late_s}")
+        if self.replan is not None and self.scaling is not None:
+            raise BadInput("--replan and --time-scaling: choose one (a replan starts on the plan's own clock)")
+        if self.replan is not None and self.rate_hz is not None:
+            raise BadInput("--replan: streams at the plan's own rate (leave out --rate)")
 
 
 def _finite(x: Any) -> TypeGuard[float]:
@@ -288,6 +296,8 @@ class Streamer:
         self._aborting = False  # set before our own Abort goes out: what we hear after is ours
         self._armed_wall = math.inf  # UNIX time of our Arm: agents' states before it are of another run
         self._errors: dict[int, tuple[float, float]] = {}  # cell -> (monotonic receive time, tracking error m)
+        self._replans = ReplanState()
+        self._replanner: Replanner | None = None
 
     @property
     def plan_id(self) -> str:
@@ -385,6 +395,8 @@ class Streamer:
     def run(self, stop_event: threading.Event | None = None) -> StreamResult:
         """Check the agents, arm, stream. ``stop_event`` (optional) set = ``stop()``."""
         check_agents_alive(self.session, self.schedule, self.settings.alive_timeout)
+        if self.settings.replan is not None and self._replanner is None:
+            self._replanner = Replanner(self.settings.replan.nice)
         if self.settings.preflight is not None:
             report = preflight(self.session, self.document, self.settings.preflight)
             log.info("plan %s: pre-flight passed: %s", self.plan_id, report.summary())
@@ -395,10 +407,15 @@ class Streamer:
         log.info("plan %s: arming (%d ticks at %g Hz)", self.plan_id, len(self.schedule.t), self.schedule.rate_hz)
         try:
             result = self._stream()
+            if self._replans.attempts:
+                result = replace(result, replans=tuple(a.record() for a in self._replans.attempts))
             log.info("plan %s: %s, %d ticks published, %d skipped%s", result.plan_id, result.outcome.value, result.published,
                      result.skipped, f": {result.message}" if result.message else "")
             return result
         finally:
+            if self._replanner is not None:
+                self._replanner.close()
+                self._replanner = None
             self._wake.set()
             if watcher is not None:
                 watcher.join()
@@ -433,6 +450,16 @@ class Streamer:
             entities.append(s.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", self._on_agent_state))
             entities.append(s.declare_subscriber(keys.GATEWAY_STATUS, self._on_gateway_status))
             entities.append(s.liveliness().declare_token(keys.ALIVE_STREAMER))
+            mocap = None
+            if self.settings.replan is not None:
+                entities.append(s.declare_subscriber(keys.PLAN_CORRIDOR, self._on_corridor))
+                self._replan_pub = s.declare_publisher(keys.REPLAN_EVENTS)
+                entities.append(self._replan_pub)
+                if self.settings.replan.measured_offset:
+                    from runtime.measured_state import MocapCache
+
+                    mocap = MocapCache(s)
+                    entities.append(mocap)
 
             mono0 = time.monotonic()
             t_start = time.time() + self.settings.start_in
@@ -447,7 +474,7 @@ class Streamer:
             try:
                 if self.settings.scaling is not None:
                     return self._ticks_scaled(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start)
-                return self._ticks(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start)
+                return self._ticks(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start, arm_pub, mocap)
             except zenoh.ZError as exc:
                 with self._lock:
                     published, skipped = self._progress
@@ -456,27 +483,43 @@ class Streamer:
         finally:
             for ent in reversed(entities):
                 try:
-                    ent.undeclare()
+                    ent.undeclare() if hasattr(ent, "undeclare") else ent.close()
                 except Exception:
                     pass
 
     def _ticks(self, sched: Schedule, cell_pubs: list, elbow_pub: Any, abort_pub: Any, t_start: float,
-               mono_start: float) -> StreamResult:
-        """Publish every tick on time (or stop when interrupted)."""
+               mono_start: float, arm_pub: Any = None, mocap: Any = None) -> StreamResult:
+        """Publish every tick on time (or stop when interrupted); with ``replan``, switch to a
+        verified replan at its switch tick (``Arm.replaces``) and go on from its sample 0."""
         published = skipped = 0
         late_since: float | None = None  # plan time of the first of consecutive late ticks
         pid = sched.plan_id
-        for k in range(len(sched.t)):
+        t_start0 = t_start
+        k = 0
+        while k < len(sched.t):
             tk = float(sched.t[k])
-            outcome = self._await_tick(mono_start + tk, abort_pub, t_start, published, skipped)
+            outcome = self._await_tick(mono_start + tk, abort_pub, t_start0, published, skipped)
             if outcome is not None:
                 return outcome
+            if self.settings.replan is not None:
+                switched = self._take_switch(k)
+                if switched is not None:
+                    new_doc, new_sched = switched
+                    t_start, mono_start = t_start + tk, mono_start + tk
+                    arm = Arm(new_sched.plan_id, t_start, replaces=pid)
+                    with self._lock:
+                        self._armed = arm  # before it goes out: hearing our own switch is not a preemption
+                        self.document, self.schedule = new_doc, new_sched
+                    arm_pub.put(arm.to_bytes())
+                    log.info("plan %s: switched to plan %s at tick %d", pid, new_sched.plan_id, k)
+                    sched, pid, k, tk = new_sched, new_sched.plan_id, 0, 0.0
             if time.monotonic() > mono_start + tk:  # its t_exec has passed: never send late
                 skipped += 1
                 self._progress = (published, skipped)
                 late_since = tk if late_since is None else late_since
                 if tk - late_since >= self.settings.max_late_s:
-                    return self._fell_behind(abort_pub, t_start, published, skipped, tk - late_since)
+                    return self._fell_behind(abort_pub, t_start0, published, skipped, tk - late_since)
+                k += 1
                 continue
             late_since = None
             t_exec = t_start + tk
@@ -491,7 +534,110 @@ class Streamer:
             published += 1
             with self._lock:
                 self._progress = (published, skipped)
-        return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped)
+            if self.settings.replan is not None:
+                self._maybe_replan(k, mocap)
+            k += 1
+        return StreamResult(StreamOutcome.COMPLETED, pid, t_start0, published, skipped,
+                            f"{self._replans.switches} replan(s) switched" if self._replans.attempts else "")
+
+    # ---- replanning (runtime.replanning) ----------------------------------------------------
+    def _on_corridor(self, sample: Any) -> None:
+        try:
+            update = CorridorUpdate.from_bytes(sample.payload.to_bytes())
+        except BadInput as exc:
+            log.warning("ignoring a corridor update: %s", one_line(str(exc)))
+            return
+        with self._lock:
+            self._replans.corridor = update
+
+    def _maybe_replan(self, k: int, mocap: Any) -> None:
+        """After tick ``k`` of the running plan: start a replan when one is due."""
+        rs, st = self.settings.replan, self._replans
+        assert rs is not None and self._replanner is not None
+        if st.in_flight is not None or st.switches >= rs.max_replans:
+            return
+        now = time.monotonic()
+        if now - st.last_event < rs.min_interval_s:
+            return
+        with self._lock:
+            corridor, st.corridor = st.corridor, None
+        worst = self._worst_error(0.5)
+        if corridor is not None:
+            reason = "new corridor"
+        elif worst is not None and worst > rs.error_m:
+            reason = f"tracking error {worst:.3f} m > {rs.error_m:g} m"
+        else:
+            return
+        sched, doc = self.schedule, self.document
+        k_switch = k + math.ceil(rs.lead_s * sched.rate_hz)
+        if k_switch >= len(sched.t) - 2:
+            return  # too near the end to be worth a switch
+        offset = None
+        if corridor is None and rs.measured_offset and mocap is not None:
+            k_now = max(0, k - round(self.lead * sched.rate_hz))
+            fresh = {c: pose.p for c, (t, pose) in mocap.latest().items() if mocap.now() - t <= 0.3}
+            try:
+                offset = measured_offset(doc, k_now, fresh, rs.max_fit_residual_m)
+            except BadInput as exc:
+                self._record(Attempt(reason, sched.plan_id, k_switch, now, done_future(), "failed",
+                                     message=f"no measured offset: {one_line(str(exc))}"))
+                st.last_event = now
+                return
+        budget = rs.lead_s - 2 * self.lead - 0.05  # the verified plan must be back before its switch tick
+        future = self._replanner.submit(msgspec.json.encode(doc), k_switch, offset,
+                                        corridor.tables() if corridor is not None else None, max(budget, 0.1))
+        attempt = Attempt(reason, sched.plan_id, k_switch, now, future)
+        future.add_done_callback(lambda f: self._prepare(attempt))
+        st.attempts.append(attempt)
+        log.info("plan %s: replanning (%s), switch at tick %d", sched.plan_id, reason, k_switch)
+
+    def _prepare(self, attempt: Attempt) -> None:
+        """(the solver's callback thread) verify the replan and build its schedule, once."""
+        try:
+            body = attempt.future.result()
+            doc = check_plan(PlanDocument.from_json(body, "replan"))
+            attempt.prepared = (doc, build_schedule(doc))
+            attempt.latency_s = time.monotonic() - attempt.submitted
+        except Exception as exc:  # typed errors of the planner and the check, or the process died
+            attempt.message = one_line(str(exc)) or type(exc).__name__
+        attempt.ready.set()
+
+    def _take_switch(self, k: int) -> tuple[PlanDocument, Schedule] | None:
+        """At tick ``k`` of the running plan: the replan to switch to now, if one is ready."""
+        a = self._replans.in_flight
+        if a is None:
+            return None
+        now = time.monotonic()
+        if not a.ready.is_set():
+            if k >= a.k_switch:
+                a.future.cancel()
+                self._finish(a, "late", now, f"not ready by its switch tick {a.k_switch}")
+            return None
+        if a.prepared is None:
+            self._finish(a, "failed", now, a.message)
+            return None
+        if k < a.k_switch:
+            return None
+        if k > a.k_switch:
+            self._finish(a, "late", now, f"ready after its switch tick {a.k_switch}")
+            return None
+        doc, sched = a.prepared
+        a.new_plan_id = doc.id
+        self._finish(a, "switched", now, "")
+        return doc, sched
+
+    def _finish(self, a: Attempt, outcome: str, now: float, message: str) -> None:
+        a.outcome, a.message = outcome, message or a.message
+        self._replans.last_event = now
+        self._record(a, append=False)
+
+    def _record(self, a: Attempt, append: bool = True) -> None:
+        if append:
+            self._replans.attempts.append(a)
+        log.info("replan of plan %s (%s): %s%s", a.plan_id, a.reason, a.outcome, f": {a.message}" if a.message else "")
+        pub = getattr(self, "_replan_pub", None)
+        if pub is not None:
+            pub.put(msgspec.json.encode({"t": time.time(), **a.record()}))
 
     def _await_tick(self, mono_exec: float, abort_pub: Any, t_start: float, published: int,
                     skipped: int) -> StreamResult | None:
@@ -679,7 +825,8 @@ def run_stream(args: Any) -> int:
     settings = StreamSettings(start_in=args.start_in, rate_hz=args.rate, lead=args.lead,
                               alive_timeout=args.alive_timeout,
                               preflight=None if args.no_preflight else preflight_settings_from_args(args),
-                              scaling=ScalingSettings() if getattr(args, "time_scaling", False) else None)
+                              scaling=ScalingSettings() if getattr(args, "time_scaling", False) else None,
+                              replan=replan_settings_from_args(args))
     zsettings = settings_from_args(args)
     with open_session(zsettings) as session:
         doc = load_plan_arg(session, args.plan)
@@ -688,9 +835,21 @@ def run_stream(args: Any) -> int:
               f"{streamer.schedule.rate_hz:g} Hz, {len(streamer.schedule.cells)} cells, "
               f"{len(streamer.schedule.links)} elbows", file=sys.stderr, flush=True)
         result = run_until_signalled(streamer, "streamer")
+    for r in result.replans:
+        print(f"atugv stream: replan ({r['reason']}) at tick {r['k_switch']} of plan {r['replaces']}: {r['outcome']}"
+              + (f" to plan {r['plan_id']}" if r["plan_id"] else "")
+              + (f", ready after {r['latency_s']:.3f} s" if r["latency_s"] is not None else "")
+              + (f" ({r['message']})" if r["message"] else ""), file=sys.stderr, flush=True)
     print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
           f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
     return OUTCOME_EXIT_CODES[result.outcome]
+
+
+def replan_settings_from_args(args: Any) -> ReplanSettings | None:
+    if not getattr(args, "replan", False):
+        return None
+    return ReplanSettings(error_m=args.replan_error, lead_s=args.replan_lead, max_replans=args.replan_max,
+                          measured_offset=not args.replan_from_plan)
 
 
 OUTCOME_EXIT_CODES = {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,

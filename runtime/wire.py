@@ -159,10 +159,13 @@ class ElbowSetpoints(_Message, frozen=True, forbid_unknown_fields=True):
 
 class Arm(_Message, frozen=True, forbid_unknown_fields=True):
     """Arm every agent for ``plan_id``, whose sample 0 executes at ``t_start`` (UNIX s).
-    Agents follow only the most recently armed plan id (a newer arm preempts)."""
+    Agents follow only the most recently armed plan id (a newer arm preempts). With
+    ``replaces`` (a replan while moving), an agent or gateway that follows that plan switches
+    without a stop: it keeps the replaced plan's setpoints due before ``t_start``."""
 
     plan_id: PlanId
     t_start: float
+    replaces: PlanId | None = None
 
     _NAME: ClassVar[str] = "Arm"
 

@@ -69,7 +69,7 @@ def _edit(plan: dict, path: tuple, value) -> dict:
 
 
 @pytest.mark.parametrize("path, value, match", [
-    (("extra",), 1, r"^plan\.extra: unknown key \(allowed: schema, id, status, .*samples, verification, map\)$"),
+    (("extra",), 1, r"^plan\.extra: unknown key \(allowed: schema, id, status, .*samples, verification, map, start_velocity\)$"),
     (("samples", "extra"), 1, r"^plan\.samples\.extra: unknown key \(allowed: rate_hz, t, q, cells, "),
     (("samples",), KeyError, r"^plan\.samples: required$"),
     (("schema",), "atugv.plan/0", r"^plan\.schema: 'atugv\.plan/0' is not one of: atugv\.plan/1$"),

@@ -327,3 +327,35 @@ def test_agent_commands_zero_within_deadman_when_setpoints_stop(sessions):
     finally:
         feeder.close()
         cmds.sub.undeclare()
+
+
+def test_a_replan_switch_keeps_tracking_without_a_stop():
+    """Arm(B, replaces=A) while following A: A's setpoints due before the switch stay (and late
+    ones of A before it are still taken), A's after it are ignored, B's are followed; the
+    command never drops to zero across the switch."""
+    tr = tracker(a_max=100.0)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp("A", 0, 100.0, v=(0.2, 0.0)), now=100.0, mono=0.0)
+    tr.on_setpoint(sp("A", 1, 100.02, p=(0.004, 0.0), v=(0.2, 0.0)), now=100.0, mono=0.0)
+    assert tr.step(100.0, 0.0).mode is Mode.TRACKING
+    tr.on_arm(Arm("B", 100.04, replaces="A"))
+    assert tr.on_setpoint(sp("A", 2, 100.03, p=(0.006, 0.0), v=(0.2, 0.0)), now=100.02, mono=0.02) == "queued"
+    assert tr.on_setpoint(sp("A", 3, 100.04, p=(0.008, 0.0), v=(0.2, 0.0)), now=100.02, mono=0.02) == "ignored"
+    assert tr.on_setpoint(sp("B", 0, 100.04, p=(0.008, 0.0), v=(0.2, 0.0)), now=100.02, mono=0.02) == "queued"
+    for now in (100.02, 100.03, 100.04, 100.05):
+        tr.on_pose(PoseMeasurement(0, 0.2 * (now - 100.0), 0.0, 0.0), mono=now - 100.0)
+        cmd = tr.step(now, now - 100.0)
+        assert cmd.mode is Mode.TRACKING and cmd.vx > 0.1, (now, cmd)
+    assert tr.snapshot() == ("B", 0)
+
+
+def test_a_switch_that_replaces_another_plan_is_a_plain_preemption():
+    tr = tracker()
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp("A", 0, 100.0), now=100.0, mono=0.0)
+    tr.step(100.0, 0.0)
+    tr.on_arm(Arm("C", 100.1, replaces="B"))  # not the plan it follows: A's setpoints are gone
+    assert tr.step(100.05, 0.05).mode is Mode.ARMED
+    assert tr.on_setpoint(sp("A", 1, 100.06), now=100.05, mono=0.05) == "ignored"

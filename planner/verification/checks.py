@@ -285,18 +285,22 @@ def check_goal(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
 
 
 def check_rest_at_ends(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
-    """Zero velocity at both ends, from positions: starting (or stopping) at rest with
-    |a| <= a_max moves a cell at most a_max dt^2 / 2 in the first (last) interval, i.e. its mean
-    speed there is at most a_max dt / 2 (5 mm/s at 50 Hz for a_max = 0.5 m/s^2)."""
+    """The end at rest and the start at rest (or at the request's start velocity), from
+    positions: with |a| <= a_max, a cell's mean velocity over the first (last) interval differs
+    from its velocity at the end by at most a_max dt / 2 (5 mm/s at 50 Hz for a_max = 0.5 m/s^2)."""
     out = []
-    for k0, k1, t_end in ((0, 1, s.t[0]), (-1, -2, s.t[-1])):
+    v_start = spec.start_velocity if spec.start_velocity is not None else np.zeros_like(s.positions[0])
+    for k0, k1, t_end, v_end in ((0, 1, s.t[0], v_start), (-1, -2, s.t[-1], np.zeros_like(v_start))):
         dt = abs(s.t[k1] - s.t[k0])
-        mean = np.linalg.norm(s.positions[k1] - s.positions[k0], axis=-1) / dt
+        sign = 1.0 if k1 > k0 else -1.0
+        mean = np.linalg.norm(sign * (s.positions[k1] - s.positions[k0]) / dt - v_end, axis=-1)
         c = int(np.argmax(mean))
         out.append((float(mean[c]), spec.a_max * dt / 2, float(t_end), c))
     worst, limit, t, c = max(out, key=lambda o: o[0] / o[1])
     ok = worst <= limit * (1 + tol.limit_rel) + 1e-12
     where = f"cell {spec.cell_ids[c]}"
+    first = t == s.t[0]
+    wanted = "its start velocity" if first and spec.start_velocity is not None else "at rest"
     return CheckResult("rest_at_ends", bool(ok), worst, limit, t, where,
-                       f"mean speed over the {'first' if t == s.t[0] else 'last'} interval {worst:.3g} m/s ({where}); "
-                       f"at rest with |a| <= a_max it is <= a_max dt / 2 = {limit:.3g} m/s", "m/s")
+                       f"mean velocity over the {'first' if first else 'last'} interval differs by {worst:.3g} m/s ({where}) "
+                       f"from {wanted}; with |a| <= a_max it is <= a_max dt / 2 = {limit:.3g} m/s", "m/s")

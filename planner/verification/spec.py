@@ -44,6 +44,7 @@ class CheckSpec:
     corridor: tuple[np.ndarray, ...]  # polygons, (V, 2) vertices each (m)
     start: Mapping[str, Any]  # complete pose
     goal: Mapping[str, Any]  # pose, missing keys free
+    start_velocity: np.ndarray | None = None  # (N, 2) every cell's velocity at a moving start (m/s); None: at rest
 
 
 def _finite(x: Any, where: str) -> float:
@@ -179,14 +180,33 @@ def spec_from_plan(doc: Mapping[str, Any]) -> CheckSpec:
         corridor=_polygons(doc["corridor"], "corridor"),
         start=parse_pose(doc["start"], "start", complete=True),
         goal=parse_pose(doc["goal"], "goal", complete=False),
+        start_velocity=_cell_velocities(doc.get("start_velocity"), vehicle.reference, "start_velocity"),
     )
+
+
+def _cell_velocities(table: Any, reference: np.ndarray, where: str) -> np.ndarray | None:
+    """Each cell's velocity ``Q_rate a_i + d_rate`` (m/s) of a ``start_velocity`` table."""
+    if table is None:
+        return None
+    table = _table(table, where)
+    unknown = sorted(set(table) - {"Q_rate", "d_rate"})
+    if unknown:
+        raise Unreadable(f"{where}: unknown keys {unknown} (allowed: Q_rate, d_rate)")
+    q, d = table.get("Q_rate"), table.get("d_rate")
+    if not (isinstance(q, (list, tuple)) and len(q) == 2 and all(isinstance(r, (list, tuple)) and len(r) == 2 for r in q)):
+        raise Unreadable(f"{where}.Q_rate: expected a 2 x 2 array")
+    if not (isinstance(d, (list, tuple)) and len(d) == 2):
+        raise Unreadable(f"{where}.d_rate: expected 2 numbers")
+    qd = np.array([[_finite(x, f"{where}.Q_rate[{i}][{j}]") for j, x in enumerate(r)] for i, r in enumerate(q)])
+    dd = np.array([_finite(x, f"{where}.d_rate[{i}]") for i, x in enumerate(d)])
+    return np.asarray(reference, float) @ qd.T + dd
 
 
 def spec_from_request(request: Any) -> CheckSpec:
     """From a ``PlanRequest`` or a request table (its vehicle, limits, corridor, start, goal).
 
     Raises ``planner.errors.BadInput`` for an invalid request."""
-    from planner.request import PlanRequest, request_from_table
+    from planner.request import PlanRequest, request_from_table, start_velocity_table
 
     if not isinstance(request, PlanRequest):
         request = request_from_table(request)
@@ -195,4 +215,6 @@ def spec_from_request(request: Any) -> CheckSpec:
         corridor=tuple(np.array(r.vertices, dtype=float) for r in request.corridor),
         start=parse_pose(request.start.to_dict(), "request.start", complete=True),
         goal=parse_pose(request.goal.to_dict(), "request.goal", complete=False),
+        start_velocity=(None if request.start_rate is None else _cell_velocities(
+            start_velocity_table(request.start_rate), request.vehicle.reference, "request.start_velocity")),
     )
