@@ -12,7 +12,13 @@ after the other in the same rig:
 - ``slowed``: robot 1 moves at 0.7 x its command (``SimSettings.speed_factors``), the plan's
   own timing;
 - ``slowed + scaling``: the same robot, the streamer's time scaling on
-  (``StreamSettings(scaling=ScalingSettings())``).
+  (``StreamSettings(scaling=ScalingSettings())``);
+- ``slowed + replan``: the same robot, replanning while moving on (``StreamSettings(replan=
+  ReplanSettings())``: a tracking error above 10 cm replans from the measured pose, 0.6 s ahead);
+- ``slowed + replan from plan``: the same, the replan starting on the running plan (no offset).
+
+Replanning latency: from the trigger (the replan's submission to the solver process) to the
+verified plan ready in the streamer (solve, encode, verify, schedule), per replan.
 
 Reported per run: the stream's outcome, the largest tracking error reported by any agent (m),
 the smallest true clearance of a cell from the walls (m, from the simulator's positions against
@@ -48,6 +54,7 @@ from planner.verify import verify_document  # noqa: E402
 from runtime import keys  # noqa: E402
 from runtime.demo import SERVO_MAP, Children, Readiness  # noqa: E402
 from runtime.homing import ElbowWatch, home_elbows  # noqa: E402
+from runtime.replanning import ReplanSettings  # noqa: E402
 from runtime.sim import Simulator  # noqa: E402
 from runtime.simulator.models import SimSettings  # noqa: E402
 from runtime.streamer import Streamer, StreamSettings  # noqa: E402
@@ -77,13 +84,17 @@ class Watch:
         self.min_wall = math.inf
         self.min_pair = math.inf
         self._plan_id = ""
+        self._follow_since: float | None = None
         self._stop = threading.Event()
         self._sub = session.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", self._on_state)
         self._th = threading.Thread(target=self._run, daemon=True)
         self._th.start()
 
-    def start(self, plan_id: str) -> None:
+    def start(self, plan_id: str, follow: bool = False) -> None:
+        """Watch the run of ``plan_id``; with ``follow``, of the replans that replace it too
+        (any plan reported after now)."""
         self._plan_id = plan_id
+        self._follow_since = time.time() if follow else None
         self.max_error, self.min_wall, self.min_pair = 0.0, math.inf, math.inf
 
     def _on_state(self, sample) -> None:
@@ -91,7 +102,8 @@ class Watch:
             st = AgentState.from_bytes(sample.payload.to_bytes())
         except Exception:
             return
-        if st.plan_id == self._plan_id and st.error is not None:
+        ours = st.plan_id == self._plan_id or (self._follow_since is not None and st.plan_id and st.t >= self._follow_since)
+        if ours and st.error is not None:
             self.max_error = max(self.max_error, st.error)
 
     def _run(self) -> None:
@@ -113,6 +125,7 @@ class Watch:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--only", default=None, help="run only the runs whose name contains this")
     args = ap.parse_args(argv)
     request = load_request(DOOR)
     vehicle = request.vehicle
@@ -162,26 +175,46 @@ def main(argv: list[str] | None = None) -> int:
         elbows = stack.enter_context(ElbowWatch(hub))
         watch = Watch(hub, sim, plan["corridor"], vehicle.cell_radius)
         stack.callback(watch.close)
-        for name, slow, scaling in (("nominal", (), None), ("slowed", SLOW, None),
-                                    ("slowed + scaling", SLOW, ScalingSettings())):
+        latencies: list[float] = []
+        for name, slow, scaling, replan in (("nominal", (), None, None), ("slowed", SLOW, None, None),
+                                            ("slowed + scaling", SLOW, ScalingSettings(), None),
+                                            ("slowed + replan", SLOW, None, ReplanSettings()),
+                                            ("slowed + replan from plan", SLOW, None, ReplanSettings(measured_offset=False)),
+                                            ("nominal + new corridor", (), None, ReplanSettings())):
+            if args.only is not None and args.only not in name:
+                continue
             sim.settings = SimSettings(speed_factors=())  # at the start at full speed
             sim.reset(start)
             home_elbows(hub, first_elbows, elbows.latest, label=f"bench-{name}", timeout_s=20.0)
             time.sleep(0.5)  # let the unpowered cells settle where the homed elbows put them
             sim.settings = SimSettings(speed_factors=slow)
             with open_session(peer_settings(connect=[endpoint])) as s2:
-                streamer = Streamer(s2, plan, StreamSettings(start_in=1.0, alive_timeout=5.0, scaling=scaling))
-                watch.start(plan["id"])
+                streamer = Streamer(s2, plan, StreamSettings(start_in=1.0, alive_timeout=5.0, scaling=scaling, replan=replan))
+                watch.start(plan["id"], follow=replan is not None)
                 t0 = time.monotonic()
+                if name.endswith("new corridor"):  # 3 s into the run: the door narrowed to 2.5 m
+                    narrowed = [dict(r) for r in plan["request"]["corridor"]]
+                    narrowed[1] = {"vertices": [[-1.25, -4.0], [1.25, -4.0], [1.25, 4.0], [-1.25, 4.0]]}
+                    timer = threading.Timer(4.0, hub.put, (keys.PLAN_CORRIDOR, json.dumps({"corridor": narrowed})))
+                    timer.start()
                 result = streamer.run()
                 wall = time.monotonic() - t0 - 1.0
-            rows.append((name, result.outcome.value, watch.max_error, watch.min_wall, watch.min_pair, wall,
-                         result.message))
+            note = result.message
+            if result.replans:
+                outcomes = [r["outcome"] for r in result.replans]
+                lat = [r["latency_s"] for r in result.replans if r["latency_s"] is not None]
+                latencies += lat
+                note = (f"{outcomes.count('switched')} replans switched of {len(outcomes)} "
+                        f"({', '.join(sorted({o for o in outcomes if o != 'switched'})) or 'none'} otherwise)"
+                        + (f"; latency median {np.median(lat):.3f} s, max {max(lat):.3f} s" if lat else ""))
+            for r in result.replans:
+                print(f"  replan: {r}", flush=True)
+            rows.append((name, result.outcome.value, watch.max_error, watch.min_wall, watch.min_pair, wall, note))
             print(f"{name}: {result.outcome.value}, max error {watch.max_error:.3f} m, min wall {watch.min_wall:.3f} m, "
-                  f"min pair gap {watch.min_pair:.3f} m, {wall:.1f} s ({result.message})", flush=True)
+                  f"min pair gap {watch.min_pair:.3f} m, {wall:.1f} s ({note})", flush=True)
             time.sleep(1.0)
     lines = [
-        "## Time scaling with a slowed robot (`bench/scaling_bench.py`)",
+        "## Time scaling and replanning with a slowed robot (`bench/scaling_bench.py`)",
         "",
         f"{platform.processor() or platform.machine()}, {platform.python_version()}, {time.strftime('%Y-%m-%d')}; "
         f"door plan {plan['id']} ({plan['duration']:.2f} s), seven-cell vehicle in the simulator, 4 agent processes, "
@@ -194,6 +227,11 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for name, outcome, err, wall_c, pair, wall, msg in rows:
         lines.append(f"| {name} | {outcome} | {err:.3f} | {wall_c:.3f} | {pair:.3f} | {wall:.1f} | {msg or '-'} |")
+    if latencies:
+        q = np.percentile(latencies, [50, 90, 100])
+        lines += ["", f"Replanning latency (trigger to verified plan ready in the streamer), {len(latencies)} replans of the "
+                  f"door from a moving state, warm-started: median {q[0] * 1000:.0f} ms, p90 {q[1] * 1000:.0f} ms, "
+                  f"max {q[2] * 1000:.0f} ms (the switch itself is set {ReplanSettings().lead_s} s ahead of the trigger)."]
     if not args.no_write:
         print(update_section("time-scaling", "\n".join(lines)))
     return 0

@@ -110,10 +110,12 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
     return doc["id"], body
 
 
-def replan_job(plan_json: bytes, k: int, offset: list[float] | None, corridor: list[dict[str, Any]] | None,
-               time_limit_s: float) -> bytes:
-    """Plan on from sample ``k`` of the running plan (``planner.replan``), warm-started from its
-    rest (same corridor) and verified; the plan JSON. Raises the planner's typed errors."""
+def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float] | None,
+               corridor: list[dict[str, Any]] | None, time_limit_s: float) -> bytes:
+    """Plan on from sample ``k`` of the running plan ``plan_id`` (``planner.replan``), warm-
+    started from its rest (same corridor) and verified; the plan JSON. The running plan's JSON
+    comes with the first job about it and is kept (``plan_json`` None: the kept one). Raises the
+    planner's typed errors."""
     import numpy as np
 
     from planner.plan_document import PlanDocument
@@ -121,11 +123,15 @@ def replan_job(plan_json: bytes, k: int, offset: list[float] | None, corridor: l
     from planner.replan import plan_state, remainder, replan_request
     from planner.request import request_from_table
 
-    doc = PlanDocument.from_json(plan_json, "running plan")
+    if plan_json is not None:
+        _WORKER["running"] = PlanDocument.from_json(plan_json, "running plan")
+    doc = _WORKER.get("running")
+    if doc is None or doc.id != plan_id:
+        raise SolverFailure(f"replan: the solver process does not hold plan {plan_id}")
     state = plan_state(doc, k)
     table = replan_request(doc, state, offset=None if offset is None else np.asarray(offset, float), corridor=corridor)
     request = request_from_table(table, allow_paths=False)
-    warm = remainder(doc, state) if corridor is None else None
+    warm = remainder(doc, state)  # also for a new corridor: used when it has as many regions left (else ignored)
     result = _WORKER["planner"].plan(request, rate_hz=float(doc.samples.rate_hz), time_limit_s=time_limit_s, warm_start=warm)
     if result.status is PlanStatus.INFEASIBLE:
         raise Infeasible(result.message or "infeasible")

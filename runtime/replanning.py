@@ -21,7 +21,7 @@ import multiprocessing as mp
 import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import msgspec
@@ -42,14 +42,16 @@ class ReplanSettings:
     no new trigger sooner after a switch or a failed attempt; ``max_replans``: at most this many
     switches per run; ``measured_offset``: an error replan starts at the measured pose (else
     on the running plan); ``max_fit_residual_m``: the fit of the motion capture may be this far
-    from affine (a lagging cell makes it so); ``nice``: the solver process's niceness."""
+    from affine (a cell lagging alone makes it so: no affine plan starts where the vehicle is,
+    and a looser fit let two cells come within 2 mm in the bench); ``nice``: the solver
+    process's niceness."""
 
     error_m: float = 0.10
     lead_s: float = 0.6
     min_interval_s: float = 1.0
     max_replans: int = 20
     measured_offset: bool = True
-    max_fit_residual_m: float = 0.25
+    max_fit_residual_m: float = 0.05  # as for start = "current": farther, the vehicle is not in an affine shape
     nice: int = 10
 
     def __post_init__(self) -> None:
@@ -115,12 +117,24 @@ class Replanner:
         self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=worker_init,
                                          initargs=(None, None, 0, nice))
         self._pool.submit(_ping).result(timeout=120.0)  # the worker imports the planner once, now
+        self._sent: str | None = None  # id of the running plan the worker holds
 
-    def submit(self, plan_json: bytes, k: int, offset: np.ndarray | None, corridor: list[dict[str, Any]] | None,
+    def prime(self, doc: PlanDocument) -> None:
+        """Hand ``doc`` to the worker and replan it once from its middle (discarded): the first
+        solve of a process builds what later ones reuse, so it is not a live replan's."""
+        try:
+            self.submit(doc, len(doc.samples.t) // 2, None, None, 2.0).result(timeout=30.0)
+        except Exception as exc:  # a plan that cannot be replanned from there still streams
+            log.info("replanner warm-up on plan %s: %s", doc.id, exc)
+
+    def submit(self, doc: PlanDocument, k: int, offset: np.ndarray | None, corridor: list[dict[str, Any]] | None,
                time_limit_s: float) -> Future:
+        """Replan from sample ``k`` of ``doc`` (sent to the worker once per plan)."""
         from runtime.planner_worker import replan_job
 
-        return self._pool.submit(replan_job, plan_json, k, None if offset is None else [float(x) for x in offset],
+        body = None if self._sent == doc.id else msgspec.json.encode(doc)
+        self._sent = doc.id
+        return self._pool.submit(replan_job, doc.id, body, k, None if offset is None else [float(x) for x in offset],
                                  corridor, time_limit_s)
 
     def close(self) -> None:
@@ -175,7 +189,13 @@ def measured_offset(doc: PlanDocument, k_now: int, measured: Mapping[int, tuple[
 
     vehicle = vehicle_from_table(_vehicle_table(doc), "plan vehicle")
     fit = fit_pose(vehicle, measured, max_residual_m=max_residual_m)
-    return fit.pose.channels() - channels_of_plan(doc, k_now)
+    # a lagging cell stretches the best fit: its strains are clipped into the admissible band
+    # (the start must be a shape the planner may use; the rest of the offset stays)
+    lo, hi = vehicle.lambda_min * (1 + 1e-6), vehicle.limits.lambda_max
+    l1, l2 = fit.pose.lambda1, fit.pose.lambda2
+    assert l1 is not None and l2 is not None  # a fitted pose is complete
+    pose = replace(fit.pose, lambda1=min(max(l1, lo), hi), lambda2=min(max(l2, lo), hi))
+    return pose.channels() - channels_of_plan(doc, k_now)
 
 
 def _vehicle_table(doc: PlanDocument) -> dict[str, Any]:

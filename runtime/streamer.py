@@ -397,6 +397,7 @@ class Streamer:
         check_agents_alive(self.session, self.schedule, self.settings.alive_timeout)
         if self.settings.replan is not None and self._replanner is None:
             self._replanner = Replanner(self.settings.replan.nice)
+            self._replanner.prime(self.document)
         if self.settings.preflight is not None:
             report = preflight(self.session, self.document, self.settings.preflight)
             log.info("plan %s: pre-flight passed: %s", self.plan_id, report.summary())
@@ -584,7 +585,7 @@ class Streamer:
                 st.last_event = now
                 return
         budget = rs.lead_s - 2 * self.lead - 0.05  # the verified plan must be back before its switch tick
-        future = self._replanner.submit(msgspec.json.encode(doc), k_switch, offset,
+        future = self._replanner.submit(doc, k_switch, offset,
                                         corridor.tables() if corridor is not None else None, max(budget, 0.1))
         attempt = Attempt(reason, sched.plan_id, k_switch, now, future)
         future.add_done_callback(lambda f: self._prepare(attempt))

@@ -10,6 +10,7 @@ Measured-state checks without the simulator use a second session pair and hand-m
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import subprocess
@@ -35,7 +36,7 @@ from runtime.homing import ElbowWatch, home_elbows, pose_elbow_angles
 from runtime.measured_state import MeasureSettings, MocapCache, NoMeasuredState, measure_start
 from runtime.service import PlannerService, ServiceSettings
 from runtime.sim import Simulator, pose_positions
-from runtime.wire import PlanQuery
+from runtime.wire import Mode, PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.slow, pytest.mark.realtime]
@@ -294,3 +295,111 @@ def test_measure_start_refuses_naming_the_cell(pair, kind, match):
             with pytest.raises(BadInput, match=match) as err:
                 measure_start(cache, VEHICLE, settings)
             assert isinstance(err.value, (NoMeasuredState, BadInput))
+
+
+# --- replanning while moving (runtime.replanning) ------------------------------------------
+
+
+class SetpointLog:
+    """Every setpoint of powered cell ``cell`` and every agent state heard on the hub."""
+
+    def __init__(self, session, cell: int) -> None:
+        from runtime.wire import CellSetpoint
+
+        self.setpoints: list = []
+        self.states: list = []
+        self._subs = [
+            session.declare_subscriber(keys.cell_setpoint_key(cell),
+                                       lambda s: self.setpoints.append(CellSetpoint.from_bytes(s.payload.to_bytes()))),
+            session.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*",
+                                       lambda s: self.states.append(AgentState.from_bytes(s.payload.to_bytes()))),
+        ]
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+    def assert_continuous(self, v_max: float, a_max: float, dt: float) -> tuple[str, ...]:
+        """Setpoints in t_exec order: no gap, no position jump beyond the limits' reach in one
+        period, speeds within v_max; the plan ids in the order they were followed."""
+        sps = sorted(self.setpoints, key=lambda s: s.t_exec)
+        assert len(sps) > 10
+        for a, b in itertools.pairwise(sps):
+            gap = b.t_exec - a.t_exec
+            assert gap <= 1.5 * dt + 1e-6, f"a {gap:.3f} s gap in the setpoints at plan {b.plan_id} seq {b.seq}"
+            jump = math.dist(b.p, a.p)
+            assert jump <= v_max * gap * 1.05 + 1e-6, f"position jump {jump:.4f} m at plan {b.plan_id} seq {b.seq}"
+            assert math.hypot(*b.v) <= v_max * (1 + 1e-6)
+            assert math.dist(b.v, a.v) <= a_max * gap * 1.05 + 1e-3, f"velocity jump at plan {b.plan_id} seq {b.seq}"
+        ids: list[str] = []
+        for s in sps:
+            if not ids or ids[-1] != s.plan_id:
+                ids.append(s.plan_id)
+        return tuple(ids)
+
+
+def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_path):
+    """A corridor published on keys.PLAN_CORRIDOR mid-run: the streamer replans in it from the
+    running plan's state, switches (Arm.replaces) and completes; the setpoints stay continuous
+    in position and velocity across the switch and the agents never stop (TRACKING throughout)."""
+    from planner.plan_document import read_plan
+    from runtime.replanning import CorridorUpdate, ReplanSettings
+    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+
+    doc = read_plan(plan_file)
+    rig.reset(tmp_path, Pose())
+    smaller = [{"vertices": [[-2.2, -2.2], [2.2, -2.2], [2.2, 2.2], [-2.2, 2.2]]}]
+    log = SetpointLog(rig.hub, VEHICLE.powered_ids[0])
+    box: dict = {}
+    try:
+        with open_session(peer_settings(connect=[rig.endpoint])) as s2:
+            streamer = Streamer(s2, doc, StreamSettings(start_in=0.5, alive_timeout=5.0, lead=0.1,
+                                                        replan=ReplanSettings(lead_s=1.0)))
+            th = threading.Thread(target=lambda: box.setdefault("result", streamer.run()))
+            th.start()
+            wait_until(lambda: any(s.plan_id == doc.id and s.seq >= 50 for s in log.setpoints), 30, "a second of the plan")
+            rig.hub.put(keys.PLAN_CORRIDOR, CorridorUpdate.from_bytes(json.dumps({"corridor": smaller}).encode()).to_bytes())
+            th.join(60)
+            assert not th.is_alive()
+    finally:
+        log.close()
+    result = box["result"]
+    assert result.outcome is StreamOutcome.COMPLETED, result
+    switched = [r for r in result.replans if r["outcome"] == "switched"]
+    assert len(switched) == 1 and switched[0]["reason"] == "new corridor", result.replans
+    new_id = switched[0]["plan_id"]
+    assert streamer.document.id == new_id and [set(r.vertices) for r in streamer.document.corridor] == [
+        {tuple(v) for v in smaller[0]["vertices"]}]
+    lim = VEHICLE.limits
+    assert log.assert_continuous(lim.v_max, lim.a_max, 1 / doc.samples.rate_hz) == (doc.id, new_id)
+    mine = [s for s in log.states if s.plan_id in (doc.id, new_id)]
+    first = next(i for i, s in enumerate(mine) if s.mode is Mode.TRACKING)
+    modes = {s.mode for s in mine[first:]}
+    assert modes <= {Mode.TRACKING, Mode.DONE}, modes
+    assert mine[-1].mode in (Mode.TRACKING, Mode.DONE)
+
+
+def test_a_tracking_error_replans_from_the_measured_pose(rig, plan_file, tmp_path):
+    """Robot 2 at 0.4 x its command: its tracking error passes 5 cm and the streamer replans
+    from the measured pose, switching at least once; the run completes without a stop."""
+    from planner.plan_document import read_plan
+    from runtime.replanning import ReplanSettings
+    from runtime.simulator.models import SimSettings
+    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+
+    doc = read_plan(plan_file)
+    rig.reset(tmp_path, Pose())
+    log = SetpointLog(rig.hub, VEHICLE.powered_ids[0])
+    rig.sim.settings = SimSettings(speed_factors=((2, 0.4),))
+    try:
+        with open_session(peer_settings(connect=[rig.endpoint])) as s2:
+            streamer = Streamer(s2, doc, StreamSettings(start_in=0.5, alive_timeout=5.0, lead=0.1,
+                                                        replan=ReplanSettings(error_m=0.05, lead_s=1.0)))
+            result = streamer.run()
+    finally:
+        rig.sim.settings = SimSettings()
+        log.close()
+    assert result.outcome is StreamOutcome.COMPLETED, result
+    assert any(r["outcome"] == "switched" and r["reason"].startswith("tracking error") for r in result.replans), result.replans
+    errors = [s.error for s in log.states if s.error is not None and s.mode is Mode.TRACKING]
+    assert errors and max(errors) < 0.5
