@@ -379,9 +379,12 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_
     assert mine[-1].mode in (Mode.TRACKING, Mode.DONE)
 
 
-def test_a_tracking_error_replans_from_the_measured_pose(rig, plan_file, tmp_path):
-    """Robot 2 at 0.4 x its command: its tracking error passes 5 cm and the streamer replans
-    from the measured pose, switching at least once; the run completes without a stop."""
+@pytest.mark.parametrize("measured", [False, True], ids=["from-plan", "measured-offset"])
+def test_a_tracking_error_replans_without_a_stop(rig, plan_file, tmp_path, measured):
+    """Robot 2 at 0.4 x its command: its tracking error passes 5 cm and the streamer replans,
+    switching at least once; the run completes and the agents never stop. From the running
+    plan the setpoints stay continuous; from the measured pose they move toward the vehicle,
+    by no more than the error that triggered the replan (plus one period's travel)."""
     from planner.plan_document import read_plan
     from runtime.replanning import ReplanSettings
     from runtime.simulator.models import SimSettings
@@ -389,17 +392,30 @@ def test_a_tracking_error_replans_from_the_measured_pose(rig, plan_file, tmp_pat
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())
-    log = SetpointLog(rig.hub, VEHICLE.powered_ids[0])
+    log = SetpointLog(rig.hub, 2)
     rig.sim.settings = SimSettings(speed_factors=((2, 0.4),))
     try:
         with open_session(peer_settings(connect=[rig.endpoint])) as s2:
-            streamer = Streamer(s2, doc, StreamSettings(start_in=0.5, alive_timeout=5.0, lead=0.1,
-                                                        replan=ReplanSettings(error_m=0.05, lead_s=1.0)))
+            streamer = Streamer(s2, doc, StreamSettings(start_in=0.5, alive_timeout=5.0, lead=0.1, replan=ReplanSettings(
+                error_m=0.05, lead_s=1.0, measured_offset=measured)))
             result = streamer.run()
     finally:
         rig.sim.settings = SimSettings()
         log.close()
     assert result.outcome is StreamOutcome.COMPLETED, result
-    assert any(r["outcome"] == "switched" and r["reason"].startswith("tracking error") for r in result.replans), result.replans
-    errors = [s.error for s in log.states if s.error is not None and s.mode is Mode.TRACKING]
+    switched = [r for r in result.replans if r["outcome"] == "switched"]
+    assert switched and all(r["reason"].startswith("tracking error") for r in switched), result.replans
+    lim, dt = VEHICLE.limits, 1 / doc.samples.rate_hz
+    if not measured:
+        ids = log.assert_continuous(lim.v_max, lim.a_max, dt)
+        assert ids == (doc.id, *(r["plan_id"] for r in switched))
+    else:
+        sps = sorted(log.setpoints, key=lambda s: s.t_exec)
+        worst = max(float(r["reason"].split()[2]) for r in switched)  # "tracking error 0.061 m > 0.05 m"
+        jumps = [math.dist(a.p, b.p) for a, b in itertools.pairwise(sps) if a.plan_id != b.plan_id]
+        assert len(jumps) == len(switched) and max(jumps) <= worst + lim.v_max * dt * 2, (jumps, worst)
+    mine = [s for s in log.states if s.cell == 2 and s.plan_id in {doc.id, *(r["plan_id"] for r in switched)}]
+    first = next(i for i, s in enumerate(mine) if s.mode is Mode.TRACKING)
+    assert {s.mode for s in mine[first:]} <= {Mode.TRACKING, Mode.DONE}
+    errors = [s.error for s in mine if s.error is not None]
     assert errors and max(errors) < 0.5
