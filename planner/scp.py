@@ -77,6 +77,19 @@ def _solve(tr: SocpTranscription, data: ProblemData, ref: Reference, mode: Mode,
     return res, (tr.unpack(res.x) if res.status is ConicStatus.SOLVED else None), prog
 
 
+def _stalled(history: list[tuple[float, float, float]], settings: ScpSettings) -> bool:
+    """The last ``stall_iterations`` free solves left slack and moved neither it (1 %) nor the
+    duration (``tol``): the iteration sits at a fixed point of its own linearization."""
+    n = settings.stall_iterations
+    if n <= 0 or len(history) < n:
+        return False
+    last = history[-n:]
+    slacks = [h[1] for h in last]
+    totals = [h[0] for h in last]
+    return (min(slacks) > settings.slack_tol and max(slacks) - min(slacks) <= 0.01 * max(slacks)
+            and max(totals) - min(totals) <= settings.tol * max(totals))
+
+
 def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, settings: ScpSettings, deadline: float,
                  progress: Progress | None = None) -> ScpOutcome:
     trace = ScpTrace()
@@ -124,6 +137,9 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         if trust < settings.min_trust:
             status, message = (ScpStatus.CONVERGED, "trust region collapsed") if slack <= settings.slack_tol else (
                 ScpStatus.INFEASIBLE, "trust region collapsed with slack left")
+            break
+        if best is None and _stalled(trace.history, settings):
+            status, message = ScpStatus.INFEASIBLE, f"stalled with slack left ({settings.stall_iterations} SOCPs without progress)"
             break
     else:
         status, message = (ScpStatus.CONVERGED, "iteration limit") if best is not None else (ScpStatus.INFEASIBLE, "iteration limit with slack left")

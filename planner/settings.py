@@ -43,6 +43,7 @@ class ScpSettings:
     slack_tol: float = 1e-6
     continuity_tol: float = 1e-3  # physical velocity jump (m/s) that keeps the trust region growing
     polish_rounds: int = 3
+    stall_iterations: int = 4  # this many SOCPs in a row with slack left and no progress: stop (the rest of the time goes to the fallback)
 
 
 @dataclass(frozen=True)

@@ -245,8 +245,11 @@ def plan_optimal(
                               f"takes about {NLP_BUILD_S:g} s")
         want_nlp = False
     if want_nlp:
+        # a stalled convex iteration sits at a fixed point that is no better a start for IPOPT
+        # than its own guess (measured: the depot's stalled pair is solved from IPOPT's guess only)
+        stalled = outcome.solution is None and outcome.message.startswith("stalled")
         guess_traj = outcome.solution.splines if outcome.solution is not None else (
-            outcome.reference.splines if outcome.reference is not None else None)
+            outcome.reference.splines if outcome.reference is not None and not stalled else None)
         nlp = _nlp_result(request, document_request, rate_hz, settings, nlp_cache, guess_traj, deadline, t_start, lb, info, attempts,
                           role="polish" if ok else "fallback")
         nlp_plan = nlp.plan if nlp.status is PlanStatus.OPTIMAL else None
