@@ -61,7 +61,10 @@ def region_from_table(table: RegionTable | Any, index: int) -> Region:
 
 
 def make_region(points: Sequence[tuple[float, float]], index: int) -> Region:
-    """Validate a convex polygon (either vertex order) and orient it counter-clockwise."""
+    """Validate a convex polygon (either vertex order) and normalize it: counter-clockwise,
+    collinear vertices dropped, starting at its lowest-then-leftmost vertex. The same polygon
+    given from another vertex or in the other order is the same region (the same half-planes
+    in the same order, so the same solve and the same plan id)."""
     where = f"corridor[{index}]"
     v = np.array(points, dtype=float)
     if len(v) < 3:
@@ -87,4 +90,6 @@ def make_region(points: Sequence[tuple[float, float]], index: int) -> Region:
         raise BadInput(f"{where}: not convex (self-intersecting)")
     keep = cross > tol  # drop collinear vertices
     v = np.roll(v, -1, axis=0)[keep]
+    first = min(range(len(v)), key=lambda k: (v[k, 1], v[k, 0]))
+    v = np.roll(v, -first, axis=0)
     return Region(index=index, vertices=tuple((float(x), float(y)) for x, y in v))

@@ -135,3 +135,29 @@ def test_dominated_links_are_pruned():
     seven = load_vehicle("seven_cell")
     con = C.elbow_angle_limits(seven, seven.limits.elbow_min, seven.limits.elbow_max, seven.lambda_min, 1.0)
     assert con is not None and con.size == 3  # the three short-link directions, merged with their parallels
+
+
+def test_a_region_is_normalized_whatever_its_first_vertex_and_order():
+    from planner.corridor import make_region
+
+    square = [(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (1.0, 1.0), (0.0, 1.0)]  # (1, 1) is collinear
+    want = ((0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0))
+    for k in range(len(square)):
+        rotated = square[k:] + square[:k]
+        assert make_region(rotated, 0).vertices == want
+        assert make_region(rotated[::-1], 0).vertices == want
+
+
+def test_the_same_request_with_rotated_vertices_gives_the_same_plan(scenario_plan, planner_instance):
+    """Issue 14: the corridor written from another vertex (or clockwise) is the same request:
+    the same normalized corridor, the same solve, the same plan id."""
+    from conftest import scenario_table
+
+    base = scenario_plan("door", "ocp").plan
+    table = scenario_table("door")
+    table["corridor"] = [{"vertices": (r["vertices"][k + 1:] + r["vertices"][:k + 1])[:: -1 if k % 2 else 1]}
+                         for k, r in enumerate(table["corridor"])]
+    assert [r["vertices"] for r in table["corridor"]] != [r["vertices"] for r in scenario_table("door")["corridor"]]
+    other = planner_instance.plan(request_from_table(table), method="ocp").plan
+    assert other["request"]["corridor"] == base["request"]["corridor"]
+    assert other["id"] == base["id"]
