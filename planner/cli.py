@@ -113,6 +113,8 @@ def _plan(args: argparse.Namespace) -> int:
         print(f"wrote       {args.output}")
     elif args.output:
         print(f"not written {args.output} (status {plan['status']}; --force writes it anyway)")
+    else:
+        print(f"not written (no -o given; `-o {Path(args.spec).stem}.json` writes the plan there)")
     if args.plot and write:
         from planner.plots import plot_plan
 
@@ -192,7 +194,8 @@ def register(subparsers: Any) -> None:
     defaults = PlannerSettings()
     p = subparsers.add_parser("plan", help="plan a corridor/goal request (writes a verified plan)")
     p.add_argument("spec", type=Path, help="request file (TOML or JSON), or the name of a shipped scenario (e.g. door)")
-    p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json")
+    p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json",
+                   help="write the plan here (atomically); without it the plan is only summarized, not written")
     p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png")
     p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp",
                    help="ocp: convex planner with IPOPT as fallback (default); ipopt: IPOPT alone; linear: the paper's interpolation")

@@ -33,19 +33,24 @@ def register(subparsers: Any) -> None:
     p.set_defaults(handler=run)
 
 
-def expand_paths(args: Iterable[str]) -> list[Path]:
+def expand_paths(args: Iterable[str], exclude: Iterable[str | Path] = ()) -> list[Path]:
     """Files, directories (recursive ``*.json``) and globs, in order, without duplicates.
+    Files found in a directory or by a glob that are atugv documents other than plans (a
+    report of this command: ``atugv.verify-batch/1``) and the paths in ``exclude`` (this run's
+    ``--report``) are skipped, with a note on stderr; a file named as such is always checked.
     Raises BadInput naming an argument that matches no file."""
     from planner.errors import BadInput
 
     out: list[Path] = []
     seen: set[Path] = set()
+    excluded = {Path(p).resolve() for p in exclude}
     for arg in args:
         path = Path(arg)
+        named = False
         if path.is_dir():
             found = sorted(p for p in path.rglob("*.json") if p.is_file())
         elif path.is_file():
-            found = [path]
+            found, named = [path], True
         elif _GLOB_CHARS & set(arg):
             found = []
             for match in sorted(glob.glob(arg, recursive=True)):
@@ -53,14 +58,39 @@ def expand_paths(args: Iterable[str]) -> list[Path]:
                 found += sorted(p for p in m.rglob("*.json") if p.is_file()) if m.is_dir() else [m]
         else:
             raise BadInput(f"path '{arg}': no such file or directory")
-        if not found:
-            raise BadInput(f"path '{arg}': no plan files (*.json) matched")
+        kept = skipped = 0
         for p in found:
             key = p.resolve()
+            other = "--report output" if key in excluded else None if named else _other_schema(p)
+            if other is not None:
+                print(f"skipped {p}: {other}, not a plan", file=sys.stderr)
+                skipped += 1
+                continue
+            kept += 1
             if key not in seen:
                 seen.add(key)
                 out.append(p)
+        if not kept:
+            raise BadInput(f"path '{arg}': no plan files (*.json) matched" + (f" ({skipped} skipped)" if skipped else ""))
     return out
+
+
+def _other_schema(path: Path) -> str | None:
+    """The schema of an atugv document other than a plan (read from the file's first bytes,
+    where atugv writes it), or None (a plan, or a file that is not an atugv document)."""
+    import re
+
+    from planner.plan_document import SCHEMA
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(256)
+    except OSError:
+        return None  # reported as unreadable by the verifier, with the reason
+    m = re.match(rb'\s*\{\s*"schema"\s*:\s*"(atugv\.[A-Za-z0-9_.-]+/[0-9]+)"', head)
+    if m is None or m.group(1).decode() == SCHEMA:
+        return None
+    return f"an {m.group(1).decode()} document"
 
 
 def load_request_spec(spec: str):
@@ -160,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.jobs < 1:
         raise BadInput(f"--jobs: must be >= 1, got {args.jobs}")
-    paths = expand_paths(args.paths)
+    paths = expand_paths(args.paths, exclude=[args.report] if args.report else [])
     spec = None
     if args.request:
         from planner.verification.spec import spec_from_request

@@ -90,3 +90,15 @@ def test_failed_verification_is_not_written_without_force(tmp_path, capsys):
     assert "failed speed" in text and not out.exists()
     assert atugv_cli.main(["plan", str(spec), "--method", "linear", "--duration", "1.0", "-o", str(out), "--force"]) == 4
     assert json.loads(out.read_text())["status"] == "failed"
+
+
+def test_plan_without_output_says_it_wrote_nothing(tmp_path, capsys, monkeypatch):
+    """Issue 14: without -o the summary is printed and the user is told nothing was written
+    (and how to write it); nothing appears in the working folder."""
+    monkeypatch.chdir(tmp_path)
+    code = atugv_cli.main(["plan", "paper_experiment", "--method", "linear"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "status      optimal" in out
+    assert out.splitlines()[-1] == "not written (no -o given; `-o paper_experiment.json` writes the plan there)"
+    assert list(tmp_path.iterdir()) == []

@@ -133,3 +133,23 @@ def test_bad_arguments_exit_two(tmp_path, base, args, match):
     assert proc.returncode == 2, (proc.stdout, proc.stderr)
     last = proc.stderr.strip().splitlines()[-1]  # argparse may print its usage first
     assert last.startswith("atugv verify: error:") and match in last, proc.stderr
+
+
+def test_verify_skips_its_own_reports_in_the_folder(tmp_path, base, capsys):
+    """Issue 14: a report written into the folder being verified is not read back as an
+    unreadable plan — neither this run's --report nor an earlier one; a report named on its own
+    is still checked (and is unreadable, naming the schema)."""
+    import atugv_cli
+
+    for k in range(2):
+        (tmp_path / f"plan_{k}.json").write_text(json.dumps(base))
+    report = tmp_path / "report.json"
+    for _ in range(2):  # the second run finds the first run's report in the folder
+        assert atugv_cli.main(["verify", str(tmp_path), "--report", str(report), "--format", "json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["summary"] == {"plans": 2, "passed": 2, "failed": 0, "unreadable": 0, "failed_by_check": {}}
+    assert atugv_cli.main(["verify", str(tmp_path), "--report", str(tmp_path / "other.json")]) == 0
+    err = capsys.readouterr().err
+    assert f"skipped {report}: an atugv.verify-batch/1 document, not a plan" in err
+    assert atugv_cli.main(["verify", str(report)]) == 1
+    assert "schema: expected 'atugv.plan/1', got 'atugv.verify-batch/1'" in capsys.readouterr().out
