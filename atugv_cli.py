@@ -9,13 +9,37 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import Any
 
 # Modules that contribute subcommands; a module that does not exist yet is skipped.
 _COMMAND_MODULES = ("planner.cli", "planner.verify_cli", "runtime.cli", "runtime.gateway_cli")
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Help that shows every option's default: "(default X)" is appended to a help text that
+    does not already name its default (flags that are off by default and options without a
+    default are left alone)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if (action.option_strings and "default" not in text and default is not None and default is not False
+                and default != [] and default is not argparse.SUPPRESS):
+            text = f"{text} (default %(default)s)".lstrip()
+        return text
+
+
+class Parser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose help shows the defaults (``DefaultsHelpFormatter``);
+    the subcommands' parsers are made of this class too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", DefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="atugv", description="ATUGV planning and runtime")
+    parser = Parser(prog="atugv", description="ATUGV planning and runtime")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in _COMMAND_MODULES:
         try:

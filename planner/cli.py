@@ -225,5 +225,5 @@ def register(subparsers: Any) -> None:
 
     p = subparsers.add_parser("plot", help="plot a plan file")
     p.add_argument("plan", type=Path)
-    p.add_argument("--out", default=None, metavar="PREFIX")
+    p.add_argument("--out", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png (default: the plan's path without .json)")
     p.set_defaults(handler=_plot)

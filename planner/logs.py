@@ -1,7 +1,8 @@
 """Logging of the long-running commands: ``--log-level`` and one configuration.
 
 Events go to the ``atugv.*`` loggers (``atugv.service``: one line per query; ``atugv.agent``:
-mode changes; ``atugv.stream``: arm and outcome; ``atugv.gateway``: state changes) and to
+mode changes; ``atugv.stream``: arm and outcome; ``atugv.gateway``: state changes;
+``atugv.sim``: resets and the source of the elbow angles) and to
 stderr as ``TIME LEVEL LOGGER: message``. A command's result line stays a plain print.
 """
 

@@ -38,6 +38,7 @@ import bisect
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -494,7 +495,11 @@ def run_agent(args: Any) -> int:
     stop = threading.Event()
     with open_session(settings_from_args(args)) as session:
         with RobotAgent(session, cell, vehicle, profile=profile, **extra):
+            print(f"atugv agent: cell {cell} of {vehicle.name} ready (profile {profile.name}: setpoints on "
+                  f"{keys.cell_setpoint_key(cell)}, poses from {profile.pose_key}, commands on {profile.command_key}; "
+                  f"token {keys.alive_agent_key(cell)})", file=sys.stderr, flush=True)
             wait_for_termination(stop)
+    print(f"atugv agent: cell {cell} stopped (zero command sent)", file=sys.stderr, flush=True)
     return 0
 
 

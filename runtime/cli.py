@@ -153,18 +153,23 @@ def register(subparsers: Any) -> None:
     p.set_defaults(handler=_goto)
 
     p = subparsers.add_parser("abort", help="stop every agent now")
-    p.add_argument("--reason", default="operator abort", metavar="TEXT")
+    p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
     add_zenoh_arguments(p)
     p.set_defaults(handler=_abort)
 
+    from runtime.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
+
     p = subparsers.add_parser("agent", help="robot agent of one powered cell")
-    p.add_argument("--cell", type=int, required=True, metavar="ID")
-    p.add_argument("--vehicle", default=None, metavar="NAME")
-    p.add_argument("--profile", choices=("native", "ros2"), default=None)
-    p.add_argument("--namespace", default=None, metavar="NS", help="ROS 2 namespace (ros2 profile)")
-    p.add_argument("--alpha", type=float, default=None, metavar="1/s", help="tracking gain")
-    p.add_argument("--max-pose-age", type=float, default=0.3, metavar="SECONDS",
-                   help="drop poses stamped longer ago than this on arrival (default 0.3; 0 = off; needs synchronised clocks)")
+    p.add_argument("--cell", type=int, required=True, metavar="ID", help="the powered cell this agent drives (required)")
+    p.add_argument("--vehicle", default=None, metavar="NAME", help=f"vehicle name or file (default {DEFAULT_VEHICLE})")
+    p.add_argument("--profile", choices=("native", "ros2"), default=None,
+                   help="native: atugv keys; ros2: zenoh-bridge-ros2dds keys (default native)")
+    p.add_argument("--namespace", default=None, metavar="NS", help="ROS 2 namespace (ros2 profile; default none: root keys)")
+    p.add_argument("--alpha", type=float, default=None, metavar="1/s",
+                   help=f"tracking gain (default {AgentSettings.__dataclass_fields__['alpha'].default})")
+    p.add_argument("--max-pose-age", type=float, default=DEFAULT_MAX_POSE_AGE_S, metavar="SECONDS",
+                   help=f"drop poses stamped longer ago than this on arrival (default {DEFAULT_MAX_POSE_AGE_S}; 0 = off; "
+                        "needs synchronised clocks)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_agent)
@@ -174,19 +179,25 @@ def register(subparsers: Any) -> None:
     p.add_argument("--reset", default=None, metavar="SCENARIO|POSE",
                    help="do not simulate: put the running simulator's vehicle at rest at this scenario's start "
                         "(or at the pose of a pose file) and exit")
-    p.add_argument("--scenario", default=None, metavar="SPEC")
-    p.add_argument("--seed", type=int, default=None, metavar="N")
+    p.add_argument("--scenario", default=None, metavar="SPEC",
+                   help="start at this scenario's start pose (default: the reference shape at the origin)")
+    p.add_argument("--seed", type=int, default=None, metavar="N", help="motion-capture noise seed (default 0)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_sim)
 
+    from runtime.demo import DEFAULT_SCENARIO, DemoSettings
+
+    dd = DemoSettings.__dataclass_fields__  # the only source of the defaults
     p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer")
-    p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR")
-    p.add_argument("--method", choices=("ocp", "linear"), default=None)
-    p.add_argument("--seed", type=int, default=None, metavar="N", help="simulator noise seed")
-    p.add_argument("--start-in", type=float, default=None, metavar="SECONDS", help="delay before the plan starts")
-    p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS", help="logging after the plan ends")
+    p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO", help=f"scenario name or file (default {DEFAULT_SCENARIO})")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="results folder (default runs/<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--method", choices=("ocp", "linear"), default=None, help=f"planning method (default {dd['method'].default})")
+    p.add_argument("--seed", type=int, default=None, metavar="N", help=f"simulator noise seed (default {dd['seed'].default})")
+    p.add_argument("--start-in", type=float, default=None, metavar="SECONDS",
+                   help=f"delay before the plan starts (default {dd['start_in'].default})")
+    p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS",
+                   help=f"logging after the plan ends (default {dd['settle_s'].default})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_demo)

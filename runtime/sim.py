@@ -19,6 +19,7 @@ by the monotonic clock; payload times are UNIX seconds.
 from __future__ import annotations
 
 import bisect
+import logging
 import sys
 import threading
 import time
@@ -38,6 +39,8 @@ from runtime.homing import shape_elbow_angles
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints, ElbowState
+
+log = logging.getLogger("atugv.sim")
 
 
 def resolve_scenario(spec: str | Path) -> Path:
@@ -142,8 +145,12 @@ class Simulator:
     def _on_gateway_alive(self, sample: Any) -> None:
         import zenoh
 
+        alive = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
-            self._gateway_alive = sample.kind == zenoh.SampleKind.PUT
+            changed, self._gateway_alive = alive != self._gateway_alive, alive
+        if changed:
+            log.info("servo gateway %s: elbow angles %s", "alive" if alive else "gone",
+                     "from the gateway's measurements" if alive else "from the simulated servos")
 
     @property
     def gateway_alive(self) -> bool:
@@ -177,6 +184,8 @@ class Simulator:
                 self.servos[name].angle = self.servos[name].target = theta
             self._positions = {c: (float(positions[c][0]), float(positions[c][1])) for c in self.vehicle.ids}
             gateway = self._gateway_alive
+        log.info("reset: every robot at rest at %s (elbows: %s)",
+                 ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in self._positions.items()), "gateway" if gateway else "reset")
         return "gateway" if gateway else "reset"
 
     def _on_reset_query(self, query: Any) -> None:
@@ -354,8 +363,14 @@ def run_sim(args: Any) -> int:
     seed = getattr(args, "seed", None)
     stop = threading.Event()
     with open_session(settings_from_args(args)) as session:
-        with Simulator(session, vehicle, start, seed=0 if seed is None else int(seed)):
+        with Simulator(session, vehicle, start, seed=0 if seed is None else int(seed)) as sim:
+            where = ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in sim.positions().items())
+            print(f"atugv sim: simulating {vehicle.name} ready: {len(sim.robots)} robots (commands on "
+                  f"{keys.sim_command_key(0).rsplit('/', 1)[0]}/<cell>), {len(sim.servos)} servos, motion capture at "
+                  f"{sim.settings.mocap_hz:g} Hz on {keys.mocap_pose_key(0).rsplit('/', 1)[0]}/<cell>; cells at {where}",
+                  file=sys.stderr, flush=True)
             wait_for_termination(stop)
+    print("atugv sim: stopped", file=sys.stderr, flush=True)
     return 0
 
 

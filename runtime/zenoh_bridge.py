@@ -95,10 +95,13 @@ def peer_settings(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> Ze
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     """The shared Zenoh flags of every runtime command."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--config", type=Path, default=None, help="Zenoh JSON5 configuration file")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/192.0.2.1:7447")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default=None)
+    g.add_argument("--config", type=Path, default=None,
+                   help="Zenoh JSON5 configuration file (default: the embedded loopback peer, configs/zenoh/peer_loopback.json5)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="repeatable, e.g. tcp/127.0.0.1:7447 (default: the configuration's; without --config tcp/127.0.0.1:7447)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="repeatable, e.g. tcp/192.0.2.1:7447 (default: the configuration's; without --config none)")
+    g.add_argument("--mode", choices=("peer", "client", "router"), default=None, help="(default: the configuration's; without --config peer)")
     g.add_argument("--insecure", action="store_true",
                    help="allow listening beyond loopback without TLS and authentication (anyone on the network could command the robots)")
 

@@ -184,6 +184,36 @@ def test_busy_when_the_queue_or_a_clients_share_is_full(service):
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.parametrize("service", [{"workers": 2, "max_queue": 2, "max_per_client": 1}], indirect=True)
+def test_a_bad_request_is_answered_at_once_whatever_the_queue(service, caplog):
+    """Issue 14: a request with an unknown key is answered bad_request at once — validated in
+    the callback, never queued — while two door solves run and fill the queue and the client's
+    share. Tolerant of a loaded machine: the reply must come while both solves still run (they
+    take seconds), and the service's own time for it (its log line) must be under 1 s."""
+    import re
+
+    client, svc, other = service
+    a = client.get(keys.PLANNER_PLAN, payload=PlanQuery(SLOW.request, "ipopt", client="a").to_bytes(), timeout=TIMEOUT)
+    b = other.get(keys.PLANNER_PLAN, payload=PlanQuery(SLOW.request, "ipopt", client="b").to_bytes(), timeout=TIMEOUT)
+    wait_until(lambda: len(svc.solving) == 2, 30, "both door solves to start on their workers")
+    full = only_error(other.get(keys.PLANNER_PLAN, payload=PlanQuery(table("paper_experiment"), "linear", client="c").to_bytes(), timeout=30))
+    assert full.kind == "busy" and "--max-queue 2" in full.message  # the queue is full
+    bad = json.dumps({**table("door"), "method": "ipopt", "client": "a", "colour": 1}).encode()
+    with caplog.at_level("INFO", logger="atugv.service"):
+        t0 = time.monotonic()
+        err = only_error(client.get(keys.PLANNER_PLAN, payload=bad, timeout=30))
+        took = time.monotonic() - t0
+        running = len(svc.solving)
+        assert err.kind == "bad_request" and err.message.startswith("request.colour: unknown key"), err.message
+        assert running == 2, f"answered after a solve ended ({took:.2f} s): queued behind the solves?"
+        line = wait_until(lambda: next((r.getMessage() for r in caplog.records if "unknown key" in r.getMessage()), None), 10,
+                          "the service's log line of the bad request")
+    served = float(re.search(r": bad_request in ([0-9.]+) s: ", line).group(1))
+    assert served < 1.0, line
+    assert all(r.ok is not None for r in a) and all(r.ok is not None for r in b)
+
+
+@pytest.mark.timeout(120)
 def test_an_abandoned_query_is_not_solved(service):
     client, svc, _ = service
     slow = client.get(keys.PLANNER_PLAN, payload=PlanQuery(SLOW.request, "ipopt").to_bytes(), timeout=TIMEOUT)

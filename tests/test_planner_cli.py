@@ -102,3 +102,32 @@ def test_plan_without_output_says_it_wrote_nothing(tmp_path, capsys, monkeypatch
     assert "status      optimal" in out
     assert out.splitlines()[-1] == "not written (no -o given; `-o paper_experiment.json` writes the plan there)"
     assert list(tmp_path.iterdir()) == []
+
+
+# options whose default is "not given" (an output not written, a flag off, a required value):
+# every other option's help names its default
+NO_DEFAULT = {"--output", "--plot", "--warm-start", "--start", "--goal", "--request", "--report", "--plan-out", "--cell",
+              "--vehicle@sim", "--reset", "--port"}
+
+
+def test_every_help_shows_the_defaults():
+    """Issue 14: `atugv COMMAND --help` shows every option's default, from the settings."""
+    import argparse
+
+    parser = atugv_cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    missing = []
+    for name, command in sub.choices.items():
+        fmt = command._get_formatter()
+        for action in command._actions:
+            if not action.option_strings or isinstance(action, argparse._HelpAction) or action.default is False:
+                continue
+            flag = action.option_strings[-1]
+            if flag in NO_DEFAULT or f"{flag}@{name}" in NO_DEFAULT:
+                continue
+            text = fmt._expand_help(action) if action.help is not None else ""
+            if "default" not in text:
+                missing.append(f"atugv {name} {flag}")
+    assert not missing, missing
+    text = sub.choices["serve"].format_help()
+    assert "(default 8)" in text.replace("\n", " ").replace("  ", " ")  # --max-queue, from ServiceSettings
