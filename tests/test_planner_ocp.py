@@ -161,3 +161,6 @@ def test_the_same_request_with_rotated_vertices_gives_the_same_plan(scenario_pla
     other = planner_instance.plan(request_from_table(table), method="ocp").plan
     assert other["request"]["corridor"] == base["request"]["corridor"]
     assert other["id"] == base["id"]
+    # the demo sends the normalized request (PlanRequest.to_dict) to the service: normalizing again changes nothing
+    again = planner_instance.plan(request_from_table(base["request"]), method="ocp").plan
+    assert again["id"] == base["id"]
