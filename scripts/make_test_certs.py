@@ -2,135 +2,222 @@
 """Make the files of the secure Zenoh configuration (docs/runtime.md, "Secure configuration").
 
     python scripts/make_test_certs.py OUT_DIR [--hosts localhost,127.0.0.1] [--days 30]
-                                              [--identities planner,streamer,...]
+                                              [--cells 4] [--ros2-namespace 'robot{cell}']
 
-writes into OUT_DIR (created, mode 0700):
+writes into OUT_DIR (any folder, relative or absolute; created, mode 0700), with the Python
+``cryptography`` library (no openssl):
 
-- ``ca.pem``/``ca.key``: a test certificate authority (EC P-256, ``openssl``);
+- ``ca.pem``/``ca.key``: a test certificate authority (EC P-256);
 - ``router.pem``/``router.key``: the router's certificate, subjectAltName = every ``--hosts``
   entry (DNS names and IP addresses), serverAuth;
-- ``<identity>.pem``/``<identity>.key`` per identity: a client certificate whose common name is
-  the identity (the router's access control binds subjects to it), clientAuth;
+- ``<identity>.pem``/``<identity>.key`` per identity (planner, streamer, gateway, sim, monitor,
+  and agentN and robotN for each powered cell N = 1..``--cells``): a client certificate whose
+  common name is the identity (the router's access control binds subjects to it), clientAuth;
 - ``credentials.txt``: the router's user/password dictionary, ``identity:password`` per line,
   random passwords (``secrets.token_urlsafe``);
 - ``router.json5`` and ``client_<identity>.json5``: configs/zenoh/secure_router.json5 and
-  secure_client.json5 with ``@CERTS@`` (absolute OUT_DIR), ``@IDENTITY@`` and ``@PASSWORD@``
-  filled in.
+  secure_client.json5 with the absolute OUT_DIR, the identity, its password and the access
+  rules (runtime/access_control.py, ROS 2 keys of every agent included) filled in.
 
-Private keys and passwords are secrets: files are mode 0600, nothing here is committed
-(configs/zenoh/certs/ is git-ignored). Test certificates only: a deployment should use its own
-CA and keep the CA key offline. Exit 0, or 2 on bad arguments / openssl missing.
+Private keys and passwords are secrets: those files and the configs are mode 0600, written
+atomically, never quoted in a comment; nothing here is committed (configs/zenoh/certs/ is
+git-ignored). Test certificates only: a deployment should use its own CA and keep the CA key
+offline. Exit 0, or 2 on bad arguments (one line naming the flag).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import ipaddress
+import json
 import os
 import secrets
-import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 TEMPLATES = ROOT / "configs" / "zenoh"
-IDENTITIES = ("planner", "streamer", "gateway", "sim", "monitor", "agent1", "agent2", "agent3", "agent4")
-EC = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+if str(ROOT) not in sys.path:  # run from a checkout: the access rules come from the runtime package
+    sys.path.insert(0, str(ROOT))
 
 
-def _openssl(*args: str, cwd: Path) -> None:
-    proc = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"make_test_certs: openssl {args[0]} failed: {proc.stderr.strip()}")
+def _write_secret(path: Path, data: bytes, mode: int = 0o600) -> None:
+    """Write ``data`` atomically (temporary file in the same folder, then rename), ``mode``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
-def _san(hosts: list[str]) -> str:
-    out = []
+def _san(hosts: list[str]) -> list[Any]:
+    from cryptography import x509
+
+    out: list[Any] = []
     for h in hosts:
         try:
-            ipaddress.ip_address(h)
-            out.append(f"IP:{h}")
+            out.append(x509.IPAddress(ipaddress.ip_address(h)))
         except ValueError:
-            out.append(f"DNS:{h}")
-    return ",".join(out)
+            out.append(x509.DNSName(h))
+    return out
 
 
-def _sign(out: Path, name: str, cn: str, ext: str, days: int) -> None:
-    """``name``.key/.pem: a key and a certificate for ``cn`` signed by the CA in ``out``."""
-    with tempfile.TemporaryDirectory(dir=out) as tmp:
-        t = Path(tmp)
-        (t / "ext.cnf").write_text(ext + "\n")
-        _openssl("req", "-new", *EC, "-keyout", str(out / f"{name}.key"), "-out", str(t / "req.csr"),
-                 "-subj", f"/CN={cn}", cwd=out)
-        _openssl("x509", "-req", "-in", str(t / "req.csr"), "-CA", "ca.pem", "-CAkey", "ca.key",
-                 "-set_serial", str(secrets.randbits(63)), "-days", str(days), "-extfile", str(t / "ext.cnf"),
-                 "-out", str(out / f"{name}.pem"), cwd=out)
-    os.chmod(out / f"{name}.key", 0o600)
+class _Authority:
+    """The test CA: its key and certificate, and the certificates it signs."""
+
+    def __init__(self, days: int) -> None:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import NameOID
+
+        self.days = days
+        self.key = ec.generate_private_key(ec.SECP256R1())
+        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "atugv test CA")])
+        now = dt.datetime.now(dt.timezone.utc)
+        ski = x509.SubjectKeyIdentifier.from_public_key(self.key.public_key())
+        self.cert = (
+            x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(self.key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False, key_cert_sign=True, crl_sign=True,
+                                         encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(ski, critical=False)
+            .sign(self.key, hashes.SHA256())
+        )
+
+    def issue(self, cn: str, san: list[Any], server: bool) -> tuple[bytes, bytes]:
+        """(certificate PEM, PKCS#8 key PEM) for ``cn``: serverAuth or clientAuth."""
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+        key = ec.generate_private_key(ec.SECP256R1())
+        now = dt.datetime.now(dt.timezone.utc)
+        usage = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+        cert = (
+            x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
+            .issuer_name(self.cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=self.days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=True, key_cert_sign=False, crl_sign=False,
+                                         encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+            .add_extension(x509.SubjectAlternativeName(san), critical=False)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(self.key.public_key()), critical=False)
+            .sign(self.key, hashes.SHA256())
+        )
+        return cert.public_bytes(serialization.Encoding.PEM), _key_pem(key)
 
 
-def _fill(template: Path, dest: Path, values: dict[str, str]) -> None:
-    text = template.read_text(encoding="utf-8")
-    for key, value in values.items():
-        text = text.replace(f"@{key}@", value)
-    if "@" in "".join(line.split("//")[0] for line in text.splitlines() if "@" in line):
-        unfilled = [line.strip() for line in text.splitlines() if "@" in line.split("//")[0]]
-        raise SystemExit(f"make_test_certs: unfilled placeholder in {template.name}: {unfilled[0]}")
-    tmp = dest.with_name(f".{dest.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.chmod(tmp, 0o600)
-    os.replace(tmp, dest)
+def _key_pem(key: Any) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
 
 
-def make(out: Path, hosts: list[str], identities: list[str], days: int) -> dict[str, str]:
+def fill(template: Path, values: dict[str, str]) -> str:
+    """``template`` with ``@KEY@`` replaced by ``values[KEY]`` outside comments. A placeholder
+    in a comment, or one left unfilled, is an error (a secret must never land in a comment)."""
+    out = []
+    for n, line in enumerate(template.read_text(encoding="utf-8").splitlines(), 1):
+        code, sep, comment = line.partition("//")
+        if "@" in comment and any(f"@{k}@" in comment for k in values):
+            raise SystemExit(f"make_test_certs: {template.name}:{n}: a placeholder in a comment: {line.strip()}")
+        for key, value in values.items():
+            code = code.replace(f"@{key}@", value)
+        if "@" in code:
+            raise SystemExit(f"make_test_certs: {template.name}:{n}: unfilled placeholder: {code.strip()}")
+        out.append(code + sep + comment)
+    return "\n".join(out) + "\n"
+
+
+def make(out: Path, hosts: list[str], cells: list[int], days: int, namespace_format: str = "robot{cell}") -> dict[str, str]:
     """Write every file into ``out``; returns identity -> password (router included)."""
+    from runtime.access_control import access_control, identities
+
+    acl = access_control(cells, namespace_format)  # checks --cells and --ros2-namespace before writing anything
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
-    _openssl("req", "-x509", "-new", *EC, "-keyout", "ca.key", "-out", "ca.pem", "-days", str(days),
-             "-subj", "/CN=atugv test CA", "-addext", "basicConstraints=critical,CA:TRUE",
-             "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=out)
-    os.chmod(out / "ca.key", 0o600)
-    _sign(out, "router", "router",
-          f"basicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\nsubjectAltName={_san(hosts)}", days)
-    for ident in identities:
-        _sign(out, ident, ident, f"basicConstraints=CA:FALSE\nextendedKeyUsage=clientAuth\nsubjectAltName=DNS:{ident}", days)
-    passwords = {name: secrets.token_urlsafe(18) for name in ("router", *identities)}
-    cred = out / "credentials.txt"
-    tmp = cred.with_name(".credentials.txt.tmp")
-    tmp.write_text("".join(f"{n}:{p}\n" for n, p in passwords.items() if n != "router"), encoding="utf-8")
-    os.chmod(tmp, 0o600)
-    os.replace(tmp, cred)
+    ca = _Authority(days)
+    from cryptography.hazmat.primitives import serialization
+
+    _write_secret(out / "ca.key", _key_pem(ca.key))
+    _write_secret(out / "ca.pem", ca.cert.public_bytes(serialization.Encoding.PEM), 0o644)
+    cert, key = ca.issue("router", _san(hosts), server=True)
+    _write_secret(out / "router.key", key)
+    _write_secret(out / "router.pem", cert, 0o644)
+    idents = identities(cells)
+    for ident in idents:
+        from cryptography import x509
+
+        cert, key = ca.issue(ident, [x509.DNSName(ident)], server=False)
+        _write_secret(out / f"{ident}.key", key)
+        _write_secret(out / f"{ident}.pem", cert, 0o644)
+    passwords = {name: secrets.token_urlsafe(18) for name in ("router", *idents)}
+    _write_secret(out / "credentials.txt", "".join(f"{n}:{p}\n" for n, p in passwords.items() if n != "router").encode())
     certs = str(out.resolve())
-    _fill(TEMPLATES / "secure_router.json5", out / "router.json5", {"CERTS": certs, "PASSWORD": passwords["router"]})
-    for ident in identities:
-        _fill(TEMPLATES / "secure_client.json5", out / f"client_{ident}.json5",
-              {"CERTS": certs, "IDENTITY": ident, "PASSWORD": passwords[ident]})
+    router = fill(TEMPLATES / "secure_router.json5",
+                  {"CERTS": certs, "PASSWORD": passwords["router"], "ACCESS_CONTROL": json.dumps(acl, indent=2).replace("\n", "\n  ")})
+    _write_secret(out / "router.json5", router.encode())
+    for ident in idents:
+        text = fill(TEMPLATES / "secure_client.json5", {"CERTS": certs, "IDENTITY": ident, "PASSWORD": passwords[ident]})
+        _write_secret(out / f"client_{ident}.json5", text.encode())
     return passwords
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("out", type=Path, metavar="OUT_DIR")
-    p.add_argument("--hosts", default="localhost,127.0.0.1", help="router names/addresses (comma separated)")
-    p.add_argument("--identities", default=",".join(IDENTITIES), help="client identities (comma separated)")
-    p.add_argument("--days", type=int, default=30, help="validity of the certificates (days)")
+    p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
+    p.add_argument("out", type=Path, metavar="OUT_DIR", help="output folder (relative or absolute; created)")
+    p.add_argument("--hosts", default="localhost,127.0.0.1", help="router names/addresses, comma separated (default %(default)s)")
+    p.add_argument("--cells", default="4", metavar="N|IDS",
+                   help="powered cells: N for 1..N, or their ids comma separated (default %(default)s)")
+    p.add_argument("--ros2-namespace", default="robot{cell}", metavar="FORMAT",
+                   help="ROS 2 namespace of powered cell {cell}, for its agent's rules (default %(default)s)")
+    p.add_argument("--days", type=int, default=30, help="validity of the certificates in days (default %(default)s)")
     args = p.parse_args(argv)
-    if shutil.which("openssl") is None:
-        print("make_test_certs: openssl not found on PATH", file=sys.stderr)
-        return 2
-    idents = [i for i in args.identities.split(",") if i]
-    bad = [i for i in idents if not i.isidentifier() or i == "router"]
-    if bad or not idents:
-        print(f"make_test_certs: --identities: bad identity {bad[0] if bad else '(none)'!r}", file=sys.stderr)
+    try:
+        text = args.cells.strip()
+        cells = list(range(1, int(text) + 1)) if "," not in text else [int(c) for c in text.split(",") if c.strip()]
+    except ValueError:
+        print(f"make_test_certs: --cells: expected N or comma-separated cell ids, got {args.cells!r}", file=sys.stderr)
         return 2
     hosts = [h for h in args.hosts.split(",") if h]
     if not hosts or args.days < 1:
         print("make_test_certs: --hosts must name at least one host and --days be >= 1", file=sys.stderr)
         return 2
-    make(args.out, hosts, idents, args.days)
-    print(f"make_test_certs: wrote CA, router and {len(idents)} client certificates, credentials and configs "
-          f"into {args.out}", file=sys.stderr)
+    if args.out.exists() and not args.out.is_dir():
+        print(f"make_test_certs: OUT_DIR {args.out}: exists and is not a folder", file=sys.stderr)
+        return 2
+    try:
+        import cryptography  # noqa: F401
+    except ModuleNotFoundError:
+        print("make_test_certs: needs the Python package 'cryptography' (pip install cryptography)", file=sys.stderr)
+        return 2
+    from planner.errors import BadInput
+
+    try:
+        passwords = make(args.out, hosts, cells, args.days, args.ros2_namespace)
+    except BadInput as exc:
+        print(f"make_test_certs: {exc}", file=sys.stderr)
+        return 2
+    print(f"make_test_certs: wrote CA, router and {len(passwords) - 1} client certificates (cells {cells}), credentials "
+          f"and configs into {args.out}", file=sys.stderr)
     return 0
 
 

@@ -9,7 +9,6 @@ cannot be spoofed; the planner service answers through the router."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import threading
@@ -32,7 +31,7 @@ from runtime.wire import Abort, Arm, CellSetpoint, PlanQuery
 from runtime.zenoh_bridge import ZenohSettings, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = [pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test certificates"), pytest.mark.slow]
+pytestmark = [pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")
