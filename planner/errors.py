@@ -52,6 +52,15 @@ class Busy(AtugvError):
     exit_code = 75
 
 
+class Unreachable(AtugvError):
+    """A Zenoh client could not connect within its time (``--connect-timeout``): no router
+    answered at its endpoints, or the router refused this client (wrong user, password or
+    certificate: Zenoh does not say which). Exit code 69 (EX_UNAVAILABLE)."""
+
+    kind = "failed"
+    exit_code = 69
+
+
 class Abandoned(SolverFailure):
     """A queued query whose querier stopped waiting before its solve could start: dropped
     unsolved."""

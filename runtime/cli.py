@@ -119,14 +119,14 @@ def register(subparsers: Any) -> None:
                         f"error of {sc.error_start_m} m down to {sc.s_min} x speed at {sc.error_full_m} m")
     p.add_argument("--no-preflight", action="store_true",
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
     p.set_defaults(handler=_stream)
 
     p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
     _preflight_arguments(p, s, pf)
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, one_shot=True)
     p.set_defaults(handler=_check)
 
     p = subparsers.add_parser(
@@ -148,13 +148,13 @@ def register(subparsers: Any) -> None:
                    help=f"common start time t_start = now + SECONDS (default {s.start_in})")
     p.add_argument("--plan-out", default=None, metavar="PLAN.json", help="also write the plan there")
     _preflight_arguments(p, s, pf)
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
     p.set_defaults(handler=_goto)
 
     p = subparsers.add_parser("abort", help="stop every agent now")
     p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, one_shot=True)
     p.set_defaults(handler=_abort)
 
     from runtime.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
@@ -178,7 +178,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle to simulate (or --scenario's)")
     p.add_argument("--reset", default=None, metavar="SCENARIO|POSE",
                    help="do not simulate: put the running simulator's vehicle at rest at this scenario's start "
-                        "(or at the pose of a pose file) and exit")
+                        "(or at the pose of a pose file) and exit; as a client it gives up connecting after "
+                        "--connect-timeout (default 10 s with --reset)")
     p.add_argument("--scenario", default=None, metavar="SPEC",
                    help="start at this scenario's start pose (default: the reference shape at the origin)")
     p.add_argument("--seed", type=int, default=None, metavar="N", help="motion-capture noise seed (default 0)")

@@ -344,8 +344,15 @@ def run_sim(args: Any) -> int:
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     if getattr(args, "reset", None):
+        import dataclasses
+
+        from runtime.zenoh_bridge import DEFAULT_CONNECT_TIMEOUT_S
+
         pose = reset_pose_of(args.reset)
-        with open_session(settings_from_args(args)) as session:
+        zs = settings_from_args(args)  # a one-shot command: bounded connect by default
+        if zs.connect_timeout_s is None:
+            zs = dataclasses.replace(zs, connect_timeout_s=DEFAULT_CONNECT_TIMEOUT_S)
+        with open_session(zs) as session:
             reply = request_reset(session, pose)
         where = ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in reply.positions.items())
         print(f"atugv sim: reset to {args.reset} (elbows: {reply.elbows}): {where}", file=sys.stderr, flush=True)

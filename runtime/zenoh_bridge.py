@@ -18,9 +18,11 @@ from typing import TYPE_CHECKING, Any, Iterator, Sequence
 if TYPE_CHECKING:
     import zenoh
 
-from planner.errors import BadInput
+from planner.errors import BadInput, Unreachable
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
+DEFAULT_CONNECT_TIMEOUT_S = 10.0  # one-shot commands (stream, check, goto, abort, sim --reset) give up after this
+RETRY_NOTICE_S = 10.0  # long-running commands that wait for their router say so this often
 
 
 @dataclass(frozen=True)
@@ -33,6 +35,9 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     mode: str | None = None
     insecure: bool = False  # accept listening beyond loopback without TLS and authentication
+    # client mode: give up connecting after this (s); None keeps trying as the configuration
+    # says (forever for the secure client), with a notice every RETRY_NOTICE_S
+    connect_timeout_s: float | None = None
 
     def to_config(self):
         """A ``zenoh.Config`` for these settings."""
@@ -84,6 +89,8 @@ class ZenohSettings:
             out += ["--mode", self.mode]
         if self.insecure:
             out.append("--insecure")
+        if self.connect_timeout_s is not None:
+            out += ["--connect-timeout", f"{self.connect_timeout_s:g}"]
         return out
 
 
@@ -92,8 +99,10 @@ def peer_settings(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> Ze
     return ZenohSettings(listen=tuple(listen), connect=tuple(connect))
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """The shared Zenoh flags of every runtime command."""
+def add_zenoh_arguments(parser: argparse.ArgumentParser, one_shot: bool = False) -> None:
+    """The shared Zenoh flags of every runtime command. A ``one_shot`` command (it does one
+    thing and exits) gives up connecting after ``DEFAULT_CONNECT_TIMEOUT_S`` by default; a
+    long-running one keeps trying and says so."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--config", type=Path, default=None,
                    help="Zenoh JSON5 configuration file (default: the embedded loopback peer, configs/zenoh/peer_loopback.json5)")
@@ -104,6 +113,21 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--mode", choices=("peer", "client", "router"), default=None, help="(default: the configuration's; without --config peer)")
     g.add_argument("--insecure", action="store_true",
                    help="allow listening beyond loopback without TLS and authentication (anyone on the network could command the robots)")
+    g.add_argument("--connect-timeout", type=_connect_timeout, default=DEFAULT_CONNECT_TIMEOUT_S if one_shot else None,
+                   metavar="SECONDS",
+                   help="as a client, give up connecting to the router after this, exit 69; 0 = keep trying "
+                        + (f"(default {DEFAULT_CONNECT_TIMEOUT_S:g})" if one_shot else
+                           f"(default: keep trying, saying so every {RETRY_NOTICE_S:g} s)"))
+
+
+def _connect_timeout(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be >= 0 s (0: keep trying), got {text}")
+    return value
 
 
 def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
@@ -115,6 +139,7 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
         connect=tuple(args.connect),
         mode=args.mode,
         insecure=bool(getattr(args, "insecure", False)),
+        connect_timeout_s=getattr(args, "connect_timeout", None),
     )
 
 
@@ -186,17 +211,71 @@ def check_exposure(config: Any, insecure: bool) -> None:
 def open_session(config: Any) -> Iterator["zenoh.Session"]:
     """Open a session from a ``zenoh.Config`` or ``ZenohSettings``; closed on exit. A
     configuration that listens beyond loopback without TLS and authentication is refused
-    unless the settings say ``insecure``."""
+    unless the settings say ``insecure``. A client says on stderr where it connects and gives
+    up after the settings' ``connect_timeout_s`` (``Unreachable``, exit 69); without one it
+    keeps trying as its configuration says, with a notice every ``RETRY_NOTICE_S``."""
     import zenoh
 
     insecure = False
+    bound: float | None = None
     if isinstance(config, ZenohSettings):
-        insecure = config.insecure
+        insecure, bound = config.insecure, config.connect_timeout_s
         config = config.to_config()
     check_exposure(config, insecure)
-    try:
-        session = zenoh.open(config)
-    except Exception as exc:
-        raise BadInput(f"zenoh: cannot open session: {exc}") from None
+    if _mode(config) == "client":
+        session = _open_client(config, bound)
+    else:
+        try:
+            session = zenoh.open(config)
+        except Exception as exc:
+            raise BadInput(f"zenoh: cannot open session: {exc}") from None
     with session:
         yield session
+
+
+def _mode(config: Any) -> str:
+    return json.loads(config.get_json("mode")) or "peer"
+
+
+def _configured_timeout_s(config: Any) -> float | None:
+    """The client's own connect timeout (s; None: forever, as ``timeout_ms: -1``)."""
+    raw = json.loads(config.get_json("connect/timeout_ms"))
+    if isinstance(raw, dict):
+        raw = raw.get("client")
+    if raw is None:
+        return 0.0  # Zenoh's client default: one try
+    return None if raw < 0 else raw / 1000.0
+
+
+def _open_client(config: Any, bound: float | None) -> Any:
+    """Connect as a client: one attempt of ``bound`` s (> 0); or attempts of
+    ``RETRY_NOTICE_S`` until one succeeds, each failure said (``bound`` 0, or None with a
+    configuration that retries forever); or (None) one attempt as configured."""
+    import sys
+    import time
+
+    import zenoh
+
+    raw = json.loads(config.get_json("connect/endpoints"))
+    endpoints = ", ".join(raw.get("client", []) if isinstance(raw, dict) else (raw or [])) or "(no endpoint)"
+    configured = _configured_timeout_s(config)
+    forever = bound == 0 or (bound is None and configured is None)
+    attempt = RETRY_NOTICE_S if forever else bound
+    how = "until it answers (Ctrl-C to stop)" if forever else f"giving up after {attempt or configured:g} s"
+    print(f"atugv: connecting to {endpoints} as a client, {how}...", file=sys.stderr, flush=True)
+    if attempt is not None:
+        config.insert_json5("connect/timeout_ms", json.dumps(max(1, int(attempt * 1000))))
+        config.insert_json5("connect/exit_on_failure", "true")
+    t0 = time.monotonic()
+    while True:
+        try:
+            return zenoh.open(config)
+        except Exception as exc:
+            waited = time.monotonic() - t0
+            why = ("no router answered, or it refused this client (wrong user, password or certificate: "
+                   "check the router's log)")
+            if not forever:
+                raise Unreachable(f"zenoh: could not connect to {endpoints} within {attempt or configured:g} s: {why}; "
+                                  f"--connect-timeout SECONDS waits longer ({type(exc).__name__})") from None
+            print(f"atugv: still not connected to {endpoints} after {waited:.0f} s: {why}; still trying",
+                  file=sys.stderr, flush=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port
 
-from planner.errors import BadInput, SolverFailure
+from planner.errors import SolverFailure, Unreachable
 from planner.schema import load_table_file
 from planner.vehicle import load_vehicle
 from runtime import keys
@@ -36,11 +36,12 @@ pytestmark = [pytest.mark.slow]
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("zenoh-certs") / "certs"
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_test_certs.py"), str(out),
-                           "--hosts", "localhost,127.0.0.1"], capture_output=True, text=True, timeout=60)
+    """The files, made as docs/runtime.md says: a relative output folder, from another folder."""
+    cwd = tmp_path_factory.mktemp("zenoh-certs")
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_test_certs.py"), "configs/zenoh/certs",
+                           "--hosts", "localhost,127.0.0.1"], capture_output=True, text=True, timeout=60, cwd=cwd)
     assert proc.returncode == 0, proc.stderr
-    return out
+    return cwd / "configs" / "zenoh" / "certs"
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +150,7 @@ def test_wrong_credentials_cannot_connect(certs, router, tmp_path, case):
         over["transport/link/tls/connect_certificate"] = str(other / "agent1.pem")
         over["transport/link/tls/connect_private_key"] = str(other / "agent1.key")
     conf = client_config(certs, endpoint, "agent1", **over)
-    with pytest.raises(BadInput, match=r"zenoh: cannot open session"):
+    with pytest.raises(Unreachable, match=r"zenoh: could not connect to t\w+/localhost:\d+ within 2 s: no router answered, or it refused"):
         with open_session(conf):
             pass
 
@@ -290,3 +291,102 @@ def test_a_stolen_password_without_its_certificate_publishes_nothing(certs, rout
         pub.put(real)
         inbox.wait_for(real)
         assert inbox.payloads() == [real]
+
+
+# --- the files as written ----------------------------------------------------------------------
+
+
+def test_the_script_writes_every_file_with_no_secret_in_a_comment(certs):
+    """Issue 14: made in a relative folder (fixture ``certs``), every identity's certificate
+    and config, keys and secrets 0600, and no password or key anywhere in a comment."""
+    import stat
+
+    from cryptography import x509
+
+    idents = ["planner", "streamer", "gateway", "sim", "monitor"] + [f"agent{c}" for c in range(1, 5)] + [f"robot{c}" for c in range(1, 5)]
+    ca = x509.load_pem_x509_certificate((certs / "ca.pem").read_bytes())
+    for ident in idents:
+        cert = x509.load_pem_x509_certificate((certs / f"{ident}.pem").read_bytes())
+        assert cert.subject.rfc4514_string() == f"CN={ident}" and cert.issuer == ca.subject
+        cert.verify_directly_issued_by(ca)
+        assert stat.S_IMODE((certs / f"{ident}.key").stat().st_mode) == 0o600
+        assert stat.S_IMODE((certs / f"client_{ident}.json5").stat().st_mode) == 0o600
+    secrets = [line.partition(":")[2] for line in (certs / "credentials.txt").read_text().splitlines()]
+    secrets.append(json.loads(zenoh_json(certs / "router.json5", "transport/auth/usrpwd/password")))
+    assert len(secrets) == len(idents) + 1 and all(len(x) >= 20 for x in secrets)
+    for path in certs.glob("*.json5"):
+        for line in path.read_text().splitlines():
+            comment = line.partition("//")[2]
+            assert not any(x in comment for x in secrets), f"{path.name}: a password in a comment: {line}"
+            assert "PRIVATE KEY" not in line
+
+
+def zenoh_json(path: Path, key: str) -> str:
+    import zenoh
+
+    return zenoh.Config.from_file(str(path)).get_json(key)
+
+
+@pytest.mark.timeout(60)
+def test_a_wrong_password_gives_a_bounded_error(certs, router, tmp_path):
+    """Issue 14: a one-shot command with a wrong password says it is connecting, gives up
+    after --connect-timeout and exits 69 naming the endpoint and the likely causes (instead of
+    hanging silently on the client template's endless retries)."""
+    import time
+
+    wrong = tmp_path / "client_streamer_wrong.json5"
+    text = (certs / "client_streamer.json5").read_text()
+    right = password_of(certs, "streamer")
+    wrong.write_text(text.replace(f'"{right}"', f'"{right}x"'))
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "abort", "--config", str(wrong), "--connect", router[1],
+                           "--connect-timeout", "2"], cwd=ROOT, capture_output=True, text=True, timeout=45)
+    took = time.monotonic() - t0
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 69, proc.stderr
+    assert lines[0] == f"atugv: connecting to {router[1]} as a client, giving up after 2 s...", lines
+    assert lines[-1].startswith(f"atugv abort: error: zenoh: could not connect to {router[1]} within 2 s: no router answered, "
+                                "or it refused this client (wrong user, password or certificate"), lines
+    assert len(lines) == 2 and "Traceback" not in proc.stderr
+    assert took < 40  # 2 s of connecting plus the interpreter's start-up on a loaded machine
+
+
+# --- the ROS 2 profile's keys ------------------------------------------------------------------
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("fmt", ["bridge", "rmw_zenoh"])
+def test_ros2_keys_pass_the_acl_for_their_own_agent_only(certs, router, fmt):
+    """Issue 14: under the default-deny router the ROS 2 profile's cmd_vel of robot 1 passes
+    from agent1 (to robot 1's bridge and to the simulator), not from agent2 or any other
+    identity; robot 1's pose passes from its bridge to agent1, and agent2 may not subscribe to
+    it. Both key formats (zenoh-bridge-ros2dds, rmw_zenoh)."""
+    from runtime.ros2_profile import encode_pose_stamped, encode_twist, topic_key
+
+    def key(name: str) -> str:
+        base = topic_key("robot1", name)
+        return base if fmt == "bridge" else f"0/{base}/geometry_msgs::msg::dds_::X_/RIHS01_0"
+
+    with ExitStack() as stack:
+        a1, a2, bridge, sim, st, robot2 = (stack.enter_context(client(certs, router, i))
+                                           for i in ("agent1", "agent2", "robot1", "sim", "streamer", "robot2"))
+        at_bridge, at_sim = Inbox(bridge, key("cmd_vel")), Inbox(sim, key("cmd_vel"))
+        at_agent1, at_agent2 = Inbox(a1, key("pose")), Inbox(a2, key("pose"))
+        legit = a1.declare_publisher(key("cmd_vel"))
+        wait_matching(legit)
+        for rogue in (a2, st, robot2):  # (a session's own subscribers hear its puts: the rogues have none)
+            rogue.put(key("cmd_vel"), encode_twist(9.0, 9.0))
+        real = encode_twist(0.1, 0.0)
+        legit.put(real)
+        at_bridge.wait_for(real)
+        at_sim.wait_for(real)
+        assert at_bridge.payloads() == [real] and at_sim.payloads() == [real]
+        pose_pub = bridge.declare_publisher(key("pose"))
+        wait_matching(pose_pub)
+        for rogue in (st, robot2):  # nobody else may pose as robot 1
+            rogue.put(key("pose"), encode_pose_stamped(1.0, 9.0, 9.0, 0.0))
+        pose = encode_pose_stamped(2.0, 0.5, 0.0, 0.0)
+        pose_pub.put(pose)
+        at_agent1.wait_for(pose)
+        assert at_agent1.payloads() == [pose]
+        assert pose not in at_agent2.payloads()  # its subscription to robot 1's pose was denied
