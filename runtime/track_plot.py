@@ -18,6 +18,7 @@ import numpy as np
 
 from planner.atomic import write_bytes_atomic
 from planner.plan_document import PlanDocument
+from planner.plot_style import corridor_union
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,8 @@ class Tracks:
     powered: tuple[int, ...]
     cell_radius: float
     corridor: tuple[tuple[tuple[float, float], ...], ...]
+    links: tuple[tuple[int, int], ...] = ()  # the bar linkages (i, j), for the vehicle's snapshots
+    plan_d: np.ndarray | None = None  # (S, 2) the plan's translation d (m): start and goal markers
 
     def desired(self, cell: int, t: np.ndarray) -> np.ndarray:
         """(T, 2) desired positions at UNIX times ``t`` (held at the ends of the plan)."""
@@ -63,6 +66,8 @@ def tracks_from_log(messages: Mapping[str, list[tuple[int, dict[str, Any]]]], pl
         powered=doc.vehicle.powered,
         cell_radius=doc.vehicle.cell_radius,
         corridor=tuple(r.vertices for r in doc.corridor),
+        links=doc.vehicle.links,
+        plan_d=doc.samples.coordinates()[:, 4:6],
     )
 
 
@@ -103,13 +108,6 @@ class TrackReport:
         lines.append(f"min pairwise distance {self.min_pair_distance:.4f} m (cells {self.min_pair[0]}-{self.min_pair[1]})")
         lines.append(f"min wall clearance    {self.min_wall_clearance:.4f} m (cell {self.min_wall_cell})")
         return "\n".join(lines)
-
-
-def corridor_union(corridor: Any):
-    from shapely.geometry import Polygon
-    from shapely.ops import unary_union
-
-    return unary_union([Polygon(r) for r in corridor])
 
 
 def track_report(tracks: Tracks, t_end: float) -> TrackReport:
@@ -160,44 +158,80 @@ def track_report(tracks: Tracks, t_end: float) -> TrackReport:
     return TrackReport(tuple(errors), best, pair, clear, clear_cell, len(full))
 
 
-def plot_tracks(tracks: Tracks, path: str | Path, title: str = "") -> Path:
-    """PNG of the corridor, desired (dashed) and actual (solid) paths of every cell, with the
-    cell disks at the start and the end of the plan; written atomically."""
-    import io
+def _nearest(t: np.ndarray, p: np.ndarray, at: float) -> np.ndarray | None:
+    """The sample of ``p`` nearest to time ``at`` (None without samples)."""
+    if len(t) == 0:
+        return None
+    return p[int(np.argmin(np.abs(t - at)))]
 
-    import matplotlib
 
-    matplotlib.use("Agg")
+def tracks_figure(tracks: Tracks, title: str = "") -> Any:
+    """The run in the top-view style of the plans (``planner.plot_style``): walls, numbered
+    regions, every cell's desired path (dashed) and actual path (coloured by plan time), the
+    measured vehicle at labelled plan times with the desired one as a dashed ghost, cell ids at
+    the start and the end, the plan's start and goal, legend outside."""
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
-    from matplotlib.patches import Polygon as MplPolygon
 
-    fig = Figure(figsize=(7, 7), dpi=120)
+    from planner.plot_style import (
+        add_time_colorbar,
+        draw_corridor,
+        draw_paths_by_time,
+        draw_vehicle,
+        label_side,
+        legend_outside,
+        mark_start_goal,
+        snapshot_times,
+        time_colors,
+        vehicle_handles,
+    )
+
+    fig = Figure(figsize=(9, 8), dpi=120)
     ax = fig.add_subplot(1, 1, 1)
-    union = corridor_union(tracks.corridor)
-    geoms = getattr(union, "geoms", [union])
-    for g in geoms:
-        ax.add_patch(MplPolygon(np.asarray(g.exterior.coords), closed=True, facecolor="0.92", edgecolor="0.3", lw=1.0))
-    colors = matplotlib.colormaps["tab10"]
+    draw_corridor(ax, tracks.corridor)
+    norm, cmap = time_colors(tracks.duration)
+    t0, t1 = tracks.t_start, tracks.t_start + tracks.duration
     for k, c in enumerate(sorted(tracks.plan_p)):
-        col = colors(k % 10)
         p = tracks.plan_p[c]
-        ax.plot(p[:, 0], p[:, 1], "--", color=col, lw=1.2, label="desired (dashed)" if k == 0 else None)
-        t, a = tracks.actual_t[c], tracks.actual_p[c]
-        m = (t >= tracks.t_start) & (t <= tracks.t_start + tracks.duration)
-        if m.any():
-            ax.plot(a[m, 0], a[m, 1], "-", color=col, lw=1.0, label=f"cell {c}" + (" (powered)" if c in tracks.powered else ""))
-        for q, alpha in ((p[0], 0.25), (p[-1], 0.5)):
-            ax.add_patch(Circle(q, tracks.cell_radius, facecolor=col, alpha=alpha, edgecolor=col))
+        ax.plot(p[:, 0], p[:, 1], "--", color="0.35", lw=0.8, zorder=1.5, label="desired path" if k == 0 else None)
+    inside = {c: (tracks.actual_t[c] >= t0) & (tracks.actual_t[c] <= t1) for c in tracks.actual_t}
+    for c, m in inside.items():
+        draw_paths_by_time(ax, tracks.actual_t[c][m] - t0, {c: tracks.actual_p[c][m]}, norm, cmap, lw=1.2)
+    times = snapshot_times(tracks.duration)
+    ends = tracks.plan_d if tracks.plan_d is not None and len(tracks.plan_d) else np.array([[0.0, 0.0], [1.0, 0.0]])
+    side = label_side(ends[0], ends[-1])
+    for n, tau in enumerate(times):
+        actual = {c: q for c in tracks.actual_t if (q := _nearest(tracks.actual_t[c], tracks.actual_p[c], t0 + tau)) is not None}
+        for c in tracks.plan_p:
+            ax.add_patch(Circle(tracks.desired(c, np.array([t0 + tau]))[0], tracks.cell_radius, fill=False, ec="0.35", lw=0.6,
+                                ls="--", zorder=4.5))
+        if actual:
+            draw_vehicle(ax, actual, tracks.links, tracks.cell_radius, tracks.powered, cmap(norm(tau)),
+                         label=f"t = {tau:.1f} s", ids=n in (0, len(times) - 1), side=side)
+    if tracks.plan_d is not None and len(tracks.plan_d):
+        mark_start_goal(ax, tracks.plan_d[0], tracks.plan_d[-1])
     ax.set_aspect("equal")
+    ax.autoscale_view()
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(title or "actual (solid) and desired (dashed) paths")
-    ax.legend(fontsize=7, loc="best")
-    ax.autoscale_view()
+    ax.set_title(title or "actual (coloured by time) and desired (dashed) paths", fontsize=9)
+    handles, _ = ax.get_legend_handles_labels()
+    extra = [Line2D([], [], color=cmap(0.6), lw=1.2, label="actual path (motion capture)"),
+             Line2D([], [], marker="o", ms=8, ls="none", mfc="none", mec="0.35", label="desired cells at the same time")]
+    legend_outside(ax, handles=handles + extra + vehicle_handles())
+    add_time_colorbar(fig, ax, norm, cmap)
+    return fig
+
+
+def plot_tracks(tracks: Tracks, path: str | Path, title: str = "") -> Path:
+    """PNG of ``tracks_figure``, written atomically."""
+    import io
+
+    fig = tracks_figure(tracks, title)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fig.savefig(buf, format="png", bbox_inches="tight")
     return write_bytes_atomic(path, buf.getvalue())
 
 
-__all__ = ["CellError", "TrackReport", "Tracks", "corridor_union", "plot_tracks", "track_report", "tracks_from_log"]
+__all__ = ["CellError", "TrackReport", "Tracks", "corridor_union", "plot_tracks", "track_report", "tracks_figure", "tracks_from_log"]
