@@ -38,6 +38,7 @@ class ZenohSettings:
     # client mode: give up connecting after this (s); None keeps trying as the configuration
     # says (forever for the secure client), with a notice every RETRY_NOTICE_S
     connect_timeout_s: float | None = None
+    retry_notice_s: float = RETRY_NOTICE_S  # how often a client that keeps trying says so (s)
 
     def to_config(self):
         """A ``zenoh.Config`` for these settings."""
@@ -218,12 +219,13 @@ def open_session(config: Any) -> Iterator["zenoh.Session"]:
 
     insecure = False
     bound: float | None = None
+    notice = RETRY_NOTICE_S
     if isinstance(config, ZenohSettings):
-        insecure, bound = config.insecure, config.connect_timeout_s
+        insecure, bound, notice = config.insecure, config.connect_timeout_s, config.retry_notice_s
         config = config.to_config()
     check_exposure(config, insecure)
     if _mode(config) == "client":
-        session = _open_client(config, bound)
+        session = _open_client(config, bound, notice)
     else:
         try:
             session = zenoh.open(config)
@@ -247,10 +249,10 @@ def _configured_timeout_s(config: Any) -> float | None:
     return None if raw < 0 else raw / 1000.0
 
 
-def _open_client(config: Any, bound: float | None) -> Any:
-    """Connect as a client: one attempt of ``bound`` s (> 0); or attempts of
-    ``RETRY_NOTICE_S`` until one succeeds, each failure said (``bound`` 0, or None with a
-    configuration that retries forever); or (None) one attempt as configured."""
+def _open_client(config: Any, bound: float | None, notice_s: float = RETRY_NOTICE_S) -> Any:
+    """Connect as a client: one attempt of ``bound`` s (> 0); or attempts of ``notice_s``
+    until one succeeds, each failure said (``bound`` 0, or None with a configuration that
+    retries forever); or (None) one attempt as configured."""
     import sys
     import time
 
@@ -260,7 +262,7 @@ def _open_client(config: Any, bound: float | None) -> Any:
     endpoints = ", ".join(raw.get("client", []) if isinstance(raw, dict) else (raw or [])) or "(no endpoint)"
     configured = _configured_timeout_s(config)
     forever = bound == 0 or (bound is None and configured is None)
-    attempt = RETRY_NOTICE_S if forever else bound
+    attempt = notice_s if forever else bound
     how = "until it answers (Ctrl-C to stop)" if forever else f"giving up after {attempt or configured:g} s"
     print(f"atugv: connecting to {endpoints} as a client, {how}...", file=sys.stderr, flush=True)
     if attempt is not None:

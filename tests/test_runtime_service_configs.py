@@ -73,3 +73,35 @@ def test_router_and_client_files_deploy_on_loopback():
             lsub.undeclare()
             tok.undeclare()
             sub.undeclare()
+
+
+@pytest.mark.timeout(60)
+def test_a_client_that_keeps_trying_says_so_and_connects_once_the_router_is_up(capsys):
+    """Issue 14: a long-running command's client (client.json5 retries forever) says where it
+    connects, says again every notice period while no router answers, and connects once one
+    does (notice period 0.5 s here instead of 10 s)."""
+    import time
+
+    port = free_port()
+    robot = ZenohSettings(config_file=CONFIGS / "client.json5", connect=(f"tcp/127.0.0.1:{port}",), retry_notice_s=0.5)
+    opened = threading.Event()
+
+    def run() -> None:
+        with open_session(robot) as session:
+            assert list(session.info.routers_zid())
+            opened.set()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    seen = ""
+    while seen.count(f"still not connected to tcp/127.0.0.1:{port} after") < 2:
+        assert time.monotonic() < deadline, seen
+        seen += capsys.readouterr().err
+        time.sleep(0.05)  # polling the captured stderr: it has no event
+    assert seen.startswith(f"atugv: connecting to tcp/127.0.0.1:{port} as a client, until it answers (Ctrl-C to stop)...")
+    assert not opened.is_set()
+    router = ZenohSettings(config_file=CONFIGS / "router.json5", listen=(f"tcp/127.0.0.1:{port}",))
+    with open_session(router):
+        assert opened.wait(20), "the client did not connect once the router was up"
+        thread.join(10)
