@@ -5,7 +5,8 @@ Default deny; rules are checked at the router on what each client sends it (ingr
 what it forwards (egress). Every authenticated identity may subscribe to and receive
 ``atugv/**``; each identity may publish only its own keys:
 
-- ``streamer``: setpoints, arm, abort, its token; queries the planner and the simulator reset;
+- ``streamer``: setpoints, arm, abort, replan records, its token; queries the planner and the
+  simulator reset; with ``planner``, new corridors for a replanning streamer (``atugv/plan/corridor``);
 - ``planner``: the planner's queryables and replies, its token;
 - ``gateway``: elbow state and gateway status, its token;
 - ``sim``: motion capture, the reset queryable; in the ROS 2 profile every robot's pose and
@@ -83,7 +84,8 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         _rule("deliver ros2", ["put", "delete", "declare_subscriber"], ros2_all, "egress"),
         _rule("query planner", ["query"], [f"{keys.PREFIX}/planner/**"]),
         _rule("query sim", ["query"], [keys.SIM_RESET]),
-        _rule("stream", ["put"], [f"{keys.PREFIX}/setpoint/**", f"{keys.PREFIX}/control/**"]),
+        _rule("stream", ["put"], [f"{keys.PREFIX}/setpoint/**", f"{keys.PREFIX}/control/**", keys.REPLAN_EVENTS]),
+        _rule("corridor", ["put"], [keys.PLAN_CORRIDOR]),
         _rule("streamer token", ["liveliness_token"], [keys.ALIVE_STREAMER]),
         _rule("serve", ["declare_queryable", "reply"], [f"{keys.PREFIX}/planner/**"]),
         _rule("planner token", ["liveliness_token"], [keys.ALIVE_PLANNER]),
@@ -99,6 +101,7 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         {"id": "planner clients", "rules": ["query planner"], "subjects": ["streamer", "monitor"]},
         {"id": "sim clients", "rules": ["query sim"], "subjects": ["streamer", "monitor"]},
         {"id": "streamer", "rules": ["stream", "streamer token"], "subjects": ["streamer"]},
+        {"id": "corridor updates", "rules": ["corridor"], "subjects": ["streamer", "planner"]},
         {"id": "planner", "rules": ["serve", "planner token"], "subjects": ["planner"]},
         {"id": "gateway", "rules": ["gateway state", "gateway token"], "subjects": ["gateway"]},
         {"id": "sim", "rules": ["mocap", "sim reset", "sim ros2 poses", "sim ros2 commands"], "subjects": ["sim"]},
