@@ -44,7 +44,7 @@ from planner.feasibility import (
     MIN_SLACK_M,  # noqa: E402
     narrowest_width,  # noqa: E402
 )
-from planner.map_regions import RegionSettings, clearance_map, corridor_from_map, route  # noqa: E402
+from planner.map_regions import RegionSettings, clearance_map, corridor_from_map, route, settings_for  # noqa: E402
 from planner.occupancy import OccupancyGrid, grid_from_values, load_map  # noqa: E402
 from planner.request import request_from_table  # noqa: E402
 from planner.solve import lower_bound  # noqa: E402
@@ -89,7 +89,7 @@ def run_pair(planner: Planner, grid: OccupancyGrid, map_path: Path | None, start
     out: dict = {"start": start, "goal": goal}
     t0 = time.perf_counter()
     try:
-        found = corridor_from_map(grid, start, goal, W_MIN)
+        found = corridor_from_map(grid, start, goal, W_MIN, settings_for(VEHICLE))
     except Infeasible as exc:
         out.update(outcome="no corridor", message=str(exc), t_regions=time.perf_counter() - t0)
         return out

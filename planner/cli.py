@@ -138,7 +138,7 @@ def _regions(args: argparse.Namespace) -> int:
 
     from planner.atomic import write_json_atomic
     from planner.feasibility import narrowest_width
-    from planner.map_regions import corridor_from_map
+    from planner.map_regions import corridor_from_map, settings_for
     from planner.occupancy import load_any_map
     from planner.vehicle import load_vehicle
 
@@ -147,7 +147,7 @@ def _regions(args: argparse.Namespace) -> int:
     grid = load_any_map(args.map, unknown=args.unknown)
     t1 = time.perf_counter()
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
-    found = corridor_from_map(grid, args.start, args.goal, w_min)
+    found = corridor_from_map(grid, args.start, args.goal, w_min, settings_for(vehicle))
     t2 = time.perf_counter()
     h, w = grid.shape
     print(f"map         {args.map}  {w} x {h} pixels at {grid.resolution:g} m  (read in {1e3 * (t1 - t0):.0f} ms)")

@@ -28,9 +28,17 @@ from planner.vehicle import Vehicle
 
 def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearance: float) -> np.ndarray:
     """(lambda1, lambda2, sigma_r, sigma_d) of a shape whose disks (with ``clearance``, m) fit
+    the convex polygon ``region`` (``fit_shape``); the reference shape when none fits."""
+    shape = fit_shape(vehicle, region, sigma_r0, clearance)
+    return shape if shape is not None else np.array([1.0, 1.0, sigma_r0, 0.0])
+
+
+def fit_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearance: float) -> np.ndarray | None:
+    """(lambda1, lambda2, sigma_r, sigma_d) of a shape whose disks (with ``clearance``, m) fit
     the convex polygon ``region`` in every edge direction: the least squeeze (one strain below
     1, across an edge normal or up to 30 degrees from it), and among shapes with that squeeze
-    the rotation nearest ``sigma_r0`` (rad). Elbow-angle limits are respected; the reference shape when none fits."""
+    the rotation nearest ``sigma_r0`` (rad). Elbow-angle limits are respected; None when no
+    shape found fits (on the grid of candidates, then by local searches)."""
     lim = vehicle.limits
     lo = vehicle.lambda_min
     edges = np.roll(region, -1, axis=0) - region
@@ -93,7 +101,7 @@ def fitting_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearan
         if cost(res.x) <= 0:
             lam = min(max(res.x[0], floor), 1.0)
             return np.array([lam, 1.0, res.x[1], res.x[2] - res.x[1]])
-    return np.array([1.0, 1.0, sigma_r0, 0.0])
+    return None
 
 
 def _box_center(shape: np.ndarray, refs: np.ndarray) -> np.ndarray:

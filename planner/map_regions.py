@@ -13,12 +13,15 @@
    seed. The map's border is a blocked wall too. The result is convex, contains the seed, and
    holds no blocked pixel square, exactly (no contour approximation). Each plane is at least
    the seed's clearance away from the seed.
-3. **Chain.** The first seed is the start. Each next seed is the farthest route point that lies
-   ``w_min / 2`` inside the current region, until a region holds the goal (then the goal's own
-   region is added when it overlaps enough); a region whose neighbours already overlap by
-   ``w_min`` is dropped. A seed's clearance
-   is at least ``w_min / 2``, so consecutive regions share a disk of diameter ``w_min``: their
-   overlap is at least the vehicle's minimum width (checked, ``polygon_min_width``).
+3. **Chain.** The first seed is the start. Each next region starts at the farthest route point
+   that lies ``w_min / 2`` inside the current region, moved back along the route by
+   ``overlap_length_m`` over points inside too, and (``segment_seeds``) grows from the longest
+   straight chord along the route from there that keeps ``w_min / 2`` from the blocked pixels,
+   until a region holds the goal (then the goal's own region is added when it overlaps
+   enough); a region whose neighbours already overlap by ``w_min`` is dropped. A seed's
+   clearance is at least ``w_min / 2``, so consecutive regions share a disk of diameter
+   ``w_min``: their overlap is at least the vehicle's minimum width (checked,
+   ``polygon_min_width``).
 
 Everywhere the width used is ``w_min`` plus the 1 mm slack the planner's own check demands
 (``planner.feasibility.MIN_SLACK_M``). Units: m. Only the pixels within ``reach_m`` of a seed
@@ -35,6 +38,7 @@ import numpy as np
 from planner.corridor import polygon_min_width
 from planner.errors import BadInput, Infeasible
 from planner.occupancy import OccupancyGrid
+from planner.vehicle import Vehicle
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,8 @@ class RegionSettings:
     chain; ``max_vertices``: a region with more edges is refused (the planner's bound);
     ``prune``: drop regions whose neighbours overlap by ``w_min`` anyway."""
 
+    segment_seeds: bool = True  # grow each region from a straight stretch of the route, not from one point
+    overlap_length_m: float = 0.0  # consecutive regions share this much of the route (m; e.g. the vehicle's length)
     squeeze_penalty: float = 100.0
     prefer_clearance: float = 2.0  # extra cost factor of a step with clearance w_min / 2 (0 at w_min and beyond)
     reach_m: float = 12.0
@@ -68,6 +74,19 @@ class MapCorridor:
     def to_tables(self) -> list[dict[str, list[list[float]]]]:
         """The corridor as request tables (``[[corridor]] vertices``)."""
         return [{"vertices": [[float(x), float(y)] for x, y in r]} for r in self.regions]
+
+
+def settings_for(vehicle: Vehicle, clearance: float | None = None) -> RegionSettings:
+    """Region settings for ``vehicle``: regions grown from straight stretches of the route, and
+    consecutive regions sharing half the vehicle's length of it (its largest distance between
+    two cells plus a disk with the clearance on each side). Measured on bench/map_bench.py's 27
+    connected pairs (5 s limit): point seeds, whose overlaps are a disk of the minimum width,
+    left slivers the convex planner stalled in (3 of 27 failed at 10 s); stretches sharing 0,
+    0.6, 0.75, 1.0 and 1.4 m of route: 26, 27, 27, 27 and 26 planned."""
+    ref = vehicle.reference
+    pad = vehicle.cell_radius + (vehicle.limits.clearance if clearance is None else clearance)
+    extent = float(np.max(np.linalg.norm(ref[:, None] - ref[None], axis=-1))) if len(ref) > 1 else 0.0
+    return RegionSettings(overlap_length_m=0.5 * (extent + 2 * pad))
 
 
 def clearance_map(grid: OccupancyGrid) -> np.ndarray:
@@ -140,22 +159,42 @@ def blocked_squares(grid: OccupancyGrid) -> np.ndarray:
     return grid.center(r, c)
 
 
+def _on_segment(a: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The points of segment [a, b] nearest each row of ``q`` (K, 2)."""
+    d = b - a
+    dd = float(d @ d)
+    if dd <= 1e-24:
+        return np.broadcast_to(a, q.shape).copy()
+    t = np.clip((q - a) @ d / dd, 0.0, 1.0)
+    return a + t[:, None] * d
+
+
 def grow_region(seed: tuple[float, float], squares: np.ndarray, half: float, bbox: tuple[float, float, float, float],
-                reach_m: float = 12.0) -> tuple[np.ndarray, np.ndarray]:
-    """Half-planes (A (m, 2), b (m,)), ``A x <= b``, of a convex region around ``seed`` that
-    excludes every axis-aligned square (centres ``squares``, half side ``half``) and stays in
-    ``bbox`` (x0, y0, x1, y1) and within ``reach_m`` of the seed along each axis (the squares
-    looked at)."""
+                reach_m: float = 12.0, seed_end: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Half-planes (A (m, 2), b (m,)), ``A x <= b``, of a convex region around ``seed`` (or the
+    segment from ``seed`` to ``seed_end``) that excludes every axis-aligned square (centres
+    ``squares``, half side ``half``) and stays in ``bbox`` (x0, y0, x1, y1) and within
+    ``reach_m`` of the seed along each axis (the squares looked at). Each plane passes through
+    a square's point nearest the seed and faces the seed's nearest point: the region holds the
+    whole seed segment, every point of it at least its clearance from every plane."""
     c = np.asarray(seed, dtype=float)
+    e = c if seed_end is None else np.asarray(seed_end, dtype=float)
+    lo_c, hi_c = np.minimum(c, e), np.maximum(c, e)
     # the map, and the box of the pixels looked at: beyond ``reach_m`` nothing is known to be free
-    x0, y0 = max(bbox[0], c[0] - reach_m), max(bbox[1], c[1] - reach_m)
-    x1, y1 = min(bbox[2], c[0] + reach_m), min(bbox[3], c[1] + reach_m)
+    x0, y0 = max(bbox[0], lo_c[0] - reach_m), max(bbox[1], lo_c[1] - reach_m)
+    x1, y1 = min(bbox[2], hi_c[0] + reach_m), min(bbox[3], hi_c[1] + reach_m)
     planes_a = [np.array([-1.0, 0.0]), np.array([1.0, 0.0]), np.array([0.0, -1.0]), np.array([0.0, 1.0])]
     planes_b = [-x0, x1, -y0, y1]
-    near = squares[np.abs(squares - c).max(axis=1) <= reach_m]
+    near = squares[np.all((squares >= np.array([x0, y0]) - half) & (squares <= np.array([x1, y1]) + half), axis=1)]
     if len(near):
-        closest = np.clip(c, near - half, near + half)
-        gap = np.linalg.norm(closest - c, axis=1)
+        # nearest points of square and segment by alternating projections (exact for a point
+        # seed; a few rounds are within a small fraction of a pixel for a segment)
+        p = _on_segment(c, e, near)
+        for _ in range(4):
+            closest = np.clip(p, near - half, near + half)
+            p = _on_segment(c, e, closest)
+        closest = np.clip(p, near - half, near + half)
+        gap = np.linalg.norm(closest - p, axis=1)
         if gap.min() <= 1e-12:
             raise BadInput(f"region seed ({c[0]:.3f}, {c[1]:.3f}): inside a blocked pixel")
         order = np.argsort(gap, kind="stable")
@@ -163,8 +202,13 @@ def grow_region(seed: tuple[float, float], squares: np.ndarray, half: float, bbo
         for i in order:
             if not alive[i]:
                 continue
-            n = (closest[i] - c) / gap[i]
-            b = float(n @ closest[i])
+            n = (closest[i] - p[i]) / gap[i]
+            # through the square's corner farthest toward the seed: the whole square is beyond
+            # (for a point seed this is its nearest point)
+            b = float(n @ near[i]) - half * (abs(n[0]) + abs(n[1]))
+            if max(float(n @ c), float(n @ e)) >= b:
+                raise BadInput(f"region seed segment ({c[0]:.3f}, {c[1]:.3f})-({e[0]:.3f}, {e[1]:.3f}): "
+                               f"touches the blocked pixel at ({near[i][0]:.3f}, {near[i][1]:.3f})")
             planes_a.append(n)
             planes_b.append(b)
             # a square lies beyond the plane when its corner nearest the seed side does
@@ -209,11 +253,16 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     regions: list[np.ndarray] = []
     seed_k = 0
     goal_p = np.asarray(goal, dtype=float)
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])  # route length (m)
     while True:
         if len(regions) >= settings.max_regions:
             raise Infeasible(f"map {grid.source}: more than {settings.max_regions} regions along the route")
         seed = path[seed_k]
-        a, b = grow_region((float(seed[0]), float(seed[1])), squares, half, bbox, settings.reach_m)
+        end = None
+        if settings.segment_seeds and regions:  # the first region is the start's own, as large as its surroundings allow
+            j = _straight_stretch(grid, clearance, path, seed_k, need / 2, settings.reach_m)
+            end = (float(path[j][0]), float(path[j][1])) if j > seed_k else None
+        a, b = grow_region((float(seed[0]), float(seed[1])), squares, half, bbox, settings.reach_m, seed_end=end)
         poly = polygon_of(a, b, (float(seed[0]), float(seed[1])))
         if len(poly) > settings.max_vertices:
             raise Infeasible(f"map {grid.source}: the region around ({seed[0]:.2f}, {seed[1]:.2f}) has {len(poly)} edges "
@@ -221,12 +270,17 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
         regions.append(poly)
         if _inside(poly, goal_p, need / 2):
             break
-        # the farthest route point w_min / 2 inside this region, beyond the current seed
+        # the farthest route point w_min / 2 inside this region, beyond the current seed; then
+        # back along the route by the overlap length, over points that are inside too
         ahead = [k for k in range(seed_k + 1, len(path)) if _inside(poly, path[k], need / 2)]
         nxt = max(ahead) if ahead else seed_k + 1
         if nxt >= len(path):
             break
-        seed_k = nxt
+        back = nxt
+        while (back - 1 > seed_k and along[nxt] - along[back - 1] <= settings.overlap_length_m
+               and _inside(poly, path[back - 1], need / 2)):
+            back -= 1
+        seed_k = back if back > seed_k else nxt
     # the goal's own region (as large as the goal's surroundings allow), when the last one is not it
     a, b = grow_region((float(goal_p[0]), float(goal_p[1])), squares, half, bbox, settings.reach_m)
     goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
@@ -236,6 +290,30 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
         regions = _pruned(regions, need)
     overlaps = tuple(_overlap_width(p, q) for p, q in zip(regions, regions[1:], strict=False))
     return MapCorridor(tuple(regions), path, (gap, at), w_min, overlaps)
+
+
+def _straight_stretch(grid: OccupancyGrid, clearance: np.ndarray, path: np.ndarray, k: int, margin: float,
+                      reach_m: float) -> int:
+    """The farthest route index j >= k such that the straight chord from ``path[k]`` to every
+    ``path[i]``, k < i <= j, keeps ``margin`` (m) from the blocked pixels (sampled every half
+    pixel; a pixel centre's clearance less half its diagonal) and stays within ``reach_m``."""
+    res = grid.resolution
+    lo = min(margin, float(clearance[grid.pixel(*path[k])]))  # a start near a wall still seeds
+    best = k
+    for i in range(k + 1, len(path)):
+        d = path[i] - path[k]
+        if np.abs(d).max() > reach_m:
+            break
+        n = max(2, int(math.ceil(float(np.hypot(*d)) / (res / 2))) + 1)
+        pts = path[k] + np.linspace(0.0, 1.0, n)[:, None] * d
+        c = np.floor((pts[:, 0] - grid.origin[0]) / res).astype(int)
+        r = grid.shape[0] - 1 - np.floor((pts[:, 1] - grid.origin[1]) / res).astype(int)
+        if not (np.all((r >= 0) & (r < grid.shape[0]) & (c >= 0) & (c < grid.shape[1]))):
+            break
+        if float(clearance[r, c].min()) - res * 0.7072 < lo - 1e-9 and i > k + 1:
+            break
+        best = i
+    return best
 
 
 def _pruned(regions: list[np.ndarray], w_min: float) -> list[np.ndarray]:
@@ -265,4 +343,4 @@ def _overlap_width(p: np.ndarray, q: np.ndarray) -> float:
 
 
 __all__ = ["MapCorridor", "RegionSettings", "blocked_squares", "clearance_map", "corridor_from_map", "grow_region",
-           "polygon_of", "route"]
+           "polygon_of", "route", "settings_for"]

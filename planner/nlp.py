@@ -612,9 +612,13 @@ def solve_nlp(
     if first.status is NlpStatus.OPTIMAL:
         return first
     for segments in settings.retry_segments:
-        if deadline is not None and time.perf_counter() >= deadline:
+        retry_settings = replace(settings, segments_per_phase=segments)
+        built = cache is not None and NlpProblem.from_request(request, retry_settings) in cache
+        # a new transcription's build cannot be interrupted: start one only with time for it
+        # (measured: a retry begun 1 s before the limit overran a 10 s limit by 10 s)
+        if deadline is not None and deadline - time.perf_counter() < (0.0 if built else settings.retry_min_left_s):
             break
-        retry = _solve_once(request, rate_hz, cache, None, replace(settings, segments_per_phase=segments), deadline)
+        retry = _solve_once(request, rate_hz, cache, None, retry_settings, deadline)
         retry.info["retried_after"] = first.message
         retry.info["iterations"] += first.info["iterations"]
         retry.info["solve_time_s"] += first.info["solve_time_s"]

@@ -274,7 +274,7 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
                        allow_paths: bool) -> tuple[list[Any], dict[str, Any]]:
     """The corridor tables found on the request's map, and what the plan records of the map."""
     from planner.feasibility import narrowest_width
-    from planner.map_regions import corridor_from_map
+    from planner.map_regions import corridor_from_map, settings_for
     from planner.occupancy import load_any_map
     from planner.request_model import MapTable, RegionTable
 
@@ -294,7 +294,7 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
             path = base_dir / path
         grid = load_any_map(path, unknown=spec.unknown)
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
-    found = corridor_from_map(grid, start.translation(), goal.d, w_min)
+    found = corridor_from_map(grid, start.translation(), goal.d, w_min, settings_for(vehicle))
     tables = [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
     info: dict[str, Any] = {"path": spec.path or "(inline)"}
     if path is not None:

@@ -60,6 +60,7 @@ class NlpSettings:
     exact_rate_directions: int = 9
     max_iter: int = 1500
     max_refinements: int = 2  # re-solves with larger margins when sampled limits are exceeded
+    retry_min_left_s: float = 4.0  # s; a retry on another grid (a new solver build) starts only with this much time left
     retry_segments: tuple[int, ...] = (8,)  # segments per phase tried when the first solve fails
     tol: float = 1e-6
     min_segment_s: float = 0.02

@@ -121,10 +121,21 @@ def blocked_union(grid):
     return unary_union([box(x - h, y - h, x + h, y + h) for x, y in centres])
 
 
-@pytest.mark.parametrize("start, goal", [((2.0, 7.5), (28.0, 7.5)), ((17.0, 1.2), (19.0, 9.2)), ((2.0, 2.0), (26.0, 13.0))])
-def test_depot_regions_are_free_and_overlap_by_the_minimum_width(start, goal):
+@pytest.mark.parametrize("start, goal", [((2.0, 7.5), (28.0, 7.5)), ((17.0, 1.2), (19.0, 9.2)), ((2.0, 2.0), (26.0, 13.0)),
+                                         ((23.23, 12.93), (6.78, 8.83))])
+@pytest.mark.parametrize("segments", [False, True], ids=["point-seeds", "segment-seeds"])
+def test_depot_regions_are_free_and_overlap_by_the_minimum_width(start, goal, segments):
+    """Both ways of seeding regions (a route point; a straight stretch of the route) give
+    regions free of blocked pixels whose consecutive overlaps are at least the minimum width."""
+    from dataclasses import replace
+
+    from planner.map_regions import settings_for
+
     grid = load_map(MAPS / "depot.yaml")
-    mc = corridor_from_map(grid, start, goal, W_FOUR)
+    # point seeds as they were: the start of each next region at the farthest route point inside
+    settings = replace(settings_for(FOUR), segment_seeds=True) if segments else replace(
+        settings_for(FOUR), segment_seeds=False, overlap_length_m=0.0)
+    mc = corridor_from_map(grid, start, goal, W_FOUR, settings)
     blocked = blocked_union(grid)
     for k, reg in enumerate(mc.regions):
         poly = Polygon(reg)
@@ -275,3 +286,24 @@ def test_two_rooms_floor_plan_plans_and_verifies():
     assert res.plan is not None and res.status.value == "optimal", res.message
     assert verify_document(res.plan, req).passed
     assert res.plan["map"]["path"] == "../maps/two_rooms.toml"
+
+
+def test_a_depot_pair_that_stalled_the_planner_on_point_seeded_regions_plans():
+    """(23.23, 12.93) -> (6.78, 8.83) on the depot: with regions grown from single route points
+    the convex planner stalled with corridor slack in a sliver region and IPOPT ran out of the
+    10 s limit (bench/map_bench.py); regions grown from straight stretches of the route, sharing
+    a vehicle's length of it, give a verified plan of the convex planner well within the limit."""
+    from planner.api import Planner
+    from planner.map_regions import settings_for
+    from planner.request import request_from_table
+    from planner.verify import verify_document
+
+    grid = load_map(MAPS / "depot.yaml")
+    start, goal = (23.23, 12.93), (6.78, 8.83)
+    mc = corridor_from_map(grid, start, goal, W_FOUR, settings_for(FOUR))
+    request = request_from_table({"vehicle": "four_cell", "start": {"d": list(start)}, "goal": {"d": list(goal)},
+                                  "corridor": mc.to_tables()})
+    result = Planner().plan(request)
+    assert result.status.value == "optimal", result.message
+    assert verify_document(result.plan, request).passed
+    assert result.plan["solver"]["name"] == "scp-socp"  # the convex planner itself, not the fallback
