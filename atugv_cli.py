@@ -11,7 +11,7 @@ import importlib
 import sys
 
 # Modules that contribute subcommands; a module that does not exist yet is skipped.
-_COMMAND_MODULES = ("planner.cli", "planner.verify_cli", "runtime.cli", "runtime.gateway_cli")
+_COMMAND_MODULES = ("planner.cli", "planner.verify_cli", "planner.export_cli", "runtime.cli", "runtime.gateway_cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
