@@ -91,7 +91,7 @@ def walls(doc: PlanDocument) -> list[tuple[XY, XY]]:
     for poly in getattr(union, "geoms", [union]):
         for ring in (poly.exterior, *poly.interiors):
             pts = list(ring.coords)
-            out += [((float(a[0]), float(a[1])), (float(b[0]), float(b[1]))) for a, b in zip(pts, pts[1:])]
+            out += [((float(a[0]), float(a[1])), (float(b[0]), float(b[1]))) for a, b in zip(pts[:-1], pts[1:], strict=True)]
     return out
 
 

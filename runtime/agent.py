@@ -35,6 +35,7 @@ I/O profiles: ``native`` (the simulator's JSON, ``keys.mocap_pose_key`` in,
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import logging
 import math
 import signal
@@ -46,7 +47,7 @@ from typing import Any, Protocol
 from planner.errors import BadInput
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
-from runtime.ros2_profile import PoseMeasurement, Ros2Profile
+from runtime.ros2_profile import PoseMeasurement, Ros2Profile, Ros2Settings
 from runtime.wire import Abort, AgentState, Arm, CellSetpoint, MocapPose, Mode, SimCommand
 
 log = logging.getLogger("atugv.agent")
@@ -68,6 +69,8 @@ class Profile(Protocol):
     def decode_pose(self, payload: bytes) -> PoseMeasurement: ...
 
     def encode_command(self, t: float, vx: float, vy: float, yaw: float) -> bytes: ...
+
+    def declare_command_publisher(self, session: Any) -> Any: ...
 
 
 def encode_mocap_pose(t: float, x: float, y: float, yaw: float) -> bytes:
@@ -113,16 +116,24 @@ class NativeProfile:
     def encode_command(self, t: float, vx: float, vy: float, yaw: float) -> bytes:
         return encode_sim_command(t, vx, vy)
 
+    def declare_command_publisher(self, session: Any) -> Any:
+        return session.declare_publisher(self.command_key)
+
 
 PROFILES = ("native", "ros2")
 
 
-def make_profile(name: str, cell: int, namespace: str | None = None) -> Profile:
-    """The I/O profile ``name``; the ros2 namespace defaults to ``robot<cell>``."""
+def make_profile(name: str, cell: int, namespace: str | None = None, ros2: Ros2Settings | None = None) -> Profile:
+    """The I/O profile ``name``; the ros2 namespace (``{cell}`` substituted) defaults to
+    ``Ros2Settings.namespace_format`` (``robot{cell}``)."""
     if name == "native":
         return NativeProfile(cell)
     if name == "ros2":
-        return Ros2Profile(namespace if namespace is not None else f"robot{cell}")
+        settings = ros2 if ros2 is not None else Ros2Settings()
+        if namespace is not None:
+            settings = dataclasses.replace(settings, namespace_format=namespace)
+        ns = settings.namespace(cell)
+        return Ros2Profile(ns, settings)
     raise BadInput(f"--profile: '{name}' is not one of: {', '.join(PROFILES)}")
 
 
@@ -388,7 +399,7 @@ class RobotAgent:
 
     def start(self) -> "RobotAgent":
         s = self.session
-        self._cmd_pub = s.declare_publisher(self.profile.command_key)
+        self._cmd_pub = self.profile.declare_command_publisher(s)
         self._state_pub = s.declare_publisher(keys.agent_state_key(self.cell))
         self._decls = [
             s.declare_subscriber(keys.CONTROL_ABORT, self._on_abort),
@@ -483,7 +494,9 @@ def run_agent(args: Any) -> int:
 
     vehicle = load_vehicle(getattr(args, "vehicle", None) or DEFAULT_VEHICLE)
     cell = int(args.cell)
-    profile = make_profile(getattr(args, "profile", None) or "native", cell, getattr(args, "namespace", None))
+    from runtime.ros2_profile import settings_from_args as ros2_settings_from_args
+
+    profile = make_profile(getattr(args, "profile", None) or "native", cell, ros2=ros2_settings_from_args(args))
     extra: dict[str, Any] = {}
     if getattr(args, "alpha", None) is not None:
         extra["alpha"] = float(args.alpha)
@@ -492,6 +505,8 @@ def run_agent(args: Any) -> int:
         extra["max_pose_age_s"] = float(max_age)
     AgentSettings.for_vehicle(vehicle, cell, **extra)  # validate before opening a session
     stop = threading.Event()
+    if profile.name == "ros2":
+        log.info("cell %d: ros2 profile: pose on %s, cmd_vel on %s", cell, profile.pose_key, profile.command_key)
     with open_session(settings_from_args(args)) as session:
         with RobotAgent(session, cell, vehicle, profile=profile, **extra):
             wait_for_termination(stop)

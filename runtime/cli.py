@@ -160,8 +160,11 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("agent", help="robot agent of one powered cell")
     p.add_argument("--cell", type=int, required=True, metavar="ID")
     p.add_argument("--vehicle", default=None, metavar="NAME")
-    p.add_argument("--profile", choices=("native", "ros2"), default=None)
-    p.add_argument("--namespace", default=None, metavar="NS", help="ROS 2 namespace (ros2 profile)")
+    from runtime.ros2_profile import add_ros2_arguments
+
+    p.add_argument("--profile", choices=("native", "ros2"), default="native",
+                   help="I/O: the simulator's JSON (native) or ROS 2 Twist/PoseStamped (ros2, docs/runtime.md) (default native)")
+    add_ros2_arguments(p)
     p.add_argument("--alpha", type=float, default=None, metavar="1/s", help="tracking gain")
     p.add_argument("--max-pose-age", type=float, default=0.3, metavar="SECONDS",
                    help="drop poses stamped longer ago than this on arrival (default 0.3; 0 = off; needs synchronised clocks)")
@@ -176,6 +179,10 @@ def register(subparsers: Any) -> None:
                         "(or at the pose of a pose file) and exit")
     p.add_argument("--scenario", default=None, metavar="SPEC")
     p.add_argument("--seed", type=int, default=None, metavar="N")
+    p.add_argument("--profile", choices=("native", "ros2"), default="native",
+                   help="robots' I/O: JSON on atugv/sim/cmd (native) or, like a ROSMASTER X3, Twist in on /<ns>/cmd_vel and "
+                        "PoseStamped out on /<ns>/pose (ros2); motion capture of every cell is published either way (default native)")
+    add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_sim)

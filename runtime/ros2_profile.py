@@ -1,19 +1,35 @@
-"""The agent's ROS 2 I/O profile: CDR-encoded ``geometry_msgs`` over zenoh-bridge-ros2dds.
+"""The ROS 2 I/O profile (agent and simulator): CDR-encoded ``geometry_msgs`` over Zenoh.
 
-A ROSMASTER X3 running its stock ROS 2 driver behind ``zenoh-bridge-ros2dds`` is driven with
-``geometry_msgs/msg/Twist`` on ``<namespace>/cmd_vel`` (body frame: x forward, y left, m/s) and
-its measured pose is read as ``geometry_msgs/msg/PoseStamped`` on ``<namespace>/pose`` (world
-frame, m; yaw from the quaternion; stamp in UNIX s). The bridge maps the ROS topic
-``/ns/cmd_vel`` to the Zenoh key ``ns/cmd_vel`` (no leading or trailing slash), and carries the
-CDR bytes (with their 4-byte encapsulation header) unchanged as the payload.
+A ROSMASTER X3 running its stock ROS 2 driver is driven with ``geometry_msgs/msg/Twist`` on
+``/<namespace>/cmd_vel`` (body frame: x forward, y left, m/s) and its measured pose is read as
+``geometry_msgs/msg/PoseStamped`` on ``/<namespace>/pose`` (world frame, m; yaw from the
+quaternion; stamp in UNIX s). The namespace of cell ``c`` is ``Ros2Settings.namespace_format``
+with ``{cell}`` replaced (default ``robot{cell}``). Two Zenoh key formats (``--ros2-keys``):
 
-Messages are (de)serialized with ``rosbags`` (``Stores.ROS2_HUMBLE``).
+- ``bridge`` (zenoh-bridge-ros2dds, any ROS 2 distribution on DDS): the topic ``/ns/cmd_vel``
+  is the key ``ns/cmd_vel`` (no leading or trailing slash); the bridge's own ``namespace``
+  option (``-n robot1``) prefixes every key of that robot, so a robot whose driver publishes
+  ``/cmd_vel`` gets ``robot1/cmd_vel``;
+- ``rmw_zenoh`` (ROS 2 Jazzy/Kilted with ``RMW_IMPLEMENTATION=rmw_zenoh_cpp``, no bridge): the
+  key is ``<domain>/<ns>/cmd_vel/geometry_msgs::msg::dds_::Twist_/<RIHS01 type hash>``, and
+  every publication carries rmw_zenoh's attachment (sequence number, source time stamp in ns,
+  a 16-byte publisher gid). Subscriptions match any type hash. No graph liveliness tokens are
+  declared, so ``ros2 topic list`` does not show these endpoints; the data flows all the same.
+
+Both carry the CDR bytes (with their 4-byte encapsulation header) as the payload. Messages are
+(de)serialized with ``rosbags`` (``Stores.ROS2_HUMBLE``; Twist and PoseStamped are the same in
+Jazzy and Kilted).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
-from dataclasses import dataclass
+import os
+import re
+import struct
+import time
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
@@ -40,6 +56,134 @@ def topic_key(namespace: str, name: str) -> str:
         if any(ch in p for ch in "*$?#"):
             raise BadInput(f"ros2 topic: '{namespace}/{name}': '{p}' is not a valid name segment")
     return "/".join(parts)
+
+
+KEY_FORMATS = ("bridge", "rmw_zenoh")
+
+
+def dds_type_name(msgtype: str) -> str:
+    """``geometry_msgs/msg/Twist`` -> ``geometry_msgs::msg::dds_::Twist_`` (rmw_zenoh's key segment)."""
+    pkg, kind, name = msgtype.split("/")
+    return f"{pkg}::{kind}::dds_::{name}_"
+
+
+@lru_cache(maxsize=8)
+def type_hash(msgtype: str) -> str:
+    """The REP-2016 type hash (``RIHS01_<sha256>``) of ``msgtype``."""
+    return str(typestore().hash_rihs01(msgtype))
+
+
+@lru_cache(maxsize=8)
+def msg_definition(msgtype: str) -> str:
+    """The ``ros2msg`` schema text of ``msgtype`` with its dependencies (MCAP's format)."""
+    return str(typestore().generate_msgdef(msgtype, ros_version=2)[0])
+
+
+@dataclass(frozen=True)
+class Ros2Settings:
+    """ROS 2 profile settings shared by ``atugv agent``, ``sim``, ``record`` and ``view`` (the only
+    source of their defaults): the namespace of cell ``{cell}``, the key format (one of
+    ``KEY_FORMATS``) and, for ``rmw_zenoh``, the ROS domain id."""
+
+    namespace_format: str = "robot{cell}"
+    key_format: str = "bridge"
+    domain_id: int = 0
+
+    def __post_init__(self) -> None:
+        if self.key_format not in KEY_FORMATS:
+            raise BadInput(f"--ros2-keys: '{self.key_format}' is not one of: {', '.join(KEY_FORMATS)}")
+        if not (isinstance(self.domain_id, int) and 0 <= self.domain_id <= 232):
+            raise BadInput(f"--ros-domain-id: must be an integer in 0..232, got {self.domain_id!r}")
+        try:
+            self.namespace_format.format(cell=1)
+        except (KeyError, IndexError, ValueError) as exc:
+            raise BadInput(f"--namespace: '{self.namespace_format}': only {{cell}} may be substituted ({exc})") from None
+
+    def namespace(self, cell: int) -> str:
+        return self.namespace_format.format(cell=cell)
+
+    def key(self, namespace: str, name: str, msgtype: str) -> str:
+        """The Zenoh key of topic ``/<namespace>/<name>`` of type ``msgtype``."""
+        base = topic_key(namespace, name)
+        if self.key_format == "bridge":
+            return base
+        return f"{self.domain_id}/{base}/{dds_type_name(msgtype)}/{type_hash(msgtype)}"
+
+    def subscription(self, namespace: str, name: str, msgtype: str) -> str:
+        """The key expression to subscribe to that topic (rmw_zenoh: any type hash)."""
+        base = topic_key(namespace, name)
+        if self.key_format == "bridge":
+            return base
+        return f"{self.domain_id}/{base}/{dds_type_name(msgtype)}/*"
+
+    def any_namespace(self, name: str, msgtype: str) -> str:
+        """A key expression matching topic ``name`` in every namespace (the recorder's)."""
+        if self.key_format == "bridge":
+            return f"**/{name}"
+        return f"{self.domain_id}/**/{name}/{dds_type_name(msgtype)}/*"
+
+    def cell_of(self, key: str, name: str, msgtype: str) -> int | None:
+        """The cell whose namespace the key ``key`` of topic ``name`` is in, or None."""
+        if self.key_format == "rmw_zenoh":
+            prefix, suffix = f"{self.domain_id}/", f"/{name}/{dds_type_name(msgtype)}/"
+            if not key.startswith(prefix) or suffix not in key:
+                return None
+            ns = key[len(prefix):key.rindex(suffix)]
+        else:
+            if not key.endswith(f"/{name}"):
+                return None
+            ns = key[: -len(name) - 1]
+        pattern = re.escape(topic_key(self.namespace_format, "x")[:-2]).replace(re.escape("{cell}"), "([0-9]+)")
+        m = re.fullmatch(pattern, ns)
+        return int(m.group(1)) if m else None
+
+
+def add_ros2_arguments(parser: Any, *, namespace: bool = True) -> None:
+    """The ROS 2 profile's flags (defaults from ``Ros2Settings``)."""
+    d = Ros2Settings()
+    if namespace:
+        parser.add_argument("--namespace", default=None, metavar="NS",
+                            help=f"ROS 2 namespace of the robot, '{{cell}}' is replaced by the cell id (default {d.namespace_format})")
+    parser.add_argument("--ros2-keys", choices=KEY_FORMATS, default=d.key_format,
+                        help=f"Zenoh key format of the ROS 2 topics: zenoh-bridge-ros2dds or rmw_zenoh (default {d.key_format})")
+    parser.add_argument("--ros-domain-id", type=int, default=d.domain_id, metavar="N",
+                        help=f"ROS_DOMAIN_ID, the first key segment with --ros2-keys rmw_zenoh (default {d.domain_id})")
+
+
+def settings_from_args(args: Any) -> Ros2Settings:
+    d = Ros2Settings()
+    ns = getattr(args, "namespace", None)
+    return Ros2Settings(namespace_format=d.namespace_format if ns is None else ns,
+                        key_format=getattr(args, "ros2_keys", None) or d.key_format,
+                        domain_id=int(getattr(args, "ros_domain_id", None) or d.domain_id))
+
+
+def rmw_zenoh_attachment(sequence: int, t_ns: int, gid: bytes) -> bytes:
+    """rmw_zenoh's attachment (zenoh-ext serialization): int64 sequence number, int64 source
+    time stamp (ns), the 16-byte gid with its length (LEB128, one byte)."""
+    if len(gid) != 16:
+        raise ValueError("gid: 16 bytes")
+    return struct.pack("<qqB", sequence, t_ns, 16) + gid
+
+
+@dataclass
+class Ros2Publisher:
+    """A publisher of one ROS 2 topic in either key format; with ``rmw_zenoh`` each ``put``
+    carries the attachment (a sequence number from 1, the time, this publisher's gid)."""
+
+    publisher: Any
+    key_format: str
+    gid: bytes = field(default_factory=lambda: os.urandom(16))
+    _seq: Any = field(default_factory=lambda: itertools.count(1))
+
+    def put(self, payload: bytes) -> None:
+        if self.key_format == "rmw_zenoh":
+            self.publisher.put(payload, attachment=rmw_zenoh_attachment(next(self._seq), time.time_ns(), self.gid))
+        else:
+            self.publisher.put(payload)
+
+    def undeclare(self) -> None:
+        self.publisher.undeclare()
 
 
 def world_to_body(vx: float, vy: float, yaw: float) -> tuple[float, float]:
@@ -112,20 +256,26 @@ def decode_pose_stamped(payload: bytes) -> PoseMeasurement:
 
 @dataclass(frozen=True)
 class Ros2Profile:
-    """Agent I/O for a ROS 2 robot: pose in on ``<ns>/pose``, body-frame Twist out on
-    ``<ns>/cmd_vel``. The X3 driver has no command timeout: the agent keeps publishing zeros."""
+    """Agent I/O for a ROS 2 robot: pose in on ``/<ns>/pose``, body-frame Twist out on
+    ``/<ns>/cmd_vel``, keys in ``settings.key_format``. The X3 driver has no command timeout:
+    the agent keeps publishing zeros."""
 
     namespace: str
+    settings: Ros2Settings = Ros2Settings()
 
     name = "ros2"
 
     @property
     def pose_key(self) -> str:
-        return topic_key(self.namespace, "pose")
+        """The key expression the pose is subscribed on."""
+        return self.settings.subscription(self.namespace, "pose", POSE_STAMPED)
 
     @property
     def command_key(self) -> str:
-        return topic_key(self.namespace, "cmd_vel")
+        return self.settings.key(self.namespace, "cmd_vel", TWIST)
+
+    def declare_command_publisher(self, session: Any) -> Ros2Publisher:
+        return Ros2Publisher(session.declare_publisher(self.command_key), self.settings.key_format)
 
     def decode_pose(self, payload: bytes) -> PoseMeasurement:
         return decode_pose_stamped(payload)

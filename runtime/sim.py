@@ -12,7 +12,13 @@ motorized elbows. Elbow angles come from one of two sources, chosen automaticall
   emulated or real servos are the dynamics), held between messages.
 
 Motion capture of every cell (powered and unpowered) is published at ``mocap_hz`` on
-``keys.mocap_pose_key(cell)`` with Gaussian noise. The physics runs on its own thread, paced
+``keys.mocap_pose_key(cell)`` with Gaussian noise.
+
+Profile ``ros2`` (``atugv sim --profile ros2``): the robots behave like ROSMASTER X3s under
+ROS 2 (``runtime.ros2_profile``): each takes ``geometry_msgs/Twist`` (body frame) on
+``/<ns>/cmd_vel`` instead of the JSON command and publishes its pose as
+``geometry_msgs/PoseStamped`` on ``/<ns>/pose`` at ``mocap_hz`` (with the motion capture's
+noise), in either key format; the JSON motion capture of every cell goes on as well. The physics runs on its own thread, paced
 by the monotonic clock; payload times are UNIX seconds.
 """
 
@@ -35,6 +41,7 @@ from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
 from runtime.homing import shape_elbow_angles
+from runtime.ros2_profile import POSE_STAMPED, TWIST, Ros2Publisher, Ros2Settings, decode_twist, encode_pose_stamped
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints, ElbowState
@@ -72,8 +79,13 @@ class Simulator:
         *,
         seed: int = 0,
         settings: SimSettings = SimSettings(),
+        profile: str = "native",
+        ros2: Ros2Settings = Ros2Settings(),
     ) -> None:
+        if profile not in ("native", "ros2"):
+            raise BadInput(f"--profile: '{profile}' is not one of: native, ros2")
         self.session, self.vehicle, self.settings = session, vehicle, settings
+        self.profile, self.ros2 = profile, ros2
         start = dict(start) if start is not None else pose_positions(vehicle, Pose())
         missing = [c for c in vehicle.ids if c not in start]
         if missing:
@@ -104,6 +116,7 @@ class Simulator:
         self._thread: threading.Thread | None = None
         self._decls: list[Any] = []
         self._pubs: dict[int, Any] = {}
+        self._ros2_pubs: dict[int, Ros2Publisher] = {}
 
     # callbacks
     def _on_command(self, cell: int):
@@ -115,6 +128,23 @@ class Simulator:
                 return
             with self._lock:
                 self._cmd[cell] = np.array([vx, vy])
+                self._cmd_mono[cell] = time.monotonic()
+
+        return cb
+
+    def _on_twist(self, cell: int):
+        """A ROS 2 Twist (body frame of the robot's heading) as the robot's world velocity."""
+
+        def cb(sample: Any) -> None:
+            try:
+                bx, by, _ = decode_twist(sample.payload.to_bytes())
+            except BadInput:
+                self.bad += 1
+                return
+            yaw = self.robots[cell].yaw
+            c, s = np.cos(yaw), np.sin(yaw)
+            with self._lock:
+                self._cmd[cell] = np.array([c * bx - s * by, s * bx + c * by])
                 self._cmd_mono[cell] = time.monotonic()
 
         return cb
@@ -198,7 +228,13 @@ class Simulator:
     def start(self) -> "Simulator":
         s = self.session
         self._pubs = {c: s.declare_publisher(keys.mocap_pose_key(c)) for c in self.vehicle.ids}
-        self._decls = [s.declare_subscriber(keys.sim_command_key(c), self._on_command(c)) for c in self.robots]
+        if self.profile == "ros2":
+            r2 = self.ros2
+            self._decls = [s.declare_subscriber(r2.subscription(r2.namespace(c), "cmd_vel", TWIST), self._on_twist(c)) for c in self.robots]
+            self._ros2_pubs = {c: Ros2Publisher(s.declare_publisher(r2.key(r2.namespace(c), "pose", POSE_STAMPED)), r2.key_format)
+                               for c in self.robots}
+        else:
+            self._decls = [s.declare_subscriber(keys.sim_command_key(c), self._on_command(c)) for c in self.robots]
         self._decls += [
             s.declare_subscriber(keys.ELBOW_SETPOINTS, self._on_elbow_setpoints),
             s.declare_subscriber(keys.ELBOW_STATE, self._on_elbow_state),
@@ -218,7 +254,9 @@ class Simulator:
             d.undeclare()
         for p in self._pubs.values():
             p.undeclare()
-        self._decls, self._pubs = [], {}
+        for rp in self._ros2_pubs.values():
+            rp.undeclare()
+        self._decls, self._pubs, self._ros2_pubs = [], {}, {}
 
     def __enter__(self) -> "Simulator":
         return self.start()
@@ -268,9 +306,10 @@ class Simulator:
         noise = self.rng.standard_normal((len(placed), 3))
         for k, (c, p) in enumerate(placed.items()):
             yaw = self.robots[c].yaw if c in self.robots else 0.0
-            self._pubs[c].put(
-                encode_mocap_pose(now, p[0] + s.mocap_noise * noise[k, 0], p[1] + s.mocap_noise * noise[k, 1], yaw + s.yaw_noise * noise[k, 2])
-            )
+            x, y, yaw = p[0] + s.mocap_noise * noise[k, 0], p[1] + s.mocap_noise * noise[k, 1], yaw + s.yaw_noise * noise[k, 2]
+            self._pubs[c].put(encode_mocap_pose(now, x, y, yaw))
+            if c in self._ros2_pubs:
+                self._ros2_pubs[c].put(encode_pose_stamped(now, x, y, yaw))
 
     def _loop(self) -> None:
         dt = 1.0 / self.settings.physics_hz
@@ -351,10 +390,21 @@ def run_sim(args: Any) -> int:
     else:
         raise BadInput("sim: --vehicle or --scenario is required")
     start = start_from_scenario(vehicle, request) if request is not None else None
+    from runtime.ros2_profile import settings_from_args as ros2_settings_from_args
+
     seed = getattr(args, "seed", None)
+    profile = getattr(args, "profile", None) or "native"
+    ros2 = ros2_settings_from_args(args)
     stop = threading.Event()
     with open_session(settings_from_args(args)) as session:
-        with Simulator(session, vehicle, start, seed=0 if seed is None else int(seed)):
+        sim = Simulator(session, vehicle, start, seed=0 if seed is None else int(seed), profile=profile, ros2=ros2)
+        with sim:
+            if profile == "ros2":
+                c = vehicle.powered_ids[0]
+                print(f"atugv sim: ros2 profile ({ros2.key_format} keys): cell {c} takes Twist on "
+                      f"{ros2.subscription(ros2.namespace(c), 'cmd_vel', TWIST)}, publishes PoseStamped on "
+                      f"{ros2.key(ros2.namespace(c), 'pose', POSE_STAMPED)} (likewise cells {list(vehicle.powered_ids)})",
+                      file=sys.stderr, flush=True)
             wait_for_termination(stop)
     return 0
 
