@@ -291,6 +291,7 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
                 query = PlanQuery(request.to_dict(), settings.method, settings.rate_hz)
                 plan = _interruptible(lambda: request_plan(session, query, timeout=settings.plan_timeout), stop)
                 write_plan(out / "plan.json", plan)
+                logger.set_plan(plan)  # the scene's corridor, walls and desired shape
                 summary.update(plan_id=plan["id"], duration_s=plan["duration"])
                 if use_gateway:
                     _home_elbows(session, plan, ready, children, stop, timeout=10.0)

@@ -122,17 +122,22 @@ class Ros2Settings:
             return f"**/{name}"
         return f"{self.domain_id}/**/{name}/{dds_type_name(msgtype)}/*"
 
-    def cell_of(self, key: str, name: str, msgtype: str) -> int | None:
-        """The cell whose namespace the key ``key`` of topic ``name`` is in, or None."""
+    def namespace_of(self, key: str, name: str, msgtype: str) -> str | None:
+        """The namespace of key ``key`` of topic ``name`` (``msgtype``), or None if it is not one."""
         if self.key_format == "rmw_zenoh":
             prefix, suffix = f"{self.domain_id}/", f"/{name}/{dds_type_name(msgtype)}/"
             if not key.startswith(prefix) or suffix not in key:
                 return None
-            ns = key[len(prefix):key.rindex(suffix)]
-        else:
-            if not key.endswith(f"/{name}"):
-                return None
-            ns = key[: -len(name) - 1]
+            return key[len(prefix):key.rindex(suffix)]
+        if not key.endswith(f"/{name}"):
+            return None
+        return key[: -len(name) - 1]
+
+    def cell_of(self, key: str, name: str, msgtype: str) -> int | None:
+        """The cell whose namespace (``namespace_format``) key ``key`` of topic ``name`` is in, or None."""
+        ns = self.namespace_of(key, name, msgtype)
+        if ns is None:
+            return None
         pattern = re.escape(topic_key(self.namespace_format, "x")[:-2]).replace(re.escape("{cell}"), "([0-9]+)")
         m = re.fullmatch(pattern, ns)
         return int(m.group(1)) if m else None

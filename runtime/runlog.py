@@ -1,31 +1,38 @@
-"""Run logs in MCAP: every Zenoh sample under a key expression, stamped with its receive time.
+"""Run logs in MCAP: every Zenoh sample under a key expression, and the Foxglove scene it draws.
 
 Each Zenoh key becomes an MCAP channel of the same topic name with JSON message encoding and a
-JSON Schema (``jsonschema``) per message family, so the file opens in Foxglove. ``log_time``
-is the receive time (UNIX ns), ``publish_time`` the payload's own time (``t`` or ``t_exec``,
-UNIX s) when it has one. Callbacks only enqueue; one writer thread owns the MCAP writer. The
-file is written under a temporary name and renamed on ``close`` (atomic). Payloads that are
-not JSON objects (e.g. ROS 2 CDR) are counted in ``skipped`` and not logged.
+JSON Schema (``jsonschema``) per message family; with the ROS 2 profile (``ros2``) each robot's
+``cmd_vel`` and ``pose`` are logged on ``/<ns>/cmd_vel`` and ``/<ns>/pose`` as CDR with their
+``ros2msg`` schemas (``geometry_msgs/msg/Twist``, ``geometry_msgs/msg/PoseStamped``). The
+scene (``runtime.scene_tap``, ``planner.scene``) goes on ``/scene/*``, ``/tf`` and ``/log`` in
+Foxglove's protobuf schemas (``foxglove.SceneUpdate``, ``foxglove.FrameTransforms``,
+``foxglove.Log``), so the 3D panel draws the corridor, walls, cells, links and the desired
+shape. ``log_time`` is the receive time (UNIX ns), ``publish_time`` the payload's own time
+(``t`` or ``t_exec``, UNIX s) when it has one. Callbacks only enqueue; one thread
+(``runtime.tap``) owns the writer.
 
-Kill-safety: records are written unchunked and the file is flushed to the OS at least every
-``flush_s`` (0.2 s), so a logger killed at any moment (SIGKILL, crash) leaves a partial file
-``.<name>.<pid>.tmp`` whose complete records are all valid; ``recover_runlog(path)`` turns it
-into a finished ``path`` (atomic) and reports how many messages it kept. Only the last
-``flush_s`` of messages can be lost, never the file.
+Files: while running, records are written unchunked to ``.<name>.<pid>.tmp`` and flushed to
+the OS at least every ``flush_s`` (0.2 s), so a logger killed at any moment (SIGKILL, crash)
+leaves a partial file whose complete records are all valid; ``recover_runlog(path)`` turns it
+into a finished ``path`` (atomic) and reports how many messages it kept. On ``close`` the file
+is rewritten chunked (zstd) and indexed (chunk and message indexes, summary with statistics),
+fsynced and renamed into place.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import queue
 import struct
-import threading
-import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 from planner.errors import BadInput
+
+if TYPE_CHECKING:
+    from runtime.ros2_profile import Ros2Settings
+    from runtime.scene_tap import SceneSettings
+    from runtime.tap import ZenohTap
 
 _NUM = {"type": "number"}
 _VEC = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
@@ -63,105 +70,107 @@ def schema_for(topic: str) -> tuple[str, dict[str, Any]]:
     raise AssertionError("unreachable: the last prefix matches every topic")
 
 
-_STOP = object()
+class McapSink:
+    """The tap's sink writing an MCAP file (unchunked while running; see the module doc)."""
+
+    def __init__(self, file: Any) -> None:
+        from mcap.writer import Writer
+
+        from planner.scene_mcap import FoxgloveChannels
+
+        self.file = file
+        self.writer = Writer(file, use_chunking=False)  # every record on disk as it comes
+        self.writer.start(profile="", library="atugv runlog")
+        self.fox = FoxgloveChannels(self.writer)
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._seq = 0
+
+    def raw(self, topic: str, message_encoding: str, schema: tuple[str, str, bytes], data: bytes, log_ns: int, publish_ns: int) -> None:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name, encoding, sdata = schema
+            sid = self._schemas.get(name)
+            if sid is None:
+                sid = self._schemas[name] = self.writer.register_schema(name=name, encoding=encoding, data=sdata)
+            ch = self._channels[topic] = self.writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid)
+        self.writer.add_message(ch, log_time=log_ns, data=data, publish_time=publish_ns, sequence=self._seq)
+        self._seq += 1
+
+    def scene(self, topic: str, message: Any, log_ns: int) -> None:
+        self.fox.add(topic, message, log_ns)
+
+    def idle(self) -> None:
+        self.file.flush()  # to the OS: survives a kill of this process
+
+    def finish(self) -> None:
+        self.writer.finish()
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.file.close()
 
 
 class RunLogger:
-    """Logs every sample of ``key_expr`` on ``session`` into the MCAP file ``path``."""
+    """Logs every sample of ``key_expr`` on ``session`` (and, with ``ros2``, the robots' ROS 2
+    topics) into the MCAP file ``path``, with the Foxglove scene unless ``scene`` is False.
+    ``set_plan`` gives the scene a plan before it is armed; an armed plan it does not know is
+    fetched from the service's archive."""
 
-    def __init__(self, session: Any, path: str | Path, key_expr: str = "atugv/**", flush_s: float = 0.2) -> None:
+    def __init__(self, session: Any, path: str | Path, key_expr: str = "atugv/**", flush_s: float = 0.2, *, scene: bool = True,
+                 ros2: "Ros2Settings | None" = None, scene_settings: "SceneSettings | None" = None) -> None:
         self.path = Path(path)
         self.flush_s = flush_s
         self.key_expr = key_expr
         self.session = session
-        self.count = 0
-        self.skipped = 0
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._scene, self._ros2, self._scene_settings = scene, ros2, scene_settings
         self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        self._thread: threading.Thread | None = None
-        self._sub: Any = None
-        self._error: BaseException | None = None
-        self._file: Any = None
+        self._tap: ZenohTap | None = None
+        self._sink: McapSink | None = None
+
+    @property
+    def count(self) -> int:
+        """Samples logged (JSON and ROS 2), not counting the scene."""
+        return self._tap.count if self._tap is not None else 0
+
+    @property
+    def skipped(self) -> int:
+        return self._tap.skipped if self._tap is not None else 0
+
+    @property
+    def scene_count(self) -> int:
+        return self._tap.scene_count if self._tap is not None else 0
 
     def start(self) -> "RunLogger":
-        from mcap.writer import Writer
+        from runtime.scene_tap import LiveScene, SceneSettings
+        from runtime.tap import ZenohTap
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self._tmp, "wb")
-        self._writer = Writer(self._file, use_chunking=False)  # every record on disk as it comes
-        self._writer.start(profile="", library="atugv runlog")
-        self._channels: dict[str, int] = {}
-        self._schemas: dict[str, int] = {}
-        self._thread = threading.Thread(target=self._run, name="runlog", daemon=True)
-        self._thread.start()
-        self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
+        self._sink = McapSink(open(self._tmp, "wb"))
+        scene = LiveScene(self._scene_settings or SceneSettings()) if self._scene else None
+        self._tap = ZenohTap(self.session, self._sink, key_expr=self.key_expr, scene=scene, ros2=self._ros2, flush_s=self.flush_s).start()
         return self
 
-    def _on_sample(self, sample: Any) -> None:
-        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-
-    def _channel(self, topic: str) -> int:
-        ch = self._channels.get(topic)
-        if ch is None:
-            name, schema = schema_for(topic)
-            sid = self._schemas.get(name)
-            if sid is None:
-                sid = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
-                self._schemas[name] = sid
-            ch = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-            self._channels[topic] = ch
-        return ch
-
-    def _run(self) -> None:
-        seq = 0
-        last_flush = time.monotonic()
-        try:
-            while True:
-                try:
-                    item = self._queue.get(timeout=self.flush_s)
-                except queue.Empty:
-                    item = None
-                if time.monotonic() - last_flush >= self.flush_s:
-                    self._file.flush()  # to the OS: survives a kill of this process
-                    last_flush = time.monotonic()
-                if item is None:
-                    continue
-                if item is _STOP:
-                    return
-                topic, data, recv_ns = item
-                try:
-                    msg = json.loads(data)
-                except (UnicodeDecodeError, ValueError):
-                    msg = None
-                if not isinstance(msg, dict):
-                    self.skipped += 1
-                    continue
-                stamp = msg.get("t", msg.get("t_exec"))
-                pub_ns = int(stamp * 1e9) if isinstance(stamp, (int, float)) and not isinstance(stamp, bool) and stamp > 0 else recv_ns
-                self._writer.add_message(self._channel(topic), log_time=recv_ns, data=data, publish_time=pub_ns, sequence=seq)
-                seq += 1
-                self.count += 1
-        except BaseException as exc:  # surfaced by close()
-            self._error = exc
+    def set_plan(self, plan: Any) -> None:
+        if self._tap is not None:
+            self._tap.set_plan(plan)
 
     def close(self) -> Path:
-        """Stop logging, finish and fsync the file, rename it into place; the path."""
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
-        if self._thread is None:
+        """Stop logging, rewrite the file chunked and indexed, fsync it, rename it into place; the path."""
+        if self._tap is None or self._sink is None:
             return self.path
-        self._queue.put(_STOP)
-        self._thread.join()
-        self._thread = None
-        self._writer.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
-        if self._error is not None:
+        tap, sink = self._tap, self._sink
+        self._sink = None
+        try:
+            tap.close()
+        except BaseException:
+            sink.finish()
             self._tmp.unlink(missing_ok=True)
-            raise self._error
-        os.replace(self._tmp, self.path)
+            raise
+        sink.finish()
+        done = self.path.with_name(f".{self.path.name}.{os.getpid()}.chunked")
+        _transcode(self._tmp, done, "atugv runlog")
+        os.replace(done, self.path)
+        self._tmp.unlink()
         return self.path
 
     def __enter__(self) -> "RunLogger":
@@ -171,33 +180,18 @@ class RunLogger:
         self.close()
 
 
-def partial_runlogs(path: str | Path) -> list[Path]:
-    """Partial files a killed ``RunLogger`` of ``path`` left behind, newest first."""
-    path = Path(path)
-    found = list(path.parent.glob(f".{path.name}.*.tmp"))
-    return sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
-
-
-def recover_runlog(path: str | Path) -> int | None:
-    """Finish the newest partial file of ``path`` (a logger was killed): every complete record
-    is kept, a torn last record dropped, the result written atomically to ``path`` and the
-    partial removed. Returns the number of messages kept, or None when there is nothing to
-    recover (``path`` exists, or no partial file)."""
+def _transcode(src: Path, dst: Path, library: str) -> int:
+    """Copy every complete record of the MCAP file ``src`` (a torn tail is dropped) into ``dst``,
+    chunked (zstd) and indexed, fsynced; the number of messages kept."""
     from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
-    from mcap.writer import Writer
+    from mcap.writer import CompressionType, Writer
 
-    path = Path(path)
-    partials = partial_runlogs(path)
-    if path.exists() or not partials:
-        return None
-    src = partials[0]
-    tmp = path.with_name(f".{path.name}.recover.tmp")
     kept = 0
-    with open(src, "rb") as f, open(tmp, "wb") as out:
-        writer = Writer(out)
-        writer.start(profile="", library="atugv runlog (recovered)")
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=library)
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
         try:
@@ -216,13 +210,37 @@ def recover_runlog(path: str | Path) -> int | None:
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
+    os.chmod(dst, 0o644)
+    return kept
+
+
+def partial_runlogs(path: str | Path) -> list[Path]:
+    """Partial files a killed ``RunLogger`` of ``path`` left behind, newest first."""
+    path = Path(path)
+    found = list(path.parent.glob(f".{path.name}.*.tmp"))
+    return sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
+
+
+def recover_runlog(path: str | Path) -> int | None:
+    """Finish the newest partial file of ``path`` (a logger was killed): every complete record
+    is kept, a torn last record dropped, the result written atomically to ``path`` and the
+    partial removed. Returns the number of messages kept, or None when there is nothing to
+    recover (``path`` exists, or no partial file)."""
+    path = Path(path)
+    partials = partial_runlogs(path)
+    if path.exists() or not partials:
+        return None
+    src = partials[0]
+    tmp = path.with_name(f".{path.name}.recover.tmp")
+    kept = _transcode(src, tmp, "atugv runlog (recovered)")
     os.replace(tmp, path)
     src.unlink()
     return kept
 
 
 def iter_runlog(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """(topic, log_time ns, message) of every message of an MCAP run log, in log-time order."""
+    """(topic, log_time ns, message) of every JSON message of an MCAP run log, in log-time
+    order (the scene and the ROS 2 CDR channels are left out)."""
     from mcap.reader import make_reader
 
     path = Path(path)
@@ -233,7 +251,8 @@ def iter_runlog(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
     with f:
         reader = make_reader(f)
         for _schema, channel, message in reader.iter_messages(log_time_order=True):
-            yield channel.topic, message.log_time, json.loads(message.data)
+            if channel.message_encoding == "json":
+                yield channel.topic, message.log_time, json.loads(message.data)
 
 
 def read_runlog(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
@@ -244,4 +263,4 @@ def read_runlog(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]
     return out
 
 
-__all__ = ["RunLogger", "SCHEMAS", "iter_runlog", "partial_runlogs", "read_runlog", "recover_runlog", "schema_for"]
+__all__ = ["McapSink", "RunLogger", "SCHEMAS", "iter_runlog", "partial_runlogs", "read_runlog", "recover_runlog", "schema_for"]
