@@ -61,6 +61,18 @@ def _sim(args: argparse.Namespace) -> int:
     return run_sim(args)
 
 
+def _view(args: argparse.Namespace) -> int:
+    from runtime.view import run_view
+
+    return run_view(args)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from runtime.record import run_record
+
+    return run_record(args)
+
+
 def _demo(args: argparse.Namespace) -> int:
     from runtime.demo import run_demo
 
@@ -187,6 +199,33 @@ def register(subparsers: Any) -> None:
     add_log_arguments(p)
     p.set_defaults(handler=_sim)
 
+    from runtime.ros2_profile import add_ros2_arguments
+    from runtime.view import ViewSettings
+
+    v = ViewSettings()  # the only source of the defaults
+    p = subparsers.add_parser("view", help="serve the run's 3D scene live to Foxglove (WebSocket)",
+                              description="Serve the scene of the Zenoh traffic (plan, motion capture, setpoints, agent states) "
+                                          "live over the Foxglove WebSocket protocol; in Foxglove: Open connection > "
+                                          "Foxglove WebSocket > ws://HOST:PORT.")
+    p.add_argument("--host", default=v.host, help=f"address to serve on (default {v.host}: this machine only)")
+    p.add_argument("--port", type=int, default=v.port, help=f"TCP port (default {v.port}, Foxglove's)")
+    p.add_argument("--plan", type=Path, default=None, metavar="PLAN.json",
+                   help="the plan to draw (default: an armed plan is fetched from the service's archive)")
+    p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (cmd_vel, pose)")
+    add_ros2_arguments(p)
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_view)
+
+    p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C")
+    p.add_argument("-o", "--out", type=Path, required=True, metavar="RUN.mcap", help="output file (renamed into place on stop)")
+    p.add_argument("--plan", type=Path, default=None, metavar="PLAN.json",
+                   help="the plan to draw (default: an armed plan is fetched from the service's archive)")
+    p.add_argument("--key-expr", default="atugv/**", metavar="KEYEXPR", help="what to record (default atugv/**)")
+    p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (CDR, ros2msg schemas)")
+    add_ros2_arguments(p)
+    add_zenoh_arguments(p)
+    p.set_defaults(handler=_record)
+
     p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer")
     p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO")
     p.add_argument("--out", type=Path, default=None, metavar="DIR")
@@ -194,6 +233,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=None, metavar="N", help="simulator noise seed")
     p.add_argument("--start-in", type=float, default=None, metavar="SECONDS", help="delay before the plan starts")
     p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS", help="logging after the plan ends")
+    p.add_argument("--live", action="store_true", help=f"also serve the scene live to Foxglove on ws://{v.host}:PORT")
+    p.add_argument("--live-port", type=int, default=v.port, metavar="PORT", help=f"the live view's port (default {v.port})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_demo)

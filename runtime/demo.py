@@ -12,10 +12,13 @@ streams the plan in-process (``runtime.streamer.Streamer``) while logging every 
 (``runtime.runlog``), lets the vehicle settle, stops every child (SIGTERM, then SIGKILL after a
 timeout) and writes into ``--out`` (default ``runs/<timestamp>/``):
 
-- ``run.mcap`` (opens in Foxglove), ``plan.json``, ``tracks.png`` (desired vs actual paths),
+- ``run.mcap`` (opens in Foxglove: the 3D scene, the raw messages; ``runtime.runlog``), ``plan.json``, ``tracks.png`` (desired vs actual paths),
 - ``summary.json`` (atomic): tracking errors per cell (max, RMS), min pairwise cell distance,
   min wall clearance, plan id, duration, stream outcome, agent counters,
 - ``logs/<child>.log``: each child's output.
+
+With ``--live`` the same scene is served to Foxglove while the demo runs (``runtime.view``,
+``ws://127.0.0.1:8765`` or ``--live-port``).
 
 Exit code: 0 when the plan was streamed to completion, 130 on Ctrl-C/SIGTERM (the streamer
 publishes an abort), the typed error's code when the service refuses the plan (2, 3, 4) or a
@@ -45,6 +48,7 @@ from runtime import keys
 from runtime.runlog import RunLogger, read_runlog
 from runtime.sim import resolve_scenario
 from runtime.track_plot import plot_tracks, track_report, tracks_from_log
+from runtime.view import ViewSettings
 from runtime.wire import PlanQuery
 
 DEFAULT_SCENARIO = "door"
@@ -72,6 +76,8 @@ class DemoSettings:
     plan_timeout: float = 300.0
     stop_timeout: float = 5.0
     gateway: bool | None = None  # None: when the vehicle has unpowered cells and the gateway exists
+    live: bool = False  # also serve the scene to Foxglove (runtime.view) on 127.0.0.1:live_port
+    live_port: int = ViewSettings.port
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -92,7 +98,7 @@ def settings_from_args(args: Any) -> DemoSettings:
     out = getattr(args, "out", None)
     if out is None:
         out = Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    extra = {k: getattr(args, k) for k in ("seed", "start_in", "settle_s") if getattr(args, k, None) is not None}
+    extra = {k: getattr(args, k) for k in ("seed", "start_in", "settle_s", "live", "live_port") if getattr(args, k, None) is not None}
     return DemoSettings(scenario=scenario, out=Path(out), method=method, notes=tuple(notes), **extra)
 
 
@@ -269,7 +275,14 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
         with open_session(zenoh_settings) as session:
             ready = Readiness(session)
             logger = RunLogger(session, out / "run.mcap").start()
+            view = None
             try:
+                if settings.live:
+                    from runtime.view import LiveView
+
+                    view = LiveView(session, ViewSettings(port=settings.live_port)).start()
+                    print(f"atugv demo: live scene on {view.url} (Foxglove: Open connection > Foxglove WebSocket)",
+                          file=sys.stderr, flush=True)
                 cargs = zenoh_settings.as_client_of().to_args()
                 children.spawn("serve", ["serve", "--archive", str(out / "planner_archive.sqlite"), "--workers", "1", *cargs])
                 children.spawn("sim", ["sim", "--vehicle", str(vehicle_file), "--scenario", str(settings.scenario),
@@ -292,6 +305,8 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
                 plan = _interruptible(lambda: request_plan(session, query, timeout=settings.plan_timeout), stop)
                 write_plan(out / "plan.json", plan)
                 logger.set_plan(plan)  # the scene's corridor, walls and desired shape
+                if view is not None:
+                    view.set_plan(plan)
                 summary.update(plan_id=plan["id"], duration_s=plan["duration"])
                 if use_gateway:
                     _home_elbows(session, plan, ready, children, stop, timeout=10.0)
@@ -310,6 +325,8 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
                 children.stop([n for n in list(children.procs) if n.startswith("agent")], settings.stop_timeout)
                 children.stop(None, settings.stop_timeout)
                 ready.close()
+                if view is not None:
+                    view.close()
                 logger.close()
     except KeyboardInterrupt:
         code = 130

@@ -1,0 +1,43 @@
+"""``atugv record -o RUN.mcap``: record any run from its Zenoh traffic until Ctrl-C or SIGTERM.
+
+The same file as the demo's ``run.mcap`` (``runtime.runlog``): every ``atugv/**`` message in
+JSON, the Foxglove scene, and with ``--ros2`` the robots' ROS 2 CDR topics. The plan of the
+scene comes from ``--plan`` or, when a plan is armed, from the service's archive. Written
+under a temporary name (kill-safe, ``recover_runlog``) and renamed on a clean stop. Exit
+codes: 0 recorded, 2 bad input (output not writable, bad plan or flags).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from typing import Any
+
+
+def run_record(args: Any) -> int:
+    from planner.atomic import check_writable
+    from planner.plan_document import read_plan
+    from runtime.agent import wait_for_termination
+    from runtime.ros2_profile import settings_from_args as ros2_settings_from_args
+    from runtime.runlog import RunLogger
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    out = check_writable(args.out)
+    plan = read_plan(args.plan) if args.plan is not None else None
+    ros2 = ros2_settings_from_args(args) if args.ros2 else None
+    with open_session(settings_from_args(args)) as session:
+        logger = RunLogger(session, out, key_expr=args.key_expr, ros2=ros2).start()
+        try:
+            if plan is not None:
+                logger.set_plan(plan)
+            print(f"atugv record: recording {args.key_expr}{' and the ROS 2 topics' if ros2 else ''} to {out}; Ctrl-C to stop",
+                  file=sys.stderr, flush=True)
+            wait_for_termination(threading.Event())
+        finally:
+            logger.close()
+    print(f"atugv record: {logger.count} messages and {logger.scene_count} scene messages in {out}"
+          + (f" ({logger.skipped} undecodable payloads left out)" if logger.skipped else ""), file=sys.stderr, flush=True)
+    return 0
+
+
+__all__ = ["run_record"]
