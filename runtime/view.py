@@ -1,7 +1,9 @@
 """``atugv view``: the run's Foxglove scene served live over the Foxglove WebSocket protocol.
 
 A ``ZenohTap`` (``runtime.tap``) on the Zenoh traffic feeds a ``foxglove-sdk`` WebSocket
-server (subprotocol ``foxglove.websocket.v1``) through its own ``foxglove.Context``: the same
+server (the Foxglove WebSocket protocol; foxglove-sdk 0.30 negotiates the subprotocol
+``foxglove.sdk.v1``, the successor of ``foxglove.websocket.v1``) through its own
+``foxglove.Context``: the same
 channels as the run log (``runtime.runlog``): the scene (``/scene/corridor``,
 ``/scene/vehicle``, ``/scene/desired``, ``/tf``, ``/log``, Foxglove's protobuf schemas), every
 ``atugv/**`` message in JSON with its JSON Schema and, with ``--ros2``, the robots' ROS 2 CDR

@@ -1,0 +1,332 @@
+"""The Foxglove scene: ``atugv export`` read back with the ``mcap`` reader; one closed-loop run
+(ROS 2 simulator and agents in this process) watched by ``atugv record --ros2`` and
+``atugv view`` as processes: the recording matches what this process saw of the run, every
+channel has the Foxglove or ros2msg schema it declares, and a WebSocket client speaking the
+Foxglove WebSocket protocol sees the advertised channels and receives scene messages.
+
+foxglove-sdk 0.30's server accepts only the subprotocol ``foxglove.sdk.v1`` (the successor of
+``foxglove.websocket.v1``, same messages); the client offers both, as the Foxglove app does."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import free_port
+from foxglove import messages as fm
+from mcap.reader import make_reader
+from mcap.records import Schema
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
+from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
+
+from atugv_cli import main
+from planner.api import Planner
+from planner.plan_document import PlanDocument
+from planner.plan_file import write_plan
+from planner.scene import walls
+from planner.vehicle import load_vehicle
+from runtime import keys
+from runtime.agent import RobotAgent, make_profile
+from runtime.ros2_profile import POSE_STAMPED, TWIST, Ros2Settings, msg_definition
+from runtime.sim import Simulator
+from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.zenoh_bridge import open_session, peer_settings
+
+FOXGLOVE = {"foxglove.SceneUpdate": fm.SceneUpdate, "foxglove.FrameTransforms": fm.FrameTransforms, "foxglove.Log": fm.Log}
+SCENE_TOPICS = {"/scene/corridor": "foxglove.SceneUpdate", "/scene/vehicle": "foxglove.SceneUpdate",
+                "/scene/desired": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms", "/log": "foxglove.Log"}
+THREE_CELL = {
+    "name": "three_cell",
+    "cell_radius": 0.2,
+    "boundary": [[-0.5, -0.288675], [0.5, -0.288675], [0.0, 0.57735]],
+    "cells": [{"id": 1, "powered": True}, {"id": 2, "powered": True}, {"id": 3, "powered": True}],
+    "limits": {"v_max": 0.3, "a_max": 0.3},
+}
+# an L of two overlapping rooms: the walls are the union's boundary, not the two boxes
+CORRIDOR = [{"vertices": [[-1.5, -1.5], [2.5, -1.5], [2.5, 1.5], [-1.5, 1.5]]},
+            {"vertices": [[1.0, 0.0], [2.5, 0.0], [2.5, 4.0], [1.0, 4.0]]}]
+
+
+@pytest.fixture(scope="module")
+def four_cell_plan():
+    """The hardware vehicle (an interior payload cell on three links) through the L."""
+    req = {"vehicle": "four_cell", "start": {"d": [0.0, 0.0]},
+           "goal": {"lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0, "d": [1.75, 2.5]}, "corridor": CORRIDOR}
+    return Planner().plan(req, method="linear").plan
+
+
+@pytest.fixture(scope="module")
+def plan():
+    req = {"vehicle": THREE_CELL, "start": {"d": [0.0, 0.0]},
+           "goal": {"lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0, "d": [0.6, 0.3]}, "corridor": CORRIDOR}
+    return Planner().plan(req, method="linear").plan
+
+
+def read_mcap(path):
+    """(summary, {topic: (schema, channel)}, [(topic, log_time, decoded)]): JSON parsed, protobuf
+    and CDR decoded with their schemas (mcap-protobuf-support, mcap-ros2-support)."""
+    decoders: dict[int, object] = {}
+    factories = {"protobuf": ProtobufDecoders(), "cdr": Ros2Decoders()}
+    out = []
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        channels = {ch.topic: (summary.schemas[ch.schema_id], ch) for ch in summary.channels.values()}
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if channel.message_encoding == "json":
+                out.append((channel.topic, message.log_time, json.loads(message.data)))
+                continue
+            if channel.id not in decoders:
+                decoders[channel.id] = factories[channel.message_encoding].decoder_for(channel.message_encoding, schema)
+            out.append((channel.topic, message.log_time, decoders[channel.id](message.data)))
+    return summary, channels, out
+
+
+def assert_declared_schemas(channels):
+    """Every channel's schema is the one its topic declares, byte for byte."""
+    for topic, (schema, ch) in channels.items():
+        if topic.startswith("atugv/"):
+            assert (schema.encoding, ch.message_encoding) == ("jsonschema", "json"), topic
+            json.loads(schema.data)
+        elif topic in SCENE_TOPICS:
+            assert schema.name == SCENE_TOPICS[topic], topic
+            assert (schema.encoding, ch.message_encoding) == ("protobuf", "protobuf"), topic
+            assert schema.data == bytes(FOXGLOVE[schema.name].get_schema().data), topic
+        else:  # the robots' ROS 2 topics
+            msgtype = {"cmd_vel": TWIST, "pose": POSE_STAMPED}[topic.rsplit("/", 1)[1]]
+            assert (schema.name, schema.encoding, ch.message_encoding) == (msgtype, "ros2msg", "cdr"), topic
+            assert schema.data.decode() == msg_definition(msgtype)
+
+
+def test_export_writes_a_chunked_indexed_scene_animation(four_cell_plan, tmp_path, capsys):
+    plan = four_cell_plan
+    pfile = write_plan(tmp_path / "plan.json", plan)
+    out = tmp_path / "plan.mcap"
+    assert main(["export", str(pfile), "-o", str(out), "--rate", "10"]) == 0
+    summary, channels, msgs = read_mcap(out)
+    assert set(channels) == set(SCENE_TOPICS)
+    assert_declared_schemas(channels)
+    assert summary.chunk_indexes and all(ci.message_index_offsets for ci in summary.chunk_indexes)  # chunked and indexed
+    assert summary.statistics.message_count == len(msgs)
+    doc = PlanDocument.of(plan)
+    frames = [(t, m) for topic, t, m in msgs if topic == "/scene/vehicle"]
+    assert len(frames) == int(np.ceil(doc.duration * 10)) + 1
+    t = doc.samples.times()
+    for log_ns, upd in frames[:: max(1, len(frames) // 5)]:
+        (ent,) = upd.entities
+        assert len(ent.cylinders) == 4 and len(ent.lines[0].points) == 2 * len(doc.vehicle.links) == 2 * 3
+        tau = log_ns / 1e9
+        for cyl, c in zip(ent.cylinders, doc.vehicle.ids, strict=True):
+            p = doc.samples.position(c)
+            assert (cyl.pose.position.x, cyl.pose.position.y) == pytest.approx((np.interp(tau, t, p[:, 0]), np.interp(tau, t, p[:, 1])))
+            assert cyl.size.x == pytest.approx(2 * doc.vehicle.cell_radius)
+    (corridor,) = [m for topic, _, m in msgs if topic == "/scene/corridor"]
+    ents = {e.id: e for e in corridor.entities}
+    assert len(ents["corridor"].lines) == 2 and len(ents["walls"].cubes) == len(walls(doc)) == 8  # an L: 8 walls, not 2 x 4
+    assert len(ents["paths"].lines) == 4
+    assert [c.color.a for c in frames[0][1].entities[0].cylinders] == [1.0] * 4
+    (goal,) = [m for topic, _, m in msgs if topic == "/scene/desired"]  # the final shape, as a ghost
+    np.testing.assert_allclose([(c.pose.position.x, c.pose.position.y) for c in goal.entities[0].cylinders],
+                               [doc.samples.position(c)[-1] for c in doc.vehicle.ids], atol=1e-9)
+    assert all(c.color.a < 1 for c in goal.entities[0].cylinders)
+    logs = [m.message for topic, _, m in msgs if topic == "/log"]
+    assert logs[0].startswith(f"plan {doc.id}") and logs[-1].startswith("goal reached")
+    tf = [m for topic, _, m in msgs if topic == "/tf"][-1]
+    assert [x.child_frame_id for x in tf.transforms] == ["cell1", "cell2", "cell3", "cell4"]
+    assert "plan.mcap" in capsys.readouterr().err
+
+
+def test_export_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["export", str(tmp_path / "missing.json"), "-o", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "missing.json: file not found" in err and "\n" not in err
+    (tmp_path / "bad.json").write_text('{"schema": "atugv.plan/1"}')
+    assert main(["export", str(tmp_path / "bad.json"), "-o", str(tmp_path / "x.mcap")]) == 2
+    assert "bad.json" in capsys.readouterr().err
+    assert not (tmp_path / "x.mcap").exists()
+
+
+class Seen:
+    """Every sample on a key expression seen by this process: key -> [payload]."""
+
+    def __init__(self, session, key_expr):
+        self.lock = threading.Lock()
+        self.samples: dict[str, list[bytes]] = {}
+        self.sub = session.declare_subscriber(key_expr, self._cb)
+
+    def _cb(self, s):
+        with self.lock:
+            self.samples.setdefault(str(s.key_expr), []).append(s.payload.to_bytes())
+
+
+class FoxgloveClient:
+    """A Foxglove WebSocket protocol client on its own thread: subscribes to every scene topic
+    advertised and decodes what it receives (protobuf, with the advertised schema)."""
+
+    def __init__(self, url):
+        self.url = url
+        self.advertised: dict[str, dict] = {}
+        self.subprotocol = None
+        self.received: dict[str, list] = {}
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+
+    def complete(self):
+        return ({"/scene/corridor", "/scene/vehicle", "/scene/desired", "/tf"} <= set(self.received)
+                and any("armed plan" in m.message for m in self.received.get("/log", [])))
+
+    async def _main(self):
+        import websockets
+
+        try:
+            async with websockets.connect(self.url, subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"], open_timeout=20) as ws:
+                self.subprotocol = ws.subprotocol
+                subs, decoders, next_id = {}, {}, 1
+                deadline = time.monotonic() + 40
+                while not self.complete() and time.monotonic() < deadline:
+                    try:
+                        frame = await asyncio.wait_for(ws.recv(), timeout=1.0)
+                    except asyncio.TimeoutError:
+                        continue
+                    if isinstance(frame, str):
+                        msg = json.loads(frame)
+                        if msg["op"] == "advertise":
+                            new = []
+                            for ch in msg["channels"]:
+                                self.advertised[ch["topic"]] = ch
+                                if ch["topic"] in SCENE_TOPICS:
+                                    schema = Schema(id=ch["id"], name=ch["schemaName"], encoding=ch["schemaEncoding"],
+                                                    data=base64.b64decode(ch["schema"]))
+                                    decoders[next_id] = (ch["topic"], ProtobufDecoders().decoder_for("protobuf", schema))
+                                    new.append({"id": next_id, "channelId": ch["id"]})
+                                    next_id += 1
+                            if new:
+                                await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                                subs.update({s["id"]: s for s in new})
+                    elif frame[0] == 0x01:  # message data: subscription id, log time (ns), payload
+                        sub_id, _log_ns = struct.unpack_from("<IQ", frame, 1)
+                        topic, decode = decoders[sub_id]
+                        self.received.setdefault(topic, []).append(decode(frame[13:]))
+        except BaseException as exc:
+            self.error = exc
+        finally:
+            self.done.set()
+
+
+def _spawn(argv):
+    return subprocess.Popen([sys.executable, "-m", "atugv_cli", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
+    vehicle = load_vehicle(THREE_CELL)
+    ros2 = Ros2Settings()
+    doc = PlanDocument.of(plan)
+    pfile = write_plan(tmp_path / "plan.json", plan)
+    out = tmp_path / "run.mcap"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    procs = {}
+    with open_session(peer_settings(listen=[ep])) as a, open_session(peer_settings(connect=[ep])) as b:
+        seen = Seen(b, "atugv/**")
+        # the live view fetches the armed plan from the archive: answered here as the service does
+        archive = b.declare_queryable(keys.archive_key(doc.id), lambda q: q.reply(keys.archive_key(doc.id), json.dumps(plan).encode()))
+        with Simulator(a, vehicle, seed=2, profile="ros2", ros2=ros2) as sim:
+            agents = [RobotAgent(a, c, vehicle, profile=make_profile("ros2", c, ros2=ros2)).start() for c in (1, 2, 3)]
+            try:
+                procs["record"] = _spawn(["record", "-o", str(out), "--plan", str(pfile), "--ros2", "--connect", ep])
+                assert "recording" in procs["record"].stderr.readline()
+                # only the recorder subscribes to this key: once matched, it receives this session's puts
+                probe = b.declare_publisher("atugv/test/probe")
+                matched = threading.Event()
+                listener = probe.declare_matching_listener(lambda st: matched.set() if st.matching else None)
+                if probe.matching_status.matching:
+                    matched.set()
+                assert matched.wait(20), "the recorder's subscription never reached this session"
+                probe.put(b'{"probe": 1}')
+                procs["view"] = _spawn(["view", "--port", str(port), "--connect", ep])
+                assert f"ws://127.0.0.1:{port}" in procs["view"].stderr.readline()
+                client = FoxgloveClient(f"ws://127.0.0.1:{port}")
+                client.thread.start()
+                deadline = time.monotonic() + 20
+                while "/tf" not in client.advertised:  # the view's tap receives the motion capture
+                    assert time.monotonic() < deadline and not client.done.is_set(), client.error
+                    time.sleep(0.02)
+                result = Streamer(b, plan, StreamSettings(start_in=0.5, lead=0.1, alive_timeout=5.0)).run()
+                assert result.outcome is StreamOutcome.COMPLETED, result
+                assert client.done.wait(40)
+                final = sim.positions()
+            finally:
+                for ag in agents:
+                    ag.stop()
+                for p in procs.values():
+                    p.send_signal(signal.SIGTERM)
+                errs = {k: p.communicate(timeout=30)[1] for k, p in procs.items()}
+        listener.undeclare()
+        archive.undeclare()
+    assert {k: p.returncode for k, p in procs.items()} == {"record": 0, "view": 0}, errs
+    assert max(np.hypot(*(np.asarray(final[c]) - doc.samples.position(c)[-1])) for c in (1, 2, 3)) < 0.05
+
+    # the recording: renamed into place on SIGTERM, chunked and indexed, every schema as declared
+    assert out.is_file() and not list(tmp_path.glob(".run.mcap*"))
+    summary, channels, msgs = read_mcap(out)
+    assert summary.chunk_indexes and all(ci.message_index_offsets for ci in summary.chunk_indexes)
+    assert_declared_schemas(channels)
+    assert set(SCENE_TOPICS) <= set(channels)
+    assert {f"/robot{c}/{n}" for c in (1, 2, 3) for n in ("cmd_vel", "pose")} <= set(channels)
+    # it matches the run: every setpoint and arm this process saw, byte for byte, in order
+    recorded: dict[str, list[bytes]] = {}
+    with open(out, "rb") as f:
+        for _s, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            recorded.setdefault(ch.topic, []).append(m.data)
+    with seen.lock:
+        for key in [keys.CONTROL_ARM, *(keys.cell_setpoint_key(c) for c in (1, 2, 3))]:
+            assert recorded[key] == seen.samples[key], key
+        n_sp = len(seen.samples[keys.cell_setpoint_key(1)])
+    assert n_sp == len(doc.samples.t)
+    assert recorded["atugv/test/probe"] == [b'{"probe": 1}']
+    twist = [m for topic, _, m in msgs if topic == "/robot1/cmd_vel"]
+    assert twist and max(abs(t.linear.x) + abs(t.linear.y) for t in twist) > 0.05  # the CDR decodes: it drove robot 1
+    # the scene: the vehicle at the measured poses, the ghost at the plan, the events
+    t_start = result.t_start
+    vehicle_frames = [(t, m) for topic, t, m in msgs if topic == "/scene/vehicle" and t_start + 0.5 < t / 1e9 < t_start + doc.duration]
+    assert len(vehicle_frames) >= 10
+    desired = [(t, m) for topic, t, m in msgs if topic == "/scene/desired"]
+    assert desired
+    from planner.scene import PlanSampler
+
+    sampler = PlanSampler(doc)
+    for t, upd in desired[:: max(1, len(desired) // 5)]:
+        ghost = next(e for e in upd.entities if e.id == "desired")
+        want = sampler.at(t / 1e9 - t_start)
+        got = [(c.pose.position.x, c.pose.position.y) for c in ghost.cylinders]
+        np.testing.assert_allclose(got, [want[c] for c in (1, 2, 3)], atol=1e-9)
+        assert all(c.color.a < 1 for c in ghost.cylinders)  # a ghost
+    _, upd = vehicle_frames[len(vehicle_frames) // 2]
+    assert len(upd.entities[0].cylinders) == 3
+    logs = [m.message for topic, _, m in msgs if topic == "/log"]
+    assert any(m.startswith(f"armed plan {doc.id}") for m in logs) and any("agent 1: tracking" in m for m in logs)
+
+    # the live view: advertised every channel with its declared schema, delivered the scene
+    assert client.error is None, client.error
+    assert client.subprotocol == "foxglove.sdk.v1"
+    for topic, name in SCENE_TOPICS.items():
+        ch = client.advertised[topic]
+        assert (ch["schemaName"], ch["encoding"], ch["schemaEncoding"]) == (name, "protobuf", "protobuf")
+    assert client.advertised[keys.cell_setpoint_key(1)]["schemaName"] == "atugv.CellSetpoint"
+    live = client.received["/scene/vehicle"][-1].entities[0]
+    assert len(live.cylinders) == 3
+    corridor = {e.id: e for e in client.received["/scene/corridor"][-1].entities}  # the plan fetched from the archive
+    assert len(corridor["walls"].cubes) == 8
+    assert any(len(e.cylinders) == 3 for u in client.received["/scene/desired"] for e in u.entities if e.id == "desired")
