@@ -196,9 +196,10 @@ def _transcode(src: Path, dst: Path, library: str) -> int:
         channels: dict[int, int] = {}
         try:
             for rec in StreamReader(f, skip_magic=False).records:
-                if isinstance(rec, Schema):
+                # a finished file repeats its schemas and channels in the summary: once each
+                if isinstance(rec, Schema) and rec.id not in schemas:
                     schemas[rec.id] = writer.register_schema(name=rec.name, encoding=rec.encoding, data=rec.data)
-                elif isinstance(rec, Channel) and rec.schema_id in schemas:
+                elif isinstance(rec, Channel) and rec.schema_id in schemas and rec.id not in channels:
                     channels[rec.id] = writer.register_channel(topic=rec.topic, message_encoding=rec.message_encoding,
                                                                schema_id=schemas[rec.schema_id])
                 elif isinstance(rec, Message) and rec.channel_id in channels:

@@ -5,8 +5,9 @@ robots' ROS 2 topics in every namespace (``cmd_vel`` Twist, ``pose`` PoseStamped
 Callbacks only enqueue (receive time, UNIX ns); one worker thread hands each sample to the
 sink (``Sink.raw``: JSON objects with their JSON Schema, ROS 2 CDR with its ``ros2msg``
 schema; payloads that are neither are counted in ``skipped``) and to a ``LiveScene`` whose
-messages go to ``Sink.scene``. When an armed plan is unknown to the scene, it is fetched from
-the planner service's archive (``keys.archive_key``) on a helper thread. The run log
+messages go to ``Sink.scene``. When an armed plan is unknown to the scene and has an archive id (16
+hex digits; the demo's homing plans have none), it is fetched from the planner service's
+archive (``keys.archive_key``) on a helper thread. The run log
 (``runtime.runlog``) and the live view (``runtime.view``) are its two sinks.
 """
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import threading
 import time
 from typing import Any, Mapping, Protocol
@@ -39,6 +41,7 @@ class Sink(Protocol):
 
 
 _STOP = object()
+_ARCHIVE_ID = re.compile(r"[0-9a-f]{16}")  # the service archives plans by their 16-hex-digit id (homing plans are not)
 
 
 def json_schema(topic: str) -> tuple[str, str, bytes]:
@@ -157,7 +160,7 @@ class ZenohTap:
                     return
                 self._handle(item)
                 wanted = self.scene.wanted if self.scene is not None else None
-                if wanted is not None and self.fetch_plans and wanted not in self._fetching:
+                if wanted is not None and self.fetch_plans and wanted not in self._fetching and _ARCHIVE_ID.fullmatch(wanted):
                     th = threading.Thread(target=self._fetch, args=(wanted,), name="tap-fetch", daemon=True)
                     self._fetching[wanted] = th
                     th.start()

@@ -32,7 +32,7 @@ from atugv_cli import main
 from planner.api import Planner
 from planner.plan_document import PlanDocument
 from planner.plan_file import write_plan
-from planner.scene import walls
+from planner.scene import PlanSampler, walls
 from planner.vehicle import load_vehicle
 from runtime import keys
 from runtime.agent import RobotAgent, make_profile
@@ -91,8 +91,9 @@ def read_mcap(path):
     return summary, channels, out
 
 
-def assert_declared_schemas(channels):
-    """Every channel's schema is the one its topic declares, byte for byte."""
+def assert_declared_schemas(channels, summary):
+    """Every channel's schema is the one its topic declares, byte for byte; one channel a topic."""
+    assert len(summary.channels) == len(channels)
     for topic, (schema, ch) in channels.items():
         if topic.startswith("atugv/"):
             assert (schema.encoding, ch.message_encoding) == ("jsonschema", "json"), topic
@@ -114,7 +115,7 @@ def test_export_writes_a_chunked_indexed_scene_animation(four_cell_plan, tmp_pat
     assert main(["export", str(pfile), "-o", str(out), "--rate", "10"]) == 0
     summary, channels, msgs = read_mcap(out)
     assert set(channels) == set(SCENE_TOPICS)
-    assert_declared_schemas(channels)
+    assert_declared_schemas(channels, summary)
     assert summary.chunk_indexes and all(ci.message_index_offsets for ci in summary.chunk_indexes)  # chunked and indexed
     assert summary.statistics.message_count == len(msgs)
     doc = PlanDocument.of(plan)
@@ -143,6 +144,25 @@ def test_export_writes_a_chunked_indexed_scene_animation(four_cell_plan, tmp_pat
     tf = [m for topic, _, m in msgs if topic == "/tf"][-1]
     assert [x.child_frame_id for x in tf.transforms] == ["cell1", "cell2", "cell3", "cell4"]
     assert "plan.mcap" in capsys.readouterr().err
+
+
+def test_render_scene_draws_the_frame_of_the_mcap(four_cell_plan, tmp_path):
+    """The README's picture: the scene read back from an MCAP at a time, drawn to PNG."""
+    from planner.scene_render import render_scene, scene_frame
+
+    doc = PlanDocument.of(four_cell_plan)
+    mcap = tmp_path / "plan.mcap"
+    assert main(["export", str(write_plan(tmp_path / "plan.json", four_cell_plan)), "-o", str(mcap), "--rate", "10"]) == 0
+    frame = scene_frame(mcap, at_s=5.05)
+    assert frame.t_ns == pytest.approx(5.05e9)
+    got = [(c.pose.position.x, c.pose.position.y) for c in frame.vehicle.entities[0].cylinders]
+    np.testing.assert_allclose(got, list(PlanSampler(doc).at(5.0).values()), atol=1e-9)  # the 10 Hz frame at 5.0 s
+    png = render_scene(mcap, tmp_path / "scene.png", at_s=5.05)
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    from planner.errors import BadInput
+
+    with pytest.raises(BadInput, match="file not found"):
+        scene_frame(tmp_path / "none.mcap")
 
 
 def test_export_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
@@ -282,7 +302,7 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
     assert out.is_file() and not list(tmp_path.glob(".run.mcap*"))
     summary, channels, msgs = read_mcap(out)
     assert summary.chunk_indexes and all(ci.message_index_offsets for ci in summary.chunk_indexes)
-    assert_declared_schemas(channels)
+    assert_declared_schemas(channels, summary)
     assert set(SCENE_TOPICS) <= set(channels)
     assert {f"/robot{c}/{n}" for c in (1, 2, 3) for n in ("cmd_vel", "pose")} <= set(channels)
     # it matches the run: every setpoint and arm this process saw, byte for byte, in order
@@ -304,8 +324,6 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
     assert len(vehicle_frames) >= 10
     desired = [(t, m) for topic, t, m in msgs if topic == "/scene/desired"]
     assert desired
-    from planner.scene import PlanSampler
-
     sampler = PlanSampler(doc)
     for t, upd in desired[:: max(1, len(desired) // 5)]:
         ghost = next(e for e in upd.entities if e.id == "desired")
