@@ -49,7 +49,10 @@ def scene_frame(path: str | Path, at_s: float | None = None) -> SceneFrame:
     with f:
         try:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            stats = reader.get_summary().statistics
+            summary = reader.get_summary()
+            stats = summary.statistics if summary is not None else None
+            if stats is None or stats.message_count == 0:
+                raise BadInput(f"{path}: no messages (or no summary: not a finished MCAP file)")
             t0, t1 = stats.message_start_time, stats.message_end_time
             t_ns = (t0 + t1) // 2 if at_s is None else t0 + int(at_s * 1e9)
             latest: dict[str, Any] = {}
