@@ -214,6 +214,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (cmd_vel, pose)")
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=_view)
 
     p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C")
@@ -224,6 +225,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (CDR, ros2msg schemas)")
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
+    add_log_arguments(p)
     p.set_defaults(handler=_record)
 
     p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer")

@@ -41,7 +41,7 @@ def test_flag_choices():
         configure_logging("loud")
 
 
-@pytest.mark.parametrize("command", ["serve", "stream", "agent", "sim", "demo", "gateway"])
+@pytest.mark.parametrize("command", ["serve", "stream", "agent", "sim", "demo", "gateway", "view", "record"])
 def test_every_long_running_command_takes_log_level(command):
     from atugv_cli import build_parser
 
