@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 from foxglove import messages as fm
@@ -237,7 +237,7 @@ def plan_animation(doc: PlanDocument, rate_hz: float = 20.0, t0: float = 0.0,
 
 
 # Foxglove schema of each topic this module writes (name, message class).
-TOPIC_SCHEMAS: dict[str, type] = {
+TOPIC_SCHEMAS: dict[str, Any] = {
     TOPIC_CORRIDOR: fm.SceneUpdate,
     TOPIC_VEHICLE: fm.SceneUpdate,
     TOPIC_DESIRED: fm.SceneUpdate,

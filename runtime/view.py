@@ -18,10 +18,14 @@ import ipaddress
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 from planner.errors import BadInput
 from planner.plan_document import PlanDocument
+
+if TYPE_CHECKING:
+    from runtime.ros2_profile import Ros2Settings
+    from runtime.tap import ZenohTap
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,13 @@ class FoxgloveSink:
         self.context = context
         self._channels: dict[str, Any] = {}
 
+    def declare_scene(self) -> None:
+        """Advertise every scene topic at once, so a viewer subscribes before the first message."""
+        from planner.scene import TOPIC_SCHEMAS
+
+        for topic, cls in TOPIC_SCHEMAS.items():
+            self._channel(topic, cls.get_schema(), "protobuf")
+
     def _channel(self, topic: str, schema: Any, encoding: str) -> Any:
         import foxglove
 
@@ -87,11 +98,11 @@ class LiveView:
     """The live scene of the traffic on ``session``, served at ``ws://host:port``; ``start()`` /
     ``close()`` or ``with``."""
 
-    def __init__(self, session: Any, settings: ViewSettings = ViewSettings(), *, ros2: Any = None,
+    def __init__(self, session: Any, settings: ViewSettings = ViewSettings(), *, ros2: "Ros2Settings | None" = None,
                  plan: PlanDocument | Mapping[str, Any] | None = None) -> None:
         self.session, self.settings, self.ros2, self.plan = session, settings, ros2, plan
         self._server: Any = None
-        self._tap: Any = None
+        self._tap: ZenohTap | None = None
         self._sink: FoxgloveSink | None = None
         self.port: int | None = None
 
@@ -112,6 +123,7 @@ class LiveView:
             raise BadInput(f"--port {self.settings.port}: cannot serve on {self.settings.host}: {exc}") from None
         self.port = int(self._server.port)
         self._sink = FoxgloveSink(context)
+        self._sink.declare_scene()
         scene = LiveScene(SceneSettings(scene_hz=self.settings.scene_hz, static_every_s=self.settings.static_every_s))
         self._tap = ZenohTap(self.session, self._sink, scene=scene, ros2=self.ros2).start()
         if self.plan is not None:

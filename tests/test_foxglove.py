@@ -198,12 +198,14 @@ class FoxgloveClient:
         self.subprotocol = None
         self.received: dict[str, list] = {}
         self.done = threading.Event()
+        self.tf = threading.Event()  # a /tf message arrived
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
 
     def complete(self):
         return ({"/scene/corridor", "/scene/vehicle", "/scene/desired", "/tf"} <= set(self.received)
-                and any("armed plan" in m.message for m in self.received.get("/log", [])))
+                and any("armed plan" in m.message for m in self.received.get("/log", []))
+                and keys.cell_setpoint_key(1) in self.advertised)  # the raw messages are forwarded too
 
     async def _main(self):
         import websockets
@@ -237,10 +239,13 @@ class FoxgloveClient:
                         sub_id, _log_ns = struct.unpack_from("<IQ", frame, 1)
                         topic, decode = decoders[sub_id]
                         self.received.setdefault(topic, []).append(decode(frame[13:]))
+                        if topic == "/tf":
+                            self.tf.set()
         except BaseException as exc:
             self.error = exc
         finally:
             self.done.set()
+            self.tf.set()  # wake a waiter on failure too (it then checks the error)
 
 
 def _spawn(argv):
@@ -279,10 +284,7 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
                 assert f"ws://127.0.0.1:{port}" in procs["view"].stderr.readline()
                 client = FoxgloveClient(f"ws://127.0.0.1:{port}")
                 client.thread.start()
-                deadline = time.monotonic() + 20
-                while "/tf" not in client.advertised:  # the view's tap receives the motion capture
-                    assert time.monotonic() < deadline and not client.done.is_set(), client.error
-                    time.sleep(0.02)
+                assert client.tf.wait(20) and client.error is None, client.error  # the view's tap receives the motion capture
                 result = Streamer(b, plan, StreamSettings(start_in=0.5, lead=0.1, alive_timeout=5.0)).run()
                 assert result.outcome is StreamOutcome.COMPLETED, result
                 assert client.done.wait(40)
