@@ -20,12 +20,12 @@ def run_record(args: Any) -> int:
     from runtime.agent import wait_for_termination
     from runtime.ros2_profile import settings_from_args as ros2_settings_from_args
     from runtime.runlog import RunLogger
-    from runtime.zenoh_bridge import open_session, settings_from_args
+    from runtime.zenoh_bridge import observer_settings_from_args, open_session
 
     out = check_writable(args.out)
     plan = read_plan(args.plan) if args.plan is not None else None
     ros2 = ros2_settings_from_args(args) if args.ros2 else None
-    with open_session(settings_from_args(args)) as session:
+    with open_session(observer_settings_from_args(args)) as session:
         logger = RunLogger(session, out, key_expr=args.key_expr, ros2=ros2).start()
         try:
             if plan is not None:

@@ -157,14 +157,14 @@ def run_view(args: Any) -> int:
     from planner.plan_document import read_plan
     from runtime.agent import wait_for_termination
     from runtime.ros2_profile import settings_from_args as ros2_settings_from_args
-    from runtime.zenoh_bridge import open_session, settings_from_args
+    from runtime.zenoh_bridge import observer_settings_from_args, open_session
 
     settings = ViewSettings(host=args.host, port=args.port)
     plan = read_plan(args.plan) if args.plan is not None else None
     ros2 = ros2_settings_from_args(args) if args.ros2 else None
     if not settings.loopback:
         print(f"atugv view: warning: serving on {settings.host}: anyone who reaches it sees the run (read only)", file=sys.stderr)
-    with open_session(settings_from_args(args)) as session:
+    with open_session(observer_settings_from_args(args)) as session:
         with LiveView(session, settings, ros2=ros2, plan=plan) as view:
             print(f"atugv view: serving the live scene on {view.url} (Foxglove: Open connection > Foxglove WebSocket > {view.url}); "
                   "Ctrl-C to stop", file=sys.stderr, flush=True)

@@ -115,6 +115,16 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
     )
 
 
+def observer_settings_from_args(args: argparse.Namespace) -> ZenohSettings:
+    """Settings of a command that watches a running rig (``atugv view``, ``atugv record``):
+    without ``--config``, ``--listen`` or ``--connect`` it joins the default endpoint
+    (``DEFAULT_LISTEN``, where the rig's first process listens) instead of listening there."""
+    settings = settings_from_args(args)
+    if settings.config_file is None and not settings.listen and not settings.connect:
+        return settings.as_client_of()
+    return settings
+
+
 def session_config_from_args(args: argparse.Namespace):
     """A ``zenoh.Config`` from the shared flags."""
     return settings_from_args(args).to_config()

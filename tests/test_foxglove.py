@@ -350,3 +350,17 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
     corridor = {e.id: e for e in client.received["/scene/corridor"][-1].entities}  # the plan fetched from the archive
     assert len(corridor["walls"].cubes) == 8
     assert any(len(e.cylinders) == 3 for u in client.received["/scene/desired"] for e in u.entities if e.id == "desired")
+
+
+def test_view_and_record_join_the_rig_by_default():
+    """Without Zenoh flags the observers connect to the default endpoint (the rig listens there)."""
+    from atugv_cli import build_parser
+    from runtime.zenoh_bridge import DEFAULT_LISTEN, observer_settings_from_args
+
+    for argv in (["view"], ["record", "-o", "x.mcap"]):
+        s = observer_settings_from_args(build_parser().parse_args(argv))
+        assert (s.connect, s.listen) == (DEFAULT_LISTEN, ())
+    s = observer_settings_from_args(build_parser().parse_args(["view", "--listen", "tcp/127.0.0.1:7500"]))
+    assert (s.connect, s.listen) == ((), ("tcp/127.0.0.1:7500",))
+    args = build_parser().parse_args(["view"])
+    assert (args.host, args.port) == ("127.0.0.1", 8765)  # loopback by default
