@@ -11,7 +11,8 @@ and returns the scene messages it causes, as (topic, Foxglove message):
   service's archive) gives the corridor, walls and paths (``/scene/corridor``), re-sent every
   ``static_every_s`` for viewers that join late;
 - arm, abort, agents' mode changes and the gateway's state changes are ``foxglove.Log`` lines
-  (``/log``).
+  (``/log``). A tap that joins a run after its arm takes the plan id from the setpoints, and
+  the plan's start time from two setpoints' ``seq`` and ``t_exec`` (the stream's period).
 
 Before a plan is known the vehicle's topology and radius are unknown: only ``/tf`` and the
 log are produced. Payloads that do not decode are ignored here (the raw log keeps them).
@@ -71,6 +72,7 @@ class LiveScene:
         self.t_start: float | None = None
         self.poses: dict[int, tuple[float, float, float]] = {}
         self.setpoints: dict[int, tuple[float, float]] = {}
+        self._first_setpoint: tuple[int, float] | None = None  # (seq, t_exec) when joining a run
         self._modes: dict[int, str] = {}
         self._gateway: str | None = None
         self._last_frame = -1e18
@@ -106,9 +108,20 @@ class LiveScene:
             return self._frame(now)
         if key.startswith(_SETPOINT):
             sp = wire.CellSetpoint.from_bytes(payload)
+            out: list[SceneMessage] = []
+            if self.armed is None:  # joined a run in progress: its setpoints name the plan
+                self.armed, self.t_start, self._first_setpoint = sp.plan_id, None, None
+                out.append((TOPIC_LOG, log_message(now, "info", f"joined plan {sp.plan_id} in progress (setpoint {sp.seq})")))
             if sp.plan_id == self.armed:
                 self.setpoints[int(key[len(_SETPOINT):])] = sp.p
-            return []
+                if self.t_start is None:  # two setpoints give the stream's period, hence its start
+                    first = self._first_setpoint
+                    if first is None or first[0] >= sp.seq:
+                        self._first_setpoint = (sp.seq, sp.t_exec)
+                    else:
+                        period = (sp.t_exec - first[1]) / (sp.seq - first[0])
+                        self.t_start = sp.t_exec - sp.seq * period
+            return out
         if key == keys.CONTROL_ARM:
             arm = wire.Arm.from_bytes(payload)
             self.armed, self.t_start = arm.plan_id, arm.t_start
