@@ -196,6 +196,7 @@ class FoxgloveClient:
         self.url = url
         self.advertised: dict[str, dict] = {}
         self.subprotocol = None
+        self.server_info: dict = {}
         self.received: dict[str, list] = {}
         self.done = threading.Event()
         self.tf = threading.Event()  # a /tf message arrived
@@ -222,6 +223,8 @@ class FoxgloveClient:
                         continue
                     if isinstance(frame, str):
                         msg = json.loads(frame)
+                        if msg["op"] == "serverInfo":
+                            self.server_info = msg
                         if msg["op"] == "advertise":
                             new = []
                             for ch in msg["channels"]:
@@ -341,6 +344,7 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
     # the live view: advertised every channel with its declared schema, delivered the scene
     assert client.error is None, client.error
     assert client.subprotocol == "foxglove.sdk.v1"
+    assert client.server_info["name"] == "atugv" and client.server_info["capabilities"] == []  # read only: no client publish, no services
     for topic, name in SCENE_TOPICS.items():
         ch = client.advertised[topic]
         assert (ch["schemaName"], ch["encoding"], ch["schemaEncoding"]) == (name, "protobuf", "protobuf")
