@@ -33,11 +33,8 @@ from planner.api import Planner
 from planner.plan_document import PlanDocument
 from planner.plan_file import write_plan
 from planner.scene import PlanSampler, walls
-from planner.vehicle import load_vehicle
 from runtime import keys
-from runtime.agent import RobotAgent, make_profile
-from runtime.ros2_profile import POSE_STAMPED, TWIST, Ros2Settings, msg_definition
-from runtime.sim import Simulator
+from runtime.ros2_profile import POSE_STAMPED, TWIST, msg_definition
 from runtime.streamer import Streamer, StreamOutcome, StreamSettings
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -176,16 +173,43 @@ def test_export_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 class Seen:
-    """Every sample on a key expression seen by this process: key -> [payload]."""
+    """Every sample on some key expressions seen by this process: key -> [payload]."""
 
-    def __init__(self, session, key_expr):
-        self.lock = threading.Lock()
+    def __init__(self, session, key_exprs):
+        self.lock = threading.Condition()
         self.samples: dict[str, list[bytes]] = {}
-        self.sub = session.declare_subscriber(key_expr, self._cb)
+        self.subs = [session.declare_subscriber(k, self._cb) for k in key_exprs]
 
     def _cb(self, s):
         with self.lock:
             self.samples.setdefault(str(s.key_expr), []).append(s.payload.to_bytes())
+            self.lock.notify_all()
+
+    def wait_for_poses(self, timeout):
+        """Until every agent's state reports a pose."""
+        from runtime.wire import AgentState
+
+        def posed():
+            return all(any(AgentState.from_bytes(p).pose is not None for p in self.samples.get(keys.agent_state_key(c), [])) for c in (1, 2, 3))
+
+        with self.lock:
+            assert self.lock.wait_for(posed, timeout), "the agents never reported their ROS 2 poses"
+
+    def poses_after(self, t, timeout):
+        """Each cell's first motion-capture position stamped after UNIX time ``t``."""
+        from runtime.wire import MocapPose
+
+        def after():
+            out = {}
+            for c in (1, 2, 3):
+                later = [m for m in map(MocapPose.from_bytes, self.samples.get(keys.mocap_pose_key(c), [])[-50:]) if m.t > t]
+                if later:
+                    out[c] = later[0].p
+            return out if len(out) == 3 else None
+
+        with self.lock:
+            assert self.lock.wait_for(after, timeout), "no motion capture after the plan"
+            return after()
 
 
 class FoxgloveClient:
@@ -256,52 +280,57 @@ def _spawn(argv):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 @pytest.mark.timeout(120)
 def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
-    vehicle = load_vehicle(THREE_CELL)
-    ros2 = Ros2Settings()
+    """The rig (``atugv sim --profile ros2``, three ``atugv agent --profile ros2``), the recorder
+    and the live view are processes; this process streams the plan and watches."""
     doc = PlanDocument.of(plan)
     pfile = write_plan(tmp_path / "plan.json", plan)
+    vfile = tmp_path / "vehicle.json"
+    vfile.write_text(json.dumps(THREE_CELL))
     out = tmp_path / "run.mcap"
     ep = f"tcp/127.0.0.1:{free_port()}"
     port = free_port()
+    rig = ["--profile", "ros2", "--vehicle", str(vfile), "--connect", ep]
     procs = {}
-    with open_session(peer_settings(listen=[ep])) as a, open_session(peer_settings(connect=[ep])) as b:
-        seen = Seen(b, "atugv/**")
+    with open_session(peer_settings(listen=[ep])) as b:
+        # not atugv/**: the probe below must match the recorder's subscription only
+        seen = Seen(b, [keys.CONTROL_ARM, "atugv/setpoint/cell/*", "atugv/state/agent/*", "atugv/mocap/cell/*"])
         # the live view fetches the armed plan from the archive: answered here as the service does
         archive = b.declare_queryable(keys.archive_key(doc.id), lambda q: q.reply(keys.archive_key(doc.id), json.dumps(plan).encode()))
-        with Simulator(a, vehicle, seed=2, profile="ros2", ros2=ros2) as sim:
-            agents = [RobotAgent(a, c, vehicle, profile=make_profile("ros2", c, ros2=ros2)).start() for c in (1, 2, 3)]
-            try:
-                procs["record"] = _spawn(["record", "-o", str(out), "--plan", str(pfile), "--ros2", "--connect", ep])
-                assert "recording" in procs["record"].stderr.readline()
-                # only the recorder subscribes to this key: once matched, it receives this session's puts
-                probe = b.declare_publisher("atugv/test/probe")
-                matched = threading.Event()
-                listener = probe.declare_matching_listener(lambda st: matched.set() if st.matching else None)
-                if probe.matching_status.matching:
-                    matched.set()
-                assert matched.wait(20), "the recorder's subscription never reached this session"
-                probe.put(b'{"probe": 1}')
-                procs["view"] = _spawn(["view", "--port", str(port), "--connect", ep])
-                assert f"ws://127.0.0.1:{port}" in procs["view"].stderr.readline()
-                client = FoxgloveClient(f"ws://127.0.0.1:{port}")
-                client.thread.start()
-                assert client.tf.wait(20) and client.error is None, client.error  # the view's tap receives the motion capture
-                result = Streamer(b, plan, StreamSettings(start_in=0.5, lead=0.1, alive_timeout=5.0)).run()
-                assert result.outcome is StreamOutcome.COMPLETED, result
-                assert client.done.wait(40)
-                final = sim.positions()
-            finally:
-                for ag in agents:
-                    ag.stop()
-                for p in procs.values():
-                    p.send_signal(signal.SIGTERM)
-                errs = {k: p.communicate(timeout=30)[1] for k, p in procs.items()}
+        try:
+            procs["sim"] = _spawn(["sim", "--seed", "2", *rig])
+            procs.update({f"agent{c}": _spawn(["agent", "--cell", str(c), *rig]) for c in (1, 2, 3)})
+            procs["record"] = _spawn(["record", "-o", str(out), "--plan", str(pfile), "--ros2", "--connect", ep])
+            assert "recording" in procs["record"].stderr.readline()
+            # only the recorder subscribes to this key (the rig, the view not yet started and `seen` do not): once
+            # matched, the recorder's subscription is known to this session, and it receives what this session puts
+            probe = b.declare_publisher("atugv/test/probe")
+            matched = threading.Event()
+            listener = probe.declare_matching_listener(lambda st: matched.set() if st.matching else None)
+            if probe.matching_status.matching:
+                matched.set()
+            assert matched.wait(20), "the recorder's subscription never reached this session"
+            probe.put(b'{"probe": 1}')
+            procs["view"] = _spawn(["view", "--port", str(port), "--connect", ep])
+            assert f"ws://127.0.0.1:{port}" in procs["view"].stderr.readline()
+            client = FoxgloveClient(f"ws://127.0.0.1:{port}")
+            client.thread.start()
+            assert client.tf.wait(30) and client.error is None, client.error  # the view's tap receives the motion capture
+            seen.wait_for_poses(30)  # every agent has its robot's ROS 2 pose: the pre-flight can pass
+            result = Streamer(b, plan, StreamSettings(start_in=0.5, lead=0.1, alive_timeout=30.0)).run()
+            assert result.outcome is StreamOutcome.COMPLETED, result
+            assert client.done.wait(40)
+            final = seen.poses_after(time.time(), 5.0)
+        finally:
+            for name in [n for n in procs if n.startswith("agent")] + [n for n in procs if not n.startswith("agent")]:
+                procs[name].send_signal(signal.SIGTERM)
+            errs = {k: p.communicate(timeout=30)[1] for k, p in procs.items()}
         listener.undeclare()
         archive.undeclare()
-    assert {k: p.returncode for k, p in procs.items()} == {"record": 0, "view": 0}, errs
-    assert max(np.hypot(*(np.asarray(final[c]) - doc.samples.position(c)[-1])) for c in (1, 2, 3)) < 0.05
+    assert all(p.returncode == 0 for p in procs.values()), errs
+    assert max(np.hypot(*(np.asarray(final[c]) - doc.samples.position(c)[-1])) for c in (1, 2, 3)) < 0.05  # the loop closed
 
     # the recording: renamed into place on SIGTERM, chunked and indexed, every schema as declared
     assert out.is_file() and not list(tmp_path.glob(".run.mcap*"))
@@ -319,7 +348,7 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
         for key in [keys.CONTROL_ARM, *(keys.cell_setpoint_key(c) for c in (1, 2, 3))]:
             assert recorded[key] == seen.samples[key], key
         n_sp = len(seen.samples[keys.cell_setpoint_key(1)])
-    assert n_sp == len(doc.samples.t)
+    assert n_sp == result.published  # every tick the streamer published (under load some are skipped, never sent late)
     assert recorded["atugv/test/probe"] == [b'{"probe": 1}']
     twist = [m for topic, _, m in msgs if topic == "/robot1/cmd_vel"]
     assert twist and max(abs(t.linear.x) + abs(t.linear.y) for t in twist) > 0.05  # the CDR decodes: it drove robot 1
