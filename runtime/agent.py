@@ -39,6 +39,7 @@ import dataclasses
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -204,6 +205,7 @@ class Tracker:
         self.settings = settings
         self._lock = threading.Lock()
         self._plan_id: str | None = None
+        self._replaced: tuple[str, float] | None = None  # (plan id, switch time UNIX s) of a plan replaced while moving
         self._aborted = False
         self.abort_reason: str | None = None
         self._pending: list[tuple[float, int, CellSetpoint]] = []  # sorted by (t_exec, seq)
@@ -222,8 +224,16 @@ class Tracker:
     # inputs
     def on_arm(self, arm: Arm) -> None:
         with self._lock:
-            if arm.plan_id != self._plan_id:
+            if arm.plan_id == self._plan_id:
+                pass
+            elif arm.replaces is not None and arm.replaces == self._plan_id and not self._aborted and self._current is not None:
+                # a replan while moving: the replaced plan's setpoints due before the switch stay
+                self._replaced = (arm.replaces, arm.t_start)
+                self._pending = [e for e in self._pending if e[0] < arm.t_start]
                 self._plan_id = arm.plan_id
+            else:
+                self._plan_id = arm.plan_id
+                self._replaced = None
                 self._pending.clear()
                 self._current = None
                 self._last_setpoint_rx = None
@@ -240,7 +250,8 @@ class Tracker:
         """Queue ``sp``; returns "queued", "dropped" (late), "ignored" (not the armed plan) or
         "refused" (speed or acceleration implausible)."""
         with self._lock:
-            if self._aborted or sp.plan_id != self._plan_id:
+            replaced = self._replaced is not None and sp.plan_id == self._replaced[0] and sp.t_exec < self._replaced[1]
+            if self._aborted or (sp.plan_id != self._plan_id and not replaced):
                 self.ignored += 1
                 return "ignored"
             if now - sp.t_exec > self.settings.setpoint_period_s:
@@ -489,7 +500,7 @@ def wait_for_termination(stop: threading.Event) -> None:
 
 def run_agent(args: Any) -> int:
     """``atugv agent --cell ID [--vehicle NAME] [--profile native|ros2] [--namespace NS]
-    [--alpha 1/s]``: run one agent until SIGTERM/Ctrl-C."""
+    [--ros2-keys bridge|rmw_zenoh] [--alpha 1/s]``: run one agent until SIGTERM/Ctrl-C."""
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     vehicle = load_vehicle(getattr(args, "vehicle", None) or DEFAULT_VEHICLE)
@@ -505,11 +516,13 @@ def run_agent(args: Any) -> int:
         extra["max_pose_age_s"] = float(max_age)
     AgentSettings.for_vehicle(vehicle, cell, **extra)  # validate before opening a session
     stop = threading.Event()
-    if profile.name == "ros2":
-        log.info("cell %d: ros2 profile: pose on %s, cmd_vel on %s", cell, profile.pose_key, profile.command_key)
     with open_session(settings_from_args(args)) as session:
         with RobotAgent(session, cell, vehicle, profile=profile, **extra):
+            print(f"atugv agent: cell {cell} of {vehicle.name} ready (profile {profile.name}: setpoints on "
+                  f"{keys.cell_setpoint_key(cell)}, poses from {profile.pose_key}, commands on {profile.command_key}; "
+                  f"token {keys.alive_agent_key(cell)})", file=sys.stderr, flush=True)
             wait_for_termination(stop)
+    print(f"atugv agent: cell {cell} stopped (zero command sent)", file=sys.stderr, flush=True)
     return 0
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.logs import add_log_arguments
+from runtime import keys
 from runtime.zenoh_bridge import add_zenoh_arguments
 
 
@@ -129,16 +130,30 @@ def register(subparsers: Any) -> None:
     p.add_argument("--time-scaling", action="store_true",
                    help=f"slow the plan's clock (same path, same shape) while a cell lags: from a worst tracking "
                         f"error of {sc.error_start_m} m down to {sc.s_min} x speed at {sc.error_full_m} m")
+    from runtime.replanning import ReplanSettings
+
+    rp = ReplanSettings()
+    p.add_argument("--replan", action="store_true",
+                   help=f"replan while moving when a cell's tracking error exceeds --replan-error or a corridor arrives "
+                        f"on {keys.PLAN_CORRIDOR}; switches without a stop {rp.lead_s} s ahead")
+    p.add_argument("--replan-error", type=float, default=rp.error_m, metavar="M",
+                   help=f"tracking error (m) that triggers a replan (default {rp.error_m})")
+    p.add_argument("--replan-lead", type=float, default=rp.lead_s, metavar="SECONDS",
+                   help=f"switch this far ahead of the tick being published: the solve's budget (default {rp.lead_s})")
+    p.add_argument("--replan-max", type=int, default=rp.max_replans, metavar="N",
+                   help=f"at most N switches per run (default {rp.max_replans})")
+    p.add_argument("--replan-from-plan", action="store_true",
+                   help="a tracking-error replan starts on the running plan, not at the measured pose")
     p.add_argument("--no-preflight", action="store_true",
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
     p.set_defaults(handler=_stream)
 
     p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
     _preflight_arguments(p, s, pf)
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, one_shot=True)
     p.set_defaults(handler=_check)
 
     p = subparsers.add_parser(
@@ -160,26 +175,31 @@ def register(subparsers: Any) -> None:
                    help=f"common start time t_start = now + SECONDS (default {s.start_in})")
     p.add_argument("--plan-out", default=None, metavar="PLAN.json", help="also write the plan there")
     _preflight_arguments(p, s, pf)
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
     p.set_defaults(handler=_goto)
 
     p = subparsers.add_parser("abort", help="stop every agent now")
-    p.add_argument("--reason", default="operator abort", metavar="TEXT")
-    add_zenoh_arguments(p)
+    p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
+    add_zenoh_arguments(p, one_shot=True)
     p.set_defaults(handler=_abort)
 
+    from runtime.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
+
     p = subparsers.add_parser("agent", help="robot agent of one powered cell")
-    p.add_argument("--cell", type=int, required=True, metavar="ID")
-    p.add_argument("--vehicle", default=None, metavar="NAME")
+    p.add_argument("--cell", type=int, required=True, metavar="ID", help="the powered cell this agent drives (required)")
+    p.add_argument("--vehicle", default=None, metavar="NAME", help=f"vehicle name or file (default {DEFAULT_VEHICLE})")
     from runtime.ros2_profile import add_ros2_arguments
 
     p.add_argument("--profile", choices=("native", "ros2"), default="native",
-                   help="I/O: the simulator's JSON (native) or ROS 2 Twist/PoseStamped (ros2, docs/runtime.md) (default native)")
+                   help="I/O: the simulator's JSON (native) or ROS 2 Twist/PoseStamped on /<ns>/cmd_vel, /<ns>/pose "
+                        "(ros2, docs/ros2.md) (default native)")
     add_ros2_arguments(p)
-    p.add_argument("--alpha", type=float, default=None, metavar="1/s", help="tracking gain")
-    p.add_argument("--max-pose-age", type=float, default=0.3, metavar="SECONDS",
-                   help="drop poses stamped longer ago than this on arrival (default 0.3; 0 = off; needs synchronised clocks)")
+    p.add_argument("--alpha", type=float, default=None, metavar="1/s",
+                   help=f"tracking gain (default {AgentSettings.__dataclass_fields__['alpha'].default})")
+    p.add_argument("--max-pose-age", type=float, default=DEFAULT_MAX_POSE_AGE_S, metavar="SECONDS",
+                   help=f"drop poses stamped longer ago than this on arrival (default {DEFAULT_MAX_POSE_AGE_S}; 0 = off; "
+                        "needs synchronised clocks)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_agent)
@@ -188,9 +208,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle to simulate (or --scenario's)")
     p.add_argument("--reset", default=None, metavar="SCENARIO|POSE",
                    help="do not simulate: put the running simulator's vehicle at rest at this scenario's start "
-                        "(or at the pose of a pose file) and exit")
-    p.add_argument("--scenario", default=None, metavar="SPEC")
-    p.add_argument("--seed", type=int, default=None, metavar="N")
+                        "(or at the pose of a pose file) and exit; as a client it gives up connecting after "
+                        "--connect-timeout (default 10 s with --reset)")
+    p.add_argument("--scenario", default=None, metavar="SPEC",
+                   help="start at this scenario's start pose (default: the reference shape at the origin)")
+    p.add_argument("--seed", type=int, default=None, metavar="N", help="motion-capture noise seed (default 0)")
     p.add_argument("--profile", choices=("native", "ros2"), default="native",
                    help="robots' I/O: JSON on atugv/sim/cmd (native) or, like a ROSMASTER X3, Twist in on /<ns>/cmd_vel and "
                         "PoseStamped out on /<ns>/pose (ros2); motion capture of every cell is published either way (default native)")
@@ -228,13 +250,18 @@ def register(subparsers: Any) -> None:
     add_log_arguments(p)
     p.set_defaults(handler=_record)
 
+    from runtime.demo import DEFAULT_SCENARIO, DemoSettings
+
+    dd = DemoSettings.__dataclass_fields__  # the only source of the defaults
     p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer")
-    p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR")
-    p.add_argument("--method", choices=("ocp", "linear"), default=None)
-    p.add_argument("--seed", type=int, default=None, metavar="N", help="simulator noise seed")
-    p.add_argument("--start-in", type=float, default=None, metavar="SECONDS", help="delay before the plan starts")
-    p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS", help="logging after the plan ends")
+    p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO", help=f"scenario name or file (default {DEFAULT_SCENARIO})")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="results folder (default runs/<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--method", choices=("ocp", "linear"), default=None, help=f"planning method (default {dd['method'].default})")
+    p.add_argument("--seed", type=int, default=None, metavar="N", help=f"simulator noise seed (default {dd['seed'].default})")
+    p.add_argument("--start-in", type=float, default=None, metavar="SECONDS",
+                   help=f"delay before the plan starts (default {dd['start_in'].default})")
+    p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS",
+                   help=f"logging after the plan ends (default {dd['settle_s'].default})")
     p.add_argument("--live", action="store_true", help=f"also serve the scene live to Foxglove on ws://{v.host}:PORT")
     p.add_argument("--live-port", type=int, default=v.port, metavar="PORT", help=f"the live view's port (default {v.port})")
     add_zenoh_arguments(p)

@@ -25,6 +25,7 @@ by the monotonic clock; payload times are UNIX seconds.
 from __future__ import annotations
 
 import bisect
+import logging
 import sys
 import threading
 import time
@@ -45,6 +46,8 @@ from runtime.ros2_profile import POSE_STAMPED, TWIST, Ros2Publisher, Ros2Setting
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints, ElbowState
+
+log = logging.getLogger("atugv.sim")
 
 
 def resolve_scenario(spec: str | Path) -> Path:
@@ -172,8 +175,12 @@ class Simulator:
     def _on_gateway_alive(self, sample: Any) -> None:
         import zenoh
 
+        alive = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
-            self._gateway_alive = sample.kind == zenoh.SampleKind.PUT
+            changed, self._gateway_alive = alive != self._gateway_alive, alive
+        if changed:
+            log.info("servo gateway %s: elbow angles %s", "alive" if alive else "gone",
+                     "from the gateway's measurements" if alive else "from the simulated servos")
 
     @property
     def gateway_alive(self) -> bool:
@@ -207,6 +214,8 @@ class Simulator:
                 self.servos[name].angle = self.servos[name].target = theta
             self._positions = {c: (float(positions[c][0]), float(positions[c][1])) for c in self.vehicle.ids}
             gateway = self._gateway_alive
+        log.info("reset: every robot at rest at %s (elbows: %s)",
+                 ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in self._positions.items()), "gateway" if gateway else "reset")
         return "gateway" if gateway else "reset"
 
     def _on_reset_query(self, query: Any) -> None:
@@ -374,8 +383,15 @@ def run_sim(args: Any) -> int:
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     if getattr(args, "reset", None):
+        import dataclasses
+
+        from runtime.zenoh_bridge import DEFAULT_CONNECT_TIMEOUT_S
+
         pose = reset_pose_of(args.reset)
-        with open_session(settings_from_args(args)) as session:
+        zs = settings_from_args(args)  # a one-shot command: bounded connect by default
+        if zs.connect_timeout_s is None:
+            zs = dataclasses.replace(zs, connect_timeout_s=DEFAULT_CONNECT_TIMEOUT_S)
+        with open_session(zs) as session:
             reply = request_reset(session, pose)
         where = ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in reply.positions.items())
         print(f"atugv sim: reset to {args.reset} (elbows: {reply.elbows}): {where}", file=sys.stderr, flush=True)
@@ -397,15 +413,20 @@ def run_sim(args: Any) -> int:
     ros2 = ros2_settings_from_args(args)
     stop = threading.Event()
     with open_session(settings_from_args(args)) as session:
-        sim = Simulator(session, vehicle, start, seed=0 if seed is None else int(seed), profile=profile, ros2=ros2)
-        with sim:
+        with Simulator(session, vehicle, start, seed=0 if seed is None else int(seed), profile=profile, ros2=ros2) as sim:
+            where = ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in sim.positions().items())
             if profile == "ros2":
                 c = vehicle.powered_ids[0]
-                print(f"atugv sim: ros2 profile ({ros2.key_format} keys): cell {c} takes Twist on "
-                      f"{ros2.subscription(ros2.namespace(c), 'cmd_vel', TWIST)}, publishes PoseStamped on "
-                      f"{ros2.key(ros2.namespace(c), 'pose', POSE_STAMPED)} (likewise cells {list(vehicle.powered_ids)})",
-                      file=sys.stderr, flush=True)
+                io = (f"ros2 profile, {ros2.key_format} keys: cell {c} takes Twist on {ros2.subscription(ros2.namespace(c), 'cmd_vel', TWIST)} "
+                      f"and publishes PoseStamped on {ros2.key(ros2.namespace(c), 'pose', POSE_STAMPED)}, likewise cells "
+                      f"{list(vehicle.powered_ids)}")
+            else:
+                io = f"commands on {keys.sim_command_key(0).rsplit('/', 1)[0]}/<cell>"
+            print(f"atugv sim: simulating {vehicle.name} ready: {len(sim.robots)} robots ({io}), {len(sim.servos)} servos, "
+                  f"motion capture at {sim.settings.mocap_hz:g} Hz on {keys.mocap_pose_key(0).rsplit('/', 1)[0]}/<cell>; cells at {where}",
+                  file=sys.stderr, flush=True)
             wait_for_termination(stop)
+    print("atugv sim: stopped", file=sys.stderr, flush=True)
     return 0
 
 

@@ -158,7 +158,7 @@ def test_atugv_sim_and_agent_processes_with_profile_ros2(plan, tmp_path):
                 p.terminate()
             errs = [p.communicate(timeout=20)[1].decode() for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0, 0], errs
-    assert "ros2 profile (rmw_zenoh keys)" in errs[0]
+    assert "ros2 profile, rmw_zenoh keys" in errs[0]
     from runtime.wire import MocapPose
 
     with final.cond:
