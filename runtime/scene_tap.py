@@ -15,7 +15,9 @@ and returns the scene messages it causes, as (topic, Foxglove message):
   the plan's start time from two setpoints' ``seq`` and ``t_exec`` (the stream's period).
 
 Before a plan is known the vehicle's topology and radius are unknown: only ``/tf`` and the
-log are produced. Payloads that do not decode are ignored here (the raw log keeps them).
+log are produced. A plan that replaces the running one while moving (``Arm.replaces``) is drawn
+once it is known (archive); until then the vehicle is drawn with the previous plan's topology
+and no ghost. Payloads that do not decode are ignored here (the raw log keeps them).
 """
 
 from __future__ import annotations
@@ -126,7 +128,8 @@ class LiveScene:
             arm = wire.Arm.from_bytes(payload)
             self.armed, self.t_start = arm.plan_id, arm.t_start
             self.setpoints.clear()
-            return [(TOPIC_LOG, log_message(now, "info", f"armed plan {arm.plan_id}, starting in {arm.t_start - now:.2f} s"))]
+            what = f"replan: plan {arm.plan_id} replaces {arm.replaces} in" if arm.replaces else f"armed plan {arm.plan_id}, starting in"
+            return [(TOPIC_LOG, log_message(now, "info", f"{what} {arm.t_start - now:.2f} s"))]
         if key == keys.CONTROL_ABORT:
             abort = wire.Abort.from_bytes(payload)
             return [(TOPIC_LOG, log_message(now, "warning", f"abort: {abort.reason or '(no reason)'}"))]
