@@ -1,6 +1,6 @@
 """The Foxglove scene: ``atugv export`` read back with the ``mcap`` reader; one closed-loop run
-(ROS 2 simulator and agents in this process) watched by ``atugv record --ros2`` and
-``atugv view`` as processes: the recording matches what this process saw of the run, every
+(``atugv sim`` and ``atugv agent`` with the ROS 2 profile, streamed from this process) watched
+by ``atugv record --ros2`` and ``atugv view``, all processes: the recording matches what this process saw of the run, every
 channel has the Foxglove or ros2msg schema it declares, and a WebSocket client speaking the
 Foxglove WebSocket protocol sees the advertised channels and receives scene messages.
 
