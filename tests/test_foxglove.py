@@ -5,7 +5,7 @@ channel has the Foxglove or ros2msg schema it declares, and a WebSocket client s
 Foxglove WebSocket protocol sees the advertised channels and receives scene messages.
 
 foxglove-sdk 0.30's server accepts only the subprotocol ``foxglove.sdk.v1`` (the successor of
-``foxglove.websocket.v1``, same messages); the client offers both, as the Foxglove app does."""
+``foxglove.websocket.v1``, same messages); the client offers both."""
 
 from __future__ import annotations
 
