@@ -62,6 +62,18 @@ def _sim(args: argparse.Namespace) -> int:
     return run_sim(args)
 
 
+def _view(args: argparse.Namespace) -> int:
+    from runtime.view import run_view
+
+    return run_view(args)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from runtime.record import run_record
+
+    return run_record(args)
+
+
 def _demo(args: argparse.Namespace) -> int:
     from runtime.demo import run_demo
 
@@ -177,9 +189,12 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("agent", help="robot agent of one powered cell")
     p.add_argument("--cell", type=int, required=True, metavar="ID", help="the powered cell this agent drives (required)")
     p.add_argument("--vehicle", default=None, metavar="NAME", help=f"vehicle name or file (default {DEFAULT_VEHICLE})")
-    p.add_argument("--profile", choices=("native", "ros2"), default=None,
-                   help="native: atugv keys; ros2: zenoh-bridge-ros2dds keys (default native)")
-    p.add_argument("--namespace", default=None, metavar="NS", help="ROS 2 namespace (ros2 profile; default none: root keys)")
+    from runtime.ros2_profile import add_ros2_arguments
+
+    p.add_argument("--profile", choices=("native", "ros2"), default="native",
+                   help="I/O: the simulator's JSON (native) or ROS 2 Twist/PoseStamped on /<ns>/cmd_vel, /<ns>/pose "
+                        "(ros2, docs/ros2.md) (default native)")
+    add_ros2_arguments(p)
     p.add_argument("--alpha", type=float, default=None, metavar="1/s",
                    help=f"tracking gain (default {AgentSettings.__dataclass_fields__['alpha'].default})")
     p.add_argument("--max-pose-age", type=float, default=DEFAULT_MAX_POSE_AGE_S, metavar="SECONDS",
@@ -198,9 +213,42 @@ def register(subparsers: Any) -> None:
     p.add_argument("--scenario", default=None, metavar="SPEC",
                    help="start at this scenario's start pose (default: the reference shape at the origin)")
     p.add_argument("--seed", type=int, default=None, metavar="N", help="motion-capture noise seed (default 0)")
+    p.add_argument("--profile", choices=("native", "ros2"), default="native",
+                   help="robots' I/O: JSON on atugv/sim/cmd (native) or, like a ROSMASTER X3, Twist in on /<ns>/cmd_vel and "
+                        "PoseStamped out on /<ns>/pose (ros2); motion capture of every cell is published either way (default native)")
+    add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_sim)
+
+    from runtime.ros2_profile import add_ros2_arguments
+    from runtime.view import ViewSettings
+
+    v = ViewSettings()  # the only source of the defaults
+    p = subparsers.add_parser("view", help="serve the run's 3D scene live to Foxglove (WebSocket)",
+                              description="Serve the scene of the Zenoh traffic (plan, motion capture, setpoints, agent states) "
+                                          "live over the Foxglove WebSocket protocol; in Foxglove: Open connection > "
+                                          "Foxglove WebSocket > ws://HOST:PORT.")
+    p.add_argument("--host", default=v.host, help=f"address to serve on (default {v.host}: this machine only)")
+    p.add_argument("--port", type=int, default=v.port, help=f"TCP port (default {v.port}, Foxglove's)")
+    p.add_argument("--plan", type=Path, default=None, metavar="PLAN.json",
+                   help="the plan to draw (default: an armed plan is fetched from the service's archive)")
+    p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (cmd_vel, pose)")
+    add_ros2_arguments(p)
+    add_zenoh_arguments(p)
+    add_log_arguments(p)
+    p.set_defaults(handler=_view)
+
+    p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C")
+    p.add_argument("-o", "--out", type=Path, required=True, metavar="RUN.mcap", help="output file (renamed into place on stop)")
+    p.add_argument("--plan", type=Path, default=None, metavar="PLAN.json",
+                   help="the plan to draw (default: an armed plan is fetched from the service's archive)")
+    p.add_argument("--key-expr", default="atugv/**", metavar="KEYEXPR", help="what to record (default atugv/**)")
+    p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (CDR, ros2msg schemas)")
+    add_ros2_arguments(p)
+    add_zenoh_arguments(p)
+    add_log_arguments(p)
+    p.set_defaults(handler=_record)
 
     from runtime.demo import DEFAULT_SCENARIO, DemoSettings
 
@@ -214,6 +262,8 @@ def register(subparsers: Any) -> None:
                    help=f"delay before the plan starts (default {dd['start_in'].default})")
     p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS",
                    help=f"logging after the plan ends (default {dd['settle_s'].default})")
+    p.add_argument("--live", action="store_true", help=f"also serve the scene live to Foxglove on ws://{v.host}:PORT")
+    p.add_argument("--live-port", type=int, default=v.port, metavar="PORT", help=f"the live view's port (default {v.port})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_demo)
