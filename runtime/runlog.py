@@ -57,7 +57,13 @@ SCHEMAS: tuple[tuple[str, str, dict[str, Any]], ...] = (
         "dropped": {"type": "integer"}, "ignored": {"type": "integer"}, "refused": {"type": "integer"},
         "bad": {"type": "integer"}})),
     ("atugv/state/elbows", "atugv.ElbowState", _obj("ElbowState", {"t": _NUM, "angles": _ANGLES, "ok": {"type": "boolean"}})),
-    ("atugv/control/arm", "atugv.Arm", _obj("Arm", {"plan_id": {"type": "string"}, "t_start": _NUM})),
+    ("atugv/control/arm", "atugv.Arm", _obj("Arm", {"plan_id": {"type": "string"}, "t_start": _NUM,
+                                                     "replaces": {"type": ["string", "null"]}})),
+    ("atugv/state/replan", "atugv.ReplanRecord", _obj("ReplanRecord", {
+        "t": _NUM, "reason": {"type": "string"}, "replaces": {"type": "string"}, "k_switch": {"type": "integer"},
+        "outcome": {"enum": ["switched", "late", "failed", "pending"]}, "plan_id": {"type": ["string", "null"]},
+        "latency_s": {"type": ["number", "null"]}, "message": {"type": "string"}})),
+    ("atugv/plan/corridor", "atugv.CorridorUpdate", _obj("CorridorUpdate", {"corridor": {"type": "array"}})),
     ("atugv/control/abort", "atugv.Abort", _obj("Abort", {"reason": {"type": "string"}})),
     ("", "atugv.Json", {"title": "Json", "type": "object"}),
 )
