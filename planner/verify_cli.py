@@ -88,8 +88,8 @@ def _other_schema(path: Path) -> str | None:
     except OSError:
         return None  # reported as unreadable by the verifier, with the reason
     m = re.match(rb'\s*\{\s*"schema"\s*:\s*"(atugv\.[A-Za-z0-9_.-]+/[0-9]+)"', head)
-    if m is None or m.group(1).decode() == SCHEMA:
-        return None
+    if m is None or m.group(1).decode().split("/")[0] == SCHEMA.split("/")[0]:
+        return None  # a plan (of this or another version: the verifier names its schema)
     return f"an {m.group(1).decode()} document"
 
 

@@ -23,7 +23,7 @@ vertices = [[-2.0, -2.0], [3.0, -2.0], [3.0, 2.0], [-2.0, 2.0]]
 
 BAD = [
     ("malformed toml", "vehicle = [", r"malformed toml"),
-    ("unknown key", "speed = 3\n" + ROOM, r"request\.speed: unknown key \(allowed: vehicle, start, goal, limits, corridor, map, objective\)"),
+    ("unknown key", "speed = 3\n" + ROOM, r"request\.speed: unknown key \(allowed: vehicle, start, start_velocity, goal, limits, corridor, map, objective\)"),
     ("wrong type", ROOM.replace('d = [1.0, 0.5]', 'd = ["x", 0.5]'), r"goal\.d\[0\]: expected float, got str"),
     ("non-convex region", ROOM.replace("[3.0, 2.0], [-2.0, 2.0]", "[0.0, 0.0], [3.0, 2.0], [-2.0, 2.0]"), r"corridor\[0\]: not convex"),
     ("start outside", ROOM + "\n[start]\nd = [-1.9, 0.0]\n", r"start: cell 1 is outside corridor\[0\] by"),
@@ -120,7 +120,8 @@ def test_every_help_shows_the_defaults():
     for name, command in sub.choices.items():
         fmt = command._get_formatter()
         for action in command._actions:
-            if not action.option_strings or isinstance(action, argparse._HelpAction) or action.default is False:
+            if (not action.option_strings or isinstance(action, argparse._HelpAction) or action.default is False
+                    or action.required):  # a required option has no default to show
                 continue
             flag = action.option_strings[-1]
             if flag in NO_DEFAULT or f"{flag}@{name}" in NO_DEFAULT:
