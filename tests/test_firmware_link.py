@@ -1,5 +1,7 @@
-"""Driver against the firmware emulator through a real pyserial port: on a pseudo-terminal, and
-(the same tests) on the loopback TCP line pyserial opens as ``socket://``."""
+"""Driver against the emulated node through a real pyserial port: the CPython model on a
+pseudo-terminal and on the loopback TCP line pyserial opens as ``socket://``, and (the same
+tests) the reference firmware itself under the real MicroPython interpreter on a loopback TCP
+line (``MicroPythonEmulator``)."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from firmware_iface.driver import LinkState, NodeDriver
 from firmware_iface.emulator import PtyEmulator, SocketEmulator
 from firmware_iface.errors import AngleOutOfRange, LinkDown, NodeRejected
 from firmware_iface.firmware_model import FirmwareNode
+from firmware_iface.micropython_emulator import MicroPythonEmulator
 from firmware_iface.protocol import ErrorCode, StatusFlag
 from firmware_iface.serial_port import serial_factory
 from firmware_iface.testing import default_calibrations
@@ -29,11 +32,13 @@ def link(tmp_path):
     return str(tmp_path / "ttyELBOW4")
 
 
-def make_emulator(line: str, link: str, node: FirmwareNode, **kwargs) -> PtyEmulator:
+def make_emulator(line: str, link: str, node: FirmwareNode, **kwargs) -> PtyEmulator | MicroPythonEmulator:
+    if line == "micropython":
+        return MicroPythonEmulator(node, **kwargs)
     return PtyEmulator(link, node, **kwargs) if line == "pty" else SocketEmulator(node, **kwargs)
 
 
-@pytest.fixture(params=["pty", "tcp"])
+@pytest.fixture(params=["pty", "tcp", "micropython"])
 def line(request):
     return request.param
 
@@ -106,7 +111,7 @@ def test_one_percent_corruption_never_applies_a_wrong_angle_and_the_link_keeps_w
         sent[seq] = tuple(round(a / 1e-4) for a in final)
         assert drv.wait_reading(lambda r: r.seq == seq and reached(final)(r), 10) is not None
         applied = emu.call(lambda n: list(n.applied))
-        line = emu.line_stats()
+        line_stats = emu.line_stats()
         stats = drv.stats()
     # Every frame the node applied is exactly one the host sent with that seq.
     wrong = [a for a in applied if sent.get(a.seq) != a.targets]
@@ -115,14 +120,14 @@ def test_one_percent_corruption_never_applies_a_wrong_angle_and_the_link_keeps_w
     assert set(sent) <= {a.seq for a in applied}
     assert failures <= 3, failures
     # The corruption really happened and was caught on both ends.
-    assert line.corrupted > 0.005 * (line.bytes_in + line.bytes_out)
-    assert stats.frame_errors > 0 and node.naks_sent > 0 and stats.resends > 0
+    assert line_stats.corrupted > 0.005 * (line_stats.bytes_in + line_stats.bytes_out)
+    assert stats.frame_errors > 0 and emu.call(lambda n: n.naks_sent) > 0 and stats.resends > 0
 
 
 def test_driver_reconnects_when_the_port_disappears_and_comes_back(driver, emulator) -> None:
     driver.set_angles([1.0, 1.0])
     emulator.close_line()
-    if isinstance(emulator, SocketEmulator):
+    if emulator.path.startswith("socket://"):
         assert not emulator.line_open  # the listener is closed: the next open is refused
     else:
         assert not os.path.exists(emulator.path)

@@ -1,0 +1,2 @@
+"""Runs first at power-up: nothing to set up (no Wi-Fi, no filesystem changes); main.py starts
+the firmware."""
