@@ -1,0 +1,267 @@
+"""Protocol conformance on the wire, one suite for both nodes: the CPython model
+(``SocketEmulator``) and the reference firmware under the real MicroPython interpreter
+(``MicroPythonEmulator``), each on a loopback TCP line opened with real pyserial. Raw frames
+from the host codec go in; replies are decoded with the host codec (docs/firmware_protocol.md)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+import serial
+
+from firmware_iface.codec import StreamDecoder, encode_frame, encode_packet
+from firmware_iface.emulator import SocketEmulator
+from firmware_iface.firmware_model import FirmwareNode
+from firmware_iface.messages import (
+    Ack,
+    Config,
+    Estop,
+    Heartbeat,
+    Nak,
+    Packet,
+    Ping,
+    Pong,
+    SetAngles,
+    State,
+)
+from firmware_iface.micropython_emulator import MicroPythonEmulator
+from firmware_iface.protocol import NO_CHANNEL, ErrorCode, MsgType, StatusFlag
+from firmware_iface.testing import default_calibrations
+
+pytestmark = pytest.mark.timeout(30)
+NODE = 4
+CAL = default_calibrations(2, rate_limit_rad_s=1.0, node=NODE)
+REPLY_S = 2.0  # bounded wait for a reply (generous: a loaded machine)
+
+
+class Wire:
+    """The host end of the line: send raw frames, read replies (STATE kept apart)."""
+
+    def __init__(self, url: str) -> None:
+        self.port = serial.serial_for_url(url, timeout=0.01)
+        self.decoder = StreamDecoder()
+        self.replies: list = []
+        self.states: list[tuple[float, State]] = []
+        self.port.write(b"\x00")
+
+    def close(self) -> None:
+        self.port.close()
+
+    def send(self, data: bytes) -> None:
+        self.port.write(data)
+
+    def _pump(self) -> None:
+        data = self.port.read(4096)
+        now = time.monotonic()
+        for item in self.decoder.feed(data):
+            if isinstance(item, Packet) and isinstance(item.message, State):
+                self.states.append((now, item.message))
+            else:
+                self.replies.append(item)
+
+    def reply(self, timeout: float = REPLY_S):
+        deadline = time.monotonic() + timeout
+        while not self.replies and time.monotonic() < deadline:
+            self._pump()
+        assert self.replies, "no reply"
+        return self.replies.pop(0)
+
+    def request(self, packet: Packet):
+        self.send(encode_packet(packet))
+        return self.reply()
+
+    def nothing_before_pong(self) -> None:
+        """Nothing was answered to what was sent before: the next reply is a PING's PONG."""
+        assert self.request(Packet(NODE, Ping())) == Packet(NODE, Pong(1, NODE, 2))
+
+    def state(self, predicate=lambda s: True, timeout: float = REPLY_S) -> State:
+        deadline = time.monotonic() + timeout
+        start = len(self.states)
+        while time.monotonic() < deadline:
+            self._pump()
+            for _, s in self.states[start:]:
+                if predicate(s):
+                    return s
+            start = len(self.states)
+        raise AssertionError(f"no STATE matching; last {self.states[-1:]}")
+
+
+@pytest.fixture(params=["model", "micropython"])
+def node(request):
+    if request.param == "model":
+        emu = SocketEmulator(FirmwareNode(NODE, 2, seed=1)).start()
+    else:
+        emu = MicroPythonEmulator(FirmwareNode(NODE, 2)).start()
+    yield emu
+    emu.stop()
+
+
+@pytest.fixture
+def wire(node):
+    w = Wire(node.path)
+    yield w
+    w.close()
+
+
+def configure(wire: Wire) -> None:
+    for ch in range(2):
+        assert wire.request(Packet(NODE, CAL[ch].to_config(ch, 100 + ch))) == Packet(
+            NODE, Ack(int(MsgType.CONFIG), 100 + ch))
+
+
+def nak(wire: Wire, packet: Packet) -> Nak:
+    reply = wire.request(packet)
+    assert isinstance(reply, Packet) and isinstance(reply.message, Nak), reply
+    return reply.message
+
+
+def test_ping_broadcast_and_other_nodes(wire) -> None:
+    assert wire.request(Packet(NODE, Ping())) == Packet(NODE, Pong(1, NODE, 2))
+    assert wire.request(Packet(0xFF, Ping())) == Packet(NODE, Pong(1, NODE, 2))
+    wire.send(encode_packet(Packet(NODE + 1, Ping())))
+    wire.send(encode_packet(Packet(NODE + 1, SetAngles(1, (5000, 5000)))))
+    wire.nothing_before_pong()
+
+
+def test_boot_state_is_unconfigured_watchdog_and_set_angles_is_not_configured(wire) -> None:
+    s = wire.state()
+    assert s.flags == StatusFlag.WATCHDOG and s.seq == 0 and s.angles == (0, 0)
+    assert nak(wire, Packet(NODE, SetAngles(1, (10000, 10000)))) == Nak(
+        int(MsgType.SET_ANGLES), 1, ErrorCode.NOT_CONFIGURED, 0)
+    wire.request(Packet(NODE, CAL[0].to_config(0, 2)))
+    assert nak(wire, Packet(NODE, SetAngles(3, (10000, 10000)))).channel == 1
+
+
+def test_config_refusals_keep_the_old_calibration(wire) -> None:
+    configure(wire)
+    good = CAL[0].to_config(0, 1)
+    for bad in ({"pulse_max_us": 400}, {"angle_max": good.angle_min}, {"rate_limit": 0},
+                {"adc_max": good.adc_min}):
+        msg = Config(**{**good.__dict__, **bad, "seq": 7})
+        assert nak(wire, Packet(NODE, msg)) == Nak(int(MsgType.CONFIG), 7, ErrorCode.OUT_OF_RANGE, 0)
+    assert nak(wire, Packet(NODE, CAL[0].to_config(2, 8))) == Nak(int(MsgType.CONFIG), 8, ErrorCode.OUT_OF_RANGE, 2)
+    # the old calibration stays: still configured, and a target valid under it is accepted
+    assert wire.state().flags & StatusFlag.CONFIGURED
+    assert wire.request(Packet(NODE, SetAngles(9, (10000, 10000)))) == Packet(NODE, Ack(int(MsgType.SET_ANGLES), 9))
+
+
+def test_config_is_refused_when_it_excludes_the_held_position(wire) -> None:
+    configure(wire)
+    wire.request(Packet(NODE, SetAngles(1, (10000, 10000))))
+    wire.state(lambda s: not s.flags & StatusFlag.MOVING and s.seq == 1, 10)
+    narrow = Config(**{**CAL[0].to_config(0, 5).__dict__, "angle_min": 15000})
+    assert nak(wire, Packet(NODE, narrow)) == Nak(int(MsgType.CONFIG), 5, ErrorCode.OUT_OF_RANGE, 0)
+
+
+def test_out_of_range_and_wrong_count_apply_nothing(wire) -> None:
+    configure(wire)
+    assert nak(wire, Packet(NODE, SetAngles(2, (10000, 31000)))) == Nak(
+        int(MsgType.SET_ANGLES), 2, ErrorCode.OUT_OF_RANGE, 1)
+    assert nak(wire, Packet(NODE, SetAngles(3, (1000, 10000)))).channel == 0
+    assert nak(wire, Packet(NODE, SetAngles(4, (10000,)))).code is ErrorCode.BAD_LENGTH
+    s = wire.state()
+    assert s.seq == 0 and not s.flags & StatusFlag.TARGET_VALID
+
+
+def test_corrupt_oversize_and_untrusted_frames_are_nakked_bad_crc(wire) -> None:
+    bad_crc = Nak(0, 0, ErrorCode.BAD_CRC, NO_CHANNEL)
+    frame = bytearray(encode_packet(Packet(NODE, Ping())))
+    frame[2] ^= 0x10  # a flipped bit: CRC mismatch
+    for junk in (bytes(frame), b"\x05\x01\x02\x03\x00", b"\x02\x01\x00",  # COBS code past the end, too short
+                 bytes(range(1, 101)) + b"\x00"):  # oversize: 100 bytes without a delimiter
+        wire.send(junk)
+        assert wire.reply() == Packet(NODE, bad_crc), junk
+    wire.nothing_before_pong()  # back in sync after each
+
+
+def test_trusted_errors_carry_type_and_seq(wire) -> None:
+    configure(wire)
+    wire.send(encode_frame(bytes((1, 0x77, NODE, 9, 0))))
+    assert wire.reply() == Packet(NODE, Nak(0x77, 9, ErrorCode.UNKNOWN_TYPE, NO_CHANNEL))
+    wire.send(encode_frame(bytes((2, 0x01, NODE))))
+    assert wire.reply() == Packet(NODE, Nak(0x01, 0, ErrorCode.BAD_VERSION, NO_CHANNEL))
+    wire.send(encode_frame(bytes((1, 0x20, NODE, 5, 0, 1))))  # CONFIG of 3 bytes
+    assert wire.reply() == Packet(NODE, Nak(0x20, 5, ErrorCode.BAD_LENGTH, NO_CHANNEL))
+    wire.send(encode_frame(bytes((1, 0x31, NODE, 6, 0, 2))))  # ESTOP engage=2
+    assert wire.reply() == Packet(NODE, Nak(0x31, 6, ErrorCode.OUT_OF_RANGE, NO_CHANNEL))
+    wire.send(encode_frame(bytes((1, 0x11, NODE, 1, 0, 0))))  # a STATE of 3 bytes: bad length
+    assert wire.reply() == Packet(NODE, Nak(0x11, 1, ErrorCode.BAD_LENGTH, NO_CHANNEL))
+    # well-formed node -> host types, and errors of frames for another node, are ignored
+    wire.send(encode_packet(Packet(NODE, State(1, StatusFlag.NONE, (0, 0)))))
+    wire.send(encode_packet(Packet(NODE, Ack(1, 2))))
+    wire.send(encode_frame(bytes((1, 0x77, NODE + 1, 9, 0))))
+    wire.nothing_before_pong()
+
+
+def test_estop_latches_holds_where_it_is_and_refuses_targets_until_released(wire) -> None:
+    configure(wire)
+    assert wire.request(Packet(NODE, SetAngles(1, (10000, 10000)))).message == Ack(int(MsgType.SET_ANGLES), 1)
+    moving = wire.state(lambda s: s.flags & StatusFlag.MOVING)  # on its way to 1.0 rad at 1 rad/s
+    assert wire.request(Packet(NODE, Estop(2, True))) == Packet(NODE, Ack(int(MsgType.ESTOP), 2))
+    held = wire.state(lambda s: s.flags & StatusFlag.ESTOP and not s.flags & StatusFlag.MOVING)
+    assert abs(held.angles[0] - 10000) > 1000, (moving, held)  # stopped short of the target
+    assert nak(wire, Packet(NODE, SetAngles(3, (12000, 12000)))).code is ErrorCode.ESTOPPED
+    since = time.monotonic()
+    later = wire.state(lambda s: time.monotonic() - since > 0.3)
+    assert abs(later.angles[0] - held.angles[0]) < 100 and later.seq == 1
+    assert wire.request(Packet(NODE, Estop(4, False))) == Packet(NODE, Ack(int(MsgType.ESTOP), 4))
+    assert not wire.state(lambda s: not s.flags & StatusFlag.ESTOP).flags & StatusFlag.ESTOP
+    assert wire.request(Packet(NODE, SetAngles(5, (12000, 12000)))).message == Ack(int(MsgType.SET_ANGLES), 5)
+
+
+def test_slew_at_the_rate_limit_and_watchdog_hold(wire) -> None:
+    configure(wire)
+    wire.request(Packet(NODE, SetAngles(1, (10000, 10000))))
+    for _ in range(200):  # heartbeats until it got there (1 rad/s)
+        wire.send(encode_packet(Packet(NODE, Heartbeat())))
+        s = wire.state(timeout=REPLY_S)
+        if not s.flags & StatusFlag.MOVING and all(abs(a - 10000) < 175 for a in s.angles):
+            break
+    else:
+        raise AssertionError("did not reach 1.0 rad")
+    # 1.0 -> 2.0 rad at 1 rad/s: about 1 s of travel; heartbeats keep the watchdog quiet
+    assert wire.request(Packet(NODE, SetAngles(2, (20000, 20000)))).message == Ack(int(MsgType.SET_ANGLES), 2)
+    t0 = time.monotonic()
+    midway = None
+    while True:
+        wire.send(encode_packet(Packet(NODE, Heartbeat())))
+        s = wire.state(timeout=REPLY_S)
+        if midway is None and s.angles[0] >= 15000:
+            midway = time.monotonic() - t0
+        if not s.flags & StatusFlag.MOVING:
+            break
+        assert time.monotonic() - t0 < 5, "still moving after 5 s"
+    travel = time.monotonic() - t0
+    # 1 rad at 1 rad/s; upper bounds leave room for a loaded machine delaying the STATEs
+    assert midway is not None and 0.4 <= midway <= 1.2, midway
+    assert 0.95 <= travel <= 2.5, travel
+    assert s.flags & StatusFlag.WATCHDOG == 0
+    # silence: the node holds where it is and flags WATCHDOG
+    wire.request(Packet(NODE, SetAngles(3, (12000, 12000))))
+    silent = time.monotonic()
+    s = wire.state(lambda s: s.flags & StatusFlag.WATCHDOG, 3)
+    assert 0.45 <= time.monotonic() - silent  # not before half a second of silence
+    held = s.angles[0]
+    tripped = time.monotonic()
+    later = wire.state(lambda s: time.monotonic() - tripped > 0.3, 2)  # the hold lasts
+    assert held > 12000 + 500 and abs(later.angles[0] - held) < 100  # stopped well short of 1.2 rad
+    assert not later.flags & StatusFlag.MOVING
+    wire.send(encode_packet(Packet(NODE, Heartbeat())))
+    assert not wire.state(lambda s: not s.flags & StatusFlag.WATCHDOG).flags & StatusFlag.WATCHDOG
+
+
+def test_measured_angles_follow_the_target_within_a_degree(wire) -> None:
+    configure(wire)
+    target = (math.radians(60), math.radians(150))
+    seq_ack = wire.request(Packet(NODE, SetAngles.from_rad(1, target)))
+    assert seq_ack.message == Ack(int(MsgType.SET_ANGLES), 1)
+    for _ in range(400):
+        wire.send(encode_packet(Packet(NODE, Heartbeat())))
+        s = wire.state()
+        if not s.flags & StatusFlag.MOVING and all(
+                abs(a - t) < math.radians(1) for a, t in zip(s.angles_rad, target, strict=True)):
+            break
+    else:
+        raise AssertionError(f"measured {s.angles_rad}, target {target}")
