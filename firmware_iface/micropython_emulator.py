@@ -82,6 +82,7 @@ class FirmwareView:
         self.watchdog_trips = 0
         self.naks_sent = 0
         self.states = 0
+        self.started = False
         self.flags = StatusFlag.NONE
         self._commanded: tuple[float | None, ...] = (None,) * channel_count
         self._targets: tuple[float | None, ...] = (None,) * channel_count
@@ -101,7 +102,9 @@ class FirmwareView:
         """Parse one observer line (see firmware/host/host_main.py)."""
         kind, _, rest = line.partition(" ")
         f = rest.split()
-        if kind == "S":
+        if kind == "R":
+            self.started = True
+        elif kind == "S":
             self.states += 1
             self._last_tick = int(f[0]) / 1000
             self.flags = StatusFlag(int(f[1]))
@@ -171,7 +174,7 @@ class MicroPythonEmulator:
         self._spawn()
         self._thread = threading.Thread(target=self._run, name=f"mpy-emulator-{self.node_id}", daemon=True)
         self._thread.start()
-        if not self.wait_for(lambda n: n.states > 0 if self._observe else True, self._start_timeout_s):
+        if not self.wait_for(lambda n: n.states > 0 if self._observe else n.started, self._start_timeout_s):
             self.stop()
             raise RuntimeError(f"firmware under micropython did not start: {self.stderr_tail()}")
         return self
@@ -215,7 +218,8 @@ class MicroPythonEmulator:
             self._reopens += 1
             self._cond.notify_all()
         os.write(self._wake_w, b"x")
-        if node is not None and self._observe and not self.wait_for(lambda n: n.states > 0, self._start_timeout_s):
+        if node is not None and not self.wait_for(lambda n: n.states > 0 if self._observe else n.started,
+                                                  self._start_timeout_s):
             raise RuntimeError(f"firmware under micropython did not restart: {self.stderr_tail()}")
 
     @property
@@ -390,7 +394,7 @@ class MicroPythonEmulator:
             *lines, self._stderr_buf = self._stderr_buf.split(b"\n")
             for raw in lines:
                 text = raw.decode(errors="replace")
-                if text[:1] in ("S", "A", "C", "N", "W", "H") and text[1:2] == " ":
+                if text == "R" or (text[:1] in ("S", "A", "C", "N", "W", "H") and text[1:2] == " "):
                     self.node.feed(text)
                 elif text.startswith("WDT "):
                     self.node.feed(text)

@@ -187,6 +187,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=None, metavar="N", help="simulator noise seed")
     p.add_argument("--start-in", type=float, default=None, metavar="SECONDS", help="delay before the plan starts")
     p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS", help="logging after the plan ends")
+    p.add_argument("--emulate", choices=("model", "micropython"), default=None,
+                   help="the servo gateway's emulated nodes: 'model' (CPython model, default) or "
+                        "'micropython' (the reference firmware under the micropython interpreter)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_demo)

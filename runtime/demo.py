@@ -72,11 +72,14 @@ class DemoSettings:
     plan_timeout: float = 300.0
     stop_timeout: float = 5.0
     gateway: bool | None = None  # None: when the vehicle has unpowered cells and the gateway exists
+    emulate: str = "model"  # the gateway's emulated nodes: "model" or "micropython" (the firmware)
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
         if self.method not in ("ocp", "linear"):
             raise BadInput(f"--method: '{self.method}' is not one of: ocp, linear")
+        if self.emulate not in ("model", "micropython"):
+            raise BadInput(f"--emulate: '{self.emulate}' is not one of: model, micropython")
         for name in ("rate_hz", "startup_timeout", "plan_timeout", "stop_timeout"):
             if not getattr(self, name) > 0:
                 raise BadInput(f"demo: {name} must be > 0, got {getattr(self, name)}")
@@ -92,7 +95,8 @@ def settings_from_args(args: Any) -> DemoSettings:
     out = getattr(args, "out", None)
     if out is None:
         out = Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    extra = {k: getattr(args, k) for k in ("seed", "start_in", "settle_s") if getattr(args, k, None) is not None}
+    extra = {k: getattr(args, k) for k in ("seed", "start_in", "settle_s", "emulate")
+             if getattr(args, k, None) is not None}
     return DemoSettings(scenario=scenario, out=Path(out), method=method, notes=tuple(notes), **extra)
 
 
@@ -277,7 +281,7 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
                 for c in vehicle.powered_ids:
                     children.spawn(f"agent{c}", ["agent", "--cell", str(c), "--vehicle", str(vehicle_file), *cargs])
                 if use_gateway:
-                    children.spawn("gateway", ["gateway", "--emulate", "--map", str(SERVO_MAP), "--vehicle", vehicle.name, *cargs])
+                    children.spawn("gateway", ["gateway", "--emulate", settings.emulate, "--map", str(SERVO_MAP), "--vehicle", vehicle.name, *cargs])
                 need_alive = {keys.ALIVE_PLANNER, *(keys.alive_agent_key(c) for c in vehicle.powered_ids)}
                 if use_gateway:
                     need_alive.add(keys.ALIVE_GATEWAY)

@@ -16,6 +16,7 @@ def _default_map() -> str:
 
 
 EMULATED_LINES = ("tcp", "pty")
+EMULATED_NODES = ("model", "micropython")
 
 
 def register(subparsers) -> None:
@@ -30,8 +31,11 @@ def register(subparsers) -> None:
     src.add_argument("--port", action="append", metavar="[NODE=]DEVICE",
                      help="serial device of a node; NODE= may be omitted for a one-node vehicle; "
                           "repeat for several nodes")
-    src.add_argument("--emulate", action="store_true",
-                     help="run the firmware emulator instead of real ports (see --emulate-line)")
+    src.add_argument("--emulate", nargs="?", const="model", choices=EMULATED_NODES, default=None,
+                     help="emulated nodes instead of real ports: 'model' (the CPython model of the "
+                          "firmware, default) or 'micropython' (the reference firmware of "
+                          "firmware/esp32c3 under the micropython interpreter, loopback TCP only); "
+                          "see --emulate-line")
     default_map = _default_map()
     p.add_argument("--map", default=default_map, help=f"servo map file (default: the shipped {default_map})")
     p.add_argument("--vehicle", default=None, help="vehicle table of the map (default: its default_vehicle)")
@@ -91,6 +95,8 @@ def run_gateway_command(args: argparse.Namespace) -> int:
     from runtime.gateway_zenoh import serve_gateway
     from runtime.zenoh_bridge import open_session, session_config_from_args
 
+    if args.emulate == "micropython" and args.emulate_line != "tcp":
+        raise BadInput(f"--emulate-line {args.emulate_line}: --emulate micropython runs on 'tcp' only")
     if not 0.0 <= args.emulate_corrupt < 1.0:
         raise BadInput(f"--emulate-corrupt {args.emulate_corrupt}: must be in [0, 1)")
     if not 0.0 < args.period <= 1.0:
@@ -116,12 +122,18 @@ def run_gateway_command(args: argparse.Namespace) -> int:
             ports = {}
             for node in servo_map.nodes:
                 firmware = FirmwareNode(node, len(servo_map.channels(node)), seed=node)
-                emu = (PtyEmulator(str(tmp / f"ttyELBOW{node}"), firmware, corrupt=args.emulate_corrupt, seed=node)
-                       if args.emulate_line == "pty" else
-                       SocketEmulator(firmware, corrupt=args.emulate_corrupt, seed=node))
+                emu: Any
+                if args.emulate == "micropython":
+                    emu = _micropython_node(firmware, args.emulate_corrupt)
+                elif args.emulate_line == "pty":
+                    emu = PtyEmulator(str(tmp / f"ttyELBOW{node}"), firmware, corrupt=args.emulate_corrupt, seed=node)
+                else:
+                    emu = SocketEmulator(firmware, corrupt=args.emulate_corrupt, seed=node)
                 stack.enter_context(emu)
                 ports[node] = emu.path
-                print(f"atugv gateway: emulating node {node} on {emu.path}", file=sys.stderr)
+                pid = getattr(emu, "pid", None)
+                print(f"atugv gateway: emulating node {node} on {emu.path}"
+                      + (f" (micropython pid {pid})" if pid is not None else ""), file=sys.stderr, flush=True)
         else:
             ports = parse_ports(args.port, servo_map.nodes)
         drivers = {}
@@ -132,3 +144,13 @@ def run_gateway_command(args: argparse.Namespace) -> int:
         serve_gateway(session, servo_map, drivers, stop, on_status=log_status,
                       config=GatewayConfig(period_s=args.period))
     return 0
+
+
+def _micropython_node(firmware: Any, corrupt: float) -> Any:
+    """A ``MicroPythonEmulator`` of ``firmware``'s node; ``BadInput`` when micropython is missing."""
+    from firmware_iface.micropython_emulator import MicroPythonEmulator, MicroPythonMissing
+
+    try:
+        return MicroPythonEmulator(firmware, corrupt=corrupt, seed=firmware.node_id, observe=False)
+    except MicroPythonMissing as exc:
+        raise BadInput(f"--emulate micropython: {exc}") from None

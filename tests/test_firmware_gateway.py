@@ -334,3 +334,42 @@ def test_killed_gateway_process_trips_the_node_watchdog(tmp_path, endpoint) -> N
             proc.wait(timeout=10)
         proc.stderr.close()
         emu.stop()
+
+
+def test_gateway_process_drives_the_micropython_firmware(endpoint) -> None:
+    """``atugv gateway --emulate micropython``: setpoints reach the reference firmware under the
+    real interpreter and its simulated pots report them; SIGTERM leaves no firmware process."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "atugv_cli", "gateway", "--emulate", "micropython", "--map", str(MAP),
+         "--listen", endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.readline()
+        assert "micropython pid" in first, first
+        fw_pid = int(first.rsplit("pid ", 1)[1].rstrip(")\n"))
+        with open_session(peer_settings(connect=[endpoint])) as session:
+            probe = Probe(session)
+            try:
+                probe.wait_state("idle", 20)
+                probe.arm("p1")
+                target = {"4-1": 1.45, "4-2": 1.65}
+                assert probe.stream_until("p1", target, probe.measured_close_to(target), 10), probe.elbows
+                probe.wait_state("running")
+            finally:
+                probe.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=15) == 0
+        with pytest.raises(ProcessLookupError):
+            os.kill(fw_pid, 0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        proc.stderr.close()
+
+
+def test_gateway_micropython_refuses_a_pty_line() -> None:
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "gateway", "--emulate", "micropython",
+                           "--emulate-line", "pty"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].endswith("--emulate-line pty: --emulate micropython runs on 'tcp' only")
+    assert "Traceback" not in proc.stderr

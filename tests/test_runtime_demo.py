@@ -29,16 +29,20 @@ from runtime.runlog import read_runlog
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
-def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linear") -> list[str]:
+def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linear",
+             emulate: str = "model") -> list[str]:
     return [sys.executable, "-m", "atugv_cli", "demo", scenario, "--method", method, "--out", str(out),
-            "--listen", f"tcp/127.0.0.1:{free_port()}"]
+            "--emulate", emulate, "--listen", f"tcp/127.0.0.1:{free_port()}"]
 
 
 SCENARIOS = [
-    pytest.param(("paper_simulation", "linear", 150, False), id="paper_simulation-linear"),
-    pytest.param(("door", "ocp", 600, False), id="door-ocp"),  # the README's main job, end to end
-    # the same with both cores kept busy (what a planner solving beside the streamer does)
-    pytest.param(("door", "ocp", 600, True), id="door-ocp-busy"),
+    pytest.param(("paper_simulation", "linear", 150, False, "model"), id="paper_simulation-linear"),
+    # the README's main job, end to end, its gateway driving the reference firmware itself
+    # (firmware/esp32c3 under the micropython interpreter)
+    pytest.param(("door", "ocp", 600, False, "micropython"), id="door-ocp-micropython"),
+    # the same with both cores kept busy (what a planner solving beside the streamer does), on
+    # the CPython model of the firmware
+    pytest.param(("door", "ocp", 600, True, "model"), id="door-ocp-busy"),
 ]
 
 
@@ -63,10 +67,11 @@ def assert_reaped(summary):
 
 @pytest.fixture(scope="module", params=SCENARIOS)
 def run(request, tmp_path_factory):
-    scenario, method, timeout, busy = request.param
+    scenario, method, timeout, busy, emulate = request.param
     out = tmp_path_factory.mktemp("demo") / scenario
     with busy_cores(2 if busy else 0) as spinners:
-        proc = subprocess.run(demo_cmd(out, scenario, method), capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(demo_cmd(out, scenario, method, emulate), capture_output=True, text=True,
+                              timeout=timeout)
         assert all(p.poll() is None for p in spinners), "a busy loop ended before the demo did"
     return proc, out
 

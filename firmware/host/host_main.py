@@ -42,4 +42,5 @@ class StderrObserver:
             self.out.write("H %d %d\n" % (gc.mem_free(), gc.mem_alloc()))
 
 
+sys.stderr.write("R\n")  # started (the line, fd 0, is open: bytes sent meanwhile wait there)
 app.main(None if "--quiet" in sys.argv else StderrObserver())
