@@ -25,7 +25,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
@@ -88,7 +87,8 @@ class FirmwareView:
         self._targets: tuple[float | None, ...] = (None,) * channel_count
         self._last_contact: float | None = None
         self._last_tick: float | None = None
-        self.heap_free: list[int] = []  # gc.mem_free() samples, one per second
+        self.heap_free: list[int] = []  # gc.mem_free() once a second, garbage included (bytes)
+        self.heap_live_free: list[int] = []  # the same right after a gc.collect() (bytes)
         self.wdt_late: list[int] = []  # hardware-watchdog feed gaps over its timeout (ms)
 
     def positions_rad(self) -> tuple[float | None, ...]:
@@ -124,6 +124,7 @@ class FirmwareView:
             self.flags |= StatusFlag.WATCHDOG
         elif kind == "H":
             self.heap_free.append(int(f[0]))
+            self.heap_live_free.append(int(f[1]))
         elif kind == "WDT":
             self.wdt_late.append(int(f[1]))
 

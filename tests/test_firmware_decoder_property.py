@@ -5,7 +5,6 @@ errors (kind, and type/node/seq when the CRC passed), in the same order."""
 from __future__ import annotations
 
 import subprocess
-from pathlib import Path
 
 import pytest
 from hypothesis import example, given, settings

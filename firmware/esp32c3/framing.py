@@ -10,7 +10,6 @@ returns a preallocated memoryview of exactly those bytes (slicing would allocate
 from array import array
 
 from micropython import const
-
 from wire import E_COBS, E_CRC, E_OVERSIZE, E_TOO_SHORT, MAX_WIRE
 
 _LIMIT = const(65)  # MAX_WIRE - 1: bytes a frame may have before its delimiter

@@ -9,10 +9,8 @@ applied targets, contacts, NAKs, watchdog trips and the commanded angles.
 
 import time
 
-from micropython import const
-
 import wire
-from channel import Channel
+from micropython import const
 from wire import (
     BROADCAST,
     E_CRC,

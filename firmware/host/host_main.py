@@ -1,6 +1,6 @@
 """Host entry of the firmware under the MicroPython unix port: the board's ``app.main`` with an
-observer that reports on stderr what the harness checks (
-one line per event, see ``StderrObserver``)."""
+observer that reports on stderr what the harness checks (one line per event, see
+``StderrObserver``); ``--quiet``: the heap lines only."""
 
 import gc
 import sys
@@ -8,14 +8,39 @@ import sys
 import app
 
 
-class StderrObserver:
-    """Lines: ``A ms seq t...`` applied targets, ``C ms`` contact, ``N code`` NAK sent,
-    ``W ms last_contact_ms`` watchdog trip, ``S ms flags cmd... | tgt...`` at each STATE
-    (commanded/targets in 1e-6 rad, ``-`` without a target), ``H free alloc`` heap every 50th STATE."""
+class HeapObserver:
+    """Only ``H free live_free`` once a second (every 50th STATE): ``gc.mem_free()`` as the loop
+    left it (garbage included: the high-water mark) and after a ``gc.collect()`` (live data
+    only: a leak shows as a downward trend)."""
 
     def __init__(self):
         self.out = sys.stderr
         self.states = 0
+
+    def applied(self, now, seq, frame, off, count):
+        pass
+
+    def contact(self, now):
+        pass
+
+    def nak(self, code):
+        pass
+
+    def tripped(self, now, last_contact):
+        pass
+
+    def state(self, now, flags, channels):
+        self.states += 1
+        if self.states % 50 == 1:
+            free = gc.mem_free()
+            gc.collect()
+            self.out.write("H %d %d\n" % (free, gc.mem_free()))
+
+
+class StderrObserver(HeapObserver):
+    """Lines: ``A ms seq t...`` applied targets, ``C ms`` contact, ``N code`` NAK sent,
+    ``W ms last_contact_ms`` watchdog trip, ``S ms flags cmd... | tgt...`` at each STATE
+    (commanded/targets in 1e-6 rad, ``-`` without a target), and the heap lines of ``HeapObserver``."""
 
     def applied(self, now, seq, frame, off, count):
         vals = []
@@ -34,13 +59,11 @@ class StderrObserver:
         self.out.write("W %d %d\n" % (now, last_contact))
 
     def state(self, now, flags, channels):
+        HeapObserver.state(self, now, flags, channels)
         cmd = " ".join(str(c.commanded) if c.has_target else "-" for c in channels)
         tgt = " ".join(str(c.target) if c.has_target else "-" for c in channels)
         self.out.write("S %d %d %s | %s\n" % (now, flags, cmd, tgt))
-        self.states += 1
-        if self.states % 50 == 1:
-            self.out.write("H %d %d\n" % (gc.mem_free(), gc.mem_alloc()))
 
 
 sys.stderr.write("R\n")  # started (the line, fd 0, is open: bytes sent meanwhile wait there)
-app.main(None if "--quiet" in sys.argv else StderrObserver())
+app.main(HeapObserver() if "--quiet" in sys.argv else StderrObserver())
