@@ -2,6 +2,10 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+# ESP32-C3 MicroPython stubs for the firmware's type check, in a folder of their own (installed
+# into site-packages they would shadow the standard library)
+C3_STUBS := $(VENV)/c3-stubs
+C3_STUBS_PIN := micropython-esp32-esp32_generic_c3-stubs==1.29.0.post1
 
 .PHONY: run test test-fast lint typecheck bench clean
 
@@ -17,8 +21,14 @@ run: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-typecheck: $(STAMP)
+$(C3_STUBS)/.stamp: Makefile | $(STAMP)
+	rm -rf $(C3_STUBS)
+	$(PY) -m pip install -q --target $(C3_STUBS) $(C3_STUBS_PIN)
+	touch $@
+
+typecheck: $(STAMP) $(C3_STUBS)/.stamp
 	$(VENV)/bin/mypy
+	MYPYPATH=$(C3_STUBS) $(VENV)/bin/mypy --config-file firmware/mypy-c3.ini firmware/esp32c3
 
 test: lint typecheck
 	$(PY) -m pytest -q
@@ -34,6 +44,7 @@ bench: $(STAMP)
 	$(PY) bench/serial_line_bench.py
 	$(PY) bench/scaling_bench.py
 	$(PY) bench/map_bench.py
+	$(PY) bench/firmware_bench.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

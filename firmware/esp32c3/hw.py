@@ -77,7 +77,7 @@ class UsbLine:
         while n + size <= len(buf):
             got = 0
             for _ in self.poller.ipoll(0):
-                got = self.rx.readinto(one) or 0
+                got = self.rx.readinto(one) or 0  # type: ignore[union-attr]  # MicroPython stdio streams have it
                 break
             if not got:
                 break
