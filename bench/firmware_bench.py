@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--soak-s", type=float, default=600.0, help="soak length (s, default 600; 0: none)")
     parser.add_argument("--results", default=str(Path(__file__).resolve().parent / "RESULTS.md"))
     args = parser.parse_args(argv)
-    reps = 500 if args.quick else 5000
+    reps = 500 if args.quick else 2000  # the probe keeps every sample in a 160 KB heap
     fw = firmware_probe(reps)
     model = model_baseline(reps)
     rtt = round_trips(100 if args.quick else 1000)
