@@ -34,8 +34,22 @@ from firmware_iface.emulator import LineStats, _Corrupter
 from firmware_iface.firmware_model import AppliedTargets
 from firmware_iface.protocol import StatusFlag
 
-FIRMWARE_DIR = Path(__file__).resolve().parents[1] / "firmware" / "esp32c3"
-HOST_DIR = Path(__file__).resolve().parents[1] / "firmware" / "host"
+
+def firmware_root() -> Path:
+    """The folder holding ``esp32c3/`` and ``host/``: package data, or the checkout's ``firmware/``."""
+    try:
+        from importlib.resources import files
+
+        found = Path(str(files("atugv_firmware")))
+        if (found / "esp32c3" / "node.py").is_file():
+            return found
+    except (ModuleNotFoundError, TypeError):
+        pass
+    return Path(__file__).resolve().parents[1] / "firmware"
+
+
+FIRMWARE_DIR = firmware_root() / "esp32c3"
+HOST_DIR = firmware_root() / "host"
 HEAPSIZE = "160K"  # MicroPython heap of the unix port: roughly what the C3 build leaves free
 _FINE_RAD = 1e-6  # rad per commanded/target unit in the observer's lines
 
