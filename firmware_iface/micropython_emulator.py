@@ -11,6 +11,13 @@ pty: a pty hands every write to a kernel worker that a loaded machine starves (r
 to 1.9 s, bench/RESULTS.md); socket writes wake the reader directly. The firmware's observer
 lines on stderr (applied targets, contacts, NAKs, watchdog trips, commanded angles, heap)
 feed ``FirmwareView``, which answers the questions tests ask of ``FirmwareNode``.
+
+``direct=True`` takes the bridge out of the data path: the stand-in's UART listens on the TCP
+port itself and the host connects straight to the firmware process (two process wake-ups per
+round trip instead of four; no GIL of the host process in between). The gateway uses it; it has
+no line corruption and no ``close_line``. The bridged line (default) has both, for the link and
+conformance tests. Both held in the door demo on two busy cores once the firmware process stayed
+in the host's session (see ``_spawn``).
 """
 
 from __future__ import annotations
@@ -52,6 +59,16 @@ FIRMWARE_DIR = firmware_root() / "esp32c3"
 HOST_DIR = firmware_root() / "host"
 HEAPSIZE = "160K"  # MicroPython heap of the unix port: roughly what the C3 build leaves free
 _FINE_RAD = 1e-6  # rad per commanded/target unit in the observer's lines
+
+
+def _free_port() -> int:
+    """A currently free loopback TCP port (never Zenoh's 7447)."""
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        if port != 7447:
+            return port
 
 
 class MicroPythonMissing(RuntimeError):
@@ -96,6 +113,7 @@ class FirmwareView:
         self.naks_sent = 0
         self.states = 0
         self.started = False
+        self.listening = False  # a direct line: the firmware's own TCP listener is up
         self.flags = StatusFlag.NONE
         self._commanded: tuple[float | None, ...] = (None,) * channel_count
         self._targets: tuple[float | None, ...] = (None,) * channel_count
@@ -118,6 +136,8 @@ class FirmwareView:
         f = rest.split()
         if kind == "R":
             self.started = True
+        elif kind == "L":
+            self.listening = True
         elif kind == "S":
             self.states += 1
             self._last_tick = int(f[0]) / 1000
@@ -155,7 +175,9 @@ class MicroPythonEmulator:
 
     def __init__(self, node: NodeIdentity, *, port: int = 0, corrupt: float = 0.0, seed: int = 0,
                  sim: str = "", heapsize: str = HEAPSIZE, observe: bool = True,
-                 micropython: str | None = None, start_timeout_s: float = 10.0) -> None:
+                 micropython: str | None = None, start_timeout_s: float = 10.0, direct: bool = False) -> None:
+        if direct and corrupt:
+            raise ValueError("a direct line has no corruption: use the bridged line (direct=False)")
         self.node_id = node.node_id
         self.channel_count = node.channel_count
         self._port = port
@@ -166,6 +188,7 @@ class MicroPythonEmulator:
         self._observe = observe
         self._exe = micropython or find_micropython()
         self._start_timeout_s = start_timeout_s
+        self._direct = direct
         self._cond = threading.Condition()
         self._tmp = tempfile.TemporaryDirectory(prefix="atugv-mpy-")
         self._control = Path(self._tmp.name) / "faults"
@@ -185,11 +208,16 @@ class MicroPythonEmulator:
 
     # --- life cycle --------------------------------------------------------------------------
     def start(self) -> "MicroPythonEmulator":
-        self._open_listener()
+        if self._direct:
+            if not self._port:
+                self._port = _free_port()
+            self.path = f"socket://127.0.0.1:{self._port}"
+        else:
+            self._open_listener()
         self._spawn()
         self._thread = threading.Thread(target=self._run, name=f"mpy-emulator-{self.node_id}", daemon=True)
         self._thread.start()
-        if not self.wait_for(lambda n: n.states > 0 if self._observe else n.started, self._start_timeout_s):
+        if not self.wait_for(self._ready, self._start_timeout_s):
             self.stop()
             raise RuntimeError(f"firmware under micropython did not start: {self.stderr_tail()}")
         return self
@@ -215,31 +243,39 @@ class MicroPythonEmulator:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def _ready(self, view: FirmwareView) -> bool:
+        return (view.states > 0 if self._observe else view.started) and (view.listening or not self._direct)
+
     def close_line(self) -> None:
+        if self._direct:
+            raise NotImplementedError("a direct line cannot be closed without the node: use direct=False")
         with self._cond:
             self._close_listener()
             self._cond.notify_all()
         os.write(self._wake_w, b"x")
 
     def reopen_line(self, node: NodeIdentity | None = None) -> None:
+        if self._direct and node is None:
+            raise NotImplementedError("a direct line is only reopened with a power cycle (node=...)")
         with self._cond:
-            self._close_listener()
+            if not self._direct:
+                self._close_listener()
             if node is not None:
                 self._kill()
                 self.node_id, self.channel_count = node.node_id, node.channel_count
                 self.node = FirmwareView(self.node_id, self.channel_count)
                 self._spawn()
-            self._open_listener()
+            if not self._direct:
+                self._open_listener()
             self._reopens += 1
             self._cond.notify_all()
         os.write(self._wake_w, b"x")
-        if node is not None and not self.wait_for(lambda n: n.states > 0 if self._observe else n.started,
-                                                  self._start_timeout_s):
+        if node is not None and not self.wait_for(self._ready, self._start_timeout_s):
             raise RuntimeError(f"firmware under micropython did not restart: {self.stderr_tail()}")
 
     @property
     def line_open(self) -> bool:
-        return self._listener is not None
+        return self._direct or self._listener is not None
 
     @property
     def pid(self) -> int | None:
@@ -276,6 +312,10 @@ class MicroPythonEmulator:
 
     # --- internals ---------------------------------------------------------------------------
     def _spawn(self) -> None:
+        """Start the firmware process: its own process group (a terminal's Ctrl-C is for the host,
+        which stops it), but the host's session. A session of its own (``start_new_session``)
+        puts it in its own scheduler autogroup, and on a loaded machine that starved it: main
+        loop stalls of 0.3-2.8 s in the door demo on busy cores, none without."""
         cfg_dir = Path(self._tmp.name) / "config"
         cfg_dir.mkdir(exist_ok=True)
         (cfg_dir / "config.py").write_text(node_config(self.node_id, self.channel_count))
@@ -283,13 +323,19 @@ class MicroPythonEmulator:
                    MICROPYPATH=os.pathsep.join((str(cfg_dir), str(HOST_DIR), str(FIRMWARE_DIR))),
                    ATUGV_SIM=",".join(x for x in (f"seed={self._seed + 1}", self._sim) if x),
                    ATUGV_SIM_CONTROL=str(self._control))
-        ours, theirs = socket.socketpair()
-        theirs.setblocking(False)  # the firmware's reads return what is there, as UART(timeout=0)
         args = [self._exe, "-X", f"heapsize={self._heapsize}", str(HOST_DIR / "host_main.py")]
         if not self._observe:
             args.append("--quiet")
+        if self._direct:
+            env["ATUGV_SIM_LISTEN"] = str(self._port)
+            self._proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.PIPE, env=env, process_group=0)
+            self._stderr_buf = b""
+            return
+        ours, theirs = socket.socketpair()
+        theirs.setblocking(False)  # the firmware's reads return what is there, as UART(timeout=0)
         self._proc = subprocess.Popen(args, stdin=theirs.fileno(), stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.PIPE, env=env, start_new_session=True)
+                                      stderr=subprocess.PIPE, env=env, process_group=0)
         theirs.close()
         ours.setblocking(False)
         self._fw_sock = ours
@@ -409,7 +455,7 @@ class MicroPythonEmulator:
             *lines, self._stderr_buf = self._stderr_buf.split(b"\n")
             for raw in lines:
                 text = raw.decode(errors="replace")
-                if text == "R" or (text[:1] in ("S", "A", "C", "N", "W", "H") and text[1:2] == " "):
+                if text == "R" or (text[:1] in ("S", "A", "C", "N", "W", "H", "L") and text[1:2] == " "):
                     self.node.feed(text)
                 elif text.startswith("WDT "):
                     self.node.feed(text)

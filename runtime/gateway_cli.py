@@ -17,6 +17,7 @@ def _default_map() -> str:
 
 EMULATED_LINES = ("tcp", "pty")
 EMULATED_NODES = ("model", "micropython")
+GATEWAY_RETRIES = 5  # resends of a request before a node counts as lost (docs/firmware_protocol.md, section 6)
 
 
 def register(subparsers) -> None:
@@ -139,7 +140,8 @@ def run_gateway_command(args: argparse.Namespace) -> int:
         drivers = {}
         for node, device in ports.items():
             drivers[node] = stack.enter_context(
-                NodeDriver(serial_factory(device, args.baud), node, servo_map.calibrations(node)))
+                NodeDriver(serial_factory(device, args.baud), node, servo_map.calibrations(node),
+                           retries=GATEWAY_RETRIES))
         session = stack.enter_context(open_session(config))
         serve_gateway(session, servo_map, drivers, stop, on_status=log_status,
                       config=GatewayConfig(period_s=args.period))
@@ -151,6 +153,9 @@ def _micropython_node(firmware: Any, corrupt: float) -> Any:
     from firmware_iface.micropython_emulator import MicroPythonEmulator, MicroPythonMissing
 
     try:
-        return MicroPythonEmulator(firmware, corrupt=corrupt, seed=firmware.node_id, observe=False)
+        # direct: the host connects to the firmware process itself (holds on a busy machine);
+        # line corruption needs the bridged line
+        return MicroPythonEmulator(firmware, corrupt=corrupt, seed=firmware.node_id, observe=False,
+                                   direct=corrupt == 0.0)
     except MicroPythonMissing as exc:
         raise BadInput(f"--emulate micropython: {exc}") from None

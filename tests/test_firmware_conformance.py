@@ -1,6 +1,7 @@
 """Protocol conformance on the wire, one suite for both nodes: the CPython model
 (``SocketEmulator``) and the reference firmware under the real MicroPython interpreter
-(``MicroPythonEmulator``), each on a loopback TCP line opened with real pyserial. Raw frames
+(``MicroPythonEmulator``, bridged and direct line), each on a loopback TCP line opened with real
+pyserial. Raw frames
 from the host codec go in; replies are decoded with the host codec (docs/firmware_protocol.md)."""
 
 from __future__ import annotations
@@ -88,12 +89,12 @@ class Wire:
         raise AssertionError(f"no STATE matching; last {self.states[-1:]}")
 
 
-@pytest.fixture(params=["model", "micropython"])
+@pytest.fixture(params=["model", "micropython", "micropython-direct"])
 def node(request):
     if request.param == "model":
         emu = SocketEmulator(FirmwareNode(NODE, 2, seed=1)).start()
-    else:
-        emu = MicroPythonEmulator(FirmwareNode(NODE, 2)).start()
+    else:  # bridged line, or the host connected to the firmware process itself
+        emu = MicroPythonEmulator(FirmwareNode(NODE, 2), direct=request.param.endswith("direct")).start()
     yield emu
     emu.stop()
 

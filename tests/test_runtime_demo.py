@@ -37,12 +37,11 @@ def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linea
 
 SCENARIOS = [
     pytest.param(("paper_simulation", "linear", 150, False, "model"), id="paper_simulation-linear"),
-    # the README's main job, end to end, its gateway driving the reference firmware itself
-    # (firmware/esp32c3 under the micropython interpreter)
-    pytest.param(("door", "ocp", 600, False, "micropython"), id="door-ocp-micropython"),
-    # the same with both cores kept busy (what a planner solving beside the streamer does), on
-    # the CPython model of the firmware
-    pytest.param(("door", "ocp", 600, True, "model"), id="door-ocp-busy"),
+    pytest.param(("door", "ocp", 600, False, "model"), id="door-ocp"),  # the README's main job, end to end
+    # the same with both cores kept busy (what a planner solving beside the streamer does), its
+    # gateway driving the reference firmware itself (firmware/esp32c3 under the micropython
+    # interpreter, one process per node: what a loaded machine can starve)
+    pytest.param(("door", "ocp", 600, True, "micropython"), id="door-ocp-busy-micropython"),
 ]
 
 

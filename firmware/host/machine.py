@@ -3,15 +3,20 @@
 It simulates the board that config.py describes: servo ``k`` on ``SERVO_PINS[k]`` turns toward
 its commanded pulse at a limited speed (limp while no pulse), its potentiometer on
 ``POT_PINS[k]`` reads the shaft position through a linear 12-bit ADC with noise. ``UART`` is
-the host line: file descriptor 0, a non-blocking socket the harness bridges to loopback TCP.
+the host line: file descriptor 0, a non-blocking socket the harness bridges to loopback TCP, or
+with ``ATUGV_SIM_LISTEN=PORT`` a loopback TCP listener of its own (``TcpUart``: the host connects
+straight to the firmware process; ``L PORT`` on stderr once it listens).
 Settings come from the environment (``ATUGV_SIM``: ``key=value,...``, see ``Sim``); pot faults
 are switched at run time through the file ``ATUGV_SIM_CONTROL`` (lines ``pot K ok|stuck|open``).
 Integer arithmetic on the paths the control tick calls (PWM, Pin), so allocation measurements
 of the tick see the firmware's own allocations only.
 """
 
+import io
 import os
 import random
+import select
+import socket
 import sys
 import time
 
@@ -165,10 +170,80 @@ class ADC:
         return self.pot.counts() * 65535 // 4095
 
 
+class TcpUart(io.IOBase):
+    """A UART whose far end is a loopback TCP client (one at a time; a new one replaces it).
+    Pollable (``ioctl`` MP_STREAM_POLL), non-blocking ``readinto``/``write`` as ``UART(timeout=0)``."""
+
+    def __init__(self, port):
+        ls = socket.socket()
+        ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        ls.bind(socket.getaddrinfo("127.0.0.1", port)[0][-1])
+        ls.listen(1)
+        ls.setblocking(False)
+        self.listener = ls
+        self.conn = None
+        self.poller = select.poll()
+        self.poller.register(ls, select.POLLIN)
+
+    def ioctl(self, req, arg):
+        if req != 3:  # MP_STREAM_POLL
+            return -1
+        ready = 0
+        for obj, _ in self.poller.ipoll(0):
+            if obj is self.listener:
+                self._accept()
+            else:
+                ready = arg & select.POLLIN
+        return ready
+
+    def _accept(self):
+        try:
+            conn, _ = self.listener.accept()
+        except OSError:
+            return
+        self._drop()
+        conn.setblocking(False)
+        conn.setsockopt(6, 1, 1)  # IPPROTO_TCP, TCP_NODELAY (not named in the unix port)
+        self.conn = conn
+        self.poller.register(conn, select.POLLIN)
+
+    def _drop(self):
+        if self.conn is not None:
+            self.poller.unregister(self.conn)
+            self.conn.close()
+            self.conn = None
+
+    def readinto(self, buf):
+        if self.conn is None:
+            return None
+        try:
+            n = self.conn.readinto(buf)
+        except OSError:
+            n = 0
+        if n == 0:  # the host closed its port
+            self._drop()
+            return None
+        return n
+
+    def write(self, data):
+        if self.conn is None:
+            return len(data)  # nobody on the line: the bytes are lost, as on a real UART
+        try:
+            return self.conn.write(data)
+        except OSError:
+            self._drop()
+            return len(data)
+
+
 def UART(uart_id, baudrate=115200, tx=-1, rx=-1, timeout=0, rxbuf=256, txbuf=256):
-    """The host line (fd 0, non-blocking): ``readinto`` returns what is there, as on the board."""
+    """The host line: ``readinto`` returns what is there (``timeout=0``), as on the board."""
     if _board.line is None:
-        _board.line = open(0, "r+b")
+        listen = os.getenv("ATUGV_SIM_LISTEN")
+        if listen:
+            _board.line = TcpUart(int(listen))
+            sys.stderr.write("L %s\n" % listen)
+        else:
+            _board.line = open(0, "r+b")
     return _board.line
 
 
