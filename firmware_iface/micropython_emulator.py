@@ -114,6 +114,7 @@ class FirmwareView:
         self.states = 0
         self.started = False
         self.listening = False  # a direct line: the firmware's own TCP listener is up
+        self.pot_modes: dict[int, str] = {}  # pot faults the stand-in applied (channel: mode)
         self.flags = StatusFlag.NONE
         self._commanded: tuple[float | None, ...] = (None,) * channel_count
         self._targets: tuple[float | None, ...] = (None,) * channel_count
@@ -138,6 +139,8 @@ class FirmwareView:
             self.started = True
         elif kind == "L":
             self.listening = True
+        elif kind == "F":  # F pot K MODE
+            self.pot_modes[int(f[1])] = f[2]
         elif kind == "S":
             self.states += 1
             self._last_tick = int(f[0]) / 1000
@@ -281,8 +284,9 @@ class MicroPythonEmulator:
     def pid(self) -> int | None:
         return None if self._proc is None else self._proc.pid
 
-    def set_pot(self, channel: int, mode: str) -> None:
-        """Switch the simulated potentiometer of ``channel`` to ``ok``, ``stuck`` or ``open``."""
+    def set_pot(self, channel: int, mode: str, timeout: float = 5.0) -> None:
+        """Switch the simulated potentiometer of ``channel`` to ``ok``, ``stuck`` or ``open`` and
+        wait (bounded) until the stand-in reports it applied (it reads the file every 100 ms)."""
         if mode not in ("ok", "stuck", "open"):
             raise ValueError(f"pot mode {mode!r}: ok, stuck or open")
         with self._cond:
@@ -291,6 +295,8 @@ class MicroPythonEmulator:
             tmp = self._control.with_suffix(".tmp")
             tmp.write_text("\n".join([*lines, f"pot {channel} {mode}"]) + "\n")
             os.replace(tmp, self._control)
+        if not self.wait_for(lambda n: n.pot_modes.get(channel) == mode, timeout):
+            raise RuntimeError(f"pot {channel} {mode}: not applied by the firmware's board within {timeout} s")
 
     # --- observation -------------------------------------------------------------------------
     def call(self, fn: Callable[[FirmwareView], object]) -> object:
@@ -455,7 +461,7 @@ class MicroPythonEmulator:
             *lines, self._stderr_buf = self._stderr_buf.split(b"\n")
             for raw in lines:
                 text = raw.decode(errors="replace")
-                if text == "R" or (text[:1] in ("S", "A", "C", "N", "W", "H", "L") and text[1:2] == " "):
+                if text == "R" or (text[:1] in ("S", "A", "C", "N", "W", "H", "L", "F") and text[1:2] == " "):
                     self.node.feed(text)
                 elif text.startswith("WDT "):
                     self.node.feed(text)
