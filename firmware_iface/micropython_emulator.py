@@ -178,7 +178,12 @@ class MicroPythonEmulator:
 
     def __init__(self, node: NodeIdentity, *, port: int = 0, corrupt: float = 0.0, seed: int = 0,
                  sim: str = "", heapsize: str = HEAPSIZE, observe: bool = True,
-                 micropython: str | None = None, start_timeout_s: float = 10.0, direct: bool = False) -> None:
+                 micropython: str | None = None, start_timeout_s: float = 10.0, direct: bool = False,
+                 line: str = "uart") -> None:
+        if line not in ("uart", "usb"):
+            raise ValueError(f"line {line!r}: 'uart' (the stand-in's UART) or 'usb' (sys.stdin/stdout)")
+        if direct and line != "uart":
+            raise ValueError("a direct line is the stand-in's UART: line='uart'")
         if direct and corrupt:
             raise ValueError("a direct line has no corruption: use the bridged line (direct=False)")
         self.node_id = node.node_id
@@ -192,6 +197,7 @@ class MicroPythonEmulator:
         self._exe = micropython or find_micropython()
         self._start_timeout_s = start_timeout_s
         self._direct = direct
+        self._line = line
         self._cond = threading.Condition()
         self._tmp = tempfile.TemporaryDirectory(prefix="atugv-mpy-")
         self._control = Path(self._tmp.name) / "faults"
@@ -324,7 +330,7 @@ class MicroPythonEmulator:
         loop stalls of 0.3-2.8 s in the door demo on busy cores, none without."""
         cfg_dir = Path(self._tmp.name) / "config"
         cfg_dir.mkdir(exist_ok=True)
-        (cfg_dir / "config.py").write_text(node_config(self.node_id, self.channel_count))
+        (cfg_dir / "config.py").write_text(node_config(self.node_id, self.channel_count, self._line))
         env = dict(os.environ,
                    MICROPYPATH=os.pathsep.join((str(cfg_dir), str(HOST_DIR), str(FIRMWARE_DIR))),
                    ATUGV_SIM=",".join(x for x in (f"seed={self._seed + 1}", self._sim) if x),
@@ -340,7 +346,9 @@ class MicroPythonEmulator:
             return
         ours, theirs = socket.socketpair()
         theirs.setblocking(False)  # the firmware's reads return what is there, as UART(timeout=0)
-        self._proc = subprocess.Popen(args, stdin=theirs.fileno(), stdout=subprocess.DEVNULL,
+        # "usb": the firmware's UsbLine reads sys.stdin and writes sys.stdout, both the socket
+        out = theirs.fileno() if self._line == "usb" else subprocess.DEVNULL
+        self._proc = subprocess.Popen(args, stdin=theirs.fileno(), stdout=out,
                                       stderr=subprocess.PIPE, env=env, process_group=0)
         theirs.close()
         ours.setblocking(False)

@@ -89,12 +89,19 @@ class Wire:
         raise AssertionError(f"no STATE matching; last {self.states[-1:]}")
 
 
-@pytest.fixture(params=["model", "micropython", "micropython-direct"])
+NODES = ["model", "micropython", "micropython-direct", "micropython-usb"]
+TIMED = ["model", "micropython", "micropython-direct"]  # the seconds-long tests: the line does not matter
+
+
+@pytest.fixture(params=NODES)
 def node(request):
+    """The model; the firmware on its UART (bridged, or the host connected to the firmware
+    process itself); the firmware on its USB line (``UsbLine``: sys.stdin/stdout, byte by byte)."""
     if request.param == "model":
         emu = SocketEmulator(FirmwareNode(NODE, 2, seed=1)).start()
-    else:  # bridged line, or the host connected to the firmware process itself
-        emu = MicroPythonEmulator(FirmwareNode(NODE, 2), direct=request.param.endswith("direct")).start()
+    else:
+        emu = MicroPythonEmulator(FirmwareNode(NODE, 2), direct=request.param.endswith("direct"),
+                                  line="usb" if request.param.endswith("usb") else "uart").start()
     yield emu
     emu.stop()
 
@@ -212,6 +219,7 @@ def test_estop_latches_holds_where_it_is_and_refuses_targets_until_released(wire
     assert wire.request(Packet(NODE, SetAngles(5, (12000, 12000)))).message == Ack(int(MsgType.SET_ANGLES), 5)
 
 
+@pytest.mark.parametrize("node", TIMED, indirect=True)
 def test_slew_at_the_rate_limit_and_watchdog_hold(wire) -> None:
     configure(wire)
     wire.request(Packet(NODE, SetAngles(1, (10000, 10000))))
@@ -253,6 +261,7 @@ def test_slew_at_the_rate_limit_and_watchdog_hold(wire) -> None:
     assert not wire.state(lambda s: not s.flags & StatusFlag.WATCHDOG).flags & StatusFlag.WATCHDOG
 
 
+@pytest.mark.parametrize("node", TIMED, indirect=True)
 def test_measured_angles_follow_the_target_within_a_degree(wire) -> None:
     configure(wire)
     target = (math.radians(60), math.radians(150))
