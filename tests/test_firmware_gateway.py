@@ -373,3 +373,30 @@ def test_gateway_micropython_refuses_a_pty_line() -> None:
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines()[-1].endswith("--emulate-line pty: --emulate micropython runs on 'tcp' only")
     assert "Traceback" not in proc.stderr
+
+
+def test_killed_gateway_leaves_no_micropython_process(endpoint) -> None:
+    """SIGKILL of the gateway: its firmware processes notice (their stderr pipe breaks) and exit."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "atugv_cli", "gateway", "--emulate", "micropython", "--map", str(MAP),
+         "--listen", endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.readline()
+        fw_pid = int(first.rsplit("pid ", 1)[1].rstrip(")\n"))
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            try:
+                os.kill(fw_pid, 0)
+            except ProcessLookupError:
+                break
+            threading.Event().wait(0.05)
+        else:
+            os.kill(fw_pid, signal.SIGKILL)
+            raise AssertionError("the firmware process outlived its gateway by 5 s")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        proc.stderr.close()

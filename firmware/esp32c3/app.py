@@ -28,6 +28,9 @@ class Firmware:
     """All objects of a running node, allocated once at start-up."""
 
     def __init__(self, line, observer=None):
+        if len(config.SERVO_PINS) < config.CHANNELS or len(config.POT_PINS) < config.CHANNELS:
+            raise ValueError("config.py: CHANNELS = %d needs as many SERVO_PINS and POT_PINS"
+                             % config.CHANNELS)
         crc = Crc16()
         self.line = line
         self.decoder = Decoder(crc)
