@@ -28,7 +28,7 @@ $(C3_STUBS)/.stamp: Makefile | $(STAMP)
 
 typecheck: $(STAMP) $(C3_STUBS)/.stamp
 	$(VENV)/bin/mypy
-	MYPYPATH=$(C3_STUBS) $(VENV)/bin/mypy --config-file firmware/mypy-c3.ini firmware/esp32c3
+	cd firmware/esp32c3 && MYPYPATH=$(abspath $(C3_STUBS)) $(abspath $(VENV))/bin/mypy --config-file ../mypy-c3.ini *.py
 
 test: lint typecheck
 	$(PY) -m pytest -q
