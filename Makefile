@@ -28,7 +28,7 @@ $(C3_STUBS)/.stamp: Makefile | $(STAMP)
 
 typecheck: $(STAMP) $(C3_STUBS)/.stamp
 	$(VENV)/bin/mypy
-	cd firmware/esp32c3 && MYPYPATH=$(abspath $(C3_STUBS)) $(abspath $(VENV))/bin/mypy --config-file ../mypy-c3.ini *.py
+	cd firmware/esp32c3 && MYPYPATH=$(abspath $(C3_STUBS)) $(abspath $(VENV))/bin/mypy --config-file ../mypy-c3.ini --cache-dir $(abspath $(VENV))/.mypy-c3-cache *.py
 
 test: lint typecheck
 	$(PY) -m pytest -q
