@@ -264,6 +264,9 @@ def register(subparsers: Any) -> None:
                    help=f"logging after the plan ends (default {dd['settle_s'].default})")
     p.add_argument("--live", action="store_true", help=f"also serve the scene live to Foxglove on ws://{v.host}:PORT")
     p.add_argument("--live-port", type=int, default=v.port, metavar="PORT", help=f"the live view's port (default {v.port})")
+    p.add_argument("--emulate", choices=("model", "micropython"), default=None,
+                   help="the servo gateway's emulated nodes: 'model' (CPython model) or 'micropython' (the reference "
+                        f"firmware under the micropython interpreter) (default {dd['emulate'].default})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_demo)
