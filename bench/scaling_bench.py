@@ -14,7 +14,7 @@ after the other in the same rig:
 - ``slowed + scaling``: the same robot, the streamer's time scaling on
   (``StreamSettings(scaling=ScalingSettings())``);
 - ``slowed + replan``: the same robot, replanning while moving on (``StreamSettings(replan=
-  ReplanSettings())``: a tracking error above 10 cm replans from the measured pose, 0.6 s ahead);
+  ReplanSettings())``: a tracking error above 10 cm replans from the measured pose, 1.0 s ahead);
 - ``slowed + replan from plan``: the same, the replan starting on the running plan (no offset).
 
 Replanning latency: from the trigger (the replan's submission to the solver process) to the

@@ -226,6 +226,17 @@ def polygon_of(a: np.ndarray, b: np.ndarray, inside: tuple[float, float]) -> np.
     return pts[hull.vertices]  # scipy orders 2-D hull vertices counter-clockwise
 
 
+def _inside_all(poly: np.ndarray, pts: np.ndarray, margin: float) -> np.ndarray:
+    """(K,) whether each of ``pts`` (K, 2) is at least ``margin`` (m) inside the convex
+    counter-clockwise polygon ``poly``."""
+    if len(pts) == 0:
+        return np.zeros(0, dtype=bool)
+    e = np.roll(poly, -1, axis=0) - poly
+    outward = np.stack([e[:, 1], -e[:, 0]], axis=1) / np.linalg.norm(e, axis=1)[:, None]
+    dist = np.einsum("ej,kej->ke", outward, pts[:, None, :] - poly[None])
+    return np.all(dist <= -margin + 1e-12, axis=1)
+
+
 def _inside(poly: np.ndarray, p: np.ndarray, margin: float) -> bool:
     """``p`` at least ``margin`` (m) inside the convex counter-clockwise polygon ``poly``."""
     e = np.roll(poly, -1, axis=0) - poly
@@ -272,13 +283,13 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
             break
         # the farthest route point w_min / 2 inside this region, beyond the current seed; then
         # back along the route by the overlap length, over points that are inside too
-        ahead = [k for k in range(seed_k + 1, len(path)) if _inside(poly, path[k], need / 2)]
-        nxt = max(ahead) if ahead else seed_k + 1
+        ins = _inside_all(poly, path[seed_k + 1:], need / 2)
+        nxt = seed_k + 1 + int(np.flatnonzero(ins)[-1]) if ins.any() else seed_k + 1
         if nxt >= len(path):
             break
         back = nxt
         while (back - 1 > seed_k and along[nxt] - along[back - 1] <= settings.overlap_length_m
-               and _inside(poly, path[back - 1], need / 2)):
+               and ins[back - 1 - (seed_k + 1)]):
             back -= 1
         seed_k = back if back > seed_k else nxt
     # the goal's own region (as large as the goal's surroundings allow), when the last one is not it

@@ -131,7 +131,10 @@ def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float
     state = plan_state(doc, k)
     table = replan_request(doc, state, offset=None if offset is None else np.asarray(offset, float), corridor=corridor)
     request = request_from_table(table, allow_paths=False)
-    warm = remainder(doc, state)  # also for a new corridor: used when it has as many regions left (else ignored)
+    # warm-started from the rest of the running plan in the same corridor only: in a new one the
+    # old path's fixed point stalled the convex planner (the door narrowed by 10 cm: warm failed at
+    # 3 switch points in 0.2 s, cold planned in 0.34-0.45 s)
+    warm = remainder(doc, state) if corridor is None else None
     result = _WORKER["planner"].plan(request, rate_hz=float(doc.samples.rate_hz), time_limit_s=time_limit_s, warm_start=warm)
     if result.status is PlanStatus.INFEASIBLE:
         raise Infeasible(result.message or "infeasible")

@@ -47,7 +47,7 @@ class ReplanSettings:
     process's niceness."""
 
     error_m: float = 0.10
-    lead_s: float = 0.6
+    lead_s: float = 1.0  # a cold solve in a new corridor took 0.34-0.45 s on the door, plus transfer and verification
     min_interval_s: float = 1.0
     max_replans: int = 20
     measured_offset: bool = True
