@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(PY) bench/serial_line_bench.py
 	$(PY) bench/scaling_bench.py
 	$(PY) bench/map_bench.py
+	$(PY) bench/drake_bench.py
 	$(PY) bench/firmware_bench.py
 
 clean:
