@@ -230,8 +230,15 @@ def main(argv: list[str] | None = None) -> int:
     if latencies:
         q = np.percentile(latencies, [50, 90, 100])
         lines += ["", f"Replanning latency (trigger to verified plan ready in the streamer), {len(latencies)} replans of the "
-                  f"door from a moving state, warm-started: median {q[0] * 1000:.0f} ms, p90 {q[1] * 1000:.0f} ms, "
-                  f"max {q[2] * 1000:.0f} ms (the switch itself is set {ReplanSettings().lead_s} s ahead of the trigger)."]
+                  f"door from a moving state (tracking-error replans warm-started from the running plan, the corridor "
+                  f"replan cold): median {q[0] * 1000:.0f} ms, p90 {q[1] * 1000:.0f} ms, max {q[2] * 1000:.0f} ms (the "
+                  f"switch itself is set {ReplanSettings().lead_s} s ahead of the trigger).",
+                  "",
+                  "Replanning does not rescue a robot that stays slower than its commands: from the running plan each "
+                  "new plan asks it the same speeds; from the measured pose the vehicle with one lagging cell is not "
+                  "affine (fits 0.2-0.3 m off, over the 5 cm limit), so no replan starts. Time scaling is the remedy "
+                  "there. The new-corridor run narrows the door from 2.6 m to 2.5 m 4 s in; its wall clearance is "
+                  "measured against the original walls."]
     if not args.no_write:
         print(update_section("time-scaling", "\n".join(lines)))
     return 0
