@@ -140,4 +140,8 @@ def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:
         raise SolverFailure(f"plan status {result.status.value}: {result.message}")
-    return dumps(result.plan)  # verified by the planner (status optimal); the streamer verifies again
+    # msgspec, not json: 4 ms instead of 39 ms for the door's 1.7 MB; the planner's plan is finite
+    # (verified), and the streamer reads it back through PlanDocument, which refuses anything else
+    import msgspec
+
+    return msgspec.json.encode(result.plan)  # verified by the planner (status optimal); the streamer verifies again
