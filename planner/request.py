@@ -197,9 +197,10 @@ def _check_strains(pose: Pose, vehicle: Vehicle, where: str) -> None:
 
 
 def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None, where: str = "request",
-                       allow_paths: bool = True) -> PlanRequest:
+                       allow_paths: bool = True, map_dir: Path | None = None) -> PlanRequest:
     """Parse and validate a request table (from TOML or JSON). ``allow_paths=False`` (the
-    service) takes the vehicle only as a shipped name or an inline table."""
+    service) takes the vehicle only as a shipped name or an inline table, and a map path only
+    as a file inside ``map_dir`` (the service's maps folder; None: no map paths)."""
     if not isinstance(table, Mapping):
         raise BadInput(f"{where}: expected a table, got {type(table).__name__}")
     check_depth(table, where)
@@ -219,7 +220,7 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     if rt.map is not None:
         if rt.corridor:
             raise BadInput("map: give a map or a corridor, not both")
-        corridor_tables, map_info = _corridor_from_map(rt, vehicle, start, goal, base_dir, allow_paths)
+        corridor_tables, map_info = _corridor_from_map(rt, vehicle, start, goal, base_dir, allow_paths, map_dir)
     else:
         if not rt.corridor:
             raise BadInput("corridor: need at least one region (or a map)")
@@ -271,7 +272,7 @@ def _inline_grid(spec: Any) -> Any:
 
 
 def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Pose, base_dir: Path | None,
-                       allow_paths: bool) -> tuple[list[Any], dict[str, Any]]:
+                       allow_paths: bool, map_dir: Path | None = None) -> tuple[list[Any], dict[str, Any]]:
     """The corridor tables found on the request's map, and what the plan records of the map."""
     from planner.feasibility import narrowest_width
     from planner.map_regions import corridor_from_map, settings_for
@@ -285,13 +286,16 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
         grid = _inline_grid(spec)
         path = None
     else:
-        if not allow_paths:
-            raise BadInput("map.path: the planner service takes no paths on its machine; send the image inline "
-                           "(map.image_base64 with its resolution and origin)")
         assert spec.path is not None
-        path = Path(spec.path)
-        if not path.is_absolute() and base_dir is not None:
-            path = base_dir / path
+        if not allow_paths:
+            if map_dir is None:
+                raise BadInput("map.path: this planner service has no maps folder; send the image inline "
+                               "(map.image_base64 with its resolution and origin)")
+            path = served_map_path(spec.path, map_dir)
+        else:
+            path = Path(spec.path)
+            if not path.is_absolute() and base_dir is not None:
+                path = base_dir / path
         grid = load_any_map(path, unknown=spec.unknown)
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
     found = corridor_from_map(grid, start.translation(), goal.d, w_min, settings_for(vehicle))
@@ -305,6 +309,23 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
     return tables, info
 
 
+def served_map_path(name: str, map_dir: Path) -> Path:
+    """The file ``name`` (relative, e.g. ``depot.yaml``) inside the service's maps folder
+    ``map_dir``; BadInput naming ``map.path`` for an absolute name, one that leaves the folder,
+    or one that is not there (listing the maps it has)."""
+    given = Path(name)
+    root = Path(map_dir).resolve()
+    if given.is_absolute():
+        raise BadInput(f"map.path: '{name}': give a map of the service's maps folder by its name, not an absolute path")
+    path = (root / given).resolve()
+    if root not in path.parents:
+        raise BadInput(f"map.path: '{name}' is outside the service's maps folder")
+    if not path.is_file():
+        have = sorted(p.name for p in root.iterdir() if p.suffix in (".yaml", ".yml", ".toml", ".json")) if root.is_dir() else []
+        raise BadInput(f"map.path: '{name}' is not in the service's maps folder (it has: {', '.join(have) or 'none'})")
+    return path
+
+
 def load_request(path: str | Path) -> PlanRequest:
     """Read a request file (TOML or JSON); vehicle paths are relative to the file."""
     path = Path(path)
@@ -312,4 +333,4 @@ def load_request(path: str | Path) -> PlanRequest:
 
 
 __all__ = ["Objective", "Pose", "PlanRequest", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS",
-           "START_CURRENT", "MeasuredStartNeeded", "start_velocity_table", "start_pose", "wants_current_start", "with_start"]
+           "START_CURRENT", "MeasuredStartNeeded", "served_map_path", "start_velocity_table", "start_pose", "wants_current_start", "with_start"]

@@ -107,6 +107,8 @@ def register(subparsers: Any) -> None:
                    help=f"archive quota in plans; the oldest go first (default {d.archive_max_rows})")
     p.add_argument("--archive-max-bytes", type=int, default=d.archive_max_bytes, metavar="N",
                    help=f"archive quota in bytes (default {d.archive_max_bytes})")
+    p.add_argument("--maps", type=Path, default=d.maps, metavar="DIR",
+                   help=f"the folder whose maps requests may name, e.g. map = \"depot.yaml\" (default {d.maps_dir()})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     p.set_defaults(handler=_serve)

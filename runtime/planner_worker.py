@@ -9,6 +9,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 from typing import Any, Mapping
 
 from planner.errors import Abandoned, Infeasible, SolverFailure
@@ -66,7 +67,7 @@ def worker_pid() -> int:
 
 def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: int | None = None,
               time_limit_s: float | None = None, client_deadline: float | None = None,
-              max_reply_bytes: int | None = None) -> tuple[str, bytes]:
+              max_reply_bytes: int | None = None, map_dir: str | None = None) -> tuple[str, bytes]:
     """Plan, verify and encode one request (in a worker). Returns (plan id, plan JSON bytes).
     Raises the planner's typed errors; a plan that is not optimal or fails verification is a
     ``SolverFailure`` (or ``Infeasible``) naming why. With a ``token``, first reports
@@ -89,15 +90,16 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
         time_limit_s = left if time_limit_s is None else min(time_limit_s, left)
 
     planner = _WORKER["planner"]
-    parsed = request_from_table(request, allow_paths=False)
+    parsed = request_from_table(request, allow_paths=False, map_dir=None if map_dir is None else Path(map_dir))
     result = planner.plan(parsed, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
     if result.status is PlanStatus.INFEASIBLE:
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:
         raise SolverFailure(f"plan status {result.status.value}: {result.message}")
     doc = result.plan
-    # checked against the request as the querier sent it (the planner checked it against its own copy)
-    report = (_WORKER.get("verify") or verify_document)(doc, request)
+    # checked against the request as the querier sent it, parsed here once (the planner checked it
+    # against its own copy; a map named in it is only read from the service's maps folder)
+    report = (_WORKER.get("verify") or verify_document)(doc, parsed)
     doc["verification"] = report.to_dict()
     if not report.passed:
         ver = doc["verification"]

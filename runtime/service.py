@@ -63,7 +63,9 @@ class ServiceSettings:
     largest plan served; ``worker_memory_mb``: address-space limit of each worker (0: none);
     ``worker_nice``: niceness added to each worker (0-19; solves yield the CPU to the real-time
     processes of the same machine: agents, simulator, gateway, streamer);
-    ``archive_max_rows`` / ``archive_max_bytes``: archive quota (the oldest plans go first)."""
+    ``archive_max_rows`` / ``archive_max_bytes``: archive quota (the oldest plans go first);
+    ``maps``: the folder of the maps a request may name by a path inside it (None: the shipped
+    ``configs/maps``); no other path on this machine is ever read."""
 
     archive: Path | str = DEFAULT_ARCHIVE
     workers: int = 2
@@ -76,6 +78,15 @@ class ServiceSettings:
     worker_nice: int = 10
     archive_max_rows: int = 10_000
     archive_max_bytes: int = 4 << 30
+    maps: Path | None = None  # the folder whose maps requests may name (map = "depot.yaml"); None: the shipped maps
+
+    def maps_dir(self) -> Path:
+        """The folder of the maps a request may name."""
+        if self.maps is not None:
+            return Path(self.maps)
+        from planner.configs import config_dir
+
+        return config_dir() / "maps"
 
     def __post_init__(self) -> None:
         for name in ("workers", "max_request_bytes", "max_queue", "max_per_client", "max_reply_bytes",
@@ -92,6 +103,8 @@ class ServiceSettings:
         t = self.max_solve_s
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < float("inf")):
             raise BadInput(f"--max-solve-s: must be a finite number > 0 (s), got {t!r}")
+        if self.maps is not None and not Path(self.maps).is_dir():
+            raise BadInput(f"--maps: '{self.maps}' is not a folder")
 
 
 @dataclass
@@ -429,7 +442,7 @@ class PlannerService:
                 # the planner answers by itself within 80 % of the limit; the kill is the backstop
                 fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz, token,
                                            PLANNER_SHARE * self.settings.max_solve_s, client_deadline,
-                                           self.settings.max_reply_bytes)
+                                           self.settings.max_reply_bytes, str(self.settings.maps_dir()))
             except BrokenProcessPool:
                 self._replace_pool(pool.generation)
                 if attempt:
@@ -461,7 +474,8 @@ class PlannerService:
         job = self._keep(query, "plan query")
         outcome: Future = Future()
         try:
-            parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes), self._mocap, self._measure)
+            parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes), self._mocap, self._measure,
+                                    self.settings.maps_dir())
             self._describe(job, f" client={one_line(parsed.client) or '-'} method={parsed.method}")
             self._admit(job, parsed.client)
             deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
@@ -564,7 +578,7 @@ class PlannerService:
                 pass
 
 
-def validate_query(payload: bytes, mocap: Any = None, measure: Any = None) -> PlanQuery:
+def validate_query(payload: bytes, mocap: Any = None, measure: Any = None, map_dir: Path | None = None) -> PlanQuery:
     """A plan query as the service takes it, or the ``BadInput`` its reply names: the wire
     format, the sample rate, and the request with its work bounds — a vehicle by name or inline
     table only, never a path on this machine. ``start = "current"`` is replaced by the pose
@@ -585,7 +599,7 @@ def validate_query(payload: bytes, mocap: Any = None, measure: Any = None) -> Pl
         cell, res = fit.worst
         log.info("start = current: fitted %s (worst cell %d at %.3f m)", fit.pose.to_dict(), cell, res)
         parsed = dataclasses.replace(parsed, request=request)
-    request_from_table(parsed.request, allow_paths=False)
+    request_from_table(parsed.request, allow_paths=False, map_dir=map_dir)
     return parsed
 
 
@@ -646,7 +660,7 @@ def run_serve(args: Any) -> int:
         archive=args.archive or d.archive, workers=args.workers,
         **{name: getattr(args, name, getattr(d, name)) for name in (
             "max_request_bytes", "max_solve_s", "max_queue", "max_per_client", "max_reply_bytes", "worker_memory_mb",
-            "worker_nice", "archive_max_rows", "archive_max_bytes")},
+            "worker_nice", "archive_max_rows", "archive_max_bytes", "maps")},
     )
     zsettings = settings_from_args(args)
     stop = threading.Event()

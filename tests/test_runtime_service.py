@@ -233,10 +233,24 @@ def test_service_plans_on_an_inline_map_and_names_a_narrow_gap(svc):
     assert len(plan["corridor"]) >= 2 and "map" not in plan["request"]
     with pytest.raises(Infeasible, match=r"narrowest gap is 0\.750 m wide at \([23]\.\d\d, [12]\.\d\d\), the vehicle needs 1\.101 m"):
         request_plan(pair.client, PlanQuery(_inline_map_request((30, 45)), "ocp"), timeout=TIMEOUT)
-    # a map path on the service's machine is refused, the inline form named
-    with pytest.raises(BadInput, match=r"map\.path: the planner service takes no paths on its machine"):
-        request_plan(pair.client, PlanQuery({"vehicle": "four_cell", "goal": {"d": [1.0, 1.0]}, "map": "/etc/depot.yaml"}),
-                     timeout=TIMEOUT)
+
+
+def test_service_plans_on_a_map_of_its_maps_folder_and_reads_no_other_path(svc):
+    """A request may name a map of the service's maps folder (the shipped configs/maps by
+    default); an absolute path, one that leaves the folder or one not there is refused in the
+    callback, naming map.path and the maps the folder has."""
+    pair, _, _ = svc
+    table = {"vehicle": "four_cell", "start": {"d": [2.0, 7.5]}, "goal": {"d": [6.0, 7.5]}, "map": "depot.yaml"}
+    plan = request_plan(pair.client, PlanQuery(table, "ocp"), timeout=TIMEOUT)
+    assert plan["status"] == "optimal" and plan["verification"]["passed"]
+    from planner.occupancy import load_map
+
+    assert plan["map"]["digest"] == load_map(ROOT / "configs" / "maps" / "depot.yaml").digest
+    for name, match in (("/etc/depot.yaml", r"map\.path: '/etc/depot\.yaml': give a map of the service's maps folder by its name"),
+                        ("../vehicles/four_cell.toml", r"map\.path: '\.\./vehicles/four_cell\.toml' is outside the service's maps folder"),
+                        ("nowhere.yaml", r"map\.path: 'nowhere\.yaml' is not in the service's maps folder \(it has: .*depot\.yaml")):
+        with pytest.raises(BadInput, match=match):
+            request_plan(pair.client, PlanQuery({**table, "map": name}), timeout=TIMEOUT)
 
 
 @pytest.mark.timeout(60)
