@@ -76,8 +76,42 @@ class Planner:
                 settings = replace(settings, quality=Quality(quality))
             except ValueError:
                 raise BadInput(f"quality: '{quality}' is not one of: {', '.join(q.value for q in Quality)}") from None
-        return plan_optimal(request, rate_hz=rate_hz, settings=settings, warm_start=warm_start, nlp_cache=self._nlp_cache,
-                            progress=progress, method=method)
+        if request.map_source is None or method != "ocp" or settings.map_routes <= 1:
+            return plan_optimal(request, rate_hz=rate_hz, settings=settings, warm_start=warm_start, nlp_cache=self._nlp_cache,
+                                progress=progress, method=method)
+        return self._plan_on_map(request, rate_hz, settings, warm_start, progress)
+
+    def _plan_on_map(self, request: PlanRequest, rate_hz: float, settings: Any, warm_start: Any, progress: Any) -> PlanResult:
+        """A request whose corridor was found on a map: when the planner gives no verified plan
+        on the route found first, the next best route (away from those tried) is planned, up to
+        ``settings.map_routes`` routes, each with an equal share of the time left."""
+        from planner.solve import plan_optimal
+
+        deadline = time.perf_counter() + settings.time_limit_s
+        tried: list[str] = []
+        first: PlanResult | None = None
+        current: PlanRequest | None = request
+        for k in range(settings.map_routes):
+            if current is None:
+                break
+            left = deadline - time.perf_counter()
+            if left <= 0.5:
+                tried.append(f"route {k}: not tried, {max(left, 0.0):.1f} s left")
+                break
+            share = replace(settings, time_limit_s=left / (settings.map_routes - k))
+            result = plan_optimal(current, rate_hz=rate_hz, settings=share, warm_start=warm_start if k == 0 else None,
+                                  nlp_cache=self._nlp_cache, progress=progress, method="ocp")
+            if result.status is PlanStatus.OPTIMAL:
+                if k and result.plan is not None:
+                    result.plan.setdefault("map", {})["routes_tried"] = tried + [f"route {k}: optimal"]
+                return result
+            tried.append(f"route {k} ({len(current.corridor)} regions): {result.status.value}")
+            first = first or result
+            assert current.map_source is not None
+            current = current.map_source.next_route(current)
+        assert first is not None
+        note = "; ".join(tried) + ("; no other route" if current is None else "")
+        return replace(first, message=f"{first.message} [routes on the map: {note}]")
 
     def _plan_linear(self, request: PlanRequest, rate_hz: float, duration: float | None) -> PlanResult:
         from planner.baseline import linear_trajectory

@@ -53,6 +53,7 @@ class RegionSettings:
     segment_seeds: bool = True  # grow each region from a straight stretch of the route, not from one point
     overlap_length_m: float = 0.0  # consecutive regions share this much of the route (m; e.g. the vehicle's length)
     squeeze_penalty: float = 100.0
+    avoid_penalty: float = 20.0  # cost factor near a route the planner failed on (the next best route goes elsewhere)
     prefer_clearance: float = 2.0  # extra cost factor of a step with clearance w_min / 2 (0 at w_min and beyond)
     reach_m: float = 12.0
     max_regions: int = 64
@@ -101,8 +102,11 @@ def clearance_map(grid: OccupancyGrid) -> np.ndarray:
 
 
 def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float], goal: tuple[float, float], w_min: float,
-          settings: RegionSettings = RegionSettings()) -> tuple[np.ndarray, tuple[float, tuple[float, float]]]:
-    """The route's pixel centres (K, 2) (m) and its bottleneck (clearance x 2 m, at (x, y))."""
+          settings: RegionSettings = RegionSettings(), avoid: tuple[np.ndarray, ...] = ()
+          ) -> tuple[np.ndarray, tuple[float, tuple[float, float]]]:
+    """The route's pixel centres (K, 2) (m) and its bottleneck (clearance x 2 m, at (x, y)).
+    Steps within ``w_min`` of a route in ``avoid`` cost ``settings.avoid_penalty`` times more
+    (the next best route, when the planner failed on those)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
@@ -116,6 +120,17 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
     # full cost beyond w_min of clearance (room to turn), up to 2x down to w_min / 2, squeeze_penalty below
     penalty = np.where(clearance < w_min / 2, settings.squeeze_penalty,
                        1.0 + np.clip((w_min - clearance) / w_min, 0.0, 1.0) * settings.prefer_clearance)
+    if avoid:
+        from scipy import ndimage
+
+        on_route = np.zeros((h, w), dtype=bool)
+        for pts in avoid:
+            c = np.floor((pts[:, 0] - grid.origin[0]) / grid.resolution).astype(int)
+            r = h - 1 - np.floor((pts[:, 1] - grid.origin[1]) / grid.resolution).astype(int)
+            ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+            on_route[r[ok], c[ok]] = True
+        near = ndimage.distance_transform_edt(~on_route) * grid.resolution < w_min
+        penalty = np.where(near, penalty * settings.avoid_penalty, penalty)
     rows, cols, costs = [], [], []
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
         here = (slice(max(0, -dr), h - max(0, dr)), slice(max(0, -dc), w - max(0, dc)))
@@ -245,16 +260,17 @@ def _inside(poly: np.ndarray, p: np.ndarray, margin: float) -> bool:
 
 
 def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float], w_min: float,
-                      settings: RegionSettings = RegionSettings()) -> MapCorridor:
+                      settings: RegionSettings = RegionSettings(), avoid: tuple[np.ndarray, ...] = ()) -> MapCorridor:
     """Regions from ``start`` to ``goal`` (translations, m) for a vehicle of minimum width
-    ``w_min`` (m); ``Infeasible`` when the route squeezes below ``w_min`` (naming where)."""
+    ``w_min`` (m); ``Infeasible`` when the route squeezes below ``w_min`` (naming where).
+    ``avoid``: earlier routes, to be kept away from (``route``)."""
     if not w_min > 0:
         raise BadInput(f"minimum width: must be > 0 m, got {w_min}")
     from planner.feasibility import MIN_SLACK_M
 
     need = w_min + MIN_SLACK_M  # the planner refuses regions and overlaps narrower (feasibility.check_request)
     clearance = clearance_map(grid)
-    path, (gap, at) = route(grid, clearance, start, goal, need, settings)
+    path, (gap, at) = route(grid, clearance, start, goal, need, settings, avoid)
     if gap < need:
         raise Infeasible(f"map {grid.source}: the best route's narrowest gap is {gap:.3f} m wide at ({at[0]:.2f}, {at[1]:.2f}), "
                          f"the vehicle needs {need:.3f} m (its narrowest shape with its disks and clearance)")
@@ -291,7 +307,9 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
         while (back - 1 > seed_k and along[nxt] - along[back - 1] <= settings.overlap_length_m
                and ins[back - 1 - (seed_k + 1)]):
             back -= 1
-        seed_k = back if back > seed_k else nxt
+        # at least half of the way to ``nxt`` is progress (a narrow channel keeps few route points
+        # w_min / 2 inside a region: backing off fully there made regions by the dozen)
+        seed_k = max(back, seed_k + (nxt - seed_k + 1) // 2)
     # the goal's own region (as large as the goal's surroundings allow), when the last one is not it
     a, b = grow_region((float(goal_p[0]), float(goal_p[1])), squares, half, bbox, settings.reach_m)
     goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
@@ -327,6 +345,17 @@ def _straight_stretch(grid: OccupancyGrid, clearance: np.ndarray, path: np.ndarr
     return best
 
 
+def route_overlap(path: np.ndarray, others: tuple[np.ndarray, ...], within: float) -> float:
+    """Share (0-1) of ``path``'s points within ``within`` (m) of a point of ``others``."""
+    if not others or len(path) == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(np.concatenate(others))
+    d, _ = tree.query(path, k=1)
+    return float(np.mean(d <= within))
+
+
 def _pruned(regions: list[np.ndarray], w_min: float) -> list[np.ndarray]:
     """Drop a region when its two neighbours already overlap by ``w_min`` (fewer phases for the
     planner; the chain stays connected through overlaps at least ``w_min`` wide)."""
@@ -354,4 +383,4 @@ def _overlap_width(p: np.ndarray, q: np.ndarray) -> float:
 
 
 __all__ = ["MapCorridor", "RegionSettings", "blocked_squares", "clearance_map", "corridor_from_map", "grow_region",
-           "polygon_of", "route", "settings_for"]
+           "polygon_of", "route", "route_overlap", "settings_for"]

@@ -12,7 +12,7 @@ import numpy as np
 
 from planner.bounds import check_count, check_depth, check_duration, check_extent, check_limits, check_tightened, wrap
 from planner.corridor import Region, region_from_table
-from planner.errors import BadInput
+from planner.errors import BadInput, Infeasible
 from planner.kinematics import COORD_NAMES, q_matrix
 from planner.request_model import Objective, PoseTable, RequestTable, StartVelocityTable
 from planner.schema import load_table_file
@@ -75,6 +75,7 @@ class PlanRequest:
     source: Mapping[str, Any] | None = None  # the request as given (vehicle resolved by name/path)
     map_info: Mapping[str, Any] | None = None  # the map the corridor was found on (path, digest, route, regions)
     start_rate: tuple[float, float, float, float, float, float] | None = None  # channel rates at a moving start (1/s, m/s)
+    map_source: "MapSource | None" = None  # the map the corridor was found on: for the next best route
 
     @property
     def start_moving(self) -> bool:
@@ -217,10 +218,11 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     _check_strains(start, vehicle, "start")
     _check_strains(goal, vehicle, "goal")
     map_info = None
+    map_source = None
     if rt.map is not None:
         if rt.corridor:
             raise BadInput("map: give a map or a corridor, not both")
-        corridor_tables, map_info = _corridor_from_map(rt, vehicle, start, goal, base_dir, allow_paths, map_dir)
+        corridor_tables, map_info, map_source = _corridor_from_map(rt, vehicle, start, goal, base_dir, allow_paths, map_dir)
     else:
         if not rt.corridor:
             raise BadInput("corridor: need at least one region (or a map)")
@@ -247,6 +249,7 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
         source=copy.deepcopy(dict(table)),
         map_info=map_info,
         start_rate=start_rate,
+        map_source=map_source,
     )
 
 
@@ -272,12 +275,12 @@ def _inline_grid(spec: Any) -> Any:
 
 
 def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Pose, base_dir: Path | None,
-                       allow_paths: bool, map_dir: Path | None = None) -> tuple[list[Any], dict[str, Any]]:
+                       allow_paths: bool, map_dir: Path | None = None) -> tuple[list[Any], dict[str, Any], "MapSource"]:
     """The corridor tables found on the request's map, and what the plan records of the map."""
     from planner.feasibility import narrowest_width
     from planner.map_regions import corridor_from_map, settings_for
     from planner.occupancy import load_any_map
-    from planner.request_model import MapTable, RegionTable
+    from planner.request_model import MapTable
 
     spec = rt.map if isinstance(rt.map, MapTable) else MapTable(path=str(rt.map))
     if goal.d is None:
@@ -299,14 +302,58 @@ def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Po
         grid = load_any_map(path, unknown=spec.unknown)
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
     found = corridor_from_map(grid, start.translation(), goal.d, w_min, settings_for(vehicle))
-    tables = [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
-    info: dict[str, Any] = {"path": spec.path or "(inline)"}
+    base: dict[str, Any] = {"path": spec.path or "(inline)"}
     if path is not None:
-        info["file"] = str(path.resolve())  # where the plot finds it again
-    info.update(digest=grid.digest, unknown=spec.unknown, min_width=w_min,
-                bottleneck={"width": found.bottleneck[0], "at": list(found.bottleneck[1])}, overlaps=list(found.overlaps),
-                route_length=float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum()))
-    return tables, info
+        base["file"] = str(path.resolve())  # where the plot finds it again
+    base.update(digest=grid.digest, unknown=spec.unknown, min_width=w_min)
+    source = MapSource(grid, start.translation(), goal.d, w_min, settings_for(vehicle), base, (found.route,),
+                       (found.bottleneck[1],))
+    return _region_tables(found), source.record(found), source
+
+
+def _region_tables(found: Any) -> list[Any]:
+    from planner.request_model import RegionTable
+
+    return [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
+
+
+@dataclass(frozen=True, eq=False)
+class MapSource:
+    """The map a request's corridor was found on, kept to find the next best route when the
+    planner fails on the routes in ``routes`` (``planner.map_regions``). ``base``: what the
+    plan records of the map itself (path, file, digest, unknown, min_width)."""
+
+    grid: Any  # planner.occupancy.OccupancyGrid
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    w_min: float
+    settings: Any  # planner.map_regions.RegionSettings
+    base: Mapping[str, Any]
+    routes: tuple[np.ndarray, ...]
+    bottlenecks: tuple[tuple[float, float], ...]  # per route, its narrowest place (m)
+
+    def record(self, found: Any) -> dict[str, Any]:
+        """The plan's ``map`` record of corridor ``found`` (route ``len(routes) - 1``)."""
+        return {**self.base, "bottleneck": {"width": found.bottleneck[0], "at": list(found.bottleneck[1])},
+                "overlaps": list(found.overlaps), "route_length": float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum()),
+                "route_index": len(self.routes) - 1}
+
+    def next_route(self, request: "PlanRequest") -> "PlanRequest | None":
+        """``request`` on the next best route, away from ``routes`` (None when there is none: no
+        corridor, or one through the narrowest place of a route already tried: where the
+        planner failed is most likely where the vehicle squeezes most, so a new route passes
+        elsewhere)."""
+        from planner.map_regions import corridor_from_map
+
+        try:
+            found = corridor_from_map(self.grid, self.start, self.goal, self.w_min, self.settings, avoid=self.routes)
+        except (BadInput, Infeasible):
+            return None
+        if any(float(np.min(np.linalg.norm(found.route - np.asarray(b), axis=1))) <= self.w_min for b in self.bottlenecks):
+            return None  # through a narrowest place already tried
+        source = replace(self, routes=(*self.routes, found.route), bottlenecks=(*self.bottlenecks, found.bottleneck[1]))
+        corridor = tuple(region_from_table(r, k) for k, r in enumerate(_region_tables(found)))
+        return replace(request, corridor=corridor, map_info=source.record(found), map_source=source)
 
 
 def served_map_path(name: str, map_dir: Path) -> Path:

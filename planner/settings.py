@@ -107,6 +107,7 @@ class PlannerSettings:
     time_limit_s: float = 10.0
     polish: bool = False  # IPOPT from the convex solution, kept when verified and shorter
     fallback: bool = True  # IPOPT when the convex planner gives no verified plan
+    map_routes: int = 3  # on a map: routes tried (the next best, away from the failed ones), sharing the time limit
     scp: ScpSettings = field(default_factory=ScpSettings)
     socp: SocpSettings | None = None  # None: SocpSettings with the quality's segment count
     nlp: NlpSettings = field(default_factory=NlpSettings)

@@ -307,3 +307,64 @@ def test_a_depot_pair_that_stalled_the_planner_on_point_seeded_regions_plans():
     assert result.status.value == "optimal", result.message
     assert verify_document(result.plan, request).passed
     assert result.plan["solver"]["name"] == "scp-socp"  # the convex planner itself, not the fallback
+
+
+def two_doors(tmp_path: Path) -> Path:
+    """12 x 8 m at 5 cm: a wall at x = 5.8-6.2 m with a 2 m door at y = 1-3 m and another at
+    y = 5-7 m."""
+    px = np.full((160, 240), 254, dtype=float)
+    px[:4], px[-4:], px[:, :4], px[:, -4:] = 0, 0, 0, 0
+    px[:, 116:124] = 0
+    px[160 - 60:160 - 20, 116:124] = 254  # y 1-3 m
+    px[160 - 140:160 - 100, 116:124] = 254  # y 5-7 m
+    return write_map(tmp_path, px, name="two_doors")
+
+
+def test_the_next_route_avoids_the_routes_tried(tmp_path):
+    """The first route takes the near door; the next best avoids it and takes the far one; a third
+    would run along one of those and is not offered."""
+    from planner.request import request_from_table
+
+    table = {"vehicle": "four_cell", "map": str(two_doors(tmp_path)), "start": {"d": [2.0, 2.0]}, "goal": {"d": [10.0, 2.5]}}
+    first = request_from_table(table)
+    assert first.map_info is not None and first.map_info["route_index"] == 0 and first.map_source is not None
+    near = first.map_source.routes[0]
+    assert near[np.abs(near[:, 0] - 6.0) < 0.2][:, 1].max() < 3.0  # through the door at y = 1-3 m
+    second = first.map_source.next_route(first)
+    assert second is not None and second.map_info is not None and second.map_info["route_index"] == 1
+    far = second.map_source.routes[1]
+    assert far[np.abs(far[:, 0] - 6.0) < 0.2][:, 1].min() > 5.0  # through the door at y = 5-7 m
+    assert second.corridor != first.corridor and second.source == first.source  # the request as given stays
+    assert second.map_source.next_route(second) is None
+
+
+def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
+    """When the planner gives no verified plan on the first route, the next best route is planned
+    (here the first result is made a failure; the second solve is the real planner), each route
+    with an equal share of the time left; the plan records the route and what was tried."""
+    import planner.solve as solve
+    from planner.api import Planner
+    from planner.plan_file import PlanStatus
+    from planner.request import request_from_table
+    from planner.result import PlanResult
+    from planner.verify import verify_document
+
+    real = solve.plan_optimal
+    calls: list[tuple[int, float]] = []
+
+    def first_fails(request, **kw):
+        calls.append((request.map_info["route_index"], kw["settings"].time_limit_s))
+        if len(calls) == 1:
+            return PlanResult(PlanStatus.FAILED, "made to fail for the test", None, {})
+        return real(request, **kw)
+
+    monkeypatch.setattr(solve, "plan_optimal", first_fails)
+    table = {"vehicle": "four_cell", "map": str(two_doors(tmp_path)), "start": {"d": [2.0, 2.0]}, "goal": {"d": [10.0, 2.5]}}
+    request = request_from_table(table)
+    result = Planner().plan(request, time_limit_s=9.0)
+    assert result.status is PlanStatus.OPTIMAL, result.message
+    assert [k for k, _ in calls] == [0, 1]
+    assert calls[0][1] == pytest.approx(3.0, abs=0.05) and calls[1][1] == pytest.approx(4.5, abs=0.3)
+    assert result.plan["map"]["route_index"] == 1
+    assert result.plan["map"]["routes_tried"] == ["route 0 (%d regions): failed" % len(request.corridor), "route 1: optimal"]
+    assert verify_document(result.plan).passed
