@@ -19,7 +19,6 @@ import logging
 import math
 import multiprocessing as mp
 import threading
-import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
@@ -203,10 +202,6 @@ def _vehicle_table(doc: PlanDocument) -> dict[str, Any]:
     if not isinstance(table, Mapping):
         raise BadInput(f"plan {doc.id}: request.vehicle is not an inline table")
     return dict(table)
-
-
-def now() -> float:
-    return time.monotonic()
 
 
 __all__ = ["Attempt", "CorridorUpdate", "ReplanSettings", "ReplanState", "Replanner", "done_future", "measured_offset"]
