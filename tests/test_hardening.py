@@ -45,7 +45,9 @@ def service(tmp_path, request):
     with open_session(peer_settings(listen=[f"tcp/127.0.0.1:{port}"])) as server:
         with open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as client, \
                 open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as other:
-            settings = ServiceSettings(archive=tmp_path / "plans.sqlite", **{"workers": 1, **extra})
+            # worker_nice 0: these tests are about queueing; a niced worker beside two busy loops
+            # got ~5 % of a core and its 3.7 s IPOPT solve ran into the 50 s limit (a loaded run)
+            settings = ServiceSettings(archive=tmp_path / "plans.sqlite", **{"workers": 1, "worker_nice": 0, **extra})
             with PlannerService(server, settings) as svc:
                 assert wait_for_service(client, 10.0) and wait_for_service(other, 10.0)
                 yield client, svc, other
