@@ -32,22 +32,23 @@ def check_writable(path: str | Path) -> Path:
     return path
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
-    ``BadInput`` naming the path when it cannot be written (a folder or device in the way, a
-    read-only or full disk); the temporary file is removed then."""
+def write_bytes_atomic(path: str | Path, data: bytes, mode: int = 0o644) -> Path:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one, with
+    permissions ``mode`` from the start (0o600 for a secret). ``BadInput`` naming the path when
+    it cannot be written (a folder or device in the way, a read-only or full disk); the
+    temporary file is removed then."""
     path = check_writable(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        return _write(path, data)
+        return _write(path, data, mode)
     except OSError as exc:
         raise BadInput(f"{path}: cannot write: {exc.strerror or exc}") from None
 
 
-def _write(path: Path, data: bytes) -> Path:
+def _write(path: Path, data: bytes, mode: int) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, 0o644)  # mkstemp makes 0600; a plan or a plot is meant to be shared
+        os.fchmod(fd, mode)  # mkstemp makes 0600; a plan or a plot is meant to be shared (0o644)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

@@ -34,7 +34,6 @@ import json
 import os
 import secrets
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -45,19 +44,10 @@ if str(ROOT) not in sys.path:  # run from a checkout: the access rules come from
 
 
 def _write_secret(path: Path, data: bytes, mode: int = 0o600) -> None:
-    """Write ``data`` atomically (temporary file in the same folder, then rename), ``mode``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` atomically with permissions ``mode`` (``planner.atomic``)."""
+    from planner.atomic import write_bytes_atomic
+
+    write_bytes_atomic(path, data, mode)
 
 
 def _san(hosts: list[str]) -> list[Any]:

@@ -97,3 +97,12 @@ def cell_effort(plan: dict) -> float:
     acc = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / dt**2
     return float((acc**2).sum() * dt)
 
+
+# The smallest vehicle (three powered boundary cells, no elbows): the runtime tests' rig.
+THREE_CELL = {
+    "name": "three_cell",
+    "cell_radius": 0.2,
+    "boundary": [[-0.5, -0.288675], [0.5, -0.288675], [0.0, 0.57735]],
+    "cells": [{"id": 1, "powered": True}, {"id": 2, "powered": True}, {"id": 3, "powered": True}],
+    "limits": {"v_max": 0.3, "a_max": 0.3},
+}

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import free_port
+from conftest import THREE_CELL, free_port
 from foxglove import messages as fm
 from mcap.reader import make_reader
 from mcap.records import Schema
@@ -41,13 +41,6 @@ from runtime.zenoh_bridge import open_session, peer_settings
 FOXGLOVE = {"foxglove.SceneUpdate": fm.SceneUpdate, "foxglove.FrameTransforms": fm.FrameTransforms, "foxglove.Log": fm.Log}
 SCENE_TOPICS = {"/scene/corridor": "foxglove.SceneUpdate", "/scene/vehicle": "foxglove.SceneUpdate",
                 "/scene/desired": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms", "/log": "foxglove.Log"}
-THREE_CELL = {
-    "name": "three_cell",
-    "cell_radius": 0.2,
-    "boundary": [[-0.5, -0.288675], [0.5, -0.288675], [0.0, 0.57735]],
-    "cells": [{"id": 1, "powered": True}, {"id": 2, "powered": True}, {"id": 3, "powered": True}],
-    "limits": {"v_max": 0.3, "a_max": 0.3},
-}
 # an L of two overlapping rooms: the walls are the union's boundary, not the two boxes
 CORRIDOR = [{"vertices": [[-1.5, -1.5], [2.5, -1.5], [2.5, 1.5], [-1.5, 1.5]]},
             {"vertices": [[1.0, 0.0], [2.5, 0.0], [2.5, 4.0], [1.0, 4.0]]}]

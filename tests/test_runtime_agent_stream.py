@@ -16,7 +16,7 @@ import threading
 import time
 
 import pytest
-from conftest import free_port
+from conftest import THREE_CELL, free_port
 
 from planner.api import Planner
 from planner.plan_file import write_plan
@@ -28,13 +28,6 @@ from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]
 
-THREE_CELL = {
-    "name": "three_cell",
-    "cell_radius": 0.2,
-    "boundary": [[-0.5, -0.288675], [0.5, -0.288675], [0.0, 0.57735]],
-    "cells": [{"id": 1, "powered": True}, {"id": 2, "powered": True}, {"id": 3, "powered": True}],
-    "limits": {"v_max": 0.3, "a_max": 0.3},
-}
 CELLS = (1, 2, 3)
 
 
