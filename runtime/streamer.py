@@ -571,8 +571,11 @@ class Streamer:
             return
         sched, doc = self.schedule, self.document
         k_switch = k + math.ceil(rs.lead_s * sched.rate_hz)
-        if k_switch >= len(sched.t) - 2:
-            return  # too near the end to be worth a switch
+        if k_switch >= len(sched.t) - 2:  # too near the end to be worth a switch
+            if corridor is not None:  # a corridor heard now is not planned in: say so, once
+                self._record(Attempt(reason, sched.plan_id, k_switch, now, done_future(), "failed",
+                                     message="too near the plan's end for a switch"))
+            return
         offset = None
         if corridor is None and rs.measured_offset and mocap is not None:
             k_now = max(0, k - round(self.lead * sched.rate_hz))
