@@ -87,7 +87,8 @@ def publisher_main(args: argparse.Namespace) -> int:
     import zenoh
 
     from runtime import keys
-    from runtime.streamer import Streamer, StreamSettings, build_schedule
+    from runtime.schedule import build_schedule
+    from runtime.streamer import Streamer, StreamSettings
     from runtime.wire import CellSetpoint, ElbowSetpoints
     from runtime.zenoh_bridge import peer_settings
 

@@ -1,7 +1,8 @@
 """The robot agent of one powered cell: closes the tracking loop of the paper on the robot.
 
 It follows only the most recently armed plan (``keys.CONTROL_ARM``; an arm with a new plan id
-atomically drops everything queued for the old one), queues that plan's setpoints
+atomically drops everything queued for the old one; a switch with ``replaces`` only from the
+streamer that armed the plan, ``runtime.arming``), queues that plan's setpoints
 (``keys.cell_setpoint_key(cell)``) and applies each at its execution time ``t_exec`` (UNIX s).
 A setpoint that arrives more than one setpoint period after its ``t_exec`` is dropped (counted),
 never applied late. Between setpoints the last one is extrapolated with its velocity and
@@ -13,7 +14,9 @@ with ``p`` the setpoint position, ``r`` the measured position and ``v_ff`` the s
 velocity, saturated at the vehicle's speed ``v_max`` (norm) and acceleration ``a_max`` (rate of
 change of the command). Deadman: the command is exactly zero while no setpoint or no pose has
 arrived for ``deadman_s`` (0.3 s), before the first setpoint of an armed plan, when idle and
-after an abort (``keys.CONTROL_ABORT``; cleared by the next arm), and while the tracking error
+after an abort (``keys.CONTROL_ABORT``; latched until the next arm, confirmed by echoing its
+id in the state published at once, learned from the others when the agent starts or a link
+opens: ``runtime.abort``), and while the tracking error
 exceeds ``max_error_m`` (0.5 m), so an absurd setpoint position can never drive the robot at
 full speed towards it. A setpoint whose speed or acceleration is above ``limit_margin`` (1.25)
 times the vehicle's limits, due more than ``max_lead_s`` ahead, or beyond ``max_pending``
@@ -48,6 +51,8 @@ from typing import Any, Protocol
 from planner.errors import BadInput
 from planner.vehicle import Vehicle, load_vehicle
 from runtime import keys
+from runtime.abort import LatchKeeper
+from runtime.arming import ArmDecision, PlanFollowing
 from runtime.ros2_profile import PoseMeasurement, Ros2Profile, Ros2Settings
 from runtime.wire import Abort, AgentState, Arm, CellSetpoint, MocapPose, Mode, SimCommand
 
@@ -204,10 +209,9 @@ class Tracker:
     def __init__(self, settings: AgentSettings) -> None:
         self.settings = settings
         self._lock = threading.Lock()
-        self._plan_id: str | None = None
-        self._replaced: tuple[str, float] | None = None  # (plan id, switch time UNIX s) of a plan replaced while moving
-        self._aborted = False
-        self.abort_reason: str | None = None
+        self._following = PlanFollowing()
+        self._abort: Abort | None = None  # the abort in force (latched until the next arm)
+        self.last_arm_wall = -math.inf  # UNIX s of the last valid Arm received
         self._pending: list[tuple[float, int, CellSetpoint]] = []  # sorted by (t_exec, seq)
         self._current: CellSetpoint | None = None
         self._last_setpoint_rx: float | None = None  # mono
@@ -222,36 +226,46 @@ class Tracker:
         self.stale_poses = 0  # poses older than max_pose_age_s on arrival
 
     # inputs
-    def on_arm(self, arm: Arm) -> None:
+    def on_arm(self, arm: Arm, now: float | None = None) -> ArmDecision:
+        """Follow ``arm`` (``runtime.arming``); a switch refused (a ``replaces`` from another
+        session than the streamer that armed the plan) changes nothing and is counted."""
         with self._lock:
-            if arm.plan_id == self._plan_id:
-                pass
-            elif arm.replaces is not None and arm.replaces == self._plan_id and not self._aborted and self._current is not None:
-                # a replan while moving: the replaced plan's setpoints due before the switch stay
-                self._replaced = (arm.replaces, arm.t_start)
+            decision = self._following.decide(arm, self._abort is None and self._current is not None)
+            if decision is ArmDecision.REFUSED:
+                self.refused += 1
+                return decision
+            self._following.apply(arm, decision)
+            if decision is ArmDecision.SWITCH:  # the replaced plan's setpoints due before the switch stay
                 self._pending = [e for e in self._pending if e[0] < arm.t_start]
-                self._plan_id = arm.plan_id
-            else:
-                self._plan_id = arm.plan_id
-                self._replaced = None
+            elif decision is ArmDecision.PREEMPT:
                 self._pending.clear()
                 self._current = None
                 self._last_setpoint_rx = None
-            self._aborted = False
+            self._abort = None
+            self.last_arm_wall = time.time() if now is None else now
+            return decision
 
     def on_abort(self, abort: Abort) -> None:
         with self._lock:
-            self._aborted = True
-            self.abort_reason = abort.reason
+            self._abort = abort
             self._pending.clear()
             self._current = None
+
+    def abort_in_force(self) -> Abort | None:
+        """The abort this agent obeys (until the next arm), or None."""
+        with self._lock:
+            return self._abort
+
+    @property
+    def abort_reason(self) -> str | None:
+        a = self.abort_in_force()
+        return None if a is None else a.reason
 
     def on_setpoint(self, sp: CellSetpoint, now: float, mono: float) -> str:
         """Queue ``sp``; returns "queued", "dropped" (late), "ignored" (not the armed plan) or
         "refused" (speed or acceleration implausible)."""
         with self._lock:
-            replaced = self._replaced is not None and sp.plan_id == self._replaced[0] and sp.t_exec < self._replaced[1]
-            if self._aborted or (sp.plan_id != self._plan_id and not replaced):
+            if self._abort is not None or not self._following.accepts(sp.plan_id, sp.t_exec):
                 self.ignored += 1
                 return "ignored"
             if now - sp.t_exec > self.settings.setpoint_period_s:
@@ -295,9 +309,9 @@ class Tracker:
 
     def _law(self, now: float, mono: float, dt: float) -> tuple[Mode, float, float, float | None]:
         s = self.settings
-        if self._aborted:
+        if self._abort is not None:
             return Mode.ABORTED, 0.0, 0.0, None
-        if self._plan_id is None:
+        if self._following.plan_id is None:
             return Mode.IDLE, 0.0, 0.0, None
         pose_fresh = self._last_pose_rx is not None and mono - self._last_pose_rx <= s.deadman_s
         sp = self._current
@@ -332,7 +346,7 @@ class Tracker:
 
     def snapshot(self) -> tuple[str | None, int]:
         with self._lock:
-            return self._plan_id, (self._current.seq if self._current is not None else -1)
+            return self._following.plan_id, (self._current.seq if self._current is not None else -1)
 
 
 def saturate(vx: float, vy: float, last: tuple[float, float], v_max: float, a_max: float, dt: float) -> tuple[float, float]:
@@ -369,7 +383,9 @@ class RobotAgent:
         self.profile = profile if profile is not None else NativeProfile(cell)
         self.tracker = Tracker(self.settings)
         self._stop = threading.Event()
+        self._kick = threading.Event()  # run a control tick now and publish the state (an abort came)
         self._thread: threading.Thread | None = None
+        self._latch: LatchKeeper | None = None
         self._decls: list[Any] = []
         self._token: Any = None
         self._cmd_pub: Any = None
@@ -396,17 +412,27 @@ class RobotAgent:
 
     def _on_arm(self, sample: Any) -> None:
         try:
-            self.tracker.on_arm(Arm.from_bytes(sample.payload.to_bytes()))
+            arm = Arm.from_bytes(sample.payload.to_bytes())
         except BadInput:
             self.tracker.bad += 1
+            return
+        if self.tracker.on_arm(arm) is ArmDecision.REFUSED:
+            log.warning("cell %d: refused a switch to plan %s: it replaces plan %s but comes from session '%s', "
+                        "not the streamer that armed it", self.cell, arm.plan_id, arm.replaces, arm.armed_by)
 
     def _on_abort(self, sample: Any) -> None:
         try:
             abort = Abort.from_bytes(sample.payload.to_bytes())
         except BadInput:
-            abort = Abort("undecodable abort")  # any abort stops the robot
+            abort = Abort("undecodable abort", "", time.time())  # any abort stops the robot
             self.tracker.bad += 1
+        self.obey_abort(abort)
+
+    def obey_abort(self, abort: Abort) -> None:
+        """Stop now for ``abort`` (heard, or learned from the latch); the zero command and the
+        state that confirms it go out at once, from the control thread."""
         self.tracker.on_abort(abort)
+        self._kick.set()
 
     def start(self) -> "RobotAgent":
         s = self.session
@@ -420,12 +446,18 @@ class RobotAgent:
         ]
         self._thread = threading.Thread(target=self._loop, name=f"agent-{self.cell}", daemon=True)
         self._thread.start()
+        self._latch = LatchKeeper(s, f"agent/{self.cell}", self.tracker.abort_in_force, self.obey_abort,
+                                  lambda: self.tracker.last_arm_wall).start()
         self._token = s.liveliness().declare_token(keys.alive_agent_key(self.cell))
         return self
 
     def stop(self) -> None:
         """Stop the loop, publish a final zero command, undeclare everything."""
         self._stop.set()
+        self._kick.set()
+        if self._latch is not None:
+            self._latch.close()
+            self._latch = None
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
@@ -453,12 +485,14 @@ class RobotAgent:
         next_t = time.monotonic()
         last_mode: Mode | None = None
         while not self._stop.is_set():
+            kicked = self._kick.is_set()
+            self._kick.clear()
             mono = time.monotonic()
             now = time.time()
             cmd = self.tracker.step(now, mono)
             self._cmd_pub.put(self.profile.encode_command(now, cmd.vx, cmd.vy, cmd.yaw))
             self.last_command = cmd
-            if cmd.mode is not last_mode or self.ticks % self.settings.state_every == 0:
+            if kicked or cmd.mode is not last_mode or self.ticks % self.settings.state_every == 0:
                 state = self.state(now, cmd)
                 self._state_pub.put(state.to_bytes())
                 if cmd.mode is not last_mode:
@@ -471,15 +505,17 @@ class RobotAgent:
             if delay < -period:  # fell behind by more than a tick: do not burst to catch up
                 next_t = time.monotonic()
                 delay = 0.0
-            self._stop.wait(max(0.0, delay))
+            if self._kick.wait(max(0.0, delay)):  # an abort: tick now, and keep the pace from here
+                next_t = time.monotonic()
 
     def state(self, now: float, cmd: Command) -> AgentState:
         plan_id, seq = self.tracker.snapshot()
         t = self.tracker
         pose, age = t.pose_and_age(time.monotonic())
+        abort = t.abort_in_force() if cmd.mode is Mode.ABORTED else None
         return AgentState(now, self.cell, cmd.mode, plan_id, seq, (cmd.vx, cmd.vy), cmd.error, t.dropped, t.ignored,
                           t.refused, t.bad, pose, age, self.settings.v_max, self.settings.a_max,
-                          t.abort_reason if cmd.mode is Mode.ABORTED else None)
+                          None if abort is None else abort.reason, None if abort is None else abort.abort_id)
 
 
 # CLI ----------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from runtime.streamer import run_stream
+    from runtime.stream_cli import run_stream
 
     return run_stream(args)
 
@@ -32,7 +32,7 @@ def _goto(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from runtime.streamer import run_check
+    from runtime.stream_cli import run_check
 
     return run_check(args)
 
@@ -45,7 +45,7 @@ def _preflight_arguments(p: argparse.ArgumentParser, s: Any, pf: Any) -> None:
 
 
 def _abort(args: argparse.Namespace) -> int:
-    from runtime.streamer import run_abort
+    from runtime.stream_cli import run_abort
 
     return run_abort(args)
 
@@ -136,18 +136,26 @@ def register(subparsers: Any) -> None:
 
     rp = ReplanSettings()
     p.add_argument("--replan", action="store_true",
-                   help=f"replan while moving when a cell's tracking error exceeds --replan-error or a corridor arrives "
-                        f"on {keys.PLAN_CORRIDOR}; switches without a stop {rp.lead_s} s ahead")
+                   help=f"replan while moving when a cell's tracking error exceeds --replan-error or a corridor update on "
+                        f"{keys.PLAN_CORRIDOR} is one the running plan leaves; switches without a stop --replan-lead ahead")
     p.add_argument("--replan-error", type=float, default=rp.error_m, metavar="M",
                    help=f"tracking error (m) that triggers a replan (default {rp.error_m})")
     p.add_argument("--replan-lead", type=float, default=rp.lead_s, metavar="SECONDS",
-                   help=f"switch this far ahead of the tick being published: the solve's budget (default {rp.lead_s})")
+                   help=f"switch this far ahead of the tick being published: the solve's budget (default: "
+                        f"{rp.lead_factor:g} x the slowest replan measured in this run, from the warm-up on, plus the "
+                        "transfer; at least 0.5 s)")
+    p.add_argument("--replan-allow-wider", action="store_true",
+                   help="replan in a corridor update even where it reaches beyond the corridor the plan was armed with "
+                        "(default: such an update is still checked against the plan, but never re-routed in)")
     p.add_argument("--replan-max", type=int, default=rp.max_replans, metavar="N",
                    help=f"at most N switches per run (default {rp.max_replans})")
     p.add_argument("--replan-from-plan", action="store_true",
                    help="a tracking-error replan starts on the running plan, not at the measured pose")
     p.add_argument("--no-preflight", action="store_true",
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
+    p.add_argument("--confirm-timeout", type=float, default=s.abort_confirm_s, metavar="SECONDS",
+                   help=f"how long the streamer's own abort waits for every agent's and the gateway's confirmation "
+                        f"(default {s.abort_confirm_s:g})")
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
     p.set_defaults(handler=_stream)
@@ -181,8 +189,17 @@ def register(subparsers: Any) -> None:
     add_log_arguments(p)
     p.set_defaults(handler=_goto)
 
-    p = subparsers.add_parser("abort", help="stop every agent now")
+    from runtime.abort import DEFAULT_CONFIRM_TIMEOUT_S
+
+    p = subparsers.add_parser(
+        "abort", help="stop every agent and the gateway now, and wait until each has confirmed it",
+        description="Send an abort (repeated until confirmed) to every robot agent and the servo gateway: each stops at "
+                    "once, keeps the abort until the next arm and confirms it by echoing the abort's id in its state. "
+                    "Exit 0: every live agent and the gateway confirmed; 9: some did not within --confirm-timeout "
+                    "(named); 5: no agent or gateway alive to confirm it.")
     p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
+    p.add_argument("--confirm-timeout", type=float, default=DEFAULT_CONFIRM_TIMEOUT_S, metavar="SECONDS",
+                   help=f"how long to wait for every confirmation (default {DEFAULT_CONFIRM_TIMEOUT_S:g})")
     add_zenoh_arguments(p, one_shot=True)
     p.set_defaults(handler=_abort)
 

@@ -244,7 +244,8 @@ def _vehicle_table(request: PlanRequest) -> dict[str, Any]:
 def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any]]:
     """Run the demo; (exit code, summary). Installs SIGINT/SIGTERM handlers while running."""
     from runtime.client import request_plan
-    from runtime.streamer import OUTCOME_EXIT_CODES, Streamer, StreamOutcome, StreamSettings
+    from runtime.stream_cli import OUTCOME_EXIT_CODES
+    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
     from runtime.zenoh_bridge import open_session
 
     t_wall0 = time.monotonic()

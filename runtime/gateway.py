@@ -7,7 +7,9 @@ injected ``publish_state`` / ``publish_status``. One loop thread (``run``) owns 
 Safe states (``docs/firmware_protocol.md``, "Gateway"):
 - stale setpoints (none for ``stale_s``) or a setpoint refused: HOLD - nothing new is sent,
   heartbeats go on, every node keeps its last target. Fresh setpoints of the armed plan resume.
-- abort: ESTOP on every node (hold position, targets refused); only a new arm releases it.
+- abort: ESTOP on every node (hold position, targets refused); only a new arm releases it. The
+  abort is latched (``abort_in_force``) and confirmed: every abort heard is echoed at once as
+  ``GatewayStatus.abort_id`` (``runtime.abort``).
 - a node not answering (port gone, no STATE for ``node_timeout_s``, or a command failing):
   FAULT - ESTOP on every node still reachable; when all answer again: ESTOP, re-arm to resume.
 """
@@ -15,6 +17,7 @@ Safe states (``docs/firmware_protocol.md``, "Gateway"):
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -28,6 +31,7 @@ from firmware_iface.errors import AngleOutOfRange, FirmwareError
 from firmware_iface.protocol import StatusFlag
 from firmware_iface.servo_map import ServoMap
 from planner.errors import BadInput
+from runtime.arming import ArmDecision, PlanFollowing
 from runtime.wire import Abort, Arm, ElbowState, GatewayCounters, GatewayState, GatewayStatus
 from runtime.wire import ElbowSetpoints as Setpoint
 
@@ -93,8 +97,9 @@ class Gateway:
         self.message = "opening ports"
         self._started_mono = mono_clock()
         self._handshaken: dict[int, int] = {}
-        self._armed: str | None = None
-        self._replaced: tuple[str, float] | None = None  # (plan id, switch time UNIX s) of a plan replaced while moving
+        self._following = PlanFollowing()  # the armed plan (runtime.arming); plan_id None when not armed
+        self._abort: Abort | None = None  # the abort in force (latched until the next arm)
+        self.last_arm_wall = -math.inf  # UNIX s of the last Arm received (any thread)
         self._completed = False  # the last setpoint applied was the plan's final one
         self._concerns: str | None = None  # the plan the published state is about
         self._pending: list[Setpoint] = []
@@ -117,17 +122,32 @@ class Gateway:
     def on_arm(self, payload: bytes) -> None:
         """A ``CONTROL_ARM`` payload."""
         try:
-            self._inbox.put((self._wall(), Arm.from_bytes(payload)))
+            arm = Arm.from_bytes(payload)
         except BadInput as exc:
             self._inbox.put((self._wall(), exc))
+            return
+        self.last_arm_wall = self._wall()
+        self._inbox.put((self.last_arm_wall, arm))
 
     def on_abort(self, payload: bytes) -> None:
         """A ``CONTROL_ABORT`` payload; one that does not decode aborts all the same."""
         try:
             abort = Abort.from_bytes(payload)
         except BadInput as exc:
-            abort = Abort(f"malformed abort ({exc})")
+            abort = Abort(f"malformed abort ({exc})", "", self._wall())
         self._inbox.put((self._wall(), abort))
+
+    def on_latched_abort(self, abort: Abort) -> None:
+        """An abort in force learned from another party (``runtime.abort.LatchKeeper``)."""
+        self._inbox.put((self._wall(), abort))
+
+    def abort_in_force(self) -> Abort | None:
+        """The abort this gateway obeys (until the next arm), or None (any thread)."""
+        return self._abort
+
+    @property
+    def _armed(self) -> str | None:
+        return self._following.plan_id
 
     # --- loop --------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
@@ -198,8 +218,9 @@ class Gateway:
         concerns, or null: what a streamer compares, never the message) and the setpoint
         counters (applied, dropped_late, ignored, refused: undecodable or invalid inputs are
         counted there)."""
+        abort = self._abort
         return GatewayStatus(wall, self.state, self.message, self._concerns, GatewayCounters(**self._n), self.map.vehicle,
-                             tuple(a.link for a in self.map.links)).to_dict()
+                             tuple(a.link for a in self.map.links), None if abort is None else abort.abort_id).to_dict()
 
     def _wait_s(self) -> float:
         mono, wall = self._mono(), self._wall()
@@ -228,26 +249,31 @@ class Gateway:
         elif isinstance(item, Abort):
             aborted = self._armed
             self._pending.clear()
-            self._armed = None
+            self._following = PlanFollowing()
+            self._abort = item
             self._estop_all()
             if self.state is not GatewayState.FAULT:
                 self._set(GatewayState.ESTOP, f"abort: {item.reason or 'no reason given'}", aborted)
+            self._status_dirty = True  # every abort heard is confirmed at once (its id in the status)
         elif isinstance(item, Arm):
             self._arm(item)
         elif isinstance(item, Setpoint):
             self._receive(received, item)
 
     def _arm(self, arm: Arm) -> None:
-        if (arm.replaces is not None and arm.replaces == self._armed and arm.plan_id != self._armed
-                and self.state in (GatewayState.ARMED, GatewayState.RUNNING)):
+        decision = self._following.decide(arm, self.state in (GatewayState.ARMED, GatewayState.RUNNING))
+        if decision is ArmDecision.REFUSED:
+            self._n["refused"] += 1
+            self._note(f"refused a switch to plan {arm.plan_id}: it replaces plan {arm.replaces} but does not come "
+                       "from the streamer that armed it")
+            return
+        if decision is ArmDecision.SWITCH:
             # a replan while moving: no stop; the replaced plan's setpoints due before the switch stay
             self._pending = [sp for sp in self._pending if sp.t_exec < arm.t_start]
-            self._replaced = (arm.replaces, arm.t_start)
-            self._armed = arm.plan_id
+            self._following.apply(arm, decision)
             self._completed = False
             self._note(f"switching to plan {arm.plan_id} at t_start {arm.t_start:.3f} (replaces {arm.replaces})", plan_id=arm.plan_id)
             return
-        self._replaced = None
         if self.state in (GatewayState.FAULT, GatewayState.STARTING):
             self._note(f"cannot arm plan {arm.plan_id}: {self.state.value} ({self.message})", plan_id=arm.plan_id)
             return
@@ -258,7 +284,9 @@ class Gateway:
             self._fault(f"arming plan {arm.plan_id} failed: {exc}", plan_id=arm.plan_id)
             return
         self._pending.clear()
-        self._armed = arm.plan_id
+        self._following = PlanFollowing()
+        self._following.apply(arm, ArmDecision.PREEMPT)
+        self._abort = None
         self._completed = False
         self._set(GatewayState.ARMED, f"armed plan {arm.plan_id} (t_start {arm.t_start:.3f})")
 
@@ -266,8 +294,7 @@ class Gateway:
         if self.state not in (GatewayState.ARMED, GatewayState.RUNNING, GatewayState.HOLD):
             self._n["ignored"] += 1
             return
-        replaced = self._replaced is not None and sp.plan_id == self._replaced[0] and sp.t_exec < self._replaced[1]
-        if sp.plan_id != self._armed and not replaced:
+        if not self._following.accepts(sp.plan_id, sp.t_exec):
             self._n["ignored"] += 1
             self._note(f"ignoring setpoints of plan {sp.plan_id} (armed: {self._armed})")
             return
@@ -325,7 +352,11 @@ class Gateway:
         if self.state is GatewayState.STARTING:
             if not problems:
                 self._estop_all()
-                self._set(GatewayState.IDLE, f"{len(self.nodes)} node(s) ready, ESTOP held until arm")
+                if self._abort is not None:  # an abort came (or was learned) while starting: it holds
+                    self._set(GatewayState.ESTOP, f"{len(self.nodes)} node(s) ready; abort in force: "
+                                                  f"{self._abort.reason or 'no reason given'}", None)
+                else:
+                    self._set(GatewayState.IDLE, f"{len(self.nodes)} node(s) ready, ESTOP held until arm")
             elif mono - self._started_mono > self.config.startup_timeout_s:
                 self._fault("; ".join(problems))
             else:
@@ -364,7 +395,7 @@ class Gateway:
         """FAULT, about ``plan_id`` (default: the plan that was armed)."""
         concerns = self._armed if isinstance(plan_id, EllipsisType) else plan_id
         self._pending.clear()
-        self._armed = None
+        self._following = PlanFollowing()
         self._estop_all()
         self._set(GatewayState.FAULT, message, concerns)
 

@@ -8,6 +8,7 @@ from collections.abc import Callable, Mapping
 
 from firmware_iface.servo_map import ServoMap
 from runtime import keys
+from runtime.abort import LatchKeeper
 from runtime.gateway import Gateway, GatewayConfig, NodeHandle
 from runtime.wire import dumps
 
@@ -36,6 +37,9 @@ def serve_gateway(session, servo_map: ServoMap, nodes: Mapping[int, NodeHandle],
             sub = session.declare_subscriber(
                 key, lambda sample, h=handler: h(sample.payload.to_bytes()))
             stack.callback(sub.undeclare)
+        latch = LatchKeeper(session, "gateway", gateway.abort_in_force, gateway.on_latched_abort,
+                            lambda: gateway.last_arm_wall).start()
+        stack.callback(latch.close)
         token = session.liveliness().declare_token(keys.ALIVE_GATEWAY)
         stack.callback(token.undeclare)
         if on_ready is not None:

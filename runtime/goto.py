@@ -93,14 +93,9 @@ def run_goto(args: Any) -> int:
     from runtime.client import request_plan
     from runtime.homing import ElbowWatch
     from runtime.measured_state import MeasureSettings, MocapCache, resolve_current_start
-    from runtime.streamer import (
-        OUTCOME_EXIT_CODES,
-        Streamer,
-        StreamSettings,
-        alive_tokens,
-        preflight_settings_from_args,
-        run_until_signalled,
-    )
+    from runtime.schedule import alive_tokens
+    from runtime.stream_cli import OUTCOME_EXIT_CODES, preflight_settings_from_args, run_until_signalled
+    from runtime.streamer import Streamer, StreamSettings
     from runtime.wire import PlanQuery
     from runtime.zenoh_bridge import open_session, settings_from_args
 

@@ -19,10 +19,16 @@ def archive_key(plan_id: str) -> str:
 
 # Streaming (published by the streamer).
 CONTROL_ARM = f"{PREFIX}/control/arm"  # {"plan_id", "t_start"}
-CONTROL_ABORT = f"{PREFIX}/control/abort"  # {"reason"}
+CONTROL_ABORT = f"{PREFIX}/control/abort"  # {"reason", "abort_id", "t"}
+ABORT_LATCH = f"{PREFIX}/control/latch"  # queryables: get f"{ABORT_LATCH}/**" -> each party's AbortLatch
 PLAN_CORRIDOR = f"{PREFIX}/plan/corridor"  # {"corridor": [{"vertices": [[x, y], ...]}, ...]}: a streamer with --replan replans in it
 REPLAN_EVENTS = f"{PREFIX}/state/replan"  # streamer: one record per replan attempt (reason, switch sample, outcome, latency)
 ELBOW_SETPOINTS = f"{PREFIX}/setpoint/elbows"  # {"plan_id", "seq", "t_exec", "angles": {"i-j": rad}}
+
+
+def abort_latch_key(who: str) -> str:
+    """The queryable of one party's abort in force: ``who`` is ``agent/<cell>``, ``gateway`` or ``service``."""
+    return f"{ABORT_LATCH}/{who}"
 
 
 def cell_setpoint_key(cell: int) -> str:

@@ -5,7 +5,7 @@ start within ``start_tolerance_m`` (per cell), with limits not below the plan's;
 moves elbows, the servo gateway publishes its status (``GatewayStatus``) for the plan's vehicle
 with exactly the plan's motorized links, and is not in ``fault``. Every failed condition is
 named (which cell, how far, which link) in one ``PreflightFailed`` (a ``BadInput``: exit 2).
-The plan itself is verified by ``runtime.streamer.check_plan`` before this runs.
+The plan itself is verified by ``runtime.schedule.check_plan`` before this runs.
 """
 
 from __future__ import annotations

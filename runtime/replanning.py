@@ -19,6 +19,7 @@ import logging
 import math
 import multiprocessing as mp
 import threading
+import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
@@ -28,8 +29,6 @@ import numpy as np
 
 from planner.errors import BadInput
 from planner.plan_document import PlanDocument
-from planner.request_model import RegionTable
-from planner.typed import decode_json
 
 log = logging.getLogger("atugv.replan")
 
@@ -46,44 +45,26 @@ class ReplanSettings:
     process's niceness."""
 
     error_m: float = 0.10
-    lead_s: float = 1.0  # a cold solve in a new corridor took 0.34-0.45 s on the door, plus transfer and verification
+    lead_s: float | None = None  # None: from the replanner's measured solve times (lead_factor x, plus transfer)
     min_interval_s: float = 1.0
     max_replans: int = 20
     measured_offset: bool = True
     max_fit_residual_m: float = 0.05  # as for start = "current": farther, the vehicle is not in an affine shape
     nice: int = 10
+    lead_factor: float = 2.0  # the automatic lead: this many times the slowest solve measured (warm-up and live)
+    allow_wider: bool = False  # replan in a corridor update that reaches beyond the armed corridor
 
     def __post_init__(self) -> None:
-        for name in ("error_m", "lead_s", "min_interval_s", "max_fit_residual_m"):
+        for name in ("error_m", "lead_s", "min_interval_s", "max_fit_residual_m", "lead_factor"):
             v = getattr(self, name)
+            if name == "lead_s" and v is None:
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
                 raise BadInput(f"--replan-{name.replace('_', '-')}: must be a finite number > 0, got {v!r}")
         if isinstance(self.max_replans, bool) or not isinstance(self.max_replans, int) or self.max_replans < 1:
             raise BadInput(f"--replan-max: must be an integer >= 1, got {self.max_replans!r}")
-        if self.lead_s < 0.2:
+        if self.lead_s is not None and self.lead_s < 0.2:
             raise BadInput(f"--replan-lead-s: must be >= 0.2 s (the solve needs the time), got {self.lead_s}")
-
-
-class CorridorUpdate(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """Payload of ``keys.PLAN_CORRIDOR``: the corridor to replan in (ordered, overlapping
-    convex regions, the request format's); its first region must hold the vehicle where the
-    switch happens."""
-
-    corridor: tuple[RegionTable, ...]
-
-    def __post_init__(self) -> None:
-        if not self.corridor:
-            raise ValueError("corridor: need at least one region")
-
-    @classmethod
-    def from_bytes(cls, payload: bytes) -> "CorridorUpdate":
-        return decode_json(payload, cls, "CorridorUpdate")
-
-    def to_bytes(self) -> bytes:
-        return msgspec.json.encode(self)
-
-    def tables(self) -> list[dict[str, Any]]:
-        return [{"vertices": [list(v) for v in r.vertices]} for r in self.corridor]
 
 
 @dataclass
@@ -100,6 +81,7 @@ class Attempt:
     latency_s: float | None = None  # submit -> verified plan ready
     message: str = ""
     prepared: tuple[PlanDocument, Any] | None = None  # the verified replan and its schedule
+    world_version: int = 0  # the corridor update it was checked against (runtime.world_guard)
     ready: threading.Event = field(default_factory=threading.Event)  # set when prepared (or failed)
 
     def record(self) -> dict[str, Any]:
@@ -117,14 +99,31 @@ class Replanner:
                                          initargs=(None, None, 0, nice))
         self._pool.submit(_ping).result(timeout=120.0)  # the worker imports the planner once, now
         self._sent: str | None = None  # id of the running plan the worker holds
+        self._times: list[float] = []  # measured replan latencies (s): warm-up and live
 
-    def prime(self, doc: PlanDocument) -> None:
-        """Hand ``doc`` to the worker and replan it once from its middle (discarded): the first
-        solve of a process builds what later ones reuse, so it is not a live replan's."""
-        try:
-            self.submit(doc, len(doc.samples.t) // 2, None, None, 2.0).result(timeout=30.0)
-        except Exception as exc:  # a plan that cannot be replanned from there still streams
-            log.info("replanner warm-up on plan %s: %s", doc.id, exc)
+    def prime(self, doc: PlanDocument, time_limit_s: float = 10.0) -> None:
+        """Hand ``doc`` to the worker and replan it from its middle twice (discarded): warm-started
+        in its corridor (a tracking-error replan) and from the planner's own guess in a corridor
+        given anew (a corridor replan). The first solves of a process build what later ones reuse,
+        and their times, measured here under the machine's present load, set the automatic lead."""
+        k = len(doc.samples.t) // 2
+        corridor = [{"vertices": [list(v) for v in r.vertices]} for r in doc.corridor]
+        for how, tables in (("warm", None), ("in a corridor given anew", corridor)):
+            t0 = time.monotonic()
+            try:
+                self.submit(doc, k, None, tables, time_limit_s).result(timeout=time_limit_s + 30.0)
+                self.observe(time.monotonic() - t0)
+            except Exception as exc:  # a plan that cannot be replanned from there still streams
+                log.info("replanner warm-up (%s) on plan %s: %s", how, doc.id, exc)
+        log.info("replanner warm-up on plan %s: %s", doc.id, ", ".join(f"{t:.2f} s" for t in self._times) or "no solve")
+
+    def observe(self, latency_s: float) -> None:
+        """A replan's measured latency (s), from submission to a verified plan."""
+        self._times.append(float(latency_s))
+
+    def expected_s(self) -> float:
+        """What a replan takes here (s): the slowest of the last 8 measured (1 s before any)."""
+        return max(self._times[-8:]) if self._times else 1.0
 
     def submit(self, doc: PlanDocument, k: int, offset: np.ndarray | None, corridor: list[dict[str, Any]] | None,
                time_limit_s: float) -> Future:
@@ -163,7 +162,6 @@ class ReplanState:
 
     attempts: list[Attempt] = field(default_factory=list)
     last_event: float = -math.inf  # monotonic s of the last switch or failed attempt
-    corridor: CorridorUpdate | None = None  # a corridor heard and not yet planned in
 
     @property
     def in_flight(self) -> Attempt | None:
@@ -204,4 +202,4 @@ def _vehicle_table(doc: PlanDocument) -> dict[str, Any]:
     return dict(table)
 
 
-__all__ = ["Attempt", "CorridorUpdate", "ReplanSettings", "ReplanState", "Replanner", "done_future", "measured_offset"]
+__all__ = ["Attempt", "ReplanSettings", "ReplanState", "Replanner", "done_future", "measured_offset"]

@@ -58,13 +58,13 @@ SCHEMAS: tuple[tuple[str, str, dict[str, Any]], ...] = (
         "bad": {"type": "integer"}})),
     ("atugv/state/elbows", "atugv.ElbowState", _obj("ElbowState", {"t": _NUM, "angles": _ANGLES, "ok": {"type": "boolean"}})),
     ("atugv/control/arm", "atugv.Arm", _obj("Arm", {"plan_id": {"type": "string"}, "t_start": _NUM,
-                                                     "replaces": {"type": ["string", "null"]}})),
+                                                     "replaces": {"type": ["string", "null"]}, "armed_by": {"type": "string"}})),
     ("atugv/state/replan", "atugv.ReplanRecord", _obj("ReplanRecord", {
         "t": _NUM, "reason": {"type": "string"}, "replaces": {"type": "string"}, "k_switch": {"type": "integer"},
         "outcome": {"enum": ["switched", "late", "failed", "pending"]}, "plan_id": {"type": ["string", "null"]},
         "latency_s": {"type": ["number", "null"]}, "message": {"type": "string"}})),
     ("atugv/plan/corridor", "atugv.CorridorUpdate", _obj("CorridorUpdate", {"corridor": {"type": "array"}})),
-    ("atugv/control/abort", "atugv.Abort", _obj("Abort", {"reason": {"type": "string"}})),
+    ("atugv/control/abort", "atugv.Abort", _obj("Abort", {"reason": {"type": "string"}, "abort_id": {"type": "string"}, "t": _NUM})),
     ("", "atugv.Json", {"title": "Json", "type": "object"}),
 )
 

@@ -1,84 +1,56 @@
 """The streamer: arms the agents with a verified plan and publishes its setpoints on time.
 
-``Streamer(session, plan, settings).run()`` (plan: a ``PlanDocument`` or its dict) (in-process: tests, demo) and ``atugv stream``.
+``Streamer(session, plan, settings).run()`` (plan: a ``PlanDocument`` or its dict) (in-process:
+tests, demo) and ``atugv stream`` (``runtime.stream_cli``).
 
-1. Refuses (BadInput, exit 2) a plan whose status is not ``optimal``, whose id is not the hash
-   of its request and samples, or that the independent verifier, run here on the document
-   itself, does not pass (the failed checks named); then bounds the tick table before it is
-   built.
-2. Checks by Zenoh liveliness that every required agent is alive: each powered cell's
-   ``keys.alive_agent_key(cell)`` and, when the vehicle has unpowered cells, the servo gateway
-   ``keys.ALIVE_GATEWAY``; refuses naming who is missing (``AgentsMissing``, exit 5).
-3. Publishes ``Arm(plan_id, t_start)`` on ``keys.CONTROL_ARM`` with ``t_start = now + start_in``
-   (UNIX s, default 1 s ahead): the common start of every agent.
-4. For each sample k (the plan's rate, or ``rate_hz`` by linear interpolation) publishes every
-   powered cell's ``CellSetpoint`` (``keys.cell_setpoint_key``) and the motorized elbows'
-   ``ElbowSetpoints`` (``keys.ELBOW_SETPOINTS``) with ``t_exec = t_start + t_k``, each ``lead``
-   seconds (default one period) before ``t_exec``, paced on the monotonic clock. Samples whose
-   ``t_exec`` has already passed when their turn comes are skipped (counted, never sent late).
-5. ``stop(reason)`` (Ctrl-C/SIGTERM in the CLI) publishes ``Abort(reason)`` on
-   ``keys.CONTROL_ABORT`` and returns ``ABORTED``. Another ``Arm`` seen on ``CONTROL_ARM`` (a
-   newer plan, or the same plan re-armed at another start) preempts: the streamer stops
-   publishing at once, without aborting, and returns ``PREEMPTED``.
-6. While streaming it watches every required agent: when one's liveliness token disappears
-   (its process died or its link was cut), or a robot agent reports ``deadman`` for this plan
-   (its motion capture or setpoints went stale, or its tracking error passed its limit), or
-   the servo gateway reports ``fault``, ``estop`` or ``hold`` (its elbows no longer follow the
-   plan while the robots would), it
-   publishes ``Abort("<who> lost (<key>)")`` / ``Abort("agent of cell i stopped (deadman)")``
-   at once, so the rest of the vehicle stops too (the cells are bolted together), and
-   returns ``AGENT_LOST`` (exit 5).
-7. If its own Zenoh session fails under it (closed, link gone: ``zenoh.ZError`` on a put) it
-   returns ``LINK_LOST`` (exit 4): nothing more can be sent, and every agent stops on its
-   deadman (no setpoints for 0.3 s).
+1. Refuses a plan that is not optimal, not its own hash or not passed by the independent
+   verifier (``runtime.schedule.check_plan``, BadInput, exit 2); bounds the tick table.
+2. Checks by Zenoh liveliness that every required party is alive (``AgentsMissing``, exit 5),
+   then the pre-flight (``runtime.preflight``).
+3. Publishes ``Arm(plan_id, t_start, armed_by=<its session id>)`` with ``t_start = now +
+   start_in``, the common start of every agent.
+4. One tick loop: each tick publishes every powered cell's ``CellSetpoint`` and the elbows'
+   ``ElbowSetpoints`` at the plan time of its clock, ``lead`` seconds before ``t_exec``, paced on
+   the monotonic clock; a tick whose ``t_exec`` has passed is skipped (never sent late). The
+   clock is the plan's own (tick k = sample k), or slowed while a cell lags (``--time-scaling``,
+   ``runtime.time_scaling``), or braking to rest (``runtime.braking``).
+5. It stops for ``stop(reason)`` (ABORTED), another streamer's ``Arm`` (PREEMPTED, no abort), an
+   operator's ``Abort`` (OPERATOR_ABORT, none of its own), a party lost or stopped
+   (AGENT_LOST), its ticks falling behind (FELL_BEHIND), its own link failing (LINK_LOST). Its
+   own aborts are acknowledged (``runtime.abort.send_abort``): the result says who confirmed.
+6. The world as last heard: every corridor update is checked against the running plan
+   (``runtime.world``, off the tick thread). A plan that still fits goes on; one that leaves
+   the new corridor is replaced by a verified replan before it would (``--replan``), or brought
+   to rest on its path before that point and aborted (CORRIDOR_STOP); never ``completed`` on a
+   plan that leaves the corridor as last heard.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import re
-import sys
-import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import Enum
-from pathlib import Path
 from typing import Any, Mapping, TypeGuard
 
 import msgspec
 import numpy as np
 
-from planner.bounds import check_samples
-from planner.errors import AtugvError, BadInput
+from planner.errors import BadInput, one_line
 from planner.plan_document import PlanDocument
 from runtime import keys
+from runtime.abort import DEFAULT_CONFIRM_TIMEOUT_S, AbortReport, new_abort, send_abort
+from runtime.braking import brake_step, latest_brake_tick, stop_point
 from runtime.preflight import PreflightSettings, preflight
-from runtime.replanning import Attempt, CorridorUpdate, Replanner, ReplanSettings, ReplanState, done_future, measured_offset
-from runtime.time_scaling import ScalingSettings
-from runtime.wire import (
-    Abort,
-    AgentState,
-    Arm,
-    CellSetpoint,
-    ElbowSetpoints,
-    GatewayState,
-    GatewayStatus,
-    Mode,
-    WireError,
-    one_line,
-)
+from runtime.replanning import Attempt, Replanner, ReplanSettings, ReplanState, done_future, measured_offset
+from runtime.schedule import Schedule, build_schedule, check_agents_alive, check_plan, required_tokens
+from runtime.stream_watch import StreamWatch
+from runtime.time_scaling import PlanClock, ScalingSettings, sample_at
+from runtime.wire import Arm, CellSetpoint, ElbowSetpoints
+from runtime.world_guard import Verdict, WorldGuard
 
 log = logging.getLogger("atugv.stream")
-PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
-GATEWAY_STOP_STATES = (GatewayState.FAULT, GatewayState.ESTOP, GatewayState.HOLD)  # the elbows no longer follow the plan
-
-
-class AgentsMissing(AtugvError):
-    """A required agent (robot agent or servo gateway) is not alive. Exit code 5."""
-
-    kind = "failed"
-    exit_code = 5
 
 
 class StreamOutcome(str, Enum):
@@ -89,6 +61,7 @@ class StreamOutcome(str, Enum):
     LINK_LOST = "link_lost"  # the streamer's own session failed; the agents stop on their deadman
     OPERATOR_ABORT = "operator_abort"  # someone else's Abort (atugv abort, another tool): stopped, none published
     FELL_BEHIND = "fell_behind"  # its ticks were late (skipped) for longer than max_late_s; Abort published
+    CORRIDOR_STOP = "corridor_stop"  # the plan left a corridor update: stopped on its path before that; Abort published
 
 
 @dataclass(frozen=True)
@@ -100,6 +73,8 @@ class StreamResult:
     skipped: int  # ticks skipped because their t_exec had passed
     message: str = ""
     replans: tuple[dict[str, Any], ...] = ()  # one record per replan attempt (runtime.replanning.Attempt.record)
+    abort: AbortReport | None = None  # the streamer's own abort and who confirmed it
+    corridors: tuple[dict[str, Any], ...] = ()  # one record per corridor update checked (runtime.world_guard)
 
 
 @dataclass(frozen=True)
@@ -112,7 +87,8 @@ class StreamSettings:
     operator's ``--no-preflight``); ``scaling`` slows the plan's clock while the worst reported
     tracking error is large (``runtime.time_scaling``; None: the plan's own timing);
     ``max_late_s`` (s): when every tick for this long was late (skipped, never sent late), the
-    streamer aborts (``fell_behind``) instead of reporting a run it did not stream."""
+    streamer aborts (``fell_behind``) instead of reporting a run it did not stream;
+    ``abort_confirm_s`` (s): how long its own aborts wait for every party's confirmation."""
 
     start_in: float = 1.0
     rate_hz: float | None = None
@@ -123,6 +99,7 @@ class StreamSettings:
     scaling: ScalingSettings | None = None  # slow the plan's clock when a cell falls behind (runtime.time_scaling)
     max_late_s: float = 0.25  # consecutive late (skipped) ticks for this long: abort, the stream is not keeping up
     replan: ReplanSettings | None = None  # replan while moving on a tracking error or a new corridor (runtime.replanning)
+    abort_confirm_s: float = DEFAULT_CONFIRM_TIMEOUT_S
 
     def __post_init__(self) -> None:
         _positive_or_zero(self.start_in, "--start-in")
@@ -130,10 +107,10 @@ class StreamSettings:
             raise BadInput(f"--rate: must be > 0 Hz, got {self.rate_hz}")
         if self.lead is not None:
             _positive_or_zero(self.lead, "--lead")
-        if not (_finite(self.alive_timeout) and self.alive_timeout > 0):
-            raise BadInput(f"--alive-timeout: must be > 0 s, got {self.alive_timeout}")
-        if not (_finite(self.max_late_s) and self.max_late_s > 0):
-            raise BadInput(f"max_late_s: must be > 0 s, got {self.max_late_s}")
+        for name, value in (("--alive-timeout", self.alive_timeout), ("max_late_s", self.max_late_s),
+                            ("--confirm-timeout", self.abort_confirm_s)):
+            if not (_finite(value) and value > 0):
+                raise BadInput(f"{name}: must be > 0 s, got {value}")
         if self.replan is not None and self.scaling is not None:
             raise BadInput("--replan and --time-scaling: choose one (a replan starts on the plan's own clock)")
         if self.replan is not None and self.rate_hz is not None:
@@ -150,123 +127,90 @@ def _positive_or_zero(x: Any, name: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# The schedule: what to publish at each tick, from the plan samples.
+# Clocks: the plan time of each tick.
 
 
-@dataclass(frozen=True)
-class Schedule:
-    """Tick times ``t`` (s from t_start) and per-tick arrays: ``p``/``v``/``a`` (T, C, 2) for the
-    powered cells ``cells``, ``elbows`` (T, L) for the motorized ``links``."""
+class PlanTiming:
+    """The plan's own timing: tick j is sample j (exact samples, seq = j)."""
 
-    plan_id: str
-    rate_hz: float
-    t: np.ndarray
-    cells: tuple[int, ...]
-    p: np.ndarray
-    v: np.ndarray
-    a: np.ndarray
-    links: tuple[str, ...]
-    elbows: np.ndarray
-    needs_gateway: bool
+    nominal = True
+
+    def __init__(self, sched: Schedule) -> None:
+        self.sched, self.j = sched, 0
+        self.s, self.ds = 1.0, 0.0
 
     @property
-    def period(self) -> float:
-        return 1.0 / self.rate_hz
+    def tau(self) -> float:
+        return float(self.sched.t[self.j])
+
+    def tick_time(self, j: int) -> float:
+        return float(self.sched.t[j])
+
+    def at_end(self) -> bool:
+        return self.j >= len(self.sched.t) - 1
+
+    def advance(self, dt: float, error: float | None, v: np.ndarray, a: np.ndarray) -> None:
+        self.j += 1
 
 
-def check_plan(plan: PlanDocument | Mapping[str, Any], *, verify: bool = True) -> PlanDocument:
-    """The typed plan, or BadInput for a plan that does not fit the plan format, is not
-    optimal, whose id is not the hash of its request and samples, or that the independent
-    verifier — run here, on this very document — does not pass. The plan's own
-    ``verification`` field is not trusted: a plan edited after it was verified is refused,
-    naming the failed checks. ``verify=False`` is for benchmarks of the transport only."""
-    doc = PlanDocument.of(plan)
-    if not doc.optimal:
-        raise BadInput(f"plan {doc.id}: status is '{doc.status.value}', only 'optimal' plans are streamed")
-    if not verify:
-        return doc
-    from planner.plan_file import plan_id
-    from planner.verify import verify_document
+class ScaledTiming:
+    """``runtime.time_scaling.PlanClock``: one tick per period at a plan time that slows while a
+    cell lags."""
 
-    table = doc.to_dict()
-    expected = plan_id(table)
-    if expected != doc.id:
-        raise BadInput(f"plan {one_line(doc.id)}: the id does not match its request and samples (they hash to {expected}): "
-                       "the plan was changed after it was made")
-    report = verify_document(table)
-    if not report.passed:
-        from planner.verification.report import failed_checks
+    nominal = False
 
-        why = failed_checks(report.to_dict()) or [report.reason or report.status.value]
-        raise BadInput(f"plan {doc.id}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
-    return doc
+    def __init__(self, sched: Schedule, scaling: ScalingSettings, a_max: float) -> None:
+        self.sched, self.clock = sched, PlanClock(scaling, a_max)
+
+    tau = property(lambda self: min(self.clock.tau, float(self.sched.t[-1])))
+    s = property(lambda self: self.clock.s)
+    ds = property(lambda self: self.clock.ds)
+
+    def tick_time(self, j: int) -> float:
+        return j * self.sched.period
+
+    def at_end(self) -> bool:
+        return self.clock.tau >= float(self.sched.t[-1]) - 1e-9
+
+    def advance(self, dt: float, error: float | None, v: np.ndarray, a: np.ndarray) -> None:
+        self.clock.step(dt, error, v, a)
 
 
-def build_schedule(plan: PlanDocument | Mapping[str, Any], rate_hz: float | None = None) -> Schedule:
-    """The tick table of a plan (powered cells and motorized links only); a plan that does not
-    fit the plan format is a BadInput naming the field."""
-    doc = PlanDocument.of(plan)
-    samples = doc.samples
-    t = samples.times()
-    powered, links = doc.vehicle.powered, doc.vehicle.motorized_links
-    rate = float(samples.rate_hz)
-    # bounded before any per-tick array is built
-    check_samples(float(t[-1] - t[0]), float(rate_hz if rate_hz is not None else rate), f"plan {doc.id}: schedule")
-    n = len(t)
-    p = np.stack([samples.position(c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
-    v = np.stack([samples.velocity(c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
-    a = np.stack([samples.acceleration(c) for c in powered], axis=1) if powered else np.zeros((n, 0, 2))
-    e = np.stack([samples.elbow(name) for name in links], axis=1) if links else np.zeros((n, 0))
-    if rate_hz is not None and abs(rate_hz - rate) > 1e-9 * rate:
-        rate = float(rate_hz)
-        t_new = np.arange(0.0, t[-1], 1.0 / rate)
-        if t_new.size == 0 or t[-1] - t_new[-1] > 1e-9:
-            t_new = np.append(t_new, t[-1])
-        p, v, a = (_interp(t, x, t_new) for x in (p, v, a))
-        e = _interp(t, e, t_new)
-        t = t_new
-    return Schedule(doc.id, rate, t - t[0], powered, p, v, a, links, e, bool(doc.vehicle.unpowered))
+class BrakingTiming:
+    """Braking to rest on the path from plan time ``tau`` at rate ``s`` (``runtime.braking``)."""
+
+    nominal = False
+
+    def __init__(self, sched: Schedule, tau: float, s: float, a_max: float) -> None:
+        self.sched, self.tau, self.s, self.ds, self.a_max = sched, tau, s, 0.0, a_max
+
+    def tick_time(self, j: int) -> float:
+        return j * self.sched.period
+
+    def at_end(self) -> bool:
+        return self.s <= 0.0
+
+    def advance(self, dt: float, error: float | None, v: np.ndarray, a: np.ndarray) -> None:
+        self.tau, self.s, self.ds = brake_step(self.sched, self.tau, self.s, self.a_max, dt)
 
 
-def _interp(t: np.ndarray, x: np.ndarray, t_new: np.ndarray) -> np.ndarray:
-    flat = x.reshape(len(t), -1)
-    out = np.empty((len(t_new), flat.shape[1]))
-    for k in range(flat.shape[1]):
-        out[:, k] = np.interp(t_new, t, flat[:, k])
-    return out.reshape((len(t_new), *x.shape[1:]))
+@dataclass
+class _Run:
+    """The publishers and counters of one stream."""
 
-
-def required_tokens(schedule: Schedule) -> dict[str, str]:
-    """Liveliness key -> who it is, for every agent the plan needs."""
-    out = {keys.alive_agent_key(c): f"agent of cell {c}" for c in schedule.cells}
-    if schedule.needs_gateway:
-        out[keys.ALIVE_GATEWAY] = "servo gateway"
-    return out
-
-
-def alive_tokens(session: Any, timeout: float) -> set[str]:
-    """Key expressions of every liveliness token under ``keys.ALIVE_PREFIX``."""
-    out: set[str] = set()
-    for reply in session.liveliness().get(keys.ALIVE_PREFIX + "/**", timeout=timeout):
-        if reply.ok is not None:
-            out.add(str(reply.ok.key_expr))
-    return out
-
-
-def check_agents_alive(session: Any, schedule: Schedule, timeout: float) -> None:
-    """Raise ``AgentsMissing`` naming every required agent without a liveliness token after
-    ``timeout`` (s). The liveliness query is asked again until then: on a loaded machine one
-    answer came back complete but empty while a liveliness subscriber saw the tokens."""
-    needed = required_tokens(schedule)
-    deadline = time.monotonic() + timeout
-    while True:
-        alive = alive_tokens(session, max(0.1, deadline - time.monotonic()))
-        missing = [f"{who} ({key})" for key, who in needed.items() if key not in alive]
-        if not missing:
-            return
-        if time.monotonic() >= deadline:
-            raise AgentsMissing(f"plan {schedule.plan_id}: not alive: {', '.join(missing)}")
-        time.sleep(0.05)  # the next query: the tokens are seen within a round trip when they exist
+    cell_pubs: list[Any]
+    elbow_pub: Any
+    arm_pub: Any
+    abort_pub: Any
+    t_start0: float  # UNIX s of the first plan's start
+    t_start: float  # UNIX s of the current plan's start (moves at a replan switch)
+    mono_start: float  # its monotonic s
+    published: int = 0
+    skipped: int = 0
+    late_since: float | None = None
+    brake_by: int | None = None  # tick of the current plan by which braking must begin (a corridor exit)
+    stop_reason: str = ""  # why it brakes
+    notes: list[str] = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,20 +228,13 @@ class Streamer:
         self.settings = settings
         self.schedule = build_schedule(doc, settings.rate_hz)
         self.lead = settings.lead if settings.lead is not None else self.schedule.period
-        self._wake = threading.Event()
-        self._lock = threading.Lock()
-        self._stop_reason: str | None = None
-        self._preempted_by: Arm | None = None
-        self._armed: Arm | None = None
-        self._lost: str | None = None  # who of the required agents disappeared
-        self._progress = (0, 0)  # (published, skipped) ticks so far
-        self._gateway_acked = False  # the gateway reported our plan armed or running
-        self._operator_abort: Abort | None = None  # an Abort we did not publish
-        self._aborting = False  # set before our own Abort goes out: what we hear after is ours
-        self._armed_wall = math.inf  # UNIX time of our Arm: agents' states before it are of another run
-        self._errors: dict[int, tuple[float, float]] = {}  # cell -> (monotonic receive time, tracking error m)
+        self.watch = StreamWatch(required_tokens(self.schedule), self.schedule.cells, self.schedule.needs_gateway)
+        self._a_max = float(doc.limits.a_max)
         self._replans = ReplanState()
         self._replanner: Replanner | None = None
+        self._guard: WorldGuard | None = None
+        self._replan_pub: Any = None
+        self._session_id = ""
 
     @property
     def plan_id(self) -> str:
@@ -305,95 +242,12 @@ class Streamer:
 
     def stop(self, reason: str = "streamer stopped") -> None:
         """Ask ``run`` to publish ``Abort(reason)`` and return (thread-safe, idempotent)."""
-        with self._lock:
-            if self._stop_reason is None:
-                self._stop_reason = reason
-        self._wake.set()
+        self.watch.stop(reason)
 
-    def _on_arm(self, sample: Any) -> None:
-        try:
-            arm = Arm.from_bytes(sample.payload.to_bytes())
-        except WireError:
-            return
-        with self._lock:
-            if self._armed is None or arm == self._armed or self._preempted_by is not None:
-                return
-            self._preempted_by = arm
-        self._wake.set()
-
-    def _on_abort(self, sample: Any) -> None:
-        try:
-            abort = Abort.from_bytes(sample.payload.to_bytes())
-        except WireError:
-            return
-        with self._lock:
-            if self._aborting or self._operator_abort is not None:
-                return
-            self._operator_abort = abort
-        self._wake.set()
-
-    def _on_alive(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind != zenoh.SampleKind.DELETE:
-            return
-        key = str(sample.key_expr)
-        who = required_tokens(self.schedule).get(key)
-        if who is None:
-            return
-        with self._lock:
-            if self._lost is None:
-                self._lost = f"{who} lost ({key})"
-        self._wake.set()
-
-    def _on_agent_state(self, sample: Any) -> None:
-        try:
-            st = AgentState.from_bytes(sample.payload.to_bytes())
-        except WireError:
-            return
-        with self._lock:
-            armed = self._armed
-            if (st.mode is Mode.ABORTED and armed is not None and st.plan_id == armed.plan_id and st.t > self._armed_wall
-                    and not self._aborting and self._operator_abort is None):
-                # an agent obeyed an Abort after our arm that we did not publish (an operator's; in
-                # a peer mesh it may reach the agents and not us): stop as for that Abort
-                self._operator_abort = Abort(st.abort_reason or "")
-                self._wake.set()
-                return
-            if (armed is not None and st.plan_id == armed.plan_id and st.mode is Mode.TRACKING and st.error is not None
-                    and st.cell in self.schedule.cells):
-                self._errors[st.cell] = (time.monotonic(), float(st.error))
-            # states stamped before the plan's start may still be those of an earlier run of
-            # the same plan id; from t_start + 0.1 s on, deadman is a fault of this run
-            if (armed is None or st.plan_id != armed.plan_id or st.mode is not Mode.DEADMAN
-                    or st.t < armed.t_start + 0.1 or st.cell not in self.schedule.cells or self._lost is not None):
-                return
-            self._lost = f"agent of cell {st.cell} stopped (deadman: its poses or setpoints went stale, or it lost the track)"
-        self._wake.set()
-
-    def _on_gateway_status(self, sample: Any) -> None:
-        try:
-            st = GatewayStatus.from_bytes(sample.payload.to_bytes())
-        except BadInput:  # a malformed status is ignored (the gateway's liveliness is watched)
-            return
-        state, message, concerns = st.state, st.message, st.plan_id
-        with self._lock:
-            armed = self._armed
-            if armed is None or not self.schedule.needs_gateway or self._lost is not None:
-                return
-            ours = isinstance(concerns, str) and concerns == armed.plan_id  # by id, never by the message's words
-            if state in (GatewayState.ARMED, GatewayState.RUNNING) and ours:
-                self._gateway_acked = True  # later stop states are about this run
-                return
-            # a status naming our plan in any other state (e.g. "cannot arm plan <id>: fault")
-            # means the gateway will not follow it; after it acknowledged, the stop states do
-            if not (ours or (self._gateway_acked and state in GATEWAY_STOP_STATES)):
-                return
-            self._lost = f"servo gateway in {state.value} ({one_line(message)})"
-        self._wake.set()
-
-    def run(self, stop_event: threading.Event | None = None) -> StreamResult:
+    def run(self, stop_event: Any = None) -> StreamResult:
         """Check the agents, arm, stream. ``stop_event`` (optional) set = ``stop()``."""
+        import threading
+
         check_agents_alive(self.session, self.schedule, self.settings.alive_timeout)
         if self.settings.replan is not None and self._replanner is None:
             self._replanner = Replanner(self.settings.replan.nice)
@@ -403,26 +257,28 @@ class Streamer:
             log.info("plan %s: pre-flight passed: %s", self.plan_id, report.summary())
         watcher = None
         if stop_event is not None:
-            watcher = threading.Thread(target=self._watch, args=(stop_event,), daemon=True, name="atugv-stream-stop")
+            watcher = threading.Thread(target=self._watch_stop, args=(stop_event,), daemon=True, name="atugv-stream-stop")
             watcher.start()
         log.info("plan %s: arming (%d ticks at %g Hz)", self.plan_id, len(self.schedule.t), self.schedule.rate_hz)
+        self._guard = WorldGuard(self.watch, self.document)
         try:
             result = self._stream()
-            if self._replans.attempts:
-                result = replace(result, replans=tuple(a.record() for a in self._replans.attempts))
+            result = replace(result, replans=tuple(a.record() for a in self._replans.attempts),
+                             corridors=self._guard.records())
             log.info("plan %s: %s, %d ticks published, %d skipped%s", result.plan_id, result.outcome.value, result.published,
                      result.skipped, f": {result.message}" if result.message else "")
             return result
         finally:
+            self._guard.close()
             if self._replanner is not None:
                 self._replanner.close()
                 self._replanner = None
-            self._wake.set()
+            self.watch.wake.set()
             if watcher is not None:
                 watcher.join()
 
-    def _watch(self, stop_event: threading.Event) -> None:
-        while not self._wake.is_set():
+    def _watch_stop(self, stop_event: Any) -> None:
+        while not self.watch.wake.is_set():
             if stop_event.wait(0.05):
                 self.stop("stop requested")
                 return
@@ -430,30 +286,28 @@ class Streamer:
     def _stream(self) -> StreamResult:
         import zenoh
 
-        s = self.session
-        sched = self.schedule
+        s, sched, w = self.session, self.schedule, self.watch
         cc_block = zenoh.CongestionControl.BLOCK
         entities: list[Any] = []
         try:
-            arm_pub = s.declare_publisher(keys.CONTROL_ARM, congestion_control=cc_block, priority=zenoh.Priority.REAL_TIME,
-                                          express=True)
-            abort_pub = s.declare_publisher(keys.CONTROL_ABORT, congestion_control=cc_block,
-                                            priority=zenoh.Priority.REAL_TIME, express=True)
+            control = dict(congestion_control=cc_block, priority=zenoh.Priority.REAL_TIME, express=True)
+            arm_pub = s.declare_publisher(keys.CONTROL_ARM, **control)
+            abort_pub = s.declare_publisher(keys.CONTROL_ABORT, **control)
             # setpoints block rather than drop under congestion: a tick is then late as a whole
             # and skipped below (never sent late), instead of losing random cells of a tick
             qos = dict(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True, congestion_control=cc_block)
             cell_pubs = [s.declare_publisher(keys.cell_setpoint_key(c), **qos) for c in sched.cells]
             elbow_pub = s.declare_publisher(keys.ELBOW_SETPOINTS, **qos) if sched.links else None
             entities += [arm_pub, abort_pub, *cell_pubs] + ([elbow_pub] if elbow_pub else [])
-            entities.append(s.declare_subscriber(keys.CONTROL_ARM, self._on_arm))
-            entities.append(s.declare_subscriber(keys.CONTROL_ABORT, self._on_abort))
-            entities.append(s.liveliness().declare_subscriber(keys.ALIVE_PREFIX + "/**", self._on_alive))
-            entities.append(s.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", self._on_agent_state))
-            entities.append(s.declare_subscriber(keys.GATEWAY_STATUS, self._on_gateway_status))
+            entities.append(s.declare_subscriber(keys.CONTROL_ARM, w.on_arm))
+            entities.append(s.declare_subscriber(keys.CONTROL_ABORT, w.on_abort))
+            entities.append(s.liveliness().declare_subscriber(keys.ALIVE_PREFIX + "/**", w.on_alive))
+            entities.append(s.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", w.on_agent_state))
+            entities.append(s.declare_subscriber(keys.GATEWAY_STATUS, w.on_gateway_status))
+            entities.append(s.declare_subscriber(keys.PLAN_CORRIDOR, w.on_corridor))
             entities.append(s.liveliness().declare_token(keys.ALIVE_STREAMER))
             mocap = None
             if self.settings.replan is not None:
-                entities.append(s.declare_subscriber(keys.PLAN_CORRIDOR, self._on_corridor))
                 self._replan_pub = s.declare_publisher(keys.REPLAN_EVENTS)
                 entities.append(self._replan_pub)
                 if self.settings.replan.measured_offset:
@@ -461,26 +315,17 @@ class Streamer:
 
                     mocap = MocapCache(s)
                     entities.append(mocap)
-
-            mono0 = time.monotonic()
+            self._session_id = str(s.zid())
             t_start = time.time() + self.settings.start_in
-            mono_start = mono0 + self.settings.start_in
-            arm = Arm(sched.plan_id, t_start)
-            with self._lock:
-                self._armed = arm
-                self._armed_wall = time.time()
+            run = _Run(cell_pubs, elbow_pub, arm_pub, abort_pub, t_start, t_start, time.monotonic() + self.settings.start_in)
+            arm = Arm(sched.plan_id, t_start, armed_by=self._session_id)
+            w.armed(arm, first=True)
             arm_pub.put(arm.to_bytes())
-
-            pid = sched.plan_id
             try:
-                if self.settings.scaling is not None:
-                    return self._ticks_scaled(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start)
-                return self._ticks(sched, cell_pubs, elbow_pub, abort_pub, t_start, mono_start, arm_pub, mocap)
+                return self._ticks(run, mocap)
             except zenoh.ZError as exc:
-                with self._lock:
-                    published, skipped = self._progress
-                return StreamResult(StreamOutcome.LINK_LOST, pid, t_start, published, skipped,
-                                    f"link lost ({exc}): the agents stop on their deadman")
+                why = f"link lost ({exc}): the agents stop on their deadman"
+                return self._result(StreamOutcome.LINK_LOST, run, why, abort=self._abort(run, why, link_lost=True))
         finally:
             for ent in reversed(entities):
                 try:
@@ -488,96 +333,207 @@ class Streamer:
                 except Exception:
                     pass
 
-    def _ticks(self, sched: Schedule, cell_pubs: list, elbow_pub: Any, abort_pub: Any, t_start: float,
-               mono_start: float, arm_pub: Any = None, mocap: Any = None) -> StreamResult:
-        """Publish every tick on time (or stop when interrupted); with ``replan``, switch to a
-        verified replan at its switch tick (``Arm.replaces``) and go on from its sample 0."""
-        published = skipped = 0
-        late_since: float | None = None  # plan time of the first of consecutive late ticks
-        pid = sched.plan_id
-        t_start0 = t_start
-        k = 0
-        while k < len(sched.t):
-            tk = float(sched.t[k])
-            outcome = self._await_tick(mono_start + tk, abort_pub, t_start0, published, skipped)
+    def _result(self, outcome: StreamOutcome, run: _Run, message: str = "", abort: AbortReport | None = None) -> StreamResult:
+        if abort is not None:
+            message = f"{message}; abort {abort.summary()}" if message else f"abort {abort.summary()}"
+        return StreamResult(outcome, self.schedule.plan_id, run.t_start0, run.published, run.skipped, message, abort=abort)
+
+    def _abort(self, run: _Run, reason: str, link_lost: bool = False) -> AbortReport | None:
+        """Our own abort, acknowledged by every party (``runtime.abort``); None if the link is gone."""
+        abort = new_abort(reason)
+        self.watch.sending_abort(abort.abort_id)
+        try:
+            return send_abort(self.session, abort, timeout_s=self.settings.abort_confirm_s, expect=self.watch.required,
+                              publisher=run.abort_pub)
+        except Exception as exc:  # the session failed under it: nothing more can be sent
+            log.warning("plan %s: abort (%s) not sent: %s", self.plan_id, reason, one_line(str(exc)))
+            if not link_lost:
+                raise
+            return None
+
+    # ---- the tick loop ----------------------------------------------------------------------
+    def _ticks(self, run: _Run, mocap: Any) -> StreamResult:
+        """Publish every tick on time (or stop when interrupted); switch to a verified replan at
+        its switch tick, brake to rest before a corridor exit."""
+        sched = self.schedule
+        clock: Any = (ScaledTiming(sched, self.settings.scaling, self._a_max) if self.settings.scaling is not None
+                      else PlanTiming(sched))
+        j = 0
+        dt = sched.period
+        while True:
+            tick_t = clock.tick_time(j)
+            outcome = self._await_tick(run, run.mono_start + tick_t)
             if outcome is not None:
                 return outcome
-            if self.settings.replan is not None:
-                switched = self._take_switch(k)
+            if clock.nominal and self.settings.replan is not None:
+                switched = self._take_switch(j, run)
                 if switched is not None:
-                    new_doc, new_sched = switched
-                    t_start, mono_start = t_start + tk, mono_start + tk
-                    arm = Arm(new_sched.plan_id, t_start, replaces=pid)
-                    with self._lock:
-                        self._armed = arm  # before it goes out: hearing our own switch is not a preemption
-                        self.document, self.schedule = new_doc, new_sched
-                    arm_pub.put(arm.to_bytes())
-                    log.info("plan %s: switched to plan %s at tick %d", pid, new_sched.plan_id, k)
-                    sched, pid, k, tk = new_sched, new_sched.plan_id, 0, 0.0
-            if time.monotonic() > mono_start + tk:  # its t_exec has passed: never send late
-                skipped += 1
-                self._progress = (published, skipped)
-                late_since = tk if late_since is None else late_since
-                if tk - late_since >= self.settings.max_late_s:
-                    return self._fell_behind(abort_pub, t_start0, published, skipped, tk - late_since)
-                k += 1
-                continue
-            late_since = None
-            t_exec = t_start + tk
-            p, v, a = sched.p[k], sched.v[k], sched.a[k]
-            last = k == len(sched.t) - 1
-            for c, pub in enumerate(cell_pubs):
-                pub.put(CellSetpoint(pid, k, t_exec, (p[c, 0], p[c, 1]), (v[c, 0], v[c, 1]),
-                                     (a[c, 0], a[c, 1]), last).to_bytes())
-            if elbow_pub is not None:
-                angles = dict(zip(sched.links, sched.elbows[k].tolist(), strict=True))
-                elbow_pub.put(ElbowSetpoints(pid, k, t_exec, angles, last).to_bytes())
-            published += 1
-            with self._lock:
-                self._progress = (published, skipped)
-            if self.settings.replan is not None:
-                self._maybe_replan(k, mocap)
-            k += 1
-        return StreamResult(StreamOutcome.COMPLETED, pid, t_start0, published, skipped,
-                            f"{self._replans.switches} replan(s) switched" if self._replans.attempts else "")
+                    sched, clock, j, tick_t = switched, PlanTiming(switched), 0, 0.0
+            verdict = self._guard.poll(self.document, self._sample_executing(clock.tau)) if self._guard is not None else None
+            if verdict is not None:
+                stop = self._on_verdict(verdict, clock, j, run)
+                if stop is not None:
+                    return stop
+            if run.brake_by is not None and j >= run.brake_by and not isinstance(clock, BrakingTiming):
+                log.warning("plan %s: braking to rest at tick %d: %s", sched.plan_id, j, run.stop_reason)
+                clock = BrakingTiming(sched, clock.tau, clock.s, self._a_max)
+            p, v, a, k = sample_at(sched.t, sched.p, sched.v, sched.a, clock.tau)
+            last = clock.at_end()
+            if time.monotonic() > run.mono_start + tick_t:  # its t_exec has passed: never send late
+                run.skipped += 1
+                run.late_since = tick_t if run.late_since is None else run.late_since
+                if tick_t - run.late_since >= self.settings.max_late_s:
+                    return self._fell_behind(run, tick_t - run.late_since)
+            else:
+                run.late_since = None
+                self._publish(run, sched, j, run.t_start + tick_t, clock, p, v, a, k, last)
+                run.published += 1
+            if last:
+                break
+            if clock.nominal and self.settings.replan is not None:
+                self._maybe_replan(j, mocap, run)
+            error = self.watch.worst_error(self.settings.scaling.error_max_age_s) if self.settings.scaling else None
+            clock.advance(dt, error, v, a)
+            j += 1
+        if isinstance(clock, BrakingTiming):
+            why = "; ".join([f"stopped at rest at t = {clock.tau:.2f} s of plan {sched.plan_id}: {run.stop_reason}", *run.notes])
+            return self._result(StreamOutcome.CORRIDOR_STOP, run, why, abort=self._abort(run, why))
+        notes = list(run.notes)
+        if isinstance(clock, ScaledTiming) and clock.clock.s_lowest < 1.0:
+            notes.append(f"time scaled: slowest clock rate {clock.clock.s_lowest:.2f}, {tick_t:.2f} s for the plan's "
+                         f"{float(sched.t[-1]):.2f} s")
+        if self._replans.attempts:
+            notes.append(f"{self._replans.switches} replan(s) switched")
+        return self._result(StreamOutcome.COMPLETED, run, "; ".join(notes))
 
-    # ---- replanning (runtime.replanning) ----------------------------------------------------
-    def _on_corridor(self, sample: Any) -> None:
-        try:
-            update = CorridorUpdate.from_bytes(sample.payload.to_bytes())
-        except BadInput as exc:
-            log.warning("ignoring a corridor update: %s", one_line(str(exc)))
-            return
-        with self._lock:
-            self._replans.corridor = update
+    def _publish(self, run: _Run, sched: Schedule, j: int, t_exec: float, clock: Any, p: np.ndarray, v: np.ndarray,
+                 a: np.ndarray, k: int, last: bool) -> None:
+        """Tick ``j``: every cell's setpoint at the clock's plan time (velocities and accelerations
+        through its rate), the elbows interpolated there; at a stop's end the rest itself."""
+        pid = sched.plan_id
+        s, ds = clock.s, clock.ds
+        if isinstance(clock, BrakingTiming) and last:
+            vs, as_ = np.zeros_like(v), np.zeros_like(a)
+        else:
+            vs, as_ = v * s, a * (s * s) + v * ds
+        for c, pub in enumerate(run.cell_pubs):
+            pub.put(CellSetpoint(pid, j, t_exec, (p[c, 0], p[c, 1]), (vs[c, 0], vs[c, 1]), (as_[c, 0], as_[c, 1]),
+                                 last).to_bytes())
+        if run.elbow_pub is not None:
+            k1 = min(k + 1, len(sched.t) - 1)
+            w = 0.0 if k1 == k else (clock.tau - float(sched.t[k])) / float(sched.t[k1] - sched.t[k])
+            el = (1 - w) * sched.elbows[k] + w * sched.elbows[k1]
+            run.elbow_pub.put(ElbowSetpoints(pid, j, t_exec, dict(zip(sched.links, el.tolist(), strict=True)), last).to_bytes())
 
-    def _maybe_replan(self, k: int, mocap: Any) -> None:
-        """After tick ``k`` of the running plan: start a replan when one is due."""
+    def _sample_executing(self, tau: float) -> int:
+        """The sample being executed while the tick at plan time ``tau`` (s) is published (``lead``
+        earlier; at most that far behind when the clock is slowed)."""
+        k = int(np.searchsorted(self.schedule.t, tau, side="right")) - 1
+        return max(0, k - math.ceil(self.lead * self.schedule.rate_hz))
+
+    def _await_tick(self, run: _Run, mono_exec: float) -> StreamResult | None:
+        """Sleep until ``lead`` before the tick's execution time (monotonic s), unless woken; the
+        outcome when the stream was interrupted meanwhile, else None."""
+        remaining = mono_exec - self.lead - time.monotonic()
+        if remaining > 0:
+            self.watch.wake.wait(remaining)
+            self.watch.wake.clear()
+        return self._interrupted(run)
+
+    def _fell_behind(self, run: _Run, late_s: float) -> StreamResult:
+        why = (f"streamer fell behind: every tick for {late_s:.2f} s was late (the agents would hold without setpoints); "
+               "is this machine overloaded?")
+        return self._result(StreamOutcome.FELL_BEHIND, run, why, abort=self._abort(run, why))
+
+    def _interrupted(self, run: _Run) -> StreamResult | None:
+        r = self.watch.reasons()
+        if r.operator_abort is not None:
+            return self._result(StreamOutcome.OPERATOR_ABORT, run,
+                                f"aborted by an operator: {one_line(r.operator_abort.reason) or 'no reason given'}")
+        if r.lost is not None:
+            return self._result(StreamOutcome.AGENT_LOST, run, r.lost, abort=self._abort(run, r.lost))
+        if r.preempted_by is not None:
+            return self._result(StreamOutcome.PREEMPTED, run,
+                                f"preempted by plan {r.preempted_by.plan_id} (t_start {r.preempted_by.t_start:.3f})")
+        if r.stop is not None:
+            return self._result(StreamOutcome.ABORTED, run, r.stop, abort=self._abort(run, r.stop))
+        return None
+
+    # ---- the world as last heard (runtime.world_guard) --------------------------------------
+    def _on_verdict(self, verdict: Verdict, clock: Any, j: int, run: _Run) -> StreamResult | None:
+        """A corridor update checked against the running plan: go on, plan to switch, brake, or
+        (no stop within the limits before the exit) abort at once."""
+        fit = verdict.fit
+        if fit is None or fit.fits:
+            return None
+        sched = self.schedule
+        why = f"plan {sched.plan_id} leaves the corridor update heard {verdict.age_s:.2f} s ago at t = {fit.t_exit:.2f} s (cell {fit.cell})"
+        if clock.nominal:
+            brake_by = latest_brake_tick(sched, j, fit.t_safe, self._a_max)
+        else:
+            brake_by = j if (fit.t_safe is not None and stop_point(sched, clock.tau, clock.s, sched.period, self._a_max)
+                             <= fit.t_safe) else None
+        if brake_by is None:
+            why += ": no stop within the limits ends before it; aborted at once"
+            log.error("plan %s: %s", sched.plan_id, why)
+            return self._result(StreamOutcome.CORRIDOR_STOP, run, why, abort=self._abort(run, why))
+        run.brake_by, run.stop_reason = brake_by, why
+        if not (self.settings.replan is not None and clock.nominal and self._replan_for_corridor(verdict, j, brake_by, run)):
+            run.brake_by = j  # nothing will replace the plan: stop now
+        log.warning("plan %s: %s; %s", sched.plan_id, why,
+                    f"braking from tick {run.brake_by} unless a replan switches first" if run.brake_by > j else "braking now")
+        return None
+
+    def _replan_for_corridor(self, verdict: Verdict, j: int, brake_by: int, run: _Run) -> bool:
+        """Start a replan in the update that switches before ``brake_by``; whether one started."""
         rs, st = self.settings.replan, self._replans
         assert rs is not None and self._replanner is not None
-        if st.in_flight is not None or st.switches >= rs.max_replans:
-            return
+        if verdict.beyond is not None and not rs.allow_wider:
+            run.notes.append(f"corridor update refused for replanning: {verdict.beyond}")
+            log.warning("plan %s: corridor update refused for replanning: %s (atugv stream --replan-allow-wider to accept it)",
+                        self.plan_id, verdict.beyond)
+            return False
+        lead_ticks = math.ceil(self._replan_lead_s() * self.schedule.rate_hz)
+        k_switch = min(j + lead_ticks, brake_by)
+        budget = (k_switch - j) * self.schedule.period - 2 * self.lead - 0.05
+        if st.in_flight is not None:
+            st.in_flight.future.cancel()
+            self._finish(st.in_flight, "failed", time.monotonic(), "superseded by a corridor update")
+        if budget < self._replanner.expected_s():
+            self._record(Attempt("new corridor", self.plan_id, k_switch, time.monotonic(), done_future(), "failed",
+                                 message=f"{budget:.2f} s before braking must begin, a replan takes "
+                                         f"{self._replanner.expected_s():.2f} s here"))
+            return False
+        self._submit("new corridor", j, k_switch, None, verdict.update.tables(), budget)
+        return True
+
+    def _replan_lead_s(self) -> float:
+        rs = self.settings.replan
+        assert rs is not None and self._replanner is not None
+        auto = rs.lead_factor * self._replanner.expected_s() + 2 * self.lead + 0.1
+        return max(rs.lead_s if rs.lead_s is not None else 0.5, auto)
+
+    # ---- replanning (runtime.replanning) ----------------------------------------------------
+    def _maybe_replan(self, k: int, mocap: Any, run: _Run) -> None:
+        """After tick ``k`` of the running plan: start a tracking-error replan when one is due."""
+        rs, st = self.settings.replan, self._replans
+        assert rs is not None and self._replanner is not None
         now = time.monotonic()
-        if now - st.last_event < rs.min_interval_s:
+        if st.in_flight is not None or st.switches >= rs.max_replans or now - st.last_event < rs.min_interval_s:
             return
-        with self._lock:
-            corridor, st.corridor = st.corridor, None
-        worst = self._worst_error(0.5)
-        if corridor is not None:
-            reason = "new corridor"
-        elif worst is not None and worst > rs.error_m:
-            reason = f"tracking error {worst:.3f} m > {rs.error_m:g} m"
-        else:
+        if run.brake_by is not None:
+            return  # a corridor exit is being handled
+        worst = self.watch.worst_error(0.5)
+        if worst is None or worst <= rs.error_m:
             return
+        reason = f"tracking error {worst:.3f} m > {rs.error_m:g} m"
         sched, doc = self.schedule, self.document
-        k_switch = k + math.ceil(rs.lead_s * sched.rate_hz)
+        lead_s = self._replan_lead_s()
+        k_switch = k + math.ceil(lead_s * sched.rate_hz)
         if k_switch >= len(sched.t) - 2:  # too near the end to be worth a switch
-            if corridor is not None:  # a corridor heard now is not planned in: say so, once
-                self._record(Attempt(reason, sched.plan_id, k_switch, now, done_future(), "failed",
-                                     message="too near the plan's end for a switch"))
             return
         offset = None
-        if corridor is None and rs.measured_offset and mocap is not None:
+        if rs.measured_offset and mocap is not None:
             k_now = max(0, k - round(self.lead * sched.rate_hz))
             fresh = {c: pose.p for c, (t, pose) in mocap.latest().items() if mocap.now() - t <= 0.3}
             try:
@@ -587,27 +543,40 @@ class Streamer:
                                      message=f"no measured offset: {one_line(str(exc))}"))
                 st.last_event = now
                 return
-        budget = rs.lead_s - 2 * self.lead - 0.05  # the verified plan must be back before its switch tick
-        future = self._replanner.submit(doc, k_switch, offset,
-                                        corridor.tables() if corridor is not None else None, max(budget, 0.1))
-        attempt = Attempt(reason, sched.plan_id, k_switch, now, future)
+        heard = self.watch.corridor()
+        corridor = heard.update.tables() if heard is not None and self._guard is not None and self._guard.accepted(heard, rs.allow_wider) else None
+        self._submit(reason, k, k_switch, offset, corridor, lead_s - 2 * self.lead - 0.05)
+
+    def _submit(self, reason: str, k: int, k_switch: int, offset: Any, corridor: list | None, budget: float) -> None:
+        assert self._replanner is not None
+        sched = self.schedule
+        future = self._replanner.submit(self.document, k_switch, offset, corridor, max(budget, 0.1))
+        attempt = Attempt(reason, sched.plan_id, k_switch, time.monotonic(), future)
         future.add_done_callback(lambda f: self._prepare(attempt))
-        st.attempts.append(attempt)
+        self._replans.attempts.append(attempt)
         log.info("plan %s: replanning (%s), switch at tick %d", sched.plan_id, reason, k_switch)
 
     def _prepare(self, attempt: Attempt) -> None:
-        """(the solver's callback thread) verify the replan and build its schedule, once."""
+        """(the solver's callback thread) verify the replan, check it against the world as last
+        heard, and build its schedule, once."""
         try:
             body = attempt.future.result()
             doc = check_plan(PlanDocument.from_json(body, "replan"))
+            misfit = self._guard.misfit(doc) if self._guard is not None else None
+            if misfit is not None:
+                raise BadInput(f"replan {doc.id} does not fit the corridor as last heard: {misfit}")
             attempt.prepared = (doc, build_schedule(doc))
+            attempt.world_version = self._guard.version() if self._guard is not None else 0
             attempt.latency_s = time.monotonic() - attempt.submitted
+            if self._replanner is not None:
+                self._replanner.observe(attempt.latency_s)
         except Exception as exc:  # typed errors of the planner and the check, or the process died
             attempt.message = one_line(str(exc)) or type(exc).__name__
         attempt.ready.set()
 
-    def _take_switch(self, k: int) -> tuple[PlanDocument, Schedule] | None:
-        """At tick ``k`` of the running plan: the replan to switch to now, if one is ready."""
+    def _take_switch(self, k: int, run: _Run) -> Schedule | None:
+        """At tick ``k`` of the running plan: switch to the replan due now, if one is ready (the
+        new schedule), publishing its ``Arm`` with ``replaces``."""
         a = self._replans.in_flight
         if a is None:
             return None
@@ -626,9 +595,23 @@ class Streamer:
             self._finish(a, "late", now, f"ready after its switch tick {a.k_switch}")
             return None
         doc, sched = a.prepared
+        if self._guard is not None and a.world_version != self._guard.version():
+            misfit = self._guard.misfit(doc)  # a corridor heard after it was checked
+            if misfit is not None:
+                self._finish(a, "failed", now, f"does not fit the corridor as last heard: {misfit}")
+                return None
         a.new_plan_id = doc.id
+        old = self.schedule.plan_id
+        tk = float(self.schedule.t[k])
+        run.t_start, run.mono_start = run.t_start + tk, run.mono_start + tk
+        arm = Arm(sched.plan_id, run.t_start, replaces=old, armed_by=self._session_id)
+        self.watch.armed(arm, first=False)  # before it goes out: hearing our own switch is not a preemption
+        self.document, self.schedule = doc, sched
+        run.arm_pub.put(arm.to_bytes())
+        run.brake_by = None
         self._finish(a, "switched", now, "")
-        return doc, sched
+        log.info("plan %s: switched to plan %s at tick %d", old, sched.plan_id, k)
+        return sched
 
     def _finish(self, a: Attempt, outcome: str, now: float, message: str) -> None:
         a.outcome, a.message = outcome, message or a.message
@@ -639,245 +622,8 @@ class Streamer:
         if append:
             self._replans.attempts.append(a)
         log.info("replan of plan %s (%s): %s%s", a.plan_id, a.reason, a.outcome, f": {a.message}" if a.message else "")
-        pub = getattr(self, "_replan_pub", None)
-        if pub is not None:
-            pub.put(msgspec.json.encode({"t": time.time(), **a.record()}))
-
-    def _await_tick(self, mono_exec: float, abort_pub: Any, t_start: float, published: int,
-                    skipped: int) -> StreamResult | None:
-        """Sleep until ``lead`` before the tick's execution time (monotonic s), unless woken; the
-        outcome when the stream was interrupted meanwhile, else None."""
-        remaining = mono_exec - self.lead - time.monotonic()
-        if remaining > 0:
-            self._wake.wait(remaining)
-        return self._interrupted(abort_pub, t_start, published, skipped)
-
-    def _worst_error(self, max_age_s: float) -> float | None:
-        """The largest tracking error (m) reported by an agent within ``max_age_s``, or None."""
-        now = time.monotonic()
-        with self._lock:
-            fresh = [e for t, e in self._errors.values() if now - t <= max_age_s]
-        return max(fresh) if fresh else None
-
-    def _ticks_scaled(self, sched: Schedule, cell_pubs: list, elbow_pub: Any, abort_pub: Any, t_start: float,
-                      mono_start: float) -> StreamResult:
-        """Publish a tick every period at the plan time of a clock that slows down while a cell
-        lags (``runtime.time_scaling.PlanClock``); seq counts ticks, ``last`` marks the tick
-        that reaches the plan's end. At most duration / s_min / period + 1 ticks."""
-        from runtime.time_scaling import PlanClock, sample_at
-
-        scaling = self.settings.scaling
-        assert scaling is not None
-        clock = PlanClock(scaling, float(self.document.limits.a_max))
-        dt = sched.period
-        end = float(sched.t[-1])
-        published = skipped = 0
-        late_since: float | None = None
-        pid = sched.plan_id
-        j = 0
-        while True:
-            tj = j * dt
-            outcome = self._await_tick(mono_start + tj, abort_pub, t_start, published, skipped)
-            if outcome is not None:
-                return outcome
-            last = clock.tau >= end - 1e-9
-            tau = min(clock.tau, end)
-            p, v, a, k = sample_at(sched.t, sched.p, sched.v, sched.a, tau)
-            if time.monotonic() > mono_start + tj:  # its t_exec has passed: never send late
-                skipped += 1
-                late_since = tj if late_since is None else late_since
-                if tj - late_since >= self.settings.max_late_s:
-                    return self._fell_behind(abort_pub, t_start, published, skipped, tj - late_since)
-            else:
-                late_since = None
-                s, ds = clock.s, clock.ds
-                vs, as_ = v * s, a * (s * s) + v * ds
-                t_exec = t_start + tj
-                for c, pub in enumerate(cell_pubs):
-                    pub.put(CellSetpoint(pid, j, t_exec, (p[c, 0], p[c, 1]), (vs[c, 0], vs[c, 1]),
-                                         (as_[c, 0], as_[c, 1]), last).to_bytes())
-                if elbow_pub is not None:
-                    k1 = min(k + 1, len(sched.t) - 1)
-                    w = 0.0 if k1 == k else (tau - float(sched.t[k])) / float(sched.t[k1] - sched.t[k])
-                    el = (1 - w) * sched.elbows[k] + w * sched.elbows[k1]
-                    elbow_pub.put(ElbowSetpoints(pid, j, t_exec, dict(zip(sched.links, el.tolist(), strict=True)), last).to_bytes())
-                published += 1
-            with self._lock:
-                self._progress = (published, skipped)
-            if last:
-                break
-            clock.step(dt, self._worst_error(scaling.error_max_age_s), v, a)
-            j += 1
-        note = (f"time scaled: slowest clock rate {clock.s_lowest:.2f}, {tj:.2f} s for the plan's {end:.2f} s"
-                if clock.s_lowest < 1.0 else "")
-        return StreamResult(StreamOutcome.COMPLETED, pid, t_start, published, skipped, note)
-
-    def _fell_behind(self, abort_pub: Any, t_start: float, published: int, skipped: int, late_s: float) -> StreamResult:
-        why = (f"streamer fell behind: every tick for {late_s:.2f} s was late (the agents would hold without setpoints); "
-               "is this machine overloaded?")
-        self._publish_abort(abort_pub, why)
-        return StreamResult(StreamOutcome.FELL_BEHIND, self.schedule.plan_id, t_start, published, skipped, why)
-
-    def _interrupted(self, abort_pub: Any, t_start: float, published: int, skipped: int) -> StreamResult | None:
-        with self._lock:
-            reason, preempted, lost, operator = self._stop_reason, self._preempted_by, self._lost, self._operator_abort
-        pid = self.schedule.plan_id
-        if operator is not None:
-            return StreamResult(StreamOutcome.OPERATOR_ABORT, pid, t_start, published, skipped,
-                                f"aborted by an operator: {one_line(operator.reason) or 'no reason given'}")
-        if lost is not None:
-            self._publish_abort(abort_pub, lost)
-            return StreamResult(StreamOutcome.AGENT_LOST, pid, t_start, published, skipped, lost)
-        if preempted is not None:
-            return StreamResult(StreamOutcome.PREEMPTED, pid, t_start, published, skipped,
-                                f"preempted by plan {preempted.plan_id} (t_start {preempted.t_start:.3f})")
-        if reason is not None:
-            self._publish_abort(abort_pub, reason)
-            return StreamResult(StreamOutcome.ABORTED, pid, t_start, published, skipped, reason)
-        return None
-
-    def _publish_abort(self, abort_pub: Any, reason: str) -> None:
-        with self._lock:
-            self._aborting = True
-        abort_pub.put(Abort(reason).to_bytes())
+        if self._replan_pub is not None:
+            self._replan_pub.put(msgspec.json.encode({"t": time.time(), **a.record()}))
 
 
-def publish_abort(session: Any, reason: str, *, wait_s: float = 2.0) -> bool:
-    """Publish ``Abort(reason)`` on ``keys.CONTROL_ABORT`` (blocking congestion control).
-
-    A freshly opened session may not know the remote subscribers yet, so this first waits up
-    to ``wait_s`` for a matching subscriber; returns whether there was one when it published."""
-    import zenoh
-
-    pub = session.declare_publisher(keys.CONTROL_ABORT, congestion_control=zenoh.CongestionControl.BLOCK,
-                                    priority=zenoh.Priority.REAL_TIME, express=True)
-    matched = threading.Event()
-    listener = pub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
-    try:
-        if pub.matching_status.matching:  # the status object itself is always truthy
-            matched.set()
-        matched.wait(wait_s)
-        pub.put(Abort(reason).to_bytes())
-        return matched.is_set()
-    finally:
-        listener.undeclare()
-        pub.undeclare()
-
-
-# ---------------------------------------------------------------------------------------------
-# CLI.
-
-
-def load_plan_arg(session: Any, arg: str) -> PlanDocument:
-    """A plan from a file path, or by id (16 hex digits) from the service's archive."""
-    from planner.plan_document import read_plan
-    from runtime.client import fetch_plan
-
-    path = Path(arg)
-    if path.suffix == ".json" or path.exists():
-        return read_plan(path)
-    if PLAN_ID_RE.match(arg):
-        return PlanDocument.of(fetch_plan(session, arg), f"plan {arg}")
-    raise BadInput(f"plan: '{arg}' is neither a plan file nor a plan id (16 hex digits)")
-
-
-def preflight_settings_from_args(args: Any) -> PreflightSettings:
-    return PreflightSettings(start_tolerance_m=args.start_tolerance, wait_s=args.alive_timeout)
-
-
-def run_check(args: Any) -> int:
-    """``atugv check PLAN.json|PLAN_ID [--start-tolerance M] [--alive-timeout S]``: verify the
-    plan and run the pre-flight on the live vehicle; arms nothing. Exit 0 ready, 2 bad plan or
-    not ready (every cause named), 5 a required agent is not alive."""
-    from runtime.zenoh_bridge import open_session, settings_from_args
-
-    pf = preflight_settings_from_args(args)
-    with open_session(settings_from_args(args)) as session:
-        doc = check_plan(load_plan_arg(session, args.plan))
-        check_agents_alive(session, build_schedule(doc), args.alive_timeout)
-        report = preflight(session, doc, pf)
-    print(f"atugv check: plan {doc.id} ready: {report.summary()}", file=sys.stderr, flush=True)
-    return 0
-
-
-def run_until_signalled(streamer: Streamer, who: str) -> StreamResult:
-    """``streamer.run()`` with SIGINT/SIGTERM turned into ``streamer.stop`` (an abort is
-    published); the previous handlers are restored afterwards. Main thread only."""
-    import signal
-
-    previous = {}
-
-    def handler(signum: int, frame: Any) -> None:
-        streamer.stop(f"{who} interrupted ({signal.Signals(signum).name})")
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, handler)
-    try:
-        return streamer.run()
-    finally:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-
-
-def run_stream(args: Any) -> int:
-    """``atugv stream PLAN.json|PLAN_ID [--start-in S] [--rate HZ] [--lead S]``.
-    Exit 0 completed, 2 bad plan or pre-flight refused, 4 own link lost, 5 an agent missing or lost while
-    streaming, 6 preempted, 7 an operator's abort, 8 fell behind (ticks late for max_late_s; aborted),
-    130 aborted (Ctrl-C/SIGTERM)."""
-    from runtime.zenoh_bridge import open_session, settings_from_args
-
-    settings = StreamSettings(start_in=args.start_in, rate_hz=args.rate, lead=args.lead,
-                              alive_timeout=args.alive_timeout,
-                              preflight=None if args.no_preflight else preflight_settings_from_args(args),
-                              scaling=ScalingSettings() if getattr(args, "time_scaling", False) else None,
-                              replan=replan_settings_from_args(args))
-    zsettings = settings_from_args(args)
-    with open_session(zsettings) as session:
-        doc = load_plan_arg(session, args.plan)
-        streamer = Streamer(session, doc, settings)
-        print(f"atugv stream: plan {streamer.plan_id}, {len(streamer.schedule.t)} ticks at "
-              f"{streamer.schedule.rate_hz:g} Hz, {len(streamer.schedule.cells)} cells, "
-              f"{len(streamer.schedule.links)} elbows", file=sys.stderr, flush=True)
-        result = run_until_signalled(streamer, "streamer")
-    for r in result.replans:
-        print(f"atugv stream: replan ({r['reason']}) at tick {r['k_switch']} of plan {r['replaces']}: {r['outcome']}"
-              + (f" to plan {r['plan_id']}" if r["plan_id"] else "")
-              + (f", ready after {r['latency_s']:.3f} s" if r["latency_s"] is not None else "")
-              + (f" ({r['message']})" if r["message"] else ""), file=sys.stderr, flush=True)
-    print(f"atugv stream: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published, "
-          f"{result.skipped} skipped{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
-    return OUTCOME_EXIT_CODES[result.outcome]
-
-
-def replan_settings_from_args(args: Any) -> ReplanSettings | None:
-    if not getattr(args, "replan", False):
-        return None
-    return ReplanSettings(error_m=args.replan_error, lead_s=args.replan_lead, max_replans=args.replan_max,
-                          measured_offset=not args.replan_from_plan)
-
-
-OUTCOME_EXIT_CODES = {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
-                      StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7,
-                      StreamOutcome.FELL_BEHIND: 8}
-
-
-def run_abort(args: Any) -> int:
-    """``atugv abort [--reason TEXT]``: publish one Abort; exit 5 if no subscriber of the abort
-    key (agent, gateway) was seen within 2 s, so a script knows nobody may have heard it."""
-    from runtime.zenoh_bridge import open_session, settings_from_args
-
-    with open_session(settings_from_args(args)) as session:
-        matched = publish_abort(session, args.reason)
-    if not matched:
-        print(f"atugv abort: published ({args.reason}), but no subscriber of {keys.CONTROL_ABORT} was seen within 2 s: "
-              "is any agent or gateway running on this Zenoh network?", file=sys.stderr, flush=True)
-        return 5
-    print(f"atugv abort: published ({args.reason})", file=sys.stderr, flush=True)
-    return 0
-
-
-__all__ = [
-    "AgentsMissing", "OUTCOME_EXIT_CODES", "Schedule", "StreamOutcome", "StreamResult", "StreamSettings", "Streamer", "build_schedule",
-    "check_agents_alive", "check_plan", "load_plan_arg", "publish_abort", "required_tokens", "run_abort", "run_stream",
-    "run_until_signalled",
-]
+__all__ = ["StreamOutcome", "StreamResult", "StreamSettings", "Streamer"]

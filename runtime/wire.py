@@ -161,11 +161,14 @@ class Arm(_Message, frozen=True, forbid_unknown_fields=True):
     """Arm every agent for ``plan_id``, whose sample 0 executes at ``t_start`` (UNIX s).
     Agents follow only the most recently armed plan id (a newer arm preempts). With
     ``replaces`` (a replan while moving), an agent or gateway that follows that plan switches
-    without a stop: it keeps the replaced plan's setpoints due before ``t_start``."""
+    without a stop: it keeps the replaced plan's setpoints due before ``t_start``; such a
+    switch is accepted only when ``armed_by`` (the Zenoh session id of the streamer that
+    published it) is the session that armed the replaced plan."""
 
     plan_id: PlanId
     t_start: float
     replaces: PlanId | None = None
+    armed_by: Annotated[str, Meta(max_length=64)] = ""
 
     _NAME: ClassVar[str] = "Arm"
 
@@ -175,9 +178,17 @@ class Arm(_Message, frozen=True, forbid_unknown_fields=True):
 
 class Abort(_Message, frozen=True, forbid_unknown_fields=True):
     """Stop every agent now (whatever plan is armed); ``reason`` is free text (may be empty or
-    missing: an abort is obeyed however sloppy)."""
+    missing: an abort is obeyed however sloppy). ``abort_id`` names this abort: every agent
+    and the gateway echo it in their state while it holds (their confirmation, what
+    ``runtime.abort.send_abort`` waits for); ``t`` is when it was issued (UNIX s, 0: unknown).
+    An abort holds (is latched) until the next ``Arm``."""
 
     reason: Annotated[str, Meta(max_length=1000)] = ""
+    abort_id: Annotated[str, Meta(max_length=64)] = ""
+    t: float = 0.0
+
+    def __post_init__(self) -> None:
+        _finite(self.t, "Abort.t")
 
     _NAME: ClassVar[str] = "Abort"
 
@@ -216,6 +227,7 @@ class AgentState(_Message, frozen=True, forbid_unknown_fields=False):
     v_max: float | None = None  # the agent's own limits (m/s, m/s^2): a plan may not exceed them
     a_max: float | None = None
     abort_reason: str | None = None  # in mode aborted: the reason of the Abort it obeyed
+    abort_id: str | None = None  # in mode aborted: the id of the latest Abort it obeyed (its confirmation)
 
     _NAME: ClassVar[str] = "AgentState"
 
@@ -309,6 +321,7 @@ class GatewayStatus(_Message, frozen=True, forbid_unknown_fields=False):
     counters: GatewayCounters = msgspec.field(default_factory=GatewayCounters)
     vehicle: str | None = None  # its servo map's vehicle
     links: tuple[str, ...] = ()  # the motorized links it drives ("i-j"), what pre-flight compares
+    abort_id: str | None = None  # while an abort holds the ESTOP: the id of the latest one obeyed (its confirmation)
 
     _NAME: ClassVar[str] = "GatewayStatus"
 
@@ -330,6 +343,17 @@ class ElbowState(_Message, frozen=True, forbid_unknown_fields=False):
         _finite(self.t, "ElbowState.t")
         for name, x in self.angles.items():
             _finite(x, f"ElbowState.angles.{one_line(str(name))}")
+
+
+class AbortLatch(_Message, frozen=True, forbid_unknown_fields=True):
+    """Reply of ``keys.abort_latch_key(who)``: the abort in force at that party (the latest it
+    obeyed and not yet cleared by an ``Arm``), or null. A party that starts or opens a new
+    link asks every other party, so an abort in force is learned by whoever joins late."""
+
+    who: Annotated[str, Meta(max_length=64)]
+    abort: Abort | None = None
+
+    _NAME: ClassVar[str] = "AbortLatch"
 
 
 class _ErrorBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -470,7 +494,7 @@ def decode_plan_reply(payload: bytes | bytearray | memoryview | str) -> "dict[st
 
 
 __all__ = [
-    "WireError", "CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "ErrorReply", "PlanQuery", "Mode", "AgentState",
+    "WireError", "CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AbortLatch", "ErrorReply", "PlanQuery", "Mode", "AgentState",
     "MocapPose", "SimCommand", "SimReset", "SimResetReply", "GatewayState", "GatewayCounters", "GatewayStatus", "ElbowState",
     "decode_plan_reply", "ERROR_KINDS", "PLAN_METHODS", "loads", "dumps",
 ]

@@ -31,11 +31,13 @@ from planner.request import request_from_table
 from planner.vehicle import load_vehicle
 from planner.verify import verify_document
 from runtime import keys
+from runtime.abort import AbortStatus
 from runtime.agent import AgentState, Mode, decode_sim_command, encode_mocap_pose
 from runtime.demo import SERVO_MAP, Children, Readiness, _home_elbows
+from runtime.schedule import check_plan
 from runtime.sim import Simulator
 from runtime.simulator.models import SimSettings
-from runtime.streamer import Streamer, StreamOutcome, StreamSettings, check_plan
+from runtime.streamer import Streamer, StreamOutcome, StreamSettings
 from runtime.wire import CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -328,7 +330,8 @@ def test_agent_killed_and_restarted_mid_run(rig, loop, plan):
     result = finished(th, box)
     # reported: the streamer aborts the others at once, naming who was lost
     assert result.outcome is StreamOutcome.AGENT_LOST
-    assert result.message == "agent of cell 2 lost (atugv/alive/agent/2)"
+    assert result.message.startswith("agent of cell 2 lost (atugv/alive/agent/2); abort confirmed by 3 of 4"), result.message
+    assert result.abort.missing == {"agent of cell 2": "not alive"}  # the others confirmed; the lost one is named
     rig.assert_stopped_after(t_kill, cells=(1, 3))
     for c in (1, 3):
         assert rig.latest_state(c).mode is Mode.ABORTED
@@ -388,7 +391,8 @@ def test_servo_gateway_killed(rig, loop, plan):
     t_kill = rig.kill("gateway")
     result = finished(th, box)
     assert result.outcome is StreamOutcome.AGENT_LOST
-    assert result.message == "servo gateway lost (atugv/alive/gateway)"
+    assert result.message.startswith("servo gateway lost (atugv/alive/gateway); abort confirmed by 3 of 4"), result.message
+    assert result.abort.missing == {"servo gateway": "not alive"}
     rig.assert_stopped_after(t_kill, cells=POWERED)
     rig.wait(lambda: not sim.gateway_alive or None, 5.0, "the simulator to see the gateway gone")
     held = sim.elbow_angles()
@@ -411,7 +415,8 @@ def test_gateway_reports_fault_mid_run(rig, loop, plan):
                                                  "message": "node 7: no STATE for more than 0.30 s"}).encode())
     result = finished(th, box)
     assert result.outcome is StreamOutcome.AGENT_LOST
-    assert result.message == "servo gateway in fault (node 7: no STATE for more than 0.30 s)"
+    assert result.message.startswith("servo gateway in fault (node 7: no STATE for more than 0.30 s); abort confirmed by 4 of 4")
+    assert result.abort.status is AbortStatus.CONFIRMED
     rig.assert_stopped_after(t_fault, cells=POWERED)
     assert geometry.min_pair > 2 * VEHICLE.cell_radius and geometry.min_wall > 0
 

@@ -305,6 +305,28 @@ def test_measure_start_refuses_naming_the_cell(pair, kind, match):
 REPLAN_LEAD_S = 2.0
 
 
+def _box(x0: float, x1: float, y0: float, y1: float) -> dict:
+    return {"vertices": [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]}
+
+
+# The room with its bottom-right corner taken (x > 0.85, y < -0.3): start and goal fit (in the
+# first and the last region), the plan of REQUEST does not: cell 2 cuts the corner (0.196 m from
+# it, 0.25 m needed) at t = 1.43 s (linear plan, 4.46 s) or t = 2.81 s (the 10 s plan below).
+NOTCHED = [_box(-2.2, 0.85, -2.2, 2.2), _box(-2.2, 2.2, -0.3, 2.2)]
+SLOW_DURATION_S = 10.0  # REQUEST's motion in 10 s (convex planner): time for a replan under load
+
+
+@pytest.fixture(scope="module")
+def slow_plan_file(tmp_path_factory) -> Path:
+    request = {**REQUEST, "objective": {"minimize": "effort", "duration": SLOW_DURATION_S}}
+    doc = Planner().plan(request).plan
+    doc["verification"] = verify_document(doc, request_from_table(request)).to_dict()
+    assert doc["verification"]["passed"]
+    path = tmp_path_factory.mktemp("slow_plan") / "plan.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
 class SetpointLog:
     """Every setpoint of powered cell ``cell`` and every agent state heard on the hub."""
 
@@ -355,17 +377,18 @@ def assert_never_stopped(states) -> None:
         assert not stops, (cell, stops[:5])
 
 
-def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_path):
+def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file, tmp_path):
     """A corridor published on keys.PLAN_CORRIDOR mid-run: the streamer replans in it from the
     running plan's state, switches (Arm.replaces) and completes; the setpoints stay continuous
     in position and velocity across the switch and the agents never stop (TRACKING throughout)."""
     from planner.plan_document import read_plan
-    from runtime.replanning import CorridorUpdate, ReplanSettings
+    from runtime.replanning import ReplanSettings
     from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.world import CorridorUpdate
 
-    doc = read_plan(plan_file)
+    doc = read_plan(slow_plan_file)
     rig.reset(tmp_path, Pose())
-    smaller = [{"vertices": [[-2.2, -2.2], [2.2, -2.2], [2.2, 2.2], [-2.2, 2.2]]}]
+    smaller = NOTCHED  # the running plan leaves it at t = 2.81 s (cell 2 cuts the notch's corner)
     log = SetpointLog(rig.hub, VEHICLE.powered_ids[0])
     box: dict = {}
     try:
@@ -374,7 +397,7 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_
                                                         replan=ReplanSettings(lead_s=REPLAN_LEAD_S, nice=0)))
             th = threading.Thread(target=lambda: box.setdefault("result", streamer.run()))
             th.start()
-            wait_until(lambda: any(s.plan_id == doc.id and s.seq >= 50 for s in log.setpoints), 30, "a second of the plan")
+            wait_until(lambda: any(s.plan_id == doc.id and s.seq >= 10 for s in log.setpoints), 30, "the plan under way")
             rig.hub.put(keys.PLAN_CORRIDOR, CorridorUpdate.from_bytes(json.dumps({"corridor": smaller}).encode()).to_bytes())
             th.join(60)
             assert not th.is_alive()
@@ -386,7 +409,8 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_
     assert len(switched) == 1 and switched[0]["reason"] == "new corridor", result.replans
     new_id = switched[0]["plan_id"]
     assert streamer.document.id == new_id and [set(r.vertices) for r in streamer.document.corridor] == [
-        {tuple(v) for v in smaller[0]["vertices"]}]
+        {tuple(v) for v in region["vertices"]} for region in smaller]
+    assert [c["fits"] for c in result.corridors] == [False, True]  # the running plan, then the replan, checked
     lim = VEHICLE.limits
     assert log.assert_continuous(lim.v_max, lim.a_max, 1 / doc.samples.rate_hz) == (doc.id, new_id)
     assert_never_stopped([s for s in log.states if s.plan_id in (doc.id, new_id)])

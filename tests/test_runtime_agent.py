@@ -26,6 +26,7 @@ from runtime.agent import (
     encode_mocap_pose,
     saturate,
 )
+from runtime.arming import ArmDecision
 from runtime.ros2_profile import PoseMeasurement
 from runtime.wire import Abort, Arm, CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
@@ -334,12 +335,12 @@ def test_a_replan_switch_keeps_tracking_without_a_stop():
     ones of A before it are still taken), A's after it are ignored, B's are followed; the
     command never drops to zero across the switch."""
     tr = tracker(a_max=100.0)
-    tr.on_arm(Arm("A", 100.0))
+    tr.on_arm(Arm("A", 100.0, armed_by="s1"))
     tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
     tr.on_setpoint(sp("A", 0, 100.0, v=(0.2, 0.0)), now=100.0, mono=0.0)
     tr.on_setpoint(sp("A", 1, 100.02, p=(0.004, 0.0), v=(0.2, 0.0)), now=100.0, mono=0.0)
     assert tr.step(100.0, 0.0).mode is Mode.TRACKING
-    tr.on_arm(Arm("B", 100.04, replaces="A"))
+    assert tr.on_arm(Arm("B", 100.04, replaces="A", armed_by="s1")) is ArmDecision.SWITCH
     assert tr.on_setpoint(sp("A", 2, 100.03, p=(0.006, 0.0), v=(0.2, 0.0)), now=100.02, mono=0.02) == "queued"
     assert tr.on_setpoint(sp("A", 3, 100.04, p=(0.008, 0.0), v=(0.2, 0.0)), now=100.02, mono=0.02) == "ignored"
     assert tr.on_setpoint(sp("B", 0, 100.04, p=(0.008, 0.0), v=(0.2, 0.0)), now=100.02, mono=0.02) == "queued"
@@ -348,6 +349,37 @@ def test_a_replan_switch_keeps_tracking_without_a_stop():
         cmd = tr.step(now, now - 100.0)
         assert cmd.mode is Mode.TRACKING and cmd.vx > 0.1, (now, cmd)
     assert tr.snapshot() == ("B", 0)
+
+
+@pytest.mark.parametrize("armed_by", ["", "s2"], ids=["no session", "another session"])
+def test_a_switch_from_another_session_than_the_armer_is_refused_and_the_plan_goes_on(armed_by):
+    """``replaces`` of the running plan is accepted only from the streamer that armed it (by
+    session id): a forged switch from a local peer changes nothing and is counted as refused."""
+    tr = tracker(a_max=100.0)
+    tr.on_arm(Arm("A", 100.0, armed_by="s1"))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(sp("A", 0, 100.0, v=(0.2, 0.0)), now=100.0, mono=0.0)
+    assert tr.step(100.0, 0.0).mode is Mode.TRACKING
+    assert tr.on_arm(Arm("X", 100.02, replaces="A", armed_by=armed_by)) is ArmDecision.REFUSED
+    assert tr.refused == 1 and tr.snapshot()[0] == "A"
+    assert tr.on_setpoint(sp("A", 1, 100.04, p=(0.008, 0.0), v=(0.2, 0.0)), now=100.02, mono=0.02) == "queued"
+    assert tr.on_setpoint(sp("X", 0, 100.04), now=100.02, mono=0.02) == "ignored"
+    tr.on_pose(PoseMeasurement(0, 0.004, 0.0, 0.0), mono=0.02)
+    assert tr.step(100.04, 0.04).mode is Mode.TRACKING
+
+
+def test_an_abort_is_latched_until_the_next_arm_and_names_its_id():
+    tr = tracker()
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_abort(Abort("hand on the e-stop", "ab12", 100.01))
+    assert tr.step(100.02, 0.02).mode is Mode.ABORTED
+    assert tr.abort_in_force() == Abort("hand on the e-stop", "ab12", 100.01)
+    assert tr.on_setpoint(sp("A", 1, 100.04), now=100.03, mono=0.03) == "ignored"
+    tr.on_arm(Arm("A", 101.0), now=100.5)  # re-armed (even the same plan): the abort is cleared
+    assert tr.abort_in_force() is None and tr.last_arm_wall == 100.5
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.6)
+    assert tr.step(100.6, 0.6).mode is Mode.ARMED
 
 
 def test_a_switch_that_replaces_another_plan_is_a_plain_preemption():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import queue
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,7 @@ import zenoh
 from conftest import free_port
 
 from runtime import keys
-from runtime.wire import Abort
+from runtime.wire import Abort, AgentState, Mode
 from runtime.zenoh_bridge import ZenohSettings, open_session
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
@@ -57,18 +58,26 @@ def test_router_and_client_files_deploy_on_loopback():
     with open_session(router) as ground, open_session(robot) as r1, open_session(robot) as r2:
         got: "queue.Queue[Abort]" = queue.Queue()
         alive = threading.Event()
-        sub = r2.declare_subscriber(keys.CONTROL_ABORT, lambda s: got.put(Abort.from_bytes(s.payload.to_bytes())))
+
+        def obey(sample) -> None:  # robot 2 plays agent 1: record the abort and confirm it
+            abort = Abort.from_bytes(sample.payload.to_bytes())
+            got.put(abort)
+            r2.put(keys.agent_state_key(1), AgentState(time.time(), 1, Mode.ABORTED, None, -1, (0.0, 0.0), None, 0, 0,
+                                                       abort_reason=abort.reason, abort_id=abort.abort_id).to_bytes())
+
+        sub = r2.declare_subscriber(keys.CONTROL_ABORT, obey)
         tok = r2.liveliness().declare_token(keys.alive_agent_key(1))
         lsub = r1.liveliness().declare_subscriber(keys.alive_agent_key(1), lambda s: alive.set(), history=True)
         try:
             assert alive.wait(10), "robot 2's token not seen by robot 1 through the router"
-            # client to client through the router, and router to client
-            from runtime.streamer import publish_abort
+            # client to client through the router, and router to client: sent and confirmed
+            from runtime.abort import AbortStatus, send_abort
 
-            assert publish_abort(r1, "from robot 1")
-            assert got.get(timeout=5) == Abort("from robot 1")
-            assert publish_abort(ground, "from the ground")
-            assert got.get(timeout=5) == Abort("from the ground")
+            assert send_abort(r1, "from robot 1").status is AbortStatus.CONFIRMED
+            assert got.get(timeout=5).reason == "from robot 1"
+            assert send_abort(ground, "from the ground").status is AbortStatus.CONFIRMED
+            while got.get(timeout=5).reason == "from robot 1":
+                pass  # repeats of the first abort
         finally:
             lsub.undeclare()
             tok.undeclare()

@@ -19,17 +19,11 @@ from planner.api import Planner
 from planner.errors import BadInput
 from planner.plan_file import write_plan
 from runtime import keys
-from runtime.streamer import (
-    AgentsMissing,
-    Streamer,
-    StreamOutcome,
-    StreamSettings,
-    build_schedule,
-    check_plan,
-    load_plan_arg,
-    publish_abort,
-)
-from runtime.wire import Abort, Arm, CellSetpoint, ElbowSetpoints
+from runtime.abort import AbortStatus, send_abort
+from runtime.schedule import AgentsMissing, build_schedule, check_plan
+from runtime.stream_cli import load_plan_arg
+from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.wire import Abort, AgentState, Arm, CellSetpoint, ElbowSetpoints, GatewayState, GatewayStatus, Mode
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]
@@ -78,6 +72,7 @@ class FakeAgents:
     """Liveliness tokens plus recording subscribers, on the agents' session."""
 
     def __init__(self, session, tokens, cells=(1, 2, 3, 4)) -> None:
+        self.token_keys = list(tokens)
         self.tokens = [session.liveliness().declare_token(k) for k in tokens]
         self.setpoints: dict[int, list[tuple[float, CellSetpoint]]] = {c: [] for c in cells}
         self.elbows: list[tuple[float, ElbowSetpoints]] = []
@@ -89,7 +84,10 @@ class FakeAgents:
         self.subs = [session.declare_subscriber(keys.cell_setpoint_key(c), self._cell(c)) for c in cells]
         self.subs.append(session.declare_subscriber(keys.ELBOW_SETPOINTS, self._elbow))
         self.subs.append(session.declare_subscriber(keys.CONTROL_ARM, lambda s: self.arms.put(Arm.from_bytes(s.payload.to_bytes()))))
-        self.subs.append(session.declare_subscriber(keys.CONTROL_ABORT, lambda s: self.aborts.put(Abort.from_bytes(s.payload.to_bytes()))))
+        self.subs.append(session.declare_subscriber(keys.CONTROL_ABORT, self._abort))
+        self._session = session
+        self._abort_ids: set[str] = set()
+        self.confirm = True  # echo every abort's id like real agents and gateway (runtime.abort)
         self.done_seq: int | None = None
         self.done = threading.Event()
         self._done_keys: set[str] = set()
@@ -120,6 +118,27 @@ class FakeAgents:
         with self._lock:
             self.elbows.append((time.time(), msg))
         self._mark("elbows", msg.seq)
+
+    def _abort(self, sample) -> None:
+        """Record each abort once (it is repeated until confirmed) and confirm it for every party
+        whose token this fake holds."""
+        abort = Abort.from_bytes(sample.payload.to_bytes())
+        with self._lock:
+            first = abort.abort_id not in self._abort_ids
+            self._abort_ids.add(abort.abort_id)
+        if first:
+            self.aborts.put(abort)
+        if not self.confirm:
+            return
+        for tok_key in self.token_keys:
+            if tok_key == keys.ALIVE_GATEWAY:
+                self._session.put(keys.GATEWAY_STATUS, GatewayStatus(time.time(), GatewayState.ESTOP, "abort",
+                                                                    abort_id=abort.abort_id).to_bytes())
+            elif tok_key.startswith(keys.ALIVE_PREFIX + "/agent/"):
+                cell = int(tok_key.rsplit("/", 1)[1])
+                self._session.put(keys.agent_state_key(cell), AgentState(
+                    time.time(), cell, Mode.ABORTED, None, -1, (0.0, 0.0), None, 0, 0, abort_reason=abort.reason,
+                    abort_id=abort.abort_id).to_bytes())
 
     def close(self) -> None:
         for e in self.subs + self.tokens:
@@ -260,7 +279,7 @@ def test_stream_setpoints_in_order_at_the_plan_rate(net, agents, short_plan):
     assert (result.published, result.skipped) == (n, 0)
     assert fa.done.wait(10), "last setpoints not received"
     arm = fa.arms.get(timeout=5)
-    assert arm == Arm(short_plan["id"], result.t_start)
+    assert arm == Arm(short_plan["id"], result.t_start, armed_by=str(a.zid()))
     t_plan = np.asarray(short_plan["samples"]["t"])
     for cell, got in fa.setpoints.items():
         msgs = [m for _, m in got]
@@ -290,7 +309,8 @@ def test_a_streamer_that_falls_behind_aborts_instead_of_reporting_completion(net
     assert result.outcome is StreamOutcome.FELL_BEHIND
     assert result.message.startswith("streamer fell behind: every tick for 0.2")
     assert result.published == 0 and 10 <= result.skipped < len(long_plan["samples"]["t"])
-    assert fa.aborts.get(timeout=5) == Abort(result.message)
+    assert result.abort is not None and result.abort.status is AbortStatus.CONFIRMED
+    assert fa.aborts.get(timeout=5).reason == result.abort.abort.reason == result.message.split("; abort ")[0]
 
 
 @pytest.mark.timeout(30)
@@ -303,8 +323,9 @@ def test_stop_publishes_abort(net, agents, long_plan):
     streamer.stop("test says stop")
     result = out.get(timeout=10)
     th.join(5)
-    assert result.outcome is StreamOutcome.ABORTED and result.message == "test says stop"
-    assert fa.aborts.get(timeout=5) == Abort("test says stop")
+    assert result.outcome is StreamOutcome.ABORTED
+    assert result.message.startswith("test says stop; abort confirmed by 5 of 5"), result.message
+    assert fa.aborts.get(timeout=5).reason == "test says stop"
     assert 0 < result.published < len(long_plan["samples"]["t"])
 
 
@@ -315,12 +336,13 @@ def test_an_operators_abort_stops_the_streamer_and_keeps_its_reason(net, agents,
     streamer = Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05))
     th, out = run_in_thread(streamer)
     assert fa.first_setpoint.wait(10)
-    assert publish_abort(b, "operator: person in the room") is True  # another session, another tool
+    report = send_abort(b, "operator: person in the room")  # another session, another tool
+    assert report.status is AbortStatus.CONFIRMED, report.summary()
     result = out.get(timeout=10)
     th.join(5)
     assert result.outcome is StreamOutcome.OPERATOR_ABORT
     assert result.message == "aborted by an operator: operator: person in the room"
-    assert fa.aborts.get(timeout=5) == Abort("operator: person in the room")
+    assert fa.aborts.get(timeout=5).reason == "operator: person in the room"
     with pytest.raises(queue.Empty):  # and no second abort that would overwrite its reason
         fa.aborts.get(timeout=0.5)
     assert 0 < result.published < len(long_plan["samples"]["t"])
@@ -338,7 +360,7 @@ def test_stop_event_aborts(net, agents, long_plan):
     stop.set()
     assert out.get(timeout=10).outcome is StreamOutcome.ABORTED
     th.join(5)
-    assert fa.aborts.get(timeout=5) == Abort("stop requested")
+    assert fa.aborts.get(timeout=5).reason == "stop requested"
 
 
 @pytest.mark.timeout(30)
@@ -365,7 +387,7 @@ def test_a_newer_plan_preempts_the_running_one(net, agents, long_plan, other_pla
     assert out2.get(timeout=10).outcome is StreamOutcome.ABORTED
     th2.join(5)
     # the only abort is the second's (preemption does not abort)
-    assert fa.aborts.get(timeout=5) == Abort("done")
+    assert fa.aborts.get(timeout=5).reason == "done"
     assert fa.aborts.empty()
     arms = [fa.arms.get(timeout=5), fa.arms.get(timeout=5)]
     assert [x.plan_id for x in arms] == [long_plan["id"], other_plan["id"]]
@@ -375,18 +397,30 @@ def test_a_newer_plan_preempts_the_running_one(net, agents, long_plan, other_pla
 
 
 @pytest.mark.timeout(60)
-def test_abort_command(net):
-    a, _, port = net
-    got: "queue.Queue[Abort]" = queue.Queue()
-    sub = a.declare_subscriber(keys.CONTROL_ABORT, lambda s: got.put(Abort.from_bytes(s.payload.to_bytes())))
-    try:
-        proc = subprocess.run([sys.executable, "-m", "atugv_cli", "abort", "--reason", "cli test",
-                               "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-        assert proc.returncode == 0, proc.stderr
-        assert got.get(timeout=10) == Abort("cli test")
-        assert "no subscriber" not in proc.stderr
-    finally:
-        sub.undeclare()
+def test_abort_command_exits_0_when_every_party_confirms(net, agents):
+    _, _, port = net
+    fa = agents()
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "abort", "--reason", "cli test",
+                           "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert fa.aborts.get(timeout=10).reason == "cli test"
+    assert "atugv abort: confirmed (cli test): confirmed by 5 of 5" in proc.stderr, proc.stderr
+
+
+@pytest.mark.timeout(60)
+def test_abort_command_names_who_did_not_confirm_and_exits_9(net, agents):
+    """A party that is alive (its token) but never echoes the abort's id is named, exit 9."""
+    _, _, port = net
+    agents()
+    silent = agents(tokens=[keys.alive_agent_key(7)], cells=(7,))
+    silent.confirm = False
+    proc = subprocess.run([sys.executable, "-m", "atugv_cli", "abort", "--reason", "one is deaf", "--confirm-timeout", "0.5",
+                           "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 9, proc.stderr
+    line = proc.stderr.strip().splitlines()[-1]
+    assert line.startswith("atugv abort: NOT CONFIRMED by everyone (one is deaf): confirmed by 5 of 6"), line
+    assert "not confirmed by agent of cell 7 (no confirmation within 0.5 s)" in line, line
+    assert silent.aborts.get(timeout=5).reason == "one is deaf"  # it was told, it did not answer
 
 
 @pytest.mark.timeout(60)
@@ -395,24 +429,24 @@ def test_abort_command_with_nobody_listening_exits_5(net):
     proc = subprocess.run([sys.executable, "-m", "atugv_cli", "abort", "--reason", "unheard",
                            "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 5, proc.stderr
-    assert "no subscriber of atugv/control/abort was seen" in proc.stderr
+    assert "no agent or gateway alive to confirm it" in proc.stderr
 
 
 @pytest.mark.timeout(60)
-def test_publish_abort_in_process(net):
-    a, b, _ = net
-    got: "queue.Queue[Abort]" = queue.Queue()
-    sub = b.declare_subscriber(keys.CONTROL_ABORT, lambda s: got.put(Abort.from_bytes(s.payload.to_bytes())))
-    try:
-        assert publish_abort(a, "in process") is True
-        assert got.get(timeout=5) == Abort("in process")
-    finally:
-        sub.undeclare()
-
-
-def test_publish_abort_without_subscribers_says_so(net):
+def test_send_abort_repeats_until_every_party_confirms(net, agents):
+    """In process: the abort is repeated until confirmed; each party is told (once recorded)."""
     a, _, _ = net
-    assert publish_abort(a, "nobody there", wait_s=0.3) is False
+    fa = agents()
+    report = send_abort(a, "in process")
+    assert report.status is AbortStatus.CONFIRMED and not report.missing
+    assert set(report.confirmed) == {"agent of cell 1", "agent of cell 2", "agent of cell 3", "agent of cell 4", "servo gateway"}
+    assert fa.aborts.get(timeout=5).reason == "in process" and report.sends >= 1
+
+
+def test_send_abort_without_parties_says_nobody(net):
+    a, _, _ = net
+    report = send_abort(a, "nobody there", timeout_s=0.3)
+    assert report.status is AbortStatus.NOBODY and report.confirmed == {} and report.elapsed_s >= 0.3
 
 
 @pytest.mark.timeout(90)
@@ -426,7 +460,7 @@ def test_stream_command_sigterm_publishes_abort(net, agents, long_plan, tmp_path
         assert fa.first_setpoint.wait(60), "no setpoint from `atugv stream`"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 130
-        assert fa.aborts.get(timeout=10) == Abort("streamer interrupted (SIGTERM)")
+        assert fa.aborts.get(timeout=10).reason == "streamer interrupted (SIGTERM)"
         assert fa.arms.get(timeout=5).plan_id == long_plan["id"]
     finally:
         if proc.poll() is None:
@@ -481,21 +515,27 @@ def test_gateway_status_is_matched_by_plan_id_never_by_its_words(short_plan):
         body = json.dumps({"t": time.time(), "message": "", **fields}).encode()
         return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: body))
 
-    def armed_streamer():
+    def armed_watch():
         st = Streamer(None, short_plan)
         assert st.schedule.needs_gateway
-        st._armed = Arm(pid, time.time())
-        return st
+        st.watch.armed(Arm(pid, time.time()), first=True)
+        return st.watch
 
-    st = armed_streamer()
-    st._on_gateway_status(status(state="fault", message=f"cannot arm plan {pid}: fault", plan_id="0123456789abcdef"))
-    st._on_gateway_status(status(state="running", message=f"running plan {pid}", plan_id="0123456789abcdef"))
-    st._on_gateway_status(status(state="hold", message="setpoints stale", plan_id=None))  # not acknowledged: not ours
-    assert st._lost is None
-    st._on_gateway_status(status(state="fault", message="node 5: no STATE", plan_id=pid))
-    assert st._lost == "servo gateway in fault (node 5: no STATE)"
+    w = armed_watch()
+    w.on_gateway_status(status(state="fault", message=f"cannot arm plan {pid}: fault", plan_id="0123456789abcdef"))
+    w.on_gateway_status(status(state="running", message=f"running plan {pid}", plan_id="0123456789abcdef"))
+    w.on_gateway_status(status(state="hold", message="setpoints stale", plan_id=None))  # not acknowledged: not ours
+    assert w.reasons().lost is None
+    w.on_gateway_status(status(state="fault", message="node 5: no STATE", plan_id=pid))
+    assert w.reasons().lost == "servo gateway in fault (node 5: no STATE)"
 
-    st = armed_streamer()
-    st._on_gateway_status(status(state="running", message="whatever the words", plan_id=pid))  # the acknowledgement
-    st._on_gateway_status(status(state="estop", message="abort: operator", plan_id=None))
-    assert st._lost == "servo gateway in estop (abort: operator)"
+    w = armed_watch()
+    w.on_gateway_status(status(state="running", message="whatever the words", plan_id=pid))  # the acknowledgement
+    w.on_gateway_status(status(state="estop", message="abort: operator", plan_id=None))
+    assert w.reasons().lost == "servo gateway in estop (abort: operator)"
+
+    w = armed_watch()  # the gateway confirming our own abort is no reason to stop (again)
+    w.on_gateway_status(status(state="running", message="", plan_id=pid))
+    w.sending_abort("ours1")
+    w.on_gateway_status(status(state="estop", message="abort: ours", plan_id=pid, abort_id="ours1"))
+    assert w.reasons().lost is None

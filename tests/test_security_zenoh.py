@@ -25,8 +25,8 @@ from planner.vehicle import load_vehicle
 from runtime import keys
 from runtime.agent import RobotAgent, encode_sim_command
 from runtime.client import request_plan, wait_for_service
+from runtime.schedule import alive_tokens
 from runtime.service import PlannerService, ServiceSettings
-from runtime.streamer import alive_tokens
 from runtime.wire import Abort, Arm, CellSetpoint, PlanQuery
 from runtime.zenoh_bridge import ZenohSettings, open_session
 
