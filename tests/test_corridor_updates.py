@@ -5,6 +5,7 @@ on; one that reaches beyond the armed corridor is never routed in. The rig of te
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -28,8 +29,8 @@ NEED = 0.25  # r + clearance of REQUEST's plan (m)
 class Track:
     """The simulated cells' true positions every 10 ms while the run lasts."""
 
-    def __init__(self, rig) -> None:
-        self.rig, self.samples = rig, []
+    def __init__(self, on_rig) -> None:
+        self.rig, self.samples = on_rig, []
         self._stop = threading.Event()
         self._th = threading.Thread(target=self._run, daemon=True)
 
@@ -62,16 +63,16 @@ def assert_within_limits(setpoints) -> None:
     lim = VEHICLE.limits
     sps = sorted(setpoints, key=lambda s: s.t_exec)
     assert len(sps) > 10
-    for a, b in zip(sps, sps[1:]):
+    for a, b in itertools.pairwise(sps):
         assert np.hypot(*b.v) <= lim.v_max * (1 + 1e-6), b
         assert np.hypot(*b.a) <= lim.a_max * (1 + 1e-3), b
         dv = float(np.hypot(b.v[0] - a.v[0], b.v[1] - a.v[1]))
         assert dv <= lim.a_max * (b.t_exec - a.t_exec) * 1.05 + 1e-3, (a, b)
 
 
-def _publish_when_under_way(rig, log, plan_id: str, corridor: list) -> None:
+def _publish_when_under_way(on_rig, log, plan_id: str, corridor: list) -> None:
     wait_until(lambda: any(s.plan_id == plan_id and s.seq >= 10 for s in log.setpoints), 60, "the plan under way")
-    rig.hub.put(keys.PLAN_CORRIDOR, CorridorUpdate.from_bytes(json.dumps({"corridor": corridor}).encode()).to_bytes())
+    on_rig.hub.put(keys.PLAN_CORRIDOR, CorridorUpdate.from_bytes(json.dumps({"corridor": corridor}).encode()).to_bytes())
 
 
 def test_a_corridor_update_the_plan_leaves_stops_it_on_its_path_before_it_exit_10(rig, plan_file, tmp_path):  # noqa: F811
