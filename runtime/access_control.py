@@ -17,6 +17,9 @@ what it forwards (egress). Every authenticated identity may subscribe to and rec
   its ``cmd_vel`` (subscribe);
 - ``monitor``: nothing; may query the planner.
 
+Every identity may ask for the aborts in force (``atugv/control/latch/**``); agents, the gateway
+and the planner answer for themselves (``runtime.abort.LatchKeeper``).
+
 ROS 2 keys are covered in both formats: zenoh-bridge-ros2dds (``<ns>/cmd_vel``) and rmw_zenoh
 (``<domain>/<ns>/cmd_vel/<type>/<hash>``), with ``<ns>`` from ``namespace_format`` (``{cell}``
 substituted). Subjects bind a user name **and** a certificate common name.
@@ -83,6 +86,9 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
                           "declare_liveliness_subscriber", "liveliness_query"], [atugv], "egress"),
         _rule("deliver ros2", ["put", "delete", "declare_subscriber"], ros2_all, "egress"),
         _rule("query planner", ["query"], [f"{keys.PREFIX}/planner/**"]),
+        _rule("query latch", ["query"], [f"{keys.ABORT_LATCH}/**"]),
+        _rule("planner latch", ["declare_queryable", "reply"], [keys.abort_latch_key("service")]),
+        _rule("gateway latch", ["declare_queryable", "reply"], [keys.abort_latch_key("gateway")]),
         _rule("query sim", ["query"], [keys.SIM_RESET]),
         _rule("stream", ["put"], [f"{keys.PREFIX}/setpoint/**", f"{keys.PREFIX}/control/**", keys.REPLAN_EVENTS]),
         _rule("corridor", ["put"], [keys.PLAN_CORRIDOR]),
@@ -97,19 +103,20 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         _rule("sim ros2 commands", ["declare_subscriber"], [k for c in cells for k in cmd_vel[c]]),
     ]
     policies = [
-        {"id": "everyone", "rules": ["subscribe", "deliver", "deliver ros2"], "subjects": identities(cells)},
+        {"id": "everyone", "rules": ["subscribe", "deliver", "deliver ros2", "query latch"], "subjects": identities(cells)},
         {"id": "planner clients", "rules": ["query planner"], "subjects": ["streamer", "monitor"]},
         {"id": "sim clients", "rules": ["query sim"], "subjects": ["streamer", "monitor"]},
         {"id": "streamer", "rules": ["stream", "streamer token"], "subjects": ["streamer"]},
         {"id": "corridor updates", "rules": ["corridor"], "subjects": ["streamer", "planner"]},
-        {"id": "planner", "rules": ["serve", "planner token"], "subjects": ["planner"]},
-        {"id": "gateway", "rules": ["gateway state", "gateway token"], "subjects": ["gateway"]},
+        {"id": "planner", "rules": ["serve", "planner token", "planner latch"], "subjects": ["planner"]},
+        {"id": "gateway", "rules": ["gateway state", "gateway token", "gateway latch"], "subjects": ["gateway"]},
         {"id": "sim", "rules": ["mocap", "sim reset", "sim ros2 poses", "sim ros2 commands"], "subjects": ["sim"]},
     ]
     for c in cells:
         a, r = agent_identity(c), robot_identity(c)
         rules += [
             _rule(f"{a} own", ["put"], [keys.agent_state_key(c), keys.sim_command_key(c)]),
+            _rule(f"{a} latch", ["declare_queryable", "reply"], [keys.abort_latch_key(f"agent/{c}")]),
             _rule(f"{a} token", ["liveliness_token"], [keys.alive_agent_key(c)]),
             _rule(f"{a} ros2 command", ["put"], cmd_vel[c]),
             _rule(f"{a} ros2 pose", ["declare_subscriber"], pose[c]),
@@ -117,7 +124,7 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
             _rule(f"{r} ros2 command", ["declare_subscriber"], cmd_vel[c]),
         ]
         policies += [
-            {"id": a, "rules": [f"{a} own", f"{a} token", f"{a} ros2 command", f"{a} ros2 pose"], "subjects": [a]},
+            {"id": a, "rules": [f"{a} own", f"{a} latch", f"{a} token", f"{a} ros2 command", f"{a} ros2 pose"], "subjects": [a]},
             {"id": r, "rules": [f"{r} ros2 pose", f"{r} ros2 command"], "subjects": [r]},
         ]
     subjects = [{"id": i, "usernames": [i], "cert_common_names": [i]} for i in identities(cells)]

@@ -194,6 +194,45 @@ def test_only_the_streamer_commands_an_agent(certs, router, rogue_identity):
 
 
 @pytest.mark.timeout(60)
+def test_a_forged_corridor_from_the_monitor_is_not_delivered(certs, router):
+    """Issue 21: only the streamer and planner identities publish corridor updates; one from
+    the monitor identity never reaches a streamer."""
+    with client(certs, router, "streamer") as st, client(certs, router, "monitor") as mon, \
+            client(certs, router, "planner") as pl:
+        inbox = Inbox(st, keys.PLAN_CORRIDOR)
+        legit = pl.declare_publisher(keys.PLAN_CORRIDOR)
+        wait_matching(legit)
+        forged = b'{"corridor": [{"vertices": [[-2.5, -2.5], [10, -2.5], [10, 2.5], [-2.5, 2.5]]}]}'
+        mon.put(keys.PLAN_CORRIDOR, forged)
+        real = b'{"corridor": [{"vertices": [[-2, -2], [2, -2], [2, 2], [-2, 2]]}]}'
+        legit.put(real)
+        inbox.wait_for(real)
+        assert inbox.payloads() == [real]
+
+
+@pytest.mark.timeout(60)
+def test_an_abort_is_confirmed_and_its_latch_answered_through_the_secure_router(certs, router):
+    """The streamer's abort reaches a real agent, whose confirmation (its state) comes back; the
+    agent's latch queryable answers any identity (the monitor here) with the abort in force."""
+    from runtime.abort import AbortStatus, send_abort
+    from runtime.wire import AbortLatch
+
+    with ExitStack() as stack:
+        a1 = stack.enter_context(client(certs, router, "agent1"))
+        st = stack.enter_context(client(certs, router, "streamer"))
+        mon = stack.enter_context(client(certs, router, "monitor"))
+        stack.enter_context(RobotAgent(a1, 1, load_vehicle("four_cell")))
+        deadline = time.monotonic() + 10
+        while keys.alive_agent_key(1) not in alive_tokens(st, 1.0):
+            assert time.monotonic() < deadline, "agent 1's token not seen through the router"
+        report = send_abort(st, "secure abort", expect={keys.alive_agent_key(1): "agent of cell 1"})
+        assert report.status is AbortStatus.CONFIRMED, report.summary()
+        latches = [AbortLatch.from_bytes(r.ok.payload.to_bytes()) for r in mon.get(keys.ABORT_LATCH + "/**", timeout=5)
+                   if r.ok is not None]
+        assert [(x.who, x.abort.abort_id if x.abort else None) for x in latches] == [("agent/1", report.abort.abort_id)]
+
+
+@pytest.mark.timeout(60)
 def test_agents_publish_only_their_own_cell(certs, router):
     with client(certs, router, "sim") as sim, client(certs, router, "agent1") as a1, client(certs, router, "agent2") as a2:
         inbox = Inbox(sim, "atugv/**")
