@@ -537,7 +537,7 @@ def wait_for_termination(stop: threading.Event) -> None:
 def run_agent(args: Any) -> int:
     """``atugv agent --cell ID [--vehicle NAME] [--profile native|ros2] [--namespace NS]
     [--ros2-keys bridge|rmw_zenoh] [--alpha 1/s]``: run one agent until SIGTERM/Ctrl-C."""
-    from runtime.zenoh_bridge import open_session, settings_from_args
+    from runtime.zenoh_bridge import open_session, settings_from_args, trust_note
 
     vehicle = load_vehicle(getattr(args, "vehicle", None) or DEFAULT_VEHICLE)
     cell = int(args.cell)
@@ -552,11 +552,12 @@ def run_agent(args: Any) -> int:
         extra["max_pose_age_s"] = float(max_age)
     AgentSettings.for_vehicle(vehicle, cell, **extra)  # validate before opening a session
     stop = threading.Event()
-    with open_session(settings_from_args(args)) as session:
+    zsettings = settings_from_args(args)
+    with open_session(zsettings) as session:
         with RobotAgent(session, cell, vehicle, profile=profile, **extra):
             print(f"atugv agent: cell {cell} of {vehicle.name} ready (profile {profile.name}: setpoints on "
                   f"{keys.cell_setpoint_key(cell)}, poses from {profile.pose_key}, commands on {profile.command_key}; "
-                  f"token {keys.alive_agent_key(cell)})", file=sys.stderr, flush=True)
+                  f"token {keys.alive_agent_key(cell)}); {trust_note(zsettings)}", file=sys.stderr, flush=True)
             wait_for_termination(stop)
     print(f"atugv agent: cell {cell} stopped (zero command sent)", file=sys.stderr, flush=True)
     return 0

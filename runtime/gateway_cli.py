@@ -94,7 +94,7 @@ def run_gateway_command(args: argparse.Namespace) -> int:
     from firmware_iface.servo_map import load_servo_map
     from runtime.gateway import GatewayConfig
     from runtime.gateway_zenoh import serve_gateway
-    from runtime.zenoh_bridge import open_session, session_config_from_args
+    from runtime.zenoh_bridge import open_session, settings_from_args, trust_note
 
     if args.emulate == "micropython" and args.emulate_line != "tcp":
         raise BadInput(f"--emulate-line {args.emulate_line}: --emulate micropython runs on 'tcp' only")
@@ -105,7 +105,8 @@ def run_gateway_command(args: argparse.Namespace) -> int:
     if args.baud <= 0:
         raise BadInput(f"--baud {args.baud}: must be positive")
     servo_map = load_servo_map(args.map, args.vehicle)
-    config = session_config_from_args(args)
+    zsettings = settings_from_args(args)
+    config = zsettings.to_config()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -143,6 +144,7 @@ def run_gateway_command(args: argparse.Namespace) -> int:
                 NodeDriver(serial_factory(device, args.baud), node, servo_map.calibrations(node),
                            retries=GATEWAY_RETRIES))
         session = stack.enter_context(open_session(config))
+        print(f"atugv gateway: {trust_note(zsettings)}", file=sys.stderr, flush=True)
         serve_gateway(session, servo_map, drivers, stop, on_status=log_status,
                       config=GatewayConfig(period_s=args.period))
     return 0

@@ -291,3 +291,16 @@ def _open_client(config: Any, bound: float | None, notice_s: float = RETRY_NOTIC
                                   f"--connect-timeout SECONDS waits longer ({type(exc).__name__})") from None
             print(f"atugv: still not connected to {endpoints} after {waited:.0f} s: {why}; still trying",
                   file=sys.stderr, flush=True)
+
+
+def trust_note(settings: ZenohSettings) -> str:
+    """What a commanded process (agent, gateway) says at start about who may command it: with
+    no authentication (the default loopback configuration) every process on this machine is
+    trusted; with TLS and authentication only the identities the router's access rules allow."""
+    conf = settings.to_config()
+    mtls = json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    usrpwd = json.loads(conf.get_json("transport/auth/usrpwd")) or {}
+    if mtls or usrpwd.get("user") or usrpwd.get("dictionary_file"):
+        return "authenticated: only the identities the router's access rules allow may command it"
+    return ("no authentication: every process on this machine may arm, switch and abort it (the default loopback "
+            "configuration trusts this machine; docs/runtime.md, 'Trust')")
