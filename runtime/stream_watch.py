@@ -193,10 +193,9 @@ class StreamWatch:
         except BadInput as exc:
             log.warning("ignoring a corridor update: %s", one_line(str(exc)))
             return
-        with self._lock:
+        with self._lock:  # the tick loop polls it every tick (no wake: the ticks keep their pace)
             self._corridor_versions += 1
             self._corridor = HeardCorridor(update, time.monotonic(), self._corridor_versions)
-        self.wake.set()
 
 
 __all__ = ["GATEWAY_STOP_STATES", "HeardCorridor", "Reasons", "StreamWatch"]

@@ -41,12 +41,13 @@ from planner.errors import BadInput, one_line
 from planner.plan_document import PlanDocument
 from runtime import keys
 from runtime.abort import DEFAULT_CONFIRM_TIMEOUT_S, AbortReport, new_abort, send_abort
-from runtime.braking import brake_step, latest_brake_tick, stop_point
+from runtime.braking import latest_brake_tick, stop_point
 from runtime.preflight import PreflightSettings, preflight
 from runtime.replanning import Attempt, Replanner, ReplanSettings, ReplanState, done_future, measured_offset
 from runtime.schedule import Schedule, build_schedule, check_agents_alive, check_plan, required_tokens
 from runtime.stream_watch import StreamWatch
-from runtime.time_scaling import PlanClock, ScalingSettings, sample_at
+from runtime.tick_clock import BrakingTiming, PlanTiming, ScaledTiming
+from runtime.time_scaling import ScalingSettings, sample_at
 from runtime.wire import Arm, CellSetpoint, ElbowSetpoints
 from runtime.world_guard import Verdict, WorldGuard
 
@@ -126,74 +127,6 @@ def _positive_or_zero(x: Any, name: str) -> None:
         raise BadInput(f"{name}: must be a finite number >= 0 s, got {x}")
 
 
-# ---------------------------------------------------------------------------------------------
-# Clocks: the plan time of each tick.
-
-
-class PlanTiming:
-    """The plan's own timing: tick j is sample j (exact samples, seq = j)."""
-
-    nominal = True
-
-    def __init__(self, sched: Schedule) -> None:
-        self.sched, self.j = sched, 0
-        self.s, self.ds = 1.0, 0.0
-
-    @property
-    def tau(self) -> float:
-        return float(self.sched.t[self.j])
-
-    def tick_time(self, j: int) -> float:
-        return float(self.sched.t[j])
-
-    def at_end(self) -> bool:
-        return self.j >= len(self.sched.t) - 1
-
-    def advance(self, dt: float, error: float | None, v: np.ndarray, a: np.ndarray) -> None:
-        self.j += 1
-
-
-class ScaledTiming:
-    """``runtime.time_scaling.PlanClock``: one tick per period at a plan time that slows while a
-    cell lags."""
-
-    nominal = False
-
-    def __init__(self, sched: Schedule, scaling: ScalingSettings, a_max: float) -> None:
-        self.sched, self.clock = sched, PlanClock(scaling, a_max)
-
-    tau = property(lambda self: min(self.clock.tau, float(self.sched.t[-1])))
-    s = property(lambda self: self.clock.s)
-    ds = property(lambda self: self.clock.ds)
-
-    def tick_time(self, j: int) -> float:
-        return j * self.sched.period
-
-    def at_end(self) -> bool:
-        return self.clock.tau >= float(self.sched.t[-1]) - 1e-9
-
-    def advance(self, dt: float, error: float | None, v: np.ndarray, a: np.ndarray) -> None:
-        self.clock.step(dt, error, v, a)
-
-
-class BrakingTiming:
-    """Braking to rest on the path from plan time ``tau`` at rate ``s`` (``runtime.braking``)."""
-
-    nominal = False
-
-    def __init__(self, sched: Schedule, tau: float, s: float, a_max: float) -> None:
-        self.sched, self.tau, self.s, self.ds, self.a_max = sched, tau, s, 0.0, a_max
-
-    def tick_time(self, j: int) -> float:
-        return j * self.sched.period
-
-    def at_end(self) -> bool:
-        return self.s <= 0.0
-
-    def advance(self, dt: float, error: float | None, v: np.ndarray, a: np.ndarray) -> None:
-        self.tau, self.s, self.ds = brake_step(self.sched, self.tau, self.s, self.a_max, dt)
-
-
 @dataclass
 class _Run:
     """The publishers and counters of one stream."""
@@ -255,9 +188,9 @@ class Streamer:
         if self.settings.preflight is not None:
             report = preflight(self.session, self.document, self.settings.preflight)
             log.info("plan %s: pre-flight passed: %s", self.plan_id, report.summary())
-        watcher = None
+        watcher, done = None, threading.Event()
         if stop_event is not None:
-            watcher = threading.Thread(target=self._watch_stop, args=(stop_event,), daemon=True, name="atugv-stream-stop")
+            watcher = threading.Thread(target=self._watch_stop, args=(stop_event, done), daemon=True, name="atugv-stream-stop")
             watcher.start()
         log.info("plan %s: arming (%d ticks at %g Hz)", self.plan_id, len(self.schedule.t), self.schedule.rate_hz)
         self._guard = WorldGuard(self.watch, self.document)
@@ -273,12 +206,12 @@ class Streamer:
             if self._replanner is not None:
                 self._replanner.close()
                 self._replanner = None
-            self.watch.wake.set()
+            done.set()
             if watcher is not None:
                 watcher.join()
 
-    def _watch_stop(self, stop_event: Any) -> None:
-        while not self.watch.wake.is_set():
+    def _watch_stop(self, stop_event: Any, done: Any) -> None:
+        while not done.is_set():
             if stop_event.wait(0.05):
                 self.stop("stop requested")
                 return
