@@ -128,7 +128,7 @@ def rig(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def door_file(scenario_plan, tmp_path_factory) -> tuple[Path, dict]:
-    plan = scenario_plan("door")
+    plan = scenario_plan("door").plan
     path = tmp_path_factory.mktemp("door") / "door.json"
     write_plan(path, plan)
     return path, plan
@@ -152,8 +152,14 @@ def test_an_abort_mid_stream_is_confirmed_by_every_process_every_time(rig, door_
         stream = subprocess.Popen([sys.executable, "-m", "atugv_cli", "stream", str(path), *rig.conn()], cwd=ROOT,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            wait_until(lambda: all((st := rig.states.agent(c)) is not None and st.mode is Mode.TRACKING
-                                   and st.plan_id == plan["id"] and st.seq > 25 for c in CELLS), 60, "every agent tracking")
+            try:
+                wait_until(lambda proc=stream: proc.poll() is not None or all(
+                    (st := rig.states.agent(c)) is not None and st.mode is Mode.TRACKING and st.plan_id == plan["id"]
+                    and st.seq > 25 for c in CELLS), 60, "every agent tracking")
+            except AssertionError:
+                stream.kill()
+                raise AssertionError(f"not every agent tracking; the stream said: {stream.communicate()[1][-3000:]}") from None
+            assert stream.poll() is None, f"the stream ended early: {stream.communicate()[1][-3000:]}"
             reason = f"hand on the e-stop, try {i}"
             t0 = time.monotonic()
             proc = cli("abort", "--reason", reason, *rig.conn())
