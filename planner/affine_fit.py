@@ -4,22 +4,27 @@ Cell ``i`` of an affine vehicle is at ``p_i = Q a_i + d`` (``a_i``: its referenc
 Given measured positions of at least three cells whose reference positions are not collinear,
 ``fit_pose`` solves ``[a_i^T 1] [Q^T; d^T] = p_i^T`` in the least-squares sense, splits ``Q``
 into (lambda1, lambda2, sigma_r, sigma_d) by polar decomposition and reports each cell's
-residual ``|Q a_i + d - p_i|`` (m). A residual above ``max_residual_m`` means the vehicle is not
-in an affine shape (an elbow off its target, a cell pushed aside, a wrong cell id) and the fit
-is refused naming the worst cell. Units: m, rad.
+residual ``|Q a_i + d - p_i|`` (m). A residual above ``max_residual_m`` (plus, per cell, the
+allowance for the noise of its measured position, ``noise_m``) means the vehicle is not in an
+affine shape (an elbow off its target, a cell pushed aside, a wrong cell id) and the fit is
+refused naming the worst cell. With ``clip_strains`` a fitted strain outside the vehicle's
+bounds (a vehicle at rest in its reference shape, lambda_max = 1, fits lambda1 = 1.0003 from
+the motion capture's noise alone: the larger singular value of a perturbed identity) is
+clipped into them when the clipped pose still explains every cell within the same limit;
+beyond that the fit is refused naming the strain. Units: m, rad.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from planner.bounds import wrap
 from planner.errors import BadInput
-from planner.kinematics import polar_coordinates
+from planner.kinematics import polar_coordinates, q_matrix
 from planner.request import Pose
 from planner.vehicle import Vehicle
 
@@ -36,6 +41,7 @@ class AffineFit:
 
     pose: Pose
     residuals: dict[int, float]
+    clipped: dict[str, float] = field(default_factory=dict)  # strain name -> the fitted value before clipping
 
     @property
     def worst(self) -> tuple[int, float]:
@@ -45,19 +51,25 @@ class AffineFit:
 
     def to_dict(self) -> dict[str, object]:
         cell, res = self.worst
-        return {"pose": self.pose.to_dict(), "residuals_m": {str(c): r for c, r in sorted(self.residuals.items())},
-                "worst_cell": cell, "max_residual_m": res}
+        out: dict[str, object] = {"pose": self.pose.to_dict(),
+                                  "residuals_m": {str(c): r for c, r in sorted(self.residuals.items())},
+                                  "worst_cell": cell, "max_residual_m": res}
+        if self.clipped:
+            out["clipped"] = dict(self.clipped)
+        return out
 
 
 def fit_pose(vehicle: Vehicle, measured: Mapping[int, tuple[float, float]], *,
-             max_residual_m: float = DEFAULT_MAX_RESIDUAL_M, near: Pose | None = None) -> AffineFit:
+             max_residual_m: float = DEFAULT_MAX_RESIDUAL_M, near: Pose | None = None,
+             noise_m: Mapping[int, float] | None = None, clip_strains: bool = False) -> AffineFit:
     """Least-squares pose of ``vehicle`` from ``measured`` {cell id: (x, y) m}.
 
     ``near`` (e.g. the goal) picks, of the two coordinate sets that describe the same shape
     ((lambda1, lambda2, sigma_d) and (lambda2, lambda1, sigma_d + pi/2)), the one closer to it,
     and wraps the angles to within half a turn of it. ``NotAffine`` when fewer than three cells
     or collinear reference positions are given, when the fitted map mirrors or collapses the
-    shape (det Q <= 0), or when a residual exceeds ``max_residual_m``.
+    shape (det Q <= 0), or when a residual exceeds ``max_residual_m`` plus the cell's
+    ``noise_m`` (m, default 0). ``clip_strains``: see the module docstring.
     """
     if not max_residual_m > 0:
         raise BadInput(f"max residual: must be > 0 m, got {max_residual_m}")
@@ -95,11 +107,43 @@ def fit_pose(vehicle: Vehicle, measured: Mapping[int, tuple[float, float]], *,
     if near is not None and near.sigma_r is not None:
         sr = wrap(sr, 2 * math.pi, near.sigma_r)
     fit = AffineFit(Pose(lam1, lam2, sr, sd, (float(d[0]), float(d[1]))), residuals)
-    cell, res = fit.worst
-    if res > max_residual_m:
-        raise NotAffine(f"cell {cell}: {res:.3f} m from the best affine fit of the measured cells {ids} "
-                        f"(limit {max_residual_m:g} m): the vehicle is not in an affine shape")
+    limits = {i: max_residual_m + (noise_m or {}).get(i, 0.0) for i in ids}
+    cell = max(ids, key=lambda i: residuals[i] - limits[i])
+    if residuals[cell] > limits[cell]:
+        raise NotAffine(f"cell {cell}: {residuals[cell]:.3f} m from the best affine fit of the measured cells {ids} "
+                        f"(limit {_limit_text(max_residual_m, limits[cell])}): the vehicle is not in an affine shape")
+    if clip_strains:
+        fit = _clipped(vehicle, fit, a, p, ids, limits, max_residual_m)
     return fit
+
+
+def _limit_text(max_residual_m: float, limit: float) -> str:
+    extra = limit - max_residual_m
+    return f"{limit:.3f} m = {max_residual_m:g} m + {extra:.3f} m of measurement noise" if extra > 0 else f"{max_residual_m:g} m"
+
+
+def _clipped(vehicle: Vehicle, fit: AffineFit, a: np.ndarray, p: np.ndarray, ids: list[int], limits: Mapping[int, float],
+             max_residual_m: float) -> AffineFit:
+    """``fit`` with its strains clipped into the vehicle's bounds (the translation fitted again
+    for the clipped Q), or ``NotAffine`` when the clipped pose leaves a cell beyond its limit."""
+    lo, hi = vehicle.lambda_min * (1 + 1e-6), vehicle.limits.lambda_max
+    pose = fit.pose
+    assert pose.lambda1 is not None and pose.lambda2 is not None and pose.sigma_r is not None and pose.sigma_d is not None
+    fitted = {"lambda1": pose.lambda1, "lambda2": pose.lambda2}
+    clip = {k: min(max(v, lo), hi) for k, v in fitted.items()}
+    if clip == fitted:
+        return fit
+    q = np.array(q_matrix(clip["lambda1"], clip["lambda2"], pose.sigma_r, pose.sigma_d), dtype=float).reshape(2, 2)
+    d = (p - a @ q.T).mean(axis=0)
+    residuals = {i: float(r) for i, r in zip(ids, np.linalg.norm(a @ q.T + d - p, axis=1), strict=True)}
+    cell = max(ids, key=lambda i: residuals[i] - limits[i])
+    name = next(k for k in fitted if clip[k] != fitted[k])
+    if residuals[cell] > limits[cell]:
+        raise NotAffine(f"{name}: the fitted {fitted[name]:.4f} is outside the strain bounds [lambda_min = {vehicle.lambda_min:.4f}, "
+                        f"lambda_max = {hi:g}] by more than the fit's tolerance: clipped into them, cell {cell} would be "
+                        f"{residuals[cell]:.3f} m from its measured position (limit {_limit_text(max_residual_m, limits[cell])})")
+    out = replace(pose, lambda1=clip["lambda1"], lambda2=clip["lambda2"], d=(float(d[0]), float(d[1])))
+    return AffineFit(out, residuals, {k: v for k, v in fitted.items() if clip[k] != v})
 
 
 __all__ = ["AffineFit", "DEFAULT_MAX_RESIDUAL_M", "NotAffine", "fit_pose"]

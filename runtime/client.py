@@ -14,7 +14,9 @@ from runtime.wire import ErrorReply, PlanQuery, decode_plan_reply
 DEFAULT_TIMEOUT_S = 120.0
 
 
-def one_reply(replies: Any, what: str) -> bytes:
+def one_reply(replies: Any, what: str, hint: str = "is `atugv serve` running and reachable?") -> bytes:
+    """The first reply's payload, or its typed error raised; ``SolverFailure`` naming ``what``
+    (and ``hint``: who should have answered) when there is none."""
     for reply in replies:
         if reply.ok is not None:
             return reply.ok.payload.to_bytes()
@@ -22,7 +24,7 @@ def one_reply(replies: Any, what: str) -> bytes:
         if isinstance(err, ErrorReply):
             raise err.to_exception()
         raise SolverFailure(f"{what}: unexpected error reply")
-    raise SolverFailure(f"{what}: no reply (is `atugv serve` running and reachable?)")
+    raise SolverFailure(f"{what}: no reply ({hint})")
 
 
 def wait_for_service(session: Any, timeout: float = 10.0) -> bool:

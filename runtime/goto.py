@@ -9,8 +9,12 @@ Steps: read the motion capture of every cell and fit the six coordinates (``star
 "current"``, ``runtime.measured_state``; refused when a cell has no fresh pose, the vehicle
 moves, or it is not in an affine shape); when every cell is already within
 ``--start-tolerance`` of the target, stop there (exit 0, nothing streamed); else ask the
-planner service for a plan from the fitted start to the target (verified by the service),
-stream it with the streamer's pre-flight, and report. ``--plan-out`` keeps the plan.
+planner service for a plan from the fitted start to the target (verified by the service; the
+corridor's regions taken from the one holding the vehicle to the one holding the target,
+reversed when the target's comes first), stream it with the streamer's pre-flight, and
+report. ``--plan-out`` keeps the plan. Whatever goto armed itself (the homing plan) and no
+streamer took over is disarmed on the way out, success or failure, by an ``Abort`` naming
+the reason.
 
 Exit codes: those of ``atugv stream`` (0 arrived, 2 bad input / not measurable / pre-flight
 refused, 3 infeasible, 4 failed or own link lost, 5 an agent lost, 7 an operator's abort,
@@ -21,6 +25,8 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -88,19 +94,60 @@ def distances(vehicle: Vehicle, a: Pose, b: Pose) -> dict[int, float]:
     return {c: math.dist(pa[c], pb[c]) for c in vehicle.ids}
 
 
+def corridor_between(base: PlanRequest, start: Pose, target: Pose) -> list[int] | None:
+    """Indices of ``base``'s corridor regions, in order, from one that holds the vehicle at
+    ``start`` to one that holds it at ``target`` (reversed when the target's comes first: a
+    goto back through a door), the pair nearest in the chain; None when no single region
+    holds the vehicle at one of them (the planner then names the cell)."""
+    def holding(pose: Pose) -> list[int]:
+        pts = np.array(list(pose_positions(base.vehicle, pose).values()))
+        r = base.vehicle.cell_radius
+        return [k for k, region in enumerate(base.corridor)
+                if bool(np.all(pts @ region.halfplanes[0].T + r <= region.halfplanes[1] + 1e-9))]
+
+    starts, targets = holding(start), holding(target)
+    if not starts or not targets:
+        return None
+    i, j = min(((i, j) for i in starts for j in targets), key=lambda ij: (abs(ij[0] - ij[1]), ij))
+    return list(range(i, j + 1)) if i <= j else list(range(i, j - 1, -1))
+
+
+class _Disarm:
+    """What this goto armed and nobody took over (the homing plan): disarmed on the way out by
+    an ``Abort`` naming the reason (``runtime.streamer.publish_abort``), so a failed goto leaves
+    agents and gateway stopped (agents ``aborted``, gateway ``estop``, both with the reason),
+    never armed."""
+
+    def __init__(self, session: Any) -> None:
+        self.session = session
+        self.plan_id: str | None = None
+        self.reason = "atugv goto: finished without streaming"
+
+    def armed(self, plan_id: str) -> None:
+        self.plan_id = plan_id
+
+    def taken_over(self) -> None:
+        """The streamer armed its own plan: its outcome (completed, or its own abort) stands."""
+        self.plan_id = None
+
+    def release(self) -> None:
+        if self.plan_id is None:
+            return
+        from runtime.streamer import publish_abort
+
+        reason = f"{self.reason} (disarming plan {self.plan_id})"
+        heard = publish_abort(self.session, reason)
+        print(f"atugv goto: plan {self.plan_id} disarmed: abort published{'' if heard else ' (no subscriber seen)'}: {reason}",
+              file=sys.stderr, flush=True)
+        self.plan_id = None
+
+
 def run_goto(args: Any) -> int:
-    from runtime import keys
+    from planner.errors import one_line
     from runtime.client import request_plan
     from runtime.homing import ElbowWatch
     from runtime.measured_state import MeasureSettings, MocapCache, resolve_current_start
-    from runtime.streamer import (
-        OUTCOME_EXIT_CODES,
-        Streamer,
-        StreamSettings,
-        alive_tokens,
-        preflight_settings_from_args,
-        run_until_signalled,
-    )
+    from runtime.streamer import OUTCOME_EXIT_CODES, Streamer, StreamSettings, preflight_settings_from_args, run_until_signalled
     from runtime.wire import PlanQuery
     from runtime.zenoh_bridge import open_session, settings_from_args
 
@@ -109,55 +156,94 @@ def run_goto(args: Any) -> int:
     table = goto_table(base, target)
     pf = preflight_settings_from_args(args)
     measure = MeasureSettings(max_residual_m=args.max_residual, wait_s=args.alive_timeout)
+    settle_s = measure.wait_s + 2 * measure.rest_window_s  # after homing, a whole window of rest is needed
     with open_session(settings_from_args(args)) as session:
-        with MocapCache(session) as mocap, ElbowWatch(session) as elbows:
-            if any(link.motorized for link in base.vehicle.links) and keys.ALIVE_GATEWAY in alive_tokens(session, 1.0):
-                _home_to_measured_shape(session, mocap, elbows, base.vehicle, target, measure)
-            resolved, fit = _settled(lambda: resolve_current_start(table, mocap, measure, allow_paths=True),
-                                     measure.wait_s)
-        assert fit is not None
-        cell, res = fit.worst
-        far = distances(base.vehicle, fit.pose, target)
-        worst = max(far, key=lambda c: far[c])
-        print(f"atugv goto: vehicle at {_pose_text(fit.pose)} (fit residual {res:.3f} m, cell {cell}); "
-              f"target {_pose_text(target)}: cell {worst} is {far[worst]:.3f} m away", file=sys.stderr, flush=True)
-        if far[worst] <= args.start_tolerance:
-            print(f"atugv goto: already there (every cell within {args.start_tolerance:g} m)", file=sys.stderr, flush=True)
-            return 0
-        plan = request_plan(session, PlanQuery(resolved, args.method, args.rate), timeout=args.plan_timeout)
-        if args.plan_out:
-            from planner.plan_file import write_plan
+        disarm = _Disarm(session)
+        try:
+            with MocapCache(session) as mocap, ElbowWatch(session) as elbows:
+                since = None
+                if any(link.motorized for link in base.vehicle.links) and _gateway_alive(session, args.alive_timeout):
+                    since = _home_to_measured_shape(session, mocap, elbows, base.vehicle, target, measure, settle_s,
+                                                    disarm.armed)
+                resolved, fit = _settled(lambda: resolve_current_start(table, mocap, measure, allow_paths=True, since=since),
+                                         settle_s)
+            assert fit is not None
+            order = corridor_between(base, fit.pose, target)
+            if order is not None:
+                resolved["corridor"] = [table["corridor"][k] for k in order]
+            _print_measured(base, fit, target, order)
+            far = distances(base.vehicle, fit.pose, target)
+            if max(far.values()) <= args.start_tolerance:
+                print(f"atugv goto: already there (every cell within {args.start_tolerance:g} m)", file=sys.stderr, flush=True)
+                disarm.reason = "atugv goto: already there, elbows homed"
+                return 0
+            plan = request_plan(session, PlanQuery(resolved, args.method, args.rate), timeout=args.plan_timeout)
+            if args.plan_out:
+                from planner.plan_file import write_plan
 
-            write_plan(Path(args.plan_out), plan)
-        print(f"atugv goto: plan {plan['id']} ({plan['duration']:.2f} s)", file=sys.stderr, flush=True)
-        streamer = Streamer(session, plan, StreamSettings(start_in=args.start_in, alive_timeout=args.alive_timeout,
-                                                          preflight=pf))
-        result = run_until_signalled(streamer, "goto")
+                write_plan(Path(args.plan_out), plan)
+            print(f"atugv goto: plan {plan['id']} ({plan['duration']:.2f} s)", file=sys.stderr, flush=True)
+            streamer = Streamer(session, plan, StreamSettings(start_in=args.start_in, alive_timeout=args.alive_timeout,
+                                                              preflight=pf))
+            result = run_until_signalled(streamer, "goto")  # raises before arming (agents missing, pre-flight)
+            disarm.taken_over()
+        except BaseException as exc:
+            disarm.reason = f"atugv goto failed: {one_line(str(exc)) or type(exc).__name__}"
+            raise
+        finally:
+            disarm.release()
     print(f"atugv goto: {result.outcome.value}: plan {result.plan_id}, {result.published} ticks published"
           f"{': ' + result.message if result.message else ''}", file=sys.stderr, flush=True)
     return OUTCOME_EXIT_CODES[result.outcome]
 
 
-def _home_to_measured_shape(session: Any, mocap: Any, elbows: Any, vehicle: Vehicle, target: Pose, measure: Any) -> None:
-    """With a servo gateway, the unpowered cells sit wherever the elbows are: fit the pose to the
-    powered cells alone (the boundary cells fix it) and home the elbows to that shape."""
-    from planner.affine_fit import fit_pose
-    from runtime.homing import home_elbows, pose_elbow_angles
-    from runtime.measured_state import NoMeasuredState
+def _print_measured(base: PlanRequest, fit: Any, target: Pose, order: list[int] | None) -> None:
+    cell, res = fit.worst
+    far = distances(base.vehicle, fit.pose, target)
+    worst = max(far, key=lambda c: far[c])
+    clipped = "".join(f", {k} {v:.4f} clipped into the strain bounds" for k, v in fit.clipped.items())
+    route = "" if order is None or order == list(range(len(base.corridor))) else f"; corridor regions {order}"
+    print(f"atugv goto: vehicle at {_pose_text(fit.pose)} (fit residual {res:.3f} m, cell {cell}{clipped}); "
+          f"target {_pose_text(target)}: cell {worst} is {far[worst]:.3f} m away{route}", file=sys.stderr, flush=True)
 
-    powered = vehicle.powered_ids
-    if not mocap.wait_fresh(powered, measure.max_age_s, measure.wait_s):
-        missing = [c for c in powered if c not in mocap.latest()]
-        raise NoMeasuredState(f"cell {missing[0] if missing else powered[0]}: no fresh motion capture within {measure.wait_s:g} s")
-    latest = mocap.latest()
-    rough = fit_pose(vehicle, {c: latest[c][1].p for c in powered}, max_residual_m=measure.max_residual_m, near=target)
-    home_elbows(session, pose_elbow_angles(vehicle, rough.pose), elbows.latest, label="goto")
+
+def _gateway_alive(session: Any, timeout_s: float) -> bool:
+    """Whether the servo gateway's liveliness token is seen within ``timeout_s``: a
+    subscriber with history, since a fresh session's one-shot liveliness query may come
+    back without tokens it does not know yet (1 token of 6 in 2 of 5 tries)."""
+    from runtime import keys
+
+    seen = threading.Event()
+    sub = session.liveliness().declare_subscriber(keys.ALIVE_GATEWAY, lambda sample: seen.set(), history=True)
+    try:
+        return seen.wait(timeout_s)
+    finally:
+        sub.undeclare()
+
+
+def _home_to_measured_shape(session: Any, mocap: Any, elbows: Any, vehicle: Vehicle, target: Pose, measure: Any,
+                            settle_s: float, on_arm: Any) -> float | None:
+    """With a servo gateway, the unpowered cells sit wherever the elbows are: fit the pose to the
+    powered cells alone (the boundary cells fix it; at rest, window means) and home the elbows
+    to that shape. When the elbows moved, the time (``mocap``'s clock) from which the motion
+    capture shows them where they went; else None."""
+    from runtime.homing import home_elbows, pose_elbow_angles
+    from runtime.measured_state import measure_start
+
+    rough = _settled(lambda: measure_start(mocap, vehicle, measure, near=target, cells=vehicle.powered_ids, clip_strains=False),
+                     settle_s)
+    moved: list[str] = []
+
+    def armed(plan_id: str) -> None:
+        moved.append(plan_id)
+        on_arm(plan_id)
+
+    home_elbows(session, pose_elbow_angles(vehicle, rough.pose), elbows.latest, label="goto", on_arm=armed)
+    return mocap.now() if moved else None
 
 
 def _settled(measure_once: Any, wait_s: float) -> Any:
     """``measure_once()``, retried while the vehicle still moves (e.g. just after homing)."""
-    import time
-
     from runtime.measured_state import VehicleMoving
 
     deadline = time.monotonic() + wait_s
@@ -167,7 +253,7 @@ def _settled(measure_once: Any, wait_s: float) -> Any:
         except VehicleMoving:
             if time.monotonic() > deadline:
                 raise
-            time.sleep(0.1)  # a new rest window of poses arrives at 100 Hz
+            time.sleep(0.1)  # ten new poses of every cell (100 Hz)
 
 
 def _pose_text(p: Pose) -> str:
@@ -176,4 +262,4 @@ def _pose_text(p: Pose) -> str:
             f"lambda=({p.lambda1:.3f}, {p.lambda2:.3f}), sigma_d={math.degrees(p.sigma_d):.1f} deg")
 
 
-__all__ = ["distances", "goto_table", "run_goto", "target_of"]
+__all__ = ["corridor_between", "distances", "goto_table", "run_goto", "target_of"]

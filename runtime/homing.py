@@ -87,14 +87,17 @@ def at_targets(measured: Mapping[str, float], target: Mapping[str, float], toler
 
 def home_elbows(session: Any, target: Mapping[str, float], measured: Callable[[], Mapping[str, float]], *,
                 label: str, stop: threading.Event | None = None, timeout_s: float = 10.0, tolerance_rad: float = 0.02,
-                check: Callable[[], None] = lambda: None) -> bool:
+                check: Callable[[], None] = lambda: None, on_arm: Callable[[str], None] = lambda plan_id: None) -> bool:
     """Arm ``home-<label>`` and stream ``target`` until ``measured()`` is within ``tolerance_rad``
     of it; True when reached, False when ``stop`` was set; ``HomingFailed`` after ``timeout_s``.
-    ``check`` runs every period (e.g. to notice a dead child process)."""
+    ``check`` runs every period (e.g. to notice a dead child process); ``on_arm(plan_id)`` is
+    called just before the arm is published (nothing is armed when the elbows are already
+    there), so that a caller that fails later knows it has something to disarm."""
     stop = stop or threading.Event()
     if at_targets(measured(), target, tolerance_rad):
         return True
     home_id = f"home-{label}"
+    on_arm(home_id)
     session.put(keys.CONTROL_ARM, Arm(home_id, time.time()).to_bytes())
     pub = session.declare_publisher(keys.ELBOW_SETPOINTS)
     deadline = time.monotonic() + timeout_s

@@ -2,10 +2,13 @@
 
 ``MocapCache`` subscribes to every cell's motion capture (``keys.mocap_pose_key``) and keeps,
 per cell, the poses of the last ``window_s`` seconds (stamped with their receive time).
-``measure_start`` fits the six coordinates to the fresh poses (``planner.affine_fit``) after
-checking that every cell of the vehicle has one and that the vehicle is at rest;
-``resolve_current_start`` turns a request table with ``start = "current"`` into one with the
-fitted start. Units: m, s.
+``measure_start`` checks that every cell of the vehicle has a fresh pose, estimates each
+cell's velocity, mean position and noise over the rest window (``runtime.rest_window``: the
+thresholds follow from the measured noise), refuses a cell that moves, and fits the six
+coordinates to the window means (``planner.affine_fit``: the residual limit grows by each
+cell's noise allowance; strains beyond the vehicle's bounds by no more than that are
+clipped); ``resolve_current_start`` turns a request table with ``start = "current"`` into one
+with the fitted start. Units: m, s.
 """
 
 from __future__ import annotations
@@ -22,7 +25,11 @@ from planner.errors import BadInput
 from planner.request import Pose, request_from_table, wants_current_start, with_start
 from planner.vehicle import Vehicle
 from runtime import keys
+from runtime.rest_window import MIN_SAMPLES, CellWindow, cell_window, rest_problem
 from runtime.wire import MocapPose, WireError
+
+
+CACHE_WINDOW_S = 3.0  # the poses a MocapCache keeps (s): at least every rest window
 
 
 class NoMeasuredState(BadInput):
@@ -36,27 +43,39 @@ class VehicleMoving(NoMeasuredState):
 @dataclass(frozen=True)
 class MeasureSettings:
     """``max_age_s``: the newest pose of each cell must be younger than this (s, receive time);
-    ``rest_window_s`` / ``rest_tolerance_m``: at rest when no cell moved more than the tolerance
-    over the window; ``max_residual_m``: largest distance of a cell from the affine fit;
-    ``wait_s``: how long ``measure_start`` waits for fresh poses of every cell."""
+    ``rest_window_s``: the window (s, capture time) over which each cell's velocity, mean
+    position and noise are estimated; ``rest_speed_m_s``: slower than this a cell counts as at
+    rest; ``z``: how many standard errors an estimate may be off before a test fails
+    (``runtime.rest_window``: exp(-z^2/2) = 3.7e-6 for 5); ``noise_floor_m``: the motion
+    capture's own noise (m, 1 sigma per axis), the least noise assumed; ``max_noise_m``: a cell
+    scattering more is moving or shaking; ``max_residual_m``: largest distance of a cell from
+    the affine fit of the window means, plus ``z`` standard errors of its mean; ``wait_s``: how
+    long ``measure_start`` waits for fresh poses of every cell."""
 
     max_age_s: float = 0.5
-    rest_window_s: float = 0.3
-    rest_tolerance_m: float = 0.01
+    rest_window_s: float = 2.0
+    rest_speed_m_s: float = 0.005
+    z: float = 5.0
+    noise_floor_m: float = 0.001
+    max_noise_m: float = 0.03
     max_residual_m: float = DEFAULT_MAX_RESIDUAL_M
     wait_s: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("max_age_s", "rest_window_s", "rest_tolerance_m", "max_residual_m", "wait_s"):
+        for name in ("max_age_s", "rest_window_s", "rest_speed_m_s", "z", "noise_floor_m", "max_noise_m", "max_residual_m",
+                     "wait_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < float("inf"):
                 raise BadInput(f"measured state: {name} must be a finite number > 0, got {v!r}")
+        if self.rest_window_s > CACHE_WINDOW_S:
+            raise BadInput(f"measured state: rest_window_s must be <= {CACHE_WINDOW_S:g} s (the cache's window), "
+                           f"got {self.rest_window_s!r}")
 
 
 class MocapCache:
     """The last ``window_s`` s of motion-capture poses of every cell seen (thread-safe)."""
 
-    def __init__(self, session: Any, window_s: float = 1.0, clock=time.monotonic) -> None:
+    def __init__(self, session: Any, window_s: float = CACHE_WINDOW_S, clock=time.monotonic) -> None:
         self._clock = clock
         self._window = window_s
         self._cond = threading.Condition()
@@ -102,24 +121,50 @@ class MocapCache:
         with self._cond:
             return list(self._poses.get(cell, ()))
 
-    def wait_fresh(self, cells: tuple[int, ...], max_age_s: float, timeout_s: float, span_s: float = 0.0) -> bool:
+    def wait(self, predicate: Any, timeout_s: float) -> bool:
+        """Wait until ``predicate()`` holds (checked at every pose received; it may read the
+        cache); whether it did within ``timeout_s``."""
+        with self._cond:
+            return self._cond.wait_for(predicate, timeout_s)
+
+    def wait_fresh(self, cells: tuple[int, ...], max_age_s: float, timeout_s: float, span_s: float = 0.0,
+                   since: float | None = None) -> bool:
         """Wait until every cell of ``cells`` has a pose younger than ``max_age_s`` and poses
-        received over at least the last ``span_s`` (enough history to tell whether it moves)."""
+        received over at least the last ``span_s`` (enough history to tell whether it moves),
+        counting only poses received at or after ``since`` (on ``clock``; e.g. after homing)."""
         def fresh() -> bool:
             now = self._clock()
-            return all(self._poses.get(c) and now - self._poses[c][-1][0] <= max_age_s
-                       and now - self._poses[c][0][0] >= span_s for c in cells)
+            for c in cells:
+                q = [rx for rx, _ in self._poses.get(c, ()) if since is None or rx >= since]
+                if not q or now - q[-1] > max_age_s or now - q[0] < span_s:
+                    return False
+            return True
 
         with self._cond:
             return self._cond.wait_for(fresh, timeout_s)
 
 
 def measure_start(cache: MocapCache, vehicle: Vehicle, settings: MeasureSettings = MeasureSettings(), *,
-                  near: Pose | None = None) -> AffineFit:
-    """The vehicle's pose fitted to its fresh motion capture, at rest; ``NoMeasuredState`` naming
-    the cell without a fresh pose or the one that moves, ``NotAffine`` naming the worst cell."""
-    cells = vehicle.ids
-    cache.wait_fresh(cells, settings.max_age_s, settings.wait_s, span_s=settings.rest_window_s)
+                  near: Pose | None = None, cells: tuple[int, ...] | None = None, clip_strains: bool = True,
+                  since: float | None = None) -> AffineFit:
+    """The vehicle's pose fitted to the window means of its fresh motion capture, at rest;
+    ``NoMeasuredState`` naming the cell without a fresh pose or enough of them,
+    ``VehicleMoving`` the one that moves, ``NotAffine`` the worst cell or the strain beyond
+    the bounds. ``cells``: only these (e.g. the powered ones; default every cell); ``since``:
+    only poses received from then on (the cache's clock), e.g. after the elbows moved."""
+    windows = rest_windows(cache, cells or vehicle.ids, settings, since)
+    return fit_pose(vehicle, {c: w.mean for c, w in windows.items()}, max_residual_m=settings.max_residual_m, near=near,
+                    noise_m={c: settings.z * w.se_mean for c, w in windows.items()}, clip_strains=clip_strains)
+
+
+def rest_windows(cache: MocapCache, cells: tuple[int, ...], settings: MeasureSettings,
+                 since: float | None = None) -> dict[int, CellWindow]:
+    """Every cell's estimates over the rest window (poses received from ``since`` on), after
+    checking that each has a fresh pose and that none moves (``NoMeasuredState`` /
+    ``VehicleMoving`` naming the cell)."""
+    w_s = settings.rest_window_s
+    # a fresh cache (or one just after ``since``) needs a whole window of history first
+    cache.wait_fresh(cells, settings.max_age_s, settings.wait_s + w_s, span_s=w_s, since=since)
     latest = cache.latest()
     now = cache.now()
     for c in cells:
@@ -128,33 +173,39 @@ def measure_start(cache: MocapCache, vehicle: Vehicle, settings: MeasureSettings
         age = now - latest[c][0]
         if age > settings.max_age_s:
             raise NoMeasuredState(f"cell {c}: newest motion capture is {age:.2f} s old (limit {settings.max_age_s:g} s)")
+    out = {}
     for c in cells:
-        history = cache.history(c)
-        if now - history[0][0] < settings.rest_window_s:
-            raise NoMeasuredState(f"cell {c}: motion capture heard for {now - history[0][0]:.2f} s only, "
-                                  f"{settings.rest_window_s:g} s are needed to tell whether the vehicle is at rest")
-        recent = [p.p for t, p in history if now - t <= settings.rest_window_s]
-        last = recent[-1]
-        moved = max(((x - last[0]) ** 2 + (y - last[1]) ** 2) ** 0.5 for x, y in recent)
-        if moved > settings.rest_tolerance_m:
-            raise VehicleMoving(f"cell {c}: moved {moved:.3f} m in the last {settings.rest_window_s:g} s "
-                                  f"(at rest: <= {settings.rest_tolerance_m:g} m); planning from the current state needs "
-                                  f"the vehicle stopped")
-    return fit_pose(vehicle, {c: latest[c][1].p for c in cells}, max_residual_m=settings.max_residual_m, near=near)
+        history = [(rx, p) for rx, p in cache.history(c) if since is None or rx >= since]
+        if not history or now - history[0][0] < w_s:
+            heard = now - history[0][0] if history else 0.0
+            raise NoMeasuredState(f"cell {c}: motion capture heard for {heard:.2f} s only, "
+                                  f"{w_s:g} s are needed to tell whether the vehicle is at rest")
+        w = cell_window(c, [(p.t, p.p[0], p.p[1]) for _, p in history], w_s, settings.noise_floor_m)
+        if w is None:
+            n = sum(1 for _, p in history if p.t >= history[-1][1].t - w_s)
+            raise NoMeasuredState(f"cell {c}: {n} motion-capture poses in the last {w_s:g} s, {MIN_SAMPLES} are needed "
+                                  f"to tell whether the vehicle is at rest")
+        problem = rest_problem(w, settings.rest_speed_m_s, settings.z, settings.max_noise_m)
+        if problem:
+            raise VehicleMoving(f"cell {c}: {problem}; planning from the current state needs the vehicle stopped")
+        out[c] = w
+    return out
 
 
 def resolve_current_start(table: Mapping[str, Any], cache: MocapCache, settings: MeasureSettings = MeasureSettings(), *,
-                          allow_paths: bool = False) -> tuple[dict[str, Any], AffineFit | None]:
+                          allow_paths: bool = False, since: float | None = None) -> tuple[dict[str, Any], AffineFit | None]:
     """``table`` with ``start = "current"`` replaced by the fitted pose, and the fit (None when
-    the table gives its start). The vehicle and goal are read from the table itself."""
+    the table gives its start). The vehicle and goal are read from the table itself;
+    ``since``: as ``measure_start``'s."""
     if not wants_current_start(table):
         return dict(table), None
     probe = request_from_table({k: v for k, v in table.items() if k != "start"}, allow_paths=allow_paths)
     try:
-        fit = measure_start(cache, probe.vehicle, settings, near=probe.goal)
+        fit = measure_start(cache, probe.vehicle, settings, near=probe.goal, since=since)
     except (NoMeasuredState, NotAffine) as exc:
         raise type(exc)(f'start = "current": {exc}') from None
     return with_start(table, fit.pose), fit
 
 
-__all__ = ["MeasureSettings", "MocapCache", "NoMeasuredState", "VehicleMoving", "measure_start", "resolve_current_start"]
+__all__ = ["CACHE_WINDOW_S", "MeasureSettings", "MocapCache", "NoMeasuredState", "VehicleMoving", "measure_start", "resolve_current_start",
+           "rest_windows"]

@@ -29,12 +29,14 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from planner.errors import BadInput
+from planner.errors import BadInput, SolverFailure
 from planner.kinematics import Mat2, cell_positions
 from planner.request import PlanRequest, Pose, load_request
 from planner.request_model import PoseTable
@@ -44,6 +46,7 @@ from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termin
 from runtime.homing import shape_elbow_angles
 from runtime.ros2_profile import POSE_STAMPED, TWIST, Ros2Publisher, Ros2Settings, decode_twist, encode_pose_stamped
 from runtime.simulator.fk import ForwardKinematics
+from runtime.sim_reset import request_reset
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints, ElbowState
 
@@ -68,6 +71,29 @@ def decode_elbow_state(payload: bytes) -> tuple[float, dict[str, float], bool]:
     """(t, angles, ok) of a gateway ``keys.ELBOW_STATE`` message (``ElbowState``)."""
     m = ElbowState.from_bytes(payload)
     return m.t, dict(m.angles), m.ok
+
+
+@dataclass
+class _PendingReset:
+    """A reset for the physics thread: the cells' positions (m), the query to answer (or None)."""
+
+    positions: dict[int, tuple[float, float]]
+    query: Any
+    done: threading.Event = field(default_factory=threading.Event)
+    elbows: str = "reset"
+
+
+def _finish_query(query: Any, answer: Callable[[Any], None]) -> None:
+    """Answer a query and finalise it (from any thread while it is alive)."""
+    try:
+        answer(query)
+    except Exception:  # the querier is gone or the session closed: nothing left to tell
+        log.warning("could not answer a reset query", exc_info=True)
+    finally:
+        try:
+            query.drop()
+        except Exception:
+            pass
 
 
 class Simulator:
@@ -96,7 +122,8 @@ class Simulator:
         self.rng = np.random.default_rng(seed)
         lim = vehicle.limits
         self.robots = {
-            c: Robot(start[c], settings.accel_factor * lim.a_max, settings.robot_tau, settings.process_noise, self.rng)
+            c: Robot(start[c], settings.accel_factor * lim.a_max, settings.robot_tau, settings.process_noise, self.rng,
+                     settings.slip_speed)
             for c in vehicle.powered_ids
         }
         self.fk = ForwardKinematics(vehicle)
@@ -115,6 +142,7 @@ class Simulator:
         self.bad = 0
         self.steps = 0
         self._positions = dict(start)
+        self._resets: list[_PendingReset] = []  # applied by the physics thread between two steps
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._decls: list[Any] = []
@@ -196,42 +224,69 @@ class Simulator:
         with self._lock:
             return {k: s.angle for k, s in self.servos.items()}
 
-    def reset(self, positions: Mapping[int, tuple[float, float]]) -> str:
+    def reset(self, positions: Mapping[int, tuple[float, float]], *, timeout_s: float = 5.0) -> str:
         """Put every robot at rest at ``positions`` (m) and forget their commands; the servos
         follow the same positions unless a gateway's measured angles place the unpowered cells.
-        Returns ``"reset"`` or ``"gateway"`` (where the elbow angles now come from)."""
+        Applied by the physics thread between two steps (never in the middle of one), and
+        returned once the motion capture of the new positions is published. Returns
+        ``"reset"`` or ``"gateway"`` (where the elbow angles now come from)."""
+        pending = self._queue_reset(positions, None)
+        if not pending.done.wait(timeout_s):
+            raise SolverFailure(f"sim reset: the physics thread did not apply it within {timeout_s:g} s")
+        return pending.elbows
+
+    def _queue_reset(self, positions: Mapping[int, tuple[float, float]], query: Any) -> _PendingReset:
         missing = [c for c in self.vehicle.ids if c not in positions]
         if missing:
             raise BadInput(f"sim reset: position missing for cell {missing[0]}")
-        angles = {k: v for k, v in shape_elbow_angles(self.vehicle, positions).items() if k in self.servos}
+        pending = _PendingReset({c: (float(positions[c][0]), float(positions[c][1])) for c in self.vehicle.ids}, query)
+        with self._lock:
+            running = self._thread is not None and self._thread.is_alive()
+            if running:
+                self._resets.append(pending)
+        if not running:  # no physics thread: nothing steps concurrently
+            self._apply_reset(pending)
+            self._answer_reset(pending, self.step(0.0, time.time()))
+        return pending
+
+    def _apply_reset(self, r: _PendingReset) -> None:
+        """Physics thread (or no thread running): the robots and servos at ``r.positions``."""
+        angles = {k: v for k, v in shape_elbow_angles(self.vehicle, r.positions).items() if k in self.servos}
         with self._lock:
             for c, robot in self.robots.items():
-                robot.p = np.array(positions[c], dtype=float)
+                robot.p = np.array(r.positions[c], dtype=float)
                 robot.v = np.zeros(2)
                 self._cmd[c] = np.zeros(2)
             self._elbow_pending.clear()
             for name, theta in angles.items():
                 self.servos[name].angle = self.servos[name].target = theta
-            self._positions = {c: (float(positions[c][0]), float(positions[c][1])) for c in self.vehicle.ids}
-            gateway = self._gateway_alive
+            r.elbows = "gateway" if self._gateway_alive else "reset"
+
+    def _answer_reset(self, r: _PendingReset, placed: Mapping[int, tuple[float, float]]) -> None:
+        """After the reset's first physics step (and its motion capture): reply with the cells'
+        true positions, wake ``reset``."""
+        from runtime.wire import SimResetReply
+
         log.info("reset: every robot at rest at %s (elbows: %s)",
-                 ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in self._positions.items()), "gateway" if gateway else "reset")
-        return "gateway" if gateway else "reset"
+                 ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in placed.items()), r.elbows)
+        if r.query is not None:
+            reply = SimResetReply({str(c): p for c, p in placed.items()}, r.elbows)  # type: ignore[arg-type]
+            _finish_query(r.query, lambda q: q.reply(keys.SIM_RESET, reply.to_bytes()))
+        r.done.set()
 
     def _on_reset_query(self, query: Any) -> None:
+        """Validate here; the physics thread applies the reset and replies (never in this callback)."""
         from planner.errors import AtugvError
         from planner.request import start_pose
-        from runtime.wire import ErrorReply, SimReset, SimResetReply
+        from runtime.wire import ErrorReply, SimReset
 
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b"{}"
             pose = start_pose(SimReset.from_bytes(payload).pose, "pose", self.vehicle)
-            positions = pose_positions(self.vehicle, pose)
-            elbows = self.reset(positions)
-            reply = SimResetReply({str(c): p for c, p in positions.items()}, elbows)  # type: ignore[arg-type]
-            query.reply(keys.SIM_RESET, reply.to_bytes())
+            self._queue_reset(pose_positions(self.vehicle, pose), query)
         except AtugvError as exc:
-            query.reply_err(ErrorReply(exc.kind, str(exc)).to_bytes())
+            err = ErrorReply(exc.kind, str(exc)).to_bytes()
+            _finish_query(query, lambda q: q.reply_err(err))
 
     # lifecycle
     def start(self) -> "Simulator":
@@ -259,6 +314,14 @@ class Simulator:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+        with self._lock:
+            left, self._resets = self._resets, []
+        for r in left:
+            if r.query is not None:
+                from runtime.wire import ErrorReply
+
+                err = ErrorReply("failed", "simulator stopping: the reset was not applied").to_bytes()
+                _finish_query(r.query, lambda q, e=err: q.reply_err(e))
         for d in self._decls:
             d.undeclare()
         for p in self._pubs.values():
@@ -327,12 +390,18 @@ class Simulator:
         last = next_t
         k = 0
         while not self._stop.is_set():
+            with self._lock:
+                resets, self._resets = self._resets, []
+            for r in resets:
+                self._apply_reset(r)
             mono = time.monotonic()
             now = time.time()
             placed = self.step(min(mono - last, 5 * dt) if k else 0.0, now)
             last = mono
-            if k % every == 0:
+            if k % every == 0 or resets:
                 self._publish_mocap(now, placed)
+            for r in resets:
+                self._answer_reset(r, placed)
             k += 1
             next_t += dt
             delay = next_t - time.monotonic()
@@ -366,36 +435,17 @@ def reset_pose_of(spec: str) -> PoseTable:
     return convert(table, PoseTable, f"pose {spec}", root_only=True)
 
 
-def request_reset(session: Any, pose: Any, *, timeout: float = 5.0) -> Any:
-    """Ask the running simulator (``keys.SIM_RESET``) to put its vehicle at rest at ``pose`` (a
-    ``PoseTable``); its ``SimResetReply``, or the typed error it answered."""
-    from runtime.client import one_reply
-    from runtime.wire import SimReset, SimResetReply
-
-    payload = SimReset(pose).to_bytes()
-    return SimResetReply.from_bytes(one_reply(session.get(keys.SIM_RESET, payload=payload, timeout=timeout), "simulator"))
-
-
 def run_sim(args: Any) -> int:
     """``atugv sim --vehicle NAME [--scenario SPEC] [--seed N]``: run until SIGTERM/Ctrl-C.
     ``atugv sim --reset SCENARIO|POSE``: reset the running simulator and exit (0, or the
-    typed error's code: 2 a bad pose, 4 no simulator answered)."""
+    typed error's code: 2 a bad pose, 4 no simulator answered or the vehicle not measured
+    there; ``runtime.sim_reset``)."""
     from runtime.zenoh_bridge import open_session, settings_from_args
 
     if getattr(args, "reset", None):
-        import dataclasses
+        from runtime.sim_reset import run_reset
 
-        from runtime.zenoh_bridge import DEFAULT_CONNECT_TIMEOUT_S
-
-        pose = reset_pose_of(args.reset)
-        zs = settings_from_args(args)  # a one-shot command: bounded connect by default
-        if zs.connect_timeout_s is None:
-            zs = dataclasses.replace(zs, connect_timeout_s=DEFAULT_CONNECT_TIMEOUT_S)
-        with open_session(zs) as session:
-            reply = request_reset(session, pose)
-        where = ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in reply.positions.items())
-        print(f"atugv sim: reset to {args.reset} (elbows: {reply.elbows}): {where}", file=sys.stderr, flush=True)
-        return 0
+        return run_reset(args)
     scenario = getattr(args, "scenario", None)
     request = load_request(resolve_scenario(scenario)) if scenario else None
     vehicle_spec = getattr(args, "vehicle", None)

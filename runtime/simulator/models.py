@@ -2,7 +2,10 @@
 
 Robot: a planar double integrator whose velocity follows the commanded one through a first
 order lag ``tau`` (s) with the acceleration saturated at ``a_max`` (m/s^2), plus a random walk
-on the position (``noise`` m/sqrt(s)). Servo: a first-order lag ``tau`` towards the target
+on the position while it moves (``noise`` m/sqrt(s) at and above ``slip_speed`` m/s, scaled by
+speed / slip_speed below it): wheels slip as they roll, a stopped robot does not creep (before,
+the walk ran at rest too: an idle vehicle drifted out of shape, ~2 cm per robot in 2 minutes,
+and its fitted strain passed lambda_max). Servo: a first-order lag ``tau`` towards the target
 angle with the rate saturated at ``rate_max`` (rad/s).
 """
 
@@ -20,7 +23,8 @@ from planner.errors import BadInput
 class SimSettings:
     """Simulation rates (Hz), robot lag (s) and acceleration limit as a multiple of the
     vehicle's ``a_max``, servo lag (s) and rate limit as a multiple of ``elbow_rate_max``,
-    noise: position random walk (m/sqrt(s)), motion-capture position (m) and yaw (rad) sigmas.
+    noise: position random walk while moving (m/sqrt(s), full at ``slip_speed`` m/s and faster,
+    none at rest), motion-capture position (m) and yaw (rad) sigmas.
     ``speed_factors``: robots slower than commanded (a weak or worn drive), for tests of how
     the system copes with a cell that falls behind.
     ``command_timeout_s``: a robot-side command watchdog (s): a robot whose last command is
@@ -34,6 +38,7 @@ class SimSettings:
     servo_tau: float = 0.05
     servo_rate_factor: float = 2.0
     process_noise: float = 0.002
+    slip_speed: float = 0.05
     mocap_noise: float = 0.001
     yaw_noise: float = 0.002
     command_timeout_s: float | None = None
@@ -45,7 +50,7 @@ class SimSettings:
                 raise BadInput(f"sim: speed factor of cell {cell} must be in (0, 1], got {f!r}")
         if self.command_timeout_s is not None and not (math.isfinite(self.command_timeout_s) and self.command_timeout_s > 0):
             raise BadInput(f"sim: command_timeout_s must be a finite number > 0 or None, got {self.command_timeout_s!r}")
-        for name in ("physics_hz", "mocap_hz", "robot_tau", "accel_factor", "servo_tau", "servo_rate_factor"):
+        for name in ("physics_hz", "mocap_hz", "robot_tau", "accel_factor", "servo_tau", "servo_rate_factor", "slip_speed"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise BadInput(f"sim: {name} must be a finite number > 0, got {v!r}")
@@ -60,11 +65,12 @@ class SimSettings:
 class Robot:
     """One omnidirectional robot (world-frame velocity command, no command timeout)."""
 
-    def __init__(self, p: tuple[float, float], a_max: float, tau: float, noise: float, rng: np.random.Generator) -> None:
+    def __init__(self, p: tuple[float, float], a_max: float, tau: float, noise: float, rng: np.random.Generator,
+                 slip_speed: float = 0.05) -> None:
         self.p = np.array(p, dtype=float)
         self.v = np.zeros(2)
         self.yaw = 0.0
-        self.a_max, self.tau, self.noise, self.rng = a_max, tau, noise, rng
+        self.a_max, self.tau, self.noise, self.rng, self.slip_speed = a_max, tau, noise, rng, slip_speed
 
     def step(self, v_cmd: np.ndarray, dt: float) -> None:
         acc = (np.asarray(v_cmd, float) - self.v) / max(self.tau, dt)
@@ -72,7 +78,9 @@ class Robot:
         if n > self.a_max:
             acc *= self.a_max / n
         v_new = self.v + acc * dt
-        self.p += 0.5 * (self.v + v_new) * dt + self.noise * math.sqrt(dt) * self.rng.standard_normal(2)
+        v_mean = 0.5 * (self.v + v_new)
+        slip = min(1.0, float(np.hypot(*v_mean)) / self.slip_speed)
+        self.p = self.p + v_mean * dt + slip * self.noise * math.sqrt(dt) * self.rng.standard_normal(2)
         self.v = v_new
 
 
