@@ -119,7 +119,7 @@ def fit_pose(vehicle: Vehicle, measured: Mapping[int, tuple[float, float]], *,
 
 def _limit_text(max_residual_m: float, limit: float) -> str:
     extra = limit - max_residual_m
-    return f"{limit:.3f} m = {max_residual_m:g} m + {extra:.3f} m of measurement noise" if extra > 0 else f"{max_residual_m:g} m"
+    return f"{limit:.3f} m = {max_residual_m:g} m + {1e3 * extra:.1f} mm of measurement noise" if extra > 0 else f"{max_residual_m:g} m"
 
 
 def _clipped(vehicle: Vehicle, fit: AffineFit, a: np.ndarray, p: np.ndarray, ids: list[int], limits: Mapping[int, float],

@@ -243,14 +243,15 @@ def _home_to_measured_shape(session: Any, mocap: Any, elbows: Any, vehicle: Vehi
 
 
 def _settled(measure_once: Any, wait_s: float) -> Any:
-    """``measure_once()``, retried while the vehicle still moves (e.g. just after homing)."""
-    from runtime.measured_state import VehicleMoving
+    """``measure_once()``, retried while the vehicle still moves (e.g. just after homing) or its
+    poses come too slowly to tell (a loaded machine)."""
+    from runtime.measured_state import TooFewPoses, VehicleMoving
 
     deadline = time.monotonic() + wait_s
     while True:
         try:
             return measure_once()
-        except VehicleMoving:
+        except (VehicleMoving, TooFewPoses):
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)  # ten new poses of every cell (100 Hz)

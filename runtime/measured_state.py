@@ -28,8 +28,7 @@ from runtime import keys
 from runtime.rest_window import MIN_SAMPLES, CellWindow, cell_window, rest_problem
 from runtime.wire import MocapPose, WireError
 
-
-CACHE_WINDOW_S = 3.0  # the poses a MocapCache keeps (s): at least every rest window
+CACHE_WINDOW_S = 5.0  # the poses a MocapCache keeps (s): a rest window, or more when the poses come slowly
 
 
 class NoMeasuredState(BadInput):
@@ -38,6 +37,10 @@ class NoMeasuredState(BadInput):
 
 class VehicleMoving(NoMeasuredState):
     """A cell moved more than the rest tolerance over the rest window (exit code 2)."""
+
+
+class TooFewPoses(NoMeasuredState):
+    """Not enough poses of a cell yet to tell whether it is at rest (exit code 2; worth waiting for)."""
 
 
 @dataclass(frozen=True)
@@ -163,13 +166,15 @@ def rest_windows(cache: MocapCache, cells: tuple[int, ...], settings: MeasureSet
     checking that each has a fresh pose and that none moves (``NoMeasuredState`` /
     ``VehicleMoving`` naming the cell)."""
     w_s = settings.rest_window_s
-    # a fresh cache (or one just after ``since``) needs a whole window of history first
-    cache.wait_fresh(cells, settings.max_age_s, settings.wait_s + w_s, span_s=w_s, since=since)
+    # a fresh cache (or one just after ``since``) needs a window of history first: wait for what
+    # is missing of it on top of ``wait_s`` (nothing more for a cell never heard beside others)
+    wait = settings.wait_s + max(0.0, w_s - _heard_s(cache, cells, since))
+    cache.wait_fresh(cells, settings.max_age_s, wait, span_s=w_s, since=since)
     latest = cache.latest()
     now = cache.now()
     for c in cells:
         if c not in latest:
-            raise NoMeasuredState(f"cell {c}: no motion capture on {keys.mocap_pose_key(c)} within {settings.wait_s:g} s")
+            raise NoMeasuredState(f"cell {c}: no motion capture on {keys.mocap_pose_key(c)} within {wait:.1f} s")
         age = now - latest[c][0]
         if age > settings.max_age_s:
             raise NoMeasuredState(f"cell {c}: newest motion capture is {age:.2f} s old (limit {settings.max_age_s:g} s)")
@@ -180,15 +185,25 @@ def rest_windows(cache: MocapCache, cells: tuple[int, ...], settings: MeasureSet
             heard = now - history[0][0] if history else 0.0
             raise NoMeasuredState(f"cell {c}: motion capture heard for {heard:.2f} s only, "
                                   f"{w_s:g} s are needed to tell whether the vehicle is at rest")
-        w = cell_window(c, [(p.t, p.p[0], p.p[1]) for _, p in history], w_s, settings.noise_floor_m)
+        w = cell_window(c, [(p.t, p.p[0], p.p[1]) for _, p in history], w_s, settings.noise_floor_m, CACHE_WINDOW_S)
         if w is None:
-            n = sum(1 for _, p in history if p.t >= history[-1][1].t - w_s)
-            raise NoMeasuredState(f"cell {c}: {n} motion-capture poses in the last {w_s:g} s, {MIN_SAMPLES} are needed "
-                                  f"to tell whether the vehicle is at rest")
+            n = sum(1 for _, p in history if p.t >= history[-1][1].t - CACHE_WINDOW_S)
+            raise TooFewPoses(f"cell {c}: {n} motion-capture poses in the last {CACHE_WINDOW_S:g} s, {MIN_SAMPLES} are needed "
+                              f"to tell whether the vehicle is at rest")
         problem = rest_problem(w, settings.rest_speed_m_s, settings.z, settings.max_noise_m)
         if problem:
             raise VehicleMoving(f"cell {c}: {problem}; planning from the current state needs the vehicle stopped")
         out[c] = w
+    return out
+
+
+def _heard_s(cache: MocapCache, cells: tuple[int, ...], since: float | None) -> float:
+    """How long (s) the longest-heard of ``cells`` has been heard (poses received from ``since``)."""
+    now, out = cache.now(), 0.0
+    for c in cells:
+        rx = [t for t, _ in cache.history(c) if since is None or t >= since]
+        if rx:
+            out = max(out, now - rx[0])
     return out
 
 
@@ -207,5 +222,5 @@ def resolve_current_start(table: Mapping[str, Any], cache: MocapCache, settings:
     return with_start(table, fit.pose), fit
 
 
-__all__ = ["CACHE_WINDOW_S", "MeasureSettings", "MocapCache", "NoMeasuredState", "VehicleMoving", "measure_start", "resolve_current_start",
+__all__ = ["CACHE_WINDOW_S", "MeasureSettings", "MocapCache", "NoMeasuredState", "TooFewPoses", "VehicleMoving", "measure_start", "resolve_current_start",
            "rest_windows"]

@@ -1,6 +1,8 @@
 """Is a cell at rest, and where: statistics of a window of its motion capture.
 
-Model: over the window (``MeasureSettings.rest_window_s``, by capture time) the cell moves at a
+Model: over the window (``MeasureSettings.rest_window_s``, by capture time; the span of the
+newest ``MIN_SAMPLES`` poses when fewer came in it, up to the cache's 5 s: a motion capture
+slowed by a loaded machine, 6 poses in 2 s seen at a load average of 31) the cell moves at a
 constant velocity ``v`` and each sample carries zero-mean noise of standard deviation
 ``sigma`` per axis. Per axis a least-squares line ``p(t) = mean + v (t - t_mean)`` gives the
 window mean and the velocity; ``sigma`` is estimated from the residuals about the line (n - 2
@@ -55,14 +57,21 @@ class CellWindow:
 
 
 def cell_window(cell: int, samples: Sequence[tuple[float, float, float]], window_s: float,
-                noise_floor_m: float) -> CellWindow | None:
+                noise_floor_m: float, max_window_s: float | None = None) -> CellWindow | None:
     """The estimates from ``samples`` (capture time s, x m, y m) captured within ``window_s``
-    of the newest one; None with fewer than ``MIN_SAMPLES`` there."""
+    of the newest one, or from the newest ``MIN_SAMPLES`` when fewer are there and they lie
+    within ``max_window_s`` (a motion capture slowed down by a loaded machine: the window
+    grows); None without enough samples."""
     if not samples:
         return None
     a = np.asarray(samples, dtype=float)
     a = a[np.argsort(a[:, 0], kind="stable")]
-    a = a[a[:, 0] >= a[-1, 0] - window_s]
+    inside = a[a[:, 0] >= a[-1, 0] - window_s]
+    if len(inside) < MIN_SAMPLES and max_window_s is not None and len(a) >= MIN_SAMPLES:
+        inside = a[-MIN_SAMPLES:]
+        if inside[-1, 0] - inside[0, 0] > max_window_s:
+            return None
+    a = inside
     n = len(a)
     if n < MIN_SAMPLES:
         return None

@@ -45,8 +45,8 @@ from runtime import keys
 from runtime.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
 from runtime.homing import shape_elbow_angles
 from runtime.ros2_profile import POSE_STAMPED, TWIST, Ros2Publisher, Ros2Settings, decode_twist, encode_pose_stamped
-from runtime.simulator.fk import ForwardKinematics
 from runtime.sim_reset import request_reset
+from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
 from runtime.wire import ElbowSetpoints, ElbowState
 
@@ -316,12 +316,13 @@ class Simulator:
             self._thread = None
         with self._lock:
             left, self._resets = self._resets, []
-        for r in left:
-            if r.query is not None:
-                from runtime.wire import ErrorReply
+        if left:
+            from runtime.wire import ErrorReply
 
-                err = ErrorReply("failed", "simulator stopping: the reset was not applied").to_bytes()
-                _finish_query(r.query, lambda q, e=err: q.reply_err(e))
+            err = ErrorReply("failed", "simulator stopping: the reset was not applied").to_bytes()
+            for r in left:
+                if r.query is not None:
+                    _finish_query(r.query, lambda q: q.reply_err(err))
         for d in self._decls:
             d.undeclare()
         for p in self._pubs.values():

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Iterator, Sequence
 if TYPE_CHECKING:
     import zenoh
 
-from planner.errors import BadInput, Unreachable
+from planner.errors import BadInput, Unreachable, one_line
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 DEFAULT_CONNECT_TIMEOUT_S = 10.0  # one-shot commands (stream, check, goto, abort, sim --reset) give up after this
@@ -241,8 +241,24 @@ def open_session(config: Any) -> Iterator["zenoh.Session"]:
             session = zenoh.open(config)
         except Exception as exc:
             raise BadInput(f"zenoh: cannot open session: {exc}") from None
-    with session:
+    try:
         yield session
+    finally:
+        _close(session)
+
+
+def _close(session: Any) -> None:
+    """Close ``session``; a close that times out (seen on a machine with a load average of 30:
+    ``ZError: close operation timed out!``, a traceback and exit 1 after a completed command)
+    is a warning: the command's own result stands."""
+    import sys
+
+    import zenoh
+
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        print(f"atugv: warning: zenoh: closing the session: {one_line(str(exc))}", file=sys.stderr, flush=True)
 
 
 def _mode(config: Any) -> str:

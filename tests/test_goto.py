@@ -176,6 +176,63 @@ def test_goto_brings_the_vehicle_to_a_plans_start_then_the_plan_runs(rig, plan_f
     assert proc.returncode == 0 and "completed" in proc.stderr, proc.stderr[-3000:]
 
 
+def test_sim_reset_is_answered_every_time_and_the_vehicle_is_there(rig, tmp_path):
+    """Issue 20: with the simulator running, ``atugv sim --reset`` got "no reply" once in 3 tries
+    (a fresh session did not know the simulator's queryable yet) and once exited 0 while the
+    next stream still saw a cell where the abort had left it. Every reset is answered, each one
+    right after the other, and when it exits 0 the robots are at the pose."""
+    poses = [DISPLACED, Pose(), Pose(0.9, 0.95, -0.4, 0.3, (0.8, -0.6))] * 3
+    for k, pose in enumerate(poses):
+        proc = cli("sim", "--reset", str(write_pose(tmp_path / f"pose{k}.json", pose)), *rig.conn())
+        assert proc.returncode == 0, (k, proc.stderr)
+        assert "elbows: gateway), measured there after" in proc.stderr, proc.stderr
+        assert rig.distance_to(pose, VEHICLE.powered_ids) < 1e-6, k  # exactly there: a stopped robot does not creep
+    # nobody simulating: exit 4 naming the simulator (not the planner service)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(peer_settings(listen=[endpoint])):
+        proc = cli("sim", "--reset", "door", "--connect", endpoint)
+    assert proc.returncode == 4, proc.stderr
+    assert ("simulator: no reset queryable (atugv/sim/reset) seen within 5 s (is `atugv sim` running and reachable?)"
+            in proc.stderr), proc.stderr
+
+
+def test_a_goto_that_fails_leaves_nothing_armed(rig, tmp_path):
+    """Issue 20: after a failed goto the gateway stayed armed (plan home-goto). A goto that
+    homed the elbows and then fails (here: the planner refuses, the corridor does not hold
+    the vehicle) disarms: agents aborted and gateway in estop, both with the reason."""
+    from runtime.wire import GatewayStatus
+
+    with ElbowWatch(rig.hub) as elbows:  # elbows away from DISPLACED's shape: the goto will home them
+        assert home_elbows(rig.hub, pose_elbow_angles(VEHICLE, Pose(0.8, 0.8, 0.0, 0.0, (0.0, 0.0))), elbows.latest, label="test")
+    rig.reset(tmp_path, DISPLACED, home=False)
+    corridor = tmp_path / "corridor.json"
+    corridor.write_text(json.dumps({**{k: v for k, v in REQUEST.items() if k != "goal"},
+                                    "corridor": [{"vertices": [[0.4, 0.4], [2.2, 0.4], [2.2, 2.2], [0.4, 2.2]]}]}))
+    target = write_pose(tmp_path / "target.json", Pose(1.0, 1.0, 0.0, 0.0, (1.3, 1.3)))
+    states: dict[int, AgentState] = {}
+    gateway: list = []
+
+    def on_state(sample):
+        st = AgentState.from_bytes(sample.payload.to_bytes())
+        states[st.cell] = st
+
+    subs = [rig.hub.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", on_state),
+            rig.hub.declare_subscriber(keys.GATEWAY_STATUS, lambda s: gateway.append(GatewayStatus.from_bytes(s.payload.to_bytes())))]
+    try:
+        proc = cli("goto", str(target), "--corridor", str(corridor), "--method", "linear", *rig.conn())
+        assert proc.returncode == 2, proc.stderr
+        assert "atugv goto: error: start: cell" in proc.stderr and "is outside corridor[0]" in proc.stderr, proc.stderr
+        assert "atugv goto: plan home-goto disarmed: abort published: atugv goto failed: start: cell" in proc.stderr, proc.stderr
+        wait_until(lambda: all(c in states and states[c].mode is Mode.ABORTED for c in VEHICLE.powered_ids), 10,
+                   "every agent aborted")
+        assert all("atugv goto failed: start: cell" in (states[c].abort_reason or "") for c in VEHICLE.powered_ids)
+        wait_until(lambda: gateway and gateway[-1].state.value == "estop", 10, "the gateway in estop")
+        assert "atugv goto failed: start: cell" in gateway[-1].message
+    finally:
+        for sub in subs:
+            sub.undeclare()
+
+
 def test_goto_to_a_pose_needs_a_corridor_and_stays_in_it(rig, tmp_path):
     pose = write_pose(tmp_path / "pose.json", Pose(1.0, 1.0, 0.0, 0.0, (0.3, -0.2)))
     proc = cli("goto", str(pose), *rig.conn())
@@ -278,8 +335,9 @@ def _cells(moved=None, drop=None, drift=None):
 @pytest.mark.parametrize("kind, match", [
     ("ok", None),
     ("moved", r"cell 4: 0\.1\d\d m from the best affine fit"),
-    ("drop", r"cell 3: no motion capture on atugv/mocap/cell/3 within 0\.5 s"),
-    ("drift", r"cell 2: moved 0\.\d+ m in the last 0\.3 s"),
+    ("drop", r"cell 3: no motion capture on atugv/mocap/cell/3 within 2\.\d s"),  # 0.5 s + what the window lacked
+    ("drift", r"cell 2: moving at 0\.5\d\d m/s over the last [12]\.\d\d s \(at rest: <= 0\.005 m/s \+ 5 standard errors = "
+              r"0\.00\d m/s; noise 1\.0 mm\); planning from the current state needs the vehicle stopped"),
 ])
 def test_measure_start_refuses_naming_the_cell(pair, kind, match):
     a, b = pair

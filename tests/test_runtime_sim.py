@@ -114,6 +114,26 @@ def test_robot_follows_command_within_its_acceleration_limit():
     assert 0.28 < rob.p[0] < 0.30
 
 
+def test_a_robot_at_rest_does_not_creep_a_moving_one_slips():
+    """Issue 20/21: the position random walk ran at rest too (an idle vehicle drifted out of its
+    shape by ~2 cm per robot in two minutes). It now runs only while the robot moves: full at
+    and above the slip speed (0.05 m/s), none at rest."""
+    rest = Robot((1.0, 2.0), a_max=1.0, tau=0.05, noise=0.002, rng=np.random.default_rng(0))
+    for _ in range(200 * 120):  # two minutes at 200 Hz
+        rest.step(np.zeros(2), 0.005)
+    assert rest.p.tolist() == [1.0, 2.0]
+    finals = []
+    for seed in range(40):
+        a = Robot((0.0, 0.0), a_max=1.0, tau=0.05, noise=0.002, rng=np.random.default_rng(seed))
+        b = Robot((0.0, 0.0), a_max=1.0, tau=0.05, noise=0.0, rng=np.random.default_rng(seed))
+        for _ in range(400):  # 2 s at 0.2 m/s
+            a.step(np.array([0.2, 0.0]), 0.005)
+            b.step(np.array([0.2, 0.0]), 0.005)
+        finals.append(a.p - b.p)
+    spread = float(np.std(finals))
+    assert 0.002 < spread < 0.004  # 0.002 m/sqrt(s) over 2 s: 2.8 mm
+
+
 def test_servo_is_a_rate_limited_lag():
     s = Servo(1.0, tau=0.05, rate_max=0.5)
     s.target = 2.0
@@ -177,6 +197,29 @@ class Poses:
     def close(self):
         for s in self.subs:
             s.undeclare()
+
+
+@pytest.mark.timeout(60)
+def test_a_reset_is_never_undone_by_the_running_physics(sessions):
+    """A reset applied while a physics step ran was undone by it (the step wrote the robot's old
+    position back): 10 of 1000 resets 2.5 m apart were lost in issue 20's simulator. The
+    physics thread now applies resets between steps: each one lands, and the motion capture
+    published before the reset returns already shows it."""
+    a, b = sessions
+    veh = load_vehicle("seven_cell")
+    near, far = pose_positions(veh, Pose(d=(0.0, -5.0))), pose_positions(veh, Pose(d=(0.0, -2.5)))
+    poses = Poses(b, veh.ids)
+    try:
+        with Simulator(a, veh, near) as sim:
+            poses.wait(lambda latest: len(latest) == len(veh.ids), 10)
+            for k in range(300):
+                want = far if k % 2 else near
+                assert sim.reset(want) == "reset"
+                time.sleep(0.01)  # a few physics steps
+                have = sim.positions()
+                assert max(math.dist(want[c], have[c]) for c in veh.powered_ids) == 0.0, k
+    finally:
+        poses.close()
 
 
 @pytest.mark.timeout(30)
