@@ -160,17 +160,19 @@ def register(subparsers: Any) -> None:
 
     p = subparsers.add_parser(
         "goto", help="bring the live vehicle from where it is to a pose or a plan's start (plan, verify, stream)",
-        description="Fit the vehicle's pose to its motion capture, plan from there to TARGET with the planner "
+        description="Home the elbows (with a servo gateway), fit the vehicle's pose to its motion capture at rest "
+                    "(2 s windows, thresholds from the measured noise), plan from there to TARGET with the planner "
                     "service, and stream the plan (with the pre-flight). TARGET: a plan file (its start), a "
-                    "request or scenario file (its start) or a pose file (needs --corridor).")
+                    "request or scenario file (its start) or a pose file (needs --corridor). What goto armed "
+                    "itself and no stream took over is disarmed on the way out by an abort naming the reason.")
     p.add_argument("target", metavar="PLAN.json|REQUEST|POSE", help="where to go")
     p.add_argument("--corridor", default=None, metavar="REQUEST",
                    help="request file whose vehicle, limits and corridor to move in (default: TARGET's own)")
     p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp", help="planning method (default ocp)")
     p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="plan sample rate (default 50)")
     p.add_argument("--max-residual", type=float, default=MeasureSettings().max_residual_m, metavar="M",
-                   help=f"refuse when a cell is farther than this from the affine fit of the measured cells "
-                        f"(default {MeasureSettings().max_residual_m})")
+                   help=f"refuse when a cell is farther than this (plus 5 standard errors of its measured mean) from "
+                        f"the affine fit of the measured cells (default {MeasureSettings().max_residual_m})")
     p.add_argument("--plan-timeout", type=float, default=120.0, metavar="SECONDS",
                    help="how long to wait for the planner service (default 120)")
     p.add_argument("--start-in", type=float, default=s.start_in, metavar="SECONDS",

@@ -135,11 +135,16 @@ class _Disarm:
             return
         from runtime.streamer import publish_abort
 
-        reason = f"{self.reason} (disarming plan {self.plan_id})"
-        heard = publish_abort(self.session, reason)
-        print(f"atugv goto: plan {self.plan_id} disarmed: abort published{'' if heard else ' (no subscriber seen)'}: {reason}",
+        plan_id, self.plan_id = self.plan_id, None
+        reason = f"{self.reason} (disarming plan {plan_id})"
+        try:
+            heard = publish_abort(self.session, reason)
+        except Exception as exc:  # the session failed: the agents stop on their deadman, the gateway holds
+            print(f"atugv goto: plan {plan_id}: could not publish the abort ({type(exc).__name__}: {exc}); "
+                  f"the agents stop on their deadman", file=sys.stderr, flush=True)
+            return
+        print(f"atugv goto: plan {plan_id} disarmed: abort published{'' if heard else ' (no subscriber seen)'}: {reason}",
               file=sys.stderr, flush=True)
-        self.plan_id = None
 
 
 def run_goto(args: Any) -> int:
@@ -227,11 +232,15 @@ def _home_to_measured_shape(session: Any, mocap: Any, elbows: Any, vehicle: Vehi
     powered cells alone (the boundary cells fix it; at rest, window means) and home the elbows
     to that shape. When the elbows moved, the time (``mocap``'s clock) from which the motion
     capture shows them where they went; else None."""
+    from planner.affine_fit import NotAffine
     from runtime.homing import home_elbows, pose_elbow_angles
-    from runtime.measured_state import measure_start
+    from runtime.measured_state import NoMeasuredState, measure_start
 
-    rough = _settled(lambda: measure_start(mocap, vehicle, measure, near=target, cells=vehicle.powered_ids, clip_strains=False),
-                     settle_s)
+    try:
+        rough = _settled(lambda: measure_start(mocap, vehicle, measure, near=target, cells=vehicle.powered_ids,
+                                               clip_strains=False), settle_s)
+    except (NoMeasuredState, NotAffine) as exc:
+        raise type(exc)(f"homing the elbows to the powered cells' shape: {exc}") from None
     moved: list[str] = []
 
     def armed(plan_id: str) -> None:

@@ -151,6 +151,16 @@ def test_service_plans_from_the_current_pose(rig, tmp_path):
         want, got = pose_positions(VEHICLE, DISPLACED), pose_positions(VEHICLE, fitted)
         assert max(math.dist(want[c], got[c]) for c in VEHICLE.ids) < 0.01  # mocap noise is ~1 mm
         assert plan["verification"]["passed"]
+        # issue 21: at rest in the reference shape (lambda_max = 1) the fit's strain is just above 1:
+        # clipped within the fit's tolerance (refused 13 of 13 times before)
+        rig.reset(tmp_path, Pose())
+        for _ in range(5):
+            plan = request_plan(client, PlanQuery({**REQUEST, "start": "current"}, "linear", 50.0), timeout=60)
+            start = plan["request"]["start"]
+            assert start["lambda1"] <= 1.0 and start["lambda2"] <= 1.0
+            fitted = Pose(start["lambda1"], start["lambda2"], start["sigma_r"], start["sigma_d"], tuple(start["d"]))
+            want, got = pose_positions(VEHICLE, Pose()), pose_positions(VEHICLE, fitted)
+            assert max(math.dist(want[c], got[c]) for c in VEHICLE.ids) < 0.01
         # a vehicle the rig does not have: its cells 5-7 have no motion capture
         with pytest.raises(BadInput, match=r'start = "current": cell 5: no motion capture on atugv/mocap/cell/5'):
             request_plan(client, PlanQuery({**REQUEST, "vehicle": "seven_cell", "start": "current",
