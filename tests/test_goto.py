@@ -229,7 +229,7 @@ def test_a_goto_that_fails_leaves_nothing_armed(rig, tmp_path):
     subs = [rig.hub.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", on_state),
             rig.hub.declare_subscriber(keys.GATEWAY_STATUS, lambda s: gateway.append(GatewayStatus.from_bytes(s.payload.to_bytes())))]
     try:
-        proc = cli("goto", str(target), "--corridor", str(corridor), "--method", "linear", *rig.conn())
+        proc = cli("goto", str(target), "--corridor", str(corridor), *rig.conn())  # ocp: checks the start first
         assert proc.returncode == 2, proc.stderr
         assert "atugv goto: error: start: cell" in proc.stderr and "is outside corridor[0]" in proc.stderr, proc.stderr
         assert "atugv goto: plan home-goto disarmed: abort published: atugv goto failed: start: cell" in proc.stderr, proc.stderr
