@@ -26,6 +26,8 @@ from runtime import keys
 from runtime.wire import Arm, ElbowSetpoints, ElbowState, WireError
 
 HOME_PERIOD_S = 0.02  # the home stream's period (the gateway's setpoint period)
+HOME_LEAD_S = 0.1  # each home setpoint is due this long after it is sent: the gateway drops one applied more
+# than a period after it is due, so a lead of one period left 40 ms for delivery on a loaded machine
 
 
 class HomingFailed(SolverFailure):
@@ -104,7 +106,7 @@ def home_elbows(session: Any, target: Mapping[str, float], measured: Callable[[]
     seq = 0
     try:
         while not stop.is_set():
-            pub.put(ElbowSetpoints(home_id, seq, time.time() + HOME_PERIOD_S, dict(target)).to_bytes())
+            pub.put(ElbowSetpoints(home_id, seq, time.time() + HOME_LEAD_S, dict(target)).to_bytes())
             seq += 1
             el = measured()
             if at_targets(el, target, tolerance_rad):
