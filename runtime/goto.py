@@ -13,12 +13,13 @@ planner service for a plan from the fitted start to the target (verified by the 
 corridor's regions taken from the one holding the vehicle to the one holding the target,
 reversed when the target's comes first), stream it with the streamer's pre-flight, and
 report. ``--plan-out`` keeps the plan. Whatever goto armed itself (the homing plan) and no
-streamer took over is disarmed on the way out, success or failure, by an ``Abort`` naming
-the reason.
+streamer took over is disarmed on the way out, success or failure, by an acknowledged
+``Abort`` naming the reason.
 
 Exit codes: those of ``atugv stream`` (0 arrived, 2 bad input / not measurable / pre-flight
 refused, 3 infeasible, 4 failed or own link lost, 5 an agent lost, 7 an operator's abort,
-130 interrupted).
+130 interrupted); already there after homing: 0 when the disarming abort was confirmed, else
+those of ``atugv abort`` (9 not confirmed by every party, 5 nobody confirmed).
 """
 
 from __future__ import annotations
@@ -114,14 +115,15 @@ def corridor_between(base: PlanRequest, start: Pose, target: Pose) -> list[int] 
 
 class _Disarm:
     """What this goto armed and nobody took over (the homing plan): disarmed on the way out by
-    an ``Abort`` naming the reason (``runtime.streamer.publish_abort``), so a failed goto leaves
-    agents and gateway stopped (agents ``aborted``, gateway ``estop``, both with the reason),
-    never armed."""
+    an acknowledged ``Abort`` naming the reason (``runtime.abort.send_abort``), so a failed goto
+    leaves agents and gateway stopped (agents ``aborted``, gateway ``estop``, both with the
+    reason, until the next arm), never armed."""
 
     def __init__(self, session: Any) -> None:
         self.session = session
         self.plan_id: str | None = None
         self.reason = "atugv goto: finished without streaming"
+        self.send_failed = False
 
     def armed(self, plan_id: str) -> None:
         self.plan_id = plan_id
@@ -130,21 +132,30 @@ class _Disarm:
         """The streamer armed its own plan: its outcome (completed, or its own abort) stands."""
         self.plan_id = None
 
-    def release(self) -> None:
+    def release(self) -> Any:
+        """Disarm (once); the ``AbortReport``, or None when nothing was armed or the abort could
+        not be sent (the session failed: the agents stop on their deadman)."""
         if self.plan_id is None:
-            return
-        from runtime.streamer import publish_abort
+            return None
+        from runtime.abort import AbortStatus, send_abort
 
         plan_id, self.plan_id = self.plan_id, None
         reason = f"{self.reason} (disarming plan {plan_id})"
         try:
-            heard = publish_abort(self.session, reason)
-        except Exception as exc:  # the session failed: the agents stop on their deadman, the gateway holds
-            print(f"atugv goto: plan {plan_id}: could not publish the abort ({type(exc).__name__}: {exc}); "
+            report = send_abort(self.session, reason)
+        except Exception as exc:
+            self.send_failed = True
+            print(f"atugv goto: plan {plan_id}: could not send the abort ({type(exc).__name__}: {exc}); "
                   f"the agents stop on their deadman", file=sys.stderr, flush=True)
-            return
-        print(f"atugv goto: plan {plan_id} disarmed: abort published{'' if heard else ' (no subscriber seen)'}: {reason}",
-              file=sys.stderr, flush=True)
+            return None
+        if report.status is AbortStatus.CONFIRMED:
+            line = f"plan {plan_id} disarmed, abort {report.summary()}"
+        elif report.status is AbortStatus.NOBODY:
+            line = f"plan {plan_id}: abort sent, but {report.summary()}"
+        else:
+            line = f"plan {plan_id} NOT disarmed everywhere: abort {report.summary()}"
+        print(f"atugv goto: {line}: {reason}", file=sys.stderr, flush=True)
+        return report
 
 
 def run_goto(args: Any) -> int:
@@ -152,7 +163,8 @@ def run_goto(args: Any) -> int:
     from runtime.client import request_plan
     from runtime.homing import ElbowWatch
     from runtime.measured_state import MeasureSettings, MocapCache, resolve_current_start
-    from runtime.streamer import OUTCOME_EXIT_CODES, Streamer, StreamSettings, preflight_settings_from_args, run_until_signalled
+    from runtime.stream_cli import ABORT_EXIT_CODES, OUTCOME_EXIT_CODES, preflight_settings_from_args, run_until_signalled
+    from runtime.streamer import Streamer, StreamSettings
     from runtime.wire import PlanQuery
     from runtime.zenoh_bridge import open_session, settings_from_args
 
@@ -181,7 +193,10 @@ def run_goto(args: Any) -> int:
             if max(far.values()) <= args.start_tolerance:
                 print(f"atugv goto: already there (every cell within {args.start_tolerance:g} m)", file=sys.stderr, flush=True)
                 disarm.reason = "atugv goto: already there, elbows homed"
-                return 0
+                report = disarm.release()
+                if disarm.send_failed:
+                    return 4
+                return 0 if report is None else ABORT_EXIT_CODES[report.status]
             plan = request_plan(session, PlanQuery(resolved, args.method, args.rate), timeout=args.plan_timeout)
             if args.plan_out:
                 from planner.plan_file import write_plan

@@ -117,7 +117,8 @@ def test_the_operators_walkthrough_every_time(rig):
     # is then at the plan's start, and nothing stays armed
     proc = run("goto", str(plan), *conn)
     assert proc.returncode == 0 and "atugv goto: already there (every cell within 0.05 m)" in proc.stderr, proc.stderr
-    assert "plan home-goto disarmed: abort published: atugv goto: already there, elbows homed" in proc.stderr, proc.stderr
+    assert ("plan home-goto disarmed, abort confirmed by 5 of 5" in proc.stderr  # 4 agents, the gateway
+            and "atugv goto: already there, elbows homed (disarming plan home-goto)" in proc.stderr), proc.stderr
     proc = run("goto", str(plan), *conn)
     assert proc.returncode == 0 and "already there" in proc.stderr and "disarmed" not in proc.stderr, proc.stderr
     for lap in range(2):
