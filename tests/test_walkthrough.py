@@ -85,7 +85,7 @@ def rig(tmp_path_factory):
             states = States(hub)
             try:
                 need = {keys.alive_agent_key(c) for c in (1, 2, 3, 4)} | {keys.ALIVE_GATEWAY, keys.ALIVE_PLANNER}
-                # seven processes starting together: 2.5 min seen at a load average of 80
+                # seven processes starting together took more than 2 min at a load average of 80
                 ready.wait(lambda r: need <= r.alive, 300, children, "the rig's liveliness tokens")
                 wait_until(lambda: "idle: 3 node(s) ready, ESTOP held until arm" in children.tail("gateway", 4000), 30,
                            "the gateway's ready line")
