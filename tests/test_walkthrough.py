@@ -89,7 +89,8 @@ def rig(tmp_path_factory):
                 ready.wait(lambda r: need <= r.alive, 300, children, "the rig's liveliness tokens")
                 wait_until(lambda: "idle: 3 node(s) ready, ESTOP held until arm" in children.tail("gateway", 4000), 30,
                            "the gateway's ready line")
-                assert "atugv serve: ready (2 workers" in children.tail("serve", 4000)
+                wait_until(lambda: "atugv serve: ready (2 workers" in children.tail("serve", 4000), 30,
+                           "the service's ready line")  # printed just after its liveliness token
                 yield {"conn": conn, "tmp": tmp, "children": children, "states": states}
             finally:
                 states.close()
