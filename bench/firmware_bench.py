@@ -60,7 +60,7 @@ def _median_us(fn, reps: int) -> float:
 
 def model_baseline(reps: int) -> dict:
     """The same three operations on the CPython model and the host codec."""
-    node = FirmwareNode(4, 2, pot_noise_rad=0.002)
+    node = FirmwareNode(4, 2)
     for ch, cal in enumerate(CALS):
         node.handle(Packet(4, cal.to_config(ch, ch)), 0.0)
     node.handle(Packet(4, SetAngles(0, (12000, 12000))), 0.0)  # slewing, as in the firmware probe

@@ -124,6 +124,10 @@ class ChannelCalibration:
         self.check(angle_rad)
         return self._pulse(angle_rad)
 
+    def pulse_from_angle(self, angle_rad: float) -> float:
+        """Pulse width (us) of an elbow angle (rad); no range check (the commanded angle)."""
+        return self._pulse(angle_rad)
+
     def _pulse(self, angle_rad: float) -> float:
         span = self.angle_max_rad - self.angle_min_rad
         frac = (angle_rad + self.offset_rad - self.angle_min_rad) / span

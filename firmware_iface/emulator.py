@@ -24,6 +24,7 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from firmware_iface.board_physics import BoardPhysics
 from firmware_iface.codec import StreamDecoder, encode_packet
 from firmware_iface.firmware_model import FirmwareNode
 from firmware_iface.protocol import STATE_PERIOD_S
@@ -329,12 +330,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--channels", type=int, default=2)
     parser.add_argument("--corrupt", type=float, default=0.0, help="fraction of bytes corrupted")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--noise", type=float, default=0.002, help="potentiometer noise (rad, 1 sigma)")
+    parser.add_argument("--noise", type=float, default=BoardPhysics.noise_counts,
+                        help="potentiometer noise (ADC counts, 1 sigma)")
     args = parser.parse_args(argv)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
-    node = FirmwareNode(args.node, args.channels, pot_noise_rad=args.noise, seed=args.seed)
+    node = FirmwareNode(args.node, args.channels, physics=BoardPhysics(noise_counts=args.noise), seed=args.seed)
     with PtyEmulator(args.link, node, corrupt=args.corrupt, seed=args.seed):
         print(f"ready {args.link}", flush=True)
         done.wait()

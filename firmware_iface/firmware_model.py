@@ -3,7 +3,9 @@
 It is what the reference firmware does (``docs/firmware_protocol.md``, "Node behaviour"):
 validate, apply or NAK commands; slew each channel to its target at its rate limit; hold and
 flag WATCHDOG when the host is silent for ``WATCHDOG_S``; latch ESTOP. The servo follows the
-slewed command exactly; the potentiometer adds Gaussian noise and ADC quantisation.
+pulse of the slewed command exactly; the potentiometer reads the shaft through the board's own
+pot band (``BoardPhysics``: the hardware, not the CONFIG), with noise and 12-bit quantisation,
+and the node converts that reading with the calibration it was sent, as the firmware does.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import random
 from collections import deque
 from dataclasses import dataclass
 
+from firmware_iface.board_physics import ADC_MAX_COUNT, BoardPhysics
 from firmware_iface.calibration import ChannelCalibration
 from firmware_iface.codec import FrameError
 from firmware_iface.messages import (
@@ -41,7 +44,6 @@ from firmware_iface.protocol import (
 )
 from planner.errors import BadInput
 
-ADC_MAX_COUNT = 4095  # 12-bit ADC of the ESP32-C3
 POT_FAULT_MARGIN = 100  # counts outside the calibrated band that raise POT_FAULT
 
 
@@ -55,27 +57,28 @@ class AppliedTargets:
 
 
 class _Channel:
-    """Mutable state of one servo channel (rad)."""
+    """Mutable state of one servo channel (rad; the shaft in pulse-equivalent us)."""
 
-    def __init__(self, position_rad: float) -> None:
+    def __init__(self, position_rad: float, shaft_us: float) -> None:
         self.cal: ChannelCalibration | None = None
         self.target: float | None = None
         self.commanded = position_rad
         self.position = position_rad
+        self.shaft_us = shaft_us  # where the servo is, as the pulse that drives it there
 
 
 class FirmwareNode:
     """One ESP32-C3 node: ``handle`` frames, ``tick`` the control loop, read ``state``."""
 
-    def __init__(self, node_id: int, channel_count: int = 2, *, pot_noise_rad: float = 0.002,
+    def __init__(self, node_id: int, channel_count: int = 2, *, physics: BoardPhysics | None = None,
                  seed: int = 0, initial_angle_rad: float = math.pi / 2,
                  watchdog_s: float = WATCHDOG_S, applied_log: int = 100_000) -> None:
         self.node_id = node_id
         self.channel_count = channel_count
-        self.pot_noise_rad = pot_noise_rad
+        self.physics = BoardPhysics() if physics is None else physics
         self.watchdog_s = watchdog_s
         self._rng = random.Random(seed)
-        self._ch = [_Channel(initial_angle_rad) for _ in range(channel_count)]
+        self._ch = [_Channel(initial_angle_rad, self.physics.start_us) for _ in range(channel_count)]
         self._estop = False
         self._watchdog = False
         self._last_contact: float | None = None
@@ -134,6 +137,7 @@ class FirmwareNode:
             err = ch.target - ch.commanded
             ch.commanded = ch.target if abs(err) <= step else ch.commanded + math.copysign(step, err)
             ch.position = ch.commanded
+            ch.shaft_us = ch.cal.pulse_from_angle(ch.commanded)
 
     # --- outputs -----------------------------------------------------------------------------
     @property
@@ -160,9 +164,10 @@ class FirmwareNode:
                 angles.append(0)
                 continue
             cal = ch.cal
-            counts_per_rad = abs(cal.adc_from_angle(1.0) - cal.adc_from_angle(0.0))
-            adc = cal.adc_from_angle(ch.position) + self._rng.gauss(0.0, self.pot_noise_rad * counts_per_rad)
-            adc = min(ADC_MAX_COUNT, max(0, round(adc)))
+            adc = math.floor(self.physics.pot_counts(ch.shaft_us))  # the ADC truncates
+            if self.physics.noise_counts:
+                adc += round(self._rng.gauss(0.0, self.physics.noise_counts))
+            adc = min(ADC_MAX_COUNT, max(0, adc))
             lo, hi = sorted((cal.adc_min, cal.adc_max))
             if not lo - POT_FAULT_MARGIN <= adc <= hi + POT_FAULT_MARGIN:
                 flags |= StatusFlag.POT_FAULT
@@ -170,7 +175,7 @@ class FirmwareNode:
         return self._reply(State(self._seq, flags, tuple(angles)))
 
     def positions_rad(self) -> tuple[float, ...]:
-        """True servo positions (rad), without sensor noise (for tests)."""
+        """Commanded angles (rad) the servos follow, without sensor noise (for tests)."""
         return tuple(ch.position for ch in self._ch)
 
     def targets_rad(self) -> tuple[float | None, ...]:

@@ -61,6 +61,11 @@ class Calibration:
         (p0, p1), (a0, a1) = self.pulse_us, self.angle_deg
         return p0 + (theta_deg + self.offset_deg - a0) / (a1 - a0) * (p1 - p0)
 
+    def adc_at(self, pulse_us: float) -> float:
+        """The pot reading at a pulse, if this calibration's adc band is the pot's (section 4)."""
+        (p0, p1), (c0, c1) = self.pulse_us, self.adc
+        return c0 + (pulse_us - p0) / (p1 - p0) * (c1 - c0)
+
     def theta_deg_at(self, adc: float) -> float:
         """theta(adc) of section 4: the pulse map inverted at the pot's pulse."""
         (p0, p1), (a0, a1), (c0, c1) = self.pulse_us, self.angle_deg, self.adc
@@ -157,6 +162,7 @@ class Check:
     name: str
     ok: bool
     detail: str
+    values: tuple[float, ...] = ()  # the measured angles (deg) of the check on reached angles
 
 
 REACHED_DEG = 0.5  # the check on reached angles (docs/firmware_node.md, "Accuracy")
@@ -166,8 +172,8 @@ def run_checks(c: DocClient, cal: Calibration, target_deg: tuple[float, float] =
     """The document's statements, checked in order on a freshly booted node (two channels)."""
     out: list[Check] = []
 
-    def check(name: str, ok: bool, detail: object = "") -> None:
-        out.append(Check(name, bool(ok), str(detail)))
+    def check(name: str, ok: bool, detail: object = "", values: tuple[float, ...] = ()) -> None:
+        out.append(Check(name, bool(ok), str(detail), values))
 
     n = c.node
     r = c.request(PING)
@@ -201,7 +207,7 @@ def run_checks(c: DocClient, cal: Calibration, target_deg: tuple[float, float] =
         check(f"settles (CONFIGURED|TARGET_VALID) within {REACHED_DEG} deg",
               s.flags == CONFIGURED | TARGET_VALID and all(abs(e) <= REACHED_DEG for e in err),
               f"flags {s.flags:#x} measured {[round(a, 2) for a in s.angles_deg]} deg, "
-              f"error {[round(e, 2) for e in err]} deg")
+              f"error {[round(e, 2) for e in err]} deg", s.angles_deg)
     except AssertionError as exc:
         check(f"settles (CONFIGURED|TARGET_VALID) within {REACHED_DEG} deg", False, exc)
     e1 = c.request(ESTOP, struct.pack("<HB", 20, 1))

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import pytest
 import serial
 
+from firmware_iface.board_physics import BoardPhysics
 from firmware_iface.codec import StreamDecoder, encode_frame, encode_packet
 from firmware_iface.emulator import SocketEmulator
 from firmware_iface.firmware_model import FirmwareNode
@@ -35,6 +37,8 @@ pytestmark = pytest.mark.timeout(30)
 NODE = 4
 CAL = default_calibrations(2, rate_limit_rad_s=1.0, node=NODE)
 REPLY_S = 2.0  # bounded wait for a reply (generous: a loaded machine)
+ACCURACY_DEG = 0.5  # a calibrated node's settled STATE angles, model and firmware (docs/firmware_node.md)
+SETTLED_STATES = 10  # STATEs checked after the command stopped
 
 
 class Wire:
@@ -261,17 +265,72 @@ def test_slew_at_the_rate_limit_and_watchdog_hold(wire) -> None:
     assert not wire.state(lambda s: not s.flags & StatusFlag.WATCHDOG).flags & StatusFlag.WATCHDOG
 
 
-@pytest.mark.parametrize("node", TIMED, indirect=True)
-def test_measured_angles_follow_the_target_within_a_degree(wire) -> None:
-    configure(wire)
-    target = (math.radians(60), math.radians(150))
-    seq_ack = wire.request(Packet(NODE, SetAngles.from_rad(1, target)))
-    assert seq_ack.message == Ack(int(MsgType.SET_ANGLES), 1)
-    for _ in range(400):
+def settle(wire: Wire, seq: int, timeout: float = 10.0) -> list[State]:
+    """Heartbeats until the STATE of ``seq`` is no longer MOVING, then the next ``SETTLED_STATES``."""
+    deadline = time.monotonic() + timeout
+    while True:
         wire.send(encode_packet(Packet(NODE, Heartbeat())))
-        s = wire.state()
-        if not s.flags & StatusFlag.MOVING and all(
-                abs(a - t) < math.radians(1) for a, t in zip(s.angles_rad, target, strict=True)):
+        s = wire.state(timeout=REPLY_S)
+        if s.seq == seq and not s.flags & StatusFlag.MOVING:
             break
+        assert time.monotonic() < deadline, f"seq {seq} still moving after {timeout} s: {s}"
+    out = []
+    while len(out) < SETTLED_STATES:
+        wire.send(encode_packet(Packet(NODE, Heartbeat())))
+        out.append(wire.state(lambda s: s.seq == seq, REPLY_S))
+    return out
+
+
+def errors_deg(states: list[State], expected_rad: tuple[float, ...]) -> list[list[float]]:
+    return [[math.degrees(a - t) for a, t in zip(s.angles_rad, expected_rad, strict=True)] for s in states]
+
+
+@pytest.mark.parametrize("node", TIMED, indirect=True)
+def test_settled_angles_are_within_the_accuracy_of_a_calibrated_node(wire) -> None:
+    """The same tolerance for model and firmware: every STATE after the command stopped."""
+    configure(wire)
+    for seq, target_deg in ((77, (100.0, 60.0)), (78, (25.0, 165.0)), (79, (135.0, 90.0))):
+        target = tuple(math.radians(a) for a in target_deg)
+        assert wire.request(Packet(NODE, SetAngles.from_rad(seq, target))).message == Ack(
+            int(MsgType.SET_ANGLES), seq)
+        states = settle(wire, seq)
+        assert all(s.flags == StatusFlag.CONFIGURED | StatusFlag.TARGET_VALID for s in states), states
+        err = errors_deg(states, target)
+        assert max(abs(e) for row in err for e in row) <= ACCURACY_DEG, (target_deg, err)
+
+
+# (the pot as built, the adc band the host sends): a band that is not the pot's reads wrong
+# angles, alike on both nodes; the right band reaches the target whatever the pot's band is.
+BANDS = {
+    "full-scale-band": (BoardPhysics(), (0, 4095)),
+    "pot-300-3700-sent-200-3900": (BoardPhysics(pot_lo=300, pot_hi=3700), (200, 3900)),
+    "pot-300-3700-calibrated": (BoardPhysics(pot_lo=300, pot_hi=3700), (300, 3700)),
+}
+
+
+@pytest.mark.parametrize("kind", ["model", "micropython-direct"])
+@pytest.mark.parametrize("band", list(BANDS))
+def test_measured_angles_come_from_the_pot_not_from_the_calibration(kind, band) -> None:
+    physics, adc = BANDS[band]
+    cals = [replace(c, adc_min=adc[0], adc_max=adc[1]) for c in CAL]
+    if kind == "model":
+        emu = SocketEmulator(FirmwareNode(NODE, 2, seed=1, physics=physics)).start()
     else:
-        raise AssertionError(f"measured {s.angles_rad}, target {target}")
+        emu = MicroPythonEmulator(FirmwareNode(NODE, 2), direct=True, sim=physics.sim_settings()).start()
+    wire = Wire(emu.path)
+    try:
+        for ch in range(2):
+            assert wire.request(Packet(NODE, cals[ch].to_config(ch, ch))).message == Ack(int(MsgType.CONFIG), ch)
+        target = (math.radians(100), math.radians(60))
+        wire.request(Packet(NODE, SetAngles.from_rad(77, target)))
+        states = settle(wire, 77)
+    finally:
+        wire.close()
+        emu.stop()
+    # the document's theta(adc) of what this pot reads at the pulse of the target
+    expected = tuple(c.angle_from_adc(math.floor(physics.pot_counts(c.pulse_from_angle(t))))
+                     for c, t in zip(cals, target, strict=True))
+    err = errors_deg(states, expected)
+    assert max(abs(e) for row in err for e in row) <= ACCURACY_DEG, (expected, err)
+    miss = max(abs(math.degrees(e - t)) for e, t in zip(expected, target, strict=True))
+    assert (miss < 0.1) == band.endswith("calibrated"), miss  # 3.4 deg off with the full-scale band

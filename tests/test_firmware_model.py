@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from firmware_iface.board_physics import BoardPhysics
 from firmware_iface.calibration import ChannelCalibration
 from firmware_iface.codec import FrameError, FrameErrorKind, StreamDecoder, encode_frame
 from firmware_iface.firmware_model import FirmwareNode
@@ -29,7 +30,7 @@ CAL = ChannelCalibration(500, 2500, math.radians(20), math.radians(170), rate_li
 
 
 def configured(node_id: int = 5, noise: float = 0.0) -> FirmwareNode:
-    node = FirmwareNode(node_id, 2, pot_noise_rad=noise)
+    node = FirmwareNode(node_id, 2, physics=BoardPhysics(noise_counts=noise))
     for ch in range(2):
         assert node.handle(Packet(node_id, CAL.to_config(ch, 100 + ch)), 0.0) == [
             Packet(node_id, Ack(int(MsgType.CONFIG), 100 + ch))]

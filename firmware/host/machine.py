@@ -78,9 +78,11 @@ class SimPot:
             return self.frozen
         span_ns = (self.us_hi - self.us_lo) * 1000
         c = self.lo + (self.servo.pos - self.us_lo * 1000) * (self.hi - self.lo) // span_ns
-        # ~Gaussian (Irwin-Hall of 4 bytes: sigma 147.8) scaled to noise_x10 / 10 counts
+        # ~Gaussian (Irwin-Hall of 4 bytes: sigma 147.8) scaled to noise_x10 / 10 counts, rounded
+        # half away from zero on both sides (floor division of a negative rounds toward -inf)
         s = random.getrandbits(8) + random.getrandbits(8) + random.getrandbits(8) + random.getrandbits(8) - 510
-        c += (s * self.noise_x10 + (739 if s >= 0 else -739)) // 1478
+        k = s * self.noise_x10
+        c += (k + 739) // 1478 if k >= 0 else -((739 - k) // 1478)
         c = 0 if c < 0 else (4095 if c > 4095 else c)
         self.frozen = c
         return c
