@@ -71,13 +71,13 @@ class Line:
         return self.states[-1]
 
 
-def sweep(kind: str, adc: tuple[int, int], states: int) -> list[float]:
-    """Errors (deg) of every settled STATE angle, both channels, over the sweep."""
+def sweep(kind: str, adc: tuple[int, int], states: int) -> list[list[float]]:
+    """Errors (deg) of the settled STATE angles, one list per target and channel."""
     cals = [replace(c, adc_min=adc[0], adc_max=adc[1]) for c in default_calibrations(2, rate_limit_rad_s=5.0)]
     emu = (SocketEmulator(FirmwareNode(NODE, 2, seed=1)) if kind == "model"
            else MicroPythonEmulator(FirmwareNode(NODE, 2), direct=True)).start()
     line = Line(emu.path)
-    errors: list[float] = []
+    errors: list[list[float]] = []
     try:
         for ch, cal in enumerate(cals):
             assert line.request(Packet(NODE, cal.to_config(ch, ch))).message == Ack(0x20, ch)
@@ -91,20 +91,25 @@ def sweep(kind: str, adc: tuple[int, int], states: int) -> list[float]:
                     break
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"{kind}: target {seq} still moving after 10 s")
+            rows: list[list[float]] = [[], []]
             for _ in range(states):
                 s = line.next_state()
-                errors += [math.degrees(a - t) for a, t in zip(s.angles_rad, target, strict=True)]
+                for row, a, t in zip(rows, s.angles_rad, target, strict=True):
+                    row.append(math.degrees(a - t))
+            errors += rows
     finally:
         line.port.close()
         emu.stop()
     return errors
 
 
-def _row(kind: str, band: str, errors: list[float]) -> str:
+def _row(kind: str, band: str, per_target: list[list[float]]) -> str:
+    errors = [e for row in per_target for e in row]
     mags = sorted(abs(e) for e in errors)
     p99 = mags[min(len(mags) - 1, int(0.99 * len(mags)))]
+    worst_mean = max(abs(statistics.fmean(row)) for row in per_target)
     return (f"| {kind} | {band} | {len(errors)} | {statistics.fmean(errors):+.3f} | {statistics.pstdev(errors):.3f} "
-            f"| {p99:.2f} | {mags[-1]:.2f} |")
+            f"| {p99:.2f} | {mags[-1]:.2f} | {worst_mean:.3f} |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
         f"Targets {TARGETS_DEG[0]:.0f}..{TARGETS_DEG[-1]:.0f} deg in 10 deg steps (channel 1 the reverse sweep), "
         f"{args.states} STATEs read after each settled (no MOVING); error = STATE angle - target.",
         "",
-        "| node | adc band sent | angles | mean error (deg) | std (deg) | p99 abs (deg) | max abs (deg) |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| node | adc band sent | angles | mean error (deg) | std (deg) | p99 abs (deg) | max abs (deg) "
+        "| worst mean of one target's STATEs, abs (deg) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
         *rows,
         "",
         "A single STATE's error is the pot's noise and the ADC's 1-count truncation "

@@ -2,8 +2,8 @@
 
 It is what the reference firmware does (``docs/firmware_protocol.md``, "Node behaviour"):
 validate, apply or NAK commands; slew each channel to its target at its rate limit; hold and
-flag WATCHDOG when the host is silent for ``WATCHDOG_S``; latch ESTOP. The servo follows the
-pulse of the slewed command exactly; the potentiometer reads the shaft through the board's own
+flag WATCHDOG when the host is silent for ``WATCHDOG_S``; latch ESTOP. The servo turns toward
+the pulse of the slewed command at the board's servo speed; the potentiometer reads the shaft through the board's own
 pot band (``BoardPhysics``: the hardware, not the CONFIG), with noise and 12-bit quantisation,
 and the node converts that reading with the calibration it was sent, as the firmware does.
 """
@@ -137,7 +137,7 @@ class FirmwareNode:
             err = ch.target - ch.commanded
             ch.commanded = ch.target if abs(err) <= step else ch.commanded + math.copysign(step, err)
             ch.position = ch.commanded
-            ch.shaft_us = ch.cal.pulse_from_angle(ch.commanded)
+            ch.shaft_us = self.physics.servo_step_us(ch.shaft_us, ch.cal.pulse_from_angle(ch.commanded), dt)
 
     # --- outputs -----------------------------------------------------------------------------
     @property

@@ -97,6 +97,7 @@ class DocClient:
         self._buf = bytearray()
         self.replies: list[Reply] = []
         self.states: list[NodeState] = []
+        self.resend = frame(HEARTBEAT, node)  # what ``state(heartbeat=True)`` sends meanwhile
         self.port.write(b"\x00")  # ends whatever garbage the node's receiver holds
 
     def close(self) -> None:
@@ -134,13 +135,13 @@ class DocClient:
         return self.reply()
 
     def state(self, predicate=lambda s: True, timeout: float = REPLY_S, heartbeat: bool = False) -> NodeState:
-        """The first STATE from now on that satisfies ``predicate`` (HEARTBEATs sent meanwhile
-        if ``heartbeat``)."""
+        """The first STATE from now on that satisfies ``predicate`` (``resend``, a HEARTBEAT by
+        default, sent meanwhile if ``heartbeat``)."""
         deadline = time.monotonic() + timeout
         start = len(self.states)
         while time.monotonic() < deadline:
             if heartbeat:
-                self.send(frame(HEARTBEAT, self.node))
+                self.send(self.resend)
             self._pump()
             for s in self.states[start:]:
                 if predicate(s):
@@ -166,6 +167,8 @@ class Check:
 
 
 REACHED_DEG = 0.5  # the check on reached angles (docs/firmware_node.md, "Accuracy")
+IN_A_ROW = 5  # STATEs in a row within REACHED_DEG
+ARRIVAL_STATES = 50  # STATEs (1 s of the node's time) after MOVING cleared to find them in
 
 
 def run_checks(c: DocClient, cal: Calibration, target_deg: tuple[float, float] = (100.0, 60.0)) -> list[Check]:
@@ -198,18 +201,34 @@ def run_checks(c: DocClient, cal: Calibration, target_deg: tuple[float, float] =
     c.send(frame(0x77, n, struct.pack("<H", 14)))
     r = c.reply()
     check("unknown type -> NAK UNKNOWN_TYPE (type, seq)", r.body == nak(0x77, 14, UNKNOWN_TYPE), r)
-    r = c.request(SET_ANGLES, struct.pack("<H2h", 77, *(units(a) for a in target_deg)))
+    set77 = struct.pack("<H2h", 77, *(units(a) for a in target_deg))
+    r = c.request(SET_ANGLES, set77)
     check("SET_ANGLES seq 77 -> ACK", r.body == ack(SET_ANGLES, 77), r)
+    name = f"settles (CONFIGURED|TARGET_VALID) within {REACHED_DEG} deg"
     try:
+        # SET_ANGLES 77 re-sent with every STATE read (section 5: the same seq re-applies the same
+        # targets), as a host streams its setpoint: a stall of this client on a loaded machine
+        # must not let the node's watchdog hold it short of the target
+        c.resend = frame(SET_ANGLES, n, set77)
         s = c.state(lambda s: s.seq == 77 and not s.flags & MOVING, timeout=10.0, heartbeat=True)
-        s = c.state(heartbeat=True)  # one more, after the command stopped
-        err = [a - t for a, t in zip(s.angles_deg, target_deg, strict=True)]
-        check(f"settles (CONFIGURED|TARGET_VALID) within {REACHED_DEG} deg",
-              s.flags == CONFIGURED | TARGET_VALID and all(abs(e) <= REACHED_DEG for e in err),
-              f"flags {s.flags:#x} measured {[round(a, 2) for a in s.angles_deg]} deg, "
-              f"error {[round(e, 2) for e in err]} deg", s.angles_deg)
+        # MOVING is the command's (section 5, "Slew"): the servo arrives after its own lag, so
+        # the angles are checked on IN_A_ROW STATEs in a row among the next ARRIVAL_STATES
+        in_a_row = 0
+        for _ in range(ARRIVAL_STATES):
+            s = c.state(heartbeat=True)
+            err = [a - t for a, t in zip(s.angles_deg, target_deg, strict=True)]
+            good = s.flags == CONFIGURED | TARGET_VALID and all(abs(e) <= REACHED_DEG for e in err)
+            in_a_row = in_a_row + 1 if good else 0
+            if in_a_row == IN_A_ROW:
+                break
+        check(name, in_a_row == IN_A_ROW, f"flags {s.flags:#x} measured {[round(a, 2) for a in s.angles_deg]} "
+              f"deg, error {[round(e, 2) for e in err]} deg", s.angles_deg)
     except AssertionError as exc:
-        check(f"settles (CONFIGURED|TARGET_VALID) within {REACHED_DEG} deg", False, exc)
+        check(name, False, exc)
+    c.resend = frame(HEARTBEAT, n)
+    c.send(frame(PING, n))  # the ACKs of the re-sent SET_ANGLES all come before its PONG
+    while c.reply().msg_type != PONG:
+        pass
     e1 = c.request(ESTOP, struct.pack("<HB", 20, 1))
     refused = c.request(SET_ANGLES, struct.pack("<H2h", 21, units(90), units(90)))
     e0 = c.request(ESTOP, struct.pack("<HB", 22, 0))

@@ -38,7 +38,8 @@ NODE = 4
 CAL = default_calibrations(2, rate_limit_rad_s=1.0, node=NODE)
 REPLY_S = 2.0  # bounded wait for a reply (generous: a loaded machine)
 ACCURACY_DEG = 0.5  # a calibrated node's settled STATE angles, model and firmware (docs/firmware_node.md)
-SETTLED_STATES = 10  # STATEs checked after the command stopped
+SETTLED_STATES = 10  # STATEs in a row checked once the servo arrived
+ARRIVAL_STATES = 60  # STATEs (1.2 s of the node's time) after MOVING cleared for that to happen
 
 
 class Wire:
@@ -234,9 +235,11 @@ def test_slew_at_the_rate_limit_and_watchdog_hold(wire) -> None:
             break
     else:
         raise AssertionError("did not reach 1.0 rad")
-    # 1.0 -> 2.0 rad at 1 rad/s: about 1 s of travel; heartbeats keep the watchdog quiet
-    assert wire.request(Packet(NODE, SetAngles(2, (20000, 20000)))).message == Ack(int(MsgType.SET_ANGLES), 2)
+    # 1.0 -> 2.0 rad at 1 rad/s: about 1 s of travel; heartbeats keep the watchdog quiet. Timed
+    # from before the send (the slew cannot start earlier): from the ACK's arrival, a reply
+    # delayed on a loaded machine made the travel look short (0.946 s seen)
     t0 = time.monotonic()
+    assert wire.request(Packet(NODE, SetAngles(2, (20000, 20000)))).message == Ack(int(MsgType.SET_ANGLES), 2)
     midway = None
     while True:
         wire.send(encode_packet(Packet(NODE, Heartbeat())))
@@ -265,38 +268,54 @@ def test_slew_at_the_rate_limit_and_watchdog_hold(wire) -> None:
     assert not wire.state(lambda s: not s.flags & StatusFlag.WATCHDOG).flags & StatusFlag.WATCHDOG
 
 
-def settle(wire: Wire, seq: int, timeout: float = 10.0) -> list[State]:
-    """Heartbeats until the STATE of ``seq`` is no longer MOVING, then the next ``SETTLED_STATES``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        wire.send(encode_packet(Packet(NODE, Heartbeat())))
-        s = wire.state(timeout=REPLY_S)
-        if s.seq == seq and not s.flags & StatusFlag.MOVING:
-            break
-        assert time.monotonic() < deadline, f"seq {seq} still moving after {timeout} s: {s}"
-    out = []
-    while len(out) < SETTLED_STATES:
-        wire.send(encode_packet(Packet(NODE, Heartbeat())))
-        out.append(wire.state(lambda s: s.seq == seq, REPLY_S))
-    return out
-
-
 def errors_deg(states: list[State], expected_rad: tuple[float, ...]) -> list[list[float]]:
     return [[math.degrees(a - t) for a, t in zip(s.angles_rad, expected_rad, strict=True)] for s in states]
 
 
+def settled(wire: Wire, command: SetAngles, expected_rad: tuple[float, ...], timeout: float = 10.0) -> list[State]:
+    """Send ``command`` until its STATE is no longer MOVING, then ``SETTLED_STATES`` STATEs in a row
+    every angle of which is within ``ACCURACY_DEG`` of ``expected_rad``, among the next
+    ``ARRIVAL_STATES`` (MOVING is the command's: the servo arrives after its own lag, longer after
+    a stall of the node on a loaded machine). Counted in STATEs, 20 ms each of the node's time.
+    The command is re-sent (same seq: re-applied, harmless) with every STATE read, as a host streams
+    its setpoint: a stalled test on a loaded machine would otherwise let the node's watchdog hold
+    it short of the target (seen once: channel 1 held at 76 deg on its way to 60)."""
+    seq = command.seq
+    frame = encode_packet(Packet(NODE, command))
+    deadline = time.monotonic() + timeout
+    while True:
+        wire.send(frame)
+        s = wire.state(timeout=REPLY_S)
+        if s.seq == seq and not s.flags & StatusFlag.MOVING:
+            break
+        assert time.monotonic() < deadline, f"seq {seq} still moving after {timeout} s: {s}"
+    run: list[State] = []
+    seen: list[State] = []
+    while len(run) < SETTLED_STATES:
+        assert len(seen) < ARRIVAL_STATES, (
+            f"no {SETTLED_STATES} STATEs in a row within {ACCURACY_DEG} deg of {expected_rad}: "
+            f"errors (deg) {errors_deg(seen[-SETTLED_STATES:], expected_rad)}")
+        wire.send(frame)
+        s = wire.state(lambda s: s.seq == seq, REPLY_S)
+        seen.append(s)
+        ok = s.flags == StatusFlag.CONFIGURED | StatusFlag.TARGET_VALID and all(
+            abs(e) <= ACCURACY_DEG for e in errors_deg([s], expected_rad)[0])
+        run = [*run, s] if ok else []
+    wire.send(encode_packet(Packet(NODE, Ping())))  # the ACKs of the re-sent command all come before its PONG
+    while wire.reply() != Packet(NODE, Pong(1, NODE, 2)):
+        pass
+    return run
+
+
 @pytest.mark.parametrize("node", TIMED, indirect=True)
 def test_settled_angles_are_within_the_accuracy_of_a_calibrated_node(wire) -> None:
-    """The same tolerance for model and firmware: every STATE after the command stopped."""
+    """The same tolerance for model and firmware, on STATEs in a row once the servo arrived."""
     configure(wire)
     for seq, target_deg in ((77, (100.0, 60.0)), (78, (25.0, 165.0)), (79, (135.0, 90.0))):
         target = tuple(math.radians(a) for a in target_deg)
-        assert wire.request(Packet(NODE, SetAngles.from_rad(seq, target))).message == Ack(
-            int(MsgType.SET_ANGLES), seq)
-        states = settle(wire, seq)
-        assert all(s.flags == StatusFlag.CONFIGURED | StatusFlag.TARGET_VALID for s in states), states
-        err = errors_deg(states, target)
-        assert max(abs(e) for row in err for e in row) <= ACCURACY_DEG, (target_deg, err)
+        command = SetAngles.from_rad(seq, target)
+        assert wire.request(Packet(NODE, command)).message == Ack(int(MsgType.SET_ANGLES), seq)
+        settled(wire, command, target)
 
 
 # (the pot as built, the adc band the host sends): a band that is not the pot's reads wrong
@@ -322,15 +341,12 @@ def test_measured_angles_come_from_the_pot_not_from_the_calibration(kind, band) 
         for ch in range(2):
             assert wire.request(Packet(NODE, cals[ch].to_config(ch, ch))).message == Ack(int(MsgType.CONFIG), ch)
         target = (math.radians(100), math.radians(60))
-        wire.request(Packet(NODE, SetAngles.from_rad(77, target)))
-        states = settle(wire, 77)
+        # the document's theta(adc) of what this pot reads at the pulse of the target
+        expected = tuple(c.angle_from_adc(math.floor(physics.pot_counts(c.pulse_from_angle(t))))
+                         for c, t in zip(cals, target, strict=True))
+        settled(wire, SetAngles.from_rad(77, target), expected)
     finally:
         wire.close()
         emu.stop()
-    # the document's theta(adc) of what this pot reads at the pulse of the target
-    expected = tuple(c.angle_from_adc(math.floor(physics.pot_counts(c.pulse_from_angle(t))))
-                     for c, t in zip(cals, target, strict=True))
-    err = errors_deg(states, expected)
-    assert max(abs(e) for row in err for e in row) <= ACCURACY_DEG, (expected, err)
     miss = max(abs(math.degrees(e - t)) for e, t in zip(expected, target, strict=True))
     assert (miss < 0.1) == band.endswith("calibrated"), miss  # 3.4 deg off with the full-scale band

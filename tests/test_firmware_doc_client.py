@@ -60,7 +60,7 @@ def test_the_models_board_is_the_firmware_stand_ins() -> None:
         else:
             assert getattr(physics, f.name) == sim[f.name], f.name
     assert physics.sim_settings() == ",".join(
-        f"{k}={sim[k]}" for k in ("pot_us_lo", "pot_us_hi", "pot_lo", "pot_hi", "noise_x10", "start_us"))
+        f"{k}={sim[k]}" for k in ("pot_us_lo", "pot_us_hi", "pot_lo", "pot_hi", "noise_x10", "start_us", "speed_us_s"))
 
 
 def test_the_stand_ins_pot_noise_is_the_models(tmp_path) -> None:
