@@ -33,7 +33,7 @@ TARGET_DEG = (100.0, 60.0)
 
 def checks(kind: str, cal: Calibration):
     emu = (SocketEmulator(FirmwareNode(NODE, 2, seed=1)) if kind == "model"
-           else MicroPythonEmulator(FirmwareNode(NODE, 2), direct=True)).start()
+           else MicroPythonEmulator(FirmwareNode(NODE, 2), direct=True, start_timeout_s=20.0)).start()
     client = DocClient(emu.path, NODE)
     try:
         return run_checks(client, cal, TARGET_DEG)
