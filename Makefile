@@ -46,6 +46,7 @@ bench: $(STAMP)
 	$(PY) bench/map_bench.py
 	$(PY) bench/drake_bench.py
 	$(PY) bench/firmware_bench.py
+	$(PY) bench/firmware_accuracy_bench.py
 	$(PY) bench/abort_bench.py
 
 clean:
