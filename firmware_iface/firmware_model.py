@@ -3,9 +3,10 @@
 It is what the reference firmware does (``docs/firmware_protocol.md``, "Node behaviour"):
 validate, apply or NAK commands; slew each channel to its target at its rate limit; hold and
 flag WATCHDOG when the host is silent for ``WATCHDOG_S``; latch ESTOP. The servo turns toward
-the pulse of the slewed command at the board's servo speed; the potentiometer reads the shaft through the board's own
-pot band (``BoardPhysics``: the hardware, not the CONFIG), with noise and 12-bit quantisation,
-and the node converts that reading with the calibration it was sent, as the firmware does.
+the pulse of the slewed command at the board's servo speed; the potentiometer reads the shaft
+through the board's own pot band (``BoardPhysics``: the hardware, not the CONFIG), with noise and
+12-bit quantisation, and the node converts that reading with the calibration it was sent, as the
+firmware does: a wrong ``adc`` band reads wrong angles here as on a board.
 """
 
 from __future__ import annotations
