@@ -28,7 +28,7 @@ from planner.guess import initial_guess
 from planner.kinematics import q_matrix
 from planner.nlp import NlpStatus, SolverCache, solve_nlp
 from planner.plan_document import PlanDocument
-from planner.plan_file import PlanStatus, build_plan
+from planner.plan_file import PlanStatus, build_plan, samples_as_lists
 from planner.problem import ProblemData
 from planner.request import Objective, PlanRequest
 from planner.result import PlanResult
@@ -102,8 +102,9 @@ def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz
     k = duration / traj.duration
     phases = [{"region": p, "t0": float(phase_bounds[p] * k), "t1": float(phase_bounds[p + 1] * k)} for p in range(len(phase_bounds) - 1)]
     doc = build_plan(request, samples, status=status, method="ocp", rate_hz=rate_hz, solver=solver, phases=phases,
-                     active_constraints=active, message=message)
-    report = verify_document(doc)
+                     active_constraints=active, message=message, arrays=True)
+    report = verify_document(doc)  # on the arrays: no list per sample is made for it
+    doc["samples"] = samples_as_lists(doc["samples"])
     doc["verification"] = report.to_dict()
     if not report.passed:
         doc["status"] = PlanStatus.FAILED.value

@@ -100,7 +100,7 @@ def read_samples(doc: Mapping[str, Any], spec: CheckSpec) -> tuple[SampledPlan |
             got = sorted(table) if isinstance(table, Mapping) else type(table).__name__
             return fail(f"samples.{key}: keys {got}, expected {sorted(names)}")
         for name in names:
-            if not isinstance(table[name], list) or len(table[name]) != n:
+            if not isinstance(table[name], (list, np.ndarray)) or len(table[name]) != n:
                 return fail(f"samples.{key}[{name}]: expected {n} rows", name)
     plan = SampledPlan(t=t, q=q, positions=pos, rate_hz=float(rate), duration=float(duration))
     return plan, CheckResult("shapes", True, message=f"{n} samples, {len(spec.cell_ids)} cells, {len(spec.link_names)} links")

@@ -6,11 +6,11 @@ vehicle's reference geometry and shares no constraint code with the optimizer.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Mapping
 
 from planner.verification import checks as ck
+from planner.verification.read import NotJson, load_plan_bytes
 from planner.verification.report import CheckResult, VerificationReport, VerificationStatus, skipped, unreadable
 from planner.verification.samples import check_finite, read_samples
 from planner.verification.spec import CheckSpec, Unreadable, spec_from_plan, spec_from_request
@@ -105,9 +105,7 @@ def verify_file(
     except OSError as exc:
         return unreadable(f"cannot read: {exc.strerror or exc}", name)
     try:
-        doc = json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        return unreadable(f"not JSON: {exc}", name)
-    except RecursionError:
-        return unreadable("not JSON: nested too deeply", name)
+        doc = load_plan_bytes(data)
+    except NotJson as exc:
+        return unreadable(str(exc), name)
     return verify_document(doc, request, path=name, tolerances=tolerances, spec=spec)
