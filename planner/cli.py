@@ -75,7 +75,19 @@ class TerminalProgress:
                   f"({time.perf_counter() - self.t0:.1f} s)", file=self.stream, flush=True)
 
 
+def _is_batch(args: argparse.Namespace) -> bool:
+    """Several requests, a folder or a glob of them, or ``-o`` an existing folder."""
+    specs = [str(s) for s in args.spec]
+    return (len(specs) > 1 or any(Path(s).is_dir() or set("*?[") & set(s) for s in specs) or args.report is not None
+            or args.jobs is not None or args.scheduler is not None or (args.output is not None and Path(args.output).is_dir()))
+
+
 def _plan(args: argparse.Namespace) -> int:
+    if _is_batch(args):
+        from planner.batch.plan_batch import run_plan_batch
+
+        return run_plan_batch(args)
+    args.spec = args.spec[0]
     from planner.api import Planner
     from planner.configs import scenario_path
     from planner.plan_document import read_plan
@@ -192,10 +204,16 @@ def register(subparsers: Any) -> None:
     from planner.settings import PlannerSettings, Quality
 
     defaults = PlannerSettings()
-    p = subparsers.add_parser("plan", help="plan a corridor/goal request (writes a verified plan)")
-    p.add_argument("spec", type=Path, help="request file (TOML or JSON), or the name of a shipped scenario (e.g. door)")
-    p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json",
-                   help="write the plan here (atomically); without it the plan is only summarized, not written")
+    p = subparsers.add_parser("plan", help="plan a corridor/goal request, or a batch of them (writes verified plans)",
+                              description="Plan one request (exit 0 planned and verified, 2 bad input, 3 infeasible, 4 failed) "
+                                          "or a batch: several requests, folders or globs with -o DIR, one DIR/NAME.json each "
+                                          "(exit 0 every request has its verified plan in DIR, 1 some has not, 2 bad arguments).")
+    p.add_argument("spec", type=Path, nargs="+", metavar="REQUEST",
+                   help="request file (TOML or JSON), shipped scenario name (e.g. door); several, folders or globs: a batch")
+    p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json|DIR",
+                   help="write the plan here (atomically); a batch: the folder of its plans; without it a single plan is only "
+                        "summarized, not written")
+    p.add_argument("--report", default=None, metavar="REPORT.json", help="a batch: write its summary as JSON here (atomically; default: none)")
     p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png")
     p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp",
                    help="ocp: convex planner with IPOPT as fallback (default); ipopt: IPOPT alone; linear: the paper's interpolation")
@@ -208,6 +226,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--quality", choices=[q.value for q in Quality], default=defaults.quality.value,
                    help=f"discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48) (default {defaults.quality.value})")
     p.add_argument("--force", action="store_true", help="write the plan even if it failed")
+    from planner.batch.cli_args import add_cluster_args
+    from planner.settings import BatchSettings
+
+    add_cluster_args(p, f"fewer than {BatchSettings().plan_min_tasks} requests")
     p.set_defaults(handler=_plan)
 
     p = subparsers.add_parser("regions", help="the corridor a map gives for a vehicle, start and goal (no planning)",

@@ -146,3 +146,24 @@ class WorkBounds:
 
 
 BOUNDS = WorkBounds()
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """Batches of plans or requests (``atugv verify``/``atugv plan`` with several inputs).
+
+    Without ``--jobs``, a batch smaller than ``verify_min_tasks`` plans / ``plan_min_tasks``
+    requests runs in this process (an embedded cluster takes 2-4 s to start: the time of about
+    100 verifications, or of 4 door plans). ``in_flight_per_worker``: tasks handed to the
+    cluster ahead of the results, per worker thread (bounds the client's memory: a plan travels
+    with its task to a remote cluster). ``allowed_failures``: how often a task may kill the
+    worker running it before it is reported failed (the embedded cluster's; a remote
+    scheduler uses its own ``distributed.scheduler.allowed-failures``). ``connect_timeout_s``:
+    to reach a scheduler; ``worker_wait_s``: for its first worker."""
+
+    verify_min_tasks: int = 64
+    plan_min_tasks: int = 4
+    in_flight_per_worker: int = 4
+    allowed_failures: int = 2
+    connect_timeout_s: float = 10.0
+    worker_wait_s: float = 60.0

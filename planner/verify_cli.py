@@ -27,9 +27,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("paths", nargs="+", metavar="PATH", help="plan files, directories (searched recursively for *.json) or globs")
     p.add_argument("--request", metavar="SPEC", help="request file (TOML/JSON) or shipped scenario name; overrides the plans' embedded copies")
-    p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (spawned), default 1")
     p.add_argument("--report", metavar="REPORT.json", help="write the full JSON report here (atomically)")
     p.add_argument("--format", choices=("table", "json"), default="table", help="stdout format (default table)")
+    from planner.batch.cli_args import add_cluster_args
+    from planner.settings import BatchSettings
+
+    add_cluster_args(p, f"fewer than {BatchSettings().verify_min_tasks} plans")
     p.set_defaults(handler=run)
 
 
@@ -101,29 +104,25 @@ def load_request_spec(spec: str):
     return load_request(scenario_path(spec, "--request"))
 
 
-def _verify_one(task: tuple[str, Any]):
-    """Worker: verify one file; never raises (an internal error is reported as unreadable)."""
+def _reports(paths: list[Path], spec: Any, executor: Any) -> Iterator[Any]:
+    """Reports in completion order; a plan travels as bytes to workers that do not share this
+    machine's files. A task the cluster gave up on is reported unreadable, naming why."""
+    from planner.batch.executor import TaskError
+    from planner.batch.tasks import VerifyJob, verify_task
     from planner.verification.report import unreadable
-    from planner.verify import verify_file
 
-    path, spec = task
-    try:
-        return verify_file(path, spec=spec)
-    except Exception as exc:  # a verifier bug must not stop the batch; say so plainly
-        return unreadable(f"internal verifier error: {type(exc).__name__}: {exc}", path)
+    def jobs() -> Iterator[VerifyJob]:
+        for p in paths:
+            data = None
+            if not executor.shares_files:
+                try:
+                    data = p.read_bytes()
+                except OSError:
+                    pass  # the worker reports it unreadable, with the reason, from the path
+            yield VerifyJob(str(p), data, spec)
 
-
-def _reports(paths: list[Path], spec: Any, jobs: int) -> Iterator[Any]:
-    tasks = [(str(p), spec) for p in paths]
-    if jobs == 1 or len(tasks) == 1:
-        yield from map(_verify_one, tasks)
-        return
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("spawn")  # never fork (Zenoh sessions, CasADi)
-    chunk = max(1, min(32, len(tasks) // (4 * jobs)))
-    with ctx.Pool(processes=min(jobs, len(tasks))) as pool:
-        yield from pool.imap(_verify_one, tasks, chunksize=chunk)
+    for k, rep in executor.run(verify_task, jobs()):
+        yield unreadable(f"verification task failed: {rep.message}", str(paths[k])) if isinstance(rep, TaskError) else rep
 
 
 def _progress(reports: Iterator[Any], total: int, stream) -> Iterator[Any]:
@@ -186,17 +185,23 @@ def _table(reports: list[Any], summary: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from planner.errors import BadInput
+    from planner.batch.cli_args import executor_for
+    from planner.settings import BatchSettings
 
-    if args.jobs < 1:
-        raise BadInput(f"--jobs: must be >= 1, got {args.jobs}")
     paths = expand_paths(args.paths, exclude=[args.report] if args.report else [])
     spec = None
     if args.request:
         from planner.verification.spec import spec_from_request
 
         spec = spec_from_request(load_request_spec(args.request))
-    reports = list(_progress(_reports(paths, spec, args.jobs), len(paths), sys.stderr))
+    if args.report:
+        from planner.atomic import check_writable
+
+        check_writable(args.report)
+    with executor_for(args, len(paths), BatchSettings().verify_min_tasks) as executor:
+        done = list(_progress(_reports(paths, spec, executor), len(paths), sys.stderr))
+    order = {str(p): k for k, p in enumerate(paths)}
+    reports = sorted(done, key=lambda r: order.get(str(r.path), len(order)))  # as given, whatever finished first
     summary = summarize(reports)
     doc = {"schema": BATCH_SCHEMA, "summary": summary, "plans": [r.to_dict() for r in reports]}
     if args.report:
