@@ -58,10 +58,14 @@ def check_scheduler_address(address: str, tls: TlsFiles | None, insecure: bool) 
     """The ``distributed.security.Security`` for ``address``, or ``BadInput`` naming why not:
     ``tcp://`` on loopback, ``tls://`` (anywhere) with the TLS files, ``tcp://`` beyond
     loopback only with ``insecure`` (warned)."""
-    from distributed.comm import get_address_host, parse_address
+    from distributed.comm import get_address_host
 
+    scheme, sep, _ = address.partition("://")
+    if sep and scheme not in ("tcp", "tls"):
+        raise BadInput(f"--scheduler: scheme '{one_line(scheme)}://' is not one of: tcp://, tls://")
     try:
-        scheme, _ = parse_address(address, strict=True)
+        if not sep:
+            raise ValueError("no scheme")
         host = get_address_host(address)
     except (ValueError, TypeError) as exc:
         raise BadInput(f"--scheduler: '{one_line(address)}' is not a scheduler address (tcp://HOST:8786 or tls://HOST:8786): "
@@ -70,8 +74,6 @@ def check_scheduler_address(address: str, tls: TlsFiles | None, insecure: bool) 
         if tls is None:
             raise BadInput(f"--scheduler: {address} is TLS: give --tls-ca, --tls-cert and --tls-key")
         return tls.security()
-    if scheme != "tcp":
-        raise BadInput(f"--scheduler: scheme '{scheme}://' is not one of: tcp://, tls://")
     if tls is not None:
         raise BadInput(f"--scheduler: {address} is tcp://, but TLS files were given: use tls://{address.split('://', 1)[1]}")
     if not is_loopback(host):

@@ -133,12 +133,13 @@ def prepare(entries_: list[Entry], template: PlanJob) -> tuple[list[PlanJob], li
 
 
 def run_batch(entries_: list[Entry], jobs: list[PlanJob], known: list[PlanOutcome], executor: Any,
-              stream: Any = sys.stderr) -> list[PlanOutcome]:
+              stream: Any = None) -> list[PlanOutcome]:
     """Plan ``jobs`` (from ``prepare``), writing each verified plan (or, with ``force``, each
     plan) as it comes back; the outcomes in the order of ``entries_``."""
     from planner.atomic import write_bytes_atomic
     from planner.batch.executor import TaskError
 
+    stream = stream or sys.stderr
     by_name = {e.name: e for e in entries_}
     outcomes: dict[str, PlanOutcome] = {}
     for o in known:

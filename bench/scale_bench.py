@@ -1,0 +1,256 @@
+"""Fleet-scale benchmark: plan I/O, then batches of plans verified and requests planned in this
+process, on the embedded LocalCluster with 1 and 2 workers, and through a ``dask scheduler`` with
+two ``dask worker`` processes on 127.0.0.1. Writes the section ``scale`` of bench/RESULTS.md.
+
+    .venv/bin/python bench/scale_bench.py [--quick] [--plans 1000] [--requests 100] [--no-write]
+
+Plan I/O beside the previous code path in the same run: reading + verifying a door plan (the
+old path: ``json.loads`` then the checks on lists), writing it (old: ``json.dumps``), and the
+124-cell scaled door's document, verification and file (full run only). Batches go through the
+real command line (``atugv verify DIR``, ``atugv plan DIR -o OUT``), start-up included; the
+per-task overhead of Dask is the difference per task between a one-worker cluster and this
+process on the same tasks, start-up excluded. The load average is printed: on a shared machine
+the speed-ups are not those of an idle one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from planner.threads import pin_environment  # noqa: E402
+
+pin_environment()
+
+from results_md import update_section  # noqa: E402
+
+ATUGV = str(Path(sys.executable).parent / "atugv")
+
+
+def load() -> str:
+    return " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def median_rate(fn, n: int, runs: int, clock=time.perf_counter) -> float:
+    out = []
+    for _ in range(runs):
+        t0 = clock()
+        for _ in range(n):
+            fn()
+        out.append(n / max(clock() - t0, 1e-9))
+    return statistics.median(out)
+
+
+def io_section(door: Path, full: bool, runs: int) -> list[str]:
+    import numpy as np
+
+    from planner.atomic import write_json_atomic
+    from planner.plan_document import read_plan
+    from planner.plan_file import write_plan
+    from planner.verify import verify_document, verify_file
+
+    table = json.loads(door.read_bytes())
+    size = door.stat().st_size / 1e6
+    out_dir = Path(tempfile.mkdtemp(prefix="atugv-io-"))
+    rows = []
+    for label, fn, n in [
+        ("read + verify (`verify_file`)", lambda: verify_file(door), 40),
+        ("read + verify, previous path (`json.loads`, checks on lists)", lambda: verify_document(json.loads(door.read_bytes())), 15),
+        ("read (`read_plan`, the typed document)", lambda: read_plan(door), 40),
+        ("write (`write_plan`: msgspec, temporary file, fsync, rename)", lambda: write_plan(out_dir / "w.json", table), 40),
+        ("write, previous path (`json.dumps`, same atomic write)", lambda: write_json_atomic(out_dir / "o.json", table), 15),
+    ]:
+        wall = median_rate(fn, n, runs)
+        cpu = median_rate(fn, n, runs, time.process_time)
+        rows.append(f"| {label} | {wall:.0f} | {cpu:.0f} |")
+    lines = [f"Door plan: {size:.2f} MB of JSON, {len(table['samples']['t'])} samples, 7 cells; median of {runs} runs.", "",
+             "| plan I/O | per second (wall) | per second of one core's CPU time |", "|---|---:|---:|", *rows]
+    if full:
+        lines += ["", *big_plan(out_dir, np)]
+    return lines
+
+
+def big_plan(out_dir: Path, np) -> list[str]:
+    """The 124-cell scaled door: document + verification in the planner (new: on arrays; old: on
+    lists), then the file written and read + verified."""
+    from plan_bench import scaled_door
+
+    import planner.solve as solve
+    from planner.api import Planner
+    from planner.plan_file import samples_as_lists, write_plan
+    from planner.request import request_from_table
+    from planner.vehicle import subdivided_vehicle
+    from planner.verify import verify_document, verify_file
+
+    times: dict[str, float] = {}
+
+    def timed(name, fn):
+        def wrap(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                times[name] = times.get(name, 0.0) + time.perf_counter() - t0
+        return wrap
+
+    request = request_from_table(scaled_door(subdivided_vehicle(5)))
+    orig = (solve.evaluate, solve.build_plan)
+    solve.evaluate = timed("sampling", solve.evaluate)
+    solve.build_plan = timed("document", solve.build_plan)
+    solve.samples_as_lists = timed("lists", solve.samples_as_lists)
+    import planner.verify as pv
+
+    pv_orig = pv.verify_document
+    pv.verify_document = timed("verify", pv.verify_document)
+    t0 = time.perf_counter()
+    result = Planner().plan(request)
+    total = time.perf_counter() - t0
+    solve.evaluate, solve.build_plan = orig[0], orig[1]
+    solve.samples_as_lists = samples_as_lists
+    pv.verify_document = pv_orig
+    doc = result.plan
+    assert doc is not None, result.message
+    n = len(doc["samples"]["t"])
+    t0 = time.perf_counter()
+    old = verify_document(doc)  # the previous path: the checks on the document's lists
+    old_verify = time.perf_counter() - t0
+    path = out_dir / "big.json"
+    t0 = time.perf_counter()
+    write_plan(path, doc)
+    t_write = time.perf_counter() - t0
+    size = path.stat().st_size / 1e6
+    t0 = time.perf_counter()
+    rep = verify_file(path)
+    t_read = time.perf_counter() - t0
+    path.unlink()
+    assert rep.passed and old.passed
+    after = times.get("sampling", 0) + times.get("document", 0) + times.get("verify", 0) + times.get("lists", 0)
+    return [f"124-cell scaled door ({n} samples, {size:.0f} MB of JSON): `Planner.plan` {total:.1f} s, of which after the solve "
+            f"{after:.1f} s: sampling {times.get('sampling', 0):.2f} s, verification on arrays {times.get('verify', 0):.2f} s "
+            f"(the previous path, on lists: {old_verify:.2f} s), lists for the returned dict {times.get('lists', 0):.2f} s. "
+            f"The file: written in {t_write:.1f} s, read + verified in {t_read:.1f} s."]
+
+
+def make_plans(folder: Path, door: Path, n: int) -> None:
+    folder.mkdir(parents=True)
+    for k in range(n):  # hard links: n distinct files, one copy on disk
+        os.link(door, folder / f"plan_{k:04d}.json")
+
+
+def make_requests(folder: Path, n: int) -> None:
+    from scenario_family import DEFAULT_SEED, family
+
+    folder.mkdir(parents=True)
+    k, seed = 0, DEFAULT_SEED
+    while k < n:
+        for _, table in family(seed):
+            if k >= n:
+                break
+            (folder / f"req_{k:03d}.json").write_text(json.dumps(table))
+            k += 1
+        seed += 1
+
+
+def cli(args: list[str], report: Path) -> tuple[float, dict]:
+    t0 = time.perf_counter()
+    proc = subprocess.run([ATUGV, *args, "--report", str(report)], cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode not in (0, 1) or not report.exists():
+        raise RuntimeError(f"{args}: exit {proc.returncode}: {proc.stderr[-800:]}")
+    return wall, json.loads(report.read_text())
+
+
+def overhead_per_task(door: Path, n: int) -> tuple[float, float, float]:
+    """(in process s/task, one-worker LocalCluster s/task, cluster start s) on ``n`` verifications."""
+    from planner.batch.dask_executor import DaskExecutor
+    from planner.batch.executor import InProcess
+    from planner.batch.tasks import VerifyJob, verify_task
+
+    jobs = [VerifyJob(str(door))] * n
+    t0 = time.perf_counter()
+    list(InProcess().run(verify_task, jobs))
+    local = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    with DaskExecutor.local(1) as ex:
+        start = time.perf_counter() - t0
+        list(ex.run(verify_task, jobs[:4]))  # warm: imports on the worker
+        t1 = time.perf_counter()
+        list(ex.run(verify_task, jobs))
+        dask = (time.perf_counter() - t1) / n
+    return local, dask, start
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="100 plans, 10 requests, no 124-cell plan (a CI-like check)")
+    ap.add_argument("--plans", type=int, default=None, help="plans verified per configuration (default 1000; quick 100)")
+    ap.add_argument("--requests", type=int, default=None, help="requests planned per configuration (default 100; quick 10)")
+    ap.add_argument("--runs", type=int, default=3, help="runs of the I/O timings (median)")
+    ap.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md alone")
+    args = ap.parse_args()
+    n_plans = args.plans or (100 if args.quick else 1000)
+    n_req = args.requests or (10 if args.quick else 100)
+    t_start, load_start = time.time(), load()
+
+    from conftest import free_port
+    from dask_support import dask_cluster
+
+    from planner.batch.executor import cpu_count
+
+    tmp = Path(tempfile.mkdtemp(prefix="atugv-scale-"))
+    door = tmp / "door.json"
+    subprocess.run([ATUGV, "plan", "door", "-o", str(door)], cwd=ROOT, check=True, capture_output=True)
+    lines = ["## Fleet scale (`bench/scale_bench.py`)", ""]
+    lines += io_section(door, not args.quick, args.runs)
+    print("\n".join(lines), flush=True)
+
+    make_plans(tmp / "plans", door, n_plans)
+    make_requests(tmp / "req", n_req)
+    local_s, dask_s, start_s = overhead_per_task(door, min(n_plans, 200))
+    rows = []
+    base = 1.0
+    with dask_cluster(free_port(), workers=2, log_dir=tmp) as address:
+        configs = [("in this process (`--jobs 1`)", ["--jobs", "1"]), ("LocalCluster, 2 workers (`--jobs 2`)", ["--jobs", "2"]),
+                   ("scheduler + 2 `dask worker` processes (`--scheduler`)", ["--scheduler", address])]
+        for what, argv, n in (("verify", ["verify", str(tmp / "plans")], n_plans), ("plan", ["plan", str(tmp / "req")], n_req)):
+            for label, extra in configs:
+                out = ["-o", str(tmp / f"out_{len(rows)}")] if what == "plan" else []
+                wall, rep = cli([*argv, *out, *extra], tmp / f"rep_{len(rows)}.json")
+                s = rep["summary"]
+                ok = s["passed"] if what == "verify" else s["planned"] + s["skipped"]
+                if extra == ["--jobs", "1"]:
+                    base = wall
+                rows.append(f"| {what} {n} | {label} | {wall:.1f} | {n / wall:.1f} | x{base / wall:.2f} | {ok}/{n} |")
+                print(rows[-1], flush=True)
+    size = door.stat().st_size
+    lines += ["", f"Batches through the command line (start-up included), {n_plans} door plans (hard links to one {size / 1e6:.2f} MB "
+              f"file) and {n_req} generated requests (bench/scenario_family.py, default planner); {cpu_count()} CPUs.", "",
+              "| batch | where | wall s | per second | speed-up vs this process | ok |", "|---|---|---:|---:|---:|---:|", *rows, "",
+              f"Dask per task (verification of the door plan, {min(n_plans, 200)} tasks, start-up excluded): {1e3 * local_s:.1f} ms in "
+              f"this process, {1e3 * dask_s:.1f} ms on a one-worker LocalCluster: {1e3 * (dask_s - local_s):.1f} ms of overhead per "
+              f"task (scheduling, the report's way back); the cluster started in {start_s:.1f} s. Bytes per task on the network "
+              f"with `--scheduler`: the plan file, {size / 1e6:.2f} MB out, its report (~4 kB) back; a planned door: the request "
+              f"(~2 kB, ~190 kB with a map grid) out, the plan ({size / 1e6:.2f} MB) back.",
+              "", f"Load average (1, 5, 15 min) at start {load_start}, at end {load()}; {time.strftime('%Y-%m-%d %H:%M')}; "
+              f"benchmark wall time {(time.time() - t_start) / 60:.1f} min."]
+    md = "\n".join(lines)
+    print(md)
+    if not args.no_write:
+        print(f"\nwrote section 'scale' of {update_section('scale', md)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Real Dask processes for the batch tests: a ``dask scheduler`` and ``dask worker`` processes on
+127.0.0.1 with free ports, BLAS/OpenMP pinned to one thread, always torn down; and a task that
+kills the worker running it (imported by the workers from this folder)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+HERE = Path(__file__).resolve().parent
+DASK = str(Path(sys.executable).parent / "dask")
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")]))
+    env.update(extra)
+    return env
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 20
+    for p in reversed(procs):
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+
+
+@contextmanager
+def dask_cluster(port: int, workers: int = 2, allowed_failures: int = 1, log_dir: Path | None = None) -> Iterator[str]:
+    """``tcp://127.0.0.1:PORT`` of a scheduler with ``workers`` worker processes (each under a
+    nanny, which restarts it when it dies), ready; every process ended on exit."""
+    address = f"tcp://127.0.0.1:{port}"
+    procs: list[subprocess.Popen] = []
+    logs = []
+
+    def start(args: list[str], name: str, **env: str) -> None:
+        out = open(log_dir / f"{name}.log", "wb") if log_dir is not None else subprocess.DEVNULL
+        if log_dir is not None:
+            logs.append(out)
+        procs.append(subprocess.Popen([DASK, *args], env=_env(**env), stdout=out, stderr=subprocess.STDOUT,
+                                      cwd=str(HERE.parent), start_new_session=True))
+
+    try:
+        start(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], "scheduler",
+              DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES=str(allowed_failures))
+        for k in range(workers):
+            start(["worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
+                   "--name", f"w{k}"], f"worker{k}")
+        from distributed import Client
+
+        with Client(address, timeout=120, set_as_default=False) as client:
+            client.wait_for_workers(workers, timeout=240)
+        yield address
+    finally:
+        _stop(procs)
+        for f in logs:
+            f.close()
+
+
+def worker_pids(address: str) -> list[int]:
+    """The pids of the worker processes (not their nannies)."""
+    from distributed import Client
+
+    with Client(address, timeout=60, set_as_default=False) as client:
+        return sorted(client.run(os.getpid).values())
+
+
+def die_on(item: str) -> str:
+    """A task: SIGKILLs the process running it when ``item`` is "poison", else echoes it."""
+    if item == "poison":
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(0.05)
+    return item
