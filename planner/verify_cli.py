@@ -122,7 +122,7 @@ def _reports(paths: list[Path], spec: Any, executor: Any) -> Iterator[Any]:
             yield VerifyJob(str(p), data, spec)
 
     for k, rep in executor.run(verify_task, jobs()):
-        yield unreadable(f"verification task failed: {rep.message}", str(paths[k])) if isinstance(rep, TaskError) else rep
+        yield unreadable(f"verification task failed: {rep.kind.value}: {rep.message}", str(paths[k])) if isinstance(rep, TaskError) else rep
 
 
 def _progress(reports: Iterator[Any], total: int, stream) -> Iterator[Any]:

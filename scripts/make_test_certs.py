@@ -10,6 +10,9 @@ writes into OUT_DIR (any folder, relative or absolute; created, mode 0700), with
 - ``ca.pem``/``ca.key``: a test certificate authority (EC P-256);
 - ``router.pem``/``router.key``: the router's certificate, subjectAltName = every ``--hosts``
   entry (DNS names and IP addresses), serverAuth;
+- ``dask.pem``/``dask.key``: the certificate of a Dask cluster's scheduler, workers and batch
+  clients (``atugv plan/verify --scheduler tls://…``, docs/verification.md), subjectAltName =
+  every ``--hosts`` entry, serverAuth and clientAuth;
 - ``<identity>.pem``/``<identity>.key`` per identity (planner, streamer, gateway, sim, monitor,
   and agentN and robotN for each powered cell N = 1..``--cells``): a client certificate whose
   common name is the identity (the router's access control binds subjects to it), clientAuth;
@@ -88,8 +91,9 @@ class _Authority:
             .sign(self.key, hashes.SHA256())
         )
 
-    def issue(self, cn: str, san: list[Any], server: bool) -> tuple[bytes, bytes]:
-        """(certificate PEM, PKCS#8 key PEM) for ``cn``: serverAuth or clientAuth."""
+    def issue(self, cn: str, san: list[Any], server: bool, client: bool | None = None) -> tuple[bytes, bytes]:
+        """(certificate PEM, PKCS#8 key PEM) for ``cn``: serverAuth, clientAuth (the default
+        for a non-server), or both (a Dask node listens and connects)."""
         from cryptography import x509
         from cryptography.hazmat.primitives import hashes, serialization
         from cryptography.hazmat.primitives.asymmetric import ec
@@ -97,7 +101,8 @@ class _Authority:
 
         key = ec.generate_private_key(ec.SECP256R1())
         now = dt.datetime.now(dt.timezone.utc)
-        usage = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+        client = not server if client is None else client
+        usage = [u for u, on in ((ExtendedKeyUsageOID.SERVER_AUTH, server), (ExtendedKeyUsageOID.CLIENT_AUTH, client)) if on]
         cert = (
             x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
             .issuer_name(self.cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
@@ -106,7 +111,7 @@ class _Authority:
             .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
                                          data_encipherment=False, key_agreement=True, key_cert_sign=False, crl_sign=False,
                                          encipher_only=False, decipher_only=False), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+            .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
             .add_extension(x509.SubjectAlternativeName(san), critical=False)
             .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(self.key.public_key()), critical=False)
@@ -152,6 +157,9 @@ def make(out: Path, hosts: list[str], cells: list[int], days: int, namespace_for
     cert, key = ca.issue("router", _san(hosts), server=True)
     _write_secret(out / "router.key", key)
     _write_secret(out / "router.pem", cert, 0o644)
+    cert, key = ca.issue("dask", _san(hosts), server=True, client=True)  # scheduler, workers and clients of a batch
+    _write_secret(out / "dask.key", key)
+    _write_secret(out / "dask.pem", cert, 0o644)
     idents = identities(cells)
     for ident in idents:
         from cryptography import x509

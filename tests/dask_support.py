@@ -38,10 +38,14 @@ def _stop(procs: list[subprocess.Popen]) -> None:
 
 
 @contextmanager
-def dask_cluster(port: int, workers: int = 2, allowed_failures: int = 1, log_dir: Path | None = None) -> Iterator[str]:
+def dask_cluster(port: int, workers: int = 2, allowed_failures: int = 1, log_dir: Path | None = None,
+                 tls: tuple[Path, Path, Path] | None = None) -> Iterator[str]:
     """``tcp://127.0.0.1:PORT`` of a scheduler with ``workers`` worker processes (each under a
-    nanny, which restarts it when it dies), ready; every process ended on exit."""
-    address = f"tcp://127.0.0.1:{port}"
+    nanny, which restarts it when it dies), ready; every process ended on exit. ``tls``: (CA,
+    certificate, key) of every node: ``tls://127.0.0.1:PORT``, encryption required."""
+    address = f"{'tls' if tls else 'tcp'}://127.0.0.1:{port}"
+    sec_args = [] if tls is None else ["--tls-ca-file", str(tls[0]), "--tls-cert", str(tls[1]), "--tls-key", str(tls[2])]
+    sec_env = {} if tls is None else {"DASK_DISTRIBUTED__COMM__REQUIRE_ENCRYPTION": "True"}
     procs: list[subprocess.Popen] = []
     logs = []
 
@@ -53,20 +57,29 @@ def dask_cluster(port: int, workers: int = 2, allowed_failures: int = 1, log_dir
                                       cwd=str(HERE.parent), start_new_session=True))
 
     try:
-        start(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], "scheduler",
-              DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES=str(allowed_failures))
+        start(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard", *sec_args]
+              + (["--protocol", "tls"] if tls else []), "scheduler",
+              DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES=str(allowed_failures), **sec_env)
         for k in range(workers):
             start(["worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
-                   "--name", f"w{k}"], f"worker{k}")
+                   "--name", f"w{k}", *sec_args], f"worker{k}", **sec_env)
         from distributed import Client
 
-        with Client(address, timeout=120, set_as_default=False) as client:
+        with Client(address, timeout=120, set_as_default=False, security=_security(tls)) as client:
             client.wait_for_workers(workers, timeout=240)
         yield address
     finally:
         _stop(procs)
         for f in logs:
             f.close()
+
+
+def _security(tls: tuple[Path, Path, Path] | None):
+    if tls is None:
+        return None
+    from distributed.security import Security
+
+    return Security(tls_ca_file=str(tls[0]), tls_client_cert=str(tls[1]), tls_client_key=str(tls[2]), require_encryption=True)
 
 
 def worker_pids(address: str) -> list[int]:

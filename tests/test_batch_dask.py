@@ -136,3 +136,27 @@ def test_a_task_that_kills_its_worker_every_time_is_reported_and_the_batch_goes_
     assert [results[k] for k in (0, 1, 3, 4)] == ["a", "b", "c", "d"]
     assert isinstance(results[2], TaskError) and results[2].kind is TaskErrorKind.KILLED_WORKER
     assert "killed its worker" in results[2].message
+
+
+def test_batch_verify_over_tls_and_plain_tcp_refused(plan_folder, tmp_path, capsys):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from make_test_certs import make
+
+    certs = tmp_path / "certs"
+    make(certs, ["localhost", "127.0.0.1"], [1], 1)
+    files = (certs / "ca.pem", certs / "dask.pem", certs / "dask.key")
+    port = free_port()
+    with dask_cluster(port, workers=1, tls=files) as address:
+        assert address.startswith("tls://")
+        tls = ["--tls-ca", str(files[0]), "--tls-cert", str(files[1]), "--tls-key", str(files[2])]
+        assert _verify(plan_folder, tmp_path / "local.json", "--jobs", "1") == 1
+        assert _verify(plan_folder, tmp_path / "tls.json", "--scheduler", address, *tls) == 1
+        assert _plans_of(tmp_path / "tls.json") == _plans_of(tmp_path / "local.json")
+        capsys.readouterr()
+        # the same scheduler without TLS: refused by it, a one-line error, exit 2
+        assert _verify(plan_folder, tmp_path / "plain.json", "--scheduler", f"tcp://127.0.0.1:{port}") == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "cannot reach" in err, err
+        assert not (tmp_path / "plain.json").exists()

@@ -42,7 +42,7 @@ class DaskExecutor:
 
         with dask.config.set({"distributed.scheduler.allowed-failures": settings.allowed_failures}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address=None, worker_dashboard_address=None, silence_logs=logging.ERROR,
+                                   dashboard_address="127.0.0.1:0", worker_dashboard_address=None, silence_logs=logging.ERROR,
                                    env=dict(WORKER_ENV))
             try:
                 client = Client(cluster, set_as_default=False)
