@@ -155,3 +155,28 @@ def test_plan_document_arrays(plan):
     assert s.coordinates().shape == (len(s.t), 6)
     assert np.array_equal(s.position(3), np.asarray(plan["samples"]["cells"]["3"]))
     assert math.isclose(s.times()[-1], doc.duration)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 14), st.integers(3, 400), st.integers(1, 40), st.integers(0, 2**31 - 1), st.floats(0.001, 0.5))
+def test_pruned_closest_pair_is_exactly_the_brute_force_one(cells, samples, block, seed, step):
+    from planner.verification.checks import _closest_pair, _closest_pair_all
+
+    rng = np.random.default_rng(seed)
+    p = np.cumsum(rng.normal(scale=step, size=(samples, cells, 2)), axis=0) + rng.uniform(-2, 2, size=(1, cells, 2))
+    if seed % 3 == 0:
+        p[samples // 2] = p[samples // 2 - 1]  # equal distances at two samples: the first is reported
+    ii, jj = np.triu_indices(cells, 1)
+    assert _closest_pair(p, ii, jj, block, chunk=64) == _closest_pair_all(p, ii, jj, chunk=1 << 30)
+
+
+def test_cell_distance_pruned_on_a_real_plan(plan):
+    from planner.verification import checks as ck
+    from planner.verification.samples import read_samples
+    from planner.verification.spec import spec_from_plan
+
+    spec = spec_from_plan(plan)
+    samples, _ = read_samples(plan, spec)
+    dense = ck.dense(samples)
+    tol = ck.Tolerances()
+    assert ck.check_cell_distance(spec, dense, tol, chunk=100, block=8) == ck.check_cell_distance(spec, dense, tol, chunk=1 << 40)

@@ -89,27 +89,68 @@ def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances) ->
                        f"largest |p_i - (Q(q) a_i + d)| = {worst:.3g} m", "m")
 
 
-def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int = 1 << 20) -> CheckResult:
-    """All pairs of cells at least 2 r apart (measured), on samples and midpoints."""
+def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int = 1 << 20, block: int = 64) -> CheckResult:
+    """All pairs of cells at least 2 r apart (measured), on samples and midpoints. Many pairs
+    over many samples (more than ``chunk`` distances) are pruned exactly first (``_closest_pair``)."""
     n = len(spec.cell_ids)
     ii, jj = np.triu_indices(n, 1)
     limit = 2 * spec.cell_radius
     if len(ii) == 0:
         return CheckResult("cell_distance", True, limit=limit, unit="m", message="a single cell")
-    step = max(1, chunk // len(ii))  # bounded memory for large vehicles: chunks of samples
-    best: tuple[float, int, int] = (math.inf, 0, 0)
-    for start in range(0, len(d.times), step):
-        x, y = d.positions[start:start + step, :, 0], d.positions[start:start + step, :, 1]
-        dx, dy = x[:, ii] - x[:, jj], y[:, ii] - y[:, jj]
-        d2 = dx * dx + dy * dy
-        im, ik = np.unravel_index(int(np.argmin(d2)), d2.shape)
-        if math.sqrt(d2[im, ik]) < best[0]:
-            best = (math.sqrt(d2[im, ik]), start + int(im), int(ik))
-    worst, m, k = best
+    if len(ii) * len(d.times) > chunk and len(d.times) > 2 * block:
+        worst, m, k = _closest_pair(d.positions, ii, jj, block, chunk)
+    else:
+        worst, m, k = _closest_pair_all(d.positions, ii, jj, chunk)
     ok = worst >= limit * (1 - tol.limit_rel)
     where = f"cells {spec.cell_ids[ii[k]]}-{spec.cell_ids[jj[k]]}"
     return CheckResult("cell_distance", bool(ok), worst, limit, float(d.times[m]), where,
                        f"closest pair {where}: {worst:.6g} m at t = {d.times[m]:.3f} s ({'>=' if ok else '<'} 2r = {limit:.6g} m)", "m")
+
+
+def _pair_d2(p: np.ndarray, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+    """Squared distances (M, K) of the pairs (ii, jj) of positions p (M, N, 2)."""
+    dx, dy = p[:, ii, 0] - p[:, jj, 0], p[:, ii, 1] - p[:, jj, 1]
+    return dx * dx + dy * dy
+
+
+def _closest_pair_all(p: np.ndarray, ii: np.ndarray, jj: np.ndarray, chunk: int, offset: int = 0) -> tuple[float, int, int]:
+    """(distance, sample, pair) of the closest pair over every sample: the first in (sample,
+    pair) order among equals; chunks of samples bound the memory."""
+    step = max(1, chunk // len(ii))
+    best: tuple[float, int, int] = (math.inf, 0, 0)
+    for start in range(0, len(p), step):
+        d2 = _pair_d2(p[start:start + step], ii, jj)
+        im, ik = np.unravel_index(int(np.argmin(d2)), d2.shape)
+        if math.sqrt(d2[im, ik]) < best[0]:
+            best = (math.sqrt(d2[im, ik]), offset + start + int(im), int(ik))
+    return best
+
+
+def _closest_pair(p: np.ndarray, ii: np.ndarray, jj: np.ndarray, block: int, chunk: int) -> tuple[float, int, int]:
+    """``_closest_pair_all``'s answer with most of the work skipped, exactly: samples in blocks
+    of ``block``; within a block every cell stays within r_i of where it was at the block's
+    first sample, so a pair's distance there is at least its distance at that sample less
+    r_i + r_j (triangle inequality). The smallest distance at the blocks' first samples, U,
+    bounds the answer from above; only the (block, pair)s whose lower bound is not above U
+    are measured on every sample (for a vehicle of 124 cells, a few % of them)."""
+    m_all = len(p)
+    anchors = np.arange(0, m_all, block)
+    pa = p[anchors]
+    r = np.maximum.reduceat(np.linalg.norm(p - np.repeat(pa, block, axis=0)[:m_all], axis=-1), anchors, axis=0)  # (A, N)
+    pair_step = max(1, chunk // len(anchors))
+    da = [np.sqrt(_pair_d2(pa, ii[k:k + pair_step], jj[k:k + pair_step])) for k in range(0, len(ii), pair_step)]
+    u = min(float(x.min()) for x in da)
+    slack = 1e-9 * (1.0 + u)  # round-off of the bound's three terms, far above it
+    cand = np.concatenate([x - r[:, ii[k:k + pair_step]] - r[:, jj[k:k + pair_step]] <= u + slack
+                           for x, k in zip(da, range(0, len(ii), pair_step), strict=True)], axis=1)  # (A, K)
+    best: tuple[float, int, int] = (math.inf, 0, 0)
+    for b in np.flatnonzero(cand.any(axis=1)):
+        ks = np.flatnonzero(cand[b])
+        start = int(anchors[b])
+        dist, m, c = _closest_pair_all(p[start:start + block], ii[ks], jj[ks], chunk, start)
+        if dist < best[0]:
+            best = (dist, m, int(ks[c]))
+    return best
 
 
 def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances, stencil=None) -> CheckResult:
