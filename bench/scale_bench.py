@@ -53,6 +53,9 @@ def median_rate(fn, n: int, runs: int, clock=time.perf_counter) -> float:
     return statistics.median(out)
 
 
+MEASURED: dict[str, float] = {}
+
+
 def io_section(door: Path, full: bool, runs: int) -> list[str]:
     import numpy as np
 
@@ -74,6 +77,7 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
     ]:
         wall = median_rate(fn, n, runs)
         cpu = median_rate(fn, n, runs, time.process_time)
+        MEASURED.setdefault("verify_cpu_s", 1.0 / cpu)
         rows.append(f"| {label} | {wall:.0f} | {cpu:.0f} |")
     lines = [f"Door plan: {size:.2f} MB of JSON, {len(table['samples']['t'])} samples, 7 cells; median of {runs} runs.", "",
              "| plan I/O | per second (wall) | per second of one core's CPU time |", "|---|---:|---:|", *rows]
@@ -192,6 +196,26 @@ def overhead_per_task(door: Path, n: int) -> tuple[float, float, float]:
     return local, dask, start
 
 
+def estimate(verify_s: float, plan_s: float, plan_bytes: int, overhead_s: float) -> list[str]:
+    """Where the bottleneck moves at 10 and 100 machines, from this run's numbers (assumptions:
+    docs/verification.md, "Where the bottleneck moves")."""
+    sched_s = max(overhead_s, 1e-3)  # the scheduler's share of a task: at least Dask's documented ~1 ms
+    link = {"1 GbE": 125e6, "10 GbE": 1.25e9}
+    rows = ["| machines (2 workers each) | job | workers' demand /s | client link: plans/s (1 GbE / 10 GbE) | scheduler: tasks/s | bottleneck |",
+            "|---:|---|---:|---:|---:|---|"]
+    for m in (1, 10, 100):
+        w = 2 * m
+        for job, t in (("verify", verify_s), ("plan", plan_s)):
+            demand = w / t
+            nets = [v / plan_bytes for v in link.values()]
+            cap = {"workers": demand, "1 GbE link": nets[0], "scheduler": 1 / sched_s}
+            neck = min(cap, key=lambda k: cap[k])
+            rows.append(f"| {m} | {job} | {demand:.0f} | {nets[0]:.0f} / {nets[1]:.0f} | {1 / sched_s:.0f} | {neck} |")
+    return ["Estimate from these numbers (plans travel with their tasks; per-task CPU: verification "
+            f"{1e3 * verify_s:.1f} ms, a plan {plan_s:.2f} s on a worker; {plan_bytes / 1e6:.2f} MB per plan on the network; "
+            f"scheduler {1e3 * sched_s:.2f} ms per task):", "", *rows]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 plans, 10 requests, no 124-cell plan (a CI-like check)")
@@ -235,6 +259,9 @@ def main() -> int:
                 rows.append(f"| {what} {n} | {label} | {wall:.1f} | {n / wall:.1f} | x{base / wall:.2f} | {ok}/{n} |")
                 print(rows[-1], flush=True)
     size = door.stat().st_size
+    planned = json.loads((tmp / "rep_3.json").read_text())["requests"]
+    plan_s = statistics.median([r["worker_s"] for r in planned if r["status"] == "planned"] or [0.5])
+    lines += ["", *estimate(MEASURED["verify_cpu_s"], plan_s, size, dask_s - local_s)]
     lines += ["", f"Batches through the command line (start-up included), {n_plans} door plans (hard links to one {size / 1e6:.2f} MB "
               f"file) and {n_req} generated requests (bench/scenario_family.py, default planner); {cpu_count()} CPUs.", "",
               "| batch | where | wall s | per second | speed-up vs this process | ok |", "|---|---|---:|---:|---:|---:|", *rows, "",

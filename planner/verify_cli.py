@@ -198,12 +198,17 @@ def run(args: argparse.Namespace) -> int:
         from planner.atomic import check_writable
 
         check_writable(args.report)
-    with executor_for(args, len(paths), BatchSettings().verify_min_tasks) as executor:
+    # a verification cannot crash this process: it runs the first plans while the cluster starts
+    import time
+
+    t0 = time.perf_counter()
+    with executor_for(args, len(paths), BatchSettings().verify_min_tasks, warm_up_here=True) as executor:
         done = list(_progress(_reports(paths, spec, executor), len(paths), sys.stderr))
+    run_info = {"where": executor.where, "in_this_process": getattr(executor, "in_client", None), "wall_s": round(time.perf_counter() - t0, 3)}
     order = {str(p): k for k, p in enumerate(paths)}
     reports = sorted(done, key=lambda r: order.get(str(r.path), len(order)))  # as given, whatever finished first
     summary = summarize(reports)
-    doc = {"schema": BATCH_SCHEMA, "summary": summary, "plans": [r.to_dict() for r in reports]}
+    doc = {"schema": BATCH_SCHEMA, "summary": summary, "run": run_info, "plans": [r.to_dict() for r in reports]}
     if args.report:
         from planner.atomic import write_json_atomic
 

@@ -19,6 +19,7 @@ DASK = str(Path(sys.executable).parent / "dask")
 
 def _env(**extra: str) -> dict[str, str]:
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION="1.0", DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED="False",
                PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")]))
     env.update(extra)
     return env
@@ -96,3 +97,8 @@ def die_on(item: str) -> str:
         os.kill(os.getpid(), signal.SIGKILL)
     time.sleep(0.05)
     return item
+
+
+def pid_of(item: str) -> int:
+    """A task: the pid of the process running it."""
+    return os.getpid()

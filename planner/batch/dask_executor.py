@@ -22,6 +22,9 @@ from planner.settings import BatchSettings
 
 # what the worker processes inherit (the nanny sets them before the worker starts)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# the embedded cluster's settings: one task at a time on a worker (a task that kills its worker
+# takes no other task's attempt with it); no statistical profiler sampling the solver's thread
+WORKER_CONFIG = {"distributed.scheduler.worker-saturation": 1.0, "distributed.worker.profile.enabled": False}
 
 
 class DaskExecutor:
@@ -40,7 +43,7 @@ class DaskExecutor:
         import dask
         from distributed import Client, LocalCluster
 
-        with dask.config.set({"distributed.scheduler.allowed-failures": settings.allowed_failures}):
+        with dask.config.set({"distributed.scheduler.allowed-failures": settings.allowed_failures, **WORKER_CONFIG}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                    dashboard_address="127.0.0.1:0", worker_dashboard_address=None, silence_logs=logging.ERROR,
                                    env=dict(WORKER_ENV))
@@ -133,3 +136,78 @@ def _outcome(fut: Any) -> Any:
 
 
 __all__ = ["DaskExecutor", "WORKER_ENV"]
+
+
+class WarmingUp:
+    """An embedded cluster started in the background: until it is up, this process runs the
+    tasks itself (a cluster takes seconds to start: the time of ~100 verifications), then the
+    cluster takes the rest. For tasks that cannot crash the process (verification); a batch
+    of plans starts its cluster before it runs anything."""
+
+    shares_files = True
+
+    def __init__(self, workers: int, settings: BatchSettings = BatchSettings()) -> None:
+        import threading
+
+        self._workers = workers
+        self._settings = settings
+        self._ready = threading.Event()
+        self._executor: DaskExecutor | None = None
+        self._error: BaseException | None = None
+        self.where = f"LocalCluster of {workers} worker processes"
+        self.in_client = 0  # tasks this process ran while the cluster started
+        self._thread = threading.Thread(target=self._start, name="atugv-cluster-start", daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        try:
+            self._executor = DaskExecutor.local(self._workers, self._settings)
+        except BaseException as exc:  # reported by run(): the batch goes on in this process
+            self._error = exc
+        finally:
+            self._ready.set()
+
+    @property
+    def workers(self) -> int:
+        return self._workers
+
+    def run(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+        source = iter(items)
+        k = 0
+        while not self._ready.is_set():
+            try:
+                item = next(source)
+            except StopIteration:
+                return
+            try:
+                result = fn(item)
+            except Exception as exc:
+                result = error_of(exc)
+            self.in_client += 1
+            yield k, result
+            k += 1
+        if self._executor is None:  # the cluster did not start: the rest here too, said once
+            import sys
+
+            print(f"atugv: warning: the embedded Dask cluster did not start ({one_line(str(self._error))}); "
+                  "going on in this process", file=sys.stderr, flush=True)
+            self.where = "this process (the cluster did not start)"
+            for j, item in enumerate(source, k):
+                try:
+                    yield j, fn(item)
+                except Exception as exc:
+                    yield j, error_of(exc)
+            return
+        for j, result in self._executor.run(fn, source):
+            yield k + j, result
+
+    def close(self) -> None:
+        self._thread.join()
+        if self._executor is not None:
+            self._executor.close()
+
+    def __enter__(self) -> "WarmingUp":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
