@@ -178,7 +178,7 @@ def cli(args: list[str], report: Path) -> tuple[float, dict]:
 
 def overhead_per_task(door: Path, n: int) -> tuple[float, float, float]:
     """(in process s/task, one-worker LocalCluster s/task, cluster start s) on ``n`` verifications."""
-    from planner.batch.dask_executor import DaskExecutor
+    from planner.batch.dask_executor import SATURATION_SHORT, DaskExecutor
     from planner.batch.executor import InProcess
     from planner.batch.tasks import VerifyJob, verify_task
 
@@ -187,7 +187,7 @@ def overhead_per_task(door: Path, n: int) -> tuple[float, float, float]:
     list(InProcess().run(verify_task, jobs))
     local = (time.perf_counter() - t0) / n
     t0 = time.perf_counter()
-    with DaskExecutor.local(1) as ex:
+    with DaskExecutor.local(1, saturation=SATURATION_SHORT) as ex:  # as atugv verify's
         start = time.perf_counter() - t0
         list(ex.run(verify_task, jobs[:4]))  # warm: imports on the worker
         t1 = time.perf_counter()
@@ -199,7 +199,7 @@ def overhead_per_task(door: Path, n: int) -> tuple[float, float, float]:
 def estimate(verify_s: float, plan_s: float, plan_bytes: int, overhead_s: float) -> list[str]:
     """Where the bottleneck moves at 10 and 100 machines, from this run's numbers (assumptions:
     docs/verification.md, "Where the bottleneck moves")."""
-    sched_s = max(overhead_s, 1e-3)  # the scheduler's share of a task: at least Dask's documented ~1 ms
+    sched_s = 1e-3  # the scheduler's cost of a task: Dask's documented ~1 ms (the measured overhead is latency, not its CPU)
     link = {"1 GbE": 125e6, "10 GbE": 1.25e9}
     rows = ["| machines (2 workers each) | job | workers' demand /s | client link: plans/s (1 GbE / 10 GbE) | scheduler: tasks/s | bottleneck |",
             "|---:|---|---:|---:|---:|---|"]
@@ -213,7 +213,7 @@ def estimate(verify_s: float, plan_s: float, plan_bytes: int, overhead_s: float)
             rows.append(f"| {m} | {job} | {demand:.0f} | {nets[0]:.0f} / {nets[1]:.0f} | {1 / sched_s:.0f} | {neck} |")
     return ["Estimate from these numbers (plans travel with their tasks; per-task CPU: verification "
             f"{1e3 * verify_s:.1f} ms, a plan {plan_s:.2f} s on a worker; {plan_bytes / 1e6:.2f} MB per plan on the network; "
-            f"scheduler {1e3 * sched_s:.2f} ms per task):", "", *rows]
+            f"scheduler {1e3 * sched_s:.2f} ms per task, Dask's figure; the overhead measured below is a task's latency):", "", *rows]
 
 
 def main() -> int:

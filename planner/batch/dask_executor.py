@@ -22,9 +22,11 @@ from planner.settings import BatchSettings
 
 # what the worker processes inherit (the nanny sets them before the worker starts)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-# the embedded cluster's settings: one task at a time on a worker (a task that kills its worker
-# takes no other task's attempt with it); no statistical profiler sampling the solver's thread
-WORKER_CONFIG = {"distributed.scheduler.worker-saturation": 1.0, "distributed.worker.profile.enabled": False}
+# the embedded cluster's settings: no statistical profiler sampling the solver's thread; by default
+# one task at a time on a worker (a task that kills its worker takes no other's attempt with it)
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+SATURATION_ONE = 1.0
+SATURATION_SHORT = 2.0  # short tasks that cannot crash (verification): the next waits on the worker, no idle round trip
 
 
 class DaskExecutor:
@@ -38,12 +40,14 @@ class DaskExecutor:
         self.settings = settings
 
     @classmethod
-    def local(cls, workers: int, settings: BatchSettings = BatchSettings()) -> "DaskExecutor":
-        """An embedded ``LocalCluster`` of ``workers`` processes on 127.0.0.1 (no dashboard)."""
+    def local(cls, workers: int, settings: BatchSettings = BatchSettings(), saturation: float = SATURATION_ONE) -> "DaskExecutor":
+        """An embedded ``LocalCluster`` of ``workers`` processes on 127.0.0.1 (no dashboard);
+        ``saturation``: tasks handed to a worker per thread (Dask's ``worker-saturation``)."""
         import dask
         from distributed import Client, LocalCluster
 
-        with dask.config.set({"distributed.scheduler.allowed-failures": settings.allowed_failures, **WORKER_CONFIG}):
+        with dask.config.set({"distributed.scheduler.allowed-failures": settings.allowed_failures,
+                              "distributed.scheduler.worker-saturation": saturation, **WORKER_CONFIG}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                    dashboard_address="127.0.0.1:0", worker_dashboard_address=None, silence_logs=logging.ERROR,
                                    env=dict(WORKER_ENV))
@@ -161,7 +165,7 @@ class WarmingUp:
 
     def _start(self) -> None:
         try:
-            self._executor = DaskExecutor.local(self._workers, self._settings)
+            self._executor = DaskExecutor.local(self._workers, self._settings, SATURATION_SHORT)
         except BaseException as exc:  # reported by run(): the batch goes on in this process
             self._error = exc
         finally:
