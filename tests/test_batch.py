@@ -50,6 +50,7 @@ def test_insecure_beyond_loopback_is_warned(capsys):
     (["plan", "door", "paper_simulation", "-o", "OUT", "--scheduler", "tcp://10.0.0.1:8786"], "beyond loopback without TLS"),
     (["plan", "door", "paper_simulation", "-o", "OUT", "--scheduler", "tcp://127.0.0.1:8786", "--jobs", "2"], "a --scheduler has its own"),
     (["plan", "REQ", "REQ2", "-o", "OUT"], "would both be written to"),
+    (["plan", "door", "--jobs", "2", "-o", "OUTFILE"], "names a file; give a folder"),
     (["verify", "PLANS", "--jobs", "0"], "--jobs: must be >= 1"),
 ])
 def test_batch_bad_arguments_exit_2_in_one_line(tmp_path, capsys, argv, match):
@@ -61,7 +62,7 @@ def test_batch_bad_arguments_exit_2_in_one_line(tmp_path, capsys, argv, match):
     plans = tmp_path / "plans"
     plans.mkdir()
     (plans / "p.json").write_text("{}")
-    subst = {"OUT": str(tmp_path / "out"), "REQ": str(req), "REQ2": str(tmp_path / "b"), "PLANS": str(plans)}
+    subst = {"OUT": str(tmp_path / "out"), "OUTFILE": str(tmp_path / "out" / "door.json"), "REQ": str(req), "REQ2": str(tmp_path / "b"), "PLANS": str(plans)}
     code = atugv_cli.main([subst.get(a, a) for a in argv])
     err = capsys.readouterr().err.strip()
     assert code == 2, err

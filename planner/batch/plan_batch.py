@@ -223,7 +223,10 @@ def run_plan_batch(args: Any) -> int:
         raise BadInput("--plot/--warm-start: only for a single request")
     out_dir = Path(args.output)
     if out_dir.exists() and not out_dir.is_dir():
-        raise BadInput(f"-o: '{out_dir}' is a file; several requests need a folder")
+        raise BadInput(f"-o: '{out_dir}' is a file; a batch writes its plans into a folder")
+    if not out_dir.exists() and out_dir.suffix == ".json":
+        raise BadInput(f"-o: a batch (several requests, --jobs, --scheduler or --report) writes into a folder, and '{out_dir}' "
+                       "names a file; give a folder")
     check_writable(out_dir / ".probe")
     if args.report:
         check_writable(args.report)
