@@ -119,7 +119,7 @@ def big_plan(out_dir: Path, np) -> list[str]:
     pv_orig = pv.verify_document
     pv.verify_document = timed("verify", pv.verify_document)
     t0 = time.perf_counter()
-    result = Planner().plan(request)
+    result = Planner().plan(request, time_limit_s=120.0)
     total = time.perf_counter() - t0
     solve.evaluate, solve.build_plan = orig[0], orig[1]
     solve.samples_as_lists = samples_as_lists
@@ -235,7 +235,7 @@ def main() -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="atugv-scale-"))
     door = tmp / "door.json"
-    subprocess.run([ATUGV, "plan", "door", "-o", str(door)], cwd=ROOT, check=True, capture_output=True)
+    subprocess.run([ATUGV, "plan", "door", "-o", str(door), "--time-limit", "120"], cwd=ROOT, check=True, capture_output=True)
     lines = ["## Fleet scale (`bench/scale_bench.py`)", ""]
     lines += io_section(door, not args.quick, args.runs)
     print("\n".join(lines), flush=True)
