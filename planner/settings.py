@@ -158,12 +158,17 @@ class BatchSettings:
     cluster ahead of the results, per worker thread (bounds the client's memory: a plan travels
     with its task to a remote cluster). ``allowed_failures``: how often a task may kill the
     worker running it before it is reported failed (the embedded cluster's; a remote
-    scheduler uses its own ``distributed.scheduler.allowed-failures``). ``connect_timeout_s``:
-    to reach a scheduler; ``worker_wait_s``: for its first worker."""
+    scheduler uses its own ``distributed.scheduler.allowed-failures``). ``verify_chunk``: plans
+    per verification task at most (a door plan takes ~15 ms to verify, a task costs the
+    cluster a few ms), fewer so that every worker gets some, and at most ``chunk_bytes`` of plans
+    when they travel with the task. ``connect_timeout_s``: to reach a scheduler;
+    ``worker_wait_s``: for its first worker."""
 
     verify_min_tasks: int = 64
     plan_min_tasks: int = 4
-    in_flight_per_worker: int = 4
+    in_flight_per_worker: int = 3
     allowed_failures: int = 2
+    verify_chunk: int = 16
+    chunk_bytes: int = 16 << 20
     connect_timeout_s: float = 10.0
     worker_wait_s: float = 60.0

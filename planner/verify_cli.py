@@ -105,24 +105,45 @@ def load_request_spec(spec: str):
 
 
 def _reports(paths: list[Path], spec: Any, executor: Any) -> Iterator[Any]:
-    """Reports in completion order; a plan travels as bytes to workers that do not share this
-    machine's files. A task the cluster gave up on is reported unreadable, naming why."""
+    """Reports in completion order, a few plans per task (``BatchSettings.verify_chunk``); a
+    plan travels as bytes to workers that do not share this machine's files. A task the
+    cluster gave up on makes each of its plans unreadable, naming why."""
     from planner.batch.executor import TaskError
-    from planner.batch.tasks import VerifyJob, verify_task
+    from planner.batch.tasks import VerifyJob, verify_chunk_task
+    from planner.settings import BatchSettings
     from planner.verification.report import unreadable
 
-    def jobs() -> Iterator[VerifyJob]:
-        for p in paths:
+    settings = BatchSettings()
+    size = max(1, min(settings.verify_chunk, len(paths) // (4 * max(1, executor.workers))))
+    chunks: list[list[int]] = []
+
+    def jobs() -> Iterator[list[VerifyJob]]:
+        chunk: list[VerifyJob] = []
+        members: list[int] = []
+        carried = 0
+        for k, p in enumerate(paths):
             data = None
             if not executor.shares_files:
                 try:
                     data = p.read_bytes()
                 except OSError:
                     pass  # the worker reports it unreadable, with the reason, from the path
-            yield VerifyJob(str(p), data, spec)
+            chunk.append(VerifyJob(str(p), data, spec))
+            members.append(k)
+            carried += len(data or b"")
+            if len(chunk) >= size or carried >= settings.chunk_bytes:
+                chunks.append(members)
+                yield chunk
+                chunk, members, carried = [], [], 0
+        if chunk:
+            chunks.append(members)
+            yield chunk
 
-    for k, rep in executor.run(verify_task, jobs()):
-        yield unreadable(f"verification task failed: {rep.kind.value}: {rep.message}", str(paths[k])) if isinstance(rep, TaskError) else rep
+    for c, reps in executor.run(verify_chunk_task, jobs()):
+        if isinstance(reps, TaskError):
+            yield from (unreadable(f"verification task failed: {reps.kind.value}: {reps.message}", str(paths[k])) for k in chunks[c])
+        else:
+            yield from reps
 
 
 def _progress(reports: Iterator[Any], total: int, stream) -> Iterator[Any]:

@@ -44,6 +44,12 @@ def verify_task(job: VerifyJob) -> Any:
         return unreadable(f"internal verifier error: {type(exc).__name__}: {exc}", job.path)
 
 
+def verify_chunk_task(jobs: list[VerifyJob]) -> list[Any]:
+    """The reports of several plans: one task for a few plans, so that a task's fixed cost on
+    the cluster (a few ms on an idle machine, tens of ms on a loaded one) is shared."""
+    return [verify_task(job) for job in jobs]
+
+
 class PlanStatusKind(str, Enum):
     """What became of one request of a batch."""
 
@@ -127,4 +133,4 @@ def plan_task(job: PlanJob) -> PlanOutcome:
                        time.perf_counter() - t0)
 
 
-__all__ = ["PlanJob", "PlanOutcome", "PlanStatusKind", "VerifyJob", "plan_task", "verify_task"]
+__all__ = ["PlanJob", "PlanOutcome", "PlanStatusKind", "VerifyJob", "plan_task", "verify_chunk_task", "verify_task"]
