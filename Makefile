@@ -39,6 +39,7 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/plan_bench.py
 	$(PY) bench/verify_bench.py
+	$(PY) bench/scale_bench.py
 	$(PY) bench/runtime_bench.py
 	$(PY) bench/codec_bench.py
 	$(PY) bench/serial_line_bench.py
