@@ -2,7 +2,7 @@
 
 Measures, in one run: ``verify_document`` in process (the checker alone), ``verify_file``
 (with JSON parsing), the ``atugv verify`` command with one process and with ``--jobs 2``
-(process start and spawn included), and a straightforward baseline of two checks (speed by a
+(process start and the embedded Dask cluster's start included), and a straightforward baseline of two checks (speed by a
 per-sample Python loop, corridor clearance by one shapely call per point) against the
 verifier's vectorized versions of the same checks. Medians of several runs; the section
 ``verify`` of bench/RESULTS.md is replaced.
@@ -143,7 +143,7 @@ def main() -> int:
             f"| `verify_document` (checker, in process) | {doc_rate:.0f} | all 14 checks, samples + midpoints |",
             f"| `verify_file` (JSON parse + checker) | {file_rate:.0f} | one process |",
             f"| `atugv verify DIR --jobs 1` | {cli1:.0f} | process start included |",
-            f"| `atugv verify DIR --jobs 2` | {cli2:.0f} | spawn pool, start included; x{cli2 / cli1:.2f} vs --jobs 1 |",
+            f"| `atugv verify DIR --jobs 2` | {cli2:.0f} | embedded Dask LocalCluster of 2 workers, start included; x{cli2 / cli1:.2f} vs --jobs 1 |",
             "",
             "Baseline measured in the same run (same plan, same result asserted equal):",
             "",

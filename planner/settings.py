@@ -162,7 +162,8 @@ class BatchSettings:
     per verification task at most (a door plan takes ~15 ms to verify, a task costs the
     cluster a few ms), fewer so that every worker gets some, and at most ``chunk_bytes`` of plans
     when they travel with the task. ``connect_timeout_s``: to reach a scheduler;
-    ``worker_wait_s``: for its first worker."""
+    ``worker_wait_s``: for its first worker; ``close_timeout_s``: for the embedded cluster to
+    stop (its workers are killed after it)."""
 
     verify_min_tasks: int = 64
     plan_min_tasks: int = 4
@@ -172,3 +173,4 @@ class BatchSettings:
     chunk_bytes: int = 16 << 20
     connect_timeout_s: float = 10.0
     worker_wait_s: float = 60.0
+    close_timeout_s: float = 30.0

@@ -13,6 +13,8 @@ A scheduler beyond loopback is reached only over TLS (``tls://``) or with ``inse
 from __future__ import annotations
 
 import logging
+import os
+import signal
 from typing import Any, Callable, Iterable, Iterator
 
 from planner.batch.address import TlsFiles, check_scheduler_address
@@ -115,17 +117,36 @@ class DaskExecutor:
                 self.client.cancel(rest)
 
     def close(self) -> None:
+        """Disconnect; an embedded cluster is stopped, and a worker process that did not stop
+        within ``close_timeout_s`` (a loaded machine) is killed: the batch's results stand."""
+        pids = [pid for n in (self.cluster.workers.values() if self.cluster is not None else ()) if (pid := getattr(n, "pid", None))]
         try:
-            self.client.close()
-        finally:
-            if self.cluster is not None:
-                self.cluster.close()
+            self.client.close(timeout=self.settings.close_timeout_s)
+        except Exception as exc:  # the results are in: a slow goodbye does not fail the batch
+            _warn(f"closing the Dask client: {type(exc).__name__}: {one_line(str(exc))}")
+        if self.cluster is None:
+            return
+        try:
+            self.cluster.close(timeout=self.settings.close_timeout_s)
+        except Exception as exc:
+            _warn(f"stopping the embedded Dask cluster: {type(exc).__name__}: {one_line(str(exc))}; its workers are killed")
+            for pid in pids:  # our own worker processes, by pid (still ours: not yet reaped)
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    pass
 
     def __enter__(self) -> "DaskExecutor":
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _warn(text: str) -> None:
+    import sys
+
+    print(f"atugv: warning: {text}", file=sys.stderr, flush=True)
 
 
 def _outcome(fut: Any) -> Any:
