@@ -143,7 +143,7 @@ def big_plan(out_dir: Path, np) -> list[str]:
     after = times.get("sampling", 0) + times.get("document", 0) + times.get("verify", 0) + times.get("lists", 0)
     return [f"124-cell scaled door ({n} samples, {size:.0f} MB of JSON): `Planner.plan` {total:.1f} s, of which after the solve "
             f"{after:.1f} s: sampling {times.get('sampling', 0):.2f} s, verification on arrays {times.get('verify', 0):.2f} s "
-            f"(the previous path, on lists: {old_verify:.2f} s), lists for the returned dict {times.get('lists', 0):.2f} s. "
+            f"(the same checks on the returned lists: {old_verify:.2f} s), lists for the returned dict {times.get('lists', 0):.2f} s. "
             f"The file: written in {t_write:.1f} s, read + verified in {t_read:.1f} s."]
 
 

@@ -24,9 +24,12 @@ from planner.settings import BatchSettings
 
 # what the worker processes inherit (the nanny sets them before the worker starts)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-# the embedded cluster's settings: no statistical profiler sampling the solver's thread; by default
-# one task at a time on a worker (a task that kills its worker takes no other's attempt with it)
-WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+# the embedded cluster's settings: nothing that wakes a worker's event loop tens of times a second
+# beside the solver's thread (the statistical profiler every 10 ms, the loop's own tick every
+# 20 ms, memory and system monitors: a door plan took 2.1 s on a worker with them, 0.7 s without);
+# by default one task at a time on a worker (a task that kills it takes no other's attempt with it)
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s",
+                 "distributed.worker.memory.monitor-interval": "1s", "distributed.admin.system-monitor.interval": "5s"}
 SATURATION_ONE = 1.0
 SATURATION_SHORT = 2.0  # short tasks that cannot crash (verification): the next waits on the worker, no idle round trip
 
