@@ -83,6 +83,9 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
              "| plan I/O | per second (wall) | per second of one core's CPU time |", "|---|---:|---:|", *rows]
     if full:
         lines += ["", *big_plan(out_dir, np)]
+    import shutil
+
+    shutil.rmtree(out_dir, ignore_errors=True)
     return lines
 
 
@@ -272,6 +275,9 @@ def main() -> int:
               f"(~2 kB, ~190 kB with a map grid) out, the plan ({size / 1e6:.2f} MB) back.",
               "", f"Load average (1, 5, 15 min) at start {load_start}, at end {load()}; {time.strftime('%Y-%m-%d %H:%M')}; "
               f"benchmark wall time {(time.time() - t_start) / 60:.1f} min."]
+    import shutil
+
+    shutil.rmtree(tmp, ignore_errors=True)
     md = "\n".join(lines)
     print(md)
     if not args.no_write:
