@@ -1,0 +1,106 @@
+"""Real Dask processes for the batch tests: a ``dask scheduler`` and ``dask worker`` processes on
+127.0.0.1 with free ports, BLAS/OpenMP pinned to one thread, always torn down; and a task that
+kills the worker running it (imported by the workers from this folder)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+HERE = Path(__file__).resolve().parent
+DASK = str(Path(sys.executable).parent / "dask")
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION="1.0", DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED="False",
+               DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL="1s", DASK_DISTRIBUTED__WORKER__MEMORY__MONITOR_INTERVAL="1s",
+               DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL="5s",
+               PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")]))
+    env.update(extra)
+    return env
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 20
+    for p in reversed(procs):
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+
+
+@contextmanager
+def dask_cluster(port: int, workers: int = 2, allowed_failures: int = 1, log_dir: Path | None = None,
+                 tls: tuple[Path, Path, Path] | None = None) -> Iterator[str]:
+    """``tcp://127.0.0.1:PORT`` of a scheduler with ``workers`` worker processes (each under a
+    nanny, which restarts it when it dies), ready; every process ended on exit. ``tls``: (CA,
+    certificate, key) of every node: ``tls://127.0.0.1:PORT``, encryption required."""
+    address = f"{'tls' if tls else 'tcp'}://127.0.0.1:{port}"
+    sec_args = [] if tls is None else ["--tls-ca-file", str(tls[0]), "--tls-cert", str(tls[1]), "--tls-key", str(tls[2])]
+    sec_env = {} if tls is None else {"DASK_DISTRIBUTED__COMM__REQUIRE_ENCRYPTION": "True"}
+    procs: list[subprocess.Popen] = []
+    logs = []
+
+    def start(args: list[str], name: str, **env: str) -> None:
+        out = open(log_dir / f"{name}.log", "wb") if log_dir is not None else subprocess.DEVNULL
+        if log_dir is not None:
+            logs.append(out)
+        procs.append(subprocess.Popen([DASK, *args], env=_env(**env), stdout=out, stderr=subprocess.STDOUT,
+                                      cwd=str(HERE.parent), start_new_session=True))
+
+    try:
+        start(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard", *sec_args]
+              + (["--protocol", "tls"] if tls else []), "scheduler",
+              DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES=str(allowed_failures), **sec_env)
+        for k in range(workers):
+            start(["worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
+                   "--name", f"w{k}", *sec_args], f"worker{k}", **sec_env)
+        from distributed import Client
+
+        with Client(address, timeout=120, set_as_default=False, security=_security(tls)) as client:
+            client.wait_for_workers(workers, timeout=240)
+        yield address
+    finally:
+        _stop(procs)
+        for f in logs:
+            f.close()
+
+
+def _security(tls: tuple[Path, Path, Path] | None):
+    if tls is None:
+        return None
+    from distributed.security import Security
+
+    return Security(tls_ca_file=str(tls[0]), tls_client_cert=str(tls[1]), tls_client_key=str(tls[2]), require_encryption=True)
+
+
+def worker_pids(address: str) -> list[int]:
+    """The pids of the worker processes (not their nannies)."""
+    from distributed import Client
+
+    with Client(address, timeout=60, set_as_default=False) as client:
+        return sorted(client.run(os.getpid).values())
+
+
+def die_on(item: str) -> str:
+    """A task: SIGKILLs the process running it when ``item`` is "poison", else echoes it."""
+    if item == "poison":
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(0.05)
+    return item
+
+
+def pid_of(item: str) -> int:
+    """A task: the pid of the process running it."""
+    return os.getpid()
