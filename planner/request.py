@@ -6,7 +6,7 @@ import copy
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from planner.schema import load_table_file
 from planner.settings import BOUNDS
 from planner.typed import convert
 from planner.vehicle import LIMIT_KEYS, Limits, Vehicle, load_vehicle
+
+if TYPE_CHECKING:
+    from planner.request_map import MapSource
 
 POSE_KEYS: tuple[str, ...] = PoseTable.__struct_fields__
 
@@ -202,6 +205,58 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     """Parse and validate a request table (from TOML or JSON). ``allow_paths=False`` (the
     service) takes the vehicle only as a shipped name or an inline table, and a map path only
     as a file inside ``map_dir`` (the service's maps folder; None: no map paths)."""
+    from planner.request_map import corridor_from_spec, map_spec
+
+    rt, vehicle, start, goal = _head(table, base_dir, where, allow_paths)
+    map_info = None
+    map_source = None
+    if rt.map is not None:
+        corridor_tables, map_info, map_source = corridor_from_spec(map_spec(rt.map), vehicle, start.translation(), _goal_d(goal),
+                                                                   base_dir, allow_paths, map_dir)
+    else:
+        corridor_tables = list(rt.corridor)
+    check_count(len(corridor_tables), BOUNDS.max_regions, "corridor", "regions")
+    corridor = tuple(region_from_table(r, k) for k, r in enumerate(corridor_tables))
+    check_extent([(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
+    return PlanRequest(
+        vehicle=vehicle,
+        start=start,
+        goal=goal,
+        corridor=corridor,
+        objective=rt.objective.minimize,
+        duration=rt.objective.duration,
+        source=copy.deepcopy(dict(table)),
+        map_info=map_info,
+        start_rate=_start_rate(rt.start_velocity, vehicle),
+        map_source=map_source,
+    )
+
+
+def check_request_table(table: Mapping[str, Any], *, allow_paths: bool = True, map_dir: Path | None = None) -> None:
+    """What ``request_from_table`` checks, in bounded work: a request with a map is checked up
+    to the map's header or its place in ``map_dir`` (``planner.request_map.check_map_spec``);
+    its decoding and the corridor search on it are left to ``request_from_table``."""
+    from planner.request_map import check_map_spec, map_spec
+
+    if not (isinstance(table, Mapping) and table.get("map") is not None):
+        request_from_table(table, allow_paths=allow_paths, map_dir=map_dir)
+        return
+    rt, vehicle, _start, goal = _head(table, None, "request", allow_paths)
+    _goal_d(goal)
+    _start_rate(rt.start_velocity, vehicle)
+    check_map_spec(map_spec(rt.map), allow_paths, map_dir)
+
+
+def _goal_d(goal: Pose) -> tuple[float, float]:
+    if goal.d is None:
+        raise BadInput("goal.d: required with a map (the route needs the goal's position)")
+    return goal.d
+
+
+def _head(table: Mapping[str, Any], base_dir: Path | None, where: str, allow_paths: bool
+          ) -> tuple[RequestTable, Vehicle, Pose, Pose]:
+    """The typed request, its vehicle and its start and goal poses, with every check that
+    needs no corridor (limits, strains, extents, objective; a map or a corridor, not both)."""
     if not isinstance(table, Mapping):
         raise BadInput(f"{where}: expected a table, got {type(table).__name__}")
     check_depth(table, where)
@@ -217,160 +272,19 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     start, goal = _wrapped(start, goal)
     _check_strains(start, vehicle, "start")
     _check_strains(goal, vehicle, "goal")
-    map_info = None
-    map_source = None
-    if rt.map is not None:
-        if rt.corridor:
-            raise BadInput("map: give a map or a corridor, not both")
-        corridor_tables, map_info, map_source = _corridor_from_map(rt, vehicle, start, goal, base_dir, allow_paths, map_dir)
-    else:
-        if not rt.corridor:
-            raise BadInput("corridor: need at least one region (or a map)")
-        corridor_tables = list(rt.corridor)
-    check_count(len(corridor_tables), BOUNDS.max_regions, "corridor", "regions")
-    corridor = tuple(region_from_table(r, k) for k, r in enumerate(corridor_tables))
-    check_extent([("start.d", start.translation())] + ([("goal.d", goal.d)] if goal.d is not None else [])
-                 + [(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
+    if rt.map is not None and rt.corridor:
+        raise BadInput("map: give a map or a corridor, not both")
+    if rt.map is None and not rt.corridor:
+        raise BadInput("corridor: need at least one region (or a map)")
+    check_extent([("start.d", start.translation())] + ([("goal.d", goal.d)] if goal.d is not None else []), vehicle)
     objective, duration = rt.objective.minimize, rt.objective.duration
-    start_rate = _start_rate(rt.start_velocity, vehicle)
     if objective is Objective.EFFORT:
         if duration is None:
             raise BadInput("objective.duration: required")
         check_duration(duration, "objective.duration")
     elif duration is not None:
         raise BadInput("objective.duration: only with minimize = \"effort\"")
-    return PlanRequest(
-        vehicle=vehicle,
-        start=start,
-        goal=goal,
-        corridor=corridor,
-        objective=objective,
-        duration=duration,
-        source=copy.deepcopy(dict(table)),
-        map_info=map_info,
-        start_rate=start_rate,
-        map_source=map_source,
-    )
-
-
-def _inline_grid(spec: Any) -> Any:
-    """The occupancy grid of an inline map (``map.image_base64``)."""
-    import base64
-    import binascii
-
-    from planner.occupancy import INLINE_MAX_PIXELS, decode_image, grid_from_values
-
-    if abs(spec.origin[2]) > 1e-9:
-        raise BadInput(f"map.origin: yaw {spec.origin[2]} rad: rotated maps are not supported (rotate the image)")
-    if not spec.free_thresh < spec.occupied_thresh:
-        raise BadInput(f"map: free_thresh {spec.free_thresh} must be below occupied_thresh {spec.occupied_thresh}")
-    try:
-        data = base64.b64decode(spec.image_base64, validate=True)
-    except (binascii.Error, ValueError):
-        raise BadInput("map.image_base64: not valid base64") from None
-    values, digest = decode_image(data, "map.image_base64", max_pixels=INLINE_MAX_PIXELS)
-    return grid_from_values(values, spec.resolution, (spec.origin[0], spec.origin[1]), negate=spec.negate,
-                            occupied_thresh=spec.occupied_thresh, free_thresh=spec.free_thresh, mode=spec.mode,
-                            unknown=spec.unknown, digest=digest, source="(inline map)")
-
-
-def _corridor_from_map(rt: RequestTable, vehicle: Vehicle, start: Pose, goal: Pose, base_dir: Path | None,
-                       allow_paths: bool, map_dir: Path | None = None) -> tuple[list[Any], dict[str, Any], "MapSource"]:
-    """The corridor tables found on the request's map, and what the plan records of the map."""
-    from planner.feasibility import narrowest_width
-    from planner.map_regions import corridor_from_map, settings_for
-    from planner.occupancy import load_any_map
-    from planner.request_model import MapTable
-
-    spec = rt.map if isinstance(rt.map, MapTable) else MapTable(path=str(rt.map))
-    if goal.d is None:
-        raise BadInput("goal.d: required with a map (the route needs the goal's position)")
-    if spec.image_base64 is not None:
-        grid = _inline_grid(spec)
-        path = None
-    else:
-        assert spec.path is not None
-        if not allow_paths:
-            if map_dir is None:
-                raise BadInput("map.path: this planner service has no maps folder; send the image inline "
-                               "(map.image_base64 with its resolution and origin)")
-            path = served_map_path(spec.path, map_dir)
-        else:
-            path = Path(spec.path)
-            if not path.is_absolute() and base_dir is not None:
-                path = base_dir / path
-        grid = load_any_map(path, unknown=spec.unknown)
-    w_min = narrowest_width(vehicle, vehicle.limits.clearance)
-    found = corridor_from_map(grid, start.translation(), goal.d, w_min, settings_for(vehicle))
-    base: dict[str, Any] = {"path": spec.path or "(inline)"}
-    if path is not None:
-        base["file"] = str(path.resolve())  # where the plot finds it again
-    base.update(digest=grid.digest, unknown=spec.unknown, min_width=w_min)
-    source = MapSource(grid, start.translation(), goal.d, w_min, settings_for(vehicle), base, (found.route,),
-                       (found.bottleneck[1],))
-    return _region_tables(found), source.record(found), source
-
-
-def _region_tables(found: Any) -> list[Any]:
-    from planner.request_model import RegionTable
-
-    return [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
-
-
-@dataclass(frozen=True, eq=False)
-class MapSource:
-    """The map a request's corridor was found on, kept to find the next best route when the
-    planner fails on the routes in ``routes`` (``planner.map_regions``). ``base``: what the
-    plan records of the map itself (path, file, digest, unknown, min_width)."""
-
-    grid: Any  # planner.occupancy.OccupancyGrid
-    start: tuple[float, float]
-    goal: tuple[float, float]
-    w_min: float
-    settings: Any  # planner.map_regions.RegionSettings
-    base: Mapping[str, Any]
-    routes: tuple[np.ndarray, ...]
-    bottlenecks: tuple[tuple[float, float], ...]  # per route, its narrowest place (m)
-
-    def record(self, found: Any) -> dict[str, Any]:
-        """The plan's ``map`` record of corridor ``found`` (route ``len(routes) - 1``)."""
-        return {**self.base, "bottleneck": {"width": found.bottleneck[0], "at": list(found.bottleneck[1])},
-                "overlaps": list(found.overlaps), "route_length": float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum()),
-                "route_index": len(self.routes) - 1}
-
-    def next_route(self, request: "PlanRequest") -> "PlanRequest | None":
-        """``request`` on the next best route, away from ``routes`` (None when there is none: no
-        corridor, or one through the narrowest place of a route already tried: where the
-        planner failed is most likely where the vehicle squeezes most, so a new route passes
-        elsewhere)."""
-        from planner.map_regions import corridor_from_map
-
-        try:
-            found = corridor_from_map(self.grid, self.start, self.goal, self.w_min, self.settings, avoid=self.routes)
-        except (BadInput, Infeasible):
-            return None
-        if any(float(np.min(np.linalg.norm(found.route - np.asarray(b), axis=1))) <= self.w_min for b in self.bottlenecks):
-            return None  # through a narrowest place already tried
-        source = replace(self, routes=(*self.routes, found.route), bottlenecks=(*self.bottlenecks, found.bottleneck[1]))
-        corridor = tuple(region_from_table(r, k) for k, r in enumerate(_region_tables(found)))
-        return replace(request, corridor=corridor, map_info=source.record(found), map_source=source)
-
-
-def served_map_path(name: str, map_dir: Path) -> Path:
-    """The file ``name`` (relative, e.g. ``depot.yaml``) inside the service's maps folder
-    ``map_dir``; BadInput naming ``map.path`` for an absolute name, one that leaves the folder,
-    or one that is not there (listing the maps it has)."""
-    given = Path(name)
-    root = Path(map_dir).resolve()
-    if given.is_absolute():
-        raise BadInput(f"map.path: '{name}': give a map of the service's maps folder by its name, not an absolute path")
-    path = (root / given).resolve()
-    if root not in path.parents:
-        raise BadInput(f"map.path: '{name}' is outside the service's maps folder")
-    if not path.is_file():
-        have = sorted(p.name for p in root.iterdir() if p.suffix in (".yaml", ".yml", ".toml", ".json")) if root.is_dir() else []
-        raise BadInput(f"map.path: '{name}' is not in the service's maps folder (it has: {', '.join(have) or 'none'})")
-    return path
+    return rt, vehicle, start, goal
 
 
 def load_request(path: str | Path) -> PlanRequest:
@@ -379,5 +293,5 @@ def load_request(path: str | Path) -> PlanRequest:
     return request_from_table(load_table_file(path), base_dir=path.parent)
 
 
-__all__ = ["Objective", "Pose", "PlanRequest", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS",
-           "START_CURRENT", "MeasuredStartNeeded", "served_map_path", "start_velocity_table", "start_pose", "wants_current_start", "with_start"]
+__all__ = ["Objective", "Pose", "PlanRequest", "check_request_table", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS",
+           "START_CURRENT", "MeasuredStartNeeded", "start_velocity_table", "start_pose", "wants_current_start", "with_start"]

@@ -130,7 +130,7 @@ class MapTable(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     path: Annotated[str, Meta(min_length=1)] | None = None
     image_base64: Annotated[str, Meta(min_length=1)] | None = None
-    resolution: Annotated[float, Meta(gt=0, le=100)] | None = None
+    resolution: Annotated[float, Meta(ge=1e-4, le=100)] | None = None  # m/pixel, as a map YAML's
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     negate: bool = False
     occupied_thresh: Annotated[float, Meta(ge=0, le=1)] = 0.65

@@ -137,12 +137,24 @@ class WorkBounds:
     max_duration_s: float = 3600.0  # a requested duration (minimum effort, --duration)
     max_extent: float = 1000.0  # coordinates within this many vehicle sizes (circumradius + r) of the origin
     max_json_depth: int = 64  # nesting of a request document
+    # maps: the memory a map may take to plan on (MB; the service's workers have --worker-memory-mb 6144 of address
+    # space) and the peak the pipeline takes per pixel (decoding, grid, clearance, route graph and search, measured
+    # by bench/map_memory_bench.py): the largest map is their quotient, checked from the image's header
+    map_memory_mb: int = 3072
+    map_bytes_per_pixel: int = 240
+    max_map_file_bytes: int = 256 << 20  # a map's image file (a PGM of the largest map is ~13 MB, a plain PGM ~4x that)
+    max_map_text_bytes: int = 1 << 20  # a map's YAML or floor-plan file
     # physical ranges of the limits (a vehicle's own; a request may only tighten them)
     v_max: tuple[float, float] = (1e-3, 20.0)  # m/s
     a_max: tuple[float, float] = (1e-3, 50.0)  # m/s^2
     elbow_rate_max: tuple[float, float] = (1e-3, 50.0)  # rad/s
     lambda_max: tuple[float, float] = (1.0, 2.0)
     clearance: tuple[float, float] = (0.0, 5.0)  # m
+
+    @property
+    def max_map_pixels(self) -> int:
+        """The largest map (pixels) the map memory allows."""
+        return (self.map_memory_mb << 20) // self.map_bytes_per_pixel
 
 
 BOUNDS = WorkBounds()
