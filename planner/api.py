@@ -60,6 +60,15 @@ class Planner:
         if not isinstance(request, PlanRequest):
             request = request_from_table(request)
         if method == "linear":
+            # the same checks as the optimal planners', before any method: a start outside its
+            # region is bad input (exit 2), a corridor too narrow infeasible (exit 3)
+            from planner.errors import Infeasible
+            from planner.feasibility import check_request
+
+            try:
+                check_request(request)
+            except Infeasible as exc:
+                return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
             return self._plan_linear(request, rate_hz, duration)
         from planner.settings import Quality
         from planner.solve import plan_optimal

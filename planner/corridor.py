@@ -43,6 +43,9 @@ class Region:
         return {"vertices": [list(p) for p in self.vertices]}
 
 
+MAX_COORD_M = 1e9  # m: any vertex beyond is refused before its geometry is computed
+
+
 def polygon_min_width(vertices: np.ndarray) -> float:
     """Smallest width (m) of the convex polygon with these vertices (either order)."""
     v = np.asarray(vertices, dtype=float)
@@ -69,6 +72,10 @@ def make_region(points: Sequence[tuple[float, float]], index: int) -> Region:
     v = np.array(points, dtype=float)
     if len(v) < 3:
         raise BadInput(f"{where}.vertices: need at least 3 vertices, got {len(v)}")
+    far = np.flatnonzero(~(np.abs(v) <= MAX_COORD_M).all(axis=1))
+    if len(far):  # beyond this the geometry below overflows (squared scales)
+        x, y = v[far[0]]
+        raise BadInput(f"{where}.vertices[{far[0]}]: ({x:g}, {y:g}) is beyond {MAX_COORD_M:g} m or not finite")
     area2 = float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
     scale = float(np.ptp(v, axis=0).max())
     if scale == 0 or abs(area2) < 1e-9 * scale * scale:

@@ -11,13 +11,28 @@ from typing import Any
 
 
 def _export(args: argparse.Namespace) -> int:
-    from planner.plan_document import read_plan
-    from planner.scene_mcap import export_plan
+    import signal
 
+    from planner.plan_document import read_plan
+    from planner.scene import frame_rate
+    from planner.scene_mcap import check_export_options, export_plan
+
+    check_export_options(args.rate, args.t0)  # before the plan is read
+    # SIGTERM and SIGHUP end the export as Ctrl-C does: the temporary file is removed (exit 130)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.default_int_handler)
     doc = read_plan(args.plan)
+    rate = frame_rate(doc, args.rate)
     n = export_plan(doc, args.out, rate_hz=args.rate, t0=args.t0)
-    print(f"atugv export: {n} messages, plan {doc.id} ({doc.duration:.2f} s) -> {args.out}", file=sys.stderr)
+    lowered = f", {rate:.3g} frames/s (at most {_frames(doc)} frames)" if rate < args.rate else ""
+    print(f"atugv export: {n} messages, plan {doc.id} ({doc.duration:.2f} s){lowered} -> {args.out}", file=sys.stderr)
     return 0
+
+
+def _frames(doc: Any) -> int:
+    from planner.scene import MAX_CELL_FRAMES, MAX_FRAMES
+
+    return min(MAX_FRAMES, MAX_CELL_FRAMES // max(1, len(doc.vehicle.ids)))
 
 
 def register(subparsers: Any) -> None:

@@ -174,7 +174,7 @@ def read_map_file(path: Path, where: str, max_bytes: int) -> bytes:
                 raise BadInput(f"{where}: {path} is not a regular file")
             if st.st_size > max_bytes:
                 raise BadInput(f"{where}: {path} is {st.st_size} bytes, more than the {max_bytes} a map file may have")
-            data = f.read(max_bytes + 1) or b""
+            data = f.read(min(st.st_size, max_bytes) + 1) or b""  # a read of n bytes allocates n first
     except OSError as exc:
         raise BadInput(f"{where}: cannot read {path}: {exc.strerror or exc}") from None
     if len(data) > max_bytes:  # grew while read

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -107,7 +108,6 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
     """The route's pixel centres (K, 2) (m) and its bottleneck (clearance x 2 m, at (x, y)).
     Steps within ``w_min`` of a route in ``avoid`` cost ``settings.avoid_penalty`` times more
     (the next best route, when the planner failed on those)."""
-    from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
     h, w = grid.shape
@@ -115,11 +115,14 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
         if not grid.is_free_at(x, y):
             raise BadInput(f"{name}.d ({x:.3f}, {y:.3f}): inside an obstacle or outside the map {grid.source}")
     free = ~grid.occupied
-    idx = -np.ones((h, w), dtype=np.int64)
-    idx[free] = np.arange(int(free.sum()))
+    n = int(free.sum())
+    idx = np.full((h, w), -1, dtype=np.int32 if n < 2**31 else np.int64)
+    idx[free] = np.arange(n, dtype=idx.dtype)
     # full cost beyond w_min of clearance (room to turn), up to 2x down to w_min / 2, squeeze_penalty below
-    penalty = np.where(clearance < w_min / 2, settings.squeeze_penalty,
-                       1.0 + np.clip((w_min - clearance) / w_min, 0.0, 1.0) * settings.prefer_clearance)
+    penalty = np.clip((w_min - clearance) / w_min, 0.0, 1.0)
+    penalty *= settings.prefer_clearance
+    penalty += 1.0
+    penalty[clearance < w_min / 2] = settings.squeeze_penalty
     if avoid:
         from scipy import ndimage
 
@@ -130,23 +133,16 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
             ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
             on_route[r[ok], c[ok]] = True
         near = ndimage.distance_transform_edt(~on_route) * grid.resolution < w_min
-        penalty = np.where(near, penalty * settings.avoid_penalty, penalty)
-    rows, cols, costs = [], [], []
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        here = (slice(max(0, -dr), h - max(0, dr)), slice(max(0, -dc), w - max(0, dc)))
-        there = (slice(max(0, dr), h + min(0, dr)), slice(max(0, dc), w + min(0, dc)))
-        ia, ib = idx[here], idx[there]
-        ok = (ia >= 0) & (ib >= 0)
-        step = math.hypot(dr, dc) * grid.resolution
-        rows.append(ia[ok])
-        cols.append(ib[ok])
-        costs.append(step * 0.5 * (penalty[here][ok] + penalty[there][ok]))
-    n = int(free.sum())
-    graph = coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+        penalty[near] *= settings.avoid_penalty
+        del near, on_route
+    graph = _step_graph(free, idx, penalty, grid.resolution)
+    del penalty
     sr, sc = grid.pixel(*start)
     gr, gc = grid.pixel(*goal)
     s, g = int(idx[sr, sc]), int(idx[gr, gc])
+    del idx
     dist, pred = dijkstra(graph, directed=False, indices=s, return_predecessors=True)
+    del graph
     if not math.isfinite(dist[g]):
         raise Infeasible(f"map {grid.source}: the goal ({goal[0]:.2f}, {goal[1]:.2f}) is not reachable from the start "
                          f"({start[0]:.2f}, {start[1]:.2f}) through free pixels")
@@ -162,6 +158,54 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
     inner = slice(1, -1) if len(cl) > 2 else slice(None)
     k = int(np.argmin(cl[inner])) + (1 if len(cl) > 2 else 0)
     return pts, (2.0 * float(cl[k]), (float(pts[k, 0]), float(pts[k, 1])))
+
+
+STEPS = ((0, 1), (1, 0), (1, 1), (1, -1))  # each pixel's steps to later pixels (row-major), one per neighbour pair
+
+
+def _step_graph(free: np.ndarray, idx: np.ndarray, penalty: np.ndarray, resolution: float) -> Any:
+    """The (N, N) CSR matrix of the steps between 8-connected free pixels (N of them, numbered
+    ``idx`` in row-major order), each from the earlier pixel to the later one, costing its
+    length (m) times the mean ``penalty`` of its two pixels; within a row in ``STEPS`` order (the
+    matrix a COO of the steps per direction would give), built in place: about 52 bytes per
+    pixel, no COO copy."""
+    from scipy.sparse import csr_matrix
+
+    h, w = free.shape
+    n = int(free.sum())
+    has = []
+    for dr, dc in STEPS:
+        here = (slice(0, h - dr), slice(max(0, -dc), w - max(0, dc)))
+        there = (slice(dr, h), slice(max(0, dc), w + min(0, dc)))
+        mask = np.zeros((h, w), dtype=bool)
+        mask[here] = free[here] & free[there]
+        has.append(mask[free])  # (N,): the pixel has this step
+        del mask
+    counts = np.zeros(n, dtype=np.int8)
+    for m in has:
+        counts += m
+    itype = np.int32 if 4 * n < 2**31 else np.int64
+    indptr = np.zeros(n + 1, dtype=itype)
+    np.cumsum(counts, out=indptr[1:])
+    del counts
+    nnz = int(indptr[-1])
+    indices = np.empty(nnz, dtype=itype)
+    data = np.empty(nnz, dtype=float)
+    slot = indptr[:-1].copy()  # the next free place of each row
+    for (dr, dc), m in zip(STEPS, has, strict=True):
+        here = (slice(0, h - dr), slice(max(0, -dc), w - max(0, dc)))
+        there = (slice(dr, h), slice(max(0, dc), w + min(0, dc)))
+        ok = free[here] & free[there]
+        pos = slot[m]
+        indices[pos] = idx[there][ok]
+        cost = penalty[here][ok]
+        cost += penalty[there][ok]
+        cost *= math.hypot(dr, dc) * resolution * 0.5
+        data[pos] = cost
+        slot[m] += 1
+        del ok, pos, cost
+    del slot, has
+    return csr_matrix((data, indices, indptr), shape=(n, n))
 
 
 def blocked_squares(grid: OccupancyGrid) -> np.ndarray:

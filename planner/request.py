@@ -216,8 +216,9 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     else:
         corridor_tables = list(rt.corridor)
     check_count(len(corridor_tables), BOUNDS.max_regions, "corridor", "regions")
+    # the vertices as given, before their geometry (a corridor at 1e300 m overflowed in it)
+    check_extent([(f"corridor[{i}].vertices[{k}]", v) for i, r in enumerate(corridor_tables) for k, v in enumerate(r.vertices)], vehicle)
     corridor = tuple(region_from_table(r, k) for k, r in enumerate(corridor_tables))
-    check_extent([(f"corridor[{r.index}].vertices[{k}]", v) for r in corridor for k, v in enumerate(r.vertices)], vehicle)
     return PlanRequest(
         vehicle=vehicle,
         start=start,

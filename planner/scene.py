@@ -197,22 +197,38 @@ class PlanSampler:
 
     def __init__(self, doc: PlanDocument) -> None:
         self.doc = doc
-        self.t = doc.samples.times() - doc.samples.times()[0]
-        self.positions = {c: doc.samples.position(c) for c in doc.vehicle.ids}
-        self.q = doc.samples.coordinates()
+        times = doc.samples.times()
+        self.t = np.ascontiguousarray(times - times[0])
+        # contiguous columns: np.interp copies a strided one on every call (O(samples) per frame:
+        # an export of a 200 000-sample plan ran over 300 s)
+        self._xy = {c: (np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]))
+                    for c, p in ((c, doc.samples.position(c)) for c in doc.vehicle.ids)}
+        self._sigma_r = np.ascontiguousarray(doc.samples.coordinates()[:, 2])
 
     def at(self, t: float) -> dict[int, XY]:
-        return {c: (float(np.interp(t, self.t, p[:, 0])), float(np.interp(t, self.t, p[:, 1]))) for c, p in self.positions.items()}
+        return {c: (float(np.interp(t, self.t, x)), float(np.interp(t, self.t, y))) for c, (x, y) in self._xy.items()}
 
     def sigma_r(self, t: float) -> float:
-        return float(np.interp(t, self.t, self.q[:, 2]))
+        return float(np.interp(t, self.t, self._sigma_r))
+
+
+MAX_FRAMES = 20_000  # vehicle frames of an animation (16 min at 20 Hz): a longer plan is shown at a lower rate
+MAX_CELL_FRAMES = 2_000_000  # frames x cells (the work and size of an animation grow with both)
+
+
+def frame_rate(doc: PlanDocument, rate_hz: float) -> float:
+    """The animation's frame rate (Hz): ``rate_hz``, lowered so that a plan has at most
+    ``MAX_FRAMES`` frames and ``MAX_CELL_FRAMES`` cell frames (what a viewer can show)."""
+    frames = min(MAX_FRAMES, MAX_CELL_FRAMES // max(1, len(doc.vehicle.ids)))
+    return min(rate_hz, frames / doc.duration) if doc.duration > 0 else rate_hz
 
 
 def plan_animation(doc: PlanDocument, rate_hz: float = 20.0, t0: float = 0.0,
                    style: SceneStyle = STYLE) -> Iterable[tuple[str, float, object]]:
     """The plan as a scene animation: (topic, time s, message) in time order from ``t0``: the
     corridor once, then the vehicle at ``rate_hz`` over the plan's duration (with its cell
-    frames), the final shape as a ghost, and one log line per phase."""
+    frames; at most ``frame_rate``), the final shape as a ghost, and one log line per phase."""
+    rate_hz = frame_rate(doc, rate_hz)
     sampler = PlanSampler(doc)
     yield TOPIC_CORRIDOR, t0, corridor_update(doc, t0, style)
     yield TOPIC_LOG, t0, log_message(t0, "info", f"plan {doc.id}: {doc.vehicle.name}, {doc.method}, {doc.status.value}, "
@@ -246,6 +262,6 @@ TOPIC_SCHEMAS: dict[str, Any] = {
 }
 
 
-__all__ = ["FRAME", "PlanSampler", "STYLE", "SceneStyle", "TOPIC_CORRIDOR", "TOPIC_DESIRED", "TOPIC_LOG", "TOPIC_SCHEMAS", "TOPIC_TF",
+__all__ = ["FRAME", "MAX_CELL_FRAMES", "MAX_FRAMES", "PlanSampler", "frame_rate", "STYLE", "SceneStyle", "TOPIC_CORRIDOR", "TOPIC_DESIRED", "TOPIC_LOG", "TOPIC_SCHEMAS", "TOPIC_TF",
            "TOPIC_VEHICLE", "cell_transforms", "corridor_update", "log_message", "markers_entity", "plan_animation", "timestamp",
            "vehicle_entity", "walls"]

@@ -56,6 +56,18 @@ class ExportSettings:
     t0: float = 0.0
 
 
+MAX_T0 = 4e9  # UNIX s (year 2096): the animation's nanosecond times stay within 64 bits
+
+
+def check_export_options(rate_hz: float, t0: float) -> None:
+    """``BadInput`` naming the flag for a frame rate outside (0, 1000] Hz or a start time
+    outside [0, ``MAX_T0``] UNIX s (NaN and infinities included)."""
+    if not (isinstance(rate_hz, (int, float)) and 0 < rate_hz <= 1000):
+        raise BadInput(f"--rate: must be in (0, 1000] Hz, got {rate_hz}")
+    if not (isinstance(t0, (int, float)) and 0 <= t0 <= MAX_T0):
+        raise BadInput(f"--t0: must be a UNIX time in [0, {MAX_T0:g}] s (0: plan time), got {t0}")
+
+
 def export_plan(plan: PlanDocument, out: str | Path, *, rate_hz: float = ExportSettings.rate_hz, t0: float = ExportSettings.t0) -> int:
     """Write ``plan`` as a Foxglove scene animation to ``out`` (MCAP, atomic), its clock starting
     at ``t0`` (UNIX s; 0: plan time); the number of messages written."""
@@ -63,10 +75,7 @@ def export_plan(plan: PlanDocument, out: str | Path, *, rate_hz: float = ExportS
 
     from planner.scene import plan_animation
 
-    if not (rate_hz > 0 and rate_hz <= 1000):
-        raise BadInput(f"--rate: must be in (0, 1000] Hz, got {rate_hz}")
-    if not t0 >= 0:
-        raise BadInput(f"--t0: must be >= 0 (UNIX s), got {t0}")
+    check_export_options(rate_hz, t0)
     out = check_writable(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
@@ -88,4 +97,4 @@ def export_plan(plan: PlanDocument, out: str | Path, *, rate_hz: float = ExportS
     return channels.count
 
 
-__all__ = ["ExportSettings", "FoxgloveChannels", "export_plan"]
+__all__ = ["ExportSettings", "FoxgloveChannels", "MAX_T0", "check_export_options", "export_plan"]

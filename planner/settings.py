@@ -141,7 +141,7 @@ class WorkBounds:
     # space) and the peak the pipeline takes per pixel (decoding, grid, clearance, route graph and search, measured
     # by bench/map_memory_bench.py): the largest map is their quotient, checked from the image's header
     map_memory_mb: int = 3072
-    map_bytes_per_pixel: int = 240
+    map_bytes_per_pixel: int = 160
     max_map_file_bytes: int = 256 << 20  # a map's image file (a PGM of the largest map is ~13 MB, a plain PGM ~4x that)
     max_map_text_bytes: int = 1 << 20  # a map's YAML or floor-plan file
     # physical ranges of the limits (a vehicle's own; a request may only tighten them)

@@ -10,11 +10,16 @@ is UNIX s, ``request`` the query payload as received (JSON), ``plan`` the served
 (JSON, exactly as replied). Serving the same plan id again replaces the row (the id is a hash
 of the request and the samples, so the plan is the same; the newer copy may carry a newer
 ``verification``). A quota (rows, bytes) deletes the oldest plans in the same transaction as
-the insert that exceeds it.
+the insert that exceeds it. The byte quota bounds what is on disk: after every insert the WAL
+is checkpointed and truncated and the freed pages returned (``auto_vacuum = INCREMENTAL``), and
+older plans go until the database, its WAL and its shared-memory index fit in the quota; a
+plan larger than the quota by itself is refused (``SolverFailure``), never stored. During an
+insert the WAL holds that plan once more.
 """
 
 from __future__ import annotations
 
+import os
 import queue
 import sqlite3
 import threading
@@ -23,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from planner.errors import BadInput
+from planner.errors import BadInput, SolverFailure
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS plans (
@@ -55,6 +60,10 @@ class PlanArchive:
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         try:
             self._db = sqlite3.connect(self.path, isolation_level=None)
+            # before the first table: deleted plans give their pages back to the file system
+            self._db.execute("PRAGMA auto_vacuum=INCREMENTAL")
+            if self._db.execute("PRAGMA auto_vacuum").fetchone()[0] != 2 and max_bytes is not None:
+                self._db.execute("VACUUM")  # an archive made before: converted once
             mode = self._db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute(_SCHEMA)
@@ -63,13 +72,40 @@ class PlanArchive:
         self.journal_mode = str(mode).lower()
 
     def insert(self, plan_id: str, request: str, plan: bytes, created: float) -> None:
-        """Store one plan in its own transaction (replaces a row with the same id)."""
+        """Store one plan in its own transaction (replaces a row with the same id); then,
+        with a byte quota, fit the files on disk in it (the oldest plans go first)."""
+        size = len(plan) + len(request.encode("utf-8"))
+        if self.max_bytes is not None and size > self.max_bytes:
+            raise SolverFailure(f"plan {plan_id} is {size} bytes with its request, more than the archive quota of "
+                                f"{self.max_bytes} bytes (atugv serve --archive-max-bytes); not archived, not served")
         with _transaction(self._db):
             self._db.execute(
                 "INSERT OR REPLACE INTO plans (plan_id, created, request, plan) VALUES (?, ?, ?, ?)",
                 (plan_id, float(created), request, sqlite3.Binary(plan)),
             )
             self._enforce_quota(plan_id)
+        if self.max_bytes is not None and self.path != ":memory:":
+            self._fit_on_disk(plan_id)
+
+    def disk_bytes(self) -> int:
+        """Bytes of the database file, its WAL and its shared-memory index on disk."""
+        return sum(os.path.getsize(p) for p in (self.path, self.path + "-wal", self.path + "-shm") if os.path.exists(p))
+
+    def _fit_on_disk(self, keep: str) -> None:
+        """Checkpoint and truncate the WAL, give freed pages back, and delete the oldest plans
+        (never ``keep``) until ``disk_bytes`` is within ``max_bytes``."""
+        assert self.max_bytes is not None
+        while True:
+            self._db.executescript("PRAGMA incremental_vacuum;")  # run to the end (execute() steps it once: one page)
+            self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            if self.disk_bytes() <= self.max_bytes:
+                return
+            row = self._db.execute("SELECT plan_id FROM plans WHERE plan_id != ? ORDER BY created, plan_id LIMIT 1",
+                                   (keep,)).fetchone()
+            if row is None:
+                return  # only the new plan is left: within the quota by itself, over it by SQLite's pages
+            with _transaction(self._db):
+                self._db.execute("DELETE FROM plans WHERE plan_id = ?", (row[0],))
 
     def _enforce_quota(self, keep: str) -> None:
         """Delete the oldest plans (never ``keep``, the one just stored) until the archive is

@@ -247,6 +247,8 @@ def register(subparsers: Any) -> None:
                    help="the plan to draw (default: an armed plan is fetched from the service's archive)")
     p.add_argument("--key-expr", default="atugv/**", metavar="KEYEXPR", help="what to record (default atugv/**)")
     p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (CDR, ros2msg schemas)")
+    p.add_argument("--recover", action="store_true",
+                   help="record nothing: finish the partial file a killed or full-disk recording of -o left, then exit")
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)

@@ -38,6 +38,7 @@ def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0, nice: int
         limit = int(memory_mb) << 20
         _, hard = resource.getrlimit(resource.RLIMIT_AS)
         resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
+    _WORKER["memory_mb"] = memory_mb
     _WORKER["planner"] = Planner()
     _WORKER["verify"] = None  # the independent verifier (tests may put a stand-in here)
     _WORKER["barrier"] = barrier
@@ -90,8 +91,12 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
         time_limit_s = left if time_limit_s is None else min(time_limit_s, left)
 
     planner = _WORKER["planner"]
-    parsed = request_from_table(request, allow_paths=False, map_dir=None if map_dir is None else Path(map_dir))
-    result = planner.plan(parsed, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
+    try:  # the map (decoding, route, regions) is parsed here, in the worker, under its memory limit
+        parsed = request_from_table(request, allow_paths=False, map_dir=None if map_dir is None else Path(map_dir))
+        result = planner.plan(parsed, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
+    except MemoryError:
+        raise SolverFailure(f"the planner worker ran out of memory ({_WORKER.get('memory_mb') or 'no'} MB limit, "
+                            "atugv serve --worker-memory-mb)") from None
     if result.status is PlanStatus.INFEASIBLE:
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:

@@ -3,8 +3,11 @@
 The same file as the demo's ``run.mcap`` (``runtime.runlog``): every ``atugv/**`` message in
 JSON, the Foxglove scene, and with ``--ros2`` the robots' ROS 2 CDR topics. The plan of the
 scene comes from ``--plan`` or, when a plan is armed, from the service's archive. Written
-under a temporary name (kill-safe, ``recover_runlog``) and renamed on a clean stop. Exit
-codes: 0 recorded, 2 bad input (output not writable, bad plan or flags).
+under a temporary name (kill-safe, ``recover_runlog``; ``--recover`` finishes such a file) and
+renamed on a clean stop. A write that fails (a full disk) is said at once and stops the
+recording: the whole records written so far are ended and put at ``-o`` (exit 2). Exit
+codes: 0 recorded (or recovered), 2 bad input (output not writable, bad plan or flags,
+nothing to recover) or a failed write.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any
 
 def run_record(args: Any) -> int:
     from planner.atomic import check_writable
+    from planner.errors import one_line
     from planner.plan_document import read_plan
     from runtime.agent import wait_for_termination
     from runtime.ros2_profile import settings_from_args as ros2_settings_from_args
@@ -23,20 +27,43 @@ def run_record(args: Any) -> int:
     from runtime.zenoh_bridge import observer_settings_from_args, open_session
 
     out = check_writable(args.out)
+    if getattr(args, "recover", False):
+        return _recover(out)
     plan = read_plan(args.plan) if args.plan is not None else None
     ros2 = ros2_settings_from_args(args) if args.ros2 else None
+    stop = threading.Event()
+
+    def failed(exc: BaseException) -> None:  # the writer thread: say so at once, stop
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else one_line(str(exc))
+        print(f"atugv record: error: cannot write {logger.tmp}: {why}; stopping", file=sys.stderr, flush=True)
+        stop.set()
+
     with open_session(observer_settings_from_args(args)) as session:
-        logger = RunLogger(session, out, key_expr=args.key_expr, ros2=ros2).start()
+        logger = RunLogger(session, out, key_expr=args.key_expr, ros2=ros2, on_error=failed).start()
         try:
             if plan is not None:
                 logger.set_plan(plan)
             print(f"atugv record: recording {args.key_expr}{' and the ROS 2 topics' if ros2 else ''} to {out}; Ctrl-C to stop",
                   file=sys.stderr, flush=True)
-            wait_for_termination(threading.Event())
+            wait_for_termination(stop)
         finally:
             logger.close()
     print(f"atugv record: {logger.count} messages and {logger.scene_count} scene messages in {out}"
           + (f" ({logger.skipped} undecodable payloads left out)" if logger.skipped else ""), file=sys.stderr, flush=True)
+    return 0
+
+
+def _recover(out: Any) -> int:
+    from planner.errors import BadInput
+    from runtime.runlog import partial_runlogs, recover_runlog
+
+    kept = recover_runlog(out)
+    if kept is None:
+        why = "it exists" if out.exists() else f"no partial file .{out.name}.*.tmp beside it"
+        if partial_runlogs(out) and out.exists():
+            why += " (move it away to recover the partial file beside it)"
+        raise BadInput(f"--recover: nothing to recover for {out}: {why}")
+    print(f"atugv record: recovered {kept} messages into {out}", file=sys.stderr, flush=True)
     return 0
 
 

@@ -25,7 +25,7 @@ import json
 import os
 import struct
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from planner.errors import BadInput
 
@@ -91,6 +91,8 @@ class McapSink:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._seq = 0
+        self.file.flush()
+        self.good = self.file.tell()  # bytes on disk that are whole records (after the last flush)
 
     def raw(self, topic: str, message_encoding: str, schema: tuple[str, str, bytes], data: bytes, log_ns: int, publish_ns: int) -> None:
         ch = self._channels.get(topic)
@@ -108,12 +110,40 @@ class McapSink:
 
     def idle(self) -> None:
         self.file.flush()  # to the OS: survives a kill of this process
+        self.good = self.file.tell()
+
+    def salvage(self) -> bool:
+        """After a failed write (a full disk): close the file, cut it back to its whole
+        records and end it (``DataEnd``, ``Footer``, magic: 50 bytes, in room the cut freed);
+        whether it is now a complete (unchunked, unindexed) MCAP file."""
+        try:
+            self.file.close()  # flushing the rest may fail again: the file is closed anyway
+        except OSError:
+            pass
+        name = self.file.name
+        try:
+            os.truncate(name, self.good)
+            with open(name, "ab") as f:
+                f.write(_MCAP_END)
+                f.flush()
+                os.fsync(f.fileno())
+            return True
+        except OSError:
+            try:
+                os.truncate(name, self.good)
+            except OSError:
+                pass
+            return False
 
     def finish(self) -> None:
         self.writer.finish()
         self.file.flush()
         os.fsync(self.file.fileno())
         self.file.close()
+
+
+# an MCAP file's end without a summary: DataEnd (crc 0: not computed), Footer (no summary), magic
+_MCAP_END = (b"\x0f" + struct.pack("<QI", 4, 0) + b"\x02" + struct.pack("<QQQI", 20, 0, 0, 0) + b"\x89MCAP0\r\n")
 
 
 class RunLogger:
@@ -123,8 +153,10 @@ class RunLogger:
     fetched from the service's archive."""
 
     def __init__(self, session: Any, path: str | Path, key_expr: str = "atugv/**", flush_s: float = 0.2, *, scene: bool = True,
-                 ros2: "Ros2Settings | None" = None, scene_settings: "SceneSettings | None" = None) -> None:
+                 ros2: "Ros2Settings | None" = None, scene_settings: "SceneSettings | None" = None,
+                 on_error: "Callable[[BaseException], None] | None" = None) -> None:
         self.path = Path(path)
+        self.on_error = on_error  # told at once when writing fails (a full disk); logging stops there
         self.flush_s = flush_s
         self.key_expr = key_expr
         self.session = session
@@ -153,8 +185,14 @@ class RunLogger:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._sink = McapSink(open(self._tmp, "wb"))
         scene = LiveScene(self._scene_settings or SceneSettings()) if self._scene else None
-        self._tap = ZenohTap(self.session, self._sink, key_expr=self.key_expr, scene=scene, ros2=self._ros2, flush_s=self.flush_s).start()
+        self._tap = ZenohTap(self.session, self._sink, key_expr=self.key_expr, scene=scene, ros2=self._ros2, flush_s=self.flush_s,
+                             on_error=self.on_error).start()
         return self
+
+    @property
+    def tmp(self) -> Path:
+        """The file being written (renamed to ``path`` when the logger closes)."""
+        return self._tmp
 
     def set_plan(self, plan: Any) -> None:
         if self._tap is not None:
@@ -168,6 +206,8 @@ class RunLogger:
         self._sink = None
         try:
             tap.close()
+        except OSError as exc:  # writing failed (a full disk): keep what was written
+            return self._salvage(sink, exc)
         except BaseException:
             sink.finish()
             self._tmp.unlink(missing_ok=True)
@@ -178,6 +218,26 @@ class RunLogger:
         os.replace(done, self.path)
         self._tmp.unlink()
         return self.path
+
+    def _salvage(self, sink: McapSink, exc: OSError) -> Path:
+        """The file after a failed write: its whole records ended as a complete MCAP file at
+        ``path`` (chunked when the disk has room for that, else as written); ``BadInput``
+        saying what was kept, or where the partial file is when not even its end fits."""
+        why = exc.strerror or str(exc)
+        if not sink.salvage():
+            raise BadInput(f"{self.path}: cannot write ({why}); the messages up to then are in {self._tmp} (unfinished: "
+                           f"free some space, then `atugv record --recover -o {self.path}`)")
+        done = self.path.with_name(f".{self.path.name}.{os.getpid()}.chunked")
+        try:
+            kept: int | None = _transcode(self._tmp, done, "atugv runlog")
+            self._tmp.unlink()
+        except OSError:  # no room for a chunked copy: the ended file as written
+            done.unlink(missing_ok=True)
+            done, kept = self._tmp, None
+        os.chmod(done, 0o644)
+        os.replace(done, self.path)
+        raise BadInput(f"{self.path}: cannot write ({why}); recording stopped, "
+                       + (f"{kept} messages" if kept is not None else "the messages up to then") + f" kept in {self.path}")
 
     def __enter__(self) -> "RunLogger":
         return self.start()

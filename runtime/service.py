@@ -583,11 +583,14 @@ def validate_query(payload: bytes, mocap: Any = None, measure: Any = None, map_d
     format, the sample rate, and the request with its work bounds — a vehicle by name or inline
     table only, never a path on this machine. ``start = "current"`` is replaced by the pose
     fitted to the motion capture in ``mocap`` (a ``runtime.measured_state.MocapCache``; without
-    one it is refused). Nothing is solved."""
+    one it is refused). Nothing is solved, and a map is only checked as far as bounded work
+    goes (``planner.request.check_request_table``: its header, its place in ``map_dir``): it
+    is decoded and routed in a worker, under the queue, the client's share and the worker's
+    memory limit."""
     import dataclasses
 
     from planner.bounds import check_rate
-    from planner.request import request_from_table, wants_current_start
+    from planner.request import check_request_table, wants_current_start
 
     parsed = PlanQuery.from_bytes(payload)
     check_rate(parsed.rate_hz, "rate_hz")
@@ -599,7 +602,7 @@ def validate_query(payload: bytes, mocap: Any = None, measure: Any = None, map_d
         cell, res = fit.worst
         log.info("start = current: fitted %s (worst cell %d at %.3f m)", fit.pose.to_dict(), cell, res)
         parsed = dataclasses.replace(parsed, request=request)
-    request_from_table(parsed.request, allow_paths=False, map_dir=map_dir)
+    check_request_table(parsed.request, allow_paths=False, map_dir=map_dir)
     return parsed
 
 

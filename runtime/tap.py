@@ -18,7 +18,7 @@ import queue
 import re
 import threading
 import time
-from typing import Any, Mapping, Protocol
+from typing import Any, Callable, Mapping, Protocol
 
 from planner.errors import AtugvError
 from planner.plan_document import PlanDocument
@@ -55,8 +55,11 @@ class ZenohTap:
     """Samples of ``session`` to ``sink`` (and through ``scene``); ``start()``/``close()``."""
 
     def __init__(self, session: Any, sink: Sink, *, key_expr: str = "atugv/**", scene: LiveScene | None = None,
-                 ros2: Ros2Settings | None = None, fetch_plans: bool = True, flush_s: float = 0.2) -> None:
+                 ros2: Ros2Settings | None = None, fetch_plans: bool = True, flush_s: float = 0.2,
+                 on_error: Callable[[BaseException], None] | None = None) -> None:
         self.session, self.sink, self.key_expr = session, sink, key_expr
+        self.on_error = on_error  # told at once when the sink fails (e.g. a full disk); the tap then stops taking samples
+        self.failed = threading.Event()
         self.scene, self.ros2, self.fetch_plans, self.flush_s = scene, ros2, fetch_plans, flush_s
         self.count = 0  # samples given to the sink
         self.skipped = 0  # payloads neither a JSON object nor a ROS 2 message
@@ -82,10 +85,14 @@ class ZenohTap:
         self._queue.put(("plan", PlanDocument.of(plan), time.time_ns()))
 
     def _on_sample(self, sample: Any) -> None:
+        if self.failed.is_set():
+            return
         self._queue.put(("json", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
     def _on_ros2(self, name: str, msgtype: str):
         def cb(sample: Any) -> None:
+            if self.failed.is_set():
+                return
             self._queue.put(("cdr", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), name, msgtype))
 
         return cb
@@ -164,8 +171,11 @@ class ZenohTap:
                     th = threading.Thread(target=self._fetch, args=(wanted,), name="tap-fetch", daemon=True)
                     self._fetching[wanted] = th
                     th.start()
-        except BaseException as exc:  # surfaced by close()
+        except BaseException as exc:  # surfaced by close(), and told at once to on_error
             self.error = exc
+            self.failed.set()
+            if self.on_error is not None:
+                self.on_error(exc)
 
     def close(self) -> None:
         """Stop taking samples, drain the queue, wait for the worker (raises its error)."""

@@ -203,19 +203,34 @@ def secured(config: Any, endpoints: Sequence[str]) -> bool:
     return mtls or bool(usrpwd.get("dictionary_file") or usrpwd.get("user"))
 
 
+def multicast_scouting(config: Any) -> bool:
+    """Whether ``config`` scouts by UDP multicast (Zenoh's default when
+    ``scouting/multicast/enabled`` is not set: 224.0.0.224:7446 on every interface, answering
+    and connecting to the peers and routers it finds there)."""
+    return json.loads(config.get_json("scouting/multicast/enabled")) is not False
+
+
 def check_exposure(config: Any, insecure: bool) -> None:
-    """Refuse to listen beyond loopback without TLS and authentication unless ``insecure``
+    """Refuse to listen beyond loopback without TLS and authentication, or to scout by
+    multicast (a plain peer on the network would be found and connected), unless ``insecure``
     (then warn once on stderr)."""
     import sys
 
     exposed = exposed_listen(config)
-    if not exposed or secured(config, exposed):
+    open_listen = bool(exposed) and not secured(config, exposed)
+    scouting = multicast_scouting(config)
+    if not open_listen and not scouting:
         return
+    what = []
+    if open_listen:
+        what.append(f"listening on {', '.join(exposed)} without TLS and authentication")
+    if scouting:
+        what.append("multicast scouting (scouting/multicast/enabled is not false: Zenoh's default, UDP 224.0.0.224:7446)")
     if not insecure:
-        raise BadInput(f"zenoh: listening on {', '.join(exposed)} without TLS and authentication would let anyone on the "
-                       "network command the robots; use the secure configuration (configs/zenoh/secure_router.json5, "
-                       "docs/runtime.md), listen on 127.0.0.1, or pass --insecure")
-    print(f"atugv: warning: --insecure: listening on {', '.join(exposed)} without TLS and authentication", file=sys.stderr, flush=True)
+        raise BadInput(f"zenoh: {' and '.join(what)} would let anyone on the network command the robots; use the secure "
+                       "configuration (configs/zenoh/secure_router.json5, docs/runtime.md), listen on 127.0.0.1 with "
+                       "scouting: { multicast: { enabled: false } }, or pass --insecure")
+    print(f"atugv: warning: --insecure: {' and '.join(what)}", file=sys.stderr, flush=True)
 
 
 @contextmanager
