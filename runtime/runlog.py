@@ -91,8 +91,6 @@ class McapSink:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._seq = 0
-        self.file.flush()
-        self.good = self.file.tell()  # bytes on disk that are whole records (after the last flush)
 
     def raw(self, topic: str, message_encoding: str, schema: tuple[str, str, bytes], data: bytes, log_ns: int, publish_ns: int) -> None:
         ch = self._channels.get(topic)
@@ -110,7 +108,6 @@ class McapSink:
 
     def idle(self) -> None:
         self.file.flush()  # to the OS: survives a kill of this process
-        self.good = self.file.tell()
 
     def salvage(self) -> bool:
         """After a failed write (a full disk): close the file, cut it back to its whole
@@ -121,8 +118,9 @@ class McapSink:
         except OSError:
             pass
         name = self.file.name
+        good = whole_records(name)
         try:
-            os.truncate(name, self.good)
+            os.truncate(name, good)
             with open(name, "ab") as f:
                 f.write(_MCAP_END)
                 f.flush()
@@ -130,10 +128,25 @@ class McapSink:
             return True
         except OSError:
             try:
-                os.truncate(name, self.good)
+                os.truncate(name, good)
             except OSError:
                 pass
             return False
+
+
+def whole_records(path: str | Path) -> int:
+    """The length (bytes) of the longest prefix of an unchunked MCAP file that ends with a
+    whole record (a record is its opcode, its uint64 length and that many bytes)."""
+    size = os.path.getsize(path)
+    pos = 8  # the magic
+    with open(path, "rb") as f:
+        while pos + 9 <= size:
+            f.seek(pos + 1)
+            (length,) = struct.unpack("<Q", f.read(8))
+            if pos + 9 + length > size:
+                break
+            pos += 9 + length
+    return min(pos, size)
 
     def finish(self) -> None:
         self.writer.finish()

@@ -8,7 +8,9 @@ Targets: ``serial`` (firmware_iface.codec.StreamDecoder, fed in two chunks), ``w
 runtime.wire message and the planner query's PlanQuery, from bytes), ``agent`` (the agent's
 setpoint/pose/arm/abort callbacks, then one control step: the command must be finite, within
 v_max, and zero unless tracking), ``plan`` (a JSON plan document to the streamer's checks and
-schedule). The contract of each: a typed ``BadInput`` (or a counted drop) or a valid result,
+schedule), ``request`` (plan queries through the service's validation), ``map`` (bytes as a map
+image and as a map's YAML), ``inline_map`` (bytes as a query's inline map, through the service's
+validation and the worker's parse), ``export`` (``atugv export``'s --rate and --t0). The contract of each: a typed ``BadInput`` (or a counted drop) or a valid result,
 never another exception. An input that breaks it is written to
 ``tests/regressions/atheris/<target>/<sha1>.bin`` (replayed by tests/test_fuzz_regressions.py)
 and the run stops with exit 1. atheris is optional (``pip install atheris``); the test suite
@@ -120,7 +122,66 @@ def target_request(data: bytes) -> None:
         pass
 
 
-TARGETS = {"serial": target_serial, "wire": target_wire, "agent": target_agent, "plan": target_plan, "request": target_request}
+def target_map(data: bytes) -> None:
+    """Map bytes: as an image (``decode_levels``: header, format, decoding), and as the map's
+    YAML naming a valid image beside it (``load_map``): a ``BadInput`` or a grid."""
+    import tempfile
+    from pathlib import Path
+
+    from planner.errors import BadInput
+    from planner.map_image import decode_levels
+    from planner.occupancy import load_map
+
+    try:
+        decode_levels(data, "map")
+    except BadInput:
+        pass
+    with tempfile.TemporaryDirectory() as d:
+        (Path(d) / "m.pgm").write_bytes(b"P5\n4 4\n255\n" + bytes([254] * 16))
+        (Path(d) / "m.yaml").write_bytes(data)
+        try:
+            load_map(Path(d) / "m.yaml")
+        except BadInput:
+            pass
+
+
+def target_inline_map(data: bytes) -> None:
+    """An inline map of a plan query: the bytes as the image, through the service's
+    validation (``validate_query``) and the worker's parse (``request_from_table``)."""
+    import base64
+
+    from planner.errors import AtugvError
+    from planner.request import request_from_table
+    from runtime.service import validate_query
+    from runtime.wire import PlanQuery
+
+    request = {"vehicle": "four_cell", "start": {"d": [0.5, 0.5]}, "goal": {"d": [1.0, 0.5]},
+               "map": {"image_base64": base64.b64encode(data).decode(), "resolution": 0.05}}
+    for check in (lambda: validate_query(PlanQuery(request).to_bytes()), lambda: request_from_table(request, allow_paths=False)):
+        try:
+            check()
+        except AtugvError:
+            pass
+
+
+def target_export(data: bytes) -> None:
+    """``atugv export``'s --rate and --t0 as two doubles: refused naming the flag, or accepted."""
+    import struct
+
+    from planner.errors import BadInput
+    from planner.scene_mcap import check_export_options
+
+    rate, t0 = struct.unpack("<dd", (data + bytes(16))[:16])
+    try:
+        check_export_options(rate, t0)
+    except BadInput as exc:
+        assert str(exc).startswith(("--rate: ", "--t0: "))
+        return
+    assert 0 < rate <= 1000 and 0 <= t0 <= 4e9
+
+
+TARGETS = {"serial": target_serial, "wire": target_wire, "agent": target_agent, "plan": target_plan, "request": target_request,
+           "map": target_map, "inline_map": target_inline_map, "export": target_export}
 
 SEEDS = {
     "serial": [b"\x00\x05\x01\x02\x05\x00", b"\x02\x01\x00"],
@@ -129,6 +190,11 @@ SEEDS = {
     "agent": [b'\x02{"plan_id":"P","t_start":1.5}\n\x00{"plan_id":"P","seq":0,"t_exec":1.0,"p":[0,0],"v":[0,0],"a":[0,0]}',
               b'\x01{"t":1.0,"p":[0,0],"yaw":0}'],
     "plan": [b'{"id":"0123456789abcdef","status":"optimal","samples":{"t":[0,1],"rate_hz":1},"vehicle":{"cells":[]}}'],
+    "request": [b'{"vehicle":"four_cell","goal":{"d":[1,0]},"corridor":[{"vertices":[[-2,-2],[2,-2],[2,2],[-2,2]]}],"method":"linear"}'],
+    "map": [b"P5\n4 4\n255\n" + bytes([254] * 16), b"image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n",
+            b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\x00\x00\x00\x04\x00\x00\x00\x04\x08\x00\x00\x00\x00"],
+    "inline_map": [b"P5\n40 30\n255\n" + bytes([254] * 1200), b"P2\n2 2\n255\n254 254 254 254\n"],
+    "export": [bytes(16), b"\x00\x00\x00\x00\x00\x004@" + bytes(8)],
 }
 
 
@@ -157,6 +223,8 @@ def run(target: str, runs: int, seed: int) -> int:
         import firmware_iface.codec  # noqa: F401
         import runtime.agent  # noqa: F401
         import runtime.streamer  # noqa: F401
+        import planner.map_image  # noqa: F401
+        import planner.occupancy  # noqa: F401
         import runtime.wire  # noqa: F401
     import tempfile
 
