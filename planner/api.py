@@ -60,13 +60,13 @@ class Planner:
         if not isinstance(request, PlanRequest):
             request = request_from_table(request)
         if method == "linear":
-            # the same checks as the optimal planners', before any method: a start outside its
-            # region is bad input (exit 2), a corridor too narrow infeasible (exit 3)
+            # the checks every method shares, as the optimal planners make them: a start outside
+            # its region is bad input (exit 2), one within the clearance of the walls infeasible (3)
             from planner.errors import Infeasible
-            from planner.feasibility import check_request
+            from planner.feasibility import check_endpoints
 
             try:
-                check_request(request)
+                check_endpoints(request)
             except Infeasible as exc:
                 return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
             return self._plan_linear(request, rate_hz, duration)

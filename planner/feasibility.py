@@ -162,6 +162,19 @@ def _check_goal_translation(request: PlanRequest) -> None:
         raise BadInput(f"goal.d = ({g.d[0]:.3f}, {g.d[1]:.3f}) is outside the last region corridor[{last.index}] by {over:.3f} m{where}")
 
 
+def check_endpoints(request: PlanRequest) -> None:
+    """The checks every method shares (the linear baseline as the optimal planners): the start
+    inside the first region with its clearance (``BadInput`` / ``Infeasible``, as in
+    ``check_request``), a complete goal inside some region (the baseline has one phase over the
+    whole corridor; the optimal planners want it in the last, ``check_request``)."""
+    _check_pose(request.start, "start", request, request.corridor[0])
+    if request.goal.is_complete:
+        outside = [_disks_outside(request.goal, request, r, 0.0) for r in request.corridor]
+        if all(outside):
+            cell, by = min((o for o in outside if o is not None), key=lambda o: o[1])
+            raise BadInput(f"goal: cell {cell} is outside every region of the corridor (by {by:.3f} m at least)")
+
+
 def check_request(request: PlanRequest) -> None:
     """Raise ``BadInput`` for a start/goal outside its region, ``Infeasible`` for a region or an
     overlap of consecutive regions too narrow for the vehicle with its clearance (m) to the

@@ -12,7 +12,7 @@ import numpy as np
 
 from planner.bounds import check_count, check_depth, check_duration, check_extent, check_limits, check_tightened, wrap
 from planner.corridor import Region, region_from_table
-from planner.errors import BadInput, Infeasible
+from planner.errors import BadInput
 from planner.kinematics import COORD_NAMES, q_matrix
 from planner.request_model import Objective, PoseTable, RequestTable, StartVelocityTable
 from planner.schema import load_table_file

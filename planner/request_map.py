@@ -75,6 +75,7 @@ def inline_grid(spec: MapTable) -> Any:
     from planner.occupancy import INLINE_MAX_PIXELS, grid_from_values
 
     decoded = decode_levels(_inline_bytes(spec), "map.image_base64", max_pixels=INLINE_MAX_PIXELS)
+    assert spec.resolution is not None  # MapTable requires it with image_base64
     return grid_from_values(decoded.levels, spec.resolution, (spec.origin[0], spec.origin[1]), negate=spec.negate,
                             occupied_thresh=spec.occupied_thresh, free_thresh=spec.free_thresh, mode=spec.mode,
                             unknown=spec.unknown, digest=decoded.digest, source="(inline map)", scale=decoded.scale)

@@ -133,6 +133,12 @@ class McapSink:
                 pass
             return False
 
+    def finish(self) -> None:
+        self.writer.finish()
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.file.close()
+
 
 def whole_records(path: str | Path) -> int:
     """The length (bytes) of the longest prefix of an unchunked MCAP file that ends with a
@@ -147,12 +153,6 @@ def whole_records(path: str | Path) -> int:
                 break
             pos += 9 + length
     return min(pos, size)
-
-    def finish(self) -> None:
-        self.writer.finish()
-        self.file.flush()
-        os.fsync(self.file.fileno())
-        self.file.close()
 
 
 # an MCAP file's end without a summary: DataEnd (crc 0: not computed), Footer (no summary), magic

@@ -221,10 +221,10 @@ def run(target: str, runs: int, seed: int) -> int:
 
     with atheris.instrument_imports():
         import firmware_iface.codec  # noqa: F401
-        import runtime.agent  # noqa: F401
-        import runtime.streamer  # noqa: F401
         import planner.map_image  # noqa: F401
         import planner.occupancy  # noqa: F401
+        import runtime.agent  # noqa: F401
+        import runtime.streamer  # noqa: F401
         import runtime.wire  # noqa: F401
     import tempfile
 
