@@ -69,7 +69,16 @@ def measure_pipeline(n: int) -> dict:
     import base64
     import resource
 
-    import planner.map_regions  # noqa: F401  (imports before the baseline)
+    # every module the pipeline loads, before the baseline (a small map's figure is otherwise theirs)
+    import PIL.Image  # noqa: F401
+    import PIL.PngImagePlugin  # noqa: F401
+    import scipy.ndimage  # noqa: F401
+    import scipy.sparse.csgraph  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    import shapely  # noqa: F401
+
+    import planner.feasibility  # noqa: F401
+    import planner.map_regions  # noqa: F401
     import planner.occupancy as occ
     from planner.errors import AtugvError
     from planner.request import request_from_table
@@ -157,7 +166,7 @@ def child(kind: str, n: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000])
+    p.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000, 3000])
     p.add_argument("--child", nargs=2, metavar=("KIND", "N"), help=argparse.SUPPRESS)
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)

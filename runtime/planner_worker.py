@@ -40,6 +40,9 @@ def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0, nice: int
         resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
     _WORKER["memory_mb"] = memory_mb
     _WORKER["planner"] = Planner()
+    # what every job needs, imported while the pool warms up, not in a fresh worker's first job
+    import planner.feasibility  # noqa: F401
+    import planner.verify  # noqa: F401
     _WORKER["verify"] = None  # the independent verifier (tests may put a stand-in here)
     _WORKER["barrier"] = barrier
     _WORKER["started"] = started  # queue of (token, pid): a solve has started in this worker
