@@ -176,7 +176,7 @@ def grid_from_values(values: np.ndarray, resolution: float, origin: tuple[float,
     v = np.asarray(values)
     if v.ndim != 2 or v.size == 0:
         raise BadInput(f"map {source}: image must be a non-empty 2-D grid, got shape {v.shape}")
-    if v.dtype.kind in "ui" and v.dtype.itemsize <= 2:
+    if v.dtype.kind == "u" and v.dtype.itemsize <= 2:
         lut = _blocked(np.arange(int(v.max()) + 1, dtype=float) / scale, negate, occupied_thresh, free_thresh, mode, unknown)
         blocked = lut[v]
     else:
