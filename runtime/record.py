@@ -39,7 +39,8 @@ def run_record(args: Any) -> int:
         stop.set()
 
     with open_session(observer_settings_from_args(args)) as session:
-        logger = RunLogger(session, out, key_expr=args.key_expr, ros2=ros2, on_error=failed).start()
+        logger = RunLogger(session, out, key_expr=args.key_expr, ros2=ros2, on_error=failed)
+        logger.start()  # (after the assignment: ``failed`` names its file)
         try:
             if plan is not None:
                 logger.set_plan(plan)
