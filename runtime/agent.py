@@ -307,8 +307,10 @@ class Tracker:
         tau = now - sp.t_exec
         if sp.last and tau > s.deadman_s:  # the plan's end held long enough: completed, not a fault
             return Mode.DONE, 0.0, 0.0, None
-        sp_fresh = (
-            self._last_setpoint_rx is not None and mono - self._last_setpoint_rx <= s.deadman_s and tau <= s.deadman_s
+        # after the plan's last setpoint none is due: only its own age counts (it arrived a lead
+        # before its t_exec, so the receive age alone ran out just before the hold ended in done)
+        sp_fresh = tau <= s.deadman_s and (
+            sp.last or (self._last_setpoint_rx is not None and mono - self._last_setpoint_rx <= s.deadman_s)
         )
         if not (pose_fresh and sp_fresh) or self._pose is None:
             return Mode.DEADMAN, 0.0, 0.0, None

@@ -81,6 +81,9 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
+    from runtime.priority import PrioritySettings, add_nice_argument, run_as
+
+    pr = PrioritySettings()  # the only source of the defaults
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)")
     from runtime.service import ServiceSettings
 
@@ -150,7 +153,8 @@ def register(subparsers: Any) -> None:
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
-    p.set_defaults(handler=_stream)
+    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    p.set_defaults(handler=run_as(_stream))
 
     p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
@@ -179,12 +183,14 @@ def register(subparsers: Any) -> None:
     _preflight_arguments(p, s, pf)
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
-    p.set_defaults(handler=_goto)
+    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    p.set_defaults(handler=run_as(_goto))
 
     p = subparsers.add_parser("abort", help="stop every agent now")
     p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
     add_zenoh_arguments(p, one_shot=True)
-    p.set_defaults(handler=_abort)
+    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    p.set_defaults(handler=run_as(_abort))
 
     from runtime.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
 
@@ -204,7 +210,8 @@ def register(subparsers: Any) -> None:
                         "needs synchronised clocks)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_agent)
+    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    p.set_defaults(handler=run_as(_agent))
 
     p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)")
     p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle to simulate (or --scenario's)")
@@ -221,7 +228,8 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_sim)
+    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    p.set_defaults(handler=run_as(_sim))
 
     from runtime.ros2_profile import add_ros2_arguments
     from runtime.view import ViewSettings
@@ -239,7 +247,8 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_view)
+    add_nice_argument(p, pr.observer_nice, "an observer: behind the real-time side")
+    p.set_defaults(handler=run_as(_view))
 
     p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C")
     p.add_argument("-o", "--out", type=Path, required=True, metavar="RUN.mcap", help="output file (renamed into place on stop)")
@@ -250,7 +259,8 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_record)
+    add_nice_argument(p, pr.observer_nice, "an observer: behind the real-time side")
+    p.set_defaults(handler=run_as(_record))
 
     from runtime.demo import DEFAULT_SCENARIO, DemoSettings
 
@@ -271,4 +281,5 @@ def register(subparsers: Any) -> None:
                         f"firmware under the micropython interpreter) (default {dd['emulate'].default})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_demo)
+    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    p.set_defaults(handler=run_as(_demo))

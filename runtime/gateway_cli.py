@@ -52,7 +52,10 @@ def register(subparsers) -> None:
                    help="with --emulate: fraction of line bytes corrupted (testing)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=run_gateway_command)
+    from runtime.priority import PrioritySettings, add_nice_argument, run_as
+
+    add_nice_argument(p, PrioritySettings().realtime_nice, "real time: ahead of observers and solvers")
+    p.set_defaults(handler=run_as(run_gateway_command))
 
 
 def parse_ports(specs: list[str], nodes: tuple[int, ...]) -> dict[int, str]:

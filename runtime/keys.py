@@ -23,6 +23,12 @@ CONTROL_ABORT = f"{PREFIX}/control/abort"  # {"reason"}
 PLAN_CORRIDOR = f"{PREFIX}/plan/corridor"  # {"corridor": [{"vertices": [[x, y], ...]}, ...]}: a streamer with --replan replans in it
 REPLAN_EVENTS = f"{PREFIX}/state/replan"  # streamer: one record per replan attempt (reason, switch sample, outcome, latency)
 ELBOW_SETPOINTS = f"{PREFIX}/setpoint/elbows"  # {"plan_id", "seq", "t_exec", "angles": {"i-j": rad}}
+STREAM_PLAN = f"{PREFIX}/stream/plan"  # queryable of a streamer while it streams: get f"{STREAM_PLAN}/<plan_id>" -> plan JSON
+
+
+def stream_plan_key(plan_id: str) -> str:
+    """The plan ``plan_id`` as served by the streamer that armed it (``runtime.plan_share``)."""
+    return f"{STREAM_PLAN}/{plan_id}"
 
 
 def cell_setpoint_key(cell: int) -> str:

@@ -2,9 +2,11 @@
 
 The same file as the demo's ``run.mcap`` (``runtime.runlog``): every ``atugv/**`` message in
 JSON, the Foxglove scene, and with ``--ros2`` the robots' ROS 2 CDR topics. The plan of the
-scene comes from ``--plan`` or, when a plan is armed, from the service's archive. Written
-under a temporary name (kill-safe, ``recover_runlog``) and renamed on a clean stop. Exit
-codes: 0 recorded, 2 bad input (output not writable, bad plan or flags).
+scene comes from ``--plan`` or, when a plan is armed, from the streamer that armed it or the
+service's archive (``runtime.plan_share``). Written under a temporary name (kill-safe,
+``recover_runlog``) and renamed on a clean stop; what it then prints is counted in the
+finished file (its summary statistics), per scene topic. Exit codes: 0 recorded, 2 bad input
+(output not writable, bad plan or flags).
 """
 
 from __future__ import annotations
@@ -35,9 +37,26 @@ def run_record(args: Any) -> int:
             wait_for_termination(threading.Event())
         finally:
             logger.close()
-    print(f"atugv record: {logger.count} messages and {logger.scene_count} scene messages in {out}"
-          + (f" ({logger.skipped} undecodable payloads left out)" if logger.skipped else ""), file=sys.stderr, flush=True)
+    print(f"atugv record: {file_summary(out)}" + (f" ({logger.skipped} undecodable payloads left out)" if logger.skipped else ""),
+          file=sys.stderr, flush=True)
     return 0
 
 
-__all__ = ["run_record"]
+def file_summary(path: Any) -> str:
+    """What the finished run log ``path`` holds: its messages, its scene messages per topic,
+    and a note when it has no ``/scene/*`` (no plan was known to draw the vehicle)."""
+    from planner.scene import TOPIC_SCHEMAS
+    from runtime.runlog import channel_counts
+
+    counts = channel_counts(path)
+    scene = {t: counts[t] for t in TOPIC_SCHEMAS if counts.get(t)}
+    raw = sum(n for t, n in counts.items() if t not in TOPIC_SCHEMAS)
+    text = f"{raw} messages and {sum(scene.values())} scene messages in {path}"
+    if scene:
+        text += " (" + ", ".join(f"{t} {n}" for t, n in scene.items()) + ")"
+    if not any(t.startswith("/scene/") for t in scene):
+        text += "; no /scene/*: no plan was known (none armed while recording, or its plan could not be fetched: --plan)"
+    return text
+
+
+__all__ = ["file_summary", "run_record"]

@@ -245,6 +245,18 @@ def recover_runlog(path: str | Path) -> int | None:
     return kept
 
 
+def channel_counts(path: str | Path) -> dict[str, int]:
+    """Messages per topic of a finished run log, from its own summary statistics."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None or summary.statistics is None:
+        raise BadInput(f"{path}: no summary (not a finished run log; recover_runlog finishes a partial one)")
+    counts = summary.statistics.channel_message_counts
+    return {ch.topic: counts.get(cid, 0) for cid, ch in summary.channels.items()}
+
+
 def iter_runlog(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """(topic, log_time ns, message) of every JSON message of an MCAP run log, in log-time
     order (the scene and the ROS 2 CDR channels are left out)."""
@@ -270,4 +282,4 @@ def read_runlog(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]
     return out
 
 
-__all__ = ["McapSink", "RunLogger", "SCHEMAS", "iter_runlog", "partial_runlogs", "read_runlog", "recover_runlog", "schema_for"]
+__all__ = ["McapSink", "RunLogger", "SCHEMAS", "channel_counts", "iter_runlog", "partial_runlogs", "read_runlog", "recover_runlog", "schema_for"]

@@ -298,6 +298,7 @@ class Streamer:
         self._errors: dict[int, tuple[float, float]] = {}  # cell -> (monotonic receive time, tracking error m)
         self._replans = ReplanState()
         self._replanner: Replanner | None = None
+        self._plan_share: Any = None  # runtime.plan_share.PlanShare while streaming: observers fetch the armed plans
 
     @property
     def plan_id(self) -> str:
@@ -462,6 +463,11 @@ class Streamer:
                     mocap = MocapCache(s)
                     entities.append(mocap)
 
+            from runtime.plan_share import PlanShare
+
+            self._plan_share = PlanShare(s, self.document)  # served before the arm: an observer that hears it can ask
+            entities.append(self._plan_share)
+
             mono0 = time.monotonic()
             t_start = time.time() + self.settings.start_in
             mono_start = mono0 + self.settings.start_in
@@ -601,6 +607,8 @@ class Streamer:
             body = attempt.future.result()
             doc = check_plan(PlanDocument.from_json(body, "replan"))
             attempt.prepared = (doc, build_schedule(doc))
+            if self._plan_share is not None:
+                self._plan_share.offer(doc.id, body)  # served before its switch arm goes out
             attempt.latency_s = time.monotonic() - attempt.submitted
         except Exception as exc:  # typed errors of the planner and the check, or the process died
             attempt.message = one_line(str(exc)) or type(exc).__name__

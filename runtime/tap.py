@@ -5,9 +5,10 @@ robots' ROS 2 topics in every namespace (``cmd_vel`` Twist, ``pose`` PoseStamped
 Callbacks only enqueue (receive time, UNIX ns); one worker thread hands each sample to the
 sink (``Sink.raw``: JSON objects with their JSON Schema, ROS 2 CDR with its ``ros2msg``
 schema; payloads that are neither are counted in ``skipped``) and to a ``LiveScene`` whose
-messages go to ``Sink.scene``. When an armed plan is unknown to the scene and has an archive id (16
-hex digits; the demo's homing plans have none), it is fetched from the planner service's
-archive (``keys.archive_key``) on a helper thread. The run log
+messages go to ``Sink.scene``. When an armed plan is unknown to the scene, it is fetched on a
+helper thread from the streamer that armed it (``keys.stream_plan_key``, ``runtime.plan_share``)
+or else from the planner service's archive (``keys.archive_key``). ``scene_topics`` counts
+the scene messages given to the sink per topic. The run log
 (``runtime.runlog``) and the live view (``runtime.view``) are its two sinks.
 """
 
@@ -15,7 +16,6 @@ from __future__ import annotations
 
 import json
 import queue
-import re
 import threading
 import time
 from typing import Any, Mapping, Protocol
@@ -41,7 +41,6 @@ class Sink(Protocol):
 
 
 _STOP = object()
-_ARCHIVE_ID = re.compile(r"[0-9a-f]{16}")  # the service archives plans by their 16-hex-digit id (homing plans are not)
 
 
 def json_schema(topic: str) -> tuple[str, str, bytes]:
@@ -61,6 +60,7 @@ class ZenohTap:
         self.count = 0  # samples given to the sink
         self.skipped = 0  # payloads neither a JSON object nor a ROS 2 message
         self.scene_count = 0
+        self.scene_topics: dict[str, int] = {}  # scene messages given to the sink, per topic
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._subs: list[Any] = []
@@ -94,6 +94,7 @@ class ZenohTap:
         for topic, msg in messages:
             self.sink.scene(topic, msg, log_ns)
             self.scene_count += 1
+            self.scene_topics[topic] = self.scene_topics.get(topic, 0) + 1
 
     def _handle(self, item: tuple) -> None:
         kind = item[0]
@@ -135,13 +136,12 @@ class ZenohTap:
             self._emit([(TOPIC_LOG, log_message(now_ns / 1e9, level, text))], now_ns)
 
     def _fetch(self, plan_id: str) -> None:
-        from runtime.client import fetch_plan
+        from runtime.plan_share import fetch_armed_plan
 
         try:
-            doc = PlanDocument.of(fetch_plan(self.session, plan_id, timeout=5.0))
-            self._queue.put(("plan", doc, time.time_ns()))
+            self._queue.put(("plan", fetch_armed_plan(self.session, plan_id, timeout=2.0), time.time_ns()))
         except AtugvError as exc:
-            self._queue.put(("log", "warning", f"plan {plan_id} is not in the service's archive, no scene for it: {exc}", time.time_ns()))
+            self._queue.put(("log", "warning", f"no scene for plan {plan_id}: {exc}", time.time_ns()))
 
     def _run(self) -> None:
         last_idle = time.monotonic()
@@ -160,7 +160,7 @@ class ZenohTap:
                     return
                 self._handle(item)
                 wanted = self.scene.wanted if self.scene is not None else None
-                if wanted is not None and self.fetch_plans and wanted not in self._fetching and _ARCHIVE_ID.fullmatch(wanted):
+                if wanted is not None and self.fetch_plans and wanted not in self._fetching:
                     th = threading.Thread(target=self._fetch, args=(wanted,), name="tap-fetch", daemon=True)
                     self._fetching[wanted] = th
                     th.start()
@@ -173,7 +173,7 @@ class ZenohTap:
             s.undeclare()
         self._subs = []
         for th in self._fetching.values():
-            th.join(timeout=6.0)  # a fetch has a 5 s timeout: never leave a get running on a closing session
+            th.join(timeout=7.0)  # a fetch takes 6 s at most: never leave a get running on a closing session
         if self._thread is None:
             return
         self._queue.put(_STOP)

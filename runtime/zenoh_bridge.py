@@ -224,7 +224,8 @@ def open_session(config: Any) -> Iterator["zenoh.Session"]:
     configuration that listens beyond loopback without TLS and authentication is refused
     unless the settings say ``insecure``. A client says on stderr where it connects and gives
     up after the settings' ``connect_timeout_s`` (``Unreachable``, exit 69); without one it
-    keeps trying as its configuration says, with a notice every ``RETRY_NOTICE_S``."""
+    keeps trying as its configuration says, with a notice every ``RETRY_NOTICE_S``. A command
+    run under ``runtime.priority.role`` takes its niceness here, once its arguments are checked."""
     import zenoh
 
     insecure = False
@@ -234,6 +235,9 @@ def open_session(config: Any) -> Iterator["zenoh.Session"]:
         insecure, bound, notice = config.insecure, config.connect_timeout_s, config.retry_notice_s
         config = config.to_config()
     check_exposure(config, insecure)
+    from runtime.priority import apply_pending
+
+    apply_pending()  # the command's role niceness (runtime.priority), before the session's threads start
     if _mode(config) == "client":
         session = _open_client(config, bound, notice)
     else:

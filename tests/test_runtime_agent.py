@@ -127,6 +127,18 @@ def test_the_plans_last_setpoint_ends_in_done_not_deadman():
     assert tr.step(105.0, 5.0).mode is Mode.DEADMAN  # a new plan with a stale pose is a fault again
 
 
+def test_the_last_setpoint_received_a_lead_early_holds_until_done():
+    """The streamer sends each setpoint a lead (one period) before its t_exec: the hold of the
+    last one ends in done, never passing through deadman (it did for one tick, in every run)."""
+    tr = tracker(a_max=100.0, deadman_s=0.3)
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_setpoint(sp(t=100.0, p=(0.01, 0.0), last=True), now=99.98, mono=-0.02)
+    for k in range(32):  # 10 ms steps through the hold, the poses fresh
+        tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=k * 0.01)
+        mode = tr.step(100.0 + k * 0.01, k * 0.01).mode
+        assert mode is (Mode.TRACKING if k <= 30 else Mode.DONE), (k, mode)
+
+
 def test_a_stream_that_stops_before_the_last_setpoint_is_a_deadman():
     tr = tracker(a_max=100.0, deadman_s=0.3)
     tr.on_arm(Arm("A", 100.0))
