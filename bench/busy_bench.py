@@ -49,8 +49,11 @@ VEHICLE = "seven_cell"
 POWERED = (1, 2, 3, 4)
 CELLS = (1, 2, 3, 4, 5, 6, 7)
 LEAD_S = 0.02  # the streamer's default lead: one period of the plan's 50 Hz
-DIAG = False  # --stream-diag
-VARIANTS = tuple(os.environ.get("BUSY_VARIANTS", "as-is,obs+10,rt-10,rt-10+obs+10").split(","))  # the experiment phase: niceness of observers / real-time side
+# the experiment phase's variants, one per run in turn: "rt=-10+obs=10+cc=DROP" sets the real-time side's and the
+# observers' niceness (renicing the running processes, the stream started under nice) and the setpoints' congestion control
+VARIANTS = tuple(os.environ.get("BUSY_VARIANTS", "rt=0+obs=0+cc=BLOCK,rt=rr+obs=10+cc=BLOCK,rt=rr+obs=10+cc=DROP").split(","))
+BEFORE = "rt=0+obs=0+cc=BLOCK"  # how the rig ran before issue 20: every process in the normal class at nice 0, blocking setpoints
+PHASE_VARIANT = {"before": BEFORE}  # baseline and loaded run as shipped (each command's own class, runtime/priority.py)  # the experiment phase: niceness of observers / real-time side
 OUTCOME_RE = re.compile(r"atugv stream: (\w+): plan (\w+), (\d+) ticks published, (\d+) skipped(?:: (.*))?")
 
 
@@ -115,46 +118,26 @@ class Children:
 
 
 class Traffic:
-    """What the rig says, recorded by this process: setpoint put instants, commands, poses, states."""
+    """What the agents say (their states: mode, dropped setpoints, pose age), recorded by this
+    process. Agents publish with dropping congestion control: this observer cannot slow them."""
 
     def __init__(self, session: Any) -> None:
         self.lock = threading.Condition()
-        self.setpoints: list[tuple[str, float, float, int]] = []  # (plan id, put time, t_exec, seq) of cell 1..4
-        self.cmds: dict[int, list[float]] = {c: [] for c in POWERED}  # command stamps (the agent's clock at its step)
-        self.mocap: list[float] = []  # cell 1's motion-capture stamps
         self.states: dict[int, Any] = {}
+        self.pose_ages: list[float] = []  # every pose age (s) reported while tracking
         self.deadman: list[Any] = []  # agent states entering deadman from tracking
-        self.subs = [
-            session.declare_subscriber("atugv/setpoint/cell/*", self._on_setpoint),
-            session.declare_subscriber("atugv/sim/cmd/*", self._on_cmd),
-            session.declare_subscriber("atugv/mocap/cell/1", self._on_mocap),
-            session.declare_subscriber("atugv/state/agent/*", self._on_state),
-        ]
-
-    def _on_setpoint(self, s: Any) -> None:
-        msg = json.loads(s.payload.to_bytes())
-        put = s.timestamp.get_time().timestamp() if s.timestamp is not None else float("nan")
-        with self.lock:
-            self.setpoints.append((msg["plan_id"], put, msg["t_exec"], msg["seq"]))
-
-    def _on_cmd(self, s: Any) -> None:
-        c = int(str(s.key_expr).rsplit("/", 1)[1])
-        t = json.loads(s.payload.to_bytes())["t"]
-        with self.lock:
-            self.cmds[c].append(t)
-
-    def _on_mocap(self, s: Any) -> None:
-        t = json.loads(s.payload.to_bytes())["t"]
-        with self.lock:
-            self.mocap.append(t)
+        self.subs = [session.declare_subscriber("atugv/state/agent/*", self._on_state)]
 
     def _on_state(self, s: Any) -> None:
         from runtime.wire import AgentState
 
         st = AgentState.from_bytes(s.payload.to_bytes())
         with self.lock:
-            if st.mode.value == "deadman" and self.states.get(st.cell) is not None and self.states[st.cell].mode.value == "tracking":
+            prev = self.states.get(st.cell)
+            if st.mode.value == "deadman" and prev is not None and prev.mode.value == "tracking":
                 self.deadman.append(st)
+            if st.mode.value in ("tracking", "deadman") and st.pose_age_s is not None:
+                self.pose_ages.append(st.pose_age_s)
             self.states[st.cell] = st
             self.lock.notify_all()
 
@@ -176,19 +159,13 @@ class Run:
     published: int
     skipped: int
     dropped: int  # setpoints the agents dropped as late during the run
-    tick_p50_ms: float
+    tick_p50_ms: float  # end of a tick's last put minus its scheduled publish time (t_exec - lead)
     tick_p99_ms: float
     tick_max_ms: float
-    cmd_gap_p99_ms: float
-    cmd_gap_max_ms: float
-    mocap_gap_max_ms: float
+    put_max_ms: float  # the longest setpoint put
+    pose_age_max_ms: float  # the oldest pose an agent reported holding (its deadman: 300 ms)
     load1: float
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-def _gaps_ms(stamps: list[float], t0: float, t1: float) -> np.ndarray:
-    t = np.array(sorted(x for x in stamps if t0 <= x <= t1))
-    return np.diff(t) * 1e3 if t.size > 1 else np.zeros(1)
 
 
 def schedstat(pid: int) -> tuple[int, int, int]:
@@ -208,11 +185,16 @@ def schedstat(pid: int) -> tuple[int, int, int]:
     return out[0], out[1], out[2]
 
 
-def renice_all(pid: int, nice: int) -> None:
-    """Set the niceness of every thread of ``pid`` (setpriority on a pid changes one thread only)."""
+def reschedule_all(pid: int, rt: str) -> None:
+    """Every thread of ``pid`` in ``SCHED_RR`` 10 (``rt`` "rr") or the normal class at niceness
+    ``int(rt)`` (both are per thread on Linux)."""
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
-            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+            if rt == "rr":
+                os.sched_setscheduler(int(tid), os.SCHED_RR, os.sched_param(10))
+            else:
+                os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+                os.setpriority(os.PRIO_PROCESS, int(tid), int(rt))
         except (OSError, ValueError):
             pass
 
@@ -223,8 +205,10 @@ def wait_per_slice_ms(a: tuple[int, int, int], b: tuple[int, int, int]) -> float
     return (b[1] - a[1]) / slices / 1e6 if slices > 0 else float("nan")
 
 
-def one_run(phase: str, index: int, plan_file: Path, plan_id: str, conf: Path, traffic: Traffic, session: Any,
-            children: Children, stream_prefix: tuple[str, ...] = ()) -> Run:
+def one_run(phase: str, index: int, plan_file: Path, conf: Path, traffic: Traffic, session: Any,
+            children: Children, stream_prefix: tuple[str, ...] = (), stream_args: tuple[str, ...] = ()) -> Run:
+    """Reset the simulator to the door's start, stream the plan with ``atugv stream`` (its code,
+    in a wrapper that times its puts: ``stream_diag_main``), collect what the run did."""
     from runtime.sim import request_reset, reset_pose_of
 
     request_reset(session, reset_pose_of("door"))
@@ -233,51 +217,35 @@ def one_run(phase: str, index: int, plan_file: Path, plan_id: str, conf: Path, t
     traffic.wait(lambda: all(c in traffic.states and traffic.states[c].t > t_reset + 0.3 for c in POWERED), 20.0)
     with traffic.lock:
         dropped0 = {c: traffic.states[c].dropped for c in POWERED}
-        n_sp = len(traffic.setpoints)
-        n_dm = len(traffic.deadman)
-    t0 = time.time()
+        n_dm, n_age = len(traffic.deadman), len(traffic.pose_ages)
     rig0 = {n: schedstat(p.pid) for n, p in children.procs.items()}
-    argv = cli("stream", str(plan_file), "--config", str(conf))
-    if DIAG:
-        argv = [sys.executable, str(Path(__file__).resolve()), "--stream-diag-child", str(plan_file), "--config", str(conf)]
-    proc = subprocess.Popen([*stream_prefix, *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    argv = [sys.executable, str(Path(__file__).resolve()), "--stream-diag-child", str(plan_file), "--config", str(conf), *stream_args]
+    proc = subprocess.Popen([*stream_prefix, *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     samples: list[tuple[int, int, int]] = []
     sampler = threading.Thread(target=lambda: _sample_until_exit(proc, samples), daemon=True)
     sampler.start()
     text, _ = proc.communicate(timeout=120)
     sampler.join()
-    t1 = time.time()
     waits = {n: wait_per_slice_ms(rig0[n], schedstat(p.pid)) for n, p in children.procs.items() if n in rig0}
     if len(samples) >= 2:
         waits["stream"] = wait_per_slice_ms(samples[0], samples[-1])
     lines = text.strip().splitlines()
-    diag = next((json.loads(line[5:]) for line in lines if line.startswith("DIAG ")), None)
-    if diag is not None:
-        waits["diag"] = diag
+    diag = next((json.loads(line[5:]) for line in lines if line.startswith("DIAG ")), {})
     m = next((OUTCOME_RE.search(line) for line in reversed(lines) if OUTCOME_RE.search(line)), None)
     if m is None:
         outcome, message, published, skipped = f"exit {proc.returncode}", (lines[-1] if lines else ""), 0, 0
     else:
         outcome, message, published, skipped = m.group(1), m.group(5) or "", int(m.group(3)), int(m.group(4))
-    time.sleep(0.5)  # the last states and commands arrive
+    time.sleep(0.5)  # the last states arrive
     with traffic.lock:
-        sps = [s for s in traffic.setpoints[n_sp:] if s[0] == plan_id]
         dropped = sum(traffic.states[c].dropped - dropped0[c] for c in POWERED)
-        cmds = {c: list(traffic.cmds[c]) for c in POWERED}
-        mocap = list(traffic.mocap)
+        ages = traffic.pose_ages[n_age:]
         deadman = [f"cell {st.cell}: pose age {st.pose_age_s}, error {st.error}, seq {st.seq}" for st in traffic.deadman[n_dm:]]
-    last_put: dict[int, tuple[float, float]] = {}
-    for _pid, put, t_exec, seq in sps:
-        prev = last_put.get(seq)
-        if prev is None or put > prev[0]:
-            last_put[seq] = (put, t_exec - LEAD_S)
-    late = np.array([(put - sched) * 1e3 for put, sched in last_put.values()]) if last_put else np.full(1, np.nan)
-    gaps = np.concatenate([_gaps_ms(cmds[c], t0, t1) for c in POWERED])
+    nan = float("nan")
     return Run(phase, index, outcome, message, published, skipped, dropped,
-               float(np.percentile(late, 50)), float(np.percentile(late, 99)), float(np.max(late)),
-               float(np.percentile(gaps, 99)), float(gaps.max()), float(_gaps_ms(mocap, t0, t1).max()),
-               os.getloadavg()[0], {"wait_ms": waits, **({"deadman": deadman} if deadman else {})})
+               diag.get("tick_p50_ms", nan), diag.get("tick_p99_ms", nan), diag.get("tick_max_ms", nan),
+               diag.get("put_max_ms", nan), max(ages, default=nan) * 1e3, os.getloadavg()[0],
+               {"wait_ms": waits, "diag": diag, **({"deadman": deadman} if deadman else {})})
 
 
 def _sample_until_exit(proc: subprocess.Popen, out: list[tuple[int, int, int]]) -> None:
@@ -340,6 +308,8 @@ def stream_diag_main(argv: list[str]) -> int:
 
     puts: list[float] = []
     wakes: list[float] = []
+    target: list[float] = []  # each tick's scheduled publish time (monotonic s)
+    done: dict[float, float] = {}  # scheduled publish time -> end of the tick's last put
 
     class TimedPublisher:
         def __init__(self, pub: Any) -> None:
@@ -349,6 +319,8 @@ def stream_diag_main(argv: list[str]) -> int:
             t = time.perf_counter()
             self._pub.put(payload)
             puts.append(time.perf_counter() - t)
+            if target:
+                done[target[-1]] = time.monotonic()  # the tick's last put so far
 
         def __getattr__(self, name: str) -> Any:
             return getattr(self._pub, name)
@@ -377,6 +349,7 @@ def stream_diag_main(argv: list[str]) -> int:
     def await_tick(self: Any, mono_exec: float, *a: Any) -> Any:
         out = original_await(self, mono_exec, *a)
         wakes.append(time.monotonic() - (mono_exec - self.lead))
+        target.append(mono_exec - self.lead)
         return out
 
     st.Streamer.run = run  # type: ignore[method-assign]
@@ -386,7 +359,9 @@ def stream_diag_main(argv: list[str]) -> int:
     finally:
         p = np.array(puts or [0.0]) * 1e3
         w = np.array(wakes or [0.0]) * 1e3
-        print("DIAG " + json.dumps({"put_p99_ms": float(np.percentile(p, 99)), "put_max_ms": float(p.max()),
+        late = np.array([end - t for t, end in done.items()] or [float("nan")]) * 1e3
+        print("DIAG " + json.dumps({"tick_p50_ms": float(np.percentile(late, 50)), "tick_p99_ms": float(np.percentile(late, 99)),
+                                    "tick_max_ms": float(np.max(late)), "ticks": len(done),"put_p99_ms": float(np.percentile(p, 99)), "put_max_ms": float(p.max()),
                                     "puts_over_5ms": int((p > 5).sum()), "wake_p99_ms": float(np.percentile(w, 99)),
                                     "wake_max_ms": float(w.max()), "wakes_over_10ms": int((w > 10).sum())}), flush=True)
 
@@ -428,7 +403,19 @@ def wait_ready(session: Any, children: Children, timeout: float = 60.0) -> None:
     raise SystemExit(f"rig not ready after {timeout:.0f} s: missing {sorted(want - alive)}")
 
 
-def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline", "loaded")) -> tuple[list[Run], dict[str, float], dict[str, Any]]:
+def apply_variant(children: Children, variant: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Put the running rig and observers in the classes ``variant`` names (``VARIANTS``); the
+    stream's command prefix and arguments for it."""
+    parts = dict(v.split("=", 1) for v in variant.split("+") if "=" in v)
+    rt_class, obs_nice = parts.get("rt", "0"), parts.get("obs", "0")
+    for n, p in children.procs.items():
+        rt = n in ("sim", "gateway") or n.startswith("agent")
+        reschedule_all(p.pid, rt_class if rt else obs_nice if n in ("view", "record") else "0")
+    stream_args = ("--rt-priority", "10") if rt_class == "rr" else ("--rt-priority", "0", "--nice", rt_class)
+    return ("env", f"BUSY_DIAG_CC={parts.get('cc', '')}"), stream_args
+
+
+def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline", "loaded", "before")) -> tuple[list[Run], dict[str, dict[str, float]], dict[str, Any]]:
     from runtime.zenoh_bridge import open_session, peer_settings
 
     plan_file = tmp / "door.json"
@@ -439,7 +426,7 @@ def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline"
     (tmp / "logs").mkdir(exist_ok=True)
     children = Children(tmp / "logs")
     out: list[Run] = []
-    cpu: dict[str, float] = {}
+    cpu: dict[str, dict[str, float]] = {}
     info: dict[str, Any] = {"plan_id": plan_id}
     with open_session(peer_settings(listen=[ep])) as session:
         traffic = Traffic(session)
@@ -454,28 +441,18 @@ def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline"
                 w0 = time.monotonic()
                 for i in range(runs):
                     children.check()
-                    prefix: tuple[str, ...] = ()
-                    name = phase
-                    if phase == "experiment":
-                        variant = VARIANTS[i % len(VARIANTS)]
-                        name = f"experiment/{variant}"
-                        for n, p in children.procs.items():
-                            rt = n in ("sim", "gateway") or n.startswith("agent")
-                            obs = n in ("view", "record")
-                            renice_all(p.pid, -10 if rt and "rt" in variant else 10 if obs and "obs" in variant else 0)
-                        prefix = ("nice", "-n", "-10") if "rt" in variant else ()
-                        cc = next((v[3:] for v in variant.split("+") if v.startswith("cc=")), "")
-                        prefix = ("env", f"BUSY_DIAG_CC={cc}", *prefix)
-                    r = one_run(name, i, plan_file, plan_id, conf, traffic, session, children, prefix)
-                    print(f"{name} {i}: {r.outcome} {r.published}/{r.skipped} dropped {r.dropped} tick p99 {r.tick_p99_ms:.1f} ms "
-                          f"max {r.tick_max_ms:.1f}; cmd gap p99 {r.cmd_gap_p99_ms:.1f} max {r.cmd_gap_max_ms:.1f}; "
-                          f"mocap gap max {r.mocap_gap_max_ms:.1f}; load {r.load1:.1f} {r.message}\n   wait/slice ms: "
-                          + " ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in r.extra.get("wait_ms", {}).items())
+                    variant = VARIANTS[i % len(VARIANTS)] if phase == "experiment" else PHASE_VARIANT.get(phase)
+                    name = f"experiment/{variant}" if phase == "experiment" else phase
+                    prefix, stream_args = apply_variant(children, variant) if variant else ((), ())
+                    r = one_run(name, i, plan_file, conf, traffic, session, children, prefix, stream_args)
+                    print(f"{name} {i}: {r.outcome} {r.published}/{r.skipped} dropped {r.dropped}; tick p99 {r.tick_p99_ms:.1f} ms "
+                          f"max {r.tick_max_ms:.1f}; put max {r.put_max_ms:.1f}; pose age max {r.pose_age_max_ms:.0f} ms; "
+                          f"load {r.load1:.1f} {r.message}\n   wait/slice ms: "
+                          + " ".join(f"{k} {v:.2f}" for k, v in r.extra["wait_ms"].items())
                           + (f"\n   deadman: {r.extra['deadman']}" if "deadman" in r.extra else ""), flush=True)
                     out.append(r)
                 wall = time.monotonic() - w0
-                if phase == "loaded":
-                    cpu = {n: (cpu_seconds(p.pid) - cpu0.get(n, 0.0)) / wall * 100 for n, p in children.procs.items()}
+                cpu[phase] = {n: (cpu_seconds(p.pid) - cpu0.get(n, 0.0)) / wall * 100 for n, p in children.procs.items()}
             info["record_tail"] = ""
         finally:
             load = [n for n in children.procs if n in ("view", "ws_client", "record") or n.startswith("busy")]
@@ -488,16 +465,79 @@ def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline"
     return out, cpu, info
 
 
+PHASE_TEXT = {
+    "baseline": "the rig and the streams only, as shipped",
+    "loaded": "beside them `atugv view` + a WebSocket client, `atugv record`, two busy loops; as shipped",
+    "before": "the same load, every process in the normal class at nice 0 and blocking setpoints (before issue 20)",
+}
+
+
+def _fmt(x: float, digits: int = 1) -> str:
+    return "–" if x != x else f"{x:.{digits}f}"
+
+
+def render(runs: list[Run], cpu: dict[str, dict[str, float]], busy: int) -> str:
+    """The ``busy`` section of bench/RESULTS.md."""
+    import platform
+
+    phases = list(dict.fromkeys(r.phase for r in runs))
+    lines = [
+        "## The closed loop on a busy ground station (`bench/busy_bench.py`)",
+        "",
+        f"{time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores ({platform.machine()}), Linux {platform.release()}, shared with other "
+        "engineers' work (their load is in the load averages). The door plan of `atugv plan configs/scenarios/door.toml` "
+        "(seven cells, 1114 ticks at 50 Hz, 22.3 s) streamed by `atugv stream` (its code, in a wrapper that times its setpoint "
+        "puts) to `atugv sim`, four `atugv agent` and `atugv gateway --emulate` processes, the simulator reset to the door's "
+        f"start before each run; {busy} busy loops are Python processes spinning at nice 0. Tick lateness: the end of a tick's "
+        "last setpoint put minus its scheduled publish time (`t_exec` - lead); the agents drop a setpoint more than one "
+        "period (20 ms) after its `t_exec` and stop on their deadman after 0.3 s without setpoint or pose.",
+        "",
+        "| phase | what runs | runs | outcomes | `agent_lost` | tick lateness p99, median of runs (worst) ms | tick max, worst ms "
+        "| setpoints dropped by agents | oldest pose an agent held, worst ms | load average (1 min) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for ph in phases:
+        rs = [r for r in runs if r.phase == ph]
+        outcomes: dict[str, int] = {}
+        for r in rs:
+            outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+        p99 = [r.tick_p99_ms for r in rs if r.tick_p99_ms == r.tick_p99_ms]
+        mx = [r.tick_max_ms for r in rs if r.tick_max_ms == r.tick_max_ms]
+        ages = [r.pose_age_max_ms for r in rs if r.pose_age_max_ms == r.pose_age_max_ms]
+        loads = [r.load1 for r in rs]
+        lines.append(f"| {ph} | {PHASE_TEXT.get(ph, ph)} | {len(rs)} | " + ", ".join(f"{k} {v}" for k, v in outcomes.items())
+                     + f" | {outcomes.get('agent_lost', 0)} | {_fmt(float(np.median(p99)) if p99 else float('nan'))} "
+                     f"({_fmt(max(p99, default=float('nan')))}) | {_fmt(max(mx, default=float('nan')))} | {sum(r.dropped for r in rs)} "
+                     f"| {_fmt(max(ages, default=float('nan')), 0)} | {min(loads):.1f}–{max(loads):.1f} |")
+    base = [r.tick_p99_ms for r in runs if r.phase == "baseline"]
+    loaded = [r.tick_p99_ms for r in runs if r.phase == "loaded"]
+    if base and loaded:
+        lines += ["", f"Ratio loaded / baseline of the median tick lateness p99: {np.median(loaded) / np.median(base):.2f}."]
+    for ph in [p for p in phases if p != "baseline"]:
+        lines += ["", f"Each run, {ph}:", "",
+                  "| run | outcome | ticks published / skipped | dropped by agents | tick lateness p99 ms | max ms | longest put ms "
+                  "| oldest pose held ms | load (1 min) |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in (r for r in runs if r.phase == ph):
+            what = r.outcome + (f" ({r.message})" if r.outcome != "completed" and r.message else "")
+            lines.append(f"| {r.index + 1} | {what} | {r.published} / {r.skipped} | {r.dropped} | {_fmt(r.tick_p99_ms)} | "
+                         f"{_fmt(r.tick_max_ms)} | {_fmt(r.put_max_ms)} | {_fmt(r.pose_age_max_ms, 0)} | {r.load1:.1f} |")
+    if "loaded" in cpu:
+        share = sorted(cpu["loaded"].items(), key=lambda kv: -kv[1])
+        lines += ["", "CPU of each process in the loaded phase (% of one core, utime + stime over the phase): "
+                  + ", ".join(f"{n} {v:.0f}" for n, v in share) + "."]
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=10)
-    ap.add_argument("--phases", default="baseline,loaded", help="which phases, in order (default baseline,loaded)")
+    ap.add_argument("--phases", default="baseline,loaded,before",
+                    help="which phases, in order (default baseline,loaded,before; 'experiment' cycles through BUSY_VARIANTS)")
     ap.add_argument("--busy", type=int, default=2, help="busy loops in the loaded phase (default 2)")
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--json", type=Path, default=None, help="also write every run as JSON here")
     ap.add_argument("--ws-client", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--busy-loop", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--stream-diag", action="store_true", help="time each stream's puts and wake-ups (a diagnosis)")
     if sys.argv[1:2] == ["--stream-diag-child"]:
         return stream_diag_main(sys.argv[2:])
     args, _ = ap.parse_known_args()
@@ -505,13 +545,16 @@ def main() -> int:
         return ws_client_main(args.ws_client)
     if args.busy_loop:
         return busy_main()
-    global DIAG
-    DIAG = args.stream_diag
     with tempfile.TemporaryDirectory(prefix="atugv-busy-") as d:
         runs, cpu, info = bench(args.runs, args.busy, Path(d), tuple(args.phases.split(",")))
     if args.json is not None:
         args.json.write_text(json.dumps({"runs": [r.__dict__ for r in runs], "cpu": cpu, "info": info}, indent=1))
-    print(json.dumps(cpu, indent=1))
+    md = render(runs, cpu, args.busy)
+    print(md)
+    if not args.no_write:
+        from results_md import update_section
+
+        print(f"wrote section 'busy' of {update_section('busy', md)}")
     return 0
 
 

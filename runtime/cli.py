@@ -81,7 +81,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
-    from runtime.priority import PrioritySettings, add_nice_argument, run_as
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 
     pr = PrioritySettings()  # the only source of the defaults
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)")
@@ -114,7 +114,8 @@ def register(subparsers: Any) -> None:
                    help=f"the folder whose maps requests may name, e.g. map = \"depot.yaml\" (default {d.maps_dir()})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_serve)
+    add_priority_arguments(p, pr, "service")
+    p.set_defaults(handler=run_as(_serve))
 
     from runtime.measured_state import MeasureSettings
     from runtime.preflight import PreflightSettings
@@ -153,7 +154,7 @@ def register(subparsers: Any) -> None:
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
-    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_stream))
 
     p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)")
@@ -183,13 +184,13 @@ def register(subparsers: Any) -> None:
     _preflight_arguments(p, s, pf)
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
-    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_goto))
 
     p = subparsers.add_parser("abort", help="stop every agent now")
     p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
     add_zenoh_arguments(p, one_shot=True)
-    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_abort))
 
     from runtime.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
@@ -210,7 +211,7 @@ def register(subparsers: Any) -> None:
                         "needs synchronised clocks)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_agent))
 
     p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)")
@@ -228,7 +229,7 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_sim))
 
     from runtime.ros2_profile import add_ros2_arguments
@@ -247,7 +248,7 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    add_nice_argument(p, pr.observer_nice, "an observer: behind the real-time side")
+    add_priority_arguments(p, pr, "observer")
     p.set_defaults(handler=run_as(_view))
 
     p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C")
@@ -259,7 +260,7 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    add_nice_argument(p, pr.observer_nice, "an observer: behind the real-time side")
+    add_priority_arguments(p, pr, "observer")
     p.set_defaults(handler=run_as(_record))
 
     from runtime.demo import DEFAULT_SCENARIO, DemoSettings
@@ -281,5 +282,5 @@ def register(subparsers: Any) -> None:
                         f"firmware under the micropython interpreter) (default {dd['emulate'].default})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    add_nice_argument(p, pr.realtime_nice, "real time: ahead of observers and solvers")
+    add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_demo))

@@ -52,9 +52,9 @@ def register(subparsers) -> None:
                    help="with --emulate: fraction of line bytes corrupted (testing)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    from runtime.priority import PrioritySettings, add_nice_argument, run_as
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 
-    add_nice_argument(p, PrioritySettings().realtime_nice, "real time: ahead of observers and solvers")
+    add_priority_arguments(p, PrioritySettings(), "realtime")
     p.set_defaults(handler=run_as(run_gateway_command))
 
 

@@ -27,6 +27,8 @@ def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0, nice: int
     from planner.threads import pin_environment
 
     pin_environment()
+    if hasattr(os, "sched_setscheduler"):  # started by a real-time process (runtime.priority): not in its class
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     if nice > 0:  # solves yield the CPU to the real-time processes beside (agents, streamer, ...)
         os.nice(nice)
     # Ctrl-C in the terminal reaches the whole process group: the service shuts the workers

@@ -390,3 +390,73 @@ def test_view_and_record_join_the_rig_by_default():
     assert (s.connect, s.listen) == ((), ("tcp/127.0.0.1:7500",))
     args = build_parser().parse_args(["view"])
     assert (args.host, args.port) == ("127.0.0.1", 8765)  # loopback by default
+
+
+class SceneClient(FoxgloveClient):
+    """Reads until the plan's scene arrived: the corridor, the measured vehicle, the ghost."""
+
+    def complete(self):
+        return {"/scene/corridor", "/scene/vehicle", "/scene/desired"} <= set(self.received)
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+@pytest.mark.timeout(180)
+def test_view_and_record_draw_a_plan_that_no_archive_holds(tmp_path):
+    """Issue 20, item 4: a plan made with ``atugv plan`` and streamed from its file (no planner
+    service anywhere): ``atugv view`` and ``atugv record`` without ``--plan`` fetch it from the
+    streamer that armed it and draw its scene; what record prints is what its file holds."""
+    req = {"vehicle": THREE_CELL, "start": {"d": [0.0, 0.0]},
+           "goal": {"lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0, "d": [0.5, 0.2]}, "corridor": CORRIDOR}
+    (tmp_path / "req.json").write_text(json.dumps(req))
+    made = subprocess.run([sys.executable, "-m", "atugv_cli", "plan", str(tmp_path / "req.json"), "--method", "linear",
+                           "-o", str(tmp_path / "plan.json")], capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    doc = PlanDocument.from_json((tmp_path / "plan.json").read_bytes())
+    vfile = tmp_path / "vehicle.json"
+    vfile.write_text(json.dumps(THREE_CELL))
+    out = tmp_path / "run.mcap"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    rig = ["--vehicle", str(vfile), "--connect", ep]
+    procs = {}
+    with open_session(peer_settings(listen=[ep])) as b:
+        seen = Seen(b, ["atugv/state/agent/*"])
+        try:
+            procs["sim"] = _spawn(["sim", "--seed", "4", *rig])
+            procs.update({f"agent{c}": _spawn(["agent", "--cell", str(c), *rig]) for c in (1, 2, 3)})
+            procs["record"] = _spawn(["record", "-o", str(out), "--connect", ep])
+            assert "recording" in procs["record"].stderr.readline()
+            procs["view"] = _spawn(["view", "--port", str(port), "--connect", ep])
+            assert f"ws://127.0.0.1:{port}" in procs["view"].stderr.readline()
+            client = SceneClient(f"ws://127.0.0.1:{port}")
+            client.thread.start()
+            assert client.tf.wait(60) and client.error is None, client.error  # the view hears the motion capture
+            seen.wait_for_poses(60)
+            stream = subprocess.run([sys.executable, "-m", "atugv_cli", "stream", str(tmp_path / "plan.json"), "--start-in", "0.5",
+                                     "--alive-timeout", "30", "--connect", ep], capture_output=True, text=True, timeout=120)
+            assert stream.returncode == 0, stream.stderr
+            assert client.done.wait(60)
+        finally:
+            for name in [n for n in procs if n.startswith("agent")] + [n for n in procs if not n.startswith("agent")]:
+                procs[name].send_signal(signal.SIGTERM)
+            errs = {k: p.communicate(timeout=30)[1] for k, p in procs.items()}
+    assert all(p.returncode == 0 for p in procs.values()), errs
+    assert client.error is None, client.error
+    # the live view drew the plan's scene: its corridor (the L's eight walls, a path per cell), the ghost
+    corridor = {e.id: e for e in client.received["/scene/corridor"][-1].entities}
+    assert len(corridor["walls"].cubes) == 8 and len(corridor["paths"].lines) == 3
+    assert any(len(e.cylinders) == 3 for u in client.received["/scene/desired"] for e in u.entities if e.id == "desired")
+    # the recording has the scene, and its last line says what the file holds, per topic
+    _, channels, msgs = read_mcap(out)
+    assert {"/scene/corridor", "/scene/vehicle", "/scene/desired", "/tf", "/log"} <= set(channels)
+    counts: dict[str, int] = {}
+    for topic, _, _ in msgs:
+        counts[topic] = counts.get(topic, 0) + 1
+    scene = {t: counts[t] for t in SCENE_TOPICS}
+    raw = sum(n for t, n in counts.items() if t not in SCENE_TOPICS)
+    last = errs["record"].strip().splitlines()[-1]
+    assert last == (f"atugv record: {raw} messages and {sum(scene.values())} scene messages in {out} ("
+                    + ", ".join(f"{t} {n}" for t, n in scene.items()) + ")"), last
+    logs = [m.message for topic, _, m in msgs if topic == "/log"]
+    assert any(m.startswith(f"plan {doc.id}: ") for m in logs), logs  # the plan was known: fetched from its streamer

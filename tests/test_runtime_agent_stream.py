@@ -31,13 +31,15 @@ pytestmark = [pytest.mark.slow]
 CELLS = (1, 2, 3)
 
 
-def _plan(goal_d, start_d=(0.0, 0.0)):
+def _plan(goal_d, start_d=(0.0, 0.0), v_max=None):
     req = {
         "vehicle": THREE_CELL,
         "start": {"d": list(start_d)},
         "goal": {"lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0, "d": list(goal_d)},
         "corridor": [{"vertices": [[-3, -3], [3, -3], [3, 3], [-3, 3]]}],
     }
+    if v_max is not None:
+        req["limits"] = {"v_max": v_max}
     doc = Planner().plan(req, method="linear").plan
     from planner.verify import verify_document
 
@@ -192,26 +194,38 @@ def test_abort_stops_every_agent(rig, procs, tmp_path):
     assert "operator_abort" in out and "aborted by an operator: test abort" in out, out
 
 
-@pytest.mark.timeout(60)
-def test_newer_plan_preempts(rig, plans, procs):
+@pytest.fixture(scope="module")
+def preempt_plans(tmp_path_factory):
+    """A: 0.6 m along +x, slowly (22 s), so it still runs whenever B's process gets to arm; B:
+    from the middle of A's path along +y. Wherever A has carried the vehicle, B's start is at
+    most 0.3 m away: within the agents' 0.5 m tracking-error cut-off."""
+    d = tmp_path_factory.mktemp("preempt")
+    a, b = _plan((0.6, 0.0), v_max=0.05), _plan((0.3, 1.0), start_d=(0.3, 0.0))
+    assert a["duration"] > 15.0
+    return (write_plan(d / "a.json", a), a), (write_plan(d / "b.json", b), b)
+
+
+@pytest.mark.timeout(120)
+def test_newer_plan_preempts(rig, preempt_plans, procs):
+    """The test before this one (plan B from A's start, armed once A was 2.4 s along) failed on
+    a busy machine: B's process took long enough to start that A had carried the vehicle more
+    than 0.5 m from B's start, and every agent's tracking-error cut-off (deadman) stopped it,
+    as it should. Here B's start is within reach of wherever A is."""
     ep, watch = rig
-    (path_a, plan_a), (path_b, plan_b) = plans
+    (path_a, plan_a), (path_b, plan_b) = preempt_plans
     stream_a = procs.start("stream", str(path_a), "--start-in", "0.5", "--connect", ep)
-    # far enough along A (+x) that B's start is well behind the vehicle
-    watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_a["id"] and s.mode is Mode.TRACKING and s.seq > 120),
-               what="A")
-    # B starts where the vehicle no longer is: pre-flight would refuse it (that is its job); this
+    watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_a["id"] and s.mode is Mode.TRACKING and s.seq > 50),
+               timeout=30, what="A")
+    # B starts where the vehicle may not be: pre-flight would refuse it (that is its job); this
     # test is about preemption, so it is skipped here
     stream_b = procs.start("stream", str(path_b), "--start-in", "0.3", "--no-preflight", "--connect", ep)
-    watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_b["id"] and s.mode is Mode.TRACKING and s.seq > 40),
-               what="B")
+    watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_b["id"] and s.mode is Mode.TRACKING), timeout=60, what="B")
     assert stream_a.wait(timeout=10) == 6  # the streamer of A saw the newer arm and stopped
-    # the agents follow B: back towards B's start (-x; the command turned at a_max), where A
-    # would still command +x
     with watch.cond:
-        for c in CELLS:
-            recent = watch.cmds[c][-5:]
-            assert all(vx < -0.05 for _, vx, _ in recent), recent
+        y0 = {c: watch.states[c].pose[1] for c in CELLS}
+    # the agents follow B: the vehicle moves along +y, which A never commands
+    watch.wait(lambda w: w.all_states(lambda s: s.plan_id == plan_b["id"] and s.mode is Mode.TRACKING
+                                      and s.pose[1] > y0[s.cell] + 0.05), timeout=30, what="B moving the vehicle along +y")
     stream_b.send_signal(signal.SIGTERM)
     assert stream_b.wait(timeout=10) == 130
 
