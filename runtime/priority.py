@@ -2,11 +2,11 @@
 
 A ground station plans, views and records while it streams. Measured on this project's
 two-core machine beside two busy loops, ``atugv view`` with a client and ``atugv record``
-(bench/busy_bench.py; docs/reliability.md, "Busy ground station"): at the default priority the
-simulator's motion capture and the streamer's ticks stalled for 0.3 s and more (``deadman``,
-``agent_lost``); niceness did not bound that (a 10 ms sleeper at nice -20 overslept up to
-0.13 s at a load of 46, one under ``SCHED_RR`` at most 0.3 ms), and niced observers
-backed up into the streamer's blocking setpoint puts.
+(bench/busy_bench.py; docs/reliability.md, "Busy ground station"): in the normal class the
+simulator's motion capture and the streamer's ticks (a blocking put waits for the session's
+own transmit threads) stalled for 0.1–0.4 s (``deadman``, ``agent_lost``); niceness did not
+bound that (a 10 ms sleeper at nice -20 overslept up to 0.13 s at a load of 46, one under
+``SCHED_RR`` at most 0.3 ms).
 
 So each command runs in its role's class (defaults in ``PrioritySettings``):
 

@@ -440,11 +440,9 @@ class Streamer:
                                           express=True)
             abort_pub = s.declare_publisher(keys.CONTROL_ABORT, congestion_control=cc_block,
                                             priority=zenoh.Priority.REAL_TIME, express=True)
-            # setpoints drop on a congested link rather than block: with blocking, one observer that
-            # does not read (a starved or stopped `atugv record`, a slow remote viewer) stalled every
-            # tick, so the agents lost their setpoints (bench/busy_bench.py, docs/reliability.md);
-            # an agent whose own link drops them stops on its deadman
-            qos = dict(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True, congestion_control=zenoh.CongestionControl.DROP)
+            # setpoints block rather than drop under congestion: a tick is then late as a whole
+            # and skipped below (never sent late), instead of losing random cells of a tick
+            qos = dict(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True, congestion_control=cc_block)
             cell_pubs = [s.declare_publisher(keys.cell_setpoint_key(c), **qos) for c in sched.cells]
             elbow_pub = s.declare_publisher(keys.ELBOW_SETPOINTS, **qos) if sched.links else None
             entities += [arm_pub, abort_pub, *cell_pubs] + ([elbow_pub] if elbow_pub else [])

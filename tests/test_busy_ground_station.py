@@ -1,9 +1,9 @@
 """Issue 20, item 5: the closed loop on a busy ground station (real processes).
 
 A ground station plans, views and records while it streams. The real-time side (``atugv
-stream``, ``agent``, ``sim``; ``runtime.priority``) runs ahead of observers and busy programs,
-and an observer that does not read cannot stall the streamer (its setpoints drop on that link).
-The benchmark with the door is ``bench/busy_bench.py`` (bench/RESULTS.md, section ``busy``).
+stream``, ``agent``, ``sim``, ``gateway``; ``runtime.priority``) runs in ``SCHED_RR``, ahead of
+the observers and of anything else busy. The benchmark with the door is
+``bench/busy_bench.py`` (bench/RESULTS.md, section ``busy``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from conftest import THREE_CELL, free_port, wait_until
 
 from planner.api import Planner
 from planner.plan_file import write_plan
-from runtime import keys
 from runtime.wire import AgentState, Mode
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -79,59 +78,10 @@ class Procs:
                 p.wait()
 
 
-def _subscribed(session, key: str, timeout: float = 30.0) -> None:
-    """Until this session knows a remote subscriber of ``key`` (a probe publisher matches)."""
-    pub = session.declare_publisher(key)
-    matched = threading.Event()
-    listener = pub.declare_matching_listener(lambda st: matched.set() if st.matching else None)
-    try:
-        if pub.matching_status.matching:
-            matched.set()
-        assert matched.wait(timeout), f"no subscriber of {key}"
-    finally:
-        listener.undeclare()
-        pub.undeclare()
-
-
 def _published(stderr: str) -> int:
     last = stderr.strip().splitlines()[-1]
     assert "atugv stream: completed" in last, stderr
     return int(last.split(" ticks published")[0].rsplit(" ", 1)[1])
-
-
-@pytest.mark.timeout(120)
-def test_a_stopped_recorder_does_not_stall_the_stream(tmp_path):
-    """``atugv record`` frozen (SIGSTOP) for the whole of an 11 s stream: it reads nothing, its
-    link backs up. With blocking setpoints this stalled every tick until the streamer fell behind
-    (measured: after 8 s of a stopped recorder, 0.1–0.2 s put gaps, ``fell_behind``); now the
-    setpoints for it drop and every other subscriber gets each tick on time."""
-    path, doc = _plan(tmp_path, 1.8)
-    assert doc["duration"] > 10.0
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    procs = Procs(tmp_path)
-    with open_session(peer_settings(listen=[ep])) as a:
-        got: list[float] = []
-        sub = a.declare_subscriber(keys.cell_setpoint_key(1), lambda s: got.append(json.loads(s.payload.to_bytes())["t_exec"]))
-        tokens = [a.liveliness().declare_token(keys.alive_agent_key(c)) for c in CELLS]  # the agents, as far as the streamer checks
-        try:
-            procs.atugv("record", "record", "-o", str(tmp_path / "r.mcap"), "--connect", ep)
-            procs.wait_line("record", "recording")
-            _subscribed(a, "atugv/test/recorder-probe")  # the recorder's atugv/** subscription is declared
-            stream = subprocess.Popen([sys.executable, "-m", "atugv_cli", "stream", str(path), "--no-preflight", "--start-in", "0.5",
-                                       "--connect", ep], stderr=subprocess.PIPE, text=True)
-            # once the stream's link to the recorder carries setpoints, the recorder stops reading
-            wait_until(lambda: len(got) >= 50 or stream.poll() is not None, 60, "the first setpoints")
-            os.kill(procs.procs["record"].pid, signal.SIGSTOP)
-            _, err = stream.communicate(timeout=90)
-        finally:
-            procs.stop()
-            sub.undeclare()
-            for t in tokens:
-                t.undeclare()
-    assert stream.returncode == 0, err
-    published = _published(err)
-    assert published >= 0.95 * len(doc["samples"]["t"]), err  # a skipped tick is the machine's, not the recorder's
-    assert len(got) == published  # this subscriber had every tick the streamer published
 
 
 @pytest.mark.timeout(240)
