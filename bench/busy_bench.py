@@ -7,19 +7,24 @@ A rig of processes as an operator starts it (docs/runtime.md, walkthrough): ``at
 --emulate``; the plan is made by ``atugv plan configs/scenarios/door.toml``. Each run resets
 the simulator to the door's start and streams the plan with an ``atugv stream`` process.
 
-Two phases in the same run of this script, the same number of door runs each:
+Phases in the same run of this script, the same number of door runs each:
 
-- ``baseline``: the rig and the streams only;
+- ``baseline``: the rig and the streams only, each command in its own class (runtime/priority.py);
 - ``loaded``: beside them ``atugv view`` with a Foxglove WebSocket client subscribed to every
-  scene topic (a child process, ``--ws-client``), ``atugv record`` and two busy loops (processes
-  spinning at nice 0, one per core).
+  channel (a child process, ``--ws-client``), ``atugv record`` and two busy loops (processes
+  spinning at nice 0), as shipped;
+- ``before``: the same load with every process in the normal class at nice 0, as before issue
+  20 (the running processes are rescheduled, the stream started with ``--rt-priority 0 --nice
+  0``); its runs take turns with the loaded ones, so both see the same background load;
+- ``experiment`` (on request): one run per variant of ``BUSY_VARIANTS`` in turn (``VARIANTS``).
 
-Per run: the streamer's outcome (its exit line), ticks published and skipped, the setpoints
-the agents dropped as late, the **tick lateness** — for every tick, the put instant of its last
-cell setpoint (the Zenoh timestamp of the streamer's session, same clock) minus its scheduled
-publish time ``t_exec - lead`` — p50/p99/max, the agents' command gaps (p99, max; the loop's
-own period is 20 ms) and the longest motion-capture gap. For the loaded phase also the CPU
-share of every process (utime + stime over the phase's wall time) and the load average.
+The stream runs ``atugv stream``'s own code (``atugv_cli.main``) in a wrapper that times every
+setpoint put and every tick's wake-up (``--stream-diag-child``). Per run: the outcome (its exit
+line), ticks published and skipped, the setpoints the agents dropped as late, the **tick
+lateness** — for every tick, the end of its last setpoint put minus its scheduled publish time
+``t_exec - lead`` — p50/p99/max, the longest put, the oldest pose an agent reported holding
+(its deadman: 0.3 s), the load average and each process's mean run-queue wait per time slice
+(``/proc/<pid>/task/*/schedstat``); the CPU share of every process over the loaded runs.
 
 Usage: ``python bench/busy_bench.py [--runs 10] [--no-write]``.
 """
@@ -53,7 +58,8 @@ LEAD_S = 0.02  # the streamer's default lead: one period of the plan's 50 Hz
 # observers' niceness (renicing the running processes, the stream started under nice) and the setpoints' congestion control
 VARIANTS = tuple(os.environ.get("BUSY_VARIANTS", "rt=0+obs=0+cc=BLOCK,rt=rr+obs=10+cc=BLOCK,rt=rr+obs=10+cc=DROP").split(","))
 BEFORE = "rt=0+obs=0+cc=BLOCK"  # how the rig ran before issue 20: every process in the normal class at nice 0, blocking setpoints
-PHASE_VARIANT = {"before": BEFORE}  # baseline and loaded run as shipped (each command's own class, runtime/priority.py)  # the experiment phase: niceness of observers / real-time side
+# baseline and loaded as shipped (each command's own class, runtime/priority.py; loaded restates it, after a "before" run)
+PHASE_VARIANT = {"loaded": "rt=rr+obs=10", "before": BEFORE}  # the experiment phase: niceness of observers / real-time side
 OUTCOME_RE = re.compile(r"atugv stream: (\w+): plan (\w+), (\d+) ticks published, (\d+) skipped(?:: (.*))?")
 
 
@@ -230,10 +236,11 @@ def one_run(phase: str, index: int, plan_file: Path, conf: Path, traffic: Traffi
     if len(samples) >= 2:
         waits["stream"] = wait_per_slice_ms(samples[0], samples[-1])
     lines = text.strip().splitlines()
-    diag = next((json.loads(line[5:]) for line in lines if line.startswith("DIAG ")), {})
+    diag: dict[str, Any] = next((json.loads(line[5:]) for line in lines if line.startswith("DIAG ")), {})
     m = next((OUTCOME_RE.search(line) for line in reversed(lines) if OUTCOME_RE.search(line)), None)
+    said = [line for line in lines if not line.startswith("DIAG ")]
     if m is None:
-        outcome, message, published, skipped = f"exit {proc.returncode}", (lines[-1] if lines else ""), 0, 0
+        outcome, message, published, skipped = f"exit {proc.returncode}", (said[-1] if said else ""), 0, 0
     else:
         outcome, message, published, skipped = m.group(1), m.group(5) or "", int(m.group(3)), int(m.group(4))
     time.sleep(0.5)  # the last states arrive
@@ -272,11 +279,12 @@ def ws_client_main(url: str) -> int:
     import asyncio
 
     import websockets
+    from websockets.typing import Subprotocol
 
     async def main() -> None:
         for _ in range(100):
             try:
-                ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=20, max_size=None)
+                ws = await websockets.connect(url, subprotocols=[Subprotocol("foxglove.sdk.v1")], open_timeout=20, max_size=None)
                 break
             except OSError:
                 await asyncio.sleep(0.2)
@@ -353,7 +361,7 @@ def stream_diag_main(argv: list[str]) -> int:
         return out
 
     st.Streamer.run = run  # type: ignore[method-assign]
-    st.Streamer._await_tick = await_tick  # type: ignore[method-assign]
+    st.Streamer._await_tick = await_tick  # type: ignore[method-assign,assignment]
     try:
         return atugv_cli.main(["stream", *argv])
     finally:
@@ -403,6 +411,20 @@ def wait_ready(session: Any, children: Children, timeout: float = 60.0) -> None:
     raise SystemExit(f"rig not ready after {timeout:.0f} s: missing {sorted(want - alive)}")
 
 
+def schedule(phases: tuple[str, ...], runs: int) -> list[tuple[str, list[str]]]:
+    """(phase, the name of each of its runs): "loaded" and "before" run in turn, one of each at a
+    time, so that both see the same background load."""
+    out: list[tuple[str, list[str]]] = []
+    for ph in phases:
+        if ph == "before" and "loaded" in phases:
+            continue
+        if ph == "loaded" and "before" in phases:
+            out.append(("loaded+before", [n for _ in range(runs) for n in ("loaded", "before")]))
+        else:
+            out.append((ph, [ph] * runs))
+    return out
+
+
 def apply_variant(children: Children, variant: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """Put the running rig and observers in the classes ``variant`` names (``VARIANTS``); the
     stream's command prefix and arguments for it."""
@@ -433,16 +455,16 @@ def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline"
         try:
             start_rig(children, ep, plan_file)
             wait_ready(session, children)
-            for phase in phases:
+            for phase, order in schedule(phases, runs):
                 if phase != "baseline" and "view" not in children.procs:
                     start_load(children, ep, tmp, busy)
                     time.sleep(3.0)  # the observers join and the view's client subscribes
                 cpu0 = {n: cpu_seconds(p.pid) for n, p in children.procs.items()}
                 w0 = time.monotonic()
-                for i in range(runs):
+                for i, name in enumerate(order):
                     children.check()
-                    variant = VARIANTS[i % len(VARIANTS)] if phase == "experiment" else PHASE_VARIANT.get(phase)
-                    name = f"experiment/{variant}" if phase == "experiment" else phase
+                    variant = VARIANTS[i % len(VARIANTS)] if phase == "experiment" else PHASE_VARIANT.get(name)
+                    name = f"experiment/{variant}" if phase == "experiment" else name
                     prefix, stream_args = apply_variant(children, variant) if variant else ((), ())
                     r = one_run(name, i, plan_file, conf, traffic, session, children, prefix, stream_args)
                     print(f"{name} {i}: {r.outcome} {r.published}/{r.skipped} dropped {r.dropped}; tick p99 {r.tick_p99_ms:.1f} ms "
@@ -453,6 +475,8 @@ def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline"
                     out.append(r)
                 wall = time.monotonic() - w0
                 cpu[phase] = {n: (cpu_seconds(p.pid) - cpu0.get(n, 0.0)) / wall * 100 for n, p in children.procs.items()}
+                if phase == "loaded+before":
+                    cpu["loaded"] = cpu.pop(phase)
             info["record_tail"] = ""
         finally:
             load = [n for n in children.procs if n in ("view", "ws_client", "record") or n.startswith("busy")]
@@ -468,7 +492,7 @@ def bench(runs: int, busy: int, tmp: Path, phases: tuple[str, ...] = ("baseline"
 PHASE_TEXT = {
     "baseline": "the rig and the streams only, as shipped",
     "loaded": "beside them `atugv view` + a WebSocket client, `atugv record`, two busy loops; as shipped",
-    "before": "the same load, every process in the normal class at nice 0 and blocking setpoints (before issue 20)",
+    "before": "the same load, every process in the normal class at nice 0 (before issue 20); its runs take turns with the loaded ones",
 }
 
 
@@ -505,7 +529,7 @@ def render(runs: list[Run], cpu: dict[str, dict[str, float]], busy: int) -> str:
         mx = [r.tick_max_ms for r in rs if r.tick_max_ms == r.tick_max_ms]
         ages = [r.pose_age_max_ms for r in rs if r.pose_age_max_ms == r.pose_age_max_ms]
         loads = [r.load1 for r in rs]
-        lines.append(f"| {ph} | {PHASE_TEXT.get(ph, ph)} | {len(rs)} | " + ", ".join(f"{k} {v}" for k, v in outcomes.items())
+        lines.append(f"| {ph} | {PHASE_TEXT.get(ph, ph.split('/', 1)[-1])} | {len(rs)} | " + ", ".join(f"{k} {v}" for k, v in outcomes.items())
                      + f" | {outcomes.get('agent_lost', 0)} | {_fmt(float(np.median(p99)) if p99 else float('nan'))} "
                      f"({_fmt(max(p99, default=float('nan')))}) | {_fmt(max(mx, default=float('nan')))} | {sum(r.dropped for r in rs)} "
                      f"| {_fmt(max(ages, default=float('nan')), 0)} | {min(loads):.1f}–{max(loads):.1f} |")
@@ -523,7 +547,7 @@ def render(runs: list[Run], cpu: dict[str, dict[str, float]], busy: int) -> str:
                          f"{_fmt(r.tick_max_ms)} | {_fmt(r.put_max_ms)} | {_fmt(r.pose_age_max_ms, 0)} | {r.load1:.1f} |")
     if "loaded" in cpu:
         share = sorted(cpu["loaded"].items(), key=lambda kv: -kv[1])
-        lines += ["", "CPU of each process in the loaded phase (% of one core, utime + stime over the phase): "
+        lines += ["", "CPU of each process while the loaded and before runs took turns (% of one core, utime + stime): "
                   + ", ".join(f"{n} {v:.0f}" for n, v in share) + "."]
     return "\n".join(lines)
 
@@ -550,11 +574,18 @@ def main() -> int:
     if args.json is not None:
         args.json.write_text(json.dumps({"runs": [r.__dict__ for r in runs], "cpu": cpu, "info": info}, indent=1))
     md = render(runs, cpu, args.busy)
+    section = "busy-variants" if set(r.phase for r in runs) - set(PHASE_TEXT) else "busy"
+    if section == "busy-variants":
+        md = md.replace("## The closed loop on a busy ground station (`bench/busy_bench.py`)",
+                        "## Busy ground station: which priorities (`bench/busy_bench.py --phases experiment`)", 1) + (
+            "\n\nVariants, one run each in turn under the same load: `rt` the class of the simulator, agents, gateway "
+            "and stream (`0`/`-10`: the normal class at that niceness, `rr`: every thread in SCHED_RR 10), `obs` the "
+            "observers' niceness, `cc` the setpoints' congestion control.")
     print(md)
     if not args.no_write:
         from results_md import update_section
 
-        print(f"wrote section 'busy' of {update_section('busy', md)}")
+        print(f"wrote section '{section}' of {update_section(section, md)}")
     return 0
 
 

@@ -5,7 +5,8 @@ Default deny; rules are checked at the router on what each client sends it (ingr
 what it forwards (egress). Every authenticated identity may subscribe to and receive
 ``atugv/**``; each identity may publish only its own keys:
 
-- ``streamer``: setpoints, arm, abort, replan records, its token; queries the planner and the
+- ``streamer``: setpoints, arm, abort, replan records, its token, the queryable of the plans it
+  armed (``atugv/stream/plan/**``, ``runtime.plan_share``); queries the planner and the
   simulator reset; with ``planner``, new corridors for a replanning streamer (``atugv/plan/corridor``);
 - ``planner``: the planner's queryables and replies, its token;
 - ``gateway``: elbow state and gateway status, its token;
@@ -15,7 +16,8 @@ what it forwards (egress). Every authenticated identity may subscribe to and rec
   the ROS 2 profile the ``cmd_vel`` of its own robot (put) and its robot's pose (subscribe);
 - ``robot<c>``: the robot's own zenoh-bridge-ros2dds (or rmw_zenoh router): its pose (put),
   its ``cmd_vel`` (subscribe);
-- ``monitor``: nothing; may query the planner.
+- ``monitor``: nothing; may query the planner and the streamer's armed plans (``atugv view``,
+  ``atugv record``).
 
 ROS 2 keys are covered in both formats: zenoh-bridge-ros2dds (``<ns>/cmd_vel``) and rmw_zenoh
 (``<domain>/<ns>/cmd_vel/<type>/<hash>``), with ``<ns>`` from ``namespace_format`` (``{cell}``
@@ -87,6 +89,8 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         _rule("stream", ["put"], [f"{keys.PREFIX}/setpoint/**", f"{keys.PREFIX}/control/**", keys.REPLAN_EVENTS]),
         _rule("corridor", ["put"], [keys.PLAN_CORRIDOR]),
         _rule("streamer token", ["liveliness_token"], [keys.ALIVE_STREAMER]),
+        _rule("stream plan", ["declare_queryable", "reply"], [f"{keys.STREAM_PLAN}/**"]),
+        _rule("query stream plan", ["query"], [f"{keys.STREAM_PLAN}/**"]),
         _rule("serve", ["declare_queryable", "reply"], [f"{keys.PREFIX}/planner/**"]),
         _rule("planner token", ["liveliness_token"], [keys.ALIVE_PLANNER]),
         _rule("gateway state", ["put"], [keys.ELBOW_STATE, keys.GATEWAY_STATUS]),
@@ -100,7 +104,8 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         {"id": "everyone", "rules": ["subscribe", "deliver", "deliver ros2"], "subjects": identities(cells)},
         {"id": "planner clients", "rules": ["query planner"], "subjects": ["streamer", "monitor"]},
         {"id": "sim clients", "rules": ["query sim"], "subjects": ["streamer", "monitor"]},
-        {"id": "streamer", "rules": ["stream", "streamer token"], "subjects": ["streamer"]},
+        {"id": "streamer", "rules": ["stream", "streamer token", "stream plan"], "subjects": ["streamer"]},
+        {"id": "stream plan clients", "rules": ["query stream plan"], "subjects": ["streamer", "monitor"]},
         {"id": "corridor updates", "rules": ["corridor"], "subjects": ["streamer", "planner"]},
         {"id": "planner", "rules": ["serve", "planner token"], "subjects": ["planner"]},
         {"id": "gateway", "rules": ["gateway state", "gateway token"], "subjects": ["gateway"]},

@@ -7,8 +7,7 @@ sink (``Sink.raw``: JSON objects with their JSON Schema, ROS 2 CDR with its ``ro
 schema; payloads that are neither are counted in ``skipped``) and to a ``LiveScene`` whose
 messages go to ``Sink.scene``. When an armed plan is unknown to the scene, it is fetched on a
 helper thread from the streamer that armed it (``keys.stream_plan_key``, ``runtime.plan_share``)
-or else from the planner service's archive (``keys.archive_key``). ``scene_topics`` counts
-the scene messages given to the sink per topic. The run log
+or else from the planner service's archive (``keys.archive_key``). The run log
 (``runtime.runlog``) and the live view (``runtime.view``) are its two sinks.
 """
 
@@ -60,7 +59,6 @@ class ZenohTap:
         self.count = 0  # samples given to the sink
         self.skipped = 0  # payloads neither a JSON object nor a ROS 2 message
         self.scene_count = 0
-        self.scene_topics: dict[str, int] = {}  # scene messages given to the sink, per topic
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._subs: list[Any] = []
@@ -94,7 +92,6 @@ class ZenohTap:
         for topic, msg in messages:
             self.sink.scene(topic, msg, log_ns)
             self.scene_count += 1
-            self.scene_topics[topic] = self.scene_topics.get(topic, 0) + 1
 
     def _handle(self, item: tuple) -> None:
         kind = item[0]

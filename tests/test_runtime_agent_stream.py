@@ -23,6 +23,7 @@ from planner.plan_file import write_plan
 from planner.vehicle import load_vehicle
 from runtime import keys
 from runtime.agent import AgentState, Mode, RobotAgent, decode_sim_command
+from runtime.priority import PrioritySettings, role
 from runtime.sim import Simulator
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -100,10 +101,13 @@ class Watch:
 
 @pytest.fixture
 def rig():
-    """Listening session with the simulator, three agents and a watcher; the endpoint."""
+    """Listening session with the simulator, three agents and a watcher; the endpoint. They run
+    in this process in the class `atugv agent` and `atugv sim` take (runtime.priority)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     vehicle = load_vehicle(THREE_CELL)
-    with open_session(peer_settings(listen=[ep])) as a, open_session(peer_settings(connect=[ep])) as b:
+    d = PrioritySettings()
+    with role(d.realtime_priority, d.realtime_nice), open_session(peer_settings(listen=[ep])) as a, \
+            open_session(peer_settings(connect=[ep])) as b:
         watch = Watch(b)
         with Simulator(a, vehicle, seed=3):
             agents = [RobotAgent(a, c, vehicle).start() for c in CELLS]

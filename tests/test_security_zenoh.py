@@ -275,6 +275,28 @@ def test_planner_service_through_the_secure_router(certs, router, tmp_path):
             fake.undeclare()
 
 
+@pytest.mark.timeout(90)
+def test_the_streamers_armed_plan_through_the_secure_router(certs, router):
+    """The streamer identity serves the plans it armed (runtime.plan_share) to the monitor
+    identity (``atugv view``/``record``); another identity cannot pose as a streamer."""
+    from planner.api import Planner
+    from planner.plan_document import PlanDocument
+    from runtime.plan_share import PlanShare, fetch_armed_plan
+
+    table = load_table_file(ROOT / "configs" / "scenarios" / "paper_experiment.toml")
+    doc = PlanDocument.of(Planner().plan(table, method="linear").plan)
+    fake_doc = PlanDocument.of({**doc.to_dict(), "id": "fake-plan"})
+    with client(certs, router, "streamer") as st, client(certs, router, "monitor") as mon, client(certs, router, "gateway") as gw:
+        share, fake = PlanShare(st, doc), PlanShare(gw, fake_doc)
+        try:
+            assert fetch_armed_plan(mon, doc.id, timeout=10.0) == doc
+            with pytest.raises(SolverFailure, match="no streamer answered"):
+                fetch_armed_plan(mon, "fake-plan", timeout=3.0)  # the gateway's queryable is denied at the router
+        finally:
+            share.undeclare()
+            fake.undeclare()
+
+
 @pytest.mark.timeout(60)
 def test_a_stolen_password_without_its_certificate_publishes_nothing(certs, router):
     """Subjects bind the user name AND the certificate's common name: agent 1's password used
