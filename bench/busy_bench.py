@@ -282,7 +282,7 @@ def ws_client_main(url: str) -> int:
     from websockets.typing import Subprotocol
 
     async def main() -> None:
-        for _ in range(100):
+        for _ in range(600):
             try:
                 ws = await websockets.connect(url, subprotocols=[Subprotocol("foxglove.sdk.v1")], open_timeout=20, max_size=None)
                 break
@@ -391,6 +391,12 @@ def start_rig(children: Children, ep: str, door_vehicle: Path) -> None:
 def start_load(children: Children, ep: str, tmp: Path, busy: int) -> None:
     port = free_port()
     children.spawn("view", cli("view", "--port", str(port), "--connect", ep))
+    deadline = time.monotonic() + 180.0  # at nice 10 beside the busy loops its start-up is slow
+    while "serving" not in children.log("view"):
+        children.check()
+        if time.monotonic() > deadline:
+            raise SystemExit(f"atugv view did not start: {children.log('view')[-400:]}")
+        time.sleep(0.2)
     children.spawn("ws_client", [sys.executable, str(Path(__file__).resolve()), "--ws-client", f"ws://127.0.0.1:{port}"])
     children.spawn("record", cli("record", "-o", str(tmp / "run.mcap"), "--connect", ep))
     for i in range(busy):
