@@ -20,7 +20,7 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from runtime.streamer import run_stream
+    from runtime.stream_cli import run_stream
 
     return run_stream(args)
 
@@ -32,7 +32,7 @@ def _goto(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from runtime.streamer import run_check
+    from runtime.stream_cli import run_check
 
     return run_check(args)
 
@@ -45,7 +45,7 @@ def _preflight_arguments(p: argparse.ArgumentParser, s: Any, pf: Any) -> None:
 
 
 def _abort(args: argparse.Namespace) -> int:
-    from runtime.streamer import run_abort
+    from runtime.stream_cli import run_abort
 
     return run_abort(args)
 
@@ -140,18 +140,26 @@ def register(subparsers: Any) -> None:
 
     rp = ReplanSettings()
     p.add_argument("--replan", action="store_true",
-                   help=f"replan while moving when a cell's tracking error exceeds --replan-error or a corridor arrives "
-                        f"on {keys.PLAN_CORRIDOR}; switches without a stop {rp.lead_s} s ahead")
+                   help=f"replan while moving when a cell's tracking error exceeds --replan-error or a corridor update on "
+                        f"{keys.PLAN_CORRIDOR} is one the running plan leaves; switches without a stop --replan-lead ahead")
     p.add_argument("--replan-error", type=float, default=rp.error_m, metavar="M",
                    help=f"tracking error (m) that triggers a replan (default {rp.error_m})")
     p.add_argument("--replan-lead", type=float, default=rp.lead_s, metavar="SECONDS",
-                   help=f"switch this far ahead of the tick being published: the solve's budget (default {rp.lead_s})")
+                   help=f"switch this far ahead of the tick being published: the solve's budget (default: "
+                        f"{rp.lead_factor:g} x the slowest replan measured in this run, from the warm-up on, plus the "
+                        "transfer; at least 0.5 s)")
+    p.add_argument("--replan-allow-wider", action="store_true",
+                   help="replan in a corridor update even where it reaches beyond the corridor the plan was armed with "
+                        "(default: such an update is still checked against the plan, but never re-routed in)")
     p.add_argument("--replan-max", type=int, default=rp.max_replans, metavar="N",
                    help=f"at most N switches per run (default {rp.max_replans})")
     p.add_argument("--replan-from-plan", action="store_true",
                    help="a tracking-error replan starts on the running plan, not at the measured pose")
     p.add_argument("--no-preflight", action="store_true",
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
+    p.add_argument("--confirm-timeout", type=float, default=s.abort_confirm_s, metavar="SECONDS",
+                   help=f"how long the streamer's own abort waits for every agent's and the gateway's confirmation "
+                        f"(default {s.abort_confirm_s:g})")
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
     add_priority_arguments(p, pr, "realtime")
@@ -165,17 +173,19 @@ def register(subparsers: Any) -> None:
 
     p = subparsers.add_parser(
         "goto", help="bring the live vehicle from where it is to a pose or a plan's start (plan, verify, stream)",
-        description="Fit the vehicle's pose to its motion capture, plan from there to TARGET with the planner "
+        description="Home the elbows (with a servo gateway), fit the vehicle's pose to its motion capture at rest "
+                    "(2 s windows, thresholds from the measured noise), plan from there to TARGET with the planner "
                     "service, and stream the plan (with the pre-flight). TARGET: a plan file (its start), a "
-                    "request or scenario file (its start) or a pose file (needs --corridor).")
+                    "request or scenario file (its start) or a pose file (needs --corridor). What goto armed "
+                    "itself and no stream took over is disarmed on the way out by an abort naming the reason.")
     p.add_argument("target", metavar="PLAN.json|REQUEST|POSE", help="where to go")
     p.add_argument("--corridor", default=None, metavar="REQUEST",
                    help="request file whose vehicle, limits and corridor to move in (default: TARGET's own)")
     p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp", help="planning method (default ocp)")
     p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="plan sample rate (default 50)")
     p.add_argument("--max-residual", type=float, default=MeasureSettings().max_residual_m, metavar="M",
-                   help=f"refuse when a cell is farther than this from the affine fit of the measured cells "
-                        f"(default {MeasureSettings().max_residual_m})")
+                   help=f"refuse when a cell is farther than this (plus 5 standard errors of its measured mean) from "
+                        f"the affine fit of the measured cells (default {MeasureSettings().max_residual_m})")
     p.add_argument("--plan-timeout", type=float, default=120.0, metavar="SECONDS",
                    help="how long to wait for the planner service (default 120)")
     p.add_argument("--start-in", type=float, default=s.start_in, metavar="SECONDS",
@@ -187,8 +197,17 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_goto))
 
-    p = subparsers.add_parser("abort", help="stop every agent now")
+    from runtime.abort import DEFAULT_CONFIRM_TIMEOUT_S
+
+    p = subparsers.add_parser(
+        "abort", help="stop every agent and the gateway now, and wait until each has confirmed it",
+        description="Send an abort (repeated until confirmed) to every robot agent and the servo gateway: each stops at "
+                    "once, keeps the abort until the next arm and confirms it by echoing the abort's id in its state. "
+                    "Exit 0: every live agent and the gateway confirmed; 9: some did not within --confirm-timeout "
+                    "(named); 5: no agent or gateway alive to confirm it.")
     p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
+    p.add_argument("--confirm-timeout", type=float, default=DEFAULT_CONFIRM_TIMEOUT_S, metavar="SECONDS",
+                   help=f"how long to wait for every confirmation (default {DEFAULT_CONFIRM_TIMEOUT_S:g})")
     add_zenoh_arguments(p, one_shot=True)
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_abort))

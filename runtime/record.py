@@ -11,6 +11,7 @@ finished file (its summary statistics), per scene topic. Exit codes: 0 recorded,
 
 from __future__ import annotations
 
+import signal
 import sys
 import threading
 from typing import Any
@@ -32,9 +33,15 @@ def run_record(args: Any) -> int:
         try:
             if plan is not None:
                 logger.set_plan(plan)
-            print(f"atugv record: recording {args.key_expr}{' and the ROS 2 topics' if ros2 else ''} to {out}; Ctrl-C to stop",
-                  file=sys.stderr, flush=True)
-            wait_for_termination(threading.Event())
+            stop = threading.Event()
+            early = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+            try:  # a signal right after the line below (a niced process may wait there) still stops it cleanly
+                print(f"atugv record: recording {args.key_expr}{' and the ROS 2 topics' if ros2 else ''} to {out}; Ctrl-C to stop",
+                      file=sys.stderr, flush=True)
+                wait_for_termination(stop)
+            finally:
+                for sig, h in early.items():
+                    signal.signal(sig, h)
         finally:
             logger.close()
     print(f"atugv record: {file_summary(out)}" + (f" ({logger.skipped} undecodable payloads left out)" if logger.skipped else ""),

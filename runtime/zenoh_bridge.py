@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Iterator, Sequence
 if TYPE_CHECKING:
     import zenoh
 
-from planner.errors import BadInput, Unreachable
+from planner.errors import BadInput, Unreachable, one_line
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 DEFAULT_CONNECT_TIMEOUT_S = 10.0  # one-shot commands (stream, check, goto, abort, sim --reset) give up after this
@@ -245,8 +245,24 @@ def open_session(config: Any) -> Iterator["zenoh.Session"]:
             session = zenoh.open(config)
         except Exception as exc:
             raise BadInput(f"zenoh: cannot open session: {exc}") from None
-    with session:
+    try:
         yield session
+    finally:
+        _close(session)
+
+
+def _close(session: Any) -> None:
+    """Close ``session``; a close that times out (seen on a machine with a load average of 30:
+    ``ZError: close operation timed out!``, a traceback and exit 1 after a completed command)
+    is a warning: the command's own result stands."""
+    import sys
+
+    import zenoh
+
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        print(f"atugv: warning: zenoh: closing the session: {one_line(str(exc))}", file=sys.stderr, flush=True)
 
 
 def _mode(config: Any) -> str:
@@ -295,3 +311,16 @@ def _open_client(config: Any, bound: float | None, notice_s: float = RETRY_NOTIC
                                   f"--connect-timeout SECONDS waits longer ({type(exc).__name__})") from None
             print(f"atugv: still not connected to {endpoints} after {waited:.0f} s: {why}; still trying",
                   file=sys.stderr, flush=True)
+
+
+def trust_note(settings: ZenohSettings) -> str:
+    """What a commanded process (agent, gateway) says at start about who may command it: with
+    no authentication (the default loopback configuration) every process on this machine is
+    trusted; with TLS and authentication only the identities the router's access rules allow."""
+    conf = settings.to_config()
+    mtls = json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    usrpwd = json.loads(conf.get_json("transport/auth/usrpwd")) or {}
+    if mtls or usrpwd.get("user") or usrpwd.get("dictionary_file"):
+        return "authenticated: only the identities the router's access rules allow may command it"
+    return ("no authentication: every process on this machine may arm, switch and abort it (the default loopback "
+            "configuration trusts this machine; docs/runtime.md, 'Trust')")

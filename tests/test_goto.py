@@ -151,6 +151,16 @@ def test_service_plans_from_the_current_pose(rig, tmp_path):
         want, got = pose_positions(VEHICLE, DISPLACED), pose_positions(VEHICLE, fitted)
         assert max(math.dist(want[c], got[c]) for c in VEHICLE.ids) < 0.01  # mocap noise is ~1 mm
         assert plan["verification"]["passed"]
+        # issue 21: at rest in the reference shape (lambda_max = 1) the fit's strain is just above 1:
+        # clipped within the fit's tolerance (refused 13 of 13 times before)
+        rig.reset(tmp_path, Pose())
+        for _ in range(5):
+            plan = request_plan(client, PlanQuery({**REQUEST, "start": "current"}, "linear", 50.0), timeout=60)
+            start = plan["request"]["start"]
+            assert start["lambda1"] <= 1.0 and start["lambda2"] <= 1.0
+            fitted = Pose(start["lambda1"], start["lambda2"], start["sigma_r"], start["sigma_d"], tuple(start["d"]))
+            want, got = pose_positions(VEHICLE, Pose()), pose_positions(VEHICLE, fitted)
+            assert max(math.dist(want[c], got[c]) for c in VEHICLE.ids) < 0.01
         # a vehicle the rig does not have: its cells 5-7 have no motion capture
         with pytest.raises(BadInput, match=r'start = "current": cell 5: no motion capture on atugv/mocap/cell/5'):
             request_plan(client, PlanQuery({**REQUEST, "vehicle": "seven_cell", "start": "current",
@@ -174,6 +184,64 @@ def test_goto_brings_the_vehicle_to_a_plans_start_then_the_plan_runs(rig, plan_f
     assert proc.returncode == 0 and "already there" in proc.stderr, proc.stderr
     proc = cli("stream", str(plan_file), *rig.conn())
     assert proc.returncode == 0 and "completed" in proc.stderr, proc.stderr[-3000:]
+
+
+def test_sim_reset_is_answered_every_time_and_the_vehicle_is_there(rig, tmp_path):
+    """Issue 20: with the simulator running, ``atugv sim --reset`` got "no reply" once in 3 tries
+    (a fresh session did not know the simulator's queryable yet) and once exited 0 while the
+    next stream still saw a cell where the abort had left it. Every reset is answered, each one
+    right after the other, and when it exits 0 the robots are at the pose."""
+    poses = [DISPLACED, Pose(), Pose(0.9, 0.95, -0.4, 0.3, (0.8, -0.6))] * 3
+    for k, pose in enumerate(poses):
+        proc = cli("sim", "--reset", str(write_pose(tmp_path / f"pose{k}.json", pose)), *rig.conn())
+        assert proc.returncode == 0, (k, proc.stderr)
+        assert "elbows: gateway), measured there after" in proc.stderr, proc.stderr
+        assert rig.distance_to(pose, VEHICLE.powered_ids) < 1e-6, k  # exactly there: a stopped robot does not creep
+    # nobody simulating: exit 4 naming the simulator (not the planner service)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(peer_settings(listen=[endpoint])):
+        proc = cli("sim", "--reset", "door", "--connect", endpoint)
+    assert proc.returncode == 4, proc.stderr
+    assert ("simulator: no reset queryable (atugv/sim/reset) seen within 5 s (is `atugv sim` running and reachable?)"
+            in proc.stderr), proc.stderr
+
+
+def test_a_goto_that_fails_leaves_nothing_armed(rig, tmp_path):
+    """Issue 20: after a failed goto the gateway stayed armed (plan home-goto). A goto that
+    homed the elbows and then fails (here: the planner refuses, the corridor does not hold
+    the vehicle) disarms: agents aborted and gateway in estop, both with the reason."""
+    from runtime.wire import GatewayStatus
+
+    with ElbowWatch(rig.hub) as elbows:  # elbows away from DISPLACED's shape: the goto will home them
+        assert home_elbows(rig.hub, pose_elbow_angles(VEHICLE, Pose(0.8, 0.8, 0.0, 0.0, (0.0, 0.0))), elbows.latest, label="test")
+    rig.reset(tmp_path, DISPLACED, home=False)
+    corridor = tmp_path / "corridor.json"
+    corridor.write_text(json.dumps({**{k: v for k, v in REQUEST.items() if k != "goal"},
+                                    "corridor": [{"vertices": [[0.4, 0.4], [2.2, 0.4], [2.2, 2.2], [0.4, 2.2]]}]}))
+    target = write_pose(tmp_path / "target.json", Pose(1.0, 1.0, 0.0, 0.0, (1.3, 1.3)))
+    states: dict[int, AgentState] = {}
+    gateway: list = []
+
+    def on_state(sample):
+        st = AgentState.from_bytes(sample.payload.to_bytes())
+        states[st.cell] = st
+
+    subs = [rig.hub.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", on_state),
+            rig.hub.declare_subscriber(keys.GATEWAY_STATUS, lambda s: gateway.append(GatewayStatus.from_bytes(s.payload.to_bytes())))]
+    try:
+        proc = cli("goto", str(target), "--corridor", str(corridor), *rig.conn())  # ocp: checks the start first
+        assert proc.returncode == 2, proc.stderr
+        assert "atugv goto: error: start: cell" in proc.stderr and "is outside corridor[0]" in proc.stderr, proc.stderr
+        assert "atugv goto: plan home-goto disarmed, abort confirmed by 4 of 4" in proc.stderr, proc.stderr  # 3 agents, gateway
+        assert "atugv goto failed: start: cell" in proc.stderr.split("disarmed, abort confirmed", 1)[1], proc.stderr
+        wait_until(lambda: all(c in states and states[c].mode is Mode.ABORTED for c in VEHICLE.powered_ids), 10,
+                   "every agent aborted")
+        assert all("atugv goto failed: start: cell" in (states[c].abort_reason or "") for c in VEHICLE.powered_ids)
+        wait_until(lambda: gateway and gateway[-1].state.value == "estop", 10, "the gateway in estop")
+        assert "atugv goto failed: start: cell" in gateway[-1].message
+    finally:
+        for sub in subs:
+            sub.undeclare()
 
 
 def test_goto_to_a_pose_needs_a_corridor_and_stays_in_it(rig, tmp_path):
@@ -278,8 +346,9 @@ def _cells(moved=None, drop=None, drift=None):
 @pytest.mark.parametrize("kind, match", [
     ("ok", None),
     ("moved", r"cell 4: 0\.1\d\d m from the best affine fit"),
-    ("drop", r"cell 3: no motion capture on atugv/mocap/cell/3 within 0\.5 s"),
-    ("drift", r"cell 2: moved 0\.\d+ m in the last 0\.3 s"),
+    ("drop", r"cell 3: no motion capture on atugv/mocap/cell/3 within 2\.\d s"),  # 0.5 s + what the window lacked
+    ("drift", r"cell 2: moving at 0\.5\d\d m/s over the last [12]\.\d\d s \(at rest: <= 0\.005 m/s \+ 5 standard errors = "
+              r"0\.00\d m/s; noise 1\.0 mm\); planning from the current state needs the vehicle stopped"),
 ])
 def test_measure_start_refuses_naming_the_cell(pair, kind, match):
     a, b = pair
@@ -303,6 +372,28 @@ def test_measure_start_refuses_naming_the_cell(pair, kind, match):
 # process got so little CPU that a replan was late at a 1 s lead (these tests are about the
 # switch, not the priority; the 5 s plan leaves room for a switch 2 s after a trigger)
 REPLAN_LEAD_S = 2.0
+
+
+def _box(x0: float, x1: float, y0: float, y1: float) -> dict:
+    return {"vertices": [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]}
+
+
+# The room with its bottom-right corner taken (x > 0.85, y < -0.3): start and goal fit (in the
+# first and the last region), the plan of REQUEST does not: cell 2 cuts the corner (0.196 m from
+# it, 0.25 m needed) at t = 1.43 s (linear plan, 4.46 s) or t = 2.81 s (the 10 s plan below).
+NOTCHED = [_box(-2.2, 0.85, -2.2, 2.2), _box(-2.2, 2.2, -0.3, 2.2)]
+SLOW_DURATION_S = 10.0  # REQUEST's motion in 10 s (convex planner): time for a replan under load
+
+
+@pytest.fixture(scope="module")
+def slow_plan_file(tmp_path_factory) -> Path:
+    request = {**REQUEST, "objective": {"minimize": "effort", "duration": SLOW_DURATION_S}}
+    doc = Planner().plan(request).plan
+    doc["verification"] = verify_document(doc, request_from_table(request)).to_dict()
+    assert doc["verification"]["passed"]
+    path = tmp_path_factory.mktemp("slow_plan") / "plan.json"
+    path.write_text(json.dumps(doc))
+    return path
 
 
 class SetpointLog:
@@ -355,17 +446,18 @@ def assert_never_stopped(states) -> None:
         assert not stops, (cell, stops[:5])
 
 
-def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_path):
+def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file, tmp_path):
     """A corridor published on keys.PLAN_CORRIDOR mid-run: the streamer replans in it from the
     running plan's state, switches (Arm.replaces) and completes; the setpoints stay continuous
     in position and velocity across the switch and the agents never stop (TRACKING throughout)."""
     from planner.plan_document import read_plan
-    from runtime.replanning import CorridorUpdate, ReplanSettings
+    from runtime.replanning import ReplanSettings
     from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.world import CorridorUpdate
 
-    doc = read_plan(plan_file)
+    doc = read_plan(slow_plan_file)
     rig.reset(tmp_path, Pose())
-    smaller = [{"vertices": [[-2.2, -2.2], [2.2, -2.2], [2.2, 2.2], [-2.2, 2.2]]}]
+    smaller = NOTCHED  # the running plan leaves it at t = 2.81 s (cell 2 cuts the notch's corner)
     log = SetpointLog(rig.hub, VEHICLE.powered_ids[0])
     box: dict = {}
     try:
@@ -374,7 +466,7 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_
                                                         replan=ReplanSettings(lead_s=REPLAN_LEAD_S, nice=0)))
             th = threading.Thread(target=lambda: box.setdefault("result", streamer.run()))
             th.start()
-            wait_until(lambda: any(s.plan_id == doc.id and s.seq >= 50 for s in log.setpoints), 30, "a second of the plan")
+            wait_until(lambda: any(s.plan_id == doc.id and s.seq >= 10 for s in log.setpoints), 30, "the plan under way")
             rig.hub.put(keys.PLAN_CORRIDOR, CorridorUpdate.from_bytes(json.dumps({"corridor": smaller}).encode()).to_bytes())
             th.join(60)
             assert not th.is_alive()
@@ -386,7 +478,8 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, plan_file, tmp_
     assert len(switched) == 1 and switched[0]["reason"] == "new corridor", result.replans
     new_id = switched[0]["plan_id"]
     assert streamer.document.id == new_id and [set(r.vertices) for r in streamer.document.corridor] == [
-        {tuple(v) for v in smaller[0]["vertices"]}]
+        {tuple(v) for v in region["vertices"]} for region in smaller]
+    assert [c["fits"] for c in result.corridors] == [False, True]  # the running plan, then the replan, checked
     lim = VEHICLE.limits
     assert log.assert_continuous(lim.v_max, lim.a_max, 1 / doc.samples.rate_hz) == (doc.id, new_id)
     assert_never_stopped([s for s in log.states if s.plan_id in (doc.id, new_id)])
