@@ -81,6 +81,9 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
+
+    pr = PrioritySettings()  # the only source of the defaults
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)")
     from runtime.service import ServiceSettings
 
@@ -111,7 +114,8 @@ def register(subparsers: Any) -> None:
                    help=f"the folder whose maps requests may name, e.g. map = \"depot.yaml\" (default {d.maps_dir()})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_serve)
+    add_priority_arguments(p, pr, "service")
+    p.set_defaults(handler=run_as(_serve))
 
     from runtime.measured_state import MeasureSettings
     from runtime.preflight import PreflightSettings
@@ -158,7 +162,8 @@ def register(subparsers: Any) -> None:
                         f"(default {s.abort_confirm_s:g})")
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
-    p.set_defaults(handler=_stream)
+    add_priority_arguments(p, pr, "realtime")
+    p.set_defaults(handler=run_as(_stream))
 
     p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
@@ -189,7 +194,8 @@ def register(subparsers: Any) -> None:
     _preflight_arguments(p, s, pf)
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
-    p.set_defaults(handler=_goto)
+    add_priority_arguments(p, pr, "realtime")
+    p.set_defaults(handler=run_as(_goto))
 
     from runtime.abort import DEFAULT_CONFIRM_TIMEOUT_S
 
@@ -203,7 +209,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--confirm-timeout", type=float, default=DEFAULT_CONFIRM_TIMEOUT_S, metavar="SECONDS",
                    help=f"how long to wait for every confirmation (default {DEFAULT_CONFIRM_TIMEOUT_S:g})")
     add_zenoh_arguments(p, one_shot=True)
-    p.set_defaults(handler=_abort)
+    add_priority_arguments(p, pr, "realtime")
+    p.set_defaults(handler=run_as(_abort))
 
     from runtime.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
 
@@ -223,7 +230,8 @@ def register(subparsers: Any) -> None:
                         "needs synchronised clocks)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_agent)
+    add_priority_arguments(p, pr, "realtime")
+    p.set_defaults(handler=run_as(_agent))
 
     p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)")
     p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle to simulate (or --scenario's)")
@@ -240,7 +248,8 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_sim)
+    add_priority_arguments(p, pr, "realtime")
+    p.set_defaults(handler=run_as(_sim))
 
     from runtime.ros2_profile import add_ros2_arguments
     from runtime.view import ViewSettings
@@ -258,7 +267,8 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_view)
+    add_priority_arguments(p, pr, "observer")
+    p.set_defaults(handler=run_as(_view))
 
     p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C")
     p.add_argument("-o", "--out", type=Path, required=True, metavar="RUN.mcap", help="output file (renamed into place on stop)")
@@ -271,7 +281,8 @@ def register(subparsers: Any) -> None:
     add_ros2_arguments(p)
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_record)
+    add_priority_arguments(p, pr, "observer")
+    p.set_defaults(handler=run_as(_record))
 
     from runtime.demo import DEFAULT_SCENARIO, DemoSettings
 
@@ -292,4 +303,5 @@ def register(subparsers: Any) -> None:
                         f"firmware under the micropython interpreter) (default {dd['emulate'].default})")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=_demo)
+    add_priority_arguments(p, pr, "realtime")
+    p.set_defaults(handler=run_as(_demo))

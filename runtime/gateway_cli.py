@@ -52,7 +52,10 @@ def register(subparsers) -> None:
                    help="with --emulate: fraction of line bytes corrupted (testing)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
-    p.set_defaults(handler=run_gateway_command)
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
+
+    add_priority_arguments(p, PrioritySettings(), "realtime")
+    p.set_defaults(handler=run_as(run_gateway_command))
 
 
 def parse_ports(specs: list[str], nodes: tuple[int, ...]) -> dict[int, str]:

@@ -2,9 +2,10 @@
 
 The same file as the demo's ``run.mcap`` (``runtime.runlog``): every ``atugv/**`` message in
 JSON, the Foxglove scene, and with ``--ros2`` the robots' ROS 2 CDR topics. The plan of the
-scene comes from ``--plan`` or, when a plan is armed, from the service's archive. Written
-under a temporary name (kill-safe, ``recover_runlog``; ``--recover`` finishes such a file) and
-renamed on a clean stop. A write that fails (a full disk) is said at once and stops the
+scene comes from ``--plan`` or, when a plan is armed, from the streamer that armed it or the
+service's archive (``runtime.plan_share``). Written under a temporary name (kill-safe,
+``recover_runlog``; ``--recover`` finishes such a file) and renamed on a clean stop; what it
+then prints is counted in the finished file (its summary statistics), per scene topic. A write that fails (a full disk) is said at once and stops the
 recording: the whole records written so far are ended and put at ``-o`` (exit 2). Exit
 codes: 0 recorded (or recovered), 2 bad input (output not writable, bad plan or flags,
 nothing to recover) or a failed write.
@@ -12,6 +13,7 @@ nothing to recover) or a failed write.
 
 from __future__ import annotations
 
+import signal
 import sys
 import threading
 from typing import Any
@@ -44,13 +46,18 @@ def run_record(args: Any) -> int:
         try:
             if plan is not None:
                 logger.set_plan(plan)
-            print(f"atugv record: recording {args.key_expr}{' and the ROS 2 topics' if ros2 else ''} to {out}; Ctrl-C to stop",
-                  file=sys.stderr, flush=True)
-            wait_for_termination(stop)
+            early = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+            try:  # a signal right after the line below (a niced process may wait there) still stops it cleanly
+                print(f"atugv record: recording {args.key_expr}{' and the ROS 2 topics' if ros2 else ''} to {out}; Ctrl-C to stop",
+                      file=sys.stderr, flush=True)
+                wait_for_termination(stop)
+            finally:
+                for sig, h in early.items():
+                    signal.signal(sig, h)
         finally:
             logger.close()
-    print(f"atugv record: {logger.count} messages and {logger.scene_count} scene messages in {out}"
-          + (f" ({logger.skipped} undecodable payloads left out)" if logger.skipped else ""), file=sys.stderr, flush=True)
+    print(f"atugv record: {file_summary(out)}" + (f" ({logger.skipped} undecodable payloads left out)" if logger.skipped else ""),
+          file=sys.stderr, flush=True)
     return 0
 
 
@@ -68,4 +75,21 @@ def _recover(out: Any) -> int:
     return 0
 
 
-__all__ = ["run_record"]
+def file_summary(path: Any) -> str:
+    """What the finished run log ``path`` holds: its messages, its scene messages per topic,
+    and a note when it has no ``/scene/*`` (no plan was known to draw the vehicle)."""
+    from planner.scene import TOPIC_SCHEMAS
+    from runtime.runlog import channel_counts
+
+    counts = channel_counts(path)
+    scene = {t: counts[t] for t in TOPIC_SCHEMAS if counts.get(t)}
+    raw = sum(n for t, n in counts.items() if t not in TOPIC_SCHEMAS)
+    text = f"{raw} messages and {sum(scene.values())} scene messages in {path}"
+    if scene:
+        text += " (" + ", ".join(f"{t} {n}" for t, n in scene.items()) + ")"
+    if not any(t.startswith("/scene/") for t in scene):
+        text += "; no /scene/*: no plan was known (none armed while recording, or its plan could not be fetched: --plan)"
+    return text
+
+
+__all__ = ["file_summary", "run_record"]

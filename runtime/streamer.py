@@ -168,6 +168,7 @@ class Streamer:
         self._guard: WorldGuard | None = None
         self._replan_pub: Any = None
         self._session_id = ""
+        self._plan_share: Any = None  # runtime.plan_share.PlanShare while streaming: observers fetch the armed plans
 
     @property
     def plan_id(self) -> str:
@@ -248,6 +249,10 @@ class Streamer:
 
                     mocap = MocapCache(s)
                     entities.append(mocap)
+            from runtime.plan_share import PlanShare
+
+            self._plan_share = PlanShare(s, self.document)  # served before the arm: an observer that hears it can ask
+            entities.append(self._plan_share)
             self._session_id = str(s.zid())
             t_start = time.time() + self.settings.start_in
             run = _Run(cell_pubs, elbow_pub, arm_pub, abort_pub, t_start, t_start, time.monotonic() + self.settings.start_in)
@@ -500,6 +505,8 @@ class Streamer:
                 raise BadInput(f"replan {doc.id} does not fit the corridor as last heard: {misfit}")
             attempt.prepared = (doc, build_schedule(doc))
             attempt.world_version = self._guard.version() if self._guard is not None else 0
+            if self._plan_share is not None:
+                self._plan_share.offer(doc.id, body)  # served before its switch arm goes out
             attempt.latency_s = time.monotonic() - attempt.submitted
             if self._replanner is not None:
                 self._replanner.observe(attempt.latency_s)

@@ -15,6 +15,7 @@ services), it only shows. In Foxglove: Open connection, Foxglove WebSocket, ``ws
 from __future__ import annotations
 
 import ipaddress
+import signal
 import sys
 import threading
 from dataclasses import dataclass
@@ -166,9 +167,15 @@ def run_view(args: Any) -> int:
         print(f"atugv view: warning: serving on {settings.host}: anyone who reaches it sees the run (read only)", file=sys.stderr)
     with open_session(observer_settings_from_args(args)) as session:
         with LiveView(session, settings, ros2=ros2, plan=plan) as view:
-            print(f"atugv view: serving the live scene on {view.url} (Foxglove: Open connection > Foxglove WebSocket > {view.url}); "
-                  "Ctrl-C to stop", file=sys.stderr, flush=True)
-            wait_for_termination(threading.Event())
+            stop = threading.Event()
+            early = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+            try:  # a signal right after the line below (a niced process may wait there) still stops it cleanly
+                print(f"atugv view: serving the live scene on {view.url} (Foxglove: Open connection > Foxglove WebSocket > "
+                      f"{view.url}); Ctrl-C to stop", file=sys.stderr, flush=True)
+                wait_for_termination(stop)
+            finally:
+                for sig, h in early.items():
+                    signal.signal(sig, h)
     return 0
 
 
