@@ -12,7 +12,7 @@ import sys
 from typing import Any
 
 # Modules that contribute subcommands; a module that does not exist yet is skipped.
-_COMMAND_MODULES = ("planner.cli", "planner.verify_cli", "planner.export_cli", "runtime.cli", "runtime.gateway_cli")
+_COMMAND_MODULES = ("planner.cli.commands", "planner.cli.verify", "planner.cli.export", "runtime.cli", "runtime.gateway.cli")
 
 
 class DefaultsHelpFormatter(argparse.HelpFormatter):

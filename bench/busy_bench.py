@@ -215,7 +215,7 @@ def one_run(phase: str, index: int, plan_file: Path, conf: Path, traffic: Traffi
             children: Children, stream_prefix: tuple[str, ...] = (), stream_args: tuple[str, ...] = ()) -> Run:
     """Reset the simulator to the door's start, stream the plan with ``atugv stream`` (its code,
     in a wrapper that times its puts: ``stream_diag_main``), collect what the run did."""
-    from runtime.sim import request_reset, reset_pose_of
+    from runtime.simulator.sim import request_reset, reset_pose_of
 
     request_reset(session, reset_pose_of("door"))
     # the agents hear the reset poses (pre-flight compares them with the plan's start)
@@ -312,7 +312,7 @@ def stream_diag_main(argv: list[str]) -> int:
     """``atugv stream ARGV`` in this process, timing every setpoint put and every tick's wake-up
     (a diagnosis: is a late tick late because it woke late, or because a put blocked?)."""
     import atugv_cli
-    from runtime import streamer as st
+    from runtime.streaming import streamer as st
 
     puts: list[float] = []
     wakes: list[float] = []

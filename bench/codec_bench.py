@@ -107,8 +107,8 @@ def latency(samples: int) -> dict:
     from firmware_iface.servo_map import load_servo_map
     from firmware_iface.testing import free_tcp_port
     from runtime import keys
-    from runtime.gateway import GatewayConfig
-    from runtime.gateway_zenoh import serve_gateway
+    from runtime.gateway.core import GatewayConfig
+    from runtime.gateway.serve import serve_gateway
     from runtime.zenoh_bridge import open_session, peer_settings
 
     smap = load_servo_map(ROOT / "configs" / "servo_map.toml", "four_cell")

@@ -6,7 +6,7 @@ says so and nothing else runs.
 
 On the depot map, for the 12 start/goal pairs of ``bench/map_bench.py`` (same seed):
 
-- **ours**: ``planner.map_regions.corridor_from_map`` (route, then regions grown from stretches
+- **ours**: ``planner.maps.regions.corridor_from_map`` (route, then regions grown from stretches
   of it) and the planned vehicle's centroid path (cell 4, at the reference origin), verified;
 - **Drake**: the blocked pixels merged into axis-aligned boxes (exact, no approximation) and
   grown by ``w_min / 2`` (the centroid of the squeezed vehicle must keep that much from a wall);
@@ -43,10 +43,10 @@ import numpy as np  # noqa: E402
 from results_md import update_section  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
-from planner.feasibility import MIN_SLACK_M  # noqa: E402
-from planner.map_regions import RegionSettings, clearance_map, corridor_from_map, route, settings_for  # noqa: E402
-from planner.occupancy import OccupancyGrid, load_map  # noqa: E402
-from planner.request import request_from_table  # noqa: E402
+from planner.maps.occupancy import OccupancyGrid, load_map  # noqa: E402
+from planner.maps.regions import RegionSettings, clearance_map, corridor_from_map, route, settings_for  # noqa: E402
+from planner.request.feasibility import MIN_SLACK_M  # noqa: E402
+from planner.request.parse import request_from_table  # noqa: E402
 from planner.threads import pin_environment  # noqa: E402
 from planner.verify import verify_document  # noqa: E402
 

@@ -8,7 +8,7 @@ pixel free, the worst case of the route graph), each measurement in a fresh proc
   the map inline (base64 decoding, PNG decoding, grid, clearance, route, regions), per pixel;
 - **route graph**: the peak traced allocation (``tracemalloc``) of the route search alone, with
   the graph built as a COO matrix of the steps per direction and converted (the baseline, as it
-  was) and built in place as CSR (``planner.map_regions._step_graph``), per pixel.
+  was) and built in place as CSR (``planner.maps.regions._step_graph``), per pixel.
 
 Writes its section ``map_memory`` of bench/RESULTS.md.
 """
@@ -77,11 +77,11 @@ def measure_pipeline(n: int) -> dict:
     import scipy.spatial  # noqa: F401
     import shapely  # noqa: F401
 
-    import planner.feasibility  # noqa: F401
-    import planner.map_regions  # noqa: F401
-    import planner.occupancy as occ
+    import planner.maps.occupancy as occ
+    import planner.maps.regions  # noqa: F401
+    import planner.request.feasibility  # noqa: F401
     from planner.errors import AtugvError
-    from planner.request import request_from_table
+    from planner.request.parse import request_from_table
     from planner.settings import BOUNDS
 
     data, k = maze_png(n)
@@ -136,9 +136,9 @@ def measure_route(n: int, variant: str) -> dict:
 
     import numpy as np
 
-    from planner.map_image import decode_levels
-    from planner.map_regions import RegionSettings, clearance_map, route
-    from planner.occupancy import grid_from_values
+    from planner.maps.image import decode_levels
+    from planner.maps.occupancy import grid_from_values
+    from planner.maps.regions import RegionSettings, clearance_map, route
 
     data, k = maze_png(n)
     start, goal = ends(n, k)

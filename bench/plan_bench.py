@@ -13,7 +13,7 @@ Side by side, in one run, on the shipped scenarios and on the generated family
 
 Every plan is checked by the independent verifier. Plans are made to the limits less the
 default headroom (5 %); the shipped scenarios are also planned with none. "Best known" is the
-shortest verified plan of all methods; the lower bound is ``planner.solve.lower_bound`` (rest-to-rest time of the
+shortest verified plan of all methods; the lower bound is ``planner.solvers.solve.lower_bound`` (rest-to-rest time of the
 farthest-travelling cell), printed beside it. Then the door scaled to 4-124 cells and
 ``atugv plan configs/scenarios/door.toml`` in a fresh process.
 
@@ -42,10 +42,10 @@ pin_environment()
 from scenario_family import DEFAULT_SEED, family  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
-from planner.request import load_request, request_from_table  # noqa: E402
+from planner.model.vehicle import load_vehicle, subdivided_vehicle  # noqa: E402
+from planner.request.parse import load_request, request_from_table  # noqa: E402
 from planner.settings import NlpSettings, PlannerSettings, Quality, SocpSettings  # noqa: E402
-from planner.solve import lower_bound  # noqa: E402
-from planner.vehicle import load_vehicle, subdivided_vehicle  # noqa: E402
+from planner.solvers.solve import lower_bound  # noqa: E402
 
 SHIPPED = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
 METHODS = ("default", "best", "hires", "ipopt-tuned", "ipopt-before")
@@ -150,7 +150,7 @@ def summary(results: list[dict], infeasible_expected: set[str]) -> list[str]:
 
 def scaled_door(v) -> dict:
     """The door scenario scaled with the narrowest width each vehicle can take."""
-    from planner.feasibility import narrowest_width
+    from planner.request.feasibility import narrowest_width
 
     seven = load_vehicle("seven_cell")
     s = narrowest_width(v, 0.05) / narrowest_width(seven, 0.05)

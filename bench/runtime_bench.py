@@ -3,7 +3,7 @@
 Writes its section ``runtime`` of bench/RESULTS.md (``bench/results_md.update_section``).
 
 1. Setpoint latency, publish -> subscriber, between two processes over loopback TCP. The
-   publisher process runs the real ``runtime.streamer.Streamer`` (wire encoding, pacing) on a
+   publisher process runs the real ``runtime.streaming.streamer.Streamer`` (wire encoding, pacing) on a
    plan of the 7-cell or the 124-cell vehicle (``subdivided_vehicle(5)``: 43 powered cells =
    43 setpoint keys + 1 elbow key per tick) at 50 and 100 Hz; the subscriber process (this one)
    declares the agents' liveliness tokens and records every sample. The put instant is the
@@ -60,8 +60,8 @@ def make_plan(vehicle: str, rate_hz: float, ticks: int) -> dict[str, Any]:
     """A linear plan of ``vehicle`` ("seven" or "124") at ``rate_hz``, cut to ``ticks`` samples
     (the latency bench needs samples, not a complete manoeuvre)."""
     from planner.api import Planner
-    from planner.request import request_from_table
-    from planner.vehicle import subdivided_vehicle
+    from planner.model.vehicle import subdivided_vehicle
+    from planner.request.parse import request_from_table
 
     req = request_from_table({"vehicle": "seven_cell", "corridor": ROOM,
                               "goal": {"lambda1": 0.9, "lambda2": 0.8, "sigma_r": 0.7, "sigma_d": 0.3, "d": [3.0, 3.0]}})
@@ -87,8 +87,8 @@ def publisher_main(args: argparse.Namespace) -> int:
     import zenoh
 
     from runtime import keys
-    from runtime.schedule import build_schedule
-    from runtime.streamer import Streamer, StreamSettings
+    from runtime.streaming.schedule import build_schedule
+    from runtime.streaming.streamer import Streamer, StreamSettings
     from runtime.wire import CellSetpoint, ElbowSetpoints
     from runtime.zenoh_bridge import peer_settings
 
@@ -156,7 +156,7 @@ class LatencyRun:
 
 def latency_run(vehicle: str, rate_hz: float, mode: str, ticks: int) -> LatencyRun:
 
-    from planner.vehicle import load_vehicle, subdivided_vehicle
+    from planner.model.vehicle import load_vehicle, subdivided_vehicle
     from runtime import keys
     from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -240,10 +240,10 @@ def service_round_trips(repeats: int, ocp_repeats: int) -> list[dict[str, Any]]:
     import tempfile
 
     from planner.api import Planner
-    from planner.schema import load_table_file
+    from planner.request.schema import load_table_file
     from runtime import keys
     from runtime.client import request_plan_bytes, wait_for_service
-    from runtime.service import PlannerService, ServiceSettings
+    from runtime.service.server import PlannerService, ServiceSettings
     from runtime.wire import PlanQuery
     from runtime.zenoh_bridge import open_session, peer_settings
 

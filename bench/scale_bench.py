@@ -60,8 +60,8 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
     import numpy as np
 
     from planner.atomic import write_json_atomic
-    from planner.plan_document import read_plan
-    from planner.plan_file import write_plan
+    from planner.documents.plan_document import read_plan
+    from planner.documents.plan_file import write_plan
     from planner.verify import verify_document, verify_file
 
     table = json.loads(door.read_bytes())
@@ -94,11 +94,11 @@ def big_plan(out_dir: Path, np) -> list[str]:
     lists), then the file written and read + verified."""
     from plan_bench import scaled_door
 
-    import planner.solve as solve
+    import planner.solvers.solve as solve
     from planner.api import Planner
-    from planner.plan_file import samples_as_lists, write_plan
-    from planner.request import request_from_table
-    from planner.vehicle import subdivided_vehicle
+    from planner.documents.plan_file import samples_as_lists, write_plan
+    from planner.model.vehicle import subdivided_vehicle
+    from planner.request.parse import request_from_table
     from planner.verify import verify_document, verify_file
 
     times: dict[str, float] = {}

@@ -5,7 +5,7 @@ Writes its section ``time-scaling`` of bench/RESULTS.md (``bench/results_md.upda
 Rig: a listening peer session holding the simulator of the seven-cell vehicle (in process; 100 Hz
 motion capture), four ``atugv agent`` processes and ``atugv gateway --emulate`` (loopback TCP
 lines), the door plan (method ocp, solved once in process and verified). Before each run the
-simulator is reset to the plan's start and the elbows are homed (``runtime.homing``). Runs, one
+simulator is reset to the plan's start and the elbows are homed (``runtime.vehicle.homing``). Runs, one
 after the other in the same rig:
 
 - ``nominal``: every robot as commanded, the plan's own timing (the baseline);
@@ -49,16 +49,16 @@ from shapely.geometry import Point, Polygon  # noqa: E402
 from shapely.ops import unary_union  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
-from planner.request import load_request  # noqa: E402
+from planner.request.parse import load_request  # noqa: E402
 from planner.verify import verify_document  # noqa: E402
 from runtime import keys  # noqa: E402
 from runtime.demo import SERVO_MAP, Children, Readiness  # noqa: E402
-from runtime.homing import ElbowWatch, home_elbows  # noqa: E402
-from runtime.replanning import ReplanSettings  # noqa: E402
-from runtime.sim import Simulator  # noqa: E402
 from runtime.simulator.models import SimSettings  # noqa: E402
-from runtime.streamer import Streamer, StreamSettings  # noqa: E402
-from runtime.time_scaling import ScalingSettings  # noqa: E402
+from runtime.simulator.sim import Simulator  # noqa: E402
+from runtime.streaming.replanning import ReplanSettings  # noqa: E402
+from runtime.streaming.streamer import Streamer, StreamSettings  # noqa: E402
+from runtime.streaming.time_scaling import ScalingSettings  # noqa: E402
+from runtime.vehicle.homing import ElbowWatch, home_elbows  # noqa: E402
 from runtime.wire import AgentState, GatewayState, GatewayStatus  # noqa: E402
 from runtime.zenoh_bridge import open_session, peer_settings  # noqa: E402
 
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     plan["verification"] = verify_document(plan, request).to_dict()
     assert plan["verification"]["passed"]
     start = {int(c): tuple(v[0]) for c, v in plan["samples"]["cells"].items()}
-    from planner.plan_document import PlanDocument
+    from planner.documents.plan_document import PlanDocument
 
     motorized = PlanDocument.of(plan).vehicle.motorized_links
     first_elbows = {k: float(plan["samples"]["elbows"][k][0]) for k in motorized}

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from results_md import update_section  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
-from planner.request import load_request  # noqa: E402
+from planner.request.parse import load_request  # noqa: E402
 from planner.verification import checks as ck  # noqa: E402
 from planner.verification.samples import read_samples  # noqa: E402
 from planner.verification.spec import spec_from_plan  # noqa: E402

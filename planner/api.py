@@ -11,14 +11,14 @@ import time
 from dataclasses import replace
 from typing import Any, Mapping
 
-from planner.bounds import check_duration, check_rate, check_samples
+from planner.documents.plan_document import PlanDocument
+from planner.documents.plan_file import PlanStatus, build_plan
+from planner.documents.result import PlanResult
 from planner.errors import AtugvError, BadInput
-from planner.plan_document import PlanDocument
-from planner.plan_file import PlanStatus, build_plan
-from planner.request import PlanRequest, request_from_table
-from planner.result import PlanResult
-from planner.spline import SampledChannels
-from planner.trajectory import Rescaled, evaluate, grid_duration, sample_times
+from planner.request.bounds import check_duration, check_rate, check_samples
+from planner.request.parse import PlanRequest, request_from_table
+from planner.solvers.spline import SampledChannels
+from planner.solvers.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
 METHODS = ("ocp", "ipopt", "linear")
 
@@ -27,8 +27,8 @@ class Planner:
     """Plans requests; keeps the per-process IPOPT solver cache."""
 
     def __init__(self, settings: Any = None) -> None:
-        from planner.nlp import SolverCache
         from planner.settings import PlannerSettings
+        from planner.solvers.nlp import SolverCache
 
         self._nlp_cache = SolverCache()
         self.settings = settings or PlannerSettings()
@@ -63,7 +63,7 @@ class Planner:
             # the checks every method shares, as the optimal planners make them: a start outside
             # its region is bad input (exit 2), one within the clearance of the walls infeasible (3)
             from planner.errors import Infeasible
-            from planner.feasibility import check_endpoints
+            from planner.request.feasibility import check_endpoints
 
             try:
                 check_endpoints(request)
@@ -71,7 +71,7 @@ class Planner:
                 return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
             return self._plan_linear(request, rate_hz, duration)
         from planner.settings import Quality
-        from planner.solve import plan_optimal
+        from planner.solvers.solve import plan_optimal
 
         settings = self.settings
         if time_limit_s is not None:
@@ -94,7 +94,7 @@ class Planner:
         """A request whose corridor was found on a map: when the planner gives no verified plan
         on the route found first, the next best route (away from those tried) is planned, up to
         ``settings.map_routes`` routes, each with an equal share of the time left."""
-        from planner.solve import plan_optimal
+        from planner.solvers.solve import plan_optimal
 
         deadline = time.perf_counter() + settings.time_limit_s
         tried: list[str] = []
@@ -123,7 +123,7 @@ class Planner:
         return replace(first, message=f"{first.message} [routes on the map: {note}]")
 
     def _plan_linear(self, request: PlanRequest, rate_hz: float, duration: float | None) -> PlanResult:
-        from planner.baseline import linear_trajectory
+        from planner.solvers.baseline import linear_trajectory
 
         t0 = time.perf_counter()
         traj = linear_trajectory(request, duration)

@@ -1,4 +1,4 @@
-"""Constraint factories of the planning problem, in the channel space of ``planner.kinematics``.
+"""Constraint factories of the planning problem, in the channel space of ``planner.model.kinematics``.
 
 Channels ``x = (Q11, Q12, Q21, Q22, d1, d2)``; a cell is at ``Q a_i + d``. Each factory checks
 its inputs, names what is wrong, and returns a ``Constraint``: a name, where it is evaluated
@@ -21,8 +21,8 @@ from typing import Any, Callable
 import numpy as np
 
 from planner.errors import BadInput
-from planner.kinematics import Mat2, conformal_parts
-from planner.vehicle import Vehicle
+from planner.model.kinematics import Mat2, conformal_parts
+from planner.model.vehicle import Vehicle
 
 INF = float("inf")
 

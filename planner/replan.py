@@ -14,11 +14,11 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
-from planner.kinematics import polar_coordinates, q_matrix
-from planner.plan_document import PlanDocument
-from planner.request import start_velocity_table
-from planner.spline import SampledChannels
+from planner.model.kinematics import polar_coordinates, q_matrix
+from planner.request.parse import start_velocity_table
+from planner.solvers.spline import SampledChannels
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,12 @@
 """The secure router's access control (docs/runtime.md, "Secure configuration"), generated
-from the key space (``runtime.keys``, ``runtime.ros2_profile``) for any number of powered cells.
+from the key space (``runtime.keys``, ``runtime.vehicle.ros2_profile``) for any number of powered cells.
 
 Default deny; rules are checked at the router on what each client sends it (ingress) and on
 what it forwards (egress). Every authenticated identity may subscribe to and receive
 ``atugv/**``; each identity may publish only its own keys:
 
 - ``streamer``: setpoints, arm, abort, replan records, its token, the queryable of the plans it
-  armed (``atugv/stream/plan/**``, ``runtime.plan_share``); queries the planner and the
+  armed (``atugv/stream/plan/**``, ``runtime.streaming.plan_share``); queries the planner and the
   simulator reset; with ``planner``, new corridors for a replanning streamer (``atugv/plan/corridor``);
 - ``planner``: the planner's queryables and replies, its token;
 - ``gateway``: elbow state and gateway status, its token;
@@ -33,7 +33,7 @@ from typing import Any, Sequence
 
 from planner.errors import BadInput
 from runtime import keys
-from runtime.ros2_profile import topic_key
+from runtime.vehicle.ros2_profile import topic_key
 
 FIXED_IDENTITIES = ("planner", "streamer", "gateway", "sim", "monitor")
 DEFAULT_CELLS = 4

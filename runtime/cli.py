@@ -1,5 +1,5 @@
-"""The runtime's subcommands: serve, stream, abort (runtime.service/streamer) and agent, sim,
-demo (runtime.agent/sim/demo). Handlers import their module lazily, so ``atugv --help`` stays
+"""The runtime's subcommands: serve, stream, abort (runtime.service.server/streamer) and agent, sim,
+demo (runtime.vehicle.agent/sim/demo). Handlers import their module lazily, so ``atugv --help`` stays
 fast and a missing module only breaks its own command. Exit codes: docs/runtime.md."""
 
 from __future__ import annotations
@@ -14,25 +14,25 @@ from runtime.zenoh_bridge import add_zenoh_arguments
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from runtime.service import run_serve
+    from runtime.service.server import run_serve
 
     return run_serve(args)
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from runtime.stream_cli import run_stream
+    from runtime.streaming.cli import run_stream
 
     return run_stream(args)
 
 
 def _goto(args: argparse.Namespace) -> int:
-    from runtime.goto import run_goto
+    from runtime.streaming.goto import run_goto
 
     return run_goto(args)
 
 
 def _check(args: argparse.Namespace) -> int:
-    from runtime.stream_cli import run_check
+    from runtime.streaming.cli import run_check
 
     return run_check(args)
 
@@ -45,31 +45,31 @@ def _preflight_arguments(p: argparse.ArgumentParser, s: Any, pf: Any) -> None:
 
 
 def _abort(args: argparse.Namespace) -> int:
-    from runtime.stream_cli import run_abort
+    from runtime.streaming.cli import run_abort
 
     return run_abort(args)
 
 
 def _agent(args: argparse.Namespace) -> int:
-    from runtime.agent import run_agent
+    from runtime.vehicle.agent import run_agent
 
     return run_agent(args)
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from runtime.sim import run_sim
+    from runtime.simulator.sim import run_sim
 
     return run_sim(args)
 
 
 def _view(args: argparse.Namespace) -> int:
-    from runtime.view import run_view
+    from runtime.observe.view import run_view
 
     return run_view(args)
 
 
 def _record(args: argparse.Namespace) -> int:
-    from runtime.record import run_record
+    from runtime.observe.record import run_record
 
     return run_record(args)
 
@@ -85,7 +85,7 @@ def register(subparsers: Any) -> None:
 
     pr = PrioritySettings()  # the only source of the defaults
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)")
-    from runtime.service import ServiceSettings
+    from runtime.service.server import ServiceSettings
 
     d = ServiceSettings()  # the only source of the defaults
     p.add_argument("--archive", type=Path, default=None, metavar="PATH.sqlite",
@@ -117,10 +117,10 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "service")
     p.set_defaults(handler=run_as(_serve))
 
-    from runtime.measured_state import MeasureSettings
-    from runtime.preflight import PreflightSettings
-    from runtime.streamer import StreamSettings
-    from runtime.time_scaling import ScalingSettings
+    from runtime.streaming.preflight import PreflightSettings
+    from runtime.streaming.streamer import StreamSettings
+    from runtime.streaming.time_scaling import ScalingSettings
+    from runtime.vehicle.measured_state import MeasureSettings
 
     s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults
     p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents")
@@ -136,7 +136,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--time-scaling", action="store_true",
                    help=f"slow the plan's clock (same path, same shape) while a cell lags: from a worst tracking "
                         f"error of {sc.error_start_m} m down to {sc.s_min} x speed at {sc.error_full_m} m")
-    from runtime.replanning import ReplanSettings
+    from runtime.streaming.replanning import ReplanSettings
 
     rp = ReplanSettings()
     p.add_argument("--replan", action="store_true",
@@ -212,12 +212,12 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_abort))
 
-    from runtime.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
+    from runtime.vehicle.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
 
     p = subparsers.add_parser("agent", help="robot agent of one powered cell")
     p.add_argument("--cell", type=int, required=True, metavar="ID", help="the powered cell this agent drives (required)")
     p.add_argument("--vehicle", default=None, metavar="NAME", help=f"vehicle name or file (default {DEFAULT_VEHICLE})")
-    from runtime.ros2_profile import add_ros2_arguments
+    from runtime.vehicle.ros2_profile import add_ros2_arguments
 
     p.add_argument("--profile", choices=("native", "ros2"), default="native",
                    help="I/O: the simulator's JSON (native) or ROS 2 Twist/PoseStamped on /<ns>/cmd_vel, /<ns>/pose "
@@ -251,8 +251,8 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_sim))
 
-    from runtime.ros2_profile import add_ros2_arguments
-    from runtime.view import ViewSettings
+    from runtime.observe.view import ViewSettings
+    from runtime.vehicle.ros2_profile import add_ros2_arguments
 
     v = ViewSettings()  # the only source of the defaults
     p = subparsers.add_parser("view", help="serve the run's 3D scene live to Foxglove (WebSocket)",

@@ -8,16 +8,16 @@ has unpowered cells, the servo gateway on emulated hardware
 It waits (events, with a timeout) for the service, agents and gateway liveliness and for the
 motion capture of every cell, asks the service for the scenario's plan, moves the elbows to the
 plan's start (a short "home" arm, only with a gateway: its emulated servos start at 90 deg),
-streams the plan in-process (``runtime.streamer.Streamer``) while logging every message to MCAP
-(``runtime.runlog``), lets the vehicle settle, stops every child (SIGTERM, then SIGKILL after a
+streams the plan in-process (``runtime.streaming.streamer.Streamer``) while logging every message to MCAP
+(``runtime.observe.runlog``), lets the vehicle settle, stops every child (SIGTERM, then SIGKILL after a
 timeout) and writes into ``--out`` (default ``runs/<timestamp>/``):
 
-- ``run.mcap`` (opens in Foxglove: the 3D scene, the raw messages; ``runtime.runlog``), ``plan.json``, ``tracks.png`` (desired vs actual paths),
+- ``run.mcap`` (opens in Foxglove: the 3D scene, the raw messages; ``runtime.observe.runlog``), ``plan.json``, ``tracks.png`` (desired vs actual paths),
 - ``summary.json`` (atomic): tracking errors per cell (max, RMS), min pairwise cell distance,
   min wall clearance, plan id, duration, stream outcome, agent counters,
 - ``logs/<child>.log``: each child's output.
 
-With ``--live`` the same scene is served to Foxglove while the demo runs (``runtime.view``,
+With ``--live`` the same scene is served to Foxglove while the demo runs (``runtime.observe.view``,
 ``ws://127.0.0.1:8765`` or ``--live-port``).
 
 Exit code: 0 when the plan was streamed to completion, 130 on Ctrl-C/SIGTERM (the streamer
@@ -39,16 +39,16 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from planner.atomic import write_json_atomic
+from planner.documents.plan_document import PlanDocument
+from planner.documents.plan_file import write_plan
 from planner.errors import AtugvError, BadInput, SolverFailure
-from planner.plan_document import PlanDocument
-from planner.plan_file import write_plan
-from planner.request import PlanRequest, load_request
-from planner.vehicle import CONFIG_DIR
+from planner.model.vehicle import CONFIG_DIR
+from planner.request.parse import PlanRequest, load_request
 from runtime import keys
-from runtime.runlog import RunLogger, read_runlog
-from runtime.sim import resolve_scenario
-from runtime.track_plot import plot_tracks, track_report, tracks_from_log
-from runtime.view import ViewSettings
+from runtime.observe.runlog import RunLogger, read_runlog
+from runtime.observe.track_plot import plot_tracks, track_report, tracks_from_log
+from runtime.observe.view import ViewSettings
+from runtime.simulator.sim import resolve_scenario
 from runtime.wire import PlanQuery
 
 DEFAULT_SCENARIO = "door"
@@ -76,7 +76,7 @@ class DemoSettings:
     plan_timeout: float = 300.0
     stop_timeout: float = 5.0
     gateway: bool | None = None  # None: when the vehicle has unpowered cells and the gateway exists
-    live: bool = False  # also serve the scene to Foxglove (runtime.view) on 127.0.0.1:live_port
+    live: bool = False  # also serve the scene to Foxglove (runtime.observe.view) on 127.0.0.1:live_port
     live_port: int = ViewSettings.port
     emulate: str = "model"  # the gateway's emulated nodes: "model" or "micropython" (the firmware)
     notes: tuple[str, ...] = field(default_factory=tuple)
@@ -219,9 +219,9 @@ class Readiness:
 
 def _home_elbows(session: Any, plan: PlanDocument | Mapping[str, Any], ready: Readiness, children: Children, stop: threading.Event,
                  timeout: float) -> None:
-    """Home the elbows to the plan's first angles (``runtime.homing``), so the vehicle starts
+    """Home the elbows to the plan's first angles (``runtime.vehicle.homing``), so the vehicle starts
     in the plan's start configuration."""
-    from runtime.homing import HomingFailed, home_elbows
+    from runtime.vehicle.homing import HomingFailed, home_elbows
 
     doc = PlanDocument.of(plan)
     target = {name: float(doc.samples.elbows[name][0]) for name in doc.vehicle.motorized_links}
@@ -244,8 +244,8 @@ def _vehicle_table(request: PlanRequest) -> dict[str, Any]:
 def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any]]:
     """Run the demo; (exit code, summary). Installs SIGINT/SIGTERM handlers while running."""
     from runtime.client import request_plan
-    from runtime.stream_cli import OUTCOME_EXIT_CODES
-    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.cli import OUTCOME_EXIT_CODES
+    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
     from runtime.zenoh_bridge import open_session
 
     t_wall0 = time.monotonic()
@@ -283,7 +283,7 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
             view = None
             try:
                 if settings.live:
-                    from runtime.view import LiveView
+                    from runtime.observe.view import LiveView
 
                     view = LiveView(session, ViewSettings(port=settings.live_port)).start()
                     print(f"atugv demo: live scene on {view.url} (Foxglove: Open connection > Foxglove WebSocket)",

@@ -28,7 +28,7 @@ STREAM_PLAN = f"{PREFIX}/stream/plan"  # queryable of a streamer while it stream
 
 
 def stream_plan_key(plan_id: str) -> str:
-    """The plan ``plan_id`` as served by the streamer that armed it (``runtime.plan_share``)."""
+    """The plan ``plan_id`` as served by the streamer that armed it (``runtime.streaming.plan_share``)."""
     return f"{STREAM_PLAN}/{plan_id}"
 
 

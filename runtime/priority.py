@@ -21,7 +21,7 @@ So each command runs in its role's class (defaults in ``PrioritySettings``):
 - observers (``atugv view``, ``record``): the normal class at ``--nice`` 10 (always allowed);
 - ``atugv serve`` (which the demo starts): the normal class at ``--nice`` 0, its solver
   workers and a streamer's replanner in the normal class at ``--worker-nice`` /
-  ``ReplanSettings.nice`` (10; ``runtime.planner_worker.worker_init``): a process started by a
+  ``ReplanSettings.nice`` (10; ``runtime.service.worker.worker_init``): a process started by a
   real-time one would otherwise inherit its class.
 
 The class is set on every thread of the process when it opens its Zenoh session

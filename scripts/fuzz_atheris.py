@@ -57,7 +57,7 @@ def target_wire(data: bytes) -> None:
 
 
 def target_agent(data: bytes) -> None:
-    from runtime.agent import Mode
+    from runtime.vehicle.agent import Mode
 
     agent = _agent()
     handlers = (agent._on_setpoint, agent._on_pose, agent._on_arm, agent._on_abort)
@@ -76,7 +76,7 @@ def target_plan(data: bytes) -> None:
     import json
 
     from planner.errors import BadInput
-    from runtime.streamer import Streamer, StreamSettings
+    from runtime.streaming.streamer import Streamer, StreamSettings
 
     try:
         doc = json.loads(data)
@@ -102,8 +102,8 @@ _AGENT: dict = {}
 
 def _agent():
     """A fresh agent of cell 1 of the four-cell vehicle (callbacks and tracker only)."""
-    from planner.vehicle import load_vehicle
-    from runtime.agent import RobotAgent
+    from planner.model.vehicle import load_vehicle
+    from runtime.vehicle.agent import RobotAgent
 
     if "vehicle" not in _AGENT:
         _AGENT["vehicle"] = load_vehicle("four_cell")
@@ -114,7 +114,7 @@ def target_request(data: bytes) -> None:
     """Plan queries through the service's own validation (wire format, rate, request with its
     work bounds, vehicle names only): a ``BadInput`` or a valid query, never another error."""
     from planner.errors import BadInput
-    from runtime.service import validate_query
+    from runtime.service.server import validate_query
 
     try:
         validate_query(data)
@@ -129,8 +129,8 @@ def target_map(data: bytes) -> None:
     from pathlib import Path
 
     from planner.errors import BadInput
-    from planner.map_image import decode_levels
-    from planner.occupancy import load_map
+    from planner.maps.image import decode_levels
+    from planner.maps.occupancy import load_map
 
     try:
         decode_levels(data, "map")
@@ -151,8 +151,8 @@ def target_inline_map(data: bytes) -> None:
     import base64
 
     from planner.errors import AtugvError
-    from planner.request import request_from_table
-    from runtime.service import validate_query
+    from planner.request.parse import request_from_table
+    from runtime.service.server import validate_query
     from runtime.wire import PlanQuery
 
     request = {"vehicle": "four_cell", "start": {"d": [0.5, 0.5]}, "goal": {"d": [1.0, 0.5]},
@@ -169,7 +169,7 @@ def target_export(data: bytes) -> None:
     import struct
 
     from planner.errors import BadInput
-    from planner.scene_mcap import check_export_options
+    from planner.views.scene_mcap import check_export_options
 
     rate, t0 = struct.unpack("<dd", (data + bytes(16))[:16])
     try:
@@ -221,10 +221,10 @@ def run(target: str, runs: int, seed: int) -> int:
 
     with atheris.instrument_imports():
         import firmware_iface.codec  # noqa: F401
-        import planner.map_image  # noqa: F401
-        import planner.occupancy  # noqa: F401
-        import runtime.agent  # noqa: F401
-        import runtime.streamer  # noqa: F401
+        import planner.maps.image  # noqa: F401
+        import planner.maps.occupancy  # noqa: F401
+        import runtime.streaming.streamer  # noqa: F401
+        import runtime.vehicle.agent  # noqa: F401
         import runtime.wire  # noqa: F401
     import tempfile
 

@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def main() -> int:
     from planner.errors import AtugvError
-    from planner.scene_render import render_scene
+    from planner.views.scene_render import render_scene
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("mcap", type=Path)

@@ -34,7 +34,7 @@ def planner_instance():
 @pytest.fixture(scope="session")
 def scenario_plan(planner_instance) -> Callable[[str, str], dict]:
     """``scenario_plan(name, method)`` -> a deep copy of that scenario's plan (solved once)."""
-    from planner.request import load_request
+    from planner.request.parse import load_request
 
     results: dict[tuple[str, str], object] = {}
 
@@ -57,7 +57,7 @@ def free_port() -> int:
 
 def scenario_table(name: str) -> dict:
     """A shipped scenario's request table (configs/scenarios/NAME.toml)."""
-    from planner.schema import load_table_file
+    from planner.request.schema import load_table_file
 
     return load_table_file(ROOT / "configs" / "scenarios" / f"{name}.toml")
 

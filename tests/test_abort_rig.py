@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 from conftest import free_port, wait_until
 
-from planner.plan_file import write_plan
-from planner.vehicle import load_vehicle
+from planner.documents.plan_file import write_plan
+from planner.model.vehicle import load_vehicle
 from runtime import keys
 from runtime.demo import SERVO_MAP, Children, Readiness
 from runtime.wire import AgentState, Arm, GatewayState, GatewayStatus, Mode

@@ -1,4 +1,4 @@
-"""The pose fitted to measured cell positions (planner.affine_fit) and start = "current"."""
+"""The pose fitted to measured cell positions (planner.model.affine_fit) and start = "current"."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.affine_fit import NotAffine, fit_pose
 from planner.errors import BadInput
-from planner.request import MeasuredStartNeeded, Pose, request_from_table, wants_current_start, with_start
-from planner.schema import load_table_file
-from planner.vehicle import load_vehicle
-from runtime.sim import pose_positions
+from planner.model.affine_fit import NotAffine, fit_pose
+from planner.model.vehicle import load_vehicle
+from planner.request.parse import MeasuredStartNeeded, Pose, request_from_table, wants_current_start, with_start
+from planner.request.schema import load_table_file
+from runtime.simulator.sim import pose_positions
 
 SEVEN = load_vehicle("seven_cell")
 FOUR = load_vehicle("four_cell")
@@ -101,7 +101,7 @@ def test_start_current_in_a_request():
 
 
 class FakeCache:
-    """The read side of a ``runtime.measured_state.MocapCache`` over given poses: {cell: [(t, x, y)]}
+    """The read side of a ``runtime.vehicle.measured_state.MocapCache`` over given poses: {cell: [(t, x, y)]}
     at 100 Hz, received as captured."""
 
     def __init__(self, poses):
@@ -143,7 +143,7 @@ def test_the_reference_shape_at_rest_is_measured_every_time():
     was refused 13 of 13 times (start.lambda1: 1.0018...1.0185 outside the strain bounds): the larger
     singular value of a noisy identity is above 1. Now the strain is clipped within the fit's
     tolerance: 200 of 200 measured, each cell within 1 cm of where it is."""
-    from runtime.measured_state import MeasureSettings, measure_start
+    from runtime.vehicle.measured_state import MeasureSettings, measure_start
 
     rng = np.random.default_rng(21)
     table = load_table_file(DOOR)

@@ -16,7 +16,7 @@ from conftest import free_port
 from dask_support import dask_cluster, die_on, pid_of, worker_pids
 
 import atugv_cli
-from planner.plan_file import write_plan
+from planner.documents.plan_file import write_plan
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow

@@ -21,7 +21,7 @@ import pytest
 from conftest import THREE_CELL, free_port, wait_until
 
 from planner.api import Planner
-from planner.plan_file import write_plan
+from planner.documents.plan_file import write_plan
 from runtime.wire import AgentState, Mode
 from runtime.zenoh_bridge import open_session, peer_settings
 

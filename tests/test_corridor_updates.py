@@ -17,9 +17,9 @@ import shapely
 from conftest import wait_until
 from test_goto import NOTCHED, REQUEST, VEHICLE, SetpointLog, _box, plan_file, rig  # noqa: F401 (fixtures)
 
-from planner.request import Pose
+from planner.request.parse import Pose
 from runtime import keys
-from runtime.world import CorridorUpdate
+from runtime.streaming.world import CorridorUpdate
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow, pytest.mark.realtime]
@@ -103,8 +103,8 @@ def test_a_corridor_update_the_plan_leaves_stops_it_on_its_path_before_it_exit_1
 
 
 def test_a_corridor_update_the_plan_fits_is_said_and_the_run_completes(rig, plan_file, tmp_path):  # noqa: F811
-    from planner.plan_document import read_plan
-    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from planner.documents.plan_document import read_plan
+    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())
@@ -130,9 +130,9 @@ def test_a_wider_corridor_update_is_never_routed_in(rig, plan_file, tmp_path):  
     """Issue 21: a corridor out to x = 10 m in a +-2.5 m room (and cutting the running plan)
     with --replan and a 3 s lead: refused for re-routing (named), the plan stops before its exit
     instead, and no cell ever leaves the armed corridor."""
-    from planner.plan_document import read_plan
-    from runtime.replanning import ReplanSettings
-    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from planner.documents.plan_document import read_plan
+    from runtime.streaming.replanning import ReplanSettings
+    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())

@@ -27,17 +27,17 @@ from conftest import free_port
 
 from planner.api import Planner
 from planner.errors import BadInput
-from planner.request import request_from_table
-from planner.vehicle import load_vehicle
+from planner.model.vehicle import load_vehicle
+from planner.request.parse import request_from_table
 from planner.verify import verify_document
 from runtime import keys
 from runtime.abort import AbortStatus
-from runtime.agent import AgentState, Mode, decode_sim_command, encode_mocap_pose
 from runtime.demo import SERVO_MAP, Children, Readiness, _home_elbows
-from runtime.schedule import check_plan
-from runtime.sim import Simulator
 from runtime.simulator.models import SimSettings
-from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.simulator.sim import Simulator
+from runtime.streaming.schedule import check_plan
+from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.vehicle.agent import AgentState, Mode, decode_sim_command, encode_mocap_pose
 from runtime.wire import CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
 

@@ -18,7 +18,7 @@ import pytest
 from conftest import free_port
 
 from planner.errors import SolverFailure
-from planner.schema import load_table_file
+from planner.request.schema import load_table_file
 from runtime.client import fetch_plan_bytes, request_plan_bytes, wait_for_service
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
@@ -129,7 +129,7 @@ def test_planner_service_killed_while_solving(tmp_path):
 
 ARCHIVE_WRITER = r"""
 import json, sys, time
-from runtime.archive import PlanArchive
+from runtime.service.archive import PlanArchive
 a = PlanArchive(sys.argv[1])
 k = int(sys.argv[2])
 while True:
@@ -172,7 +172,7 @@ def test_archive_survives_sigkill_at_any_moment(tmp_path):
 
 RUNLOG_WRITER = r"""
 import sys, time
-from runtime.runlog import RunLogger
+from runtime.observe.runlog import RunLogger
 from runtime.wire import dumps
 from runtime.zenoh_bridge import open_session, peer_settings
 with open_session(peer_settings(listen=[sys.argv[2]])) as s:
@@ -192,7 +192,7 @@ with open_session(peer_settings(listen=[sys.argv[2]])) as s:
 def test_run_log_survives_sigkill(tmp_path):
     """A logging process SIGKILLed mid-run leaves a partial file; ``recover_runlog`` turns it
     into a valid MCAP holding every message up to the last flush (0.2 s), gap-free."""
-    from runtime.runlog import partial_runlogs, read_runlog, recover_runlog
+    from runtime.observe.runlog import partial_runlogs, read_runlog, recover_runlog
 
     path = tmp_path / "run.mcap"
     proc = subprocess.Popen([sys.executable, "-c", RUNLOG_WRITER, str(path), f"tcp/127.0.0.1:{free_port()}"],

@@ -22,8 +22,8 @@ from firmware_iface.serial_port import serial_factory
 from firmware_iface.servo_map import load_servo_map
 from firmware_iface.testing import free_tcp_port
 from runtime import keys
-from runtime.gateway import GatewayConfig
-from runtime.gateway_zenoh import serve_gateway
+from runtime.gateway.core import GatewayConfig
+from runtime.gateway.serve import serve_gateway
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.timeout(40), pytest.mark.slow]

@@ -11,7 +11,7 @@ from firmware_iface.driver import NodeReading
 from firmware_iface.errors import LinkDown
 from firmware_iface.protocol import StatusFlag
 from firmware_iface.servo_map import load_servo_map
-from runtime.gateway import Gateway, GatewayConfig, GatewayState
+from runtime.gateway.core import Gateway, GatewayConfig, GatewayState
 
 pytestmark = pytest.mark.timeout(30)
 MAP = Path(__file__).resolve().parents[1] / "configs" / "servo_map.toml"

@@ -11,7 +11,7 @@ import pytest
 import atugv_cli
 from firmware_iface.servo_map import load_servo_map, parse_servo_map
 from planner.errors import BadInput
-from runtime.gateway_cli import parse_ports
+from runtime.gateway.cli import parse_ports
 
 pytestmark = pytest.mark.timeout(30)
 ROOT = Path(__file__).resolve().parents[1]

@@ -30,12 +30,12 @@ from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
 from atugv_cli import main
 from planner.api import Planner
-from planner.plan_document import PlanDocument
-from planner.plan_file import write_plan
-from planner.scene import PlanSampler, walls
+from planner.documents.plan_document import PlanDocument
+from planner.documents.plan_file import write_plan
+from planner.views.scene import PlanSampler, walls
 from runtime import keys
-from runtime.ros2_profile import POSE_STAMPED, TWIST, msg_definition
-from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.vehicle.ros2_profile import POSE_STAMPED, TWIST, msg_definition
 from runtime.zenoh_bridge import open_session, peer_settings
 
 FOXGLOVE = {"foxglove.SceneUpdate": fm.SceneUpdate, "foxglove.FrameTransforms": fm.FrameTransforms, "foxglove.Log": fm.Log}
@@ -138,7 +138,7 @@ def test_export_writes_a_chunked_indexed_scene_animation(four_cell_plan, tmp_pat
 
 def test_render_scene_draws_the_frame_of_the_mcap(four_cell_plan, tmp_path):
     """The README's picture: the scene read back from an MCAP at a time, drawn to PNG."""
-    from planner.scene_render import render_scene, scene_frame
+    from planner.views.scene_render import render_scene, scene_frame
 
     doc = PlanDocument.of(four_cell_plan)
     mcap = tmp_path / "plan.mcap"

@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from planner.errors import AtugvError, BadInput
-from planner.schema import load_table_file
+from planner.request.schema import load_table_file
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"
@@ -141,7 +141,7 @@ def test_fuzz_query_payload_raw_bytes(payload):
 @FUZZ
 @given(data=st.data(), name=st.sampled_from(sorted(SCENARIO_TABLES)), as_json=st.booleans())
 def test_fuzz_request_files(tmp_path_factory, data, name, as_json):
-    from planner.request import load_request
+    from planner.request.parse import load_request
 
     d = tmp_path_factory.mktemp("req")
     if as_json:
@@ -165,7 +165,7 @@ VEHICLE_TABLES = {p.stem: load_table_file(p) for p in sorted(VEHICLES.glob("*.to
 @FUZZ
 @given(data=st.data(), name=st.sampled_from(sorted(VEHICLE_TABLES)), as_file=st.booleans())
 def test_fuzz_vehicle_files_and_tables(tmp_path_factory, data, name, as_file):
-    from planner.vehicle import load_vehicle
+    from planner.model.vehicle import load_vehicle
 
     try:
         if as_file:
@@ -183,7 +183,7 @@ def test_fuzz_vehicle_files_and_tables(tmp_path_factory, data, name, as_file):
 
 @pytest.fixture(scope="module")
 def small_plan(planner_obj) -> dict:
-    from planner.request import load_request
+    from planner.request.parse import load_request
     from planner.verify import verify_document
 
     req = load_request(SCENARIOS / "paper_experiment.toml")
@@ -197,9 +197,9 @@ def small_plan(planner_obj) -> dict:
 @FUZZ_SLOW
 @given(data=st.data(), raw=st.booleans())
 def test_fuzz_plan_files_for_verify_and_stream(small_plan, tmp_path_factory, data, raw):
-    from planner.plan_document import read_plan
+    from planner.documents.plan_document import read_plan
     from planner.verify import verify_file
-    from runtime.streamer import Streamer, StreamSettings
+    from runtime.streaming.streamer import Streamer, StreamSettings
 
     path = tmp_path_factory.mktemp("plan") / "plan.json"
     text = json.dumps(small_plan).encode()
@@ -263,8 +263,8 @@ class Sample:
 @FUZZ
 @given(data=st.data())
 def test_fuzz_agent_inputs_never_crash_and_never_command_unsafely(data):
-    from planner.vehicle import load_vehicle
-    from runtime.agent import Mode, RobotAgent
+    from planner.model.vehicle import load_vehicle
+    from runtime.vehicle.agent import Mode, RobotAgent
 
     vehicle = load_vehicle("four_cell")
     agent = RobotAgent(None, 1, vehicle)  # callbacks and tracker only; no session needed
@@ -301,8 +301,8 @@ def test_fuzz_agent_inputs_never_crash_and_never_command_unsafely(data):
 @FUZZ
 @given(data=st.data())
 def test_fuzz_simulator_decoders(data):
-    from runtime.agent import decode_sim_command
-    from runtime.sim import decode_elbow_state
+    from runtime.simulator.sim import decode_elbow_state
+    from runtime.vehicle.agent import decode_sim_command
 
     for decode, good in ((decode_sim_command, {"t": 1.0, "v": [0.1, 0.0]}),
                          (decode_elbow_state, {"t": 1.0, "angles": {"4-1": 2.0}, "ok": True})):
@@ -351,7 +351,7 @@ class _Node:
 @given(data=st.data())
 def test_fuzz_gateway_inputs(data):
     from firmware_iface.servo_map import load_servo_map
-    from runtime.gateway import Gateway, GatewayConfig
+    from runtime.gateway.core import Gateway, GatewayConfig
 
     smap = load_servo_map(ROOT / "configs" / "servo_map.toml", "seven_cell")
     clock = {"t": 1_800_000_000.0, "mono": 100.0}

@@ -55,8 +55,8 @@ def _typed(fn) -> None:
 @given(data=st.data(), kind=st.sampled_from(sorted(IMAGES)), edit=st.sampled_from(["yaml", "image", "both"]))
 def test_fuzz_map_files(tmp_path_factory, data, kind, edit):
     """A map of the maps folder (the CLI's and the service's worker's read alike)."""
-    from planner.occupancy import load_map
-    from planner.request import request_from_table
+    from planner.maps.occupancy import load_map
+    from planner.request.parse import request_from_table
 
     folder = tmp_path_factory.mktemp("maps")
     yaml = YAML % kind.encode()
@@ -76,8 +76,8 @@ def test_fuzz_map_files(tmp_path_factory, data, kind, edit):
 @given(data=st.data(), kind=st.sampled_from(sorted(IMAGES)), edit_image=st.booleans())
 def test_fuzz_inline_maps(data, kind, edit_image):
     """An inline map through the service's callback check, then the worker's parse."""
-    from planner.request import request_from_table
-    from runtime.service import validate_query
+    from planner.request.parse import request_from_table
+    from runtime.service.server import validate_query
     from runtime.wire import PlanQuery
 
     image = data.draw(byte_edits(IMAGES[kind], max_edits=6)) if edit_image else IMAGES[kind]
@@ -98,7 +98,7 @@ def small_plan_doc():
     from conftest import scenario_table
 
     from planner.api import Planner
-    from planner.plan_document import PlanDocument
+    from planner.documents.plan_document import PlanDocument
 
     return PlanDocument.of(Planner().plan(scenario_table("paper_experiment"), method="linear", rate_hz=10.0).plan)
 
@@ -113,7 +113,7 @@ NUMBER = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_fr
 @given(rate=NUMBER, t0=NUMBER)
 def test_fuzz_export_options(small_plan_doc, tmp_path_factory, rate, t0):
     """``atugv export --rate HZ --t0 UNIX_S``: refused naming the flag, or a file written."""
-    from planner.scene_mcap import check_export_options, export_plan
+    from planner.views.scene_mcap import check_export_options, export_plan
 
     out = tmp_path_factory.mktemp("export") / "p.mcap"
     try:

@@ -27,7 +27,7 @@ ATHERIS_CASES = sorted((CORPUS / "atheris").glob("*/*.bin"))
 @pytest.fixture(scope="module")
 def verified_plan() -> dict:
     from planner.api import Planner
-    from planner.request import load_request
+    from planner.request.parse import load_request
     from planner.verify import verify_document
 
     req = load_request(ROOT / "configs" / "scenarios" / "paper_experiment.toml")
@@ -53,9 +53,9 @@ def test_corpus_is_there():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("case", PLAN_CASES, ids=lambda p: p.stem)
 def test_plan_regression(verified_plan, case, tmp_path):
-    from planner.plan_document import read_plan
+    from planner.documents.plan_document import read_plan
     from planner.verify import verify_file
-    from runtime.streamer import Streamer, StreamSettings
+    from runtime.streaming.streamer import Streamer, StreamSettings
 
     spec = json.loads(case.read_text())
     doc = apply_edits(verified_plan, spec["edits"])
@@ -103,8 +103,8 @@ def test_query_regression(case):
     """Through the service's path: PlanQuery, the planner, the one error-reply mapping."""
     from planner.api import Planner
     from planner.errors import AtugvError
-    from planner.schema import load_table_file
-    from runtime.service import validate_query
+    from planner.request.schema import load_table_file
+    from runtime.service.server import validate_query
     from runtime.wire import ErrorReply
 
     spec = json.loads(case.read_text())

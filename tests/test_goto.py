@@ -25,17 +25,17 @@ from conftest import free_port, wait_until
 
 from planner.api import Planner
 from planner.errors import BadInput
-from planner.request import Pose, request_from_table
-from planner.vehicle import load_vehicle
+from planner.model.vehicle import load_vehicle
+from planner.request.parse import Pose, request_from_table
 from planner.verify import verify_document
 from runtime import keys
-from runtime.agent import AgentState, encode_mocap_pose
 from runtime.client import request_plan, wait_for_service
 from runtime.demo import SERVO_MAP, Children, Readiness
-from runtime.homing import ElbowWatch, home_elbows, pose_elbow_angles
-from runtime.measured_state import MeasureSettings, MocapCache, NoMeasuredState, measure_start
-from runtime.service import PlannerService, ServiceSettings
-from runtime.sim import Simulator, pose_positions
+from runtime.service.server import PlannerService, ServiceSettings
+from runtime.simulator.sim import Simulator, pose_positions
+from runtime.vehicle.agent import AgentState, encode_mocap_pose
+from runtime.vehicle.homing import ElbowWatch, home_elbows, pose_elbow_angles
+from runtime.vehicle.measured_state import MeasureSettings, MocapCache, NoMeasuredState, measure_start
 from runtime.wire import Mode, PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -258,10 +258,10 @@ def test_goto_to_a_pose_needs_a_corridor_and_stays_in_it(rig, tmp_path):
 def test_time_scaling_slows_the_plan_for_a_slowed_robot_and_completes(rig, plan_file, tmp_path):
     """Robot 2 at 0.4 x its command: with time scaling the plan's clock slows down and the run
     completes; every setpoint stays within the agents' limits (none refused)."""
-    from planner.plan_document import read_plan
+    from planner.documents.plan_document import read_plan
     from runtime.simulator.models import SimSettings
-    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
-    from runtime.time_scaling import ScalingSettings
+    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.time_scaling import ScalingSettings
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())  # the plan's start, elbows homed
@@ -366,7 +366,7 @@ def test_measure_start_refuses_naming_the_cell(pair, kind, match):
             assert isinstance(err.value, (NoMeasuredState, BadInput))
 
 
-# --- replanning while moving (runtime.replanning) ------------------------------------------
+# --- replanning while moving (runtime.streaming.replanning) ------------------------------------------
 
 # The switch this far ahead, the solver process not niced: under two busy loops a niced solver
 # process got so little CPU that a replan was late at a 1 s lead (these tests are about the
@@ -450,10 +450,10 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file,
     """A corridor published on keys.PLAN_CORRIDOR mid-run: the streamer replans in it from the
     running plan's state, switches (Arm.replaces) and completes; the setpoints stay continuous
     in position and velocity across the switch and the agents never stop (TRACKING throughout)."""
-    from planner.plan_document import read_plan
-    from runtime.replanning import ReplanSettings
-    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
-    from runtime.world import CorridorUpdate
+    from planner.documents.plan_document import read_plan
+    from runtime.streaming.replanning import ReplanSettings
+    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.world import CorridorUpdate
 
     doc = read_plan(slow_plan_file)
     rig.reset(tmp_path, Pose())
@@ -491,10 +491,10 @@ def test_a_tracking_error_replans_without_a_stop(rig, plan_file, tmp_path, measu
     switching at least once; the run completes and the agents never stop. From the running
     plan the setpoints stay continuous; from the measured pose they move toward the vehicle,
     by no more than the error that triggered the replan (plus one period's travel)."""
-    from planner.plan_document import read_plan
-    from runtime.replanning import ReplanSettings
+    from planner.documents.plan_document import read_plan
     from runtime.simulator.models import SimSettings
-    from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.replanning import ReplanSettings
+    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())

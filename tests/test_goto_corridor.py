@@ -1,13 +1,13 @@
 """``atugv goto``'s corridor: the regions from the one holding the vehicle to the one holding the
-target (runtime.goto.corridor_between), without a rig."""
+target (runtime.streaming.goto.corridor_between), without a rig."""
 
 from __future__ import annotations
 
 import pytest
 from conftest import ROOT
 
-from planner.request import Pose, load_request
-from runtime.goto import corridor_between
+from planner.request.parse import Pose, load_request
+from runtime.streaming.goto import corridor_between
 
 DOOR = load_request(ROOT / "configs" / "scenarios" / "door.toml")  # rooms [0] and [2], the door [1] between
 START = DOOR.start  # d = (0, -5): room 0 only

@@ -18,10 +18,10 @@ from conftest import scenario_table as table
 
 import atugv_cli
 from planner.errors import BadInput
-from planner.nlp import SolverCache
+from planner.solvers.nlp import SolverCache
 from runtime import keys
 from runtime.client import request_plan, wait_for_service
-from runtime.service import PlannerService, ServiceSettings
+from runtime.service.server import PlannerService, ServiceSettings
 from runtime.wire import PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import ZenohSettings, check_exposure, open_session, peer_settings
 
@@ -77,7 +77,7 @@ def _far_goal() -> dict:
 
 
 def _inline_vehicle(**limits) -> dict:
-    from planner.vehicle import load_vehicle
+    from planner.model.vehicle import load_vehicle
 
     v = load_vehicle("four_cell").to_table()
     v["limits"] = {**v["limits"], **limits}
@@ -139,7 +139,7 @@ def test_deeply_nested_documents_are_refused(tmp_path, capsys):
 
 
 def test_a_thousand_cell_chain_vehicle_is_a_clean_error():
-    from planner.vehicle import vehicle_from_table
+    from planner.model.vehicle import vehicle_from_table
 
     cells = [{"id": i, "powered": True} for i in (1, 2, 3)] + [
         {"id": i, "powered": True, "neighbors": [i - 1, i - 2, i - 3]} for i in range(4, 1001)]
@@ -149,7 +149,7 @@ def test_a_thousand_cell_chain_vehicle_is_a_clean_error():
 
 def test_angles_are_wrapped_so_a_hundred_radians_is_a_short_turn():
     from planner.api import Planner
-    from planner.request import request_from_table
+    from planner.request.parse import request_from_table
 
     t = table("paper_simulation")
     t["goal"] = {**t["goal"], "sigma_r": 0.707 + 16 * 2 * 3.141592653589793}
@@ -225,7 +225,7 @@ def test_an_abandoned_query_is_not_solved(service):
     assert all(r.ok is not None for r in slow)
     wait_until(lambda: svc.abandoned == 1, 30, "the abandoned query to be dropped")
     list(gone)
-    from runtime.archive import PlanArchive
+    from runtime.service.archive import PlanArchive
 
     with PlanArchive(svc.settings.archive) as archive:
         assert len(archive.ids()) == 1  # only the slow plan: the abandoned one was never solved
@@ -277,7 +277,7 @@ def test_archive_quota_keeps_the_newest_plans(service):
         t = table("paper_experiment")
         t["goal"] = {"d": [dx, 0.0]}
         ids.append(request_plan(client, PlanQuery(t, "linear"), timeout=TIMEOUT)["id"])
-    from runtime.archive import PlanArchive
+    from runtime.service.archive import PlanArchive
 
     with PlanArchive(svc.settings.archive) as archive:
         assert archive.ids() == ids[1:]
@@ -382,7 +382,7 @@ def test_an_unwritable_output_or_plot_folder_fails_before_anything_is_written(tm
 @pytest.mark.timeout(120)
 def test_verify_into_a_closed_pipe_exits_quietly(tmp_path):
     from planner.api import Planner
-    from planner.plan_file import write_plan
+    from planner.documents.plan_file import write_plan
 
     for dx in range(30):
         t = table("paper_experiment")

@@ -24,11 +24,11 @@ from PIL import Image
 
 import atugv_cli
 from planner.errors import BadInput
-from planner.map_image import decode_levels
-from planner.occupancy import load_map
-from planner.request import request_from_table
+from planner.maps.image import decode_levels
+from planner.maps.occupancy import load_map
+from planner.request.parse import request_from_table
 from planner.settings import BOUNDS
-from runtime.service import validate_query
+from runtime.service.server import validate_query
 from runtime.wire import PlanQuery
 
 MAPS = ROOT / "configs" / "maps"

@@ -24,7 +24,7 @@ from test_hardening_maps import inline, maze_png, maze_query, png
 from planner.errors import BadInput, SolverFailure
 from runtime import keys
 from runtime.client import request_plan, wait_for_service
-from runtime.service import PlannerService, ServiceSettings
+from runtime.service.server import PlannerService, ServiceSettings
 from runtime.wire import PlanQuery, decode_plan_reply
 from runtime.zenoh_bridge import ZenohSettings, check_exposure, open_session, peer_settings
 
@@ -197,7 +197,7 @@ def test_record_on_a_full_disk_says_so_stops_with_exit_2_and_keeps_a_readable_fi
 @pytest.mark.timeout(60)
 def test_record_recover_finishes_a_partial_file(tmp_path, capsys):
     import atugv_cli
-    from runtime.runlog import McapSink
+    from runtime.observe.runlog import McapSink
 
     partial = tmp_path / ".run.mcap.12345.tmp"
     sink = McapSink(open(partial, "wb"))
@@ -215,7 +215,7 @@ def test_record_recover_finishes_a_partial_file(tmp_path, capsys):
 def largest_plan(tmp_path_factory):
     """A 198 001-sample plan (3600 s at 55 Hz, the four-cell vehicle): the samples bound allows 200 000."""
     from planner.api import Planner
-    from planner.plan_file import write_plan
+    from planner.documents.plan_file import write_plan
 
     path = tmp_path_factory.mktemp("largest") / "plan.json"
     t = table("paper_experiment")
@@ -229,11 +229,11 @@ def largest_plan(tmp_path_factory):
 @pytest.mark.timeout(300)
 def test_export_of_the_largest_plan_is_bounded(largest_plan, tmp_path):
     """Before: over 300 s (every frame copied every sample); now the frames are at most
-    ``planner.scene.MAX_FRAMES`` (a 3600 s plan at 20 Hz would be 72 000) and each costs the
+    ``planner.views.scene.MAX_FRAMES`` (a 3600 s plan at 20 Hz would be 72 000) and each costs the
     same whatever the plan's length."""
     from mcap.reader import make_reader
 
-    from planner.scene import MAX_FRAMES
+    from planner.views.scene import MAX_FRAMES
 
     out = tmp_path / "plan.mcap"
     proc = subprocess.run([sys.executable, "-m", "atugv_cli", "export", str(largest_plan), "-o", str(out)], cwd=ROOT,
@@ -270,7 +270,7 @@ def test_a_killed_export_leaves_no_temporary_file(largest_plan, tmp_path):
 def test_the_archive_byte_quota_bounds_the_files_on_disk(tmp_path):
     """Before: ``--archive-max-bytes 5000000`` kept a 5.77 MB plan, and 23 MB were on disk
     (database and WAL)."""
-    from runtime.archive import PlanArchive
+    from runtime.service.archive import PlanArchive
 
     path = tmp_path / "a.sqlite"
     with PlanArchive(path, max_rows=10_000, max_bytes=5_000_000) as archive:

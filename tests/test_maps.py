@@ -14,11 +14,11 @@ from shapely.geometry import Polygon, box
 from shapely.ops import unary_union
 
 from planner.errors import BadInput, Infeasible
-from planner.feasibility import narrowest_width
-from planner.map_regions import corridor_from_map
-from planner.occupancy import grid_from_values, load_map
-from planner.request import load_request
-from planner.vehicle import load_vehicle
+from planner.maps.occupancy import grid_from_values, load_map
+from planner.maps.regions import corridor_from_map
+from planner.model.vehicle import load_vehicle
+from planner.request.feasibility import narrowest_width
+from planner.request.parse import load_request
 
 ROOT = Path(__file__).resolve().parent.parent
 MAPS = ROOT / "configs" / "maps"
@@ -96,7 +96,7 @@ def test_an_inline_map_is_bounded_before_it_is_decoded():
     import base64
     import io
 
-    from planner.request import request_from_table
+    from planner.request.parse import request_from_table
 
     buf = io.BytesIO()
     Image.new("L", (2500, 2000), 254).save(buf, format="PNG")  # 5 M pixels in a few kB
@@ -129,7 +129,7 @@ def test_depot_regions_are_free_and_overlap_by_the_minimum_width(start, goal, se
     regions free of blocked pixels whose consecutive overlaps are at least the minimum width."""
     from dataclasses import replace
 
-    from planner.map_regions import settings_for
+    from planner.maps.regions import settings_for
 
     grid = load_map(MAPS / "depot.yaml")
     # point seeds as they were: the start of each next region at the farthest route point inside
@@ -191,7 +191,7 @@ def test_request_with_a_map_gets_the_corridor_and_records_the_map():
     ({"map": {"image_base64": "aGVsbG8=", "resolution": 0.05}}, r"map\.image_base64 is not a readable image"),
 ])
 def test_map_request_errors(tmp_path, extra, match):
-    from planner.request import request_from_table
+    from planner.request.parse import request_from_table
 
     table = {"vehicle": "four_cell", "map": str(MAPS / "depot.yaml"), "start": {"d": [2.0, 7.5]}, "goal": {"d": [28.0, 7.5]},
              **extra}
@@ -238,8 +238,8 @@ def test_bad_map_through_the_cli_is_one_line_exit_2(tmp_path):
 
 
 def test_floor_plan_is_rasterized_on_the_safe_side():
-    from planner.occupancy import load_any_map
-    from planner.schema import load_table_file
+    from planner.maps.occupancy import load_any_map
+    from planner.request.schema import load_table_file
 
     path = MAPS / "two_rooms.toml"
     grid = load_any_map(path)
@@ -268,7 +268,7 @@ def test_floor_plan_is_rasterized_on_the_safe_side():
     ('boundary = [[0, 0], [4, 0], [4, 3], [0, 3]]\nresolution = 0\n', r"resolution: expected a number in \[0\.0001, 100\], got 0"),
 ])
 def test_bad_floor_plans(tmp_path, text, match):
-    from planner.occupancy import load_any_map
+    from planner.maps.occupancy import load_any_map
 
     (tmp_path / "two.toml").write_text(text)
     with pytest.raises(BadInput, match=match):
@@ -294,8 +294,8 @@ def test_a_depot_pair_that_stalled_the_planner_on_point_seeded_regions_plans():
     10 s limit (bench/map_bench.py); regions grown from straight stretches of the route, sharing
     a vehicle's length of it, give a verified plan of the convex planner well within the limit."""
     from planner.api import Planner
-    from planner.map_regions import settings_for
-    from planner.request import request_from_table
+    from planner.maps.regions import settings_for
+    from planner.request.parse import request_from_table
     from planner.verify import verify_document
 
     grid = load_map(MAPS / "depot.yaml")
@@ -323,7 +323,7 @@ def two_doors(tmp_path: Path) -> Path:
 def test_the_next_route_avoids_the_routes_tried(tmp_path):
     """The first route takes the near door; the next best avoids it and takes the far one; a third
     would run along one of those and is not offered."""
-    from planner.request import request_from_table
+    from planner.request.parse import request_from_table
 
     table = {"vehicle": "four_cell", "map": str(two_doors(tmp_path)), "start": {"d": [2.0, 2.0]}, "goal": {"d": [10.0, 2.5]}}
     first = request_from_table(table)
@@ -342,11 +342,11 @@ def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
     """When the planner gives no verified plan on the first route, the next best route is planned
     (here the first result is made a failure; the second solve is the real planner), each route
     with an equal share of the time left; the plan records the route and what was tried."""
-    import planner.solve as solve
+    import planner.solvers.solve as solve
     from planner.api import Planner
-    from planner.plan_file import PlanStatus
-    from planner.request import request_from_table
-    from planner.result import PlanResult
+    from planner.documents.plan_file import PlanStatus
+    from planner.documents.result import PlanResult
+    from planner.request.parse import request_from_table
     from planner.verify import verify_document
 
     real = solve.plan_optimal

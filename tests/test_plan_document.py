@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 from conftest import ROOT, SCENARIOS
 
+from planner.documents.plan_document import PlanDocument, PlanStatus, read_plan
+from planner.documents.plan_file import plan_id, write_plan
 from planner.errors import BadInput
-from planner.plan_document import PlanDocument, PlanStatus, read_plan
-from planner.plan_file import plan_id, write_plan
 
 
 @pytest.fixture(scope="module")
 def linear_plans(planner_instance) -> dict[str, dict]:
     """A plan of every shipped scenario (the linear method: a plan of the same format, fast)."""
-    from planner.request import load_request
+    from planner.request.parse import load_request
 
     return {name: planner_instance.plan(load_request(ROOT / "configs" / "scenarios" / f"{name}.toml"), method="linear").plan
             for name in SCENARIOS}
@@ -131,7 +131,7 @@ def test_control_characters_in_keys_stay_on_one_line(plan):
 
 
 def test_unusable_warm_start_is_reported(planner_instance, plan):
-    from planner.request import load_request
+    from planner.request.parse import load_request
 
     req = load_request(ROOT / "configs" / "scenarios" / "paper_experiment.toml")
     bad = _edit(plan, ("samples", "t"), "soon")
@@ -194,7 +194,7 @@ def test_request_and_vehicle_schemas_validate_every_shipped_file_and_reject_bad_
     jsonschema = pytest.importorskip("jsonschema")
     from conftest import scenario_table
 
-    from planner.schema import load_table_file
+    from planner.request.schema import load_table_file
 
     request = jsonschema.Draft202012Validator(json.loads((ROOT / "docs" / "schemas" / "request.schema.json").read_text()))
     vehicle = jsonschema.Draft202012Validator(json.loads((ROOT / "docs" / "schemas" / "vehicle.schema.json").read_text()))

@@ -18,8 +18,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_verify_support import plan_scenario
 
-from planner.plan_document import PlanDocument, read_plan
-from planner.plan_file import plan_bytes, plan_id, samples_as_lists, write_plan
+from planner.documents.plan_document import PlanDocument, read_plan
+from planner.documents.plan_file import plan_bytes, plan_id, samples_as_lists, write_plan
 from planner.verification.read import _fast, load_plan_bytes
 from planner.verify import verify_document, verify_file
 

@@ -1,4 +1,4 @@
-"""The armed plan served by its streamer (runtime.plan_share) on real Zenoh sessions."""
+"""The armed plan served by its streamer (runtime.streaming.plan_share) on real Zenoh sessions."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import pytest
 from conftest import THREE_CELL, free_port
 
 from planner.api import Planner
+from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput, SolverFailure
-from planner.plan_document import PlanDocument
 from runtime import keys
-from runtime.plan_share import KEEP, PlanShare, fetch_armed_plan
+from runtime.streaming.plan_share import KEEP, PlanShare, fetch_armed_plan
 from runtime.wire import Arm
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -100,7 +100,7 @@ def test_the_share_holds_at_most_keep_plans(pair, docs):
 
 def test_a_streamer_serves_its_plan_before_its_arm(pair, docs):
     """An observer that hears the Arm of a plan in no archive fetches it from the streamer."""
-    from runtime.streamer import Streamer, StreamSettings
+    from runtime.streaming.streamer import Streamer, StreamSettings
 
     a, b = pair
     doc_a, _ = docs

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.kinematics import (
+from planner.model.kinematics import (
     Mat2,
     casadi_backend,
     cell_positions,
@@ -20,7 +20,7 @@ from planner.kinematics import (
     q_matrix,
     singular_values,
 )
-from planner.vehicle import load_vehicle, subdivided_vehicle
+from planner.model.vehicle import load_vehicle, subdivided_vehicle
 
 strain = st.floats(0.2, 1.5)
 angle = st.floats(-3.0, 3.0)

@@ -10,12 +10,12 @@ import pytest
 from conftest import ROOT, SCENARIOS, cell_effort
 
 from planner import constraints as C
+from planner.documents.plan_file import PlanStatus
 from planner.errors import BadInput
-from planner.layout import VectorLayout
-from planner.nlp import NlpProblem, NlpSettings, NlpTranscription
-from planner.plan_file import PlanStatus
-from planner.request import load_request, request_from_table
-from planner.vehicle import load_vehicle, subdivided_vehicle
+from planner.model.vehicle import load_vehicle, subdivided_vehicle
+from planner.request.parse import load_request, request_from_table
+from planner.solvers.layout import VectorLayout
+from planner.solvers.nlp import NlpProblem, NlpSettings, NlpTranscription
 from planner.verify import verify_document
 
 
@@ -138,7 +138,7 @@ def test_dominated_links_are_pruned():
 
 
 def test_a_region_is_normalized_whatever_its_first_vertex_and_order():
-    from planner.corridor import make_region
+    from planner.model.corridor import make_region
 
     square = [(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (1.0, 1.0), (0.0, 1.0)]  # (1, 1) is collinear
     want = ((0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0))

@@ -14,18 +14,18 @@ from conftest import ROOT, cell_effort
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from planner import conic_constraints as K
 from planner.api import Planner
+from planner.documents.plan_file import PlanStatus
 from planner.errors import BadInput
-from planner.feasibility import narrowest_width
-from planner.kinematics import q_matrix
-from planner.plan_file import PlanStatus
-from planner.request import load_request, request_from_table
+from planner.model.kinematics import q_matrix
+from planner.model.vehicle import load_vehicle, subdivided_vehicle
+from planner.request.feasibility import narrowest_width
+from planner.request.parse import load_request, request_from_table
 from planner.settings import PlannerSettings, ScpSettings
-from planner.socp import SocpTranscription
-from planner.solve import lower_bound
-from planner.spline import PhaseSplines, resample_phases
-from planner.vehicle import load_vehicle, subdivided_vehicle
+from planner.solvers import conic_constraints as K
+from planner.solvers.socp import SocpTranscription
+from planner.solvers.solve import lower_bound
+from planner.solvers.spline import PhaseSplines, resample_phases
 from planner.verify import verify_document
 
 ROOM = [{"vertices": [[-4.0, -4.0], [5.0, -4.0], [5.0, 5.0], [-4.0, 5.0]]}]
@@ -295,9 +295,9 @@ def _scaled_door(vehicle) -> dict:
 def test_convex_constraint_count_does_not_grow_with_cells():
     """Constraints on the three boundary cells and on link directions: the program of the
     124-cell vehicle has exactly the variables and rows of the 7-cell one."""
-    from planner.guess import initial_guess
-    from planner.problem import ProblemData
-    from planner.socp import Mode
+    from planner.ocp import ProblemData
+    from planner.solvers.guess import initial_guess
+    from planner.solvers.socp import Mode
 
     sizes = {}
     for levels in (2, 5):

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from planner.errors import BadInput
-from planner.vehicle import load_vehicle, subdivided_vehicle, vehicle_from_table
+from planner.model.vehicle import load_vehicle, subdivided_vehicle, vehicle_from_table
 
 SEVEN = {
     "name": "t",

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-from planner.plan_document import PlanDocument
-from planner.plots import FLAT_BELOW, FLAT_HALF_SPAN, ISO_BELOW, coordinates_figure, plot_plan, top_figure
-from runtime.track_plot import Tracks, plot_tracks, tracks_figure
+from planner.documents.plan_document import PlanDocument
+from planner.views.plots import FLAT_BELOW, FLAT_HALF_SPAN, ISO_BELOW, coordinates_figure, plot_plan, top_figure
+from runtime.observe.track_plot import Tracks, plot_tracks, tracks_figure
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +20,7 @@ def door(tmp_path_factory) -> PlanDocument:
     from conftest import ROOT
 
     from planner.api import Planner
-    from planner.request import load_request
+    from planner.request.parse import load_request
 
     result = Planner().plan(load_request(ROOT / "configs" / "scenarios" / "door.toml"))
     return PlanDocument.of(result.plan)

@@ -1,4 +1,4 @@
-"""Pre-flight conditions on what the live vehicle reports (runtime.preflight.evaluate)."""
+"""Pre-flight conditions on what the live vehicle reports (runtime.streaming.preflight.evaluate)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import copy
 
 import pytest
 
-from planner.plan_document import PlanDocument
-from runtime.preflight import PreflightFailed, PreflightSettings, _Heard, evaluate
+from planner.documents.plan_document import PlanDocument
+from runtime.streaming.preflight import PreflightFailed, PreflightSettings, _Heard, evaluate
 from runtime.wire import AgentState, GatewayState, GatewayStatus, Mode
 
 NOW = 1000.0

@@ -103,7 +103,7 @@ def test_a_solver_worker_started_by_a_real_time_process_runs_in_the_normal_class
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from runtime.planner_worker import worker_init
+    from runtime.service.worker import worker_init
 
     with role(10, -10), open_session(peer_settings(listen=[f"tcp/127.0.0.1:{free_port()}"])):
         assert _policy(0) == RR

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from planner.api import Planner
+from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
-from planner.plan_document import PlanDocument
 from planner.replan import plan_state, remainder, replan_request
-from planner.request import request_from_table
+from planner.request.parse import request_from_table
 from planner.verify import verify_document
 
 DOOR = tomllib.loads((__import__("pathlib").Path(__file__).parents[1] / "configs/scenarios/door.toml").read_text())

@@ -1,4 +1,4 @@
-"""The at-rest test (runtime.rest_window) against the noise the rig's motion capture shows.
+"""The at-rest test (runtime.vehicle.rest_window) against the noise the rig's motion capture shows.
 
 Noise models, measured on the seven-cell walkthrough rig at rest (issue 20): the powered cells'
 motion capture scatters 1 mm (the simulator's ``mocap_noise``) per axis, white; the payload
@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.rest_window import MIN_SAMPLES, cell_window, detect_speed, rest_problem
+from runtime.vehicle.rest_window import MIN_SAMPLES, cell_window, detect_speed, rest_problem
 
 WINDOW_S = 2.0  # MeasureSettings.rest_window_s
 REST_SPEED = 0.005

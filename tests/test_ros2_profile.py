@@ -15,10 +15,10 @@ from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_typestore
 
 from planner.errors import BadInput
-from planner.vehicle import load_vehicle
+from planner.model.vehicle import load_vehicle
 from runtime import keys
-from runtime.agent import RobotAgent, make_profile
-from runtime.ros2_profile import (
+from runtime.vehicle.agent import RobotAgent, make_profile
+from runtime.vehicle.ros2_profile import (
     POSE_STAMPED,
     TWIST,
     Ros2Profile,

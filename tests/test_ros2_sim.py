@@ -14,14 +14,14 @@ import pytest
 from conftest import THREE_CELL, free_port
 
 from planner.api import Planner
-from planner.plan_document import read_plan
-from planner.plan_file import write_plan
-from planner.vehicle import load_vehicle
+from planner.documents.plan_document import read_plan
+from planner.documents.plan_file import write_plan
+from planner.model.vehicle import load_vehicle
 from runtime import keys
-from runtime.agent import RobotAgent, make_profile
-from runtime.ros2_profile import POSE_STAMPED, TWIST, Ros2Settings, dds_type_name, decode_pose_stamped, decode_twist, type_hash
-from runtime.sim import Simulator
-from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.simulator.sim import Simulator
+from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.vehicle.agent import RobotAgent, make_profile
+from runtime.vehicle.ros2_profile import POSE_STAMPED, TWIST, Ros2Settings, dds_type_name, decode_pose_stamped, decode_twist, type_hash
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]

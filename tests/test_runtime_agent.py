@@ -14,9 +14,10 @@ from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from planner.errors import BadInput
-from planner.vehicle import load_vehicle
+from planner.model.vehicle import load_vehicle
 from runtime import keys
-from runtime.agent import (
+from runtime.arming import ArmDecision
+from runtime.vehicle.agent import (
     AgentSettings,
     AgentState,
     Mode,
@@ -26,8 +27,7 @@ from runtime.agent import (
     encode_mocap_pose,
     saturate,
 )
-from runtime.arming import ArmDecision
-from runtime.ros2_profile import PoseMeasurement
+from runtime.vehicle.ros2_profile import PoseMeasurement
 from runtime.wire import Abort, Arm, CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
 

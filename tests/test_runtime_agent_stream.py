@@ -19,12 +19,12 @@ import pytest
 from conftest import THREE_CELL, free_port
 
 from planner.api import Planner
-from planner.plan_file import write_plan
-from planner.vehicle import load_vehicle
+from planner.documents.plan_file import write_plan
+from planner.model.vehicle import load_vehicle
 from runtime import keys
-from runtime.agent import AgentState, Mode, RobotAgent, decode_sim_command
 from runtime.priority import PrioritySettings, role
-from runtime.sim import Simulator
+from runtime.simulator.sim import Simulator
+from runtime.vehicle.agent import AgentState, Mode, RobotAgent, decode_sim_command
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]

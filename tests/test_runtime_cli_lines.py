@@ -12,9 +12,9 @@ import threading
 import pytest
 from conftest import ROOT, free_port
 
-from planner.request_model import PoseTable
+from planner.request.tables import PoseTable
 from runtime import keys
-from runtime.sim import request_reset
+from runtime.simulator.sim import request_reset
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]

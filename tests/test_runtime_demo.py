@@ -24,7 +24,7 @@ from shapely.geometry import Point, Polygon
 from shapely.ops import unary_union
 
 from runtime import keys
-from runtime.runlog import read_runlog
+from runtime.observe.runlog import read_runlog
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 

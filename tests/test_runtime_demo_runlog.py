@@ -14,8 +14,8 @@ from mcap.reader import make_reader
 from planner.errors import BadInput
 from runtime import keys
 from runtime.demo import DemoSettings, settings_from_args
-from runtime.runlog import RunLogger, read_runlog, schema_for
-from runtime.track_plot import Tracks, plot_tracks, track_report
+from runtime.observe.runlog import RunLogger, read_runlog, schema_for
+from runtime.observe.track_plot import Tracks, plot_tracks, track_report
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]

@@ -21,10 +21,10 @@ from planner.api import Planner
 from planner.errors import BadInput, Infeasible, SolverFailure
 from planner.verification.report import failed_checks
 from runtime import keys
-from runtime.archive import ArchiveThread, PlanArchive
 from runtime.client import fetch_plan_bytes, request_plan, request_plan_bytes, wait_for_service
-from runtime.planner_worker import _WORKER, solve_job
-from runtime.service import PlannerService, ServiceSettings
+from runtime.service.archive import ArchiveThread, PlanArchive
+from runtime.service.server import PlannerService, ServiceSettings
+from runtime.service.worker import _WORKER, solve_job
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -118,8 +118,8 @@ def test_infeasible_narrow_door(svc):
 
 
 def _zero_slack_door() -> dict:
-    from planner.feasibility import narrowest_width
-    from planner.vehicle import load_vehicle
+    from planner.model.vehicle import load_vehicle
+    from planner.request.feasibility import narrowest_width
 
     t = table("door")
     h = narrowest_width(load_vehicle("seven_cell"), 0.05) / 2
@@ -243,7 +243,7 @@ def test_service_plans_on_a_map_of_its_maps_folder_and_reads_no_other_path(svc):
     table = {"vehicle": "four_cell", "start": {"d": [2.0, 7.5]}, "goal": {"d": [6.0, 7.5]}, "map": "depot.yaml"}
     plan = request_plan(pair.client, PlanQuery(table, "ocp"), timeout=TIMEOUT)
     assert plan["status"] == "optimal" and plan["verification"]["passed"]
-    from planner.occupancy import load_map
+    from planner.maps.occupancy import load_map
 
     assert plan["map"]["digest"] == load_map(ROOT / "configs" / "maps" / "depot.yaml").digest
     for name, match in (("/etc/depot.yaml", r"map\.path: '/etc/depot\.yaml': give a map of the service's maps folder by its name"),

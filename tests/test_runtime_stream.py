@@ -16,13 +16,13 @@ import pytest
 from conftest import free_port
 
 from planner.api import Planner
+from planner.documents.plan_file import write_plan
 from planner.errors import BadInput
-from planner.plan_file import write_plan
 from runtime import keys
 from runtime.abort import AbortStatus, send_abort
-from runtime.schedule import AgentsMissing, build_schedule, check_plan
-from runtime.stream_cli import load_plan_arg
-from runtime.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.streaming.cli import load_plan_arg
+from runtime.streaming.schedule import AgentsMissing, build_schedule, check_plan
+from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
 from runtime.wire import Abort, AgentState, Arm, CellSetpoint, ElbowSetpoints, GatewayState, GatewayStatus, Mode
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -484,7 +484,7 @@ def test_stream_command_missing_agents_exit_5(net, tmp_path, short_plan):
 def test_stream_a_plan_by_id_from_the_service_archive(net, agents, tmp_path):
     """serve -> archive -> `stream PLAN_ID`: the plan fetched by id is the verified one served."""
     from runtime.client import request_plan, wait_for_service
-    from runtime.service import PlannerService, ServiceSettings
+    from runtime.service.server import PlannerService, ServiceSettings
     from runtime.wire import PlanQuery
 
     a, b, _ = net

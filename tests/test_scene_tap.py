@@ -1,4 +1,4 @@
-"""The run's scene from its traffic (runtime.scene_tap), fed samples directly: what each message
+"""The run's scene from its traffic (runtime.observe.scene_tap), fed samples directly: what each message
 draws, the frame rate, a tap that joins a run in progress."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory
 
 from planner.api import Planner
-from planner.plan_document import PlanDocument
-from planner.scene import PlanSampler
+from planner.documents.plan_document import PlanDocument
+from planner.views.scene import PlanSampler
 from runtime import keys
-from runtime.scene_tap import LiveScene, SceneSettings
+from runtime.observe.scene_tap import LiveScene, SceneSettings
 from runtime.wire import AgentState, Arm, CellSetpoint, MocapPose, Mode
 
 

@@ -15,7 +15,7 @@ from conftest import scenario_table as table
 from planner.errors import BadInput, SolverFailure
 from runtime import keys
 from runtime.client import request_plan, wait_for_service
-from runtime.service import PlannerService, ServiceSettings
+from runtime.service.server import PlannerService, ServiceSettings
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings
 
@@ -68,8 +68,8 @@ def test_oversized_request_refused_before_parsing(service_pair):
 def test_default_request_limit_is_far_above_a_124_cell_vehicle(service_pair):
     """The default limit (1 MiB) leaves room: the largest vehicle's resolved table (124 cells,
     every cell's neighbours, arms and reference) is a small fraction of it."""
-    from planner.vehicle import subdivided_vehicle
-    from runtime.service import DEFAULT_MAX_REQUEST_BYTES
+    from planner.model.vehicle import subdivided_vehicle
+    from runtime.service.server import DEFAULT_MAX_REQUEST_BYTES
 
     _, service = service_pair
     assert service.settings.max_request_bytes == DEFAULT_MAX_REQUEST_BYTES == 1 << 20

@@ -20,13 +20,13 @@ import pytest
 from conftest import free_port
 
 from planner.errors import SolverFailure, Unreachable
-from planner.schema import load_table_file
-from planner.vehicle import load_vehicle
+from planner.model.vehicle import load_vehicle
+from planner.request.schema import load_table_file
 from runtime import keys
-from runtime.agent import RobotAgent, encode_sim_command
 from runtime.client import request_plan, wait_for_service
-from runtime.schedule import alive_tokens
-from runtime.service import PlannerService, ServiceSettings
+from runtime.service.server import PlannerService, ServiceSettings
+from runtime.streaming.schedule import alive_tokens
+from runtime.vehicle.agent import RobotAgent, encode_sim_command
 from runtime.wire import Abort, Arm, CellSetpoint, PlanQuery
 from runtime.zenoh_bridge import ZenohSettings, open_session
 
@@ -316,11 +316,11 @@ def test_planner_service_through_the_secure_router(certs, router, tmp_path):
 
 @pytest.mark.timeout(90)
 def test_the_streamers_armed_plan_through_the_secure_router(certs, router):
-    """The streamer identity serves the plans it armed (runtime.plan_share) to the monitor
+    """The streamer identity serves the plans it armed (runtime.streaming.plan_share) to the monitor
     identity (``atugv view``/``record``); another identity cannot pose as a streamer."""
     from planner.api import Planner
-    from planner.plan_document import PlanDocument
-    from runtime.plan_share import PlanShare, fetch_armed_plan
+    from planner.documents.plan_document import PlanDocument
+    from runtime.streaming.plan_share import PlanShare, fetch_armed_plan
 
     table = load_table_file(ROOT / "configs" / "scenarios" / "paper_experiment.toml")
     doc = PlanDocument.of(Planner().plan(table, method="linear").plan)
@@ -422,7 +422,7 @@ def test_ros2_keys_pass_the_acl_for_their_own_agent_only(certs, router, fmt):
     from agent1 (to robot 1's bridge and to the simulator), not from agent2 or any other
     identity; robot 1's pose passes from its bridge to agent1, and agent2 may not subscribe to
     it. Both key formats (zenoh-bridge-ros2dds, rmw_zenoh)."""
-    from runtime.ros2_profile import encode_pose_stamped, encode_twist, topic_key
+    from runtime.vehicle.ros2_profile import encode_pose_stamped, encode_twist, topic_key
 
     def key(name: str) -> str:
         base = topic_key("robot1", name)

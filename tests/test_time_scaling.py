@@ -1,4 +1,4 @@
-"""The plan clock that slows down while a cell lags (runtime.time_scaling)."""
+"""The plan clock that slows down while a cell lags (runtime.streaming.time_scaling)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from planner.errors import BadInput
-from runtime.time_scaling import PlanClock, ScalingSettings, admissible_rate_change, sample_at, target_rate
+from runtime.streaming.time_scaling import PlanClock, ScalingSettings, admissible_rate_change, sample_at, target_rate
 
 S = ScalingSettings()
 

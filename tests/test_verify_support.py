@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from planner.api import Planner
-from planner.kinematics import Mat2, cell_positions, coordinates_series, q_matrix
-from planner.request import load_request
-from planner.vehicle import load_vehicle
+from planner.model.kinematics import Mat2, cell_positions, coordinates_series, q_matrix
+from planner.model.vehicle import load_vehicle
+from planner.request.parse import load_request
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ("paper_experiment", "paper_simulation", "door", "corridor_turn")

@@ -91,8 +91,8 @@ def entries(requests: list[tuple[str, Path | None]], out_dir: Path) -> list[Entr
 
 def already_planned(entry: Entry, request: Any, rate_hz: float, method: str) -> str | None:
     """Why ``entry.output`` holds this request's verified plan (a note), or None."""
-    from planner.plan_document import read_plan
-    from planner.plan_file import plan_id
+    from planner.documents.plan_document import read_plan
+    from planner.documents.plan_file import plan_id
     from planner.verify import verify_file
 
     if not entry.output.is_file():
@@ -114,8 +114,8 @@ def already_planned(entry: Entry, request: Any, rate_hz: float, method: str) -> 
 
 def prepare(entries_: list[Entry], template: PlanJob) -> tuple[list[PlanJob], list[PlanOutcome]]:
     """The jobs to run, and the outcomes known without planning (bad requests, skipped)."""
-    from planner.configs import scenario_path
-    from planner.request import load_request
+    from planner.request.configs import scenario_path
+    from planner.request.parse import load_request
 
     jobs, known = [], []
     for e in entries_:

@@ -65,7 +65,7 @@ class PlanJob:
     """One request to plan (parsed by the client: a map or vehicle file it names travels in it)."""
 
     name: str
-    request: Any  # planner.request.PlanRequest
+    request: Any  # planner.request.parse.PlanRequest
     method: str = "ocp"
     rate_hz: float = 50.0
     duration: float | None = None
@@ -105,8 +105,8 @@ def _planner() -> Any:
 
 def plan_task(job: PlanJob) -> PlanOutcome:
     """Plan, verify and encode one request; errors become the outcome's status and message."""
+    from planner.documents.plan_file import plan_bytes
     from planner.errors import BadInput, Infeasible, one_line
-    from planner.plan_file import plan_bytes
     from planner.threads import single_threaded
 
     t0 = time.perf_counter()
@@ -117,7 +117,7 @@ def plan_task(job: PlanJob) -> PlanOutcome:
             if result.plan is None:
                 kind = PlanStatusKind.INFEASIBLE if result.status.value == "infeasible" else PlanStatusKind.FAILED
                 return PlanOutcome(job.name, kind, one_line(result.message), wall_s=time.perf_counter() - t0)
-            from planner.cli import verify_into
+            from planner.cli.commands import verify_into
 
             plan = result.plan
             passed = verify_into(plan)

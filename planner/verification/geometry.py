@@ -1,6 +1,6 @@
 """The verifier's own affine geometry (numpy, vectorized over samples).
 
-Written independently of ``planner.kinematics``: Q from the six coordinates, singular values
+Written independently of ``planner.model.kinematics``: Q from the six coordinates, singular values
 of 2x2 matrices, polar decomposition, a least-squares fit of (Q, d) to cell positions, and
 the interpolation of samples at midpoints. Matrices are (..., 2, 2) arrays.
 """

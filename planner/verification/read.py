@@ -8,7 +8,7 @@ Anything that does not fit this fast shape (a missing key, a string among the nu
 the wrong length, ``NaN``) is read again by the general path (``json.loads``) and verified as
 before, so a broken file gets the same report, with the same reason, either way.
 
-This reader is the verifier's, not ``planner.plan_document``'s: the checker must not trust the
+This reader is the verifier's, not ``planner.documents.plan_document``'s: the checker must not trust the
 planner's reading of a plan (docs/verification.md).
 """
 

@@ -2,7 +2,7 @@
 
 Taken from the plan's embedded copies (top-level ``vehicle``, ``limits``, ``corridor``,
 ``start``, ``goal``) or, when given, from the request the plan claims to answer. Only the
-reference geometry comes from ``planner.vehicle`` (validated vehicle tables); no constraint
+reference geometry comes from ``planner.model.vehicle`` (validated vehicle tables); no constraint
 code of the planner is used.
 """
 
@@ -163,7 +163,7 @@ def _from_vehicle(vehicle: Any, **rest: Any) -> CheckSpec:
 def spec_from_plan(doc: Mapping[str, Any]) -> CheckSpec:
     """The plan's own embedded copies of vehicle, limits, corridor, start and goal."""
     from planner.errors import BadInput
-    from planner.vehicle import vehicle_from_table
+    from planner.model.vehicle import vehicle_from_table
 
     for key in ("vehicle", "limits", "corridor", "start", "goal"):
         if key not in doc:
@@ -206,7 +206,7 @@ def spec_from_request(request: Any) -> CheckSpec:
     """From a ``PlanRequest`` or a request table (its vehicle, limits, corridor, start, goal).
 
     Raises ``planner.errors.BadInput`` for an invalid request."""
-    from planner.request import PlanRequest, request_from_table, start_velocity_table
+    from planner.request.parse import PlanRequest, request_from_table, start_velocity_table
 
     if not isinstance(request, PlanRequest):
         request = request_from_table(request)

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 from typing import Mapping
 
-from planner.vehicle import Vehicle
+from planner.model.vehicle import Vehicle
 
 
 def link_distance(theta: float, reach: float) -> float:

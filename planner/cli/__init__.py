@@ -1,0 +1,1 @@
+"""The planner's command lines: plan, regions, export, verify."""

@@ -1,0 +1,251 @@
+"""``atugv plan`` and ``atugv plot``.
+
+Exit codes: 0 plan written, 2 bad input, 3 infeasible, 4 solver failure (also a plan that fails
+verification, unless ``--force``). Nothing is written for a bad input; plans are written
+atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from planner.atomic import check_writable
+from planner.errors import BadInput, Infeasible, SolverFailure
+
+PLOT_SUFFIXES = ("_xy.png", "_coordinates.png", "_top.png")
+
+EXIT_BY_STATUS = {"optimal": 0, "infeasible": Infeasible.exit_code, "failed": SolverFailure.exit_code}
+
+
+def verify_into(plan: dict[str, Any]) -> bool:
+    """Verify ``plan`` with the independent checker unless the planner already attached its
+    report; record the verdict in ``plan``; a plan that fails keeps (or gets) status ``failed``."""
+    from planner.verify import verify_document
+
+    if "verification" not in plan:
+        plan["verification"] = verify_document(plan).to_dict()
+    ver = plan["verification"]
+    passed = ver.get("status") == "passed"
+    if not passed and plan.get("status") != "failed":
+        plan["status"] = "failed"
+        failed = ", ".join(ver.get("failed", []))
+        plan["message"] = (plan.get("message", "") + f"; verification failed: {failed}").lstrip("; ")
+    return passed
+
+
+def summary_lines(plan: dict[str, Any]) -> list[str]:
+    solver = plan.get("solver", {})
+    ver = plan.get("verification", {})
+    lb = solver.get("lower_bound_s")
+    lines = [
+        f"status      {plan['status']}  ({plan.get('message', '')})",
+        f"method      {plan['method']}  objective {plan['objective']}",
+        f"duration    {plan['duration']:.3f} s  ({len(plan['samples']['t'])} samples at {plan['samples']['rate_hz']:g} Hz)"
+        + (f"  lower bound {lb:.3f} s" if isinstance(lb, (int, float)) else ""),
+        f"solver      {solver.get('name')}  {solver.get('return_status', '')}  iterations {solver.get('iterations')}  "
+        f"solve {solver.get('solve_time_s', 0.0) * 1e3:.1f} ms  build {solver.get('build_time_s', 0.0) * 1e3:.0f} ms"
+        + (f"  wall {solver['wall_time_s'] * 1e3:.0f} ms" if isinstance(solver.get("wall_time_s"), (int, float)) else ""),
+        f"active      {', '.join(plan.get('active_constraints') or []) or '-'}",
+        f"verified    {ver.get('status', 'not checked')}",
+    ]
+    if plan.get("phases"):
+        lines.append("phases      " + "  ".join(f"[{p['region']}] {p['t0']:.2f}-{p['t1']:.2f} s" for p in plan["phases"]))
+    return lines
+
+
+class TerminalProgress:
+    """Prints solver progress to stderr on a terminal, once a solve has run for ``after_s``."""
+
+    def __init__(self, stream: Any = None, after_s: float = 1.0) -> None:
+        self.stream = stream or sys.stderr
+        self.t0 = time.perf_counter()
+        self.after_s = after_s
+        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def __call__(self, stage: str, iteration: int, duration: float, violation: float) -> None:
+        if self.enabled and time.perf_counter() - self.t0 >= self.after_s:
+            print(f"  {stage} iteration {iteration}: duration {duration:.3f} s, violation {violation:.2e} "
+                  f"({time.perf_counter() - self.t0:.1f} s)", file=self.stream, flush=True)
+
+
+def _is_batch(args: argparse.Namespace) -> bool:
+    """Several requests, a folder or a glob of them, or ``-o`` an existing folder."""
+    specs = [str(s) for s in args.spec]
+    return (len(specs) > 1 or any(Path(s).is_dir() or set("*?[") & set(s) for s in specs) or args.report is not None
+            or args.jobs is not None or args.scheduler is not None or (args.output is not None and Path(args.output).is_dir()))
+
+
+def _plan(args: argparse.Namespace) -> int:
+    if _is_batch(args):
+        from planner.batch.plan_batch import run_plan_batch
+
+        return run_plan_batch(args)
+    args.spec = args.spec[0]
+    from planner.api import Planner
+    from planner.documents.plan_document import read_plan
+    from planner.documents.plan_file import write_plan
+    from planner.request.configs import scenario_path
+    from planner.request.parse import load_request
+
+    request = load_request(scenario_path(args.spec, "request"))
+    warm = read_plan(args.warm_start) if args.warm_start else None
+    # outputs checked before the solve, so that a plan is never written without its plots
+    if args.output:
+        check_writable(args.output)
+    if args.plot:
+        for suffix in PLOT_SUFFIXES:
+            check_writable(f"{args.plot}{suffix}")
+    if args.duration is not None and args.method != "linear":
+        raise BadInput("--duration: only with --method linear (use objective.duration for minimum effort)")
+    result = Planner().plan(request, method=args.method, rate_hz=args.rate, duration=args.duration, warm_start=warm,
+                            time_limit_s=args.time_limit, polish=args.polish, quality=args.quality, progress=TerminalProgress())
+    if result.info.get("warm_start", "used") != "used":
+        print(f"warm start  {result.info['warm_start']}")
+    if result.plan is None:
+        print(f"status      {result.status.value}\n{result.message}")
+        return EXIT_BY_STATUS[result.status.value]
+    plan = result.plan
+    passed = verify_into(plan)
+    for line in summary_lines(plan):
+        print(line)
+    if not passed:
+        for chk in plan["verification"].get("checks", []):
+            if not chk.get("passed", True) and not chk.get("skipped"):
+                print(f"  failed {chk.get('name')}: {chk.get('message', '')}")
+    write = plan["status"] == "optimal" or args.force
+    if args.output and write:
+        write_plan(args.output, plan)
+        print(f"wrote       {args.output}")
+    elif args.output:
+        print(f"not written {args.output} (status {plan['status']}; --force writes it anyway)")
+    else:
+        print(f"not written (no -o given; `-o {Path(args.spec).stem}.json` writes the plan there)")
+    if args.plot and write:
+        from planner.views.plots import plot_plan
+
+        for path in plot_plan(plan, args.plot):
+            print(f"plot        {path}")
+    return EXIT_BY_STATUS[plan["status"]]
+
+
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"expected finite X,Y, got {text!r}")
+    return x, y
+
+
+def _regions(args: argparse.Namespace) -> int:
+    import time
+
+    from planner.atomic import write_json_atomic
+    from planner.maps.occupancy import load_any_map
+    from planner.maps.regions import corridor_from_map, settings_for
+    from planner.model.vehicle import load_vehicle
+    from planner.request.feasibility import narrowest_width
+
+    vehicle = load_vehicle(args.vehicle)
+    t0 = time.perf_counter()
+    grid = load_any_map(args.map, unknown=args.unknown)
+    t1 = time.perf_counter()
+    w_min = narrowest_width(vehicle, vehicle.limits.clearance)
+    found = corridor_from_map(grid, args.start, args.goal, w_min, settings_for(vehicle))
+    t2 = time.perf_counter()
+    h, w = grid.shape
+    print(f"map         {args.map}  {w} x {h} pixels at {grid.resolution:g} m  (read in {1e3 * (t1 - t0):.0f} ms)")
+    print(f"vehicle     {vehicle.name}  minimum width {w_min:.3f} m")
+    length = float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum())
+    gap, at = found.bottleneck
+    print(f"route       {length:.2f} m, narrowest gap {gap:.3f} m at ({at[0]:.2f}, {at[1]:.2f})")
+    print(f"regions     {len(found.regions)} in {1e3 * (t2 - t1):.0f} ms; edges {[len(r) for r in found.regions]}")
+    print(f"overlaps    {', '.join(f'{o:.2f}' for o in found.overlaps) or '-'} m (each >= {w_min:.3f})")
+    if args.output:
+        write_json_atomic(args.output, {"corridor": found.to_tables()})
+        print(f"wrote       {args.output}")
+    if args.plot:
+        from planner.views.plots import plot_regions
+
+        print(f"plot        {plot_regions(grid, found, args.plot)}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from planner.documents.plan_document import read_plan
+    from planner.views.plots import plot_plan
+
+    plan = read_plan(args.plan)
+    prefix = args.out or str(Path(args.plan).with_suffix(""))
+    for path in plot_plan(plan, prefix):
+        print(path)
+    return 0
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text}")
+    return value
+
+
+def register(subparsers: Any) -> None:
+    from planner.settings import PlannerSettings, Quality
+
+    defaults = PlannerSettings()
+    p = subparsers.add_parser("plan", help="plan a corridor/goal request, or a batch of them (writes verified plans)",
+                              description="Plan one request (exit 0 planned and verified, 2 bad input, 3 infeasible, 4 failed) "
+                                          "or a batch: several requests, folders or globs with -o DIR, one DIR/NAME.json each "
+                                          "(exit 0 every request has its verified plan in DIR, 1 some has not, 2 bad arguments).")
+    p.add_argument("spec", type=Path, nargs="+", metavar="REQUEST",
+                   help="request file (TOML or JSON), shipped scenario name (e.g. door); several, folders or globs: a batch")
+    p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json|DIR",
+                   help="write the plan here (atomically); a batch: the folder of its plans; without it a single plan is only "
+                        "summarized, not written")
+    p.add_argument("--report", default=None, metavar="REPORT.json", help="a batch: write its summary as JSON here (atomically; default: none)")
+    p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png")
+    p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp",
+                   help="ocp: convex planner with IPOPT as fallback (default); ipopt: IPOPT alone; linear: the paper's interpolation")
+    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="sample rate of the plan (default 50)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="t_f of the linear baseline (default: fastest feasible)")
+    p.add_argument("--warm-start", type=Path, default=None, metavar="PLAN.json", help="initial guess from a previous plan")
+    p.add_argument("--time-limit", type=_positive_seconds, default=defaults.time_limit_s, metavar="S",
+                   help=f"answer within S seconds (default {defaults.time_limit_s:g})")
+    p.add_argument("--polish", action="store_true", help="also run IPOPT from the convex plan; keep it when verified and shorter")
+    p.add_argument("--quality", choices=[q.value for q in Quality], default=defaults.quality.value,
+                   help=f"discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48) (default {defaults.quality.value})")
+    p.add_argument("--force", action="store_true", help="write the plan even if it failed")
+    from planner.batch.cli_args import add_cluster_args
+    from planner.settings import BatchSettings
+
+    add_cluster_args(p, f"fewer than {BatchSettings().plan_min_tasks} requests")
+    p.set_defaults(handler=_plan)
+
+    p = subparsers.add_parser("regions", help="the corridor a map gives for a vehicle, start and goal (no planning)",
+                              description="Route and convex free regions on an occupancy-grid map (docs/planner.md, "
+                                          "'Planning on a map'); exit 0 found, 2 bad input, 3 no corridor (names the gap).")
+    p.add_argument("map", type=Path, help="map_server YAML file, or a floor plan (TOML/JSON: boundary, obstacles)")
+    p.add_argument("--vehicle", default="four_cell", help="vehicle name or file (default four_cell)")
+    p.add_argument("--start", type=_point, required=True, metavar="X,Y", help="start translation (m)")
+    p.add_argument("--goal", type=_point, required=True, metavar="X,Y", help="goal translation (m)")
+    p.add_argument("--unknown", choices=("obstacle", "free"), default="obstacle", help="unknown pixels (default obstacle)")
+    p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_regions.png: the map, the route, the regions")
+    p.add_argument("-o", "--output", type=Path, default=None, metavar="CORRIDOR.json",
+                   help="write the corridor as request tables ({\"corridor\": [{\"vertices\": ...}]})")
+    p.set_defaults(handler=_regions)
+
+    p = subparsers.add_parser("plot", help="plot a plan file")
+    p.add_argument("plan", type=Path)
+    p.add_argument("--out", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png (default: the plan's path without .json)")
+    p.set_defaults(handler=_plot)

@@ -1,0 +1,1 @@
+"""Plan requests: their tables, parsing, feasibility checks, work bounds and the shipped configurations."""

@@ -1,0 +1,338 @@
+"""The solve policy: which solver runs when, within a time limit, and what the answer is.
+
+``plan_optimal`` answers within ``time_limit_s`` with one of
+- a verified plan (status ``optimal``),
+- ``infeasible``, only with a reason in numbers: the pre-checks (``planner.request.feasibility``) or,
+  for minimum effort, a requested duration below the lower bound,
+- ``failed``, naming the most violated constraint family (or the failed verification check).
+
+Order: pre-checks; the convex planner (SCP, ``planner.solvers.scp``) from the initial guess (or a
+warm start); the plan document, checked by the independent verifier; IPOPT
+(``planner.solvers.nlp``) as the fallback when the convex planner gives no verified plan, and as the
+optional polish from the convex solution, kept only when it is verified and shorter.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from planner.documents.plan_document import PlanDocument
+from planner.documents.plan_file import PlanStatus, build_plan, samples_as_lists
+from planner.documents.result import PlanResult
+from planner.errors import BadInput, Infeasible
+from planner.model.kinematics import q_matrix
+from planner.ocp import ProblemData
+from planner.request.bounds import check_samples
+from planner.request.feasibility import check_request
+from planner.request.parse import Objective, PlanRequest
+from planner.settings import PlannerSettings
+from planner.solvers.guess import initial_guess
+from planner.solvers.nlp import NlpStatus, SolverCache, solve_nlp
+from planner.solvers.scp import ScpStatus, minimum_effort, minimum_time
+from planner.solvers.socp import NOT_LIMITS, SocpTranscription
+from planner.solvers.spline import PhaseSplines, SampledChannels, resample_phases
+from planner.solvers.trajectory import Rescaled, evaluate, grid_duration, sample_times
+
+Progress = Callable[[str, int, float, float], None]  # (stage, iteration, duration s, violation)
+
+
+def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
+    """A lower bound (s) on the duration of any plan: the rest-to-rest time, on a straight
+    line under v_max and a_max, of the cell that travels farthest. A free goal rotation or
+    strain axis is minimized over a grid of ``samples`` angles, less the grid's possible miss
+    (its step times the largest cell radius, over v_max), so the value stays a bound. None when
+    the goal strains or translation are free."""
+    g = request.goal
+    if g.lambda1 is None or g.lambda2 is None or g.d is None:
+        return None
+    l1, l2, goal_d = g.lambda1, g.lambda2, g.d
+    v = request.vehicle
+    ref = v.reference
+    q0 = request.start.vector()
+    start = np.array([q_matrix(*q0[:4]).apply(*p) for p in ref]) + q0[4:6]
+    sr = np.array([g.sigma_r]) if g.sigma_r is not None else np.linspace(-math.pi, math.pi, samples, endpoint=False)
+    isotropic = l1 == l2
+    sd = np.array([g.sigma_d if g.sigma_d is not None else 0.0]) if (g.sigma_d is not None or isotropic) else np.linspace(0, math.pi, samples // 2, endpoint=False)
+    R, D = np.meshgrid(sr, sd, indexing="ij")
+    m = q_matrix(l1, l2, R.ravel(), D.ravel())
+    gx = m.m11[:, None] * ref[:, 0] + m.m12[:, None] * ref[:, 1] + goal_d[0]
+    gy = m.m21[:, None] * ref[:, 0] + m.m22[:, None] * ref[:, 1] + goal_d[1]
+    dist = np.hypot(gx - start[:, 0], gy - start[:, 1]).max(axis=1)  # farthest cell per candidate
+    miss = 0.0
+    if len(sr) > 1 or len(sd) > 1:
+        step = 2 * math.pi / samples
+        miss = step * float(np.linalg.norm(ref, axis=1).max()) * max(l1, l2)
+    D_min = max(float(dist.min()) - miss, 0.0)
+    vm, am = v.limits.v_max, v.limits.a_max
+    return D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
+
+
+def warm_trajectory(plan: PlanDocument | Mapping[str, Any], phases: int) -> SampledChannels:
+    """The trajectory of a previous plan with ``phases`` phases; ``BadInput`` naming the field
+    of a plan that does not fit the plan format, ``ValueError`` naming what does not fit the
+    request."""
+    doc = PlanDocument.of(plan, "warm start")
+    t = doc.samples.times()
+    q = doc.samples.coordinates()
+    bounds = np.array([0.0] + [p.t1 for p in doc.phases])
+    if len(t) < 3:
+        raise ValueError(f"warm start: {len(t)} samples, at least 3 needed")
+    if len(doc.phases) != phases:
+        raise ValueError(f"warm start: the plan has {len(doc.phases)} phases, the request {phases}")
+    if not np.all(np.isfinite(bounds)) or not np.all(np.diff(bounds) > 0):
+        raise ValueError("warm start: empty or unordered phases")
+    m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
+    x = np.column_stack([*m, q[:, 4], q[:, 5]])
+    return SampledChannels(t, x, np.gradient(x, t, axis=0), bounds)
+
+
+def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz: float, solver: dict[str, Any],
+              status: PlanStatus, message: str, active: list[str]) -> dict[str, Any]:
+    from planner.verify import verify_document
+
+    duration = grid_duration(traj.duration, rate_hz)
+    check_samples(duration, rate_hz, "plan")
+    grid = Rescaled(traj, duration)
+    samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
+    k = duration / traj.duration
+    phases = [{"region": p, "t0": float(phase_bounds[p] * k), "t1": float(phase_bounds[p + 1] * k)} for p in range(len(phase_bounds) - 1)]
+    doc = build_plan(request, samples, status=status, method="ocp", rate_hz=rate_hz, solver=solver, phases=phases,
+                     active_constraints=active, message=message, arrays=True)
+    report = verify_document(doc)  # on the arrays: no list per sample is made for it
+    doc["samples"] = samples_as_lists(doc["samples"])
+    doc["verification"] = report.to_dict()
+    if not report.passed:
+        doc["status"] = PlanStatus.FAILED.value
+        doc["message"] = (message + "; " if message else "") + "verification failed: " + ", ".join(report.failed_checks)
+    return doc
+
+
+def _status(doc: dict[str, Any]) -> PlanStatus:
+    return PlanStatus(doc["status"])
+
+
+@dataclass
+class _Attempts:
+    """What each solver tried, for the message of a failure."""
+
+    notes: list[str] = field(default_factory=list)
+
+
+def plan_optimal(
+    request: PlanRequest,
+    *,
+    rate_hz: float = 50.0,
+    settings: PlannerSettings | None = None,
+    warm_start: PlanDocument | Mapping[str, Any] | SampledChannels | None = None,
+    nlp_cache: SolverCache | dict[Any, Any] | None = None,
+    progress: Progress | None = None,
+    method: str = "ocp",
+) -> PlanResult:
+    """Plan ``request`` by optimal control (``method`` "ocp": convex planner with the IPOPT
+    fallback; "ipopt": IPOPT alone). See the module docstring for the answer's forms."""
+    settings = settings or PlannerSettings()
+    t_start = time.perf_counter()
+    deadline = t_start + settings.time_limit_s
+    try:
+        check_request(request)
+    except Infeasible as exc:
+        return PlanResult(PlanStatus.INFEASIBLE, str(exc), None, {"stage": "precheck"})
+    # under the request's own limits: a bound on any plan (from rest: none for a moving start)
+    lb = lower_bound(request) if not request.start_moving else None
+    document_request = request  # the plan records (and the verifier checks) the request's limits
+    request = replace(request, vehicle=request.vehicle.with_limits(request.limits.planning()))
+    data = ProblemData.of(request)
+    if lb is not None:
+        check_samples(lb, rate_hz, "plan (from the lower bound on its duration)")
+    attempts = _Attempts()
+    info: dict[str, Any] = {"lower_bound_s": lb}
+    warm_traj = None
+    if isinstance(warm_start, SampledChannels):  # a trajectory already (e.g. the rest of a running plan)
+        bounds = warm_start.bounds
+        if bounds is None or len(bounds) != data.phases + 1:
+            info["warm_start"] = f"unusable, ignored: {0 if bounds is None else len(bounds) - 1} phases, the request {data.phases}"
+        else:
+            warm_traj = warm_start
+    elif warm_start is not None:
+        try:
+            warm_traj = warm_trajectory(warm_start, data.phases)
+        except (ValueError, BadInput) as exc:
+            info["warm_start"] = f"unusable, ignored: {exc}"
+    best: dict[str, Any] | None = None
+    if data.objective is Objective.EFFORT and lb is not None and data.duration is not None and data.duration < lb * (1 - 1e-9):
+        return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {data.duration:.3f} s is below the lower bound {lb:.3f} s "
+                          "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
+    if request.start_moving and (method == "ipopt" or settings.disable_scp):
+        return PlanResult(PlanStatus.FAILED, "start_velocity: a moving start is planned by the convex planner only "
+                          "(method \"ocp\"); IPOPT plans start at rest", None, {**info, "stage": "method"})
+    if method == "ipopt" or settings.disable_scp:
+        return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
+
+    socp = settings.socp_settings()
+    tr = SocpTranscription(request.vehicle, data.phases, tuple(len(r.vertices) for r in request.corridor), data.mask, socp,
+                           moving_start=data.start_moving)
+    if warm_traj is not None:
+        warm_bounds = warm_traj.phase_bounds()
+        guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
+        info["warm_start"] = "used"
+    else:
+        guess = initial_guess(request, socp.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
+    ref = tr.reference(guess)
+    report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
+    outcome = minimum_time(tr, data, ref, settings.scp, deadline, report)
+    if outcome.solution is not None:
+        tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
+        socp = tr.settings
+    fastest = outcome.solution.splines if outcome.solution is not None else None
+    if fastest is not None and data.objective is Objective.EFFORT and data.duration is not None:
+        target = data.duration
+        if target < fastest.duration:
+            outcome = replace(outcome, status=ScpStatus.FAILED, solution=None, message=(
+                f"no plan found as short as objective.duration = {target:.3f} s; the fastest found takes {fastest.duration:.3f} s"
+                + (f" (lower bound {lb:.3f} s)" if lb is not None else "")))
+        else:
+            scaled = fastest.scaled(target / fastest.duration)
+            fast_ref = outcome.reference
+            assert fast_ref is not None  # a solution always comes with the reference it was solved around
+            ref = tr.reference(scaled, previous=replace(fast_ref, splines=scaled), goal_angles=fast_ref.goal_angles)
+            timing = outcome.trace
+            outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
+            outcome = replace(outcome, trace=timing.merged(outcome.trace))
+    trace = outcome.trace
+    solver_info = {
+        "name": "scp-socp",
+        "conic_solver": "clarabel",
+        "return_status": outcome.status.value,
+        "message": outcome.message,
+        "iterations": trace.conic_iterations,
+        "socps": trace.socps,
+        "scp_iterations": trace.iterations,
+        "solve_time_s": trace.solve_time_s,
+        "build_time_s": 0.0,
+        "segments_per_phase": socp.segments_per_phase,
+        "variables": tr.n,
+        "lower_bound_s": lb,
+    }
+    if outcome.solution is not None:
+        sol = outcome.solution.splines
+        prog = outcome.program
+        active = prog.active(outcome.solution.z, skip=NOT_LIMITS)
+        solver_info["constraints"] = sum(b.rows for b in prog.blocks)
+        solver_info["optimized_duration"] = sol.duration
+        solver_info["wall_time_s"] = time.perf_counter() - t_start
+        best = _document(document_request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, "optimal", active)
+        if _status(best) is not PlanStatus.OPTIMAL:
+            attempts.notes.append("convex planner: " + best["message"])
+    else:
+        attempts.notes.append(f"convex planner: {outcome.status.value}: {outcome.message}"
+                              + (" (slack left: " + ", ".join(f"{k} {v:.3g}" for k, v in outcome.worst.items() if v > 0) + ")"
+                                 if any(v > 0 for v in outcome.worst.values()) else ""))
+
+    ok = best is not None and _status(best) is PlanStatus.OPTIMAL
+    best_plan: dict[str, Any] = best if best is not None else {}
+    # the polish shortens a minimum-time plan; a minimum-effort plan has its duration fixed
+    want_nlp = (not ok and settings.fallback) or (ok and settings.polish and data.objective is Objective.TIME)
+    if want_nlp and data.start_moving:
+        attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: its transcription starts at rest")
+        want_nlp = False
+    left = deadline - time.perf_counter()
+    if want_nlp and not _nlp_fits(request, settings, nlp_cache, left):
+        attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: {max(left, 0):.2f} s left, its solver build alone "
+                              f"takes about {NLP_BUILD_S:g} s")
+        want_nlp = False
+    if want_nlp:
+        # a stalled convex iteration sits at a fixed point that is no better a start for IPOPT
+        # than its own guess (measured: the depot's stalled pair is solved from IPOPT's guess only)
+        stalled = outcome.solution is None and outcome.message.startswith("stalled")
+        guess_traj = outcome.solution.splines if outcome.solution is not None else (
+            outcome.reference.splines if outcome.reference is not None and not stalled else None)
+        nlp = _nlp_result(request, document_request, rate_hz, settings, nlp_cache, guess_traj, deadline, t_start, lb, info, attempts,
+                          role="polish" if ok else "fallback")
+        nlp_plan = nlp.plan if nlp.status is PlanStatus.OPTIMAL else None
+        if nlp_plan is not None and (not ok or nlp_plan["duration"] < best_plan["duration"]):
+            nlp_plan["solver"]["after"] = "polish of the convex plan" if ok else "; ".join(attempts.notes)
+            return nlp
+        if ok:
+            best_plan["solver"]["polish"] = (f"IPOPT polish not kept: {nlp_plan['duration']:.3f} s is not shorter" if nlp_plan is not None
+                                             else f"IPOPT polish not kept ({nlp.status.value}: {nlp.message[:200]})")
+        elif nlp.plan is not None and best is None:
+            best = nlp.plan
+    if ok:
+        return PlanResult(PlanStatus.OPTIMAL, "optimal", best, {**info, "solve_time_s": trace.solve_time_s})
+    message = "no verified plan: " + "; ".join(attempts.notes or ["no solver ran"])
+    if time.perf_counter() >= deadline:
+        message += f" (time limit {settings.time_limit_s:g} s reached)"
+    if best is not None:
+        best["status"] = PlanStatus.FAILED.value
+        best["message"] = message
+    return PlanResult(PlanStatus.FAILED, message, best, info)
+
+
+def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings) -> int | None:
+    """A finer segment count when the current segments are more than 1.5 times the target
+    (the quality's ``refine_ramp_fraction`` of the time to reach v_max), None otherwise."""
+    if not settings.refine:
+        return None
+    d = settings.discretization
+    lim = request.limits
+    target = d.refine_ramp_fraction * lim.v_max / lim.a_max
+    longest = float(np.max(splines.T)) / splines.segments
+    if longest <= 1.5 * target:
+        return None
+    n = int(np.ceil(float(np.max(splines.T)) / target))
+    n = min(n, d.max_segments_per_phase, d.max_segments // splines.phases)
+    return n if n > splines.segments * 1.25 else None
+
+
+def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, outcome: Any, settings: PlannerSettings,
+             deadline: float, report: Any) -> tuple[SocpTranscription, Any]:
+    """The converged coarse plan solved again on the finer grid, from itself; kept when it
+    converges to a shorter plan (else the coarse one stays)."""
+    sol = outcome.solution.splines
+    n = refined_segments(sol, request, settings)
+    if n is None or time.perf_counter() >= deadline:
+        return tr, outcome
+    fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n),
+                             moving_start=tr.moving_start)
+    start = resample_phases(sol, sol.T, n)
+    ref = fine.reference(start, goal_angles=outcome.reference.goal_angles)
+    again = minimum_time(fine, data, ref, settings.scp, deadline, report)
+    if again.solution is None or again.solution.splines.duration >= sol.duration:
+        return tr, replace(outcome, message=outcome.message + f"; refinement to {n} segments not kept ({again.message})")
+    return fine, replace(again, trace=outcome.trace.merged(again.trace), message=f"{outcome.message}; refined to {n} segments per phase: {again.message}")
+
+
+NLP_BUILD_S = 1.5  # s, typical CasADi/IPOPT build of the NLP on this kind of machine (uninterruptible)
+
+
+def _nlp_fits(request: PlanRequest, settings: PlannerSettings, cache: SolverCache | dict[Any, Any] | None, left: float) -> bool:
+    """Whether IPOPT can still run within the time left: its build cannot be interrupted."""
+    from planner.solvers.nlp import NlpProblem
+
+    if left <= 0:
+        return False
+    built = cache is not None and NlpProblem.from_request(request, settings.nlp) in cache
+    return built or left > 2 * NLP_BUILD_S
+
+
+def _nlp_result(request: PlanRequest, document_request: PlanRequest, rate_hz: float, settings: PlannerSettings,
+                cache: SolverCache | dict[Any, Any] | None, guess: Any,
+                deadline: float, t_start: float, lb: float | None, info: dict[str, Any], attempts: _Attempts,
+                role: str = "primary") -> PlanResult:
+    out = solve_nlp(request, rate_hz=rate_hz, cache=cache, guess=guess, settings=settings.nlp, deadline=deadline)
+    solver = {**out.info, "role": role, "lower_bound_s": lb, "wall_time_s": time.perf_counter() - t_start}
+    if out.trajectory is None:
+        attempts.notes.append(f"IPOPT: {out.message}")
+        return PlanResult(PlanStatus.FAILED, out.message, None, info)
+    status = PlanStatus.OPTIMAL if out.status is NlpStatus.OPTIMAL else PlanStatus.FAILED
+    bounds = np.concatenate([[0.0], [p["t1"] for p in out.phases]])
+    doc = _document(document_request, out.trajectory, bounds, rate_hz, solver, status, out.message, out.active)
+    if _status(doc) is not PlanStatus.OPTIMAL:
+        attempts.notes.append("IPOPT: " + doc["message"])
+        return PlanResult(PlanStatus.FAILED, doc["message"], doc, info)
+    return PlanResult(PlanStatus.OPTIMAL, "optimal", doc, {**info, "solve_time_s": out.info["solve_time_s"]})

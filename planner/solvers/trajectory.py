@@ -1,0 +1,94 @@
+"""Trajectories in channel space and their sampling into plan samples.
+
+A trajectory gives the six channels ``x = (Q11, Q12, Q21, Q22, d1, d2)`` and their first two
+time derivatives at any time (s). Positions are affine in the channels: ``p_i = Q a_i + d``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from planner.model.kinematics import Mat2, cell_positions, coordinates_series, elbow_angles, elbow_rates
+from planner.model.vehicle import Vehicle
+
+
+class Trajectory(Protocol):
+    @property
+    def duration(self) -> float:
+        """Length (s)."""
+        ...
+
+    def channels(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(T, 6) values, first and second derivatives of the channels at times ``t`` (s)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Rescaled:
+    """``base`` slowed down to last ``duration`` >= base.duration (limits stay satisfied)."""
+
+    base: Trajectory
+    duration: float
+
+    def channels(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k = self.base.duration / self.duration
+        x, xd, xdd = self.base.channels(np.asarray(t) * k)
+        return x, xd * k, xdd * k * k
+
+
+def grid_duration(duration: float, rate_hz: float) -> float:
+    """The shortest duration >= ``duration`` that is a whole number of sample periods."""
+    n = int(np.ceil(duration * rate_hz - 1e-9))
+    return max(n, 1) / rate_hz
+
+
+def sample_times(duration: float, rate_hz: float) -> np.ndarray:
+    n = int(round(duration * rate_hz))
+    t = np.arange(n + 1) / rate_hz
+    t[-1] = duration
+    return t
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Everything a plan file carries per sample; arrays indexed (time, ...)."""
+
+    t: np.ndarray  # (T,)
+    q: np.ndarray  # (T, 6) generalized coordinates
+    channels: np.ndarray  # (T, 6)
+    positions: np.ndarray  # (T, N, 2)
+    velocities: np.ndarray  # (T, N, 2)
+    accelerations: np.ndarray  # (T, N, 2)
+    elbows: np.ndarray  # (T, L) rad
+    elbow_rates: np.ndarray  # (T, L) rad/s
+
+
+def evaluate(traj: Trajectory, vehicle: Vehicle, t: np.ndarray, start_q: np.ndarray | None = None) -> Samples:
+    """Evaluate a trajectory at times ``t`` on every cell and link of ``vehicle``."""
+    x, xd, xdd = traj.channels(t)
+    ref = vehicle.reference
+    pos = cell_positions(Mat2(*x[:, :4].T), x[:, 4], x[:, 5], ref)
+    vel = cell_positions(Mat2(*xd[:, :4].T), xd[:, 4], xd[:, 5], ref)
+    acc = cell_positions(Mat2(*xdd[:, :4].T), xdd[:, 4], xdd[:, 5], ref)
+    index = {c.id: k for k, c in enumerate(vehicle.cells)}
+    ii = np.array([index[l.cell] for l in vehicle.links], dtype=int)
+    jj = np.array([index[l.neighbor] for l in vehicle.links], dtype=int)
+    reach = np.array([l.reach(vehicle.cell_radius) for l in vehicle.links])
+    dp = pos[:, ii] - pos[:, jj]
+    dv = vel[:, ii] - vel[:, jj]
+    dist = np.linalg.norm(dp, axis=-1)
+    drate = (dp * dv).sum(-1) / np.maximum(dist, 1e-12)
+    q = coordinates_series(Mat2(*x[:, :4].T), x[:, 4], x[:, 5], start=start_q)
+    return Samples(
+        t=np.asarray(t, float),
+        q=q,
+        channels=x,
+        positions=pos,
+        velocities=vel,
+        accelerations=acc,
+        elbows=elbow_angles(dist, reach),
+        elbow_rates=elbow_rates(dist, drate, reach),
+    )

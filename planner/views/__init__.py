@@ -1,0 +1,1 @@
+"""Views of plan documents: plots, the Foxglove scene and its MCAP, scene pictures."""

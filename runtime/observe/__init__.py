@@ -1,0 +1,1 @@
+"""Observers of a run: the live view, record, run log, taps and the scene they draw."""

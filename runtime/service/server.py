@@ -1,0 +1,680 @@
+"""The planner service: plans requests received over Zenoh, verifies and archives them.
+
+Queryables:
+- ``keys.PLANNER_PLAN``: query payload = ``wire.PlanQuery`` JSON (a request table plus optional
+  ``method``/``rate_hz``); reply = the verified plan JSON (``query.reply``), or an
+  ``ErrorReply`` JSON ``{"error": {"kind", "message"}}`` sent with ``query.reply_err``.
+- ``keys.PLANNER_ARCHIVE + "/*"``: get ``keys.archive_key(id)`` -> the archived plan bytes,
+  identical to the bytes served, or an ``ErrorReply`` (bad_request for an unknown id).
+
+Solving never runs in Zenoh callback threads: a ``ProcessPoolExecutor`` of "spawn" workers,
+each with its own ``planner.api.Planner`` (its solver cache) created once by the initializer,
+does it. The callback only parses the payload, submits the job and keeps the query alive; the
+reply is sent from the future's completion. Exceptions become error replies in exactly one
+place (``_send_reply``). A worker that dies (``BrokenProcessPool``) fails only the queries it
+had; the pool is recreated. Every served plan is archived (``runtime.service.archive``) before it is
+replied. The liveliness token ``keys.ALIVE_PLANNER`` is declared once the workers are warm.
+
+Limits (one client cannot exhaust the service): a query payload longer than
+``max_request_bytes`` is answered ``bad_request`` before it is parsed; a solve running longer
+than ``max_solve_s`` (wall clock, counted from the moment a worker starts it) is stopped by
+killing its worker (SIGKILL) and answered ``failed`` "solve time limit N s exceeded"; the pool
+is rebuilt and the other solves the kill interrupted are resubmitted once to the new pool.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+import time
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure, one_line
+from runtime import keys
+from runtime.service.archive import ArchiveThread
+from runtime.service.worker import solve_job, worker_init, worker_pid
+from runtime.wire import ErrorReply, PlanQuery, dumps
+
+log = logging.getLogger("atugv.service")
+
+DEFAULT_ARCHIVE = Path("runs/planner_archive.sqlite")
+DEFAULT_MAX_REQUEST_BYTES = 1 << 20  # 1 MiB: a 124-cell inline vehicle request is ~60 kB
+DEFAULT_MAX_SOLVE_S = 60.0  # below the clients' 120 s query timeout, so they get a reply
+
+# ---------------------------------------------------------------------------------------------
+# Service side.
+
+
+PLANNER_SHARE = 0.8  # of max_solve_s given to the planner's own time limit
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """``archive``: SQLite file (":memory:" for none on disk); ``workers``: solver processes;
+    ``max_request_bytes``: longest accepted query payload (bytes); ``max_solve_s``: wall-clock
+    limit of one solve (s); ``max_queue``: plan queries queued or solving at once (more are
+    answered ``busy``); ``max_per_client``: of those, per ``client`` id; ``max_reply_bytes``:
+    largest plan served; ``worker_memory_mb``: address-space limit of each worker (0: none);
+    ``worker_nice``: niceness added to each worker (0-19; solves yield the CPU to the real-time
+    processes of the same machine: agents, simulator, gateway, streamer);
+    ``archive_max_rows`` / ``archive_max_bytes``: archive quota (the oldest plans go first);
+    ``maps``: the folder of the maps a request may name by a path inside it (None: the shipped
+    ``configs/maps``); no other path on this machine is ever read."""
+
+    archive: Path | str = DEFAULT_ARCHIVE
+    workers: int = 2
+    max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
+    max_solve_s: float = DEFAULT_MAX_SOLVE_S
+    max_queue: int = 8
+    max_per_client: int = 4
+    max_reply_bytes: int = 256 << 20
+    worker_memory_mb: int = 6144
+    worker_nice: int = 10
+    archive_max_rows: int = 10_000
+    archive_max_bytes: int = 4 << 30
+    maps: Path | None = None  # the folder whose maps requests may name (map = "depot.yaml"); None: the shipped maps
+
+    def maps_dir(self) -> Path:
+        """The folder of the maps a request may name."""
+        if self.maps is not None:
+            return Path(self.maps)
+        from planner.request.configs import config_dir
+
+        return config_dir() / "maps"
+
+    def __post_init__(self) -> None:
+        for name in ("workers", "max_request_bytes", "max_queue", "max_per_client", "max_reply_bytes",
+                     "archive_max_rows", "archive_max_bytes"):
+            m = getattr(self, name)
+            if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+                raise BadInput(f"--{name.replace('_', '-')}: must be an integer >= 1, got {m!r}")
+        m = self.worker_memory_mb
+        if isinstance(m, bool) or not isinstance(m, int) or m < 0:
+            raise BadInput(f"--worker-memory-mb: must be an integer >= 0 (0: no limit), got {m!r}")
+        n = self.worker_nice
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 19:
+            raise BadInput(f"--worker-nice: must be an integer in 0..19, got {n!r}")
+        t = self.max_solve_s
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < float("inf")):
+            raise BadInput(f"--max-solve-s: must be a finite number > 0 (s), got {t!r}")
+        if self.maps is not None and not Path(self.maps).is_dir():
+            raise BadInput(f"--maps: '{self.maps}' is not a folder")
+
+
+@dataclass
+class _Solve:
+    """One plan query's solve across attempts (a resubmission after a pool kill)."""
+
+    token: int
+    query: PlanQuery
+    outer: Future
+    client_deadline: float | None = None  # UNIX s
+    attempts: int = 0
+    generation: int = -1
+    current: Future | None = None
+    pid: int | None = None
+    timer: threading.Timer | None = None
+    timed_out: bool = False
+    pool: Any = None  # the _Pool of the current attempt
+
+
+class _Pool:
+    """The worker pool with its generation; replaced as a whole when a worker dies."""
+
+    def __init__(self, workers: int, generation: int, memory_mb: int = 0, nice: int = 0) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self.generation = generation
+        self.started = ctx.SimpleQueue()  # (token, pid) from the workers; None ends the reader
+        self.executor = ProcessPoolExecutor(
+            max_workers=workers, mp_context=ctx, initializer=worker_init,
+            initargs=(ctx.Barrier(workers), self.started, memory_mb, nice),
+        )
+        self.pids: set[int] = set()
+        self.procs: dict[int, Any] = {}
+
+    def remember_processes(self) -> None:
+        """Keep the worker processes (the executor drops its own references when it breaks)."""
+        self.procs = dict(getattr(self.executor, "_processes", None) or {})
+
+    def culprits(self, wait_s: float = 1.0) -> dict[int, int]:
+        """Workers that died by themselves (pid -> exit code): not alive, and not ended by the
+        executor's own SIGTERM of the survivors once the pool broke. Called from the
+        executor's thread as it fails the futures, before it ends the survivors: a worker
+        killed a moment ago may not be reapable yet, so its exit code is awaited up to
+        ``wait_s``."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            out = {}
+            for pid, proc in list(self.procs.items()):
+                try:
+                    code = proc.exitcode
+                except (OSError, ValueError):  # already reaped elsewhere: unknown
+                    continue
+                if code is not None and code != -signal.SIGTERM:
+                    out[pid] = code
+            if out or time.monotonic() >= deadline or not self.procs:
+                return out
+            time.sleep(0.01)  # a poll of the exit status, bounded by wait_s
+
+    def retire(self) -> None:
+        """Stop the start-report reader of this pool (from a helper thread: a worker killed
+        inside its own put could hold the queue's lock)."""
+
+        def put() -> None:
+            try:
+                self.started.put(None)
+            except Exception:
+                pass
+
+        threading.Thread(target=put, name="atugv-retire", daemon=True).start()
+
+
+@dataclass
+class _Job:
+    """A query being answered: what it is and when it came (for its one log line)."""
+
+    query: Any
+    t0: float  # monotonic s
+    what: str
+    detail: str = ""
+
+
+class PlannerService:
+    """The service on an open Zenoh session. Use as a context manager (``start``/``close``)."""
+
+    def __init__(self, session: Any, settings: ServiceSettings = ServiceSettings()) -> None:
+        self.session = session
+        self.settings = settings
+        self._lock = threading.Lock()
+        self._pool: _Pool | None = None
+        self._pending: dict[int, _Job] = {}  # job -> its query (alive until replied) and its log line
+        self._admitted: dict[int, str] = {}  # plan jobs queued or solving -> client id
+        self._next_job = 0
+        self._archive: ArchiveThread | None = None
+        self._entities: list[Any] = []
+        self._closed = threading.Event()
+        self._solves: dict[int, _Solve] = {}
+        self._next_token = 0
+        self.restarts = 0
+        self.time_limit_kills = 0
+        self.abandoned = 0  # queries dropped unsolved: their querier had stopped waiting
+        self._mocap: Any = None  # motion capture, for start = "current"
+        # the callback waits at most this long for fresh poses (they flow at 100 Hz when the rig runs)
+        from runtime.vehicle.measured_state import MeasureSettings
+
+        self._measure = MeasureSettings(wait_s=0.2)
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    def start(self) -> "PlannerService":
+        self._archive = ArchiveThread(self.settings.archive, self.settings.archive_max_rows, self.settings.archive_max_bytes)
+        with self._lock:
+            self._pool = _Pool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
+        self._watch_starts(self._pool)
+        self._warm(self._pool, wait=True)
+        from runtime.vehicle.measured_state import MocapCache
+
+        self._mocap = MocapCache(self.session)
+        self._entities.append(self._mocap)
+        self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
+        self._entities.append(self.session.declare_queryable(keys.PLANNER_ARCHIVE + "/*", self._on_archive_query))
+        self._entities.append(self.session.liveliness().declare_token(keys.ALIVE_PLANNER))
+        log.info("planner service ready: %d workers, archive %s", self.settings.workers, self.settings.archive)
+        return self
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        for ent in reversed(self._entities):
+            try:
+                ent.undeclare()
+            except Exception:  # already undeclared with the session
+                pass
+        self._entities.clear()
+        with self._lock:
+            pool, self._pool = self._pool, None
+            timers = [s.timer for s in self._solves.values() if s.timer is not None]
+        for t in timers:
+            t.cancel()
+        if pool is not None:
+            pool.executor.shutdown(wait=True, cancel_futures=True)
+            pool.retire()
+        if self._archive is not None:
+            self._archive.close()
+
+    def __enter__(self) -> "PlannerService":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- introspection (tests, logs) --------------------------------------------------------
+
+    @property
+    def worker_pids(self) -> set[int]:
+        """Pids of the current pool's warm workers."""
+        with self._lock:
+            return set(self._pool.pids) if self._pool is not None else set()
+
+    @property
+    def solving(self) -> dict[int, int]:
+        """Worker pid -> how many solves it has started and not finished (tests, logs)."""
+        with self._lock:
+            out: dict[int, int] = {}
+            for solve in self._solves.values():
+                if solve.pid is not None:
+                    out[solve.pid] = out.get(solve.pid, 0) + 1
+            return out
+
+    @property
+    def in_flight(self) -> int:
+        """Queries received and not yet replied."""
+        with self._lock:
+            return len(self._pending)
+
+    # -- pool -------------------------------------------------------------------------------
+
+    def _warm(self, pool: _Pool, *, wait: bool) -> None:
+        """Spawn every worker (one ping each) so the first request does not pay the start-up."""
+        futs = [pool.executor.submit(worker_pid) for _ in range(self.settings.workers)]
+
+        def record(f: Future) -> None:
+            if not f.cancelled() and f.exception() is None:
+                with self._lock:
+                    pool.pids.add(f.result())
+                    pool.remember_processes()
+
+        for f in futs:
+            f.add_done_callback(record)
+        if wait:
+            for f in futs:
+                f.result()
+
+    def _replace_pool(self, broken_generation: int) -> None:
+        """Recreate the pool if the one of ``broken_generation`` is still current."""
+        with self._lock:
+            old = self._pool
+            if old is None or old.generation != broken_generation or self._closed.is_set():
+                return
+            self._pool = _Pool(self.settings.workers, old.generation + 1, self.settings.worker_memory_mb,
+                               self.settings.worker_nice)
+            new = self._pool
+            self.restarts += 1
+        log.warning("planner worker died; pool recreated (restart %d)", self.restarts)
+        old.executor.shutdown(wait=False, cancel_futures=True)
+        old.retire()
+        self._watch_starts(new)
+        self._warm(new, wait=False)
+
+    # -- solves with the time limit ---------------------------------------------------------
+
+    def _watch_starts(self, pool: _Pool) -> None:
+        """A reader thread of ``pool``'s start reports: each starts that solve's deadline."""
+
+        def run() -> None:
+            while True:
+                try:
+                    item = pool.started.get()
+                except Exception:  # the queue broke with a killed worker
+                    return
+                if item is None:
+                    return
+                self._on_started(pool.generation, *item)
+
+        threading.Thread(target=run, name=f"atugv-starts-{pool.generation}", daemon=True).start()
+
+    def _solve(self, query: PlanQuery, client_deadline: float | None = None) -> Future:
+        """Future of (plan id, plan bytes) for ``query``, under the solve-time limit."""
+        solve = _Solve(0, query, Future(), client_deadline)
+        self._attempt(solve)
+        return solve.outer
+
+    def _attempt(self, solve: _Solve) -> None:
+        """Submit ``solve`` under a fresh token (one per attempt: a start report names it)."""
+        with self._lock:
+            self._next_token += 1
+            solve.token, solve.current, solve.pid = self._next_token, None, None
+            self._solves[solve.token] = solve
+        try:
+            fut, pool = self._submit(solve.query, solve.token, solve.client_deadline)
+        except BaseException:
+            with self._lock:
+                self._solves.pop(solve.token, None)
+            raise
+        with self._lock:
+            solve.current, solve.generation, solve.pool = fut, pool.generation, pool
+        attempt = solve.attempts
+        fut.add_done_callback(lambda f: self._solved(solve, f, attempt))
+
+    def _on_started(self, generation: int, token: int, pid: int) -> None:
+        with self._lock:
+            if self._pool is not None and self._pool.generation == generation:
+                self._pool.remember_processes()
+            solve = self._solves.get(token)
+            if solve is None or (solve.current is not None and solve.current.done()):
+                return
+            solve.pid = pid
+            timer = threading.Timer(self.settings.max_solve_s, self._on_deadline, (solve, solve.attempts))
+            timer.daemon = True
+            solve.timer = timer
+        timer.start()
+
+    def _on_deadline(self, solve: _Solve, attempt: int) -> None:
+        with self._lock:
+            if solve.attempts != attempt or solve.pid is None or (solve.current is not None and solve.current.done()):
+                return
+            solve.timed_out = True
+            pid = solve.pid
+            self.time_limit_kills += 1
+        log.warning("solve exceeded %.3g s: killing worker %d", self.settings.max_solve_s, pid)
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+    def _solved(self, solve: _Solve, fut: Future, attempt: int) -> None:
+        try:
+            self._settle(solve, fut)
+        except BaseException as exc:  # never leave a query without an answer
+            log.exception("settling a solve failed", exc_info=exc)
+            if not solve.outer.done():
+                solve.outer.set_exception(SolverFailure(f"planner service error while finishing the solve: {exc}"))
+
+    def _settle(self, solve: _Solve, fut: Future) -> None:
+        with self._lock:
+            self._solves.pop(solve.token, None)
+            if solve.timer is not None:
+                solve.timer.cancel()
+                solve.timer = None
+        exc = None if fut.cancelled() else fut.exception()
+        culprits: dict[int, int] = {}
+        if isinstance(exc, BrokenProcessPool):
+            # read the exit codes now: this runs as the pool breaks, before the executor ends the
+            # surviving workers (so a worker that died by itself is told from the collateral)
+            culprits = solve.pool.culprits() if solve.pool is not None else {}
+            self._replace_pool(solve.generation)
+        if solve.timed_out:
+            exc = SolverFailure(f"solve time limit {self.settings.max_solve_s:g} s exceeded "
+                                "(atugv serve --max-solve-s); the solve was stopped")
+        elif isinstance(exc, BrokenProcessPool) and not self._closed.is_set():
+            # a dead worker fails only the query it was solving; the others (queued, or
+            # running on a worker the broken pool ended) are solved once more on the new pool
+            mine = solve.pid is not None and (solve.pid in culprits or not culprits)
+            if mine:
+                code = culprits.get(solve.pid) if solve.pid is not None else None
+                exc = SolverFailure("planner worker process died during the solve"
+                                    + (f" (exit code {code}{_signal_name(code)})" if code is not None else "")
+                                    + "; the pool was restarted")
+            elif solve.attempts == 0:
+                solve.attempts += 1
+                try:
+                    self._attempt(solve)
+                    return
+                except BaseException as again:
+                    exc = again
+        if isinstance(exc, Abandoned):
+            with self._lock:
+                self.abandoned += 1
+        if fut.cancelled() and exc is None:
+            solve.outer.set_exception(CancelledError())
+        elif exc is not None:
+            solve.outer.set_exception(exc)
+        else:
+            solve.outer.set_result(fut.result())
+
+    def _submit(self, query: PlanQuery, token: int | None = None, client_deadline: float | None = None) -> tuple[Future, "_Pool"]:
+        """Submit to the current pool; one retry on a fresh pool if it is already broken."""
+        for attempt in (0, 1):
+            with self._lock:
+                pool = self._pool
+            if pool is None:
+                raise SolverFailure("planner service is shutting down")
+            try:
+                # the planner answers by itself within 80 % of the limit; the kill is the backstop
+                fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz, token,
+                                           PLANNER_SHARE * self.settings.max_solve_s, client_deadline,
+                                           self.settings.max_reply_bytes, str(self.settings.maps_dir()))
+            except BrokenProcessPool:
+                self._replace_pool(pool.generation)
+                if attempt:
+                    raise
+                continue
+            return fut, pool
+        raise AssertionError("unreachable")
+
+    # -- queries ----------------------------------------------------------------------------
+
+    def _keep(self, query: Any, what: str) -> int:
+        with self._lock:
+            self._next_job += 1
+            job = self._next_job
+            self._pending[job] = _Job(query, time.monotonic(), what)
+        return job
+
+    def _describe(self, job: int, detail: str) -> None:
+        """Add to the job's log line (client, method, plan id)."""
+        with self._lock:
+            entry = self._pending.get(job)
+            if entry is not None:
+                entry.detail += detail
+
+    def _on_plan_query(self, query: Any) -> None:
+        """Zenoh callback: parse and validate (a bad request is answered at once, never
+        queued), admit (``busy`` when the queue or this client's share is full), hand to the
+        pool, return. Replies come from ``_send_reply``."""
+        job = self._keep(query, "plan query")
+        outcome: Future = Future()
+        try:
+            parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes), self._mocap, self._measure,
+                                    self.settings.maps_dir())
+            self._describe(job, f" client={one_line(parsed.client) or '-'} method={parsed.method}")
+            self._admit(job, parsed.client)
+            deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
+            solved = self._solve(parsed, deadline)
+        except BaseException as exc:
+            outcome.set_exception(exc)
+            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+            return
+        archived = dumps(parsed.archived())
+        solved.add_done_callback(lambda f: self._archive_then_reply(job, archived, f, outcome))
+
+    def _admit(self, job: int, client: str) -> None:
+        """Count ``job`` against the queue and its client's share, or raise ``Busy``."""
+        with self._lock:
+            if len(self._admitted) >= self.settings.max_queue:
+                raise Busy(f"planner service busy: {len(self._admitted)} queries queued or solving "
+                           f"(atugv serve --max-queue {self.settings.max_queue}); try again later")
+            mine = sum(1 for c in self._admitted.values() if c == client)
+            if mine >= self.settings.max_per_client:
+                raise Busy(f"planner service busy for client '{client or 'anonymous'}': {mine} of its queries are queued or "
+                           f"solving (atugv serve --max-per-client {self.settings.max_per_client})")
+            self._admitted[job] = client
+
+    def _archive_then_reply(self, job: int, request: bytes, solved: Future, outcome: Future) -> None:
+        try:
+            plan_id, plan = solved.result()
+        except BaseException as exc:
+            outcome.set_exception(exc)
+            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+            return
+        assert self._archive is not None
+        self._describe(job, f" plan={plan_id}")
+        stored = self._archive.insert(plan_id, request.decode("utf-8", "replace"), plan, time.time())
+
+        def done(f: Future) -> None:
+            if f.cancelled() or f.exception() is None:
+                outcome.set_result(plan)
+            else:
+                outcome.set_exception(f.exception())
+            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+
+        stored.add_done_callback(done)
+
+    def _on_archive_query(self, query: Any) -> None:
+        key = str(query.key_expr)
+        job = self._keep(query, f"archive query {one_line(key)[:120]}")
+        plan_id = key[len(keys.PLANNER_ARCHIVE) + 1 :] if key.startswith(keys.PLANNER_ARCHIVE + "/") else ""
+        outcome: Future = Future()
+        if not plan_id or "*" in plan_id or "$" in plan_id:
+            outcome.set_exception(BadInput(f"archive: give one plan id ({keys.archive_key('<plan_id>')}), got '{key}'"))
+            self._send_reply(job, key, outcome)
+            return
+        assert self._archive is not None
+        fetched = self._archive.get(plan_id)
+
+        def done(f: Future) -> None:
+            try:
+                row = f.result()
+                if row is None:
+                    raise BadInput(f"archive: unknown plan id '{plan_id}'")
+                outcome.set_result(row.plan)
+            except BaseException as exc:
+                outcome.set_exception(exc)
+            self._send_reply(job, keys.archive_key(plan_id), outcome)
+
+        fetched.add_done_callback(done)
+
+    def _send_reply(self, job: int, key: str, outcome: Future) -> None:
+        """THE place where outcomes become replies: bytes -> reply, exception -> error reply."""
+        with self._lock:
+            entry = self._pending.pop(job, None)
+            self._admitted.pop(job, None)
+        if entry is None:
+            return
+        query = entry.query
+        took = time.monotonic() - entry.t0
+        try:
+            try:
+                payload = outcome.result()
+            except BrokenProcessPool:
+                err = ErrorReply("failed", "planner worker process died during the solve; the pool was restarted")
+            except CancelledError:
+                err = ErrorReply("failed", "planner service is shutting down")
+            except BaseException as exc:  # typed errors keep their kind, crashes are 'failed'
+                if not isinstance(exc, AtugvError):
+                    log.exception("planner job crashed", exc_info=exc)
+                err = ErrorReply.from_exception(exc)
+            else:
+                log.info("%s%s: ok, %d bytes in %.2f s", entry.what, entry.detail, len(payload), took)
+                query.reply(key, payload, encoding=_json_encoding())
+                return
+            log.info("%s%s: %s in %.2f s: %s", entry.what, entry.detail, err.kind, took, err.message)
+            query.reply_err(err.to_bytes(), encoding=_json_encoding())
+        except Exception:  # the querier is gone or the session closed: nothing left to tell
+            log.warning("could not reply to a query on %s", key, exc_info=True)
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
+
+def validate_query(payload: bytes, mocap: Any = None, measure: Any = None, map_dir: Path | None = None) -> PlanQuery:
+    """A plan query as the service takes it, or the ``BadInput`` its reply names: the wire
+    format, the sample rate, and the request with its work bounds — a vehicle by name or inline
+    table only, never a path on this machine. ``start = "current"`` is replaced by the pose
+    fitted to the motion capture in ``mocap`` (a ``runtime.vehicle.measured_state.MocapCache``; without
+    one it is refused). Nothing is solved, and a map is only checked as far as bounded work
+    goes (``planner.request.parse.check_request_table``: its header, its place in ``map_dir``): it
+    is decoded and routed in a worker, under the queue, the client's share and the worker's
+    memory limit."""
+    import dataclasses
+
+    from planner.request.bounds import check_rate
+    from planner.request.parse import check_request_table, wants_current_start
+
+    parsed = PlanQuery.from_bytes(payload)
+    check_rate(parsed.rate_hz, "rate_hz")
+    if mocap is not None and wants_current_start(parsed.request):
+        from runtime.vehicle.measured_state import MeasureSettings, resolve_current_start
+
+        request, fit = resolve_current_start(parsed.request, mocap, measure or MeasureSettings())
+        assert fit is not None
+        cell, res = fit.worst
+        log.info("start = current: fitted %s (worst cell %d at %.3f m)", fit.pose.to_dict(), cell, res)
+        parsed = dataclasses.replace(parsed, request=request)
+    check_request_table(parsed.request, allow_paths=False, map_dir=map_dir)
+    return parsed
+
+
+def _signal_name(code: int) -> str:
+    if code < 0:
+        try:
+            return f": {signal.Signals(-code).name}" + (", e.g. out of memory" if -code == signal.SIGKILL else "")
+        except ValueError:
+            return ""
+    return ""
+
+
+def _payload_bytes(query: Any, limit: int | None = None) -> bytes:
+    """The query payload; BadInput when empty or (before copying it) longer than ``limit``."""
+    if query.payload is None:
+        raise BadInput("request: the query payload must be a request (JSON); it is empty")
+    size = len(query.payload)
+    if limit is not None and size > limit:
+        raise BadInput(f"request: {size} bytes is more than the limit of {limit} bytes (atugv serve --max-request-bytes)")
+    return query.payload.to_bytes()
+
+
+def _json_encoding():
+    import zenoh
+
+    return zenoh.Encoding.APPLICATION_JSON
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI.
+
+
+def wait_for_termination(stop: threading.Event) -> None:
+    """Block until SIGTERM or Ctrl-C (SIGINT) sets ``stop`` (main thread only)."""
+    import signal
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def run_serve(args: Any) -> int:
+    """``atugv serve [--archive PATH.sqlite] [--workers N] [--max-request-bytes N]
+    [--max-solve-s S]``: serve until SIGTERM/Ctrl-C."""
+    import sys
+
+    from runtime.zenoh_bridge import open_session, settings_from_args
+
+    d = ServiceSettings()
+    settings = ServiceSettings(
+        archive=args.archive or d.archive, workers=args.workers,
+        **{name: getattr(args, name, getattr(d, name)) for name in (
+            "max_request_bytes", "max_solve_s", "max_queue", "max_per_client", "max_reply_bytes", "worker_memory_mb",
+            "worker_nice", "archive_max_rows", "archive_max_bytes", "maps")},
+    )
+    zsettings = settings_from_args(args)
+    stop = threading.Event()
+    with open_session(zsettings) as session:
+        with PlannerService(session, settings) as service:
+            print(f"atugv serve: ready ({settings.workers} workers, archive {settings.archive}, "
+                  f"max request {settings.max_request_bytes} bytes, max solve {settings.max_solve_s:g} s, "
+                  f"pids {sorted(service.worker_pids)})", file=sys.stderr, flush=True)
+            wait_for_termination(stop)
+    print("atugv serve: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+__all__ = ["run_serve", "wait_for_termination", "PlannerService", "ServiceSettings", "validate_query", "DEFAULT_ARCHIVE"]

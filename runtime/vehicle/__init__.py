@@ -1,0 +1,1 @@
+"""The vehicle side: robot agents, their I/O profiles, the measured state of the vehicle, elbow homing."""

@@ -1,0 +1,124 @@
+"""Elbow homing: bring the servo elbows to given angles with the robots held still.
+
+The unpowered cells are placed by their elbows, and a servo gateway that has just started
+holds its servos wherever they are (the emulator's at 90 deg), so the vehicle is not in an
+affine shape until the elbows are moved. ``home_elbows`` arms a "home" plan id (the agents,
+which get no setpoints for it, keep their robots at rest) and streams one target of elbow
+angles until the gateway measures every angle within ``tolerance_rad``. Used by ``atugv goto``
+(angles of the shape fitted to the powered cells) and by ``atugv demo`` (the plan's first
+angles). Units: rad, s.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from planner.errors import SolverFailure
+from planner.model.kinematics import elbow_angles
+from planner.model.vehicle import Vehicle
+from planner.request.parse import Pose
+from runtime import keys
+from runtime.wire import Arm, ElbowSetpoints, ElbowState, WireError
+
+HOME_PERIOD_S = 0.02  # the home stream's period (the gateway's setpoint period)
+HOME_LEAD_S = 0.1  # each home setpoint is due this long after it is sent: the gateway drops one applied more
+# than a period after it is due, so a lead of one period left 40 ms for delivery on a loaded machine
+
+
+class HomingFailed(SolverFailure):
+    """The elbows did not reach their targets in time (exit code 4)."""
+
+
+def shape_elbow_angles(vehicle: Vehicle, positions: Mapping[int, tuple[float, float]]) -> dict[str, float]:
+    """Elbow angle (rad) of every motorized link when the cells are at ``positions`` (m)."""
+    out = {}
+    for link in vehicle.links:
+        if link.motorized:
+            i, j = link.cell, link.neighbor
+            d = float(np.hypot(positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]))
+            out[link.name] = float(elbow_angles(d, link.reach(vehicle.cell_radius)))
+    return out
+
+
+def pose_elbow_angles(vehicle: Vehicle, pose: Pose) -> dict[str, float]:
+    from runtime.simulator.sim import pose_positions
+
+    return shape_elbow_angles(vehicle, pose_positions(vehicle, pose))
+
+
+class ElbowWatch:
+    """The gateway's latest measured elbow angles (``keys.ELBOW_STATE``, ``ok`` only)."""
+
+    def __init__(self, session: Any) -> None:
+        self._cond = threading.Condition()
+        self.angles: dict[str, float] = {}
+        self._sub = session.declare_subscriber(keys.ELBOW_STATE, self._on)
+
+    def _on(self, sample: Any) -> None:
+        try:
+            m = ElbowState.from_bytes(sample.payload.to_bytes())
+        except WireError:
+            return
+        if m.ok:
+            with self._cond:
+                self.angles.update(m.angles)
+                self._cond.notify_all()
+
+    def latest(self) -> dict[str, float]:
+        with self._cond:
+            return dict(self.angles)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> ElbowWatch:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def at_targets(measured: Mapping[str, float], target: Mapping[str, float], tolerance_rad: float) -> bool:
+    return bool(measured) and all(abs(measured.get(k, 1e9) - v) <= tolerance_rad for k, v in target.items())
+
+
+def home_elbows(session: Any, target: Mapping[str, float], measured: Callable[[], Mapping[str, float]], *,
+                label: str, stop: threading.Event | None = None, timeout_s: float = 10.0, tolerance_rad: float = 0.02,
+                check: Callable[[], None] = lambda: None, on_arm: Callable[[str], None] = lambda plan_id: None) -> bool:
+    """Arm ``home-<label>`` and stream ``target`` until ``measured()`` is within ``tolerance_rad``
+    of it; True when reached, False when ``stop`` was set; ``HomingFailed`` after ``timeout_s``.
+    ``check`` runs every period (e.g. to notice a dead child process); ``on_arm(plan_id)`` is
+    called just before the arm is published (nothing is armed when the elbows are already
+    there), so that a caller that fails later knows it has something to disarm."""
+    stop = stop or threading.Event()
+    if at_targets(measured(), target, tolerance_rad):
+        return True
+    home_id = f"home-{label}"
+    on_arm(home_id)
+    session.put(keys.CONTROL_ARM, Arm(home_id, time.time()).to_bytes())
+    pub = session.declare_publisher(keys.ELBOW_SETPOINTS)
+    deadline = time.monotonic() + timeout_s
+    seq = 0
+    try:
+        while not stop.is_set():
+            pub.put(ElbowSetpoints(home_id, seq, time.time() + HOME_LEAD_S, dict(target)).to_bytes())
+            seq += 1
+            el = measured()
+            if at_targets(el, target, tolerance_rad):
+                return True
+            if time.monotonic() > deadline:
+                raise HomingFailed(f"elbows did not reach their targets within {timeout_s:g} s "
+                                   f"(target {dict(target)}, measured {dict(el)})")
+            check()
+            stop.wait(HOME_PERIOD_S)
+        return False
+    finally:
+        pub.undeclare()
+
+
+__all__ = ["ElbowWatch", "HomingFailed", "at_targets", "home_elbows", "pose_elbow_angles", "shape_elbow_angles"]
