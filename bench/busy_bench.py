@@ -215,7 +215,7 @@ def one_run(phase: str, index: int, plan_file: Path, conf: Path, traffic: Traffi
             children: Children, stream_prefix: tuple[str, ...] = (), stream_args: tuple[str, ...] = ()) -> Run:
     """Reset the simulator to the door's start, stream the plan with ``atugv stream`` (its code,
     in a wrapper that times its puts: ``stream_diag_main``), collect what the run did."""
-    from runtime.simulator.sim import request_reset, reset_pose_of
+    from runtime.simulator.reset import request_reset, reset_pose_of
 
     request_reset(session, reset_pose_of("door"))
     # the agents hear the reset poses (pre-flight compares them with the plan's start)

@@ -43,12 +43,12 @@ import numpy as np  # noqa: E402
 from results_md import update_section  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
+from planner.constraints import MIN_SLACK_M  # noqa: E402
 from planner.maps.occupancy import OccupancyGrid, load_map  # noqa: E402
 from planner.maps.regions import RegionSettings, clearance_map, corridor_from_map, route, settings_for  # noqa: E402
-from planner.request.feasibility import MIN_SLACK_M  # noqa: E402
 from planner.request.parse import request_from_table  # noqa: E402
 from planner.threads import pin_environment  # noqa: E402
-from planner.verify import verify_document  # noqa: E402
+from planner.verification import verify_document  # noqa: E402
 
 
 def pixel_boxes(grid: OccupancyGrid) -> list[tuple[float, float, float, float]]:

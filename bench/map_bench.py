@@ -39,17 +39,14 @@ import numpy as np  # noqa: E402
 from results_md import update_section  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
+from planner.constraints import MIN_SLACK_M, narrowest_width  # noqa: E402
 from planner.errors import AtugvError, Infeasible  # noqa: E402
 from planner.maps.occupancy import OccupancyGrid, grid_from_values, load_map  # noqa: E402
 from planner.maps.regions import RegionSettings, clearance_map, corridor_from_map, route, settings_for  # noqa: E402
 from planner.model.vehicle import load_vehicle  # noqa: E402
-from planner.request.feasibility import (
-    MIN_SLACK_M,  # noqa: E402
-    narrowest_width,  # noqa: E402
-)
 from planner.request.parse import request_from_table  # noqa: E402
 from planner.solvers.solve import lower_bound  # noqa: E402
-from planner.verify import verify_document  # noqa: E402
+from planner.verification import verify_document  # noqa: E402
 
 VEHICLE = load_vehicle("four_cell")
 W_MIN = narrowest_width(VEHICLE, VEHICLE.limits.clearance)

@@ -150,7 +150,7 @@ def summary(results: list[dict], infeasible_expected: set[str]) -> list[str]:
 
 def scaled_door(v) -> dict:
     """The door scenario scaled with the narrowest width each vehicle can take."""
-    from planner.request.feasibility import narrowest_width
+    from planner.constraints import narrowest_width
 
     seven = load_vehicle("seven_cell")
     s = narrowest_width(v, 0.05) / narrowest_width(seven, 0.05)

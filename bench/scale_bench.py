@@ -62,7 +62,7 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
     from planner.atomic import write_json_atomic
     from planner.documents.plan_document import read_plan
     from planner.documents.plan_file import write_plan
-    from planner.verify import verify_document, verify_file
+    from planner.verification import verify_document, verify_file
 
     table = json.loads(door.read_bytes())
     size = door.stat().st_size / 1e6
@@ -99,7 +99,7 @@ def big_plan(out_dir: Path, np) -> list[str]:
     from planner.documents.plan_file import samples_as_lists, write_plan
     from planner.model.vehicle import subdivided_vehicle
     from planner.request.parse import request_from_table
-    from planner.verify import verify_document, verify_file
+    from planner.verification import verify_document, verify_file
 
     times: dict[str, float] = {}
 
@@ -117,7 +117,7 @@ def big_plan(out_dir: Path, np) -> list[str]:
     solve.evaluate = timed("sampling", solve.evaluate)
     solve.build_plan = timed("document", solve.build_plan)
     solve.samples_as_lists = timed("lists", solve.samples_as_lists)
-    import planner.verify as pv
+    import planner.verification as pv
 
     pv_orig = pv.verify_document
     pv.verify_document = timed("verify", pv.verify_document)

@@ -50,7 +50,7 @@ from shapely.ops import unary_union  # noqa: E402
 
 from planner.api import Planner  # noqa: E402
 from planner.request.parse import load_request  # noqa: E402
-from planner.verify import verify_document  # noqa: E402
+from planner.verification import verify_document  # noqa: E402
 from runtime import keys  # noqa: E402
 from runtime.demo import SERVO_MAP, Children, Readiness  # noqa: E402
 from runtime.simulator.models import SimSettings  # noqa: E402

@@ -29,8 +29,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from planner.constraints import narrowest_width  # noqa: E402
 from planner.model.vehicle import Vehicle, load_vehicle, subdivided_vehicle  # noqa: E402
-from planner.request.feasibility import narrowest_width  # noqa: E402
 
 DEFAULT_SEED = 20261215
 CLEARANCE = 0.05

@@ -35,9 +35,9 @@ from results_md import update_section  # noqa: E402
 from planner.api import Planner  # noqa: E402
 from planner.request.parse import load_request  # noqa: E402
 from planner.verification import checks as ck  # noqa: E402
+from planner.verification import verify_document, verify_file  # noqa: E402
 from planner.verification.samples import read_samples  # noqa: E402
 from planner.verification.spec import spec_from_plan  # noqa: E402
-from planner.verify import verify_document, verify_file  # noqa: E402
 
 
 def make_plan() -> dict:

@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 
 from planner.errors import BadInput
 from planner.model.affine_fit import NotAffine, fit_pose
+from planner.model.pose import pose_positions
 from planner.model.vehicle import load_vehicle
 from planner.request.parse import MeasuredStartNeeded, Pose, request_from_table, wants_current_start, with_start
 from planner.request.schema import load_table_file
-from runtime.simulator.sim import pose_positions
 
 SEVEN = load_vehicle("seven_cell")
 FOUR = load_vehicle("four_cell")

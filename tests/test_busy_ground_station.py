@@ -36,7 +36,7 @@ def _plan(tmp_path, goal_x: float):
            "goal": {"lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0, "d": [goal_x, 0.0]},
            "corridor": [{"vertices": [[-3, -3], [3, -3], [3, 3], [-3, 3]]}]}
     doc = Planner().plan(req, method="linear").plan
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     doc["verification"] = verify_document(doc).to_dict()
     return write_plan(tmp_path / f"plan{goal_x}.json", doc), doc

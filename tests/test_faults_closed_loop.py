@@ -29,7 +29,7 @@ from planner.api import Planner
 from planner.errors import BadInput
 from planner.model.vehicle import load_vehicle
 from planner.request.parse import request_from_table
-from planner.verify import verify_document
+from planner.verification import verify_document
 from runtime import keys
 from runtime.abort import AbortStatus
 from runtime.demo import SERVO_MAP, Children, Readiness, _home_elbows

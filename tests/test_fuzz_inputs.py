@@ -184,7 +184,7 @@ def test_fuzz_vehicle_files_and_tables(tmp_path_factory, data, name, as_file):
 @pytest.fixture(scope="module")
 def small_plan(planner_obj) -> dict:
     from planner.request.parse import load_request
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     req = load_request(SCENARIOS / "paper_experiment.toml")
     doc = planner_obj.plan(req, method="linear", rate_hz=10.0).plan
@@ -198,7 +198,7 @@ def small_plan(planner_obj) -> dict:
 @given(data=st.data(), raw=st.booleans())
 def test_fuzz_plan_files_for_verify_and_stream(small_plan, tmp_path_factory, data, raw):
     from planner.documents.plan_document import read_plan
-    from planner.verify import verify_file
+    from planner.verification import verify_file
     from runtime.streaming.streamer import Streamer, StreamSettings
 
     path = tmp_path_factory.mktemp("plan") / "plan.json"

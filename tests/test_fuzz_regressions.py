@@ -28,7 +28,7 @@ ATHERIS_CASES = sorted((CORPUS / "atheris").glob("*/*.bin"))
 def verified_plan() -> dict:
     from planner.api import Planner
     from planner.request.parse import load_request
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     req = load_request(ROOT / "configs" / "scenarios" / "paper_experiment.toml")
     doc = Planner().plan(req, method="linear", rate_hz=10.0).plan
@@ -54,7 +54,7 @@ def test_corpus_is_there():
 @pytest.mark.parametrize("case", PLAN_CASES, ids=lambda p: p.stem)
 def test_plan_regression(verified_plan, case, tmp_path):
     from planner.documents.plan_document import read_plan
-    from planner.verify import verify_file
+    from planner.verification import verify_file
     from runtime.streaming.streamer import Streamer, StreamSettings
 
     spec = json.loads(case.read_text())

@@ -25,16 +25,17 @@ from conftest import free_port, wait_until
 
 from planner.api import Planner
 from planner.errors import BadInput
+from planner.model.pose import pose_elbow_angles, pose_positions
 from planner.model.vehicle import load_vehicle
 from planner.request.parse import Pose, request_from_table
-from planner.verify import verify_document
+from planner.verification import verify_document
 from runtime import keys
 from runtime.client import request_plan, wait_for_service
 from runtime.demo import SERVO_MAP, Children, Readiness
 from runtime.service.server import PlannerService, ServiceSettings
-from runtime.simulator.sim import Simulator, pose_positions
+from runtime.simulator.sim import Simulator
 from runtime.vehicle.agent import AgentState, encode_mocap_pose
-from runtime.vehicle.homing import ElbowWatch, home_elbows, pose_elbow_angles
+from runtime.vehicle.homing import ElbowWatch, home_elbows
 from runtime.vehicle.measured_state import MeasureSettings, MocapCache, NoMeasuredState, measure_start
 from runtime.wire import Mode, PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings

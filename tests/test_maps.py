@@ -13,11 +13,11 @@ from PIL import Image
 from shapely.geometry import Polygon, box
 from shapely.ops import unary_union
 
+from planner.constraints import narrowest_width
 from planner.errors import BadInput, Infeasible
 from planner.maps.occupancy import grid_from_values, load_map
 from planner.maps.regions import corridor_from_map
 from planner.model.vehicle import load_vehicle
-from planner.request.feasibility import narrowest_width
 from planner.request.parse import load_request
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -279,7 +279,7 @@ def test_bad_floor_plans(tmp_path, text, match):
 @pytest.mark.timeout(120)
 def test_two_rooms_floor_plan_plans_and_verifies():
     from planner.api import Planner
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     req = load_request(ROOT / "configs" / "scenarios" / "two_rooms.toml")
     res = Planner().plan(req)
@@ -296,7 +296,7 @@ def test_a_depot_pair_that_stalled_the_planner_on_point_seeded_regions_plans():
     from planner.api import Planner
     from planner.maps.regions import settings_for
     from planner.request.parse import request_from_table
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     grid = load_map(MAPS / "depot.yaml")
     start, goal = (23.23, 12.93), (6.78, 8.83)
@@ -347,7 +347,7 @@ def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
     from planner.documents.plan_file import PlanStatus
     from planner.documents.result import PlanResult
     from planner.request.parse import request_from_table
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     real = solve.plan_optimal
     calls: list[tuple[int, float]] = []

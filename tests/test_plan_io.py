@@ -20,8 +20,8 @@ from test_verify_support import plan_scenario
 
 from planner.documents.plan_document import PlanDocument, read_plan
 from planner.documents.plan_file import plan_bytes, plan_id, samples_as_lists, write_plan
+from planner.verification import verify_document, verify_file
 from planner.verification.read import _fast, load_plan_bytes
-from planner.verify import verify_document, verify_file
 
 OLD = Path(__file__).parent / "regressions" / "old_plans" / "door_5hz.json"
 

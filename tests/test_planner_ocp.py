@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from conftest import ROOT, SCENARIOS, cell_effort
 
-from planner import constraints as C
 from planner.documents.plan_file import PlanStatus
 from planner.errors import BadInput
 from planner.model.vehicle import load_vehicle, subdivided_vehicle
 from planner.request.parse import load_request, request_from_table
+from planner.solvers import nlp_constraints as C
 from planner.solvers.layout import VectorLayout
 from planner.solvers.nlp import NlpProblem, NlpSettings, NlpTranscription
-from planner.verify import verify_document
+from planner.verification import verify_document
 
 
 @pytest.mark.parametrize("name", SCENARIOS)

@@ -15,18 +15,18 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from planner.api import Planner
+from planner.constraints import narrowest_width
 from planner.documents.plan_file import PlanStatus
 from planner.errors import BadInput
 from planner.model.kinematics import q_matrix
 from planner.model.vehicle import load_vehicle, subdivided_vehicle
-from planner.request.feasibility import narrowest_width
 from planner.request.parse import load_request, request_from_table
 from planner.settings import PlannerSettings, ScpSettings
 from planner.solvers import conic_constraints as K
 from planner.solvers.socp import SocpTranscription
 from planner.solvers.solve import lower_bound
 from planner.solvers.spline import PhaseSplines, resample_phases
-from planner.verify import verify_document
+from planner.verification import verify_document
 
 ROOM = [{"vertices": [[-4.0, -4.0], [5.0, -4.0], [5.0, 5.0], [-4.0, 5.0]]}]
 

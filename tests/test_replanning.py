@@ -14,7 +14,7 @@ from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
 from planner.replan import plan_state, remainder, replan_request
 from planner.request.parse import request_from_table
-from planner.verify import verify_document
+from planner.verification import verify_document
 
 DOOR = tomllib.loads((__import__("pathlib").Path(__file__).parents[1] / "configs/scenarios/door.toml").read_text())
 

@@ -42,7 +42,7 @@ def _plan(goal_d, start_d=(0.0, 0.0), v_max=None):
     if v_max is not None:
         req["limits"] = {"v_max": v_max}
     doc = Planner().plan(req, method="linear").plan
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     doc["verification"] = verify_document(doc).to_dict()
     assert doc["verification"]["passed"]

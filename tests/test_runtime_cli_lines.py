@@ -14,7 +14,7 @@ from conftest import ROOT, free_port
 
 from planner.request.tables import PoseTable
 from runtime import keys
-from runtime.simulator.sim import request_reset
+from runtime.simulator.reset import request_reset
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]

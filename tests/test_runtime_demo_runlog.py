@@ -14,7 +14,8 @@ from mcap.reader import make_reader
 from planner.errors import BadInput
 from runtime import keys
 from runtime.demo import DemoSettings, settings_from_args
-from runtime.observe.runlog import RunLogger, read_runlog, schema_for
+from runtime.observe.runlog import RunLogger, read_runlog
+from runtime.observe.schemas import schema_for
 from runtime.observe.track_plot import Tracks, plot_tracks, track_report
 from runtime.zenoh_bridge import open_session, peer_settings
 

@@ -118,8 +118,8 @@ def test_infeasible_narrow_door(svc):
 
 
 def _zero_slack_door() -> dict:
+    from planner.constraints import narrowest_width
     from planner.model.vehicle import load_vehicle
-    from planner.request.feasibility import narrowest_width
 
     t = table("door")
     h = narrowest_width(load_vehicle("seven_cell"), 0.05) / 2

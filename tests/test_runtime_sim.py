@@ -17,12 +17,13 @@ from hypothesis import strategies as st
 from planner.api import Planner
 from planner.errors import BadInput
 from planner.model.kinematics import elbow_angles
+from planner.model.pose import pose_positions
 from planner.model.vehicle import load_vehicle, subdivided_vehicle
 from planner.request.parse import Pose, load_request
 from runtime import keys
 from runtime.simulator.fk import ForwardKinematics, circle_intersection, link_distance
 from runtime.simulator.models import Robot, Servo, SimSettings
-from runtime.simulator.sim import Simulator, pose_positions, resolve_scenario, start_from_scenario
+from runtime.simulator.sim import Simulator, resolve_scenario, start_from_scenario
 from runtime.vehicle.agent import decode_mocap_pose, encode_sim_command
 from runtime.wire import ElbowSetpoints
 from runtime.zenoh_bridge import open_session, peer_settings

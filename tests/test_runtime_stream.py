@@ -36,7 +36,7 @@ MOTORIZED_SEVEN = ("5-1", "5-2", "6-2", "6-3", "7-1", "7-3")
 
 def plan(dx: float, rate_hz: float = 50.0) -> dict:
     """A real (linear) seven-cell plan moving dx metres; verified when the verifier exists."""
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     doc = Planner().plan({"vehicle": "seven_cell", "corridor": ROOM, "goal": {"d": [dx, 0.0]}},
                          method="linear", rate_hz=rate_hz).plan

@@ -16,8 +16,8 @@ from test_verify_support import plan_scenario, scenario_path, set_everywhere
 from planner.errors import BadInput
 from planner.model.kinematics import polar_coordinates, q_matrix
 from planner.request.parse import load_request
+from planner.verification import CHECK_NAMES, VerificationStatus, verify_document, verify_file
 from planner.verification import geometry as geo
-from planner.verify import CHECK_NAMES, VerificationStatus, verify_document, verify_file
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from test_verify_support import (
     vehicle_of,
 )
 
-from planner.verify import verify_document
+from planner.verification import verify_document
 
 CASES = [pytest.param(("linear", s), id=f"linear-{s}") for s in LINEAR_SCENARIOS] + [
     pytest.param(("ocp", s), id=f"ocp-{s}") for s in SCENARIOS

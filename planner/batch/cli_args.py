@@ -26,7 +26,8 @@ def executor_for(args: argparse.Namespace, tasks: int, min_tasks: int, *, warm_u
                  settings: BatchSettings = BatchSettings()) -> Any:
     """The executor the options ask for (``planner.batch.executor.open_executor``)."""
     from planner.batch.address import tls_from_args
-    from planner.batch.executor import check_jobs, open_executor
+    from planner.batch.engine import open_executor
+    from planner.batch.executor import check_jobs
     from planner.errors import BadInput
 
     check_jobs(args.jobs)

@@ -14,7 +14,6 @@ from enum import Enum
 from typing import Any, Callable, Iterable, Iterator, Protocol
 
 from planner.errors import AtugvError, BadInput, one_line
-from planner.settings import BatchSettings
 
 
 class TaskErrorKind(str, Enum):
@@ -91,28 +90,4 @@ def check_jobs(jobs: int | None) -> int | None:
     return jobs
 
 
-def open_executor(tasks: int, *, jobs: int | None, scheduler: str | None = None, tls: Any = None,
-                  insecure: bool = False, min_tasks: int | None = None, warm_up_here: bool = False,
-                  settings: BatchSettings = BatchSettings()) -> Any:
-    """The executor for ``tasks`` tasks: on the Dask scheduler at ``scheduler`` when given;
-    else in this process when ``jobs`` is 1 or the batch has fewer than ``min_tasks`` tasks
-    (starting a cluster would cost more than it saves) or only one; else on an embedded
-    ``LocalCluster`` of ``jobs`` workers (default: one per CPU), which ``warm_up_here`` starts
-    in the background while this process runs the first tasks (``WarmingUp``)."""
-    check_jobs(jobs)
-    if scheduler is not None:
-        from planner.batch.dask_executor import DaskExecutor
-
-        return DaskExecutor.connect(scheduler, tls=tls, insecure=insecure, settings=settings)
-    workers = jobs if jobs is not None else cpu_count()
-    threshold = 2 if jobs is not None else max(2, min_tasks or 2)
-    if workers <= 1 or tasks < threshold:
-        return InProcess()
-    from planner.batch.dask_executor import DaskExecutor, WarmingUp
-
-    if warm_up_here:
-        return WarmingUp(min(workers, tasks), settings)
-    return DaskExecutor.local(min(workers, tasks), settings=settings)
-
-
-__all__ = ["Executor", "InProcess", "TaskError", "TaskErrorKind", "check_jobs", "cpu_count", "error_of", "open_executor"]
+__all__ = ["Executor", "InProcess", "TaskError", "TaskErrorKind", "check_jobs", "cpu_count", "error_of"]

@@ -93,7 +93,7 @@ def already_planned(entry: Entry, request: Any, rate_hz: float, method: str) -> 
     """Why ``entry.output`` holds this request's verified plan (a note), or None."""
     from planner.documents.plan_document import read_plan
     from planner.documents.plan_file import plan_id
-    from planner.verify import verify_file
+    from planner.verification import verify_file
 
     if not entry.output.is_file():
         return None

@@ -27,8 +27,8 @@ class VerifyJob:
 def verify_task(job: VerifyJob) -> Any:
     """The ``VerificationReport`` of one plan; never raises for a bad plan (an internal error
     is reported as unreadable, naming it)."""
+    from planner.verification import verify_document, verify_file
     from planner.verification.report import unreadable
-    from planner.verify import verify_document, verify_file
 
     try:  # numpy's BLAS threads: pinned by the worker's environment (no casadi import here)
         if job.data is None:
@@ -117,7 +117,7 @@ def plan_task(job: PlanJob) -> PlanOutcome:
             if result.plan is None:
                 kind = PlanStatusKind.INFEASIBLE if result.status.value == "infeasible" else PlanStatusKind.FAILED
                 return PlanOutcome(job.name, kind, one_line(result.message), wall_s=time.perf_counter() - t0)
-            from planner.cli.commands import verify_into
+            from planner.verdict import verify_into
 
             plan = result.plan
             passed = verify_into(plan)

@@ -18,26 +18,11 @@ import numpy as np
 
 from planner.atomic import check_writable
 from planner.errors import BadInput, Infeasible, SolverFailure
+from planner.verdict import verify_into
 
 PLOT_SUFFIXES = ("_xy.png", "_coordinates.png", "_top.png")
 
 EXIT_BY_STATUS = {"optimal": 0, "infeasible": Infeasible.exit_code, "failed": SolverFailure.exit_code}
-
-
-def verify_into(plan: dict[str, Any]) -> bool:
-    """Verify ``plan`` with the independent checker unless the planner already attached its
-    report; record the verdict in ``plan``; a plan that fails keeps (or gets) status ``failed``."""
-    from planner.verify import verify_document
-
-    if "verification" not in plan:
-        plan["verification"] = verify_document(plan).to_dict()
-    ver = plan["verification"]
-    passed = ver.get("status") == "passed"
-    if not passed and plan.get("status") != "failed":
-        plan["status"] = "failed"
-        failed = ", ".join(ver.get("failed", []))
-        plan["message"] = (plan.get("message", "") + f"; verification failed: {failed}").lstrip("; ")
-    return passed
 
 
 def summary_lines(plan: dict[str, Any]) -> list[str]:
@@ -149,10 +134,10 @@ def _regions(args: argparse.Namespace) -> int:
     import time
 
     from planner.atomic import write_json_atomic
+    from planner.constraints import narrowest_width
     from planner.maps.occupancy import load_any_map
     from planner.maps.regions import corridor_from_map, settings_for
     from planner.model.vehicle import load_vehicle
-    from planner.request.feasibility import narrowest_width
 
     vehicle = load_vehicle(args.vehicle)
     t0 = time.perf_counter()

@@ -310,7 +310,7 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     ``avoid``: earlier routes, to be kept away from (``route``)."""
     if not w_min > 0:
         raise BadInput(f"minimum width: must be > 0 m, got {w_min}")
-    from planner.request.feasibility import MIN_SLACK_M
+    from planner.constraints import MIN_SLACK_M
 
     need = w_min + MIN_SLACK_M  # the planner refuses regions and overlaps narrower (feasibility.check_request)
     clearance = clearance_map(grid)

@@ -86,9 +86,9 @@ def corridor_from_spec(spec: MapTable, vehicle: Any, start: tuple[float, float],
                        ) -> tuple[list[Any], dict[str, Any], "MapSource"]:
     """The corridor tables found on the map from ``start`` to ``goal`` (translations, m), what
     the plan records of the map, and the map kept for the next route."""
+    from planner.constraints import narrowest_width
     from planner.maps.occupancy import load_any_map
     from planner.maps.regions import corridor_from_map, settings_for
-    from planner.request.feasibility import narrowest_width
 
     if spec.image_base64 is not None:
         grid = inline_grid(spec)

@@ -28,11 +28,11 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from planner import constraints as C
 from planner.model.kinematics import Mat2, q_matrix
 from planner.ocp import GoalMask
 from planner.request.parse import Objective, PlanRequest
 from planner.settings import NlpSettings
+from planner.solvers import nlp_constraints as C
 from planner.solvers.guess import waypoints
 from planner.solvers.layout import VectorLayout
 from planner.solvers.trajectory import Rescaled, evaluate, grid_duration, sample_times

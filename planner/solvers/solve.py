@@ -93,7 +93,8 @@ def warm_trajectory(plan: PlanDocument | Mapping[str, Any], phases: int) -> Samp
 
 def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz: float, solver: dict[str, Any],
               status: PlanStatus, message: str, active: list[str]) -> dict[str, Any]:
-    from planner.verify import verify_document
+    from planner.verdict import apply_verdict
+    from planner.verification import verify_document
 
     duration = grid_duration(traj.duration, rate_hz)
     check_samples(duration, rate_hz, "plan")
@@ -105,10 +106,7 @@ def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz
                      active_constraints=active, message=message, arrays=True)
     report = verify_document(doc)  # on the arrays: no list per sample is made for it
     doc["samples"] = samples_as_lists(doc["samples"])
-    doc["verification"] = report.to_dict()
-    if not report.passed:
-        doc["status"] = PlanStatus.FAILED.value
-        doc["message"] = (message + "; " if message else "") + "verification failed: " + ", ".join(report.failed_checks)
+    apply_verdict(doc, report)
     return doc
 
 

@@ -34,48 +34,6 @@ if TYPE_CHECKING:
     from runtime.observe.tap import ZenohTap
     from runtime.vehicle.ros2_profile import Ros2Settings
 
-_NUM = {"type": "number"}
-_VEC = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
-_ANGLES = {"type": "object", "additionalProperties": _NUM}
-
-
-def _obj(title: str, props: dict[str, Any]) -> dict[str, Any]:
-    return {"title": title, "type": "object", "properties": props}
-
-
-# (key prefix, schema name, JSON schema); the first matching prefix wins.
-SCHEMAS: tuple[tuple[str, str, dict[str, Any]], ...] = (
-    ("atugv/mocap/cell/", "atugv.MocapPose", _obj("MocapPose", {"t": _NUM, "p": _VEC, "yaw": _NUM})),
-    ("atugv/setpoint/cell/", "atugv.CellSetpoint", _obj("CellSetpoint", {
-        "plan_id": {"type": "string"}, "seq": {"type": "integer"}, "t_exec": _NUM, "p": _VEC, "v": _VEC, "a": _VEC})),
-    ("atugv/setpoint/elbows", "atugv.ElbowSetpoints", _obj("ElbowSetpoints", {
-        "plan_id": {"type": "string"}, "seq": {"type": "integer"}, "t_exec": _NUM, "angles": _ANGLES})),
-    ("atugv/sim/cmd/", "atugv.SimCommand", _obj("SimCommand", {"t": _NUM, "v": _VEC})),
-    ("atugv/state/agent/", "atugv.AgentState", _obj("AgentState", {
-        "t": _NUM, "cell": {"type": "integer"}, "mode": {"type": "string"}, "plan_id": {"type": ["string", "null"]},
-        "seq": {"type": "integer"}, "v": _VEC, "error": {"type": ["number", "null"]},
-        "dropped": {"type": "integer"}, "ignored": {"type": "integer"}, "refused": {"type": "integer"},
-        "bad": {"type": "integer"}})),
-    ("atugv/state/elbows", "atugv.ElbowState", _obj("ElbowState", {"t": _NUM, "angles": _ANGLES, "ok": {"type": "boolean"}})),
-    ("atugv/control/arm", "atugv.Arm", _obj("Arm", {"plan_id": {"type": "string"}, "t_start": _NUM,
-                                                     "replaces": {"type": ["string", "null"]}, "armed_by": {"type": "string"}})),
-    ("atugv/state/replan", "atugv.ReplanRecord", _obj("ReplanRecord", {
-        "t": _NUM, "reason": {"type": "string"}, "replaces": {"type": "string"}, "k_switch": {"type": "integer"},
-        "outcome": {"enum": ["switched", "late", "failed", "pending"]}, "plan_id": {"type": ["string", "null"]},
-        "latency_s": {"type": ["number", "null"]}, "message": {"type": "string"}})),
-    ("atugv/plan/corridor", "atugv.CorridorUpdate", _obj("CorridorUpdate", {"corridor": {"type": "array"}})),
-    ("atugv/control/abort", "atugv.Abort", _obj("Abort", {"reason": {"type": "string"}, "abort_id": {"type": "string"}, "t": _NUM})),
-    ("", "atugv.Json", {"title": "Json", "type": "object"}),
-)
-
-
-def schema_for(topic: str) -> tuple[str, dict[str, Any]]:
-    for prefix, name, schema in SCHEMAS:
-        if topic.startswith(prefix):
-            return name, schema
-    raise AssertionError("unreachable: the last prefix matches every topic")
-
-
 class McapSink:
     """The tap's sink writing an MCAP file (unchunked while running; see the module doc)."""
 
@@ -355,4 +313,4 @@ def read_runlog(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]
     return out
 
 
-__all__ = ["McapSink", "RunLogger", "SCHEMAS", "channel_counts", "iter_runlog", "partial_runlogs", "read_runlog", "recover_runlog", "schema_for"]
+__all__ = ["McapSink", "RunLogger", "channel_counts", "iter_runlog", "partial_runlogs", "read_runlog", "recover_runlog"]

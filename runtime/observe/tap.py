@@ -43,7 +43,7 @@ _STOP = object()
 
 
 def json_schema(topic: str) -> tuple[str, str, bytes]:
-    from runtime.observe.runlog import schema_for
+    from runtime.observe.schemas import schema_for
 
     name, schema = schema_for(topic)
     return name, "jsonschema", json.dumps(schema).encode()

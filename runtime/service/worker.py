@@ -44,7 +44,7 @@ def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0, nice: int
     _WORKER["planner"] = Planner()
     # what every job needs, imported while the pool warms up, not in a fresh worker's first job
     import planner.request.feasibility  # noqa: F401
-    import planner.verify  # noqa: F401
+    import planner.verification  # noqa: F401
     _WORKER["verify"] = None  # the independent verifier (tests may put a stand-in here)
     _WORKER["barrier"] = barrier
     _WORKER["started"] = started  # queue of (token, pid): a solve has started in this worker
@@ -84,7 +84,7 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
     never a path on this machine."""
     from planner.documents.plan_file import PlanStatus
     from planner.request.parse import request_from_table
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     started = _WORKER.get("started")
     if token is not None and started is not None:

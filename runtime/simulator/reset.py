@@ -23,9 +23,11 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from planner.errors import SolverFailure
+from planner.request.tables import PoseTable
 from runtime import keys
 
 CONFIRM_SAMPLES = 3  # poses of each cell, received after the reply, whose mean must be there
@@ -106,12 +108,27 @@ def reset_and_confirm(session: Any, pose: Any, settings: ResetSettings = ResetSe
     return reply
 
 
+def reset_pose_of(spec: str) -> PoseTable:
+    """The pose a ``--reset`` SPEC names: a scenario's (or request file's) start, or a pose file."""
+    from planner.request.configs import scenario_path
+    from planner.request.parse import load_request
+    from planner.request.schema import load_table_file
+    from planner.typed import convert
+
+    path = Path(spec)
+    if not path.exists():
+        path = scenario_path(spec)
+    table = load_table_file(path)
+    if isinstance(table, dict) and ("corridor" in table or "vehicle" in table):
+        return convert(load_request(path).start.to_dict(), PoseTable, f"scenario {spec}: start", root_only=True)
+    return convert(table, PoseTable, f"pose {spec}", root_only=True)
+
+
 def run_reset(args: Any) -> int:
     """``atugv sim --reset SCENARIO|POSE``: 0 reset and measured there; 2 a bad pose; 4 no
     simulator answered or the vehicle was not measured there."""
     import dataclasses
 
-    from runtime.simulator.sim import reset_pose_of
     from runtime.zenoh_bridge import DEFAULT_CONNECT_TIMEOUT_S, open_session, settings_from_args
 
     pose = reset_pose_of(args.reset)

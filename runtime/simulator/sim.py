@@ -37,16 +37,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.errors import BadInput, SolverFailure
-from planner.model.kinematics import Mat2, cell_positions
+from planner.model.pose import pose_positions, shape_elbow_angles
 from planner.model.vehicle import Vehicle, load_vehicle
 from planner.request.parse import PlanRequest, Pose, load_request
-from planner.request.tables import PoseTable
 from runtime import keys
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
-from runtime.simulator.reset import request_reset
 from runtime.vehicle.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
-from runtime.vehicle.homing import shape_elbow_angles
 from runtime.vehicle.ros2_profile import POSE_STAMPED, TWIST, Ros2Publisher, Ros2Settings, decode_twist, encode_pose_stamped
 from runtime.wire import ElbowSetpoints, ElbowState
 
@@ -58,13 +55,6 @@ def resolve_scenario(spec: str | Path) -> Path:
     from planner.request.configs import scenario_path
 
     return scenario_path(spec)
-
-
-def pose_positions(vehicle: Vehicle, pose: Pose) -> dict[int, tuple[float, float]]:
-    """Cell positions (m) of ``vehicle`` at the generalized coordinates ``pose``."""
-    ch = pose.channels()
-    pts = cell_positions(Mat2(*(np.array([x]) for x in ch[:4])), np.array([ch[4]]), np.array([ch[5]]), vehicle.reference)[0]
-    return {c.id: (float(pts[k, 0]), float(pts[k, 1])) for k, c in enumerate(vehicle.cells)}
 
 
 def decode_elbow_state(payload: bytes) -> tuple[float, dict[str, float], bool]:
@@ -422,20 +412,6 @@ def start_from_scenario(vehicle: Vehicle, request: PlanRequest) -> dict[int, tup
     return pose_positions(vehicle, request.start)
 
 
-def reset_pose_of(spec: str) -> PoseTable:
-    """The pose a ``--reset`` SPEC names: a scenario's (or request file's) start, or a pose file."""
-    from planner.request.schema import load_table_file
-    from planner.typed import convert
-
-    path = Path(spec)
-    if not path.exists():
-        path = resolve_scenario(spec)
-    table = load_table_file(path)
-    if isinstance(table, dict) and ("corridor" in table or "vehicle" in table):
-        return convert(load_request(path).start.to_dict(), PoseTable, f"scenario {spec}: start", root_only=True)
-    return convert(table, PoseTable, f"pose {spec}", root_only=True)
-
-
 def run_sim(args: Any) -> int:
     """``atugv sim --vehicle NAME [--scenario SPEC] [--seed N]``: run until SIGTERM/Ctrl-C.
     ``atugv sim --reset SCENARIO|POSE``: reset the running simulator and exit (0, or the
@@ -481,5 +457,4 @@ def run_sim(args: Any) -> int:
     return 0
 
 
-__all__ = ["Simulator", "SimSettings", "decode_elbow_state", "pose_positions", "request_reset", "reset_pose_of", "resolve_scenario",
-           "run_sim", "start_from_scenario"]
+__all__ = ["Simulator", "SimSettings", "decode_elbow_state", "resolve_scenario", "run_sim", "start_from_scenario"]

@@ -34,12 +34,12 @@ from typing import Any
 import numpy as np
 
 from planner.errors import BadInput
+from planner.model.pose import pose_positions
 from planner.model.vehicle import Vehicle
 from planner.request.parse import PlanRequest, Pose, load_request, request_from_table, start_pose
 from planner.request.schema import load_table_file
 from planner.request.tables import PoseTable
 from planner.typed import convert
-from runtime.simulator.sim import pose_positions
 
 
 def target_of(spec: Path, corridor: Path | None) -> tuple[PlanRequest, Pose]:
@@ -248,7 +248,8 @@ def _home_to_measured_shape(session: Any, mocap: Any, elbows: Any, vehicle: Vehi
     to that shape. When the elbows moved, the time (``mocap``'s clock) from which the motion
     capture shows them where they went; else None."""
     from planner.model.affine_fit import NotAffine
-    from runtime.vehicle.homing import home_elbows, pose_elbow_angles
+    from planner.model.pose import pose_elbow_angles
+    from runtime.vehicle.homing import home_elbows
     from runtime.vehicle.measured_state import NoMeasuredState, measure_start
 
     try:

@@ -61,7 +61,7 @@ def check_plan(plan: PlanDocument | Mapping[str, Any], *, verify: bool = True) -
     if not verify:
         return doc
     from planner.documents.plan_file import plan_id
-    from planner.verify import verify_document
+    from planner.verification import verify_document
 
     table = doc.to_dict()
     expected = plan_id(table)

@@ -16,12 +16,7 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-import numpy as np
-
 from planner.errors import SolverFailure
-from planner.model.kinematics import elbow_angles
-from planner.model.vehicle import Vehicle
-from planner.request.parse import Pose
 from runtime import keys
 from runtime.wire import Arm, ElbowSetpoints, ElbowState, WireError
 
@@ -32,23 +27,6 @@ HOME_LEAD_S = 0.1  # each home setpoint is due this long after it is sent: the g
 
 class HomingFailed(SolverFailure):
     """The elbows did not reach their targets in time (exit code 4)."""
-
-
-def shape_elbow_angles(vehicle: Vehicle, positions: Mapping[int, tuple[float, float]]) -> dict[str, float]:
-    """Elbow angle (rad) of every motorized link when the cells are at ``positions`` (m)."""
-    out = {}
-    for link in vehicle.links:
-        if link.motorized:
-            i, j = link.cell, link.neighbor
-            d = float(np.hypot(positions[i][0] - positions[j][0], positions[i][1] - positions[j][1]))
-            out[link.name] = float(elbow_angles(d, link.reach(vehicle.cell_radius)))
-    return out
-
-
-def pose_elbow_angles(vehicle: Vehicle, pose: Pose) -> dict[str, float]:
-    from runtime.simulator.sim import pose_positions
-
-    return shape_elbow_angles(vehicle, pose_positions(vehicle, pose))
 
 
 class ElbowWatch:
@@ -121,4 +99,4 @@ def home_elbows(session: Any, target: Mapping[str, float], measured: Callable[[]
         pub.undeclare()
 
 
-__all__ = ["ElbowWatch", "HomingFailed", "at_targets", "home_elbows", "pose_elbow_angles", "shape_elbow_angles"]
+__all__ = ["ElbowWatch", "HomingFailed", "at_targets", "home_elbows"]
