@@ -240,7 +240,7 @@ def service_round_trips(repeats: int, ocp_repeats: int) -> list[dict[str, Any]]:
     import tempfile
 
     from planner.api import Planner
-    from planner.request.schema import load_table_file
+    from planner.formats.schema import load_table_file
     from runtime import keys
     from runtime.client import request_plan_bytes, wait_for_service
     from runtime.service.server import PlannerService, ServiceSettings

@@ -1,2 +1,2 @@
 """The shipped configurations (vehicles, scenarios, servo map, Zenoh templates), installed as
-the package data ``atugv_configs``; found with ``planner.request.configs.config_dir()``."""
+the package data ``atugv_configs``; found with ``planner.configs.config_dir()``."""

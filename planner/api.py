@@ -15,10 +15,10 @@ from planner.documents.plan_document import PlanDocument
 from planner.documents.plan_file import PlanStatus, build_plan
 from planner.documents.result import PlanResult
 from planner.errors import AtugvError, BadInput
-from planner.request.bounds import check_duration, check_rate, check_samples
+from planner.formats.bounds import check_duration, check_rate, check_samples
+from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
 from planner.request.parse import PlanRequest, request_from_table
 from planner.solvers.spline import SampledChannels
-from planner.solvers.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
 METHODS = ("ocp", "ipopt", "linear")
 

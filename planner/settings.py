@@ -125,7 +125,7 @@ class PlannerSettings:
 @dataclass(frozen=True)
 class WorkBounds:
     """Bounds on the work one request may cause, checked before anything is allocated (CLI
-    and service alike; ``planner/request/bounds.py``). Every violation is a one-line bad input naming
+    and service alike; ``planner/formats/bounds.py``). Every violation is a one-line bad input naming
     the field and the bound."""
 
     max_cells: int = 400

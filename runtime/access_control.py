@@ -1,5 +1,5 @@
 """The secure router's access control (docs/runtime.md, "Secure configuration"), generated
-from the key space (``runtime.keys``, ``runtime.vehicle.ros2_profile``) for any number of powered cells.
+from the key space (``runtime.keys``) for any number of powered cells.
 
 Default deny; rules are checked at the router on what each client sends it (ingress) and on
 what it forwards (egress). Every authenticated identity may subscribe to and receive
@@ -33,7 +33,7 @@ from typing import Any, Sequence
 
 from planner.errors import BadInput
 from runtime import keys
-from runtime.vehicle.ros2_profile import topic_key
+from runtime.keys import topic_key
 
 FIXED_IDENTITIES = ("planner", "streamer", "gateway", "sim", "monitor")
 DEFAULT_CELLS = 4

@@ -6,6 +6,8 @@ in the payload, never taken from Zenoh timestamps.
 
 from __future__ import annotations
 
+from planner.errors import BadInput
+
 PREFIX = "atugv"
 
 # Planner service (queryables).
@@ -76,3 +78,15 @@ def alive_agent_key(cell: int) -> str:
 def link_name(i: int, j: int) -> str:
     """Name of the link from interior cell ``i`` to its neighbour ``j``, as in plan files."""
     return f"{i}-{j}"
+
+
+# ROS 2 topics (zenoh-bridge-ros2dds key format; rmw_zenoh adds domain, type and hash: runtime.vehicle.ros2_profile)
+def topic_key(namespace: str, name: str) -> str:
+    """Zenoh key of the ROS topic ``/<namespace>/<name>`` under zenoh-bridge-ros2dds."""
+    parts = [p for p in f"{namespace}/{name}".split("/") if p]
+    if not parts:
+        raise BadInput(f"ros2 topic: empty name (namespace '{namespace}', topic '{name}')")
+    for p in parts:
+        if any(ch in p for ch in "*$?#"):
+            raise BadInput(f"ros2 topic: '{namespace}/{name}': '{p}' is not a valid name segment")
+    return "/".join(parts)

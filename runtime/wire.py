@@ -24,7 +24,7 @@ import msgspec
 from msgspec import Meta
 
 from planner.errors import AtugvError, BadInput, one_line
-from planner.request.tables import PoseTable
+from planner.formats.tables import PoseTable
 from planner.typed import TypedInputError, convert, decode_json, encode_json
 
 ErrorKind = Literal["bad_request", "infeasible", "failed", "busy"]

@@ -22,7 +22,7 @@ OUT = ROOT / "docs" / "schemas"
 def models() -> dict[str, Any]:
     """File stem -> typed model."""
     from planner.documents.plan_document import PlanDocument
-    from planner.request.tables import RequestTable, VehicleTable
+    from planner.formats.tables import RequestTable, VehicleTable
     from runtime import wire
 
     return {"plan": PlanDocument, "request": RequestTable, "vehicle": VehicleTable, **{f"message.{name}": getattr(wire, name) for name in MESSAGES},

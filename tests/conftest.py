@@ -57,7 +57,7 @@ def free_port() -> int:
 
 def scenario_table(name: str) -> dict:
     """A shipped scenario's request table (configs/scenarios/NAME.toml)."""
-    from planner.request.schema import load_table_file
+    from planner.formats.schema import load_table_file
 
     return load_table_file(ROOT / "configs" / "scenarios" / f"{name}.toml")
 

@@ -11,11 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner.errors import BadInput
+from planner.formats.schema import load_table_file
 from planner.model.affine_fit import NotAffine, fit_pose
-from planner.model.pose import pose_positions
+from planner.model.pose import Pose, pose_positions
 from planner.model.vehicle import load_vehicle
-from planner.request.parse import MeasuredStartNeeded, Pose, request_from_table, wants_current_start, with_start
-from planner.request.schema import load_table_file
+from planner.request.parse import MeasuredStartNeeded, request_from_table, wants_current_start, with_start
 
 SEVEN = load_vehicle("seven_cell")
 FOUR = load_vehicle("four_cell")

@@ -17,7 +17,7 @@ import shapely
 from conftest import wait_until
 from test_goto import NOTCHED, REQUEST, VEHICLE, SetpointLog, _box, plan_file, rig  # noqa: F401 (fixtures)
 
-from planner.request.parse import Pose
+from planner.model.pose import Pose
 from runtime import keys
 from runtime.streaming.world import CorridorUpdate
 from runtime.zenoh_bridge import open_session, peer_settings

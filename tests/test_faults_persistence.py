@@ -18,7 +18,7 @@ import pytest
 from conftest import free_port
 
 from planner.errors import SolverFailure
-from planner.request.schema import load_table_file
+from planner.formats.schema import load_table_file
 from runtime.client import fetch_plan_bytes, request_plan_bytes, wait_for_service
 from runtime.wire import PlanQuery
 from runtime.zenoh_bridge import open_session, peer_settings

@@ -103,7 +103,7 @@ def test_query_regression(case):
     """Through the service's path: PlanQuery, the planner, the one error-reply mapping."""
     from planner.api import Planner
     from planner.errors import AtugvError
-    from planner.request.schema import load_table_file
+    from planner.formats.schema import load_table_file
     from runtime.service.server import validate_query
     from runtime.wire import ErrorReply
 

@@ -25,9 +25,9 @@ from conftest import free_port, wait_until
 
 from planner.api import Planner
 from planner.errors import BadInput
-from planner.model.pose import pose_elbow_angles, pose_positions
+from planner.model.pose import Pose, pose_elbow_angles, pose_positions
 from planner.model.vehicle import load_vehicle
-from planner.request.parse import Pose, request_from_table
+from planner.request.parse import request_from_table
 from planner.verification import verify_document
 from runtime import keys
 from runtime.client import request_plan, wait_for_service

@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 from conftest import ROOT
 
-from planner.request.parse import Pose, load_request
+from planner.model.pose import Pose
+from planner.request.parse import load_request
 from runtime.streaming.goto import corridor_between
 
 DOOR = load_request(ROOT / "configs" / "scenarios" / "door.toml")  # rooms [0] and [2], the door [1] between

@@ -238,8 +238,8 @@ def test_bad_map_through_the_cli_is_one_line_exit_2(tmp_path):
 
 
 def test_floor_plan_is_rasterized_on_the_safe_side():
+    from planner.formats.schema import load_table_file
     from planner.maps.occupancy import load_any_map
-    from planner.request.schema import load_table_file
 
     path = MAPS / "two_rooms.toml"
     grid = load_any_map(path)

@@ -30,7 +30,7 @@ def test_installed_wheel_plans_a_shipped_scenario_by_name(tmp_path):
     assert (site / "atugv_firmware" / "esp32c3" / "node.py").is_file()  # --emulate micropython
     assert (site / "atugv_firmware" / "host" / "machine.py").is_file()
     env = {"PYTHONPATH": f"{site}:{sysconfig.get_paths()['purelib']}", "PATH": "/usr/bin:/bin"}
-    where = subprocess.run([sys.executable, "-S", "-c", "import planner.request.configs as c; print(c.__file__); print(c.config_dir())"],
+    where = subprocess.run([sys.executable, "-S", "-c", "import planner.configs as c; print(c.__file__); print(c.config_dir())"],
                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert where.returncode == 0, where.stderr
     module, configs = where.stdout.split()

@@ -194,7 +194,7 @@ def test_request_and_vehicle_schemas_validate_every_shipped_file_and_reject_bad_
     jsonschema = pytest.importorskip("jsonschema")
     from conftest import scenario_table
 
-    from planner.request.schema import load_table_file
+    from planner.formats.schema import load_table_file
 
     request = jsonschema.Draft202012Validator(json.loads((ROOT / "docs" / "schemas" / "request.schema.json").read_text()))
     vehicle = jsonschema.Draft202012Validator(json.loads((ROOT / "docs" / "schemas" / "vehicle.schema.json").read_text()))

@@ -12,7 +12,7 @@ import threading
 import pytest
 from conftest import ROOT, free_port
 
-from planner.request.tables import PoseTable
+from planner.formats.tables import PoseTable
 from runtime import keys
 from runtime.simulator.reset import request_reset
 from runtime.zenoh_bridge import open_session, peer_settings

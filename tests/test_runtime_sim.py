@@ -17,9 +17,9 @@ from hypothesis import strategies as st
 from planner.api import Planner
 from planner.errors import BadInput
 from planner.model.kinematics import elbow_angles
-from planner.model.pose import pose_positions
+from planner.model.pose import Pose, pose_positions
 from planner.model.vehicle import load_vehicle, subdivided_vehicle
-from planner.request.parse import Pose, load_request
+from planner.request.parse import load_request
 from runtime import keys
 from runtime.simulator.fk import ForwardKinematics, circle_intersection, link_distance
 from runtime.simulator.models import Robot, Servo, SimSettings

@@ -20,8 +20,8 @@ import pytest
 from conftest import free_port
 
 from planner.errors import SolverFailure, Unreachable
+from planner.formats.schema import load_table_file
 from planner.model.vehicle import load_vehicle
-from planner.request.schema import load_table_file
 from runtime import keys
 from runtime.client import request_plan, wait_for_service
 from runtime.service.server import PlannerService, ServiceSettings
@@ -422,7 +422,8 @@ def test_ros2_keys_pass_the_acl_for_their_own_agent_only(certs, router, fmt):
     from agent1 (to robot 1's bridge and to the simulator), not from agent2 or any other
     identity; robot 1's pose passes from its bridge to agent1, and agent2 may not subscribe to
     it. Both key formats (zenoh-bridge-ros2dds, rmw_zenoh)."""
-    from runtime.vehicle.ros2_profile import encode_pose_stamped, encode_twist, topic_key
+    from runtime.keys import topic_key
+    from runtime.vehicle.ros2_profile import encode_pose_stamped, encode_twist
 
     def key(name: str) -> str:
         base = topic_key("robot1", name)

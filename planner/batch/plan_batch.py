@@ -114,7 +114,7 @@ def already_planned(entry: Entry, request: Any, rate_hz: float, method: str) -> 
 
 def prepare(entries_: list[Entry], template: PlanJob) -> tuple[list[PlanJob], list[PlanOutcome]]:
     """The jobs to run, and the outcomes known without planning (bad requests, skipped)."""
-    from planner.request.configs import scenario_path
+    from planner.configs import scenario_path
     from planner.request.parse import load_request
 
     jobs, known = [], []

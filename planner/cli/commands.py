@@ -74,9 +74,9 @@ def _plan(args: argparse.Namespace) -> int:
         return run_plan_batch(args)
     args.spec = args.spec[0]
     from planner.api import Planner
+    from planner.configs import scenario_path
     from planner.documents.plan_document import read_plan
     from planner.documents.plan_file import write_plan
-    from planner.request.configs import scenario_path
     from planner.request.parse import load_request
 
     request = load_request(scenario_path(args.spec, "request"))

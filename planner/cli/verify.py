@@ -98,7 +98,7 @@ def _other_schema(path: Path) -> str | None:
 
 def load_request_spec(spec: str):
     """A request file, or the name of a shipped scenario; BadInput if invalid."""
-    from planner.request.configs import scenario_path
+    from planner.configs import scenario_path
     from planner.request.parse import load_request
 
     return load_request(scenario_path(spec, "--request"))

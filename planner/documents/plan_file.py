@@ -14,8 +14,8 @@ import numpy as np
 
 from planner.atomic import write_bytes_atomic
 from planner.documents.plan_document import SCHEMA, PlanDocument, PlanStatus
+from planner.model.trajectory import Samples
 from planner.request.parse import PlanRequest, start_velocity_table
-from planner.solvers.trajectory import Samples
 from planner.typed import encode_json
 
 

@@ -245,8 +245,8 @@ def load_polygon_map(path: str | Path) -> OccupancyGrid:
     """A floor-plan file (TOML or JSON): ``boundary`` (vertices, m), ``obstacles`` (each a
     table with ``vertices``, or a vertex list) and ``resolution`` (m/pixel, default 0.05);
     rasterized by ``grid_from_polygons``."""
+    from planner.formats.schema import load_table_file
     from planner.maps.image import read_map_file
-    from planner.request.schema import load_table_file
 
     path = Path(path)
     digest = hashlib.sha256(read_map_file(path, f"map {path}", BOUNDS.max_map_text_bytes)).hexdigest()

@@ -16,8 +16,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.errors import BadInput, Infeasible, one_line
+from planner.formats.tables import MapTable
 from planner.model.corridor import region_from_table
-from planner.request.tables import MapTable
 
 
 def map_spec(value: Any) -> MapTable:
@@ -107,7 +107,7 @@ def corridor_from_spec(spec: MapTable, vehicle: Any, start: tuple[float, float],
 
 
 def region_tables(found: Any) -> list[Any]:
-    from planner.request.tables import RegionTable
+    from planner.formats.tables import RegionTable
 
     return [RegionTable(tuple((float(x), float(y)) for x, y in r)) for r in found.regions]
 

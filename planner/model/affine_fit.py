@@ -23,10 +23,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from planner.errors import BadInput
+from planner.formats.bounds import wrap
 from planner.model.kinematics import polar_coordinates, q_matrix
+from planner.model.pose import Pose
 from planner.model.vehicle import Vehicle
-from planner.request.bounds import wrap
-from planner.request.parse import Pose
 
 DEFAULT_MAX_RESIDUAL_M = 0.05
 

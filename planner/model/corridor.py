@@ -8,8 +8,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from planner.errors import BadInput
-from planner.request.bounds import check_count
-from planner.request.tables import RegionTable
+from planner.formats.bounds import check_count
+from planner.formats.tables import RegionTable
 from planner.settings import BOUNDS
 from planner.typed import convert
 

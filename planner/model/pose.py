@@ -1,18 +1,61 @@
-"""Where the cells of a vehicle are at a pose, and the elbow angles of that shape: pure kinematics.
+"""Poses: the six generalized coordinates, where the cells are at a pose, the elbow angles there.
 
-A pose is the six generalized coordinates (anything with ``channels()``: the channels
-``(Q11, Q12, Q21, Q22, d1, d2)`` of ``planner.model.kinematics``). Units: m, rad.
+A ``Pose`` is ``(lambda1, lambda2, sigma_r, sigma_d, d)``; its ``channels()`` are ``(Q11, Q12,
+Q21, Q22, d1, d2)`` of ``planner.model.kinematics``. Units: m, rad.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Protocol
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
-from planner.model.kinematics import Mat2, cell_positions, elbow_angles
+from planner.formats.tables import PoseTable
+from planner.model.kinematics import Mat2, cell_positions, elbow_angles, q_matrix
 from planner.model.vehicle import Vehicle
+
+POSE_KEYS: tuple[str, ...] = PoseTable.__struct_fields__
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Generalized coordinates; ``None`` marks a coordinate left free (goal only)."""
+
+    lambda1: float | None = 1.0
+    lambda2: float | None = 1.0
+    sigma_r: float | None = 0.0
+    sigma_d: float | None = 0.0
+    d: tuple[float, float] | None = (0.0, 0.0)
+
+    @property
+    def is_complete(self) -> bool:
+        return None not in (self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, self.d)
+
+    def vector(self) -> np.ndarray:
+        """(6,) coordinates in COORD_NAMES order (requires a complete pose)."""
+        assert self.is_complete
+        return np.array([self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, *self.translation()], dtype=float)
+
+    def translation(self) -> tuple[float, float]:
+        """d (m) of a pose whose translation is fixed."""
+        if self.d is None:
+            raise ValueError("this pose leaves its translation d free")
+        return self.d
+
+    def channels(self) -> np.ndarray:
+        """(6,) (Q11, Q12, Q21, Q22, d1, d2) of a complete pose."""
+        m = q_matrix(self.lambda1, self.lambda2, self.sigma_r, self.sigma_d)
+        return np.array([*m, *self.translation()], dtype=float)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key in POSE_KEYS:
+            val = getattr(self, key)
+            if val is not None:
+                out[key] = list(val) if key == "d" else val
+        return out
 
 
 class HasChannels(Protocol):
@@ -42,4 +85,4 @@ def pose_elbow_angles(vehicle: Vehicle, pose: HasChannels) -> dict[str, float]:
     return shape_elbow_angles(vehicle, pose_positions(vehicle, pose))
 
 
-__all__ = ["HasChannels", "pose_elbow_angles", "pose_positions", "shape_elbow_angles"]
+__all__ = ["POSE_KEYS", "Pose", "HasChannels", "pose_elbow_angles", "pose_positions", "shape_elbow_angles"]

@@ -13,15 +13,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from planner.configs import config_dir, shipped_names
 from planner.errors import BadInput
-from planner.request.bounds import check_count, check_limits
-from planner.request.configs import config_dir, shipped_names
-from planner.request.schema import load_table_file
-from planner.request.tables import LimitsTable, VehicleTable
+from planner.formats.bounds import check_count, check_limits
+from planner.formats.schema import load_table_file
+from planner.formats.tables import LimitsTable, VehicleTable
 from planner.settings import BOUNDS
 from planner.typed import convert
 
-CONFIG_DIR = config_dir()  # the shipped configurations (planner.request.configs)
+CONFIG_DIR = config_dir()  # the shipped configurations (planner.configs)
 VEHICLE_DIR = CONFIG_DIR / "vehicles"
 
 LIMIT_KEYS: tuple[str, ...] = LimitsTable.__struct_fields__

@@ -18,7 +18,8 @@ from planner.constraints import MIN_SLACK_M, narrowest_width
 from planner.errors import BadInput, Infeasible
 from planner.model.corridor import Region, polygon_min_width
 from planner.model.kinematics import cell_positions, q_matrix
-from planner.request.parse import PlanRequest, Pose
+from planner.model.pose import Pose
+from planner.request.parse import PlanRequest
 
 
 def required_width(request: PlanRequest, clearance: float | None = None) -> float:

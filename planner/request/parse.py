@@ -11,59 +11,18 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 
 from planner.errors import BadInput
+from planner.formats.bounds import check_count, check_depth, check_duration, check_extent, check_limits, check_tightened, wrap
+from planner.formats.schema import load_table_file
+from planner.formats.tables import Objective, PoseTable, RequestTable, StartVelocityTable
 from planner.model.corridor import Region, region_from_table
-from planner.model.kinematics import COORD_NAMES, q_matrix
+from planner.model.kinematics import COORD_NAMES
+from planner.model.pose import POSE_KEYS, Pose
 from planner.model.vehicle import LIMIT_KEYS, Limits, Vehicle, load_vehicle
-from planner.request.bounds import check_count, check_depth, check_duration, check_extent, check_limits, check_tightened, wrap
-from planner.request.schema import load_table_file
-from planner.request.tables import Objective, PoseTable, RequestTable, StartVelocityTable
 from planner.settings import BOUNDS
 from planner.typed import convert
 
 if TYPE_CHECKING:
     from planner.maps.spec import MapSource
-
-POSE_KEYS: tuple[str, ...] = PoseTable.__struct_fields__
-
-
-@dataclass(frozen=True)
-class Pose:
-    """Generalized coordinates; ``None`` marks a coordinate left free (goal only)."""
-
-    lambda1: float | None = 1.0
-    lambda2: float | None = 1.0
-    sigma_r: float | None = 0.0
-    sigma_d: float | None = 0.0
-    d: tuple[float, float] | None = (0.0, 0.0)
-
-    @property
-    def is_complete(self) -> bool:
-        return None not in (self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, self.d)
-
-    def vector(self) -> np.ndarray:
-        """(6,) coordinates in COORD_NAMES order (requires a complete pose)."""
-        assert self.is_complete
-        return np.array([self.lambda1, self.lambda2, self.sigma_r, self.sigma_d, *self.translation()], dtype=float)
-
-    def translation(self) -> tuple[float, float]:
-        """d (m) of a pose whose translation is fixed."""
-        if self.d is None:
-            raise ValueError("this pose leaves its translation d free")
-        return self.d
-
-    def channels(self) -> np.ndarray:
-        """(6,) (Q11, Q12, Q21, Q22, d1, d2) of a complete pose."""
-        m = q_matrix(self.lambda1, self.lambda2, self.sigma_r, self.sigma_d)
-        return np.array([*m, *self.translation()], dtype=float)
-
-    def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for key in POSE_KEYS:
-            val = getattr(self, key)
-            if val is not None:
-                out[key] = list(val) if key == "d" else val
-        return out
-
 
 @dataclass(frozen=True)
 class PlanRequest:

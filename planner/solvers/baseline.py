@@ -11,8 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.model.kinematics import q_matrix
+from planner.model.pose import Pose
 from planner.model.vehicle import Vehicle
-from planner.request.parse import PlanRequest, Pose
+from planner.request.parse import PlanRequest
 
 
 def smoothstep(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -78,7 +79,7 @@ class LinearTrajectory:
 def fastest_duration(q0: np.ndarray, qf: np.ndarray, vehicle: Vehicle, samples: int = 4001) -> float:
     """The smallest T (s) for which the linear path meets the speed, acceleration and
     elbow-rate limits (they scale as 1/T, 1/T^2 and 1/T); the geometry does not depend on T."""
-    from planner.solvers.trajectory import evaluate
+    from planner.model.trajectory import evaluate
 
     unit = LinearTrajectory(q0, qf, 1.0)
     s = np.linspace(0.0, 1.0, samples)

@@ -29,13 +29,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.model.kinematics import Mat2, q_matrix
+from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
 from planner.ocp import GoalMask
 from planner.request.parse import Objective, PlanRequest
 from planner.settings import NlpSettings
 from planner.solvers import nlp_constraints as C
 from planner.solvers.guess import waypoints
 from planner.solvers.layout import VectorLayout
-from planner.solvers.trajectory import Rescaled, evaluate, grid_duration, sample_times
 from planner.threads import single_threaded
 
 N_STATE = 18  # channels, their rates and accelerations

@@ -25,9 +25,10 @@ from planner.documents.plan_document import PlanDocument
 from planner.documents.plan_file import PlanStatus, build_plan, samples_as_lists
 from planner.documents.result import PlanResult
 from planner.errors import BadInput, Infeasible
+from planner.formats.bounds import check_samples
 from planner.model.kinematics import q_matrix
+from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
 from planner.ocp import ProblemData
-from planner.request.bounds import check_samples
 from planner.request.feasibility import check_request
 from planner.request.parse import Objective, PlanRequest
 from planner.settings import PlannerSettings
@@ -36,7 +37,6 @@ from planner.solvers.nlp import NlpStatus, SolverCache, solve_nlp
 from planner.solvers.scp import ScpStatus, minimum_effort, minimum_time
 from planner.solvers.socp import NOT_LIMITS, SocpTranscription
 from planner.solvers.spline import PhaseSplines, SampledChannels, resample_phases
-from planner.solvers.trajectory import Rescaled, evaluate, grid_duration, sample_times
 
 Progress = Callable[[str, int, float, float], None]  # (stage, iteration, duration s, violation)
 

@@ -10,7 +10,7 @@ from planner.errors import BadInput
 
 
 def _default_map() -> str:
-    from planner.request.configs import config_dir
+    from planner.configs import config_dir
 
     return str(config_dir() / "servo_map.toml")
 

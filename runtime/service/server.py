@@ -84,7 +84,7 @@ class ServiceSettings:
         """The folder of the maps a request may name."""
         if self.maps is not None:
             return Path(self.maps)
-        from planner.request.configs import config_dir
+        from planner.configs import config_dir
 
         return config_dir() / "maps"
 
@@ -589,7 +589,7 @@ def validate_query(payload: bytes, mocap: Any = None, measure: Any = None, map_d
     memory limit."""
     import dataclasses
 
-    from planner.request.bounds import check_rate
+    from planner.formats.bounds import check_rate
     from planner.request.parse import check_request_table, wants_current_start
 
     parsed = PlanQuery.from_bytes(payload)

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.errors import SolverFailure
-from planner.request.tables import PoseTable
+from planner.formats.tables import PoseTable
 from runtime import keys
 
 CONFIRM_SAMPLES = 3  # poses of each cell, received after the reply, whose mean must be there
@@ -110,9 +110,9 @@ def reset_and_confirm(session: Any, pose: Any, settings: ResetSettings = ResetSe
 
 def reset_pose_of(spec: str) -> PoseTable:
     """The pose a ``--reset`` SPEC names: a scenario's (or request file's) start, or a pose file."""
-    from planner.request.configs import scenario_path
+    from planner.configs import scenario_path
+    from planner.formats.schema import load_table_file
     from planner.request.parse import load_request
-    from planner.request.schema import load_table_file
     from planner.typed import convert
 
     path = Path(spec)

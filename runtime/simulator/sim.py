@@ -37,9 +37,9 @@ from typing import Any, Mapping
 import numpy as np
 
 from planner.errors import BadInput, SolverFailure
-from planner.model.pose import pose_positions, shape_elbow_angles
+from planner.model.pose import Pose, pose_positions, shape_elbow_angles
 from planner.model.vehicle import Vehicle, load_vehicle
-from planner.request.parse import PlanRequest, Pose, load_request
+from planner.request.parse import PlanRequest, load_request
 from runtime import keys
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
@@ -52,7 +52,7 @@ log = logging.getLogger("atugv.sim")
 
 def resolve_scenario(spec: str | Path) -> Path:
     """A scenario file: an existing path, or a name in ``configs/scenarios/``."""
-    from planner.request.configs import scenario_path
+    from planner.configs import scenario_path
 
     return scenario_path(spec)
 

@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 
 from planner.errors import BadInput
-from planner.model.pose import pose_positions
+from planner.formats.schema import load_table_file
+from planner.formats.tables import PoseTable
+from planner.model.pose import Pose, pose_positions
 from planner.model.vehicle import Vehicle
-from planner.request.parse import PlanRequest, Pose, load_request, request_from_table, start_pose
-from planner.request.schema import load_table_file
-from planner.request.tables import PoseTable
+from planner.request.parse import PlanRequest, load_request, request_from_table, start_pose
 from planner.typed import convert
 
 

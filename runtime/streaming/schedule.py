@@ -17,7 +17,7 @@ import numpy as np
 
 from planner.documents.plan_document import PlanDocument
 from planner.errors import AtugvError, BadInput, one_line
-from planner.request.bounds import check_samples
+from planner.formats.bounds import check_samples
 from runtime import keys
 
 

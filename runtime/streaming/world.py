@@ -21,7 +21,7 @@ import numpy as np
 import shapely
 
 from planner.documents.plan_document import PlanDocument
-from planner.request.tables import RegionTable
+from planner.formats.tables import RegionTable
 from planner.typed import decode_json
 from planner.verification import geometry as geo
 

@@ -22,8 +22,9 @@ from typing import Any
 
 from planner.errors import BadInput
 from planner.model.affine_fit import DEFAULT_MAX_RESIDUAL_M, AffineFit, NotAffine, fit_pose
+from planner.model.pose import Pose
 from planner.model.vehicle import Vehicle
-from planner.request.parse import Pose, request_from_table, wants_current_start, with_start
+from planner.request.parse import request_from_table, wants_current_start, with_start
 from runtime import keys
 from runtime.vehicle.rest_window import MIN_SAMPLES, CellWindow, cell_window, rest_problem
 from runtime.wire import MocapPose, WireError

@@ -34,6 +34,7 @@ from functools import lru_cache
 from typing import Any
 
 from planner.errors import BadInput
+from runtime.keys import topic_key
 
 TWIST = "geometry_msgs/msg/Twist"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -45,17 +46,6 @@ def typestore() -> Any:
     from rosbags.typesys import Stores, get_typestore
 
     return get_typestore(Stores.ROS2_HUMBLE)
-
-
-def topic_key(namespace: str, name: str) -> str:
-    """Zenoh key of the ROS topic ``/<namespace>/<name>`` under zenoh-bridge-ros2dds."""
-    parts = [p for p in f"{namespace}/{name}".split("/") if p]
-    if not parts:
-        raise BadInput(f"ros2 topic: empty name (namespace '{namespace}', topic '{name}')")
-    for p in parts:
-        if any(ch in p for ch in "*$?#"):
-            raise BadInput(f"ros2 topic: '{namespace}/{name}': '{p}' is not a valid name segment")
-    return "/".join(parts)
 
 
 KEY_FORMATS = ("bridge", "rmw_zenoh")

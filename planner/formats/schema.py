@@ -1,4 +1,4 @@
-"""Reading TOML and JSON table files (what they must contain: ``planner.request.tables``).
+"""Reading TOML and JSON table files (what they must contain: ``planner.formats.tables``).
 
 Every error is a one-line ``BadInput`` that names the file.
 """
