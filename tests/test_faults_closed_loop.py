@@ -338,11 +338,14 @@ def test_agent_killed_and_restarted_mid_run(rig, loop, plan):
     # the killed agent's robot stops on its own command watchdog (0.3 s + the robot's lag)
     rig.wait(lambda: time.monotonic() > t_kill + DEADMAN_S, 5.0, "the deadman bound")
     assert float(np.hypot(*sim.robots[2].v)) < 1e-3
-    # restarted: it comes up idle and commands zero; it follows no plan until a new arm
+    # restarted: it learns the abort in force from the others (runtime.abort.LatchKeeper), comes
+    # up aborted with that abort's id and commands zero; it follows no plan until a new arm
     rig.spawn("agent2")
     t_restart = time.monotonic()
-    st = rig.wait(lambda: (s := rig.latest_state(2)) is not None and s.mode is Mode.IDLE and s, 15.0, "agent 2 back")
-    assert st.plan_id is None
+    abort_id = result.abort.abort.abort_id
+    st = rig.wait(lambda: (s := rig.latest_state(2)) is not None and s.mode is Mode.ABORTED and s, 15.0,
+                  "agent 2 back, holding the abort in force")
+    assert st.abort_id == abort_id and st.plan_id is None, st
     rig.assert_stopped_after(t_restart, cells=(2,), bound=0.0)
     assert geometry.min_pair > 2 * VEHICLE.cell_radius and geometry.min_wall > 0
     rig.assert_commands_within_limits()

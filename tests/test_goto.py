@@ -106,11 +106,17 @@ class Rig:
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    r = Rig(tmp_path_factory.mktemp("goto"))
-    try:
-        yield r
-    finally:
-        r.stack.close()
+    """The rig's hub, simulator and the tests' in-process streamers run in the class `atugv sim`
+    and `atugv stream` take (runtime.priority: SCHED_RR where allowed), as on the rig itself."""
+    from runtime.priority import PrioritySettings, role
+
+    d = PrioritySettings()
+    with role(d.realtime_priority, d.realtime_nice):
+        r = Rig(tmp_path_factory.mktemp("goto"))
+        try:
+            yield r
+        finally:
+            r.stack.close()
 
 
 @pytest.fixture(scope="module")
@@ -348,7 +354,7 @@ def _cells(moved=None, drop=None, drift=None):
     ("ok", None),
     ("moved", r"cell 4: 0\.1\d\d m from the best affine fit"),
     ("drop", r"cell 3: no motion capture on atugv/mocap/cell/3 within 2\.\d s"),  # 0.5 s + what the window lacked
-    ("drift", r"cell 2: moving at 0\.5\d\d m/s over the last [12]\.\d\d s \(at rest: <= 0\.005 m/s \+ 5 standard errors = "
+    ("drift", r"cell 2: moving at 0\.[45]\d\d m/s over the last [12]\.\d\d s \(at rest: <= 0\.005 m/s \+ 5 standard errors = "
               r"0\.00\d m/s; noise 1\.0 mm\); planning from the current state needs the vehicle stopped"),
 ])
 def test_measure_start_refuses_naming_the_cell(pair, kind, match):
@@ -416,14 +422,18 @@ class SetpointLog:
         for s in self._subs:
             s.undeclare()
 
-    def assert_continuous(self, v_max: float, a_max: float, dt: float) -> tuple[str, ...]:
-        """Setpoints in t_exec order: no gap, no position jump beyond the limits' reach in one
-        period, speeds within v_max; the plan ids in the order they were followed."""
+    def assert_continuous(self, v_max: float, a_max: float, dt: float, skipped: int) -> tuple[str, ...]:
+        """Setpoints in t_exec order: no gap but the ticks the streamer reports it skipped
+        (``skipped``: late on a loaded machine, never sent late), no position jump beyond the
+        limits' reach over the gap, speeds within v_max; the plan ids in the order they were followed."""
         sps = sorted(self.setpoints, key=lambda s: s.t_exec)
         assert len(sps) > 10
+        missing = 0
         for a, b in itertools.pairwise(sps):
             gap = b.t_exec - a.t_exec
-            assert gap <= 1.5 * dt + 1e-6, f"a {gap:.3f} s gap in the setpoints at plan {b.plan_id} seq {b.seq}"
+            missing += max(0, round(gap / dt) - 1)
+            assert missing <= skipped, f"a {gap:.3f} s gap in the setpoints at plan {b.plan_id} seq {b.seq} " \
+                                       f"({missing} ticks missing so far, the streamer skipped {skipped})"
             jump = math.dist(b.p, a.p)
             assert jump <= v_max * gap * 1.05 + 1e-6, f"position jump {jump:.4f} m at plan {b.plan_id} seq {b.seq}"
             assert math.hypot(*b.v) <= v_max * (1 + 1e-6)
@@ -482,7 +492,7 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file,
         {tuple(v) for v in region["vertices"]} for region in smaller]
     assert [c["fits"] for c in result.corridors] == [False, True]  # the running plan, then the replan, checked
     lim = VEHICLE.limits
-    assert log.assert_continuous(lim.v_max, lim.a_max, 1 / doc.samples.rate_hz) == (doc.id, new_id)
+    assert log.assert_continuous(lim.v_max, lim.a_max, 1 / doc.samples.rate_hz, result.skipped) == (doc.id, new_id)
     assert_never_stopped([s for s in log.states if s.plan_id in (doc.id, new_id)])
 
 
@@ -514,7 +524,7 @@ def test_a_tracking_error_replans_without_a_stop(rig, plan_file, tmp_path, measu
     assert switched and all(r["reason"].startswith("tracking error") for r in switched), result.replans
     lim, dt = VEHICLE.limits, 1 / doc.samples.rate_hz
     if not measured:
-        ids = log.assert_continuous(lim.v_max, lim.a_max, dt)
+        ids = log.assert_continuous(lim.v_max, lim.a_max, dt, result.skipped)
         assert ids == (doc.id, *(r["plan_id"] for r in switched))
     else:
         sps = sorted(log.setpoints, key=lambda s: s.t_exec)

@@ -363,10 +363,12 @@ def test_bad_numeric_flags_are_one_line_errors(capsys, flags, match):
 def test_outputs_that_are_not_regular_files_are_refused(tmp_path, capsys):
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
-    for target in (tmp_path, fifo):
-        code = atugv_cli.main(["plan", str(SCENARIOS / "paper_experiment.toml"), "--method", "linear", "-o", str(target)])
-        assert code == 2 and "exists and is not a regular file" in capsys.readouterr().err
+    code = atugv_cli.main(["plan", str(SCENARIOS / "paper_experiment.toml"), "--method", "linear", "-o", str(fifo)])
+    assert code == 2 and "exists and is not a regular file" in capsys.readouterr().err
     assert fifo.exists() and not fifo.is_file()  # left alone, never replaced by a file
+    # a folder is a batch's output (issue 24): the plan goes into it under the request's name
+    code = atugv_cli.main(["plan", str(SCENARIOS / "paper_experiment.toml"), "--method", "linear", "-o", str(tmp_path)])
+    assert code == 0 and (tmp_path / "paper_experiment.json").is_file(), capsys.readouterr().err
 
 
 def test_an_unwritable_output_or_plot_folder_fails_before_anything_is_written(tmp_path, capsys):

@@ -56,6 +56,7 @@ class PreflightReport:
 
     distances: dict[int, float]
     gateway_state: str | None
+    aborts_in_force: frozenset[str] = frozenset()  # abort ids the agents and the gateway reported
 
     def summary(self) -> str:
         worst = max(self.distances.items(), key=lambda kv: kv[1], default=None)
@@ -151,7 +152,10 @@ def evaluate(doc: PlanDocument, heard: _Heard, settings: PreflightSettings, *, n
                 problems.append(f"servo gateway: drives link(s) {', '.join(sorted(gw_links - plan_links))} the plan does not move")
     if problems:
         raise PreflightFailed(f"plan {doc.id}: not ready to arm: " + "; ".join(problems))
-    return PreflightReport(distances, gateway_state)
+    in_force = {st.abort_id for st in heard.states.values() if st.abort_id is not None}
+    if heard.gateway is not None and heard.gateway.abort_id is not None:
+        in_force.add(heard.gateway.abort_id)
+    return PreflightReport(distances, gateway_state, frozenset(in_force))
 
 
 def preflight(session: Any, doc: PlanDocument, settings: PreflightSettings = PreflightSettings()) -> PreflightReport:

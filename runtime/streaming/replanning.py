@@ -102,17 +102,20 @@ class Replanner:
         self._times: list[float] = []  # measured replan latencies (s): warm-up and live
 
     def prime(self, doc: PlanDocument, time_limit_s: float = 10.0) -> None:
-        """Hand ``doc`` to the worker and replan it from its middle twice (discarded): warm-started
-        in its corridor (a tracking-error replan) and from the planner's own guess in a corridor
-        given anew (a corridor replan). The first solves of a process build what later ones reuse,
-        and their times, measured here under the machine's present load, set the automatic lead."""
+        """Hand ``doc`` to the worker and replan it from its middle three times (discarded): once to
+        build what later solves reuse, then from the planner's own guess in a corridor given anew
+        (a corridor replan) and warm-started in its corridor (a tracking-error replan), timed
+        under the machine's present load: those times set the automatic lead."""
         k = len(doc.samples.t) // 2
         corridor = [{"vertices": [list(v) for v in r.vertices]} for r in doc.corridor]
-        for how, tables in (("warm", None), ("in a corridor given anew", corridor)):
+        # the first solve of the process builds what the later ones reuse (not timed: a live
+        # replan never pays it); then one of each kind, timed
+        for how, tables, timed in (("first", None, False), ("in a corridor given anew", corridor, True), ("warm", None, True)):
             t0 = time.monotonic()
             try:
                 self.submit(doc, k, None, tables, time_limit_s).result(timeout=time_limit_s + 30.0)
-                self.observe(time.monotonic() - t0)
+                if timed:
+                    self.observe(time.monotonic() - t0)
             except Exception as exc:  # a plan that cannot be replanned from there still streams
                 log.info("replanner warm-up (%s) on plan %s: %s", how, doc.id, exc)
         log.info("replanner warm-up on plan %s: %s", doc.id, ", ".join(f"{t:.2f} s" for t in self._times) or "no solve")

@@ -143,6 +143,7 @@ class _Run:
     late_since: float | None = None
     brake_by: int | None = None  # tick of the current plan by which braking must begin (a corridor exit)
     stop_reason: str = ""  # why it brakes
+    exit_corridor: list | None = None  # the update's regions a replan before braking is tried in (again while time is left)
     notes: list[str] = field(default_factory=list)
 
 
@@ -189,6 +190,7 @@ class Streamer:
         if self.settings.preflight is not None:
             report = preflight(self.session, self.document, self.settings.preflight)
             log.info("plan %s: pre-flight passed: %s", self.plan_id, report.summary())
+            self.watch.earlier_aborts(report.aborts_in_force)
         watcher, done = None, threading.Event()
         if stop_event is not None:
             watcher = threading.Thread(target=self._watch_stop, args=(stop_event, done), daemon=True, name="atugv-stream-stop")
@@ -307,6 +309,8 @@ class Streamer:
                 switched = self._take_switch(j, run)
                 if switched is not None:
                     sched, clock, j, tick_t = switched, PlanTiming(switched), 0, 0.0
+                elif run.exit_corridor is not None and self._replans.in_flight is None:
+                    self._try_corridor_replan(j, run)  # the last try failed or was late: again while time is left
             verdict = self._guard.poll(self.document, self._sample_executing(clock.tau)) if self._guard is not None else None
             if verdict is not None:
                 stop = self._on_verdict(verdict, clock, j, run)
@@ -315,6 +319,10 @@ class Streamer:
             if run.brake_by is not None and j >= run.brake_by and not isinstance(clock, BrakingTiming):
                 log.warning("plan %s: braking to rest at tick %d: %s", sched.plan_id, j, run.stop_reason)
                 clock = BrakingTiming(sched, clock.tau, clock.s, self._a_max)
+                run.exit_corridor = None
+                if self._replans.in_flight is not None:  # too late for it now
+                    self._replans.in_flight.future.cancel()
+                    self._finish(self._replans.in_flight, "late", time.monotonic(), "the vehicle had to start braking")
             p, v, a, k = sample_at(sched.t, sched.p, sched.v, sched.a, clock.tau)
             last = clock.at_end()
             if time.monotonic() > run.mono_start + tick_t:  # its t_exec has passed: never send late
@@ -431,25 +439,37 @@ class Streamer:
             log.warning("plan %s: corridor update refused for replanning: %s (atugv stream --replan-allow-wider to accept it)",
                         self.plan_id, verdict.beyond)
             return False
-        lead_ticks = math.ceil(self._replan_lead_s() * self.schedule.rate_hz)
-        k_switch = min(j + lead_ticks, brake_by)
-        budget = (k_switch - j) * self.schedule.period - 2 * self.lead - 0.05
         if st.in_flight is not None:
             st.in_flight.future.cancel()
             self._finish(st.in_flight, "failed", time.monotonic(), "superseded by a corridor update")
+        run.exit_corridor = verdict.update.tables()
+        return self._try_corridor_replan(j, run)
+
+    def _try_corridor_replan(self, j: int, run: _Run) -> bool:
+        """Submit a replan in ``run.exit_corridor`` switching as early as the solve allows (the
+        vehicle is then farthest from the exit; ``--replan-lead`` is for tracking-error replans)
+        and no later than ``run.brake_by``; when that leaves less time than a replan takes here,
+        give up (the vehicle brakes at ``brake_by``). Whether one was submitted."""
+        assert self._replanner is not None and run.brake_by is not None and run.exit_corridor is not None
+        lead_ticks = math.ceil(self._replan_lead_s(auto_only=True) * self.schedule.rate_hz)
+        k_switch = min(j + lead_ticks, run.brake_by)
+        budget = (k_switch - j) * self.schedule.period - 2 * self.lead - 0.05
         if budget < self._replanner.expected_s():
             self._record(Attempt("new corridor", self.plan_id, k_switch, time.monotonic(), done_future(), "failed",
                                  message=f"{budget:.2f} s before braking must begin, a replan takes "
                                          f"{self._replanner.expected_s():.2f} s here"))
+            run.exit_corridor = None
             return False
-        self._submit("new corridor", j, k_switch, None, verdict.update.tables(), budget)
+        self._submit("new corridor", j, k_switch, None, run.exit_corridor, budget)
         return True
 
-    def _replan_lead_s(self) -> float:
+    def _replan_lead_s(self, auto_only: bool = False) -> float:
+        """How far ahead (s) a replan switches: ``lead_factor`` x what a replan takes here plus
+        the transfer, at least 0.5 s, and at least ``--replan-lead`` unless ``auto_only``."""
         rs = self.settings.replan
         assert rs is not None and self._replanner is not None
-        auto = rs.lead_factor * self._replanner.expected_s() + 2 * self.lead + 0.1
-        return max(rs.lead_s if rs.lead_s is not None else 0.5, auto)
+        auto = max(0.5, rs.lead_factor * self._replanner.expected_s() + 2 * self.lead + 0.1)
+        return auto if auto_only or rs.lead_s is None else max(rs.lead_s, auto)
 
     # ---- replanning (runtime.streaming.replanning) ----------------------------------------------------
     def _maybe_replan(self, k: int, mocap: Any, run: _Run) -> None:
@@ -508,10 +528,10 @@ class Streamer:
             if self._plan_share is not None:
                 self._plan_share.offer(doc.id, body)  # served before its switch arm goes out
             attempt.latency_s = time.monotonic() - attempt.submitted
-            if self._replanner is not None:
-                self._replanner.observe(attempt.latency_s)
         except Exception as exc:  # typed errors of the planner and the check, or the process died
             attempt.message = one_line(str(exc)) or type(exc).__name__
+        if self._replanner is not None:  # a failure's time too: one that ran out of time says a replan takes longer here
+            self._replanner.observe(time.monotonic() - attempt.submitted)
         attempt.ready.set()
 
     def _take_switch(self, k: int, run: _Run) -> Schedule | None:
@@ -548,7 +568,7 @@ class Streamer:
         self.watch.armed(arm, first=False)  # before it goes out: hearing our own switch is not a preemption
         self.document, self.schedule = doc, sched
         run.arm_pub.put(arm.to_bytes())
-        run.brake_by = None
+        run.brake_by = run.exit_corridor = None
         self._finish(a, "switched", now, "")
         log.info("plan %s: switched to plan %s at tick %d", old, sched.plan_id, k)
         return sched

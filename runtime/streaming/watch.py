@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,6 +59,9 @@ class StreamWatch:
         self._armed: Arm | None = None
         self._armed_wall = float("inf")  # UNIX s of our first Arm: states before it are of another run
         self._own_aborts: set[str] = set()  # ids of the aborts this streamer sent
+        # ids of aborts in force before our arm: a state still naming one after it is stale
+        # (sent before the agent heard our arm), never a new abort
+        self._earlier_aborts: set[str] = set()
         self._gateway_acked = False
         self._errors: dict[int, tuple[float, float]] = {}  # cell -> (monotonic receive time, error m)
         self._corridor: HeardCorridor | None = None
@@ -70,6 +74,11 @@ class StreamWatch:
             self._armed = arm
             if first:
                 self._armed_wall = time.time()
+
+    def earlier_aborts(self, abort_ids: Iterable[str]) -> None:
+        """Aborts in force before our arm (pre-flight heard them)."""
+        with self._lock:
+            self._earlier_aborts.update(abort_ids)
 
     def sending_abort(self, abort_id: str) -> None:
         with self._lock:
@@ -147,10 +156,12 @@ class StreamWatch:
             return
         with self._lock:
             armed = self._armed
+            if armed is None and st.abort_id is not None:
+                self._earlier_aborts.add(st.abort_id)
             if armed is None or st.plan_id != armed.plan_id:
                 return
             if (st.mode is Mode.ABORTED and st.t > self._armed_wall and st.abort_id not in self._own_aborts
-                    and self._operator_abort is None):
+                    and st.abort_id not in self._earlier_aborts and self._operator_abort is None):
                 # an agent obeyed an Abort we did not send (an operator's; in a peer mesh it may
                 # reach the agents and not us): stop as for that Abort
                 self._operator_abort = Abort(st.abort_reason or "", st.abort_id or "")
@@ -172,8 +183,12 @@ class StreamWatch:
             return
         with self._lock:
             armed = self._armed
+            if armed is None and st.abort_id is not None:
+                self._earlier_aborts.add(st.abort_id)
             if armed is None or not self.needs_gateway or self._lost is not None:
                 return
+            if st.abort_id is not None and st.abort_id in self._earlier_aborts and not self._gateway_acked:
+                return  # a status sent before the gateway heard our arm
             ours = isinstance(st.plan_id, str) and st.plan_id == armed.plan_id  # by id, never by the message's words
             if st.state in (GatewayState.ARMED, GatewayState.RUNNING) and ours:
                 self._gateway_acked = True  # later stop states are about this run
