@@ -14,7 +14,7 @@ from runtime.zenoh_bridge import add_zenoh_arguments
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from runtime.service.server import run_serve
+    from runtime.service.serve_cli import run_serve
 
     return run_serve(args)
 

@@ -114,7 +114,7 @@ def target_request(data: bytes) -> None:
     """Plan queries through the service's own validation (wire format, rate, request with its
     work bounds, vehicle names only): a ``BadInput`` or a valid query, never another error."""
     from planner.errors import BadInput
-    from runtime.service.server import validate_query
+    from runtime.service.intake import validate_query
 
     try:
         validate_query(data)
@@ -152,7 +152,7 @@ def target_inline_map(data: bytes) -> None:
 
     from planner.errors import AtugvError
     from planner.request.parse import request_from_table
-    from runtime.service.server import validate_query
+    from runtime.service.intake import validate_query
     from runtime.wire import PlanQuery
 
     request = {"vehicle": "four_cell", "start": {"d": [0.5, 0.5]}, "goal": {"d": [1.0, 0.5]},

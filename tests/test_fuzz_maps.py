@@ -77,7 +77,7 @@ def test_fuzz_map_files(tmp_path_factory, data, kind, edit):
 def test_fuzz_inline_maps(data, kind, edit_image):
     """An inline map through the service's callback check, then the worker's parse."""
     from planner.request.parse import request_from_table
-    from runtime.service.server import validate_query
+    from runtime.service.intake import validate_query
     from runtime.wire import PlanQuery
 
     image = data.draw(byte_edits(IMAGES[kind], max_edits=6)) if edit_image else IMAGES[kind]

@@ -104,14 +104,14 @@ def test_query_regression(case):
     from planner.api import Planner
     from planner.errors import AtugvError
     from planner.formats.schema import load_table_file
-    from runtime.service.server import validate_query
+    from runtime.service.intake import validate_query
     from runtime.wire import ErrorReply
 
     spec = json.loads(case.read_text())
     table = {**load_table_file(ROOT / "configs" / "scenarios" / f"{spec['base']}.toml"), **spec["set"]}
     with pytest.raises(AtugvError) as err:
-        query = validate_query(json.dumps(table).encode())  # what the service checks before queueing
-        Planner().plan(query.request, method="linear")
+        valid = validate_query(json.dumps(table).encode())  # what the service checks before queueing
+        Planner().plan(valid.request.parsed(), method="linear")  # what its worker does
     reply = ErrorReply.from_exception(err.value)
     assert reply.kind == spec["expect_kind"]
     assert "\n" not in reply.message and spec["expect"] in reply.message

@@ -28,7 +28,7 @@ from planner.maps.image import decode_levels
 from planner.maps.occupancy import load_map
 from planner.request.parse import request_from_table
 from planner.settings import BOUNDS
-from runtime.service.server import validate_query
+from runtime.service.intake import validate_query
 from runtime.wire import PlanQuery
 
 MAPS = ROOT / "configs" / "maps"
@@ -102,7 +102,7 @@ def test_a_maze_map_query_is_checked_without_decoding_it():
     payload = maze_query(data, client="attacker-1").to_bytes()
     assert len(payload) < 20_000
     parsed, peak = traced_peak(lambda: validate_query(payload, map_dir=MAPS))
-    assert isinstance(parsed, PlanQuery), parsed
+    assert isinstance(parsed.query, PlanQuery) and parsed.request.request is None, parsed  # the map left to the worker
     assert peak < 8 * len(payload) + (4 << 20), f"{peak / 1e6:.1f} MB traced"  # the payload's copies, never 4 M pixels
     # (the worker's parse decodes it and plans on it: tests/test_hardening_runtime.py)
 

@@ -33,7 +33,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("planner.batch",),
     ("planner.cli",),
     # runtime: the network and the control protocol, then the parties
-    ("runtime.keys", "runtime.priority"),
+    ("runtime.keys", "runtime.priority", "runtime.termination"),
     ("runtime.wire", "runtime.zenoh_bridge"),
     ("runtime.access_control", "runtime.client", "runtime.abort", "runtime.arming"),
     ("runtime.vehicle",),  # agents, their I/O profiles, the measured vehicle, homing

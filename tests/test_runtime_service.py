@@ -19,6 +19,7 @@ from conftest import scenario_table as table
 
 from planner.api import Planner
 from planner.errors import BadInput, Infeasible, SolverFailure
+from planner.request.parse import check_request_table
 from planner.verification.report import failed_checks
 from runtime import keys
 from runtime.client import fetch_plan_bytes, request_plan, request_plan_bytes, wait_for_service
@@ -347,9 +348,9 @@ def test_solve_job_serves_only_verified_plans(monkeypatch):
     checks = [{"name": "corridor", "passed": False}, {"name": "speed", "passed": True}, {"name": "overlap", "passed": False}]
     monkeypatch.setitem(_WORKER, "verify", lambda doc, request: _Report(False, checks))
     with pytest.raises(SolverFailure, match=r"failed verification: corridor; overlap$"):
-        solve_job(table("paper_simulation"), "linear", 50.0)
+        solve_job(check_request_table(table("paper_simulation")), "linear", 50.0)
     monkeypatch.setitem(_WORKER, "verify", lambda doc, request: _Report(True, checks[1:2]))
-    plan_id, payload = solve_job(table("paper_simulation"), "linear", 50.0)
+    plan_id, payload = solve_job(check_request_table(table("paper_simulation")), "linear", 50.0)
     doc = json.loads(payload)
     assert doc["id"] == plan_id and doc["verification"] == {"passed": True, "checks": checks[1:2]}
 

@@ -192,19 +192,37 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     )
 
 
-def check_request_table(table: Mapping[str, Any], *, allow_paths: bool = True, map_dir: Path | None = None) -> None:
-    """What ``request_from_table`` checks, in bounded work: a request with a map is checked up
-    to the map's header or its place in ``map_dir`` (``planner.maps.spec.check_map_spec``);
-    its decoding and the corridor search on it are left to ``request_from_table``."""
+@dataclass(frozen=True)
+class CheckedRequest:
+    """A request table checked in bounded work (``check_request_table``). ``request`` is the
+    parsed request, or None for a request with a map: its map is decoded and the corridor found
+    on it by ``parsed()`` (in the service, inside a worker's memory limit), the table's one parse."""
+
+    table: Mapping[str, Any]
+    request: PlanRequest | None
+    allow_paths: bool = True
+    map_dir: Path | None = None
+
+    def parsed(self) -> PlanRequest:
+        if self.request is not None:
+            return self.request
+        return request_from_table(self.table, allow_paths=self.allow_paths, map_dir=self.map_dir)
+
+
+def check_request_table(table: Mapping[str, Any], *, allow_paths: bool = True, map_dir: Path | None = None) -> CheckedRequest:
+    """What ``request_from_table`` checks, in bounded work: a request without a map is parsed
+    (and kept); one with a map is checked up to the map's header or its place in ``map_dir``
+    (``planner.maps.spec.check_map_spec``), its decoding and the corridor search left to
+    ``CheckedRequest.parsed``."""
     from planner.maps.spec import check_map_spec, map_spec
 
     if not (isinstance(table, Mapping) and table.get("map") is not None):
-        request_from_table(table, allow_paths=allow_paths, map_dir=map_dir)
-        return
+        return CheckedRequest(table, request_from_table(table, allow_paths=allow_paths, map_dir=map_dir), allow_paths, map_dir)
     rt, vehicle, _start, goal = _head(table, None, "request", allow_paths)
     _goal_d(goal)
     _start_rate(rt.start_velocity, vehicle)
     check_map_spec(map_spec(rt.map), allow_paths, map_dir)
+    return CheckedRequest(table, None, allow_paths, map_dir)
 
 
 def _goal_d(goal: Pose) -> tuple[float, float]:
@@ -253,5 +271,5 @@ def load_request(path: str | Path) -> PlanRequest:
     return request_from_table(load_table_file(path), base_dir=path.parent)
 
 
-__all__ = ["Objective", "Pose", "PlanRequest", "check_request_table", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS",
+__all__ = ["Objective", "Pose", "PlanRequest", "CheckedRequest", "check_request_table", "request_from_table", "load_request", "COORD_NAMES", "LIMIT_KEYS",
            "START_CURRENT", "MeasuredStartNeeded", "start_velocity_table", "start_pose", "wants_current_start", "with_start"]

@@ -24,7 +24,7 @@ def run_record(args: Any) -> int:
     from planner.documents.plan_document import read_plan
     from planner.errors import one_line
     from runtime.observe.runlog import RunLogger
-    from runtime.vehicle.agent import wait_for_termination
+    from runtime.termination import wait_for_termination
     from runtime.vehicle.ros2_profile import settings_from_args as ros2_settings_from_args
     from runtime.zenoh_bridge import observer_settings_from_args, open_session
 

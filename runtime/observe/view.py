@@ -156,7 +156,7 @@ class LiveView:
 def run_view(args: Any) -> int:
     """``atugv view [--host H] [--port P] [--plan PLAN.json] [--ros2 ...]``: serve until Ctrl-C/SIGTERM."""
     from planner.documents.plan_document import read_plan
-    from runtime.vehicle.agent import wait_for_termination
+    from runtime.termination import wait_for_termination
     from runtime.vehicle.ros2_profile import settings_from_args as ros2_settings_from_args
     from runtime.zenoh_bridge import observer_settings_from_args, open_session
 

@@ -38,8 +38,9 @@ from typing import Any
 from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure, one_line
 from runtime import keys
 from runtime.service.archive import ArchiveThread
+from runtime.service.intake import ValidQuery, payload_bytes, validate_query
 from runtime.service.worker import solve_job, worker_init, worker_pid
-from runtime.wire import ErrorReply, PlanQuery, dumps
+from runtime.wire import ErrorReply, dumps
 
 log = logging.getLogger("atugv.service")
 
@@ -112,7 +113,7 @@ class _Solve:
     """One plan query's solve across attempts (a resubmission after a pool kill)."""
 
     token: int
-    query: PlanQuery
+    query: ValidQuery
     outer: Future
     client_deadline: float | None = None  # UNIX s
     attempts: int = 0
@@ -332,7 +333,7 @@ class PlannerService:
 
         threading.Thread(target=run, name=f"atugv-starts-{pool.generation}", daemon=True).start()
 
-    def _solve(self, query: PlanQuery, client_deadline: float | None = None) -> Future:
+    def _solve(self, query: ValidQuery, client_deadline: float | None = None) -> Future:
         """Future of (plan id, plan bytes) for ``query``, under the solve-time limit."""
         solve = _Solve(0, query, Future(), client_deadline)
         self._attempt(solve)
@@ -431,7 +432,7 @@ class PlannerService:
         else:
             solve.outer.set_result(fut.result())
 
-    def _submit(self, query: PlanQuery, token: int | None = None, client_deadline: float | None = None) -> tuple[Future, "_Pool"]:
+    def _submit(self, valid: ValidQuery, token: int | None = None, client_deadline: float | None = None) -> tuple[Future, "_Pool"]:
         """Submit to the current pool; one retry on a fresh pool if it is already broken."""
         for attempt in (0, 1):
             with self._lock:
@@ -440,9 +441,9 @@ class PlannerService:
                 raise SolverFailure("planner service is shutting down")
             try:
                 # the planner answers by itself within 80 % of the limit; the kill is the backstop
-                fut = pool.executor.submit(solve_job, dict(query.request), query.method, query.rate_hz, token,
+                fut = pool.executor.submit(solve_job, valid.request, valid.query.method, valid.query.rate_hz, token,
                                            PLANNER_SHARE * self.settings.max_solve_s, client_deadline,
-                                           self.settings.max_reply_bytes, str(self.settings.maps_dir()))
+                                           self.settings.max_reply_bytes)
             except BrokenProcessPool:
                 self._replace_pool(pool.generation)
                 if attempt:
@@ -474,12 +475,13 @@ class PlannerService:
         job = self._keep(query, "plan query")
         outcome: Future = Future()
         try:
-            parsed = validate_query(_payload_bytes(query, self.settings.max_request_bytes), self._mocap, self._measure,
-                                    self.settings.maps_dir())
+            valid = validate_query(payload_bytes(query, self.settings.max_request_bytes), self._mocap, self._measure,
+                                   self.settings.maps_dir())
+            parsed = valid.query
             self._describe(job, f" client={one_line(parsed.client) or '-'} method={parsed.method}")
             self._admit(job, parsed.client)
             deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
-            solved = self._solve(parsed, deadline)
+            solved = self._solve(valid, deadline)
         except BaseException as exc:
             outcome.set_exception(exc)
             self._send_reply(job, keys.PLANNER_PLAN, outcome)
@@ -578,34 +580,6 @@ class PlannerService:
                 pass
 
 
-def validate_query(payload: bytes, mocap: Any = None, measure: Any = None, map_dir: Path | None = None) -> PlanQuery:
-    """A plan query as the service takes it, or the ``BadInput`` its reply names: the wire
-    format, the sample rate, and the request with its work bounds — a vehicle by name or inline
-    table only, never a path on this machine. ``start = "current"`` is replaced by the pose
-    fitted to the motion capture in ``mocap`` (a ``runtime.vehicle.measured_state.MocapCache``; without
-    one it is refused). Nothing is solved, and a map is only checked as far as bounded work
-    goes (``planner.request.parse.check_request_table``: its header, its place in ``map_dir``): it
-    is decoded and routed in a worker, under the queue, the client's share and the worker's
-    memory limit."""
-    import dataclasses
-
-    from planner.formats.bounds import check_rate
-    from planner.request.parse import check_request_table, wants_current_start
-
-    parsed = PlanQuery.from_bytes(payload)
-    check_rate(parsed.rate_hz, "rate_hz")
-    if mocap is not None and wants_current_start(parsed.request):
-        from runtime.vehicle.measured_state import MeasureSettings, resolve_current_start
-
-        request, fit = resolve_current_start(parsed.request, mocap, measure or MeasureSettings())
-        assert fit is not None
-        cell, res = fit.worst
-        log.info("start = current: fitted %s (worst cell %d at %.3f m)", fit.pose.to_dict(), cell, res)
-        parsed = dataclasses.replace(parsed, request=request)
-    check_request_table(parsed.request, allow_paths=False, map_dir=map_dir)
-    return parsed
-
-
 def _signal_name(code: int) -> str:
     if code < 0:
         try:
@@ -615,66 +589,10 @@ def _signal_name(code: int) -> str:
     return ""
 
 
-def _payload_bytes(query: Any, limit: int | None = None) -> bytes:
-    """The query payload; BadInput when empty or (before copying it) longer than ``limit``."""
-    if query.payload is None:
-        raise BadInput("request: the query payload must be a request (JSON); it is empty")
-    size = len(query.payload)
-    if limit is not None and size > limit:
-        raise BadInput(f"request: {size} bytes is more than the limit of {limit} bytes (atugv serve --max-request-bytes)")
-    return query.payload.to_bytes()
-
-
 def _json_encoding():
     import zenoh
 
     return zenoh.Encoding.APPLICATION_JSON
 
 
-# ---------------------------------------------------------------------------------------------
-# CLI.
-
-
-def wait_for_termination(stop: threading.Event) -> None:
-    """Block until SIGTERM or Ctrl-C (SIGINT) sets ``stop`` (main thread only)."""
-    import signal
-
-    def handler(signum: int, frame: Any) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-
-
-def run_serve(args: Any) -> int:
-    """``atugv serve [--archive PATH.sqlite] [--workers N] [--max-request-bytes N]
-    [--max-solve-s S]``: serve until SIGTERM/Ctrl-C."""
-    import sys
-
-    from runtime.zenoh_bridge import open_session, settings_from_args
-
-    d = ServiceSettings()
-    settings = ServiceSettings(
-        archive=args.archive or d.archive, workers=args.workers,
-        **{name: getattr(args, name, getattr(d, name)) for name in (
-            "max_request_bytes", "max_solve_s", "max_queue", "max_per_client", "max_reply_bytes", "worker_memory_mb",
-            "worker_nice", "archive_max_rows", "archive_max_bytes", "maps")},
-    )
-    zsettings = settings_from_args(args)
-    stop = threading.Event()
-    with open_session(zsettings) as session:
-        with PlannerService(session, settings) as service:
-            print(f"atugv serve: ready ({settings.workers} workers, archive {settings.archive}, "
-                  f"max request {settings.max_request_bytes} bytes, max solve {settings.max_solve_s:g} s, "
-                  f"pids {sorted(service.worker_pids)})", file=sys.stderr, flush=True)
-            wait_for_termination(stop)
-    print("atugv serve: stopped", file=sys.stderr, flush=True)
-    return 0
-
-
-__all__ = ["run_serve", "wait_for_termination", "PlannerService", "ServiceSettings", "validate_query", "DEFAULT_ARCHIVE"]
+__all__ = ["PlannerService", "ServiceSettings", "DEFAULT_ARCHIVE"]

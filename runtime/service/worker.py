@@ -9,10 +9,10 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from planner.errors import Abandoned, Infeasible, SolverFailure
+from planner.request.parse import CheckedRequest
 from planner.verification.report import failed_checks
 from runtime.wire import dumps
 
@@ -71,9 +71,9 @@ def worker_pid() -> int:
     return os.getpid()
 
 
-def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: int | None = None,
+def solve_job(request: CheckedRequest, method: str, rate_hz: float, token: int | None = None,
               time_limit_s: float | None = None, client_deadline: float | None = None,
-              max_reply_bytes: int | None = None, map_dir: str | None = None) -> tuple[str, bytes]:
+              max_reply_bytes: int | None = None) -> tuple[str, bytes]:
     """Plan, verify and encode one request (in a worker). Returns (plan id, plan JSON bytes).
     Raises the planner's typed errors; a plan that is not optimal or fails verification is a
     ``SolverFailure`` (or ``Infeasible``) naming why. With a ``token``, first reports
@@ -83,7 +83,6 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
     planner gets no more than what is left. A vehicle is a shipped name or an inline table here,
     never a path on this machine."""
     from planner.documents.plan_file import PlanStatus
-    from planner.request.parse import request_from_table
     from planner.verification import verify_document
 
     started = _WORKER.get("started")
@@ -97,7 +96,7 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
 
     planner = _WORKER["planner"]
     try:  # the map (decoding, route, regions) is parsed here, in the worker, under its memory limit
-        parsed = request_from_table(request, allow_paths=False, map_dir=None if map_dir is None else Path(map_dir))
+        parsed = request.parsed()
         result = planner.plan(parsed, method=method, rate_hz=rate_hz, time_limit_s=time_limit_s)
     except MemoryError:
         raise SolverFailure(f"the planner worker ran out of memory ({_WORKER.get('memory_mb') or 'no'} MB limit, "
@@ -107,8 +106,7 @@ def solve_job(request: Mapping[str, Any], method: str, rate_hz: float, token: in
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:
         raise SolverFailure(f"plan status {result.status.value}: {result.message}")
     doc = result.plan
-    # checked against the request as the querier sent it, parsed here once (the planner checked it
-    # against its own copy; a map named in it is only read from the service's maps folder)
+    # checked against the request as the querier sent it (the planner checked it against its own copy)
     report = (_WORKER.get("verify") or verify_document)(doc, parsed)
     doc["verification"] = report.to_dict()
     if not report.passed:

@@ -43,7 +43,8 @@ from planner.request.parse import PlanRequest, load_request
 from runtime import keys
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
-from runtime.vehicle.agent import decode_sim_command, encode_mocap_pose, wait_for_termination
+from runtime.termination import wait_for_termination
+from runtime.vehicle.agent import decode_sim_command, encode_mocap_pose
 from runtime.vehicle.ros2_profile import POSE_STAMPED, TWIST, Ros2Publisher, Ros2Settings, decode_twist, encode_pose_stamped
 from runtime.wire import ElbowSetpoints, ElbowState
 

@@ -41,7 +41,6 @@ import bisect
 import dataclasses
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -53,6 +52,7 @@ from planner.model.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.abort import LatchKeeper
 from runtime.arming import ArmDecision, PlanFollowing
+from runtime.termination import wait_for_termination
 from runtime.vehicle.ros2_profile import PoseMeasurement, Ros2Profile, Ros2Settings
 from runtime.wire import Abort, AgentState, Arm, CellSetpoint, MocapPose, Mode, SimCommand
 
@@ -521,21 +521,6 @@ class RobotAgent:
 
 
 # CLI ----------------------------------------------------------------------------------------
-def wait_for_termination(stop: threading.Event) -> None:
-    """Block the main thread until SIGTERM, SIGINT (Ctrl-C) or ``stop`` is set."""
-
-    def handler(signum: int, frame: Any) -> None:
-        stop.set()
-
-    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
-
-
 def run_agent(args: Any) -> int:
     """``atugv agent --cell ID [--vehicle NAME] [--profile native|ros2] [--namespace NS]
     [--ros2-keys bridge|rmw_zenoh] [--alpha 1/s]``: run one agent until SIGTERM/Ctrl-C."""
@@ -568,5 +553,5 @@ def run_agent(args: Any) -> int:
 __all__ = [
     "AgentSettings", "AgentState", "Command", "Mode", "NativeProfile", "PROFILES", "RobotAgent", "Tracker",
     "decode_mocap_pose", "decode_sim_command", "encode_mocap_pose", "encode_sim_command", "make_profile",
-    "run_agent", "saturate", "wait_for_termination",
+    "run_agent", "saturate",
 ]
