@@ -28,7 +28,7 @@ class Planner:
 
     def __init__(self, settings: Any = None) -> None:
         from planner.settings import PlannerSettings
-        from planner.solvers.nlp import SolverCache
+        from planner.solvers.nlp_solve import SolverCache
 
         self._nlp_cache = SolverCache()
         self.settings = settings or PlannerSettings()

@@ -1,8 +1,10 @@
 """The planning problem apart from any transcription: its structure and its numbers.
 
-``GoalMask`` says which goal coordinates are given; ``ProblemData`` holds the numbers of one
-request in the form every transcription uses (start channels, goal values, corridor
-half-planes, clearance, duration).
+``GoalMask`` says which goal coordinates are given; ``OcpStructure`` is what a transcription
+built once depends on (phases with their region edge counts, goal mask, objective);
+``ProblemData`` holds the numbers of one request in the form every transcription uses (start
+channels, goal values, corridor half-planes, clearance, duration). The convex (SOCP) and the
+IPOPT transcription both read these and restate nothing.
 """
 
 from __future__ import annotations
@@ -44,6 +46,20 @@ class GoalMask:
     @property
     def complete(self) -> bool:
         return self.shape_fixed and self.sigma_r and self.translation
+
+
+@dataclass(frozen=True)
+class OcpStructure:
+    """The problem's structure: one phase per corridor region (``region_edges``: its edge
+    count), the goal mask and the objective. Hashable: a built solver is cached by it."""
+
+    region_edges: tuple[int, ...]
+    mask: GoalMask
+    objective: Objective
+
+    @property
+    def phases(self) -> int:
+        return len(self.region_edges)
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,3 +105,7 @@ class ProblemData:
     @property
     def phases(self) -> int:
         return len(self.halfplanes)
+
+    @property
+    def structure(self) -> OcpStructure:
+        return OcpStructure(tuple(len(offsets) for _normals, offsets in self.halfplanes), self.mask, self.objective)

@@ -18,7 +18,7 @@ from conftest import scenario_table as table
 
 import atugv_cli
 from planner.errors import BadInput
-from planner.solvers.nlp import SolverCache
+from planner.solvers.nlp_solve import SolverCache
 from runtime import keys
 from runtime.client import request_plan, wait_for_service
 from runtime.service.server import PlannerService, ServiceSettings

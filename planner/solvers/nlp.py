@@ -21,24 +21,18 @@ Per segment the motion is an exact cubic, so
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
-from enum import Enum
-from itertools import pairwise
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
 
-from planner.model.kinematics import Mat2, q_matrix
-from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
-from planner.ocp import GoalMask
+from planner.ocp import OcpStructure, ProblemData
 from planner.request.parse import Objective, PlanRequest
 from planner.settings import NlpSettings
 from planner.solvers import nlp_constraints as C
-from planner.solvers.guess import waypoints
 from planner.solvers.layout import VectorLayout
+from planner.solvers.nlp_guess import N_STATE, default_guess
 from planner.threads import single_threaded
-
-N_STATE = 18  # channels, their rates and accelerations
 
 
 def DeadlineCallback(nx: int, ng: int, npar: int) -> Any:
@@ -84,27 +78,28 @@ def DeadlineCallback(nx: int, ng: int, npar: int) -> Any:
 
 @dataclass(frozen=True)
 class NlpProblem:
-    """The structure of one planning problem: what a cached solver depends on."""
+    """What a built IPOPT solver depends on: the vehicle, its limits, the problem's structure
+    (``planner.ocp.OcpStructure``) and the transcription's settings."""
 
     vehicle_key: str
     vehicle: Any = field(compare=False, hash=False)
     limits: tuple[float, ...]
-    region_edges: tuple[int, ...]
-    goal: GoalMask
-    objective: Objective
+    structure: OcpStructure
     settings: NlpSettings
 
     @property
     def phases(self) -> int:
-        return len(self.region_edges)
+        return self.structure.phases
+
+    @staticmethod
+    def of(request: PlanRequest, data: ProblemData, settings: NlpSettings) -> "NlpProblem":
+        v = request.vehicle
+        key = repr((v.cell_radius, [(c.id, c.neighbors, c.arm_lengths, c.reference, c.powered) for c in v.cells]))
+        return NlpProblem(key, v, tuple(v.limits.to_dict().values()), data.structure, settings)
 
     @staticmethod
     def from_request(request: PlanRequest, settings: NlpSettings) -> "NlpProblem":
-        v = request.vehicle
-        key = repr((v.cell_radius, [(c.id, c.neighbors, c.arm_lengths, c.reference, c.powered) for c in v.cells]))
-        mask = GoalMask.of(request)
-        limits = tuple(v.limits.to_dict().values())
-        return NlpProblem(key, v, limits, tuple(len(r.vertices) for r in request.corridor), mask, request.objective, settings)
+        return NlpProblem.of(request, ProblemData.of(request), settings)
 
 
 @dataclass(frozen=True)
@@ -141,6 +136,47 @@ class PiecewiseJerk:
         )
 
 
+class _Rows:
+    """The NLP's constraint rows as they are added: expressions, bounds, named blocks."""
+
+    def __init__(self, disabled: tuple[str, ...] | frozenset[str]) -> None:
+        self.g: list[Any] = []
+        self.lbg: list[float] = []
+        self.ubg: list[float] = []
+        self.blocks: list[ConstraintBlock] = []
+        self._disabled = disabled
+        self._n = 0
+
+    def add(self, name: str, exprs: list[Any], lo: Any, hi: Any) -> None:
+        import casadi as ca
+
+        ex = ca.vertcat(*exprs)
+        m = int(ex.numel())
+        self.g.append(ex)
+        self.lbg.extend(np.broadcast_to(np.asarray(lo, float), (m,)).tolist())
+        self.ubg.extend(np.broadcast_to(np.asarray(hi, float), (m,)).tolist())
+        self.blocks.append(ConstraintBlock(name, self._n, self._n + m))
+        self._n += m
+
+    def add_c(self, con: C.Constraint, x: Any, xd: Any = None, params: Any = None, tag: str = "") -> None:
+        if con.name.split("[")[0] in self._disabled:
+            return
+        self.add(con.name + tag, con(x, xd, params), con.lower, con.upper)
+
+
+@dataclass(frozen=True)
+class _Families:
+    strain: Any
+    strain_inner: Any
+    speed: Any
+    accel: Any
+    elbow: Any
+    rate: Any
+    regions: list[Any]
+    goal: Any
+    goal_sign: Any
+
+
 class NlpTranscription:
     """The NLP of one ``NlpProblem`` with its solver, built once and reused."""
 
@@ -149,21 +185,17 @@ class NlpTranscription:
 
         t0 = time.perf_counter()
         self.problem = problem
-        s = problem.settings
-        v = problem.vehicle
-        lim = v.limits
-        P, N = problem.phases, s.segments_per_phase
-        K = P * N
+        P, N = problem.phases, problem.settings.segments_per_phase
         # Per phase p: N segments in normalized time sigma in [0, 1] (step 1/N); states are the
         # channels and their first two sigma-derivatives, so the dynamics are linear and the
         # phase duration T_p enters only the limits (physical rate = x' / T_p, x'' / T_p^2).
         # Decision variables are scaled by nominal phase durations Tn (parameters, from the
         # initial guess) so that all are of the order of physical values: x' = Tn xh',
         # x'' = Tn^2 xh'', j = Tn^3 jh, T = Tn tau.
-        self.w_layout = VectorLayout.of(("Xh", N_STATE, P * (N + 1)), ("Jh", 6, K), ("tau", P))
+        self.w_layout = VectorLayout.of(("Xh", N_STATE, P * (N + 1)), ("Jh", 6, P * N), ("tau", P))
         self.p_layout = VectorLayout.of(
             ("start", 6), ("goal", 7), ("duration", 1), ("tnom", P),
-            *[(f"region{p}", 3 * e) for p, e in enumerate(problem.region_edges)],
+            *[(f"region{p}", 3 * e) for p, e in enumerate(problem.structure.region_edges)],
         )
         w = ca.SX.sym("w", self.w_layout.size)
         par = ca.SX.sym("p", self.p_layout.size)
@@ -175,62 +207,59 @@ class NlpTranscription:
             ca.vertcat(dv["Xh"][0:6, c], dv["Xh"][6:12, c] * tnom[c // (N + 1)], dv["Xh"][12:18, c] * tnom[c // (N + 1)] ** 2)
             for c in range(P * (N + 1))
         ])
-        J = ca.horzcat(*[dv["Jh"][:, k] * tnom[k // N] ** 3 for k in range(K)])
+        J = ca.horzcat(*[dv["Jh"][:, k] * tnom[k // N] ** 3 for k in range(P * N)])
+        rows = _Rows(problem.settings.disabled)
+        self._constraints(rows, X, J, T, pv)
+        f = self._objective(rows, dv["Jh"], X, T, pv)
+        gg = ca.vertcat(*rows.g)
+        self.lbg, self.ubg = np.array(rows.lbg), np.array(rows.ubg)
+        self.blocks = rows.blocks
+        self._deadline = DeadlineCallback(self.w_layout.size, int(gg.numel()), self.p_layout.size)
+        self.solver = ca.nlpsol("atugv_ocp", "ipopt", {"x": w, "p": par, "f": f, "g": gg}, self._options())
+        self.tnom_slice = self.p_layout.slice("tnom")
+        self.build_time_s = time.perf_counter() - t0
 
+    def _families(self) -> _Families:
+        """The constraint families of ``planner.ocp``'s problem as this transcription imposes them
+        (the limits with its margins)."""
+        problem, s = self.problem, self.problem.settings
+        v, lim = problem.vehicle, problem.vehicle.limits
         refs = v.boundary_reference
-        safety = s.limit_safety
-        strain = C.strain_bounds(v.lambda_min * (1 + s.strain_margin), lim.lambda_max, s.strain_smoothing)
-        # inside the trajectory the upper bound gets the margin too; the first and last segment
-        # keep the plain bound, since start and goal may sit on it (lambda = lambda_max = 1)
-        strain_inner = C.strain_bounds(
-            v.lambda_min * (1 + s.strain_margin), lim.lambda_max * (1 - s.strain_margin), s.strain_smoothing
+        lam_min = v.lambda_min * (1 + s.strain_margin)
+        gm = problem.structure.mask
+        return _Families(
+            strain=C.strain_bounds(lam_min, lim.lambda_max, s.strain_smoothing),
+            # inside the trajectory the upper bound gets the margin too; the first and last segment
+            # keep the plain bound, since start and goal may sit on it (lambda = lambda_max = 1)
+            strain_inner=C.strain_bounds(lam_min, lim.lambda_max * (1 - s.strain_margin), s.strain_smoothing),
+            speed=C.cell_speed(lim.v_max * s.limit_safety, refs),
+            accel=C.cell_acceleration(lim.a_max * s.limit_safety, refs),
+            elbow=C.elbow_angle_limits(v, lim.elbow_min * (1 + s.strain_margin), lim.elbow_max * (1 - s.strain_margin),
+                                       v.lambda_min, lim.lambda_max),
+            rate=C.elbow_rate_limits(v, lim.elbow_rate_max * s.rate_safety, lim.elbow_max, lim.lambda_max, s.exact_rate_directions),
+            regions=[C.corridor_region(p, e, v.cell_radius + lim.clearance, refs) for p, e in enumerate(problem.structure.region_edges)],
+            goal=C.goal_conditions(gm.lambdas, gm.sigma_r, gm.sigma_d, gm.translation, gm.isotropic),
+            goal_sign=C.goal_orientation_sign(gm.sigma_r, gm.lambdas),
         )
-        speed = C.cell_speed(lim.v_max * safety, refs)
-        accel = C.cell_acceleration(lim.a_max * safety, refs)
-        elbow = C.elbow_angle_limits(
-            v, lim.elbow_min * (1 + s.strain_margin), lim.elbow_max * (1 - s.strain_margin), v.lambda_min, lim.lambda_max
-        )
-        rate = C.elbow_rate_limits(v, lim.elbow_rate_max * s.rate_safety, lim.elbow_max, lim.lambda_max, s.exact_rate_directions)
-        regions = [C.corridor_region(p, e, v.cell_radius + lim.clearance, refs) for p, e in enumerate(problem.region_edges)]
-        gm = problem.goal
-        goal = C.goal_conditions(gm.lambdas, gm.sigma_r, gm.sigma_d, gm.translation, gm.isotropic)
-        goal_sign = C.goal_orientation_sign(problem.goal.sigma_r, problem.goal.lambdas)
-        checkpoint = [c for c in (strain, elbow, rate) if c is not None]
 
-        g: list[Any] = []
-        lbg: list[Any] = []
-        ubg: list[Any] = []
-        blocks: list[Any] = []
-
-        def add(name: str, exprs: list[Any], lo: Any, hi: Any) -> None:
-            n0 = sum(int(e.numel()) for e in g)
-            ex = ca.vertcat(*exprs)
-            g.append(ex)
-            lbg.extend(np.broadcast_to(np.asarray(lo, float), (ex.numel(),)).tolist())
-            ubg.extend(np.broadcast_to(np.asarray(hi, float), (ex.numel(),)).tolist())
-            blocks.append(ConstraintBlock(name, n0, n0 + int(ex.numel())))
-
-        def add_c(con: C.Constraint, x: Any, xd: Any = None, params: Any = None, tag: str = "") -> None:
-            if con.name.split("[")[0] in s.disabled:
-                return
-            add(con.name + tag, con(x, xd, params), con.lower, con.upper)
-
+    def _constraints(self, rows: "_Rows", X: Any, J: Any, T: Any, pv: Mapping[str, Any]) -> None:
+        """Start, phase continuity, dynamics, corridor, speed, acceleration, the nonlinear
+        limits at segment midpoints and knots, goal: rows of the NLP's g vector."""
+        fam = self._families()
+        P, N = self.problem.phases, self.problem.settings.segments_per_phase
+        K = P * N
+        checkpoint = [c for c in (fam.strain, fam.elbow, fam.rate) if c is not None]
         ds = 1.0 / N
         col = lambda p, n: p * (N + 1) + n  # noqa: E731  column of knot n of phase p
-        add("start", [X[0:6, 0] - pv["start"], X[6:18, 0]], 0.0, 0.0)
+        rows.add("start", [X[0:6, 0] - pv["start"], X[6:18, 0]], 0.0, 0.0)
         for p in range(P):
-            Tp = T[p]
-            region = regions[p]
-            rp = pv[f"region{p}"]
+            Tp, region, rp = T[p], fam.regions[p], pv[f"region{p}"]
             if p > 0:
                 a, b, Tq = col(p - 1, N), col(p, 0), T[p - 1]
-                add(
-                    f"phase_continuity {p}",
-                    [X[0:6, b] - X[0:6, a], X[6:12, b] / Tp - X[6:12, a] / Tq, X[12:18, b] / Tp**2 - X[12:18, a] / Tq**2],
-                    0.0,
-                    0.0,
-                )
-                add_c(region, X[0:6, b], params=rp, tag=f" phase {p} start")
+                rows.add(f"phase_continuity {p}",
+                         [X[0:6, b] - X[0:6, a], X[6:12, b] / Tp - X[6:12, a] / Tq, X[12:18, b] / Tp**2 - X[12:18, a] / Tq**2],
+                         0.0, 0.0)
+                rows.add_c(region, X[0:6, b], params=rp, tag=f" phase {p} start")
             for n in range(N):
                 k = p * N + n
                 c0, c1 = col(p, n), col(p, n + 1)
@@ -239,73 +268,78 @@ class NlpTranscription:
                 x1 = x + xd * ds + xdd * ds**2 / 2 + j * ds**3 / 6
                 v1 = xd + xdd * ds + j * ds**2 / 2
                 a1 = xdd + j * ds
-                add("dynamics", [X[0:6, c1] - x1, X[6:12, c1] - v1, X[12:18, c1] - a1], 0.0, 0.0)
+                rows.add("dynamics", [X[0:6, c1] - x1, X[6:12, c1] - v1, X[12:18, c1] - a1], 0.0, 0.0)
                 # Bernstein control points of the cubic position and the quadratic velocity.
                 # (the first two control points of the first segment are the start itself, at rest:
                 # checked before solving, without the clearance)
                 hull = [x + xd * ds / 3, x + 2 * xd * ds / 3 + xdd * ds**2 / 6] if k > 0 else []
                 for pt in hull + [X[0:6, c1]]:
-                    add_c(region, pt, params=rp, tag=f" segment {k}")
+                    rows.add_c(region, pt, params=rp, tag=f" segment {k}")
                 # Points that the start and goal equalities fix at rest are left out: a
                 # constraint whose gradient vanishes there only hurts the solver.
                 vel_points = [xd + xdd * ds / 2] if k > 0 else []
                 if k + 1 < K:
                     vel_points.append(X[6:12, c1])
                 for vel in vel_points:
-                    add_c(speed, vel / Tp, tag=f" segment {k}")
+                    rows.add_c(fam.speed, vel / Tp, tag=f" segment {k}")
                 if k + 1 < K:
-                    add_c(accel, X[12:18, c1] / Tp**2, tag=f" knot {k + 1}")
+                    rows.add_c(fam.accel, X[12:18, c1] / Tp**2, tag=f" knot {k + 1}")
                 xm = x + xd * ds / 2 + xdd * ds**2 / 8 + j * ds**3 / 48
                 vm = xd + xdd * ds / 2 + j * ds**2 / 8
                 final = k + 1 == K
                 edge = k == 0 or k >= K - 2
                 for con in checkpoint:
-                    if con is strain and not edge:
-                        con = strain_inner
-                    add_c(con, xm, vm / Tp, tag=f" segment {k}")
-                    if not (final and con is strain and problem.goal.lambdas):
-                        add_c(con, X[0:6, c1], X[6:12, c1] / Tp, tag=f" knot {k + 1}")
+                    if con is fam.strain and not edge:
+                        con = fam.strain_inner
+                    rows.add_c(con, xm, vm / Tp, tag=f" segment {k}")
+                    if not (final and con is fam.strain and self.problem.structure.mask.lambdas):
+                        rows.add_c(con, X[0:6, c1], X[6:12, c1] / Tp, tag=f" knot {k + 1}")
         last = col(P - 1, N)
-        add_c(goal, X[0:6, last], params=pv["goal"])
-        if goal_sign is not None:
-            add_c(goal_sign, X[0:6, last], params=pv["goal"])
-        add("goal_rest", [X[6:18, last]], 0.0, 0.0)
+        rows.add_c(fam.goal, X[0:6, last], params=pv["goal"])
+        if fam.goal_sign is not None:
+            rows.add_c(fam.goal_sign, X[0:6, last], params=pv["goal"])
+        rows.add("goal_rest", [X[6:18, last]], 0.0, 0.0)
 
-        jerk_sq = sum(ca.sumsqr(dv["Jh"][:, k]) for k in range(K)) * ds  # ~ physical jerk^2
-        if problem.objective is Objective.TIME:
+    def _objective(self, rows: "_Rows", Jh: Any, X: Any, T: Any, pv: Mapping[str, Any]) -> Any:
+        """Minimum time (with small jerk and phase-split terms) or minimum effort over the
+        requested duration (a row of ``rows``)."""
+        import casadi as ca
+
+        s = self.problem.settings
+        P, N = self.problem.phases, s.segments_per_phase
+        ds = 1.0 / N
+        jerk_sq = sum(ca.sumsqr(Jh[:, k]) for k in range(P * N)) * ds  # ~ physical jerk^2
+        if self.problem.structure.objective is Objective.TIME:
             # the split between phases is not unique where consecutive regions overlap widely: a
             # small quadratic term on the phase durations makes the optimum isolated
-            f = ca.sum1(T) + s.jerk_weight * jerk_sq + s.phase_weight * ca.sumsqr(T)
-        else:
-            add("duration", [ca.sum1(T) - pv["duration"]], 0.0, 0.0)
-            # integral of the summed squared accelerations of all cells, exact for the linear
-            # acceleration of each segment: sum_i |A_i|^2 = tr(C S C^T) with S the second
-            # moments of [a_i, 1] and C the channel accelerations per axis.
-            S = np.zeros((3, 3))
-            for ax, ay in v.reference:
-                phi = np.array([ax, ay, 1.0])
-                S += np.outer(phi, phi)
-            Sx = ca.DM(S)
+            return ca.sum1(T) + s.jerk_weight * jerk_sq + s.phase_weight * ca.sumsqr(T)
+        rows.add("duration", [ca.sum1(T) - pv["duration"]], 0.0, 0.0)
+        # integral of the summed squared accelerations of all cells, exact for the linear
+        # acceleration of each segment: sum_i |A_i|^2 = tr(C S C^T) with S the second
+        # moments of [a_i, 1] and C the channel accelerations per axis.
+        S = np.zeros((3, 3))
+        for ax, ay in self.problem.vehicle.reference:
+            phi = np.array([ax, ay, 1.0])
+            S += np.outer(phi, phi)
+        Sx = ca.DM(S)
 
-            def quad(c0: Any, c1: Any) -> Any:
-                rx0, ry0 = ca.vertcat(c0[0], c0[1], c0[4]), ca.vertcat(c0[2], c0[3], c0[5])
-                rx1, ry1 = ca.vertcat(c1[0], c1[1], c1[4]), ca.vertcat(c1[2], c1[3], c1[5])
-                return ca.bilin(Sx, rx0, rx1) + ca.bilin(Sx, ry0, ry1)
+        def quad(c0: Any, c1: Any) -> Any:
+            rx0, ry0 = ca.vertcat(c0[0], c0[1], c0[4]), ca.vertcat(c0[2], c0[3], c0[5])
+            rx1, ry1 = ca.vertcat(c1[0], c1[1], c1[4]), ca.vertcat(c1[2], c1[3], c1[5])
+            return ca.bilin(Sx, rx0, rx1) + ca.bilin(Sx, ry0, ry1)
 
-            f = 0
-            for p in range(P):
-                acc = 0
-                for n in range(N):
-                    a0, a1 = X[12:18, col(p, n)], X[12:18, col(p, n + 1)]
-                    acc += (quad(a0, a0) + quad(a0, a1) + quad(a1, a1)) / 3
-                f += acc * ds / T[p] ** 3  # physical acceleration x'' / T^2, dt = T dsigma
-            f += 1e-6 * jerk_sq
+        f = 0
+        for p in range(P):
+            acc = 0
+            for n in range(N):
+                a0, a1 = X[12:18, p * (N + 1) + n], X[12:18, p * (N + 1) + n + 1]
+                acc += (quad(a0, a0) + quad(a0, a1) + quad(a1, a1)) / 3
+            f += acc * ds / T[p] ** 3  # physical acceleration x'' / T^2, dt = T dsigma
+        return f + 1e-6 * jerk_sq
 
-        gg = ca.vertcat(*g)
-        self.lbg, self.ubg = np.array(lbg), np.array(ubg)
-        self.blocks = blocks
-        nlp = {"x": w, "p": par, "f": f, "g": gg}
-        opts = {
+    def _options(self) -> dict[str, Any]:
+        s = self.problem.settings
+        return {
             "ipopt.print_level": s.print_level,
             "ipopt.sb": "yes",
             "print_time": False,
@@ -316,73 +350,21 @@ class NlpTranscription:
             **({"ipopt.mumps_pivot_order": 0, "ipopt.mumps_permuting_scaling": 0} if s.tuned else {}),
             **{f"ipopt.{k}": v for k, v in s.ipopt_options},
             "expand": True,
+            "iteration_callback": self._deadline,
         }
-        self._deadline = DeadlineCallback(self.w_layout.size, int(gg.numel()), self.p_layout.size)
-        opts["iteration_callback"] = self._deadline
-        self.solver = ca.nlpsol("atugv_ocp", "ipopt", nlp, opts)
-        self.tnom_slice = self.p_layout.slice("tnom")
-        self.build_time_s = time.perf_counter() - t0
 
     # -------------------------------------------------------------------------------------
-    def parameters(self, request: PlanRequest) -> np.ndarray:
-        g = request.goal
-        goal = [
-            g.lambda1 or 0.0,
-            g.lambda2 or 0.0,
-            g.sigma_r or 0.0,
-            g.sigma_d or 0.0,
-            *(g.d or (0.0, 0.0)),
-            0.0,
-        ]
-        values = {"start": request.start.channels(), "goal": goal, "duration": [request.duration or 0.0], "tnom": np.ones(self.problem.phases)}
-        for p, region in enumerate(request.corridor):
-            normals, offsets = region.halfplanes
+    def parameters(self, data: ProblemData) -> np.ndarray:
+        """The parameter vector of one request's numbers (``planner.ocp.ProblemData``)."""
+        values = {"start": data.start, "goal": [*data.goal, 0.0], "duration": [data.duration or 0.0],
+                  "tnom": np.ones(self.problem.phases)}
+        for p, (normals, offsets) in enumerate(data.halfplanes):
             values[f"region{p}"] = np.column_stack([normals, offsets]).reshape(-1)
         return self.p_layout.pack(values)
 
     def initial_guess(self, request: PlanRequest) -> dict[str, np.ndarray]:
-        """Waypoints of ``planner.solvers.guess`` (a fitting shape centred in each overlap); within each
-        phase the paper's rest-to-rest interpolation (shape coordinates blended by a
-        smoothstep, the centroid of the boundary cells straight), timed by its fastest
-        feasible duration (by the requested duration split by length for minimum effort)."""
-        from planner.solvers.baseline import fastest_duration, smoothstep
-
-        v = request.vehicle
-        P, N = self.problem.phases, self.problem.settings.segments_per_phase
-        bounds_q = waypoints(request)
-        centroid = v.boundary_reference.mean(axis=0)
-        centres = [np.array(q_matrix(*q[:4]).apply(*centroid)) + q[4:6] for q in bounds_q]
-        lengths = [max(float(np.linalg.norm(b - a)), 0.05) for a, b in pairwise(centres)]
-        K = P * N
-        X = np.zeros((N_STATE, P * (N + 1)))
-        J = np.zeros((6, K))
-        durations = []
-        fine = 8 * N + 1
-        for p in range(P):
-            qa, qb = bounds_q[p], bounds_q[p + 1]
-            ca_, cb_ = centres[p], centres[p + 1]
-            if request.objective is Objective.EFFORT:
-                assert request.duration is not None  # a minimum-effort request has a duration
-                Tp = request.duration * lengths[p] / sum(lengths)
-            else:
-                Tp = max(1.2 * fastest_duration(qa, qb, v, samples=201), 1.0)
-            durations.append(Tp)
-            sig = np.linspace(0.0, 1.0, fine)
-            beta = smoothstep(sig)[0]
-            ch = np.zeros((fine, 6))
-            for i, bt in enumerate(beta):
-                shape = qa[:4] + bt * (qb[:4] - qa[:4])
-                m = q_matrix(*shape)
-                ch[i] = [*m, *(ca_ + bt * (cb_ - ca_) - np.array(m.apply(*centroid)))]
-            d1 = np.gradient(ch, sig, axis=0)
-            d2 = np.gradient(d1, sig, axis=0)
-            pick = np.arange(0, fine, 8)
-            block = np.vstack([ch[pick].T, d1[pick].T, d2[pick].T])
-            block[6:, 0] = 0.0
-            block[6:, -1] = 0.0
-            X[:, p * (N + 1) : (p + 1) * (N + 1)] = block
-            J[:, p * N : (p + 1) * N] = np.diff(block[12:18], axis=1) * N
-        return {"X": X, "J": J, "T": np.array(durations)}
+        """The default guess (``planner.solvers.nlp_guess.default_guess``) on this grid."""
+        return default_guess(request, self.problem.phases, self.problem.settings.segments_per_phase)
 
     def guess_from(self, traj: Any) -> dict[str, np.ndarray]:
         """An initial guess from a trajectory with the same phases (``channels(t)`` and
@@ -512,183 +494,4 @@ class RawSolution:
     solve_time_s: float
 
 
-def sampled_excess(traj: Any, request: PlanRequest, rate_hz: float) -> dict[str, float]:
-    """Relative excess of the nonlinear limits (strains, elbow angles and rates) on a dense
-    sample of ``traj``; empty when every one holds."""
-    from planner.model.kinematics import singular_values
-
-    v = request.vehicle
-    lim = v.limits
-    smp = evaluate(traj, v, sample_times(traj.duration, rate_hz))
-    s1, s2 = singular_values(Mat2(*smp.channels[:, :4].T))
-    out = {}
-    checks = {
-        "strain_min": (v.lambda_min - s2.min()) / v.lambda_min,
-        "strain_max": (s1.max() - lim.lambda_max) / lim.lambda_max,
-        "elbow_min": (lim.elbow_min - smp.elbows.min()) / lim.elbow_min if smp.elbows.size else -1.0,
-        "elbow_max": (smp.elbows.max() - lim.elbow_max) / lim.elbow_max if smp.elbows.size else -1.0,
-        "elbow_rate": (np.abs(smp.elbow_rates).max() - lim.elbow_rate_max) / lim.elbow_rate_max if smp.elbows.size else -1.0,
-    }
-    for name, value in checks.items():
-        if value > 1e-7:
-            out[name] = float(value)
-    return out
-
-
-class SolverCache:
-    """Built IPOPT solvers, least recently used first out: a process holds at most
-    ``maxsize`` of them (each keeps its CasADi function, a few MB), however many different
-    structures or limits its requests bring."""
-
-    def __init__(self, maxsize: int = 4) -> None:
-        from collections import OrderedDict
-
-        self.maxsize = maxsize
-        self._items: "OrderedDict[Any, Any]" = OrderedDict()
-
-    def __contains__(self, key: Any) -> bool:
-        return key in self._items
-
-    def __getitem__(self, key: Any) -> Any:
-        self._items.move_to_end(key)
-        return self._items[key]
-
-    def __setitem__(self, key: Any, value: Any) -> None:
-        self._items[key] = value
-        self._items.move_to_end(key)
-        while len(self._items) > self.maxsize:
-            self._items.popitem(last=False)
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-
-def transcription_for(problem: NlpProblem, cache: Any) -> tuple[NlpTranscription, bool]:
-    """The cached transcription of ``problem`` (built on first use); True when just built."""
-    if cache is not None and problem in cache:
-        return cache[problem], False
-    tr = NlpTranscription(problem)
-    if cache is not None:
-        cache[problem] = tr
-    return tr, True
-
-
-class NlpStatus(str, Enum):
-    OPTIMAL = "optimal"
-    INFEASIBLE = "infeasible"  # IPOPT's local infeasibility: not a proof
-    FAILED = "failed"
-
-
-@dataclass(frozen=True, eq=False)
-class NlpOutcome:
-    """What one IPOPT solve (with its refinements and retries) gave."""
-
-    status: NlpStatus
-    message: str
-    trajectory: PiecewiseJerk | None
-    phases: list[dict[str, Any]]
-    active: list[str]
-    info: dict[str, Any]
-
-
-def solve_nlp(
-    request: PlanRequest,
-    *,
-    rate_hz: float = 50.0,
-    cache: "SolverCache | dict[Any, Any] | None" = None,
-    guess: Mapping[str, Any] | None = None,
-    settings: NlpSettings | None = None,
-    deadline: float | None = None,
-) -> NlpOutcome:
-    """Plan ``request`` with IPOPT. ``guess`` is a trajectory (``channels(t)``) with phase
-    bounds (``phase_bounds()``), e.g. the convex planner's, or None for the default guess.
-
-    When IPOPT fails (or reports local infeasibility) on the first transcription, the request
-    is tried once more on a transcription with other segment counts (``retry_segments``): the
-    problem is nonconvex and another grid often converges where the first did not.
-    """
-    settings = settings or NlpSettings()
-    first = _solve_once(request, rate_hz, cache, guess, settings, deadline)
-    if first.status is NlpStatus.OPTIMAL:
-        return first
-    for segments in settings.retry_segments:
-        retry_settings = replace(settings, segments_per_phase=segments)
-        built = cache is not None and NlpProblem.from_request(request, retry_settings) in cache
-        # a new transcription's build cannot be interrupted: start one only with time for it
-        # (measured: a retry begun 1 s before the limit overran a 10 s limit by 10 s)
-        if deadline is not None and deadline - time.perf_counter() < (0.0 if built else settings.retry_min_left_s):
-            break
-        retry = _solve_once(request, rate_hz, cache, None, retry_settings, deadline)
-        retry.info["retried_after"] = first.message
-        retry.info["iterations"] += first.info["iterations"]
-        retry.info["solve_time_s"] += first.info["solve_time_s"]
-        if retry.status is NlpStatus.OPTIMAL:
-            return retry
-    return first
-
-
-def _solve_once(
-    request: PlanRequest,
-    rate_hz: float,
-    cache: "SolverCache | dict[Any, Any] | None",
-    guess_traj: Any,
-    settings: NlpSettings,
-    deadline: float | None,
-) -> NlpOutcome:
-    problem = NlpProblem.from_request(request, settings)
-    tr, built = transcription_for(problem, cache)
-    params = tr.parameters(request)
-    guess = tr.initial_guess(request) if guess_traj is None else tr.guess_from(guess_traj)
-    raw = tr.solve(params, guess, deadline)
-    total_iterations, total_time, refinements = raw.iterations, raw.solve_time_s, 0
-    while True:
-        violations = tr.violations(raw.g)
-        traj = tr.trajectory(raw.solution)
-        duration = grid_duration(traj.duration, rate_hz)
-        grid = Rescaled(traj, duration)
-        excess = sampled_excess(grid, request, 2 * rate_hz)
-        if not (raw.success and not violations and excess) or refinements >= settings.max_refinements:
-            break
-        if deadline is not None and time.perf_counter() >= deadline:
-            break
-        # the nonlinear limits hold at the checkpoints but not everywhere between them: solve
-        # again with larger margins, from this solution
-        refinements += 1
-        settings = replace(
-            settings,
-            strain_margin=settings.strain_margin * 3,
-            rate_safety=1 - (1 - settings.rate_safety) * 2,
-        )
-        problem = NlpProblem.from_request(request, settings)
-        tr, built_again = transcription_for(problem, cache)
-        built = built or built_again
-        raw = tr.solve(tr.parameters(request), raw.solution, deadline)
-        total_iterations += raw.iterations
-        total_time += raw.solve_time_s
-    info = {
-        "name": "ipopt",
-        "return_status": raw.return_status,
-        "iterations": total_iterations,
-        "solve_time_s": total_time,
-        "build_time_s": tr.build_time_s if built else 0.0,
-        "refinements": refinements,
-        "optimized_duration": traj.duration,
-        "segments_per_phase": settings.segments_per_phase,
-        "constraints": int(len(tr.lbg)),
-        "variables": int(tr.w_layout.size),
-    }
-    if raw.success and not violations and not excess:
-        status, message = NlpStatus.OPTIMAL, "optimal"
-    elif raw.success and not violations:
-        status = NlpStatus.FAILED
-        message = "limits exceeded between checkpoints after refinement: " + ", ".join(f"{k} ({v:.3g})" for k, v in excess.items())
-    elif "Infeasible" in raw.return_status:
-        status = NlpStatus.INFEASIBLE
-        message = "IPOPT found the problem locally infeasible; most violated: " + (
-            ", ".join(f"{n} ({v:.3g})" for n, v in violations[:3]) or "none (converged to a point of minimal infeasibility)")
-    else:
-        status = NlpStatus.FAILED
-        message = f"IPOPT stopped ({raw.return_status}); most violated: " + (
-            ", ".join(f"{n} ({v:.3g})" for n, v in violations[:3]) or "none"
-        )
-    return NlpOutcome(status, message, traj, tr.phase_times(raw.solution), tr.active(raw.g), info)
+__all__ = ["N_STATE", "NlpProblem", "NlpTranscription", "PiecewiseJerk", "RawSolution"]

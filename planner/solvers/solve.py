@@ -33,7 +33,7 @@ from planner.request.feasibility import check_request
 from planner.request.parse import Objective, PlanRequest
 from planner.settings import PlannerSettings
 from planner.solvers.guess import initial_guess
-from planner.solvers.nlp import NlpStatus, SolverCache, solve_nlp
+from planner.solvers.nlp_solve import NlpStatus, SolverCache, solve_nlp
 from planner.solvers.scp import ScpStatus, minimum_effort, minimum_time
 from planner.solvers.socp import NOT_LIMITS, SocpTranscription
 from planner.solvers.spline import PhaseSplines, SampledChannels, resample_phases
