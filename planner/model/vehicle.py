@@ -268,56 +268,95 @@ def load_vehicle(spec: str | Path | VehicleTable | Mapping[str, Any], *, base_di
 def vehicle_from_table(table: VehicleTable | Mapping[str, Any], where: str = "vehicle") -> Vehicle:
     """Parse and validate a vehicle table (see docs/formats.md)."""
     vt = table if isinstance(table, VehicleTable) else convert(table, VehicleTable, where)
-    name, r, default_arm = vt.name, vt.cell_radius, vt.arm_length
     limits = Limits().updated(vt.limits, f"{where}.limits")
-
     check_limits(limits, f"{where}.limits")
     check_count(len(vt.cells), BOUNDS.max_cells, f"{where}.cells", "cells")
-    parsed: dict[int, dict[str, Any]] = {}
-    order: list[int] = []
+    parsed = _cell_entries(vt, where)
+    order = list(parsed)
+    boundary_sorted = _boundary_cells(vt, parsed, where)
+    assert vt.boundary is not None  # _boundary_cells checked it
+    ref: dict[int, tuple[float, float]] = {cid: vt.boundary[k] for k, cid in enumerate(boundary_sorted)}
+    _check_interior_cells(parsed, set(boundary_sorted), where)
+    layer = _layers(parsed, boundary_sorted, where)
+    for cid in sorted(order, key=lambda c: layer[c]):
+        if cid not in ref:
+            pts = [ref[n] for n in parsed[cid].neighbors]
+            ref[cid] = (sum(p[0] for p in pts) / 3.0, sum(p[1] for p in pts) / 3.0)
+    a, b, c = (np.array(ref[cid]) for cid in boundary_sorted)
+    area2 = abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+    scale = max(np.linalg.norm(b - a), np.linalg.norm(c - b), np.linalg.norm(a - c))
+    if scale == 0 or area2 < 1e-9 * scale * scale:
+        raise BadInput(f"{where}.boundary: degenerate triangle (boundary cells {boundary_sorted} are collinear)")
+    cells = tuple(
+        Cell(id=cid, neighbors=parsed[cid].neighbors, powered=parsed[cid].powered, motorized=parsed[cid].motorized,
+             arm_lengths=parsed[cid].arms, layer=layer[cid], reference=ref[cid])
+        for cid in sorted(order, key=lambda c: (layer[c], c))
+    )
+    links = tuple(
+        Link(cell=cell.id, neighbor=n, arm_length=cell.arm_lengths[k], motorized=n in cell.motorized,
+             reference_length=float(np.hypot(cell.reference[0] - ref[n][0], cell.reference[1] - ref[n][1])))
+        for cell in cells
+        for k, n in enumerate(cell.neighbors)
+    )
+    vehicle = Vehicle(name=vt.name, cell_radius=vt.cell_radius, cells=cells, links=links, limits=limits)
+    check_vehicle_geometry(vehicle, where)
+    return vehicle
+
+
+@dataclass(frozen=True)
+class _CellEntry:
+    neighbors: tuple[int, ...]
+    motorized: tuple[int, ...]
+    powered: bool
+    arms: tuple[float, ...]  # m, one per neighbour
+
+
+def _cell_entries(vt: VehicleTable, where: str) -> dict[int, _CellEntry]:
+    """Each cell's table with its arm lengths resolved, in the table's order; ids unique."""
+    parsed: dict[int, _CellEntry] = {}
     for raw in vt.cells:
-        cid = raw.id
-        cw = f"{where}: cell {cid}"
-        if cid in parsed:
+        cw = f"{where}: cell {raw.id}"
+        if raw.id in parsed:
             raise BadInput(f"{cw}: duplicate id")
-        neighbors, motorized, powered = raw.neighbors, raw.motorized, raw.powered
+        neighbors = raw.neighbors
         if raw.arm_lengths is not None:
-            arms = raw.arm_lengths
+            arms = tuple(raw.arm_lengths)
             if len(arms) != len(neighbors):
                 raise BadInput(f"{cw}.arm_lengths: need one per neighbour ({len(neighbors)}), got {len(arms)}")
         elif neighbors:
-            if default_arm is None:
+            if vt.arm_length is None:
                 raise BadInput(f"{cw}.arm_lengths: required when the vehicle has no arm_length")
-            arms = (default_arm,) * len(neighbors)
+            arms = (vt.arm_length,) * len(neighbors)
         else:
             arms = ()
-        parsed[cid] = dict(neighbors=neighbors, motorized=motorized, powered=powered, arms=arms)
-        order.append(cid)
+        parsed[raw.id] = _CellEntry(tuple(neighbors), tuple(raw.motorized), raw.powered, arms)
+    return parsed
 
-    boundary = [cid for cid in order if not parsed[cid]["neighbors"]]
+
+def _boundary_cells(vt: VehicleTable, parsed: Mapping[int, _CellEntry], where: str) -> list[int]:
+    """The three boundary cells (no neighbours), sorted, powered, without links of their own;
+    the table's ``boundary`` gives one point for each."""
+    boundary = [cid for cid, e in parsed.items() if not e.neighbors]
     if len(boundary) != 3:
         raise BadInput(f"{where}.cells: need exactly three boundary cells (no neighbours), got {len(boundary)}: {boundary}")
-    raw_boundary = vt.boundary
-    if raw_boundary is None:
+    if vt.boundary is None:
         raise BadInput(f"{where}.boundary: required (reference positions of the boundary cells)")
-    if len(raw_boundary) != 3:
-        raise BadInput(f"{where}.boundary: need three [x, y] points, got {len(raw_boundary)}")
-    boundary_sorted = sorted(boundary)
-    ref: dict[int, tuple[float, float]] = {
-        cid: raw_boundary[k] for k, cid in enumerate(boundary_sorted)
-    }
-    for cid in boundary_sorted:
-        if not parsed[cid]["powered"]:
+    if len(vt.boundary) != 3:
+        raise BadInput(f"{where}.boundary: need three [x, y] points, got {len(vt.boundary)}")
+    for cid in sorted(boundary):
+        if not parsed[cid].powered:
             raise BadInput(f"{where}: cell {cid}: boundary cells must be powered")
-        if parsed[cid]["motorized"]:
+        if parsed[cid].motorized:
             raise BadInput(f"{where}: cell {cid}.motorized: a boundary cell has no links of its own")
+    return sorted(boundary)
 
-    # Neighbour structure and layer order (detects unknown ids and cycles).
-    for cid in order:
-        info = parsed[cid]
+
+def _check_interior_cells(parsed: Mapping[int, _CellEntry], boundary: set[int], where: str) -> None:
+    """Interior cells: three distinct known neighbours, motorized links among them."""
+    for cid, info in parsed.items():
         if cid in boundary:
             continue
-        nb = info["neighbors"]
+        nb = info.neighbors
         cw = f"{where}: cell {cid}.neighbors"
         if len(nb) != 3 or len(set(nb)) != 3:
             raise BadInput(f"{cw}: an interior cell needs exactly three distinct neighbours, got {list(nb)}")
@@ -326,17 +365,20 @@ def vehicle_from_table(table: VehicleTable | Mapping[str, Any], where: str = "ve
                 raise BadInput(f"{cw}: a cell cannot be its own neighbour")
             if n not in parsed:
                 raise BadInput(f"{cw}: unknown cell {n}")
-        mot = info["motorized"]
+        mot = info.motorized
         if not set(mot) <= set(nb):
             raise BadInput(f"{where}: cell {cid}.motorized: {list(mot)} must be among its neighbours {list(nb)}")
         if len(set(mot)) != len(mot):
             raise BadInput(f"{where}: cell {cid}.motorized: duplicate entries {list(mot)}")
-        if not info["powered"] and len(mot) != 2:
+        if not info.powered and len(mot) != 2:
             raise BadInput(f"{where}: cell {cid}.motorized: an unpowered cell needs exactly two motorized neighbours, got {len(mot)}")
 
-    # layers by an explicit depth-first walk (no recursion: a long chain of cells is fine)
+
+def _layers(parsed: Mapping[int, _CellEntry], boundary: list[int], where: str) -> dict[int, int]:
+    """Each cell's layer (0 for the boundary, 1 + its deepest neighbour's otherwise) by an
+    explicit depth-first walk (no recursion: a long chain of cells is fine); a cycle is named."""
     layer: dict[int, int] = {cid: 0 for cid in boundary}
-    for root in order:
+    for root in parsed:
         if root in layer:
             continue
         path: list[int] = []
@@ -347,7 +389,7 @@ def vehicle_from_table(table: VehicleTable | Mapping[str, Any], where: str = "ve
             if k == 0:
                 path.append(cid)
                 on_path.add(cid)
-            nb = parsed[cid]["neighbors"]
+            nb = parsed[cid].neighbors
             if k < len(nb):
                 stack[-1] = (cid, k + 1)
                 n = nb[k]
@@ -362,44 +404,7 @@ def vehicle_from_table(table: VehicleTable | Mapping[str, Any], where: str = "ve
             stack.pop()
             path.pop()
             on_path.discard(cid)
-
-    for cid in sorted(order, key=lambda c: layer[c]):
-        if cid not in ref:
-            pts = [ref[n] for n in parsed[cid]["neighbors"]]
-            ref[cid] = (sum(p[0] for p in pts) / 3.0, sum(p[1] for p in pts) / 3.0)
-
-    a, b, c = (np.array(ref[cid]) for cid in boundary_sorted)
-    area2 = abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
-    scale = max(np.linalg.norm(b - a), np.linalg.norm(c - b), np.linalg.norm(a - c))
-    if scale == 0 or area2 < 1e-9 * scale * scale:
-        raise BadInput(f"{where}.boundary: degenerate triangle (boundary cells {boundary_sorted} are collinear)")
-
-    cells = tuple(
-        Cell(
-            id=cid,
-            neighbors=parsed[cid]["neighbors"],
-            powered=parsed[cid]["powered"],
-            motorized=parsed[cid]["motorized"],
-            arm_lengths=parsed[cid]["arms"],
-            layer=layer[cid],
-            reference=ref[cid],
-        )
-        for cid in sorted(order, key=lambda c: (layer[c], c))
-    )
-    links = tuple(
-        Link(
-            cell=cell.id,
-            neighbor=n,
-            arm_length=cell.arm_lengths[k],
-            motorized=n in cell.motorized,
-            reference_length=float(np.hypot(cell.reference[0] - ref[n][0], cell.reference[1] - ref[n][1])),
-        )
-        for cell in cells
-        for k, n in enumerate(cell.neighbors)
-    )
-    vehicle = Vehicle(name=name, cell_radius=r, cells=cells, links=links, limits=limits)
-    check_vehicle_geometry(vehicle, where)
-    return vehicle
+    return layer
 
 
 def check_vehicle_geometry(vehicle: Vehicle, where: str = "vehicle") -> None:

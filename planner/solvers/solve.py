@@ -172,8 +172,7 @@ def plan_optimal(
         return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
 
     socp = settings.socp_settings()
-    tr = SocpTranscription(request.vehicle, data.phases, tuple(len(r.vertices) for r in request.corridor), data.mask, socp,
-                           moving_start=data.start_moving)
+    tr = SocpTranscription(request.vehicle, data.phases, data.structure.region_edges, data.mask, socp, moving_start=data.start_moving)
     if warm_traj is not None:
         warm_bounds = warm_traj.phase_bounds()
         guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
