@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -326,6 +327,20 @@ def _open_client(config: Any, bound: float | None, notice_s: float = RETRY_NOTIC
                                   f"--connect-timeout SECONDS waits longer ({type(exc).__name__})") from None
             print(f"atugv: still not connected to {endpoints} after {waited:.0f} s: {why}; still trying",
                   file=sys.stderr, flush=True)
+
+
+def wait_matched(entity: Any, timeout: float) -> bool:
+    """Wait up to ``timeout`` (s) until ``entity`` (a querier or a publisher) knows at least one
+    matching queryable or subscriber: a fresh session does not know the routes to them yet, and a
+    query or put before that reaches nobody. Whether one matched."""
+    matched = threading.Event()
+    listener = entity.declare_matching_listener(lambda status: matched.set() if status.matching else None)
+    try:
+        if entity.matching_status.matching:
+            matched.set()
+        return matched.wait(timeout)
+    finally:
+        listener.undeclare()
 
 
 def trust_note(settings: ZenohSettings) -> str:

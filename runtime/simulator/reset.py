@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import math
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,18 +56,12 @@ def request_reset(session: Any, pose: Any, *, timeout: float = 5.0) -> Any:
     its queryable is known here; its ``SimResetReply``, or the typed error it answered."""
     from runtime.client import one_reply
     from runtime.wire import SimReset, SimResetReply
+    from runtime.zenoh_bridge import wait_matched
 
     querier = session.declare_querier(keys.SIM_RESET, timeout=timeout)
     try:
-        matched = threading.Event()
-        listener = querier.declare_matching_listener(lambda status: matched.set() if status.matching else None)
-        try:
-            if querier.matching_status.matching:
-                matched.set()
-            if not matched.wait(timeout):
-                raise SimResetFailed(f"simulator: no reset queryable ({keys.SIM_RESET}) seen within {timeout:g} s ({HINT})")
-        finally:
-            listener.undeclare()
+        if not wait_matched(querier, timeout):
+            raise SimResetFailed(f"simulator: no reset queryable ({keys.SIM_RESET}) seen within {timeout:g} s ({HINT})")
         replies = querier.get(payload=SimReset(pose).to_bytes())
         return SimResetReply.from_bytes(one_reply(replies, "simulator", HINT))
     finally:

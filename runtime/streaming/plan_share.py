@@ -67,20 +67,17 @@ def _stream_reply(session: Any, plan_id: str, timeout: float) -> bytes | None:
     A session that does not know a streamer's queryable yet waits up to ``timeout`` for it."""
     import zenoh
 
+    from runtime.zenoh_bridge import wait_matched
+
     querier = session.declare_querier(keys.stream_plan_key(plan_id), target=zenoh.QueryTarget.ALL, timeout=timeout)
-    matched = threading.Event()
-    listener = querier.declare_matching_listener(lambda status: matched.set() if status.matching else None)
     try:
-        if querier.matching_status.matching:
-            matched.set()
-        if not matched.wait(timeout):
+        if not wait_matched(querier, timeout):
             return None
         for reply in querier.get():
             if reply.ok is not None:
                 return bytes(reply.ok.payload.to_bytes())
         return None
     finally:
-        listener.undeclare()
         querier.undeclare()
 
 
