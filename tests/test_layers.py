@@ -135,3 +135,20 @@ def test_no_import_cycle_between_modules():
         if m not in state:
             visit(m, [])
     assert not cycles, "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_the_map_of_the_house_in_contributing_is_the_layers_table():
+    """CONTRIBUTING.md's "Layers" table names the units of ``LAYERS``, row by row (a short name
+    stands for a module of the package named first in its row)."""
+    import re
+
+    text = (ROOT / "CONTRIBUTING.md").read_text()
+    rows = []
+    for line in text.splitlines():
+        m = re.match(r"\| (\d+) \| (.+?) \| .+ \|$", line)
+        if not m:
+            continue
+        names = re.findall(r"`([\w.]+)`", m.group(2))
+        package = names[0].split(".")[0]
+        rows.append(tuple(sorted(n if "." in n else f"{package}.{n}" for n in names)))
+    assert rows == [tuple(sorted(units)) for units in LAYERS]
