@@ -7,7 +7,7 @@ what it forwards (egress). Every authenticated identity may subscribe to and rec
 
 - ``streamer``: setpoints, arm, abort, replan records, its token, the queryable of the plans it
   armed (``atugv/stream/plan/**``, ``runtime.streaming.plan_share``); queries the planner and the
-  simulator reset; with ``planner``, new corridors for a replanning streamer (``atugv/plan/corridor``);
+  simulator reset; stores its replans in the planner's archive (``atugv/planner/store``); with ``planner``, new corridors for a replanning streamer (``atugv/plan/corridor``);
 - ``planner``: the planner's queryables and replies, its token;
 - ``gateway``: elbow state and gateway status, its token;
 - ``sim``: motion capture, the reset queryable; in the ROS 2 profile every robot's pose and
@@ -87,7 +87,8 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         _rule("deliver", ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable", "liveliness_token",
                           "declare_liveliness_subscriber", "liveliness_query"], [atugv], "egress"),
         _rule("deliver ros2", ["put", "delete", "declare_subscriber"], ros2_all, "egress"),
-        _rule("query planner", ["query"], [f"{keys.PREFIX}/planner/**"]),
+        _rule("query planner", ["query"], [keys.PLANNER_PLAN, f"{keys.PLANNER_ARCHIVE}/**"]),
+        _rule("store plans", ["query"], [keys.PLANNER_STORE]),
         _rule("query latch", ["query"], [f"{keys.ABORT_LATCH}/**"]),
         _rule("planner latch", ["declare_queryable", "reply"], [keys.abort_latch_key("service")]),
         _rule("gateway latch", ["declare_queryable", "reply"], [keys.abort_latch_key("gateway")]),
@@ -110,7 +111,7 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         {"id": "everyone", "rules": ["subscribe", "deliver", "deliver ros2", "query latch"], "subjects": identities(cells)},
         {"id": "planner clients", "rules": ["query planner"], "subjects": ["streamer", "monitor"]},
         {"id": "sim clients", "rules": ["query sim"], "subjects": ["streamer", "monitor"]},
-        {"id": "streamer", "rules": ["stream", "streamer token", "stream plan"], "subjects": ["streamer"]},
+        {"id": "streamer", "rules": ["stream", "streamer token", "stream plan", "store plans"], "subjects": ["streamer"]},
         {"id": "stream plan clients", "rules": ["query stream plan"], "subjects": ["streamer", "monitor"]},
         {"id": "corridor updates", "rules": ["corridor"], "subjects": ["streamer", "planner"]},
         {"id": "planner", "rules": ["serve", "planner token", "planner latch"], "subjects": ["planner"]},

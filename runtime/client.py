@@ -64,3 +64,13 @@ def fetch_plan(session: Any, plan_id: str, *, timeout: float = 10.0) -> dict[str
     out = decode_plan_reply(fetch_plan_bytes(session, plan_id, timeout=timeout))
     assert isinstance(out, dict)
     return out
+
+
+def store_plan(session: Any, plan: bytes, *, timeout: float = 10.0) -> str:
+    """Hand a verified plan (a streamer's replan) to the service's archive; the id it is
+    archived under, or the reply's typed error raised (``BadInput`` when the service's own
+    verification refuses it, ``SolverFailure`` when no service answers)."""
+    from runtime.wire import PlanStored
+
+    body = one_reply(session.get(keys.PLANNER_STORE, payload=plan, timeout=timeout), "planner archive")
+    return PlanStored.from_bytes(body).plan_id

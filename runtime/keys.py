@@ -13,6 +13,7 @@ PREFIX = "atugv"
 # Planner service (queryables).
 PLANNER_PLAN = f"{PREFIX}/planner/plan"  # query payload: request JSON; reply: plan JSON or {"error": ...}
 PLANNER_ARCHIVE = f"{PREFIX}/planner/archive"  # get f"{PLANNER_ARCHIVE}/<plan_id>" -> archived plan
+PLANNER_STORE = f"{PREFIX}/planner/store"  # query payload: a streamer's verified replan (plan JSON); reply: PlanStored
 
 
 def archive_key(plan_id: str) -> str:

@@ -356,6 +356,15 @@ class AbortLatch(_Message, frozen=True, forbid_unknown_fields=True):
     _NAME: ClassVar[str] = "AbortLatch"
 
 
+class PlanStored(_Message, frozen=True, forbid_unknown_fields=True):
+    """Reply of ``keys.PLANNER_STORE``: the plan a streamer handed in passed the service's own
+    verification and is in its archive under ``plan_id`` (``atugv check <plan_id>`` finds it)."""
+
+    plan_id: Annotated[str, Meta(max_length=64)]
+
+    _NAME: ClassVar[str] = "PlanStored"
+
+
 class _ErrorBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     kind: ErrorKind
     message: str
@@ -494,7 +503,7 @@ def decode_plan_reply(payload: bytes | bytearray | memoryview | str) -> "dict[st
 
 
 __all__ = [
-    "WireError", "CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AbortLatch", "ErrorReply", "PlanQuery", "Mode", "AgentState",
+    "WireError", "CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AbortLatch", "PlanStored", "ErrorReply", "PlanQuery", "Mode", "AgentState",
     "MocapPose", "SimCommand", "SimReset", "SimResetReply", "GatewayState", "GatewayCounters", "GatewayStatus", "ElbowState",
     "decode_plan_reply", "ERROR_KINDS", "PLAN_METHODS", "loads", "dumps",
 ]

@@ -29,7 +29,7 @@ def models() -> dict[str, Any]:
             "message.ErrorReply": wire._ErrorEnvelope}
 
 
-MESSAGES = ("CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AbortLatch", "AgentState", "MocapPose", "SimCommand", "SimReset", "SimResetReply",
+MESSAGES = ("CellSetpoint", "ElbowSetpoints", "Arm", "Abort", "AbortLatch", "PlanStored", "AgentState", "MocapPose", "SimCommand", "SimReset", "SimResetReply",
             "GatewayStatus", "ElbowState")
 
 

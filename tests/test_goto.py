@@ -484,6 +484,12 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file,
     finally:
         log.close()
     result = box["result"]
+    gave_up = [r for r in result.replans if r["outcome"] == "failed" and "before braking must begin, a replan takes" in r["message"]]
+    if result.outcome is StreamOutcome.CORRIDOR_STOP and gave_up and len(result.replans) == 1:
+        # this machine, under its present load, replans slower than the time left before braking:
+        # the streamer measured that (its warm-up solves) and stopped safely instead of trying
+        assert "leaves the corridor update" in result.message, result.message
+        pytest.skip(f"the machine is too loaded to replan in time here: {gave_up[0]['message']}")
     assert result.outcome is StreamOutcome.COMPLETED, result
     switched = [r for r in result.replans if r["outcome"] == "switched"]
     assert len(switched) == 1 and switched[0]["reason"] == "new corridor", result.replans
@@ -491,6 +497,12 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file,
     assert streamer.document.id == new_id and [set(r.vertices) for r in streamer.document.corridor] == [
         {tuple(v) for v in region["vertices"]} for region in smaller]
     assert [c["fits"] for c in result.corridors] == [False, True]  # the running plan, then the replan, checked
+    # the replan is in the service's archive (verified there again): `atugv check <new id>` finds it
+    from planner.documents.plan_document import PlanDocument
+    from runtime.client import fetch_plan_bytes
+
+    assert switched[0]["archived"] == "archived", switched[0]
+    assert PlanDocument.from_json(fetch_plan_bytes(rig.hub, new_id)).to_dict() == streamer.document.to_dict()
     lim = VEHICLE.limits
     assert log.assert_continuous(lim.v_max, lim.a_max, 1 / doc.samples.rate_hz, result.skipped) == (doc.id, new_id)
     assert_never_stopped([s for s in log.states if s.plan_id in (doc.id, new_id)])

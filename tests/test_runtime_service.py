@@ -208,6 +208,32 @@ def test_plan_fetched_by_id_equals_served(svc):
     assert bytes(row[1]) == served
 
 
+def test_a_plan_handed_in_is_verified_then_archived_and_a_tampered_one_refused(svc):
+    """keys.PLANNER_STORE (a streamer's replans): the service verifies the plan itself before it
+    archives it; the archive then serves the very bytes handed in."""
+    from runtime.client import store_plan
+    from runtime.wire import dumps
+
+    pair, _, _ = svc
+    plan = Planner().plan(check_request_table(table("paper_simulation")).parsed(), method="linear", rate_hz=25.0).plan
+    assert plan is not None
+    body = dumps(plan)
+    with pytest.raises(BadInput, match=r"archive: unknown plan id"):
+        fetch_plan_bytes(pair.client, plan["id"])  # not planned by this service
+    assert store_plan(pair.client, body, timeout=TIMEOUT) == plan["id"]
+    assert fetch_plan_bytes(pair.client, plan["id"]) == body
+    tampered = copy.deepcopy(plan)
+    cell = next(iter(tampered["samples"]["cells"]))
+    tampered["samples"]["cells"][cell][len(tampered["samples"]["t"]) // 2] = [40.0, 40.0]  # far outside the corridor
+    tampered["id"] = "0123456789abcdef"
+    with pytest.raises(BadInput, match=r"stored plan 0123456789abcdef failed verification: .*corridor"):
+        store_plan(pair.client, dumps(tampered), timeout=TIMEOUT)
+    with pytest.raises(BadInput, match=r"archive: unknown plan id '0123456789abcdef'"):
+        fetch_plan_bytes(pair.client, "0123456789abcdef")
+    with pytest.raises(BadInput, match=r"stored plan\.id: required"):  # named field, one line
+        store_plan(pair.client, b'{"schema": "atugv.plan/1"}', timeout=TIMEOUT)
+
+
 def _inline_map_request(gap_rows: tuple[int, int]) -> dict:
     """A 6 x 4 m room at 5 cm with a wall across it at x = 2.9-3.1 m and a gap in it (rows)."""
     import base64

@@ -52,13 +52,15 @@ def validate_query(payload: bytes, mocap: Any = None, measure: Any = None, map_d
     return ValidQuery(parsed, check_request_table(parsed.request, allow_paths=False, map_dir=map_dir))
 
 
-def payload_bytes(query: Any, limit: int | None = None) -> bytes:
-    """The query payload; BadInput when empty or (before copying it) longer than ``limit``."""
+def payload_bytes(query: Any, limit: int | None = None, what: str = "request", flag: str = "--max-request-bytes") -> bytes:
+    """The query payload; BadInput when empty or (before copying it) longer than ``limit``
+    (``what``: the payload the query must carry, named in the error; ``flag``: the serve option
+    of its limit)."""
     if query.payload is None:
-        raise BadInput("request: the query payload must be a request (JSON); it is empty")
+        raise BadInput(f"{what}: the query payload must be {'a request' if what == 'request' else what} (JSON); it is empty")
     size = len(query.payload)
     if limit is not None and size > limit:
-        raise BadInput(f"request: {size} bytes is more than the limit of {limit} bytes (atugv serve --max-request-bytes)")
+        raise BadInput(f"{what}: {size} bytes is more than the limit of {limit} bytes (atugv serve {flag})")
     return query.payload.to_bytes()
 
 

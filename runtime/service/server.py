@@ -6,6 +6,9 @@ Queryables:
   ``ErrorReply`` JSON ``{"error": {"kind", "message"}}`` sent with ``query.reply_err``.
 - ``keys.PLANNER_ARCHIVE + "/*"``: get ``keys.archive_key(id)`` -> the archived plan bytes,
   identical to the bytes served, or an ``ErrorReply`` (bad_request for an unknown id).
+- ``keys.PLANNER_STORE``: query payload = a plan JSON a streamer replanned; verified in a
+  worker and archived; reply = ``wire.PlanStored``, or an ``ErrorReply`` (bad_request when the
+  service's own verification refuses it).
 
 Solving never runs in Zenoh callback threads: a ``ProcessPoolExecutor`` of "spawn" workers,
 each with its own ``planner.api.Planner`` (its solver cache) created once by the initializer,
@@ -29,18 +32,19 @@ import os
 import signal
 import threading
 import time
-from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
+from concurrent.futures import CancelledError, Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure, one_line
 from runtime import keys
 from runtime.service.archive import ArchiveThread
-from runtime.service.intake import ValidQuery, payload_bytes, validate_query
-from runtime.service.worker import solve_job, worker_init, worker_pid
-from runtime.wire import ErrorReply, dumps
+from runtime.service.intake import payload_bytes, validate_query
+from runtime.service.pool import WorkerPool, signal_name
+from runtime.service.worker import WorkerJob, solve_job, store_job, worker_pid
+from runtime.wire import ErrorReply, PlanStored, dumps
 
 log = logging.getLogger("atugv.service")
 
@@ -52,6 +56,7 @@ DEFAULT_MAX_SOLVE_S = 60.0  # below the clients' 120 s query timeout, so they ge
 # Service side.
 
 
+STORE_CLIENT = "streamer replans"  # the queue share of the plans handed in for the archive
 PLANNER_SHARE = 0.8  # of max_solve_s given to the planner's own time limit
 
 
@@ -113,7 +118,7 @@ class _Solve:
     """One plan query's solve across attempts (a resubmission after a pool kill)."""
 
     token: int
-    query: ValidQuery
+    job: WorkerJob
     outer: Future
     client_deadline: float | None = None  # UNIX s
     attempts: int = 0
@@ -122,60 +127,7 @@ class _Solve:
     pid: int | None = None
     timer: threading.Timer | None = None
     timed_out: bool = False
-    pool: Any = None  # the _Pool of the current attempt
-
-
-class _Pool:
-    """The worker pool with its generation; replaced as a whole when a worker dies."""
-
-    def __init__(self, workers: int, generation: int, memory_mb: int = 0, nice: int = 0) -> None:
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")
-        self.generation = generation
-        self.started = ctx.SimpleQueue()  # (token, pid) from the workers; None ends the reader
-        self.executor = ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=worker_init,
-            initargs=(ctx.Barrier(workers), self.started, memory_mb, nice),
-        )
-        self.pids: set[int] = set()
-        self.procs: dict[int, Any] = {}
-
-    def remember_processes(self) -> None:
-        """Keep the worker processes (the executor drops its own references when it breaks)."""
-        self.procs = dict(getattr(self.executor, "_processes", None) or {})
-
-    def culprits(self, wait_s: float = 1.0) -> dict[int, int]:
-        """Workers that died by themselves (pid -> exit code): not alive, and not ended by the
-        executor's own SIGTERM of the survivors once the pool broke. Called from the
-        executor's thread as it fails the futures, before it ends the survivors: a worker
-        killed a moment ago may not be reapable yet, so its exit code is awaited up to
-        ``wait_s``."""
-        deadline = time.monotonic() + wait_s
-        while True:
-            out = {}
-            for pid, proc in list(self.procs.items()):
-                try:
-                    code = proc.exitcode
-                except (OSError, ValueError):  # already reaped elsewhere: unknown
-                    continue
-                if code is not None and code != -signal.SIGTERM:
-                    out[pid] = code
-            if out or time.monotonic() >= deadline or not self.procs:
-                return out
-            time.sleep(0.01)  # a poll of the exit status, bounded by wait_s
-
-    def retire(self) -> None:
-        """Stop the start-report reader of this pool (from a helper thread: a worker killed
-        inside its own put could hold the queue's lock)."""
-
-        def put() -> None:
-            try:
-                self.started.put(None)
-            except Exception:
-                pass
-
-        threading.Thread(target=put, name="atugv-retire", daemon=True).start()
+    pool: Any = None  # the WorkerPool of the current attempt
 
 
 @dataclass
@@ -195,7 +147,7 @@ class PlannerService:
         self.session = session
         self.settings = settings
         self._lock = threading.Lock()
-        self._pool: _Pool | None = None
+        self._pool: WorkerPool | None = None
         self._pending: dict[int, _Job] = {}  # job -> its query (alive until replied) and its log line
         self._admitted: dict[int, str] = {}  # plan jobs queued or solving -> client id
         self._next_job = 0
@@ -218,7 +170,7 @@ class PlannerService:
     def start(self) -> "PlannerService":
         self._archive = ArchiveThread(self.settings.archive, self.settings.archive_max_rows, self.settings.archive_max_bytes)
         with self._lock:
-            self._pool = _Pool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
+            self._pool = WorkerPool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
         self._watch_starts(self._pool)
         self._warm(self._pool, wait=True)
         from runtime.vehicle.measured_state import MocapCache
@@ -227,6 +179,7 @@ class PlannerService:
         self._entities.append(self._mocap)
         self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
         self._entities.append(self.session.declare_queryable(keys.PLANNER_ARCHIVE + "/*", self._on_archive_query))
+        self._entities.append(self.session.declare_queryable(keys.PLANNER_STORE, self._on_store_query))
         self._entities.append(self.session.liveliness().declare_token(keys.ALIVE_PLANNER))
         log.info("planner service ready: %d workers, archive %s", self.settings.workers, self.settings.archive)
         return self
@@ -284,7 +237,7 @@ class PlannerService:
 
     # -- pool -------------------------------------------------------------------------------
 
-    def _warm(self, pool: _Pool, *, wait: bool) -> None:
+    def _warm(self, pool: WorkerPool, *, wait: bool) -> None:
         """Spawn every worker (one ping each) so the first request does not pay the start-up."""
         futs = [pool.executor.submit(worker_pid) for _ in range(self.settings.workers)]
 
@@ -306,7 +259,7 @@ class PlannerService:
             old = self._pool
             if old is None or old.generation != broken_generation or self._closed.is_set():
                 return
-            self._pool = _Pool(self.settings.workers, old.generation + 1, self.settings.worker_memory_mb,
+            self._pool = WorkerPool(self.settings.workers, old.generation + 1, self.settings.worker_memory_mb,
                                self.settings.worker_nice)
             new = self._pool
             self.restarts += 1
@@ -318,7 +271,7 @@ class PlannerService:
 
     # -- solves with the time limit ---------------------------------------------------------
 
-    def _watch_starts(self, pool: _Pool) -> None:
+    def _watch_starts(self, pool: WorkerPool) -> None:
         """A reader thread of ``pool``'s start reports: each starts that solve's deadline."""
 
         def run() -> None:
@@ -333,9 +286,9 @@ class PlannerService:
 
         threading.Thread(target=run, name=f"atugv-starts-{pool.generation}", daemon=True).start()
 
-    def _solve(self, query: ValidQuery, client_deadline: float | None = None) -> Future:
-        """Future of (plan id, plan bytes) for ``query``, under the solve-time limit."""
-        solve = _Solve(0, query, Future(), client_deadline)
+    def _solve(self, job: WorkerJob, client_deadline: float | None = None) -> Future:
+        """Future of (plan id, plan bytes) for ``job``, under the solve-time limit."""
+        solve = _Solve(0, job, Future(), client_deadline)
         self._attempt(solve)
         return solve.outer
 
@@ -346,7 +299,7 @@ class PlannerService:
             solve.token, solve.current, solve.pid = self._next_token, None, None
             self._solves[solve.token] = solve
         try:
-            fut, pool = self._submit(solve.query, solve.token, solve.client_deadline)
+            fut, pool = self._submit(solve.job, solve.token, solve.client_deadline)
         except BaseException:
             with self._lock:
                 self._solves.pop(solve.token, None)
@@ -413,7 +366,7 @@ class PlannerService:
             if mine:
                 code = culprits.get(solve.pid) if solve.pid is not None else None
                 exc = SolverFailure("planner worker process died during the solve"
-                                    + (f" (exit code {code}{_signal_name(code)})" if code is not None else "")
+                                    + (f" (exit code {code}{signal_name(code)})" if code is not None else "")
                                     + "; the pool was restarted")
             elif solve.attempts == 0:
                 solve.attempts += 1
@@ -432,7 +385,7 @@ class PlannerService:
         else:
             solve.outer.set_result(fut.result())
 
-    def _submit(self, valid: ValidQuery, token: int | None = None, client_deadline: float | None = None) -> tuple[Future, "_Pool"]:
+    def _submit(self, job: WorkerJob, token: int | None = None, client_deadline: float | None = None) -> tuple[Future, "WorkerPool"]:
         """Submit to the current pool; one retry on a fresh pool if it is already broken."""
         for attempt in (0, 1):
             with self._lock:
@@ -441,8 +394,7 @@ class PlannerService:
                 raise SolverFailure("planner service is shutting down")
             try:
                 # the planner answers by itself within 80 % of the limit; the kill is the backstop
-                fut = pool.executor.submit(solve_job, valid.request, valid.query.method, valid.query.rate_hz, token,
-                                           PLANNER_SHARE * self.settings.max_solve_s, client_deadline,
+                fut = pool.executor.submit(job.fn, *job.args, token, PLANNER_SHARE * self.settings.max_solve_s, client_deadline,
                                            self.settings.max_reply_bytes)
             except BrokenProcessPool:
                 self._replace_pool(pool.generation)
@@ -481,7 +433,7 @@ class PlannerService:
             self._describe(job, f" client={one_line(parsed.client) or '-'} method={parsed.method}")
             self._admit(job, parsed.client)
             deadline = time.time() + parsed.timeout_s if parsed.timeout_s is not None else None
-            solved = self._solve(valid, deadline)
+            solved = self._solve(WorkerJob(solve_job, (valid.request, parsed.method, parsed.rate_hz)), deadline)
         except BaseException as exc:
             outcome.set_exception(exc)
             self._send_reply(job, keys.PLANNER_PLAN, outcome)
@@ -501,12 +453,15 @@ class PlannerService:
                            f"solving (atugv serve --max-per-client {self.settings.max_per_client})")
             self._admitted[job] = client
 
-    def _archive_then_reply(self, job: int, request: bytes, solved: Future, outcome: Future) -> None:
+    def _archive_then_reply(self, job: int, request: bytes, solved: Future, outcome: Future, key: str = keys.PLANNER_PLAN,
+                            reply: Callable[[str, bytes], bytes] | None = None) -> None:
+        """Once ``solved`` gives (plan id, plan bytes): archive the plan, then reply the plan
+        (or ``reply(plan_id, plan)``) on ``key``; an exception at any step is the reply."""
         try:
             plan_id, plan = solved.result()
         except BaseException as exc:
             outcome.set_exception(exc)
-            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+            self._send_reply(job, key, outcome)
             return
         assert self._archive is not None
         self._describe(job, f" plan={plan_id}")
@@ -514,12 +469,30 @@ class PlannerService:
 
         def done(f: Future) -> None:
             if f.cancelled() or f.exception() is None:
-                outcome.set_result(plan)
+                outcome.set_result(plan if reply is None else reply(plan_id, plan))
             else:
                 outcome.set_exception(f.exception())
-            self._send_reply(job, keys.PLANNER_PLAN, outcome)
+            self._send_reply(job, key, outcome)
 
         stored.add_done_callback(done)
+
+    def _on_store_query(self, query: Any) -> None:
+        """Zenoh callback: a streamer's replan for the archive. Only its size is checked here; a
+        worker reads and verifies it (the queue, the share and the time limit hold as for a plan
+        query); archived, it is answered ``PlanStored``."""
+        job = self._keep(query, "store query")
+        outcome: Future = Future()
+        try:
+            plan = payload_bytes(query, self.settings.max_reply_bytes, "the plan", "--max-reply-bytes")
+            self._admit(job, STORE_CLIENT)
+            solved = self._solve(WorkerJob(store_job, (plan,)))
+        except BaseException as exc:
+            outcome.set_exception(exc)
+            self._send_reply(job, keys.PLANNER_STORE, outcome)
+            return
+        solved.add_done_callback(lambda f: self._archive_then_reply(
+            job, b"(a replan handed in by its streamer)", f, outcome, keys.PLANNER_STORE,
+            lambda plan_id, _plan: PlanStored(plan_id).to_bytes()))
 
     def _on_archive_query(self, query: Any) -> None:
         key = str(query.key_expr)
@@ -578,15 +551,6 @@ class PlannerService:
                 query.drop()
             except Exception:
                 pass
-
-
-def _signal_name(code: int) -> str:
-    if code < 0:
-        try:
-            return f": {signal.Signals(-code).name}" + (", e.g. out of memory" if -code == signal.SIGKILL else "")
-        except ValueError:
-            return ""
-    return ""
 
 
 def _json_encoding():

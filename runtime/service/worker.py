@@ -9,9 +9,10 @@ import os
 import signal
 import threading
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Callable
 
-from planner.errors import Abandoned, Infeasible, SolverFailure
+from planner.errors import Abandoned, BadInput, Infeasible, SolverFailure
 from planner.request.parse import CheckedRequest
 from planner.verification.report import failed_checks
 from runtime.wire import dumps
@@ -71,6 +72,15 @@ def worker_pid() -> int:
     return os.getpid()
 
 
+@dataclass(frozen=True)
+class WorkerJob:
+    """What a worker runs for one query: ``fn(*args, token, time_limit_s, client_deadline,
+    max_reply_bytes)``, which returns (plan id, plan JSON bytes) or raises a typed error."""
+
+    fn: Callable[..., tuple[str, bytes]]
+    args: tuple[Any, ...]
+
+
 def solve_job(request: CheckedRequest, method: str, rate_hz: float, token: int | None = None,
               time_limit_s: float | None = None, client_deadline: float | None = None,
               max_reply_bytes: int | None = None) -> tuple[str, bytes]:
@@ -118,6 +128,27 @@ def solve_job(request: CheckedRequest, method: str, rate_hz: float, token: int |
         raise SolverFailure(f"plan {doc['id']} is {len(body)} bytes, more than the reply limit of {max_reply_bytes} bytes "
                             "(atugv serve --max-reply-bytes; lower rate_hz)")
     return doc["id"], body
+
+
+def store_job(plan: bytes, token: int | None = None, time_limit_s: float | None = None,
+              client_deadline: float | None = None, max_reply_bytes: int | None = None) -> tuple[str, bytes]:
+    """Check a plan handed in for the archive (a streamer's replan): read, optimal, and verified
+    here against its own embedded vehicle, limits and corridor by the independent checker.
+    Returns (plan id, the bytes as handed in) or raises ``BadInput`` naming why it is refused."""
+    from planner.documents.plan_document import PlanDocument
+    from planner.verification import verify_document
+
+    started = _WORKER.get("started")
+    if token is not None and started is not None:
+        started.put((token, os.getpid()))
+    doc = PlanDocument.from_json(plan, "stored plan")
+    if not doc.optimal:
+        raise BadInput(f"stored plan {doc.id}: status {doc.status.value}, only optimal plans are archived")
+    report = (_WORKER.get("verify") or verify_document)(doc.to_dict(), None)
+    if not report.passed:
+        names = failed_checks(report.to_dict()) or ["not passed"]
+        raise BadInput(f"stored plan {doc.id} failed verification: {'; '.join(names)}")
+    return doc.id, plan
 
 
 def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float] | None,

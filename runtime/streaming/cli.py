@@ -93,7 +93,8 @@ def print_result(result: StreamResult, who: str = "atugv stream") -> None:
         print(f"{who}: replan ({r['reason']}) at tick {r['k_switch']} of plan {r['replaces']}: {r['outcome']}"
               + (f" to plan {r['plan_id']}" if r["plan_id"] else "")
               + (f", ready after {r['latency_s']:.3f} s" if r["latency_s"] is not None else "")
-              + (f" ({r['message']})" if r["message"] else ""), file=sys.stderr, flush=True)
+              + (f" ({r['message']})" if r["message"] else "")
+              + (f"; {r['archived']}" if r.get("archived") else ""), file=sys.stderr, flush=True)
     for c in result.corridors:
         verdict = ("ignored: " + c["error"] if c["error"] else "the plan fits it" if c["fits"]
                    else f"the plan leaves it at t = {c['t_exit']:.2f} s (cell {c['cell']})")

@@ -81,12 +81,15 @@ class Attempt:
     latency_s: float | None = None  # submit -> verified plan ready
     message: str = ""
     prepared: tuple[PlanDocument, Any] | None = None  # the verified replan and its schedule
+    body: bytes | None = None  # the verified replan as it is served (and archived)
+    archived: str | None = None  # once switched: "archived" or "not archived: <why>" (runtime.streaming.replan_archive)
     world_version: int = 0  # the corridor update it was checked against (runtime.streaming.world_guard)
     ready: threading.Event = field(default_factory=threading.Event)  # set when prepared (or failed)
 
     def record(self) -> dict[str, Any]:
         return {"reason": self.reason, "replaces": self.plan_id, "k_switch": self.k_switch, "outcome": self.outcome,
-                "plan_id": self.new_plan_id, "latency_s": self.latency_s, "message": self.message}
+                "plan_id": self.new_plan_id, "latency_s": self.latency_s, "message": self.message,
+                **({"archived": self.archived} if self.archived is not None else {})}
 
 
 class Replanner:

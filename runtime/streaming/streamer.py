@@ -44,6 +44,7 @@ from runtime.abort import DEFAULT_CONFIRM_TIMEOUT_S, AbortReport, new_abort, sen
 from runtime.streaming.braking import latest_brake_tick, stop_point
 from runtime.streaming.clock import BrakingTiming, PlanTiming, ScaledTiming
 from runtime.streaming.preflight import PreflightSettings, preflight
+from runtime.streaming.replan_archive import ReplanArchive
 from runtime.streaming.replanning import Attempt, Replanner, ReplanSettings, ReplanState, done_future, measured_offset
 from runtime.streaming.schedule import Schedule, build_schedule, check_agents_alive, check_plan, required_tokens
 from runtime.streaming.time_scaling import ScalingSettings, sample_at
@@ -170,6 +171,7 @@ class Streamer:
         self._replan_pub: Any = None
         self._session_id = ""
         self._plan_share: Any = None  # runtime.streaming.plan_share.PlanShare while streaming: observers fetch the armed plans
+        self._replan_archive: ReplanArchive | None = None  # the switched-in replans, to the service's archive
 
     @property
     def plan_id(self) -> str:
@@ -197,8 +199,11 @@ class Streamer:
             watcher.start()
         log.info("plan %s: arming (%d ticks at %g Hz)", self.plan_id, len(self.schedule.t), self.schedule.rate_hz)
         self._guard = WorldGuard(self.watch, self.document)
+        if self.settings.replan is not None:
+            self._replan_archive = ReplanArchive(self.session)
         try:
             result = self._stream()
+            self._archived_replans()
             result = replace(result, replans=tuple(a.record() for a in self._replans.attempts),
                              corridors=self._guard.records())
             log.info("plan %s: %s, %d ticks published, %d skipped%s", result.plan_id, result.outcome.value, result.published,
@@ -206,6 +211,9 @@ class Streamer:
             return result
         finally:
             self._guard.close()
+            if self._replan_archive is not None:
+                self._replan_archive.close(0.0)
+                self._replan_archive = None
             if self._replanner is not None:
                 self._replanner.close()
                 self._replanner = None
@@ -349,7 +357,7 @@ class Streamer:
             notes.append(f"time scaled: slowest clock rate {clock.clock.s_lowest:.2f}, {tick_t:.2f} s for the plan's "
                          f"{float(sched.t[-1]):.2f} s")
         if self._replans.attempts:
-            notes.append(f"{self._replans.switches} replan(s) switched")
+            notes.append(f"{self._replans.switches} replan(s) switched")  # their archiving: StreamResult.replans
         return self._result(StreamOutcome.COMPLETED, run, "; ".join(notes))
 
     def _publish(self, run: _Run, sched: Schedule, j: int, t_exec: float, clock: Any, p: np.ndarray, v: np.ndarray,
@@ -523,7 +531,7 @@ class Streamer:
             misfit = self._guard.misfit(doc) if self._guard is not None else None
             if misfit is not None:
                 raise BadInput(f"replan {doc.id} does not fit the corridor as last heard: {misfit}")
-            attempt.prepared = (doc, build_schedule(doc))
+            attempt.prepared, attempt.body = (doc, build_schedule(doc)), body
             attempt.world_version = self._guard.version() if self._guard is not None else 0
             if self._plan_share is not None:
                 self._plan_share.offer(doc.id, body)  # served before its switch arm goes out
@@ -570,8 +578,20 @@ class Streamer:
         run.arm_pub.put(arm.to_bytes())
         run.brake_by = run.exit_corridor = None
         self._finish(a, "switched", now, "")
+        if self._replan_archive is not None and a.body is not None:
+            self._replan_archive.offer(doc.id, a.body)
         log.info("plan %s: switched to plan %s at tick %d", old, sched.plan_id, k)
         return sched
+
+    def _archived_replans(self) -> None:
+        """Wait (bounded) for the archive's answers on the switched-in replans; into their records."""
+        if self._replan_archive is None:
+            return
+        archived = self._replan_archive.close()
+        self._replan_archive = None
+        for a in self._replans.attempts:
+            if a.outcome == "switched" and a.new_plan_id is not None:
+                a.archived = archived.get(a.new_plan_id, "not archived: no answer from the planner service in time")
 
     def _finish(self, a: Attempt, outcome: str, now: float, message: str) -> None:
         a.outcome, a.message = outcome, message or a.message
