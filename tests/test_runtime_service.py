@@ -456,3 +456,27 @@ def test_one_log_line_per_query(svc, caplog):
     assert len(ok) == 1 and ok[0].startswith("plan query client=log-test method=linear plan=") and ": ok, " in ok[0], lines
     bad = [m for m in lines if "bad_request" in m]
     assert len(bad) == 1 and "request.colour: unknown key" in bad[0] and "\n" not in bad[0], lines
+
+
+def test_the_service_holds_the_abort_in_force_until_an_arm(svc):
+    """The service drives nothing but answers the abort latch (runtime.abort.AbortHolder): a party
+    that restarts while every other is down still learns the abort; an arm clears it."""
+    from runtime.abort import new_abort
+    from runtime.wire import AbortLatch, Arm
+
+    pair, _, _ = svc
+
+    def latched():
+        for reply in pair.client.get(keys.abort_latch_key("service"), timeout=5.0):
+            if reply.ok is not None:
+                return AbortLatch.from_bytes(reply.ok.payload.to_bytes())
+        return None
+
+    abort = new_abort("service latch test")
+    wait_until(lambda: (pair.client.put(keys.CONTROL_ABORT, abort.to_bytes()) or True)
+               and (got := latched()) is not None and got.abort is not None and got.abort.abort_id == abort.abort_id,
+               10, "the service holding the abort")
+    assert latched() == AbortLatch("service", abort)
+    arm = Arm("0123456789abcdef", abort.t + 60.0)
+    wait_until(lambda: (pair.client.put(keys.CONTROL_ARM, arm.to_bytes()) or True) and (got := latched()) is not None
+               and got.abort is None, 10, "the arm clearing it")

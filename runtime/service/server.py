@@ -40,6 +40,7 @@ from typing import Any, Callable
 
 from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure, one_line
 from runtime import keys
+from runtime.abort import AbortHolder
 from runtime.service.archive import ArchiveThread
 from runtime.service.intake import payload_bytes, validate_query
 from runtime.service.pool import WorkerPool, signal_name
@@ -160,6 +161,7 @@ class PlannerService:
         self.time_limit_kills = 0
         self.abandoned = 0  # queries dropped unsolved: their querier had stopped waiting
         self._mocap: Any = None  # motion capture, for start = "current"
+        self._abort_holder: AbortHolder | None = None
         # the callback waits at most this long for fresh poses (they flow at 100 Hz when the rig runs)
         from runtime.vehicle.measured_state import MeasureSettings
 
@@ -177,6 +179,8 @@ class PlannerService:
 
         self._mocap = MocapCache(self.session)
         self._entities.append(self._mocap)
+        # the service drives nothing, but holds the abort in force for a party that restarts alone
+        self._abort_holder = AbortHolder(self.session)
         self._entities.append(self.session.declare_queryable(keys.PLANNER_PLAN, self._on_plan_query))
         self._entities.append(self.session.declare_queryable(keys.PLANNER_ARCHIVE + "/*", self._on_archive_query))
         self._entities.append(self.session.declare_queryable(keys.PLANNER_STORE, self._on_store_query))
@@ -188,6 +192,9 @@ class PlannerService:
         if self._closed.is_set():
             return
         self._closed.set()
+        if self._abort_holder is not None:
+            self._abort_holder.close()
+            self._abort_holder = None
         for ent in reversed(self._entities):
             try:
                 ent.undeclare()
