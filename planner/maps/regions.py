@@ -38,7 +38,7 @@ import numpy as np
 
 from planner.errors import BadInput, Infeasible
 from planner.maps.occupancy import OccupancyGrid
-from planner.model.corridor import polygon_min_width
+from planner.model.corridor import corridor_tables, polygon_min_width
 from planner.model.vehicle import Vehicle
 
 
@@ -75,7 +75,7 @@ class MapCorridor:
 
     def to_tables(self) -> list[dict[str, list[list[float]]]]:
         """The corridor as request tables (``[[corridor]] vertices``)."""
-        return [{"vertices": [[float(x), float(y)] for x, y in r]} for r in self.regions]
+        return corridor_tables(self.regions)
 
 
 def settings_for(vehicle: Vehicle, clearance: float | None = None) -> RegionSettings:

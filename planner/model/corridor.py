@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -40,7 +40,13 @@ class Region:
         return polygon_min_width(self.array)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"vertices": [list(p) for p in self.vertices]}
+        return corridor_tables([self.vertices])[0]
+
+
+def corridor_tables(polygons: Iterable[Iterable[Sequence[float]]]) -> list[dict[str, list[list[float]]]]:
+    """Regions as request tables (``[[corridor]] vertices = [[x, y], ...]``, m), from each one's
+    vertices: the one form a corridor takes in requests, replans and corridor updates."""
+    return [{"vertices": [[float(x), float(y)] for x, y in poly]} for poly in polygons]
 
 
 MAX_COORD_M = 1e9  # m: any vertex beyond is refused before its geometry is computed

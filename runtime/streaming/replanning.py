@@ -29,6 +29,7 @@ import numpy as np
 
 from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
+from planner.model.corridor import corridor_tables
 
 log = logging.getLogger("atugv.replan")
 
@@ -110,7 +111,7 @@ class Replanner:
         (a corridor replan) and warm-started in its corridor (a tracking-error replan), timed
         under the machine's present load: those times set the automatic lead."""
         k = len(doc.samples.t) // 2
-        corridor = [{"vertices": [list(v) for v in r.vertices]} for r in doc.corridor]
+        corridor = corridor_tables(r.vertices for r in doc.corridor)
         # the first solve of the process builds what the later ones reuse (not timed: a live
         # replan never pays it); then one of each kind, timed
         for how, tables, timed in (("first", None, False), ("in a corridor given anew", corridor, True), ("warm", None, True)):

@@ -22,6 +22,7 @@ import shapely
 
 from planner.documents.plan_document import PlanDocument
 from planner.formats.tables import RegionTable
+from planner.model.corridor import corridor_tables
 from planner.typed import decode_json
 from planner.verification import geometry as geo
 
@@ -47,7 +48,7 @@ class CorridorUpdate(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return msgspec.json.encode(self)
 
     def tables(self) -> list[dict[str, Any]]:
-        return [{"vertices": [list(v) for v in r.vertices]} for r in self.corridor]
+        return corridor_tables(r.vertices for r in self.corridor)
 
     def polygons(self) -> list[np.ndarray]:
         return [np.asarray(r.vertices, dtype=float) for r in self.corridor]
