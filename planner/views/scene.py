@@ -83,15 +83,12 @@ def _point(x: float, y: float, z: float) -> fm.Point3:
 
 def walls(doc: PlanDocument) -> list[tuple[XY, XY]]:
     """Segments (m) of the boundary of the corridor regions' union: the walls a cell must keep
-    its clearance from."""
-    import shapely
+    its clearance from (the polylines of ``plot_style.wall_lines``, the top views' walls)."""
+    from planner.views.plot_style import wall_lines
 
-    union = shapely.union_all([shapely.Polygon(r.vertices) for r in doc.corridor])
     out: list[tuple[XY, XY]] = []
-    for poly in getattr(union, "geoms", [union]):
-        for ring in (poly.exterior, *poly.interiors):
-            pts = list(ring.coords)
-            out += [((float(a[0]), float(a[1])), (float(b[0]), float(b[1]))) for a, b in zip(pts[:-1], pts[1:], strict=True)]
+    for line in wall_lines([r.vertices for r in doc.corridor]):
+        out += [((float(a[0]), float(a[1])), (float(b[0]), float(b[1]))) for a, b in zip(line[:-1], line[1:], strict=True)]
     return out
 
 
