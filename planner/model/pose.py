@@ -69,6 +69,18 @@ def pose_positions(vehicle: Vehicle, pose: HasChannels) -> dict[int, tuple[float
     return {c.id: (float(pts[k, 0]), float(pts[k, 1])) for k, c in enumerate(vehicle.cells)}
 
 
+def disks_outside(vehicle: Vehicle, pose: HasChannels, halfplanes: tuple[np.ndarray, np.ndarray],
+                  inset: float = 0.0) -> tuple[int, float] | None:
+    """(cell id, overshoot m) of the cell whose disk, its radius grown by ``inset`` (m), leaves
+    the convex region ``halfplanes`` (normals (E, 2), offsets (E,): n . p <= b inside) most with
+    the vehicle at ``pose``; None when every disk is inside."""
+    pts = np.array(list(pose_positions(vehicle, pose).values()))
+    normals, offsets = halfplanes
+    worst = (pts @ normals.T - offsets + vehicle.cell_radius + inset).max(axis=1)
+    k = int(np.argmax(worst))
+    return (vehicle.cells[k].id, float(worst[k])) if worst[k] > 1e-9 else None
+
+
 def shape_elbow_angles(vehicle: Vehicle, positions: Mapping[int, tuple[float, float]]) -> dict[str, float]:
     """Elbow angle (rad) of every motorized link when the cells are at ``positions`` (m)."""
     out = {}

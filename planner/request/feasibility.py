@@ -17,8 +17,7 @@ import shapely
 from planner.constraints import MIN_SLACK_M, narrowest_width
 from planner.errors import BadInput, Infeasible
 from planner.model.corridor import Region, polygon_min_width
-from planner.model.kinematics import cell_positions, q_matrix
-from planner.model.pose import Pose
+from planner.model.pose import Pose, disks_outside
 from planner.request.parse import PlanRequest
 
 
@@ -28,26 +27,12 @@ def required_width(request: PlanRequest, clearance: float | None = None) -> floa
     return narrowest_width(request.vehicle, c)
 
 
-def _disks_outside(pose: Pose, request: PlanRequest, region: Region, inset: float) -> tuple[int, float] | None:
-    """(cell id, overshoot m) of the cell whose disk, grown by ``inset``, leaves ``region``
-    most, or None."""
-    v = request.vehicle
-    m = q_matrix(pose.lambda1, pose.lambda2, pose.sigma_r, pose.sigma_d)
-    dx, dy = pose.translation()
-    pts = cell_positions(m, np.array(dx), np.array(dy), v.reference)
-    normals, offsets = region.halfplanes
-    over = (pts @ normals.T) - offsets + v.cell_radius + inset  # (N, E)
-    worst = over.max(axis=1)
-    k = int(np.argmax(worst))
-    return (v.cells[k].id, float(worst[k])) if worst[k] > 1e-9 else None
-
-
 def _check_pose(pose: Pose, name: str, request: PlanRequest, region: Region) -> None:
-    out = _disks_outside(pose, request, region, 0.0)
+    out = disks_outside(request.vehicle, pose, region.halfplanes)
     if out:
         raise BadInput(f"{name}: cell {out[0]} is outside corridor[{region.index}] by {out[1]:.3f} m")
     c = request.limits.clearance
-    out = _disks_outside(pose, request, region, c)
+    out = disks_outside(request.vehicle, pose, region.halfplanes, c)
     if out:
         raise Infeasible(
             f"{name}: cell {out[0]} is {c - out[1]:.3f} m from the walls of corridor[{region.index}]; the clearance "
@@ -80,7 +65,7 @@ def check_endpoints(request: PlanRequest) -> None:
     whole corridor; the optimal planners want it in the last, ``check_request``)."""
     _check_pose(request.start, "start", request, request.corridor[0])
     if request.goal.is_complete:
-        outside = [_disks_outside(request.goal, request, r, 0.0) for r in request.corridor]
+        outside = [disks_outside(request.vehicle, request.goal, r.halfplanes) for r in request.corridor]
         if all(outside):
             cell, by = min((o for o in outside if o is not None), key=lambda o: o[1])
             raise BadInput(f"goal: cell {cell} is outside every region of the corridor (by {by:.3f} m at least)")

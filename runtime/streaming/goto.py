@@ -36,7 +36,7 @@ import numpy as np
 from planner.errors import BadInput
 from planner.formats.schema import load_table_file
 from planner.formats.tables import PoseTable
-from planner.model.pose import Pose, pose_positions
+from planner.model.pose import Pose, disks_outside, pose_positions
 from planner.model.vehicle import Vehicle
 from planner.request.parse import PlanRequest, load_request, request_from_table, start_pose
 from planner.typed import convert
@@ -101,10 +101,7 @@ def corridor_between(base: PlanRequest, start: Pose, target: Pose) -> list[int] 
     goto back through a door), the pair nearest in the chain; None when no single region
     holds the vehicle at one of them (the planner then names the cell)."""
     def holding(pose: Pose) -> list[int]:
-        pts = np.array(list(pose_positions(base.vehicle, pose).values()))
-        r = base.vehicle.cell_radius
-        return [k for k, region in enumerate(base.corridor)
-                if bool(np.all(pts @ region.halfplanes[0].T + r <= region.halfplanes[1] + 1e-9))]
+        return [k for k, region in enumerate(base.corridor) if disks_outside(base.vehicle, pose, region.halfplanes) is None]
 
     starts, targets = holding(start), holding(target)
     if not starts or not targets:
