@@ -390,7 +390,7 @@ def start_rig(children: Children, ep: str, door_vehicle: Path) -> None:
 
 def start_load(children: Children, ep: str, tmp: Path, busy: int) -> None:
     port = free_port()
-    children.spawn("view", cli("view", "--port", str(port), "--connect", ep))
+    children.spawn("view", cli("view", "--view-port", str(port), "--connect", ep))
     deadline = time.monotonic() + 180.0  # at nice 10 beside the busy loops its start-up is slow
     while "serving" not in children.log("view"):
         children.check()

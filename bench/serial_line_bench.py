@@ -89,7 +89,7 @@ def condition(name: str, out: Path):
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
         demo = subprocess.Popen([sys.executable, "-m", "atugv_cli", "demo", "paper_simulation", "--method", "linear",
-                                 "--out", str(out), "--listen", f"tcp/127.0.0.1:{port}"],
+                                 "-o", str(out), "--listen", f"tcp/127.0.0.1:{port}"],
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         assert demo.stderr is not None
         for text in demo.stderr:  # measure while it streams

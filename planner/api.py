@@ -18,9 +18,8 @@ from planner.errors import AtugvError, BadInput
 from planner.formats.bounds import check_duration, check_rate, check_samples
 from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
 from planner.request.parse import PlanRequest, request_from_table
+from planner.settings import METHODS
 from planner.solvers.spline import SampledChannels
-
-METHODS = ("ocp", "ipopt", "linear")
 
 
 class Planner:

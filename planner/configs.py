@@ -43,3 +43,22 @@ def scenario_path(spec: str | Path, where: str = "scenario") -> Path:
     if named.is_file():
         return named
     raise BadInput(f"{where}: '{text}' is neither a file nor a shipped scenario ({', '.join(shipped_names('scenarios'))})")
+
+
+@lru_cache(maxsize=1)
+def rig_vehicle() -> str:
+    """The vehicle of the shipped rig: ``default_vehicle`` of ``configs/servo_map.toml`` (the
+    gateway's default too), the default of ``--vehicle`` where no plan or scenario names one."""
+    import tomllib
+
+    path = config_dir() / "servo_map.toml"
+    try:
+        name = tomllib.loads(path.read_text()).get("default_vehicle")
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise BadInput(f"{path}: cannot read default_vehicle ({exc})") from None
+    if not isinstance(name, str) or not name:
+        raise BadInput(f"{path}: default_vehicle: missing (a vehicle name)")
+    return name
+
+
+RIG_VEHICLE_HELP = "default_vehicle of configs/servo_map.toml, the rig's vehicle"

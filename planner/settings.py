@@ -12,6 +12,9 @@ from typing import Any
 
 from planner.errors import BadInput
 
+METHODS = ("ocp", "ipopt", "linear")  # the planning methods, in every command that plans
+METHOD_HELP = "ocp: convex planner with IPOPT as fallback; ipopt: IPOPT alone; linear: the paper's interpolation"
+DEFAULT_METHOD = "ocp"
 
 @dataclass(frozen=True)
 class SocpSettings:

@@ -40,8 +40,12 @@ def _check(args: argparse.Namespace) -> int:
 def _preflight_arguments(p: argparse.ArgumentParser, s: Any, pf: Any) -> None:
     p.add_argument("--alive-timeout", type=float, default=s.alive_timeout, metavar="SECONDS",
                    help=f"how long to wait for the agents' liveliness and states (default {s.alive_timeout})")
-    p.add_argument("--start-tolerance", type=float, default=pf.start_tolerance_m, metavar="M",
+    p.add_argument("--start-tolerance", type=float, default=pf.start_tolerance_m, metavar="METRES",
                    help=f"largest distance of a cell from the plan's start (default {pf.start_tolerance_m} m)")
+
+
+# exit codes every Zenoh command shares (the Zenoh flags: --connect-timeout, --insecure)
+ZENOH_EXITS = "69 no Zenoh router reached within --connect-timeout"
 
 
 def _abort(args: argparse.Namespace) -> int:
@@ -81,10 +85,17 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
+    from planner.cli_options import add_alias, add_output
+    from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
+    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS
     from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 
     pr = PrioritySettings()  # the only source of the defaults
-    p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)")
+    p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)",
+                              description="Answer plan, verify and archive queries over Zenoh (runtime/service/server.py, "
+                                          "docs/runtime.md, 'Planner service') until SIGTERM or Ctrl-C; every request "
+                                          "is validated before it is queued. Exit 0 stopped, 2 bad flags, archive or Zenoh "
+                                          "endpoints, " + ZENOH_EXITS + ".")
     from runtime.service.server import ServiceSettings
 
     d = ServiceSettings()  # the only source of the defaults
@@ -123,7 +134,13 @@ def register(subparsers: Any) -> None:
     from runtime.vehicle.measured_state import MeasureSettings
 
     s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults
-    p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents")
+    p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents",
+                              description="Pre-flight, arm and stream one verified plan's setpoints to the agents and the "
+                                          "gateway (docs/runtime.md, 'Streamer'). Exit 0 completed, 2 bad plan or "
+                                          "pre-flight refused, 4 own Zenoh link lost, 5 an agent or the gateway missing or "
+                                          "lost, 6 preempted by another plan, 7 stopped by an operator's abort, 8 fell behind, "
+                                          "10 stopped for a corridor update the plan leaves, 69 no Zenoh router reached, 130 "
+                                          "Ctrl-C/SIGTERM (an abort was published).")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
     p.add_argument("--start-in", type=float, default=s.start_in, metavar="SECONDS",
                    help=f"common start time t_start = now + SECONDS (default {s.start_in})")
@@ -142,19 +159,19 @@ def register(subparsers: Any) -> None:
     p.add_argument("--replan", action="store_true",
                    help=f"replan while moving when a cell's tracking error exceeds --replan-error or a corridor update on "
                         f"{keys.PLAN_CORRIDOR} is one the running plan leaves; switches without a stop --replan-lead ahead")
-    p.add_argument("--replan-error", type=float, default=rp.error_m, metavar="M",
-                   help=f"tracking error (m) that triggers a replan (default {rp.error_m})")
+    p.add_argument("--replan-error", type=float, default=rp.error_m, metavar="METRES",
+                   help=f"with --replan: the tracking error that triggers a replan (default {rp.error_m})")
     p.add_argument("--replan-lead", type=float, default=rp.lead_s, metavar="SECONDS",
-                   help=f"switch this far ahead of the tick being published: the solve's budget (default: "
+                   help=f"with --replan: switch this far ahead of the tick being published: the solve's budget (default: "
                         f"{rp.lead_factor:g} x the slowest replan measured in this run, from the warm-up on, plus the "
                         "transfer; at least 0.5 s)")
     p.add_argument("--replan-allow-wider", action="store_true",
-                   help="replan in a corridor update even where it reaches beyond the corridor the plan was armed with "
+                   help="with --replan: replan in a corridor update even where it reaches beyond the corridor the plan was armed with "
                         "(default: such an update is still checked against the plan, but never re-routed in)")
     p.add_argument("--replan-max", type=int, default=rp.max_replans, metavar="N",
-                   help=f"at most N switches per run (default {rp.max_replans})")
+                   help=f"with --replan: at most N switches per run (default {rp.max_replans})")
     p.add_argument("--replan-from-plan", action="store_true",
-                   help="a tracking-error replan starts on the running plan, not at the measured pose")
+                   help="with --replan: a tracking-error replan starts on the running plan, not at the measured pose")
     p.add_argument("--no-preflight", action="store_true",
                    help="arm without checking poses, start distance, limits and the gateway's links (not advised)")
     p.add_argument("--confirm-timeout", type=float, default=s.abort_confirm_s, metavar="SECONDS",
@@ -165,7 +182,11 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_stream))
 
-    p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)")
+    p = subparsers.add_parser("check", help="pre-flight only: is the live vehicle ready for this plan? (arms nothing)",
+                              description="Verify the plan and run the streamer's pre-flight on the live vehicle (agents "
+                                          "alive, poses, start distance, the gateway's links; docs/runtime.md, "
+                                          "'Streamer'); arms nothing. Exit 0 ready, 2 bad plan or not ready (every cause "
+                                          "named), 5 a required agent is not alive, 69 no Zenoh router reached.")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
     _preflight_arguments(p, s, pf)
     add_zenoh_arguments(p, one_shot=True)
@@ -177,20 +198,23 @@ def register(subparsers: Any) -> None:
                     "(2 s windows, thresholds from the measured noise), plan from there to TARGET with the planner "
                     "service, and stream the plan (with the pre-flight). TARGET: a plan file (its start), a "
                     "request or scenario file (its start) or a pose file (needs --corridor). What goto armed "
-                    "itself and no stream took over is disarmed on the way out by an abort naming the reason.")
-    p.add_argument("target", metavar="PLAN.json|REQUEST|POSE", help="where to go")
+                    "itself and no stream took over is disarmed on the way out by an abort naming the reason. "
+                    "Exit 0 arrived (or already there), 2 bad target or pre-flight refused, 3 infeasible, 4 failed, "
+                    "5 an agent missing, 7 an operator's abort, 9 the disarming abort not confirmed, 69 no Zenoh router "
+                    "reached, 130 Ctrl-C.")
+    p.add_argument("target", metavar="PLAN.json|REQUEST|POSE", help="where to go: a plan's or request's start, or a pose file")
     p.add_argument("--corridor", default=None, metavar="REQUEST",
                    help="request file whose vehicle, limits and corridor to move in (default: TARGET's own)")
-    p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp", help="planning method (default ocp)")
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="plan sample rate (default 50)")
-    p.add_argument("--max-residual", type=float, default=MeasureSettings().max_residual_m, metavar="M",
+    p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD, help=METHOD_HELP)
+    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="plan sample rate")
+    p.add_argument("--max-residual", type=float, default=MeasureSettings().max_residual_m, metavar="METRES",
                    help=f"refuse when a cell is farther than this (plus 5 standard errors of its measured mean) from "
                         f"the affine fit of the measured cells (default {MeasureSettings().max_residual_m})")
     p.add_argument("--plan-timeout", type=float, default=120.0, metavar="SECONDS",
                    help="how long to wait for the planner service (default 120)")
     p.add_argument("--start-in", type=float, default=s.start_in, metavar="SECONDS",
                    help=f"common start time t_start = now + SECONDS (default {s.start_in})")
-    p.add_argument("--plan-out", default=None, metavar="PLAN.json", help="also write the plan there")
+    add_output(p, "goto", "PLAN.json", help="also write the plan goto made here (atomically)", old=("--plan-out",), dest="plan_out")
     _preflight_arguments(p, s, pf)
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
@@ -204,7 +228,7 @@ def register(subparsers: Any) -> None:
         description="Send an abort (repeated until confirmed) to every robot agent and the servo gateway: each stops at "
                     "once, keeps the abort until the next arm and confirms it by echoing the abort's id in its state. "
                     "Exit 0: every live agent and the gateway confirmed; 9: some did not within --confirm-timeout "
-                    "(named); 5: no agent or gateway alive to confirm it.")
+                    "(named); 5: no agent or gateway alive to confirm it; 2 bad flags; 69 no Zenoh router reached.")
     p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
     p.add_argument("--confirm-timeout", type=float, default=DEFAULT_CONFIRM_TIMEOUT_S, metavar="SECONDS",
                    help=f"how long to wait for every confirmation (default {DEFAULT_CONFIRM_TIMEOUT_S:g})")
@@ -212,11 +236,17 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_abort))
 
-    from runtime.vehicle.agent import DEFAULT_MAX_POSE_AGE_S, DEFAULT_VEHICLE, AgentSettings
+    from runtime.vehicle.agent import DEFAULT_MAX_POSE_AGE_S, AgentSettings
 
-    p = subparsers.add_parser("agent", help="robot agent of one powered cell")
+    p = subparsers.add_parser("agent", help="robot agent of one powered cell",
+                              description="Drive one powered cell: follow the armed plan's setpoints with the measured pose "
+                                          "(runtime/vehicle/agent.py), stop on its deadman, an abort or a lost stream, until "
+                                          "SIGTERM or Ctrl-C. Exit 0 stopped (a zero command sent), 2 bad flags or Zenoh "
+                                          "endpoints (also a cell that is not a powered cell of the vehicle), " + ZENOH_EXITS + ".")
     p.add_argument("--cell", type=int, required=True, metavar="ID", help="the powered cell this agent drives (required)")
-    p.add_argument("--vehicle", default=None, metavar="NAME", help=f"vehicle name or file (default {DEFAULT_VEHICLE})")
+    p.add_argument("--vehicle", default=None, metavar="NAME",
+                   help=f"vehicle name or file (default {rig_vehicle()}: the {RIG_VEHICLE_HELP}; pass the plan's vehicle, "
+                        "e.g. seven_cell for the door scenario)")
     from runtime.vehicle.ros2_profile import add_ros2_arguments
 
     p.add_argument("--profile", choices=("native", "ros2"), default="native",
@@ -233,8 +263,14 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_agent))
 
-    p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)")
-    p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle to simulate (or --scenario's)")
+    p = subparsers.add_parser("sim", help="simulated vehicle (robots, servos, motion capture)",
+                              description="Simulate the vehicle's robots, elbows and motion capture over Zenoh "
+                                          "(runtime/simulator/sim.py) until SIGTERM or Ctrl-C; with --reset, put the running "
+                                          "simulator's vehicle somewhere and exit. Exit 0 stopped (or reset and measured "
+                                          "there), 2 bad flags, pose or Zenoh endpoints, 4 --reset: no simulator answered "
+                                          "or the vehicle was not measured there, " + ZENOH_EXITS + ".")
+    p.add_argument("--vehicle", default=None, metavar="NAME",
+                   help="vehicle name or file to simulate (default: --scenario's vehicle; one of the two is needed)")
     p.add_argument("--reset", default=None, metavar="SCENARIO|POSE",
                    help="do not simulate: put the running simulator's vehicle at rest at this scenario's start "
                         "(or at the pose of a pose file) and exit; as a client it gives up connecting after "
@@ -258,9 +294,12 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("view", help="serve the run's 3D scene live to Foxglove (WebSocket)",
                               description="Serve the scene of the Zenoh traffic (plan, motion capture, setpoints, agent states) "
                                           "live over the Foxglove WebSocket protocol; in Foxglove: Open connection > "
-                                          "Foxglove WebSocket > ws://HOST:PORT.")
+                                          "Foxglove WebSocket > ws://HOST:PORT (docs/foxglove.md). Exit 0 stopped (Ctrl-C/SIGTERM), "
+                                          "2 port not servable, bad flags or plan, 69 no Zenoh router reached.")
     p.add_argument("--host", default=v.host, help=f"address to serve on (default {v.host}: this machine only)")
-    p.add_argument("--port", type=int, default=v.port, help=f"TCP port (default {v.port}, Foxglove's)")
+    port = p.add_argument("--view-port", dest="port", type=int, default=v.port, metavar="PORT",
+                          help=f"TCP port of the live view's WebSocket (default {v.port}, Foxglove's)")
+    add_alias(p, port, "--port", command="view")
     p.add_argument("--plan", type=Path, default=None, metavar="PLAN.json",
                    help="the plan to draw (default: an armed plan is fetched from the service's archive)")
     p.add_argument("--ros2", action="store_true", help="also the robots' ROS 2 topics (cmd_vel, pose)")
@@ -270,8 +309,14 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "observer")
     p.set_defaults(handler=run_as(_view))
 
-    p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C")
-    p.add_argument("-o", "--out", type=Path, required=True, metavar="RUN.mcap", help="output file (renamed into place on stop)")
+    p = subparsers.add_parser("record", help="record any run's Zenoh traffic and scene to MCAP until Ctrl-C",
+                              description="Record every atugv/** message and the Foxglove scene to an MCAP file until "
+                                          "Ctrl-C or SIGTERM (runtime/observe/record.py, docs/foxglove.md), renamed into "
+                                          "place on stop. Exit 0 recorded (or recovered), 2 output not writable, bad flags or "
+                                          "plan, a failed write (what was kept is said) or nothing to recover, 69 no Zenoh "
+                                          "router reached.")
+    add_output(p, "record", "RUN.mcap", required=True, type=Path, old=("--out",), dest="out",
+               help="the MCAP file to write (renamed into place on stop)")
     p.add_argument("--plan", type=Path, default=None, metavar="PLAN.json",
                    help="the plan to draw (default: an armed plan is fetched from the service's archive)")
     p.add_argument("--key-expr", default="atugv/**", metavar="KEYEXPR", help="what to record (default atugv/**)")
@@ -287,17 +332,25 @@ def register(subparsers: Any) -> None:
     from runtime.demo import DEFAULT_SCENARIO, DemoSettings
 
     dd = DemoSettings.__dataclass_fields__  # the only source of the defaults
-    p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer")
+    p = subparsers.add_parser("demo", help="end-to-end demo: service, simulator, agents, streamer",
+                              description="One whole run on this machine (runtime/demo.py): start the planner service, the "
+                                          "simulator, one agent per powered cell and (with unpowered cells) the emulated servo "
+                                          "gateway, plan the scenario, stream it, and write run.mcap, plan.json, tracks.png, "
+                                          "summary.json and the children's logs into -o. Exit 0 streamed to completion, 2 bad "
+                                          "input, 3 infeasible, 4 the plan failed or a child or readiness failed, 130 "
+                                          "Ctrl-C/SIGTERM (an abort was published).")
     p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO", help=f"scenario name or file (default {DEFAULT_SCENARIO})")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="results folder (default runs/<YYYYmmdd-HHMMSS>)")
-    p.add_argument("--method", choices=("ocp", "linear"), default=None, help=f"planning method (default {dd['method'].default})")
+    add_output(p, "demo", "DIR", type=Path, old=("--out",), dest="out", help="results folder (default runs/<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--method", choices=METHODS, default=None, help=f"{METHOD_HELP} (default {dd['method'].default})")
     p.add_argument("--seed", type=int, default=None, metavar="N", help=f"simulator noise seed (default {dd['seed'].default})")
     p.add_argument("--start-in", type=float, default=None, metavar="SECONDS",
                    help=f"delay before the plan starts (default {dd['start_in'].default})")
     p.add_argument("--settle-s", type=float, default=None, metavar="SECONDS",
                    help=f"logging after the plan ends (default {dd['settle_s'].default})")
-    p.add_argument("--live", action="store_true", help=f"also serve the scene live to Foxglove on ws://{v.host}:PORT")
-    p.add_argument("--live-port", type=int, default=v.port, metavar="PORT", help=f"the live view's port (default {v.port})")
+    p.add_argument("--live", action="store_true", help=f"also serve the scene live to Foxglove on ws://{v.host}:PORT (--view-port)")
+    port = p.add_argument("--view-port", dest="live_port", type=int, default=v.port, metavar="PORT",
+                          help=f"with --live: TCP port of the live view's WebSocket (default {v.port})")
+    add_alias(p, port, "--live-port", command="demo")
     p.add_argument("--emulate", choices=("model", "micropython"), default=None,
                    help="the servo gateway's emulated nodes: 'model' (CPython model) or 'micropython' (the reference "
                         f"firmware under the micropython interpreter) (default {dd['emulate'].default})")

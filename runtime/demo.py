@@ -1,4 +1,4 @@
-"""``atugv demo [SCENARIO] [--out DIR] [--method ocp|linear]``: one whole run on one machine.
+"""``atugv demo [SCENARIO] [-o DIR] [--method ocp|ipopt|linear]``: one whole run on one machine.
 
 The demo opens the listening session (embedded default: a peer on tcp/127.0.0.1:7447) and
 starts, as child processes connected to it: the planner service (``atugv serve``), the
@@ -10,7 +10,7 @@ motion capture of every cell, asks the service for the scenario's plan, moves th
 plan's start (a short "home" arm, only with a gateway: its emulated servos start at 90 deg),
 streams the plan in-process (``runtime.streaming.streamer.Streamer``) while logging every message to MCAP
 (``runtime.observe.runlog``), lets the vehicle settle, stops every child (SIGTERM, then SIGKILL after a
-timeout) and writes into ``--out`` (default ``runs/<timestamp>/``):
+timeout) and writes into ``-o/--output`` (default ``runs/<timestamp>/``):
 
 - ``run.mcap`` (opens in Foxglove: the 3D scene, the raw messages; ``runtime.observe.runlog``), ``plan.json``, ``tracks.png`` (desired vs actual paths),
 - ``summary.json`` (atomic): tracking errors per cell (max, RMS), min pairwise cell distance,
@@ -18,7 +18,7 @@ timeout) and writes into ``--out`` (default ``runs/<timestamp>/``):
 - ``logs/<child>.log``: each child's output.
 
 With ``--live`` the same scene is served to Foxglove while the demo runs (``runtime.observe.view``,
-``ws://127.0.0.1:8765`` or ``--live-port``).
+``ws://127.0.0.1:8765`` or ``--view-port``).
 
 Exit code: 0 when the plan was streamed to completion, 130 on Ctrl-C/SIGTERM (the streamer
 publishes an abort), the typed error's code when the service refuses the plan (2, 3, 4) or a
@@ -44,6 +44,7 @@ from planner.documents.plan_file import write_plan
 from planner.errors import AtugvError, BadInput, SolverFailure
 from planner.model.vehicle import CONFIG_DIR
 from planner.request.parse import PlanRequest, load_request
+from planner.settings import DEFAULT_METHOD, METHODS
 from runtime import keys
 from runtime.observe.runlog import RunLogger, read_runlog
 from runtime.observe.track_plot import plot_tracks, track_report, tracks_from_log
@@ -67,7 +68,7 @@ class DemoSettings:
 
     scenario: Path
     out: Path
-    method: str = "ocp"
+    method: str = DEFAULT_METHOD
     rate_hz: float = 50.0
     seed: int = 0
     start_in: float = 1.0
@@ -82,8 +83,8 @@ class DemoSettings:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
-        if self.method not in ("ocp", "linear"):
-            raise BadInput(f"--method: '{self.method}' is not one of: ocp, linear")
+        if self.method not in METHODS:
+            raise BadInput(f"--method: '{self.method}' is not one of: {', '.join(METHODS)}")
         if self.emulate not in ("model", "micropython"):
             raise BadInput(f"--emulate: '{self.emulate}' is not one of: model, micropython")
         for name in ("rate_hz", "startup_timeout", "plan_timeout", "stop_timeout"):
@@ -97,7 +98,7 @@ class DemoSettings:
 def settings_from_args(args: Any) -> DemoSettings:
     notes: list[str] = []
     scenario = resolve_scenario(getattr(args, "scenario", None) or DEFAULT_SCENARIO)
-    method = getattr(args, "method", None) or "ocp"
+    method = getattr(args, "method", None) or DEFAULT_METHOD
     out = getattr(args, "out", None)
     if out is None:
         out = Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")

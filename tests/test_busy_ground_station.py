@@ -112,7 +112,7 @@ def test_stream_beside_view_record_and_two_busy_loops(tmp_path):
             for c in CELLS:
                 procs.atugv(f"agent{c}", "agent", "--cell", str(c), *rig)
             procs.atugv("record", "record", "-o", str(tmp_path / "run.mcap"), "--connect", ep)
-            procs.atugv("view", "view", "--port", str(port), "--connect", ep)
+            procs.atugv("view", "view", "--view-port", str(port), "--connect", ep)
             procs.wait_line("view", "serving")
             viewer.start()
             assert viewer.reading.wait(60), viewer.error

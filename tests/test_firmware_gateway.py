@@ -308,7 +308,7 @@ def test_killed_gateway_process_trips_the_node_watchdog(tmp_path, endpoint) -> N
     link = str(tmp_path / "ttyELBOW4")
     emu = PtyEmulator(link, FirmwareNode(4, 2, seed=4)).start()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "atugv_cli", "gateway", "--port", link, "--map", str(MAP),
+        [sys.executable, "-m", "atugv_cli", "gateway", "--serial-port", link, "--map", str(MAP),
          "--listen", endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         with open_session(peer_settings(connect=[endpoint])) as session:

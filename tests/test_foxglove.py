@@ -306,7 +306,7 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
                 matched.set()
             assert matched.wait(20), "the recorder's subscription never reached this session"
             probe.put(b'{"probe": 1}')
-            procs["view"] = _spawn(["view", "--port", str(port), "--connect", ep])
+            procs["view"] = _spawn(["view", "--view-port", str(port), "--connect", ep])
             assert f"ws://127.0.0.1:{port}" in procs["view"].stderr.readline()
             client = FoxgloveClient(f"ws://127.0.0.1:{port}")
             client.thread.start()
@@ -427,7 +427,7 @@ def test_view_and_record_draw_a_plan_that_no_archive_holds(tmp_path):
             procs.update({f"agent{c}": _spawn(["agent", "--cell", str(c), *rig]) for c in (1, 2, 3)})
             procs["record"] = _spawn(["record", "-o", str(out), "--connect", ep])
             assert "recording" in procs["record"].stderr.readline()
-            procs["view"] = _spawn(["view", "--port", str(port), "--connect", ep])
+            procs["view"] = _spawn(["view", "--view-port", str(port), "--connect", ep])
             assert f"ws://127.0.0.1:{port}" in procs["view"].stderr.readline()
             client = SceneClient(f"ws://127.0.0.1:{port}")
             client.thread.start()

@@ -180,7 +180,7 @@ def test_goto_brings_the_vehicle_to_a_plans_start_then_the_plan_runs(rig, plan_f
     # from there the plan's pre-flight refuses: the vehicle is not at its start
     proc = cli("check", str(plan_file), *rig.conn())
     assert proc.returncode == 2 and "from the plan's start" in proc.stderr, proc.stderr
-    proc = cli("goto", str(plan_file), "--method", "linear", "--plan-out", str(tmp_path / "goto.json"), *rig.conn())
+    proc = cli("goto", str(plan_file), "--method", "linear", "-o", str(tmp_path / "goto.json"), *rig.conn())
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "completed" in proc.stderr
     goto_plan = json.loads((tmp_path / "goto.json").read_text())

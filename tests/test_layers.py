@@ -19,7 +19,8 @@ FORBIDDEN = {"planner": ("runtime", "firmware_iface"), "firmware_iface": ("runti
 
 # Bottom first; a unit is a package (planner.model) or a top-level module (planner.errors).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("planner.errors", "planner.typed", "planner.settings", "planner.atomic", "planner.threads", "planner.logs", "planner.configs"),
+    ("planner.errors", "planner.typed", "planner.settings", "planner.atomic", "planner.threads", "planner.logs", "planner.configs",
+     "planner.cli_options"),
     ("planner.formats",),  # the typed tables of the inputs, their loader, the work bounds
     ("planner.model",),  # vehicle, kinematics, corridor, poses, trajectories
     ("planner.constraints",),  # solver-free facts of the constraints

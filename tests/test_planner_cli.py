@@ -75,7 +75,7 @@ def test_plan_and_plot_write_verified_plan(tmp_path, capsys):
     assert {p.name for p in tmp_path.glob("room_*.png")} == {"room_xy.png", "room_coordinates.png", "room_top.png"}
     assert not list(tmp_path.glob(".*.tmp"))  # no temporary file left behind
     assert "status      optimal" in text and "iterations" in text
-    assert atugv_cli.main(["plot", str(out), "--out", str(tmp_path / "again")]) == 0
+    assert atugv_cli.main(["plot", str(out), "--plot", str(tmp_path / "again")]) == 0
     assert (tmp_path / "again_top.png").stat().st_size > 1000
 
 
@@ -106,8 +106,8 @@ def test_plan_without_output_says_it_wrote_nothing(tmp_path, capsys, monkeypatch
 
 # options whose default is "not given" (an output not written, a flag off, a required value):
 # every other option's help names its default
-NO_DEFAULT = {"--output", "--plot", "--warm-start", "--start", "--goal", "--request", "--report", "--plan-out", "--cell",
-              "--vehicle@sim", "--reset", "--port"}
+NO_DEFAULT = {"--output", "--plot", "--warm-start", "--start", "--goal", "--request", "--report", "--cell",
+              "--vehicle@sim", "--reset", "--serial-port"}
 
 
 def test_every_help_shows_the_defaults():
@@ -121,7 +121,8 @@ def test_every_help_shows_the_defaults():
         fmt = command._get_formatter()
         for action in command._actions:
             if (not action.option_strings or isinstance(action, argparse._HelpAction) or action.default is False
-                    or action.required):  # a required option has no default to show
+                    or action.required  # a required option has no default to show
+                    or action.help is argparse.SUPPRESS):  # an old spelling (planner.cli_options.add_alias)
                 continue
             flag = action.option_strings[-1]
             if flag in NO_DEFAULT or f"{flag}@{name}" in NO_DEFAULT:

@@ -31,7 +31,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linear",
              emulate: str = "model") -> list[str]:
-    return [sys.executable, "-m", "atugv_cli", "demo", scenario, "--method", method, "--out", str(out),
+    return [sys.executable, "-m", "atugv_cli", "demo", scenario, "--method", method, "-o", str(out),
             "--emulate", emulate, "--listen", f"tcp/127.0.0.1:{free_port()}"]
 
 

@@ -169,7 +169,7 @@ def _plot(args: argparse.Namespace) -> int:
     from planner.views.plots import plot_plan
 
     plan = read_plan(args.plan)
-    prefix = args.out or str(Path(args.plan).with_suffix(""))
+    prefix = args.plot or str(Path(args.plan).with_suffix(""))
     for path in plot_plan(plan, prefix):
         print(path)
     return 0
@@ -186,7 +186,9 @@ def _positive_seconds(text: str) -> float:
 
 
 def register(subparsers: Any) -> None:
-    from planner.settings import PlannerSettings, Quality
+    from planner.cli_options import add_alias, add_output
+    from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
+    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PlannerSettings, Quality
 
     defaults = PlannerSettings()
     p = subparsers.add_parser("plan", help="plan a corridor/goal request, or a batch of them (writes verified plans)",
@@ -195,21 +197,21 @@ def register(subparsers: Any) -> None:
                                           "(exit 0 every request has its verified plan in DIR, 1 some has not, 2 bad arguments).")
     p.add_argument("spec", type=Path, nargs="+", metavar="REQUEST",
                    help="request file (TOML or JSON), shipped scenario name (e.g. door); several, folders or globs: a batch")
-    p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json|DIR",
-                   help="write the plan here (atomically); a batch: the folder of its plans; without it a single plan is only "
-                        "summarized, not written")
+    add_output(p, "plan", "PLAN.json|DIR", type=Path,
+               help="write the plan here (atomically); a batch: the folder of its plans; without it a single plan is only "
+                    "summarized, not written")
     p.add_argument("--report", default=None, metavar="REPORT.json", help="a batch: write its summary as JSON here (atomically; default: none)")
-    p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png")
-    p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp",
-                   help="ocp: convex planner with IPOPT as fallback (default); ipopt: IPOPT alone; linear: the paper's interpolation")
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="sample rate of the plan (default 50)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="t_f of the linear baseline (default: fastest feasible)")
+    p.add_argument("--plot", default=None, metavar="PREFIX", help="write the figures PREFIX_xy.png, PREFIX_coordinates.png, PREFIX_top.png")
+    p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD, help=METHOD_HELP)
+    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="sample rate of the plan")
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="t_f of the linear baseline, with --method linear (default: fastest feasible)")
     p.add_argument("--warm-start", type=Path, default=None, metavar="PLAN.json", help="initial guess from a previous plan")
-    p.add_argument("--time-limit", type=_positive_seconds, default=defaults.time_limit_s, metavar="S",
-                   help=f"answer within S seconds (default {defaults.time_limit_s:g})")
+    p.add_argument("--time-limit", type=_positive_seconds, default=defaults.time_limit_s, metavar="SECONDS",
+                   help="answer within this many seconds")
     p.add_argument("--polish", action="store_true", help="also run IPOPT from the convex plan; keep it when verified and shorter")
     p.add_argument("--quality", choices=[q.value for q in Quality], default=defaults.quality.value,
-                   help=f"discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48) (default {defaults.quality.value})")
+                   help="discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48)")
     p.add_argument("--force", action="store_true", help="write the plan even if it failed")
     from planner.batch.cli_args import add_cluster_args
     from planner.settings import BatchSettings
@@ -221,16 +223,26 @@ def register(subparsers: Any) -> None:
                               description="Route and convex free regions on an occupancy-grid map (docs/planner.md, "
                                           "'Planning on a map'); exit 0 found, 2 bad input, 3 no corridor (names the gap).")
     p.add_argument("map", type=Path, help="map_server YAML file, or a floor plan (TOML/JSON: boundary, obstacles)")
-    p.add_argument("--vehicle", default="four_cell", help="vehicle name or file (default four_cell)")
-    p.add_argument("--start", type=_point, required=True, metavar="X,Y", help="start translation (m)")
-    p.add_argument("--goal", type=_point, required=True, metavar="X,Y", help="goal translation (m)")
-    p.add_argument("--unknown", choices=("obstacle", "free"), default="obstacle", help="unknown pixels (default obstacle)")
-    p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_regions.png: the map, the route, the regions")
-    p.add_argument("-o", "--output", type=Path, default=None, metavar="CORRIDOR.json",
-                   help="write the corridor as request tables ({\"corridor\": [{\"vertices\": ...}]})")
+    p.add_argument("--vehicle", default=rig_vehicle(), metavar="NAME",
+                   help=f"vehicle name or file (default %(default)s: the {RIG_VEHICLE_HELP}; the walkthrough's "
+                        "door scenario uses seven_cell)")
+    p.add_argument("--start", type=_point, required=True, metavar="X,Y", help="start translation (metres)")
+    p.add_argument("--goal", type=_point, required=True, metavar="X,Y", help="goal translation (metres)")
+    p.add_argument("--unknown", choices=("obstacle", "free"), default="obstacle", help="what unknown pixels count as")
+    p.add_argument("--plot", default=None, metavar="PREFIX",
+                   help="write the figure PREFIX_regions.png (PREFIX.png when PREFIX already ends in 'regions'): "
+                        "the map, the route, the regions")
+    add_output(p, "regions", "CORRIDOR.json", type=Path,
+               help="write the corridor as request tables ({\"corridor\": [{\"vertices\": ...}]})")
     p.set_defaults(handler=_regions)
 
-    p = subparsers.add_parser("plot", help="plot a plan file")
-    p.add_argument("plan", type=Path)
-    p.add_argument("--out", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png (default: the plan's path without .json)")
+    p = subparsers.add_parser("plot", help="plot a plan file",
+                              description="Draw a plan file's figures: the cells' paths (PREFIX_xy.png), the motion's "
+                                          "coordinates over time (PREFIX_coordinates.png) and top views of the vehicle "
+                                          "(PREFIX_top.png). Exit 0 written, 2 bad input (an unreadable plan, an "
+                                          "unwritable figure).")
+    p.add_argument("plan", type=Path, metavar="PLAN.json", help="the plan file to draw")
+    plot = p.add_argument("--plot", default=None, metavar="PREFIX",
+                          help="write PREFIX_xy.png, PREFIX_coordinates.png, PREFIX_top.png (default: the plan's path without .json)")
+    add_alias(p, plot, "--out", command="plot")
     p.set_defaults(handler=_plot)

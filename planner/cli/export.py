@@ -1,4 +1,4 @@
-"""``atugv export PLAN.json -o PLAN.mcap [--rate HZ] [--t0 UNIX_S]``: a plan as a Foxglove scene
+"""``atugv export PLAN.json -o PLAN.mcap [--rate HZ] [--t0 UNIX_SECONDS]``: a plan as a Foxglove scene
 animation (``planner.views.scene_mcap``). Exit codes: 0 written, 2 bad input (an unreadable plan, a
 bad flag, an unwritable output)."""
 
@@ -36,15 +36,18 @@ def _frames(doc: Any) -> int:
 
 
 def register(subparsers: Any) -> None:
+    from planner.cli_options import add_output
     from planner.views.scene_mcap import ExportSettings
 
     d = ExportSettings()  # the only source of the defaults
     p = subparsers.add_parser("export", help="a plan as a Foxglove 3D scene animation (MCAP)",
                               description="Write the plan's corridor, walls, paths and the vehicle over time as "
-                                          "Foxglove SceneUpdate/FrameTransforms/Log messages (docs/runtime.md, 'Foxglove').")
-    p.add_argument("plan", type=Path, metavar="PLAN.json")
-    p.add_argument("-o", "--out", type=Path, required=True, metavar="PLAN.mcap", help="output file (written atomically)")
+                                          "Foxglove SceneUpdate/FrameTransforms/Log messages (docs/foxglove.md, 'Files'). "
+                                          "Exit 0 written, 2 bad input (an unreadable plan, a bad flag, an unwritable output).")
+    p.add_argument("plan", type=Path, metavar="PLAN.json", help="the plan file to animate")
+    add_output(p, "export", "PLAN.mcap", required=True, type=Path, old=("--out",), dest="out",
+               help="the MCAP file to write (atomically)")
     p.add_argument("--rate", type=float, default=d.rate_hz, metavar="HZ", help=f"frames per second (default {d.rate_hz:g})")
-    p.add_argument("--t0", type=float, default=d.t0, metavar="UNIX_S",
+    p.add_argument("--t0", type=float, default=d.t0, metavar="UNIX_SECONDS",
                    help=f"UNIX time of the plan's start (default {d.t0:g}: plan time)")
     p.set_defaults(handler=_export)

@@ -21,28 +21,32 @@ GATEWAY_RETRIES = 5  # resends of a request before a node counts as lost (docs/f
 
 
 def register(subparsers) -> None:
+    from planner.cli_options import add_alias
     from planner.logs import add_log_arguments
     from runtime.zenoh_bridge import add_zenoh_arguments
 
     p = subparsers.add_parser(
         "gateway", help="forward elbow setpoints to the servo controllers (serial)",
         description="Subscribe to the elbow setpoints over Zenoh, send SET_ANGLES to the "
-                    "ESP32-C3 elbow controllers, publish measured elbow angles and status.")
+                    "ESP32-C3 elbow controllers, publish measured elbow angles and status "
+                    "(docs/firmware_protocol.md, 'Servo gateway'), until SIGTERM or Ctrl-C. Exit 0 stopped, "
+                    "2 bad flags, servo map or serial device, 69 no Zenoh router reached.")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--port", action="append", metavar="[NODE=]DEVICE",
-                     help="serial device of a node; NODE= may be omitted for a one-node vehicle; "
-                          "repeat for several nodes")
+    port = src.add_argument("--serial-port", dest="port", action="append", metavar="[NODE=]DEVICE",
+                            help="serial device of a node (e.g. /dev/ttyACM0); NODE= may be omitted for a "
+                                 "one-node vehicle; repeat for several nodes")
+    add_alias(src, port, "--port", command="gateway")
     src.add_argument("--emulate", nargs="?", const="model", choices=EMULATED_NODES, default=None,
                      help="emulated nodes instead of real ports: 'model' (the CPython model of the "
                           "firmware, default) or 'micropython' (the reference firmware of "
                           "firmware/esp32c3 under the micropython interpreter, loopback TCP only); "
                           "see --emulate-line")
     default_map = _default_map()
-    p.add_argument("--map", default=default_map, help=f"servo map file (default: the shipped {default_map})")
-    p.add_argument("--vehicle", default=None, help="vehicle table of the map (default: its default_vehicle)")
-    p.add_argument("--period", type=float, default=0.02, metavar="S",
-                   help="setpoint stream period (s, default 0.02): later setpoints are dropped")
-    p.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
+    p.add_argument("--map", default=default_map, metavar="SERVO_MAP.toml", help=f"servo map file (default: the shipped {default_map})")
+    p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle table of the map (default: its default_vehicle)")
+    p.add_argument("--period", type=float, default=0.02, metavar="SECONDS",
+                   help="setpoint stream period (default 0.02): later setpoints are dropped")
+    p.add_argument("--baud", type=int, default=115200, metavar="N", help="serial baud rate (default 115200)")
     p.add_argument("--emulate-line", choices=EMULATED_LINES, default="tcp",
                    help="with --emulate: the line to each emulated node: 'tcp' (loopback TCP through "
                         "pyserial's socket:// handler, default: holds on a busy machine) or 'pty' (a "
@@ -65,21 +69,21 @@ def parse_ports(specs: list[str], nodes: tuple[int, ...]) -> dict[int, str]:
         node_s, sep, device = spec.rpartition("=")
         if not sep:
             if len(nodes) != 1 or len(specs) != 1:
-                raise BadInput(f"--port {spec}: give NODE=DEVICE, the map has nodes "
+                raise BadInput(f"--serial-port {spec}: give NODE=DEVICE, the map has nodes "
                                f"{', '.join(map(str, nodes))}")
             out[nodes[0]] = spec
             continue
         if not node_s.isdigit() or int(node_s) not in nodes:
-            raise BadInput(f"--port {spec}: node {node_s!r} not in the map (nodes "
+            raise BadInput(f"--serial-port {spec}: node {node_s!r} not in the map (nodes "
                            f"{', '.join(map(str, nodes))})")
         if int(node_s) in out:
-            raise BadInput(f"--port {spec}: node {node_s} given twice")
+            raise BadInput(f"--serial-port {spec}: node {node_s} given twice")
         if not device:
-            raise BadInput(f"--port {spec}: empty device")
+            raise BadInput(f"--serial-port {spec}: empty device")
         out[int(node_s)] = device
     missing = [n for n in nodes if n not in out]
     if missing:
-        raise BadInput(f"--port: no device for node {missing[0]}")
+        raise BadInput(f"--serial-port: no device for node {missing[0]}")
     return out
 
 

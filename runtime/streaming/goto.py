@@ -12,7 +12,7 @@ moves, or it is not in an affine shape); when every cell is already within
 planner service for a plan from the fitted start to the target (verified by the service; the
 corridor's regions taken from the one holding the vehicle to the one holding the target,
 reversed when the target's comes first), stream it with the streamer's pre-flight, and
-report. ``--plan-out`` keeps the plan. Whatever goto armed itself (the homing plan) and no
+report. ``-o/--output`` keeps the plan. Whatever goto armed itself (the homing plan) and no
 streamer took over is disarmed on the way out, success or failure, by an acknowledged
 ``Abort`` naming the reason.
 

@@ -48,6 +48,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from planner.configs import rig_vehicle
 from planner.errors import BadInput
 from planner.model.vehicle import Vehicle, load_vehicle
 from runtime import keys
@@ -58,7 +59,6 @@ from runtime.wire import Abort, AgentState, Arm, CellSetpoint, MocapPose, Mode, 
 
 log = logging.getLogger("atugv.agent")
 
-DEFAULT_VEHICLE = "four_cell"  # the hardware vehicle, when --vehicle is not given
 DEFAULT_MAX_POSE_AGE_S = 0.3  # ``atugv agent --max-pose-age`` (s); 0 disables the check
 
 
@@ -541,7 +541,7 @@ def run_agent(args: Any) -> int:
     [--ros2-keys bridge|rmw_zenoh] [--alpha 1/s]``: run one agent until SIGTERM/Ctrl-C."""
     from runtime.zenoh_bridge import open_session, settings_from_args, trust_note
 
-    vehicle = load_vehicle(getattr(args, "vehicle", None) or DEFAULT_VEHICLE)
+    vehicle = load_vehicle(getattr(args, "vehicle", None) or rig_vehicle())
     cell = int(args.cell)
     from runtime.vehicle.ros2_profile import settings_from_args as ros2_settings_from_args
 
