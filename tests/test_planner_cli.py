@@ -104,6 +104,24 @@ def test_plan_without_output_says_it_wrote_nothing(tmp_path, capsys, monkeypatch
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_linear_plan_summary_says_only_what_the_plan_says(capsys):
+    """Issue 25: a linear plan printed `status optimal  ()` and `phases [None]`."""
+    from planner.cli.commands import summary_lines
+
+    assert atugv_cli.main(["plan", "paper_experiment", "--method", "linear"]) == 0
+    out = capsys.readouterr().out
+    lines = {line[:12].strip(): line[12:] for line in out.splitlines() if line[:1] != " "}
+    assert lines["status"] == "optimal"
+    assert "None" not in out and "()" not in out and "   " not in lines["solver"]
+    assert lines["phases"] == "1: 0.00-9.50 s (no corridor region assigned: method linear)"
+    plan = {"status": "failed", "message": "verification failed: corridor", "method": "ocp", "objective": "time",
+            "duration": 2.0, "samples": {"t": [0.0, 1.0, 2.0], "rate_hz": 1.0}, "solver": {"name": "scp-socp"},
+            "phases": [{"region": 0, "t0": 0.0, "t1": 1.0}, {"region": None, "t0": 1.0, "t1": 2.0}]}
+    text = summary_lines(plan)
+    assert text[0] == "status      failed  (verification failed: corridor)"
+    assert text[-1] == "phases      [0] 0.00-1.00 s  [-] 1.00-2.00 s"
+
+
 # options whose default is "not given" (an output not written, a flag off, a required value):
 # every other option's help names its default
 NO_DEFAULT = {"--output", "--plot", "--warm-start", "--start", "--goal", "--request", "--report", "--cell",

@@ -26,22 +26,32 @@ EXIT_BY_STATUS = {"optimal": 0, "infeasible": Infeasible.exit_code, "failed": So
 
 
 def summary_lines(plan: dict[str, Any]) -> list[str]:
+    """The summary ``atugv plan`` prints: only what the plan says (no empty brackets, no
+    region where the method assigns none)."""
     solver = plan.get("solver", {})
     ver = plan.get("verification", {})
     lb = solver.get("lower_bound_s")
+    message = plan.get("message") or ""
+    solver_parts = [str(solver.get("name")), solver.get("return_status") or "", f"iterations {solver.get('iterations')}",
+                    f"solve {solver.get('solve_time_s', 0.0) * 1e3:.1f} ms", f"build {solver.get('build_time_s', 0.0) * 1e3:.0f} ms"]
+    if isinstance(solver.get("wall_time_s"), (int, float)):
+        solver_parts.append(f"wall {solver['wall_time_s'] * 1e3:.0f} ms")
     lines = [
-        f"status      {plan['status']}  ({plan.get('message', '')})",
+        f"status      {plan['status']}" + (f"  ({message})" if message.strip() and message != plan["status"] else ""),
         f"method      {plan['method']}  objective {plan['objective']}",
         f"duration    {plan['duration']:.3f} s  ({len(plan['samples']['t'])} samples at {plan['samples']['rate_hz']:g} Hz)"
         + (f"  lower bound {lb:.3f} s" if isinstance(lb, (int, float)) else ""),
-        f"solver      {solver.get('name')}  {solver.get('return_status', '')}  iterations {solver.get('iterations')}  "
-        f"solve {solver.get('solve_time_s', 0.0) * 1e3:.1f} ms  build {solver.get('build_time_s', 0.0) * 1e3:.0f} ms"
-        + (f"  wall {solver['wall_time_s'] * 1e3:.0f} ms" if isinstance(solver.get("wall_time_s"), (int, float)) else ""),
+        "solver      " + "  ".join(part for part in solver_parts if part),
         f"active      {', '.join(plan.get('active_constraints') or []) or '-'}",
         f"verified    {ver.get('status', 'not checked')}",
     ]
-    if plan.get("phases"):
-        lines.append("phases      " + "  ".join(f"[{p['region']}] {p['t0']:.2f}-{p['t1']:.2f} s" for p in plan["phases"]))
+    phases = plan.get("phases") or []
+    if phases and all(p.get("region") is None for p in phases):
+        lines.append(f"phases      {len(phases)}: " + "  ".join(f"{p['t0']:.2f}-{p['t1']:.2f} s" for p in phases)
+                     + f" (no corridor region assigned: method {plan['method']})")
+    elif phases:
+        lines.append("phases      " + "  ".join(f"[{'-' if p.get('region') is None else p['region']}] {p['t0']:.2f}-{p['t1']:.2f} s"
+                                               for p in phases))
     return lines
 
 
