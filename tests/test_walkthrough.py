@@ -115,6 +115,7 @@ def test_the_operators_walkthrough_every_time(rig):
     # step 3: check
     proc = run("check", str(plan), *conn)
     assert proc.returncode == 0 and "ready: 4 agents ready" in proc.stderr, proc.stderr
+    assert proc.stderr.rstrip().endswith(", gateway idle"), proc.stderr  # the state docs/runtime.md step 3 names
     # step 4: home; the fresh gateway holds its elbows at 90 deg: goto homes them, the vehicle
     # is then at the plan's start, and nothing stays armed
     proc = run("goto", str(plan), *conn)
