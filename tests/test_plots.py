@@ -111,3 +111,75 @@ def test_tracks_in_the_same_style(door, tmp_path):
     assert {"walls (corridor boundary)", "desired path", "actual path (motion capture)", "start (d)", "goal (d)"} <= set(texts)
     assert _outside(fig, ax.get_legend(), [ax])
     assert plot_tracks(tracks, tmp_path / "tracks.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_figure_names_do_not_repeat_the_figure():
+    """Issue 25: `atugv regions MAP --plot regions` wrote regions_regions.png."""
+    from pathlib import Path
+
+    from planner.views.figure_names import figure_path
+
+    assert figure_path("out/depot", "regions") == Path("out/depot_regions.png")
+    assert figure_path("regions", "regions") == Path("regions.png")
+    assert figure_path("out/depot_regions", "regions") == Path("out/depot_regions.png")
+    assert figure_path("out/door", "top") == Path("out/door_top.png")
+    assert figure_path("out/regionsx", "regions") == Path("out/regionsx_regions.png")
+
+
+def test_regions_command_names_its_figure_and_labels_its_axes(tmp_path, capsys):
+    from conftest import ROOT
+
+    import atugv_cli
+    from planner.configs import config_dir
+    from planner.constraints import narrowest_width
+    from planner.maps.occupancy import load_any_map
+    from planner.maps.regions import corridor_from_map, settings_for
+    from planner.model.vehicle import load_vehicle
+    from planner.views.plots import regions_figure
+
+    depot = str(ROOT / "configs" / "maps" / "depot.yaml")
+    args = ["regions", depot, "--start", "17.0,1.2", "--goal", "19.0,9.2"]
+    assert atugv_cli.main([*args, "--plot", str(tmp_path / "regions")]) == 0
+    assert atugv_cli.main([*args, "--plot", str(tmp_path / "depot")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["depot_regions.png", "regions.png"]
+    assert f"plot        {tmp_path / 'regions.png'}" in capsys.readouterr().out
+    vehicle = load_vehicle("four_cell")
+    grid = load_any_map(config_dir() / "maps" / "depot.yaml")
+    found = corridor_from_map(grid, (17.0, 1.2), (19.0, 9.2), narrowest_width(vehicle, vehicle.limits.clearance),
+                              settings_for(vehicle))
+    ax = regions_figure(grid, found).axes[0]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x (m)", "y (m)")
+
+
+@pytest.fixture(scope="module")
+def two_rooms() -> PlanDocument:
+    from conftest import ROOT
+
+    from planner.api import Planner
+    from planner.request.parse import load_request
+
+    result = Planner().plan(load_request(ROOT / "configs" / "scenarios" / "two_rooms.toml"))
+    return PlanDocument.of(result.plan)
+
+
+def _index_label_overlaps(fig) -> int:
+    from planner.views.plot_style import LABEL_GIDS
+
+    ax = fig.axes[0]
+    fig.draw_without_rendering()
+    renderer = fig._get_renderer()
+    indices = [t for t in ax.texts if t.get_gid() == "region-index"]
+    labels = [t for t in ax.texts if t.get_gid() in LABEL_GIDS]
+    assert indices and labels
+    return sum(a.get_window_extent(renderer).overlaps(b.get_window_extent(renderer)) for a in indices for b in labels)
+
+
+def test_top_view_time_labels_do_not_hide_region_numbers(door, two_rooms, monkeypatch):
+    """Issue 25: in top views the time labels sat on the region numbers (two_rooms: region 2
+    under a label where draw_corridor puts it); each number moves inside its region to a free place."""
+    import planner.views.plots as plots
+
+    for doc in (door, two_rooms):
+        assert _index_label_overlaps(top_figure(doc)) == 0, doc.request
+    monkeypatch.setattr(plots, "keep_region_indices_clear", lambda *a, **k: 0)
+    assert _index_label_overlaps(top_figure(two_rooms)) >= 1  # where they were: the test sees the overlap

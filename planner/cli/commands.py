@@ -20,8 +20,6 @@ from planner.atomic import check_writable
 from planner.errors import BadInput, Infeasible, SolverFailure
 from planner.verdict import verify_into
 
-PLOT_SUFFIXES = ("_xy.png", "_coordinates.png", "_top.png")
-
 EXIT_BY_STATUS = {"optimal": 0, "infeasible": Infeasible.exit_code, "failed": SolverFailure.exit_code}
 
 
@@ -95,8 +93,10 @@ def _plan(args: argparse.Namespace) -> int:
     if args.output:
         check_writable(args.output)
     if args.plot:
-        for suffix in PLOT_SUFFIXES:
-            check_writable(f"{args.plot}{suffix}")
+        from planner.views.figure_names import PLAN_FIGURES, figure_path
+
+        for figure in PLAN_FIGURES:
+            check_writable(figure_path(args.plot, figure))
     if args.duration is not None and args.method != "linear":
         raise BadInput("--duration: only with --method linear (use objective.duration for minimum effort)")
     result = Planner().plan(request, method=args.method, rate_hz=args.rate, duration=args.duration, warm_start=warm,
@@ -211,7 +211,8 @@ def register(subparsers: Any) -> None:
                help="write the plan here (atomically); a batch: the folder of its plans; without it a single plan is only "
                     "summarized, not written")
     p.add_argument("--report", default=None, metavar="REPORT.json", help="a batch: write its summary as JSON here (atomically; default: none)")
-    p.add_argument("--plot", default=None, metavar="PREFIX", help="write the figures PREFIX_xy.png, PREFIX_coordinates.png, PREFIX_top.png")
+    p.add_argument("--plot", default=None, metavar="PREFIX", help="write the figures PREFIX_xy.png, PREFIX_coordinates.png, "
+                   "PREFIX_top.png (PREFIX.png for a figure whose name PREFIX already ends in)")
     p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD, help=METHOD_HELP)
     p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="sample rate of the plan")
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
@@ -241,7 +242,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--unknown", choices=("obstacle", "free"), default="obstacle", help="what unknown pixels count as")
     p.add_argument("--plot", default=None, metavar="PREFIX",
                    help="write the figure PREFIX_regions.png (PREFIX.png when PREFIX already ends in 'regions'): "
-                        "the map, the route, the regions")
+                        "the map, the route, the numbered regions")
     add_output(p, "regions", "CORRIDOR.json", type=Path,
                help="write the corridor as request tables ({\"corridor\": [{\"vertices\": ...}]})")
     p.set_defaults(handler=_regions)

@@ -33,11 +33,13 @@ def wall_lines(corridor: Iterable[Sequence[Any]]) -> list[np.ndarray]:
     return out
 
 
-def draw_corridor(ax: Any, corridor: Sequence[Sequence[Any]], numbered: bool = True) -> None:
-    """Free space filled, each region's outline thin and dotted with its index, walls thick."""
+def draw_corridor(ax: Any, corridor: Sequence[Sequence[Any]], numbered: bool = True) -> list[tuple[Any, np.ndarray]]:
+    """Free space filled, each region's outline thin and dotted with its index, walls thick;
+    returns the (index text, region vertices) pairs, for ``keep_region_indices_clear``."""
     from matplotlib.patches import Polygon
 
     union = corridor_union(corridor)
+    indices: list[tuple[Any, np.ndarray]] = []
     for g in getattr(union, "geoms", [union]):
         ax.add_patch(Polygon(np.asarray(g.exterior.coords), closed=True, fc=FREE_COLOR, ec="none", zorder=0.5))
     for k, reg in enumerate(corridor):
@@ -46,11 +48,42 @@ def draw_corridor(ax: Any, corridor: Sequence[Sequence[Any]], numbered: bool = T
                              label="corridor regions" if k == 0 else None))
         if numbered:  # inside its first (lowest) corner, where the vehicle rarely is
             cx, cy = v[0] + 0.1 * (v.mean(axis=0) - v[0])
-            ax.text(cx, cy, f"[{k}]", color="steelblue", fontsize=7, ha="center", va="center", alpha=0.9, zorder=0.7,
-                    gid="region-index")
+            indices.append((ax.text(cx, cy, f"[{k}]", color="steelblue", fontsize=7, ha="center", va="center", alpha=0.9,
+                                    zorder=0.7, gid="region-index"), v))
     for k, line in enumerate(wall_lines(corridor)):
         ax.plot(line[:, 0], line[:, 1], color=WALL_COLOR, lw=2.2, solid_capstyle="round", zorder=3,
                 label="walls (corridor boundary)" if k == 0 else None, gid="wall")
+    return indices
+
+
+LABEL_GIDS = ("snapshot-label", "cell-id")  # texts a region index must not sit under
+
+
+def keep_region_indices_clear(fig: Any, ax: Any, indices: Sequence[tuple[Any, np.ndarray]], pad_px: float = 3.0) -> int:
+    """Move each region index (from ``draw_corridor``) to the first place inside its region
+    (its corners, inset, then its centre) where it overlaps no time label, cell id or other
+    index, once the figure's layout is final (call it last); returns how many were moved."""
+    if not indices:
+        return 0
+    fig.draw_without_rendering()  # the layout (aspect, colour bar) as it will be saved
+    renderer = fig.canvas.get_renderer() if hasattr(fig.canvas, "get_renderer") else fig._get_renderer()
+    blocked = [t.get_window_extent(renderer).padded(pad_px) for t in ax.texts if t.get_gid() in LABEL_GIDS]
+    moved = 0
+    for text, v in indices:
+        centre = v.mean(axis=0)
+        first = np.asarray(text.get_position(), dtype=float)
+        candidates = [first, *(c + f * (p - c) for f in (0.9, 0.75, 0.55) for p in v for c in (centre,)), centre]
+        for at in candidates:
+            text.set_position((float(at[0]), float(at[1])))
+            box = text.get_window_extent(renderer).padded(pad_px)
+            if not any(box.overlaps(b) for b in blocked):
+                break
+        else:
+            text.set_position((float(first[0]), float(first[1])))
+            box = text.get_window_extent(renderer).padded(pad_px)
+        moved += not np.allclose(text.get_position(), first)
+        blocked.append(box)
+    return moved
 
 
 def snapshot_times(duration: float, marks: Iterable[float] = (), count: int = 5) -> list[float]:
@@ -152,5 +185,5 @@ def add_time_colorbar(fig: Any, ax: Any, norm: Any, cmap: Any) -> Any:
     return bar
 
 
-__all__ = ["add_time_colorbar", "corridor_union", "draw_corridor", "draw_paths_by_time", "draw_vehicle", "label_side", "legend_outside",
+__all__ = ["add_time_colorbar", "corridor_union", "draw_corridor", "draw_paths_by_time", "draw_vehicle", "keep_region_indices_clear", "label_side", "legend_outside",
            "mark_start_goal", "snapshot_times", "time_colors", "vehicle_handles", "wall_lines"]

@@ -13,11 +13,13 @@ import numpy as np
 from planner.atomic import write_bytes_atomic
 from planner.documents.plan_document import PlanDocument
 from planner.model.kinematics import COORD_NAMES
+from planner.views.figure_names import PLAN_FIGURES, REGIONS_FIGURE, figure_path
 from planner.views.plot_style import (
     add_time_colorbar,
     draw_corridor,
     draw_paths_by_time,
     draw_vehicle,
+    keep_region_indices_clear,
     label_side,
     legend_outside,
     mark_start_goal,
@@ -60,13 +62,11 @@ def _title(doc: PlanDocument) -> str:
 
 
 def plot_plan(plan: PlanDocument | Mapping[str, Any], prefix: str | Path) -> list[Path]:
-    """Write ``PREFIX_xy.png``, ``PREFIX_coordinates.png`` and ``PREFIX_top.png``; returns the paths."""
+    """Write ``PREFIX_xy.png``, ``PREFIX_coordinates.png`` and ``PREFIX_top.png``
+    (``figure_names.figure_path``); returns the paths."""
     doc = PlanDocument.of(plan)
-    prefix = Path(prefix)
-    out = []
-    for suffix, make in (("_xy.png", xy_figure), ("_coordinates.png", coordinates_figure), ("_top.png", top_figure)):
-        out.append(write_bytes_atomic(prefix.with_name(prefix.name + suffix), _figure_png(make(doc))))
-    return out
+    makers = dict(zip(PLAN_FIGURES, (xy_figure, coordinates_figure, top_figure), strict=True))
+    return [write_bytes_atomic(figure_path(prefix, name), _figure_png(make(doc))) for name, make in makers.items()]
 
 
 def _phase_marks(doc: PlanDocument) -> list[tuple[float, int | None]]:
@@ -168,7 +168,7 @@ def top_figure(doc: PlanDocument) -> Any:
     else:
         fig = Figure(figsize=(9, 8))
         ax = fig.add_subplot(1, 1, 1)
-    draw_corridor(ax, [r.vertices for r in doc.corridor])
+    indices = draw_corridor(ax, [r.vertices for r in doc.corridor])
     norm, cmap = time_colors(doc.duration)
     draw_paths_by_time(ax, t, cells, norm, cmap, lw=0.8)
     marks = [tm for tm, _ in _phase_marks(doc)]
@@ -188,24 +188,30 @@ def top_figure(doc: PlanDocument) -> Any:
     handles, _ = ax.get_legend_handles_labels()
     legend_outside(ax, handles=handles + vehicle_handles())
     add_time_colorbar(fig, ax, norm, cmap)
+    keep_region_indices_clear(fig, ax, indices)
     return fig
 
 
 def plot_regions(grid: Any, found: Any, prefix: str | Path) -> Path:
-    """``PREFIX_regions.png``: the map's blocked pixels, the route and the regions (numbered)."""
-    import matplotlib
+    """``PREFIX_regions.png`` (``figure_names.figure_path``) of ``regions_figure``; its path."""
+    path = figure_path(prefix, REGIONS_FIGURE)
+    write_bytes_atomic(path, _figure_png(regions_figure(grid, found)))
+    return path
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def regions_figure(grid: Any, found: Any) -> Any:
+    """The map's blocked pixels, the route and the regions (numbered), axes in metres."""
+    from matplotlib.figure import Figure
     from matplotlib.patches import Polygon
 
     x0, y0, x1, y1 = grid.extent
-    fig, ax = plt.subplots(figsize=(12, max(4.0, 12 * (y1 - y0) / (x1 - x0))))
+    fig = Figure(figsize=(12, max(4.0, 12 * (y1 - y0) / (x1 - x0))))
+    ax = fig.add_subplot(1, 1, 1)
     ax.imshow(grid.occupied, cmap="Greys", vmin=0, vmax=1.5, extent=(x0, x1, y0, y1), interpolation="nearest")
     for k, reg in enumerate(found.regions):
         ax.add_patch(Polygon(np.asarray(reg), closed=True, fc=(0.85, 0.92, 1.0), ec="steelblue", alpha=0.5))
         cx, cy = np.asarray(reg).mean(axis=0)
-        ax.text(cx, cy, str(k), fontsize=8, color="steelblue", ha="center", va="center")
+        ax.text(cx, cy, str(k), fontsize=8, color="steelblue", ha="center", va="center", gid="region-index")
     ax.plot(found.route[:, 0], found.route[:, 1], color="tab:red", lw=1.0, label="route")
     gap, at = found.bottleneck
     ax.plot(*at, "x", color="tab:red", ms=8, label=f"narrowest gap {gap:.2f} m")
@@ -214,10 +220,8 @@ def plot_regions(grid: Any, found: Any, prefix: str | Path) -> Path:
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
     ax.legend(loc="best", fontsize=8)
     ax.set_title(f"{len(found.regions)} regions, minimum width {found.w_min:.2f} m")
-    path = Path(prefix)
-    path = path.with_name(path.name + "_regions.png")
-    write_bytes_atomic(path, _figure_png(fig))
-    plt.close(fig)
-    return path
+    return fig
