@@ -71,7 +71,13 @@ def _times(doc) -> np.ndarray:
 
 def _only(report, name: str):
     assert report.failed_checks == (name,), [c.to_dict() for c in report.checks if c.failed]
-    return report.check(name)
+    check = report.check(name)
+    # issue 25: the message (the verify table's line) names the place and time the JSON report has
+    if check.where:
+        assert check.where in check.message, check.to_dict()
+    if check.time is not None:
+        assert f"t = {check.time:.3f} s" in check.message, check.to_dict()
+    return check
 
 
 @pytest.mark.timeout(600)
@@ -301,3 +307,22 @@ def test_baseline_with_too_short_duration_fails_on_speed(scenario, plans):
     assert report.check("speed").worst > doc["limits"]["v_max"]
     geometric = ("cell_distance", "strain", "corridor", "elbow_angle", "start", "goal", "positions_match_q", "time_axis")
     assert not set(report.failed_checks) & set(geometric)
+
+
+def test_the_verify_table_names_the_cell_and_time_of_positions_match_q(plans, tmp_path, capsys):
+    """Issue 25: the table's positions_match_q line named no cell or time (the JSON report did)."""
+    import json
+
+    import atugv_cli
+
+    doc = plans.get("linear", LINEAR_SCENARIOS[0], "slow")
+    cid = list(doc["samples"]["cells"])[-1]
+    k = len(doc["samples"]["t"]) // 2
+    x, y = doc["samples"]["cells"][cid][k]
+    doc["samples"]["cells"][cid][k] = [x + 2e-5, y]
+    path = tmp_path / "bent.json"
+    path.write_text(json.dumps(doc))
+    assert atugv_cli.main(["verify", str(path)]) == 1
+    (line,) = [ln.strip() for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("positions_match_q:")]
+    t = doc["samples"]["t"][k]
+    assert line == f"positions_match_q: largest |p_i - (Q(q) a_i + d)| = 2e-05 m at t = {t:.3f} s, cell {cid} (exceeds 1e-06 m)"

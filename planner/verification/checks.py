@@ -76,7 +76,7 @@ def check_time_axis(s: SampledPlan, tol: Tolerances) -> CheckResult:
     worst, idx, msg = max(cands, key=lambda c: c[0])
     ok = worst <= tol.time_s
     return CheckResult("time_axis", bool(ok), worst, tol.time_s, float(s.t[idx]), f"sample {idx}",
-                       "uniform at rate_hz from 0 to duration" if ok else msg, "s")
+                       "uniform at rate_hz from 0 to duration" if ok else f"{msg} (at t = {s.t[idx]:.3f} s)", "s")
 
 
 def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
@@ -85,8 +85,10 @@ def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances) ->
     k, c = np.unravel_index(int(np.argmax(err)), err.shape)
     worst = float(err[k, c])
     ok = worst <= tol.position_m
-    return CheckResult("positions_match_q", bool(ok), worst, tol.position_m, float(s.t[k]), f"cell {spec.cell_ids[c]}",
-                       f"largest |p_i - (Q(q) a_i + d)| = {worst:.3g} m", "m")
+    where = f"cell {spec.cell_ids[c]}"
+    return CheckResult("positions_match_q", bool(ok), worst, tol.position_m, float(s.t[k]), where,
+                       f"largest |p_i - (Q(q) a_i + d)| = {worst:.3g} m at t = {s.t[k]:.3f} s, {where} "
+                       f"({'<=' if ok else 'exceeds'} {tol.position_m:.3g} m)", "m")
 
 
 def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int = 1 << 20, block: int = 64) -> CheckResult:
@@ -313,7 +315,8 @@ def _pose_check(name: str, spec: CheckSpec, actual: np.ndarray, wanted: np.ndarr
     ok = worst <= tol.pose_m
     where = f"cell {spec.cell_ids[c]}"
     return CheckResult(name, bool(ok), worst, tol.pose_m, t, where,
-                       f"largest cell offset from the {name} pose {worst:.3g} m ({where})", "m")
+                       f"largest cell offset from the {name} pose {worst:.3g} m at t = {t:.3f} s, {where} "
+                       f"({'<=' if ok else 'exceeds'} {tol.pose_m:.3g} m)", "m")
 
 
 def check_start(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
