@@ -22,10 +22,19 @@ def test_installed_wheel_plans_a_shipped_scenario_by_name(tmp_path):
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(ROOT)],
                            capture_output=True, text=True, timeout=550)
     assert built.returncode == 0, built.stderr[-2000:]
+    # issue 25: the build warned ~250 lines that each data folder is "absent from the packages configuration"
+    backend = [line for line in built.stderr.splitlines() if "Warning" in line and not line.startswith("WARNING: Location")]
+    assert backend == [], built.stderr[-3000:]
     (wheel,) = (tmp_path / "dist").glob("atugv-*.whl")
     site = tmp_path / "site"
     with zipfile.ZipFile(wheel) as zf:
         zf.extractall(site)
+        names = set(zf.namelist())
+    tracked = subprocess.run(["git", "ls-files", "configs", "firmware"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    if tracked:  # every shipped data file is in the wheel
+        wanted = {f.replace("configs/", "atugv_configs/", 1).replace("firmware/", "atugv_firmware/", 1)
+                  for f in tracked if not f.endswith(".gitignore")}
+        assert wanted - names == set()
     assert (site / "atugv_configs" / "vehicles" / "seven_cell.toml").is_file()
     assert (site / "atugv_firmware" / "esp32c3" / "node.py").is_file()  # --emulate micropython
     assert (site / "atugv_firmware" / "host" / "machine.py").is_file()
