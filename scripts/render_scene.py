@@ -21,7 +21,9 @@ def main() -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("mcap", type=Path)
-    p.add_argument("-o", "--out", type=Path, required=True)
+    from planner.cli_options import add_output
+
+    add_output(p, "render_scene", "PNG", required=True, type=Path, old=("--out",), dest="out", help="the picture to write")
     p.add_argument("--at", type=float, default=None, metavar="SECONDS")
     p.add_argument("--title", default=None)
     args = p.parse_args()
