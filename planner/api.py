@@ -18,7 +18,7 @@ from planner.errors import AtugvError, BadInput
 from planner.formats.bounds import check_duration, check_rate, check_samples
 from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
 from planner.request.parse import PlanRequest, request_from_table
-from planner.settings import METHODS
+from planner.settings import METHODS, PLAN_RATE_HZ
 from planner.solvers.spline import SampledChannels
 
 
@@ -37,7 +37,7 @@ class Planner:
         request: PlanRequest | Mapping[str, Any],
         *,
         method: str = "ocp",
-        rate_hz: float = 50.0,
+        rate_hz: float = PLAN_RATE_HZ,
         duration: float | None = None,
         warm_start: PlanDocument | Mapping[str, Any] | SampledChannels | None = None,
         time_limit_s: float | None = None,

@@ -15,6 +15,7 @@ from planner.errors import BadInput
 METHODS = ("ocp", "ipopt", "linear")  # the planning methods, in every command that plans
 METHOD_HELP = "ocp: convex planner with IPOPT as fallback; ipopt: IPOPT alone; linear: the paper's interpolation"
 DEFAULT_METHOD = "ocp"
+PLAN_RATE_HZ = 50.0  # the samples' rate of a plan (Hz) when a command is not told otherwise
 
 @dataclass(frozen=True)
 class SocpSettings:

@@ -87,7 +87,7 @@ def _demo(args: argparse.Namespace) -> int:
 def register(subparsers: Any) -> None:
     from planner.cli_options import add_alias, add_output
     from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
-    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS
+    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PLAN_RATE_HZ
     from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 
     pr = PrioritySettings()  # the only source of the defaults
@@ -206,7 +206,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--corridor", default=None, metavar="REQUEST",
                    help="request file whose vehicle, limits and corridor to move in (default: TARGET's own)")
     p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD, help=METHOD_HELP)
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="plan sample rate")
+    p.add_argument("--rate", type=float, default=PLAN_RATE_HZ, metavar="HZ", help="plan sample rate")
     p.add_argument("--max-residual", type=float, default=MeasureSettings().max_residual_m, metavar="METRES",
                    help=f"refuse when a cell is farther than this (plus 5 standard errors of its measured mean) from "
                         f"the affine fit of the measured cells (default {MeasureSettings().max_residual_m})")

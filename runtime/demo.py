@@ -44,7 +44,7 @@ from planner.documents.plan_file import write_plan
 from planner.errors import AtugvError, BadInput, SolverFailure
 from planner.model.vehicle import CONFIG_DIR
 from planner.request.parse import PlanRequest, load_request
-from planner.settings import DEFAULT_METHOD, METHODS
+from planner.settings import DEFAULT_METHOD, METHODS, PLAN_RATE_HZ
 from runtime import keys
 from runtime.observe.runlog import RunLogger, read_runlog
 from runtime.observe.track_plot import plot_tracks, track_report, tracks_from_log
@@ -69,7 +69,7 @@ class DemoSettings:
     scenario: Path
     out: Path
     method: str = DEFAULT_METHOD
-    rate_hz: float = 50.0
+    rate_hz: float = PLAN_RATE_HZ
     seed: int = 0
     start_in: float = 1.0
     settle_s: float = 1.0

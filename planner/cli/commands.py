@@ -198,7 +198,7 @@ def _positive_seconds(text: str) -> float:
 def register(subparsers: Any) -> None:
     from planner.cli_options import add_alias, add_output
     from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
-    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PlannerSettings, Quality
+    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PLAN_RATE_HZ, PlannerSettings, Quality
 
     defaults = PlannerSettings()
     p = subparsers.add_parser("plan", help="plan a corridor/goal request, or a batch of them (writes verified plans)",
@@ -214,7 +214,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--plot", default=None, metavar="PREFIX", help="write the figures PREFIX_xy.png, PREFIX_coordinates.png, "
                    "PREFIX_top.png (PREFIX.png for a figure whose name PREFIX already ends in)")
     p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD, help=METHOD_HELP)
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="sample rate of the plan")
+    p.add_argument("--rate", type=float, default=PLAN_RATE_HZ, metavar="HZ", help="sample rate of the plan")
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                    help="t_f of the linear baseline, with --method linear (default: fastest feasible)")
     p.add_argument("--warm-start", type=Path, default=None, metavar="PLAN.json", help="initial guess from a previous plan")

@@ -44,9 +44,13 @@ def register(subparsers) -> None:
     default_map = _default_map()
     p.add_argument("--map", default=default_map, metavar="SERVO_MAP.toml", help=f"servo map file (default: the shipped {default_map})")
     p.add_argument("--vehicle", default=None, metavar="NAME", help="vehicle table of the map (default: its default_vehicle)")
-    p.add_argument("--period", type=float, default=0.02, metavar="SECONDS",
-                   help="setpoint stream period (default 0.02): later setpoints are dropped")
-    p.add_argument("--baud", type=int, default=115200, metavar="N", help="serial baud rate (default 115200)")
+    from firmware_iface.serial_port import DEFAULT_BAUDRATE
+    from runtime.gateway.core import GatewayConfig
+
+    d = GatewayConfig()  # the only source of the defaults
+    p.add_argument("--period", type=float, default=d.period_s, metavar="SECONDS",
+                   help="setpoint stream period: a setpoint later than this is dropped")
+    p.add_argument("--baud", type=int, default=DEFAULT_BAUDRATE, metavar="N", help="serial baud rate")
     p.add_argument("--emulate-line", choices=EMULATED_LINES, default="tcp",
                    help="with --emulate: the line to each emulated node: 'tcp' (loopback TCP through "
                         "pyserial's socket:// handler, default: holds on a busy machine) or 'pty' (a "
