@@ -201,7 +201,7 @@ def register(subparsers: Any) -> None:
                     "itself and no stream took over is disarmed on the way out by an abort naming the reason. "
                     "Exit 0 arrived (or already there), 2 bad target or pre-flight refused, 3 infeasible, 4 failed, "
                     "5 an agent missing, 7 an operator's abort, 9 the disarming abort not confirmed, 69 no Zenoh router "
-                    "reached, 130 Ctrl-C.")
+                    "reached, 75 the planner service busy, 130 Ctrl-C.")
     p.add_argument("target", metavar="PLAN.json|REQUEST|POSE", help="where to go: a plan's or request's start, or a pose file")
     p.add_argument("--corridor", default=None, metavar="REQUEST",
                    help="request file whose vehicle, limits and corridor to move in (default: TARGET's own)")
