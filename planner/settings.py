@@ -12,6 +12,10 @@ from typing import Any
 
 from planner.errors import BadInput
 
+METHODS = ("ocp", "ipopt", "linear")  # the planning methods, in every command that plans
+METHOD_HELP = "ocp: convex planner with IPOPT as fallback; ipopt: IPOPT alone; linear: the paper's interpolation"
+DEFAULT_METHOD = "ocp"
+PLAN_RATE_HZ = 50.0  # the samples' rate of a plan (Hz) when a command is not told otherwise
 
 @dataclass(frozen=True)
 class SocpSettings:

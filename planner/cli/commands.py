@@ -20,28 +20,36 @@ from planner.atomic import check_writable
 from planner.errors import BadInput, Infeasible, SolverFailure
 from planner.verdict import verify_into
 
-PLOT_SUFFIXES = ("_xy.png", "_coordinates.png", "_top.png")
-
 EXIT_BY_STATUS = {"optimal": 0, "infeasible": Infeasible.exit_code, "failed": SolverFailure.exit_code}
 
 
 def summary_lines(plan: dict[str, Any]) -> list[str]:
+    """The summary ``atugv plan`` prints: only what the plan says (no empty brackets, no
+    region where the method assigns none)."""
     solver = plan.get("solver", {})
     ver = plan.get("verification", {})
     lb = solver.get("lower_bound_s")
+    message = plan.get("message") or ""
+    solver_parts = [str(solver.get("name")), solver.get("return_status") or "", f"iterations {solver.get('iterations')}",
+                    f"solve {solver.get('solve_time_s', 0.0) * 1e3:.1f} ms", f"build {solver.get('build_time_s', 0.0) * 1e3:.0f} ms"]
+    if isinstance(solver.get("wall_time_s"), (int, float)):
+        solver_parts.append(f"wall {solver['wall_time_s'] * 1e3:.0f} ms")
     lines = [
-        f"status      {plan['status']}  ({plan.get('message', '')})",
+        f"status      {plan['status']}" + (f"  ({message})" if message.strip() and message != plan["status"] else ""),
         f"method      {plan['method']}  objective {plan['objective']}",
         f"duration    {plan['duration']:.3f} s  ({len(plan['samples']['t'])} samples at {plan['samples']['rate_hz']:g} Hz)"
         + (f"  lower bound {lb:.3f} s" if isinstance(lb, (int, float)) else ""),
-        f"solver      {solver.get('name')}  {solver.get('return_status', '')}  iterations {solver.get('iterations')}  "
-        f"solve {solver.get('solve_time_s', 0.0) * 1e3:.1f} ms  build {solver.get('build_time_s', 0.0) * 1e3:.0f} ms"
-        + (f"  wall {solver['wall_time_s'] * 1e3:.0f} ms" if isinstance(solver.get("wall_time_s"), (int, float)) else ""),
+        "solver      " + "  ".join(part for part in solver_parts if part),
         f"active      {', '.join(plan.get('active_constraints') or []) or '-'}",
         f"verified    {ver.get('status', 'not checked')}",
     ]
-    if plan.get("phases"):
-        lines.append("phases      " + "  ".join(f"[{p['region']}] {p['t0']:.2f}-{p['t1']:.2f} s" for p in plan["phases"]))
+    phases = plan.get("phases") or []
+    if phases and all(p.get("region") is None for p in phases):
+        lines.append(f"phases      {len(phases)}: " + "  ".join(f"{p['t0']:.2f}-{p['t1']:.2f} s" for p in phases)
+                     + f" (no corridor region assigned: method {plan['method']})")
+    elif phases:
+        lines.append("phases      " + "  ".join(f"[{'-' if p.get('region') is None else p['region']}] {p['t0']:.2f}-{p['t1']:.2f} s"
+                                               for p in phases))
     return lines
 
 
@@ -85,8 +93,10 @@ def _plan(args: argparse.Namespace) -> int:
     if args.output:
         check_writable(args.output)
     if args.plot:
-        for suffix in PLOT_SUFFIXES:
-            check_writable(f"{args.plot}{suffix}")
+        from planner.views.figure_names import PLAN_FIGURES, figure_path
+
+        for figure in PLAN_FIGURES:
+            check_writable(figure_path(args.plot, figure))
     if args.duration is not None and args.method != "linear":
         raise BadInput("--duration: only with --method linear (use objective.duration for minimum effort)")
     result = Planner().plan(request, method=args.method, rate_hz=args.rate, duration=args.duration, warm_start=warm,
@@ -169,7 +179,7 @@ def _plot(args: argparse.Namespace) -> int:
     from planner.views.plots import plot_plan
 
     plan = read_plan(args.plan)
-    prefix = args.out or str(Path(args.plan).with_suffix(""))
+    prefix = args.plot or str(Path(args.plan).with_suffix(""))
     for path in plot_plan(plan, prefix):
         print(path)
     return 0
@@ -186,7 +196,9 @@ def _positive_seconds(text: str) -> float:
 
 
 def register(subparsers: Any) -> None:
-    from planner.settings import PlannerSettings, Quality
+    from planner.cli_options import add_alias, add_output
+    from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
+    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PLAN_RATE_HZ, PlannerSettings, Quality
 
     defaults = PlannerSettings()
     p = subparsers.add_parser("plan", help="plan a corridor/goal request, or a batch of them (writes verified plans)",
@@ -195,21 +207,22 @@ def register(subparsers: Any) -> None:
                                           "(exit 0 every request has its verified plan in DIR, 1 some has not, 2 bad arguments).")
     p.add_argument("spec", type=Path, nargs="+", metavar="REQUEST",
                    help="request file (TOML or JSON), shipped scenario name (e.g. door); several, folders or globs: a batch")
-    p.add_argument("-o", "--output", type=Path, default=None, metavar="PLAN.json|DIR",
-                   help="write the plan here (atomically); a batch: the folder of its plans; without it a single plan is only "
-                        "summarized, not written")
+    add_output(p, "plan", "PLAN.json|DIR", type=Path,
+               help="write the plan here (atomically); a batch: the folder of its plans; without it a single plan is only "
+                    "summarized, not written")
     p.add_argument("--report", default=None, metavar="REPORT.json", help="a batch: write its summary as JSON here (atomically; default: none)")
-    p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png")
-    p.add_argument("--method", choices=("ocp", "ipopt", "linear"), default="ocp",
-                   help="ocp: convex planner with IPOPT as fallback (default); ipopt: IPOPT alone; linear: the paper's interpolation")
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="sample rate of the plan (default 50)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="t_f of the linear baseline (default: fastest feasible)")
+    p.add_argument("--plot", default=None, metavar="PREFIX", help="write the figures PREFIX_xy.png, PREFIX_coordinates.png, "
+                   "PREFIX_top.png (PREFIX.png for a figure whose name PREFIX already ends in)")
+    p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD, help=METHOD_HELP)
+    p.add_argument("--rate", type=float, default=PLAN_RATE_HZ, metavar="HZ", help="sample rate of the plan")
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="t_f of the linear baseline, with --method linear (default: fastest feasible)")
     p.add_argument("--warm-start", type=Path, default=None, metavar="PLAN.json", help="initial guess from a previous plan")
-    p.add_argument("--time-limit", type=_positive_seconds, default=defaults.time_limit_s, metavar="S",
-                   help=f"answer within S seconds (default {defaults.time_limit_s:g})")
+    p.add_argument("--time-limit", type=_positive_seconds, default=defaults.time_limit_s, metavar="SECONDS",
+                   help="answer within this many seconds")
     p.add_argument("--polish", action="store_true", help="also run IPOPT from the convex plan; keep it when verified and shorter")
     p.add_argument("--quality", choices=[q.value for q in Quality], default=defaults.quality.value,
-                   help=f"discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48) (default {defaults.quality.value})")
+                   help="discretization: fast (12 segments per phase, refined up to 24) or best (24, up to 48)")
     p.add_argument("--force", action="store_true", help="write the plan even if it failed")
     from planner.batch.cli_args import add_cluster_args
     from planner.settings import BatchSettings
@@ -221,16 +234,26 @@ def register(subparsers: Any) -> None:
                               description="Route and convex free regions on an occupancy-grid map (docs/planner.md, "
                                           "'Planning on a map'); exit 0 found, 2 bad input, 3 no corridor (names the gap).")
     p.add_argument("map", type=Path, help="map_server YAML file, or a floor plan (TOML/JSON: boundary, obstacles)")
-    p.add_argument("--vehicle", default="four_cell", help="vehicle name or file (default four_cell)")
-    p.add_argument("--start", type=_point, required=True, metavar="X,Y", help="start translation (m)")
-    p.add_argument("--goal", type=_point, required=True, metavar="X,Y", help="goal translation (m)")
-    p.add_argument("--unknown", choices=("obstacle", "free"), default="obstacle", help="unknown pixels (default obstacle)")
-    p.add_argument("--plot", default=None, metavar="PREFIX", help="write PREFIX_regions.png: the map, the route, the regions")
-    p.add_argument("-o", "--output", type=Path, default=None, metavar="CORRIDOR.json",
-                   help="write the corridor as request tables ({\"corridor\": [{\"vertices\": ...}]})")
+    p.add_argument("--vehicle", default=rig_vehicle(), metavar="NAME",
+                   help=f"vehicle name or file (default %(default)s: the {RIG_VEHICLE_HELP}; the walkthrough's "
+                        "door scenario uses seven_cell)")
+    p.add_argument("--start", type=_point, required=True, metavar="X,Y", help="start translation (metres)")
+    p.add_argument("--goal", type=_point, required=True, metavar="X,Y", help="goal translation (metres)")
+    p.add_argument("--unknown", choices=("obstacle", "free"), default="obstacle", help="what unknown pixels count as")
+    p.add_argument("--plot", default=None, metavar="PREFIX",
+                   help="write the figure PREFIX_regions.png (PREFIX.png when PREFIX already ends in 'regions'): "
+                        "the map, the route, the numbered regions")
+    add_output(p, "regions", "CORRIDOR.json", type=Path,
+               help="write the corridor as request tables ({\"corridor\": [{\"vertices\": ...}]})")
     p.set_defaults(handler=_regions)
 
-    p = subparsers.add_parser("plot", help="plot a plan file")
-    p.add_argument("plan", type=Path)
-    p.add_argument("--out", default=None, metavar="PREFIX", help="write PREFIX_xy.png, _coordinates.png, _top.png (default: the plan's path without .json)")
+    p = subparsers.add_parser("plot", help="plot a plan file",
+                              description="Draw a plan file's figures: the cells' paths (PREFIX_xy.png), the motion's "
+                                          "coordinates over time (PREFIX_coordinates.png) and top views of the vehicle "
+                                          "(PREFIX_top.png). Exit 0 written, 2 bad input (an unreadable plan, an "
+                                          "unwritable figure).")
+    p.add_argument("plan", type=Path, metavar="PLAN.json", help="the plan file to draw")
+    plot = p.add_argument("--plot", default=None, metavar="PREFIX",
+                          help="write PREFIX_xy.png, PREFIX_coordinates.png, PREFIX_top.png (default: the plan's path without .json)")
+    add_alias(p, plot, "--out", command="plot")
     p.set_defaults(handler=_plot)
