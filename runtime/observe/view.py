@@ -41,7 +41,7 @@ class ViewSettings:
 
     def __post_init__(self) -> None:
         if not (isinstance(self.port, int) and 0 <= self.port <= 65535):
-            raise BadInput(f"--port: must be in 0..65535, got {self.port!r}")
+            raise BadInput(f"--view-port: must be in 0..65535, got {self.port!r}")
         if not self.host:
             raise BadInput("--host: must not be empty")
 
@@ -121,7 +121,7 @@ class LiveView:
         try:
             self._server = foxglove.start_server(name="atugv", host=self.settings.host, port=self.settings.port, context=context)
         except Exception as exc:  # the SDK raises its own error types (address in use, bad host)
-            raise BadInput(f"--port {self.settings.port}: cannot serve on {self.settings.host}: {exc}") from None
+            raise BadInput(f"--view-port {self.settings.port}: cannot serve on {self.settings.host}: {exc}") from None
         self.port = int(self._server.port)
         self._sink = FoxgloveSink(context)
         self._sink.declare_scene()
@@ -154,7 +154,7 @@ class LiveView:
 
 
 def run_view(args: Any) -> int:
-    """``atugv view [--host H] [--port P] [--plan PLAN.json] [--ros2 ...]``: serve until Ctrl-C/SIGTERM."""
+    """``atugv view [--host H] [--view-port PORT] [--plan PLAN.json] [--ros2 ...]``: serve until Ctrl-C/SIGTERM."""
     from planner.documents.plan_document import read_plan
     from runtime.termination import wait_for_termination
     from runtime.vehicle.ros2_profile import settings_from_args as ros2_settings_from_args
