@@ -4,8 +4,8 @@ by ``atugv record --ros2`` and ``atugv view``, all processes: the recording matc
 channel has the Foxglove or ros2msg schema it declares, and a WebSocket client speaking the
 Foxglove WebSocket protocol sees the advertised channels and receives scene messages.
 
-foxglove-sdk 0.30's server accepts only the subprotocol ``foxglove.sdk.v1`` (the successor of
-``foxglove.websocket.v1``, same messages); the client offers both."""
+The client offers both names of the protocol (``foxglove.websocket.v1``, ``foxglove.sdk.v1``) and
+is given ``foxglove.sdk.v1``; tests/test_ws_front.py and tests/test_node_clients.py check the old name."""
 
 from __future__ import annotations
 

@@ -1,9 +1,10 @@
 """``atugv view``: the run's Foxglove scene served live over the Foxglove WebSocket protocol.
 
 A ``ZenohTap`` (``runtime.observe.tap``) on the Zenoh traffic feeds a ``foxglove-sdk`` WebSocket
-server (the Foxglove WebSocket protocol; foxglove-sdk 0.30 negotiates the subprotocol
-``foxglove.sdk.v1``, the successor of ``foxglove.websocket.v1``) through its own
-``foxglove.Context``: the same
+server (the Foxglove WebSocket protocol) through its own ``foxglove.Context``. The SDK's server
+listens on a loopback port of its own; viewers connect to ``runtime.observe.ws_front``, which
+accepts both names of the protocol (``foxglove.websocket.v1``, ``foxglove.sdk.v1``: foxglove-sdk
+0.30 alone refuses the first) and relays to it. The same
 channels as the run log (``runtime.observe.runlog``): the scene (``/scene/corridor``,
 ``/scene/vehicle``, ``/scene/desired``, ``/tf``, ``/log``, Foxglove's protobuf schemas), every
 ``atugv/**`` message in JSON with its JSON Schema and, with ``--ros2``, the robots' ROS 2 CDR
@@ -26,6 +27,7 @@ from planner.errors import BadInput
 
 if TYPE_CHECKING:
     from runtime.observe.tap import ZenohTap
+    from runtime.observe.ws_front import WsFront
     from runtime.vehicle.ros2_profile import Ros2Settings
 
 
@@ -103,6 +105,7 @@ class LiveView:
                  plan: PlanDocument | Mapping[str, Any] | None = None) -> None:
         self.session, self.settings, self.ros2, self.plan = session, settings, ros2, plan
         self._server: Any = None
+        self._front: WsFront | None = None
         self._tap: ZenohTap | None = None
         self._sink: FoxgloveSink | None = None
         self.port: int | None = None
@@ -117,12 +120,20 @@ class LiveView:
         from runtime.observe.scene_tap import LiveScene, SceneSettings
         from runtime.observe.tap import ZenohTap
 
+        from runtime.observe.ws_front import WsFront
+
         context = foxglove.Context()
+        try:  # the SDK's server on a loopback port of its own, behind the front that takes both protocol names
+            self._server = foxglove.start_server(name="atugv", host="127.0.0.1", port=0, context=context)
+        except Exception as exc:  # the SDK raises its own error types
+            raise BadInput(f"--port {self.settings.port}: cannot start the Foxglove server: {exc}") from None
         try:
-            self._server = foxglove.start_server(name="atugv", host=self.settings.host, port=self.settings.port, context=context)
-        except Exception as exc:  # the SDK raises its own error types (address in use, bad host)
-            raise BadInput(f"--port {self.settings.port}: cannot serve on {self.settings.host}: {exc}") from None
-        self.port = int(self._server.port)
+            self._front = WsFront(self.settings.host, self.settings.port, int(self._server.port)).start()
+        except OSError as exc:  # address in use, bad host
+            self._server.stop()
+            self._server = None
+            raise BadInput(f"--port {self.settings.port}: cannot serve on {self.settings.host}: {exc.strerror or exc}") from None
+        self.port = self._front.port
         self._sink = FoxgloveSink(context)
         self._sink.declare_scene()
         scene = LiveScene(SceneSettings(scene_hz=self.settings.scene_hz, static_every_s=self.settings.static_every_s))
@@ -142,6 +153,9 @@ class LiveView:
         if self._sink is not None:
             self._sink.close()
             self._sink = None
+        if self._front is not None:
+            self._front.close()
+            self._front = None
         if self._server is not None:
             self._server.stop()
             self._server = None
