@@ -138,6 +138,7 @@ class Simulator:
         self._decls: list[Any] = []
         self._pubs: dict[int, Any] = {}
         self._ros2_pubs: dict[int, Ros2Publisher] = {}
+        self._graph: Any = None  # rmw_zenoh's graph tokens (runtime.vehicle.ros2_graph)
 
     # callbacks
     def _on_command(self, cell: int):
@@ -287,6 +288,9 @@ class Simulator:
             self._decls = [s.declare_subscriber(r2.subscription(r2.namespace(c), "cmd_vel", TWIST), self._on_twist(c)) for c in self.robots]
             self._ros2_pubs = {c: Ros2Publisher(s.declare_publisher(r2.key(r2.namespace(c), "pose", POSE_STAMPED)), r2.key_format)
                                for c in self.robots}
+            from runtime.vehicle.ros2_graph import declare_graph, sim_node
+
+            self._graph = declare_graph(s, r2, sim_node(r2, tuple(sorted(self.robots))))
         else:
             self._decls = [s.declare_subscriber(keys.sim_command_key(c), self._on_command(c)) for c in self.robots]
         self._decls += [
@@ -319,6 +323,9 @@ class Simulator:
             p.undeclare()
         for rp in self._ros2_pubs.values():
             rp.undeclare()
+        if self._graph is not None:
+            self._graph.close()
+            self._graph = None
         self._decls, self._pubs, self._ros2_pubs = [], {}, {}
 
     def __enter__(self) -> "Simulator":

@@ -390,6 +390,7 @@ class RobotAgent:
         self._latch: LatchKeeper | None = None
         self._decls: list[Any] = []
         self._token: Any = None
+        self._graph: Any = None  # runtime.vehicle.ros2_graph.GraphTokens with --ros2-keys rmw_zenoh
         self._cmd_pub: Any = None
         self._state_pub: Any = None
         self.ticks = 0
@@ -450,6 +451,10 @@ class RobotAgent:
         self._thread.start()
         self._latch = LatchKeeper(s, f"agent/{self.cell}", self.tracker.abort_in_force, self.obey_abort,
                                   lambda: self.tracker.last_arm_wall).start()
+        if isinstance(self.profile, Ros2Profile):  # rmw_zenoh's graph tokens (ros2 node list), before the alive token
+            from runtime.vehicle.ros2_graph import agent_node, declare_graph
+
+            self._graph = declare_graph(s, self.profile.settings, agent_node(self.profile.settings, self.cell))
         self._token = s.liveliness().declare_token(keys.alive_agent_key(self.cell))
         return self
 
@@ -466,6 +471,9 @@ class RobotAgent:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
+        if self._graph is not None:
+            self._graph.close()
+            self._graph = None
         for d in self._decls:
             d.undeclare()
         self._decls = []
