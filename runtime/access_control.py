@@ -15,7 +15,7 @@ what it forwards (egress). Every authenticated identity may subscribe to and rec
 - ``agent<c>`` (per powered cell ``c``): its state, its simulator command and token, and in
   the ROS 2 profile the ``cmd_vel`` of its own robot (put) and its robot's pose (subscribe);
 - ``robot<c>``: the robot's own zenoh-bridge-ros2dds (or rmw_zenoh router): its pose (put),
-  its ``cmd_vel`` (subscribe);
+  its ``cmd_vel`` (subscribe), rmw_zenoh graph tokens of any node in its namespace;
 - ``monitor``: nothing; may query the planner and the streamer's armed plans (``atugv view``,
   ``atugv record``).
 
@@ -24,7 +24,9 @@ and the planner answer for themselves (``runtime.abort.LatchKeeper``).
 
 ROS 2 keys are covered in both formats: zenoh-bridge-ros2dds (``<ns>/cmd_vel``) and rmw_zenoh
 (``<domain>/<ns>/cmd_vel/<type>/<hash>``), with ``<ns>`` from ``namespace_format`` (``{cell}``
-substituted). Subjects bind a user name **and** a certificate common name.
+substituted). rmw_zenoh's graph tokens (``@ros2_lv/**``) may be watched by everyone; each
+agent declares only those of its node ``atugv_agent_<c>`` in its robot's namespace, the
+simulator those of ``/atugv_sim``. Subjects bind a user name **and** a certificate common name.
 """
 
 from __future__ import annotations
@@ -68,6 +70,18 @@ def namespace_of(namespace_format: str, cell: int) -> str:
         raise BadInput(f"--ros2-namespace: '{namespace_format}': only {{cell}} may be substituted ({exc})") from None
 
 
+GRAPH = "@ros2_lv/**"  # rmw_zenoh's graph liveliness tokens (runtime.vehicle.ros2_graph)
+
+
+def graph_tokens(namespace: str, node: str = "**") -> list[str]:
+    """Key expressions of rmw_zenoh graph tokens of node ``node`` (any: ``**``) in ROS namespace
+    ``namespace`` (mangled: ``robot1`` -> ``%robot1``), any domain, session, ids, kind, enclave."""
+    parts = [p for p in namespace.split("/") if p]
+    mangled = "%" + "%".join(parts) if parts else "%"
+    head = f"@ros2_lv/*/*/*/*/*/*/{mangled}"
+    return [f"{head}/**"] if node == "**" else [f"{head}/{node}", f"{head}/{node}/**"]
+
+
 def _rule(rid: str, messages: Sequence[str], key_exprs: Sequence[str], flow: str = "ingress") -> dict[str, Any]:
     return {"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages), "key_exprs": list(key_exprs)}
 
@@ -87,6 +101,8 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         _rule("deliver", ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable", "liveliness_token",
                           "declare_liveliness_subscriber", "liveliness_query"], [atugv], "egress"),
         _rule("deliver ros2", ["put", "delete", "declare_subscriber"], ros2_all, "egress"),
+        _rule("ros2 graph", ["declare_liveliness_subscriber", "liveliness_query"], [GRAPH]),
+        _rule("deliver ros2 graph", ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query", "reply"], [GRAPH], "egress"),
         _rule("query planner", ["query"], [f"{keys.PREFIX}/planner/**"]),
         _rule("query latch", ["query"], [f"{keys.ABORT_LATCH}/**"]),
         _rule("planner latch", ["declare_queryable", "reply"], [keys.abort_latch_key("service")]),
@@ -105,9 +121,11 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         _rule("sim reset", ["declare_queryable", "reply"], [keys.SIM_RESET]),
         _rule("sim ros2 poses", ["put"], [k for c in cells for k in pose[c]]),
         _rule("sim ros2 commands", ["declare_subscriber"], [k for c in cells for k in cmd_vel[c]]),
+        _rule("sim graph", ["liveliness_token"], graph_tokens("", "atugv_sim")),
     ]
     policies = [
-        {"id": "everyone", "rules": ["subscribe", "deliver", "deliver ros2", "query latch"], "subjects": identities(cells)},
+        {"id": "everyone", "rules": ["subscribe", "deliver", "deliver ros2", "ros2 graph", "deliver ros2 graph", "query latch"],
+         "subjects": identities(cells)},
         {"id": "planner clients", "rules": ["query planner"], "subjects": ["streamer", "monitor"]},
         {"id": "sim clients", "rules": ["query sim"], "subjects": ["streamer", "monitor"]},
         {"id": "streamer", "rules": ["stream", "streamer token", "stream plan"], "subjects": ["streamer"]},
@@ -115,7 +133,7 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
         {"id": "corridor updates", "rules": ["corridor"], "subjects": ["streamer", "planner"]},
         {"id": "planner", "rules": ["serve", "planner token", "planner latch"], "subjects": ["planner"]},
         {"id": "gateway", "rules": ["gateway state", "gateway token", "gateway latch"], "subjects": ["gateway"]},
-        {"id": "sim", "rules": ["mocap", "sim reset", "sim ros2 poses", "sim ros2 commands"], "subjects": ["sim"]},
+        {"id": "sim", "rules": ["mocap", "sim reset", "sim ros2 poses", "sim ros2 commands", "sim graph"], "subjects": ["sim"]},
     ]
     for c in cells:
         a, r = agent_identity(c), robot_identity(c)
@@ -127,14 +145,17 @@ def access_control(cells: Sequence[int], namespace_format: str = DEFAULT_NAMESPA
             _rule(f"{a} ros2 pose", ["declare_subscriber"], pose[c]),
             _rule(f"{r} ros2 pose", ["put"], pose[c]),
             _rule(f"{r} ros2 command", ["declare_subscriber"], cmd_vel[c]),
+            _rule(f"{a} graph", ["liveliness_token"], graph_tokens(ns[c], f"atugv_agent_{c}")),
+            _rule(f"{r} graph", ["liveliness_token"], graph_tokens(ns[c])),
         ]
         policies += [
-            {"id": a, "rules": [f"{a} own", f"{a} latch", f"{a} token", f"{a} ros2 command", f"{a} ros2 pose"], "subjects": [a]},
-            {"id": r, "rules": [f"{r} ros2 pose", f"{r} ros2 command"], "subjects": [r]},
+            {"id": a, "rules": [f"{a} own", f"{a} latch", f"{a} token", f"{a} ros2 command", f"{a} ros2 pose", f"{a} graph"],
+             "subjects": [a]},
+            {"id": r, "rules": [f"{r} ros2 pose", f"{r} ros2 command", f"{r} graph"], "subjects": [r]},
         ]
     subjects = [{"id": i, "usernames": [i], "cert_common_names": [i]} for i in identities(cells)]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-__all__ = ["DEFAULT_CELLS", "DEFAULT_NAMESPACE_FORMAT", "FIXED_IDENTITIES", "access_control", "agent_identity", "identities",
-           "robot_identity", "ros2_topic_keys"]
+__all__ = ["DEFAULT_CELLS", "DEFAULT_NAMESPACE_FORMAT", "FIXED_IDENTITIES", "GRAPH", "access_control", "agent_identity",
+           "graph_tokens", "identities", "robot_identity", "ros2_topic_keys"]

@@ -30,6 +30,7 @@ offline. Exit 0, or 2 on bad arguments (one line naming the flag).
 
 from __future__ import annotations
 
+import re
 import argparse
 import datetime as dt
 import ipaddress
@@ -136,7 +137,7 @@ def fill(template: Path, values: dict[str, str]) -> str:
             raise SystemExit(f"make_test_certs: {template.name}:{n}: a placeholder in a comment: {line.strip()}")
         for key, value in values.items():
             code = code.replace(f"@{key}@", value)
-        if "@" in code:
+        if re.search(r"@[A-Z_]+@", code):  # (values may hold '@': rmw_zenoh's @ros2_lv/** in the ACL)
             raise SystemExit(f"make_test_certs: {template.name}:{n}: unfilled placeholder: {code.strip()}")
         out.append(code + sep + comment)
     return "\n".join(out) + "\n"

@@ -452,3 +452,44 @@ def test_ros2_keys_pass_the_acl_for_their_own_agent_only(certs, router, fmt):
         at_agent1.wait_for(pose)
         assert at_agent1.payloads() == [pose]
         assert pose not in at_agent2.payloads()  # its subscription to robot 1's pose was denied
+
+
+@pytest.mark.timeout(60)
+def test_ros2_graph_tokens_pass_for_their_own_node_only(certs, router):
+    """rmw_zenoh's graph tokens (runtime/vehicle/ros2_graph.py): agent1 announces its node
+    ``/robot1/atugv_agent_1``, robot 1's side any node in ``/robot1``, the simulator ``/atugv_sim``;
+    every identity (a ROS 2 tool behind the monitor identity) sees them. Agent 2 cannot announce
+    agent 1's node, nor robot 2 a node in robot 1's namespace."""
+    from runtime.vehicle.ros2_graph import GraphNode, agent_node, sim_node
+    from runtime.vehicle.ros2_profile import Ros2Settings
+
+    r2 = Ros2Settings(key_format="rmw_zenoh")
+    with ExitStack() as stack:
+        a1, a2, robot1, robot2, sim, mon = (stack.enter_context(client(certs, router, i))
+                                            for i in ("agent1", "agent2", "robot1", "robot2", "sim", "monitor"))
+        seen: set[str] = set()
+        cond = threading.Condition()
+
+        def on_token(sample):
+            with cond:
+                seen.add(str(sample.key_expr))
+                cond.notify_all()
+
+        sub = mon.liveliness().declare_subscriber("@ros2_lv/**", on_token, history=True)
+        driver = GraphNode("x3_driver", "/robot1", ())
+        rogue = [(a2, agent_node(r2, 1)), (robot2, driver)]
+        legit = [(a1, agent_node(r2, 1)), (robot1, driver), (sim, sim_node(r2, (1, 2)))]
+        tokens, want, spoofed = [], set(), set()
+        for group, keyset in ((rogue, spoofed), (legit, want)):  # the spoofs first: the legit ones are the barrier
+            for s, node in group:
+                ks = node.tokens(0, str(s.info.zid()))
+                keyset.update(ks)
+                tokens += [s.liveliness().declare_token(k) for k in ks]
+        with cond:
+            assert cond.wait_for(lambda: want <= seen, 20), sorted(want - seen)
+        assert not (seen & spoofed), sorted(seen & spoofed)
+        replies = {str(r.ok.key_expr) for r in mon.liveliness().get("@ros2_lv/**", timeout=5.0) if r.ok is not None}
+        assert want <= replies and not (replies & spoofed)
+        sub.undeclare()
+        for t in tokens:
+            t.undeclare()

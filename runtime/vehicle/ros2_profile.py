@@ -13,8 +13,9 @@ with ``{cell}`` replaced (default ``robot{cell}``). Two Zenoh key formats (``--r
 - ``rmw_zenoh`` (ROS 2 Jazzy/Kilted with ``RMW_IMPLEMENTATION=rmw_zenoh_cpp``, no bridge): the
   key is ``<domain>/<ns>/cmd_vel/geometry_msgs::msg::dds_::Twist_/<RIHS01 type hash>``, and
   every publication carries rmw_zenoh's attachment (sequence number, source time stamp in ns,
-  a 16-byte publisher gid). Subscriptions match any type hash. No graph liveliness tokens are
-  declared, so ``ros2 topic list`` does not show these endpoints; the data flows all the same.
+  a 16-byte publisher gid). Subscriptions match any type hash. The agents and the simulator
+  declare rmw_zenoh's graph liveliness tokens (``runtime.vehicle.ros2_graph``), so ``ros2 node
+  list`` / ``ros2 topic list`` over rmw_zenoh show these endpoints.
 
 Both carry the CDR bytes (with their 4-byte encapsulation header) as the payload. Messages are
 (de)serialized with ``rosbags`` (``Stores.ROS2_HUMBLE``; Twist and PoseStamped are the same in
