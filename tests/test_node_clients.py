@@ -29,6 +29,7 @@ import threading
 import time
 from pathlib import Path
 
+import jsonschema
 import pytest
 from conftest import ROOT, THREE_CELL, free_port
 from test_foxglove import CORRIDOR, SCENE_TOPICS, Seen, read_mcap
@@ -148,7 +149,8 @@ ROS_FIELDS = {"geometry_msgs/msg/PoseStamped": ("header.frame_id", "header.stamp
 def assert_same_as_python(ts: dict, path: Path) -> set[str]:
     """What @mcap/core decoded from ``path`` is what the Python readers decode: the same topics,
     schemas and counts, every message decoded by the stream reader too, and each topic's first
-    and last message equal field by field. Returns the file's topics."""
+    and last message equal field by field (JSON ones valid against their channel's JSON Schema).
+    Returns the file's topics."""
     summary, channels, msgs = read_mcap(path)
     assert ts["compression"] == ["zstd"] and ts["chunks"] == len(summary.chunk_indexes) > 0, ts["compression"]
     assert ts["messages"] == ts["streamMessages"] == len(msgs) == summary.statistics.message_count
@@ -163,6 +165,7 @@ def assert_same_as_python(ts: dict, path: Path) -> set[str]:
         for which, m in (("first", by_topic[topic][0]), ("last", by_topic[topic][-1])):
             if ch.message_encoding == "json":
                 assert got[which] == m, (topic, which)
+                jsonschema.validate(m, json.loads(schema.data))  # the typed schema holds what the topic carries
             elif ch.message_encoding == "protobuf":
                 assert got[which] == proto_plain(m), (topic, which)
             else:
