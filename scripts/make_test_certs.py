@@ -30,12 +30,12 @@ offline. Exit 0, or 2 on bad arguments (one line naming the flag).
 
 from __future__ import annotations
 
-import re
 import argparse
 import datetime as dt
 import ipaddress
 import json
 import os
+import re
 import secrets
 import sys
 from pathlib import Path

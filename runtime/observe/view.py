@@ -119,7 +119,6 @@ class LiveView:
 
         from runtime.observe.scene_tap import LiveScene, SceneSettings
         from runtime.observe.tap import ZenohTap
-
         from runtime.observe.ws_front import WsFront
 
         context = foxglove.Context()
