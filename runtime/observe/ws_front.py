@@ -175,8 +175,9 @@ class WsFront:
                 return
             rhead, rrest = reply
             client.sendall((rewrite_reply(rhead) if rw.renamed else rhead) + rrest)
-            client.settimeout(None)
-            backend.settimeout(None)
+            for sock in (client, backend):  # relay each frame at once, as the SDK's own sockets do
+                sock.settimeout(None)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             up = threading.Thread(target=_pipe, args=(client, backend), name="ws-front-up", daemon=True)
             up.start()
             _pipe(backend, client)
