@@ -86,7 +86,7 @@ def node_env():
                                       cwd=tmp, capture_output=True, text=True, timeout=INSTALL_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 shutil.rmtree(tmp, ignore_errors=True)
-                pytest.fail(f"npm ci did not finish in {INSTALL_TIMEOUT_S:.0f} s (registry {npm} config get registry)")
+                pytest.fail(f"npm ci did not finish in {INSTALL_TIMEOUT_S:.0f} s: is the npm registry reachable (npm config get registry)?")
             if proc.returncode != 0:
                 shutil.rmtree(tmp, ignore_errors=True)
                 pytest.fail(f"npm ci failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}")
