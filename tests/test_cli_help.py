@@ -170,7 +170,7 @@ def test_an_old_spelling_satisfies_a_required_output_and_clashes_with_the_new_on
 
 
 # a doc reference: docs/NAME.md, optionally followed by a quoted section ("docs/runtime.md, 'Streamer'")
-DOC_REF = re.compile(r"(docs/[A-Za-z0-9_./-]+\.md)(?:,? ['\"]([^'\"]+)['\"])?")
+DOC_REF = re.compile(r"(?<![\w:/])(docs/[A-Za-z0-9_./-]+\.md)(?:,? ['\"]([^'\"]+)['\"])?")
 
 
 def _headings(path: Path) -> list[str]:
