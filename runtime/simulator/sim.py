@@ -43,7 +43,7 @@ from planner.request.parse import PlanRequest, load_request
 from runtime import keys
 from runtime.simulator.fk import ForwardKinematics
 from runtime.simulator.models import Robot, Servo, SimSettings
-from runtime.termination import wait_for_termination
+from runtime.termination import stop_on_signals, wait_for_termination
 from runtime.vehicle.agent import decode_sim_command, encode_mocap_pose
 from runtime.vehicle.ros2_profile import POSE_STAMPED, TWIST, Ros2Publisher, Ros2Settings, decode_twist, encode_pose_stamped
 from runtime.wire import ElbowSetpoints, ElbowState
@@ -447,7 +447,8 @@ def run_sim(args: Any) -> int:
     profile = getattr(args, "profile", None) or "native"
     ros2 = ros2_settings_from_args(args)
     stop = threading.Event()
-    with open_session(settings_from_args(args)) as session:
+    # SIGTERM/Ctrl-C stop it cleanly from the moment its session is open (before it declares anything)
+    with open_session(settings_from_args(args)) as session, stop_on_signals(stop):
         with Simulator(session, vehicle, start, seed=0 if seed is None else int(seed), profile=profile, ros2=ros2) as sim:
             where = ", ".join(f"{c}: ({x:.3f}, {y:.3f})" for c, (x, y) in sim.positions().items())
             if profile == "ros2":

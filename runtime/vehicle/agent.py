@@ -53,7 +53,7 @@ from planner.model.vehicle import Vehicle, load_vehicle
 from runtime import keys
 from runtime.abort import LatchKeeper
 from runtime.arming import ArmDecision, PlanFollowing
-from runtime.termination import wait_for_termination
+from runtime.termination import stop_on_signals, wait_for_termination
 from runtime.vehicle.ros2_profile import PoseMeasurement, Ros2Profile, Ros2Settings
 from runtime.wire import Abort, AgentState, Arm, CellSetpoint, MocapPose, Mode, SimCommand
 
@@ -548,7 +548,8 @@ def run_agent(args: Any) -> int:
     AgentSettings.for_vehicle(vehicle, cell, **extra)  # validate before opening a session
     stop = threading.Event()
     zsettings = settings_from_args(args)
-    with open_session(zsettings) as session:
+    # SIGTERM/Ctrl-C stop it cleanly from the moment its session is open (before it declares anything)
+    with open_session(zsettings) as session, stop_on_signals(stop):
         with RobotAgent(session, cell, vehicle, profile=profile, **extra):
             print(f"atugv agent: cell {cell} of {vehicle.name} ready (profile {profile.name}: setpoints on "
                   f"{keys.cell_setpoint_key(cell)}, poses from {profile.pose_key}, commands on {profile.command_key}; "
