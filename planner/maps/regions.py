@@ -60,6 +60,9 @@ class RegionSettings:
     max_regions: int = 64
     max_vertices: int = 64
     prune: bool = True
+    passages: bool = True  # a region through each narrow place of the route (planner.maps.passages)
+    passage_below: float = 0.75  # a narrow place: a local minimum of the route's clearance below this times w_min
+    passage_spacing_m: float = 1.5  # narrow places at least this far apart along the route (m; e.g. the vehicle's length)
 
 
 @dataclass(frozen=True)
@@ -88,7 +91,7 @@ def settings_for(vehicle: Vehicle, clearance: float | None = None) -> RegionSett
     ref = vehicle.reference
     pad = vehicle.cell_radius + (vehicle.limits.clearance if clearance is None else clearance)
     extent = float(np.max(np.linalg.norm(ref[:, None] - ref[None], axis=-1))) if len(ref) > 1 else 0.0
-    return RegionSettings(overlap_length_m=0.5 * (extent + 2 * pad))
+    return RegionSettings(overlap_length_m=0.5 * (extent + 2 * pad), passage_spacing_m=extent + 2 * pad)
 
 
 def clearance_map(grid: OccupancyGrid) -> np.ndarray:
@@ -359,10 +362,38 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
     if _overlap_width(regions[-1], goal_poly) >= need and not _same(regions[-1], goal_poly):
         regions.append(goal_poly)
+    if settings.passages:
+        regions = _with_passages(grid, clearance, squares, path, along, regions, need, settings)
     if settings.prune:
         regions = _pruned(regions, need)
     overlaps = tuple(_overlap_width(p, q) for p, q in zip(regions, regions[1:], strict=False))
     return MapCorridor(tuple(regions), path, (gap, at), w_min, overlaps)
+
+
+def _with_passages(grid: OccupancyGrid, clearance: np.ndarray, squares: np.ndarray, path: np.ndarray, along: np.ndarray,
+                   regions: list[np.ndarray], need: float, settings: RegionSettings) -> list[np.ndarray]:
+    """The chain with a region through each narrow place of the route (``planner.maps.passages``)."""
+    from planner.maps.passages import narrow_places, passage_segment, with_passages
+
+    rows, cols = zip(*(grid.pixel(float(x), float(y)) for x, y in path), strict=True)
+    on_route = clearance[np.array(rows), np.array(cols)]
+    places = narrow_places(on_route, along, settings.passage_below * need, settings.passage_spacing_m)
+    found = []
+    for k in places:
+        seg = passage_segment(grid, clearance, squares, path[k], need / 2, settings.reach_m)
+        if seg is None:
+            continue
+        a0, a1 = seg
+        try:
+            a, b = grow_region((float(a0[0]), float(a0[1])), squares, grid.resolution / 2, grid.extent, settings.reach_m,
+                               seed_end=(float(a1[0]), float(a1[1])))
+        except BadInput:
+            continue
+        m = (a0 + a1) / 2
+        poly = polygon_of(a, b, (float(m[0]), float(m[1])))
+        if len(poly) <= settings.max_vertices:
+            found.append(poly)
+    return with_passages(regions, found, need, _overlap_width) if found else regions
 
 
 def _straight_stretch(grid: OccupancyGrid, clearance: np.ndarray, path: np.ndarray, k: int, margin: float,
