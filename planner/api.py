@@ -93,31 +93,37 @@ class Planner:
     def _plan_on_map(self, request: PlanRequest, rate_hz: float, settings: Any, warm_start: Any, progress: Any) -> PlanResult:
         """A request whose corridor was found on a map: when the planner gives no verified plan
         on the route found first, the next best route (away from those tried) is planned, up to
-        ``settings.map_routes`` routes, each with an equal share of the time left."""
+        ``settings.map_routes`` routes. The next route is found before a route is planned: a
+        route with no other after it gets all the time left, else an equal share of it with the
+        routes that may follow; messages name the time each route had."""
         from planner.solvers.solve import plan_optimal
 
-        deadline = time.perf_counter() + settings.time_limit_s
+        total = settings.time_limit_s
+        deadline = time.perf_counter() + total
         tried: list[str] = []
         first: PlanResult | None = None
         current: PlanRequest | None = request
         for k in range(settings.map_routes):
             if current is None:
                 break
+            assert current.map_source is not None
+            following = current.map_source.next_route(current) if k + 1 < settings.map_routes else None
             left = deadline - time.perf_counter()
             if left <= 0.5:
                 tried.append(f"route {k}: not tried, {max(left, 0.0):.1f} s left")
                 break
-            share = replace(settings, time_limit_s=left / (settings.map_routes - k))
+            budget = left if following is None else left / (settings.map_routes - k)
+            share = replace(settings, time_limit_s=budget)
             result = plan_optimal(current, rate_hz=rate_hz, settings=share, warm_start=warm_start if k == 0 else None,
-                                  nlp_cache=self._nlp_cache, progress=progress, method="ocp")
+                                  nlp_cache=self._nlp_cache, progress=progress, method="ocp", limit_of_s=total)
             if result.status is PlanStatus.OPTIMAL:
                 if k and result.plan is not None:
                     result.plan.setdefault("map", {})["routes_tried"] = tried + [f"route {k}: optimal"]
                 return result
-            tried.append(f"route {k} ({len(current.corridor)} regions): {result.status.value}")
+            tried.append(f"route {k} ({len(current.corridor)} regions, {budget:.1f} s of the {total:g} s limit): "
+                         f"{result.status.value}")
             first = first or result
-            assert current.map_source is not None
-            current = current.map_source.next_route(current)
+            current = following
         assert first is not None
         note = "; ".join(tried) + ("; no other route" if current is None else "")
         return replace(first, message=f"{first.message} [routes on the map: {note}]")

@@ -340,8 +340,9 @@ def test_the_next_route_avoids_the_routes_tried(tmp_path):
 
 def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
     """When the planner gives no verified plan on the first route, the next best route is planned
-    (here the first result is made a failure; the second solve is the real planner), each route
-    with an equal share of the time left; the plan records the route and what was tried."""
+    (here the first result is made a failure; the second solve is the real planner): the first
+    route, with another after it, gets an equal share of the limit; the last one all the time
+    left; the plan records the route and what was tried, with the time each had."""
     import planner.solvers.solve as solve
     from planner.api import Planner
     from planner.documents.plan_file import PlanStatus
@@ -364,7 +365,8 @@ def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
     result = Planner().plan(request, time_limit_s=9.0)
     assert result.status is PlanStatus.OPTIMAL, result.message
     assert [k for k, _ in calls] == [0, 1]
-    assert calls[0][1] == pytest.approx(3.0, abs=0.05) and calls[1][1] == pytest.approx(4.5, abs=0.3)
+    assert 2.0 < calls[0][1] <= 3.0 and 9.0 - calls[0][1] - 2.0 < calls[1][1] <= 9.0 - calls[0][1]
     assert result.plan["map"]["route_index"] == 1
-    assert result.plan["map"]["routes_tried"] == ["route 0 (%d regions): failed" % len(request.corridor), "route 1: optimal"]
+    assert result.plan["map"]["routes_tried"] == [
+        f"route 0 ({len(request.corridor)} regions, {calls[0][1]:.1f} s of the 9 s limit): failed", "route 1: optimal"]
     assert verify_document(result.plan).passed

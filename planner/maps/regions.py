@@ -114,9 +114,12 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
     from scipy.sparse.csgraph import dijkstra
 
     h, w = grid.shape
+    from planner.maps.poses import point_problem
+
     for name, (x, y) in (("start", start), ("goal", goal)):
-        if not grid.is_free_at(x, y):
-            raise BadInput(f"{name}.d ({x:.3f}, {y:.3f}): inside an obstacle or outside the map {grid.source}")
+        why = point_problem(grid, x, y)
+        if why is not None:
+            raise BadInput(f"{name}.d ({x:.3f}, {y:.3f}): {why}")
     free = ~grid.occupied
     n = int(free.sum())
     idx = np.full((h, w), -1, dtype=np.int32 if n < 2**31 else np.int64)

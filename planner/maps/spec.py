@@ -82,10 +82,11 @@ def inline_grid(spec: MapTable) -> Any:
 
 
 def corridor_from_spec(spec: MapTable, vehicle: Any, start: tuple[float, float], goal: tuple[float, float],
-                       base_dir: Path | None, allow_paths: bool, map_dir: Path | None = None
+                       base_dir: Path | None, allow_paths: bool, map_dir: Path | None = None, poses: tuple[Any, Any] | None = None
                        ) -> tuple[list[Any], dict[str, Any], "MapSource"]:
     """The corridor tables found on the map from ``start`` to ``goal`` (translations, m), what
-    the plan records of the map, and the map kept for the next route."""
+    the plan records of the map, and the map kept for the next route. ``poses``: the start and
+    goal ``Pose``, checked against the map first (``planner.maps.poses``)."""
     from planner.constraints import narrowest_width
     from planner.maps.occupancy import load_any_map
     from planner.maps.regions import corridor_from_map, settings_for
@@ -96,6 +97,11 @@ def corridor_from_spec(spec: MapTable, vehicle: Any, start: tuple[float, float],
     else:
         path = map_file(spec, allow_paths, map_dir, base_dir)
         grid = load_any_map(path, unknown=spec.unknown, root=None if allow_paths else map_dir)
+    if poses is not None:
+        from planner.maps.poses import check_pose_on_map
+
+        check_pose_on_map(grid, vehicle, poses[0], "start")
+        check_pose_on_map(grid, vehicle, poses[1], "goal")
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
     found = corridor_from_map(grid, start, goal, w_min, settings_for(vehicle))
     base: dict[str, Any] = {"path": spec.path or "(inline)"}

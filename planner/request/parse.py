@@ -171,7 +171,7 @@ def request_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None
     map_source = None
     if rt.map is not None:
         corridor_tables, map_info, map_source = corridor_from_spec(map_spec(rt.map), vehicle, start.translation(), _goal_d(goal),
-                                                                   base_dir, allow_paths, map_dir)
+                                                                   base_dir, allow_paths, map_dir, poses=(start, goal))
     else:
         corridor_tables = list(rt.corridor)
     check_count(len(corridor_tables), BOUNDS.max_regions, "corridor", "regions")

@@ -130,9 +130,12 @@ def plan_optimal(
     nlp_cache: SolverCache | dict[Any, Any] | None = None,
     progress: Progress | None = None,
     method: str = "ocp",
+    limit_of_s: float | None = None,
 ) -> PlanResult:
     """Plan ``request`` by optimal control (``method`` "ocp": convex planner with the IPOPT
-    fallback; "ipopt": IPOPT alone). See the module docstring for the answer's forms."""
+    fallback; "ipopt": IPOPT alone). See the module docstring for the answer's forms.
+    ``limit_of_s``: the user's time limit (s) when ``settings.time_limit_s`` is a share of it
+    (one route of a map), for the messages."""
     settings = settings or PlannerSettings()
     t_start = time.perf_counter()
     deadline = t_start + settings.time_limit_s
@@ -264,7 +267,9 @@ def plan_optimal(
         return PlanResult(PlanStatus.OPTIMAL, "optimal", best, {**info, "solve_time_s": trace.solve_time_s})
     message = "no verified plan: " + "; ".join(attempts.notes or ["no solver ran"])
     if time.perf_counter() >= deadline:
-        message += f" (time limit {settings.time_limit_s:g} s reached)"
+        share = limit_of_s is not None and settings.time_limit_s < limit_of_s - 1e-9
+        message += (f" ({settings.time_limit_s:.1f} s of the {limit_of_s:g} s time limit reached)" if share
+                    else f" (time limit {settings.time_limit_s:g} s reached)")
     if best is not None:
         best["status"] = PlanStatus.FAILED.value
         best["message"] = message
