@@ -165,7 +165,7 @@ def test_unreachable_goal_and_start_in_an_obstacle(tmp_path):
     grid = load_map(write_map(tmp_path, px))
     with pytest.raises(Infeasible, match=r"the goal \(4\.00, 1\.00\) is not reachable from the start"):
         corridor_from_map(grid, (1.0, 1.0), (4.0, 1.0), W_FOUR)
-    with pytest.raises(BadInput, match=r"start\.d \(2\.500, 1\.000\): inside an obstacle"):
+    with pytest.raises(BadInput, match=r"start\.d \(2\.500, 1\.000\): inside the wall spanning x 2\.40-2\.60 m"):
         corridor_from_map(grid, (2.5, 1.0), (4.0, 1.0), W_FOUR)
 
 
@@ -365,7 +365,8 @@ def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
     result = Planner().plan(request, time_limit_s=9.0)
     assert result.status is PlanStatus.OPTIMAL, result.message
     assert [k for k, _ in calls] == [0, 1]
-    assert 2.0 < calls[0][1] <= 3.0 and 9.0 - calls[0][1] - 2.0 < calls[1][1] <= 9.0 - calls[0][1]
+    # route 0 shares with the routes that may follow (a third); route 1, the last, has all that is left
+    assert 2.0 < calls[0][1] <= 3.0 and 6.0 < calls[1][1] <= 9.0
     assert result.plan["map"]["route_index"] == 1
     assert result.plan["map"]["routes_tried"] == [
         f"route 0 ({len(request.corridor)} regions, {calls[0][1]:.1f} s of the 9 s limit): failed", "route 1: optimal"]

@@ -1,0 +1,138 @@
+"""Maps with tight doorways (issue 23): the generated two-rooms map, the region through the
+doorway, the time limit on a map, and start/goal poses checked against the map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon, box
+
+import atugv_cli
+from planner.errors import BadInput, Infeasible
+from planner.maps.examples import TwoRooms, two_rooms_pixels, write_two_rooms
+from planner.maps.occupancy import load_map
+from planner.request.parse import request_from_table
+
+ROOT = Path(__file__).resolve().parent.parent
+DEPOT = ROOT / "configs" / "maps" / "depot.yaml"
+TABLE = TwoRooms().tables[0]  # (2.6, 3.9, 3.8, 4.7)
+
+
+@pytest.fixture(scope="module")
+def two_rooms(tmp_path_factory) -> Path:
+    """The 10 x 6 m two-rooms map at 5 cm with the 1.3 m doorway and a table (PNG + YAML)."""
+    return write_two_rooms(tmp_path_factory.mktemp("maps"), "two_rooms_door130")
+
+
+def request(map_path: Path, start, goal) -> dict:
+    return {"vehicle": "four_cell", "map": str(map_path), "start": start, "goal": goal}
+
+
+def test_the_generated_map_is_the_one_described(two_rooms):
+    grid = load_map(two_rooms)
+    assert grid.shape == (120, 200) and grid.resolution == 0.05
+    px = two_rooms_pixels()
+    col = 101  # inside the inner wall (x = 5.05 m)
+    free_rows = np.flatnonzero(px[:, col] == 254)
+    assert len(free_rows) == 26  # the doorway: 26 pixels = 1.3 m
+    y = grid.center(free_rows, np.full_like(free_rows, col))[:, 1]
+    assert y.min() == pytest.approx(2.375) and y.max() == pytest.approx(3.625)
+    assert not grid.is_free_at(3.0, 4.2) and grid.is_free_at(3.0, 3.8)  # the table
+
+
+def test_a_region_spans_the_doorway_and_its_approach(two_rooms):
+    """One region holds the doorway's whole width (y 2.35-3.65 m) across the 0.2 m wall and
+    reaches at least a vehicle length (1.5 m) into each room."""
+    req = request_from_table(request(two_rooms, {"d": [1.5, 1.5]}, {"d": [9.3, 5.3]}))
+    strip = box(5.0 - 1.5, 2.35 + 1e-6, 5.2 + 1.5, 3.65 - 1e-6)
+    assert any(Polygon(r.vertices).buffer(1e-6).contains(strip) for r in req.corridor), [r.vertices for r in req.corridor]
+
+
+@pytest.mark.parametrize("goal", [(9.3, 5.3), (9.3, 0.7)])
+def test_the_doorway_map_plans_and_verifies(two_rooms, goal):
+    """The four-cell vehicle (1.10 m) from the left room through the 1.3 m doorway to a far
+    corner of the right room: a verified plan (before: the convex planner stalled on the
+    north-east corner, issue 23)."""
+    from planner.api import Planner
+    from planner.documents.plan_file import PlanStatus
+    from planner.verification import verify_document
+
+    req = request_from_table(request(two_rooms, {"d": [1.5, 1.5]}, {"d": list(goal)}))
+    result = Planner().plan(req, time_limit_s=30.0)
+    assert result.status is PlanStatus.OPTIMAL, result.message
+    assert verify_document(result.plan, req).passed
+    cells = np.asarray(result.plan["samples"]["cells"]["4"])
+    assert cells[0] == pytest.approx([1.5, 1.5], abs=1e-6) and cells[-1] == pytest.approx(goal, abs=1e-6)
+
+
+def test_the_cli_plans_the_doorway_map(two_rooms, tmp_path):
+    spec = tmp_path / "door.toml"
+    spec.write_text(f'vehicle = "four_cell"\nmap = "{two_rooms}"\n[start]\nd = [1.5, 1.5]\n[goal]\nd = [9.3, 5.3]\n')
+    assert atugv_cli.main(["plan", str(spec), "-o", str(tmp_path / "plan.json")]) == 0
+
+
+def test_one_route_gets_the_whole_limit_and_messages_name_it(two_rooms, monkeypatch):
+    """With no other route (one doorway), the route gets all of the limit; a failure says the
+    limit that route really had."""
+    import planner.solvers.solve as solve
+    from planner.api import Planner
+
+    limits: list[float] = []
+    real = solve.plan_optimal
+
+    def recorded(req, **kw):
+        limits.append(kw["settings"].time_limit_s)
+        return real(req, **kw)
+
+    monkeypatch.setattr(solve, "plan_optimal", recorded)
+    req = request_from_table(request(two_rooms, {"d": [1.5, 1.5]}, {"d": [9.3, 5.3]}))
+    Planner().plan(req, time_limit_s=30.0)
+    assert len(limits) == 1 and 29.0 < limits[0] <= 30.0
+    # a route's share of the limit that runs out is named as such (the convex planner has no
+    # time for a single solve in 1 ms)
+    from planner.settings import PlannerSettings
+
+    result = real(req, settings=PlannerSettings(time_limit_s=0.001), limit_of_s=30.0)
+    assert result.status.value == "failed" and "(0.0 s of the 30 s time limit reached)" in result.message, result.message
+    result = real(req, settings=PlannerSettings(time_limit_s=0.001))
+    assert "(time limit 0.001 s reached)" in result.message, result.message
+
+
+# --- start and goal poses against the map (exit 2 naming the cell, the obstacle, by how much) --
+
+_TABLE_WORDS = r"the obstacle spanning x 2\.60-3\.80 m, y 3\.90-4\.70 m"
+
+
+@pytest.mark.parametrize("start, goal, error, match", [
+    ({"d": [3.0, 4.2]}, {"d": [9.3, 5.3]}, BadInput, r"^start\.d \(3\.000, 4\.200\): inside " + _TABLE_WORDS),
+    ({"d": [12.0, 1.0]}, {"d": [9.3, 5.3]}, BadInput, r"^start\.d \(12\.000, 1\.000\): outside the map .* \(x 0\.00-10\.00 m, y 0\.00-6\.00 m\)"),
+    ({"d": [1.5, 1.5]}, {"d": [3.0, 4.5]}, BadInput, r"^goal\.d \(3\.000, 4\.500\): inside " + _TABLE_WORDS),
+    # centre free, cell 3 (0.577 m above it) 0.123 m below the table: its disk overlaps by 0.077 m
+    ({"d": [3.2, 3.2]}, {"d": [9.3, 5.3]}, BadInput, r"^start: cell 3 at \(3\.200, 3\.777\) overlaps " + _TABLE_WORDS + r" by 0\.077 m"),
+    # cell 3's centre in the table
+    ({"d": [3.2, 3.5]}, {"d": [9.3, 5.3]}, BadInput, r"^start: cell 3 at \(3\.200, 4\.077\) overlaps " + _TABLE_WORDS + r" by at least 0\.200 m"),
+    # a wall of the map (cell 1 sits 0.5 m left of the centre)
+    ({"d": [0.65, 3.0]}, {"d": [9.3, 5.3]}, BadInput, r"^start: cell 1 at \(0\.150, 2\.711\) overlaps the wall spanning x 0\.00-10\.00 m, y 0\.00-6\.00 m by 0\.150 m"),
+    # a complete goal beside the table
+    ({"d": [1.5, 1.5]}, {"d": [3.2, 3.2], "lambda1": 1.0, "lambda2": 1.0, "sigma_r": 0.0, "sigma_d": 0.0}, BadInput,
+     r"^goal: cell 3 at \(3\.200, 3\.777\) overlaps " + _TABLE_WORDS + r" by 0\.077 m"),
+    # free but within the clearance (0.05 m): infeasible, exit 3
+    ({"d": [3.2, 3.1]}, {"d": [9.3, 5.3]}, Infeasible, r"^start: cell 3 at \(3\.200, 3\.677\) is 0\.023 m from " + _TABLE_WORDS
+     + r"; the clearance is 0\.050 m"),
+])
+def test_start_and_goal_are_checked_against_the_map(two_rooms, start, goal, error, match):
+    with pytest.raises(error, match=match):
+        request_from_table(request(two_rooms, start, goal))
+
+
+def test_a_depot_start_overlapping_a_box_is_bad_input_naming_it(capsys, tmp_path):
+    """Issue 23: the depot start whose centre is free but whose cell 1 lies in a box was answered
+    'the best route's narrowest gap is ...' (exit 3); now exit 2 naming the cell and the box."""
+    spec = tmp_path / "r.toml"
+    spec.write_text(f'vehicle = "four_cell"\nmap = "{DEPOT}"\n[start]\nd = [8.0, 4.0]\n[goal]\nd = [19.0, 9.2]\n')
+    assert atugv_cli.main(["plan", str(spec)]) == 2
+    err = capsys.readouterr().err
+    assert "start: cell 1 at (7.500, 3.711) overlaps the obstacle spanning x 7.35-7.90 m, y 3.70-4.25 m" in err
+    assert "narrowest gap" not in err
