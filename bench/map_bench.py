@@ -19,7 +19,15 @@ v_max plus v_max / a_max to start and stop: an estimate, the route bends around 
 Start and goal are drawn where the reference shape fits (clearance >= its circumradius plus
 r plus the clearance). Reported: medians, worst, success rates.
 
-Usage: ``python bench/map_bench.py [--no-write]``.
+Doorways (``--doorways``, section ``map_doorways``): the generated two-rooms map of issue 23
+(``planner.maps.examples``: 10 x 6 m at 5 cm, a 0.2 m inner wall at x = 5 m) with doorways
+1.10-1.30 m wide (0-18 % wider than the vehicle's 1.10 m; whole pixels) and a table in one of
+six places near the doorway (or none), from (1.5, 1.5) to the right room's two far corners,
+10 s limit. Each case is planned by this tree and by a baseline tree (``--baseline REF``,
+default the merge base with ``main``, exported with ``git archive``), in two worker processes
+(``bench/map_worker.py``) taking the cases in turn, so both see the same load.
+
+Usage: ``python bench/map_bench.py [--no-write] [--doorways [--baseline REF]]``.
 """
 
 from __future__ import annotations
@@ -54,7 +62,7 @@ W_MIN = narrowest_width(VEHICLE, VEHICLE.limits.clearance)
 R_FIT = float(np.linalg.norm(VEHICLE.reference, axis=1).max()) + VEHICLE.cell_radius + VEHICLE.limits.clearance
 
 
-def random_map(seed: int) -> OccupancyGrid:
+def random_pixels(seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     h, w, res = 160, 240, 0.05
     px = np.full((h, w), 254, dtype=float)
@@ -63,7 +71,43 @@ def random_map(seed: int) -> OccupancyGrid:
         rw, rh = (rng.uniform(0.3, 2.5, 2) / res).astype(int)
         r0, c0 = int(rng.integers(0, h - rh)), int(rng.integers(0, w - rw))
         px[r0:r0 + rh, c0:c0 + rw] = 0
-    return grid_from_values(px, res, (0.0, 0.0), digest=f"random-{seed}", source=f"random-{seed}")
+    return px
+
+
+def random_map(seed: int) -> OccupancyGrid:
+    return grid_from_values(random_pixels(seed), 0.05, (0.0, 0.0), digest=f"random-{seed}", source=f"random-{seed}")
+
+
+def write_random_map(folder: Path, seed: int) -> Path:
+    """Random map ``seed`` as a map_server PNG + YAML (for the worker processes)."""
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(random_pixels(seed).astype(np.uint8), mode="L").save(folder / f"random{seed}.png")
+    path = folder / f"random{seed}.yaml"
+    path.write_text(f"image: random{seed}.png\nmode: trinary\nresolution: 0.05\norigin: [0.0, 0.0, 0]\nnegate: 0\n"
+                    "occupied_thresh: 0.65\nfree_thresh: 0.25\n")
+    return path
+
+
+def pair_cases(folder: Path) -> list[dict]:
+    """The depot and random pairs of the main run, as worker cases."""
+    depot = load_map(ROOT / "configs" / "maps" / "depot.yaml")
+    clear = clearance_map(depot)
+    rng = np.random.default_rng(20261215)
+    cases = []
+    for _ in range(12):
+        s, g = free_point(depot, clear, rng), free_point(depot, clear, rng)
+        cases.append({"map": str(ROOT / "configs" / "maps" / "depot.yaml"), "start": list(s), "goal": list(g), "time_limit": 10.0,
+                      "kind": "depot", "connected": connected(depot, clear, s, g)})
+    for seed in range(1, 21):
+        grid = random_map(seed)
+        c = clearance_map(grid)
+        r = np.random.default_rng(seed)
+        s, g = free_point(grid, c, r), free_point(grid, c, r)
+        cases.append({"map": str(write_random_map(folder, seed)), "start": list(s), "goal": list(g), "time_limit": 10.0,
+                      "kind": "random", "connected": connected(grid, c, s, g)})
+    return cases
 
 
 def connected(grid: OccupancyGrid, clear: np.ndarray, a: tuple[float, float], b: tuple[float, float]) -> bool:
@@ -126,10 +170,146 @@ def run_pair(planner: Planner, grid: OccupancyGrid, map_path: Path | None, start
     return out
 
 
+DOORS_M = (1.10, 1.15, 1.20, 1.25, 1.30)
+TABLES = {  # (x0, y0, x1, y1) m; the doorway spans y 2.35-3.65 m at x 5.0-5.2 m (for 1.3 m)
+    "none": (),
+    "left, above the door": ((3.9, 3.8, 4.7, 4.6),),
+    "left, below the door": ((3.7, 1.2, 4.5, 2.0),),
+    "left, far": ((2.6, 3.9, 3.8, 4.7),),
+    "right, above the door": ((5.6, 3.8, 6.6, 4.6),),
+    "right, below the door": ((5.5, 1.2, 6.3, 2.1),),
+}
+DOOR_GOALS = ((9.3, 5.3), (9.3, 0.7))
+
+
+def doorway_cases(folder: Path) -> list[dict]:
+    from planner.maps.examples import TwoRooms, write_two_rooms
+
+    cases = []
+    for door in DOORS_M:
+        for k, (name, tables) in enumerate(TABLES.items()):
+            path = write_two_rooms(folder, f"door{round(door * 100)}_t{k}", TwoRooms(door_m=door, tables=tables))
+            for goal in DOOR_GOALS:
+                cases.append({"map": str(path), "start": [1.5, 1.5], "goal": list(goal), "time_limit": 10.0,
+                              "door": door, "table": name, "kind": "doorway"})
+    return cases
+
+
+def baseline_tree(ref: str, folder: Path) -> tuple[Path, str]:
+    import subprocess
+
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", ref], check=True, capture_output=True, text=True).stdout.strip()
+    tree = folder / "baseline"
+    tree.mkdir()
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", commit], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    return tree, commit
+
+
+def run_doorways(ref: str | None, write: bool) -> int:
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        if ref is None:
+            ref = subprocess.run(["git", "-C", str(ROOT), "merge-base", "HEAD", "main"], check=True, capture_output=True,
+                                 text=True).stdout.strip()
+        base, commit = baseline_tree(ref, folder)
+        cases = doorway_cases(folder / "maps") + pair_cases(folder / "maps")
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        workers = {name: subprocess.Popen([sys.executable, str(ROOT / "bench" / "map_worker.py"), str(tree)], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE, text=True, env=env, cwd=str(tree))
+                   for name, tree in (("baseline", base), ("this", ROOT))}
+        load0 = os.getloadavg()
+        results: dict[str, list[dict]] = {"baseline": [], "this": []}
+        try:
+            for i, case in enumerate(cases):
+                order = ("baseline", "this") if i % 2 == 0 else ("this", "baseline")
+                for name in order:
+                    w = workers[name]
+                    assert w.stdin is not None and w.stdout is not None
+                    w.stdin.write(json.dumps(case) + "\n")
+                    w.stdin.flush()
+                    row = {**case, **json.loads(w.stdout.readline())}
+                    results[name].append(row)
+                    what = (f"door {case['door']:.2f} table {case['table']:22s}" if case["kind"] == "doorway"
+                            else f"{case['kind']} {case['start']}")
+                    print(f"{name:8s} {what} goal {case['goal']} {row['outcome']:10s} "
+                          f"{row['t_total']:.2f} s regions={row.get('regions')} {row.get('message', '')[:120]}", flush=True)
+        finally:
+            for w in workers.values():
+                assert w.stdin is not None
+                w.stdin.close()
+                w.wait(timeout=60)
+        load1 = os.getloadavg()
+    lines = doorway_lines(results, commit, load0, load1)
+    if write:
+        print(update_section("map_doorways", "\n".join(lines)))
+    else:
+        print("\n".join(lines))
+    return 0
+
+
+def doorway_lines(results: dict[str, list[dict]], commit: str, load0: tuple, load1: tuple) -> list[str]:
+    lines = [
+        "## Tight doorways on a generated map (`bench/map_bench.py --doorways`)",
+        "",
+        f"{platform.processor() or platform.machine()}, {platform.python_version()}, {time.strftime('%Y-%m-%d')}; load average "
+        f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores, shared). The two-rooms map of issue 23 "
+        "(planner/maps/examples.py: 10 x 6 m at 5 cm, 0.2 m inner wall) with a doorway 1.10-1.30 m wide and a table in one of "
+        f"{len(TABLES)} places near it (or none); four-cell vehicle (narrowest {W_MIN:.2f} m with clearance) from (1.5, 1.5) to "
+        "(9.3, 5.3) and (9.3, 0.7), default planner, 10 s limit. Baseline: the same cases planned by the code of "
+        f"`{commit[:10]}` (the merge base with main) in a second worker taking turns with this one. Solved: a verified plan; "
+        "infeasible: no corridor (the route's narrowest gap below the vehicle's width) or the planner's infeasible; failed: "
+        "no verified plan. Times: regions and planner, per case (s). The depot and random pairs of the section above are "
+        "planned the same way, as a check that the doorway regions cost nothing elsewhere.",
+        "",
+        "| doorway (m) / maps | wider than the vehicle | cases | baseline: solved / infeasible / failed | this: solved / infeasible / failed | "
+        "baseline: median / worst time (s) | this: median / worst time (s) | this / baseline: median time ratio (both solved) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def counts(rows: list[dict]) -> str:
+        return " / ".join(str(sum(r["outcome"] == o for r in rows)) for o in ("solved", "infeasible", "failed"))
+
+    def times(rows: list[dict]) -> str:
+        t = [r["t_total"] for r in rows]
+        return f"{statistics.median(t):.2f} / {max(t):.2f}" if t else "-"
+
+    groups = ([(f"{d:.2f}", lambda r, d=d: r["kind"] == "doorway" and r["door"] == d) for d in DOORS_M]
+              + [("all doorways", lambda r: r["kind"] == "doorway"),
+                 ("depot pairs (connected)", lambda r: r["kind"] == "depot" and r["connected"]),
+                 ("random maps (connected)", lambda r: r["kind"] == "random" and r["connected"]),
+                 ("random maps (not connected)", lambda r: r["kind"] == "random" and not r["connected"])])
+    for label, keep in groups:
+        b = [r for r in results["baseline"] if keep(r)]
+        t = [r for r in results["this"] if keep(r)]
+        both = [(x["t_total"], y["t_total"]) for x, y in zip(b, t, strict=True) if x["outcome"] == y["outcome"] == "solved"]
+        ratio = f"{statistics.median(y / x for x, y in both):.2f}" if both else "-"
+        wider = (f"{100 * (float(label) / W_MIN - 1):.0f} %" if label[0].isdigit() else "0-18 %" if label == "all doorways"
+                 else "-")
+        lines.append(f"| {label} | {wider} | {len(t)} | {counts(b)} | {counts(t)} | {times(b)} | {times(t)} | {ratio} |")
+    bad = [(x, y) for x, y in zip(results["baseline"], results["this"], strict=True)
+           if y["outcome"] != "solved" and y.get("connected", True) and not (y["kind"] == "doorway" and y["door"] < W_MIN + 0.01)]
+    if bad:
+        lines += ["", "Connected cases (and doorways wider than the vehicle) this code does not solve:", ""]
+        for x, y in bad:
+            what = f"door {y['door']:.2f} m, table {y['table']}" if y["kind"] == "doorway" else f"{y['kind']} {tuple(y['start'])}"
+            lines.append(f"- {what}, goal {tuple(y['goal'])}: {y['outcome']} (baseline {x['outcome']}): {y.get('message', '')[:200]}")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--doorways", action="store_true", help="the doorway cases against a baseline tree (section map_doorways)")
+    ap.add_argument("--baseline", default=None, metavar="REF", help="baseline commit (default: the merge base with main)")
     args = ap.parse_args(argv)
+    if args.doorways:
+        return run_doorways(args.baseline, not args.no_write)
     planner = Planner()
     rows = []
     depot = load_map(ROOT / "configs" / "maps" / "depot.yaml")

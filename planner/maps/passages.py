@@ -105,17 +105,24 @@ def with_passages(regions: list[np.ndarray], passages: list[np.ndarray], need: f
                   overlap_width: Callable[[np.ndarray, np.ndarray], float]) -> list[np.ndarray]:
     """The chain ``regions`` with each passage region put in: after the earliest region it
     overlaps by ``need`` (m) and before the latest one it overlaps by ``need``, the regions
-    between dropped; a passage that cannot be joined so (or would drop the first or last
-    region's role) is left out. ``overlap_width(p, q)``: the width (m) of two regions' overlap."""
+    between dropped, when its two overlaps are at least as wide as the narrowest overlap of the
+    regions it replaces (measured on the random maps of bench/map_bench.py: a diagonal passage
+    that replaced a wider overlap by a 2 cm wider-than-needed one stalled the planner). A
+    passage that joins one region only, or narrows the way, is left out. ``overlap_width(p,
+    q)``: the width (m) of two regions' overlap."""
     out = list(regions)
     for p in passages:
-        joins = [overlap_width(r, p) >= need for r in out]
+        widths = [overlap_width(r, p) for r in out]
+        joins = [w >= need for w in widths]
         if not any(joins):
             continue
         i = joins.index(True)
         j = len(joins) - 1 - joins[::-1].index(True)
         if i >= j:
             continue  # joins a single region only: it adds no way through
+        replaced = min(overlap_width(a, b) for a, b in zip(out[i:j], out[i + 1:j + 1], strict=True))
+        if min(widths[i], widths[j]) + 1e-9 < replaced:
+            continue
         out = out[:i + 1] + [p] + out[j:]
     return out
 
