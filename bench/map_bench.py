@@ -268,8 +268,9 @@ def doorway_lines(results: dict[str, list[dict]], commit: str, load0: tuple, loa
         "planned the same way, as a check that the doorway regions cost nothing elsewhere.",
         "",
         "| doorway (m) / maps | wider than the vehicle | cases | baseline: solved / infeasible / failed | this: solved / infeasible / failed | "
-        "baseline: median / worst time (s) | this: median / worst time (s) | this / baseline: median time ratio (both solved) |",
-        "|---|---|---|---|---|---|---|---|",
+        "baseline: median / worst time (s) | this: median / worst time (s) | this / baseline: median time ratio (both solved) | "
+        "this / baseline: plan duration, median / worst (both solved) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
 
     def counts(rows: list[dict]) -> str:
@@ -289,9 +290,11 @@ def doorway_lines(results: dict[str, list[dict]], commit: str, load0: tuple, loa
         t = [r for r in results["this"] if keep(r)]
         both = [(x["t_total"], y["t_total"]) for x, y in zip(b, t, strict=True) if x["outcome"] == y["outcome"] == "solved"]
         ratio = f"{statistics.median(y / x for x, y in both):.2f}" if both else "-"
+        longer = [y["duration"] / x["duration"] for x, y in zip(b, t, strict=True) if x["outcome"] == y["outcome"] == "solved"]
+        dur = f"{statistics.median(longer):.3f} / {max(longer):.3f}" if longer else "-"
         wider = (f"{100 * (float(label) / W_MIN - 1):.0f} %" if label[0].isdigit() else "0-18 %" if label == "all doorways"
                  else "-")
-        lines.append(f"| {label} | {wider} | {len(t)} | {counts(b)} | {counts(t)} | {times(b)} | {times(t)} | {ratio} |")
+        lines.append(f"| {label} | {wider} | {len(t)} | {counts(b)} | {counts(t)} | {times(b)} | {times(t)} | {ratio} | {dur} |")
     bad = [(x, y) for x, y in zip(results["baseline"], results["this"], strict=True)
            if y["outcome"] != "solved" and y.get("connected", True) and not (y["kind"] == "doorway" and y["door"] < W_MIN + 0.01)]
     if bad:

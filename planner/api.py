@@ -93,9 +93,9 @@ class Planner:
     def _plan_on_map(self, request: PlanRequest, rate_hz: float, settings: Any, warm_start: Any, progress: Any) -> PlanResult:
         """A request whose corridor was found on a map: when the planner gives no verified plan
         on the route found first, the next best route (away from those tried) is planned, up to
-        ``settings.map_routes`` routes. The next route is found before a route is planned: a
-        route with no other after it gets all the time left, else an equal share of it with the
-        routes that may follow; messages name the time each route had."""
+        ``settings.map_routes`` routes. A route after which no other can be offered
+        (``MapSource.may_have_next_route``) gets all the time left, else an equal share of it
+        with the routes that may follow; messages name the time each route had."""
         from planner.solvers.solve import plan_optimal
 
         total = settings.time_limit_s
@@ -107,12 +107,12 @@ class Planner:
             if current is None:
                 break
             assert current.map_source is not None
-            following = current.map_source.next_route(current) if k + 1 < settings.map_routes else None
+            more = k + 1 < settings.map_routes and current.map_source.may_have_next_route()
             left = deadline - time.perf_counter()
             if left <= 0.5:
                 tried.append(f"route {k}: not tried, {max(left, 0.0):.1f} s left")
                 break
-            budget = left if following is None else left / (settings.map_routes - k)
+            budget = left / (settings.map_routes - k) if more else left
             share = replace(settings, time_limit_s=budget)
             result = plan_optimal(current, rate_hz=rate_hz, settings=share, warm_start=warm_start if k == 0 else None,
                                   nlp_cache=self._nlp_cache, progress=progress, method="ocp", limit_of_s=total)
@@ -123,7 +123,7 @@ class Planner:
             tried.append(f"route {k} ({len(current.corridor)} regions, {budget:.1f} s of the {total:g} s limit): "
                          f"{result.status.value}")
             first = first or result
-            current = following
+            current = current.map_source.next_route(current) if more else None
         assert first is not None
         note = "; ".join(tried) + ("; no other route" if current is None else "")
         return replace(first, message=f"{first.message} [routes on the map: {note}]")

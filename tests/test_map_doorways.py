@@ -88,6 +88,8 @@ def test_one_route_gets_the_whole_limit_and_messages_name_it(two_rooms, monkeypa
 
     monkeypatch.setattr(solve, "plan_optimal", recorded)
     req = request_from_table(request(two_rooms, {"d": [1.5, 1.5]}, {"d": [9.3, 5.3]}))
+    assert req.map_source is not None and not req.map_source.may_have_next_route()
+    assert req.map_source.next_route(req) is None  # the check agrees with the route search
     Planner().plan(req, time_limit_s=30.0)
     assert len(limits) == 1 and 29.0 < limits[0] <= 30.0
     # a route's share of the limit that runs out is named as such (the convex planner has no

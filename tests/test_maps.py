@@ -336,6 +336,8 @@ def test_the_next_route_avoids_the_routes_tried(tmp_path):
     assert far[np.abs(far[:, 0] - 6.0) < 0.2][:, 1].min() > 5.0  # through the door at y = 5-7 m
     assert second.corridor != first.corridor and second.source == first.source  # the request as given stays
     assert second.map_source.next_route(second) is None
+    # the cheap check the time limit is shared by: another route after the first, none after the second
+    assert first.map_source.may_have_next_route() and not second.map_source.may_have_next_route()
 
 
 def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):

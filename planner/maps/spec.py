@@ -139,6 +139,33 @@ class MapSource:
                 "overlaps": list(found.overlaps), "route_length": float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum()),
                 "route_index": len(self.routes) - 1}
 
+    def may_have_next_route(self) -> bool:
+        """False when no next route can be offered (``next_route`` would give None): the start
+        and goal are apart in the 8-connected free pixels with ``w_min / 2`` of clearance once
+        the pixels within ``w_min`` of the narrowest place of each route tried are taken out (a
+        route through one of those is refused, and one through less clearance has no
+        corridor). Cheap (a clearance map and a labelling, no route search)."""
+        from scipy import ndimage
+
+        from planner.constraints import MIN_SLACK_M
+        from planner.maps.regions import clearance_map
+
+        grid = self.grid
+        ok = clearance_map(grid) >= (self.w_min + MIN_SLACK_M) / 2
+        h, w = grid.shape
+        k = int(np.ceil(self.w_min / grid.resolution))
+        for b in self.bottlenecks:
+            br, bc = grid.pixel(*b)
+            r0, c0 = max(0, br - k), max(0, bc - k)
+            rows, cols = np.mgrid[r0:min(h, br + k + 1), c0:min(w, bc + k + 1)]
+            ok[r0:r0 + rows.shape[0], c0:c0 + rows.shape[1]] &= np.hypot(rows - br, cols - bc) * grid.resolution > self.w_min
+        ends = [grid.pixel(*self.start), grid.pixel(*self.goal)]
+        for r, c in ends:
+            ok[r, c] = True
+        labels, _ = ndimage.label(ok, structure=np.ones((3, 3), bool))
+        a, b = (labels[r, c] for r, c in ends)
+        return bool(a) and a == b
+
     def next_route(self, request: Any) -> Any:
         """``request`` (a ``PlanRequest``) on the next best route, away from ``routes`` (None
         when there is none: no corridor, or one through the narrowest place of a route already
