@@ -138,3 +138,22 @@ def test_a_depot_start_overlapping_a_box_is_bad_input_naming_it(capsys, tmp_path
     err = capsys.readouterr().err
     assert "start: cell 1 at (7.500, 3.711) overlaps the obstacle spanning x 7.35-7.90 m, y 3.70-4.25 m" in err
     assert "narrowest gap" not in err
+
+
+def test_a_passage_replaces_regions_only_when_its_overlaps_are_no_narrower():
+    """``with_passages``: the passage goes after the earliest region it overlaps by the need and
+    before the latest, the regions between dropped; not when an overlap would be narrower than
+    the narrowest it replaces, nor when it joins one region only."""
+    from planner.maps.passages import with_passages
+    from planner.maps.regions import _overlap_width
+
+    def rect(x0, y0, x1, y1):
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
+
+    a, b, c = rect(0, 0, 4, 4), rect(2.5, 1, 7.5, 2.5), rect(6, 0, 10, 4)  # b: a 1.5 m strip joining a and c by 1.5 m
+    wide = rect(2, 0.5, 8, 3.0)  # a 2.5 m strip: overlaps a and c by 2 m
+    assert [r.tolist() for r in with_passages([a, b, c], [wide], 1.1, _overlap_width)] == [a.tolist(), wide.tolist(), c.tolist()]
+    thin = rect(2, 1.0, 8, 2.2)  # 1.2 m: narrower than b's 1.5 m overlaps
+    assert [r.tolist() for r in with_passages([a, b, c], [thin], 1.1, _overlap_width)] == [a.tolist(), b.tolist(), c.tolist()]
+    lone = rect(8, 0.5, 9.5, 3.5)  # inside c only
+    assert len(with_passages([a, b, c], [lone], 1.1, _overlap_width)) == 3
