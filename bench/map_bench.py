@@ -33,6 +33,7 @@ Usage: ``python bench/map_bench.py [--no-write] [--doorways [--baseline REF]]``.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
@@ -208,7 +209,6 @@ def baseline_tree(ref: str, folder: Path) -> tuple[Path, str]:
 
 def run_doorways(ref: str | None, write: bool) -> int:
     import json
-    import os
     import subprocess
     import tempfile
 
@@ -324,6 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         c = clearance_map(g)
         r = np.random.default_rng(seed)
         cases.append(("random", g, c, free_point(g, c, r), free_point(g, c, r)))
+    load0 = os.getloadavg()
     for kind, grid, cl, s, g in cases:
         row = run_pair(planner, grid, None, s, g)
         row["kind"] = kind
@@ -334,10 +335,12 @@ def main(argv: list[str] | None = None) -> int:
               f"duration={row.get('duration', float('nan')):.1f} lb={row.get('lower_bound') or float('nan'):.1f} "
               f"route={row.get('route_time', float('nan')):.1f} "
               f"{row.get('message', '')[:100]}", flush=True)
+    load = os.getloadavg()
     lines = [
         "## Planning on a map (`bench/map_bench.py`)",
         "",
-        f"{platform.processor() or platform.machine()}, {platform.python_version()}, {time.strftime('%Y-%m-%d')}; four-cell "
+        f"{platform.processor() or platform.machine()}, {platform.python_version()}, {time.strftime('%Y-%m-%d')}; load average "
+        f"{load0[0]:.1f} at the start, {load[0]:.1f} at the end (2 cores, shared); four-cell "
         f"vehicle (minimum width {W_MIN:.2f} m), default planner (ocp, 10 s limit). depot: 12 random start/goal pairs on "
         "Nav2's depot map (30.2 x 15.35 m at 5 cm); random: 20 generated 12 x 8 m maps with 6-14 boxes, one pair each. "
         "Connected: same component of the free pixels with >= w_min/2 clearance (computed apart from the route). "
