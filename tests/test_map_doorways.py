@@ -157,3 +157,35 @@ def test_a_passage_replaces_regions_only_when_its_overlaps_are_no_narrower():
     assert [r.tolist() for r in with_passages([a, b, c], [thin], 1.1, _overlap_width)] == [a.tolist(), b.tolist(), c.tolist()]
     lone = rect(8, 0.5, 9.5, 3.5)  # inside c only
     assert len(with_passages([a, b, c], [lone], 1.1, _overlap_width)) == 3
+
+
+def test_a_start_beside_the_table_gets_a_first_region_around_its_cells(two_rooms, monkeypatch):
+    """(4.04, 3.23): every disk keeps its clearance, but the region grown from the translation cut
+    cell 3's disk ('start: cell 3 is outside corridor[0] by 0.036 m', a corridor the user never
+    gave); the region grown around the cells holds them, and the request passes the pre-checks."""
+    import planner.maps.regions as regions
+    from planner.request.feasibility import check_request
+
+    table = request(two_rooms, {"d": [4.04, 3.23]}, {"d": [9.3, 5.3]})
+    check_request(request_from_table(table))
+    monkeypatch.setattr(regions, "_fit_end", lambda poly, *args: poly)  # the region from the translation only
+    with pytest.raises(BadInput, match=r"start: cell 3 is outside corridor\[0\] by 0\.036 m"):
+        check_request(request_from_table(table))
+
+
+def test_a_pose_no_convex_region_can_hold_is_infeasible_naming_the_obstacle(two_rooms):
+    """(4.23, 3.66): each disk is clear, but the link from cell 1 to cell 3 passes 0.20 m from the
+    table's corner; a convex region holding both disks (0.25 m with the clearance) would hold it."""
+    with pytest.raises(Infeasible, match=r"^start: the cells' hull passes 0\.2\d\d m from " + _TABLE_WORDS
+                       + r" \(each cell keeps clear, the links between them do not\): no convex corridor region"):
+        request_from_table(request(two_rooms, {"d": [4.23, 3.66]}, {"d": [9.3, 5.3]}))
+
+
+def test_a_cell_within_the_clearance_of_the_map_edge_is_infeasible(tmp_path):
+    from PIL import Image
+
+    Image.fromarray(np.full((80, 120), 254, dtype=np.uint8)).save(tmp_path / "open.png")
+    (tmp_path / "open.yaml").write_text("image: open.png\nresolution: 0.05\norigin: [0.0, 0.0, 0]\n")
+    # cell 1 sits 0.5 m left of the translation: its disk (0.2 m) 0.02 m from the map's left edge
+    with pytest.raises(Infeasible, match=r"^start: a cell is 0\.020 m from the edge of the map .* the clearance is 0\.050 m"):
+        request_from_table(request(tmp_path / "open.yaml", {"d": [0.72, 2.0]}, {"d": [5.0, 2.0]}))

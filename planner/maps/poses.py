@@ -2,8 +2,10 @@
 
 A cell's disk that overlaps a blocked pixel, or leaves the map, is bad input (exit 2) naming
 the pose, the cell, by how much and which obstacle (its extent: the 8-connected blocked
-pixels it belongs to); a disk closer to one than the clearance is infeasible (exit 3), as for
-a corridor's walls (``planner.request.feasibility``). A goal with free strains or rotation has
+pixels it belongs to); a disk closer to one (or to the map's edge) than the clearance is
+infeasible (exit 3), as for a corridor's walls (``planner.request.feasibility``), and so is a
+pose whose cells' hull passes closer than radius plus clearance to one: the planner's regions
+are convex, and a convex region holding the disks holds that hull grown by their radius. A goal with free strains or rotation has
 only its translation checked (its cells are not known yet). Units: m.
 """
 
@@ -69,6 +71,15 @@ def _nearest_blocked(grid: OccupancyGrid, p: np.ndarray, within: float) -> tuple
     return float(dist[i]), int(rows[i]), int(cols[i])
 
 
+def pose_cells(vehicle: Vehicle, pose: Pose) -> np.ndarray | None:
+    """(N, 2) cell centres (m) of a complete ``pose``; None when its shape is free."""
+    if not pose.is_complete or pose.d is None:
+        return None
+    assert pose.lambda1 is not None and pose.lambda2 is not None and pose.sigma_r is not None and pose.sigma_d is not None
+    m = q_matrix(pose.lambda1, pose.lambda2, pose.sigma_r, pose.sigma_d)
+    return cell_positions(m, np.array(pose.d[0]), np.array(pose.d[1]), vehicle.reference)
+
+
 def check_pose_on_map(grid: OccupancyGrid, vehicle: Vehicle, pose: Pose, name: str) -> None:
     """``BadInput`` when ``pose``'s translation is not free, or (a complete pose) a cell's disk
     overlaps a blocked pixel or leaves the map; ``Infeasible`` when a disk is closer to one than
@@ -78,11 +89,9 @@ def check_pose_on_map(grid: OccupancyGrid, vehicle: Vehicle, pose: Pose, name: s
     why = point_problem(grid, x, y)
     if why is not None:
         raise BadInput(f"{name}.d ({x:.3f}, {y:.3f}): {why}")
-    if not pose.is_complete:
+    cells = pose_cells(vehicle, pose)
+    if cells is None:
         return
-    assert pose.lambda1 is not None and pose.lambda2 is not None and pose.sigma_r is not None and pose.sigma_d is not None
-    m = q_matrix(pose.lambda1, pose.lambda2, pose.sigma_r, pose.sigma_d)
-    cells = cell_positions(m, np.array(x), np.array(y), vehicle.reference)
     r, clearance = vehicle.cell_radius, vehicle.limits.clearance
     x0, y0, x1, y1 = grid.extent
     worst: tuple[float, int, np.ndarray, tuple[int, int] | None] | None = None  # (overlap m, cell k, centre, pixel)
@@ -110,6 +119,35 @@ def check_pose_on_map(grid: OccupancyGrid, vehicle: Vehicle, pose: Pose, name: s
         gap, k, p, px = tight
         raise Infeasible(f"{name}: cell {cid[k].id} at ({p[0]:.3f}, {p[1]:.3f}) is {gap:.3f} m from {obstacle_words(grid, *px)}; "
                          f"the clearance is {clearance:.3f} m (limits.clearance; lower it or move the {name})")
+    edge = min(min(p[0] - x0, x1 - p[0], p[1] - y0, y1 - p[1]) for p in cells) - r
+    if edge < clearance - 1e-9:
+        raise Infeasible(f"{name}: a cell is {edge:.3f} m from the edge of the map {grid.source} ({_extent_words(grid)}); "
+                         f"the clearance is {clearance:.3f} m (limits.clearance; lower it or move the {name})")
+    _check_hull(grid, cells, r + clearance, name)
 
 
-__all__ = ["check_pose_on_map", "obstacle_words", "point_problem"]
+def _check_hull(grid: OccupancyGrid, cells: np.ndarray, pad: float, name: str) -> None:
+    """``Infeasible`` when the hull of the cells comes closer than ``pad`` (m) to a blocked
+    pixel although each disk keeps clear: no convex region holds the disks then."""
+    from planner.maps.footprint import hull_gap
+
+    res = grid.resolution
+    h, w = grid.shape
+    lo, hi = cells.min(axis=0) - pad - res, cells.max(axis=0) + pad + res
+    r0, c0 = grid.pixel(float(lo[0]), float(hi[1]))
+    r1, c1 = grid.pixel(float(hi[0]), float(lo[1]))
+    r0, c0, r1, c1 = max(0, r0), max(0, c0), min(h - 1, r1), min(w - 1, c1)
+    rows, cols = np.nonzero(grid.occupied[r0:r1 + 1, c0:c1 + 1])
+    if len(rows) == 0:
+        return
+    rows, cols = rows + r0, cols + c0
+    found = hull_gap(cells, grid.center(rows, cols), res / 2)
+    if found is None or found[0] >= pad - 1e-9:
+        return
+    gap, i = found
+    raise Infeasible(f"{name}: the cells' hull passes {gap:.3f} m from {obstacle_words(grid, int(rows[i]), int(cols[i]))} "
+                     f"(each cell keeps clear, the links between them do not): no convex corridor region holds the cells' "
+                     f"disks with their clearance, which needs {pad:.3f} m (move the {name} or change its shape)")
+
+
+__all__ = ["check_pose_on_map", "obstacle_words", "point_problem", "pose_cells"]

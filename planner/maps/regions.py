@@ -310,10 +310,13 @@ def _inside(poly: np.ndarray, p: np.ndarray, margin: float) -> bool:
 
 
 def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float], w_min: float,
-                      settings: RegionSettings = RegionSettings(), avoid: tuple[np.ndarray, ...] = ()) -> MapCorridor:
+                      settings: RegionSettings = RegionSettings(), avoid: tuple[np.ndarray, ...] = (),
+                      ends: Any = None) -> MapCorridor:
     """Regions from ``start`` to ``goal`` (translations, m) for a vehicle of minimum width
     ``w_min`` (m); ``Infeasible`` when the route squeezes below ``w_min`` (naming where).
-    ``avoid``: earlier routes, to be kept away from (``route``)."""
+    ``avoid``: earlier routes, to be kept away from (``route``). ``ends``: the start's and a
+    complete goal's cells (``planner.maps.footprint.EndCells``): the first and last regions
+    are grown around them when the ones grown from the translations cut a cell's disk."""
     if not w_min > 0:
         raise BadInput(f"minimum width: must be > 0 m, got {w_min}")
     from planner.constraints import MIN_SLACK_M
@@ -344,6 +347,8 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
         if len(poly) > settings.max_vertices:
             raise Infeasible(f"map {grid.source}: the region around ({seed[0]:.2f}, {seed[1]:.2f}) has {len(poly)} edges "
                              f"(limit {settings.max_vertices})")
+        if not regions and ends is not None:
+            poly = _fit_end(poly, ends.start, ends.pad, seed, squares, half, bbox, settings)
         regions.append(poly)
         if _inside(poly, goal_p, need / 2):
             break
@@ -363,6 +368,8 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     # the goal's own region (as large as the goal's surroundings allow), when the last one is not it
     a, b = grow_region((float(goal_p[0]), float(goal_p[1])), squares, half, bbox, settings.reach_m)
     goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
+    if ends is not None:
+        goal_poly = _fit_end(goal_poly, ends.goal, ends.pad, goal_p, squares, half, bbox, settings)
     if _overlap_width(regions[-1], goal_poly) >= need and not _same(regions[-1], goal_poly):
         regions.append(goal_poly)
     if settings.passages:
@@ -371,6 +378,23 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
         regions = _pruned(regions, need)
     overlaps = tuple(_overlap_width(p, q) for p, q in zip(regions, regions[1:], strict=False))
     return MapCorridor(tuple(regions), path, (gap, at), w_min, overlaps)
+
+
+def _fit_end(poly: np.ndarray, cells: np.ndarray | None, pad: float, point: np.ndarray, squares: np.ndarray, half: float,
+             bbox: tuple[float, float, float, float], settings: RegionSettings) -> np.ndarray:
+    """``poly``, or the region grown around ``cells`` and ``point`` (``planner.maps.footprint``)
+    when the cells' disks of radius ``pad`` (m) do not fit in ``poly`` but do in that one."""
+    from planner.maps.footprint import disks_inside, grow_around
+
+    if cells is None or disks_inside(poly, cells, pad):
+        return poly
+    pts = np.vstack([cells, np.asarray(point, dtype=float)[None]])
+    found = grow_around(pts, squares, half, bbox, settings.reach_m)
+    if found is None:
+        return poly
+    inside = pts.mean(axis=0)
+    alt = polygon_of(found[0], found[1], (float(inside[0]), float(inside[1])))
+    return alt if len(alt) <= settings.max_vertices and disks_inside(alt, cells, pad) else poly
 
 
 def _with_passages(grid: OccupancyGrid, clearance: np.ndarray, squares: np.ndarray, path: np.ndarray, along: np.ndarray,

@@ -97,18 +97,21 @@ def corridor_from_spec(spec: MapTable, vehicle: Any, start: tuple[float, float],
     else:
         path = map_file(spec, allow_paths, map_dir, base_dir)
         grid = load_any_map(path, unknown=spec.unknown, root=None if allow_paths else map_dir)
+    ends = None
     if poses is not None:
-        from planner.maps.poses import check_pose_on_map
+        from planner.maps.footprint import EndCells
+        from planner.maps.poses import check_pose_on_map, pose_cells
 
         check_pose_on_map(grid, vehicle, poses[0], "start")
         check_pose_on_map(grid, vehicle, poses[1], "goal")
+        ends = EndCells(pose_cells(vehicle, poses[0]), pose_cells(vehicle, poses[1]), vehicle.cell_radius + vehicle.limits.clearance)
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
-    found = corridor_from_map(grid, start, goal, w_min, settings_for(vehicle))
+    found = corridor_from_map(grid, start, goal, w_min, settings_for(vehicle), ends=ends)
     base: dict[str, Any] = {"path": spec.path or "(inline)"}
     if path is not None:
         base["file"] = str(path.resolve())  # where the plot finds it again
     base.update(digest=grid.digest, unknown=spec.unknown, min_width=w_min)
-    source = MapSource(grid, start, goal, w_min, settings_for(vehicle), base, (found.route,), (found.bottleneck[1],))
+    source = MapSource(grid, start, goal, w_min, settings_for(vehicle), base, (found.route,), (found.bottleneck[1],), ends)
     return region_tables(found), source.record(found), source
 
 
@@ -132,6 +135,7 @@ class MapSource:
     base: Mapping[str, Any]
     routes: tuple[np.ndarray, ...]
     bottlenecks: tuple[tuple[float, float], ...]  # per route, its narrowest place (m)
+    ends: Any = None  # planner.maps.footprint.EndCells: the start's and goal's cells
 
     def record(self, found: Any) -> dict[str, Any]:
         """The plan's ``map`` record of corridor ``found`` (route ``len(routes) - 1``)."""
@@ -174,7 +178,8 @@ class MapSource:
         from planner.maps.regions import corridor_from_map
 
         try:
-            found = corridor_from_map(self.grid, self.start, self.goal, self.w_min, self.settings, avoid=self.routes)
+            found = corridor_from_map(self.grid, self.start, self.goal, self.w_min, self.settings, avoid=self.routes,
+                                      ends=self.ends)
         except (BadInput, Infeasible):
             return None
         if any(float(np.min(np.linalg.norm(found.route - np.asarray(b), axis=1))) <= self.w_min for b in self.bottlenecks):
