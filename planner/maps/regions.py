@@ -113,9 +113,9 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
     (the next best route, when the planner failed on those)."""
     from scipy.sparse.csgraph import dijkstra
 
-    h, w = grid.shape
     from planner.maps.poses import point_problem
 
+    h, w = grid.shape
     for name, (x, y) in (("start", start), ("goal", goal)):
         why = point_problem(grid, x, y)
         if why is not None:
