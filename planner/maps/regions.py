@@ -23,6 +23,11 @@
    ``w_min``: their overlap is at least the vehicle's minimum width (checked,
    ``polygon_min_width``).
 
+4. **Ends and passages.** With the start's (and a complete goal's) cells, the first (last)
+   region is grown around them when the one grown from the translation cuts a disk
+   (``planner.maps.footprint``); at each narrow place of the route a region through the
+   passage's whole width replaces the regions it makes redundant (``planner.maps.passages``).
+
 Everywhere the width used is ``w_min`` plus the 1 mm slack the planner's own check demands
 (``planner.request.feasibility.MIN_SLACK_M``). Units: m. Only the pixels within ``reach_m`` of a seed
 are considered for its region, and the region stays within that box.
