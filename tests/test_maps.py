@@ -165,7 +165,7 @@ def test_unreachable_goal_and_start_in_an_obstacle(tmp_path):
     grid = load_map(write_map(tmp_path, px))
     with pytest.raises(Infeasible, match=r"the goal \(4\.00, 1\.00\) is not reachable from the start"):
         corridor_from_map(grid, (1.0, 1.0), (4.0, 1.0), W_FOUR)
-    with pytest.raises(BadInput, match=r"start\.d \(2\.500, 1\.000\): inside an obstacle"):
+    with pytest.raises(BadInput, match=r"start\.d \(2\.500, 1\.000\): inside the wall spanning x 2\.40-2\.60 m"):
         corridor_from_map(grid, (2.5, 1.0), (4.0, 1.0), W_FOUR)
 
 
@@ -336,12 +336,15 @@ def test_the_next_route_avoids_the_routes_tried(tmp_path):
     assert far[np.abs(far[:, 0] - 6.0) < 0.2][:, 1].min() > 5.0  # through the door at y = 5-7 m
     assert second.corridor != first.corridor and second.source == first.source  # the request as given stays
     assert second.map_source.next_route(second) is None
+    # the cheap check the time limit is shared by: another route after the first, none after the second
+    assert first.map_source.may_have_next_route() and not second.map_source.may_have_next_route()
 
 
 def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
     """When the planner gives no verified plan on the first route, the next best route is planned
-    (here the first result is made a failure; the second solve is the real planner), each route
-    with an equal share of the time left; the plan records the route and what was tried."""
+    (here the first result is made a failure; the second solve is the real planner): the first
+    route, with another after it, gets an equal share of the limit; the last one all the time
+    left; the plan records the route and what was tried, with the time each had."""
     import planner.solvers.solve as solve
     from planner.api import Planner
     from planner.documents.plan_file import PlanStatus
@@ -364,7 +367,9 @@ def test_a_failure_on_the_first_route_plans_the_next(tmp_path, monkeypatch):
     result = Planner().plan(request, time_limit_s=9.0)
     assert result.status is PlanStatus.OPTIMAL, result.message
     assert [k for k, _ in calls] == [0, 1]
-    assert calls[0][1] == pytest.approx(3.0, abs=0.05) and calls[1][1] == pytest.approx(4.5, abs=0.3)
+    # route 0 shares with the routes that may follow (a third); route 1, the last, has all that is left
+    assert 2.0 < calls[0][1] <= 3.0 and 6.0 < calls[1][1] <= 9.0
     assert result.plan["map"]["route_index"] == 1
-    assert result.plan["map"]["routes_tried"] == ["route 0 (%d regions): failed" % len(request.corridor), "route 1: optimal"]
+    assert result.plan["map"]["routes_tried"] == [
+        f"route 0 ({len(request.corridor)} regions, {calls[0][1]:.1f} s of the 9 s limit): failed", "route 1: optimal"]
     assert verify_document(result.plan).passed

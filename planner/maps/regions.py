@@ -23,6 +23,11 @@
    ``w_min``: their overlap is at least the vehicle's minimum width (checked,
    ``polygon_min_width``).
 
+4. **Ends and passages.** With the start's (and a complete goal's) cells, the first (last)
+   region is grown around them when the one grown from the translation cuts a disk
+   (``planner.maps.footprint``); at each narrow place of the route a region through the
+   passage's whole width replaces the regions it makes redundant (``planner.maps.passages``).
+
 Everywhere the width used is ``w_min`` plus the 1 mm slack the planner's own check demands
 (``planner.request.feasibility.MIN_SLACK_M``). Units: m. Only the pixels within ``reach_m`` of a seed
 are considered for its region, and the region stays within that box.
@@ -60,6 +65,9 @@ class RegionSettings:
     max_regions: int = 64
     max_vertices: int = 64
     prune: bool = True
+    passages: bool = True  # a region through each narrow place of the route (planner.maps.passages)
+    passage_below: float = 0.75  # a narrow place: a local minimum of the route's clearance below this times w_min
+    passage_spacing_m: float = 1.5  # narrow places at least this far apart along the route (m; e.g. the vehicle's length)
 
 
 @dataclass(frozen=True)
@@ -88,7 +96,7 @@ def settings_for(vehicle: Vehicle, clearance: float | None = None) -> RegionSett
     ref = vehicle.reference
     pad = vehicle.cell_radius + (vehicle.limits.clearance if clearance is None else clearance)
     extent = float(np.max(np.linalg.norm(ref[:, None] - ref[None], axis=-1))) if len(ref) > 1 else 0.0
-    return RegionSettings(overlap_length_m=0.5 * (extent + 2 * pad))
+    return RegionSettings(overlap_length_m=0.5 * (extent + 2 * pad), passage_spacing_m=extent + 2 * pad)
 
 
 def clearance_map(grid: OccupancyGrid) -> np.ndarray:
@@ -110,10 +118,13 @@ def route(grid: OccupancyGrid, clearance: np.ndarray, start: tuple[float, float]
     (the next best route, when the planner failed on those)."""
     from scipy.sparse.csgraph import dijkstra
 
+    from planner.maps.poses import point_problem
+
     h, w = grid.shape
     for name, (x, y) in (("start", start), ("goal", goal)):
-        if not grid.is_free_at(x, y):
-            raise BadInput(f"{name}.d ({x:.3f}, {y:.3f}): inside an obstacle or outside the map {grid.source}")
+        why = point_problem(grid, x, y)
+        if why is not None:
+            raise BadInput(f"{name}.d ({x:.3f}, {y:.3f}): {why}")
     free = ~grid.occupied
     n = int(free.sum())
     idx = np.full((h, w), -1, dtype=np.int32 if n < 2**31 else np.int64)
@@ -304,10 +315,13 @@ def _inside(poly: np.ndarray, p: np.ndarray, margin: float) -> bool:
 
 
 def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float], w_min: float,
-                      settings: RegionSettings = RegionSettings(), avoid: tuple[np.ndarray, ...] = ()) -> MapCorridor:
+                      settings: RegionSettings = RegionSettings(), avoid: tuple[np.ndarray, ...] = (),
+                      ends: Any = None) -> MapCorridor:
     """Regions from ``start`` to ``goal`` (translations, m) for a vehicle of minimum width
     ``w_min`` (m); ``Infeasible`` when the route squeezes below ``w_min`` (naming where).
-    ``avoid``: earlier routes, to be kept away from (``route``)."""
+    ``avoid``: earlier routes, to be kept away from (``route``). ``ends``: the start's and a
+    complete goal's cells (``planner.maps.footprint.EndCells``): the first and last regions
+    are grown around them when the ones grown from the translations cut a cell's disk."""
     if not w_min > 0:
         raise BadInput(f"minimum width: must be > 0 m, got {w_min}")
     from planner.constraints import MIN_SLACK_M
@@ -338,6 +352,8 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
         if len(poly) > settings.max_vertices:
             raise Infeasible(f"map {grid.source}: the region around ({seed[0]:.2f}, {seed[1]:.2f}) has {len(poly)} edges "
                              f"(limit {settings.max_vertices})")
+        if not regions and ends is not None:
+            poly = _fit_end(poly, ends.start, ends.pad, seed, squares, half, bbox, settings)
         regions.append(poly)
         if _inside(poly, goal_p, need / 2):
             break
@@ -357,12 +373,59 @@ def corridor_from_map(grid: OccupancyGrid, start: tuple[float, float], goal: tup
     # the goal's own region (as large as the goal's surroundings allow), when the last one is not it
     a, b = grow_region((float(goal_p[0]), float(goal_p[1])), squares, half, bbox, settings.reach_m)
     goal_poly = polygon_of(a, b, (float(goal_p[0]), float(goal_p[1])))
+    if ends is not None:
+        goal_poly = _fit_end(goal_poly, ends.goal, ends.pad, goal_p, squares, half, bbox, settings)
     if _overlap_width(regions[-1], goal_poly) >= need and not _same(regions[-1], goal_poly):
         regions.append(goal_poly)
+    if settings.passages:
+        regions = _with_passages(grid, clearance, squares, path, along, regions, need, settings)
     if settings.prune:
         regions = _pruned(regions, need)
     overlaps = tuple(_overlap_width(p, q) for p, q in zip(regions, regions[1:], strict=False))
     return MapCorridor(tuple(regions), path, (gap, at), w_min, overlaps)
+
+
+def _fit_end(poly: np.ndarray, cells: np.ndarray | None, pad: float, point: np.ndarray, squares: np.ndarray, half: float,
+             bbox: tuple[float, float, float, float], settings: RegionSettings) -> np.ndarray:
+    """``poly``, or the region grown around ``cells`` and ``point`` (``planner.maps.footprint``)
+    when the cells' disks of radius ``pad`` (m) do not fit in ``poly`` but do in that one."""
+    from planner.maps.footprint import disks_inside, grow_around
+
+    if cells is None or disks_inside(poly, cells, pad):
+        return poly
+    pts = np.vstack([cells, np.asarray(point, dtype=float)[None]])
+    found = grow_around(pts, squares, half, bbox, settings.reach_m)
+    if found is None:
+        return poly
+    inside = pts.mean(axis=0)
+    alt = polygon_of(found[0], found[1], (float(inside[0]), float(inside[1])))
+    return alt if len(alt) <= settings.max_vertices and disks_inside(alt, cells, pad) else poly
+
+
+def _with_passages(grid: OccupancyGrid, clearance: np.ndarray, squares: np.ndarray, path: np.ndarray, along: np.ndarray,
+                   regions: list[np.ndarray], need: float, settings: RegionSettings) -> list[np.ndarray]:
+    """The chain with a region through each narrow place of the route (``planner.maps.passages``)."""
+    from planner.maps.passages import narrow_places, passage_segment, with_passages
+
+    rows, cols = zip(*(grid.pixel(float(x), float(y)) for x, y in path), strict=True)
+    on_route = clearance[np.array(rows), np.array(cols)]
+    places = narrow_places(on_route, along, settings.passage_below * need, settings.passage_spacing_m)
+    found = []
+    for k in places:
+        seg = passage_segment(grid, clearance, squares, path[k], need / 2, settings.reach_m)
+        if seg is None:
+            continue
+        a0, a1 = seg
+        try:
+            a, b = grow_region((float(a0[0]), float(a0[1])), squares, grid.resolution / 2, grid.extent, settings.reach_m,
+                               seed_end=(float(a1[0]), float(a1[1])))
+        except BadInput:
+            continue
+        m = (a0 + a1) / 2
+        poly = polygon_of(a, b, (float(m[0]), float(m[1])))
+        if len(poly) <= settings.max_vertices:
+            found.append(poly)
+    return with_passages(regions, found, need, _overlap_width) if found else regions
 
 
 def _straight_stretch(grid: OccupancyGrid, clearance: np.ndarray, path: np.ndarray, k: int, margin: float,

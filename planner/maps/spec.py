@@ -82,10 +82,11 @@ def inline_grid(spec: MapTable) -> Any:
 
 
 def corridor_from_spec(spec: MapTable, vehicle: Any, start: tuple[float, float], goal: tuple[float, float],
-                       base_dir: Path | None, allow_paths: bool, map_dir: Path | None = None
+                       base_dir: Path | None, allow_paths: bool, map_dir: Path | None = None, poses: tuple[Any, Any] | None = None
                        ) -> tuple[list[Any], dict[str, Any], "MapSource"]:
     """The corridor tables found on the map from ``start`` to ``goal`` (translations, m), what
-    the plan records of the map, and the map kept for the next route."""
+    the plan records of the map, and the map kept for the next route. ``poses``: the start and
+    goal ``Pose``, checked against the map first (``planner.maps.poses``)."""
     from planner.constraints import narrowest_width
     from planner.maps.occupancy import load_any_map
     from planner.maps.regions import corridor_from_map, settings_for
@@ -96,13 +97,21 @@ def corridor_from_spec(spec: MapTable, vehicle: Any, start: tuple[float, float],
     else:
         path = map_file(spec, allow_paths, map_dir, base_dir)
         grid = load_any_map(path, unknown=spec.unknown, root=None if allow_paths else map_dir)
+    ends = None
+    if poses is not None:
+        from planner.maps.footprint import EndCells
+        from planner.maps.poses import check_pose_on_map, pose_cells
+
+        check_pose_on_map(grid, vehicle, poses[0], "start")
+        check_pose_on_map(grid, vehicle, poses[1], "goal")
+        ends = EndCells(pose_cells(vehicle, poses[0]), pose_cells(vehicle, poses[1]), vehicle.cell_radius + vehicle.limits.clearance)
     w_min = narrowest_width(vehicle, vehicle.limits.clearance)
-    found = corridor_from_map(grid, start, goal, w_min, settings_for(vehicle))
+    found = corridor_from_map(grid, start, goal, w_min, settings_for(vehicle), ends=ends)
     base: dict[str, Any] = {"path": spec.path or "(inline)"}
     if path is not None:
         base["file"] = str(path.resolve())  # where the plot finds it again
     base.update(digest=grid.digest, unknown=spec.unknown, min_width=w_min)
-    source = MapSource(grid, start, goal, w_min, settings_for(vehicle), base, (found.route,), (found.bottleneck[1],))
+    source = MapSource(grid, start, goal, w_min, settings_for(vehicle), base, (found.route,), (found.bottleneck[1],), ends)
     return region_tables(found), source.record(found), source
 
 
@@ -126,12 +135,40 @@ class MapSource:
     base: Mapping[str, Any]
     routes: tuple[np.ndarray, ...]
     bottlenecks: tuple[tuple[float, float], ...]  # per route, its narrowest place (m)
+    ends: Any = None  # planner.maps.footprint.EndCells: the start's and goal's cells
 
     def record(self, found: Any) -> dict[str, Any]:
         """The plan's ``map`` record of corridor ``found`` (route ``len(routes) - 1``)."""
         return {**self.base, "bottleneck": {"width": found.bottleneck[0], "at": list(found.bottleneck[1])},
                 "overlaps": list(found.overlaps), "route_length": float(np.linalg.norm(np.diff(found.route, axis=0), axis=1).sum()),
                 "route_index": len(self.routes) - 1}
+
+    def may_have_next_route(self) -> bool:
+        """False when no next route can be offered (``next_route`` would give None): the start
+        and goal are apart in the 8-connected free pixels with ``w_min / 2`` of clearance once
+        the pixels within ``w_min`` of the narrowest place of each route tried are taken out (a
+        route through one of those is refused, and one through less clearance has no
+        corridor). Cheap (a clearance map and a labelling, no route search)."""
+        from scipy import ndimage
+
+        from planner.constraints import MIN_SLACK_M
+        from planner.maps.regions import clearance_map
+
+        grid = self.grid
+        ok = clearance_map(grid) >= (self.w_min + MIN_SLACK_M) / 2
+        h, w = grid.shape
+        k = int(np.ceil(self.w_min / grid.resolution))
+        for b in self.bottlenecks:
+            br, bc = grid.pixel(*b)
+            r0, c0 = max(0, br - k), max(0, bc - k)
+            rows, cols = np.mgrid[r0:min(h, br + k + 1), c0:min(w, bc + k + 1)]
+            ok[r0:r0 + rows.shape[0], c0:c0 + rows.shape[1]] &= np.hypot(rows - br, cols - bc) * grid.resolution > self.w_min
+        ends = [grid.pixel(*self.start), grid.pixel(*self.goal)]
+        for r, c in ends:
+            ok[r, c] = True
+        labels, _ = ndimage.label(ok, structure=np.ones((3, 3), bool))
+        a, b = (labels[r, c] for r, c in ends)
+        return bool(a) and a == b
 
     def next_route(self, request: Any) -> Any:
         """``request`` (a ``PlanRequest``) on the next best route, away from ``routes`` (None
@@ -141,7 +178,8 @@ class MapSource:
         from planner.maps.regions import corridor_from_map
 
         try:
-            found = corridor_from_map(self.grid, self.start, self.goal, self.w_min, self.settings, avoid=self.routes)
+            found = corridor_from_map(self.grid, self.start, self.goal, self.w_min, self.settings, avoid=self.routes,
+                                      ends=self.ends)
         except (BadInput, Infeasible):
             return None
         if any(float(np.min(np.linalg.norm(found.route - np.asarray(b), axis=1))) <= self.w_min for b in self.bottlenecks):
