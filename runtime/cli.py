@@ -85,9 +85,17 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
-    from planner.cli_options import add_alias, add_output
-    from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
-    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PLAN_RATE_HZ
+    """The live subcommands, in the order ``atugv --help`` lists them."""
+    _register_serve(subparsers)
+    _register_stream(subparsers)
+    _register_goto_abort(subparsers)
+    _register_vehicle(subparsers)
+    _register_observers(subparsers)
+    _register_demo(subparsers)
+
+
+def _register_serve(subparsers: Any) -> None:
+    """The planner service."""
     from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 
     pr = PrioritySettings()  # the only source of the defaults
@@ -128,10 +136,15 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "service")
     p.set_defaults(handler=run_as(_serve))
 
+
+def _register_stream(subparsers: Any) -> None:
+    """Streaming a plan and checking the vehicle for it."""
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
+
+    pr = PrioritySettings()  # the only source of the defaults
     from runtime.streaming.preflight import PreflightSettings
     from runtime.streaming.streamer import StreamSettings
     from runtime.streaming.time_scaling import ScalingSettings
-    from runtime.vehicle.measured_state import MeasureSettings
 
     s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults
     p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents",
@@ -192,6 +205,19 @@ def register(subparsers: Any) -> None:
     add_zenoh_arguments(p, one_shot=True)
     p.set_defaults(handler=_check)
 
+
+def _register_goto_abort(subparsers: Any) -> None:
+    """Moving the live vehicle to a pose, and the operator's abort."""
+    from planner.cli_options import add_output
+    from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PLAN_RATE_HZ
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
+
+    pr = PrioritySettings()  # the only source of the defaults
+    from runtime.streaming.preflight import PreflightSettings
+    from runtime.streaming.streamer import StreamSettings
+    from runtime.vehicle.measured_state import MeasureSettings
+
+    s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults
     p = subparsers.add_parser(
         "goto", help="bring the live vehicle from where it is to a pose or a plan's start (plan, verify, stream)",
         description="Home the elbows (with a servo gateway), fit the vehicle's pose to its motion capture at rest "
@@ -236,6 +262,13 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_abort))
 
+
+def _register_vehicle(subparsers: Any) -> None:
+    """The parties on the vehicle's side: agents and the simulator."""
+    from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
+
+    pr = PrioritySettings()  # the only source of the defaults
     from runtime.vehicle.agent import DEFAULT_MAX_POSE_AGE_S, AgentSettings
 
     p = subparsers.add_parser("agent", help="robot agent of one powered cell",
@@ -287,6 +320,13 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_sim))
 
+
+def _register_observers(subparsers: Any) -> None:
+    """The observers: live view and recorder."""
+    from planner.cli_options import add_alias, add_output
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
+
+    pr = PrioritySettings()  # the only source of the defaults
     from runtime.observe.view import ViewSettings
     from runtime.vehicle.ros2_profile import add_ros2_arguments
 
@@ -329,6 +369,17 @@ def register(subparsers: Any) -> None:
     add_priority_arguments(p, pr, "observer")
     p.set_defaults(handler=run_as(_record))
 
+
+def _register_demo(subparsers: Any) -> None:
+    """The one-machine demo."""
+    from planner.cli_options import add_alias, add_output
+    from planner.settings import METHOD_HELP, METHODS
+    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
+
+    pr = PrioritySettings()  # the only source of the defaults
+    from runtime.observe.view import ViewSettings
+
+    v = ViewSettings()  # the only source of the defaults
     from runtime.demo import DEFAULT_SCENARIO, DemoSettings
 
     dd = DemoSettings.__dataclass_fields__  # the only source of the defaults
