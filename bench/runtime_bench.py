@@ -87,8 +87,9 @@ def publisher_main(args: argparse.Namespace) -> int:
     import zenoh
 
     from runtime import keys
+    from runtime.streaming.outcome import StreamSettings
     from runtime.streaming.schedule import build_schedule
-    from runtime.streaming.streamer import Streamer, StreamSettings
+    from runtime.streaming.streamer import Streamer
     from runtime.wire import CellSetpoint, ElbowSetpoints
     from runtime.zenoh_bridge import peer_settings
 

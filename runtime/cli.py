@@ -142,8 +142,8 @@ def _register_stream(subparsers: Any) -> None:
     from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 
     pr = PrioritySettings()  # the only source of the defaults
+    from runtime.streaming.outcome import StreamSettings
     from runtime.streaming.preflight import PreflightSettings
-    from runtime.streaming.streamer import StreamSettings
     from runtime.streaming.time_scaling import ScalingSettings
 
     s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults
@@ -213,8 +213,8 @@ def _register_goto_abort(subparsers: Any) -> None:
     from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 
     pr = PrioritySettings()  # the only source of the defaults
+    from runtime.streaming.outcome import StreamSettings
     from runtime.streaming.preflight import PreflightSettings
-    from runtime.streaming.streamer import StreamSettings
     from runtime.vehicle.measured_state import MeasureSettings
 
     s, pf = StreamSettings(), PreflightSettings()  # the only source of the defaults

@@ -246,7 +246,8 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
     """Run the demo; (exit code, summary). Installs SIGINT/SIGTERM handlers while running."""
     from runtime.client import request_plan
     from runtime.streaming.cli import OUTCOME_EXIT_CODES
-    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.outcome import StreamOutcome, StreamSettings
+    from runtime.streaming.streamer import Streamer
     from runtime.zenoh_bridge import open_session
 
     t_wall0 = time.monotonic()

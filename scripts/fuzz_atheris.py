@@ -76,7 +76,8 @@ def target_plan(data: bytes) -> None:
     import json
 
     from planner.errors import BadInput
-    from runtime.streaming.streamer import Streamer, StreamSettings
+    from runtime.streaming.outcome import StreamSettings
+    from runtime.streaming.streamer import Streamer
 
     try:
         doc = json.loads(data)

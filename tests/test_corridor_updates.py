@@ -104,7 +104,8 @@ def test_a_corridor_update_the_plan_leaves_stops_it_on_its_path_before_it_exit_1
 
 def test_a_corridor_update_the_plan_fits_is_said_and_the_run_completes(rig, plan_file, tmp_path):  # noqa: F811
     from planner.documents.plan_document import read_plan
-    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.outcome import StreamOutcome, StreamSettings
+    from runtime.streaming.streamer import Streamer
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())
@@ -131,8 +132,9 @@ def test_a_wider_corridor_update_is_never_routed_in(rig, plan_file, tmp_path):  
     with --replan and a 3 s lead: refused for re-routing (named), the plan stops before its exit
     instead, and no cell ever leaves the armed corridor."""
     from planner.documents.plan_document import read_plan
+    from runtime.streaming.outcome import StreamOutcome, StreamSettings
     from runtime.streaming.replanning import ReplanSettings
-    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.streamer import Streamer
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())

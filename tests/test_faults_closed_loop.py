@@ -35,8 +35,9 @@ from runtime.abort import AbortStatus
 from runtime.demo import SERVO_MAP, Children, Readiness, _home_elbows
 from runtime.simulator.models import SimSettings
 from runtime.simulator.sim import Simulator
+from runtime.streaming.outcome import StreamOutcome, StreamSettings
 from runtime.streaming.schedule import check_plan
-from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.streaming.streamer import Streamer
 from runtime.vehicle.agent import AgentState, Mode, decode_sim_command, encode_mocap_pose
 from runtime.wire import CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings

@@ -34,7 +34,8 @@ from planner.documents.plan_document import PlanDocument
 from planner.documents.plan_file import write_plan
 from planner.views.scene import PlanSampler, walls
 from runtime import keys
-from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.streaming.outcome import StreamOutcome, StreamSettings
+from runtime.streaming.streamer import Streamer
 from runtime.vehicle.ros2_profile import POSE_STAMPED, TWIST, msg_definition
 from runtime.zenoh_bridge import open_session, peer_settings
 

@@ -199,7 +199,8 @@ def small_plan(planner_obj) -> dict:
 def test_fuzz_plan_files_for_verify_and_stream(small_plan, tmp_path_factory, data, raw):
     from planner.documents.plan_document import read_plan
     from planner.verification import verify_file
-    from runtime.streaming.streamer import Streamer, StreamSettings
+    from runtime.streaming.outcome import StreamSettings
+    from runtime.streaming.streamer import Streamer
 
     path = tmp_path_factory.mktemp("plan") / "plan.json"
     text = json.dumps(small_plan).encode()

@@ -55,7 +55,8 @@ def test_corpus_is_there():
 def test_plan_regression(verified_plan, case, tmp_path):
     from planner.documents.plan_document import read_plan
     from planner.verification import verify_file
-    from runtime.streaming.streamer import Streamer, StreamSettings
+    from runtime.streaming.outcome import StreamSettings
+    from runtime.streaming.streamer import Streamer
 
     spec = json.loads(case.read_text())
     doc = apply_edits(verified_plan, spec["edits"])

@@ -267,7 +267,8 @@ def test_time_scaling_slows_the_plan_for_a_slowed_robot_and_completes(rig, plan_
     completes; every setpoint stays within the agents' limits (none refused)."""
     from planner.documents.plan_document import read_plan
     from runtime.simulator.models import SimSettings
-    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.outcome import StreamOutcome, StreamSettings
+    from runtime.streaming.streamer import Streamer
     from runtime.streaming.time_scaling import ScalingSettings
 
     doc = read_plan(plan_file)
@@ -462,8 +463,9 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file,
     running plan's state, switches (Arm.replaces) and completes; the setpoints stay continuous
     in position and velocity across the switch and the agents never stop (TRACKING throughout)."""
     from planner.documents.plan_document import read_plan
+    from runtime.streaming.outcome import StreamOutcome, StreamSettings
     from runtime.streaming.replanning import ReplanSettings
-    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.streamer import Streamer
     from runtime.streaming.world import CorridorUpdate
 
     doc = read_plan(slow_plan_file)
@@ -516,8 +518,9 @@ def test_a_tracking_error_replans_without_a_stop(rig, plan_file, tmp_path, measu
     by no more than the error that triggered the replan (plus one period's travel)."""
     from planner.documents.plan_document import read_plan
     from runtime.simulator.models import SimSettings
+    from runtime.streaming.outcome import StreamOutcome, StreamSettings
     from runtime.streaming.replanning import ReplanSettings
-    from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+    from runtime.streaming.streamer import Streamer
 
     doc = read_plan(plan_file)
     rig.reset(tmp_path, Pose())

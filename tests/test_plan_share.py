@@ -100,7 +100,8 @@ def test_the_share_holds_at_most_keep_plans(pair, docs):
 
 def test_a_streamer_serves_its_plan_before_its_arm(pair, docs):
     """An observer that hears the Arm of a plan in no archive fetches it from the streamer."""
-    from runtime.streaming.streamer import Streamer, StreamSettings
+    from runtime.streaming.outcome import StreamSettings
+    from runtime.streaming.streamer import Streamer
 
     a, b = pair
     doc_a, _ = docs

@@ -19,7 +19,8 @@ from planner.documents.plan_file import write_plan
 from planner.model.vehicle import load_vehicle
 from runtime import keys
 from runtime.simulator.sim import Simulator
-from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.streaming.outcome import StreamOutcome, StreamSettings
+from runtime.streaming.streamer import Streamer
 from runtime.vehicle.agent import RobotAgent, make_profile
 from runtime.vehicle.ros2_profile import POSE_STAMPED, TWIST, Ros2Settings, dds_type_name, decode_pose_stamped, decode_twist, type_hash
 from runtime.zenoh_bridge import open_session, peer_settings

@@ -21,8 +21,9 @@ from planner.errors import BadInput
 from runtime import keys
 from runtime.abort import AbortStatus, send_abort
 from runtime.streaming.cli import load_plan_arg
+from runtime.streaming.outcome import StreamOutcome, StreamSettings
 from runtime.streaming.schedule import AgentsMissing, build_schedule, check_plan
-from runtime.streaming.streamer import Streamer, StreamOutcome, StreamSettings
+from runtime.streaming.streamer import Streamer
 from runtime.wire import Abort, AgentState, Arm, CellSetpoint, ElbowSetpoints, GatewayState, GatewayStatus, Mode
 from runtime.zenoh_bridge import open_session, peer_settings
 

@@ -17,10 +17,11 @@ from typing import Any
 from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
 from runtime.abort import AbortReport, AbortStatus, send_abort
+from runtime.streaming.outcome import StreamOutcome, StreamResult, StreamSettings
 from runtime.streaming.preflight import PreflightSettings, preflight
 from runtime.streaming.replanning import ReplanSettings
 from runtime.streaming.schedule import build_schedule, check_agents_alive, check_plan
-from runtime.streaming.streamer import Streamer, StreamOutcome, StreamResult, StreamSettings
+from runtime.streaming.streamer import Streamer
 from runtime.streaming.time_scaling import ScalingSettings
 
 PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")

@@ -159,7 +159,8 @@ def run_goto(args: Any) -> int:
     from planner.errors import one_line
     from runtime.client import request_plan
     from runtime.streaming.cli import ABORT_EXIT_CODES, OUTCOME_EXIT_CODES, preflight_settings_from_args, run_until_signalled
-    from runtime.streaming.streamer import Streamer, StreamSettings
+    from runtime.streaming.outcome import StreamSettings
+    from runtime.streaming.streamer import Streamer
     from runtime.vehicle.homing import ElbowWatch
     from runtime.vehicle.measured_state import MeasureSettings, MocapCache, resolve_current_start
     from runtime.wire import PlanQuery
