@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import signal
 import subprocess
 import sys
 import threading
@@ -50,6 +49,7 @@ from runtime.observe.runlog import RunLogger, read_runlog
 from runtime.observe.track_plot import plot_tracks, track_report, tracks_from_log
 from runtime.observe.view import ViewSettings
 from runtime.simulator.sim import resolve_scenario
+from runtime.termination import stop_on_signals
 from runtime.wire import PlanQuery
 
 DEFAULT_SCENARIO = "door"
@@ -243,11 +243,7 @@ def _vehicle_table(request: PlanRequest) -> dict[str, Any]:
 
 
 def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any]]:
-    """Run the demo; (exit code, summary). Installs SIGINT/SIGTERM handlers while running."""
-    from runtime.client import request_plan
-    from runtime.streaming.cli import OUTCOME_EXIT_CODES
-    from runtime.streaming.outcome import StreamOutcome, StreamSettings
-    from runtime.streaming.streamer import Streamer
+    """Run the demo; (exit code, summary). SIGINT/SIGTERM stop it cleanly while it runs."""
     from runtime.zenoh_bridge import open_session
 
     t_wall0 = time.monotonic()
@@ -262,92 +258,25 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
     notes = list(settings.notes)
     if vehicle.unpowered_ids and not use_gateway:
         notes.append("no servo gateway: the simulator's ideal servos track the elbow setpoints")
-
     stop = threading.Event()
-    previous = {}
-
-    def handler(signum: int, frame: Any) -> None:
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, handler)
-
     children = Children(out / "logs")
     summary: dict[str, Any] = {"scenario": str(settings.scenario), "method": settings.method, "notes": notes}
-    code = 0
-    logger: RunLogger | None = None
-    result = None
-    plan: dict[str, Any] | None = None
-    try:
-        with open_session(zenoh_settings) as session:
-            ready = Readiness(session)
-            logger = RunLogger(session, out / "run.mcap").start()
-            view = None
-            try:
-                if settings.live:
-                    from runtime.observe.view import LiveView
-
-                    view = LiveView(session, ViewSettings(port=settings.live_port)).start()
-                    print(f"atugv demo: live scene on {view.url} (Foxglove: Open connection > Foxglove WebSocket)",
-                          file=sys.stderr, flush=True)
-                cargs = zenoh_settings.as_client_of().to_args()
-                children.spawn("serve", ["serve", "--archive", str(out / "planner_archive.sqlite"), "--workers", "1", *cargs])
-                children.spawn("sim", ["sim", "--vehicle", str(vehicle_file), "--scenario", str(settings.scenario),
-                                       "--seed", str(settings.seed), *cargs])
-                for c in vehicle.powered_ids:
-                    children.spawn(f"agent{c}", ["agent", "--cell", str(c), "--vehicle", str(vehicle_file), *cargs])
-                if use_gateway:
-                    children.spawn("gateway", ["gateway", "--emulate", settings.emulate, "--map", str(SERVO_MAP), "--vehicle", vehicle.name, *cargs])
-                need_alive = {keys.ALIVE_PLANNER, *(keys.alive_agent_key(c) for c in vehicle.powered_ids)}
-                if use_gateway:
-                    need_alive.add(keys.ALIVE_GATEWAY)
-                need_poses = {keys.mocap_pose_key(c) for c in vehicle.ids}
-                ready.wait(lambda r: stop.is_set() or (need_alive <= r.alive and need_poses <= r.poses),
-                           settings.startup_timeout, children, "service, agents, gateway and motion capture")
-                if stop.is_set():
-                    raise KeyboardInterrupt
-                print(f"atugv demo: {len(children.procs)} children ready; planning {settings.scenario.name} "
-                      f"with {settings.method}", file=sys.stderr, flush=True)
-                query = PlanQuery(request.to_dict(), settings.method, settings.rate_hz)
-                plan = _interruptible(lambda: request_plan(session, query, timeout=settings.plan_timeout), stop)
-                write_plan(out / "plan.json", plan)
-                logger.set_plan(plan)  # the scene's corridor, walls and desired shape
-                if view is not None:
-                    view.set_plan(plan)
-                summary.update(plan_id=plan["id"], duration_s=plan["duration"])
-                if use_gateway:
-                    _home_elbows(session, plan, ready, children, stop, timeout=10.0)
-                streamer = Streamer(session, plan, StreamSettings(start_in=settings.start_in, alive_timeout=5.0))
-                print(f"atugv demo: streaming plan {plan['id']} ({plan['duration']:.2f} s)", file=sys.stderr, flush=True)
-                result = streamer.run(stop)
-                summary.update(outcome=result.outcome.value, t_start=result.t_start, published=result.published,
-                               skipped=result.skipped)
-                if result.outcome is StreamOutcome.COMPLETED:
-                    stop.wait(settings.settle_s)
-                code = OUTCOME_EXIT_CODES[result.outcome]
-                if stop.is_set() and code == 0:
-                    code = 130
-            finally:
-                # agents first (each publishes a final zero command), then the rest
-                children.stop([n for n in list(children.procs) if n.startswith("agent")], settings.stop_timeout)
-                children.stop(None, settings.stop_timeout)
-                ready.close()
-                if view is not None:
-                    view.close()
-                logger.close()
-    except KeyboardInterrupt:
-        code = 130
-        summary["outcome"] = "interrupted"
-    except AtugvError as exc:
-        summary["outcome"] = "error"
-        summary["error"] = {"kind": exc.kind, "message": str(exc)}
-        print(f"atugv demo: error: {exc}", file=sys.stderr, flush=True)
-        code = exc.exit_code
-    finally:
-        children.stop(None, settings.stop_timeout)  # whatever is left, e.g. after a failure
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-
+    code, plan, result = 0, None, None
+    with stop_on_signals(stop):
+        try:
+            with open_session(zenoh_settings) as session:
+                code, plan, result = _run_on(session, settings, zenoh_settings, request, vehicle_file, use_gateway,
+                                             children, stop, summary)
+        except KeyboardInterrupt:
+            code = 130
+            summary["outcome"] = "interrupted"
+        except AtugvError as exc:
+            summary["outcome"] = "error"
+            summary["error"] = {"kind": exc.kind, "message": str(exc)}
+            print(f"atugv demo: error: {exc}", file=sys.stderr, flush=True)
+            code = exc.exit_code
+        finally:
+            children.stop(None, settings.stop_timeout)  # whatever is left, e.g. after a failure
     if plan is not None and result is not None and (out / "run.mcap").is_file():
         summary.update(analyze(out, plan, result.t_start, settings.settle_s))
     summary["children"] = children.finished
@@ -355,6 +284,80 @@ def run(settings: DemoSettings, zenoh_settings: Any) -> tuple[int, dict[str, Any
     summary["exit_code"] = code
     write_json_atomic(out / "summary.json", summary)
     return code, summary
+
+
+def _spawn_rig(children: Children, settings: DemoSettings, zenoh_settings: Any, vehicle: Any, vehicle_file: Path,
+               use_gateway: bool) -> set[str]:
+    """Start the service, the simulator, one agent per powered cell and the gateway as clients of
+    this process's session; the liveliness tokens to wait for."""
+    out = settings.out
+    cargs = zenoh_settings.as_client_of().to_args()
+    children.spawn("serve", ["serve", "--archive", str(out / "planner_archive.sqlite"), "--workers", "1", *cargs])
+    children.spawn("sim", ["sim", "--vehicle", str(vehicle_file), "--scenario", str(settings.scenario),
+                           "--seed", str(settings.seed), *cargs])
+    for c in vehicle.powered_ids:
+        children.spawn(f"agent{c}", ["agent", "--cell", str(c), "--vehicle", str(vehicle_file), *cargs])
+    need_alive = {keys.ALIVE_PLANNER, *(keys.alive_agent_key(c) for c in vehicle.powered_ids)}
+    if use_gateway:
+        children.spawn("gateway", ["gateway", "--emulate", settings.emulate, "--map", str(SERVO_MAP), "--vehicle", vehicle.name, *cargs])
+        need_alive.add(keys.ALIVE_GATEWAY)
+    return need_alive
+
+
+def _run_on(session: Any, settings: DemoSettings, zenoh_settings: Any, request: Any, vehicle_file: Path, use_gateway: bool,
+            children: Children, stop: threading.Event, summary: dict[str, Any]) -> tuple[int, dict[str, Any] | None, Any]:
+    """On the demo's open session: record, view, start the rig, plan, home, stream; (exit code,
+    plan, stream result). The children are stopped here (agents first) whatever happens."""
+    from runtime.client import request_plan
+    from runtime.streaming.cli import OUTCOME_EXIT_CODES
+    from runtime.streaming.outcome import StreamOutcome, StreamSettings
+    from runtime.streaming.streamer import Streamer
+
+    vehicle, out = request.vehicle, settings.out
+    ready = Readiness(session)
+    logger = RunLogger(session, out / "run.mcap").start()
+    view = None
+    plan: dict[str, Any] | None = None
+    try:
+        if settings.live:
+            from runtime.observe.view import LiveView
+
+            view = LiveView(session, ViewSettings(port=settings.live_port)).start()
+            print(f"atugv demo: live scene on {view.url} (Foxglove: Open connection > Foxglove WebSocket)",
+                  file=sys.stderr, flush=True)
+        need_alive = _spawn_rig(children, settings, zenoh_settings, vehicle, vehicle_file, use_gateway)
+        need_poses = {keys.mocap_pose_key(c) for c in vehicle.ids}
+        ready.wait(lambda r: stop.is_set() or (need_alive <= r.alive and need_poses <= r.poses),
+                   settings.startup_timeout, children, "service, agents, gateway and motion capture")
+        if stop.is_set():
+            raise KeyboardInterrupt
+        print(f"atugv demo: {len(children.procs)} children ready; planning {settings.scenario.name} "
+              f"with {settings.method}", file=sys.stderr, flush=True)
+        query = PlanQuery(request.to_dict(), settings.method, settings.rate_hz)
+        plan = _interruptible(lambda: request_plan(session, query, timeout=settings.plan_timeout), stop)
+        write_plan(out / "plan.json", plan)
+        logger.set_plan(plan)  # the scene's corridor, walls and desired shape
+        if view is not None:
+            view.set_plan(plan)
+        summary.update(plan_id=plan["id"], duration_s=plan["duration"])
+        if use_gateway:
+            _home_elbows(session, plan, ready, children, stop, timeout=10.0)
+        streamer = Streamer(session, plan, StreamSettings(start_in=settings.start_in, alive_timeout=5.0))
+        print(f"atugv demo: streaming plan {plan['id']} ({plan['duration']:.2f} s)", file=sys.stderr, flush=True)
+        result = streamer.run(stop)
+        summary.update(outcome=result.outcome.value, t_start=result.t_start, published=result.published, skipped=result.skipped)
+        if result.outcome is StreamOutcome.COMPLETED:
+            stop.wait(settings.settle_s)
+        code = OUTCOME_EXIT_CODES[result.outcome]
+        return (130 if stop.is_set() and code == 0 else code), plan, result
+    finally:
+        # agents first (each publishes a final zero command), then the rest
+        children.stop([n for n in list(children.procs) if n.startswith("agent")], settings.stop_timeout)
+        children.stop(None, settings.stop_timeout)
+        ready.close()
+        if view is not None:
+            view.close()
+        logger.close()
 
 
 def _interruptible(fn, stop: threading.Event):
