@@ -6,7 +6,7 @@ toward its pulse at ``speed_us_s`` (a finite speed: it arrives after the command
 ``pot_lo`` counts at ``pot_us_lo`` and ``pot_hi`` at ``pot_us_hi``, linearly, whatever
 calibration the node was given. A calibration whose ``adc`` band differs from the pot's
 therefore reads wrong angles, on a board as here. The defaults are those of the MicroPython
-firmware's board stand-in (``Sim`` in firmware/host/machine.py; tests/test_firmware_doc_client.py
+firmware's board stand-in (``Sim`` in firmware/host/machine.py; tests/firmware/test_doc_client.py
 checks they agree) and match the shipped calibration (configs/servo_map.toml).
 """
 

@@ -12,7 +12,7 @@ schedule), ``request`` (plan queries through the service's validation), ``map`` 
 image and as a map's YAML), ``inline_map`` (bytes as a query's inline map, through the service's
 validation and the worker's parse), ``export`` (``atugv export``'s --rate and --t0). The contract of each: a typed ``BadInput`` (or a counted drop) or a valid result,
 never another exception. An input that breaks it is written to
-``tests/regressions/atheris/<target>/<sha1>.bin`` (replayed by tests/test_fuzz_regressions.py)
+``tests/regressions/atheris/<target>/<sha1>.bin`` (replayed by tests/planner/test_fuzz_regressions.py)
 and the run stops with exit 1. atheris is optional (``pip install atheris``); the test suite
 fuzzes the same surfaces with hypothesis and replays the corpus without it.
 """

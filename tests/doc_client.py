@@ -1,7 +1,7 @@
 """A node client written from docs/firmware_protocol.md alone: it imports nothing of
 ``firmware_iface`` (framing, message layouts, flags, codes and the calibration formula are
 re-read from the document), so the checks in ``run_checks`` test the document as much as the
-node. Used by tests/test_firmware_doc_client.py against the CPython model and the MicroPython
+node. Used by tests/firmware/test_doc_client.py against the CPython model and the MicroPython
 firmware. Angles in degrees at the API, 1e-4 rad on the wire.
 """
 

@@ -60,5 +60,5 @@ def test_the_check_line_names_the_gateway_state_by_its_enum():
 
     line = PreflightReport({1: 0.01}, GatewayState.IDLE.value, frozenset()).summary()
     assert line.endswith(", gateway idle")
-    # the walkthrough's step 3 quotes the state of a fresh rig (tests/test_walkthrough.py checks the real line)
+    # the walkthrough's step 3 quotes the state of a fresh rig (tests/runtime/test_walkthrough.py checks the real line)
     assert re.search(r"\), gateway idle`", " ".join((ROOT / "docs" / "runtime.md").read_text().split()))

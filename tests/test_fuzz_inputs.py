@@ -5,7 +5,7 @@ NaN, huge numbers, strings, nesting -, a key deleted or added) and raw byte edit
 The contract checked: a typed, clear error (``BadInput`` -> exit 2 / error reply, an
 ``unreadable``/failed verification report, a dropped message counted in the status) or a valid
 result - never another exception, a hang or an unsafe command. Inputs that once failed are kept
-in tests/regressions/ and replayed by tests/test_fuzz_regressions.py."""
+in tests/regressions/ and replayed by tests/planner/test_fuzz_regressions.py."""
 
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ import pytest
 
 from planner.errors import BadInput
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CORPUS = ROOT / "tests" / "regressions"
 PLAN_CASES = sorted((CORPUS / "plans").glob("*.json"))
 ATHERIS_CASES = sorted((CORPUS / "atheris").glob("*/*.bin"))

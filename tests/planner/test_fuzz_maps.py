@@ -122,5 +122,5 @@ def test_fuzz_export_options(small_plan_doc, tmp_path_factory, rate, t0):
         assert str(exc).startswith(("--rate: ", "--t0: ")) and "\n" not in str(exc)
         return
     if rate * small_plan_doc.duration > 2000:
-        return  # valid, only long to write: the bound on frames is tested in tests/test_hardening_runtime.py
+        return  # valid, only long to write: the bound on frames is tested in tests/runtime/test_hardening_runtime.py
     assert export_plan(small_plan_doc, out, rate_hz=rate, t0=t0) > 0 and out.is_file()

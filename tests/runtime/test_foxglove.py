@@ -5,7 +5,7 @@ channel has the Foxglove or ros2msg schema it declares, and a WebSocket client s
 Foxglove WebSocket protocol sees the advertised channels and receives scene messages.
 
 The client offers both names of the protocol (``foxglove.websocket.v1``, ``foxglove.sdk.v1``) and
-is given ``foxglove.sdk.v1``; tests/test_ws_front.py and tests/test_node_clients.py check the old name."""
+is given ``foxglove.sdk.v1``; tests/runtime/test_ws_front.py and tests/runtime/test_node_clients.py check the old name."""
 
 from __future__ import annotations
 

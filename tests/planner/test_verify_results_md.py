@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 _SPEC = importlib.util.spec_from_file_location(
-    "results_md", Path(__file__).resolve().parents[1] / "bench" / "results_md.py"
+    "results_md", Path(__file__).resolve().parents[2] / "bench" / "results_md.py"
 )
 results_md = importlib.util.module_from_spec(_SPEC)
 _SPEC.loader.exec_module(results_md)

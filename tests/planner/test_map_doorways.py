@@ -15,7 +15,7 @@ from planner.maps.examples import TwoRooms, two_rooms_pixels, write_two_rooms
 from planner.maps.occupancy import load_map
 from planner.request.parse import request_from_table
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 DEPOT = ROOT / "configs" / "maps" / "depot.yaml"
 TABLE = TwoRooms().tables[0]  # (2.6, 3.9, 3.8, 4.7)
 

@@ -19,7 +19,7 @@ from planner.request.parse import MeasuredStartNeeded, request_from_table, wants
 
 SEVEN = load_vehicle("seven_cell")
 FOUR = load_vehicle("four_cell")
-DOOR = Path(__file__).resolve().parent.parent / "configs" / "scenarios" / "door.toml"
+DOOR = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "door.toml"
 
 
 def same_shape(vehicle, a: Pose, b: Pose) -> float:

@@ -104,7 +104,7 @@ def test_a_maze_map_query_is_checked_without_decoding_it():
     parsed, peak = traced_peak(lambda: validate_query(payload, map_dir=MAPS))
     assert isinstance(parsed.query, PlanQuery) and parsed.request.request is None, parsed  # the map left to the worker
     assert peak < 8 * len(payload) + (4 << 20), f"{peak / 1e6:.1f} MB traced"  # the payload's copies, never 4 M pixels
-    # (the worker's parse decodes it and plans on it: tests/test_hardening_runtime.py)
+    # (the worker's parse decodes it and plans on it: tests/runtime/test_hardening_runtime.py)
 
 
 # ---- 3. PNG and PGM only ---------------------------------------------------------------------

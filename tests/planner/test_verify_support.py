@@ -18,7 +18,7 @@ from planner.model.kinematics import Mat2, cell_positions, coordinates_series, q
 from planner.model.vehicle import load_vehicle
 from planner.request.parse import load_request
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ("paper_experiment", "paper_simulation", "door", "corridor_turn")
 LINEAR_SCENARIOS = ("paper_experiment", "paper_simulation")
 

@@ -10,7 +10,7 @@ import pytest
 
 import atugv_cli
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 DOOR = (ROOT / "configs/scenarios/door.toml").read_text()
 
 ROOM = """

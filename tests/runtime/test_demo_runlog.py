@@ -63,7 +63,7 @@ def test_run_log_records_every_sample_with_schema_and_receive_time(tmp_path):
         assert schemas[keys.mocap_pose_key(3)].name == "atugv.MocapPose"
         assert schemas["atugv/other/thing"].name == "atugv.Json"
         assert all(s.encoding == "jsonschema" for t, s in schemas.items() if t.startswith("atugv/"))
-        # the poses also drew the scene: the cell frames in Foxglove's schema (tests/test_foxglove.py checks the rest)
+        # the poses also drew the scene: the cell frames in Foxglove's schema (tests/runtime/test_foxglove.py checks the rest)
         assert (schemas["/tf"].name, schemas["/tf"].encoding) == ("foxglove.FrameTransforms", "protobuf")
         json.loads(schemas[keys.CONTROL_ABORT].data)
         # publish_time is the payload's own time

@@ -20,7 +20,7 @@ from planner.maps.regions import corridor_from_map
 from planner.model.vehicle import load_vehicle
 from planner.request.parse import load_request
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 MAPS = ROOT / "configs" / "maps"
 FOUR = load_vehicle("four_cell")
 W_FOUR = narrowest_width(FOUR, FOUR.limits.clearance)

@@ -29,7 +29,7 @@ from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ROOM = [{"vertices": [[-4.0, -4.0], [5.0, -4.0], [5.0, 5.0], [-4.0, 5.0]]}]
 SEVEN_AGENTS = [keys.alive_agent_key(c) for c in (1, 2, 3, 4)] + [keys.ALIVE_GATEWAY]
 MOTORIZED_SEVEN = ("5-1", "5-2", "6-2", "6-3", "7-1", "7-3")

@@ -14,7 +14,7 @@ from planner.errors import BadInput
 from runtime.gateway.cli import parse_ports
 
 pytestmark = pytest.mark.timeout(30)
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MAP = ROOT / "configs" / "servo_map.toml"
 
 

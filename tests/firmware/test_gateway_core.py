@@ -14,7 +14,7 @@ from firmware_iface.servo_map import load_servo_map
 from runtime.gateway.core import Gateway, GatewayConfig, GatewayState
 
 pytestmark = pytest.mark.timeout(30)
-MAP = Path(__file__).resolve().parents[1] / "configs" / "servo_map.toml"
+MAP = Path(__file__).resolve().parents[2] / "configs" / "servo_map.toml"
 T0 = 1_800_000_000.0
 
 

@@ -14,7 +14,7 @@ import atugv_cli
 from planner.batch.address import TlsFiles, check_scheduler_address
 from planner.errors import BadInput
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("address, tls, insecure, match", [

@@ -16,7 +16,7 @@ from runtime import keys
 from runtime.wire import Abort, AgentState, Mode
 from runtime.zenoh_bridge import ZenohSettings, open_session
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "zenoh"
 
 
 @pytest.mark.parametrize("name, mode, listen, connect", [
@@ -39,14 +39,14 @@ def test_config_files_load(name, mode, listen, connect):
 
 def test_every_config_file_is_tested():
     # the plain three here; the secure templates are filled by scripts/make_test_certs.py and
-    # run in tests/test_security_zenoh.py
+    # run in tests/runtime/test_security_zenoh.py
     assert sorted(p.stem for p in CONFIGS.glob("*.json5")) == [
         "client", "peer_loopback", "router", "secure_client", "secure_router"
     ]
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     filler = (root / "scripts" / "make_test_certs.py").read_text()
     assert "secure_router.json5" in filler and "secure_client.json5" in filler
-    assert "make_test_certs" in (root / "tests" / "test_security_zenoh.py").read_text()
+    assert "make_test_certs" in (root / "tests" / "runtime" / "test_security_zenoh.py").read_text()
 
 
 @pytest.mark.timeout(60)

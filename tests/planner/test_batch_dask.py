@@ -18,7 +18,7 @@ from dask_support import dask_cluster, die_on, pid_of, worker_pids
 import atugv_cli
 from planner.documents.plan_file import write_plan
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
 
 COPIES = 12

@@ -27,7 +27,7 @@ from runtime.gateway.serve import serve_gateway
 from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.timeout(40), pytest.mark.slow]
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MAP = ROOT / "configs" / "servo_map.toml"
 ONE_DEG = math.radians(1.0)
 PERIOD = 0.02

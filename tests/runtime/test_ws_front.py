@@ -1,7 +1,7 @@
 """The live view accepts both names of the Foxglove WebSocket protocol (runtime/observe/ws_front.py):
 the handshake rewrites as a table, then the real ``LiveView`` (foxglove-sdk behind the front) with
 a WebSocket client offering each name; the front's bounds (head size, handshake time, clients).
-tests/test_node_clients.py connects @foxglove/ws-protocol's own client from npm."""
+tests/runtime/test_node_clients.py connects @foxglove/ws-protocol's own client from npm."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ from planner.replan import plan_state, remainder, replan_request
 from planner.request.parse import request_from_table
 from planner.verification import verify_document
 
-DOOR = tomllib.loads((__import__("pathlib").Path(__file__).parents[1] / "configs/scenarios/door.toml").read_text())
+DOOR = tomllib.loads((__import__("pathlib").Path(__file__).parents[2] / "configs/scenarios/door.toml").read_text())
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from runtime.zenoh_bridge import open_session, peer_settings
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.timeout(600)]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VEHICLE = load_vehicle("seven_cell")
 CELLS = VEHICLE.powered_ids
 TRIES = 4  # aborts in a row mid-stream (bench/abort_bench.py runs many more, with both cores busy)

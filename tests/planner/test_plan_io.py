@@ -23,7 +23,7 @@ from planner.documents.plan_file import plan_bytes, plan_id, samples_as_lists, w
 from planner.verification import verify_document, verify_file
 from planner.verification.read import _fast, load_plan_bytes
 
-OLD = Path(__file__).parent / "regressions" / "old_plans" / "door_5hz.json"
+OLD = Path(__file__).parents[1] / "regressions" / "old_plans" / "door_5hz.json"
 
 
 def _report(rep) -> dict:

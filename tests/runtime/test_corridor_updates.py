@@ -1,6 +1,6 @@
 """The world as last heard: a corridor update the running plan leaves stops it on its path in
-time (or a verified replan takes over, tests/test_goto.py); one it fits is said and the run goes
-on; one that reaches beyond the armed corridor is never routed in. The rig of tests/test_goto.py
+time (or a verified replan takes over, tests/runtime/test_goto.py); one it fits is said and the run goes
+on; one that reaches beyond the armed corridor is never routed in. The rig of tests/runtime/test_goto.py
 (four-cell simulator in the test process, agents and gateway as processes)."""
 
 from __future__ import annotations
