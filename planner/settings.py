@@ -26,10 +26,16 @@ class SocpSettings:
     accel_weight: float = 1e-3  # on the integral of the squared channel accelerations
     min_segment_s: float = 0.02
     tau_range: tuple[float, float] = (0.9, 2.0)  # common factor of the fixed-ratio solve
+    rate_directions: int = 6  # link directions whose elbow rate is linearized (the others: a spectral bound)
+    rate_points: int = 3  # interior points per segment where the elbow rate is imposed, besides the knots
 
     def __post_init__(self) -> None:
         if self.segments_per_phase < 2:
             raise BadInput(f"segments_per_phase: must be >= 2, got {self.segments_per_phase}")
+        if self.rate_points < 0:
+            raise BadInput(f"rate_points: must be >= 0, got {self.rate_points}")
+        if self.rate_directions < 1:
+            raise BadInput(f"rate_directions: must be >= 1, got {self.rate_directions}")
 
 
 @dataclass(frozen=True)

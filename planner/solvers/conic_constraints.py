@@ -237,3 +237,108 @@ def spectral_rate(name: str, rate_map: PointMap, aux_cols: np.ndarray, duration_
     every elbow rate (``|theta'| <= |Q' u| |a_i - a_j| / ((L + r) cos(theta / 2))``).
     Linear per segment in s, so knots suffice."""
     return _alpha_plus_beta(name, rate_map, aux_cols, _positive(limit, name), duration_cols)
+
+
+def rotation_removed(vel_map: PointMap, pos_map: PointMap, omega: np.ndarray) -> PointMap:
+    """The channels of ``dQ/ds - omega J Q`` (``J`` the quarter turn, ``omega`` (n,) rad per
+    unit s) at the points of both maps. A rotation changes no link length, so
+    ``d|Q u|/ds = e . (dQ/ds - omega J Q) u`` for every ``omega`` (``e`` the unit of ``Q u``):
+    its spectral norm bounds every stretch rate, and with the reference's rotation rate taken
+    out it no longer counts the rotation itself."""
+    omega = np.asarray(omega, float)
+    if omega.shape != (vel_map.n,) or pos_map.n != vel_map.n:
+        raise BadInput(f"rotation rates: expected ({vel_map.n},) for maps of {vel_map.n} and {pos_map.n} points, got {omega.shape}")
+    perm = np.array([2, 3, 0, 1, 4, 5])  # (J Q)_11 = -Q21, _12 = -Q22, _21 = Q11, _22 = Q12
+    sign = np.array([1.0, 1.0, -1.0, -1.0, 0.0, 0.0])  # of -omega (J Q); no d channels
+    cols = np.concatenate([vel_map.cols, pos_map.cols[:, perm, :]], axis=2)
+    vals = np.concatenate([vel_map.vals, pos_map.vals[:, perm, :] * (sign[None, :, None] * omega[:, None, None])], axis=2)
+    return PointMap(cols, vals, vel_map.nvar)
+
+
+@dataclass(frozen=True)
+class RateDirection:
+    """One link direction of the elbow rate: unit ``u``, ``rho`` = min (L + r) / |a_i - a_j| over
+    its links and ``s_cap`` (the largest stretch |Q u| any admissible shape has)."""
+
+    u: tuple[float, float]
+    rho: float
+    s_cap: float
+
+
+def elbow_rate_linearized(name: str, pos_map: PointMap, vel_map: PointMap, dirs: Sequence[RateDirection],
+                          ref_a: np.ndarray, ref_b: np.ndarray, aux_cols: np.ndarray, duration_cols: np.ndarray,
+                          duration_hi: np.ndarray, limit: float) -> list[ConeBlock]:
+    """The elbow rate ``|theta'| <= limit`` at the given points, restricted about a reference.
+
+    With ``a = Q u``, ``b = dQ/ds u`` (rows of ``pos_map`` and ``vel_map``) the elbow angle
+    ``theta = 2 asin(|a| / (2 rho))`` moves at ``theta' = (e_a . b) / (T h(|a|))`` with
+    ``h(s) = sqrt(rho^2 - s^2 / 4)`` and ``e_a = a / |a|``. About the reference ``(a_r, b_r)``
+    (``ref_a``, ``ref_b`` (n, D, 2); ``s_r = |a_r|``, ``e = a_r / s_r``), for every ``a``, ``b``:
+
+    - ``|e_a - e| <= 2 |a - a_r| / s_r`` and ``|b| <= |b_r| + |b - b_r|``, so
+      ``|e_a . b| <= |e . b| + (2 / s_r) (|b_r| y + (k y^2 + |b - b_r|^2 / k) / 2)``, ``y >= |a - a_r|``;
+    - ``h`` is concave and decreasing up to ``s_cap``, so ``h(|a|) >= h(s_r) - m y`` with ``m``
+      the chord slope from ``s_r`` to ``s_cap``; and ``T <= duration_hi`` in the program.
+
+    So ``|e . b| + c y + q <= limit h(s_r) T`` with ``q >= |(c1 (a - a_r), c2 (b - b_r))|^2``
+    (``c = 2 |b_r| / s_r + limit T_hi m``) is a convex inner restriction (a linear pair, a
+    cone for ``y`` and a rotated cone for ``q``) that is exact at ``a = a_r``, ``b = b_r``: a
+    converged plan touches the true bound. ``aux_cols`` (2 n D): ``y`` then ``q`` per (point,
+    direction). Sound at the points only: the caller picks them dense (knots and mid-segments)."""
+    limit = _positive(limit, name)
+    n, D = pos_map.n, len(dirs)
+    if ref_a.shape != (n, D, 2) or ref_b.shape != (n, D, 2):
+        raise BadInput(f"{name}: references must be ({n}, {D}, 2), got {ref_a.shape} and {ref_b.shape}")
+    aux_cols = np.asarray(aux_cols, int)
+    if len(aux_cols) != 2 * n * D:
+        raise BadInput(f"{name}: need 2 auxiliary variables per point and direction ({2 * n * D}), got {len(aux_cols)}")
+    rows = direction_rows(np.array([d.u for d in dirs]))  # (D, 2, 6)
+    A = pos_map.rows(rows.reshape(-1, 6))  # (n D 2, nvar), rows (point, direction, component)
+    B = vel_map.rows(rows.reshape(-1, 6))
+    nv = pos_map.nvar
+    rho = np.array([d.rho for d in dirs])[None, :]
+    cap = np.array([d.s_cap for d in dirs])[None, :]
+    s_r = np.maximum(np.linalg.norm(ref_a, axis=2), 1e-3)  # (n, D)
+    e = ref_a / s_r[:, :, None]
+    h2 = lambda s: np.maximum(rho**2 - s**2 / 4, 1e-12)  # noqa: E731
+    h_r, h_cap = np.sqrt(h2(s_r)), np.sqrt(h2(np.minimum(cap, 2 * rho)))
+    tangent = s_r / (4 * h_r)
+    gap = cap - s_r
+    chord = np.where(gap > 1e-6, (h_r - h_cap) / np.where(gap > 1e-6, gap, 1.0), tangent)
+    m = np.maximum(chord, tangent)
+    nb = np.linalg.norm(ref_b, axis=2)
+    k = np.maximum(nb / s_r, 1e-2)
+    Thi = np.broadcast_to(np.asarray(duration_hi, float)[:, None], (n, D))
+    c_lin = 2 * nb / s_r + limit * Thi * m
+    c1, c2 = np.sqrt(k / s_r), np.sqrt(1.0 / (k * s_r))
+    y = aux_cols[: n * D]
+    q = aux_cols[n * D:]
+    pd = np.arange(n * D)
+    # y >= |a - a_r|: cones [y; a - a_r]
+    Fy = sp.vstack([column(nv, n * D, [(pd, y, 1.0)]), A]).tocsr()
+    order = np.concatenate([pd[:, None], n * D + 2 * pd[:, None] + np.arange(2)[None, :]], axis=1).ravel()
+    Fy = Fy[order]
+    gy = np.concatenate([np.zeros((n * D, 1)), -ref_a.reshape(-1, 2)], axis=1).ravel()
+    # q >= |(c1 da, c2 db)|^2: [q + 1; 2 c1 da; 2 c2 db; q - 1]
+    C1, C2 = np.repeat(c1.ravel(), 2), np.repeat(c2.ravel(), 2)
+    Fa = sp.diags(2 * C1) @ A
+    Fb = sp.diags(2 * C2) @ B
+    Fq = sp.vstack([column(nv, n * D, [(pd, q, 1.0)]), Fa, Fb, column(nv, n * D, [(pd, q, 1.0)])]).tocsr()
+    idx = np.empty((n * D, 6), int)
+    idx[:, 0] = pd
+    idx[:, 1:3] = n * D + 2 * pd[:, None] + np.arange(2)[None, :]
+    idx[:, 3:5] = 3 * n * D + 2 * pd[:, None] + np.arange(2)[None, :]
+    idx[:, 5] = 5 * n * D + pd
+    Fq = Fq[idx.ravel()]
+    gq = np.concatenate([np.ones((n * D, 1)), -2 * C1.reshape(-1, 2) * ref_a.reshape(-1, 2),
+                         -2 * C2.reshape(-1, 2) * ref_b.reshape(-1, 2), -np.ones((n * D, 1))], axis=1).ravel()
+    # +-(e . b) + c y + q <= limit h_r T
+    E = sp.diags(e.reshape(-1)) @ B  # rows (point, direction, component) scaled by e
+    S = sp.kron(sp.eye(n * D), np.ones((1, 2))).tocsr()
+    eb = (S @ E).tocsr()  # (n D, nvar): e . b
+    Tcols = np.repeat(np.asarray(duration_cols, int), D)
+    lin = column(nv, n * D, [(pd, Tcols, (limit * h_r).ravel()), (pd, y, -c_lin.ravel()), (pd, q, -1.0)])
+    Fl = sp.vstack([lin - eb, lin + eb]).tocsr()
+    return [ConeBlock(name, Cone.NONNEG, Fl, np.zeros(2 * n * D)),
+            ConeBlock("rate_aux", Cone.SOC, Fy, gy, 3),
+            ConeBlock("rate_aux", Cone.SOC, Fq, gq, 6)]

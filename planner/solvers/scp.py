@@ -102,6 +102,7 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         if _remaining(deadline) <= 0:
             status, message = ScpStatus.FAILED, "time limit reached during the free-duration iterations"
             break
+        exact = ref.exact_rates or not tr.rate_dirs  # this SOCP's elbow-rate restriction is exact at its reference
         res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust)
         trace.iterations += 1
         if sol is None:
@@ -128,10 +129,11 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         else:
             trust *= 0.5
         merit_prev = min(merit, merit_prev)
-        ref = tr.reference(sol.splines, previous=ref)
+        # from the first plan without slack on, the elbow rate is linearized about the iterate
+        ref = tr.reference(sol.splines, previous=ref, exact_rates=ref.exact_rates or slack <= settings.slack_tol)
         if slack <= settings.slack_tol and (best is None or total < best[0]):
             best = (total, sol, ref)
-        if slack <= settings.slack_tol and step < settings.tol:
+        if slack <= settings.slack_tol and step < settings.tol and exact:
             status, message = ScpStatus.CONVERGED, f"converged in {it + 1} SOCPs"
             break
         if trust < settings.min_trust:

@@ -44,7 +44,7 @@ class Mode(str, Enum):
 
 
 SLACK_FAMILIES = ("corridor", "strain_min", "elbow_min")
-NOT_LIMITS = ("duration_trust", "tau_range", "slack", "goal_angle_trust", "goal_orientation")  # blocks that are not physical limits
+NOT_LIMITS = ("duration_trust", "tau_range", "slack", "goal_angle_trust", "goal_orientation", "rate_aux")  # blocks that are not physical limits
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,6 +55,7 @@ class Reference:
     theta: np.ndarray  # (P N,) rad, reference rotation per segment
     eta: np.ndarray  # (P N, D) rad, reference direction per segment and elbow-minimum direction
     goal_angles: np.ndarray  # (2,) rad: psi (rotation), phi (strain axis)
+    exact_rates: bool = False  # the elbow rate linearized about this (feasible) trajectory, not the fixed restriction
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,6 +86,9 @@ class SocpTranscription:
         self.max_dirs = [d for d in dirs if d.stretch_max < lim.lambda_max]
         rate_dirs = link_directions(vehicle, 1e-6, lim.elbow_max, lim.lambda_max)
         self.rate_margin = min(d.rate_margin for d in rate_dirs)
+        self.rate_dirs = [K.RateDirection(d.u, d.rho, min(d.stretch_max, lim.lambda_max)) for d in rate_dirs]
+        self.rate_dir_margin = np.array([d.rate_margin for d in rate_dirs])
+        self.n_exact = min(settings.rate_directions, len(rate_dirs))
         self.refs = vehicle.boundary_reference
         self._variables()
         self._points()
@@ -95,10 +99,12 @@ class SocpTranscription:
     def _variables(self) -> None:
         P, N = self.P, self.N
         self.K = P * (N + 1)  # knot columns
+        self.n_rate_points = P * (N + 1) - 2 + P * N * self.settings.rate_points
         self.n_pos_points = 0
         self.layout = VectorLayout.of(
             ("X", 6, self.K), ("V", 6, self.K), ("T", P), ("tau", 1), ("goal", 2),
-            ("slack", len(SLACK_FAMILIES) * P), ("smax", P * (2 * N + 1)), ("rate", self.K),
+            ("slack", len(SLACK_FAMILIES) * P), ("smax", P * (2 * N + 1)), ("rate", self.n_rate_points),
+            ("erate", 2 * self.n_exact * self.n_rate_points),
         )
         self.n = self.layout.size
         self._x0 = self.layout.slice("X").start
@@ -167,6 +173,11 @@ class SocpTranscription:
         self.vel_knots = [(p, p * (N + 1) + k) for p in range(P) for k in range(N + 1)
                           if not (p == 0 and k == 0) and not (p == last and k == N)]
         self.segments = [(p, p * (N + 1) + k) for p in range(P) for k in range(N)]
+        # where the linearized elbow rate applies: the free knots and ``rate_points`` evenly
+        # spaced points inside every segment (fraction of the segment)
+        inner = self.settings.rate_points
+        self.rate_points = [(p, c, 0.0) for p, c in self.vel_knots] + [
+            (p, c, j / (inner + 1)) for p, c in self.segments for j in range(1, inner + 1)]
         self.skip = {
             "corridor": {"start"} | ({"goal"} if m.complete else set()),
             "strain": {"start"} | ({"goal"} if m.lambdas else set()),
@@ -195,7 +206,7 @@ class SocpTranscription:
         for block in self._static[1]:
             prog.add(block)
         self._mode_rows(prog, mode, fixed_tau)
-        self._reference_dependent(prog, data, ref, mode, trust, angle_trust)
+        self._reference_dependent(prog, data, ref, mode, trust, angle_trust, fixed_tau)
 
     def _maps(self) -> None:
         """Point maps of every constraint family, built once."""
@@ -217,6 +228,22 @@ class SocpTranscription:
         coeff = np.zeros((3, 3, 6))
         coeff[:, 1:, :] = self.acc_rows
         self.acc_F = self._acc_map(self.seg_cols).rows(coeff.reshape(-1, 6))
+        self.rate_pos, self.rate_vel = self._rate_maps()
+        self.rate_phase = np.array([p for p, _, _ in self.rate_points])
+
+    def _rate_maps(self) -> tuple[K.PointMap, K.PointMap]:
+        """Positions and s-velocities at the rate points: at the fraction ``f`` of the segment
+        from knot c, ``X[c] + (f - f^2 / 2) V[c] / N + f^2 V[c+1] / (2 N)`` and ``(1 - f) V[c] + f V[c+1]``."""
+        N = self.N
+        cols = np.array([c for _, c, _ in self.rate_points])
+        f = np.array([f for _, _, f in self.rate_points], float)[:, None]
+        j = np.arange(6)[None, :]
+        xi, vi = self._x0 + j + 6 * cols[:, None], self._v0 + j + 6 * cols[:, None]
+        ones = np.ones((len(cols), 6))
+        pos = K.PointMap(np.stack([xi, vi, vi + 6], axis=2),
+                         np.stack([ones, (f - f**2 / 2) / N * ones, f**2 / (2 * N) * ones], axis=2), self.n)
+        vel = K.PointMap(np.stack([vi, vi + 6], axis=2), np.stack([(1 - f) * ones, f * ones], axis=2), self.n)
+        return pos, vel
 
     def _mode_rows(self, prog: ConicProgram, mode: Mode, fixed_tau: bool) -> None:
         """The common factor ``tau`` and the slack: free (slack >= 0, tau = 1) or fixed ratio
@@ -286,20 +313,62 @@ class SocpTranscription:
                 u = np.array([d.u for d in self.max_dirs])
                 smax = np.array([d.stretch_max for d in self.max_dirs]) * (1 - s.stretch_margin)
                 prog.add(K.stretch_max("elbow_max", M, u, smax))
-        # rates: speed of the boundary cells at knots (linear per segment), elbow rates by the
-        # spectral norm of dQ/ds at knots
+        # speed of the boundary cells at knots (linear per segment)
         safety = 1 - s.limit_margin
         knots = np.array([c for _, c in self.vel_knots])
         kphase = np.array([p for p, _ in self.vel_knots])
-        Vm = self._vel_map(knots)
-        prog.add(K.norm_bounded_by_duration("speed", Vm, self.acc_rows, self.col("T") + kphase, lim.v_max * safety))
-        for block in K.spectral_rate("elbow_rate", Vm, self.col("rate") + knots, self.col("T") + kphase,
-                                     lim.elbow_rate_max * self.rate_margin * safety):
+        prog.add(K.norm_bounded_by_duration("speed", self._vel_map(knots), self.acc_rows, self.col("T") + kphase, lim.v_max * safety))
+
+    def _elbow_rate(self, prog: ConicProgram, ref: Reference, duration_hi: np.ndarray) -> None:
+        """The elbow rate: by the spectral norm of dQ/ds at knots (fixed, conservative) until the
+        reference is a feasible plan; then, at the rate points, linearized about the reference
+        (exact there) for the ``n_exact`` link directions nearest their limit, and for the others
+        by the spectral norm of ``dQ/ds - omega_r J Q`` (the reference's rotation rate taken out)."""
+        lim, s = self.vehicle.limits, self.settings
+        limit = lim.elbow_rate_max * (1 - s.limit_margin)
+        nrate, nexact = self.layout.block("rate").size, self.layout.block("erate").size
+        if not ref.exact_rates:
+            knots = np.array([c for _, c in self.vel_knots])
+            kphase = np.array([p for p, _ in self.vel_knots])
+            nk = len(knots)
+            for block in K.spectral_rate("elbow_rate", self._vel_map(knots), self.col("rate") + np.arange(nk), self.col("T") + kphase,
+                                         limit * self.rate_margin):
+                prog.add(block)
+            self._unused(prog, "rate", np.arange(nk, nrate))
+            self._unused(prog, "erate", np.arange(nexact))
+            return
+        z = np.zeros(self.n)
+        z[self.layout.slice("X")] = ref.splines.X.T.ravel()
+        z[self.layout.slice("V")] = ref.splines.V.T.ravel()
+        chan_a, chan_b = (self.rate_pos.matrix() @ z).reshape(-1, 6), (self.rate_vel.matrix() @ z).reshape(-1, 6)
+        u = np.array([d.u for d in self.rate_dirs])  # (D, 2)
+        qa = np.stack([chan_a[:, 0:1] * u[:, 0] + chan_a[:, 1:2] * u[:, 1], chan_a[:, 2:3] * u[:, 0] + chan_a[:, 3:4] * u[:, 1]], axis=2)
+        qb = np.stack([chan_b[:, 0:1] * u[:, 0] + chan_b[:, 1:2] * u[:, 1], chan_b[:, 2:3] * u[:, 0] + chan_b[:, 3:4] * u[:, 1]], axis=2)
+        # the reference's elbow rates relative to the limit: the directions nearest it are linearized
+        rho = np.array([d.rho for d in self.rate_dirs])
+        sr = np.linalg.norm(qa, axis=2)
+        rate = np.abs(np.sum(qa * qb, axis=2)) / np.maximum(sr, 1e-9) / np.sqrt(np.maximum(rho**2 - sr**2 / 4, 1e-12))
+        share = (rate / ref.splines.T[self.rate_phase][:, None]).max(axis=0)
+        pick = np.sort(np.argsort(-share, kind="stable")[: self.n_exact])
+        dirs = [self.rate_dirs[k] for k in pick]
+        for block in K.elbow_rate_linearized("elbow_rate", self.rate_pos, self.rate_vel, dirs, qa[:, pick], qb[:, pick],
+                                             self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase,
+                                             duration_hi[self.rate_phase], limit):
             prog.add(block)
-        self._unused(prog, "rate", np.setdiff1d(np.arange(self.K), knots))
+        rest = np.setdiff1d(np.arange(len(self.rate_dirs)), pick)
+        if len(rest) == 0:
+            self._unused(prog, "rate", np.arange(nrate))
+            return
+        alpha = (chan_a[:, 0] + chan_a[:, 3]) + 1j * (chan_a[:, 2] - chan_a[:, 1])
+        dalpha = (chan_b[:, 0] + chan_b[:, 3]) + 1j * (chan_b[:, 2] - chan_b[:, 1])
+        omega = np.imag(dalpha * np.conj(alpha)) / np.maximum(np.abs(alpha) ** 2, 1e-12)  # rad per unit s
+        M = K.rotation_removed(self.rate_vel, self.rate_pos, omega)
+        for block in K.spectral_rate("elbow_rate", M, self.col("rate") + np.arange(nrate), self.col("T") + self.rate_phase,
+                                     limit * float(self.rate_dir_margin[rest].min())):
+            prog.add(block)
 
     def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,
-                             angle_trust: float) -> None:
+                             angle_trust: float, fixed_tau: bool = False) -> None:
         s, v = self.settings, self.vehicle
         lim = v.limits
         P, N = self.P, self.N
@@ -328,6 +397,8 @@ class SocpTranscription:
         else:
             F = K.column(self.n, P, [(rows, self.col("T") + rows, 1.0), (rows, np.array(self.col("tau")), -Tr)])
             prog.add(ConeBlock("duration_ratio", Cone.ZERO, F, np.zeros(P)))
+            hi = Tr * (1.0 if fixed_tau else self.settings.tau_range[1])
+        self._elbow_rate(prog, ref, hi)
         slack = self.slack_col  # pinned at 0 in the fixed-ratio mode
         # the smaller strain, restricted by each segment's reference rotation at its control points
         lam_min = v.lambda_min * (1 + s.strain_margin)
@@ -436,7 +507,8 @@ class SocpTranscription:
                             np.asarray(z, float))
 
     # ---- references -------------------------------------------------------------------------
-    def reference(self, splines: PhaseSplines, previous: Reference | None = None, goal_angles: np.ndarray | None = None) -> Reference:
+    def reference(self, splines: PhaseSplines, previous: Reference | None = None, goal_angles: np.ndarray | None = None,
+                  exact_rates: bool | None = None) -> Reference:
         """The reference angles for a trajectory: per segment the rotation (and link
         directions) that keep the largest margin over its three control points, starting from
         ``previous`` (so the margin never shrinks and the trajectory stays feasible)."""
@@ -460,7 +532,9 @@ class SocpTranscription:
             b = 0.5 * ((x[0] - x[3]) + 1j * (x[1] + x[2]))
             base = previous.goal_angles if previous is not None else np.zeros(2)
             goal_angles = np.array([_near(np.angle(a), base[0]), _near(np.angle(b), base[1]) if abs(b) > 1e-9 else base[1]])
-        return Reference(splines, theta, eta, np.asarray(goal_angles, float))
+        if exact_rates is None:
+            exact_rates = previous.exact_rates if previous is not None else False
+        return Reference(splines, theta, eta, np.asarray(goal_angles, float), exact_rates)
 
 
 def _near(angle: float, to: float) -> float:
