@@ -10,7 +10,9 @@ units of the vehicle (its side ``L``, circumradius ``rho``, narrowest admissible
 - ``slot``: a long diagonal passage (a thick wall at 30-60 degrees), narrower than the
   unsqueezed vehicle: squeeze and rotation;
 - ``lturn`` / ``sbend``: rooms joined by one or three corridor legs at right angles;
-- ``open``: one room and a Table-I-like goal (strains, rotation, strain axis, translation).
+- ``open``: one room and a Table-I-like goal (strains, rotation, strain axis, translation);
+- ``elbow``: one room, slow elbows (0.2-0.5 rad/s) and a strong reshape with a large rotation:
+  the elbow rate, the elbow minimum and the smaller strain bind.
 
 ``python bench/scenario_family.py [--seed S]`` prints the list; ``family(seed)`` returns
 ``[(name, request table)]``.
@@ -139,6 +141,51 @@ def open_field(v: Vehicle, rng: np.random.Generator) -> dict:
             "corridor": [{"vertices": _box(-half, -half, half, half)}]}
 
 
+def slow_elbows(v: Vehicle, rng: np.random.Generator, rate: float) -> dict:
+    """One room, elbows limited to ``rate`` (rad/s), a strong reshape (one strain near
+    lambda_min) with a large rotation: the elbow rate binds, and the elbow minimum or the
+    smaller strain with it."""
+    side, rho, _, _ = _sizes(v)
+    lo = v.lambda_min
+    while True:  # a goal shape whose elbows are inside their limits (by 0.5 deg)
+        l1 = float(rng.uniform(lo + 0.005, lo + 0.08))
+        l2 = float(rng.choice([l1, float(rng.uniform(l1, 1.0))]))
+        sd = float(rng.uniform(0.0, math.pi))
+        if _elbows_inside(v, l1, l2, sd, math.radians(0.5)):
+            break
+    d = rng.uniform(-0.5, 0.5, 2) * side
+    half = float(np.abs(d).max()) + rho + 1.0
+    return {**_base(v), "limits": {"clearance": CLEARANCE, "elbow_rate_max": rate},
+            "goal": {"lambda1": l1, "lambda2": l2, "sigma_r": float(rng.choice([-1.0, 1.0]) * rng.uniform(1.0, 2.5)),
+                     "sigma_d": sd, "d": d.tolist()},
+            "corridor": [{"vertices": _box(-half, -half, half, half)}]}
+
+
+def _elbows_inside(v: Vehicle, l1: float, l2: float, sd: float, margin: float) -> bool:
+    """Every elbow of the shape ``U(l1, l2, sd)`` within its limits less ``margin`` (rad)."""
+    q = _rot(sd) @ np.diag([l1, l2]) @ _rot(-sd)
+    ref = {c.id: np.array(c.reference) for c in v.cells}
+    lim = v.limits
+    for link in v.links:
+        reach = link.reach(v.cell_radius)
+        angle = 2 * math.asin(min(1.0, float(np.linalg.norm(q @ (ref[link.cell] - ref[link.neighbor]))) / (2 * reach)))
+        if not lim.elbow_min + margin <= angle <= lim.elbow_max - margin:
+            return False
+    return True
+
+
+def elbow_family(seed: int = DEFAULT_SEED) -> list[tuple[str, dict]]:
+    """The members where elbow rates, elbow minima and the smaller strain bind (their own
+    random stream: the other members do not change)."""
+    rng = np.random.default_rng(seed + 23)
+    out = []
+    for v in _vehicles()[:2]:
+        tag = f"{len(v.cells)}c"
+        for k, rate in enumerate((0.2, 0.3, 0.5, 0.5)):
+            out.append((f"elbow-{tag}-{k}", slow_elbows(v, rng, rate)))
+    return out
+
+
 def family(seed: int = DEFAULT_SEED) -> list[tuple[str, dict]]:
     rng = np.random.default_rng(seed)
     out: list[tuple[str, dict]] = []
@@ -155,7 +202,7 @@ def family(seed: int = DEFAULT_SEED) -> list[tuple[str, dict]]:
             out.append((f"sbend-{tag}-{k}", legs(v, float(rng.uniform(0.0, 1.0)), 3, math.pi / 2 if k else None)))
         for k in range(5):
             out.append((f"open-{tag}-{k}", open_field(v, rng)))
-    return out
+    return out + elbow_family(seed)
 
 
 def main() -> int:

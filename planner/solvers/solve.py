@@ -43,7 +43,8 @@ Progress = Callable[[str, int, float, float], None]  # (stage, iteration, durati
 
 def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
     """A lower bound (s) on the duration of any plan: the rest-to-rest time, on a straight
-    line under v_max and a_max, of the cell that travels farthest. A free goal rotation or
+    line under v_max and a_max, of the cell that travels farthest, or the largest elbow
+    angle change over the elbow-rate limit, whichever is longer. A free goal rotation or
     strain axis is minimized over a grid of ``samples`` angles, less the grid's possible miss
     (its step times the largest cell radius, over v_max), so the value stays a bound. None when
     the goal strains or translation are free."""
@@ -69,7 +70,27 @@ def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
         miss = step * float(np.linalg.norm(ref, axis=1).max()) * max(l1, l2)
     D_min = max(float(dist.min()) - miss, 0.0)
     vm, am = v.limits.v_max, v.limits.a_max
-    return D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
+    travel = D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
+    return max(travel, _elbow_bound(request, q0, l1, l2, sd if len(sd) == 1 else None))
+
+
+def _elbow_bound(request: PlanRequest, q0: np.ndarray, l1: float, l2: float, sigma_d: np.ndarray | None) -> float:
+    """Each elbow's angle change from start to goal over the elbow-rate limit (s), the largest
+    over the links; 0 when the goal shape is not fixed (a free strain axis). Link lengths do
+    not depend on the rotation, so a free goal rotation does not matter."""
+    v = request.vehicle
+    if sigma_d is None or not v.links:
+        return 0.0
+    ref = v.reference
+    index = {c.id: k for k, c in enumerate(v.cells)}
+    q_start, q_goal = q_matrix(*q0[:4]), q_matrix(l1, l2, 0.0, float(sigma_d[0]))
+    worst = 0.0
+    for link in v.links:
+        a = ref[index[link.cell]] - ref[index[link.neighbor]]
+        reach = link.reach(v.cell_radius)
+        angles = [2 * math.asin(min(1.0, math.hypot(*q.apply(*a)) / (2 * reach))) for q in (q_start, q_goal)]
+        worst = max(worst, abs(angles[1] - angles[0]))
+    return worst / v.limits.elbow_rate_max
 
 
 def warm_trajectory(plan: PlanDocument | Mapping[str, Any], phases: int) -> SampledChannels:
@@ -164,7 +185,8 @@ def plan_optimal(
     best: dict[str, Any] | None = None
     if data.objective is Objective.EFFORT and lb is not None and data.duration is not None and data.duration < lb * (1 - 1e-9):
         return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {data.duration:.3f} s is below the lower bound {lb:.3f} s "
-                          "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
+                          "(rest-to-rest time of the farthest-travelling cell at v_max and a_max, or the largest elbow angle change "
+                          "at elbow_rate_max)", None, {**info, "stage": "lower_bound"})
     if request.start_moving and (method == "ipopt" or settings.disable_scp):
         return PlanResult(PlanStatus.FAILED, "start_velocity: a moving start is planned by the convex planner only "
                           "(method \"ocp\"); IPOPT plans start at rest", None, {**info, "stage": "method"})
