@@ -16,7 +16,7 @@ plan; the fixed-ratio SOCP is repeated with updated reference angles until the e
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any, Callable
 
@@ -169,7 +169,29 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         free_total = cand.splines.duration
     if polished is None:
         return ScpOutcome(ScpStatus.FAILED, message + "; the fixed-ratio polish failed", None, ref, trace)
+    polished, used_prog, ref = _rates_inside(tr, data, ref, polished, used_prog, Objective.TIME, trace, deadline)
     return ScpOutcome(ScpStatus.CONVERGED, message, polished, ref, trace, program=used_prog)
+
+
+def _rates_inside(tr: SocpTranscription, data: ProblemData, ref: Reference, sol: SocpSolution, prog: Any, objective: Objective,
+                  trace: ScpTrace, deadline: float, rounds: int = 3) -> tuple[SocpSolution, Any, Reference]:
+    """The final plan with its elbow rates at most the limit between the rate points too: while
+    a dense check finds an excess, the fixed-ratio solve again with the linearized limit
+    lowered by it; a minimum-time plan from rest that still exceeds is slowed down uniformly
+    (which lowers every rate and keeps every other constraint)."""
+    excess = tr.elbow_rate_excess(sol.splines)
+    for _ in range(rounds):
+        if excess <= 1.0 or not ref.exact_rates or _remaining(deadline) <= 0:
+            break
+        trial = replace(ref, rate_scale=ref.rate_scale / excess * (1 - 1e-4))
+        _, cand, p = _solve(tr, data, trial, Mode.FIXED_RATIO, trace, deadline, objective=objective)
+        if cand is None:
+            break
+        sol, prog, ref = cand, p, trial
+        excess = tr.elbow_rate_excess(sol.splines)
+    if excess > 1.0 and objective is Objective.TIME and not data.start_moving:
+        sol = replace(sol, splines=sol.splines.scaled(excess * (1 + 1e-6)))
+    return sol, prog, ref
 
 
 def minimum_effort(tr: SocpTranscription, data: ProblemData, ref: Reference, settings: ScpSettings, deadline: float) -> ScpOutcome:
@@ -195,4 +217,5 @@ def minimum_effort(tr: SocpTranscription, data: ProblemData, ref: Reference, set
         prev = res.objective
     if sol is None:
         return ScpOutcome(ScpStatus.FAILED, "time limit reached", None, ref, trace)
+    sol, used_prog, ref = _rates_inside(tr, data, ref, sol, used_prog, Objective.EFFORT, trace, deadline)
     return ScpOutcome(ScpStatus.CONVERGED, f"effort settled after {trace.iterations} SOCPs", sol, ref, trace, program=used_prog)

@@ -56,6 +56,7 @@ class Reference:
     eta: np.ndarray  # (P N, D) rad, reference direction per segment and elbow-minimum direction
     goal_angles: np.ndarray  # (2,) rad: psi (rotation), phi (strain axis)
     exact_rates: bool = False  # the elbow rate linearized about this (feasible) trajectory, not the fixed restriction
+    rate_scale: float = 1.0  # share of the elbow-rate limit the linearized restriction plans to (< 1 after an excess between points)
 
 
 @dataclass(frozen=True, eq=False)
@@ -326,6 +327,8 @@ class SocpTranscription:
         by the spectral norm of ``dQ/ds - omega_r J Q`` (the reference's rotation rate taken out)."""
         lim, s = self.vehicle.limits, self.settings
         limit = lim.elbow_rate_max * (1 - s.limit_margin)
+        if ref.exact_rates:
+            limit *= ref.rate_scale
         nrate, nexact = self.layout.block("rate").size, self.layout.block("erate").size
         if not ref.exact_rates:
             knots = np.array([c for _, c in self.vel_knots])
@@ -534,7 +537,29 @@ class SocpTranscription:
             goal_angles = np.array([_near(np.angle(a), base[0]), _near(np.angle(b), base[1]) if abs(b) > 1e-9 else base[1]])
         if exact_rates is None:
             exact_rates = previous.exact_rates if previous is not None else False
-        return Reference(splines, theta, eta, np.asarray(goal_angles, float), exact_rates)
+        scale = previous.rate_scale if previous is not None else 1.0
+        return Reference(splines, theta, eta, np.asarray(goal_angles, float), exact_rates, scale)
+
+    def elbow_rate_excess(self, splines: PhaseSplines, per_segment: int = 16) -> float:
+        """The largest elbow rate of ``splines`` over the limit planned to, on ``per_segment``
+        points of every segment and its knots (the linearized restriction holds at its rate
+        points only; between them a rate can exceed the limit a little)."""
+        if not self.rate_dirs:
+            return 0.0
+        N, P = self.N, self.P
+        f = np.linspace(0.0, 1.0, per_segment + 1)[None, None, :]
+        X, V = splines.X.reshape(6, P, N + 1), splines.V.reshape(6, P, N + 1)
+        x0, v0, v1 = X[:, :, :-1, None], V[:, :, :-1, None], V[:, :, 1:, None]
+        x = x0 + v0 * (f - f**2 / 2) / N + v1 * f**2 / (2 * N)  # (6, P, N, F)
+        v = (1 - f) * v0 + f * v1
+        u = np.array([d.u for d in self.rate_dirs])  # (D, 2)
+        rho = np.array([d.rho for d in self.rate_dirs])
+        qa = np.stack([x[0, ..., None] * u[:, 0] + x[1, ..., None] * u[:, 1], x[2, ..., None] * u[:, 0] + x[3, ..., None] * u[:, 1]])
+        qb = np.stack([v[0, ..., None] * u[:, 0] + v[1, ..., None] * u[:, 1], v[2, ..., None] * u[:, 0] + v[3, ..., None] * u[:, 1]])
+        s_ = np.linalg.norm(qa, axis=0)  # (P, N, F, D)
+        rate = np.abs(np.sum(qa * qb, axis=0)) / np.maximum(s_, 1e-12) / np.sqrt(np.maximum(rho**2 - s_**2 / 4, 1e-12))
+        rate = rate / splines.T[:, None, None, None]
+        return float(rate.max() / (self.vehicle.limits.elbow_rate_max * (1 - self.settings.limit_margin)))
 
 
 def _near(angle: float, to: float) -> float:
