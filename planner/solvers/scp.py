@@ -96,6 +96,7 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
     trust = settings.trust
     best: tuple[float, SocpSolution, Reference] | None = None
     merit_prev = np.inf
+    retries = 0
     sol: SocpSolution | None = None
     status, message = ScpStatus.FAILED, "no iteration"
     for it in range(settings.max_iterations):
@@ -105,12 +106,17 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         exact = ref.exact_rates or not tr.rate_dirs  # this SOCP's elbow-rate restriction is exact at its reference
         res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust)
         trace.iterations += 1
+        if sol is None and res.status is not ConicStatus.INFEASIBLE and best is not None and retries < 2 and _remaining(deadline) > 0:
+            retries += 1  # a numerical stop of the conic solver: try again from the same reference in a smaller region
+            trust *= 0.5
+            continue
         if sol is None:
             if res.status is ConicStatus.INFEASIBLE:
                 status, message = ScpStatus.INFEASIBLE, f"convex subproblem infeasible at iteration {it + 1} ({res.solver_status})"
             else:
                 status, message = ScpStatus.FAILED, f"conic solver stopped ({res.solver_status}) at iteration {it + 1}"
             break
+        retries = 0
         total = sol.splines.duration
         slack = sum(sol.slack.values())
         cont = sol.splines.continuity_error()
