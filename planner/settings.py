@@ -26,8 +26,8 @@ class SocpSettings:
     accel_weight: float = 1e-3  # on the integral of the squared channel accelerations
     min_segment_s: float = 0.02
     tau_range: tuple[float, float] = (0.9, 2.0)  # common factor of the fixed-ratio solve
-    rate_directions: int = 6  # link directions whose elbow rate is linearized (the others: a spectral bound)
-    rate_points: int = 3  # interior points per segment where the elbow rate is imposed, besides the knots
+    rate_directions: int = 3  # link directions whose elbow rate is linearized (the others: a spectral bound)
+    rate_points: int = 1  # interior points per segment where the elbow rate is imposed, besides the knots
 
     def __post_init__(self) -> None:
         if self.segments_per_phase < 2:

@@ -106,7 +106,8 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         exact = ref.exact_rates or not tr.rate_dirs  # this SOCP's elbow-rate restriction is exact at its reference
         res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust)
         trace.iterations += 1
-        if sol is None and res.status is not ConicStatus.INFEASIBLE and best is not None and retries < 2 and _remaining(deadline) > 0:
+        if (sol is None and res.status is ConicStatus.FAILED and "Time" not in res.solver_status and best is not None
+                and retries < 2 and _remaining(deadline) > 0):
             retries += 1  # a numerical stop of the conic solver: try again from the same reference in a smaller region
             trust *= 0.5
             continue
