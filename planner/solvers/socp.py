@@ -33,6 +33,7 @@ from planner.ocp import GoalMask, ProblemData
 from planner.request.parse import Objective
 from planner.settings import SocpSettings
 from planner.solvers import conic_constraints as K
+from planner.solvers import elbow_rate as ER
 from planner.solvers.conic import Cone, ConeBlock, ConicProgram
 from planner.solvers.layout import VectorLayout
 from planner.solvers.spline import PhaseSplines
@@ -229,22 +230,8 @@ class SocpTranscription:
         coeff = np.zeros((3, 3, 6))
         coeff[:, 1:, :] = self.acc_rows
         self.acc_F = self._acc_map(self.seg_cols).rows(coeff.reshape(-1, 6))
-        self.rate_pos, self.rate_vel = self._rate_maps()
+        self.rate_pos, self.rate_vel = ER.rate_maps(self.rate_points, self._x0, self._v0, self.N, self.n)
         self.rate_phase = np.array([p for p, _, _ in self.rate_points])
-
-    def _rate_maps(self) -> tuple[K.PointMap, K.PointMap]:
-        """Positions and s-velocities at the rate points: at the fraction ``f`` of the segment
-        from knot c, ``X[c] + (f - f^2 / 2) V[c] / N + f^2 V[c+1] / (2 N)`` and ``(1 - f) V[c] + f V[c+1]``."""
-        N = self.N
-        cols = np.array([c for _, c, _ in self.rate_points])
-        f = np.array([f for _, _, f in self.rate_points], float)[:, None]
-        j = np.arange(6)[None, :]
-        xi, vi = self._x0 + j + 6 * cols[:, None], self._v0 + j + 6 * cols[:, None]
-        ones = np.ones((len(cols), 6))
-        pos = K.PointMap(np.stack([xi, vi, vi + 6], axis=2),
-                         np.stack([ones, (f - f**2 / 2) / N * ones, f**2 / (2 * N) * ones], axis=2), self.n)
-        vel = K.PointMap(np.stack([vi, vi + 6], axis=2), np.stack([(1 - f) * ones, f * ones], axis=2), self.n)
-        return pos, vel
 
     def _mode_rows(self, prog: ConicProgram, mode: Mode, fixed_tau: bool) -> None:
         """The common factor ``tau`` and the slack: free (slack >= 0, tau = 1) or fixed ratio
@@ -343,32 +330,13 @@ class SocpTranscription:
         z = np.zeros(self.n)
         z[self.layout.slice("X")] = ref.splines.X.T.ravel()
         z[self.layout.slice("V")] = ref.splines.V.T.ravel()
-        chan_a, chan_b = (self.rate_pos.matrix() @ z).reshape(-1, 6), (self.rate_vel.matrix() @ z).reshape(-1, 6)
-        u = np.array([d.u for d in self.rate_dirs])  # (D, 2)
-        qa = np.stack([chan_a[:, 0:1] * u[:, 0] + chan_a[:, 1:2] * u[:, 1], chan_a[:, 2:3] * u[:, 0] + chan_a[:, 3:4] * u[:, 1]], axis=2)
-        qb = np.stack([chan_b[:, 0:1] * u[:, 0] + chan_b[:, 1:2] * u[:, 1], chan_b[:, 2:3] * u[:, 0] + chan_b[:, 3:4] * u[:, 1]], axis=2)
-        # the reference's elbow rates relative to the limit: the directions nearest it are linearized
-        rho = np.array([d.rho for d in self.rate_dirs])
-        sr = np.linalg.norm(qa, axis=2)
-        rate = np.abs(np.sum(qa * qb, axis=2)) / np.maximum(sr, 1e-9) / np.sqrt(np.maximum(rho**2 - sr**2 / 4, 1e-12))
-        share = (rate / ref.splines.T[self.rate_phase][:, None]).max(axis=0)
-        pick = np.sort(np.argsort(-share, kind="stable")[: self.n_exact])
-        dirs = [self.rate_dirs[k] for k in pick]
-        for block in K.elbow_rate_linearized("elbow_rate", self.rate_pos, self.rate_vel, dirs, qa[:, pick], qb[:, pick],
-                                             self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase,
-                                             duration_hi[self.rate_phase], limit):
+        blocks, spectral = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
+                                                self.rate_phase, ref.splines.T, duration_hi, limit, self.col("rate") + np.arange(nrate),
+                                                self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase)
+        for block in blocks:
             prog.add(block)
-        rest = np.setdiff1d(np.arange(len(self.rate_dirs)), pick)
-        if len(rest) == 0:
+        if not spectral:
             self._unused(prog, "rate", np.arange(nrate))
-            return
-        alpha = (chan_a[:, 0] + chan_a[:, 3]) + 1j * (chan_a[:, 2] - chan_a[:, 1])
-        dalpha = (chan_b[:, 0] + chan_b[:, 3]) + 1j * (chan_b[:, 2] - chan_b[:, 1])
-        omega = np.imag(dalpha * np.conj(alpha)) / np.maximum(np.abs(alpha) ** 2, 1e-12)  # rad per unit s
-        M = K.rotation_removed(self.rate_vel, self.rate_pos, omega)
-        for block in K.spectral_rate("elbow_rate", M, self.col("rate") + np.arange(nrate), self.col("T") + self.rate_phase,
-                                     limit * float(self.rate_dir_margin[rest].min())):
-            prog.add(block)
 
     def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,
                              angle_trust: float, fixed_tau: bool = False) -> None:
@@ -542,24 +510,8 @@ class SocpTranscription:
 
     def elbow_rate_excess(self, splines: PhaseSplines, per_segment: int = 16) -> float:
         """The largest elbow rate of ``splines`` over the limit planned to, on ``per_segment``
-        points of every segment and its knots (the linearized restriction holds at its rate
-        points only; between them a rate can exceed the limit a little)."""
-        if not self.rate_dirs:
-            return 0.0
-        N, P = self.N, self.P
-        f = np.linspace(0.0, 1.0, per_segment + 1)[None, None, :]
-        X, V = splines.X.reshape(6, P, N + 1), splines.V.reshape(6, P, N + 1)
-        x0, v0, v1 = X[:, :, :-1, None], V[:, :, :-1, None], V[:, :, 1:, None]
-        x = x0 + v0 * (f - f**2 / 2) / N + v1 * f**2 / (2 * N)  # (6, P, N, F)
-        v = (1 - f) * v0 + f * v1
-        u = np.array([d.u for d in self.rate_dirs])  # (D, 2)
-        rho = np.array([d.rho for d in self.rate_dirs])
-        qa = np.stack([x[0, ..., None] * u[:, 0] + x[1, ..., None] * u[:, 1], x[2, ..., None] * u[:, 0] + x[3, ..., None] * u[:, 1]])
-        qb = np.stack([v[0, ..., None] * u[:, 0] + v[1, ..., None] * u[:, 1], v[2, ..., None] * u[:, 0] + v[3, ..., None] * u[:, 1]])
-        s_ = np.linalg.norm(qa, axis=0)  # (P, N, F, D)
-        rate = np.abs(np.sum(qa * qb, axis=0)) / np.maximum(s_, 1e-12) / np.sqrt(np.maximum(rho**2 - s_**2 / 4, 1e-12))
-        rate = rate / splines.T[:, None, None, None]
-        return float(rate.max() / (self.vehicle.limits.elbow_rate_max * (1 - self.settings.limit_margin)))
+        points of every segment (the linearized restriction holds at its rate points only)."""
+        return ER.excess(splines, self.rate_dirs, self.vehicle.limits.elbow_rate_max * (1 - self.settings.limit_margin), per_segment)
 
 
 def _near(angle: float, to: float) -> float:
