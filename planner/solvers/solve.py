@@ -293,18 +293,23 @@ def plan_optimal(
     return PlanResult(PlanStatus.FAILED, message, best, info)
 
 
-def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings) -> int | None:
+def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings, elbow_bound: bool = False) -> int | None:
     """A finer segment count when the current segments are more than 1.5 times the target
-    (the quality's ``refine_ramp_fraction`` of the time to reach v_max), None otherwise."""
+    (the quality's ``refine_ramp_fraction`` of the time to reach v_max), or twice as many when
+    an elbow rate or minimum binds (those bounds follow the shape and the rotation, which
+    piecewise-constant acceleration and one reference per segment track only to the segment
+    length); None otherwise."""
     if not settings.refine:
         return None
     d = settings.discretization
     lim = request.limits
     target = d.refine_ramp_fraction * lim.v_max / lim.a_max
     longest = float(np.max(splines.T)) / splines.segments
-    if longest <= 1.5 * target:
+    if longest <= 1.5 * target and not elbow_bound:
         return None
     n = int(np.ceil(float(np.max(splines.T)) / target))
+    if elbow_bound:
+        n = max(n, 2 * splines.segments)
     n = min(n, d.max_segments_per_phase, d.max_segments // splines.phases)
     return n if n > splines.segments * 1.25 else None
 
@@ -314,13 +319,15 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     """The converged coarse plan solved again on the finer grid, from itself; kept when it
     converges to a shorter plan (else the coarse one stays)."""
     sol = outcome.solution.splines
-    n = refined_segments(sol, request, settings)
+    active = outcome.program.active(outcome.solution.z, skip=NOT_LIMITS) if outcome.program is not None else []
+    elbow_bound = any(name == "elbow_rate" or name.startswith(("elbow_min", "strain_min")) for name in active)
+    n = refined_segments(sol, request, settings, elbow_bound)
     if n is None or time.perf_counter() >= deadline:
         return tr, outcome
     fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n),
                              moving_start=tr.moving_start)
     start = resample_phases(sol, sol.T, n)
-    ref = fine.reference(start, goal_angles=outcome.reference.goal_angles)
+    ref = fine.reference(start, goal_angles=outcome.reference.goal_angles, exact_rates=outcome.reference.exact_rates)
     again = minimum_time(fine, data, ref, settings.scp, deadline, report)
     if again.solution is None or again.solution.splines.duration >= sol.duration:
         return tr, replace(outcome, message=outcome.message + f"; refinement to {n} segments not kept ({again.message})")
