@@ -298,7 +298,7 @@ def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: Plan
     (the quality's ``refine_ramp_fraction`` of the time to reach v_max), or twice as many when
     an elbow rate or minimum binds (those bounds follow the shape and the rotation, which
     piecewise-constant acceleration and one reference per segment track only to the segment
-    length); None otherwise."""
+    length; not for the smaller strain, which binds in most squeezes); None otherwise."""
     if not settings.refine:
         return None
     d = settings.discretization
@@ -320,7 +320,7 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     converges to a shorter plan (else the coarse one stays)."""
     sol = outcome.solution.splines
     active = outcome.program.active(outcome.solution.z, skip=NOT_LIMITS) if outcome.program is not None else []
-    elbow_bound = any(name == "elbow_rate" or name.startswith(("elbow_min", "strain_min")) for name in active)
+    elbow_bound = any(name == "elbow_rate" or name.startswith("elbow_min") for name in active)
     n = refined_segments(sol, request, settings, elbow_bound)
     if n is None or time.perf_counter() >= deadline:
         return tr, outcome
