@@ -330,13 +330,17 @@ class SocpTranscription:
         z = np.zeros(self.n)
         z[self.layout.slice("X")] = ref.splines.X.T.ravel()
         z[self.layout.slice("V")] = ref.splines.V.T.ravel()
-        blocks, spectral = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
+        blocks, spectral, linear = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
                                                 self.rate_phase, ref.splines.T, duration_hi, limit, self.col("rate") + np.arange(nrate),
-                                                self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase)
+                                                self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase,
+                                                np.arange(len(self.vel_knots)))
         for block in blocks:
             prog.add(block)
         if not spectral:
             self._unused(prog, "rate", np.arange(nrate))
+        if not linear:  # the fixed bound at the knots only
+            self._unused(prog, "rate", np.arange(len(self.vel_knots), nrate))
+            self._unused(prog, "erate", np.arange(nexact))
 
     def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,
                              angle_trust: float, fixed_tau: bool = False) -> None:
