@@ -16,7 +16,7 @@ plan; the fixed-ratio SOCP is repeated with updated reference angles until the e
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any, Callable
 
@@ -96,20 +96,28 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
     trust = settings.trust
     best: tuple[float, SocpSolution, Reference] | None = None
     merit_prev = np.inf
+    retries = 0
     sol: SocpSolution | None = None
     status, message = ScpStatus.FAILED, "no iteration"
     for it in range(settings.max_iterations):
         if _remaining(deadline) <= 0:
             status, message = ScpStatus.FAILED, "time limit reached during the free-duration iterations"
             break
+        exact = ref.exact_rates or not tr.rate_dirs  # this SOCP's elbow-rate restriction is exact at its reference
         res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust)
         trace.iterations += 1
+        if (sol is None and res.status is ConicStatus.FAILED and "Time" not in res.solver_status and best is not None
+                and retries < 2 and _remaining(deadline) > 0):
+            retries += 1  # a numerical stop of the conic solver: try again from the same reference in a smaller region
+            trust *= 0.5
+            continue
         if sol is None:
             if res.status is ConicStatus.INFEASIBLE:
                 status, message = ScpStatus.INFEASIBLE, f"convex subproblem infeasible at iteration {it + 1} ({res.solver_status})"
             else:
                 status, message = ScpStatus.FAILED, f"conic solver stopped ({res.solver_status}) at iteration {it + 1}"
             break
+        retries = 0
         total = sol.splines.duration
         slack = sum(sol.slack.values())
         cont = sol.splines.continuity_error()
@@ -128,10 +136,11 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         else:
             trust *= 0.5
         merit_prev = min(merit, merit_prev)
-        ref = tr.reference(sol.splines, previous=ref)
+        # from the first plan without slack on, the elbow rate is linearized about the iterate
+        ref = tr.reference(sol.splines, previous=ref, exact_rates=ref.exact_rates or slack <= settings.slack_tol)
         if slack <= settings.slack_tol and (best is None or total < best[0]):
             best = (total, sol, ref)
-        if slack <= settings.slack_tol and step < settings.tol:
+        if slack <= settings.slack_tol and step < settings.tol and exact:
             status, message = ScpStatus.CONVERGED, f"converged in {it + 1} SOCPs"
             break
         if trust < settings.min_trust:
@@ -167,7 +176,29 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         free_total = cand.splines.duration
     if polished is None:
         return ScpOutcome(ScpStatus.FAILED, message + "; the fixed-ratio polish failed", None, ref, trace)
+    polished, used_prog, ref = _rates_inside(tr, data, ref, polished, used_prog, Objective.TIME, trace, deadline)
     return ScpOutcome(ScpStatus.CONVERGED, message, polished, ref, trace, program=used_prog)
+
+
+def _rates_inside(tr: SocpTranscription, data: ProblemData, ref: Reference, sol: SocpSolution, prog: Any, objective: Objective,
+                  trace: ScpTrace, deadline: float, rounds: int = 3) -> tuple[SocpSolution, Any, Reference]:
+    """The final plan with its elbow rates at most the limit between the rate points too: while
+    a dense check finds an excess, the fixed-ratio solve again with the linearized limit
+    lowered by it; a minimum-time plan from rest that still exceeds is slowed down uniformly
+    (which lowers every rate and keeps every other constraint)."""
+    excess = tr.elbow_rate_excess(sol.splines)
+    for _ in range(rounds):
+        if excess <= 1.0 or not ref.exact_rates or _remaining(deadline) <= 0:
+            break
+        trial = replace(ref, rate_scale=ref.rate_scale / excess * (1 - 1e-4))
+        _, cand, p = _solve(tr, data, trial, Mode.FIXED_RATIO, trace, deadline, objective=objective)
+        if cand is None:
+            break
+        sol, prog, ref = cand, p, trial
+        excess = tr.elbow_rate_excess(sol.splines)
+    if excess > 1.0 and objective is Objective.TIME and not data.start_moving:
+        sol = replace(sol, splines=sol.splines.scaled(excess * (1 + 1e-6)))
+    return sol, prog, ref
 
 
 def minimum_effort(tr: SocpTranscription, data: ProblemData, ref: Reference, settings: ScpSettings, deadline: float) -> ScpOutcome:
@@ -193,4 +224,5 @@ def minimum_effort(tr: SocpTranscription, data: ProblemData, ref: Reference, set
         prev = res.objective
     if sol is None:
         return ScpOutcome(ScpStatus.FAILED, "time limit reached", None, ref, trace)
+    sol, used_prog, ref = _rates_inside(tr, data, ref, sol, used_prog, Objective.EFFORT, trace, deadline)
     return ScpOutcome(ScpStatus.CONVERGED, f"effort settled after {trace.iterations} SOCPs", sol, ref, trace, program=used_prog)

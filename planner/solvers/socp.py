@@ -33,6 +33,7 @@ from planner.ocp import GoalMask, ProblemData
 from planner.request.parse import Objective
 from planner.settings import SocpSettings
 from planner.solvers import conic_constraints as K
+from planner.solvers import elbow_rate as ER
 from planner.solvers.conic import Cone, ConeBlock, ConicProgram
 from planner.solvers.layout import VectorLayout
 from planner.solvers.spline import PhaseSplines
@@ -44,7 +45,7 @@ class Mode(str, Enum):
 
 
 SLACK_FAMILIES = ("corridor", "strain_min", "elbow_min")
-NOT_LIMITS = ("duration_trust", "tau_range", "slack", "goal_angle_trust", "goal_orientation")  # blocks that are not physical limits
+NOT_LIMITS = ("duration_trust", "tau_range", "slack", "goal_angle_trust", "goal_orientation", "rate_aux")  # blocks that are not physical limits
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,6 +56,8 @@ class Reference:
     theta: np.ndarray  # (P N,) rad, reference rotation per segment
     eta: np.ndarray  # (P N, D) rad, reference direction per segment and elbow-minimum direction
     goal_angles: np.ndarray  # (2,) rad: psi (rotation), phi (strain axis)
+    exact_rates: bool = False  # the elbow rate linearized about this (feasible) trajectory, not the fixed restriction
+    rate_scale: float = 1.0  # share of the elbow-rate limit the linearized restriction plans to (< 1 after an excess between points)
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,6 +88,9 @@ class SocpTranscription:
         self.max_dirs = [d for d in dirs if d.stretch_max < lim.lambda_max]
         rate_dirs = link_directions(vehicle, 1e-6, lim.elbow_max, lim.lambda_max)
         self.rate_margin = min(d.rate_margin for d in rate_dirs)
+        self.rate_dirs = [K.RateDirection(d.u, d.rho, min(d.stretch_max, lim.lambda_max)) for d in rate_dirs]
+        self.rate_dir_margin = np.array([d.rate_margin for d in rate_dirs])
+        self.n_exact = min(settings.rate_directions, len(rate_dirs))
         self.refs = vehicle.boundary_reference
         self._variables()
         self._points()
@@ -95,10 +101,12 @@ class SocpTranscription:
     def _variables(self) -> None:
         P, N = self.P, self.N
         self.K = P * (N + 1)  # knot columns
+        self.n_rate_points = P * (N + 1) - 2 + P * N * self.settings.rate_points
         self.n_pos_points = 0
         self.layout = VectorLayout.of(
             ("X", 6, self.K), ("V", 6, self.K), ("T", P), ("tau", 1), ("goal", 2),
-            ("slack", len(SLACK_FAMILIES) * P), ("smax", P * (2 * N + 1)), ("rate", self.K),
+            ("slack", len(SLACK_FAMILIES) * P), ("smax", P * (2 * N + 1)), ("rate", self.n_rate_points),
+            ("erate", 2 * self.n_exact * self.n_rate_points),
         )
         self.n = self.layout.size
         self._x0 = self.layout.slice("X").start
@@ -167,6 +175,11 @@ class SocpTranscription:
         self.vel_knots = [(p, p * (N + 1) + k) for p in range(P) for k in range(N + 1)
                           if not (p == 0 and k == 0) and not (p == last and k == N)]
         self.segments = [(p, p * (N + 1) + k) for p in range(P) for k in range(N)]
+        # where the linearized elbow rate applies: the free knots and ``rate_points`` evenly
+        # spaced points inside every segment (fraction of the segment)
+        inner = self.settings.rate_points
+        self.rate_points = [(p, c, 0.0) for p, c in self.vel_knots] + [
+            (p, c, j / (inner + 1)) for p, c in self.segments for j in range(1, inner + 1)]
         self.skip = {
             "corridor": {"start"} | ({"goal"} if m.complete else set()),
             "strain": {"start"} | ({"goal"} if m.lambdas else set()),
@@ -195,7 +208,7 @@ class SocpTranscription:
         for block in self._static[1]:
             prog.add(block)
         self._mode_rows(prog, mode, fixed_tau)
-        self._reference_dependent(prog, data, ref, mode, trust, angle_trust)
+        self._reference_dependent(prog, data, ref, mode, trust, angle_trust, fixed_tau)
 
     def _maps(self) -> None:
         """Point maps of every constraint family, built once."""
@@ -217,6 +230,8 @@ class SocpTranscription:
         coeff = np.zeros((3, 3, 6))
         coeff[:, 1:, :] = self.acc_rows
         self.acc_F = self._acc_map(self.seg_cols).rows(coeff.reshape(-1, 6))
+        self.rate_pos, self.rate_vel = ER.rate_maps(self.rate_points, self._x0, self._v0, self.N, self.n)
+        self.rate_phase = np.array([p for p, _, _ in self.rate_points])
 
     def _mode_rows(self, prog: ConicProgram, mode: Mode, fixed_tau: bool) -> None:
         """The common factor ``tau`` and the slack: free (slack >= 0, tau = 1) or fixed ratio
@@ -286,20 +301,49 @@ class SocpTranscription:
                 u = np.array([d.u for d in self.max_dirs])
                 smax = np.array([d.stretch_max for d in self.max_dirs]) * (1 - s.stretch_margin)
                 prog.add(K.stretch_max("elbow_max", M, u, smax))
-        # rates: speed of the boundary cells at knots (linear per segment), elbow rates by the
-        # spectral norm of dQ/ds at knots
+        # speed of the boundary cells at knots (linear per segment)
         safety = 1 - s.limit_margin
         knots = np.array([c for _, c in self.vel_knots])
         kphase = np.array([p for p, _ in self.vel_knots])
-        Vm = self._vel_map(knots)
-        prog.add(K.norm_bounded_by_duration("speed", Vm, self.acc_rows, self.col("T") + kphase, lim.v_max * safety))
-        for block in K.spectral_rate("elbow_rate", Vm, self.col("rate") + knots, self.col("T") + kphase,
-                                     lim.elbow_rate_max * self.rate_margin * safety):
+        prog.add(K.norm_bounded_by_duration("speed", self._vel_map(knots), self.acc_rows, self.col("T") + kphase, lim.v_max * safety))
+
+    def _elbow_rate(self, prog: ConicProgram, ref: Reference, duration_hi: np.ndarray) -> None:
+        """The elbow rate: by the spectral norm of dQ/ds at knots (fixed, conservative) until the
+        reference is a feasible plan; then, at the rate points, linearized about the reference
+        (exact there) for the ``n_exact`` link directions nearest their limit, and for the others
+        by the spectral norm of ``dQ/ds - omega_r J Q`` (the reference's rotation rate taken out)."""
+        lim, s = self.vehicle.limits, self.settings
+        limit = lim.elbow_rate_max * (1 - s.limit_margin)
+        if ref.exact_rates:
+            limit *= ref.rate_scale
+        nrate, nexact = self.layout.block("rate").size, self.layout.block("erate").size
+        if not ref.exact_rates:
+            knots = np.array([c for _, c in self.vel_knots])
+            kphase = np.array([p for p, _ in self.vel_knots])
+            nk = len(knots)
+            for block in K.spectral_rate("elbow_rate", self._vel_map(knots), self.col("rate") + np.arange(nk), self.col("T") + kphase,
+                                         limit * self.rate_margin):
+                prog.add(block)
+            self._unused(prog, "rate", np.arange(nk, nrate))
+            self._unused(prog, "erate", np.arange(nexact))
+            return
+        z = np.zeros(self.n)
+        z[self.layout.slice("X")] = ref.splines.X.T.ravel()
+        z[self.layout.slice("V")] = ref.splines.V.T.ravel()
+        blocks, spectral, linear = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
+                                                self.rate_phase, ref.splines.T, duration_hi, limit, self.col("rate") + np.arange(nrate),
+                                                self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase,
+                                                np.arange(len(self.vel_knots)))
+        for block in blocks:
             prog.add(block)
-        self._unused(prog, "rate", np.setdiff1d(np.arange(self.K), knots))
+        if not spectral:
+            self._unused(prog, "rate", np.arange(nrate))
+        if not linear:  # the fixed bound at the knots only
+            self._unused(prog, "rate", np.arange(len(self.vel_knots), nrate))
+            self._unused(prog, "erate", np.arange(nexact))
 
     def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,
-                             angle_trust: float) -> None:
+                             angle_trust: float, fixed_tau: bool = False) -> None:
         s, v = self.settings, self.vehicle
         lim = v.limits
         P, N = self.P, self.N
@@ -328,6 +372,8 @@ class SocpTranscription:
         else:
             F = K.column(self.n, P, [(rows, self.col("T") + rows, 1.0), (rows, np.array(self.col("tau")), -Tr)])
             prog.add(ConeBlock("duration_ratio", Cone.ZERO, F, np.zeros(P)))
+            hi = Tr * (1.0 if fixed_tau else self.settings.tau_range[1])
+        self._elbow_rate(prog, ref, hi)
         slack = self.slack_col  # pinned at 0 in the fixed-ratio mode
         # the smaller strain, restricted by each segment's reference rotation at its control points
         lam_min = v.lambda_min * (1 + s.strain_margin)
@@ -436,7 +482,8 @@ class SocpTranscription:
                             np.asarray(z, float))
 
     # ---- references -------------------------------------------------------------------------
-    def reference(self, splines: PhaseSplines, previous: Reference | None = None, goal_angles: np.ndarray | None = None) -> Reference:
+    def reference(self, splines: PhaseSplines, previous: Reference | None = None, goal_angles: np.ndarray | None = None,
+                  exact_rates: bool | None = None) -> Reference:
         """The reference angles for a trajectory: per segment the rotation (and link
         directions) that keep the largest margin over its three control points, starting from
         ``previous`` (so the margin never shrinks and the trajectory stays feasible)."""
@@ -460,7 +507,15 @@ class SocpTranscription:
             b = 0.5 * ((x[0] - x[3]) + 1j * (x[1] + x[2]))
             base = previous.goal_angles if previous is not None else np.zeros(2)
             goal_angles = np.array([_near(np.angle(a), base[0]), _near(np.angle(b), base[1]) if abs(b) > 1e-9 else base[1]])
-        return Reference(splines, theta, eta, np.asarray(goal_angles, float))
+        if exact_rates is None:
+            exact_rates = previous.exact_rates if previous is not None else False
+        scale = previous.rate_scale if previous is not None else 1.0
+        return Reference(splines, theta, eta, np.asarray(goal_angles, float), exact_rates, scale)
+
+    def elbow_rate_excess(self, splines: PhaseSplines, per_segment: int = 16) -> float:
+        """The largest elbow rate of ``splines`` over the limit planned to, on ``per_segment``
+        points of every segment (the linearized restriction holds at its rate points only)."""
+        return ER.excess(splines, self.rate_dirs, self.vehicle.limits.elbow_rate_max * (1 - self.settings.limit_margin), per_segment)
 
 
 def _near(angle: float, to: float) -> float:

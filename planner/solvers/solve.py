@@ -43,7 +43,8 @@ Progress = Callable[[str, int, float, float], None]  # (stage, iteration, durati
 
 def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
     """A lower bound (s) on the duration of any plan: the rest-to-rest time, on a straight
-    line under v_max and a_max, of the cell that travels farthest. A free goal rotation or
+    line under v_max and a_max, of the cell that travels farthest, or the largest elbow
+    angle change over the elbow-rate limit, whichever is longer. A free goal rotation or
     strain axis is minimized over a grid of ``samples`` angles, less the grid's possible miss
     (its step times the largest cell radius, over v_max), so the value stays a bound. None when
     the goal strains or translation are free."""
@@ -69,7 +70,27 @@ def lower_bound(request: PlanRequest, samples: int = 720) -> float | None:
         miss = step * float(np.linalg.norm(ref, axis=1).max()) * max(l1, l2)
     D_min = max(float(dist.min()) - miss, 0.0)
     vm, am = v.limits.v_max, v.limits.a_max
-    return D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
+    travel = D_min / vm + vm / am if D_min >= vm * vm / am else 2 * math.sqrt(D_min / am)
+    return max(travel, _elbow_bound(request, q0, l1, l2, sd if len(sd) == 1 else None))
+
+
+def _elbow_bound(request: PlanRequest, q0: np.ndarray, l1: float, l2: float, sigma_d: np.ndarray | None) -> float:
+    """Each elbow's angle change from start to goal over the elbow-rate limit (s), the largest
+    over the links; 0 when the goal shape is not fixed (a free strain axis). Link lengths do
+    not depend on the rotation, so a free goal rotation does not matter."""
+    v = request.vehicle
+    if sigma_d is None or not v.links:
+        return 0.0
+    ref = v.reference
+    index = {c.id: k for k, c in enumerate(v.cells)}
+    q_start, q_goal = q_matrix(*q0[:4]), q_matrix(l1, l2, 0.0, float(sigma_d[0]))
+    worst = 0.0
+    for link in v.links:
+        a = ref[index[link.cell]] - ref[index[link.neighbor]]
+        reach = link.reach(v.cell_radius)
+        angles = [2 * math.asin(min(1.0, math.hypot(*q.apply(*a)) / (2 * reach))) for q in (q_start, q_goal)]
+        worst = max(worst, abs(angles[1] - angles[0]))
+    return worst / v.limits.elbow_rate_max
 
 
 def warm_trajectory(plan: PlanDocument | Mapping[str, Any], phases: int) -> SampledChannels:
@@ -167,7 +188,8 @@ def plan_optimal(
     best: dict[str, Any] | None = None
     if data.objective is Objective.EFFORT and lb is not None and data.duration is not None and data.duration < lb * (1 - 1e-9):
         return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {data.duration:.3f} s is below the lower bound {lb:.3f} s "
-                          "(rest-to-rest time of the farthest-travelling cell at v_max and a_max)", None, {**info, "stage": "lower_bound"})
+                          "(rest-to-rest time of the farthest-travelling cell at v_max and a_max, or the largest elbow angle change "
+                          "at elbow_rate_max)", None, {**info, "stage": "lower_bound"})
     if request.start_moving and (method == "ipopt" or settings.disable_scp):
         return PlanResult(PlanStatus.FAILED, "start_velocity: a moving start is planned by the convex planner only "
                           "(method \"ocp\"); IPOPT plans start at rest", None, {**info, "stage": "method"})
@@ -275,18 +297,23 @@ def plan_optimal(
     return PlanResult(PlanStatus.FAILED, message, best, info)
 
 
-def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings) -> int | None:
+def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings, elbow_bound: bool = False) -> int | None:
     """A finer segment count when the current segments are more than 1.5 times the target
-    (the quality's ``refine_ramp_fraction`` of the time to reach v_max), None otherwise."""
+    (the quality's ``refine_ramp_fraction`` of the time to reach v_max), or twice as many when
+    an elbow rate or minimum binds (those bounds follow the shape and the rotation, which
+    piecewise-constant acceleration and one reference per segment track only to the segment
+    length; not for the smaller strain, which binds in most squeezes); None otherwise."""
     if not settings.refine:
         return None
     d = settings.discretization
     lim = request.limits
     target = d.refine_ramp_fraction * lim.v_max / lim.a_max
     longest = float(np.max(splines.T)) / splines.segments
-    if longest <= 1.5 * target:
+    if longest <= 1.5 * target and not elbow_bound:
         return None
     n = int(np.ceil(float(np.max(splines.T)) / target))
+    if elbow_bound:
+        n = max(n, 2 * splines.segments)
     n = min(n, d.max_segments_per_phase, d.max_segments // splines.phases)
     return n if n > splines.segments * 1.25 else None
 
@@ -296,13 +323,15 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     """The converged coarse plan solved again on the finer grid, from itself; kept when it
     converges to a shorter plan (else the coarse one stays)."""
     sol = outcome.solution.splines
-    n = refined_segments(sol, request, settings)
+    active = outcome.program.active(outcome.solution.z, skip=NOT_LIMITS) if outcome.program is not None else []
+    elbow_bound = any(name == "elbow_rate" or name.startswith("elbow_min") for name in active)
+    n = refined_segments(sol, request, settings, elbow_bound)
     if n is None or time.perf_counter() >= deadline:
         return tr, outcome
     fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n),
                              moving_start=tr.moving_start)
     start = resample_phases(sol, sol.T, n)
-    ref = fine.reference(start, goal_angles=outcome.reference.goal_angles)
+    ref = fine.reference(start, goal_angles=outcome.reference.goal_angles, exact_rates=outcome.reference.exact_rates)
     again = minimum_time(fine, data, ref, settings.scp, deadline, report)
     if again.solution is None or again.solution.splines.duration >= sol.duration:
         return tr, replace(outcome, message=outcome.message + f"; refinement to {n} segments not kept ({again.message})")
