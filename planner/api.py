@@ -15,8 +15,8 @@ from planner.documents.plan_document import PlanDocument
 from planner.documents.plan_file import PlanStatus, build_plan
 from planner.documents.result import PlanResult
 from planner.errors import AtugvError, BadInput
-from planner.formats.bounds import check_duration, check_rate, check_samples
-from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
+from planner.formats.bounds import check_duration, check_rate
+from planner.model.trajectory import on_plan_grid
 from planner.request.parse import PlanRequest, request_from_table
 from planner.settings import METHODS, PLAN_RATE_HZ
 from planner.solvers.spline import SampledChannels
@@ -133,9 +133,7 @@ class Planner:
         t0 = time.perf_counter()
         traj = linear_trajectory(request, duration)
         fastest = traj.duration
-        check_samples(traj.duration, rate_hz, "plan")
-        grid = Rescaled(traj, grid_duration(traj.duration, rate_hz))
-        samples = evaluate(grid, request.vehicle, sample_times(grid.duration, rate_hz), request.start.vector())
+        grid, samples = on_plan_grid(traj, request.vehicle, rate_hz, request.start.vector())
         elapsed = time.perf_counter() - t0
         doc = build_plan(
             request,

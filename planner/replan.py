@@ -16,7 +16,7 @@ import numpy as np
 
 from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
-from planner.model.kinematics import polar_coordinates, q_matrix
+from planner.model.kinematics import channels_of, polar_coordinates, q_matrix
 from planner.request.parse import start_velocity_table
 from planner.solvers.spline import SampledChannels
 
@@ -110,8 +110,7 @@ def remainder(doc: PlanDocument, state: PlanState) -> SampledChannels:
     if len(t) < 3:
         raise BadInput(f"plan {doc.id}: fewer than 3 samples left after sample {state.k}")
     q = doc.samples.coordinates()[state.k:]
-    m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
-    x = np.column_stack([*m, q[:, 4], q[:, 5]])
+    x = channels_of(q)
     xd = np.gradient(x, t, axis=0)
     xd[0] = state.xd
     ends = [ph.t1 - state.t for ph in doc.phases if ph.region is not None and state.region is not None and ph.region >= state.region]

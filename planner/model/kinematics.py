@@ -50,6 +50,13 @@ class Mat2(NamedTuple):
         return self.m11 * self.m22 - self.m12 * self.m21
 
 
+def channels_of(q: np.ndarray) -> np.ndarray:
+    """(N, 6) channels (Q11, Q12, Q21, Q22, d1, d2) of (N, 6) coordinates (lambda1, lambda2,
+    sigma_r rad, sigma_d rad, d1 m, d2 m)."""
+    m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
+    return np.column_stack([*m, q[:, 4], q[:, 5]])
+
+
 def q_matrix(lam1: Any, lam2: Any, sigma_r: Any, sigma_d: Any, be: Backend = NUMPY) -> Mat2:
     """Q = R(sigma_r) R(sigma_d) diag(lam1, lam2) R(sigma_d)^T."""
     c, s = be.cos(sigma_d), be.sin(sigma_d)

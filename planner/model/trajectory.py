@@ -92,3 +92,15 @@ def evaluate(traj: Trajectory, vehicle: Vehicle, t: np.ndarray, start_q: np.ndar
         elbows=elbow_angles(dist, reach),
         elbow_rates=elbow_rates(dist, drate, reach),
     )
+
+
+def on_plan_grid(traj: Trajectory, vehicle: Vehicle, rate_hz: float, start_q: np.ndarray | None = None) -> tuple[Rescaled, Samples]:
+    """``traj`` stretched to the plan's sample grid (its duration a whole number of periods at
+    ``rate_hz``) and sampled there: what a plan document holds. ``BadInput`` when that is more
+    samples than the work bounds allow."""
+    from planner.formats.bounds import check_samples
+
+    duration = grid_duration(traj.duration, rate_hz)
+    check_samples(duration, rate_hz, "plan")
+    grid = Rescaled(traj, duration)
+    return grid, evaluate(grid, vehicle, sample_times(duration, rate_hz), start_q)

@@ -26,8 +26,8 @@ from planner.documents.plan_file import PlanStatus, build_plan, samples_as_lists
 from planner.documents.result import PlanResult
 from planner.errors import BadInput, Infeasible
 from planner.formats.bounds import check_samples
-from planner.model.kinematics import q_matrix
-from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_times
+from planner.model.kinematics import channels_of, q_matrix
+from planner.model.trajectory import on_plan_grid
 from planner.ocp import ProblemData
 from planner.request.feasibility import check_request
 from planner.request.parse import Objective, PlanRequest
@@ -107,8 +107,7 @@ def warm_trajectory(plan: PlanDocument | Mapping[str, Any], phases: int) -> Samp
         raise ValueError(f"warm start: the plan has {len(doc.phases)} phases, the request {phases}")
     if not np.all(np.isfinite(bounds)) or not np.all(np.diff(bounds) > 0):
         raise ValueError("warm start: empty or unordered phases")
-    m = q_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
-    x = np.column_stack([*m, q[:, 4], q[:, 5]])
+    x = channels_of(q)
     return SampledChannels(t, x, np.gradient(x, t, axis=0), bounds)
 
 
@@ -117,11 +116,8 @@ def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz
     from planner.verdict import apply_verdict
     from planner.verification import verify_document
 
-    duration = grid_duration(traj.duration, rate_hz)
-    check_samples(duration, rate_hz, "plan")
-    grid = Rescaled(traj, duration)
-    samples = evaluate(grid, request.vehicle, sample_times(duration, rate_hz), request.start.vector())
-    k = duration / traj.duration
+    grid, samples = on_plan_grid(traj, request.vehicle, rate_hz, request.start.vector())
+    k = grid.duration / traj.duration
     phases = [{"region": p, "t0": float(phase_bounds[p] * k), "t1": float(phase_bounds[p + 1] * k)} for p in range(len(phase_bounds) - 1)]
     doc = build_plan(request, samples, status=status, method="ocp", rate_hz=rate_hz, solver=solver, phases=phases,
                      active_constraints=active, message=message, arrays=True)
@@ -173,18 +169,7 @@ def plan_optimal(
         check_samples(lb, rate_hz, "plan (from the lower bound on its duration)")
     attempts = _Attempts()
     info: dict[str, Any] = {"lower_bound_s": lb}
-    warm_traj = None
-    if isinstance(warm_start, SampledChannels):  # a trajectory already (e.g. the rest of a running plan)
-        bounds = warm_start.bounds
-        if bounds is None or len(bounds) != data.phases + 1:
-            info["warm_start"] = f"unusable, ignored: {0 if bounds is None else len(bounds) - 1} phases, the request {data.phases}"
-        else:
-            warm_traj = warm_start
-    elif warm_start is not None:
-        try:
-            warm_traj = warm_trajectory(warm_start, data.phases)
-        except (ValueError, BadInput) as exc:
-            info["warm_start"] = f"unusable, ignored: {exc}"
+    warm_traj = _usable_warm_start(warm_start, data, info)
     best: dict[str, Any] | None = None
     if data.objective is Objective.EFFORT and lb is not None and data.duration is not None and data.duration < lb * (1 - 1e-9):
         return PlanResult(PlanStatus.INFEASIBLE, f"objective.duration {data.duration:.3f} s is below the lower bound {lb:.3f} s "
@@ -196,64 +181,9 @@ def plan_optimal(
     if method == "ipopt" or settings.disable_scp:
         return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
 
-    socp = settings.socp_settings()
-    tr = SocpTranscription(request.vehicle, data.phases, data.structure.region_edges, data.mask, socp, moving_start=data.start_moving)
-    if warm_traj is not None:
-        warm_bounds = warm_traj.phase_bounds()
-        guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
-        info["warm_start"] = "used"
-    else:
-        guess = initial_guess(request, socp.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
-    ref = tr.reference(guess)
-    report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
-    outcome = minimum_time(tr, data, ref, settings.scp, deadline, report)
-    if outcome.solution is not None:
-        tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
-        socp = tr.settings
-    fastest = outcome.solution.splines if outcome.solution is not None else None
-    if fastest is not None and data.objective is Objective.EFFORT and data.duration is not None:
-        target = data.duration
-        if target < fastest.duration:
-            outcome = replace(outcome, status=ScpStatus.FAILED, solution=None, message=(
-                f"no plan found as short as objective.duration = {target:.3f} s; the fastest found takes {fastest.duration:.3f} s"
-                + (f" (lower bound {lb:.3f} s)" if lb is not None else "")))
-        else:
-            scaled = fastest.scaled(target / fastest.duration)
-            fast_ref = outcome.reference
-            assert fast_ref is not None  # a solution always comes with the reference it was solved around
-            ref = tr.reference(scaled, previous=replace(fast_ref, splines=scaled), goal_angles=fast_ref.goal_angles)
-            timing = outcome.trace
-            outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
-            outcome = replace(outcome, trace=timing.merged(outcome.trace))
+    tr, socp, outcome = _convex_outcome(request, data, settings, warm_traj, deadline, progress, lb, info)
     trace = outcome.trace
-    solver_info = {
-        "name": "scp-socp",
-        "conic_solver": "clarabel",
-        "return_status": outcome.status.value,
-        "message": outcome.message,
-        "iterations": trace.conic_iterations,
-        "socps": trace.socps,
-        "scp_iterations": trace.iterations,
-        "solve_time_s": trace.solve_time_s,
-        "build_time_s": 0.0,
-        "segments_per_phase": socp.segments_per_phase,
-        "variables": tr.n,
-        "lower_bound_s": lb,
-    }
-    if outcome.solution is not None:
-        sol = outcome.solution.splines
-        prog = outcome.program
-        active = prog.active(outcome.solution.z, skip=NOT_LIMITS)
-        solver_info["constraints"] = sum(b.rows for b in prog.blocks)
-        solver_info["optimized_duration"] = sol.duration
-        solver_info["wall_time_s"] = time.perf_counter() - t_start
-        best = _document(document_request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, "optimal", active)
-        if _status(best) is not PlanStatus.OPTIMAL:
-            attempts.notes.append("convex planner: " + best["message"])
-    else:
-        attempts.notes.append(f"convex planner: {outcome.status.value}: {outcome.message}"
-                              + (" (slack left: " + ", ".join(f"{k} {v:.3g}" for k, v in outcome.worst.items() if v > 0) + ")"
-                                 if any(v > 0 for v in outcome.worst.values()) else ""))
+    best = _convex_document(document_request, tr, socp, outcome, rate_hz, lb, t_start, attempts)
 
     ok = best is not None and _status(best) is PlanStatus.OPTIMAL
     best_plan: dict[str, Any] = best if best is not None else {}
@@ -295,6 +225,98 @@ def plan_optimal(
         best["status"] = PlanStatus.FAILED.value
         best["message"] = message
     return PlanResult(PlanStatus.FAILED, message, best, info)
+
+
+def _usable_warm_start(warm_start: PlanDocument | Mapping[str, Any] | SampledChannels | None, data: ProblemData,
+                       info: dict[str, Any]) -> SampledChannels | None:
+    """The warm start as a trajectory with the request's phases, or None (why, in ``info``)."""
+    if isinstance(warm_start, SampledChannels):  # a trajectory already (e.g. the rest of a running plan)
+        bounds = warm_start.bounds
+        if bounds is None or len(bounds) != data.phases + 1:
+            info["warm_start"] = f"unusable, ignored: {0 if bounds is None else len(bounds) - 1} phases, the request {data.phases}"
+            return None
+        return warm_start
+    if warm_start is not None:
+        try:
+            return warm_trajectory(warm_start, data.phases)
+        except (ValueError, BadInput) as exc:
+            info["warm_start"] = f"unusable, ignored: {exc}"
+    return None
+
+
+def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSettings, warm_traj: SampledChannels | None,
+                    deadline: float, progress: Progress | None, lb: float | None,
+                    info: dict[str, Any]) -> tuple[SocpTranscription, Any, Any]:
+    """The convex planner's minimum-time solve (refined where the plan asks for it), then for a
+    minimum-effort request its solve at the requested duration: (transcription, its settings,
+    outcome)."""
+    socp = settings.socp_settings()
+    tr = SocpTranscription(request.vehicle, data.phases, data.structure.region_edges, data.mask, socp, moving_start=data.start_moving)
+    if warm_traj is not None:
+        warm_bounds = warm_traj.phase_bounds()
+        guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
+        info["warm_start"] = "used"
+    else:
+        guess = initial_guess(request, socp.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
+    ref = tr.reference(guess)
+    report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
+    outcome = minimum_time(tr, data, ref, settings.scp, deadline, report)
+    if outcome.solution is not None:
+        tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
+        socp = tr.settings
+    fastest = outcome.solution.splines if outcome.solution is not None else None
+    if fastest is not None and data.objective is Objective.EFFORT and data.duration is not None:
+        target = data.duration
+        if target < fastest.duration:
+            outcome = replace(outcome, status=ScpStatus.FAILED, solution=None, message=(
+                f"no plan found as short as objective.duration = {target:.3f} s; the fastest found takes {fastest.duration:.3f} s"
+                + (f" (lower bound {lb:.3f} s)" if lb is not None else "")))
+        else:
+            scaled = fastest.scaled(target / fastest.duration)
+            fast_ref = outcome.reference
+            assert fast_ref is not None  # a solution always comes with the reference it was solved around
+            ref = tr.reference(scaled, previous=replace(fast_ref, splines=scaled), goal_angles=fast_ref.goal_angles)
+            timing = outcome.trace
+            outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
+            outcome = replace(outcome, trace=timing.merged(outcome.trace))
+    return tr, socp, outcome
+
+
+def _convex_document(document_request: PlanRequest, tr: SocpTranscription, socp: Any, outcome: Any, rate_hz: float,
+                     lb: float | None, t_start: float, attempts: "_Attempts") -> dict[str, Any] | None:
+    """The convex planner's plan document (verified), or None; why not, into ``attempts``."""
+    best: dict[str, Any] | None = None
+    trace = outcome.trace
+    solver_info = {
+        "name": "scp-socp",
+        "conic_solver": "clarabel",
+        "return_status": outcome.status.value,
+        "message": outcome.message,
+        "iterations": trace.conic_iterations,
+        "socps": trace.socps,
+        "scp_iterations": trace.iterations,
+        "solve_time_s": trace.solve_time_s,
+        "build_time_s": 0.0,
+        "segments_per_phase": socp.segments_per_phase,
+        "variables": tr.n,
+        "lower_bound_s": lb,
+    }
+    if outcome.solution is not None:
+        sol = outcome.solution.splines
+        prog = outcome.program
+        active = prog.active(outcome.solution.z, skip=NOT_LIMITS)
+        solver_info["constraints"] = sum(b.rows for b in prog.blocks)
+        solver_info["optimized_duration"] = sol.duration
+        solver_info["wall_time_s"] = time.perf_counter() - t_start
+        best = _document(document_request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, "optimal", active)
+        if _status(best) is not PlanStatus.OPTIMAL:
+            attempts.notes.append("convex planner: " + best["message"])
+    else:
+        attempts.notes.append(f"convex planner: {outcome.status.value}: {outcome.message}"
+                              + (" (slack left: " + ", ".join(f"{k} {v:.3g}" for k, v in outcome.worst.items() if v > 0) + ")"
+                                 if any(v > 0 for v in outcome.worst.values()) else ""))
+
+    return best
 
 
 def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings, elbow_bound: bool = False) -> int | None:
