@@ -153,3 +153,20 @@ def test_the_map_of_the_house_in_contributing_is_the_layers_table():
         package = names[0].split(".")[0]
         rows.append(tuple(sorted(n if "." in n else f"{package}.{n}" for n in names)))
     assert rows == [tuple(sorted(units)) for units in LAYERS]
+
+
+@pytest.mark.parametrize("package, never", [
+    ("planner.views", ("planner.solvers", "planner.ocp", "planner.api", "planner.request", "planner.batch")),
+    ("planner.verification", ("planner.solvers", "planner.ocp", "planner.documents", "planner.api", "planner.maps")),
+    ("planner.model", ("planner.maps", "planner.request", "planner.documents", "planner.solvers")),
+])
+def test_views_and_the_checker_read_what_they_must_only(package, never):
+    """The views draw documents (with the model and the maps for the regions figure), never a
+    solver; the checker is independent of the planner it checks; the model knows no request."""
+    bad = []
+    for module, path in _modules().items():
+        if module == package or module.startswith(package + "."):
+            for line, imported in _imports(path):
+                if any(imported == n or imported.startswith(n + ".") for n in never):
+                    bad.append(f"{path.relative_to(ROOT)}:{line} imports {imported}")
+    assert not bad, bad
