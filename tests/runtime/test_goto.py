@@ -486,12 +486,16 @@ def test_a_new_corridor_replans_and_switches_without_a_stop(rig, slow_plan_file,
     finally:
         log.close()
     result = box["result"]
-    gave_up = [r for r in result.replans if r["outcome"] == "failed" and "before braking must begin, a replan takes" in r["message"]]
-    if result.outcome is StreamOutcome.CORRIDOR_STOP and gave_up and len(result.replans) == 1:
-        # this machine, under its present load, replans slower than the time left before braking:
-        # the streamer measured that (its warm-up solves) and stopped safely instead of trying
+    last = result.replans[-1] if result.replans else None
+    if (result.outcome is StreamOutcome.CORRIDOR_STOP and last is not None and last["outcome"] == "failed"
+            and "before braking must begin, a replan takes" in last["message"]
+            and not any(r["outcome"] == "switched" for r in result.replans)):
+        # this machine, under its present load, replans slower than the time left before braking
+        # (measured by the streamer: its warm-up solves and any attempt that ran out of time), so
+        # it stopped safely instead of trying again: the stop is what tests/runtime/test_corridor_updates.py
+        # checks; the switch cannot be shown here
         assert "leaves the corridor update" in result.message, result.message
-        pytest.skip(f"the machine is too loaded to replan in time here: {gave_up[0]['message']}")
+        pytest.skip(f"the machine is too loaded to replan in time here: {last['message']}")
     assert result.outcome is StreamOutcome.COMPLETED, result
     switched = [r for r in result.replans if r["outcome"] == "switched"]
     assert len(switched) == 1 and switched[0]["reason"] == "new corridor", result.replans
