@@ -49,7 +49,7 @@ from runtime.observe.runlog import RunLogger, read_runlog
 from runtime.observe.track_plot import plot_tracks, track_report, tracks_from_log
 from runtime.observe.view import ViewSettings
 from runtime.simulator.sim import resolve_scenario
-from runtime.termination import stop_on_signals
+from runtime.termination import sleep_unless, stop_on_signals
 from runtime.wire import PlanQuery
 
 DEFAULT_SCENARIO = "door"
@@ -347,7 +347,7 @@ def _run_on(session: Any, settings: DemoSettings, zenoh_settings: Any, request: 
         result = streamer.run(stop)
         summary.update(outcome=result.outcome.value, t_start=result.t_start, published=result.published, skipped=result.skipped)
         if result.outcome is StreamOutcome.COMPLETED:
-            stop.wait(settings.settle_s)
+            sleep_unless(stop, settings.settle_s)
         code = OUTCOME_EXIT_CODES[result.outcome]
         return (130 if stop.is_set() and code == 0 else code), plan, result
     finally:

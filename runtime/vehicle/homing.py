@@ -18,6 +18,7 @@ from typing import Any
 
 from planner.errors import SolverFailure
 from runtime import keys
+from runtime.termination import sleep_unless
 from runtime.wire import Arm, ElbowSetpoints, ElbowState, WireError
 
 HOME_PERIOD_S = 0.02  # the home stream's period (the gateway's setpoint period)
@@ -93,7 +94,7 @@ def home_elbows(session: Any, target: Mapping[str, float], measured: Callable[[]
                 raise HomingFailed(f"elbows did not reach their targets within {timeout_s:g} s "
                                    f"(target {dict(target)}, measured {dict(el)})")
             check()
-            stop.wait(HOME_PERIOD_S)
+            sleep_unless(stop, HOME_PERIOD_S)  # the main thread, whose stop a signal handler sets
         return False
     finally:
         pub.undeclare()
