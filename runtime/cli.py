@@ -10,6 +10,7 @@ from typing import Any
 
 from planner.logs import add_log_arguments
 from runtime import keys
+from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 from runtime.zenoh_bridge import add_zenoh_arguments
 
 
@@ -86,19 +87,17 @@ def _demo(args: argparse.Namespace) -> int:
 
 def register(subparsers: Any) -> None:
     """The live subcommands, in the order ``atugv --help`` lists them."""
-    _register_serve(subparsers)
-    _register_stream(subparsers)
-    _register_goto_abort(subparsers)
-    _register_vehicle(subparsers)
-    _register_observers(subparsers)
-    _register_demo(subparsers)
+    pr = PrioritySettings()  # the only source of the priority defaults
+    _register_serve(subparsers, pr)
+    _register_stream(subparsers, pr)
+    _register_goto_abort(subparsers, pr)
+    _register_vehicle(subparsers, pr)
+    _register_observers(subparsers, pr)
+    _register_demo(subparsers, pr)
 
 
-def _register_serve(subparsers: Any) -> None:
+def _register_serve(subparsers: Any, pr: PrioritySettings) -> None:
     """The planner service."""
-    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
-
-    pr = PrioritySettings()  # the only source of the defaults
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)",
                               description="Answer plan, verify and archive queries over Zenoh (runtime/service/server.py, "
                                           "docs/runtime.md, 'Planner service') until SIGTERM or Ctrl-C; every request "
@@ -137,11 +136,8 @@ def _register_serve(subparsers: Any) -> None:
     p.set_defaults(handler=run_as(_serve))
 
 
-def _register_stream(subparsers: Any) -> None:
+def _register_stream(subparsers: Any, pr: PrioritySettings) -> None:
     """Streaming a plan and checking the vehicle for it."""
-    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
-
-    pr = PrioritySettings()  # the only source of the defaults
     from runtime.streaming.outcome import StreamSettings
     from runtime.streaming.preflight import PreflightSettings
     from runtime.streaming.time_scaling import ScalingSettings
@@ -206,13 +202,10 @@ def _register_stream(subparsers: Any) -> None:
     p.set_defaults(handler=_check)
 
 
-def _register_goto_abort(subparsers: Any) -> None:
+def _register_goto_abort(subparsers: Any, pr: PrioritySettings) -> None:
     """Moving the live vehicle to a pose, and the operator's abort."""
     from planner.cli_options import add_output
     from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PLAN_RATE_HZ
-    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
-
-    pr = PrioritySettings()  # the only source of the defaults
     from runtime.streaming.outcome import StreamSettings
     from runtime.streaming.preflight import PreflightSettings
     from runtime.vehicle.measured_state import MeasureSettings
@@ -263,12 +256,9 @@ def _register_goto_abort(subparsers: Any) -> None:
     p.set_defaults(handler=run_as(_abort))
 
 
-def _register_vehicle(subparsers: Any) -> None:
+def _register_vehicle(subparsers: Any, pr: PrioritySettings) -> None:
     """The parties on the vehicle's side: agents and the simulator."""
     from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
-    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
-
-    pr = PrioritySettings()  # the only source of the defaults
     from runtime.vehicle.agent import DEFAULT_MAX_POSE_AGE_S, AgentSettings
 
     p = subparsers.add_parser("agent", help="robot agent of one powered cell",
@@ -321,12 +311,9 @@ def _register_vehicle(subparsers: Any) -> None:
     p.set_defaults(handler=run_as(_sim))
 
 
-def _register_observers(subparsers: Any) -> None:
+def _register_observers(subparsers: Any, pr: PrioritySettings) -> None:
     """The observers: live view and recorder."""
     from planner.cli_options import add_alias, add_output
-    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
-
-    pr = PrioritySettings()  # the only source of the defaults
     from runtime.observe.view import ViewSettings
     from runtime.vehicle.ros2_profile import add_ros2_arguments
 
@@ -370,13 +357,10 @@ def _register_observers(subparsers: Any) -> None:
     p.set_defaults(handler=run_as(_record))
 
 
-def _register_demo(subparsers: Any) -> None:
+def _register_demo(subparsers: Any, pr: PrioritySettings) -> None:
     """The one-machine demo."""
     from planner.cli_options import add_alias, add_output
     from planner.settings import METHOD_HELP, METHODS
-    from runtime.priority import PrioritySettings, add_priority_arguments, run_as
-
-    pr = PrioritySettings()  # the only source of the defaults
     from runtime.observe.view import ViewSettings
 
     v = ViewSettings()  # the only source of the defaults
