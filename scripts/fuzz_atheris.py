@@ -232,7 +232,10 @@ def run(target: str, runs: int, seed: int) -> int:
     seeds_dir = Path(tempfile.mkdtemp(prefix=f"atugv-atheris-{target}-"))  # libFuzzer grows it
     for k, s in enumerate(SEEDS[target]):
         (seeds_dir / f"seed{k}").write_bytes(s)
-    argv = [sys.argv[0], f"-runs={runs}", f"-seed={seed}", "-max_len=512", str(seeds_dir)]
+    # libFuzzer writes its own artifacts (crash-*, slow-unit-*) into the working directory unless
+    # told otherwise; ours are saved by save() above, so its go to the temporary folder
+    argv = [sys.argv[0], f"-runs={runs}", f"-seed={seed}", "-max_len=512",
+            f"-artifact_prefix={seeds_dir}/", str(seeds_dir)]
     atheris.Setup(argv, one)
     atheris.Fuzz()  # exits the process: 0 after -runs, 1 (via the exception) on a finding
     return 0
