@@ -65,7 +65,7 @@ class NlpSettings:
     phase_weight: float = 1e-3  # s^-1, on sum T_p^2  # regularization of the minimum-time objective (s per (unit/s^3)^2 s)
     strain_smoothing: float = 1e-3  # of |z2| in the strain bounds; only tightens them
     rate_safety: float = 0.98  # fraction of elbow_rate_max imposed at checkpoints
-    limit_safety: float = 0.999  # fraction of v_max and a_max imposed
+    limit_safety: float = 1.0  # fraction of v_max and a_max imposed (exact on this grid: speeds linear and accelerations constant per segment)
     strain_margin: float = 2e-3  # relative margin on lambda_min and the elbow stretch bounds
     exact_rate_directions: int = 9
     max_iter: int = 1500

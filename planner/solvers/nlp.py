@@ -7,13 +7,15 @@ on a request with the refinement and retry policy and returns an ``NlpOutcome``.
 with pinned BLAS threads and fixed MUMPS orderings (``NlpSettings.tuned``) so its path does
 not depend on the machine's load.
 
-Transcription: the six channels (Q11, Q12, Q21, Q22, d1, d2) are triple integrators driven by
-piecewise-constant jerk, one phase per corridor region with free duration and ``N`` segments.
-Per segment the motion is an exact cubic, so
-- corridor half-planes on the Bernstein points of the three boundary cells hold on the whole
-  segment, for every cell (positions are convex combinations of the boundary cells'),
-- speeds on the Bernstein points of the quadratic velocity hold on the whole segment,
-- accelerations (linear per segment) hold between knots when they hold at knots,
+Transcription: the convex planner's trajectory model (``planner.solvers.spline``): the six
+channels (Q11, Q12, Q21, Q22, d1, d2) are C1 piecewise quadratics (piecewise-constant
+acceleration), one phase per corridor region with free duration and ``N`` equal segments. The
+polish and the fallback run on the convex plan's own grid (its segments), so the convex plan
+is a point of this NLP and the polish starts from it. Per segment
+- corridor half-planes on the three Bernstein points of the three boundary cells hold on the
+  whole segment, for every cell (positions are convex combinations of the boundary cells'),
+- speeds (linear per segment) hold on the whole segment when they hold at knots,
+- accelerations are constant per segment,
 - the nonlinear conditions (strain, elbow angles and rates) are imposed at knots and segment
   midpoints, with a small conservative margin, and checked afterwards on the sample grid.
 """
@@ -32,6 +34,7 @@ from planner.settings import NlpSettings
 from planner.solvers import nlp_constraints as C
 from planner.solvers.layout import VectorLayout
 from planner.solvers.nlp_guess import N_STATE, default_guess
+from planner.solvers.spline import PhaseSplines
 from planner.threads import single_threaded
 
 
@@ -111,31 +114,6 @@ class ConstraintBlock:
     stop: int
 
 
-@dataclass(frozen=True)
-class PiecewiseJerk:
-    """The solved trajectory: knot states (18, K+1) and jerks (6, K) over segment times."""
-
-    knots_t: np.ndarray  # (K+1,)
-    states: np.ndarray  # (18, K+1)
-    jerks: np.ndarray  # (6, K)
-
-    @property
-    def duration(self) -> float:
-        return float(self.knots_t[-1])
-
-    def channels(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        t = np.clip(np.asarray(t, float), 0.0, self.duration)
-        k = np.clip(np.searchsorted(self.knots_t, t, side="right") - 1, 0, self.jerks.shape[1] - 1)
-        tau = (t - self.knots_t[k])[:, None]
-        x, v, a = self.states[0:6, k].T, self.states[6:12, k].T, self.states[12:18, k].T
-        j = self.jerks[:, k].T
-        return (
-            x + v * tau + a * tau**2 / 2 + j * tau**3 / 6,
-            v + a * tau + j * tau**2 / 2,
-            a + j * tau,
-        )
-
-
 class _Rows:
     """The NLP's constraint rows as they are added: expressions, bounds, named blocks."""
 
@@ -187,12 +165,12 @@ class NlpTranscription:
         self.problem = problem
         P, N = problem.phases, problem.settings.segments_per_phase
         # Per phase p: N segments in normalized time sigma in [0, 1] (step 1/N); states are the
-        # channels and their first two sigma-derivatives, so the dynamics are linear and the
-        # phase duration T_p enters only the limits (physical rate = x' / T_p, x'' / T_p^2).
-        # Decision variables are scaled by nominal phase durations Tn (parameters, from the
-        # initial guess) so that all are of the order of physical values: x' = Tn xh',
-        # x'' = Tn^2 xh'', j = Tn^3 jh, T = Tn tau.
-        self.w_layout = VectorLayout.of(("Xh", N_STATE, P * (N + 1)), ("Jh", 6, P * N), ("tau", P))
+        # channels and their sigma-derivatives at the knots (``PhaseSplines``' X and V), so the
+        # dynamics are linear and the phase duration T_p enters only the limits (physical rate =
+        # x' / T_p, acceleration N (x'_{k+1} - x'_k) / T_p^2). Decision variables are scaled by
+        # nominal phase durations Tn (parameters, from the initial guess) so that all are of the
+        # order of physical values: x' = Tn xh', T = Tn tau.
+        self.w_layout = VectorLayout.of(("Xh", N_STATE, P * (N + 1)), ("tau", P))
         self.p_layout = VectorLayout.of(
             ("start", 6), ("goal", 7), ("duration", 1), ("tnom", P),
             *[(f"region{p}", 3 * e) for p, e in enumerate(problem.structure.region_edges)],
@@ -203,19 +181,16 @@ class NlpTranscription:
         pv = {b.name: par[self.p_layout.slice(b.name)] for b in self.p_layout.blocks}
         tnom = pv["tnom"]
         T = dv["tau"] * tnom
-        X = ca.horzcat(*[
-            ca.vertcat(dv["Xh"][0:6, c], dv["Xh"][6:12, c] * tnom[c // (N + 1)], dv["Xh"][12:18, c] * tnom[c // (N + 1)] ** 2)
-            for c in range(P * (N + 1))
-        ])
-        J = ca.horzcat(*[dv["Jh"][:, k] * tnom[k // N] ** 3 for k in range(P * N)])
+        X = ca.horzcat(*[ca.vertcat(dv["Xh"][0:6, c], dv["Xh"][6:12, c] * tnom[c // (N + 1)]) for c in range(P * (N + 1))])
         rows = _Rows(problem.settings.disabled)
-        self._constraints(rows, X, J, T, pv)
-        f = self._objective(rows, dv["Jh"], X, T, pv)
+        self._constraints(rows, X, T, pv)
+        f = self._objective(rows, X, T, pv)
         gg = ca.vertcat(*rows.g)
         self.lbg, self.ubg = np.array(rows.lbg), np.array(rows.ubg)
         self.blocks = rows.blocks
         self._deadline = DeadlineCallback(self.w_layout.size, int(gg.numel()), self.p_layout.size)
         self.solver = ca.nlpsol("atugv_ocp", "ipopt", {"x": w, "p": par, "f": f, "g": gg}, self._options())
+        self._g = ca.Function("atugv_g", [w, par], [gg])  # constraint rows at a point (diagnostics)
         self.tnom_slice = self.p_layout.slice("tnom")
         self.build_time_s = time.perf_counter() - t0
 
@@ -242,7 +217,7 @@ class NlpTranscription:
             goal_sign=C.goal_orientation_sign(gm.sigma_r, gm.lambdas),
         )
 
-    def _constraints(self, rows: "_Rows", X: Any, J: Any, T: Any, pv: Mapping[str, Any]) -> None:
+    def _constraints(self, rows: "_Rows", X: Any, T: Any, pv: Mapping[str, Any]) -> None:
         """Start, phase continuity, dynamics, corridor, speed, acceleration, the nonlinear
         limits at segment midpoints and knots, goal: rows of the NLP's g vector."""
         fam = self._families()
@@ -251,41 +226,32 @@ class NlpTranscription:
         checkpoint = [c for c in (fam.strain, fam.elbow, fam.rate) if c is not None]
         ds = 1.0 / N
         col = lambda p, n: p * (N + 1) + n  # noqa: E731  column of knot n of phase p
-        rows.add("start", [X[0:6, 0] - pv["start"], X[6:18, 0]], 0.0, 0.0)
+        rows.add("start", [X[0:6, 0] - pv["start"], X[6:12, 0]], 0.0, 0.0)
         for p in range(P):
             Tp, region, rp = T[p], fam.regions[p], pv[f"region{p}"]
             if p > 0:
                 a, b, Tq = col(p - 1, N), col(p, 0), T[p - 1]
-                rows.add(f"phase_continuity {p}",
-                         [X[0:6, b] - X[0:6, a], X[6:12, b] / Tp - X[6:12, a] / Tq, X[12:18, b] / Tp**2 - X[12:18, a] / Tq**2],
-                         0.0, 0.0)
+                rows.add(f"phase_continuity {p}", [X[0:6, b] - X[0:6, a], X[6:12, b] / Tp - X[6:12, a] / Tq], 0.0, 0.0)
                 rows.add_c(region, X[0:6, b], params=rp, tag=f" phase {p} start")
             for n in range(N):
                 k = p * N + n
                 c0, c1 = col(p, n), col(p, n + 1)
-                x, xd, xdd = X[0:6, c0], X[6:12, c0], X[12:18, c0]
-                j = J[:, k]
-                x1 = x + xd * ds + xdd * ds**2 / 2 + j * ds**3 / 6
-                v1 = xd + xdd * ds + j * ds**2 / 2
-                a1 = xdd + j * ds
-                rows.add("dynamics", [X[0:6, c1] - x1, X[6:12, c1] - v1, X[12:18, c1] - a1], 0.0, 0.0)
-                # Bernstein control points of the cubic position and the quadratic velocity.
-                # (the first two control points of the first segment are the start itself, at rest:
-                # checked before solving, without the clearance)
-                hull = [x + xd * ds / 3, x + 2 * xd * ds / 3 + xdd * ds**2 / 6] if k > 0 else []
+                x, v0, v1 = X[0:6, c0], X[6:12, c0], X[6:12, c1]
+                acc = (v1 - v0) * N  # the segment's sigma-acceleration
+                rows.add("dynamics", [X[0:6, c1] - x - (v0 + v1) * ds / 2], 0.0, 0.0)
+                # Bernstein control points of the quadratic position (the first segment's middle
+                # one is the start itself, at rest: checked before solving, without the clearance)
+                hull = [x + v0 * ds / 2] if k > 0 else []
                 for pt in hull + [X[0:6, c1]]:
                     rows.add_c(region, pt, params=rp, tag=f" segment {k}")
-                # Points that the start and goal equalities fix at rest are left out: a
-                # constraint whose gradient vanishes there only hurts the solver.
-                vel_points = [xd + xdd * ds / 2] if k > 0 else []
+                # the velocity is linear per segment: its knots bound it; those that the start and
+                # goal fix at rest are left out (a constraint whose gradient vanishes there only
+                # hurts the solver)
                 if k + 1 < K:
-                    vel_points.append(X[6:12, c1])
-                for vel in vel_points:
-                    rows.add_c(fam.speed, vel / Tp, tag=f" segment {k}")
-                if k + 1 < K:
-                    rows.add_c(fam.accel, X[12:18, c1] / Tp**2, tag=f" knot {k + 1}")
-                xm = x + xd * ds / 2 + xdd * ds**2 / 8 + j * ds**3 / 48
-                vm = xd + xdd * ds / 2 + j * ds**2 / 8
+                    rows.add_c(fam.speed, v1 / Tp, tag=f" knot {k + 1}")
+                rows.add_c(fam.accel, acc / Tp**2, tag=f" segment {k}")
+                xm = x + v0 * ds / 2 + acc * ds**2 / 8
+                vm = (v0 + v1) / 2
                 final = k + 1 == K
                 edge = k == 0 or k >= K - 2
                 for con in checkpoint:
@@ -293,28 +259,42 @@ class NlpTranscription:
                         con = fam.strain_inner
                     rows.add_c(con, xm, vm / Tp, tag=f" segment {k}")
                     if not (final and con is fam.strain and self.problem.structure.mask.lambdas):
-                        rows.add_c(con, X[0:6, c1], X[6:12, c1] / Tp, tag=f" knot {k + 1}")
+                        rows.add_c(con, X[0:6, c1], v1 / Tp, tag=f" knot {k + 1}")
         last = col(P - 1, N)
         rows.add_c(fam.goal, X[0:6, last], params=pv["goal"])
         if fam.goal_sign is not None:
             rows.add_c(fam.goal_sign, X[0:6, last], params=pv["goal"])
-        rows.add("goal_rest", [X[6:18, last]], 0.0, 0.0)
+        rows.add("goal_rest", [X[6:12, last]], 0.0, 0.0)
 
-    def _objective(self, rows: "_Rows", Jh: Any, X: Any, T: Any, pv: Mapping[str, Any]) -> Any:
-        """Minimum time (with small jerk and phase-split terms) or minimum effort over the
+    def _accelerations(self, X: Any) -> list[Any]:
+        """The sigma-acceleration of every segment (6-vectors), in order."""
+        P, N = self.problem.phases, self.problem.settings.segments_per_phase
+        return [(X[6:12, p * (N + 1) + n + 1] - X[6:12, p * (N + 1) + n]) * N for p in range(P) for n in range(N)]
+
+    def _objective(self, rows: "_Rows", X: Any, T: Any, pv: Mapping[str, Any]) -> Any:
+        """Minimum time (with small smoothing and phase-split terms) or minimum effort over the
         requested duration (a row of ``rows``)."""
         import casadi as ca
 
         s = self.problem.settings
         P, N = self.problem.phases, s.segments_per_phase
         ds = 1.0 / N
-        jerk_sq = sum(ca.sumsqr(Jh[:, k]) for k in range(P * N)) * ds  # ~ physical jerk^2
+        accs = self._accelerations(X)
+        tnom = pv["tnom"]
+        # the change of acceleration between segments of a phase over the segment's nominal length
+        # (~ physical jerk, units of x / s^3), squared and integrated: a small smoothing term that
+        # keeps the optimum isolated
+        jerk_sq = 0
+        for p in range(P):
+            h = tnom[p] * ds
+            for n in range(N - 1):
+                jerk_sq += ca.sumsqr((accs[p * N + n + 1] - accs[p * N + n]) / tnom[p] ** 2 / h) * h
         if self.problem.structure.objective is Objective.TIME:
             # the split between phases is not unique where consecutive regions overlap widely: a
             # small quadratic term on the phase durations makes the optimum isolated
             return ca.sum1(T) + s.jerk_weight * jerk_sq + s.phase_weight * ca.sumsqr(T)
         rows.add("duration", [ca.sum1(T) - pv["duration"]], 0.0, 0.0)
-        # integral of the summed squared accelerations of all cells, exact for the linear
+        # integral of the summed squared accelerations of all cells, exact for the constant
         # acceleration of each segment: sum_i |A_i|^2 = tr(C S C^T) with S the second
         # moments of [a_i, 1] and C the channel accelerations per axis.
         S = np.zeros((3, 3))
@@ -323,17 +303,13 @@ class NlpTranscription:
             S += np.outer(phi, phi)
         Sx = ca.DM(S)
 
-        def quad(c0: Any, c1: Any) -> Any:
-            rx0, ry0 = ca.vertcat(c0[0], c0[1], c0[4]), ca.vertcat(c0[2], c0[3], c0[5])
-            rx1, ry1 = ca.vertcat(c1[0], c1[1], c1[4]), ca.vertcat(c1[2], c1[3], c1[5])
-            return ca.bilin(Sx, rx0, rx1) + ca.bilin(Sx, ry0, ry1)
+        def quad(c: Any) -> Any:
+            rx, ry = ca.vertcat(c[0], c[1], c[4]), ca.vertcat(c[2], c[3], c[5])
+            return ca.bilin(Sx, rx, rx) + ca.bilin(Sx, ry, ry)
 
         f = 0
         for p in range(P):
-            acc = 0
-            for n in range(N):
-                a0, a1 = X[12:18, p * (N + 1) + n], X[12:18, p * (N + 1) + n + 1]
-                acc += (quad(a0, a0) + quad(a0, a1) + quad(a1, a1)) / 3
+            acc = sum(quad(accs[p * N + n]) for n in range(N))
             f += acc * ds / T[p] ** 3  # physical acceleration x'' / T^2, dt = T dsigma
         return f + 1e-6 * jerk_sq
 
@@ -368,45 +344,41 @@ class NlpTranscription:
 
     def guess_from(self, traj: Any) -> dict[str, np.ndarray]:
         """An initial guess from a trajectory with the same phases (``channels(t)`` and
-        ``phase_bounds()``), e.g. the convex planner's solution or a previous plan."""
+        ``phase_bounds()``), e.g. the convex planner's solution or a previous plan; a
+        ``PhaseSplines`` on this grid is taken as it is (the convex plan is a point of this NLP)."""
         bounds = np.asarray(traj.phase_bounds(), float)
         P, N = self.problem.phases, self.problem.settings.segments_per_phase
         if len(bounds) != P + 1:
             raise ValueError(f"guess: {len(bounds) - 1} phases, the transcription has {P}")
-        cols, jerks = [], []
+        if isinstance(traj, PhaseSplines) and traj.segments == N:
+            return {"X": np.vstack([traj.X, traj.V]), "T": np.array(traj.T, float)}
+        cols = []
         for p in range(P):
             Tp = bounds[p + 1] - bounds[p]
             knots = np.linspace(bounds[p], bounds[p + 1], N + 1)
-            x, xd, xdd = traj.channels(knots)
-            blockx = np.vstack([x.T, xd.T * Tp, xdd.T * Tp**2])
-            cols.append(blockx)
-            jerks.append(np.diff(blockx[12:18], axis=1) * N)
+            x, xd, _ = traj.channels(knots)
+            cols.append(np.vstack([x.T, xd.T * Tp]))
         X = np.hstack(cols)
         X[6:, 0] = 0.0
         X[6:, -1] = 0.0
-        return {"X": X, "J": np.hstack(jerks), "T": np.diff(bounds)}
+        return {"X": X, "T": np.diff(bounds)}
 
     def decision_vector(self, guess: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Scaled decision vector and nominal durations from a guess in normalized-time units
-        (``X`` with sigma-derivatives, ``J`` sigma-jerks, ``T`` phase durations in s)."""
+        (``X``: channels over their sigma-derivatives, ``T`` phase durations in s)."""
         P, N = self.problem.phases, self.problem.settings.segments_per_phase
         tn = np.maximum(np.asarray(guess["T"], float).ravel(), 1e-3)
-        col_t = np.repeat(tn, N + 1)
         X = np.array(guess["X"], float)
-        X[6:12] /= col_t
-        X[12:18] /= col_t**2
-        J = np.array(guess["J"], float) / np.repeat(tn, N) ** 3
-        return self.w_layout.pack({"Xh": X, "Jh": J, "tau": np.ones(P)}), tn
+        X[6:12] /= np.repeat(tn, N + 1)
+        return self.w_layout.pack({"Xh": X, "tau": np.ones(P)}), tn
 
     def unscaled(self, w: np.ndarray, tnom: np.ndarray) -> dict[str, np.ndarray]:
         """The solution in normalized-time units (inverse of ``decision_vector``)."""
         N = self.problem.settings.segments_per_phase
         d = self.w_layout.unpack(w)
-        col_t = np.repeat(tnom, N + 1)
         X = d["Xh"].copy()
-        X[6:12] *= col_t
-        X[12:18] *= col_t**2
-        return {"X": X, "J": d["Jh"] * np.repeat(tnom, N) ** 3, "T": d["tau"].ravel() * tnom}
+        X[6:12] *= np.repeat(tnom, N + 1)
+        return {"X": X, "T": d["tau"].ravel() * tnom}
 
     def solve(self, params: np.ndarray, guess: Mapping[str, np.ndarray], deadline: float | None = None) -> "RawSolution":
         t0 = time.perf_counter()
@@ -436,6 +408,14 @@ class NlpTranscription:
             solve_time_s=elapsed,
         )
 
+    def violations_at(self, params: np.ndarray, guess: Mapping[str, np.ndarray]) -> list[tuple[str, float]]:
+        """``violations`` of the rows at a guess (e.g. how far the convex plan is from this NLP's
+        feasible set: its margins)."""
+        w0, tnom = self.decision_vector(guess)
+        params = params.copy()
+        params[self.tnom_slice] = tnom
+        return self.violations(np.asarray(self._g(w0, params), float).ravel())
+
     def violations(self, g: np.ndarray) -> list[tuple[str, float]]:
         """Largest violation per constraint family, worst first."""
         viol = np.maximum(self.lbg - g, 0) + np.maximum(g - self.ubg, 0)
@@ -460,23 +440,11 @@ class NlpTranscription:
                 names.append(fam)
         return names
 
-    def trajectory(self, d: Mapping[str, np.ndarray]) -> PiecewiseJerk:
-        """The solved motion in physical time (s), from a solution in normalized-time units."""
-        P, N = self.problem.phases, self.problem.settings.segments_per_phase
-        T = d["T"].ravel()
-        times, states, jerks = [], [], []
-        t0 = 0.0
-        for p in range(P):
-            scale = np.repeat(np.array([1.0, 1.0 / T[p], 1.0 / T[p] ** 2]), 6)[:, None]
-            block = d["X"][:, p * (N + 1) : (p + 1) * (N + 1)] * scale
-            h = T[p] / N
-            times += [t0 + h * n for n in range(N)]
-            states.append(block[:, :N])
-            jerks.append(d["J"][:, p * N : (p + 1) * N] / T[p] ** 3)
-            t0 += T[p]
-            if p == P - 1:
-                states.append(block[:, N:])
-        return PiecewiseJerk(np.array(times + [t0]), np.hstack(states), np.hstack(jerks))
+    def trajectory(self, d: Mapping[str, np.ndarray]) -> PhaseSplines:
+        """The solved motion (``PhaseSplines``: physical time, s) from a solution in
+        normalized-time units."""
+        N = self.problem.settings.segments_per_phase
+        return PhaseSplines(d["X"][0:6].copy(), d["X"][6:12].copy(), np.asarray(d["T"], float).ravel().copy(), N)
 
     def phase_times(self, d: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
         T = np.asarray(d["T"]).ravel()
@@ -486,7 +454,7 @@ class NlpTranscription:
 
 @dataclass(frozen=True)
 class RawSolution:
-    solution: Mapping[str, np.ndarray]  # X, J, T in normalized-time units
+    solution: Mapping[str, np.ndarray]  # X (channels over sigma-derivatives), T (s) in normalized-time units
     g: np.ndarray
     success: bool
     return_status: str
@@ -494,4 +462,4 @@ class RawSolution:
     solve_time_s: float
 
 
-__all__ = ["N_STATE", "NlpProblem", "NlpTranscription", "PiecewiseJerk", "RawSolution"]
+__all__ = ["N_STATE", "NlpProblem", "NlpTranscription", "RawSolution"]

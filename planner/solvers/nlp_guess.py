@@ -10,7 +10,7 @@ from planner.model.kinematics import q_matrix
 from planner.request.parse import Objective, PlanRequest
 from planner.solvers.guess import waypoints
 
-N_STATE = 18  # channels, their rates and accelerations
+N_STATE = 12  # channels and their sigma-derivatives at the knots
 
 
 def default_guess(request: PlanRequest, phases: int, segments: int) -> dict[str, np.ndarray]:
@@ -26,9 +26,7 @@ def default_guess(request: PlanRequest, phases: int, segments: int) -> dict[str,
     centroid = v.boundary_reference.mean(axis=0)
     centres = [np.array(q_matrix(*q[:4]).apply(*centroid)) + q[4:6] for q in bounds_q]
     lengths = [max(float(np.linalg.norm(b - a)), 0.05) for a, b in pairwise(centres)]
-    K = P * N
     X = np.zeros((N_STATE, P * (N + 1)))
-    J = np.zeros((6, K))
     durations = []
     fine = 8 * N + 1
     for p in range(P):
@@ -48,14 +46,12 @@ def default_guess(request: PlanRequest, phases: int, segments: int) -> dict[str,
             m = q_matrix(*shape)
             ch[i] = [*m, *(ca_ + bt * (cb_ - ca_) - np.array(m.apply(*centroid)))]
         d1 = np.gradient(ch, sig, axis=0)
-        d2 = np.gradient(d1, sig, axis=0)
         pick = np.arange(0, fine, 8)
-        block = np.vstack([ch[pick].T, d1[pick].T, d2[pick].T])
+        block = np.vstack([ch[pick].T, d1[pick].T])
         block[6:, 0] = 0.0
         block[6:, -1] = 0.0
         X[:, p * (N + 1) : (p + 1) * (N + 1)] = block
-        J[:, p * N : (p + 1) * N] = np.diff(block[12:18], axis=1) * N
-    return {"X": X, "J": J, "T": np.array(durations)}
+    return {"X": X, "T": np.array(durations)}
 
 
 __all__ = ["default_guess"]

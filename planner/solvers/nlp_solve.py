@@ -15,7 +15,8 @@ from planner.model.trajectory import Rescaled, evaluate, grid_duration, sample_t
 from planner.ocp import ProblemData
 from planner.request.parse import PlanRequest
 from planner.settings import NlpSettings
-from planner.solvers.nlp import NlpProblem, NlpTranscription, PiecewiseJerk
+from planner.solvers.nlp import NlpProblem, NlpTranscription
+from planner.solvers.spline import PhaseSplines
 
 
 def sampled_excess(traj: Any, request: PlanRequest, rate_hz: float) -> dict[str, float]:
@@ -91,7 +92,7 @@ class NlpOutcome:
 
     status: NlpStatus
     message: str
-    trajectory: PiecewiseJerk | None
+    trajectory: PhaseSplines | None
     phases: list[dict[str, Any]]
     active: list[str]
     info: dict[str, Any]

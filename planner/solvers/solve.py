@@ -193,6 +193,11 @@ def plan_optimal(
         attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: its transcription starts at rest")
         want_nlp = False
     left = deadline - time.perf_counter()
+    # the polish and the fallback run on the convex plan's grid: that plan is a point of the NLP
+    grid_traj = outcome.solution.splines if outcome.solution is not None else (
+        outcome.reference.splines if outcome.reference is not None else None)
+    if grid_traj is not None:
+        settings = replace(settings, nlp=replace(settings.nlp, segments_per_phase=grid_traj.segments))
     if want_nlp and not _nlp_fits(request, settings, nlp_cache, left):
         attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: {max(left, 0):.2f} s left, its solver build alone "
                               f"takes about {NLP_BUILD_S:g} s")
@@ -210,6 +215,8 @@ def plan_optimal(
             nlp_plan["solver"]["after"] = "polish of the convex plan" if ok else "; ".join(attempts.notes)
             return nlp
         if ok:
+            if nlp_plan is not None:
+                best_plan["solver"]["polish_duration_s"] = nlp_plan["duration"]
             best_plan["solver"]["polish"] = (f"IPOPT polish not kept: {nlp_plan['duration']:.3f} s is not shorter" if nlp_plan is not None
                                              else f"IPOPT polish not kept ({nlp.status.value}: {nlp.message[:200]})")
         elif nlp.plan is not None and best is None:
