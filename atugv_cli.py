@@ -38,9 +38,19 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Commands whose parser is built alone when they are the one asked for: the stop must not wait
+# for every other command's settings to import (``atugv abort`` starts in ~0.3 s, not ~1.2 s).
+# The same ``register`` adds them to the whole parser, so their help is the same either way.
+_SOLO_COMMANDS = {"abort": "runtime.abort_cli"}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser, or with ``command`` one of ``_SOLO_COMMANDS`` only that command's."""
     parser = Parser(prog="atugv", description="ATUGV planning and runtime")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    if command in _SOLO_COMMANDS:
+        importlib.import_module(_SOLO_COMMANDS[command]).register(sub)
+        return parser
     for name in _COMMAND_MODULES:
         try:
             module = importlib.import_module(name)
@@ -58,8 +68,9 @@ def main(argv: list[str] | None = None) -> int:
 
     pin_environment()  # before any numeric library loads: one BLAS/OpenMP thread
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    given = sys.argv[1:] if argv is None else argv
+    parser = build_parser(given[0] if given else None)
+    args = parser.parse_args(given)
     if getattr(args, "log_level", None):
         from planner.logs import configure_logging
 

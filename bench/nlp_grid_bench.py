@@ -152,7 +152,8 @@ def report(cases: list, base: dict, new: dict, base_name: str, load0: tuple, loa
             lines.append(f"| {m} | {'baseline' if side == 'base' else 'new'} | {len(xs)}/{len(cases)} | {100 * med(xs):+.2f} % | "
                          f"{100 * max(xs, default=float('nan')):+.2f} % |")
     lines += ["", f"Polish kept (shorter than the convex plan on the 50 Hz grid): baseline {kept['base']}/{len(cases)}, "
-              f"new {kept['new']}/{len(cases)}. Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.", ""]
+              f"new {kept['new']}/{len(cases)}. Benchmark wall time: {(time.time() - t_start) / 60:.1f} min. "
+              "The IPOPT columns of the elbow-bound section above were measured before this change.", ""]
     return "\n".join(lines) + "\n"
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.logs import add_log_arguments
-from runtime import keys
+from runtime import abort_cli, keys
 from runtime.priority import PrioritySettings, add_priority_arguments, run_as
 from runtime.zenoh_bridge import add_zenoh_arguments
 
@@ -47,12 +47,6 @@ def _preflight_arguments(p: argparse.ArgumentParser, s: Any, pf: Any) -> None:
 
 # exit codes every Zenoh command shares (the Zenoh flags: --connect-timeout, --insecure)
 ZENOH_EXITS = "69 no Zenoh router reached within --connect-timeout"
-
-
-def _abort(args: argparse.Namespace) -> int:
-    from runtime.streaming.cli import run_abort
-
-    return run_abort(args)
 
 
 def _agent(args: argparse.Namespace) -> int:
@@ -240,20 +234,7 @@ def _register_goto_abort(subparsers: Any, pr: PrioritySettings) -> None:
     add_priority_arguments(p, pr, "realtime")
     p.set_defaults(handler=run_as(_goto))
 
-    from runtime.abort import DEFAULT_CONFIRM_TIMEOUT_S
-
-    p = subparsers.add_parser(
-        "abort", help="stop every agent and the gateway now, and wait until each has confirmed it",
-        description="Send an abort (repeated until confirmed) to every robot agent and the servo gateway: each stops at "
-                    "once, keeps the abort until the next arm and confirms it by echoing the abort's id in its state. "
-                    "Exit 0: every live agent and the gateway confirmed; 9: some did not within --confirm-timeout "
-                    "(named); 5: no agent or gateway alive to confirm it; 2 bad flags; 69 no Zenoh router reached.")
-    p.add_argument("--reason", default="operator abort", metavar="TEXT", help="why, as the agents report it")
-    p.add_argument("--confirm-timeout", type=float, default=DEFAULT_CONFIRM_TIMEOUT_S, metavar="SECONDS",
-                   help=f"how long to wait for every confirmation (default {DEFAULT_CONFIRM_TIMEOUT_S:g})")
-    add_zenoh_arguments(p, one_shot=True)
-    add_priority_arguments(p, pr, "realtime")
-    p.set_defaults(handler=run_as(_abort))
+    abort_cli.register(subparsers, pr)
 
 
 def _register_vehicle(subparsers: Any, pr: PrioritySettings) -> None:

@@ -221,3 +221,32 @@ def test_a_reference_to_a_missing_section_is_caught():
     assert _resolves("docs/foxglove.md", "Files")
     assert not _resolves("docs/runtime.md", "Foxglove")  # the reference of issue 25
     assert not _resolves("docs/nothing.md", None)
+
+
+@pytest.mark.parametrize("name", sorted(atugv_cli._SOLO_COMMANDS))
+def test_a_command_built_alone_has_the_same_parser_as_in_the_whole(name):
+    """``atugv abort`` builds only its own parser (to start fast); its help and defaults are the
+    ones of the whole parser."""
+    alone = atugv_cli.build_parser(name)
+    sub = next(a for a in alone._actions if isinstance(a, argparse._SubParsersAction))
+    assert list(sub.choices) == [name]
+    assert sub.choices[name].format_help() == COMMANDS[name].format_help()
+    assert vars(alone.parse_args([name])).keys() == vars(atugv_cli.build_parser().parse_args([name])).keys()
+
+
+def test_atugv_abort_starts_without_numpy_or_the_planner():
+    """The stop's process imports the abort, Zenoh, msgspec and the planner's typed errors only:
+    measured 0.2 s of CPU to start, against 0.6 s when every command's settings were imported first."""
+    import subprocess
+    import sys
+
+    heavy = ("numpy", "scipy", "casadi", "clarabel", "planner.model", "planner.solvers", "planner.verification",
+             "planner.documents", "runtime.streaming", "runtime.service")
+    code = ("import sys, atugv_cli, runtime.abort_cli\n"
+            "try:\n    atugv_cli.main(['abort', '--help'])\nexcept SystemExit:\n    pass\n"
+            f"print('IMPORTED:' + ' '.join(sorted(m for m in sys.modules if m.startswith({heavy!r}))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "usage: atugv abort" in out.stdout  # the help was printed: the parser was built and used
+    imported = next(line for line in out.stdout.splitlines() if line.startswith("IMPORTED:"))[len("IMPORTED:"):]
+    assert imported == "", f"atugv abort imported {imported}"

@@ -37,6 +37,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("runtime.keys", "runtime.priority", "runtime.termination"),
     ("runtime.wire", "runtime.zenoh_bridge"),
     ("runtime.access_control", "runtime.client", "runtime.abort", "runtime.arming"),
+    ("runtime.abort_cli",),  # atugv abort's command line alone: light to import
     ("runtime.vehicle",),  # agents, their I/O profiles, the measured vehicle, homing
     ("runtime.simulator", "runtime.gateway", "runtime.service"),
     ("runtime.streaming",),

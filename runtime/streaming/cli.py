@@ -1,9 +1,9 @@
-"""``atugv stream``, ``atugv check`` and ``atugv abort``: the streamer's and the abort's command lines.
+"""``atugv stream`` and ``atugv check``: the streamer's command lines (``atugv abort``'s is
+``runtime.abort_cli``).
 
 Exit codes (docs/runtime.md): stream 0 completed, 2 bad plan or pre-flight refused, 4 own link
 lost, 5 a party missing or lost while streaming, 6 preempted, 7 an operator's abort, 8 fell
-behind, 10 stopped for a corridor update the plan leaves, 130 Ctrl-C/SIGTERM; abort 0 every
-live party confirmed, 5 nobody alive to confirm, 9 some did not confirm (named).
+behind, 10 stopped for a corridor update the plan leaves, 130 Ctrl-C/SIGTERM.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from typing import Any
 
 from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
-from runtime.abort import AbortReport, AbortStatus, send_abort
 from runtime.streaming.outcome import StreamOutcome, StreamResult, StreamSettings
 from runtime.streaming.preflight import PreflightSettings, preflight
 from runtime.streaming.replanning import ReplanSettings
@@ -29,7 +28,6 @@ PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
 OUTCOME_EXIT_CODES = {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
                       StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7,
                       StreamOutcome.FELL_BEHIND: 8, StreamOutcome.CORRIDOR_STOP: 10}
-ABORT_EXIT_CODES = {AbortStatus.CONFIRMED: 0, AbortStatus.NOBODY: 5, AbortStatus.UNCONFIRMED: 9}
 
 
 def load_plan_arg(session: Any, arg: str) -> PlanDocument:
@@ -126,27 +124,5 @@ def run_stream(args: Any) -> int:
     return OUTCOME_EXIT_CODES[result.outcome]
 
 
-def abort_line(report: AbortReport) -> str:
-    """The one line ``atugv abort`` prints about its abort."""
-    reason = report.abort.reason or "no reason given"
-    if report.status is AbortStatus.CONFIRMED:
-        return f"atugv abort: confirmed ({reason}): {report.summary()}"
-    if report.status is AbortStatus.NOBODY:
-        return (f"atugv abort: published ({reason}), but {report.summary()}: is any agent or gateway running on this "
-                "Zenoh network?")
-    return f"atugv abort: NOT CONFIRMED by everyone ({reason}): {report.summary()}"
-
-
-def run_abort(args: Any) -> int:
-    """``atugv abort [--reason TEXT] [--confirm-timeout S]``: send an abort until every live agent
-    and the gateway confirm it; exit 0 all confirmed, 9 some did not (named), 5 nobody alive."""
-    from runtime.zenoh_bridge import open_session, settings_from_args
-
-    with open_session(settings_from_args(args)) as session:
-        report = send_abort(session, args.reason, timeout_s=args.confirm_timeout)
-    print(abort_line(report), file=sys.stderr, flush=True)
-    return ABORT_EXIT_CODES[report.status]
-
-
-__all__ = ["ABORT_EXIT_CODES", "OUTCOME_EXIT_CODES", "PLAN_ID_RE", "abort_line", "load_plan_arg", "preflight_settings_from_args",
-           "print_result", "replan_settings_from_args", "run_abort", "run_check", "run_stream", "run_until_signalled"]
+__all__ = ["OUTCOME_EXIT_CODES", "PLAN_ID_RE", "load_plan_arg", "preflight_settings_from_args",
+           "print_result", "replan_settings_from_args", "run_check", "run_stream", "run_until_signalled"]

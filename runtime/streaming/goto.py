@@ -157,8 +157,9 @@ class _Disarm:
 
 def run_goto(args: Any) -> int:
     from planner.errors import one_line
+    from runtime.abort_cli import ABORT_EXIT_CODES
     from runtime.client import request_plan
-    from runtime.streaming.cli import ABORT_EXIT_CODES, OUTCOME_EXIT_CODES, preflight_settings_from_args, run_until_signalled
+    from runtime.streaming.cli import OUTCOME_EXIT_CODES, preflight_settings_from_args, run_until_signalled
     from runtime.streaming.outcome import StreamSettings
     from runtime.streaming.streamer import Streamer
     from runtime.vehicle.homing import ElbowWatch
