@@ -31,7 +31,7 @@ typecheck: $(STAMP) $(C3_STUBS)/.stamp
 	cd firmware/esp32c3 && MYPYPATH=$(abspath $(C3_STUBS)) $(abspath $(VENV))/bin/mypy --config-file ../mypy-c3.ini --cache-dir $(abspath $(VENV))/.mypy-c3-cache *.py
 
 test: lint typecheck
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=25
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"

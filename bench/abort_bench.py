@@ -19,6 +19,7 @@ bench/RESULTS.md. ``python bench/abort_bench.py [--trials N] [--quick]``.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -170,8 +171,9 @@ def main() -> int:
             busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2 if load != "idle" else 0)]
             try:
                 for method in ("single put", "acknowledged"):
+                    load0 = os.getloadavg()[0]
                     rows = run_condition(endpoint, hub, heard, method, trials, load)
-                    results[f"{method}, {load}"] = summarise(rows)
+                    results[f"{method}, {load}"] = {**summarise(rows), "load": (load0, os.getloadavg()[0])}
                     print(method, load, results[f"{method}, {load}"], flush=True)
             finally:
                 for b in busy:
@@ -184,14 +186,16 @@ def main() -> int:
              "starting the abort process to the last of the 5 parties reporting `aborted` (agents) / `estop` (gateway), "
              "over the trials where all 5 did (waiting up to 3 s after the process exited); the process's own exit time. The baseline is the earlier "
              "single put (after one matching subscriber), measured in the same run.", "",
-             "| method, load | all 5 stopped | p50 last report | p99 last report | p50 process exit | exit codes | parties missed |",
-             "|---|---|---|---|---|---|---|"]
+             "'idle' = no busy loops of the bench's own; the machine's load average (1 min, other engineers' work "
+             "included) is in the last column.", "",
+             "| method, load | all 5 stopped | p50 last report | p99 last report | p50 process exit | exit codes | parties missed | load average |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         p50 = f"{r['p50']:.3f} s" if r["p50"] is not None else "-"
         p99 = f"{r['p99']:.3f} s" if r["p99"] is not None else "-"
         missed = ", ".join(sorted(set(r["missed"]))) or "none"
         lines.append(f"| {name} | {r['all_heard']}/{r['n']} | {p50} | {p99} | {r['exit_p50']:.3f} s | {r['rc']} | "
-                     f"{missed} ({len(r['missed'])}) |")
+                     f"{missed} ({len(r['missed'])}) | {r['load'][0]:.1f}–{r['load'][1]:.1f} |")
     from results_md import update_section
 
     update_section("abort", "\n".join(lines) + "\n")
