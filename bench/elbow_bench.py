@@ -88,8 +88,14 @@ def worker(code: str, cases_file: str, runs: int, ipopt: bool) -> int:
 
 
 def run_checkout(code: Path, cases_file: str, runs: int, ipopt: bool) -> dict[tuple[str, str], dict]:
-    out = subprocess.run([sys.executable, __file__, "--worker", str(code), "--cases", cases_file, "--runs", str(runs)]
-                         + ([] if ipopt else ["--no-ipopt"]), capture_output=True, text=True, cwd=code, env={**os.environ, "PYTHONPATH": ""})
+    return run_worker(__file__, code, cases_file, ["--runs", str(runs)] + ([] if ipopt else ["--no-ipopt"]))
+
+
+def run_worker(script: str, code: Path, cases_file: str, extra: list[str]) -> dict[tuple[str, str], dict]:
+    """``script --worker CODE --cases FILE EXTRA`` in its own process on checkout ``code``: its
+    JSON lines by (case name, method)."""
+    out = subprocess.run([sys.executable, script, "--worker", str(code), "--cases", cases_file, *extra],
+                         capture_output=True, text=True, cwd=code, env={**os.environ, "PYTHONPATH": ""})
     if out.returncode != 0:
         raise SystemExit(f"{code}: worker failed:\n{out.stderr[-2000:]}")
     rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]

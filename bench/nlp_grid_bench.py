@@ -20,7 +20,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -60,15 +59,6 @@ def worker(code: str, cases_file: str) -> int:
     return 0
 
 
-def run_checkout(code: Path, cases_file: str) -> dict[tuple[str, str], dict]:
-    out = subprocess.run([sys.executable, __file__, "--worker", str(code), "--cases", cases_file],
-                         capture_output=True, text=True, cwd=code, env={**os.environ, "PYTHONPATH": ""})
-    if out.returncode != 0:
-        raise SystemExit(f"{code}: worker failed:\n{out.stderr[-2000:]}")
-    rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
-    return {(r["name"], r["method"]): r for r in rows}
-
-
 def fmt(r: dict | None, best: float | None) -> str:
     if r is None:
         return "–"
@@ -92,7 +82,7 @@ def main() -> int:
         ap.error("--baseline DIR is required")
     sys.path.insert(0, str(ROOT))
     sys.path.insert(0, str(ROOT / "bench"))
-    from elbow_bench import reproducers
+    from elbow_bench import reproducers, run_worker
     from scenario_family import DEFAULT_SEED, elbow_family
 
     cases: list[tuple[str, object]] = [(s, f"configs/scenarios/{s}.toml") for s in SHIPPED]
@@ -103,8 +93,8 @@ def main() -> int:
         json.dump(cases, f)
         cases_file = f.name
     try:
-        base = run_checkout(Path(args.baseline).resolve(), cases_file)
-        new = run_checkout(ROOT, cases_file)
+        base = run_worker(__file__, Path(args.baseline).resolve(), cases_file, [])
+        new = run_worker(__file__, ROOT, cases_file, [])
     finally:
         os.unlink(cases_file)
     load1 = os.getloadavg()
