@@ -193,15 +193,15 @@ def plan_optimal(
         attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: its transcription starts at rest")
         want_nlp = False
     left = deadline - time.perf_counter()
-    # the polish and the fallback run on the convex plan's grid: that plan is a point of the NLP
     grid_traj = outcome.solution.splines if outcome.solution is not None else (
         outcome.reference.splines if outcome.reference is not None else None)
-    if grid_traj is not None:
-        settings = replace(settings, nlp=replace(settings.nlp, segments_per_phase=grid_traj.segments))
-    if want_nlp and not _nlp_fits(request, settings, nlp_cache, left):
-        attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: {max(left, 0):.2f} s left, its solver build alone "
-                              f"takes about {NLP_BUILD_S:g} s")
-        want_nlp = False
+    if want_nlp:
+        nlp_settings, why = _nlp_grid(request, data.phases, settings, nlp_cache, left, grid_traj)
+        if nlp_settings is None:
+            attempts.notes.append(f"IPOPT {'polish' if ok else 'fallback'} skipped: {why}")
+            want_nlp = False
+        else:
+            settings = nlp_settings
     if want_nlp:
         # a stalled convex iteration sits at a fixed point that is no better a start for IPOPT
         # than its own guess (measured: the depot's stalled pair is solved from IPOPT's guess only)
@@ -367,17 +367,26 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     return fine, replace(again, trace=outcome.trace.merged(again.trace), message=f"{outcome.message}; refined to {n} segments per phase: {again.message}")
 
 
-NLP_BUILD_S = 1.5  # s, typical CasADi/IPOPT build of the NLP on this kind of machine (uninterruptible)
+NLP_BUILD_S_PER_SEGMENT = 0.05  # s per segment of the NLP (phases x segments per phase): its CasADi/IPOPT build,
+# which cannot be interrupted (the door's 30 segments about 1.5 s on an idle machine of this kind)
 
 
-def _nlp_fits(request: PlanRequest, settings: PlannerSettings, cache: SolverCache | dict[Any, Any] | None, left: float) -> bool:
-    """Whether IPOPT can still run within the time left: its build cannot be interrupted."""
+def _nlp_grid(request: PlanRequest, phases: int, settings: PlannerSettings, cache: SolverCache | dict[Any, Any] | None,
+              left: float, grid_traj: Any) -> tuple[PlannerSettings | None, str]:
+    """The settings IPOPT runs with: on the convex plan's grid (``grid_traj``'s segments, so that
+    plan is a point of the NLP) when its build fits in the time left ``left`` (s) twice over, else
+    on the NLP's own grid; None (and why) when neither fits."""
     from planner.solvers.nlp import NlpProblem
 
-    if left <= 0:
-        return False
-    built = cache is not None and NlpProblem.from_request(request, settings.nlp) in cache
-    return built or left > 2 * NLP_BUILD_S
+    own = settings.nlp.segments_per_phase
+    candidates = list(dict.fromkeys(([grid_traj.segments] if grid_traj is not None else []) + [own]))
+    for n in candidates:
+        s = replace(settings, nlp=replace(settings.nlp, segments_per_phase=n))
+        built = cache is not None and NlpProblem.from_request(request, s.nlp) in cache
+        if left > 0 and (built or left > 2 * NLP_BUILD_S_PER_SEGMENT * phases * n):
+            return s, ""
+    estimate = NLP_BUILD_S_PER_SEGMENT * phases * candidates[-1]
+    return None, f"{max(left, 0):.2f} s left, its solver build alone takes about {estimate:.1f} s"
 
 
 def _nlp_result(request: PlanRequest, document_request: PlanRequest, rate_hz: float, settings: PlannerSettings,

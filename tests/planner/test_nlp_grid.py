@@ -75,3 +75,25 @@ def test_ipopt_alone_is_within_a_few_percent_of_the_convex_plan(paper_plans):
     default, _, ipopt = paper_plans
     assert ipopt.ok and ipopt.plan["verification"]["passed"]
     assert ipopt.plan["duration"] <= default.plan["duration"] * 1.03
+
+
+def test_the_nlp_grid_is_the_convex_one_when_its_build_fits():
+    """The build of the NLP cannot be interrupted: the convex plan's grid when twice its
+    estimated build fits in the time left, else the NLP's own, else none (said why)."""
+    from types import SimpleNamespace
+
+    from planner.solvers.solve import NLP_BUILD_S_PER_SEGMENT, _nlp_grid
+
+    request = load_request(PAPER)
+    settings = PlannerSettings()
+    own = settings.nlp.segments_per_phase
+    grid = SimpleNamespace(segments=48)
+    build = lambda n: NLP_BUILD_S_PER_SEGMENT * 3 * n  # noqa: E731  three phases
+    chosen, _ = _nlp_grid(request, 3, settings, None, 2 * build(48) + 0.1, grid)
+    assert chosen is not None and chosen.nlp.segments_per_phase == 48
+    chosen, _ = _nlp_grid(request, 3, settings, None, 2 * build(own) + 0.1, grid)
+    assert chosen is not None and chosen.nlp.segments_per_phase == own
+    chosen, why = _nlp_grid(request, 3, settings, None, 2 * build(own) - 0.1, grid)
+    assert chosen is None and why == f"{2 * build(own) - 0.1:.2f} s left, its solver build alone takes about {build(own):.1f} s"
+    chosen, _ = _nlp_grid(request, 3, settings, None, 2 * build(own) + 0.1, None)
+    assert chosen is not None and chosen.nlp.segments_per_phase == own
