@@ -124,6 +124,7 @@ class _Rows:
         self.blocks: list[ConstraintBlock] = []
         self._disabled = disabled
         self._n = 0
+        self._functions: dict[tuple[int, bool, int], Any] = {}
 
     def add(self, name: str, exprs: list[Any], lo: Any, hi: Any) -> None:
         import casadi as ca
@@ -139,7 +140,27 @@ class _Rows:
     def add_c(self, con: C.Constraint, x: Any, xd: Any = None, params: Any = None, tag: str = "") -> None:
         if con.name.split("[")[0] in self._disabled:
             return
-        self.add(con.name + tag, con(x, xd, params), con.lower, con.upper)
+        n_params = -1 if params is None else int(params.numel())
+        self.add(con.name + tag, [self._function(con, xd is not None, n_params)(*[a for a in (x, xd, params) if a is not None])],
+                 con.lower, con.upper)
+
+    def _function(self, con: C.Constraint, with_xd: bool, n_params: int) -> Any:
+        """``con`` as one CasADi function of symbolic inputs, built once per constraint: each
+        checkpoint is then one call (inlined into the graph by CasADi) instead of the same
+        scalar expressions rebuilt operation by operation in Python (most of the NLP's build)."""
+        import casadi as ca
+
+        key = (id(con), with_xd, n_params)
+        fn = self._functions.get(key)
+        if fn is None:
+            x = ca.SX.sym("x", 6)
+            xd = ca.SX.sym("xd", 6) if with_xd else None
+            par = ca.SX.sym("par", n_params) if n_params >= 0 else None
+            inputs = [a for a in (x, xd, par) if a is not None]
+            fn = ca.Function("atugv_" + "".join(c if c.isalnum() else "_" for c in con.name), inputs, [ca.vertcat(*con(x, xd, par))])
+            self._functions[key] = (fn, con)  # con kept alive: its id stays its own
+            return fn
+        return fn[0]
 
 
 @dataclass(frozen=True)
