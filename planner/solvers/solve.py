@@ -367,8 +367,8 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     return fine, replace(again, trace=outcome.trace.merged(again.trace), message=f"{outcome.message}; refined to {n} segments per phase: {again.message}")
 
 
-NLP_BUILD_S_PER_SEGMENT = 0.05  # s per segment of the NLP (phases x segments per phase): its CasADi/IPOPT build,
-# which cannot be interrupted (the door's 30 segments about 1.5 s on an idle machine of this kind)
+NLP_BUILD_S_PER_SEGMENT = 0.08  # s per segment of the NLP (phases x segments per phase): its CasADi/IPOPT build,
+# which cannot be interrupted (measured on the door at load average 6-7: 30 segments 1.6 s, 48 3.1 s, 72 7.5 s, 144 11.0 s)
 
 
 def _nlp_grid(request: PlanRequest, phases: int, settings: PlannerSettings, cache: SolverCache | dict[Any, Any] | None,
