@@ -53,6 +53,22 @@ class WorkerPool:
                 return out
             time.sleep(0.01)  # a poll of the exit status, bounded by wait_s
 
+    def stop(self, grace_s: float = 2.0) -> None:
+        """Shut the pool down for good: queued solves cancelled, each worker given ``grace_s`` (s)
+        in all to exit by itself, then killed (an idle worker at nice 10 beside busy cores took
+        more than the 5 s a supervisor waits to exit by itself), then the executor joined."""
+        procs = dict(getattr(self.executor, "_processes", None) or {}) or dict(self.procs)
+        self.executor.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + grace_s
+        for proc in procs.values():
+            proc.join(max(0.0, deadline - time.monotonic()))
+        for proc in procs.values():
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1.0)
+        self.executor.shutdown(wait=True)
+        self.retire()
+
     def retire(self) -> None:
         """Stop the start-report reader of this pool (from a helper thread: a worker killed
         inside its own put could hold the queue's lock)."""

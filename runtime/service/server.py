@@ -207,8 +207,7 @@ class PlannerService:
         for t in timers:
             t.cancel()
         if pool is not None:
-            pool.executor.shutdown(wait=True, cancel_futures=True)
-            pool.retire()
+            pool.stop()
         if self._archive is not None:
             self._archive.close()
 

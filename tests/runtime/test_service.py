@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -480,3 +481,51 @@ def test_the_service_holds_the_abort_in_force_until_an_arm(svc):
     arm = Arm("0123456789abcdef", abort.t + 60.0)
     wait_until(lambda: (pair.client.put(keys.CONTROL_ARM, arm.to_bytes()) or True) and (got := latched()) is not None
                and got.abort is None, 10, "the arm clearing it")
+
+
+def test_serve_stops_at_once_even_when_a_worker_cannot_exit_by_itself(tmp_path):
+    """SIGTERM of ``atugv serve`` while its worker is stopped (SIGSTOP: a starved nice-10 worker
+    beside busy cores, in the extreme): the worker is given 2 s, then killed; serve exits 0 well
+    within a supervisor's 5 s and leaves no worker behind (seen in the demo: serve SIGKILLed after
+    5 s waiting for an idle worker at load 8)."""
+    import re
+
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "atugv_cli", "serve", "--workers", "1", "--archive", str(tmp_path / "a.sqlite"),
+         "--listen", f"tcp/127.0.0.1:{port}"],
+        cwd=ROOT, stderr=subprocess.PIPE, text=True,
+    )
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+            if "atugv serve: ready" in line:
+                ready.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    worker = None
+    try:
+        assert ready.wait(120), "".join(lines)
+        worker = int(re.search(r"pids \[(\d+)\]", next(x for x in lines if "atugv serve: ready" in x)).group(1))
+        os.kill(worker, signal.SIGSTOP)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0, "".join(lines)
+        assert time.monotonic() - t0 < 5.0 * 3  # 2 s of grace, the kill, the session's close; loaded-machine margin
+        reader.join(10)
+        assert "atugv serve: stopped" in "".join(lines)
+        with pytest.raises(ProcessLookupError):
+            os.kill(worker, 0)
+    finally:
+        if worker is not None:
+            try:
+                os.kill(worker, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
