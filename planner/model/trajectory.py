@@ -77,10 +77,7 @@ def evaluate(traj: Trajectory, vehicle: Vehicle, t: np.ndarray, start_q: np.ndar
     ii = np.array([index[l.cell] for l in vehicle.links], dtype=int)
     jj = np.array([index[l.neighbor] for l in vehicle.links], dtype=int)
     reach = np.array([l.reach(vehicle.cell_radius) for l in vehicle.links])
-    dp = pos[:, ii] - pos[:, jj]
-    dv = vel[:, ii] - vel[:, jj]
-    dist = np.linalg.norm(dp, axis=-1)
-    drate = (dp * dv).sum(-1) / np.maximum(dist, 1e-12)
+    dist, drate = link_distances(x, xd, ref[ii] - ref[jj])
     q = coordinates_series(Mat2(*x[:, :4].T), x[:, 4], x[:, 5], start=start_q)
     return Samples(
         t=np.asarray(t, float),
@@ -92,6 +89,20 @@ def evaluate(traj: Trajectory, vehicle: Vehicle, t: np.ndarray, start_q: np.ndar
         elbows=elbow_angles(dist, reach),
         elbow_rates=elbow_rates(dist, drate, reach),
     )
+
+
+def link_distances(x: np.ndarray, xd: np.ndarray, bars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, L) link lengths |p_i - p_j| (m) and their rates (m/s) from the channels ``x``, ``xd``
+    (T, 6) and the links' reference vectors ``bars`` = a_i - a_j (L, 2): p_i - p_j = Q (a_i - a_j)
+    (d cancels), so no (T, L, 2) gather of cell positions is made."""
+    bx, by = bars[:, 0], bars[:, 1]
+    px = x[:, 0:1] * bx + x[:, 1:2] * by
+    py = x[:, 2:3] * bx + x[:, 3:4] * by
+    vx = xd[:, 0:1] * bx + xd[:, 1:2] * by
+    vy = xd[:, 2:3] * bx + xd[:, 3:4] * by
+    dist = np.sqrt(px * px + py * py)
+    drate = (px * vx + py * vy) / np.maximum(dist, 1e-12)
+    return dist, drate
 
 
 def on_plan_grid(traj: Trajectory, vehicle: Vehicle, rate_hz: float, start_q: np.ndarray | None = None) -> tuple[Rescaled, Samples]:

@@ -238,8 +238,12 @@ def check_acceleration(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> Chec
 
 
 def _link_lengths(spec: CheckSpec, p: np.ndarray) -> np.ndarray:
-    x, y = p[..., 0], p[..., 1]
-    return np.hypot(x[:, spec.link_i] - x[:, spec.link_j], y[:, spec.link_i] - y[:, spec.link_j])
+    """(L, M) link lengths (m) of positions p (M, N, 2), links by rows. The cells' coordinates
+    are copied to (N, M) rows first: gathering whole rows is several times faster than
+    gathering strided columns of (M, N, 2)."""
+    x, y = np.ascontiguousarray(p[..., 0].T), np.ascontiguousarray(p[..., 1].T)
+    dx, dy = x[spec.link_i] - x[spec.link_j], y[spec.link_i] - y[spec.link_j]
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def _norm2(v: np.ndarray) -> np.ndarray:
@@ -253,7 +257,8 @@ def check_elbow_angle(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult
     name, unit = "elbow_angle", "deg"
     if not spec.link_names:
         return CheckResult(name, True, unit=unit, message="no links")
-    ratio = _link_lengths(spec, d.positions) / (2 * spec.link_reach)  # sin(theta / 2), > 1 overstretched
+    ratio = _link_lengths(spec, d.positions)
+    ratio *= (0.5 / np.asarray(spec.link_reach, dtype=float))[:, None]  # (L, M) sin(theta / 2), > 1 overstretched
     lo, hi = math.sin(spec.elbow_min / 2), math.sin(spec.elbow_max / 2)
     k_lo, k_hi = int(np.argmin(ratio)), int(np.argmax(ratio))
     r_lo, r_hi = ratio.flat[k_lo], ratio.flat[k_hi]
@@ -261,22 +266,23 @@ def check_elbow_angle(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult
         k, limit, ok = k_lo, spec.elbow_min, r_lo >= lo * (1 - tol.limit_rel)
     else:
         k, limit, ok = k_hi, spec.elbow_max, r_hi <= hi * (1 + tol.limit_rel)
-    m, j = np.unravel_index(k, ratio.shape)
-    worst = math.degrees(2 * math.asin(min(1.0, float(ratio[m, j]))))
+    j, m = np.unravel_index(k, ratio.shape)
+    worst = math.degrees(2 * math.asin(min(1.0, float(ratio[j, m]))))
     where = f"link {spec.link_names[j]}"
     msg = (f"elbow angles in [{math.degrees(2 * math.asin(min(1.0, r_lo))):.4f}, {math.degrees(2 * math.asin(min(1.0, r_hi))):.4f}] deg, "
            f"limits [{math.degrees(spec.elbow_min):.4f}, {math.degrees(spec.elbow_max):.4f}] deg; worst {where} at t = {d.times[m]:.3f} s")
     if r_hi > 1:
-        msg += f"; link {spec.link_names[np.unravel_index(k_hi, ratio.shape)[1]]} overstretched (d_ij > 2 (L + r))"
+        msg += f"; link {spec.link_names[np.unravel_index(k_hi, ratio.shape)[0]]} overstretched (d_ij > 2 (L + r))"
     return CheckResult(name, bool(ok), worst, math.degrees(limit), float(d.times[m]), where, msg, unit)
 
 
 def check_elbow_rate(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
     if not spec.link_names:
         return CheckResult("elbow_rate", True, limit=spec.elbow_rate_max, unit="rad/s", message="no links")
-    ratio = np.clip(_link_lengths(spec, s.positions) / (2 * spec.link_reach), 0.0, 1.0)
-    theta = 2 * np.arcsin(ratio)
-    rate = np.abs(np.diff(theta, axis=0)) / np.diff(s.t)[:, None]
+    ratio = _link_lengths(spec, s.positions)
+    ratio *= (0.5 / np.asarray(spec.link_reach, dtype=float))[:, None]
+    theta = 2 * np.arcsin(np.clip(ratio, 0.0, 1.0, out=ratio))  # (L, T)
+    rate = np.ascontiguousarray((np.abs(np.diff(theta, axis=1)) / np.diff(s.t)).T)
     labels = [f"link {n}" for n in spec.link_names]
     return _upper("elbow_rate", rate, spec.elbow_rate_max, tol, (s.t[:-1] + s.t[1:]) / 2, labels, "rad/s", "largest elbow rate")
 
