@@ -143,11 +143,35 @@ def big_plan(out_dir: Path, np) -> list[str]:
     t_read = time.perf_counter() - t0
     path.unlink()
     assert rep.passed and old.passed
+    import msgspec
+
+    from planner.documents.plan_file import paused_gc
+
+    arrays = [a for v in samples_arrays(doc) for a in v]
+    floats = sum(len(a) * (len(a[0]) if a and isinstance(a[0], (list, tuple)) else 1) for a in arrays)
+    with paused_gc():
+        t0 = time.perf_counter()
+        data = msgspec.json.encode(doc["samples"])
+        t_encode = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        msgspec.json.decode(data, type=msgspec.Raw)
+        t_scan = time.perf_counter() - t0
+    del data
     after = times.get("sampling", 0) + times.get("document", 0) + times.get("verify", 0) + times.get("lists", 0)
     return [f"124-cell scaled door ({n} samples, {size:.0f} MB of JSON): `Planner.plan` {total:.1f} s, of which after the solve "
             f"{after:.1f} s: sampling {times.get('sampling', 0):.2f} s, verification on arrays {times.get('verify', 0):.2f} s "
             f"(the same checks on the returned lists: {old_verify:.2f} s), lists for the returned dict {times.get('lists', 0):.2f} s. "
-            f"The file: written in {t_write:.1f} s, read + verified in {t_read:.1f} s."]
+            f"The file: written in {t_write:.1f} s, read + verified in {t_read:.1f} s.", "",
+            f"What JSON itself costs here ({floats / 1e6:.1f} M numbers in the samples, {size * 1e6 / max(floats, 1):.1f} bytes each): "
+            f"lists from the arrays {times.get('lists', 0):.2f} s (above) + encoding them {t_encode:.2f} s is "
+            f"{times.get('lists', 0) + t_encode:.1f} s before a byte is written; only scanning the bytes (msgspec, nothing "
+            f"decoded) {t_scan:.2f} s. The same numbers as raw float64: {floats * 8 / 1e6:.0f} MB."]
+
+
+def samples_arrays(doc) -> list[list]:
+    """The sample tables of a plan dict: its lists of rows."""
+    s = doc["samples"]
+    return [[s["t"], s["q"]], *([*s[k].values()] for k in ("cells", "cell_velocity", "cell_acceleration", "elbows", "elbow_rates"))]
 
 
 def make_plans(folder: Path, door: Path, n: int) -> None:
@@ -170,13 +194,22 @@ def make_requests(folder: Path, n: int) -> None:
         seed += 1
 
 
-def cli(args: list[str], report: Path) -> tuple[float, dict]:
-    t0 = time.perf_counter()
+def children_cpu() -> float:
+    """CPU seconds (user + system) of this process's waited-for children and theirs."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def cli(args: list[str], report: Path) -> tuple[float, float, dict]:
+    """(wall s, CPU s of the command and the processes it started, report)."""
+    c0, t0 = children_cpu(), time.perf_counter()
     proc = subprocess.run([ATUGV, *args, "--report", str(report)], cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 1) or not report.exists():
         raise RuntimeError(f"{args}: exit {proc.returncode}: {proc.stderr[-800:]}")
-    return wall, json.loads(report.read_text())
+    return wall, children_cpu() - c0, json.loads(report.read_text())
 
 
 def overhead_per_task(door: Path, n: int) -> tuple[float, float, float]:
@@ -247,19 +280,23 @@ def main() -> int:
     make_requests(tmp / "req", n_req)
     local_s, dask_s, start_s = overhead_per_task(door, min(n_plans, 200))
     rows = []
-    base = 1.0
+    base = base_cpu = 1.0
     with dask_cluster(free_port(), workers=2, log_dir=tmp) as address:
-        configs = [("in this process (`--jobs 1`)", ["--jobs", "1"]), ("LocalCluster, 2 workers (`--jobs 2`)", ["--jobs", "2"]),
-                   ("scheduler + 2 `dask worker` processes (`--scheduler`)", ["--scheduler", address])]
+        jobs2 = {"verify": "2 processes forked from this one (`--jobs 2`)", "plan": "LocalCluster, 2 workers (`--jobs 2`)"}
         for what, argv, n in (("verify", ["verify", str(tmp / "plans")], n_plans), ("plan", ["plan", str(tmp / "req")], n_req)):
+            configs = [("in this process (`--jobs 1`)", ["--jobs", "1"]), (jobs2[what], ["--jobs", "2"]),
+                       ("scheduler + 2 `dask worker` processes (`--scheduler`)", ["--scheduler", address])]
             for label, extra in configs:
                 out = ["-o", str(tmp / f"out_{len(rows)}")] if what == "plan" else []
-                wall, rep = cli([*argv, *out, *extra], tmp / f"rep_{len(rows)}.json")
+                wall, cpu, rep = cli([*argv, *out, *extra], tmp / f"rep_{len(rows)}.json")
                 s = rep["summary"]
                 ok = s["passed"] if what == "verify" else s["planned"] + s["skipped"]
                 if extra == ["--jobs", "1"]:
-                    base = wall
-                rows.append(f"| {what} {n} | {label} | {wall:.1f} | {n / wall:.1f} | x{base / wall:.2f} | {ok}/{n} |")
+                    base, base_cpu = wall, cpu
+                # CPU-based: the wall time two idle cores would need for this CPU, split evenly
+                by_cpu = "" if "--scheduler" in extra else f"x{base_cpu / (cpu / (1 if extra == ['--jobs', '1'] else 2)):.2f}"
+                rows.append(f"| {what} {n} | {label} | {wall:.1f} | {n / wall:.1f} | x{base / wall:.2f} | {cpu:.1f} | {by_cpu or '-'} "
+                            f"| {ok}/{n} | {load().split()[0]} |")
                 print(rows[-1], flush=True)
     size = door.stat().st_size
     planned = json.loads((tmp / "rep_3.json").read_text())["requests"]
@@ -267,7 +304,11 @@ def main() -> int:
     lines += ["", *estimate(MEASURED["verify_cpu_s"], plan_s, size, dask_s - local_s)]
     lines += ["", f"Batches through the command line (start-up included), {n_plans} door plans (hard links to one {size / 1e6:.2f} MB "
               f"file) and {n_req} generated requests (bench/scenario_family.py, default planner); {cpu_count()} CPUs.", "",
-              "| batch | where | wall s | per second | speed-up vs this process | ok |", "|---|---|---:|---:|---:|---:|", *rows, "",
+              "CPU s: the command's and its worker processes' (not those of `dask worker`s started beside it, hence no figure for "
+              "`--scheduler`); CPU-based speed-up: this process's CPU s over half the CPU s of two workers (what two idle cores "
+              "would give if the work split evenly); load: the 1-minute load average after the row.", "",
+              "| batch | where | wall s | per second | speed-up vs this process | CPU s | CPU-based speed-up | ok | load |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|", *rows, "",
               f"Dask per task (verification of the door plan, {min(n_plans, 200)} tasks, start-up excluded): {1e3 * local_s:.1f} ms in "
               f"this process, {1e3 * dask_s:.1f} ms on a one-worker LocalCluster: {1e3 * (dask_s - local_s):.1f} ms of overhead per "
               f"task (scheduling, the report's way back); the cluster started in {start_s:.1f} s. Bytes per task on the network "

@@ -22,7 +22,7 @@ def add_cluster_args(p: argparse.ArgumentParser, what: str) -> None:
     g.add_argument("--insecure", action="store_true", help="allow a tcp:// scheduler beyond loopback (plans cross the network in the clear)")
 
 
-def executor_for(args: argparse.Namespace, tasks: int, min_tasks: int, *, warm_up_here: bool = False,
+def executor_for(args: argparse.Namespace, tasks: int, min_tasks: int, *, short_tasks: bool = False,
                  settings: BatchSettings = BatchSettings()) -> Any:
     """The executor the options ask for (``planner.batch.executor.open_executor``)."""
     from planner.batch.address import tls_from_args
@@ -37,4 +37,4 @@ def executor_for(args: argparse.Namespace, tasks: int, min_tasks: int, *, warm_u
     if args.scheduler is not None and args.jobs is not None:
         raise BadInput("--jobs: sets the embedded cluster's workers; a --scheduler has its own")
     return open_executor(tasks, jobs=args.jobs, scheduler=args.scheduler, tls=tls, insecure=args.insecure,
-                         min_tasks=min_tasks, warm_up_here=warm_up_here, settings=settings)
+                         min_tasks=min_tasks, short_tasks=short_tasks, settings=settings)

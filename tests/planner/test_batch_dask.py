@@ -160,19 +160,3 @@ def test_batch_verify_over_tls_and_plain_tcp_refused(plan_folder, tmp_path, caps
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "cannot reach" in err, err
         assert not (tmp_path / "plain.json").exists()
-
-
-def test_the_embedded_cluster_takes_over_from_this_process_once_it_is_up():
-    from planner.batch.dask_executor import WarmingUp
-
-    with WarmingUp(2) as ex:
-        def items():
-            yield "first"  # run here: the cluster is still starting
-            assert ex._ready.wait(240)
-            yield from ("a", "b", "c", "d")
-
-        results = dict(ex.run(pid_of, items()))
-        assert ex.in_client >= 1
-    assert sorted(results) == [0, 1, 2, 3, 4]
-    assert results[0] == os.getpid()
-    assert {results[k] for k in (1, 2, 3, 4)} - {os.getpid()}, "the cluster ran none of the tasks"
