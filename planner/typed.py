@@ -65,6 +65,19 @@ def decode_json(payload: bytes | bytearray | memoryview | str, type_: type[T], w
         raise error(where, "not valid JSON: nested too deeply") from None
 
 
+def decode_msgpack(payload: bytes | bytearray | memoryview, type_: type[T], where: str, *,
+                   error: type[TypedInputError] = TypedInputError) -> T:
+    """MessagePack ``payload`` as ``type_``, with ``decode_json``'s errors."""
+    try:
+        return msgspec.msgpack.decode(payload, type=type_)
+    except msgspec.ValidationError as exc:
+        raise _error(str(exc), type_, where, error) from None
+    except msgspec.DecodeError as exc:
+        raise error(where, f"not valid MessagePack: {exc}") from None
+    except RecursionError:
+        raise error(where, "not valid MessagePack: nested too deeply") from None
+
+
 def _builtin(obj: Any) -> Any:
     """numpy scalars and arrays (what the numerical code hands over) as builtins."""
     tolist = getattr(obj, "tolist", None)
@@ -79,6 +92,14 @@ _ENCODER = msgspec.json.Encoder(enc_hook=_builtin)  # stateless: its only settin
 def encode_json(obj: Any) -> bytes:
     """Compact UTF-8 JSON of a struct (or builtins); numpy scalars and arrays as numbers and lists."""
     return _ENCODER.encode(obj)
+
+
+_MSGPACK_ENCODER = msgspec.msgpack.Encoder(enc_hook=_builtin)
+
+
+def encode_msgpack(obj: Any) -> bytes:
+    """MessagePack of a struct (or builtins); bytes as bin, numpy scalars and arrays as numbers and lists."""
+    return _MSGPACK_ENCODER.encode(obj)
 
 
 def json_schema(type_: Any) -> dict[str, Any]:
@@ -192,4 +213,4 @@ def _choices(node: Any) -> list[str]:
     return []
 
 
-__all__ = ["TypedInputError", "convert", "decode_json", "encode_json", "json_schema"]
+__all__ = ["TypedInputError", "convert", "decode_json", "decode_msgpack", "encode_json", "encode_msgpack", "json_schema"]

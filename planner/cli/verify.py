@@ -25,7 +25,7 @@ def register(subparsers: Any) -> None:
         description="Check plan files against their vehicle, limits, corridor, start and goal "
         "(or those of --request). Exit 0 all passed, 1 any failed or unreadable, 2 bad arguments.",
     )
-    p.add_argument("paths", nargs="+", metavar="PATH", help="plan files, directories (searched recursively for *.json) or globs")
+    p.add_argument("paths", nargs="+", metavar="PATH", help="plan files, directories (searched recursively for *.json and *.msgpack) or globs")
     p.add_argument("--request", metavar="SPEC", help="request file (TOML/JSON) or shipped scenario name; overrides the plans' embedded copies")
     p.add_argument("--report", metavar="REPORT.json", help="write the full JSON report here (atomically)")
     p.add_argument("--format", choices=("table", "json"), default="table", help="stdout format (default table)")
@@ -36,8 +36,13 @@ def register(subparsers: Any) -> None:
     p.set_defaults(handler=run)
 
 
+def _plan_files(folder: Path) -> list[Path]:
+    """The plan files under ``folder``: JSON and the binary sibling, sorted."""
+    return sorted(p for p in folder.rglob("*") if p.suffix in (".json", ".msgpack") and p.is_file())
+
+
 def expand_paths(args: Iterable[str], exclude: Iterable[str | Path] = ()) -> list[Path]:
-    """Files, directories (recursive ``*.json``) and globs, in order, without duplicates.
+    """Files, directories (recursive ``*.json`` and ``*.msgpack``, the binary sibling) and globs, in order, without duplicates.
     Files found in a directory or by a glob that are atugv documents other than plans (a
     report of this command: ``atugv.verify-batch/1``) and the paths in ``exclude`` (this run's
     ``--report``) are skipped, with a note on stderr; a file named as such is always checked.
@@ -51,14 +56,14 @@ def expand_paths(args: Iterable[str], exclude: Iterable[str | Path] = ()) -> lis
         path = Path(arg)
         named = False
         if path.is_dir():
-            found = sorted(p for p in path.rglob("*.json") if p.is_file())
+            found = _plan_files(path)
         elif path.is_file():
             found, named = [path], True
         elif _GLOB_CHARS & set(arg):
             found = []
             for match in sorted(glob.glob(arg, recursive=True)):
                 m = Path(match)
-                found += sorted(p for p in m.rglob("*.json") if p.is_file()) if m.is_dir() else [m]
+                found += _plan_files(m) if m.is_dir() else [m]
         else:
             raise BadInput(f"path '{arg}': no such file or directory")
         kept = skipped = 0
@@ -74,7 +79,7 @@ def expand_paths(args: Iterable[str], exclude: Iterable[str | Path] = ()) -> lis
                 seen.add(key)
                 out.append(p)
         if not kept:
-            raise BadInput(f"path '{arg}': no plan files (*.json) matched" + (f" ({skipped} skipped)" if skipped else ""))
+            raise BadInput(f"path '{arg}': no plan files (*.json, *.msgpack) matched" + (f" ({skipped} skipped)" if skipped else ""))
     return out
 
 

@@ -20,7 +20,7 @@ from msgspec import Meta
 
 from planner.errors import BadInput, one_line
 from planner.settings import BOUNDS
-from planner.typed import convert, decode_json, encode_json
+from planner.typed import convert, decode_json, decode_msgpack, encode_json
 
 CellId = Annotated[int, Meta(ge=1)]
 Positive = Annotated[float, Meta(gt=0)]
@@ -167,7 +167,7 @@ class PlanSamples(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                 where = f"{name}.{one_line(key)}"
                 if len(rows) != n:
                     raise ValueError(f"{where}: expected {n} samples (one per t), got {len(rows)}")
-                if rows and not np.all(np.isfinite(_rows(rows, width))):
+                if len(rows) and not np.all(np.isfinite(_rows(rows, width))):
                     raise ValueError(f"{where}: must be finite")
 
     def times(self) -> np.ndarray:
@@ -261,8 +261,62 @@ class PlanDocument(msgspec.Struct, omit_defaults=True, frozen=True, forbid_unkno
         return decode_json(payload, cls, where)
 
 
+class _BinarySamples(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """``PlanSamples`` in the binary sibling: every table little-endian float64 bytes, C order."""
+
+    rate_hz: Positive
+    t: bytes
+    q: bytes
+    cells: dict[str, bytes]
+    cell_velocity: dict[str, bytes]
+    cell_acceleration: dict[str, bytes]
+    elbows: dict[str, bytes]
+    elbow_rates: dict[str, bytes]
+
+
+# PlanDocument's fields, types and defaults, but the binary samples
+_BinaryPlan = msgspec.defstruct(
+    "_BinaryPlan",
+    [(f.name, _BinarySamples if f.name == "samples" else f.type) if f.required else
+     (f.name, f.type, f.default) for f in msgspec.structs.fields(PlanDocument)],
+    frozen=True, forbid_unknown_fields=True, omit_defaults=True)
+
+
+def is_binary_plan(data: bytes | bytearray | memoryview) -> bool:
+    """The bytes are the binary sibling (a MessagePack map); JSON starts with ``{`` or a space."""
+    return len(data) > 0 and (0x80 <= data[0] <= 0x8F or data[0] in (0xDE, 0xDF))
+
+
+def _floats(data: bytes, width: int, where: str) -> np.ndarray:
+    """(n,) or (n, width) read-only float64 view of ``data``."""
+    row = 8 * max(width, 1)
+    if len(data) % row:
+        raise BadInput(f"{where}: {len(data)} bytes, not a whole number of rows of {max(width, 1)} float64")
+    a = np.frombuffer(data, dtype="<f8")
+    return a.reshape(-1, width) if width else a
+
+
+def plan_from_binary(payload: bytes | bytearray | memoryview, where: str = "plan") -> PlanDocument:
+    """The binary sibling of ``atugv.plan/1`` (docs/formats.md) as the typed document, its
+    sample tables as float arrays (no list per row); the same checks as the JSON reader."""
+    raw: Any = decode_msgpack(payload, _BinaryPlan, where)
+    s = raw.samples
+    at = f"{where}.samples"
+    tables = {name: {k: _floats(v, width, f"{at}.{name}.{one_line(k)}") for k, v in getattr(s, name).items()}
+              for name, width in (("cells", 2), ("cell_velocity", 2), ("cell_acceleration", 2), ("elbows", 0), ("elbow_rates", 0))}
+    try:
+        samples = PlanSamples(rate_hz=s.rate_hz, t=_floats(s.t, 0, f"{at}.t"), q=_floats(s.q, 6, f"{at}.q"), **tables)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise BadInput(f"{at}.{one_line(str(exc))}") from None
+    fields = {f: getattr(raw, f) for f in raw.__struct_fields__ if f != "samples"}
+    try:
+        return PlanDocument(samples=samples, **fields)
+    except ValueError as exc:
+        raise BadInput(f"{where}.{one_line(str(exc))}") from None
+
+
 def read_plan(path: str | Path) -> PlanDocument:
-    """The plan in file ``path``; anything that is not a readable plan is a ``BadInput`` naming
+    """The plan in file ``path`` (JSON or its binary sibling); anything that is not a readable plan is a ``BadInput`` naming
     the file and the field."""
     path = Path(path)
     try:
@@ -272,10 +326,10 @@ def read_plan(path: str | Path) -> PlanDocument:
     except OSError as exc:
         raise BadInput(f"{path}: cannot read: {exc.strerror or exc}") from None
     try:
-        return PlanDocument.from_json(data)
+        return plan_from_binary(data) if is_binary_plan(data) else PlanDocument.from_json(data)
     except BadInput as exc:
         raise BadInput(f"{path}: {exc}") from None
 
 
-__all__ = ["PlanCell", "PlanDocument", "PlanLimits", "PlanPhase", "PlanPose", "PlanRegion", "PlanSamples", "PlanVehicle",
+__all__ = ["PlanCell", "PlanDocument", "is_binary_plan", "plan_from_binary", "PlanLimits", "PlanPhase", "PlanPose", "PlanRegion", "PlanSamples", "PlanVehicle",
            "read_plan"]

@@ -7,16 +7,18 @@ import gc
 import hashlib
 import json
 from contextlib import contextmanager
+from itertools import chain
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+import msgspec
 import numpy as np
 
 from planner.atomic import write_bytes_atomic
 from planner.documents.plan_document import SCHEMA, PlanDocument, PlanStatus
 from planner.model.trajectory import Samples
 from planner.request.parse import PlanRequest, start_velocity_table
-from planner.typed import encode_json
+from planner.typed import encode_json, encode_msgpack
 
 
 def samples_to_dict(samples: Samples, request: PlanRequest, rate_hz: float, *, arrays: bool = False) -> dict[str, Any]:
@@ -127,9 +129,43 @@ def plan_bytes(doc: PlanDocument | Mapping[str, Any]) -> bytes:
     return encode_json(doc)
 
 
+BINARY_SUFFIX = ".msgpack"
+_OPTIONAL = ("verification", "map", "start_velocity")  # PlanDocument's fields that default to None
+_WIDTHS = (("cells", 2), ("cell_velocity", 2), ("cell_acceleration", 2), ("elbows", 0), ("elbow_rates", 0))
+
+
+def _f8(x: Any, width: int) -> bytes:
+    """Little-endian float64 bytes (C order) of an array or of a list of numbers / rows."""
+    if not isinstance(x, np.ndarray):
+        x = np.fromiter(chain.from_iterable(x), dtype=float, count=len(x) * width) if width and len(x) else np.asarray(x, dtype=float)
+    return np.ascontiguousarray(x, dtype="<f8").tobytes()
+
+
+def plan_binary_bytes(doc: PlanDocument | Mapping[str, Any]) -> bytes:
+    """The binary sibling of the plan (docs/formats.md): the same document as MessagePack, its
+    sample tables as float64 bytes (8 bytes a number where JSON takes ~21; no float is printed
+    or parsed). Read back by ``read_plan`` and ``atugv verify``."""
+    if isinstance(doc, PlanDocument):  # as the JSON encoder writes it: optional tables left out when absent
+        table = {k: v for k, v in msgspec.structs.asdict(doc).items() if not (v is None and k in _OPTIONAL)}
+    else:
+        table = dict(doc)
+    s = doc.samples if isinstance(doc, PlanDocument) else None
+
+    def get(name: str) -> Any:
+        return getattr(s, name) if s is not None else doc["samples"][name]
+
+    samples: dict[str, Any] = {"rate_hz": float(get("rate_hz")), "t": _f8(get("t"), 0), "q": _f8(get("q"), 6)}
+    for name, width in _WIDTHS:
+        samples[name] = {k: _f8(v, width) for k, v in get(name).items()}
+    table["samples"] = samples
+    return encode_msgpack(table)
+
+
 def write_plan(path: str | Path, doc: PlanDocument | Mapping[str, Any]) -> Path:
-    """Write a plan atomically (temporary file, then rename)."""
-    return write_bytes_atomic(path, plan_bytes(doc))
+    """Write a plan atomically (temporary file, then rename): JSON, or the binary sibling when
+    ``path`` ends in ``.msgpack``."""
+    binary = Path(path).suffix == BINARY_SUFFIX
+    return write_bytes_atomic(path, plan_binary_bytes(doc) if binary else plan_bytes(doc))
 
 
-__all__ = ["SCHEMA", "PlanStatus", "build_plan", "plan_bytes", "plan_id", "samples_as_lists", "samples_to_dict", "write_plan"]
+__all__ = ["BINARY_SUFFIX", "SCHEMA", "PlanStatus", "build_plan", "plan_binary_bytes", "plan_bytes", "plan_id", "samples_as_lists", "samples_to_dict", "write_plan"]

@@ -52,7 +52,26 @@ class _Plan(msgspec.Struct):
     start_velocity: Any = _UNSET
 
 
+class _BinarySamples(msgspec.Struct):
+    """The binary sibling's samples: float64 bytes (little-endian, C order) per table."""
+
+    rate_hz: float
+    t: bytes
+    q: bytes
+    cells: dict[str, bytes]
+    cell_velocity: dict[str, bytes] | msgspec.UnsetType = _UNSET
+    cell_acceleration: dict[str, bytes] | msgspec.UnsetType = _UNSET
+    elbows: dict[str, bytes] | msgspec.UnsetType = _UNSET
+    elbow_rates: dict[str, bytes] | msgspec.UnsetType = _UNSET
+
+
+class _BinaryPlan(_Plan):
+    samples: _BinarySamples  # type: ignore[assignment]
+
+
 _DECODER = msgspec.json.Decoder(_Plan)
+_BINARY_DECODER = msgspec.msgpack.Decoder(_BinaryPlan)
+_WIDTHS = {"cells": 2, "cell_velocity": 2, "cell_acceleration": 2, "elbows": 0, "elbow_rates": 0}
 _PLAN_KEYS = tuple(f for f in _Plan.__struct_fields__ if f != "samples")
 
 
@@ -88,9 +107,45 @@ def _fast(data: bytes) -> dict[str, Any] | None:
     return doc
 
 
+def _floats(data: bytes, width: int) -> np.ndarray | None:
+    if len(data) % (8 * max(width, 1)):
+        return None
+    a = np.frombuffer(data, dtype="<f8")
+    return a.reshape(-1, width) if width else a
+
+
+def _binary(data: bytes) -> Any:
+    """The binary sibling (MessagePack, float64 tables) as the document the checks take; a
+    table of the wrong byte length stays bytes (the ``shapes`` check names it)."""
+    try:
+        plan = _BINARY_DECODER.decode(data)
+    except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
+        try:
+            return msgspec.msgpack.decode(data)  # any MessagePack value: the checks say what is wrong
+        except (msgspec.DecodeError, RecursionError) as exc:
+            raise NotJson(f"not JSON, nor a binary plan: {exc}") from None
+    s = plan.samples
+
+    def arr(b: bytes, width: int) -> Any:
+        a = _floats(b, width)
+        return b if a is None else a
+
+    samples: dict[str, Any] = {"rate_hz": s.rate_hz, "t": arr(s.t, 0), "q": arr(s.q, 6)}
+    for key, width in _WIDTHS.items():
+        table = getattr(s, key)
+        if table is not _UNSET:
+            samples[key] = {k: arr(v, width) for k, v in table.items()}
+    doc = {k: v for k in _PLAN_KEYS if (v := getattr(plan, k)) is not _UNSET}
+    doc["samples"] = samples
+    return doc
+
+
 def load_plan_bytes(data: bytes) -> Any:
-    """The JSON document in ``data`` for ``verify_document``: the fast shape when it fits,
-    else ``json.loads`` of it (any JSON value). ``NotJson`` when it is not JSON."""
+    """The document in ``data`` for ``verify_document``: JSON in the fast shape when it fits,
+    else ``json.loads`` of it (any JSON value); the binary sibling (a MessagePack map, first
+    byte 0x80-0x8f, 0xde or 0xdf) read by ``_binary``. ``NotJson`` when it is neither."""
+    if data[:1] and (0x80 <= data[0] <= 0x8F or data[0] in (0xDE, 0xDF)):
+        return _binary(data)
     doc = _fast(data)
     if doc is not None:
         return doc
