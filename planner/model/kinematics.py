@@ -122,23 +122,40 @@ def coordinates_series(m: Mat2, d1: np.ndarray, d2: np.ndarray, start: np.ndarra
         sr += 2 * np.pi * np.round((start[2] - sr[0]) / (2 * np.pi))
     prev_sd = start[3] if start is not None else sd[0]
     prev_swapped = bool(start is not None and start[0] < start[1])
-    for k in range(len(sd)):
-        if abs(lam1[k] - lam2[k]) <= 1e-9:
-            sd[k] = prev_sd
-            if prev_swapped:
-                lam1[k], lam2[k] = lam2[k], lam1[k]
-            continue
-        # two candidates for the same U: (l1, l2, sd) and (l2, l1, sd + pi/2), each mod pi
-        cands = []
-        for swapped, base in ((False, sd[k]), (True, sd[k] + np.pi / 2)):
-            val = base + np.pi * np.round((prev_sd - base) / np.pi)
-            cands.append((abs(val - prev_sd), swapped, val))
-        _, swapped, val = min(cands)
-        sd[k] = val
-        if swapped:
-            lam1[k], lam2[k] = lam2[k], lam1[k]
-        prev_sd, prev_swapped = val, swapped
+    sd, swapped = _follow_branches(lam1, lam2, sd, float(prev_sd), prev_swapped)
+    lam1, lam2 = np.where(swapped, lam2, lam1), np.where(swapped, lam1, lam2)
     return np.stack([lam1, lam2, sr, sd, np.asarray(d1, float), np.asarray(d2, float)], axis=-1)
+
+
+def _follow_branches(lam1: np.ndarray, lam2: np.ndarray, sd: np.ndarray, prev_sd: float,
+                     prev_swapped: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma_d, swapped) per sample: each sample's sigma_d moved by whole quarter turns to the
+    value closest to the previous one (an odd number of quarter turns swaps lambda1 and
+    lambda2); where lambda1 = lambda2 the previous value and branch are held. Vectorized: the
+    quarter turns are a cumulative sum of rounded steps, the values computed as
+    ``base + pi * round((prev - base) / pi)`` with base = sigma_d or sigma_d + pi/2."""
+    n = len(sd)
+    keep = np.abs(lam1 - lam2) > 1e-9
+    ks = np.flatnonzero(keep)
+    out_sd = np.empty(n)
+    out_sw = np.empty(n, dtype=bool)
+    if len(ks):
+        s = sd[ks]
+        half = np.pi / 2
+        turns = np.empty(len(ks))
+        turns[0] = np.round((prev_sd - s[0]) / half)
+        turns[1:] = np.round((s[:-1] - s[1:]) / half)
+        quarters = np.cumsum(turns)  # whole numbers, exact in float
+        odd = np.mod(quarters, 2) == 1
+        m = (quarters - odd) / 2
+        out_sd[ks] = np.where(odd, (s + np.pi / 2) + np.pi * m, s + np.pi * m)
+        out_sw[ks] = odd
+    # degenerate samples: the last chosen value and branch before them (or the start's)
+    last = np.maximum.accumulate(np.where(keep, np.arange(n), -1))
+    held = ~keep
+    out_sd[held] = np.where(last[held] >= 0, out_sd[np.maximum(last[held], 0)], prev_sd)
+    out_sw[held] = np.where(last[held] >= 0, out_sw[np.maximum(last[held], 0)], prev_swapped)
+    return out_sd, out_sw
 
 
 def cell_positions(m: Mat2, d1: Any, d2: Any, reference: np.ndarray) -> np.ndarray:
