@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from conftest import free_port
-from dask_support import dask_cluster, die_on, pid_of, worker_pids
+from dask_support import dask_cluster, die_on, worker_pids
 
 import atugv_cli
 from planner.documents.plan_file import write_plan
