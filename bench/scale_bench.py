@@ -67,6 +67,7 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
     table = json.loads(door.read_bytes())
     size = door.stat().st_size / 1e6
     out_dir = Path(tempfile.mkdtemp(prefix="atugv-io-"))
+    binary = write_plan(out_dir / "door.msgpack", table)
     rows = []
     for label, fn, n in [
         ("read + verify (`verify_file`)", lambda: verify_file(door), 40),
@@ -74,12 +75,16 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
         ("read (`read_plan`, the typed document)", lambda: read_plan(door), 40),
         ("write (`write_plan`: msgspec, temporary file, fsync, rename)", lambda: write_plan(out_dir / "w.json", table), 40),
         ("write, previous path (`json.dumps`, same atomic write)", lambda: write_json_atomic(out_dir / "o.json", table), 15),
+        ("binary sibling: read + verify (`verify_file` of the `.msgpack`)", lambda: verify_file(binary), 40),
+        ("binary sibling: read (`read_plan`)", lambda: read_plan(binary), 40),
+        ("binary sibling: write (`write_plan` to `.msgpack`)", lambda: write_plan(out_dir / "w.msgpack", table), 40),
     ]:
         wall = median_rate(fn, n, runs)
         cpu = median_rate(fn, n, runs, time.process_time)
         MEASURED.setdefault("verify_cpu_s", 1.0 / cpu)
         rows.append(f"| {label} | {wall:.0f} | {cpu:.0f} |")
-    lines = [f"Door plan: {size:.2f} MB of JSON, {len(table['samples']['t'])} samples, 7 cells; median of {runs} runs.", "",
+    lines = [f"Door plan: {size:.2f} MB of JSON ({binary.stat().st_size / 1e6:.2f} MB as the binary sibling), {len(table['samples']['t'])} "
+             f"samples, 7 cells; median of {runs} runs.", "",
              "| plan I/O | per second (wall) | per second of one core's CPU time |", "|---|---:|---:|", *rows]
     if full:
         lines += ["", *big_plan(out_dir, np)]
@@ -96,6 +101,7 @@ def big_plan(out_dir: Path, np) -> list[str]:
 
     import planner.solvers.solve as solve
     from planner.api import Planner
+    from planner.documents.plan_document import read_plan
     from planner.documents.plan_file import samples_as_lists, write_plan
     from planner.model.vehicle import subdivided_vehicle
     from planner.request.parse import request_from_table
@@ -113,9 +119,16 @@ def big_plan(out_dir: Path, np) -> list[str]:
         return wrap
 
     request = request_from_table(scaled_door(subdivided_vehicle(5)))
-    orig = (solve.evaluate, solve.build_plan)
-    solve.evaluate = timed("sampling", solve.evaluate)
-    solve.build_plan = timed("document", solve.build_plan)
+    orig = (solve.on_plan_grid, solve.build_plan)
+    built: list[dict] = []
+
+    def keep(*a, **k):
+        out = orig[1](*a, **k)
+        built.append({**out, "samples": dict(out["samples"])})  # its arrays, before they become lists
+        return out
+
+    solve.on_plan_grid = timed("sampling", solve.on_plan_grid)
+    solve.build_plan = timed("document", keep)
     solve.samples_as_lists = timed("lists", solve.samples_as_lists)
     import planner.verification as pv
 
@@ -124,11 +137,12 @@ def big_plan(out_dir: Path, np) -> list[str]:
     t0 = time.perf_counter()
     result = Planner().plan(request, time_limit_s=120.0)
     total = time.perf_counter() - t0
-    solve.evaluate, solve.build_plan = orig[0], orig[1]
+    solve.on_plan_grid, solve.build_plan = orig[0], orig[1]
     solve.samples_as_lists = samples_as_lists
     pv.verify_document = pv_orig
     doc = result.plan
     assert doc is not None, result.message
+    arrays_doc = {**next(b for b in built if b["id"] == doc["id"]), "verification": doc.get("verification"), "status": doc["status"], "message": doc["message"]}
     n = len(doc["samples"]["t"])
     t0 = time.perf_counter()
     old = verify_document(doc)  # the previous path: the checks on the document's lists
@@ -142,6 +156,22 @@ def big_plan(out_dir: Path, np) -> list[str]:
     rep = verify_file(path)
     t_read = time.perf_counter() - t0
     path.unlink()
+    bpath = out_dir / "big.msgpack"
+    t0 = time.perf_counter()
+    write_plan(bpath, arrays_doc)  # as the planner has it before the lists: the binary writer takes the arrays
+    t_bwrite = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    write_plan(bpath, doc)  # from the returned dict's lists
+    t_bwrite_lists = time.perf_counter() - t0
+    bsize = bpath.stat().st_size / 1e6
+    t0 = time.perf_counter()
+    brep = verify_file(bpath)
+    t_bread = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    read_plan(bpath)
+    t_bplan = time.perf_counter() - t0
+    bpath.unlink()
+    assert brep.passed
     assert rep.passed and old.passed
     import msgspec
 
@@ -165,7 +195,11 @@ def big_plan(out_dir: Path, np) -> list[str]:
             f"What JSON itself costs here ({floats / 1e6:.1f} M numbers in the samples, {size * 1e6 / max(floats, 1):.1f} bytes each): "
             f"lists from the arrays {times.get('lists', 0):.2f} s (above) + encoding them {t_encode:.2f} s is "
             f"{times.get('lists', 0) + t_encode:.1f} s before a byte is written; only scanning the bytes (msgspec, nothing "
-            f"decoded) {t_scan:.2f} s. The same numbers as raw float64: {floats * 8 / 1e6:.0f} MB."]
+            f"decoded) {t_scan:.2f} s. The same numbers as raw float64: {floats * 8 / 1e6:.0f} MB.", "",
+            f"The binary sibling (`.msgpack`, {bsize:.0f} MB): written in {t_bwrite:.2f} s from the planner's arrays "
+            f"({t_bwrite_lists:.2f} s from the returned dict's lists), read + verified in {t_bread:.2f} s "
+            f"(write + read/verify {t_bwrite + t_bread:.2f} s against JSON's {t_write + t_read:.1f} s); `read_plan` of it "
+            f"(the typed document, arrays inside) {t_bplan:.2f} s."]
 
 
 def samples_arrays(doc) -> list[list]:
