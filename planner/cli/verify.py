@@ -230,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with executor_for(args, len(paths), BatchSettings().verify_min_tasks, short_tasks=True) as executor:
         done = list(_progress(_reports(paths, spec, executor), len(paths), sys.stderr))
-    run_info = {"where": executor.where, "in_this_process": getattr(executor, "in_client", None), "wall_s": round(time.perf_counter() - t0, 3)}
+    run_info = {"where": executor.where, "wall_s": round(time.perf_counter() - t0, 3)}
     order = {str(p): k for k, p in enumerate(paths)}
     reports = sorted(done, key=lambda r: order.get(str(r.path), len(order)))  # as given, whatever finished first
     summary = summarize(reports)
