@@ -54,6 +54,7 @@ def median_rate(fn, n: int, runs: int, clock=time.perf_counter) -> float:
 
 
 MEASURED: dict[str, float] = {}
+BASELINE: Path | None = None  # --baseline: another checkout whose post-solve code is timed beside this one
 
 
 def io_section(door: Path, full: bool, runs: int) -> list[str]:
@@ -82,12 +83,16 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
         wall = median_rate(fn, n, runs)
         cpu = median_rate(fn, n, runs, time.process_time)
         MEASURED.setdefault("verify_cpu_s", 1.0 / cpu)
+        MEASURED.setdefault(f"rate {label}", wall)
+        MEASURED.setdefault(f"cpu rate {label}", cpu)
         rows.append(f"| {label} | {wall:.0f} | {cpu:.0f} |")
     lines = [f"Door plan: {size:.2f} MB of JSON ({binary.stat().st_size / 1e6:.2f} MB as the binary sibling), {len(table['samples']['t'])} "
              f"samples, 7 cells; median of {runs} runs.", "",
              "| plan I/O | per second (wall) | per second of one core's CPU time |", "|---|---:|---:|", *rows]
     if full:
         lines += ["", *big_plan(out_dir, np)]
+        if BASELINE is not None:
+            lines += ["", *baseline_rounds(out_dir, BASELINE, 3)]
     import shutil
 
     shutil.rmtree(out_dir, ignore_errors=True)
@@ -119,6 +124,14 @@ def big_plan(out_dir: Path, np) -> list[str]:
         return wrap
 
     request = request_from_table(scaled_door(subdivided_vehicle(5)))
+    orig_document = solve._document
+    captured: list[tuple] = []
+
+    def capture(*a, **k):
+        captured.append((a, k))
+        return orig_document(*a, **k)
+
+    solve._document = capture
     orig = (solve.on_plan_grid, solve.build_plan)
     built: list[dict] = []
 
@@ -138,6 +151,11 @@ def big_plan(out_dir: Path, np) -> list[str]:
     result = Planner().plan(request, time_limit_s=120.0)
     total = time.perf_counter() - t0
     solve.on_plan_grid, solve.build_plan = orig[0], orig[1]
+    solve._document = orig_document
+    import pickle
+
+    with open(out_dir / "capture.pickle", "wb") as fh:
+        pickle.dump(captured[-1], fh)
     solve.samples_as_lists = samples_as_lists
     pv.verify_document = pv_orig
     doc = result.plan
@@ -172,6 +190,7 @@ def big_plan(out_dir: Path, np) -> list[str]:
     t_bplan = time.perf_counter() - t0
     bpath.unlink()
     assert brep.passed
+    MEASURED.update(big_json=t_write + t_read, big_binary=t_bwrite + t_bread, big_verify=times.get("verify", 0))
     assert rep.passed and old.passed
     import msgspec
 
@@ -206,6 +225,48 @@ def samples_arrays(doc) -> list[list]:
     """The sample tables of a plan dict: its lists of rows."""
     s = doc["samples"]
     return [[s["t"], s["q"]], *([*s[k].values()] for k in ("cells", "cell_velocity", "cell_acceleration", "elbows", "elbow_rates"))]
+
+
+def baseline_rounds(out_dir: Path, baseline: Path, rounds: int) -> list[str]:
+    """The work after the solve with ``baseline``'s code and this one's, taking turns, on the
+    trajectory ``big_plan`` captured: medians of ``rounds`` each."""
+    runs: dict[str, list[dict]] = {"baseline": [], "this": []}
+    for _ in range(rounds):
+        for name, root in (("baseline", baseline), ("this", ROOT)):
+            proc = subprocess.run([sys.executable, str(ROOT / "bench" / "post_solve_worker.py"), str(root), str(out_dir / "capture.pickle")],
+                                  capture_output=True, text=True, check=True)
+            runs[name].append(json.loads(proc.stdout.splitlines()[-1]))
+    med = {n: {k: statistics.median(r[k] for r in rs) for k in ("sampling", "verify", "lists")} for n, rs in runs.items()}
+    ok = all(r["passed"] for rs in runs.values() for r in rs)
+    rows = [f"| {k} | {med['baseline'][k]:.2f} | {med['this'][k]:.2f} | x{med['baseline'][k] / med['this'][k]:.2f} |"
+            for k in ("sampling", "verify", "lists")]
+    commit = subprocess.run(["git", "-C", str(baseline), "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return [f"After the solve, the 124-cell door's trajectory (captured above) with the code of `{commit}` ({baseline}) and this "
+            f"code, taking turns, {rounds} rounds each, fresh processes (median s; every verification {'passed' if ok else 'NOT all passed'}):",
+            "", "| work | baseline s | this s | speed-up |", "|---|---:|---:|---:|", *rows]
+
+
+def targets() -> list[str]:
+    """Issue 24's targets against this run's numbers, met or not, said plainly."""
+    m = MEASURED
+    rv = m.get("cpu rate read + verify (`verify_file`)", 0.0)
+    w = m.get("rate write (`write_plan`: msgspec, temporary file, fsync, rename)", 0.0)
+    out = ["Targets (issue 24) against this run:", "",
+           f"* door plan read + verified >= 50 per second per core: {rv:.0f} per second of one core's CPU time "
+           f"({'met' if rv >= 50 else 'not met'});",
+           f"* door plan written >= 50 per second: {w:.0f} ({'met' if w >= 50 else 'not met'});"]
+    if "big_json" in m:
+        out.append(f"* 124-cell door written + read/verified <= 2 s: {m['big_json']:.1f} s as JSON, {m['big_binary']:.1f} s as the "
+                   f"binary sibling ({'met' if min(m['big_json'], m['big_binary']) <= 2 else 'not met'}; of the binary's, "
+                   f"verification alone is ~{m['big_verify']:.1f} s);")
+    for what in ("verify", "plan"):
+        if f"{what} jobs2 wall" in m:
+            wall, cpu, ld = m[f"{what} jobs2 wall"], m[f"{what} jobs2 cpu"], m[f"{what} jobs2 load"]
+            out.append(f"* `{what}` with `--jobs 2` >= 1.6x `--jobs 1`: x{wall:.2f} by wall time "
+                       f"({'met' if wall >= 1.6 else 'not met'}) at a load average of {ld:.1f} on 2 CPUs; by CPU time x{cpu:.2f} "
+                       f"(the speed-up two idle cores would give; not measured as such)"
+                       + (";" if what == "verify" else "."))
+    return out
 
 
 def make_plans(folder: Path, door: Path, n: int) -> None:
@@ -293,7 +354,10 @@ def main() -> int:
     ap.add_argument("--requests", type=int, default=None, help="requests planned per configuration (default 100; quick 10)")
     ap.add_argument("--runs", type=int, default=3, help="runs of the I/O timings (median)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md alone")
+    ap.add_argument("--baseline", type=Path, help="a checkout (e.g. /work/main) whose sampling, verification and lists are timed beside these")
     args = ap.parse_args()
+    global BASELINE
+    BASELINE = args.baseline
     n_plans = args.plans or (100 if args.quick else 1000)
     n_req = args.requests or (10 if args.quick else 100)
     t_start, load_start = time.time(), load()
@@ -327,6 +391,10 @@ def main() -> int:
                 ok = s["passed"] if what == "verify" else s["planned"] + s["skipped"]
                 if extra == ["--jobs", "1"]:
                     base, base_cpu = wall, cpu
+                elif extra == ["--jobs", "2"]:
+                    MEASURED[f"{what} jobs2 wall"] = base / wall
+                    MEASURED[f"{what} jobs2 cpu"] = 2 * base_cpu / cpu
+                    MEASURED[f"{what} jobs2 load"] = os.getloadavg()[0]
                 # CPU-based: the wall time two idle cores would need for this CPU, split evenly
                 by_cpu = "" if "--scheduler" in extra else f"x{base_cpu / (cpu / (1 if extra == ['--jobs', '1'] else 2)):.2f}"
                 rows.append(f"| {what} {n} | {label} | {wall:.1f} | {n / wall:.1f} | x{base / wall:.2f} | {cpu:.1f} | {by_cpu or '-'} "
@@ -336,6 +404,7 @@ def main() -> int:
     planned = json.loads((tmp / "rep_3.json").read_text())["requests"]
     plan_s = statistics.median([r["worker_s"] for r in planned if r["status"] == "planned"] or [0.5])
     lines += ["", *estimate(MEASURED["verify_cpu_s"], plan_s, size, dask_s - local_s)]
+    lines += ["", *targets()]
     lines += ["", f"Batches through the command line (start-up included), {n_plans} door plans (hard links to one {size / 1e6:.2f} MB "
               f"file) and {n_req} generated requests (bench/scenario_family.py, default planner); {cpu_count()} CPUs.", "",
               "CPU s: the command's and its worker processes' (not those of `dask worker`s started beside it, hence no figure for "
