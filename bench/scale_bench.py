@@ -257,8 +257,8 @@ def targets() -> list[str]:
            f"* door plan written >= 50 per second: {w:.0f} ({'met' if w >= 50 else 'not met'});"]
     if "big_json" in m:
         out.append(f"* 124-cell door written + read/verified <= 2 s: {m['big_json']:.1f} s as JSON, {m['big_binary']:.1f} s as the "
-                   f"binary sibling ({'met' if min(m['big_json'], m['big_binary']) <= 2 else 'not met'}; of the binary's, "
-                   f"verification alone is ~{m['big_verify']:.1f} s);")
+                   f"binary sibling ({'met' if min(m['big_json'], m['big_binary']) <= 2 else 'not met'}; the verification alone, "
+                   f"on the planner's arrays, took {m['big_verify']:.1f} s);")
     for what in ("verify", "plan"):
         if f"{what} jobs2 wall" in m:
             wall, cpu, ld = m[f"{what} jobs2 wall"], m[f"{what} jobs2 cpu"], m[f"{what} jobs2 load"]
