@@ -147,12 +147,13 @@ def plan_binary_bytes(doc: PlanDocument | Mapping[str, Any]) -> bytes:
     or parsed). Read back by ``read_plan`` and ``atugv verify``."""
     if isinstance(doc, PlanDocument):  # as the JSON encoder writes it: optional tables left out when absent
         table = {k: v for k, v in msgspec.structs.asdict(doc).items() if not (v is None and k in _OPTIONAL)}
+        source: Mapping[str, Any] = {name: getattr(doc.samples, name) for name in doc.samples.__struct_fields__}
     else:
         table = dict(doc)
-    s = doc.samples if isinstance(doc, PlanDocument) else None
+        source = doc["samples"]
 
     def get(name: str) -> Any:
-        return getattr(s, name) if s is not None else doc["samples"][name]
+        return source[name]
 
     samples: dict[str, Any] = {"rate_hz": float(get("rate_hz")), "t": _f8(get("t"), 0), "q": _f8(get("q"), 6)}
     for name, width in _WIDTHS:
