@@ -7,8 +7,9 @@ than ``--jobs 1``. Forked workers start with everything this process has importe
 milliseconds. Only for tasks that hold no lock, thread or session across the fork: the
 verifier's (numpy with BLAS pinned to one thread, msgspec, shapely); never in a process that
 has opened a Zenoh session or started threads (the pool forks all its workers before its
-own manager thread starts). A worker that dies fails the tasks not yet finished
-(``KILLED_WORKER``), never the batch.
+own manager thread starts). A worker that dies costs its unfinished tasks a re-run, one at a
+time, on a pool forked anew; a task that kills its worker ``allowed_failures`` + 1 times alone
+is reported as ``KILLED_WORKER``, never the batch.
 """
 
 from __future__ import annotations
@@ -23,7 +24,11 @@ from planner.settings import BatchSettings
 
 
 class ForkPool:
-    """``workers`` forked processes; ``in_flight_per_worker`` tasks handed out ahead per worker."""
+    """``workers`` forked processes; ``in_flight_per_worker`` tasks handed out ahead per worker.
+    When a worker dies the pool is forked anew and the tasks it had not finished run again, as
+    Dask reschedules them: one at a time, so that a death is charged to the task that caused it;
+    a task that killed its worker ``allowed_failures`` + 1 times alone is given up
+    (``KILLED_WORKER``), the others go on."""
 
     shares_files = True
 
@@ -31,44 +36,72 @@ class ForkPool:
         self.workers = workers
         self.where = f"{workers} forked worker processes"
         self._limit = max(1, workers * settings.in_flight_per_worker)
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"))
+        self._allowed = settings.allowed_failures
+        self.restarts = 0  # pools forked anew after a worker died
+        self._pool = self._fork()
+
+    def _fork(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("fork"))
 
     def run(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
         """``(index, result or TaskError)`` of ``fn`` over ``items``, in completion order."""
         source = enumerate(items)
-        pending: dict[Future[Any], int] = {}
-        broken = ""
+        suspects: list[tuple[int, Any]] = []  # unfinished at a worker's death: run again, alone
+        deaths: dict[int, int] = {}  # index -> deaths of its worker while it ran alone
+        pending: dict[Future[Any], tuple[int, Any]] = {}
 
         def feed() -> None:
-            while not broken and len(pending) < self._limit:
+            if suspects:  # one at a time, nothing beside it
+                if not pending:
+                    k, item = suspects.pop(0)
+                    pending[self._pool.submit(fn, item)] = (k, item)
+                return
+            while len(pending) < self._limit:
                 try:
                     k, item = next(source)
                 except StopIteration:
                     return
-                pending[self._pool.submit(fn, item)] = k
+                pending[self._pool.submit(fn, item)] = (k, item)
 
         try:
-            feed()
-        except BrokenProcessPool as exc:
-            broken = str(exc) or "a worker process died"
-        try:
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    k = pending.pop(fut)
-                    yield k, _outcome(fut)
-                    if isinstance(fut.exception(), BrokenProcessPool):
-                        broken = str(fut.exception()) or "a worker process died"
+            while True:
                 try:
                     feed()
-                except BrokenProcessPool as exc:
-                    broken = str(exc) or "a worker process died"
-            if broken:  # the tasks never handed out: failed, named, the batch goes on
-                for k, _ in source:
-                    yield k, TaskError(TaskErrorKind.KILLED_WORKER, f"not run: a worker process died ({broken})")
+                except BrokenProcessPool:
+                    pass  # the pool broke under the last submissions: found below
+                if not pending:
+                    return
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                if any(isinstance(f.exception(), BrokenProcessPool) for f in done):
+                    yield from self._after_death(pending, suspects, deaths)
+                    continue
+                for fut in done:
+                    k, _ = pending.pop(fut)
+                    yield k, _outcome(fut)
         finally:
             for fut in pending:
                 fut.cancel()
+
+    def _after_death(self, pending: dict[Future[Any], tuple[int, Any]], suspects: list[tuple[int, Any]],
+                     deaths: dict[int, int]) -> Iterator[tuple[int, Any]]:
+        """A worker died: the finished tasks' results; the unfinished ones to run again alone (a
+        task that was alone is charged the death, and given up after too many); a new pool."""
+        alone = len(pending) == 1
+        for fut, (k, item) in list(pending.items()):
+            if fut.done() and not isinstance(fut.exception(), BrokenProcessPool):
+                yield k, _outcome(fut)
+                continue
+            if alone:
+                deaths[k] = deaths.get(k, 0) + 1
+            if deaths.get(k, 0) > self._allowed:
+                yield k, TaskError(TaskErrorKind.KILLED_WORKER,
+                                   f"the task killed its worker process {deaths[k]} times, running alone; given up")
+            else:
+                suspects.append((k, item))
+        pending.clear()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool = self._fork()
+        self.restarts += 1
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -40,10 +40,33 @@ def test_a_task_that_raises_fails_alone():
     assert "ValueError: no b" in results[1].message
 
 
-def test_a_dying_worker_fails_the_unfinished_tasks_and_the_batch_ends():
+def die_once(item: str, flag: str) -> str:
+    """Dies the first time it sees "x" (the flag file marks that it did), then answers."""
+    if item == "x" and not os.path.exists(flag):
+        open(flag, "w").close()
+        os._exit(3)
+    return item
+
+
+def test_a_task_that_kills_its_worker_every_time_is_given_up_and_the_rest_verified():
+    """The dying task is given up after allowed_failures + 1 deaths alone; every other task, the
+    ones in flight beside it included, is run again on a new pool and answered."""
     items = ["a"] * 5 + ["x"] + ["a"] * 30
     with ForkPool(2) as ex:
         results = dict(ex.run(die_on_x, items))
+        restarts = ex.restarts
     assert sorted(results) == list(range(len(items)))
     assert isinstance(results[5], TaskError) and results[5].kind is TaskErrorKind.KILLED_WORKER
-    assert all(r == "a" or (isinstance(r, TaskError) and r.kind is TaskErrorKind.KILLED_WORKER) for r in results.values())
+    # one death among others (nobody charged), then three alone (the default allowed_failures 2)
+    assert "3 times" in results[5].message and restarts == 4
+    assert all(r == "a" for k, r in results.items() if k != 5)
+
+
+def test_a_worker_killed_once_loses_nothing(tmp_path):
+    from functools import partial
+
+    items = ["a"] * 5 + ["x"] + ["a"] * 30
+    with ForkPool(2) as ex:
+        results = dict(ex.run(partial(die_once, flag=str(tmp_path / "died")), items))
+        restarts = ex.restarts
+    assert results == dict(enumerate(items)) and restarts == 1
