@@ -258,9 +258,17 @@ def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSe
         info["warm_start"] = "used"
     else:
         guess = initial_guess(request, socp.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
-    ref = tr.reference(guess)
     report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
+    # a warm start is a plan (feasible, or nearly: resampled onto this grid), so its elbow rate is
+    # linearized about it from the first SOCP on, as it is about the first iterate without slack:
+    # the free iteration may converge at its first SOCP (the door's replan: 2 SOCPs instead of 3)
+    ref = tr.reference(guess, exact_rates=warm_traj is not None)
     outcome = minimum_time(tr, data, ref, settings.scp, deadline, report)
+    if outcome.solution is None and warm_traj is not None and time.perf_counter() < deadline:
+        # not from this start: again with the fixed restriction first, as from any guess
+        again = minimum_time(tr, data, tr.reference(guess), settings.scp, deadline, report)
+        outcome = replace(again, trace=outcome.trace.merged(again.trace),
+                          message=f"{again.message} (after the warm start's linearized elbow rate: {outcome.message})")
     if outcome.solution is not None:
         tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
         socp = tr.settings
