@@ -63,8 +63,10 @@ def serve(tree: Path) -> int:
     first = planner.plan(door)
     running = PlanDocument.from_json(msgspec.json.encode(first.plan), "running plan")
     members = dict(family(DEFAULT_SEED))
-    replanner = Replanner()
+    replanner = Replanner()  # the shipped niceness (ReplanSettings.nice, 10)
     replanner.prime(running)
+    replanner0 = Replanner(nice=0)
+    replanner0.prime(running)
 
     def plan_out(result: Any, t0: float) -> dict[str, Any]:
         wall = time.perf_counter() - t0
@@ -88,9 +90,9 @@ def serve(tree: Path) -> int:
             request = request_from_table(replan_request(running, state), allow_paths=False)
             result = planner.plan(request, rate_hz=float(running.samples.rate_hz), time_limit_s=10.0, warm_start=remainder(running, state))
             return plan_out(result, t0)
-        if what == "loop":
+        if what in ("loop", "loop0"):
             t0 = time.perf_counter()
-            body = replanner.submit(running, int(cmd["share"] * len(running.samples.t)), None, None, 10.0).result(timeout=60.0)
+            body = (replanner if what == "loop" else replanner0).submit(running, int(cmd["share"] * len(running.samples.t)), None, None, 10.0).result(timeout=60.0)
             t1 = time.perf_counter()
             doc = check_plan(PlanDocument.from_json(body, "replan"))
             build_schedule(doc)
@@ -120,6 +122,7 @@ def serve(tree: Path) -> int:
                 print(json.dumps({"error": f"{type(exc).__name__}: {exc}"[:300]}), flush=True)
     finally:
         replanner.close()
+        replanner0.close()
     return 0
 
 
@@ -201,7 +204,7 @@ def rounds(sides: list[Side], n: int, ops: list[str]) -> dict[tuple[str, str], l
     for r in range(n):
         order = sides if r % 2 == 0 else sides[::-1]
         for what in ops:
-            for share in (SWITCHES if what in ("replan", "loop") else (None,)):
+            for share in (SWITCHES if what in ("replan", "loop", "loop0") else (None,)):
                 for side in order:
                     res = side.ask(op=what, **({"share": share} if share is not None else {}))
                     out.setdefault((side.name, what), []).append(res)
@@ -210,7 +213,8 @@ def rounds(sides: list[Side], n: int, ops: list[str]) -> dict[tuple[str, str], l
 
 
 LABELS = {"warm": "door warm (in process)", "cold": "door cold (fresh Planner, in process)",
-          "replan": "door replan from the remainder (in process)", "loop": "door replan in the loop (Replanner, checked)"}
+          "replan": "door replan from the remainder (in process)", "loop": "door replan in the loop (Replanner at nice 10, checked)",
+          "loop0": "door replan in the loop, Replanner at nice 0"}
 
 
 def table(res: dict[tuple[str, str], list[dict[str, Any]]], ops: list[str]) -> list[str]:
@@ -242,7 +246,8 @@ def check_share(res: dict[tuple[str, str], list[dict[str, Any]]]) -> str:
     for side in ("base", "branch"):
         ok = [r for r in res.get((side, "loop"), []) if "error" not in r]
         if ok:
-            parts.append(f"{side}: check and schedule {ms(statistics.median(r['check'] for r in ok))} median of "
+            parts.append(f"{side}: the solver process's plan call {ms(statistics.median(r['solver_wall'] for r in ok))}, "
+                         f"check and schedule {ms(statistics.median(r['check'] for r in ok))} median of "
                          f"{ms(statistics.median(r['wall'] for r in ok))}")
     return "; ".join(parts)
 
@@ -306,7 +311,7 @@ def main() -> int:
     branch_tree = HERE.parent
     base_rev = subprocess.run(["git", "-C", str(args.base), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     rev = subprocess.run(["git", "-C", str(branch_tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    ops = ["warm", "cold", "replan", "loop"]
+    ops = ["warm", "cold", "replan", "loop", "loop0"]
     sides = [Side("base", args.base.resolve()), Side("branch", branch_tree)]
     md = ["## Replans on a busy machine (`bench/replan_bench.py`, issue 23 §4)", "",
           f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores shared with other engineers' work; "

@@ -158,6 +158,10 @@ class ConicProgram:
             settings.tol_feas = tol
             settings.tol_gap_abs = tol
             settings.tol_gap_rel = tol
+            # without iterative refinement of the KKT solves an interior-point iteration takes about
+            # 60 % of the time (door: 1.2 ms instead of 2.0 ms), the same iterations, objectives within
+            # 3e-7 (bench/replan_bench.py); the retry refines, as it did before
+            settings.iterative_refinement_enable = retry
             if retry:  # more regularization and shorter steps: what rescues the few ill-conditioned programs
                 settings.static_regularization_constant = 1e-7
                 settings.max_step_fraction = 0.95
