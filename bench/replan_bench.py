@@ -103,9 +103,7 @@ def serve(tree: Path) -> int:
             t0 = time.perf_counter()
             return plan_out(Planner().plan(request_from_table(members[cmd["name"]])), t0)
         if what == "where":  # which tree's planner this process and its solver process import
-            import planner
-
-            return {"here": planner.__file__, "solver": replanner._pool.submit(_planner_file).result(timeout=60.0)}
+            return {"here": _planner_file(), "solver": replanner._pool.submit(_planner_file).result(timeout=60.0)}
         if what == "names":
             return {"names": list(members)}
         raise ValueError(f"op: {what!r}")
