@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from enum import Enum
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -71,6 +72,36 @@ class ConicResult:
     solver_status: str
 
 
+class SolverReuse:
+    """The Clarabel solvers of a sequence of programs (one transcription's SCP iterations, one
+    plan call), the last ``keep`` structures, each kept for the next program of the same
+    structure: same cones, same sparsity of P and A. Such a program's data go into it
+    (``DefaultSolver.update``): no new equilibration, KKT assembly or symbolic factorization
+    (door: about 1 ms instead of 10 ms of setup); the equilibration of the first program's data
+    is kept, so the iterates differ from a fresh solver's in the last digits (within one plan
+    call the sequence is the same every time: plans stay reproducible). Never share one
+    between threads."""
+
+    def __init__(self, keep: int = 4) -> None:
+        self.keep = keep
+        self.solvers: dict[tuple[Any, ...], Any] = {}  # by structure, oldest first
+        self.reused = 0  # programs solved by an updated solver
+
+    def get(self, key: tuple[Any, ...]) -> Any:
+        solver = self.solvers.get(key)
+        return solver if solver is not None and solver.is_data_update_allowed() else None
+
+    def put(self, key: tuple[Any, ...], solver: Any) -> None:
+        self.solvers.pop(key, None)
+        self.solvers[key] = solver
+        while len(self.solvers) > self.keep:
+            self.solvers.pop(next(iter(self.solvers)))
+
+    @staticmethod
+    def key_of(P: sp.csc_matrix, A: sp.csc_matrix, cones: list[tuple[Cone, int, int]]) -> tuple[Any, ...]:
+        return (A.shape, tuple(cones), A.indptr.tobytes(), A.indices.tobytes(), P.indptr.tobytes(), P.indices.tobytes())
+
+
 @dataclass
 class ConicProgram:
     """``min 1/2 z'Pz + q'z`` over the blocks; ``n`` variables."""
@@ -127,7 +158,9 @@ class ConicProgram:
                 out.append(name)
         return out
 
-    def solve(self, *, time_limit_s: float = 10.0, max_iter: int = 200, tol: float = 1e-8) -> ConicResult:
+    def solve(self, *, time_limit_s: float = 10.0, max_iter: int = 200, tol: float = 1e-8, reuse: SolverReuse | None = None) -> ConicResult:
+        """Solve within ``time_limit_s``; with ``reuse``, in its solver when the structure is the
+        same (its time limit then kept by a termination callback), and the solver kept there."""
         import clarabel
 
         blocks = self.ordered()
@@ -137,8 +170,9 @@ class ConicProgram:
                            (np.concatenate([p[0] + o for p, o in zip(parts, offsets[:-1], strict=True)]), np.concatenate([p[1] for p in parts]))),
                           shape=(int(offsets[-1]), self.n))
         bvec = np.concatenate([b.g for b in blocks])
+        runs = _runs(blocks)
         cones = []
-        for kind, dim, rows in _runs(blocks):
+        for kind, dim, rows in runs:
             if kind is Cone.ZERO:
                 cones.append(clarabel.ZeroConeT(rows))
             elif kind is Cone.NONNEG:
@@ -147,9 +181,25 @@ class ConicProgram:
                 cones += [clarabel.SecondOrderConeT(dim)] * (rows // dim)
         P = self.P if self.P is not None else sp.csc_matrix((self.n, self.n))
         P = sp.triu(P, format="csc")
+        P.sort_indices()
         t0 = time.perf_counter()
+        deadline = t0 + float(time_limit_s)
         iterations = 0
+        key = SolverReuse.key_of(P, A, runs) if reuse is not None else None
         for retry in (False, True):
+            kept = reuse.get(key) if reuse is not None and key is not None and not retry else None
+            if kept is not None:
+                solver = kept
+                solver.update(P=P.data, q=self.q, A=A.data, b=bvec)
+                solver.set_termination_callback(lambda _info: time.perf_counter() >= deadline)
+                reuse.reused += 1
+                sol = solver.solve()
+                iterations += int(sol.iterations)
+                name = str(sol.status).split(".")[-1]
+                name = "MaxTime" if name == "CallbackTerminated" else name
+                if name not in RETRIED or time.perf_counter() - t0 >= time_limit_s:
+                    break
+                continue
             settings = clarabel.DefaultSettings()
             settings.verbose = False
             settings.max_threads = 1
@@ -166,9 +216,13 @@ class ConicProgram:
                 settings.static_regularization_constant = 1e-7
                 settings.max_step_fraction = 0.95
             solver = clarabel.DefaultSolver(P, self.q, A, bvec, cones, settings)
+            if reuse is not None and key is not None and not retry:
+                reuse.put(key, solver)
+                solver.set_termination_callback(lambda _info: time.perf_counter() >= deadline)
             sol = solver.solve()
             iterations += int(sol.iterations)
             name = str(sol.status).split(".")[-1]
+            name = "MaxTime" if name == "CallbackTerminated" else name
             if name not in RETRIED or time.perf_counter() - t0 >= time_limit_s:
                 break
         elapsed = time.perf_counter() - t0

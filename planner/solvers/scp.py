@@ -70,7 +70,7 @@ def _remaining(deadline: float) -> float:
 def _solve(tr: SocpTranscription, data: ProblemData, ref: Reference, mode: Mode, trace: ScpTrace, deadline: float,
            objective: Objective = Objective.TIME, trust: float = 0.3, angle_trust: float = 0.3):
     prog = tr.program(data, ref, mode, trust=trust, angle_trust=angle_trust, objective=objective)
-    res = prog.solve(time_limit_s=max(_remaining(deadline), 1e-3))
+    res = prog.solve(time_limit_s=max(_remaining(deadline), 1e-3), reuse=tr.reuse)
     trace.socps += 1
     trace.conic_iterations += res.iterations
     trace.solve_time_s += res.solve_time_s

@@ -34,7 +34,7 @@ from planner.request.parse import Objective
 from planner.settings import SocpSettings
 from planner.solvers import conic_constraints as K
 from planner.solvers import elbow_rate as ER
-from planner.solvers.conic import Cone, ConeBlock, ConicProgram
+from planner.solvers.conic import Cone, ConeBlock, ConicProgram, SolverReuse
 from planner.solvers.layout import VectorLayout
 from planner.solvers.spline import PhaseSplines
 
@@ -96,6 +96,7 @@ class SocpTranscription:
         self._points()
         self._maps()
         self._static: tuple[ProblemData, list[ConeBlock]] | None = None  # the reference-free blocks of one request
+        self.reuse = SolverReuse()  # the conic solver of the last program, for the next of the same structure
 
     # ---- variables ------------------------------------------------------------------------
     def _variables(self) -> None:
