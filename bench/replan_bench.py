@@ -46,6 +46,7 @@ def serve(tree: Path) -> int:
 
     pin_environment()
     import msgspec
+    from scenario_family import DEFAULT_SEED, family
 
     from planner.api import Planner
     from planner.documents.plan_document import PlanDocument
@@ -53,7 +54,6 @@ def serve(tree: Path) -> int:
     from planner.request.parse import load_request, request_from_table
     from runtime.streaming.replanning import Replanner
     from runtime.streaming.schedule import build_schedule, check_plan
-    from scenario_family import DEFAULT_SEED, family
 
     # scenario_family puts this script's tree first on the path: the solver process (spawned,
     # with this path) must import the served tree's planner

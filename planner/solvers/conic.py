@@ -188,36 +188,15 @@ class ConicProgram:
         key = SolverReuse.key_of(P, A, runs) if reuse is not None else None
         for retry in (False, True):
             kept = reuse.get(key) if reuse is not None and key is not None and not retry else None
-            if kept is not None:
+            if kept is not None and reuse is not None:
                 solver = kept
                 solver.update(P=P.data, q=self.q, A=A.data, b=bvec)
-                solver.set_termination_callback(lambda _info: time.perf_counter() >= deadline)
                 reuse.reused += 1
-                sol = solver.solve()
-                iterations += int(sol.iterations)
-                name = str(sol.status).split(".")[-1]
-                name = "MaxTime" if name == "CallbackTerminated" else name
-                if name not in RETRIED or time.perf_counter() - t0 >= time_limit_s:
-                    break
-                continue
-            settings = clarabel.DefaultSettings()
-            settings.verbose = False
-            settings.max_threads = 1
-            settings.time_limit = max(float(time_limit_s) - (time.perf_counter() - t0), 1e-3)
-            settings.max_iter = max_iter
-            settings.tol_feas = tol
-            settings.tol_gap_abs = tol
-            settings.tol_gap_rel = tol
-            # without iterative refinement of the KKT solves an interior-point iteration takes about
-            # 60 % of the time (door: 1.2 ms instead of 2.0 ms), the same iterations, objectives within
-            # 3e-7 (bench/replan_bench.py); the retry refines, as it did before
-            settings.iterative_refinement_enable = retry
-            if retry:  # more regularization and shorter steps: what rescues the few ill-conditioned programs
-                settings.static_regularization_constant = 1e-7
-                settings.max_step_fraction = 0.95
-            solver = clarabel.DefaultSolver(P, self.q, A, bvec, cones, settings)
-            if reuse is not None and key is not None and not retry:
-                reuse.put(key, solver)
+            else:
+                solver = clarabel.DefaultSolver(P, self.q, A, bvec, cones, _settings(time_limit_s - (time.perf_counter() - t0), max_iter, tol, retry))
+                if reuse is not None and key is not None and not retry:
+                    reuse.put(key, solver)
+            if reuse is not None and not retry:  # a kept solver has the time limit of its first program: this one's, here
                 solver.set_termination_callback(lambda _info: time.perf_counter() >= deadline)
             sol = solver.solve()
             iterations += int(sol.iterations)
@@ -234,6 +213,27 @@ class ConicProgram:
             status = ConicStatus.FAILED
         x = np.asarray(sol.x, float)
         return ConicResult(status, x, float(sol.obj_val), iterations, elapsed, name)
+
+
+def _settings(time_limit_s: float, max_iter: int, tol: float, retry: bool) -> Any:
+    import clarabel
+
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.max_threads = 1
+    settings.time_limit = max(float(time_limit_s), 1e-3)
+    settings.max_iter = max_iter
+    settings.tol_feas = tol
+    settings.tol_gap_abs = tol
+    settings.tol_gap_rel = tol
+    # without iterative refinement of the KKT solves an interior-point iteration takes about
+    # 60 % of the time (door: 1.2 ms instead of 2.0 ms), the same iterations, objectives within
+    # 3e-7 (bench/replan_bench.py); the retry refines, as it did before
+    settings.iterative_refinement_enable = retry
+    if retry:  # more regularization and shorter steps: what rescues the few ill-conditioned programs
+        settings.static_regularization_constant = 1e-7
+        settings.max_step_fraction = 0.95
+    return settings
 
 
 def _runs(blocks: list[ConeBlock]):

@@ -15,9 +15,13 @@ from conftest import ROOT
 
 from planner.api import Planner
 from planner.documents.plan_document import PlanDocument
+from planner.ocp import ProblemData
 from planner.replan import plan_state, remainder, replan_request
 from planner.request.parse import load_request, request_from_table
+from planner.settings import PlannerSettings
 from planner.solvers.conic import Cone, ConeBlock, ConicProgram, ConicStatus, SolverReuse
+from planner.solvers.guess import initial_guess
+from planner.solvers.socp import Mode, SocpTranscription
 
 
 def _program(c: np.ndarray, radius: float, extra_row: bool = False) -> ConicProgram:
@@ -56,11 +60,6 @@ def test_another_structure_gets_its_own_solver() -> None:
 
 def test_a_kept_solver_keeps_the_new_time_limit() -> None:
     door = load_request(ROOT / "configs/scenarios/door.toml")
-    from planner.settings import PlannerSettings
-    from planner.solvers.guess import initial_guess
-    from planner.ocp import ProblemData
-    from planner.solvers.socp import Mode, SocpTranscription
-
     data = ProblemData.of(door)
     s = PlannerSettings().socp_settings()
     tr = SocpTranscription(door.vehicle, data.phases, data.structure.region_edges, data.mask, s)
