@@ -252,23 +252,13 @@ def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSe
     outcome)."""
     socp = settings.socp_settings()
     tr = SocpTranscription(request.vehicle, data.phases, data.structure.region_edges, data.mask, socp, moving_start=data.start_moving)
+    guess = None
     if warm_traj is not None:
         warm_bounds = warm_traj.phase_bounds()
         guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
         info["warm_start"] = "used"
-    else:
-        guess = initial_guess(request, socp.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
     report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
-    # a warm start is a plan (feasible, or nearly: resampled onto this grid), so its elbow rate is
-    # linearized about it from the first SOCP on, as it is about the first iterate without slack:
-    # the free iteration may converge at its first SOCP (the door's replan: 2 SOCPs instead of 3)
-    ref = tr.reference(guess, exact_rates=warm_traj is not None)
-    outcome = minimum_time(tr, data, ref, settings.scp, deadline, report)
-    if outcome.solution is None and warm_traj is not None and time.perf_counter() < deadline:
-        # not from this start: again with the fixed restriction first, as from any guess
-        again = minimum_time(tr, data, tr.reference(guess), settings.scp, deadline, report)
-        outcome = replace(again, trace=outcome.trace.merged(again.trace),
-                          message=f"{again.message} (after the warm start's linearized elbow rate: {outcome.message})")
+    outcome = _minimum_time_from(request, tr, data, settings, guess, deadline, report)
     if outcome.solution is not None:
         tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
         socp = tr.settings
@@ -288,6 +278,38 @@ def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSe
             outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
             outcome = replace(outcome, trace=timing.merged(outcome.trace))
     return tr, socp, outcome
+
+
+def _minimum_time_from(request: PlanRequest, tr: SocpTranscription, data: ProblemData, settings: PlannerSettings,
+                       warm: PhaseSplines | None, deadline: float, report: Any) -> Any:
+    """The minimum-time SCP from the warm start ``warm`` (resampled onto the grid), else from the
+    planner's own guess. A warm start is a plan (feasible, or nearly), so its elbow rate is
+    linearized about it from the first SOCP on, as about the first iterate without slack: the
+    free iteration may converge at its first SOCP (the door's replan: 2 SOCPs instead of 3).
+    When that gives no plan, the warm start again with the fixed restriction first (as before),
+    while time is left. (The planner's own guess after both was tried and dropped: the one
+    failure seen, a replan of the door from 30 % of its plan, inside the squeeze, stalls from it
+    too.)"""
+    def own_guess() -> PhaseSplines:
+        return initial_guess(request, tr.settings.segments_per_phase, request.limits.elbow_rate_max * tr.rate_margin)
+
+    starts: list[tuple[str, Callable[[], PhaseSplines], bool]] = [("the planner's guess", own_guess, False)]
+    if warm is not None:
+        plan = warm
+        starts = [("the warm start (its elbow rate linearized)", lambda: plan, True), ("the warm start", lambda: plan, False)]
+    outcome: Any = None
+    notes: list[str] = []
+    for k, (_label, start, exact) in enumerate(starts):
+        if outcome is not None and (outcome.solution is not None or time.perf_counter() >= deadline):
+            break
+        again = minimum_time(tr, data, tr.reference(start(), exact_rates=exact), settings.scp, deadline, report)
+        if outcome is not None:
+            notes.append(f"{starts[k - 1][0]}: {outcome.message}")
+            again = replace(again, trace=outcome.trace.merged(again.trace))
+        outcome = again
+    if notes:
+        outcome = replace(outcome, message=f"{outcome.message} (after {'; '.join(notes)})")
+    return outcome
 
 
 def _convex_document(document_request: PlanRequest, tr: SocpTranscription, socp: Any, outcome: Any, rate_hz: float,
