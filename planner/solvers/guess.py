@@ -65,10 +65,12 @@ def fit_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearance: 
     def excess(lam: np.ndarray, rot: np.ndarray, axis: np.ndarray) -> np.ndarray:
         """Largest violation (m) of the fit and of the elbow limits, per candidate; <= 0 fits."""
         m = q_matrix(lam, np.ones_like(lam), rot, axis - rot)  # squeezed across the axis
-        px = m.m11[:, None] * refs[:, 0] + m.m12[:, None] * refs[:, 1]
-        py = m.m21[:, None] * refs[:, 0] + m.m22[:, None] * refs[:, 1]
-        proj = px[:, :, None] * normals[:, 0] + py[:, :, None] * normals[:, 1]  # (C, 3, E)
-        over = (np.ptp(proj, axis=1) + pad - (widths - 0.005)).max(axis=1)
+        # reference points first: the spread over them is an elementwise max/min of contiguous
+        # (C, E) slices (the same values as over a middle axis, several times faster)
+        px = refs[:, 0:1] * m.m11[None, :] + refs[:, 1:2] * m.m12[None, :]  # (R, C)
+        py = refs[:, 0:1] * m.m21[None, :] + refs[:, 1:2] * m.m22[None, :]
+        proj = px[:, :, None] * normals[:, 0] + py[:, :, None] * normals[:, 1]  # (R, C, E)
+        over = (proj.max(axis=0) - proj.min(axis=0) + pad - (widths - 0.005)).max(axis=1)
         dist = np.hypot(m.m11[:, None] * link_vecs[:, 0] + m.m12[:, None] * link_vecs[:, 1],
                         m.m21[:, None] * link_vecs[:, 0] + m.m22[:, None] * link_vecs[:, 1])
         elbow = np.maximum(dmin - dist, dist - dmax).max(axis=1, initial=-np.inf)
