@@ -130,6 +130,116 @@ def _planner_file() -> str:
     return str(planner.__file__)
 
 
+def split(tree: Path, runs: int) -> int:
+    """The time split of door cold / warm / replan in this tree (one JSON line): Clarabel setup,
+    solve and data updates, SOCP assembly, references, the guess, the plan document with its
+    verification (and the verification alone), medians of ``runs``."""
+    sys.path.insert(0, str(tree))
+    from planner.threads import pin_environment
+
+    pin_environment()
+    import clarabel
+    import msgspec
+
+    import planner.solvers.socp as socp
+    import planner.solvers.solve as solve
+    import planner.verification as verification
+    from planner.api import Planner
+    from planner.documents.plan_document import PlanDocument
+    from planner.replan import plan_state, remainder, replan_request
+    from planner.request.parse import load_request, request_from_table
+
+    acc: dict[str, float] = {}
+
+    def add(key: str, dt: float) -> None:
+        acc[key] = acc.get(key, 0.0) + dt
+
+    def timed(owner: Any, name: str, key: str) -> None:
+        inner = getattr(owner, name)
+
+        def wrapper(*a: Any, **kw: Any) -> Any:
+            t = time.perf_counter()
+            try:
+                return inner(*a, **kw)
+            finally:
+                add(key, time.perf_counter() - t)
+
+        setattr(owner, name, wrapper)
+
+    timed(socp.SocpTranscription, "program", "assembly")
+    timed(socp.SocpTranscription, "reference", "reference")
+    timed(solve, "_document", "document and verification")
+    timed(verification, "verify_document", "verification")
+    timed(solve, "initial_guess", "guess")
+    real = clarabel.DefaultSolver
+
+    class Solver:
+        def __init__(self, *a: Any) -> None:
+            t = time.perf_counter()
+            self.s = real(*a)
+            add("clarabel setup", time.perf_counter() - t)
+
+        def solve(self) -> Any:
+            t = time.perf_counter()
+            r = self.s.solve()
+            add("clarabel solve", time.perf_counter() - t)
+            return r
+
+        def update(self, **kw: Any) -> None:
+            t = time.perf_counter()
+            self.s.update(**kw)
+            add("clarabel update", time.perf_counter() - t)
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(self.s, name)
+
+    clarabel.DefaultSolver = Solver
+    door = load_request(tree / "configs/scenarios/door.toml")
+    planner = Planner()
+    first = planner.plan(door)
+    running = PlanDocument.from_json(msgspec.json.encode(first.plan), "running plan")
+    state = plan_state(running, len(running.samples.t) // 2)
+    request = request_from_table(replan_request(running, state), allow_paths=False)
+    cases = {"cold": lambda: Planner().plan(door), "warm": lambda: planner.plan(door, warm_start=first.plan),
+             "replan": lambda: planner.plan(request, rate_hz=float(running.samples.rate_hz), warm_start=remainder(running, state))}
+    out: dict[str, dict[str, float]] = {}
+    for name, case in cases.items():
+        per: dict[str, list[float]] = {}
+        for _ in range(runs):
+            acc.clear()
+            t0 = time.perf_counter()
+            case()
+            acc["wall"] = time.perf_counter() - t0
+            for key, v in acc.items():
+                per.setdefault(key, []).append(v)
+        out[name] = {key: statistics.median(v) for key, v in per.items()}
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+SPLIT_KEYS = ("clarabel solve", "clarabel setup", "clarabel update", "assembly", "reference", "guess", "document and verification",
+              "verification")
+
+
+def split_table(tree_of: dict[str, Path], runs: int) -> list[str]:
+    got = {}
+    for side, tree in tree_of.items():
+        env = {**os.environ, "PYTHONPATH": str(tree)}
+        done = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--split", str(tree), "--rounds", str(runs)], cwd=tree, env=env,
+                              capture_output=True, text=True, timeout=600)
+        got[side] = json.loads(done.stdout.strip().splitlines()[-1])
+    lines = ["| case | side | wall | " + " | ".join(SPLIT_KEYS) + " | rest |", "|---|---|---|" + "---|" * (len(SPLIT_KEYS) + 1)]
+    for case in ("cold", "warm", "replan"):
+        for side in tree_of:
+            d = got[side][case]
+            wall = d["wall"]
+            parts = [d.get(k, 0.0) for k in SPLIT_KEYS]
+            rest = wall - sum(p for k, p in zip(SPLIT_KEYS, parts, strict=True) if k != "verification")
+            lines.append(f"| {case} | {side} | {ms(wall)} | " + " | ".join(f"{ms(p)} ({100 * p / wall:.0f} %)" for p in parts)
+                         + f" | {ms(rest)} ({100 * rest / wall:.0f} %) |")
+    return lines
+
+
 # ---- the driver -------------------------------------------------------------------------------
 class Side:
     """A serve process of one tree."""
@@ -295,6 +405,7 @@ def family_run(sides: list[Side]) -> tuple[list[str], dict[str, Any]]:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--serve", metavar="TREE", help=argparse.SUPPRESS)
+    ap.add_argument("--split", metavar="TREE", help=argparse.SUPPRESS)
     ap.add_argument("--base", type=Path, help="worktree of today's code (the baseline)")
     ap.add_argument("--rounds", type=int, default=4, help="rounds per load (each: warm, cold, replan and loop at 5 switch points)")
     ap.add_argument("--family", action="store_true", help="the family, cold, idle")
@@ -303,6 +414,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.serve:
         return serve(Path(args.serve))
+    if args.split:
+        return split(Path(args.split), args.rounds)
     if args.base is None:
         ap.error("--base DIR is required")
     t_start = time.time()
@@ -328,6 +441,12 @@ def main() -> int:
                        f"Load average (1 / 5 / 15 min) before {before}, after {after}.", ""]
                 md += table(res, ops)
                 md += ["", f"Loop: {check_share(res)}.", "", f"Plans: {same_plans(res, ops)}.", ""]
+                if not busy:
+                    md += [f"Time split (medians of {2 * args.rounds + 1} runs, each side in a fresh process, functions timed with "
+                           f"`perf_counter` wrappers; load before {load()}; the shares do not add up to 100 %: the verification is "
+                           "inside the document's time, and \"rest\" is pre-checks, transcription set-up, the conic program's own "
+                           "assembly of A and the cones, resampling):", ""]
+                    md += split_table({"base": args.base.resolve(), "branch": branch_tree}, 2 * args.rounds + 1) + [""]
                 if args.family and (not busy or args.family_busy):
                     fl, st = family_run(sides)
                     md += [f"Family ({st['n']} members, seed of `bench/scenario_family.py`), cold, load after {load()}:", "",
