@@ -12,6 +12,8 @@ mode of this script, with ``PYTHONPATH`` at its tree):
 - ``door replan in the loop``: the same through the streamer's ``Replanner`` (a spawned,
   niced solver process, primed as the streamer primes it), timed as the streamer times it:
   submission to a plan checked again (``check_plan``: id, independent verifier) and scheduled;
+  once at the shipped niceness (``ReplanSettings.nice`` 10) and once at nice 0;
+- the time split of door cold / warm / replan (``--split``, each side in a fresh process);
 - ``family``: every member of the generated family (``bench/scenario_family.py``) planned
   cold, once per side (p95 and the largest change of the plan's duration).
 
