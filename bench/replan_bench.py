@@ -351,6 +351,30 @@ def table(res: dict[tuple[str, str], list[dict[str, Any]]], ops: list[str]) -> l
     return lines
 
 
+def p95_of(res: dict[tuple[str, str], list[dict[str, Any]]], side: str, what: str) -> float:
+    walls = [r["wall"] for r in res.get((side, what), []) if "error" not in r]
+    return quantile(walls, 0.95) if walls else float("nan")
+
+
+def median_of(res: dict[tuple[str, str], list[dict[str, Any]]], side: str, what: str) -> float:
+    walls = [r["wall"] for r in res.get((side, what), []) if "error" not in r]
+    return statistics.median(walls) if walls else float("nan")
+
+
+def targets(res: dict[tuple[str, str], list[dict[str, Any]]], busy: bool) -> str:
+    """The issue's targets beside this run's numbers (branch; base in brackets)."""
+    loop_limit = 0.5 if busy else 0.15
+
+    def both(f: Any, what: str) -> str:
+        return f"{ms(f(res, 'branch', what))} ({ms(f(res, 'base', what))})"
+
+    line = (f"Targets (issue 23 §4), branch (base): door replan in the loop p95 <= {ms(loop_limit)}: {both(p95_of, 'loop')} at nice 10, "
+            f"{both(p95_of, 'loop0')} at nice 0")
+    if not busy:
+        line += f"; door warm <= 50 ms: {both(median_of, 'warm')}; door cold <= 150 ms: {both(median_of, 'cold')} (medians)"
+    return line + "."
+
+
 def check_share(res: dict[tuple[str, str], list[dict[str, Any]]]) -> str:
     parts = []
     for side in ("base", "branch"):
@@ -439,10 +463,11 @@ def main() -> int:
                 before = load()
                 res = rounds(sides, args.rounds, ops)
                 after = load()
-                md += [f"### {label}" + (" (two spinning processes started by the bench)" if busy else " (the machine as it is)"), "",
+                md += [f"### {label}" + (" (two spinning processes started by the bench)" if busy else
+                                         " (the machine as it is: other engineers' work runs beside, see the load)"), "",
                        f"Load average (1 / 5 / 15 min) before {before}, after {after}.", ""]
                 md += table(res, ops)
-                md += ["", f"Loop: {check_share(res)}.", "", f"Plans: {same_plans(res, ops)}.", ""]
+                md += ["", targets(res, busy), "", f"Loop: {check_share(res)}.", "", f"Plans: {same_plans(res, ops)}.", ""]
                 if not busy:
                     md += [f"Time split (medians of {2 * args.rounds + 1} runs, each side in a fresh process, functions timed with "
                            f"`perf_counter` wrappers; load before {load()}; the shares do not add up to 100 %: the verification is "
@@ -455,7 +480,7 @@ def main() -> int:
                            "| measure | median | p95 | solved |", "|---|---|---|---|"] + fl
                     w = st["worst"]
                     md += ["", f"Largest plan-duration change, branch vs base: {100 * w[0]:+.3f} % ({w[1]}); the same plan id in "
-                           f"{st['ids']}/{st['n']}.", ""]
+                           f"{st['ids']}/{st['n']}. Target: family p95 <= 500 ms.", ""]
             finally:
                 stop(spin)
     finally:
