@@ -3,7 +3,7 @@
 A replan is triggered by a tracking error above ``error_m`` (the worst reported by the agents)
 or by a new corridor on ``keys.PLAN_CORRIDOR``. The streamer picks the switch sample ``k_s``
 of the running plan ``lead_s`` ahead of the tick it is publishing; a solver process (spawned,
-niced) plans from the running plan's state there (``planner.replan``: pose and velocity, so
+normal class) plans from the running plan's state there (``planner.replan``: pose and velocity, so
 the setpoints stay continuous) to the same goal, warm-started from the rest of the running
 plan. For a tracking-error replan with ``measured_offset``, the start is shifted by the
 vehicle's measured offset from the plan (an affine fit of its motion capture): the new plan
@@ -51,7 +51,10 @@ class ReplanSettings:
     max_replans: int = 20
     measured_offset: bool = True
     max_fit_residual_m: float = 0.05  # as for start = "current": farther, the vehicle is not in an affine shape
-    nice: int = 10
+    # the replan has a deadline (braking must not begin first): at nice 10 beside two busy loops a
+    # door replan took 2.25 s p95, at nice 0 0.39 s (bench/RESULTS.md "replan"); the real-time
+    # parties stay ahead of it in SCHED_RR
+    nice: int = 0
     lead_factor: float = 2.0  # the automatic lead: this many times the slowest solve measured (warm-up and live)
     allow_wider: bool = False  # replan in a corridor update that reaches beyond the armed corridor
 
@@ -96,7 +99,7 @@ class Attempt:
 class Replanner:
     """The solver process of a streamer's replans (one, spawned, warmed up at start)."""
 
-    def __init__(self, nice: int = 10) -> None:
+    def __init__(self, nice: int = 0) -> None:
         from runtime.service.worker import worker_init
 
         self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=worker_init,
