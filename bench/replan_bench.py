@@ -12,7 +12,7 @@ mode of this script, with ``PYTHONPATH`` at its tree):
 - ``door replan in the loop``: the same through the streamer's ``Replanner`` (a spawned,
   niced solver process, primed as the streamer primes it), timed as the streamer times it:
   submission to a plan checked again (``check_plan``: id, independent verifier) and scheduled;
-  once at the shipped niceness (``ReplanSettings.nice`` 10) and once at nice 0;
+  once at nice 10 (the niceness shipped before) and once at nice 0 (``ReplanSettings.nice`` now);
 - the time split of door cold / warm / replan (``--split``, each side in a fresh process);
 - ``family``: every member of the generated family (``bench/scenario_family.py``) planned
   cold, once per side (p95 and the largest change of the plan's duration).
@@ -65,7 +65,7 @@ def serve(tree: Path) -> int:
     first = planner.plan(door)
     running = PlanDocument.from_json(msgspec.json.encode(first.plan), "running plan")
     members = dict(family(DEFAULT_SEED))
-    replanner = Replanner()  # the shipped niceness (ReplanSettings.nice, 10)
+    replanner = Replanner(nice=10)  # the niceness shipped before issue 23 (ReplanSettings.nice is 0 since)
     replanner.prime(running)
     replanner0 = Replanner(nice=0)
     replanner0.prime(running)
@@ -454,7 +454,7 @@ def main() -> int:
           f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores shared with other engineers' work; "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. Base = `{base_rev}` (today's main), branch = `{rev}`; each in its own "
           "process, measured alternately in the same run. Replans at 5 switch points (20-80 % of the door plan); "
-          "`loop` = through the streamer's `Replanner` (spawned, nice 10), submission to a re-verified, scheduled plan.", ""]
+          "`loop` = through the streamer's `Replanner` (spawned, nice 10 as shipped before; `loop0` nice 0, shipped now), submission to a re-verified, scheduled plan.", ""]
     try:
         for label, busy in (("idle", False), ("busy", True)):
             spin = spinners() if busy else []
