@@ -38,7 +38,7 @@ def demo_cmd(out: Path, scenario: str = "paper_simulation", method: str = "linea
 SCENARIOS = [
     pytest.param(("paper_simulation", "linear", 150, False, "model"), id="paper_simulation-linear"),
     pytest.param(("door", "ocp", 600, False, "model"), id="door-ocp"),  # the README's main job, end to end
-    # the same with both cores kept busy (what a planner solving beside the streamer does), its
+    # the same with both cores kept busy while it streams (what a planner solving beside the streamer does), its
     # gateway driving the reference firmware itself (firmware/esp32c3 under the micropython
     # interpreter, one process per node: what a loaded machine can starve)
     pytest.param(("door", "ocp", 600, True, "micropython"), id="door-ocp-busy-micropython"),
@@ -64,15 +64,49 @@ def assert_reaped(summary):
             os.kill(info["pid"], 0)
 
 
+def run_busy_while_streaming(cmd: list[str], timeout: float) -> subprocess.CompletedProcess:
+    """``cmd`` (an ``atugv demo``) with both cores kept busy from the moment it starts streaming
+    (its "streaming plan" line) to its end: the load beside the streamer, not beside the plan's
+    solve (a solve at the service's nice 10 beside two busy loops took 55 s: a minute of the
+    suite's time that tested nothing more)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err: list[str] = []
+    out: list[str] = []
+    streaming = threading.Event()
+
+    def read_err() -> None:
+        for line in proc.stderr:
+            err.append(line)
+            if "atugv demo: streaming plan" in line:
+                streaming.set()
+        streaming.set()  # ended without streaming: the test reads why
+
+    readers = [threading.Thread(target=read_err, daemon=True),
+               threading.Thread(target=lambda: out.append(proc.stdout.read()), daemon=True)]
+    for r in readers:
+        r.start()
+    try:
+        assert streaming.wait(timeout), "the demo never started streaming"
+        with busy_cores(2) as spinners:
+            proc.wait(timeout)
+            assert all(p.poll() is None for p in spinners), "a busy loop ended before the demo did"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    for r in readers:
+        r.join(30)
+    return subprocess.CompletedProcess(cmd, proc.returncode, "".join(out), "".join(err))
+
+
 @pytest.fixture(scope="module", params=SCENARIOS)
 def run(request, tmp_path_factory):
     scenario, method, timeout, busy, emulate = request.param
     out = tmp_path_factory.mktemp("demo") / scenario
-    with busy_cores(2 if busy else 0) as spinners:
-        proc = subprocess.run(demo_cmd(out, scenario, method, emulate), capture_output=True, text=True,
-                              timeout=timeout)
-        assert all(p.poll() is None for p in spinners), "a busy loop ended before the demo did"
-    return proc, out
+    cmd = demo_cmd(out, scenario, method, emulate)
+    if busy:
+        return run_busy_while_streaming(cmd, timeout), out
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout), out
 
 
 @pytest.mark.timeout(620)
