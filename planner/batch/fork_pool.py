@@ -49,31 +49,46 @@ class ForkPool:
         suspects: list[tuple[int, Any]] = []  # unfinished at a worker's death: run again, alone
         deaths: dict[int, int] = {}  # index -> deaths of its worker while it ran alone
         pending: dict[Future[Any], tuple[int, Any]] = {}
+        solo = [False]  # the one pending task is a suspect run alone: a death now is its own
+        broken = [False]  # a submission found the pool broken
+
+        def submit(k: int, item: Any) -> bool:
+            try:
+                pending[self._pool.submit(fn, item)] = (k, item)
+                return True
+            except BrokenProcessPool:  # never started: run again, not charged
+                suspects.insert(0, (k, item))
+                broken[0] = True
+                return False
 
         def feed() -> None:
             if suspects:  # one at a time, nothing beside it
                 if not pending:
-                    k, item = suspects.pop(0)
-                    pending[self._pool.submit(fn, item)] = (k, item)
+                    solo[0] = True
+                    submit(*suspects.pop(0))
                 return
+            solo[0] = False
             while len(pending) < self._limit:
                 try:
                     k, item = next(source)
                 except StopIteration:
                     return
-                pending[self._pool.submit(fn, item)] = (k, item)
+                if not submit(k, item):
+                    return
 
         try:
             while True:
-                try:
-                    feed()
-                except BrokenProcessPool:
-                    pass  # the pool broke under the last submissions: found below
+                feed()
+                if broken[0]:  # every pending task ends (done, or failed by the broken pool) first
+                    wait(pending)
+                    broken[0] = False
+                    yield from self._after_death(pending, suspects, deaths, solo[0])
+                    continue
                 if not pending:
                     return
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 if any(isinstance(f.exception(), BrokenProcessPool) for f in done):
-                    yield from self._after_death(pending, suspects, deaths)
+                    yield from self._after_death(pending, suspects, deaths, solo[0])
                     continue
                 for fut in done:
                     k, _ = pending.pop(fut)
@@ -83,10 +98,11 @@ class ForkPool:
                 fut.cancel()
 
     def _after_death(self, pending: dict[Future[Any], tuple[int, Any]], suspects: list[tuple[int, Any]],
-                     deaths: dict[int, int]) -> Iterator[tuple[int, Any]]:
+                     deaths: dict[int, int], alone: bool) -> Iterator[tuple[int, Any]]:
         """A worker died: the finished tasks' results; the unfinished ones to run again alone (a
-        task that was alone is charged the death, and given up after too many); a new pool."""
-        alone = len(pending) == 1
+        task that ran alone, ``alone``, is charged the death, and given up after too many); a new pool.
+        (A death among others is charged to nobody: the pool may even have broken before the
+        other tasks were handed out, leaving the culprit the only one pending.)"""
         for fut, (k, item) in list(pending.items()):
             if fut.done() and not isinstance(fut.exception(), BrokenProcessPool):
                 yield k, _outcome(fut)
