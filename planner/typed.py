@@ -55,27 +55,24 @@ def decode_json(payload: bytes | bytearray | memoryview | str, type_: type[T], w
                 error: type[TypedInputError] = TypedInputError) -> T:
     """JSON ``payload`` as ``type_``: not JSON (NaN and Infinity are not) or not fitting
     ``type_`` is ``error`` naming the field."""
-    try:
-        return msgspec.json.decode(payload, type=type_)
-    except msgspec.ValidationError as exc:
-        raise _error(str(exc), type_, where, error) from None
-    except msgspec.DecodeError as exc:
-        raise error(where, f"not valid JSON: {exc}") from None
-    except RecursionError:
-        raise error(where, "not valid JSON: nested too deeply") from None
+    return _decode(msgspec.json.decode, "JSON", payload, type_, where, error)
 
 
 def decode_msgpack(payload: bytes | bytearray | memoryview, type_: type[T], where: str, *,
                    error: type[TypedInputError] = TypedInputError) -> T:
     """MessagePack ``payload`` as ``type_``, with ``decode_json``'s errors."""
+    return _decode(msgspec.msgpack.decode, "MessagePack", payload, type_, where, error)
+
+
+def _decode(decode: Any, fmt: str, payload: Any, type_: type[T], where: str, error: type[TypedInputError]) -> T:
     try:
-        return msgspec.msgpack.decode(payload, type=type_)
+        return decode(payload, type=type_)
     except msgspec.ValidationError as exc:
         raise _error(str(exc), type_, where, error) from None
     except msgspec.DecodeError as exc:
-        raise error(where, f"not valid MessagePack: {exc}") from None
+        raise error(where, f"not valid {fmt}: {exc}") from None
     except RecursionError:
-        raise error(where, "not valid MessagePack: nested too deeply") from None
+        raise error(where, f"not valid {fmt}: nested too deeply") from None
 
 
 def _builtin(obj: Any) -> Any:

@@ -49,25 +49,27 @@ class ForkPool:
         suspects: list[tuple[int, Any]] = []  # unfinished at a worker's death: run again, alone
         deaths: dict[int, int] = {}  # index -> deaths of its worker while it ran alone
         pending: dict[Future[Any], tuple[int, Any]] = {}
-        solo = [False]  # the one pending task is a suspect run alone: a death now is its own
-        broken = [False]  # a submission found the pool broken
+        solo = False  # the one pending task is a suspect run alone: a death now is its own
+        broken = False  # a submission found the pool broken
 
         def submit(k: int, item: Any) -> bool:
+            nonlocal broken
             try:
                 pending[self._pool.submit(fn, item)] = (k, item)
                 return True
             except BrokenProcessPool:  # never started: run again, not charged
                 suspects.insert(0, (k, item))
-                broken[0] = True
+                broken = True
                 return False
 
         def feed() -> None:
+            nonlocal solo
             if suspects:  # one at a time, nothing beside it
                 if not pending:
-                    solo[0] = True
+                    solo = True
                     submit(*suspects.pop(0))
                 return
-            solo[0] = False
+            solo = False
             while len(pending) < self._limit:
                 try:
                     k, item = next(source)
@@ -79,16 +81,16 @@ class ForkPool:
         try:
             while True:
                 feed()
-                if broken[0]:  # every pending task ends (done, or failed by the broken pool) first
+                if broken:  # every pending task ends (done, or failed by the broken pool) first
                     wait(pending)
-                    broken[0] = False
-                    yield from self._after_death(pending, suspects, deaths, solo[0])
+                    broken = False
+                    yield from self._after_death(pending, suspects, deaths, solo)
                     continue
                 if not pending:
                     return
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 if any(isinstance(f.exception(), BrokenProcessPool) for f in done):
-                    yield from self._after_death(pending, suspects, deaths, solo[0])
+                    yield from self._after_death(pending, suspects, deaths, solo)
                     continue
                 for fut in done:
                     k, _ = pending.pop(fut)

@@ -150,17 +150,15 @@ class _Rows:
         scalar expressions rebuilt operation by operation in Python (most of the NLP's build)."""
         import casadi as ca
 
-        key = (id(con), with_xd, n_params)
-        fn = self._functions.get(key)
-        if fn is None:
+        key = (id(con), with_xd, n_params)  # every add_c runs while its families live: no id is reused
+        if key not in self._functions:
             x = ca.SX.sym("x", 6)
             xd = ca.SX.sym("xd", 6) if with_xd else None
             par = ca.SX.sym("par", n_params) if n_params >= 0 else None
             inputs = [a for a in (x, xd, par) if a is not None]
-            fn = ca.Function("atugv_" + "".join(c if c.isalnum() else "_" for c in con.name), inputs, [ca.vertcat(*con(x, xd, par))])
-            self._functions[key] = (fn, con)  # con kept alive: its id stays its own
-            return fn
-        return fn[0]
+            name = "atugv_" + "".join(c if c.isalnum() else "_" for c in con.name)
+            self._functions[key] = ca.Function(name, inputs, [ca.vertcat(*con(x, xd, par))])
+        return self._functions[key]
 
 
 @dataclass(frozen=True)
