@@ -10,7 +10,11 @@ when verified and shorter) and ``ipopt`` (``--method ipopt`` alone, from its own
 the six shipped scenarios, the three elbow-bound reproducers and the family's elbow-bound
 members. Best known = the shortest verified plan of every method of both checkouts.
 
-Usage: python bench/nlp_grid_bench.py --baseline DIR [--no-write] [--only S]
+``--build``: instead, the build time of the door's NLP (``NlpTranscription``, after one small
+build that loads the plugins) at 10 and 24 segments per phase with each checkout, each in a
+fresh process, alternating, 3 rounds (section ``nlp_build``).
+
+Usage: python bench/nlp_grid_bench.py --baseline DIR [--no-write] [--only S] [--build]
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -75,9 +80,15 @@ def main() -> int:
     ap.add_argument("--worker")
     ap.add_argument("--cases")
     ap.add_argument("--only", default="", help="cases whose name contains this")
+    ap.add_argument("--build", action="store_true", help="the NLP's build time instead (section nlp_build)")
+    ap.add_argument("--build-worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.build_worker:
+        return build_worker(args.build_worker)
     if args.worker:
         return worker(args.worker, args.cases)
+    if args.build and args.baseline:
+        return build_bench(Path(args.baseline).resolve(), args.no_write)
     if not args.baseline:
         ap.error("--baseline DIR is required")
     sys.path.insert(0, str(ROOT))
@@ -104,6 +115,61 @@ def main() -> int:
         from results_md import update_section
 
         update_section("nlp_grid", md)
+    return 0
+
+
+BUILD_SEGMENTS = (10, 24)
+
+
+def build_worker(code: str) -> int:
+    """The door NLP's build time (s) at each of ``BUILD_SEGMENTS``, one JSON line."""
+    sys.path.insert(0, code)
+    from planner.threads import pin_environment
+
+    pin_environment()
+    from planner.ocp import ProblemData
+    from planner.request.parse import load_request
+    from planner.settings import NlpSettings
+    from planner.solvers.nlp import NlpProblem, NlpTranscription
+
+    request = load_request(Path(code) / "configs/scenarios/door.toml")
+    data = ProblemData.of(request)
+    NlpTranscription(NlpProblem.of(request, data, replace(NlpSettings(), segments_per_phase=2)))  # plugins loaded
+    out = {}
+    for n in BUILD_SEGMENTS:
+        t0 = time.perf_counter()
+        NlpTranscription(NlpProblem.of(request, data, replace(NlpSettings(), segments_per_phase=n)))
+        out[str(n)] = time.perf_counter() - t0
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+def build_bench(baseline: Path, no_write: bool, rounds: int = 3) -> int:
+    load0 = os.getloadavg()
+    times: dict[str, dict[str, list[float]]] = {"base": {}, "new": {}}
+    for _ in range(rounds):
+        for side, code in (("base", baseline), ("new", ROOT)):
+            out = subprocess.run([sys.executable, __file__, "--build-worker", str(code)], capture_output=True, text=True,
+                                 cwd=code, env={**os.environ, "PYTHONPATH": ""}, check=True)
+            for n, t in json.loads(out.stdout.strip().splitlines()[-1]).items():
+                times[side].setdefault(n, []).append(t)
+    load1 = os.getloadavg()
+    lines = ["## The NLP's build (`bench/nlp_grid_bench.py --build`)", "",
+             f"The door's NLP (3 phases, 7 cells) built by `NlpTranscription` after one small build that loads the plugins, "
+             f"each checkout in a fresh process, alternating, {rounds} rounds (median s); load average {load0[0]:.1f} at the "
+             f"start, {load1[0]:.1f} at the end; {time.strftime('%Y-%m-%d %H:%M')}. Baseline = `{baseline.name}` (the jerk model, "
+             "each constraint's scalar expressions rebuilt in Python at every checkpoint), new = this checkout (each "
+             "constraint family one CasADi function, called at every checkpoint).", "",
+             "| segments per phase | segments | baseline s | new s | speed-up |", "|---|---|---|---|---|"]
+    for n in BUILD_SEGMENTS:
+        b, w = statistics.median(times["base"][str(n)]), statistics.median(times["new"][str(n)])
+        lines.append(f"| {n} | {3 * n} | {b:.2f} | {w:.2f} | x{b / w:.1f} |")
+    md = "\n".join(lines) + "\n"
+    print(md)
+    if not no_write:
+        from results_md import update_section
+
+        update_section("nlp_build", md)
     return 0
 
 
