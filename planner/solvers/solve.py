@@ -398,7 +398,8 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
 
 
 NLP_BUILD_S_PER_SEGMENT = 0.08  # s per segment of the NLP (phases x segments per phase): its CasADi/IPOPT build,
-# which cannot be interrupted (measured on the door at load average 6-7: 30 segments 1.6 s, 48 3.1 s, 72 7.5 s, 144 11.0 s)
+# which cannot be interrupted: about 0.02 s per segment on an idle machine (bench/RESULTS.md "The NLP's build"),
+# 0.05-0.1 s measured on the door at load average 6-7; the busier figure, as the build cannot be stopped
 
 
 def _nlp_grid(request: PlanRequest, phases: int, settings: PlannerSettings, cache: SolverCache | dict[Any, Any] | None,
