@@ -385,7 +385,8 @@ def analyze(out: Path, plan: Mapping[str, Any], t_start: float, settle_s: float)
     """Tracking errors, separation, clearance from the run log; writes ``tracks.png``."""
     messages = read_runlog(out / "run.mcap")
     tracks = tracks_from_log(messages, plan, t_start)
-    report = track_report(tracks, t_start + float(plan["duration"]) + settle_s)
+    t_end = t_start + float(plan["duration"]) + settle_s  # before the demo shuts everything down
+    report = track_report(tracks, t_end)
     plot_tracks(tracks, out / "tracks.png", f"{plan['id']} ({plan.get('method')}): actual (solid) vs desired (dashed)")
     print(report.table(), flush=True)
     agents = {}
@@ -395,10 +396,10 @@ def analyze(out: Path, plan: Mapping[str, Any], t_start: float, settle_s: float)
             last = rows[-1][1]
             agents[str(c)] = {"dropped": last["dropped"], "ignored": last["ignored"], "last_mode": last["mode"]}
     powered_max = max((e.max for e in report.errors if e.powered), default=float("nan"))
-    t_end = t_start + float(plan["duration"]) + settle_s  # before the demo shuts everything down
     status = [m for _, m in messages.get(keys.GATEWAY_STATUS, []) if m.get("t", 0.0) <= t_end]
     return {
         **report.to_dict(),
+        "t_end": t_end,  # UNIX s: separation, clearance and the gateway's last state are of [t_start, t_end]
         "max_powered_error_m": powered_max,
         "agents": agents,
         "gateway_last_state": status[-1].get("state") if status else None,

@@ -142,7 +142,9 @@ def test_demo_completes_and_tracks_within_5_cm(run):
 
 @pytest.mark.timeout(620)
 def test_actual_trajectory_has_no_overlap_and_no_wall_contact(run):
-    """Independent of the demo's own numbers: mocap frames from the MCAP log, shapely disks."""
+    """Independent of the demo's own numbers: mocap frames from the MCAP log, shapely disks. No
+    overlap and no wall contact in any frame from the start on (the shutdown included); the
+    demo's own separation is that of its window [t_start, t_end] (before it stops the rig)."""
     proc, out = run
     assert proc.returncode == 0, proc.stderr[-3000:]
     plan = json.loads((out / "plan.json").read_text())
@@ -160,7 +162,10 @@ def test_actual_trajectory_has_no_overlap_and_no_wall_contact(run):
     pts = np.array([[f[c] for c in ids] for f in full])
     d = np.linalg.norm(pts[:, :, None] - pts[:, None, :], axis=-1) + np.eye(len(ids)) * 1e9
     assert d.min() > 2 * r, f"cells overlap: min centre distance {d.min():.4f} m <= {2 * r} m"
-    assert d.min() == pytest.approx(summary["min_pair_distance_m"], abs=1e-9)
+    times = np.array([t for t, f in frames.items() if len(f) == len(ids)])
+    window = times <= summary["t_end"]
+    assert int(window.sum()) == summary["mocap_frames"]
+    assert d[window].min() == pytest.approx(summary["min_pair_distance_m"], abs=1e-9)
     union = unary_union([Polygon(reg["vertices"]) for reg in plan["corridor"]])
     for f in full[::10]:
         for c, p in f.items():
