@@ -54,6 +54,7 @@ def serve(tree: Path) -> int:
     from planner.documents.plan_document import PlanDocument
     from planner.replan import plan_state, remainder, replan_request
     from planner.request.parse import load_request, request_from_table
+    from runtime.streaming import replanning
     from runtime.streaming.replanning import Replanner
     from runtime.streaming.schedule import build_schedule, check_plan
 
@@ -68,6 +69,7 @@ def serve(tree: Path) -> int:
     replanner = Replanner(nice=10)  # the niceness shipped before issue 23 (ReplanSettings.nice is 0 since)
     replanner.prime(running)
     replanner0 = Replanner(nice=0)
+    prepare = getattr(replanning, "verified_replan", None)  # (doc, JSON) from the solver process's bytes
     replanner0.prime(running)
 
     def plan_out(result: Any, t0: float) -> dict[str, Any]:
@@ -96,7 +98,10 @@ def serve(tree: Path) -> int:
             t0 = time.perf_counter()
             body = (replanner if what == "loop" else replanner0).submit(running, int(cmd["share"] * len(running.samples.t)), None, None, 10.0).result(timeout=60.0)
             t1 = time.perf_counter()
-            doc = check_plan(PlanDocument.from_json(body, "replan"))
+            if prepare is not None:  # the streamer's own check of a replan, in trees that have one
+                doc, _ = prepare(body)
+            else:
+                doc = check_plan(PlanDocument.from_json(body, "replan"))
             build_schedule(doc)
             t2 = time.perf_counter()
             return {"wall": t2 - t0, "check": t2 - t1, "status": doc.status.value, "duration": doc.duration, "id": doc.id,

@@ -3,7 +3,7 @@
 from planner.verification.checks import Tolerances
 from planner.verification.report import CheckResult, VerificationReport, VerificationStatus
 from planner.verification.spec import spec_from_request
-from planner.verification.verify import CHECK_NAMES, verify_document, verify_file
+from planner.verification.verify import CHECK_NAMES, verify_bytes, verify_document, verify_file
 
 __all__ = [
     "CHECK_NAMES",
@@ -12,6 +12,7 @@ __all__ = [
     "VerificationReport",
     "VerificationStatus",
     "spec_from_request",
+    "verify_bytes",
     "verify_document",
     "verify_file",
 ]

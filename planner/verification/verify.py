@@ -1,4 +1,4 @@
-"""Offline plan verification: ``verify_document`` and ``verify_file``.
+"""Offline plan verification: ``verify_document``, ``verify_bytes`` and ``verify_file``.
 
 An independent checker: it recomputes everything from the plan's sampled numbers and the
 vehicle's reference geometry and shares no constraint code with the optimizer.
@@ -104,8 +104,21 @@ def verify_file(
         data = Path(path).read_bytes()
     except OSError as exc:
         return unreadable(f"cannot read: {exc.strerror or exc}", name)
+    return verify_bytes(data, request, path=name, tolerances=tolerances, spec=spec)
+
+
+def verify_bytes(
+    data: bytes,
+    request: Any = None,
+    *,
+    path: str | None = None,
+    tolerances: ck.Tolerances | None = None,
+    spec: CheckSpec | None = None,
+) -> VerificationReport:
+    """Verify a plan as it was sent or stored (JSON or its binary sibling), read by the
+    verifier's own reader; never raises for a bad plan (see ``verify_document``)."""
     try:
         doc = load_plan_bytes(data)
     except NotJson as exc:
-        return unreadable(str(exc), name)
-    return verify_document(doc, request, path=name, tolerances=tolerances, spec=spec)
+        return unreadable(str(exc), path)
+    return verify_document(doc, request, path=path, tolerances=tolerances, spec=spec)

@@ -154,7 +154,8 @@ def store_job(plan: bytes, token: int | None = None, time_limit_s: float | None 
 def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float] | None,
                corridor: list[dict[str, Any]] | None, time_limit_s: float) -> bytes:
     """Plan on from sample ``k`` of the running plan ``plan_id`` (``planner.replan``), warm-
-    started from its rest (same corridor) and verified; the plan JSON. The running plan's JSON
+    started from its rest (same corridor) and verified; the plan as its binary sibling
+    (docs/formats.md). The running plan's JSON
     comes with the first job about it and is kept (``plan_json`` None: the kept one). Raises the
     planner's typed errors."""
     import numpy as np
@@ -181,8 +182,9 @@ def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:
         raise SolverFailure(f"plan status {result.status.value}: {result.message}")
-    # msgspec, not json: 4 ms instead of 39 ms for the door's 1.7 MB; the planner's plan is finite
-    # (verified), and the streamer reads it back through PlanDocument, which refuses anything else
-    import msgspec
+    # the binary sibling, not JSON: the streamer reads it back (typed document and verifier) in
+    # 7 ms instead of 34 ms for the door (bench/RESULTS.md "replan"); the planner's plan is
+    # finite (verified), and the streamer's readers refuse anything else
+    from planner.documents.plan_file import plan_binary_bytes
 
-    return msgspec.json.encode(result.plan)  # verified by the planner (status optimal); the streamer verifies again
+    return plan_binary_bytes(result.plan)  # verified by the planner (status optimal); the streamer verifies again

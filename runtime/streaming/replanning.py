@@ -30,6 +30,8 @@ import numpy as np
 from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput
 from planner.model.corridor import corridor_tables
+from planner.typed import encode_json
+from runtime.streaming.schedule import check_plan_bytes
 
 log = logging.getLogger("atugv.replan")
 
@@ -153,6 +155,14 @@ class Replanner:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def verified_replan(body: bytes) -> tuple[PlanDocument, bytes]:
+    """A replan as the solver process sent it (the binary sibling), checked as every streamed
+    plan is (``check_plan_bytes``: id, independent verifier), with the JSON it is served and
+    archived as, encoded from the verified document."""
+    doc = check_plan_bytes(body, "replan")
+    return doc, encode_json(doc)
 
 
 def _ping() -> int:

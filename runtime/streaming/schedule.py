@@ -2,7 +2,8 @@
 
 ``check_plan`` refuses (BadInput, exit 2) a plan whose status is not ``optimal``, whose id is
 not the hash of its request and samples, or that the independent verifier, run here on the
-document itself, does not pass (the failed checks named). ``build_schedule`` bounds the tick
+document itself, does not pass (the failed checks named); ``check_plan_bytes`` the same for a
+plan as it arrived (a replan from the solver process). ``build_schedule`` bounds the tick
 table before it is built. ``check_agents_alive`` asks Zenoh liveliness for every party the plan
 needs. Units: s, m, m/s, m/s^2, rad.
 """
@@ -60,21 +61,44 @@ def check_plan(plan: PlanDocument | Mapping[str, Any], *, verify: bool = True) -
         raise BadInput(f"plan {doc.id}: status is '{doc.status.value}', only 'optimal' plans are streamed")
     if not verify:
         return doc
-    from planner.documents.plan_file import plan_id
     from planner.verification import verify_document
 
     table = doc.to_dict()
-    expected = plan_id(table)
+    _check_id(doc)
+    _refuse_unless_passed(doc, verify_document(table))
+    return doc
+
+
+def check_plan_bytes(body: bytes, where: str) -> PlanDocument:
+    """``check_plan`` of a plan as it arrived (JSON or its binary sibling, ``where`` naming it
+    in errors): the typed document read from ``body``, and the independent verifier run on
+    ``body`` with its own reader (the binary sibling: no list per sample on either side)."""
+    from planner.documents.plan_document import is_binary_plan, plan_from_binary
+    from planner.verification import verify_bytes
+
+    doc = plan_from_binary(body, where) if is_binary_plan(body) else PlanDocument.from_json(body, where)
+    if not doc.optimal:
+        raise BadInput(f"plan {doc.id}: status is '{doc.status.value}', only 'optimal' plans are streamed")
+    _check_id(doc)
+    _refuse_unless_passed(doc, verify_bytes(bytes(body)))
+    return doc
+
+
+def _check_id(doc: PlanDocument) -> None:
+    from planner.documents.plan_file import plan_id
+
+    expected = plan_id(doc)
     if expected != doc.id:
         raise BadInput(f"plan {one_line(doc.id)}: the id does not match its request and samples (they hash to {expected}): "
                        "the plan was changed after it was made")
-    report = verify_document(table)
+
+
+def _refuse_unless_passed(doc: PlanDocument, report: Any) -> None:
     if not report.passed:
         from planner.verification.report import failed_checks
 
         why = failed_checks(report.to_dict()) or [report.reason or report.status.value]
         raise BadInput(f"plan {doc.id}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
-    return doc
 
 
 def build_schedule(plan: PlanDocument | Mapping[str, Any], rate_hz: float | None = None) -> Schedule:
@@ -149,4 +173,4 @@ def check_agents_alive(session: Any, schedule: Schedule, timeout: float) -> None
 
 
 
-__all__ = ["AgentsMissing", "Schedule", "alive_tokens", "build_schedule", "check_agents_alive", "check_plan", "required_tokens"]
+__all__ = ["AgentsMissing", "Schedule", "alive_tokens", "build_schedule", "check_agents_alive", "check_plan", "check_plan_bytes", "required_tokens"]

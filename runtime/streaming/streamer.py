@@ -45,7 +45,7 @@ from runtime.streaming.clock import BrakingTiming, PlanTiming, ScaledTiming
 from runtime.streaming.outcome import StreamOutcome, StreamResult, StreamSettings
 from runtime.streaming.preflight import preflight
 from runtime.streaming.replan_archive import ReplanArchive
-from runtime.streaming.replanning import Attempt, Replanner, ReplanState, done_future, measured_offset
+from runtime.streaming.replanning import Attempt, Replanner, ReplanState, done_future, measured_offset, verified_replan
 from runtime.streaming.schedule import Schedule, build_schedule, check_agents_alive, check_plan, required_tokens
 from runtime.streaming.time_scaling import sample_at
 from runtime.streaming.watch import StreamWatch
@@ -453,8 +453,7 @@ class Streamer:
         """(the solver's callback thread) verify the replan, check it against the world as last
         heard, and build its schedule, once."""
         try:
-            body = attempt.future.result()
-            doc = check_plan(PlanDocument.from_json(body, "replan"))
+            doc, body = verified_replan(attempt.future.result())
             misfit = self._guard.misfit(doc) if self._guard is not None else None
             if misfit is not None:
                 raise BadInput(f"replan {doc.id} does not fit the corridor as last heard: {misfit}")

@@ -217,6 +217,42 @@ def test_check_plan_refusals(short_plan):
     check_plan(moved, verify=False)  # transport benchmarks only
 
 
+def _moved(plan: dict) -> dict:
+    import copy
+
+    moved = copy.deepcopy(plan)  # cell 1 moved 0.45 m after verification: the id still matches
+    moved["samples"]["cells"]["1"] = [[x + 0.45, y] for x, y in moved["samples"]["cells"]["1"]]
+    return moved
+
+
+def _edited(plan: dict) -> dict:
+    import copy
+
+    edited = copy.deepcopy(plan)  # the coordinates edited: the id no longer matches
+    edited["samples"]["q"][5][4] += 0.01
+    return edited
+
+
+@pytest.mark.parametrize("encode", ["json", "binary"])
+@pytest.mark.parametrize("edit, match", [
+    (lambda p: {**p, "status": "failed"}, r"status is 'failed', only 'optimal' plans are streamed"),
+    (_moved, r"independent verifier finds it failed: .*positions_match_q"),
+    (_edited, r"the id does not match its request and samples .*changed after it was made"),
+    (lambda p: {**p, "samples": {**p["samples"], "t": p["samples"]["t"][:-1]}}, r"replan\.samples\.q: expected \d+ samples"),
+])
+def test_check_plan_bytes_refusals(short_plan, encode, edit, match):
+    """A replan as the solver process sends it (either encoding) is refused as ``check_plan``
+    refuses a document; the verifier reads the very bytes."""
+    from planner.documents.plan_file import plan_binary_bytes
+    from planner.typed import encode_json
+    from runtime.streaming.schedule import check_plan_bytes
+
+    to_bytes = encode_json if encode == "json" else plan_binary_bytes
+    assert check_plan_bytes(to_bytes(short_plan), "replan").id == short_plan["id"]
+    with pytest.raises(BadInput, match=match):
+        check_plan_bytes(to_bytes(edit(short_plan)), "replan")
+
+
 @pytest.mark.parametrize("settings, match", [
     (dict(start_in=-1.0), r"--start-in: must be a finite number >= 0 s"),
     (dict(rate_hz=0.0), r"--rate: must be > 0 Hz"),
@@ -540,3 +576,16 @@ def test_gateway_status_is_matched_by_plan_id_never_by_its_words(short_plan):
     w.sending_abort("ours1")
     w.on_gateway_status(status(state="estop", message="abort: ours", plan_id=pid, abort_id="ours1"))
     assert w.reasons().lost is None
+
+
+def test_a_verified_replan_is_served_as_the_json_of_the_plan_sent(short_plan):
+    """The solver process sends the binary sibling; what the streamer serves and archives is the
+    same plan as JSON (same id, same numbers)."""
+    import msgspec
+
+    from planner.documents.plan_file import plan_binary_bytes
+    from runtime.streaming.replanning import verified_replan
+
+    doc, body = verified_replan(plan_binary_bytes(short_plan))
+    assert doc.id == short_plan["id"]
+    assert msgspec.json.decode(body) == msgspec.json.decode(msgspec.json.encode(short_plan))
