@@ -137,12 +137,14 @@ def big_plan(out_dir: Path, np) -> list[str]:
 
     def keep(*a, **k):
         out = orig[1](*a, **k)
-        built.append({**out, "samples": dict(out["samples"])})  # its arrays, before they become lists
+        built.append({**out, "samples": dict(out["samples"])})  # its arrays, before Planner.plan makes them lists
         return out
 
     solve.on_plan_grid = timed("sampling", solve.on_plan_grid)
     solve.build_plan = timed("document", keep)
-    solve.samples_as_lists = timed("lists", solve.samples_as_lists)
+    import planner.api as api
+
+    api.samples_as_lists = timed("lists", api.samples_as_lists)  # Planner.plan's lists for the returned dict
     import planner.verification as pv
 
     pv_orig = pv.verify_document
@@ -156,7 +158,7 @@ def big_plan(out_dir: Path, np) -> list[str]:
 
     with open(out_dir / "capture.pickle", "wb") as fh:
         pickle.dump(captured[-1], fh)
-    solve.samples_as_lists = samples_as_lists
+    api.samples_as_lists = samples_as_lists
     pv.verify_document = pv_orig
     doc = result.plan
     assert doc is not None, result.message

@@ -12,7 +12,7 @@ from dataclasses import replace
 from typing import Any, Mapping
 
 from planner.documents.plan_document import PlanDocument
-from planner.documents.plan_file import PlanStatus, build_plan
+from planner.documents.plan_file import PlanStatus, build_plan, samples_as_lists
 from planner.documents.result import PlanResult
 from planner.errors import AtugvError, BadInput
 from planner.formats.bounds import check_duration, check_rate
@@ -44,13 +44,23 @@ class Planner:
         polish: bool | None = None,
         quality: str | None = None,
         progress: Any = None,
+        sample_arrays: bool = False,
     ) -> PlanResult:
         """Plan ``request`` (a ``PlanRequest`` or a request table) with ``method``:
         "ocp" (the convex planner, IPOPT as its fallback), "ipopt" (IPOPT alone) or "linear"
         (the paper's interpolation). ``duration`` (s) fixes the baseline's t_f; without it the
         fastest feasible one is used. ``warm_start`` is a previous plan document of the same
         corridor structure; ``time_limit_s``, ``polish`` and ``quality`` override the
-        planner's settings for this call."""
+        planner's settings for this call. The plan's sample tables are lists of numbers (JSON
+        builtins), or with ``sample_arrays`` the planner's own float64 arrays (what the binary
+        sibling and ``PlanDocument`` take without a list per sample: 4 ms less for the door)."""
+        result = self._plan(request, method, rate_hz, duration, warm_start, time_limit_s, polish, quality, progress)
+        if not sample_arrays and result.plan is not None:
+            result.plan["samples"] = samples_as_lists(result.plan["samples"])
+        return result
+
+    def _plan(self, request: PlanRequest | Mapping[str, Any], method: str, rate_hz: float, duration: float | None,
+              warm_start: Any, time_limit_s: float | None, polish: bool | None, quality: str | None, progress: Any) -> PlanResult:
         if method not in METHODS:
             raise BadInput(f"method: '{method}' is not one of: {', '.join(METHODS)}")
         rate_hz = check_rate(rate_hz)
@@ -143,6 +153,7 @@ class Planner:
             rate_hz=rate_hz,
             solver={"name": "linear", "iterations": 0, "solve_time_s": elapsed, "t_f_fastest": fastest if duration is None else None},
             phases=[{"region": None, "t0": 0.0, "t1": grid.duration}],
+            arrays=True,
         )
         return PlanResult(PlanStatus.OPTIMAL, "linear interpolation (paper baseline)", doc, {"solve_time_s": elapsed})
 

@@ -22,7 +22,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from planner.documents.plan_document import PlanDocument
-from planner.documents.plan_file import PlanStatus, build_plan, samples_as_lists
+from planner.documents.plan_file import PlanStatus, build_plan
 from planner.documents.result import PlanResult
 from planner.errors import BadInput, Infeasible
 from planner.formats.bounds import check_samples
@@ -122,7 +122,6 @@ def _document(request: PlanRequest, traj: Any, phase_bounds: np.ndarray, rate_hz
     doc = build_plan(request, samples, status=status, method="ocp", rate_hz=rate_hz, solver=solver, phases=phases,
                      active_constraints=active, message=message, arrays=True)
     report = verify_document(doc)  # on the arrays: no list per sample is made for it
-    doc["samples"] = samples_as_lists(doc["samples"])
     apply_verdict(doc, report)
     return doc
 
@@ -150,7 +149,8 @@ def plan_optimal(
     limit_of_s: float | None = None,
 ) -> PlanResult:
     """Plan ``request`` by optimal control (``method`` "ocp": convex planner with the IPOPT
-    fallback; "ipopt": IPOPT alone). See the module docstring for the answer's forms.
+    fallback; "ipopt": IPOPT alone). See the module docstring for the answer's forms; the
+    plan's sample tables are numpy arrays (``Planner.plan`` makes them lists).
     ``limit_of_s``: the user's time limit (s) when ``settings.time_limit_s`` is a share of it
     (one route of a map), for the messages."""
     settings = settings or PlannerSettings()

@@ -177,7 +177,8 @@ def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float
     # old path's fixed point stalled the convex planner (the door narrowed by 10 cm: warm failed at
     # 3 switch points in 0.2 s, cold planned in 0.34-0.45 s)
     warm = remainder(doc, state) if corridor is None else None
-    result = _WORKER["planner"].plan(request, rate_hz=float(doc.samples.rate_hz), time_limit_s=time_limit_s, warm_start=warm)
+    result = _WORKER["planner"].plan(request, rate_hz=float(doc.samples.rate_hz), time_limit_s=time_limit_s, warm_start=warm,
+                                     sample_arrays=True)
     if result.status is PlanStatus.INFEASIBLE:
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:

@@ -180,3 +180,20 @@ def test_cell_distance_pruned_on_a_real_plan(plan):
     dense = ck.dense(samples)
     tol = ck.Tolerances()
     assert ck.check_cell_distance(spec, dense, tol, chunk=100, block=8) == ck.check_cell_distance(spec, dense, tol, chunk=1 << 40)
+
+
+def test_a_plan_with_sample_arrays_is_the_plan_with_lists():
+    """``Planner.plan(sample_arrays=True)`` gives the same plan, its tables as float64 arrays."""
+    from planner.api import Planner
+    from planner.documents.plan_file import plan_binary_bytes
+    from planner.request.parse import load_request
+
+    door = load_request(Path(__file__).parents[2] / "configs/scenarios/door.toml")
+    planner = Planner()
+    lists = planner.plan(door).plan
+    arrays = planner.plan(door, sample_arrays=True).plan
+    assert arrays is not None and lists is not None and arrays["id"] == lists["id"]
+    assert isinstance(arrays["samples"]["q"], np.ndarray) and arrays["samples"]["q"].dtype == np.float64
+    assert samples_as_lists(arrays["samples"]) == lists["samples"]
+    as_lists = {**arrays, "samples": samples_as_lists(arrays["samples"])}
+    assert plan_binary_bytes(arrays) == plan_binary_bytes(as_lists)
