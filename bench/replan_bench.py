@@ -48,7 +48,6 @@ def serve(tree: Path) -> int:
 
     pin_environment()
     import msgspec
-    from scenario_family import DEFAULT_SEED, family
 
     from planner.api import Planner
     from planner.documents.plan_document import PlanDocument
@@ -57,6 +56,10 @@ def serve(tree: Path) -> int:
     from runtime.streaming import replanning
     from runtime.streaming.replanning import Replanner
     from runtime.streaming.schedule import build_schedule, check_plan
+
+    # isort: split
+    # after the tree's own packages: scenario_family puts this script's tree first on the path
+    from scenario_family import DEFAULT_SEED, family
 
     # scenario_family puts this script's tree first on the path: the solver process (spawned,
     # with this path) must import the served tree's planner
@@ -110,7 +113,7 @@ def serve(tree: Path) -> int:
             t0 = time.perf_counter()
             return plan_out(Planner().plan(request_from_table(members[cmd["name"]])), t0)
         if what == "where":  # which tree's planner this process and its solver process import
-            return {"here": _planner_file(), "solver": replanner._pool.submit(_planner_file).result(timeout=60.0)}
+            return {"here": _planner_file(), "runtime": replanning.__file__, "solver": replanner._pool.submit(_planner_file).result(timeout=60.0)}
         if what == "names":
             return {"names": list(members)}
         raise ValueError(f"op: {what!r}")
@@ -260,7 +263,7 @@ class Side:
         if not ready.get("ready"):
             raise RuntimeError(f"{name}: {ready}")
         where = self.ask(op="where")
-        for key in ("here", "solver"):
+        for key in ("here", "runtime", "solver"):
             if not str(where.get(key, "")).startswith(str(tree)):
                 raise RuntimeError(f"{name}: the {key} process imports the planner from {where.get(key)}, not from {tree}")
 

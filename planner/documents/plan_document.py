@@ -152,16 +152,7 @@ class PlanSamples(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     elbow_rates: dict[str, list[float]]
 
     def __post_init__(self) -> None:
-        n = len(self.t)
-        if not 1 <= n <= BOUNDS.max_samples:
-            raise ValueError(f"t: expected 1 to {BOUNDS.max_samples} samples, got {n}")
-        t = np.asarray(self.t, dtype=float)
-        if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-            raise ValueError("t: must be finite and strictly increasing")
-        if len(self.q) != n:
-            raise ValueError(f"q: expected {n} samples (one per t), got {len(self.q)}")
-        if not np.all(np.isfinite(_rows(self.q, 6))):
-            raise ValueError("q: must be finite")
+        n = _check_times_and_coordinates(self.t, self.q)
         for name, width in (("cells", 2), ("cell_velocity", 2), ("cell_acceleration", 2), ("elbows", 0), ("elbow_rates", 0)):
             for key, rows in getattr(self, name).items():
                 where = f"{name}.{one_line(key)}"
@@ -191,6 +182,59 @@ class PlanSamples(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def elbow(self, link: str) -> np.ndarray:
         """(n,) elbow angles (rad) of link "i-j"."""
         return np.asarray(self.elbows[link], dtype=float)
+
+
+def _check_times_and_coordinates(t: Any, q: Any) -> int:
+    """The number of samples; ``ValueError`` naming ``t`` or ``q`` when they do not fit."""
+    n = len(t)
+    if not 1 <= n <= BOUNDS.max_samples:
+        raise ValueError(f"t: expected 1 to {BOUNDS.max_samples} samples, got {n}")
+    times = np.asarray(t, dtype=float)
+    if not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
+        raise ValueError("t: must be finite and strictly increasing")
+    if len(q) != n:
+        raise ValueError(f"q: expected {n} samples (one per t), got {len(q)}")
+    if not np.all(np.isfinite(_rows(q, 6))):
+        raise ValueError("q: must be finite")
+    return n
+
+
+class _CoordinateSamples(msgspec.Struct, frozen=True):
+    """``PlanSamples``' times ``t`` (s) and coordinates ``q``, checked as there."""
+
+    t: list[float]
+    q: list[Coordinates]
+
+    def __post_init__(self) -> None:
+        _check_times_and_coordinates(self.t, self.q)
+
+    def times(self) -> np.ndarray:
+        return np.asarray(self.t, dtype=float)
+
+    def coordinates(self) -> np.ndarray:
+        return _rows(self.q, 6)
+
+
+class PlanTrajectory(msgspec.Struct, frozen=True):
+    """What a warm start reads of a plan: its phases and sampled coordinates, typed and checked
+    as in ``PlanDocument``; nothing else of the document is read (the door's plan: 0.5 ms
+    instead of 34 ms for the whole document, on a loaded machine)."""
+
+    phases: tuple[PlanPhase, ...]
+    samples: _CoordinateSamples
+
+    @classmethod
+    def of(cls, plan: "PlanDocument | Mapping[str, Any]", where: str = "plan") -> "PlanTrajectory | PlanDocument":
+        """The phases and coordinates of ``plan`` (a document is returned as is)."""
+        if isinstance(plan, PlanDocument):
+            return plan
+        if not isinstance(plan, Mapping):
+            return convert(plan, cls, where)  # the error says what it is
+        part: dict[str, Any] = {k: plan[k] for k in ("phases",) if k in plan}
+        samples = plan.get("samples")
+        if "samples" in plan:
+            part["samples"] = {k: samples[k] for k in ("t", "q") if k in samples} if isinstance(samples, Mapping) else samples
+        return convert(part, cls, where)
 
 
 def _rows(rows: Any, width: int) -> np.ndarray:
@@ -331,5 +375,6 @@ def read_plan(path: str | Path) -> PlanDocument:
         raise BadInput(f"{path}: {exc}") from None
 
 
-__all__ = ["PlanCell", "PlanDocument", "is_binary_plan", "plan_from_binary", "PlanLimits", "PlanPhase", "PlanPose", "PlanRegion", "PlanSamples", "PlanVehicle",
+__all__ = ["PlanCell", "PlanDocument", "is_binary_plan", "plan_from_binary", "PlanLimits", "PlanPhase", "PlanPose", "PlanRegion", "PlanSamples", "PlanTrajectory",
+           "PlanVehicle",
            "read_plan"]

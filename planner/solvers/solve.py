@@ -21,7 +21,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from planner.documents.plan_document import PlanDocument
+from planner.documents.plan_document import PlanDocument, PlanTrajectory
 from planner.documents.plan_file import PlanStatus, build_plan
 from planner.documents.result import PlanResult
 from planner.errors import BadInput, Infeasible
@@ -97,7 +97,7 @@ def warm_trajectory(plan: PlanDocument | Mapping[str, Any], phases: int) -> Samp
     """The trajectory of a previous plan with ``phases`` phases; ``BadInput`` naming the field
     of a plan that does not fit the plan format, ``ValueError`` naming what does not fit the
     request."""
-    doc = PlanDocument.of(plan, "warm start")
+    doc = PlanTrajectory.of(plan, "warm start")
     t = doc.samples.times()
     q = doc.samples.coordinates()
     bounds = np.array([0.0] + [p.t1 for p in doc.phases])

@@ -139,6 +139,26 @@ def test_unusable_warm_start_is_reported(planner_instance, plan):
     assert result.info["warm_start"] == "unusable, ignored: warm start.samples.t: expected array, got str"
 
 
+@pytest.mark.parametrize("path, value, match", [
+    (("phases",), KeyError, r"^warm start.phases: required$"),
+    (("samples",), "soon", r"^warm start.samples: expected object, got str$"),
+    (("samples", "q"), KeyError, r"^warm start.samples.q: required$"),
+    (("samples", "t"), [0.0, 0.0], r"^warm start.samples.t: must be finite and strictly increasing$"),
+    (("samples", "q", 0), [1.0, 1.0, 0.0, 0.0, 0.0], r"^warm start.samples.q\[0\]: expected array of length 6, got 5$"),
+    (("samples", "q", 1, 2), float("nan"), r"^warm start.samples.q: must be finite$"),
+    (("phases", 0, "t1"), "later", r"^warm start.phases\[0\].t1: expected float, got str$"),
+])
+def test_what_a_warm_start_reads_is_checked_as_in_the_document(plan, path, value, match):
+    """``PlanTrajectory`` reads only phases, times and coordinates, with the document's checks."""
+    from planner.documents.plan_document import PlanTrajectory
+
+    view = PlanTrajectory.of(plan, "warm start")
+    np.testing.assert_array_equal(view.samples.coordinates(), PlanDocument.of(plan).samples.coordinates())
+    with pytest.raises(BadInput, match=match):
+        PlanTrajectory.of(_edit(plan, path, value), "warm start")
+    PlanTrajectory.of(_edit(plan, ("samples", "cells"), "anything"), "warm start")  # the rest is not read
+
+
 # --- the JSON Schema ------------------------------------------------------------------------
 
 
