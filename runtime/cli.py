@@ -124,6 +124,14 @@ def _register_serve(subparsers: Any, pr: PrioritySettings) -> None:
                    help=f"archive quota in bytes (default {d.archive_max_bytes})")
     p.add_argument("--maps", type=Path, default=d.maps, metavar="DIR",
                    help=f"the folder whose maps requests may name, e.g. map = \"depot.yaml\" (default {d.maps_dir()})")
+    g = p.add_argument_group("solves on a Dask cluster (docs/runtime.md, 'On a Dask cluster')")
+    g.add_argument("--scheduler", default=d.scheduler, metavar="ADDRESS",
+                   help="send the solves to this Dask scheduler instead of the local workers (tcp://127.0.0.1:8786; "
+                        "tls://HOST:PORT with --tls-*; tcp:// beyond loopback only with --insecure); its workers need the "
+                        "product installed and one thread each (dask worker --nthreads 1) (default: none, the local workers)")
+    g.add_argument("--tls-ca", default=None, metavar="CA.pem", help="with --scheduler: CA of the scheduler's and workers' certificates (tls://; default none)")
+    g.add_argument("--tls-cert", default=None, metavar="CERT.pem", help="with --scheduler: this client's certificate (tls://; default none)")
+    g.add_argument("--tls-key", default=None, metavar="KEY.pem", help="with --scheduler: its private key (tls://; default none)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     add_priority_arguments(p, pr, "service")

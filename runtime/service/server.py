@@ -23,6 +23,9 @@ Limits (one client cannot exhaust the service): a query payload longer than
 than ``max_solve_s`` (wall clock, counted from the moment a worker starts it) is stopped by
 killing its worker (SIGKILL) and answered ``failed`` "solve time limit N s exceeded"; the pool
 is rebuilt and the other solves the kill interrupted are resubmitted once to the new pool.
+
+With ``ServiceSettings.scheduler`` the solves go to a Dask cluster instead
+(``runtime.service.dask_pool``), under the same queue, limits and replies.
 """
 
 from __future__ import annotations
@@ -35,84 +38,22 @@ import time
 from concurrent.futures import CancelledError, Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable
 
 from planner.errors import Abandoned, AtugvError, BadInput, Busy, SolverFailure, one_line
 from runtime import keys
 from runtime.abort import AbortHolder
 from runtime.service.archive import ArchiveThread
+from runtime.service.dask_pool import DaskSolves
 from runtime.service.intake import payload_bytes, validate_query
 from runtime.service.pool import WorkerPool, signal_name
+from runtime.service.settings import DEFAULT_ARCHIVE, PLANNER_SHARE, ServiceSettings
 from runtime.service.worker import WorkerJob, solve_job, store_job, worker_pid
 from runtime.wire import ErrorReply, PlanStored, dumps
 
 log = logging.getLogger("atugv.service")
 
-DEFAULT_ARCHIVE = Path("runs/planner_archive.sqlite")
-DEFAULT_MAX_REQUEST_BYTES = 1 << 20  # 1 MiB: a 124-cell inline vehicle request is ~60 kB
-DEFAULT_MAX_SOLVE_S = 60.0  # below the clients' 120 s query timeout, so they get a reply
-
-# ---------------------------------------------------------------------------------------------
-# Service side.
-
-
 STORE_CLIENT = "streamer replans"  # the queue share of the plans handed in for the archive
-PLANNER_SHARE = 0.8  # of max_solve_s given to the planner's own time limit
-
-
-@dataclass(frozen=True)
-class ServiceSettings:
-    """``archive``: SQLite file (":memory:" for none on disk); ``workers``: solver processes;
-    ``max_request_bytes``: longest accepted query payload (bytes); ``max_solve_s``: wall-clock
-    limit of one solve (s); ``max_queue``: plan queries queued or solving at once (more are
-    answered ``busy``); ``max_per_client``: of those, per ``client`` id; ``max_reply_bytes``:
-    largest plan served; ``worker_memory_mb``: address-space limit of each worker (0: none);
-    ``worker_nice``: niceness added to each worker (0-19; solves yield the CPU to the real-time
-    processes of the same machine: agents, simulator, gateway, streamer);
-    ``archive_max_rows`` / ``archive_max_bytes``: archive quota (the oldest plans go first);
-    ``maps``: the folder of the maps a request may name by a path inside it (None: the shipped
-    ``configs/maps``); no other path on this machine is ever read."""
-
-    archive: Path | str = DEFAULT_ARCHIVE
-    workers: int = 2
-    max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
-    max_solve_s: float = DEFAULT_MAX_SOLVE_S
-    max_queue: int = 8
-    max_per_client: int = 4
-    max_reply_bytes: int = 256 << 20
-    worker_memory_mb: int = 6144
-    worker_nice: int = 10
-    archive_max_rows: int = 10_000
-    archive_max_bytes: int = 4 << 30
-    maps: Path | None = None  # the folder whose maps requests may name (map = "depot.yaml"); None: the shipped maps
-
-    def maps_dir(self) -> Path:
-        """The folder of the maps a request may name."""
-        if self.maps is not None:
-            return Path(self.maps)
-        from planner.configs import config_dir
-
-        return config_dir() / "maps"
-
-    def __post_init__(self) -> None:
-        for name in ("workers", "max_request_bytes", "max_queue", "max_per_client", "max_reply_bytes",
-                     "archive_max_rows", "archive_max_bytes"):
-            m = getattr(self, name)
-            if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-                raise BadInput(f"--{name.replace('_', '-')}: must be an integer >= 1, got {m!r}")
-        m = self.worker_memory_mb
-        if isinstance(m, bool) or not isinstance(m, int) or m < 0:
-            raise BadInput(f"--worker-memory-mb: must be an integer >= 0 (0: no limit), got {m!r}")
-        n = self.worker_nice
-        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 19:
-            raise BadInput(f"--worker-nice: must be an integer in 0..19, got {n!r}")
-        t = self.max_solve_s
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < float("inf")):
-            raise BadInput(f"--max-solve-s: must be a finite number > 0 (s), got {t!r}")
-        if self.maps is not None and not Path(self.maps).is_dir():
-            raise BadInput(f"--maps: '{self.maps}' is not a folder")
-
 
 @dataclass
 class _Solve:
@@ -149,6 +90,7 @@ class PlannerService:
         self.settings = settings
         self._lock = threading.Lock()
         self._pool: WorkerPool | None = None
+        self.cluster: DaskSolves | None = None  # with settings.scheduler: the solves go to Dask
         self._pending: dict[int, _Job] = {}  # job -> its query (alive until replied) and its log line
         self._admitted: dict[int, str] = {}  # plan jobs queued or solving -> client id
         self._next_job = 0
@@ -171,10 +113,13 @@ class PlannerService:
 
     def start(self) -> "PlannerService":
         self._archive = ArchiveThread(self.settings.archive, self.settings.archive_max_rows, self.settings.archive_max_bytes)
-        with self._lock:
-            self._pool = WorkerPool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
-        self._watch_starts(self._pool)
-        self._warm(self._pool, wait=True)
+        if self.settings.scheduler is not None:
+            self.cluster = DaskSolves.connect(self.settings)
+        else:
+            with self._lock:
+                self._pool = WorkerPool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
+            self._watch_starts(self._pool)
+            self._warm(self._pool, wait=True)
         from runtime.vehicle.measured_state import MocapCache
 
         self._mocap = MocapCache(self.session)
@@ -185,7 +130,8 @@ class PlannerService:
         self._entities.append(self.session.declare_queryable(keys.PLANNER_ARCHIVE + "/*", self._on_archive_query))
         self._entities.append(self.session.declare_queryable(keys.PLANNER_STORE, self._on_store_query))
         self._entities.append(self.session.liveliness().declare_token(keys.ALIVE_PLANNER))
-        log.info("planner service ready: %d workers, archive %s", self.settings.workers, self.settings.archive)
+        log.info("planner service ready: %s, archive %s", self.cluster.where if self.cluster else f"{self.settings.workers} workers",
+                 self.settings.archive)
         return self
 
     def close(self) -> None:
@@ -208,6 +154,8 @@ class PlannerService:
             t.cancel()
         if pool is not None:
             pool.stop()
+        if self.cluster is not None:
+            self.cluster.close()
         if self._archive is not None:
             self._archive.close()
 
@@ -221,13 +169,17 @@ class PlannerService:
 
     @property
     def worker_pids(self) -> set[int]:
-        """Pids of the current pool's warm workers."""
+        """Pids of the current pool's warm workers (on Dask: of the workers that reported)."""
+        if self.cluster is not None:
+            return set(self.cluster.pids.values())
         with self._lock:
             return set(self._pool.pids) if self._pool is not None else set()
 
     @property
     def solving(self) -> dict[int, int]:
         """Worker pid -> how many solves it has started and not finished (tests, logs)."""
+        if self.cluster is not None:
+            return self.cluster.solving
         with self._lock:
             out: dict[int, int] = {}
             for solve in self._solves.values():
@@ -294,6 +246,8 @@ class PlannerService:
 
     def _solve(self, job: WorkerJob, client_deadline: float | None = None) -> Future:
         """Future of (plan id, plan bytes) for ``job``, under the solve-time limit."""
+        if self.cluster is not None:
+            return self.cluster.solve(job, client_deadline)
         solve = _Solve(0, job, Future(), client_deadline)
         self._attempt(solve)
         return solve.outer

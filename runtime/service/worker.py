@@ -24,7 +24,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0, nice: int = 0) -> None:
-    from planner.api import Planner
     from planner.threads import pin_environment
 
     pin_environment()
@@ -42,14 +41,21 @@ def worker_init(barrier: Any, started: Any = None, memory_mb: int = 0, nice: int
         _, hard = resource.getrlimit(resource.RLIMIT_AS)
         resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
     _WORKER["memory_mb"] = memory_mb
-    _WORKER["planner"] = Planner()
-    # what every job needs, imported while the pool warms up, not in a fresh worker's first job
-    import planner.request.feasibility  # noqa: F401
-    import planner.verification  # noqa: F401
-    _WORKER["verify"] = None  # the independent verifier (tests may put a stand-in here)
+    load_planner()
     _WORKER["barrier"] = barrier
     _WORKER["started"] = started  # queue of (token, pid): a solve has started in this worker
     _exit_with_parent()
+
+
+def load_planner() -> None:
+    """This process's ``Planner`` (its solver cache), and what every job needs imported while
+    the workers warm up, not in a fresh worker's first job."""
+    from planner.api import Planner
+
+    _WORKER["planner"] = Planner()
+    import planner.request.feasibility  # noqa: F401
+    import planner.verification  # noqa: F401
+    _WORKER["verify"] = None  # the independent verifier (tests may put a stand-in here)
 
 
 def _exit_with_parent(period_s: float = 0.5) -> None:
