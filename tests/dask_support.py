@@ -104,3 +104,9 @@ def die_on(item: str) -> str:
 def pid_of(item: str) -> int:
     """A task: the pid of the process running it."""
     return os.getpid()
+
+
+def die_job(item: str, *_limits: object) -> tuple[str, bytes]:
+    """A planner-service job (``runtime.service.worker.WorkerJob``'s signature): SIGKILLs the
+    process running it when ``item`` is "poison", else (item, its bytes)."""
+    return item, die_on(item).encode()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 import uuid
 from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass
@@ -98,7 +99,14 @@ class DaskSolves:
             self._warm_wanted = set(workers)
         futs = [self.client.submit(warm, self.id, workers=[w], allow_other_workers=False, pure=False,
                                    key=f"atugv-warm-{self.id}-{k}") for k, w in enumerate(workers)]
-        self.client.gather(futs)
+        deadline = time.monotonic() + WARM_WAIT_S
+        try:
+            for f in futs:
+                f.result(timeout=max(0.1, deadline - time.monotonic()))
+        except TimeoutError:  # e.g. a worker that left between the listing and its warm-up
+            late = [f for f in futs if not f.done()]
+            self.client.cancel(late)
+            raise SolverFailure(f"--scheduler: {len(late)} of {len(futs)} workers did not warm up within {WARM_WAIT_S:g} s") from None
         if not self._warm_event.wait(WARM_WAIT_S):
             raise SolverFailure(f"--scheduler: the workers' start reports did not arrive within {WARM_WAIT_S:g} s "
                                 "(Dask events through the scheduler)")
@@ -204,10 +212,12 @@ class DaskSolves:
             return None, SolverFailure("the solve was lost with the Dask scheduler's connection")
         try:
             return fut.result(), None
-        except KilledWorker:
-            where = f", last on {solve.worker}" if solve.worker else ""
+        except KilledWorker as exc:
+            last = getattr(getattr(exc, "last_worker", None), "address", None) or solve.worker
+            times = exc.allowed_failures + 1 if isinstance(getattr(exc, "allowed_failures", None), int) else None
             return None, SolverFailure(f"planner worker process died during the solve, each time the Dask cluster ran it "
-                                       f"(KilledWorker{where}); given up")
+                                       f"(KilledWorker: {times or 'all'} workers died" + (f", the last {last}" if last else "")
+                                       + "); given up")
         except Exception as exc:  # the job's own typed error, or a crash inside it
             return None, exc
 

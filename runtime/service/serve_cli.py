@@ -15,9 +15,8 @@ def run_serve(args: Any) -> int:
     ``BadInput`` before any Zenoh session is opened."""
     import sys
 
-    from runtime.zenoh_bridge import open_session, settings_from_args
-
     from planner.batch.address import tls_from_args
+    from runtime.zenoh_bridge import open_session, settings_from_args
 
     d = ServiceSettings()
     scheduler = getattr(args, "scheduler", d.scheduler)
