@@ -47,7 +47,7 @@ from runtime.service.archive import ArchiveThread
 from runtime.service.dask_pool import DaskSolves
 from runtime.service.intake import payload_bytes, validate_query
 from runtime.service.pool import WorkerPool, signal_name
-from runtime.service.settings import DEFAULT_ARCHIVE, PLANNER_SHARE, ServiceSettings
+from runtime.service.settings import DEFAULT_ARCHIVE, DEFAULT_MAX_REQUEST_BYTES, DEFAULT_MAX_SOLVE_S, PLANNER_SHARE, ServiceSettings
 from runtime.service.worker import WorkerJob, solve_job, store_job, worker_pid
 from runtime.wire import ErrorReply, PlanStored, dumps
 
@@ -519,4 +519,4 @@ def _json_encoding():
     return zenoh.Encoding.APPLICATION_JSON
 
 
-__all__ = ["PlannerService", "ServiceSettings", "DEFAULT_ARCHIVE"]
+__all__ = ["PlannerService", "ServiceSettings", "DEFAULT_ARCHIVE", "DEFAULT_MAX_REQUEST_BYTES", "DEFAULT_MAX_SOLVE_S"]

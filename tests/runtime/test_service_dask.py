@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -109,8 +110,13 @@ def test_solve_time_limit_answers_failed_restarts_its_worker_and_the_next_query_
     with served(cluster, tmp_path / "a.sqlite", max_solve_s=0.3) as (client, service):
         assert service.cluster is not None
         before = set(worker_pids(cluster))
+        t0 = time.monotonic()
         with pytest.raises(SolverFailure, match=r"^solve time limit 0.3 s exceeded \(atugv serve --max-solve-s\)"):
             request_plan(client, PlanQuery(table("door"), "ipopt"), timeout=TIMEOUT)
+        elapsed = time.monotonic() - t0
+        # answered at the limit, not at the solve's end: this solve takes 3.9 s idle in a fresh
+        # process (2.2 s warm); 0.3 s plus the trips through Zenoh and the scheduler leave room
+        assert elapsed < 3.0, f"the limit did not stop the solve in time ({elapsed:.1f} s)"
         assert service.cluster.time_limit_kills == 1
         # the worker that ran it is restarted by its nanny (a new process), the other one stays
         after = wait_until(lambda: (p := set(worker_pids(cluster))) != before and len(p) == 2 and p, 120,
