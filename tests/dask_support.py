@@ -110,3 +110,28 @@ def die_job(item: str, *_limits: object) -> tuple[str, bytes]:
     """A planner-service job (``runtime.service.worker.WorkerJob``'s signature): SIGKILLs the
     process running it when ``item`` is "poison", else (item, its bytes)."""
     return item, die_on(item).encode()
+
+
+@contextmanager
+def dask_processes(address: str, port: int, workers: int = 1) -> Iterator[None]:
+    """A new ``dask scheduler`` on ``port`` (after the old one was killed) and ``workers`` new
+    ``dask worker`` processes for it; ended on exit."""
+    procs: list[subprocess.Popen] = []
+    try:
+        procs.append(subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                                      env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, cwd=str(HERE.parent),
+                                      start_new_session=True))
+        for k in range(workers):
+            procs.append(subprocess.Popen([DASK, "worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1",
+                                           "--no-dashboard", "--name", f"again{k}"], env=_env(), stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.STDOUT, cwd=str(HERE.parent), start_new_session=True))
+        yield
+    finally:
+        _stop(procs)
+
+
+def scheduler_pid(address: str) -> int:
+    from distributed import Client
+
+    with Client(address, timeout=60, set_as_default=False) as client:
+        return int(client.run_on_scheduler(os.getpid))

@@ -30,7 +30,8 @@ from runtime.service.worker import WorkerJob
 log = logging.getLogger("atugv.service")
 
 WARM_WAIT_S = 60.0  # for the start reports of the warm-up tasks, once their results are in
-RESTART_TIMEOUT_S = 60.0  # for a nanny to restart the worker of a solve past its limit
+RESTART_TIMEOUT_S = 60.0
+RECONNECT_JOIN_S = 15.0  # for a reconnection under way when the service closes (its connect times out at 10 s)  # for a nanny to restart the worker of a solve past its limit
 
 
 @dataclass
@@ -63,41 +64,43 @@ class DaskSolves:
         self._warm_event = threading.Event()
         self._warm_wanted: set[str] = set()
         self.pids: dict[str, int] = {}  # worker address -> pid, from the start reports
+        self._stopped = threading.Event()
+        self._reconnecting: threading.Thread | None = None
+        self._comm: Any = None  # the client's scheduler connection its subscription and plugin were made on
+        self.reconnects = 0
         self.time_limit_kills = 0  # workers restarted for a solve past its limit
         self.abandoned = 0
 
     @classmethod
-    def connect(cls, settings: ServiceSettings, batch: BatchSettings = BatchSettings()) -> "DaskSolves":
+    def connect(cls, settings: ServiceSettings) -> "DaskSolves":
         """Connected to the scheduler (``planner.batch.address``'s rules), its workers warm;
         ``BadInput`` when it cannot be reached or has no worker."""
-        from planner.batch.dask_executor import DaskExecutor
-
-        assert settings.scheduler is not None
-        executor = DaskExecutor.connect(settings.scheduler, tls=settings.scheduler_tls, insecure=settings.scheduler_insecure,
-                                        settings=batch)
+        executor = _open(settings)
         solves = cls(executor, settings)
         try:
-            solves._warm()
+            solves._warm(executor.client)
         except BaseException:
             executor.close()
             raise
+        solves._comm = executor.client.scheduler_comm
         return solves
 
     @property
     def where(self) -> str:
         return f"scheduler {self.settings.scheduler}"
 
-    def _warm(self) -> None:
+    def _warm(self, client: Any) -> None:
         """The plugin that loads the planner on every worker (those joining later too), then one
         warm-up task per worker now, awaited with its start report (the events flow)."""
         from runtime.service.dask_tasks import TOPIC, ServicePlugin, warm
 
-        self.client.subscribe_topic(TOPIC, self._on_event)
-        self.client.register_plugin(ServicePlugin(), name="atugv-service")
-        workers = sorted(self.client.nthreads())
+        client.subscribe_topic(TOPIC, self._on_event)
+        client.register_plugin(ServicePlugin(), name="atugv-service")
+        workers = sorted(client.nthreads())
         with self._lock:
-            self._warm_wanted = set(workers)
-        futs = [self.client.submit(warm, self.id, workers=[w], allow_other_workers=False, pure=False,
+            self._warm_wanted, self._warm_seen = set(workers), set()
+            self._warm_event.clear()
+        futs = [client.submit(warm, self.id, workers=[w], allow_other_workers=False, pure=False,
                                    key=f"atugv-warm-{self.id}-{k}") for k, w in enumerate(workers)]
         deadline = time.monotonic() + WARM_WAIT_S
         try:
@@ -105,7 +108,7 @@ class DaskSolves:
                 f.result(timeout=max(0.1, deadline - time.monotonic()))
         except TimeoutError:  # e.g. a worker that left between the listing and its warm-up
             late = [f for f in futs if not f.done()]
-            self.client.cancel(late)
+            client.cancel(late)
             raise SolverFailure(f"--scheduler: {len(late)} of {len(futs)} workers did not warm up within {WARM_WAIT_S:g} s") from None
         if not self._warm_event.wait(WARM_WAIT_S):
             raise SolverFailure(f"--scheduler: the workers' start reports did not arrive within {WARM_WAIT_S:g} s "
@@ -142,6 +145,7 @@ class DaskSolves:
         """Future of (plan id, plan bytes) for ``job``, under the solve-time limit."""
         from runtime.service.dask_tasks import run_solve
 
+        client = self._usable_client()
         with self._lock:
             if self._closing:
                 raise SolverFailure("planner service is shutting down")
@@ -149,13 +153,14 @@ class DaskSolves:
             solve = _Solve(self._next, Future())
             self._solves[solve.token] = solve
         try:
-            fut = self.client.submit(run_solve, self.id, solve.token, job.fn, job.args, PLANNER_SHARE * self.settings.max_solve_s,
+            fut = client.submit(run_solve, self.id, solve.token, job.fn, job.args, PLANNER_SHARE * self.settings.max_solve_s,
                                      client_deadline, self.settings.max_reply_bytes, pure=False,
                                      key=f"atugv-solve-{self.id}-{solve.token}")
-        except BaseException:
+        except Exception as exc:  # the client closed between the check and the submission
             with self._lock:
                 self._solves.pop(solve.token, None)
-            raise
+            raise SolverFailure(f"--scheduler {self.settings.scheduler}: could not submit the solve: "
+                                f"{type(exc).__name__}: {one_line(str(exc))}") from None
         solve.current = fut
         fut.add_done_callback(lambda f: self._settle(solve, f))
         return solve.outer
@@ -188,7 +193,7 @@ class DaskSolves:
                                               "(atugv serve --max-solve-s); the solve was stopped"))
         try:
             solve.current.cancel()  # first: the scheduler must not run it again once its worker goes
-            status = self.client.restart_workers([worker], timeout=RESTART_TIMEOUT_S, raise_for_error=False)
+            status = solve.current.client.restart_workers([worker], timeout=RESTART_TIMEOUT_S, raise_for_error=False)
         except Exception as exc:  # the scheduler went away: nothing left to stop from here
             log.error("could not restart Dask worker %s: %s", worker, one_line(str(exc)))
             return
@@ -209,7 +214,8 @@ class DaskSolves:
         if fut.cancelled():
             if self._closing:
                 return None, CancelledError()
-            return None, SolverFailure("the solve was lost with the Dask scheduler's connection")
+            self._start_reconnect()
+            return None, SolverFailure("the solve was lost with the Dask scheduler's connection; reconnecting")
         try:
             return fut.result(), None
         except KilledWorker as exc:
@@ -231,11 +237,67 @@ class DaskSolves:
                     out[s.pid] = out.get(s.pid, 0) + 1
             return out
 
+    # -- the scheduler's connection --------------------------------------------------------
+
+    def _usable_client(self) -> Any:
+        """The client, or ``SolverFailure`` once its connection was lost: a thread then connects
+        a new client (Dask's own reconnection would not renew the event subscription on a
+        restarted scheduler, and it gives up after its timeout), the query is answered at once."""
+        with self._lock:
+            client = self.client
+            lost = (client.status in ("closing", "closed") or client.scheduler_comm is not self._comm) and not self._closing
+        if lost:
+            self._start_reconnect()
+            raise SolverFailure(f"--scheduler {self.settings.scheduler}: the connection to the Dask scheduler was lost; "
+                                "reconnecting, try again later")
+        return client
+
+    def _start_reconnect(self) -> None:
+        with self._lock:
+            if self._reconnecting is not None or self._closing:
+                return
+            self._reconnecting = threading.Thread(target=self._reconnect, name="atugv-dask-reconnect", daemon=True)
+            self._reconnecting.start()
+
+    def _reconnect(self) -> None:
+        """Connect anew (1 s, 2 s, ... 30 s apart) until connected and warm, or closed."""
+        delay = 1.0
+        while not self._stopped.wait(delay):
+            delay = min(2 * delay, 30.0)
+            try:
+                executor = _open(self.settings)
+            except Exception as exc:
+                log.warning("Dask scheduler %s not reachable: %s", self.settings.scheduler, one_line(str(exc)))
+                continue
+            try:
+                self._warm(executor.client)
+            except Exception as exc:
+                log.warning("Dask scheduler %s: warm-up failed: %s", self.settings.scheduler, one_line(str(exc)))
+                executor.close()
+                continue
+            with self._lock:
+                old, self._executor, self.client = self._executor, executor, executor.client
+                self._comm = executor.client.scheduler_comm
+                self._reconnecting = None
+                self.reconnects += 1
+                closing = self._closing
+            log.warning("reconnected to the Dask scheduler %s", self.settings.scheduler)
+            old.close()
+            if closing:
+                executor.close()
+            return
+        with self._lock:
+            self._reconnecting = None
+
     def close(self) -> None:
         """Cancel what is left (its queries answered "shutting down"), then disconnect."""
+        self._stopped.set()
         with self._lock:
             self._closing = True
             left = list(self._solves.values())
+            reconnecting = self._reconnecting
+        if reconnecting is not None:  # it closes what it connected once it sees the service closing
+            reconnecting.join(RECONNECT_JOIN_S)
         for solve in left:
             self._finish(solve, exc=CancelledError())
         futs = [s.current for s in left if s.current is not None]
@@ -248,6 +310,15 @@ class DaskSolves:
         except Exception as exc:  # the scheduler is gone already
             log.warning("closing the Dask client: %s", one_line(str(exc)))
         self._executor.close()
+
+
+def _open(settings: ServiceSettings) -> Any:
+    """A ``planner.batch.dask_executor.DaskExecutor`` connected to ``settings.scheduler``."""
+    from planner.batch.dask_executor import DaskExecutor
+
+    assert settings.scheduler is not None
+    return DaskExecutor.connect(settings.scheduler, tls=settings.scheduler_tls, insecure=settings.scheduler_insecure,
+                                settings=BatchSettings())
 
 
 __all__ = ["DaskSolves"]

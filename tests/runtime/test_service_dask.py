@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port, only_error, wait_until
 from conftest import scenario_table as table
-from dask_support import dask_cluster, die_job, worker_pids
+from dask_support import dask_cluster, dask_processes, die_job, scheduler_pid, worker_pids
 
 import atugv_cli
 from planner.api import Planner
@@ -160,6 +161,25 @@ def test_a_job_that_kills_every_worker_it_runs_on_fails_alone(cluster, tmp_path)
     wait_until(lambda: len(worker_pids(cluster)) == 2, 120, "the nannies to restart the workers")
 
 
+@pytest.mark.timeout(300)
+def test_a_lost_scheduler_is_answered_at_once_and_the_service_reconnects(tmp_path):
+    port = free_port()
+    with dask_cluster(port, workers=1) as address:
+        with served(address, tmp_path / "a.sqlite") as (client, service):
+            assert service.cluster is not None
+            assert request_plan(client, PlanQuery(table("paper_experiment"), "linear", 20.0), timeout=TIMEOUT)["status"] == "optimal"
+            os.kill(scheduler_pid(address), signal.SIGKILL)
+            # answered at once, whether the loss was seen before the query or during its solve
+            err = only_error(_get(client, table("paper_experiment"), "linear", 20.0))
+            assert err.kind == "failed" and re.search(r"the connection to the Dask scheduler was lost; reconnecting|"
+                                                      r"the solve was lost with the Dask scheduler's connection; reconnecting", err.message), err.message
+            with dask_processes(address, port, workers=1):
+                wait_until(lambda: service.cluster.reconnects == 1, 180, "the service to reconnect")
+                doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear", 20.0), timeout=TIMEOUT)
+                assert doc["status"] == "optimal" and doc["verification"]["passed"] is True
+            assert service.in_flight == 0
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("argv, match", [
     (["--scheduler", "tcp://192.0.2.1:8786"], r"--scheduler: tcp://192\.0\.2\.1:8786 is beyond loopback without TLS: .*or --insecure$"),
@@ -169,8 +189,6 @@ def test_a_job_that_kills_every_worker_it_runs_on_fails_alone(cluster, tmp_path)
     (["--scheduler", "tcp://127.0.0.1:8786", "--tls-ca", "ca.pem"], r"--tls-ca, --tls-cert, --tls-key: give all three or none$"),
 ])
 def test_scheduler_addresses_refused_with_exit_2_and_one_line(argv, match, tmp_path, capsys):
-    import re
-
     port = free_port()
     code = atugv_cli.main(["serve", "--archive", str(tmp_path / "a.sqlite"), "--listen", f"tcp/127.0.0.1:{port}", *argv])
     err = capsys.readouterr().err.strip()
