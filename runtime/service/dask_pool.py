@@ -100,8 +100,8 @@ class DaskSolves:
         with self._lock:
             self._warm_wanted, self._warm_seen = set(workers), set()
             self._warm_event.clear()
-        futs = [client.submit(warm, self.id, workers=[w], allow_other_workers=False, pure=False,
-                                   key=f"atugv-warm-{self.id}-{k}") for k, w in enumerate(workers)]
+        futs = [client.submit(warm, self.id, workers=[w], allow_other_workers=False, pure=False, key=f"atugv-warm-{self.id}-{k}")
+                for k, w in enumerate(workers)]
         deadline = time.monotonic() + WARM_WAIT_S
         try:
             for f in futs:
@@ -154,8 +154,7 @@ class DaskSolves:
             self._solves[solve.token] = solve
         try:
             fut = client.submit(run_solve, self.id, solve.token, job.fn, job.args, PLANNER_SHARE * self.settings.max_solve_s,
-                                     client_deadline, self.settings.max_reply_bytes, pure=False,
-                                     key=f"atugv-solve-{self.id}-{solve.token}")
+                                client_deadline, self.settings.max_reply_bytes, pure=False, key=f"atugv-solve-{self.id}-{solve.token}")
         except Exception as exc:  # the client closed between the check and the submission
             with self._lock:
                 self._solves.pop(solve.token, None)

@@ -6,7 +6,7 @@ import threading
 from typing import Any
 
 from runtime.service.server import PlannerService, ServiceSettings
-from runtime.termination import wait_for_termination
+from runtime.termination import sleep_unless, stop_on_signals
 
 
 def run_serve(args: Any) -> int:
@@ -33,10 +33,14 @@ def run_serve(args: Any) -> int:
     with open_session(zsettings) as session:
         with PlannerService(session, settings) as service:
             where = service.cluster.where if service.cluster is not None else f"{settings.workers} workers"
-            print(f"atugv serve: ready ({where}, archive {settings.archive}, "
-                  f"max request {settings.max_request_bytes} bytes, max solve {settings.max_solve_s:g} s, "
-                  f"pids {sorted(service.worker_pids)})", file=sys.stderr, flush=True)
-            wait_for_termination(stop)
+            # the handlers before the ready line: a SIGTERM sent as soon as it is read stops cleanly
+            # (it ended serve with -15 in 3 of 8 runs of test_serve_stops_at_once_even_when_a_worker_cannot_exit_by_itself)
+            with stop_on_signals(stop):
+                print(f"atugv serve: ready ({where}, archive {settings.archive}, "
+                      f"max request {settings.max_request_bytes} bytes, max solve {settings.max_solve_s:g} s, "
+                      f"pids {sorted(service.worker_pids)})", file=sys.stderr, flush=True)
+                while not sleep_unless(stop, 0.5):
+                    pass
     print("atugv serve: stopped", file=sys.stderr, flush=True)
     return 0
 
