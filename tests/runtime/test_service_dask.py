@@ -180,6 +180,29 @@ def test_a_lost_scheduler_is_answered_at_once_and_the_service_reconnects(tmp_pat
             assert service.in_flight == 0
 
 
+@pytest.mark.timeout(300)
+def test_a_scheduler_over_tls_serves_and_plain_tcp_to_it_is_refused(tmp_path, capsys):
+    from planner.batch.address import TlsFiles
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from make_test_certs import make
+
+    certs = tmp_path / "certs"
+    make(certs, ["localhost", "127.0.0.1"], [1], 1)
+    files = (certs / "ca.pem", certs / "dask.pem", certs / "dask.key")
+    port = free_port()
+    with dask_cluster(port, workers=1, tls=files) as address:
+        assert address.startswith("tls://")
+        with served(address, tmp_path / "a.sqlite", scheduler_tls=TlsFiles(*files)) as (client, _):
+            doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear", 20.0), timeout=TIMEOUT)
+            assert doc["status"] == "optimal" and doc["verification"]["passed"] is True
+        # the same scheduler without TLS: refused by it, one line, exit 2
+        code = atugv_cli.main(["serve", "--scheduler", f"tcp://127.0.0.1:{port}", "--archive", str(tmp_path / "b.sqlite"),
+                               "--listen", f"tcp/127.0.0.1:{free_port()}"])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and "cannot reach" in err, err
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("argv, match", [
     (["--scheduler", "tcp://192.0.2.1:8786"], r"--scheduler: tcp://192\.0\.2\.1:8786 is beyond loopback without TLS: .*or --insecure$"),
