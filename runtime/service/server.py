@@ -112,10 +112,15 @@ class PlannerService:
     # -- lifecycle --------------------------------------------------------------------------
 
     def start(self) -> "PlannerService":
-        self._archive = ArchiveThread(self.settings.archive, self.settings.archive_max_rows, self.settings.archive_max_bytes)
-        if self.settings.scheduler is not None:
+        if self.settings.scheduler is not None:  # first: an unreachable scheduler leaves nothing open
             self.cluster = DaskSolves.connect(self.settings)
-        else:
+        try:
+            self._archive = ArchiveThread(self.settings.archive, self.settings.archive_max_rows, self.settings.archive_max_bytes)
+        except BaseException:
+            if self.cluster is not None:
+                self.cluster.close()
+            raise
+        if self.cluster is None:
             with self._lock:
                 self._pool = WorkerPool(self.settings.workers, 0, self.settings.worker_memory_mb, self.settings.worker_nice)
             self._watch_starts(self._pool)

@@ -242,3 +242,15 @@ def test_serve_command_with_a_scheduler_in_a_subprocess(cluster, tmp_path):
             proc.wait()
         stderr = proc.stderr.read() if proc.stderr else ""
     assert f"atugv serve: ready (scheduler {cluster}" in stderr and "atugv serve: stopped" in stderr, stderr
+
+
+@pytest.mark.timeout(120)
+def test_an_unreachable_scheduler_is_exit_2_and_leaves_nothing_open(tmp_path, capsys):
+    nobody = free_port()  # nothing listens there
+    code = atugv_cli.main(["serve", "--scheduler", f"tcp://127.0.0.1:{nobody}", "--archive", str(tmp_path / "a.sqlite"),
+                           "--listen", f"tcp/127.0.0.1:{free_port()}"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and re.search(rf"^atugv serve: error: --scheduler: cannot reach tcp://127\.0\.0\.1:{nobody} "
+                                                    r"within 10 s", err), err
+    assert not (tmp_path / "a.sqlite").exists()
