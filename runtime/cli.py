@@ -95,14 +95,14 @@ def _register_serve(subparsers: Any, pr: PrioritySettings) -> None:
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)",
                               description="Answer plan, verify and archive queries over Zenoh (runtime/service/server.py, "
                                           "docs/runtime.md, 'Planner service') until SIGTERM or Ctrl-C; every request "
-                                          "is validated before it is queued. Exit 0 stopped, 2 bad flags, archive or Zenoh "
-                                          "endpoints, " + ZENOH_EXITS + ".")
+                                          "is validated before it is queued; with --scheduler the solves run on a Dask cluster. Exit 0 "
+                                          "stopped, 2 bad flags, archive, Zenoh endpoints or Dask scheduler, " + ZENOH_EXITS + ".")
     from runtime.service.server import ServiceSettings
 
     d = ServiceSettings()  # the only source of the defaults
     p.add_argument("--archive", type=Path, default=None, metavar="PATH.sqlite",
                    help=f"SQLite plan archive (default {d.archive})")
-    p.add_argument("--workers", type=int, default=d.workers, metavar="N", help=f"solver processes (default {d.workers})")
+    p.add_argument("--workers", type=int, default=d.workers, metavar="N", help=f"solver processes; unused with --scheduler (default {d.workers})")
     p.add_argument("--max-request-bytes", type=int, default=d.max_request_bytes, metavar="N",
                    help=f"refuse (bad_request) query payloads longer than this (default {d.max_request_bytes})")
     p.add_argument("--max-solve-s", type=float, default=d.max_solve_s, metavar="SECONDS",

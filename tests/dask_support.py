@@ -1,6 +1,6 @@
-"""Real Dask processes for the batch tests: a ``dask scheduler`` and ``dask worker`` processes on
-127.0.0.1 with free ports, BLAS/OpenMP pinned to one thread, always torn down; and a task that
-kills the worker running it (imported by the workers from this folder)."""
+"""Real Dask processes for the batch and the planner service's tests: a ``dask scheduler`` and
+``dask worker`` processes on 127.0.0.1 with free ports, BLAS/OpenMP pinned to one thread, always
+torn down; and tasks that kill the worker running them (imported by the workers from this folder)."""
 
 from __future__ import annotations
 
