@@ -95,14 +95,14 @@ def _register_serve(subparsers: Any, pr: PrioritySettings) -> None:
     p = subparsers.add_parser("serve", help="planner service over Zenoh (plans, verifies, archives)",
                               description="Answer plan, verify and archive queries over Zenoh (runtime/service/server.py, "
                                           "docs/runtime.md, 'Planner service') until SIGTERM or Ctrl-C; every request "
-                                          "is validated before it is queued. Exit 0 stopped, 2 bad flags, archive or Zenoh "
-                                          "endpoints, " + ZENOH_EXITS + ".")
+                                          "is validated before it is queued; with --scheduler the solves run on a Dask cluster. Exit 0 "
+                                          "stopped, 2 bad flags, archive, Zenoh endpoints or Dask scheduler, " + ZENOH_EXITS + ".")
     from runtime.service.server import ServiceSettings
 
     d = ServiceSettings()  # the only source of the defaults
     p.add_argument("--archive", type=Path, default=None, metavar="PATH.sqlite",
                    help=f"SQLite plan archive (default {d.archive})")
-    p.add_argument("--workers", type=int, default=d.workers, metavar="N", help=f"solver processes (default {d.workers})")
+    p.add_argument("--workers", type=int, default=d.workers, metavar="N", help=f"solver processes; unused with --scheduler (default {d.workers})")
     p.add_argument("--max-request-bytes", type=int, default=d.max_request_bytes, metavar="N",
                    help=f"refuse (bad_request) query payloads longer than this (default {d.max_request_bytes})")
     p.add_argument("--max-solve-s", type=float, default=d.max_solve_s, metavar="SECONDS",
@@ -124,6 +124,14 @@ def _register_serve(subparsers: Any, pr: PrioritySettings) -> None:
                    help=f"archive quota in bytes (default {d.archive_max_bytes})")
     p.add_argument("--maps", type=Path, default=d.maps, metavar="DIR",
                    help=f"the folder whose maps requests may name, e.g. map = \"depot.yaml\" (default {d.maps_dir()})")
+    g = p.add_argument_group("solves on a Dask cluster (docs/runtime.md, 'On a Dask cluster')")
+    g.add_argument("--scheduler", default=d.scheduler, metavar="ADDRESS",
+                   help="send the solves to this Dask scheduler instead of the local workers (tcp://127.0.0.1:8786; "
+                        "tls://HOST:PORT with --tls-*; tcp:// beyond loopback only with --insecure); its workers need the "
+                        "product installed and one thread each (dask worker --nthreads 1) (default: none, the local workers)")
+    g.add_argument("--tls-ca", default=None, metavar="CA.pem", help="with --scheduler: CA of the scheduler's and workers' certificates (tls://; default none)")
+    g.add_argument("--tls-cert", default=None, metavar="CERT.pem", help="with --scheduler: this client's certificate (tls://; default none)")
+    g.add_argument("--tls-key", default=None, metavar="KEY.pem", help="with --scheduler: its private key (tls://; default none)")
     add_zenoh_arguments(p)
     add_log_arguments(p)
     add_priority_arguments(p, pr, "service")
