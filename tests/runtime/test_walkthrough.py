@@ -138,8 +138,14 @@ def test_the_operators_walkthrough_every_time(rig):
     stream = subprocess.Popen([sys.executable, "-m", "atugv_cli", "stream", str(plan), *conn], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        wait_until(lambda: all(st.mode is Mode.TRACKING and st.seq >= 150 for st in states.agents.values()), 90,
-                   "three seconds of tracking")
+        try:
+            wait_until(lambda: all(st.mode is Mode.TRACKING and st.seq >= 150 for st in states.agents.values()), 90,
+                       "three seconds of tracking")
+        except AssertionError as exc:  # say what the stream said (it may have ended without tracking)
+            if stream.poll() is None:
+                stream.kill()
+            _, err = stream.communicate(timeout=30)
+            raise AssertionError(f"{exc}; agents {states.modes()}; stream exit {stream.returncode}: {err[-3000:]}") from None
         proc = run("abort", "--reason", "hand on the e-stop", *conn)
         assert proc.returncode == 0, proc.stderr
         assert stream.wait(30) == 7
