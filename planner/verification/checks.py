@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -38,17 +39,34 @@ class Tolerances:
 
 @dataclass(frozen=True, eq=False)
 class Dense:
-    """Samples with interval midpoints: positions (M, N, 2) and times (M,), M = 2T - 1."""
+    """Samples with interval midpoints, M = 2T - 1 points in time: ``x``, ``y`` (N, M) each
+    cell's coordinates (m), contiguous per cell; ``times`` (M,) s; ``positions`` the same
+    points as (M, N, 2) (made on first use)."""
 
-    positions: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
     times: np.ndarray
     stencil: tuple[np.ndarray, np.ndarray]  # midpoint interpolation (indices, weights)
+
+    @cached_property
+    def positions(self) -> np.ndarray:
+        return np.stack([self.x.T, self.y.T], axis=-1)
+
+    @cached_property
+    def paths(self) -> np.ndarray:
+        """(N, M, 2) each cell centre's path, contiguous."""
+        return np.stack([self.x, self.y], axis=-1)
 
 
 def dense(s: SampledPlan) -> Dense:
     stencil = geo.midpoint_weights(s.t)
-    p, t = geo.with_midpoints(s.positions, s.t, stencil)
-    return Dense(p, t, stencil)
+    by_cell = s.cell_major()
+    x = geo.interleave_midpoints(np.ascontiguousarray(by_cell[..., 0]), stencil)
+    y = geo.interleave_midpoints(np.ascontiguousarray(by_cell[..., 1]), stencil)
+    times = np.empty(2 * len(s.t) - 1)
+    times[0::2] = s.t
+    times[1::2] = (s.t[:-1] + s.t[1:]) / 2
+    return Dense(x, y, times, stencil)
 
 
 def _upper(name: str, values: np.ndarray, limit: float, tol: Tolerances, times: np.ndarray, labels, unit: str, what: str) -> CheckResult:

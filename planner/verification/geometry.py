@@ -113,3 +113,35 @@ def with_midpoints(values: np.ndarray, t: np.ndarray, stencil=None) -> tuple[np.
     times[0::2] = t
     times[1::2] = (t[:-1] + t[1:]) / 2
     return out, times
+
+
+def interleave_midpoints(values: np.ndarray, stencil: tuple[np.ndarray, np.ndarray], rows_per_block: int = 0) -> np.ndarray:
+    """Rows (K, T) of samples -> (K, 2T - 1): each row's samples interleaved with its interval
+    midpoints, the same numbers as ``with_midpoints`` of the transposed values (the same
+    products summed in the same order). The interior's four-sample stencils are computed on
+    slices, a few rows at a time (temporaries that stay in cache)."""
+    idx, w = stencil
+    k, n = values.shape
+    out = np.empty((k, 2 * n - 1))
+    inner = np.arange(1, n - 2)
+    banded = n >= 4 and bool((idx[inner] == inner[:, None] + np.arange(-1, 3)).all())
+    ends = (np.array([0, n - 2]) if banded else np.arange(n - 1))
+    if banded:
+        step = rows_per_block or max(1, (1 << 16) // n)
+        acc = np.empty((step, n - 3))
+        tmp = np.empty_like(acc)
+        wi = [np.ascontiguousarray(w[inner, s]) for s in range(4)]
+        for r0 in range(0, k, step):
+            v = values[r0:r0 + step]
+            a, b = acc[:len(v)], tmp[:len(v)]
+            np.multiply(wi[0], v[:, 0:n - 3], out=a)
+            for s in range(1, 4):
+                np.multiply(wi[s], v[:, s:n - 3 + s], out=b)
+                a += b
+            out[r0:r0 + step, 3:2 * n - 4:2] = a
+    e = w[ends, 0] * values[:, idx[ends, 0]]
+    for s in range(1, 4):
+        e += w[ends, s] * values[:, idx[ends, s]]
+    out[:, 2 * ends + 1] = e
+    out[:, 0::2] = values
+    return out

@@ -14,13 +14,21 @@ from planner.verification.spec import CheckSpec, Unreadable
 
 @dataclass(frozen=True, eq=False)
 class SampledPlan:
-    """Arrays indexed (time, ...): t (T,) s, q (T, 6), positions (T, N, 2) m."""
+    """Arrays indexed (time, ...): t (T,) s, q (T, 6), positions (T, N, 2) m; ``by_cell`` the
+    same positions laid out cell by cell, (N, T, 2) contiguous (``positions`` may be its view)."""
 
     t: np.ndarray
     q: np.ndarray
     positions: np.ndarray
     rate_hz: float
     duration: float
+    by_cell: np.ndarray | None = None
+
+    def cell_major(self) -> np.ndarray:
+        """(N, T, 2) positions, cell by cell (contiguous)."""
+        if self.by_cell is not None:
+            return self.by_cell
+        return np.ascontiguousarray(np.swapaxes(self.positions, 0, 1))
 
 
 def _array(x: Any, shape_tail: tuple[int, ...], what: str) -> tuple[np.ndarray | None, str]:
@@ -78,14 +86,14 @@ def read_samples(doc: Mapping[str, Any], spec: CheckSpec) -> tuple[SampledPlan |
         return fail(f"samples.q: {len(q)} rows for {n} times")
     if set(cells) != set(spec.cell_ids):
         return fail(f"samples.cells: cells {sorted(cells)} but the vehicle has {list(spec.cell_ids)}")
-    pos = np.empty((n, len(spec.cell_ids), 2))
+    by_cell = np.empty((len(spec.cell_ids), n, 2))  # cell by cell: each cell's rows are copied in one block
     for k, cid in enumerate(spec.cell_ids):
         a, err = _array(cells[cid], (2,), f"samples.cells[{cid}]")
         if a is None:
             return fail(err, f"cell {cid}")
         if len(a) != n:
             return fail(f"samples.cells[{cid}]: {len(a)} rows for {n} times", f"cell {cid}")
-        pos[:, k] = a
+        by_cell[k] = a
     # The derived arrays are not used for the verdict; only their keys and lengths are checked.
     for key, names in (
         ("cell_velocity", spec.cell_ids),
@@ -102,7 +110,8 @@ def read_samples(doc: Mapping[str, Any], spec: CheckSpec) -> tuple[SampledPlan |
         for name in names:
             if not isinstance(table[name], (list, np.ndarray)) or len(table[name]) != n:
                 return fail(f"samples.{key}[{name}]: expected {n} rows", name)
-    plan = SampledPlan(t=t, q=q, positions=pos, rate_hz=float(rate), duration=float(duration))
+    pos = np.swapaxes(by_cell, 0, 1)  # (T, N, 2), a view
+    plan = SampledPlan(t=t, q=q, positions=pos, rate_hz=float(rate), duration=float(duration), by_cell=by_cell)
     return plan, CheckResult("shapes", True, message=f"{n} samples, {len(spec.cell_ids)} cells, {len(spec.link_names)} links")
 
 
