@@ -19,6 +19,10 @@ import numpy as np
 import shapely
 
 from planner.verification import geometry as geo
+from planner.verification import links, walls
+from planner.verification.links import LinkRatios
+from planner.verification.affine import Affine
+from planner.verification.pairs import closest_pair_bounded
 from planner.verification.report import CheckResult
 from planner.verification.samples import SampledPlan
 from planner.verification.spec import CheckSpec
@@ -57,6 +61,10 @@ class Dense:
         """(N, M, 2) each cell centre's path, contiguous."""
         return np.stack([self.x, self.y], axis=-1)
 
+    def path(self, c: int) -> np.ndarray:
+        """(M, 2) cell ``c``'s path."""
+        return np.stack([self.x[c], self.y[c]], axis=-1)
+
 
 def dense(s: SampledPlan) -> Dense:
     stencil = geo.midpoint_weights(s.t)
@@ -75,7 +83,12 @@ def _upper(name: str, values: np.ndarray, limit: float, tol: Tolerances, times: 
         return CheckResult(name, True, limit=limit, unit=unit, message=f"no {what}")
     k = int(np.argmax(values))
     m, j = np.unravel_index(k, values.shape)
-    worst = float(values[m, j])
+    return _upper_at(name, float(values[m, j]), int(m), int(j), limit, tol, times, labels, unit, what)
+
+
+def _upper_at(name: str, worst: float, m: int, j: int, limit: float, tol: Tolerances, times: np.ndarray, labels, unit: str,
+              what: str) -> CheckResult:
+    """The largest value ``worst``, at time index m and label j, must be <= limit."""
     ok = worst <= limit * (1 + tol.limit_rel)
     msg = f"{what} {worst:.6g} {unit} at t = {times[m]:.3f} s, {labels[j]} ({'<=' if ok else 'exceeds'} {limit:.6g} {unit})"
     return CheckResult(name, bool(ok), worst, limit, float(times[m]), labels[j], msg, unit)
@@ -97,9 +110,12 @@ def check_time_axis(s: SampledPlan, tol: Tolerances) -> CheckResult:
                        "uniform at rate_hz from 0 to duration" if ok else f"{msg} (at t = {s.t[idx]:.3f} s)", "s")
 
 
-def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
-    q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3])
-    err = _norm2(s.positions - geo.apply(q, s.q[:, 4:6], spec.reference))
+def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances, affine: Affine | None = None) -> CheckResult:
+    if affine is None:
+        q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3])
+        err = _norm2(s.positions - geo.apply(q, s.q[:, 4:6], spec.reference))
+    else:
+        err = affine.err
     k, c = np.unravel_index(int(np.argmax(err)), err.shape)
     worst = float(err[k, c])
     ok = worst <= tol.position_m
@@ -109,15 +125,24 @@ def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances) ->
                        f"({'<=' if ok else 'exceeds'} {tol.position_m:.3g} m)", "m")
 
 
-def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int = 1 << 20, block: int = 64) -> CheckResult:
+def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int = 1 << 20, block: int = 64,
+                        affine: Affine | None = None) -> CheckResult:
     """All pairs of cells at least 2 r apart (measured), on samples and midpoints. Many pairs
-    over many samples (more than ``chunk`` distances) are pruned exactly first (``_closest_pair``)."""
+    over many samples (more than ``chunk`` distances) are pruned exactly first: by the strain
+    bound when ``affine`` is given (``pairs.closest_pair_bounded``), else by blocks of samples
+    (``_closest_pair``)."""
     n = len(spec.cell_ids)
     ii, jj = np.triu_indices(n, 1)
     limit = 2 * spec.cell_radius
     if len(ii) == 0:
         return CheckResult("cell_distance", True, limit=limit, unit="m", message="a single cell")
-    if len(ii) * len(d.times) > chunk and len(d.times) > 2 * block:
+    found = None
+    big = len(ii) * len(d.times) > chunk
+    if big and affine is not None:
+        found = closest_pair_bounded(d.x, d.y, spec.reference, affine.s2, affine.bound, ii, jj)
+    if found is not None:
+        worst, m, k = found
+    elif big and len(d.times) > 2 * block:
         worst, m, k = _closest_pair(d.positions, ii, jj, block, chunk)
     else:
         worst, m, k = _closest_pair_all(d.positions, ii, jj, chunk)
@@ -173,12 +198,15 @@ def _closest_pair(p: np.ndarray, ii: np.ndarray, jj: np.ndarray, block: int, chu
     return best
 
 
-def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances, stencil=None) -> CheckResult:
+def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances, stencil=None, affine: Affine | None = None) -> CheckResult:
     """Both singular values of Q (from q, on samples and midpoints) in [lambda_min, lambda_max];
     a reflection (det Q <= 0) counts as a strain below lambda_min."""
-    q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3]).reshape(-1, 4)
-    qd, times = geo.with_midpoints(q, s.t, stencil)
-    s1, s2, det = geo.singular_values(qd.reshape(-1, 2, 2))
+    if affine is None:
+        q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3]).reshape(-1, 4)
+        qd, times = geo.with_midpoints(q, s.t, stencil)
+        s1, s2, det = geo.singular_values(qd.reshape(-1, 2, 2))
+    else:
+        s1, s2, det, times = affine.s1, affine.s2, affine.det, affine.times
     s2 = np.where(det > 0, s2, -s2)
     lo, hi = spec.lambda_min, spec.lambda_max
     k_lo, k_hi = int(np.argmin(s2)), int(np.argmax(s1))
@@ -196,11 +224,13 @@ def check_strain(spec: CheckSpec, s: SampledPlan, tol: Tolerances, stencil=None)
     return CheckResult("strain", bool(ok), worst, limit, float(times[k]), where, msg)
 
 
-def check_corridor(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult:
+def check_corridor(spec: CheckSpec, d: Dense, tol: Tolerances, block: int = 16, min_points: int = 1 << 16) -> CheckResult:
     """Every cell's disk inside the union of the corridor regions: the distance from each cell
     centre's path (polyline through samples and midpoints) to the free-space boundary, exact
     (GEOS), at least r + clearance (the clearance the plan was made with). Centres outside the
-    union get a negative clearance (minus the depth)."""
+    union get a negative clearance (minus the depth). With convex regions and at least
+    ``min_points`` path points, only the blocks of ``block`` intervals whose half-plane bound
+    (``walls``) does not prove them farther than the worst are measured exactly."""
     polys = np.array([shapely.Polygon(v) for v in spec.corridor], dtype=object)
     invalid = np.flatnonzero(~shapely.is_valid(polys))
     if len(invalid):
@@ -210,29 +240,82 @@ def check_corridor(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult:
     boundary = free.boundary
     shapely.prepare(free)
     r = spec.cell_radius + spec.clearance
-    paths = np.ascontiguousarray(np.swapaxes(d.positions, 0, 1))  # (N, M, 2)
-    lines = shapely.linestrings(paths)
-    clear = shapely.distance(boundary, lines)  # (N,) min over each centre's path
-    first_in = shapely.contains_xy(free, paths[:, 0, 0], paths[:, 0, 1])
-    worst, cell, m = np.inf, 0, 0
-    for c in range(len(lines)):  # over cells, not samples
-        if clear[c] > 0 and first_in[c]:
-            if clear[c] < worst:
-                near = shapely.get_coordinates(shapely.shortest_line(lines[c], boundary))[0]
-                worst, cell, m = float(clear[c]), c, int(np.argmin(np.linalg.norm(paths[c] - near, axis=1)))
-            continue
-        # the path touches or crosses the boundary: signed clearance point by point
-        inside = shapely.contains_xy(free, paths[c, :, 0], paths[c, :, 1])
-        dist = shapely.distance(boundary, shapely.points(paths[c]))
-        signed = np.where(inside, dist, -dist)
-        k = int(np.argmin(signed))
-        if signed[k] < worst:
-            worst, cell, m = float(signed[k]), c, k
+    planes = walls.half_planes(spec.corridor) if d.x.size >= min_points and d.x.shape[1] > block else None
+    if planes is None:
+        worst, cell, m = _corridor_exact(free, boundary, d.paths, range(d.x.shape[0]))
+    else:
+        worst, cell, m = _corridor_pruned(free, boundary, d, planes, block)
     ok = worst >= r * (1 - tol.limit_rel)
     where = f"cell {spec.cell_ids[cell]}"
     state = "inside the corridor" if worst >= 0 else "outside the corridor"
     return CheckResult("corridor", bool(ok), worst, r, float(d.times[m]), where,
                        f"smallest clearance of a cell centre: {worst:.6g} m ({where}, {state}) at t = {d.times[m]:.3f} s; need >= r + clearance = {r:.6g} m", "m")
+
+
+def _nearest_point(path: np.ndarray, boundary) -> int:
+    """Index of the path's point nearest to where its polyline comes closest to ``boundary``."""
+    near = shapely.get_coordinates(shapely.shortest_line(shapely.linestrings(path), boundary))[0]
+    return int(np.argmin(np.linalg.norm(path - near, axis=1)))
+
+
+def _signed_pointwise(free, boundary, path: np.ndarray) -> np.ndarray:
+    """Signed clearance (m, negative outside) of each point of a path (M, 2)."""
+    inside = shapely.contains_xy(free, path[:, 0], path[:, 1])
+    dist = shapely.distance(boundary, shapely.points(path))
+    return np.where(inside, dist, -dist)
+
+
+def _corridor_exact(free, boundary, paths: np.ndarray, cells) -> tuple[float, int, int]:
+    """(smallest clearance, cell, point) over the paths (N, M, 2), every path measured."""
+    lines = shapely.linestrings(paths)
+    clear = shapely.distance(boundary, lines)  # (N,) min over each centre's path
+    first_in = shapely.contains_xy(free, paths[:, 0, 0], paths[:, 0, 1])
+    worst, cell, m = np.inf, 0, 0
+    for c in cells:  # over cells, not samples
+        if clear[c] > 0 and first_in[c]:
+            if clear[c] < worst:
+                worst, cell, m = float(clear[c]), c, _nearest_point(paths[c], boundary)
+            continue
+        # the path touches or crosses the boundary: signed clearance point by point
+        signed = _signed_pointwise(free, boundary, paths[c])
+        k = int(np.argmin(signed))
+        if signed[k] < worst:
+            worst, cell, m = float(signed[k]), c, k
+    return worst, cell, m
+
+
+def _corridor_pruned(free, boundary, d: Dense, planes, block: int) -> tuple[float, int, int]:
+    """``_corridor_exact``'s answer measuring only the blocks that may hold it: U, the exact
+    clearance at each cell's least deep block start, bounds the answer from above; a block
+    whose bound (depth at its start less its radius) is positive and above U cannot hold it."""
+    x0, y0, rho = walls.block_radii(d.x, d.y, block)
+    lower = walls.depth_bound(planes, x0, y0) - rho  # (N, A)
+    n, m_all = d.x.shape
+    rows = np.arange(n)
+    a_min = np.argmin(lower, axis=1)
+    probe = _signed_pointwise(free, boundary, np.stack([x0[rows, a_min], y0[rows, a_min]], axis=1))
+    u = float(probe.min())
+    cand = lower <= max(u, 0.0) + 1e-9 * (1.0 + abs(u))  # round-off of the bound, far above it
+    cc, bb = np.nonzero(cand)
+    pts = np.minimum(bb[:, None] * block + np.arange(block + 1), m_all - 1)  # (K, block + 1) point indices
+    lines = shapely.linestrings(np.stack([d.x[cc[:, None], pts], d.y[cc[:, None], pts]], axis=-1))
+    dist = shapely.distance(boundary, lines)
+    ok = (dist > 0) & shapely.contains_xy(free, d.x[cc, pts[:, 0]], d.y[cc, pts[:, 0]])
+    worst, cell, m, on_line = np.inf, 0, 0, False
+    for c in np.unique(cc):  # over cells with a candidate block, in order
+        sel = cc == c
+        if ok[sel].all():  # the whole path is strictly inside: its clearance is its closest block's
+            clear = float(dist[sel].min())
+            if clear < worst:
+                worst, cell, on_line = clear, int(c), True
+            continue
+        signed = _signed_pointwise(free, boundary, d.path(c))
+        k = int(np.argmin(signed))
+        if signed[k] < worst:
+            worst, cell, m, on_line = float(signed[k]), int(c), k, False
+    if on_line:
+        m = _nearest_point(d.path(cell), boundary)
+    return worst, cell, m
 
 
 def _cell_labels(spec: CheckSpec) -> list[str]:
@@ -269,40 +352,45 @@ def _norm2(v: np.ndarray) -> np.ndarray:
     return np.hypot(v[..., 0], v[..., 1])
 
 
-def check_elbow_angle(spec: CheckSpec, d: Dense, tol: Tolerances) -> CheckResult:
+def link_ratios(spec: CheckSpec, d: Dense) -> LinkRatios:
+    """sin(theta / 2) of every link on samples and midpoints, for both elbow checks."""
+    return links.link_ratios(d.x, d.y, spec.link_i, spec.link_j, spec.link_reach)
+
+
+def check_elbow_angle(spec: CheckSpec, d: Dense, tol: Tolerances, ratios: LinkRatios | None = None) -> CheckResult:
     """theta = 2 asin(d_ij / (2 (L + r))) in [elbow_min, elbow_max] on samples and midpoints;
     compared as link lengths (exact for an overstretched link, d_ij > 2 (L + r))."""
     name, unit = "elbow_angle", "deg"
     if not spec.link_names:
         return CheckResult(name, True, unit=unit, message="no links")
-    ratio = _link_lengths(spec, d.positions)
-    ratio *= (0.5 / np.asarray(spec.link_reach, dtype=float))[:, None]  # (L, M) sin(theta / 2), > 1 overstretched
+    ratios = ratios or link_ratios(spec, d)  # sin(theta / 2), > 1 overstretched
     lo, hi = math.sin(spec.elbow_min / 2), math.sin(spec.elbow_max / 2)
-    k_lo, k_hi = int(np.argmin(ratio)), int(np.argmax(ratio))
-    r_lo, r_hi = ratio.flat[k_lo], ratio.flat[k_hi]
+    (r_lo, j_lo, m_lo), (r_hi, j_hi, m_hi) = ratios.low, ratios.high
     if (lo - r_lo) / lo >= (r_hi - hi) / hi:
-        k, limit, ok = k_lo, spec.elbow_min, r_lo >= lo * (1 - tol.limit_rel)
+        r, j, m, limit, ok = r_lo, j_lo, m_lo, spec.elbow_min, r_lo >= lo * (1 - tol.limit_rel)
     else:
-        k, limit, ok = k_hi, spec.elbow_max, r_hi <= hi * (1 + tol.limit_rel)
-    j, m = np.unravel_index(k, ratio.shape)
-    worst = math.degrees(2 * math.asin(min(1.0, float(ratio[j, m]))))
+        r, j, m, limit, ok = r_hi, j_hi, m_hi, spec.elbow_max, r_hi <= hi * (1 + tol.limit_rel)
+    worst = math.degrees(2 * math.asin(min(1.0, r)))
     where = f"link {spec.link_names[j]}"
     msg = (f"elbow angles in [{math.degrees(2 * math.asin(min(1.0, r_lo))):.4f}, {math.degrees(2 * math.asin(min(1.0, r_hi))):.4f}] deg, "
            f"limits [{math.degrees(spec.elbow_min):.4f}, {math.degrees(spec.elbow_max):.4f}] deg; worst {where} at t = {d.times[m]:.3f} s")
     if r_hi > 1:
-        msg += f"; link {spec.link_names[np.unravel_index(k_hi, ratio.shape)[0]]} overstretched (d_ij > 2 (L + r))"
+        msg += f"; link {spec.link_names[j_hi]} overstretched (d_ij > 2 (L + r))"
     return CheckResult(name, bool(ok), worst, math.degrees(limit), float(d.times[m]), where, msg, unit)
 
 
-def check_elbow_rate(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
+def check_elbow_rate(spec: CheckSpec, s: SampledPlan, tol: Tolerances, ratios: LinkRatios | None = None) -> CheckResult:
+    """|theta_{k+1} - theta_k| / dt <= elbow_rate_max, theta from the sampled positions."""
     if not spec.link_names:
         return CheckResult("elbow_rate", True, limit=spec.elbow_rate_max, unit="rad/s", message="no links")
-    ratio = _link_lengths(spec, s.positions)
-    ratio *= (0.5 / np.asarray(spec.link_reach, dtype=float))[:, None]
-    theta = 2 * np.arcsin(np.clip(ratio, 0.0, 1.0, out=ratio))  # (L, T)
-    rate = np.ascontiguousarray((np.abs(np.diff(theta, axis=1)) / np.diff(s.t)).T)
+    if ratios is None:
+        ratio = _link_lengths(spec, s.positions)
+        ratio *= (0.5 / np.asarray(spec.link_reach, dtype=float))[:, None]
+    else:
+        ratio = ratios.at_samples
+    worst, k, j = links.fastest_elbow(ratio, s.t)
     labels = [f"link {n}" for n in spec.link_names]
-    return _upper("elbow_rate", rate, spec.elbow_rate_max, tol, (s.t[:-1] + s.t[1:]) / 2, labels, "rad/s", "largest elbow rate")
+    return _upper_at("elbow_rate", worst, k, j, spec.elbow_rate_max, tol, (s.t[:-1] + s.t[1:]) / 2, labels, "rad/s", "largest elbow rate")
 
 
 def pose_positions(pose, reference: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from planner.verification import checks as ck
+from planner.verification.affine import affine_of
 from planner.verification.read import NotJson, load_plan_bytes
 from planner.verification.report import CheckResult, VerificationReport, VerificationStatus, skipped, unreadable
 from planner.verification.samples import check_finite, read_samples
@@ -42,17 +43,20 @@ def run_checks(doc: Mapping[str, Any], spec: CheckSpec, tol: ck.Tolerances) -> l
     time_axis = ck.check_time_axis(samples, tol)
     increasing = bool((samples.t[1:] > samples.t[:-1]).all())
     out.append(time_axis)
-    out.append(ck.check_positions_match_q(spec, samples, tol))
     if not increasing:
+        out.append(ck.check_positions_match_q(spec, samples, tol))
         return out + [skipped(n, "time does not increase") for n in CHECK_NAMES[4:]]
     dense = ck.dense(samples)
-    out.append(ck.check_cell_distance(spec, dense, tol))
-    out.append(ck.check_strain(spec, samples, tol, dense.stencil))
+    affine = affine_of(spec.reference, samples, dense.stencil)
+    out.append(ck.check_positions_match_q(spec, samples, tol, affine))
+    out.append(ck.check_cell_distance(spec, dense, tol, affine=affine))
+    out.append(ck.check_strain(spec, samples, tol, dense.stencil, affine))
     out.append(ck.check_corridor(spec, dense, tol))
     out.append(ck.check_speed(spec, samples, tol))
     out.append(ck.check_acceleration(spec, samples, tol))
-    out.append(ck.check_elbow_angle(spec, dense, tol))
-    out.append(ck.check_elbow_rate(spec, samples, tol))
+    ratios = ck.link_ratios(spec, dense) if spec.link_names else None
+    out.append(ck.check_elbow_angle(spec, dense, tol, ratios))
+    out.append(ck.check_elbow_rate(spec, samples, tol, ratios))
     out.append(ck.check_start(spec, samples, tol))
     out.append(ck.check_goal(spec, samples, tol))
     out.append(ck.check_rest_at_ends(spec, samples, tol))
