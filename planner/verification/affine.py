@@ -17,7 +17,7 @@ from planner.verification.samples import SampledPlan
 
 @dataclass(frozen=True, eq=False)
 class Affine:
-    """Q (T, 2, 2) from q; err (T, N) = |p_i - (Q a_i + d)| (m); on the M = 2T - 1 samples and
+    """Q (T, 2, 2) from q; err (N, T) = |p_i - (Q a_i + d)| (m), cell by cell; on the M = 2T - 1 samples and
     midpoints: s1, s2 (M,) the singular values of Q (interpolated at midpoints), det (M,), and
     bound (M,) m, an upper bound of every cell's distance from ``Q a_i + d`` there."""
 
@@ -34,14 +34,18 @@ def affine_of(reference: np.ndarray, s: SampledPlan, stencil: tuple[np.ndarray, 
     """At a midpoint p = sum_k w_k p_k = (sum_k w_k Q_k) a + sum_k w_k d_k + sum_k w_k e_k: the
     interpolated Q with an error of at most sum_k |w_k| max_i |e_ik| (the stencil's weights)."""
     q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3])
-    ax, ay = reference[:, 0], reference[:, 1]
-    px, py = s.positions[..., 0], s.positions[..., 1]
-    dx = px - (q[:, 0, 0, None] * ax + q[:, 0, 1, None] * ay + s.q[:, 4, None])
-    dy = py - (q[:, 1, 0, None] * ax + q[:, 1, 1, None] * ay + s.q[:, 5, None])
-    err = np.hypot(dx, dy)
+    by_cell = s.cell_major()
+    n, n_t = by_cell.shape[:2]
+    err = np.empty((n, n_t))
+    rows = max(1, (1 << 16) // n_t)
+    for r0 in range(0, n, rows):  # a few cells at a time: temporaries that stay in cache
+        ax, ay = reference[r0:r0 + rows, 0, None], reference[r0:r0 + rows, 1, None]
+        dx = by_cell[r0:r0 + rows, :, 0] - (q[:, 0, 0] * ax + q[:, 0, 1] * ay + s.q[:, 4])
+        dy = by_cell[r0:r0 + rows, :, 1] - (q[:, 1, 0] * ax + q[:, 1, 1] * ay + s.q[:, 5])
+        np.hypot(dx, dy, out=err[r0:r0 + rows])
     qd, times = geo.with_midpoints(q.reshape(-1, 4), s.t, stencil)
     s1, s2, det = geo.singular_values(qd.reshape(-1, 2, 2))
-    emax = err.max(axis=1)
+    emax = err.max(axis=0)
     idx, w = stencil
     bound = np.empty(len(times))
     bound[0::2] = emax

@@ -19,7 +19,7 @@ import numpy as np
 import shapely
 
 from planner.verification import geometry as geo
-from planner.verification import links, walls
+from planner.verification import links, rates, walls
 from planner.verification.links import LinkRatios
 from planner.verification.affine import Affine
 from planner.verification.pairs import closest_pair_bounded
@@ -114,10 +114,10 @@ def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances, af
     if affine is None:
         q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3])
         err = _norm2(s.positions - geo.apply(q, s.q[:, 4:6], spec.reference))
+        k, c = np.unravel_index(int(np.argmax(err)), err.shape)
+        worst = float(err[k, c])
     else:
-        err = affine.err
-    k, c = np.unravel_index(int(np.argmax(err)), err.shape)
-    worst = float(err[k, c])
+        worst, k, c = rates.first_max(affine.err, 0)
     ok = worst <= tol.position_m
     where = f"cell {spec.cell_ids[c]}"
     return CheckResult("positions_match_q", bool(ok), worst, tol.position_m, float(s.t[k]), where,
@@ -322,20 +322,20 @@ def _cell_labels(spec: CheckSpec) -> list[str]:
     return [f"cell {c}" for c in spec.cell_ids]
 
 
-def check_speed(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
-    dt = np.diff(s.t)
-    v = np.diff(s.positions, axis=0) / dt[:, None, None]
-    speed = _norm2(v)
-    return _upper("speed", speed, spec.v_max, tol, (s.t[:-1] + s.t[1:]) / 2, _cell_labels(spec), "m/s", "largest speed")
+def check_speed(spec: CheckSpec, s: SampledPlan, tol: Tolerances, fastest=None) -> CheckResult:
+    """Every cell's mean speed over every interval <= v_max; ``fastest`` is
+    ``rates.fastest_cells`` of the plan when already computed."""
+    (worst, k, c), _ = fastest or rates.fastest_cells(s.cell_major(), s.t)
+    return _upper_at("speed", worst, k, c, spec.v_max, tol, (s.t[:-1] + s.t[1:]) / 2, _cell_labels(spec), "m/s", "largest speed")
 
 
-def check_acceleration(spec: CheckSpec, s: SampledPlan, tol: Tolerances) -> CheckResult:
+def check_acceleration(spec: CheckSpec, s: SampledPlan, tol: Tolerances, fastest=None) -> CheckResult:
+    """Every cell's second divided difference at every interior sample <= a_max."""
     if len(s.t) < 3:
         return CheckResult("acceleration", True, limit=spec.a_max, unit="m/s^2", message="fewer than 3 samples")
-    dt = np.diff(s.t)
-    v = np.diff(s.positions, axis=0) / dt[:, None, None]
-    acc = 2 * np.diff(v, axis=0) / (s.t[2:] - s.t[:-2])[:, None, None]
-    return _upper("acceleration", _norm2(acc), spec.a_max, tol, s.t[1:-1], _cell_labels(spec), "m/s^2", "largest acceleration")
+    _, acc = fastest or rates.fastest_cells(s.cell_major(), s.t)
+    worst, k, c = acc
+    return _upper_at("acceleration", worst, k, c, spec.a_max, tol, s.t[1:-1], _cell_labels(spec), "m/s^2", "largest acceleration")
 
 
 def _link_lengths(spec: CheckSpec, p: np.ndarray) -> np.ndarray:
@@ -386,9 +386,9 @@ def check_elbow_rate(spec: CheckSpec, s: SampledPlan, tol: Tolerances, ratios: L
     if ratios is None:
         ratio = _link_lengths(spec, s.positions)
         ratio *= (0.5 / np.asarray(spec.link_reach, dtype=float))[:, None]
+        worst, k, j = links.fastest_elbow(ratio, s.t)
     else:
-        ratio = ratios.at_samples
-    worst, k, j = links.fastest_elbow(ratio, s.t)
+        worst, k, j = links.fastest_elbow(ratios.at_samples, s.t, clipped=True)
     labels = [f"link {n}" for n in spec.link_names]
     return _upper_at("elbow_rate", worst, k, j, spec.elbow_rate_max, tol, (s.t[:-1] + s.t[1:]) / 2, labels, "rad/s", "largest elbow rate")
 

@@ -45,31 +45,30 @@ def link_ratios(x: np.ndarray, y: np.ndarray, li: np.ndarray, lj: np.ndarray, re
         cand = (float(ratio[j, m]), int(j), c0 + int(m))
         if (-cand[0], cand[1], cand[2]) < (-high[0], high[1], high[2]):
             high = cand
-        at_samples[:, c0 // 2:(c1 + 1) // 2] = ratio[:, 0::2]
+        np.minimum(ratio[:, 0::2], 1.0, out=at_samples[:, c0 // 2:(c1 + 1) // 2])  # ratio >= 0: clipped to [0, 1]
     return LinkRatios(low, high, at_samples)
 
 
-def fastest_elbow(ratio: np.ndarray, t: np.ndarray, width: int = 2048) -> tuple[float, int, int]:
+def fastest_elbow(ratio: np.ndarray, t: np.ndarray, width: int = 2048, clipped: bool = False) -> tuple[float, int, int]:
     """(rate rad/s, interval, link) of the largest |theta_{k+1} - theta_k| / dt, theta =
     2 asin(clip(ratio, 0, 1)) from ratio (L, T): the first in (interval, link) order among
-    equals. asin is evaluated only where the bounds 2 |dr| / dt <= rate <= 2 |dr| / (dt sqrt(1 -
+    equals (``clipped``: ratio already in [0, 1]). asin is evaluated only where the bounds 2 |dr| / dt <= rate <= 2 |dr| / (dt sqrt(1 -
     r_max^2)) leave the interval a candidate."""
-    r = np.clip(ratio, 0.0, 1.0)
+    r = ratio if clipped else np.clip(ratio, 0.0, 1.0)
     dt = np.diff(t)
     n_int = r.shape[1] - 1
-    spans = [(k0, min(k0 + width, n_int)) for k0 in range(0, n_int, width)]
-
-    def steps(k0: int, k1: int) -> np.ndarray:
-        return np.abs(r[:, k0 + 1:k1 + 1] - r[:, k0:k1]) * (2.0 / dt[k0:k1])
-
-    best_low = max(float(steps(k0, k1).max()) for k0, k1 in spans)  # a lower bound of the answer
-    eps = 1e-9 * best_low + 1e-13 / float(dt.min()) + 1e-12  # round-off of asin and of the bounds, far above it
+    slack = 1e-13 / float(dt.min()) + 1e-12  # round-off of asin and of the bounds (rad/s), far above it
+    low = 0.0  # the largest lower bound so far: a lower bound of the answer
     best = (-math.inf, 0, 0)  # (rate, interval, link), ties: first interval, then link
-    for k0, k1 in spans:  # a block of intervals at a time
-        top = np.maximum(r[:, k0:k1], r[:, k0 + 1:k1 + 1])
+    for k0 in range(0, n_int, width):  # a block of intervals at a time
+        k1 = min(k0 + width, n_int)
+        a, b = r[:, k0:k1], r[:, k0 + 1:k1 + 1]
+        step = np.abs(b - a) * (2.0 / dt[k0:k1])
+        low = max(low, float(step.max()))
+        top = np.maximum(a, b)
         with np.errstate(divide="ignore", invalid="ignore"):
-            upper = np.nan_to_num(steps(k0, k1) / np.sqrt(np.maximum(1.0 - top * top, 0.0)), nan=0.0, posinf=np.inf)  # 0 / 0: no step
-        jj, kk = np.nonzero(upper * (1 + 1e-9) + eps >= best_low * (1 - 1e-9))
+            upper = step / np.sqrt(np.maximum(1.0 - top * top, 0.0))  # inf or nan where top = 1: a candidate
+            jj, kk = np.nonzero(~(upper * (1 + 1e-9) + (slack + 1e-9 * low) < low * (1 - 1e-9)))
         if len(jj) == 0:
             continue
         kk = kk + k0

@@ -53,16 +53,17 @@ class _Plan(msgspec.Struct):
 
 
 class _BinarySamples(msgspec.Struct):
-    """The binary sibling's samples: float64 bytes (little-endian, C order) per table."""
+    """The binary sibling's samples: float64 bytes (little-endian, C order) per table; the
+    derived tables undecoded (their keys and lengths are what is checked)."""
 
     rate_hz: float
     t: bytes
     q: bytes
     cells: dict[str, bytes]
-    cell_velocity: dict[str, bytes] | msgspec.UnsetType = _UNSET
-    cell_acceleration: dict[str, bytes] | msgspec.UnsetType = _UNSET
-    elbows: dict[str, bytes] | msgspec.UnsetType = _UNSET
-    elbow_rates: dict[str, bytes] | msgspec.UnsetType = _UNSET
+    cell_velocity: dict[str, msgspec.Raw] | msgspec.UnsetType = _UNSET
+    cell_acceleration: dict[str, msgspec.Raw] | msgspec.UnsetType = _UNSET
+    elbows: dict[str, msgspec.Raw] | msgspec.UnsetType = _UNSET
+    elbow_rates: dict[str, msgspec.Raw] | msgspec.UnsetType = _UNSET
 
 
 class _BinaryPlan(_Plan):
@@ -114,43 +115,71 @@ def _floats(data: bytes, width: int) -> np.ndarray | None:
     return a.reshape(-1, width) if width else a
 
 
-def _binary(data: bytes) -> Any:
+class _NotBin(Exception):
+    """A derived table's value is not a MessagePack bin."""
+
+
+def _unread_rows(raw: msgspec.Raw, width: int) -> Any:
+    """A derived table's bin, its numbers not read: an array of its shape filled with NaN
+    (read-only, no memory per row), or its bytes when the length is not whole rows (as
+    ``_floats``; the ``shapes`` check names it)."""
+    view = memoryview(raw)
+    tag = view[0]
+    size_bytes = {0xC4: 1, 0xC5: 2, 0xC6: 4}.get(tag)
+    if size_bytes is None:
+        raise _NotBin
+    n = int.from_bytes(view[1:1 + size_bytes], "big")
+    row = 8 * max(width, 1)
+    if n % row:
+        return bytes(view[1 + size_bytes:])
+    return np.broadcast_to(np.nan, (n // row, width) if width else (n // row,))
+
+
+def _generic(data: Any) -> Any:
+    try:
+        return msgspec.msgpack.decode(data)  # any MessagePack value: the checks say what is wrong
+    except (msgspec.DecodeError, RecursionError) as exc:
+        raise NotJson(f"not JSON, nor a binary plan: {exc}") from None
+
+
+def _binary(data: Any) -> Any:
     """The binary sibling (MessagePack, float64 tables) as the document the checks take; a
     table of the wrong byte length stays bytes (the ``shapes`` check names it)."""
     try:
         plan = _BINARY_DECODER.decode(data)
     except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
-        try:
-            return msgspec.msgpack.decode(data)  # any MessagePack value: the checks say what is wrong
-        except (msgspec.DecodeError, RecursionError) as exc:
-            raise NotJson(f"not JSON, nor a binary plan: {exc}") from None
+        return _generic(data)
     s = plan.samples
 
     def arr(b: bytes, width: int) -> Any:
         a = _floats(b, width)
         return b if a is None else a
 
-    samples: dict[str, Any] = {"rate_hz": s.rate_hz, "t": arr(s.t, 0), "q": arr(s.q, 6)}
-    for key, width in _WIDTHS.items():
-        table = getattr(s, key)
-        if table is not _UNSET:
-            samples[key] = {k: arr(v, width) for k, v in table.items()}
+    samples: dict[str, Any] = {"rate_hz": s.rate_hz, "t": arr(s.t, 0), "q": arr(s.q, 6), "cells": {k: arr(v, 2) for k, v in s.cells.items()}}
+    try:
+        for key, width in _WIDTHS.items():
+            table = getattr(s, key)
+            if table is not _UNSET and key != "cells":
+                samples[key] = {k: _unread_rows(v, width) for k, v in table.items()}
+    except _NotBin:
+        return _generic(data)  # as a table of another type always was
     doc = {k: v for k in _PLAN_KEYS if (v := getattr(plan, k)) is not _UNSET}
     doc["samples"] = samples
     return doc
 
 
-def load_plan_bytes(data: bytes) -> Any:
+def load_plan_bytes(data: Any) -> Any:
     """The document in ``data`` for ``verify_document``: JSON in the fast shape when it fits,
     else ``json.loads`` of it (any JSON value); the binary sibling (a MessagePack map, first
-    byte 0x80-0x8f, 0xde or 0xdf) read by ``_binary``. ``NotJson`` when it is neither."""
+    byte 0x80-0x8f, 0xde or 0xdf) read by ``_binary``. ``NotJson`` when it is neither. ``data``:
+    bytes or any buffer (a memory-mapped file)."""
     if data[:1] and (0x80 <= data[0] <= 0x8F or data[0] in (0xDE, 0xDF)):
         return _binary(data)
     doc = _fast(data)
     if doc is not None:
         return doc
     try:
-        return json.loads(data)
+        return json.loads(data if isinstance(data, (bytes, bytearray)) else bytes(data))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise NotJson(f"not JSON: {exc}") from None
     except RecursionError:

@@ -6,11 +6,14 @@ vehicle's reference geometry and shares no constraint code with the optimizer.
 
 from __future__ import annotations
 
+import mmap
+import os
 from pathlib import Path
 from typing import Any, Mapping
 
 from planner.verification import checks as ck
 from planner.verification.affine import affine_of
+from planner.verification.rates import fastest_cells
 from planner.verification.read import NotJson, load_plan_bytes
 from planner.verification.report import CheckResult, VerificationReport, VerificationStatus, skipped, unreadable
 from planner.verification.samples import check_finite, read_samples
@@ -52,8 +55,9 @@ def run_checks(doc: Mapping[str, Any], spec: CheckSpec, tol: ck.Tolerances) -> l
     out.append(ck.check_cell_distance(spec, dense, tol, affine=affine))
     out.append(ck.check_strain(spec, samples, tol, dense.stencil, affine))
     out.append(ck.check_corridor(spec, dense, tol))
-    out.append(ck.check_speed(spec, samples, tol))
-    out.append(ck.check_acceleration(spec, samples, tol))
+    fastest = fastest_cells(samples.cell_major(), samples.t)
+    out.append(ck.check_speed(spec, samples, tol, fastest))
+    out.append(ck.check_acceleration(spec, samples, tol, fastest))
     ratios = ck.link_ratios(spec, dense) if spec.link_names else None
     out.append(ck.check_elbow_angle(spec, dense, tol, ratios))
     out.append(ck.check_elbow_rate(spec, samples, tol, ratios))
@@ -94,6 +98,18 @@ def verify_document(
     return VerificationReport(status=status, checks=tuple(results), path=path, plan_id=pid, tolerances=tol.to_dict())
 
 
+def _read(path: Path) -> Any:
+    """The file's bytes, memory-mapped when it is a non-empty regular file (pages that are never
+    read, e.g. the binary sibling's derived tables, are never loaded), else read."""
+    with open(path, "rb") as fh:
+        if os.path.isfile(path) and os.fstat(fh.fileno()).st_size > 0:
+            try:
+                return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+            except (OSError, ValueError):
+                pass
+        return fh.read()
+
+
 def verify_file(
     path: str | Path,
     request: Any = None,
@@ -105,7 +121,7 @@ def verify_file(
     ``unreadable`` report naming the reason, never an exception."""
     name = str(path)
     try:
-        data = Path(path).read_bytes()
+        data = _read(Path(path))
     except OSError as exc:
         return unreadable(f"cannot read: {exc.strerror or exc}", name)
     try:

@@ -45,12 +45,20 @@ def depth_bound(planes: tuple[np.ndarray, np.ndarray, np.ndarray], x: np.ndarray
     c_e - n_e . p (m)."""
     normals, offsets, owner = planes
     out = np.full(x.shape, -np.inf)
-    for k in np.unique(owner):
-        sel = np.flatnonzero(owner == k)
-        depth = np.full(x.shape, np.inf)
-        for e in sel:  # over the region's edges, not over points
-            np.minimum(depth, offsets[e] - normals[e, 0] * x - normals[e, 1] * y, out=depth)
-        np.maximum(out, depth, out=out)
+    flat_x, flat_y, flat_out = x.reshape(-1), y.reshape(-1), out.reshape(-1)
+    step = 1 << 15
+    depth, tmp = np.empty(step), np.empty(step)
+    for p0 in range(0, len(flat_out), step):  # blocks of points: temporaries that stay in cache
+        px, py, o = flat_x[p0:p0 + step], flat_y[p0:p0 + step], flat_out[p0:p0 + step]
+        d, t = depth[:len(px)], tmp[:len(px)]
+        for k in np.unique(owner):
+            d.fill(np.inf)
+            for e in np.flatnonzero(owner == k):  # over the region's edges, not over points
+                np.multiply(px, -normals[e, 0], out=t)
+                t -= normals[e, 1] * py
+                t += offsets[e]
+                np.minimum(d, t, out=d)
+            np.maximum(o, d, out=o)
     return out
 
 
