@@ -20,8 +20,8 @@ import shapely
 
 from planner.verification import geometry as geo
 from planner.verification import links, rates, walls
-from planner.verification.links import LinkRatios
 from planner.verification.affine import Affine
+from planner.verification.links import LinkRatios
 from planner.verification.pairs import closest_pair_bounded
 from planner.verification.report import CheckResult
 from planner.verification.samples import SampledPlan

@@ -1,4 +1,8 @@
-"""The physical checks, vectorized over all samples (no Python loop over samples).
+"""The verifier's checks as they were before the pruning (kept verbatim as the straightforward reference
+for tests/planner/test_verify_fast.py; not used by the product). Original docstring:
+
+The physical checks, vectorized over all samples (no Python loop over samples).
+
 
 Geometric checks (cell distances, strains, corridor, elbow angles) run on every sample and on
 every interval midpoint (cubic interpolation of the sampled positions, see ``geometry``).
