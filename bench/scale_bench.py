@@ -93,6 +93,7 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
         lines += ["", *big_plan(out_dir, np)]
         if BASELINE is not None:
             lines += ["", *baseline_rounds(out_dir, BASELINE, 3)]
+            lines += ["", *file_rounds(out_dir, BASELINE, door, 3)]
     import shutil
 
     shutil.rmtree(out_dir, ignore_errors=True)
@@ -190,7 +191,8 @@ def big_plan(out_dir: Path, np) -> list[str]:
     t_bplan = time.perf_counter() - t0
     bpath.unlink()
     assert brep.passed
-    MEASURED.update(big_json=t_write + t_read, big_binary=t_bwrite + t_bread, big_verify=times.get("verify", 0))
+    MEASURED.update(big_json=t_write + t_read, big_binary=t_bwrite + t_bread, big_verify=times.get("verify", 0),
+                    big_lists=times.get("lists", 0), big_binary_lists=t_bwrite_lists)
     assert rep.passed and old.passed
     import msgspec
 
@@ -246,6 +248,50 @@ def baseline_rounds(out_dir: Path, baseline: Path, rounds: int) -> list[str]:
             "", "| work | baseline s | this s | speed-up |", "|---|---:|---:|---:|", *rows]
 
 
+def file_rounds(out_dir: Path, baseline: Path, door: Path, rounds: int) -> list[str]:
+    """The 124-cell door's file written (from the planner's arrays) and read + verified, as JSON
+    and as the binary sibling, and the door plan's read + verify rate, with ``baseline``'s code
+    and this one's, taking turns in fresh processes (bench/verify_file_worker.py): medians."""
+    worker = str(ROOT / "bench" / "verify_file_worker.py")
+    big: dict[tuple[str, str], list[dict]] = {}
+    door_runs: dict[str, list[dict]] = {"baseline": [], "this": []}
+    loads = []
+    for _ in range(rounds):
+        for name, root in (("baseline", baseline), ("this", ROOT)):
+            for fmt in ("json", "msgpack"):
+                proc = subprocess.run([sys.executable, worker, str(root), "big", str(out_dir / "capture.pickle"), fmt, str(out_dir)],
+                                      capture_output=True, text=True, check=True)
+                big.setdefault((name, fmt), []).append(json.loads(proc.stdout.splitlines()[-1]))
+            proc = subprocess.run([sys.executable, worker, str(root), "door", str(door)], capture_output=True, text=True, check=True)
+            door_runs[name].append(json.loads(proc.stdout.splitlines()[-1]))
+            loads.append(os.getloadavg()[0])
+
+    def med(name: str, fmt: str, key: str) -> float:
+        return statistics.median(r[key] for r in big[(name, fmt)])
+
+    ok = all(r["passed"] for rs in big.values() for r in rs)
+    rows = []
+    for fmt, label in (("json", "JSON"), ("msgpack", "binary sibling (`.msgpack`)")):
+        for key, what in (("write", "written (`write_plan`, from the arrays)"), ("read_verify", "read + verified (`verify_file`)")):
+            b, t = med("baseline", fmt, key), med("this", fmt, key)
+            rows.append(f"| {label}: {what} | {b:.2f} | {t:.2f} | x{b / t:.2f} |")
+        b = med("baseline", fmt, "write") + med("baseline", fmt, "read_verify")
+        t = med("this", fmt, "write") + med("this", fmt, "read_verify")
+        MEASURED[f"big_{fmt}_rounds"] = t
+        rows.append(f"| **{label}: written + read/verified** | {b:.2f} | **{t:.2f}** | x{b / t:.2f} |")
+    for key, what in (("cpu_median", "per second of CPU time"), ("wall_median", "per second (wall)")):
+        b = statistics.median(r[key] for r in door_runs["baseline"])
+        t = statistics.median(r[key] for r in door_runs["this"])
+        MEASURED[f"door_{key}"] = (b, t)
+        rows.append(f"| door plan read + verified (`verify_file`), {what} | {b:.0f} | {t:.0f} | x{t / b:.2f} |")
+    commit = subprocess.run(["git", "-C", str(baseline), "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return [f"Plan files with the code of `{commit}` ({baseline}) and this code, taking turns, {rounds} rounds, fresh processes "
+            f"(bench/verify_file_worker.py; median; the 124-cell file read right after it was written, from the page cache; "
+            f"every verification {'passed' if ok else 'NOT all passed'}; 1-minute load average during the rounds "
+            f"{min(loads):.1f}-{max(loads):.1f} on 2 CPUs):",
+            "", "| 124-cell door (s) / door plan (per second) | baseline | this | speed-up |", "|---|---:|---:|---:|", *rows]
+
+
 def targets() -> list[str]:
     """Issue 24's targets against this run's numbers, met or not, said plainly."""
     m = MEASURED
@@ -255,10 +301,21 @@ def targets() -> list[str]:
            f"* door plan read + verified >= 50 per second per core: {rv:.0f} per second of one core's CPU time "
            f"({'met' if rv >= 50 else 'not met'});",
            f"* door plan written >= 50 per second: {w:.0f} ({'met' if w >= 50 else 'not met'});"]
-    if "big_json" in m:
+    if "big_json_rounds" in m:
+        js, bi = m["big_json_rounds"], m["big_msgpack_rounds"]
+        out.append(f"* 124-cell door written + read/verified <= 2 s (medians of the rounds above, written from the planner's arrays): "
+                   f"{js:.1f} s as JSON, {bi:.2f} s as the binary sibling ({'met' if min(js, bi) <= 2 else 'not met'}"
+                   f"{' by the binary sibling only: JSON cannot get there, its numbers alone take longer to encode and scan' if bi <= 2 < js else ''}); "
+                   f"`atugv plan -o` writes the returned dict's lists instead (in the run above: lists {m['big_lists']:.1f} s in "
+                   f"`Planner.plan`, then the binary written from them in {m['big_binary_lists']:.1f} s);")
+    elif "big_json" in m:
         out.append(f"* 124-cell door written + read/verified <= 2 s: {m['big_json']:.1f} s as JSON, {m['big_binary']:.1f} s as the "
                    f"binary sibling ({'met' if min(m['big_json'], m['big_binary']) <= 2 else 'not met'}; the verification alone, "
                    f"on the planner's arrays, took {m['big_verify']:.1f} s);")
+    if "door_cpu_median" in m:
+        b, t = m["door_cpu_median"]
+        out.append(f"* door plan read + verify per second, not to regress: {t:.0f} per second of CPU time against the baseline's {b:.0f} "
+                   f"in the same rounds ({'no regression' if t >= 0.97 * b else 'REGRESSED'});")
     for what in ("verify", "plan"):
         if f"{what} jobs2 wall" in m:
             wall, cpu, ld = m[f"{what} jobs2 wall"], m[f"{what} jobs2 cpu"], m[f"{what} jobs2 load"]

@@ -22,7 +22,7 @@ from planner.verification import geometry as geo
 from planner.verification import links, rates, walls
 from planner.verification.affine import Affine
 from planner.verification.links import LinkRatios
-from planner.verification.pairs import closest_pair_bounded
+from planner.verification.pairs import closest_pair_all, closest_pair_bounded
 from planner.verification.report import CheckResult
 from planner.verification.samples import SampledPlan
 from planner.verification.spec import CheckSpec
@@ -114,7 +114,7 @@ def check_positions_match_q(spec: CheckSpec, s: SampledPlan, tol: Tolerances, af
     if affine is None:
         q = geo.q_from_coordinates(s.q[:, 0], s.q[:, 1], s.q[:, 2], s.q[:, 3])
         err = _norm2(s.positions - geo.apply(q, s.q[:, 4:6], spec.reference))
-        k, c = np.unravel_index(int(np.argmax(err)), err.shape)
+        k, c = (int(i) for i in np.unravel_index(int(np.argmax(err)), err.shape))
         worst = float(err[k, c])
     else:
         worst, k, c = rates.first_max(affine.err, 0)
@@ -145,7 +145,7 @@ def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int =
     elif big and len(d.times) > 2 * block:
         worst, m, k = _closest_pair(d.positions, ii, jj, block, chunk)
     else:
-        worst, m, k = _closest_pair_all(d.positions, ii, jj, chunk)
+        worst, m, k = closest_pair_all(d.x, d.y, ii, jj, chunk)
     ok = worst >= limit * (1 - tol.limit_rel)
     where = f"cells {spec.cell_ids[ii[k]]}-{spec.cell_ids[jj[k]]}"
     return CheckResult("cell_distance", bool(ok), worst, limit, float(d.times[m]), where,
@@ -334,6 +334,7 @@ def check_acceleration(spec: CheckSpec, s: SampledPlan, tol: Tolerances, fastest
     if len(s.t) < 3:
         return CheckResult("acceleration", True, limit=spec.a_max, unit="m/s^2", message="fewer than 3 samples")
     _, acc = fastest or rates.fastest_cells(s.cell_major(), s.t)
+    assert acc is not None  # 3 samples or more
     worst, k, c = acc
     return _upper_at("acceleration", worst, k, c, spec.a_max, tol, s.t[1:-1], _cell_labels(spec), "m/s^2", "largest acceleration")
 

@@ -127,7 +127,7 @@ def interleave_midpoints(values: np.ndarray, stencil: tuple[np.ndarray, np.ndarr
     banded = n >= 4 and bool((idx[inner] == inner[:, None] + np.arange(-1, 3)).all())
     ends = (np.array([0, n - 2]) if banded else np.arange(n - 1))
     if banded:
-        step = rows_per_block or max(1, (1 << 16) // n)
+        step = min(k, rows_per_block or max(1, (1 << 16) // n))
         acc = np.empty((step, n - 3))
         tmp = np.empty_like(acc)
         wi = [np.ascontiguousarray(w[inner, s]) for s in range(4)]

@@ -57,3 +57,21 @@ def closest_pair_bounded(x: np.ndarray, y: np.ndarray, reference: np.ndarray, s2
             pick = at[np.lexsort((k[at], m[at]))[0]]
             best = min(best, (low, int(m[pick]), int(k[pick])))
     return math.sqrt(best[0]), best[1], best[2]
+
+
+def closest_pair_all(x: np.ndarray, y: np.ndarray, ii: np.ndarray, jj: np.ndarray, chunk: int = 1 << 20) -> tuple[float, int, int]:
+    """Every pair measured at every point, from x, y (N, M): (distance m, point, pair), the
+    smallest squared distance, the first in (point, pair) order among equals."""
+    n_pts = x.shape[1]
+    step = max(1, chunk // len(ii))
+    best = (math.inf, 0, 0)  # (d2, m, k)
+    for m0 in range(0, n_pts, step):  # blocks of points bound the memory
+        dx = x[ii, m0:m0 + step] - x[jj, m0:m0 + step]
+        dy = y[ii, m0:m0 + step] - y[jj, m0:m0 + step]
+        dd = dx * dx + dy * dy  # (K, points)
+        low = float(dd.min())
+        if low <= best[0]:
+            k, m = np.nonzero(dd == low)
+            pick = np.lexsort((k, m))[0]
+            best = min(best, (low, m0 + int(m[pick]), int(k[pick])))
+    return math.sqrt(best[0]), best[1], best[2]

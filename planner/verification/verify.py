@@ -98,16 +98,20 @@ def verify_document(
     return VerificationReport(status=status, checks=tuple(results), path=path, plan_id=pid, tolerances=tol.to_dict())
 
 
+MMAP_BYTES = 16 << 20  # files from this size up are memory-mapped, smaller ones read (faster for them)
+
+
 def _read(path: Path) -> Any:
-    """The file's bytes, memory-mapped when it is a non-empty regular file (pages that are never
-    read, e.g. the binary sibling's derived tables, are never loaded), else read."""
+    """The file's bytes, memory-mapped when it is a regular file of at least ``MMAP_BYTES``
+    (pages that are never read, e.g. the binary sibling's derived tables, are never loaded),
+    else read."""
+    if not (os.path.isfile(path) and os.path.getsize(path) >= MMAP_BYTES):
+        return path.read_bytes()
     with open(path, "rb") as fh:
-        if os.path.isfile(path) and os.fstat(fh.fileno()).st_size > 0:
-            try:
-                return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-            except (OSError, ValueError):
-                pass
-        return fh.read()
+        try:
+            return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):
+            return fh.read()
 
 
 def verify_file(

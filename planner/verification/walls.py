@@ -47,7 +47,7 @@ def depth_bound(planes: tuple[np.ndarray, np.ndarray, np.ndarray], x: np.ndarray
     out = np.full(x.shape, -np.inf)
     flat_x, flat_y, flat_out = x.reshape(-1), y.reshape(-1), out.reshape(-1)
     step = 1 << 15
-    depth, tmp = np.empty(step), np.empty(step)
+    depth, tmp = np.empty(min(step, flat_out.size)), np.empty(min(step, flat_out.size))
     for p0 in range(0, len(flat_out), step):  # blocks of points: temporaries that stay in cache
         px, py, o = flat_x[p0:p0 + step], flat_y[p0:p0 + step], flat_out[p0:p0 + step]
         d, t = depth[:len(px)], tmp[:len(px)]
