@@ -242,7 +242,7 @@ def check_corridor(spec: CheckSpec, d: Dense, tol: Tolerances, block: int = 16, 
     r = spec.cell_radius + spec.clearance
     planes = walls.half_planes(spec.corridor) if d.x.size >= min_points and d.x.shape[1] > block else None
     if planes is None:
-        worst, cell, m = _corridor_exact(free, boundary, d.paths, range(d.x.shape[0]))
+        worst, cell, m = _corridor_exact(free, boundary, d, range(d.x.shape[0]))
     else:
         worst, cell, m = _corridor_pruned(free, boundary, d, planes, block)
     ok = worst >= r * (1 - tol.limit_rel)
@@ -265,19 +265,19 @@ def _signed_pointwise(free, boundary, path: np.ndarray) -> np.ndarray:
     return np.where(inside, dist, -dist)
 
 
-def _corridor_exact(free, boundary, paths: np.ndarray, cells) -> tuple[float, int, int]:
-    """(smallest clearance, cell, point) over the paths (N, M, 2), every path measured."""
-    lines = shapely.linestrings(paths)
+def _corridor_exact(free, boundary, d: Dense, cells) -> tuple[float, int, int]:
+    """(smallest clearance, cell, point) over the cells' paths, every path measured."""
+    lines = shapely.linestrings(d.x, y=d.y)
     clear = shapely.distance(boundary, lines)  # (N,) min over each centre's path
-    first_in = shapely.contains_xy(free, paths[:, 0, 0], paths[:, 0, 1])
+    first_in = shapely.contains_xy(free, d.x[:, 0], d.y[:, 0])
     worst, cell, m = np.inf, 0, 0
     for c in cells:  # over cells, not samples
         if clear[c] > 0 and first_in[c]:
             if clear[c] < worst:
-                worst, cell, m = float(clear[c]), c, _nearest_point(paths[c], boundary)
+                worst, cell, m = float(clear[c]), c, _nearest_point(d.path(c), boundary)
             continue
         # the path touches or crosses the boundary: signed clearance point by point
-        signed = _signed_pointwise(free, boundary, paths[c])
+        signed = _signed_pointwise(free, boundary, d.path(c))
         k = int(np.argmin(signed))
         if signed[k] < worst:
             worst, cell, m = float(signed[k]), c, k
