@@ -145,7 +145,7 @@ def check_cell_distance(spec: CheckSpec, d: Dense, tol: Tolerances, chunk: int =
     elif big and len(d.times) > 2 * block:
         worst, m, k = _closest_pair(d.positions, ii, jj, block, chunk)
     else:
-        worst, m, k = closest_pair_all(d.x, d.y, ii, jj, chunk)
+        worst, m, k = closest_pair_all(d.x, d.y, ii, jj, min(chunk, 1 << 13))  # small temporaries
     ok = worst >= limit * (1 - tol.limit_rel)
     where = f"cells {spec.cell_ids[ii[k]]}-{spec.cell_ids[jj[k]]}"
     return CheckResult("cell_distance", bool(ok), worst, limit, float(d.times[m]), where,

@@ -49,21 +49,26 @@ def run_checks(doc: Mapping[str, Any], spec: CheckSpec, tol: ck.Tolerances) -> l
     if not increasing:
         out.append(ck.check_positions_match_q(spec, samples, tol))
         return out + [skipped(n, "time does not increase") for n in CHECK_NAMES[4:]]
+    # each shared intermediate is dropped once its checks are done (a smaller peak of memory)
+    res: dict[str, CheckResult] = {}
     dense = ck.dense(samples)
     affine = affine_of(spec.reference, samples, dense.stencil)
-    out.append(ck.check_positions_match_q(spec, samples, tol, affine))
-    out.append(ck.check_cell_distance(spec, dense, tol, affine=affine))
-    out.append(ck.check_strain(spec, samples, tol, dense.stencil, affine))
-    out.append(ck.check_corridor(spec, dense, tol))
-    fastest = fastest_cells(samples.cell_major(), samples.t)
-    out.append(ck.check_speed(spec, samples, tol, fastest))
-    out.append(ck.check_acceleration(spec, samples, tol, fastest))
+    res["positions_match_q"] = ck.check_positions_match_q(spec, samples, tol, affine)
+    res["cell_distance"] = ck.check_cell_distance(spec, dense, tol, affine=affine)
+    res["strain"] = ck.check_strain(spec, samples, tol, dense.stencil, affine)
+    del affine
+    res["corridor"] = ck.check_corridor(spec, dense, tol)
     ratios = ck.link_ratios(spec, dense) if spec.link_names else None
-    out.append(ck.check_elbow_angle(spec, dense, tol, ratios))
-    out.append(ck.check_elbow_rate(spec, samples, tol, ratios))
-    out.append(ck.check_start(spec, samples, tol))
-    out.append(ck.check_goal(spec, samples, tol))
-    out.append(ck.check_rest_at_ends(spec, samples, tol))
+    res["elbow_angle"] = ck.check_elbow_angle(spec, dense, tol, ratios)
+    res["elbow_rate"] = ck.check_elbow_rate(spec, samples, tol, ratios)
+    del dense, ratios
+    fastest = fastest_cells(samples.cell_major(), samples.t)
+    res["speed"] = ck.check_speed(spec, samples, tol, fastest)
+    res["acceleration"] = ck.check_acceleration(spec, samples, tol, fastest)
+    res["start"] = ck.check_start(spec, samples, tol)
+    res["goal"] = ck.check_goal(spec, samples, tol)
+    res["rest_at_ends"] = ck.check_rest_at_ends(spec, samples, tol)
+    out += [res[n] for n in CHECK_NAMES[3:]]
     return out
 
 
