@@ -6,10 +6,14 @@ vehicle's reference geometry and shares no constraint code with the optimizer.
 
 from __future__ import annotations
 
+import mmap
+import os
 from pathlib import Path
 from typing import Any, Mapping
 
 from planner.verification import checks as ck
+from planner.verification.affine import affine_of
+from planner.verification.rates import fastest_cells
 from planner.verification.read import NotJson, load_plan_bytes
 from planner.verification.report import CheckResult, VerificationReport, VerificationStatus, skipped, unreadable
 from planner.verification.samples import check_finite, read_samples
@@ -42,20 +46,29 @@ def run_checks(doc: Mapping[str, Any], spec: CheckSpec, tol: ck.Tolerances) -> l
     time_axis = ck.check_time_axis(samples, tol)
     increasing = bool((samples.t[1:] > samples.t[:-1]).all())
     out.append(time_axis)
-    out.append(ck.check_positions_match_q(spec, samples, tol))
     if not increasing:
+        out.append(ck.check_positions_match_q(spec, samples, tol))
         return out + [skipped(n, "time does not increase") for n in CHECK_NAMES[4:]]
+    # each shared intermediate is dropped once its checks are done (a smaller peak of memory)
+    res: dict[str, CheckResult] = {}
     dense = ck.dense(samples)
-    out.append(ck.check_cell_distance(spec, dense, tol))
-    out.append(ck.check_strain(spec, samples, tol, dense.stencil))
-    out.append(ck.check_corridor(spec, dense, tol))
-    out.append(ck.check_speed(spec, samples, tol))
-    out.append(ck.check_acceleration(spec, samples, tol))
-    out.append(ck.check_elbow_angle(spec, dense, tol))
-    out.append(ck.check_elbow_rate(spec, samples, tol))
-    out.append(ck.check_start(spec, samples, tol))
-    out.append(ck.check_goal(spec, samples, tol))
-    out.append(ck.check_rest_at_ends(spec, samples, tol))
+    affine = affine_of(spec.reference, samples, dense.stencil)
+    res["positions_match_q"] = ck.check_positions_match_q(spec, samples, tol, affine)
+    res["cell_distance"] = ck.check_cell_distance(spec, dense, tol, affine=affine)
+    res["strain"] = ck.check_strain(spec, samples, tol, dense.stencil, affine)
+    del affine
+    res["corridor"] = ck.check_corridor(spec, dense, tol)
+    ratios = ck.link_ratios(spec, dense) if spec.link_names else None
+    res["elbow_angle"] = ck.check_elbow_angle(spec, dense, tol, ratios)
+    res["elbow_rate"] = ck.check_elbow_rate(spec, samples, tol, ratios)
+    del dense, ratios
+    fastest = fastest_cells(samples.cell_major(), samples.t)
+    res["speed"] = ck.check_speed(spec, samples, tol, fastest)
+    res["acceleration"] = ck.check_acceleration(spec, samples, tol, fastest)
+    res["start"] = ck.check_start(spec, samples, tol)
+    res["goal"] = ck.check_goal(spec, samples, tol)
+    res["rest_at_ends"] = ck.check_rest_at_ends(spec, samples, tol)
+    out += [res[n] for n in CHECK_NAMES[3:]]
     return out
 
 
@@ -90,6 +103,22 @@ def verify_document(
     return VerificationReport(status=status, checks=tuple(results), path=path, plan_id=pid, tolerances=tol.to_dict())
 
 
+MMAP_BYTES = 16 << 20  # files from this size up are memory-mapped, smaller ones read (faster for them)
+
+
+def _read(path: Path) -> Any:
+    """The file's bytes, memory-mapped when it is a regular file of at least ``MMAP_BYTES``
+    (pages that are never read, e.g. the binary sibling's derived tables, are never loaded),
+    else read."""
+    if not (os.path.isfile(path) and os.path.getsize(path) >= MMAP_BYTES):
+        return path.read_bytes()
+    with open(path, "rb") as fh:
+        try:
+            return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):
+            return fh.read()
+
+
 def verify_file(
     path: str | Path,
     request: Any = None,
@@ -101,7 +130,7 @@ def verify_file(
     ``unreadable`` report naming the reason, never an exception."""
     name = str(path)
     try:
-        data = Path(path).read_bytes()
+        data = _read(Path(path))
     except OSError as exc:
         return unreadable(f"cannot read: {exc.strerror or exc}", name)
     return verify_bytes(data, request, path=name, tolerances=tolerances, spec=spec)
