@@ -308,8 +308,9 @@ def targets() -> list[str]:
         out.append(f"* 124-cell door written + read/verified <= 2 s (medians of the rounds above, written from the planner's arrays): "
                    f"{js:.1f} s as JSON, {bi:.2f} s as the binary sibling ({'met' if min(js, bi) <= 2 else 'not met'}"
                    f"{' by the binary sibling only: JSON cannot get there, its numbers alone take longer to encode and scan' if bi <= 2 < js else ''}); "
-                   f"`atugv plan -o` writes the returned dict's lists instead (in the run above: lists {m['big_lists']:.1f} s in "
-                   f"`Planner.plan`, then the binary written from them in {m['big_binary_lists']:.1f} s);")
+                   f"`atugv plan -o X.msgpack` writes from the planner's arrays too (`Planner.plan(sample_arrays=True)`); from "
+                   f"a plan's lists (`-o X.json` has `Planner.plan` make them: {m['big_lists']:.1f} s in the run above) the binary "
+                   f"is written in {m['big_binary_lists']:.1f} s;")
     elif "big_json" in m:
         out.append(f"* 124-cell door written + read/verified <= 2 s: {m['big_json']:.1f} s as JSON, {m['big_binary']:.1f} s as the "
                    f"binary sibling ({'met' if min(m['big_json'], m['big_binary']) <= 2 else 'not met'}; the verification alone, "

@@ -84,7 +84,7 @@ def _plan(args: argparse.Namespace) -> int:
     from planner.api import Planner
     from planner.configs import scenario_path
     from planner.documents.plan_document import read_plan
-    from planner.documents.plan_file import write_plan
+    from planner.documents.plan_file import BINARY_SUFFIX, write_plan
     from planner.request.parse import load_request
 
     request = load_request(scenario_path(args.spec, "request"))
@@ -99,8 +99,12 @@ def _plan(args: argparse.Namespace) -> int:
             check_writable(figure_path(args.plot, figure))
     if args.duration is not None and args.method != "linear":
         raise BadInput("--duration: only with --method linear (use objective.duration for minimum effort)")
+    # the binary sibling is written from the planner's own arrays (the 124-cell door: 0.7 s
+    # instead of 2.7 s of lists and 1.4 s of packing them); JSON is written fastest from lists
+    binary = bool(args.output) and str(args.output).endswith(BINARY_SUFFIX)
     result = Planner().plan(request, method=args.method, rate_hz=args.rate, duration=args.duration, warm_start=warm,
-                            time_limit_s=args.time_limit, polish=args.polish, quality=args.quality, progress=TerminalProgress())
+                            time_limit_s=args.time_limit, polish=args.polish, quality=args.quality, progress=TerminalProgress(),
+                            sample_arrays=binary)
     if result.info.get("warm_start", "used") != "used":
         print(f"warm start  {result.info['warm_start']}")
     if result.plan is None:

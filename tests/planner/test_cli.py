@@ -151,3 +151,16 @@ def test_every_help_shows_the_defaults():
     assert not missing, missing
     text = sub.choices["serve"].format_help()
     assert "(default 8)" in text.replace("\n", " ").replace("  ", " ")  # --max-queue, from ServiceSettings
+
+
+def test_a_plan_written_as_the_binary_sibling_is_the_plan_written_as_json(tmp_path, capsys):
+    """`atugv plan -o X.msgpack` writes from the planner's arrays: the same plan as `-o X.json`."""
+    from planner.documents.plan_document import is_binary_plan, read_plan
+
+    assert atugv_cli.main(["plan", "paper_experiment", "-o", str(tmp_path / "p.msgpack")]) == 0
+    assert atugv_cli.main(["plan", "paper_experiment", "-o", str(tmp_path / "p.json")]) == 0
+    assert is_binary_plan((tmp_path / "p.msgpack").read_bytes())
+    b, j = read_plan(tmp_path / "p.msgpack"), read_plan(tmp_path / "p.json")
+    assert b.id == j.id and b.verification is not None and b.verification["status"] == "passed"
+    assert (b.samples.coordinates() == j.samples.coordinates()).all()
+    assert atugv_cli.main(["verify", str(tmp_path / "p.msgpack")]) == 0
