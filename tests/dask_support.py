@@ -17,6 +17,16 @@ HERE = Path(__file__).resolve().parent
 DASK = str(Path(sys.executable).parent / "dask")
 
 
+def make_certificates(folder: Path) -> tuple[Path, Path, Path]:
+    """(CA, certificate, key) for a scheduler and its clients on 127.0.0.1, made by
+    scripts/make_test_certs.py into ``folder``."""
+    sys.path.insert(0, str(HERE.parent / "scripts"))
+    from make_test_certs import make
+
+    make(folder, ["localhost", "127.0.0.1"], [1], 1)
+    return folder / "ca.pem", folder / "dask.pem", folder / "dask.key"
+
+
 def _env(**extra: str) -> dict[str, str]:
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
                DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION="1.0", DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED="False",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from conftest import free_port
-from dask_support import dask_cluster, die_on, worker_pids
+from dask_support import dask_cluster, die_on, make_certificates, worker_pids
 
 import atugv_cli
 from planner.documents.plan_file import write_plan
@@ -139,14 +139,7 @@ def test_a_task_that_kills_its_worker_every_time_is_reported_and_the_batch_goes_
 
 
 def test_batch_verify_over_tls_and_plain_tcp_refused(plan_folder, tmp_path, capsys):
-    import sys
-
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from make_test_certs import make
-
-    certs = tmp_path / "certs"
-    make(certs, ["localhost", "127.0.0.1"], [1], 1)
-    files = (certs / "ca.pem", certs / "dask.pem", certs / "dask.key")
+    files = make_certificates(tmp_path / "certs")
     port = free_port()
     with dask_cluster(port, workers=1, tls=files) as address:
         assert address.startswith("tls://")

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port, only_error, wait_until
 from conftest import scenario_table as table
-from dask_support import dask_cluster, dask_processes, die_job, scheduler_pid, worker_pids
+from dask_support import dask_cluster, dask_processes, die_job, make_certificates, scheduler_pid, worker_pids
 
 import atugv_cli
 from planner.api import Planner
@@ -184,19 +184,16 @@ def test_a_lost_scheduler_is_answered_at_once_and_the_service_reconnects(tmp_pat
 def test_a_scheduler_over_tls_serves_and_plain_tcp_to_it_is_refused(tmp_path, capsys):
     from planner.batch.address import TlsFiles
 
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from make_test_certs import make
-
-    certs = tmp_path / "certs"
-    make(certs, ["localhost", "127.0.0.1"], [1], 1)
-    files = (certs / "ca.pem", certs / "dask.pem", certs / "dask.key")
+    files = make_certificates(tmp_path / "certs")
     port = free_port()
     with dask_cluster(port, workers=1, tls=files) as address:
         assert address.startswith("tls://")
         with served(address, tmp_path / "a.sqlite", scheduler_tls=TlsFiles(*files)) as (client, _):
             doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear", 20.0), timeout=TIMEOUT)
             assert doc["status"] == "optimal" and doc["verification"]["passed"] is True
-        # the same scheduler without TLS: refused by it, one line, exit 2
+        # the same scheduler without TLS: refused by it, one line, exit 2 (what the service above
+        # logged, when an earlier test left a stderr handler on the root logger, is read first)
+        capsys.readouterr()
         code = atugv_cli.main(["serve", "--scheduler", f"tcp://127.0.0.1:{port}", "--archive", str(tmp_path / "b.sqlite"),
                                "--listen", f"tcp/127.0.0.1:{free_port()}"])
         err = capsys.readouterr().err.strip()
