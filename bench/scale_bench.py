@@ -100,6 +100,60 @@ def io_section(door: Path, full: bool, runs: int) -> list[str]:
     return lines
 
 
+def _big_files(out_dir: Path, doc: dict, arrays_doc: dict) -> tuple[float, ...]:
+    """The 124-cell plan written and read + verified (s), as JSON and as the binary sibling (from
+    the planner's arrays and from the returned dict's lists); the sizes (MB)."""
+    from planner.documents.plan_document import read_plan
+    from planner.documents.plan_file import write_plan
+    from planner.verification import verify_file
+
+    path = out_dir / "big.json"
+    t0 = time.perf_counter()
+    write_plan(path, doc)
+    t_write = time.perf_counter() - t0
+    size = path.stat().st_size / 1e6
+    t0 = time.perf_counter()
+    rep = verify_file(path)
+    t_read = time.perf_counter() - t0
+    path.unlink()
+    bpath = out_dir / "big.msgpack"
+    t0 = time.perf_counter()
+    write_plan(bpath, arrays_doc)  # as the planner has it before the lists: the binary writer takes the arrays
+    t_bwrite = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    write_plan(bpath, doc)  # from the returned dict's lists
+    t_bwrite_lists = time.perf_counter() - t0
+    bsize = bpath.stat().st_size / 1e6
+    t0 = time.perf_counter()
+    brep = verify_file(bpath)
+    t_bread = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    read_plan(bpath)
+    t_bplan = time.perf_counter() - t0
+    bpath.unlink()
+    assert rep.passed and brep.passed
+    return size, t_write, t_read, bsize, t_bwrite, t_bwrite_lists, t_bread, t_bplan
+
+
+def _json_costs(doc: dict) -> tuple[int, float, float]:
+    """How many numbers the samples hold, and the time (s) to encode them as JSON and only to
+    scan that JSON (nothing decoded)."""
+    import msgspec
+
+    from planner.documents.plan_file import paused_gc
+
+    arrays = [a for v in samples_arrays(doc) for a in v]
+    floats = sum(len(a) * (len(a[0]) if a and isinstance(a[0], (list, tuple)) else 1) for a in arrays)
+    with paused_gc():
+        t0 = time.perf_counter()
+        data = msgspec.json.encode(doc["samples"])
+        t_encode = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        msgspec.json.decode(data, type=msgspec.Raw)
+        t_scan = time.perf_counter() - t0
+    return floats, t_encode, t_scan
+
+
 def big_plan(out_dir: Path, np) -> list[str]:
     """The 124-cell scaled door: document + verification in the planner (new: on arrays; old: on
     lists), then the file written and read + verified."""
@@ -107,11 +161,10 @@ def big_plan(out_dir: Path, np) -> list[str]:
 
     import planner.solvers.solve as solve
     from planner.api import Planner
-    from planner.documents.plan_document import read_plan
-    from planner.documents.plan_file import samples_as_lists, write_plan
+    from planner.documents.plan_file import samples_as_lists
     from planner.model.vehicle import subdivided_vehicle
     from planner.request.parse import request_from_table
-    from planner.verification import verify_document, verify_file
+    from planner.verification import verify_document
 
     times: dict[str, float] = {}
 
@@ -168,48 +221,11 @@ def big_plan(out_dir: Path, np) -> list[str]:
     t0 = time.perf_counter()
     old = verify_document(doc)  # the previous path: the checks on the document's lists
     old_verify = time.perf_counter() - t0
-    path = out_dir / "big.json"
-    t0 = time.perf_counter()
-    write_plan(path, doc)
-    t_write = time.perf_counter() - t0
-    size = path.stat().st_size / 1e6
-    t0 = time.perf_counter()
-    rep = verify_file(path)
-    t_read = time.perf_counter() - t0
-    path.unlink()
-    bpath = out_dir / "big.msgpack"
-    t0 = time.perf_counter()
-    write_plan(bpath, arrays_doc)  # as the planner has it before the lists: the binary writer takes the arrays
-    t_bwrite = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    write_plan(bpath, doc)  # from the returned dict's lists
-    t_bwrite_lists = time.perf_counter() - t0
-    bsize = bpath.stat().st_size / 1e6
-    t0 = time.perf_counter()
-    brep = verify_file(bpath)
-    t_bread = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    read_plan(bpath)
-    t_bplan = time.perf_counter() - t0
-    bpath.unlink()
-    assert brep.passed
+    assert old.passed
+    size, t_write, t_read, bsize, t_bwrite, t_bwrite_lists, t_bread, t_bplan = _big_files(out_dir, doc, arrays_doc)
     MEASURED.update(big_json=t_write + t_read, big_binary=t_bwrite + t_bread, big_verify=times.get("verify", 0),
                     big_lists=times.get("lists", 0), big_binary_lists=t_bwrite_lists)
-    assert rep.passed and old.passed
-    import msgspec
-
-    from planner.documents.plan_file import paused_gc
-
-    arrays = [a for v in samples_arrays(doc) for a in v]
-    floats = sum(len(a) * (len(a[0]) if a and isinstance(a[0], (list, tuple)) else 1) for a in arrays)
-    with paused_gc():
-        t0 = time.perf_counter()
-        data = msgspec.json.encode(doc["samples"])
-        t_encode = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        msgspec.json.decode(data, type=msgspec.Raw)
-        t_scan = time.perf_counter() - t0
-    del data
+    floats, t_encode, t_scan = _json_costs(doc)
     after = times.get("sampling", 0) + times.get("document", 0) + times.get("verify", 0) + times.get("lists", 0)
     return [f"124-cell scaled door ({n} samples, {size:.0f} MB of JSON): `Planner.plan` {total:.1f} s, of which after the solve "
             f"{after:.1f} s: sampling {times.get('sampling', 0):.2f} s, verification on arrays {times.get('verify', 0):.2f} s "
