@@ -230,10 +230,9 @@ class PlanTrajectory(msgspec.Struct, frozen=True):
             return plan
         if not isinstance(plan, Mapping):
             return convert(plan, cls, where)  # the error says what it is
-        part: dict[str, Any] = {k: plan[k] for k in ("phases",) if k in plan}
-        samples = plan.get("samples")
-        if "samples" in plan:
-            part["samples"] = {k: samples[k] for k in ("t", "q") if k in samples} if isinstance(samples, Mapping) else samples
+        part = {k: plan[k] for k in ("phases", "samples") if k in plan}
+        if isinstance(part.get("samples"), Mapping):
+            part["samples"] = {k: v for k, v in part["samples"].items() if k in ("t", "q")}
         return convert(part, cls, where)
 
 
@@ -370,11 +369,16 @@ def read_plan(path: str | Path) -> PlanDocument:
     except OSError as exc:
         raise BadInput(f"{path}: cannot read: {exc.strerror or exc}") from None
     try:
-        return plan_from_binary(data) if is_binary_plan(data) else PlanDocument.from_json(data)
+        return plan_from_bytes(data)
     except BadInput as exc:
         raise BadInput(f"{path}: {exc}") from None
 
 
+def plan_from_bytes(data: bytes | bytearray | memoryview, where: str = "plan") -> PlanDocument:
+    """A plan's bytes, JSON or its binary sibling (told apart by the first byte), as the typed
+    document."""
+    return plan_from_binary(data, where) if is_binary_plan(data) else PlanDocument.from_json(data, where)
+
+
 __all__ = ["PlanCell", "PlanDocument", "is_binary_plan", "plan_from_binary", "PlanLimits", "PlanPhase", "PlanPose", "PlanRegion", "PlanSamples", "PlanTrajectory",
-           "PlanVehicle",
-           "read_plan"]
+           "PlanVehicle", "plan_from_bytes", "read_plan"]

@@ -30,8 +30,8 @@ from runtime.service.worker import WorkerJob
 log = logging.getLogger("atugv.service")
 
 WARM_WAIT_S = 60.0  # for the start reports of the warm-up tasks, once their results are in
-RESTART_TIMEOUT_S = 60.0
-RECONNECT_JOIN_S = 15.0  # for a reconnection under way when the service closes (its connect times out at 10 s)  # for a nanny to restart the worker of a solve past its limit
+RESTART_TIMEOUT_S = 60.0  # for a nanny to restart the worker of a solve past its limit
+RECONNECT_JOIN_S = 15.0  # for a reconnection under way when the service closes (its connect times out at 10 s)
 
 
 @dataclass

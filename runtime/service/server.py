@@ -101,7 +101,7 @@ class PlannerService:
         self._next_token = 0
         self.restarts = 0
         self.time_limit_kills = 0
-        self.abandoned = 0  # queries dropped unsolved: their querier had stopped waiting
+        self._abandoned = 0  # local pool: queries dropped unsolved (see ``abandoned``)
         self._mocap: Any = None  # motion capture, for start = "current"
         self._abort_holder: AbortHolder | None = None
         # the callback waits at most this long for fresh poses (they flow at 100 Hz when the rig runs)
@@ -179,6 +179,11 @@ class PlannerService:
             return set(self.cluster.pids.values())
         with self._lock:
             return set(self._pool.pids) if self._pool is not None else set()
+
+    @property
+    def abandoned(self) -> int:
+        """Queries dropped unsolved: their querier had stopped waiting (local pool or Dask)."""
+        return self._abandoned + (self.cluster.abandoned if self.cluster is not None else 0)
 
     @property
     def solving(self) -> dict[int, int]:
@@ -342,7 +347,7 @@ class PlannerService:
                     exc = again
         if isinstance(exc, Abandoned):
             with self._lock:
-                self.abandoned += 1
+                self._abandoned += 1
         if fut.cancelled() and exc is None:
             solve.outer.set_exception(CancelledError())
         elif exc is not None:

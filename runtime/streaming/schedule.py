@@ -56,31 +56,40 @@ def check_plan(plan: PlanDocument | Mapping[str, Any], *, verify: bool = True) -
     verifier — run here, on this very document — does not pass. The plan's own
     ``verification`` field is not trusted: a plan edited after it was verified is refused,
     naming the failed checks. ``verify=False`` is for benchmarks of the transport only."""
-    doc = PlanDocument.of(plan)
-    if not doc.optimal:
-        raise BadInput(f"plan {doc.id}: status is '{doc.status.value}', only 'optimal' plans are streamed")
+    doc = _optimal(PlanDocument.of(plan))
     if not verify:
         return doc
     from planner.verification import verify_document
 
-    table = doc.to_dict()
-    _check_id(doc)
-    _refuse_unless_passed(doc, verify_document(table))
-    return doc
+    return _verified(doc, lambda: verify_document(doc.to_dict()))
 
 
 def check_plan_bytes(body: bytes, where: str) -> PlanDocument:
     """``check_plan`` of a plan as it arrived (JSON or its binary sibling, ``where`` naming it
     in errors): the typed document read from ``body``, and the independent verifier run on
     ``body`` with its own reader (the binary sibling: no list per sample on either side)."""
-    from planner.documents.plan_document import is_binary_plan, plan_from_binary
+    from planner.documents.plan_document import plan_from_bytes
     from planner.verification import verify_bytes
 
-    doc = plan_from_binary(body, where) if is_binary_plan(body) else PlanDocument.from_json(body, where)
+    doc = _optimal(plan_from_bytes(body, where))
+    return _verified(doc, lambda: verify_bytes(body))
+
+
+def _optimal(doc: PlanDocument) -> PlanDocument:
     if not doc.optimal:
         raise BadInput(f"plan {doc.id}: status is '{doc.status.value}', only 'optimal' plans are streamed")
+    return doc
+
+
+def _verified(doc: PlanDocument, verify: Any) -> PlanDocument:
+    """``doc`` once its id matches its request and samples and ``verify()``'s report passed."""
     _check_id(doc)
-    _refuse_unless_passed(doc, verify_bytes(bytes(body)))
+    report = verify()
+    if not report.passed:
+        from planner.verification.report import failed_checks
+
+        why = failed_checks(report.to_dict()) or [report.reason or report.status.value]
+        raise BadInput(f"plan {doc.id}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
     return doc
 
 
@@ -91,14 +100,6 @@ def _check_id(doc: PlanDocument) -> None:
     if expected != doc.id:
         raise BadInput(f"plan {one_line(doc.id)}: the id does not match its request and samples (they hash to {expected}): "
                        "the plan was changed after it was made")
-
-
-def _refuse_unless_passed(doc: PlanDocument, report: Any) -> None:
-    if not report.passed:
-        from planner.verification.report import failed_checks
-
-        why = failed_checks(report.to_dict()) or [report.reason or report.status.value]
-        raise BadInput(f"plan {doc.id}: the independent verifier finds it {report.status.value}: {'; '.join(why)}")
 
 
 def build_schedule(plan: PlanDocument | Mapping[str, Any], rate_hz: float | None = None) -> Schedule:
