@@ -11,7 +11,8 @@ mode of this script, with ``PYTHONPATH`` at its tree):
   ``replan_request``, ``remainder`` as the warm start);
 - ``door replan in the loop``: the same through the streamer's ``Replanner`` (a spawned,
   niced solver process, primed as the streamer primes it), timed as the streamer times it:
-  submission to a plan checked again (``check_plan``: id, independent verifier) and scheduled;
+  submission to a plan checked again as that tree's streamer checks it (``verified_replan``
+  where it exists, else ``check_plan``: id, independent verifier) and scheduled;
   once at nice 10 (the niceness shipped before) and once at nice 0 (``ReplanSettings.nice`` now);
 - the time split of door cold / warm / replan (``--split``, each side in a fresh process);
 - ``family``: every member of the generated family (``bench/scenario_family.py``) planned
@@ -58,11 +59,10 @@ def serve(tree: Path) -> int:
     from runtime.streaming.schedule import build_schedule, check_plan
 
     # isort: split
-    # after the tree's own packages: scenario_family puts this script's tree first on the path
+    # after the tree's own packages: scenario_family puts this script's tree first on the path,
+    # which is undone at once (the spawned solver processes must import the served tree too)
     from scenario_family import DEFAULT_SEED, family
 
-    # scenario_family puts this script's tree first on the path: the solver process (spawned,
-    # with this path) must import the served tree's planner
     sys.path[:] = [str(tree)] + [p for p in sys.path if p not in (str(tree), str(HERE.parent))]
     door = load_request(tree / "configs/scenarios/door.toml")
     planner = Planner()

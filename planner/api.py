@@ -53,7 +53,7 @@ class Planner:
         corridor structure; ``time_limit_s``, ``polish`` and ``quality`` override the
         planner's settings for this call. The plan's sample tables are lists of numbers (JSON
         builtins), or with ``sample_arrays`` the planner's own float64 arrays (what the binary
-        sibling and ``PlanDocument`` take without a list per sample: 4 ms less for the door)."""
+        sibling and ``PlanDocument`` take without a list per sample; bench/RESULTS.md "Fleet scale")."""
         result = self._plan(request, method, rate_hz, duration, warm_start, time_limit_s, polish, quality, progress)
         if not sample_arrays and result.plan is not None:
             result.plan["samples"] = samples_as_lists(result.plan["samples"])

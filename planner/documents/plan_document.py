@@ -217,8 +217,8 @@ class _CoordinateSamples(msgspec.Struct, frozen=True):
 
 class PlanTrajectory(msgspec.Struct, frozen=True):
     """What a warm start reads of a plan: its phases and sampled coordinates, typed and checked
-    as in ``PlanDocument``; nothing else of the document is read (the door's plan: 0.5 ms
-    instead of 34 ms for the whole document, on a loaded machine)."""
+    as in ``PlanDocument``; nothing else of the document is read (the door's plan has 7 cells'
+    positions, velocities and accelerations and 6 elbows per sample beside its coordinates)."""
 
     phases: tuple[PlanPhase, ...]
     samples: _CoordinateSamples

@@ -189,9 +189,9 @@ def replan_job(plan_id: str, plan_json: bytes | None, k: int, offset: list[float
         raise Infeasible(result.message or "infeasible")
     if result.status is not PlanStatus.OPTIMAL or result.plan is None:
         raise SolverFailure(f"plan status {result.status.value}: {result.message}")
-    # the binary sibling, not JSON: the streamer reads it back (typed document and verifier) in
-    # 7 ms instead of 34 ms for the door (bench/RESULTS.md "replan"); the planner's plan is
-    # finite (verified), and the streamer's readers refuse anything else
+    # the binary sibling, not JSON: the streamer checks and schedules a door replan in 9 ms
+    # median instead of 18 ms (bench/RESULTS.md "Replans on a busy machine"); the planner's plan
+    # is finite (verified), and the streamer's readers refuse anything else
     from planner.documents.plan_file import plan_binary_bytes
 
     return plan_binary_bytes(result.plan)  # verified by the planner (status optimal); the streamer verifies again
