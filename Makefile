@@ -30,8 +30,11 @@ typecheck: $(STAMP) $(C3_STUBS)/.stamp
 	$(VENV)/bin/mypy
 	cd firmware/esp32c3 && MYPYPATH=$(abspath $(C3_STUBS)) $(abspath $(VENV))/bin/mypy --config-file ../mypy-c3.ini --cache-dir $(abspath $(VENV))/.mypy-c3-cache *.py
 
+# the suite in two runs: what does not depend on real-time scheduling on both cores (pytest-xdist),
+# then the `realtime` tier alone, one test at a time, as it has always run
 test: lint typecheck
-	$(PY) -m pytest -q --durations=25
+	$(PY) -m pytest -q -n 2 -m "not realtime" --durations=15
+	$(PY) -m pytest -q -m realtime --durations=15
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"

@@ -190,6 +190,7 @@ def table(outcomes: list[PlanOutcome], entries_: list[Entry], where: str, wall_s
     rows = [("request", "status", "duration s", "plan id", "worker s", "note")]
     for o, e in zip(outcomes, entries_, strict=True):
         note = o.message if o.status is not PlanStatusKind.PLANNED else str(e.output)
+        note = note.removeprefix(f"{e.source}: ")  # the row names the request: the note's 100 characters say what happened
         rows.append((o.name, o.status.value, f"{o.duration_s:.2f}" if o.duration_s is not None else "-", o.plan_id or "-",
                      f"{o.wall_s:.2f}" if o.wall_s else "-", note[:100]))
     widths = [max(len(r[i]) for r in rows) for i in range(5)]

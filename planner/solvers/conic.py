@@ -110,6 +110,7 @@ class ConicProgram:
     q: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,); zeros when left out
     P: sp.csc_matrix | None = None
     blocks: list[ConeBlock] = field(default_factory=list)
+    fixed: list[np.ndarray] = field(default_factory=list)  # columns fixed at 0 (variables no constraint uses)
 
     def __post_init__(self) -> None:
         if self.q.size == 0:
@@ -120,6 +121,12 @@ class ConicProgram:
             raise ValueError(f"{block.name}: F has {block.F.shape[1]} columns, the program {self.n} variables")
         if block.rows:
             self.blocks.append(block)
+
+    def fix_zero(self, columns: np.ndarray) -> None:
+        """Variables ``columns`` are 0: left out of the program the solver sees (no rows, no
+        columns), 0 in its solution."""
+        if len(columns):
+            self.fixed.append(np.asarray(columns, np.int64))
 
     def ordered(self) -> list[ConeBlock]:
         rank = {Cone.ZERO: 0, Cone.NONNEG: 1, Cone.SOC: 2}
@@ -180,6 +187,12 @@ class ConicProgram:
             else:
                 cones += [clarabel.SecondOrderConeT(dim)] * (rows // dim)
         P = self.P if self.P is not None else sp.csc_matrix((self.n, self.n))
+        q = self.q
+        keep = None
+        if self.fixed:
+            keep = np.ones(self.n, bool)
+            keep[np.concatenate(self.fixed)] = False
+            A, P, q = A[:, keep], P[keep][:, keep], q[keep]
         P = sp.triu(P, format="csc")
         P.sort_indices()
         t0 = time.perf_counter()
@@ -190,10 +203,10 @@ class ConicProgram:
             kept = reuse.get(key) if reuse is not None and key is not None and not retry else None
             if kept is not None and reuse is not None:
                 solver = kept
-                solver.update(P=P.data, q=self.q, A=A.data, b=bvec)
+                solver.update(P=P.data, q=q, A=A.data, b=bvec)
                 reuse.reused += 1
             else:
-                solver = clarabel.DefaultSolver(P, self.q, A, bvec, cones, _settings(time_limit_s - (time.perf_counter() - t0), max_iter, tol, retry))
+                solver = clarabel.DefaultSolver(P, q, A, bvec, cones, _settings(time_limit_s - (time.perf_counter() - t0), max_iter, tol, retry))
                 if reuse is not None and key is not None and not retry:
                     reuse.put(key, solver)
             if reuse is not None and not retry:  # a kept solver has the time limit of its first program: this one's, here
@@ -212,6 +225,9 @@ class ConicProgram:
         else:
             status = ConicStatus.FAILED
         x = np.asarray(sol.x, float)
+        if keep is not None:
+            x = np.zeros(self.n)
+            x[keep] = sol.x
         return ConicResult(status, x, float(sol.obj_val), iterations, elapsed, name)
 
 

@@ -48,21 +48,26 @@ def _rates(qa: np.ndarray, qb: np.ndarray, rho: np.ndarray) -> np.ndarray:
 def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDirection], dir_margin: np.ndarray, n_exact: int,
                       z_ref: np.ndarray, phase: np.ndarray, T_ref: np.ndarray, duration_hi: np.ndarray, limit: float,
                       rate_cols: np.ndarray, exact_cols: np.ndarray, duration_cols: np.ndarray,
-                      knots: np.ndarray, near: float = 0.5) -> tuple[list[ConeBlock], bool, bool]:
+                      knots: np.ndarray, near: float = 0.5) -> tuple[list[ConeBlock], int, bool]:
     """The blocks at the rate points about the reference ``z_ref`` (a decision vector with its
-    X and V), whether the spectral bound (auxiliaries ``rate_cols``) and whether the
-    linearization (``exact_cols``) are among them. ``phase`` (n,) of each point, ``T_ref`` (P,)
-    the reference durations (s), ``limit`` rad/s. While the reference uses less than ``near``
-    of the fixed spectral bound (of dQ/ds, for every direction) at the ``knots`` (indices of the
-    rate points that are knots), that bound alone at the knots, as before the reference was
-    feasible: it is cheaper, and the linearization is taken once the bound is approached.
-    The spectral auxiliaries of the knots are the first of ``rate_cols``."""
+    X and V), how many of the spectral auxiliaries ``rate_cols`` they use (the first ones) and
+    whether the linearization (``exact_cols``) is among them. ``phase`` (n,) of each point,
+    ``T_ref`` (P,) the reference durations (s), ``limit`` rad/s. The cheapest restriction
+    that the reference does not approach (uses less than ``near`` of) is taken, as before the
+    reference was feasible: the fixed spectral bound of dQ/ds at the ``knots`` (indices of the
+    rate points that are knots); else that of ``dQ/ds - omega_r J Q`` at every rate point (the
+    reference's rotation rate taken out); else the linearization, once a bound is approached."""
     chan_a, chan_b = (pos.matrix() @ z_ref).reshape(-1, 6), (vel.matrix() @ z_ref).reshape(-1, 6)
-    m = chan_b[knots]
-    spectral = np.abs((m[:, 0] + m[:, 3]) + 1j * (m[:, 2] - m[:, 1])) + np.abs((m[:, 0] - m[:, 3]) + 1j * (m[:, 1] + m[:, 2]))
     margin_all = float(np.min(dir_margin))
-    if (spectral / (limit * margin_all * T_ref[phase[knots]])).max() < near:
-        return K.spectral_rate("elbow_rate", vel.take(knots), rate_cols[: len(knots)], duration_cols[knots], limit * margin_all), True, False
+    allowance = limit * margin_all * T_ref[phase]
+    if (_spectral(chan_b[knots]) / allowance[knots]).max() < near:
+        return K.spectral_rate("elbow_rate", vel.take(knots), rate_cols[: len(knots)], duration_cols[knots], limit * margin_all), len(knots), False
+    alpha = (chan_a[:, 0] + chan_a[:, 3]) + 1j * (chan_a[:, 2] - chan_a[:, 1])
+    dalpha = (chan_b[:, 0] + chan_b[:, 3]) + 1j * (chan_b[:, 2] - chan_b[:, 1])
+    omega = np.imag(dalpha * np.conj(alpha)) / np.maximum(np.abs(alpha) ** 2, 1e-12)  # rad per unit s
+    M = K.rotation_removed(vel, pos, omega)
+    if (_spectral((M.matrix() @ z_ref).reshape(-1, 6)) / allowance).max() < near:
+        return K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, limit * margin_all), len(rate_cols), False
     u = np.array([d.u for d in dirs])
     qa, qb = _stretch(chan_a, u), _stretch(chan_b, u)
     # the reference's physical elbow rates: the directions nearest the limit are linearized
@@ -71,13 +76,14 @@ def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDir
     blocks = K.elbow_rate_linearized("elbow_rate", pos, vel, [dirs[k] for k in pick], qa[:, pick], qb[:, pick], exact_cols,
                                      duration_cols, duration_hi[phase], limit)
     rest = np.setdiff1d(np.arange(len(dirs)), pick)
-    alpha = (chan_a[:, 0] + chan_a[:, 3]) + 1j * (chan_a[:, 2] - chan_a[:, 1])
-    dalpha = (chan_b[:, 0] + chan_b[:, 3]) + 1j * (chan_b[:, 2] - chan_b[:, 1])
-    omega = np.imag(dalpha * np.conj(alpha)) / np.maximum(np.abs(alpha) ** 2, 1e-12)  # rad per unit s
-    M = K.rotation_removed(vel, pos, omega)
     if len(rest) == 0:
-        return blocks, False, True
-    return blocks + K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, limit * float(np.asarray(dir_margin)[rest].min())), True, True
+        return blocks, 0, True
+    return blocks + K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, limit * float(np.asarray(dir_margin)[rest].min())), len(rate_cols), True
+
+
+def _spectral(chan: np.ndarray) -> np.ndarray:
+    """``|alpha| + |beta|`` (the spectral norm) of the 2x2 parts of channels (n, 6)."""
+    return np.abs((chan[:, 0] + chan[:, 3]) + 1j * (chan[:, 2] - chan[:, 1])) + np.abs((chan[:, 0] - chan[:, 3]) + 1j * (chan[:, 1] + chan[:, 2]))
 
 
 def excess(splines: PhaseSplines, dirs: Sequence[K.RateDirection], limit: float, per_segment: int = 16) -> float:

@@ -68,9 +68,10 @@ def _remaining(deadline: float) -> float:
 
 
 def _solve(tr: SocpTranscription, data: ProblemData, ref: Reference, mode: Mode, trace: ScpTrace, deadline: float,
-           objective: Objective = Objective.TIME, trust: float = 0.3, angle_trust: float = 0.3):
-    prog = tr.program(data, ref, mode, trust=trust, angle_trust=angle_trust, objective=objective)
-    res = prog.solve(time_limit_s=max(_remaining(deadline), 1e-3), reuse=tr.reuse)
+           objective: Objective = Objective.TIME, trust: float = 0.3, angle_trust: float = 0.3, tol: float = 1e-8,
+           slack: bool = True):
+    prog = tr.program(data, ref, mode, trust=trust, angle_trust=angle_trust, objective=objective, slack=slack)
+    res = prog.solve(time_limit_s=max(_remaining(deadline), 1e-3), reuse=tr.reuse, tol=tol)
     trace.socps += 1
     trace.conic_iterations += res.iterations
     trace.solve_time_s += res.solve_time_s
@@ -98,13 +99,19 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
     merit_prev = np.inf
     retries = 0
     sol: SocpSolution | None = None
+    slack_free = settings.first_without_slack  # the free SOCPs without slack while their reference is a feasible plan
     status, message = ScpStatus.FAILED, "no iteration"
     for it in range(settings.max_iterations):
         if _remaining(deadline) <= 0:
             status, message = ScpStatus.FAILED, "time limit reached during the free-duration iterations"
             break
         exact = ref.exact_rates or not tr.rate_dirs  # this SOCP's elbow-rate restriction is exact at its reference
-        res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust)
+        res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
+                             tol=settings.free_tol, slack=not slack_free)
+        if sol is None and slack_free and "Time" not in res.solver_status and _remaining(deadline) > 0:
+            slack_free = False  # this program needs slack after all: the same one again with it
+            res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
+                                 tol=settings.free_tol)
         trace.iterations += 1
         if (sol is None and res.status is ConicStatus.FAILED and "Time" not in res.solver_status and best is not None
                 and retries < 2 and _remaining(deadline) > 0):
@@ -136,6 +143,7 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         else:
             trust *= 0.5
         merit_prev = min(merit, merit_prev)
+        slack_free = slack <= settings.slack_tol
         # from the first plan without slack on, the elbow rate is linearized about the iterate
         ref = tr.reference(sol.splines, previous=ref, exact_rates=ref.exact_rates or slack <= settings.slack_tol)
         if slack <= settings.slack_tol and (best is None or total < best[0]):

@@ -192,14 +192,17 @@ class SocpTranscription:
 
     # ---- the program ------------------------------------------------------------------------
     def program(self, data: ProblemData, ref: Reference, mode: Mode, *, trust: float = 0.3, angle_trust: float = 0.3,
-                objective: Objective = Objective.TIME) -> ConicProgram:
+                objective: Objective = Objective.TIME, slack: bool = True) -> ConicProgram:
+        """The SOCP about ``ref``; without ``slack`` the free mode has none either (the restrictions
+        hold exactly: an interior-point solver needs a third fewer iterations without the exact
+        penalty, and a reference that is a feasible plan keeps the program feasible)."""
         prog = ConicProgram(self.n)
-        self.constraints(prog, data, ref, mode, trust, angle_trust, fixed_tau=objective is Objective.EFFORT)
+        self.constraints(prog, data, ref, mode, trust, angle_trust, fixed_tau=objective is Objective.EFFORT, slack=slack)
         self.objective(prog, ref, mode, objective)
         return prog
 
     def constraints(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float, angle_trust: float,
-                    fixed_tau: bool = False) -> None:
+                    fixed_tau: bool = False, slack: bool = True) -> None:
         """Every constraint: the blocks that do not depend on the reference (built once per
         request and mode, then reused) and those that do."""
         if self._static is None or self._static[0] is not data:
@@ -208,7 +211,7 @@ class SocpTranscription:
             self._static = (data, static.blocks)
         for block in self._static[1]:
             prog.add(block)
-        self._mode_rows(prog, mode, fixed_tau)
+        self._mode_rows(prog, mode, fixed_tau, slack)
         self._reference_dependent(prog, data, ref, mode, trust, angle_trust, fixed_tau)
 
     def _maps(self) -> None:
@@ -234,9 +237,9 @@ class SocpTranscription:
         self.rate_pos, self.rate_vel = ER.rate_maps(self.rate_points, self._x0, self._v0, self.N, self.n)
         self.rate_phase = np.array([p for p, _, _ in self.rate_points])
 
-    def _mode_rows(self, prog: ConicProgram, mode: Mode, fixed_tau: bool) -> None:
-        """The common factor ``tau`` and the slack: free (slack >= 0, tau = 1) or fixed ratio
-        (slack = 0; tau in its range, or 1)."""
+    def _mode_rows(self, prog: ConicProgram, mode: Mode, fixed_tau: bool, slack: bool) -> None:
+        """The common factor ``tau`` and the slack: free (tau = 1; slack >= 0, or 0 without
+        ``slack``) or fixed ratio (slack = 0; tau in its range, or 1)."""
         nslack = len(SLACK_FAMILIES) * self.P
         slack_rows = K.column(self.n, nslack, [(np.arange(nslack), self.col("slack") + np.arange(nslack), 1.0)])
         tau_row = K.column(self.n, 1, [(np.array([0]), np.array(self.col("tau")), 1.0)])
@@ -245,7 +248,10 @@ class SocpTranscription:
         else:
             lo, hi = self.settings.tau_range
             prog.add(ConeBlock("tau_range", Cone.NONNEG, sp.vstack([tau_row, -tau_row]).tocsr(), np.array([-lo, hi])))
-        prog.add(ConeBlock("slack", Cone.NONNEG if mode is Mode.FREE else Cone.ZERO, slack_rows, np.zeros(nslack)))
+        if mode is Mode.FREE and slack:
+            prog.add(ConeBlock("slack", Cone.NONNEG, slack_rows, np.zeros(nslack)))
+        else:
+            prog.fix_zero(self.col("slack") + np.arange(nslack))
 
     def _reference_free(self, prog: ConicProgram, data: ProblemData) -> None:
         """The blocks that depend neither on the reference nor on the mode (the slack columns
@@ -331,16 +337,14 @@ class SocpTranscription:
         z = np.zeros(self.n)
         z[self.layout.slice("X")] = ref.splines.X.T.ravel()
         z[self.layout.slice("V")] = ref.splines.V.T.ravel()
-        blocks, spectral, linear = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
+        blocks, rate_used, linear = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
                                                 self.rate_phase, ref.splines.T, duration_hi, limit, self.col("rate") + np.arange(nrate),
                                                 self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase,
-                                                np.arange(len(self.vel_knots)))
+                                                np.arange(len(self.vel_knots)), near=s.rate_near)
         for block in blocks:
             prog.add(block)
-        if not spectral:
-            self._unused(prog, "rate", np.arange(nrate))
-        if not linear:  # the fixed bound at the knots only
-            self._unused(prog, "rate", np.arange(len(self.vel_knots), nrate))
+        self._unused(prog, "rate", np.arange(rate_used, nrate))
+        if not linear:
             self._unused(prog, "erate", np.arange(nexact))
 
     def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,
@@ -391,10 +395,8 @@ class SocpTranscription:
                                             lim.a_max * (1 - s.limit_margin), tangent_at=Tr[self.seg_phase], base=self.acc_F))
 
     def _unused(self, prog: ConicProgram, block: str, index: np.ndarray) -> None:
-        """Auxiliary variables that no constraint uses are fixed at 0 (keeps the KKT system regular)."""
-        if len(index):
-            F = K.column(self.n, len(index), [(np.arange(len(index)), self.col(block) + np.asarray(index), 1.0)])
-            prog.add(ConeBlock(f"unused_{block}", Cone.ZERO, F, np.zeros(len(index))))
+        """Auxiliary variables that no constraint uses are fixed at 0 (the solver does not see them)."""
+        prog.fix_zero(self.col(block) + np.asarray(index, np.int64))
 
     def _goal(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, angle_trust: float) -> None:
         """Final rest, translation, and the given goal shape; free goal angles are variables
