@@ -4,9 +4,11 @@ The seven-cell rig: ``atugv serve`` (listening on a free port instead of 7447),
 ``atugv sim --vehicle seven_cell --scenario door``, ``atugv agent --cell N --vehicle seven_cell``
 for N = 1..4 and ``atugv gateway --emulate --vehicle seven_cell``, all connected to it. Then,
 each a command line: plan the door, check, goto (it homes the elbows of the fresh gateway:
-already there), and twice in a row: stream the door, goto back to its start (the plan from the
-measured pose through the door the other way), check. Last an operator's abort mid-stream,
-``atugv sim --reset door`` and at once a check: the reset's answer means the vehicle is there.
+already there), then stream the door, goto back to its start (the plan from the measured pose
+through the door the other way), check. Last a second stream from there with an operator's
+abort mid-stream, ``atugv sim --reset door`` and at once a check: the reset's answer means the
+vehicle is there. (Until 2026-12-21 the stream and the goto back ran twice; the second stream,
+which starts where a goto back ended, is the one step 6 makes, so the repeat only cost 45 s.)
 
 Before issue 20 the goto after a stream failed every time (a payload cell "moved" 1-2 cm in
 0.3 s: the motion-capture noise at rest), the first goto half the time (its one-shot
@@ -124,16 +126,15 @@ def test_the_operators_walkthrough_every_time(rig):
             and "atugv goto: already there, elbows homed (disarming plan home-goto)" in proc.stderr), proc.stderr
     proc = run("goto", str(plan), *conn)
     assert proc.returncode == 0 and "already there" in proc.stderr and "disarmed" not in proc.stderr, proc.stderr
-    for lap in range(2):
-        # step 5: run
-        proc = run("stream", str(plan), *conn)
-        assert proc.returncode == 0 and "completed" in proc.stderr, (lap, proc.stderr)
-        # step 4 from the door's far side: goto back to the plan's start, through the door
-        proc = run("goto", str(plan), *conn)
-        assert proc.returncode == 0, (lap, proc.stderr)
-        assert "corridor regions [2, 1, 0]" in proc.stderr and "atugv goto: completed: plan" in proc.stderr, (lap, proc.stderr)
-        proc = run("check", str(plan), *conn)
-        assert proc.returncode == 0 and "ready: 4 agents ready" in proc.stderr, (lap, proc.stderr)
+    # step 5: run
+    proc = run("stream", str(plan), *conn)
+    assert proc.returncode == 0 and "completed" in proc.stderr, proc.stderr
+    # step 4 from the door's far side: goto back to the plan's start, through the door
+    proc = run("goto", str(plan), *conn)
+    assert proc.returncode == 0, proc.stderr
+    assert "corridor regions [2, 1, 0]" in proc.stderr and "atugv goto: completed: plan" in proc.stderr, proc.stderr
+    proc = run("check", str(plan), *conn)
+    assert proc.returncode == 0 and "ready: 4 agents ready" in proc.stderr, proc.stderr
     # step 6: an operator's abort mid-stream, then the simulator's reset, and at once a check
     stream = subprocess.Popen([sys.executable, "-m", "atugv_cli", "stream", str(plan), *conn], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
