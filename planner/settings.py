@@ -32,7 +32,7 @@ class SocpSettings:
     tau_range: tuple[float, float] = (0.9, 2.0)  # common factor of the fixed-ratio solve
     rate_directions: int = 3  # link directions whose elbow rate is linearized (the others: a spectral bound)
     rate_points: int = 1  # interior points per segment where the elbow rate is imposed, besides the knots
-    rate_near: float = 0.5  # share of a cheaper elbow-rate bound the reference may use before the next (finally the linearization) is taken
+    rate_near: float = 0.9  # share of a cheaper elbow-rate bound the reference may use before the next (finally the linearization) is taken (below 1: an active bound always moves on)
 
     def __post_init__(self) -> None:
         if self.segments_per_phase < 2:
@@ -55,7 +55,7 @@ class ScpSettings:
     continuity_tol: float = 1e-3  # physical velocity jump (m/s) that keeps the trust region growing
     polish_rounds: int = 3
     first_without_slack: bool = True  # the first free SOCP without slack (again with it if that is infeasible); later ones while the reference is feasible
-    free_tol: float = 1e-8  # the conic solver's tolerance in the free-duration SOCPs (the plan itself comes from a fixed-ratio one at 1e-8)
+    free_tol: float = 1e-6  # the conic solver's tolerance in the free-duration SOCPs (the plan itself comes from a fixed-ratio one at 1e-8)
     stall_iterations: int = 4  # this many SOCPs in a row with slack left and no progress: stop (the rest of the time goes to the fallback)
 
 

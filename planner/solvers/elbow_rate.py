@@ -48,7 +48,7 @@ def _rates(qa: np.ndarray, qb: np.ndarray, rho: np.ndarray) -> np.ndarray:
 def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDirection], dir_margin: np.ndarray, n_exact: int,
                       z_ref: np.ndarray, phase: np.ndarray, T_ref: np.ndarray, duration_hi: np.ndarray, limit: float,
                       rate_cols: np.ndarray, exact_cols: np.ndarray, duration_cols: np.ndarray,
-                      knots: np.ndarray, near: float = 0.5) -> tuple[list[ConeBlock], int, bool]:
+                      knots: np.ndarray, near: float) -> tuple[list[ConeBlock], int, bool]:
     """The blocks at the rate points about the reference ``z_ref`` (a decision vector with its
     X and V), how many of the spectral auxiliaries ``rate_cols`` they use (the first ones) and
     whether the linearization (``exact_cols``) is among them. ``phase`` (n,) of each point,

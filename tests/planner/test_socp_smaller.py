@@ -95,7 +95,8 @@ def _tier(dQ: np.ndarray, Q: np.ndarray) -> tuple[int, bool]:
     z[:4], z[6:10] = Q.ravel(), dQ.ravel()
     dirs = [K.RateDirection((1.0, 0.0), 1.0, 1.5)]
     blocks, used, linear = ER.linearized_blocks(pos, vel, dirs, np.array([0.5]), 1, z, np.zeros(2, int), np.ones(1), np.ones(1), 1.0,
-                                                np.array([13, 13]), np.arange(14, 18), np.array([12, 12]), np.array([0]))
+                                                np.array([13, 13]), np.arange(14, 18), np.array([12, 12]), np.array([0]),
+                                                near=PlannerSettings().socp_settings().rate_near)
     assert blocks
     return used, linear
 
