@@ -110,7 +110,7 @@ class ConicProgram:
     q: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,); zeros when left out
     P: sp.csc_matrix | None = None
     blocks: list[ConeBlock] = field(default_factory=list)
-    fixed: list[np.ndarray] = field(default_factory=list)  # columns fixed at 0 (variables no constraint uses)
+    fixed: list[np.ndarray] = field(default_factory=list)  # columns of variables fixed at 0 (see fix_zero)
 
     def __post_init__(self) -> None:
         if self.q.size == 0:
@@ -123,8 +123,8 @@ class ConicProgram:
             self.blocks.append(block)
 
     def fix_zero(self, columns: np.ndarray) -> None:
-        """Variables ``columns`` are 0: left out of the program the solver sees (no rows, no
-        columns), 0 in its solution."""
+        """Variables ``columns`` are 0: substituted out of the program the solver sees (their
+        columns dropped, no equality rows for them), 0 in its solution."""
         if len(columns):
             self.fixed.append(np.asarray(columns, np.int64))
 

@@ -14,7 +14,7 @@ only references the restrictions need are
 - the free goal angles (rotation ``psi``, strain axis ``phi``), linearized on their circles.
 
 Modes: ``FREE`` (durations free in a trust region, slack on the geometric restrictions with an
-exact penalty) and ``FIXED_RATIO`` (the durations a common multiple ``tau`` of given ones, so
+exact penalty, or without slack about a feasible reference) and ``FIXED_RATIO`` (the durations a common multiple ``tau`` of given ones, so
 continuity is exact; no slack) — the polish, and with ``tau = 1`` the minimum-effort solve.
 """
 
