@@ -96,14 +96,17 @@ class Quality(str, Enum):
 @dataclass(frozen=True)
 class Discretization:
     """Segments per phase, and the coarse-to-fine refinement: when the segments are longer
-    than 1.5 x ``refine_ramp_fraction`` x v_max / a_max, the converged plan is solved again with
-    segments of that length, at most ``max_segments_per_phase`` per phase and ``max_segments``
-    in all."""
+    than ``refine_trigger`` x ``refine_ramp_fraction`` x v_max / a_max, the converged plan is
+    solved again with segments of ``refine_ramp_fraction`` x v_max / a_max, at most
+    ``max_segments_per_phase`` per phase and ``max_segments`` in all."""
 
     segments_per_phase: int
     refine_ramp_fraction: float
     max_segments_per_phase: int
     max_segments: int
+    # 1.5 until 2026-12-21: open-room plans with 1.2-1.5 ramp times per segment stayed up to 2.4 %
+    # over the 48-segment solve (a family drawn with a seed of its own, kept outside the project)
+    refine_trigger: float = 1.2
 
 
 DISCRETIZATION = {

@@ -357,8 +357,8 @@ def _convex_document(document_request: PlanRequest, tr: SocpTranscription, socp:
 
 
 def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings, elbow_bound: bool = False) -> int | None:
-    """A finer segment count when the current segments are more than 1.5 times the target
-    (the quality's ``refine_ramp_fraction`` of the time to reach v_max), or twice as many when
+    """A finer segment count when the current segments are more than ``refine_trigger`` times the
+    target (the quality's ``refine_ramp_fraction`` of the time to reach v_max), or twice as many when
     an elbow rate or minimum binds (those bounds follow the shape and the rotation, which
     piecewise-constant acceleration and one reference per segment track only to the segment
     length; not for the smaller strain, which binds in most squeezes); None otherwise."""
@@ -368,7 +368,7 @@ def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: Plan
     lim = request.limits
     target = d.refine_ramp_fraction * lim.v_max / lim.a_max
     longest = float(np.max(splines.T)) / splines.segments
-    if longest <= 1.5 * target and not elbow_bound:
+    if longest <= d.refine_trigger * target and not elbow_bound:
         return None
     n = int(np.ceil(float(np.max(splines.T)) / target))
     if elbow_bound:
