@@ -228,9 +228,13 @@ def test_foxglove_ws_protocol_client_decodes_the_live_scene_and_mcap_core_reads_
             stream = subprocess.run([sys.executable, "-m", "atugv_cli", "stream", str(plan_file), "--start-in", "0.5",
                                      "--alive-timeout", "30", "--connect", ep], capture_output=True, text=True, timeout=120)
             assert stream.returncode == 0, stream.stderr
-            last = lines.get(timeout=120)
+            # the client answers by its own timeout (180 s from its start) at the latest, with what it
+            # saw: a failure then says which topic or log line never came
+            last = lines.get(timeout=200)
             assert last is not None, client.stderr.read() if client.poll() is not None else "no result"
-            assert client.wait(timeout=30) == 0, last[-2000:]
+            if client.wait(timeout=30) != 0:  # the scene never completed: what came and what did not
+                seen_ = json.loads(last)
+                raise AssertionError(f"counts {seen_['counts']}; logs {seen_['logs'][-20:]}; errors {seen_['errors']}")
         finally:
             if client is not None and client.poll() is None:
                 client.kill()
