@@ -95,12 +95,14 @@ def _security(tls: tuple[Path, Path, Path] | None):
     return Security(tls_ca_file=str(tls[0]), tls_client_cert=str(tls[1]), tls_client_key=str(tls[2]), require_encryption=True)
 
 
-def worker_pids(address: str) -> list[int]:
-    """The pids of the worker processes (not their nannies)."""
+def worker_pids(address: str, restarting: bool = False) -> list[int]:
+    """The pids of the worker processes (not their nannies). ``restarting``: a worker whose
+    connection closes while it is asked (one a nanny is restarting) is left out, not an error,
+    so the call can poll for a restart to finish."""
     from distributed import Client
 
     with Client(address, timeout=60, set_as_default=False) as client:
-        return sorted(client.run(os.getpid).values())
+        return sorted(client.run(os.getpid, on_error="ignore" if restarting else "raise").values())
 
 
 def die_on(item: str) -> str:

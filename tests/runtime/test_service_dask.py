@@ -120,7 +120,7 @@ def test_solve_time_limit_answers_failed_restarts_its_worker_and_the_next_query_
         assert elapsed < 3.0, f"the limit did not stop the solve in time ({elapsed:.1f} s)"
         assert service.cluster.time_limit_kills == 1
         # the worker that ran it is restarted by its nanny (a new process), the other one stays
-        after = wait_until(lambda: (p := set(worker_pids(cluster))) != before and len(p) == 2 and p, 120,
+        after = wait_until(lambda: (p := set(worker_pids(cluster, restarting=True))) != before and len(p) == 2 and p, 120,
                            "the worker past its limit to be restarted")
         assert len(after & before) == 1
         doc = request_plan(client, PlanQuery(table("paper_experiment"), "linear", 20.0), timeout=TIMEOUT)
@@ -143,7 +143,7 @@ def test_a_worker_killed_mid_solve_fails_at_most_its_query(cluster, tmp_path):
             assert err.kind == "failed" and "worker process died" in err.message, err.message
         else:  # or the scheduler ran it again on the other worker
             assert json.loads(replies[0].ok.payload.to_bytes())["status"] == "optimal"
-        wait_until(lambda: len(p := worker_pids(cluster)) == 2 and pid not in p, 120, "the nanny to restart the worker")
+        wait_until(lambda: len(p := worker_pids(cluster, restarting=True)) == 2 and pid not in p, 120, "the nanny to restart the worker")
         assert request_plan(client, PlanQuery(table("paper_experiment"), "linear", 20.0), timeout=TIMEOUT)["status"] == "optimal"
         assert service.in_flight == 0
 
@@ -158,7 +158,7 @@ def test_a_job_that_kills_every_worker_it_runs_on_fails_alone(cluster, tmp_path)
         with pytest.raises(SolverFailure, match=r"^planner worker process died during the solve, each time the Dask "
                                                 r"cluster ran it \(KilledWorker: 2 workers died, the last tcp://127\.0\.0\.1:\d+\); given up$"):
             futs["poison"].result(TIMEOUT)
-    wait_until(lambda: len(worker_pids(cluster)) == 2, 120, "the nannies to restart the workers")
+    wait_until(lambda: len(worker_pids(cluster, restarting=True)) == 2, 120, "the nannies to restart the workers")
 
 
 @pytest.mark.timeout(300)
