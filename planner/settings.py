@@ -32,6 +32,8 @@ class SocpSettings:
     tau_range: tuple[float, float] = (0.9, 2.0)  # common factor of the fixed-ratio solve
     rate_directions: int = 3  # link directions whose elbow rate is linearized (the others: a spectral bound)
     rate_points: int = 1  # interior points per segment where the elbow rate is imposed, besides the knots
+    rate_directions_max: int = 12  # link directions linearized once the reference approaches the others' spectral bound (rate_all_near)
+    rate_all_near: float = 0.99  # share of the spectral bound on the directions not linearized the reference may use before rate_directions_max are
     rate_near: float = 0.9  # share of a cheaper elbow-rate bound the reference may use before the next (finally the linearization) is taken (below 1: an active bound always moves on)
 
     def __post_init__(self) -> None:
@@ -41,6 +43,11 @@ class SocpSettings:
             raise BadInput(f"rate_points: must be >= 0, got {self.rate_points}")
         if self.rate_directions < 1:
             raise BadInput(f"rate_directions: must be >= 1, got {self.rate_directions}")
+        if self.rate_directions_max < self.rate_directions:
+            raise BadInput(f"rate_directions_max: must be >= rate_directions ({self.rate_directions}), got {self.rate_directions_max}")
+        for name in ("rate_near", "rate_all_near"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise BadInput(f"{name}: must be in (0, 1) (an active bound is used to 1), got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)

@@ -45,40 +45,52 @@ def _rates(qa: np.ndarray, qb: np.ndarray, rho: np.ndarray) -> np.ndarray:
     return np.abs(np.sum(qa * qb, axis=-1)) / np.maximum(s, 1e-12) / np.sqrt(np.maximum(rho**2 - s**2 / 4, 1e-12))
 
 
-def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDirection], dir_margin: np.ndarray, n_exact: int,
+def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDirection], dir_margin: np.ndarray, n_exact: tuple[int, int],
                       z_ref: np.ndarray, phase: np.ndarray, T_ref: np.ndarray, duration_hi: np.ndarray, limit: float,
                       rate_cols: np.ndarray, exact_cols: np.ndarray, duration_cols: np.ndarray,
-                      knots: np.ndarray, near: float) -> tuple[list[ConeBlock], int, bool]:
+                      knots: np.ndarray, near: float, all_near: float) -> tuple[list[ConeBlock], int, int]:
     """The blocks at the rate points about the reference ``z_ref`` (a decision vector with its
-    X and V), how many of the spectral auxiliaries ``rate_cols`` they use (the first ones) and
-    whether the linearization (``exact_cols``) is among them. ``phase`` (n,) of each point,
-    ``T_ref`` (P,) the reference durations (s), ``limit`` rad/s. The cheapest restriction
-    that the reference does not approach (uses less than ``near`` of) is taken, as before the
-    reference was feasible: the fixed spectral bound of dQ/ds at the ``knots`` (indices of the
-    rate points that are knots); else that of ``dQ/ds - omega_r J Q`` at every rate point (the
-    reference's rotation rate taken out); else the linearization, once a bound is approached."""
+    X and V) and how many of the spectral auxiliaries ``rate_cols`` and of the linearization's
+    ``exact_cols`` (2 per point and direction, room for ``n_exact[1]`` directions) they use (the
+    first ones). ``phase`` (n,) of each point, ``T_ref`` (P,) the reference durations (s), ``limit``
+    rad/s. The cheapest restriction that the reference does not approach (uses less than
+    ``near`` of) is taken, as before the reference was feasible: the fixed spectral bound of
+    dQ/ds at the ``knots`` (indices of the rate points that are knots); else that of
+    ``dQ/ds - omega_r J Q`` at every rate point (the reference's rotation rate taken out); else
+    the linearization of the ``n_exact[0]`` directions nearest their limit, the others under that
+    spectral bound while the reference uses less than ``all_near`` of it, else the ``n_exact[1]``
+    nearest linearized (a spectral bound that is active stays conservative at the solution;
+    ``all_near`` near 1, since linearizing more directions makes the program twice the size or
+    more)."""
+    n_exact, n_wide = n_exact
     chan_a, chan_b = (pos.matrix() @ z_ref).reshape(-1, 6), (vel.matrix() @ z_ref).reshape(-1, 6)
     margin_all = float(np.min(dir_margin))
     allowance = limit * margin_all * T_ref[phase]
     if (_spectral(chan_b[knots]) / allowance[knots]).max() < near:
-        return K.spectral_rate("elbow_rate", vel.take(knots), rate_cols[: len(knots)], duration_cols[knots], limit * margin_all), len(knots), False
+        return K.spectral_rate("elbow_rate", vel.take(knots), rate_cols[: len(knots)], duration_cols[knots], limit * margin_all), len(knots), 0
     alpha = (chan_a[:, 0] + chan_a[:, 3]) + 1j * (chan_a[:, 2] - chan_a[:, 1])
     dalpha = (chan_b[:, 0] + chan_b[:, 3]) + 1j * (chan_b[:, 2] - chan_b[:, 1])
     omega = np.imag(dalpha * np.conj(alpha)) / np.maximum(np.abs(alpha) ** 2, 1e-12)  # rad per unit s
     M = K.rotation_removed(vel, pos, omega)
     if (_spectral((M.matrix() @ z_ref).reshape(-1, 6)) / allowance).max() < near:
-        return K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, limit * margin_all), len(rate_cols), False
+        return K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, limit * margin_all), len(rate_cols), 0
     u = np.array([d.u for d in dirs])
     qa, qb = _stretch(chan_a, u), _stretch(chan_b, u)
     # the reference's physical elbow rates: the directions nearest the limit are linearized
     share = (_rates(qa, qb, np.array([d.rho for d in dirs])) / T_ref[phase][:, None]).max(axis=0)
     pick = np.sort(np.argsort(-share, kind="stable")[:n_exact])
-    blocks = K.elbow_rate_linearized("elbow_rate", pos, vel, [dirs[k] for k in pick], qa[:, pick], qb[:, pick], exact_cols,
-                                     duration_cols, duration_hi[phase], limit)
     rest = np.setdiff1d(np.arange(len(dirs)), pick)
+    rest_limit = limit * float(np.asarray(dir_margin)[rest].min()) if len(rest) else 0.0
+    if len(rest) and n_wide > n_exact and (_spectral((M.matrix() @ z_ref).reshape(-1, 6)) / (rest_limit * T_ref[phase])).max() >= all_near:
+        pick = np.sort(np.argsort(-share, kind="stable")[:n_wide])
+        rest = np.setdiff1d(np.arange(len(dirs)), pick)
+        rest_limit = limit * float(np.asarray(dir_margin)[rest].min()) if len(rest) else 0.0
+    used = 2 * len(chan_a) * len(pick)
+    blocks = K.elbow_rate_linearized("elbow_rate", pos, vel, [dirs[k] for k in pick], qa[:, pick], qb[:, pick], exact_cols[:used],
+                                     duration_cols, duration_hi[phase], limit)
     if len(rest) == 0:
-        return blocks, 0, True
-    return blocks + K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, limit * float(np.asarray(dir_margin)[rest].min())), len(rate_cols), True
+        return blocks, 0, used
+    return blocks + K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, rest_limit), len(rate_cols), used
 
 
 def _spectral(chan: np.ndarray) -> np.ndarray:

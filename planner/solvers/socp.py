@@ -90,7 +90,7 @@ class SocpTranscription:
         self.rate_margin = min(d.rate_margin for d in rate_dirs)
         self.rate_dirs = [K.RateDirection(d.u, d.rho, min(d.stretch_max, lim.lambda_max)) for d in rate_dirs]
         self.rate_dir_margin = np.array([d.rate_margin for d in rate_dirs])
-        self.n_exact = min(settings.rate_directions, len(rate_dirs))
+        self.n_exact = (min(settings.rate_directions, len(rate_dirs)), min(settings.rate_directions_max, len(rate_dirs)))
         self.refs = vehicle.boundary_reference
         self._variables()
         self._points()
@@ -107,7 +107,7 @@ class SocpTranscription:
         self.layout = VectorLayout.of(
             ("X", 6, self.K), ("V", 6, self.K), ("T", P), ("tau", 1), ("goal", 2),
             ("slack", len(SLACK_FAMILIES) * P), ("smax", P * (2 * N + 1)), ("rate", self.n_rate_points),
-            ("erate", 2 * self.n_exact * self.n_rate_points),
+            ("erate", 2 * self.n_exact[1] * self.n_rate_points),  # room for the most directions linearized; unused columns are left out
         )
         self.n = self.layout.size
         self._x0 = self.layout.slice("X").start
@@ -317,8 +317,9 @@ class SocpTranscription:
     def _elbow_rate(self, prog: ConicProgram, ref: Reference, duration_hi: np.ndarray) -> None:
         """The elbow rate: by the spectral norm of dQ/ds at knots (fixed, conservative) until the
         reference is a feasible plan; then, at the rate points, linearized about the reference
-        (exact there) for the ``n_exact`` link directions nearest their limit, and for the others
-        by the spectral norm of ``dQ/ds - omega_r J Q`` (the reference's rotation rate taken out)."""
+        (exact there) for the ``n_exact[0]`` link directions nearest their limit, and for the others
+        by the spectral norm of ``dQ/ds - omega_r J Q`` (the reference's rotation rate taken out)
+        until the reference approaches that bound, then for up to ``n_exact[1]`` directions."""
         lim, s = self.vehicle.limits, self.settings
         limit = lim.elbow_rate_max * (1 - s.limit_margin)
         if ref.exact_rates:
@@ -337,15 +338,14 @@ class SocpTranscription:
         z = np.zeros(self.n)
         z[self.layout.slice("X")] = ref.splines.X.T.ravel()
         z[self.layout.slice("V")] = ref.splines.V.T.ravel()
-        blocks, rate_used, linear = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
+        blocks, rate_used, exact_used = ER.linearized_blocks(self.rate_pos, self.rate_vel, self.rate_dirs, self.rate_dir_margin, self.n_exact, z,
                                                 self.rate_phase, ref.splines.T, duration_hi, limit, self.col("rate") + np.arange(nrate),
                                                 self.col("erate") + np.arange(nexact), self.col("T") + self.rate_phase,
-                                                np.arange(len(self.vel_knots)), near=s.rate_near)
+                                                np.arange(len(self.vel_knots)), near=s.rate_near, all_near=s.rate_all_near)
         for block in blocks:
             prog.add(block)
         self._unused(prog, "rate", np.arange(rate_used, nrate))
-        if not linear:
-            self._unused(prog, "erate", np.arange(nexact))
+        self._unused(prog, "erate", np.arange(exact_used, nexact))
 
     def _reference_dependent(self, prog: ConicProgram, data: ProblemData, ref: Reference, mode: Mode, trust: float,
                              angle_trust: float, fixed_tau: bool = False) -> None:

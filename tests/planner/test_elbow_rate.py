@@ -36,11 +36,10 @@ ELBOW_BOUND = [
 @pytest.mark.parametrize("vehicle,goal,headroom", ELBOW_BOUND)
 def test_converged_plan_touches_the_elbow_rate_bound_and_verifies(vehicle, goal, headroom):
     """Open-room reshape with rotation, elbows at 0.2 rad/s: the plan's largest elbow rate is
-    within 2.5 % of the limit it was planned to (the fixed spectral restriction stayed under 60 %
+    within 2 % of the limit it was planned to (the fixed spectral restriction stayed under 60 %
     of it), the independent verifier passes it, and it is no shorter than the lower bound. (The
-    seven-cell case stops at 97.8 % on the plan's samples, 98.0 % on the planner's dense check,
-    since the free SOCPs went without slack: where the iteration stops (0.1 % on the duration)
-    moved, and the plan got 0.27 % shorter; it had stopped at 99.7 % on a longer plan.)"""
+    seven-cell case needs every link direction linearized once the spectral bound on those not
+    linearized is approached: with that bound active it stopped at 97.8 %.)"""
     rate = 0.2
     table = _room(vehicle, goal, rate, headroom)
     result = Planner().plan(table)
@@ -50,7 +49,7 @@ def test_converged_plan_touches_the_elbow_rate_bound_and_verifies(vehicle, goal,
     assert "elbow_rate" in plan["active_constraints"]
     planned = rate * (1 - headroom)
     largest = _largest_rate(plan)
-    assert planned * 0.975 <= largest <= rate * (1 + 1e-6), (largest, planned)
+    assert planned * 0.98 <= largest <= rate * (1 + 1e-6), (largest, planned)
     assert plan["duration"] >= lower_bound(request_from_table(table))
 
 

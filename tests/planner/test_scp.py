@@ -294,20 +294,25 @@ def _scaled_door(vehicle) -> dict:
 
 def test_convex_constraint_count_does_not_grow_with_cells():
     """Constraints on the three boundary cells and on link directions: the program of the
-    124-cell vehicle has exactly the variables and rows of the 7-cell one."""
+    124-cell vehicle has exactly the rows of the 7-cell one, and the variables of the 16-cell
+    one (room for the elbow rate's linearization of at most ``rate_directions_max`` = 12 link
+    directions: the 7-cell vehicle has 9, the 16-cell one 27)."""
     from planner.ocp import ProblemData
     from planner.solvers.guess import initial_guess
     from planner.solvers.socp import Mode
 
     sizes = {}
-    for levels in (2, 5):
+    for levels in (2, 3, 5):
         req = request_from_table(_scaled_door(subdivided_vehicle(levels)))
         data = ProblemData.of(req)
         tr = SocpTranscription(req.vehicle, data.phases, (4, 4, 4), data.mask, PlannerSettings().socp_settings())
         ref = tr.reference(initial_guess(req, tr.N, 1.0))
         prog = tr.program(data, ref, Mode.FREE)
         sizes[len(req.vehicle.cells)] = (prog.n, sum(b.rows for b in prog.blocks))
-    assert sizes[7] == sizes[124], sizes
+    assert sizes[7][1] == sizes[16][1] == sizes[124][1], sizes
+    assert sizes[16][0] == sizes[124][0], sizes
+    extra = sizes[16][0] - sizes[7][0]  # 2 auxiliaries per rate point and direction, for 3 more directions
+    assert extra > 0 and extra % (2 * (12 - 9)) == 0, sizes
 
 
 CONIC_ERRORS = [

@@ -85,29 +85,44 @@ def test_a_free_socp_that_needs_slack_is_solved_again_with_it(door_solved) -> No
     assert runs[True].trace.socps == runs[False].trace.socps + 1
 
 
-def _tier(dQ: np.ndarray, Q: np.ndarray) -> tuple[int, bool]:
-    """(spectral auxiliaries used, linearized) of the elbow rate at two rate points (the first a
-    knot) where the vehicle's Q and dQ/ds are ``Q``, ``dQ``: one link direction (1, 0), limit
-    1 rad/s, margin 0.5, T = 1 s."""
-    pos = K.PointMap(np.tile(np.arange(6)[None, :, None], (2, 1, 1)), np.ones((2, 6, 1)), 18)
-    vel = K.PointMap(np.tile((6 + np.arange(6))[None, :, None], (2, 1, 1)), np.ones((2, 6, 1)), 18)
-    z = np.zeros(18)
+def _tier(dQ: np.ndarray, Q: np.ndarray, margins: tuple[float, ...] = (0.5,)) -> tuple[int, int]:
+    """(spectral auxiliaries used, linearization's auxiliaries used) of the elbow rate at two rate
+    points (the first a knot) where the vehicle's Q and dQ/ds are ``Q``, ``dQ``: link
+    directions (1, 0) and then (0, 1) with ``margins``, one of them linearized at most while
+    the other's bound is not approached, limit 1 rad/s, T = 1 s."""
+    D = len(margins)
+    nvar = 14 + 4 * D
+    pos = K.PointMap(np.tile(np.arange(6)[None, :, None], (2, 1, 1)), np.ones((2, 6, 1)), nvar)
+    vel = K.PointMap(np.tile((6 + np.arange(6))[None, :, None], (2, 1, 1)), np.ones((2, 6, 1)), nvar)
+    z = np.zeros(nvar)
     z[:4], z[6:10] = Q.ravel(), dQ.ravel()
-    dirs = [K.RateDirection((1.0, 0.0), 1.0, 1.5)]
-    blocks, used, linear = ER.linearized_blocks(pos, vel, dirs, np.array([0.5]), 1, z, np.zeros(2, int), np.ones(1), np.ones(1), 1.0,
-                                                np.array([13, 13]), np.arange(14, 18), np.array([12, 12]), np.array([0]),
-                                                near=PlannerSettings().socp_settings().rate_near)
+    dirs = [K.RateDirection(u, 1.0, 1.5) for u in [(1.0, 0.0), (0.0, 1.0)][:D]]
+    settings = PlannerSettings().socp_settings()
+    blocks, used, exact = ER.linearized_blocks(pos, vel, dirs, np.array(margins), (1, 2), z, np.zeros(2, int), np.ones(1), np.ones(1), 1.0,
+                                               np.array([13, 13]), np.arange(14, nvar), np.array([12, 12]), np.array([0]),
+                                               near=settings.rate_near, all_near=settings.rate_all_near)
     assert blocks
-    return used, linear
+    return used, exact
 
 
 @pytest.mark.parametrize("omega,stretch,expected", [
-    (0.05, 0.0, (1, False)),   # far from every bound: the fixed spectral bound at the knot
-    (0.6, 0.0, (2, False)),    # a fast pure rotation: no elbow moves; the bound without rotation at every rate point
-    (0.6, 0.3, (0, True)),     # the links stretch near the limit: linearized
+    (0.05, 0.0, (1, 0)),   # far from every bound: the fixed spectral bound at the knot
+    (0.6, 0.0, (2, 0)),    # a fast pure rotation: no elbow moves; the bound without rotation at every rate point
+    (0.6, 0.3, (0, 4)),    # the links stretch near the limit: linearized
 ])
 def test_the_elbow_rate_takes_the_cheapest_bound_the_reference_does_not_approach(omega, stretch, expected) -> None:
     psi = 0.4
     R = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]])
     J = np.array([[0.0, -1.0], [1.0, 0.0]])
     assert _tier(omega * J @ R + stretch * R, R) == expected
+
+
+@pytest.mark.parametrize("stretch,expected", [
+    (0.3, (2, 4)),  # the other direction's bound (margin 0.9) used to 67 %: it stays, one direction linearized
+    (0.5, (0, 8)),  # used to 111 %: it would be active and conservative, so both directions are linearized
+])
+def test_the_directions_not_linearized_keep_their_bound_only_while_the_reference_does_not_approach_it(stretch, expected) -> None:
+    psi = 0.4
+    R = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]])
+    J = np.array([[0.0, -1.0], [1.0, 0.0]])
+    assert _tier(0.6 * J @ R + stretch * R, R, margins=(0.5, 0.9)) == expected
