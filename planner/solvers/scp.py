@@ -58,6 +58,7 @@ class ScpOutcome:
     trace: ScpTrace
     worst: dict[str, float] = field(default_factory=dict)  # slack per family at the end
     program: Any = None  # the SOCP (a ConicProgram) that gave ``solution``: which constraints are active
+    polished: bool = True  # False: ``solution`` is the free iterations' plan, not yet polished (``scp.polished``)
 
 
 Progress = Callable[[int, float, float], None]  # (iteration, total duration s, violation)
@@ -92,7 +93,10 @@ def _stalled(history: list[tuple[float, float, float]], settings: ScpSettings) -
 
 
 def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, settings: ScpSettings, deadline: float,
-                 progress: Progress | None = None) -> ScpOutcome:
+                 progress: Progress | None = None, polish: bool = True) -> ScpOutcome:
+    """The free-duration iterations from ``ref``, then (with ``polish``) the fixed-ratio polish
+    of their best plan; without it the outcome is that free plan (``ScpOutcome.polished``
+    False), for ``polished`` later or as the start of a finer grid."""
     trace = ScpTrace()
     trust = settings.trust
     best: tuple[float, SocpSolution, Reference] | None = None
@@ -106,12 +110,12 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
             status, message = ScpStatus.FAILED, "time limit reached during the free-duration iterations"
             break
         exact = ref.exact_rates or not tr.rate_dirs  # this SOCP's elbow-rate restriction is exact at its reference
-        res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
+        res, sol, prog = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
                              tol=settings.free_tol, slack=not slack_free)
         if sol is None and slack_free and "Time" not in res.solver_status and _remaining(deadline) > 0:
             slack_free = False  # this program needs slack after all: the same one again with it
-            res, sol, _ = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
-                                 tol=settings.free_tol)
+            res, sol, prog = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
+                                    tol=settings.free_tol)
         trace.iterations += 1
         if (sol is None and res.status is ConicStatus.FAILED and "Time" not in res.solver_status and best is not None
                 and retries < 2 and _remaining(deadline) > 0):
@@ -147,7 +151,7 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         # from the first plan without slack on, the elbow rate is linearized about the iterate
         ref = tr.reference(sol.splines, previous=ref, exact_rates=ref.exact_rates or slack <= settings.slack_tol)
         if slack <= settings.slack_tol and (best is None or total < best[0]):
-            best = (total, sol, ref)
+            best = (total, sol, ref, prog)
         if slack <= settings.slack_tol and step < settings.tol and exact:
             status, message = ScpStatus.CONVERGED, f"converged in {it + 1} SOCPs"
             break
@@ -165,27 +169,36 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
     if best is None:
         worst = sol.slack if sol is not None else {}
         return ScpOutcome(status, message, None, ref, trace, dict(worst))
-    # polish: durations a common multiple of the reference's; exact continuity and goal
-    free_total, sol, ref = best
-    polished, used_prog = None, None
+    free_total, sol, ref, prog = best
+    free = ScpOutcome(ScpStatus.CONVERGED, message, sol, ref, trace, program=prog, polished=False)
+    return polished(tr, data, free, settings, deadline) if polish else free
+
+
+def polished(tr: SocpTranscription, data: ProblemData, free: ScpOutcome, settings: ScpSettings, deadline: float) -> ScpOutcome:
+    """The free iterations' plan ``free`` polished: durations a common multiple of the
+    reference's, exact continuity and goal, the elbow rate inside between the rate points."""
+    assert free.solution is not None and free.reference is not None
+    trace, message, sol, ref = free.trace.merged(ScpTrace()), free.message, free.solution, free.reference  # free's own trace stays as it is
+    free_total = sol.splines.duration
+    best, used_prog = None, None
     for _ in range(settings.polish_rounds):
         if _remaining(deadline) <= 0:
             break
         res, cand, prog = _solve(tr, data, ref, Mode.FIXED_RATIO, trace, deadline)
         if cand is None:
             break
-        if polished is not None and cand.splines.duration >= polished.splines.duration:
+        if best is not None and cand.splines.duration >= best.splines.duration:
             break
-        polished, used_prog = cand, prog
+        best, used_prog = cand, prog
         ref = tr.reference(cand.splines, previous=ref, goal_angles=ref.goal_angles)
         # another round only while the polish moved the plan away from the free solution
         if abs(cand.splines.duration - free_total) <= settings.tol * free_total:
             break
         free_total = cand.splines.duration
-    if polished is None:
+    if best is None:
         return ScpOutcome(ScpStatus.FAILED, message + "; the fixed-ratio polish failed", None, ref, trace)
-    polished, used_prog, ref = _rates_inside(tr, data, ref, polished, used_prog, Objective.TIME, trace, deadline)
-    return ScpOutcome(ScpStatus.CONVERGED, message, polished, ref, trace, program=used_prog)
+    best, used_prog, ref = _rates_inside(tr, data, ref, best, used_prog, Objective.TIME, trace, deadline)
+    return ScpOutcome(ScpStatus.CONVERGED, message, best, ref, trace, program=used_prog)
 
 
 def _rates_inside(tr: SocpTranscription, data: ProblemData, ref: Reference, sol: SocpSolution, prog: Any, objective: Objective,

@@ -34,7 +34,7 @@ from planner.request.parse import Objective, PlanRequest
 from planner.settings import PlannerSettings
 from planner.solvers.guess import initial_guess
 from planner.solvers.nlp_solve import NlpStatus, SolverCache, solve_nlp
-from planner.solvers.scp import ScpStatus, minimum_effort, minimum_time
+from planner.solvers.scp import ScpStatus, minimum_effort, minimum_time, polished
 from planner.solvers.socp import NOT_LIMITS, SocpTranscription
 from planner.solvers.spline import PhaseSplines, SampledChannels, resample_phases
 
@@ -265,9 +265,11 @@ def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSe
         guess = resample_phases(warm_traj, np.diff(warm_bounds), socp.segments_per_phase, warm_bounds[:-1])
         info["warm_start"] = "used"
     report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
+    t_coarse = time.perf_counter()
     outcome = _minimum_time_from(request, tr, data, settings, guess, deadline, report)
-    if outcome.solution is not None:
-        tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report)
+    if outcome.solution is not None:  # the free iterations' plan: polished on the grid it is kept on
+        per_socp = (time.perf_counter() - t_coarse) / max(outcome.trace.socps, 1)
+        tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report, reserve=3 * per_socp)
         socp = tr.settings
     fastest = outcome.solution.splines if outcome.solution is not None else None
     if fastest is not None and data.objective is Objective.EFFORT and data.duration is not None:
@@ -309,7 +311,7 @@ def _minimum_time_from(request: PlanRequest, tr: SocpTranscription, data: Proble
     for k, (_label, start, exact) in enumerate(starts):
         if outcome is not None and (outcome.solution is not None or time.perf_counter() >= deadline):
             break
-        again = minimum_time(tr, data, tr.reference(start(), exact_rates=exact), settings.scp, deadline, report)
+        again = minimum_time(tr, data, tr.reference(start(), exact_rates=exact), settings.scp, deadline, report, polish=False)
         if outcome is not None:
             notes.append(f"{starts[k - 1][0]}: {outcome.message}")
             again = replace(again, trace=outcome.trace.merged(again.trace))
@@ -378,22 +380,26 @@ def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: Plan
 
 
 def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, outcome: Any, settings: PlannerSettings,
-             deadline: float, report: Any) -> tuple[SocpTranscription, Any]:
-    """The converged coarse plan solved again on the finer grid, from itself; kept when it
-    converges to a shorter plan (else the coarse one stays)."""
+             deadline: float, report: Any, reserve: float) -> tuple[SocpTranscription, Any]:
+    """The coarse plan of the free iterations (``outcome``, not yet polished) solved again on
+    the finer grid, from itself; kept when it converges to a shorter plan, else the coarse
+    one is polished (the finer grid stops ``reserve`` s before the deadline to leave time
+    for that). Where no finer grid is asked for, the coarse plan polished."""
     sol = outcome.solution.splines
-    active = outcome.program.active(outcome.solution.z, skip=NOT_LIMITS) if outcome.program is not None else []
+    # the free SOCPs are solved to 1e-6: a bound they hold active sits within about 1e-3 of it
+    active = outcome.program.active(outcome.solution.z, tol=1e-3, skip=NOT_LIMITS) if outcome.program is not None else []
     elbow_bound = any(name == "elbow_rate" or name.startswith("elbow_min") for name in active)
     n = refined_segments(sol, request, settings, elbow_bound)
-    if n is None or time.perf_counter() >= deadline:
-        return tr, outcome
+    if n is None or time.perf_counter() >= deadline - reserve:
+        return tr, polished(tr, data, outcome, settings.scp, deadline)
     fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n),
                              moving_start=tr.moving_start)
     start = resample_phases(sol, sol.T, n)
     ref = fine.reference(start, goal_angles=outcome.reference.goal_angles, exact_rates=outcome.reference.exact_rates)
-    again = minimum_time(fine, data, ref, settings.scp, deadline, report)
+    again = minimum_time(fine, data, ref, settings.scp, deadline - reserve, report)
     if again.solution is None or again.solution.splines.duration >= sol.duration:
-        return tr, replace(outcome, message=outcome.message + f"; refinement to {n} segments not kept ({again.message})")
+        coarse = polished(tr, data, replace(outcome, trace=outcome.trace.merged(again.trace)), settings.scp, deadline)
+        return tr, replace(coarse, message=coarse.message + f"; refinement to {n} segments not kept ({again.message})")
     return fine, replace(again, trace=outcome.trace.merged(again.trace), message=f"{outcome.message}; refined to {n} segments per phase: {again.message}")
 
 

@@ -21,8 +21,9 @@ from planner.solvers import conic_constraints as K
 from planner.solvers import elbow_rate as ER
 from planner.solvers.conic import Cone, ConeBlock, ConicProgram, ConicStatus
 from planner.solvers.guess import initial_guess
-from planner.solvers.scp import ScpStatus, minimum_time
+from planner.solvers.scp import ScpStatus, minimum_time, polished
 from planner.solvers.socp import Mode, SocpTranscription
+from planner.solvers.solve import _refined
 
 
 def _quadratic(fixed: str) -> ConicProgram:
@@ -126,3 +127,26 @@ def test_the_directions_not_linearized_keep_their_bound_only_while_the_reference
     R = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]])
     J = np.array([[0.0, -1.0], [1.0, 0.0]])
     assert _tier(0.6 * J @ R + stretch * R, R, margins=(0.5, 0.9)) == expected
+
+
+def test_the_polish_apart_from_the_free_iterations_gives_the_same_plan(door_solved) -> None:
+    """``minimum_time(polish=False)`` then ``polished`` is ``minimum_time`` itself (the coarse
+    grid's plan is polished only where it is kept, not before a finer grid starts from it)."""
+    tr, data, start, outcome = door_solved
+    free = minimum_time(tr, data, start, ScpSettings(), time.perf_counter() + 60.0, polish=False)
+    assert free.status is ScpStatus.CONVERGED and not free.polished and outcome.polished
+    done = polished(tr, data, free, ScpSettings(), time.perf_counter() + 60.0)
+    assert done.polished and done.solution is not None and outcome.solution is not None
+    assert done.solution.splines.duration == pytest.approx(outcome.solution.splines.duration, rel=1e-9)  # kept solvers: not bit-identical
+    assert done.trace.socps == outcome.trace.socps > free.trace.socps
+
+
+def test_a_coarse_plan_without_time_for_a_finer_grid_is_polished_and_kept(door_solved) -> None:
+    """Less time left than the reserve for the coarse polish: no finer grid is tried, and the
+    plan that is returned is the coarse one polished (a free-iteration plan is never the result)."""
+    tr, data, start, outcome = door_solved
+    door = load_request(ROOT / "configs/scenarios/door.toml")
+    free = minimum_time(tr, data, start, ScpSettings(), time.perf_counter() + 60.0, polish=False)
+    kept_tr, kept = _refined(door, data, tr, free, PlannerSettings(), time.perf_counter() + 30.0, None, reserve=60.0)
+    assert kept_tr is tr and kept.polished and kept.solution is not None
+    assert kept.solution.splines.duration == pytest.approx(outcome.solution.splines.duration, rel=1e-9)
