@@ -79,7 +79,7 @@ class PointMap:
         rows = np.broadcast_to((np.arange(n)[:, None] * r + np.arange(r)[None, :])[:, :, None, None], vals.shape)
         cols = np.broadcast_to(self.cols[:, None, :, :], vals.shape)
         keep = vals != 0
-        return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n * r, self.nvar))
+        return triplet_csr(vals[keep], rows[keep], cols[keep], (n * r, self.nvar))
 
     def matrix(self) -> sp.csr_matrix:
         """The (6 n, nvar) map itself."""
@@ -91,6 +91,18 @@ def per_point(coeffs: np.ndarray, point_map: PointMap) -> sp.csr_matrix:
     return point_map.rows(coeffs)
 
 
+def triplet_csr(v: np.ndarray, r: np.ndarray, c: np.ndarray, shape: tuple[int, int]) -> sp.csr_matrix:
+    """``csr_matrix((v, (r, c)), shape)`` built from its row pointers directly (duplicates kept,
+    as sums, and columns in the given order within a row): scipy's own route through a COO
+    matrix costs about 50 us of checks per call, a quarter of a warm replan's time with the
+    hundred small blocks of each SOCP."""
+    r = np.asarray(r, np.int64)
+    order = np.argsort(r, kind="stable")
+    indptr = np.zeros(shape[0] + 1, np.int64)
+    np.cumsum(np.bincount(r, minlength=shape[0]), out=indptr[1:])
+    return sp.csr_matrix((np.asarray(v, float)[order], np.asarray(c, np.int64)[order], indptr), shape=shape)
+
+
 def column(nvar: int, rows: int, entries: Sequence[tuple[Any, Any, Any]]) -> sp.csr_matrix:
     """A sparse (rows, nvar) matrix from (row indices, variable indices, values) triplets."""
     if not entries:
@@ -98,7 +110,7 @@ def column(nvar: int, rows: int, entries: Sequence[tuple[Any, Any, Any]]) -> sp.
     r = np.concatenate([np.broadcast_to(e[0], np.broadcast(*e).shape).ravel() for e in entries])
     c = np.concatenate([np.broadcast_to(e[1], np.broadcast(*e).shape).ravel() for e in entries])
     v = np.concatenate([np.broadcast_to(np.asarray(e[2], float), np.broadcast(*e).shape).ravel() for e in entries])
-    return sp.csr_matrix((v, (r, c)), shape=(rows, nvar))
+    return triplet_csr(v, r, c, (rows, nvar))
 
 
 def halfplanes_inside(name: str, point_map: PointMap, refs: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
