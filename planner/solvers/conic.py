@@ -50,8 +50,9 @@ class ConeBlock:
     @cached_property
     def triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, values) of F, computed once (a block is reused across programs)."""
-        coo = self.F.tocoo()
-        return coo.row.astype(np.int64), coo.col.astype(np.int64), coo.data
+        F = self.F.tocsr()  # rows from the row pointers: no COO matrix (scipy's checks cost more than the copy)
+        rows = np.repeat(np.arange(F.shape[0], dtype=np.int64), np.diff(F.indptr))
+        return rows, F.indices.astype(np.int64), F.data
 
 RETRIED = ("NumericalError", "InsufficientProgress")  # Clarabel statuses worth one retry with other settings
 
