@@ -120,9 +120,17 @@ def waypoints(request: PlanRequest) -> np.ndarray:
     q0 = request.start.vector()
     out = [q0]
     polys = [shapely.Polygon(r.vertices) for r in request.corridor]
+    fitted: dict[tuple[bytes, float], np.ndarray] = {}  # a fit depends on the overlap's shape, not where it is
     for a, b in pairwise(polys):
         inter = a.intersection(b)
-        shape = fitting_shape(v, np.array(inter.exterior.coords[:-1]), out[-1][2], clearance)
+        overlap = np.array(inter.exterior.coords[:-1])
+        local = np.round(overlap - overlap.min(axis=0), 9)
+        first = min(range(len(local)), key=lambda k: tuple(local[k]))  # the same start vertex wherever shapely starts
+        overlap, local = np.roll(overlap, -first, axis=0), np.roll(local, -first, axis=0)
+        key = (local.tobytes(), float(out[-1][2]))
+        if key not in fitted:  # a doorway's two overlaps (room and doorway, doorway and room) are one shape
+            fitted[key] = fitting_shape(v, overlap, out[-1][2], clearance)
+        shape = fitted[key]
         centre = np.array(inter.centroid.coords[0])
         out.append(np.array([*shape, *(centre - _box_center(shape, refs))]))
     g = request.goal
