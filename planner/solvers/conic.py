@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from planner.solvers.sparse_rows import SparseRows
+
 
 class Cone(str, Enum):
     ZERO = "zero"
@@ -32,7 +34,7 @@ class ConeBlock:
 
     name: str
     kind: Cone
-    F: sp.csr_matrix
+    F: SparseRows | sp.csr_matrix
     g: np.ndarray
     dim: int = 1
 
@@ -50,6 +52,8 @@ class ConeBlock:
     @cached_property
     def triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, values) of F, computed once (a block is reused across programs)."""
+        if isinstance(self.F, SparseRows):
+            return self.F.r, self.F.c, self.F.v
         F = self.F.tocsr()  # rows from the row pointers: no COO matrix (scipy's checks cost more than the copy)
         rows = np.repeat(np.arange(F.shape[0], dtype=np.int64), np.diff(F.indptr))
         return rows, F.indices.astype(np.int64), F.data

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-import scipy.sparse as sp
 
 from planner.errors import BadInput
 from planner.solvers.conic import Cone, ConeBlock
+from planner.solvers.sparse_rows import SparseRows
 
 # channel coefficients of alpha and beta (real, imaginary)
 ALPHA = np.array([[0.5, 0.0, 0.0, 0.5, 0.0, 0.0], [0.0, -0.5, 0.5, 0.0, 0.0, 0.0]])
@@ -67,7 +67,7 @@ class PointMap:
     def take(self, index: np.ndarray) -> "PointMap":
         return PointMap(self.cols[index], self.vals[index], self.nvar)
 
-    def rows(self, coeffs: np.ndarray) -> sp.csr_matrix:
+    def rows(self, coeffs: np.ndarray) -> SparseRows:
         """Rows ``coeffs[q] @ channels(q)`` for every point: (n, r, 6) coefficients (or (r, 6)
         for all points alike) -> a sparse (n r, nvar) matrix, rows ordered (point, row)."""
         n = self.n
@@ -79,38 +79,26 @@ class PointMap:
         rows = np.broadcast_to((np.arange(n)[:, None] * r + np.arange(r)[None, :])[:, :, None, None], vals.shape)
         cols = np.broadcast_to(self.cols[:, None, :, :], vals.shape)
         keep = vals != 0
-        return triplet_csr(vals[keep], rows[keep], cols[keep], (n * r, self.nvar))
+        return SparseRows.of(vals[keep], rows[keep], cols[keep], (n * r, self.nvar))
 
-    def matrix(self) -> sp.csr_matrix:
+    def matrix(self) -> SparseRows:
         """The (6 n, nvar) map itself."""
         return self.rows(np.eye(6))
 
 
-def per_point(coeffs: np.ndarray, point_map: PointMap) -> sp.csr_matrix:
+def per_point(coeffs: np.ndarray, point_map: PointMap) -> SparseRows:
     """``point_map.rows(coeffs)``."""
     return point_map.rows(coeffs)
 
 
-def triplet_csr(v: np.ndarray, r: np.ndarray, c: np.ndarray, shape: tuple[int, int]) -> sp.csr_matrix:
-    """``csr_matrix((v, (r, c)), shape)`` built from its row pointers directly (duplicates kept,
-    as sums, and columns in the given order within a row): scipy's own route through a COO
-    matrix costs about 50 us of checks per call, a quarter of a warm replan's time with the
-    hundred small blocks of each SOCP."""
-    r = np.asarray(r, np.int64)
-    order = np.argsort(r, kind="stable")
-    indptr = np.zeros(shape[0] + 1, np.int64)
-    np.cumsum(np.bincount(r, minlength=shape[0]), out=indptr[1:])
-    return sp.csr_matrix((np.asarray(v, float)[order], np.asarray(c, np.int64)[order], indptr), shape=shape)
-
-
-def column(nvar: int, rows: int, entries: Sequence[tuple[Any, Any, Any]]) -> sp.csr_matrix:
+def column(nvar: int, rows: int, entries: Sequence[tuple[Any, Any, Any]]) -> SparseRows:
     """A sparse (rows, nvar) matrix from (row indices, variable indices, values) triplets."""
     if not entries:
-        return sp.csr_matrix((rows, nvar))
+        return SparseRows.empty(rows, nvar)
     r = np.concatenate([np.broadcast_to(e[0], np.broadcast(*e).shape).ravel() for e in entries])
     c = np.concatenate([np.broadcast_to(e[1], np.broadcast(*e).shape).ravel() for e in entries])
     v = np.concatenate([np.broadcast_to(np.asarray(e[2], float), np.broadcast(*e).shape).ravel() for e in entries])
-    return triplet_csr(v, r, c, (rows, nvar))
+    return SparseRows.of(v, r, c, (rows, nvar))
 
 
 def halfplanes_inside(name: str, point_map: PointMap, refs: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
@@ -130,11 +118,11 @@ def halfplanes_inside(name: str, point_map: PointMap, refs: np.ndarray, normals:
     g = np.tile(np.tile(offsets - inset, len(cells)), n)
     if slack is not None:
         F = F + column(F.shape[1], F.shape[0], [(np.arange(F.shape[0]), np.array(slack), 1.0)])
-    return ConeBlock(name, Cone.NONNEG, F.tocsr(), g)
+    return ConeBlock(name, Cone.NONNEG, F, g)
 
 
 def norm_bounded_by_duration(name: str, rate_map: PointMap | None, rows6: np.ndarray, duration_cols: np.ndarray,
-                             limit: float, tangent_at: np.ndarray | None = None, base: sp.csr_matrix | None = None) -> ConeBlock:
+                             limit: float, tangent_at: np.ndarray | None = None, base: SparseRows | None = None) -> ConeBlock:
     """``|C_i x'(point)| <= limit T`` (first order: a speed) or, with ``tangent_at`` = T_r,
     ``|C_i x''(point)| <= limit (2 T_r T - T_r^2)`` (a conservative restriction of
     ``limit T^2``: the tangent of T^2 at T_r lies below it; exact at T = T_r).
@@ -162,7 +150,7 @@ def norm_bounded_by_duration(name: str, rate_map: PointMap | None, rows6: np.nda
         scale = 2.0 * limit * Tr
         g[cone_rows.ravel()] = -limit * Tr**2
     F = F + column(F.shape[1], F.shape[0], [(cone_rows.ravel(), Tcol, scale)])
-    return ConeBlock(name, Cone.SOC, F.tocsr(), g, 3)
+    return ConeBlock(name, Cone.SOC, F, g, 3)
 
 
 def _alpha_plus_beta(name: str, point_map: PointMap, aux_cols: np.ndarray, bound: float,
@@ -185,7 +173,7 @@ def _alpha_plus_beta(name: str, point_map: PointMap, aux_cols: np.ndarray, bound
     else:
         rhs.append((axis, np.asarray(duration_cols, int), bound))
     Fb = per_point(coeff, point_map) + column(point_map.nvar, 3 * n, rhs)
-    return [ConeBlock(name, Cone.SOC, Fa.tocsr(), np.zeros(3 * n), 3), ConeBlock(name, Cone.SOC, Fb.tocsr(), gb, 3)]
+    return [ConeBlock(name, Cone.SOC, Fa, np.zeros(3 * n), 3), ConeBlock(name, Cone.SOC, Fb, gb, 3)]
 
 
 def strain_max(name: str, point_map: PointMap, aux_cols: np.ndarray, lambda_max: float) -> list[ConeBlock]:
@@ -212,7 +200,7 @@ def strain_min_restricted(name: str, point_map: PointMap, theta: np.ndarray, lam
         F = F + column(F.shape[1], F.shape[0], [(axis, np.array(slack), 1.0)])
     g = np.zeros(3 * n)
     g[axis] = -lam
-    return ConeBlock(name, Cone.SOC, F.tocsr(), g, 3)
+    return ConeBlock(name, Cone.SOC, F, g, 3)
 
 
 def stretch_min_restricted(name: str, point_map: PointMap, u: np.ndarray, eta: np.ndarray, stretch_min: np.ndarray,
@@ -228,7 +216,7 @@ def stretch_min_restricted(name: str, point_map: PointMap, u: np.ndarray, eta: n
     g = -np.tile(np.asarray(stretch_min, float), n)
     if slack is not None:
         F = F + column(F.shape[1], F.shape[0], [(np.arange(F.shape[0]), np.array(slack), 1.0)])
-    return ConeBlock(name, Cone.NONNEG, F.tocsr(), g)
+    return ConeBlock(name, Cone.NONNEG, F, g)
 
 
 def stretch_max(name: str, point_map: PointMap, u: np.ndarray, limit: np.ndarray) -> ConeBlock:
@@ -240,7 +228,7 @@ def stretch_max(name: str, point_map: PointMap, u: np.ndarray, limit: np.ndarray
     F = per_point(coeff.reshape(-1, 6), point_map)
     g = np.zeros(F.shape[0])
     g[np.arange(n * len(rows)) * 3] = np.tile(np.asarray(limit, float), n)
-    return ConeBlock(name, Cone.SOC, F.tocsr(), g, 3)
+    return ConeBlock(name, Cone.SOC, F, g, 3)
 
 
 def spectral_rate(name: str, rate_map: PointMap, aux_cols: np.ndarray, duration_cols: np.ndarray, limit: float) -> list[ConeBlock]:
@@ -327,30 +315,28 @@ def elbow_rate_linearized(name: str, pos_map: PointMap, vel_map: PointMap, dirs:
     q = aux_cols[n * D:]
     pd = np.arange(n * D)
     # y >= |a - a_r|: cones [y; a - a_r]
-    Fy = sp.vstack([column(nv, n * D, [(pd, y, 1.0)]), A]).tocsr()
+    Fy = SparseRows.stack([column(nv, n * D, [(pd, y, 1.0)]), A])
     order = np.concatenate([pd[:, None], n * D + 2 * pd[:, None] + np.arange(2)[None, :]], axis=1).ravel()
-    Fy = Fy[order]
+    Fy = Fy.take(order)
     gy = np.concatenate([np.zeros((n * D, 1)), -ref_a.reshape(-1, 2)], axis=1).ravel()
     # q >= |(c1 da, c2 db)|^2: [q + 1; 2 c1 da; 2 c2 db; q - 1]
     C1, C2 = np.repeat(c1.ravel(), 2), np.repeat(c2.ravel(), 2)
-    Fa = sp.diags(2 * C1) @ A
-    Fb = sp.diags(2 * C2) @ B
-    Fq = sp.vstack([column(nv, n * D, [(pd, q, 1.0)]), Fa, Fb, column(nv, n * D, [(pd, q, 1.0)])]).tocsr()
+    Fa = A.scaled(2 * C1)
+    Fb = B.scaled(2 * C2)
+    Fq = SparseRows.stack([column(nv, n * D, [(pd, q, 1.0)]), Fa, Fb, column(nv, n * D, [(pd, q, 1.0)])])
     idx = np.empty((n * D, 6), int)
     idx[:, 0] = pd
     idx[:, 1:3] = n * D + 2 * pd[:, None] + np.arange(2)[None, :]
     idx[:, 3:5] = 3 * n * D + 2 * pd[:, None] + np.arange(2)[None, :]
     idx[:, 5] = 5 * n * D + pd
-    Fq = Fq[idx.ravel()]
+    Fq = Fq.take(idx.ravel())
     gq = np.concatenate([np.ones((n * D, 1)), -2 * C1.reshape(-1, 2) * ref_a.reshape(-1, 2),
                          -2 * C2.reshape(-1, 2) * ref_b.reshape(-1, 2), -np.ones((n * D, 1))], axis=1).ravel()
     # +-(e . b) + c y + q <= limit h_r T
-    E = sp.diags(e.reshape(-1)) @ B  # rows (point, direction, component) scaled by e
-    S = sp.kron(sp.eye(n * D), np.ones((1, 2))).tocsr()
-    eb = (S @ E).tocsr()  # (n D, nvar): e . b
+    eb = B.scaled(e.reshape(-1)).grouped(np.arange(2 * n * D) // 2, n * D)  # (n D, nvar): e . b, rows (point, direction)
     Tcols = np.repeat(np.asarray(duration_cols, int), D)
     lin = column(nv, n * D, [(pd, Tcols, (limit * h_r).ravel()), (pd, y, -c_lin.ravel()), (pd, q, -1.0)])
-    Fl = sp.vstack([lin - eb, lin + eb]).tocsr()
+    Fl = SparseRows.stack([lin - eb, lin + eb])
     return [ConeBlock(name, Cone.NONNEG, Fl, np.zeros(2 * n * D)),
             ConeBlock("rate_aux", Cone.SOC, Fy, gy, 3),
             ConeBlock("rate_aux", Cone.SOC, Fq, gq, 6)]

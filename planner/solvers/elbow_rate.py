@@ -45,24 +45,24 @@ def _rates(qa: np.ndarray, qb: np.ndarray, rho: np.ndarray) -> np.ndarray:
     return np.abs(np.sum(qa * qb, axis=-1)) / np.maximum(s, 1e-12) / np.sqrt(np.maximum(rho**2 - s**2 / 4, 1e-12))
 
 
-def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDirection], dir_margin: np.ndarray, n_exact: tuple[int, int],
+def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDirection], dir_margin: np.ndarray, n_linear: tuple[int, int],
                       z_ref: np.ndarray, phase: np.ndarray, T_ref: np.ndarray, duration_hi: np.ndarray, limit: float,
                       rate_cols: np.ndarray, exact_cols: np.ndarray, duration_cols: np.ndarray,
                       knots: np.ndarray, near: float, all_near: float) -> tuple[list[ConeBlock], int, int]:
     """The blocks at the rate points about the reference ``z_ref`` (a decision vector with its
     X and V) and how many of the spectral auxiliaries ``rate_cols`` and of the linearization's
-    ``exact_cols`` (2 per point and direction, room for ``n_exact[1]`` directions) they use (the
+    ``exact_cols`` (2 per point and direction, room for ``n_linear[1]`` directions) they use (the
     first ones). ``phase`` (n,) of each point, ``T_ref`` (P,) the reference durations (s), ``limit``
     rad/s. The cheapest restriction that the reference does not approach (uses less than
     ``near`` of) is taken, as before the reference was feasible: the fixed spectral bound of
     dQ/ds at the ``knots`` (indices of the rate points that are knots); else that of
     ``dQ/ds - omega_r J Q`` at every rate point (the reference's rotation rate taken out); else
-    the linearization of the ``n_exact[0]`` directions nearest their limit, the others under that
-    spectral bound while the reference uses less than ``all_near`` of it, else the ``n_exact[1]``
+    the linearization of the ``n_linear[0]`` directions nearest their limit, the others under that
+    spectral bound while the reference uses less than ``all_near`` of it, else the ``n_linear[1]``
     nearest linearized (a spectral bound that is active stays conservative at the solution;
     ``all_near`` near 1, since linearizing more directions makes the program twice the size or
     more)."""
-    n_exact, n_wide = n_exact
+    n_exact, n_wide = n_linear
     chan_a, chan_b = (pos.matrix() @ z_ref).reshape(-1, 6), (vel.matrix() @ z_ref).reshape(-1, 6)
     margin_all = float(np.min(dir_margin))
     allowance = limit * margin_all * T_ref[phase]

@@ -99,7 +99,7 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
     False), for ``polished`` later or as the start of a finer grid."""
     trace = ScpTrace()
     trust = settings.trust
-    best: tuple[float, SocpSolution, Reference] | None = None
+    best: tuple[float, SocpSolution, Reference, Any] | None = None  # (total s, solution, its reference, its program)
     merit_prev = np.inf
     retries = 0
     sol: SocpSolution | None = None

@@ -36,6 +36,7 @@ from planner.solvers import conic_constraints as K
 from planner.solvers import elbow_rate as ER
 from planner.solvers.conic import Cone, ConeBlock, ConicProgram, SolverReuse
 from planner.solvers.layout import VectorLayout
+from planner.solvers.sparse_rows import SparseRows
 from planner.solvers.spline import PhaseSplines
 
 
@@ -218,7 +219,7 @@ class SocpTranscription:
         """Point maps of every constraint family, built once."""
         N = self.N
         cols = np.array([c for _, c in self.segments])
-        self.dynamics_F = (self._map(cols + 1, np.full(len(cols), -0.5 / N)).matrix() - self._map(cols, np.full(len(cols), 0.5 / N)).matrix()).tocsr()
+        self.dynamics_F = self._map(cols + 1, np.full(len(cols), -0.5 / N)).matrix() - self._map(cols, np.full(len(cols), 0.5 / N)).matrix()
         self.hull_maps: dict[str, list[tuple[K.PointMap, np.ndarray, int]]] = {}
         for family in ("strain", "elbow"):
             hull = self._select(self.hull, family)
@@ -247,7 +248,7 @@ class SocpTranscription:
             prog.add(ConeBlock("tau", Cone.ZERO, tau_row, np.array([-1.0])))
         else:
             lo, hi = self.settings.tau_range
-            prog.add(ConeBlock("tau_range", Cone.NONNEG, sp.vstack([tau_row, -tau_row]).tocsr(), np.array([-lo, hi])))
+            prog.add(ConeBlock("tau_range", Cone.NONNEG, SparseRows.stack([tau_row, -tau_row]), np.array([-lo, hi])))
         if mode is Mode.FREE and slack:
             prog.add(ConeBlock("slack", Cone.NONNEG, slack_rows, np.zeros(nslack)))
         else:
@@ -266,12 +267,12 @@ class SocpTranscription:
         prog.add(ConeBlock("start", Cone.ZERO, F, -np.asarray(data.start, float)))
         F = self._vel_map(np.array([0])).matrix()
         if data.start_moving:
-            F = (F - K.column(self.n, 6, [(np.arange(6), np.full(6, self.col("T", 0)), data.start_rate)])).tocsr()
+            F = F - K.column(self.n, 6, [(np.arange(6), np.full(6, self.col("T", 0)), data.start_rate)])
         prog.add(ConeBlock("start_rest" if not data.start_moving else "start_velocity", Cone.ZERO, F, np.zeros(6)))
         # phase continuity of positions
         for p in range(1, P):
             a, b = p * (N + 1) - 1, p * (N + 1)
-            F = (self._map(np.array([b]), np.zeros(1)).matrix() - self._map(np.array([a]), np.zeros(1)).matrix()).tocsr()
+            F = self._map(np.array([b]), np.zeros(1)).matrix() - self._map(np.array([a]), np.zeros(1)).matrix()
             prog.add(ConeBlock(f"continuity {p}", Cone.ZERO, F, np.zeros(6)))
         slack = self.slack_col
 
@@ -366,7 +367,7 @@ class SocpTranscription:
                 g = -var_b * Tr[p - 1] + var_a * Tr[p]
             else:
                 g = np.zeros(6)
-            prog.add(ConeBlock(f"continuity_rate {p}", Cone.ZERO, F.tocsr(), g))
+            prog.add(ConeBlock(f"continuity_rate {p}", Cone.ZERO, F, g))
         self._goal(prog, data, ref, mode, angle_trust)
         rows = np.arange(P)
         if free:
@@ -407,25 +408,25 @@ class SocpTranscription:
         prog.add(ConeBlock("goal_rest", Cone.ZERO, self._vel_map(np.array([L])).matrix(), np.zeros(6)))
         X = self._map(np.array([L]), np.zeros(1)).matrix()  # (6, n)
         if m.translation:
-            prog.add(ConeBlock("goal", Cone.ZERO, X[4:6], -np.array(data.goal[4:6])))
+            prog.add(ConeBlock("goal", Cone.ZERO, X.take([4, 5]), -np.array(data.goal[4:6])))
         l1, l2, sr, sd = data.goal[:4]
         mag, dev = (l1 + l2) / 2, (l1 - l2) / 2
-        alpha = sp.csr_matrix(K.ALPHA) @ X
-        beta = sp.csr_matrix(K.BETA) @ X
+        alpha = X.left(K.ALPHA)
+        beta = X.left(K.BETA)
         used = [False, False]
         psi, phi = self.col("goal", 0), self.col("goal", 1)
 
-        def on_circle(name: str, expr: sp.spmatrix, radius: float, offset: float, var: int | None, var_ref: float) -> None:
+        def on_circle(name: str, expr: SparseRows, radius: float, offset: float, var: int | None, var_ref: float) -> None:
             """expr (2 rows: re, im) = radius e^{i (var + offset)}, or radius e^{i offset}
             without a variable; linearized at var_ref."""
             a = var_ref + offset if var is not None else offset
             c, s_ = math.cos(a), math.sin(a)
-            F = expr.copy().tocsr()
+            F = expr
             g = -np.array([radius * c, radius * s_])
             if var is not None:
                 F = F + K.column(self.n, 2, [(np.array([0, 1]), np.array(var), np.array([radius * s_, -radius * c]))])
                 g = g - np.array([radius * s_, -radius * c]) * var_ref
-            prog.add(ConeBlock(name, Cone.ZERO, F.tocsr(), g))
+            prog.add(ConeBlock(name, Cone.ZERO, F, g))
 
         if m.lambdas:
             if m.sigma_r:
@@ -445,12 +446,13 @@ class SocpTranscription:
                 used[1] = True
         elif m.sigma_r:
             c, s_ = math.cos(sr), math.sin(sr)
-            prog.add(ConeBlock("goal", Cone.ZERO, (-s_ * alpha[0] + c * alpha[1]).tocsr(), np.zeros(1)))
-            prog.add(ConeBlock("goal_orientation", Cone.NONNEG, (c * alpha[0] + s_ * alpha[1]).tocsr(), np.zeros(1)))
+            re, im = alpha.take([0]), alpha.take([1])
+            prog.add(ConeBlock("goal", Cone.ZERO, -s_ * re + c * im, np.zeros(1)))
+            prog.add(ConeBlock("goal_orientation", Cone.NONNEG, c * re + s_ * im, np.zeros(1)))
         for k, var in enumerate((psi, phi)):
             row = K.column(self.n, 1, [(np.array([0]), np.array(var), 1.0)])
             if used[k] and mode is Mode.FREE:
-                F = sp.vstack([row, -row]).tocsr()
+                F = SparseRows.stack([row, -row])
                 prog.add(ConeBlock("goal_angle_trust", Cone.NONNEG, F, np.array([-(ref.goal_angles[k] - angle_trust), ref.goal_angles[k] + angle_trust])))
             else:
                 prog.add(ConeBlock("goal_angle", Cone.ZERO, row, -np.array([ref.goal_angles[k] if used[k] else 0.0])))
@@ -463,7 +465,7 @@ class SocpTranscription:
         Tr = ref.splines.T
         segs = np.array([c for _, c in self.segments])
         sphase = np.array([p for p, _ in self.segments])
-        Am = self._acc_map(segs).matrix()  # (6 S, n)
+        Am = self._acc_map(segs).matrix().tocsr()  # (6 S, n)
         w = 1.0 / (N * Tr[sphase] ** 3)  # physical a = A / T^2, dt = T / N
         if objective is Objective.TIME:
             prog.q[self.layout.slice("T")] = 1.0

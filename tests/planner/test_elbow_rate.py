@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 from planner.api import Planner
 from planner.errors import BadInput
@@ -15,6 +14,7 @@ from planner.request.parse import request_from_table
 from planner.solvers import conic_constraints as K
 from planner.solvers.conic import Cone
 from planner.solvers.solve import lower_bound
+from planner.solvers.sparse_rows import SparseRows
 
 
 def _room(vehicle: str, goal: dict, rate: float, headroom: float) -> dict:
@@ -147,7 +147,7 @@ def test_rotation_removed_map_cancels_a_pure_rotation():
     assert np.allclose(M.matrix() @ z, 0.0, atol=1e-12)
     with pytest.raises(BadInput, match="rotation rates"):
         K.rotation_removed(vel, pos, np.array([1.0, 2.0]))
-    assert isinstance(M.matrix(), sp.csr_matrix)
+    assert isinstance(M.matrix(), SparseRows)
 
 
 @pytest.mark.parametrize("bad,match", [
