@@ -16,12 +16,13 @@ mode of this script, with ``PYTHONPATH`` at its tree):
   once at nice 10 (the niceness shipped before) and once at nice 0 (``ReplanSettings.nice`` now);
 - the time split of door cold / warm / replan (``--split``, each side in a fresh process);
 - ``family``: every member of the generated family (``bench/scenario_family.py``) planned
-  cold, once per side (p95 and the largest change of the plan's duration).
+  cold, ``--family-rounds`` times per side (each member's median wall and CPU time, then their
+  median and p95 over the members; and the largest change of the plan's duration).
 
 "idle" is the machine as it is (the load averages are printed); "busy" adds two spinning
 ``python -c 'while 1: pass'`` processes, started here and killed at the end.
 
-Usage: python bench/replan_bench.py --base DIR [--rounds N] [--family] [--family-busy] [--no-write]
+Usage: python bench/replan_bench.py --base DIR [--rounds N] [--family] [--family-busy] [--family-rounds N] [--no-write]
 """
 
 from __future__ import annotations
@@ -110,8 +111,10 @@ def serve(tree: Path) -> int:
             return {"wall": t2 - t0, "check": t2 - t1, "status": doc.status.value, "duration": doc.duration, "id": doc.id,
                     "socps": doc.solver.get("socps"), "ipm": doc.solver.get("iterations"), "solver_wall": doc.solver.get("wall_time_s")}
         if what == "family":
-            t0 = time.perf_counter()
-            return plan_out(Planner().plan(request_from_table(members[cmd["name"]])), t0)
+            request = request_from_table(members[cmd["name"]])
+            c0, t0 = time.process_time(), time.perf_counter()
+            out = plan_out(Planner().plan(request), t0)
+            return {**out, "cpu": time.process_time() - c0}
         if what == "where":  # which tree's planner this process and its solver process import
             return {"here": _planner_file(), "runtime": replanning.__file__, "solver": replanner._pool.submit(_planner_file).result(timeout=60.0)}
         if what == "names":
@@ -407,18 +410,24 @@ def same_plans(res: dict[tuple[str, str], list[dict[str, Any]]], ops: list[str])
     return "; ".join(out)
 
 
-def family_run(sides: list[Side]) -> tuple[list[str], dict[str, Any]]:
+def family_run(sides: list[Side], repeats: int) -> tuple[list[str], dict[str, Any]]:
+    """Every member ``repeats`` times per side (sides alternating); per member the median wall
+    and CPU time, then the median and p95 over the members of those."""
     names = sides[0].ask(op="names")["names"]
-    got: dict[str, list[dict[str, Any]]] = {s.name: [] for s in sides}
-    for i, name in enumerate(names):
-        for side in (sides if i % 2 == 0 else sides[::-1]):
-            got[side.name].append({**side.ask(op="family", name=name), "name": name})
+    runs: dict[str, list[list[dict[str, Any]]]] = {s.name: [[] for _ in names] for s in sides}
+    for k in range(repeats):
+        for i, name in enumerate(names):
+            for side in (sides if (i + k) % 2 == 0 else sides[::-1]):
+                runs[side.name][i].append({**side.ask(op="family", name=name), "name": name})
+    got = {side: [dict(rs[0], wall=statistics.median(r["wall"] for r in rs), cpu=statistics.median(r.get("cpu", r["wall"]) for r in rs))
+                  for rs in per] for side, per in runs.items()}
     lines = []
     stats: dict[str, Any] = {}
     for side in ("base", "branch"):
         rs = got[side]
-        walls = [r["wall"] for r in rs if "error" not in r and r["status"] == "optimal"]
-        stats[side] = (statistics.median(walls), quantile(walls, 0.95), len(walls), len(rs))
+        ok = [r for r in rs if "error" not in r and r["status"] == "optimal"]
+        walls, cpus = [r["wall"] for r in ok], [r["cpu"] for r in ok]
+        stats[side] = (statistics.median(walls), quantile(walls, 0.95), statistics.median(cpus), quantile(cpus, 0.95), len(ok), len(rs))
     changes = []
     for b, m in zip(got["base"], got["branch"], strict=True):
         if b.get("duration") is not None and m.get("duration") is not None:
@@ -428,8 +437,8 @@ def family_run(sides: list[Side]) -> tuple[list[str], dict[str, Any]]:
     worst = max(changes, key=lambda c: c[0]) if changes else (0.0, "–")
     ids = sum(1 for b, m in zip(got["base"], got["branch"], strict=True) if b.get("id") and b.get("id") == m.get("id"))
     for side in ("base", "branch"):
-        med, p95, solved, n = stats[side]
-        lines.append(f"| family cold ({side}) | {ms(med)} | {ms(p95)} | {solved}/{n} solved |")
+        med, p95, cmed, cp95, solved, n = stats[side]
+        lines.append(f"| family cold ({side}) | {ms(med)} | {ms(p95)} | {ms(cmed)} | {ms(cp95)} | {solved}/{n} solved |")
     stats["worst"] = worst
     stats["ids"] = ids
     stats["n"] = len(names)
@@ -444,6 +453,7 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=4, help="rounds per load (each: warm, cold, replan and loop at 5 switch points)")
     ap.add_argument("--family", action="store_true", help="the family, cold, idle")
     ap.add_argument("--family-busy", action="store_true", help="the family also with both cores busy")
+    ap.add_argument("--family-rounds", type=int, default=3, help="times each family member is planned per side (its median counts)")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
     if args.serve:
@@ -483,9 +493,10 @@ def main() -> int:
                            "assembly of A and the cones, resampling):", ""]
                     md += split_table({"base": args.base.resolve(), "branch": branch_tree}, 2 * args.rounds + 1) + [""]
                 if args.family and (not busy or args.family_busy):
-                    fl, st = family_run(sides)
-                    md += [f"Family ({st['n']} members, seed of `bench/scenario_family.py`), cold, load after {load()}:", "",
-                           "| measure | median | p95 | solved |", "|---|---|---|---|"] + fl
+                    fl, st = family_run(sides, args.family_rounds)
+                    md += [f"Family ({st['n']} members, seed of `bench/scenario_family.py`), cold, each member {args.family_rounds} times "
+                           f"per side (its median; then median and p95 over the members), load after {load()}:", "",
+                           "| measure | median wall | p95 wall | median CPU | p95 CPU | solved |", "|---|---|---|---|---|---|"] + fl
                     w = st["worst"]
                     md += ["", f"Largest plan-duration change, branch vs base: {100 * w[0]:+.3f} % ({w[1]}); the same plan id in "
                            f"{st['ids']}/{st['n']}. Target: family p95 <= 500 ms.", ""]
