@@ -130,6 +130,18 @@ class SocpTranscription:
         w = np.broadcast_to(np.asarray(vweights, float)[:, None], (n, 6))
         return K.PointMap(np.stack([xi, vi], axis=2), np.stack([np.full((n, 6), float(xweight)), w], axis=2), self.n)
 
+    def _hull_map(self, cols: np.ndarray, a: np.ndarray, b: np.ndarray) -> K.PointMap:
+        """Point map: channels X[:, c] + a V[:, c] + b V[:, c + 1] for each (c, a, b)."""
+        cols = np.asarray(cols, int)
+        n = len(cols)
+        j = np.arange(6)[None, :]
+        xi = self._x0 + j + 6 * cols[:, None]
+        vi = self._v0 + j + 6 * cols[:, None]
+        vn = self._v0 + j + 6 * np.minimum(cols + 1, self.K - 1)[:, None]  # (weight 0 at the last knot)
+        wa = np.broadcast_to(np.asarray(a, float)[:, None], (n, 6))
+        wb = np.broadcast_to(np.asarray(b, float)[:, None], (n, 6))
+        return K.PointMap(np.stack([xi, vi, vn], axis=2), np.stack([np.ones((n, 6)), wa, wb], axis=2), self.n)
+
     def _vel_map(self, cols: np.ndarray) -> K.PointMap:
         return self._map(cols, np.ones(len(cols)), xweight=0.0)
 
@@ -140,6 +152,25 @@ class SocpTranscription:
         j = np.arange(6)[None, :]
         v0 = self._v0 + j + 6 * cols[:, None]
         return K.PointMap(np.stack([v0 + 6, v0], axis=2), np.stack([np.full((n, 6), float(self.N)), np.full((n, 6), -float(self.N))], axis=2), self.n)
+
+    def _subdivided_hull(self, pieces: int = 4) -> list[tuple[float, float]]:
+        """The first segment from a moving start as ``pieces`` Bernstein pieces: (a, b) of the
+        points ``X[0] + a V[0] + b V[1]`` whose hull contains the segment. Its own control
+        polygon reaches out along the given start velocity by half the segment: where that
+        velocity heads into a bound the plan turns away from (a replan inside a squeeze), that
+        one point left no feasible program (issue 23 §4: the door replanned from 28-30 %)."""
+        N = self.N
+
+        def x(f: float) -> tuple[float, float]:
+            return (f - f * f / 2) / N, f * f / (2 * N)
+
+        out = [(0.0, 0.0)]
+        for j in range(pieces):
+            lo, hi = j / pieces, (j + 1) / pieces
+            a, b = x(lo)
+            half = (hi - lo) / (2 * N)
+            out += [(a + half * (1 - lo), b + half * lo), x(hi)]
+        return out
 
     # ---- points where constraints apply ----------------------------------------------------
     def _points(self) -> None:
@@ -161,17 +192,20 @@ class SocpTranscription:
                     continue
                 pts.append((p, base + k, 1.0 / (2 * N), ""))
         self.points = pts
-        # segment hull triples for the reference-dependent restrictions
-        seg = []  # (segment index, phase, column, v-weight, kind)
+        # segment hull points for the reference-dependent restrictions
+        seg = []  # (segment index, phase, column c, weight of V[c], weight of V[c+1], kind): X[c] + a V[c] + b V[c+1]
         for p in range(P):
             base = p * (N + 1)
             for k in range(N):
                 s = p * N + k
+                if p == 0 and k == 0 and self.moving_start:
+                    seg += [(s, p, base, a, b, "start" if (a, b) == (0.0, 0.0) else "") for a, b in self._subdivided_hull()]
+                    continue
                 for c, w, kind in ((base + k, 0.0, "start" if (p == 0 and k == 0) else ""),
                                    (base + k, 1.0 / (2 * N), "start" if (p == 0 and k == 0 and not self.moving_start)
                                     else ("goal" if (p == last and k == N - 1) else "")),
                                    (base + k + 1, 0.0, "goal" if (p == last and k == N - 1) else "")):
-                    seg.append((s, p, c, w, kind))
+                    seg.append((s, p, c, w, 0.0, kind))
         self.hull = seg
         # knots whose velocity is free (not the start or the final rest)
         self.vel_knots = [(p, p * (N + 1) + k) for p in range(P) for k in range(N + 1)
@@ -227,7 +261,8 @@ class SocpTranscription:
             for p in range(self.P):
                 mine = [h for h in hull if h[1] == p]
                 if mine:
-                    per_phase.append((self._map(np.array([h[2] for h in mine]), np.array([h[3] for h in mine])), np.array([h[0] for h in mine]), p))
+                    per_phase.append((self._hull_map(np.array([h[2] for h in mine]), np.array([h[3] for h in mine]),
+                                                     np.array([h[4] for h in mine])), np.array([h[0] for h in mine]), p))
             self.hull_maps[family] = per_phase
         self.seg_cols = np.array([c for _, c in self.segments])
         self.seg_phase = np.array([p for p, _ in self.segments])

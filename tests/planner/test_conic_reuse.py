@@ -94,3 +94,36 @@ def test_a_replan_from_the_remainder_converges_at_its_first_socp(door_plan: tupl
     assert warm.plan["solver"]["scp_iterations"] == 1, warm.plan["solver"]["message"]
     # no longer than the plan from the planner's own guess (beyond the sample grid's 20 ms)
     assert warm.plan["duration"] <= cold.plan["duration"] + 0.02
+
+
+@pytest.mark.parametrize("share", [0.28, 0.29])
+def test_a_replan_from_inside_the_squeeze_plans(door_plan: tuple[Planner, PlanDocument], share: float) -> None:
+    """At 28-29 % of the door plan the vehicle approaches the smallest strain it may have,
+    moving towards it: the first segment's own control polygon, along the given start
+    velocity, reached past the bound and the replan stalled with slack left; its subdivided
+    hull (four Bernstein pieces) holds where the segment does."""
+    planner, running = door_plan
+    state = plan_state(running, int(share * len(running.samples.t)))
+    request = request_from_table(replan_request(running, state), allow_paths=False)
+    result = planner.plan(request, rate_hz=float(running.samples.rate_hz), warm_start=remainder(running, state))
+    assert result.ok and result.plan is not None, result.message
+    assert result.plan["verification"]["passed"]
+
+
+def test_the_subdivided_first_segment_is_the_segment_piece_by_piece() -> None:
+    """Each piece of ``_subdivided_hull`` is the quadratic segment itself between its two end
+    points, with the middle point as the Bezier control point (so their hull contains it)."""
+    door = load_request(ROOT / "configs/scenarios/door.toml")
+    data = ProblemData.of(door)
+    tr = SocpTranscription(door.vehicle, data.phases, data.structure.region_edges, data.mask, PlannerSettings().socp_settings(),
+                           moving_start=True)
+    N = tr.N
+    rng = np.random.default_rng(3)
+    X0, V0, V1 = rng.normal(size=3)
+    pts = [X0 + a * V0 + b * V1 for a, b in tr._subdivided_hull()]
+    for j in range(4):
+        p0, p1, p2 = pts[2 * j: 2 * j + 3]
+        for t in np.linspace(0, 1, 7):
+            f = (j + t) / 4
+            curve = X0 + (f - f**2 / 2) * V0 / N + f**2 / (2 * N) * V1
+            assert curve == pytest.approx((1 - t) ** 2 * p0 + 2 * t * (1 - t) * p1 + t**2 * p2, abs=1e-12)
