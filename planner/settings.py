@@ -105,7 +105,8 @@ class Discretization:
     """Segments per phase, and the coarse-to-fine refinement: when the segments are longer
     than ``refine_trigger`` x ``refine_ramp_fraction`` x v_max / a_max, the converged plan is
     solved again with segments of ``refine_ramp_fraction`` x v_max / a_max, at most
-    ``max_segments_per_phase`` per phase and ``max_segments`` in all."""
+    ``max_segments_per_phase`` per phase and ``max_segments`` in all; also when the plan has
+    fewer than ``min_segments`` in all, on that many."""
 
     segments_per_phase: int
     refine_ramp_fraction: float
@@ -114,6 +115,10 @@ class Discretization:
     # 1.5 until 2026-12-21: open-room plans with 1.2-1.5 ramp times per segment stayed up to 2.4 %
     # over the 48-segment solve (a family drawn with a seed of its own, kept outside the project)
     refine_trigger: float = 1.2
+    # a plan on fewer segments in all is solved again on this many (a one-phase open-room
+    # reshape: cells on arcs under piecewise-constant acceleration lost 1.2-1.3 % to the
+    # 48-segment solve on 12 segments of 0.6-0.7 ramp times)
+    min_segments: int = 24
 
 
 DISCRETIZATION = {

@@ -363,18 +363,23 @@ def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: Plan
     target (the quality's ``refine_ramp_fraction`` of the time to reach v_max), or twice as many when
     an elbow rate or minimum binds (those bounds follow the shape and the rotation, which
     piecewise-constant acceleration and one reference per segment track only to the segment
-    length; not for the smaller strain, which binds in most squeezes); None otherwise."""
+    length; not for the smaller strain, which binds in most squeezes); else ``min_segments`` in all
+    when the plan has fewer; None otherwise."""
     if not settings.refine:
         return None
     d = settings.discretization
     lim = request.limits
     target = d.refine_ramp_fraction * lim.v_max / lim.a_max
     longest = float(np.max(splines.T)) / splines.segments
-    if longest <= d.refine_trigger * target and not elbow_bound:
+    floor = int(np.ceil(d.min_segments / splines.phases))  # per phase, for the plan's min_segments in all
+    if longest > d.refine_trigger * target or elbow_bound:
+        n = int(np.ceil(float(np.max(splines.T)) / target))
+        if elbow_bound:
+            n = max(n, 2 * splines.segments)
+    elif splines.segments < floor:
+        n = floor
+    else:
         return None
-    n = int(np.ceil(float(np.max(splines.T)) / target))
-    if elbow_bound:
-        n = max(n, 2 * splines.segments)
     n = min(n, d.max_segments_per_phase, d.max_segments // splines.phases)
     return n if n > splines.segments * 1.25 else None
 
