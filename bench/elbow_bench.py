@@ -1,4 +1,5 @@
-"""Elbow-bound plan quality: writes the ``elbow_bench`` section of bench/RESULTS.md.
+"""Elbow-bound plan quality: writes the ``elbow_bench`` section of bench/RESULTS.md
+(``elbow_bench_family`` with ``--family``).
 
 Open-room reshapes with rotation where the elbow rate binds (issue 23, section 1): three
 reproducers (``elbow_rate_max`` 0.5 rad/s) and the family's ``elbow-`` members
@@ -32,6 +33,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ("default", "best", "ipopt")
+
+
+def quantile(xs: list[float], q: float) -> float:
+    """The ``q`` quantile of ``xs`` (nearest rank); nan when empty."""
+    if not xs:
+        return float("nan")
+    ordered = sorted(xs)
+    return ordered[min(len(ordered) - 1, max(0, int(round(q * len(ordered))) - 1))]
 
 
 def reproducers() -> list[tuple[str, dict]]:
@@ -147,11 +156,14 @@ def main() -> int:
         os.unlink(cases_file)
     load1 = os.getloadavg()
     methods = [m for m in METHODS if not (args.no_ipopt and m == "ipopt")]
-    lines = ["## Elbow-bound plan quality (`bench/elbow_bench.py`)", "",
+    base_rev = subprocess.run(["git", "-C", str(args.baseline), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    title = ("## The whole plan-quality family, baseline vs this checkout (`bench/elbow_bench.py --family`)" if args.family
+             else "## Elbow-bound plan quality (`bench/elbow_bench.py`)")
+    lines = [title, "",
              f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores shared with other jobs (load average "
              f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end: times are only comparable within this run); "
-             f"{time.strftime('%Y-%m-%d')}; {args.runs} runs for the default method (median wall of `Planner.plan`). "
-             f"Baseline = `{Path(args.baseline).name}` (main before the elbow rate was linearized), new = this checkout, "
+             f"{time.strftime('%Y-%m-%d')}; {args.runs} run(s) for the default method (median wall of `Planner.plan`). "
+             f"Baseline = `{Path(args.baseline).name}` at `{base_rev}`{'' if args.family else ' (main before the elbow rate was linearized)'}, new = this checkout, "
              "both run here one after the other. Durations in s (vs best known); rate = largest elbow rate over the limit the "
              "plan was made to (0.95 of `elbow_rate_max`).", "",
              "| scenario | lower bound | best known | baseline default | rate | time | new default | rate | time | baseline best | new best |"
@@ -184,7 +196,14 @@ def main() -> int:
               f"{sum(x <= 0.01 for x in rel_b)}/{len(rel_b)} | {med(t_b):.2f} s |",
               f"| new | {len(rel_n)}/{len(cases)} | {100 * med(rel_n):+.2f} % | {100 * max(rel_n, default=float('nan')):+.2f} % | "
               f"{within}/{len(rel_n)} | {med(t_n):.2f} s |",
-              "", f"Median time new / baseline: {med(t_n) / med(t_b):.2f}x. Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.", "",
+              "", f"Median time new / baseline: {med(t_n) / med(t_b):.2f}x; p95 {quantile(t_b, 0.95):.2f} s baseline, "
+              f"{quantile(t_n, 0.95):.2f} s new. Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.", ""]
+    if args.family:  # the member table folded: the summary above is what the section is read for
+        at = lines.index("| default method | solved (verified) | median vs best known | worst vs best known | within 1 % | median time |") - 1
+        members = lines[4:at]
+        lines = lines[:4] + lines[at:] + ["<details><summary>every member</summary>", ""] + members + ["", "</details>", ""]
+    else:
+        lines += [
               "The baseline restricts the elbow rate by the spectral norm of dQ/ds, which counts the rotation too: its plans "
               "report `elbow_rate` active with the largest elbow rate at 50-70 % of the limit. The new planner linearizes the "
               "elbow rate about each feasible iterate (exact there), so a converged elbow-bound plan reaches 98-100 % of it; "
@@ -197,7 +216,7 @@ def main() -> int:
         sys.path.insert(0, str(ROOT / "bench"))
         from results_md import update_section
 
-        update_section("elbow_bench", md)
+        update_section("elbow_bench_family" if args.family else "elbow_bench", md)
     return 0
 
 
