@@ -311,7 +311,8 @@ def _minimum_time_from(request: PlanRequest, tr: SocpTranscription, data: Proble
     for k, (_label, start, exact) in enumerate(starts):
         if outcome is not None and (outcome.solution is not None or time.perf_counter() >= deadline):
             break
-        again = minimum_time(tr, data, tr.reference(start(), exact_rates=exact), settings.scp, deadline, report, polish=False)
+        again = minimum_time(tr, data, tr.reference(start(), exact_rates=exact), settings.scp, deadline, report, polish=False,
+                             refined_later=lambda splines: refined_segments(splines, request, settings) is not None)
         if outcome is not None:
             notes.append(f"{starts[k - 1][0]}: {outcome.message}")
             again = replace(again, trace=outcome.trace.merged(again.trace))
