@@ -27,7 +27,7 @@ from planner.documents.result import PlanResult
 from planner.errors import BadInput, Infeasible
 from planner.formats.bounds import check_samples
 from planner.model.kinematics import channels_of, q_matrix
-from planner.model.trajectory import on_plan_grid
+from planner.model.trajectory import grid_duration, on_plan_grid
 from planner.ocp import ProblemData
 from planner.request.feasibility import check_request
 from planner.request.parse import Objective, PlanRequest
@@ -182,6 +182,8 @@ def plan_optimal(
         return _nlp_result(request, document_request, rate_hz, settings, nlp_cache, warm_traj, deadline, t_start, lb, info, attempts)
 
     tr, socp, outcome = _convex_outcome(request, data, settings, warm_traj, deadline, progress, lb, info)
+    if data.start_moving and outcome.solution is not None and data.objective is Objective.TIME:
+        outcome = _on_the_grid(tr, data, outcome, rate_hz, request, settings, deadline)
     trace = outcome.trace
     best = _convex_document(document_request, tr, socp, outcome, rate_hz, lb, t_start, attempts)
 
@@ -287,6 +289,30 @@ def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSe
             outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
             outcome = replace(outcome, trace=timing.merged(outcome.trace))
     return tr, socp, outcome
+
+
+def _on_the_grid(tr: SocpTranscription, data: ProblemData, outcome: Any, rate_hz: float, request: PlanRequest,
+                 settings: PlannerSettings, deadline: float) -> Any:
+    """A plan from a moving start solved again at the duration of the sample grid (the next
+    whole number of periods) when stretching it to that duration would change its start
+    velocity by more than a quarter of what the verifier allows (a_max dt / 2): a short replan
+    near the end of a plan (the door's from 96 % of it: 0.8686 s stretched to 0.88 s failed
+    ``rest_at_ends`` by 0.04 mm/s). Durations fixed, least effort (``minimum_effort``), a hair
+    under the grid's duration so that the solver's last digits do not round it up a period;
+    the plan as it was when that gives none (a plan that only brakes has no longer one)."""
+    sol = outcome.solution
+    total = sol.splines.duration
+    target = grid_duration(total, rate_hz)
+    lim = request.limits
+    if lim.v_max * (target / total - 1) <= lim.a_max / rate_hz / 8 or time.perf_counter() >= deadline:
+        return outcome
+    scaled = sol.splines.scaled(target * (1 - 1e-9) / total)
+    ref = tr.reference(scaled, previous=replace(outcome.reference, splines=scaled), goal_angles=outcome.reference.goal_angles)
+    fitted = minimum_effort(tr, data, ref, settings.scp, deadline)
+    if fitted.solution is None:
+        return replace(outcome, message=f"{outcome.message}; not solved again at the grid's {target:.2f} s ({fitted.message})")
+    return replace(fitted, trace=outcome.trace.merged(fitted.trace),
+                   message=f"{outcome.message}; solved again at the grid's {target:.2f} s: {fitted.message}")
 
 
 def _minimum_time_from(request: PlanRequest, tr: SocpTranscription, data: ProblemData, settings: PlannerSettings,

@@ -127,3 +127,17 @@ def test_the_subdivided_first_segment_is_the_segment_piece_by_piece() -> None:
             f = (j + t) / 4
             curve = X0 + (f - f**2 / 2) * V0 / N + f**2 / (2 * N) * V1
             assert curve == pytest.approx((1 - t) ** 2 * p0 + 2 * t * (1 - t) * p1 + t**2 * p2, abs=1e-12)
+
+
+def test_a_short_replan_near_the_end_keeps_its_start_velocity(door_plan: tuple[Planner, PlanDocument]) -> None:
+    """From 96 % of the door plan the rest takes 0.87 s: stretched to the next whole sample
+    period (0.88 s) its start velocity fell 1.3 % and the verifier's ``rest_at_ends`` failed
+    at the start; it is solved again at the grid's duration instead."""
+    planner, running = door_plan
+    state = plan_state(running, int(0.96 * len(running.samples.t)))
+    request = request_from_table(replan_request(running, state), allow_paths=False)
+    result = planner.plan(request, rate_hz=float(running.samples.rate_hz), warm_start=remainder(running, state))
+    assert result.ok and result.plan is not None, result.message
+    assert "solved again at the grid's 0.88 s" in result.plan["solver"]["message"]
+    checks = {c["name"]: c for c in result.plan["verification"]["checks"]}
+    assert checks["rest_at_ends"]["passed"] and result.plan["verification"]["passed"]
