@@ -166,8 +166,8 @@ class ZenohTap:
                 wanted = self.scene.wanted if self.scene is not None else None
                 if wanted is not None and self.fetch_plans and wanted not in self._fetching:
                     th = threading.Thread(target=self._fetch, args=(wanted,), name="tap-fetch", daemon=True)
-                    self._fetching[wanted] = th
                     th.start()
+                    self._fetching[wanted] = th
         except BaseException as exc:  # surfaced by close(), and told at once to on_error
             self.error = exc
             self.failed.set()
@@ -179,14 +179,14 @@ class ZenohTap:
         for s in self._subs:
             s.undeclare()
         self._subs = []
+        started = self._thread is not None
+        if self._thread is not None:  # first the worker, the only one that starts fetches
+            self._queue.put(_STOP)
+            self._thread.join()
+            self._thread = None
         for th in self._fetching.values():
             th.join(timeout=7.0)  # a fetch takes 6 s at most: never leave a get running on a closing session
-        if self._thread is None:
-            return
-        self._queue.put(_STOP)
-        self._thread.join()
-        self._thread = None
-        if self.error is not None:
+        if started and self.error is not None:
             raise self.error
 
 

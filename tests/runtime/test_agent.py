@@ -287,11 +287,16 @@ def test_agent_tracks_drops_stale_preempts_and_aborts(sessions):
             assert st_.mode is Mode.ARMED and st_.seq == -1
             # fresh setpoints at 50 Hz: tracking towards p with feed-forward
             pub = b.declare_publisher(keys.cell_setpoint_key(1))
+            t_exec = {}
             for k in range(1, 15):
-                pub.put(sp("A", k, time.time(), p=(0.1, 0.0), v=(0.05, 0.0)).to_bytes())
+                t_exec[k] = time.time()
+                pub.put(sp("A", k, t_exec[k], p=(0.1, 0.0), v=(0.05, 0.0)).to_bytes())
                 time.sleep(PERIOD)  # the stream's own pacing, not synchronisation
             tracked = states.wait_for(lambda s: s.mode is Mode.TRACKING and s.plan_id == "A")
-            assert tracked.v[0] > 0.0 and tracked.error == pytest.approx(0.1, abs=1e-3)
+            # the setpoint advanced by its feed-forward velocity over its age at the state's tick
+            # (the pose is at the origin): 0.1 m plus 0.05 m/s times that age, however late the tick
+            age = max(0.0, tracked.t - t_exec[tracked.seq])
+            assert tracked.v[0] > 0.0 and tracked.error == pytest.approx(0.1 + 0.05 * age, abs=1e-4)
             # preemption: arm B; A's setpoints are ignored from then on
             b.put(keys.CONTROL_ARM, Arm("B", time.time()).to_bytes())
             states.wait_for(lambda s: s.plan_id == "B" and s.mode is Mode.ARMED)
