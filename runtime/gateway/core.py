@@ -323,7 +323,10 @@ class Gateway:
         if not due:
             return
         del self._pending[:len(due)]
-        fresh = [sp for sp in due if wall - sp.t_exec <= self.config.period_s]
+        # late ones are dropped (newer ones follow), except the plan's last: none follows it, and
+        # its angles are those the plan ends at rest on (dropped, the elbows would miss the end
+        # and the gateway report stale setpoints instead of done)
+        fresh = [sp for sp in due if wall - sp.t_exec <= self.config.period_s or sp.last]
         self._n["dropped_late"] += len(due) - (1 if fresh else 0)
         if not fresh:
             return

@@ -125,6 +125,21 @@ def test_setpoint_more_than_one_period_late_is_dropped_not_applied() -> None:
     assert rig.node.sent == [(1.1, 2.1)]
 
 
+def test_the_plans_last_setpoint_is_applied_late_and_ends_in_done() -> None:
+    """A loaded machine delays the tick past the last setpoint's period: no setpoint follows
+    it, so it is applied late (the plan's final angles), and the run ends done, not hold."""
+    rig = Rig()
+    rig.arm()
+    rig.setpoint(0, 0.0, A)
+    rig.step()
+    rig.setpoint(1, -0.07, {"4-1": 1.4, "4-2": 2.4})  # late and not the last: dropped
+    rig.setpoint(2, -0.05, {"4-1": 1.3, "4-2": 2.3}, last=True)  # 2.5 periods late
+    rig.step()
+    assert rig.node.sent == [(1.0, 2.0), (1.3, 2.3)] and rig.gw.counters().dropped_late == 1
+    rig.step(0.35)
+    assert rig.gw.state is GatewayState.DONE and "completed" in rig.gw.message
+
+
 def test_lateness_bound_is_the_configured_period() -> None:
     rig = Rig()
     rig.gw.config = GatewayConfig(period_s=0.1)  # a 10 Hz stream

@@ -269,6 +269,12 @@ class FoxgloveClient:
             self.tf.set()  # wake a waiter on failure too (it then checks the error)
 
 
+def _difference(key, recorded, seen):
+    """Where the recording of ``key`` departs from what this process saw (for the failure message)."""
+    first = next((i for i, (a, b) in enumerate(zip(recorded, seen)) if a != b), min(len(recorded), len(seen)))
+    return f"{key}: {len(recorded)} recorded, {len(seen)} seen, first difference at {first}"
+
+
 def _spawn(argv):
     return subprocess.Popen([sys.executable, "-m", "atugv_cli", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
@@ -340,7 +346,7 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
             recorded.setdefault(ch.topic, []).append(m.data)
     with seen.lock:
         for key in [keys.CONTROL_ARM, *(keys.cell_setpoint_key(c) for c in (1, 2, 3))]:
-            assert recorded[key] == seen.samples[key], key
+            assert recorded[key] == seen.samples[key], _difference(key, recorded[key], seen.samples[key])
         n_sp = len(seen.samples[keys.cell_setpoint_key(1)])
     assert n_sp == result.published  # every tick the streamer published (under load some are skipped, never sent late)
     assert recorded["atugv/test/probe"] == [b'{"probe": 1}']
