@@ -11,7 +11,8 @@ tests, demo) and ``atugv stream`` (``runtime.streaming.cli``).
    start_in``, the common start of every agent.
 4. One tick loop: each tick publishes every powered cell's ``CellSetpoint`` and the elbows'
    ``ElbowSetpoints`` at the plan time of its clock, ``lead`` seconds before ``t_exec``, paced on
-   the monotonic clock; a tick whose ``t_exec`` has passed is skipped (never sent late). The
+   the monotonic clock; a tick whose ``t_exec`` has passed is skipped (never sent late), but
+   for the last (the plan's final rest, which no later tick brings). The
    clock is the plan's own (tick k = sample k), or slowed while a cell lags (``--time-scaling``,
    ``runtime.streaming.time_scaling``), or braking to rest (``runtime.streaming.braking``).
 5. It stops for ``stop(reason)`` (ABORTED), another streamer's ``Arm`` (PREEMPTED, no abort), an
@@ -260,7 +261,9 @@ class Streamer:
                     self._finish(self._replans.in_flight, "late", time.monotonic(), "the vehicle had to start braking")
             p, v, a, k = sample_at(sched.t, sched.p, sched.v, sched.a, clock.tau)
             last = clock.at_end()
-            if time.monotonic() > run.mono_start + tick_t:  # its t_exec has passed: never send late
+            # its t_exec has passed: never sent late, but for the last tick (the rest the plan ends
+            # at: no later tick brings it, and without it the agents and the gateway time out)
+            if time.monotonic() > run.mono_start + tick_t and not last:
                 run.skipped += 1
                 run.late_since = tick_t if run.late_since is None else run.late_since
                 if tick_t - run.late_since >= self.settings.max_late_s:

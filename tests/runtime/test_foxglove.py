@@ -269,9 +269,20 @@ class FoxgloveClient:
             self.tf.set()  # wake a waiter on failure too (it then checks the error)
 
 
+def wait_written(folder, name, data, timeout):
+    """Until the recorder's partial file ``.<name>.*.tmp`` in ``folder`` holds ``data`` (its
+    messages are written unchunked and flushed to the OS every 0.2 s)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(data in p.read_bytes() for p in folder.glob(f".{name}.*.tmp")):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the recorder never wrote {data!r} within {timeout} s")
+
+
 def _difference(key, recorded, seen):
     """Where the recording of ``key`` departs from what this process saw (for the failure message)."""
-    first = next((i for i, (a, b) in enumerate(zip(recorded, seen)) if a != b), min(len(recorded), len(seen)))
+    first = next((i for i, (a, b) in enumerate(zip(recorded, seen, strict=False)) if a != b), min(len(recorded), len(seen)))
     return f"{key}: {len(recorded)} recorded, {len(seen)} seen, first difference at {first}"
 
 
@@ -321,6 +332,13 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
             seen.wait_for_poses(30)  # every agent has its robot's ROS 2 pose: the pre-flight can pass
             result = Streamer(b, plan, StreamSettings(start_in=0.5, lead=0.1, alive_timeout=30.0)).run()
             assert result.outcome is StreamOutcome.COMPLETED, result
+            # the recorder has heard the whole stream once it has written a probe put after it with
+            # the setpoints' priority (one session, one link: in order): only then is it stopped
+            import zenoh
+
+            b.put("atugv/test/probe", b'{"probe": 2}', priority=zenoh.Priority.INTERACTIVE_HIGH, express=True,
+                  congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_written(tmp_path, out.name, b'{"probe": 2}', 30.0)
             assert client.done.wait(40)
             final = seen.poses_after(time.time(), 5.0)
         finally:
@@ -349,7 +367,7 @@ def test_record_and_live_view_of_a_ros2_run(plan, tmp_path):
             assert recorded[key] == seen.samples[key], _difference(key, recorded[key], seen.samples[key])
         n_sp = len(seen.samples[keys.cell_setpoint_key(1)])
     assert n_sp == result.published  # every tick the streamer published (under load some are skipped, never sent late)
-    assert recorded["atugv/test/probe"] == [b'{"probe": 1}']
+    assert recorded["atugv/test/probe"] == [b'{"probe": 1}', b'{"probe": 2}']
     twist = [m for topic, _, m in msgs if topic == "/robot1/cmd_vel"]
     assert twist and max(abs(t.linear.x) + abs(t.linear.y) for t in twist) > 0.05  # the CDR decodes: it drove robot 1
     # the scene: the vehicle at the measured poses, the ghost at the plan, the events

@@ -351,6 +351,25 @@ def test_a_streamer_that_falls_behind_aborts_instead_of_reporting_completion(net
 
 
 @pytest.mark.timeout(30)
+def test_the_last_tick_is_sent_even_when_late(net, agents, short_plan):
+    """Every tick late (no lead) on a plan shorter than ``max_late_s``: each is skipped but the
+    last, the rest the plan ends at, which no later tick would bring (the agents would end in
+    deadman, the gateway in hold)."""
+    a, _, _ = net
+    fa = agents()
+    n = len(short_plan["samples"]["t"])
+    fa.expect_last(n - 1)
+    streamer = Streamer(a, short_plan, StreamSettings(preflight=None, start_in=0.3, lead=0.0, max_late_s=60.0))
+    result = streamer.run()
+    assert result.outcome is StreamOutcome.COMPLETED
+    assert (result.published, result.skipped) == (1, n - 1)
+    assert fa.done.wait(10), "the last setpoints were not received"
+    for got in fa.setpoints.values():
+        assert [(m.seq, m.last) for _, m in got] == [(n - 1, True)]
+    assert [(m.seq, m.last) for _, m in fa.elbows] == [(n - 1, True)]
+
+
+@pytest.mark.timeout(30)
 def test_stop_publishes_abort(net, agents, long_plan):
     a, _, _ = net
     fa = agents()
