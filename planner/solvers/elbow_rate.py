@@ -72,7 +72,8 @@ def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDir
     dalpha = (chan_b[:, 0] + chan_b[:, 3]) + 1j * (chan_b[:, 2] - chan_b[:, 1])
     omega = np.imag(dalpha * np.conj(alpha)) / np.maximum(np.abs(alpha) ** 2, 1e-12)  # rad per unit s
     M = K.rotation_removed(vel, pos, omega)
-    if (_spectral((M.matrix() @ z_ref).reshape(-1, 6)) / allowance).max() < near:
+    removed = _spectral((M.matrix() @ z_ref).reshape(-1, 6))  # per rate point, per unit s
+    if (removed / allowance).max() < near:
         return K.spectral_rate("elbow_rate", M, rate_cols, duration_cols, limit * margin_all), len(rate_cols), 0
     u = np.array([d.u for d in dirs])
     qa, qb = _stretch(chan_a, u), _stretch(chan_b, u)
@@ -81,7 +82,7 @@ def linearized_blocks(pos: K.PointMap, vel: K.PointMap, dirs: Sequence[K.RateDir
     pick = np.sort(np.argsort(-share, kind="stable")[:n_exact])
     rest = np.setdiff1d(np.arange(len(dirs)), pick)
     rest_limit = limit * float(np.asarray(dir_margin)[rest].min()) if len(rest) else 0.0
-    if len(rest) and n_wide > n_exact and (_spectral((M.matrix() @ z_ref).reshape(-1, 6)) / (rest_limit * T_ref[phase])).max() >= all_near:
+    if len(rest) and n_wide > n_exact and (removed / (rest_limit * T_ref[phase])).max() >= all_near:
         pick = np.sort(np.argsort(-share, kind="stable")[:n_wide])
         rest = np.setdiff1d(np.arange(len(dirs)), pick)
         rest_limit = limit * float(np.asarray(dir_margin)[rest].min()) if len(rest) else 0.0

@@ -123,24 +123,20 @@ class SocpTranscription:
     def _map(self, cols: np.ndarray, vweights: np.ndarray, xweight: float = 1.0) -> K.PointMap:
         """Point map: channels X[:, c] * xweight + V[:, c] * w for each (c, w)."""
         cols = np.asarray(cols, int)
-        n = len(cols)
-        j = np.arange(6)[None, :]
-        xi = self._x0 + j + 6 * cols[:, None]
-        vi = self._v0 + j + 6 * cols[:, None]
-        w = np.broadcast_to(np.asarray(vweights, float)[:, None], (n, 6))
-        return K.PointMap(np.stack([xi, vi], axis=2), np.stack([np.full((n, 6), float(xweight)), w], axis=2), self.n)
+        return self._combination(cols, xweight, [(cols, vweights)])
 
     def _hull_map(self, cols: np.ndarray, a: np.ndarray, b: np.ndarray) -> K.PointMap:
         """Point map: channels X[:, c] + a V[:, c] + b V[:, c + 1] for each (c, a, b)."""
         cols = np.asarray(cols, int)
+        return self._combination(cols, 1.0, [(cols, a), (np.minimum(cols + 1, self.K - 1), b)])  # (weight 0 at the last knot)
+
+    def _combination(self, cols: np.ndarray, xweight: float, vterms: list[tuple[np.ndarray, np.ndarray]]) -> K.PointMap:
+        """Point map: X[:, c] * xweight plus V[:, c_k] * w_k for each term (c_k, w_k) of ``vterms``."""
         n = len(cols)
         j = np.arange(6)[None, :]
-        xi = self._x0 + j + 6 * cols[:, None]
-        vi = self._v0 + j + 6 * cols[:, None]
-        vn = self._v0 + j + 6 * np.minimum(cols + 1, self.K - 1)[:, None]  # (weight 0 at the last knot)
-        wa = np.broadcast_to(np.asarray(a, float)[:, None], (n, 6))
-        wb = np.broadcast_to(np.asarray(b, float)[:, None], (n, 6))
-        return K.PointMap(np.stack([xi, vi, vn], axis=2), np.stack([np.ones((n, 6)), wa, wb], axis=2), self.n)
+        index = [self._x0 + j + 6 * cols[:, None]] + [self._v0 + j + 6 * np.asarray(c, int)[:, None] for c, _ in vterms]
+        weight = [np.full((n, 6), float(xweight))] + [np.broadcast_to(np.asarray(w, float)[:, None], (n, 6)) for _, w in vterms]
+        return K.PointMap(np.stack(index, axis=2), np.stack(weight, axis=2), self.n)
 
     def _vel_map(self, cols: np.ndarray) -> K.PointMap:
         return self._map(cols, np.ones(len(cols)), xweight=0.0)
