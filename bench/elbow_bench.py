@@ -31,16 +31,10 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from results_md import quantile  # the bench folder: this script's own
+
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ("default", "best", "ipopt")
-
-
-def quantile(xs: list[float], q: float) -> float:
-    """The ``q`` quantile of ``xs`` (nearest rank); nan when empty."""
-    if not xs:
-        return float("nan")
-    ordered = sorted(xs)
-    return ordered[min(len(ordered) - 1, max(0, int(round(q * len(ordered))) - 1))]
 
 
 def reproducers() -> list[tuple[str, dict]]:

@@ -31,6 +31,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from results_md import quantile  # the bench folder: this script's own
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
@@ -121,11 +123,6 @@ def table_rows(results: list[dict]) -> list[str]:
             f"{fmt_d(r['ipopt-tuned'])} | {fmt_d(r['ipopt-before'])} |"
         )
     return lines
-
-
-def quantile(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
 
 
 def summary(results: list[dict], infeasible_expected: set[str]) -> list[str]:

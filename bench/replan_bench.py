@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from results_md import quantile  # the bench folder: this script's own
+
 HERE = Path(__file__).resolve().parent
 SWITCHES = (0.2, 0.35, 0.5, 0.65, 0.8)  # switch samples, as a share of the door plan's samples
 
@@ -303,11 +305,6 @@ def stop(procs: list[subprocess.Popen]) -> None:
         p.kill()
     for p in procs:
         p.wait()
-
-
-def quantile(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
 
 
 def ms(x: float) -> str:

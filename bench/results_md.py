@@ -19,6 +19,14 @@ _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 _DEFAULT = Path(__file__).resolve().parent / "RESULTS.md"
 
 
+def quantile(xs: list[float], q: float) -> float:
+    """The ``q`` quantile of ``xs`` (the sample at rank round(q (n - 1)) in sorted order); nan when empty."""
+    if not xs:
+        return float("nan")
+    ordered = sorted(xs)
+    return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+
+
 def _markers(name: str) -> tuple[str, str]:
     return f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
 
