@@ -76,6 +76,7 @@ class Rig:
         self.ready = Readiness(self.hub)
         self.stack.callback(self.ready.close)
         self.cond = threading.Condition()
+        self.stream_box: dict = {}  # the last stream's result or error (the loop fixture)
         self.cmds: list[tuple[float, int, float, float]] = []  # (mono, cell, vx, vy)
         self.states: list[tuple[float, AgentState]] = []
         self.gateway_state: str | None = None
@@ -170,8 +171,9 @@ class Rig:
         try:
             self.wait(all_tracking, timeout, f"agents {cells} tracking {plan_id}")
         except AssertionError:
+            streamer = self.stream_box.get("result", self.stream_box.get("error", "still running"))
             raise AssertionError(f"agents not tracking {plan_id}: {[self.latest_state(c) for c in cells]}; "
-                                 f"gateway {self.gateway_state}; {len(self.cmds)} commands heard") from None
+                                 f"gateway {self.gateway_state}; {len(self.cmds)} commands heard; streamer: {streamer}") from None
         return time.monotonic()
 
     def assert_stopped_after(self, t0: float, cells, bound: float = DEADMAN_S) -> None:
@@ -298,6 +300,7 @@ def loop(rig, plan):
             streamer = Streamer(session, doc or plan, StreamSettings(start_in=0.5, alive_timeout=3.0, verify=verify,
                                                                      lead=0.1))
             box: dict = {}
+            rig.stream_box = box  # for wait_tracking's failure message
 
             def run():
                 try:
