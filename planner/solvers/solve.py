@@ -269,6 +269,8 @@ def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSe
     report = (lambda it, T, viol: progress("scp", it, T, viol)) if progress else None  # noqa: E731
     t_coarse = time.perf_counter()
     outcome = _minimum_time_from(request, tr, data, settings, guess, deadline, report)
+    if outcome.solution is None and outcome.status is ScpStatus.INFEASIBLE and data.start_moving:
+        tr, outcome = _finer_from_moving_start(request, data, tr, settings, warm_traj, outcome, deadline, report)
     if outcome.solution is not None:  # the free iterations' plan: polished on the grid it is kept on
         per_socp = (time.perf_counter() - t_coarse) / max(outcome.trace.socps, 1)
         tr, outcome = _refined(request, data, tr, outcome, settings, deadline, report, reserve=3 * per_socp)
@@ -289,6 +291,29 @@ def _convex_outcome(request: PlanRequest, data: ProblemData, settings: PlannerSe
             outcome = minimum_effort(tr, data, ref, settings.scp, deadline)
             outcome = replace(outcome, trace=timing.merged(outcome.trace))
     return tr, socp, outcome
+
+
+def _finer_from_moving_start(request: PlanRequest, data: ProblemData, tr: SocpTranscription, settings: PlannerSettings,
+                             warm_traj: SampledChannels | None, outcome: Any, deadline: float, report: Any) -> tuple[SocpTranscription, Any]:
+    """A moving start the coarse grid found no plan from, once more on segments half as long:
+    one constant acceleration over a long first segment may not turn a start that heads into a
+    bound in time (the door's replan from 30 % of its plan, 1.6e-4 from the smallest strain,
+    stalled with slack left on 12 segments per phase and plans on 24). The coarse outcome
+    stays when there is no finer grid or no time."""
+    d = settings.discretization
+    n = min(2 * tr.N, d.max_segments_per_phase, d.max_segments // tr.P)
+    if n <= tr.N or time.perf_counter() >= deadline:
+        return tr, outcome
+    fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n),
+                             moving_start=True)
+    start = None
+    if warm_traj is not None:
+        bounds = warm_traj.phase_bounds()
+        start = resample_phases(warm_traj, np.diff(bounds), n, bounds[:-1])
+    again = _minimum_time_from(request, fine, data, settings, start, deadline, report)
+    again = replace(again, trace=outcome.trace.merged(again.trace),
+                    message=f"{again.message} (on {n} segments per phase, after {outcome.message} on {tr.N})")
+    return (fine, again) if again.solution is not None else (tr, again)
 
 
 def _on_the_grid(tr: SocpTranscription, data: ProblemData, outcome: Any, rate_hz: float, request: PlanRequest,

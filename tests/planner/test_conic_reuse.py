@@ -110,6 +110,20 @@ def test_a_replan_from_inside_the_squeeze_plans(door_plan: tuple[Planner, PlanDo
     assert result.plan["verification"]["passed"]
 
 
+def test_a_replan_heading_into_the_smallest_strain_plans_on_shorter_segments(door_plan: tuple[Planner, PlanDocument]) -> None:
+    """At 30 % the start is 1.6e-4 from the smallest strain and heading into it: one constant
+    acceleration over the 0.77 s first segment cannot turn it in time, and the 12 segments per
+    phase stall with slack left; the same request on 24 segments per phase plans."""
+    planner, running = door_plan
+    state = plan_state(running, int(0.30 * len(running.samples.t)))
+    request = request_from_table(replan_request(running, state), allow_paths=False)
+    result = planner.plan(request, rate_hz=float(running.samples.rate_hz), warm_start=remainder(running, state))
+    assert result.ok and result.plan is not None, result.message
+    solver = result.plan["solver"]
+    assert solver["segments_per_phase"] >= 24 and "on 24 segments per phase, after stalled with slack left" in solver["message"]
+    assert result.plan["verification"]["passed"]
+
+
 def test_the_subdivided_first_segment_is_the_segment_piece_by_piece() -> None:
     """Each piece of ``_subdivided_hull`` is the quadratic segment itself between its two end
     points, with the middle point as the Bezier control point (so their hull contains it)."""
