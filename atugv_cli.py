@@ -39,9 +39,10 @@ class Parser(argparse.ArgumentParser):
 
 
 # Commands whose parser is built alone when they are the one asked for: the stop must not wait
-# for every other command's settings to import (``atugv abort`` starts in ~0.3 s, not ~1.2 s).
-# The same ``register`` adds them to the whole parser, so their help is the same either way.
-_SOLO_COMMANDS = {"abort": "runtime.abort_cli"}
+# for every other command's settings to import (``atugv abort`` starts in ~0.3 s, not ~1.2 s),
+# nor a plan for the runtime's and the exporters'. The same function adds them to the whole
+# parser, so their help is the same either way. (module, its function that registers the command)
+_SOLO_COMMANDS = {"abort": ("runtime.abort_cli", "register"), "plan": ("planner.cli.commands", "register_plan")}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -49,7 +50,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = Parser(prog="atugv", description="ATUGV planning and runtime")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     if command in _SOLO_COMMANDS:
-        importlib.import_module(_SOLO_COMMANDS[command]).register(sub)
+        module, function = _SOLO_COMMANDS[command]
+        getattr(importlib.import_module(module), function)(sub)
         return parser
     for name in _COMMAND_MODULES:
         try:

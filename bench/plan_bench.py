@@ -23,6 +23,7 @@ Usage: python bench/plan_bench.py [--runs N] [--no-write] [--quick] [--only SUBS
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import subprocess
@@ -160,14 +161,26 @@ def scaled_door(v) -> dict:
     }
 
 
-def fresh_process(runs: int) -> tuple[float, str]:
-    walls, last = [], ""
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        out = subprocess.run([str(Path(sys.executable).parent / "atugv"), "plan", str(ROOT / "configs/scenarios/door.toml")],
-                             capture_output=True, text=True, cwd=ROOT)
-        walls.append(time.perf_counter() - t0)
-        last = out.stdout.splitlines()[0] if out.stdout else out.stderr[:200]
+def fresh_process(runs: int, cached: bool) -> tuple[float, str]:
+    """Median wall time (s) of ``atugv plan door`` in a fresh process, and its first line. With
+    ``cached`` the modules' bytecode is written to and read from a folder of its own (filled by
+    a first run that is not counted), as on an installation where Python may write it; else in
+    this environment as it is (which may forbid it: ``PYTHONDONTWRITEBYTECODE``)."""
+    import tempfile
+
+    env = dict(os.environ)
+    with tempfile.TemporaryDirectory(prefix="atugv-pyc-") as pyc:
+        if cached:
+            env.pop("PYTHONDONTWRITEBYTECODE", None)
+            env["PYTHONPYCACHEPREFIX"] = pyc
+        walls, last = [], ""
+        for k in range(runs + int(cached)):
+            t0 = time.perf_counter()
+            out = subprocess.run([str(Path(sys.executable).parent / "atugv"), "plan", str(ROOT / "configs/scenarios/door.toml")],
+                                 capture_output=True, text=True, cwd=ROOT, env=env)
+            if k >= int(cached):
+                walls.append(time.perf_counter() - t0)
+            last = out.stdout.splitlines()[0] if out.stdout else out.stderr[:200]
     return statistics.median(walls), last
 
 
@@ -212,7 +225,10 @@ def main() -> int:
                                  len(first["doc"]["samples"]["t"]) if first["doc"] else 0,
                                  statistics.median(r["solve_wall"] or r["wall"] for r in same), same[0]["duration"])
         print("cells", len(v.cells), first["status"], first["duration"], scaling[len(v.cells)][1:], flush=True)
-    fresh, fresh_line = fresh_process(args.runs)
+    fresh, fresh_line = fresh_process(args.runs, cached=True)
+    fresh_here, _ = fresh_process(args.runs, cached=False)
+    compiled = "forbids writing bytecode (PYTHONDONTWRITEBYTECODE): every module compiled from source" if os.environ.get(
+        "PYTHONDONTWRITEBYTECODE") else "writes bytecode as usual"
 
     lines = ["## Planner (`bench/plan_bench.py`)", ""]
     lines.append(f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores, BLAS/OpenMP pinned to one thread; "
@@ -251,7 +267,8 @@ def main() -> int:
                      f"{(f'{t / t7:.2f}x') if t7 else '–'} | {fmt_t(total)} | {fmt_t(tf)} | {(f'{tf / f7:.2f}x') if f7 else '–'} | "
                      f"{df if df is not None else '–'} |")
     lines += ["", f"`atugv plan configs/scenarios/door.toml` in a fresh process (interpreter start, imports, plan, verification, summary): "
-              f"median {fresh:.2f} s wall (`{fresh_line.strip()}`).", ""]
+              f"median {fresh:.2f} s wall with the modules' bytecode cached (`{fresh_line.strip()}`); {fresh_here:.2f} s in this "
+              f"environment as it is, which {compiled}.", ""]
     door = next(r for r in shipped if r["name"] == "door")
     lines.append("Targets (issue 9): "
                  f"door warm {fmt_t(door['default'].get('warm'))} (target <= 100 ms), cold {fmt_t(door['default'].get('cold'))} (<= 300 ms); "

@@ -223,6 +223,9 @@ def test_a_reference_to_a_missing_section_is_caught():
     assert not _resolves("docs/nothing.md", None)
 
 
+SOLO_ARGV = {"plan": ["plan", "door"]}  # the least each solo command parses (plan needs a request)
+
+
 @pytest.mark.parametrize("name", sorted(atugv_cli._SOLO_COMMANDS))
 def test_a_command_built_alone_has_the_same_parser_as_in_the_whole(name):
     """``atugv abort`` builds only its own parser (to start fast); its help and defaults are the
@@ -231,7 +234,10 @@ def test_a_command_built_alone_has_the_same_parser_as_in_the_whole(name):
     sub = next(a for a in alone._actions if isinstance(a, argparse._SubParsersAction))
     assert list(sub.choices) == [name]
     assert sub.choices[name].format_help() == COMMANDS[name].format_help()
-    assert vars(alone.parse_args([name])).keys() == vars(atugv_cli.build_parser().parse_args([name])).keys()
+    argv = SOLO_ARGV.get(name, [name])
+    solo, whole = vars(alone.parse_args(argv)), vars(atugv_cli.build_parser().parse_args(argv))
+    assert solo.pop("handler").__qualname__ == whole.pop("handler").__qualname__  # (a closure made per registration)
+    assert solo == whole
 
 
 def test_atugv_abort_starts_without_numpy_or_the_planner():

@@ -200,8 +200,14 @@ def _positive_seconds(text: str) -> float:
 
 
 def register(subparsers: Any) -> None:
-    from planner.cli_options import add_alias, add_output
-    from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
+    """``atugv plan``, ``atugv regions``, ``atugv plot``."""
+    register_plan(subparsers)
+    _register_regions_and_plot(subparsers)
+
+
+def register_plan(subparsers: Any) -> None:
+    """``atugv plan`` alone (``atugv_cli`` builds only it when it is the command asked for)."""
+    from planner.cli_options import add_output
     from planner.settings import DEFAULT_METHOD, METHOD_HELP, METHODS, PLAN_RATE_HZ, PlannerSettings, Quality
 
     defaults = PlannerSettings()
@@ -233,6 +239,11 @@ def register(subparsers: Any) -> None:
 
     add_cluster_args(p, f"fewer than {BatchSettings().plan_min_tasks} requests")
     p.set_defaults(handler=_plan)
+
+
+def _register_regions_and_plot(subparsers: Any) -> None:
+    from planner.cli_options import add_alias, add_output
+    from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
 
     p = subparsers.add_parser("regions", help="the corridor a map gives for a vehicle, start and goal (no planning)",
                               description="Route and convex free regions on an occupancy-grid map (docs/planner.md, "
