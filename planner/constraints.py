@@ -109,13 +109,17 @@ def _least_width(refs: tuple[tuple[float, float], ...], binding: tuple[tuple[tup
 
     def bound(n_axes: int) -> float:
         g2 = np.zeros(directions)
-        for theta in np.linspace(0.0, np.pi, n_axes, endpoint=False):
-            verts = _eigen_vertices(theta, links, lambda_min**2, lambda_max**2)
-            if verts.size == 0:
-                continue  # no admissible shape with this eigen-axis
-            c = np.cos(phi - theta) ** 2
-            f = c[:, None] / verts[None, :, 0] + (1 - c[:, None]) / verts[None, :, 1]
-            g2 = np.maximum(g2, f.max(axis=1))
+        thetas = np.linspace(0.0, np.pi, n_axes, endpoint=False)
+        for start in range(0, n_axes, 64):  # 64 eigen-axes at a time (arrays of 64 x directions x vertices)
+            chunk = thetas[start:start + 64]
+            p1, p2, ok = _eigen_vertices(chunk, links, lambda_min**2, lambda_max**2)
+            if not ok.any():
+                continue  # no admissible shape with these eigen-axes
+            keep = np.argsort(~ok, axis=1, kind="stable")[:, : int(ok.sum(axis=1).max())]  # each axis's vertices first
+            p1, p2, ok = (np.take_along_axis(m, keep, axis=1) for m in (p1, p2, ok))
+            c = np.stack([np.cos(phi - theta) ** 2 for theta in chunk])[:, None, :]  # (axes, 1, directions)
+            f = np.where(ok[:, :, None], c / p1[:, :, None] + (1 - c) / p2[:, :, None], -np.inf)  # (axes, vertices, directions)
+            g2 = np.maximum(g2, f.max(axis=(0, 1)))
         with np.errstate(divide="ignore"):
             widths = np.where(g2 > 0, w_t / np.sqrt(g2), np.inf)
         return float(widths.min())
@@ -125,29 +129,34 @@ def _least_width(refs: tuple[tuple[float, float], ...], binding: tuple[tuple[tup
     return fine - 2 * abs(coarse - fine) - step
 
 
-def _eigen_vertices(theta: float, binding: list[tuple[np.ndarray, float]], lo: float, hi: float) -> np.ndarray:
-    """Vertices (p1, p2) of ``{lo <= p1, p2 <= hi, a_k p1 + b_k p2 >= s_k}`` for eigen-axis
-    angle ``theta``, where ``a_k, b_k`` are ``cos^2, sin^2`` of link direction k to the axis."""
-    e = np.array([math.cos(theta), math.sin(theta)])
-    lines = [(float(np.dot(u, e)) ** 2, 1.0 - float(np.dot(u, e)) ** 2, s) for u, s in binding]
-    edges = [(1.0, 0.0, lo), (1.0, 0.0, hi), (0.0, 1.0, lo), (0.0, 1.0, hi)] + lines
-    pts = []
-    for i in range(len(edges)):
-        for j in range(i + 1, len(edges)):
-            a1, b1, c1 = edges[i]
-            a2, b2, c2 = edges[j]
-            det = a1 * b2 - a2 * b1
-            if abs(det) < 1e-12:
-                continue
-            pts.append(((c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det))
-    if not pts:
-        return np.zeros((0, 2))
-    p = np.array(pts)
+def _eigen_vertices(thetas: np.ndarray, binding: list[tuple[np.ndarray, float]], lo: float,
+                    hi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices (p1, p2) of ``{lo <= p1, p2 <= hi, a_k p1 + b_k p2 >= s_k}`` for each eigen-axis
+    angle of ``thetas``, where ``a_k, b_k`` are ``cos^2, sin^2`` of link direction k to the axis:
+    every pairwise intersection of the edges, (angles, pairs) each, and a mask of the vertices."""
+    nt = len(thetas)
+    a_lines = np.empty((nt, len(binding)))
+    for i, theta in enumerate(thetas):
+        e = np.array([math.cos(theta), math.sin(theta)])
+        for k, (u, _s) in enumerate(binding):
+            a_lines[i, k] = float(np.dot(u, e)) ** 2
+    s_lines = np.array([s for _, s in binding], float)
+    # the edges: p1 = lo, p1 = hi, p2 = lo, p2 = hi, then one line per link direction
+    A = np.concatenate([np.tile([1.0, 1.0, 0.0, 0.0], (nt, 1)), a_lines], axis=1)
+    B = np.concatenate([np.tile([0.0, 0.0, 1.0, 1.0], (nt, 1)), 1.0 - a_lines], axis=1)
+    C = np.concatenate([[lo, hi, lo, hi], s_lines])
+    e1, e2 = np.triu_indices(A.shape[1], 1)  # every pair of edges, in the order of a double loop
+    a1, b1, a2, b2, c1, c2 = A[:, e1], B[:, e1], A[:, e2], B[:, e2], C[e1], C[e2]
+    det = a1 * b2 - a2 * b1
     tol = 1e-12 * hi
-    ok = (p[:, 0] >= lo - tol) & (p[:, 0] <= hi + tol) & (p[:, 1] >= lo - tol) & (p[:, 1] <= hi + tol)
-    for a, b, s in lines:
-        ok &= a * p[:, 0] + b * p[:, 1] >= s - tol
-    return np.clip(p[ok], lo, hi)
+    with np.errstate(divide="ignore", invalid="ignore"):  # parallel edges (det 0) are masked out
+        p1 = (c1 * b2 - c2 * b1) / det
+        p2 = (a1 * c2 - a2 * c1) / det
+        ok = (np.abs(det) >= 1e-12) & (p1 >= lo - tol) & (p1 <= hi + tol) & (p2 >= lo - tol) & (p2 <= hi + tol)
+        for k in range(len(binding)):
+            a = a_lines[:, k:k + 1]
+            ok &= a * p1 + (1.0 - a) * p2 >= s_lines[k] - tol
+    return np.clip(p1, lo, hi), np.clip(p2, lo, hi), ok
 
 
 

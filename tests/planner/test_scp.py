@@ -355,6 +355,41 @@ def test_narrowest_width_is_a_lower_bound_over_admissible_shapes(lam, lam2, rot,
     assert width >= narrowest_width(v, 0.05) - 1e-9
 
 
+def _vertices_one_axis(theta, binding, lo, hi):
+    """The eigenvalue polygon's vertices for one eigen-axis, by a double loop over its edges
+    (how ``narrowest_width`` enumerated them before they were computed for many axes at once)."""
+    e = np.array([math.cos(theta), math.sin(theta)])
+    lines = [(float(np.dot(u, e)) ** 2, 1.0 - float(np.dot(u, e)) ** 2, s) for u, s in binding]
+    edges = [(1.0, 0.0, lo), (1.0, 0.0, hi), (0.0, 1.0, lo), (0.0, 1.0, hi)] + lines
+    pts = []
+    for i in range(len(edges)):
+        for j in range(i + 1, len(edges)):
+            (a1, b1, c1), (a2, b2, c2) = edges[i], edges[j]
+            det = a1 * b2 - a2 * b1
+            if abs(det) >= 1e-12:
+                pts.append(((c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det))
+    tol = 1e-12 * hi
+    keep = [(p1, p2) for p1, p2 in pts if lo - tol <= p1 <= hi + tol and lo - tol <= p2 <= hi + tol
+            and all(a * p1 + b * p2 >= s - tol for a, b, s in lines)]
+    return np.clip(np.array(keep).reshape(-1, 2), lo, hi)
+
+
+@settings(max_examples=40, deadline=None)
+@given(angles=st.lists(st.floats(0.0, math.pi), min_size=1, max_size=6), stretch=st.floats(0.3, 1.0),
+       lo=st.floats(0.2, 0.7), hi=st.floats(1.0, 1.3))
+def test_the_eigenvalue_polygons_of_many_axes_are_those_of_each_axis(angles, stretch, lo, hi):
+    """``_eigen_vertices`` computes every eigen-axis at once: the same vertices, to the last
+    digit, as the double loop for one axis at a time."""
+    from planner.constraints import _eigen_vertices
+
+    binding = [(np.array([math.cos(a), math.sin(a)]), (stretch * (1 + 0.1 * k)) ** 2) for k, a in enumerate(angles)]
+    thetas = np.linspace(0.0, math.pi, 90, endpoint=False)
+    p1, p2, ok = _eigen_vertices(thetas, binding, lo**2, hi**2)
+    for k, theta in enumerate(thetas):
+        want = _vertices_one_axis(theta, binding, lo**2, hi**2)
+        assert np.array_equal(np.stack([p1[k][ok[k]], p2[k][ok[k]]], axis=1), want)
+
+
 def test_narrowest_width_is_attained_without_binding_elbows():
     v = load_vehicle("four_cell")
     assert narrowest_width(v, 0.05) == pytest.approx(v.lambda_min * v.min_altitude + 0.5, abs=1e-9)
