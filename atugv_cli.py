@@ -50,8 +50,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = Parser(prog="atugv", description="ATUGV planning and runtime")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     if command in _SOLO_COMMANDS:
-        module, function = _SOLO_COMMANDS[command]
-        getattr(importlib.import_module(module), function)(sub)
+        module_name, function = _SOLO_COMMANDS[command]
+        getattr(importlib.import_module(module_name), function)(sub)
         return parser
     for name in _COMMAND_MODULES:
         try:
