@@ -224,6 +224,7 @@ class Tracker:
         self.refused = 0  # implausible setpoints (speed, acceleration, distance from the pose)
         self.bad = 0  # undecodable payloads
         self.stale_poses = 0  # poses older than max_pose_age_s on arrival
+        self.deadman_cause = ""  # why the last step was in deadman (for the log), "" otherwise
 
     # inputs
     def on_arm(self, arm: Arm, now: float | None = None) -> ArmDecision:
@@ -301,6 +302,7 @@ class Tracker:
             while self._pending and self._pending[0][0] <= now:
                 self._current = self._pending.pop(0)[2]
             mode, vx, vy, err = self._law(now, mono, dt)
+            self.deadman_cause = self._deadman_cause(now, mono, err) if mode is Mode.DEADMAN else ""
             if mode is not Mode.TRACKING:
                 vx = vy = 0.0  # exactly zero, no ramp: the deadman is the safety net
             self._last_v = (vx, vy)
@@ -338,6 +340,25 @@ class Tracker:
         vy = sp.v[1] + sp.a[1] * tau + s.alpha * ey
         vx, vy = saturate(vx, vy, self._last_v, s.v_max, s.a_max, dt)
         return Mode.TRACKING, vx, vy, math.hypot(ex, ey)
+
+    def _deadman_cause(self, now: float, mono: float, error: float | None) -> str:
+        """Which input of ``_law`` put it in deadman: the pose, the setpoint stream, the applied
+        setpoint's age or the track, with the ages (s) against ``deadman_s``."""
+        s = self.settings
+        if error is not None:
+            return f"lost the track: {error:.3f} m from the setpoint > max_error {s.max_error_m:.3f} m"
+        parts = []
+        if self._last_pose_rx is None or self._pose is None:
+            parts.append("no pose yet")
+        elif mono - self._last_pose_rx > s.deadman_s:
+            parts.append(f"last pose {mono - self._last_pose_rx:.2f} s ago")
+        sp = self._current
+        if sp is not None and now - sp.t_exec > s.deadman_s:
+            parts.append(f"applied setpoint {now - sp.t_exec:.2f} s past its t_exec")
+        if sp is not None and not sp.last and (self._last_setpoint_rx is None or mono - self._last_setpoint_rx > s.deadman_s):
+            ago = "never" if self._last_setpoint_rx is None else f"{mono - self._last_setpoint_rx:.2f} s ago"
+            parts.append(f"last setpoint received {ago}")
+        return ", ".join(parts) + f" (deadman {s.deadman_s:.2f} s)"
 
     def pose_and_age(self, mono: float) -> tuple[tuple[float, float] | None, float | None]:
         """The latest pose's position (m) and its age (s) at ``mono``, or (None, None)."""
@@ -506,8 +527,9 @@ class RobotAgent:
                 state = self.state(now, cmd)
                 self._state_pub.put(state.to_bytes())
                 if cmd.mode is not last_mode:
-                    log.info("cell %d: %s (plan %s, seq %d, tracking error %s)", self.cell, cmd.mode.value, state.plan_id,
-                             state.seq, "-" if state.error is None else f"{state.error:.3f} m")
+                    cause = f": {self.tracker.deadman_cause}" if cmd.mode is Mode.DEADMAN else ""
+                    log.info("cell %d: %s (plan %s, seq %d, tracking error %s)%s", self.cell, cmd.mode.value, state.plan_id,
+                             state.seq, "-" if state.error is None else f"{state.error:.3f} m", cause)
                 last_mode = cmd.mode
             self.ticks += 1
             next_t += period

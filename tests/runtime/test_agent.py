@@ -164,6 +164,10 @@ def test_deadman_after_timeout_of_either_input(stale):
     assert tr.step(100.29, 0.29).mode is Mode.TRACKING
     cmd = tr.step(100.31, 0.31)
     assert (cmd.mode, cmd.vx, cmd.vy) == (Mode.DEADMAN, 0.0, 0.0)
+    # the log names the input that went stale, with its age
+    want = ("applied setpoint 0.31 s past its t_exec, last setpoint received 0.31 s ago (deadman 0.30 s)" if stale == "setpoint"
+            else "last pose 0.31 s ago (deadman 0.30 s)")
+    assert tr.deadman_cause == want
 
 
 def test_command_saturates_speed_and_acceleration():
