@@ -5,6 +5,8 @@ start within ``start_tolerance_m`` (per cell), with limits not below the plan's;
 moves elbows, the servo gateway publishes its status (``GatewayStatus``) for the plan's vehicle
 with exactly the plan's motorized links, and is not in ``fault``. Every failed condition is
 named (which cell, how far, which link) in one ``PreflightFailed`` (a ``BadInput``: exit 2).
+A pose that is stale when first heard is waited on, up to ``wait_s``: an agent that missed
+motion capture for a moment (a loaded machine) is judged on its next state, not its first.
 The plan itself is verified by ``runtime.streaming.schedule.check_plan`` before this runs.
 """
 
@@ -64,15 +66,31 @@ class PreflightReport:
         return f"{len(self.distances)} agents ready ({far})" + (f", gateway {self.gateway_state}" if self.gateway_state else "")
 
 
-def listen(session: Any, cells: tuple[int, ...], needs_gateway: bool, wait_s: float) -> _Heard:
+def pose_age(state: AgentState, now: float) -> float | None:
+    """Age (s) at ``now`` of the pose in ``state``: its age when sent plus the time since; None without a pose."""
+    if state.pose is None or state.pose_age_s is None:
+        return None
+    return state.pose_age_s + max(0.0, now - state.t)
+
+
+def listen(session: Any, cells: tuple[int, ...], needs_gateway: bool, wait_s: float,
+           max_pose_age_s: float | None = None) -> _Heard:
     """The latest state of every agent in ``cells`` (and the gateway's status), waiting up to
-    ``wait_s`` for all of them."""
+    ``wait_s`` for all of them; with ``max_pose_age_s`` (s), also for every agent's latest
+    pose to be that fresh."""
     heard = _Heard()
     lock = threading.Lock()
     complete = threading.Event()
 
+    def fresh(state: AgentState) -> bool:
+        if max_pose_age_s is None:
+            return True
+        age = pose_age(state, time.time())
+        return age is not None and age <= max_pose_age_s
+
     def check() -> None:
-        if all(c in heard.states for c in cells) and (heard.gateway is not None or not needs_gateway):
+        if (all(c in heard.states and fresh(heard.states[c]) for c in cells)
+                and (heard.gateway is not None or not needs_gateway)):
             complete.set()
 
     def on_state(sample: Any) -> None:
@@ -119,10 +137,11 @@ def evaluate(doc: PlanDocument, heard: _Heard, settings: PreflightSettings, *, n
         if st is None:
             problems.append(f"cell {c}: no state from its agent within {settings.wait_s:g} s")
             continue
-        if st.pose is None or st.pose_age_s is None:
+        age = pose_age(st, now)
+        if st.pose is None or age is None:
             problems.append(f"cell {c}: its agent has no pose")
-        elif st.pose_age_s + max(0.0, now - st.t) > settings.max_pose_age_s:
-            problems.append(f"cell {c}: pose {st.pose_age_s + max(0.0, now - st.t):.2f} s old (limit {settings.max_pose_age_s:g} s)")
+        elif age > settings.max_pose_age_s:
+            problems.append(f"cell {c}: pose {age:.2f} s old (limit {settings.max_pose_age_s:g} s)")
         else:
             x0, y0 = doc.samples.position(c)[0]
             d = math.hypot(st.pose[0] - x0, st.pose[1] - y0)
@@ -160,8 +179,9 @@ def evaluate(doc: PlanDocument, heard: _Heard, settings: PreflightSettings, *, n
 
 def preflight(session: Any, doc: PlanDocument, settings: PreflightSettings = PreflightSettings()) -> PreflightReport:
     """Listen, then evaluate (see the module docstring)."""
-    heard = listen(session, doc.vehicle.powered, bool(doc.vehicle.motorized_links), settings.wait_s)
+    heard = listen(session, doc.vehicle.powered, bool(doc.vehicle.motorized_links), settings.wait_s,
+                   settings.max_pose_age_s)
     return evaluate(doc, heard, settings)
 
 
-__all__ = ["PreflightFailed", "PreflightReport", "PreflightSettings", "evaluate", "listen", "preflight"]
+__all__ = ["PreflightFailed", "PreflightReport", "PreflightSettings", "evaluate", "listen", "pose_age", "preflight"]

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import copy
+import threading
+import time
 
+import msgspec
 import pytest
+from conftest import free_port
 
 from planner.documents.plan_document import PlanDocument
-from runtime.streaming.preflight import PreflightFailed, PreflightSettings, _Heard, evaluate
+from runtime import keys
+from runtime.streaming.preflight import PreflightFailed, PreflightSettings, _Heard, evaluate, listen
 from runtime.wire import AgentState, GatewayState, GatewayStatus, Mode
+from runtime.zenoh_bridge import open_session, peer_settings, wait_matched
 
 NOW = 1000.0
 
@@ -34,8 +40,6 @@ def test_a_ready_vehicle_passes(doc):
 
 
 def _state(heard: _Heard, cell: int, **changes) -> None:
-    import msgspec
-
     heard.states[cell] = msgspec.structs.replace(heard.states[cell], **changes)
 
 
@@ -98,3 +102,60 @@ def test_unknown_keys_of_newer_agents_do_not_break_it(doc):
     state = heard.states[doc.vehicle.powered[0]]
     again = AgentState.from_bytes(state.to_bytes()[:-1] + b',"battery":0.8}')
     assert again == state
+
+
+class _Agents:
+    """Publishes every cell's state (20 Hz, on its own session) with a pose ``stale`` or fresh."""
+
+    def __init__(self, session, cells) -> None:
+        self.pubs = {c: session.declare_publisher(keys.agent_state_key(c)) for c in cells}
+        self.pose_age_s = 0.5
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self.stop.wait(0.05):
+            for c, pub in self.pubs.items():
+                pub.put(AgentState(time.time(), c, Mode.IDLE, None, -1, (0.0, 0.0), None, 0, 0, 0, 0,
+                                   (0.0, 0.0), self.pose_age_s, 1.0, 1.0).to_bytes())
+
+
+@pytest.mark.slow
+def test_listen_waits_for_a_pose_that_was_stale_when_first_heard():
+    """A moment without motion capture (a loaded machine) is waited out, not reported: the
+    agents' stale poses are heard, then fresh ones, and only the fresh ones are judged."""
+    port, cells = free_port(), (1, 2)
+    with open_session(peer_settings(listen=[f"tcp/127.0.0.1:{port}"])) as ground, \
+            open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as vehicle:
+        agents = _Agents(vehicle, cells)
+        heard: list[_Heard] = []
+        waiting = threading.Thread(target=lambda: heard.append(listen(ground, cells, False, 60.0, 0.3)), daemon=True)
+        waiting.start()
+        try:
+            assert all(wait_matched(pub, 20) for pub in agents.pubs.values()), "the pre-flight's subscription"
+            agents.thread.start()
+            time.sleep(0.5)  # ten stale states per cell, each of which would end an unconditional wait
+            assert waiting.is_alive() and not heard, "listen returned on a stale pose"
+            agents.pose_age_s = 0.01
+            waiting.join(20)
+            assert heard, "listen did not return on fresh poses"
+        finally:
+            agents.stop.set()
+    assert set(heard[0].states) == set(cells) and all(st.pose_age_s == 0.01 for st in heard[0].states.values())
+
+
+@pytest.mark.slow
+def test_listen_returns_a_pose_stale_throughout_after_wait_s():
+    port, cells = free_port(), (1, 2)
+    with open_session(peer_settings(listen=[f"tcp/127.0.0.1:{port}"])) as ground, \
+            open_session(peer_settings(connect=[f"tcp/127.0.0.1:{port}"])) as vehicle:
+        agents = _Agents(vehicle, cells)
+        agents.thread.start()
+        try:
+            t0 = time.monotonic()
+            heard = listen(ground, cells, False, 3.0, 0.3)
+            waited = time.monotonic() - t0
+        finally:
+            agents.stop.set()
+    assert waited >= 3.0 and set(heard.states) == set(cells)
+    assert all(st.pose_age_s == 0.5 for st in heard.states.values())
