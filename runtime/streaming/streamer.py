@@ -337,8 +337,7 @@ class Streamer:
         if r.lost is not None:
             return self._result(StreamOutcome.AGENT_LOST, run, r.lost, abort=self._abort(run, r.lost))
         if r.preempted_by is not None:
-            return self._result(StreamOutcome.PREEMPTED, run,
-                                f"preempted by plan {r.preempted_by.plan_id} (t_start {r.preempted_by.t_start:.3f})")
+            return self._result(StreamOutcome.PREEMPTED, run, f"preempted by plan {r.preempted_by.plan_id} ({r.preempted_by.how})")
         if r.stop is not None:
             return self._result(StreamOutcome.ABORTED, run, r.stop, abort=self._abort(run, r.stop))
         return None

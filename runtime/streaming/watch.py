@@ -1,7 +1,8 @@
 """What a streamer hears while it streams, from the Zenoh callbacks: reasons to stop and news.
 
 Each callback only decodes, compares ids and enums under a lock and wakes the tick loop; the
-loop reads ``reasons()``. Reasons to stop: another streamer's ``Arm`` (preemption), an
+loop reads ``reasons()``. Reasons to stop: another streamer's ``Arm`` (preemption; or an
+agent that followed our plan now following another, when that ``Arm`` did not reach us), an
 ``Abort`` it did not send (an operator's, told by its ``abort_id``), an agent's or the
 gateway's liveliness token gone, an agent in ``deadman`` or the gateway in a stop state for
 the armed plan. News: each agent's tracking error (time scaling, replanning) and the latest
@@ -26,11 +27,19 @@ GATEWAY_STOP_STATES = (GatewayState.FAULT, GatewayState.ESTOP, GatewayState.HOLD
 
 
 @dataclass(frozen=True)
+class Preemption:
+    """Another plan armed over ours: its id, and how we know (its Arm, or an agent following it)."""
+
+    plan_id: str
+    how: str
+
+
+@dataclass(frozen=True)
 class Reasons:
     """A snapshot of the reasons to stop (None: none of that kind)."""
 
     stop: str | None  # stop() was called (Ctrl-C, SIGTERM, a caller)
-    preempted_by: Arm | None
+    preempted_by: Preemption | None
     lost: str | None  # who of the required parties is gone or stopped
     operator_abort: Abort | None
 
@@ -53,10 +62,12 @@ class StreamWatch:
         self._lock = threading.Lock()
         self.required, self.cells, self.needs_gateway = required, cells, needs_gateway
         self._stop: str | None = None
-        self._preempted_by: Arm | None = None
+        self._preempted_by: Preemption | None = None
         self._lost: str | None = None
         self._operator_abort: Abort | None = None
         self._armed: Arm | None = None
+        self._ours: set[str] = set()  # every plan id we armed (the first and our replans)
+        self._following: set[int] = set()  # cells whose agent reported one of our plans armed or tracking
         self._armed_wall = float("inf")  # UNIX s of our first Arm: states before it are of another run
         self._own_aborts: set[str] = set()  # ids of the aborts this streamer sent
         # ids of aborts in force before our arm: a state still naming one after it is stale
@@ -72,6 +83,7 @@ class StreamWatch:
         """Our own ``arm`` (set before it goes out: hearing it is no preemption)."""
         with self._lock:
             self._armed = arm
+            self._ours.add(arm.plan_id)
             if first:
                 self._armed_wall = time.time()
 
@@ -121,7 +133,7 @@ class StreamWatch:
                 log.warning("ignoring an Arm of plan %s that claims to replace ours from session '%s'", arm.plan_id,
                             one_line(arm.armed_by))
                 return
-            self._preempted_by = arm
+            self._preempted_by = Preemption(arm.plan_id, f"t_start {arm.t_start:.3f}")
         self.wake.set()
 
     def on_abort(self, sample: Any) -> None:
@@ -158,6 +170,10 @@ class StreamWatch:
             armed = self._armed
             if armed is None and st.abort_id is not None:
                 self._earlier_aborts.add(st.abort_id)
+            if armed is not None and self._switched_away(st):
+                self._preempted_by = Preemption(str(st.plan_id), f"the agent of cell {st.cell} follows it; its Arm was not heard here")
+                self.wake.set()
+                return
             if armed is None or st.plan_id != armed.plan_id:
                 return
             if (st.mode is Mode.ABORTED and st.t > self._armed_wall and st.abort_id not in self._own_aborts
@@ -175,6 +191,17 @@ class StreamWatch:
                 return
             self._lost = f"agent of cell {st.cell} stopped (deadman: its poses or setpoints went stale, or it lost the track)"
         self.wake.set()
+
+    def _switched_away(self, st: AgentState) -> bool:
+        """Whether ``st`` shows an agent that followed one of our plans now following another
+        (armed or tracking it): a newer Arm reached that agent and not us (in a peer mesh a
+        one-shot put can miss one subscriber). Called under the lock; records who follows us."""
+        if st.cell not in self.cells or st.mode not in (Mode.ARMED, Mode.TRACKING) or st.plan_id is None:
+            return False
+        if st.plan_id in self._ours:
+            self._following.add(st.cell)
+            return False
+        return st.cell in self._following and self._preempted_by is None
 
     def on_gateway_status(self, sample: Any) -> None:
         try:
@@ -213,4 +240,4 @@ class StreamWatch:
             self._corridor = HeardCorridor(update, time.monotonic(), self._corridor_versions)
 
 
-__all__ = ["GATEWAY_STOP_STATES", "HeardCorridor", "Reasons", "StreamWatch"]
+__all__ = ["GATEWAY_STOP_STATES", "HeardCorridor", "Preemption", "Reasons", "StreamWatch"]

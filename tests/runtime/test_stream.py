@@ -449,6 +449,34 @@ def test_a_newer_plan_preempts_the_running_one(net, agents, long_plan, other_pla
     assert [x.plan_id for x in arms] == [long_plan["id"], other_plan["id"]]
 
 
+@pytest.mark.timeout(30)
+def test_agents_following_another_plan_preempt_when_its_arm_was_not_heard(net, agents, long_plan, other_plan):
+    """In a peer mesh a one-shot Arm can reach the agents and miss a streamer (the real rig's
+    preemption test once ran the older plan on for 10 s while the agents followed the newer).
+    Here no Arm of the other plan is put at all: the agents' states alone tell the streamer."""
+    a, b, _ = net
+    fa = agents()
+    first = Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05))
+    th, out = run_in_thread(first)
+    assert fa.first_setpoint.wait(10)
+
+    def state(mode, plan_id):
+        return AgentState(time.time(), 2, mode, plan_id, 5, (0.0, 0.0), 0.01, 0, 0).to_bytes()
+
+    pub = b.declare_publisher(keys.agent_state_key(2))
+    pub.put(state(Mode.ARMED, other_plan["id"]))  # not yet seen following ours: no preemption from this
+    with pytest.raises(queue.Empty):
+        out.get(timeout=0.5)
+    for mode, plan_id in ((Mode.TRACKING, long_plan["id"]), (Mode.ARMED, other_plan["id"])):
+        pub.put(state(mode, plan_id))
+    result = out.get(timeout=10)
+    th.join(5)
+    pub.undeclare()
+    assert result.outcome is StreamOutcome.PREEMPTED
+    assert result.message == f"preempted by plan {other_plan['id']} (the agent of cell 2 follows it; its Arm was not heard here)"
+    assert fa.aborts.empty()  # a preemption publishes no abort
+
+
 # --- the CLI --------------------------------------------------------------------------------
 
 
