@@ -54,8 +54,7 @@ class SocpSettings:
 class ScpSettings:
     max_iterations: int = 30
     tol: float = 1e-3  # relative change of the total duration
-    coarse_tol: float = 1e-2  # the same where a finer grid will start from the iterate (that grid stops at refined_tol)
-    refined_tol: float = 1e-2  # the free iterations on the finer grid end at this relative change (then the polish)
+    coarse_tol: float = 1e-2  # the same where a finer grid will start from the iterate (it converges to tol itself)
     trust: float = 0.3  # initial relative trust region on the phase durations
     max_trust: float = 0.6
     min_trust: float = 1e-3

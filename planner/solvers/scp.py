@@ -94,10 +94,10 @@ def _stalled(history: list[tuple[float, float, float]], settings: ScpSettings) -
 
 def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, settings: ScpSettings, deadline: float,
                  progress: Progress | None = None, polish: bool = True,
-                 refined_later: Callable[[SocpSolution, Any], bool] | None = None) -> ScpOutcome:
+                 refined_later: Callable[[Any], bool] | None = None) -> ScpOutcome:
     """The free-duration iterations from ``ref``, then (with ``polish``) the fixed-ratio polish
     of their best plan; without it the outcome is that free plan (``ScpOutcome.polished``
-    False), for ``polished`` later or as the start of a finer grid. ``refined_later(solution, program)``:
+    False), for ``polished`` later or as the start of a finer grid. ``refined_later(splines)``:
     whether a finer grid will start from that iterate; then the iterations stop at
     ``settings.coarse_tol`` (the finer grid converges to ``tol`` itself)."""
     trace = ScpTrace()
@@ -155,7 +155,7 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         ref = tr.reference(sol.splines, previous=ref, exact_rates=ref.exact_rates or slack <= settings.slack_tol)
         if slack <= settings.slack_tol and (best is None or total < best[0]):
             best = (total, sol, ref, prog)
-        coarse = refined_later is not None and step < settings.coarse_tol and refined_later(sol, prog)
+        coarse = refined_later is not None and step < settings.coarse_tol and refined_later(sol.splines)
         if slack <= settings.slack_tol and (step < settings.tol or coarse) and exact:
             status, message = ScpStatus.CONVERGED, f"converged in {it + 1} SOCPs"
             break

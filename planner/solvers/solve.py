@@ -363,8 +363,7 @@ def _minimum_time_from(request: PlanRequest, tr: SocpTranscription, data: Proble
         if outcome is not None and (outcome.solution is not None or time.perf_counter() >= deadline):
             break
         again = minimum_time(tr, data, tr.reference(start(), exact_rates=exact), settings.scp, deadline, report, polish=False,
-                             refined_later=lambda sol, prog: refined_segments(sol.splines, request, settings,
-                                                                              _elbow_limit_binds(prog, sol.z)) is not None)
+                             refined_later=lambda splines: refined_segments(splines, request, settings) is not None)
         if outcome is not None:
             notes.append(f"{starts[k - 1][0]}: {outcome.message}")
             again = replace(again, trace=outcome.trace.merged(again.trace))
@@ -411,14 +410,6 @@ def _convex_document(document_request: PlanRequest, tr: SocpTranscription, socp:
     return best
 
 
-def _elbow_limit_binds(program: Any, z: np.ndarray) -> bool:
-    """Whether an elbow rate or minimum binds at the free SOCP's solution ``z`` (no program: no).
-    The free SOCPs are solved to 1e-6: a bound they hold active sits within about 1e-3 of it."""
-    if program is None:
-        return False
-    return any(name == "elbow_rate" or name.startswith("elbow_min") for name in program.active(z, tol=1e-3, skip=NOT_LIMITS))
-
-
 def refined_segments(splines: PhaseSplines, request: PlanRequest, settings: PlannerSettings, elbow_bound: bool = False) -> int | None:
     """A finer segment count when the current segments are more than ``refine_trigger`` times the
     target (the quality's ``refine_ramp_fraction`` of the time to reach v_max), or twice as many when
@@ -452,17 +443,17 @@ def _refined(request: PlanRequest, data: ProblemData, tr: SocpTranscription, out
     one is polished (the finer grid stops ``reserve`` s before the deadline to leave time
     for that). Where no finer grid is asked for, the coarse plan polished."""
     sol = outcome.solution.splines
-    n = refined_segments(sol, request, settings, _elbow_limit_binds(outcome.program, outcome.solution.z))
+    # the free SOCPs are solved to 1e-6: a bound they hold active sits within about 1e-3 of it
+    active = outcome.program.active(outcome.solution.z, tol=1e-3, skip=NOT_LIMITS) if outcome.program is not None else []
+    elbow_bound = any(name == "elbow_rate" or name.startswith("elbow_min") for name in active)
+    n = refined_segments(sol, request, settings, elbow_bound)
     if n is None or time.perf_counter() >= deadline - reserve:
         return tr, polished(tr, data, outcome, settings.scp, deadline)
     fine = SocpTranscription(request.vehicle, tr.P, tr.region_edges, tr.mask, replace(tr.settings, segments_per_phase=n),
                              moving_start=tr.moving_start)
     start = resample_phases(sol, sol.T, n)
     ref = fine.reference(start, goal_angles=outcome.reference.goal_angles, exact_rates=outcome.reference.exact_rates)
-    again = minimum_time(fine, data, ref, replace(settings.scp, tol=settings.scp.refined_tol), deadline - reserve, report,
-                         polish=False)
-    if again.solution is not None:
-        again = polished(fine, data, again, settings.scp, deadline - reserve)
+    again = minimum_time(fine, data, ref, settings.scp, deadline - reserve, report)
     if again.solution is None or again.solution.splines.duration >= sol.duration:
         coarse = polished(tr, data, replace(outcome, trace=outcome.trace.merged(again.trace)), settings.scp, deadline)
         return tr, replace(coarse, message=coarse.message + f"; refinement to {n} segments not kept ({again.message})")
