@@ -190,13 +190,18 @@ class AgentSettings:
 
 @dataclass(frozen=True)
 class Command:
-    """One control tick's output: world velocity (m/s), the mode, tracking error (m)."""
+    """One control tick's output: world velocity (m/s), the mode, tracking error (m); the plan
+    followed, the seq applied and the abort in force as of that same instant (what the state
+    reports: read later, an arm in between would pair this mode with the next plan's id)."""
 
     vx: float
     vy: float
     mode: Mode
     error: float | None
     yaw: float
+    plan_id: str | None = None
+    seq: int = -1
+    abort: Abort | None = None
 
 
 # The tracking logic (no I/O) ----------------------------------------------------------------
@@ -307,7 +312,8 @@ class Tracker:
                 vx = vy = 0.0  # exactly zero, no ramp: the deadman is the safety net
             self._last_v = (vx, vy)
             yaw = self._pose.yaw if self._pose is not None else 0.0
-            return Command(vx, vy, mode, err, yaw)
+            return Command(vx, vy, mode, err, yaw, self._following.plan_id, self._current.seq if self._current is not None else -1,
+                           self._abort if mode is Mode.ABORTED else None)
 
     def _law(self, now: float, mono: float, dt: float) -> tuple[Mode, float, float, float | None]:
         s = self.settings
@@ -541,11 +547,10 @@ class RobotAgent:
                 next_t = time.monotonic()
 
     def state(self, now: float, cmd: Command) -> AgentState:
-        plan_id, seq = self.tracker.snapshot()
         t = self.tracker
         pose, age = t.pose_and_age(time.monotonic())
-        abort = t.abort_in_force() if cmd.mode is Mode.ABORTED else None
-        return AgentState(now, self.cell, cmd.mode, plan_id, seq, (cmd.vx, cmd.vy), cmd.error, t.dropped, t.ignored,
+        abort = cmd.abort
+        return AgentState(now, self.cell, cmd.mode, cmd.plan_id, cmd.seq, (cmd.vx, cmd.vy), cmd.error, t.dropped, t.ignored,
                           t.refused, t.bad, pose, age, self.settings.v_max, self.settings.a_max,
                           None if abort is None else abort.reason, None if abort is None else abort.abort_id)
 

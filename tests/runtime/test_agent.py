@@ -412,3 +412,24 @@ def test_a_switch_that_replaces_another_plan_is_a_plain_preemption():
     tr.on_arm(Arm("C", 100.1, replaces="B"))  # not the plan it follows: A's setpoints are gone
     assert tr.step(100.05, 0.05).mode is Mode.ARMED
     assert tr.on_setpoint(sp("A", 1, 100.06), now=100.05, mono=0.05) == "ignored"
+
+
+def test_the_state_pairs_its_mode_with_the_plan_and_abort_of_the_same_tick():
+    """Seen in the walkthrough: an agent held an abort (latched) and computed its tick's
+    command, `aborted`; the stream's Arm arrived before the tick's state was built, which then
+    read the new plan's id and no abort. `aborted` for the plan just armed, with no abort id: the
+    streamer took it for an operator's abort and stopped before its first tick."""
+    from types import SimpleNamespace
+
+    tr = tracker()
+    tr.on_arm(Arm("A", 100.0))
+    tr.on_abort(Abort("operator", "ab-1"))
+    cmd = tr.step(100.0, 0.0)
+    assert cmd.mode is Mode.ABORTED
+    tr.on_arm(Arm("B", 101.0))  # between the tick's command and its state
+    agent = SimpleNamespace(tracker=tr, cell=1, settings=tr.settings)
+    state = RobotAgent.state(agent, 100.0, cmd)  # type: ignore[arg-type]
+    assert (state.mode, state.plan_id, state.abort_id, state.abort_reason) == (Mode.ABORTED, "A", "ab-1", "operator")
+    tr.on_pose(PoseMeasurement(0, 0.0, 0.0, 0.0), mono=0.1)
+    later = tr.step(100.1, 0.1)
+    assert (later.mode, later.plan_id, later.abort) == (Mode.ARMED, "B", None)
