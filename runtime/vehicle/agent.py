@@ -199,9 +199,9 @@ class Command:
     mode: Mode
     error: float | None
     yaw: float
-    plan_id: str | None = None
-    seq: int = -1
-    abort: Abort | None = None
+    plan_id: str | None
+    seq: int
+    abort: Abort | None
 
 
 # The tracking logic (no I/O) ----------------------------------------------------------------
@@ -312,8 +312,7 @@ class Tracker:
                 vx = vy = 0.0  # exactly zero, no ramp: the deadman is the safety net
             self._last_v = (vx, vy)
             yaw = self._pose.yaw if self._pose is not None else 0.0
-            return Command(vx, vy, mode, err, yaw, self._following.plan_id, self._current.seq if self._current is not None else -1,
-                           self._abort if mode is Mode.ABORTED else None)
+            return Command(vx, vy, mode, err, yaw, self._following.plan_id, self._applied_seq(), self._abort if mode is Mode.ABORTED else None)
 
     def _law(self, now: float, mono: float, dt: float) -> tuple[Mode, float, float, float | None]:
         s = self.settings
@@ -375,7 +374,11 @@ class Tracker:
 
     def snapshot(self) -> tuple[str | None, int]:
         with self._lock:
-            return self._following.plan_id, (self._current.seq if self._current is not None else -1)
+            return self._following.plan_id, self._applied_seq()
+
+    def _applied_seq(self) -> int:
+        """The seq of the setpoint applied, -1 none (under the lock)."""
+        return self._current.seq if self._current is not None else -1
 
 
 def saturate(vx: float, vy: float, last: tuple[float, float], v_max: float, a_max: float, dt: float) -> tuple[float, float]:
@@ -547,9 +550,8 @@ class RobotAgent:
                 next_t = time.monotonic()
 
     def state(self, now: float, cmd: Command) -> AgentState:
-        t = self.tracker
+        t, abort = self.tracker, cmd.abort
         pose, age = t.pose_and_age(time.monotonic())
-        abort = cmd.abort
         return AgentState(now, self.cell, cmd.mode, cmd.plan_id, cmd.seq, (cmd.vx, cmd.vy), cmd.error, t.dropped, t.ignored,
                           t.refused, t.bad, pose, age, self.settings.v_max, self.settings.a_max,
                           None if abort is None else abort.reason, None if abort is None else abort.abort_id)

@@ -6,6 +6,7 @@ import math
 import queue
 import threading
 import time
+from types import SimpleNamespace
 
 import pytest
 from conftest import free_port
@@ -419,8 +420,6 @@ def test_the_state_pairs_its_mode_with_the_plan_and_abort_of_the_same_tick():
     command, `aborted`; the stream's Arm arrived before the tick's state was built, which then
     read the new plan's id and no abort. `aborted` for the plan just armed, with no abort id: the
     streamer took it for an operator's abort and stopped before its first tick."""
-    from types import SimpleNamespace
-
     tr = tracker()
     tr.on_arm(Arm("A", 100.0))
     tr.on_abort(Abort("operator", "ab-1"))

@@ -105,7 +105,7 @@ def test_unknown_keys_of_newer_agents_do_not_break_it(doc):
 
 
 class _Agents:
-    """Publishes every cell's state (20 Hz, on its own session) with a pose ``stale`` or fresh."""
+    """Publishes every cell's state (20 Hz, on its own session) with a pose ``pose_age_s`` old."""
 
     def __init__(self, session, cells) -> None:
         self.pubs = {c: session.declare_publisher(keys.agent_state_key(c)) for c in cells}
@@ -133,8 +133,20 @@ def test_listen_waits_for_a_pose_that_was_stale_when_first_heard():
         waiting.start()
         try:
             assert all(wait_matched(pub, 20) for pub in agents.pubs.values()), "the pre-flight's subscription"
+            # a second subscriber on the pre-flight's session hears what it hears
+            stale: dict[int, int] = {c: 0 for c in cells}
+            enough = threading.Event()
+
+            def count(sample) -> None:
+                st = AgentState.from_bytes(sample.payload.to_bytes())
+                stale[st.cell] += st.pose_age_s == 0.5
+                if min(stale.values()) >= 10:
+                    enough.set()
+
+            counter = ground.declare_subscriber(keys.agent_state_key(0).rsplit("/", 1)[0] + "/*", count)
             agents.thread.start()
-            time.sleep(0.5)  # ten stale states per cell, each of which would end an unconditional wait
+            assert enough.wait(30), stale  # ten stale states per cell, each of which would end an unconditional wait
+            counter.undeclare()
             assert waiting.is_alive() and not heard, "listen returned on a stale pose"
             agents.pose_age_s = 0.01
             waiting.join(20)
