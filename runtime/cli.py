@@ -248,7 +248,8 @@ def _register_goto_abort(subparsers: Any, pr: PrioritySettings) -> None:
 def _register_vehicle(subparsers: Any, pr: PrioritySettings) -> None:
     """The parties on the vehicle's side: agents and the simulator."""
     from planner.configs import RIG_VEHICLE_HELP, rig_vehicle
-    from runtime.vehicle.agent import DEFAULT_MAX_POSE_AGE_S, AgentSettings
+    from runtime.vehicle.agent import DEFAULT_MAX_POSE_AGE_S
+    from runtime.vehicle.tracker import AgentSettings
 
     p = subparsers.add_parser("agent", help="robot agent of one powered cell",
                               description="Drive one powered cell: follow the armed plan's setpoints with the measured pose "

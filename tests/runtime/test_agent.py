@@ -18,17 +18,9 @@ from planner.errors import BadInput
 from planner.model.vehicle import load_vehicle
 from runtime import keys
 from runtime.arming import ArmDecision
-from runtime.vehicle.agent import (
-    AgentSettings,
-    AgentState,
-    Mode,
-    RobotAgent,
-    Tracker,
-    decode_sim_command,
-    encode_mocap_pose,
-    saturate,
-)
+from runtime.vehicle.agent import AgentState, Mode, RobotAgent, decode_sim_command, encode_mocap_pose
 from runtime.vehicle.ros2_profile import PoseMeasurement
+from runtime.vehicle.tracker import AgentSettings, Tracker, saturate
 from runtime.wire import Abort, Arm, CellSetpoint
 from runtime.zenoh_bridge import open_session, peer_settings
 
