@@ -42,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-ROOM = [{"vertices": [[-20.0, -20.0], [20.0, -20.0], [20.0, 20.0], [-20.0, 20.0]]}]
+ROOM = [{"vertices": [[-80.0, -80.0], [80.0, -80.0], [80.0, 80.0], [-80.0, 80.0]]}]  # room for the 124-cell vehicle too
 TARGET_P99_MS = 5.0
 
 
@@ -155,6 +155,18 @@ class LatencyRun:
     skipped: int
 
 
+def confirm_arm(session: Any, cells: Any, sample: Any) -> None:
+    """Confirm the streamer's Arm for every fake party, as the agents and the gateway do."""
+    from runtime import keys
+    from runtime.wire import AgentState, Arm, GatewayState, GatewayStatus, Mode
+
+    arm = Arm.from_bytes(sample.payload.to_bytes())
+    for c in cells:
+        session.put(keys.agent_state_key(c), AgentState(time.time(), c, Mode.ARMED, arm.plan_id, -1, (0.0, 0.0), None, 0, 0,
+                                                        arm_t=arm.t).to_bytes())
+    session.put(keys.GATEWAY_STATUS, GatewayStatus(time.time(), GatewayState.ARMED, "armed", arm.plan_id, arm_t=arm.t).to_bytes())
+
+
 def latency_run(vehicle: str, rate_hz: float, mode: str, ticks: int) -> LatencyRun:
 
     from planner.model.vehicle import load_vehicle, subdivided_vehicle
@@ -182,6 +194,7 @@ def latency_run(vehicle: str, rate_hz: float, mode: str, ticks: int) -> LatencyR
         sub = session.declare_subscriber(keys.PREFIX + "/setpoint/**", on_sample)
         tokens = [session.liveliness().declare_token(keys.alive_agent_key(c)) for c in powered_ids]
         tokens.append(session.liveliness().declare_token(keys.ALIVE_GATEWAY))
+        arm_echo = session.declare_subscriber(keys.CONTROL_ARM, lambda sample: confirm_arm(session, powered_ids, sample))
         proc = subprocess.Popen(
             [sys.executable, __file__, "--publisher", "--port", str(port), "--vehicle", vehicle, "--rate", str(rate_hz),
              "--ticks", str(ticks), "--mode", mode],
@@ -201,6 +214,7 @@ def latency_run(vehicle: str, rate_hz: float, mode: str, ticks: int) -> LatencyR
                 proc.kill()
                 proc.wait()
         sub.undeclare()
+        arm_echo.undeclare()
         for t in tokens:
             t.undeclare()
 

@@ -31,6 +31,7 @@ from typing import Any
 
 from planner.errors import BadInput, one_line
 from runtime import keys
+from runtime.arming import ArmDecision, PlanFollowing
 from runtime.wire import Abort, AbortLatch, AgentState, Arm, GatewayStatus, Mode, WireError
 
 log = logging.getLogger("atugv.abort")
@@ -313,6 +314,7 @@ class AbortHolder:
         self._lock = threading.Lock()
         self._abort: Abort | None = None
         self._last_arm = -math.inf
+        self._following = PlanFollowing()  # only to tell a repeated Arm from a new one
         self._subs = [session.declare_subscriber(keys.CONTROL_ABORT, self._on_abort),
                       session.declare_subscriber(keys.CONTROL_ARM, self._on_arm)]
         self.keeper = LatchKeeper(session, who, self.current, self._hold, lambda: self._last_arm).start()
@@ -333,10 +335,14 @@ class AbortHolder:
 
     def _on_arm(self, sample: Any) -> None:
         try:
-            Arm.from_bytes(sample.payload.to_bytes())
+            arm = Arm.from_bytes(sample.payload.to_bytes())
         except WireError:  # only a valid arm clears an abort (as at the agents)
             return
-        with self._lock:
+        with self._lock:  # a repeat, or an Arm issued before the abort, clears nothing (runtime.arming)
+            decision = self._following.decide(arm, False, self._abort)
+            if decision is ArmDecision.REPEAT:
+                return
+            self._following.apply(arm, ArmDecision.PREEMPT)
             self._abort, self._last_arm = None, time.time()
 
     def close(self) -> None:

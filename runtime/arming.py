@@ -6,6 +6,12 @@ before the new ``t_start`` stay valid. Such a switch is accepted only from the s
 armed the plan being replaced (``Arm.armed_by``, its Zenoh session id, compared as an id): a
 ``replaces`` from anyone else is refused and the running plan goes on. Any other new plan id is
 a plain preemption (drop everything queued, wait for the new plan's first setpoint).
+
+The streamer repeats its ``Arm`` until every party has confirmed it (a put can miss a
+subscriber whose route a session has not learned yet). A repeat must never undo what came
+after the original: an ``Arm`` equal to the last one taken, or issued (``Arm.t``) before it or
+before the abort in force (``Abort.t``), is a ``REPEAT`` and changes nothing; an abort stays in
+force. Only an ``Arm`` issued after the abort clears it. Times of 0 are unknown and order nothing.
 """
 
 from __future__ import annotations
@@ -13,12 +19,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import Enum
 
-from runtime.wire import Arm
+from runtime.wire import Abort, Arm
 
 
 class ArmDecision(str, Enum):
     """What an ``Arm`` does to the party that receives it."""
 
+    REPEAT = "repeat"  # the Arm last taken again, or one issued before it or before the abort in force: nothing changes
     SAME = "same"  # the plan it follows already: nothing changes (an abort is cleared)
     SWITCH = "switch"  # a replan of the plan it follows, from the streamer that armed it
     PREEMPT = "preempt"  # another plan: drop the queue, follow the new one from its first setpoint
@@ -33,10 +40,14 @@ class PlanFollowing:
     plan_id: str | None = None
     armed_by: str = ""
     replaced: tuple[str, float] | None = None
+    last: Arm | None = None  # the last Arm taken (kept when the party disarms: a repeat of it stays a repeat)
 
-    def decide(self, arm: Arm, moving: bool) -> ArmDecision:
+    def decide(self, arm: Arm, moving: bool, abort: Abort | None = None) -> ArmDecision:
         """The decision for ``arm``; ``moving``: the party is following its plan (not idle,
-        not aborted), the only case in which a switch without a stop makes sense."""
+        not aborted), the only case in which a switch without a stop makes sense; ``abort``:
+        the abort in force, if any."""
+        if self._repeat(arm, abort):
+            return ArmDecision.REPEAT
         if arm.plan_id == self.plan_id:
             return ArmDecision.SAME
         if arm.replaces is not None and arm.replaces == self.plan_id and moving:
@@ -45,14 +56,33 @@ class PlanFollowing:
             return ArmDecision.SWITCH
         return ArmDecision.PREEMPT
 
+    def _repeat(self, arm: Arm, abort: Abort | None) -> bool:
+        last = self.last
+        if last is not None and (arm == last or 0 < arm.t < last.t):
+            return True
+        return abort is not None and 0 < arm.t <= abort.t
+
     def apply(self, arm: Arm, decision: ArmDecision) -> None:
-        """Follow ``arm`` as ``decision`` says (SAME and REFUSED change nothing)."""
+        """Follow ``arm`` as ``decision`` says (SAME and REFUSED change the plan followed in
+        nothing; REPEAT and REFUSED are not taken)."""
+        if decision in (ArmDecision.REPEAT, ArmDecision.REFUSED):
+            return
+        self.last = arm
         if decision is ArmDecision.SWITCH:
             assert self.plan_id is not None
             self.replaced = (self.plan_id, arm.t_start)
             self.plan_id = arm.plan_id
         elif decision is ArmDecision.PREEMPT:
             self.plan_id, self.armed_by, self.replaced = arm.plan_id, arm.armed_by, None
+
+    @property
+    def arm_t(self) -> float | None:
+        """``Arm.t`` of the last Arm taken (what the party echoes as its confirmation), or None."""
+        return None if self.last is None else self.last.t
+
+    def disarm(self) -> None:
+        """Follow no plan (an abort); the last Arm taken is kept."""
+        self.plan_id, self.armed_by, self.replaced = None, "", None
 
     def accepts(self, plan_id: str, t_exec: float) -> bool:
         """Whether a setpoint of ``plan_id`` due at ``t_exec`` (UNIX s) is one to follow."""

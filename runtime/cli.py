@@ -148,8 +148,8 @@ def _register_stream(subparsers: Any, pr: PrioritySettings) -> None:
     p = subparsers.add_parser("stream", help="stream a verified plan's setpoints to the agents",
                               description="Pre-flight, arm and stream one verified plan's setpoints to the agents and the "
                                           "gateway (docs/runtime.md, 'Streamer'). Exit 0 completed, 2 bad plan or "
-                                          "pre-flight refused, 4 own Zenoh link lost, 5 an agent or the gateway missing or "
-                                          "lost, 6 preempted by another plan, 7 stopped by an operator's abort, 8 fell behind, "
+                                          "pre-flight refused, 4 own Zenoh link lost, 5 an agent or the gateway missing, "
+                                          "lost or not confirming the arm, 6 preempted by another plan, 7 stopped by an operator's abort, 8 fell behind, "
                                           "10 stopped for a corridor update the plan leaves, 69 no Zenoh router reached, 130 "
                                           "Ctrl-C/SIGTERM (an abort was published).")
     p.add_argument("plan", metavar="PLAN.json|PLAN_ID", help="plan file, or the id of a plan in the service's archive")
@@ -188,6 +188,9 @@ def _register_stream(subparsers: Any, pr: PrioritySettings) -> None:
     p.add_argument("--confirm-timeout", type=float, default=s.abort_confirm_s, metavar="SECONDS",
                    help=f"how long the streamer's own abort waits for every agent's and the gateway's confirmation "
                         f"(default {s.abort_confirm_s:g})")
+    p.add_argument("--arm-timeout", type=float, default=s.arm_confirm_s, metavar="SECONDS",
+                   help=f"how long the streamer repeats its arm (the first and each replan's switch) until every agent "
+                        f"and the gateway confirm it; then it aborts, exit 5 (default {s.arm_confirm_s:g})")
     add_zenoh_arguments(p, one_shot=True)
     add_log_arguments(p)
     add_priority_arguments(p, pr, "realtime")

@@ -163,17 +163,22 @@ class Arm(_Message, frozen=True, forbid_unknown_fields=True):
     ``replaces`` (a replan while moving), an agent or gateway that follows that plan switches
     without a stop: it keeps the replaced plan's setpoints due before ``t_start``; such a
     switch is accepted only when ``armed_by`` (the Zenoh session id of the streamer that
-    published it) is the session that armed the replaced plan."""
+    published it) is the session that armed the replaced plan. ``t`` is when it was issued (UNIX
+    s, 0: unknown): the streamer repeats the same ``Arm`` until every party has confirmed it, and
+    a repeat, or an ``Arm`` issued before the one a party follows or before the abort it obeys,
+    changes nothing (``runtime.arming``)."""
 
     plan_id: PlanId
     t_start: float
     replaces: PlanId | None = None
     armed_by: Annotated[str, Meta(max_length=64)] = ""
+    t: float = 0.0
 
     _NAME: ClassVar[str] = "Arm"
 
     def __post_init__(self) -> None:
         _finite(self.t_start, "Arm.t_start")
+        _finite(self.t, "Arm.t")
 
 
 class Abort(_Message, frozen=True, forbid_unknown_fields=True):
@@ -228,6 +233,7 @@ class AgentState(_Message, frozen=True, forbid_unknown_fields=False):
     a_max: float | None = None
     abort_reason: str | None = None  # in mode aborted: the reason of the Abort it obeyed
     abort_id: str | None = None  # in mode aborted: the id of the latest Abort it obeyed (its confirmation)
+    arm_t: float | None = None  # Arm.t of the last Arm it took (its confirmation of that Arm); None: none yet
 
     _NAME: ClassVar[str] = "AgentState"
 
@@ -322,6 +328,7 @@ class GatewayStatus(_Message, frozen=True, forbid_unknown_fields=False):
     vehicle: str | None = None  # its servo map's vehicle
     links: tuple[str, ...] = ()  # the motorized links it drives ("i-j"), what pre-flight compares
     abort_id: str | None = None  # while an abort holds the ESTOP: the id of the latest one obeyed (its confirmation)
+    arm_t: float | None = None  # Arm.t of the last Arm it took (its confirmation of that Arm); None: none yet
 
     _NAME: ClassVar[str] = "GatewayStatus"
 

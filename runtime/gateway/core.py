@@ -126,8 +126,10 @@ class Gateway:
         except BadInput as exc:
             self._inbox.put((self._wall(), exc))
             return
-        self.last_arm_wall = self._wall()
-        self._inbox.put((self.last_arm_wall, arm))
+        wall = self._wall()
+        if arm != self._following.last:  # a resend of the Arm taken is no newer arm (the abort latch compares)
+            self.last_arm_wall = wall
+        self._inbox.put((wall, arm))
 
     def on_abort(self, payload: bytes) -> None:
         """A ``CONTROL_ABORT`` payload; one that does not decode aborts all the same."""
@@ -220,7 +222,8 @@ class Gateway:
         counted there)."""
         abort = self._abort
         return GatewayStatus(wall, self.state, self.message, self._concerns, GatewayCounters(**self._n), self.map.vehicle,
-                             tuple(a.link for a in self.map.links), None if abort is None else abort.abort_id).to_dict()
+                             tuple(a.link for a in self.map.links), None if abort is None else abort.abort_id,
+                             self._following.arm_t).to_dict()
 
     def _wait_s(self) -> float:
         mono, wall = self._mono(), self._wall()
@@ -249,7 +252,7 @@ class Gateway:
         elif isinstance(item, Abort):
             aborted = self._armed
             self._pending.clear()
-            self._following = PlanFollowing()
+            self._following.disarm()
             self._abort = item
             self._estop_all()
             if self.state is not GatewayState.FAULT:
@@ -261,7 +264,9 @@ class Gateway:
             self._receive(received, item)
 
     def _arm(self, arm: Arm) -> None:
-        decision = self._following.decide(arm, self.state in (GatewayState.ARMED, GatewayState.RUNNING))
+        decision = self._following.decide(arm, self.state in (GatewayState.ARMED, GatewayState.RUNNING), self._abort)
+        if decision is ArmDecision.REPEAT:  # the streamer's resend, or issued before the abort in force
+            return
         if decision is ArmDecision.REFUSED:
             self._n["refused"] += 1
             self._note(f"refused a switch to plan {arm.plan_id}: it replaces plan {arm.replaces} but does not come "
@@ -284,7 +289,7 @@ class Gateway:
             self._fault(f"arming plan {arm.plan_id} failed: {exc}", plan_id=arm.plan_id)
             return
         self._pending.clear()
-        self._following = PlanFollowing()
+        self._following.disarm()
         self._following.apply(arm, ArmDecision.PREEMPT)
         self._abort = None
         self._completed = False
@@ -398,7 +403,7 @@ class Gateway:
         """FAULT, about ``plan_id`` (default: the plan that was armed)."""
         concerns = self._armed if isinstance(plan_id, EllipsisType) else plan_id
         self._pending.clear()
-        self._following = PlanFollowing()
+        self._following.disarm()
         self._estop_all()
         self._set(GatewayState.FAULT, message, concerns)
 

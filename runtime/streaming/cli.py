@@ -2,7 +2,7 @@
 ``runtime.abort_cli``).
 
 Exit codes (docs/runtime.md): stream 0 completed, 2 bad plan or pre-flight refused, 4 own link
-lost, 5 a party missing or lost while streaming, 6 preempted, 7 an operator's abort, 8 fell
+lost, 5 a party missing, lost while streaming or not confirming an arm, 6 preempted, 7 an operator's abort, 8 fell
 behind, 10 stopped for a corridor update the plan leaves, 130 Ctrl-C/SIGTERM.
 """
 
@@ -27,7 +27,7 @@ PLAN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
 
 OUTCOME_EXIT_CODES = {StreamOutcome.COMPLETED: 0, StreamOutcome.PREEMPTED: 6, StreamOutcome.ABORTED: 130,
                       StreamOutcome.AGENT_LOST: 5, StreamOutcome.LINK_LOST: 4, StreamOutcome.OPERATOR_ABORT: 7,
-                      StreamOutcome.FELL_BEHIND: 8, StreamOutcome.CORRIDOR_STOP: 10}
+                      StreamOutcome.FELL_BEHIND: 8, StreamOutcome.CORRIDOR_STOP: 10, StreamOutcome.NOT_ARMED: 5}
 
 
 def load_plan_arg(session: Any, arg: str) -> PlanDocument:
@@ -112,7 +112,8 @@ def run_stream(args: Any) -> int:
                               alive_timeout=args.alive_timeout,
                               preflight=None if args.no_preflight else preflight_settings_from_args(args),
                               scaling=ScalingSettings() if getattr(args, "time_scaling", False) else None,
-                              replan=replan_settings_from_args(args), abort_confirm_s=args.confirm_timeout)
+                              replan=replan_settings_from_args(args), abort_confirm_s=args.confirm_timeout,
+                              arm_confirm_s=args.arm_timeout)
     with open_session(settings_from_args(args)) as session:
         doc = load_plan_arg(session, args.plan)
         streamer = Streamer(session, doc, settings)

@@ -24,6 +24,7 @@ class StreamOutcome(str, Enum):
     OPERATOR_ABORT = "operator_abort"  # someone else's Abort (atugv abort, another tool): stopped, none published
     FELL_BEHIND = "fell_behind"  # its ticks were late (skipped) for longer than max_late_s; Abort published
     CORRIDOR_STOP = "corridor_stop"  # the plan left a corridor update: stopped on its path before that; Abort published
+    NOT_ARMED = "not_armed"  # a party did not confirm an Arm (the first or a replan's switch) in time; Abort published
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,9 @@ class StreamSettings:
     tracking error is large (``runtime.streaming.time_scaling``; None: the plan's own timing);
     ``max_late_s`` (s): when every tick for this long was late (skipped, never sent late), the
     streamer aborts (``fell_behind``) instead of reporting a run it did not stream;
-    ``abort_confirm_s`` (s): how long its own aborts wait for every party's confirmation."""
+    ``abort_confirm_s`` (s): how long its own aborts wait for every party's confirmation;
+    ``arm_confirm_s`` (s): how long its ``Arm`` (the first, and each replan's switch) is
+    repeated until every party confirms it, before it aborts (``not_armed``)."""
 
     start_in: float = 1.0
     rate_hz: float | None = None
@@ -62,6 +65,7 @@ class StreamSettings:
     max_late_s: float = 0.25  # consecutive late (skipped) ticks for this long: abort, the stream is not keeping up
     replan: ReplanSettings | None = None  # replan while moving on a tracking error or a new corridor (runtime.streaming.replanning)
     abort_confirm_s: float = DEFAULT_CONFIRM_TIMEOUT_S
+    arm_confirm_s: float = 1.0
 
     def __post_init__(self) -> None:
         _positive_or_zero(self.start_in, "--start-in")
@@ -70,7 +74,7 @@ class StreamSettings:
         if self.lead is not None:
             _positive_or_zero(self.lead, "--lead")
         for name, value in (("--alive-timeout", self.alive_timeout), ("max_late_s", self.max_late_s),
-                            ("--confirm-timeout", self.abort_confirm_s)):
+                            ("--confirm-timeout", self.abort_confirm_s), ("--arm-timeout", self.arm_confirm_s)):
             if not (_finite(value) and value > 0):
                 raise BadInput(f"{name}: must be > 0 s, got {value}")
         if self.replan is not None and self.scaling is not None:

@@ -7,8 +7,12 @@ tests, demo) and ``atugv stream`` (``runtime.streaming.cli``).
    verifier (``runtime.streaming.schedule.check_plan``, BadInput, exit 2); bounds the tick table.
 2. Checks by Zenoh liveliness that every required party is alive (``AgentsMissing``, exit 5),
    then the pre-flight (``runtime.streaming.preflight``).
-3. Publishes ``Arm(plan_id, t_start, armed_by=<its session id>)`` with ``t_start = now +
-   start_in``, the common start of every agent.
+3. Publishes ``Arm(plan_id, t_start, armed_by=<its session id>, t=now)`` with ``t_start = now +
+   start_in``, the common start of every agent, and repeats it until every party has confirmed
+   it (``runtime.streaming.arm_confirm``); the first tick waits for that (a confirmation after
+   the start moves the start later: nothing has been published yet). Unconfirmed after
+   ``arm_confirm_s``: an acknowledged abort (NOT_ARMED), naming who. A replan's switch ``Arm`` is
+   confirmed the same way while the ticks go on.
 4. One tick loop: each tick publishes every powered cell's ``CellSetpoint`` and the elbows'
    ``ElbowSetpoints`` at the plan time of its clock, ``lead`` seconds before ``t_exec``, paced on
    the monotonic clock; a tick whose ``t_exec`` has passed is skipped (never sent late), but
@@ -41,6 +45,7 @@ from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput, one_line
 from runtime import keys
 from runtime.abort import AbortReport, new_abort, send_abort
+from runtime.streaming.arm_confirm import ArmConfirmation, ArmStatus
 from runtime.streaming.braking import latest_brake_tick, stop_point
 from runtime.streaming.clock import BrakingTiming, PlanTiming, ScaledTiming
 from runtime.streaming.outcome import StreamOutcome, StreamResult, StreamSettings
@@ -73,6 +78,7 @@ class _Run:
     brake_by: int | None = None  # tick of the current plan by which braking must begin (a corridor exit)
     stop_reason: str = ""  # why it brakes
     exit_corridor: list | None = None  # the update's regions a replan before braking is tried in (again while time is left)
+    confirming: ArmConfirmation | None = None  # a switch Arm not yet confirmed by every party
     notes: list[str] = field(default_factory=list)
 
 
@@ -194,11 +200,11 @@ class Streamer:
             self._session_id = str(s.zid())
             t_start = time.time() + self.settings.start_in
             run = _Run(cell_pubs, elbow_pub, arm_pub, abort_pub, t_start, t_start, time.monotonic() + self.settings.start_in)
-            arm = Arm(sched.plan_id, t_start, armed_by=self._session_id)
+            arm = Arm(sched.plan_id, t_start, armed_by=self._session_id, t=time.time())
             w.armed(arm, first=True)
-            arm_pub.put(arm.to_bytes())
             try:
-                return self._ticks(run, mocap)
+                stopped = self._await_arm(run, ArmConfirmation.send(arm, arm_pub, w, self.settings.arm_confirm_s))
+                return stopped if stopped is not None else self._ticks(run, mocap)
             except zenoh.ZError as exc:
                 why = f"link lost ({exc}): the agents stop on their deadman"
                 return self._result(StreamOutcome.LINK_LOST, run, why, abort=self._abort(run, why, link_lost=True))
@@ -227,6 +233,33 @@ class Streamer:
                 raise
             return None
 
+    def _await_arm(self, run: _Run, confirming: ArmConfirmation) -> StreamResult | None:
+        """Before the first tick: wait until every party confirmed the Arm (repeated meanwhile);
+        a confirmation after the first tick's publication time moves the start later. The outcome
+        when the stream stopped instead (not armed in time, interrupted), else None."""
+        while (status := confirming.poll()) is ArmStatus.WAITING:
+            stopped = self._interrupted(run)
+            if stopped is not None:
+                return stopped
+            self.watch.all_confirmed.wait(0.02)
+        if status is ArmStatus.TIMED_OUT:
+            return self._not_armed(run, confirming)
+        late = time.monotonic() + 0.01 - (run.mono_start - self.lead)
+        if late > 0:  # nothing is published yet: the common start moves, the agents take setpoints by t_exec
+            run.mono_start += late
+            run.t_start += late
+            run.t_start0 += late
+            run.notes.append(f"start moved {late:.2f} s later: the last party confirmed the arm after "
+                             f"{confirming.elapsed_s():.2f} s")
+        log.info("plan %s: armed: every party confirmed within %.3f s (%d send%s)", self.plan_id, confirming.elapsed_s(),
+                 confirming.sends, "" if confirming.sends == 1 else "s")
+        return self._interrupted(run)
+
+    def _not_armed(self, run: _Run, confirming: ArmConfirmation) -> StreamResult:
+        why = confirming.why_not()
+        log.error("plan %s: %s", self.plan_id, why)
+        return self._result(StreamOutcome.NOT_ARMED, run, why, abort=self._abort(run, why))
+
     # ---- the tick loop ----------------------------------------------------------------------
     def _ticks(self, run: _Run, mocap: Any) -> StreamResult:
         """Publish every tick on time (or stop when interrupted); switch to a verified replan at
@@ -241,6 +274,12 @@ class Streamer:
             outcome = self._await_tick(run, run.mono_start + tick_t)
             if outcome is not None:
                 return outcome
+            if run.confirming is not None:  # a switch Arm: confirmed while the ticks go on
+                status = run.confirming.poll()
+                if status is ArmStatus.TIMED_OUT:
+                    return self._not_armed(run, run.confirming)
+                if status is ArmStatus.CONFIRMED:
+                    run.confirming = None
             if clock.nominal and self.settings.replan is not None:
                 switched = self._take_switch(j, run)
                 if switched is not None:
@@ -500,10 +539,10 @@ class Streamer:
         old = self.schedule.plan_id
         tk = float(self.schedule.t[k])
         run.t_start, run.mono_start = run.t_start + tk, run.mono_start + tk
-        arm = Arm(sched.plan_id, run.t_start, replaces=old, armed_by=self._session_id)
+        arm = Arm(sched.plan_id, run.t_start, replaces=old, armed_by=self._session_id, t=time.time())
         self.watch.armed(arm, first=False)  # before it goes out: hearing our own switch is not a preemption
         self.document, self.schedule = doc, sched
-        run.arm_pub.put(arm.to_bytes())
+        run.confirming = ArmConfirmation.send(arm, run.arm_pub, self.watch, self.settings.arm_confirm_s)
         run.brake_by = run.exit_corridor = None
         self._finish(a, "switched", now, "")
         if self._replan_archive is not None and a.body is not None:

@@ -5,8 +5,9 @@ loop reads ``reasons()``. Reasons to stop: another streamer's ``Arm`` (preemptio
 agent that followed our plan now following another, when that ``Arm`` did not reach us), an
 ``Abort`` it did not send (an operator's, told by its ``abort_id``), an agent's or the
 gateway's liveliness token gone, an agent in ``deadman`` or the gateway in a stop state for
-the armed plan. News: each agent's tracking error (time scaling, replanning) and the latest
-corridor update (``runtime.streaming.world``).
+the armed plan. News: each agent's tracking error (time scaling, replanning), the latest
+corridor update (``runtime.streaming.world``), and who has confirmed our latest ``Arm`` (a
+party echoes its ``Arm.t`` in its state, naming our plan, armed or following it).
 """
 
 from __future__ import annotations
@@ -77,6 +78,9 @@ class StreamWatch:
         self._errors: dict[int, tuple[float, float]] = {}  # cell -> (monotonic receive time, error m)
         self._corridor: HeardCorridor | None = None
         self._corridor_versions = 0
+        self._parties = {f"agent of cell {c}" for c in cells} | ({"servo gateway"} if needs_gateway else set())
+        self._confirmed: set[str] = set()  # the parties that confirmed our latest Arm
+        self.all_confirmed = threading.Event()  # set once every party has (a wake of its own: not the tick loop's)
 
     # --- what the loop tells the watch -------------------------------------------------------
     def armed(self, arm: Arm, first: bool) -> None:
@@ -84,8 +88,24 @@ class StreamWatch:
         with self._lock:
             self._armed = arm
             self._ours.add(arm.plan_id)
+            self._confirmed = set()
+            self.all_confirmed.clear()
             if first:
                 self._armed_wall = time.time()
+
+    def unconfirmed(self) -> list[str]:
+        """The parties that have not confirmed our latest Arm yet, sorted."""
+        with self._lock:
+            return sorted(self._parties - self._confirmed)
+
+    def _confirm(self, who: str, arm_t: float | None) -> None:
+        """``who`` echoed ``arm_t``: a confirmation when it is our latest Arm's (under the lock)."""
+        assert self._armed is not None
+        if arm_t != self._armed.t or who in self._confirmed:
+            return
+        self._confirmed.add(who)
+        if self._confirmed >= self._parties:
+            self.all_confirmed.set()
 
     def earlier_aborts(self, abort_ids: Iterable[str]) -> None:
         """Aborts in force before our arm (pre-flight heard them)."""
@@ -127,6 +147,8 @@ class StreamWatch:
         with self._lock:
             ours = self._armed
             if ours is None or arm == ours or self._preempted_by is not None:
+                return
+            if 0 < arm.t < ours.t:  # a resend of an Arm issued before ours: the parties ignore it too (runtime.arming)
                 return
             if arm.replaces is not None and arm.replaces == ours.plan_id and arm.armed_by != ours.armed_by:
                 # a switch of our plan from another session: the agents refuse it (runtime.arming)
@@ -176,6 +198,8 @@ class StreamWatch:
                 return
             if armed is None or st.plan_id != armed.plan_id:
                 return
+            if st.mode in (Mode.ARMED, Mode.TRACKING, Mode.DONE) and st.cell in self.cells:
+                self._confirm(f"agent of cell {st.cell}", st.arm_t)
             if (st.mode is Mode.ABORTED and st.t > self._armed_wall and st.abort_id not in self._own_aborts
                     and st.abort_id not in self._earlier_aborts and self._operator_abort is None):
                 # an agent obeyed an Abort we did not send (an operator's; in a peer mesh it may
@@ -219,6 +243,7 @@ class StreamWatch:
             ours = isinstance(st.plan_id, str) and st.plan_id == armed.plan_id  # by id, never by the message's words
             if st.state in (GatewayState.ARMED, GatewayState.RUNNING) and ours:
                 self._gateway_acked = True  # later stop states are about this run
+                self._confirm("servo gateway", st.arm_t)
                 return
             if st.abort_id is not None and st.abort_id in self._own_aborts:
                 return  # the gateway confirming our own abort

@@ -196,9 +196,12 @@ class RobotAgent:
         except BadInput:
             self.tracker.bad += 1
             return
-        if self.tracker.on_arm(arm) is ArmDecision.REFUSED:
+        decision = self.tracker.on_arm(arm)
+        if decision is ArmDecision.REFUSED:
             log.warning("cell %d: refused a switch to plan %s: it replaces plan %s but comes from session '%s', "
                         "not the streamer that armed it", self.cell, arm.plan_id, arm.replaces, arm.armed_by)
+        elif decision is not ArmDecision.REPEAT:
+            self._kick.set()  # its state, which confirms the Arm to the streamer, goes out at once
 
     def _on_abort(self, sample: Any) -> None:
         try:
@@ -301,7 +304,7 @@ class RobotAgent:
         pose, age = t.pose_and_age(time.monotonic())
         return AgentState(now, self.cell, cmd.mode, cmd.plan_id, cmd.seq, (cmd.vx, cmd.vy), cmd.error, t.dropped, t.ignored,
                           t.refused, t.bad, pose, age, self.settings.v_max, self.settings.a_max,
-                          None if abort is None else abort.reason, None if abort is None else abort.abort_id)
+                          None if abort is None else abort.reason, None if abort is None else abort.abort_id, cmd.arm_t)
 
 
 # CLI ----------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from runtime.wire import Arm, ElbowSetpoints, ElbowState, WireError
 HOME_PERIOD_S = 0.02  # the home stream's period (the gateway's setpoint period)
 HOME_LEAD_S = 0.1  # each home setpoint is due this long after it is sent: the gateway drops one applied more
 # than a period after it is due, so a lead of one period left 40 ms for delivery on a loaded machine
+ARM_REPEAT_TICKS = 5  # the Arm is put again every 5 periods (0.1 s) while homing: one put can miss a party (runtime.arming)
 
 
 class HomingFailed(SolverFailure):
@@ -79,12 +80,16 @@ def home_elbows(session: Any, target: Mapping[str, float], measured: Callable[[]
         return True
     home_id = f"home-{label}"
     on_arm(home_id)
-    session.put(keys.CONTROL_ARM, Arm(home_id, time.time()).to_bytes())
+    now = time.time()
+    arm = Arm(home_id, now, t=now).to_bytes()
+    session.put(keys.CONTROL_ARM, arm)
     pub = session.declare_publisher(keys.ELBOW_SETPOINTS)
     deadline = time.monotonic() + timeout_s
     seq = 0
     try:
         while not stop.is_set():
+            if seq and seq % ARM_REPEAT_TICKS == 0:  # a gateway that missed the Arm takes a repeat; one that took it ignores it
+                session.put(keys.CONTROL_ARM, arm)
             pub.put(ElbowSetpoints(home_id, seq, time.time() + HOME_LEAD_S, dict(target)).to_bytes())
             seq += 1
             el = measured()

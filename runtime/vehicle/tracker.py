@@ -77,6 +77,7 @@ class Command:
     plan_id: str | None
     seq: int
     abort: Abort | None
+    arm_t: float | None  # Arm.t of the last Arm taken
 
 
 # The tracking logic (no I/O) ----------------------------------------------------------------
@@ -109,11 +110,14 @@ class Tracker:
     # inputs
     def on_arm(self, arm: Arm, now: float | None = None) -> ArmDecision:
         """Follow ``arm`` (``runtime.arming``); a switch refused (a ``replaces`` from another
-        session than the streamer that armed the plan) changes nothing and is counted."""
+        session than the streamer that armed the plan) changes nothing and is counted; a repeat
+        (the streamer's resend, or an Arm issued before the abort in force) changes nothing."""
         with self._lock:
-            decision = self._following.decide(arm, self._abort is None and self._current is not None)
+            decision = self._following.decide(arm, self._abort is None and self._current is not None, self._abort)
             if decision is ArmDecision.REFUSED:
                 self.refused += 1
+                return decision
+            if decision is ArmDecision.REPEAT:
                 return decision
             self._following.apply(arm, decision)
             if decision is ArmDecision.SWITCH:  # the replaced plan's setpoints due before the switch stay
@@ -187,7 +191,8 @@ class Tracker:
                 vx = vy = 0.0  # exactly zero, no ramp: the deadman is the safety net
             self._last_v = (vx, vy)
             yaw = self._pose.yaw if self._pose is not None else 0.0
-            return Command(vx, vy, mode, err, yaw, self._following.plan_id, self._applied_seq(), self._abort if mode is Mode.ABORTED else None)
+            return Command(vx, vy, mode, err, yaw, self._following.plan_id, self._applied_seq(),
+                           self._abort if mode is Mode.ABORTED else None, self._following.arm_t)
 
     def _law(self, now: float, mono: float, dt: float) -> tuple[Mode, float, float, float | None]:
         s = self.settings

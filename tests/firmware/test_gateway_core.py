@@ -317,3 +317,33 @@ def test_every_status_names_the_plan_it_concerns() -> None:
     rig.gw.on_abort(b'{"reason": "operator"}')
     rig.step()
     assert (rig.statuses[-1]["state"], rig.statuses[-1]["plan_id"]) == ("estop", "p3")  # the aborted plan
+
+
+def test_a_resent_arm_changes_nothing_while_running_and_never_lifts_a_later_abort() -> None:
+    """The streamer resends its Arm until every party confirmed it: a resend reaching a running
+    gateway must not drop its queue or re-arm it, and one reaching it after an abort must leave
+    the ESTOP in force. The status echoes the Arm's issue time (its confirmation)."""
+    from runtime.wire import Abort, Arm
+
+    rig = Rig()
+    arm = Arm("p1", rig.clock.wall(), armed_by="s1", t=rig.clock.wall() - 0.5)
+    rig.gw.on_arm(arm.to_bytes())
+    rig.step()
+    assert rig.gw.state is GatewayState.ARMED and rig.statuses[-1]["arm_t"] == arm.t
+    rig.setpoint(0, 0.0, A)
+    rig.setpoint(1, 0.1, A)
+    rig.step()
+    assert rig.gw.state is GatewayState.RUNNING
+    rig.gw.on_arm(arm.to_bytes())  # the resend
+    rig.step(0.1)
+    assert rig.gw.state is GatewayState.RUNNING and len(rig.node.sent) == 2  # seq 1 was still queued and applied
+    rig.gw.on_abort(Abort("operator", "op1", rig.clock.wall()).to_bytes())
+    rig.step()
+    assert rig.gw.state is GatewayState.ESTOP
+    rig.gw.on_arm(arm.to_bytes())  # a resend still on the way
+    rig.step()
+    assert rig.gw.state is GatewayState.ESTOP and rig.node.estops[-1] is True
+    rig.step(0.1)
+    rig.gw.on_arm(Arm("p1", rig.clock.wall() + 1.0, armed_by="s2", t=rig.clock.wall()).to_bytes())  # a new arm after it
+    rig.step()
+    assert rig.gw.state is GatewayState.ARMED and rig.node.estops[-1] is False

@@ -101,8 +101,10 @@ def test_abort_zeroes_and_holds_until_next_arm():
     cmd = tr.step(100.01, 0.01)
     assert (cmd.mode, cmd.vx, cmd.vy) == (Mode.ABORTED, 0.0, 0.0)
     assert tr.on_setpoint(sp(seq=1, t=100.02), now=100.02, mono=0.02) == "ignored"
-    tr.on_arm(Arm("A", 100.0))
-    assert tr.step(100.03, 0.03).mode is Mode.ARMED
+    tr.on_arm(Arm("A", 100.0))  # the same Arm again is a repeat (runtime.arming): the abort holds
+    assert tr.step(100.03, 0.03).mode is Mode.ABORTED
+    tr.on_arm(Arm("A", 100.5))  # the next arm
+    assert tr.step(100.04, 0.04).mode is Mode.ARMED
 
 
 def test_the_plans_last_setpoint_ends_in_done_not_deadman():

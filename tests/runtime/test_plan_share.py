@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
 from conftest import THREE_CELL, free_port
@@ -12,7 +13,7 @@ from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput, SolverFailure
 from runtime import keys
 from runtime.streaming.plan_share import KEEP, PlanShare, fetch_armed_plan
-from runtime.wire import Arm
+from runtime.wire import AgentState, Arm, Mode
 from runtime.zenoh_bridge import open_session, peer_settings
 
 
@@ -108,9 +109,13 @@ def test_a_streamer_serves_its_plan_before_its_arm(pair, docs):
     arms: list[Arm] = []
     heard = threading.Event()
 
-    def on_arm(sample):
-        arms.append(Arm.from_bytes(sample.payload.to_bytes()))
+    def on_arm(sample):  # and confirm it, as the agents do (runtime.streaming.arm_confirm)
+        arm = Arm.from_bytes(sample.payload.to_bytes())
+        arms.append(arm)
         heard.set()
+        for c in doc_a.vehicle.powered:
+            b.put(keys.agent_state_key(c), AgentState(time.time(), c, Mode.ARMED, arm.plan_id, -1, (0.0, 0.0), None, 0, 0,
+                                                      arm_t=arm.t).to_bytes())
 
     tokens = [b.liveliness().declare_token(keys.alive_agent_key(c)) for c in doc_a.vehicle.powered]
     sub = b.declare_subscriber(keys.CONTROL_ARM, on_arm)

@@ -70,7 +70,9 @@ def net():
 
 
 class FakeAgents:
-    """Liveliness tokens plus recording subscribers, on the agents' session."""
+    """Liveliness tokens plus recording subscribers, on the agents' session. Like the real
+    parties they confirm an Arm (a state naming its plan, armed, with its ``Arm.t``) and an
+    abort (its id); ``arm_misses[token key]`` Arms that party misses first (inf: all)."""
 
     def __init__(self, session, tokens, cells=(1, 2, 3, 4)) -> None:
         self.token_keys = list(tokens)
@@ -84,10 +86,13 @@ class FakeAgents:
         self._lock = threading.Lock()
         self.subs = [session.declare_subscriber(keys.cell_setpoint_key(c), self._cell(c)) for c in cells]
         self.subs.append(session.declare_subscriber(keys.ELBOW_SETPOINTS, self._elbow))
-        self.subs.append(session.declare_subscriber(keys.CONTROL_ARM, lambda s: self.arms.put(Arm.from_bytes(s.payload.to_bytes()))))
+        self.subs.append(session.declare_subscriber(keys.CONTROL_ARM, self._arm))
         self.subs.append(session.declare_subscriber(keys.CONTROL_ABORT, self._abort))
         self._session = session
         self._abort_ids: set[str] = set()
+        self._arms_seen: set[Arm] = set()
+        self.arm_misses: dict[str, float] = {}
+        self.arm_puts = 0  # every Arm received, repeats included
         self.confirm = True  # echo every abort's id like real agents and gateway (runtime.abort)
         self.done_seq: int | None = None
         self.done = threading.Event()
@@ -119,6 +124,27 @@ class FakeAgents:
         with self._lock:
             self.elbows.append((time.time(), msg))
         self._mark("elbows", msg.seq)
+
+    def _arm(self, sample) -> None:
+        """Record each Arm once (it is repeated until confirmed); confirm it for every party
+        whose token this fake holds, but for the Arms a party is to miss."""
+        arm = Arm.from_bytes(sample.payload.to_bytes())
+        with self._lock:
+            self.arm_puts += 1
+            first = arm not in self._arms_seen
+            self._arms_seen.add(arm)
+            deaf = {k for k, n in self.arm_misses.items() if n > 0}
+            self.arm_misses = {k: n - 1 for k, n in self.arm_misses.items()}
+        if first:
+            self.arms.put(arm)
+        for tok_key in set(self.token_keys) - deaf:
+            if tok_key == keys.ALIVE_GATEWAY:
+                self._session.put(keys.GATEWAY_STATUS, GatewayStatus(time.time(), GatewayState.ARMED, "armed", arm.plan_id,
+                                                                    arm_t=arm.t).to_bytes())
+            elif tok_key.startswith(keys.ALIVE_PREFIX + "/agent/"):
+                cell = int(tok_key.rsplit("/", 1)[1])
+                self._session.put(keys.agent_state_key(cell), AgentState(
+                    time.time(), cell, Mode.ARMED, arm.plan_id, -1, (0.0, 0.0), None, 0, 0, arm_t=arm.t).to_bytes())
 
     def _abort(self, sample) -> None:
         """Record each abort once (it is repeated until confirmed) and confirm it for every party
@@ -316,7 +342,8 @@ def test_stream_setpoints_in_order_at_the_plan_rate(net, agents, short_plan):
     assert (result.published, result.skipped) == (n, 0)
     assert fa.done.wait(10), "last setpoints not received"
     arm = fa.arms.get(timeout=5)
-    assert arm == Arm(short_plan["id"], result.t_start, armed_by=str(a.zid()))
+    assert (arm.plan_id, arm.t_start, arm.armed_by, arm.replaces) == (short_plan["id"], result.t_start, str(a.zid()), None)
+    assert arm.t <= result.t_start - 0.3 + 0.05  # when it was issued
     t_plan = np.asarray(short_plan["samples"]["t"])
     for cell, got in fa.setpoints.items():
         msgs = [m for _, m in got]
@@ -333,6 +360,38 @@ def test_stream_setpoints_in_order_at_the_plan_rate(net, agents, short_plan):
     assert [m.seq for m in msgs] == list(range(n))
     assert all(tuple(m.angles) == MOTORIZED_SEVEN for m in msgs)
     assert np.allclose([m.angles["5-2"] for m in msgs], short_plan["samples"]["elbows"]["5-2"])
+
+
+@pytest.mark.timeout(30)
+def test_an_arm_a_party_missed_is_repeated_until_it_confirms(net, agents, short_plan):
+    """A one-shot put can miss a subscriber (runtime.abort measured 2 of 12 for aborts): an agent
+    that missed the Arm would stay idle while the others move. The streamer repeats it, and its
+    first tick waits until every party has confirmed."""
+    a, _, _ = net
+    fa = agents()
+    fa.arm_misses = {keys.alive_agent_key(3): 2, keys.ALIVE_GATEWAY: 1}
+    n = len(short_plan["samples"]["t"])
+    fa.expect_last(n - 1)
+    result = Streamer(a, short_plan, StreamSettings(preflight=None, start_in=0.5, lead=0.1)).run()
+    assert result.outcome is StreamOutcome.COMPLETED, result.message
+    assert (result.published, result.skipped) == (n, 0)
+    assert fa.done.wait(10)
+    assert fa.arm_puts >= 3 and fa.arms.qsize() == 1  # the same Arm, put again
+
+
+@pytest.mark.timeout(30)
+def test_a_party_that_never_confirms_the_arm_stops_the_stream_before_any_setpoint(net, agents, short_plan):
+    a, _, _ = net
+    fa = agents()
+    fa.arm_misses = {keys.alive_agent_key(2): float("inf")}
+    result = Streamer(a, short_plan, StreamSettings(preflight=None, start_in=0.2, arm_confirm_s=0.5)).run()
+    assert result.outcome is StreamOutcome.NOT_ARMED
+    assert result.message.startswith(f"not armed: agent of cell 2 did not confirm the arm of plan {short_plan['id']} "
+                                     "within 0.5 s (sent "), result.message
+    assert (result.published, result.skipped) == (0, 0) and not fa.first_setpoint.is_set()
+    assert result.abort is not None and result.abort.status is AbortStatus.CONFIRMED  # nothing is left armed
+    assert fa.aborts.get(timeout=5).reason == result.message.split("; abort ")[0]
+    assert 4 <= fa.arm_puts <= 8  # every 0.1 s for 0.5 s
 
 
 @pytest.mark.timeout(30)
@@ -453,22 +512,15 @@ def test_a_newer_plan_preempts_the_running_one(net, agents, long_plan, other_pla
 def test_agents_following_another_plan_preempt_when_its_arm_was_not_heard(net, agents, long_plan, other_plan):
     """In a peer mesh a one-shot Arm can reach the agents and miss a streamer (the real rig's
     preemption test once ran the older plan on for 10 s while the agents followed the newer).
-    Here no Arm of the other plan is put at all: the agents' states alone tell the streamer."""
+    Here no Arm of the other plan is put at all: the agents' states alone tell the streamer (an
+    agent's state of another plan before it followed ours is no preemption: tests/runtime/test_arming.py)."""
     a, b, _ = net
     fa = agents()
     first = Streamer(a, long_plan, StreamSettings(preflight=None, start_in=0.05))
     th, out = run_in_thread(first)
-    assert fa.first_setpoint.wait(10)
-
-    def state(mode, plan_id):
-        return AgentState(time.time(), 2, mode, plan_id, 5, (0.0, 0.0), 0.01, 0, 0).to_bytes()
-
+    assert fa.first_setpoint.wait(10)  # every agent has confirmed ours: it follows our plan
     pub = b.declare_publisher(keys.agent_state_key(2))
-    pub.put(state(Mode.ARMED, other_plan["id"]))  # not yet seen following ours: no preemption from this
-    with pytest.raises(queue.Empty):
-        out.get(timeout=0.5)
-    for mode, plan_id in ((Mode.TRACKING, long_plan["id"]), (Mode.ARMED, other_plan["id"])):
-        pub.put(state(mode, plan_id))
+    pub.put(AgentState(time.time(), 2, Mode.ARMED, other_plan["id"], 5, (0.0, 0.0), 0.01, 0, 0).to_bytes())
     result = out.get(timeout=10)
     th.join(5)
     pub.undeclare()

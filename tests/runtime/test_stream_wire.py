@@ -105,7 +105,7 @@ def test_cell_setpoint_rejects_bytes(payload, match):
         (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": {"5-1": "x"}}, r"ElbowSetpoints\.angles\[\.\.\.\]: expected float, got str"),
         (ElbowSetpoints, {"plan_id": "p", "seq": 0, "t_exec": 1, "angles": [0.1]}, r"ElbowSetpoints\.angles: expected object, got array"),
         (Arm, {"plan_id": "p"}, r"Arm\.t_start: required"),
-        (Arm, {"plan_id": "p", "t_start": 1, "seq": 0}, r"Arm\.seq: unknown key \(allowed: plan_id, t_start, replaces, armed_by\)"),
+        (Arm, {"plan_id": "p", "t_start": 1, "seq": 0}, r"Arm\.seq: unknown key \(allowed: plan_id, t_start, replaces, armed_by, t\)"),
         (Abort, {"reason": "x", "why": "y"}, r"Abort\.why: unknown key \(allowed: reason, abort_id, t\)"),
         (Abort, {"reason": 3}, r"Abort\.reason: expected str, got int"),
         (ErrorReply, {"error": {"kind": "oops", "message": ""}}, r"ErrorReply\.error\.kind: 'oops' is not one of: bad_request, busy, failed, infeasible$"),

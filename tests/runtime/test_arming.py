@@ -1,0 +1,123 @@
+"""Repeated Arms (runtime.arming) at a party and at the streamer's watch: a repeat changes
+nothing, never undoes an abort issued after it, and an older Arm never preempts a newer one;
+who has confirmed an Arm (runtime.streaming.watch). No Zenoh: samples are built by hand."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import pytest
+
+from runtime.arming import ArmDecision, PlanFollowing
+from runtime.streaming.watch import StreamWatch
+from runtime.vehicle.tracker import AgentSettings, Tracker
+from runtime.wire import Abort, AgentState, Arm, GatewayState, GatewayStatus, Mode
+
+pytestmark = pytest.mark.timeout(30)
+T = 1_800_000_000.0
+ARM_A = Arm("a", T + 1.0, armed_by="s1", t=T)
+ARM_B = Arm("b", T + 3.0, armed_by="s2", t=T + 2.0)
+
+
+@pytest.mark.parametrize("taken, abort, arm, decision", [
+    ([], None, ARM_A, ArmDecision.PREEMPT),
+    ([ARM_A], None, ARM_A, ArmDecision.REPEAT),  # the streamer's resend
+    ([ARM_A], Abort("stop", "x", T + 0.5), ARM_A, ArmDecision.REPEAT),  # a resend after an abort leaves it in force
+    ([ARM_A], Abort("stop", "x", T + 0.5), Arm("a", T + 2.0, armed_by="s1", t=T + 1.0), ArmDecision.SAME),  # a new arm clears it
+    ([ARM_A], Abort("stop", "x", T + 0.5), Arm("c", T, t=T + 0.4), ArmDecision.REPEAT),  # issued before the abort
+    ([ARM_A], Abort("stop", "x", 0.0), Arm("c", T, t=T + 0.4), ArmDecision.PREEMPT),  # an abort of unknown time orders nothing
+    ([ARM_B], None, ARM_A, ArmDecision.REPEAT),  # a resend of an older stream's Arm does not preempt the newer
+    ([ARM_A], None, ARM_B, ArmDecision.PREEMPT),
+    ([ARM_A], None, Arm("a2", T + 5.0, replaces="a", armed_by="s1", t=T + 4.0), ArmDecision.SWITCH),
+    ([ARM_A], None, Arm("a2", T + 5.0, replaces="a", armed_by="s9", t=T + 4.0), ArmDecision.REFUSED),
+    ([ARM_A], None, Arm("c", T), ArmDecision.PREEMPT),  # no issue time (homing's arms): as before
+])
+def test_decisions(taken, abort, arm, decision):
+    f = PlanFollowing()
+    for a in taken:
+        f.apply(a, f.decide(a, moving=False))
+    assert f.decide(arm, moving=True, abort=abort) is decision
+
+
+def test_a_party_that_disarmed_still_knows_a_repeat():
+    f = PlanFollowing()
+    f.apply(ARM_A, ArmDecision.PREEMPT)
+    f.disarm()
+    assert (f.plan_id, f.arm_t) == (None, T)
+    assert f.decide(ARM_A, moving=False) is ArmDecision.REPEAT
+
+
+def test_a_resent_arm_does_not_lift_an_agents_abort():
+    """The streamer resends its Arm until every party confirmed it; a resend that arrives
+    after an operator's abort must leave the abort in force (it cleared it before)."""
+    tr = Tracker(AgentSettings(cell=1, v_max=0.5, a_max=0.5))
+    now = time.time()
+    arm = Arm("a", now + 1.0, armed_by="s1", t=now)
+    assert tr.on_arm(arm) is ArmDecision.PREEMPT
+    tr.on_abort(Abort("operator", "op1", now + 0.2))
+    assert tr.on_arm(arm) is ArmDecision.REPEAT
+    assert tr.abort_in_force() is not None and tr.step(now + 0.3, 0.0).mode is Mode.ABORTED
+    rearm = Arm("a", now + 2.0, armed_by="s2", t=now + 0.5)  # a new stream of the same plan, after the abort
+    assert tr.on_arm(rearm) is ArmDecision.SAME and tr.abort_in_force() is None
+    cmd = tr.step(now + 0.6, 0.0)
+    assert (cmd.plan_id, cmd.arm_t) == ("a", now + 0.5)  # what its state echoes
+
+
+@dataclass
+class _Payload:
+    data: bytes
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+@dataclass
+class _Sample:
+    payload: _Payload
+
+
+def sample(msg) -> _Sample:
+    return _Sample(_Payload(msg.to_bytes()))
+
+
+def agent_state(cell, mode, plan_id, arm_t):
+    return sample(AgentState(time.time(), cell, mode, plan_id, -1, (0.0, 0.0), None, 0, 0, arm_t=arm_t))
+
+
+def test_the_watch_counts_who_confirmed_our_latest_arm():
+    w = StreamWatch({}, (1, 2), needs_gateway=True)
+    arm = Arm("a", T + 1.0, armed_by="s1", t=T)
+    w.armed(arm, first=True)
+    assert w.unconfirmed() == ["agent of cell 1", "agent of cell 2", "servo gateway"]
+    w.on_agent_state(agent_state(1, Mode.ARMED, "a", T - 5.0))  # an earlier arm of the same plan: not ours
+    w.on_agent_state(agent_state(2, Mode.ARMED, "b", T))  # another plan
+    w.on_agent_state(agent_state(2, Mode.IDLE, "a", T))  # not armed
+    assert w.unconfirmed() == ["agent of cell 1", "agent of cell 2", "servo gateway"]
+    w.on_agent_state(agent_state(1, Mode.ARMED, "a", T))
+    w.on_agent_state(agent_state(2, Mode.TRACKING, "a", T))
+    assert w.unconfirmed() == ["servo gateway"] and not w.all_confirmed.is_set()
+    w.on_gateway_status(sample(GatewayStatus(time.time(), GatewayState.ARMED, "armed", "a", arm_t=T)))
+    assert w.unconfirmed() == [] and w.all_confirmed.is_set()
+    switch = Arm("a2", T + 4.0, replaces="a", armed_by="s1", t=T + 3.0)
+    w.armed(switch, first=False)  # a replan's switch is confirmed anew
+    assert w.unconfirmed() == ["agent of cell 1", "agent of cell 2", "servo gateway"] and not w.all_confirmed.is_set()
+
+
+def test_an_older_arm_resent_does_not_preempt_the_newer_stream():
+    w = StreamWatch({}, (1,), needs_gateway=False)
+    w.armed(ARM_B, first=True)
+    w.on_arm(sample(ARM_A))  # the preempted stream's resend still on the way
+    assert w.reasons().preempted_by is None
+    w.on_arm(sample(Arm("c", T + 9.0, t=T + 8.0)))
+    assert w.reasons().preempted_by is not None and w.reasons().preempted_by.plan_id == "c"
+
+
+def test_an_agent_on_another_plan_before_it_followed_ours_is_no_preemption():
+    w = StreamWatch({}, (1, 2), needs_gateway=False)
+    w.armed(ARM_A, first=True)
+    w.on_agent_state(agent_state(2, Mode.ARMED, "b", T + 2.0))  # sent before it heard ours
+    assert w.reasons().preempted_by is None
+    w.on_agent_state(agent_state(2, Mode.ARMED, "a", T))
+    w.on_agent_state(agent_state(2, Mode.TRACKING, "b", T + 2.0))
+    assert w.reasons().preempted_by is not None and w.reasons().preempted_by.plan_id == "b"
