@@ -26,7 +26,7 @@ class ArmDecision(str, Enum):
     """What an ``Arm`` does to the party that receives it."""
 
     REPEAT = "repeat"  # the Arm last taken again, or one issued before it or before the abort in force: nothing changes
-    SAME = "same"  # the plan it follows already: nothing changes (an abort is cleared)
+    SAME = "same"  # a new Arm of the plan it follows (a new run of it): as PREEMPT, the plan id unchanged; an abort is cleared
     SWITCH = "switch"  # a replan of the plan it follows, from the streamer that armed it
     PREEMPT = "preempt"  # another plan: drop the queue, follow the new one from its first setpoint
     REFUSED = "refused"  # a replan of the plan it follows from another session: ignored
@@ -63,8 +63,7 @@ class PlanFollowing:
         return abort is not None and 0 < arm.t <= abort.t
 
     def apply(self, arm: Arm, decision: ArmDecision) -> None:
-        """Follow ``arm`` as ``decision`` says (SAME and REFUSED change the plan followed in
-        nothing; REPEAT and REFUSED are not taken)."""
+        """Follow ``arm`` as ``decision`` says (REPEAT and REFUSED are not taken)."""
         if decision in (ArmDecision.REPEAT, ArmDecision.REFUSED):
             return
         self.last = arm
@@ -72,7 +71,7 @@ class PlanFollowing:
             assert self.plan_id is not None
             self.replaced = (self.plan_id, arm.t_start)
             self.plan_id = arm.plan_id
-        elif decision is ArmDecision.PREEMPT:
+        else:  # PREEMPT, SAME: a new run, armed by this streamer (its switches are the ones accepted)
             self.plan_id, self.armed_by, self.replaced = arm.plan_id, arm.armed_by, None
 
     @property

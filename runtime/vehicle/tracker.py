@@ -122,7 +122,7 @@ class Tracker:
             self._following.apply(arm, decision)
             if decision is ArmDecision.SWITCH:  # the replaced plan's setpoints due before the switch stay
                 self._pending = [e for e in self._pending if e[0] < arm.t_start]
-            elif decision is ArmDecision.PREEMPT:
+            else:  # another plan, or a new run of this one (a new Arm, not a repeat): from its first setpoint
                 self._pending.clear()
                 self._current = None
                 self._last_setpoint_rx = None

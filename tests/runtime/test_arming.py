@@ -121,3 +121,26 @@ def test_an_agent_on_another_plan_before_it_followed_ours_is_no_preemption():
     w.on_agent_state(agent_state(2, Mode.ARMED, "a", T))
     w.on_agent_state(agent_state(2, Mode.TRACKING, "b", T + 2.0))
     assert w.reasons().preempted_by is not None and w.reasons().preempted_by.plan_id == "b"
+
+
+def test_a_new_run_of_the_plan_an_agent_followed_starts_from_its_first_setpoint():
+    """After a lost link the agents sit in deadman on the old run's last setpoint; a new stream
+    of the same plan (a new Arm, another session) starts them afresh: armed (which confirms the
+    Arm), and its streamer's switches accepted."""
+    from runtime.vehicle.ros2_profile import PoseMeasurement
+    from runtime.wire import CellSetpoint
+
+    tr = Tracker(AgentSettings(cell=1, v_max=0.5, a_max=0.5, deadman_s=0.3))
+    tr.on_arm(Arm("a", T, armed_by="s1", t=T - 1.0))
+    tr.on_pose(PoseMeasurement(T, 0.0, 0.0, 0.0), mono=0.0)
+    tr.on_setpoint(CellSetpoint("a", 0, T, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0)), now=T, mono=0.0)
+    assert tr.step(T, 0.0).mode is Mode.TRACKING
+    tr.on_pose(PoseMeasurement(T + 1.0, 0.0, 0.0, 0.0), mono=1.0)
+    assert tr.step(T + 1.0, 1.0).mode is Mode.DEADMAN  # the stream went silent
+    assert tr.on_arm(Arm("a", T + 2.0, armed_by="s2", t=T + 1.5)) is ArmDecision.SAME
+    cmd = tr.step(T + 1.01, 1.01)
+    assert (cmd.mode, cmd.arm_t, cmd.seq) == (Mode.ARMED, T + 1.5, -1)
+    tr.on_pose(PoseMeasurement(T + 2.0, 0.0, 0.0, 0.0), mono=2.0)
+    tr.on_setpoint(CellSetpoint("a", 0, T + 2.0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0)), now=T + 2.0, mono=2.0)
+    assert tr.step(T + 2.0, 2.0).mode is Mode.TRACKING
+    assert tr.on_arm(Arm("a2", T + 3.0, replaces="a", armed_by="s2", t=T + 2.5)) is ArmDecision.SWITCH
