@@ -278,6 +278,7 @@ class Gateway:
             self._following.apply(arm, decision)
             self._completed = False
             self._note(f"switching to plan {arm.plan_id} at t_start {arm.t_start:.3f} (replaces {arm.replaces})", plan_id=arm.plan_id)
+            self._status_dirty = True  # at once, even unchanged: its arm_t confirms the Arm to the streamer
             return
         if self.state in (GatewayState.FAULT, GatewayState.STARTING):
             self._note(f"cannot arm plan {arm.plan_id}: {self.state.value} ({self.message})", plan_id=arm.plan_id)
@@ -294,6 +295,7 @@ class Gateway:
         self._abort = None
         self._completed = False
         self._set(GatewayState.ARMED, f"armed plan {arm.plan_id} (t_start {arm.t_start:.3f})")
+        self._status_dirty = True  # at once, even unchanged: its arm_t confirms the Arm to the streamer
 
     def _receive(self, received: float, sp: Setpoint) -> None:
         if self.state not in (GatewayState.ARMED, GatewayState.RUNNING, GatewayState.HOLD):
