@@ -41,6 +41,7 @@ from planner.views.scene import (
     vehicle_entity,
 )
 from runtime import keys
+from runtime.wire import Arm
 
 SceneMessage = tuple[str, Any]
 
@@ -71,6 +72,7 @@ class LiveScene:
         self.doc: PlanDocument | None = None
         self._sampler: PlanSampler | None = None
         self.armed: str | None = None
+        self._last_arm: Arm | None = None
         self.t_start: float | None = None
         self.poses: dict[int, tuple[float, float, float]] = {}
         self.setpoints: dict[int, tuple[float, float]] = {}
@@ -126,6 +128,9 @@ class LiveScene:
             return out
         if key == keys.CONTROL_ARM:
             arm = wire.Arm.from_bytes(payload)
+            if arm == self._last_arm:  # the streamer repeats its Arm until every party confirmed it
+                return []
+            self._last_arm = arm
             self.armed, self.t_start = arm.plan_id, arm.t_start
             self.setpoints.clear()
             what = f"replan: plan {arm.plan_id} replaces {arm.replaces} in" if arm.replaces else f"armed plan {arm.plan_id}, starting in"

@@ -49,8 +49,9 @@ def test_what_each_message_draws(doc):
     assert scene.on_sample(keys.mocap_pose_key(1), MocapPose(t0, (0.0, 0.0), 0.0).to_bytes(), t0)[0][0] == "/tf"  # no plan: frames only
     topics = [t for t, _ in scene.set_plan(doc, t0)]
     assert topics == ["/scene/corridor", "/log"]
-    (_, log), = decoded(scene.on_sample(keys.CONTROL_ARM, Arm(doc.id, t0 + 1.0).to_bytes(), t0 + 0.5))
+    (_, log), = decoded(scene.on_sample(keys.CONTROL_ARM, Arm(doc.id, t0 + 1.0, t=t0 + 0.4).to_bytes(), t0 + 0.5))
     assert log.message.startswith(f"armed plan {doc.id}, starting in 0.50 s")
+    assert scene.on_sample(keys.CONTROL_ARM, Arm(doc.id, t0 + 1.0, t=t0 + 0.4).to_bytes(), t0 + 0.6) == []  # its repeat
     mocap(scene, t0 + 2.9, offset=(0.01, 0.0))  # every cell has a pose
     out = dict(mocap(scene, t0 + 3.0, offset=(0.01, 0.0)))
     assert set(out) == {"/tf", "/scene/vehicle", "/scene/desired"}
