@@ -144,3 +144,12 @@ def test_a_new_run_of_the_plan_an_agent_followed_starts_from_its_first_setpoint(
     tr.on_setpoint(CellSetpoint("a", 0, T + 2.0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0)), now=T + 2.0, mono=2.0)
     assert tr.step(T + 2.0, 2.0).mode is Mode.TRACKING
     assert tr.on_arm(Arm("a2", T + 3.0, replaces="a", armed_by="s2", t=T + 2.5)) is ArmDecision.SWITCH
+
+
+def test_every_stream_outcome_has_its_documented_exit_code():
+    """A new outcome without an exit code would end `atugv stream`, goto and the demo in a KeyError."""
+    from runtime.streaming.cli import OUTCOME_EXIT_CODES
+    from runtime.streaming.outcome import StreamOutcome
+
+    assert set(OUTCOME_EXIT_CODES) == set(StreamOutcome)
+    assert OUTCOME_EXIT_CODES[StreamOutcome.NOT_ARMED] == 5
