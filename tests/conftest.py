@@ -55,6 +55,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def confirm_arm(session, arm, cells=(), gateway: bool = False) -> None:
+    """Confirm ``arm`` for fake parties as the real agents and gateway do
+    (runtime.streaming.arm_confirm): a state naming its plan, armed, with its ``Arm.t``."""
+    import time
+
+    from runtime import keys
+    from runtime.wire import AgentState, GatewayState, GatewayStatus, Mode
+
+    for c in cells:
+        session.put(keys.agent_state_key(c), AgentState(time.time(), c, Mode.ARMED, arm.plan_id, -1, (0.0, 0.0), None, 0, 0,
+                                                        arm_t=arm.t).to_bytes())
+    if gateway:
+        session.put(keys.GATEWAY_STATUS, GatewayStatus(time.time(), GatewayState.ARMED, "armed", arm.plan_id, arm_t=arm.t).to_bytes())
+
+
 def scenario_table(name: str) -> dict:
     """A shipped scenario's request table (configs/scenarios/NAME.toml)."""
     from planner.formats.schema import load_table_file

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
-from conftest import THREE_CELL, free_port
+from conftest import THREE_CELL, confirm_arm, free_port
 
 from planner.api import Planner
 from planner.documents.plan_document import PlanDocument
 from planner.errors import BadInput, SolverFailure
 from runtime import keys
 from runtime.streaming.plan_share import KEEP, PlanShare, fetch_armed_plan
-from runtime.wire import AgentState, Arm, Mode
+from runtime.wire import Arm
 from runtime.zenoh_bridge import open_session, peer_settings
 
 
@@ -113,9 +112,7 @@ def test_a_streamer_serves_its_plan_before_its_arm(pair, docs):
         arm = Arm.from_bytes(sample.payload.to_bytes())
         arms.append(arm)
         heard.set()
-        for c in doc_a.vehicle.powered:
-            b.put(keys.agent_state_key(c), AgentState(time.time(), c, Mode.ARMED, arm.plan_id, -1, (0.0, 0.0), None, 0, 0,
-                                                      arm_t=arm.t).to_bytes())
+        confirm_arm(b, arm, doc_a.vehicle.powered)
 
     tokens = [b.liveliness().declare_token(keys.alive_agent_key(c)) for c in doc_a.vehicle.powered]
     sub = b.declare_subscriber(keys.CONTROL_ARM, on_arm)

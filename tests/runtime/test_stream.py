@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import free_port
+from conftest import confirm_arm, free_port
 
 from planner.api import Planner
 from planner.documents.plan_file import write_plan
@@ -137,14 +137,9 @@ class FakeAgents:
             self.arm_misses = {k: n - 1 for k, n in self.arm_misses.items()}
         if first:
             self.arms.put(arm)
-        for tok_key in set(self.token_keys) - deaf:
-            if tok_key == keys.ALIVE_GATEWAY:
-                self._session.put(keys.GATEWAY_STATUS, GatewayStatus(time.time(), GatewayState.ARMED, "armed", arm.plan_id,
-                                                                    arm_t=arm.t).to_bytes())
-            elif tok_key.startswith(keys.ALIVE_PREFIX + "/agent/"):
-                cell = int(tok_key.rsplit("/", 1)[1])
-                self._session.put(keys.agent_state_key(cell), AgentState(
-                    time.time(), cell, Mode.ARMED, arm.plan_id, -1, (0.0, 0.0), None, 0, 0, arm_t=arm.t).to_bytes())
+        hearing = set(self.token_keys) - deaf
+        cells = [int(k.rsplit("/", 1)[1]) for k in hearing if k.startswith(keys.ALIVE_PREFIX + "/agent/")]
+        confirm_arm(self._session, arm, cells, gateway=keys.ALIVE_GATEWAY in hearing)
 
     def _abort(self, sample) -> None:
         """Record each abort once (it is repeated until confirmed) and confirm it for every party
