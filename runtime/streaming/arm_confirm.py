@@ -66,7 +66,7 @@ class ArmConfirmation:
     def why_not(self) -> str:
         """Who has not confirmed, in one line."""
         what = f"the switch to plan {self.arm.plan_id}" if self.arm.replaces else f"the arm of plan {self.arm.plan_id}"
-        return (f"not armed: {', '.join(self.watch.unconfirmed())} did not confirm {what} within {self.timeout_s:g} s "
+        return (f"not armed: {', '.join(self.watch.unconfirmed_why())} did not confirm {what} within {self.timeout_s:g} s "
                 f"(sent {self.sends} times)")
 
 

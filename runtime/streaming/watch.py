@@ -80,6 +80,7 @@ class StreamWatch:
         self._corridor_versions = 0
         self._parties = {f"agent of cell {c}" for c in cells} | ({"servo gateway"} if needs_gateway else set())
         self._confirmed: set[str] = set()  # the parties that confirmed our latest Arm
+        self._last_heard: dict[str, str] = {}  # party -> its latest state and plan, in words (why it did not confirm)
         self.all_confirmed = threading.Event()  # set once every party has (a wake of its own: not the tick loop's)
 
     # --- what the loop tells the watch -------------------------------------------------------
@@ -97,6 +98,12 @@ class StreamWatch:
         """The parties that have not confirmed our latest Arm yet, sorted."""
         with self._lock:
             return sorted(self._parties - self._confirmed)
+
+    def unconfirmed_why(self) -> list[str]:
+        """The same, each with what it last reported (``agent of cell 2 (last heard: deadman,
+        plan <id>)``) or that nothing was heard from it."""
+        with self._lock:
+            return [f"{who} ({self._last_heard.get(who, 'nothing heard from it')})" for who in sorted(self._parties - self._confirmed)]
 
     def _confirm(self, who: str, arm_t: float | None) -> None:
         """``who`` echoed ``arm_t``: a confirmation when it is our latest Arm's (under the lock)."""
@@ -190,6 +197,8 @@ class StreamWatch:
             return
         with self._lock:
             armed = self._armed
+            if st.cell in self.cells:
+                self._last_heard[f"agent of cell {st.cell}"] = f"last heard: {st.mode.value}, plan {st.plan_id}"
             if armed is None and st.abort_id is not None:
                 self._earlier_aborts.add(st.abort_id)
             if armed is not None and self._switched_away(st):
@@ -234,6 +243,7 @@ class StreamWatch:
             return
         with self._lock:
             armed = self._armed
+            self._last_heard["servo gateway"] = f"last heard: {st.state.value}, plan {st.plan_id}"
             if armed is None and st.abort_id is not None:
                 self._earlier_aborts.add(st.abort_id)
             if armed is None or not self.needs_gateway or self._lost is not None:

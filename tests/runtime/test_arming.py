@@ -97,6 +97,9 @@ def test_the_watch_counts_who_confirmed_our_latest_arm():
     w.on_agent_state(agent_state(1, Mode.ARMED, "a", T))
     w.on_agent_state(agent_state(2, Mode.TRACKING, "a", T))
     assert w.unconfirmed() == ["servo gateway"] and not w.all_confirmed.is_set()
+    assert w.unconfirmed_why() == ["servo gateway (nothing heard from it)"]
+    w.on_gateway_status(sample(GatewayStatus(time.time(), GatewayState.STARTING, "nodes", None)))
+    assert w.unconfirmed_why() == ["servo gateway (last heard: starting, plan None)"]  # what the not_armed message names
     w.on_gateway_status(sample(GatewayStatus(time.time(), GatewayState.ARMED, "armed", "a", arm_t=T)))
     assert w.unconfirmed() == [] and w.all_confirmed.is_set()
     switch = Arm("a2", T + 4.0, replaces="a", armed_by="s1", t=T + 3.0)

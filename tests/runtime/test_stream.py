@@ -381,8 +381,8 @@ def test_a_party_that_never_confirms_the_arm_stops_the_stream_before_any_setpoin
     fa.arm_misses = {keys.alive_agent_key(2): float("inf")}
     result = Streamer(a, short_plan, StreamSettings(preflight=None, start_in=0.2, arm_confirm_s=0.5)).run()
     assert result.outcome is StreamOutcome.NOT_ARMED
-    assert result.message.startswith(f"not armed: agent of cell 2 did not confirm the arm of plan {short_plan['id']} "
-                                     "within 0.5 s (sent "), result.message
+    assert result.message.startswith(f"not armed: agent of cell 2 (nothing heard from it) did not confirm the arm of plan "
+                                     f"{short_plan['id']} within 0.5 s (sent "), result.message
     assert (result.published, result.skipped) == (0, 0) and not fa.first_setpoint.is_set()
     assert result.abort is not None and result.abort.status is AbortStatus.CONFIRMED  # nothing is left armed
     assert fa.aborts.get(timeout=5).reason == result.message.split("; abort ")[0]
