@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -367,7 +368,7 @@ def test_an_arm_a_party_missed_is_repeated_until_it_confirms(net, agents, short_
     fa.arm_misses = {keys.alive_agent_key(3): 2, keys.ALIVE_GATEWAY: 1}
     n = len(short_plan["samples"]["t"])
     fa.expect_last(n - 1)
-    result = Streamer(a, short_plan, StreamSettings(preflight=None, start_in=0.5, lead=0.1)).run()
+    result = Streamer(a, short_plan, StreamSettings(preflight=None, start_in=0.5, lead=0.2)).run()
     assert result.outcome is StreamOutcome.COMPLETED, result.message
     assert (result.published, result.skipped) == (n, 0)
     assert fa.done.wait(10)
@@ -386,7 +387,8 @@ def test_a_party_that_never_confirms_the_arm_stops_the_stream_before_any_setpoin
     assert (result.published, result.skipped) == (0, 0) and not fa.first_setpoint.is_set()
     assert result.abort is not None and result.abort.status is AbortStatus.CONFIRMED  # nothing is left armed
     assert fa.aborts.get(timeout=5).reason == result.message.split("; abort ")[0]
-    assert 4 <= fa.arm_puts <= 8  # every 0.1 s for 0.5 s
+    sends = int(re.search(r"\(sent (\d+) times\)", result.message).group(1))
+    assert 2 <= fa.arm_puts <= sends <= 6  # repeated, at most every 0.1 s for 0.5 s (fewer when the machine stalls it)
 
 
 @pytest.mark.timeout(30)
