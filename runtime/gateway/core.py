@@ -99,7 +99,7 @@ class Gateway:
         self._handshaken: dict[int, int] = {}
         self._following = PlanFollowing()  # the armed plan (runtime.arming); plan_id None when not armed
         self._abort: Abort | None = None  # the abort in force (latched until the next arm)
-        self.last_arm_wall = -math.inf  # UNIX s of the last Arm received (any thread)
+        self.last_arm_wall = -math.inf  # UNIX s the last Arm taken was received (what the abort latch compares)
         self._completed = False  # the last setpoint applied was the plan's final one
         self._concerns: str | None = None  # the plan the published state is about
         self._pending: list[Setpoint] = []
@@ -126,10 +126,7 @@ class Gateway:
         except BadInput as exc:
             self._inbox.put((self._wall(), exc))
             return
-        wall = self._wall()
-        if arm != self._following.last:  # a resend of the Arm taken is no newer arm (the abort latch compares)
-            self.last_arm_wall = wall
-        self._inbox.put((wall, arm))
+        self._inbox.put((self._wall(), arm))
 
     def on_abort(self, payload: bytes) -> None:
         """A ``CONTROL_ABORT`` payload; one that does not decode aborts all the same."""
@@ -259,11 +256,13 @@ class Gateway:
                 self._set(GatewayState.ESTOP, f"abort: {item.reason or 'no reason given'}", aborted)
             self._status_dirty = True  # every abort heard is confirmed at once (its id in the status)
         elif isinstance(item, Arm):
-            self._arm(item)
+            self._arm(item, received)
         elif isinstance(item, Setpoint):
             self._receive(received, item)
 
-    def _arm(self, arm: Arm) -> None:
+    def _arm(self, arm: Arm, received: float) -> None:
+        """Take ``arm`` (received at UNIX s ``received``) as ``runtime.arming`` decides; a repeat,
+        a refused switch or an arm while faulted or starting is not taken."""
         decision = self._following.decide(arm, self.state in (GatewayState.ARMED, GatewayState.RUNNING), self._abort)
         if decision is ArmDecision.REPEAT:  # the streamer's resend, or issued before the abort in force
             return
@@ -276,6 +275,7 @@ class Gateway:
             # a replan while moving: no stop; the replaced plan's setpoints due before the switch stay
             self._pending = [sp for sp in self._pending if sp.t_exec < arm.t_start]
             self._following.apply(arm, decision)
+            self.last_arm_wall = received
             self._completed = False
             self._note(f"switching to plan {arm.plan_id} at t_start {arm.t_start:.3f} (replaces {arm.replaces})", plan_id=arm.plan_id)
             self._status_dirty = True  # at once, even unchanged: its arm_t confirms the Arm to the streamer
@@ -292,6 +292,7 @@ class Gateway:
         self._pending.clear()
         self._following.disarm()
         self._following.apply(arm, ArmDecision.PREEMPT)
+        self.last_arm_wall = received
         self._abort = None
         self._completed = False
         self._set(GatewayState.ARMED, f"armed plan {arm.plan_id} (t_start {arm.t_start:.3f})")

@@ -340,10 +340,13 @@ def test_a_resent_arm_changes_nothing_while_running_and_never_lifts_a_later_abor
     rig.gw.on_abort(Abort("operator", "op1", rig.clock.wall()).to_bytes())
     rig.step()
     assert rig.gw.state is GatewayState.ESTOP
+    taken_at = rig.gw.last_arm_wall
     rig.gw.on_arm(arm.to_bytes())  # a resend still on the way
-    rig.step()
+    rig.step(0.05)
     assert rig.gw.state is GatewayState.ESTOP and rig.node.estops[-1] is True
+    assert rig.gw.last_arm_wall == taken_at  # no newer arm for the abort latch either
     rig.step(0.1)
     rig.gw.on_arm(Arm("p1", rig.clock.wall() + 1.0, armed_by="s2", t=rig.clock.wall()).to_bytes())  # a new arm after it
     rig.step()
     assert rig.gw.state is GatewayState.ARMED and rig.node.estops[-1] is False
+    assert rig.gw.last_arm_wall == rig.clock.wall() > taken_at
