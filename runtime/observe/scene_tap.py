@@ -127,7 +127,7 @@ class LiveScene:
                         self.t_start = sp.t_exec - sp.seq * period
             return out
         if key == keys.CONTROL_ARM:
-            arm = wire.Arm.from_bytes(payload)
+            arm = Arm.from_bytes(payload)
             if arm == self._last_arm:  # the streamer repeats its Arm until every party confirmed it
                 return []
             self._last_arm = arm
