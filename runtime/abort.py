@@ -13,7 +13,7 @@ machine). The result is an ``AbortReport`` naming who confirmed, who did not, an
 Latched: a party keeps the abort in force until the next ``Arm`` and answers
 ``keys.abort_latch_key(who)`` with it (``LatchKeeper``). When it starts, and whenever a new
 Zenoh transport opens (a restart, a link that comes back), it asks every other party and obeys
-an abort in force that was issued after the last ``Arm`` it received, so a party that joins
+an abort in force that was issued after the last ``Arm`` it took (a repeat does not count), so a party that joins
 late learns the abort and nothing moves until a new arm. Units: s, UNIX s.
 """
 
@@ -221,7 +221,7 @@ class LatchKeeper:
     (the abort in force there, or None); when started and whenever a new Zenoh transport opens,
     asks every party (in its own thread, never in a Zenoh callback) and hands ``learn(abort)``
     the newest abort in force elsewhere that was issued after ``last_arm()`` (UNIX s of the last
-    ``Arm`` this party received, -inf if none), when this party holds none itself."""
+    ``Arm`` this party took, -inf if none), when this party holds none itself."""
 
     def __init__(self, session: Any, who: str, current: Callable[[], Abort | None], learn: Callable[[Abort], None],
                  last_arm: Callable[[], float], *, query_timeout_s: float = 0.5) -> None:
