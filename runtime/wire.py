@@ -329,6 +329,7 @@ class GatewayStatus(_Message, frozen=True, forbid_unknown_fields=False):
     links: tuple[str, ...] = ()  # the motorized links it drives ("i-j"), what pre-flight compares
     abort_id: str | None = None  # while an abort holds the ESTOP: the id of the latest one obeyed (its confirmation)
     arm_t: float | None = None  # Arm.t of the last Arm it took (its confirmation of that Arm); None: none yet
+    abort_reason: str | None = None  # while an abort holds the ESTOP: its reason (as AgentState.abort_reason)
 
     _NAME: ClassVar[str] = "GatewayStatus"
 

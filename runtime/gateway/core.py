@@ -220,7 +220,7 @@ class Gateway:
         abort = self._abort
         return GatewayStatus(wall, self.state, self.message, self._concerns, GatewayCounters(**self._n), self.map.vehicle,
                              tuple(a.link for a in self.map.links), None if abort is None else abort.abort_id,
-                             self._following.arm_t).to_dict()
+                             self._following.arm_t, None if abort is None else abort.reason).to_dict()
 
     def _wait_s(self) -> float:
         mono, wall = self._mono(), self._wall()

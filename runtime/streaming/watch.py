@@ -209,11 +209,7 @@ class StreamWatch:
                 return
             if st.mode in (Mode.ARMED, Mode.TRACKING, Mode.DONE) and st.cell in self.cells:
                 self._confirm(f"agent of cell {st.cell}", st.arm_t)
-            if (st.mode is Mode.ABORTED and st.t > self._armed_wall and st.abort_id not in self._own_aborts
-                    and st.abort_id not in self._earlier_aborts and self._operator_abort is None):
-                # an agent obeyed an Abort we did not send (an operator's; in a peer mesh it may
-                # reach the agents and not us): stop as for that Abort
-                self._operator_abort = Abort(st.abort_reason or "", st.abort_id or "")
+            if st.mode is Mode.ABORTED and self._foreign_abort(st.abort_id, st.abort_reason, st.t):
                 self.wake.set()
                 return
             if st.mode is Mode.TRACKING and st.error is not None and st.cell in self.cells:
@@ -224,6 +220,16 @@ class StreamWatch:
                 return
             self._lost = f"agent of cell {st.cell} stopped (deadman: its poses or setpoints went stale, or it lost the track)"
         self.wake.set()
+
+    def _foreign_abort(self, abort_id: str | None, reason: str | None, t: float) -> bool:
+        """Whether a party's state (stamped ``t``, UNIX s) shows it obeyed an Abort we did not
+        send, after our arm: an operator's, which in a peer mesh may reach the parties before or
+        instead of us; recorded as that Abort (its id and reason), to stop as for it. Under the lock."""
+        if (t <= self._armed_wall or abort_id in self._own_aborts or abort_id in self._earlier_aborts
+                or self._operator_abort is not None):
+            return False
+        self._operator_abort = Abort(reason or "", abort_id or "")
+        return True
 
     def _switched_away(self, st: AgentState) -> bool:
         """Whether ``st`` shows an agent that followed one of our plans now following another
@@ -257,6 +263,13 @@ class StreamWatch:
                 return
             if st.abort_id is not None and st.abort_id in self._own_aborts:
                 return  # the gateway confirming our own abort
+            if st.state is GatewayState.ESTOP and st.abort_id is not None and self._gateway_acked:
+                # after it took our arm, an abort it obeys is a new one: ours (above) or another's
+                if self._foreign_abort(st.abort_id, st.abort_reason, st.t):
+                    self.wake.set()
+                    return
+                if self._operator_abort is not None and st.abort_id == self._operator_abort.abort_id:
+                    return  # the gateway obeying the operator's abort we already stop for
             # a status naming our plan in any other state (e.g. "cannot arm plan <id>: fault")
             # means the gateway will not follow it; after it acknowledged, the stop states do
             if not (ours or (self._gateway_acked and st.state in GATEWAY_STOP_STATES)):

@@ -156,3 +156,24 @@ def test_every_stream_outcome_has_its_documented_exit_code():
 
     assert set(OUTCOME_EXIT_CODES) == set(StreamOutcome)
     assert OUTCOME_EXIT_CODES[StreamOutcome.NOT_ARMED] == 5
+
+
+def test_a_gateway_that_obeys_an_abort_we_did_not_send_is_an_operators_abort_not_a_lost_gateway():
+    """An operator's abort may reach the gateway, and its status the streamer, before the Abort
+    itself does (make test, both cores busy: the stream ended agent_lost, 'servo gateway in estop').
+    Told by the abort's id: it stops as for that Abort, with its reason."""
+    w = StreamWatch({}, (1,), needs_gateway=True)
+    arm = Arm("a", time.time() + 1.0, armed_by="s1", t=time.time())
+    w.armed(arm, first=True)
+    estop = GatewayStatus(time.time() + 0.01, GatewayState.ESTOP, "abort: hand on the e-stop", "a", abort_id="op1",
+                          abort_reason="hand on the e-stop")
+    earlier = GatewayStatus(time.time() + 0.01, GatewayState.ESTOP, "abort: before", "old", abort_id="op0", abort_reason="before")
+    w.on_gateway_status(sample(earlier))  # before it took our arm: a status of an earlier abort, no news
+    assert w.reasons() == w.reasons().__class__(None, None, None, None)
+    w.on_gateway_status(sample(GatewayStatus(time.time(), GatewayState.ARMED, "armed", "a", arm_t=arm.t)))
+    w.on_gateway_status(sample(estop))
+    r = w.reasons()
+    assert r.lost is None and r.operator_abort is not None
+    assert (r.operator_abort.abort_id, r.operator_abort.reason) == ("op1", "hand on the e-stop")
+    w.on_gateway_status(sample(estop))  # its repeats: still no lost gateway
+    assert w.reasons().lost is None

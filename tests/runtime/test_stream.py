@@ -156,7 +156,7 @@ class FakeAgents:
         for tok_key in self.token_keys:
             if tok_key == keys.ALIVE_GATEWAY:
                 self._session.put(keys.GATEWAY_STATUS, GatewayStatus(time.time(), GatewayState.ESTOP, "abort",
-                                                                    abort_id=abort.abort_id).to_bytes())
+                                                                    abort_id=abort.abort_id, abort_reason=abort.reason).to_bytes())
             elif tok_key.startswith(keys.ALIVE_PREFIX + "/agent/"):
                 cell = int(tok_key.rsplit("/", 1)[1])
                 self._session.put(keys.agent_state_key(cell), AgentState(
