@@ -65,6 +65,12 @@ class ScpSettings:
     first_without_slack: bool = True  # the first free SOCP without slack (again with it if that is infeasible); later ones while the reference is feasible
     free_tol: float = 1e-6  # the conic solver's tolerance in the free-duration SOCPs (the plan itself comes from a fixed-ratio one at 1e-8)
     stall_iterations: int = 4  # this many SOCPs in a row with slack left and no progress: stop (the rest of the time goes to the fallback)
+    # once the free iterations have a plan (an iterate without slack), they stop in time to leave
+    # the polish this many times their longest SOCP, and at least polish_reserve_s (s): an
+    # iterate without slack is one fixed-ratio SOCP from a verified plan, which a time limit
+    # reached in the next free SOCP would lose
+    polish_reserve_socps: float = 2.0
+    polish_reserve_s: float = 0.0
 
 
 @dataclass(frozen=True)

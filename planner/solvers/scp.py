@@ -33,6 +33,7 @@ class ScpStatus(str, Enum):
     CONVERGED = "converged"
     INFEASIBLE = "infeasible"  # a subproblem, or slack that would not vanish
     FAILED = "failed"  # solver failure or out of time
+    STOPPED = "stopped"  # a plan, not converged: the free iterations stopped to leave the polish its time
 
 
 @dataclass
@@ -108,18 +109,28 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
     sol: SocpSolution | None = None
     slack_free = settings.first_without_slack  # the free SOCPs without slack while their reference is a feasible plan
     status, message = ScpStatus.FAILED, "no iteration"
+    longest = 0.0  # s, the longest free SOCP so far (assembly and solve)
     for it in range(settings.max_iterations):
-        if _remaining(deadline) <= 0:
-            status, message = ScpStatus.FAILED, "time limit reached during the free-duration iterations"
+        # with a plan in hand, the free SOCPs end early enough to leave the polish its time
+        reserve = polish_reserve(settings, longest) if best is not None else 0.0
+        stop_at = deadline - reserve
+        if _remaining(stop_at) <= 0:
+            status, message = ((ScpStatus.STOPPED, _stopped(it, reserve)) if best is not None
+                               else (ScpStatus.FAILED, "time limit reached during the free-duration iterations"))
             break
         exact = ref.exact_rates or not tr.rate_dirs  # this SOCP's elbow-rate restriction is exact at its reference
-        res, sol, prog = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
+        t_socp = time.perf_counter()
+        res, sol, prog = _solve(tr, data, ref, Mode.FREE, trace, stop_at, trust=trust, angle_trust=settings.angle_trust,
                              tol=settings.free_tol, slack=not slack_free)
-        if sol is None and slack_free and "Time" not in res.solver_status and _remaining(deadline) > 0:
+        if sol is None and slack_free and "Time" not in res.solver_status and _remaining(stop_at) > 0:
             slack_free = False  # this program needs slack after all: the same one again with it
-            res, sol, prog = _solve(tr, data, ref, Mode.FREE, trace, deadline, trust=trust, angle_trust=settings.angle_trust,
+            res, sol, prog = _solve(tr, data, ref, Mode.FREE, trace, stop_at, trust=trust, angle_trust=settings.angle_trust,
                                     tol=settings.free_tol)
+        longest = max(longest, time.perf_counter() - t_socp)
         trace.iterations += 1
+        if sol is None and best is not None and "Time" in res.solver_status:
+            status, message = ScpStatus.STOPPED, _stopped(it, reserve)
+            break
         if (sol is None and res.status is ConicStatus.FAILED and "Time" not in res.solver_status and best is not None
                 and retries < 2 and _remaining(deadline) > 0):
             retries += 1  # a numerical stop of the conic solver: try again from the same reference in a smaller region
@@ -174,8 +185,20 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
         worst = sol.slack if sol is not None else {}
         return ScpOutcome(status, message, None, ref, trace, dict(worst))
     free_total, sol, ref, prog = best
-    free = ScpOutcome(ScpStatus.CONVERGED, message, sol, ref, trace, program=prog, polished=False)
+    done = ScpStatus.STOPPED if status is ScpStatus.STOPPED else ScpStatus.CONVERGED
+    free = ScpOutcome(done, message, sol, ref, trace, program=prog, polished=False)
     return polished(tr, data, free, settings, deadline) if polish else free
+
+
+def polish_reserve(settings: ScpSettings, longest_socp_s: float) -> float:
+    """The time (s) the free iterations leave for the polish once they have a plan: the
+    settings' multiple of their longest SOCP, at least ``polish_reserve_s``."""
+    return max(settings.polish_reserve_socps * longest_socp_s, settings.polish_reserve_s)
+
+
+def _stopped(socps: int, reserve: float) -> str:
+    return (f"stopped after {socps} free SOCP{'s' if socps != 1 else ''}, {1000 * reserve:.0f} ms before the time limit, to polish the best plan "
+            "without slack so far (not converged)")
 
 
 def polished(tr: SocpTranscription, data: ProblemData, free: ScpOutcome, settings: ScpSettings, deadline: float) -> ScpOutcome:
@@ -200,9 +223,11 @@ def polished(tr: SocpTranscription, data: ProblemData, free: ScpOutcome, setting
             break
         free_total = cand.splines.duration
     if best is None:
-        return ScpOutcome(ScpStatus.FAILED, message + "; the fixed-ratio polish failed", None, ref, trace)
+        why = "no time was left for the fixed-ratio polish" if _remaining(deadline) <= 0 else "the fixed-ratio polish failed"
+        return ScpOutcome(ScpStatus.FAILED, f"{message}; {why}", None, ref, trace)
     best, used_prog, ref = _rates_inside(tr, data, ref, best, used_prog, Objective.TIME, trace, deadline)
-    return ScpOutcome(ScpStatus.CONVERGED, message, best, ref, trace, program=used_prog)
+    done = ScpStatus.STOPPED if free.status is ScpStatus.STOPPED else ScpStatus.CONVERGED
+    return ScpOutcome(done, message, best, ref, trace, program=used_prog)
 
 
 def _rates_inside(tr: SocpTranscription, data: ProblemData, ref: Reference, sol: SocpSolution, prog: Any, objective: Objective,
