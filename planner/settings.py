@@ -69,7 +69,7 @@ class ScpSettings:
     # the polish this many times their longest SOCP, and at least polish_reserve_s (s): an
     # iterate without slack is one fixed-ratio SOCP from a verified plan, which a time limit
     # reached in the next free SOCP would lose
-    polish_reserve_socps: float = 2.0
+    polish_reserve_socps: float = 1.5
     polish_reserve_s: float = 0.0
 
 
