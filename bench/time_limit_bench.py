@@ -109,7 +109,9 @@ def measure(sides: list[Side], rounds: int) -> tuple[list[str], dict[str, float]
     lines = ["| case | limit (x W) | limit | base: verified | base: median wall | base: duration over converged | "
              "branch: verified | branch: median wall | branch: duration over converged |", "|---|---|---|---|---|---|---|---|---|"]
     walls: dict[str, float] = {}
+    summary: list[str] = []
     for case in CASES:
+        tally: dict[str, list[dict[str, Any]]] = {s.name: [] for s in sides}
         converged = [sides[0].ask(case=case) for _ in range(5)]
         walls[case] = w = statistics.median(r["wall"] for r in converged)
         best = converged[0]["duration"]
@@ -121,13 +123,19 @@ def measure(sides: list[Side], rounds: int) -> tuple[list[str], dict[str, float]
             cells = []
             for side in sides:
                 runs = got[side.name]
+                tally[side.name] += [{**r, "over": 100 * (r["duration"] / best - 1) if r["ok"] else None} for r in runs]
                 ok = [r for r in runs if r["ok"]]
                 over = [100 * (r["duration"] / best - 1) for r in ok]
                 cells += [f"{len(ok)}/{len(runs)}", f"{1000 * statistics.median(r['wall'] for r in runs):.0f} ms",
                           (f"{statistics.median(over):+.2f} % (largest {max(over):+.2f} %)" if over else "-")]
             lines.append(f"| {case} | {f:.1f} | {1000 * f * w:.0f} ms | " + " | ".join(cells) + " |")
+        parts = []
+        for name, runs in tally.items():
+            over = [r["over"] for r in runs if r["ok"]]
+            parts.append(f"{name} {len(over)}/{len(runs)} verified" + (f", median {statistics.median(over):+.2f} %, largest {max(over):+.2f} %" if over else ""))
+        summary.append(f"- {case}, over all limits: " + "; ".join(parts) + ".")
         print(f"{case} done (W {1000 * w:.0f} ms, load {os.getloadavg()[0]:.2f})", file=sys.stderr, flush=True)
-    return lines, walls
+    return lines + [""] + summary, walls
 
 
 def main() -> int:
