@@ -124,9 +124,11 @@ def minimum_time(tr: SocpTranscription, data: ProblemData, ref: Reference, setti
                              tol=settings.free_tol, slack=not slack_free)
         if sol is None and slack_free and "Time" not in res.solver_status and _remaining(stop_at) > 0:
             slack_free = False  # this program needs slack after all: the same one again with it
+            longest = max(longest, time.perf_counter() - t_socp)
+            t_socp = time.perf_counter()
             res, sol, prog = _solve(tr, data, ref, Mode.FREE, trace, stop_at, trust=trust, angle_trust=settings.angle_trust,
                                     tol=settings.free_tol)
-        longest = max(longest, time.perf_counter() - t_socp)
+        longest = max(longest, time.perf_counter() - t_socp)  # of one SOCP: the polish is one
         trace.iterations += 1
         if sol is None and best is not None and "Time" in res.solver_status:
             status, message = ScpStatus.STOPPED, _stopped(it, reserve)
