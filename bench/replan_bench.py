@@ -38,7 +38,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from results_md import quantile  # the bench folder: this script's own
+from results_md import publish, quantile  # the bench folder: this script's own
+from serve_side import ServeProcess
 
 HERE = Path(__file__).resolve().parent
 SWITCHES = (0.2, 0.35, 0.5, 0.65, 0.8)  # switch samples, as a share of the door plan's samples
@@ -256,44 +257,15 @@ def split_table(tree_of: dict[str, Path], runs: int) -> list[str]:
 
 
 # ---- the driver -------------------------------------------------------------------------------
-class Side:
-    """A serve process of one tree."""
+class Side(ServeProcess):
+    """A serve process of one tree, checked to import that tree's planner in every process."""
 
     def __init__(self, name: str, tree: Path) -> None:
-        self.name = name
-        env = {**os.environ, "PYTHONPATH": str(tree)}
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--serve", str(tree)], cwd=tree, env=env,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        ready = self._read()
-        if not ready.get("ready"):
-            raise RuntimeError(f"{name}: {ready}")
+        super().__init__(name, Path(__file__).resolve(), tree)
         where = self.ask(op="where")
         for key in ("here", "runtime", "solver"):
             if not str(where.get(key, "")).startswith(str(tree)):
                 raise RuntimeError(f"{name}: the {key} process imports the planner from {where.get(key)}, not from {tree}")
-
-    def _read(self) -> dict[str, Any]:
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"{self.name}: the serve process ended")
-        return json.loads(line)
-
-    def ask(self, **cmd: Any) -> dict[str, Any]:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(json.dumps(cmd) + "\n")
-        self.proc.stdin.flush()
-        return self._read()
-
-    def close(self) -> None:
-        try:
-            assert self.proc.stdin is not None
-            self.proc.stdin.write(json.dumps({"op": "quit"}) + "\n")
-            self.proc.stdin.close()
-            self.proc.wait(timeout=60)
-        except Exception:
-            self.proc.kill()
-            self.proc.wait()
 
 
 def spinners(n: int = 2) -> list[subprocess.Popen]:
@@ -502,15 +474,7 @@ def main() -> int:
     finally:
         for s in sides:
             s.close()
-    md.append(f"Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.")
-    text = "\n".join(md) + "\n"
-    print(text)
-    if not args.no_write:
-        sys.path.insert(0, str(HERE))
-        sys.path.insert(0, str(branch_tree))
-        from results_md import update_section
-
-        update_section("replan", text)
+    publish("replan", md, t_start, write=not args.no_write)
     return 0
 
 

@@ -51,6 +51,18 @@ def replace_section(text: str, name: str, markdown: str) -> str:
     return f"{text}{sep}{block}\n"
 
 
+def publish(name: str, md: list[str], t_start: float, write: bool = True) -> str:
+    """A benchmark's section: ``md`` with its wall time since ``t_start`` (``time.time()``),
+    printed, and written as section ``name`` unless ``write`` is False."""
+    import time
+
+    text = "\n".join([*md, f"Benchmark wall time: {(time.time() - t_start) / 60:.1f} min."]) + "\n"
+    print(text)
+    if write:
+        update_section(name, text)
+    return text
+
+
 def _write_atomic(path: Path, data: str) -> None:
     from planner.atomic import write_bytes_atomic
 

@@ -24,6 +24,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from results_md import publish  # the bench folder: this script's own
+from serve_side import ServeProcess
+
 HERE = Path(__file__).resolve().parent
 CASES = ("door cold", "door replan", "slot-16c-0 cold", "elbow-4c-0 cold")
 FRACTIONS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2)
@@ -76,33 +79,11 @@ def serve(tree: Path) -> int:
     return 0
 
 
-class Side:
+class Side(ServeProcess):
     def __init__(self, name: str, tree: Path) -> None:
-        self.name = name
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--serve", str(tree)], cwd=tree,
-                                     env={**os.environ, "PYTHONPATH": str(tree)}, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        ready = self._read()
-        if not ready.get("ready") or ready.get("tree") != str(tree.resolve()):
-            raise RuntimeError(f"{name}: {ready} (expected the planner of {tree})")
-
-    def _read(self) -> dict[str, Any]:
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"{self.name}: the serve process ended")
-        return json.loads(line)
-
-    def ask(self, **cmd: Any) -> dict[str, Any]:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(json.dumps(cmd) + "\n")
-        self.proc.stdin.flush()
-        return self._read()
-
-    def close(self) -> None:
-        if self.proc.stdin is not None:
-            self.proc.stdin.write(json.dumps({"op": "quit"}) + "\n")
-            self.proc.stdin.close()
-        self.proc.wait(timeout=60)
+        super().__init__(name, Path(__file__).resolve(), tree)
+        if self.ready.get("tree") != str(tree.resolve()):
+            raise RuntimeError(f"{name}: {self.ready} (expected the planner of {tree})")
 
 
 def measure(sides: list[Side], rounds: int) -> tuple[list[str], dict[str, float]]:
@@ -180,14 +161,7 @@ def main() -> int:
             for p in spin:
                 p.kill()
                 p.wait()
-    md.append(f"Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.")
-    text = "\n".join(md) + "\n"
-    print(text)
-    if not args.no_write:
-        sys.path.insert(0, str(HERE))
-        from results_md import update_section
-
-        update_section("time_limit", text)
+    publish("time_limit", md, t_start, write=not args.no_write)
     return 0
 
 
