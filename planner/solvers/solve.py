@@ -224,7 +224,7 @@ def plan_optimal(
         elif nlp.plan is not None and best is None:
             best = nlp.plan
     if ok:
-        return PlanResult(PlanStatus.OPTIMAL, "optimal", best, {**info, "solve_time_s": trace.solve_time_s})
+        return PlanResult(PlanStatus.OPTIMAL, best_plan.get("message") or "optimal", best, {**info, "solve_time_s": trace.solve_time_s})
     message = "no verified plan: " + "; ".join(attempts.notes or ["no solver ran"])
     if time.perf_counter() >= deadline:
         share = limit_of_s is not None and settings.time_limit_s < limit_of_s - 1e-9
@@ -399,7 +399,9 @@ def _convex_document(document_request: PlanRequest, tr: SocpTranscription, socp:
         solver_info["constraints"] = sum(b.rows for b in prog.blocks)
         solver_info["optimized_duration"] = sol.duration
         solver_info["wall_time_s"] = time.perf_counter() - t_start
-        best = _document(document_request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, "optimal", active)
+        stopped = outcome.status is ScpStatus.STOPPED  # verified, but the time limit came before convergence
+        note = f"verified; the convex planner {outcome.message}" if stopped else "optimal"
+        best = _document(document_request, sol, sol.phase_bounds(), rate_hz, solver_info, PlanStatus.OPTIMAL, note, active)
         if _status(best) is not PlanStatus.OPTIMAL:
             attempts.notes.append("convex planner: " + best["message"])
     else:

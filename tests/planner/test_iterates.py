@@ -110,4 +110,7 @@ def test_near_the_time_limit_the_free_iterations_stop_to_polish_the_best_iterate
     assert result.plan["verification"]["passed"]
     assert solver["return_status"] == "stopped" and solver["scp_iterations"] == 2, solver["message"]
     assert "stopped after 2 free SOCPs" in solver["message"]
+    # the plan says so where a user reads it (``atugv plan`` prints it beside the status)
+    assert result.plan["message"].startswith("verified; the convex planner stopped after 2 free SOCPs"), result.plan["message"]
+    assert result.message == result.plan["message"]
     assert result.plan["duration"] >= converged.plan["duration"]
