@@ -65,20 +65,35 @@ def fit_shape(vehicle: Vehicle, region: np.ndarray, sigma_r0: float, clearance: 
     def excess(lam: np.ndarray, rot: np.ndarray, axis: np.ndarray) -> np.ndarray:
         """Largest violation (m) of the fit and of the elbow limits, per candidate; <= 0 fits."""
         m = q_matrix(lam, np.ones_like(lam), rot, axis - rot)  # squeezed across the axis
+        return _violation(*_projections(m.m11, m.m12, m.m21, m.m22))
+
+    def _projections(m11, m12, m21, m22):
+        """Projections (R, C, E) of the reference points on the edge normals and the link
+        vectors (C, D, 2) under the candidates' matrices."""
         # reference points first: the spread over them is an elementwise max/min of contiguous
         # (C, E) slices (the same values as over a middle axis, several times faster)
-        px = refs[:, 0:1] * m.m11[None, :] + refs[:, 1:2] * m.m12[None, :]  # (R, C)
-        py = refs[:, 0:1] * m.m21[None, :] + refs[:, 1:2] * m.m22[None, :]
+        px = refs[:, 0:1] * m11[None, :] + refs[:, 1:2] * m12[None, :]  # (R, C)
+        py = refs[:, 0:1] * m21[None, :] + refs[:, 1:2] * m22[None, :]
         proj = px[:, :, None] * normals[:, 0] + py[:, :, None] * normals[:, 1]  # (R, C, E)
+        lx = m11[:, None] * link_vecs[:, 0] + m12[:, None] * link_vecs[:, 1]  # (C, D)
+        ly = m21[:, None] * link_vecs[:, 0] + m22[:, None] * link_vecs[:, 1]
+        return proj, lx, ly
+
+    def _violation(proj, lx, ly):
         over = (proj.max(axis=0) - proj.min(axis=0) + pad - (widths - 0.005)).max(axis=1)
-        dist = np.hypot(m.m11[:, None] * link_vecs[:, 0] + m.m12[:, None] * link_vecs[:, 1],
-                        m.m21[:, None] * link_vecs[:, 0] + m.m22[:, None] * link_vecs[:, 1])
+        dist = np.hypot(lx, ly)
         elbow = np.maximum(dmin - dist, dist - dmax).max(axis=1, initial=-np.inf)
         return np.maximum(over, elbow)
 
+    # the candidates' matrices are affine in the squeeze (lambda2 = 1): Q = Q0 + level Q1, so
+    # each level's projections are a multiply-add of two computed once
+    zero, one = q_matrix(np.zeros(len(rot)), np.ones(len(rot)), rot, axis - rot), q_matrix(np.ones(len(rot)), np.ones(len(rot)), rot, axis - rot)
+    base = _projections(zero.m11, zero.m12, zero.m21, zero.m22)
+    slope = tuple(b1 - b0 for b0, b1 in zip(base, _projections(one.m11, one.m12, one.m21, one.m22), strict=True))
+
     last: tuple[float, np.ndarray] | None = None
     for level in levels:
-        e = excess(np.full(len(rot), level), rot, axis)
+        e = _violation(*(b + level * d for b, d in zip(base, slope, strict=True)))
         ok = np.flatnonzero(e <= 0)
         if len(ok):
             k = ok[0]
