@@ -203,9 +203,14 @@ def time_optimal_profile(U: np.ndarray, X: np.ndarray, vehicle: Vehicle, rate_li
     xmax = np.minimum((lim.v_max / np.maximum(sp1.max(axis=1), eps)) ** 2, lim.a_max / np.maximum(sp2.max(axis=1), eps))
     xmax = np.minimum(xmax, (rate_limit / np.maximum(spectral, eps)) ** 2)
 
+    # the passes below are sequential: plain floats per point (the same IEEE operations as
+    # numpy's on the three cells, without an array per step)
+    a_max = float(lim.a_max)
+    rows = [(tuple(map(float, s2)), tuple(max(float(v), eps) for v in s1)) for s1, s2 in zip(sp1, sp2, strict=True)]
+
     def accel(j: int, x: float) -> float:
-        room = np.maximum(lim.a_max - sp2[j] * x, 0.0)
-        return float(np.min(room / np.maximum(sp1[j], eps)))
+        s2, s1 = rows[j]
+        return min(max(a_max - b * x, 0.0) / c for b, c in zip(s2, s1, strict=True))
 
     n = len(U)
     fwd = np.zeros(n)
