@@ -55,12 +55,19 @@ def samples_as_lists(table: Mapping[str, Any]) -> dict[str, Any]:
 
 @contextmanager
 def paused_gc() -> Iterator[None]:
-    """No cyclic garbage collection inside (reference counting still frees everything)."""
+    """No cyclic garbage collection inside (reference counting still frees everything), and
+    what was made meanwhile joins the oldest generation at the end: the next young collections
+    do not traverse a plan's hundreds of thousands of small lists (about 4 ms on the door, a
+    tenth of a warm plan), which reference counting frees when the plan is dropped. Not done
+    while someone else holds objects frozen (``gc.freeze``): ``gc.unfreeze`` would release them."""
     was = gc.isenabled()
     gc.disable()
     try:
         yield
     finally:
+        if gc.get_freeze_count() == 0:
+            gc.freeze()  # every tracked object to the permanent generation, and back to the
+            gc.unfreeze()  # oldest one (two list splices, no traversal)
         if was:
             gc.enable()
 

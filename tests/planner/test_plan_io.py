@@ -197,3 +197,37 @@ def test_a_plan_with_sample_arrays_is_the_plan_with_lists():
     assert samples_as_lists(arrays["samples"]) == lists["samples"]
     as_lists = {**arrays, "samples": samples_as_lists(arrays["samples"])}
     assert plan_binary_bytes(arrays) == plan_binary_bytes(as_lists)
+
+
+
+def test_the_lists_of_a_plan_skip_the_young_collections_and_cyclic_garbage_is_still_collected():
+    """``samples_as_lists`` leaves what it made in the oldest generation (no young collection
+    traverses its lists), a garbage cycle that was young then is still collected by a full
+    collection, and objects someone else froze stay frozen."""
+    import gc
+    import weakref
+
+    class Node:
+        pass
+
+    table = {"t": np.zeros(5000), "cells": {"1": np.zeros((5000, 2))}}
+    gc.collect()
+    node = Node()
+    node.me = node
+    dead = weakref.ref(node)
+    del node  # young cyclic garbage
+    young = gc.get_count()[0]
+    lists = samples_as_lists(table)
+    assert len(lists["cells"]["1"]) == 5000
+    assert gc.get_count()[0] <= young, "the lists stayed in the young generation"
+    gc.collect(0)
+    assert dead() is not None  # the cycle went to the oldest generation too: no young collection frees it
+    gc.collect()
+    assert dead() is None
+    gc.freeze()
+    try:
+        frozen = gc.get_freeze_count()
+        samples_as_lists(table)
+        assert gc.get_freeze_count() == frozen  # someone else's frozen objects are left frozen
+    finally:
+        gc.unfreeze()
