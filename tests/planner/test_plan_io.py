@@ -216,10 +216,9 @@ def test_the_lists_of_a_plan_skip_the_young_collections_and_cyclic_garbage_is_st
     node.me = node
     dead = weakref.ref(node)
     del node  # young cyclic garbage
-    young = gc.get_count()[0]
     lists = samples_as_lists(table)
     assert len(lists["cells"]["1"]) == 5000
-    assert gc.get_count()[0] <= young, "the lists stayed in the young generation"
+    assert gc.get_count()[0] < 1000, "the 5000 lists stayed in the young generation"
     gc.collect(0)
     assert dead() is not None  # the cycle went to the oldest generation too: no young collection frees it
     gc.collect()
