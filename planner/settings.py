@@ -136,7 +136,8 @@ DISCRETIZATION = {
 
 @dataclass(frozen=True)
 class PlannerSettings:
-    """How ``plan_optimal`` solves. ``time_limit_s`` bounds the whole answer (s)."""
+    """How ``plan_optimal`` solves. ``time_limit_s`` bounds the solvers (s); the plan's
+    document and its verification follow the last solve."""
 
     quality: Quality = Quality.FAST
     time_limit_s: float = 10.0
