@@ -40,8 +40,7 @@ from planner.views.scene import (
     markers_entity,
     vehicle_entity,
 )
-from runtime import keys
-from runtime.wire import Arm
+from runtime import keys, wire
 
 SceneMessage = tuple[str, Any]
 
@@ -72,7 +71,7 @@ class LiveScene:
         self.doc: PlanDocument | None = None
         self._sampler: PlanSampler | None = None
         self.armed: str | None = None
-        self._last_arm: Arm | None = None
+        self._last_arm: wire.Arm | None = None
         self.t_start: float | None = None
         self.poses: dict[int, tuple[float, float, float]] = {}
         self.setpoints: dict[int, tuple[float, float]] = {}
@@ -104,8 +103,6 @@ class LiveScene:
             return []
 
     def _on_sample(self, key: str, payload: bytes, now: float) -> list[SceneMessage]:
-        from runtime import wire
-
         if key.startswith(_MOCAP):
             m = wire.MocapPose.from_bytes(payload)
             self.poses[int(key[len(_MOCAP):])] = (m.p[0], m.p[1], m.yaw)
@@ -127,7 +124,7 @@ class LiveScene:
                         self.t_start = sp.t_exec - sp.seq * period
             return out
         if key == keys.CONTROL_ARM:
-            arm = Arm.from_bytes(payload)
+            arm = wire.Arm.from_bytes(payload)
             if arm == self._last_arm:  # the streamer repeats its Arm until every party confirmed it
                 return []
             self._last_arm = arm
