@@ -13,8 +13,10 @@ verified plan of every method of both checkouts; the lower bound is this checkou
 ``lower_bound`` (travel time of the farthest cell, or the largest elbow angle change over the
 rate limit).
 
-Usage: python bench/elbow_bench.py --baseline DIR [--runs N] [--no-write] [--no-ipopt] [--family] [--only S]
-(``--family``: every family member, the regression check of the other members).
+Usage: python bench/elbow_bench.py --baseline DIR [--runs N] [--no-write] [--no-ipopt] [--family [--seed N]] [--only S]
+(``--family``: every family member, the regression check of the other members; with ``--seed``
+another than the family's own, a held-out family: members no setting was tuned on, section
+``elbow_bench_heldout``).
 """
 
 from __future__ import annotations
@@ -124,6 +126,7 @@ def main() -> int:
     ap.add_argument("--cases")
     ap.add_argument("--only", default="", help="cases whose name contains this")
     ap.add_argument("--family", action="store_true", help="every family member, not only the elbow-bound ones")
+    ap.add_argument("--seed", type=int, help="the family's seed (default its own); another one is a held-out family")
     args = ap.parse_args()
     if args.worker:
         return worker(args.worker, args.cases, args.runs, not args.no_ipopt)
@@ -136,7 +139,9 @@ def main() -> int:
     from planner.request.parse import request_from_table
     from planner.solvers.solve import lower_bound
 
-    members = family(DEFAULT_SEED) if args.family else elbow_family(DEFAULT_SEED)
+    seed = DEFAULT_SEED if args.seed is None else args.seed
+    heldout = args.family and seed != DEFAULT_SEED
+    members = family(seed) if args.family else elbow_family(seed)
     cases = [c for c in reproducers() + members if args.only in c[0]]
     t_start = time.time()
     load0 = os.getloadavg()
@@ -153,6 +158,9 @@ def main() -> int:
     base_rev = subprocess.run(["git", "-C", str(args.baseline), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     title = ("## The whole plan-quality family, baseline vs this checkout (`bench/elbow_bench.py --family`)" if args.family
              else "## Elbow-bound plan quality (`bench/elbow_bench.py`)")
+    if heldout:
+        title = (f"## A held-out family (seed {seed}, members no setting was tuned on), baseline vs this checkout "
+                 f"(`bench/elbow_bench.py --family --seed {seed}`)")
     lines = [title, "",
              f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores shared with other jobs (load average "
              f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end: times are only comparable within this run); "
@@ -163,7 +171,7 @@ def main() -> int:
              "| scenario | lower bound | best known | baseline default | rate | time | new default | rate | time | baseline best | new best |"
              + (" baseline IPOPT | new IPOPT |" if "ipopt" in methods else ""),
              "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if "ipopt" in methods else "")]
-    rel_b, rel_n, t_b, t_n, within = [], [], [], [], 0
+    rel_b, rel_n, t_b, t_n, within, over_lb = [], [], [], [], 0, []
     for name, table in cases:
         lb = lower_bound(request_from_table(table))
         got = [r["duration"] for d in (base, new) for m in methods if (r := d.get((name, m))) and r["ok"]]
@@ -183,6 +191,7 @@ def main() -> int:
             rel_n.append(n["duration"] / best - 1)
             t_n.append(n["wall"])
             within += n["duration"] <= best * 1.01
+            over_lb.append(n["duration"] / lb - 1)
     med = lambda xs: statistics.median(xs) if xs else float("nan")  # noqa: E731
     lines += ["", "| default method | solved (verified) | median vs best known | worst vs best known | within 1 % | median time |",
               "|---|---|---|---|---|---|",
@@ -190,6 +199,9 @@ def main() -> int:
               f"{sum(x <= 0.01 for x in rel_b)}/{len(rel_b)} | {med(t_b):.2f} s |",
               f"| new | {len(rel_n)}/{len(cases)} | {100 * med(rel_n):+.2f} % | {100 * max(rel_n, default=float('nan')):+.2f} % | "
               f"{within}/{len(rel_n)} | {med(t_n):.2f} s |",
+              "", f"Within 2 % of the best known: baseline {sum(x <= 0.02 for x in rel_b)}/{len(rel_b)}, new "
+              f"{sum(x <= 0.02 for x in rel_n)}/{len(rel_n)}. Over the lower bound (new default): median {100 * med(over_lb):+.2f} %, "
+              f"worst {100 * max(over_lb, default=float('nan')):+.2f} %.",
               "", f"Median time new / baseline: {med(t_n) / med(t_b):.2f}x; p95 {quantile(t_b, 0.95):.2f} s baseline, "
               f"{quantile(t_n, 0.95):.2f} s new. Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.", ""]
     if args.family:  # the member table folded: the summary above is what the section is read for
@@ -210,7 +222,7 @@ def main() -> int:
         sys.path.insert(0, str(ROOT / "bench"))
         from results_md import update_section
 
-        update_section("elbow_bench_family" if args.family else "elbow_bench", md)
+        update_section("elbow_bench_heldout" if heldout else "elbow_bench_family" if args.family else "elbow_bench", md)
     return 0
 
 
