@@ -116,61 +116,13 @@ def fmt(r: dict | None, best: float | None) -> str:
     return f"{r['duration']:.2f}{rel}"
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--baseline", help="checkout of the baseline planner (e.g. a worktree at main's commit)")
-    ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--no-write", action="store_true")
-    ap.add_argument("--no-ipopt", action="store_true")
-    ap.add_argument("--worker")
-    ap.add_argument("--cases")
-    ap.add_argument("--only", default="", help="cases whose name contains this")
-    ap.add_argument("--family", action="store_true", help="every family member, not only the elbow-bound ones")
-    ap.add_argument("--seed", type=int, help="the family's seed (default its own); another one is a held-out family")
-    args = ap.parse_args()
-    if args.worker:
-        return worker(args.worker, args.cases, args.runs, not args.no_ipopt)
-    if not args.baseline:
-        ap.error("--baseline DIR is required")
-    sys.path.insert(0, str(ROOT))
-    sys.path.insert(0, str(ROOT / "bench"))
-    from scenario_family import DEFAULT_SEED, elbow_family, family
-
+def quality_rows(cases: list, base: dict, new: dict, methods: list[str], t_start: float) -> list[str]:
+    """One row per case (lower bound, best known, each checkout's plans), then the summary of
+    the default method against the best known."""
     from planner.request.parse import request_from_table
     from planner.solvers.solve import lower_bound
 
-    seed = DEFAULT_SEED if args.seed is None else args.seed
-    heldout = args.family and seed != DEFAULT_SEED
-    members = family(seed) if args.family else elbow_family(seed)
-    cases = [c for c in reproducers() + members if args.only in c[0]]
-    t_start = time.time()
-    load0 = os.getloadavg()
-    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
-        json.dump(cases, f)
-        cases_file = f.name
-    try:
-        base = run_checkout(Path(args.baseline).resolve(), cases_file, args.runs, not args.no_ipopt)
-        new = run_checkout(ROOT, cases_file, args.runs, not args.no_ipopt)
-    finally:
-        os.unlink(cases_file)
-    load1 = os.getloadavg()
-    methods = [m for m in METHODS if not (args.no_ipopt and m == "ipopt")]
-    base_rev = subprocess.run(["git", "-C", str(args.baseline), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    title = ("## The whole plan-quality family, baseline vs this checkout (`bench/elbow_bench.py --family`)" if args.family
-             else "## Elbow-bound plan quality (`bench/elbow_bench.py`)")
-    if heldout:
-        title = (f"## A held-out family (seed {seed}, members no setting was tuned on), baseline vs this checkout "
-                 f"(`bench/elbow_bench.py --family --seed {seed}`)")
-    lines = [title, "",
-             f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores shared with other jobs (load average "
-             f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end: times are only comparable within this run); "
-             f"{time.strftime('%Y-%m-%d')}; {args.runs} run(s) for the default method (median wall of `Planner.plan`). "
-             f"Baseline = `{Path(args.baseline).name}` at `{base_rev}`{'' if args.family else ' (main before the elbow rate was linearized)'}, new = this checkout, "
-             "both run here one after the other. Durations in s (vs best known); rate = largest elbow rate over the limit the "
-             "plan was made to (0.95 of `elbow_rate_max`).", "",
-             "| scenario | lower bound | best known | baseline default | rate | time | new default | rate | time | baseline best | new best |"
-             + (" baseline IPOPT | new IPOPT |" if "ipopt" in methods else ""),
-             "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if "ipopt" in methods else "")]
+    lines: list[str] = []
     rel_b, rel_n, t_b, t_n, within, over_lb = [], [], [], [], 0, []
     for name, table in cases:
         lb = lower_bound(request_from_table(table))
@@ -204,6 +156,62 @@ def main() -> int:
               f"worst {100 * max(over_lb, default=float('nan')):+.2f} %.",
               "", f"Median time new / baseline: {med(t_n) / med(t_b):.2f}x; p95 {quantile(t_b, 0.95):.2f} s baseline, "
               f"{quantile(t_n, 0.95):.2f} s new. Benchmark wall time: {(time.time() - t_start) / 60:.1f} min.", ""]
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--baseline", help="checkout of the baseline planner (e.g. a worktree at main's commit)")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--no-ipopt", action="store_true")
+    ap.add_argument("--worker")
+    ap.add_argument("--cases")
+    ap.add_argument("--only", default="", help="cases whose name contains this")
+    ap.add_argument("--family", action="store_true", help="every family member, not only the elbow-bound ones")
+    ap.add_argument("--seed", type=int, help="the family's seed (default its own); another one is a held-out family")
+    args = ap.parse_args()
+    if args.worker:
+        return worker(args.worker, args.cases, args.runs, not args.no_ipopt)
+    if not args.baseline:
+        ap.error("--baseline DIR is required")
+    sys.path.insert(0, str(ROOT))
+    sys.path.insert(0, str(ROOT / "bench"))
+    from scenario_family import DEFAULT_SEED, elbow_family, family
+
+    seed = DEFAULT_SEED if args.seed is None else args.seed
+    heldout = args.family and seed != DEFAULT_SEED
+    members = family(seed) if args.family else elbow_family(seed)
+    cases = [c for c in reproducers() + members if args.only in c[0]]
+    t_start = time.time()
+    load0 = os.getloadavg()
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(cases, f)
+        cases_file = f.name
+    try:
+        base = run_checkout(Path(args.baseline).resolve(), cases_file, args.runs, not args.no_ipopt)
+        new = run_checkout(ROOT, cases_file, args.runs, not args.no_ipopt)
+    finally:
+        os.unlink(cases_file)
+    load1 = os.getloadavg()
+    methods = [m for m in METHODS if not (args.no_ipopt and m == "ipopt")]
+    base_rev = subprocess.run(["git", "-C", str(args.baseline), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    title = ("## The whole plan-quality family, baseline vs this checkout (`bench/elbow_bench.py --family`)" if args.family
+             else "## Elbow-bound plan quality (`bench/elbow_bench.py`)")
+    if heldout:
+        title = (f"## A held-out family (seed {seed}, members no setting was tuned on), baseline vs this checkout "
+                 f"(`bench/elbow_bench.py --family --seed {seed}`)")
+    lines = [title, "",
+             f"Machine: {platform.machine()}, Python {platform.python_version()}, 2 cores shared with other jobs (load average "
+             f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end: times are only comparable within this run); "
+             f"{time.strftime('%Y-%m-%d')}; {args.runs} run(s) for the default method (median wall of `Planner.plan`). "
+             f"Baseline = `{Path(args.baseline).name}` at `{base_rev}`{'' if args.family else ' (main before the elbow rate was linearized)'}, new = this checkout, "
+             "both run here one after the other. Durations in s (vs best known); rate = largest elbow rate over the limit the "
+             "plan was made to (0.95 of `elbow_rate_max`).", "",
+             "| scenario | lower bound | best known | baseline default | rate | time | new default | rate | time | baseline best | new best |"
+             + (" baseline IPOPT | new IPOPT |" if "ipopt" in methods else ""),
+             "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if "ipopt" in methods else "")]
+    lines += quality_rows(cases, base, new, methods, t_start)
     if args.family:  # the member table folded: the summary above is what the section is read for
         at = lines.index("| default method | solved (verified) | median vs best known | worst vs best known | within 1 % | median time |") - 1
         members = lines[4:at]
