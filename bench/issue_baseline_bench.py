@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from results_md import publish, quantile  # the bench folder: this script's own
+from results_md import load, ms, publish, quantile  # the bench folder: this script's own
 
 HERE = Path(__file__).resolve().parent
 FILED_REV = "e203160"  # main when issue 23 was filed (the end of the previous round)
@@ -97,15 +97,6 @@ def run_side(tree: Path, runs: int, family_file: str | None) -> dict[str, Any]:
     if done.returncode != 0:
         raise RuntimeError(f"{tree}: exit {done.returncode}: {done.stderr.strip()[-500:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-def ms(x: float) -> str:
-    return f"{x * 1e3:.0f} ms"
-
-
-def load() -> str:
-    a, b, c = os.getloadavg()
-    return f"{a:.2f} / {b:.2f} / {c:.2f}"
 
 
 def door_table(got: dict[str, list[dict[str, Any]]]) -> list[str]:

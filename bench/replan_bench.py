@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from results_md import publish, quantile  # the bench folder: this script's own
+from results_md import load, ms, publish, quantile  # the bench folder: this script's own
 from serve_side import ServeProcess
 
 HERE = Path(__file__).resolve().parent
@@ -277,15 +277,6 @@ def stop(procs: list[subprocess.Popen]) -> None:
         p.kill()
     for p in procs:
         p.wait()
-
-
-def ms(x: float) -> str:
-    return f"{x * 1e3:.0f} ms"
-
-
-def load() -> str:
-    a, b, c = os.getloadavg()
-    return f"{a:.2f} / {b:.2f} / {c:.2f}"
 
 
 def rounds(sides: list[Side], n: int, ops: list[str]) -> dict[tuple[str, str], list[dict[str, Any]]]:

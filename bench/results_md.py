@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import os
 import re
 import tempfile
 from pathlib import Path
@@ -25,6 +26,17 @@ def quantile(xs: list[float], q: float) -> float:
         return float("nan")
     ordered = sorted(xs)
     return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+
+
+def ms(x: float) -> str:
+    """Seconds as whole milliseconds, for a table."""
+    return f"{x * 1e3:.0f} ms"
+
+
+def load() -> str:
+    """The load averages (1 / 5 / 15 min), for a section's machine line."""
+    a, b, c = os.getloadavg()
+    return f"{a:.2f} / {b:.2f} / {c:.2f}"
 
 
 def _markers(name: str) -> tuple[str, str]:
